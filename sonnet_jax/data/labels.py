@@ -1,0 +1,103 @@
+"""Positive/negative windows from food_lifted events, and the reference label table.
+
+Label table (CSV, the reference pipeline's format): an unnamed row index, then
+`Name` ("01_1"), `Session Number` ("01"), `Person Number` (1-3), `Start Frame`
+(30 fps index of the window's first frame; negative rows are dropped), `label` (1/0).
+
+Windows (hhcd.md): a positive is the window that ends where a food_lifted
+annotation starts; negatives lie between two consecutive food_lifted events of
+the same diner, one window apart, starting one window after the earlier
+event, and ending at least one window before the later one.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sonnet_jax.data.session import DataError
+from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS, parse_diner_id
+
+LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "label")
+
+
+def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, window_seconds: float = WINDOW_SECONDS,
+                  n_frames: dict[str, int] | None = None) -> pd.DataFrame:
+    """Label table from an events table (columns session, diner, tier, start_ms, ...).
+
+    `n_frames` (session -> frames at `fps`) drops windows that run past the recording's end.
+    """
+    win = int(round(window_seconds * fps))
+    rows = []
+    lifted = events[events["tier"] == "food_lifted"]
+    for diner, ev in lifted.groupby("diner", sort=True):
+        session, pos = parse_diner_id(diner)
+        frames = np.sort(np.round(ev["start_ms"].to_numpy(np.float64) / 1000.0 * fps).astype(np.int64))
+        for f in frames:
+            rows.append((diner, session, pos, int(f - win), 1))
+        for f1, f2 in zip(frames[:-1], frames[1:]):
+            k = 1
+            while f1 + win * k + win <= f2 - win:
+                rows.append((diner, session, pos, int(f1 + win * k), 0))
+                k += 1
+    df = pd.DataFrame(rows, columns=list(LABEL_COLUMNS))
+    df = df[df["Start Frame"] >= 0]
+    if n_frames is not None:
+        limit = df["Session Number"].map(n_frames)
+        if limit.isna().any():
+            raise DataError(f"events name session(s) without features: {sorted(df.loc[limit.isna(), 'Session Number'].unique())}")
+        df = df[df["Start Frame"] + win <= limit]
+    df = df.sort_values(["Name", "Start Frame", "label"], kind="stable").reset_index(drop=True)
+    df["Person Number"] = df["Person Number"].astype("int64")
+    return df
+
+
+def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
+    """Read and validate a reference label table. Ids stay strings; negative start frames are dropped."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: no such label table")
+    try:
+        df = pd.read_csv(path, index_col=0, dtype={"Name": str, "Session Number": str}, keep_default_na=False)
+    except pd.errors.ParserError as e:
+        raise DataError(f"{path}: not a readable CSV ({e})") from e
+    except pd.errors.EmptyDataError as e:
+        raise DataError(f"{path}: empty file") from e
+    missing = [c for c in LABEL_COLUMNS if c not in df.columns]
+    if missing:
+        raise DataError(f"{path}: missing column(s) {missing}; expected {list(LABEL_COLUMNS)} after an unnamed index")
+    sess = df["Session Number"].astype(str)
+    bad = ~sess.str.fullmatch(r"\d\d")
+    if bad.any():
+        raise DataError(f"{path}: 'Session Number' must be a zero-padded 2-digit string like '09', got "
+                        f"{sess[bad].iloc[0]!r} (row {df.index[bad][0]}); was the file saved with ids as numbers?")
+    for name in df["Name"].unique():
+        try:
+            parse_diner_id(name)
+        except ValueError as e:
+            raise DataError(f"{path}: column 'Name': {e}") from None
+    mismatch = df["Name"].str[:2] != sess
+    if mismatch.any():
+        r = df[mismatch].iloc[0]
+        raise DataError(f"{path}: row with Name {r['Name']!r} has Session Number {r['Session Number']!r}")
+    for c in ("Person Number", "Start Frame", "label"):
+        v = pd.to_numeric(df[c], errors="coerce")
+        if v.isna().any():
+            raise DataError(f"{path}: column {c!r} has non-numeric or empty values (row {df.index[v.isna()][0]})")
+        df[c] = v.astype("int64")
+    if not df["label"].isin([0, 1]).all():
+        raise DataError(f"{path}: column 'label' must be 0 or 1, got {sorted(df.loc[~df['label'].isin([0, 1]), 'label'].unique())}")
+    if not (df["Name"].str[3].astype(int) == df["Person Number"]).all():
+        raise DataError(f"{path}: 'Person Number' disagrees with the position in 'Name'")
+    df["Session Number"] = sess
+    df = df[df["Start Frame"] >= 0].reset_index(drop=True)
+    return df.loc[:, list(LABEL_COLUMNS)]
+
+
+def write_label_table(df: pd.DataFrame, path: str | os.PathLike) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    df.loc[:, list(LABEL_COLUMNS)].reset_index(drop=True).to_csv(tmp, index=True, lineterminator="\n")
+    os.replace(tmp, path)
