@@ -1,0 +1,40 @@
+"""The main job: synthetic HHCD -> window cache -> LOSO of each model -> paper's Table 2."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from sonnet_jax.train.config import DATA_PRESETS
+
+
+def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False, seed: int = 0) -> str:
+    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.session import read_meta
+    from sonnet_jax.data.windows import build_windows
+    from sonnet_jax.report import report_runs
+    from sonnet_jax.train.run import run_loso
+
+    t0 = time.perf_counter()
+    dp = DATA_PRESETS[preset]
+    data = Path("data_cache") / f"synth-{dp['synth']}-seed{seed}"
+    cfg = SynthConfig.preset(dp["synth"], seed=seed)
+    try:
+        ok = read_meta(data)["params"] == __import__("dataclasses").asdict(cfg)
+    except ValueError:
+        ok = False
+    if not ok:
+        print(f"[demo] generating synthetic sessions ({dp['synth']}) -> {data}", flush=True)
+        write_synth(data, cfg)
+    cache = build_windows(data, fps=dp["fps"], progress=not quiet)
+    print(f"[demo] window cache {cache}", flush=True)
+    runs = []
+    for m in models:
+        t = time.perf_counter()
+        run_loso(cache, m, out / m, preset=preset, seed=seed, quiet=quiet)
+        print(f"[demo] {m}: {time.perf_counter() - t:.1f} s", flush=True)
+        runs.append(out / m)
+    text = report_runs(runs, plot=str(out / "per_fold.png"), title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")
+    (out / "report.md").write_text(text + "\n")
+    print(text)
+    print(f"[demo] total {time.perf_counter() - t0:.1f} s; report in {out / 'report.md'}")
+    return text

@@ -1,0 +1,301 @@
+"""Baselines of the paper's Table 2: "Always Feed" and a linear SVM trained with SGD.
+
+Always Feed predicts 1 for every window; it is evaluated per test session (LOSO) and
+averaged over sessions like every other model.
+
+The linear SVM (scikit-learn SGDClassifier, hinge loss, L2 penalty) sees one window as
+the flattened (3, T, F) features of target, left and right diner, followed by the two
+bite features (time since last bite, number of bites) repeated `gamma` times. A
+StandardScaler is fitted on the training windows only (all training windows, including
+the 20 % that early stopping holds out); the repeated bite copies are scaled like the
+bite columns they copy. Missing values (NaN) become the training mean (0 after
+scaling); +-inf is an error.
+
+Memory: `x` may be a np.memmap. Rows are read and scaled chunk by chunk (`chunk_bytes`
+of float32 at a time). When the scaled float32 training matrix fits in `memory_bytes`,
+it is built once and SGDClassifier.fit runs with its own early stopping
+(validation_fraction=0.2, stratified, random_state=seed). Otherwise the same procedure
+runs out of core: a stratified 20 % validation split (StratifiedShuffleSplit with the
+same seed, i.e. the split SGDClassifier would make), then epochs of partial_fit over
+shuffled chunks with sklearn's stopping rule (stop after `n_iter_no_change` epochs
+whose validation accuracy does not beat the best by `tol`). The two paths are the same
+algorithm but not bit-identical (partial_fit restarts the per-call shuffling).
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.linear_model import SGDClassifier
+from sklearn.model_selection import StratifiedShuffleSplit
+from sklearn.preprocessing import StandardScaler
+
+from sonnet_jax import metrics as M
+from sonnet_jax.data.session import DataError
+
+MEMORY_BYTES = 4 << 30   # scaled training matrix larger than this -> out-of-core partial_fit
+CHUNK_BYTES = 64 << 20   # float32 bytes of flattened rows read / scaled at a time
+
+
+def _is_session_id(s) -> bool:
+    return isinstance(s, str) and len(s) == 2 and s.isdigit()
+
+
+# --------------------------------------------------------------------------- always feed
+
+def always_feed_loso(labels: pd.DataFrame, exclude_sessions: Sequence[str] = ("09",)) -> dict:
+    """LOSO summary (metrics.aggregate layout) of predicting 1 for every window of each session.
+
+    `labels` is a label table (sonnet_jax.data.labels: columns "Session Number", "label", ...).
+    Sessions in `exclude_sessions` (2-digit strings; default "09", which lacks speaking status)
+    are left out; ids absent from the table are ignored.
+    """
+    if isinstance(exclude_sessions, str):
+        exclude_sessions = (exclude_sessions,)
+    for s in exclude_sessions:
+        if not _is_session_id(s):
+            raise DataError(f"always_feed_loso: excluded session ids must be 2-digit strings like '09', got {s!r}")
+    for c in ("Session Number", "label"):
+        if c not in labels.columns:
+            raise DataError(f"always_feed_loso: label table lacks column {c!r}")
+    sess = labels["Session Number"]
+    bad = ~sess.map(_is_session_id)
+    if bad.any():
+        raise DataError(f"always_feed_loso: 'Session Number' must hold 2-digit strings, got {sess[bad].iloc[0]!r}")
+    lab = pd.to_numeric(labels["label"], errors="coerce")
+    if not lab.isin([0, 1]).all():
+        raise DataError("always_feed_loso: column 'label' must be 0 or 1")
+    keep = ~sess.isin(list(exclude_sessions))
+    groups = [(s, g.to_numpy(np.int32)) for s, g in lab[keep].groupby(sess[keep], sort=True)]
+    if not groups:
+        raise DataError(f"always_feed_loso: no sessions left after excluding {list(exclude_sessions)}")
+    n_max = max(len(g) for _, g in groups)
+    y = np.zeros((len(groups), n_max), np.int32)
+    mask = np.zeros((len(groups), n_max), bool)
+    for i, (_, g) in enumerate(groups):
+        y[i, :len(g)] = g
+        mask[i, :len(g)] = True
+    m = M.binary_metrics(y, np.ones_like(y), mask)
+    return M.aggregate(M.split_folds([s for s, _ in groups], m))
+
+
+# --------------------------------------------------------------------------- linear SVM
+
+@dataclass
+class LinearSVM:
+    """A fitted baseline: the scaler (over flattened window + 2 bite columns) and the classifier."""
+    scaler: StandardScaler
+    clf: SGDClassifier
+    gamma: int
+    window_shape: tuple[int, ...]   # (3, T, F)
+    n_iter: int                     # epochs run
+    out_of_core: bool
+
+
+def _check_inputs(x, bite, y=None, gamma: int = 0, name: str = "x"):
+    if x.ndim != 4 or x.shape[1] != 3:
+        raise ValueError(f"{name} must be windows of shape (N, 3, T, F) (target, left, right), got {x.shape}")
+    n = x.shape[0]
+    if gamma < 0 or int(gamma) != gamma:
+        raise ValueError(f"gamma must be a non-negative integer, got {gamma!r}")
+    if bite is None:
+        if gamma > 0:
+            raise ValueError("bite features are required when gamma > 0")
+    else:
+        bite = np.asarray(bite)
+        if bite.shape != (n, 2):
+            raise ValueError(f"bite must have shape ({n}, 2) (time_since_last_bite, num_bites), got {bite.shape}")
+    if y is not None:
+        y = np.asarray(y)
+        if y.shape != (n,):
+            raise ValueError(f"y must have shape ({n},), got {y.shape}")
+        if not np.isin(y, (0, 1)).all():
+            raise ValueError("y must hold 0/1 labels")
+        y = y.astype(np.int64)
+    return bite, y
+
+
+def _chunks(idx: np.ndarray, row_floats: int, chunk_bytes: int):
+    step = max(1, int(chunk_bytes) // (4 * max(1, row_floats)))
+    for i in range(0, len(idx), step):
+        yield idx[i:i + step]
+
+
+def _raw_rows(x, bite, rows: np.ndarray, use_bite: bool) -> np.ndarray:
+    """Flattened float32 rows (+ 2 bite columns) for sorted row indices (memmap-friendly)."""
+    flat = x.reshape(x.shape[0], -1)        # a view for C-contiguous arrays / memmaps
+    if len(rows) and rows[-1] - rows[0] + 1 == len(rows):
+        part = flat[rows[0]:rows[-1] + 1]
+    else:
+        part = flat[rows]
+    part = np.asarray(part, dtype=np.float32)
+    if use_bite:
+        part = np.concatenate([part, np.asarray(bite[rows], dtype=np.float32)], axis=1)
+    if np.isinf(part).any():
+        raise ValueError("window or bite features contain +-inf")
+    return part
+
+
+def _fit_scaler(x, bite, idx, use_bite, chunk_bytes) -> StandardScaler:
+    sc = StandardScaler()
+    width = int(np.prod(x.shape[1:])) + 2 * use_bite
+    for rows in _chunks(np.sort(idx), width, chunk_bytes):
+        sc.partial_fit(_raw_rows(x, bite, rows, use_bite))
+    return sc
+
+
+def _scaled_rows(model_scaler, gamma, x, bite, rows) -> np.ndarray:
+    """Scaled design rows (len(rows), D + 2*gamma) float32, NaN -> 0 (the training mean)."""
+    use_bite = gamma > 0
+    z = _raw_rows(x, bite, rows, use_bite)
+    z -= model_scaler.mean_.astype(np.float32)
+    z /= model_scaler.scale_.astype(np.float32)
+    np.nan_to_num(z, copy=False, nan=0.0)
+    if use_bite:
+        z = np.concatenate([z[:, :-2], np.tile(z[:, -2:], (1, int(gamma)))], axis=1)
+    return z
+
+
+def _design(scaler, gamma, x, bite, idx, chunk_bytes) -> np.ndarray:
+    d = int(np.prod(x.shape[1:])) + 2 * int(gamma)
+    out = np.empty((len(idx), d), np.float32)
+    pos = 0
+    for rows in _chunks(idx, d, chunk_bytes):
+        order = np.argsort(rows, kind="stable")
+        block = _scaled_rows(scaler, gamma, x, bite, rows[order])
+        out[pos + order] = block
+        pos += len(rows)
+    return out
+
+
+def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e-4, seed: int = 0,
+            max_iter: int = 1000, tol: float = 1e-3, n_iter_no_change: int = 5,
+            validation_fraction: float = 0.2, index: np.ndarray | None = None,
+            memory_bytes: int = MEMORY_BYTES, chunk_bytes: int = CHUNK_BYTES) -> LinearSVM:
+    """Fit the SGD linear SVM on windows x (N, 3, T, F), bite (N, 2), labels y (N,) in {0, 1}.
+
+    `index` (optional) selects the training rows of x / bite / y without copying x (use it
+    with a np.memmap). Deterministic for a given `seed`.
+    """
+    bite_train, y_all = _check_inputs(x_train, bite_train, y_train, gamma, "x_train")
+    idx = np.arange(x_train.shape[0]) if index is None else np.asarray(index, dtype=np.int64)
+    if idx.ndim != 1 or len(idx) == 0:
+        raise ValueError("svm_fit: no training rows")
+    y = y_all[idx]
+    counts = np.bincount(y, minlength=2)
+    if counts.min() < 2:
+        raise ValueError(f"svm_fit: training data needs at least 2 windows of each class, got {counts.tolist()}")
+    gamma = int(gamma)
+    scaler = _fit_scaler(x_train, bite_train, idx, gamma > 0, chunk_bytes)
+    clf = SGDClassifier(loss="hinge", penalty="l2", alpha=alpha, max_iter=max_iter, tol=tol,
+                        early_stopping=True, validation_fraction=validation_fraction,
+                        n_iter_no_change=n_iter_no_change, random_state=seed)
+    d = int(np.prod(x_train.shape[1:])) + 2 * gamma
+    if len(idx) * d * 4 <= memory_bytes:
+        z = _design(scaler, gamma, x_train, bite_train, idx, chunk_bytes)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            clf.fit(z, y)
+        n_iter, ooc = int(clf.n_iter_), False
+    else:
+        clf.set_params(early_stopping=False)   # partial_fit refuses it; we stop early ourselves
+        n_iter, ooc = _fit_out_of_core(clf, scaler, gamma, x_train, bite_train, idx, y, seed=seed,
+                                       max_iter=max_iter, tol=tol, n_iter_no_change=n_iter_no_change,
+                                       validation_fraction=validation_fraction, chunk_bytes=chunk_bytes), True
+    return LinearSVM(scaler=scaler, clf=clf, gamma=gamma, window_shape=tuple(x_train.shape[1:]),
+                     n_iter=n_iter, out_of_core=ooc)
+
+
+def _fit_out_of_core(clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol, n_iter_no_change,
+                     validation_fraction, chunk_bytes) -> int:
+    split = StratifiedShuffleSplit(test_size=validation_fraction, random_state=seed)
+    tr, va = next(split.split(np.zeros((len(y), 1)), y))
+    rng = np.random.default_rng(seed)
+    d = int(np.prod(x.shape[1:])) + 2 * gamma
+    classes = np.array([0, 1])
+    best, no_improvement, epoch = -np.inf, 0, 0
+    for epoch in range(1, max_iter + 1):
+        perm = tr[rng.permutation(len(tr))]
+        for part in _chunks(perm, d, chunk_bytes):
+            order = np.argsort(idx[part], kind="stable")
+            z = _scaled_rows(scaler, gamma, x, bite, idx[part][order])
+            clf.partial_fit(z, y[part][order], classes=classes)
+        correct = 0
+        for part in _chunks(va, d, chunk_bytes):
+            order = np.argsort(idx[part], kind="stable")
+            z = _scaled_rows(scaler, gamma, x, bite, idx[part][order])
+            correct += int((clf.predict(z) == y[part][order]).sum())
+        score = correct / len(va)
+        if score < best + tol:
+            no_improvement += 1
+        else:
+            no_improvement = 0
+        best = max(best, score)
+        if no_improvement >= n_iter_no_change:
+            break
+    return epoch
+
+
+def svm_decision(model: LinearSVM, x, bite, *, index: np.ndarray | None = None,
+                 chunk_bytes: int = CHUNK_BYTES) -> np.ndarray:
+    """Margin scores (float32, (N,) or (len(index),)); score >= 0 <-> class 1.
+
+    Use as logits: metrics.metrics_from_logits(y, scores, threshold=0.5) predicts score >= 0.
+    (sklearn's predict uses score > 0; they differ only for a score of exactly 0.)
+    """
+    bite, _ = _check_inputs(x, bite, None, model.gamma)
+    if tuple(x.shape[1:]) != model.window_shape:
+        raise ValueError(f"x windows have shape {tuple(x.shape[1:])}, the model was fitted on {model.window_shape}")
+    idx = np.arange(x.shape[0]) if index is None else np.asarray(index, dtype=np.int64)
+    d = int(np.prod(x.shape[1:])) + 2 * model.gamma
+    out = np.empty(len(idx), np.float32)
+    pos = 0
+    for rows in _chunks(idx, d, chunk_bytes):
+        order = np.argsort(rows, kind="stable")
+        z = _scaled_rows(model.scaler, model.gamma, x, bite, rows[order])
+        out[pos + order] = model.clf.decision_function(z).astype(np.float32)
+        pos += len(rows)
+    return out
+
+
+def svm_loso(x, bite, y, session, *, test_sessions: Sequence[str] | None = None, gamma: int = 100,
+             alpha: float = 1e-4, seed: int = 0, return_models: bool = False, **fit_kwargs):
+    """Leave-one-session-out linear SVM: for each test session, fit on all other sessions, test on it.
+
+    `session` (N,) holds each window's 2-digit session id. `test_sessions` defaults to every
+    session present. Returns a list of per-fold dicts {"session", "n_train", "n_test",
+    accuracy, precision, recall, f1, mcc, nmcc} (feed it to metrics.aggregate), and with
+    `return_models` also the list of fitted LinearSVM models (same order).
+    Extra keyword arguments go to svm_fit (max_iter, tol, memory_bytes, chunk_bytes, ...).
+    """
+    bite, y = _check_inputs(x, bite, y, gamma)
+    session = np.asarray(session).astype(object)
+    if session.shape != (x.shape[0],):
+        raise ValueError(f"session must have shape ({x.shape[0]},), got {session.shape}")
+    bad = [s for s in set(session.tolist()) if not _is_session_id(s)]
+    if bad:
+        raise DataError(f"svm_loso: session ids must be 2-digit strings like '07', got {bad[0]!r}")
+    present = sorted(set(session.tolist()))
+    if test_sessions is None:
+        test_sessions = present
+    test_sessions = list(test_sessions)
+    missing = [s for s in test_sessions if s not in present]
+    if missing:
+        raise DataError(f"svm_loso: test session(s) {missing} have no windows (present: {present})")
+    if len(present) < 2:
+        raise DataError("svm_loso: LOSO needs at least 2 sessions")
+    folds, models = [], []
+    for s in test_sessions:
+        test = np.flatnonzero(session == s)
+        train = np.flatnonzero(session != s)
+        model = svm_fit(x, bite, y, gamma=gamma, alpha=alpha, seed=seed, index=train, **fit_kwargs)
+        scores = svm_decision(model, x, bite, index=test, chunk_bytes=fit_kwargs.get("chunk_bytes", CHUNK_BYTES))
+        m = M.metrics_from_logits(y[test], scores, threshold=0.5)
+        folds.append({"session": s, "n_train": int(len(train)), "n_test": int(len(test)),
+                      **{k: float(v) for k, v in m.items()}})
+        models.append(model)
+    return (folds, models) if return_models else folds

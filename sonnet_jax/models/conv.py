@@ -1,0 +1,244 @@
+"""2-D convolution in several formulations, numerically equal to ``lax.conv_general_dilated``.
+
+Layout: inputs NHWC ``(B, H, W, Cin)``, kernels HWIO ``(kh, kw, Cin, Cout)``, bias ``(Cout,)``.
+Padding follows Keras/TF: ``"same"`` (``pad_total = max((out-1)*s + k - n, 0)``, the extra
+row/column after) or ``"valid"``.
+
+Why not just ``lax.conv``: under ``jax.vmap`` over per-fold weights, ``lax.conv`` becomes a grouped
+convolution that XLA's CPU backend runs several times slower than the dense one
+(docs/models.md, reference/performance.md). The formulations here are written with slices,
+concatenations and ``dot_general`` only, so ``vmap`` turns the fold axis into a batch dimension of
+the matmul instead of a feature group.
+
+Implementations (``impl``):
+
+- ``"lax"``: ``lax.conv_general_dilated`` (the oracle; the default on GPU/TPU).
+- ``"im2col"``: patches from kh*kw shifted strided slices concatenated on the channel axis, then one
+  matmul with the ``(kh*kw*Cin, Cout)`` kernel.  The patches are recomputed in the backward pass
+  (``jax.checkpoint``) instead of being kept for it: at paper size one layer's patches are
+  ~4.6 GB.
+- ``"shift"``: kh*kw shifted matmuls ``x[i::s, j::s] @ K[i, j]`` accumulated (no patch matrix at
+  all; smaller inner dimension per matmul), also rematerialised in the backward pass.
+- ``"auto"``: per backend: CPU -> :data:`CPU_DEFAULT` (fastest measured, see benchmarks), else lax.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+IMPLS = ("lax", "lax_loop", "im2col", "shift")
+# Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md).
+CPU_DEFAULT = "im2col"
+
+
+def resolve_impl(impl: str) -> str:
+    """Map "auto" to a concrete implementation for the current default backend."""
+    if impl == "auto":
+        return CPU_DEFAULT if jax.default_backend() == "cpu" else "lax"
+    if impl not in IMPLS:
+        raise ValueError(f"unknown conv impl {impl!r}; choose from {('auto',) + IMPLS}")
+    return impl
+
+
+def _pair(v) -> tuple[int, int]:
+    if isinstance(v, int):
+        return (v, v)
+    v = tuple(int(a) for a in v)
+    if len(v) != 2:
+        raise ValueError(f"expected an int or a pair, got {v!r}")
+    return v
+
+
+def out_size(n: int, k: int, s: int, padding: str) -> int:
+    """Output length of a conv/pool along one axis (Keras/TF rules)."""
+    p = padding.lower()
+    if p == "same":
+        return -(-n // s)
+    if p == "valid":
+        return (n - k) // s + 1 if n >= k else 0
+    raise ValueError(f"padding must be 'same' or 'valid', got {padding!r}")
+
+
+def _pads(n: int, k: int, s: int, padding: str) -> tuple[int, int]:
+    if padding.lower() == "valid":
+        return (0, 0)
+    o = out_size(n, k, s, "same")
+    total = max((o - 1) * s + k - n, 0)
+    return (total // 2, total - total // 2)
+
+
+def _check(x, kernel, stride, padding):
+    if x.ndim != 4 or kernel.ndim != 4:
+        raise ValueError(f"conv2d wants x (B,H,W,C) and kernel (kh,kw,Cin,Cout); got {x.shape}, {kernel.shape}")
+    if x.shape[-1] != kernel.shape[2]:
+        raise ValueError(f"conv2d channel mismatch: x has {x.shape[-1]}, kernel expects {kernel.shape[2]}")
+    kh, kw = kernel.shape[:2]
+    sh, sw = stride
+    ho, wo = out_size(x.shape[1], kh, sh, padding), out_size(x.shape[2], kw, sw, padding)
+    if ho <= 0 or wo <= 0:
+        raise ValueError(f"conv2d: input {x.shape[1]}x{x.shape[2]} too small for kernel {kh}x{kw}, "
+                         f"stride {stride}, padding {padding!r}")
+    return kh, kw, sh, sw, ho, wo
+
+
+def _padded(x, kh, kw, sh, sw, padding):
+    ph = _pads(x.shape[1], kh, sh, padding)
+    pw = _pads(x.shape[2], kw, sw, padding)
+    if ph == (0, 0) and pw == (0, 0):
+        return x
+    return jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
+
+
+def _tap(xp, i, j, sh, sw, ho, wo):
+    """The input pixels that kernel tap (i, j) multiplies, for every output position."""
+    return lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + sh * (ho - 1) + 1, j + sw * (wo - 1) + 1, xp.shape[3]),
+                     (1, sh, sw, 1))
+
+
+def _mm(a, b):
+    # (..., K) x (K, N) -> (..., N) as one dot_general; under vmap the fold axis becomes a batch dim.
+    return lax.dot_general(a, b, (((a.ndim - 1,), (0,)), ((), ())))
+
+
+def _conv_lax(x, kernel, stride, padding):
+    return lax.conv_general_dilated(x, kernel, window_strides=stride, padding=padding.upper(),
+                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@partial(jax.checkpoint, static_argnums=(2, 3))
+def _conv_im2col(x, kernel, stride, padding):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding)
+    xp = _padded(x, kh, kw, sh, sw, padding)
+    if kh == 1 and kw == 1:
+        cols = _tap(xp, 0, 0, sh, sw, ho, wo)
+    else:
+        cols = jnp.concatenate([_tap(xp, i, j, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1)
+    return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
+
+
+@partial(jax.checkpoint, static_argnums=(2, 3))
+def _conv_shift(x, kernel, stride, padding):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding)
+    xp = _padded(x, kh, kw, sh, sw, padding)
+    y = None
+    for i in range(kh):
+        for j in range(kw):
+            t = _mm(_tap(xp, i, j, sh, sw, ho, wo), kernel[i, j])
+            y = t if y is None else y + t
+    return y
+
+
+# ---------------------------------------------------------------------------------------------
+# "lax_loop": dense lax.conv, with a custom vmap rule that never produces a grouped conv.
+#
+# Under vmap over the fold axis:
+#   - weights not batched (only x): the fold axis is merged into the conv's batch dimension;
+#   - weights batched: one dense lax.conv per fold (unrolled; the fold count is static).
+# The backward pass is a custom_vjp whose residual computation is itself custom-vmapped the same
+# way, so vmap(grad(...)) and grad(vmap(...)) both stay dense.
+
+
+def _bcast(a, batched, n):
+    return a if batched else jnp.broadcast_to(a, (n,) + a.shape)
+
+
+def _per_fold(fn, axis_size, in_batched, args, merge_ok):
+    """Apply ``fn`` (arrays -> array or tuple) once per fold, or once with folds merged into B."""
+    x_b, rest_b = in_batched[0], in_batched[1:]
+    if merge_ok and x_b and not any(rest_b):
+        x = args[0]
+        flat = x.reshape((-1,) + x.shape[2:])
+        out = fn(flat, *args[1:])
+        outs = out if isinstance(out, tuple) else (out,)
+        return outs, x.shape[:2]
+    args = [_bcast(a, b, axis_size) for a, b in zip(args, in_batched)]
+    res = [fn(*[a[i] for a in args]) for i in range(axis_size)]
+    if isinstance(res[0], tuple):
+        return tuple(jnp.stack(r) for r in zip(*res)), None
+    return (jnp.stack(res),), None
+
+
+def _make_lax_loop(stride, padding):
+    def dense(x, k):
+        return _conv_lax(x, k, stride, padding)
+
+    def dense_vjp(x, k, g):
+        _, pull = jax.vjp(dense, x, k)
+        return pull(g)
+
+    @jax.custom_batching.custom_vmap
+    def fwd_core(x, k):
+        return dense(x, k)
+
+    @fwd_core.def_vmap
+    def _fwd_rule(axis_size, in_batched, x, k):
+        (y,), lead = _per_fold(fwd_core, axis_size, in_batched, (x, k), merge_ok=True)
+        if lead is not None:
+            y = y.reshape(lead + y.shape[1:])
+        return y, True
+
+    @jax.custom_batching.custom_vmap
+    def bwd_core(x, k, g):
+        return dense_vjp(x, k, g)
+
+    @bwd_core.def_vmap
+    def _bwd_rule(axis_size, in_batched, x, k, g):
+        x_b, k_b, g_b = in_batched
+        # Folding into the batch is valid for dx only if k is shared and dk is summed: keep it simple
+        # and loop unless only the data axis is batched while k is shared (then dk must be per-item
+        # anyway), so always loop here; the loop holds one dense conv per fold.
+        outs, _ = _per_fold(bwd_core, axis_size, in_batched, (x, k, g), merge_ok=False)
+        return outs, (True, True)
+
+    @jax.custom_vjp
+    def conv(x, k):
+        return fwd_core(x, k)
+
+    def conv_fwd(x, k):
+        return fwd_core(x, k), (x, k)
+
+    def conv_bwd(res, g):
+        x, k = res
+        return bwd_core(x, k, g)
+
+    conv.defvjp(conv_fwd, conv_bwd)
+    return conv
+
+
+_LAX_LOOP_CACHE: dict = {}
+
+
+def _conv_lax_loop(x, kernel, stride, padding):
+    key = (stride, padding)
+    if key not in _LAX_LOOP_CACHE:
+        _LAX_LOOP_CACHE[key] = _make_lax_loop(stride, padding)
+    return _LAX_LOOP_CACHE[key](x, kernel)
+
+
+_IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop}
+
+
+def conv2d(x, kernel, bias=None, *, stride=1, padding="same", impl="auto"):
+    """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
+
+    ``stride`` an int or pair; ``padding`` "same" or "valid" (Keras semantics); ``impl`` one of
+    "auto", "lax", "im2col", "shift". Raises ValueError when the output would be empty.
+    """
+    stride = _pair(stride)
+    padding = padding.lower()
+    _check(x, kernel, stride, padding)
+    y = _IMPL_FN[resolve_impl(impl)](x, kernel, stride, padding)
+    if bias is not None:
+        y = y + bias
+    return y
+
+
+def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
+    """Multiply-add FLOPs (2 per MAC) of one forward conv."""
+    sh, sw = _pair(stride)
+    kh, kw, cin, cout = kernel_shape
+    ho, wo = out_size(x_shape[1], kh, sh, padding), out_size(x_shape[2], kw, sw, padding)
+    return 2 * x_shape[0] * ho * wo * kh * kw * cin * cout

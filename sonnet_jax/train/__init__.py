@@ -1,0 +1,1 @@
+"""The batched-fold LOSO trainer (see sonnet_jax.train.loso)."""

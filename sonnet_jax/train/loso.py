@@ -1,0 +1,363 @@
+"""The batched-fold LOSO trainer.
+
+One model configuration is trained on every LOSO fold by one compiled program:
+params, optimizer state, batch statistics and early-stopping state carry a leading
+fold ("slot") axis, one jitted call runs a whole epoch (lax.scan over steps) for every
+fold in the slots, and each fold gathers its own batches from the one shared copy of the
+window arrays. Folds that stop early leave their slot to a pending fold, and when no
+fold is pending the slots are compacted (halved) so finished folds stop costing compute.
+
+`strategy="sequential"` runs the same single-fold step, un-vmapped, one fold after
+another: the equivalence oracle and the benchmark baseline. Batch orders, splits, inits
+and dropout keys derive from (seed, fold id, epoch, step) only, so both strategies and a
+resumed run give the same parameters up to float tolerance.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sonnet_jax import metrics as M
+from sonnet_jax.spec import FeatureSpec
+from sonnet_jax.train.config import TrainConfig
+from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
+
+tmap = jax.tree_util.tree_map
+
+
+def _tree_where(mask, new, old):
+    """Per-slot select: mask (K,) bool; leaves with leading K."""
+    return tmap(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
+def _stack(trees):
+    return tmap(lambda *xs: np.stack(xs), *trees)
+
+
+def _slot(tree, k):
+    return tmap(lambda x: x[k], tree)
+
+
+def uses_scaling(model_name: str, tcfg: TrainConfig) -> bool:
+    if tcfg.scale == "auto":
+        return "tcn" in model_name
+    return tcfg.scale == "minmax"
+
+
+def fit_minmax(x: np.ndarray, idx: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Per (diner slot, column) min and max over the windows `idx` only (a fold's training windows)."""
+    lo = np.full(x.shape[1:2] + x.shape[3:], np.inf, np.float32)
+    hi = np.full_like(lo, -np.inf)
+    idx = np.sort(idx)
+    for i in range(0, len(idx), chunk):
+        xb = np.asarray(x[idx[i:i + chunk]])
+        lo = np.minimum(lo, xb.min(axis=(0, 2)))
+        hi = np.maximum(hi, xb.max(axis=(0, 2)))
+    return lo, hi
+
+
+@dataclass
+class FoldResult:
+    plan: FoldPlan
+    best_epoch: int
+    epochs_run: int
+    best_val_loss: float
+    best_val_f1: float
+    variables: dict          # host numpy {"params", "batch_stats"}
+    scaler: dict             # {"lo", "hi"} (3, F) or identity
+    curves: list = field(default_factory=list)
+
+
+class Engine:
+    """Compiled pieces for one (model, spec, train config, data) combination."""
+
+    def __init__(self, model, mcfg, spec: FeatureSpec, tcfg: TrainConfig, x, bite, y, *, scale: bool):
+        self.model, self.mcfg, self.spec, self.tcfg, self.scale = model, mcfg, spec, tcfg, scale
+        self.x_host, self.y_host = x, np.asarray(y, np.int32)
+        self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
+        self.tx = optax.adam(tcfg.lr)
+        self.base_key = jax.random.PRNGKey(tcfg.seed)
+        self.compile_seconds = 0.0
+        self._cache: dict = {}
+        l2 = getattr(model, "l2_penalty", None)
+        self._l2 = (lambda p: l2(p, mcfg)) if l2 is not None else (lambda p: 0.0)
+
+    # ---- single-fold pure functions -------------------------------------------------
+    def init_fold(self, fold_id: int) -> dict:
+        key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
+        v = self.model.init(key, self.mcfg, self.spec)
+        return {"params": v["params"], "batch_stats": v.get("batch_stats", {}),
+                "opt": self.tx.init(v["params"])}
+
+    def _inputs(self, xb, bb, scaler):
+        if self.scale:
+            lo, hi = scaler
+            xb = (xb - lo[None, :, None, :]) / jnp.maximum(hi - lo, 1e-6)[None, :, None, :]
+        return {"target": xb[:, 0], "left": xb[:, 1], "right": xb[:, 2], "bite": bb}
+
+    def _train_step(self, st, scaler, xb, bb, yb, key):
+        def loss_fn(params):
+            v = {"params": params, "batch_stats": st["batch_stats"]}
+            logits, new_bs = self.model.apply(v, self._inputs(xb, bb, scaler), cfg=self.mcfg, spec=self.spec,
+                                              train=True, rng=key)
+            bce = optax.sigmoid_binary_cross_entropy(logits, yb).mean()
+            return bce + self._l2(params), (bce, new_bs)
+
+        (_, (bce, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(st["params"])
+        updates, opt = self.tx.update(grads, st["opt"], st["params"])
+        return {"params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt}, bce
+
+    def _predict(self, variables, scaler, xb, bb):
+        logits, _ = self.model.apply(variables, self._inputs(xb, bb, scaler), cfg=self.mcfg, spec=self.spec,
+                                     train=False, rng=None)
+        return logits
+
+    # ---- fold axis ------------------------------------------------------------------
+    def _over_folds(self, fn):
+        if self.tcfg.strategy == "vmap":
+            return jax.vmap(fn)
+
+        def one(*args):  # sequential: K == 1, the plain single-fold code
+            out = fn(*tmap(lambda a: a[0], args))
+            return tmap(lambda a: a[None], out)
+        return one
+
+    def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
+        step = self._over_folds(self._train_step)
+
+        def body(st, inp):
+            idx_s, act_s, s = inp
+            keys = jax.vmap(lambda f, e: jax.random.fold_in(jax.random.fold_in(
+                jax.random.fold_in(self.base_key, f), e + 1), s))(fold_ids, epochs)
+            new, loss = step(st, scaler, x[idx_s], bite[idx_s], y[idx_s].astype(jnp.float32), keys)
+            return _tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
+
+        st, losses = jax.lax.scan(body, st, (idx, active, jnp.arange(idx.shape[0])))
+        n = jnp.maximum(active.sum(0), 1)
+        return st, losses.sum(0) / n
+
+    def _eval_fn(self, variables, scaler, x, bite, idx):
+        pred = self._over_folds(self._predict)
+
+        def body(_, idx_c):
+            return None, pred(variables, scaler, x[idx_c], bite[idx_c])
+
+        _, logits = jax.lax.scan(body, None, idx)          # (chunks, K, E)
+        return jnp.moveaxis(logits, 0, 1).reshape(idx.shape[1], -1)
+
+    def _compiled(self, name, fn, *args):
+        shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args))
+        key = (name, shapes)
+        if key not in self._cache:
+            t0 = time.perf_counter()
+            self._cache[key] = jax.jit(fn).lower(*args).compile()
+            self.compile_seconds += time.perf_counter() - t0
+        return self._cache[key]
+
+    def run_epoch(self, st, scaler, idx, active, fold_ids, epochs):
+        args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx), jnp.asarray(active),
+                jnp.asarray(fold_ids, jnp.int32), jnp.asarray(epochs, jnp.int32))
+        return self._compiled("epoch", self._epoch_fn, *args)(*args)
+
+    def logits(self, variables, scaler, idx: np.ndarray) -> np.ndarray:
+        """idx (K, V) -> logits (K, V); V is padded up to a multiple of eval_batch."""
+        K, V = idx.shape
+        E = min(self.tcfg.eval_batch, max(V, 1))
+        chunks = -(-V // E)
+        pad = np.zeros((K, chunks * E), np.int32)
+        pad[:, :V] = idx
+        idx3 = np.ascontiguousarray(pad.reshape(K, chunks, E).transpose(1, 0, 2))
+        args = (variables, scaler, self.x, self.bite, jnp.asarray(idx3))
+        out = self._compiled("eval", self._eval_fn, *args)(*args)
+        return np.asarray(out)[:, :V]
+
+
+def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    V = max(1, max(len(i) for i in idx_list))
+    out = np.zeros((len(idx_list), V), np.int32)
+    mask = np.zeros((len(idx_list), V), bool)
+    for k, i in enumerate(idx_list):
+        out[k, :len(i)] = i
+        mask[k, :len(i)] = True
+    return out, mask
+
+
+def _bce(logits, y, mask):
+    l = np.maximum(logits, 0) - logits * y + np.log1p(np.exp(-np.abs(logits)))
+    return (l * mask).sum(1) / np.maximum(mask.sum(1), 1)
+
+
+@dataclass
+class Progress:
+    """Callbacks a caller may hook (progress bar, checkpoints)."""
+    on_epoch: Callable[[dict], None] | None = None
+    on_fold_done: Callable[[FoldResult], None] | None = None
+    save_state: Callable[[dict], None] | None = None
+
+
+def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress: Progress | None = None,
+                resume: dict | None = None, done: dict[int, FoldResult] | None = None) -> tuple[list[FoldResult], list[dict]]:
+    """Train every fold in `plans` with early stopping; returns fold results and learning curves."""
+    tcfg = engine.tcfg
+    progress = progress or Progress()
+    B = tcfg.batch_size
+    by_id = {p.fold_id: p for p in plans}
+    done = dict(done or {})
+    x_host = engine.x_host
+    if tcfg.strategy == "sequential":
+        n_slots = 1
+    S = {p.fold_id: steps_per_epoch(len(p.train_idx), B) for p in plans}
+    S_max = max(S.values())
+    sign = 1.0 if tcfg.criterion == "val_loss" else -1.0
+
+    def scaler_for(p):
+        if engine.scale:
+            return fit_minmax(x_host, p.train_idx)
+        F = engine.spec.width
+        return np.zeros((3, F), np.float32), np.ones((3, F), np.float32)
+
+    def new_book():
+        return {"epoch": 0, "best": float("inf"), "bad": 0, "best_epoch": -1, "best_val_loss": float("nan"),
+                "best_val_f1": float("nan")}
+
+    if resume is not None:
+        slots = [f if f not in done else -1 for f in resume["slots"]]
+        st = tmap(jnp.asarray, resume["state"])
+        best = tmap(jnp.asarray, resume["best"])
+        scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
+        book = {k: v for k, v in resume["book"].items() if int(k) not in done}
+        pending = [f for f in resume["pending"] if f not in done]
+        curves = [c for c in resume["curves"] if c["fold_id"] not in done]
+    else:
+        pending = [p.fold_id for p in plans if p.fold_id not in done]
+        K = max(1, min(n_slots, len(pending)))
+        slots = pending[:K]
+        pending = pending[K:]
+        init = [engine.init_fold(f) for f in slots]
+        st = tmap(jnp.asarray, _stack([tmap(np.asarray, s) for s in init]))
+        best = {"params": st["params"], "batch_stats": st["batch_stats"]}
+        scs = [scaler_for(by_id[f]) for f in slots]
+        scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
+        book = {str(f): new_book() for f in slots}
+        curves = []
+    results = list(done.values())
+    curves = [c for r in results for c in r.curves] + curves
+
+    while True:
+        # refill free slots with pending folds: shapes stay, nothing recompiles
+        for k in range(len(slots)):
+            if slots[k] < 0 and pending:
+                nf = pending.pop(0)
+                fresh = tmap(jnp.asarray, engine.init_fold(nf))
+                st = tmap(lambda a, b: a.at[k].set(b), st, fresh)
+                best = tmap(lambda a, b: a.at[k].set(b), best, {"params": fresh["params"],
+                                                              "batch_stats": fresh["batch_stats"]})
+                lo, hi = scaler_for(by_id[nf])
+                scaler = (scaler[0].at[k].set(lo), scaler[1].at[k].set(hi))
+                slots[k] = nf
+                book[str(nf)] = new_book()
+        live = [k for k, f in enumerate(slots) if f >= 0]
+        if not live:
+            break
+        if len(live) <= len(slots) // 2:  # compact: finished folds leave the batch
+            sel = jnp.asarray(live)
+            st, best = (tmap(lambda a: a[sel], t) for t in (st, best))
+            scaler = tuple(a[sel] for a in scaler)
+            slots = [slots[k] for k in live]
+        K = len(slots)
+        idx = np.zeros((S_max if tcfg.strategy == "vmap" else S[slots[0]], K, B), np.int32)
+        active = np.zeros(idx.shape[:2], bool)
+        epochs = np.zeros(K, np.int32)
+        for k, f in enumerate(slots):
+            if f < 0:
+                continue
+            e = book[str(f)]["epoch"]
+            b = epoch_batches(by_id[f], seed=tcfg.seed, epoch=e, batch_size=B)
+            idx[:len(b), k] = b
+            active[:len(b), k] = True
+            epochs[k] = e
+        fold_ids = np.array([max(f, 0) for f in slots], np.int32)
+        st, train_loss = engine.run_epoch(st, scaler, idx, active, fold_ids, epochs)
+        # validation on every slot at once (eval-mode BN, no dropout)
+        vidx, vmask = _padded([by_id[f].val_idx if f >= 0 else np.zeros(0, np.int64) for f in slots])
+        vlog = engine.logits({"params": st["params"], "batch_stats": st["batch_stats"]}, scaler, vidx)
+        vy = engine.y_host[vidx]
+        vloss = _bce(vlog, vy, vmask)
+        vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
+        vf1 = np.asarray(vm["f1"])
+        train_loss = np.asarray(train_loss)
+        improved = np.zeros(K, bool)
+        finished = []
+        for k, f in enumerate(slots):
+            if f < 0:
+                continue
+            bk = book[str(f)]
+            crit = sign * (vloss[k] if tcfg.criterion == "val_loss" else vf1[k])
+            if crit < bk["best"]:
+                improved[k] = True
+                bk.update(best=float(crit), bad=0, best_epoch=bk["epoch"], best_val_loss=float(vloss[k]),
+                          best_val_f1=float(vf1[k]))
+            else:
+                bk["bad"] += 1
+            curves.append({"fold_id": f, "session": by_id[f].test_session, "epoch": bk["epoch"],
+                           "train_loss": float(train_loss[k]), "val_loss": float(vloss[k]),
+                           "val_f1": float(vf1[k]), "improved": bool(improved[k])})
+            bk["epoch"] += 1
+            if bk["bad"] >= tcfg.patience or bk["epoch"] >= tcfg.max_epochs:
+                finished.append(k)
+        best = _tree_where(jnp.asarray(improved), {"params": st["params"], "batch_stats": st["batch_stats"]}, best)
+        for k in finished:
+            f = slots[k]
+            bk = book.pop(str(f))
+            res = FoldResult(by_id[f], bk["best_epoch"], bk["epoch"], bk["best_val_loss"], bk["best_val_f1"],
+                             tmap(np.asarray, _slot(best, k)),
+                             {"lo": np.asarray(scaler[0][k]), "hi": np.asarray(scaler[1][k])},
+                             [c for c in curves if c["fold_id"] == f])
+            results.append(res)
+            if progress.on_fold_done:
+                progress.on_fold_done(res)
+            slots[k] = -1
+        live = [k for k, f in enumerate(slots) if f >= 0]
+        if progress.on_epoch:
+            progress.on_epoch({"active": len(live), "pending": len(pending), "done": len(results),
+                               "total": len(plans), "val_loss": [float(vloss[k]) for k in live] if live else [],
+                               "book": book})
+        if progress.save_state and slots:
+            progress.save_state({"slots": list(slots), "state": tmap(np.asarray, st), "best": tmap(np.asarray, best),
+                                 "scaler": tmap(np.asarray, scaler), "book": book, "pending": list(pending),
+                                 "curves": curves})
+    results.sort(key=lambda r: r.plan.fold_id)
+    return results, curves
+
+
+def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -> tuple[list[dict], list[np.ndarray]]:
+    """Test metrics of each fold's best parameters on its test session (batched over folds)."""
+    per_fold, probs = [], []
+    n_slots = 1 if engine.tcfg.strategy == "sequential" else max(1, n_slots)
+    for i in range(0, len(results), n_slots):
+        chunk = results[i:i + n_slots]
+        variables = tmap(jnp.asarray, _stack([r.variables for r in chunk]))
+        scaler = (jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
+                  jnp.asarray(np.stack([r.scaler["hi"] for r in chunk])))
+        tidx, tmask = _padded([r.plan.test_idx for r in chunk])
+        logits = engine.logits(variables, scaler, tidx)
+        y = engine.y_host[tidx]
+        m = M.binary_metrics(jnp.asarray(y), jnp.asarray(logits >= 0), jnp.asarray(tmask))
+        for k, r in enumerate(chunk):
+            row = {"session": r.plan.test_session, **{n: float(np.asarray(m[n])[k]) for n in M.METRIC_NAMES},
+                   "best_epoch": r.best_epoch, "epochs": r.epochs_run, "val_loss": r.best_val_loss,
+                   "val_f1": r.best_val_f1, "n_train": len(r.plan.train_idx), "n_val": len(r.plan.val_idx),
+                   "n_test": len(r.plan.test_idx)}
+            per_fold.append(row)
+            probs.append(1.0 / (1.0 + np.exp(-logits[k, :len(r.plan.test_idx)])))
+    return per_fold, probs

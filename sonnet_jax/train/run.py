@@ -1,0 +1,321 @@
+"""`sonnet-jax loso`: one model configuration over every LOSO fold, written to a run directory.
+
+RUN_DIR/
+  config.json          model, train and feature configs, cache key, versions
+  per_fold.csv         test metrics per fold (plus best epoch, validation scores, sizes)
+  summary.json         {"folds", "mean", "std", "per_fold"} (sonnet_jax.metrics.aggregate)
+  curves.csv           per fold and epoch: train loss, validation loss and F1
+  predictions.csv      per test window: session, diner, start_frame, label, probability
+  timings.json         compile, train, evaluate seconds
+  checkpoints/fold-SS/ best parameters of the fold (Orbax), fold-SS.json its metadata
+  state/               the last epoch's resume state (removed when the run completes)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sonnet_jax import metrics as M
+from sonnet_jax.data.windows import Windows, load_windows
+from sonnet_jax.spec import FeatureSpec
+from sonnet_jax.train.config import TrainConfig, train_preset
+from sonnet_jax.train.folds import FoldPlan, plan_folds
+
+NEURAL = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
+BASELINES = ("svm", "always-feed")
+ALL_MODELS = NEURAL + BASELINES
+
+
+def _jsonable(o):
+    if dataclasses.is_dataclass(o):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(o).items()}
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    return o
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _write_csv(path: Path, df: pd.DataFrame) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    df.to_csv(tmp, index=False, lineterminator="\n")
+    os.replace(tmp, path)
+
+
+def auto_fold_chunk(engine, plans: list[FoldPlan], tcfg: TrainConfig) -> int:
+    """Folds per chunk from a measured per-fold footprint (XLA memory analysis at K = 1)."""
+    if tcfg.fold_chunk > 0:
+        return tcfg.fold_chunk
+    if tcfg.strategy == "sequential" or len(plans) == 1:
+        return 1
+    try:
+        from sonnet_jax.train.loso import _stack, tmap
+        import jax.numpy as jnp
+        st = tmap(lambda a: jnp.asarray(a)[None], engine.init_fold(plans[0].fold_id))
+        F = engine.spec.width
+        sc = (jnp.zeros((1, 3, F)), jnp.ones((1, 3, F)))
+        idx = np.zeros((1, 1, tcfg.batch_size), np.int32)
+        args = (st, sc, engine.x, engine.bite, engine.y, jnp.asarray(idx), jnp.ones((1, 1), bool),
+                jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32))
+        import jax
+        ma = jax.jit(engine._epoch_fn).lower(*args).compile().memory_analysis()
+        per_fold = int(ma.temp_size_in_bytes) + 6 * sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
+    except Exception:  # memory analysis is best effort on some backends
+        return len(plans)
+    if tcfg.memory_gib > 0:
+        budget = tcfg.memory_gib * 2**30
+    else:
+        try:
+            total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError):
+            total = 16 * 2**30
+        budget = 0.6 * total - engine.x_host.nbytes
+    return int(max(1, min(len(plans), budget // max(per_fold, 1))))
+
+
+class RunDir:
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.ckpt = self.path / "checkpoints"
+        self.state = self.path / "state"
+
+    def prepare(self, config: dict, overwrite: bool) -> bool:
+        """Returns True when resuming an earlier run of the same config."""
+        cfg_path = self.path / "config.json"
+        if cfg_path.exists():
+            old = json.loads(cfg_path.read_text())
+            same = {k: v for k, v in old.items() if k != "versions"} == {k: v for k, v in _jsonable(config).items() if k != "versions"}
+            if same and not overwrite:
+                return True
+            if not overwrite:
+                raise SystemExit(f"error: {self.path} holds a run of a different configuration; "
+                                 "pass --overwrite to replace it or choose another --out")
+            shutil.rmtree(self.path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        _write_json(cfg_path, config)
+        return False
+
+    # finished folds --------------------------------------------------------------------
+    def save_fold(self, res) -> None:
+        import orbax.checkpoint as ocp
+        self.ckpt.mkdir(exist_ok=True)
+        name = f"fold-{res.plan.test_session}"
+        target = self.ckpt / name
+        tmp = self.ckpt / f".tmp-{name}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(target, ignore_errors=True)
+        ck = ocp.StandardCheckpointer()
+        ck.save(tmp.absolute(), {"variables": res.variables, "scaler": res.scaler})
+        ck.wait_until_finished()
+        os.replace(tmp, target)
+        _write_json(self.ckpt / f"{name}.json", {"fold_id": res.plan.fold_id, "best_epoch": res.best_epoch,
+                                                 "epochs_run": res.epochs_run, "best_val_loss": res.best_val_loss,
+                                                 "best_val_f1": res.best_val_f1, "curves": res.curves})
+
+    def load_done(self, plans: list[FoldPlan]) -> dict:
+        from sonnet_jax.train.loso import FoldResult
+        done = {}
+        for p in plans:
+            meta = self.ckpt / f"fold-{p.test_session}.json"
+            if meta.exists() and (self.ckpt / f"fold-{p.test_session}").exists():
+                m = json.loads(meta.read_text())
+                tree = load_fold_checkpoint(self.ckpt / f"fold-{p.test_session}")
+                done[p.fold_id] = FoldResult(p, m["best_epoch"], m["epochs_run"], m["best_val_loss"], m["best_val_f1"],
+                                             tree["variables"], tree["scaler"], m["curves"])
+        return done
+
+    # resume state ----------------------------------------------------------------------
+    def save_state(self, state: dict) -> None:
+        import orbax.checkpoint as ocp
+        self.state.mkdir(exist_ok=True)
+        n = len(list(self.state.glob("s-*")))
+        latest = self._latest()
+        seq = (int(latest.name[2:]) + 1) if latest else 0
+        target = self.state / f"s-{seq:06d}"
+        ck = ocp.StandardCheckpointer()
+        ck.save((target / "arrays").absolute(), {"state": state["state"], "best": state["best"],
+                                                 "scaler": list(state["scaler"])})
+        ck.wait_until_finished()
+        _write_json(target / "book.json", {k: state[k] for k in ("slots", "book", "pending", "curves")})
+        _write_json(self.state / "LATEST.json", {"name": target.name})
+        for old in self.state.glob("s-*"):
+            if old != target:
+                shutil.rmtree(old, ignore_errors=True)
+
+    def _latest(self) -> Path | None:
+        p = self.state / "LATEST.json"
+        if not p.exists():
+            return None
+        t = self.state / json.loads(p.read_text())["name"]
+        return t if (t / "book.json").exists() else None
+
+    def load_state(self) -> dict | None:
+        import orbax.checkpoint as ocp
+        t = self._latest()
+        if t is None:
+            return None
+        arrays = ocp.StandardCheckpointer().restore((t / "arrays").absolute())
+        book = json.loads((t / "book.json").read_text())
+        return {"state": arrays["state"], "best": arrays["best"], "scaler": tuple(arrays["scaler"]), **book}
+
+
+def load_fold_checkpoint(path: str | os.PathLike) -> dict:
+    """{"variables": {"params", "batch_stats"}, "scaler": {"lo", "hi"}} of one fold (numpy)."""
+    import orbax.checkpoint as ocp
+    tree = ocp.StandardCheckpointer().restore(Path(path).absolute())
+    tree["variables"].setdefault("batch_stats", {})
+    return tree
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+    out = {"python": sys.version.split()[0]}
+    for p in ("jax", "jaxlib", "flax", "optax", "numpy"):
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, preset: str = "quick",
+             gamma: int | None = None, lr: float | None = None, drop: tuple[str, ...] = (),
+             seed: int | None = None, strategy: str | None = None, fold_chunk: int | None = None,
+             criterion: str | None = None, val_split: str | None = None, max_epochs: int | None = None,
+             patience: int | None = None, test_sessions: list[str] | None = None, exclude_sessions=(),
+             model_overrides: dict | None = None, quiet: bool = False, overwrite: bool = False) -> dict:
+    """Train and evaluate `model` on every LOSO fold of a window cache; returns summary.json's content."""
+    if model not in ALL_MODELS:
+        raise ValueError(f"unknown model {model!r}; choose from {list(ALL_MODELS)}")
+    from sonnet_jax.data.windows import load_windows
+    manifest = json.loads((Path(cache) / "manifest.json").read_text()) if (Path(cache) / "manifest.json").exists() else None
+    if manifest is None:
+        load_windows(cache)  # raises the clear error
+    spec = FeatureSpec.from_drop(tuple(drop), fps=float(manifest["fps"]))
+    windows, spec = load_windows(cache, spec, exclude_sessions=tuple(exclude_sessions))
+    tcfg = train_preset(preset, lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
+                        val_split=val_split, max_epochs=max_epochs, patience=patience)
+    mcfg = None
+    if model in NEURAL:
+        from sonnet_jax.models.registry import model_preset
+        mcfg = model_preset(model, preset, **({"gamma": gamma} if gamma is not None else {}),
+                            **(model_overrides or {}))
+    run = RunDir(Path(out))
+    config = {"model": model, "preset": preset, "model_config": mcfg, "train_config": tcfg,
+              "feature_spec": spec.to_dict(), "drop": sorted(drop), "cache": str(cache),
+              "cache_key": windows.manifest["key"], "test_sessions": test_sessions,
+              "exclude_sessions": sorted(exclude_sessions),
+              "gamma": (mcfg.gamma if mcfg is not None else gamma), "versions": _versions()}
+    resuming = run.prepare(config, overwrite)
+    plans = plan_folds(windows.session, seed=tcfg.seed, val_fraction=tcfg.val_fraction, val_split=tcfg.val_split,
+                       test_sessions=test_sessions)
+    timings = {}
+    t_all = time.perf_counter()
+    if model in BASELINES:
+        per_fold, probs = _run_baseline(model, windows, spec, plans, tcfg, gamma if gamma is not None else 100)
+        curves = []
+        timings["train_seconds"] = time.perf_counter() - t_all
+    else:
+        per_fold, probs, curves, timings = _run_neural(model, mcfg, spec, tcfg, windows, plans, run, resuming, quiet)
+    timings["total_seconds"] = time.perf_counter() - t_all
+    return _write_outputs(run, windows, plans, per_fold, probs, curves, timings)
+
+
+def _run_baseline(model, windows: Windows, spec, plans, tcfg, gamma):
+    per_fold, probs = [], []
+    if model == "svm":
+        from sonnet_jax.models.baselines import svm_decision, svm_fit
+    for p in plans:
+        y = windows.label[p.test_idx].astype(np.int32)
+        if model == "always-feed":
+            score = np.ones(len(p.test_idx), np.float32)
+        else:
+            tr = np.sort(np.concatenate([p.train_idx, p.val_idx]))  # SGD's own early stopping splits off validation
+            bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
+            clf = svm_fit(windows.x[tr], bite[tr], windows.label[tr], gamma=gamma, seed=tcfg.seed)
+            score = svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
+        m = M.binary_metrics(y, (score > 0).astype(np.int32))
+        per_fold.append({"session": p.test_session, **{n: float(m[n]) for n in M.METRIC_NAMES},
+                         "n_train": len(p.train_idx), "n_val": len(p.val_idx), "n_test": len(p.test_idx)})
+        probs.append(1.0 / (1.0 + np.exp(-np.clip(score, -50, 50))) if model == "svm" else score)
+    return per_fold, probs
+
+
+def _run_neural(model, mcfg, spec, tcfg, windows, plans, run: RunDir, resuming: bool, quiet: bool):
+    from sonnet_jax.models.registry import get_model
+    from sonnet_jax.train.loso import Engine, Progress, evaluate_folds, train_folds, uses_scaling
+
+    bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
+    x = np.ascontiguousarray(windows.x)
+    engine = Engine(get_model(model), mcfg, spec, tcfg, x, bite, windows.label, scale=uses_scaling(model, tcfg))
+    done = run.load_done(plans) if resuming else {}
+    resume = run.load_state() if resuming else None
+    n_slots = auto_fold_chunk(engine, plans, tcfg)
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=len(plans), desc=f"{model} folds", unit="fold", initial=len(done), dynamic_ncols=True,
+                   file=sys.stderr)
+
+    def on_epoch(info):
+        if bar is not None:
+            ep = [b["epoch"] for b in info["book"].values()]
+            vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
+            bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
+                                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}")
+
+    def on_fold_done(res):
+        run.save_fold(res)
+        if bar is not None:
+            bar.update(1)
+
+    prog = Progress(on_epoch=on_epoch, on_fold_done=on_fold_done,
+                    save_state=run.save_state if tcfg.checkpoint_every else None)
+    t0 = time.perf_counter()
+    results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done)
+    t_train = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    t0 = time.perf_counter()
+    per_fold, probs = evaluate_folds(engine, results, n_slots=n_slots)
+    t_eval = time.perf_counter() - t0
+    shutil.rmtree(run.state, ignore_errors=True)
+    timings = {"compile_seconds": engine.compile_seconds, "train_seconds": t_train, "evaluate_seconds": t_eval,
+               "fold_chunk": n_slots, "strategy": tcfg.strategy,
+               "fold_epochs": int(sum(r.epochs_run for r in results)),
+               "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in results))}
+    return per_fold, probs, curves, timings
+
+
+def _write_outputs(run: RunDir, windows, plans, per_fold, probs, curves, timings) -> dict:
+    _write_csv(run.path / "per_fold.csv", pd.DataFrame(per_fold))
+    summary = M.aggregate(per_fold)
+    _write_json(run.path / "summary.json", summary)
+    if curves:
+        _write_csv(run.path / "curves.csv", pd.DataFrame(curves))
+    rows = []
+    for p, pr in zip(plans, probs):
+        rows.append(pd.DataFrame({"session": windows.session[p.test_idx], "diner": windows.diner[p.test_idx],
+                                  "start_frame": windows.start_frame[p.test_idx],
+                                  "label": windows.label[p.test_idx].astype(int), "probability": pr}))
+    _write_csv(run.path / "predictions.csv", pd.concat(rows, ignore_index=True))
+    _write_json(run.path / "timings.json", timings)
+    return summary

@@ -1,0 +1,159 @@
+import numpy as np
+import pandas as pd
+import pytest
+
+from sonnet_jax import metrics as M
+from sonnet_jax.data.session import DataError
+from sonnet_jax.models import baselines as B
+
+
+def label_table(per_session: dict[str, tuple[int, int]]) -> pd.DataFrame:
+    """Label table with (positives, negatives) per session, spread over the 3 diners."""
+    rows = []
+    for s, (npos, nneg) in per_session.items():
+        labs = [1] * npos + [0] * nneg
+        for i, lab in enumerate(labs):
+            pos = i % 3 + 1
+            rows.append((f"{s}_{pos}", s, pos, 180 * i, lab))
+    return pd.DataFrame(rows, columns=["Name", "Session Number", "Person Number", "Start Frame", "label"])
+
+
+def test_always_feed_hand_computed():
+    table = label_table({"01": (3, 1), "02": (1, 1), "03": (4, 4), "09": (1, 9)})
+    s = B.always_feed_loso(table)
+    assert s["folds"] == 3
+    assert [f["session"] for f in s["per_fold"]] == ["01", "02", "03"]
+    acc = [0.75, 0.5, 0.5]
+    for f, a in zip(s["per_fold"], acc):
+        assert f["accuracy"] == pytest.approx(a)
+        assert f["precision"] == pytest.approx(a)       # positive fraction
+        assert f["recall"] == 1.0
+        assert f["f1"] == pytest.approx(2 * a / (1 + a))
+        assert f["nmcc"] == 0.5
+    assert s["mean"]["accuracy"] == pytest.approx(np.mean(acc))
+    assert s["std"]["accuracy"] == pytest.approx(np.std(acc))
+    assert s["std"]["recall"] == 0.0 and s["mean"]["nmcc"] == 0.5
+
+
+def test_always_feed_exclusion():
+    table = label_table({"01": (3, 1), "09": (1, 9)})
+    s_all = B.always_feed_loso(table, exclude_sessions=())
+    assert [f["session"] for f in s_all["per_fold"]] == ["01", "09"]
+    assert s_all["mean"]["accuracy"] == pytest.approx((0.75 + 0.1) / 2)
+    assert B.always_feed_loso(table, exclude_sessions="09")["folds"] == 1
+    with pytest.raises(DataError, match="2-digit"):
+        B.always_feed_loso(table, exclude_sessions=(9,))
+    with pytest.raises(DataError, match="2-digit"):
+        B.always_feed_loso(table, exclude_sessions=("9",))
+    with pytest.raises(DataError, match="no sessions left"):
+        B.always_feed_loso(table, exclude_sessions=("01", "09"))
+    with pytest.raises(DataError, match="'label'"):
+        B.always_feed_loso(table.drop(columns=["label"]))
+
+
+def synthetic(n_sessions=4, per=100, t=4, f=3, seed=0, noise=0.3):
+    """Linearly separable-ish problem: label = sign(w . x + bite term)."""
+    rng = np.random.default_rng(seed)
+    n = n_sessions * per
+    x = rng.normal(size=(n, 3, t, f)).astype(np.float32) * rng.uniform(0.5, 20, size=(1, 3, t, f)).astype(np.float32)
+    bite = np.stack([rng.exponential(20, n), rng.integers(0, 50, n)], axis=1).astype(np.float32)
+    w = rng.normal(size=3 * t * f)
+    score = (x.reshape(n, -1) / x.reshape(n, -1).std(0)) @ w + 2.0 * (bite[:, 0] - 20) / 20
+    score += rng.normal(scale=noise, size=n)
+    y = (score > np.quantile(score, 0.3)).astype(np.int64)   # ~70 % positive
+    session = np.repeat([f"{i + 1:02d}" for i in range(n_sessions)], per)
+    return x, bite, y, session
+
+
+def test_svm_beats_chance_and_always_feed():
+    x, bite, y, session = synthetic()
+    folds = B.svm_loso(x, bite, y, session, gamma=5, alpha=1e-3, seed=0)
+    s = M.aggregate(folds)
+    assert s["folds"] == 4
+    assert s["mean"]["accuracy"] > 0.85, s["mean"]
+    assert s["mean"]["nmcc"] > 0.75, s["mean"]
+    assert all(f["n_train"] == 300 and f["n_test"] == 100 for f in folds)
+
+
+def test_svm_decision_sign_matches_sklearn_predict_and_fit_api():
+    x, bite, y, session = synthetic(seed=1)
+    model = B.svm_fit(x[:300], bite[:300], y[:300], gamma=3, alpha=1e-3, seed=0)
+    scores = B.svm_decision(model, x[300:], bite[300:])
+    assert scores.shape == (100,) and scores.dtype == np.float32
+    z = B._design(model.scaler, model.gamma, x[300:], bite[300:], np.arange(100), B.CHUNK_BYTES)
+    assert z.shape == (100, 3 * 4 * 3 + 2 * 3)
+    np.testing.assert_array_equal(model.clf.predict(z), (scores > 0).astype(int))
+    assert ((scores >= 0) == y[300:]).mean() > 0.8
+    with pytest.raises(ValueError, match="fitted on"):
+        B.svm_decision(model, x[:, :, :3], bite)
+
+
+def test_scaler_and_model_see_training_sessions_only():
+    x, bite, y, session = synthetic(seed=2)
+    x2 = x.copy()
+    bite2 = bite.copy()
+    test = session == "03"
+    x2[test] *= 1000.0
+    bite2[test] += 1e5
+    kw = dict(test_sessions=["03"], gamma=4, alpha=1e-3, seed=0, return_models=True)
+    f1, m1 = B.svm_loso(x, bite, y, session, **kw)
+    f2, m2 = B.svm_loso(x2, bite2, y, session, **kw)
+    np.testing.assert_array_equal(m1[0].clf.coef_, m2[0].clf.coef_)
+    np.testing.assert_array_equal(m1[0].clf.intercept_, m2[0].clf.intercept_)
+    np.testing.assert_array_equal(m1[0].scaler.mean_, m2[0].scaler.mean_)
+    # ...whereas the scaler does react to a change in a training session
+    x3 = x.copy()
+    x3[session == "01"] *= 1000.0
+    _, m3 = B.svm_loso(x3, bite, y, session, **kw)
+    assert not np.allclose(m3[0].scaler.scale_, m1[0].scaler.scale_)
+
+
+def test_deterministic_with_seed_and_seed_matters():
+    x, bite, y, session = synthetic(seed=3, noise=3.0)
+    a = B.svm_fit(x, bite, y, gamma=2, seed=7)
+    b = B.svm_fit(x, bite, y, gamma=2, seed=7)
+    c = B.svm_fit(x, bite, y, gamma=2, seed=8)
+    np.testing.assert_array_equal(a.clf.coef_, b.clf.coef_)
+    assert not np.array_equal(a.clf.coef_, c.clf.coef_)
+
+
+def test_out_of_core_path_with_memmap(tmp_path):
+    x, bite, y, session = synthetic(seed=4)
+    mm = np.lib.format.open_memmap(tmp_path / "x.npy", mode="w+", dtype=np.float32, shape=x.shape)
+    mm[:] = x
+    mm.flush()
+    mm = np.load(tmp_path / "x.npy", mmap_mode="r")
+    kw = dict(gamma=5, alpha=1e-3, seed=0, return_models=True, memory_bytes=1024, chunk_bytes=4096)
+    folds, models = B.svm_loso(mm, bite, y, session, **kw)
+    assert all(m.out_of_core for m in models)
+    s = M.aggregate(folds)
+    assert s["mean"]["accuracy"] > 0.85 and s["mean"]["nmcc"] > 0.75, s["mean"]
+    again, models2 = B.svm_loso(mm, bite, y, session, **kw)
+    assert folds == again
+    np.testing.assert_array_equal(models[0].clf.coef_, models2[0].clf.coef_)
+    # chunked scaler equals a one-shot fit on the training rows
+    train = session != "01"
+    flat = np.concatenate([x[train].reshape(train.sum(), -1), bite[train]], axis=1).astype(np.float64)
+    np.testing.assert_allclose(models[0].scaler.mean_, flat.mean(0), rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(models[0].scaler.scale_, flat.std(0), rtol=1e-5)
+
+
+def test_nan_features_are_imputed_and_bad_input_rejected():
+    x, bite, y, session = synthetic(seed=5)
+    x = x.copy()
+    x[::7, 1] = np.nan   # missing left co-diner in some windows
+    folds = B.svm_loso(x, bite, y, session, gamma=5, alpha=1e-3)
+    assert all(np.isfinite(f["accuracy"]) for f in folds)
+    x[0, 0, 0, 0] = np.inf
+    with pytest.raises(ValueError, match="inf"):
+        B.svm_fit(x, bite, y, gamma=5)
+    with pytest.raises(ValueError, match=r"\(N, 3, T, F\)"):
+        B.svm_fit(x[:, :2], bite, y)
+    with pytest.raises(ValueError, match="bite"):
+        B.svm_fit(x, bite[:, :1], y)
+    with pytest.raises(DataError, match="no windows"):
+        B.svm_loso(x, bite, y, session, test_sessions=["12"])
+    with pytest.raises(DataError, match="2-digit"):
+        B.svm_loso(x, bite, y, np.array([1] * len(y)))
+    with pytest.raises(ValueError, match="each class"):
+        B.svm_fit(x, bite, np.ones_like(y))

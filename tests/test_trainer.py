@@ -1,0 +1,94 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from sonnet_jax.data.windows import build_windows, load_windows
+from sonnet_jax.spec import FeatureSpec
+from sonnet_jax.train.config import train_preset
+from sonnet_jax.train.folds import epoch_batches, plan_folds
+from sonnet_jax.train.loso import Engine, evaluate_folds, fit_minmax, train_folds
+from tests.toy_model import Toy
+
+
+@pytest.fixture
+def windows(sessions_dir, tmp_path):
+    root, _, _ = sessions_dir
+    cache = build_windows(root, tmp_path / "cache", fps=5.0)
+    return load_windows(cache, FeatureSpec.from_drop(("speaking",), fps=5.0))
+
+
+def _train(w, spec, strategy, n_slots, scale=False, **kw):
+    tcfg = train_preset("tiny", strategy=strategy, max_epochs=4, patience=2, batch_size=8, **kw)
+    eng = Engine(Toy, None, spec, tcfg, np.asarray(w.x), w.bite, w.label, scale=scale)
+    plans = plan_folds(w.session, seed=tcfg.seed)
+    res, curves = train_folds(eng, plans, n_slots=n_slots)
+    per_fold, _ = evaluate_folds(eng, res, n_slots=n_slots)
+    return res, curves, per_fold
+
+
+def test_folds_never_see_their_test_session(windows):
+    w, _ = windows
+    plans = plan_folds(w.session, seed=0)
+    assert [p.test_session for p in plans] == w.sessions
+    for p in plans:
+        assert set(w.session[p.test_idx]) == {p.test_session}
+        assert p.test_session not in set(w.session[p.train_idx]) | set(w.session[p.val_idx])
+        assert not set(p.train_idx) & set(p.val_idx)
+        assert len(p.train_idx) + len(p.val_idx) + len(p.test_idx) == len(w)
+        assert abs(len(p.val_idx) - 0.2 * (len(w) - len(p.test_idx))) <= 1
+    sess = plan_folds(w.session, seed=0, val_split="sessions")
+    for p in sess:
+        assert not set(w.session[p.val_idx]) & set(w.session[p.train_idx])
+
+
+def test_epoch_batches_cover_every_window(windows):
+    w, _ = windows
+    p = plan_folds(w.session, seed=0)[0]
+    b0 = epoch_batches(p, seed=0, epoch=0, batch_size=8)
+    b1 = epoch_batches(p, seed=0, epoch=1, batch_size=8)
+    assert set(b0.ravel()) == set(p.train_idx) and b0.shape[1] == 8
+    assert not np.array_equal(b0, b1)  # a fresh permutation each epoch
+    np.testing.assert_array_equal(b0, epoch_batches(p, seed=0, epoch=0, batch_size=8))
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_vmap_equals_sequential(windows, scale):
+    w, spec = windows
+    rv, cv, mv = _train(w, spec, "vmap", n_slots=2, scale=scale)  # 2 slots: refill + compaction exercised
+    rs, cs, ms = _train(w, spec, "sequential", n_slots=1, scale=scale)
+    assert [r.plan.fold_id for r in rv] == [r.plan.fold_id for r in rs]
+    for a, b in zip(rv, rs):
+        assert a.best_epoch == b.best_epoch and a.epochs_run == b.epochs_run
+        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+            np.testing.assert_allclose(la, lb, rtol=1e-4, atol=1e-5)
+    for a, b in zip(mv, ms):
+        for k in ("accuracy", "f1", "nmcc"):
+            assert a[k] == pytest.approx(b[k], abs=1e-6)
+    assert len(cv) == len(cs)
+
+
+def test_scaler_sees_training_windows_only(windows):
+    w, _ = windows
+    p = plan_folds(w.session, seed=0)[0]
+    x = np.array(w.x)
+    lo, hi = fit_minmax(x, p.train_idx)
+    x[p.test_idx] *= 1000.0
+    x[p.val_idx] *= -1000.0
+    lo2, hi2 = fit_minmax(x, p.train_idx)
+    np.testing.assert_array_equal(lo, lo2)
+    np.testing.assert_array_equal(hi, hi2)
+    assert np.allclose(lo, x[p.train_idx].min(axis=(0, 2)))
+
+
+def test_early_stopping_keeps_best_and_stops(windows):
+    w, spec = windows
+    res, curves, _ = _train(w, spec, "vmap", n_slots=4)
+    for r in res:
+        c = [x for x in curves if x["fold_id"] == r.plan.fold_id]
+        assert len(c) == r.epochs_run <= 4
+        losses = [x["val_loss"] for x in c]
+        assert r.best_epoch == int(np.argmin(losses))
+        if r.epochs_run < 4:  # stopped early: patience epochs without improvement
+            assert r.epochs_run - 1 - r.best_epoch == 2
