@@ -92,3 +92,46 @@ def test_early_stopping_keeps_best_and_stops(windows):
         assert r.best_epoch == int(np.argmin(losses))
         if r.epochs_run < 4:  # stopped early: patience epochs without improvement
             assert r.epochs_run - 1 - r.best_epoch == 2
+
+
+class Killed(Exception):
+    pass
+
+
+def test_killed_run_resumes_to_same_result(windows, tmp_path):
+    from sonnet_jax.train.loso import Progress
+    from sonnet_jax.train.run import RunDir
+
+    w, spec = windows
+    tcfg = train_preset("tiny", max_epochs=4, patience=2, batch_size=8)
+    plans = plan_folds(w.session, seed=0)
+
+    def engine():
+        return Engine(Toy, None, spec, tcfg, np.asarray(w.x), w.bite, w.label, scale=True)
+
+    ref, ref_curves = train_folds(engine(), plans, n_slots=2)
+
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    saves = {"n": 0}
+
+    def save_then_die(state):
+        run.save_state(state)
+        saves["n"] += 1
+        if saves["n"] == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_folds(engine(), plans, n_slots=2, progress=Progress(on_fold_done=run.save_fold, save_state=save_then_die))
+    done = run.load_done(plans)
+    state = run.load_state()
+    assert state is not None and len(done) < len(plans)
+    res, curves = train_folds(engine(), plans, n_slots=2, resume=state, done=done,
+                              progress=Progress(on_fold_done=run.save_fold, save_state=run.save_state))
+    assert [r.plan.fold_id for r in res] == [r.plan.fold_id for r in ref]
+    for a, b in zip(res, ref):
+        assert (a.best_epoch, a.epochs_run) == (b.best_epoch, b.epochs_run)
+        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+            np.testing.assert_allclose(la, lb, rtol=1e-5, atol=1e-6)
+    key = lambda c: (c["fold_id"], c["epoch"])
+    assert sorted(map(key, curves)) == sorted(map(key, ref_curves))

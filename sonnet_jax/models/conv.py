@@ -70,23 +70,24 @@ def _pads(n: int, k: int, s: int, padding: str) -> tuple[int, int]:
     return (total // 2, total - total // 2)
 
 
-def _check(x, kernel, stride, padding):
+def _check(x, kernel, stride, padding, dilation=(1, 1)):
     if x.ndim != 4 or kernel.ndim != 4:
         raise ValueError(f"conv2d wants x (B,H,W,C) and kernel (kh,kw,Cin,Cout); got {x.shape}, {kernel.shape}")
     if x.shape[-1] != kernel.shape[2]:
         raise ValueError(f"conv2d channel mismatch: x has {x.shape[-1]}, kernel expects {kernel.shape[2]}")
     kh, kw = kernel.shape[:2]
     sh, sw = stride
-    ho, wo = out_size(x.shape[1], kh, sh, padding), out_size(x.shape[2], kw, sw, padding)
+    ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1  # effective (dilated) extent
+    ho, wo = out_size(x.shape[1], ekh, sh, padding), out_size(x.shape[2], ekw, sw, padding)
     if ho <= 0 or wo <= 0:
-        raise ValueError(f"conv2d: input {x.shape[1]}x{x.shape[2]} too small for kernel {kh}x{kw}, "
-                         f"stride {stride}, padding {padding!r}")
+        raise ValueError(f"conv2d: input {x.shape[1]}x{x.shape[2]} too small for kernel {kh}x{kw} "
+                         f"(dilation {dilation}), stride {stride}, padding {padding!r}")
     return kh, kw, sh, sw, ho, wo
 
 
-def _padded(x, kh, kw, sh, sw, padding):
-    ph = _pads(x.shape[1], kh, sh, padding)
-    pw = _pads(x.shape[2], kw, sw, padding)
+def _padded(x, kh, kw, sh, sw, padding, dilation=(1, 1)):
+    ph = _pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding)
+    pw = _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding)
     if ph == (0, 0) and pw == (0, 0):
         return x
     return jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
@@ -103,30 +104,33 @@ def _mm(a, b):
     return lax.dot_general(a, b, (((a.ndim - 1,), (0,)), ((), ())))
 
 
-def _conv_lax(x, kernel, stride, padding):
+def _conv_lax(x, kernel, stride, padding, dilation=(1, 1)):
     return lax.conv_general_dilated(x, kernel, window_strides=stride, padding=padding.upper(),
+                                    rhs_dilation=dilation,
                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@partial(jax.checkpoint, static_argnums=(2, 3))
-def _conv_im2col(x, kernel, stride, padding):
-    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding)
-    xp = _padded(x, kh, kw, sh, sw, padding)
+@partial(jax.checkpoint, static_argnums=(2, 3, 4))
+def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    dh, dw = dilation
+    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
     if kh == 1 and kw == 1:
         cols = _tap(xp, 0, 0, sh, sw, ho, wo)
     else:
-        cols = jnp.concatenate([_tap(xp, i, j, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1)
+        cols = jnp.concatenate([_tap(xp, i * dh, j * dw, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1)
     return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
 
 
-@partial(jax.checkpoint, static_argnums=(2, 3))
-def _conv_shift(x, kernel, stride, padding):
-    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding)
-    xp = _padded(x, kh, kw, sh, sw, padding)
+@partial(jax.checkpoint, static_argnums=(2, 3, 4))
+def _conv_shift(x, kernel, stride, padding, dilation=(1, 1)):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    dh, dw = dilation
+    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
     y = None
     for i in range(kh):
         for j in range(kw):
-            t = _mm(_tap(xp, i, j, sh, sw, ho, wo), kernel[i, j])
+            t = _mm(_tap(xp, i * dh, j * dw, sh, sw, ho, wo), kernel[i, j])
             y = t if y is None else y + t
     return y
 
@@ -161,9 +165,9 @@ def _per_fold(fn, axis_size, in_batched, args, merge_ok):
     return (jnp.stack(res),), None
 
 
-def _make_lax_loop(stride, padding):
+def _make_lax_loop(stride, padding, dilation):
     def dense(x, k):
-        return _conv_lax(x, k, stride, padding)
+        return _conv_lax(x, k, stride, padding, dilation)
 
     def dense_vjp(x, k, g):
         _, pull = jax.vjp(dense, x, k)
@@ -186,10 +190,7 @@ def _make_lax_loop(stride, padding):
 
     @bwd_core.def_vmap
     def _bwd_rule(axis_size, in_batched, x, k, g):
-        x_b, k_b, g_b = in_batched
-        # Folding into the batch is valid for dx only if k is shared and dk is summed: keep it simple
-        # and loop unless only the data axis is batched while k is shared (then dk must be per-item
-        # anyway), so always loop here; the loop holds one dense conv per fold.
+        # dk is needed per batched item, so no merging into the conv batch: one dense vjp per fold.
         outs, _ = _per_fold(bwd_core, axis_size, in_batched, (x, k, g), merge_ok=False)
         return outs, (True, True)
 
@@ -211,26 +212,27 @@ def _make_lax_loop(stride, padding):
 _LAX_LOOP_CACHE: dict = {}
 
 
-def _conv_lax_loop(x, kernel, stride, padding):
-    key = (stride, padding)
+def _conv_lax_loop(x, kernel, stride, padding, dilation=(1, 1)):
+    key = (stride, padding, dilation)
     if key not in _LAX_LOOP_CACHE:
-        _LAX_LOOP_CACHE[key] = _make_lax_loop(stride, padding)
+        _LAX_LOOP_CACHE[key] = _make_lax_loop(stride, padding, dilation)
     return _LAX_LOOP_CACHE[key](x, kernel)
 
 
 _IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop}
 
 
-def conv2d(x, kernel, bias=None, *, stride=1, padding="same", impl="auto"):
+def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto"):
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
-    ``stride`` an int or pair; ``padding`` "same" or "valid" (Keras semantics); ``impl`` one of
-    "auto", "lax", "im2col", "shift". Raises ValueError when the output would be empty.
+    ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
+    ``impl`` one of "auto", "lax", "lax_loop", "im2col", "shift". Raises ValueError when the
+    output would be empty.
     """
-    stride = _pair(stride)
+    stride, dilation = _pair(stride), _pair(dilation)
     padding = padding.lower()
-    _check(x, kernel, stride, padding)
-    y = _IMPL_FN[resolve_impl(impl)](x, kernel, stride, padding)
+    _check(x, kernel, stride, padding, dilation)
+    y = _IMPL_FN[resolve_impl(impl)](x, kernel, stride, padding, dilation)
     if bias is not None:
         y = y + bias
     return y
@@ -242,3 +244,78 @@ def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
     kh, kw, cin, cout = kernel_shape
     ho, wo = out_size(x_shape[1], kh, sh, padding), out_size(x_shape[2], kw, sw, padding)
     return 2 * x_shape[0] * ho * wo * kh * kw * cin * cout
+
+
+# ---------------------------------------------------------------------------------------------
+# Small functional layers shared by the SoNNET and TCN models (Keras semantics).
+
+BN_MOMENTUM = 0.99  # Keras BatchNormalization defaults
+BN_EPS = 1e-3
+
+
+def he_normal(rng, shape):
+    """Keras he_normal: truncated normal, stddev sqrt(2 / fan_in), fan_in = prod(shape[:-1])."""
+    return jax.nn.initializers.he_normal(in_axis=-2, out_axis=-1)(rng, shape, jnp.float32)
+
+
+def glorot_uniform(rng, shape):
+    """Keras glorot_uniform (the Dense default)."""
+    return jax.nn.initializers.glorot_uniform(in_axis=-2, out_axis=-1)(rng, shape, jnp.float32)
+
+
+def conv_init(rng, kh, kw, cin, cout):
+    return {"kernel": he_normal(rng, (kh, kw, cin, cout)), "bias": jnp.zeros((cout,), jnp.float32)}
+
+
+def dense_init(rng, cin, cout, init=glorot_uniform):
+    return {"kernel": init(rng, (cin, cout)), "bias": jnp.zeros((cout,), jnp.float32)}
+
+
+def dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def bn_init(c):
+    params = {"scale": jnp.ones((c,), jnp.float32), "bias": jnp.zeros((c,), jnp.float32)}
+    stats = {"mean": jnp.zeros((c,), jnp.float32), "var": jnp.ones((c,), jnp.float32)}
+    return params, stats
+
+
+def batchnorm(p, s, x, train: bool, momentum: float = BN_MOMENTUM, eps: float = BN_EPS):
+    """Keras BatchNormalization over the last axis -> (y, new_stats).
+
+    train: normalise with the batch's (biased) moments and move the running averages;
+    eval: normalise with the running averages, stats returned unchanged.
+    """
+    if train:
+        axes = tuple(range(x.ndim - 1))
+        mean = jnp.mean(x, axes)
+        var = jnp.mean(jnp.square(x - mean), axes)
+        new = {"mean": s["mean"] * momentum + mean * (1.0 - momentum),
+               "var": s["var"] * momentum + var * (1.0 - momentum)}
+    else:
+        mean, var, new = s["mean"], s["var"], s
+    inv = lax.rsqrt(var + eps) * p["scale"]
+    return x * inv + (p["bias"] - mean * inv), new
+
+
+def maxpool2d(x, pool: int):
+    """Keras MaxPooling2D(pool) (strides = pool, 'valid') on NHWC via reshape (no select-and-scatter)."""
+    if pool == 1:
+        return x
+    b, h, w, c = x.shape
+    ho, wo = h // pool, w // pool
+    if ho <= 0 or wo <= 0:
+        raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
+    x = x[:, :ho * pool, :wo * pool, :].reshape(b, ho, pool, wo, pool, c)
+    return jnp.max(x, axis=(2, 4))
+
+
+def dropout(x, rate: float, rng, train: bool, noise_shape=None):
+    """Keras (inverted) dropout; ``noise_shape`` with 1s broadcasts the mask (SpatialDropout)."""
+    if not train or rate <= 0.0:
+        return x
+    if rng is None:
+        raise ValueError("dropout in training mode needs an rng key (apply(..., train=True, rng=key))")
+    keep = jax.random.bernoulli(rng, 1.0 - rate, noise_shape or x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0.0)

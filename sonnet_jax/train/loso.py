@@ -232,8 +232,11 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
 
     if resume is not None:
         slots = [f if f not in done else -1 for f in resume["slots"]]
-        st = tmap(jnp.asarray, resume["state"])
-        best = tmap(jnp.asarray, resume["best"])
+        template = engine.init_fold(0)
+        unflat = lambda tree, leaves: jax.tree_util.tree_unflatten(  # noqa: E731
+            jax.tree_util.tree_structure(tree), [jnp.asarray(a) for a in leaves])
+        st = unflat(template, resume["state"])
+        best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
         scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
         book = {k: v for k, v in resume["book"].items() if int(k) not in done}
         pending = [f for f in resume["pending"] if f not in done]

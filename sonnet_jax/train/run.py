@@ -144,16 +144,17 @@ class RunDir:
 
     # resume state ----------------------------------------------------------------------
     def save_state(self, state: dict) -> None:
-        import orbax.checkpoint as ocp
+        """Atomic: a new numbered folder, then the LATEST pointer, then old folders go."""
         self.state.mkdir(exist_ok=True)
-        n = len(list(self.state.glob("s-*")))
         latest = self._latest()
         seq = (int(latest.name[2:]) + 1) if latest else 0
         target = self.state / f"s-{seq:06d}"
-        ck = ocp.StandardCheckpointer()
-        ck.save((target / "arrays").absolute(), {"state": state["state"], "best": state["best"],
-                                                 "scaler": list(state["scaler"])})
-        ck.wait_until_finished()
+        target.mkdir()
+        arrays = {}
+        for part in ("state", "best", "scaler"):
+            for i, leaf in enumerate(jax_leaves(state[part])):
+                arrays[f"{part}_{i:05d}"] = np.asarray(leaf)
+        np.savez(target / "arrays.npz", **arrays)
         _write_json(target / "book.json", {k: state[k] for k in ("slots", "book", "pending", "curves")})
         _write_json(self.state / "LATEST.json", {"name": target.name})
         for old in self.state.glob("s-*"):
@@ -168,13 +169,20 @@ class RunDir:
         return t if (t / "book.json").exists() else None
 
     def load_state(self) -> dict | None:
-        import orbax.checkpoint as ocp
+        """The last saved state as flat leaves; train_folds rebuilds the trees from a fresh init."""
         t = self._latest()
         if t is None:
             return None
-        arrays = ocp.StandardCheckpointer().restore((t / "arrays").absolute())
+        with np.load(t / "arrays.npz") as z:
+            leaves = {part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
+                      for part in ("state", "best", "scaler")}
         book = json.loads((t / "book.json").read_text())
-        return {"state": arrays["state"], "best": arrays["best"], "scaler": tuple(arrays["scaler"]), **book}
+        return {**leaves, **book, "flat": True}
+
+
+def jax_leaves(tree):
+    import jax
+    return jax.tree_util.tree_leaves(tree)
 
 
 def load_fold_checkpoint(path: str | os.PathLike) -> dict:
