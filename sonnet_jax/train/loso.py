@@ -147,13 +147,8 @@ class Engine:
         return st, losses.sum(0) / n
 
     def _eval_fn(self, variables, scaler, x, bite, idx):
-        pred = self._over_folds(self._predict)
-
-        def body(_, idx_c):
-            return None, pred(variables, scaler, x[idx_c], bite[idx_c])
-
-        _, logits = jax.lax.scan(body, None, idx)          # (chunks, K, E)
-        return jnp.moveaxis(logits, 0, 1).reshape(idx.shape[1], -1)
+        """idx (K, E) -> logits (K, E): one chunk; callers loop over chunks (one compile per K)."""
+        return self._over_folds(self._predict)(variables, scaler, x[idx], bite[idx])
 
     def _compiled(self, name, fn, *args):
         shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args))
@@ -170,16 +165,29 @@ class Engine:
         return self._compiled("epoch", self._epoch_fn, *args)(*args)
 
     def logits(self, variables, scaler, idx: np.ndarray) -> np.ndarray:
-        """idx (K, V) -> logits (K, V); V is padded up to a multiple of eval_batch."""
+        """idx (K, V) -> logits (K, V), evaluated in chunks of eval_batch windows per fold."""
         K, V = idx.shape
-        E = min(self.tcfg.eval_batch, max(V, 1))
-        chunks = -(-V // E)
-        pad = np.zeros((K, chunks * E), np.int32)
-        pad[:, :V] = idx
-        idx3 = np.ascontiguousarray(pad.reshape(K, chunks, E).transpose(1, 0, 2))
-        args = (variables, scaler, self.x, self.bite, jnp.asarray(idx3))
-        out = self._compiled("eval", self._eval_fn, *args)(*args)
-        return np.asarray(out)[:, :V]
+        E = self.tcfg.eval_batch
+        out = np.zeros((K, V), np.float32)
+        for c in range(0, V, E):
+            chunk = np.zeros((K, E), np.int32)
+            part = idx[:, c:c + E]
+            chunk[:, :part.shape[1]] = part
+            args = (variables, scaler, self.x, self.bite, jnp.asarray(chunk))
+            out[:, c:c + part.shape[1]] = np.asarray(self._compiled("eval", self._eval_fn, *args)(*args))[:, :part.shape[1]]
+        return out
+
+    def epoch_memory_bytes(self, n_slots: int, steps: int) -> int:
+        """Peak temporary bytes XLA plans for one epoch call with `n_slots` folds (compiles and caches it)."""
+        one = self.init_fold(0)
+        st = tmap(lambda a: jnp.broadcast_to(jnp.asarray(a), (n_slots,) + jnp.shape(a)), one)
+        F = self.spec.width
+        sc = (jnp.zeros((n_slots, 3, F)), jnp.ones((n_slots, 3, F)))
+        args = (st, sc, self.x, self.bite, self.y, jnp.zeros((steps, n_slots, self.tcfg.batch_size), jnp.int32),
+                jnp.zeros((steps, n_slots), bool), jnp.zeros(n_slots, jnp.int32), jnp.zeros(n_slots, jnp.int32))
+        ma = self._compiled("epoch", self._epoch_fn, *args).memory_analysis()
+        state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
+        return int(ma.temp_size_in_bytes) + 3 * state_bytes
 
 
 def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

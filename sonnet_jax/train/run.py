@@ -61,25 +61,12 @@ def _write_csv(path: Path, df: pd.DataFrame) -> None:
 
 
 def auto_fold_chunk(engine, plans: list[FoldPlan], tcfg: TrainConfig) -> int:
-    """Folds per chunk from a measured per-fold footprint (XLA memory analysis at K = 1)."""
+    """Folds per chunk: the flag if given, else the most folds whose compiled epoch fits the
+    memory budget (XLA's own memory analysis; halving from all folds, compiles are reused)."""
     if tcfg.fold_chunk > 0:
-        return tcfg.fold_chunk
+        return min(tcfg.fold_chunk, len(plans))
     if tcfg.strategy == "sequential" or len(plans) == 1:
         return 1
-    try:
-        from sonnet_jax.train.loso import _stack, tmap
-        import jax.numpy as jnp
-        st = tmap(lambda a: jnp.asarray(a)[None], engine.init_fold(plans[0].fold_id))
-        F = engine.spec.width
-        sc = (jnp.zeros((1, 3, F)), jnp.ones((1, 3, F)))
-        idx = np.zeros((1, 1, tcfg.batch_size), np.int32)
-        args = (st, sc, engine.x, engine.bite, engine.y, jnp.asarray(idx), jnp.ones((1, 1), bool),
-                jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32))
-        import jax
-        ma = jax.jit(engine._epoch_fn).lower(*args).compile().memory_analysis()
-        per_fold = int(ma.temp_size_in_bytes) + 6 * sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
-    except Exception:  # memory analysis is best effort on some backends
-        return len(plans)
     if tcfg.memory_gib > 0:
         budget = tcfg.memory_gib * 2**30
     else:
@@ -88,7 +75,18 @@ def auto_fold_chunk(engine, plans: list[FoldPlan], tcfg: TrainConfig) -> int:
         except (ValueError, OSError):
             total = 16 * 2**30
         budget = 0.6 * total - engine.x_host.nbytes
-    return int(max(1, min(len(plans), budget // max(per_fold, 1))))
+    from sonnet_jax.train.folds import steps_per_epoch
+    steps = max(steps_per_epoch(len(p.train_idx), tcfg.batch_size) for p in plans)
+    k = len(plans)
+    while k > 1:
+        try:
+            need = engine.epoch_memory_bytes(k, steps)
+        except Exception:  # memory analysis is best effort on some backends
+            return k
+        if need <= budget:
+            return k
+        k = max(1, min(k // 2, int(k * budget / max(need, 1))))
+    return 1
 
 
 class RunDir:

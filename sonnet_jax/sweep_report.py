@@ -1,0 +1,274 @@
+"""Reports over a sweep directory: the paper's table layouts (nested selection), the optimistic
+best-on-test view, a gamma x lr heatmap, per-fold box plots and Wilcoxon signed-rank tests."""
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sonnet_jax.metrics import METRIC_NAMES
+from sonnet_jax.report import ABLATION_NAMES, PAPER_NAMES, TABLE2_ORDER, summary_table
+from sonnet_jax.sweep import best_on_test, is_sweep_dir, nested_select, read_results
+
+METRIC_LABEL = {"accuracy": "Accuracy", "precision": "Precision", "recall": "Recall", "f1": "F1", "nmcc": "nMCC"}
+
+
+def _isnan(v) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v)) or v == ""
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float) and v.is_integer():
+        return str(int(v))
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def variant_label(variant: dict, show: tuple[str, ...] | None = None) -> str:
+    """Paper name of the model, ablation suffix, then the other axes in `show` (default: all set)."""
+    model = variant.get("model", "?")
+    name = PAPER_NAMES.get(model, model)
+    drop = variant.get("drop", "")
+    drop = "" if _isnan(drop) else str(drop).replace("+", ",")
+    if drop:
+        name = f"{name} ({ABLATION_NAMES.get(drop, '- ' + drop)})"
+    extra = [f"{k} {_fmt(v)}" for k, v in variant.items()
+             if k not in ("model", "drop") and not _isnan(v) and (show is None or k in show)]
+    return f"{name} [{', '.join(extra)}]" if extra else name
+
+
+def _labels(items: dict, keys: list) -> dict:
+    """Labels naming only the axes (besides model and drop) that differ between the rows."""
+    cols = {c for k in keys for c in items[k]["variant"]}
+    vary = tuple(c for c in cols if len({str(items[k]["variant"].get(c)) for k in keys}) > 1)
+    return {k: variant_label(items[k]["variant"], vary) for k in keys}
+
+
+def wilcoxon_p(a, b) -> float:
+    """Two-sided Wilcoxon signed-rank p-value of paired per-fold scores a vs b.
+    1.0 when every difference is zero (nothing to tell apart), NaN with fewer than 2 pairs."""
+    from scipy.stats import wilcoxon
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) != len(b):
+        raise ValueError(f"wilcoxon_p: {len(a)} and {len(b)} scores are not paired")
+    d = a - b
+    if len(d) < 2:
+        return float("nan")
+    if np.all(np.abs(d) < 1e-12):
+        return 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            return float(wilcoxon(a, b).pvalue)
+        except ValueError:
+            return float("nan")
+
+
+def paired_tests(selected: dict, keys: list, metric: str = "nmcc") -> tuple[object, dict]:
+    """Best variant among `keys` (highest mean `metric`) and each one's Wilcoxon p-value against it,
+    paired over the test sessions both have."""
+    if not keys:
+        return None, {}
+    best = max(keys, key=lambda k: selected[k]["summary"]["mean"][metric])
+    bf = {r["session"]: r[metric] for r in selected[best]["summary"]["per_fold"]}
+    out = {}
+    for k in keys:
+        if k == best:
+            out[k] = None
+            continue
+        f = {r["session"]: r[metric] for r in selected[k]["summary"]["per_fold"]}
+        common = sorted(set(f) & set(bf))
+        out[k] = wilcoxon_p([f[s] for s in common], [bf[s] for s in common])
+    return best, out
+
+
+def _chosen_text(ch: pd.DataFrame, over: list[str]) -> str:
+    cols = [c for c in over if c in ch.columns and ch[c].notna().any()]
+    if not cols:
+        return "—"
+    combos = ch[cols].apply(lambda r: ", ".join(_fmt(r[c]) for c in cols), axis=1).value_counts()
+    txt = "; ".join(f"({k}) ×{n}" for k, n in combos.items())
+    if (ch["selected_by"] == "grid-order").any():
+        txt += " (no validation score: grid order)"
+    return txt
+
+
+def _with_columns(table: str, cols: list[list[str]], heads: list[str]) -> str:
+    """Append columns to a summary_table (its rows in the same order)."""
+    lines = table.split("\n")
+    lines[0] += " " + " | ".join(heads) + " |"
+    lines[1] += "---|" * len(heads)
+    for i, cells in enumerate(cols):
+        lines[2 + i] += " " + " | ".join(cells) + " |"
+    return "\n".join(lines)
+
+
+def _order(keys, selected):
+    def k(key):
+        v = selected[key]["variant"]
+        m = v.get("model")
+        return (TABLE2_ORDER.index(m) if m in TABLE2_ORDER else 99, str(v))
+    return sorted(keys, key=k)
+
+
+def _nested_table(selected, keys, over, metric) -> str:
+    best, ps = paired_tests(selected, keys, metric)
+    lab = _labels(selected, keys)
+    table = summary_table({lab[k]: selected[k]["summary"] for k in keys})
+    cells = [["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}"),
+              _chosen_text(selected[k]["chosen"], over)] for k in keys]
+    return _with_columns(table, cells, [f"p vs best ({METRIC_LABEL[metric]}, Wilcoxon)",
+                                        "chosen (" + ", ".join(over) + ") per fold"])
+
+
+def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric: str | None = None,
+                 plots: bool = True, write: bool = True) -> str:
+    """Markdown report of a sweep directory; with `plots`, writes heatmap_gamma_lr.png and
+    per_fold_box.png next to results.csv (and report.md with `write`)."""
+    sweep_dir = Path(sweep_dir)
+    if not is_sweep_dir(sweep_dir):
+        raise ValueError(f"{sweep_dir}: not a sweep directory (no sweep.json and points/)")
+    meta = json.loads((sweep_dir / "sweep.json").read_text())
+    sel = meta.get("select", {})
+    criterion = criterion or sel.get("criterion", "val_loss")
+    metric = metric or sel.get("metric", "nmcc")
+    over = list(sel.get("over", ["gamma", "lr"]))
+    df = read_results(sweep_dir)
+    n_points = df["point"].nunique() if len(df) else 0
+    parts = [f"## Sweep {meta.get('name', sweep_dir.name)} ({meta.get('preset')} preset)", ""]
+    if meta.get("description"):
+        parts += [meta["description"], ""]
+    parts += [f"{n_points} of {len(meta.get('points', []))} grid points finished; "
+              f"{df['session'].nunique() if len(df) else 0} test sessions.", ""]
+    if not len(df):
+        parts.append("No finished grid point yet.")
+        return _finish(sweep_dir, parts, write)
+    over = [c for c in over if c in df.columns]
+    selected = nested_select(df, criterion, over)
+    crit_txt = "lowest validation loss" if criterion == "val_loss" else "highest validation F1"
+    parts += [f"Nested selection: for each test session, the ({', '.join(over)}) with the {crit_txt} on the "
+              "validation windows of that fold (drawn from its training sessions only); the fold's score is "
+              "that point's test score. Mean ± std (population) over test sessions.", ""]
+    keys = list(selected)
+    full = _order([k for k in keys if _isnan(selected[k]["variant"].get("drop", ""))], selected)
+    abl_models = {selected[k]["variant"]["model"] for k in keys if not _isnan(selected[k]["variant"].get("drop", ""))}
+    if full:
+        parts += ["### Table 2 layout (nested selection)", "", _nested_table(selected, full, over, metric), ""]
+    for m in sorted(abl_models):
+        rows = [k for k in keys if selected[k]["variant"]["model"] == m]
+        rows.sort(key=lambda k: list(ABLATION_NAMES).index(selected[k]["variant"].get("drop", ""))
+                  if selected[k]["variant"].get("drop", "") in ABLATION_NAMES else 99)
+        parts += [f"### Table 1 layout: {PAPER_NAMES.get(m, m)} ablations (nested selection)", "",
+                  _nested_table(selected, rows, over, metric), ""]
+    opt = best_on_test(df, metric, over)
+    okeys = _order(list(opt), {k: v for k, v in opt.items()})
+    if any(opt[k]["n_points"] > 1 for k in okeys):
+        lab = _labels(opt, okeys)
+        table = summary_table({lab[k]: opt[k]["summary"] for k in okeys})
+        cells = [[", ".join(f"{c} {_fmt(v)}" for c, v in opt[k]["params"].items() if not _isnan(v)) or "—"]
+                 for k in okeys]
+        parts += [f"### Best on test (OPTIMISTIC: the point with the best mean test {METRIC_LABEL[metric]}, "
+                  "chosen by looking at the test sessions; not a fair estimate)", "",
+                  _with_columns(table, cells, ["point chosen on test"]), ""]
+    if plots:
+        hm = plot_heatmap(df, sweep_dir / "heatmap_gamma_lr.png", metric, over)
+        bx = plot_boxes(selected, _order(keys, selected), sweep_dir / "per_fold_box.png")
+        if hm:
+            parts.append(f"Heatmap of mean test {METRIC_LABEL[metric]} over gamma x lr: {hm.name}")
+        parts.append(f"Per-fold box plots (nested selection): {bx.name}")
+    return _finish(sweep_dir, parts, write)
+
+
+def _finish(sweep_dir, parts, write) -> str:
+    text = "\n".join(parts).rstrip() + "\n"
+    if write:
+        (sweep_dir / "report.md").write_text(text)
+    return text
+
+
+def heatmap_grids(df: pd.DataFrame, metric: str = "nmcc", over=("gamma", "lr")) -> dict:
+    """{variant label: DataFrame (rows gamma, columns lr) of each point's mean test metric}."""
+    from sonnet_jax.sweep import variant_columns
+    if "gamma" not in df.columns:
+        return {}
+    over = [c for c in over if c in df.columns]
+    vcols = variant_columns(df, over)
+    means = df.groupby("point", sort=False).agg({metric: "mean", **{c: "first" for c in df.columns
+                                                                    if c in ("gamma", "lr", *vcols)}})
+    out = {}
+    groups = [g for _, g in means.groupby(vcols, sort=False, dropna=False) if not g["gamma"].isna().all()]
+    items = {i: {"variant": {c: g.iloc[0][c] for c in vcols}} for i, g in enumerate(groups)}
+    lab = _labels(items, list(items))
+    for i, g in enumerate(groups):
+        lr = g["lr"] if "lr" in g.columns else pd.Series(np.nan, index=g.index)
+        t = pd.DataFrame({"gamma": g["gamma"].astype(float), "lr": lr.astype(float).fillna(-1.0),
+                          metric: g[metric]})
+        grid = t.pivot_table(index="gamma", columns="lr", values=metric, aggfunc="mean")
+        out[lab[i]] = grid
+    return out
+
+
+def plot_heatmap(df: pd.DataFrame, path: Path, metric: str = "nmcc", over=("gamma", "lr")) -> Path | None:
+    grids = heatmap_grids(df, metric, over)
+    if not grids:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = len(grids)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.4 * rows), squeeze=False)
+    vals = np.concatenate([g.to_numpy().ravel() for g in grids.values()])
+    vmin, vmax = np.nanmin(vals), np.nanmax(vals)
+    im = None
+    for ax, (name, g) in zip(axes.ravel(), grids.items()):
+        a = g.to_numpy()
+        im = ax.imshow(a, cmap="viridis", vmin=vmin, vmax=vmax if vmax > vmin else vmin + 1e-6, aspect="auto",
+                       origin="lower")
+        ax.set_xticks(range(a.shape[1]), ["—" if c < 0 else f"{c:g}" for c in g.columns])
+        ax.set_yticks(range(a.shape[0]), [f"{r:g}" for r in g.index])
+        ax.set_xlabel("learning rate")
+        ax.set_ylabel("gamma")
+        ax.set_title(name, fontsize=9)
+        if np.isfinite(a).any():
+            bi = np.unravel_index(np.nanargmax(a), a.shape)
+            ax.add_patch(plt.Rectangle((bi[1] - 0.5, bi[0] - 0.5), 1, 1, fill=False, ec="red", lw=2))
+        for i in range(a.shape[0]):
+            for j in range(a.shape[1]):
+                if np.isfinite(a[i, j]):
+                    ax.text(j, i, f"{a[i, j]:.3f}", ha="center", va="center", fontsize=7,
+                            color="white" if a[i, j] < (vmin + vmax) / 2 else "black")
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8, label=f"mean test {METRIC_LABEL.get(metric, metric)}")
+    fig.suptitle(f"mean test {METRIC_LABEL.get(metric, metric)} per grid point (red: best on test)", fontsize=10)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_boxes(selected: dict, keys: list, path: Path, metrics=("accuracy", "f1", "nmcc")) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.8), squeeze=False)
+    lab = _labels(selected, keys)
+    labels = [lab[k] for k in keys]
+    for ax, m in zip(axes[0], metrics):
+        data = [[f[m] for f in selected[k]["summary"]["per_fold"]] for k in keys]
+        ax.boxplot(data, showmeans=True)
+        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=35, ha="right", fontsize=8)
+        ax.set_title(f"{METRIC_LABEL.get(m, m)} per test session")
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
