@@ -66,6 +66,15 @@ def cmd_loso(a) -> int:
     return 0
 
 
+def cmd_train_deploy(a) -> int:
+    from sonnet_jax.train.run import run_deploy
+    info = run_deploy(a.cache, a.out, model=a.model, preset=a.preset, gamma=a.gamma, lr=a.lr,
+                      drop=_csv_list(a.drop), seed=a.seed, max_epochs=a.max_epochs, patience=a.patience,
+                      quiet=a.quiet, overwrite=a.overwrite)
+    print(json.dumps(info, indent=2))
+    return 0
+
+
 def cmd_report(a) -> int:
     from sonnet_jax.report import report_runs
     print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title))
@@ -139,6 +148,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help="replace a run directory holding another configuration")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(fn=cmd_loso)
+
+    s = sub.add_parser("train-deploy", help="train the deployable model on 80 %% of all windows (20 %% early stopping)")
+    s.add_argument("--cache", required=True, help="window cache directory")
+    s.add_argument("--out", required=True, help="run directory")
+    s.add_argument("--model", default="couplet-sonnet", choices=("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn"))
+    s.add_argument("--preset", default="quick", choices=PRESETS)
+    s.add_argument("--gamma", type=int)
+    s.add_argument("--lr", type=float)
+    s.add_argument("--drop", default="")
+    s.add_argument("--seed", type=int)
+    s.add_argument("--max-epochs", type=int)
+    s.add_argument("--patience", type=int)
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(fn=cmd_train_deploy)
 
     s = sub.add_parser("report", help="paper-style tables (Markdown) and plots from run directories")
     s.add_argument("runs", nargs="+", help="run directories")

@@ -673,8 +673,10 @@ def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus
     import ray
     started = False
     if not ray.is_initialized():
-        pkg_root = str(Path(__file__).resolve().parent.parent)
-        env = {"PYTHONPATH": os.pathsep.join(x for x in (pkg_root, os.environ.get("PYTHONPATH", "")) if x)}
+        env = {}
+        if not address:  # a local instance: workers import sonnet_jax from this checkout
+            pkg_root = str(Path(__file__).resolve().parent.parent)
+            env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, os.environ.get("PYTHONPATH", "")) if x)
         fault = os.environ.get(FAULT_ENV)
         if fault:
             env[FAULT_ENV] = fault

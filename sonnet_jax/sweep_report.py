@@ -29,24 +29,26 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def variant_label(variant: dict, show: tuple[str, ...] | None = None) -> str:
-    """Paper name of the model, ablation suffix, then the other axes in `show` (default: all set)."""
+def variant_label(variant: dict, show: tuple[str, ...] | None = None, ablation: bool = False) -> str:
+    """Paper name of the model, ablation suffix (with `ablation`, "all features" too), then the other
+    axes in `show` (default: all set)."""
     model = variant.get("model", "?")
     name = PAPER_NAMES.get(model, model)
     drop = variant.get("drop", "")
     drop = "" if _isnan(drop) else str(drop).replace("+", ",")
-    if drop:
+    if drop or ablation:
         name = f"{name} ({ABLATION_NAMES.get(drop, '- ' + drop)})"
     extra = [f"{k} {_fmt(v)}" for k, v in variant.items()
              if k not in ("model", "drop") and not _isnan(v) and (show is None or k in show)]
     return f"{name} [{', '.join(extra)}]" if extra else name
 
 
-def _labels(items: dict, keys: list) -> dict:
+def _labels(items: dict, keys: list, ablation: bool = False) -> dict:
     """Labels naming only the axes (besides model and drop) that differ between the rows."""
     cols = {c for k in keys for c in items[k]["variant"]}
-    vary = tuple(c for c in cols if len({str(items[k]["variant"].get(c)) for k in keys}) > 1)
-    return {k: variant_label(items[k]["variant"], vary) for k in keys}
+    vary = tuple(c for c in cols if len({str(items[k]["variant"].get(c)) for k in keys
+                                         if not _isnan(items[k]["variant"].get(c))}) > 1)
+    return {k: variant_label(items[k]["variant"], vary, ablation) for k in keys}
 
 
 def wilcoxon_p(a, b) -> float:
@@ -116,9 +118,9 @@ def _order(keys, selected):
     return sorted(keys, key=k)
 
 
-def _nested_table(selected, keys, over, metric) -> str:
+def _nested_table(selected, keys, over, metric, ablation: bool = False) -> str:
     best, ps = paired_tests(selected, keys, metric)
-    lab = _labels(selected, keys)
+    lab = _labels(selected, keys, ablation)
     table = summary_table({lab[k]: selected[k]["summary"] for k in keys})
     cells = [["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}"),
               _chosen_text(selected[k]["chosen"], over)] for k in keys]
@@ -164,7 +166,7 @@ def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric:
         rows.sort(key=lambda k: list(ABLATION_NAMES).index(selected[k]["variant"].get("drop", ""))
                   if selected[k]["variant"].get("drop", "") in ABLATION_NAMES else 99)
         parts += [f"### Table 1 layout: {PAPER_NAMES.get(m, m)} ablations (nested selection)", "",
-                  _nested_table(selected, rows, over, metric), ""]
+                  _nested_table(selected, rows, over, metric, ablation=True), ""]
     opt = best_on_test(df, metric, over)
     okeys = _order(list(opt), {k: v for k, v in opt.items()})
     if any(opt[k]["n_points"] > 1 for k in okeys):

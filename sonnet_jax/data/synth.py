@@ -96,6 +96,7 @@ class SynthConfig:
     backchannel_prob: float = 0.25                 # per listener and turn: a 0.3-0.8 s "mm-hm"
     # --- own-signal cues (not scaled by social_strength)
     gaze_to_speaker: float = 0.75                  # per turn: a listener looks at the speaker
+    plate_gaze_prob: float = 0.5                   # per bite: the diner looks at the plate from the reach on
     headpose_lag_s: float = 0.3                    # head pose follows gaze this much later ...
     headpose_gain: float = 0.7                     # ... with this gain ...
     headpose_noise: float = 0.05                   # ... plus AR(1) noise (rad)
@@ -123,7 +124,7 @@ class SynthConfig:
             raise ValueError(f"duration_min must be (low, high) minutes with 0 < low <= high, got {self.duration_min}")
         if not self.duration_scale > 0:
             raise ValueError(f"duration_scale must be > 0, got {self.duration_scale}")
-        for name in ("gaze_to_speaker", "gap_long_prob", "entered_prob", "lull_prob", "same_speaker_prob",
+        for name in ("gaze_to_speaker", "plate_gaze_prob", "gap_long_prob", "entered_prob", "lull_prob", "same_speaker_prob",
                      "backchannel_prob", "reach_hidden_prob"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -551,7 +552,8 @@ def _gaze_targets(cfg: SynthConfig, rng, plan: _Plan, i: int, n: int, dirs: dict
     # own bites and drinks: look at the plate / the drink
     bt = plan.bites[i]
     for lift, reach, mouth in zip(bt["lift"], bt["reach"], bt["mouth"]):
-        out[max(0, int((lift - reach - 0.5) / DT)):int((mouth + 0.2) / DT)] = dirs["plate"]
+        if rng.random() < cfg.plate_gaze_prob:
+            out[max(0, int((lift - rng.uniform(0.3, 1.0) * reach) / DT)):int((mouth + 0.2) / DT)] = dirs["plate"]
     for e, l, m in plan.drinks[i]:
         out[max(0, int((l - 1.0) / DT)):int(m / DT)] = dirs["drink"]
     return out

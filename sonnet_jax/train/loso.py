@@ -251,6 +251,8 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         curves = [c for c in resume["curves"] if c["fold_id"] not in done]
     else:
         pending = [p.fold_id for p in plans if p.fold_id not in done]
+        if not pending:
+            return sorted(done.values(), key=lambda r: r.plan.fold_id), [c for r in done.values() for c in r.curves]
         K = max(1, min(n_slots, len(pending)))
         slots = pending[:K]
         pending = pending[K:]

@@ -231,6 +231,8 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
               "exclude_sessions": sorted(exclude_sessions),
               "gamma": (mcfg.gamma if mcfg is not None else gamma), "versions": _versions()}
     resuming = run.prepare(config, overwrite)
+    if resuming and (run.path / "summary.json").exists():
+        return json.loads((run.path / "summary.json").read_text())  # finished: nothing to do
     plans = plan_folds(windows.session, seed=tcfg.seed, val_fraction=tcfg.val_fraction, val_split=tcfg.val_split,
                        test_sessions=test_sessions)
     timings = {}
@@ -325,3 +327,42 @@ def _write_outputs(run: RunDir, windows, plans, per_fold, probs, curves, timings
     _write_csv(run.path / "predictions.csv", pd.concat(rows, ignore_index=True))
     _write_json(run.path / "timings.json", timings)
     return summary
+
+
+def run_deploy(cache: str | os.PathLike, out: str | os.PathLike, *, model: str = "couplet-sonnet",
+               preset: str = "quick", gamma: int | None = None, lr: float | None = None, drop: tuple[str, ...] = (),
+               seed: int | None = None, max_epochs: int | None = None, patience: int | None = None,
+               quiet: bool = False, overwrite: bool = False) -> dict:
+    """The deployable model (paper: Couplet-SoNNET): train on a random 80 % of all windows,
+    early-stop on the other 20 %, no test fold. Writes RUN/checkpoints/fold-all and deploy.json."""
+    if model not in NEURAL:
+        raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
+    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.train.loso import Engine, Progress, train_folds, uses_scaling
+
+    w0, _ = load_windows(cache)
+    spec = FeatureSpec.from_drop(tuple(drop), fps=float(w0.manifest["fps"]))
+    windows, spec = load_windows(cache, spec)
+    tcfg = train_preset(preset, lr=lr, seed=seed, max_epochs=max_epochs, patience=patience, strategy="sequential")
+    mcfg = model_preset(model, preset, **({"gamma": gamma} if gamma is not None else {}))
+    run = RunDir(Path(out))
+    config = {"mode": "deploy", "model": model, "preset": preset, "model_config": mcfg, "train_config": tcfg,
+              "feature_spec": spec.to_dict(), "drop": sorted(drop), "cache": str(cache),
+              "cache_key": windows.manifest["key"], "gamma": mcfg.gamma, "versions": _versions()}
+    run.prepare(config, overwrite=True if overwrite else False)
+    rng = np.random.default_rng([tcfg.seed, 0xDE9107])
+    perm = rng.permutation(len(windows))
+    n_val = max(1, int(round(tcfg.val_fraction * len(perm))))
+    plan = FoldPlan(0, "all", np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64))
+    bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
+    engine = Engine(get_model(model), mcfg, spec, tcfg, np.ascontiguousarray(windows.x), bite, windows.label,
+                    scale=uses_scaling(model, tcfg))
+    t0 = time.perf_counter()
+    (res,), curves = train_folds(engine, [plan], n_slots=1, progress=Progress(on_fold_done=run.save_fold))
+    info = {"model": model, "best_epoch": res.best_epoch, "epochs_run": res.epochs_run,
+            "best_val_loss": res.best_val_loss, "best_val_f1": res.best_val_f1, "n_train": len(plan.train_idx),
+            "n_val": len(plan.val_idx), "train_seconds": time.perf_counter() - t0,
+            "checkpoint": str(run.ckpt / "fold-all")}
+    _write_csv(run.path / "curves.csv", pd.DataFrame(curves))
+    _write_json(run.path / "deploy.json", info)
+    return info

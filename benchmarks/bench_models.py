@@ -1,0 +1,274 @@
+"""Training-step throughput of the SoNNET in JAX (per conv impl) vs Keras 3 / TF, and folds vmapped vs sequential.
+
+    python -m benchmarks.bench_models --steps 2 --w 2,1 --out bench.json
+
+Sections (one run, side by side; absolute numbers drift on shared machines, compare ratios):
+1. roofline: measured 2048 x 2048 fp32 matmul GFLOP/s;
+2. one Triplet-SoNNET training step (fwd + bwd + Adam) at paper shapes (T=90, F=173, B=128) for each
+   conv impl and for Keras 3 (TF backend, same architecture: benchmarks/keras_ref.py), per w;
+   GFLOP/s from XLA's cost analysis of the compiled step;
+3. N folds (default 8) in one vmapped step vs N sequential single-fold steps, at the quick preset
+   (T=30, w=0.125, B=128) and at paper T/F with a small per-fold batch (--fold-batch) and --fold-w.
+
+Prints a Markdown table and writes JSON (--out).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sonnet_jax.models.registry import get_model, model_preset
+from sonnet_jax.spec import FeatureSpec
+
+
+def _sync(x):
+    return jax.block_until_ready(x)
+
+
+def matmul_roofline(n=2048, reps=5) -> float:
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda a, b: a @ b)
+    _sync(f(a, a))
+    best = min(_timeit(lambda: _sync(f(a, a))) for _ in range(reps))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timeit(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def make_batch(spec, B, seed=0, folds=None):
+    rng = np.random.default_rng(seed)
+    lead = (folds, B) if folds else (B,)
+    b = {k: rng.normal(size=lead + (spec.frames, spec.width)).astype(np.float32) for k in ("target", "left", "right")}
+    b["bite"] = rng.uniform(0, 3, size=lead + (2,)).astype(np.float32)
+    y = (rng.uniform(size=lead) < 0.3).astype(np.float32)
+    return {k: jnp.asarray(v) for k, v in b.items()}, jnp.asarray(y)
+
+
+def make_step(model, cfg, spec, lr=1e-4):
+    opt = optax.adam(lr)
+
+    def step(params, stats, opt_state, batch, y, rng):
+        def loss_fn(p):
+            logits, new_stats = model.apply({"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec,
+                                            train=True, rng=rng)
+            loss = jnp.mean(optax.sigmoid_binary_cross_entropy(logits, y)) + model.l2_penalty(p, cfg)
+            return loss, new_stats
+
+        (loss, new_stats), g = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        upd, opt_state = opt.update(g, opt_state, params)
+        return optax.apply_updates(params, upd), new_stats, opt_state, loss
+
+    return opt, step
+
+
+def _flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0]
+    return float(ca.get("flops", float("nan"))) if ca else float("nan")
+
+
+def _mem_gb(compiled) -> float:
+    try:
+        m = compiled.memory_analysis()
+        return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2 ** 30
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return float("nan")
+
+
+def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
+    """Time `steps` compiled training steps (after AOT compile + one untimed step). folds: vmapped folds."""
+    model = get_model(name)
+    opt, step = make_step(model, cfg, spec)
+    keys = jax.random.split(jax.random.PRNGKey(seed), folds or 1)
+    init = lambda k: model.init(k, cfg, spec)  # noqa: E731
+    if folds:
+        v = jax.vmap(init)(keys)
+        opt_state = jax.vmap(opt.init)(v["params"])
+        fn = jax.vmap(step)
+        rngs = jax.random.split(jax.random.PRNGKey(seed + 1), folds)
+    else:
+        v = init(keys[0])
+        opt_state = opt.init(v["params"])
+        fn = step
+        rngs = jax.random.PRNGKey(seed + 1)
+    batch, y = make_batch(spec, B, seed, folds)
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, donate_argnums=(0, 1, 2)).lower(v["params"], v["batch_stats"], opt_state, batch, y,
+                                                           rngs).compile()
+    t_compile = time.perf_counter() - t0
+    p, s, o = v["params"], v["batch_stats"], opt_state
+    times = []
+    for _ in range(max(steps, 1)):  # compiled ahead of time: every step is timed
+        t = time.perf_counter()
+        p, s, o, loss = compiled(p, s, o, batch, y, rngs)
+        _sync(loss)
+        times.append(time.perf_counter() - t)
+    dt = float(np.median(times))
+    n_windows = B * (folds or 1)
+    return {"s_per_step": dt, "windows_per_s": n_windows / dt, "compile_s": t_compile,
+            "gflop_per_step": _flops(compiled) / 1e9, "gflops": _flops(compiled) / 1e9 / dt,
+            "mem_gb": _mem_gb(compiled), "loss_finite": bool(np.all(np.isfinite(np.asarray(loss))))}
+
+
+def bench_sequential_folds(name, cfg, spec, B, steps, folds, seed=0):
+    """N independent single-fold steps one after another (one compile, reused)."""
+    model = get_model(name)
+    opt, step = make_step(model, cfg, spec)
+    keys = jax.random.split(jax.random.PRNGKey(seed), folds)
+    vs = [model.init(k, cfg, spec) for k in keys]
+    states = [(v["params"], v["batch_stats"], opt.init(v["params"])) for v in vs]
+    batch, y = make_batch(spec, B, seed, folds)
+    batches = [({k: a[i] for k, a in batch.items()}, y[i]) for i in range(folds)]
+    rng = jax.random.PRNGKey(seed + 1)
+    t0 = time.perf_counter()
+    compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rng).compile()
+    t_compile = time.perf_counter() - t0
+    times = []
+    for _ in range(max(steps, 1)):
+        t = time.perf_counter()
+        for f in range(folds):
+            p, s, o, loss = compiled(*states[f], *batches[f], rng)
+            states[f] = (p, s, o)
+        _sync(loss)
+        times.append(time.perf_counter() - t)
+    dt = float(np.median(times))
+    return {"s_per_step": dt, "windows_per_s": folds * B / dt, "compile_s": t_compile,
+            "gflop_per_step": folds * _flops(compiled) / 1e9, "gflops": folds * _flops(compiled) / 1e9 / dt}
+
+
+def bench_keras_step(cfg, spec, B, steps, seed=0):
+    try:
+        from benchmarks import keras_ref
+        import keras
+    except ImportError as e:  # the [keras] extra is optional
+        return {"error": f"keras not installed ({e})"}
+    model = keras_ref.build_keras_sonnet(cfg, spec, triplet=True)
+    model.compile(optimizer=keras.optimizers.Adam(1e-4),
+                  loss=keras.losses.BinaryCrossentropy(from_logits=True), jit_compile=False)
+    batch, y = make_batch(spec, B, seed)
+    xs = keras_ref.sonnet_inputs({k: np.asarray(a) for k, a in batch.items()})
+    y = np.asarray(y)[:, None]
+    t0 = time.perf_counter()
+    model.train_on_batch(xs, y)  # traces the tf.function: warm-up step
+    t_first = time.perf_counter() - t0
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        model.train_on_batch(xs, y)
+        times.append(time.perf_counter() - t)
+    dt = float(np.median(times)) if times else t_first
+    return {"s_per_step": dt, "windows_per_s": B / dt, "first_step_s": t_first}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration (JAX: compiled ahead, all timed; Keras: after one warm-up step)")
+    ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--impls", default="lax,im2col", help="conv impls for the single-fold step (lax_loop = lax there)")
+    ap.add_argument("--fold-impls", default="lax_loop,im2col", help="conv impls for the vmapped-folds step")
+    ap.add_argument("--folds", type=int, default=8)
+    ap.add_argument("--fold-batch", type=int, default=8, help="per-fold batch for the paper-T/F fold comparison")
+    ap.add_argument("--fold-w", type=float, default=1.0, help="w for the paper-T/F fold comparison")
+    ap.add_argument("--no-keras", action="store_true")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper-shape single-fold section")
+    ap.add_argument("--no-folds", action="store_true", help="skip the folds section")
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    a = ap.parse_args(argv)
+
+    name = "triplet-sonnet"
+    paper_spec = FeatureSpec()  # 15 fps, 90 frames, 173 features
+    res = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+                       "cpus": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend()},
+           "args": vars(a), "roofline_gflops": matmul_roofline(), "paper": [], "folds": []}
+    print(f"matmul roofline (2048^2 fp32): {res['roofline_gflops']:.1f} GFLOP/s", flush=True)
+
+    if not a.no_paper:
+        for w in [float(x) for x in a.w.split(",") if x]:
+            cfg = model_preset(name, "paper", w=w)
+            for impl in a.impls.split(","):
+                r = bench_jax_step(name, replace(cfg, conv_impl=impl), paper_spec, a.batch, a.steps)
+                r.update(framework="jax", impl=impl, w=w)
+                res["paper"].append(r)
+                print(r, flush=True)
+            if not a.no_keras:
+                r = bench_keras_step(cfg, paper_spec, a.batch, a.steps)
+                r.update(framework="keras3-tf", impl="keras", w=w)
+                res["paper"].append(r)
+                print(r, flush=True)
+
+    if not a.no_folds:
+        quick_spec = FeatureSpec(fps=5.0)  # T = 30
+        settings = [("quick", model_preset(name, "quick"), quick_spec, a.batch),
+                    (f"paper T/F, w={a.fold_w:g}", model_preset(name, "paper", w=a.fold_w), paper_spec, a.fold_batch)]
+        for label, cfg, spec, B in settings:
+            r = bench_sequential_folds(name, replace(cfg, conv_impl="lax"), spec, B, a.steps, a.folds)
+            r.update(setting=label, mode=f"{a.folds} sequential", impl="lax", B=B, T=spec.frames, w=cfg.w)
+            res["folds"].append(r)
+            print(r, flush=True)
+            for impl in a.fold_impls.split(","):
+                r = bench_jax_step(name, replace(cfg, conv_impl=impl), spec, B, a.steps, folds=a.folds)
+                r.update(setting=label, mode=f"{a.folds} vmapped", impl=impl, B=B, T=spec.frames, w=cfg.w)
+                res["folds"].append(r)
+                print(r, flush=True)
+
+    print()
+    print(report(res))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(res, f, indent=2)
+    return res
+
+
+def report(res) -> str:
+    roof = res["roofline_gflops"]
+    lines = [f"matmul roofline: {roof:.1f} GFLOP/s ({res['machine']['cpus']} CPUs, jax {res['machine']['jax']})", ""]
+    if res["paper"]:
+        lines += ["Triplet-SoNNET training step, T=90 F=173 B=%d" % res["args"]["batch"], "",
+                  "| w | impl | s/step | windows/s | vs Keras | GFLOP/step (XLA) | GFLOP/s | % roofline | peak GB |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for w in sorted({r["w"] for r in res["paper"]}, reverse=True):
+            rows = [r for r in res["paper"] if r["w"] == w]
+            ker = next((r for r in rows if r["impl"] == "keras" and "s_per_step" in r), None)
+            # Keras does the same arithmetic as the lax version: use that count for its GFLOP/s
+            flop = next((r["gflop_per_step"] for r in rows if r["impl"] == "lax"), float("nan"))
+            for r in rows:
+                if "s_per_step" not in r:
+                    lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | |")
+                    continue
+                g = r.get("gflop_per_step", flop)
+                gps = g / r["s_per_step"]
+                vs = f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x" if ker else ""
+                lines.append(f"| {w:g} | {r['impl']} | {r['s_per_step']:.2f} | {r['windows_per_s']:.2f} | {vs} | "
+                             f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |")
+        lines.append("")
+    if res["folds"]:
+        lines += ["Folds: vmapped vs sequential (per-fold throughput)", "",
+                  "| setting | mode | impl | B/fold | s/step | windows/s | vs sequential | GFLOP/s |",
+                  "|---|---|---|---:|---:|---:|---:|---:|"]
+        for setting in dict.fromkeys(r["setting"] for r in res["folds"]):
+            rows = [r for r in res["folds"] if r["setting"] == setting]
+            seq = next(r for r in rows if "sequential" in r["mode"])
+            for r in rows:
+                lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['s_per_step']:.3f} | "
+                             f"{r['windows_per_s']:.1f} | {r['windows_per_s'] / seq['windows_per_s']:.2f}x | "
+                             f"{r['gflops']:.1f} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

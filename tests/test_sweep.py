@@ -1,0 +1,360 @@
+"""Sweeps: grid expansion, nested selection, resume, locks, the report, the configs, Ray.
+
+Only the baselines (always-feed, svm) run here: they exercise the whole sweep machinery in seconds;
+the neural models take over a minute each at the tiny preset on a 2-core box.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sonnet_jax import sweep as S
+from sonnet_jax import sweep_report as R
+from sonnet_jax.data.windows import build_windows
+from tests.conftest import make_sessions
+
+ROOT = Path(__file__).resolve().parent.parent
+SWEEPS = ROOT / "sweeps"
+BASE = {"name": "t", "preset": "tiny", "grid": {"model": ["always-feed", "svm"], "gamma": [1, 100]}}
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweepdata")
+    make_sessions(root / "sessions", n_sessions=4)
+    return build_windows(root / "sessions", root / "cache", fps=5.0)
+
+
+def _cfg(cache, **kw):
+    raw = json.loads(json.dumps(BASE))
+    raw["data"] = {"source": str(cache)}
+    raw.update(kw)
+    return S.sweep_from_dict(raw)
+
+
+# ------------------------------------------------------------------------------------------------
+# configuration and grid
+# ------------------------------------------------------------------------------------------------
+def test_configs_parse_and_expand():
+    sizes = {}
+    for name in ("paper_table2", "paper_table1", "gamma_lr", "quick"):
+        cfg = S.load_sweep(SWEEPS / f"{name}.toml")
+        assert cfg.preset in ("quick", "paper")
+        sizes[name] = S.expand_grid(cfg)
+    t2 = sizes["paper_table2"]
+    assert [p.params["model"] for p in t2] == ["always-feed", "svm", "triplet-tcn", "triplet-sonnet",
+                                               "couplet-tcn", "couplet-sonnet"]
+    neural = [p for p in t2 if p.params["model"] not in ("svm", "always-feed")]
+    assert all(p.params["gamma"] == 100 and p.params["lr"] == 1e-4 for p in neural)
+    assert "lr" not in t2[1].params and t2[1].params["gamma"] == 100          # svm has no lr
+    assert "gamma" not in t2[0].params and "lr" not in t2[0].params           # always-feed has neither
+    t1 = sizes["paper_table1"]
+    assert sorted(tuple(p.params.get("drop", ())) for p in t1) == [(), ("bite",), ("body_face",), ("gaze",),
+                                                                   ("speaking",)]
+    g = sizes["gamma_lr"]
+    assert len(g) == 4 * 4 * 3
+    assert {(p.params["gamma"], p.params["lr"]) for p in g if p.params["model"] == "triplet-sonnet"} == \
+        {(a, b) for a in (1, 25, 50, 100) for b in (1e-4, 3e-4, 1e-3)}
+    assert len({p.name for p in g}) == len(g)
+    assert len(sizes["quick"]) == 6
+
+
+def test_names_stable_and_sensitive(cache):
+    a = S.expand_grid(_cfg(cache), "k")
+    b = S.expand_grid(_cfg(cache), "k")
+    assert [p.name for p in a] == [p.name for p in b]
+    # always-feed ignores gamma: one point, not two; svm: one per gamma
+    assert [p.params["model"] for p in a] == ["always-feed", "svm", "svm"]
+    tiny = S.expand_grid(_cfg(cache), "other-data")
+    assert {p.name for p in tiny}.isdisjoint({p.name for p in a})
+    paper = S.expand_grid(_cfg(cache, preset="paper"), "k")
+    assert {p.name for p in paper}.isdisjoint({p.name for p in a})
+
+
+def test_per_model_overrides(cache):
+    cfg = _cfg(cache, grid={"model": ["svm", "always-feed"], "gamma": [1, 25, 100], "seed": [0, 1]},
+               models={"svm": {"gamma": [100], "seed": []}})
+    pts = S.expand_grid(cfg)
+    assert [p.params for p in pts] == [{"model": "svm", "gamma": 100}, {"model": "always-feed"}]
+
+
+@pytest.mark.parametrize("raw, msg", [
+    ({"grid": {"model": ["nope"]}}, "unknown model"),
+    ({"grid": {"model": ["svm"], "gama": [1]}}, "gama"),
+    ({"grid": {"model": ["svm"], "gamma": 100}}, "non-empty list"),
+    ({"grid": {"model": ["svm"], "gamma": [0]}}, "gamma must be a positive integer"),
+    ({"grid": {"model": ["svm"], "drop": ["ears"]}}, "ears"),
+    ({"preset": "huge", "grid": {"model": ["svm"]}}, "preset"),
+    ({"grid": {"model": ["svm"]}, "select": {"criterion": "test_f1"}}, "criterion"),
+])
+def test_bad_configs(tmp_path, raw, msg):
+    f = tmp_path / "bad.toml"
+    lines = []
+    for k, v in raw.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()]
+        else:
+            lines.insert(0, f"{k} = {json.dumps(v)}")
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=msg) as e:
+        S.load_sweep(f)
+    assert "bad.toml" in str(e.value)
+
+
+# ------------------------------------------------------------------------------------------------
+# nested selection
+# ------------------------------------------------------------------------------------------------
+def _table(rows):
+    cols = ["point", "model", "gamma", "lr", "session", "accuracy", "precision", "recall", "f1", "nmcc",
+            "best_epoch", "epochs", "val_loss", "val_f1", "n_train", "n_val", "n_test"]
+    out = []
+    for point, gamma, lr, session, nmcc, val_loss, val_f1 in rows:
+        out.append([point, "triplet-sonnet", gamma, lr, session, 0.5, 0.5, 0.5, nmcc, nmcc, 1, 2,
+                    val_loss, val_f1, 10, 2, 5])
+    return pd.DataFrame(out, columns=cols)
+
+
+def test_nested_selection_uses_validation_not_test():
+    # point A: good validation, poor test; point B: poor validation, excellent test.
+    df = _table([("A", 1, 1e-3, "01", 0.60, 0.20, 0.8), ("A", 1, 1e-3, "02", 0.55, 0.30, 0.7),
+                 ("A", 1, 1e-3, "03", 0.52, 0.90, 0.1),
+                 ("B", 100, 1e-4, "01", 0.90, 0.50, 0.3), ("B", 100, 1e-4, "02", 0.95, 0.60, 0.2),
+                 ("B", 100, 1e-4, "03", 0.80, 0.40, 0.9)])
+    sel = S.nested_select(df, "val_loss", ["gamma", "lr"])
+    (only,) = sel.values()
+    ch = only["chosen"].set_index("session")
+    assert ch.loc["01", "point"] == "A" and ch.loc["02", "point"] == "A" and ch.loc["03", "point"] == "B"
+    assert only["summary"]["mean"]["nmcc"] == pytest.approx((0.60 + 0.55 + 0.80) / 3)
+    assert only["summary"]["folds"] == 3
+    # val_f1 (higher is better) picks differently
+    sel_f1 = S.nested_select(df, "val_f1", ["gamma", "lr"])
+    ch = next(iter(sel_f1.values()))["chosen"].set_index("session")
+    assert list(ch["point"]) == ["A", "A", "B"]
+    df2 = df.copy()
+    df2.loc[(df2.point == "B") & (df2.session == "01"), "val_f1"] = 0.99
+    ch = next(iter(S.nested_select(df2, "val_f1", ["gamma", "lr"]).values()))["chosen"].set_index("session")
+    assert ch.loc["01", "point"] == "B"
+    # the optimistic view picks B (best mean test score) for every fold
+    opt = next(iter(S.best_on_test(df, "nmcc", ["gamma", "lr"]).values()))
+    assert opt["point"] == "B"
+    assert opt["summary"]["mean"]["nmcc"] == pytest.approx((0.90 + 0.95 + 0.80) / 3)
+    assert opt["summary"]["mean"]["nmcc"] > only["summary"]["mean"]["nmcc"]
+
+
+def test_nested_selection_variants_and_missing_validation():
+    df = _table([("A", 1, 1e-3, "01", 0.6, 0.2, 0.5), ("B", 100, 1e-3, "01", 0.7, 0.1, 0.5)])
+    df = pd.concat([df, df.assign(model="couplet-sonnet", point=lambda d: d.point + "c",
+                                  val_loss=[0.1, 0.2])], ignore_index=True)
+    svm = df.iloc[:2].assign(model="svm", point=["s1", "s2"], lr=np.nan, val_loss=np.nan, val_f1=np.nan,
+                             nmcc=[0.3, 0.9])
+    sel = S.nested_select(pd.concat([df, svm], ignore_index=True), "val_loss", ["gamma", "lr"])
+    picks = {k[0]: v["chosen"]["point"].tolist() for k, v in sel.items()}
+    assert picks == {"triplet-sonnet": ["B"], "couplet-sonnet": ["Ac"], "svm": ["s1"]}
+    assert sel[("svm",)]["chosen"]["selected_by"].tolist() == ["grid-order"]
+    assert sel[("triplet-sonnet",)]["chosen"]["selected_by"].tolist() == ["val_loss"]
+
+
+# ------------------------------------------------------------------------------------------------
+# running, resuming, locks
+# ------------------------------------------------------------------------------------------------
+def test_sweep_runs_table_and_resume(cache, tmp_path, monkeypatch):
+    out = tmp_path / "sw"
+    res = S.run_sweep(_cfg(cache), out, quiet=True)
+    assert len(res["ran"]) == 3 and not res["failed"] and res["skipped"] == 0
+    df = S.read_results(out)
+    sessions = sorted(df["session"].unique())
+    assert sessions == ["01", "02", "04"]           # session 03 has no speaking status: left out
+    assert len(df) == 3 * len(sessions)
+    assert list(df.columns[:4]) == ["point", "model", "gamma", "session"]
+    # each row matches its run directory's per_fold.csv
+    for name, g in df.groupby("point"):
+        pf = pd.read_csv(out / "points" / name / "per_fold.csv", dtype={"session": str})
+        np.testing.assert_allclose(g.sort_values("session")["nmcc"], pf.sort_values("session")["nmcc"])
+    assert df.loc[df.model == "svm", "gamma"].tolist() == [1] * 3 + [100] * 3
+    assert S.is_sweep_dir(out) and not S.is_sweep_dir(tmp_path)
+
+    # kill simulation: one point lost its summary; a restart runs exactly that point
+    victim = res["points"][2]
+    (out / "points" / victim.name / "summary.json").unlink()
+    import sonnet_jax.train.run as run_mod
+    calls = []
+    real = run_mod.run_loso
+
+    def spy(cache_, model, out_, **kw):
+        calls.append((model, Path(out_).name))
+        return real(cache_, model, out_, **kw)
+
+    monkeypatch.setattr(run_mod, "run_loso", spy)
+    res2 = S.run_sweep(_cfg(cache), out, quiet=True)
+    assert calls == [("svm", victim.name)]
+    assert res2["skipped"] == 2 and res2["ran"] == [victim.name]
+    pd.testing.assert_frame_equal(S.read_results(out), df)
+    # nothing left to do: no call at all
+    calls.clear()
+    S.run_sweep(_cfg(cache), out, quiet=True)
+    assert calls == []
+
+
+def test_locks_busy_and_stale(cache, tmp_path):
+    out = tmp_path / "sw"
+    cfg = _cfg(cache, grid={"model": ["always-feed", "svm"], "gamma": [100]})
+    S.run_sweep(cfg, out, quiet=True, models=("always-feed",))  # prepares the dir
+    pts = S.expand_grid_from_disk(out)
+    svm = S.expand_grid(cfg, json.loads((out / "sweep.json").read_text())["data_key"])[1]
+    lock = out / "points" / f"{svm.name}.lock"
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname(), "time": 0}))
+        res = S.run_sweep(cfg, out, quiet=True, wait_busy=False)
+        assert res["busy"] == [svm.name] and res["ran"] == []          # a live holder: left alone
+        assert not S.is_done(out, svm)
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died: its lock is stale and broken
+    res = S.run_sweep(cfg, out, quiet=True, wait_busy=False)
+    assert res["ran"] == [svm.name] and not lock.exists()
+    assert len(pts) == 1 and S.read_results(out)["point"].nunique() == 2
+
+
+def test_two_sweeps_same_dir(cache, tmp_path):
+    """Two processes on one sweep directory: every point run by exactly one of them, full table."""
+    out = tmp_path / "sw"
+    toml = tmp_path / "s.toml"
+    toml.write_text(textwrap.dedent(f"""
+        name = "two"
+        preset = "tiny"
+        [data]
+        source = "{cache}"
+        [grid]
+        model = ["svm"]
+        gamma = [1, 2, 3, 4, 5, 6]
+    """))
+    code = ("import json, sys; from sonnet_jax.sweep import run_sweep; "
+            f"r = run_sweep({str(toml)!r}, {str(out)!r}, quiet=True); "
+            "assert 'ray' not in sys.modules, 'the local backend imported ray'; print(json.dumps(r['ran']))")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              env=env, cwd=ROOT) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1].decode()[-2000:] for o in outs]
+    ran = [json.loads(o[0].decode().strip().splitlines()[-1]) for o in outs]
+    assert sorted(ran[0] + ran[1]) == sorted({*ran[0], *ran[1]})      # nobody ran a point twice
+    assert len(ran[0]) + len(ran[1]) == 6
+    df = S.read_results(out)
+    assert sorted(df["gamma"].unique()) == [1, 2, 3, 4, 5, 6] and len(df) == 6 * 3
+    assert not list((out / "points").glob("*.lock"))
+
+
+# ------------------------------------------------------------------------------------------------
+# report
+# ------------------------------------------------------------------------------------------------
+def test_wilcoxon():
+    assert R.wilcoxon_p([0.5, 0.6, 0.7], [0.5, 0.6, 0.7]) == 1.0          # all differences zero
+    assert np.isnan(R.wilcoxon_p([0.5], [0.6]))
+    from scipy.stats import wilcoxon
+    a, b = [0.61, 0.72, 0.55, 0.80, 0.66, 0.70], [0.50, 0.52, 0.57, 0.51, 0.49, 0.50]
+    assert R.wilcoxon_p(a, b) == pytest.approx(wilcoxon(a, b).pvalue)
+    assert R.wilcoxon_p(a, b) < 0.2
+
+
+def _fake_sweep(out: Path, df: pd.DataFrame, over=("gamma", "lr")):
+    (out / "points").mkdir(parents=True)
+    (out / "sweep.json").write_text(json.dumps({"name": "fake", "preset": "tiny", "points": [
+        {"name": n} for n in df["point"].unique()], "select": {"criterion": "val_loss", "metric": "nmcc",
+                                                              "over": list(over)}}))
+    df.to_csv(out / "results.csv", index=False)
+
+
+def test_report_layouts_and_pngs(tmp_path):
+    rng = np.random.default_rng(0)
+    rows = []
+    sessions = [f"{i:02d}" for i in range(1, 7)]
+    for model, base in (("always-feed", 0.5), ("triplet-sonnet", 0.7), ("couplet-sonnet", 0.6)):
+        grid = [(np.nan, np.nan)] if model == "always-feed" else [(g, lr) for g in (1, 100) for lr in (1e-4, 1e-3)]
+        for g, lr in grid:
+            for s in sessions:
+                nm = base if model == "always-feed" else base + 0.01 * (g == 100) + rng.normal(0, 0.02)
+                rows.append({"point": f"{model}-{g}-{lr}", "model": model, "gamma": g, "lr": lr, "drop": "",
+                             "session": s, "accuracy": nm, "precision": nm, "recall": nm, "f1": nm, "nmcc": nm,
+                             "val_loss": np.nan if model == "always-feed" else rng.random(), "val_f1": np.nan})
+    for drop, d in (("speaking", -0.05), ("bite", -0.15)):
+        for s in sessions:
+            nm = 0.7 + d + rng.normal(0, 0.01)
+            rows.append({"point": f"abl-{drop}", "model": "triplet-sonnet", "gamma": 100, "lr": 1e-4, "drop": drop,
+                         "session": s, "accuracy": nm, "precision": nm, "recall": nm, "f1": nm, "nmcc": nm,
+                         "val_loss": 0.5, "val_f1": 0.5})
+    df = pd.DataFrame(rows)
+    _fake_sweep(tmp_path / "sw", df)
+    md = R.report_sweep(tmp_path / "sw")
+    assert (tmp_path / "sw" / "report.md").read_text() == md
+    t2 = md.split("### Table 2 layout")[1].split("###")[0]
+    assert t2.index("Always Feed") < t2.index("Triplet-SoNNET") < t2.index("Couplet-SoNNET")
+    tri = next(line for line in t2.splitlines() if line.startswith("| Triplet-SoNNET |"))
+    assert "| best |" in tri                                     # the highest mean nMCC
+    af = next(line for line in t2.splitlines() if line.startswith("| Always Feed |"))
+    p = float(af.split("|")[-3])
+    assert 0 < p < 0.05                                          # 6 folds all lower: p = 2/64
+    assert "0.500 ± 0.000" in af
+    t1 = md.split("### Table 1 layout")[1].split("###")[0]
+    assert "- speaking status" in t1 and "- bite features" in t1 and "all features" not in t2
+    assert "| Triplet-SoNNET (all features) |" in t1 and "Couplet" not in t1
+    assert "OPTIMISTIC" in md
+    for png in ("heatmap_gamma_lr.png", "per_fold_box.png"):
+        data = (tmp_path / "sw" / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    grids = R.heatmap_grids(df[df["drop"] == ""])
+    g = grids["Triplet-SoNNET"]
+    assert g.shape == (2, 2)
+    exp = df[(df.model == "triplet-sonnet") & (df.gamma == 100) & (df.lr == 1e-3)]["nmcc"].mean()
+    assert g.loc[100.0, 1e-3] == pytest.approx(exp)
+
+
+def test_report_of_real_sweep(cache, tmp_path):
+    out = tmp_path / "sw"
+    S.run_sweep(_cfg(cache), out, quiet=True)
+    md = R.report_sweep(out)
+    assert "| Always Feed | 3 |" in md and "| Linear SVM (SGD) | 3 |" in md
+    assert "grid order" in md                                    # baselines have no validation score
+    assert (out / "heatmap_gamma_lr.png").exists() and (out / "per_fold_box.png").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# the shipped configs at the tiny preset (baselines; see the module docstring)
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["paper_table2", "quick"])
+def test_configs_run_tiny(cache, tmp_path, name):
+    res = S.run_sweep(SWEEPS / f"{name}.toml", tmp_path / name, preset="tiny", data=str(cache),
+                      models=("always-feed", "svm"), quiet=True)
+    assert not res["failed"] and len(res["ran"]) == 2
+    meta = json.loads((tmp_path / name / "sweep.json").read_text())
+    assert meta["preset"] == "tiny"
+    cfgs = [json.loads((tmp_path / name / "points" / n / "config.json").read_text()) for n in res["ran"]]
+    assert {c["preset"] for c in cfgs} == {"tiny"}
+    md = R.report_sweep(tmp_path / name)
+    assert "Table 2 layout" in md
+
+
+# ------------------------------------------------------------------------------------------------
+# Ray
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.ray
+def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
+    pytest.importorskip("ray")
+    local = S.run_sweep(_cfg(cache), tmp_path / "local", quiet=True)
+    fault = tmp_path / "faults"
+    monkeypatch.setenv(S.FAULT_ENV, str(fault))    # every point's first attempt crashes its worker
+    res = S.run_sweep(_cfg(cache), tmp_path / "ray", backend="ray", num_cpus=2, quiet=True)
+    assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"])
+    assert len(list(fault.glob("*.crashed"))) == 3   # ... and was retried
+    pd.testing.assert_frame_equal(S.read_results(tmp_path / "ray"), S.read_results(tmp_path / "local"))
