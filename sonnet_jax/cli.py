@@ -75,7 +75,25 @@ def cmd_train_deploy(a) -> int:
     return 0
 
 
+def cmd_sweep(a) -> int:
+    from sonnet_jax.sweep import run_sweep
+    from sonnet_jax.sweep_report import report_sweep
+    r = run_sweep(a.config, a.out, preset=a.preset, data=a.data, backend=a.backend, address=a.address,
+                  num_cpus=a.num_cpus, models=_csv_list(a.models), quiet=a.quiet)
+    print(report_sweep(r["out"], plots=not a.no_plots))
+    print(f"sweep {r['out']}: {len(r['ran'])} points run, {r['skipped']} already done, "
+          f"{len(r['failed'])} failed; table {r['out'] / 'results.csv'}")
+    for f in r["failed"]:
+        print(f"failed: {f['point']}: {f['error']}", file=sys.stderr)
+    return 1 if r["failed"] else 0
+
+
 def cmd_report(a) -> int:
+    from sonnet_jax.sweep import is_sweep_dir
+    if len(a.runs) == 1 and is_sweep_dir(a.runs[0]):
+        from sonnet_jax.sweep_report import report_sweep
+        print(report_sweep(a.runs[0], plots=True))
+        return 0
     from sonnet_jax.report import report_runs
     print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title))
     return 0
@@ -164,8 +182,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_train_deploy)
 
+    s = sub.add_parser("sweep", help="a grid of LOSO runs from a TOML file (resumable; local or Ray)")
+    s.add_argument("config", help="sweep file, e.g. sweeps/gamma_lr.toml")
+    s.add_argument("--out", help="sweep directory (default: runs/sweeps/<name>-<preset>)")
+    s.add_argument("--preset", choices=PRESETS, help="override the file's preset (tiny for tests)")
+    s.add_argument("--data", help="override the file's data: sessions directory, window cache or all_samples.npy")
+    s.add_argument("--models", default="", help="only these models of the grid (comma-separated)")
+    s.add_argument("--backend", choices=("local", "ray"), default="local")
+    s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
+    s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    s.add_argument("--no-plots", action="store_true", help="no heatmap / box plot PNGs")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(fn=cmd_sweep)
+
     s = sub.add_parser("report", help="paper-style tables (Markdown) and plots from run directories")
-    s.add_argument("runs", nargs="+", help="run directories")
+    s.add_argument("runs", nargs="+", help="run directories, or one sweep directory")
     s.add_argument("--plot", help="write a per-fold metrics plot (PNG) here")
     s.add_argument("--title", default="LOSO results")
     s.set_defaults(fn=cmd_report)

@@ -60,7 +60,8 @@ IRRELEVANT = {"always-feed": ("gamma", "lr", "seed", "max_epochs", "patience", "
 FOLD_COLUMNS = ("session", "accuracy", "precision", "recall", "f1", "nmcc", "best_epoch", "epochs", "val_loss",
                 "val_f1", "n_train", "n_val", "n_test")
 CRITERIA = {"val_loss": "min", "val_f1": "max"}
-FAULT_ENV = "SONNET_JAX_SWEEP_FAULT"  # testing: a directory; the first Ray attempt of every point crashes its worker
+FAULT_ENV = "SONNET_JAX_SWEEP_FAULT"  # testing: a directory; a Ray attempt crashes its worker unless
+                                       # DIR/NAME.crashed exists (it writes it first: one crash per point)
 LOCK_STALE_S = 600.0                   # a lock without heartbeat for this long is stale (any host)
 HEARTBEAT_S = 30.0
 

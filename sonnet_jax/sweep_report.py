@@ -122,10 +122,10 @@ def _nested_table(selected, keys, over, metric, ablation: bool = False) -> str:
     best, ps = paired_tests(selected, keys, metric)
     lab = _labels(selected, keys, ablation)
     table = summary_table({lab[k]: selected[k]["summary"] for k in keys})
-    cells = [["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}"),
-              _chosen_text(selected[k]["chosen"], over)] for k in keys]
-    return _with_columns(table, cells, [f"p vs best ({METRIC_LABEL[metric]}, Wilcoxon)",
-                                        "chosen (" + ", ".join(over) + ") per fold"])
+    cells = [["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}")]
+             + ([_chosen_text(selected[k]["chosen"], over)] if over else []) for k in keys]
+    return _with_columns(table, cells, [f"p vs best ({METRIC_LABEL[metric]}, Wilcoxon)"]
+                         + (["chosen (" + ", ".join(over) + ") per fold"] if over else []))
 
 
 def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric: str | None = None,
@@ -153,9 +153,12 @@ def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric:
     over = [c for c in over if c in df.columns]
     selected = nested_select(df, criterion, over)
     crit_txt = "lowest validation loss" if criterion == "val_loss" else "highest validation F1"
-    parts += [f"Nested selection: for each test session, the ({', '.join(over)}) with the {crit_txt} on the "
-              "validation windows of that fold (drawn from its training sessions only); the fold's score is "
-              "that point's test score. Mean ± std (population) over test sessions.", ""]
+    if over:
+        parts += [f"Nested selection: for each test session, the ({', '.join(over)}) with the {crit_txt} on "
+                  "the validation windows of that fold (drawn from its training sessions only); the fold's "
+                  "score is that point's test score. Mean ± std (population) over test sessions.", ""]
+    else:
+        parts += ["One grid point per row (nothing to select). Mean ± std (population) over test sessions.", ""]
     keys = list(selected)
     full = _order([k for k in keys if _isnan(selected[k]["variant"].get("drop", ""))], selected)
     abl_models = {selected[k]["variant"]["model"] for k in keys if not _isnan(selected[k]["variant"].get("drop", ""))}
@@ -251,7 +254,7 @@ def plot_heatmap(df: pd.DataFrame, path: Path, metric: str = "nmcc", over=("gamm
     fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8, label=f"mean test {METRIC_LABEL.get(metric, metric)}")
     fig.suptitle(f"mean test {METRIC_LABEL.get(metric, metric)} per grid point (red: best on test)", fontsize=10)
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -271,6 +274,6 @@ def plot_boxes(selected: dict, keys: list, path: Path, metrics=("accuracy", "f1"
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path

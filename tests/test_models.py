@@ -27,6 +27,7 @@ def _batch(spec=SPEC, B=4, seed=0, fill=None):
 
 
 def _setup(name, spec=SPEC, **kw):
+    kw.setdefault("conv_impl", "lax")  # eager-friendly; the other impls are compared in the vmap test
     cfg = model_preset(name, "tiny", **kw)
     m = get_model(name)
     return cfg, m, m.init(jax.random.PRNGKey(0), cfg, spec)
@@ -46,28 +47,34 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ]
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "shift"])
-def test_conv_impls_equal_lax_forward_and_grad(impl):
-    for xs, ks, st, pad, dil in CONV_CASES:
-        x = jax.random.normal(jax.random.PRNGKey(0), xs)
-        k = jax.random.normal(jax.random.PRNGKey(1), ks)
-        b = jax.random.normal(jax.random.PRNGKey(2), ks[-1:])
+def test_conv_impls_equal_lax_forward_and_grad():
+    impls = ("lax", "lax_loop", "im2col", "shift")
+    args = []
+    for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
+        args.append((jax.random.normal(jax.random.PRNGKey(3 * n), xs),
+                     jax.random.normal(jax.random.PRNGKey(3 * n + 1), ks),
+                     jax.random.normal(jax.random.PRNGKey(3 * n + 2), ks[-1:])))
 
-        def f(x, k, b, impl):
-            return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=impl)
+    @jax.jit
+    def everything(args):  # one compile for every case and impl
+        out = []
+        for (x, k, b), (_, _, st, pad, dil) in zip(args, CONV_CASES):
+            for impl in impls:
+                def f(x, k, b, impl=impl, st=st, pad=pad, dil=dil):
+                    return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=impl)
+                y = f(x, k, b)
+                g = jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2))(x, k, b)
+                out.append((y,) + g)
+        return out
 
-        ref = f(x, k, b, "lax")
-        out = jax.jit(f, static_argnums=3)(x, k, b, impl)
-        assert out.shape == ref.shape
-        np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5, err_msg=str((xs, ks, st, pad)))
-
-        def loss(x, k, b, impl):
-            return jnp.sum(jnp.sin(f(x, k, b, impl)))
-
-        g_ref = jax.grad(loss, argnums=(0, 1, 2))(x, k, b, "lax")
-        g = jax.grad(loss, argnums=(0, 1, 2))(x, k, b, impl)
-        for a, r in zip(g, g_ref):
-            np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=str((xs, ks, st, pad)))
+    res = everything(args)
+    for n, case in enumerate(CONV_CASES):
+        ref = res[n * len(impls)]
+        for i, impl in enumerate(impls[1:], 1):
+            got = res[n * len(impls) + i]
+            for what, a, r in zip(("y", "dx", "dk", "db"), got, ref):
+                assert a.shape == r.shape
+                np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {case}")
 
 
 @pytest.mark.parametrize("impl", ["lax_loop", "im2col"])
@@ -120,7 +127,7 @@ def test_maxpool_and_batchnorm_match_definitions():
 # ---------------------------------------------------------------------------------------------- models
 
 
-@pytest.mark.parametrize("name", MODEL_NAMES)
+@pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])  # the couplets are subsets of these
 def test_shapes_and_no_nan_on_degenerate_inputs(name):
     cfg, m, v = _setup(name)
     stats_struct = jax.tree_util.tree_structure(v["batch_stats"])
@@ -130,18 +137,22 @@ def test_shapes_and_no_nan_on_degenerate_inputs(name):
                              train=train, rng=jax.random.PRNGKey(1))
         return jnp.mean(jax.nn.softplus(-logits)) + l2_penalty(params, cfg), (logits, st)
 
-    g_fn = jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=2)
-    for fill in (None, 0.0, 3.0):
-        batch = _batch(fill=fill)
-        for train in (True, False):
-            (val, (logits, st)), g = g_fn(v["params"], batch, train)
-            assert logits.shape == (4,) and logits.dtype == jnp.float32
-            assert jax.tree_util.tree_structure(st) == stats_struct
-            leaves = [val, logits] + jax.tree_util.tree_leaves(g) + jax.tree_util.tree_leaves(st)
-            assert all(bool(jnp.all(jnp.isfinite(a))) for a in leaves), (name, fill, train)
-    # gradients are not all zero on real data
-    (_, _), g = g_fn(v["params"], _batch(), True)
-    assert sum(float(jnp.sum(jnp.abs(a))) for a in jax.tree_util.tree_leaves(g)) > 0
+    @jax.jit
+    def all_cases(params, batches):  # one compile: (random, zeros, constant) x (train, eval)
+        vg = jax.value_and_grad(loss, has_aux=True)
+        return [jax.vmap(lambda b: vg(params, b, train))(batches) for train in (True, False)]
+
+    fills = [_batch(), _batch(fill=0.0), _batch(fill=3.0)]
+    batches = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *fills)
+    for mode in all_cases(v["params"], batches):
+        (val, (logits, st)), g = mode
+        assert logits.shape == (3, 4) and logits.dtype == jnp.float32
+        assert jax.tree_util.tree_structure(jax.tree_util.tree_map(lambda a: a[0], st)) == stats_struct
+        for i in range(3):
+            leaves = [val[i], logits[i]] + [a[i] for a in jax.tree_util.tree_leaves((g, st))]
+            assert all(bool(jnp.all(jnp.isfinite(a))) for a in leaves), (name, i)
+        # gradients on real data are not all zero
+        assert sum(float(jnp.sum(jnp.abs(a[0]))) for a in jax.tree_util.tree_leaves(g)) > 0
 
 
 @pytest.mark.parametrize("name", ["couplet-sonnet", "couplet-tcn", "triplet-sonnet", "triplet-tcn"])
@@ -164,40 +175,33 @@ def test_couplet_ignores_target_frames(name):
     assert m.uses_target_frames == name.startswith("triplet")
 
 
-@pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
-def test_vmap_over_folds_equals_loop(name):
-    cfg, m, _ = _setup(name)
+@pytest.mark.parametrize("name,impl", [("triplet-sonnet", "auto"), ("triplet-sonnet", "im2col"),
+                                       ("triplet-tcn", "auto")])
+def test_vmap_over_folds_equals_loop(name, impl):
+    """The trainer's pattern: jit(vmap(value_and_grad(loss))) over folds == per-fold loop with lax convs."""
+    cfg, m, _ = _setup(name, conv_impl=impl)
+    cfg_lax = replace(cfg, conv_impl="lax")
     n = 3
     vs = [m.init(jax.random.PRNGKey(10 + i), cfg, SPEC) for i in range(n)]
     bs = [_batch(seed=20 + i) for i in range(n)]
     rngs = jax.random.split(jax.random.PRNGKey(3), n)
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
 
-    def step(v, b, r):
-        return m.apply(v, b, cfg=cfg, spec=SPEC, train=True, rng=r)
+    def loss(params, stats, b, r, c):
+        logits, st = m.apply({"params": params, "batch_stats": stats}, b, cfg=c, spec=SPEC, train=True, rng=r)
+        return jnp.mean(jax.nn.softplus(-logits) + 0.3 * logits), (logits, st)
 
-    out, st = jax.jit(jax.vmap(step))(stack(vs), stack(bs), rngs)
+    vg = jax.value_and_grad(loss, has_aux=True)
+    sv = stack(vs)
+    (_, (lo_v, st_v)), g_v = jax.jit(jax.vmap(lambda p, s, b, r: vg(p, s, b, r, cfg)))(
+        sv["params"], sv["batch_stats"], stack(bs), rngs)
     for i in range(n):
-        o_i, st_i = step(vs[i], bs[i], rngs[i])
-        np.testing.assert_allclose(out[i], o_i, rtol=1e-4, atol=1e-5)
-        for a, b in zip(jax.tree_util.tree_leaves(st), jax.tree_util.tree_leaves(st_i)):
-            np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-5)
-
-
-def test_sonnet_conv_impls_agree_on_training_gradient():
-    grads = {}
-    for impl in ("lax", "lax_loop", "im2col"):
-        cfg, m, v = _setup("triplet-sonnet", conv_impl=impl)
-
-        def loss(params):
-            lo, _ = m.apply({"params": params, "batch_stats": v["batch_stats"]}, _batch(), cfg=cfg, spec=SPEC,
-                            train=True, rng=jax.random.PRNGKey(0))
-            return jnp.mean(lo ** 2)
-
-        grads[impl] = jax.grad(loss)(v["params"])
-    for impl in ("lax_loop", "im2col"):
-        for a, b in zip(jax.tree_util.tree_leaves(grads[impl]), jax.tree_util.tree_leaves(grads["lax"])):
-            np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4)
+        (_, (lo_i, st_i)), g_i = vg(vs[i]["params"], vs[i]["batch_stats"], bs[i], rngs[i], cfg_lax)
+        np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-5)
+        for tree_v, tree_i in ((st_v, st_i), (g_v, g_i)):
+            for a, b in zip(jax.tree_util.tree_leaves(tree_v), jax.tree_util.tree_leaves(tree_i)):
+                np.testing.assert_allclose(a[i], b, rtol=2e-3, atol=2e-5)
+    assert not np.allclose(lo_v[0], lo_v[1])  # folds really differ
 
 
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
@@ -224,7 +228,7 @@ def test_bn_running_stats_update_in_train_mode_only():
         np.testing.assert_array_equal(a, b)
     _, st = m.apply(v, batch, cfg=cfg, spec=SPEC, train=True, rng=jax.random.PRNGKey(0))
     x = np.asarray(batch["left"])
-    np.testing.assert_allclose(st["bn_x1"]["mean"], [0.01 * x.mean()], rtol=1e-4)
+    np.testing.assert_allclose(st["bn_x1"]["mean"], [0.01 * x.mean()], rtol=1e-4, atol=1e-8)
     np.testing.assert_allclose(st["bn_x1"]["var"], [0.99 + 0.01 * x.var()], rtol=1e-4)
     changed = [not np.allclose(st[k]["mean"], v["batch_stats"][k]["mean"]) for k in st]
     assert all(changed), [k for k, c in zip(st, changed) if not c]

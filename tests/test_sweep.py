@@ -353,8 +353,11 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
     pytest.importorskip("ray")
     local = S.run_sweep(_cfg(cache), tmp_path / "local", quiet=True)
     fault = tmp_path / "faults"
-    monkeypatch.setenv(S.FAULT_ENV, str(fault))    # every point's first attempt crashes its worker
+    fault.mkdir()
+    for name in local["ran"][1:]:                  # a point crashes its worker unless its marker exists:
+        (fault / f"{name}.crashed").write_text("")  # only the first point's first attempt crashes
+    monkeypatch.setenv(S.FAULT_ENV, str(fault))
     res = S.run_sweep(_cfg(cache), tmp_path / "ray", backend="ray", num_cpus=2, quiet=True)
     assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"])
-    assert len(list(fault.glob("*.crashed"))) == 3   # ... and was retried
+    assert (fault / f"{local['ran'][0]}.crashed").read_text().isdigit()   # it crashed (pid) and was retried
     pd.testing.assert_frame_equal(S.read_results(tmp_path / "ray"), S.read_results(tmp_path / "local"))

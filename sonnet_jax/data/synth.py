@@ -67,19 +67,19 @@ class SynthConfig:
     # --- couplings between a diner's bites and the others' signals: all scaled by this (0..1)
     social_strength: float = 1.0
     speak_suppression: float = 2.0                 # log-speed of the eating clock lost while the diner speaks
-    listen_boost: float = 0.6                      # log-speed gained while a co-diner speaks
-    bite_sync: float = 1.2                         # relative speed-up after a co-diner's food_lifted
+    listen_boost: float = 0.9                      # log-speed gained while a co-diner speaks
+    bite_sync: float = 1.5                         # relative speed-up after a co-diner's food_lifted
     bite_sync_window_s: tuple[float, float] = (1.0, 5.0)  # ... from/to this long after it
     # --- bite timing (eating-clock seconds) and the meal curve
-    gap_bulk_mean_s: float = 7.5                   # usual clock amount between two food_lifted
+    gap_bulk_mean_s: float = 6.5                   # usual clock amount between two food_lifted
     gap_bulk_shape: float = 3.0                    # gamma shape of that bulk
     gap_long_prob: float = 0.12                    # fraction of long pauses between bites
-    gap_long_median_s: float = 42.0                # their lognormal median
-    gap_long_sigma: float = 0.9                    # and log-sd (heavy tail)
+    gap_long_median_s: float = 45.0                # their lognormal median
+    gap_long_sigma: float = 0.8                    # and log-sd (heavy tail)
     eating_peak_min: float = 3.5                   # the clock speed rises until here (min, scaled) ...
     eating_start_rate: float = 0.35                # ... from this clock speed at the start ...
     eating_end_rate: float = 0.45                  # ... and falls to this at the diner's last bite
-    meal_end_fraction: float = 0.1                 # mean fraction of the session after a diner's last bite
+    meal_end_fraction: float = 0.15                # mean fraction of the session after a diner's last bite
     lift_to_mouth_mean_s: float = 1.8              # food_lifted -> food_to_mouth (HHCD 1.8 +- 4.0)
     lift_to_mouth_sd_s: float = 4.0
     mouth_open_lead_mean_s: float = 0.3            # mouth_open -> food_to_mouth (HHCD 0.3 +- 0.2)
@@ -100,10 +100,10 @@ class SynthConfig:
     headpose_lag_s: float = 0.3                    # head pose follows gaze this much later ...
     headpose_gain: float = 0.7                     # ... with this gain ...
     headpose_noise: float = 0.05                   # ... plus AR(1) noise (rad)
-    reach_amplitude_px: float = 45.0               # wrist displacement toward the plate before food_lifted
+    reach_amplitude_px: float = 30.0               # wrist displacement toward the plate before food_lifted
     reach_s: tuple[float, float] = (1.0, 3.0)      # reach duration (uniform)
-    reach_hidden_prob: float = 0.25                # share of reaches that are small (hand already near the plate)
-    decoy_rate_per_min: float = 1.0                # unannotated reach-like hand movements
+    reach_hidden_prob: float = 0.35                # share of reaches that are small (hand already near the plate)
+    decoy_rate_per_min: float = 2.0                # unannotated reach-like hand movements
     gesture_px: float = 12.0                       # wrist gesturing while speaking (sd, px)
     mouth_open_px: float = 10.0                    # lower lip drop during mouth_open
     # --- detector gaps
@@ -289,8 +289,7 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
         on = t < t_end[i]
         m /= m[on].mean() if on.any() else 1.0
         speed[i] = DT * _meal_curve(cfg, t, t_end[i]) * m / (1.0 + s * cfg.bite_sync * sync_frac)
-    lifts = [[] for _ in range(3)]
-    mouth = [[] for _ in range(3)]
+    lifts, mouth, mouth_end, back = ([[] for _ in range(3)] for _ in range(4))
     start = np.array([int(rng.uniform(3.0, 25.0) * cfg.duration_scale ** 0.5 / DT) for _ in range(3)])
     theta = np.array([_gap_draw(cfg, rng) * 0.5 for _ in range(3)])
     acc = np.zeros(3)
@@ -327,11 +326,14 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
         tl = (c + rng.random()) * DT
         m = min(float(_lognormal_ms(rng, max(cfg.lift_to_mouth_mean_s - 0.45, 0.05), cfg.lift_to_mouth_sd_s)) + 0.45,
                 60.0)
+        hold, ret = float(rng.uniform(0.4, 1.2)), float(rng.uniform(0.6, 1.5))
         lifts[i].append(tl)
         mouth[i].append(tl + m)
+        mouth_end[i].append(tl + m + hold)
+        back[i].append(tl + m + hold + ret)
         acc[i] = 0.0
         theta[i] = _gap_draw(cfg, rng)
-        start[i] = c + int(math.ceil((m + 0.6) / DT))
+        start[i] = int(math.ceil((tl + m + hold + ret + 0.2) / DT))  # the clock restarts once the hand is back
         if s > 0 and cfg.bite_sync > 0:
             for j in range(3):
                 if j != i:
@@ -339,7 +341,8 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
         cand = [candidate(j) for j in range(3)]
     out = []
     for i in range(3):
-        out.append({"lift": np.array(lifts[i]), "mouth": np.array(mouth[i]), "t_end": float(t_end[i])})
+        out.append({"lift": np.array(lifts[i]), "mouth": np.array(mouth[i]), "mouth_end": np.array(mouth_end[i]),
+                    "back": np.array(back[i]), "t_end": float(t_end[i])})
     return out
 
 
@@ -359,8 +362,8 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
         utensil = [main if rng.random() < 0.85 else onames[int(rng.choice(len(onames), p=op / op.sum()))]
                    for _ in range(k)]
         reach = rng.uniform(cfg.reach_s[0], cfg.reach_s[1], k)
-        prev_free = np.concatenate([[0.0], mouth[:-1] + 0.6]) if k else np.zeros(0)
-        reach = np.minimum(reach, np.maximum(0.3, lift - prev_free - 0.1))
+        prev_free = np.concatenate([[0.0], b["back"][:-1]]) if k else np.zeros(0)  # hand back from the last bite
+        reach = np.minimum(reach, np.maximum(0.2, lift - prev_free))
         amp = cfg.reach_amplitude_px * rng.lognormal(0.0, 0.35, k)
         hidden = rng.random(k) < cfg.reach_hidden_prob
         amp = np.where(hidden, amp * 0.2, amp)
@@ -374,7 +377,7 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
         avail = np.maximum(lift - prev_free, 0.0)
         entered = lift - frac * avail
         lift_end = np.minimum(lift + rng.uniform(0.3, 0.8, k), np.maximum(mouth - 0.02, lift + 0.05))
-        mouth_end = mouth + rng.uniform(0.4, 1.2, k)
+        mouth_end = b["mouth_end"]
         for j in range(k):
             u = utensil[j]
             if has_entered[j]:
@@ -382,10 +385,10 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
             rows.append((session, d, "food_lifted", lift[j], lift_end[j], u))
             rows.append((session, d, "mouth_open", open_start[j], open_end[j], u))
             rows.append((session, d, "food_to_mouth", mouth[j], mouth_end[j], u))
-        b.update(reach=reach, amp=amp, ang=ang, open_start=open_start, open_end=open_end, mouth_end=mouth_end,
+        b.update(reach=reach, amp=amp, ang=ang, open_start=open_start, open_end=open_end,
                  hand=1 if rng.random() < 0.85 else -1, chew=rng.uniform(4.0, 12.0, k))
         # busy intervals (reach start .. hand back) that drinks and decoys avoid
-        busy = np.stack([lift - reach - 1.0, mouth_end + 1.5], 1) if k else np.zeros((0, 2))
+        busy = np.stack([lift - reach - 1.0, b["back"] + 0.5], 1) if k else np.zeros((0, 2))
 
         def free(a, z):
             return not (len(busy) and ((busy[:, 0] < z) & (busy[:, 1] > a)).any())
@@ -532,7 +535,7 @@ def _gaze_targets(cfg: SynthConfig, rng, plan: _Plan, i: int, n: int, dirs: dict
         elif u < 0.85:
             d = dirs["right"]
         else:
-            d = np.array([rng.uniform(-0.4, 0.2), rng.uniform(-0.45, 0.5)])
+            d = np.array([rng.uniform(-0.4, 0.2), rng.uniform(-0.35, 0.5)])
         out[k:k + length] = d + rng.normal(0, 0.03, 2)
         k += length
     # conversation: listeners look at the speaker, the speaker at an addressee
@@ -576,8 +579,8 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         neck = np.array([320.0 + rr.normal(0, 20), 270.0 + rr.normal(0, 15)])
         off = rr.normal(0, 0.06, 4)
         dirs = {"plate": np.array([0.85 + off[0], 0.0 + off[1]]),
-                "left": np.array([0.05 + off[2], 0.45 + off[3]]),
-                "right": np.array([0.05 + off[2], -0.45 + off[3]]),
+                "left": np.array([0.05 + off[2], 0.42 + off[3]]),
+                "right": np.array([0.05 + off[2], -0.33 + off[3]]),
                 "drink": np.array([0.55 + off[0], 0.3 * (1 if rr.random() < 0.5 else -1)])}
         # ---- speaking
         speaking = _raster(plan.speech[i], n, 1.0 / fps).astype(np.float64)
@@ -604,10 +607,9 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         for j in range(len(bt["lift"])):
             lift, mouth, r = bt["lift"][j], bt["mouth"][j], bt["reach"][j]
             v = _rot(plate_dir, bt["ang"][j] * hand) * bt["amp"][j] * sc
-            back = lift + 0.0
             keys = [(lift - r, (0.0, 0.0)), (lift, v), (mouth, to_mouth), (bt["mouth_end"][j], to_mouth),
-                    (bt["mouth_end"][j] + rr.uniform(0.6, 1.5), (0.0, 0.0))]
-            if mouth - back < 0.05:
+                    (bt["back"][j], (0.0, 0.0))]
+            if mouth - lift < 0.05:
                 keys = [keys[0], keys[1], (lift + 0.05, to_mouth)] + keys[3:]
             _keyframes(arm, fps, keys)
         for e, l, m in plan.drinks[i]:
@@ -774,3 +776,107 @@ def summary_stats(events: pd.DataFrame, durations: dict[str, float] | None = Non
     out["negatives"] = int(len(lab) - lab["label"].sum())
     out["positive_fraction"] = float(lab["label"].mean()) if len(lab) else math.nan
     return out
+
+
+def cue_stats(sessions: list[Session], events: pd.DataFrame) -> dict:
+    """Measure the planted cues in generated (or any) sessions; docs/synthetic.md lists what each means.
+
+    Speaking-based numbers skip sessions without speaking status. Times in seconds, positions in px.
+    """
+    sl = group_slices()
+    lifted = {d: np.sort(g["start_ms"].to_numpy(np.float64) / 1000.0)
+              for d, g in events[events["tier"] == "food_lifted"].groupby("diner")}
+    n_state = np.zeros(3)   # frames: self speaking, only others speaking, silence
+    k_state = np.zeros(3)   # lifts in those frames
+    co_pre, co_base, sync_pre, sync_ctrl, n_lifts = [], [], 0, 0, 0
+    reach, ctrl = [], []
+    phi_l, phi_r = [], []
+    lag_num = None
+    for s in sessions:
+        fps, n = s.fps, s.n_frames
+        w = int(round(WINDOW_SECONDS * fps))
+        spk = s.features[:, :, sl["speaking"].start]
+        for i, pos in enumerate(POSITIONS):
+            lift = lifted.get(diner_id(s.session, pos), np.zeros(0))
+            fr = np.round(lift * fps).astype(np.int64)
+            fr = fr[fr < n]
+            others = [j for j in range(3) if j != i]
+            co_l = np.concatenate([lifted.get(diner_id(s.session, POSITIONS[j]), np.zeros(0)) for j in others])
+            for t in lift:
+                sync_pre += int(((co_l > t - 6.0) & (co_l < t - 0.5)).sum())
+                sync_ctrl += int(((co_l > t - 36.0) & (co_l < t - 30.5)).sum())
+                n_lifts += 1
+            if s.has_speaking and len(fr):
+                me, oth = spk[i] > 0.5, (spk[others] > 0.5).any(0)
+                span = np.zeros(n, bool)
+                span[:fr.max() + 1] = True
+                hit = np.zeros(n, bool)
+                hit[fr] = True
+                for k, m in enumerate((span & me, span & ~me & oth, span & ~me & ~oth)):
+                    n_state[k] += m.sum()
+                    k_state[k] += hit[m].sum()
+                co_pre += [oth[f - w:f].mean() for f in fr if f >= w]
+                if fr.max() > w:
+                    co_base.append(oth[w:fr.max()].mean())
+                left, right = codiners(pos)
+                phi = s.features[i, :, sl["gaze"].start + 1]
+                only_l = (spk[left - 1] > 0.5) & (spk[right - 1] < 0.5) & ~me
+                only_r = (spk[right - 1] > 0.5) & (spk[left - 1] < 0.5) & ~me
+                phi_l.append(np.nanmean(phi[only_l]) if only_l.any() else np.nan)
+                phi_r.append(np.nanmean(phi[only_r]) if only_r.any() else np.nan)
+            # reach: largest wrist displacement over the 2 s up to the frame
+            b = s.features[i][:, sl["body"]]
+            nb = b.shape[1] // 2
+            xy = np.stack([b[:, [4, 7]], b[:, [nb + 4, nb + 7]]], -1)  # (n, 2 wrists, 2)
+            lag2 = int(round(2.0 * fps))
+            if n > lag2:
+                disp = np.full(n, np.nan)
+                dd = np.linalg.norm(xy[lag2:] - xy[:-lag2], axis=-1)
+                disp[lag2:] = np.fmax(dd[:, 0], dd[:, 1])
+                near = np.zeros(n, bool)
+                for f in fr:
+                    near[max(0, f - int(4 * fps)):f + int(8 * fps)] = True
+                reach += [disp[f] for f in fr if f >= lag2]
+                cf = np.arange(lag2, n, max(1, int(fps)))
+                ctrl += list(disp[cf[~near[cf]]])
+            # head pose vs gaze (phi), lagged cross-correlation
+            g = s.features[i, :, sl["gaze"].start + 1].astype(np.float64)
+            h = s.features[i, :, sl["headpose"].start + 1].astype(np.float64)
+            lags = np.arange(-int(fps), int(fps) + 1)
+            if lag_num is None:
+                lag_num = {"lags": lags / fps, "num": np.zeros(len(lags)), "fps": fps}
+            if len(lags) == len(lag_num["lags"]) and n > 4 * fps:
+                for k, L in enumerate(lags):
+                    a = h[max(L, 0):n + min(L, 0)]
+                    c = g[max(-L, 0):n - max(L, 0)]
+                    ok = np.isfinite(a) & np.isfinite(c)
+                    if ok.sum() > 10:
+                        lag_num["num"][k] += np.corrcoef(a[ok], c[ok])[0, 1]
+    rate = np.where(n_state > 0, k_state / np.maximum(n_state, 1) * sessions[0].fps * 60.0, np.nan) \
+        if sessions else np.full(3, np.nan)
+
+    def mean(x):
+        x = np.asarray(x, np.float64)
+        x = x[np.isfinite(x)]
+        return float(x.mean()) if len(x) else math.nan
+
+    def median(x):
+        x = np.asarray(x, np.float64)
+        x = x[np.isfinite(x)]
+        return float(np.median(x)) if len(x) else math.nan
+
+    return {
+        "lift_rate_self_speaking_per_min": float(rate[0]),
+        "lift_rate_other_speaking_per_min": float(rate[1]),
+        "lift_rate_silence_per_min": float(rate[2]),
+        "codiner_speaking_before_lift": mean(co_pre),
+        "codiner_speaking_baseline": mean(co_base),
+        "codiner_lifts_in_6s_before_lift": sync_pre / max(n_lifts, 1),
+        "codiner_lifts_control_30s_earlier": sync_ctrl / max(n_lifts, 1),
+        "wrist_displacement_2s_before_lift_px": median(reach),
+        "wrist_displacement_elsewhere_px": median(ctrl),
+        "gaze_phi_left_speaks": mean(phi_l),
+        "gaze_phi_right_speaks": mean(phi_r),
+        "headpose_lag_s": float(lag_num["lags"][int(np.argmax(lag_num["num"]))]) if lag_num else math.nan,
+        "lifts": n_lifts,
+    }

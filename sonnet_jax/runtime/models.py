@@ -1,0 +1,112 @@
+"""NumPy forward passes (inference only) of Triplet/Couplet-SoNNET and Triplet/Couplet-TCN.
+
+They mirror sonnet_jax/models/sonnet.py and sonnet_jax/models/tcn.py layer by layer, with the
+same variable names, so a bundle's tensors plug in unchanged. Inference mode: BN uses the running
+statistics, dropout is the identity.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .nn import BN_EPS, batchnorm, conv2d, dense, maxpool2d, relu
+
+MODEL_NAMES = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
+
+
+def small_input_rules(F: int) -> tuple[int, int]:
+    """(kernel of the '3x3' convs, pool size) for feature width F (as sonnet.small_input_rules)."""
+    return (1 if F <= 4 else 3), (1 if F <= 5 else 2)
+
+
+def _windows(batch: dict, names, frames: int, width: int, dtype) -> list[np.ndarray]:
+    out = []
+    for n in names:
+        x = np.asarray(batch[n], dtype)
+        if x.ndim != 3 or x.shape[1:] != (frames, width):
+            raise ValueError(f"expected diner windows (B, {frames}, {width}) for {n!r}, got {x.shape}")
+        out.append(x)
+    return out
+
+
+def sonnet_forward(params: dict, stats: dict, batch: dict, *, gamma: int, frames: int, width: int,
+                   use_bite: bool, triplet: bool, pool: int | None = None, bn_eps: float = BN_EPS,
+                   dtype=np.float32) -> np.ndarray:
+    """Logits (B,) of Triplet-SoNNET (triplet=True) or Couplet-SoNNET."""
+    p, s = params, stats
+    if pool is None:
+        pool = small_input_rules(width)[1]
+
+    def bn(name, x):
+        return batchnorm(x, p[name], s[name], bn_eps)
+
+    def conv(name, x, stride=1, padding="same"):
+        return relu(conv2d(x, p[name]["kernel"], p[name]["bias"], stride=stride, padding=padding))
+
+    names = ("target", "left", "right") if triplet else ("left", "right")
+    xs = dict(zip(names, (x[..., None] for x in _windows(batch, names, frames, width, dtype))))
+
+    a0 = bn("bn_x1", xs["left"])
+    a1 = bn("bn_a1", conv("conv_a1", a0))
+    a2 = bn("bn_a2", conv("conv_a2", a1))
+    a3 = bn("bn_a3", conv("conv_a3", a2))
+    b0 = bn("bn_x2", xs["right"])
+    b1 = bn("bn_b1", conv("conv_b1", b0 + a1 + a3))
+    b2 = bn("bn_b2", conv("conv_b2", b1 + a2))
+    b3 = bn("bn_b3", conv("conv_b3", b2 + a3))
+
+    r = bn("bn_ar1", maxpool2d(conv("conv_ar", a3, 2, "valid"), pool))
+    flats = [bn("bn_ar2", maxpool2d(conv("conv_ar2", r, 2, "valid"), pool))]
+    r = bn("bn_br1", maxpool2d(b3, pool))
+    flats.append(bn("bn_br2", maxpool2d(conv("conv_br", r, 2, "valid"), pool)))
+    if triplet:
+        c0 = bn("bn_x3", xs["target"])
+        c1 = bn("bn_c1", conv("conv_c1", c0 + b1 + b3))
+        c2 = bn("bn_c2", conv("conv_c2", c1 + b2))
+        c3 = bn("bn_c3", conv("conv_c3", c2 + b3))
+        r = bn("bn_cr1", maxpool2d(conv("conv_cr", c3, 2, "valid"), pool))
+        flats.append(bn("bn_cr2", maxpool2d(r, pool)))
+    B = flats[0].shape[0]
+    h = [f.reshape(B, -1) for f in flats]
+    if use_bite:
+        h.append(np.tile(np.asarray(batch["bite"], dtype).reshape(B, 2), (1, gamma)))
+    h = np.concatenate(h, axis=-1)
+    h = relu(dense(h, p["dense1"]))
+    h = relu(dense(h, p["dense2"]))
+    h = bn("bn_head", h)
+    return dense(h, p["out"])[:, 0]
+
+
+def _causal_conv1d(x: np.ndarray, q: dict, d: int) -> np.ndarray:
+    """(B, T, Cin) causal dilated conv with a (k, 1, Cin, Cout) kernel -> (B, T, Cout)."""
+    K = q["kernel"]
+    k, T = K.shape[0], x.shape[1]
+    xp = np.pad(x, ((0, 0), ((k - 1) * d, 0), (0, 0)))
+    y = None
+    for i in range(k):
+        t = xp[:, i * d: i * d + T, :] @ K[i, 0]
+        y = t if y is None else y + t
+    return y + q["bias"]
+
+
+def tcn_forward(params: dict, batch: dict, *, gamma: int, frames: int, width: int, use_bite: bool,
+                triplet: bool, dilations, dtype=np.float32) -> np.ndarray:
+    """Logits (B,) of Triplet-TCN (triplet=True) or Couplet-TCN (keras-tcn wiring, as tcn.py)."""
+    names = ("target", "left", "right") if triplet else ("left", "right")
+    x = np.concatenate(_windows(batch, names, frames, width, dtype), axis=-1)  # (B, T, C)
+    skip = None
+    for i, d in enumerate(dilations):
+        blk = params[f"block{i}"]
+        d = int(d)
+        h = relu(_causal_conv1d(x, blk["conv0"], d))
+        h = relu(_causal_conv1d(h, blk["conv1"], d))
+        res = x
+        if "match" in blk:
+            m = blk["match"]
+            res = x @ m["kernel"][0, 0] + m["bias"]
+        x = relu(res + h)
+        skip = h if skip is None else skip + h
+    out = skip[:, -1, :]
+    if use_bite:
+        B = out.shape[0]
+        out = np.concatenate([out, np.tile(np.asarray(batch["bite"], dtype).reshape(B, 2), (1, gamma))], axis=-1)
+    return dense(out, params["out"])[:, 0]

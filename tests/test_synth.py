@@ -1,0 +1,262 @@
+"""The synthetic HHCD-like generator: presets, HHCD timing statistics, determinism, formats, planted cues."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import zipfile
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sonnet_jax.data.labels import read_label_table
+from sonnet_jax.data.session import load_events, load_session, read_meta
+from sonnet_jax.data.synth import UTENSILS, SynthConfig, cue_stats, generate, generate_events, n_frames_30, \
+    summary_stats, write_synth
+from sonnet_jax.spec import FRAME_WIDTH, group_slices
+
+SL = group_slices()
+# hhcd.md: mean timings (s)
+HHCD_MEANS = {"lift_gap_mean_s": 23.6, "entered_to_lifted_mean_s": 9.9, "lifted_to_mouth_mean_s": 1.8,
+              "open_to_mouth_mean_s": 0.3}
+# a medium configuration for the cue tests: 8 sessions of about 18 min, 5 fps
+MEDIUM = dict(sessions=8, fps=5.0, duration_scale=0.5, seed=0)
+
+
+@pytest.fixture(scope="module")
+def hhcd_events():
+    return generate_events(SynthConfig.preset("hhcd"))
+
+
+@pytest.fixture(scope="module")
+def medium():
+    out = {}
+    for s in (1.0, 0.0):
+        sessions, events = generate(SynthConfig(social_strength=s, **MEDIUM))
+        out[s] = (sessions, events, cue_stats(sessions, events))
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return generate(SynthConfig.preset("tiny"))
+
+
+# ----------------------------------------------------------------------------------- config
+
+def test_presets_and_validation():
+    tiny = SynthConfig.preset("tiny")
+    assert tiny.sessions == 4 and tiny.fps == 15.0
+    assert 1.0 <= tiny.duration_mean_min * tiny.duration_scale <= 2.0
+    quick = SynthConfig.preset("quick")
+    assert quick.sessions == 30 and quick.fps == 15.0
+    assert 2.5 <= quick.duration_mean_min * quick.duration_scale <= 3.0
+    assert SynthConfig.preset("hhcd") == SynthConfig()
+    assert SynthConfig().sessions == 30 and SynthConfig().fps == 30.0 and SynthConfig().duration_min == (21.0, 55.0)
+    assert SynthConfig.preset("quick", seed=3, social_strength=0.0).seed == 3
+    for bad in (lambda: SynthConfig.preset("huge"), lambda: SynthConfig.preset("tiny", sesions=3),
+                lambda: SynthConfig(social_strength=1.5), lambda: SynthConfig(sessions=0),
+                lambda: SynthConfig(fps=0.0), lambda: SynthConfig(duration_min=(30.0, 20.0))):
+        with pytest.raises(ValueError):
+            bad()
+    cfg = SynthConfig.preset("quick", seed=5)
+    assert SynthConfig.from_params(json.loads(json.dumps(dataclasses.asdict(cfg)))) == cfg
+
+
+# ----------------------------------------------------------------------------------- HHCD statistics
+
+def test_timing_statistics_match_hhcd(hhcd_events):
+    events, durations = hhcd_events
+    st = summary_stats(events, durations)
+    for key, want in HHCD_MEANS.items():
+        assert abs(st[key] - want) <= 0.15 * want, (key, st[key], want)
+    assert 0.7 * 39.8 <= st["lift_gap_sd_s"] <= 1.3 * 39.8          # heavy tailed ...
+    assert st["lift_gap_median_s"] < 0.7 * st["lift_gap_mean_s"]     # ... and skewed
+    assert abs(st["counts"]["food_lifted"] - 6830) <= 0.2 * 6830
+    assert abs(st["counts"]["food_entered"] / st["counts"]["food_lifted"] - 6000 / 6830) < 0.05
+    assert st["counts"]["food_to_mouth"] == st["counts"]["food_lifted"] > 0
+    assert st["counts"]["drink_lifted"] > 0
+    # share of gaps longer than 3 windows: HHCD's 2,486 negatives over ~6,740 gaps (one per long gap)
+    assert 0.30 <= st["frac_gaps_over_18s"] <= 0.44
+    minutes = np.array(list(durations.values())) / 60.0
+    assert len(minutes) == 30 and minutes.min() >= 21 and minutes.max() <= 55
+    assert abs(minutes.mean() - 37) < 4.5 and 5 < minutes.std() < 13
+    lifted = events[events["tier"] == "food_lifted"]
+    assert set(lifted["value"]) <= set(UTENSILS) and lifted["value"].nunique() >= 4
+    assert sorted(events["session"].unique()) == [f"{i:02d}" for i in range(1, 31)]
+
+
+def test_eating_rate_rises_then_falls(hhcd_events):
+    events, durations = hhcd_events
+    rate = np.array(summary_stats(events, durations)["eating_rate_per_min"])
+    smooth = np.convolve(rate[:30], np.ones(3) / 3, mode="valid")   # minute k+2 = mean of minutes k+1..k+3
+    peak_minute = int(np.argmax(smooth)) + 2
+    assert 3 <= peak_minute <= 8, rate[:12]
+    assert rate[3:7].mean() > 1.2 * rate[:2].mean()
+    assert rate[3:7].mean() > 1.2 * rate[20:30].mean()
+
+
+def test_timing_statistics_hold_without_social_coupling():
+    st = summary_stats(*generate_events(SynthConfig(social_strength=0.0, seed=1)))
+    for key, want in HHCD_MEANS.items():
+        assert abs(st[key] - want) <= 0.15 * want, (key, st[key], want)
+
+
+def test_summary_stats_on_a_known_table():
+    rows = []
+    for d, lifts in (("01_1", [10.0, 20.0, 50.0]), ("01_2", [5.0, 35.0])):
+        for t in lifts:
+            rows += [("01", d, "food_entered", int((t - 2) * 1000), int((t - 1.5) * 1000), "fork"),
+                     ("01", d, "food_lifted", int(t * 1000), int((t + 0.5) * 1000), "fork"),
+                     ("01", d, "mouth_open", int((t + 0.7) * 1000), int((t + 1.5) * 1000), "fork"),
+                     ("01", d, "food_to_mouth", int((t + 1.0) * 1000), int((t + 2) * 1000), "fork")]
+    st = summary_stats(pd.DataFrame(rows, columns=["session", "diner", "tier", "start_ms", "end_ms", "value"]))
+    assert st["lift_gap_mean_s"] == pytest.approx((10 + 30 + 30) / 3)
+    assert st["entered_to_lifted_mean_s"] == pytest.approx(2.0)
+    assert st["lifted_to_mouth_mean_s"] == pytest.approx(1.0)
+    assert st["open_to_mouth_mean_s"] == pytest.approx(0.3)
+    assert st["frac_gaps_over_18s"] == pytest.approx(2 / 3)
+    # windows: the lift at 5 s has no full window before it; a 30 s gap holds floor((30 - 12) / 6) = 3 negatives
+    assert (st["positives"], st["negatives"]) == (4, 6)
+    assert st["eating_rate_per_min"][0] == pytest.approx(2.5)       # 5 food_to_mouth in minute 1, 2 diners
+
+
+# ----------------------------------------------------------------------------------- files and determinism
+
+def _npz_members(path):
+    with zipfile.ZipFile(path) as z:
+        return {n: z.read(n) for n in sorted(z.namelist())}
+
+
+def test_write_synth_files_and_determinism(tmp_path):
+    cfg = SynthConfig.preset("tiny")
+    a = write_synth(tmp_path / "a", cfg)
+    b = write_synth(tmp_path / "b", cfg)
+    c = write_synth(tmp_path / "c", dataclasses.replace(cfg, seed=1))
+    for name in ("meta.json", "events.csv", "labels.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert (a / "events.csv").read_bytes() != (c / "events.csv").read_bytes()
+    for sid in ("01", "02", "03", "04"):
+        ma, mb = _npz_members(a / "sessions" / f"{sid}.npz"), _npz_members(b / "sessions" / f"{sid}.npz")
+        assert ma == mb, sid          # npz zip headers carry a write time; the arrays must be byte-identical
+        assert _npz_members(c / "sessions" / f"{sid}.npz")["features.npy"] != ma["features.npy"]
+    meta = read_meta(a)
+    assert meta["source"] == "synthetic" and meta["fps"] == 15.0 and meta["sessions"] == ["01", "02", "03", "04"]
+    assert meta["params"] == json.loads(json.dumps(dataclasses.asdict(cfg)))
+    events = load_events(a)
+    labels = read_label_table(a / "labels.csv")
+    assert {"food_lifted", "food_entered", "food_to_mouth", "mouth_open"} <= set(events["tier"])
+    for sid in meta["sessions"]:
+        s = load_session(a, sid)
+        assert s.fps == 15.0 and s.features.shape[0] == 3 and s.features.shape[2] == FRAME_WIDTH
+        n30 = round(s.n_frames * 30 / 15)
+        lab = labels[labels["Session Number"] == sid]
+        assert (lab["Start Frame"] >= 0).all() and (lab["Start Frame"] + 180 <= n30).all()
+        # label frames are 30 fps frames: each positive window ends where a food_lifted starts
+        lifted = events[(events["session"] == sid) & (events["tier"] == "food_lifted")]
+        ends = set(zip(lifted["diner"], np.round(lifted["start_ms"] / 1000 * 30).astype(int)))
+        pos = lab[lab["label"] == 1]
+        assert len(pos) > 0 and all((n, f + 180) in ends for n, f in zip(pos["Name"], pos["Start Frame"]))
+
+
+def test_sessions_do_not_depend_on_count_or_fps(tiny):
+    sessions4, events4 = tiny
+    sessions2, events2 = generate(SynthConfig.preset("tiny", sessions=2))
+    for s2, s4 in zip(sessions2, sessions4[:2]):
+        np.testing.assert_array_equal(s2.features, s4.features)
+    pd.testing.assert_frame_equal(events2, events4[events4["session"].isin(["01", "02"])].reset_index(drop=True))
+    _, events_5fps = generate(SynthConfig.preset("tiny", fps=5.0))
+    pd.testing.assert_frame_equal(events_5fps, events4)
+    pd.testing.assert_frame_equal(generate_events(SynthConfig.preset("tiny"))[0], events4)
+    assert n_frames_30(sessions4) == {s.session: 2 * s.n_frames for s in sessions4}
+
+
+def test_session_09_has_no_speaking():
+    sessions, _ = generate(SynthConfig.preset("tiny", sessions=10, duration_scale=0.6 / 37))
+    assert [s.session for s in sessions] == [f"{i:02d}" for i in range(1, 11)]
+    for s in sessions:
+        sp = s.features[:, :, SL["speaking"]]
+        if s.session == "09":
+            assert not s.has_speaking and np.isnan(sp).all()
+            assert np.isfinite(s.features[:, :, SL["headpose"]]).mean() > 0.8
+        else:
+            assert s.has_speaking and np.isin(sp, (0.0, 1.0)).all()
+
+
+# ----------------------------------------------------------------------------------- per-frame features
+
+def test_feature_widths_ranges_and_smoothness(tiny):
+    sessions, _ = tiny
+    for s in sessions:
+        f = s.features
+        assert f.dtype == np.float32 and f.shape == (3, round(f.shape[1]), FRAME_WIDTH)
+        body, face = f[..., SL["body"]], f[..., SL["face"]]
+        gaze, head, sp = f[..., SL["gaze"]], f[..., SL["headpose"]], f[..., SL["speaking"]]
+        assert -150 <= np.nanmin(body) and np.nanmax(body) <= 800
+        assert -100 <= np.nanmin(face) and np.nanmax(face) <= 450
+        assert -0.8 <= np.nanmin(gaze[..., 0]) and np.nanmax(gaze[..., 0]) <= 1.4
+        assert -0.65 <= np.nanmin(gaze[..., 1]) and np.nanmax(gaze[..., 1]) <= 0.7
+        assert np.nanmax(np.abs(head[..., 0])) <= np.pi and np.nanmax(np.abs(head[..., 1])) <= 1.57
+        assert np.isin(sp, (0.0, 1.0)).all()
+        for d in range(3):
+            share = sp[d].mean()
+            assert 0.05 < share < 0.6
+            x = body[d, :, 1]                                         # neck x
+            ok = np.isfinite(x)
+            assert np.median(np.abs(np.diff(x[ok]))) < 4.0 < np.nanstd(x)  # smooth, but moving
+            assert np.nanstd(gaze[d, :, 1]) > 0.1
+        assert not np.allclose(np.nanmean(body[0], 0), np.nanmean(body[1], 0), atol=2.0)   # own seats
+
+
+def test_missing_detections(medium):
+    sessions, _, _ = medium[1.0]
+    op_runs, rt_only = [], 0
+    for s in sessions:
+        for d in range(3):
+            f = s.features[d]
+            body, face = np.isnan(f[:, SL["body"]]), np.isnan(f[:, SL["face"]])
+            gaze, head = np.isnan(f[:, SL["gaze"]]), np.isnan(f[:, SL["headpose"]])
+            op = body.all(1)
+            assert (body.any(1) == op).all() and (face.all(1) == op).all() and (face.any(1) == op).all()
+            assert (gaze.all(1) == head.all(1)).all() and (gaze.any(1) == gaze.all(1)).all()
+            assert gaze.all(1)[op].all()                          # no face, no RT-GENE
+            rt_only += int((gaze.all(1) & ~op).sum())
+            edges = np.flatnonzero(np.diff(np.r_[0, op.astype(int), 0]))
+            op_runs += list(edges[1::2] - edges[::2])
+            assert op.mean() < 0.1 and gaze.all(1).mean() < 0.15
+    assert len(op_runs) > 20 and max(op_runs) >= 3 and rt_only > 0
+
+
+# ----------------------------------------------------------------------------------- planted cues
+
+def test_speaking_suppresses_own_lifts(medium):
+    c = medium[1.0][2]
+    assert c["lift_rate_self_speaking_per_min"] < 0.5 * c["lift_rate_silence_per_min"]
+    assert c["lift_rate_silence_per_min"] < c["lift_rate_other_speaking_per_min"]
+
+
+@pytest.mark.parametrize("strength", [1.0, 0.0])
+def test_own_cues_at_any_strength(medium, strength):
+    c = medium[strength][2]
+    assert c["lifts"] > 500
+    # reach: the wrists move more in the 2 s before food_lifted than elsewhere
+    assert c["wrist_displacement_2s_before_lift_px"] > 1.3 * c["wrist_displacement_elsewhere_px"]
+    # gaze toward the speaker: phi is larger while the left co-diner speaks than while the right one does
+    assert c["gaze_phi_left_speaks"] - c["gaze_phi_right_speaks"] > 0.3
+    # head pose follows gaze, later
+    assert 0.1 <= c["headpose_lag_s"] <= 0.8
+
+
+def test_social_strength_switch(medium):
+    on, off = medium[1.0][2], medium[0.0][2]
+    # co-diners speak more in the 6 s before a target's food_lifted than on average, only when coupled
+    assert on["codiner_speaking_before_lift"] - on["codiner_speaking_baseline"] > 0.03
+    assert abs(off["codiner_speaking_before_lift"] - off["codiner_speaking_baseline"]) < 0.025
+    # bite synchrony: co-diner food_lifted in the 6 s before vs. a control interval 30 s earlier
+    assert on["codiner_lifts_in_6s_before_lift"] > 1.25 * on["codiner_lifts_control_30s_earlier"]
+    assert 0.85 < off["codiner_lifts_in_6s_before_lift"] / off["codiner_lifts_control_30s_earlier"] < 1.18
+    # own speaking no longer matters either (at 0 bites ignore the conversation)
+    assert 0.75 < off["lift_rate_self_speaking_per_min"] / off["lift_rate_other_speaking_per_min"] < 1.33
+    # the conversation itself is the same at both strengths (bites do not drive it)
+    s_on, s_off = medium[1.0][0][0], medium[0.0][0][0]
+    np.testing.assert_array_equal(s_on.features[:, :, SL["speaking"]], s_off.features[:, :, SL["speaking"]])
