@@ -47,34 +47,20 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ]
 
 
-def test_conv_impls_equal_lax_forward_and_grad():
-    impls = ("lax", "lax_loop", "im2col", "shift")
-    args = []
+@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "shift"])
+def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
-        args.append((jax.random.normal(jax.random.PRNGKey(3 * n), xs),
-                     jax.random.normal(jax.random.PRNGKey(3 * n + 1), ks),
-                     jax.random.normal(jax.random.PRNGKey(3 * n + 2), ks[-1:])))
-
-    @jax.jit
-    def everything(args):  # one compile for every case and impl
-        out = []
-        for (x, k, b), (_, _, st, pad, dil) in zip(args, CONV_CASES):
-            for impl in impls:
-                def f(x, k, b, impl=impl, st=st, pad=pad, dil=dil):
-                    return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=impl)
-                y = f(x, k, b)
-                g = jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2))(x, k, b)
-                out.append((y,) + g)
-        return out
-
-    res = everything(args)
-    for n, case in enumerate(CONV_CASES):
-        ref = res[n * len(impls)]
-        for i, impl in enumerate(impls[1:], 1):
-            got = res[n * len(impls) + i]
-            for what, a, r in zip(("y", "dx", "dk", "db"), got, ref):
-                assert a.shape == r.shape
-                np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {case}")
+        x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
+        k = jax.random.normal(jax.random.PRNGKey(3 * n + 1), ks)
+        b = jax.random.normal(jax.random.PRNGKey(3 * n + 2), ks[-1:])
+        res = {}
+        for im in ("lax", impl):
+            def f(x, k, b, im=im):
+                return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=im)
+            res[im] = (f(x, k, b),) + jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2))(x, k, b)
+        for what, a, r in zip(("y", "dx", "dk", "db"), res[impl], res["lax"]):
+            assert a.shape == r.shape
+            np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
 
 @pytest.mark.parametrize("impl", ["lax_loop", "im2col"])
@@ -87,7 +73,7 @@ def test_conv_impls_under_vmap_of_grad(impl):
         return jnp.sum(jnp.sin(C.conv2d(x, k, stride=1, padding="same", impl=impl)))
 
     loop = [jax.grad(loss, argnums=(0, 1))(xs[i], ks[i], "lax") for i in range(3)]
-    vg = jax.jit(jax.vmap(jax.grad(lambda x, k: loss(x, k, impl), argnums=(0, 1))))(xs, ks)
+    vg = jax.vmap(jax.grad(lambda x, k: loss(x, k, impl), argnums=(0, 1)))(xs, ks)
     gv = jax.grad(lambda x, k: jnp.sum(jax.vmap(lambda a, b: loss(a, b, impl))(x, k)), argnums=(0, 1))(xs, ks)
     for i in range(3):
         for j in range(2):
@@ -137,22 +123,17 @@ def test_shapes_and_no_nan_on_degenerate_inputs(name):
                              train=train, rng=jax.random.PRNGKey(1))
         return jnp.mean(jax.nn.softplus(-logits)) + l2_penalty(params, cfg), (logits, st)
 
-    @jax.jit
-    def all_cases(params, batches):  # one compile: (random, zeros, constant) x (train, eval)
-        vg = jax.value_and_grad(loss, has_aux=True)
-        return [jax.vmap(lambda b: vg(params, b, train))(batches) for train in (True, False)]
-
-    fills = [_batch(), _batch(fill=0.0), _batch(fill=3.0)]
-    batches = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *fills)
-    for mode in all_cases(v["params"], batches):
-        (val, (logits, st)), g = mode
-        assert logits.shape == (3, 4) and logits.dtype == jnp.float32
-        assert jax.tree_util.tree_structure(jax.tree_util.tree_map(lambda a: a[0], st)) == stats_struct
-        for i in range(3):
-            leaves = [val[i], logits[i]] + [a[i] for a in jax.tree_util.tree_leaves((g, st))]
-            assert all(bool(jnp.all(jnp.isfinite(a))) for a in leaves), (name, i)
-        # gradients on real data are not all zero
-        assert sum(float(jnp.sum(jnp.abs(a[0]))) for a in jax.tree_util.tree_leaves(g)) > 0
+    vg = jax.value_and_grad(loss, has_aux=True)
+    for fill in (None, 0.0, 3.0):
+        batch = _batch(fill=fill)
+        for train in (True, False):
+            (val, (logits, st)), g = vg(v["params"], batch, train)
+            assert logits.shape == (4,) and logits.dtype == jnp.float32
+            assert jax.tree_util.tree_structure(st) == stats_struct
+            leaves = [val, logits] + jax.tree_util.tree_leaves((g, st))
+            assert all(bool(jnp.all(jnp.isfinite(a))) for a in leaves), (name, fill, train)
+            if fill is None:  # gradients on real data are not all zero
+                assert sum(float(jnp.sum(jnp.abs(a))) for a in jax.tree_util.tree_leaves(g)) > 0
 
 
 @pytest.mark.parametrize("name", ["couplet-sonnet", "couplet-tcn", "triplet-sonnet", "triplet-tcn"])
@@ -178,7 +159,9 @@ def test_couplet_ignores_target_frames(name):
 @pytest.mark.parametrize("name,impl", [("triplet-sonnet", "auto"), ("triplet-sonnet", "im2col"),
                                        ("triplet-tcn", "auto")])
 def test_vmap_over_folds_equals_loop(name, impl):
-    """The trainer's pattern: jit(vmap(value_and_grad(loss))) over folds == per-fold loop with lax convs."""
+    """The trainer's pattern vmap(value_and_grad(loss)) over folds == per-fold loop with lax convs.
+
+    (Run eagerly: jit would trace the same program and costs a long compile here.)"""
     cfg, m, _ = _setup(name, conv_impl=impl)
     cfg_lax = replace(cfg, conv_impl="lax")
     n = 3
@@ -193,7 +176,7 @@ def test_vmap_over_folds_equals_loop(name, impl):
 
     vg = jax.value_and_grad(loss, has_aux=True)
     sv = stack(vs)
-    (_, (lo_v, st_v)), g_v = jax.jit(jax.vmap(lambda p, s, b, r: vg(p, s, b, r, cfg)))(
+    (_, (lo_v, st_v)), g_v = jax.vmap(lambda p, s, b, r: vg(p, s, b, r, cfg))(
         sv["params"], sv["batch_stats"], stack(bs), rngs)
     for i in range(n):
         (_, (lo_i, st_i)), g_i = vg(vs[i]["params"], vs[i]["batch_stats"], bs[i], rngs[i], cfg_lax)

@@ -1,0 +1,79 @@
+"""End-to-end through the command line at the tiny preset."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sonnet_jax.cli import main
+from sonnet_jax.data.labels import read_label_table
+from sonnet_jax.metrics import METRIC_NAMES
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny")
+    assert main(["synth", "--preset", "tiny", "--out", str(d / "synth"), "--seed", "3"]) == 0
+    assert main(["windows", str(d / "synth"), "--fps", "5", "--out", str(d / "cache"), "--quiet"]) == 0
+    return d
+
+
+def test_every_subcommand_has_help():
+    for cmd in ("synth", "import", "windows", "loso", "report", "models", "demo", "sweep", "train-deploy"):
+        r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", cmd, "--help"], capture_output=True, text=True)
+        assert r.returncode == 0 and "usage" in r.stdout, cmd
+
+
+def test_always_feed_from_events(tiny, tmp_path, capsys):
+    out = tmp_path / "af.json"
+    labels = tiny / "synth" / "labels.csv"
+    assert main(["loso", "--model", "always-feed", "--events", str(labels), "--exclude-sessions", "09",
+                 "--json", str(out)]) == 0
+    s = json.loads(out.read_text())
+    assert set(s) >= {"folds", "mean", "std", "per_fold"}
+    assert set(s["mean"]) >= set(METRIC_NAMES)
+    lab = read_label_table(labels)
+    per = lab.groupby("Session Number")["label"].mean()
+    assert s["folds"] == len(per)
+    assert s["mean"]["accuracy"] == pytest.approx(per.mean(), abs=1e-6)
+    assert s["mean"]["recall"] == 1.0 and s["mean"]["nmcc"] == 0.5
+    assert "Always Feed" in capsys.readouterr().out
+
+
+def test_loso_run_dir_and_report(tiny, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
+                 "--out", str(run), "--quiet", "--max-epochs", "2", "--test-sessions", "01,02"]) == 0
+    for f in ("config.json", "per_fold.csv", "summary.json", "curves.csv", "predictions.csv", "timings.json"):
+        assert (run / f).exists(), f
+    assert (run / "checkpoints" / "fold-01").is_dir() and not (run / "state").exists()
+    pf = pd.read_csv(run / "per_fold.csv", dtype={"session": str})
+    assert list(pf.session) == ["01", "02"]
+    pred = pd.read_csv(run / "predictions.csv", dtype={"session": str})
+    assert set(pred.session) == {"01", "02"} and pred.probability.between(0, 1).all()
+    t = json.loads((run / "timings.json").read_text())
+    assert t["compile_seconds"] > 0 and t["train_seconds"] > 0
+    # same command again: the finished run is reused, not retrained
+    mtime = (run / "summary.json").stat().st_mtime_ns
+    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
+                 "--out", str(run), "--quiet", "--max-epochs", "2", "--test-sessions", "01,02"]) == 0
+    assert (run / "summary.json").stat().st_mtime_ns == mtime
+    # another config into the same directory is refused
+    with pytest.raises(SystemExit, match="different configuration"):
+        main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
+              "--out", str(run), "--quiet", "--max-epochs", "3", "--test-sessions", "01,02"])
+    capsys.readouterr()
+    png = tmp_path / "p.png"
+    assert main(["report", str(run), "--plot", str(png)]) == 0
+    assert "Couplet-TCN" in capsys.readouterr().out and png.stat().st_size > 1000
+
+
+def test_bad_input_is_a_clear_error(tmp_path, capsys):
+    assert main(["windows", str(tmp_path / "missing"), "--quiet"]) == 2
+    assert "no such" in capsys.readouterr().err
+    bad = tmp_path / "labels.csv"
+    bad.write_text(",Name,Session Number,Person Number,Start Frame,label\n0,1_1,1,1,10,1\n")
+    assert main(["loso", "--model", "always-feed", "--events", str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
