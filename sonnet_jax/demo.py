@@ -19,7 +19,7 @@ def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False
     data = Path("data_cache") / f"synth-{dp['synth']}-seed{seed}"
     cfg = SynthConfig.preset(dp["synth"], seed=seed)
     try:
-        ok = read_meta(data)["params"] == __import__("dataclasses").asdict(cfg)
+        ok = SynthConfig.from_params(read_meta(data)["params"]) == cfg
     except ValueError:
         ok = False
     if not ok:

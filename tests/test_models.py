@@ -1,5 +1,9 @@
-"""Models as pure functions: shapes, robustness, Couplet ignoring the target, conv impls, vmap, BN, dropout."""
+"""Models as pure functions: shapes, robustness, Couplet ignoring the target, conv impls, vmap, BN, dropout.
+
+Compiles dominate the run time here, so every jitted program is built once (``_vg``) and reused.
+"""
 from dataclasses import replace
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
@@ -8,11 +12,12 @@ import pytest
 
 from sonnet_jax.models import conv as C
 from sonnet_jax.models import sonnet, tcn
-from sonnet_jax.models.registry import (MODEL_NAMES, ModelConfig, describe_models, get_model, l2_penalty,
-                                        model_preset, param_count)
+from sonnet_jax.models.registry import (MODEL_NAMES, ModelConfig, describe_models, get_model, model_preset,
+                                        param_count)
 from sonnet_jax.spec import FeatureSpec
 
 SPEC = FeatureSpec(groups=("body", "gaze", "headpose", "speaking"), fps=2.5)  # T=15, F=33
+KEY = jax.random.PRNGKey(7)
 
 
 def _batch(spec=SPEC, B=4, seed=0, fill=None):
@@ -26,11 +31,35 @@ def _batch(spec=SPEC, B=4, seed=0, fill=None):
     return {k: jnp.asarray(v) for k, v in b.items()}
 
 
-def _setup(name, spec=SPEC, **kw):
-    kw.setdefault("conv_impl", "lax")  # eager-friendly; the other impls are compared in the vmap test
-    cfg = model_preset(name, "tiny", **kw)
-    m = get_model(name)
-    return cfg, m, m.init(jax.random.PRNGKey(0), cfg, spec)
+def _cfg(name, **kw):
+    kw.setdefault("conv_impl", "lax")
+    return model_preset(name, "tiny", **kw)
+
+
+def _init(cfg, seed=0, spec=SPEC):
+    return get_model(cfg.name).init(jax.random.PRNGKey(seed), cfg, spec)
+
+
+@lru_cache(maxsize=None)
+def _vg(cfg, train, vmapped=False, spec=SPEC):
+    """jit(value_and_grad) of (BCE-like loss + L2) -> ((loss, (logits, new_stats)), grads wrt params)."""
+    m = get_model(cfg.name)
+
+    def loss(params, stats, batch, rng):
+        logits, st = m.apply({"params": params, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=train,
+                             rng=rng)
+        return jnp.mean(jax.nn.softplus(-logits) + 0.3 * logits) + m.l2_penalty(params, cfg), (logits, st)
+
+    f = jax.value_and_grad(loss, has_aux=True)
+    return jax.jit(jax.vmap(f) if vmapped else f)
+
+
+def _run(cfg, v, batch, train, rng=KEY):
+    return _vg(cfg, train)(v["params"], v["batch_stats"], batch, rng)
+
+
+def _leaves(t):
+    return jax.tree_util.tree_leaves(t)
 
 
 # ---------------------------------------------------------------------------------------------- conv
@@ -38,12 +67,10 @@ def _setup(name, spec=SPEC, **kw):
 
 CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
     ((2, 9, 11, 3), (3, 3, 3, 5), 1, "same", 1),
-    ((2, 9, 11, 3), (3, 3, 3, 5), 2, "valid", 1),
-    ((2, 10, 12, 3), (3, 3, 3, 5), 2, "valid", 1),
-    ((2, 9, 11, 4), (1, 1, 4, 2), 2, "valid", 1),
-    ((2, 8, 7, 1), (3, 3, 1, 4), 1, "same", 1),
-    ((2, 8, 6, 3), (3, 3, 3, 2), 2, "same", 1),
-    ((2, 12, 1, 3), (3, 1, 3, 4), 1, "valid", (2, 1)),
+    ((2, 10, 11, 3), (3, 3, 3, 5), 2, "valid", 1),   # even/odd sizes, strided valid
+    ((2, 9, 11, 4), (1, 1, 4, 2), 2, "valid", 1),    # 1x1 stride 2
+    ((2, 8, 6, 1), (3, 3, 1, 4), 2, "same", 1),      # 1 input channel, strided same
+    ((2, 12, 1, 3), (3, 1, 3, 4), 1, "valid", (2, 1)),  # the TCN's dilated conv
 ]
 
 
@@ -53,12 +80,16 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
         k = jax.random.normal(jax.random.PRNGKey(3 * n + 1), ks)
         b = jax.random.normal(jax.random.PRNGKey(3 * n + 2), ks[-1:])
-        res = {}
-        for im in ("lax", impl):
-            def f(x, k, b, im=im):
-                return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=im)
-            res[im] = (f(x, k, b),) + jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2))(x, k, b)
-        for what, a, r in zip(("y", "dx", "dk", "db"), res[impl], res["lax"]):
+        def both(x, k, b):  # one compile per case: the impl and the lax oracle, forward and gradient
+            out = []
+            for im in (impl, "lax"):
+                def f(x, k, b, im=im):
+                    return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=im)
+                out.append((f(x, k, b),) + jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2))(x, k, b))
+            return out
+
+        got, ref = jax.jit(both)(x, k, b)
+        for what, a, r in zip(("y", "dx", "dk", "db"), got, ref):
             assert a.shape == r.shape
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
@@ -72,16 +103,20 @@ def test_conv_impls_under_vmap_of_grad(impl):
     def loss(x, k, impl):
         return jnp.sum(jnp.sin(C.conv2d(x, k, stride=1, padding="same", impl=impl)))
 
-    loop = [jax.grad(loss, argnums=(0, 1))(xs[i], ks[i], "lax") for i in range(3)]
-    vg = jax.vmap(jax.grad(lambda x, k: loss(x, k, impl), argnums=(0, 1)))(xs, ks)
-    gv = jax.grad(lambda x, k: jnp.sum(jax.vmap(lambda a, b: loss(a, b, impl))(x, k)), argnums=(0, 1))(xs, ks)
+    @jax.jit
+    def all_ways(xs, ks):
+        loop = [jax.grad(loss, argnums=(0, 1))(xs[i], ks[i], "lax") for i in range(3)]
+        vg = jax.vmap(jax.grad(lambda x, k: loss(x, k, impl), argnums=(0, 1)))(xs, ks)
+        gv = jax.grad(lambda x, k: jnp.sum(jax.vmap(lambda a, b: loss(a, b, impl))(x, k)), argnums=(0, 1))(xs, ks)
+        shared = jax.vmap(lambda x: C.conv2d(x, ks[0], impl=impl))(xs)  # folds merged into the conv batch
+        return loop, vg, gv, shared, jax.vmap(lambda x: C.conv2d(x, ks[0], impl="lax"))(xs)
+
+    loop, vg, gv, shared, shared_ref = all_ways(xs, ks)
     for i in range(3):
         for j in range(2):
             np.testing.assert_allclose(vg[j][i], loop[i][j], rtol=1e-4, atol=1e-4)
             np.testing.assert_allclose(gv[j][i], loop[i][j], rtol=1e-4, atol=1e-4)
-    # shared weights, batched data only (folds merged into the conv batch)
-    y = jax.vmap(lambda x: C.conv2d(x, ks[0], impl=impl))(xs)
-    np.testing.assert_allclose(y, jax.vmap(lambda x: C.conv2d(x, ks[0], impl="lax"))(xs), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(shared, shared_ref, rtol=1e-5, atol=1e-5)
 
 
 def test_conv_errors():
@@ -115,106 +150,86 @@ def test_maxpool_and_batchnorm_match_definitions():
 
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])  # the couplets are subsets of these
 def test_shapes_and_no_nan_on_degenerate_inputs(name):
-    cfg, m, v = _setup(name)
+    cfg = _cfg(name)
+    v = _init(cfg)
     stats_struct = jax.tree_util.tree_structure(v["batch_stats"])
-
-    def loss(params, batch, train):
-        logits, st = m.apply({"params": params, "batch_stats": v["batch_stats"]}, batch, cfg=cfg, spec=SPEC,
-                             train=train, rng=jax.random.PRNGKey(1))
-        return jnp.mean(jax.nn.softplus(-logits)) + l2_penalty(params, cfg), (logits, st)
-
-    vg = jax.value_and_grad(loss, has_aux=True)
     for fill in (None, 0.0, 3.0):
-        batch = _batch(fill=fill)
         for train in (True, False):
-            (val, (logits, st)), g = vg(v["params"], batch, train)
+            (val, (logits, st)), g = _run(cfg, v, _batch(fill=fill), train)
             assert logits.shape == (4,) and logits.dtype == jnp.float32
             assert jax.tree_util.tree_structure(st) == stats_struct
-            leaves = [val, logits] + jax.tree_util.tree_leaves((g, st))
-            assert all(bool(jnp.all(jnp.isfinite(a))) for a in leaves), (name, fill, train)
+            assert all(bool(jnp.all(jnp.isfinite(a))) for a in [val, logits] + _leaves((g, st))), (fill, train)
             if fill is None:  # gradients on real data are not all zero
-                assert sum(float(jnp.sum(jnp.abs(a))) for a in jax.tree_util.tree_leaves(g)) > 0
+                assert sum(float(jnp.sum(jnp.abs(a))) for a in _leaves(g)) > 0
 
 
-@pytest.mark.parametrize("name", ["couplet-sonnet", "couplet-tcn", "triplet-sonnet", "triplet-tcn"])
+@pytest.mark.parametrize("name", MODEL_NAMES)
 def test_couplet_ignores_target_frames(name):
-    cfg, m, v = _setup(name)
+    cfg = _cfg(name)
+    v = _init(cfg)
     batch = _batch()
     other = dict(batch, target=batch["target"] * 7.0 + 3.0)
-    for train in (True, False):
-        a, sa = m.apply(v, batch, cfg=cfg, spec=SPEC, train=train, rng=jax.random.PRNGKey(5))
-        b, sb = m.apply(v, other, cfg=cfg, spec=SPEC, train=train, rng=jax.random.PRNGKey(5))
-        if name.startswith("couplet"):
-            np.testing.assert_array_equal(a, b)
-            for x, y in zip(jax.tree_util.tree_leaves(sa), jax.tree_util.tree_leaves(sb)):
-                np.testing.assert_array_equal(x, y)
-        else:  # the triplet models do look at the target
-            assert not np.allclose(a, b)
-    # the bite features do reach every model's output
-    c, _ = m.apply(v, dict(batch, bite=batch["bite"] + 1.0), cfg=cfg, spec=SPEC, train=False)
-    assert not np.allclose(c, m.apply(v, batch, cfg=cfg, spec=SPEC, train=False)[0])
-    assert m.uses_target_frames == name.startswith("triplet")
+    a = _run(cfg, v, batch, True)  # training mode: dropout, batch statistics and gradients all involved
+    b = _run(cfg, v, other, True)
+    if name.startswith("couplet"):  # logits, new stats and gradients all identical
+        for x, y in zip(_leaves(a), _leaves(b)):
+            np.testing.assert_array_equal(x, y)
+    else:  # the triplet models do look at the target
+        assert not np.allclose(a[0][1][0], b[0][1][0])
+    # the bite features reach every model's output
+    c = _run(cfg, v, dict(batch, bite=batch["bite"] + 1.0), True)
+    assert not np.allclose(c[0][1][0], a[0][1][0])
+    assert get_model(name).uses_target_frames == name.startswith("triplet")
 
 
-@pytest.mark.parametrize("name,impl", [("triplet-sonnet", "auto"), ("triplet-sonnet", "im2col"),
-                                       ("triplet-tcn", "auto")])
-def test_vmap_over_folds_equals_loop(name, impl):
-    """The trainer's pattern vmap(value_and_grad(loss)) over folds == per-fold loop with lax convs.
-
-    (Run eagerly: jit would trace the same program and costs a long compile here.)"""
-    cfg, m, _ = _setup(name, conv_impl=impl)
+@pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
+def test_vmap_over_folds_equals_loop(name):
+    """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop (lax)."""
+    cfg = _cfg(name, conv_impl="auto")
     cfg_lax = replace(cfg, conv_impl="lax")
     n = 3
-    vs = [m.init(jax.random.PRNGKey(10 + i), cfg, SPEC) for i in range(n)]
+    vs = [_init(cfg, seed=10 + i) for i in range(n)]
     bs = [_batch(seed=20 + i) for i in range(n)]
     rngs = jax.random.split(jax.random.PRNGKey(3), n)
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
-
-    def loss(params, stats, b, r, c):
-        logits, st = m.apply({"params": params, "batch_stats": stats}, b, cfg=c, spec=SPEC, train=True, rng=r)
-        return jnp.mean(jax.nn.softplus(-logits) + 0.3 * logits), (logits, st)
-
-    vg = jax.value_and_grad(loss, has_aux=True)
     sv = stack(vs)
-    (_, (lo_v, st_v)), g_v = jax.vmap(lambda p, s, b, r: vg(p, s, b, r, cfg))(
-        sv["params"], sv["batch_stats"], stack(bs), rngs)
+    (_, (lo_v, st_v)), g_v = _vg(cfg, True, vmapped=True)(sv["params"], sv["batch_stats"], stack(bs), rngs)
     for i in range(n):
-        (_, (lo_i, st_i)), g_i = vg(vs[i]["params"], vs[i]["batch_stats"], bs[i], rngs[i], cfg_lax)
+        (_, (lo_i, st_i)), g_i = _run(cfg_lax, vs[i], bs[i], True, rngs[i])
         np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-5)
-        for tree_v, tree_i in ((st_v, st_i), (g_v, g_i)):
-            for a, b in zip(jax.tree_util.tree_leaves(tree_v), jax.tree_util.tree_leaves(tree_i)):
-                np.testing.assert_allclose(a[i], b, rtol=2e-3, atol=2e-5)
+        for a, b in zip(_leaves((st_v, g_v)), _leaves((st_i, g_i))):
+            np.testing.assert_allclose(a[i], b, rtol=2e-3, atol=2e-5)
     assert not np.allclose(lo_v[0], lo_v[1])  # folds really differ
 
 
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
 def test_dropout_only_in_training(name):
-    cfg, m, v = _setup(name, dropout=0.5)
+    cfg = _cfg(name)
+    v = _init(cfg)
     batch = _batch()
-    e1, _ = m.apply(v, batch, cfg=cfg, spec=SPEC, train=False, rng=jax.random.PRNGKey(1))
-    e2, _ = m.apply(v, batch, cfg=cfg, spec=SPEC, train=False, rng=jax.random.PRNGKey(2))
-    e3, _ = m.apply(v, batch, cfg=cfg, spec=SPEC, train=False)
-    np.testing.assert_array_equal(e1, e2)
-    np.testing.assert_array_equal(e1, e3)
-    t1, _ = m.apply(v, batch, cfg=cfg, spec=SPEC, train=True, rng=jax.random.PRNGKey(1))
-    t2, _ = m.apply(v, batch, cfg=cfg, spec=SPEC, train=True, rng=jax.random.PRNGKey(2))
-    assert not np.allclose(t1, t2)
+    logits = lambda train, rng: _run(cfg, v, batch, train, rng)[0][1][0]  # noqa: E731
+    np.testing.assert_array_equal(logits(False, jax.random.PRNGKey(1)), logits(False, jax.random.PRNGKey(2)))
+    assert not np.allclose(logits(True, jax.random.PRNGKey(1)), logits(True, jax.random.PRNGKey(2)))
+    # eval mode needs no rng at all; train mode does
+    e, _ = get_model(name).apply(v, batch, cfg=cfg, spec=SPEC, train=False)
+    np.testing.assert_allclose(e, logits(False, jax.random.PRNGKey(1)), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="rng"):
-        m.apply(v, batch, cfg=cfg, spec=SPEC, train=True)
+        get_model(name).apply(v, batch, cfg=cfg, spec=SPEC, train=True)
 
 
 def test_bn_running_stats_update_in_train_mode_only():
-    cfg, m, v = _setup("triplet-sonnet")
+    cfg = _cfg("triplet-sonnet")
+    v = _init(cfg)
     batch = _batch()
-    _, st_eval = m.apply(v, batch, cfg=cfg, spec=SPEC, train=False)
-    for a, b in zip(jax.tree_util.tree_leaves(st_eval), jax.tree_util.tree_leaves(v["batch_stats"])):
+    st_eval = _run(cfg, v, batch, False)[0][1][1]
+    for a, b in zip(_leaves(st_eval), _leaves(v["batch_stats"])):
         np.testing.assert_array_equal(a, b)
-    _, st = m.apply(v, batch, cfg=cfg, spec=SPEC, train=True, rng=jax.random.PRNGKey(0))
+    st = _run(cfg, v, batch, True)[0][1][1]
     x = np.asarray(batch["left"])
     np.testing.assert_allclose(st["bn_x1"]["mean"], [0.01 * x.mean()], rtol=1e-4, atol=1e-8)
     np.testing.assert_allclose(st["bn_x1"]["var"], [0.99 + 0.01 * x.var()], rtol=1e-4)
-    changed = [not np.allclose(st[k]["mean"], v["batch_stats"][k]["mean"]) for k in st]
-    assert all(changed), [k for k, c in zip(st, changed) if not c]
+    unchanged = [k for k in st if np.allclose(st[k]["mean"], v["batch_stats"][k]["mean"])]
+    assert not unchanged
 
 
 def test_small_input_rules_and_too_small_spec():
@@ -222,26 +237,28 @@ def test_small_input_rules_and_too_small_spec():
                             (("body_face", "gaze"), (1, 1))]:
         spec = FeatureSpec.from_drop(drop, fps=2.5)
         assert sonnet.small_input_rules(spec.width) == (k, pool)
-        cfg, m, v = _setup("triplet-sonnet", spec=spec)
+        cfg = _cfg("triplet-sonnet")
+        v = jax.eval_shape(lambda: _init(cfg, spec=spec))
         assert v["params"]["conv_a2"]["kernel"].shape[:2] == (k, k)
-        out, _ = m.apply(v, _batch(spec), cfg=cfg, spec=spec, train=False)
+    for drop in [("body_face",), ("body_face", "gaze")]:  # F = 5 (no pooling) and F = 1 (1x1 kernels)
+        spec = FeatureSpec.from_drop(drop, fps=2.5)
+        out, _ = get_model("triplet-sonnet").apply(_init(cfg, spec=spec), _batch(spec), cfg=cfg, spec=spec,
+                                                   train=False)
         assert out.shape == (4,) and bool(jnp.all(jnp.isfinite(out)))
     with pytest.raises(ValueError, match="too small"):
-        get_model("triplet-sonnet").init(jax.random.PRNGKey(0), model_preset("triplet-sonnet", "tiny"),
-                                         FeatureSpec(fps=2.0))  # T = 12 frames: branch 1 collapses
+        _init(cfg, spec=FeatureSpec(fps=2.0))  # T = 12 frames: branch 1 collapses to nothing
     with pytest.raises(ValueError, match="expects diner windows"):
-        cfg, m, v = _setup("triplet-sonnet")
-        m.apply(v, _batch(FeatureSpec(fps=2.5)), cfg=cfg, spec=SPEC, train=False)
+        get_model("triplet-sonnet").apply(_init(cfg), _batch(FeatureSpec(fps=2.5)), cfg=cfg, spec=SPEC, train=False)
 
 
 def test_l2_penalty_covers_sonnet_convs_only():
-    cfg, m, v = _setup("triplet-sonnet", l2=0.5)
-    p = v["params"]
+    cfg = _cfg("triplet-sonnet", l2=0.5)
+    p = _init(cfg)["params"]
     want = 0.5 * sum(float(jnp.sum(p[k]["kernel"] ** 2) + jnp.sum(p[k]["bias"] ** 2)) for k in p if "conv" in k)
-    np.testing.assert_allclose(float(l2_penalty(p, cfg)), want, rtol=1e-5)
+    np.testing.assert_allclose(float(get_model(cfg.name).l2_penalty(p, cfg)), want, rtol=1e-5)
     assert want > 0
-    cfg_t, _, vt = _setup("triplet-tcn", l2=0.5)
-    assert float(l2_penalty(vt["params"], cfg_t)) == 0.0
+    cfg_t = _cfg("triplet-tcn", l2=0.5)
+    assert float(get_model(cfg_t.name).l2_penalty(_init(cfg_t)["params"], cfg_t)) == 0.0
 
 
 def test_param_counts_and_describe_models():
@@ -268,12 +285,13 @@ def test_param_counts_and_describe_models():
 
 
 def test_tcn_is_causal_and_uses_last_step():
-    cfg, m, v = _setup("triplet-tcn", dropout=0.0)
+    cfg = _cfg("triplet-tcn")
+    v = _init(cfg)
     batch = _batch()
-    base, _ = m.apply(v, batch, cfg=cfg, spec=SPEC, train=False)
+    base = _run(cfg, v, batch, False)[0][1][0]
     # receptive field 1 + 2*(3-1)*(1+2) = 13 < T = 15: frames 0 and 1 cannot reach the last step
     assert tcn.receptive_field(cfg) == 13
     early = dict(batch, left=batch["left"].at[:, :2].add(10.0))
-    np.testing.assert_allclose(m.apply(v, early, cfg=cfg, spec=SPEC, train=False)[0], base, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(_run(cfg, v, early, False)[0][1][0], base, rtol=1e-6, atol=1e-6)
     late = dict(batch, left=batch["left"].at[:, -1].add(10.0))
-    assert not np.allclose(m.apply(v, late, cfg=cfg, spec=SPEC, train=False)[0], base)
+    assert not np.allclose(_run(cfg, v, late, False)[0][1][0], base)

@@ -116,8 +116,8 @@ def test_summary_stats_on_a_known_table():
     assert st["lifted_to_mouth_mean_s"] == pytest.approx(1.0)
     assert st["open_to_mouth_mean_s"] == pytest.approx(0.3)
     assert st["frac_gaps_over_18s"] == pytest.approx(2 / 3)
-    # windows: the lift at 5 s has no full window before it; a 30 s gap holds floor((30 - 12) / 6) = 3 negatives
-    assert (st["positives"], st["negatives"]) == (4, 6)
+    # windows: the lift at 5 s has no full window before it; each 30 s gap (>= 18 s) gets one negative
+    assert (st["positives"], st["negatives"]) == (4, 2)
     assert st["eating_rate_per_min"][0] == pytest.approx(2.5)       # 5 food_to_mouth in minute 1, 2 diners
 
 
@@ -138,7 +138,8 @@ def test_write_synth_files_and_determinism(tmp_path):
     assert (a / "events.csv").read_bytes() != (c / "events.csv").read_bytes()
     for sid in ("01", "02", "03", "04"):
         ma, mb = _npz_members(a / "sessions" / f"{sid}.npz"), _npz_members(b / "sessions" / f"{sid}.npz")
-        assert ma == mb, sid          # npz zip headers carry a write time; the arrays must be byte-identical
+        assert ma == mb, sid
+        assert (a / "sessions" / f"{sid}.npz").read_bytes() == (b / "sessions" / f"{sid}.npz").read_bytes()
         assert _npz_members(c / "sessions" / f"{sid}.npz")["features.npy"] != ma["features.npy"]
     meta = read_meta(a)
     assert meta["source"] == "synthetic" and meta["fps"] == 15.0 and meta["sessions"] == ["01", "02", "03", "04"]

@@ -5,9 +5,13 @@ Label table (CSV, the reference pipeline's format): an unnamed row index, then
 (30 fps index of the window's first frame; negative rows are dropped), `label` (1/0).
 
 Windows (hhcd.md): a positive is the window that ends where a food_lifted
-annotation starts; negatives lie between two consecutive food_lifted events of
-the same diner, one window apart, starting one window after the earlier
-event, and ending at least one window before the later one.
+annotation starts. A negative lies between two consecutive food_lifted events of
+the same diner: one per gap, starting one window after the earlier event, only
+where it also ends at least one window before the later event (gap >= 3 windows),
+so it is away from both. This reading reproduces HHCD's totals (6,830 positives,
+2,486 negatives, 73 % positive); filling long gaps with a negative every window
+would give about 33 % positive on HHCD's gap distribution. `negatives_per_gap`
+other than 1 ("all" = every window that fits) is available for experiments.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "labe
 
 
 def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, window_seconds: float = WINDOW_SECONDS,
-                  n_frames: dict[str, int] | None = None) -> pd.DataFrame:
+                  n_frames: dict[str, int] | None = None, negatives_per_gap: int | str = 1) -> pd.DataFrame:
     """Label table from an events table (columns session, diner, tier, start_ms, ...).
 
     `n_frames` (session -> frames at `fps`) drops windows that run past the recording's end.
@@ -39,7 +43,8 @@ def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, window_secon
             rows.append((diner, session, pos, int(f - win), 1))
         for f1, f2 in zip(frames[:-1], frames[1:]):
             k = 1
-            while f1 + win * k + win <= f2 - win:
+            limit = float("inf") if negatives_per_gap == "all" else int(negatives_per_gap)
+            while k <= limit and f1 + win * k + win <= f2 - win:
                 rows.append((diner, session, pos, int(f1 + win * k), 0))
                 k += 1
     df = pd.DataFrame(rows, columns=list(LABEL_COLUMNS))

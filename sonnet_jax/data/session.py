@@ -81,7 +81,7 @@ def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: 
         meta_path.unlink()  # an interrupted rewrite must not look whole
     for s in sessions:
         tmp = out / "sessions" / f".{s.session}.tmp.npz"
-        np.savez(tmp, features=s.features, has_speaking=np.bool_(s.has_speaking), fps=np.float64(s.fps))
+        _savez_deterministic(tmp, features=s.features, has_speaking=np.bool_(s.has_speaking), fps=np.float64(s.fps))
         os.replace(tmp, out / "sessions" / f"{s.session}.npz")
     _write_csv_atomic(check_events(events), out / "events.csv")
     if labels is not None:
@@ -96,6 +96,16 @@ def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: 
     tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
     os.replace(tmp, meta_path)
     return out
+
+
+def _savez_deterministic(path: Path, **arrays) -> None:
+    """Like np.savez, but with fixed zip timestamps: the same arrays give the same bytes."""
+    import zipfile
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
 
 
 def _write_csv_atomic(df: pd.DataFrame, path: Path, index: bool = False) -> None:

@@ -197,7 +197,7 @@ class _Plan:
     speech: list                         # per diner: (m, 2) speaking intervals (turns + backchannels)
     bites: list                          # per diner: dict of arrays lift, mouth, reach, amp, hidden, open_start ...
     drinks: list                         # per diner: (m, 3): entered, lifted, to_mouth
-    decoys: list                         # per diner: (m, 3): start, peak, end
+    decoys: list                         # per diner: (m, 6): start, at plate, leave, back, amplitude, angle
     rows: list                           # event table rows
 
 

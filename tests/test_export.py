@@ -1,0 +1,350 @@
+"""Export bundles: round trip, checksums, spec checks, numpy-runtime parity with the JAX models, replay."""
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sonnet_jax.data.synth import SynthConfig, write_synth
+from sonnet_jax.data.windows import build_windows, clean_features, load_windows
+from sonnet_jax.export import export_bundle
+from sonnet_jax.models.registry import MODEL_NAMES, get_model, model_preset
+from sonnet_jax.runtime import (BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle,
+                                read_safetensors)
+from sonnet_jax.runtime.bundle import manifest_digest
+from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec
+from sonnet_jax.train.config import train_preset
+from sonnet_jax.train.folds import FoldPlan
+from sonnet_jax.train.loso import FoldResult, fit_minmax, uses_scaling
+from sonnet_jax.train.run import RunDir, _jsonable, load_fold_checkpoint
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """Tiny synthetic sessions (15 fps) and their 5 fps window cache."""
+    root = tmp_path_factory.mktemp("tiny")
+    sess = write_synth(root / "sessions", SynthConfig.preset("tiny", seed=3))
+    cache = build_windows(sess, root / "cache", fps=5.0)
+    return sess, cache
+
+
+def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",), seed=0) -> Path:
+    """A run directory as `train-deploy` (folds ("all",)) or `loso` writes it, with weights from
+    model.init and BN statistics from one train-mode pass over real windows (no training: fast)."""
+    spec0 = FeatureSpec.from_drop(tuple(drop), fps=5.0)
+    w, spec = load_windows(cache, spec0)
+    cfg = model_preset(model, "tiny", conv_impl="lax")
+    tcfg = train_preset("tiny")
+    m = get_model(model)
+    v = m.init(jax.random.PRNGKey(seed), cfg, spec)
+    x = np.asarray(w.x[:32])
+    scale = uses_scaling(model, tcfg)
+    if scale:
+        lo, hi = fit_minmax(np.asarray(w.x), np.arange(len(w)))
+        xs = (x - lo[None, :, None, :]) / np.maximum(hi - lo, 1e-6)[None, :, None, :]
+    else:
+        lo, hi = np.zeros((3, spec.width), np.float32), np.ones((3, spec.width), np.float32)
+        xs = x
+    batch = {"target": xs[:, 0], "left": xs[:, 1], "right": xs[:, 2], "bite": w.bite[:32]}
+    if v["batch_stats"]:
+        # running statistics = the data's own moments (Keras momentum 0.99 would barely move them)
+        stats = _batch_moments(m, v["params"], batch, cfg, spec)
+        v = {"params": v["params"], "batch_stats": stats}
+    # random BN affine parameters so that scale/bias are exercised too
+    rng = np.random.default_rng(seed)
+    params = jax.tree_util.tree_map(np.asarray, v["params"])
+    for k, q in params.items():
+        if k.startswith("bn_"):
+            q["scale"] = (1 + 0.2 * rng.standard_normal(q["scale"].shape)).astype(np.float32)
+            q["bias"] = (0.1 * rng.standard_normal(q["bias"].shape)).astype(np.float32)
+    # shrink the output layer so that probabilities are not all saturated (a meaningful parity check)
+    params["out"]["kernel"] = params["out"]["kernel"] * np.float32(0.05)
+    params["out"]["bias"] = np.asarray(params["out"]["bias"] + np.float32(0.1), np.float32)
+    variables = {"params": params, "batch_stats": jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32),
+                                                                         v["batch_stats"])}
+    config = {"mode": "deploy" if folds == ("all",) else "loso", "model": model, "preset": "tiny", "model_config": cfg,
+              "train_config": tcfg, "feature_spec": spec.to_dict(), "drop": sorted(drop), "cache": str(cache),
+              "cache_key": w.manifest["key"], "gamma": cfg.gamma, "versions": {}}
+    rd = RunDir(run_dir)
+    rd.prepare(_jsonable(config), overwrite=True)
+    for i, f in enumerate(folds):
+        plan = FoldPlan(i, f, np.arange(3), np.arange(3, 4), np.zeros(0, np.int64))
+        rd.save_fold(FoldResult(plan, 1, 2, 0.5, 0.5, variables, {"lo": lo, "hi": hi}, []))
+    return run_dir
+
+
+def _batch_moments(m, params, batch, cfg, spec):
+    """Running statistics = the batch's own moments at every BN (exact eval-mode normalisation).
+
+    Train mode normalises with the batch's moments whatever the running statistics are; one pass
+    from mean 0 / var 1 gives new = 0.99 * old + 0.01 * moments, solved here for the moments."""
+    from sonnet_jax.models.conv import BN_MOMENTUM as mom
+    init = {k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}
+            for k, p in params.items() if k.startswith("bn_")}
+    fn = jax.jit(lambda b: m.apply({"params": params, "batch_stats": init}, b, cfg=cfg, spec=spec, train=True,
+                                   rng=jax.random.PRNGKey(2))[1])
+    new = fn(batch)
+    return {k: {"mean": np.asarray(v["mean"], np.float64) / (1 - mom),
+                "var": np.maximum((np.asarray(v["var"], np.float64) - mom) / (1 - mom), 1e-4)}
+            for k, v in new.items()}
+
+
+def jax_proba(run: Path, windows_x, bite) -> np.ndarray:
+    """The JAX model's probabilities for a run's checkpoint (with the trainer's input scaling)."""
+    config = json.loads((run / "config.json").read_text())
+    from sonnet_jax.models.registry import ModelConfig
+    cfg = ModelConfig.from_dict(config["model_config"])
+    spec = FeatureSpec.from_dict(config["feature_spec"])
+    tree = load_fold_checkpoint(run / "checkpoints" / "fold-all")
+    lo, hi = tree["scaler"]["lo"], tree["scaler"]["hi"]
+    x = np.asarray(windows_x, np.float32)
+    if uses_scaling(config["model"], train_preset("tiny")):
+        x = (x - lo[None, :, None, :]) / np.maximum(hi - lo, 1e-6)[None, :, None, :]
+    batch = {"target": x[:, 0], "left": x[:, 1], "right": x[:, 2], "bite": np.asarray(bite, np.float32)}
+    fn = jax.jit(lambda v, b: get_model(cfg.name).apply(v, b, cfg=cfg, spec=spec, train=False)[0])
+    logits = np.asarray(fn(tree["variables"], batch), np.float64)
+    return 1.0 / (1.0 + np.exp(-logits))
+
+
+@pytest.fixture(scope="module")
+def bundle_couplet(tiny_data, tmp_path_factory):
+    sess, cache = tiny_data
+    root = tmp_path_factory.mktemp("bundle")
+    run = make_run(root / "run", cache, "couplet-sonnet")
+    return export_bundle(run, root / "bundle"), run
+
+
+# ------------------------------------------------------------------------------------------- parity
+
+
+@pytest.mark.parametrize("model,drop", [(m, ()) for m in MODEL_NAMES] + [("triplet-sonnet", ("body_face",))])
+def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop):
+    sess, cache = tiny_data
+    run = make_run(tmp_path / "run", cache, model, drop=drop)
+    out = export_bundle(run, tmp_path / "bundle")
+    w, spec = load_windows(cache, FeatureSpec.from_drop(drop, fps=5.0))
+    idx = np.random.default_rng(0).choice(len(w), size=24, replace=False)
+    x = np.asarray(w.x[np.sort(idx)])
+    bite = np.asarray(w.bite[np.sort(idx)]).copy()
+    bite[::3, 0] *= 0.2  # robot-scaled values too
+    pj = jax_proba(run, x, bite)
+    pr = Predictor(load_bundle(out, expected_spec=spec))
+    pn = pr.predict_proba(x[:, 0], x[:, 1], x[:, 2], bite)
+    assert pn.shape == (24,)
+    assert np.abs(pn - pj).max() < 1e-5, (model, np.abs(pn - pj).max())
+    assert ((pj > 0.02) & (pj < 0.98)).mean() > 0.5, "probabilities saturated: parity check would be vacuous"
+    assert pj.std() > 1e-3, "probabilities constant: parity check would be vacuous"
+    np.testing.assert_array_equal(pr.predict(x[:, 0], x[:, 1], x[:, 2], bite), pn >= 0.5)
+    # one window without a batch axis gives the same number
+    one = pr.predict_proba(x[0, 0], x[0, 1], x[0, 2], bite[:1])
+    assert abs(one[0] - pn[0]) < 1e-7
+    if model.startswith("couplet"):  # the target's frames never reach a Couplet model's output
+        assert np.allclose(pr.predict_proba(x[:, 0] * 0 + 7, x[:, 1], x[:, 2], bite), pn)
+    else:
+        assert not np.allclose(pr.predict_proba(x[::-1, 0], x[:, 1], x[:, 2], bite), pn)
+
+
+# ------------------------------------------------------------------------------------------- bundle
+
+
+def test_bundle_round_trip(bundle_couplet):
+    out, run = bundle_couplet
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["format"] == "sonnet-jax-bundle" and m["format_version"] == 1
+    assert m["model"]["name"] == "couplet-sonnet" and m["model"]["gamma"] == 4
+    assert m["inputs"]["diner_order"] == ["target", "left", "right"]
+    assert [(g["name"], g["width"]) for g in m["inputs"]["groups"]] == list(FEATURE_GROUPS)
+    assert m["inputs"]["width"] == 173 and m["inputs"]["fps"] == 5.0 and m["inputs"]["window_frames"] == 30
+    assert m["decision"]["threshold"] == 0.5
+    assert m["robot"]["time_since_last_bite_factor"] == pytest.approx(0.2)
+    assert m["robot"]["sample_every_s"] == 3.0
+    assert m["training"]["train_config"]["batch_size"] == train_preset("tiny").batch_size
+    assert m["training"]["fold"] == "all" and m["scaler"]["applied"] is False
+    assert set(m["files"]) == {"weights.safetensors"} and len(m["files"]["weights.safetensors"]["sha256"]) == 64
+    assert m["manifest_sha256"] == manifest_digest(m)
+    # tensors: the runtime's reader, the reference safetensors library and the checkpoint agree
+    from safetensors.numpy import load_file
+    mine, meta = read_safetensors(out / "weights.safetensors")
+    ref = load_file(str(out / "weights.safetensors"))
+    assert set(mine) == set(ref) and meta["model"] == "couplet-sonnet"
+    for k in ref:
+        np.testing.assert_array_equal(mine[k], ref[k])
+    ck = load_fold_checkpoint(run / "checkpoints" / "fold-all")
+    np.testing.assert_array_equal(mine["params/conv_a1/kernel"], ck["variables"]["params"]["conv_a1"]["kernel"])
+    np.testing.assert_array_equal(mine["batch_stats/bn_x1/var"], ck["variables"]["batch_stats"]["bn_x1"]["var"])
+    assert "params/conv_c1/kernel" not in mine  # Couplet: no target branch
+    b = load_bundle(out)
+    assert b.frames == 30 and b.tslb_factor == pytest.approx(0.2) and b.model_name == "couplet-sonnet"
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_tampered_bundle_is_refused(bundle_couplet, tmp_path):
+    out, _ = bundle_couplet
+    # a flipped byte in the weights
+    b1 = _copy(out, tmp_path / "b1")
+    data = bytearray((b1 / "weights.safetensors").read_bytes())
+    data[-3] ^= 0x01
+    (b1 / "weights.safetensors").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="weights.safetensors: checksum mismatch"):
+        load_bundle(b1)
+    # an edited manifest (a different threshold) without a matching checksum
+    b2 = _copy(out, tmp_path / "b2")
+    m = json.loads((b2 / "manifest.json").read_text())
+    m["decision"]["threshold"] = 0.1
+    (b2 / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="manifest checksum mismatch"):
+        load_bundle(b2)
+    # another format version (checksum recomputed: the version check itself refuses it)
+    m = json.loads((out / "manifest.json").read_text())
+    m["format_version"] = 99
+    m["manifest_sha256"] = manifest_digest(m)
+    b3 = _copy(out, tmp_path / "b3")
+    (b3 / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="format version 99"):
+        load_bundle(b3)
+    # a missing weights file, and no manifest at all
+    b4 = _copy(out, tmp_path / "b4")
+    (b4 / "weights.safetensors").unlink()
+    with pytest.raises(BundleError, match="missing"):
+        load_bundle(b4)
+    with pytest.raises(BundleError, match="not a bundle"):
+        load_bundle(tmp_path)
+    # a truncated safetensors header is reported, not crashed on
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(struct.pack("<Q", 10_000) + b"{}")
+    with pytest.raises(BundleError, match="not a safetensors file"):
+        read_safetensors(bad)
+
+
+def test_spec_mismatch_errors(bundle_couplet):
+    out, _ = bundle_couplet
+    load_bundle(out, expected_spec=FeatureSpec(fps=5.0))  # the right spec passes
+    load_bundle(out, expected_spec=list(FEATURE_GROUPS))
+    wrong_order = [("face", 140), ("body", 28), ("gaze", 2), ("headpose", 2), ("speaking", 1)]
+    with pytest.raises(SpecMismatchError, match="in this order"):
+        load_bundle(out, expected_spec=wrong_order)
+    wrong_width = [("body", 28), ("face", 139), ("gaze", 2), ("headpose", 2), ("speaking", 1)]
+    with pytest.raises(SpecMismatchError, match="'face' is 140 wide in the bundle, the caller's is 139"):
+        load_bundle(out, expected_spec=wrong_width)
+    with pytest.raises(SpecMismatchError, match="groups differ"):
+        load_bundle(out, expected_spec=FeatureSpec.from_drop(("speaking",), fps=5.0))
+    with pytest.raises(SpecMismatchError, match="15 fps"):
+        load_bundle(out, expected_spec=FeatureSpec(fps=15.0))
+    pr = Predictor(load_bundle(out))
+    z = np.zeros((2, 30, 173), np.float32)
+    with pytest.raises(ValueError, match=r"\(B, 30, 173\)"):
+        pr.predict_proba(z, z[:, :, :170], z, np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        pr.predict_proba(z, z * np.nan, z, np.zeros((2, 2)))
+
+
+def test_export_chooses_checkpoints_and_refuses_baselines(tiny_data, tmp_path):
+    _, cache = tiny_data
+    run = make_run(tmp_path / "loso", cache, "couplet-tcn", folds=("01", "02"))
+    with pytest.raises(BundleError, match=r"folds \['01', '02'\]: pass --fold SS"):
+        export_bundle(run, tmp_path / "b")
+    with pytest.raises(BundleError, match="no checkpoint for fold '07'"):
+        export_bundle(run, tmp_path / "b", fold="07")
+    out = export_bundle(run, tmp_path / "b", fold="02")
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["training"]["fold"] == "02" and m["training"]["mode"] == "loso" and m["scaler"]["applied"] is True
+    b = load_bundle(out)
+    assert b.scaler_hi.shape == (3, 173) and (b.scaler_hi >= b.scaler_lo).all() and (b.scaler_hi > b.scaler_lo).any()
+    (tmp_path / "svm").mkdir()
+    (tmp_path / "svm" / "config.json").write_text(json.dumps({"model": "svm", "model_config": None}))
+    with pytest.raises(BundleError, match="not a neural model"):
+        export_bundle(tmp_path / "svm", tmp_path / "b2")
+    with pytest.raises(BundleError, match="not a run directory"):
+        export_bundle(tmp_path / "nothing", tmp_path / "b3")
+
+
+def test_clean_frames_equals_clean_features():
+    rng = np.random.default_rng(5)
+    f = rng.normal(100, 30, size=(3, 80, 173)).astype(np.float32)
+    f[0, 10:15, 168:170] = np.nan        # RT-GENE gap inside
+    f[1, :4, 170:172] = np.nan           # gap at the start (edge hold)
+    f[2, 70:, 168] = np.nan              # gap at the end
+    f[2, :, 171] = np.nan                # never any head pose value -> 0
+    f[1, 20:25, :168] = np.nan           # OpenPose miss -> 0
+    f[0, 30:40, 172] = np.nan            # missing speaking -> 0
+    got = clean_frames(f, FEATURE_GROUPS)
+    np.testing.assert_array_equal(got, clean_features(f))
+    assert not np.isnan(got).any() and np.isnan(f).any()  # input untouched
+    # a kept subset of groups is cleaned the same as the full frame's columns
+    sub = [("gaze", 2), ("headpose", 2), ("speaking", 1)]
+    np.testing.assert_array_equal(clean_frames(f[..., 168:], sub), clean_features(f)[..., 168:])
+    with pytest.raises(ValueError, match="173"):
+        clean_frames(f[..., :100], FEATURE_GROUPS)
+
+
+# ------------------------------------------------------------------------------------------- replay
+
+
+def test_replay_tiny_session(bundle_couplet, tiny_data, tmp_path):
+    from sonnet_jax.data.session import load_events
+    from sonnet_jax.replay import POLICIES, format_summary, replay
+
+    out, _ = bundle_couplet
+    sess, _ = tiny_data
+    png = tmp_path / "timeline.png"
+    s = replay(out, sess, "02", tolerance_s=2.0, plot=png)
+    assert set(s["per_diner"]) == {"02_1", "02_2", "02_3"} and s["policies"] == list(POLICIES)
+    for p in POLICIES:
+        m = s["overall"][p]
+        for k in ("served_within_tol", "feeds_too_early", "mean_delay_s", "n_feeds", "n_bites", "feeds_late"):
+            assert k in m
+        assert m["feeds_on_time"] + m["feeds_too_early"] + m["feeds_late"] == m["n_feeds"]
+    ev = load_events(sess)
+    n_real = sum(((ev["diner"] == d) & (ev["tier"] == "food_lifted")).sum() for d in s["per_diner"])
+    assert 0 < s["overall"]["learned"]["n_bites"] <= n_real
+    # always-feed feeds at every 3 s tick: every bite is within 2 s (> half a tick) of a feed
+    assert s["overall"]["always-feed"]["served_within_tol"] == 1.0
+    tl = s["timelines"]["02_1"]
+    assert np.allclose(np.diff(tl["ticks"]), 3.0) and tl["ticks"][0] == pytest.approx(6.0)
+    assert len(tl["feeds"]["always-feed"]) == len(tl["ticks"])
+    fixed = np.asarray(tl["feeds"]["fixed-interval"])
+    assert fixed.size >= 1 and fixed[0] == pytest.approx(45.0) and np.all(np.diff(fixed) >= 44.5)
+    # the learned policy's bite features come from its own feeds, times the bundle's 1/5
+    feeds = np.asarray(tl["feeds"]["learned"])
+    for t, (tslb, n) in zip(tl["ticks"], tl["model_bite"]):
+        k = int((feeds < t - 1e-6).sum())
+        last = feeds[k - 1] if k else 0.0
+        assert n == k and tslb == pytest.approx((t - last) * 0.2, abs=1e-4)
+    assert s["tslb_factor"] == pytest.approx(0.2) and s["bite_source"] == "policy"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert "fixed-interval" in format_summary(s)
+    # real-bite features: human speed (factor 1) and the diner's own food_lifted count
+    r = replay(out, sess, "02", target=1, tolerance_s=2.0, bite_source="real")
+    assert list(r["per_diner"]) == ["02_1"] and r["tslb_factor"] == 1.0
+    bites = np.asarray(r["timelines"]["02_1"]["bites"])
+    for t, (_, n) in zip(r["timelines"]["02_1"]["ticks"], r["timelines"]["02_1"]["model_bite"]):
+        assert n == (bites < t - 1e-6).sum()
+    with pytest.raises(ValueError, match="not in session"):
+        replay(out, sess, "02", target="03_1")
+
+
+def test_score_feeds_by_hand():
+    from sonnet_jax.replay import score_feeds
+    bites = [10.0, 30.0, 60.0]
+    m = score_feeds([9.0, 20.0, 33.5, 70.0], bites, 2.0, 0.0, 80.0)
+    assert m["n_bites"] == 3 and m["n_feeds"] == 4
+    assert m["served_within_tol"] == pytest.approx(1 / 3)         # only 10.0 (fed at 9.0)
+    assert (m["feeds_on_time"], m["feeds_too_early"], m["feeds_late"]) == (1, 0, 3)
+    # delays: 10 -> 9 (-1), 30 -> 33.5 (3.5), 60 -> 70 (10)
+    assert m["mean_delay_s"] == pytest.approx((-1 + 3.5 + 10) / 3) and m["unserved"] == 0
+    m = score_feeds([25.0], bites, 2.0, 0.0, 80.0)
+    assert m["feeds_too_early"] == 1 and m["unserved"] == 2       # nothing after 30 - 2: 30 and 60 unserved
+    assert m["mean_delay_s"] == pytest.approx(15.0) and m["served_within_tol"] == 0.0

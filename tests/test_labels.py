@@ -1,0 +1,39 @@
+import pandas as pd
+import pytest
+
+from sonnet_jax.data.labels import derive_labels, read_label_table, write_label_table
+from sonnet_jax.data.session import DataError
+
+
+def _events(lifts):
+    return pd.DataFrame([("01", d, "food_lifted", int(t * 1000), int(t * 1000) + 400, "fork")
+                         for d, ts in lifts.items() for t in ts],
+                        columns=["session", "diner", "tier", "start_ms", "end_ms", "value"])
+
+
+def test_positive_and_negative_windows():
+    # gaps: 20 s -> one negative (starts 6 s after, ends 8 s before the next); 15 s -> none (too short)
+    lab = derive_labels(_events({"01_1": [10.0, 30.0, 45.0], "01_2": [3.0, 40.0]}))
+    got = {(r.Name, r._4, r.label) for r in lab.itertuples()}
+    assert ("01_1", 300 - 180, 1) in got and ("01_1", 900 - 180, 1) in got and ("01_1", 1350 - 180, 1) in got
+    assert ("01_1", 300 + 180, 0) in got
+    assert [r for r in got if r[0] == "01_1" and r[2] == 0] == [("01_1", 480, 0)]
+    # 01_2: the lift at 3 s has no full window before it (start frame < 0): dropped; 37 s gap -> one negative
+    assert {r for r in got if r[0] == "01_2"} == {("01_2", 1200 - 180, 1), ("01_2", 90 + 180, 0)}
+    every = derive_labels(_events({"01_2": [3.0, 40.0]}), negatives_per_gap="all")
+    assert sorted(every.loc[every.label == 0, "Start Frame"]) == [270, 450, 630, 810]
+
+
+def test_windows_past_the_recording_are_dropped():
+    lab = derive_labels(_events({"01_1": [10.0, 40.0]}), n_frames={"01": 1000})
+    assert (lab["Start Frame"] + 180 <= 1000).all() and len(lab) == 2
+    with pytest.raises(DataError, match="without features"):
+        derive_labels(_events({"01_1": [10.0]}), n_frames={"02": 1000})
+
+
+def test_label_table_round_trip_keeps_string_ids(tmp_path):
+    lab = derive_labels(_events({"01_1": [10.0, 40.0]}))
+    write_label_table(lab, tmp_path / "l.csv")
+    back = read_label_table(tmp_path / "l.csv")
+    assert back["Session Number"].tolist() == ["01"] * len(lab)
+    pd.testing.assert_frame_equal(back, lab.reset_index(drop=True))
