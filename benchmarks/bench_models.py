@@ -89,6 +89,17 @@ def _mem_gb(compiled) -> float:
         return float("nan")
 
 
+def available_gb() -> float:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 2 ** 20
+    except OSError:
+        pass
+    return float("inf")
+
+
 def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
     """Time `steps` compiled training steps (after AOT compile + one untimed step). folds: vmapped folds."""
     model = get_model(name)
@@ -110,6 +121,10 @@ def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
     compiled = jax.jit(fn, donate_argnums=(0, 1, 2)).lower(v["params"], v["batch_stats"], opt_state, batch, y,
                                                            rngs).compile()
     t_compile = time.perf_counter() - t0
+    need, avail = _mem_gb(compiled), available_gb()
+    if need > 0.9 * avail:
+        return {"error": f"skipped: XLA needs {need:.1f} GB, {avail:.1f} GB available",
+                "mem_gb": need, "gflop_per_step": _flops(compiled) / 1e9}
     p, s, o = v["params"], v["batch_stats"], opt_state
     times = []
     for _ in range(max(steps, 1)):  # compiled ahead of time: every step is timed
@@ -248,7 +263,8 @@ def report(res) -> str:
             flop = next((r["gflop_per_step"] for r in rows if r["impl"] == "lax"), float("nan"))
             for r in rows:
                 if "s_per_step" not in r:
-                    lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | |")
+                    lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | "
+                                 f"{r.get('mem_gb', float('nan')):.1f} |")
                     continue
                 g = r.get("gflop_per_step", flop)
                 gps = g / r["s_per_step"]
@@ -264,6 +280,9 @@ def report(res) -> str:
             rows = [r for r in res["folds"] if r["setting"] == setting]
             seq = next(r for r in rows if "sequential" in r["mode"])
             for r in rows:
+                if "s_per_step" not in r:
+                    lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['error']} | | | |")
+                    continue
                 lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['s_per_step']:.3f} | "
                              f"{r['windows_per_s']:.1f} | {r['windows_per_s'] / seq['windows_per_s']:.2f}x | "
                              f"{r['gflops']:.1f} |")

@@ -75,6 +75,29 @@ def cmd_train_deploy(a) -> int:
     return 0
 
 
+def cmd_export(a) -> int:
+    from sonnet_jax.export import export_bundle
+    out = export_bundle(a.run, a.out, fold=a.fold)
+    m = json.loads((Path(out) / "manifest.json").read_text())
+    print(f"wrote bundle {out}: {m['model']['name']} ({m['training']['checkpoint']}), "
+          f"{m['inputs']['window_frames']} frames at {m['inputs']['fps']:g} fps x {m['inputs']['width']} features "
+          f"per diner, threshold {m['decision']['threshold']:g}, "
+          f"time-since-last-bite factor {m['robot']['time_since_last_bite_factor']:g}")
+    return 0
+
+
+def cmd_replay(a) -> int:
+    from sonnet_jax.replay import format_summary, replay, summary_json
+    s = replay(a.bundle, a.sessions, list(_csv_list(a.session)), target=a.target, tolerance_s=a.tolerance,
+               bite_source=a.bite_source, tslb_factor=a.tslb_factor, interval_s=a.interval, plot=a.plot,
+               plot_diner=a.plot_diner)
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(summary_json(s))
+    print(format_summary(s))
+    return 0
+
+
 def cmd_sweep(a) -> int:
     from sonnet_jax.sweep import run_sweep
     from sonnet_jax.sweep_report import report_sweep
@@ -181,6 +204,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_train_deploy)
+
+    s = sub.add_parser("export", help="write a deployment bundle (safetensors weights + checksummed manifest) from a run")
+    s.add_argument("run", help="run directory (train-deploy; or loso with --fold)")
+    s.add_argument("--out", required=True, help="bundle directory to write")
+    s.add_argument("--fold", help="LOSO fold (test session id, e.g. 07) to export (default: train-deploy's 'all')")
+    s.set_defaults(fn=cmd_export)
+
+    s = sub.add_parser("replay", help="replay held-out sessions through the learned, fixed-interval and always-feed policies")
+    s.add_argument("bundle", help="bundle directory (sonnet-jax export)")
+    s.add_argument("--sessions", required=True, help="sessions directory (synth/import)")
+    s.add_argument("--session", required=True, help="session id(s) to replay, comma-separated (e.g. 07 or 01,02)")
+    s.add_argument("--target", help="one target diner: position 1-3 or an id like 07_2 (default: all three)")
+    s.add_argument("--tolerance", type=float, default=3.0, help="seconds a feed may be off a real bite (default 3)")
+    s.add_argument("--bite-source", choices=("policy", "real"), default="policy",
+                   help="bite features from the policy's own feeds (the robot; default) or the diner's real bites")
+    s.add_argument("--tslb-factor", type=float,
+                   help="time-since-last-bite factor (default: the bundle's 1/5 with policy bites, 1 with real bites)")
+    s.add_argument("--interval", type=float, default=44.5, help="fixed-interval policy period in s (default 44.5)")
+    s.add_argument("--plot", help="write the timeline plot (PNG) of one diner here")
+    s.add_argument("--plot-diner", help="diner of the plot (default: the first replayed)")
+    s.add_argument("--json", help="also write the summary JSON here")
+    s.set_defaults(fn=cmd_replay)
 
     s = sub.add_parser("sweep", help="a grid of LOSO runs from a TOML file (resumable; local or Ray)")
     s.add_argument("config", help="sweep file, e.g. sweeps/gamma_lr.toml")

@@ -21,7 +21,7 @@ def tiny(tmp_path_factory):
 
 
 def test_every_subcommand_has_help():
-    for cmd in ("synth", "import", "windows", "loso", "report", "models", "demo", "sweep", "train-deploy"):
+    for cmd in ("synth", "import", "windows", "loso", "report", "models", "demo", "sweep", "train-deploy", "export", "replay"):
         r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", cmd, "--help"], capture_output=True, text=True)
         assert r.returncode == 0 and "usage" in r.stdout, cmd
 

@@ -66,7 +66,7 @@ def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",),
             q["scale"] = (1 + 0.2 * rng.standard_normal(q["scale"].shape)).astype(np.float32)
             q["bias"] = (0.1 * rng.standard_normal(q["bias"].shape)).astype(np.float32)
     # shrink the output layer so that probabilities are not all saturated (a meaningful parity check)
-    params["out"]["kernel"] = params["out"]["kernel"] * np.float32(0.05)
+    params["out"]["kernel"] = params["out"]["kernel"] * np.float32(0.3)
     params["out"]["bias"] = np.asarray(params["out"]["bias"] + np.float32(0.1), np.float32)
     variables = {"params": params, "batch_stats": jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32),
                                                                          v["batch_stats"])}
@@ -348,3 +348,17 @@ def test_score_feeds_by_hand():
     m = score_feeds([25.0], bites, 2.0, 0.0, 80.0)
     assert m["feeds_too_early"] == 1 and m["unserved"] == 2       # nothing after 30 - 2: 30 and 60 unserved
     assert m["mean_delay_s"] == pytest.approx(15.0) and m["served_within_tol"] == 0.0
+
+
+def test_replay_other_frame_rate_and_no_speaking(bundle_couplet, sessions_dir, tmp_path):
+    """A hand-made sessions dir at 10 fps (resampled to the bundle's 5 fps); session 03 has no speaking."""
+    from sonnet_jax.replay import replay, summary_json
+    out, _ = bundle_couplet
+    root, _, _ = sessions_dir
+    s = replay(out, root, ["01", "03"], tolerance_s=1.5)
+    assert len(s["per_diner"]) == 6 and any("03 has no speaking" in n for n in s["notes"])
+    tl = s["timelines"]["03_2"]
+    assert np.allclose(np.diff(tl["ticks"]), 3.0) and max(tl["missing"]) == 0.0  # 10 fps covers every 5 fps sample
+    assert json.loads(summary_json(s))["overall"]["learned"]["n_bites"] > 0
+    with pytest.raises(ValueError, match="plot_diner"):
+        replay(out, root, "01", plot=tmp_path / "x.png", plot_diner="02_1")

@@ -12,14 +12,19 @@ the matmul instead of a feature group.
 
 Implementations (``impl``):
 
-- ``"lax"``: ``lax.conv_general_dilated`` (the oracle; the default on GPU/TPU).
+- ``"lax"``: ``lax.conv_general_dilated`` (the oracle; the default on GPU/TPU). Under vmap over
+  per-fold weights it becomes a grouped conv (slow on CPU).
+- ``"lax_loop"``: the same dense ``lax.conv`` with a custom vmap rule (``jax.custom_batching``) and
+  a custom VJP: under vmap with per-fold weights it runs one dense conv per fold (unrolled, the
+  fold count is static); with shared weights the fold axis merges into the conv batch. Without
+  vmap it is exactly "lax".
 - ``"im2col"``: patches from kh*kw shifted strided slices concatenated on the channel axis, then one
   matmul with the ``(kh*kw*Cin, Cout)`` kernel.  The patches are recomputed in the backward pass
   (``jax.checkpoint``) instead of being kept for it: at paper size one layer's patches are
   ~4.6 GB.
 - ``"shift"``: kh*kw shifted matmuls ``x[i::s, j::s] @ K[i, j]`` accumulated (no patch matrix at
   all; smaller inner dimension per matmul), also rematerialised in the backward pass.
-- ``"auto"``: per backend: CPU -> :data:`CPU_DEFAULT` (fastest measured, see benchmarks), else lax.
+- ``"auto"``: per backend: CPU -> :data:`CPU_DEFAULT` (fastest measured, see docs/models.md), else lax.
 """
 from __future__ import annotations
 
@@ -30,8 +35,9 @@ import jax.numpy as jnp
 from jax import lax
 
 IMPLS = ("lax", "lax_loop", "im2col", "shift")
-# Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md).
-CPU_DEFAULT = "im2col"
+# Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): XLA's dense CPU
+# conv beats im2col ~2x per fold here and needs far less memory; lax_loop keeps it dense under vmap.
+CPU_DEFAULT = "lax_loop"
 
 
 def resolve_impl(impl: str) -> str:
