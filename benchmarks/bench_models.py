@@ -165,7 +165,13 @@ def bench_sequential_folds(name, cfg, spec, B, steps, folds, seed=0):
             "gflop_per_step": folds * _flops(compiled) / 1e9, "gflops": folds * _flops(compiled) / 1e9 / dt}
 
 
-def bench_keras_step(cfg, spec, B, steps, seed=0):
+KERAS_MEM_FACTOR = 1.6  # Keras/TF peak vs XLA's planned JAX step (B=128, w=2: JAX 15.2 GB, Keras OOM at 24 GB)
+
+
+def bench_keras_step(cfg, spec, B, steps, seed=0, jax_mem_gb=None):
+    if jax_mem_gb is not None and KERAS_MEM_FACTOR * jax_mem_gb > 0.9 * available_gb():
+        return {"error": f"skipped: Keras would need about {KERAS_MEM_FACTOR * jax_mem_gb:.0f} GB, "
+                         f"{available_gb():.1f} GB available (try --batch 32)"}
     try:
         from benchmarks import keras_ref
         import keras
@@ -215,13 +221,15 @@ def main(argv=None):
     if not a.no_paper:
         for w in [float(x) for x in a.w.split(",") if x]:
             cfg = model_preset(name, "paper", w=w)
+            mem = None
             for impl in a.impls.split(","):
                 r = bench_jax_step(name, replace(cfg, conv_impl=impl), paper_spec, a.batch, a.steps)
                 r.update(framework="jax", impl=impl, w=w)
+                mem = r.get("mem_gb") if mem is None else min(mem, r.get("mem_gb", mem))
                 res["paper"].append(r)
                 print(r, flush=True)
             if not a.no_keras:
-                r = bench_keras_step(cfg, paper_spec, a.batch, a.steps)
+                r = bench_keras_step(cfg, paper_spec, a.batch, a.steps, jax_mem_gb=mem)
                 r.update(framework="keras3-tf", impl="keras", w=w)
                 res["paper"].append(r)
                 print(r, flush=True)

@@ -25,6 +25,7 @@ DROPPABLE = {
     "gaze": ("gaze", "headpose"),
     "body_face": ("body", "face"),
     "bite": (),  # removes the bite vector, not a frame group
+    "face": ("face",),  # not a paper ablation: the quick preset leaves the 140 face columns out for speed
 }
 
 SOURCE_FPS = 30.0

@@ -159,7 +159,7 @@ class SynthConfig:
 
 PRESETS: dict[str, dict] = {
     "tiny": {"sessions": 4, "fps": 15.0, "duration_scale": 1.5 / 37.0},
-    "quick": {"sessions": 30, "fps": 15.0, "duration_scale": 2.75 / 37.0},
+    "quick": {"sessions": 30, "fps": 15.0, "duration_scale": 1.75 / 37.0},
     "hhcd": {},
 }
 

@@ -112,7 +112,7 @@ def source_key(source: Path, fps: float, groups: tuple[str, ...]) -> dict:
 
 def default_cache_dir(source: Path, fps: float, groups: tuple[str, ...], root: Path = Path("data_cache")) -> Path:
     k = source_key(source, fps, groups)["key"][:12]
-    return root / f"windows-{Path(source).name}-{int(fps)}fps-{k}"
+    return root / f"windows-{Path(source).name}-{fps:g}fps-{k}"
 
 
 def build_windows(source: str | os.PathLike, out: str | os.PathLike | None = None, *, fps: float = 15.0,

@@ -42,16 +42,27 @@ class TrainConfig:
         return dataclasses.replace(self, **kw)
 
 
-# Data-side preset: frame rate of the window cache (T = 6 s * fps) and the synthetic generator preset.
+# Data-side preset: frame rate of the window cache (T = 6 s * fps), the synthetic generator preset,
+# and feature groups the preset leaves out. XLA's CPU convolutions cost about the same for 1-16
+# channels and scale with the T x F map, so the small presets shrink the map, not the filters:
+# 15 frames (2.5 fps) and no face keypoints (33 of 173 columns) make the quick SoNNET ~9x cheaper
+# per window than 30 frames x 173 columns (docs/models.md). The paper preset uses everything.
 DATA_PRESETS = {
-    "tiny": {"fps": 5.0, "synth": "tiny"},
-    "quick": {"fps": 5.0, "synth": "quick"},
-    "paper": {"fps": 15.0, "synth": "hhcd"},
+    "tiny": {"fps": 2.5, "synth": "tiny", "drop": ("face",)},
+    "quick": {"fps": 2.5, "synth": "quick", "drop": ("face",)},
+    "paper": {"fps": 15.0, "synth": "hhcd", "drop": ()},
 }
+
+
+def preset_drop(preset: str, drop=()) -> tuple[str, ...]:
+    """The user's dropped groups plus the preset's own (sorted, unique)."""
+    if preset not in DATA_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {list(DATA_PRESETS)}")
+    return tuple(sorted(set(drop) | set(DATA_PRESETS[preset]["drop"])))
 
 TRAIN_PRESETS = {
     "tiny": TrainConfig(batch_size=16, max_epochs=3, patience=2, eval_batch=64),
-    "quick": TrainConfig(lr=1e-3, batch_size=32, max_epochs=30, patience=5, eval_batch=256),
+    "quick": TrainConfig(lr=1e-3, batch_size=32, max_epochs=12, patience=3, eval_batch=256),
     "paper": TrainConfig(lr=1e-4, batch_size=128, max_epochs=200, patience=10, eval_batch=256),
 }
 

@@ -215,7 +215,8 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
     manifest = json.loads((Path(cache) / "manifest.json").read_text()) if (Path(cache) / "manifest.json").exists() else None
     if manifest is None:
         load_windows(cache)  # raises the clear error
-    spec = FeatureSpec.from_drop(tuple(drop), fps=float(manifest["fps"]))
+    from sonnet_jax.train.config import preset_drop
+    spec = FeatureSpec.from_drop(preset_drop(preset, drop), fps=float(manifest["fps"]))
     windows, spec = load_windows(cache, spec, exclude_sessions=tuple(exclude_sessions))
     tcfg = train_preset(preset, lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
                         val_split=val_split, max_epochs=max_epochs, patience=patience)
@@ -340,8 +341,9 @@ def run_deploy(cache: str | os.PathLike, out: str | os.PathLike, *, model: str =
     from sonnet_jax.models.registry import get_model, model_preset
     from sonnet_jax.train.loso import Engine, Progress, train_folds, uses_scaling
 
+    from sonnet_jax.train.config import preset_drop
     w0, _ = load_windows(cache)
-    spec = FeatureSpec.from_drop(tuple(drop), fps=float(w0.manifest["fps"]))
+    spec = FeatureSpec.from_drop(preset_drop(preset, drop), fps=float(w0.manifest["fps"]))
     windows, spec = load_windows(cache, spec)
     tcfg = train_preset(preset, lr=lr, seed=seed, max_epochs=max_epochs, patience=patience, strategy="sequential")
     mcfg = model_preset(model, preset, **({"gamma": gamma} if gamma is not None else {}))

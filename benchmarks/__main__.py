@@ -1,0 +1,34 @@
+"""python -m benchmarks run --size ci|full [--out-dir benchmarks] [--budget-s S] [--no-keras] [--no-demo]
+python -m benchmarks gpu [--precision ...]      (the GPU epoch; see benchmarks/gpu.sh)"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "gpu":
+        from benchmarks import bench_gpu
+        return bench_gpu.main(argv[1:])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description="sonnet-jax benchmark suite")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run the suite, write report.md and report.json")
+    r.add_argument("--size", default="ci", choices=("ci", "full"))
+    r.add_argument("--out-dir", default=os.path.dirname(os.path.abspath(__file__)),
+                   help="where report.md and report.json go (default: benchmarks/)")
+    r.add_argument("--budget-s", type=float, default=None,
+                   help="skip the remaining cases once this many seconds are spent (ci default 330)")
+    r.add_argument("--no-keras", action="store_true", help="skip the Keras/TensorFlow reference")
+    r.add_argument("--no-demo", action="store_true", help="skip the end-to-end demo")
+    sub.add_parser("gpu", help="paper-size 30-fold epoch on one GPU (python -m benchmarks gpu --help)")
+    a = ap.parse_args(argv)
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from benchmarks.suite import run_suite
+    run_suite(a.size, a.out_dir, budget_s=a.budget_s, keras=not a.no_keras, demo=not a.no_demo)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,824 @@
+"""The benchmark suite: how fast a LOSO sweep trains, against the sequential strategy, Keras and the roofline.
+
+    python -m benchmarks run --size ci      # a few minutes on 2 cores (CI)
+    python -m benchmarks run --size full    # the complete set (a bigger box, or patience)
+
+Writes ``benchmarks/report.md`` and ``benchmarks/report.json`` (the same figures). Every figure
+is measured in this process, in this run; none is pasted from elsewhere. Each timing is the
+median of repeated calls after a warm-up call.
+
+Sections
+- ``roofline``: fp32 2048 x 2048 matmul GFLOP/s of this machine (benchmarks/bench_models.py).
+- ``loso``: one LOSO epoch call (``Engine.run_epoch``: a jitted ``lax.scan`` over S steps for K
+  fold slots) on synthetic random windows of the right shape, per neural model, for the
+  vmapped strategy at several K and for the sequential strategy (one fold's epoch; K folds
+  take K such calls, so its fold-windows/s does not depend on K). Records compile seconds,
+  XLA's planned temp bytes of the epoch program, the process peak RSS during the case, and
+  GFLOP/s from XLA's cost analysis (see ``_flops_per_step``).
+- ``keras``: the same architecture in Keras 3 on TensorFlow (benchmarks/keras_ref.py), one
+  fold's epoch with ``model.fit`` as the reference trained (folds one after another). Optional:
+  skipped, and said so in the report, when Keras/TensorFlow/keras-tcn are not installed.
+- ``demo``: end-to-end wall time of the demo (``sonnet_jax.demo.run_demo``): the tiny preset at
+  ``--size ci`` (labelled as such), the quick preset at ``--size full``.
+
+A time budget (``--budget-s``) guards CI: once it is spent the remaining cases are skipped and
+listed as skipped (slowness never fails the run; only a crash does).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+NEURAL = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
+DEMO_MODELS = ("always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonnet", "couplet-sonnet")  # the CLI's
+
+# shapes: model preset, frames per second of the window (T = 6 s * fps), batch size
+SHAPES = {
+    "quick": {"preset": "quick", "fps": 5.0, "batch": 32, "windows": 1024},
+    "paper": {"preset": "paper", "fps": 15.0, "batch": 128, "windows": 768},
+}
+
+
+@dataclass(frozen=True)
+class Case:
+    model: str
+    shapes: str      # key of SHAPES
+    strategy: str    # "vmap" | "sequential"
+    folds: int       # K fold slots in one call (sequential: 1)
+    steps: int       # S optimizer steps per epoch call
+    reps: int        # timed calls after the warm-up call
+    compile_only: bool = False  # compile, memory and flops only (too slow to run at this size)
+    driver: str = "scan"         # "scan": Engine.run_epoch (the trainer); "loop": the same jitted step called S times
+
+    @property
+    def label(self) -> str:
+        k = f"K={self.folds}" if self.strategy == "vmap" else "1 fold"
+        d = ", step loop" if self.driver == "loop" else ""
+        return f"{self.model} {self.shapes} {self.strategy} {k}{d}" + (" (compile only)" if self.compile_only else "")
+
+
+@dataclass(frozen=True)
+class KerasCase:
+    model: str
+    shapes: str
+    steps: int
+    reps: int
+
+
+def _loso_cases(models, shapes, ks, steps, reps):
+    out = []
+    for m in models:
+        out.append(Case(m, shapes, "sequential", 1, steps, reps))
+        out += [Case(m, shapes, "vmap", k, steps, reps) for k in ks]
+    return out
+
+
+def size_plan(size: str) -> dict:
+    """The cases of a suite size, in the order they run (most important first)."""
+    if size == "ci":
+        # 2-core box: compile dominates and a loaded box makes the lax.scan epochs far slower, so: few
+        # steps, the K curve for the cheap model only, each expensive case after the cheap ones (the
+        # time budget skips from the end), paper shapes for the TCN (one step), and a compile-only look
+        # (memory, flops) at the paper-size SoNNET, one step of which takes minutes here
+        q = lambda m, st, k, d="scan", reps=3: Case(m, "quick", st, k, 2, reps, driver=d)  # noqa: E731
+        order = [q("triplet-tcn", "sequential", 1), q("triplet-tcn", "sequential", 1, "loop"),
+                 q("triplet-tcn", "vmap", 1), q("triplet-tcn", "vmap", 4), q("triplet-tcn", "vmap", 8),
+                 q("triplet-tcn", "vmap", 8, "loop"),
+                 KerasCase("triplet-tcn", "quick", 8, 3),
+                 q("triplet-sonnet", "sequential", 1, "loop"), KerasCase("triplet-sonnet", "quick", 4, 3),
+                 ("demo", "tiny", ("always-feed", "svm", "triplet-tcn", "triplet-sonnet")),
+                 Case("triplet-tcn", "paper", "sequential", 1, 1, 2, driver="loop"),
+                 KerasCase("triplet-tcn", "paper", 2, 2),
+                 Case("triplet-tcn", "paper", "sequential", 1, 1, 1),
+                 q("couplet-tcn", "sequential", 1), q("couplet-tcn", "vmap", 8),
+                 q("triplet-sonnet", "sequential", 1, reps=2), q("triplet-sonnet", "vmap", 8, reps=2),
+                 q("couplet-sonnet", "sequential", 1, reps=2),
+                 Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True)]
+        return {"order": order, "budget_s": 330.0}
+    if size == "full":
+        order = []
+        for m in NEURAL:
+            order += _loso_cases((m,), "quick", (1, 4, 8, 30), 8, 3)
+            order += [Case(m, "quick", st, k, 8, 3, driver="loop") for st, k in (("sequential", 1), ("vmap", 8))]
+            order.append(KerasCase(m, "quick", 16, 3))
+        order.append(("demo", "quick", DEMO_MODELS))
+        for m in ("triplet-tcn", "couplet-tcn"):
+            order += _loso_cases((m,), "paper", (1, 4, 8, 30), 2, 2)
+            order += [Case(m, "paper", "sequential", 1, 2, 2, driver="loop"), KerasCase(m, "paper", 4, 2)]
+        for m in ("triplet-sonnet", "couplet-sonnet"):
+            order += _loso_cases((m,), "paper", (1, 4, 8, 30), 1, 1)
+            order += [Case(m, "paper", "sequential", 1, 1, 1, driver="loop"), KerasCase(m, "paper", 1, 1)]
+        return {"order": order, "budget_s": 6 * 3600.0}
+    raise ValueError(f"unknown size {size!r}; choose ci or full")
+
+
+# ------------------------------------------------------------------------------ machine helpers
+
+def available_bytes() -> float:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return float("inf")
+
+
+def reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS counter of this process (Linux: clear_refs 5); False if unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_bytes() -> float:
+    """VmHWM (peak resident set since the last reset) or, without /proc, ru_maxrss (since start)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return float(r if sys.platform == "darwin" else r * 1024)
+
+
+def machine_info() -> dict:
+    import jax
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        n_aff = len(os.sched_getaffinity(0))
+    except AttributeError:
+        n_aff = os.cpu_count()
+    return {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(), "cpus_usable": n_aff,
+            "python": sys.version.split()[0], "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()], "mem_total_gib": _mem_total_gib(),
+            "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def _mem_total_gib() -> float:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        return float("nan")
+
+
+# ------------------------------------------------------------------------------ JAX LOSO epochs
+
+class _Data:
+    """Synthetic random windows of one shape, shared by every case of that shape."""
+
+    def __init__(self, shapes: str, seed: int = 0):
+        from sonnet_jax.spec import FeatureSpec
+        s = SHAPES[shapes]
+        self.spec = FeatureSpec(fps=s["fps"])
+        self.batch = s["batch"]
+        n = s["windows"]
+        rng = np.random.default_rng(seed)
+        self.x = rng.normal(size=(n, 3, self.spec.frames, self.spec.width)).astype(np.float32)
+        self.bite = rng.uniform(0, 3, size=(n, 2)).astype(np.float32)
+        self.y = (rng.uniform(size=n) < 0.4).astype(np.int32)
+        self.rng = rng
+
+
+def _epoch_compiled(engine):
+    return next(v for k, v in engine._cache.items() if k[0] == "epoch")  # noqa: SLF001 (benchmark introspection)
+
+
+def _flops_per_step(compiled) -> float:
+    """XLA cost-analysis flops of one epoch program. XLA's HLO cost analysis counts a while loop's
+    body once (it does not multiply by the trip count; checked: S = 4 and S = 8 report the same
+    count), so for the lax.scan epoch this is the flops of one step of all K slots."""
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else None
+    return float(ca.get("flops", float("nan"))) if ca else float("nan")
+
+
+def make_engine(case: Case, data: _Data):
+    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.train.config import train_preset
+    from sonnet_jax.train.loso import Engine, uses_scaling
+
+    preset = SHAPES[case.shapes]["preset"]
+    mcfg = model_preset(case.model, preset)
+    tcfg = train_preset(preset, strategy=case.strategy, batch_size=data.batch)
+    return Engine(get_model(case.model), mcfg, data.spec, tcfg, data.x, data.bite, data.y,
+                  scale=uses_scaling(case.model, tcfg)), mcfg
+
+
+def _reps(case_reps: int, t_warm: float, deadline: float | None) -> int:
+    """Timed calls after the warm-up: as planned, but no more than the time budget leaves room for (>= 1)."""
+    if deadline is None:
+        return max(1, case_reps)
+    return max(1, min(case_reps, int((deadline - time.perf_counter()) / max(t_warm, 1e-9))))
+
+
+def _load() -> float | None:
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+
+
+def run_steploop_case(case: Case, data: _Data, deadline: float | None = None) -> dict:
+    """The trainer's own single-fold step (``Engine._train_step``, vmapped over K folds for "vmap"),
+    jitted alone and called S times from Python (state donated), instead of one lax.scan over S."""
+    import jax
+    import jax.numpy as jnp
+
+    tmap = jax.tree_util.tree_map
+    K = case.folds if case.strategy == "vmap" else 1
+    S, B, N = case.steps, data.batch, data.x.shape[0]
+    out = {"case": asdict(case), "label": case.label, "chunk": K, "n_chunks": 1, "batch": B,
+           "frames": data.spec.frames, "features": data.spec.width}
+    reset_peak_rss()
+    rss0 = peak_rss_bytes()
+    engine, _ = make_engine(case, data)
+
+    def one(st, sc, x, bite, y, ib, key):
+        return engine._train_step(st, sc, x[ib], bite[ib], y[ib].astype(jnp.float32), key)  # noqa: SLF001
+
+    fn = jax.vmap(one, in_axes=(0, 0, None, None, None, 0, 0)) if case.strategy == "vmap" else one
+    init = [engine.init_fold(f) for f in range(K)]
+    F = data.spec.width
+    if case.strategy == "vmap":
+        st = tmap(lambda *a: jnp.stack(a), *init)
+        sc = (jnp.zeros((K, 3, F), jnp.float32), jnp.ones((K, 3, F), jnp.float32))
+        keys = jax.random.split(jax.random.PRNGKey(0), K)
+        idx = data.rng.integers(0, N, size=(S, K, B)).astype(np.int32)
+    else:
+        st = tmap(jnp.asarray, init[0])
+        sc = (jnp.zeros((3, F), jnp.float32), jnp.ones((3, F), jnp.float32))
+        keys = jax.random.PRNGKey(0)
+        idx = data.rng.integers(0, N, size=(S, B)).astype(np.int32)
+    idx = jnp.asarray(idx)
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, donate_argnums=(0,)).lower(st, sc, engine.x, engine.bite, engine.y, idx[0],
+                                                      keys).compile()
+    out["compile_s"] = time.perf_counter() - t0
+    try:
+        ma = compiled.memory_analysis()
+        state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
+        out["xla_epoch_bytes"] = float(ma.temp_size_in_bytes + 3 * state_bytes)
+    except Exception:  # noqa: BLE001
+        out["xla_epoch_bytes"] = float("nan")
+    out["xla_gflop_per_step"] = _flops_per_step(compiled) / 1e9
+
+    def call(st):
+        t = time.perf_counter()
+        for s in range(S):
+            st, loss = compiled(st, sc, engine.x, engine.bite, engine.y, idx[s], keys)
+        loss = jax.block_until_ready(loss)
+        return time.perf_counter() - t, st, loss
+
+    t_warm, st, loss = call(st)
+    times = []
+    for _ in range(_reps(case.reps, t_warm, deadline)):
+        t, st, loss = call(st)
+        times.append(t)
+    t_call = float(np.median(times))
+    out.update(warmup_s=t_warm, call_s=times, call_median_s=t_call, epoch_s=t_call,
+               fold_windows_per_s=K * S * B / t_call, loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
+               peak_rss_bytes=peak_rss_bytes(), rss_before_bytes=rss0)
+    return out
+
+
+def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = None,
+                   mem_budget: float | None = None, deadline: float | None = None) -> dict:
+    """Compile and time one epoch call of `case` (K folds in chunks that fit memory)."""
+    import jax
+    import jax.numpy as jnp
+
+    if case.driver == "loop":
+        return run_steploop_case(case, data, deadline)
+
+    tmap = jax.tree_util.tree_map
+    K = case.folds if case.strategy == "vmap" else 1
+    S, B, N = case.steps, data.batch, data.x.shape[0]
+    budget = mem_budget if mem_budget is not None else 0.6 * available_bytes()
+    chunk = K
+    if per_fold_bytes and per_fold_bytes * K > budget:
+        chunk = max(1, int(budget // per_fold_bytes))
+    out = {"case": asdict(case), "label": case.label, "chunk": chunk, "n_chunks": math.ceil(K / chunk),
+           "batch": B, "frames": data.spec.frames, "features": data.spec.width}
+    reset_peak_rss()
+    rss0 = peak_rss_bytes()
+    engine, mcfg = make_engine(case, data)
+    from sonnet_jax.models.registry import param_count
+    one = engine.init_fold(0)
+    out["params"] = param_count(one)
+    st = tmap(lambda *a: jnp.stack(a), *[engine.init_fold(f) for f in range(chunk)])
+    F = data.spec.width
+    sc = (jnp.zeros((chunk, 3, F), jnp.float32), jnp.ones((chunk, 3, F), jnp.float32))
+    idx = data.rng.integers(0, N, size=(S, chunk, B)).astype(np.int32)
+    active = np.ones((S, chunk), bool)
+    fold_ids = np.arange(chunk, dtype=np.int32)
+    epochs = np.zeros(chunk, np.int32)
+    # memory analysis compiles the exact program run_epoch uses (same shapes: cached, not recompiled)
+    while True:
+        try:
+            mem = engine.epoch_memory_bytes(chunk, S)
+        except Exception as e:  # noqa: BLE001 - memory analysis is best effort on some backends
+            mem, out["memory_note"] = float("nan"), f"memory analysis failed: {e}"
+            break
+        if mem <= budget or chunk == 1:
+            break
+        chunk = max(1, min(chunk // 2, int(chunk * budget / mem)))  # too big: smaller chunk, recompile
+        out.update(chunk=chunk, n_chunks=math.ceil(K / chunk))
+        st = tmap(lambda a: a[:chunk], st)
+        sc = tuple(a[:chunk] for a in sc)
+        idx, active, fold_ids, epochs = idx[:, :chunk], active[:, :chunk], fold_ids[:chunk], epochs[:chunk]
+    out["compile_s"] = engine.compile_seconds
+    out["xla_epoch_bytes"] = mem  # temp bytes + 3 x the train state (Engine.epoch_memory_bytes)
+    if mem > budget:
+        out["error"] = f"skipped: XLA plans {mem / 2**30:.1f} GiB for one fold, {budget / 2**30:.1f} GiB allowed"
+        return out
+    flops = _flops_per_step(_epoch_compiled(engine))
+    out["xla_gflop_per_step"] = flops / 1e9
+    if case.compile_only:
+        out["peak_rss_bytes"] = peak_rss_bytes()
+        return out
+
+    def call():
+        t = time.perf_counter()
+        _, loss = engine.run_epoch(st, sc, idx, active, fold_ids, epochs)
+        loss = jax.block_until_ready(loss)
+        return time.perf_counter() - t, loss
+
+    t_warm, loss = call()
+    times = [call()[0] for _ in range(_reps(case.reps, t_warm, deadline))]
+    t_call = float(np.median(times))
+    t_epoch = t_call * out["n_chunks"]  # K folds = ceil(K / chunk) calls of the chunk
+    out.update(warmup_s=t_warm, call_s=times, call_median_s=t_call, epoch_s=t_epoch,
+               fold_windows_per_s=K * S * B / t_epoch, loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
+               peak_rss_bytes=peak_rss_bytes(), rss_before_bytes=rss0)
+    del engine, st
+    return out
+
+
+# ------------------------------------------------------------------------------ Keras reference
+
+def keras_status() -> dict:
+    """Which optional Keras parts are importable (without importing TensorFlow twice)."""
+    st = {}
+    for mod in ("tensorflow", "keras", "tcn"):
+        try:
+            m = __import__(mod)
+            st[mod] = getattr(m, "__version__", "installed")
+        except Exception as e:  # noqa: BLE001 - any import failure means "missing"
+            st[mod] = None
+            st[f"{mod}_error"] = f"{type(e).__name__}: {e}"[:200]
+    return st
+
+
+def run_keras_case(kc: KerasCase, data: _Data, deadline: float | None = None) -> dict:
+    """One fold's epoch of S steps with keras `fit` (the reference's way), median of reps after a warm-up fit."""
+    os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+    from benchmarks import keras_ref
+    import keras
+    from sonnet_jax.models.registry import model_preset
+
+    preset = SHAPES[kc.shapes]["preset"]
+    cfg = model_preset(kc.model, preset)
+    triplet = kc.model.startswith("triplet")
+    B, S = data.batch, kc.steps
+    rng = np.random.default_rng(1)
+    idx = rng.integers(0, data.x.shape[0], size=S * B)
+    xb = data.x[idx]
+    batch = {"target": xb[:, 0], "left": xb[:, 1], "right": xb[:, 2], "bite": data.bite[idx]}
+    y = data.y[idx].astype(np.float32)[:, None]
+    reset_peak_rss()
+    t0 = time.perf_counter()
+    if "sonnet" in kc.model:
+        model = keras_ref.build_keras_sonnet(cfg, data.spec, triplet=triplet)
+        xs = keras_ref.sonnet_inputs(batch, triplet=triplet, use_bite=data.spec.use_bite)
+    else:
+        model = keras_ref.build_keras_tcn(cfg, data.spec, triplet=triplet)
+        xs = keras_ref.tcn_inputs(batch, triplet=triplet, use_bite=data.spec.use_bite)
+    # the reference's Keras (2.x era) ran without XLA: jit_compile=False
+    model.compile(optimizer=keras.optimizers.Adam(1e-4), loss=keras.losses.BinaryCrossentropy(from_logits=True),
+                  jit_compile=False)
+
+    def fit():
+        t = time.perf_counter()
+        model.fit(xs, y, batch_size=B, epochs=1, shuffle=False, verbose=0)
+        return time.perf_counter() - t
+
+    t_first = fit()
+    build_s = time.perf_counter() - t0
+    times = [fit() for _ in range(_reps(kc.reps, t_first, deadline))]
+    t = float(np.median(times))
+    out = {"case": asdict(kc), "label": f"{kc.model} {kc.shapes} keras3-tf sequential", "batch": B,
+           "first_fit_s": t_first, "build_and_trace_s": build_s, "call_s": times, "epoch_s": t,
+           "windows_per_s": S * B / t, "params": int(model.count_params()), "peak_rss_bytes": peak_rss_bytes(),
+           "keras": keras.__version__}
+    keras.backend.clear_session()
+    return out
+
+
+# ------------------------------------------------------------------------------ demo
+
+def run_demo_case(preset: str, models=DEMO_MODELS) -> dict:
+    from sonnet_jax.demo import run_demo
+    with tempfile.TemporaryDirectory(prefix="sonnet-bench-demo-") as tmp:
+        buf = io.StringIO()
+        t0 = time.perf_counter()
+        with contextlib.redirect_stdout(buf):
+            run_demo(Path(tmp), preset=preset, models=models, quiet=True)
+        wall = time.perf_counter() - t0
+        per_model = {}
+        for m in models:
+            p = Path(tmp) / m / "timings.json"
+            if p.exists():
+                per_model[m] = json.loads(p.read_text())
+    return {"preset": preset, "models": list(models), "wall_s": wall, "per_model": per_model,
+            "note": (f"tiny preset (4 sessions, at most 3 epochs), {len(models)} of the demo's {len(DEMO_MODELS)} models: "
+                     "a reduced stand-in for the quick demo sweep, which is too slow for CI"
+                     if preset == "tiny" or tuple(models) != DEMO_MODELS else "the quick demo sweep (`sonnet-jax demo`)")}
+
+
+# ------------------------------------------------------------------------------ the run
+
+def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, budget_s: float | None = None,
+              keras: bool = True, demo: bool = True, log=print) -> dict:
+    plan = size_plan(size)
+    budget = plan["budget_s"] if budget_s is None else float(budget_s)
+    t_start = time.perf_counter()
+    elapsed = lambda: time.perf_counter() - t_start  # noqa: E731
+
+    from benchmarks.bench_models import matmul_roofline
+
+    res = {"size": size, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "machine": machine_info(),
+           "budget_s": budget, "roofline_gflops": None, "loso": [], "keras": [], "demo": None, "skipped": [],
+           "errors": [], "keras_status": None}
+    log(f"[bench] size {size}, budget {budget:.0f} s, {res['machine']['cpus']} CPUs, backend {res['machine']['backend']}")
+    res["roofline_gflops"] = float(np.median([matmul_roofline() for _ in range(3)]))
+    log(f"[bench] matmul roofline {res['roofline_gflops']:.1f} GFLOP/s")
+
+    datas: dict[str, _Data] = {}
+    per_fold_bytes: dict[tuple, float] = {}
+
+    def loso(cases):
+        for c in cases:
+            if elapsed() > budget:
+                res["skipped"].append({"label": c.label, "why": "time budget spent"})
+                continue
+            data = datas.setdefault(c.shapes, _Data(c.shapes))
+            try:
+                load = _load()
+                r = run_epoch_case(c, data, per_fold_bytes=per_fold_bytes.get((c.model, c.shapes)),
+                                   deadline=t_start + budget)
+                r["loadavg"] = load
+            except Exception as e:  # noqa: BLE001 - one failing case is reported, the rest still run
+                res["errors"].append({"label": c.label, "error": f"{type(e).__name__}: {e}",
+                                      "traceback": traceback.format_exc()[-2000:]})
+                log(f"[bench] {c.label}: ERROR {e}")
+                continue
+            if (c.strategy == "vmap" and c.folds == 1 and "fold_windows_per_s" in r
+                    and math.isfinite(r.get("xla_epoch_bytes", float("nan")))):
+                per_fold_bytes[(c.model, c.shapes)] = r["xla_epoch_bytes"]
+            res["loso"].append(r)
+            if "fold_windows_per_s" in r:
+                msg = (f"{r['fold_windows_per_s']:.1f} fold-windows/s, compile {r['compile_s']:.1f} s, "
+                       f"call {r['call_median_s']:.2f} s (chunk {r['chunk']})")
+            else:
+                msg = r.get("error") or (f"compile {r['compile_s']:.1f} s, XLA {r['xla_epoch_bytes'] / 2**30:.2f} GiB, "
+                                         f"{r['xla_gflop_per_step']:.1f} GFLOP/step")
+            log(f"[bench] {c.label}: {msg} [{elapsed():.0f} s]")
+
+    def keras_cases(cases):
+        if not cases:
+            return
+        if not keras:
+            res["skipped"] += [{"label": f"{k.model} {k.shapes} keras", "why": "--no-keras"} for k in cases]
+            return
+        if res["keras_status"] is None:
+            res["keras_status"] = keras_status()
+        ks = res["keras_status"]
+        for k in cases:
+            need = ("tensorflow", "keras") + (("tcn",) if "tcn" in k.model else ())
+            missing = [m for m in need if not ks.get(m)]
+            if missing:
+                res["skipped"].append({"label": f"{k.model} {k.shapes} keras",
+                                       "why": f"not installed: {', '.join(missing)} (pip install -e .[keras])"})
+                continue
+            if elapsed() > budget:
+                res["skipped"].append({"label": f"{k.model} {k.shapes} keras", "why": "time budget spent"})
+                continue
+            data = datas.setdefault(k.shapes, _Data(k.shapes))
+            try:
+                load = _load()
+                r = run_keras_case(k, data, deadline=t_start + budget)
+                r["loadavg"] = load
+            except Exception as e:  # noqa: BLE001
+                res["errors"].append({"label": f"{k.model} {k.shapes} keras", "error": f"{type(e).__name__}: {e}",
+                                      "traceback": traceback.format_exc()[-2000:]})
+                log(f"[bench] keras {k.model} {k.shapes}: ERROR {e}")
+                continue
+            res["keras"].append(r)
+            log(f"[bench] keras {k.model} {k.shapes}: {r['windows_per_s']:.1f} windows/s [{elapsed():.0f} s]")
+
+    def run_demo_item(preset, models):
+        if not demo:
+            res["skipped"].append({"label": f"demo ({preset} preset)", "why": "--no-demo"})
+        elif elapsed() > budget:
+            res["skipped"].append({"label": f"demo ({preset} preset)", "why": "time budget spent"})
+        else:
+            try:
+                res["demo"] = run_demo_case(preset, models)
+                log(f"[bench] demo ({preset}): {res['demo']['wall_s']:.1f} s [{elapsed():.0f} s]")
+            except Exception as e:  # noqa: BLE001
+                res["errors"].append({"label": "demo", "error": f"{type(e).__name__}: {e}",
+                                      "traceback": traceback.format_exc()[-2000:]})
+
+    for item in plan["order"]:
+        if isinstance(item, Case):
+            loso([item])
+        elif isinstance(item, KerasCase):
+            keras_cases([item])
+        else:
+            run_demo_item(*item[1:])
+    res["wall_s"] = elapsed()
+    res["machine"]["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    add_derived(res)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    gpu = out / "gpu_report.json"
+    if gpu.exists():  # written by benchmarks/gpu.sh in its own run: shown with its own date and device
+        try:
+            res["gpu_report"] = json.loads(gpu.read_text())
+        except ValueError:
+            res["gpu_report"] = None
+    (out / "report.json").write_text(json.dumps(_jsonable(res), indent=2))
+    (out / "report.md").write_text(render_report(res))
+    log(f"[bench] wrote {out / 'report.md'} and {out / 'report.json'} ({res['wall_s']:.0f} s)")
+    return res
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating, float)):
+        return None if not math.isfinite(float(o)) else float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
+# ------------------------------------------------------------------------------ derived figures
+
+def add_derived(res: dict) -> None:
+    """Ratios (vs sequential, vs Keras), useful GFLOP/s and roofline fractions, compile growth, headline."""
+    roof = res["roofline_gflops"] or float("nan")
+    ok = [r for r in res["loso"] if "fold_windows_per_s" in r]
+    scan = [r for r in ok if r["case"].get("driver", "scan") == "scan"]
+    seq = {(r["case"]["model"], r["case"]["shapes"]): r for r in scan if r["case"]["strategy"] == "sequential"}
+    ker = {(r["case"]["model"], r["case"]["shapes"]): r for r in res["keras"]}
+    one = {}
+    for r in ok:  # single-fold step flops: the useful work per fold and step (same for both strategies)
+        key = (r["case"]["model"], r["case"]["shapes"])
+        if r["case"]["strategy"] == "sequential" or (r["case"]["folds"] == 1 and key not in one):
+            one[key] = r["xla_gflop_per_step"]
+    for r in ok:
+        c = r["case"]
+        key = (c["model"], c["shapes"])
+        K = c["folds"] if c["strategy"] == "vmap" else 1
+        g1 = one.get(key, float("nan"))
+        r["useful_gflop_per_s"] = g1 * K * c["steps"] / r["epoch_s"]
+        r["roofline_fraction"] = r["useful_gflop_per_s"] / roof
+        s = seq.get(key)
+        r["vs_sequential"] = r["fold_windows_per_s"] / s["fold_windows_per_s"] if s else None
+        k = ker.get(key)
+        r["vs_keras"] = r["fold_windows_per_s"] / k["windows_per_s"] if k else None
+    for k in res["keras"]:
+        g1 = one.get((k["case"]["model"], k["case"]["shapes"]), float("nan"))
+        k["useful_gflop_per_s"] = g1 * k["windows_per_s"] / k["batch"]
+        k["roofline_fraction"] = k["useful_gflop_per_s"] / roof
+
+    # compile seconds against K, per (model, shapes, strategy)
+    comp = []
+    for key in dict.fromkeys((r["case"]["model"], r["case"]["shapes"]) for r in scan):
+        rows = sorted((r for r in scan if (r["case"]["model"], r["case"]["shapes"]) == key
+                       and r["case"]["strategy"] == "vmap"), key=lambda r: r["case"]["folds"])
+        s = seq.get(key)
+        if len(rows) >= 2:
+            comp.append({"model": key[0], "shapes": key[1], "sequential_s": s["compile_s"] if s else None,
+                         "by_k": {r["case"]["folds"]: r["compile_s"] for r in rows},
+                         "growth": rows[-1]["compile_s"] / rows[0]["compile_s"],
+                         "k_range": [rows[0]["case"]["folds"], rows[-1]["case"]["folds"]]})
+    res["compile_growth"] = comp
+
+    head = {"vs_keras": [], "vmap_vs_sequential": [], "roofline": [], "loop_vs_scan": []}
+    for r in ok:
+        c = r["case"]
+        if c.get("driver") == "loop":
+            twin = next((q for q in scan if q["case"]["model"] == c["model"] and q["case"]["shapes"] == c["shapes"]
+                         and q["case"]["strategy"] == c["strategy"] and q["case"]["folds"] == c["folds"]), None)
+            if twin:
+                r["vs_scan"] = r["fold_windows_per_s"] / twin["fold_windows_per_s"]
+                head["loop_vs_scan"].append({"label": r["label"], "ratio": r["vs_scan"]})
+    for key, s in seq.items():
+        vm = [r for r in scan if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"]["strategy"] == "vmap"]
+        loops = [r for r in ok if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"].get("driver") == "loop"]
+        best_trainer = max([s] + vm, key=lambda r: r["fold_windows_per_s"])
+        best = max([s] + vm + loops, key=lambda r: r["fold_windows_per_s"])
+        if vm:
+            top = max(vm, key=lambda r: r["case"]["folds"])
+            head["vmap_vs_sequential"].append({"model": key[0], "shapes": key[1], "K": top["case"]["folds"],
+                                               "ratio": top["vs_sequential"]})
+        k = ker.get(key)
+        if k:
+            head["vs_keras"].append({"model": key[0], "shapes": key[1], "best": best_trainer["label"],
+                                     "ratio": best_trainer["fold_windows_per_s"] / k["windows_per_s"],
+                                     "sequential_ratio": s["fold_windows_per_s"] / k["windows_per_s"],
+                                     "best_any": best["label"],
+                                     "best_any_ratio": best["fold_windows_per_s"] / k["windows_per_s"]})
+        head["roofline"].append({"model": key[0], "shapes": key[1], "best": best["label"],
+                                 "gflops": best["useful_gflop_per_s"], "fraction": best["roofline_fraction"]})
+    res["headline"] = head
+
+
+# ------------------------------------------------------------------------------ Markdown
+
+def _f(v, fmt="{:.2f}", dash="-"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return dash
+    return fmt.format(v)
+
+
+def _mib(b):
+    return _f(None if b is None else b / 2**20, "{:,.0f}")
+
+
+def render_report(res: dict) -> str:
+    m = res["machine"]
+    roof = res["roofline_gflops"]
+    L = [f"# sonnet-jax benchmark report (`--size {res['size']}`)", "",
+         f"Measured {res['started']} in {_f(res.get('wall_s'), '{:.0f}')} s on {m['cpus_usable']} of "
+         f"{m['cpus']} CPUs ({m['cpu']}, {_f(m['mem_total_gib'], '{:.0f}')} GiB), jax {m['jax']} "
+         f"({m['backend']}), Python {m['python']}; load average at start "
+         f"{_f((m.get('loadavg_start') or [None])[0], '{:.1f}')}, at end {_f((m.get('loadavg_end') or [None])[0], '{:.1f}')}.",
+         "Every figure below was measured in this run (medians of repeated calls after a warm-up); on a shared "
+         "machine absolute times drift, so compare the ratios, which were measured side by side.", ""]
+    h = res.get("headline", {})
+    L += ["## Headline", ""]
+    if h.get("vs_keras"):
+        for x in h["vs_keras"]:
+            L.append(f"- **vs Keras 3/TF, one fold after another** ({x['model']}, {x['shapes']} shapes): "
+                     f"**{x['ratio']:.2f}x** the reference's fold-windows/s with the trainer (best: {x['best']}); "
+                     f"sequential trainer alone {x['sequential_ratio']:.2f}x"
+                     + (f"; the same step driven by a Python loop ({x['best_any']}) {x['best_any_ratio']:.2f}x"
+                        if x["best_any"] != x["best"] else "") + ".")
+    else:
+        L.append("- vs Keras 3/TF: **not measured** (see Missing parts).")
+    for x in h.get("vmap_vs_sequential", []):
+        L.append(f"- **vmap over K={x['K']} folds vs sequential** ({x['model']}, {x['shapes']}): "
+                 f"**{_f(x['ratio'])}x** fold-windows/s.")
+    for x in h.get("loop_vs_scan", []):
+        L.append(f"- **step loop vs the trainer's lax.scan epoch** ({x['label']}): **{_f(x['ratio'])}x** "
+                 "fold-windows/s (same step, same shapes).")
+    for x in h.get("roofline", []):
+        L.append(f"- **roofline** ({x['model']}, {x['shapes']}): {_f(x['gflops'], '{:.1f}')} GFLOP/s useful "
+                 f"= **{_f(100 * x['fraction'] if x['fraction'] is not None else None, '{:.1f}')} %** of the "
+                 f"{roof:.1f} GFLOP/s matmul roofline (best: {x['best']}).")
+    L.append("")
+
+    L += ["## Training throughput: one LOSO epoch call", "",
+          "Synthetic random windows; `Engine.run_epoch` (one jitted `lax.scan` over S steps for K fold slots). "
+          "Sequential = one fold's epoch call; K folds take K calls, so its fold-windows/s holds for any K. "
+          "Driver scan = the trainer (`Engine.run_epoch`); loop = the trainer's same jitted step called S times "
+          "from Python (a diagnostic: how much the lax.scan costs). vs sequential = against the trainer's "
+          "sequential strategy. "
+          "quick shapes: T=30, F=173, B=32, quick model presets; paper shapes: T=90, F=173, B=128, paper presets "
+          "(SoNNET w=2). A quick epoch has about 29 steps per fold, a paper one about 55: S here is a few steps "
+          "of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, the "
+          "same for both strategies). Memory: XLA's planned temp bytes of the epoch program plus 3x the train "
+          "state (per fold chunk), and the process peak RSS during the case.", "",
+          "| model | shapes | strategy | driver | K | chunk | S | s / call | fold-windows/s | vs sequential | vs Keras | "
+          "compile s | XLA MiB / chunk | peak RSS MiB | GFLOP/s | % roofline |",
+          "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in res["loso"]:
+        c = r["case"]
+        K = c["folds"] if c["strategy"] == "vmap" else 1
+        if "fold_windows_per_s" not in r:
+            note = r.get("error") or (f"compile only ({_f(r.get('xla_gflop_per_step'), '{:.0f}')} GFLOP per step)"
+                                      if c.get("compile_only") else "")
+            L.append(f"| {c['model']} | {c['shapes']} | {c['strategy']} | {c.get('driver', 'scan')} | {K} | "
+                     f"{r.get('chunk', '')} | {c['steps']} | {note} | | | | {_f(r.get('compile_s'), '{:.1f}')} | {_mib(r.get('xla_epoch_bytes'))} | "
+                     f"{_mib(r.get('peak_rss_bytes'))} | | |")
+            continue
+        L.append(f"| {c['model']} | {c['shapes']} | {c['strategy']} | {c.get('driver', 'scan')} | {K} | "
+                 f"{r['chunk']} | {c['steps']} | {r['call_median_s']:.2f} | {r['fold_windows_per_s']:.1f} | {_f(r.get('vs_sequential'), '{:.2f}x')} | "
+                 f"{_f(r.get('vs_keras'), '{:.2f}x')} | {r['compile_s']:.1f} | {_mib(r['xla_epoch_bytes'])} | "
+                 f"{_mib(r['peak_rss_bytes'])} | {_f(r.get('useful_gflop_per_s'), '{:.2f}')} | "
+                 f"{_f(100 * r['roofline_fraction'] if r.get('roofline_fraction') is not None else None, '{:.1f}')} |")
+    L.append("")
+
+    L += ["## Compile time against the number of folds", ""]
+    if res.get("compile_growth"):
+        L += ["| model | shapes | sequential | vmap compile s by K | K_max / K_min |", "|---|---|---:|---|---:|"]
+        for x in res["compile_growth"]:
+            by = ", ".join(f"K={k}: {v:.1f}" for k, v in x["by_k"].items())
+            L.append(f"| {x['model']} | {x['shapes']} | {_f(x['sequential_s'], '{:.1f}')} | {by} | {x['growth']:.2f}x |")
+        L += ["", "One compile per (model, shapes, K); the sequential strategy compiles once for any number of "
+              "folds. A K_max / K_min near 1 means compile time does not grow with the folds; the CPU default conv "
+              "(`lax_loop`) unrolls one dense conv per fold under vmap, so there it grows with K.", ""]
+    else:
+        L += ["(fewer than two K measured for any model)", ""]
+
+    L += ["## Keras 3 / TensorFlow reference (one fold after another)", ""]
+    if res["keras"]:
+        L += ["| model | shapes | S | B | s / epoch (fit) | windows/s | first fit s (trace) | GFLOP/s | % roofline | params |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for k in res["keras"]:
+            c = k["case"]
+            L.append(f"| {c['model']} | {c['shapes']} | {c['steps']} | {k['batch']} | {k['epoch_s']:.2f} | "
+                     f"{k['windows_per_s']:.1f} | {k['first_fit_s']:.1f} | {_f(k.get('useful_gflop_per_s'))} | "
+                     f"{_f(100 * k['roofline_fraction'] if k.get('roofline_fraction') is not None else None, '{:.1f}')} | "
+                     f"{k['params']:,} |")
+        L += ["", f"Keras {res['keras'][0]['keras']}, `model.fit(epochs=1)` on S x B windows, `jit_compile=False` "
+              "(the reference trained without XLA); same layer sizes (benchmarks/keras_ref.py).", ""]
+    else:
+        L += ["Not measured (see Missing parts).", ""]
+
+    L += ["## End-to-end demo", ""]
+    d = res.get("demo")
+    if d:
+        L += [f"`run_demo(preset={d['preset']!r})`, models {', '.join(d['models'])}: **{d['wall_s']:.1f} s** wall "
+              f"(synthetic data generation, window cache, LOSO of each model, report). {d['note']}.", "",
+              "| model | compile s | train s | evaluate s | total s | fold-windows trained |", "|---|---:|---:|---:|---:|---:|"]
+        for mname, t in d["per_model"].items():
+            L.append(f"| {mname} | {_f(t.get('compile_seconds'), '{:.1f}')} | {_f(t.get('train_seconds'), '{:.1f}')} | "
+                     f"{_f(t.get('evaluate_seconds'), '{:.1f}')} | {_f(t.get('total_seconds'), '{:.1f}')} | "
+                     f"{t.get('fold_windows_trained', '-')} |")
+        L.append("")
+    else:
+        L += ["Not run in this report.", ""]
+
+    L += ["## Machine roofline", "",
+          f"fp32 2048 x 2048 matmul under jax.jit: **{_f(roof, '{:.1f}')} GFLOP/s** (median of 3 best-of-5 "
+          "measurements, benchmarks/bench_models.py `matmul_roofline`).", ""]
+
+    L += ["## Missing parts", ""]
+    miss = list(res["skipped"])
+    ks = res.get("keras_status")
+    if ks:
+        for mod in ("tensorflow", "keras", "tcn"):
+            if not ks.get(mod):
+                miss.insert(0, {"label": f"{mod} (optional, [keras] extra)", "why": ks.get(f"{mod}_error", "missing")})
+    if not miss and not res["errors"]:
+        L.append("None: every planned case ran.")
+    for s in miss:
+        L.append(f"- {s['label']}: {s['why']}")
+    for e in res["errors"]:
+        L.append(f"- ERROR {e['label']}: {e['error']}")
+    L += ["", "## GPU (benchmarks/gpu.sh)", ""]
+    g = res.get("gpu_report")
+    if g:
+        L += [f"From `benchmarks/gpu_report.json`, written by `benchmarks/gpu.sh` on {g.get('started')} on "
+              f"{g.get('device')} (jax {g.get('jax')}), **not in this run**: Triplet-SoNNET w={g['model']['w']:g}, "
+              f"T={g['frames']}, F={g['features']}, B={g['batch']}, {g['folds']} folds x {g['steps']} steps.", "",
+              "| precision | chunk | epoch s | fold-windows/s | TFLOP/s | peak TFLOP/s | % of peak | compile s |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in g.get("runs", []):
+            L.append(f"| {r['precision']} | {r['chunk']} | {r['epoch_s']:.1f}{' (extrapolated)' if r.get('extrapolated') else ''} | "
+                     f"{r['fold_windows_per_s']:,.0f} | {r['tflops']:.1f} | {_f(r.get('peak_tflops'), '{:g}')} | "
+                     f"{_f(100 * r['peak_fraction'] if r.get('peak_fraction') is not None else None, '{:.1f}')} | "
+                     f"{r['compile_s']:.1f} |")
+        if g.get("agreement"):
+            a = g["agreement"]
+            L.append(f"\n{a['other']} vs {a['reference']}: per-fold epoch loss within {100 * a['max_rel_loss_diff']:.2f} %, "
+                     f"decisions agree on {100 * a['decision_agreement']:.2f} % of held-out windows.")
+    else:
+        L.append("Not measured: no GPU on this machine; run `bash benchmarks/gpu.sh` on one (it writes "
+                 "benchmarks/gpu_report.json, which this report then shows with its own date and device).")
+    L.append("")
+    return "\n".join(L)
