@@ -135,3 +135,27 @@ def test_killed_run_resumes_to_same_result(windows, tmp_path):
             np.testing.assert_allclose(la, lb, rtol=1e-5, atol=1e-6)
     key = lambda c: (c["fold_id"], c["epoch"])
     assert sorted(map(key, curves)) == sorted(map(key, ref_curves))
+
+
+@pytest.mark.parametrize("name", ["triplet-sonnet", "couplet-tcn"])
+def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
+    from sonnet_jax.models.registry import get_model, model_preset
+
+    root, _, _ = sessions_dir
+    cache = build_windows(root, tmp_path / "cache", fps=5.0)
+    w, spec = load_windows(cache, FeatureSpec.from_drop(("speaking", "face"), fps=5.0))
+    out = {}
+    for strategy in ("vmap", "sequential"):
+        tcfg = train_preset("tiny", strategy=strategy, max_epochs=2, patience=2, batch_size=16)
+        eng = Engine(get_model(name), model_preset(name, "tiny"), spec, tcfg, np.asarray(w.x), w.bite, w.label,
+                     scale="tcn" in name)
+        plans = plan_folds(w.session, seed=0)
+        res, _ = train_folds(eng, plans, n_slots=len(plans))
+        out[strategy] = (res, evaluate_folds(eng, res, n_slots=len(plans))[0])
+    (rv, mv), (rs, ms) = out["vmap"], out["sequential"]
+    for a, b in zip(rv, rs):
+        assert a.best_epoch == b.best_epoch
+        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+            np.testing.assert_allclose(la, lb, rtol=2e-3, atol=2e-4)
+    for a, b in zip(mv, ms):
+        assert a["accuracy"] == pytest.approx(b["accuracy"], abs=1e-6)
