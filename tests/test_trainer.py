@@ -159,3 +159,13 @@ def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
             np.testing.assert_allclose(la, lb, rtol=2e-3, atol=2e-4)
     for a, b in zip(mv, ms):
         assert a["accuracy"] == pytest.approx(b["accuracy"], abs=1e-6)
+
+
+def test_scan_and_loop_epoch_drivers_agree(windows):
+    w, spec = windows
+    rl, _, ml = _train(w, spec, "vmap", n_slots=3, epoch_driver="loop")
+    rs, _, ms = _train(w, spec, "vmap", n_slots=3, epoch_driver="scan")
+    for a, b in zip(rl, rs):
+        assert a.best_epoch == b.best_epoch
+        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+            np.testing.assert_allclose(la, lb, rtol=1e-4, atol=1e-5)

@@ -23,6 +23,7 @@ class TrainConfig:
     strategy: str = "vmap"          # "vmap" (folds batched) | "sequential" (one fold after another)
     checkpoint_every: int = 1       # epochs between resume checkpoints (0 = never)
     memory_gib: float = 0.0         # memory budget for auto fold chunking (0 = 60 % of this machine's RAM)
+    epoch_driver: str = "auto"      # "scan" (epoch in one program) | "loop" (jitted step per batch) | "auto"
 
     def __post_init__(self):
         if self.criterion not in ("val_loss", "val_f1"):
@@ -33,6 +34,8 @@ class TrainConfig:
             raise ValueError(f"scale must be 'none', 'minmax' or 'auto', got {self.scale!r}")
         if self.strategy not in ("vmap", "sequential"):
             raise ValueError(f"strategy must be 'vmap' or 'sequential', got {self.strategy!r}")
+        if self.epoch_driver not in ("auto", "scan", "loop"):
+            raise ValueError(f"epoch_driver must be 'auto', 'scan' or 'loop', got {self.epoch_driver!r}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.batch_size < 2 or self.lr <= 0 or self.max_epochs < 1 or self.patience < 1:

@@ -132,15 +132,19 @@ class Engine:
             return tmap(lambda a: a[None], out)
         return one
 
-    def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
+    def _step_fn(self, st, scaler, x, bite, y, idx_s, act_s, s, fold_ids, epochs):
+        """One optimizer step for every fold slot; inactive slots keep their state."""
         step = self._over_folds(self._train_step)
+        keys = jax.vmap(lambda f, e: jax.random.fold_in(jax.random.fold_in(
+            jax.random.fold_in(self.base_key, f), e + 1), s))(fold_ids, epochs)
+        new, loss = step(st, scaler, x[idx_s], bite[idx_s], y[idx_s].astype(jnp.float32), keys)
+        return _tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
 
+    def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
+        """A whole epoch in one program (lax.scan over steps)."""
         def body(st, inp):
             idx_s, act_s, s = inp
-            keys = jax.vmap(lambda f, e: jax.random.fold_in(jax.random.fold_in(
-                jax.random.fold_in(self.base_key, f), e + 1), s))(fold_ids, epochs)
-            new, loss = step(st, scaler, x[idx_s], bite[idx_s], y[idx_s].astype(jnp.float32), keys)
-            return _tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
+            return self._step_fn(st, scaler, x, bite, y, idx_s, act_s, s, fold_ids, epochs)
 
         st, losses = jax.lax.scan(body, st, (idx, active, jnp.arange(idx.shape[0])))
         n = jnp.maximum(active.sum(0), 1)
@@ -159,10 +163,26 @@ class Engine:
             self.compile_seconds += time.perf_counter() - t0
         return self._cache[key]
 
+    @property
+    def epoch_driver(self) -> str:
+        d = self.tcfg.epoch_driver
+        if d == "auto":  # XLA:CPU runs conv steps inside a while loop 6-14x slower (benchmarks/report.md)
+            return "loop" if jax.default_backend() == "cpu" else "scan"
+        return d
+
     def run_epoch(self, st, scaler, idx, active, fold_ids, epochs):
-        args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx), jnp.asarray(active),
-                jnp.asarray(fold_ids, jnp.int32), jnp.asarray(epochs, jnp.int32))
-        return self._compiled("epoch", self._epoch_fn, *args)(*args)
+        fold_ids = jnp.asarray(fold_ids, jnp.int32)
+        epochs = jnp.asarray(epochs, jnp.int32)
+        if self.epoch_driver == "scan":
+            args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx), jnp.asarray(active), fold_ids, epochs)
+            return self._compiled("epoch", self._epoch_fn, *args)(*args)
+        total = jnp.zeros(idx.shape[1])
+        for s in range(idx.shape[0]):
+            args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx[s]), jnp.asarray(active[s]),
+                    jnp.int32(s), fold_ids, epochs)
+            st, loss = self._compiled("step", self._step_fn, *args)(*args)
+            total = total + loss
+        return st, total / np.maximum(np.asarray(active).sum(0), 1)
 
     def logits(self, variables, scaler, idx: np.ndarray) -> np.ndarray:
         """idx (K, V) -> logits (K, V), evaluated in chunks of eval_batch windows per fold."""
@@ -185,7 +205,11 @@ class Engine:
         sc = (jnp.zeros((n_slots, 3, F)), jnp.ones((n_slots, 3, F)))
         args = (st, sc, self.x, self.bite, self.y, jnp.zeros((steps, n_slots, self.tcfg.batch_size), jnp.int32),
                 jnp.zeros((steps, n_slots), bool), jnp.zeros(n_slots, jnp.int32), jnp.zeros(n_slots, jnp.int32))
-        ma = self._compiled("epoch", self._epoch_fn, *args).memory_analysis()
+        if self.epoch_driver == "scan":
+            ma = self._compiled("epoch", self._epoch_fn, *args).memory_analysis()
+        else:
+            a1 = (st, sc, self.x, self.bite, self.y, args[5][0], args[6][0], jnp.int32(0), args[7], args[8])
+            ma = self._compiled("step", self._step_fn, *a1).memory_analysis()
         state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
         return int(ma.temp_size_in_bytes) + 3 * state_bytes
 
