@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -192,7 +191,8 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     name = getattr(dev, "device_kind", str(dev))
     if a.smoke:
-        spec, mcfg = FeatureSpec(fps=5.0), model_preset("triplet-sonnet", "quick")
+        from benchmarks.suite import shape_spec
+        spec, mcfg = shape_spec("quick")[0], model_preset("triplet-sonnet", "quick")
         a.folds, a.steps, a.batch, a.windows = min(a.folds, 4), min(a.steps, 2), min(a.batch, 32), min(a.windows, 512)
     else:
         spec, mcfg = FeatureSpec(fps=15.0), model_preset("triplet-sonnet", "paper", w=a.w)

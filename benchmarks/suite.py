@@ -9,12 +9,13 @@ median of repeated calls after a warm-up call.
 
 Sections
 - ``roofline``: fp32 2048 x 2048 matmul GFLOP/s of this machine (benchmarks/bench_models.py).
-- ``loso``: one LOSO epoch call (``Engine.run_epoch``: a jitted ``lax.scan`` over S steps for K
-  fold slots) on synthetic random windows of the right shape, per neural model, for the
-  vmapped strategy at several K and for the sequential strategy (one fold's epoch; K folds
-  take K such calls, so its fold-windows/s does not depend on K). Records compile seconds,
-  XLA's planned temp bytes of the epoch program, the process peak RSS during the case, and
-  GFLOP/s from XLA's cost analysis (see ``_flops_per_step``).
+- ``loso``: one LOSO epoch call (``Engine.run_epoch``: S steps for K fold slots, with the trainer's
+  epoch driver, ``TrainConfig.epoch_driver``; some cases force the other driver side by side) on
+  synthetic random windows of the right shape, per neural model, for the vmapped strategy at
+  several K and for the sequential strategy (one fold's epoch; K folds take K such calls, so its
+  fold-windows/s does not depend on K). Records compile seconds, XLA's planned temp bytes of the
+  program, the process peak RSS during the case, and GFLOP/s from XLA's cost analysis (see
+  ``_flops_per_step``).
 - ``keras``: the same architecture in Keras 3 on TensorFlow (benchmarks/keras_ref.py), one
   fold's epoch with ``model.fit`` as the reference trained (folds one after another). Optional:
   skipped, and said so in the report, when Keras/TensorFlow/keras-tcn are not installed.
@@ -45,11 +46,33 @@ import numpy as np
 NEURAL = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
 DEMO_MODELS = ("always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonnet", "couplet-sonnet")  # the CLI's
 
-# shapes: model preset, frames per second of the window (T = 6 s * fps), batch size
+# shapes = a project preset (model preset, window fps and dropped groups, batch size: sonnet_jax.train.config)
+# plus how many synthetic windows to hold
 SHAPES = {
-    "quick": {"preset": "quick", "fps": 5.0, "batch": 32, "windows": 1024},
-    "paper": {"preset": "paper", "fps": 15.0, "batch": 128, "windows": 768},
+    "quick": {"preset": "quick", "windows": 1024},
+    "paper": {"preset": "paper", "windows": 768},
 }
+
+
+def shape_spec(shapes: str):
+    """(FeatureSpec, batch size) of a shapes key, from the project's own presets."""
+    from sonnet_jax.spec import FeatureSpec
+    from sonnet_jax.train.config import DATA_PRESETS, TRAIN_PRESETS
+
+    preset = SHAPES[shapes]["preset"]
+    dp = DATA_PRESETS[preset]
+    return FeatureSpec.from_drop(tuple(dp.get("drop", ())), fps=dp["fps"]), TRAIN_PRESETS[preset].batch_size
+
+
+def shapes_text() -> str:
+    from sonnet_jax.models.registry import model_preset
+    parts = []
+    for k, v in SHAPES.items():
+        spec, B = shape_spec(k)
+        sm, tm = model_preset("triplet-sonnet", v["preset"]), model_preset("triplet-tcn", v["preset"])
+        parts.append(f"{k} = T={spec.frames} frames ({spec.fps:g} fps), F={spec.width} features per diner, B={B}, "
+                     f"SoNNET w={sm.w:g}, TCN {tm.tcn_filters} filters")
+    return "; ".join(parts)
 
 
 @dataclass(frozen=True)
@@ -61,12 +84,12 @@ class Case:
     steps: int       # S optimizer steps per epoch call
     reps: int        # timed calls after the warm-up call
     compile_only: bool = False  # compile, memory and flops only (too slow to run at this size)
-    driver: str = "scan"         # "scan": Engine.run_epoch (the trainer); "loop": the same jitted step called S times
+    driver: str = "auto"         # the trainer's TrainConfig.epoch_driver: "auto" (its default) | "scan" | "loop"
 
     @property
     def label(self) -> str:
         k = f"K={self.folds}" if self.strategy == "vmap" else "1 fold"
-        d = ", step loop" if self.driver == "loop" else ""
+        d = f", {self.driver} driver" if self.driver != "auto" else ""
         return f"{self.model} {self.shapes} {self.strategy} {k}{d}" + (" (compile only)" if self.compile_only else "")
 
 
@@ -86,41 +109,61 @@ def _loso_cases(models, shapes, ks, steps, reps):
     return out
 
 
+def auto_driver() -> str:
+    """The epoch driver the trainer picks by default on this backend (Engine.epoch_driver for "auto")."""
+    from types import SimpleNamespace
+
+    from sonnet_jax.train.config import TrainConfig
+    from sonnet_jax.train.loso import Engine
+    return Engine.epoch_driver.fget(SimpleNamespace(tcfg=TrainConfig()))
+
+
+def other_driver() -> str:
+    return "scan" if auto_driver() == "loop" else "loop"
+
+
 def size_plan(size: str) -> dict:
     """The cases of a suite size, in the order they run (most important first)."""
     if size == "ci":
-        # 2-core box: compile dominates and a loaded box makes the lax.scan epochs far slower, so: few
+        # 2-core box: compile dominates and paper-size steps take seconds to minutes, so: few
         # steps, the K curve for the cheap model only, each expensive case after the cheap ones (the
         # time budget skips from the end), paper shapes for the TCN (one step), and a compile-only look
         # (memory, flops) at the paper-size SoNNET, one step of which takes minutes here
-        q = lambda m, st, k, d="scan", reps=3: Case(m, "quick", st, k, 2, reps, driver=d)  # noqa: E731
-        order = [q("triplet-tcn", "sequential", 1), q("triplet-tcn", "sequential", 1, "loop"),
+        # steps: a whole quick epoch (~29 steps per fold) for the cheap TCNs, 4 for the SoNNETs
+        alt = other_driver()
+
+        def q(m, st, k, d="auto", reps=3):
+            return Case(m, "quick", st, k, 29 if "tcn" in m else 4, reps, driver=d)
+        order = [q("triplet-tcn", "sequential", 1), q("triplet-tcn", "sequential", 1, alt),
                  q("triplet-tcn", "vmap", 1), q("triplet-tcn", "vmap", 4), q("triplet-tcn", "vmap", 8),
-                 q("triplet-tcn", "vmap", 8, "loop"),
-                 KerasCase("triplet-tcn", "quick", 8, 3),
-                 q("triplet-sonnet", "sequential", 1, "loop"), KerasCase("triplet-sonnet", "quick", 4, 3),
+                 q("triplet-tcn", "vmap", 8, alt),
+                 KerasCase("triplet-tcn", "quick", 29, 3),
+                 q("triplet-sonnet", "sequential", 1), q("triplet-sonnet", "sequential", 1, alt),
+                 KerasCase("triplet-sonnet", "quick", 4, 3),
                  ("demo", "tiny", ("always-feed", "svm", "triplet-tcn", "triplet-sonnet")),
-                 Case("triplet-tcn", "paper", "sequential", 1, 1, 2, driver="loop"),
+                 Case("triplet-tcn", "paper", "sequential", 1, 1, 2),
+                 Case("triplet-tcn", "paper", "sequential", 1, 1, 2, driver=alt),
                  KerasCase("triplet-tcn", "paper", 2, 2),
-                 Case("triplet-tcn", "paper", "sequential", 1, 1, 1),
                  q("couplet-tcn", "sequential", 1), q("couplet-tcn", "vmap", 8),
-                 q("triplet-sonnet", "sequential", 1, reps=2), q("triplet-sonnet", "vmap", 8, reps=2),
-                 q("couplet-sonnet", "sequential", 1, reps=2),
+                 q("triplet-sonnet", "vmap", 8, reps=2), q("triplet-sonnet", "vmap", 4, reps=2),
+                 q("couplet-sonnet", "sequential", 1),
+                 Case("triplet-tcn", "paper", "vmap", 4, 1, 1),
                  Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True)]
         return {"order": order, "budget_s": 330.0}
     if size == "full":
+        alt = other_driver()
         order = []
         for m in NEURAL:
             order += _loso_cases((m,), "quick", (1, 4, 8, 30), 8, 3)
-            order += [Case(m, "quick", st, k, 8, 3, driver="loop") for st, k in (("sequential", 1), ("vmap", 8))]
+            order += [Case(m, "quick", st, k, 8, 3, driver=alt) for st, k in (("sequential", 1), ("vmap", 8))]
             order.append(KerasCase(m, "quick", 16, 3))
         order.append(("demo", "quick", DEMO_MODELS))
         for m in ("triplet-tcn", "couplet-tcn"):
             order += _loso_cases((m,), "paper", (1, 4, 8, 30), 2, 2)
-            order += [Case(m, "paper", "sequential", 1, 2, 2, driver="loop"), KerasCase(m, "paper", 4, 2)]
+            order += [Case(m, "paper", "sequential", 1, 2, 2, driver=alt), KerasCase(m, "paper", 4, 2)]
         for m in ("triplet-sonnet", "couplet-sonnet"):
             order += _loso_cases((m,), "paper", (1, 4, 8, 30), 1, 1)
-            order += [Case(m, "paper", "sequential", 1, 1, 1, driver="loop"), KerasCase(m, "paper", 1, 1)]
+            order += [Case(m, "paper", "sequential", 1, 1, 1, driver=alt), KerasCase(m, "paper", 1, 1)]
         return {"order": order, "budget_s": 6 * 3600.0}
     raise ValueError(f"unknown size {size!r}; choose ci or full")
 
@@ -179,7 +222,16 @@ def machine_info() -> dict:
     return {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(), "cpus_usable": n_aff,
             "python": sys.version.split()[0], "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()], "mem_total_gib": _mem_total_gib(),
+            "conv_impl_auto": _conv_auto(),
             "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def _conv_auto() -> str:
+    try:
+        from sonnet_jax.models.conv import resolve_impl
+        return resolve_impl("auto")
+    except Exception:  # noqa: BLE001
+        return "?"
 
 
 def _mem_total_gib() -> float:
@@ -195,11 +247,8 @@ class _Data:
     """Synthetic random windows of one shape, shared by every case of that shape."""
 
     def __init__(self, shapes: str, seed: int = 0):
-        from sonnet_jax.spec import FeatureSpec
-        s = SHAPES[shapes]
-        self.spec = FeatureSpec(fps=s["fps"])
-        self.batch = s["batch"]
-        n = s["windows"]
+        self.spec, self.batch = shape_spec(shapes)
+        n = SHAPES[shapes]["windows"]
         rng = np.random.default_rng(seed)
         self.x = rng.normal(size=(n, 3, self.spec.frames, self.spec.width)).astype(np.float32)
         self.bite = rng.uniform(0, 3, size=(n, 2)).astype(np.float32)
@@ -208,13 +257,15 @@ class _Data:
 
 
 def _epoch_compiled(engine):
-    return next(v for k, v in engine._cache.items() if k[0] == "epoch")  # noqa: SLF001 (benchmark introspection)
+    """The compiled program of one epoch call: the whole-epoch scan, or the per-step program of the loop driver."""
+    name = "epoch" if engine.epoch_driver == "scan" else "step"
+    return next(v for k, v in engine._cache.items() if k[0] == name)  # noqa: SLF001 (benchmark introspection)
 
 
 def _flops_per_step(compiled) -> float:
-    """XLA cost-analysis flops of one epoch program. XLA's HLO cost analysis counts a while loop's
-    body once (it does not multiply by the trip count; checked: S = 4 and S = 8 report the same
-    count), so for the lax.scan epoch this is the flops of one step of all K slots."""
+    """XLA cost-analysis flops of one step of all K slots: the loop driver's step program, or the scan
+    driver's epoch program, whose while-loop body XLA's HLO cost analysis counts once (it does not
+    multiply by the trip count; checked: S = 4 and S = 8 report the same count)."""
     ca = compiled.cost_analysis()
     if isinstance(ca, (list, tuple)):
         ca = ca[0] if ca else None
@@ -228,83 +279,21 @@ def make_engine(case: Case, data: _Data):
 
     preset = SHAPES[case.shapes]["preset"]
     mcfg = model_preset(case.model, preset)
-    tcfg = train_preset(preset, strategy=case.strategy, batch_size=data.batch)
+    tcfg = train_preset(preset, strategy=case.strategy, batch_size=data.batch, epoch_driver=case.driver)
     return Engine(get_model(case.model), mcfg, data.spec, tcfg, data.x, data.bite, data.y,
                   scale=uses_scaling(case.model, tcfg)), mcfg
 
 
 def _reps(case_reps: int, t_warm: float, deadline: float | None) -> int:
-    """Timed calls after the warm-up: as planned, but no more than the time budget leaves room for (>= 1)."""
+    """Timed calls after the warm-up: as planned, but no more than the time budget leaves room for
+    (0: the warm-up call is the only timing; the result says so)."""
     if deadline is None:
         return max(1, case_reps)
-    return max(1, min(case_reps, int((deadline - time.perf_counter()) / max(t_warm, 1e-9))))
+    return max(0, min(case_reps, int((deadline - time.perf_counter()) / max(t_warm, 1e-9))))
 
 
 def _load() -> float | None:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-
-
-def run_steploop_case(case: Case, data: _Data, deadline: float | None = None) -> dict:
-    """The trainer's own single-fold step (``Engine._train_step``, vmapped over K folds for "vmap"),
-    jitted alone and called S times from Python (state donated), instead of one lax.scan over S."""
-    import jax
-    import jax.numpy as jnp
-
-    tmap = jax.tree_util.tree_map
-    K = case.folds if case.strategy == "vmap" else 1
-    S, B, N = case.steps, data.batch, data.x.shape[0]
-    out = {"case": asdict(case), "label": case.label, "chunk": K, "n_chunks": 1, "batch": B,
-           "frames": data.spec.frames, "features": data.spec.width}
-    reset_peak_rss()
-    rss0 = peak_rss_bytes()
-    engine, _ = make_engine(case, data)
-
-    def one(st, sc, x, bite, y, ib, key):
-        return engine._train_step(st, sc, x[ib], bite[ib], y[ib].astype(jnp.float32), key)  # noqa: SLF001
-
-    fn = jax.vmap(one, in_axes=(0, 0, None, None, None, 0, 0)) if case.strategy == "vmap" else one
-    init = [engine.init_fold(f) for f in range(K)]
-    F = data.spec.width
-    if case.strategy == "vmap":
-        st = tmap(lambda *a: jnp.stack(a), *init)
-        sc = (jnp.zeros((K, 3, F), jnp.float32), jnp.ones((K, 3, F), jnp.float32))
-        keys = jax.random.split(jax.random.PRNGKey(0), K)
-        idx = data.rng.integers(0, N, size=(S, K, B)).astype(np.int32)
-    else:
-        st = tmap(jnp.asarray, init[0])
-        sc = (jnp.zeros((3, F), jnp.float32), jnp.ones((3, F), jnp.float32))
-        keys = jax.random.PRNGKey(0)
-        idx = data.rng.integers(0, N, size=(S, B)).astype(np.int32)
-    idx = jnp.asarray(idx)
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=(0,)).lower(st, sc, engine.x, engine.bite, engine.y, idx[0],
-                                                      keys).compile()
-    out["compile_s"] = time.perf_counter() - t0
-    try:
-        ma = compiled.memory_analysis()
-        state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
-        out["xla_epoch_bytes"] = float(ma.temp_size_in_bytes + 3 * state_bytes)
-    except Exception:  # noqa: BLE001
-        out["xla_epoch_bytes"] = float("nan")
-    out["xla_gflop_per_step"] = _flops_per_step(compiled) / 1e9
-
-    def call(st):
-        t = time.perf_counter()
-        for s in range(S):
-            st, loss = compiled(st, sc, engine.x, engine.bite, engine.y, idx[s], keys)
-        loss = jax.block_until_ready(loss)
-        return time.perf_counter() - t, st, loss
-
-    t_warm, st, loss = call(st)
-    times = []
-    for _ in range(_reps(case.reps, t_warm, deadline)):
-        t, st, loss = call(st)
-        times.append(t)
-    t_call = float(np.median(times))
-    out.update(warmup_s=t_warm, call_s=times, call_median_s=t_call, epoch_s=t_call,
-               fold_windows_per_s=K * S * B / t_call, loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
-               peak_rss_bytes=peak_rss_bytes(), rss_before_bytes=rss0)
-    return out
 
 
 def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = None,
@@ -313,8 +302,6 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
     import jax
     import jax.numpy as jnp
 
-    if case.driver == "loop":
-        return run_steploop_case(case, data, deadline)
 
     tmap = jax.tree_util.tree_map
     K = case.folds if case.strategy == "vmap" else 1
@@ -328,6 +315,7 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
     reset_peak_rss()
     rss0 = peak_rss_bytes()
     engine, mcfg = make_engine(case, data)
+    out["driver"] = engine.epoch_driver
     from sonnet_jax.models.registry import param_count
     one = engine.init_fold(0)
     out["params"] = param_count(one)
@@ -354,13 +342,16 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
         idx, active, fold_ids, epochs = idx[:, :chunk], active[:, :chunk], fold_ids[:chunk], epochs[:chunk]
     out["compile_s"] = engine.compile_seconds
     out["xla_epoch_bytes"] = mem  # temp bytes + 3 x the train state (Engine.epoch_memory_bytes)
-    if mem > budget:
+    if mem > budget and not case.compile_only:
         out["error"] = f"skipped: XLA plans {mem / 2**30:.1f} GiB for one fold, {budget / 2**30:.1f} GiB allowed"
         return out
     flops = _flops_per_step(_epoch_compiled(engine))
     out["xla_gflop_per_step"] = flops / 1e9
     if case.compile_only:
         out["peak_rss_bytes"] = peak_rss_bytes()
+        if mem > budget:
+            out["memory_note"] = (f"XLA plans {mem / 2**30:.1f} GiB for one fold: more than the "
+                                  f"{budget / 2**30:.1f} GiB a run may use here")
         return out
 
     def call():
@@ -371,7 +362,8 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
 
     t_warm, loss = call()
     times = [call()[0] for _ in range(_reps(case.reps, t_warm, deadline))]
-    t_call = float(np.median(times))
+    out["warmup_only"] = not times
+    t_call = float(np.median(times or [t_warm]))
     t_epoch = t_call * out["n_chunks"]  # K folds = ceil(K / chunk) calls of the chunk
     out.update(warmup_s=t_warm, call_s=times, call_median_s=t_call, epoch_s=t_epoch,
                fold_windows_per_s=K * S * B / t_epoch, loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
@@ -430,7 +422,7 @@ def run_keras_case(kc: KerasCase, data: _Data, deadline: float | None = None) ->
 
     t_first = fit()
     build_s = time.perf_counter() - t0
-    times = [fit() for _ in range(_reps(kc.reps, t_first, deadline))]
+    times = [fit() for _ in range(max(1, _reps(kc.reps, t_first, deadline)))]  # the first fit traces: never a timing
     t = float(np.median(times))
     out = {"case": asdict(kc), "label": f"{kc.model} {kc.shapes} keras3-tf sequential", "batch": B,
            "first_fit_s": t_first, "build_and_trace_s": build_s, "call_s": times, "epoch_s": t,
@@ -457,7 +449,7 @@ def run_demo_case(preset: str, models=DEMO_MODELS) -> dict:
                 per_model[m] = json.loads(p.read_text())
     return {"preset": preset, "models": list(models), "wall_s": wall, "per_model": per_model,
             "note": (f"tiny preset (4 sessions, at most 3 epochs), {len(models)} of the demo's {len(DEMO_MODELS)} models: "
-                     "a reduced stand-in for the quick demo sweep, which is too slow for CI"
+                     "a reduced stand-in for the quick demo sweep (`--size full` runs that)"
                      if preset == "tiny" or tuple(models) != DEMO_MODELS else "the quick demo sweep (`sonnet-jax demo`)")}
 
 
@@ -482,10 +474,27 @@ def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, bu
     datas: dict[str, _Data] = {}
     per_fold_bytes: dict[tuple, float] = {}
 
+    per_step: dict[tuple, float] = {}   # (model, shapes, driver) -> seconds per fold-step measured so far
+    compile_max: dict[tuple, float] = {}  # (model, shapes) -> longest compile measured so far
+
+    def estimate(c: Case) -> float | None:
+        """Seconds `c` should take (compile + warm-up + one timed call), from cases already measured."""
+        t = per_step.get((c.model, c.shapes, c.driver))
+        if t is None:
+            return None
+        K = c.folds if c.strategy == "vmap" else 1
+        return compile_max.get((c.model, c.shapes), 0.0) + (0 if c.compile_only else 2 * t * K * c.steps)
+
     def loso(cases):
         for c in cases:
             if elapsed() > budget:
                 res["skipped"].append({"label": c.label, "why": "time budget spent"})
+                continue
+            est = estimate(c)
+            if est is not None and elapsed() + est > budget:
+                res["skipped"].append({"label": c.label, "why": f"would overrun the time budget "
+                                       f"(estimated {est:.0f} s from the cases measured, {budget - elapsed():.0f} s left)"})
+                log(f"[bench] {c.label}: skipped (estimated {est:.0f} s, {budget - elapsed():.0f} s left)")
                 continue
             data = datas.setdefault(c.shapes, _Data(c.shapes))
             try:
@@ -502,7 +511,12 @@ def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, bu
                     and math.isfinite(r.get("xla_epoch_bytes", float("nan")))):
                 per_fold_bytes[(c.model, c.shapes)] = r["xla_epoch_bytes"]
             res["loso"].append(r)
+            if "compile_s" in r:
+                compile_max[(c.model, c.shapes)] = max(compile_max.get((c.model, c.shapes), 0.0), r["compile_s"])
             if "fold_windows_per_s" in r:
+                K = c.folds if c.strategy == "vmap" else 1
+                key = (c.model, c.shapes, c.driver)
+                per_step[key] = max(per_step.get(key, 0.0), r["epoch_s"] / (K * c.steps))
                 msg = (f"{r['fold_windows_per_s']:.1f} fold-windows/s, compile {r['compile_s']:.1f} s, "
                        f"call {r['call_median_s']:.2f} s (chunk {r['chunk']})")
             else:
@@ -599,7 +613,7 @@ def add_derived(res: dict) -> None:
     """Ratios (vs sequential, vs Keras), useful GFLOP/s and roofline fractions, compile growth, headline."""
     roof = res["roofline_gflops"] or float("nan")
     ok = [r for r in res["loso"] if "fold_windows_per_s" in r]
-    scan = [r for r in ok if r["case"].get("driver", "scan") == "scan"]
+    scan = [r for r in ok if r["case"].get("driver", "auto") == "auto"]  # the trainer as it runs by default
     seq = {(r["case"]["model"], r["case"]["shapes"]): r for r in scan if r["case"]["strategy"] == "sequential"}
     ker = {(r["case"]["model"], r["case"]["shapes"]): r for r in res["keras"]}
     one = {}
@@ -639,15 +653,17 @@ def add_derived(res: dict) -> None:
     head = {"vs_keras": [], "vmap_vs_sequential": [], "roofline": [], "loop_vs_scan": []}
     for r in ok:
         c = r["case"]
-        if c.get("driver") == "loop":
+        if c.get("driver", "auto") != "auto":
             twin = next((q for q in scan if q["case"]["model"] == c["model"] and q["case"]["shapes"] == c["shapes"]
                          and q["case"]["strategy"] == c["strategy"] and q["case"]["folds"] == c["folds"]), None)
-            if twin:
-                r["vs_scan"] = r["fold_windows_per_s"] / twin["fold_windows_per_s"]
-                head["loop_vs_scan"].append({"label": r["label"], "ratio": r["vs_scan"]})
+            if twin and twin.get("driver") != r.get("driver"):
+                r["vs_default_driver"] = r["fold_windows_per_s"] / twin["fold_windows_per_s"]
+                head["loop_vs_scan"].append({"label": r["label"], "driver": r.get("driver"),
+                                             "default": twin.get("driver"), "ratio": r["vs_default_driver"]})
     for key, s in seq.items():
         vm = [r for r in scan if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"]["strategy"] == "vmap"]
-        loops = [r for r in ok if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"].get("driver") == "loop"]
+        loops = [r for r in ok if (r["case"]["model"], r["case"]["shapes"]) == key
+                 and r["case"].get("driver", "auto") != "auto"]
         best_trainer = max([s] + vm, key=lambda r: r["fold_windows_per_s"])
         best = max([s] + vm + loops, key=lambda r: r["fold_windows_per_s"])
         if vm:
@@ -695,7 +711,7 @@ def render_report(res: dict) -> str:
             L.append(f"- **vs Keras 3/TF, one fold after another** ({x['model']}, {x['shapes']} shapes): "
                      f"**{x['ratio']:.2f}x** the reference's fold-windows/s with the trainer (best: {x['best']}); "
                      f"sequential trainer alone {x['sequential_ratio']:.2f}x"
-                     + (f"; the same step driven by a Python loop ({x['best_any']}) {x['best_any_ratio']:.2f}x"
+                     + (f"; with the other epoch driver ({x['best_any']}) {x['best_any_ratio']:.2f}x"
                         if x["best_any"] != x["best"] else "") + ".")
     else:
         L.append("- vs Keras 3/TF: **not measured** (see Missing parts).")
@@ -703,8 +719,8 @@ def render_report(res: dict) -> str:
         L.append(f"- **vmap over K={x['K']} folds vs sequential** ({x['model']}, {x['shapes']}): "
                  f"**{_f(x['ratio'])}x** fold-windows/s.")
     for x in h.get("loop_vs_scan", []):
-        L.append(f"- **step loop vs the trainer's lax.scan epoch** ({x['label']}): **{_f(x['ratio'])}x** "
-                 "fold-windows/s (same step, same shapes).")
+        L.append(f"- **epoch driver {x['driver']} vs the default {x['default']}** ({x['label']}): "
+                 f"**{_f(x['ratio'])}x** fold-windows/s (same step, same shapes).")
     for x in h.get("roofline", []):
         L.append(f"- **roofline** ({x['model']}, {x['shapes']}): {_f(x['gflops'], '{:.1f}')} GFLOP/s useful "
                  f"= **{_f(100 * x['fraction'] if x['fraction'] is not None else None, '{:.1f}')} %** of the "
@@ -712,14 +728,14 @@ def render_report(res: dict) -> str:
     L.append("")
 
     L += ["## Training throughput: one LOSO epoch call", "",
-          "Synthetic random windows; `Engine.run_epoch` (one jitted `lax.scan` over S steps for K fold slots). "
+          "Synthetic random windows; one `Engine.run_epoch` call (S steps for K fold slots). "
           "Sequential = one fold's epoch call; K folds take K calls, so its fold-windows/s holds for any K. "
-          "Driver scan = the trainer (`Engine.run_epoch`); loop = the trainer's same jitted step called S times "
-          "from Python (a diagnostic: how much the lax.scan costs). vs sequential = against the trainer's "
-          "sequential strategy. "
-          "quick shapes: T=30, F=173, B=32, quick model presets; paper shapes: T=90, F=173, B=128, paper presets "
-          "(SoNNET w=2). A quick epoch has about 29 steps per fold, a paper one about 55: S here is a few steps "
-          "of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, the "
+          "Driver = the trainer's epoch driver (`TrainConfig.epoch_driver`): scan = the whole epoch in one "
+          "program, loop = the jitted step called once per batch; rows marked forced override the default "
+          f"of this backend ({auto_driver()}) as a side-by-side check. vs sequential = against the trainer's "
+          "sequential strategy with its default driver. "
+          f"Shapes: {shapes_text()}. A quick epoch has about 29 steps per fold, a paper one about 55: S here is "
+          "a few steps of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, the "
           "same for both strategies). Memory: XLA's planned temp bytes of the epoch program plus 3x the train "
           "state (per fold chunk), and the process peak RSS during the case.", "",
           "| model | shapes | strategy | driver | K | chunk | S | s / call | fold-windows/s | vs sequential | vs Keras | "
@@ -729,13 +745,14 @@ def render_report(res: dict) -> str:
         c = r["case"]
         K = c["folds"] if c["strategy"] == "vmap" else 1
         if "fold_windows_per_s" not in r:
-            note = r.get("error") or (f"compile only ({_f(r.get('xla_gflop_per_step'), '{:.0f}')} GFLOP per step)"
+            note = r.get("error") or (f"compile only ({_f(r.get('xla_gflop_per_step'), '{:.0f}')} GFLOP per step"
+                                      + (f"; {r['memory_note']}" if r.get("memory_note") else "") + ")"
                                       if c.get("compile_only") else "")
-            L.append(f"| {c['model']} | {c['shapes']} | {c['strategy']} | {c.get('driver', 'scan')} | {K} | "
+            L.append(f"| {c['model']} | {c['shapes']} | {c['strategy']} | {r.get('driver', c.get('driver'))}{'' if c.get('driver', 'auto') == 'auto' else ' (forced)'} | {K} | "
                      f"{r.get('chunk', '')} | {c['steps']} | {note} | | | | {_f(r.get('compile_s'), '{:.1f}')} | {_mib(r.get('xla_epoch_bytes'))} | "
                      f"{_mib(r.get('peak_rss_bytes'))} | | |")
             continue
-        L.append(f"| {c['model']} | {c['shapes']} | {c['strategy']} | {c.get('driver', 'scan')} | {K} | "
+        L.append(f"| {c['model']} | {c['shapes']} | {c['strategy']} | {r.get('driver', c.get('driver'))}{'' if c.get('driver', 'auto') == 'auto' else ' (forced)'} | {K} | "
                  f"{r['chunk']} | {c['steps']} | {r['call_median_s']:.2f} | {r['fold_windows_per_s']:.1f} | {_f(r.get('vs_sequential'), '{:.2f}x')} | "
                  f"{_f(r.get('vs_keras'), '{:.2f}x')} | {r['compile_s']:.1f} | {_mib(r['xla_epoch_bytes'])} | "
                  f"{_mib(r['peak_rss_bytes'])} | {_f(r.get('useful_gflop_per_s'), '{:.2f}')} | "
@@ -749,8 +766,8 @@ def render_report(res: dict) -> str:
             by = ", ".join(f"K={k}: {v:.1f}" for k, v in x["by_k"].items())
             L.append(f"| {x['model']} | {x['shapes']} | {_f(x['sequential_s'], '{:.1f}')} | {by} | {x['growth']:.2f}x |")
         L += ["", "One compile per (model, shapes, K); the sequential strategy compiles once for any number of "
-              "folds. A K_max / K_min near 1 means compile time does not grow with the folds; the CPU default conv "
-              "(`lax_loop`) unrolls one dense conv per fold under vmap, so there it grows with K.", ""]
+              f"folds. A K_max / K_min near 1 means compile time does not grow with the folds. Conv formulation "
+              f"(`conv_impl=\"auto\"` on this backend): `{m.get('conv_impl_auto', '?')}`.", ""]
     else:
         L += ["(fewer than two K measured for any model)", ""]
 

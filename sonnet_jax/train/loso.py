@@ -166,9 +166,9 @@ class Engine:
     @property
     def epoch_driver(self) -> str:
         d = self.tcfg.epoch_driver
-        if d == "auto":  # XLA:CPU runs conv steps inside a while loop 6-14x slower (benchmarks/report.md)
-            return "loop" if jax.default_backend() == "cpu" else "scan"
-        return d
+        # auto = scan: 1.1-1.5x faster than loop at load ~2.5 on the 2-core box, but 6-14x slower
+        # when the cores are oversubscribed (docs/benchmarks.md); "loop" is there for such machines.
+        return "scan" if d == "auto" else d
 
     def run_epoch(self, st, scaler, idx, active, fold_ids, epochs):
         fold_ids = jnp.asarray(fold_ids, jnp.int32)
