@@ -62,23 +62,12 @@ class Windows:
 
 
 def clean_features(features: np.ndarray) -> np.ndarray:
-    """(3, n, 173) with NaN -> model-ready values (see module doc). Returns a new array."""
-    f = np.array(features, dtype=np.float32, copy=True)
-    sl = group_slices()
-    rt = np.r_[sl["gaze"].start:sl["headpose"].stop]
-    t = np.arange(f.shape[1])
-    for d in range(f.shape[0]):
-        for c in rt:
-            col = f[d, :, c]
-            ok = ~np.isnan(col)
-            if ok.all():
-                continue
-            if not ok.any():
-                col[:] = 0.0
-            else:
-                col[~ok] = np.interp(t[~ok], t[ok], col[ok])
-    np.nan_to_num(f, copy=False, nan=0.0)
-    return f
+    """(3, n, 173) with NaN -> model-ready values (see module doc). Returns a new array.
+
+    The numpy-only runtime's cleaning is the one implementation, so the robot cleans pushed
+    frames exactly as the cache cleans recorded ones."""
+    from sonnet_jax.runtime.clean import clean_frames
+    return clean_frames(features, FEATURE_GROUPS)
 
 
 def bite_features(lifted_s: np.ndarray, t_end: np.ndarray) -> np.ndarray:
