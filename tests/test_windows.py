@@ -1,5 +1,4 @@
 import json
-import os
 
 import numpy as np
 import pytest
@@ -8,7 +7,6 @@ from sonnet_jax.data import windows as W
 from sonnet_jax.data.labels import read_label_table
 from sonnet_jax.data.session import DataError
 from sonnet_jax.spec import FeatureSpec, codiners, group_slices
-from tests.conftest import make_sessions
 
 
 def test_cache_matches_direct_slicing(sessions_dir, tmp_path):
@@ -62,10 +60,6 @@ def test_reuse_and_rebuild(sessions_dir, tmp_path):
 def test_killed_build_leaves_no_cache(sessions_dir, tmp_path, monkeypatch):
     root, _, _ = sessions_dir
 
-    def boom(*a, **k):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(W, "_file_hash", W._file_hash)
     real = W.bite_features
     calls = {"n": 0}
 

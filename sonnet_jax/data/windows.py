@@ -26,12 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from sonnet_jax.data.labels import read_label_table
 from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
-from sonnet_jax.spec import (FEATURE_GROUPS, FRAME_WIDTH, NO_SPEAKING_SESSIONS, SOURCE_FPS, FeatureSpec,
-                             codiners, group_slices)
+from sonnet_jax.spec import FEATURE_GROUPS, NO_SPEAKING_SESSIONS, SOURCE_FPS, FeatureSpec, codiners
 
 CACHE_VERSION = 1
 ARRAYS = ("x", "bite", "label", "session", "diner", "start_frame")
