@@ -629,16 +629,24 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
             "busy": [p.name for p in busy], "results": df}
 
 
+def _claim(out: Path, p: Point, bar, busy: list):
+    """The point's lock when this process should run it; None when it is done or another process has it."""
+    if is_done(out, p):
+        bar.step()
+        return None
+    lock = FileLock(out / "points" / f"{p.name}.lock")
+    if not lock.try_acquire():
+        busy.append(p)
+        return None
+    return lock
+
+
 def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, **_):
     ran, failed, busy = [], [], []
     all_points = expand_grid_from_disk(out)
     for p in todo:
-        if is_done(out, p):
-            bar.step()
-            continue
-        lock = FileLock(out / "points" / f"{p.name}.lock")
-        if not lock.try_acquire():
-            busy.append(p)
+        lock = _claim(out, p, bar, busy)
+        if lock is None:
             continue
         try:
             if is_done(out, p):  # finished by another process between the check and the lock
@@ -692,12 +700,8 @@ def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus
     task = ray.remote(num_cpus=cpus_per_point, max_retries=max_retries, retry_exceptions=True)(_ray_point)
     try:
         for p in todo:
-            if is_done(out, p):
-                bar.step()
-                continue
-            lock = FileLock(out / "points" / f"{p.name}.lock")
-            if not lock.try_acquire():
-                busy.append(p)
+            lock = _claim(out, p, bar, busy)
+            if lock is None:
                 continue
             locks[p.name] = lock
             ref = task.remote(str(cache), str(out), p.params, p.name, p.index, cfg.preset)
