@@ -1,4 +1,4 @@
-"""python -m benchmarks run --size ci|full [--out-dir benchmarks] [--budget-s S] [--no-keras] [--no-demo]
+"""python -m benchmarks run --size smoke|ci|full [--out-dir benchmarks] [--budget-s S] [--no-keras] [--no-demo]
 python -m benchmarks gpu [--precision ...]      (the GPU epoch; see benchmarks/gpu.sh)"""
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description="sonnet-jax benchmark suite")
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run the suite, write report.md and report.json")
-    r.add_argument("--size", default="ci", choices=("ci", "full"))
+    r.add_argument("--size", default="ci", choices=("smoke", "ci", "full"),
+                   help="smoke: seconds, tiny shapes (tests); ci: a few minutes; full: hours")
     r.add_argument("--out-dir", default=os.path.dirname(os.path.abspath(__file__)),
                    help="where report.md and report.json go (default: benchmarks/)")
     r.add_argument("--budget-s", type=float, default=None,
@@ -26,7 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     from benchmarks.suite import run_suite
-    run_suite(a.size, a.out_dir, budget_s=a.budget_s, keras=not a.no_keras, demo=not a.no_demo)
+    res = run_suite(a.size, a.out_dir, budget_s=a.budget_s, keras=not a.no_keras, demo=not a.no_demo)
+    if res["errors"]:  # a crashed case fails the run (CI); slow or skipped cases do not
+        print(f"[bench] {len(res['errors'])} case(s) crashed: " + "; ".join(e["label"] for e in res["errors"]),
+              file=sys.stderr)
+        return 1
     return 0
 
 

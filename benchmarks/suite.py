@@ -49,6 +49,7 @@ DEMO_MODELS = ("always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonn
 # shapes = a project preset (model preset, window fps and dropped groups, batch size: sonnet_jax.train.config)
 # plus how many synthetic windows to hold
 SHAPES = {
+    "tiny": {"preset": "tiny", "windows": 96},
     "quick": {"preset": "quick", "windows": 1024},
     "paper": {"preset": "paper", "windows": 768},
 }
@@ -122,6 +123,9 @@ def other_driver() -> str:
     return "scan" if auto_driver() == "loop" else "loop"
 
 
+SIZES = ("smoke", "ci", "full")
+
+
 def size_plan(size: str) -> dict:
     """The cases of a suite size, in the order they run (most important first)."""
     if size == "ci":
@@ -150,6 +154,12 @@ def size_plan(size: str) -> dict:
                  Case("triplet-tcn", "paper", "vmap", 4, 1, 1),
                  Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True)]
         return {"order": order, "budget_s": 330.0}
+    if size == "smoke":
+        # seconds, for the test suite: every code path of the suite at the tiny preset
+        order = [Case("triplet-tcn", "tiny", "sequential", 1, 2, 1), Case("triplet-tcn", "tiny", "vmap", 2, 2, 1),
+                 Case("couplet-sonnet", "tiny", "sequential", 1, 1, 1), Case("couplet-sonnet", "tiny", "vmap", 2, 1, 1),
+                 Case("couplet-sonnet", "tiny", "sequential", 1, 1, 0, compile_only=True)]
+        return {"order": order, "budget_s": 300.0}
     if size == "full":
         alt = other_driver()
         order = []
@@ -165,7 +175,7 @@ def size_plan(size: str) -> dict:
             order += _loso_cases((m,), "paper", (1, 4, 8, 30), 1, 1)
             order += [Case(m, "paper", "sequential", 1, 1, 1, driver=alt), KerasCase(m, "paper", 1, 1)]
         return {"order": order, "budget_s": 6 * 3600.0}
-    raise ValueError(f"unknown size {size!r}; choose ci or full")
+    raise ValueError(f"unknown size {size!r}; choose from {SIZES}")
 
 
 # ------------------------------------------------------------------------------ machine helpers

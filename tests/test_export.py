@@ -36,12 +36,12 @@ def tiny_data(tmp_path_factory):
     return sess, cache
 
 
-def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",), seed=0) -> Path:
+def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",), seed=0, bite_scale=(1.0, 1.0)) -> Path:
     """A run directory as `train-deploy` (folds ("all",)) or `loso` writes it, with weights from
     model.init and BN statistics from one train-mode pass over real windows (no training: fast)."""
     spec0 = FeatureSpec.from_drop(tuple(drop), fps=5.0)
     w, spec = load_windows(cache, spec0)
-    cfg = model_preset(model, "tiny", conv_impl="lax")
+    cfg = model_preset(model, "tiny", conv_impl="lax", bite_scale=bite_scale)
     tcfg = train_preset("tiny")
     m = get_model(model)
     v = m.init(jax.random.PRNGKey(seed), cfg, spec)
@@ -125,10 +125,12 @@ def bundle_couplet(tiny_data, tmp_path_factory):
 # ------------------------------------------------------------------------------------------- parity
 
 
-@pytest.mark.parametrize("model,drop", [(m, ()) for m in MODEL_NAMES] + [("triplet-sonnet", ("body_face",))])
-def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop):
+@pytest.mark.parametrize("model,drop,bite_scale", [(m, (), (1.0, 1.0)) for m in MODEL_NAMES]
+                         + [("triplet-sonnet", ("body_face",), (1.0, 1.0)), ("triplet-sonnet", (), (0.1, 0.5)),
+                            ("couplet-tcn", (), (0.1, 0.5))])
+def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop, bite_scale):
     sess, cache = tiny_data
-    run = make_run(tmp_path / "run", cache, model, drop=drop)
+    run = make_run(tmp_path / "run", cache, model, drop=drop, bite_scale=bite_scale)
     out = export_bundle(run, tmp_path / "bundle")
     w, spec = load_windows(cache, FeatureSpec.from_drop(drop, fps=5.0))
     idx = np.random.default_rng(0).choice(len(w), size=24, replace=False)
@@ -145,7 +147,7 @@ def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop):
     np.testing.assert_array_equal(pr.predict(x[:, 0], x[:, 1], x[:, 2], bite), pn >= 0.5)
     # one window without a batch axis gives the same number
     one = pr.predict_proba(x[0, 0], x[0, 1], x[0, 2], bite[:1])
-    assert abs(one[0] - pn[0]) < 1e-7
+    assert abs(one[0] - pn[0]) < 1e-6  # float32 rounding differs with the batch size
     if model.startswith("couplet"):  # the target's frames never reach a Couplet model's output
         assert np.allclose(pr.predict_proba(x[:, 0] * 0 + 7, x[:, 1], x[:, 2], bite), pn)
     else:

@@ -295,3 +295,19 @@ def test_tcn_is_causal_and_uses_last_step():
     np.testing.assert_allclose(_run(cfg, v, early, False)[0][1][0], base, rtol=1e-6, atol=1e-6)
     late = dict(batch, left=batch["left"].at[:, -1].add(10.0))
     assert not np.allclose(_run(cfg, v, late, False)[0][1][0], base)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_bite_scale_multiplies_the_bite_features(name):
+    """bite_scale (s0, s1) on bite b gives what the unscaled model gives on b * s; and it matters."""
+    scale = (0.1, 0.5)
+    c1, cs = _cfg(name), _cfg(name, bite_scale=scale)
+    v, batch = _init(c1), _batch()
+    m = get_model(name)
+    out = lambda cfg, b: m.apply(v, b, cfg=cfg, spec=SPEC, train=False)[0]  # noqa: E731
+    pre = dict(batch, bite=batch["bite"] * jnp.asarray(scale))
+    np.testing.assert_allclose(out(cs, batch), out(c1, pre), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(out(cs, batch), out(c1, batch), atol=1e-4)
+    assert ModelConfig.from_dict(cs.to_dict()).bite_scale == scale
+    with pytest.raises(ValueError, match="bite_scale"):
+        _cfg(name, bite_scale=(0.0, 1.0))

@@ -12,10 +12,19 @@ so it is away from both. This reading reproduces HHCD's totals (6,830 positives,
 2,486 negatives, 73 % positive); filling long gaps with a negative every window
 would give about 33 % positive on HHCD's gap distribution. `negatives_per_gap`
 other than 1 ("all" = every window that fits) is available for experiments.
+
+Placement (`negative_start`): "reference" starts the negative(s) one window after the earlier
+event, as the reference does. Every such negative then has `time_since_last_bite` = 12 s exactly
+at its last frame, which a nonlinear model reads off the bite features alone (on the synthetic
+quick preset a gradient-boosted classifier on the two bite features reached nMCC 0.997).
+"random" keeps the same count and spacing but shifts them by a seeded uniform offset within the
+gap's free span, so a negative's time since the last bite is spread over [12 s, gap - 6 s]. The
+synthetic generator uses "random" (docs/synthetic.md); real data defaults to "reference".
 """
 from __future__ import annotations
 
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -28,25 +37,38 @@ LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "labe
 
 
 def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, window_seconds: float = WINDOW_SECONDS,
-                  n_frames: dict[str, int] | None = None, negatives_per_gap: int | str = 1) -> pd.DataFrame:
+                  n_frames: dict[str, int] | None = None, negatives_per_gap: int | str = 1,
+                  negative_start: str = "reference", seed: int = 0) -> pd.DataFrame:
     """Label table from an events table (columns session, diner, tier, start_ms, ...).
 
     `n_frames` (session -> frames at `fps`) drops windows that run past the recording's end.
+    `negative_start` "reference" | "random" (module docstring); `seed` drives "random" (per diner).
     """
+    if negative_start not in ("reference", "random"):
+        raise ValueError(f"negative_start must be 'reference' or 'random', got {negative_start!r}")
+    if negatives_per_gap != "all" and (not isinstance(negatives_per_gap, (int, np.integer)) or negatives_per_gap < 0):
+        raise ValueError(f"negatives_per_gap must be an int >= 0 or 'all', got {negatives_per_gap!r}")
     win = int(round(window_seconds * fps))
+    limit = float("inf") if negatives_per_gap == "all" else int(negatives_per_gap)
     rows = []
     lifted = events[events["tier"] == "food_lifted"]
     for diner, ev in lifted.groupby("diner", sort=True):
         session, pos = parse_diner_id(diner)
+        rng = np.random.default_rng([int(seed), zlib.crc32(str(diner).encode())])
         frames = np.sort(np.round(ev["start_ms"].to_numpy(np.float64) / 1000.0 * fps).astype(np.int64))
         for f in frames:
             rows.append((diner, session, pos, int(f - win), 1))
         for f1, f2 in zip(frames[:-1], frames[1:]):
-            k = 1
-            limit = float("inf") if negatives_per_gap == "all" else int(negatives_per_gap)
-            while k <= limit and f1 + win * k + win <= f2 - win:
-                rows.append((diner, session, pos, int(f1 + win * k), 0))
-                k += 1
+            # n negatives one window apart in [f1 + win, f2 - win]: the k-th starts at f1 + k * win
+            n = 0
+            while n + 1 <= limit and f1 + win * (n + 1) + win <= f2 - win:
+                n += 1
+            if n == 0:
+                continue
+            slack = int((f2 - win) - (f1 + win * n + win))  # frames the block can move right
+            off = int(rng.integers(0, slack + 1)) if negative_start == "random" else 0
+            for k in range(1, n + 1):
+                rows.append((diner, session, pos, int(f1 + win * k + off), 0))
     df = pd.DataFrame(rows, columns=list(LABEL_COLUMNS))
     df = df[df["Start Frame"] >= 0]
     if n_frames is not None:

@@ -64,6 +64,9 @@ class SynthConfig:
     duration_mean_min: float = 37.0
     duration_sd_min: float = 9.0
     duration_scale: float = 1.0                    # multiplies session length (and the meal curve's time axis)
+    # --- labels.csv: where a gap's negative window sits (labels.derive_labels). "random" avoids the
+    # reference placement's leak (every negative 12 s after a bite); "reference" reproduces it.
+    negative_start: str = "random"
     # --- couplings between a diner's bites and the others' signals: all scaled by this (0..1)
     social_strength: float = 1.0
     speak_suppression: float = 2.0                 # log-speed of the eating clock lost while the diner speaks
@@ -122,6 +125,8 @@ class SynthConfig:
         lo, hi = self.duration_min
         if not 0 < lo <= hi:
             raise ValueError(f"duration_min must be (low, high) minutes with 0 < low <= high, got {self.duration_min}")
+        if self.negative_start not in ("reference", "random"):
+            raise ValueError(f"negative_start must be 'reference' or 'random', got {self.negative_start!r}")
         if not self.duration_scale > 0:
             raise ValueError(f"duration_scale must be > 0, got {self.duration_scale}")
         for name in ("gaze_to_speaker", "plate_gaze_prob", "gap_long_prob", "entered_prob", "lull_prob", "same_speaker_prob",
@@ -704,7 +709,8 @@ def write_synth(out_dir: str | os.PathLike, cfg: SynthConfig | None = None) -> P
     """Generate and write a sessions directory (features, events.csv, labels.csv, meta.json)."""
     cfg = cfg or SynthConfig()
     sessions, events = generate(cfg)
-    labels = derive_labels(events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions))
+    labels = derive_labels(events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions),
+                           negative_start=cfg.negative_start, seed=cfg.seed)
     return write_sessions_dir(out_dir, sessions, events, labels, source="synthetic", params=dataclasses.asdict(cfg))
 
 

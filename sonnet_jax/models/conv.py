@@ -37,7 +37,7 @@ from jax import lax
 IMPLS = ("lax", "lax_loop", "im2col", "shift")
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): XLA's dense CPU
 # conv beats im2col ~2x per fold here and needs far less memory; lax_loop keeps it dense under vmap.
-CPU_DEFAULT = "shift"
+CPU_DEFAULT = "im2col"
 
 
 def resolve_impl(impl: str) -> str:

@@ -31,6 +31,11 @@ class ModelConfig:
     name: str                 # one of MODEL_NAMES
     w: float = 2.0            # SoNNET filter scale: filters round(32w), round(16w), round(8w), >= 1
     gamma: int = 100          # bite-feature repeat
+    # Multipliers on (time_since_last_bite [s], num_bites) before the repeat. The paper feeds them
+    # raw (1, 1). The quick preset trains at 10x the paper's learning rate on short sessions and
+    # uses (0.1, 0.1): raw seconds times gamma give initial logits of ~10 and a collapse to
+    # "always feed" (docs/models.md). Part of the exported manifest; the runtime applies it.
+    bite_scale: tuple = (1.0, 1.0)
     dropout: float = 0.05
     l2: float = 1e-4          # L2 factor on SoNNET conv kernels and biases (Keras l2(1e-4) convention: l2 * sum w^2)
     tcn_filters: int = 50
@@ -46,16 +51,22 @@ class ModelConfig:
         if self.tcn_filters < 1 or self.tcn_kernel < 1 or not self.tcn_dilations:
             raise ValueError(f"bad TCN settings in {self}")
         object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
+        bs = tuple(float(v) for v in self.bite_scale)
+        if len(bs) != 2 or not all(v > 0 for v in bs):
+            raise ValueError(f"bite_scale must be two positive numbers, got {self.bite_scale!r}")
+        object.__setattr__(self, "bite_scale", bs)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "w": self.w, "gamma": self.gamma, "dropout": self.dropout, "l2": self.l2,
                 "tcn_filters": self.tcn_filters, "tcn_kernel": self.tcn_kernel,
-                "tcn_dilations": list(self.tcn_dilations), "conv_impl": self.conv_impl}
+                "tcn_dilations": list(self.tcn_dilations), "conv_impl": self.conv_impl,
+                "bite_scale": list(self.bite_scale)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d)
         d["tcn_dilations"] = tuple(d.get("tcn_dilations", (1, 2, 4, 8)))
+        d["bite_scale"] = tuple(d.get("bite_scale", (1.0, 1.0)))
         return cls(**d)
 
 
@@ -101,7 +112,7 @@ _PRESETS = {
     # very small widths for tests
     "tiny": dict(w=1 / 16, gamma=4, tcn_filters=4, tcn_kernel=3, tcn_dilations=(1, 2)),
     # small enough for the 30-fold demo at T = 30 on 2 cores
-    "quick": dict(w=0.5, gamma=100, tcn_filters=16, tcn_kernel=7, tcn_dilations=(1, 2, 4, 8)),
+    "quick": dict(w=0.25, gamma=10, bite_scale=(1.0, 1.0), tcn_filters=16, tcn_kernel=7, tcn_dilations=(1, 2, 4, 8)),
     # the paper's settings
     "paper": dict(w=2.0, gamma=100, tcn_filters=50, tcn_kernel=7, tcn_dilations=(1, 2, 4, 8)),
 }

@@ -153,7 +153,7 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
     B = flats[0].shape[0]
     h = [f.reshape(B, -1) for f in flats]
     if spec.use_bite:
-        bite = jnp.asarray(batch["bite"], jnp.float32)
+        bite = jnp.asarray(batch["bite"], jnp.float32) * jnp.asarray(cfg.bite_scale, jnp.float32)
         h.append(jnp.tile(bite, (1, cfg.gamma)))  # [b0, b1, b0, b1, ...] gamma times
     h = jnp.concatenate(h, axis=-1)
     r1 = r2 = None

@@ -89,7 +89,8 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
         skip = h if skip is None else skip + h
     out = skip[:, -1, 0, :]
     if spec.use_bite:
-        out = jnp.concatenate([out, jnp.tile(jnp.asarray(batch["bite"], jnp.float32), (1, cfg.gamma))], axis=-1)
+        out = jnp.concatenate([out, jnp.tile(jnp.asarray(batch["bite"], jnp.float32) * jnp.asarray(cfg.bite_scale, jnp.float32),
+                                           (1, cfg.gamma))], axis=-1)
     logits = dense(p["out"], out)[:, 0]
     return logits, {}
 

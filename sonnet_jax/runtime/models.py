@@ -28,9 +28,14 @@ def _windows(batch: dict, names, frames: int, width: int, dtype) -> list[np.ndar
     return out
 
 
+def _bite(batch: dict, B: int, bite_scale, dtype) -> np.ndarray:
+    """(B, 2) bite features times the model's bite_scale (ModelConfig.bite_scale)."""
+    return np.asarray(batch["bite"], dtype).reshape(B, 2) * np.asarray(bite_scale, dtype)
+
+
 def sonnet_forward(params: dict, stats: dict, batch: dict, *, gamma: int, frames: int, width: int,
                    use_bite: bool, triplet: bool, pool: int | None = None, bn_eps: float = BN_EPS,
-                   dtype=np.float32) -> np.ndarray:
+                   bite_scale=(1.0, 1.0), dtype=np.float32) -> np.ndarray:
     """Logits (B,) of Triplet-SoNNET (triplet=True) or Couplet-SoNNET."""
     p, s = params, stats
     if pool is None:
@@ -68,7 +73,7 @@ def sonnet_forward(params: dict, stats: dict, batch: dict, *, gamma: int, frames
     B = flats[0].shape[0]
     h = [f.reshape(B, -1) for f in flats]
     if use_bite:
-        h.append(np.tile(np.asarray(batch["bite"], dtype).reshape(B, 2), (1, gamma)))
+        h.append(np.tile(_bite(batch, B, bite_scale, dtype), (1, gamma)))
     h = np.concatenate(h, axis=-1)
     h = relu(dense(h, p["dense1"]))
     h = relu(dense(h, p["dense2"]))
@@ -89,7 +94,7 @@ def _causal_conv1d(x: np.ndarray, q: dict, d: int) -> np.ndarray:
 
 
 def tcn_forward(params: dict, batch: dict, *, gamma: int, frames: int, width: int, use_bite: bool,
-                triplet: bool, dilations, dtype=np.float32) -> np.ndarray:
+                triplet: bool, dilations, bite_scale=(1.0, 1.0), dtype=np.float32) -> np.ndarray:
     """Logits (B,) of Triplet-TCN (triplet=True) or Couplet-TCN (keras-tcn wiring, as tcn.py)."""
     names = ("target", "left", "right") if triplet else ("left", "right")
     x = np.concatenate(_windows(batch, names, frames, width, dtype), axis=-1)  # (B, T, C)
@@ -108,5 +113,5 @@ def tcn_forward(params: dict, batch: dict, *, gamma: int, frames: int, width: in
     out = skip[:, -1, :]
     if use_bite:
         B = out.shape[0]
-        out = np.concatenate([out, np.tile(np.asarray(batch["bite"], dtype).reshape(B, 2), (1, gamma))], axis=-1)
+        out = np.concatenate([out, np.tile(_bite(batch, B, bite_scale, dtype), (1, gamma))], axis=-1)
     return dense(out, params["out"])[:, 0]

@@ -62,8 +62,9 @@ class Predictor:
         if bite.shape[0] != B or any(v.shape[0] != B for v in batch.values()):
             raise ValueError(f"batch sizes differ: diners {[v.shape[0] for v in batch.values()]}, bite {bite.shape[0]}")
         batch["bite"] = bite if b.use_bite else np.zeros_like(bite)
-        cfg, common = b.model_config, dict(gamma=b.gamma, frames=b.frames, width=b.width, use_bite=b.use_bite,
-                                           triplet=self.triplet, dtype=self.dtype)
+        cfg = b.model_config
+        common = dict(gamma=b.gamma, frames=b.frames, width=b.width, use_bite=b.use_bite, triplet=self.triplet,
+                      dtype=self.dtype, bite_scale=tuple(cfg.get("bite_scale", (1.0, 1.0))))
         if "sonnet" in b.model_name:
             z = sonnet_forward(self._params, self._stats, batch, pool=self._pool, bn_eps=self._eps, **common)
         else:

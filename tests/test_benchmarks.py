@@ -1,0 +1,44 @@
+"""The benchmark suite's code paths at the smoke size (tiny shapes, seconds), and its exit status."""
+import json
+
+import pytest
+
+from benchmarks import __main__ as bench_main
+from benchmarks import suite
+
+
+def test_smoke_suite_measures_and_reports(tmp_path):
+    res = suite.run_suite("smoke", tmp_path, keras=False, demo=False, log=lambda *a: None)
+    assert res["errors"] == []
+    timed = [r for r in res["loso"] if "fold_windows_per_s" in r]
+    assert len(timed) == 4
+    for r in timed:
+        assert r["fold_windows_per_s"] > 0 and r["compile_s"] > 0
+    compiled = [r for r in res["loso"] if "fold_windows_per_s" not in r]
+    assert len(compiled) == 1 and compiled[0]["xla_gflop_per_step"] > 0
+    assert res["roofline_gflops"] > 0
+    report = (tmp_path / "report.md").read_text()
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["size"] == "smoke" and len(data["loso"]) == 5
+    assert "triplet-tcn tiny vmap K=2" in report and "roofline" in report.lower()
+    vs = {h["model"]: h for h in res["headline"]["vmap_vs_sequential"]}
+    assert set(vs) == {"triplet-tcn", "couplet-sonnet"} and all(h["K"] == 2 for h in vs.values())
+    for r in timed:
+        if r["case"]["strategy"] == "vmap":
+            assert r["vs_sequential"] > 0 and 0 < r["roofline_fraction"] < 1.5
+
+
+def test_crashing_case_fails_the_run(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("planted failure")
+    monkeypatch.setattr(suite, "run_epoch_case", boom)
+    monkeypatch.setattr(suite, "size_plan", lambda size: {"order": [suite.Case("triplet-tcn", "tiny", "vmap", 2, 1, 1)],
+                                                          "budget_s": 60.0})
+    rc = bench_main.main(["run", "--size", "smoke", "--no-keras", "--no-demo", "--out-dir", str(tmp_path)])
+    assert rc == 1
+    assert "planted failure" in (tmp_path / "report.md").read_text()
+
+
+def test_unknown_size_is_refused():
+    with pytest.raises(ValueError, match="smoke"):
+        suite.size_plan("huge")
