@@ -6,6 +6,13 @@ from pathlib import Path
 
 from sonnet_jax.train.config import DATA_PRESETS
 
+# Per-model settings of the demo on top of the preset. At the quick preset a SoNNET epoch over
+# 29 folds costs ~30 s on a 2-core box (XLA CPU runs its small 2-D convs far below the matmul
+# roofline: benchmarks/report.md), so the demo caps the SoNNETs' epochs to finish in ~10 min.
+DEMO_RUN_OVERRIDES = {
+    "quick": {"triplet-sonnet": {"max_epochs": 6}, "couplet-sonnet": {"max_epochs": 6}},
+}
+
 
 def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False, seed: int = 0) -> str:
     from sonnet_jax.data.synth import SynthConfig, write_synth
@@ -30,7 +37,8 @@ def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False
     runs = []
     for m in models:
         t = time.perf_counter()
-        run_loso(cache, m, out / m, preset=preset, seed=seed, quiet=quiet)
+        run_loso(cache, m, out / m, preset=preset, seed=seed, quiet=quiet,
+                 **DEMO_RUN_OVERRIDES.get(preset, {}).get(m, {}))
         print(f"[demo] {m}: {time.perf_counter() - t:.1f} s", flush=True)
         runs.append(out / m)
     text = report_runs(runs, plot=str(out / "per_fold.png"), title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")

@@ -50,7 +50,7 @@ def test_presets_and_validation():
     assert 1.0 <= tiny.duration_mean_min * tiny.duration_scale <= 2.0
     quick = SynthConfig.preset("quick")
     assert quick.sessions == 30 and quick.fps == 15.0
-    assert 1.5 <= quick.duration_mean_min * quick.duration_scale <= 3.0
+    assert 3.0 <= quick.duration_mean_min * quick.duration_scale <= 4.0
     assert SynthConfig.preset("hhcd") == SynthConfig()
     assert SynthConfig().sessions == 30 and SynthConfig().fps == 30.0 and SynthConfig().duration_min == (21.0, 55.0)
     assert SynthConfig.preset("quick", seed=3, social_strength=0.0).seed == 3

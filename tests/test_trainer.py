@@ -168,3 +168,26 @@ def test_scan_and_loop_epoch_drivers_agree(windows):
         assert a.best_epoch == b.best_epoch
         for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
             np.testing.assert_allclose(la, lb, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["triplet-sonnet", "couplet-tcn"])
+def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
+    """prior_bias: out bias = logit(positive rate of the fold's training windows), nothing else moves."""
+    from sonnet_jax.models.registry import get_model, model_preset
+
+    w, spec = windows
+    engines = {pb: Engine(get_model(name), model_preset(name, "tiny"), spec, train_preset("tiny", prior_bias=pb),
+                          np.asarray(w.x), w.bite, w.label, scale=False) for pb in (False, True)}
+    y = np.asarray(w.label)
+    train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # rate 0.75
+    plain, prior = engines[False].init_fold(3, train_idx), engines[True].init_fold(3, train_idx)
+    assert float(prior["params"]["out"]["bias"][0]) == pytest.approx(np.log(0.75 / 0.25), rel=1e-6)
+    assert float(plain["params"]["out"]["bias"][0]) != pytest.approx(np.log(3.0))
+    # every other leaf is the same initialisation
+    pa = jax.tree_util.tree_leaves_with_path(plain["params"])
+    pb_ = dict(jax.tree_util.tree_leaves_with_path(prior["params"]))
+    for path, leaf in pa:
+        if "out" not in jax.tree_util.keystr(path):
+            np.testing.assert_array_equal(leaf, pb_[path])
+    # no training indices (e.g. a template): the plain initialisation
+    np.testing.assert_array_equal(engines[True].init_fold(3)["params"]["out"]["bias"], plain["params"]["out"]["bias"])

@@ -164,7 +164,7 @@ class SynthConfig:
 
 PRESETS: dict[str, dict] = {
     "tiny": {"sessions": 4, "fps": 15.0, "duration_scale": 1.5 / 37.0},
-    "quick": {"sessions": 30, "fps": 15.0, "duration_scale": 1.75 / 37.0},
+    "quick": {"sessions": 30, "fps": 15.0, "duration_scale": 3.5 / 37.0},
     "hhcd": {},
 }
 

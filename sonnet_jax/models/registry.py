@@ -112,7 +112,7 @@ _PRESETS = {
     # very small widths for tests
     "tiny": dict(w=1 / 16, gamma=4, tcn_filters=4, tcn_kernel=3, tcn_dilations=(1, 2)),
     # small enough for the 30-fold demo at T = 30 on 2 cores
-    "quick": dict(w=0.25, gamma=10, bite_scale=(1.0, 1.0), tcn_filters=16, tcn_kernel=7, tcn_dilations=(1, 2, 4, 8)),
+    "quick": dict(w=0.125, gamma=10, bite_scale=(1.0, 1.0), tcn_filters=16, tcn_kernel=7, tcn_dilations=(1, 2, 4, 8)),
     # the paper's settings
     "paper": dict(w=2.0, gamma=100, tcn_filters=50, tcn_kernel=7, tcn_dilations=(1, 2, 4, 8)),
 }

@@ -24,6 +24,7 @@ class TrainConfig:
     checkpoint_every: int = 1       # epochs between resume checkpoints (0 = never)
     memory_gib: float = 0.0         # memory budget for auto fold chunking (0 = 60 % of this machine's RAM)
     epoch_driver: str = "auto"      # "scan" (epoch in one program) | "loop" (jitted step per batch) | "auto"
+    prior_bias: bool = False        # start the output bias at the logit of the fold's training positive rate
 
     def __post_init__(self):
         if self.criterion not in ("val_loss", "val_f1"):
@@ -65,7 +66,7 @@ def preset_drop(preset: str, drop=()) -> tuple[str, ...]:
 
 TRAIN_PRESETS = {
     "tiny": TrainConfig(batch_size=16, max_epochs=3, patience=2, eval_batch=64),
-    "quick": TrainConfig(lr=1e-3, batch_size=32, max_epochs=12, patience=3, eval_batch=256),
+    "quick": TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, eval_batch=256, prior_bias=True),
     "paper": TrainConfig(lr=1e-4, batch_size=128, max_epochs=200, patience=10, eval_batch=256),
 }
 

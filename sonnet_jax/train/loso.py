@@ -89,9 +89,16 @@ class Engine:
         self._l2 = (lambda p: l2(p, mcfg)) if l2 is not None else (lambda p: 0.0)
 
     # ---- single-fold pure functions -------------------------------------------------
-    def init_fold(self, fold_id: int) -> dict:
+    def init_fold(self, fold_id: int, train_idx=None) -> dict:
+        """Fresh variables and optimizer state of one fold. With ``tcfg.prior_bias`` and the fold's
+        training windows, the output unit's bias starts at logit(positive rate of those windows), so
+        the first epochs are not spent learning the class prior (training labels only: no leak)."""
         key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
         v = self.model.init(key, self.mcfg, self.spec)
+        if self.tcfg.prior_bias and train_idx is not None and len(train_idx) and "out" in v["params"]:
+            p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3))
+            out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(p / (1 - p))))
+            v = dict(v, params=dict(v["params"], out=out))
         return {"params": v["params"], "batch_stats": v.get("batch_stats", {}),
                 "opt": self.tx.init(v["params"])}
 
@@ -276,7 +283,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         K = max(1, min(n_slots, len(pending)))
         slots = pending[:K]
         pending = pending[K:]
-        init = [engine.init_fold(f) for f in slots]
+        init = [engine.init_fold(f, by_id[f].train_idx) for f in slots]
         st = tmap(jnp.asarray, _stack([tmap(np.asarray, s) for s in init]))
         best = {"params": st["params"], "batch_stats": st["batch_stats"]}
         scs = [scaler_for(by_id[f]) for f in slots]
@@ -291,7 +298,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         for k in range(len(slots)):
             if slots[k] < 0 and pending:
                 nf = pending.pop(0)
-                fresh = tmap(jnp.asarray, engine.init_fold(nf))
+                fresh = tmap(jnp.asarray, engine.init_fold(nf, by_id[nf].train_idx))
                 st = tmap(lambda a, b: a.at[k].set(b), st, fresh)
                 best = tmap(lambda a, b: a.at[k].set(b), best, {"params": fresh["params"],
                                                               "batch_stats": fresh["batch_stats"]})

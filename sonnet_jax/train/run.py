@@ -207,8 +207,11 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
              seed: int | None = None, strategy: str | None = None, fold_chunk: int | None = None,
              criterion: str | None = None, val_split: str | None = None, max_epochs: int | None = None,
              patience: int | None = None, test_sessions: list[str] | None = None, exclude_sessions=(),
-             model_overrides: dict | None = None, quiet: bool = False, overwrite: bool = False) -> dict:
-    """Train and evaluate `model` on every LOSO fold of a window cache; returns summary.json's content."""
+             model_overrides: dict | None = None, train_overrides: dict | None = None, quiet: bool = False,
+             overwrite: bool = False) -> dict:
+    """Train and evaluate `model` on every LOSO fold of a window cache; returns summary.json's content.
+
+    ``model_overrides`` / ``train_overrides``: any other ModelConfig / TrainConfig fields."""
     if model not in ALL_MODELS:
         raise ValueError(f"unknown model {model!r}; choose from {list(ALL_MODELS)}")
     from sonnet_jax.data.windows import load_windows
@@ -219,7 +222,7 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
     spec = FeatureSpec.from_drop(preset_drop(preset, drop), fps=float(manifest["fps"]))
     windows, spec = load_windows(cache, spec, exclude_sessions=tuple(exclude_sessions))
     tcfg = train_preset(preset, lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
-                        val_split=val_split, max_epochs=max_epochs, patience=patience)
+                        val_split=val_split, max_epochs=max_epochs, patience=patience, **(train_overrides or {}))
     mcfg = None
     if model in NEURAL:
         from sonnet_jax.models.registry import model_preset
