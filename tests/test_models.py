@@ -311,3 +311,16 @@ def test_bite_scale_multiplies_the_bite_features(name):
     assert ModelConfig.from_dict(cs.to_dict()).bite_scale == scale
     with pytest.raises(ValueError, match="bite_scale"):
         _cfg(name, bite_scale=(0.0, 1.0))
+
+
+@pytest.mark.parametrize("momentum", [0.99, 0.5])
+def test_bn_momentum_sets_the_running_average(momentum):
+    """After one train-mode call every BN's running mean is m * old + (1 - m) * batch mean."""
+    cfg = _cfg("couplet-sonnet", bn_momentum=momentum)
+    v, batch = _init(cfg), _batch(B=6, seed=3)
+    m = get_model(cfg.name)
+    _, st = m.apply(v, batch, cfg=cfg, spec=SPEC, train=True, rng=KEY)
+    # bn_x1 normalises the raw left window: its batch mean is the window's mean
+    want = momentum * np.asarray(v["batch_stats"]["bn_x1"]["mean"]) + (1 - momentum) * float(np.mean(batch["left"]))
+    np.testing.assert_allclose(st["bn_x1"]["mean"], want, rtol=1e-5, atol=1e-6)
+    assert ModelConfig.from_dict(cfg.to_dict()).bn_momentum == momentum

@@ -36,6 +36,10 @@ class ModelConfig:
     # uses (0.1, 0.1): raw seconds times gamma give initial logits of ~10 and a collapse to
     # "always feed" (docs/models.md). Part of the exported manifest; the runtime applies it.
     bite_scale: tuple = (1.0, 1.0)
+    # BN running-average momentum (Keras default 0.99). With ~30 steps per epoch (quick preset)
+    # 0.99 leaves the running statistics far from the data's after a few epochs, and evaluation
+    # (validation, early stopping, test) uses them; the quick preset uses 0.9.
+    bn_momentum: float = 0.99
     dropout: float = 0.05
     l2: float = 1e-4          # L2 factor on SoNNET conv kernels and biases (Keras l2(1e-4) convention: l2 * sum w^2)
     tcn_filters: int = 50
@@ -48,6 +52,8 @@ class ModelConfig:
             raise ValueError(f"unknown model {self.name!r}; choose from {MODEL_NAMES}")
         if self.w <= 0 or self.gamma < 0 or not (0.0 <= self.dropout < 1.0) or self.l2 < 0:
             raise ValueError(f"bad model config {self}: need w > 0, gamma >= 0, 0 <= dropout < 1, l2 >= 0")
+        if not 0.0 <= self.bn_momentum < 1.0:
+            raise ValueError(f"bn_momentum must be in [0, 1), got {self.bn_momentum}")
         if self.tcn_filters < 1 or self.tcn_kernel < 1 or not self.tcn_dilations:
             raise ValueError(f"bad TCN settings in {self}")
         object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
@@ -60,7 +66,7 @@ class ModelConfig:
         return {"name": self.name, "w": self.w, "gamma": self.gamma, "dropout": self.dropout, "l2": self.l2,
                 "tcn_filters": self.tcn_filters, "tcn_kernel": self.tcn_kernel,
                 "tcn_dilations": list(self.tcn_dilations), "conv_impl": self.conv_impl,
-                "bite_scale": list(self.bite_scale)}
+                "bite_scale": list(self.bite_scale), "bn_momentum": self.bn_momentum}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":

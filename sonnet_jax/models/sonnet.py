@@ -108,7 +108,7 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
     new_stats = {}
 
     def bn(name, x):
-        y, new_stats[name] = batchnorm(p[name], s[name], x, train)
+        y, new_stats[name] = batchnorm(p[name], s[name], x, train, momentum=cfg.bn_momentum)
         return y
 
     def conv(name, x, stride=1, padding="same"):

@@ -221,8 +221,9 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
     from sonnet_jax.train.config import preset_drop
     spec = FeatureSpec.from_drop(preset_drop(preset, drop), fps=float(manifest["fps"]))
     windows, spec = load_windows(cache, spec, exclude_sessions=tuple(exclude_sessions))
-    tcfg = train_preset(preset, lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
-                        val_split=val_split, max_epochs=max_epochs, patience=patience, **(train_overrides or {}))
+    explicit = dict(lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
+                    val_split=val_split, max_epochs=max_epochs, patience=patience)
+    tcfg = train_preset(preset, **{**(train_overrides or {}), **{k: v for k, v in explicit.items() if v is not None}})
     mcfg = None
     if model in NEURAL:
         from sonnet_jax.models.registry import model_preset
