@@ -361,3 +361,12 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
     assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"])
     assert (fault / f"{local['ran'][0]}.crashed").read_text().isdigit()   # it crashed (pid) and was retried
     pd.testing.assert_frame_equal(S.read_results(tmp_path / "ray"), S.read_results(tmp_path / "local"))
+
+
+def test_quick_sweep_runs_what_the_demo_runs():
+    from sonnet_jax.demo import DEMO_RUN_OVERRIDES
+    cfg = S.load_sweep(SWEEPS / "quick.toml")
+    assert cfg.preset == "quick"
+    assert set(cfg.grid["model"]) == {"always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonnet",
+                                      "couplet-sonnet"}
+    assert cfg.models == DEMO_RUN_OVERRIDES["quick"]
