@@ -37,3 +37,29 @@ def test_label_table_round_trip_keeps_string_ids(tmp_path):
     back = read_label_table(tmp_path / "l.csv")
     assert back["Session Number"].tolist() == ["01"] * len(lab)
     pd.testing.assert_frame_equal(back, lab.reset_index(drop=True))
+
+
+@pytest.mark.parametrize("per_gap", [1, "all"])
+def test_random_negative_placement_stays_inside_the_gap(per_gap):
+    lifts = {"01_1": [10.0, 60.0, 75.0, 130.0], "01_2": [5.0, 31.0, 90.0], "01_3": [12.0, 200.0]}
+    ref = derive_labels(_events(lifts), negatives_per_gap=per_gap)
+    rnd = derive_labels(_events(lifts), negatives_per_gap=per_gap, negative_start="random", seed=1)
+    # same positives, same number of negatives per diner
+    pos = lambda d: d.loc[d.label == 1, ["Name", "Start Frame"]].values.tolist()  # noqa: E731
+    assert pos(ref) == pos(rnd)
+    assert ref.groupby("Name").label.apply(lambda s: (s == 0).sum()).to_dict() == \
+        rnd.groupby("Name").label.apply(lambda s: (s == 0).sum()).to_dict()
+    # every random negative lies in its gap: >= one window after the earlier lift, ends >= one window before the next
+    for r in rnd[rnd.label == 0].itertuples():
+        f = sorted(int(t * 30) for t in lifts[r.Name])
+        f1 = max(t for t in f if t <= r._4)
+        f2 = min(t for t in f if t > r._4)
+        assert r._4 >= f1 + 180 and r._4 + 180 <= f2 - 180
+    # the offsets are not all zero (the reference placement), and are reproducible from the seed
+    assert (rnd.loc[rnd.label == 0, "Start Frame"].values != ref.loc[ref.label == 0, "Start Frame"].values).any()
+    again = derive_labels(_events(lifts), negatives_per_gap=per_gap, negative_start="random", seed=1)
+    pd.testing.assert_frame_equal(rnd, again)
+    other = derive_labels(_events(lifts), negatives_per_gap=per_gap, negative_start="random", seed=2)
+    assert not rnd.equals(other)
+    with pytest.raises(ValueError, match="negative_start"):
+        derive_labels(_events(lifts), negative_start="middle")

@@ -158,6 +158,16 @@ def test_write_synth_files_and_determinism(tmp_path):
         ends = set(zip(lifted["diner"], np.round(lifted["start_ms"] / 1000 * 30).astype(int)))
         pos = lab[lab["label"] == 1]
         assert len(pos) > 0 and all((n, f + 180) in ends for n, f in zip(pos["Name"], pos["Start Frame"]))
+    # negatives: the generator's placement ("random"), seeded, same count as the reference's
+    assert cfg.negative_start == "random"
+    from sonnet_jax.data.labels import derive_labels
+    n30 = {sid: round(load_session(a, sid).n_frames * 30 / 15) for sid in meta["sessions"]}
+    ref = derive_labels(events, n_frames=n30)
+    rnd = derive_labels(events, n_frames=n30, negative_start="random", seed=cfg.seed)
+    written = labels.reset_index(drop=True)
+    pd.testing.assert_frame_equal(written[list(rnd.columns)], rnd, check_dtype=False)
+    assert (written.label == 0).sum() == (ref.label == 0).sum() > 0
+    assert not written[written.label == 0]["Start Frame"].equals(ref[ref.label == 0]["Start Frame"].reset_index(drop=True))
 
 
 def test_sessions_do_not_depend_on_count_or_fps(tiny):
