@@ -4,7 +4,7 @@ Everything that knows "which column is what" reads it from here.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 # Per-frame feature groups of one diner, in column order (hhcd.md).
 FEATURE_GROUPS: tuple[tuple[str, int], ...] = (

@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from .bundle import Bundle, load_bundle
+from .bundle import Bundle
 from .clean import clean_frames
 from .predictor import Predictor
 
