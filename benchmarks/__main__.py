@@ -28,11 +28,13 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     from benchmarks.suite import run_suite
     res = run_suite(a.size, a.out_dir, budget_s=a.budget_s, keras=not a.no_keras, demo=not a.no_demo)
-    if res["errors"]:  # a crashed case fails the run (CI); slow or skipped cases do not
+    # A crashed sonnet-jax case fails the run (CI); slow or skipped cases do not, and neither does a
+    # crash inside the optional Keras/TensorFlow reference (reported, but it is not this project's code).
+    ours = [e for e in res["errors"] if not e["label"].endswith(" keras")]
+    if res["errors"]:
         print(f"[bench] {len(res['errors'])} case(s) crashed: " + "; ".join(e["label"] for e in res["errors"]),
               file=sys.stderr)
-        return 1
-    return 0
+    return 1 if ours else 0
 
 
 if __name__ == "__main__":

@@ -42,3 +42,15 @@ def test_crashing_case_fails_the_run(tmp_path, monkeypatch):
 def test_unknown_size_is_refused():
     with pytest.raises(ValueError, match="smoke"):
         suite.size_plan("huge")
+
+
+def test_a_crashing_keras_reference_does_not_fail_the_run(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("tensorflow exploded")
+    monkeypatch.setattr(suite, "run_keras_case", boom)
+    monkeypatch.setattr(suite, "keras_status", lambda: {"tensorflow": True, "keras": True, "tcn": True})
+    monkeypatch.setattr(suite, "size_plan", lambda size: {"order": [suite.KerasCase("triplet-tcn", "tiny", 1, 1)],
+                                                          "budget_s": 60.0})
+    rc = bench_main.main(["run", "--size", "smoke", "--no-demo", "--out-dir", str(tmp_path)])
+    assert rc == 0
+    assert "tensorflow exploded" in (tmp_path / "report.md").read_text()
