@@ -191,3 +191,42 @@ def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
             np.testing.assert_array_equal(leaf, pb_[path])
     # no training indices (e.g. a template): the plain initialisation
     np.testing.assert_array_equal(engines[True].init_fold(3)["params"]["out"]["bias"], plain["params"]["out"]["bias"])
+
+
+def test_balanced_class_weight_weights_the_loss(windows):
+    """class_weight="balanced": per-fold (0.5/(1-p), 0.5/p) from the training labels; the step's loss
+    is the weighted BCE; "none" keeps weight 1; validation loss weighted the same way."""
+    from sonnet_jax.train.loso import _bce
+
+    w, spec = windows
+    y = np.asarray(w.label)
+    train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # p = 0.75
+    engines = {cw: Engine(Toy, None, spec, train_preset("tiny", class_weight=cw), np.asarray(w.x), w.bite, w.label,
+                          scale=False) for cw in ("none", "balanced")}
+    st_b = engines["balanced"].init_fold(0, train_idx)
+    np.testing.assert_allclose(st_b["class_w"], [0.5 / 0.25, 0.5 / 0.75], rtol=1e-6)
+    st_n = engines["none"].init_fold(0, train_idx)
+    np.testing.assert_array_equal(st_n["class_w"], [1.0, 1.0])
+    xb = np.asarray(w.x[:8])
+    yb = np.asarray(y[:8], np.float32)
+    assert 0 < yb.sum() < 8
+    key = jax.random.PRNGKey(0)
+    sc = (np.zeros((3, spec.width), np.float32), np.ones((3, spec.width), np.float32))
+    _, l_b = engines["balanced"]._train_step(st_b, sc, xb, w.bite[:8], yb, key)
+    _, l_n = engines["none"]._train_step(st_n, sc, xb, w.bite[:8], yb, key)
+    logits = np.asarray(Toy.apply({"params": st_n["params"], "batch_stats": st_n["batch_stats"]},
+                                  engines["none"]._inputs(xb, w.bite[:8], sc), cfg=None, spec=spec, train=True,
+                                  rng=key)[0])
+    per = np.maximum(logits, 0) - logits * yb + np.log1p(np.exp(-np.abs(logits)))
+    np.testing.assert_allclose(float(l_n), per.mean(), rtol=1e-5)
+    np.testing.assert_allclose(float(l_b), (per * np.where(yb == 1, 0.5 / 0.75, 0.5 / 0.25)).mean(), rtol=1e-5)
+    vb = _bce(logits[None], yb[None], np.ones((1, 8)), np.asarray(st_b["class_w"])[None])
+    np.testing.assert_allclose(vb[0], float(l_b), rtol=1e-5)
+    # with balanced weights the prior the loss sees is 0.5: prior_bias starts the bias at 0
+    from sonnet_jax.models.registry import get_model, model_preset
+    eng = Engine(get_model("couplet-tcn"), model_preset("couplet-tcn", "tiny"), spec,
+                 train_preset("tiny", class_weight="balanced", prior_bias=True), np.asarray(w.x), w.bite, w.label,
+                 scale=False)
+    assert abs(float(eng.init_fold(0, train_idx)["params"]["out"]["bias"][0])) < 1e-6
+    with pytest.raises(ValueError, match="class_weight"):
+        train_preset("tiny", class_weight="inverse")

@@ -25,6 +25,8 @@ class TrainConfig:
     memory_gib: float = 0.0         # memory budget for auto fold chunking (0 = 60 % of this machine's RAM)
     epoch_driver: str = "auto"      # "scan" (epoch in one program) | "loop" (jitted step per batch) | "auto"
     prior_bias: bool = False        # start the output bias at the logit of the fold's training positive rate
+    class_weight: str = "none"      # "none" | "balanced": BCE weights 0.5/p (positives), 0.5/(1-p) (negatives),
+                                    # p = the fold's training positive rate; also weights the validation loss
 
     def __post_init__(self):
         if self.criterion not in ("val_loss", "val_f1"):
@@ -35,6 +37,8 @@ class TrainConfig:
             raise ValueError(f"scale must be 'none', 'minmax' or 'auto', got {self.scale!r}")
         if self.strategy not in ("vmap", "sequential"):
             raise ValueError(f"strategy must be 'vmap' or 'sequential', got {self.strategy!r}")
+        if self.class_weight not in ("none", "balanced"):
+            raise ValueError(f"class_weight must be 'none' or 'balanced', got {self.class_weight!r}")
         if self.epoch_driver not in ("auto", "scan", "loop"):
             raise ValueError(f"epoch_driver must be 'auto', 'scan' or 'loop', got {self.epoch_driver!r}")
         if not 0.0 < self.val_fraction < 1.0:
@@ -66,7 +70,8 @@ def preset_drop(preset: str, drop=()) -> tuple[str, ...]:
 
 TRAIN_PRESETS = {
     "tiny": TrainConfig(batch_size=16, max_epochs=3, patience=2, eval_batch=64),
-    "quick": TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, eval_batch=256, prior_bias=True),
+    "quick": TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, eval_batch=256, prior_bias=True,
+                           class_weight="balanced"),
     "paper": TrainConfig(lr=1e-4, batch_size=128, max_epochs=200, patience=10, eval_batch=256),
 }
 

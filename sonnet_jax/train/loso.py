@@ -95,12 +95,16 @@ class Engine:
         the first epochs are not spent learning the class prior (training labels only: no leak)."""
         key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
         v = self.model.init(key, self.mcfg, self.spec)
-        if self.tcfg.prior_bias and train_idx is not None and len(train_idx) and "out" in v["params"]:
-            p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3))
-            out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(p / (1 - p))))
+        have = train_idx is not None and len(train_idx) > 0
+        p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
+        # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
+        cw = (0.5 / (1 - p), 0.5 / p) if self.tcfg.class_weight == "balanced" and have else (1.0, 1.0)
+        if self.tcfg.prior_bias and have and "out" in v["params"]:
+            pw = p * cw[1] / (p * cw[1] + (1 - p) * cw[0])  # the positive rate the weighted loss sees
+            out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(pw / (1 - pw))))
             v = dict(v, params=dict(v["params"], out=out))
         return {"params": v["params"], "batch_stats": v.get("batch_stats", {}),
-                "opt": self.tx.init(v["params"])}
+                "opt": self.tx.init(v["params"]), "class_w": jnp.asarray(cw, jnp.float32)}
 
     def _inputs(self, xb, bb, scaler):
         if self.scale:
@@ -113,12 +117,14 @@ class Engine:
             v = {"params": params, "batch_stats": st["batch_stats"]}
             logits, new_bs = self.model.apply(v, self._inputs(xb, bb, scaler), cfg=self.mcfg, spec=self.spec,
                                               train=True, rng=key)
-            bce = optax.sigmoid_binary_cross_entropy(logits, yb).mean()
+            w = st["class_w"][0] + (st["class_w"][1] - st["class_w"][0]) * yb  # per-window BCE weight
+            bce = (w * optax.sigmoid_binary_cross_entropy(logits, yb)).mean()
             return bce + self._l2(params), (bce, new_bs)
 
         (_, (bce, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(st["params"])
         updates, opt = self.tx.update(grads, st["opt"], st["params"])
-        return {"params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt}, bce
+        return {"params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt,
+                "class_w": st["class_w"]}, bce
 
     def _predict(self, variables, scaler, xb, bb):
         logits, _ = self.model.apply(variables, self._inputs(xb, bb, scaler), cfg=self.mcfg, spec=self.spec,
@@ -227,8 +233,12 @@ def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return out, mask
 
 
-def _bce(logits, y, mask):
+def _bce(logits, y, mask, class_w=None):
+    """Mean (optionally class-weighted) BCE per slot; class_w (K, 2) = (negative, positive) weights."""
     l = np.maximum(logits, 0) - logits * y + np.log1p(np.exp(-np.abs(logits)))
+    if class_w is not None:
+        cw = np.asarray(class_w)
+        l = l * (cw[:, :1] + (cw[:, 1:] - cw[:, :1]) * y)
     return (l * mask).sum(1) / np.maximum(mask.sum(1), 1)
 
 
@@ -332,7 +342,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         vidx, vmask = _padded([by_id[f].val_idx if f >= 0 else np.zeros(0, np.int64) for f in slots])
         vlog = engine.logits({"params": st["params"], "batch_stats": st["batch_stats"]}, scaler, vidx)
         vy = engine.y_host[vidx]
-        vloss = _bce(vlog, vy, vmask)
+        vloss = _bce(vlog, vy, vmask, st["class_w"])
         vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
         vf1 = np.asarray(vm["f1"])
         train_loss = np.asarray(train_loss)
