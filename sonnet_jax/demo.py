@@ -10,7 +10,7 @@ from sonnet_jax.train.config import DATA_PRESETS
 # 29 folds costs ~30 s on a 2-core box (XLA CPU runs its small 2-D convs far below the matmul
 # roofline: benchmarks/report.md), so the demo caps the SoNNETs' epochs to finish in ~10 min.
 DEMO_RUN_OVERRIDES = {
-    "quick": {"triplet-sonnet": {"max_epochs": 6}, "couplet-sonnet": {"max_epochs": 6}},
+    "quick": {"triplet-sonnet": {"max_epochs": 8}, "couplet-sonnet": {"max_epochs": 8}},
 }
 
 
