@@ -102,7 +102,7 @@ def cmd_sweep(a) -> int:
     from sonnet_jax.sweep import run_sweep
     from sonnet_jax.sweep_report import report_sweep
     r = run_sweep(a.config, a.out, preset=a.preset, data=a.data, backend=a.backend, address=a.address,
-                  num_cpus=a.num_cpus, models=_csv_list(a.models), quiet=a.quiet)
+                  num_cpus=a.num_cpus, models=_csv_list(a.models), quiet=a.quiet, batch_grid=not a.no_batch_grid)
     print(report_sweep(r["out"], plots=not a.no_plots))
     print(f"sweep {r['out']}: {len(r['ran'])} points run, {r['skipped']} already done, "
           f"{len(r['failed'])} failed; table {r['out'] / 'results.csv'}")
@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
     s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
     s.add_argument("--no-plots", action="store_true", help="no heatmap / box plot PNGs")
+    s.add_argument("--no-batch-grid", action="store_true",
+                   help="train every grid point on its own (default: the gamma x lr points of a model as one "
+                        "batched job)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(fn=cmd_sweep)
 

@@ -28,8 +28,11 @@ SWEEP_DIR/
   results.csv         one row per grid point and fold, rebuilt from the run directories
 
 Baselines ignore hyperparameters they do not have (always-feed: gamma, lr, seed; svm: lr), so those
-axes collapse for them. Gamma batching across grid points is not done: every point is its own
-batched-fold run (see docs/sweeps.md).
+axes collapse for them. Grid batching (local backend, default on): the points of one neural model
+that differ only in gamma and lr train as ONE batched job, every (point, fold) a slot of one
+compiled program (train/run.py run_loso_grid; the folded-gamma equivalence is in train/loso.py and
+tested); each point still gets its own run directory. `batch_grid=False` (CLI `--no-batch-grid`)
+runs every point on its own. Ray runs one point per task.
 """
 from __future__ import annotations
 
@@ -576,7 +579,7 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
               preset: str | None = None, data: str | None = None, backend: str = "local",
               address: str | None = None, num_cpus: int | None = None, cpus_per_point: float = 1.0,
               models: tuple[str, ...] = (), quiet: bool = False, wait_busy: bool = True,
-              max_retries: int = 2) -> dict:
+              max_retries: int = 2, batch_grid: bool = True) -> dict:
     """Run every grid point not yet done; returns {"out", "cache", "points", "ran", "skipped", "failed",
     "busy", "results"} (results: the DataFrame written to OUT/results.csv)."""
     cfg = load_sweep(sweep) if not isinstance(sweep, SweepConfig) else sweep
@@ -604,7 +607,8 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
     runner = _run_local if backend == "local" else _run_ray
     try:
         ran, failed, busy = runner(cfg, out, cache, todo, axes, bar, quiet=quiet, address=address,
-                                   num_cpus=num_cpus, cpus_per_point=cpus_per_point, max_retries=max_retries)
+                                   num_cpus=num_cpus, cpus_per_point=cpus_per_point, max_retries=max_retries,
+                                   batch_grid=batch_grid)
         if busy and wait_busy:  # points another process holds: wait for them, or take them over if it dies
             while busy:
                 time.sleep(1.0)
@@ -641,10 +645,75 @@ def _claim(out: Path, p: Point, bar, busy: list):
     return lock
 
 
-def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, **_):
+GRID_KEYS = ("gamma", "lr")
+
+
+def grid_groups(points: list[Point]) -> list[list[Point]]:
+    """Points that may train as one batched job: same neural model and every parameter but gamma
+    and lr equal (and not the sequential strategy). Order: first appearance; singletons stay alone."""
+    from sonnet_jax.train.run import NEURAL
+    groups: dict[str, list[Point]] = {}
+    for p in points:
+        batchable = p.params["model"] in NEURAL and p.params.get("strategy") != "sequential"
+        key = _canon({k: v for k, v in p.params.items() if k not in GRID_KEYS}) if batchable else f"single:{p.name}"
+        groups.setdefault(key, []).append(p)
+    return list(groups.values())
+
+
+def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool) -> None:
+    from sonnet_jax.train.run import run_loso_grid
+    for p in group:
+        d = point_dir(out, p)
+        d.mkdir(parents=True, exist_ok=True)
+        _write_json(d / "point.json", {"name": p.name, "params": p.params, "preset": preset})
+    kw = {k: v for k, v in group[0].run_kwargs().items() if k not in GRID_KEYS}
+    gid = hashlib.sha1(",".join(sorted(p.name for p in group)).encode()).hexdigest()[:12]
+    try:
+        run_loso_grid(cache, group[0].params["model"], [point_dir(out, p) for p in group],
+                      [{k: p.params.get(k) for k in GRID_KEYS} for p in group],
+                      state_dir=Path(out) / "groups" / gid, preset=preset, quiet=quiet, **kw)
+    except SystemExit as e:
+        raise RuntimeError(f"points {[p.name for p in group]}: {e}") from None
+
+
+def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_):
     ran, failed, busy = [], [], []
     all_points = expand_grid_from_disk(out)
-    for p in todo:
+    groups = grid_groups(todo) if batch_grid else [[p] for p in todo]
+    for grp in (g for g in groups if len(g) > 1):
+        locks, mine = [], []
+        for p in grp:
+            lock = _claim(out, p, bar, busy)
+            if lock is not None:
+                locks.append(lock)
+                mine.append(p)
+        try:
+            for p in [q for q in mine if is_done(out, q)]:
+                mine.remove(p)
+                bar.step()
+            if mine:
+                bar.note(f"{len(mine)} points of {mine[0].params['model']} batched")
+                t0 = time.perf_counter()
+                try:
+                    if len(mine) == 1:
+                        _run_point(cache, out, mine[0], cfg.preset, quiet)
+                    else:
+                        _run_group(cache, out, mine, cfg.preset, quiet)
+                    ran += [p.name for p in mine]
+                except Exception as e:  # one bad group does not stop the sweep
+                    for p in mine:
+                        failed.append({"point": p.name, "error": f"{type(e).__name__}: {e}"})
+                    print(f"[sweep] batched points {[p.name for p in mine]} failed: {type(e).__name__}: {e}",
+                          file=sys.stderr)
+                if not quiet:
+                    print(f"[sweep] {len(mine)} batched points: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+        finally:
+            for lock in locks:
+                lock.release()
+        for _ in mine:
+            bar.step()
+        write_results(out, all_points or todo, axes)
+    for p in (g[0] for g in groups if len(g) == 1):
         lock = _claim(out, p, bar, busy)
         if lock is None:
             continue

@@ -83,17 +83,20 @@ class Model:
     apply: Callable       # apply(variables, batch, *, cfg, spec, train, rng=None) -> (logits (B,), new_batch_stats)
     l2_penalty: Callable  # l2_penalty(params, cfg) -> scalar
     uses_target_frames: bool
+    # the Dense layer whose last 2 * gamma kernel rows read the repeated bite features
+    # (``[b0, b1] * gamma`` at the end of its input): the trainer's folded-gamma form sums them
+    bite_layer: str = "out"
 
 
 _MODELS = {
     "triplet-sonnet": Model("triplet-sonnet", partial(sonnet.init, triplet=True),
-                            partial(sonnet.apply, triplet=True), sonnet.l2_penalty, True),
+                            partial(sonnet.apply, triplet=True), sonnet.l2_penalty, True, "dense1"),
     "couplet-sonnet": Model("couplet-sonnet", partial(sonnet.init, triplet=False),
-                            partial(sonnet.apply, triplet=False), sonnet.l2_penalty, False),
+                            partial(sonnet.apply, triplet=False), sonnet.l2_penalty, False, "dense1"),
     "triplet-tcn": Model("triplet-tcn", partial(tcn.init, triplet=True),
-                         partial(tcn.apply, triplet=True), tcn.l2_penalty, True),
+                         partial(tcn.apply, triplet=True), tcn.l2_penalty, True, "out"),
     "couplet-tcn": Model("couplet-tcn", partial(tcn.init, triplet=False),
-                         partial(tcn.apply, triplet=False), tcn.l2_penalty, False),
+                         partial(tcn.apply, triplet=False), tcn.l2_penalty, False, "out"),
 }
 
 

@@ -11,9 +11,22 @@ fold is pending the slots are compacted (halved) so finished folds stop costing 
 another: the equivalence oracle and the benchmark baseline. Batch orders, splits, inits
 and dropout keys derive from (seed, fold id, epoch, step) only, so both strategies and a
 resumed run give the same parameters up to float tolerance.
+
+Grid batching (``Engine(folded_bite=True)`` with ``train_folds(hypers=...)``): the slots may also
+hold different (gamma, learning rate) points of a sweep, so a whole gamma x lr grid shares one
+compiled program. The learning rate is a per-slot value of the fold state. gamma only repeats the
+bite vector: the Dense layer reading it sees ``sum_i b @ K_i`` over the gamma copies ``K_i`` of its
+two bite rows, every copy gets the same gradient, and Adam (element-wise) gives every copy the same
+update ``u``. So ``S = sum_i K_i`` evolves as ``S += gamma * u`` with gradient ``b^T delta``: the
+folded form keeps only ``S`` (two rows, gamma = 1 shape), multiplies its update by the slot's gamma,
+starts it at the sum of the literal He/Glorot init and, when a fold finishes, writes the literal
+layout back (``K_i = K_i(0) + (S - S(0)) / gamma``). The layer carries no L2 (SoNNET: convs only;
+TCN: none), so nothing else depends on the copies. tests/test_grid_batch.py checks it against the
+literal repeat run point by point.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -69,19 +82,54 @@ class FoldResult:
     epochs_run: int
     best_val_loss: float
     best_val_f1: float
-    variables: dict          # host numpy {"params", "batch_stats"}
+    variables: dict          # host numpy {"params", "batch_stats"}, literal gamma layout
     scaler: dict             # {"lo", "hi"} (3, F) or identity
     curves: list = field(default_factory=list)
+    hyper: dict | None = None  # grid batching: {"gamma", "lr"} of the point; None: the engine's own
+    task_id: int | None = None
+
+
+TASK_STRIDE = 10_000  # grid batching: task id = point index * TASK_STRIDE + fold id
+
+
+def fold_bite_rows(params: dict, layer: str, gamma: int) -> dict:
+    """Literal layout (the last 2 * gamma rows of ``params[layer]["kernel"]`` are gamma copies of
+    the two bite rows) -> folded layout (their sum: two rows). gamma = 0: two zero rows."""
+    k = jnp.asarray(params[layer]["kernel"])
+    if gamma > 0:
+        rest, s = k[:-2 * gamma], k[-2 * gamma:].reshape(gamma, 2, k.shape[-1]).sum(0)
+    else:
+        rest, s = k, jnp.zeros((2, k.shape[-1]), k.dtype)
+    return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, s])}}
+
+
+def unfold_bite_rows(params: dict, layer: str, gamma: int, literal_init: dict) -> dict:
+    """Folded -> literal layout: copy i = its literal init + (S - S(0)) / gamma (the trajectory the
+    literal repeat follows, up to float rounding). ``literal_init``: the literal init params."""
+    k = jnp.asarray(params[layer]["kernel"])
+    rest, s = k[:-2], k[-2:]
+    if gamma == 0:
+        return {**params, layer: {**params[layer], "kernel": rest}}
+    k0 = jnp.asarray(literal_init[layer]["kernel"])[-2 * gamma:].reshape(gamma, 2, k.shape[-1])
+    copies = k0 + ((s - k0.sum(0)) / gamma)[None]
+    return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, copies.reshape(-1, k.shape[-1])])}}
 
 
 class Engine:
     """Compiled pieces for one (model, spec, train config, data) combination."""
 
-    def __init__(self, model, mcfg, spec: FeatureSpec, tcfg: TrainConfig, x, bite, y, *, scale: bool):
+    def __init__(self, model, mcfg, spec: FeatureSpec, tcfg: TrainConfig, x, bite, y, *, scale: bool,
+                 folded_bite: bool = False):
         self.model, self.mcfg, self.spec, self.tcfg, self.scale = model, mcfg, spec, tcfg, scale
         self.x_host, self.y_host = x, np.asarray(y, np.int32)
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
-        self.tx = optax.adam(tcfg.lr)
+        # Adam's scaling here, the (per-slot) learning rate in the step: optax.adam(lr) is exactly
+        # chain(scale_by_adam(), scale_by_learning_rate(lr)), i.e. -lr * scale_by_adam(grads)
+        self.tx = optax.scale_by_adam()
+        # folded gamma (grid batching): only meaningful when bite features are used
+        self.folded = bool(folded_bite and spec.use_bite)
+        self.bite_layer = getattr(model, "bite_layer", "out")
+        self.apply_cfg = dataclasses.replace(mcfg, gamma=1) if self.folded else mcfg
         self.base_key = jax.random.PRNGKey(tcfg.seed)
         self.compile_seconds = 0.0
         self._cache: dict = {}
@@ -89,12 +137,17 @@ class Engine:
         self._l2 = (lambda p: l2(p, mcfg)) if l2 is not None else (lambda p: 0.0)
 
     # ---- single-fold pure functions -------------------------------------------------
-    def init_fold(self, fold_id: int, train_idx=None) -> dict:
-        """Fresh variables and optimizer state of one fold. With ``tcfg.prior_bias`` and the fold's
-        training windows, the output unit's bias starts at logit(positive rate of those windows), so
-        the first epochs are not spent learning the class prior (training labels only: no leak)."""
+    def hyper_default(self) -> dict:
+        return {"gamma": int(self.mcfg.gamma), "lr": float(self.tcfg.lr)}
+
+    def literal_init(self, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
+        """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
+        With ``tcfg.prior_bias`` and the fold's training windows, the output unit's bias starts at
+        logit(positive rate the loss sees), so the first epochs are not spent learning the class
+        prior (training labels only: no leak)."""
+        gamma = self.mcfg.gamma if gamma is None else int(gamma)
         key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
-        v = self.model.init(key, self.mcfg, self.spec)
+        v = self.model.init(key, dataclasses.replace(self.mcfg, gamma=gamma), self.spec)
         have = train_idx is not None and len(train_idx) > 0
         p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
         # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
@@ -103,8 +156,34 @@ class Engine:
             pw = p * cw[1] / (p * cw[1] + (1 - p) * cw[0])  # the positive rate the weighted loss sees
             out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(pw / (1 - pw))))
             v = dict(v, params=dict(v["params"], out=out))
-        return {"params": v["params"], "batch_stats": v.get("batch_stats", {}),
-                "opt": self.tx.init(v["params"]), "class_w": jnp.asarray(cw, jnp.float32)}
+        return v, cw
+
+    def init_fold(self, fold_id: int, train_idx=None, hyper: dict | None = None) -> dict:
+        """Fresh fold state: variables (folded layout on a folded engine), optimizer state, class
+        weights and the slot's hyperparameters {"lr", "gamma"} (``hyper``; default: the configs')."""
+        h = {**self.hyper_default(), **(hyper or {})}
+        if not self.folded and self.spec.use_bite and int(h["gamma"]) != self.mcfg.gamma:
+            raise ValueError(f"gamma {h['gamma']} differs from the model config's {self.mcfg.gamma}: "
+                             "per-slot gamma needs Engine(folded_bite=True)")
+        v, cw = self.literal_init(fold_id, train_idx, int(h["gamma"]))
+        params = fold_bite_rows(v["params"], self.bite_layer, int(h["gamma"])) if self.folded else v["params"]
+        return {"params": params, "batch_stats": v.get("batch_stats", {}),
+                "opt": self.tx.init(params), "class_w": jnp.asarray(cw, jnp.float32),
+                "hyper": {"lr": jnp.float32(h["lr"]), "gamma": jnp.float32(h["gamma"])}}
+
+    def to_literal(self, variables: dict, fold_id: int, train_idx, gamma: int) -> dict:
+        """A folded engine's variables in the literal layout the model config describes."""
+        if not self.folded:
+            return variables
+        init, _ = self.literal_init(fold_id, train_idx, gamma)
+        return {**variables, "params": tmap(np.asarray, unfold_bite_rows(variables["params"], self.bite_layer,
+                                                                         gamma, init["params"]))}
+
+    def to_engine_layout(self, variables: dict, gamma: int) -> dict:
+        """Literal variables -> the layout this engine applies (folded on a folded engine)."""
+        if not self.folded:
+            return variables
+        return {**variables, "params": fold_bite_rows(variables["params"], self.bite_layer, gamma)}
 
     def _inputs(self, xb, bb, scaler):
         if self.scale:
@@ -115,7 +194,7 @@ class Engine:
     def _train_step(self, st, scaler, xb, bb, yb, key):
         def loss_fn(params):
             v = {"params": params, "batch_stats": st["batch_stats"]}
-            logits, new_bs = self.model.apply(v, self._inputs(xb, bb, scaler), cfg=self.mcfg, spec=self.spec,
+            logits, new_bs = self.model.apply(v, self._inputs(xb, bb, scaler), cfg=self.apply_cfg, spec=self.spec,
                                               train=True, rng=key)
             w = st["class_w"][0] + (st["class_w"][1] - st["class_w"][0]) * yb  # per-window BCE weight
             bce = (w * optax.sigmoid_binary_cross_entropy(logits, yb)).mean()
@@ -123,11 +202,17 @@ class Engine:
 
         (_, (bce, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(st["params"])
         updates, opt = self.tx.update(grads, st["opt"], st["params"])
+        neg_lr = -st["hyper"]["lr"]
+        updates = tmap(lambda u: neg_lr * u, updates)
+        if self.folded:  # S = sum of the gamma copies moves gamma times one copy's update
+            L = self.bite_layer
+            k = updates[L]["kernel"]
+            updates = {**updates, L: {**updates[L], "kernel": k.at[-2:].multiply(st["hyper"]["gamma"])}}
         return {"params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt,
-                "class_w": st["class_w"]}, bce
+                "class_w": st["class_w"], "hyper": st["hyper"]}, bce
 
     def _predict(self, variables, scaler, xb, bb):
-        logits, _ = self.model.apply(variables, self._inputs(xb, bb, scaler), cfg=self.mcfg, spec=self.spec,
+        logits, _ = self.model.apply(variables, self._inputs(xb, bb, scaler), cfg=self.apply_cfg, spec=self.spec,
                                      train=False, rng=None)
         return logits
 
@@ -250,19 +335,43 @@ class Progress:
     save_state: Callable[[dict], None] | None = None
 
 
+def task_ids(plans: list[FoldPlan], hypers: list[dict] | None) -> dict[int, tuple[FoldPlan, dict | None]]:
+    """Task id -> (fold plan, grid point hyperparameters). Without a grid the task id is the fold id."""
+    if hypers is None:
+        return {p.fold_id: (p, None) for p in plans}
+    if any(p.fold_id >= TASK_STRIDE for p in plans):
+        raise ValueError(f"grid batching supports fold ids below {TASK_STRIDE}")
+    return {h * TASK_STRIDE + p.fold_id: (p, dict(hp)) for h, hp in enumerate(hypers) for p in plans}
+
+
 def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress: Progress | None = None,
-                resume: dict | None = None, done: dict[int, FoldResult] | None = None) -> tuple[list[FoldResult], list[dict]]:
-    """Train every fold in `plans` with early stopping; returns fold results and learning curves."""
+                resume: dict | None = None, done: dict[int, FoldResult] | None = None,
+                hypers: list[dict] | None = None) -> tuple[list[FoldResult], list[dict]]:
+    """Train every fold in `plans` with early stopping; returns fold results and learning curves.
+
+    ``hypers`` (grid batching): a list of {"gamma", "lr"} points; every point trains every fold, the
+    slots hold (point, fold) tasks with ids ``point * TASK_STRIDE + fold_id`` (``done`` and the
+    results use these ids; each result's ``hyper`` names its point). Batches, inits and dropout keys
+    of a task derive from its fold id, so each point trains exactly as it would alone."""
     tcfg = engine.tcfg
     progress = progress or Progress()
     B = tcfg.batch_size
-    by_id = {p.fold_id: p for p in plans}
+    tasks = task_ids(plans, hypers)
+    if hypers is not None and not engine.folded and engine.spec.use_bite and \
+            len({int(h.get("gamma", engine.mcfg.gamma)) for h in hypers}) > 1:
+        raise ValueError("a grid over gamma needs Engine(folded_bite=True)")
+    by_id = {t: pl for t, (pl, _) in tasks.items()}
+    hyper_of = {t: hp for t, (_, hp) in tasks.items()}
+    grid = hypers is not None
     done = dict(done or {})
     x_host = engine.x_host
     if tcfg.strategy == "sequential":
         n_slots = 1
-    S = {p.fold_id: steps_per_epoch(len(p.train_idx), B) for p in plans}
+    S = {t: steps_per_epoch(len(p.train_idx), B) for t, p in by_id.items()}
     S_max = max(S.values())
+
+    def init_task(t):
+        return engine.init_fold(by_id[t].fold_id, by_id[t].train_idx, hyper_of[t])
     sign = 1.0 if tcfg.criterion == "val_loss" else -1.0
 
     def scaler_for(p):
@@ -285,15 +394,15 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
         book = {k: v for k, v in resume["book"].items() if int(k) not in done}
         pending = [f for f in resume["pending"] if f not in done]
-        curves = [c for c in resume["curves"] if c["fold_id"] not in done]
+        curves = [c for c in resume["curves"] if c.get("task", c["fold_id"]) not in done]
     else:
-        pending = [p.fold_id for p in plans if p.fold_id not in done]
+        pending = [t for t in by_id if t not in done]
         if not pending:
-            return sorted(done.values(), key=lambda r: r.plan.fold_id), [c for r in done.values() for c in r.curves]
+            return sorted(done.values(), key=lambda r: r.task_id if r.task_id is not None else r.plan.fold_id), [c for r in done.values() for c in r.curves]
         K = max(1, min(n_slots, len(pending)))
         slots = pending[:K]
         pending = pending[K:]
-        init = [engine.init_fold(f, by_id[f].train_idx) for f in slots]
+        init = [init_task(f) for f in slots]
         st = tmap(jnp.asarray, _stack([tmap(np.asarray, s) for s in init]))
         best = {"params": st["params"], "batch_stats": st["batch_stats"]}
         scs = [scaler_for(by_id[f]) for f in slots]
@@ -308,7 +417,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         for k in range(len(slots)):
             if slots[k] < 0 and pending:
                 nf = pending.pop(0)
-                fresh = tmap(jnp.asarray, engine.init_fold(nf, by_id[nf].train_idx))
+                fresh = tmap(jnp.asarray, init_task(nf))
                 st = tmap(lambda a, b: a.at[k].set(b), st, fresh)
                 best = tmap(lambda a, b: a.at[k].set(b), best, {"params": fresh["params"],
                                                               "batch_stats": fresh["batch_stats"]})
@@ -336,7 +445,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
             idx[:len(b), k] = b
             active[:len(b), k] = True
             epochs[k] = e
-        fold_ids = np.array([max(f, 0) for f in slots], np.int32)
+        fold_ids = np.array([by_id[f].fold_id if f >= 0 else 0 for f in slots], np.int32)
         st, train_loss = engine.run_epoch(st, scaler, idx, active, fold_ids, epochs)
         # validation on every slot at once (eval-mode BN, no dropout)
         vidx, vmask = _padded([by_id[f].val_idx if f >= 0 else np.zeros(0, np.int64) for f in slots])
@@ -359,9 +468,9 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
                           best_val_f1=float(vf1[k]))
             else:
                 bk["bad"] += 1
-            curves.append({"fold_id": f, "session": by_id[f].test_session, "epoch": bk["epoch"],
+            curves.append({"fold_id": by_id[f].fold_id, "session": by_id[f].test_session, "epoch": bk["epoch"],
                            "train_loss": float(train_loss[k]), "val_loss": float(vloss[k]),
-                           "val_f1": float(vf1[k]), "improved": bool(improved[k])})
+                           "val_f1": float(vf1[k]), "improved": bool(improved[k]), **({"task": f} if grid else {})})
             bk["epoch"] += 1
             if bk["bad"] >= tcfg.patience or bk["epoch"] >= tcfg.max_epochs:
                 finished.append(k)
@@ -369,10 +478,14 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
         for k in finished:
             f = slots[k]
             bk = book.pop(str(f))
-            res = FoldResult(by_id[f], bk["best_epoch"], bk["epoch"], bk["best_val_loss"], bk["best_val_f1"],
-                             tmap(np.asarray, _slot(best, k)),
+            pl = by_id[f]
+            hp = {**engine.hyper_default(), **(hyper_of[f] or {})}
+            variables = engine.to_literal(tmap(np.asarray, _slot(best, k)), pl.fold_id, pl.train_idx, int(hp["gamma"]))
+            res = FoldResult(pl, bk["best_epoch"], bk["epoch"], bk["best_val_loss"], bk["best_val_f1"],
+                             tmap(np.asarray, variables),
                              {"lo": np.asarray(scaler[0][k]), "hi": np.asarray(scaler[1][k])},
-                             [c for c in curves if c["fold_id"] == f])
+                             [c for c in curves if c.get("task", c["fold_id"]) == f],
+                             hyper_of[f], f)
             results.append(res)
             if progress.on_fold_done:
                 progress.on_fold_done(res)
@@ -386,7 +499,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
             progress.save_state({"slots": list(slots), "state": tmap(np.asarray, st), "best": tmap(np.asarray, best),
                                  "scaler": tmap(np.asarray, scaler), "book": book, "pending": list(pending),
                                  "curves": curves})
-    results.sort(key=lambda r: r.plan.fold_id)
+    results.sort(key=lambda r: r.task_id if r.task_id is not None else r.plan.fold_id)
     return results, curves
 
 
@@ -396,7 +509,9 @@ def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -
     n_slots = 1 if engine.tcfg.strategy == "sequential" else max(1, n_slots)
     for i in range(0, len(results), n_slots):
         chunk = results[i:i + n_slots]
-        variables = tmap(jnp.asarray, _stack([r.variables for r in chunk]))
+        dflt = engine.hyper_default()["gamma"]
+        variables = tmap(jnp.asarray, _stack([tmap(np.asarray, engine.to_engine_layout(
+            r.variables, int((r.hyper or {}).get("gamma", dflt)))) for r in chunk]))
         scaler = (jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
                   jnp.asarray(np.stack([r.scaler["hi"] for r in chunk])))
         tidx, tmask = _padded([r.plan.test_idx for r in chunk])

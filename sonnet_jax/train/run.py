@@ -202,25 +202,35 @@ def _versions() -> dict:
     return out
 
 
-def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, preset: str = "quick",
-             gamma: int | None = None, lr: float | None = None, drop: tuple[str, ...] = (),
-             seed: int | None = None, strategy: str | None = None, fold_chunk: int | None = None,
-             criterion: str | None = None, val_split: str | None = None, max_epochs: int | None = None,
-             patience: int | None = None, test_sessions: list[str] | None = None, exclude_sessions=(),
-             model_overrides: dict | None = None, train_overrides: dict | None = None, quiet: bool = False,
-             overwrite: bool = False) -> dict:
-    """Train and evaluate `model` on every LOSO fold of a window cache; returns summary.json's content.
+@dataclasses.dataclass
+class _Setup:
+    run: RunDir
+    windows: Windows
+    spec: FeatureSpec
+    tcfg: TrainConfig
+    mcfg: object
+    config: dict
+    plans: list
+    resuming: bool
+    summary: dict | None      # a finished run's summary.json (nothing left to do)
 
-    ``model_overrides`` / ``train_overrides``: any other ModelConfig / TrainConfig fields."""
-    if model not in ALL_MODELS:
-        raise ValueError(f"unknown model {model!r}; choose from {list(ALL_MODELS)}")
-    from sonnet_jax.data.windows import load_windows
+
+def _load(cache, preset: str, drop, exclude_sessions):
+    from sonnet_jax.train.config import preset_drop
     manifest = json.loads((Path(cache) / "manifest.json").read_text()) if (Path(cache) / "manifest.json").exists() else None
     if manifest is None:
         load_windows(cache)  # raises the clear error
-    from sonnet_jax.train.config import preset_drop
     spec = FeatureSpec.from_drop(preset_drop(preset, drop), fps=float(manifest["fps"]))
-    windows, spec = load_windows(cache, spec, exclude_sessions=tuple(exclude_sessions))
+    return load_windows(cache, spec, exclude_sessions=tuple(exclude_sessions))
+
+
+def _setup(cache, model, out, *, preset, gamma, lr, drop, seed, strategy, fold_chunk, criterion, val_split,
+           max_epochs, patience, test_sessions, exclude_sessions, model_overrides, train_overrides, overwrite,
+           loaded=None) -> _Setup:
+    """Configs, run directory (resume check) and fold plans of one run."""
+    if model not in ALL_MODELS:
+        raise ValueError(f"unknown model {model!r}; choose from {list(ALL_MODELS)}")
+    windows, spec = loaded or _load(cache, preset, drop, exclude_sessions)
     explicit = dict(lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
                     val_split=val_split, max_epochs=max_epochs, patience=patience)
     tcfg = train_preset(preset, **{**(train_overrides or {}), **{k: v for k, v in explicit.items() if v is not None}})
@@ -236,10 +246,31 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
               "exclude_sessions": sorted(exclude_sessions),
               "gamma": (mcfg.gamma if mcfg is not None else gamma), "versions": _versions()}
     resuming = run.prepare(config, overwrite)
+    summary = None
     if resuming and (run.path / "summary.json").exists():
-        return json.loads((run.path / "summary.json").read_text())  # finished: nothing to do
+        summary = json.loads((run.path / "summary.json").read_text())
     plans = plan_folds(windows.session, seed=tcfg.seed, val_fraction=tcfg.val_fraction, val_split=tcfg.val_split,
                        test_sessions=test_sessions)
+    return _Setup(run, windows, spec, tcfg, mcfg, config, plans, resuming, summary)
+
+
+def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, preset: str = "quick",
+             gamma: int | None = None, lr: float | None = None, drop: tuple[str, ...] = (),
+             seed: int | None = None, strategy: str | None = None, fold_chunk: int | None = None,
+             criterion: str | None = None, val_split: str | None = None, max_epochs: int | None = None,
+             patience: int | None = None, test_sessions: list[str] | None = None, exclude_sessions=(),
+             model_overrides: dict | None = None, train_overrides: dict | None = None, quiet: bool = False,
+             overwrite: bool = False) -> dict:
+    """Train and evaluate `model` on every LOSO fold of a window cache; returns summary.json's content.
+
+    ``model_overrides`` / ``train_overrides``: any other ModelConfig / TrainConfig fields."""
+    su = _setup(cache, model, out, preset=preset, gamma=gamma, lr=lr, drop=drop, seed=seed, strategy=strategy,
+                fold_chunk=fold_chunk, criterion=criterion, val_split=val_split, max_epochs=max_epochs,
+                patience=patience, test_sessions=test_sessions, exclude_sessions=exclude_sessions,
+                model_overrides=model_overrides, train_overrides=train_overrides, overwrite=overwrite)
+    if su.summary is not None:
+        return su.summary  # finished: nothing to do
+    windows, spec, tcfg, plans, run = su.windows, su.spec, su.tcfg, su.plans, su.run
     timings = {}
     t_all = time.perf_counter()
     if model in BASELINES:
@@ -247,9 +278,114 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
         curves = []
         timings["train_seconds"] = time.perf_counter() - t_all
     else:
-        per_fold, probs, curves, timings = _run_neural(model, mcfg, spec, tcfg, windows, plans, run, resuming, quiet)
+        per_fold, probs, curves, timings = _run_neural(model, su.mcfg, spec, tcfg, windows, plans, run, su.resuming,
+                                                       quiet)
     timings["total_seconds"] = time.perf_counter() - t_all
     return _write_outputs(run, windows, plans, per_fold, probs, curves, timings)
+
+
+def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[dict], *,
+                  state_dir: str | os.PathLike, preset: str = "quick", quiet: bool = False,
+                  overwrite: bool = False, **kw) -> list[dict]:
+    """Several (gamma, lr) points of one neural model trained as ONE batched job: every (point, fold)
+    pair is a slot of the same compiled program (the folded-gamma engine, see train/loso.py). Each
+    point gets the run directory `run_loso` would write for it (same config.json, so either command
+    resumes or skips the other's runs). ``grid``: [{"gamma": G or None, "lr": LR or None}, ...];
+    ``kw``: the other `run_loso` keywords, shared by every point. ``state_dir`` holds the group's
+    resume state (removed when the group completes). Returns each point's summary."""
+    if model not in NEURAL:
+        raise ValueError(f"grid batching trains a neural model; choose from {list(NEURAL)}")
+    if len(outs) != len(grid):
+        raise ValueError("one output directory per grid point is required")
+    if kw.get("strategy") == "sequential":
+        raise ValueError("grid batching needs the vmap strategy")
+    allowed = dict(drop=(), seed=None, strategy=None, fold_chunk=None, criterion=None, val_split=None,
+                   max_epochs=None, patience=None, test_sessions=None, exclude_sessions=(), model_overrides=None,
+                   train_overrides=None)
+    unknown = sorted(set(kw) - set(allowed))
+    if unknown:
+        raise TypeError(f"run_loso_grid: unknown keyword(s) {unknown}")
+    base = {**allowed, **kw}
+    base["drop"], base["exclude_sessions"] = tuple(base["drop"] or ()), tuple(base["exclude_sessions"] or ())
+    loaded = _load(cache, preset, base["drop"], base["exclude_sessions"])
+    setups = [_setup(cache, model, o, preset=preset, gamma=g.get("gamma"), lr=g.get("lr"), overwrite=overwrite,
+                     loaded=loaded, **base) for o, g in zip(outs, grid)]
+    summaries: list = [su.summary for su in setups]
+    todo = [i for i, su in enumerate(setups) if su.summary is None]
+    if not todo:
+        return summaries
+    first = setups[todo[0]]
+    for i in todo:  # only gamma and lr may differ between the points of one batched job
+        a, b = setups[i], first
+        if (dataclasses.replace(a.mcfg, gamma=0), a.tcfg.replace(lr=1.0)) != (dataclasses.replace(b.mcfg, gamma=0),
+                                                                          b.tcfg.replace(lr=1.0)):
+            raise ValueError("points of a batched grid may differ in gamma and lr only")
+    hypers = [{"gamma": int(setups[i].mcfg.gamma), "lr": float(setups[i].tcfg.lr)} for i in todo]
+    from sonnet_jax.models.registry import get_model
+    from sonnet_jax.train.loso import TASK_STRIDE, Engine, Progress, evaluate_folds, train_folds, uses_scaling
+
+    windows, spec, tcfg, plans = first.windows, first.spec, first.tcfg, first.plans
+    bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
+    engine = Engine(get_model(model), first.mcfg, spec, tcfg, np.ascontiguousarray(windows.x), bite, windows.label,
+                    scale=uses_scaling(model, tcfg), folded_bite=True)
+    group = RunDir(Path(state_dir))
+    group.path.mkdir(parents=True, exist_ok=True)
+    names = [str(setups[i].run.path) for i in todo]
+    gfile = group.path / "group.json"
+    same_group = gfile.exists() and json.loads(gfile.read_text()).get("points") == names
+    if not same_group:  # another set of points: an old group state does not apply
+        shutil.rmtree(group.state, ignore_errors=True)
+        _write_json(gfile, {"points": names, "hypers": hypers})
+    done = {}
+    for h, i in enumerate(todo):
+        if setups[i].resuming:
+            for fid, r in setups[i].run.load_done(plans).items():
+                r.hyper, r.task_id = hypers[h], h * TASK_STRIDE + fid
+                done[r.task_id] = r
+    resume = group.load_state() if same_group else None
+    tasks = len(plans) * len(todo)
+    n_slots = auto_fold_chunk(engine, plans * len(todo), tcfg)
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=tasks, desc=f"{model} {len(todo)} points x {len(plans)} folds", unit="fold",
+                   initial=len(done), dynamic_ncols=True, file=sys.stderr)
+
+    def on_epoch(info):
+        if bar is not None:
+            ep = [b["epoch"] for b in info["book"].values()]
+            bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
+                                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'}")
+
+    def on_fold_done(res):
+        setups[todo[res.task_id // TASK_STRIDE]].run.save_fold(res)
+        if bar is not None:
+            bar.update(1)
+
+    prog = Progress(on_epoch=on_epoch, on_fold_done=on_fold_done,
+                    save_state=group.save_state if tcfg.checkpoint_every else None)
+    t0 = time.perf_counter()
+    results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done,
+                                  hypers=hypers)
+    t_train = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    for h, i in enumerate(todo):
+        mine = [r for r in results if r.task_id // TASK_STRIDE == h]
+        t1 = time.perf_counter()
+        per_fold, probs = evaluate_folds(engine, mine, n_slots=n_slots)
+        my_curves = [{k: v for k, v in c.items() if k != "task"} for c in curves if c["task"] // TASK_STRIDE == h]
+        timings = {"compile_seconds": engine.compile_seconds, "train_seconds": t_train,
+                   "evaluate_seconds": time.perf_counter() - t1, "fold_chunk": n_slots, "strategy": tcfg.strategy,
+                   "grid_batched_points": len(todo), "note": "train_seconds and compile_seconds: the whole batched grid",
+                   "fold_epochs": int(sum(r.epochs_run for r in mine)),
+                   "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in mine))}
+        timings["total_seconds"] = t_train + timings["evaluate_seconds"]
+        summaries[i] = _write_outputs(setups[i].run, windows, plans, per_fold, probs, my_curves, timings)
+        shutil.rmtree(setups[i].run.state, ignore_errors=True)
+    shutil.rmtree(group.state, ignore_errors=True)
+    gfile.unlink(missing_ok=True)
+    return summaries
 
 
 def _run_baseline(model, windows: Windows, spec, plans, tcfg, gamma):

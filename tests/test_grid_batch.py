@@ -1,0 +1,188 @@
+"""Grid batching: a (gamma, lr) grid trained in one batched program with the folded bite rows must
+equal each point trained alone with the literal gamma repeat (same seed: same batches, inits and
+dropout keys), in parameters, validation losses and test metrics."""
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from sonnet_jax.data.windows import build_windows, load_windows
+from sonnet_jax.models.registry import get_model, model_preset
+from sonnet_jax.spec import FeatureSpec
+from sonnet_jax.train.config import train_preset
+from sonnet_jax.train.folds import plan_folds
+from sonnet_jax.train.loso import (TASK_STRIDE, Engine, evaluate_folds, fold_bite_rows, train_folds,
+                                   unfold_bite_rows)
+
+GRID = [{"gamma": 1, "lr": 3e-3}, {"gamma": 6, "lr": 1e-3}, {"gamma": 6, "lr": 3e-3}]
+
+
+@pytest.fixture(scope="module")
+def windows(tmp_path_factory):
+    from tests.conftest import make_sessions
+    root = tmp_path_factory.mktemp("grid") / "sessions"
+    make_sessions(root)
+    cache = build_windows(root, root.parent / "cache", fps=5.0)
+    return load_windows(cache, FeatureSpec.from_drop(("speaking", "face"), fps=5.0))
+
+
+def test_fold_unfold_roundtrip():
+    rng = np.random.default_rng(0)
+    k = rng.normal(size=(5 + 2 * 4, 3)).astype(np.float32)
+    params = {"out": {"kernel": k, "bias": np.zeros(3, np.float32)}}
+    f = fold_bite_rows(params, "out", 4)
+    assert f["out"]["kernel"].shape == (7, 3)
+    np.testing.assert_allclose(f["out"]["kernel"][-2:], k[5:].reshape(4, 2, 3).sum(0), rtol=1e-6)
+    # unfolding the untouched sum gives back the literal init exactly (up to rounding)
+    back = unfold_bite_rows(f, "out", 4, params)
+    np.testing.assert_allclose(back["out"]["kernel"], k, rtol=1e-5, atol=1e-6)
+    # a moved sum spreads its change evenly over the copies
+    moved = {"out": {"kernel": f["out"]["kernel"].at[-2:].add(4.0), "bias": params["out"]["bias"]}}
+    np.testing.assert_allclose(unfold_bite_rows(moved, "out", 4, params)["out"]["kernel"][5:], k[5:] + 1.0,
+                               rtol=1e-5, atol=1e-5)
+    # gamma 0: no bite rows in the literal layout, two zero rows folded
+    z = fold_bite_rows({"out": {"kernel": k[:5], "bias": params["out"]["bias"]}}, "out", 0)
+    np.testing.assert_array_equal(z["out"]["kernel"][-2:], 0.0)
+
+
+def test_literal_engine_refuses_a_gamma_grid(windows):
+    w, spec = windows
+    eng = Engine(get_model("triplet-tcn"), model_preset("triplet-tcn", "tiny"), spec, train_preset("tiny"),
+                 np.asarray(w.x), w.bite, w.label, scale=True)
+    with pytest.raises(ValueError, match="folded_bite"):
+        train_folds(eng, plan_folds(w.session, seed=0)[:1], n_slots=2, hypers=GRID[:2])
+
+
+@pytest.mark.parametrize("name", ["triplet-tcn", "couplet-sonnet"])
+def test_grid_batched_equals_literal_points(windows, name):
+    w, spec = windows
+    tcfg = train_preset("tiny", max_epochs=3, patience=3, batch_size=16, class_weight="balanced", prior_bias=True)
+    plans = plan_folds(w.session, seed=0)
+    x = np.asarray(w.x)
+    scale = "tcn" in name
+    vtol = 1e-4 if "tcn" in name else 2e-3  # SoNNET: eval-mode BN reads running means of noisy biases (below)
+    grid_eng = Engine(get_model(name), model_preset(name, "tiny"), spec, tcfg, x, w.bite, w.label, scale=scale,
+                      folded_bite=True)
+    # 5 slots for 12 tasks: refills and compaction mix points inside one batch
+    res, curves = train_folds(grid_eng, plans, n_slots=5, hypers=GRID)
+    assert [r.task_id for r in res] == sorted(h * TASK_STRIDE + p.fold_id for h in range(len(GRID)) for p in plans)
+    grid_metrics, grid_probs = evaluate_folds(grid_eng, res, n_slots=5)
+    for h, hp in enumerate(GRID):
+        eng = Engine(get_model(name), model_preset(name, "tiny", gamma=hp["gamma"]), spec, tcfg.replace(lr=hp["lr"]),
+                     x, w.bite, w.label, scale=scale)
+        ref, ref_curves = train_folds(eng, plans, n_slots=len(plans))
+        ref_metrics, ref_probs = evaluate_folds(eng, ref, n_slots=len(plans))
+        mine = [r for r in res if r.task_id // TASK_STRIDE == h]
+        assert all(r.hyper == hp for r in mine)
+        for a, b in zip(mine, ref):
+            assert a.plan.fold_id == b.plan.fold_id and a.best_epoch == b.best_epoch
+            assert a.best_val_loss == pytest.approx(b.best_val_loss, rel=vtol, abs=1e-5)
+            la, lb = jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)
+            assert [x.shape for x in la] == [x.shape for x in lb]  # literal layout: 2 * gamma bite rows
+            if "tcn" in name:
+                # Parameters only for the TCN: the SoNNET wiring has biases whose gradient is float
+                # noise (BN -> maxpool -> BN in training mode: bn_b3 of the Couplet, bn_cr1 of the
+                # Triplet; conv/dense biases before ReLU -> pool -> BN nearly so), which Adam scales up
+                # to full steps, so any change of float order moves them without changing the
+                # function (docs/models.md). Predictions are the oracle there.
+                for u, v in zip(la, lb):
+                    np.testing.assert_allclose(u, v, rtol=2e-3, atol=2e-4)
+        sl = slice(h * len(plans), (h + 1) * len(plans))
+        for pa, pb in zip(grid_probs[sl], ref_probs):
+            np.testing.assert_allclose(pa, pb, atol=2e-3)
+        for a, b in zip(grid_metrics[sl], ref_metrics):
+            assert a["session"] == b["session"]
+            for m in ("accuracy", "f1", "nmcc"):
+                assert a[m] == pytest.approx(b[m], abs=1e-6)
+        vl = sorted((c["fold_id"], c["epoch"], c["val_loss"]) for c in curves if c["task"] // TASK_STRIDE == h)
+        vr = sorted((c["fold_id"], c["epoch"], c["val_loss"]) for c in ref_curves)
+        assert [v[:2] for v in vl] == [v[:2] for v in vr]
+        np.testing.assert_allclose([v[2] for v in vl], [v[2] for v in vr], rtol=vtol, atol=1e-5)
+    # the points really differ (the grid is not one model trained three times)
+    assert grid_metrics[0]["nmcc"] != grid_metrics[len(plans)]["nmcc"] or \
+        not np.allclose(res[0].variables["params"]["out"]["bias"], res[len(plans)].variables["params"]["out"]["bias"])
+
+
+# ------------------------------------------------------------------------------------------------
+# the sweep driver: grid points of one model as one batched job, same table, resumable
+# ------------------------------------------------------------------------------------------------
+class Killed(Exception):
+    pass
+
+
+def _sweep_cfg(cache):
+    from sonnet_jax import sweep as S
+    return S.sweep_from_dict({"name": "gb", "preset": "tiny", "data": {"source": str(cache)},
+                              "grid": {"model": ["triplet-tcn", "always-feed"], "gamma": [1, 4], "lr": [3e-3, 1e-3]},
+                              "options": {"max_epochs": 3, "patience": 3}})
+
+
+@pytest.fixture(scope="module")
+def sweep_cache(tmp_path_factory):
+    from tests.conftest import make_sessions
+    root = tmp_path_factory.mktemp("gbsweep")
+    make_sessions(root / "sessions", n_sessions=4)
+    return build_windows(root / "sessions", root / "cache", fps=5.0)
+
+
+def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkeypatch):
+    import pandas as pd
+    from sonnet_jax import sweep as S
+    import sonnet_jax.train.run as run_mod
+
+    calls = {"grid": 0, "loso": 0}
+    real_grid, real_loso = run_mod.run_loso_grid, run_mod.run_loso
+
+    def spy_grid(*a, **k):
+        calls["grid"] += 1
+        return real_grid(*a, **k)
+
+    def spy_loso(*a, **k):
+        calls["loso"] += 1
+        return real_loso(*a, **k)
+
+    monkeypatch.setattr(run_mod, "run_loso_grid", spy_grid)
+    monkeypatch.setattr(run_mod, "run_loso", spy_loso)
+    batched = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "batched", quiet=True)
+    assert not batched["failed"] and len(batched["ran"]) == 5
+    assert calls == {"grid": 1, "loso": 1}           # 4 TCN points in one job, always-feed alone
+    calls.update(grid=0, loso=0)
+    single = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "single", quiet=True, batch_grid=False)
+    assert calls == {"grid": 0, "loso": 5}
+    key = ["point", "session"]
+    a = S.read_results(tmp_path / "batched").sort_values(key).reset_index(drop=True)
+    b = S.read_results(tmp_path / "single").sort_values(key).reset_index(drop=True)
+    pd.testing.assert_frame_equal(a[key + ["best_epoch", "epochs"]], b[key + ["best_epoch", "epochs"]])
+    for m in ("accuracy", "f1", "nmcc"):
+        np.testing.assert_allclose(a[m], b[m], atol=1e-6)
+    np.testing.assert_allclose(a["val_loss"], b["val_loss"], rtol=1e-4)
+    for p in batched["points"]:                      # each point's run dir is what run_loso writes
+        ca = json.loads((tmp_path / "batched" / "points" / p.name / "config.json").read_text())
+        cb = json.loads((tmp_path / "single" / "points" / p.name / "config.json").read_text())
+        ca.pop("versions"), cb.pop("versions")
+        assert ca == cb
+
+    # killed mid-group (after the second epoch's resume checkpoint), restarted: same table, nothing lost
+    real_save = run_mod.RunDir.save_state
+    n = {"saves": 0}
+
+    def save_then_die(self, state):
+        real_save(self, state)
+        n["saves"] += 1
+        if n["saves"] == 2:
+            raise Killed
+
+    monkeypatch.setattr(run_mod.RunDir, "save_state", save_then_die)
+    first = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "killed", quiet=True)
+    assert len(first["failed"]) == 4 and n["saves"] == 2
+    groups = list((tmp_path / "killed" / "groups").iterdir())
+    assert len(groups) == 1 and (groups[0] / "state" / "LATEST.json").exists()
+    monkeypatch.setattr(run_mod.RunDir, "save_state", real_save)
+    again = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "killed", quiet=True)
+    assert not again["failed"] and sorted(again["ran"]) == sorted(p["point"] for p in first["failed"])
+    c = S.read_results(tmp_path / "killed").sort_values(key).reset_index(drop=True)
+    pd.testing.assert_frame_equal(c[key + ["best_epoch", "epochs"]], a[key + ["best_epoch", "epochs"]])
+    np.testing.assert_allclose(c["nmcc"], a["nmcc"], atol=1e-6)
+    np.testing.assert_allclose(c["val_loss"], a["val_loss"], rtol=1e-4)
+    assert not (groups[0] / "state").exists()        # the group's resume state goes when it completes
