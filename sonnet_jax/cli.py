@@ -58,7 +58,7 @@ def cmd_loso(a) -> int:
     summary = run_loso(a.cache, a.model, a.out, preset=a.preset, gamma=a.gamma, lr=a.lr, drop=_csv_list(a.drop),
                        seed=a.seed, strategy=a.strategy, fold_chunk=a.fold_chunk, criterion=a.criterion,
                        val_split=a.val_split, max_epochs=a.max_epochs, patience=a.patience,
-                       test_sessions=list(_csv_list(a.test_sessions)) or None,
+                       batch_size=a.batch_size, test_sessions=list(_csv_list(a.test_sessions)) or None,
                        exclude_sessions=_csv_list(a.exclude_sessions), quiet=a.quiet, overwrite=a.overwrite)
     if a.json:
         Path(a.json).write_text(json.dumps(summary, indent=2))
@@ -181,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--criterion", choices=("val_loss", "val_f1"), help="early stopping / checkpoint criterion")
     s.add_argument("--val-split", choices=("random", "sessions"), help="validation: random 20%% of windows or whole sessions")
     s.add_argument("--max-epochs", type=int)
+    s.add_argument("--batch-size", type=int, help="windows per fold and step (default: the preset's)")
     s.add_argument("--patience", type=int)
     s.add_argument("--seed", type=int)
     s.add_argument("--test-sessions", default="", help="only these test folds (comma-separated)")

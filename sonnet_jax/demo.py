@@ -8,11 +8,13 @@ from sonnet_jax.train.config import DATA_PRESETS
 
 # Per-model settings of the demo on top of the preset. At the quick preset a SoNNET epoch over
 # 29 folds costs ~30 s on a 2-core box (XLA CPU runs its small 2-D convs far below the matmul
-# roofline: benchmarks/report.md), so the demo caps the SoNNETs' epochs to finish in ~10 min.
+# roofline: benchmarks/report.md, docs/models.md). Its step costs the same per window at batch 16
+# as at 32 (measured), so the demo gives the SoNNETs batch 16 (twice the updates per epoch) and
+# 5 epochs: Triplet-SoNNET nMCC 0.615 in 188 s vs 0.607 in 286 s at batch 32, 8 epochs (docs/models.md).
 DEMO_RUN_OVERRIDES = {
-    "quick": {"triplet-sonnet": {"max_epochs": 8}, "couplet-sonnet": {"max_epochs": 8}},
+    "quick": {"triplet-sonnet": {"max_epochs": 5, "batch_size": 16},
+              "couplet-sonnet": {"max_epochs": 5, "batch_size": 16}},
 }
-
 
 def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False, seed: int = 0) -> str:
     from sonnet_jax.data.synth import SynthConfig, write_synth

@@ -15,6 +15,8 @@ A sweep file (see sweeps/*.toml and docs/sweeps.md):
     criterion = "val_loss"
     [models.svm]                     # per-model axes: a list replaces the axis, [] removes it, a scalar fixes it
     gamma = [100]
+    [presets.quick]                  # entries that replace the above when the sweep runs at that preset
+    grid = { gamma = [10], lr = [1e-3] }
     [select]
     criterion = "val_loss"           # nested selection: val_loss (lower) or val_f1 (higher)
     over = ["gamma", "lr"]           # the hyperparameters chosen per fold; the other axes name variants
@@ -55,11 +57,12 @@ import pandas as pd
 from sonnet_jax.train.config import DATA_PRESETS, PRESETS
 
 RUN_KEYS = ("gamma", "lr", "drop", "seed", "strategy", "fold_chunk", "criterion", "val_split", "max_epochs",
-            "patience", "test_sessions", "exclude_sessions", "model_overrides")
+            "patience", "test_sessions", "exclude_sessions", "model_overrides", "batch_size")
 AXIS_ORDER = ("model", "gamma", "lr", "drop", "seed")
 # hyperparameters a baseline does not have: the axis collapses for it
-IRRELEVANT = {"always-feed": ("gamma", "lr", "seed", "max_epochs", "patience", "criterion", "strategy", "fold_chunk"),
-              "svm": ("lr", "max_epochs", "patience", "criterion", "strategy", "fold_chunk")}
+IRRELEVANT = {"always-feed": ("gamma", "lr", "seed", "max_epochs", "patience", "criterion", "strategy", "fold_chunk",
+                              "batch_size"),
+              "svm": ("lr", "max_epochs", "patience", "criterion", "strategy", "fold_chunk", "batch_size")}
 FOLD_COLUMNS = ("session", "accuracy", "precision", "recall", "f1", "nmcc", "best_epoch", "epochs", "val_loss",
                 "val_f1", "n_train", "n_val", "n_test")
 CRITERIA = {"val_loss": "min", "val_f1": "max"}
@@ -99,6 +102,7 @@ class SweepConfig:
     select: dict = field(default_factory=dict)
     description: str = ""
     source: str = ""
+    raw: dict = field(default_factory=dict)   # the file as parsed (to re-resolve at another preset)
 
     @property
     def axes(self) -> list[str]:
@@ -160,7 +164,7 @@ def _norm_value(key, v, src):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
             raise _err(src, f"lr must be a positive number, got {v!r}")
         return float(v)
-    if key in ("seed", "fold_chunk", "max_epochs", "patience"):
+    if key in ("seed", "fold_chunk", "max_epochs", "patience", "batch_size"):
         if isinstance(v, bool) or not isinstance(v, int):
             raise _err(src, f"{key} must be an integer, got {v!r}")
         return int(v)
@@ -179,16 +183,44 @@ def load_sweep(path: str | os.PathLike) -> SweepConfig:
     return sweep_from_dict(raw, source=str(path))
 
 
-def sweep_from_dict(raw: dict, source: str = "<sweep>") -> SweepConfig:
+def _at_preset(raw: dict, preset: str, src) -> dict:
+    """The sweep as it runs at `preset`: a ``[presets.NAME]`` table's ``grid`` / ``options`` /
+    ``models`` entries replace the base file's entries of the same key (per model for ``models``)."""
+    per = raw.get("presets", {})
+    if not isinstance(per, dict):
+        raise _err(src, "[presets] must be a table of preset names")
+    for name, tab in per.items():
+        if name not in PRESETS:
+            raise _err(src, f"[presets.{name}]: {name!r} is not one of {list(PRESETS)}")
+        bad = sorted(set(tab) - {"grid", "options", "models"})
+        if bad:
+            raise _err(src, f"[presets.{name}] key(s) {bad} unknown; allowed: grid, options, models")
+    over = per.get(preset, {})
+    out = {k: v for k, v in raw.items() if k != "presets"}
+    for part in ("grid", "options"):
+        if part in over:
+            out[part] = {**dict(raw.get(part, {})), **over[part]}
+    if "models" in over:
+        models = {m: dict(v) for m, v in dict(raw.get("models", {})).items()}
+        for m, v in over["models"].items():
+            models[m] = {**models.get(m, {}), **v}
+        out["models"] = models
+    return out
+
+
+def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = None) -> SweepConfig:
+    """Validate a sweep; `preset` (default: the file's) also applies its ``[presets.NAME]`` table."""
     from sonnet_jax.train.run import ALL_MODELS
     src = source
-    known = {"name", "description", "preset", "data", "grid", "options", "models", "select"}
+    known = {"name", "description", "preset", "data", "grid", "options", "models", "select", "presets"}
     bad = sorted(set(raw) - known)
     if bad:
         raise _err(src, f"unknown top-level key(s) {bad}; allowed: {sorted(known)}")
-    preset = raw.get("preset", "quick")
+    original = raw
+    preset = preset or raw.get("preset", "quick")
     if preset not in PRESETS:
         raise _err(src, f"preset {preset!r} is not one of {list(PRESETS)}")
+    raw = _at_preset(raw, preset, src)
     grid = dict(raw.get("grid", {}))
     if "model" not in grid:
         raise _err(src, "[grid] needs a `model` list")
@@ -230,7 +262,7 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>") -> SweepConfig:
         raise _err(src, f"[select] metric must be one of {list(METRIC_NAMES)}, got {select['metric']!r}")
     cfg = SweepConfig(name=str(raw.get("name", Path(source).stem)), preset=preset, data=data, grid=grid,
                       options=options, models=models, select=select, description=str(raw.get("description", "")),
-                      source=source)
+                      source=source, raw=original)
     expand_grid(cfg)  # validates every value
     return cfg
 
@@ -586,7 +618,8 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
     if preset is not None:
         if preset not in PRESETS:
             raise ValueError(f"preset {preset!r} is not one of {list(PRESETS)}")
-        cfg = SweepConfig(**{**cfg.__dict__, "preset": preset})
+        cfg = (sweep_from_dict(cfg.raw, cfg.source, preset=preset) if cfg.raw
+               else SweepConfig(**{**cfg.__dict__, "preset": preset}))
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     out = Path(out if out is not None else Path("runs") / "sweeps" / f"{cfg.name}-{cfg.preset}").absolute()

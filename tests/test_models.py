@@ -74,7 +74,7 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ]
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "shift"])
+@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "shift", "banded"])
 def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
@@ -94,7 +94,7 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "im2col"])
+@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "banded"])
 def test_conv_impls_under_vmap_of_grad(impl):
     """Per-fold weights: vmap(grad) and grad(vmap) both equal a per-fold loop of lax grads."""
     xs = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7, 9, 3))

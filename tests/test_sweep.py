@@ -111,6 +111,25 @@ def test_bad_configs(tmp_path, raw, msg):
     assert "bad.toml" in str(e.value)
 
 
+def test_preset_tables_apply_at_their_preset(cache, tmp_path):
+    t2 = S.load_sweep(SWEEPS / "paper_table2.toml")            # file preset: paper
+    quick = S.sweep_from_dict(t2.raw, t2.source, preset="quick")
+    by = lambda cfg: {p.params["model"]: p.params for p in S.expand_grid(cfg)}  # noqa: E731
+    paper_p, quick_p = by(t2), by(quick)
+    assert paper_p["triplet-sonnet"]["gamma"] == 100 and paper_p["triplet-sonnet"]["lr"] == 1e-4
+    assert "batch_size" not in paper_p["triplet-sonnet"]
+    assert quick_p["triplet-sonnet"]["gamma"] == 10 and quick_p["triplet-sonnet"]["lr"] == 1e-3
+    assert quick_p["triplet-sonnet"]["batch_size"] == 16 and quick_p["triplet-sonnet"]["max_epochs"] == 5
+    assert "batch_size" not in quick_p["triplet-tcn"] and quick_p["svm"]["gamma"] == 10
+    # run_sweep(preset=...) re-resolves the file at that preset (tiny: no table, the paper values)
+    res = S.run_sweep(t2, tmp_path / "t2", preset="tiny", data=str(cache), models=("svm",), quiet=True)
+    assert [p.params["gamma"] for p in res["points"]] == [100]
+    with pytest.raises(ValueError, match="presets.huge"):
+        S.sweep_from_dict({"grid": {"model": ["svm"]}, "presets": {"huge": {"grid": {"gamma": [1]}}}})
+    with pytest.raises(ValueError, match="allowed: grid, options, models"):
+        S.sweep_from_dict({"grid": {"model": ["svm"]}, "presets": {"quick": {"data": {}}}})
+
+
 # ------------------------------------------------------------------------------------------------
 # nested selection
 # ------------------------------------------------------------------------------------------------

@@ -24,6 +24,13 @@ Implementations (``impl``):
   ~4.6 GB.
 - ``"shift"``: kh*kw shifted matmuls ``x[i::s, j::s] @ K[i, j]`` accumulated (no patch matrix at
   all; smaller inner dimension per matmul), also rematerialised in the backward pass.
+- ``"banded"``: the W axis and the channels fold into one matrix axis: each kernel row i becomes a
+  banded ``(Wp*Cin, Wo*Cout)`` matrix (the taps on the diagonals that stride and dilation select)
+  and the conv is kh matmuls ``x[:, i::s].reshape(B, Ho, Wp*Cin) @ T_i``: Wp/kw times the
+  multiplications, but as matmuls with many output columns instead of 1-8. Measured at the quick
+  SoNNET step (15 x 33 maps, 4 channels, 29 folds vmapped): 907 windows/s vs im2col 869; TCN:
+  slower than im2col (6,120 vs 7,354). Not chosen by "auto"; only for narrow maps (at paper
+  shapes the band is 11,200 x 11,072 per tap).
 - ``"auto"``: per backend: CPU -> :data:`CPU_DEFAULT` (fastest measured, see docs/models.md), else lax.
 """
 from __future__ import annotations
@@ -32,9 +39,10 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
-IMPLS = ("lax", "lax_loop", "im2col", "shift")
+IMPLS = ("lax", "lax_loop", "im2col", "shift", "banded")
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): XLA's dense CPU
 # conv beats im2col ~2x per fold here and needs far less memory; lax_loop keeps it dense under vmap.
 CPU_DEFAULT = "im2col"
@@ -141,6 +149,31 @@ def _conv_shift(x, kernel, stride, padding, dilation=(1, 1)):
     return y
 
 
+def _band(kw: int, wp: int, wo: int, sw: int, dw: int) -> np.ndarray:
+    """S[j, a, b] = 1 where input column a feeds output column b through kernel column j."""
+    S = np.zeros((kw, wp, wo), np.float32)
+    for j in range(kw):
+        S[j, np.arange(wo) * sw + j * dw, np.arange(wo)] = 1.0
+    return S
+
+
+def _conv_banded(x, kernel, stride, padding, dilation=(1, 1)):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    dh, dw = dilation
+    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
+    B, hp, wp, cin = xp.shape
+    cout = kernel.shape[3]
+    # T[i, a*Cin + c, b*Cout + d] = K[i, j, c, d] where a = b*sw + j*dw
+    T = jnp.einsum("jab,ijcd->iacbd", jnp.asarray(_band(kw, wp, wo, sw, dw)), kernel).reshape(kh, wp * cin, wo * cout)
+    xr = xp.reshape(B, hp, wp * cin)
+    y = None
+    for i in range(kh):
+        rows = lax.slice(xr, (0, i * dh, 0), (B, i * dh + sh * (ho - 1) + 1, wp * cin), (1, sh, 1))
+        t = _mm(rows, T[i])
+        y = t if y is None else y + t
+    return y.reshape(B, ho, wo, cout)
+
+
 # ---------------------------------------------------------------------------------------------
 # "lax_loop": dense lax.conv, with a custom vmap rule that never produces a grouped conv.
 #
@@ -225,14 +258,15 @@ def _conv_lax_loop(x, kernel, stride, padding, dilation=(1, 1)):
     return _LAX_LOOP_CACHE[key](x, kernel)
 
 
-_IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop}
+_IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop,
+            "banded": _conv_banded}
 
 
 def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto"):
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "im2col", "shift". Raises ValueError when the
+    ``impl`` one of "auto", "lax", "lax_loop", "im2col", "shift", "banded". Raises ValueError when the
     output would be empty.
     """
     stride, dilation = _pair(stride), _pair(dilation)

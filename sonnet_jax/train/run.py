@@ -226,13 +226,13 @@ def _load(cache, preset: str, drop, exclude_sessions):
 
 def _setup(cache, model, out, *, preset, gamma, lr, drop, seed, strategy, fold_chunk, criterion, val_split,
            max_epochs, patience, test_sessions, exclude_sessions, model_overrides, train_overrides, overwrite,
-           loaded=None) -> _Setup:
+           batch_size=None, loaded=None) -> _Setup:
     """Configs, run directory (resume check) and fold plans of one run."""
     if model not in ALL_MODELS:
         raise ValueError(f"unknown model {model!r}; choose from {list(ALL_MODELS)}")
     windows, spec = loaded or _load(cache, preset, drop, exclude_sessions)
     explicit = dict(lr=lr, seed=seed, strategy=strategy, fold_chunk=fold_chunk, criterion=criterion,
-                    val_split=val_split, max_epochs=max_epochs, patience=patience)
+                    val_split=val_split, max_epochs=max_epochs, patience=patience, batch_size=batch_size)
     tcfg = train_preset(preset, **{**(train_overrides or {}), **{k: v for k, v in explicit.items() if v is not None}})
     mcfg = None
     if model in NEURAL:
@@ -260,14 +260,15 @@ def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, pr
              criterion: str | None = None, val_split: str | None = None, max_epochs: int | None = None,
              patience: int | None = None, test_sessions: list[str] | None = None, exclude_sessions=(),
              model_overrides: dict | None = None, train_overrides: dict | None = None, quiet: bool = False,
-             overwrite: bool = False) -> dict:
+             overwrite: bool = False, batch_size: int | None = None) -> dict:
     """Train and evaluate `model` on every LOSO fold of a window cache; returns summary.json's content.
 
     ``model_overrides`` / ``train_overrides``: any other ModelConfig / TrainConfig fields."""
     su = _setup(cache, model, out, preset=preset, gamma=gamma, lr=lr, drop=drop, seed=seed, strategy=strategy,
                 fold_chunk=fold_chunk, criterion=criterion, val_split=val_split, max_epochs=max_epochs,
                 patience=patience, test_sessions=test_sessions, exclude_sessions=exclude_sessions,
-                model_overrides=model_overrides, train_overrides=train_overrides, overwrite=overwrite)
+                model_overrides=model_overrides, train_overrides=train_overrides, overwrite=overwrite,
+                batch_size=batch_size)
     if su.summary is not None:
         return su.summary  # finished: nothing to do
     windows, spec, tcfg, plans, run = su.windows, su.spec, su.tcfg, su.plans, su.run
@@ -301,7 +302,7 @@ def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[d
         raise ValueError("grid batching needs the vmap strategy")
     allowed = dict(drop=(), seed=None, strategy=None, fold_chunk=None, criterion=None, val_split=None,
                    max_epochs=None, patience=None, test_sessions=None, exclude_sessions=(), model_overrides=None,
-                   train_overrides=None)
+                   train_overrides=None, batch_size=None)
     unknown = sorted(set(kw) - set(allowed))
     if unknown:
         raise TypeError(f"run_loso_grid: unknown keyword(s) {unknown}")

@@ -1,0 +1,74 @@
+"""Grid batching vs one run per grid point, side by side in one process.
+
+    python -m benchmarks.bench_grid [--model triplet-tcn] [--gammas 1,10] [--lrs 3e-4,1e-3]
+                                    [--max-epochs 4] [--preset quick] [--cache DIR]
+
+Trains the same gamma x lr grid over every LOSO fold twice: every point its own `run_loso`
+(its own compiled programs), then all points as one `run_loso_grid` job (one program whose slots
+are (point, fold) pairs). Prints wall time of each, the ratio, and the largest per-point
+difference in mean test nMCC between the two (they should agree: tests/test_grid_batch.py).
+Early stopping is switched off (patience = max epochs) so both do the same number of fold-epochs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+
+def default_cache(preset: str) -> Path:
+    """The demo's window cache for `preset` (generated like the demo does when missing)."""
+    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.windows import build_windows
+    from sonnet_jax.train.config import DATA_PRESETS
+    dp = DATA_PRESETS[preset]
+    data = Path("data_cache") / f"synth-{dp['synth']}-seed0"
+    if not (data / "meta.json").exists():
+        write_synth(data, SynthConfig.preset(dp["synth"], seed=0))
+    return Path(build_windows(data, fps=dp["fps"], progress=False))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", default="triplet-tcn")
+    ap.add_argument("--gammas", default="1,10")
+    ap.add_argument("--lrs", default="3e-4,1e-3")
+    ap.add_argument("--max-epochs", type=int, default=4)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--cache")
+    ap.add_argument("--json", help="also write the figures here")
+    a = ap.parse_args(argv)
+    from sonnet_jax.train.run import run_loso, run_loso_grid
+
+    cache = Path(a.cache) if a.cache else default_cache(a.preset)
+    grid = [{"gamma": int(g), "lr": float(lr)} for g in a.gammas.split(",") for lr in a.lrs.split(",")]
+    kw = dict(preset=a.preset, max_epochs=a.max_epochs, patience=a.max_epochs, quiet=True)
+    out = {"model": a.model, "preset": a.preset, "grid": grid, "max_epochs": a.max_epochs, "cache": str(cache)}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        single = [run_loso(cache, a.model, Path(tmp) / f"p{i}", gamma=g["gamma"], lr=g["lr"], **kw)
+                  for i, g in enumerate(grid)]
+        out["per_point_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        batched = run_loso_grid(cache, a.model, [Path(tmp) / f"b{i}" for i in range(len(grid))], grid,
+                                state_dir=Path(tmp) / "group", **kw)
+        out["batched_s"] = time.perf_counter() - t0
+        out["fold_epochs_batched"] = json.loads((Path(tmp) / "b0" / "timings.json").read_text())["fold_epochs"] * len(grid)
+    out["speedup"] = out["per_point_s"] / out["batched_s"]
+    out["nmcc_per_point"] = [s["mean"]["nmcc"] for s in single]
+    out["nmcc_batched"] = [s["mean"]["nmcc"] for s in batched]
+    out["max_abs_nmcc_diff"] = max(abs(x - y) for x, y in zip(out["nmcc_per_point"], out["nmcc_batched"]))
+    print(f"{a.model} {len(grid)} points x {single[0]['folds']} folds, {a.max_epochs} epochs, preset {a.preset}:")
+    print(f"  one run per point: {out['per_point_s']:.1f} s")
+    print(f"  batched grid:      {out['batched_s']:.1f} s   ({out['speedup']:.2f}x)")
+    print("  mean test nMCC per point, per-point vs batched: "
+          + ", ".join(f"{x:.3f}/{y:.3f}" for x, y in zip(out["nmcc_per_point"], out["nmcc_batched"])))
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
