@@ -780,7 +780,8 @@ def expand_grid_from_disk(out: Path) -> list[Point]:
     return [Point(q["name"], q["params"], i) for i, q in enumerate(s["points"])]
 
 
-def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries):
+def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries, **_):
+    """One Ray task per point (grid batching is a local-backend feature: batch_grid is ignored)."""
     import ray
     started = False
     if not ray.is_initialized():
