@@ -1,7 +1,8 @@
 """Sweeps: grid expansion, nested selection, resume, locks, the report, the configs, Ray.
 
-Only the baselines (always-feed, svm) run here: they exercise the whole sweep machinery in seconds;
-the neural models take over a minute each at the tiny preset on a 2-core box.
+Mostly the baselines (always-feed, svm) run here: they exercise the whole sweep machinery in seconds.
+`test_neural_configs_run_tiny` runs the neural configs (gamma_lr batched per model, paper_table1) at
+the tiny preset; tests/test_grid_batch.py checks the batching itself.
 """
 from __future__ import annotations
 
@@ -362,6 +363,24 @@ def test_configs_run_tiny(cache, tmp_path, name):
     assert {c["preset"] for c in cfgs} == {"tiny"}
     md = R.report_sweep(tmp_path / name)
     assert "Table 2 layout" in md
+
+
+def test_neural_configs_run_tiny(cache, tmp_path):
+    """gamma_lr (two of its models: each model's 12 points one batched job) and paper_table1 (five
+    Triplet-SoNNET ablations) at the tiny preset, with the report over both."""
+    glr = S.run_sweep(SWEEPS / "gamma_lr.toml", tmp_path / "glr", preset="tiny", data=str(cache),
+                      models=("triplet-tcn", "couplet-sonnet"), quiet=True)
+    assert not glr["failed"] and len(glr["ran"]) == 24
+    df = S.read_results(tmp_path / "glr")
+    assert sorted(df["gamma"].unique()) == [1, 25, 50, 100] and sorted(df["lr"].unique()) == [1e-4, 3e-4, 1e-3]
+    assert len(list((tmp_path / "glr").glob("groups/*/state"))) == 0   # group resume states cleaned up
+    md = R.report_sweep(tmp_path / "glr")
+    assert "nested" in md.lower() and (tmp_path / "glr" / "heatmap_gamma_lr.png").exists()
+    t1 = S.run_sweep(SWEEPS / "paper_table1.toml", tmp_path / "t1", preset="tiny", data=str(cache), quiet=True)
+    assert not t1["failed"] and len(t1["ran"]) == 5
+    drops = sorted(S.read_results(tmp_path / "t1")["drop"].unique())
+    assert drops == ["", "bite", "body_face", "gaze", "speaking"]
+    assert "Table 1" in R.report_sweep(tmp_path / "t1")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -129,6 +129,8 @@ class Engine:
         # folded gamma (grid batching): only meaningful when bite features are used
         self.folded = bool(folded_bite and spec.use_bite)
         self.bite_layer = getattr(model, "bite_layer", "out")
+        if self.folded and not dataclasses.is_dataclass(mcfg):
+            raise ValueError("folded_bite needs a ModelConfig with a gamma")
         self.apply_cfg = dataclasses.replace(mcfg, gamma=1) if self.folded else mcfg
         self.base_key = jax.random.PRNGKey(tcfg.seed)
         self.compile_seconds = 0.0
@@ -138,16 +140,18 @@ class Engine:
 
     # ---- single-fold pure functions -------------------------------------------------
     def hyper_default(self) -> dict:
-        return {"gamma": int(self.mcfg.gamma), "lr": float(self.tcfg.lr)}
+        return {"gamma": int(getattr(self.mcfg, "gamma", 0)), "lr": float(self.tcfg.lr)}
 
     def literal_init(self, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
         """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
         With ``tcfg.prior_bias`` and the fold's training windows, the output unit's bias starts at
         logit(positive rate the loss sees), so the first epochs are not spent learning the class
         prior (training labels only: no leak)."""
-        gamma = self.mcfg.gamma if gamma is None else int(gamma)
         key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
-        v = self.model.init(key, dataclasses.replace(self.mcfg, gamma=gamma), self.spec)
+        cfg = self.mcfg
+        if gamma is not None and dataclasses.is_dataclass(cfg) and int(gamma) != cfg.gamma:
+            cfg = dataclasses.replace(cfg, gamma=int(gamma))
+        v = self.model.init(key, cfg, self.spec)
         have = train_idx is not None and len(train_idx) > 0
         p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
         # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
@@ -162,8 +166,8 @@ class Engine:
         """Fresh fold state: variables (folded layout on a folded engine), optimizer state, class
         weights and the slot's hyperparameters {"lr", "gamma"} (``hyper``; default: the configs')."""
         h = {**self.hyper_default(), **(hyper or {})}
-        if not self.folded and self.spec.use_bite and int(h["gamma"]) != self.mcfg.gamma:
-            raise ValueError(f"gamma {h['gamma']} differs from the model config's {self.mcfg.gamma}: "
+        if not self.folded and self.spec.use_bite and int(h["gamma"]) != self.hyper_default()["gamma"]:
+            raise ValueError(f"gamma {h['gamma']} differs from the model config's {self.hyper_default()['gamma']}: "
                              "per-slot gamma needs Engine(folded_bite=True)")
         v, cw = self.literal_init(fold_id, train_idx, int(h["gamma"]))
         params = fold_bite_rows(v["params"], self.bite_layer, int(h["gamma"])) if self.folded else v["params"]
@@ -358,7 +362,7 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
     B = tcfg.batch_size
     tasks = task_ids(plans, hypers)
     if hypers is not None and not engine.folded and engine.spec.use_bite and \
-            len({int(h.get("gamma", engine.mcfg.gamma)) for h in hypers}) > 1:
+            len({int(h.get("gamma", engine.hyper_default()["gamma"])) for h in hypers}) > 1:
         raise ValueError("a grid over gamma needs Engine(folded_bite=True)")
     by_id = {t: pl for t, (pl, _) in tasks.items()}
     hyper_of = {t: hp for t, (_, hp) in tasks.items()}
