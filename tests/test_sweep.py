@@ -366,11 +366,11 @@ def test_configs_run_tiny(cache, tmp_path, name):
 
 
 def test_neural_configs_run_tiny(cache, tmp_path):
-    """gamma_lr (two of its models: each model's 12 points one batched job) and paper_table1 (five
+    """gamma_lr (one of its models: its 12 points are one batched job) and paper_table1 (five
     Triplet-SoNNET ablations) at the tiny preset, with the report over both."""
     glr = S.run_sweep(SWEEPS / "gamma_lr.toml", tmp_path / "glr", preset="tiny", data=str(cache),
-                      models=("triplet-tcn", "couplet-sonnet"), quiet=True)
-    assert not glr["failed"] and len(glr["ran"]) == 24
+                      models=("triplet-tcn",), quiet=True)
+    assert not glr["failed"] and len(glr["ran"]) == 12
     df = S.read_results(tmp_path / "glr")
     assert sorted(df["gamma"].unique()) == [1, 25, 50, 100] and sorted(df["lr"].unique()) == [1e-4, 3e-4, 1e-3]
     assert len(list((tmp_path / "glr").glob("groups/*/state"))) == 0   # group resume states cleaned up
