@@ -209,7 +209,6 @@ class _Setup:
     spec: FeatureSpec
     tcfg: TrainConfig
     mcfg: object
-    config: dict
     plans: list
     resuming: bool
     summary: dict | None      # a finished run's summary.json (nothing left to do)
@@ -251,7 +250,7 @@ def _setup(cache, model, out, *, preset, gamma, lr, drop, seed, strategy, fold_c
         summary = json.loads((run.path / "summary.json").read_text())
     plans = plan_folds(windows.session, seed=tcfg.seed, val_fraction=tcfg.val_fraction, val_split=tcfg.val_split,
                        test_sessions=test_sessions)
-    return _Setup(run, windows, spec, tcfg, mcfg, config, plans, resuming, summary)
+    return _Setup(run, windows, spec, tcfg, mcfg, plans, resuming, summary)
 
 
 def run_loso(cache: str | os.PathLike, model: str, out: str | os.PathLike, *, preset: str = "quick",
@@ -322,13 +321,10 @@ def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[d
                                                                           b.tcfg.replace(lr=1.0)):
             raise ValueError("points of a batched grid may differ in gamma and lr only")
     hypers = [{"gamma": int(setups[i].mcfg.gamma), "lr": float(setups[i].tcfg.lr)} for i in todo]
-    from sonnet_jax.models.registry import get_model
-    from sonnet_jax.train.loso import TASK_STRIDE, Engine, Progress, evaluate_folds, train_folds, uses_scaling
+    from sonnet_jax.train.loso import TASK_STRIDE, Progress, evaluate_folds, train_folds
 
     windows, spec, tcfg, plans = first.windows, first.spec, first.tcfg, first.plans
-    bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-    engine = Engine(get_model(model), first.mcfg, spec, tcfg, np.ascontiguousarray(windows.x), bite, windows.label,
-                    scale=uses_scaling(model, tcfg), folded_bite=True)
+    engine = _make_engine(model, first.mcfg, spec, tcfg, windows, folded_bite=True)
     group = RunDir(Path(state_dir))
     group.path.mkdir(parents=True, exist_ok=True)
     names = [str(setups[i].run.path) for i in todo]
@@ -344,43 +340,27 @@ def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[d
                 r.hyper, r.task_id = hypers[h], h * TASK_STRIDE + fid
                 done[r.task_id] = r
     resume = group.load_state() if same_group else None
-    tasks = len(plans) * len(todo)
     n_slots = auto_fold_chunk(engine, plans * len(todo), tcfg)
-    bar = None
-    if not quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=tasks, desc=f"{model} {len(todo)} points x {len(plans)} folds", unit="fold",
-                   initial=len(done), dynamic_ncols=True, file=sys.stderr)
-
-    def on_epoch(info):
-        if bar is not None:
-            ep = [b["epoch"] for b in info["book"].values()]
-            bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
-                                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'}")
+    bar = _FoldBar(len(plans) * len(todo), len(done), f"{model} {len(todo)} points x {len(plans)} folds", quiet)
 
     def on_fold_done(res):
         setups[todo[res.task_id // TASK_STRIDE]].run.save_fold(res)
-        if bar is not None:
-            bar.update(1)
+        bar.fold_done()
 
-    prog = Progress(on_epoch=on_epoch, on_fold_done=on_fold_done,
+    prog = Progress(on_epoch=bar.on_epoch, on_fold_done=on_fold_done,
                     save_state=group.save_state if tcfg.checkpoint_every else None)
     t0 = time.perf_counter()
     results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done,
                                   hypers=hypers)
     t_train = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
+    bar.close()
     for h, i in enumerate(todo):
         mine = [r for r in results if r.task_id // TASK_STRIDE == h]
         t1 = time.perf_counter()
         per_fold, probs = evaluate_folds(engine, mine, n_slots=n_slots)
         my_curves = [{k: v for k, v in c.items() if k != "task"} for c in curves if c["task"] // TASK_STRIDE == h]
-        timings = {"compile_seconds": engine.compile_seconds, "train_seconds": t_train,
-                   "evaluate_seconds": time.perf_counter() - t1, "fold_chunk": n_slots, "strategy": tcfg.strategy,
-                   "grid_batched_points": len(todo), "note": "train_seconds and compile_seconds: the whole batched grid",
-                   "fold_epochs": int(sum(r.epochs_run for r in mine)),
-                   "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in mine))}
+        timings = {**_timings(engine, mine, n_slots, t_train, time.perf_counter() - t1),
+                   "grid_batched_points": len(todo), "note": "train_seconds and compile_seconds: the whole batched grid"}
         timings["total_seconds"] = t_train + timings["evaluate_seconds"]
         summaries[i] = _write_outputs(setups[i].run, windows, plans, per_fold, probs, my_curves, timings)
         shutil.rmtree(setups[i].run.state, ignore_errors=True)
@@ -409,50 +389,70 @@ def _run_baseline(model, windows: Windows, spec, plans, tcfg, gamma):
     return per_fold, probs
 
 
-def _run_neural(model, mcfg, spec, tcfg, windows, plans, run: RunDir, resuming: bool, quiet: bool):
+def _make_engine(model, mcfg, spec, tcfg, windows, *, folded_bite: bool = False):
     from sonnet_jax.models.registry import get_model
-    from sonnet_jax.train.loso import Engine, Progress, evaluate_folds, train_folds, uses_scaling
-
+    from sonnet_jax.train.loso import Engine, uses_scaling
     bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-    x = np.ascontiguousarray(windows.x)
-    engine = Engine(get_model(model), mcfg, spec, tcfg, x, bite, windows.label, scale=uses_scaling(model, tcfg))
+    return Engine(get_model(model), mcfg, spec, tcfg, np.ascontiguousarray(windows.x), bite, windows.label,
+                  scale=uses_scaling(model, tcfg), folded_bite=folded_bite)
+
+
+class _FoldBar:
+    """tqdm bar over finished folds (tasks) with the trainer's epoch state; silent when quiet."""
+
+    def __init__(self, total: int, initial: int, desc: str, quiet: bool):
+        self.bar = None
+        if not quiet:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr)
+
+    def on_epoch(self, info):
+        if self.bar is not None:
+            ep = [b["epoch"] for b in info["book"].values()]
+            vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
+            self.bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
+                                     f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}")
+
+    def fold_done(self):
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> dict:
+    return {"compile_seconds": engine.compile_seconds, "train_seconds": t_train, "evaluate_seconds": t_eval,
+            "fold_chunk": n_slots, "strategy": engine.tcfg.strategy,
+            "fold_epochs": int(sum(r.epochs_run for r in results)),
+            "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in results))}
+
+
+def _run_neural(model, mcfg, spec, tcfg, windows, plans, run: RunDir, resuming: bool, quiet: bool):
+    from sonnet_jax.train.loso import Progress, evaluate_folds, train_folds
+
+    engine = _make_engine(model, mcfg, spec, tcfg, windows)
     done = run.load_done(plans) if resuming else {}
     resume = run.load_state() if resuming else None
     n_slots = auto_fold_chunk(engine, plans, tcfg)
-    bar = None
-    if not quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=len(plans), desc=f"{model} folds", unit="fold", initial=len(done), dynamic_ncols=True,
-                   file=sys.stderr)
-
-    def on_epoch(info):
-        if bar is not None:
-            ep = [b["epoch"] for b in info["book"].values()]
-            vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
-            bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
-                                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}")
+    bar = _FoldBar(len(plans), len(done), f"{model} folds", quiet)
 
     def on_fold_done(res):
         run.save_fold(res)
-        if bar is not None:
-            bar.update(1)
+        bar.fold_done()
 
-    prog = Progress(on_epoch=on_epoch, on_fold_done=on_fold_done,
+    prog = Progress(on_epoch=bar.on_epoch, on_fold_done=on_fold_done,
                     save_state=run.save_state if tcfg.checkpoint_every else None)
     t0 = time.perf_counter()
     results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done)
     t_train = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
+    bar.close()
     t0 = time.perf_counter()
     per_fold, probs = evaluate_folds(engine, results, n_slots=n_slots)
     t_eval = time.perf_counter() - t0
     shutil.rmtree(run.state, ignore_errors=True)
-    timings = {"compile_seconds": engine.compile_seconds, "train_seconds": t_train, "evaluate_seconds": t_eval,
-               "fold_chunk": n_slots, "strategy": tcfg.strategy,
-               "fold_epochs": int(sum(r.epochs_run for r in results)),
-               "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in results))}
-    return per_fold, probs, curves, timings
+    return per_fold, probs, curves, _timings(engine, results, n_slots, t_train, t_eval)
 
 
 def _write_outputs(run: RunDir, windows, plans, per_fold, probs, curves, timings) -> dict:
@@ -479,8 +479,8 @@ def run_deploy(cache: str | os.PathLike, out: str | os.PathLike, *, model: str =
     early-stop on the other 20 %, no test fold. Writes RUN/checkpoints/fold-all and deploy.json."""
     if model not in NEURAL:
         raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
-    from sonnet_jax.models.registry import get_model, model_preset
-    from sonnet_jax.train.loso import Engine, Progress, train_folds, uses_scaling
+    from sonnet_jax.models.registry import model_preset
+    from sonnet_jax.train.loso import Progress, train_folds
 
     from sonnet_jax.train.config import preset_drop
     w0, _ = load_windows(cache)
@@ -497,9 +497,7 @@ def run_deploy(cache: str | os.PathLike, out: str | os.PathLike, *, model: str =
     perm = rng.permutation(len(windows))
     n_val = max(1, int(round(tcfg.val_fraction * len(perm))))
     plan = FoldPlan(0, "all", np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64))
-    bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-    engine = Engine(get_model(model), mcfg, spec, tcfg, np.ascontiguousarray(windows.x), bite, windows.label,
-                    scale=uses_scaling(model, tcfg))
+    engine = _make_engine(model, mcfg, spec, tcfg, windows)
     t0 = time.perf_counter()
     (res,), curves = train_folds(engine, [plan], n_slots=1, progress=Progress(on_fold_done=run.save_fold))
     info = {"model": model, "best_epoch": res.best_epoch, "epochs_run": res.epochs_run,
