@@ -8,7 +8,9 @@ Sections (one run, side by side; absolute numbers drift on shared machines, comp
    conv impl and for Keras 3 (TF backend, same architecture: benchmarks/keras_ref.py), per w;
    GFLOP/s from XLA's cost analysis of the compiled step;
 3. N folds (default 8) in one vmapped step vs N sequential single-fold steps, at the quick preset
-   (T=30, w=0.125, B=128) and at paper T/F with a small per-fold batch (--fold-batch) and --fold-w.
+   (its own window shape, w and batch size: sonnet_jax.train.config) and at paper T/F with a small
+   per-fold batch (--fold-batch) and --fold-w; the sequential steps use each of --seq-impls ("auto"
+   = the per-shape CPU choice of conv.resolve_impl) and "vs sequential" divides by the fastest.
 
 Prints a Markdown table and writes JSON (--out).
 """
@@ -200,8 +202,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration (JAX: compiled ahead, all timed; Keras: after one warm-up step)")
     ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
     ap.add_argument("--batch", type=int, default=128)
-    ap.add_argument("--impls", default="lax,im2col", help="conv impls for the single-fold step (lax_loop = lax there)")
-    ap.add_argument("--fold-impls", default="lax_loop,im2col", help="conv impls for the vmapped-folds step")
+    ap.add_argument("--impls", default="lax,lax_dw", help="conv impls for the single-fold step (lax_loop = lax there)")
+    ap.add_argument("--fold-impls", default="lax_loop,lax_dw,im2col", help="conv impls for the vmapped-folds step")
+    ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")
     ap.add_argument("--folds", type=int, default=8)
     ap.add_argument("--fold-batch", type=int, default=8, help="per-fold batch for the paper-T/F fold comparison")
     ap.add_argument("--fold-w", type=float, default=1.0, help="w for the paper-T/F fold comparison")
@@ -235,14 +238,16 @@ def main(argv=None):
                 print(r, flush=True)
 
     if not a.no_folds:
-        quick_spec = FeatureSpec(fps=5.0)  # T = 30
-        settings = [("quick", model_preset(name, "quick"), quick_spec, a.batch),
+        from benchmarks.suite import shape_spec
+        quick_spec, quick_B = shape_spec("quick")
+        settings = [("quick", model_preset(name, "quick"), quick_spec, quick_B),
                     (f"paper T/F, w={a.fold_w:g}", model_preset(name, "paper", w=a.fold_w), paper_spec, a.fold_batch)]
         for label, cfg, spec, B in settings:
-            r = bench_sequential_folds(name, replace(cfg, conv_impl="lax"), spec, B, a.steps, a.folds)
-            r.update(setting=label, mode=f"{a.folds} sequential", impl="lax", B=B, T=spec.frames, w=cfg.w)
-            res["folds"].append(r)
-            print(r, flush=True)
+            for impl in a.seq_impls.split(","):
+                r = bench_sequential_folds(name, replace(cfg, conv_impl=impl), spec, B, a.steps, a.folds)
+                r.update(setting=label, mode=f"{a.folds} sequential", impl=impl, B=B, T=spec.frames, w=cfg.w)
+                res["folds"].append(r)
+                print(r, flush=True)
             for impl in a.fold_impls.split(","):
                 r = bench_jax_step(name, replace(cfg, conv_impl=impl), spec, B, a.steps, folds=a.folds)
                 r.update(setting=label, mode=f"{a.folds} vmapped", impl=impl, B=B, T=spec.frames, w=cfg.w)
@@ -261,39 +266,43 @@ def report(res) -> str:
     roof = res["roofline_gflops"]
     lines = [f"matmul roofline: {roof:.1f} GFLOP/s ({res['machine']['cpus']} CPUs, jax {res['machine']['jax']})", ""]
     if res["paper"]:
-        lines += ["Triplet-SoNNET training step, T=90 F=173 B=%d" % res["args"]["batch"], "",
+        lines += ["Triplet-SoNNET training step, T=90 F=173 B=%d (GFLOP: XLA's count of the lax step)" % res["args"]["batch"], "",
                   "| w | impl | s/step | windows/s | vs Keras | GFLOP/step (XLA) | GFLOP/s | % roofline | peak GB |",
                   "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         for w in sorted({r["w"] for r in res["paper"]}, reverse=True):
             rows = [r for r in res["paper"] if r["w"] == w]
             ker = next((r for r in rows if r["impl"] == "keras" and "s_per_step" in r), None)
-            # Keras does the same arithmetic as the lax version: use that count for its GFLOP/s
+            # Every row does the arithmetic of the lax version: use that count for all GFLOP/s (XLA's
+            # cost analysis counts a lax.scan body once, so lax_dw's own count is too low)
             flop = next((r["gflop_per_step"] for r in rows if r["impl"] == "lax"), float("nan"))
             for r in rows:
                 if "s_per_step" not in r:
                     lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | "
                                  f"{r.get('mem_gb', float('nan')):.1f} |")
                     continue
-                g = r.get("gflop_per_step", flop)
+                g = flop if flop == flop else r.get("gflop_per_step", flop)
                 gps = g / r["s_per_step"]
                 vs = f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x" if ker else ""
                 lines.append(f"| {w:g} | {r['impl']} | {r['s_per_step']:.2f} | {r['windows_per_s']:.2f} | {vs} | "
                              f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |")
         lines.append("")
     if res["folds"]:
-        lines += ["Folds: vmapped vs sequential (per-fold throughput)", "",
-                  "| setting | mode | impl | B/fold | s/step | windows/s | vs sequential | GFLOP/s |",
+        lines += ["Folds: vmapped vs sequential (per-fold throughput; \"vs sequential\" divides by the fastest sequential row)", "",
+                  "| setting | mode | impl | B/fold | s/step | fold-windows/s | vs sequential | GFLOP/s |",
                   "|---|---|---|---:|---:|---:|---:|---:|"]
         for setting in dict.fromkeys(r["setting"] for r in res["folds"]):
             rows = [r for r in res["folds"] if r["setting"] == setting]
-            seq = next(r for r in rows if "sequential" in r["mode"])
+            seqs = [r for r in rows if "sequential" in r["mode"] and "s_per_step" in r]
+            seq = max(seqs, key=lambda r: r["windows_per_s"])  # the fastest sequential row
+            # GFLOP/s from the sequential lax step's count (the same arithmetic; a scan body counts once)
+            flop = next((r["gflop_per_step"] for r in seqs if r["impl"] == "lax"), None)
             for r in rows:
                 if "s_per_step" not in r:
                     lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['error']} | | | |")
                     continue
                 lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['s_per_step']:.3f} | "
                              f"{r['windows_per_s']:.1f} | {r['windows_per_s'] / seq['windows_per_s']:.2f}x | "
-                             f"{r['gflops']:.1f} |")
+                             f"{(flop / r['s_per_step']) if flop else r['gflops']:.1f} |")
     return "\n".join(lines)
 
 

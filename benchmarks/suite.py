@@ -238,8 +238,9 @@ def machine_info() -> dict:
 
 def _conv_auto() -> str:
     try:
-        from sonnet_jax.models.conv import resolve_impl
-        return resolve_impl("auto")
+        from sonnet_jax.models.conv import WIDE_CHANNELS, resolve_impl
+        return (f"{resolve_impl('auto')}; {resolve_impl('auto', (3, 3, WIDE_CHANNELS, WIDE_CHANNELS))} for 2-D "
+                f"kernels with >= {WIDE_CHANNELS} channels in and out")
     except Exception:  # noqa: BLE001
         return "?"
 

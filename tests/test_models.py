@@ -74,7 +74,7 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ]
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "shift", "banded"])
+@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "shift", "banded"])
 def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
@@ -94,7 +94,7 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "im2col", "banded"])
+@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "banded"])
 def test_conv_impls_under_vmap_of_grad(impl):
     """Per-fold weights: vmap(grad) and grad(vmap) both equal a per-fold loop of lax grads."""
     xs = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7, 9, 3))
@@ -324,3 +324,27 @@ def test_bn_momentum_sets_the_running_average(momentum):
     want = momentum * np.asarray(v["batch_stats"]["bn_x1"]["mean"]) + (1 - momentum) * float(np.mean(batch["left"]))
     np.testing.assert_allclose(st["bn_x1"]["mean"], want, rtol=1e-5, atol=1e-6)
     assert ModelConfig.from_dict(cfg.to_dict()).bn_momentum == momentum
+
+
+@pytest.mark.parametrize("rows", [1, 7, 64])
+def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
+    """The blocked kernel gradient with blocks that do not divide the grid (and many blocks)."""
+    cases = [((2, 9, 11, 3), (3, 3, 3, 5), "same", (1, 1)), ((2, 12, 5, 3), (3, 1, 3, 4), "valid", (2, 1)),
+             ((1, 6, 7, 2), (2, 3, 2, 3), "same", (1, 2))]
+    for n, (xs, ks, pad, dil) in enumerate(cases):
+        x = jax.random.normal(jax.random.PRNGKey(n), xs)
+        k = jax.random.normal(jax.random.PRNGKey(10 + n), ks)
+        y, pull = jax.vjp(lambda k: C.conv2d(x, k, padding=pad, dilation=dil, impl="lax"), k)
+        g = jax.random.normal(jax.random.PRNGKey(20 + n), y.shape)
+        got = C._kernel_grad_blocked(x, g, ks[0], ks[1], pad, dil, rows=rows)
+        np.testing.assert_allclose(got, pull(g)[0], rtol=1e-4, atol=1e-4, err_msg=f"{xs} {ks} {pad} {dil}")
+
+
+def test_auto_impl_per_backend_and_width():
+    wide, narrow, tcn = (3, 3, 64, 64), (3, 3, 4, 4), (7, 1, 50, 50)
+    if jax.default_backend() == "cpu":
+        assert C.resolve_impl("auto", wide) == C.CPU_WIDE
+        assert C.resolve_impl("auto", narrow) == C.resolve_impl("auto", tcn) == C.CPU_DEFAULT
+    else:
+        assert {C.resolve_impl("auto", s) for s in (wide, narrow, tcn)} == {"lax"}
+    assert C.resolve_impl("im2col", wide) == "im2col"

@@ -31,7 +31,13 @@ Implementations (``impl``):
   SoNNET step (15 x 33 maps, 4 channels, 29 folds vmapped): 907 windows/s vs im2col 869; TCN:
   slower than im2col (6,120 vs 7,354). Not chosen by "auto"; only for narrow maps (at paper
   shapes the band is 11,200 x 11,072 per tap).
-- ``"auto"``: per backend: CPU -> :data:`CPU_DEFAULT` (fastest measured, see docs/models.md), else lax.
+- ``"lax_dw"``: ``lax_loop`` (XLA's dense conv forward and input gradient, one dense conv per fold
+  under vmap) with the kernel gradient of stride-1 convs computed as cache-sized patch matmuls
+  (:func:`_kernel_grad_blocked`) instead of XLA CPU's backward-filter convolution, which runs at
+  about a third of the forward's speed. For the wide paper-size convs.
+- ``"auto"``: per backend and shape: on CPU, ``"lax_dw"`` for 2-D kernels (both sides > 1) with at
+  least :data:`WIDE_CHANNELS` input and output channels (the SoNNET at w >= 1), else
+  :data:`CPU_DEFAULT` (measured, see docs/models.md); other backends -> lax.
 """
 from __future__ import annotations
 
@@ -42,16 +48,24 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-IMPLS = ("lax", "lax_loop", "im2col", "shift", "banded")
+IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "shift", "banded")
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): XLA's dense CPU
 # conv beats im2col ~2x per fold here and needs far less memory; lax_loop keeps it dense under vmap.
 CPU_DEFAULT = "im2col"
+CPU_WIDE = "lax_dw"   # 2-D convs with at least WIDE_CHANNELS input and output channels, on CPU
+WIDE_CHANNELS = 32
+DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel gradient
 
 
-def resolve_impl(impl: str) -> str:
-    """Map "auto" to a concrete implementation for the current default backend."""
+def resolve_impl(impl: str, kernel_shape=None) -> str:
+    """Map "auto" to a concrete implementation for the current default backend (and conv shape)."""
     if impl == "auto":
-        return CPU_DEFAULT if jax.default_backend() == "cpu" else "lax"
+        if jax.default_backend() != "cpu":
+            return "lax"
+        if (kernel_shape is not None and min(kernel_shape[0], kernel_shape[1]) > 1
+                and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS):
+            return CPU_WIDE
+        return CPU_DEFAULT
     if impl not in IMPLS:
         raise ValueError(f"unknown conv impl {impl!r}; choose from {('auto',) + IMPLS}")
     return impl
@@ -204,13 +218,59 @@ def _per_fold(fn, axis_size, in_batched, args, merge_ok):
     return (jnp.stack(res),), None
 
 
-def _make_lax_loop(stride, padding, dilation):
+def _kernel_grad_blocked(x, g, kh, kw, padding, dilation, rows=DW_BLOCK_ROWS):
+    """dK of a stride-1 conv, ``sum over positions of patch^T g``, in blocks of ``rows`` positions.
+
+    On the flattened padded grid (``n = (b*Hp + h)*Wp + w``) kernel tap (i, j) pairs input row
+    ``n + i*dh*Wp + j*dw`` with gradient row ``n``; the gradient is zero-padded onto the same grid
+    (no output there), which keeps every tap inside its own image. Substituting ``m = n + j*dw``,
+    ``dK[i, j] = sum_m X[m + i*dh*Wp]^T G[m - j*dw]``, so with the kh row-shifted copies of X side
+    by side (``rows x kh*Cin``) and the kw shifted copies of G side by side (``rows x kw*Cout``) one
+    matmul per block gives every tap at once: block (i, j) of the ``(kh*Cin, kw*Cout)`` product.
+    Blocks stay in cache and are accumulated over a ``lax.scan``: this avoids both writing a whole
+    patch matrix (memory-bound on the CPU box) and XLA CPU's backward-filter convolution, which runs
+    at about a third of the forward's speed. Under vmap over folds the matmuls become batched.
+    """
+    dh, dw = dilation
+    xp = _padded(x, kh, kw, 1, 1, padding, dilation)
+    B, hp, wp, cin = xp.shape
+    ho, wo, cout = g.shape[1], g.shape[2], g.shape[3]
+    n = B * hp * wp
+    front = (kw - 1) * dw             # G is read up to (kw-1)*dw rows before m
+    m_total = n + front               # m = n + j*dw ranges over [0, n + front)
+    nb = -(-m_total // rows)
+    xoffs = [i * dh * wp for i in range(kh)]
+    goffs = [front - j * dw for j in range(kw)]
+    X = jnp.pad(xp.reshape(n, cin), ((0, nb * rows - n + xoffs[-1]), (0, 0)))
+    gp = jnp.pad(g, ((0, 0), (0, hp - ho), (0, wp - wo), (0, 0))).reshape(n, cout)
+    G = jnp.pad(gp, ((front, nb * rows - n), (0, 0)))  # G[k] = g[k - front]
+    base = jnp.arange(rows)[:, None]
+    xidx, gidx = base + jnp.asarray(xoffs)[None, :], base + jnp.asarray(goffs)[None, :]
+
+    def block(acc, s):
+        st = s * rows
+        # the shifted copies side by side, as one gather each (measured faster than slices + concat
+        # at 32 channels, equal at 64); every index is in bounds by construction
+        xc = X.at[st + xidx].get(mode="promise_in_bounds").reshape(rows, kh * cin)
+        gc = G.at[st + gidx].get(mode="promise_in_bounds").reshape(rows, kw * cout)
+        return acc + lax.dot_general(xc, gc, (((0,), (0,)), ((), ()))), None
+
+    acc, _ = lax.scan(block, jnp.zeros((kh * cin, kw * cout), jnp.float32), jnp.arange(nb))
+    # acc[i*Cin + c, j*Cout + d] = dK[i, j, c, d]
+    return acc.reshape(kh, cin, kw, cout).transpose(0, 2, 1, 3).astype(x.dtype)
+
+
+def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
     def dense(x, k):
         return _conv_lax(x, k, stride, padding, dilation)
 
     def dense_vjp(x, k, g):
         _, pull = jax.vjp(dense, x, k)
         return pull(g)
+
+    def dense_dx(x, k, g):
+        _, pull = jax.vjp(lambda a: dense(a, k), x)
+        return pull(g)[0]
 
     @jax.custom_batching.custom_vmap
     def fwd_core(x, k):
@@ -233,6 +293,15 @@ def _make_lax_loop(stride, padding, dilation):
         outs, _ = _per_fold(bwd_core, axis_size, in_batched, (x, k, g), merge_ok=False)
         return outs, (True, True)
 
+    @jax.custom_batching.custom_vmap
+    def dx_core(x, k, g):
+        return dense_dx(x, k, g)
+
+    @dx_core.def_vmap
+    def _dx_rule(axis_size, in_batched, x, k, g):
+        (dx,), _ = _per_fold(dx_core, axis_size, in_batched, (x, k, g), merge_ok=False)
+        return dx, True
+
     @jax.custom_vjp
     def conv(x, k):
         return fwd_core(x, k)
@@ -242,6 +311,8 @@ def _make_lax_loop(stride, padding, dilation):
 
     def conv_bwd(res, g):
         x, k = res
+        if blocked_dw and stride == (1, 1):
+            return dx_core(x, k, g), _kernel_grad_blocked(x, g, k.shape[0], k.shape[1], padding, dilation)
         return bwd_core(x, k, g)
 
     conv.defvjp(conv_fwd, conv_bwd)
@@ -251,28 +322,33 @@ def _make_lax_loop(stride, padding, dilation):
 _LAX_LOOP_CACHE: dict = {}
 
 
-def _conv_lax_loop(x, kernel, stride, padding, dilation=(1, 1)):
-    key = (stride, padding, dilation)
+def _conv_lax_loop(x, kernel, stride, padding, dilation=(1, 1), blocked_dw=False):
+    key = (stride, padding, dilation, blocked_dw)
     if key not in _LAX_LOOP_CACHE:
-        _LAX_LOOP_CACHE[key] = _make_lax_loop(stride, padding, dilation)
+        _LAX_LOOP_CACHE[key] = _make_lax_loop(stride, padding, dilation, blocked_dw)
     return _LAX_LOOP_CACHE[key](x, kernel)
 
 
+def _conv_lax_dw(x, kernel, stride, padding, dilation=(1, 1)):
+    return _conv_lax_loop(x, kernel, stride, padding, dilation, blocked_dw=True)
+
+
 _IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop,
-            "banded": _conv_banded}
+            "lax_dw": _conv_lax_dw, "banded": _conv_banded}
 
 
 def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto"):
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "im2col", "shift", "banded". Raises ValueError when the
-    output would be empty.
+    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "shift", "banded" ("auto" picks
+    per backend and channel count: :func:`resolve_impl`). Raises ValueError when the output would be
+    empty.
     """
     stride, dilation = _pair(stride), _pair(dilation)
     padding = padding.lower()
     _check(x, kernel, stride, padding, dilation)
-    y = _IMPL_FN[resolve_impl(impl)](x, kernel, stride, padding, dilation)
+    y = _IMPL_FN[resolve_impl(impl, kernel.shape)](x, kernel, stride, padding, dilation)
     if bias is not None:
         y = y + bias
     return y

@@ -45,7 +45,7 @@ class ModelConfig:
     tcn_filters: int = 50
     tcn_kernel: int = 7
     tcn_dilations: tuple = (1, 2, 4, 8)
-    conv_impl: str = "auto"   # "auto" | "lax" | "lax_loop" | "im2col" | "shift" (conv.py)
+    conv_impl: str = "auto"   # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "shift" | "banded" (conv.py)
 
     def __post_init__(self):
         if self.name not in MODEL_NAMES:
