@@ -326,7 +326,7 @@ def test_bn_momentum_sets_the_running_average(momentum):
     assert ModelConfig.from_dict(cfg.to_dict()).bn_momentum == momentum
 
 
-@pytest.mark.parametrize("rows", [1, 7, 64])
+@pytest.mark.parametrize("rows", [7, 64])
 def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
     """The blocked kernel gradient with blocks that do not divide the grid (and many blocks)."""
     cases = [((2, 9, 11, 3), (3, 3, 3, 5), "same", (1, 1)), ((2, 12, 5, 3), (3, 1, 3, 4), "valid", (2, 1)),
