@@ -283,13 +283,21 @@ def _flops_per_step(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
-def make_engine(case: Case, data: _Data):
+def _uses_blocked_dw(mcfg, params) -> bool:
+    """True when some conv of the model resolves to "lax_dw", whose blocked kernel gradient is a
+    lax.scan that XLA's cost analysis counts once (so the step's flops would read too low)."""
+    from sonnet_jax.models.conv import resolve_impl
+    return any(getattr(q.get("kernel"), "ndim", 0) == 4 and resolve_impl(mcfg.conv_impl, q["kernel"].shape) == "lax_dw"
+               for q in params.values() if isinstance(q, dict))
+
+
+def make_engine(case: Case, data: _Data, conv_impl: str | None = None):
     from sonnet_jax.models.registry import get_model, model_preset
     from sonnet_jax.train.config import train_preset
     from sonnet_jax.train.loso import Engine, uses_scaling
 
     preset = SHAPES[case.shapes]["preset"]
-    mcfg = model_preset(case.model, preset)
+    mcfg = model_preset(case.model, preset, **({"conv_impl": conv_impl} if conv_impl else {}))
     tcfg = train_preset(preset, strategy=case.strategy, batch_size=data.batch, epoch_driver=case.driver)
     return Engine(get_model(case.model), mcfg, data.spec, tcfg, data.x, data.bite, data.y,
                   scale=uses_scaling(case.model, tcfg)), mcfg
@@ -357,6 +365,12 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
         out["error"] = f"skipped: XLA plans {mem / 2**30:.1f} GiB for one fold, {budget / 2**30:.1f} GiB allowed"
         return out
     flops = _flops_per_step(_epoch_compiled(engine))
+    if _uses_blocked_dw(mcfg, one["params"]):
+        # count the same arithmetic on the plain lax.conv program (compiled, not run)
+        ref, _ = make_engine(case, data, conv_impl="lax")
+        ref.epoch_memory_bytes(chunk, S)
+        flops = _flops_per_step(_epoch_compiled(ref))
+        out["flops_note"] = "flops counted on the conv_impl='lax' program (same arithmetic)"
     out["xla_gflop_per_step"] = flops / 1e9
     if case.compile_only:
         out["peak_rss_bytes"] = peak_rss_bytes()
