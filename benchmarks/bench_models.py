@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import time
@@ -280,7 +281,7 @@ def report(res) -> str:
                     lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | "
                                  f"{r.get('mem_gb', float('nan')):.1f} |")
                     continue
-                g = flop if flop == flop else r.get("gflop_per_step", flop)
+                g = r.get("gflop_per_step", flop) if math.isnan(flop) else flop
                 gps = g / r["s_per_step"]
                 vs = f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x" if ker else ""
                 lines.append(f"| {w:g} | {r['impl']} | {r['s_per_step']:.2f} | {r['windows_per_s']:.2f} | {vs} | "

@@ -586,25 +586,11 @@ def _store_files(out: Path, p: Point, files: dict) -> None:
         os.replace(tmp, target)
 
 
-class _Bar:
-    def __init__(self, total, initial, quiet, desc):
-        self.bar = None
-        if not quiet:
-            from tqdm import tqdm
-            self.bar = tqdm(total=total, initial=initial, desc=desc, unit="point", dynamic_ncols=True,
-                            file=sys.stderr, position=0)
-
-    def note(self, s):
-        if self.bar is not None:
-            self.bar.set_postfix_str(s)
-
-    def step(self):
-        if self.bar is not None:
-            self.bar.update(1)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
+def _bar(total, initial, quiet, desc):
+    """tqdm bar over grid points (a silent no-op bar when quiet)."""
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc=desc, unit="point", dynamic_ncols=True, file=sys.stderr,
+                position=0, disable=quiet)
 
 
 def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | None = None, *,
@@ -636,7 +622,7 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
         "axes": axes, "points": [{"name": p.name, "params": p.params} for p in points]})
     todo = [p for p in points if not is_done(out, p)]
     skipped = len(points) - len(todo)
-    bar = _Bar(len(points), skipped, quiet, f"sweep {cfg.name} ({cfg.preset})")
+    bar = _bar(len(points), skipped, quiet, f"sweep {cfg.name} ({cfg.preset})")
     runner = _run_local if backend == "local" else _run_ray
     try:
         ran, failed, busy = runner(cfg, out, cache, todo, axes, bar, quiet=quiet, address=address,
@@ -648,7 +634,7 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
                 rest = []
                 for p in busy:
                     if is_done(out, p):
-                        bar.step()
+                        bar.update(1)
                     elif FileLock(out / "points" / f"{p.name}.lock").is_stale():
                         r, f, b = runner(cfg, out, cache, [p], axes, bar, quiet=quiet, address=address,
                                          num_cpus=num_cpus, cpus_per_point=cpus_per_point,
@@ -669,7 +655,7 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
 def _claim(out: Path, p: Point, bar, busy: list):
     """The point's lock when this process should run it; None when it is done or another process has it."""
     if is_done(out, p):
-        bar.step()
+        bar.update(1)
         return None
     lock = FileLock(out / "points" / f"{p.name}.lock")
     if not lock.try_acquire():
@@ -723,9 +709,9 @@ def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_)
         try:
             for p in [q for q in mine if is_done(out, q)]:
                 mine.remove(p)
-                bar.step()
+                bar.update(1)
             if mine:
-                bar.note(f"{len(mine)} points of {mine[0].params['model']} batched")
+                bar.set_postfix_str(f"{len(mine)} points of {mine[0].params['model']} batched")
                 t0 = time.perf_counter()
                 try:
                     if len(mine) == 1:
@@ -744,7 +730,7 @@ def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_)
             for lock in locks:
                 lock.release()
         for _ in mine:
-            bar.step()
+            bar.update(1)
         write_results(out, all_points or todo, axes)
     for p in (g[0] for g in groups if len(g) == 1):
         lock = _claim(out, p, bar, busy)
@@ -752,9 +738,9 @@ def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_)
             continue
         try:
             if is_done(out, p):  # finished by another process between the check and the lock
-                bar.step()
+                bar.update(1)
                 continue
-            bar.note(p.name)
+            bar.set_postfix_str(p.name)
             t0 = time.perf_counter()
             try:
                 _run_point(cache, out, p, cfg.preset, quiet)
@@ -766,7 +752,7 @@ def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_)
                 print(f"[sweep] {p.name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         finally:
             lock.release()
-        bar.step()
+        bar.update(1)
         write_results(out, all_points or todo, axes)
     return ran, failed, busy
 
@@ -810,7 +796,7 @@ def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus
             ref = task.remote(str(cache), str(out), p.params, p.name, p.index, cfg.preset)
             pending[ref] = p
         while pending:
-            bar.note(f"{len(pending)} running on Ray")
+            bar.set_postfix_str(f"{len(pending)} running on Ray")
             done, _ = ray.wait(list(pending), num_returns=1)
             ref = done[0]
             p = pending.pop(ref)
@@ -823,7 +809,7 @@ def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus
                 print(f"[sweep] point {p.name} failed on Ray after {max_retries} retries: {e}", file=sys.stderr)
             finally:
                 locks.pop(p.name).release()
-            bar.step()
+            bar.update(1)
             write_results(out, all_points or todo, axes)
     finally:
         for lock in locks.values():

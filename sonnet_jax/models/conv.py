@@ -49,8 +49,9 @@ import numpy as np
 from jax import lax
 
 IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "shift", "banded")
-# Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): XLA's dense CPU
-# conv beats im2col ~2x per fold here and needs far less memory; lax_loop keeps it dense under vmap.
+# Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): im2col is fastest
+# for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
+# wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
 CPU_DEFAULT = "im2col"
 CPU_WIDE = "lax_dw"   # 2-D convs with at least WIDE_CHANNELS input and output channels, on CPU
 WIDE_CHANNELS = 32

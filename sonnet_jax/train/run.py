@@ -401,25 +401,22 @@ class _FoldBar:
     """tqdm bar over finished folds (tasks) with the trainer's epoch state; silent when quiet."""
 
     def __init__(self, total: int, initial: int, desc: str, quiet: bool):
-        self.bar = None
-        if not quiet:
-            from tqdm import tqdm
-            self.bar = tqdm(total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr)
+        from tqdm import tqdm
+        self.bar = tqdm(total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr,
+                        disable=quiet)
 
     def on_epoch(self, info):
-        if self.bar is not None:
+        if not self.bar.disable:
             ep = [b["epoch"] for b in info["book"].values()]
             vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
             self.bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
                                      f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}")
 
     def fold_done(self):
-        if self.bar is not None:
-            self.bar.update(1)
+        self.bar.update(1)
 
     def close(self):
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> dict:
