@@ -10,7 +10,9 @@ Sections (one run, side by side; absolute numbers drift on shared machines, comp
 3. N folds (default 8) in one vmapped step vs N sequential single-fold steps, at the quick preset
    (its own window shape, w and batch size: sonnet_jax.train.config) and at paper T/F with a small
    per-fold batch (--fold-batch) and --fold-w; the sequential steps use each of --seq-impls ("auto"
-   = the per-shape CPU choice of conv.resolve_impl) and "vs sequential" divides by the fastest.
+   = the per-shape CPU choice of conv.resolve_impl). All variants of a setting are compiled first,
+   then timed in --rounds interleaved rounds (each once per round), and "vs sequential" is the
+   median over rounds of the fastest sequential variant's time / this variant's time.
 
 Prints a Markdown table and writes JSON (--out).
 """
@@ -103,8 +105,10 @@ def available_gb() -> float:
     return float("inf")
 
 
-def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
-    """Time `steps` compiled training steps (after AOT compile + one untimed step). folds: vmapped folds."""
+def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
+    """Compile one training step (AOT) -> (run, info). run() does one step on the carried state and
+    returns its loss (synced). folds: that many folds in one vmapped step. info has compile_s,
+    gflop_per_step, mem_gb, or "error" when XLA's plan does not fit in memory (run is then None)."""
     model = get_model(name)
     opt, step = make_step(model, cfg, spec)
     keys = jax.random.split(jax.random.PRNGKey(seed), folds or 1)
@@ -123,27 +127,26 @@ def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
     t0 = time.perf_counter()
     compiled = jax.jit(fn, donate_argnums=(0, 1, 2)).lower(v["params"], v["batch_stats"], opt_state, batch, y,
                                                            rngs).compile()
-    t_compile = time.perf_counter() - t0
-    need, avail = _mem_gb(compiled), available_gb()
-    if need > 0.9 * avail:
-        return {"error": f"skipped: XLA needs {need:.1f} GB, {avail:.1f} GB available",
-                "mem_gb": need, "gflop_per_step": _flops(compiled) / 1e9}
-    p, s, o = v["params"], v["batch_stats"], opt_state
-    times = []
-    for _ in range(max(steps, 1)):  # compiled ahead of time: every step is timed
-        t = time.perf_counter()
-        p, s, o, loss = compiled(p, s, o, batch, y, rngs)
-        _sync(loss)
-        times.append(time.perf_counter() - t)
-    dt = float(np.median(times))
-    n_windows = B * (folds or 1)
-    return {"s_per_step": dt, "windows_per_s": n_windows / dt, "compile_s": t_compile,
-            "gflop_per_step": _flops(compiled) / 1e9, "gflops": _flops(compiled) / 1e9 / dt,
-            "mem_gb": _mem_gb(compiled), "loss_finite": bool(np.all(np.isfinite(np.asarray(loss))))}
+    info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": _flops(compiled) / 1e9,
+            "mem_gb": _mem_gb(compiled), "n_windows": B * (folds or 1)}
+    avail = available_gb()
+    if info["mem_gb"] > 0.9 * avail:
+        return None, {**info, "error": f"skipped: XLA needs {info['mem_gb']:.1f} GB, {avail:.1f} GB available"}
+    state = [v["params"], v["batch_stats"], opt_state]
+
+    def run():
+        p, s, o, loss = compiled(*state, batch, y, rngs)
+        state[:] = [p, s, o]
+        return _sync(loss)
+
+    return run, info
 
 
-def bench_sequential_folds(name, cfg, spec, B, steps, folds, seed=0):
-    """N independent single-fold steps one after another (one compile, reused)."""
+def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0):
+    """N independent single-fold steps one after another (one compile, reused) -> (run, info).
+
+    Fold f gets the same init key, batch and dropout key as fold f of the vmapped step, so both do
+    the same work (tests/test_benchmarks.py checks the losses agree)."""
     model = get_model(name)
     opt, step = make_step(model, cfg, spec)
     keys = jax.random.split(jax.random.PRNGKey(seed), folds)
@@ -151,21 +154,90 @@ def bench_sequential_folds(name, cfg, spec, B, steps, folds, seed=0):
     states = [(v["params"], v["batch_stats"], opt.init(v["params"])) for v in vs]
     batch, y = make_batch(spec, B, seed, folds)
     batches = [({k: a[i] for k, a in batch.items()}, y[i]) for i in range(folds)]
-    rng = jax.random.PRNGKey(seed + 1)
+    rngs = jax.random.split(jax.random.PRNGKey(seed + 1), folds)  # as the vmapped step: fold f, key f
     t0 = time.perf_counter()
-    compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rng).compile()
-    t_compile = time.perf_counter() - t0
+    compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rngs[0]).compile()
+    info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": folds * _flops(compiled) / 1e9,
+            "n_windows": B * folds}
+
+    def run():
+        losses = []
+        for f in range(folds):
+            p, s, o, loss = compiled(*states[f], *batches[f], rngs[f])
+            states[f] = (p, s, o)
+            losses.append(loss)
+        return _sync(jnp.stack(losses))  # (folds,): the same work as the vmapped step's losses
+
+    return run, info
+
+
+def _summary(times, info, loss):
+    dt = float(np.median(times))
+    out = {k: v for k, v in info.items() if k != "n_windows"}
+    out.update(s_per_step=dt, windows_per_s=info["n_windows"] / dt, gflops=info["gflop_per_step"] / dt,
+               loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))))
+    return out
+
+
+def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
+    """Time `steps` compiled training steps (after AOT compile + one untimed step)."""
+    run, info = prepare_jax_step(name, cfg, spec, B, folds, seed)
+    if run is None:
+        return info
+    loss = run()
     times = []
     for _ in range(max(steps, 1)):
         t = time.perf_counter()
-        for f in range(folds):
-            p, s, o, loss = compiled(*states[f], *batches[f], rng)
-            states[f] = (p, s, o)
-        _sync(loss)
+        loss = run()
         times.append(time.perf_counter() - t)
-    dt = float(np.median(times))
-    return {"s_per_step": dt, "windows_per_s": folds * B / dt, "compile_s": t_compile,
-            "gflop_per_step": folds * _flops(compiled) / 1e9, "gflops": folds * _flops(compiled) / 1e9 / dt}
+    return _summary(times, info, loss)
+
+
+def interleaved(runners: dict, rounds: int) -> dict:
+    """Time each runner once per round, in turn, for `rounds` rounds (after one untimed call each).
+
+    On a shared machine the load drifts over minutes; interleaving gives every variant the same
+    drift, and a per-round ratio cancels most of it. Returns {label: (times, last loss)}."""
+    losses = {k: r() for k, r in runners.items()}
+    times = {k: [] for k in runners}
+    for _ in range(max(rounds, 1)):
+        for k, r in runners.items():
+            t = time.perf_counter()
+            losses[k] = r()
+            times[k].append(time.perf_counter() - t)
+    return {k: (times[k], losses[k]) for k in runners}
+
+
+def bench_fold_setting(name, cfg, spec, B, folds, rounds, seq_impls, fold_impls, seed=0):
+    """Sequential (per --seq-impls) and vmapped (per --fold-impls) fold steps, interleaved round by round.
+
+    Each row gets ``vs_seq``: the median over rounds of (fastest sequential row's time in that round /
+    this row's time in that round), the fastest sequential row being the one with the lowest median."""
+    rows, runners = [], {}
+    for mode, impls in (("sequential", seq_impls), ("vmapped", fold_impls)):
+        for impl in impls:
+            c = replace(cfg, conv_impl=impl)
+            if mode == "sequential":
+                run, info = prepare_sequential_folds(name, c, spec, B, folds, seed)
+            else:
+                run, info = prepare_jax_step(name, c, spec, B, folds, seed)
+            row = {"mode": f"{folds} {mode}", "impl": impl, **info}
+            rows.append(row)
+            if run is not None:
+                runners[id(row)] = run
+    timed = interleaved(runners, rounds)
+    for row in rows:
+        if id(row) in timed:
+            times, loss = timed[id(row)]
+            row.update(_summary(times, row, loss), times=times, last_loss=np.asarray(loss).ravel().tolist())
+        row.pop("n_windows", None)
+    seqs = [r for r in rows if "sequential" in r["mode"] and "times" in r]
+    if seqs:
+        ref = min(seqs, key=lambda r: r["s_per_step"])
+        for r in rows:
+            if "times" in r:
+                r["vs_seq"] = float(np.median(np.asarray(ref["times"]) / np.asarray(r["times"])))
+    return rows
 
 
 KERAS_MEM_FACTOR = 1.6  # Keras/TF peak vs XLA's planned JAX step (B=128, w=2: JAX 15.2 GB, Keras OOM at 24 GB)
@@ -207,6 +279,8 @@ def main(argv=None):
     ap.add_argument("--fold-impls", default="lax_loop,lax_dw,im2col", help="conv impls for the vmapped-folds step")
     ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")
     ap.add_argument("--folds", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="interleaved rounds of the folds section (each variant once per round)")
     ap.add_argument("--fold-batch", type=int, default=8, help="per-fold batch for the paper-T/F fold comparison")
     ap.add_argument("--fold-w", type=float, default=1.0, help="w for the paper-T/F fold comparison")
     ap.add_argument("--no-keras", action="store_true")
@@ -239,21 +313,18 @@ def main(argv=None):
                 print(r, flush=True)
 
     if not a.no_folds:
+        seq_impls, fold_impls = a.seq_impls.split(","), a.fold_impls.split(",")
         from benchmarks.suite import shape_spec
         quick_spec, quick_B = shape_spec("quick")
         settings = [("quick", model_preset(name, "quick"), quick_spec, quick_B),
                     (f"paper T/F, w={a.fold_w:g}", model_preset(name, "paper", w=a.fold_w), paper_spec, a.fold_batch)]
         for label, cfg, spec, B in settings:
-            for impl in a.seq_impls.split(","):
-                r = bench_sequential_folds(name, replace(cfg, conv_impl=impl), spec, B, a.steps, a.folds)
-                r.update(setting=label, mode=f"{a.folds} sequential", impl=impl, B=B, T=spec.frames, w=cfg.w)
+            print(f"folds, {label}: compiling {len(seq_impls) + len(fold_impls)} variants, "
+                  f"then {a.rounds} interleaved rounds", flush=True)
+            for r in bench_fold_setting(name, cfg, spec, B, a.folds, a.rounds, seq_impls, fold_impls):
+                r.update(setting=label, B=B, T=spec.frames, w=cfg.w)
                 res["folds"].append(r)
-                print(r, flush=True)
-            for impl in a.fold_impls.split(","):
-                r = bench_jax_step(name, replace(cfg, conv_impl=impl), spec, B, a.steps, folds=a.folds)
-                r.update(setting=label, mode=f"{a.folds} vmapped", impl=impl, B=B, T=spec.frames, w=cfg.w)
-                res["folds"].append(r)
-                print(r, flush=True)
+                print({k: v for k, v in r.items() if k not in ("times", "last_loss")}, flush=True)
 
     print()
     print(report(res))
@@ -288,7 +359,8 @@ def report(res) -> str:
                              f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |")
         lines.append("")
     if res["folds"]:
-        lines += ["Folds: vmapped vs sequential (per-fold throughput; \"vs sequential\" divides by the fastest sequential row)", "",
+        lines += ["Folds: vmapped vs sequential, interleaved round by round (\"vs sequential\": median over rounds "
+                  "of the fastest sequential row's time / this row's time; > 1 = faster per fold)", "",
                   "| setting | mode | impl | B/fold | s/step | fold-windows/s | vs sequential | GFLOP/s |",
                   "|---|---|---|---:|---:|---:|---:|---:|"]
         for setting in dict.fromkeys(r["setting"] for r in res["folds"]):

@@ -54,3 +54,30 @@ def test_a_crashing_keras_reference_does_not_fail_the_run(tmp_path, monkeypatch)
     rc = bench_main.main(["run", "--size", "smoke", "--no-demo", "--out-dir", str(tmp_path)])
     assert rc == 0
     assert "tensorflow exploded" in (tmp_path / "report.md").read_text()
+
+
+def test_fold_comparison_times_the_same_work_interleaved():
+    """bench_models' vmapped and sequential fold steps start from the same folds (init key, batch,
+    dropout key per fold), so after the same number of steps their losses agree; the ratio column is
+    relative to the fastest sequential row."""
+    import numpy as np
+
+    from benchmarks import bench_models
+    from sonnet_jax.models.registry import model_preset
+
+    spec, B = suite.shape_spec("tiny")
+    cfg = model_preset("couplet-sonnet", "tiny")
+    rows = bench_models.bench_fold_setting(
+        "couplet-sonnet", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"],
+        fold_impls=["im2col", "lax_loop"])
+    assert [(r["mode"], r["impl"]) for r in rows] == [("3 sequential", "im2col"), ("3 vmapped", "im2col"),
+                                                      ("3 vmapped", "lax_loop")]
+    ref = rows[0]["last_loss"]
+    assert len(ref) == 3 and len(set(np.round(ref, 4))) == 3  # three different folds
+    for r in rows:
+        assert len(r["times"]) == 2 and r["loss_finite"] and r["vs_seq"] > 0
+        np.testing.assert_allclose(r["last_loss"], ref, rtol=1e-4)
+    assert rows[0]["vs_seq"] == 1.0  # the only sequential row is the reference
+    table = bench_models.report({"roofline_gflops": 100.0, "machine": {"cpus": 2, "jax": "x"}, "args": {},
+                                 "paper": [], "folds": [dict(r, setting="tiny", B=B) for r in rows]})
+    assert table.count("| tiny |") == 3 and "interleaved" in table
