@@ -315,9 +315,14 @@ def _load() -> float | None:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
 
 
-def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = None,
-                   mem_budget: float | None = None, deadline: float | None = None) -> dict:
-    """Compile and time one epoch call of `case` (K folds in chunks that fit memory)."""
+def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = None, mem_budget: float | None = None,
+                deadline: float | None = None, partner=None):
+    """Compile and time one epoch call of `case` (K folds in chunks that fit memory) -> (result, call):
+    call() times one more epoch call (None when nothing ran).
+
+    partner: the call of this case's sequential twin (same model, shapes, driver); each timed call
+    is then followed by one partner call, and the result gets ``paired_seq_call_s``: the twin timed
+    right next to this case, round by round, so that the vmap/sequential ratio sees the same load."""
     import jax
     import jax.numpy as jnp
 
@@ -363,7 +368,7 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
     out["xla_epoch_bytes"] = mem  # temp bytes + 3 x the train state (Engine.epoch_memory_bytes)
     if mem > budget and not case.compile_only:
         out["error"] = f"skipped: XLA plans {mem / 2**30:.1f} GiB for one fold, {budget / 2**30:.1f} GiB allowed"
-        return out
+        return out, None
     flops = _flops_per_step(_epoch_compiled(engine))
     if _uses_blocked_dw(mcfg, one["params"]):
         # count the same arithmetic on the plain lax.conv program (compiled, not run)
@@ -377,7 +382,7 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
         if mem > budget:
             out["memory_note"] = (f"XLA plans {mem / 2**30:.1f} GiB for one fold: more than the "
                                   f"{budget / 2**30:.1f} GiB a run may use here")
-        return out
+        return out, None
 
     def call():
         t = time.perf_counter()
@@ -386,15 +391,21 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
         return time.perf_counter() - t, loss
 
     t_warm, loss = call()
-    times = [call()[0] for _ in range(_reps(case.reps, t_warm, deadline))]
+    times, paired = [], []
+    t_partner = partner()[0] if partner is not None else 0.0  # its warm call: the twin ran long ago
+    for _ in range(_reps(case.reps, t_warm + t_partner, deadline)):
+        times.append(call()[0])
+        if partner is not None:
+            paired.append(partner()[0])
+    if paired:
+        out["paired_seq_call_s"] = paired
     out["warmup_only"] = not times
     t_call = float(np.median(times or [t_warm]))
     t_epoch = t_call * out["n_chunks"]  # K folds = ceil(K / chunk) calls of the chunk
     out.update(warmup_s=t_warm, call_s=times, call_median_s=t_call, epoch_s=t_epoch,
                fold_windows_per_s=K * S * B / t_epoch, loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
                peak_rss_bytes=peak_rss_bytes(), rss_before_bytes=rss0)
-    del engine, st
-    return out
+    return out, call
 
 
 # ------------------------------------------------------------------------------ Keras reference
@@ -499,6 +510,7 @@ def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, bu
     datas: dict[str, _Data] = {}
     per_fold_bytes: dict[tuple, float] = {}
 
+    seq_calls: dict[tuple, object] = {}  # (model, shapes, driver) -> one more epoch call of the sequential case
     per_step: dict[tuple, float] = {}   # (model, shapes, driver) -> seconds per fold-step measured so far
     compile_max: dict[tuple, float] = {}  # (model, shapes) -> longest compile measured so far
 
@@ -524,8 +536,12 @@ def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, bu
             data = datas.setdefault(c.shapes, _Data(c.shapes))
             try:
                 load = _load()
-                r = run_epoch_case(c, data, per_fold_bytes=per_fold_bytes.get((c.model, c.shapes)),
-                                   deadline=t_start + budget)
+                twin = (c.model, c.shapes, c.driver)
+                r, call = run_epoch_case(c, data, per_fold_bytes=per_fold_bytes.get((c.model, c.shapes)),
+                                         deadline=t_start + budget,
+                                         partner=seq_calls.get(twin) if c.strategy == "vmap" else None)
+                if c.strategy == "sequential" and call is not None:
+                    seq_calls[twin] = call  # timed again next to each vmap case of the same model
                 r["loadavg"] = load
             except Exception as e:  # noqa: BLE001 - one failing case is reported, the rest still run
                 res["errors"].append({"label": c.label, "error": f"{type(e).__name__}: {e}",
@@ -654,7 +670,15 @@ def add_derived(res: dict) -> None:
         r["useful_gflop_per_s"] = g1 * K * c["steps"] / r["epoch_s"]
         r["roofline_fraction"] = r["useful_gflop_per_s"] / roof
         s = seq.get(key)
-        r["vs_sequential"] = r["fold_windows_per_s"] / s["fold_windows_per_s"] if s else None
+        paired = r.get("paired_seq_call_s")
+        if paired and c["strategy"] == "vmap" and len(paired) == len(r["call_s"]):
+            # the sequential twin timed right after each call: per-fold time ratio, median over rounds
+            per_fold = [t * r["n_chunks"] / K for t in r["call_s"]]
+            r["vs_sequential"] = float(np.median([p / v for p, v in zip(paired, per_fold)]))
+            r["vs_sequential_method"] = "paired"
+        else:
+            r["vs_sequential"] = r["fold_windows_per_s"] / s["fold_windows_per_s"] if s else None
+            r["vs_sequential_method"] = "separate runs" if s else None
         k = ker.get(key)
         r["vs_keras"] = r["fold_windows_per_s"] / k["windows_per_s"] if k else None
     for k in res["keras"]:
@@ -694,7 +718,8 @@ def add_derived(res: dict) -> None:
         if vm:
             top = max(vm, key=lambda r: r["case"]["folds"])
             head["vmap_vs_sequential"].append({"model": key[0], "shapes": key[1], "K": top["case"]["folds"],
-                                               "ratio": top["vs_sequential"]})
+                                               "ratio": top["vs_sequential"],
+                                               "method": top.get("vs_sequential_method")})
         k = ker.get(key)
         if k:
             head["vs_keras"].append({"model": key[0], "shapes": key[1], "best": best_trainer["label"],
@@ -742,7 +767,9 @@ def render_report(res: dict) -> str:
         L.append("- vs Keras 3/TF: **not measured** (see Missing parts).")
     for x in h.get("vmap_vs_sequential", []):
         L.append(f"- **vmap over K={x['K']} folds vs sequential** ({x['model']}, {x['shapes']}): "
-                 f"**{_f(x['ratio'])}x** fold-windows/s.")
+                 f"**{_f(x['ratio'])}x** fold-windows/s"
+                 + (" (paired: the sequential case timed right after each call, median of the per-call ratios)."
+                    if x.get("method") == "paired" else "."))
     for x in h.get("loop_vs_scan", []):
         L.append(f"- **epoch driver {x['driver']} vs the default {x['default']}** ({x['label']}): "
                  f"**{_f(x['ratio'])}x** fold-windows/s (same step, same shapes).")
@@ -757,8 +784,10 @@ def render_report(res: dict) -> str:
           "Sequential = one fold's epoch call; K folds take K calls, so its fold-windows/s holds for any K. "
           "Driver = the trainer's epoch driver (`TrainConfig.epoch_driver`): scan = the whole epoch in one "
           "program, loop = the jitted step called once per batch; rows marked forced override the default "
-          f"of this backend ({auto_driver()}) as a side-by-side check. vs sequential = against the trainer's "
-          "sequential strategy with its default driver. "
+          f"of this backend ({auto_driver()}) as a side-by-side check. vs sequential (vmap rows) = per-fold time "
+          "of the sequential case with the same model, shapes and driver, which is timed again right after "
+          "each of this row's calls (paired, so both see the same machine load), over this row's per-fold "
+          "time, median over the calls; > 1: batching the folds is faster. "
           f"Shapes: {shapes_text()}. A quick epoch has about 29 steps per fold, a paper one about 55: S here is "
           "a few steps of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, the "
           "same for both strategies). Memory: XLA's planned temp bytes of the epoch program plus 3x the train "

@@ -26,6 +26,12 @@ def test_smoke_suite_measures_and_reports(tmp_path):
     for r in timed:
         if r["case"]["strategy"] == "vmap":
             assert r["vs_sequential"] > 0 and 0 < r["roofline_fraction"] < 1.5
+            # the sequential twin was timed again after each call; the ratio is the paired one
+            assert r["vs_sequential_method"] == "paired"
+            assert len(r["paired_seq_call_s"]) == len(r["call_s"]) >= 1
+            per_fold = r["call_s"][0] * r["n_chunks"] / r["case"]["folds"]
+            assert r["vs_sequential"] == pytest.approx(r["paired_seq_call_s"][0] / per_fold)
+    assert all(h["method"] == "paired" for h in vs.values()) and "paired" in report
 
 
 def test_crashing_case_fails_the_run(tmp_path, monkeypatch):

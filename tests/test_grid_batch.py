@@ -149,7 +149,7 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
     assert calls == {"grid": 1, "loso": 1}           # 4 TCN points in one job, always-feed alone
     calls.update(grid=0, loso=0)
     single = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "single", quiet=True, batch_grid=False)
-    assert calls == {"grid": 0, "loso": 5}
+    assert calls == {"grid": 0, "loso": 5} and not single["failed"] and len(single["ran"]) == 5
     key = ["point", "session"]
     a = S.read_results(tmp_path / "batched").sort_values(key).reset_index(drop=True)
     b = S.read_results(tmp_path / "single").sort_values(key).reset_index(drop=True)
