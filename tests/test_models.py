@@ -2,6 +2,7 @@
 
 Compiles dominate the run time here, so every jitted program is built once (``_vg``) and reused.
 """
+import re
 from dataclasses import replace
 from functools import lru_cache
 
@@ -343,8 +344,33 @@ def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
 def test_auto_impl_per_backend_and_width():
     wide, narrow, tcn = (3, 3, 64, 64), (3, 3, 4, 4), (7, 1, 50, 50)
     if jax.default_backend() == "cpu":
-        assert C.resolve_impl("auto", wide) == C.CPU_WIDE
+        assert C.resolve_impl("auto", wide) == C.resolve_impl("auto", wide, (1, 1)) == C.CPU_WIDE
         assert C.resolve_impl("auto", narrow) == C.resolve_impl("auto", tcn) == C.CPU_DEFAULT
+        # strided wide convs: lax_dw would differentiate them with XLA's own kernel gradient
+        assert C.resolve_impl("auto", wide, 2) == C.resolve_impl("auto", wide, (2, 1)) == C.CPU_DEFAULT
     else:
         assert {C.resolve_impl("auto", s) for s in (wide, narrow, tcn)} == {"lax"}
     assert C.resolve_impl("im2col", wide) == "im2col"
+
+
+@pytest.mark.parametrize("pad,dil", [("same", (1, 1)), ("valid", (2, 1))])
+def test_lax_dw_backward_in_a_scan_uses_hwio_kernels(pad, dil):
+    """Inside a lax.scan body (the trainer's epoch) XLA CPU runs a conv whose kernel dimension
+    labels are swapped (``01oi``, what autodiff of lax.conv gives for the input gradient) on a slow
+    generic path; lax_dw's input gradient must reach XLA as a plain HWIO conv, and still be right."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 9, 11, 5))
+    k = jax.random.normal(jax.random.PRNGKey(1), (3, 3, 5, 6)) * 0.3
+
+    def grads(impl):
+        def loss(k, x):
+            return jnp.sum(jnp.tanh(C.conv2d(x, k, padding=pad, dilation=dil, impl=impl)))
+
+        def body(c, _):
+            return c, jax.grad(loss, argnums=(0, 1))(k, x)
+        return jax.jit(lambda: jax.lax.scan(body, 0.0, None, length=2)[1])
+
+    hlo = grads("lax_dw").lower().compile().as_text()
+    labels = set(re.findall(r"dim_labels=([^,\s]+)", hlo))
+    assert labels and all("_01io->" in lab for lab in labels), labels
+    for got, want in zip(grads("lax_dw")(), grads("lax")()):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)

@@ -35,9 +35,15 @@ Implementations (``impl``):
   under vmap) with the kernel gradient of stride-1 convs computed as cache-sized patch matmuls
   (:func:`_kernel_grad_blocked`) instead of XLA CPU's backward-filter convolution, which runs at
   about a third of the forward's speed. For the wide paper-size convs.
-- ``"auto"``: per backend and shape: on CPU, ``"lax_dw"`` for 2-D kernels (both sides > 1) with at
-  least :data:`WIDE_CHANNELS` input and output channels (the SoNNET at w >= 1), else
-  :data:`CPU_DEFAULT` (measured, see docs/models.md); other backends -> lax.
+- ``"auto"``: per backend and shape: on CPU, ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1)
+  with at least :data:`WIDE_CHANNELS` input and output channels (the SoNNET's main convs at
+  w >= 1), else :data:`CPU_DEFAULT` (measured, see docs/models.md); other backends -> lax.
+
+XLA CPU runs its own convolution kernel gradient (what ``"lax"``, ``"lax_loop"`` and a strided
+``"lax_dw"`` differentiate to) 20-50x slower inside a ``lax.scan`` / while-loop body than
+outside one (one 3x3 64->32 stride-2 conv at 90 x 173, B = 8: 4 gradient steps 0.65 s unrolled,
+12.4 s in a scan; stride 1, 32 -> 32 channels, ``"lax"``: 0.93 s vs 45 s); the trainer's default epoch driver is such a scan, so "auto" keeps those paths
+out of it on CPU.
 """
 from __future__ import annotations
 
@@ -58,13 +64,17 @@ WIDE_CHANNELS = 32
 DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel gradient
 
 
-def resolve_impl(impl: str, kernel_shape=None) -> str:
-    """Map "auto" to a concrete implementation for the current default backend (and conv shape)."""
+def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
+    """Map "auto" to a concrete implementation for the current default backend (and conv shape).
+
+    On CPU only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1,
+    a strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs about 20x
+    slower inside a ``lax.scan`` body (the trainer's epoch) than outside one (docs/models.md)."""
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"
         if (kernel_shape is not None and min(kernel_shape[0], kernel_shape[1]) > 1
-                and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS):
+                and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS and _pair(stride) == (1, 1)):
             return CPU_WIDE
         return CPU_DEFAULT
     if impl not in IMPLS:
@@ -261,6 +271,21 @@ def _kernel_grad_blocked(x, g, kh, kw, padding, dilation, rows=DW_BLOCK_ROWS):
     return acc.reshape(kh, cin, kw, cout).transpose(0, 2, 1, 3).astype(x.dtype)
 
 
+def _input_grad_stride1(x_shape, k, g, padding, dilation):
+    """dx of a stride-1 conv as the dense conv of g with the flipped, in/out-swapped kernel.
+
+    What autodiff of lax.conv gives, written out so that the swapped kernel is a real HWIO array
+    (the barrier stops XLA from folding the transpose into the conv's dimension numbers): inside
+    a while-loop body XLA CPU runs an ``01oi``-kernel conv on its slow generic path (0.4 s vs
+    0.05-0.1 s per 64-channel conv at paper shapes, B = 8), outside one it picks YNNPACK."""
+    kh, kw = k.shape[:2]
+    ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1
+    ph, pw = _pads(x_shape[1], ekh, 1, padding), _pads(x_shape[2], ekw, 1, padding)
+    kt = lax.optimization_barrier(jnp.flip(k, (0, 1)).transpose(0, 1, 3, 2))
+    return lax.conv_general_dilated(g, kt, (1, 1), [(ekh - 1 - ph[0], ekh - 1 - ph[1]), (ekw - 1 - pw[0], ekw - 1 - pw[1])],
+                                    rhs_dilation=dilation, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
 def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
     def dense(x, k):
         return _conv_lax(x, k, stride, padding, dilation)
@@ -270,8 +295,10 @@ def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
         return pull(g)
 
     def dense_dx(x, k, g):
-        _, pull = jax.vjp(lambda a: dense(a, k), x)
-        return pull(g)[0]
+        if stride != (1, 1):
+            _, pull = jax.vjp(lambda a: dense(a, k), x)
+            return pull(g)[0]
+        return _input_grad_stride1(x.shape, k, g, padding, dilation)
 
     @jax.custom_batching.custom_vmap
     def fwd_core(x, k):
@@ -349,7 +376,7 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     stride, dilation = _pair(stride), _pair(dilation)
     padding = padding.lower()
     _check(x, kernel, stride, padding, dilation)
-    y = _IMPL_FN[resolve_impl(impl, kernel.shape)](x, kernel, stride, padding, dilation)
+    y = _IMPL_FN[resolve_impl(impl, kernel.shape, stride)](x, kernel, stride, padding, dilation)
     if bias is not None:
         y = y + bias
     return y
