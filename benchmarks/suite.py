@@ -52,6 +52,8 @@ SHAPES = {
     "tiny": {"preset": "tiny", "windows": 96},
     "quick": {"preset": "quick", "windows": 1024},
     "paper": {"preset": "paper", "windows": 768},
+    # the paper-size SoNNET step inside the trainer's epoch, at a batch this box runs in seconds
+    "paper-b8": {"preset": "paper", "windows": 256, "batch": 8},
 }
 
 
@@ -62,7 +64,8 @@ def shape_spec(shapes: str):
 
     preset = SHAPES[shapes]["preset"]
     dp = DATA_PRESETS[preset]
-    return FeatureSpec.from_drop(tuple(dp.get("drop", ())), fps=dp["fps"]), TRAIN_PRESETS[preset].batch_size
+    return (FeatureSpec.from_drop(tuple(dp.get("drop", ())), fps=dp["fps"]),
+            SHAPES[shapes].get("batch", TRAIN_PRESETS[preset].batch_size))
 
 
 def shapes_text() -> str:
@@ -152,8 +155,10 @@ def size_plan(size: str) -> dict:
                  q("triplet-sonnet", "vmap", 8, reps=2), q("triplet-sonnet", "vmap", 4, reps=2),
                  q("couplet-sonnet", "sequential", 1),
                  Case("triplet-tcn", "paper", "vmap", 4, 1, 1),
-                 Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True)]
-        return {"order": order, "budget_s": 330.0}
+                 Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True),
+                 Case("triplet-sonnet", "paper-b8", "sequential", 1, 2, 1),
+                 Case("triplet-sonnet", "paper-b8", "vmap", 2, 2, 1)]
+        return {"order": order, "budget_s": 420.0}
     if size == "smoke":
         # seconds, for the test suite: every code path of the suite at the tiny preset
         order = [Case("triplet-tcn", "tiny", "sequential", 1, 2, 1), Case("triplet-tcn", "tiny", "vmap", 2, 2, 1),
