@@ -230,3 +230,19 @@ def test_balanced_class_weight_weights_the_loss(windows):
     assert abs(float(eng.init_fold(0, train_idx)["params"]["out"]["bias"][0])) < 1e-6
     with pytest.raises(ValueError, match="class_weight"):
         train_preset("tiny", class_weight="inverse")
+
+
+@pytest.mark.parametrize("impl,driver,warns", [("lax", "auto", True), ("lax_loop", "scan", True),
+                                               ("lax", "loop", False), ("auto", "auto", False)])
+def test_engine_warns_about_slow_conv_paths_in_the_cpu_scan(windows, impl, driver, warns):
+    import warnings
+
+    from sonnet_jax.models.registry import get_model, model_preset
+    w, spec = windows
+    mcfg = model_preset("couplet-sonnet", "tiny", conv_impl=impl)
+    tcfg = train_preset("tiny", epoch_driver=driver)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        Engine(get_model("couplet-sonnet"), mcfg, spec, tcfg, np.asarray(w.x), w.bite, w.label, scale=False)
+    hits = [r for r in rec if "20-50x slower inside a scan" in str(r.message)]
+    assert bool(hits) == (warns and jax.default_backend() == "cpu")

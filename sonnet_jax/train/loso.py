@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -115,12 +116,21 @@ def unfold_bite_rows(params: dict, layer: str, gamma: int, literal_init: dict) -
     return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, copies.reshape(-1, k.shape[-1])])}}
 
 
+# conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
+SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
+
+
 class Engine:
     """Compiled pieces for one (model, spec, train config, data) combination."""
 
     def __init__(self, model, mcfg, spec: FeatureSpec, tcfg: TrainConfig, x, bite, y, *, scale: bool,
                  folded_bite: bool = False):
         self.model, self.mcfg, self.spec, self.tcfg, self.scale = model, mcfg, spec, tcfg, scale
+        slow_in_scan = getattr(mcfg, "conv_impl", None) in SLOW_IN_SCAN_ON_CPU
+        if slow_in_scan and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
+            warnings.warn(f"conv_impl={mcfg.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
+                          "conv's kernel gradient 20-50x slower inside a scan (docs/models.md); use "
+                          "conv_impl='auto' or epoch_driver='loop'", RuntimeWarning, stacklevel=2)
         self.x_host, self.y_host = x, np.asarray(y, np.int32)
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
         # Adam's scaling here, the (per-slot) learning rate in the step: optax.adam(lr) is exactly
