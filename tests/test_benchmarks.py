@@ -72,9 +72,9 @@ def test_fold_comparison_times_the_same_work_interleaved():
     from sonnet_jax.models.registry import model_preset
 
     spec, B = suite.shape_spec("tiny")
-    cfg = model_preset("couplet-sonnet", "tiny")
+    cfg = model_preset("couplet-tcn", "tiny")
     rows = bench_models.bench_fold_setting(
-        "couplet-sonnet", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"],
+        "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"],
         fold_impls=["im2col", "lax_loop"])
     assert [(r["mode"], r["impl"]) for r in rows] == [("3 sequential", "im2col"), ("3 vmapped", "im2col"),
                                                       ("3 vmapped", "lax_loop")]
