@@ -38,6 +38,7 @@ import sys
 import tempfile
 import time
 import traceback
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -377,7 +378,9 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
     flops = _flops_per_step(_epoch_compiled(engine))
     if _uses_blocked_dw(mcfg, one["params"]):
         # count the same arithmetic on the plain lax.conv program (compiled, not run)
-        ref, _ = make_engine(case, data, conv_impl="lax")
+        with warnings.catch_warnings():  # compiled only: the scan-speed warning does not apply
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ref, _ = make_engine(case, data, conv_impl="lax")
         ref.epoch_memory_bytes(chunk, S)
         flops = _flops_per_step(_epoch_compiled(ref))
         out["flops_note"] = "flops counted on the conv_impl='lax' program (same arithmetic)"
