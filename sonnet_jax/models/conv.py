@@ -41,9 +41,9 @@ Implementations (``impl``):
 
 XLA CPU runs its own convolution kernel gradient (what ``"lax"``, ``"lax_loop"`` and a strided
 ``"lax_dw"`` differentiate to) 20-50x slower inside a ``lax.scan`` / while-loop body than
-outside one (one 3x3 64->32 stride-2 conv at 90 x 173, B = 8: 4 gradient steps 0.65 s unrolled,
-12.4 s in a scan; stride 1, 32 -> 32 channels, ``"lax"``: 0.93 s vs 45 s); the trainer's default epoch driver is such a scan, so "auto" keeps those paths
-out of it on CPU.
+outside one (one 3x3 64->32 stride-2 conv at 90 x 173, B = 8: 4 gradient steps 0.65 s
+unrolled, 12.4 s in a scan; stride 1, 32 -> 32 channels, ``"lax"``: 0.93 s vs 45 s). The
+trainer's default epoch driver is such a scan, so "auto" keeps those paths out of it on CPU.
 """
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
     On CPU only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1,
-    a strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs about 20x
+    a strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs 20-50x
     slower inside a ``lax.scan`` body (the trainer's epoch) than outside one (docs/models.md)."""
     if impl == "auto":
         if jax.default_backend() != "cpu":
@@ -294,10 +294,7 @@ def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
         _, pull = jax.vjp(dense, x, k)
         return pull(g)
 
-    def dense_dx(x, k, g):
-        if stride != (1, 1):
-            _, pull = jax.vjp(lambda a: dense(a, k), x)
-            return pull(g)[0]
+    def dense_dx(x, k, g):  # used by the blocked-dw backward only, which is for stride 1
         return _input_grad_stride1(x.shape, k, g, padding, dilation)
 
     @jax.custom_batching.custom_vmap
