@@ -272,7 +272,7 @@ def bench_keras_step(cfg, spec, B, steps, seed=0, jax_mem_gb=None):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration (JAX: compiled ahead, all timed; Keras: after one warm-up step)")
+    ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)")
     ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--impls", default="lax,lax_dw", help="conv impls for the single-fold step (lax_loop = lax there)")
