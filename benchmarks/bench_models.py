@@ -171,12 +171,11 @@ def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0):
     return run, info
 
 
-def _summary(times, info, loss):
+def _summary(times, info, loss) -> dict:
+    """The prepare step's info plus the timings of its runs (median seconds per step)."""
     dt = float(np.median(times))
-    out = {k: v for k, v in info.items() if k != "n_windows"}
-    out.update(s_per_step=dt, windows_per_s=info["n_windows"] / dt, gflops=info["gflop_per_step"] / dt,
-               loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))))
-    return out
+    return {**info, "s_per_step": dt, "windows_per_s": info["n_windows"] / dt, "gflops": info["gflop_per_step"] / dt,
+            "loss_finite": bool(np.all(np.isfinite(np.asarray(loss))))}
 
 
 def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
@@ -184,12 +183,7 @@ def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
     run, info = prepare_jax_step(name, cfg, spec, B, folds, seed)
     if run is None:
         return info
-    loss = run()
-    times = []
-    for _ in range(max(steps, 1)):
-        t = time.perf_counter()
-        loss = run()
-        times.append(time.perf_counter() - t)
+    times, loss = interleaved({"step": run}, steps)["step"]
     return _summary(times, info, loss)
 
 
@@ -221,16 +215,11 @@ def bench_fold_setting(name, cfg, spec, B, folds, rounds, seq_impls, fold_impls,
                 run, info = prepare_sequential_folds(name, c, spec, B, folds, seed)
             else:
                 run, info = prepare_jax_step(name, c, spec, B, folds, seed)
-            row = {"mode": f"{folds} {mode}", "impl": impl, **info}
-            rows.append(row)
+            rows.append({"mode": f"{folds} {mode}", "impl": impl, **info})
             if run is not None:
-                runners[id(row)] = run
-    timed = interleaved(runners, rounds)
-    for row in rows:
-        if id(row) in timed:
-            times, loss = timed[id(row)]
-            row.update(_summary(times, row, loss), times=times, last_loss=np.asarray(loss).ravel().tolist())
-        row.pop("n_windows", None)
+                runners[len(rows) - 1] = run
+    for i, (times, loss) in interleaved(runners, rounds).items():
+        rows[i] = {**_summary(times, rows[i], loss), "times": times, "last_loss": np.asarray(loss).ravel().tolist()}
     seqs = [r for r in rows if "sequential" in r["mode"] and "times" in r]
     if seqs:
         ref = min(seqs, key=lambda r: r["s_per_step"])
@@ -366,7 +355,6 @@ def report(res) -> str:
         for setting in dict.fromkeys(r["setting"] for r in res["folds"]):
             rows = [r for r in res["folds"] if r["setting"] == setting]
             seqs = [r for r in rows if "sequential" in r["mode"] and "s_per_step" in r]
-            seq = max(seqs, key=lambda r: r["windows_per_s"])  # the fastest sequential row
             # GFLOP/s from the sequential lax step's count (the same arithmetic; a scan body counts once)
             flop = next((r["gflop_per_step"] for r in seqs if r["impl"] == "lax"), None)
             for r in rows:
@@ -374,7 +362,7 @@ def report(res) -> str:
                     lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['error']} | | | |")
                     continue
                 lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['s_per_step']:.3f} | "
-                             f"{r['windows_per_s']:.1f} | {r['windows_per_s'] / seq['windows_per_s']:.2f}x | "
+                             f"{r['windows_per_s']:.1f} | {r['vs_seq']:.2f}x | "
                              f"{(flop / r['s_per_step']) if flop else r['gflops']:.1f} |")
     return "\n".join(lines)
 

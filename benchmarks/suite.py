@@ -290,8 +290,10 @@ def _flops_per_step(compiled) -> float:
 
 
 def _uses_blocked_dw(mcfg, params) -> bool:
-    """True when some conv of the model resolves to "lax_dw", whose blocked kernel gradient is a
-    lax.scan that XLA's cost analysis counts once (so the step's flops would read too low)."""
+    """True when some conv of the model may resolve to "lax_dw", whose blocked kernel gradient is a
+    lax.scan that XLA's cost analysis counts once (so the step's flops would read too low). The
+    kernel shape does not carry the stride, so a strided wide conv counts too: at worst one extra
+    compile of the lax program for the recount."""
     from sonnet_jax.models.conv import resolve_impl
     return any(getattr(q.get("kernel"), "ndim", 0) == 4 and resolve_impl(mcfg.conv_impl, q["kernel"].shape) == "lax_dw"
                for q in params.values() if isinstance(q, dict))
