@@ -294,9 +294,6 @@ def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
         _, pull = jax.vjp(dense, x, k)
         return pull(g)
 
-    def dense_dx(x, k, g):  # used by the blocked-dw backward only, which is for stride 1
-        return _input_grad_stride1(x.shape, k, g, padding, dilation)
-
     @jax.custom_batching.custom_vmap
     def fwd_core(x, k):
         return dense(x, k)
@@ -319,8 +316,8 @@ def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
         return outs, (True, True)
 
     @jax.custom_batching.custom_vmap
-    def dx_core(x, k, g):
-        return dense_dx(x, k, g)
+    def dx_core(x, k, g):  # used by the blocked-dw backward only, which is for stride 1
+        return _input_grad_stride1(x.shape, k, g, padding, dilation)
 
     @dx_core.def_vmap
     def _dx_rule(axis_size, in_batched, x, k, g):
