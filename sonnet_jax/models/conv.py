@@ -54,7 +54,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "shift", "banded")
+from . import onednn
+
+IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "shift", "banded", "onednn")
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): im2col is fastest
 # for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
 # wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
@@ -355,8 +357,15 @@ def _conv_lax_dw(x, kernel, stride, padding, dilation=(1, 1)):
     return _conv_lax_loop(x, kernel, stride, padding, dilation, blocked_dw=True)
 
 
+def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1)):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    pads = (_pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding),
+            _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding))
+    return onednn.conv(x, kernel, stride, padding, dilation, pads=pads, out_hw=(ho, wo))
+
+
 _IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop,
-            "lax_dw": _conv_lax_dw, "banded": _conv_banded}
+            "lax_dw": _conv_lax_dw, "banded": _conv_banded, "onednn": _conv_onednn}
 
 
 def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto"):

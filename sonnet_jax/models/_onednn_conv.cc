@@ -1,0 +1,275 @@
+// oneDNN 2-D convolution (forward, input gradient, kernel gradient) as XLA FFI custom calls.
+//
+// Built on demand by sonnet_jax/models/onednn.py (g++ against jaxlib's FFI headers and the
+// onednn-devel-cpu-gomp wheel). Layout: x (G..., N, H, W, Cin) NHWC, kernel (G..., kh, kw, Cin,
+// Cout) HWIO, y (G..., N, Ho, Wo, Cout); every dimension before the last four is a group (vmapped
+// folds) and is looped over here, one dense convolution per group. Attributes: stride, pad_lo,
+// pad_hi, dilation (each two int64; dilation in XLA's convention, 1 = none). fp32 in and out; with
+// bf16 = 1 the operands are rounded to bfloat16 and the products accumulated in fp32 (AMX).
+#include <cstdint>
+#include <cstring>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include "dnnl.hpp"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+using dnnl::memory;
+using tag = dnnl::memory::format_tag;
+using dt = dnnl::memory::data_type;
+
+namespace {
+
+dnnl::engine& cpu_engine() {
+  static dnnl::engine eng(dnnl::engine::kind::cpu, 0);
+  return eng;
+}
+
+// Primitive descriptors and primitives are built once per (op, geometry, precision): building a
+// brgemm convolution's descriptor costs milliseconds. The scratchpad is the caller's (allocated
+// per call), so one cached primitive may run on several threads at once.
+template <typename P>
+struct Cached {
+  typename P::primitive_desc pd;
+  P prim;
+};
+
+dnnl::primitive_attr user_scratchpad() {
+  dnnl::primitive_attr a;
+  a.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  return a;
+}
+
+using Key = std::vector<int64_t>;
+
+template <typename P, typename Make>
+std::shared_ptr<Cached<P>> cached(const Key& key, Make&& make) {
+  static std::mutex mu;
+  static std::map<Key, std::shared_ptr<Cached<P>>> cache;
+  {
+    std::lock_guard<std::mutex> lock(mu);
+    auto it = cache.find(key);
+    if (it != cache.end()) return it->second;
+  }
+  auto pd = make();
+  auto c = std::make_shared<Cached<P>>(Cached<P>{pd, P(pd)});
+  std::lock_guard<std::mutex> lock(mu);
+  return cache.emplace(key, c).first->second;
+}
+
+struct Geometry {
+  int64_t groups = 1, n, h, w, cin, kh, kw, cout, ho, wo;
+  memory::dims strides, pad_l, pad_r, dil;
+  Key key(int64_t op, int64_t bf16) const {
+    return {op, bf16, n, h, w, cin, kh, kw, cout, ho, wo, strides[0], strides[1], pad_l[0], pad_l[1],
+            pad_r[0], pad_r[1], dil[0], dil[1]};
+  }
+};
+
+int64_t prod(ffi::Span<const int64_t> d, size_t upto) {
+  int64_t p = 1;
+  for (size_t i = 0; i < upto; ++i) p *= d[i];
+  return p;
+}
+
+ffi::Error geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
+                    ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                    ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, Geometry* g) {
+  size_t r = xd.size();
+  if (r < 4 || kd.size() != r || yd.size() != r)
+    return ffi::Error::InvalidArgument("onednn conv: x, kernel and y need the same rank >= 4");
+  if (stride.size() != 2 || pad_lo.size() != 2 || pad_hi.size() != 2 || dilation.size() != 2)
+    return ffi::Error::InvalidArgument("onednn conv: stride, pad_lo, pad_hi, dilation need 2 values each");
+  for (size_t i = 0; i + 4 < r; ++i)
+    if (xd[i] != kd[i] || xd[i] != yd[i])
+      return ffi::Error::InvalidArgument("onednn conv: group dimensions of x, kernel and y differ");
+  g->groups = prod(xd, r - 4);
+  g->n = xd[r - 4]; g->h = xd[r - 3]; g->w = xd[r - 2]; g->cin = xd[r - 1];
+  g->kh = kd[r - 4]; g->kw = kd[r - 3]; g->cout = kd[r - 1];
+  g->ho = yd[r - 3]; g->wo = yd[r - 2];
+  if (kd[r - 2] != g->cin || yd[r - 1] != g->cout || yd[r - 4] != g->n)
+    return ffi::Error::InvalidArgument("onednn conv: channel or batch sizes of x, kernel and y disagree");
+  g->strides = {stride[0], stride[1]};
+  g->pad_l = {pad_lo[0], pad_lo[1]};
+  g->pad_r = {pad_hi[0], pad_hi[1]};
+  g->dil = {dilation[0] - 1, dilation[1] - 1};  // oneDNN counts the gaps
+  return ffi::Error::Success();
+}
+
+struct Descs {
+  memory::desc x, k_user, k_any, y;
+};
+
+Descs descs(const Geometry& g, dt d) {
+  Descs s;
+  s.x = memory::desc({g.n, g.cin, g.h, g.w}, d, tag::nhwc);
+  s.y = memory::desc({g.n, g.cout, g.ho, g.wo}, d, tag::nhwc);
+  s.k_user = memory::desc({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::hwio);
+  s.k_any = memory::desc({g.cout, g.cin, g.kh, g.kw}, d, tag::any);
+  return s;
+}
+
+// f32 user buffer -> memory of descriptor `want` (a reorder when layout or type differ).
+memory as(dnnl::stream& st, const memory::desc& user_md, void* ptr, const memory::desc& want) {
+  memory user(user_md, cpu_engine(), ptr);
+  if (want == user_md) return user;
+  memory out(want, cpu_engine());
+  dnnl::reorder(user, out).execute(st, user, out);
+  return out;
+}
+
+template <typename F>
+ffi::Error guarded(F&& f) {
+  try {
+    return f();
+  } catch (const dnnl::error& e) {
+    return ffi::Error::Internal(std::string("oneDNN: ") + e.what());
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal(std::string("onednn conv: ") + e.what());
+  }
+}
+
+ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
+                       ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
+  return guarded([&]() -> ffi::Error {
+    Geometry g;
+    if (auto e = geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, &g);
+        e.failure())
+      return e;
+    if (x.element_count() == 0 || y->element_count() == 0) return ffi::Error::Success();
+    dt d = bf16 ? dt::bf16 : dt::f32;
+    Descs s = descs(g, d);
+    memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
+    auto c = cached<dnnl::convolution_forward>(g.key(0, bf16), [&] {
+      return dnnl::convolution_forward::primitive_desc(cpu_engine(), dnnl::prop_kind::forward_training,
+                                                       dnnl::algorithm::convolution_direct, s.x, s.k_any, y32,
+                                                       g.strides, g.dil, g.pad_l, g.pad_r, user_scratchpad());
+    });
+    auto& pd = c->pd;
+    dnnl::stream st(cpu_engine());
+    memory scratch(pd.scratchpad_desc(), cpu_engine());
+    const int64_t xs = g.n * g.h * g.w * g.cin, ks = g.kh * g.kw * g.cin * g.cout, ys = g.n * g.ho * g.wo * g.cout;
+    for (int64_t i = 0; i < g.groups; ++i) {
+      memory X = as(st, x32, x.typed_data() + i * xs, pd.src_desc());
+      memory K = as(st, s.k_user, k.typed_data() + i * ks, pd.weights_desc());
+      memory Y(y32, cpu_engine(), y->typed_data() + i * ys);
+      c->prim.execute(st, {{DNNL_ARG_SRC, X}, {DNNL_ARG_WEIGHTS, K}, {DNNL_ARG_DST, Y}, {DNNL_ARG_SCRATCHPAD, scratch}});
+    }
+    st.wait();
+    return ffi::Error::Success();
+  });
+}
+
+// dx from g = dL/dy and the kernel.
+ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
+                           ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
+  return guarded([&]() -> ffi::Error {
+    Geometry g;
+    if (auto e = geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
+        e.failure())
+      return e;
+    if (dx->element_count() == 0) return ffi::Error::Success();
+    if (gy.element_count() == 0) {
+      std::memset(dx->untyped_data(), 0, dx->size_bytes());
+      return ffi::Error::Success();
+    }
+    dt d = bf16 ? dt::bf16 : dt::f32;
+    Descs s = descs(g, d);
+    memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
+    auto c = cached<dnnl::convolution_backward_data>(g.key(1, bf16), [&] {
+      auto hint = dnnl::convolution_forward::primitive_desc(
+          cpu_engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y,
+          g.strides, g.dil, g.pad_l, g.pad_r);
+      return dnnl::convolution_backward_data::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, x32,
+                                                             s.k_any, s.y, g.strides, g.dil, g.pad_l, g.pad_r, hint,
+                                                             user_scratchpad());
+    });
+    auto& pd = c->pd;
+    dnnl::stream st(cpu_engine());
+    memory scratch(pd.scratchpad_desc(), cpu_engine());
+    const int64_t xs = g.n * g.h * g.w * g.cin, ks = g.kh * g.kw * g.cin * g.cout, ys = g.n * g.ho * g.wo * g.cout;
+    for (int64_t i = 0; i < g.groups; ++i) {
+      memory G = as(st, y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
+      memory K = as(st, s.k_user, k.typed_data() + i * ks, pd.weights_desc());
+      memory DX(x32, cpu_engine(), dx->typed_data() + i * xs);
+      c->prim.execute(st, {{DNNL_ARG_DIFF_DST, G}, {DNNL_ARG_WEIGHTS, K}, {DNNL_ARG_DIFF_SRC, DX},
+                           {DNNL_ARG_SCRATCHPAD, scratch}});
+    }
+    st.wait();
+    return ffi::Error::Success();
+  });
+}
+
+// dK (HWIO) from x and g = dL/dy.
+ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dk,
+                              ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                              ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
+  return guarded([&]() -> ffi::Error {
+    Geometry g;
+    if (auto e = geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
+        e.failure())
+      return e;
+    if (dk->element_count() == 0) return ffi::Error::Success();
+    if (x.element_count() == 0 || gy.element_count() == 0) {
+      std::memset(dk->untyped_data(), 0, dk->size_bytes());
+      return ffi::Error::Success();
+    }
+    dt d = bf16 ? dt::bf16 : dt::f32;
+    Descs s = descs(g, d);
+    memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
+    memory::desc k_any32({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::any);
+    auto c = cached<dnnl::convolution_backward_weights>(g.key(2, bf16), [&] {
+      auto hint = dnnl::convolution_forward::primitive_desc(
+          cpu_engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y,
+          g.strides, g.dil, g.pad_l, g.pad_r);
+      return dnnl::convolution_backward_weights::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x,
+                                                                k_any32, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
+                                                                hint, user_scratchpad());
+    });
+    auto& pd = c->pd;
+    dnnl::stream st(cpu_engine());
+    memory scratch(pd.scratchpad_desc(), cpu_engine());
+    const bool direct = pd.diff_weights_desc() == s.k_user;
+    memory DKb = direct ? memory() : memory(pd.diff_weights_desc(), cpu_engine());
+    const int64_t xs = g.n * g.h * g.w * g.cin, ks = g.kh * g.kw * g.cin * g.cout, ys = g.n * g.ho * g.wo * g.cout;
+    for (int64_t i = 0; i < g.groups; ++i) {
+      memory X = as(st, x32, x.typed_data() + i * xs, pd.src_desc());
+      memory G = as(st, y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
+      memory DK(s.k_user, cpu_engine(), dk->typed_data() + i * ks);
+      c->prim.execute(st, {{DNNL_ARG_SRC, X}, {DNNL_ARG_DIFF_DST, G}, {DNNL_ARG_DIFF_WEIGHTS, direct ? DK : DKb},
+                           {DNNL_ARG_SCRATCHPAD, scratch}});
+      if (!direct) dnnl::reorder(DKb, DK).execute(st, DKb, DK);
+    }
+    st.wait();
+    return ffi::Error::Success();
+  });
+}
+
+}  // namespace
+
+#define SONNET_CONV_BINDING                                                                \
+  ffi::Ffi::Bind()                                                                                  \
+      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Ret<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Attr<ffi::Span<const int64_t>>("stride")                                                     \
+      .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
+      .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
+      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
+      .Attr<int64_t>("bf16")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdWeights, ConvBwdWeightsImpl, SONNET_CONV_BINDING);
+
+extern "C" int sonnet_onednn_version() {
+  const dnnl_version_t* v = dnnl_version();
+  return static_cast<int>(v->major * 10000 + v->minor * 100 + v->patch);
+}

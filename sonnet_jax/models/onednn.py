@@ -1,0 +1,182 @@
+"""oneDNN convolutions for XLA CPU, as FFI custom calls (``conv_impl="onednn"``).
+
+XLA CPU hands convolutions to YNNPACK, which runs the SoNNET's 64-channel 3x3 convs at 40-55 % of
+this box's matmul roofline inside a training step, and differentiates them through a kernel
+gradient several times slower (docs/models.md). oneDNN's brgemm convolutions (what TensorFlow and
+so the Keras reference use) run the same forward conv about 2x faster and the kernel gradient
+4-5x faster. This module compiles ``_onednn_conv.cc`` (three XLA FFI handlers: forward, input
+gradient, kernel gradient) against jaxlib's FFI headers and the oneDNN wheel
+(``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``) the first
+time it is used, caches the shared library by a hash of its inputs, and registers the targets.
+
+Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
+dimension (``vmap_method="broadcast_all"``) and run one dense oneDNN convolution per fold, so
+per-fold weights never become a grouped convolution. The VJP is a ``jax.custom_vjp`` whose
+backward pass calls the two gradient handlers.
+
+``available()`` says whether the library can be built and loaded here (and why not);
+``SONNET_JAX_ONEDNN=0`` turns it off, which makes ``conv_impl="auto"`` fall back to the pure-XLA
+formulations. Nothing else in the project needs it: without a compiler or the wheel every model
+runs as before.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SOURCE = Path(__file__).with_name("_onednn_conv.cc")
+TARGETS = {"fwd": "sonnet_onednn_conv_fwd", "bwd_data": "sonnet_onednn_conv_bwd_data",
+           "bwd_weights": "sonnet_onednn_conv_bwd_weights"}
+_SYMBOLS = {"fwd": "SonnetConvFwd", "bwd_data": "SonnetConvBwdData", "bwd_weights": "SonnetConvBwdWeights"}
+INSTALL_HINT = "pip install 'sonnet-jax[onednn]' (the onednn-cpu-gomp and onednn-devel-cpu-gomp wheels) and a C++ compiler (g++)"
+
+_lock = threading.Lock()
+_state: dict = {}
+
+
+def _dnnl_root() -> Path | None:
+    """Where the oneDNN wheel put ``include/dnnl.hpp`` and ``lib/libdnnl.so``: $SONNET_JAX_DNNL_ROOT or sys.prefix."""
+    for root in (os.environ.get("SONNET_JAX_DNNL_ROOT"), sys.prefix, sys.base_prefix, "/usr"):
+        if root and (Path(root) / "include" / "dnnl.hpp").is_file() and _dnnl_lib(Path(root)) is not None:
+            return Path(root)
+    return None
+
+
+def _dnnl_lib(root: Path) -> Path | None:
+    for sub in ("lib", "lib64", "lib/x86_64-linux-gnu"):
+        if (root / sub / "libdnnl.so").exists():
+            return root / sub
+    return None
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("SONNET_JAX_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "sonnet_jax")
+    return Path(base) / "ext"
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+
+
+def library_path() -> Path:
+    """The cached shared library for this source, jaxlib and oneDNN (it may not exist yet)."""
+    root = _dnnl_root()
+    h = hashlib.sha256(SOURCE.read_bytes())
+    h.update(f"{jax.__version__}|{root}|{sys.platform}".encode())
+    return cache_dir() / f"libsonnet_onednn-{h.hexdigest()[:16]}.so"
+
+
+def build(force: bool = False, verbose: bool = False) -> Path:
+    """Compile the FFI library (a few seconds) unless a cached one exists; return its path.
+
+    Raises RuntimeError saying what is missing (compiler, oneDNN headers or library)."""
+    root = _dnnl_root()
+    if root is None:
+        raise RuntimeError(f"oneDNN headers/library not found under $SONNET_JAX_DNNL_ROOT, {sys.prefix} or /usr: {INSTALL_HINT}")
+    cxx = _compiler()
+    if cxx is None:
+        raise RuntimeError(f"no C++ compiler (g++/c++ or $CXX) to build the oneDNN convolution: {INSTALL_HINT}")
+    out = library_path()
+    if out.is_file() and not force:
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lib = _dnnl_lib(root)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent builders never see half a file
+    os.close(fd)
+    cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w", str(SOURCE), "-o", tmp,
+           f"-I{jax.ffi.include_dir()}", f"-I{root / 'include'}", f"-L{lib}", "-ldnnl", f"-Wl,-rpath,{lib}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        os.unlink(tmp)
+        raise RuntimeError(f"building the oneDNN convolution failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
+    if verbose:
+        print(f"built {out}", file=sys.stderr)
+    os.replace(tmp, out)
+    return out
+
+
+def _load():
+    with _lock:
+        if "lib" in _state or "error" in _state:
+            return _state
+        if os.environ.get("SONNET_JAX_ONEDNN", "1").lower() in ("0", "false", "no", "off"):
+            _state["error"] = "turned off by SONNET_JAX_ONEDNN=0"
+            return _state
+        try:
+            lib = ctypes.CDLL(str(build()))
+            for key, sym in _SYMBOLS.items():
+                jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+            v = lib.sonnet_onednn_version()
+            _state["lib"], _state["version"] = lib, f"{v // 10000}.{v // 100 % 100}.{v % 100}"
+        except (RuntimeError, OSError, AttributeError) as e:
+            _state["error"] = str(e)
+        return _state
+
+
+def available() -> bool:
+    """True when the oneDNN convolution is built, loaded and registered (builds it on first call)."""
+    return "lib" in _load()
+
+
+def unavailable_reason() -> str | None:
+    return _load().get("error")
+
+
+def version() -> str | None:
+    return _load().get("version")
+
+
+def _require():
+    st = _load()
+    if "lib" not in st:
+        raise RuntimeError(f"conv impl 'onednn' is unavailable: {st['error']}")
+
+
+def _call(which, out_shape, a, b, geom):
+    stride, pad_lo, pad_hi, dilation, bf16 = geom
+    return jax.ffi.ffi_call(TARGETS[which], jax.ShapeDtypeStruct(out_shape, jnp.float32),
+                            vmap_method="broadcast_all")(
+        a, b, stride=np.asarray(stride, np.int64), pad_lo=np.asarray(pad_lo, np.int64),
+        pad_hi=np.asarray(pad_hi, np.int64), dilation=np.asarray(dilation, np.int64), bf16=np.int64(bf16))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv(x, k, geom, out_hw):
+    return _call("fwd", x.shape[:-3] + out_hw + k.shape[-1:], x, k, geom)
+
+
+def _conv_fwd(x, k, geom, out_hw):
+    return _conv(x, k, geom, out_hw), (x, k)
+
+
+def _conv_bwd(geom, out_hw, res, g):
+    x, k = res
+    return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def conv(x, kernel, stride, padding, dilation=(1, 1), *, pads=None, out_hw=None, bf16=False):
+    """NHWC x HWIO -> NHWC convolution through oneDNN; ``pads``/``out_hw`` from the caller's
+    padding rules (``conv.py`` passes Keras "same"/"valid" pads). fp32 only."""
+    _require()
+    if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+        raise TypeError(f"conv impl 'onednn' is fp32 only; got {x.dtype} x {kernel.dtype}")
+    (plh, phh), (plw, phw) = pads
+    geom = ((int(stride[0]), int(stride[1])), (int(plh), int(plw)), (int(phh), int(phw)),
+            (int(dilation[0]), int(dilation[1])), int(bool(bf16)))
+    return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))

@@ -1,0 +1,127 @@
+"""The oneDNN convolution (``conv_impl="onednn"``): equal to lax.conv forward, backward, under vmap
+and inside a scan; clear errors when it cannot be used. Skipped where it cannot be built (no
+compiler or no oneDNN wheel): the pure-XLA impls cover those machines."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sonnet_jax.models import conv, onednn
+
+needs_onednn = pytest.mark.skipif(not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}")
+
+CASES = [  # B, H, W, Cin, Cout, k, stride, padding, dilation
+    (2, 9, 11, 3, 5, 3, 1, "same", 1),
+    (2, 9, 11, 4, 6, 3, 2, "valid", 1),
+    (3, 10, 7, 1, 8, 3, 1, "same", 1),      # the SoNNET's 1-channel first conv
+    (2, 12, 9, 5, 4, 1, 2, "valid", 1),     # the strided 1x1 reduction
+    (2, 13, 9, 5, 4, 3, 1, "same", 2),
+    (2, 8, 8, 4, 4, 3, 2, "same", 1),       # "same" with an odd total pad
+    (2, 7, 6, 3, 2, (3, 1), (2, 1), "valid", 1),
+]
+
+
+def _arrays(case, seed=0):
+    B, H, W, ci, co, k, *_ = case
+    kh, kw = (k, k) if isinstance(k, int) else k
+    rng = np.random.default_rng(seed)
+    return (jnp.asarray(rng.normal(size=(B, H, W, ci)), jnp.float32),
+            jnp.asarray(rng.normal(size=(kh, kw, ci, co)), jnp.float32))
+
+
+def _loss(impl, case):
+    *_, s, p, d = case
+
+    def f(x, k):
+        return jnp.sum(jnp.sin(conv.conv2d(x, k, stride=s, padding=p, dilation=d, impl=impl)))
+    return f
+
+
+@needs_onednn
+@pytest.mark.parametrize("case", CASES)
+def test_onednn_matches_lax_forward_and_gradients(case):
+    x, k = _arrays(case)
+    *_, s, p, d = case
+    y0 = conv.conv2d(x, k, stride=s, padding=p, dilation=d, impl="lax")
+    y1 = jax.jit(lambda x, k: conv.conv2d(x, k, stride=s, padding=p, dilation=d, impl="onednn"))(x, k)
+    assert y1.shape == y0.shape
+    np.testing.assert_allclose(y1, y0, rtol=1e-5, atol=1e-4)
+    g0 = jax.grad(_loss("lax", case), (0, 1))(x, k)
+    g1 = jax.jit(jax.grad(_loss("onednn", case), (0, 1)))(x, k)
+    for a, b in zip(g1, g0):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+@needs_onednn
+@pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[4]])
+def test_onednn_under_vmap_over_folds(case):
+    x, k = _arrays(case)
+    X = jnp.stack([x, 2 * x, x - 1])
+    K = jnp.stack([k, 0.5 * k, -k])
+    want = jax.vmap(jax.grad(_loss("lax", case), (0, 1)))(X, K)          # per-fold weights
+    got = jax.jit(jax.vmap(jax.grad(_loss("onednn", case), (0, 1))))(X, K)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+    *_, s, p, d = case
+    f = lambda impl: jax.vmap(lambda x: conv.conv2d(x, k, stride=s, padding=p, dilation=d, impl=impl))  # shared weights
+    np.testing.assert_allclose(jax.jit(f("onednn"))(X), f("lax")(X), rtol=1e-5, atol=1e-4)
+    # grad of a vmapped loss (the other nesting order) and a nested vmap (two leading group axes)
+    gk = jax.jit(jax.grad(lambda K: jnp.sum(jax.vmap(_loss("onednn", case))(X, K))))(K)
+    np.testing.assert_allclose(gk, want[1], rtol=1e-5, atol=1e-4)
+    XX, KK = jnp.stack([X, X[::-1]]), jnp.stack([K, K[::-1]])
+    nested = jax.jit(jax.vmap(jax.vmap(_loss("onednn", case))))(XX, KK)
+    np.testing.assert_allclose(nested, jax.vmap(jax.vmap(_loss("lax", case)))(XX, KK), rtol=1e-5, atol=1e-3)
+
+
+@needs_onednn
+def test_onednn_inside_a_scan_matches_lax():
+    """The trainer's epoch is a lax.scan; the custom calls run in its body like any op."""
+    case = CASES[0]
+    x, k = _arrays(case)
+
+    def run(impl):
+        def body(k, xs):
+            l, gk = jax.value_and_grad(lambda k: _loss(impl, case)(xs, k))(k)
+            return k - 0.01 * gk, l
+        return jax.jit(lambda k: jax.lax.scan(body, k, jnp.stack([x, -x, 0.5 * x])))(k)
+
+    (k0, l0), (k1, l1) = run("lax"), run("onednn")
+    np.testing.assert_allclose(l1, l0, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(k1, k0, rtol=1e-5, atol=1e-5)
+
+
+@needs_onednn
+def test_onednn_zero_gradient_and_empty_batch():
+    x, k = _arrays(CASES[0])
+    gk = jax.grad(lambda k: jnp.sum(0.0 * conv.conv2d(x, k, impl="onednn")))(k)
+    assert not np.any(np.asarray(gk))
+    y = conv.conv2d(x[:0], k, impl="onednn")
+    assert y.shape == (0,) + x.shape[1:3] + (k.shape[-1],)
+
+
+@needs_onednn
+def test_onednn_rejects_non_fp32():
+    x, k = _arrays(CASES[0])
+    with pytest.raises(TypeError, match="fp32"):
+        conv.conv2d(x.astype(jnp.bfloat16), k.astype(jnp.bfloat16), impl="onednn")
+
+
+def test_unavailable_onednn_raises_a_clear_error(monkeypatch):
+    monkeypatch.setattr(onednn, "_state", {"error": "no C++ compiler (test)"})
+    x, k = _arrays(CASES[0])
+    with pytest.raises(RuntimeError, match="unavailable: no C\\+\\+ compiler"):
+        conv.conv2d(x, k, impl="onednn")
+    assert conv.resolve_impl("auto", (3, 3, 64, 64), 1) != "onednn"
+
+
+def test_build_reports_what_is_missing(monkeypatch, tmp_path):
+    monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(tmp_path))
+    monkeypatch.setattr(onednn, "_dnnl_root", lambda: None)
+    with pytest.raises(RuntimeError, match="oneDNN headers/library not found"):
+        onednn.build()
+    monkeypatch.setattr(onednn, "_dnnl_root", lambda: tmp_path)
+    monkeypatch.setattr(onednn, "_compiler", lambda: None)
+    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
+        onednn.build()
