@@ -16,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
 VENV = Path(os.environ.get("SONNET_JAX_VENV", ROOT / ".venv"))
-EXTRAS = {"demo": "", "test": "[test,keras,ray]", "bench": "[test,keras]"}
+EXTRAS = {"demo": "[onednn]", "test": "[test,keras,ray,onednn]", "bench": "[test,keras,onednn]"}
 
 
 def _bin(name: str) -> Path:

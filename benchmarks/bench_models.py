@@ -105,6 +105,15 @@ def available_gb() -> float:
     return float("inf")
 
 
+def lax_gflop(step_fn, cfg, *args) -> float:
+    """GFLOP of the same step with conv_impl="lax": what every impl computes. XLA cannot count a
+    custom call's work (oneDNN) and counts a lax.scan body once (lax_dw's blocked kernel gradient),
+    so GFLOP/s for every row use this count. step_fn(cfg) -> the function to lower."""
+    if cfg.conv_impl == "lax":
+        return float("nan")
+    return _flops(jax.jit(step_fn(replace(cfg, conv_impl="lax"))).lower(*args).compile()) / 1e9
+
+
 def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
     """Compile one training step (AOT) -> (run, info). run() does one step on the carried state and
     returns its loss (synced). folds: that many folds in one vmapped step. info has compile_s,
@@ -129,6 +138,9 @@ def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
                                                            rngs).compile()
     info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": _flops(compiled) / 1e9,
             "mem_gb": _mem_gb(compiled), "n_windows": B * (folds or 1)}
+    wrap = jax.vmap if folds else (lambda f: f)
+    info["gflop_lax"] = lax_gflop(lambda c: wrap(make_step(model, c, spec)[1]), cfg, v["params"], v["batch_stats"],
+                                  opt_state, batch, y, rngs)
     avail = available_gb()
     if info["mem_gb"] > 0.9 * avail:
         return None, {**info, "error": f"skipped: XLA needs {info['mem_gb']:.1f} GB, {avail:.1f} GB available"}
@@ -159,6 +171,7 @@ def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0):
     compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rngs[0]).compile()
     info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": folds * _flops(compiled) / 1e9,
             "n_windows": B * folds}
+    info["gflop_lax"] = folds * lax_gflop(lambda c: make_step(model, c, spec)[1], cfg, *states[0], *batches[0], rngs[0])
 
     def run():
         losses = []
@@ -323,6 +336,13 @@ def main(argv=None):
     return res
 
 
+def _ref_gflop(r) -> float:
+    """The lax step's GFLOP for this row: its own count when it is the lax row, else gflop_lax."""
+    if r.get("impl") == "lax":
+        return r.get("gflop_per_step", float("nan"))
+    return r.get("gflop_lax", float("nan"))
+
+
 def report(res) -> str:
     roof = res["roofline_gflops"]
     lines = [f"matmul roofline: {roof:.1f} GFLOP/s ({res['machine']['cpus']} CPUs, jax {res['machine']['jax']})", ""]
@@ -334,8 +354,8 @@ def report(res) -> str:
             rows = [r for r in res["paper"] if r["w"] == w]
             ker = next((r for r in rows if r["impl"] == "keras" and "s_per_step" in r), None)
             # Every row does the arithmetic of the lax version: use that count for all GFLOP/s (XLA's
-            # cost analysis counts a lax.scan body once, so lax_dw's own count is too low)
-            flop = next((r["gflop_per_step"] for r in rows if r["impl"] == "lax"), float("nan"))
+            # cost analysis counts a lax.scan body once and cannot see into oneDNN's custom calls)
+            flop = next((_ref_gflop(r) for r in rows if not math.isnan(_ref_gflop(r))), float("nan"))
             for r in rows:
                 if "s_per_step" not in r:
                     lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | "
@@ -356,7 +376,7 @@ def report(res) -> str:
             rows = [r for r in res["folds"] if r["setting"] == setting]
             seqs = [r for r in rows if "sequential" in r["mode"] and "s_per_step" in r]
             # GFLOP/s from the sequential lax step's count (the same arithmetic; a scan body counts once)
-            flop = next((r["gflop_per_step"] for r in seqs if r["impl"] == "lax"), None)
+            flop = next((_ref_gflop(r) for r in seqs if not math.isnan(_ref_gflop(r))), None)
             for r in rows:
                 if "s_per_step" not in r:
                     lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['error']} | | | |")

@@ -244,9 +244,15 @@ def machine_info() -> dict:
 
 def _conv_auto() -> str:
     try:
+        import jax
+
+        from sonnet_jax.models import onednn
         from sonnet_jax.models.conv import WIDE_CHANNELS, resolve_impl
+        if resolve_impl("auto") == "onednn":
+            return f"onednn (oneDNN {onednn.version()}) for every conv"
+        why = f" (oneDNN unavailable: {onednn.unavailable_reason()})" if jax.default_backend() == "cpu" else ""
         return (f"{resolve_impl('auto')}; {resolve_impl('auto', (3, 3, WIDE_CHANNELS, WIDE_CHANNELS))} for 2-D "
-                f"kernels with >= {WIDE_CHANNELS} channels in and out")
+                f"kernels with >= {WIDE_CHANNELS} channels in and out{why}")
     except Exception:  # noqa: BLE001
         return "?"
 
@@ -289,13 +295,14 @@ def _flops_per_step(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
-def _uses_blocked_dw(mcfg, params) -> bool:
-    """True when some conv of the model may resolve to "lax_dw", whose blocked kernel gradient is a
-    lax.scan that XLA's cost analysis counts once (so the step's flops would read too low). The
-    kernel shape does not carry the stride, so a strided wide conv counts too: at worst one extra
-    compile of the lax program for the recount."""
+def _xla_miscounts(mcfg, params) -> bool:
+    """True when some conv of the model may resolve to an impl whose flops XLA's cost analysis does
+    not see: "onednn" (custom calls count as 0) or "lax_dw" (its blocked kernel gradient is a
+    lax.scan, counted once). The kernel shape does not carry the stride, so a strided wide conv
+    counts too: at worst one extra compile of the lax program for the recount."""
     from sonnet_jax.models.conv import resolve_impl
-    return any(getattr(q.get("kernel"), "ndim", 0) == 4 and resolve_impl(mcfg.conv_impl, q["kernel"].shape) == "lax_dw"
+    return any(getattr(q.get("kernel"), "ndim", 0) == 4
+               and resolve_impl(mcfg.conv_impl, q["kernel"].shape) in ("lax_dw", "onednn")
                for q in params.values() if isinstance(q, dict))
 
 
@@ -378,7 +385,7 @@ def run_epoch_case(case: Case, data: _Data, *, per_fold_bytes: float | None = No
         out["error"] = f"skipped: XLA plans {mem / 2**30:.1f} GiB for one fold, {budget / 2**30:.1f} GiB allowed"
         return out, None
     flops = _flops_per_step(_epoch_compiled(engine))
-    if _uses_blocked_dw(mcfg, one["params"]):
+    if _xla_miscounts(mcfg, one["params"]):
         # count the same arithmetic on the plain lax.conv program (compiled, not run)
         with warnings.catch_warnings():  # compiled only: the scan-speed warning does not apply
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -75,7 +75,10 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ]
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "shift", "banded"])
+ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(not C.onednn.available(), reason="oneDNN conv unavailable"))
+
+
+@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "shift", "banded", ONEDNN])
 def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
@@ -95,7 +98,7 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "banded"])
+@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "banded", ONEDNN])
 def test_conv_impls_under_vmap_of_grad(impl):
     """Per-fold weights: vmap(grad) and grad(vmap) both equal a per-fold loop of lax grads."""
     xs = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7, 9, 3))
@@ -341,9 +344,13 @@ def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
         np.testing.assert_allclose(got, pull(g)[0], rtol=1e-4, atol=1e-4, err_msg=f"{xs} {ks} {pad} {dil}")
 
 
-def test_auto_impl_per_backend_and_width():
+@pytest.mark.parametrize("with_onednn", [False, True])
+def test_auto_impl_per_backend_and_width(monkeypatch, with_onednn):
     wide, narrow, tcn = (3, 3, 64, 64), (3, 3, 4, 4), (7, 1, 50, 50)
-    if jax.default_backend() == "cpu":
+    monkeypatch.setattr(C.onednn, "available", lambda: with_onednn)
+    if jax.default_backend() == "cpu" and with_onednn:
+        assert {C.resolve_impl("auto", s, st) for s in (wide, narrow, tcn) for st in (1, 2)} == {"onednn"}
+    elif jax.default_backend() == "cpu":
         assert C.resolve_impl("auto", wide) == C.resolve_impl("auto", wide, (1, 1)) == C.CPU_WIDE
         assert C.resolve_impl("auto", narrow) == C.resolve_impl("auto", tcn) == C.CPU_DEFAULT
         # strided wide convs: lax_dw would differentiate them with XLA's own kernel gradient

@@ -35,9 +35,14 @@ Implementations (``impl``):
   under vmap) with the kernel gradient of stride-1 convs computed as cache-sized patch matmuls
   (:func:`_kernel_grad_blocked`) instead of XLA CPU's backward-filter convolution, which runs at
   about a third of the forward's speed. For the wide paper-size convs.
-- ``"auto"``: per backend and shape: on CPU, ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1)
-  with at least :data:`WIDE_CHANNELS` input and output channels (the SoNNET's main convs at
-  w >= 1), else :data:`CPU_DEFAULT` (measured, see docs/models.md); other backends -> lax.
+- ``"onednn"``: oneDNN's convolutions as XLA FFI custom calls (:mod:`.onednn`: forward, input
+  gradient and kernel gradient; one dense conv per fold under vmap). Needs the ``[onednn]`` extra
+  and a C++ compiler; the library is built on first use. On this CPU box 1.5-3x faster than the
+  others per conv at paper shapes and 1.6x at the quick preset's step (docs/models.md).
+- ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available; otherwise
+  ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
+  input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
+  (measured, see docs/models.md); other backends -> lax.
 
 XLA CPU runs its own convolution kernel gradient (what ``"lax"``, ``"lax_loop"`` and a strided
 ``"lax_dw"`` differentiate to) 20-50x slower inside a ``lax.scan`` / while-loop body than
@@ -69,12 +74,16 @@ DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel g
 def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
-    On CPU only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1,
-    a strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs 20-50x
-    slower inside a ``lax.scan`` body (the trainer's epoch) than outside one (docs/models.md)."""
+    On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`; it is the
+    fastest at every shape measured, docs/models.md). Without it, only stride-1 convs go to
+    CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a strided conv would fall back to
+    XLA's own kernel gradient, which XLA CPU runs 20-50x slower inside a ``lax.scan`` body (the
+    trainer's epoch) than outside one (docs/models.md)."""
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"
+        if onednn.available():
+            return "onednn"
         if (kernel_shape is not None and min(kernel_shape[0], kernel_shape[1]) > 1
                 and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS and _pair(stride) == (1, 1)):
             return CPU_WIDE
@@ -361,7 +370,7 @@ def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1)):
     kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
     pads = (_pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding),
             _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding))
-    return onednn.conv(x, kernel, stride, padding, dilation, pads=pads, out_hw=(ho, wo))
+    return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo))
 
 
 _IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop,
