@@ -300,10 +300,12 @@ def _xla_miscounts(mcfg, params) -> bool:
     not see: "onednn" (custom calls count as 0) or "lax_dw" (its blocked kernel gradient is a
     lax.scan, counted once). The kernel shape does not carry the stride, so a strided wide conv
     counts too: at worst one extra compile of the lax program for the recount."""
+    import jax
+
     from sonnet_jax.models.conv import resolve_impl
-    return any(getattr(q.get("kernel"), "ndim", 0) == 4
-               and resolve_impl(mcfg.conv_impl, q["kernel"].shape) in ("lax_dw", "onednn")
-               for q in params.values() if isinstance(q, dict))
+    kernels = [leaf for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]
+               if getattr(path[-1], "key", None) == "kernel" and getattr(leaf, "ndim", 0) == 4]
+    return any(resolve_impl(mcfg.conv_impl, k.shape) in ("lax_dw", "onednn") for k in kernels)
 
 
 def make_engine(case: Case, data: _Data, conv_impl: str | None = None):
