@@ -128,6 +128,12 @@ def cmd_models(a) -> int:
     return 0
 
 
+def cmd_env(a) -> int:
+    from sonnet_jax.hostenv import describe
+    print(describe())
+    return 0
+
+
 def cmd_demo(a) -> int:
     from sonnet_jax.demo import run_demo
     run_demo(Path(a.out), preset=a.preset, models=_csv_list(a.models), quiet=a.quiet, seed=a.seed)
@@ -254,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", default="paper", choices=PRESETS)
     s.set_defaults(fn=cmd_models)
 
+    s = sub.add_parser("env", help="what this process runs with: jax backend, conv impl, oneDNN, huge pages")
+    s.set_defaults(fn=cmd_env)
+
     s = sub.add_parser("demo", help="the main job: synthetic data -> window cache -> LOSO of every model -> Table 2")
     s.add_argument("--out", default="runs/demo", help="output directory")
     s.add_argument("--preset", default="quick", choices=PRESETS)
@@ -271,6 +280,14 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:  # DataError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+def entry() -> int:
+    """The ``sonnet-jax`` console script: once, re-executes itself with malloc on transparent huge
+    pages (sonnet_jax/hostenv.py; ``SONNET_JAX_HUGEPAGES=0`` turns it off), then runs main()."""
+    from sonnet_jax.hostenv import reexec_with_hugepages
+    reexec_with_hugepages("sonnet_jax.cli", sys.argv[1:])
+    return main()
 
 
 if __name__ == "__main__":

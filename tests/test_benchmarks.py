@@ -20,7 +20,8 @@ def test_smoke_suite_measures_and_reports(tmp_path):
     report = (tmp_path / "report.md").read_text()
     data = json.loads((tmp_path / "report.json").read_text())
     assert data["size"] == "smoke" and len(data["loso"]) == 5
-    assert "triplet-tcn tiny vmap K=2" in report and "roofline" in report.lower()
+    # the vmap case's table row (the headlines name whichever case was fastest, which tiny shapes leave to noise)
+    assert "| triplet-tcn | tiny | vmap | scan | 2 |" in report and "roofline" in report.lower()
     vs = {h["model"]: h for h in res["headline"]["vmap_vs_sequential"]}
     assert set(vs) == {"triplet-tcn", "couplet-sonnet"} and all(h["K"] == 2 for h in vs.values())
     for r in timed:

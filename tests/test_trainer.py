@@ -150,12 +150,18 @@ def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
                      scale="tcn" in name)
         plans = plan_folds(w.session, seed=0)
         res, _ = train_folds(eng, plans, n_slots=len(plans))
-        out[strategy] = (res, evaluate_folds(eng, res, n_slots=len(plans))[0])
-    (rv, mv), (rs, ms) = out["vmap"], out["sequential"]
+        out[strategy] = (res, *evaluate_folds(eng, res, n_slots=len(plans)))
+    (rv, mv, pv), (rs, ms, ps) = out["vmap"], out["sequential"]
     for a, b in zip(rv, rs):
         assert a.best_epoch == b.best_epoch
-        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
-            np.testing.assert_allclose(la, lb, rtol=2e-3, atol=2e-4)
+        if "tcn" in name:
+            for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+                np.testing.assert_allclose(la, lb, rtol=2e-3, atol=2e-4)
+        # SoNNET: a few biases get only float noise as gradient (docs/models.md, "Biases with a noise
+        # gradient") and random-walk differently under another float order; compare what they feed
+        # (the test predictions), as tests/test_grid_batch.py does
+    for a, b in zip(pv, ps):
+        np.testing.assert_allclose(a, b, rtol=0, atol=2e-3)
     for a, b in zip(mv, ms):
         assert a["accuracy"] == pytest.approx(b["accuracy"], abs=1e-6)
 

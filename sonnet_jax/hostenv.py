@@ -1,0 +1,86 @@
+"""Process-level settings of the host that change training speed, and a report of them.
+
+XLA CPU allocates a step's buffers afresh on every execution, and glibc hands large blocks back
+to the kernel when they are freed, so every paper-size training step touches its whole working
+set as new 4 KiB pages: about 250k page faults and 0.55 s of system time per 2 s SoNNET step at
+B = 8 on the 2-core box (docs/models.md). glibc >= 2.35 can back malloc with transparent huge
+pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), which cuts the faults ~100x; glibc reads the
+tunable once, at process start, so the ``sonnet-jax`` command re-executes itself once with it
+set (:func:`reexec_with_hugepages`). ``SONNET_JAX_HUGEPAGES=0`` turns that off; nothing happens
+off Linux/glibc, when the kernel's THP mode is ``never``, or when the tunable is already set.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import sys
+
+HUGETLB = "glibc.malloc.hugetlb=1"
+THP_PATH = "/sys/kernel/mm/transparent_hugepage/enabled"
+
+
+def thp_mode(path: str = THP_PATH) -> str | None:
+    """The kernel's transparent-huge-page mode ("always", "madvise", "never"), None if unknown."""
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError:
+        return None
+    start, end = text.find("["), text.find("]")
+    return text[start + 1:end] if 0 <= start < end else None
+
+
+def _glibc_at_least(major: int, minor: int) -> bool:
+    lib, ver = platform.libc_ver()
+    if lib != "glibc":
+        return False
+    try:
+        got = tuple(int(v) for v in ver.split(".")[:2])
+    except ValueError:
+        return False
+    return got >= (major, minor)
+
+
+def hugepage_env(environ=None, thp: str | None = None, glibc_ok: bool | None = None) -> dict | None:
+    """The environment to re-execute with, or None when the tunable should not (or need not) be set."""
+    env = dict(os.environ if environ is None else environ)
+    if env.get("SONNET_JAX_HUGEPAGES", "1").lower() in ("0", "false", "no", "off"):
+        return None
+    tunables = env.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.hugetlb" in tunables:
+        return None
+    if sys.platform != "linux" or not (_glibc_at_least(2, 35) if glibc_ok is None else glibc_ok):
+        return None
+    if (thp_mode() if thp is None else thp) not in ("always", "madvise"):
+        return None
+    env["GLIBC_TUNABLES"] = f"{tunables}:{HUGETLB}" if tunables else HUGETLB
+    env["SONNET_JAX_HUGEPAGES"] = "0"  # never twice, whatever the child does with GLIBC_TUNABLES
+    return env
+
+
+def reexec_with_hugepages(module: str, argv: list[str]) -> None:
+    """Replace this process by ``python -m module argv...`` with the tunable set (returns if not applicable)."""
+    env = hugepage_env()
+    if env is None:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, "-m", module, *argv], env)
+
+
+def describe() -> str:
+    """What this process runs on and with: for bug reports and benchmark notes (``sonnet-jax env``)."""
+    import jax
+
+    from sonnet_jax.models import conv, onednn
+
+    lines = [f"python {sys.version.split()[0]} ({sys.executable})", f"platform {platform.platform()}",
+             f"cpus {os.cpu_count()}", f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}"]
+    if onednn.available():
+        lines.append(f"oneDNN convolution: available (oneDNN {onednn.version()}, {onednn.library_path()})")
+    else:
+        lines.append(f"oneDNN convolution: unavailable ({onednn.unavailable_reason()})")
+    lines.append(f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
+                 f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow)")
+    lines.append(f"transparent huge pages: {thp_mode()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
+    return "\n".join(lines)
