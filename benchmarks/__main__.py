@@ -8,6 +8,9 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # run as `python -m benchmarks`: the same process settings as the sonnet-jax command
+        from sonnet_jax.hostenv import reexec_with_hugepages
+        reexec_with_hugepages("benchmarks", sys.argv[1:])
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "gpu":
         from benchmarks import bench_gpu

@@ -5,8 +5,9 @@
 Sections (one run, side by side; absolute numbers drift on shared machines, compare ratios):
 1. roofline: measured 2048 x 2048 fp32 matmul GFLOP/s;
 2. one Triplet-SoNNET training step (fwd + bwd + Adam) at paper shapes (T=90, F=173, B=128) for each
-   conv impl and for Keras 3 (TF backend, same architecture: benchmarks/keras_ref.py), per w;
-   GFLOP/s from XLA's cost analysis of the compiled step;
+   conv impl and for Keras 3 (TF backend, same architecture: benchmarks/keras_ref.py), per w, all
+   compiled first and then timed in --steps interleaved rounds ("vs Keras": median over rounds of
+   the per-round ratio); GFLOP/s from XLA's cost analysis of the same step with conv_impl="lax";
 3. N folds (default 8) in one vmapped step vs N sequential single-fold steps, at the quick preset
    (its own window shape, w and batch size: sonnet_jax.train.config) and at paper T/F with a small
    per-fold batch (--fold-batch) and --fold-w; the sequential steps use each of --seq-impls ("auto"
@@ -23,6 +24,7 @@ import json
 import math
 import os
 import platform
+import sys
 import time
 from dataclasses import replace
 
@@ -245,15 +247,17 @@ def bench_fold_setting(name, cfg, spec, B, folds, rounds, seq_impls, fold_impls,
 KERAS_MEM_FACTOR = 1.6  # Keras/TF peak vs XLA's planned JAX step (B=128, w=2: JAX 15.2 GB, Keras OOM at 24 GB)
 
 
-def bench_keras_step(cfg, spec, B, steps, seed=0, jax_mem_gb=None):
+def prepare_keras_step(cfg, spec, B, seed=0, jax_mem_gb=None):
+    """The same Triplet-SoNNET step in Keras 3 / TF (benchmarks/keras_ref.py) -> (run, info), like
+    prepare_jax_step: run() does one train_on_batch (after one untimed tracing step in here)."""
     if jax_mem_gb is not None and KERAS_MEM_FACTOR * jax_mem_gb > 0.9 * available_gb():
-        return {"error": f"skipped: Keras would need about {KERAS_MEM_FACTOR * jax_mem_gb:.0f} GB, "
-                         f"{available_gb():.1f} GB available (try --batch 32)"}
+        return None, {"error": f"skipped: Keras would need about {KERAS_MEM_FACTOR * jax_mem_gb:.0f} GB, "
+                               f"{available_gb():.1f} GB available (try --batch 32)"}
     try:
         from benchmarks import keras_ref
         import keras
     except ImportError as e:  # the [keras] extra is optional
-        return {"error": f"keras not installed ({e})"}
+        return None, {"error": f"keras not installed ({e})"}
     model = keras_ref.build_keras_sonnet(cfg, spec, triplet=True)
     model.compile(optimizer=keras.optimizers.Adam(1e-4),
                   loss=keras.losses.BinaryCrossentropy(from_logits=True), jit_compile=False)
@@ -261,18 +265,42 @@ def bench_keras_step(cfg, spec, B, steps, seed=0, jax_mem_gb=None):
     xs = keras_ref.sonnet_inputs({k: np.asarray(a) for k, a in batch.items()})
     y = np.asarray(y)[:, None]
     t0 = time.perf_counter()
-    model.train_on_batch(xs, y)  # traces the tf.function: warm-up step
-    t_first = time.perf_counter() - t0
-    times = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        model.train_on_batch(xs, y)
-        times.append(time.perf_counter() - t)
-    dt = float(np.median(times)) if times else t_first
-    return {"s_per_step": dt, "windows_per_s": B / dt, "first_step_s": t_first}
+    model.train_on_batch(xs, y)  # traces the tf.function
+    info = {"first_step_s": time.perf_counter() - t0, "n_windows": B, "gflop_per_step": float("nan")}
+    return (lambda: float(np.asarray(model.train_on_batch(xs, y)).ravel()[0])), info
+
+
+def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
+    """Every JAX impl and Keras at one w, compiled first, then timed in `steps` interleaved rounds.
+
+    "vs_keras" is the median over rounds of Keras' time / this row's time in the same round, so a
+    drift of the machine's speed during the run cancels (the rows are not minutes apart)."""
+    rows, runners = [], {}
+    for impl in impls:
+        run, info = prepare_jax_step(name, replace(cfg, conv_impl=impl), spec, B)
+        rows.append({**info, "framework": "jax", "impl": impl})
+        if run is not None:
+            runners[impl] = run
+    if keras:
+        mems = [r["mem_gb"] for r in rows if not math.isnan(r.get("mem_gb", float("nan")))]
+        run, info = prepare_keras_step(cfg, spec, B, jax_mem_gb=min(mems) if mems else None)
+        rows.append({**info, "framework": "keras3-tf", "impl": "keras"})
+        if run is not None:
+            runners["keras"] = run
+    timed = interleaved(runners, steps)
+    for i, r in enumerate(rows):
+        if r["impl"] in timed:
+            times, loss = timed[r["impl"]]
+            rows[i] = r = {**_summary(times, r, loss), "times": times}
+            if "keras" in timed:
+                r["vs_keras"] = float(np.median(np.asarray(timed["keras"][0]) / np.asarray(times)))
+    return rows
 
 
 def main(argv=None):
+    if argv is None:  # as `python -m benchmarks.bench_models`: the sonnet-jax command's process settings
+        from sonnet_jax.hostenv import reexec_with_hugepages
+        reexec_with_hugepages("benchmarks.bench_models", sys.argv[1:])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)")
     ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
@@ -294,25 +322,19 @@ def main(argv=None):
     name = "triplet-sonnet"
     paper_spec = FeatureSpec()  # 15 fps, 90 frames, 173 features
     res = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "cpus": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend()},
+                       "cpus": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
+                       "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")},
            "args": vars(a), "roofline_gflops": matmul_roofline(), "paper": [], "folds": []}
     print(f"matmul roofline (2048^2 fp32): {res['roofline_gflops']:.1f} GFLOP/s", flush=True)
 
     if not a.no_paper:
         for w in [float(x) for x in a.w.split(",") if x]:
-            cfg = model_preset(name, "paper", w=w)
-            mem = None
-            for impl in a.impls.split(","):
-                r = bench_jax_step(name, replace(cfg, conv_impl=impl), paper_spec, a.batch, a.steps)
-                r.update(framework="jax", impl=impl, w=w)
-                mem = r.get("mem_gb") if mem is None else min(mem, r.get("mem_gb", mem))
+            print(f"paper shapes, w={w:g}: compiling {a.impls} and Keras, then {a.steps} interleaved rounds", flush=True)
+            for r in bench_paper_setting(name, model_preset(name, "paper", w=w), paper_spec, a.batch, a.steps,
+                                         a.impls.split(","), keras=not a.no_keras):
+                r["w"] = w
                 res["paper"].append(r)
-                print(r, flush=True)
-            if not a.no_keras:
-                r = bench_keras_step(cfg, paper_spec, a.batch, a.steps, jax_mem_gb=mem)
-                r.update(framework="keras3-tf", impl="keras", w=w)
-                res["paper"].append(r)
-                print(r, flush=True)
+                print({k: v for k, v in r.items() if k != "times"}, flush=True)
 
     if not a.no_folds:
         seq_impls, fold_impls = a.seq_impls.split(","), a.fold_impls.split(",")
@@ -347,7 +369,9 @@ def report(res) -> str:
     roof = res["roofline_gflops"]
     lines = [f"matmul roofline: {roof:.1f} GFLOP/s ({res['machine']['cpus']} CPUs, jax {res['machine']['jax']})", ""]
     if res["paper"]:
-        lines += ["Triplet-SoNNET training step, T=90 F=173 B=%d (GFLOP: XLA's count of the lax step)" % res["args"]["batch"], "",
+        lines += ["Triplet-SoNNET training step, T=90 F=173 B=%d (GFLOP: XLA's count of the lax step; all rows "
+                  "of a w timed in interleaved rounds, vs Keras = median over rounds of Keras' time / this "
+                  "row's)" % res["args"]["batch"], "",
                   "| w | impl | s/step | windows/s | vs Keras | GFLOP/step (XLA) | GFLOP/s | % roofline | peak GB |",
                   "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         for w in sorted({r["w"] for r in res["paper"]}, reverse=True):
@@ -363,7 +387,8 @@ def report(res) -> str:
                     continue
                 g = r.get("gflop_per_step", flop) if math.isnan(flop) else flop
                 gps = g / r["s_per_step"]
-                vs = f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x" if ker else ""
+                vs = (f"{r['vs_keras']:.2f}x" if "vs_keras" in r
+                      else f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x" if ker else "")
                 lines.append(f"| {w:g} | {r['impl']} | {r['s_per_step']:.2f} | {r['windows_per_s']:.2f} | {vs} | "
                              f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |")
         lines.append("")

@@ -238,7 +238,7 @@ def machine_info() -> dict:
     return {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(), "cpus_usable": n_aff,
             "python": sys.version.split()[0], "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()], "mem_total_gib": _mem_total_gib(),
-            "conv_impl_auto": _conv_auto(),
+            "conv_impl_auto": _conv_auto(), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
             "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
@@ -770,7 +770,8 @@ def render_report(res: dict) -> str:
          f"Measured {res['started']} in {_f(res.get('wall_s'), '{:.0f}')} s on {m['cpus_usable']} of "
          f"{m['cpus']} CPUs ({m['cpu']}, {_f(m['mem_total_gib'], '{:.0f}')} GiB), jax {m['jax']} "
          f"({m['backend']}), Python {m['python']}; load average at start "
-         f"{_f((m.get('loadavg_start') or [None])[0], '{:.1f}')}, at end {_f((m.get('loadavg_end') or [None])[0], '{:.1f}')}.",
+         f"{_f((m.get('loadavg_start') or [None])[0], '{:.1f}')}, at end {_f((m.get('loadavg_end') or [None])[0], '{:.1f}')}; "
+         f"GLIBC_TUNABLES={m.get('glibc_tunables', '')!r} (sonnet_jax/hostenv.py).",
          "Every figure below was measured in this run (medians of repeated calls after a warm-up); on a shared "
          "machine absolute times drift, so compare the ratios, which were measured side by side.", ""]
     h = res.get("headline", {})

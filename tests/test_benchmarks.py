@@ -88,3 +88,27 @@ def test_fold_comparison_times_the_same_work_interleaved():
     table = bench_models.report({"roofline_gflops": 100.0, "machine": {"cpus": 2, "jax": "x"}, "args": {},
                                  "paper": [], "folds": [dict(r, setting="tiny", B=B) for r in rows]})
     assert table.count("| tiny |") == 3 and "interleaved" in table
+
+
+@pytest.mark.keras
+def test_paper_setting_times_jax_and_keras_interleaved():
+    """bench_models' Keras comparison: every row timed in the same rounds, vs Keras per round."""
+    pytest.importorskip("keras")
+    import numpy as np
+
+    from benchmarks import bench_models
+    from sonnet_jax.models.registry import model_preset
+
+    spec, B = suite.shape_spec("tiny")
+    rows = bench_models.bench_paper_setting("triplet-sonnet", model_preset("triplet-sonnet", "tiny"), spec, B,
+                                            steps=2, impls=["lax", "im2col"], keras=True)
+    assert [r["impl"] for r in rows] == ["lax", "im2col", "keras"]
+    keras_times = np.asarray(rows[-1]["times"])
+    for r in rows:
+        assert len(r["times"]) == 2 and r["loss_finite"] and r["s_per_step"] > 0
+        assert r["vs_keras"] == pytest.approx(float(np.median(keras_times / np.asarray(r["times"]))))
+    assert rows[-1]["vs_keras"] == pytest.approx(1.0)
+    assert rows[1]["gflop_lax"] == pytest.approx(rows[0]["gflop_per_step"], rel=1e-6)  # im2col counted as lax
+    table = bench_models.report({"roofline_gflops": 100.0, "machine": {"cpus": 2, "jax": "x"}, "args": {"batch": B},
+                                 "paper": [dict(r, w=0.0625) for r in rows], "folds": []})
+    assert table.count("| 0.0625 |") == 3 and "interleaved" in table
