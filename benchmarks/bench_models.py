@@ -113,7 +113,8 @@ def lax_gflop(step_fn, cfg, *args) -> float:
     so GFLOP/s for every row use this count. step_fn(cfg) -> the function to lower."""
     if cfg.conv_impl == "lax":
         return float("nan")
-    return _flops(jax.jit(step_fn(replace(cfg, conv_impl="lax"))).lower(*args).compile()) / 1e9
+    ref = replace(cfg, conv_impl="lax", conv_precision="float32")
+    return _flops(jax.jit(step_fn(ref)).lower(*args).compile()) / 1e9
 
 
 def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
@@ -270,6 +271,14 @@ def prepare_keras_step(cfg, spec, B, seed=0, jax_mem_gb=None):
     return (lambda: float(np.asarray(model.train_on_batch(xs, y)).ravel()[0])), info
 
 
+def impl_cfg(cfg, impl: str):
+    """cfg with conv impl `impl`; "IMPL:bf16" also sets conv_precision="bfloat16" (mixed precision)."""
+    base, _, prec = impl.partition(":")
+    if prec not in ("", "bf16"):
+        raise ValueError(f"impl suffix must be ':bf16', got {impl!r}")
+    return replace(cfg, conv_impl=base, conv_precision="bfloat16" if prec else "float32")
+
+
 def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
     """Every JAX impl and Keras at one w, compiled first, then timed in `steps` interleaved rounds.
 
@@ -277,7 +286,7 @@ def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
     drift of the machine's speed during the run cancels (the rows are not minutes apart)."""
     rows, runners = [], {}
     for impl in impls:
-        run, info = prepare_jax_step(name, replace(cfg, conv_impl=impl), spec, B)
+        run, info = prepare_jax_step(name, impl_cfg(cfg, impl), spec, B)
         rows.append({**info, "framework": "jax", "impl": impl})
         if run is not None:
             runners[impl] = run
@@ -305,7 +314,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)")
     ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
     ap.add_argument("--batch", type=int, default=128)
-    ap.add_argument("--impls", default="lax,lax_dw", help="conv impls for the single-fold step (lax_loop = lax there)")
+    ap.add_argument("--impls", default="lax,lax_dw", help="conv impls for the single-fold step (lax_loop = lax there; "
+                                                         "IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)")
     ap.add_argument("--fold-impls", default="lax_loop,lax_dw,im2col", help="conv impls for the vmapped-folds step")
     ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")
     ap.add_argument("--folds", type=int, default=8)

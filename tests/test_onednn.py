@@ -125,3 +125,65 @@ def test_build_reports_what_is_missing(monkeypatch, tmp_path):
     monkeypatch.setattr(onednn, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
         onednn.build()
+
+
+def _bf(a):
+    return a.astype(jnp.bfloat16).astype(jnp.float32)
+
+
+@needs_onednn
+@pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[2], CASES[6]])
+def test_onednn_bfloat16_is_the_fp32_conv_of_rounded_operands(case):
+    """Mixed precision: a product of two bfloat16 numbers is exact in fp32, so the bf16 conv equals
+    the fp32 conv of the rounded operands up to summation order, forward and both gradients (the
+    backward pass rounds the incoming gradient too)."""
+    x, k = _arrays(case)
+    *_, s, p, d = case
+
+    def f(impl, prec):
+        return lambda x, k: conv.conv2d(x, k, stride=s, padding=p, dilation=d, impl=impl, precision=prec)
+
+    y, pull = jax.vjp(jax.jit(f("onednn", "bfloat16")), x, k)
+    y_ref, pull_ref = jax.vjp(f("lax", "float32"), _bf(x), _bf(k))
+    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-4)
+    assert np.abs(np.asarray(y) - np.asarray(f("lax", "float32")(x, k))).max() > 1e-3  # really rounded
+    g = jax.random.normal(jax.random.PRNGKey(5), y.shape)
+    for got, want in zip(pull(g), pull_ref(_bf(g))):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+
+
+@needs_onednn
+def test_bfloat16_under_vmap_and_in_a_model():
+    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.spec import FeatureSpec
+
+    case = CASES[0]
+    x, k = _arrays(case)
+    X, K = jnp.stack([x, -x]), jnp.stack([k, 2 * k])
+    got = jax.jit(jax.vmap(lambda x, k: conv.conv2d(x, k, impl="onednn", precision="bfloat16")))(X, K)
+    want = jax.vmap(lambda x, k: conv.conv2d(x, k, impl="lax"))(_bf(X), _bf(K))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+    spec = FeatureSpec.from_drop(("speaking", "face"), fps=2.5)
+    for name in ("triplet-sonnet", "triplet-tcn"):
+        cfgs = [model_preset(name, "tiny", conv_impl="onednn", conv_precision=p) for p in ("float32", "bfloat16")]
+        m = get_model(name)
+        v = m.init(jax.random.PRNGKey(0), cfgs[0], spec)
+        rng = np.random.default_rng(1)
+        batch = {n: jnp.asarray(rng.normal(size=(4, spec.frames, spec.width)), jnp.float32)
+                 for n in ("target", "left", "right")}
+        batch["bite"] = jnp.asarray(rng.uniform(0, 3, size=(4, 2)), jnp.float32)
+        (l32, _), (l16, _) = [m.apply(v, batch, cfg=c, spec=spec, train=False) for c in cfgs]
+        assert np.all(np.isfinite(l16)) and not np.array_equal(l16, l32)
+        np.testing.assert_allclose(l16, l32, rtol=0.05, atol=0.05)
+
+
+def test_bfloat16_needs_onednn_and_a_known_precision():
+    from sonnet_jax.models.registry import model_preset
+
+    x, k = _arrays(CASES[0])
+    with pytest.raises(ValueError, match="bfloat16' needs conv impl 'onednn'"):
+        conv.conv2d(x, k, impl="im2col", precision="bfloat16")
+    with pytest.raises(ValueError, match="precision"):
+        conv.conv2d(x, k, impl="lax", precision="float16")
+    with pytest.raises(ValueError, match="conv_precision"):
+        model_preset("triplet-sonnet", "tiny", conv_precision="half")

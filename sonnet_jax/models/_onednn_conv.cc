@@ -4,7 +4,9 @@
 // onednn-devel-cpu-gomp wheel). Layout: x (G..., N, H, W, Cin) NHWC, kernel (G..., kh, kw, Cin,
 // Cout) HWIO, y (G..., N, Ho, Wo, Cout); every dimension before the last four is a group (vmapped
 // folds) and is looped over here, one dense convolution per group. Attributes: stride, pad_lo,
-// pad_hi, dilation (each two int64; dilation in XLA's convention, 1 = none). fp32 throughout.
+// pad_hi, dilation (each two int64; dilation in XLA's convention, 1 = none), bf16. Buffers are fp32;
+// with bf16 = 1 the operands (x, kernel, incoming gradient) are rounded to bfloat16 inside the
+// call and the products accumulated in fp32 (AMX on CPUs that have it); outputs stay fp32.
 #include <cstdint>
 #include <cstring>
 #include <map>
@@ -29,7 +31,7 @@ dnnl::engine& cpu_engine() {
   return eng;
 }
 
-// Primitive descriptors and primitives are built once per (op, geometry): building a
+// Primitive descriptors and primitives are built once per (op, precision, geometry): building a
 // brgemm convolution's descriptor costs milliseconds. The scratchpad is the caller's (allocated
 // per call), so one cached primitive may run on several threads at once.
 template <typename P>
@@ -64,8 +66,8 @@ std::shared_ptr<Cached<P>> cached(const Key& key, Make&& make) {
 struct Geometry {
   int64_t groups = 1, n, h, w, cin, kh, kw, cout, ho, wo;
   memory::dims strides, pad_l, pad_r, dil;
-  Key key(int64_t op) const {
-    return {op, n, h, w, cin, kh, kw, cout, ho, wo, strides[0], strides[1], pad_l[0], pad_l[1],
+  Key key(int64_t op, int64_t bf16) const {
+    return {op, bf16, n, h, w, cin, kh, kw, cout, ho, wo, strides[0], strides[1], pad_l[0], pad_l[1],
             pad_r[0], pad_r[1], dil[0], dil[1]};
   }
 };
@@ -104,8 +106,7 @@ struct Descs {
   memory::desc x, k_user, k_any, y;
 };
 
-Descs descs(const Geometry& g) {
-  const dt d = dt::f32;
+Descs descs(const Geometry& g, dt d) {
   Descs s;
   s.x = memory::desc({g.n, g.cin, g.h, g.w}, d, tag::nhwc);
   s.y = memory::desc({g.n, g.cout, g.ho, g.wo}, d, tag::nhwc);
@@ -136,16 +137,16 @@ ffi::Error guarded(F&& f) {
 
 ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation) {
+                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
   return guarded([&]() -> ffi::Error {
     Geometry g;
     if (auto e = geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, &g);
         e.failure())
       return e;
     if (x.element_count() == 0 || y->element_count() == 0) return ffi::Error::Success();
-    Descs s = descs(g);
+    Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
     memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
-    auto c = cached<dnnl::convolution_forward>(g.key(0), [&] {
+    auto c = cached<dnnl::convolution_forward>(g.key(0, bf16), [&] {
       return dnnl::convolution_forward::primitive_desc(cpu_engine(), dnnl::prop_kind::forward_training,
                                                        dnnl::algorithm::convolution_direct, s.x, s.k_any, y32,
                                                        g.strides, g.dil, g.pad_l, g.pad_r, user_scratchpad());
@@ -168,7 +169,7 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
 // dx from g = dL/dy and the kernel.
 ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation) {
+                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
   return guarded([&]() -> ffi::Error {
     Geometry g;
     if (auto e = geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
@@ -179,9 +180,9 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
       std::memset(dx->untyped_data(), 0, dx->size_bytes());
       return ffi::Error::Success();
     }
-    Descs s = descs(g);
+    Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
     memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
-    auto c = cached<dnnl::convolution_backward_data>(g.key(1), [&] {
+    auto c = cached<dnnl::convolution_backward_data>(g.key(1, bf16), [&] {
       auto hint = dnnl::convolution_forward::primitive_desc(
           cpu_engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y,
           g.strides, g.dil, g.pad_l, g.pad_r);
@@ -208,7 +209,7 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
 // dK (HWIO) from x and g = dL/dy.
 ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dk,
                               ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                              ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation) {
+                              ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
   return guarded([&]() -> ffi::Error {
     Geometry g;
     if (auto e = geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
@@ -219,10 +220,10 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       std::memset(dk->untyped_data(), 0, dk->size_bytes());
       return ffi::Error::Success();
     }
-    Descs s = descs(g);
+    Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
     memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
     memory::desc k_any32({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::any);
-    auto c = cached<dnnl::convolution_backward_weights>(g.key(2), [&] {
+    auto c = cached<dnnl::convolution_backward_weights>(g.key(2, bf16), [&] {
       auto hint = dnnl::convolution_forward::primitive_desc(
           cpu_engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y,
           g.strides, g.dil, g.pad_l, g.pad_r);
@@ -259,7 +260,8 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       .Attr<ffi::Span<const int64_t>>("stride")                                                     \
       .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
       .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
-      .Attr<ffi::Span<const int64_t>>("dilation")
+      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
+      .Attr<int64_t>("bf16")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING);

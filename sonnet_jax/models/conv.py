@@ -366,7 +366,7 @@ def _conv_lax_dw(x, kernel, stride, padding, dilation=(1, 1)):
     return _conv_lax_loop(x, kernel, stride, padding, dilation, blocked_dw=True)
 
 
-def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1)):
+def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
     pads = (_pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding),
             _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding))
@@ -376,27 +376,41 @@ def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1)):
         # faster for the TCN's 519 -> 50 input conv and its dilated 50 -> 50 convs at paper shapes
         b, h, _, c = x.shape
         y = onednn.conv(x.reshape(b, 1, h, c), kernel.reshape(1, kh, *kernel.shape[2:]), (1, sh), ((0, 0), pads[0]),
-                        (1, dilation[0]), (1, ho))
+                        (1, dilation[0]), (1, ho), bf16)
         return y.reshape(b, ho, 1, y.shape[-1])
-    return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo))
+    return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo), bf16)
 
 
 _IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop,
             "lax_dw": _conv_lax_dw, "banded": _conv_banded, "onednn": _conv_onednn}
 
 
-def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto"):
+PRECISIONS = ("float32", "bfloat16")
+
+
+def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto", precision="float32"):
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "shift", "banded" ("auto" picks
-    per backend and channel count: :func:`resolve_impl`). Raises ValueError when the output would be
-    empty.
+    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "shift", "banded", "onednn"
+    ("auto" picks per backend and channel count: :func:`resolve_impl`). ``precision``: "float32",
+    or "bfloat16" (mixed precision: operands rounded to bfloat16, fp32 accumulation and output;
+    oneDNN only, where it runs on the CPU's AMX/AVX-512-BF16 units). Raises ValueError when the
+    output would be empty or the precision is not available with the impl.
     """
     stride, dilation = _pair(stride), _pair(dilation)
     padding = padding.lower()
     _check(x, kernel, stride, padding, dilation)
-    y = _IMPL_FN[resolve_impl(impl, kernel.shape, stride)](x, kernel, stride, padding, dilation)
+    if precision not in PRECISIONS:
+        raise ValueError(f"conv precision must be one of {PRECISIONS}, got {precision!r}")
+    name = resolve_impl(impl, kernel.shape, stride)
+    if precision == "bfloat16":
+        if name != "onednn":
+            raise ValueError(f"conv precision 'bfloat16' needs conv impl 'onednn' (here {impl!r} -> {name!r}"
+                             + (f"; oneDNN: {onednn.unavailable_reason()}" if not onednn.available() else "") + ")")
+        y = _conv_onednn(x, kernel, stride, padding, dilation, bf16=True)
+    else:
+        y = _IMPL_FN[name](x, kernel, stride, padding, dilation)
     if bias is not None:
         y = y + bias
     return y

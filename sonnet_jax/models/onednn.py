@@ -146,11 +146,11 @@ def _require():
 
 
 def _call(which, out_shape, a, b, geom):
-    stride, pad_lo, pad_hi, dilation = geom
+    stride, pad_lo, pad_hi, dilation, bf16 = geom
     return jax.ffi.ffi_call(TARGETS[which], jax.ShapeDtypeStruct(out_shape, jnp.float32),
                             vmap_method="broadcast_all")(
         a, b, stride=np.asarray(stride, np.int64), pad_lo=np.asarray(pad_lo, np.int64),
-        pad_hi=np.asarray(pad_hi, np.int64), dilation=np.asarray(dilation, np.int64))
+        pad_hi=np.asarray(pad_hi, np.int64), dilation=np.asarray(dilation, np.int64), bf16=np.int64(bf16))
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -170,14 +170,15 @@ def _conv_bwd(geom, out_hw, res, g):
 _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
-def conv(x, kernel, stride, pads, dilation, out_hw):
+def conv(x, kernel, stride, pads, dilation, out_hw, bf16=False):
     """NHWC x HWIO -> NHWC convolution through oneDNN. ``pads`` ((top, bottom), (left, right)) and
     the output size ``out_hw`` come from the caller's padding rules (``conv.py``: Keras "same" /
-    "valid"). fp32 only."""
+    "valid"). fp32 arrays; ``bf16``: round x, the kernel and (backward) the incoming gradient to
+    bfloat16 inside oneDNN, accumulate in fp32 (mixed precision: ``conv_precision="bfloat16"``)."""
     _require()
     if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
         raise TypeError(f"conv impl 'onednn' is fp32 only; got {x.dtype} x {kernel.dtype}")
     (plh, phh), (plw, phw) = pads
     geom = ((int(stride[0]), int(stride[1])), (int(plh), int(plw)), (int(phh), int(phw)),
-            (int(dilation[0]), int(dilation[1])))
+            (int(dilation[0]), int(dilation[1])), int(bool(bf16)))
     return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))

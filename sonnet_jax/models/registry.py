@@ -45,7 +45,10 @@ class ModelConfig:
     tcn_filters: int = 50
     tcn_kernel: int = 7
     tcn_dilations: tuple = (1, 2, 4, 8)
-    conv_impl: str = "auto"   # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "shift" | "banded" (conv.py)
+    conv_impl: str = "auto"   # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "shift" | "banded" | "onednn" (conv.py)
+    # "float32" (the paper's), or "bfloat16": conv operands rounded to bfloat16, fp32 accumulation,
+    # everything else fp32 (oneDNN on CPU only; docs/models.md)
+    conv_precision: str = "float32"
 
     def __post_init__(self):
         if self.name not in MODEL_NAMES:
@@ -61,12 +64,15 @@ class ModelConfig:
         if len(bs) != 2 or not all(v > 0 for v in bs):
             raise ValueError(f"bite_scale must be two positive numbers, got {self.bite_scale!r}")
         object.__setattr__(self, "bite_scale", bs)
+        if self.conv_precision not in ("float32", "bfloat16"):
+            raise ValueError(f"conv_precision must be 'float32' or 'bfloat16', got {self.conv_precision!r}")
 
     def to_dict(self) -> dict:
         return {"name": self.name, "w": self.w, "gamma": self.gamma, "dropout": self.dropout, "l2": self.l2,
                 "tcn_filters": self.tcn_filters, "tcn_kernel": self.tcn_kernel,
                 "tcn_dilations": list(self.tcn_dilations), "conv_impl": self.conv_impl,
-                "bite_scale": list(self.bite_scale), "bn_momentum": self.bn_momentum}
+                "bite_scale": list(self.bite_scale), "bn_momentum": self.bn_momentum,
+                "conv_precision": self.conv_precision}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":

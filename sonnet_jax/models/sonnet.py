@@ -113,7 +113,8 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
 
     def conv(name, x, stride=1, padding="same"):
         q = p[name]
-        return jax.nn.relu(conv2d(x, q["kernel"], q["bias"], stride=stride, padding=padding, impl=impl))
+        return jax.nn.relu(conv2d(x, q["kernel"], q["bias"], stride=stride, padding=padding, impl=impl,
+                                  precision=cfg.conv_precision))
 
     def img(x):
         x = jnp.asarray(x, jnp.float32)

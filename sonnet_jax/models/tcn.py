@@ -50,10 +50,11 @@ def init(rng, cfg, spec, triplet: bool = True):
     return {"params": params, "batch_stats": {}}
 
 
-def _causal_conv(q, x, d, impl):
+def _causal_conv(q, x, d, impl, precision="float32"):
     k = q["kernel"].shape[0]
     xp = jnp.pad(x, ((0, 0), ((k - 1) * d, 0), (0, 0), (0, 0)))
-    return conv2d(xp, q["kernel"], q["bias"], stride=1, padding="valid", dilation=(d, 1), impl=impl)
+    return conv2d(xp, q["kernel"], q["bias"], stride=1, padding="valid", dilation=(d, 1), impl=impl,
+                  precision=precision)
 
 
 def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool = True):
@@ -76,7 +77,7 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
         blk = p[f"block{i}"]
         h = x
         for j in (0, 1):
-            h = jax.nn.relu(_causal_conv(blk[f"conv{j}"], h, d, cfg.conv_impl))
+            h = jax.nn.relu(_causal_conv(blk[f"conv{j}"], h, d, cfg.conv_impl, cfg.conv_precision))
             # SpatialDropout1D: one mask per (sample, channel), shared over time
             h = dropout(h, cfg.dropout, next(keys) if use_drop else None, train,
                         noise_shape=(B, 1, 1, h.shape[-1]))
@@ -84,7 +85,8 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
         res = x
         if "match" in blk:
             m = blk["match"]
-            res = conv2d(x, m["kernel"], m["bias"], stride=1, padding="same", impl=cfg.conv_impl)
+            res = conv2d(x, m["kernel"], m["bias"], stride=1, padding="same", impl=cfg.conv_impl,
+                         precision=cfg.conv_precision)
         x = jax.nn.relu(res + h)
         skip = h if skip is None else skip + h
     out = skip[:, -1, 0, :]
