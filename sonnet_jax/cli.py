@@ -59,7 +59,8 @@ def cmd_loso(a) -> int:
                        seed=a.seed, strategy=a.strategy, fold_chunk=a.fold_chunk, criterion=a.criterion,
                        val_split=a.val_split, max_epochs=a.max_epochs, patience=a.patience,
                        batch_size=a.batch_size, test_sessions=list(_csv_list(a.test_sessions)) or None,
-                       exclude_sessions=_csv_list(a.exclude_sessions), quiet=a.quiet, overwrite=a.overwrite)
+                       exclude_sessions=_csv_list(a.exclude_sessions), quiet=a.quiet, overwrite=a.overwrite,
+                       model_overrides={"conv_precision": a.conv_precision} if a.conv_precision else None)
     if a.json:
         Path(a.json).write_text(json.dumps(summary, indent=2))
     print(summary_table({a.model: summary}))
@@ -188,6 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--val-split", choices=("random", "sessions"), help="validation: random 20%% of windows or whole sessions")
     s.add_argument("--max-epochs", type=int)
     s.add_argument("--batch-size", type=int, help="windows per fold and step (default: the preset's)")
+    s.add_argument("--conv-precision", choices=("float32", "bfloat16"),
+                   help="neural models: bfloat16 = mixed-precision convolutions (oneDNN on CPU; docs/models.md)")
     s.add_argument("--patience", type=int)
     s.add_argument("--seed", type=int)
     s.add_argument("--test-sessions", default="", help="only these test folds (comma-separated)")
