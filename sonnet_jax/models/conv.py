@@ -37,8 +37,9 @@ Implementations (``impl``):
   about a third of the forward's speed. For the wide paper-size convs.
 - ``"onednn"``: oneDNN's convolutions as XLA FFI custom calls (:mod:`.onednn`: forward, input
   gradient and kernel gradient; one dense conv per fold under vmap). Needs the ``[onednn]`` extra
-  and a C++ compiler; the library is built on first use. On this CPU box 1.5-3x faster than the
-  others per conv at paper shapes and 1.6x at the quick preset's step (docs/models.md).
+  and a C++ compiler; the library is built on first use. On the 2-core CPU box, per conv at paper
+  shapes, 1.4x (forward) to 2.3x (forward + gradients) faster than ``lax_dw`` and 5x faster than
+  ``im2col`` for the strided ones; the quick preset's step 1.56x (docs/models.md).
 - ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available; otherwise
   ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
   input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
