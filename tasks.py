@@ -3,6 +3,7 @@
 
     python3 tasks.py demo     # install, then the main job: quick LOSO on synthetic HHCD, Table 2
     python3 tasks.py test     # install with the test extras (Keras/keras-tcn parity, Ray), run pytest
+                              # (every task also tries the optional [onednn] extra: fast CPU convolutions)
     python3 tasks.py bench    # install, run the CI-size benchmark suite (writes benchmarks/report.md)
 """
 from __future__ import annotations
@@ -16,7 +17,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
 VENV = Path(os.environ.get("SONNET_JAX_VENV", ROOT / ".venv"))
-EXTRAS = {"demo": "[onednn]", "test": "[test,keras,ray,onednn]", "bench": "[test,keras,onednn]"}
+EXTRAS = {"demo": "", "test": "[test,keras,ray]", "bench": "[test,keras]"}
+# Installed after the task's extras, in its own pip call: oneDNN only speeds the convolutions up
+# (docs/models.md), so an index without the wheels leaves a working install on XLA's own convs.
+OPTIONAL = "[onednn]"
 
 
 def _bin(name: str) -> Path:
@@ -36,6 +40,9 @@ def install(extras: str) -> None:
     py = str(_bin("python"))
     subprocess.check_call([py, "-m", "pip", "install", "-q", "--upgrade", "pip"])
     subprocess.check_call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{extras}"])
+    if subprocess.call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{OPTIONAL}"]) != 0:
+        print(f"[tasks] could not install the optional {OPTIONAL} extra: convolutions run on XLA's own "
+              "kernels (slower on CPU; `sonnet-jax env` shows what is used)", flush=True)
     stamp.write_text(digest)
 
 
