@@ -61,11 +61,14 @@ def hugepage_env(environ=None, thp: str | None = None, glibc_ok: bool | None = N
 def reexec_with_hugepages(module: str, argv: list[str]) -> None:
     """Replace this process by ``python -m module argv...`` with the tunable set (returns if not applicable)."""
     env = hugepage_env()
-    if env is None:
+    if env is None or not sys.executable:
         return
     sys.stdout.flush()
     sys.stderr.flush()
-    os.execve(sys.executable, [sys.executable, "-m", module, *argv], env)
+    try:
+        os.execve(sys.executable, [sys.executable, "-m", module, *argv], env)
+    except OSError:  # cannot re-execute (odd embedding): run on without huge pages
+        return
 
 
 def describe() -> str:
