@@ -66,6 +66,10 @@ std::shared_ptr<Cached<P>> cached(const Key& key, Make&& make) {
 struct Geometry {
   int64_t groups = 1, n, h, w, cin, kh, kw, cout, ho, wo;
   memory::dims strides, pad_l, pad_r, dil;
+  // elements of one group's x, kernel and y
+  int64_t x_size() const { return n * h * w * cin; }
+  int64_t k_size() const { return kh * kw * cin * cout; }
+  int64_t y_size() const { return n * ho * wo * cout; }
   Key key(int64_t op, int64_t bf16) const {
     return {op, bf16, n, h, w, cin, kh, kw, cout, ho, wo, strides[0], strides[1], pad_l[0], pad_l[1],
             pad_r[0], pad_r[1], dil[0], dil[1]};
@@ -102,17 +106,27 @@ ffi::Error geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ff
   return ffi::Error::Success();
 }
 
+// x, y: the compute type (f32 or bf16) in NHWC; x32, y32, k_user: the fp32 buffers XLA hands over.
 struct Descs {
-  memory::desc x, k_user, k_any, y;
+  memory::desc x, y, k_any, x32, y32, k_user;
 };
 
 Descs descs(const Geometry& g, dt d) {
   Descs s;
   s.x = memory::desc({g.n, g.cin, g.h, g.w}, d, tag::nhwc);
   s.y = memory::desc({g.n, g.cout, g.ho, g.wo}, d, tag::nhwc);
-  s.k_user = memory::desc({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::hwio);
   s.k_any = memory::desc({g.cout, g.cin, g.kh, g.kw}, d, tag::any);
+  s.x32 = memory::desc({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
+  s.y32 = memory::desc({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc);
+  s.k_user = memory::desc({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::hwio);
   return s;
+}
+
+// The forward descriptor the backward primitives take as a hint.
+dnnl::convolution_forward::primitive_desc fwd_hint(const Geometry& g, const Descs& s) {
+  return dnnl::convolution_forward::primitive_desc(cpu_engine(), dnnl::prop_kind::forward_training,
+                                                   dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y, g.strides,
+                                                   g.dil, g.pad_l, g.pad_r);
 }
 
 // f32 user buffer -> memory of descriptor `want` (a reorder when layout or type differ).
@@ -145,20 +159,19 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
       return e;
     if (x.element_count() == 0 || y->element_count() == 0) return ffi::Error::Success();
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
-    memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
     auto c = cached<dnnl::convolution_forward>(g.key(0, bf16), [&] {
       return dnnl::convolution_forward::primitive_desc(cpu_engine(), dnnl::prop_kind::forward_training,
-                                                       dnnl::algorithm::convolution_direct, s.x, s.k_any, y32,
+                                                       dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y32,
                                                        g.strides, g.dil, g.pad_l, g.pad_r, user_scratchpad());
     });
     auto& pd = c->pd;
     dnnl::stream st(cpu_engine());
     memory scratch(pd.scratchpad_desc(), cpu_engine());
-    const int64_t xs = g.n * g.h * g.w * g.cin, ks = g.kh * g.kw * g.cin * g.cout, ys = g.n * g.ho * g.wo * g.cout;
+    const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
     for (int64_t i = 0; i < g.groups; ++i) {
-      memory X = as(st, x32, x.typed_data() + i * xs, pd.src_desc());
+      memory X = as(st, s.x32, x.typed_data() + i * xs, pd.src_desc());
       memory K = as(st, s.k_user, k.typed_data() + i * ks, pd.weights_desc());
-      memory Y(y32, cpu_engine(), y->typed_data() + i * ys);
+      memory Y(s.y32, cpu_engine(), y->typed_data() + i * ys);
       c->prim.execute(st, {{DNNL_ARG_SRC, X}, {DNNL_ARG_WEIGHTS, K}, {DNNL_ARG_DST, Y}, {DNNL_ARG_SCRATCHPAD, scratch}});
     }
     st.wait();
@@ -181,23 +194,20 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
       return ffi::Error::Success();
     }
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
-    memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
     auto c = cached<dnnl::convolution_backward_data>(g.key(1, bf16), [&] {
-      auto hint = dnnl::convolution_forward::primitive_desc(
-          cpu_engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y,
-          g.strides, g.dil, g.pad_l, g.pad_r);
-      return dnnl::convolution_backward_data::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, x32,
-                                                             s.k_any, s.y, g.strides, g.dil, g.pad_l, g.pad_r, hint,
+      return dnnl::convolution_backward_data::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x32,
+                                                             s.k_any, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
+                                                             fwd_hint(g, s),
                                                              user_scratchpad());
     });
     auto& pd = c->pd;
     dnnl::stream st(cpu_engine());
     memory scratch(pd.scratchpad_desc(), cpu_engine());
-    const int64_t xs = g.n * g.h * g.w * g.cin, ks = g.kh * g.kw * g.cin * g.cout, ys = g.n * g.ho * g.wo * g.cout;
+    const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
     for (int64_t i = 0; i < g.groups; ++i) {
-      memory G = as(st, y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
+      memory G = as(st, s.y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
       memory K = as(st, s.k_user, k.typed_data() + i * ks, pd.weights_desc());
-      memory DX(x32, cpu_engine(), dx->typed_data() + i * xs);
+      memory DX(s.x32, cpu_engine(), dx->typed_data() + i * xs);
       c->prim.execute(st, {{DNNL_ARG_DIFF_DST, G}, {DNNL_ARG_WEIGHTS, K}, {DNNL_ARG_DIFF_SRC, DX},
                            {DNNL_ARG_SCRATCHPAD, scratch}});
     }
@@ -221,25 +231,21 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       return ffi::Error::Success();
     }
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
-    memory::desc y32({g.n, g.cout, g.ho, g.wo}, dt::f32, tag::nhwc), x32({g.n, g.cin, g.h, g.w}, dt::f32, tag::nhwc);
     memory::desc k_any32({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::any);
     auto c = cached<dnnl::convolution_backward_weights>(g.key(2, bf16), [&] {
-      auto hint = dnnl::convolution_forward::primitive_desc(
-          cpu_engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, s.x, s.k_any, s.y,
-          g.strides, g.dil, g.pad_l, g.pad_r);
       return dnnl::convolution_backward_weights::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x,
                                                                 k_any32, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
-                                                                hint, user_scratchpad());
+                                                                fwd_hint(g, s), user_scratchpad());
     });
     auto& pd = c->pd;
     dnnl::stream st(cpu_engine());
     memory scratch(pd.scratchpad_desc(), cpu_engine());
     const bool direct = pd.diff_weights_desc() == s.k_user;
     memory DKb = direct ? memory() : memory(pd.diff_weights_desc(), cpu_engine());
-    const int64_t xs = g.n * g.h * g.w * g.cin, ks = g.kh * g.kw * g.cin * g.cout, ys = g.n * g.ho * g.wo * g.cout;
+    const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
     for (int64_t i = 0; i < g.groups; ++i) {
-      memory X = as(st, x32, x.typed_data() + i * xs, pd.src_desc());
-      memory G = as(st, y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
+      memory X = as(st, s.x32, x.typed_data() + i * xs, pd.src_desc());
+      memory G = as(st, s.y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
       memory DK(s.k_user, cpu_engine(), dk->typed_data() + i * ks);
       c->prim.execute(st, {{DNNL_ARG_SRC, X}, {DNNL_ARG_DIFF_DST, G}, {DNNL_ARG_DIFF_WEIGHTS, direct ? DK : DKb},
                            {DNNL_ARG_SCRATCHPAD, scratch}});
