@@ -107,14 +107,22 @@ def available_gb() -> float:
     return float("inf")
 
 
-def lax_gflop(step_fn, cfg, *args) -> float:
+_LAX_GFLOP: dict = {}
+
+
+def lax_gflop(shape_key, step_fn, cfg, *args) -> float:
     """GFLOP of the same step with conv_impl="lax": what every impl computes. XLA cannot count a
     custom call's work (oneDNN) and counts a lax.scan body once (lax_dw's blocked kernel gradient),
-    so GFLOP/s for every row use this count. step_fn(cfg) -> the function to lower."""
+    so GFLOP/s for every row use this count. step_fn(cfg) -> the function to lower; shape_key
+    (model, spec, B, folds) with the reference cfg keys the count, so every impl of a setting
+    shares one compile."""
     if cfg.conv_impl == "lax":
         return float("nan")
     ref = replace(cfg, conv_impl="lax", conv_precision="float32")
-    return _flops(jax.jit(step_fn(ref)).lower(*args).compile()) / 1e9
+    key = (shape_key, ref)
+    if key not in _LAX_GFLOP:
+        _LAX_GFLOP[key] = _flops(jax.jit(step_fn(ref)).lower(*args).compile()) / 1e9
+    return _LAX_GFLOP[key]
 
 
 def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
@@ -142,8 +150,8 @@ def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
     info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": _flops(compiled) / 1e9,
             "mem_gb": _mem_gb(compiled), "n_windows": B * (folds or 1)}
     wrap = jax.vmap if folds else (lambda f: f)
-    info["gflop_lax"] = lax_gflop(lambda c: wrap(make_step(model, c, spec)[1]), cfg, v["params"], v["batch_stats"],
-                                  opt_state, batch, y, rngs)
+    info["gflop_lax"] = lax_gflop((name, spec, B, folds), lambda c: wrap(make_step(model, c, spec)[1]), cfg,
+                                  v["params"], v["batch_stats"], opt_state, batch, y, rngs)
     avail = available_gb()
     if info["mem_gb"] > 0.9 * avail:
         return None, {**info, "error": f"skipped: XLA needs {info['mem_gb']:.1f} GB, {avail:.1f} GB available"}
@@ -174,7 +182,8 @@ def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0):
     compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rngs[0]).compile()
     info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": folds * _flops(compiled) / 1e9,
             "n_windows": B * folds}
-    info["gflop_lax"] = folds * lax_gflop(lambda c: make_step(model, c, spec)[1], cfg, *states[0], *batches[0], rngs[0])
+    info["gflop_lax"] = folds * lax_gflop((name, spec, B, None), lambda c: make_step(model, c, spec)[1], cfg,
+                                          *states[0], *batches[0], rngs[0])
 
     def run():
         losses = []
@@ -192,15 +201,6 @@ def _summary(times, info, loss) -> dict:
     dt = float(np.median(times))
     return {**info, "s_per_step": dt, "windows_per_s": info["n_windows"] / dt, "gflops": info["gflop_per_step"] / dt,
             "loss_finite": bool(np.all(np.isfinite(np.asarray(loss))))}
-
-
-def bench_jax_step(name, cfg, spec, B, steps, folds=None, seed=0):
-    """Time `steps` compiled training steps (after AOT compile + one untimed step)."""
-    run, info = prepare_jax_step(name, cfg, spec, B, folds, seed)
-    if run is None:
-        return info
-    times, loss = interleaved({"step": run}, steps)["step"]
-    return _summary(times, info, loss)
 
 
 def interleaved(runners: dict, rounds: int) -> dict:
