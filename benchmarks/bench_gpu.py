@@ -81,7 +81,7 @@ def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, dead
     import jax.numpy as jnp
     from sonnet_jax.models.registry import get_model
     from sonnet_jax.train.config import train_preset
-    from sonnet_jax.train.loso import Engine
+    from sonnet_jax.train.engine import Engine
 
     tmap = jax.tree_util.tree_map
     prec = PRECISIONS[precision][0]

@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cache")
     ap.add_argument("--json", help="also write the figures here")
     a = ap.parse_args(argv)
-    from sonnet_jax.train.run import run_loso, run_loso_grid
+    from sonnet_jax.train.runners import run_loso, run_loso_grid
 
     cache = Path(a.cache) if a.cache else default_cache(a.preset)
     grid = [{"gamma": int(g), "lr": float(lr)} for g in a.gammas.split(",") for lr in a.lrs.split(",")]

@@ -119,7 +119,7 @@ def auto_driver() -> str:
     from types import SimpleNamespace
 
     from sonnet_jax.train.config import TrainConfig
-    from sonnet_jax.train.loso import Engine
+    from sonnet_jax.train.engine import Engine
     return Engine.epoch_driver.fget(SimpleNamespace(tcfg=TrainConfig()))
 
 
@@ -246,8 +246,8 @@ def _conv_auto() -> str:
     try:
         import jax
 
-        from sonnet_jax.models import onednn
-        from sonnet_jax.models.conv import WIDE_CHANNELS, resolve_impl
+        from sonnet_jax.ops import onednn
+        from sonnet_jax.ops.conv import WIDE_CHANNELS, resolve_impl
         if resolve_impl("auto") == "onednn":
             return f"onednn (oneDNN {onednn.version()}) for every conv"
         why = f" (oneDNN unavailable: {onednn.unavailable_reason()})" if jax.default_backend() == "cpu" else ""
@@ -302,7 +302,7 @@ def _xla_miscounts(mcfg, params) -> bool:
     counts too: at worst one extra compile of the lax program for the recount."""
     import jax
 
-    from sonnet_jax.models.conv import resolve_impl
+    from sonnet_jax.ops.conv import resolve_impl
     kernels = [leaf for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]
                if getattr(path[-1], "key", None) == "kernel" and getattr(leaf, "ndim", 0) == 4]
     return any(resolve_impl(mcfg.conv_impl, k.shape) in ("lax_dw", "onednn") for k in kernels)
@@ -311,7 +311,7 @@ def _xla_miscounts(mcfg, params) -> bool:
 def make_engine(case: Case, data: _Data, conv_impl: str | None = None):
     from sonnet_jax.models.registry import get_model, model_preset
     from sonnet_jax.train.config import train_preset
-    from sonnet_jax.train.loso import Engine, uses_scaling
+    from sonnet_jax.train.engine import Engine, uses_scaling
 
     preset = SHAPES[case.shapes]["preset"]
     mcfg = model_preset(case.model, preset, **({"conv_impl": conv_impl} if conv_impl else {}))

@@ -20,8 +20,8 @@ def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.session import read_meta
     from sonnet_jax.data.windows import build_windows
-    from sonnet_jax.report import report_runs
-    from sonnet_jax.train.run import run_loso
+    from sonnet_jax.eval.report import report_runs
+    from sonnet_jax.train.runners import run_loso
 
     t0 = time.perf_counter()
     dp = DATA_PRESETS[preset]

@@ -75,7 +75,7 @@ def describe() -> str:
     """What this process runs on and with: for bug reports and benchmark notes (``sonnet-jax env``)."""
     import jax
 
-    from sonnet_jax.models import conv, onednn
+    from sonnet_jax.ops import conv, onednn
 
     lines = [f"python {sys.version.split()[0]} ({sys.executable})", f"platform {platform.platform()}",
              f"cpus {os.cpu_count()}", f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}"]

@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax import metrics as M
+from sonnet_jax.eval import metrics as M
 from sonnet_jax.data.session import DataError
 from sonnet_jax.models import baselines as B
 

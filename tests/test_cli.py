@@ -8,7 +8,7 @@ import pytest
 
 from sonnet_jax.cli import main
 from sonnet_jax.data.labels import read_label_table
-from sonnet_jax.metrics import METRIC_NAMES
+from sonnet_jax.eval.metrics import METRIC_NAMES
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import pytest
 
 from sonnet_jax.data.synth import SynthConfig, write_synth
 from sonnet_jax.data.windows import build_windows, clean_features, load_windows
-from sonnet_jax.export import export_bundle
+from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES, get_model, model_preset
 from sonnet_jax.runtime import (BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle,
                                 read_safetensors)
@@ -20,8 +20,9 @@ from sonnet_jax.runtime.bundle import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec
 from sonnet_jax.train.config import train_preset
 from sonnet_jax.train.folds import FoldPlan
-from sonnet_jax.train.loso import FoldResult, fit_minmax, uses_scaling
-from sonnet_jax.train.run import RunDir, _jsonable, load_fold_checkpoint
+from sonnet_jax.train.scheduler import FoldResult
+from sonnet_jax.train.engine import fit_minmax, uses_scaling
+from sonnet_jax.train.rundir import RunDir, _jsonable, load_fold_checkpoint
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -86,7 +87,7 @@ def _batch_moments(m, params, batch, cfg, spec):
 
     Train mode normalises with the batch's moments whatever the running statistics are; one pass
     from mean 0 / var 1 gives new = 0.99 * old + 0.01 * moments, solved here for the moments."""
-    from sonnet_jax.models.conv import BN_MOMENTUM as mom
+    from sonnet_jax.models.layers import BN_MOMENTUM as mom
     init = {k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}
             for k, p in params.items() if k.startswith("bn_")}
     fn = jax.jit(lambda b: m.apply({"params": params, "batch_stats": init}, b, cfg=cfg, spec=spec, train=True,
@@ -297,7 +298,7 @@ def test_clean_frames_equals_clean_features():
 
 def test_replay_tiny_session(bundle_couplet, tiny_data, tmp_path):
     from sonnet_jax.data.session import load_events
-    from sonnet_jax.replay import POLICIES, format_summary, replay
+    from sonnet_jax.deploy.replay import POLICIES, format_summary, replay
 
     out, _ = bundle_couplet
     sess, _ = tiny_data
@@ -339,7 +340,7 @@ def test_replay_tiny_session(bundle_couplet, tiny_data, tmp_path):
 
 
 def test_score_feeds_by_hand():
-    from sonnet_jax.replay import score_feeds
+    from sonnet_jax.deploy.replay import score_feeds
     bites = [10.0, 30.0, 60.0]
     m = score_feeds([9.0, 20.0, 33.5, 70.0], bites, 2.0, 0.0, 80.0)
     assert m["n_bites"] == 3 and m["n_feeds"] == 4
@@ -354,7 +355,7 @@ def test_score_feeds_by_hand():
 
 def test_replay_other_frame_rate_and_no_speaking(bundle_couplet, sessions_dir, tmp_path):
     """A hand-made sessions dir at 10 fps (resampled to the bundle's 5 fps); session 03 has no speaking."""
-    from sonnet_jax.replay import replay, summary_json
+    from sonnet_jax.deploy.replay import replay, summary_json
     out, _ = bundle_couplet
     root, _, _ = sessions_dir
     s = replay(out, root, ["01", "03"], tolerance_s=1.5)

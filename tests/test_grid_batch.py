@@ -12,8 +12,9 @@ from sonnet_jax.models.registry import get_model, model_preset
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.config import train_preset
 from sonnet_jax.train.folds import plan_folds
-from sonnet_jax.train.loso import (TASK_STRIDE, Engine, evaluate_folds, fold_bite_rows, train_folds,
-                                   unfold_bite_rows)
+from sonnet_jax.train.scheduler import TASK_STRIDE, evaluate_folds, train_folds
+from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.folded_gamma import fold_bite_rows, unfold_bite_rows
 
 GRID = [{"gamma": 1, "lr": 3e-3}, {"gamma": 6, "lr": 1e-3}, {"gamma": 6, "lr": 3e-3}]
 
@@ -129,7 +130,7 @@ def sweep_cache(tmp_path_factory):
 def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkeypatch):
     import pandas as pd
     from sonnet_jax import sweep as S
-    import sonnet_jax.train.run as run_mod
+    import sonnet_jax.train.runners as run_mod
 
     calls = {"grid": 0, "loso": 0}
     real_grid, real_loso = run_mod.run_loso_grid, run_mod.run_loso

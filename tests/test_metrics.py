@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import accuracy_score, f1_score, matthews_corrcoef, precision_score, recall_score
 
-from sonnet_jax import metrics as M
+from sonnet_jax.eval import metrics as M
 
 
 def sk(y, p):

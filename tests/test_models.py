@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sonnet_jax.models import conv as C
+from sonnet_jax.ops import conv as C
+from sonnet_jax.models import layers as L
 from sonnet_jax.models import sonnet, tcn
 from sonnet_jax.models.registry import (MODEL_NAMES, ModelConfig, describe_models, get_model, model_preset,
                                         param_count)
@@ -78,7 +79,7 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(not C.onednn.available(), reason="oneDNN conv unavailable"))
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "shift", "banded", ONEDNN])
+@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", ONEDNN])
 def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
@@ -98,7 +99,7 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
 
-@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", "banded", ONEDNN])
+@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", ONEDNN])
 def test_conv_impls_under_vmap_of_grad(impl):
     """Per-fold weights: vmap(grad) and grad(vmap) both equal a per-fold loop of lax grads."""
     xs = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7, 9, 3))
@@ -136,15 +137,15 @@ def test_conv_errors():
 
 def test_maxpool_and_batchnorm_match_definitions():
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 3))
-    y = C.maxpool2d(x, 2)
+    y = L.maxpool2d(x, 2)
     assert y.shape == (2, 2, 3, 3)
     np.testing.assert_allclose(y[1, 1, 2, 0], jnp.max(x[1, 2:4, 4:6, 0]))
-    p, s = C.bn_init(3)
-    out, new = C.batchnorm(p, s, x, train=True)
+    p, s = L.bn_init(3)
+    out, new = L.batchnorm(p, s, x, train=True)
     np.testing.assert_allclose(out.mean((0, 1, 2)), 0, atol=1e-5)
     np.testing.assert_allclose(new["mean"], 0.01 * x.mean((0, 1, 2)), rtol=1e-5)
     np.testing.assert_allclose(new["var"], 0.99 + 0.01 * x.var((0, 1, 2)), rtol=1e-5)
-    out_e, same = C.batchnorm(p, s, x, train=False)
+    out_e, same = L.batchnorm(p, s, x, train=False)
     np.testing.assert_allclose(out_e, x / np.sqrt(1 + 1e-3), rtol=1e-5)
     assert same is s
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sonnet_jax.models import conv, onednn
+from sonnet_jax.ops import conv, onednn
 
 needs_onednn = pytest.mark.skipif(not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}")
 

@@ -24,7 +24,7 @@ def env(tmp_path_factory):
     """A tiny synthetic sessions dir, its cache, and a Couplet-SoNNET bundle (exported with JAX here)."""
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
-    from sonnet_jax.export import export_bundle
+    from sonnet_jax.deploy.export import export_bundle
     from tests.test_export import make_run
 
     root = tmp_path_factory.mktemp("rt")
@@ -225,7 +225,7 @@ def test_stream_errors(env, tmp_path):
 
 
 def test_stream_accepts_full_frames_for_a_reduced_bundle(env):
-    from sonnet_jax.export import export_bundle
+    from sonnet_jax.deploy.export import export_bundle
     from tests.test_export import make_run
     out = export_bundle(make_run(env["root"] / "run-ns", env["cache"], "couplet-tcn", drop=("speaking",)),
                         env["root"] / "bundle-ns")

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -19,7 +18,8 @@ import pandas as pd
 import pytest
 
 from sonnet_jax import sweep as S
-from sonnet_jax import sweep_report as R
+from sonnet_jax.sweep import report as R
+from sonnet_jax.sweep import runners
 from sonnet_jax.data.windows import build_windows
 from tests.conftest import make_sessions
 
@@ -206,7 +206,7 @@ def test_sweep_runs_table_and_resume(cache, tmp_path, monkeypatch):
     # kill simulation: one point lost its summary; a restart runs exactly that point
     victim = res["points"][2]
     (out / "points" / victim.name / "summary.json").unlink()
-    import sonnet_jax.train.run as run_mod
+    import sonnet_jax.train.runners as run_mod
     calls = []
     real = run_mod.run_loso
 
@@ -232,16 +232,21 @@ def test_locks_busy_and_stale(cache, tmp_path):
     pts = S.expand_grid_from_disk(out)
     svm = S.expand_grid(cfg, json.loads((out / "sweep.json").read_text())["data_key"])[1]
     lock = out / "points" / f"{svm.name}.lock"
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    # a live holder: another process holds the point's lock
+    hold = (f"import sys, time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(lock)!r}); "
+            "assert l.try_acquire(); print('held', flush=True); time.sleep(60)")
+    holder = subprocess.Popen([sys.executable, "-c", hold], stdout=subprocess.PIPE, cwd=ROOT,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
-        lock.write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname(), "time": 0}))
+        assert holder.stdout.readline().strip() == b"held"
         res = S.run_sweep(cfg, out, quiet=True, wait_busy=False)
         assert res["busy"] == [svm.name] and res["ran"] == []          # a live holder: left alone
         assert not S.is_done(out, svm)
     finally:
         holder.kill()
         holder.wait()
-    # the holder died: its lock is stale and broken
+    # the holder died (kill -9): its lock file is left behind, and nobody holds it any more
+    assert lock.exists()
     res = S.run_sweep(cfg, out, quiet=True, wait_busy=False)
     assert res["ran"] == [svm.name] and not lock.exists()
     assert len(pts) == 1 and S.read_results(out)["point"].nunique() == 2
@@ -394,7 +399,7 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
     fault.mkdir()
     for name in local["ran"][1:]:                  # a point crashes its worker unless its marker exists:
         (fault / f"{name}.crashed").write_text("")  # only the first point's first attempt crashes
-    monkeypatch.setenv(S.FAULT_ENV, str(fault))
+    monkeypatch.setenv(runners.FAULT_ENV, str(fault))
     res = S.run_sweep(_cfg(cache), tmp_path / "ray", backend="ray", num_cpus=2, quiet=True)
     assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"])
     assert (fault / f"{local['ran'][0]}.crashed").read_text().isdigit()   # it crashed (pid) and was retried

@@ -7,7 +7,8 @@ from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.config import train_preset
 from sonnet_jax.train.folds import epoch_batches, plan_folds
-from sonnet_jax.train.loso import Engine, evaluate_folds, fit_minmax, train_folds
+from sonnet_jax.train.engine import Engine, fit_minmax
+from sonnet_jax.train.scheduler import evaluate_folds, train_folds
 from tests.toy_model import Toy
 
 
@@ -98,8 +99,8 @@ class Killed(Exception):
 
 
 def test_killed_run_resumes_to_same_result(windows, tmp_path):
-    from sonnet_jax.train.loso import Progress
-    from sonnet_jax.train.run import RunDir
+    from sonnet_jax.train.scheduler import Progress
+    from sonnet_jax.train.rundir import RunDir
 
     w, spec = windows
     tcfg = train_preset("tiny", max_epochs=4, patience=2, batch_size=8)
@@ -202,7 +203,7 @@ def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
 def test_balanced_class_weight_weights_the_loss(windows):
     """class_weight="balanced": per-fold (0.5/(1-p), 0.5/p) from the training labels; the step's loss
     is the weighted BCE; "none" keeps weight 1; validation loss weighted the same way."""
-    from sonnet_jax.train.loso import _bce
+    from sonnet_jax.train.scheduler import _bce
 
     w, spec = windows
     y = np.asarray(w.label)

@@ -34,7 +34,7 @@ from sklearn.linear_model import SGDClassifier
 from sklearn.model_selection import StratifiedShuffleSplit
 from sklearn.preprocessing import StandardScaler
 
-from sonnet_jax import metrics as M
+from sonnet_jax.eval import metrics as M
 from sonnet_jax.data.session import DataError
 
 MEMORY_BYTES = 4 << 30   # scaled training matrix larger than this -> out-of-core partial_fit

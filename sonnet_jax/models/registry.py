@@ -45,7 +45,7 @@ class ModelConfig:
     tcn_filters: int = 50
     tcn_kernel: int = 7
     tcn_dilations: tuple = (1, 2, 4, 8)
-    conv_impl: str = "auto"   # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "shift" | "banded" | "onednn" (conv.py)
+    conv_impl: str = "auto"   # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "onednn" (ops/conv.py)
     # "float32" (the paper's), or "bfloat16": conv operands rounded to bfloat16, fp32 accumulation,
     # everything else fp32 (oneDNN on CPU only; docs/models.md)
     conv_precision: str = "float32"

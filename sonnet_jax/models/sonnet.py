@@ -15,7 +15,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .conv import batchnorm, bn_init, conv2d, conv_init, dense, dense_init, dropout, maxpool2d, out_size
+from sonnet_jax.ops.conv import conv2d, out_size
+
+from .layers import batchnorm, bn_init, conv_init, dense, dense_init, dropout, maxpool2d
 
 
 def filters(w: float) -> tuple[int, int, int]:

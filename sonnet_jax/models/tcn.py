@@ -20,7 +20,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .conv import conv2d, conv_init, dense, dense_init, dropout
+from sonnet_jax.ops.conv import conv2d
+
+from .layers import conv_init, dense, dense_init, dropout
 
 
 def _in_width(spec, triplet: bool) -> int:

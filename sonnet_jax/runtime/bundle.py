@@ -1,4 +1,4 @@
-"""Deployment bundles: reading (and verifying) what ``sonnet_jax.export`` writes. NumPy only.
+"""Deployment bundles: reading (and verifying) what ``sonnet_jax.deploy.export`` writes. NumPy only.
 
 A bundle is a directory::
 

@@ -1,4 +1,4 @@
-"""NumPy layers with the JAX models' semantics (sonnet_jax/models/conv.py): NHWC, HWIO, Keras padding.
+"""NumPy layers with the JAX models' semantics (sonnet_jax/ops/conv.py): NHWC, HWIO, Keras padding.
 
 Everything here is plain numpy (no JAX): the robot-side runtime runs on it.
 """

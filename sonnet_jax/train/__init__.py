@@ -1,1 +1,1 @@
-"""The batched-fold LOSO trainer (see sonnet_jax.train.loso)."""
+"""The batched-fold LOSO trainer : engine (compiled step), scheduler (slots), rundir (disk), runners (commands)."""

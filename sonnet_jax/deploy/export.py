@@ -26,7 +26,7 @@ from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec
 DECISION_THRESHOLD = 0.5
 TSLB_FACTOR = 1.0 / 5.0      # the robot feeds 5x slower than a person eats (paper, user study)
 SAMPLE_EVERY_S = 3.0
-SCALER_EPS = 1e-6            # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.loso.Engine._inputs
+SCALER_EPS = 1e-6            # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.engine.Engine._inputs
 
 
 def _version() -> str:
@@ -63,8 +63,8 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
     from sonnet_jax.models import sonnet as sonnet_mod
     from sonnet_jax.models.registry import ModelConfig, get_model
     from sonnet_jax.train.config import TrainConfig
-    from sonnet_jax.train.loso import uses_scaling
-    from sonnet_jax.train.run import load_fold_checkpoint
+    from sonnet_jax.train.engine import uses_scaling
+    from sonnet_jax.train.rundir import load_fold_checkpoint
 
     run, out = Path(run_dir), Path(out_dir)
     cpath = run / "config.json"

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sonnet_jax.metrics import METRIC_NAMES
+from sonnet_jax.eval.metrics import METRIC_NAMES
 
 PAPER_NAMES = {"always-feed": "Always Feed", "svm": "Linear SVM (SGD)", "triplet-tcn": "Triplet-TCN",
                "triplet-sonnet": "Triplet-SoNNET", "couplet-tcn": "Couplet-TCN", "couplet-sonnet": "Couplet-SoNNET"}

@@ -22,15 +22,6 @@ Implementations (``impl``):
   matmul with the ``(kh*kw*Cin, Cout)`` kernel.  The patches are recomputed in the backward pass
   (``jax.checkpoint``) instead of being kept for it: at paper size one layer's patches are
   ~4.6 GB.
-- ``"shift"``: kh*kw shifted matmuls ``x[i::s, j::s] @ K[i, j]`` accumulated (no patch matrix at
-  all; smaller inner dimension per matmul), also rematerialised in the backward pass.
-- ``"banded"``: the W axis and the channels fold into one matrix axis: each kernel row i becomes a
-  banded ``(Wp*Cin, Wo*Cout)`` matrix (the taps on the diagonals that stride and dilation select)
-  and the conv is kh matmuls ``x[:, i::s].reshape(B, Ho, Wp*Cin) @ T_i``: Wp/kw times the
-  multiplications, but as matmuls with many output columns instead of 1-8. Measured at the quick
-  SoNNET step (15 x 33 maps, 4 channels, 29 folds vmapped): 907 windows/s vs im2col 869; TCN:
-  slower than im2col (6,120 vs 7,354). Not chosen by "auto"; only for narrow maps (at paper
-  shapes the band is 11,200 x 11,072 per tap).
 - ``"lax_dw"``: ``lax_loop`` (XLA's dense conv forward and input gradient, one dense conv per fold
   under vmap) with the kernel gradient of stride-1 convs computed as cache-sized patch matmuls
   (:func:`_kernel_grad_blocked`) instead of XLA CPU's backward-filter convolution, which runs at
@@ -57,12 +48,11 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from . import onednn
 
-IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "shift", "banded", "onednn")
+IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn")
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): im2col is fastest
 # for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
 # wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
@@ -171,44 +161,6 @@ def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
     else:
         cols = jnp.concatenate([_tap(xp, i * dh, j * dw, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1)
     return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
-
-
-@partial(jax.checkpoint, static_argnums=(2, 3, 4))
-def _conv_shift(x, kernel, stride, padding, dilation=(1, 1)):
-    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
-    dh, dw = dilation
-    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
-    y = None
-    for i in range(kh):
-        for j in range(kw):
-            t = _mm(_tap(xp, i * dh, j * dw, sh, sw, ho, wo), kernel[i, j])
-            y = t if y is None else y + t
-    return y
-
-
-def _band(kw: int, wp: int, wo: int, sw: int, dw: int) -> np.ndarray:
-    """S[j, a, b] = 1 where input column a feeds output column b through kernel column j."""
-    S = np.zeros((kw, wp, wo), np.float32)
-    for j in range(kw):
-        S[j, np.arange(wo) * sw + j * dw, np.arange(wo)] = 1.0
-    return S
-
-
-def _conv_banded(x, kernel, stride, padding, dilation=(1, 1)):
-    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
-    dh, dw = dilation
-    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
-    B, hp, wp, cin = xp.shape
-    cout = kernel.shape[3]
-    # T[i, a*Cin + c, b*Cout + d] = K[i, j, c, d] where a = b*sw + j*dw
-    T = jnp.einsum("jab,ijcd->iacbd", jnp.asarray(_band(kw, wp, wo, sw, dw)), kernel).reshape(kh, wp * cin, wo * cout)
-    xr = xp.reshape(B, hp, wp * cin)
-    y = None
-    for i in range(kh):
-        rows = lax.slice(xr, (0, i * dh, 0), (B, i * dh + sh * (ho - 1) + 1, wp * cin), (1, sh, 1))
-        t = _mm(rows, T[i])
-        y = t if y is None else y + t
-    return y.reshape(B, ho, wo, cout)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -382,8 +334,8 @@ def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo), bf16)
 
 
-_IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "shift": _conv_shift, "lax_loop": _conv_lax_loop,
-            "lax_dw": _conv_lax_dw, "banded": _conv_banded, "onednn": _conv_onednn}
+_IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "lax_loop": _conv_lax_loop, "lax_dw": _conv_lax_dw,
+            "onednn": _conv_onednn}
 
 
 PRECISIONS = ("float32", "bfloat16")
@@ -393,7 +345,7 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "shift", "banded", "onednn"
+    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "onednn"
     ("auto" picks per backend and channel count: :func:`resolve_impl`). ``precision``: "float32",
     or "bfloat16" (mixed precision: operands rounded to bfloat16, fp32 accumulation and output;
     oneDNN only, where it runs on the CPU's AMX/AVX-512-BF16 units). Raises ValueError when the
@@ -423,78 +375,3 @@ def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
     kh, kw, cin, cout = kernel_shape
     ho, wo = out_size(x_shape[1], kh, sh, padding), out_size(x_shape[2], kw, sw, padding)
     return 2 * x_shape[0] * ho * wo * kh * kw * cin * cout
-
-
-# ---------------------------------------------------------------------------------------------
-# Small functional layers shared by the SoNNET and TCN models (Keras semantics).
-
-BN_MOMENTUM = 0.99  # Keras BatchNormalization defaults
-BN_EPS = 1e-3
-
-
-def he_normal(rng, shape):
-    """Keras he_normal: truncated normal, stddev sqrt(2 / fan_in), fan_in = prod(shape[:-1])."""
-    return jax.nn.initializers.he_normal(in_axis=-2, out_axis=-1)(rng, shape, jnp.float32)
-
-
-def glorot_uniform(rng, shape):
-    """Keras glorot_uniform (the Dense default)."""
-    return jax.nn.initializers.glorot_uniform(in_axis=-2, out_axis=-1)(rng, shape, jnp.float32)
-
-
-def conv_init(rng, kh, kw, cin, cout):
-    return {"kernel": he_normal(rng, (kh, kw, cin, cout)), "bias": jnp.zeros((cout,), jnp.float32)}
-
-
-def dense_init(rng, cin, cout, init=glorot_uniform):
-    return {"kernel": init(rng, (cin, cout)), "bias": jnp.zeros((cout,), jnp.float32)}
-
-
-def dense(p, x):
-    return x @ p["kernel"] + p["bias"]
-
-
-def bn_init(c):
-    params = {"scale": jnp.ones((c,), jnp.float32), "bias": jnp.zeros((c,), jnp.float32)}
-    stats = {"mean": jnp.zeros((c,), jnp.float32), "var": jnp.ones((c,), jnp.float32)}
-    return params, stats
-
-
-def batchnorm(p, s, x, train: bool, momentum: float = BN_MOMENTUM, eps: float = BN_EPS):
-    """Keras BatchNormalization over the last axis -> (y, new_stats).
-
-    train: normalise with the batch's (biased) moments and move the running averages;
-    eval: normalise with the running averages, stats returned unchanged.
-    """
-    if train:
-        axes = tuple(range(x.ndim - 1))
-        mean = jnp.mean(x, axes)
-        var = jnp.mean(jnp.square(x - mean), axes)
-        new = {"mean": s["mean"] * momentum + mean * (1.0 - momentum),
-               "var": s["var"] * momentum + var * (1.0 - momentum)}
-    else:
-        mean, var, new = s["mean"], s["var"], s
-    inv = lax.rsqrt(var + eps) * p["scale"]
-    return x * inv + (p["bias"] - mean * inv), new
-
-
-def maxpool2d(x, pool: int):
-    """Keras MaxPooling2D(pool) (strides = pool, 'valid') on NHWC via reshape (no select-and-scatter)."""
-    if pool == 1:
-        return x
-    b, h, w, c = x.shape
-    ho, wo = h // pool, w // pool
-    if ho <= 0 or wo <= 0:
-        raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
-    x = x[:, :ho * pool, :wo * pool, :].reshape(b, ho, pool, wo, pool, c)
-    return jnp.max(x, axis=(2, 4))
-
-
-def dropout(x, rate: float, rng, train: bool, noise_shape=None):
-    """Keras (inverted) dropout; ``noise_shape`` with 1s broadcasts the mask (SpatialDropout)."""
-    if not train or rate <= 0.0:
-        return x
-    if rng is None:
-        raise ValueError("dropout in training mode needs an rng key (apply(..., train=True, rng=key))")
-    keep = jax.random.bernoulli(rng, 1.0 - rate, noise_shape or x.shape)
-    return jnp.where(keep, x / (1.0 - rate), 0.0)

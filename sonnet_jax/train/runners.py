@@ -23,41 +23,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax import metrics as M
+from sonnet_jax.eval import metrics as M
 from sonnet_jax.data.windows import Windows, load_windows
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.config import TrainConfig, train_preset
 from sonnet_jax.train.folds import FoldPlan, plan_folds
+from sonnet_jax.train.rundir import RunDir, _versions, _write_csv, _write_json
+
 
 NEURAL = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
+
+
 BASELINES = ("svm", "always-feed")
+
+
 ALL_MODELS = NEURAL + BASELINES
-
-
-def _jsonable(o):
-    if dataclasses.is_dataclass(o):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(o).items()}
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    return o
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True))
-    os.replace(tmp, path)
-
-
-def _write_csv(path: Path, df: pd.DataFrame) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.to_csv(tmp, index=False, lineterminator="\n")
-    os.replace(tmp, path)
 
 
 def auto_fold_chunk(engine, plans: list[FoldPlan], tcfg: TrainConfig) -> int:
@@ -87,119 +67,6 @@ def auto_fold_chunk(engine, plans: list[FoldPlan], tcfg: TrainConfig) -> int:
             return k
         k = max(1, min(k // 2, int(k * budget / max(need, 1))))
     return 1
-
-
-class RunDir:
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.ckpt = self.path / "checkpoints"
-        self.state = self.path / "state"
-
-    def prepare(self, config: dict, overwrite: bool) -> bool:
-        """Returns True when resuming an earlier run of the same config."""
-        cfg_path = self.path / "config.json"
-        if cfg_path.exists():
-            old = json.loads(cfg_path.read_text())
-            same = {k: v for k, v in old.items() if k != "versions"} == {k: v for k, v in _jsonable(config).items() if k != "versions"}
-            if same and not overwrite:
-                return True
-            if not overwrite:
-                raise SystemExit(f"error: {self.path} holds a run of a different configuration; "
-                                 "pass --overwrite to replace it or choose another --out")
-            shutil.rmtree(self.path)
-        self.path.mkdir(parents=True, exist_ok=True)
-        _write_json(cfg_path, config)
-        return False
-
-    # finished folds --------------------------------------------------------------------
-    def save_fold(self, res) -> None:
-        import orbax.checkpoint as ocp
-        self.ckpt.mkdir(exist_ok=True)
-        name = f"fold-{res.plan.test_session}"
-        target = self.ckpt / name
-        tmp = self.ckpt / f".tmp-{name}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(target, ignore_errors=True)
-        ck = ocp.StandardCheckpointer()
-        ck.save(tmp.absolute(), {"variables": res.variables, "scaler": res.scaler})
-        ck.wait_until_finished()
-        os.replace(tmp, target)
-        _write_json(self.ckpt / f"{name}.json", {"fold_id": res.plan.fold_id, "best_epoch": res.best_epoch,
-                                                 "epochs_run": res.epochs_run, "best_val_loss": res.best_val_loss,
-                                                 "best_val_f1": res.best_val_f1, "curves": res.curves})
-
-    def load_done(self, plans: list[FoldPlan]) -> dict:
-        from sonnet_jax.train.loso import FoldResult
-        done = {}
-        for p in plans:
-            meta = self.ckpt / f"fold-{p.test_session}.json"
-            if meta.exists() and (self.ckpt / f"fold-{p.test_session}").exists():
-                m = json.loads(meta.read_text())
-                tree = load_fold_checkpoint(self.ckpt / f"fold-{p.test_session}")
-                done[p.fold_id] = FoldResult(p, m["best_epoch"], m["epochs_run"], m["best_val_loss"], m["best_val_f1"],
-                                             tree["variables"], tree["scaler"], m["curves"])
-        return done
-
-    # resume state ----------------------------------------------------------------------
-    def save_state(self, state: dict) -> None:
-        """Atomic: a new numbered folder, then the LATEST pointer, then old folders go."""
-        self.state.mkdir(exist_ok=True)
-        latest = self._latest()
-        seq = (int(latest.name[2:]) + 1) if latest else 0
-        target = self.state / f"s-{seq:06d}"
-        target.mkdir()
-        arrays = {}
-        for part in ("state", "best", "scaler"):
-            for i, leaf in enumerate(jax_leaves(state[part])):
-                arrays[f"{part}_{i:05d}"] = np.asarray(leaf)
-        np.savez(target / "arrays.npz", **arrays)
-        _write_json(target / "book.json", {k: state[k] for k in ("slots", "book", "pending", "curves")})
-        _write_json(self.state / "LATEST.json", {"name": target.name})
-        for old in self.state.glob("s-*"):
-            if old != target:
-                shutil.rmtree(old, ignore_errors=True)
-
-    def _latest(self) -> Path | None:
-        p = self.state / "LATEST.json"
-        if not p.exists():
-            return None
-        t = self.state / json.loads(p.read_text())["name"]
-        return t if (t / "book.json").exists() else None
-
-    def load_state(self) -> dict | None:
-        """The last saved state as flat leaves; train_folds rebuilds the trees from a fresh init."""
-        t = self._latest()
-        if t is None:
-            return None
-        with np.load(t / "arrays.npz") as z:
-            leaves = {part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
-                      for part in ("state", "best", "scaler")}
-        book = json.loads((t / "book.json").read_text())
-        return {**leaves, **book, "flat": True}
-
-
-def jax_leaves(tree):
-    import jax
-    return jax.tree_util.tree_leaves(tree)
-
-
-def load_fold_checkpoint(path: str | os.PathLike) -> dict:
-    """{"variables": {"params", "batch_stats"}, "scaler": {"lo", "hi"}} of one fold (numpy)."""
-    import orbax.checkpoint as ocp
-    tree = ocp.StandardCheckpointer().restore(Path(path).absolute())
-    tree["variables"].setdefault("batch_stats", {})
-    return tree
-
-
-def _versions() -> dict:
-    import importlib.metadata as md
-    out = {"python": sys.version.split()[0]}
-    for p in ("jax", "jaxlib", "flax", "optax", "numpy"):
-        try:
-            out[p] = md.version(p)
-        except md.PackageNotFoundError:
-            pass
-    return out
 
 
 @dataclasses.dataclass
@@ -288,7 +155,7 @@ def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[d
                   state_dir: str | os.PathLike, preset: str = "quick", quiet: bool = False,
                   overwrite: bool = False, **kw) -> list[dict]:
     """Several (gamma, lr) points of one neural model trained as ONE batched job: every (point, fold)
-    pair is a slot of the same compiled program (the folded-gamma engine, see train/loso.py). Each
+    pair is a slot of the same compiled program (the folded-gamma engine, see train/folded_gamma.py). Each
     point gets the run directory `run_loso` would write for it (same config.json, so either command
     resumes or skips the other's runs). ``grid``: [{"gamma": G or None, "lr": LR or None}, ...];
     ``kw``: the other `run_loso` keywords, shared by every point. ``state_dir`` holds the group's
@@ -321,7 +188,7 @@ def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[d
                                                                           b.tcfg.replace(lr=1.0)):
             raise ValueError("points of a batched grid may differ in gamma and lr only")
     hypers = [{"gamma": int(setups[i].mcfg.gamma), "lr": float(setups[i].tcfg.lr)} for i in todo]
-    from sonnet_jax.train.loso import TASK_STRIDE, Progress, evaluate_folds, train_folds
+    from sonnet_jax.train.scheduler import TASK_STRIDE, Progress, evaluate_folds, train_folds
 
     windows, spec, tcfg, plans = first.windows, first.spec, first.tcfg, first.plans
     engine = _make_engine(model, first.mcfg, spec, tcfg, windows, folded_bite=True)
@@ -391,7 +258,7 @@ def _run_baseline(model, windows: Windows, spec, plans, tcfg, gamma):
 
 def _make_engine(model, mcfg, spec, tcfg, windows, *, folded_bite: bool = False):
     from sonnet_jax.models.registry import get_model
-    from sonnet_jax.train.loso import Engine, uses_scaling
+    from sonnet_jax.train.engine import Engine, uses_scaling
     bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
     return Engine(get_model(model), mcfg, spec, tcfg, np.ascontiguousarray(windows.x), bite, windows.label,
                   scale=uses_scaling(model, tcfg), folded_bite=folded_bite)
@@ -427,7 +294,7 @@ def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> di
 
 
 def _run_neural(model, mcfg, spec, tcfg, windows, plans, run: RunDir, resuming: bool, quiet: bool):
-    from sonnet_jax.train.loso import Progress, evaluate_folds, train_folds
+    from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
 
     engine = _make_engine(model, mcfg, spec, tcfg, windows)
     done = run.load_done(plans) if resuming else {}
@@ -477,7 +344,7 @@ def run_deploy(cache: str | os.PathLike, out: str | os.PathLike, *, model: str =
     if model not in NEURAL:
         raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
     from sonnet_jax.models.registry import model_preset
-    from sonnet_jax.train.loso import Progress, train_folds
+    from sonnet_jax.train.scheduler import Progress, train_folds
 
     from sonnet_jax.train.config import preset_drop
     w0, _ = load_windows(cache)

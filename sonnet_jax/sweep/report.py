@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.report import ABLATION_NAMES, PAPER_NAMES, TABLE2_ORDER, summary_table
+from sonnet_jax.eval.report import ABLATION_NAMES, PAPER_NAMES, TABLE2_ORDER, summary_table
 from sonnet_jax.sweep import best_on_test, is_sweep_dir, nested_select, read_results
 
 METRIC_LABEL = {"accuracy": "Accuracy", "precision": "Precision", "recall": "Recall", "f1": "F1", "nmcc": "nMCC"}

@@ -1,0 +1,37 @@
+"""`sonnet-jax` command line: one module per job (data, train, deploy, env), each registering its
+commands. Heavy imports happen inside each command."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from sonnet_jax.cli import data, deploy, env, train
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sonnet-jax", description="Fast LOSO sweeps of SoNNET bite-timing models (HHCD).")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for mod in (data, train, deploy, env):
+        mod.register(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ValueError, FileNotFoundError) as e:  # DataError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def entry() -> int:
+    """The ``sonnet-jax`` console script: once, re-executes itself with malloc on transparent huge
+    pages (sonnet_jax/hostenv.py; ``SONNET_JAX_HUGEPAGES=0`` turns it off), then runs main()."""
+    from sonnet_jax.hostenv import reexec_with_hugepages
+    reexec_with_hugepages("sonnet_jax.cli", sys.argv[1:])
+    return main()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,64 @@
+"""Data commands: synthetic sessions, real-format import, the window cache."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from sonnet_jax.cli.common import csv_list
+
+
+def cmd_synth(a) -> int:
+    from sonnet_jax.data.synth import SynthConfig, write_synth
+    overrides = {k: v for k, v in {"sessions": a.sessions, "seed": a.seed, "social_strength": a.social_strength,
+                                   "fps": a.fps, "duration_scale": a.duration_scale}.items() if v is not None}
+    cfg = SynthConfig.preset(a.preset, **overrides)
+    out = write_synth(a.out, cfg)
+    print(f"wrote synthetic sessions ({cfg.sessions} sessions, preset {a.preset}) to {out}")
+    return 0
+
+
+def cmd_import(a) -> int:
+    from sonnet_jax.data.formats import import_real
+    out = import_real(a.out, openpose_root=a.openpose, rtgene_root=a.rtgene, speaking_root=a.speaking,
+                      eaf_root=a.eaf, sessions=list(csv_list(a.sessions)) or None)
+    print(f"wrote sessions directory {out}")
+    return 0
+
+
+def cmd_windows(a) -> int:
+    from sonnet_jax.data.windows import build_windows
+    out = build_windows(a.source, a.out, fps=a.fps, drop=csv_list(a.drop), force=a.force, progress=not a.quiet)
+    m = json.loads((Path(out) / "manifest.json").read_text())
+    print(f"window cache {out}: {m['n_windows']} windows ({m['n_positive']} positive), "
+          f"{len(m['counts_per_session'])} sessions, {m['frames']} frames at {m['fps']:g} fps")
+    return 0
+
+
+def register(sub) -> None:
+    s = sub.add_parser("synth", help="generate synthetic HHCD-like sessions (the embedded default data)")
+    s.add_argument("--out", required=True, help="sessions directory to write")
+    s.add_argument("--preset", default="hhcd", choices=("tiny", "quick", "hhcd"), help="size preset (default: hhcd, HHCD's size)")
+    s.add_argument("--sessions", type=int, help="number of sessions (default 30)")
+    s.add_argument("--seed", type=int, help="random seed (same seed, same bytes)")
+    s.add_argument("--social-strength", type=float, help="0..1: how much co-diner signals tell about a diner's bites")
+    s.add_argument("--fps", type=float, help="frame rate of the generated features")
+    s.add_argument("--duration-scale", type=float, help="multiply session lengths (small presets)")
+    s.set_defaults(fn=cmd_synth)
+
+    s = sub.add_parser("import", help="turn real HHCD files (OpenPose, RT-GENE, speaking, ELAN) into a sessions directory")
+    s.add_argument("--openpose", required=True, help="root with one OpenPose JSON folder per diner (DINER_ID/)")
+    s.add_argument("--rtgene", required=True, help="root with one RT-GENE CSV per diner (DINER_ID.csv)")
+    s.add_argument("--speaking", required=True, help="root with per-frame speaking status per diner (DINER_ID.csv|.npy)")
+    s.add_argument("--eaf", required=True, help="root with one ELAN file per diner (DINER_ID.eaf)")
+    s.add_argument("--sessions", default="", help="comma-separated session ids to import (default: all found)")
+    s.add_argument("--out", required=True)
+    s.set_defaults(fn=cmd_import)
+
+    s = sub.add_parser("windows", help="build (or reuse) the memory-mapped window cache")
+    s.add_argument("source", help="sessions directory (synth/import) or the reference all_samples.npy")
+    s.add_argument("--out", help="cache directory (default: data_cache/windows-<source>-<fps>-<key>)")
+    s.add_argument("--fps", type=float, default=15.0, help="window frame rate (default 15: 90 frames)")
+    s.add_argument("--drop", default="", help="feature groups to leave out: speaking,gaze,body_face")
+    s.add_argument("--force", action="store_true", help="rebuild even when the manifest matches")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(fn=cmd_windows)

@@ -1,0 +1,134 @@
+"""Training and evaluation commands: LOSO runs, sweeps, reports, the demo."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from sonnet_jax.cli.common import PRESETS, csv_list
+
+
+def cmd_loso(a) -> int:
+    if a.model == "always-feed" and a.events:
+        from sonnet_jax.data.labels import read_label_table
+        from sonnet_jax.models.baselines import always_feed_loso
+        from sonnet_jax.eval.report import summary_table
+        summary = always_feed_loso(read_label_table(a.events), exclude_sessions=csv_list(a.exclude_sessions))
+        if a.json:
+            Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.json).write_text(json.dumps(summary, indent=2))
+        print(summary_table({"Always Feed": summary}))
+        return 0
+    if not a.cache or not a.out:
+        raise SystemExit("error: loso needs --cache DIR and --out RUN_DIR (or --model always-feed --events LABELS.csv)")
+    from sonnet_jax.eval.report import summary_table
+    from sonnet_jax.train.runners import run_loso
+    summary = run_loso(a.cache, a.model, a.out, preset=a.preset, gamma=a.gamma, lr=a.lr, drop=csv_list(a.drop),
+                       seed=a.seed, strategy=a.strategy, fold_chunk=a.fold_chunk, criterion=a.criterion,
+                       val_split=a.val_split, max_epochs=a.max_epochs, patience=a.patience,
+                       batch_size=a.batch_size, test_sessions=list(csv_list(a.test_sessions)) or None,
+                       exclude_sessions=csv_list(a.exclude_sessions), quiet=a.quiet, overwrite=a.overwrite,
+                       model_overrides={"conv_precision": a.conv_precision} if a.conv_precision else None)
+    if a.json:
+        Path(a.json).write_text(json.dumps(summary, indent=2))
+    print(summary_table({a.model: summary}))
+    return 0
+
+
+def cmd_sweep(a) -> int:
+    from sonnet_jax.sweep import run_sweep
+    from sonnet_jax.sweep.report import report_sweep
+    r = run_sweep(a.config, a.out, preset=a.preset, data=a.data, backend=a.backend, address=a.address,
+                  num_cpus=a.num_cpus, models=csv_list(a.models), quiet=a.quiet, batch_grid=not a.no_batch_grid)
+    print(report_sweep(r["out"], plots=not a.no_plots))
+    print(f"sweep {r['out']}: {len(r['ran'])} points run, {r['skipped']} already done, "
+          f"{len(r['failed'])} failed; table {r['out'] / 'results.csv'}")
+    for f in r["failed"]:
+        print(f"failed: {f['point']}: {f['error']}", file=sys.stderr)
+    return 1 if r["failed"] else 0
+
+
+def cmd_report(a) -> int:
+    from sonnet_jax.sweep import is_sweep_dir
+    if len(a.runs) == 1 and is_sweep_dir(a.runs[0]):
+        from sonnet_jax.sweep.report import report_sweep
+        print(report_sweep(a.runs[0], plots=True))
+        return 0
+    from sonnet_jax.eval.report import report_runs
+    print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title))
+    return 0
+
+
+def cmd_models(a) -> int:
+    from sonnet_jax.models.registry import describe_models
+    print(describe_models(preset=a.preset))
+    return 0
+
+
+def cmd_demo(a) -> int:
+    from sonnet_jax.demo import run_demo
+    run_demo(Path(a.out), preset=a.preset, models=csv_list(a.models), quiet=a.quiet, seed=a.seed)
+    return 0
+
+
+def register(sub) -> None:
+    from sonnet_jax.train.runners import ALL_MODELS
+    s = sub.add_parser("loso", help="train and evaluate one model on every leave-one-session-out fold")
+    s.add_argument("--model", required=True, choices=ALL_MODELS)
+    s.add_argument("--cache", help="window cache directory")
+    s.add_argument("--events", help="label table CSV (always-feed only: no cache needed)")
+    s.add_argument("--out", help="run directory")
+    s.add_argument("--preset", default="quick", choices=PRESETS)
+    s.add_argument("--gamma", type=int, help="bite-feature repeat (default: the preset's, paper 100)")
+    s.add_argument("--lr", type=float, help="learning rate")
+    s.add_argument("--drop", default="", help="ablation: speaking,gaze,body_face,bite")
+    s.add_argument("--strategy", choices=("vmap", "sequential"), help="folds batched (default) or one after another")
+    s.add_argument("--fold-chunk", type=int, help="folds trained at once (default: as many as fit in memory)")
+    s.add_argument("--criterion", choices=("val_loss", "val_f1"), help="early stopping / checkpoint criterion")
+    s.add_argument("--val-split", choices=("random", "sessions"), help="validation: random 20%% of windows or whole sessions")
+    s.add_argument("--max-epochs", type=int)
+    s.add_argument("--batch-size", type=int, help="windows per fold and step (default: the preset's)")
+    s.add_argument("--conv-precision", choices=("float32", "bfloat16"),
+                   help="neural models: bfloat16 = mixed-precision convolutions (oneDNN on CPU; docs/models.md)")
+    s.add_argument("--patience", type=int)
+    s.add_argument("--seed", type=int)
+    s.add_argument("--test-sessions", default="", help="only these test folds (comma-separated)")
+    s.add_argument("--exclude-sessions", default="", help="sessions left out entirely (e.g. 09)")
+    s.add_argument("--json", help="also write the summary JSON here")
+    s.add_argument("--overwrite", action="store_true", help="replace a run directory holding another configuration")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(fn=cmd_loso)
+
+    s = sub.add_parser("sweep", help="a grid of LOSO runs from a TOML file (resumable; local or Ray)")
+    s.add_argument("config", help="sweep file, e.g. sweeps/gamma_lr.toml")
+    s.add_argument("--out", help="sweep directory (default: runs/sweeps/<name>-<preset>)")
+    s.add_argument("--preset", choices=PRESETS, help="override the file's preset (tiny for tests)")
+    s.add_argument("--data", help="override the file's data: sessions directory, window cache or all_samples.npy")
+    s.add_argument("--models", default="", help="only these models of the grid (comma-separated)")
+    s.add_argument("--backend", choices=("local", "ray"), default="local")
+    s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
+    s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    s.add_argument("--no-plots", action="store_true", help="no heatmap / box plot PNGs")
+    s.add_argument("--no-batch-grid", action="store_true",
+                   help="train every grid point on its own (default: the gamma x lr points of a model as one "
+                        "batched job)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(fn=cmd_sweep)
+
+    s = sub.add_parser("report", help="paper-style tables (Markdown) and plots from run directories")
+    s.add_argument("runs", nargs="+", help="run directories, or one sweep directory")
+    s.add_argument("--plot", help="write a per-fold metrics plot (PNG) here")
+    s.add_argument("--title", default="LOSO results")
+    s.set_defaults(fn=cmd_report)
+
+    s = sub.add_parser("models", help="print parameter counts of every model at a preset")
+    s.add_argument("--preset", default="paper", choices=PRESETS)
+    s.set_defaults(fn=cmd_models)
+
+    s = sub.add_parser("demo", help="the main job: synthetic data -> window cache -> LOSO of every model -> Table 2")
+    s.add_argument("--out", default="runs/demo", help="output directory")
+    s.add_argument("--preset", default="quick", choices=PRESETS)
+    s.add_argument("--models", default="always-feed,svm,triplet-tcn,couplet-tcn,triplet-sonnet,couplet-sonnet")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(fn=cmd_demo)

@@ -1,0 +1,1 @@
+"""Deployment: the numpy bundle a robot loads (export) and policy replay on recorded sessions."""

@@ -1,0 +1,1 @@
+"""Evaluation: jit-compiled metrics and the paper-style reports."""

@@ -1,0 +1,1 @@
+"""Safe file system operations: locks, atomic writes, output-directory policy."""

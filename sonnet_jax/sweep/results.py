@@ -1,0 +1,88 @@
+"""Grid points on disk and the results table (results.csv)."""
+from __future__ import annotations
+
+import json
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sonnet_jax.sweep.config import FOLD_COLUMNS, Point, _canon
+
+
+def point_dir(out: Path, p: Point) -> Path:
+    return Path(out) / "points" / p.name
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
+
+
+def is_done(out: Path, p: Point) -> bool:
+    """A point is done when its run dir holds point.json of these params and a finished run
+    (config.json, per_fold.csv, summary.json, timings.json; timings.json is written last)."""
+    d = point_dir(out, p)
+    if not all((d / f).exists() for f in ("point.json", "config.json", "per_fold.csv", "summary.json",
+                                          "timings.json")):
+        return False
+    try:
+        info = json.loads((d / "point.json").read_text())
+    except json.JSONDecodeError:
+        return False
+    return _canon(info.get("params")) == _canon(p.params)
+
+
+def _read_csv(path) -> pd.DataFrame:
+    return pd.read_csv(path, dtype={"session": str, "drop": str, "point": str}, keep_default_na=True)
+
+
+def point_rows(out: Path, p: Point, axes: list[str]) -> pd.DataFrame:
+    pf = _read_csv(point_dir(out, p) / "per_fold.csv")
+    for c in FOLD_COLUMNS:
+        if c not in pf.columns:
+            pf[c] = np.nan
+    head = {"point": p.name}
+    for a in axes:
+        v = p.params.get(a)
+        head[a] = "+".join(v or []) if a == "drop" else (np.nan if v is None else v)
+    front = pd.DataFrame([head] * len(pf))
+    return pd.concat([front, pf[list(FOLD_COLUMNS) + [c for c in pf.columns if c not in FOLD_COLUMNS]]], axis=1)
+
+
+def collect_results(out: Path, points: list[Point], axes: list[str]) -> pd.DataFrame:
+    frames = [point_rows(out, p, axes) for p in points if is_done(out, p)]
+    if not frames:
+        return pd.DataFrame(columns=["point", *axes, *FOLD_COLUMNS])
+    return pd.concat(frames, ignore_index=True)
+
+
+def write_results(out: Path, points: list[Point], axes: list[str]) -> pd.DataFrame:
+    """Rebuild OUT/results.csv from the run directories (temp file + os.replace: never half written)."""
+    df = collect_results(out, points, axes)
+    path = Path(out) / "results.csv"
+    tmp = path.with_name(f".results.csv.{os.getpid()}.{threading.get_ident()}.tmp")
+    df.to_csv(tmp, index=False, lineterminator="\n")
+    os.replace(tmp, path)
+    return df
+
+
+def read_results(path: str | os.PathLike) -> pd.DataFrame:
+    """results.csv with session ids as strings ("07") and drop as "" when nothing is dropped."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.csv"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no results table (run `sonnet-jax sweep` first)")
+    df = _read_csv(path)
+    if "drop" in df.columns:
+        df["drop"] = df["drop"].fillna("")
+    return df
+
+
+def is_sweep_dir(path: str | os.PathLike) -> bool:
+    p = Path(path)
+    return (p / "sweep.json").is_file() and (p / "points").is_dir()
