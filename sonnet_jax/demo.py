@@ -1,46 +1,48 @@
-"""The main job: synthetic HHCD -> window cache -> LOSO of each model -> paper's Table 2."""
+"""The main job: synthetic HHCD -> window cache -> LOSO of each model at the quick preset -> the
+paper's Table 2."""
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
-from sonnet_jax.train.config import DATA_PRESETS
+DEMO_MODELS = ("always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonnet", "couplet-sonnet")
 
-# Per-model settings of the demo on top of the preset. At the quick preset a SoNNET epoch over
-# 29 folds costs ~30 s on a 2-core box (XLA CPU runs its small 2-D convs far below the matmul
-# roofline: benchmarks/report.md, docs/models.md). Its step costs the same per window at batch 16
-# as at 32 (measured), so the demo gives the SoNNETs batch 16 (twice the updates per epoch) and
-# 5 epochs: Triplet-SoNNET nMCC 0.615 in 188 s vs 0.607 in 286 s at batch 32, 8 epochs (docs/models.md).
-DEMO_RUN_OVERRIDES = {
-    "quick": {"triplet-sonnet": {"max_epochs": 5, "batch_size": 16},
-              "couplet-sonnet": {"max_epochs": 5, "batch_size": 16}},
-}
 
-def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False, seed: int = 0) -> str:
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+def run_demo(out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: bool = False, seed: int | None = None) -> str:
+    """Every model of `models` at `preset` (sonnet_jax.config.PRESETS: the demo is the quick preset,
+    nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
+    from dataclasses import asdict
+
+    from sonnet_jax.config import resolve
     from sonnet_jax.data.session import read_meta
+    from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.eval.report import report_runs
+    from sonnet_jax.ops import onednn
+    from sonnet_jax.sweep.data import _same_params
     from sonnet_jax.train.runners import run_loso
 
+    onednn.ensure_built()
     t0 = time.perf_counter()
-    dp = DATA_PRESETS[preset]
-    data = Path("data_cache") / f"synth-{dp['synth']}-seed{seed}"
-    cfg = SynthConfig.preset(dp["synth"], seed=seed)
+    models = tuple(models) or DEMO_MODELS
+    seed_set = [f"train.seed={seed}", f"data.synth_seed={seed}"] if seed is not None else []
+    data_cfg = resolve(preset, models[0], seed_set)[0].data
+    data = Path("data_cache") / f"synth-{data_cfg.synth}-seed{data_cfg.synth_seed}"
+    cfg = SynthConfig.preset(data_cfg.synth, seed=data_cfg.synth_seed)
     try:
-        ok = SynthConfig.from_params(read_meta(data)["params"]) == cfg
-    except ValueError:
+        ok = _same_params(read_meta(data)["params"], asdict(cfg))
+    except (ValueError, KeyError, OSError):
         ok = False
     if not ok:
-        print(f"[demo] generating synthetic sessions ({dp['synth']}) -> {data}", flush=True)
+        print(f"[demo] generating synthetic sessions ({data_cfg.synth}) -> {data}", flush=True)
         write_synth(data, cfg)
-    cache = build_windows(data, fps=dp["fps"], progress=not quiet)
+    cache = build_windows(data, fps=data_cfg.fps, progress=not quiet)
     print(f"[demo] window cache {cache}", flush=True)
     runs = []
     for m in models:
         t = time.perf_counter()
-        run_loso(cache, m, out / m, preset=preset, seed=seed, quiet=quiet,
-                 **DEMO_RUN_OVERRIDES.get(preset, {}).get(m, {}))
+        run, exe = resolve(preset, m, seed_set)
+        run_loso(cache, run, out / m, exe, quiet=quiet)
         print(f"[demo] {m}: {time.perf_counter() - t:.1f} s", flush=True)
         runs.append(out / m)
     text = report_runs(runs, plot=str(out / "per_fold.png"), title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")

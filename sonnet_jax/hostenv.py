@@ -83,6 +83,8 @@ def describe() -> str:
         lines.append(f"oneDNN convolution: available (oneDNN {onednn.version()}, {onednn.library_path()})")
     else:
         lines.append(f"oneDNN convolution: unavailable ({onednn.unavailable_reason()})")
+    native, why = onednn.native_bf16()
+    lines.append(f"bfloat16 convolutions (exec.conv_precision=bfloat16): {'native' if native else 'refused'} ({why})")
     lines.append(f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
                  f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow)")
     lines.append(f"transparent huge pages: {thp_mode()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")

@@ -25,7 +25,7 @@ MEDIUM = dict(sessions=8, fps=5.0, duration_scale=0.5, seed=0)
 
 @pytest.fixture(scope="module")
 def hhcd_events():
-    return generate_events(SynthConfig.preset("hhcd"))
+    return generate_events(SynthConfig.preset("paper"))
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_presets_and_validation():
     quick = SynthConfig.preset("quick")
     assert quick.sessions == 30 and quick.fps == 15.0
     assert 3.0 <= quick.duration_mean_min * quick.duration_scale <= 4.0
-    assert SynthConfig.preset("hhcd") == SynthConfig()
+    assert SynthConfig.preset("paper") == SynthConfig()
     assert SynthConfig().sessions == 30 and SynthConfig().fps == 30.0 and SynthConfig().duration_min == (21.0, 55.0)
     assert SynthConfig.preset("quick", seed=3, social_strength=0.0).seed == 3
     for bad in (lambda: SynthConfig.preset("huge"), lambda: SynthConfig.preset("tiny", sesions=3),

@@ -5,7 +5,7 @@ import pytest
 
 from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.config import train_preset
+from sonnet_jax.config import ConfigError, resolve
 from sonnet_jax.train.folds import epoch_batches, plan_folds
 from sonnet_jax.train.engine import Engine, fit_minmax
 from sonnet_jax.train.scheduler import evaluate_folds, train_folds
@@ -19,10 +19,16 @@ def windows(sessions_dir, tmp_path):
     return load_windows(cache, FeatureSpec.from_drop(("speaking",), fps=5.0))
 
 
-def _train(w, spec, strategy, n_slots, scale=False, **kw):
-    tcfg = train_preset("tiny", strategy=strategy, max_epochs=4, patience=2, batch_size=8, **kw)
-    eng = Engine(Toy, None, spec, tcfg, np.asarray(w.x), w.bite, w.label, scale=scale)
-    plans = plan_folds(w.session, seed=tcfg.seed)
+def tiny(model="triplet-sonnet", **sets):
+    """(RunConfig, ExecConfig) of `model` at the tiny preset with `sets` ({"train.lr": ...})."""
+    return resolve("tiny", model, sets)
+
+
+def _train(w, spec, strategy, n_slots, scale=False, **sets):
+    run, exe = tiny(**{"exec.strategy": strategy, "train.max_epochs": 4, "train.patience": 2,
+                       "train.batch_size": 8, **sets})
+    eng = Engine(Toy, run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=scale)
+    plans = plan_folds(w.session, seed=run.train.seed)
     res, curves = train_folds(eng, plans, n_slots=n_slots)
     per_fold, _ = evaluate_folds(eng, res, n_slots=n_slots)
     return res, curves, per_fold
@@ -103,31 +109,31 @@ def test_killed_run_resumes_to_same_result(windows, tmp_path):
     from sonnet_jax.train.rundir import RunDir
 
     w, spec = windows
-    tcfg = train_preset("tiny", max_epochs=4, patience=2, batch_size=8)
+    run, exe = tiny(**{"train.max_epochs": 4, "train.patience": 2, "train.batch_size": 8})
     plans = plan_folds(w.session, seed=0)
 
     def engine():
-        return Engine(Toy, None, spec, tcfg, np.asarray(w.x), w.bite, w.label, scale=True)
+        return Engine(Toy, run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=True)
 
     ref, ref_curves = train_folds(engine(), plans, n_slots=2)
 
-    run = RunDir(tmp_path / "run")
-    run.path.mkdir()
+    rd = RunDir(tmp_path / "run")
+    rd.path.mkdir()
     saves = {"n": 0}
 
     def save_then_die(state):
-        run.save_state(state)
+        rd.save_state(state)
         saves["n"] += 1
         if saves["n"] == 3:
             raise Killed
 
     with pytest.raises(Killed):
-        train_folds(engine(), plans, n_slots=2, progress=Progress(on_fold_done=run.save_fold, save_state=save_then_die))
-    done = run.load_done(plans)
-    state = run.load_state()
+        train_folds(engine(), plans, n_slots=2, progress=Progress(on_fold_done=rd.save_fold, save_state=save_then_die))
+    done = rd.load_done(plans)
+    state = rd.load_state()
     assert state is not None and len(done) < len(plans)
     res, curves = train_folds(engine(), plans, n_slots=2, resume=state, done=done,
-                              progress=Progress(on_fold_done=run.save_fold, save_state=run.save_state))
+                              progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state))
     assert [r.plan.fold_id for r in res] == [r.plan.fold_id for r in ref]
     for a, b in zip(res, ref):
         assert (a.best_epoch, a.epochs_run) == (b.best_epoch, b.epochs_run)
@@ -139,16 +145,16 @@ def test_killed_run_resumes_to_same_result(windows, tmp_path):
 
 @pytest.mark.parametrize("name", ["triplet-sonnet", "couplet-tcn"])
 def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
-    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.models.registry import get_model
 
     root, _, _ = sessions_dir
     cache = build_windows(root, tmp_path / "cache", fps=5.0)
     w, spec = load_windows(cache, FeatureSpec.from_drop(("speaking", "face"), fps=5.0))
     out = {}
     for strategy in ("vmap", "sequential"):
-        tcfg = train_preset("tiny", strategy=strategy, max_epochs=2, patience=2, batch_size=16)
-        eng = Engine(get_model(name), model_preset(name, "tiny"), spec, tcfg, np.asarray(w.x), w.bite, w.label,
-                     scale="tcn" in name)
+        run, exe = tiny(name, **{"exec.strategy": strategy, "train.max_epochs": 2, "train.patience": 2,
+                                 "train.batch_size": 16, "data.fps": 5.0})
+        eng = Engine(get_model(name), run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale="tcn" in name)
         plans = plan_folds(w.session, seed=0)
         res, _ = train_folds(eng, plans, n_slots=len(plans))
         out[strategy] = (res, *evaluate_folds(eng, res, n_slots=len(plans)))
@@ -169,8 +175,8 @@ def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
 
 def test_scan_and_loop_epoch_drivers_agree(windows):
     w, spec = windows
-    rl, _, ml = _train(w, spec, "vmap", n_slots=3, epoch_driver="loop")
-    rs, _, ms = _train(w, spec, "vmap", n_slots=3, epoch_driver="scan")
+    rl, _, ml = _train(w, spec, "vmap", n_slots=3, **{"exec.epoch_driver": "loop"})
+    rs, _, ms = _train(w, spec, "vmap", n_slots=3, **{"exec.epoch_driver": "scan"})
     for a, b in zip(rl, rs):
         assert a.best_epoch == b.best_epoch
         for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
@@ -180,11 +186,11 @@ def test_scan_and_loop_epoch_drivers_agree(windows):
 @pytest.mark.parametrize("name", ["triplet-sonnet", "couplet-tcn"])
 def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
     """prior_bias: out bias = logit(positive rate of the fold's training windows), nothing else moves."""
-    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.models.registry import get_model
 
     w, spec = windows
-    engines = {pb: Engine(get_model(name), model_preset(name, "tiny"), spec, train_preset("tiny", prior_bias=pb),
-                          np.asarray(w.x), w.bite, w.label, scale=False) for pb in (False, True)}
+    engines = {pb: Engine(get_model(name), tiny(name, **{"train.prior_bias": pb})[0], spec, np.asarray(w.x), w.bite,
+                          w.label, scale=False) for pb in (False, True)}
     y = np.asarray(w.label)
     train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # rate 0.75
     plain, prior = engines[False].init_fold(3, train_idx), engines[True].init_fold(3, train_idx)
@@ -208,7 +214,7 @@ def test_balanced_class_weight_weights_the_loss(windows):
     w, spec = windows
     y = np.asarray(w.label)
     train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # p = 0.75
-    engines = {cw: Engine(Toy, None, spec, train_preset("tiny", class_weight=cw), np.asarray(w.x), w.bite, w.label,
+    engines = {cw: Engine(Toy, tiny(**{"train.class_weight": cw})[0], spec, np.asarray(w.x), w.bite, w.label,
                           scale=False) for cw in ("none", "balanced")}
     st_b = engines["balanced"].init_fold(0, train_idx)
     np.testing.assert_allclose(st_b["class_w"], [0.5 / 0.25, 0.5 / 0.75], rtol=1e-6)
@@ -230,13 +236,13 @@ def test_balanced_class_weight_weights_the_loss(windows):
     vb = _bce(logits[None], yb[None], np.ones((1, 8)), np.asarray(st_b["class_w"])[None])
     np.testing.assert_allclose(vb[0], float(l_b), rtol=1e-5)
     # with balanced weights the prior the loss sees is 0.5: prior_bias starts the bias at 0
-    from sonnet_jax.models.registry import get_model, model_preset
-    eng = Engine(get_model("couplet-tcn"), model_preset("couplet-tcn", "tiny"), spec,
-                 train_preset("tiny", class_weight="balanced", prior_bias=True), np.asarray(w.x), w.bite, w.label,
-                 scale=False)
+    from sonnet_jax.models.registry import get_model
+    eng = Engine(get_model("couplet-tcn"), tiny("couplet-tcn", **{"train.class_weight": "balanced",
+                                                                  "train.prior_bias": True})[0],
+                 spec, np.asarray(w.x), w.bite, w.label, scale=False)
     assert abs(float(eng.init_fold(0, train_idx)["params"]["out"]["bias"][0])) < 1e-6
-    with pytest.raises(ValueError, match="class_weight"):
-        train_preset("tiny", class_weight="inverse")
+    with pytest.raises(ConfigError, match="class_weight"):
+        tiny(**{"train.class_weight": "inverse"})
 
 
 @pytest.mark.parametrize("impl,driver,warns", [("lax", "auto", True), ("lax_loop", "scan", True),
@@ -244,12 +250,110 @@ def test_balanced_class_weight_weights_the_loss(windows):
 def test_engine_warns_about_slow_conv_paths_in_the_cpu_scan(windows, impl, driver, warns):
     import warnings
 
-    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.models.registry import get_model
     w, spec = windows
-    mcfg = model_preset("couplet-sonnet", "tiny", conv_impl=impl)
-    tcfg = train_preset("tiny", epoch_driver=driver)
+    run, exe = tiny("couplet-sonnet", **{"exec.conv_impl": impl, "exec.epoch_driver": driver})
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
-        Engine(get_model("couplet-sonnet"), mcfg, spec, tcfg, np.asarray(w.x), w.bite, w.label, scale=False)
+        Engine(get_model("couplet-sonnet"), run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=False)
     hits = [r for r in rec if "20-50x slower inside a scan" in str(r.message)]
     assert bool(hits) == (warns and jax.default_backend() == "cpu")
+
+
+def test_stop_record_separates_stopping_and_checkpoint_criteria():
+    from sonnet_jax.train.scheduler import StopRecord
+    # validation loss improves at epochs 0 and 2; F1 is best at epoch 1
+    epochs = [(0.70, 0.50), (0.72, 0.80), (0.65, 0.60), (0.66, 0.55), (0.69, 0.52)]
+    same, split = StopRecord(), StopRecord()
+    for vl, f1 in epochs:
+        same.observe(vl, f1, "val_loss", "val_loss")
+        split.observe(vl, f1, "val_loss", "val_f1")
+    assert same.best_epoch == 2 and same.best_val_loss == 0.65
+    assert split.best_epoch == 1 and split.best_val_f1 == 0.80 and split.best_val_loss == 0.72
+    assert same.bad == split.bad == 2 and split.finished(patience=2, max_epochs=10)
+    assert not StopRecord(bad=1, epoch=3).finished(patience=2, max_epochs=10)
+    assert StopRecord(epoch=10).finished(patience=2, max_epochs=10)
+
+
+def test_checkpoint_criterion_keeps_the_best_f1_epoch(windows):
+    w, spec = windows
+    res, curves, _ = _train(w, spec, "vmap", n_slots=4, **{"train.checkpoint_criterion": "val_f1",
+                                                            "train.max_epochs": 5, "train.patience": 5})
+    for r in res:
+        c = [x for x in curves if x["fold_id"] == r.plan.fold_id]
+        f1 = [x["val_f1"] for x in c]
+        assert r.best_epoch == int(np.argmax(f1)) and r.best_val_f1 == pytest.approx(max(f1))
+        assert [x["epoch"] for x in c if x["improved"]][-1] == r.best_epoch
+
+
+def test_non_finite_loss_stops_with_the_fold_and_epoch(windows):
+    from sonnet_jax.train.scheduler import TrainingError
+    w, spec = windows
+    x = np.array(w.x)
+    plans = plan_folds(w.session, seed=0)
+    x[plans[1].train_idx[:3]] = np.inf  # a few bad windows in one fold's training data (not in fold 0's test)
+    run, exe = tiny(**{"train.max_epochs": 2, "train.batch_size": 8})
+    eng = Engine(Toy, run, spec, x, w.bite, w.label, exe=exe, scale=False)
+    with pytest.raises(TrainingError, match=r"fold \d\d, epoch 0: the loss is not finite"):
+        train_folds(eng, plans, n_slots=len(plans))
+
+
+def test_exponential_schedule_scales_the_adam_step():
+    """train.lr_schedule="exponential": step t moves lr * decay_rate ** (t / decay_steps) times Adam's
+    direction (Keras ExponentialDecay, continuous), the constant schedule lr times it."""
+    import jax.numpy as jnp
+    import optax
+
+    from sonnet_jax.train.engine import lr_multiplier
+    run, _ = tiny(**{"train.lr_schedule": "exponential", "train.lr_decay_steps": 4, "train.lr_decay_rate": 0.5})
+    tx = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(lr_multiplier(run)))
+    plain = optax.scale_by_adam()
+    p = {"w": jnp.ones(3)}
+    s1, s2 = tx.init(p), plain.init(p)
+    for t in range(10):
+        g = {"w": jnp.asarray([0.1, -0.3, 0.7]) * (t + 1)}
+        u1, s1 = tx.update(g, s1, p)
+        u2, s2 = plain.update(g, s2, p)
+        np.testing.assert_allclose(u1["w"], u2["w"] * 0.5 ** (t / 4), rtol=1e-6)
+    const, _ = tiny()
+    assert float(lr_multiplier(const)(1000)) == 1.0
+
+
+@pytest.mark.parametrize("point", ["tmp", "arrays", "book", "rename", "pointer", "cleanup"])
+def test_kill_at_every_state_write_point_resumes_to_the_same_result(windows, tmp_path, monkeypatch, point):
+    """A kill while the resume state is written (at each of its write points) leaves a run that
+    resumes to the uninterrupted result; a leftover partial state is ignored and removed."""
+    from sonnet_jax.train import rundir as R
+    from sonnet_jax.train.scheduler import Progress
+
+    w, spec = windows
+    run, exe = tiny(**{"train.max_epochs": 4, "train.patience": 2, "train.batch_size": 8})
+    plans = plan_folds(w.session, seed=0)
+
+    def engine():
+        return Engine(Toy, run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=True)
+
+    ref, _ = train_folds(engine(), plans, n_slots=2)
+    rd = R.RunDir(tmp_path / "run")
+    rd.path.mkdir()
+    calls = {"n": 0}
+
+    def hook(where):
+        if where == point:
+            calls["n"] += 1
+            if calls["n"] == 2:  # the second save dies here
+                raise Killed
+
+    monkeypatch.setattr(R, "FAULT_HOOK", hook)
+    with pytest.raises(Killed):
+        train_folds(engine(), plans, n_slots=2, progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state))
+    monkeypatch.setattr(R, "FAULT_HOOK", None)
+    state = rd.load_state()
+    assert state is not None  # the first save is complete whatever the second left behind
+    assert sorted(e.name for e in rd.state.iterdir()) == sorted(["LATEST.json", R.RunDir(rd.path)._latest_name()])
+    res, _ = train_folds(engine(), plans, n_slots=2, resume=state, done=rd.load_done(plans),
+                         progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state))
+    for a, b in zip(res, ref):
+        assert (a.best_epoch, a.epochs_run) == (b.best_epoch, b.epochs_run)
+        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+            np.testing.assert_allclose(la, lb, rtol=1e-5, atol=1e-6)

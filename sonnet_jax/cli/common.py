@@ -1,8 +1,52 @@
-"""Helpers shared by the command modules."""
+"""Helpers shared by the command modules: the run settings every training command takes."""
 from __future__ import annotations
 
-PRESETS = ("tiny", "quick", "paper")
+import argparse
+import json
+from pathlib import Path
+
+from sonnet_jax.config import PRESET_NAMES
+
+PRESETS = PRESET_NAMES
+# shorthand flags, each the same as one --set
+SHORTCUTS = {"gamma": "model.gamma", "lr": "train.lr", "seed": "train.seed", "drop": "data.drop"}
 
 
 def csv_list(s: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in s.split(",") if x.strip()) if s else ()
+
+
+class _Shortcut(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        sets = list(getattr(namespace, "sets", None) or [])
+        sets.append(f"{SHORTCUTS[self.dest]}={values}")
+        namespace.sets = sets
+
+
+def add_run_options(s: argparse.ArgumentParser, default_preset: str = "quick") -> None:
+    """--preset, --set KEY=VALUE (repeatable) and the shorthand flags."""
+    s.add_argument("--preset", default=default_preset, choices=PRESETS,
+                   help=f"settings preset (default {default_preset}); `sonnet-jax config --preset P` shows one")
+    s.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="any setting, e.g. --set train.lr=1e-3 --set model.w=1 --set exec.strategy=sequential "
+                        "(`sonnet-jax config --list` lists every key)")
+    for flag, key in SHORTCUTS.items():
+        s.add_argument(f"--{flag}", dest=flag, action=_Shortcut, metavar=key.split(".")[1].upper(),
+                       help=f"the same as --set {key}=...")
+
+
+def cache_fps(cache) -> float | None:
+    try:
+        return float(json.loads((Path(cache) / "manifest.json").read_text())["fps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def resolve_args(a, model: str, cache=None):
+    """(RunConfig, ExecConfig) of a command's arguments; data.fps follows the cache unless --set."""
+    from sonnet_jax.config import resolve
+    sets = list(a.sets or [])
+    fps = cache_fps(cache) if cache is not None else None
+    if fps is not None:
+        sets.insert(0, f"data.fps={fps:g}")
+    return resolve(a.preset, model, sets)

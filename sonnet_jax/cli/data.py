@@ -37,7 +37,7 @@ def cmd_windows(a) -> int:
 def register(sub) -> None:
     s = sub.add_parser("synth", help="generate synthetic HHCD-like sessions (the embedded default data)")
     s.add_argument("--out", required=True, help="sessions directory to write")
-    s.add_argument("--preset", default="hhcd", choices=("tiny", "quick", "hhcd"), help="size preset (default: hhcd, HHCD's size)")
+    s.add_argument("--preset", default="paper", choices=("tiny", "quick", "paper"), help="size preset (default: paper, HHCD's size)")
     s.add_argument("--sessions", type=int, help="number of sessions (default 30)")
     s.add_argument("--seed", type=int, help="random seed (same seed, same bytes)")
     s.add_argument("--social-strength", type=float, help="0..1: how much co-diner signals tell about a diner's bites")

@@ -4,14 +4,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sonnet_jax.cli.common import PRESETS, csv_list
+from sonnet_jax.cli.common import add_run_options, csv_list, resolve_args
 
 
 def cmd_train_deploy(a) -> int:
+    from sonnet_jax.ops import onednn
     from sonnet_jax.train.runners import run_deploy
-    info = run_deploy(a.cache, a.out, model=a.model, preset=a.preset, gamma=a.gamma, lr=a.lr,
-                      drop=csv_list(a.drop), seed=a.seed, max_epochs=a.max_epochs, patience=a.patience,
-                      quiet=a.quiet, overwrite=a.overwrite)
+    onednn.ensure_built()
+    run, exe = resolve_args(a, a.model, a.cache)
+    info = run_deploy(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
     print(json.dumps(info, indent=2))
     return 0
 
@@ -44,13 +45,7 @@ def register(sub) -> None:
     s.add_argument("--cache", required=True, help="window cache directory")
     s.add_argument("--out", required=True, help="run directory")
     s.add_argument("--model", default="couplet-sonnet", choices=("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn"))
-    s.add_argument("--preset", default="quick", choices=PRESETS)
-    s.add_argument("--gamma", type=int)
-    s.add_argument("--lr", type=float)
-    s.add_argument("--drop", default="")
-    s.add_argument("--seed", type=int)
-    s.add_argument("--max-epochs", type=int)
-    s.add_argument("--patience", type=int)
+    add_run_options(s)
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_train_deploy)

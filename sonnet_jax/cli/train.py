@@ -5,7 +5,7 @@ import json
 import sys
 from pathlib import Path
 
-from sonnet_jax.cli.common import PRESETS, csv_list
+from sonnet_jax.cli.common import PRESETS, add_run_options, csv_list, resolve_args
 
 
 def cmd_loso(a) -> int:
@@ -13,22 +13,21 @@ def cmd_loso(a) -> int:
         from sonnet_jax.data.labels import read_label_table
         from sonnet_jax.models.baselines import always_feed_loso
         from sonnet_jax.eval.report import summary_table
-        summary = always_feed_loso(read_label_table(a.events), exclude_sessions=csv_list(a.exclude_sessions))
+        run, _ = resolve_args(a, a.model)
+        summary = always_feed_loso(read_label_table(a.events), exclude_sessions=run.data.exclude_sessions)
         if a.json:
             Path(a.json).parent.mkdir(parents=True, exist_ok=True)
             Path(a.json).write_text(json.dumps(summary, indent=2))
         print(summary_table({"Always Feed": summary}))
         return 0
     if not a.cache or not a.out:
-        raise SystemExit("error: loso needs --cache DIR and --out RUN_DIR (or --model always-feed --events LABELS.csv)")
+        raise ValueError("loso needs --cache DIR and --out RUN_DIR (or --model always-feed --events LABELS.csv)")
     from sonnet_jax.eval.report import summary_table
+    from sonnet_jax.ops import onednn
     from sonnet_jax.train.runners import run_loso
-    summary = run_loso(a.cache, a.model, a.out, preset=a.preset, gamma=a.gamma, lr=a.lr, drop=csv_list(a.drop),
-                       seed=a.seed, strategy=a.strategy, fold_chunk=a.fold_chunk, criterion=a.criterion,
-                       val_split=a.val_split, max_epochs=a.max_epochs, patience=a.patience,
-                       batch_size=a.batch_size, test_sessions=list(csv_list(a.test_sessions)) or None,
-                       exclude_sessions=csv_list(a.exclude_sessions), quiet=a.quiet, overwrite=a.overwrite,
-                       model_overrides={"conv_precision": a.conv_precision} if a.conv_precision else None)
+    onednn.ensure_built()
+    run, exe = resolve_args(a, a.model, a.cache)
+    summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
     if a.json:
         Path(a.json).write_text(json.dumps(summary, indent=2))
     print(summary_table({a.model: summary}))
@@ -36,7 +35,9 @@ def cmd_loso(a) -> int:
 
 
 def cmd_sweep(a) -> int:
+    from sonnet_jax.ops import onednn
     from sonnet_jax.sweep import run_sweep
+    onednn.ensure_built()
     from sonnet_jax.sweep.report import report_sweep
     r = run_sweep(a.config, a.out, preset=a.preset, data=a.data, backend=a.backend, address=a.address,
                   num_cpus=a.num_cpus, models=csv_list(a.models), quiet=a.quiet, batch_grid=not a.no_batch_grid)
@@ -59,6 +60,17 @@ def cmd_report(a) -> int:
     return 0
 
 
+def cmd_config(a) -> int:
+    from sonnet_jax.config import describe_keys, run_key
+    if a.list:
+        print(describe_keys())
+        return 0
+    run, exe = resolve_args(a, a.model)
+    print(json.dumps({"preset": a.preset, "run_key": run_key(run), "run": run.to_dict(), "exec": exe.__dict__},
+                     indent=2, default=list))
+    return 0
+
+
 def cmd_models(a) -> int:
     from sonnet_jax.models.registry import describe_models
     print(describe_models(preset=a.preset))
@@ -72,32 +84,24 @@ def cmd_demo(a) -> int:
 
 
 def register(sub) -> None:
-    from sonnet_jax.train.runners import ALL_MODELS
+    from sonnet_jax.config import ALL_MODELS
+    from sonnet_jax.demo import DEMO_MODELS
     s = sub.add_parser("loso", help="train and evaluate one model on every leave-one-session-out fold")
     s.add_argument("--model", required=True, choices=ALL_MODELS)
     s.add_argument("--cache", help="window cache directory")
     s.add_argument("--events", help="label table CSV (always-feed only: no cache needed)")
     s.add_argument("--out", help="run directory")
-    s.add_argument("--preset", default="quick", choices=PRESETS)
-    s.add_argument("--gamma", type=int, help="bite-feature repeat (default: the preset's, paper 100)")
-    s.add_argument("--lr", type=float, help="learning rate")
-    s.add_argument("--drop", default="", help="ablation: speaking,gaze,body_face,bite")
-    s.add_argument("--strategy", choices=("vmap", "sequential"), help="folds batched (default) or one after another")
-    s.add_argument("--fold-chunk", type=int, help="folds trained at once (default: as many as fit in memory)")
-    s.add_argument("--criterion", choices=("val_loss", "val_f1"), help="early stopping / checkpoint criterion")
-    s.add_argument("--val-split", choices=("random", "sessions"), help="validation: random 20%% of windows or whole sessions")
-    s.add_argument("--max-epochs", type=int)
-    s.add_argument("--batch-size", type=int, help="windows per fold and step (default: the preset's)")
-    s.add_argument("--conv-precision", choices=("float32", "bfloat16"),
-                   help="neural models: bfloat16 = mixed-precision convolutions (oneDNN on CPU; docs/models.md)")
-    s.add_argument("--patience", type=int)
-    s.add_argument("--seed", type=int)
-    s.add_argument("--test-sessions", default="", help="only these test folds (comma-separated)")
-    s.add_argument("--exclude-sessions", default="", help="sessions left out entirely (e.g. 09)")
+    add_run_options(s)
     s.add_argument("--json", help="also write the summary JSON here")
     s.add_argument("--overwrite", action="store_true", help="replace a run directory holding another configuration")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(fn=cmd_loso)
+
+    s = sub.add_parser("config", help="the settings a command would run with (resolved preset + --set), or every key")
+    s.add_argument("--model", default="triplet-sonnet", choices=ALL_MODELS)
+    add_run_options(s)
+    s.add_argument("--list", action="store_true", help="every setting key with its default and meaning")
+    s.set_defaults(fn=cmd_config)
 
     s = sub.add_parser("sweep", help="a grid of LOSO runs from a TOML file (resumable; local or Ray)")
     s.add_argument("config", help="sweep file, e.g. sweeps/gamma_lr.toml")
@@ -128,7 +132,7 @@ def register(sub) -> None:
     s = sub.add_parser("demo", help="the main job: synthetic data -> window cache -> LOSO of every model -> Table 2")
     s.add_argument("--out", default="runs/demo", help="output directory")
     s.add_argument("--preset", default="quick", choices=PRESETS)
-    s.add_argument("--models", default="always-feed,svm,triplet-tcn,couplet-tcn,triplet-sonnet,couplet-sonnet")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--models", default=",".join(DEMO_MODELS), help="comma-separated models (default: Table 2's)")
+    s.add_argument("--seed", type=int, help="training and synthetic-data seed (default: the preset's)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_demo)

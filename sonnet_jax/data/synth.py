@@ -54,7 +54,7 @@ _OTHER_UTENSIL_P = {"fork": 0.3, "knife": 0.25, "spoon": 0.15, "chopsticks": 0.0
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """Every knob of the generator. Defaults are the "hhcd" preset (HHCD's size); see docs/synthetic.md."""
+    """Every knob of the generator. Defaults are the "paper" preset (HHCD's size); see docs/synthetic.md."""
 
     # --- size
     sessions: int = 30
@@ -143,7 +143,7 @@ class SynthConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "SynthConfig":
-        """"tiny" (unit tests), "quick" (the demo), "hhcd" (the default, HHCD's size) plus overrides."""
+        """"tiny" (unit tests), "quick" (the demo), "paper" (the default, HHCD's size) plus overrides."""
         if name not in PRESETS:
             raise ValueError(f"unknown synthetic preset {name!r}; choose from {sorted(PRESETS)}")
         fields = {f.name for f in dataclasses.fields(cls)}
@@ -165,7 +165,7 @@ class SynthConfig:
 PRESETS: dict[str, dict] = {
     "tiny": {"sessions": 4, "fps": 15.0, "duration_scale": 1.5 / 37.0},
     "quick": {"sessions": 30, "fps": 15.0, "duration_scale": 3.5 / 37.0},
-    "hhcd": {},
+    "paper": {},  # HHCD's size
 }
 
 

@@ -60,9 +60,9 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
                   overwrite: bool = True) -> Path:
     """Write the bundle of ``run_dir``'s checkpoint (fold "all" of a train-deploy run by default,
     or LOSO fold ``fold``) to ``out_dir``; verifies it with the runtime loader before returning."""
+    from sonnet_jax.config import RunConfig
     from sonnet_jax.models import sonnet as sonnet_mod
-    from sonnet_jax.models.registry import ModelConfig, get_model
-    from sonnet_jax.train.config import TrainConfig
+    from sonnet_jax.models.registry import get_model
     from sonnet_jax.train.engine import uses_scaling
     from sonnet_jax.train.rundir import load_fold_checkpoint
 
@@ -71,17 +71,18 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
     if not cpath.is_file():
         raise BundleError(f"{run}: not a run directory (no config.json)")
     config = json.loads(cpath.read_text())
-    name = config.get("model")
-    if not config.get("model_config") or name not in ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn"):
+    try:
+        rcfg = RunConfig.from_dict(config["run"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise BundleError(f"{cpath}: not a sonnet-jax run configuration ({e})") from None
+    name, mcfg = rcfg.model.name, rcfg.model
+    if not mcfg.neural:
         raise BundleError(f"{cpath}: model {name!r} is not a neural model with weights; only SoNNET/TCN runs export")
-    mcfg = ModelConfig.from_dict(config["model_config"])
-    tdict = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config["train_config"].items()}
-    tcfg = TrainConfig(**tdict)
     spec = FeatureSpec.from_dict(config["feature_spec"])
     ckpt = _pick_checkpoint(run, fold)
     tree = load_fold_checkpoint(ckpt)
     variables = tree["variables"]
-    scaled = uses_scaling(name, tcfg)
+    scaled = uses_scaling(rcfg)
     lo = np.asarray(tree["scaler"]["lo"], np.float32)
     hi = np.asarray(tree["scaler"]["hi"], np.float32)
     if lo.shape != (3, spec.width) or hi.shape != (3, spec.width):
@@ -125,7 +126,7 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "sonnet_jax_version": _version(),
-        "model": {"name": name, "config": mcfg.to_dict(), "gamma": int(mcfg.gamma),
+        "model": {"name": name, "config": config["run"]["model"], "gamma": int(mcfg.gamma),
                   "uses_target_frames": bool(get_model(name).uses_target_frames),
                   "output": "logit; probability = sigmoid(logit)"},
         "architecture": arch,
@@ -153,9 +154,9 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
                   "note": "the robot feeds 5x slower than a person eats: at run time the time since the last "
                           "bite is multiplied by this factor before it enters the model"},
         "training": {"run_dir": str(run), "checkpoint": ckpt.name, "fold": ckpt.name[5:],
-                     "mode": config.get("mode", "loso"), "preset": config.get("preset"),
-                     "train_config": config.get("train_config"), "feature_spec": config.get("feature_spec"),
-                     "drop": config.get("drop", []), "cache_key": config.get("cache_key"),
+                     "mode": config.get("mode", "loso"), "run_key": config.get("run_key"),
+                     "run": config["run"], "feature_spec": config.get("feature_spec"),
+                     "cache_key": config.get("cache_key"),
                      "versions": config.get("versions"), "deploy": deploy, "fold_meta": fold_meta},
         "tensors": {k: list(v.shape) for k, v in sorted(tensors.items())},
     }

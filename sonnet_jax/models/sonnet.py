@@ -1,7 +1,11 @@
-"""Triplet-SoNNET and Couplet-SoNNET as pure functions (wiring of reference/models.md).
+"""Triplet-SoNNET and Couplet-SoNNET: a Flax (linen) module and the pure init/apply contract.
 
-Each diner's window is a ``T x F x 1`` image (NHWC). Every conv is ReLU-activated and followed by
-BN (Keras: ``BN(Conv2D(..., activation="relu")(x))``). Variables are plain dicts::
+Wiring as the reference implementation builds it (docs/models.md): three interleaved branches (left
+co-diner, right co-diner, target), each diner's window a ``T x F x 1`` image (NHWC). Every conv is
+ReLU-activated and followed by BN (Keras: ``BN(Conv2D(..., activation="relu")(x))``); Keras
+semantics throughout (BN epsilon 1e-3, He-normal conv kernels, Glorot-uniform Dense kernels,
+"same" padding with the extra row after). The convolution formulation is injected
+(``nn.Conv(conv_general_dilated=ConvSpec.general_dilated())``, sonnet_jax.ops.conv). Variables::
 
     {"params": {layer: {...}}, "batch_stats": {bn_layer: {"mean", "var"}}}
 
@@ -12,12 +16,13 @@ interleaved convs), ``conv_ar``/``bn_ar1``/``conv_ar2``/``bn_ar2`` (branch 1 red
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from sonnet_jax.ops.conv import conv2d, out_size
+import flax.linen as nn
 
-from .layers import batchnorm, bn_init, conv_init, dense, dense_init, dropout, maxpool2d
+from sonnet_jax.ops.conv import ConvSpec, out_size
+
+from .layers import BN_EPS, glorot_uniform, he_normal, maxpool2d
 
 
 def filters(w: float) -> tuple[int, int, int]:
@@ -67,114 +72,116 @@ def _bite_width(spec, cfg) -> int:
     return 2 * cfg.gamma if spec.use_bite else 0
 
 
-def init(rng, cfg, spec, triplet: bool = True):
-    flat = check_spec(spec, cfg, triplet)
-    k, _ = small_input_rules(spec.width)
-    f32, f16, f8 = filters(cfg.w)
-    params, stats = {}, {}
-    keys = iter(jax.random.split(rng, 32))
-
-    def add_bn(name, c):
-        params[name], stats[name] = bn_init(c)
-
-    def add_conv(name, kk, cin, cout):
-        params[name] = conv_init(next(keys), kk, kk, cin, cout)
-
-    branches = ("a", "b", "c") if triplet else ("a", "b")
-    for i, br in enumerate(branches, 1):
-        add_bn(f"bn_x{i}", 1)
-        for j in (1, 2, 3):
-            add_conv(f"conv_{br}{j}", k, 1 if j == 1 and br == "a" else f32, f32)
-            add_bn(f"bn_{br}{j}", f32)
-    # Branch 1 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> conv1x1(8w, s2) -> pool -> BN
-    add_conv("conv_ar", k, f32, f16); add_bn("bn_ar1", f16)
-    add_conv("conv_ar2", 1, f16, f8); add_bn("bn_ar2", f8)
-    # Branch 2 reduction: pool -> BN -> conv1x1(8w, s2) -> pool -> BN
-    add_bn("bn_br1", f32); add_conv("conv_br", 1, f32, f8); add_bn("bn_br2", f8)
-    if triplet:
-        # Branch 3 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> pool -> BN
-        add_conv("conv_cr", k, f32, f16); add_bn("bn_cr1", f16); add_bn("bn_cr2", f16)
-    head_in = flat["a"] + flat["b"] + flat["c"] + _bite_width(spec, cfg)
-    params["dense1"] = dense_init(next(keys), head_in, 32)
-    params["dense2"] = dense_init(next(keys), 32, 8)
-    add_bn("bn_head", 8)
-    params["out"] = dense_init(next(keys), 8, 1)
-    return {"params": params, "batch_stats": stats}
+def bite_input(batch, cfg, spec):
+    """The repeated bite vector ``[b0, b1] * gamma`` (scaled by cfg.bite_scale), or None."""
+    if not spec.use_bite:
+        return None
+    bite = jnp.asarray(batch["bite"], jnp.float32) * jnp.asarray(cfg.bite_scale, jnp.float32)
+    return jnp.tile(bite, (1, cfg.gamma))
 
 
-def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool = True):
-    p, s = variables["params"], variables["batch_stats"]
-    impl = cfg.conv_impl
+class SoNNET(nn.Module):
+    cfg: object            # sonnet_jax.config.ModelConfig
+    spec: object           # sonnet_jax.spec.FeatureSpec
+    triplet: bool = True
+    conv: ConvSpec = ConvSpec()
+
+    @nn.compact
+    def __call__(self, batch, train: bool):
+        cfg, spec = self.cfg, self.spec
+        check_spec(spec, cfg, self.triplet)
+        k, pool = small_input_rules(spec.width)
+        f32, f16, f8 = filters(cfg.w)
+        hook = self.conv.general_dilated()
+
+        def bn(name, x):
+            return nn.BatchNorm(use_running_average=not train, momentum=cfg.bn_momentum, epsilon=BN_EPS,
+                                use_fast_variance=False, name=name)(x)
+
+        def conv(name, x, features, kernel=k, stride=1, padding="SAME"):
+            return nn.relu(nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=padding,
+                                   kernel_init=he_normal, conv_general_dilated=hook, name=name)(x))
+
+        def img(x):
+            x = jnp.asarray(x, jnp.float32)
+            if x.ndim != 3 or x.shape[1:] != (spec.frames, spec.width):
+                raise ValueError(f"SoNNET expects diner windows (B, {spec.frames}, {spec.width}), got {x.shape}")
+            return x[..., None]
+
+        # Branch 1 (left co-diner)
+        a0 = bn("bn_x1", img(batch["left"]))
+        a1 = bn("bn_a1", conv("conv_a1", a0, f32))
+        a2 = bn("bn_a2", conv("conv_a2", a1, f32))
+        a3 = bn("bn_a3", conv("conv_a3", a2, f32))
+        # Branch 2 (right co-diner), interleaved with branch 1 (1-channel b0 broadcasts over channels)
+        b0 = bn("bn_x2", img(batch["right"]))
+        b1 = bn("bn_b1", conv("conv_b1", b0 + a1 + a3, f32))
+        b2 = bn("bn_b2", conv("conv_b2", b1 + a2, f32))
+        b3 = bn("bn_b3", conv("conv_b3", b2 + a3, f32))
+        # Branch 1 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> conv1x1(8w, s2) -> pool -> BN
+        r = bn("bn_ar1", maxpool2d(conv("conv_ar", a3, f16, stride=2, padding="VALID"), pool))
+        r = maxpool2d(conv("conv_ar2", r, f8, kernel=1, stride=2, padding="VALID"), pool)
+        flats = [bn("bn_ar2", r)]
+        # Branch 2 reduction: pool -> BN -> conv1x1(8w, s2) -> pool -> BN
+        r = bn("bn_br1", maxpool2d(b3, pool))
+        r = maxpool2d(conv("conv_br", r, f8, kernel=1, stride=2, padding="VALID"), pool)
+        flats.append(bn("bn_br2", r))
+        if self.triplet:
+            # Branch 3 (target), interleaved with branch 2
+            c0 = bn("bn_x3", img(batch["target"]))
+            c1 = bn("bn_c1", conv("conv_c1", c0 + b1 + b3, f32))
+            c2 = bn("bn_c2", conv("conv_c2", c1 + b2, f32))
+            c3 = bn("bn_c3", conv("conv_c3", c2 + b3, f32))
+            # Branch 3 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> pool -> BN
+            r = bn("bn_cr1", maxpool2d(conv("conv_cr", c3, f16, stride=2, padding="VALID"), pool))
+            flats.append(bn("bn_cr2", maxpool2d(r, pool)))
+        B = flats[0].shape[0]
+        h = [f.reshape(B, -1) for f in flats]
+        bite = bite_input(batch, cfg, spec)
+        if bite is not None:
+            h.append(bite)  # [b0, b1, b0, b1, ...] gamma times: the last rows of dense1's kernel
+        h = jnp.concatenate(h, axis=-1)
+
+        def dense(name, x, n):
+            return nn.Dense(n, kernel_init=glorot_uniform, name=name)(x)
+
+        h = nn.Dropout(cfg.dropout, deterministic=not train)(nn.relu(dense("dense1", h, 32)))
+        h = nn.Dropout(cfg.dropout, deterministic=not train)(nn.relu(dense("dense2", h, 8)))
+        h = bn("bn_head", h)
+        return dense("out", h, 1)[:, 0]
+
+
+def _dummy_batch(spec, B: int = 1) -> dict:
+    z = jnp.zeros((B, spec.frames, spec.width), jnp.float32)
+    return {"target": z, "left": z, "right": z, "bite": jnp.zeros((B, 2), jnp.float32)}
+
+
+def init(rng, cfg, spec, triplet: bool = True, conv: ConvSpec = ConvSpec()):
+    """{"params", "batch_stats"} of a fresh model (Keras initialisers)."""
     check_spec(spec, cfg, triplet)
-    _, pool = small_input_rules(spec.width)
-    new_stats = {}
+    v = SoNNET(cfg, spec, triplet, conv).init({"params": rng}, _dummy_batch(spec), train=False)
+    return {"params": v["params"], "batch_stats": v["batch_stats"]}
 
-    def bn(name, x):
-        y, new_stats[name] = batchnorm(p[name], s[name], x, train, momentum=cfg.bn_momentum)
-        return y
 
-    def conv(name, x, stride=1, padding="same"):
-        q = p[name]
-        return jax.nn.relu(conv2d(x, q["kernel"], q["bias"], stride=stride, padding=padding, impl=impl,
-                                  precision=cfg.conv_precision))
-
-    def img(x):
-        x = jnp.asarray(x, jnp.float32)
-        if x.ndim != 3 or x.shape[1:] != (spec.frames, spec.width):
-            raise ValueError(f"SoNNET expects diner windows (B, {spec.frames}, {spec.width}), got {x.shape}")
-        return x[..., None]
-
-    # Branch 1 (left co-diner)
-    a0 = bn("bn_x1", img(batch["left"]))
-    a1 = bn("bn_a1", conv("conv_a1", a0))
-    a2 = bn("bn_a2", conv("conv_a2", a1))
-    a3 = bn("bn_a3", conv("conv_a3", a2))
-    # Branch 2 (right co-diner), interleaved with branch 1 (1-channel b0 broadcasts over channels)
-    b0 = bn("bn_x2", img(batch["right"]))
-    b1 = bn("bn_b1", conv("conv_b1", b0 + a1 + a3))
-    b2 = bn("bn_b2", conv("conv_b2", b1 + a2))
-    b3 = bn("bn_b3", conv("conv_b3", b2 + a3))
-
-    r = maxpool2d(conv("conv_ar", a3, 2, "valid"), pool)
-    r = bn("bn_ar1", r)
-    r = maxpool2d(conv("conv_ar2", r, 2, "valid"), pool)
-    flats = [bn("bn_ar2", r)]
-
-    r = bn("bn_br1", maxpool2d(b3, pool))
-    r = maxpool2d(conv("conv_br", r, 2, "valid"), pool)
-    flats.append(bn("bn_br2", r))
-
-    if triplet:
-        # Branch 3 (target), interleaved with branch 2
-        c0 = bn("bn_x3", img(batch["target"]))
-        c1 = bn("bn_c1", conv("conv_c1", c0 + b1 + b3))
-        c2 = bn("bn_c2", conv("conv_c2", c1 + b2))
-        c3 = bn("bn_c3", conv("conv_c3", c2 + b3))
-        r = bn("bn_cr1", maxpool2d(conv("conv_cr", c3, 2, "valid"), pool))
-        flats.append(bn("bn_cr2", maxpool2d(r, pool)))
-
-    B = flats[0].shape[0]
-    h = [f.reshape(B, -1) for f in flats]
-    if spec.use_bite:
-        bite = jnp.asarray(batch["bite"], jnp.float32) * jnp.asarray(cfg.bite_scale, jnp.float32)
-        h.append(jnp.tile(bite, (1, cfg.gamma)))  # [b0, b1, b0, b1, ...] gamma times
-    h = jnp.concatenate(h, axis=-1)
-    r1 = r2 = None
-    if train and cfg.dropout > 0:
-        if rng is None:
-            raise ValueError("SoNNET apply(train=True) needs rng for dropout")
-        r1, r2 = jax.random.split(rng)
-    h = dropout(jax.nn.relu(dense(p["dense1"], h)), cfg.dropout, r1, train)
-    h = dropout(jax.nn.relu(dense(p["dense2"], h)), cfg.dropout, r2, train)
-    h = bn("bn_head", h)
-    logits = dense(p["out"], h)[:, 0]
-    return logits, new_stats
+def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool = True, conv: ConvSpec = ConvSpec()):
+    """(logits (B,), new batch_stats): train=True normalises with batch moments, moves the running
+    averages and applies dropout (needs ``rng``); train=False uses the running averages."""
+    module = SoNNET(cfg, spec, triplet, conv)
+    v = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
+    if not train:
+        return module.apply(v, batch, train=False), variables["batch_stats"]
+    if rng is None and cfg.dropout > 0:
+        raise ValueError("SoNNET apply(train=True) needs rng for dropout")
+    logits, upd = module.apply(v, batch, train=True, mutable=["batch_stats"],
+                               rngs={"dropout": rng} if rng is not None else {})
+    return logits, upd["batch_stats"]
 
 
 def l2_penalty(params, cfg):
-    """cfg.l2 * sum of squares of every conv kernel and bias (models.md: L2 on the convs only)."""
+    """cfg.l2 * sum of squares of every conv kernel and bias (docs/models.md: L2 on the convs), and of
+    the two hidden Dense layers' kernels and biases too when ``cfg.l2_dense`` (the reference code)."""
     tot = jnp.float32(0.0)
     for name, q in params.items():
-        if name.startswith("conv_"):
+        if name.startswith("conv_") or (cfg.l2_dense and name in ("dense1", "dense2")):
             tot = tot + jnp.sum(jnp.square(q["kernel"])) + jnp.sum(jnp.square(q["bias"]))
     return cfg.l2 * tot

@@ -1,4 +1,4 @@
-"""Triplet-TCN / Couplet-TCN as pure functions, wired exactly like keras-tcn 3.5 ``tcn.TCN``.
+"""Triplet-TCN / Couplet-TCN: a Flax (linen) module wired exactly like keras-tcn 3.5 ``tcn.TCN``.
 
 keras-tcn ``ResidualBlock`` (padding 'causal', no norm), for each dilation d:
 
@@ -9,7 +9,7 @@ keras-tcn ``ResidualBlock`` (padding 'causal', no norm), for each dilation d:
 ``TCN(use_skip_connections=True, return_sequences=False)`` returns ``sum(skip outputs)[:, -1]``.
 Then ``concat(tcn_out, bite tiled gamma times) -> Dense 1``. Convs are causal (left pad
 ``(k-1)*d``), He-normal kernels, zero biases, no regulariser (keras-tcn has none); the Dense is
-Glorot-uniform (Keras default).
+Glorot-uniform (Keras default). Time is the image height: inputs ``(B, T, 1, C)``.
 
 Variables: ``{"params": {"block{i}": {"conv0", "conv1"[, "match"]}, "out": {...}}, "batch_stats": {}}``;
 conv kernels are ``(k, 1, Cin, Cout)`` (HWIO with W = 1), the same numbers as a Keras Conv1D
@@ -17,12 +17,13 @@ kernel ``(k, Cin, Cout)`` with a unit axis inserted.
 """
 from __future__ import annotations
 
-import jax
+import flax.linen as nn
 import jax.numpy as jnp
 
-from sonnet_jax.ops.conv import conv2d
+from sonnet_jax.ops.conv import ConvSpec
 
-from .layers import conv_init, dense, dense_init, dropout
+from .layers import glorot_uniform, he_normal
+from .sonnet import bite_input
 
 
 def _in_width(spec, triplet: bool) -> int:
@@ -33,70 +34,76 @@ def receptive_field(cfg) -> int:
     return 1 + 2 * (cfg.tcn_kernel - 1) * sum(cfg.tcn_dilations)
 
 
-def init(rng, cfg, spec, triplet: bool = True):
-    if spec.frames < 1:
-        raise ValueError(f"TCN needs at least one frame per window, spec gives {spec.frames}")
-    nf, k = cfg.tcn_filters, cfg.tcn_kernel
-    keys = iter(jax.random.split(rng, 3 * len(cfg.tcn_dilations) + 1))
-    params = {}
-    cin = _in_width(spec, triplet)
-    for i, _ in enumerate(cfg.tcn_dilations):
-        blk = {"conv0": conv_init(next(keys), k, 1, cin, nf), "conv1": conv_init(next(keys), k, 1, nf, nf)}
-        mk = next(keys)
-        if cin != nf:
-            blk["match"] = conv_init(mk, 1, 1, cin, nf)
-        params[f"block{i}"] = blk
-        cin = nf
-    bite = 2 * cfg.gamma if spec.use_bite else 0
-    params["out"] = dense_init(next(keys), nf + bite, 1)
-    return {"params": params, "batch_stats": {}}
+class ResidualBlock(nn.Module):
+    filters: int
+    kernel: int
+    dilation: int
+    dropout: float
+    conv: ConvSpec = ConvSpec()
 
-
-def _causal_conv(q, x, d, impl, precision="float32"):
-    k = q["kernel"].shape[0]
-    xp = jnp.pad(x, ((0, 0), ((k - 1) * d, 0), (0, 0), (0, 0)))
-    return conv2d(xp, q["kernel"], q["bias"], stride=1, padding="valid", dilation=(d, 1), impl=impl,
-                  precision=precision)
-
-
-def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool = True):
-    p = variables["params"]
-    names = ("target", "left", "right") if triplet else ("left", "right")
-    xs = []
-    for n in names:
-        x = jnp.asarray(batch[n], jnp.float32)
-        if x.ndim != 3 or x.shape[1:] != (spec.frames, spec.width):
-            raise ValueError(f"TCN expects diner windows (B, {spec.frames}, {spec.width}) for {n!r}, got {x.shape}")
-        xs.append(x)
-    x = jnp.concatenate(xs, axis=-1)[:, :, None, :]  # (B, T, 1, C): time as H, W = 1
-    B = x.shape[0]
-    use_drop = train and cfg.dropout > 0
-    if use_drop and rng is None:
-        raise ValueError("TCN apply(train=True) needs rng for dropout")
-    keys = iter(jax.random.split(rng, 2 * len(cfg.tcn_dilations))) if use_drop else None
-    skip = None
-    for i, d in enumerate(cfg.tcn_dilations):
-        blk = p[f"block{i}"]
+    @nn.compact
+    def __call__(self, x, train: bool):
+        hook = self.conv.general_dilated()
+        k, d = self.kernel, self.dilation
         h = x
         for j in (0, 1):
-            h = jax.nn.relu(_causal_conv(blk[f"conv{j}"], h, d, cfg.conv_impl, cfg.conv_precision))
+            h = jnp.pad(h, ((0, 0), ((k - 1) * d, 0), (0, 0), (0, 0)))  # causal: pad the past only
+            h = nn.relu(nn.Conv(self.filters, (k, 1), padding="VALID", kernel_dilation=(d, 1), kernel_init=he_normal,
+                                conv_general_dilated=hook, name=f"conv{j}")(h))
             # SpatialDropout1D: one mask per (sample, channel), shared over time
-            h = dropout(h, cfg.dropout, next(keys) if use_drop else None, train,
-                        noise_shape=(B, 1, 1, h.shape[-1]))
-        h = jax.nn.relu(h)  # keras-tcn's 'Act_Conv_Blocks' (a no-op after ReLU, kept for wiring)
+            h = nn.Dropout(self.dropout, broadcast_dims=(1, 2), deterministic=not train)(h)
+        h = nn.relu(h)  # keras-tcn's 'Act_Conv_Blocks' (a no-op after ReLU, kept for wiring)
         res = x
-        if "match" in blk:
-            m = blk["match"]
-            res = conv2d(x, m["kernel"], m["bias"], stride=1, padding="same", impl=cfg.conv_impl,
-                         precision=cfg.conv_precision)
-        x = jax.nn.relu(res + h)
-        skip = h if skip is None else skip + h
-    out = skip[:, -1, 0, :]
-    if spec.use_bite:
-        out = jnp.concatenate([out, jnp.tile(jnp.asarray(batch["bite"], jnp.float32) * jnp.asarray(cfg.bite_scale, jnp.float32),
-                                           (1, cfg.gamma))], axis=-1)
-    logits = dense(p["out"], out)[:, 0]
-    return logits, {}
+        if x.shape[-1] != self.filters:
+            res = nn.Conv(self.filters, (1, 1), padding="SAME", kernel_init=he_normal, conv_general_dilated=hook,
+                          name="match")(x)
+        return nn.relu(res + h), h
+
+
+class TCN(nn.Module):
+    cfg: object
+    spec: object
+    triplet: bool = True
+    conv: ConvSpec = ConvSpec()
+
+    @nn.compact
+    def __call__(self, batch, train: bool):
+        cfg, spec = self.cfg, self.spec
+        names = ("target", "left", "right") if self.triplet else ("left", "right")
+        xs = []
+        for n in names:
+            x = jnp.asarray(batch[n], jnp.float32)
+            if x.ndim != 3 or x.shape[1:] != (spec.frames, spec.width):
+                raise ValueError(f"TCN expects diner windows (B, {spec.frames}, {spec.width}) for {n!r}, got {x.shape}")
+            xs.append(x)
+        x = jnp.concatenate(xs, axis=-1)[:, :, None, :]  # (B, T, 1, C): time as H, W = 1
+        skip = None
+        for i, d in enumerate(cfg.tcn_dilations):
+            x, h = ResidualBlock(cfg.tcn_filters, cfg.tcn_kernel, d, cfg.dropout, self.conv, name=f"block{i}")(x, train)
+            skip = h if skip is None else skip + h
+        out = skip[:, -1, 0, :]
+        bite = bite_input(batch, cfg, spec)
+        if bite is not None:
+            out = jnp.concatenate([out, bite], axis=-1)
+        return nn.Dense(1, kernel_init=glorot_uniform, name="out")(out)[:, 0]
+
+
+def init(rng, cfg, spec, triplet: bool = True, conv: ConvSpec = ConvSpec()):
+    if spec.frames < 1:
+        raise ValueError(f"TCN needs at least one frame per window, spec gives {spec.frames}")
+    z = jnp.zeros((1, spec.frames, spec.width), jnp.float32)
+    batch = {"target": z, "left": z, "right": z, "bite": jnp.zeros((1, 2), jnp.float32)}
+    v = TCN(cfg, spec, triplet, conv).init({"params": rng}, batch, train=False)
+    return {"params": v["params"], "batch_stats": {}}
+
+
+def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool = True, conv: ConvSpec = ConvSpec()):
+    module = TCN(cfg, spec, triplet, conv)
+    if train and cfg.dropout > 0:
+        if rng is None:
+            raise ValueError("TCN apply(train=True) needs rng for dropout")
+        return module.apply({"params": variables["params"]}, batch, train=True, rngs={"dropout": rng}), {}
+    return module.apply({"params": variables["params"]}, batch, train=train), {}
 
 
 def l2_penalty(params, cfg):

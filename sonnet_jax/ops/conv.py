@@ -44,6 +44,7 @@ trainer's default epoch driver is such a scan, so "auto" keeps those paths out o
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
 
 import jax
@@ -358,6 +359,9 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
         raise ValueError(f"conv precision must be one of {PRECISIONS}, got {precision!r}")
     name = resolve_impl(impl, kernel.shape, stride)
     if precision == "bfloat16":
+        native, why = onednn.native_bf16()
+        if not native:
+            raise ValueError(f"conv precision 'bfloat16' needs a CPU with native bf16: {why}; use float32")
         if name != "onednn":
             raise ValueError(f"conv precision 'bfloat16' needs conv impl 'onednn' (here {impl!r} -> {name!r}"
                              + (f"; oneDNN: {onednn.unavailable_reason()}" if not onednn.available() else "") + ")")
@@ -375,3 +379,29 @@ def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
     kh, kw, cin, cout = kernel_shape
     ho, wo = out_size(x_shape[1], kh, sh, padding), out_size(x_shape[2], kw, sw, padding)
     return 2 * x_shape[0] * ho * wo * kh * kw * cin * cout
+
+
+@dataclass(frozen=True)
+class ConvSpec:
+    """How a model's convolutions run (ExecConfig.conv_impl / conv_precision): not part of a run's
+    identity, every implementation computes the same function."""
+    impl: str = "auto"
+    precision: str = "float32"
+
+    def general_dilated(self):
+        """A ``lax.conv_general_dilated``-compatible function (flax ``nn.Conv(conv_general_dilated=...)``)
+        that runs :func:`conv2d` with this implementation. NHWC x HWIO, "SAME"/"VALID" padding."""
+        return partial(_general_dilated, impl=self.impl, conv_precision=self.precision)
+
+
+def _general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                     dimension_numbers=None, feature_group_count=1, precision=None, *, impl, conv_precision):
+    if feature_group_count != 1 or (lhs_dilation is not None and tuple(lhs_dilation) != (1,) * len(lhs_dilation)):
+        raise ValueError("sonnet_jax convolutions support feature_group_count 1 and no input dilation only")
+    if not isinstance(padding, str) or padding.upper() not in ("SAME", "VALID"):
+        raise ValueError(f"sonnet_jax convolutions take 'SAME' or 'VALID' padding, got {padding!r}")
+    if lhs.ndim != 4:
+        raise ValueError(f"sonnet_jax convolutions are 2-D (NHWC), got input shape {lhs.shape}")
+    return conv2d(lhs, rhs, None, stride=tuple(window_strides), padding=padding.lower(),
+                  dilation=tuple(rhs_dilation) if rhs_dilation is not None else 1, impl=impl,
+                  precision=conv_precision)

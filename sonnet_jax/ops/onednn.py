@@ -6,15 +6,17 @@ gradient several times slower (docs/models.md). oneDNN's brgemm convolutions (wh
 so the Keras reference use) run the same forward conv about 2x faster and the kernel gradient
 4-5x faster. This module compiles ``_onednn_conv.cc`` (three XLA FFI handlers: forward, input
 gradient, kernel gradient) against jaxlib's FFI headers and the oneDNN wheel
-(``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``) the first
-time it is used, caches the shared library by a hash of its inputs, and registers the targets.
+(``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``) when
+asked (:func:`build`: the ``sonnet-jax`` command does it on first use, ``sonnet-jax env --build``
+explicitly; never at import, trace or test collection), caches the shared library by a hash of its
+inputs, and registers the targets when a cached library exists.
 
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
 dimension (``vmap_method="broadcast_all"``) and run one dense oneDNN convolution per fold, so
 per-fold weights never become a grouped convolution. The VJP is a ``jax.custom_vjp`` whose
 backward pass calls the two gradient handlers.
 
-``available()`` says whether the library can be built and loaded here (and why not);
+``available()`` says whether the built library is loaded here (and why not);
 ``SONNET_JAX_ONEDNN=0`` turns it off, which makes ``conv_impl="auto"`` fall back to the pure-XLA
 formulations. Nothing else in the project needs it: without a compiler or the wheel every model
 runs as before.
@@ -109,6 +111,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
 
 
 def _load():
+    """Load and register the cached library if it exists (never builds it)."""
     with _lock:
         if "lib" in _state or "error" in _state:
             return _state
@@ -116,7 +119,10 @@ def _load():
             _state["error"] = "turned off by SONNET_JAX_ONEDNN=0"
             return _state
         try:
-            lib = ctypes.CDLL(str(build()))
+            path = library_path()
+            if not path.is_file():
+                raise RuntimeError(f"not built ({_build_problem() or 'run `sonnet-jax env --build`'})")
+            lib = ctypes.CDLL(str(path))
             for key, sym in _SYMBOLS.items():
                 jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
             v = lib.sonnet_onednn_version()
@@ -126,9 +132,52 @@ def _load():
         return _state
 
 
+def _build_problem() -> str | None:
+    if _dnnl_root() is None:
+        return f"oneDNN headers/library not found: {INSTALL_HINT}"
+    if _compiler() is None:
+        return f"no C++ compiler (g++/c++ or $CXX): {INSTALL_HINT}"
+    return None
+
+
+def ensure_built(verbose: bool = False) -> bool:
+    """Build the library when it can be built and is not cached yet, then load it. Returns
+    whether oneDNN convolutions are available. Called by the CLI on first use; quiet on failure
+    (``sonnet-jax env`` says why)."""
+    if os.environ.get("SONNET_JAX_ONEDNN", "1").lower() in ("0", "false", "no", "off"):
+        return False
+    if not library_path().is_file() and _build_problem() is None:
+        try:
+            build(verbose=verbose)
+        except RuntimeError as e:
+            with _lock:
+                _state.setdefault("error", str(e))
+            return False
+        with _lock:
+            _state.pop("error", None)
+    return available()
+
+
 def available() -> bool:
-    """True when the oneDNN convolution is built, loaded and registered (builds it on first call)."""
+    """True when the built oneDNN convolution is loaded and registered (does not build it)."""
     return "lib" in _load()
+
+
+def native_bf16() -> tuple[bool, str]:
+    """Whether this CPU computes bfloat16 natively (AMX-BF16 or AVX512-BF16), and the evidence.
+    oneDNN runs bf16 convolutions on other CPUs too, emulated and several times slower than fp32."""
+    try:
+        flags = set()
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        return False, "CPU flags unreadable (/proc/cpuinfo)"
+    have = sorted(flags & {"amx_bf16", "avx512_bf16"})
+    if have:
+        return True, "CPU flags " + ", ".join(have)
+    return False, "the CPU has neither amx_bf16 nor avx512_bf16 (bf16 would be emulated: slower than fp32)"
 
 
 def unavailable_reason() -> str | None:

@@ -1,43 +1,83 @@
-"""Sweep files: the TOML schema, presets and the grid of points (see sonnet_jax.sweep)."""
+"""Sweep files: the TOML schema, presets and the grid of points.
+
+A sweep file (see sweeps/*.toml and docs/sweeps.md)::
+
+    name = "gamma_lr"                # a plain name: letters, digits, '.', '_', '-'
+    preset = "quick"                 # tiny | quick | paper | reference; `--preset` overrides it
+    [data]
+    source = "synth"                 # "synth" or a path: sessions directory, window cache, all_samples.npy
+    seed = 0                         # = data.synth_seed; also synth = data.synth, fps = data.fps
+    [grid]                           # every value a list; the Cartesian product gives the points
+    model = ["triplet-sonnet", "couplet-sonnet"]
+    gamma = [1, 25, 50, 100]         # any setting key (sonnet_jax.config): "gamma", "model.gamma", ...
+    lr = [1e-4, 3e-4, 1e-3]
+    [options]                        # fixed settings for every point ("train.criterion" = "val_f1", ...)
+    [models.svm]                     # per-model axes: a list replaces the axis, [] removes it, a scalar fixes it
+    gamma = [100]
+    [presets.quick]                  # entries that replace the above when the sweep runs at that preset
+    grid = { gamma = [10], lr = [1e-3] }
+    [select]
+    criterion = "val_loss"           # nested selection: val_loss (lower) or val_f1 (higher)
+    over = ["gamma", "lr"]           # the settings chosen per fold; the other axes name variants
+    metric = "nmcc"                  # best-on-test view, heatmap, Wilcoxon
+
+A point is (model, settings); its identity is the run key of the RunConfig the preset and the
+settings resolve to (sonnet_jax.config.run_key), so two axes values that train the same thing (an
+SVM's learning rate) are one point, and `exec.*` settings never change which point it is.
+"""
 from __future__ import annotations
 
 import hashlib
 import itertools
 import json
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sonnet_jax.config import (ALL_MODELS, PRESET_NAMES, ConfigError, ExecConfig, RunConfig, canonical_key, reads,
+                               resolve, run_key)
 
-from sonnet_jax.train.config import PRESETS
-
-RUN_KEYS = ("gamma", "lr", "drop", "seed", "strategy", "fold_chunk", "criterion", "val_split", "max_epochs",
-            "patience", "test_sessions", "exclude_sessions", "model_overrides", "batch_size")
 AXIS_ORDER = ("model", "gamma", "lr", "drop", "seed")
-# hyperparameters a baseline does not have: the axis collapses for it
-IRRELEVANT = {"always-feed": ("gamma", "lr", "seed", "max_epochs", "patience", "criterion", "strategy", "fold_chunk",
-                              "batch_size"),
-              "svm": ("lr", "max_epochs", "patience", "criterion", "strategy", "fold_chunk", "batch_size")}
 FOLD_COLUMNS = ("session", "accuracy", "precision", "recall", "f1", "nmcc", "best_epoch", "epochs", "val_loss",
                 "val_f1", "n_train", "n_val", "n_test")
 CRITERIA = {"val_loss": "min", "val_f1": "max"}
+MAX_POINTS = 10_000          # grid-size limit: a bigger grid is refused before anything runs
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+DATA_KEYS = {"source": None, "dir": None, "seed": "data.synth_seed", "synth": "data.synth", "fps": "data.fps"}
+ONE_CACHE = ("data.fps", "data.synth", "data.synth_seed")  # one window cache per sweep: these cannot vary
+
+
+def short_key(key: str) -> str:
+    """"model.gamma" -> "gamma" (the bare name where it is unique), for tables and point names."""
+    ck = canonical_key(key)
+    bare = ck.split(".", 1)[1]
+    try:
+        return bare if canonical_key(bare) == ck else ck
+    except ConfigError:
+        return ck
 
 
 @dataclass(frozen=True)
 class Point:
     name: str
-    params: dict          # model + run_loso keywords (None-valued keys left out)
+    params: dict          # {"model": NAME, canonical setting key: value}; settings the model ignores left out
     index: int            # position in grid order
 
-    def run_kwargs(self) -> dict:
-        kw = {k: v for k, v in self.params.items() if k != "model"}
-        for k in ("drop", "exclude_sessions"):
-            if k in kw:
-                kw[k] = tuple(kw[k])
-        if "test_sessions" in kw and kw["test_sessions"] is not None:
-            kw["test_sessions"] = list(kw["test_sessions"])
-        return kw
+    @property
+    def model(self) -> str:
+        return self.params["model"]
+
+    def settings(self) -> dict:
+        return {k: v for k, v in self.params.items() if k != "model"}
+
+    def resolve(self, preset: str) -> tuple[RunConfig, ExecConfig]:
+        return resolve(preset, self.model, self.settings())
+
+    def axis_values(self) -> dict:
+        """{short key: value} for the results table."""
+        return {short_key(k): v for k, v in self.settings().items()}
 
 
 @dataclass
@@ -55,10 +95,10 @@ class SweepConfig:
 
     @property
     def axes(self) -> list[str]:
-        """Table columns naming a point: model, then every axis used by any model."""
-        keys = [k for k in self.grid if k != "model"]
+        """Table columns naming a point: model, then every axis used by any model (short keys)."""
+        keys = [short_key(k) for k in self.grid if k != "model"]
         for ov in self.models.values():
-            keys += [k for k in ov if k not in keys]
+            keys += [short_key(k) for k in ov if short_key(k) not in keys]
         return ["model"] + sorted(dict.fromkeys(keys), key=lambda k: (AXIS_ORDER.index(k) if k in AXIS_ORDER
                                                                        else len(AXIS_ORDER), k))
 
@@ -72,62 +112,25 @@ class SweepConfig:
 
     @property
     def over(self) -> list[str]:
-        return list(self.select.get("over", ["gamma", "lr"]))
+        return [short_key(k) for k in self.select.get("over", ["gamma", "lr"])]
+
+    def data_settings(self) -> dict:
+        """The [data] table's settings as canonical keys (synth preset, seed, fps)."""
+        return {DATA_KEYS[k]: v for k, v in self.data.items() if DATA_KEYS.get(k)}
 
 
 def _err(src, msg):
-    return ValueError(f"{src}: {msg}")
-
-
-def _norm_drop(v, src) -> tuple[str, ...]:
-    if v is None:
-        return ()
-    if isinstance(v, str):
-        parts = [p.strip() for p in v.replace("+", ",").split(",")]
-    elif isinstance(v, (list, tuple)):
-        parts = [str(p).strip() for p in v]
-    else:
-        raise _err(src, f"drop must be a string like 'speaking,gaze' or a list, got {v!r}")
-    parts = [p for p in parts if p and p != "none"]
-    ok = {"speaking", "gaze", "body_face", "bite"}
-    bad = sorted(set(parts) - ok)
-    if bad:
-        raise _err(src, f"unknown feature group(s) to drop {bad}; choose from {sorted(ok)}")
-    return tuple(sorted(set(parts)))
-
-
-def _norm_value(key, v, src):
-    if key == "drop":
-        return list(_norm_drop(v, src))
-    if key in ("test_sessions", "exclude_sessions"):
-        if v is None:
-            return None if key == "test_sessions" else []
-        if isinstance(v, str):
-            v = [x.strip() for x in v.split(",") if x.strip()]
-        return [f"{int(x):02d}" if str(x).isdigit() else str(x) for x in v]
-    if key == "gamma":
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v or v < 1:
-            raise _err(src, f"gamma must be a positive integer, got {v!r}")
-        return int(v)
-    if key == "lr":
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-            raise _err(src, f"lr must be a positive number, got {v!r}")
-        return float(v)
-    if key in ("seed", "fold_chunk", "max_epochs", "patience", "batch_size"):
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise _err(src, f"{key} must be an integer, got {v!r}")
-        return int(v)
-    return v
+    return ConfigError(f"{src}: {msg}")
 
 
 def load_sweep(path: str | os.PathLike) -> SweepConfig:
-    """Parse and validate a sweep TOML file (ValueError naming the file and the problem)."""
+    """Parse and validate a sweep TOML file (ConfigError naming the file and the problem)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such sweep file")
     try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise _err(path, f"not valid TOML: {e}") from None
     return sweep_from_dict(raw, source=str(path))
 
@@ -139,8 +142,8 @@ def _at_preset(raw: dict, preset: str, src) -> dict:
     if not isinstance(per, dict):
         raise _err(src, "[presets] must be a table of preset names")
     for name, tab in per.items():
-        if name not in PRESETS:
-            raise _err(src, f"[presets.{name}]: {name!r} is not one of {list(PRESETS)}")
+        if name not in PRESET_NAMES:
+            raise _err(src, f"[presets.{name}]: {name!r} is not one of {list(PRESET_NAMES)}")
         bad = sorted(set(tab) - {"grid", "options", "models"})
         if bad:
             raise _err(src, f"[presets.{name}] key(s) {bad} unknown; allowed: grid, options, models")
@@ -157,9 +160,22 @@ def _at_preset(raw: dict, preset: str, src) -> dict:
     return out
 
 
+def _keys(table: dict, where: str, src) -> dict:
+    """Setting keys of a table, canonical, each checked."""
+    out = {}
+    for k, v in table.items():
+        try:
+            ck = canonical_key(k)
+        except ConfigError as e:
+            raise _err(src, f"{where}: {e}") from None
+        if ck in out:
+            raise _err(src, f"{where}: {k!r} and another key both name {ck}")
+        out[ck] = v
+    return out
+
+
 def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = None) -> SweepConfig:
     """Validate a sweep; `preset` (default: the file's) also applies its ``[presets.NAME]`` table."""
-    from sonnet_jax.train.runners import ALL_MODELS
     src = source
     known = {"name", "description", "preset", "data", "grid", "options", "models", "select", "presets"}
     bad = sorted(set(raw) - known)
@@ -167,39 +183,42 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
         raise _err(src, f"unknown top-level key(s) {bad}; allowed: {sorted(known)}")
     original = raw
     preset = preset or raw.get("preset", "quick")
-    if preset not in PRESETS:
-        raise _err(src, f"preset {preset!r} is not one of {list(PRESETS)}")
+    if preset not in PRESET_NAMES:
+        raise _err(src, f"preset {preset!r} is not one of {list(PRESET_NAMES)}")
     raw = _at_preset(raw, preset, src)
+    name = str(raw.get("name", Path(source).stem))
+    if not NAME_RE.match(name) or name in (".", ".."):
+        raise _err(src, f"name {name!r} must be a plain name (letters, digits, '.', '_', '-'; no path)")
     grid = dict(raw.get("grid", {}))
     if "model" not in grid:
         raise _err(src, "[grid] needs a `model` list")
-    for k, v in grid.items():
-        if k != "model" and k not in RUN_KEYS:
-            raise _err(src, f"[grid] key {k!r} is not a trainer option; allowed: {['model', *RUN_KEYS]}")
-        if not isinstance(v, list) or not v:
-            raise _err(src, f"[grid] {k} must be a non-empty list, got {v!r}")
-    for m in grid["model"]:
+    models_axis = grid.pop("model")
+    if not isinstance(models_axis, list) or not models_axis:
+        raise _err(src, f"[grid] model must be a non-empty list, got {models_axis!r}")
+    for m in models_axis:
         if m not in ALL_MODELS:
             raise _err(src, f"unknown model {m!r}; choose from {list(ALL_MODELS)}")
-    options = dict(raw.get("options", {}))
+    grid = _keys(grid, "[grid]", src)
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise _err(src, f"[grid] {short_key(k)} must be a non-empty list, got {v!r}")
+    options = _keys(dict(raw.get("options", {})), "[options]", src)
     for k in options:
-        if k not in RUN_KEYS:
-            raise _err(src, f"[options] key {k!r} is not a trainer option; allowed: {list(RUN_KEYS)}")
         if k in grid:
-            raise _err(src, f"{k!r} is both a [grid] axis and an [options] value")
+            raise _err(src, f"{short_key(k)!r} is both a [grid] axis and an [options] value")
     models = {}
     for m, ov in dict(raw.get("models", {})).items():
-        if m not in grid["model"]:
+        if m not in models_axis:
             raise _err(src, f"[models.{m}] names a model that is not in [grid] model")
-        for k in ov:
-            if k not in RUN_KEYS:
-                raise _err(src, f"[models.{m}] key {k!r} is not a trainer option; allowed: {list(RUN_KEYS)}")
-        models[m] = dict(ov)
+        models[m] = _keys(dict(ov), f"[models.{m}]", src)
+    for k in ONE_CACHE:
+        if k in grid or any(k in ov and isinstance(ov[k], list) for ov in models.values()):
+            raise _err(src, f"{k} cannot be a grid axis: a sweep reads one window cache (set it in [data])")
     data = dict(raw.get("data", {"source": "synth"}))
     data.setdefault("source", "synth")
     for k in data:
-        if k not in ("source", "seed", "synth", "fps", "dir"):
-            raise _err(src, f"[data] key {k!r} unknown; allowed: source, seed, synth, fps, dir")
+        if k not in DATA_KEYS:
+            raise _err(src, f"[data] key {k!r} unknown; allowed: {sorted(DATA_KEYS)}")
     select = dict(raw.get("select", {}))
     for k in select:
         if k not in ("criterion", "over", "metric"):
@@ -209,9 +228,9 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
     from sonnet_jax.eval.metrics import METRIC_NAMES
     if select.get("metric", "nmcc") not in METRIC_NAMES:
         raise _err(src, f"[select] metric must be one of {list(METRIC_NAMES)}, got {select['metric']!r}")
-    cfg = SweepConfig(name=str(raw.get("name", Path(source).stem)), preset=preset, data=data, grid=grid,
-                      options=options, models=models, select=select, description=str(raw.get("description", "")),
-                      source=source, raw=original)
+    cfg = SweepConfig(name=name, preset=preset, data=data, grid={"model": models_axis, **grid}, options=options,
+                      models=models, select=select, description=str(raw.get("description", "")), source=source,
+                      raw=original)
     expand_grid(cfg)  # validates every value
     return cfg
 
@@ -220,31 +239,42 @@ def _canon(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def point_name(params: dict, preset: str, data_key: str = "") -> str:
-    """Stable short name: readable parameters plus 8 hex digits of a hash of everything that matters."""
-    h = hashlib.sha1(_canon({"params": params, "preset": preset, "data": data_key}).encode()).hexdigest()[:8]
+def point_name(params: dict, key: str) -> str:
+    """Stable short name: readable settings plus 8 hex digits of the point's identity `key`."""
+    s = {short_key(k): v for k, v in params.items() if k != "model"}
     parts = [params["model"]]
-    if params.get("gamma") is not None:
-        parts.append(f"g{params['gamma']}")
-    if params.get("lr") is not None:
-        parts.append(f"lr{params['lr']:.0e}".replace("e-0", "e-").replace("e+0", "e"))
-    if params.get("drop"):
-        parts.append("no-" + "+".join(params["drop"]))
-    if params.get("seed") is not None:
-        parts.append(f"s{params['seed']}")
-    return "-".join(parts + [h])
+    if s.get("gamma") is not None:
+        parts.append(f"g{s['gamma']}")
+    if s.get("lr") is not None:
+        parts.append(f"lr{float(s['lr']):.0e}".replace("e-0", "e-").replace("e+0", "e"))
+    if s.get("drop"):
+        parts.append("no-" + "+".join(s["drop"]))
+    if s.get("seed") is not None:
+        parts.append(f"s{s['seed']}")
+    return "-".join(parts + [key[:8]])
+
+
+def _norm(key: str, v):
+    """A setting value as the point stores it (JSON-able, canonical: tuples as lists)."""
+    from sonnet_jax.config import SECTIONS, _coerce
+    s, f = key.split(".")
+    val = _coerce(SECTIONS[s], f, v, key)
+    return list(val) if isinstance(val, tuple) else val
 
 
 def expand_grid(cfg: SweepConfig, data_key: str = "", models: tuple[str, ...] = ()) -> list[Point]:
-    """The grid points in grid order (models as listed, then the Cartesian product of the axes)."""
+    """The grid points in grid order (models as listed, then the Cartesian product of the axes).
+    Settings a model ignores are left out of its points, and points that resolve to the same
+    RunConfig are one point."""
     src = cfg.source or "<sweep>"
     points, seen = [], set()
     base_axes = {k: v for k, v in cfg.grid.items() if k != "model"}
+    n_total = 0
     for model in cfg.grid["model"]:
         if models and model not in models:
             continue
-        axes = {k: list(v) for k, v in base_axes.items() if k not in IRRELEVANT.get(model, ())}
-        fixed = {k: v for k, v in cfg.options.items() if k not in IRRELEVANT.get(model, ())}
+        axes = {k: list(v) for k, v in base_axes.items()}
+        fixed = {**cfg.data_settings(), **dict(cfg.options)}
         for k, v in cfg.models.get(model, {}).items():
             fixed.pop(k, None)
             if isinstance(v, list):
@@ -255,18 +285,34 @@ def expand_grid(cfg: SweepConfig, data_key: str = "", models: tuple[str, ...] = 
             else:
                 axes[k] = [v]
         keys = list(axes)
+        n_total += max(1, int(_prod(len(axes[k]) for k in keys)))
+        if n_total > MAX_POINTS:
+            raise _err(src, f"the grid has more than {MAX_POINTS} points; split it into several sweeps")
         for combo in itertools.product(*(axes[k] for k in keys)):
-            params = {"model": model}
-            for k, v in {**fixed, **dict(zip(keys, combo))}.items():
-                v = _norm_value(k, v, f"{src} ({model}, {k})")
-                if v is None or (k in ("drop", "exclude_sessions") and not v):
-                    continue  # the trainer's default; one name whether or not the axis exists
-                params[k] = v
-            key = _canon(params)
+            params = {k: _norm(k, v) for k, v in {**fixed, **dict(zip(keys, combo))}.items()}
+            try:
+                run, _ = resolve(cfg.preset, model, params)
+            except ConfigError as e:
+                raise _err(src, f"model {model}: {e}") from None
+            kept = _relevant(model, params)
+            key = hashlib.sha256(f"{run_key(run)}|{data_key}".encode()).hexdigest()
             if key in seen:
                 continue
             seen.add(key)
-            points.append(Point(point_name(params, cfg.preset, data_key), params, len(points)))
+            p = {"model": model, **kept}
+            points.append(Point(point_name(p, key), p, len(points)))
     if models and not points:
         raise _err(src, f"none of the models {list(models)} is in the sweep's grid {cfg.grid['model']}")
     return points
+
+
+def _prod(it) -> int:
+    out = 1
+    for x in it:
+        out *= x
+    return out
+
+
+def _relevant(model: str, params: dict) -> dict:
+    """The settings of `params` that `model` reads (sonnet_jax.config.reads)."""
+    return {k: v for k, v in params.items() if reads(model, k)}

@@ -1,20 +1,33 @@
 """The window cache a sweep's points read (built once, under a lock)."""
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
-
-from sonnet_jax.train.config import DATA_PRESETS
+from sonnet_jax.config import DataConfig, ExecConfig, apply_overrides, get_preset
+from sonnet_jax.io.atomic import jsonable
 from sonnet_jax.io.locks import FileLock
 from sonnet_jax.sweep.config import SweepConfig
+
+
+def sweep_data_config(cfg: SweepConfig) -> DataConfig:
+    """The data section every point shares: the preset's, with [data] and [options] data.* settings."""
+    sets = {**cfg.data_settings(), **{k: v for k, v in cfg.options.items() if k.startswith("data.")}}
+    run, _ = apply_overrides(get_preset(cfg.preset).run, ExecConfig(), sets)
+    return run.data
+
+
+def _same_params(a, b) -> bool:
+    """Canonical comparison (tuples and lists alike, key order ignored)."""
+    return json.dumps(jsonable(a), sort_keys=True) == json.dumps(jsonable(b), sort_keys=True)
 
 
 def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bool = False) -> Path:
     """The window cache every point reads (built once, under a lock, when the sweep makes it)."""
     from sonnet_jax.data.windows import build_windows
-    dp = DATA_PRESETS[cfg.preset]
-    fps = float(cfg.data.get("fps", dp["fps"]))
+    dcfg = sweep_data_config(cfg)
+    fps = dcfg.fps
     source = data if data is not None else cfg.data.get("source", "synth")
     droot = Path(cfg.data["dir"]) if "dir" in cfg.data else out / "data"
     if source != "synth":
@@ -28,21 +41,21 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
         with FileLock(droot.parent / f".{droot.name}.lock", wait=True):
             return build_windows(p, cache_dir, fps=fps, progress=not quiet).resolve()
     from dataclasses import asdict
+
     from sonnet_jax.data.session import read_meta
     from sonnet_jax.data.synth import SynthConfig, write_synth
-    synth = cfg.data.get("synth", dp["synth"])
-    seed = int(cfg.data.get("seed", 0))
-    scfg = SynthConfig.preset(synth, seed=seed)
-    sdir = droot / f"synth-{synth}-seed{seed}"
+    scfg = SynthConfig.preset(dcfg.synth, seed=dcfg.synth_seed)
+    sdir = droot / f"synth-{dcfg.synth}-seed{dcfg.synth_seed}"
     droot.mkdir(parents=True, exist_ok=True)
     with FileLock(droot.parent / f".{droot.name}.lock", wait=True):
         try:
-            ok = read_meta(sdir)["params"] == asdict(scfg)
-        except ValueError:
+            ok = _same_params(read_meta(sdir)["params"], asdict(scfg))
+        except (ValueError, KeyError, OSError):
             ok = False
         if not ok:
             if not quiet:
-                print(f"[sweep] generating synthetic sessions ({synth}, seed {seed}) -> {sdir}", file=sys.stderr)
+                print(f"[sweep] generating synthetic sessions ({dcfg.synth}, seed {dcfg.synth_seed}) -> {sdir}",
+                      file=sys.stderr)
             write_synth(sdir, scfg)
         return build_windows(sdir, droot / f"windows-{sdir.name}-{fps:g}fps", fps=fps,
                              progress=not quiet).resolve()

@@ -3,12 +3,12 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from sonnet_jax.io.atomic import write_csv
 from sonnet_jax.sweep.config import FOLD_COLUMNS, Point, _canon
 
 
@@ -16,18 +16,11 @@ def point_dir(out: Path, p: Point) -> Path:
     return Path(out) / "points" / p.name
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
-
-
 def is_done(out: Path, p: Point) -> bool:
     """A point is done when its run dir holds point.json of these params and a finished run
-    (config.json, per_fold.csv, summary.json, timings.json; timings.json is written last)."""
+    (summary.json is written last)."""
     d = point_dir(out, p)
-    if not all((d / f).exists() for f in ("point.json", "config.json", "per_fold.csv", "summary.json",
-                                          "timings.json")):
+    if not all((d / f).exists() for f in ("point.json", "config.json", "per_fold.csv", "summary.json")):
         return False
     try:
         info = json.loads((d / "point.json").read_text())
@@ -46,8 +39,9 @@ def point_rows(out: Path, p: Point, axes: list[str]) -> pd.DataFrame:
         if c not in pf.columns:
             pf[c] = np.nan
     head = {"point": p.name}
+    vals = {"model": p.model, **p.axis_values()}
     for a in axes:
-        v = p.params.get(a)
+        v = vals.get(a)
         head[a] = "+".join(v or []) if a == "drop" else (np.nan if v is None else v)
     front = pd.DataFrame([head] * len(pf))
     return pd.concat([front, pf[list(FOLD_COLUMNS) + [c for c in pf.columns if c not in FOLD_COLUMNS]]], axis=1)
@@ -63,10 +57,7 @@ def collect_results(out: Path, points: list[Point], axes: list[str]) -> pd.DataF
 def write_results(out: Path, points: list[Point], axes: list[str]) -> pd.DataFrame:
     """Rebuild OUT/results.csv from the run directories (temp file + os.replace: never half written)."""
     df = collect_results(out, points, axes)
-    path = Path(out) / "results.csv"
-    tmp = path.with_name(f".results.csv.{os.getpid()}.{threading.get_ident()}.tmp")
-    df.to_csv(tmp, index=False, lineterminator="\n")
-    os.replace(tmp, path)
+    write_csv(Path(out) / "results.csv", df)
     return df
 
 

@@ -1,4 +1,18 @@
-"""Running a sweep: locally (grid-batched) or on Ray, resumable point by point."""
+"""Running a sweep: locally (grid-batched) or on Ray, resumable point by point.
+
+SWEEP_DIR/
+  sweep.json          {"format": "sonnet-jax-sweep/1", the resolved sweep, points in grid order}
+  data/               synthetic sessions and the window cache (when the sweep builds them)
+  points/NAME/        one run directory per grid point (sonnet_jax.train.runners) plus point.json
+  points/NAME.lock    held (flock) while a process runs the point
+  groups/ID/          the resume state of a batched group of points (removed when it completes)
+  results.csv         one row per grid point and fold, rebuilt from the run directories
+
+Grid batching (local backend, default on): the points of one neural model that differ only in
+gamma and lr train as ONE job (train/runners.py run_loso_grid). Where the folding precondition does
+not hold (sonnet_jax/train/folded_gamma.py: `foldable`, e.g. L2 on the bite layer) the points are
+batched per gamma value over lr only, and the sweep says so. Ray runs one point per task.
+"""
 from __future__ import annotations
 
 import hashlib
@@ -9,41 +23,38 @@ import sys
 import time
 from pathlib import Path
 
-
-from sonnet_jax.train.config import PRESETS
+from sonnet_jax.config import PRESET_NAMES, ConfigError
+from sonnet_jax.io.atomic import write_bytes, write_json
 from sonnet_jax.io.locks import FileLock
+from sonnet_jax.io.outdir import check_output
 from sonnet_jax.sweep.config import Point, SweepConfig, _canon, expand_grid, load_sweep, sweep_from_dict
 from sonnet_jax.sweep.data import prepare_data
-from sonnet_jax.sweep.results import _write_json, is_done, point_dir, write_results
+from sonnet_jax.sweep.results import is_done, point_dir, write_results
 
-FAULT_ENV = "SONNET_JAX_SWEEP_FAULT"  # testing: a directory; a Ray attempt crashes its worker unless
-                                       # DIR/NAME.crashed exists (it writes it first: one crash per point)
+SWEEP_FORMAT = "sonnet-jax-sweep/1"
+RESULT_FILES = ("config.json", "per_fold.csv", "curves.csv", "predictions.csv", "timings.json", "summary.json")
+
+
+def _write_point_json(out: Path, p: Point, preset: str) -> Path:
+    d = point_dir(out, p)
+    d.mkdir(parents=True, exist_ok=True)
+    write_json(d / "point.json", {"name": p.name, "params": p.params, "preset": preset})
+    return d
 
 
 def _run_point(cache: Path, out: Path, p: Point, preset: str, quiet: bool) -> dict:
     from sonnet_jax.train.runners import run_loso
-    d = point_dir(out, p)
-    d.mkdir(parents=True, exist_ok=True)
-    _write_json(d / "point.json", {"name": p.name, "params": p.params, "preset": preset})
-    try:
-        return run_loso(cache, p.params["model"], d, preset=preset, quiet=quiet, **p.run_kwargs())
-    except SystemExit as e:  # RunDir.prepare refuses a run dir of another configuration
-        raise RuntimeError(f"point {p.name}: {e}") from None
+    d = _write_point_json(out, p, preset)
+    run, exe = p.resolve(preset)
+    return run_loso(cache, run, d, exe, quiet=quiet)
 
 
-RESULT_FILES = ("config.json", "per_fold.csv", "summary.json", "curves.csv", "predictions.csv", "timings.json")
-
-
-def _ray_point(cache: str, out: str, params: dict, name: str, index: int, preset: str) -> dict:
+def _ray_point(cache: str, out: str, params: dict, name: str, index: int, preset: str, hook=None) -> dict:
     """Ray task body: run one point (a batched-fold run_loso) and return its small result files, so the
-    driver can write them into the sweep directory when the worker's filesystem is not shared."""
-    fault = os.environ.get(FAULT_ENV)
-    if fault:
-        marker = Path(fault) / f"{name}.crashed"
-        if not marker.exists():
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.write_text(str(os.getpid()))
-            os._exit(1)  # a crashed worker: Ray retries the task
+    driver can write them into the sweep directory when the worker's filesystem is not shared.
+    ``hook(name)`` runs first (tests use it to crash a worker)."""
+    if hook is not None:
+        hook(name)
     p = Point(name, params, index)
     _run_point(Path(cache), Path(out), p, preset, quiet=True)
     d = point_dir(Path(out), p)
@@ -55,14 +66,12 @@ def _ray_point(cache: str, out: str, params: dict, name: str, index: int, preset
 def _store_files(out: Path, p: Point, files: dict) -> None:
     d = point_dir(out, p)
     d.mkdir(parents=True, exist_ok=True)
-    # timings.json last: it marks the run finished
-    for f in sorted(files, key=lambda f: (f == "timings.json", f)):
+    order = [f for f in files if f != "summary.json"] + (["summary.json"] if "summary.json" in files else [])
+    for f in order:  # summary.json last: it marks the run finished
         target = d / f
         if target.exists() and target.read_bytes() == files[f]:
             continue
-        tmp = target.with_name(f".{f}.{os.getpid()}.tmp")
-        tmp.write_bytes(files[f])
-        os.replace(tmp, target)
+        write_bytes(target, files[f])
 
 
 def _bar(total, initial, quiet, desc):
@@ -76,37 +85,41 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
               preset: str | None = None, data: str | None = None, backend: str = "local",
               address: str | None = None, num_cpus: int | None = None, cpus_per_point: float = 1.0,
               models: tuple[str, ...] = (), quiet: bool = False, wait_busy: bool = True,
-              max_retries: int = 2, batch_grid: bool = True) -> dict:
+              max_retries: int = 2, batch_grid: bool = True, ray_task_hook=None) -> dict:
     """Run every grid point not yet done; returns {"out", "cache", "points", "ran", "skipped", "failed",
-    "busy", "results"} (results: the DataFrame written to OUT/results.csv)."""
+    "busy", "results"} (results: the DataFrame written to OUT/results.csv). ``ray_task_hook``: a
+    picklable callable(point name) run first in each Ray task (tests)."""
     cfg = load_sweep(sweep) if not isinstance(sweep, SweepConfig) else sweep
     if preset is not None:
-        if preset not in PRESETS:
-            raise ValueError(f"preset {preset!r} is not one of {list(PRESETS)}")
+        if preset not in PRESET_NAMES:
+            raise ConfigError(f"preset {preset!r} is not one of {list(PRESET_NAMES)}")
         cfg = (sweep_from_dict(cfg.raw, cfg.source, preset=preset) if cfg.raw
                else SweepConfig(**{**cfg.__dict__, "preset": preset}))
     if backend not in ("local", "ray"):
-        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+        raise ConfigError(f"backend must be 'local' or 'ray', got {backend!r}")
     out = Path(out if out is not None else Path("runs") / "sweeps" / f"{cfg.name}-{cfg.preset}").absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "points").mkdir(exist_ok=True)
+    if check_output(out, "sweep", what="the sweep directory") == "new":
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "sweep.json", {"format": SWEEP_FORMAT, "name": cfg.name, "points": []})  # the marker first
+    (out / "points").mkdir(parents=True, exist_ok=True)
     cache = prepare_data(cfg, out, data=data, quiet=quiet)
     data_key = json.loads((cache / "manifest.json").read_text())["key"]
     points = expand_grid(cfg, data_key, models=tuple(models))
     axes = cfg.axes
-    _write_json(out / "sweep.json", {
-        "name": cfg.name, "description": cfg.description, "source": cfg.source, "preset": cfg.preset,
-        "data": cfg.data, "cache": str(cache), "data_key": data_key, "grid": cfg.grid, "options": cfg.options,
-        "models": cfg.models, "select": {"criterion": cfg.criterion, "over": cfg.over, "metric": cfg.metric},
+    write_json(out / "sweep.json", {
+        "format": SWEEP_FORMAT, "name": cfg.name, "description": cfg.description, "source": cfg.source,
+        "preset": cfg.preset, "data": cfg.data, "cache": str(cache), "data_key": data_key, "grid": cfg.grid,
+        "options": cfg.options, "models": cfg.models,
+        "select": {"criterion": cfg.criterion, "over": cfg.over, "metric": cfg.metric},
         "axes": axes, "points": [{"name": p.name, "params": p.params} for p in points]})
     todo = [p for p in points if not is_done(out, p)]
     skipped = len(points) - len(todo)
     bar = _bar(len(points), skipped, quiet, f"sweep {cfg.name} ({cfg.preset})")
     runner = _run_local if backend == "local" else _run_ray
+    kw = dict(quiet=quiet, address=address, num_cpus=num_cpus, cpus_per_point=cpus_per_point,
+              max_retries=max_retries, batch_grid=batch_grid, hook=ray_task_hook)
     try:
-        ran, failed, busy = runner(cfg, out, cache, todo, axes, bar, quiet=quiet, address=address,
-                                   num_cpus=num_cpus, cpus_per_point=cpus_per_point, max_retries=max_retries,
-                                   batch_grid=batch_grid)
+        ran, failed, busy = runner(cfg, out, cache, todo, axes, bar, **kw)
         if busy and wait_busy:  # points another process holds: wait for them, or take them over if it dies
             while busy:
                 time.sleep(1.0)
@@ -115,9 +128,7 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
                     if is_done(out, p):
                         bar.update(1)
                     elif FileLock(out / "points" / f"{p.name}.lock").is_stale():
-                        r, f, b = runner(cfg, out, cache, [p], axes, bar, quiet=quiet, address=address,
-                                         num_cpus=num_cpus, cpus_per_point=cpus_per_point,
-                                         max_retries=max_retries)
+                        r, f, b = runner(cfg, out, cache, [p], axes, bar, **kw)
                         ran += r
                         failed += f
                         rest += b
@@ -143,42 +154,46 @@ def _claim(out: Path, p: Point, bar, busy: list):
     return lock
 
 
-GRID_KEYS = ("gamma", "lr")
-
-
-def grid_groups(points: list[Point]) -> list[list[Point]]:
-    """Points that may train as one batched job: same neural model and every parameter but gamma
-    and lr equal (and not the sequential strategy). Order: first appearance; singletons stay alone."""
-    from sonnet_jax.train.runners import NEURAL
+def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[list[Point]]:
+    """Points that may train as one batched job: same neural model, every setting but gamma and lr
+    equal, the vmap strategy; and, where the folding precondition fails, the same gamma too (the
+    sweep says so once per group). Order: first appearance; singletons stay alone."""
+    from sonnet_jax.train.folded_gamma import foldable
+    from sonnet_jax.train.runners import NEURAL, grid_base
     groups: dict[str, list[Point]] = {}
+    warned = set()
     for p in points:
-        batchable = p.params["model"] in NEURAL and p.params.get("strategy") != "sequential"
-        key = _canon({k: v for k, v in p.params.items() if k not in GRID_KEYS}) if batchable else f"single:{p.name}"
+        run, exe = p.resolve(preset)
+        if p.model not in NEURAL or exe.strategy == "sequential":
+            groups[f"single:{p.name}"] = [p]
+            continue
+        key = _canon({"run": grid_base(run).to_dict(), "exec": exe.__dict__})
+        why = foldable(run)
+        if why is not None:
+            if key not in warned and not quiet:
+                print(f"[sweep] {p.model}: gamma points train one job per gamma (literal layout): {why}",
+                      file=sys.stderr)
+            warned.add(key)
+            key += f"|gamma={run.model.gamma}"
         groups.setdefault(key, []).append(p)
     return list(groups.values())
 
 
 def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool) -> None:
     from sonnet_jax.train.runners import run_loso_grid
+    resolved = [p.resolve(preset) for p in group]
     for p in group:
-        d = point_dir(out, p)
-        d.mkdir(parents=True, exist_ok=True)
-        _write_json(d / "point.json", {"name": p.name, "params": p.params, "preset": preset})
-    kw = {k: v for k, v in group[0].run_kwargs().items() if k not in GRID_KEYS}
+        _write_point_json(out, p, preset)
     gid = hashlib.sha1(",".join(sorted(p.name for p in group)).encode()).hexdigest()[:12]
-    try:
-        run_loso_grid(cache, group[0].params["model"], [point_dir(out, p) for p in group],
-                      [{k: p.params.get(k) for k in GRID_KEYS} for p in group],
-                      state_dir=Path(out) / "groups" / gid, preset=preset, quiet=quiet, **kw)
-    except SystemExit as e:
-        raise RuntimeError(f"points {[p.name for p in group]}: {e}") from None
+    run_loso_grid(cache, [r for r, _ in resolved], [point_dir(out, p) for p in group], resolved[0][1],
+                  state_dir=Path(out) / "groups" / gid, quiet=quiet)
 
 
 def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_):
     ran, failed, busy = [], [], []
     all_points = expand_grid_from_disk(out)
-    groups = grid_groups(todo) if batch_grid else [[p] for p in todo]
-    for grp in (g for g in groups if len(g) > 1):
+    groups = grid_groups(todo, cfg.preset, quiet) if batch_grid else [[p] for p in todo]
+    for grp in groups:
         locks, mine = [], []
         for p in grp:
             lock = _claim(out, p, bar, busy)
@@ -186,52 +201,31 @@ def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_)
                 locks.append(lock)
                 mine.append(p)
         try:
-            for p in [q for q in mine if is_done(out, q)]:
+            for p in [q for q in mine if is_done(out, q)]:  # finished by another process meanwhile
                 mine.remove(p)
                 bar.update(1)
-            if mine:
-                bar.set_postfix_str(f"{len(mine)} points of {mine[0].params['model']} batched")
-                t0 = time.perf_counter()
-                try:
-                    if len(mine) == 1:
-                        _run_point(cache, out, mine[0], cfg.preset, quiet)
-                    else:
-                        _run_group(cache, out, mine, cfg.preset, quiet)
-                    ran += [p.name for p in mine]
-                except Exception as e:  # one bad group does not stop the sweep
-                    for p in mine:
-                        failed.append({"point": p.name, "error": f"{type(e).__name__}: {e}"})
-                    print(f"[sweep] batched points {[p.name for p in mine]} failed: {type(e).__name__}: {e}",
-                          file=sys.stderr)
-                if not quiet:
-                    print(f"[sweep] {len(mine)} batched points: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+            if not mine:
+                continue
+            label = mine[0].name if len(mine) == 1 else f"{len(mine)} points of {mine[0].model} batched"
+            bar.set_postfix_str(label)
+            t0 = time.perf_counter()
+            try:
+                if len(mine) == 1:
+                    _run_point(cache, out, mine[0], cfg.preset, quiet)
+                else:
+                    _run_group(cache, out, mine, cfg.preset, quiet)
+                ran += [p.name for p in mine]
+            except Exception as e:  # one bad point or group does not stop the sweep
+                for p in mine:
+                    failed.append({"point": p.name, "error": f"{type(e).__name__}: {e}"})
+                print(f"[sweep] {label} failed: {type(e).__name__}: {e}", file=sys.stderr)
+            if not quiet:
+                print(f"[sweep] {label}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+            for _ in mine:
+                bar.update(1)
         finally:
             for lock in locks:
                 lock.release()
-        for _ in mine:
-            bar.update(1)
-        write_results(out, all_points or todo, axes)
-    for p in (g[0] for g in groups if len(g) == 1):
-        lock = _claim(out, p, bar, busy)
-        if lock is None:
-            continue
-        try:
-            if is_done(out, p):  # finished by another process between the check and the lock
-                bar.update(1)
-                continue
-            bar.set_postfix_str(p.name)
-            t0 = time.perf_counter()
-            try:
-                _run_point(cache, out, p, cfg.preset, quiet)
-                ran.append(p.name)
-            except Exception as e:  # one bad point does not stop the sweep
-                failed.append({"point": p.name, "error": f"{type(e).__name__}: {e}"})
-                print(f"[sweep] point {p.name} failed: {type(e).__name__}: {e}", file=sys.stderr)
-            if not quiet:
-                print(f"[sweep] {p.name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-        finally:
-            lock.release()
-        bar.update(1)
         write_results(out, all_points or todo, axes)
     return ran, failed, busy
 
@@ -245,18 +239,16 @@ def expand_grid_from_disk(out: Path) -> list[Point]:
     return [Point(q["name"], q["params"], i) for i, q in enumerate(s["points"])]
 
 
-def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries, **_):
+def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries, hook=None,
+             **_):
     """One Ray task per point (grid batching is a local-backend feature: batch_grid is ignored)."""
     import ray
     started = False
     if not ray.is_initialized():
         env = {}
         if not address:  # a local instance: workers import sonnet_jax from this checkout
-            pkg_root = str(Path(__file__).resolve().parent.parent)
+            pkg_root = str(Path(__file__).resolve().parent.parent.parent)
             env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, os.environ.get("PYTHONPATH", "")) if x)
-        fault = os.environ.get(FAULT_ENV)
-        if fault:
-            env[FAULT_ENV] = fault
         kw = {"runtime_env": {"env_vars": env}, "logging_level": "ERROR", "log_to_driver": not quiet}
         if address:
             ray.init(address=address, **kw)
@@ -272,7 +264,7 @@ def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus
             if lock is None:
                 continue
             locks[p.name] = lock
-            ref = task.remote(str(cache), str(out), p.params, p.name, p.index, cfg.preset)
+            ref = task.remote(str(cache), str(out), p.params, p.name, p.index, cfg.preset, hook)
             pending[ref] = p
         while pending:
             bar.set_postfix_str(f"{len(pending)} running on Ray")

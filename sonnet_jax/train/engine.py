@@ -14,15 +14,9 @@ resumed run give the same parameters up to float tolerance.
 
 Grid batching (``Engine(folded_bite=True)`` with ``train_folds(hypers=...)``): the slots may also
 hold different (gamma, learning rate) points of a sweep, so a whole gamma x lr grid shares one
-compiled program. The learning rate is a per-slot value of the fold state. gamma only repeats the
-bite vector: the Dense layer reading it sees ``sum_i b @ K_i`` over the gamma copies ``K_i`` of its
-two bite rows, every copy gets the same gradient, and Adam (element-wise) gives every copy the same
-update ``u``. So ``S = sum_i K_i`` evolves as ``S += gamma * u`` with gradient ``b^T delta``: the
-folded form keeps only ``S`` (two rows, gamma = 1 shape), multiplies its update by the slot's gamma,
-starts it at the sum of the literal He/Glorot init and, when a fold finishes, writes the literal
-layout back (``K_i = K_i(0) + (S - S(0)) / gamma``). The layer carries no L2 (SoNNET: convs only;
-TCN: none), so nothing else depends on the copies. tests/test_grid_batch.py checks it against the
-literal repeat run point by point.
+compiled program. The learning rate is a per-slot value of the fold state (times the schedule of
+``train.lr_schedule``, an optax schedule on the optimiser's step count); gamma is folded
+(sonnet_jax/train/folded_gamma.py).
 """
 from __future__ import annotations
 
@@ -35,9 +29,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from sonnet_jax.config import ExecConfig, RunConfig
+from sonnet_jax.models.registry import Model
+from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.config import TrainConfig
-from sonnet_jax.train.folded_gamma import fold_bite_rows, unfold_bite_rows
+from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, scale_bite_update, unfold_bite_rows
 
 
 tmap = jax.tree_util.tree_map
@@ -56,10 +52,19 @@ def _slot(tree, k):
     return tmap(lambda x: x[k], tree)
 
 
-def uses_scaling(model_name: str, tcfg: TrainConfig) -> bool:
-    if tcfg.scale == "auto":
-        return "tcn" in model_name
-    return tcfg.scale == "minmax"
+def uses_scaling(run: RunConfig) -> bool:
+    """Min-max scaling of the window features (fitted per fold on its training windows)."""
+    if run.train.scale == "auto":
+        return "tcn" in run.model.name
+    return run.train.scale == "minmax"
+
+
+def lr_multiplier(run: RunConfig):
+    """The optax schedule that multiplies each slot's learning rate, as a function of the step count."""
+    t = run.train
+    if t.lr_schedule == "exponential":  # Keras ExponentialDecay(lr, decay_steps, decay_rate), continuous
+        return optax.exponential_decay(1.0, transition_steps=t.lr_decay_steps, decay_rate=t.lr_decay_rate)
+    return optax.constant_schedule(1.0)
 
 
 def fit_minmax(x: np.ndarray, idx: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
@@ -79,47 +84,52 @@ SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
 
 
 class Engine:
-    """Compiled pieces for one (model, spec, train config, data) combination."""
+    """Compiled pieces for one (model, run config, data) combination.
 
-    def __init__(self, model, mcfg, spec: FeatureSpec, tcfg: TrainConfig, x, bite, y, *, scale: bool,
-                 folded_bite: bool = False):
-        self.model, self.mcfg, self.spec, self.tcfg, self.scale = model, mcfg, spec, tcfg, scale
-        slow_in_scan = getattr(mcfg, "conv_impl", None) in SLOW_IN_SCAN_ON_CPU
-        if slow_in_scan and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
-            warnings.warn(f"conv_impl={mcfg.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
+    ``model``: a registry :class:`Model` (or any object with the same init/apply/l2_penalty);
+    ``run`` the RunConfig (model, train); ``exe`` the ExecConfig (strategy, epoch driver, conv impl,
+    eval batch)."""
+
+    def __init__(self, model, run: RunConfig, spec: FeatureSpec, x, bite, y, *, exe: ExecConfig = ExecConfig(),
+                 scale: bool, folded_bite: bool = False):
+        self.model, self.run, self.exe, self.spec, self.scale = model, run, exe, spec, scale
+        self.mcfg, self.tcfg = run.model, run.train
+        if exe.conv_impl in SLOW_IN_SCAN_ON_CPU and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
+            warnings.warn(f"conv_impl={exe.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
                           "conv's kernel gradient 20-50x slower inside a scan (docs/models.md); use "
                           "conv_impl='auto' or epoch_driver='loop'", RuntimeWarning, stacklevel=2)
         self.x_host, self.y_host = x, np.asarray(y, np.int32)
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
-        # Adam's scaling here, the (per-slot) learning rate in the step: optax.adam(lr) is exactly
-        # chain(scale_by_adam(), scale_by_learning_rate(lr)), i.e. -lr * scale_by_adam(grads)
-        self.tx = optax.scale_by_adam()
-        # folded gamma (grid batching): only meaningful when bite features are used
+        # Adam's scaling and the schedule here, the (per-slot) learning rate in the step:
+        # optax.adam(schedule) is chain(scale_by_adam(), scale_by_schedule(-schedule))
+        self.tx = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(lr_multiplier(run)))
         self.folded = bool(folded_bite and spec.use_bite)
-        self.bite_layer = getattr(model, "bite_layer", "out")
-        if self.folded and not dataclasses.is_dataclass(mcfg):
-            raise ValueError("folded_bite needs a ModelConfig with a gamma")
-        self.apply_cfg = dataclasses.replace(mcfg, gamma=1) if self.folded else mcfg
-        self.base_key = jax.random.PRNGKey(tcfg.seed)
+        self.bite_layer = BITE_LAYER.get(run.model.name, "out")
+        if self.folded:
+            why = foldable(run)
+            if why is not None:
+                raise ValueError(f"a folded-gamma engine needs the folding precondition: {why}")
+        self.apply_cfg = dataclasses.replace(run.model, gamma=1) if self.folded else run.model
+        self._model_kw = {"conv": ConvSpec(exe.conv_impl, exe.conv_precision)} if isinstance(model, Model) else {}
+        self.base_key = jax.random.PRNGKey(run.train.seed)
         self.compile_seconds = 0.0
         self._cache: dict = {}
-        l2 = getattr(model, "l2_penalty", None)
-        self._l2 = (lambda p: l2(p, mcfg)) if l2 is not None else (lambda p: 0.0)
+        self._l2 = lambda p: model.l2_penalty(p, run.model)
 
     # ---- single-fold pure functions -------------------------------------------------
     def hyper_default(self) -> dict:
-        return {"gamma": int(getattr(self.mcfg, "gamma", 0)), "lr": float(self.tcfg.lr)}
+        return {"gamma": int(self.mcfg.gamma), "lr": float(self.tcfg.lr)}
 
     def literal_init(self, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
         """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
-        With ``tcfg.prior_bias`` and the fold's training windows, the output unit's bias starts at
+        With ``train.prior_bias`` and the fold's training windows, the output unit's bias starts at
         logit(positive rate the loss sees), so the first epochs are not spent learning the class
         prior (training labels only: no leak)."""
         key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
         cfg = self.mcfg
-        if gamma is not None and dataclasses.is_dataclass(cfg) and int(gamma) != cfg.gamma:
+        if gamma is not None and int(gamma) != cfg.gamma:
             cfg = dataclasses.replace(cfg, gamma=int(gamma))
-        v = self.model.init(key, cfg, self.spec)
+        v = self.model.init(key, cfg, self.spec, **self._model_kw)
         have = train_idx is not None and len(train_idx) > 0
         p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
         # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
@@ -167,7 +177,7 @@ class Engine:
         def loss_fn(params):
             v = {"params": params, "batch_stats": st["batch_stats"]}
             logits, new_bs = self.model.apply(v, self._inputs(xb, bb, scaler), cfg=self.apply_cfg, spec=self.spec,
-                                              train=True, rng=key)
+                                              train=True, rng=key, **self._model_kw)
             w = st["class_w"][0] + (st["class_w"][1] - st["class_w"][0]) * yb  # per-window BCE weight
             bce = (w * optax.sigmoid_binary_cross_entropy(logits, yb)).mean()
             return bce + self._l2(params), (bce, new_bs)
@@ -176,21 +186,19 @@ class Engine:
         updates, opt = self.tx.update(grads, st["opt"], st["params"])
         neg_lr = -st["hyper"]["lr"]
         updates = tmap(lambda u: neg_lr * u, updates)
-        if self.folded:  # S = sum of the gamma copies moves gamma times one copy's update
-            L = self.bite_layer
-            k = updates[L]["kernel"]
-            updates = {**updates, L: {**updates[L], "kernel": k.at[-2:].multiply(st["hyper"]["gamma"])}}
+        if self.folded:
+            updates = scale_bite_update(updates, self.bite_layer, st["hyper"]["gamma"])
         return {"params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt,
                 "class_w": st["class_w"], "hyper": st["hyper"]}, bce
 
     def _predict(self, variables, scaler, xb, bb):
         logits, _ = self.model.apply(variables, self._inputs(xb, bb, scaler), cfg=self.apply_cfg, spec=self.spec,
-                                     train=False, rng=None)
+                                     train=False, rng=None, **self._model_kw)
         return logits
 
     # ---- fold axis ------------------------------------------------------------------
     def _over_folds(self, fn):
-        if self.tcfg.strategy == "vmap":
+        if self.exe.strategy == "vmap":
             return jax.vmap(fn)
 
         def one(*args):  # sequential: K == 1, the plain single-fold code
@@ -231,7 +239,7 @@ class Engine:
 
     @property
     def epoch_driver(self) -> str:
-        d = self.tcfg.epoch_driver
+        d = self.exe.epoch_driver
         # auto = scan: 1.1-1.5x faster than loop at load ~2.5 on the 2-core box, but 6-14x slower
         # when the cores are oversubscribed (docs/benchmarks.md); "loop" is there for such machines.
         return "scan" if d == "auto" else d
@@ -253,7 +261,7 @@ class Engine:
     def logits(self, variables, scaler, idx: np.ndarray) -> np.ndarray:
         """idx (K, V) -> logits (K, V), evaluated in chunks of eval_batch windows per fold."""
         K, V = idx.shape
-        E = self.tcfg.eval_batch
+        E = self.exe.eval_batch
         out = np.zeros((K, V), np.float32)
         for c in range(0, V, E):
             chunk = np.zeros((K, E), np.int32)

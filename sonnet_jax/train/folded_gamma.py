@@ -1,6 +1,38 @@
-"""Folded gamma (grid batching): the gamma copies of the two bite rows of one Dense layer, summed."""
+"""Folded gamma: a whole gamma grid in one compiled program (grid batching).
+
+gamma only repeats the bite vector: the Dense layer reading it sees ``sum_i b @ K_i`` over the gamma
+copies ``K_i`` of its two bite rows. Every copy gets the same gradient ``b^T delta``, and an
+element-wise optimiser (Adam; any optax transformation that acts on each parameter element alone
+given its own gradient history) gives every copy the same update ``u``. So ``S = sum_i K_i`` evolves
+as ``S += gamma * u``: the folded form keeps only ``S`` (two rows, the gamma = 1 shape), multiplies
+its update by the slot's gamma (:func:`scale_bite_update`), starts at the sum of the literal init
+(:func:`fold_bite_rows`) and, when a fold finishes, writes the literal layout back
+(:func:`unfold_bite_rows`: ``K_i = K_i(0) + (S - S(0)) / gamma``).
+
+The precondition is that nothing but the shared gradient moves the copies: no L2 (or weight decay)
+on the layer that reads the bite vector, and an element-wise optimiser. :func:`foldable` says
+whether a RunConfig meets it and, if not, why; the sweep then trains that grid in the literal
+layout (one batched job per gamma) instead. tests/test_grid_batch.py checks both.
+"""
 from __future__ import annotations
+
 import jax.numpy as jnp
+
+# the Dense layer whose last 2 * gamma kernel rows read the repeated bite features, per model
+BITE_LAYER = {"triplet-sonnet": "dense1", "couplet-sonnet": "dense1", "triplet-tcn": "out", "couplet-tcn": "out"}
+
+
+def foldable(run) -> str | None:
+    """None when a gamma grid of `run` (a RunConfig) may train folded; else the reason it may not."""
+    m = run.model
+    if m.name not in BITE_LAYER:
+        return f"{m.name} has no bite Dense layer"
+    if "bite" in run.data.drop:
+        return None  # no bite features: gamma changes nothing
+    if m.name.endswith("sonnet") and m.l2_dense and m.l2 > 0:
+        return (f"model.l2_dense puts L2 on {BITE_LAYER[m.name]}, the layer that reads the repeated bite vector: "
+                "its copies decay apart, so the folded sum is not exact")
+    return None
 
 
 def fold_bite_rows(params: dict, layer: str, gamma: int) -> dict:
@@ -24,3 +56,9 @@ def unfold_bite_rows(params: dict, layer: str, gamma: int, literal_init: dict) -
     k0 = jnp.asarray(literal_init[layer]["kernel"])[-2 * gamma:].reshape(gamma, 2, k.shape[-1])
     copies = k0 + ((s - k0.sum(0)) / gamma)[None]
     return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, copies.reshape(-1, k.shape[-1])])}}
+
+
+def scale_bite_update(updates: dict, layer: str, gamma) -> dict:
+    """The folded sum S moves gamma times one copy's update."""
+    k = updates[layer]["kernel"]
+    return {**updates, layer: {**updates[layer], "kernel": k.at[-2:].multiply(gamma)}}

@@ -1,63 +1,85 @@
-"""A run directory on disk: config, finished folds (Orbax checkpoints) and the crash-safe resume state."""
+"""A run directory on disk: config, finished folds (Orbax checkpoints), crash-safe resume state.
+
+RUN_DIR/
+  config.json          {"format": "sonnet-jax-run/1", "run_key", "run": RunConfig, "exec": ExecConfig,
+                        "cache", "cache_key", "feature_spec", "mode", "versions"}
+  per_fold.csv         test metrics per fold (plus best epoch, validation scores, sizes)
+  curves.csv           per fold and epoch: train loss, validation loss and F1
+  predictions.csv      per test window: session, diner, start_frame, label, probability
+  timings.json         compile, train, evaluate seconds
+  summary.json         {"folds", "mean", "std", "per_fold"} (sonnet_jax.eval.metrics.aggregate); written
+                       last: its presence marks a finished run
+  checkpoints/fold-SS/ best parameters of the fold (Orbax), fold-SS.json its metadata
+  state/               the last epoch's resume state (removed when the run completes)
+
+A run resumes when config.json holds the same run key (sonnet_jax.config.run_key) and cache key,
+whatever the ExecConfig; another configuration is refused unless ``overwrite``, and a folder that
+is not a run directory is never touched (sonnet_jax.io.outdir).
+
+Resume state: each save writes ``state/.tmp-s-N-PID`` completely, renames it to ``state/s-N``, then
+points ``state/LATEST.json`` at it (an atomic replace) and only then removes older states. A kill at
+any point leaves LATEST naming a complete state (or no state, before the first save); leftovers of
+an interrupted save are ignored and removed by the next save or load.
+"""
 from __future__ import annotations
-import dataclasses
+
 import json
 import os
 import shutil
 import sys
 from pathlib import Path
+
 import numpy as np
-import pandas as pd
+
+from sonnet_jax.config import ExecConfig, RunConfig, run_key
+from sonnet_jax.io.atomic import jsonable, write_json
+from sonnet_jax.io.outdir import KINDS, OutputError, check_output
 from sonnet_jax.train.folds import FoldPlan
 
+RUN_FORMAT = "sonnet-jax-run/1"
+assert RUN_FORMAT.startswith(KINDS["run"][1])
 
-def _jsonable(o):
-    if dataclasses.is_dataclass(o):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(o).items()}
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    return o
+# Test hook: called with the name of each write point of save_state ("tmp", "arrays", "book",
+# "rename", "pointer", "cleanup"); a test makes it raise to simulate a kill there.
+FAULT_HOOK = None
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True))
-    os.replace(tmp, path)
-
-
-def _write_csv(path: Path, df: pd.DataFrame) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.to_csv(tmp, index=False, lineterminator="\n")
-    os.replace(tmp, path)
+def _fault(point: str) -> None:
+    if FAULT_HOOK is not None:
+        FAULT_HOOK(point)
 
 
 class RunDir:
-    def __init__(self, path: Path):
+    def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self.ckpt = self.path / "checkpoints"
         self.state = self.path / "state"
 
-    def prepare(self, config: dict, overwrite: bool) -> bool:
-        """Returns True when resuming an earlier run of the same config."""
+    def prepare(self, run: RunConfig, exe: ExecConfig, meta: dict, overwrite: bool) -> bool:
+        """Create or reopen the run directory for `run`. Returns True when resuming an earlier run of
+        the same RunConfig and cache; raises OutputError for another configuration (unless
+        `overwrite`) or a folder that is not a run directory."""
+        status = check_output(self.path, "run", what="the run directory")
         cfg_path = self.path / "config.json"
-        if cfg_path.exists():
+        key = run_key(run)
+        if status == "same":
             old = json.loads(cfg_path.read_text())
-            same = {k: v for k, v in old.items() if k != "versions"} == {k: v for k, v in _jsonable(config).items() if k != "versions"}
+            same = old.get("run_key") == key and old.get("cache_key") == meta.get("cache_key")
             if same and not overwrite:
+                write_json(cfg_path, {**old, "exec": exe, "versions": _versions()})  # how it runs now
                 return True
             if not overwrite:
-                raise SystemExit(f"error: {self.path} holds a run of a different configuration; "
-                                 "pass --overwrite to replace it or choose another --out")
+                what = "configuration" if old.get("run_key") != key else "window cache"
+                raise OutputError(f"{self.path}: holds a run of a different {what}; pass --overwrite to replace it "
+                                  "or choose another --out")
             shutil.rmtree(self.path)
         self.path.mkdir(parents=True, exist_ok=True)
-        _write_json(cfg_path, config)
+        write_json(cfg_path, {"format": RUN_FORMAT, "run_key": key, "run": run.to_dict(), "exec": exe, **meta,
+                              "versions": _versions()})
         return False
+
+    def config(self) -> dict:
+        return json.loads((self.path / "config.json").read_text())
 
     # finished folds --------------------------------------------------------------------
     def save_fold(self, res) -> None:
@@ -65,18 +87,20 @@ class RunDir:
         self.ckpt.mkdir(exist_ok=True)
         name = f"fold-{res.plan.test_session}"
         target = self.ckpt / name
-        tmp = self.ckpt / f".tmp-{name}"
+        tmp = self.ckpt / f".tmp-{name}-{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(target, ignore_errors=True)
+        (self.ckpt / f"{name}.json").unlink(missing_ok=True)  # the fold counts as done only with both
         ck = ocp.StandardCheckpointer()
         ck.save(tmp.absolute(), {"variables": res.variables, "scaler": res.scaler})
         ck.wait_until_finished()
+        shutil.rmtree(target, ignore_errors=True)
         os.replace(tmp, target)
-        _write_json(self.ckpt / f"{name}.json", {"fold_id": res.plan.fold_id, "best_epoch": res.best_epoch,
-                                                 "epochs_run": res.epochs_run, "best_val_loss": res.best_val_loss,
-                                                 "best_val_f1": res.best_val_f1, "curves": res.curves})
+        write_json(self.ckpt / f"{name}.json", {"fold_id": res.plan.fold_id, "best_epoch": res.best_epoch,
+                                                "epochs_run": res.epochs_run, "best_val_loss": res.best_val_loss,
+                                                "best_val_f1": res.best_val_f1, "curves": res.curves})
 
-    def load_done(self, plans: list[FoldPlan]) -> dict:
+    def load_done(self, plans: list[FoldPlan], point: int = 0) -> dict:
+        """Finished folds: {(point, fold_id): FoldResult}."""
         from sonnet_jax.train.scheduler import FoldResult
         done = {}
         for p in plans:
@@ -84,51 +108,76 @@ class RunDir:
             if meta.exists() and (self.ckpt / f"fold-{p.test_session}").exists():
                 m = json.loads(meta.read_text())
                 tree = load_fold_checkpoint(self.ckpt / f"fold-{p.test_session}")
-                done[p.fold_id] = FoldResult(p, m["best_epoch"], m["epochs_run"], m["best_val_loss"], m["best_val_f1"],
-                                             tree["variables"], tree["scaler"], m["curves"])
+                done[(point, p.fold_id)] = FoldResult(p, m["best_epoch"], m["epochs_run"], m["best_val_loss"],
+                                                      m["best_val_f1"], tree["variables"], tree["scaler"],
+                                                      m["curves"], point)
         return done
 
     # resume state ----------------------------------------------------------------------
     def save_state(self, state: dict) -> None:
-        """Atomic: a new numbered folder, then the LATEST pointer, then old folders go."""
+        """Write the resume state crash-safely (module docstring)."""
+        import jax
         self.state.mkdir(exist_ok=True)
-        latest = self._latest()
-        seq = (int(latest.name[2:]) + 1) if latest else 0
-        target = self.state / f"s-{seq:06d}"
-        target.mkdir()
+        latest = self._latest_name()
+        seq = (int(latest[2:]) + 1) if latest else 0
+        name = f"s-{seq:06d}"
+        tmp = self.state / f".tmp-{name}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        _fault("tmp")
         arrays = {}
         for part in ("state", "best", "scaler"):
-            for i, leaf in enumerate(jax_leaves(state[part])):
+            for i, leaf in enumerate(jax.tree_util.tree_leaves(state[part])):
                 arrays[f"{part}_{i:05d}"] = np.asarray(leaf)
-        np.savez(target / "arrays.npz", **arrays)
-        _write_json(target / "book.json", {k: state[k] for k in ("slots", "book", "pending", "curves")})
-        _write_json(self.state / "LATEST.json", {"name": target.name})
-        for old in self.state.glob("s-*"):
-            if old != target:
-                shutil.rmtree(old, ignore_errors=True)
+        np.savez(tmp / "arrays.npz", **arrays)
+        _fault("arrays")
+        (tmp / "book.json").write_text(json.dumps(jsonable({k: state[k] for k in ("slots", "book", "pending",
+                                                                                   "curves")})))
+        _fault("book")
+        target = self.state / name
+        if target.exists():  # an earlier save renamed it but died before the pointer: garbage
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+        _fault("rename")
+        write_json(self.state / "LATEST.json", {"name": name})
+        _fault("pointer")
+        self._clean(keep=name)
+        _fault("cleanup")
 
-    def _latest(self) -> Path | None:
+    def _latest_name(self) -> str | None:
         p = self.state / "LATEST.json"
-        if not p.exists():
+        try:
+            name = json.loads(p.read_text())["name"]
+        except (OSError, ValueError, KeyError, TypeError):
             return None
-        t = self.state / json.loads(p.read_text())["name"]
-        return t if (t / "book.json").exists() else None
+        t = self.state / name
+        return name if (t / "book.json").is_file() and (t / "arrays.npz").is_file() else None
+
+    def _clean(self, keep: str | None) -> None:
+        if not self.state.is_dir():
+            return
+        for e in self.state.iterdir():
+            if e.name not in (keep, "LATEST.json"):
+                if e.is_dir():
+                    shutil.rmtree(e, ignore_errors=True)
+                else:
+                    e.unlink(missing_ok=True)
 
     def load_state(self) -> dict | None:
-        """The last saved state as flat leaves; train_folds rebuilds the trees from a fresh init."""
-        t = self._latest()
-        if t is None:
+        """The last complete saved state as flat leaves (train_folds rebuilds the trees), or None."""
+        name = self._latest_name()
+        self._clean(keep=name)
+        if name is None:
             return None
+        t = self.state / name
         with np.load(t / "arrays.npz") as z:
             leaves = {part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
                       for part in ("state", "best", "scaler")}
         book = json.loads((t / "book.json").read_text())
         return {**leaves, **book, "flat": True}
 
-
-def jax_leaves(tree):
-    import jax
-    return jax.tree_util.tree_leaves(tree)
+    def clear_state(self) -> None:
+        shutil.rmtree(self.state, ignore_errors=True)
 
 
 def load_fold_checkpoint(path: str | os.PathLike) -> dict:

@@ -1,13 +1,35 @@
-"""The slot scheduler: every fold (or (grid point, fold) task) of a run through one compiled program."""
+"""The slot scheduler: every task of a run (a fold, or a (grid point, fold) pair) through one
+compiled program.
+
+The engine's epoch runs K slots at once. The scheduler fills the slots with pending tasks, runs an
+epoch, validates every slot, updates each task's :class:`StopRecord` (early stopping on
+``train.criterion``, the kept parameters on ``train.checkpoint_criterion``), hands finished tasks to
+``progress.on_fold_done`` and refills their slots (same shapes: nothing recompiles). When no task is
+pending and half the slots are idle, the slots are compacted so finished tasks stop costing
+compute. After every epoch ``progress.save_state`` receives everything needed to resume.
+
+A task whose training or validation loss is not finite stops the run with :class:`TrainingError`
+naming the fold, the grid point and the epoch (the finished folds are already saved).
+"""
 from __future__ import annotations
-from dataclasses import dataclass, field
+
+import math
+from dataclasses import asdict, dataclass, field
 from typing import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from sonnet_jax.eval import metrics as M
-from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
 from sonnet_jax.train.engine import Engine, _slot, _stack, _tree_where, fit_minmax, tmap
+from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
+
+TaskId = tuple  # (grid point index, fold id); point 0 without a grid
+
+
+class TrainingError(ValueError):
+    """Training cannot go on (a non-finite loss): the message names the fold, point and epoch."""
 
 
 @dataclass
@@ -20,11 +42,42 @@ class FoldResult:
     variables: dict          # host numpy {"params", "batch_stats"}, literal gamma layout
     scaler: dict             # {"lo", "hi"} (3, F) or identity
     curves: list = field(default_factory=list)
+    point: int = 0           # grid batching: index of the point in `hypers`
     hyper: dict | None = None  # grid batching: {"gamma", "lr"} of the point; None: the engine's own
-    task_id: int | None = None
+
+    @property
+    def task(self) -> TaskId:
+        return (self.point, self.plan.fold_id)
 
 
-TASK_STRIDE = 10_000  # grid batching: task id = point index * TASK_STRIDE + fold id
+@dataclass
+class StopRecord:
+    """Early stopping and checkpoint selection of one task. Criterion values are signed so that
+    lower is better (validation F1 enters negated)."""
+    epoch: int = 0                 # epochs run so far
+    best_stop: float = math.inf    # best value of the stopping criterion
+    bad: int = 0                   # epochs since the stopping criterion last improved
+    best_keep: float = math.inf    # best value of the checkpoint criterion
+    best_epoch: int = -1           # epoch of the kept parameters
+    best_val_loss: float = math.nan
+    best_val_f1: float = math.nan  # validation loss and F1 at best_epoch
+
+    def observe(self, val_loss: float, val_f1: float, stop_on: str, keep_on: str) -> bool:
+        """Record one epoch's validation; True when its parameters become the kept ones."""
+        signed = {"val_loss": val_loss, "val_f1": -val_f1}
+        if signed[stop_on] < self.best_stop:
+            self.best_stop, self.bad = signed[stop_on], 0
+        else:
+            self.bad += 1
+        keep = signed[keep_on] < self.best_keep
+        if keep:
+            self.best_keep, self.best_epoch = signed[keep_on], self.epoch
+            self.best_val_loss, self.best_val_f1 = float(val_loss), float(val_f1)
+        self.epoch += 1
+        return keep
+
+    def finished(self, patience: int, max_epochs: int) -> bool:
+        return self.bad >= patience or self.epoch >= max_epochs
 
 
 def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -39,11 +92,11 @@ def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def _bce(logits, y, mask, class_w=None):
     """Mean (optionally class-weighted) BCE per slot; class_w (K, 2) = (negative, positive) weights."""
-    l = np.maximum(logits, 0) - logits * y + np.log1p(np.exp(-np.abs(logits)))
+    loss = np.maximum(logits, 0) - logits * y + np.log1p(np.exp(-np.abs(logits)))
     if class_w is not None:
         cw = np.asarray(class_w)
-        l = l * (cw[:, :1] + (cw[:, 1:] - cw[:, :1]) * y)
-    return (l * mask).sum(1) / np.maximum(mask.sum(1), 1)
+        loss = loss * (cw[:, :1] + (cw[:, 1:] - cw[:, :1]) * y)
+    return (loss * mask).sum(1) / np.maximum(mask.sum(1), 1)
 
 
 @dataclass
@@ -54,178 +107,226 @@ class Progress:
     save_state: Callable[[dict], None] | None = None
 
 
-def task_ids(plans: list[FoldPlan], hypers: list[dict] | None) -> dict[int, tuple[FoldPlan, dict | None]]:
-    """Task id -> (fold plan, grid point hyperparameters). Without a grid the task id is the fold id."""
-    if hypers is None:
-        return {p.fold_id: (p, None) for p in plans}
-    if any(p.fold_id >= TASK_STRIDE for p in plans):
-        raise ValueError(f"grid batching supports fold ids below {TASK_STRIDE}")
-    return {h * TASK_STRIDE + p.fold_id: (p, dict(hp)) for h, hp in enumerate(hypers) for p in plans}
+def _key(t: TaskId) -> str:
+    return f"{t[0]}-{t[1]}"
+
+
+class _Run:
+    """The mutable state of one train_folds call: slots (device state with a leading slot axis),
+    pending tasks, stop records, curves."""
+
+    def __init__(self, engine: Engine, plans: list[FoldPlan], hypers: list[dict] | None):
+        self.engine = engine
+        self.by_fold = {p.fold_id: p for p in plans}
+        self.hypers = hypers
+        self.grid = hypers is not None
+        points = range(len(hypers)) if self.grid else (0,)
+        self.tasks: list[TaskId] = [(h, p.fold_id) for h in points for p in plans]
+        self.steps = {p.fold_id: steps_per_epoch(len(p.train_idx), engine.tcfg.batch_size) for p in plans}
+        self.slots: list[TaskId | None] = []
+        self.pending: list[TaskId] = []
+        self.book: dict[str, StopRecord] = {}
+        self.curves: list[dict] = []
+        self.st = self.best = self.scaler = None
+
+    def plan(self, t: TaskId) -> FoldPlan:
+        return self.by_fold[t[1]]
+
+    def hyper(self, t: TaskId) -> dict | None:
+        return dict(self.hypers[t[0]]) if self.grid else None
+
+    def init_task(self, t: TaskId) -> dict:
+        p = self.plan(t)
+        return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t))
+
+    def scaler_for(self, t: TaskId):
+        if self.engine.scale:
+            return fit_minmax(self.engine.x_host, self.plan(t).train_idx)
+        F = self.engine.spec.width
+        return np.zeros((3, F), np.float32), np.ones((3, F), np.float32)
+
+    # ---- slots --------------------------------------------------------------------------
+    def start(self, todo: list[TaskId], n_slots: int) -> None:
+        K = max(1, min(n_slots, len(todo)))
+        self.slots, self.pending = list(todo[:K]), list(todo[K:])
+        self.st = tmap(jnp.asarray, _stack([tmap(np.asarray, self.init_task(t)) for t in self.slots]))
+        self.best = {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}
+        scs = [self.scaler_for(t) for t in self.slots]
+        self.scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
+        self.book = {_key(t): StopRecord() for t in self.slots}
+
+    def restore(self, resume: dict, done: set) -> None:
+        template = self.engine.init_fold(0)
+
+        def unflat(tree, leaves):
+            return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(tree), [jnp.asarray(a) for a in leaves])
+
+        self.slots = [tuple(t) if t is not None and tuple(t) not in done else None for t in resume["slots"]]
+        self.st = unflat(template, resume["state"])
+        self.best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
+        self.scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
+        self.book = {k: StopRecord(**v) for k, v in resume["book"].items()
+                     if tuple(int(x) for x in k.split("-")) not in done}
+        self.pending = [tuple(t) for t in resume["pending"] if tuple(t) not in done]
+        self.curves = [c for c in resume["curves"] if (c.get("point", 0), c["fold_id"]) not in done]
+
+    def refill(self) -> None:
+        """Pending tasks into free slots: shapes stay, nothing recompiles."""
+        for k in range(len(self.slots)):
+            if self.slots[k] is None and self.pending:
+                t = self.pending.pop(0)
+                fresh = tmap(jnp.asarray, self.init_task(t))
+                self.st = tmap(lambda a, b: a.at[k].set(b), self.st, fresh)
+                self.best = tmap(lambda a, b: a.at[k].set(b), self.best,
+                                 {"params": fresh["params"], "batch_stats": fresh["batch_stats"]})
+                lo, hi = self.scaler_for(t)
+                self.scaler = (self.scaler[0].at[k].set(lo), self.scaler[1].at[k].set(hi))
+                self.slots[k] = t
+                self.book[_key(t)] = StopRecord()
+
+    def live(self) -> list[int]:
+        return [k for k, t in enumerate(self.slots) if t is not None]
+
+    def compact(self) -> None:
+        """Finished tasks leave the batch once half the slots are idle (one recompile per size)."""
+        live = self.live()
+        if live and len(live) <= len(self.slots) // 2:
+            sel = jnp.asarray(live)
+            self.st, self.best = (tmap(lambda a: a[sel], t) for t in (self.st, self.best))
+            self.scaler = tuple(a[sel] for a in self.scaler)
+            self.slots = [self.slots[k] for k in live]
+
+    # ---- one epoch ----------------------------------------------------------------------
+    def epoch_inputs(self):
+        eng, B = self.engine, self.engine.tcfg.batch_size
+        K = len(self.slots)
+        S = max(self.steps[t[1]] for t in self.slots if t is not None)
+        if eng.exe.strategy != "vmap":
+            S = self.steps[self.slots[0][1]]
+        idx = np.zeros((S, K, B), np.int32)
+        active = np.zeros((S, K), bool)
+        epochs = np.zeros(K, np.int32)
+        for k, t in enumerate(self.slots):
+            if t is None:
+                continue
+            e = self.book[_key(t)].epoch
+            b = epoch_batches(self.plan(t), seed=eng.tcfg.seed, epoch=e, batch_size=B)
+            idx[:len(b), k] = b
+            active[:len(b), k] = True
+            epochs[k] = e
+        fold_ids = np.array([t[1] if t is not None else 0 for t in self.slots], np.int32)
+        return idx, active, fold_ids, epochs
+
+    def validate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Validation loss and F1 of every slot (eval-mode BN, no dropout)."""
+        eng = self.engine
+        vidx, vmask = _padded([self.plan(t).val_idx if t is not None else np.zeros(0, np.int64) for t in self.slots])
+        vlog = eng.logits({"params": self.st["params"], "batch_stats": self.st["batch_stats"]}, self.scaler, vidx)
+        vy = eng.y_host[vidx]
+        vloss = _bce(vlog, vy, vmask, self.st["class_w"])
+        vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
+        return vloss, np.asarray(vm["f1"])
+
+    def record(self, train_loss: np.ndarray, vloss: np.ndarray, vf1: np.ndarray) -> list[int]:
+        """Update every live task's StopRecord and the kept parameters; the slots that finished."""
+        tcfg = self.engine.tcfg
+        keep = np.zeros(len(self.slots), bool)
+        finished = []
+        for k in self.live():
+            t = self.slots[k]
+            rec = self.book[_key(t)]
+            if not (math.isfinite(float(train_loss[k])) and math.isfinite(float(vloss[k]))):
+                where = f"point {t[0]} ({self.hyper(t)}), " if self.grid else ""
+                raise TrainingError(
+                    f"{where}fold {self.plan(t).test_session}, epoch {rec.epoch}: the loss is not finite (training "
+                    f"{float(train_loss[k])}, validation {float(vloss[k])}); check the learning rate and the inputs")
+            keep[k] = rec.observe(float(vloss[k]), float(vf1[k]), tcfg.criterion, tcfg.checkpoint_criterion)
+            self.curves.append({"fold_id": t[1], "session": self.plan(t).test_session, "epoch": rec.epoch - 1,
+                                "train_loss": float(train_loss[k]), "val_loss": float(vloss[k]),
+                                "val_f1": float(vf1[k]), "improved": bool(keep[k]),
+                                **({"point": t[0]} if self.grid else {})})
+            if rec.finished(tcfg.patience, tcfg.max_epochs):
+                finished.append(k)
+        self.best = _tree_where(jnp.asarray(keep),
+                                {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}, self.best)
+        return finished
+
+    def finish(self, k: int) -> FoldResult:
+        eng, t = self.engine, self.slots[k]
+        rec = self.book.pop(_key(t))
+        pl = self.plan(t)
+        hp = {**eng.hyper_default(), **(self.hyper(t) or {})}
+        variables = eng.to_literal(tmap(np.asarray, _slot(self.best, k)), pl.fold_id, pl.train_idx, int(hp["gamma"]))
+        res = FoldResult(pl, rec.best_epoch, rec.epoch, rec.best_val_loss, rec.best_val_f1,
+                         tmap(np.asarray, variables),
+                         {"lo": np.asarray(self.scaler[0][k]), "hi": np.asarray(self.scaler[1][k])},
+                         [c for c in self.curves if (c.get("point", 0), c["fold_id"]) == t], t[0], self.hyper(t))
+        self.slots[k] = None
+        return res
+
+    def state(self) -> dict:
+        return {"slots": [list(t) if t is not None else None for t in self.slots],
+                "state": tmap(np.asarray, self.st), "best": tmap(np.asarray, self.best),
+                "scaler": tmap(np.asarray, self.scaler), "book": {k: asdict(v) for k, v in self.book.items()},
+                "pending": [list(t) for t in self.pending], "curves": self.curves}
 
 
 def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress: Progress | None = None,
-                resume: dict | None = None, done: dict[int, FoldResult] | None = None,
+                resume: dict | None = None, done: dict[TaskId, FoldResult] | None = None,
                 hypers: list[dict] | None = None) -> tuple[list[FoldResult], list[dict]]:
     """Train every fold in `plans` with early stopping; returns fold results and learning curves.
 
     ``hypers`` (grid batching): a list of {"gamma", "lr"} points; every point trains every fold, the
-    slots hold (point, fold) tasks with ids ``point * TASK_STRIDE + fold_id`` (``done`` and the
-    results use these ids; each result's ``hyper`` names its point). Batches, inits and dropout keys
-    of a task derive from its fold id, so each point trains exactly as it would alone."""
-    tcfg = engine.tcfg
+    slots hold (point, fold) tasks (``done`` and the results are keyed by ``(point, fold_id)``; each
+    result's ``hyper`` names its point). Batches, inits and dropout keys of a task derive from its
+    fold id, so each point trains exactly as it would alone. ``resume``: a ``progress.save_state``
+    snapshot (as RunDir.load_state returns it)."""
     progress = progress or Progress()
-    B = tcfg.batch_size
-    tasks = task_ids(plans, hypers)
     if hypers is not None and not engine.folded and engine.spec.use_bite and \
             len({int(h.get("gamma", engine.hyper_default()["gamma"])) for h in hypers}) > 1:
         raise ValueError("a grid over gamma needs Engine(folded_bite=True)")
-    by_id = {t: pl for t, (pl, _) in tasks.items()}
-    hyper_of = {t: hp for t, (_, hp) in tasks.items()}
-    grid = hypers is not None
+    run = _Run(engine, plans, hypers)
     done = dict(done or {})
-    x_host = engine.x_host
-    if tcfg.strategy == "sequential":
+    if engine.exe.strategy == "sequential":
         n_slots = 1
-    S = {t: steps_per_epoch(len(p.train_idx), B) for t, p in by_id.items()}
-    S_max = max(S.values())
-
-    def init_task(t):
-        return engine.init_fold(by_id[t].fold_id, by_id[t].train_idx, hyper_of[t])
-    sign = 1.0 if tcfg.criterion == "val_loss" else -1.0
-
-    def scaler_for(p):
-        if engine.scale:
-            return fit_minmax(x_host, p.train_idx)
-        F = engine.spec.width
-        return np.zeros((3, F), np.float32), np.ones((3, F), np.float32)
-
-    def new_book():
-        return {"epoch": 0, "best": float("inf"), "bad": 0, "best_epoch": -1, "best_val_loss": float("nan"),
-                "best_val_f1": float("nan")}
-
     if resume is not None:
-        slots = [f if f not in done else -1 for f in resume["slots"]]
-        template = engine.init_fold(0)
-        unflat = lambda tree, leaves: jax.tree_util.tree_unflatten(  # noqa: E731
-            jax.tree_util.tree_structure(tree), [jnp.asarray(a) for a in leaves])
-        st = unflat(template, resume["state"])
-        best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
-        scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
-        book = {k: v for k, v in resume["book"].items() if int(k) not in done}
-        pending = [f for f in resume["pending"] if f not in done]
-        curves = [c for c in resume["curves"] if c.get("task", c["fold_id"]) not in done]
+        run.restore(resume, set(done))
     else:
-        pending = [t for t in by_id if t not in done]
-        if not pending:
-            return sorted(done.values(), key=lambda r: r.task_id if r.task_id is not None else r.plan.fold_id), [c for r in done.values() for c in r.curves]
-        K = max(1, min(n_slots, len(pending)))
-        slots = pending[:K]
-        pending = pending[K:]
-        init = [init_task(f) for f in slots]
-        st = tmap(jnp.asarray, _stack([tmap(np.asarray, s) for s in init]))
-        best = {"params": st["params"], "batch_stats": st["batch_stats"]}
-        scs = [scaler_for(by_id[f]) for f in slots]
-        scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
-        book = {str(f): new_book() for f in slots}
-        curves = []
+        todo = [t for t in run.tasks if t not in done]
+        if not todo:
+            return sorted(done.values(), key=lambda r: r.task), [c for r in done.values() for c in r.curves]
+        run.start(todo, n_slots)
     results = list(done.values())
-    curves = [c for r in results for c in r.curves] + curves
+    run.curves = [c for r in results for c in r.curves] + run.curves
 
     while True:
-        # refill free slots with pending folds: shapes stay, nothing recompiles
-        for k in range(len(slots)):
-            if slots[k] < 0 and pending:
-                nf = pending.pop(0)
-                fresh = tmap(jnp.asarray, init_task(nf))
-                st = tmap(lambda a, b: a.at[k].set(b), st, fresh)
-                best = tmap(lambda a, b: a.at[k].set(b), best, {"params": fresh["params"],
-                                                              "batch_stats": fresh["batch_stats"]})
-                lo, hi = scaler_for(by_id[nf])
-                scaler = (scaler[0].at[k].set(lo), scaler[1].at[k].set(hi))
-                slots[k] = nf
-                book[str(nf)] = new_book()
-        live = [k for k, f in enumerate(slots) if f >= 0]
-        if not live:
+        run.refill()
+        if not run.live():
             break
-        if len(live) <= len(slots) // 2:  # compact: finished folds leave the batch
-            sel = jnp.asarray(live)
-            st, best = (tmap(lambda a: a[sel], t) for t in (st, best))
-            scaler = tuple(a[sel] for a in scaler)
-            slots = [slots[k] for k in live]
-        K = len(slots)
-        idx = np.zeros((S_max if tcfg.strategy == "vmap" else S[slots[0]], K, B), np.int32)
-        active = np.zeros(idx.shape[:2], bool)
-        epochs = np.zeros(K, np.int32)
-        for k, f in enumerate(slots):
-            if f < 0:
-                continue
-            e = book[str(f)]["epoch"]
-            b = epoch_batches(by_id[f], seed=tcfg.seed, epoch=e, batch_size=B)
-            idx[:len(b), k] = b
-            active[:len(b), k] = True
-            epochs[k] = e
-        fold_ids = np.array([by_id[f].fold_id if f >= 0 else 0 for f in slots], np.int32)
-        st, train_loss = engine.run_epoch(st, scaler, idx, active, fold_ids, epochs)
-        # validation on every slot at once (eval-mode BN, no dropout)
-        vidx, vmask = _padded([by_id[f].val_idx if f >= 0 else np.zeros(0, np.int64) for f in slots])
-        vlog = engine.logits({"params": st["params"], "batch_stats": st["batch_stats"]}, scaler, vidx)
-        vy = engine.y_host[vidx]
-        vloss = _bce(vlog, vy, vmask, st["class_w"])
-        vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
-        vf1 = np.asarray(vm["f1"])
-        train_loss = np.asarray(train_loss)
-        improved = np.zeros(K, bool)
-        finished = []
-        for k, f in enumerate(slots):
-            if f < 0:
-                continue
-            bk = book[str(f)]
-            crit = sign * (vloss[k] if tcfg.criterion == "val_loss" else vf1[k])
-            if crit < bk["best"]:
-                improved[k] = True
-                bk.update(best=float(crit), bad=0, best_epoch=bk["epoch"], best_val_loss=float(vloss[k]),
-                          best_val_f1=float(vf1[k]))
-            else:
-                bk["bad"] += 1
-            curves.append({"fold_id": by_id[f].fold_id, "session": by_id[f].test_session, "epoch": bk["epoch"],
-                           "train_loss": float(train_loss[k]), "val_loss": float(vloss[k]),
-                           "val_f1": float(vf1[k]), "improved": bool(improved[k]), **({"task": f} if grid else {})})
-            bk["epoch"] += 1
-            if bk["bad"] >= tcfg.patience or bk["epoch"] >= tcfg.max_epochs:
-                finished.append(k)
-        best = _tree_where(jnp.asarray(improved), {"params": st["params"], "batch_stats": st["batch_stats"]}, best)
-        for k in finished:
-            f = slots[k]
-            bk = book.pop(str(f))
-            pl = by_id[f]
-            hp = {**engine.hyper_default(), **(hyper_of[f] or {})}
-            variables = engine.to_literal(tmap(np.asarray, _slot(best, k)), pl.fold_id, pl.train_idx, int(hp["gamma"]))
-            res = FoldResult(pl, bk["best_epoch"], bk["epoch"], bk["best_val_loss"], bk["best_val_f1"],
-                             tmap(np.asarray, variables),
-                             {"lo": np.asarray(scaler[0][k]), "hi": np.asarray(scaler[1][k])},
-                             [c for c in curves if c.get("task", c["fold_id"]) == f],
-                             hyper_of[f], f)
+        run.compact()
+        idx, active, fold_ids, epochs = run.epoch_inputs()
+        run.st, train_loss = engine.run_epoch(run.st, run.scaler, idx, active, fold_ids, epochs)
+        vloss, vf1 = run.validate()
+        for k in run.record(np.asarray(train_loss), vloss, vf1):
+            res = run.finish(k)
             results.append(res)
             if progress.on_fold_done:
                 progress.on_fold_done(res)
-            slots[k] = -1
-        live = [k for k, f in enumerate(slots) if f >= 0]
         if progress.on_epoch:
-            progress.on_epoch({"active": len(live), "pending": len(pending), "done": len(results),
-                               "total": len(plans), "val_loss": [float(vloss[k]) for k in live] if live else [],
-                               "book": book})
-        if progress.save_state and slots:
-            progress.save_state({"slots": list(slots), "state": tmap(np.asarray, st), "best": tmap(np.asarray, best),
-                                 "scaler": tmap(np.asarray, scaler), "book": book, "pending": list(pending),
-                                 "curves": curves})
-    results.sort(key=lambda r: r.task_id if r.task_id is not None else r.plan.fold_id)
-    return results, curves
+            live = run.live()
+            progress.on_epoch({"active": len(live), "pending": len(run.pending), "done": len(results),
+                               "total": len(run.tasks), "val_loss": [float(vloss[k]) for k in live],
+                               "book": {k: asdict(v) for k, v in run.book.items()}})
+        if progress.save_state and run.slots:
+            progress.save_state(run.state())
+    results.sort(key=lambda r: r.task)
+    return results, run.curves
 
 
 def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -> tuple[list[dict], list[np.ndarray]]:
     """Test metrics of each fold's best parameters on its test session (batched over folds)."""
     per_fold, probs = [], []
-    n_slots = 1 if engine.tcfg.strategy == "sequential" else max(1, n_slots)
+    n_slots = 1 if engine.exe.strategy == "sequential" else max(1, n_slots)
     for i in range(0, len(results), n_slots):
         chunk = results[i:i + n_slots]
         dflt = engine.hyper_default()["gamma"]

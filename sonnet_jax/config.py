@@ -1,0 +1,467 @@
+"""Every experiment setting as data, the presets, and the one override syntax.
+
+A run is described by a :class:`RunConfig` of three frozen sections, and executed under an
+:class:`ExecConfig`:
+
+- ``data``  (:class:`DataConfig`): window frame rate, dropped feature groups, which sessions;
+- ``model`` (:class:`ModelConfig`): the model and its hyperparameters;
+- ``train`` (:class:`TrainConfig`): optimiser, schedule, batches, early stopping, splits, seed;
+- ``exec``  (:class:`ExecConfig`): how the work is laid out on this machine (folds batched or one
+  after another, fold chunk, memory budget, epoch driver, convolution implementation and
+  precision, evaluation batch, checkpoint interval). Not part of a run's identity: a run resumes,
+  and a sweep point is the same point, under any ExecConfig.
+
+The RunConfig is the identity of a run (``run_key``): ``config.json`` records it, resume compares
+it, a sweep point is named by it and an exported bundle carries it. Fields a model does not read
+(an SVM's learning rate, always feed's everything) are reset to their defaults by
+:meth:`RunConfig.canonical`, so two configs that train the same thing have the same key.
+
+Presets (``tiny`` for tests, ``quick`` for the demo, ``paper`` for the paper's text, ``reference``
+for the reference code as its job scripts ran it) live in :data:`PRESETS`, one :class:`Preset`
+each: a RunConfig plus per-model overrides. :func:`resolve` turns (preset, model, overrides) into
+the (RunConfig, ExecConfig) a command runs.
+
+Overrides are ``KEY=VALUE`` strings (CLI ``--set train.lr=1e-3``) or TOML values under the same
+keys (sweep files). ``KEY`` is ``section.field`` (``data``, ``model``, ``train``, ``exec``) or a bare
+field name where only one section has it (``lr``, ``gamma``, ``batch_size``...). Values are parsed
+by the field's type; tuples from comma-separated text; non-finite numbers are refused.
+
+Adding a hyperparameter = one field (with its doc comment) in one dataclass below; the CLI, sweep
+files, config.json and the run key pick it up. The trainer or data path that reads it is the only
+other place to touch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import typing
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+NEURAL_MODELS = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
+BASELINE_MODELS = ("svm", "logistic-sgd", "always-feed")
+ALL_MODELS = NEURAL_MODELS + BASELINE_MODELS
+CRITERIA = ("val_loss", "val_f1")
+
+
+class ConfigError(ValueError):
+    """A bad setting: the message names the key and what is allowed."""
+
+
+def _finite(section: str, **values: float) -> None:
+    for k, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{section}.{k} must be a finite number, got {v!r}")
+
+
+def _choice(section: str, key: str, v: str, allowed) -> None:
+    if v not in allowed:
+        raise ConfigError(f"{section}.{key} must be one of {list(allowed)}, got {v!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# the sections
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DataConfig:
+    fps: float = 15.0                    # window frame rate (6 s windows: 90 frames at 15 fps)
+    drop: tuple[str, ...] = ()           # feature groups left out (speaking, gaze, body_face, bite, face)
+    synth: str = "paper"                 # synthetic generator preset when the data source is "synth"
+    synth_seed: int = 0                  # synthetic generator seed
+    test_sessions: tuple[str, ...] = ()  # only these LOSO folds (empty: one fold per session)
+    exclude_sessions: tuple[str, ...] = ()  # sessions left out of the run entirely
+
+    def __post_init__(self):
+        from sonnet_jax.spec import DROPPABLE
+        _finite("data", fps=self.fps)
+        if self.fps <= 0:
+            raise ConfigError(f"data.fps must be > 0, got {self.fps}")
+        object.__setattr__(self, "drop", tuple(sorted(set(self.drop) - {"none", ""})))
+        bad = sorted(set(self.drop) - set(DROPPABLE))
+        if bad:
+            raise ConfigError(f"data.drop: unknown feature group(s) {bad}; choose from {sorted(DROPPABLE)}")
+        for key in ("test_sessions", "exclude_sessions"):
+            ids = tuple(_session_id(s, f"data.{key}") for s in getattr(self, key))
+            object.__setattr__(self, key, ids)
+        if self.synth_seed < 0:
+            raise ConfigError(f"data.synth_seed must be >= 0, got {self.synth_seed}")
+
+
+def _session_id(s, key: str) -> str:
+    s = str(s).strip()
+    if s.isdigit() and len(s) <= 2:
+        return f"{int(s):02d}"
+    raise ConfigError(f"{key}: session ids are 1-2 digit numbers like 09, got {s!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "triplet-sonnet"         # one of ALL_MODELS
+    w: float = 2.0                       # SoNNET filter scale: filters round(32w), round(16w), round(8w)
+    gamma: int = 100                     # bite-feature repeat (SoNNET, TCN, SVM, logistic SGD)
+    bite_scale: tuple[float, ...] = (1.0, 1.0)  # multipliers on (time since last bite [s], bites) before the repeat
+    bn_momentum: float = 0.99            # BN running-average momentum (Keras default)
+    dropout: float = 0.05
+    l2: float = 1e-4                     # L2 factor on SoNNET conv kernels and biases (Keras l2: l2 * sum w^2)
+    l2_dense: bool = False               # also on the SoNNET's two hidden Dense layers (the reference code)
+    tcn_filters: int = 50
+    tcn_kernel: int = 7
+    tcn_dilations: tuple[int, ...] = (1, 2, 4, 8)
+    svm_alpha: float = 1e-4              # SGD regularisation of the linear baselines (scikit-learn alpha)
+
+    def __post_init__(self):
+        _choice("model", "name", self.name, ALL_MODELS)
+        _finite("model", w=self.w, bn_momentum=self.bn_momentum, dropout=self.dropout, l2=self.l2,
+                svm_alpha=self.svm_alpha)
+        if self.w <= 0 or self.gamma < 0 or not (0.0 <= self.dropout < 1.0) or self.l2 < 0 or self.svm_alpha <= 0:
+            raise ConfigError(f"model: need w > 0, gamma >= 0, 0 <= dropout < 1, l2 >= 0, svm_alpha > 0 "
+                              f"(got w={self.w}, gamma={self.gamma}, dropout={self.dropout}, l2={self.l2}, "
+                              f"svm_alpha={self.svm_alpha})")
+        if not 0.0 <= self.bn_momentum < 1.0:
+            raise ConfigError(f"model.bn_momentum must be in [0, 1), got {self.bn_momentum}")
+        if self.tcn_filters < 1 or self.tcn_kernel < 1 or not self.tcn_dilations or min(self.tcn_dilations) < 1:
+            raise ConfigError(f"model: TCN filters, kernel and dilations must be >= 1, got {self.tcn_filters}, "
+                              f"{self.tcn_kernel}, {self.tcn_dilations}")
+        object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
+        bs = tuple(float(v) for v in self.bite_scale)
+        if len(bs) != 2 or not all(math.isfinite(v) and v > 0 for v in bs):
+            raise ConfigError(f"model.bite_scale must be two positive finite numbers, got {self.bite_scale!r}")
+        object.__setattr__(self, "bite_scale", bs)
+
+    @property
+    def neural(self) -> bool:
+        return self.name in NEURAL_MODELS
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 1e-4                     # Adam learning rate (the schedule's initial value)
+    lr_schedule: str = "constant"        # "constant" | "exponential": lr * decay_rate ** (step / decay_steps)
+    lr_decay_steps: int = 1000           # exponential schedule: steps per factor decay_rate (continuous)
+    lr_decay_rate: float = 0.5
+    batch_size: int = 128
+    max_epochs: int = 200
+    patience: int = 10                   # epochs without improvement of `criterion` before a fold stops
+    criterion: str = "val_loss"          # early stopping: "val_loss" (lower) | "val_f1" (higher)
+    checkpoint_criterion: str = "val_loss"  # which epoch's parameters a fold keeps: "val_loss" | "val_f1"
+    val_fraction: float = 0.2
+    val_split: str = "random"            # "random": a share of training windows; "sessions": whole sessions
+    scale: str = "auto"                  # "none" | "minmax" | "auto" (minmax for TCNs, none for SoNNETs)
+    seed: int = 0
+    prior_bias: bool = False             # start the output bias at the logit of the fold's training positive rate
+    class_weight: str = "none"           # "none" | "balanced": BCE weights 0.5/p, 0.5/(1-p) from training labels
+
+    def __post_init__(self):
+        _finite("train", lr=self.lr, lr_decay_rate=self.lr_decay_rate, val_fraction=self.val_fraction)
+        _choice("train", "lr_schedule", self.lr_schedule, ("constant", "exponential"))
+        _choice("train", "criterion", self.criterion, CRITERIA)
+        _choice("train", "checkpoint_criterion", self.checkpoint_criterion, CRITERIA)
+        _choice("train", "val_split", self.val_split, ("random", "sessions"))
+        _choice("train", "scale", self.scale, ("none", "minmax", "auto"))
+        _choice("train", "class_weight", self.class_weight, ("none", "balanced"))
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"train.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.lr <= 0 or not 0 < self.lr_decay_rate <= 1 or self.lr_decay_steps < 1:
+            raise ConfigError(f"train: need lr > 0, 0 < lr_decay_rate <= 1, lr_decay_steps >= 1 (got {self.lr}, "
+                              f"{self.lr_decay_rate}, {self.lr_decay_steps})")
+        if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1 or self.seed < 0:
+            raise ConfigError(f"train: need batch_size >= 2, max_epochs >= 1, patience >= 1, seed >= 0 (got "
+                              f"{self.batch_size}, {self.max_epochs}, {self.patience}, {self.seed})")
+
+
+@dataclass(frozen=True)
+class ExecConfig:
+    strategy: str = "vmap"               # "vmap" (folds batched) | "sequential" (one fold after another)
+    fold_chunk: int = 0                  # folds trained at once; 0 = as many as fit in memory_gib
+    memory_gib: float = 0.0              # memory budget of the fold chunking (0 = 60 % of this machine's RAM)
+    epoch_driver: str = "auto"           # "scan" (an epoch in one program) | "loop" (jitted step per batch) | "auto"
+    conv_impl: str = "auto"              # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "onednn" (ops/conv.py)
+    conv_precision: str = "float32"      # "float32" | "bfloat16" (oneDNN mixed precision; needs native bf16)
+    eval_batch: int = 256                # windows per fold and evaluation call
+    checkpoint_every: int = 1            # epochs between resume checkpoints (0 = never)
+
+    def __post_init__(self):
+        from sonnet_jax.ops.conv import IMPLS, PRECISIONS
+        _choice("exec", "strategy", self.strategy, ("vmap", "sequential"))
+        _choice("exec", "epoch_driver", self.epoch_driver, ("auto", "scan", "loop"))
+        _choice("exec", "conv_impl", self.conv_impl, ("auto",) + IMPLS)
+        _choice("exec", "conv_precision", self.conv_precision, PRECISIONS)
+        _finite("exec", memory_gib=self.memory_gib)
+        if self.fold_chunk < 0 or self.memory_gib < 0 or self.eval_batch < 1 or self.checkpoint_every < 0:
+            raise ConfigError("exec: need fold_chunk >= 0, memory_gib >= 0, eval_batch >= 1, checkpoint_every >= 0")
+
+
+SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "exec": ExecConfig}
+# The model and train fields a baseline reads (every data field counts); neural models read all.
+_LINEAR_READS = frozenset({"model.gamma", "model.svm_alpha", "train.seed", "train.val_fraction", "train.val_split"})
+READS = {"always-feed": frozenset(), "svm": _LINEAR_READS, "logistic-sgd": _LINEAR_READS}
+
+
+def reads(model: str, key: str) -> bool:
+    """Whether `model` reads setting `key` (canonical "section.field"); exec settings always apply."""
+    s = key.split(".", 1)[0]
+    return model not in READS or s in ("data", "exec") or key in READS[model]
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return {s: _section_dict(getattr(self, s)) for s in ("data", "model", "train")}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunConfig":
+        return cls(**{s: _section_from_dict(SECTIONS[s], d.get(s, {}), s) for s in ("data", "model", "train")})
+
+    def canonical(self) -> "RunConfig":
+        """The same run with every field its model does not read reset to the default."""
+        name = self.model.name
+        if name in READS:
+            used = READS[name]
+            parts = {}
+            for s in ("model", "train"):
+                cls = SECTIONS[s]
+                keep = {f.name: getattr(getattr(self, s), f.name) for f in fields(cls) if f"{s}.{f.name}" in used}
+                parts[s] = cls(**({"name": name} if s == "model" else {}), **keep)
+            return RunConfig(self.data, parts["model"], parts["train"])
+        return self
+
+    def key(self) -> str:
+        return run_key(self)
+
+    def override(self, *sets) -> "RunConfig":
+        run, _ = apply_overrides(self, ExecConfig(), sets)
+        return run
+
+
+def _section_dict(obj) -> dict:
+    return {f.name: (list(v) if isinstance(v := getattr(obj, f.name), tuple) else v) for f in fields(obj)}
+
+
+def _section_from_dict(cls, d: dict, section: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"{section}: expected a table of fields, got {d!r}")
+    names = {f.name for f in fields(cls)}
+    bad = sorted(set(d) - names)
+    if bad:
+        raise ConfigError(f"{section}: unknown field(s) {bad}; fields are {sorted(names)}")
+    return cls(**{k: _coerce(cls, k, v, f"{section}.{k}") for k, v in d.items()})
+
+
+def run_key(cfg: RunConfig) -> str:
+    """sha256 of the canonical RunConfig: the identity of a run."""
+    text = json.dumps(cfg.canonical().to_dict(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------------
+# overrides
+# ---------------------------------------------------------------------------------------------------
+def _field_map() -> dict[str, tuple[str, str]]:
+    """Every accepted key -> (section, field): "section.field" always, bare "field" when unique."""
+    out: dict[str, tuple[str, str]] = {}
+    seen: dict[str, list[str]] = {}
+    for s, cls in SECTIONS.items():
+        for f in fields(cls):
+            out[f"{s}.{f.name}"] = (s, f.name)
+            seen.setdefault(f.name, []).append(s)
+    for name, secs in seen.items():
+        if len(secs) == 1:
+            out[name] = (secs[0], name)
+    return out
+
+
+FIELD_MAP = _field_map()
+
+
+def canonical_key(key: str) -> str:
+    """"lr" -> "train.lr"; "train.lr" -> "train.lr"; ConfigError for an unknown key."""
+    k = key.strip().replace("-", "_")
+    if k not in FIELD_MAP:
+        ambiguous = [f"{s}.{k}" for s, cls in SECTIONS.items() if k in {f.name for f in fields(cls)}]
+        if ambiguous:
+            raise ConfigError(f"{key!r} is a field of several sections; write one of {ambiguous}")
+        near = sorted(n for n in FIELD_MAP if "." in n and (k in n or n.split(".")[1].startswith(k[:3])))[:8]
+        raise ConfigError(f"unknown setting {key!r}" + (f"; did you mean one of {near}?" if near else
+                                                         "; `sonnet-jax config --list` lists every key"))
+    s, f = FIELD_MAP[k]
+    return f"{s}.{f}"
+
+
+def _coerce(cls, name: str, value: Any, where: str):
+    """A TOML/JSON/CLI value for field `name` of `cls`, converted to the field's type."""
+    hint = typing.get_type_hints(cls)[name]
+    origin = typing.get_origin(hint)
+    try:
+        if origin is tuple:
+            (inner, *_) = typing.get_args(hint)
+            if isinstance(value, str):
+                items = [x.strip() for x in value.replace("+", ",").split(",") if x.strip()]
+            elif isinstance(value, (list, tuple)):
+                items = list(value)
+            else:
+                raise ConfigError(f"{where}: expected a list or comma-separated text, got {value!r}")
+            return tuple(_scalar(inner, x, where) for x in items)
+        return _scalar(hint, value, where)
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def _scalar(t, value: Any, where: str):
+    if t is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on", "false", "0", "no", "off"):
+            return value.lower() in ("true", "1", "yes", "on")
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if t is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        if isinstance(value, str):
+            value = value.strip()
+            if not value.lstrip("-").isdigit():
+                raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            return int(value)
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, int):
+            return value
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if t is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return v
+    if t is str:
+        if not isinstance(value, (str, int)) or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected text, got {value!r}")
+        return str(value)
+    raise TypeError(f"unsupported field type {t}")
+
+
+def parse_set(item: str) -> tuple[str, str]:
+    """"train.lr=1e-3" -> ("train.lr", "1e-3")."""
+    if "=" not in item:
+        raise ConfigError(f"--set wants KEY=VALUE (e.g. train.lr=1e-3), got {item!r}")
+    k, v = item.split("=", 1)
+    return canonical_key(k), v
+
+
+def apply_overrides(run: RunConfig, exe: ExecConfig, sets) -> tuple[RunConfig, ExecConfig]:
+    """Apply overrides: an iterable of "KEY=VALUE" strings or (key, value) pairs, or a mapping."""
+    items = sets.items() if isinstance(sets, dict) else sets
+    per: dict[str, dict] = {s: {} for s in SECTIONS}
+    for it in items:
+        k, v = parse_set(it) if isinstance(it, str) else (canonical_key(it[0]), it[1])
+        s, f = k.split(".")
+        per[s][f] = _coerce(SECTIONS[s], f, v, k)
+    parts = {s: (replace(getattr(run, s), **per[s]) if per[s] else getattr(run, s)) for s in ("data", "model", "train")}
+    return RunConfig(**parts), (replace(exe, **per["exec"]) if per["exec"] else exe)
+
+
+def split_overrides(sets: dict) -> tuple[dict, dict]:
+    """{key: value} -> (run-section overrides, exec overrides), keys canonical."""
+    run, exe = {}, {}
+    for k, v in sets.items():
+        ck = canonical_key(k)
+        (exe if ck.startswith("exec.") else run)[ck] = v
+    return run, exe
+
+
+def describe_keys() -> str:
+    """Every override key with its default and doc comment (`sonnet-jax config --list`)."""
+    import inspect
+    lines = []
+    for s, cls in SECTIONS.items():
+        src = inspect.getsource(cls).splitlines()
+        docs = {}
+        for line in src:
+            t = line.strip()
+            if ":" in t and "#" in t and not t.startswith(("def", "#", "@")):
+                docs[t.split(":")[0].strip()] = t.split("#", 1)[1].strip()
+        for f in fields(cls):
+            d = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            lines.append(f"{s}.{f.name} = {d!r}" + (f"    # {docs[f.name]}" if f.name in docs else ""))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------
+# presets
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Preset:
+    """A RunConfig and ExecConfig for every model, with per-model overrides (model name -> {key: value})."""
+    run: RunConfig
+    exec: ExecConfig
+    per_model: dict = field(default_factory=dict)
+    doc: str = ""
+
+
+_TINY_MODEL = ModelConfig(w=1 / 16, gamma=4, tcn_filters=4, tcn_kernel=3, tcn_dilations=(1, 2))
+_QUICK_SONNET = {"train.batch_size": 16, "train.max_epochs": 5}
+# the linear baselines keep the paper's gamma at the small presets (their design matrix is scaled)
+_LINEAR = {"model.gamma": 100}
+
+PRESETS: dict[str, Preset] = {
+    "tiny": Preset(
+        RunConfig(DataConfig(fps=2.5, drop=("face",), synth="tiny"), _TINY_MODEL,
+                  TrainConfig(batch_size=16, max_epochs=3, patience=2)),
+        ExecConfig(eval_batch=64),
+        per_model={"svm": _LINEAR, "logistic-sgd": _LINEAR},
+        doc="tests: a few small sessions, tiny widths, 3 epochs"),
+    # XLA's CPU convolutions cost about the same for 1-16 channels and scale with the T x F map, so
+    # the quick preset shrinks the map (2.5 fps: 15 frames; no face keypoints: 33 of 173 columns) as
+    # well as the filters. Its training recipe is not the paper's: a 2-core box cannot afford 30
+    # epochs of batch 128 at lr 1e-4; lr 1e-3 with class-balanced BCE and the output bias at the
+    # training prior keeps the small models from collapsing to "always feed" (docs/models.md).
+    "quick": Preset(
+        RunConfig(DataConfig(fps=2.5, drop=("face",), synth="quick"),
+                  ModelConfig(w=0.125, gamma=10, tcn_filters=16),
+                  TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, prior_bias=True,
+                              class_weight="balanced")),
+        ExecConfig(eval_batch=256),
+        per_model={"triplet-sonnet": _QUICK_SONNET, "couplet-sonnet": _QUICK_SONNET, "svm": _LINEAR,
+                   "logistic-sgd": _LINEAR},
+        doc="the demo: 2-core box, quick synthetic sessions, small widths"),
+    # The paper's text (section "Model Evaluation"): Adam lr 1e-4, batch 128, early stopping on
+    # validation loss with patience 10, gamma 100, w = 2, 15 fps, L2 1e-4 on the SoNNET convs.
+    "paper": Preset(
+        RunConfig(DataConfig(fps=15.0), ModelConfig(), TrainConfig()),
+        ExecConfig(eval_batch=256),
+        doc="the paper's text"),
+    # The reference code as its job scripts ran it (empriselab/social-dining src/models/
+    # interleaved_net.py, tcn_model.py, train_*.sbatch): Adam with ExponentialDecay(1e-3, 1000, 0.5)
+    # (continuous), L2 1e-4 on every SoNNET conv and both hidden Dense layers, batch 128, patience 10
+    # on validation loss, the checkpoint of the best validation F1, seed 42.
+    "reference": Preset(
+        RunConfig(DataConfig(fps=15.0), ModelConfig(l2_dense=True),
+                  TrainConfig(lr=1e-3, lr_schedule="exponential", lr_decay_steps=1000, lr_decay_rate=0.5,
+                              checkpoint_criterion="val_f1", seed=42)),
+        ExecConfig(eval_batch=256),
+        doc="the reference code as run"),
+}
+PRESET_NAMES = tuple(PRESETS)
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {list(PRESETS)}")
+    return PRESETS[name]
+
+
+def resolve(preset: str, model: str, sets=()) -> tuple[RunConfig, ExecConfig]:
+    """The (RunConfig, ExecConfig) of `model` at `preset` with overrides `sets` applied last."""
+    p = get_preset(preset)
+    _choice("model", "name", model, ALL_MODELS)
+    run = replace(p.run, model=replace(p.run.model, name=model))
+    run, exe = apply_overrides(run, p.exec, p.per_model.get(model, {}))
+    return apply_overrides(run, exe, sets)
