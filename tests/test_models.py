@@ -14,8 +14,9 @@ import pytest
 from sonnet_jax.ops import conv as C
 from sonnet_jax.models import layers as L
 from sonnet_jax.models import sonnet, tcn
-from sonnet_jax.models.registry import (MODEL_NAMES, ModelConfig, describe_models, get_model, model_preset,
-                                        param_count)
+from sonnet_jax.config import ConfigError, ModelConfig
+from sonnet_jax.models.registry import MODEL_NAMES, describe_models, get_model, model_config, param_count
+from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 
 SPEC = FeatureSpec(groups=("body", "gaze", "headpose", "speaking"), fps=2.5)  # T=15, F=33
@@ -33,31 +34,37 @@ def _batch(spec=SPEC, B=4, seed=0, fill=None):
     return {k: jnp.asarray(v) for k, v in b.items()}
 
 
+LAX = ConvSpec("lax")
+
+
 def _cfg(name, **kw):
-    kw.setdefault("conv_impl", "lax")
-    return model_preset(name, "tiny", **kw)
+    return model_config(name, "tiny", **kw)
 
 
-def _init(cfg, seed=0, spec=SPEC):
-    return get_model(cfg.name).init(jax.random.PRNGKey(seed), cfg, spec)
+def _init(cfg, seed=0, spec=SPEC, conv=LAX):
+    return get_model(cfg.name).init(jax.random.PRNGKey(seed), cfg, spec, conv=conv)
+
+
+def _apply(cfg, v, batch, *, spec=SPEC, train=False, rng=None, conv=LAX):
+    return get_model(cfg.name).apply(v, batch, cfg=cfg, spec=spec, train=train, rng=rng, conv=conv)
 
 
 @lru_cache(maxsize=None)
-def _vg(cfg, train, vmapped=False, spec=SPEC):
+def _vg(cfg, train, vmapped=False, spec=SPEC, conv=LAX):
     """jit(value_and_grad) of (BCE-like loss + L2) -> ((loss, (logits, new_stats)), grads wrt params)."""
     m = get_model(cfg.name)
 
     def loss(params, stats, batch, rng):
         logits, st = m.apply({"params": params, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=train,
-                             rng=rng)
+                             rng=rng, conv=conv)
         return jnp.mean(jax.nn.softplus(-logits) + 0.3 * logits) + m.l2_penalty(params, cfg), (logits, st)
 
     f = jax.value_and_grad(loss, has_aux=True)
     return jax.jit(jax.vmap(f) if vmapped else f)
 
 
-def _run(cfg, v, batch, train, rng=KEY):
-    return _vg(cfg, train)(v["params"], v["batch_stats"], batch, rng)
+def _run(cfg, v, batch, train, rng=KEY, conv=LAX):
+    return _vg(cfg, train, conv=conv)(v["params"], v["batch_stats"], batch, rng)
 
 
 def _leaves(t):
@@ -135,19 +142,32 @@ def test_conv_errors():
     assert C.resolve_impl("auto") in C.IMPLS
 
 
-def test_maxpool_and_batchnorm_match_definitions():
+def test_maxpool_matches_its_definition():
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 3))
     y = L.maxpool2d(x, 2)
     assert y.shape == (2, 2, 3, 3)
     np.testing.assert_allclose(y[1, 1, 2, 0], jnp.max(x[1, 2:4, 4:6, 0]))
-    p, s = L.bn_init(3)
-    out, new = L.batchnorm(p, s, x, train=True)
-    np.testing.assert_allclose(out.mean((0, 1, 2)), 0, atol=1e-5)
-    np.testing.assert_allclose(new["mean"], 0.01 * x.mean((0, 1, 2)), rtol=1e-5)
-    np.testing.assert_allclose(new["var"], 0.99 + 0.01 * x.var((0, 1, 2)), rtol=1e-5)
-    out_e, same = L.batchnorm(p, s, x, train=False)
-    np.testing.assert_allclose(out_e, x / np.sqrt(1 + 1e-3), rtol=1e-5)
-    assert same is s
+    np.testing.assert_array_equal(L.maxpool2d(x, 1), x)
+
+
+def test_batchnorm_is_keras_batchnormalization():
+    """The models' BN (flax BatchNorm as the SoNNET builds it): train mode normalises with the batch's
+    biased moments and moves the running averages by 1 - momentum; eval uses them, epsilon 1e-3."""
+    cfg = _cfg("couplet-sonnet", bn_momentum=0.99)
+    v = _init(cfg)
+    batch = _batch(B=5, seed=11)
+    _, st = _apply(cfg, v, batch, train=True, rng=KEY)
+    x = np.asarray(batch["right"])  # bn_x2 normalises the raw right window (one channel)
+    np.testing.assert_allclose(st["bn_x2"]["mean"], [0.01 * x.mean()], rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(st["bn_x2"]["var"], [0.99 + 0.01 * x.var()], rtol=1e-4)
+    import flax.linen as nn
+    bn = nn.BatchNorm(use_running_average=False, momentum=0.99, epsilon=1e-3, use_fast_variance=False)
+    xs = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 3)) * 3 + 1
+    out, new = bn.apply({"params": {"scale": jnp.ones(3), "bias": jnp.zeros(3)},
+                         "batch_stats": {"mean": jnp.zeros(3), "var": jnp.ones(3)}}, xs, mutable=["batch_stats"])
+    mean, var = xs.mean((0, 1, 2)), xs.var((0, 1, 2))
+    np.testing.assert_allclose(out, (xs - mean) / np.sqrt(var + 1e-3), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(new["batch_stats"]["var"], 0.99 + 0.01 * var, rtol=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------- models
@@ -190,17 +210,18 @@ def test_couplet_ignores_target_frames(name):
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
 def test_vmap_over_folds_equals_loop(name):
     """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop (lax)."""
-    cfg = _cfg(name, conv_impl="auto")
-    cfg_lax = replace(cfg, conv_impl="lax")
+    cfg = _cfg(name)
+    auto = ConvSpec("auto")
     n = 3
     vs = [_init(cfg, seed=10 + i) for i in range(n)]
     bs = [_batch(seed=20 + i) for i in range(n)]
     rngs = jax.random.split(jax.random.PRNGKey(3), n)
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
     sv = stack(vs)
-    (_, (lo_v, st_v)), g_v = _vg(cfg, True, vmapped=True)(sv["params"], sv["batch_stats"], stack(bs), rngs)
+    (_, (lo_v, st_v)), g_v = _vg(cfg, True, vmapped=True, conv=auto)(sv["params"], sv["batch_stats"], stack(bs),
+                                                                    rngs)
     for i in range(n):
-        (_, (lo_i, st_i)), g_i = _run(cfg_lax, vs[i], bs[i], True, rngs[i])
+        (_, (lo_i, st_i)), g_i = _run(cfg, vs[i], bs[i], True, rngs[i])
         np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-5)
         for a, b in zip(_leaves((st_v, g_v)), _leaves((st_i, g_i))):
             np.testing.assert_allclose(a[i], b, rtol=2e-3, atol=2e-5)
@@ -216,10 +237,10 @@ def test_dropout_only_in_training(name):
     np.testing.assert_array_equal(logits(False, jax.random.PRNGKey(1)), logits(False, jax.random.PRNGKey(2)))
     assert not np.allclose(logits(True, jax.random.PRNGKey(1)), logits(True, jax.random.PRNGKey(2)))
     # eval mode needs no rng at all; train mode does
-    e, _ = get_model(name).apply(v, batch, cfg=cfg, spec=SPEC, train=False)
+    e, _ = _apply(cfg, v, batch, train=False)
     np.testing.assert_allclose(e, logits(False, jax.random.PRNGKey(1)), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="rng"):
-        get_model(name).apply(v, batch, cfg=cfg, spec=SPEC, train=True)
+        _apply(cfg, v, batch, train=True)
 
 
 def test_bn_running_stats_update_in_train_mode_only():
@@ -247,21 +268,26 @@ def test_small_input_rules_and_too_small_spec():
         assert v["params"]["conv_a2"]["kernel"].shape[:2] == (k, k)
     for drop in [("body_face",), ("body_face", "gaze")]:  # F = 5 (no pooling) and F = 1 (1x1 kernels)
         spec = FeatureSpec.from_drop(drop, fps=2.5)
-        out, _ = get_model("triplet-sonnet").apply(_init(cfg, spec=spec), _batch(spec), cfg=cfg, spec=spec,
-                                                   train=False)
+        out, _ = _apply(cfg, _init(cfg, spec=spec), _batch(spec), spec=spec)
         assert out.shape == (4,) and bool(jnp.all(jnp.isfinite(out)))
     with pytest.raises(ValueError, match="too small"):
         _init(cfg, spec=FeatureSpec(fps=2.0))  # T = 12 frames: branch 1 collapses to nothing
     with pytest.raises(ValueError, match="expects diner windows"):
-        get_model("triplet-sonnet").apply(_init(cfg), _batch(FeatureSpec(fps=2.5)), cfg=cfg, spec=SPEC, train=False)
+        _apply(cfg, _init(cfg), _batch(FeatureSpec(fps=2.5)))
 
 
-def test_l2_penalty_covers_sonnet_convs_only():
+def test_l2_penalty_covers_sonnet_convs_and_with_l2_dense_the_hidden_dense_layers():
     cfg = _cfg("triplet-sonnet", l2=0.5)
     p = _init(cfg)["params"]
-    want = 0.5 * sum(float(jnp.sum(p[k]["kernel"] ** 2) + jnp.sum(p[k]["bias"] ** 2)) for k in p if "conv" in k)
+
+    def sq(keys):
+        return sum(float(jnp.sum(p[k]["kernel"] ** 2) + jnp.sum(p[k]["bias"] ** 2)) for k in keys)
+    want = 0.5 * sq([k for k in p if "conv" in k])
     np.testing.assert_allclose(float(get_model(cfg.name).l2_penalty(p, cfg)), want, rtol=1e-5)
     assert want > 0
+    dense = replace(cfg, l2_dense=True)  # the reference code: both hidden Dense layers too, not bn_head/out
+    np.testing.assert_allclose(float(get_model(cfg.name).l2_penalty(p, dense)), want + 0.5 * sq(["dense1", "dense2"]),
+                               rtol=1e-5)
     cfg_t = _cfg("triplet-tcn", l2=0.5)
     assert float(get_model(cfg_t.name).l2_penalty(_init(cfg_t)["params"], cfg_t)) == 0.0
 
@@ -270,7 +296,7 @@ def test_param_counts_and_describe_models():
     spec = FeatureSpec()
     text = describe_models("paper")
     for name in MODEL_NAMES:
-        cfg = model_preset(name, "paper")
+        cfg = model_config(name, "paper")
         v = jax.eval_shape(lambda: get_model(name).init(jax.random.PRNGKey(0), cfg, spec))
         assert f"| {name} |" in text and f"{param_count(v):,}" in text
         if "tcn" in name:  # independent count of keras-tcn's block + Dense
@@ -280,13 +306,11 @@ def test_param_counts_and_describe_models():
                 want += k * cin * nf + nf + k * nf * nf + nf + (cin * nf + nf if cin != nf else 0)
                 cin = nf
             assert param_count(v) == want + nf + 200 + 1
-    assert model_preset("triplet-sonnet", "paper").w == 2.0
-    with pytest.raises(ValueError):
-        model_preset("triplet-sonnet", "huge")
-    with pytest.raises(ValueError):
+    assert model_config("triplet-sonnet", "paper").w == 2.0
+    with pytest.raises(ConfigError):
+        model_config("triplet-sonnet", "huge")
+    with pytest.raises(ConfigError):
         ModelConfig(name="lstm")
-    cfg = model_preset("couplet-tcn", "quick", conv_impl="im2col")
-    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
 
 
 def test_tcn_is_causal_and_uses_last_step():
@@ -308,13 +332,11 @@ def test_bite_scale_multiplies_the_bite_features(name):
     scale = (0.1, 0.5)
     c1, cs = _cfg(name), _cfg(name, bite_scale=scale)
     v, batch = _init(c1), _batch()
-    m = get_model(name)
-    out = lambda cfg, b: m.apply(v, b, cfg=cfg, spec=SPEC, train=False)[0]  # noqa: E731
+    out = lambda cfg, b: _apply(cfg, v, b)[0]  # noqa: E731
     pre = dict(batch, bite=batch["bite"] * jnp.asarray(scale))
     np.testing.assert_allclose(out(cs, batch), out(c1, pre), rtol=1e-5, atol=1e-6)
     assert not np.allclose(out(cs, batch), out(c1, batch), atol=1e-4)
-    assert ModelConfig.from_dict(cs.to_dict()).bite_scale == scale
-    with pytest.raises(ValueError, match="bite_scale"):
+    with pytest.raises(ConfigError, match="bite_scale"):
         _cfg(name, bite_scale=(0.0, 1.0))
 
 
@@ -323,12 +345,10 @@ def test_bn_momentum_sets_the_running_average(momentum):
     """After one train-mode call every BN's running mean is m * old + (1 - m) * batch mean."""
     cfg = _cfg("couplet-sonnet", bn_momentum=momentum)
     v, batch = _init(cfg), _batch(B=6, seed=3)
-    m = get_model(cfg.name)
-    _, st = m.apply(v, batch, cfg=cfg, spec=SPEC, train=True, rng=KEY)
+    _, st = _apply(cfg, v, batch, train=True, rng=KEY)
     # bn_x1 normalises the raw left window: its batch mean is the window's mean
     want = momentum * np.asarray(v["batch_stats"]["bn_x1"]["mean"]) + (1 - momentum) * float(np.mean(batch["left"]))
     np.testing.assert_allclose(st["bn_x1"]["mean"], want, rtol=1e-5, atol=1e-6)
-    assert ModelConfig.from_dict(cfg.to_dict()).bn_momentum == momentum
 
 
 @pytest.mark.parametrize("rows", [7, 64])

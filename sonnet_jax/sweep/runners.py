@@ -35,18 +35,17 @@ SWEEP_FORMAT = "sonnet-jax-sweep/1"
 RESULT_FILES = ("config.json", "per_fold.csv", "curves.csv", "predictions.csv", "timings.json", "summary.json")
 
 
-def _write_point_json(out: Path, p: Point, preset: str) -> Path:
-    d = point_dir(out, p)
-    d.mkdir(parents=True, exist_ok=True)
-    write_json(d / "point.json", {"name": p.name, "params": p.params, "preset": preset})
-    return d
+def _write_point_json(out: Path, p: Point, preset: str) -> None:
+    """point.json goes into the point's run directory once the run is finished (is_done needs both)."""
+    write_json(point_dir(out, p) / "point.json", {"name": p.name, "params": p.params, "preset": preset})
 
 
 def _run_point(cache: Path, out: Path, p: Point, preset: str, quiet: bool) -> dict:
     from sonnet_jax.train.runners import run_loso
-    d = _write_point_json(out, p, preset)
     run, exe = p.resolve(preset)
-    return run_loso(cache, run, d, exe, quiet=quiet)
+    summary = run_loso(cache, run, point_dir(out, p), exe, quiet=quiet)
+    _write_point_json(out, p, preset)
+    return summary
 
 
 def _ray_point(cache: str, out: str, params: dict, name: str, index: int, preset: str, hook=None) -> dict:
@@ -103,7 +102,10 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
         write_json(out / "sweep.json", {"format": SWEEP_FORMAT, "name": cfg.name, "points": []})  # the marker first
     (out / "points").mkdir(parents=True, exist_ok=True)
     cache = prepare_data(cfg, out, data=data, quiet=quiet)
-    data_key = json.loads((cache / "manifest.json").read_text())["key"]
+    manifest = json.loads((cache / "manifest.json").read_text())
+    data_key = manifest["key"]
+    if "fps" not in cfg.data:  # a given cache: the points run at its frame rate
+        cfg = SweepConfig(**{**cfg.__dict__, "data": {**cfg.data, "fps": float(manifest["fps"])}})
     points = expand_grid(cfg, data_key, models=tuple(models))
     axes = cfg.axes
     write_json(out / "sweep.json", {
@@ -182,11 +184,11 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
 def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool) -> None:
     from sonnet_jax.train.runners import run_loso_grid
     resolved = [p.resolve(preset) for p in group]
-    for p in group:
-        _write_point_json(out, p, preset)
     gid = hashlib.sha1(",".join(sorted(p.name for p in group)).encode()).hexdigest()[:12]
     run_loso_grid(cache, [r for r, _ in resolved], [point_dir(out, p) for p in group], resolved[0][1],
                   state_dir=Path(out) / "groups" / gid, quiet=quiet)
+    for p in group:
+        _write_point_json(out, p, preset)
 
 
 def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_):
