@@ -337,7 +337,10 @@ def _scalar(t, value: Any, where: str):
     if t is float:
         if isinstance(value, bool):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        v = float(value)
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
         if not math.isfinite(v):
             raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return v

@@ -6,6 +6,7 @@ the tiny preset; tests/test_grid_batch.py checks the batching itself.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -19,9 +20,9 @@ import pytest
 
 from sonnet_jax import sweep as S
 from sonnet_jax.sweep import report as R
-from sonnet_jax.sweep import runners
 from sonnet_jax.data.windows import build_windows
 from tests.conftest import make_sessions
+from tests.hooks import crash_once
 
 ROOT = Path(__file__).resolve().parent.parent
 SWEEPS = ROOT / "sweeps"
@@ -37,7 +38,7 @@ def cache(tmp_path_factory):
 
 def _cfg(cache, **kw):
     raw = json.loads(json.dumps(BASE))
-    raw["data"] = {"source": str(cache)}
+    raw["data"] = {"source": str(cache), "fps": 5.0}
     raw.update(kw)
     return S.sweep_from_dict(raw)
 
@@ -55,15 +56,15 @@ def test_configs_parse_and_expand():
     assert [p.params["model"] for p in t2] == ["always-feed", "svm", "triplet-tcn", "triplet-sonnet",
                                                "couplet-tcn", "couplet-sonnet"]
     neural = [p for p in t2 if p.params["model"] not in ("svm", "always-feed")]
-    assert all(p.params["gamma"] == 100 and p.params["lr"] == 1e-4 for p in neural)
-    assert "lr" not in t2[1].params and t2[1].params["gamma"] == 100          # svm has no lr
-    assert "gamma" not in t2[0].params and "lr" not in t2[0].params           # always-feed has neither
+    assert all(p.axis_values()["gamma"] == 100 and p.axis_values()["lr"] == 1e-4 for p in neural)
+    assert "lr" not in t2[1].axis_values() and t2[1].axis_values()["gamma"] == 100          # svm has no lr
+    assert "gamma" not in t2[0].axis_values() and "lr" not in t2[0].axis_values()           # always-feed has neither
     t1 = sizes["paper_table1"]
-    assert sorted(tuple(p.params.get("drop", ())) for p in t1) == [(), ("bite",), ("body_face",), ("gaze",),
+    assert sorted(tuple(p.axis_values().get("drop", ())) for p in t1) == [(), ("bite",), ("body_face",), ("gaze",),
                                                                    ("speaking",)]
     g = sizes["gamma_lr"]
     assert len(g) == 4 * 4 * 3
-    assert {(p.params["gamma"], p.params["lr"]) for p in g if p.params["model"] == "triplet-sonnet"} == \
+    assert {(p.axis_values()["gamma"], p.axis_values()["lr"]) for p in g if p.params["model"] == "triplet-sonnet"} == \
         {(a, b) for a in (1, 25, 50, 100) for b in (1e-4, 3e-4, 1e-3)}
     assert len({p.name for p in g}) == len(g)
     assert len(sizes["quick"]) == 6
@@ -85,14 +86,18 @@ def test_per_model_overrides(cache):
     cfg = _cfg(cache, grid={"model": ["svm", "always-feed"], "gamma": [1, 25, 100], "seed": [0, 1]},
                models={"svm": {"gamma": [100], "seed": []}})
     pts = S.expand_grid(cfg)
-    assert [p.params for p in pts] == [{"model": "svm", "gamma": 100}, {"model": "always-feed"}]
+    assert [{"model": p.model, **p.axis_values()} for p in pts] == [{"model": "svm", "gamma": 100},
+                                                                     {"model": "always-feed"}]
 
 
 @pytest.mark.parametrize("raw, msg", [
     ({"grid": {"model": ["nope"]}}, "unknown model"),
     ({"grid": {"model": ["svm"], "gama": [1]}}, "gama"),
     ({"grid": {"model": ["svm"], "gamma": 100}}, "non-empty list"),
-    ({"grid": {"model": ["svm"], "gamma": [0]}}, "gamma must be a positive integer"),
+    ({"grid": {"model": ["svm"], "gamma": [-1]}}, "gamma >= 0"),
+    ({"grid": {"model": ["svm"], "lr": ["fast"]}}, "train.lr: expected a number"),
+    ({"grid": {"model": ["svm"], "data.fps": [5, 15]}}, "cannot be a grid axis"),
+    ({"name": "../../x", "grid": {"model": ["svm"]}}, "plain name"),
     ({"grid": {"model": ["svm"], "drop": ["ears"]}}, "ears"),
     ({"preset": "huge", "grid": {"model": ["svm"]}}, "preset"),
     ({"grid": {"model": ["svm"]}, "select": {"criterion": "test_f1"}}, "criterion"),
@@ -115,16 +120,19 @@ def test_bad_configs(tmp_path, raw, msg):
 def test_preset_tables_apply_at_their_preset(cache, tmp_path):
     t2 = S.load_sweep(SWEEPS / "paper_table2.toml")            # file preset: paper
     quick = S.sweep_from_dict(t2.raw, t2.source, preset="quick")
-    by = lambda cfg: {p.params["model"]: p.params for p in S.expand_grid(cfg)}  # noqa: E731
+    by = lambda cfg: {p.model: p.axis_values() for p in S.expand_grid(cfg)}  # noqa: E731
     paper_p, quick_p = by(t2), by(quick)
     assert paper_p["triplet-sonnet"]["gamma"] == 100 and paper_p["triplet-sonnet"]["lr"] == 1e-4
     assert "batch_size" not in paper_p["triplet-sonnet"]
     assert quick_p["triplet-sonnet"]["gamma"] == 10 and quick_p["triplet-sonnet"]["lr"] == 1e-3
-    assert quick_p["triplet-sonnet"]["batch_size"] == 16 and quick_p["triplet-sonnet"]["max_epochs"] == 5
-    assert "batch_size" not in quick_p["triplet-tcn"] and quick_p["svm"]["gamma"] == 10
+    assert quick_p["svm"]["gamma"] == 10
+    # the SoNNETs' batch 16 and 5 epochs come from the quick preset itself, not from the file
+    ts = {p.model: p.resolve("quick")[0] for p in S.expand_grid(quick)}
+    assert (ts["triplet-sonnet"].train.batch_size, ts["triplet-sonnet"].train.max_epochs) == (16, 5)
+    assert ts["triplet-tcn"].train.batch_size == 32
     # run_sweep(preset=...) re-resolves the file at that preset (tiny: no table, the paper values)
     res = S.run_sweep(t2, tmp_path / "t2", preset="tiny", data=str(cache), models=("svm",), quiet=True)
-    assert [p.params["gamma"] for p in res["points"]] == [100]
+    assert [p.axis_values()["gamma"] for p in res["points"]] == [100]
     with pytest.raises(ValueError, match="presets.huge"):
         S.sweep_from_dict({"grid": {"model": ["svm"]}, "presets": {"huge": {"grid": {"gamma": [1]}}}})
     with pytest.raises(ValueError, match="allowed: grid, options, models"):
@@ -210,9 +218,9 @@ def test_sweep_runs_table_and_resume(cache, tmp_path, monkeypatch):
     calls = []
     real = run_mod.run_loso
 
-    def spy(cache_, model, out_, **kw):
-        calls.append((model, Path(out_).name))
-        return real(cache_, model, out_, **kw)
+    def spy(cache_, run, out_, *a, **kw):
+        calls.append((run.model.name, Path(out_).name))
+        return real(cache_, run, out_, *a, **kw)
 
     monkeypatch.setattr(run_mod, "run_loso", spy)
     res2 = S.run_sweep(_cfg(cache), out, quiet=True)
@@ -365,7 +373,7 @@ def test_configs_run_tiny(cache, tmp_path, name):
     meta = json.loads((tmp_path / name / "sweep.json").read_text())
     assert meta["preset"] == "tiny"
     cfgs = [json.loads((tmp_path / name / "points" / n / "config.json").read_text()) for n in res["ran"]]
-    assert {c["preset"] for c in cfgs} == {"tiny"}
+    assert {c["run"]["data"]["synth"] for c in cfgs} == {"tiny"}  # the tiny preset's settings
     md = R.report_sweep(tmp_path / name)
     assert "Table 2 layout" in md
 
@@ -399,17 +407,18 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
     fault.mkdir()
     for name in local["ran"][1:]:                  # a point crashes its worker unless its marker exists:
         (fault / f"{name}.crashed").write_text("")  # only the first point's first attempt crashes
-    monkeypatch.setenv(runners.FAULT_ENV, str(fault))
-    res = S.run_sweep(_cfg(cache), tmp_path / "ray", backend="ray", num_cpus=2, quiet=True)
+    res = S.run_sweep(_cfg(cache), tmp_path / "ray", backend="ray", num_cpus=2, quiet=True,
+                      ray_task_hook=functools.partial(crash_once, str(fault)))  # tests.hooks: importable by workers
     assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"])
     assert (fault / f"{local['ran'][0]}.crashed").read_text().isdigit()   # it crashed (pid) and was retried
     pd.testing.assert_frame_equal(S.read_results(tmp_path / "ray"), S.read_results(tmp_path / "local"))
 
 
 def test_quick_sweep_runs_what_the_demo_runs():
-    from sonnet_jax.demo import DEMO_RUN_OVERRIDES
+    """sweeps/quick.toml and the demo resolve every model to the same RunConfig (the quick preset)."""
+    from sonnet_jax.config import resolve, run_key
+    from sonnet_jax.demo import DEMO_MODELS
     cfg = S.load_sweep(SWEEPS / "quick.toml")
-    assert cfg.preset == "quick"
-    assert set(cfg.grid["model"]) == {"always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonnet",
-                                      "couplet-sonnet"}
-    assert cfg.models == DEMO_RUN_OVERRIDES["quick"]
+    assert cfg.preset == "quick" and set(cfg.grid["model"]) == set(DEMO_MODELS)
+    for p in S.expand_grid(cfg):
+        assert run_key(p.resolve("quick")[0]) == run_key(resolve("quick", p.model)[0])

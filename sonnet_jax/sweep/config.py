@@ -76,8 +76,8 @@ class Point:
         return resolve(preset, self.model, self.settings())
 
     def axis_values(self) -> dict:
-        """{short key: value} for the results table."""
-        return {short_key(k): v for k, v in self.settings().items()}
+        """{short key: value} for the results table (the sweep-wide data settings left out)."""
+        return {short_key(k): v for k, v in self.settings().items() if k not in ONE_CACHE}
 
 
 @dataclass
@@ -160,10 +160,22 @@ def _at_preset(raw: dict, preset: str, src) -> dict:
     return out
 
 
+def _flat(table: dict) -> dict:
+    """TOML dotted keys (``train.lr = ...`` or ``[options.train]``) parse as nested tables: flatten them."""
+    from sonnet_jax.config import SECTIONS
+    out = {}
+    for k, v in table.items():
+        if k in SECTIONS and isinstance(v, dict):
+            out.update({f"{k}.{kk}": vv for kk, vv in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
 def _keys(table: dict, where: str, src) -> dict:
     """Setting keys of a table, canonical, each checked."""
     out = {}
-    for k, v in table.items():
+    for k, v in _flat(table).items():
         try:
             ck = canonical_key(k)
         except ConfigError as e:
@@ -254,14 +266,6 @@ def point_name(params: dict, key: str) -> str:
     return "-".join(parts + [key[:8]])
 
 
-def _norm(key: str, v):
-    """A setting value as the point stores it (JSON-able, canonical: tuples as lists)."""
-    from sonnet_jax.config import SECTIONS, _coerce
-    s, f = key.split(".")
-    val = _coerce(SECTIONS[s], f, v, key)
-    return list(val) if isinstance(val, tuple) else val
-
-
 def expand_grid(cfg: SweepConfig, data_key: str = "", models: tuple[str, ...] = ()) -> list[Point]:
     """The grid points in grid order (models as listed, then the Cartesian product of the axes).
     Settings a model ignores are left out of its points, and points that resolve to the same
@@ -289,12 +293,12 @@ def expand_grid(cfg: SweepConfig, data_key: str = "", models: tuple[str, ...] = 
         if n_total > MAX_POINTS:
             raise _err(src, f"the grid has more than {MAX_POINTS} points; split it into several sweeps")
         for combo in itertools.product(*(axes[k] for k in keys)):
-            params = {k: _norm(k, v) for k, v in {**fixed, **dict(zip(keys, combo))}.items()}
+            params = {**fixed, **dict(zip(keys, combo))}
             try:
-                run, _ = resolve(cfg.preset, model, params)
+                run, exe = resolve(cfg.preset, model, params)
             except ConfigError as e:
                 raise _err(src, f"model {model}: {e}") from None
-            kept = _relevant(model, params)
+            kept = {k: v for k, v in _canonical_values(run, exe, _relevant(model, params)).items() if v != []}
             key = hashlib.sha256(f"{run_key(run)}|{data_key}".encode()).hexdigest()
             if key in seen:
                 continue
@@ -310,6 +314,16 @@ def _prod(it) -> int:
     out = 1
     for x in it:
         out *= x
+    return out
+
+
+def _canonical_values(run: RunConfig, exe: ExecConfig, params: dict) -> dict:
+    """Each setting as the resolved config holds it (sorted drops, padded session ids; lists for tuples)."""
+    out = {}
+    for k in params:
+        s, f = k.split(".")
+        v = getattr(exe if s == "exec" else getattr(run, s), f)
+        out[k] = list(v) if isinstance(v, tuple) else v
     return out
 
 
