@@ -13,16 +13,19 @@ import pytest
 from sonnet_jax.data.synth import SynthConfig, write_synth
 from sonnet_jax.data.windows import build_windows, clean_features, load_windows
 from sonnet_jax.deploy.export import export_bundle
-from sonnet_jax.models.registry import MODEL_NAMES, get_model, model_preset
+from sonnet_jax.config import ExecConfig, resolve
+from sonnet_jax.models.registry import MODEL_NAMES, get_model
 from sonnet_jax.runtime import (BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle,
                                 read_safetensors)
 from sonnet_jax.runtime.bundle import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec
-from sonnet_jax.train.config import train_preset
 from sonnet_jax.train.folds import FoldPlan
 from sonnet_jax.train.scheduler import FoldResult
 from sonnet_jax.train.engine import fit_minmax, uses_scaling
-from sonnet_jax.train.rundir import RunDir, _jsonable, load_fold_checkpoint
+from sonnet_jax.ops.conv import ConvSpec
+from sonnet_jax.train.rundir import RunDir, load_fold_checkpoint
+
+LAX = ConvSpec("lax")
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -42,12 +45,12 @@ def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",),
     model.init and BN statistics from one train-mode pass over real windows (no training: fast)."""
     spec0 = FeatureSpec.from_drop(tuple(drop), fps=5.0)
     w, spec = load_windows(cache, spec0)
-    cfg = model_preset(model, "tiny", conv_impl="lax", bite_scale=bite_scale)
-    tcfg = train_preset("tiny")
+    run, _ = resolve("tiny", model, {"data.fps": 5.0, "data.drop": list(drop), "model.bite_scale": list(bite_scale)})
+    cfg = run.model
     m = get_model(model)
-    v = m.init(jax.random.PRNGKey(seed), cfg, spec)
+    v = m.init(jax.random.PRNGKey(seed), cfg, spec, conv=LAX)
     x = np.asarray(w.x[:32])
-    scale = uses_scaling(model, tcfg)
+    scale = uses_scaling(run)
     if scale:
         lo, hi = fit_minmax(np.asarray(w.x), np.arange(len(w)))
         xs = (x - lo[None, :, None, :]) / np.maximum(hi - lo, 1e-6)[None, :, None, :]
@@ -71,11 +74,10 @@ def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",),
     params["out"]["bias"] = np.asarray(params["out"]["bias"] + np.float32(0.1), np.float32)
     variables = {"params": params, "batch_stats": jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32),
                                                                          v["batch_stats"])}
-    config = {"mode": "deploy" if folds == ("all",) else "loso", "model": model, "preset": "tiny", "model_config": cfg,
-              "train_config": tcfg, "feature_spec": spec.to_dict(), "drop": sorted(drop), "cache": str(cache),
-              "cache_key": w.manifest["key"], "gamma": cfg.gamma, "versions": {}}
+    meta = {"mode": "deploy" if folds == ("all",) else "loso", "feature_spec": spec.to_dict(), "cache": str(cache),
+            "cache_key": w.manifest["key"]}
     rd = RunDir(run_dir)
-    rd.prepare(_jsonable(config), overwrite=True)
+    rd.prepare(run, ExecConfig(), meta, overwrite=True)
     for i, f in enumerate(folds):
         plan = FoldPlan(i, f, np.arange(3), np.arange(3, 4), np.zeros(0, np.int64))
         rd.save_fold(FoldResult(plan, 1, 2, 0.5, 0.5, variables, {"lo": lo, "hi": hi}, []))
@@ -91,7 +93,7 @@ def _batch_moments(m, params, batch, cfg, spec):
     init = {k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}
             for k, p in params.items() if k.startswith("bn_")}
     fn = jax.jit(lambda b: m.apply({"params": params, "batch_stats": init}, b, cfg=cfg, spec=spec, train=True,
-                                   rng=jax.random.PRNGKey(2))[1])
+                                   rng=jax.random.PRNGKey(2), conv=LAX)[1])
     new = fn(batch)
     return {k: {"mean": np.asarray(v["mean"], np.float64) / (1 - mom),
                 "var": np.maximum((np.asarray(v["var"], np.float64) - mom) / (1 - mom), 1e-4)}
@@ -101,16 +103,17 @@ def _batch_moments(m, params, batch, cfg, spec):
 def jax_proba(run: Path, windows_x, bite) -> np.ndarray:
     """The JAX model's probabilities for a run's checkpoint (with the trainer's input scaling)."""
     config = json.loads((run / "config.json").read_text())
-    from sonnet_jax.models.registry import ModelConfig
-    cfg = ModelConfig.from_dict(config["model_config"])
+    from sonnet_jax.config import RunConfig
+    rcfg = RunConfig.from_dict(config["run"])
+    cfg = rcfg.model
     spec = FeatureSpec.from_dict(config["feature_spec"])
     tree = load_fold_checkpoint(run / "checkpoints" / "fold-all")
     lo, hi = tree["scaler"]["lo"], tree["scaler"]["hi"]
     x = np.asarray(windows_x, np.float32)
-    if uses_scaling(config["model"], train_preset("tiny")):
+    if uses_scaling(rcfg):
         x = (x - lo[None, :, None, :]) / np.maximum(hi - lo, 1e-6)[None, :, None, :]
     batch = {"target": x[:, 0], "left": x[:, 1], "right": x[:, 2], "bite": np.asarray(bite, np.float32)}
-    fn = jax.jit(lambda v, b: get_model(cfg.name).apply(v, b, cfg=cfg, spec=spec, train=False)[0])
+    fn = jax.jit(lambda v, b: get_model(cfg.name).apply(v, b, cfg=cfg, spec=spec, train=False, conv=LAX)[0])
     logits = np.asarray(fn(tree["variables"], batch), np.float64)
     return 1.0 / (1.0 + np.exp(-logits))
 
@@ -169,7 +172,7 @@ def test_bundle_round_trip(bundle_couplet):
     assert m["decision"]["threshold"] == 0.5
     assert m["robot"]["time_since_last_bite_factor"] == pytest.approx(0.2)
     assert m["robot"]["sample_every_s"] == 3.0
-    assert m["training"]["train_config"]["batch_size"] == train_preset("tiny").batch_size
+    assert m["training"]["run"]["train"]["batch_size"] == resolve("tiny", "couplet-sonnet")[0].train.batch_size
     assert m["training"]["fold"] == "all" and m["scaler"]["applied"] is False
     assert set(m["files"]) == {"weights.safetensors"} and len(m["files"]["weights.safetensors"]["sha256"]) == 64
     assert m["manifest_sha256"] == manifest_digest(m)
@@ -267,7 +270,8 @@ def test_export_chooses_checkpoints_and_refuses_baselines(tiny_data, tmp_path):
     b = load_bundle(out)
     assert b.scaler_hi.shape == (3, 173) and (b.scaler_hi >= b.scaler_lo).all() and (b.scaler_hi > b.scaler_lo).any()
     (tmp_path / "svm").mkdir()
-    (tmp_path / "svm" / "config.json").write_text(json.dumps({"model": "svm", "model_config": None}))
+    (tmp_path / "svm" / "config.json").write_text(json.dumps({"format": "sonnet-jax-run/1",
+                                                               "run": resolve("tiny", "svm")[0].to_dict()}))
     with pytest.raises(BundleError, match="not a neural model"):
         export_bundle(tmp_path / "svm", tmp_path / "b2")
     with pytest.raises(BundleError, match="not a run directory"):

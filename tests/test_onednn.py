@@ -154,7 +154,8 @@ def test_onednn_bfloat16_is_the_fp32_conv_of_rounded_operands(case):
 
 @needs_onednn
 def test_bfloat16_under_vmap_and_in_a_model():
-    from sonnet_jax.models.registry import get_model, model_preset
+    from sonnet_jax.models.registry import get_model, model_config
+    from sonnet_jax.ops.conv import ConvSpec
     from sonnet_jax.spec import FeatureSpec
 
     case = CASES[0]
@@ -165,25 +166,60 @@ def test_bfloat16_under_vmap_and_in_a_model():
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
     spec = FeatureSpec.from_drop(("speaking", "face"), fps=2.5)
     for name in ("triplet-sonnet", "triplet-tcn"):
-        cfgs = [model_preset(name, "tiny", conv_impl="onednn", conv_precision=p) for p in ("float32", "bfloat16")]
+        cfg = model_config(name, "tiny")
+        convs = [ConvSpec("onednn", p) for p in ("float32", "bfloat16")]
         m = get_model(name)
-        v = m.init(jax.random.PRNGKey(0), cfgs[0], spec)
+        v = m.init(jax.random.PRNGKey(0), cfg, spec, conv=convs[0])
         rng = np.random.default_rng(1)
         batch = {n: jnp.asarray(rng.normal(size=(4, spec.frames, spec.width)), jnp.float32)
                  for n in ("target", "left", "right")}
         batch["bite"] = jnp.asarray(rng.uniform(0, 3, size=(4, 2)), jnp.float32)
-        (l32, _), (l16, _) = [m.apply(v, batch, cfg=c, spec=spec, train=False) for c in cfgs]
+        (l32, _), (l16, _) = [m.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=c) for c in convs]
         assert np.all(np.isfinite(l16)) and not np.array_equal(l16, l32)
         np.testing.assert_allclose(l16, l32, rtol=0.05, atol=0.05)
 
 
-def test_bfloat16_needs_onednn_and_a_known_precision():
-    from sonnet_jax.models.registry import model_preset
+def test_bfloat16_needs_onednn_and_a_known_precision(monkeypatch):
+    from sonnet_jax.config import ConfigError, ExecConfig
 
     x, k = _arrays(CASES[0])
+    monkeypatch.setattr(onednn, "native_bf16", lambda: (True, "test"))
     with pytest.raises(ValueError, match="bfloat16' needs conv impl 'onednn'"):
         conv.conv2d(x, k, impl="im2col", precision="bfloat16")
     with pytest.raises(ValueError, match="precision"):
         conv.conv2d(x, k, impl="lax", precision="float16")
-    with pytest.raises(ValueError, match="conv_precision"):
-        model_preset("triplet-sonnet", "tiny", conv_precision="half")
+    with pytest.raises(ConfigError, match="conv_precision"):
+        ExecConfig(conv_precision="half")
+
+
+def test_bfloat16_refused_without_native_support(monkeypatch):
+    """A CPU without AMX-BF16 / AVX512-BF16 would emulate bf16 several times slower than fp32:
+    the bf16 precision is refused there with the reason, never run silently."""
+    x, k = _arrays(CASES[0])
+    monkeypatch.setattr(onednn, "native_bf16", lambda: (False, "the CPU has neither amx_bf16 nor avx512_bf16"))
+    with pytest.raises(ValueError, match="needs a CPU with native bf16: the CPU has neither"):
+        conv.conv2d(x, k, impl="onednn", precision="bfloat16")
+    flags = onednn.native_bf16()
+    assert isinstance(flags[0], bool) and flags[1]
+
+
+def test_native_bf16_reads_the_cpu_flags(tmp_path):
+    for text, want in (("flags\t: fpu avx512f amx_bf16 amx_tile\n", True), ("flags\t: fpu avx2 avx512f\n", False),
+                       ("flags\t: avx512_bf16 avx512f\n", True)):
+        f = tmp_path / "cpuinfo"
+        f.write_text("processor\t: 0\n" + text)
+        assert onednn.native_bf16(str(f))[0] is want
+    assert onednn.native_bf16(str(tmp_path / "missing")) == (False, f"CPU flags unreadable ({tmp_path / 'missing'})")
+
+
+def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
+    """available() (import, tracing, 'auto', test collection) only loads a cached library; only
+    ensure_built() / build() compile it (the CLI's first use, `sonnet-jax env --build`)."""
+    built = []
+    monkeypatch.setattr(onednn, "_state", {})
+    monkeypatch.setattr(onednn, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
+    monkeypatch.setattr(onednn, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
+    assert not onednn.available() and "not built" in onednn.unavailable_reason()
+    assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
+    monkeypatch.setattr(onednn, "_build_problem", lambda: None)
+    assert onednn.ensure_built() is False and len(built) == 1   # an explicit call tries to build

@@ -4,7 +4,6 @@ Skipped unless the [keras] extra (tensorflow-cpu, keras, keras-tcn) is installed
 """
 import os
 import sys
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,7 +17,8 @@ import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from benchmarks import keras_ref  # noqa: E402
-from sonnet_jax.models.registry import get_model, model_preset  # noqa: E402
+from sonnet_jax.models.registry import get_model, model_config  # noqa: E402
+from sonnet_jax.ops.conv import ConvSpec  # noqa: E402
 from sonnet_jax.spec import FeatureSpec  # noqa: E402
 
 
@@ -57,7 +57,7 @@ SONNET_SPECS = [
 @pytest.mark.parametrize("spec", SONNET_SPECS, ids=lambda s: f"F{s.width}")
 def test_sonnet_matches_keras(spec, triplet):
     name = "triplet-sonnet" if triplet else "couplet-sonnet"
-    cfg = model_preset(name, "tiny", w=0.25, gamma=3, conv_impl="lax")
+    cfg = model_config(name, "tiny", w=0.25, gamma=3)
     model = get_model(name)
     v = _perturb(model.init(jax.random.PRNGKey(1), cfg, spec), seed=2)
     kmodel = keras_ref.build_keras_sonnet(cfg, spec, triplet)
@@ -66,7 +66,7 @@ def test_sonnet_matches_keras(spec, triplet):
     batch = _batch(spec)
     ref = np.asarray(kmodel(keras_ref.sonnet_inputs(batch, triplet, spec.use_bite), training=False))[:, 0]
     for impl in ("lax", "im2col"):  # (lax_loop is lax outside vmap)
-        out, _ = model.apply(v, batch, cfg=replace(cfg, conv_impl=impl), spec=spec, train=False)
+        out, _ = model.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=ConvSpec(impl))
         np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
     assert np.std(ref) > 1e-3  # non-degenerate outputs
 
@@ -76,7 +76,7 @@ def test_tcn_matches_keras_tcn(triplet):
     pytest.importorskip("tcn")
     name = "triplet-tcn" if triplet else "couplet-tcn"
     spec = FeatureSpec(groups=("body", "gaze"), fps=3.0)  # T=18, F=30
-    cfg = model_preset(name, "tiny", tcn_filters=6, tcn_kernel=3, tcn_dilations=(1, 2, 4), gamma=3, conv_impl="lax")
+    cfg = model_config(name, "tiny", tcn_filters=6, tcn_kernel=3, tcn_dilations=(1, 2, 4), gamma=3)
     model = get_model(name)
     v = _perturb(model.init(jax.random.PRNGKey(3), cfg, spec), seed=4)
     kmodel = keras_ref.build_keras_tcn(cfg, spec, triplet)
@@ -85,6 +85,6 @@ def test_tcn_matches_keras_tcn(triplet):
     batch = _batch(spec, B=4, seed=5)
     ref = np.asarray(kmodel(keras_ref.tcn_inputs(batch, triplet), training=False))[:, 0]
     for impl in ("lax", "lax_loop", "im2col"):
-        out, _ = model.apply(v, batch, cfg=replace(cfg, conv_impl=impl), spec=spec, train=False)
+        out, _ = model.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=ConvSpec(impl))
         np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
     assert np.std(ref) > 1e-3

@@ -163,17 +163,17 @@ def available() -> bool:
     return "lib" in _load()
 
 
-def native_bf16() -> tuple[bool, str]:
+def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> tuple[bool, str]:
     """Whether this CPU computes bfloat16 natively (AMX-BF16 or AVX512-BF16), and the evidence.
     oneDNN runs bf16 convolutions on other CPUs too, emulated and several times slower than fp32."""
     try:
         flags = set()
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
+        for line in Path(cpuinfo).read_text().splitlines():
             if line.startswith("flags"):
                 flags = set(line.split(":", 1)[1].split())
                 break
     except OSError:
-        return False, "CPU flags unreadable (/proc/cpuinfo)"
+        return False, f"CPU flags unreadable ({cpuinfo})"
     have = sorted(flags & {"amx_bf16", "avx512_bf16"})
     if have:
         return True, "CPU flags " + ", ".join(have)
