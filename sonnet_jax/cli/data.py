@@ -1,7 +1,7 @@
 """Data commands: synthetic sessions, real-format import, the window cache."""
 from __future__ import annotations
 
-import json
+import sys
 from pathlib import Path
 
 from sonnet_jax.cli.common import csv_list
@@ -20,17 +20,29 @@ def cmd_synth(a) -> int:
 def cmd_import(a) -> int:
     from sonnet_jax.data.formats import import_real
     out = import_real(a.out, openpose_root=a.openpose, rtgene_root=a.rtgene, speaking_root=a.speaking,
-                      eaf_root=a.eaf, sessions=list(csv_list(a.sessions)) or None)
+                      eaf_root=a.eaf, sessions=list(csv_list(a.sessions)) or None, label_table=a.labels,
+                      overwrite=a.overwrite)
     print(f"wrote sessions directory {out}")
     return 0
 
 
 def cmd_windows(a) -> int:
-    from sonnet_jax.data.windows import build_windows
-    out = build_windows(a.source, a.out, fps=a.fps, drop=csv_list(a.drop), force=a.force, progress=not a.quiet)
-    m = json.loads((Path(out) / "manifest.json").read_text())
+    from sonnet_jax.data.windows import build_windows, load_windows
+    from sonnet_jax.io.outdir import kind_of
+    if kind_of(a.source) == "windows":  # `windows CACHE --verify`: check an existing cache
+        if not a.verify:
+            print(f"error: {a.source} is a window cache already; `sonnet-jax windows CACHE --verify` checks it",
+                  file=sys.stderr)
+            return 2
+        out = Path(a.source)
+    else:
+        out = build_windows(a.source, a.out, fps=a.fps, drop=csv_list(a.drop), force=a.force,
+                            overwrite=a.overwrite or a.force, progress=not a.quiet)
+    w, _ = load_windows(out, verify=a.verify)
+    m = w.manifest
     print(f"window cache {out}: {m['n_windows']} windows ({m['n_positive']} positive), "
-          f"{len(m['counts_per_session'])} sessions, {m['frames']} frames at {m['fps']:g} fps")
+          f"{len(m['counts_per_session'])} sessions, {m['frames']} frames at {m['fps']:g} fps"
+          + ("; every array's sha256 verified" if a.verify else ""))
     return 0
 
 
@@ -45,20 +57,30 @@ def register(sub) -> None:
     s.add_argument("--duration-scale", type=float, help="multiply session lengths (small presets)")
     s.set_defaults(fn=cmd_synth)
 
-    s = sub.add_parser("import", help="turn real HHCD files (OpenPose, RT-GENE, speaking, ELAN) into a sessions directory")
+    s = sub.add_parser("import", help="turn real HHCD files (OpenPose, RT-GENE, speaking, ELAN) into a "
+                                      "sessions directory")
     s.add_argument("--openpose", required=True, help="root with one OpenPose JSON folder per diner (DINER_ID/)")
     s.add_argument("--rtgene", required=True, help="root with one RT-GENE CSV per diner (DINER_ID.csv)")
-    s.add_argument("--speaking", required=True, help="root with per-frame speaking status per diner (DINER_ID.csv|.npy)")
+    s.add_argument("--speaking", help="root with speaking status: one SESSION.npy per session (the reference's seat "
+                                      "numbers) or DINER_ID.csv|.npy per diner (default: none)")
     s.add_argument("--eaf", required=True, help="root with one ELAN file per diner (DINER_ID.eaf)")
     s.add_argument("--sessions", default="", help="comma-separated session ids to import (default: all found)")
-    s.add_argument("--out", required=True)
+    s.add_argument("--labels", help="a reference label table (CSV) to use instead of deriving labels from the events")
+    s.add_argument("--out", required=True, help="sessions directory to write (new, empty, or a sessions directory "
+                                                "with --overwrite; never inside or above an input)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing sessions directory at --out")
     s.set_defaults(fn=cmd_import)
 
     s = sub.add_parser("windows", help="build (or reuse) the memory-mapped window cache")
-    s.add_argument("source", help="sessions directory (synth/import) or the reference all_samples.npy")
-    s.add_argument("--out", help="cache directory (default: data_cache/windows-<source>-<fps>-<key>)")
+    s.add_argument("source", help="sessions directory (synth/import), the reference all_samples.npy, "
+                                  "or a window cache (with --verify)")
+    s.add_argument("--out", help="cache directory (default: data_cache/windows-<source>-<fps>-<key>); new, empty or "
+                                 "a window cache, never inside or above the source")
     s.add_argument("--fps", type=float, default=15.0, help="window frame rate (default 15: 90 frames)")
     s.add_argument("--drop", default="", help="feature groups to leave out: speaking,gaze,body_face")
-    s.add_argument("--force", action="store_true", help="rebuild even when the manifest matches")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace a window cache of other inputs or settings at --out")
+    s.add_argument("--force", action="store_true", help="rebuild even when the cache matches (implies --overwrite)")
+    s.add_argument("--verify", action="store_true", help="check every array's sha256 against the manifest")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_windows)

@@ -14,7 +14,9 @@ and the y block). A keypoint with confidence 0 (OpenPose writes 0, 0, 0) is NaN.
 from __future__ import annotations
 
 import json
+import math
 import os
+import pickle
 import re
 import warnings
 from collections.abc import Mapping
@@ -26,9 +28,11 @@ import pandas as pd
 from sonnet_jax.data.labels import derive_labels, read_label_table
 from sonnet_jax.data.session import EVENT_COLUMNS, DataError, Session, check_events, write_sessions_dir
 from sonnet_jax.spec import (BITE_FEATURES, BODY25_KEEP, FEATURE_GROUPS, FRAME_WIDTH, NO_SPEAKING_SESSIONS,
-                             POSITIONS, SOURCE_FPS, WINDOW_SECONDS, diner_id, group_slices, parse_diner_id)
+                             POSITIONS, SOURCE_FPS, WINDOW_SECONDS, codiners, diner_id, group_slices,
+                             parse_diner_id)
 
-__all__ = ["EAF_TIERS", "FOOD_LIFTED_VALUES", "OPENPOSE_WIDTH", "load_openpose_dir", "load_rtgene_csv",
+__all__ = ["ALL_SAMPLES_CODINERS", "EAF_TIERS", "FOOD_LIFTED_VALUES", "OPENPOSE_WIDTH", "load_openpose_dir",
+           "load_rtgene_csv", "load_speaking_status", "speaking_of", "read_sample_array",
            "load_speaking", "load_eaf", "find_eaf_files", "load_all_samples", "import_real"]
 
 N_BODY25 = 25
@@ -63,31 +67,59 @@ def _frame_number(name: str) -> int | None:
     return int(m[-1]) if m else None
 
 
-def _keypoints(person: dict, key: str, n_points: int, path: Path) -> np.ndarray:
+_NUMBER_TYPES = {int, float}
+
+
+def _keypoints(person: dict, key: str, n_points: int, path: Path, stats: dict) -> np.ndarray | None:
+    """people[0][key] -> (n_points, 2) x, y with NaN for missing points; None for an empty list.
+
+    A point is missing when its confidence is not > 0, or any of its three values is null,
+    NaN or infinite (infinite ones are counted in stats["inf"]). true/false or text is an error."""
     if key not in person:
         raise DataError(f"{path}: people[0] has no {key!r}")
-    try:
-        a = np.asarray(person[key], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DataError(f"{path}: people[0].{key} is not a list of numbers") from None
-    if a.shape != (n_points * 3,):
-        raise DataError(f"{path}: people[0].{key} has {a.size} values (shape {a.shape}), "
+    v = person[key]
+    if not isinstance(v, list):
+        raise DataError(f"{path}: people[0].{key} is a {type(v).__name__}, expected a list of numbers")
+    if not v:
+        return None                      # OpenPose found the person but not these points: all missing
+    if len(v) != n_points * 3:
+        raise DataError(f"{path}: people[0].{key} has {len(v)} values, "
                         f"expected {n_points} x (x, y, confidence) = {n_points * 3}")
-    a = a.reshape(n_points, 3)
+    types = set(map(type, v))
+    if not types <= _NUMBER_TYPES:
+        for k, e in enumerate(v):
+            if e is not None and type(e) not in _NUMBER_TYPES:
+                raise DataError(f"{path}: people[0].{key}[{k}] is {json.dumps(e)}; expected a number (or null "
+                                "for a missing value)")
+        v = [math.nan if e is None else e for e in v]
+    a = np.asarray(v, dtype=np.float64).reshape(n_points, 3)
+    finite = np.isfinite(a)
+    if not finite.all():
+        stats["inf"] = stats.get("inf", 0) + int(np.isinf(a).sum())
+        if np.isinf(a).any():
+            stats.setdefault("inf_file", path)
     xy = a[:, :2].copy()
-    missing = ~(a[:, 2] > 0)          # confidence 0 (or NaN): OpenPose did not find the point
+    missing = ~(a[:, 2] > 0) | ~finite.all(axis=1)   # confidence 0: OpenPose did not find the point
     xy[missing] = np.nan
     return xy
 
 
-def load_openpose_dir(path: str | os.PathLike) -> np.ndarray:
+def _json_constant(name: str) -> float:
+    return {"NaN": math.nan, "Infinity": math.inf, "-Infinity": -math.inf}[name]
+
+
+def load_openpose_dir(path: str | os.PathLike, *, stats: dict | None = None) -> np.ndarray:
     """One diner video's OpenPose JSONs -> float32 (n_frames, 168): body x(14), body y(14), face x(70), face y(70).
 
     Frame i is the i-th JSON in sorted name order. Where every name carries a frame number
     (OpenPose: ``..._000000000123_keypoints.json``) the numbers must be consecutive and in the
-    sorted order, otherwise a frame would silently shift. Empty ``people`` -> NaN row.
+    sorted order, otherwise a frame would silently shift. Empty ``people`` -> NaN row; an empty
+    ``pose_keypoints_2d`` or ``face_keypoints_2d`` list -> NaN for those points; a null, NaN or
+    infinite value -> that point is missing (infinite values are counted in ``stats["inf"]`` and
+    reported in one warning); true/false or text is an error naming the file and the index.
     """
     path = Path(path)
+    stats = {} if stats is None else stats
     if not path.is_dir():
         raise DataError(f"{path}: no such OpenPose directory")
     files = sorted(p for p in path.iterdir() if p.suffix.lower() == ".json" and not p.name.startswith("."))
@@ -104,12 +136,17 @@ def load_openpose_dir(path: str | os.PathLike) -> np.ndarray:
     out = np.full((len(files), OPENPOSE_WIDTH), np.nan, dtype=np.float32)
     keep = list(BODY25_KEEP)
     nb = len(keep)
+    local: dict = {}
     for i, f in enumerate(files):
         try:
             with open(f, "rb") as fh:
-                doc = json.load(fh)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                doc = json.loads(fh.read().decode("utf-8"), parse_constant=_json_constant)
+        except UnicodeDecodeError as e:
+            raise DataError(f"{f}: not UTF-8 text ({e})") from None
+        except json.JSONDecodeError as e:
             raise DataError(f"{f}: invalid or truncated JSON ({e})") from None
+        except OSError as e:
+            raise DataError(f"{f}: cannot be read ({e})") from None
         if not isinstance(doc, dict) or not isinstance(doc.get("people"), list):
             raise DataError(f"{f}: not an OpenPose frame (no 'people' list)")
         if not doc["people"]:
@@ -117,12 +154,19 @@ def load_openpose_dir(path: str | os.PathLike) -> np.ndarray:
         person = doc["people"][0]
         if not isinstance(person, dict):
             raise DataError(f"{f}: people[0] is not an object")
-        body = _keypoints(person, "pose_keypoints_2d", N_BODY25, f)[keep]
-        face = _keypoints(person, "face_keypoints_2d", N_FACE, f)
-        out[i, :nb] = body[:, 0]
-        out[i, nb:2 * nb] = body[:, 1]
-        out[i, 2 * nb:2 * nb + N_FACE] = face[:, 0]
-        out[i, 2 * nb + N_FACE:] = face[:, 1]
+        body = _keypoints(person, "pose_keypoints_2d", N_BODY25, f, local)
+        face = _keypoints(person, "face_keypoints_2d", N_FACE, f, local)
+        if body is not None:
+            body = body[keep]
+            out[i, :nb] = body[:, 0]
+            out[i, nb:2 * nb] = body[:, 1]
+        if face is not None:
+            out[i, 2 * nb:2 * nb + N_FACE] = face[:, 0]
+            out[i, 2 * nb + N_FACE:] = face[:, 1]
+    if local.get("inf"):
+        stats["inf"] = stats.get("inf", 0) + local["inf"]
+        warnings.warn(f"{path}: {local['inf']} infinite keypoint value(s) read as missing points "
+                      f"(first in {Path(local['inf_file']).name})", stacklevel=2)
     return out
 
 
@@ -132,15 +176,18 @@ def _read_csv(path: Path, what: str, **kw) -> pd.DataFrame:
     if not path.is_file():
         raise DataError(f"{path}: no such {what} file")
     try:
-        return pd.read_csv(path, dtype=str, keep_default_na=False, **kw)
+        return pd.read_csv(path, dtype=str, keep_default_na=False, encoding="utf-8", **kw)
     except pd.errors.EmptyDataError:
         raise DataError(f"{path}: empty {what} file") from None
-    except (pd.errors.ParserError, UnicodeDecodeError) as e:
+    except UnicodeDecodeError as e:
+        raise DataError(f"{path}: {what} file is not UTF-8 text ({e})") from None
+    except (pd.errors.ParserError, ValueError) as e:
         raise DataError(f"{path}: not a readable CSV ({e})") from None
 
 
-def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series) -> np.ndarray:
-    """'[0.1, -0.2]' -> (n, 2) float; 'nan' entries allowed, anything else unparseable is an error."""
+def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series, stats: dict) -> np.ndarray:
+    """'[0.1, -0.2]' -> (n, 2) float; 'nan' entries are missing, 'inf' entries too (counted in
+    stats["inf"]); anything else unparseable is an error naming the row."""
     s = texts.str.strip()
     ok = s.str.startswith("[") & s.str.endswith("]")
     inner = s.str[1:-1]
@@ -159,44 +206,70 @@ def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series) -> 
             k = int(np.flatnonzero(bad)[0])
             raise DataError(f"{path}: column {column!r} row {rows.iloc[k]!r}: cannot parse {texts.iloc[k]!r} "
                             "as a 2-list of numbers")
+        inf = np.isinf(v)
+        if inf.any():
+            stats["inf"] = stats.get("inf", 0) + int(inf.sum())
+            stats.setdefault("inf_row", rows.iloc[int(np.flatnonzero(inf)[0])])
+            v[inf] = np.nan
         out[:, j] = v
     return out
 
 
-def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, diner: str | None = None) -> np.ndarray:
-    """RT-GENE CSV of one video -> float32 (n_frames, 4): gaze theta, gaze phi, headpose (2).
+def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, diner: str | None = None,
+                    stats: dict | None = None) -> np.ndarray:
+    """RT-GENE CSV of one video -> float32 (n_frames, 4): gaze (2), headpose (2), in the file's order.
 
-    Rows are matched to frames by ``name`` = ``"{video_id}_{frame:05d}"`` (frame 0-based, the same
-    index as the OpenPose file order); frames without a row are NaN (no interpolation here).
-    All rows must name one video id, a diner id like '07_2' (``diner`` if given).
-    ``n_frames`` None -> last named frame + 1; a row past ``n_frames`` is an error.
+    Rows are matched to frames by ``name``: a plain integer frame number (the reference pipeline
+    reads it with ``int(name)``), or ``"{video_id}_{frame:05d}"`` (then all rows must name one video
+    id, a diner id like '07_2', ``diner`` if given); one form per file. Frames count from 0, the
+    same index as the OpenPose file order. Frames without a row are NaN (no interpolation here);
+    'nan' entries are NaN; 'inf' entries are NaN too, counted in ``stats["inf"]`` and reported
+    in a warning. ``n_frames`` None -> last named frame + 1; a row past ``n_frames`` is an error.
     """
     path = Path(path)
+    stats = {} if stats is None else stats
     df = _read_csv(path, "RT-GENE")
     missing = [c for c in ("name", "gaze", "headpose") if c not in df.columns]
     if missing:
         raise DataError(f"{path}: missing column(s) {missing}; expected 'name', 'gaze', 'headpose'")
     names = df["name"].str.strip()
-    split = names.str.rsplit("_", n=1)
-    good = split.map(len) == 2
-    frame_txt = split.str[-1]
-    good &= frame_txt.str.fullmatch(r"\d{5,}").fillna(False)
-    if not good.all():
-        k = int(np.flatnonzero(~good.to_numpy())[0])
-        raise DataError(f"{path}: 'name' {names.iloc[k]!r} is not '{{video_id}}_{{frame:05d}}'")
-    vids = split.str[0].unique()
-    if len(vids) != 1 and len(df):
-        raise DataError(f"{path}: rows name more than one video: {sorted(vids)[:5]}")
-    if len(df):
-        _check_diner(vids[0], f"{path}: video id in 'name'")
-        if diner is not None and vids[0] != diner:
-            raise DataError(f"{path}: rows name video {vids[0]!r}, expected diner {diner!r}")
+    plain = names.str.fullmatch(r"\d+").fillna(False)
+    if len(df) and plain.all():
+        frame_txt = names
+    else:
+        if plain.any():
+            k = int(np.flatnonzero(plain.to_numpy())[0])
+            raise DataError(f"{path}: 'name' mixes plain frame numbers ({names.iloc[k]!r}) with "
+                            "'{video_id}_{frame:05d}' names")
+        split = names.str.rsplit("_", n=1)
+        good = split.map(len) == 2
+        frame_txt = split.str[-1]
+        good &= frame_txt.str.fullmatch(r"\d{5,}").fillna(False)
+        if not good.all():
+            k = int(np.flatnonzero(~good.to_numpy())[0])
+            raise DataError(f"{path}: 'name' {names.iloc[k]!r} (line {k + 2}) is neither a frame number nor "
+                            "'{video_id}_{frame:05d}'")
+        vids = split.str[0].unique()
+        if len(vids) != 1 and len(df):
+            raise DataError(f"{path}: rows name more than one video: {sorted(vids)[:5]}")
+        if len(df):
+            _check_diner(vids[0], f"{path}: video id in 'name'")
+            if diner is not None and vids[0] != diner:
+                raise DataError(f"{path}: rows name video {vids[0]!r}, expected diner {diner!r}")
+    if (frame_txt.str.len() > 12).any():
+        k = int(np.flatnonzero((frame_txt.str.len() > 12).to_numpy())[0])
+        raise DataError(f"{path}: 'name' {names.iloc[k]!r} (line {k + 2}): frame number out of range")
     frames = frame_txt.astype(np.int64).to_numpy()
     dup = pd.Series(frames).duplicated()
     if dup.any():
         raise DataError(f"{path}: frame {int(frames[dup.to_numpy()][0])} appears more than once")
-    gaze = _parse_pairs(df["gaze"], path, "gaze", names)
-    head = _parse_pairs(df["headpose"], path, "headpose", names)
+    local: dict = {}
+    gaze = _parse_pairs(df["gaze"], path, "gaze", names, local)
+    head = _parse_pairs(df["headpose"], path, "headpose", names, local)
+    if local.get("inf"):
+        stats["inf"] = stats.get("inf", 0) + local["inf"]
+        warnings.warn(f"{path}: {local['inf']} infinite gaze/head-pose value(s) read as missing "
+                      f"(first in row {local['inf_row']!r})", stacklevel=2)
     n = int(frames.max()) + 1 if (n_frames is None and len(frames)) else int(n_frames or 0)
     if len(frames) and frames.max() >= n:
         raise DataError(f"{path}: row for frame {int(frames.max())} but the video has {n} frames")
@@ -208,26 +281,34 @@ def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, din
 
 # --------------------------------------------------------------------------------------------- speaking
 
+def _load_1d_npy(path: Path, what: str) -> np.ndarray:
+    if not path.is_file():
+        raise DataError(f"{path}: no such {what} file")
+    try:
+        a = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise DataError(f"{path}: not a readable .npy array ({e})") from None
+    if not isinstance(a, np.ndarray):
+        raise DataError(f"{path}: holds an .npz archive, expected one .npy array")
+    if a.ndim == 2 and a.shape[1] == 1:
+        a = a[:, 0]
+    if a.ndim != 1:
+        raise DataError(f"{path}: {what} array must be 1-D (n_frames,), got shape {a.shape}")
+    return a
+
+
 def load_speaking(path: str | os.PathLike, n_frames: int | None = None) -> np.ndarray:
-    """Per-frame speaking status -> float32 (n_frames,), values 0/1, NaN = unknown.
+    """One diner's per-frame speaking status -> float32 (n_frames,), values 0/1, NaN = unknown.
 
     ``.csv``: columns ``frame`` (0-based, 30 fps, unique) and ``speaking`` (0/1, empty = unknown);
     frames without a row are NaN. ``.npy``: 1-D (or (n, 1)) array of 0/1 (bool or numbers, NaN allowed),
     element i = frame i. ``n_frames``: pad the end with NaN to that length; data past it is an error.
+    (The reference's per-session seat files are read by `load_speaking_status`.)
     """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        if not path.is_file():
-            raise DataError(f"{path}: no such speaking file")
-        try:
-            a = np.load(path, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
-            raise DataError(f"{path}: not a readable .npy file ({e})") from None
-        if a.ndim == 2 and a.shape[1] == 1:
-            a = a[:, 0]
-        if a.ndim != 1:
-            raise DataError(f"{path}: speaking array must be 1-D (n_frames,), got shape {a.shape}")
+        a = _load_1d_npy(path, "speaking")
         if not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_):
             raise DataError(f"{path}: speaking array has dtype {a.dtype}, expected 0/1 numbers")
         v = a.astype(np.float64)
@@ -237,9 +318,10 @@ def load_speaking(path: str | os.PathLike, n_frames: int | None = None) -> np.nd
         if missing:
             raise DataError(f"{path}: missing column(s) {missing}; expected 'frame', 'speaking'")
         ftxt = df["frame"].str.strip()
-        if not ftxt.str.fullmatch(r"\d+").all():
-            k = int(np.flatnonzero(~ftxt.str.fullmatch(r"\d+").to_numpy())[0])
-            raise DataError(f"{path}: 'frame' must be a non-negative integer, got {ftxt.iloc[k]!r} (row {k})")
+        okf = ftxt.str.fullmatch(r"\d{1,12}")
+        if not okf.all():
+            k = int(np.flatnonzero(~okf.to_numpy())[0])
+            raise DataError(f"{path}: 'frame' must be a non-negative integer, got {ftxt.iloc[k]!r} (line {k + 2})")
         frames = ftxt.astype(np.int64).to_numpy()
         dup = pd.Series(frames).duplicated().to_numpy()
         if dup.any():
@@ -265,6 +347,32 @@ def load_speaking(path: str | os.PathLike, n_frames: int | None = None) -> np.nd
     return v.astype(np.float32)
 
 
+def load_speaking_status(path: str | os.PathLike) -> np.ndarray:
+    """The reference's per-session speaking status (``{session}.npy``) -> float32 (n_frames,).
+
+    Element i is the seat (1, 2, 3) of the diner speaking at 30 fps frame i, 0 for nobody (NaN,
+    if present, is unknown). Integers or whole floats; any other value (2.5, 4, -1, Inf, a bool
+    array) is an error naming the file and the frame. A diner's feature: `speaking_of(status, seat)`.
+    """
+    path = Path(path)
+    a = _load_1d_npy(path, "speaking status")
+    if a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.number):
+        raise DataError(f"{path}: speaking status has dtype {a.dtype}; expected the seat number (0-3) per frame")
+    v = a.astype(np.float64)
+    bad = ~np.isnan(v) & ~np.isin(v, (0, 1, 2, 3))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{path}: speaking status must be a seat 1-3 or 0 (nobody), got {v[k]!r} at frame {k}")
+    return v.astype(np.float32)
+
+
+def speaking_of(status: np.ndarray, position: int) -> np.ndarray:
+    """A diner's 0/1 speaking feature from a session's seat status: ``status == position`` (NaN stays NaN)."""
+    out = (status == position).astype(np.float32)
+    out[np.isnan(status)] = np.nan
+    return out
+
+
 # --------------------------------------------------------------------------------------------- ELAN
 
 def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, ...] = EAF_TIERS) -> pd.DataFrame:
@@ -273,6 +381,7 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
     Only the tiers of EAF_TIERS are read (others, e.g. ELAN's 'default', are ignored); every tier of
     ``required_tiers`` must exist (the reference pipeline asserts all 11). Values are stripped;
     food_lifted values are lower-cased, '' becomes 'empty', and must be one of FOOD_LIFTED_VALUES.
+    An annotation whose time slot is not defined in the file's TIME_ORDER, or has no time, is an error.
     """
     import pympi  # pympi-ling
 
@@ -281,9 +390,11 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
     if not path.is_file():
         raise DataError(f"{path}: no such .eaf file")
     try:
-        eaf = pympi.Elan.Eaf(str(path))
-    except Exception as e:  # pympi raises a bare Exception on bad XML
-        raise DataError(f"{path}: not a readable ELAN .eaf file ({e})") from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pympi warns about unknown ELAN versions
+            eaf = pympi.Elan.Eaf(str(path))
+    except Exception as e:  # pympi raises a bare Exception (or KeyError/ValueError) on bad XML
+        raise DataError(f"{path}: not a readable ELAN .eaf file ({type(e).__name__}: {e})") from None
     tiers = set(eaf.get_tier_names())
     missing = [t for t in required_tiers if t not in tiers]
     if missing:
@@ -292,13 +403,21 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
     for tier in EAF_TIERS:
         if tier not in tiers:
             continue
-        for ann in eaf.get_annotation_data_for_tier(tier):
+        try:
+            anns = eaf.get_annotation_data_for_tier(tier)
+        except KeyError as e:
+            raise DataError(f"{path}: tier {tier!r} refers to time slot or annotation {e.args[0]!r}, which the "
+                            "file does not define (dangling reference)") from None
+        except (ValueError, TypeError, IndexError) as e:
+            raise DataError(f"{path}: tier {tier!r} cannot be read ({type(e).__name__}: {e})") from None
+        for ann in anns:
             start, end, value = ann[0], ann[1], ann[2]
             if start is None or end is None:
                 raise DataError(f"{path}: tier {tier!r} has an annotation without a time (unaligned time slot)")
             start, end = int(start), int(end)
             if start < 0 or end < start:
-                raise DataError(f"{path}: tier {tier!r} annotation {start}-{end} ms: times must satisfy 0 <= start <= end")
+                raise DataError(f"{path}: tier {tier!r} annotation {start}-{end} ms: times must satisfy "
+                                "0 <= start <= end")
             value = "" if value is None else str(value).strip()
             if tier == "food_lifted":
                 value = value.lower() or "empty"
@@ -319,6 +438,72 @@ def find_eaf_files(eaf_root: str | os.PathLike) -> dict[str, Path]:
 
 # --------------------------------------------------------------------------------------------- all_samples.npy
 
+# The reference window builder's (left, right) seats for a target at seat 1, 2, 3: the layout of
+# all_samples.npy's `left` / `right` dicts (a property of the file), mapped onto spec.codiners's order.
+ALL_SAMPLES_CODINERS = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
+
+# What a pickled sample array may contain: numpy arrays, dtypes and scalars (besides the dicts,
+# lists, strings, numbers and None that pickle builds without importing anything).
+_SAFE_GLOBALS = {
+    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"), ("numpy.core.multiarray", "scalar"),
+    ("numpy", "ndarray"), ("numpy", "dtype"),
+    ("_codecs", "encode"),  # bytes in protocol-2 pickles
+}
+
+
+class _SampleUnpickler(pickle.Unpickler):
+    """An unpickler that imports nothing but _SAFE_GLOBALS, so a data file cannot run code."""
+
+    def find_class(self, module, name):
+        if (module, name) not in _SAFE_GLOBALS:
+            raise pickle.UnpicklingError(f"refuses to import {module}.{name} (only numpy arrays, dtypes and scalars, "
+                                         "dicts, lists, strings, numbers and None are allowed)")
+        if module == "_codecs":
+            import codecs
+            return codecs.encode
+        if name in ("ndarray", "dtype"):
+            return getattr(np, name)
+        try:
+            from numpy._core import multiarray  # numpy >= 2 (numpy.core is its deprecated alias)
+        except ImportError:  # numpy 1.x
+            from numpy.core import multiarray
+        return getattr(multiarray, name)
+
+
+def read_sample_array(path: str | os.PathLike) -> np.ndarray:
+    """A pickled 1-D object array (.npy) read with `_SampleUnpickler`: numpy's own header parsing,
+    then an unpickler that refuses every global outside the expected numpy types. Never executes
+    code from the file (np.load(allow_pickle=True) would)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    from numpy.lib import format as npformat
+    try:
+        with open(path, "rb") as fh:
+            version = npformat.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = npformat.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, _, dtype = npformat.read_array_header_2_0(fh)
+            else:
+                shape, _, dtype = npformat._read_array_header(fh, version)
+            if dtype != np.dtype(object):
+                raise DataError(f"{path}: holds a {dtype} array of shape {shape}, expected the pickled sample "
+                                "dicts of all_samples.npy")
+            arr = _SampleUnpickler(fh, encoding="ASCII", fix_imports=True).load()
+    except DataError:
+        raise
+    except pickle.UnpicklingError as e:
+        raise DataError(f"{path}: unsafe or damaged pickle: {e}") from None
+    except (ValueError, OSError, EOFError, TypeError, AttributeError, IndexError, KeyError, MemoryError) as e:
+        raise DataError(f"{path}: not a readable .npy file ({type(e).__name__}: {e})") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype != object or arr.ndim != 1:
+        raise DataError(f"{path}: expected a 1-D object array of sample dicts, got "
+                        f"{getattr(arr, 'dtype', type(arr).__name__)} {getattr(arr, 'shape', '')}")
+    return arr
+
+
 def _feature_array(value, n_expect_width: int, where: str) -> np.ndarray:
     a = np.asarray(value)
     if a.dtype == object:
@@ -326,10 +511,9 @@ def _feature_array(value, n_expect_width: int, where: str) -> np.ndarray:
             a = np.stack([np.asarray(v, dtype=np.float64) for v in a])
         except (TypeError, ValueError):
             raise DataError(f"{where}: not a numeric array") from None
-    try:
-        a = a.astype(np.float64)
-    except (TypeError, ValueError):
-        raise DataError(f"{where}: not a numeric array (dtype {a.dtype})") from None
+    if not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_):
+        raise DataError(f"{where}: not a numeric array (dtype {a.dtype})")
+    a = a.astype(np.float64)
     if a.ndim == 1:
         a = a[:, None]
     if a.ndim != 2 or a.shape[1] != n_expect_width:
@@ -338,30 +522,28 @@ def _feature_array(value, n_expect_width: int, where: str) -> np.ndarray:
     return a
 
 
-def load_all_samples(path: str | os.PathLike, fps: float = 15) -> dict[str, np.ndarray]:
-    """The reference pipeline's pre-extracted windows -> a dict in the window-cache layout.
+def load_all_samples(path: str | os.PathLike, fps: float = 15, *, report: dict | None = None) -> dict[str, np.ndarray]:
+    """The reference pipeline's pre-extracted windows -> a dict in the window-cache layout (uncleaned).
 
-    Returns x float32 (N, 3, T, 173) (diner order target, left, right; groups in spec order),
-    bite float32 (N, 2) (time_since_last_bite, num_bites of the target at the window's last
-    30 fps frame), label int8 (N,), session (N,) str, diner (N,) str, start_frame int64 (N,) (30 fps).
-    Frames are subsampled from 30 fps by taking every (30/fps)-th frame from frame 0 (T = 180*fps/30).
-    Samples with start_frame < 0 are dropped (the reference drops these 16).
-    The only repair: a `left` array of diner 14_2 shorter than 180 frames is padded with its last
-    frame (as the reference does); any other wrong length is a DataError.
+    Returns x float32 (N, 3, T, 173) (diners target, left, right in spec.codiners's order; groups in
+    spec order; NaN where the file has NaN, None or Inf), bite float32 (N, 2) (time_since_last_bite,
+    num_bites of the target at the window's last 30 fps frame), label int8 (N,), session (N,) str,
+    diner (N,) str, start_frame int64 (N,) (30 fps).
+    The file is read without executing code (read_sample_array). Frames are subsampled from 30 fps
+    by taking every (30/fps)-th frame from frame 0 (T = 180*fps/30). Samples with start_frame < 0
+    are dropped (the reference drops these 16). A session whose samples hold None for speaking
+    (session 09) has no speaking status: its speaking column is NaN. Infinite feature values are
+    missing (NaN), reported in a warning. The only repair: a `left` array of diner 14_2 shorter
+    than 180 frames is padded with its last frame (as the reference does); any other wrong length
+    is a DataError. ``report`` (a dict) receives sessions_without_speaking, nonfinite_per_session
+    {session: {nan, inf}} (counted on the returned x) and repaired [(sample, feature, frames)].
     """
     path = Path(path)
     step_f = SOURCE_FPS / float(fps)
     step = int(round(step_f))
     if step < 1 or abs(step_f - step) > 1e-9 or SAMPLE_FRAMES % step:
         raise ValueError(f"fps={fps}: 30/fps must be a whole number dividing 180")
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
-    try:
-        samples = np.load(path, allow_pickle=True)
-    except Exception as e:
-        raise DataError(f"{path}: not a readable .npy file ({e})") from None
-    if samples.ndim != 1 or samples.dtype != object:
-        raise DataError(f"{path}: expected a 1-D object array of sample dicts, got {samples.dtype} {samples.shape}")
+    samples = read_sample_array(path)
     T = SAMPLE_FRAMES // step
     keep = [i for i in range(len(samples)) if not _negative_start(samples[i], path, i)]
     N = len(keep)
@@ -371,11 +553,11 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15) -> dict[str, np.n
     diners = np.empty(N, dtype=object)
     start = np.empty(N, dtype=np.int64)
     sl = group_slices()
-    repaired = []
+    repaired, speaking_none = [], {}
     for n, i in enumerate(keep):
         s = samples[i]
         did = s["main_id"]
-        _check_diner(did, f"{path}: sample {i} main_id")
+        _, pos = _check_diner(did, f"{path}: sample {i} main_id")
         where0 = f"{path}: sample {i} (diner {did})"
         lab = s["label"]
         try:
@@ -387,7 +569,10 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15) -> dict[str, np.n
         label[n] = int(lab_f)
         diners[n] = did
         start[n] = int(s["start_frame"])
-        for side_k, side in enumerate(SAMPLE_SIDES):
+        seat_side = {pos: "main", ALL_SAMPLES_CODINERS[pos][0]: "left", ALL_SAMPLES_CODINERS[pos][1]: "right"}
+        none_here = []
+        for side_k, seat in enumerate((pos, *codiners(pos))):
+            side = seat_side[seat]
             if not isinstance(s.get(side), Mapping):
                 raise DataError(f"{where0}: no {side!r} feature dict")
             feats = s[side]
@@ -395,14 +580,25 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15) -> dict[str, np.n
                 where = f"{where0}, {side} feature {name!r}"
                 if name not in feats:
                     raise DataError(f"{where}: missing")
+                if name == "speaking" and feats[name] is None:
+                    none_here.append(side)
+                    x[n, side_k, :, sl[name]] = np.nan
+                    continue
                 a = _feature_array(feats[name], width, where)
                 if len(a) != SAMPLE_FRAMES:
                     if side == "left" and did == SHORT_LEFT_REPAIR_DINER and 0 < len(a) < SAMPLE_FRAMES:
-                        a = np.concatenate([a, np.repeat(a[-1:], SAMPLE_FRAMES - len(a), axis=0)])
                         repaired.append((i, name, int(len(a))))
+                        a = np.concatenate([a, np.repeat(a[-1:], SAMPLE_FRAMES - len(a), axis=0)])
                     else:
                         raise DataError(f"{where}: {len(a)} frames, expected {SAMPLE_FRAMES}")
                 x[n, side_k, :, sl[name]] = a[::step]
+        if none_here and len(none_here) < 3:
+            raise DataError(f"{where0}: speaking is None for {none_here} but not for the other diners")
+        sess = did[:2]
+        if speaking_none.setdefault(sess, bool(none_here)) != bool(none_here):
+            raise DataError(f"{where0}: speaking is {'None' if none_here else 'present'} here but "
+                            f"{'present' if none_here else 'None'} in an earlier sample of session {sess} "
+                            "(a session has speaking status for all its samples or none)")
         for j, name in enumerate(BITE_FEATURES):
             where = f"{where0}, main feature {name!r}"
             if name not in s["main"]:
@@ -419,8 +615,21 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15) -> dict[str, np.n
         warnings.warn(f"{path}: padded the short 'left' arrays of diner {SHORT_LEFT_REPAIR_DINER} "
                       f"(sample(s) {idx}) with their last frame, as the reference pipeline does", stacklevel=2)
     diner_arr = diners.astype(str)
-    return {"x": x, "bite": bite, "label": label, "session": np.asarray([d[:2] for d in diner_arr]).astype(str),
-            "diner": diner_arr, "start_frame": start}
+    session_arr = np.asarray([d[:2] for d in diner_arr]).astype(str)
+    nonfinite = {}
+    for sess in sorted(set(session_arr.tolist())):
+        xs = x[session_arr == sess]
+        nonfinite[sess] = {"nan": int(np.isnan(xs).sum()), "inf": int(np.isinf(xs).sum())}
+    n_inf = sum(c["inf"] for c in nonfinite.values())
+    if n_inf:
+        x[np.isinf(x)] = np.nan
+        warnings.warn(f"{path}: {n_inf} infinite feature value(s) read as missing (sessions "
+                      f"{[k for k, c in nonfinite.items() if c['inf']]})", stacklevel=2)
+    if report is not None:
+        report["sessions_without_speaking"] = sorted(k for k, v in speaking_none.items() if v)
+        report["nonfinite_per_session"] = nonfinite
+        report["repaired"] = repaired
+    return {"x": x, "bite": bite, "label": label, "session": session_arr, "diner": diner_arr, "start_frame": start}
 
 
 def _negative_start(s, path: Path, i: int) -> bool:
@@ -430,11 +639,13 @@ def _negative_start(s, path: Path, i: int) -> bool:
         if k not in s:
             raise DataError(f"{path}: sample {i} has no {k!r}")
     v = s["start_frame"]
+    if isinstance(v, (bool, np.bool_)):
+        raise DataError(f"{path}: sample {i}: start_frame {v!r} is not a frame number")
     try:
         f = float(v)
     except (TypeError, ValueError):
         raise DataError(f"{path}: sample {i}: start_frame {v!r} is not a number") from None
-    if not np.isfinite(f) or f != int(f):
+    if not np.isfinite(f) or f != int(f) or abs(f) > 2 ** 53:
         raise DataError(f"{path}: sample {i}: start_frame {v!r} is not a whole frame number")
     return f < 0
 
@@ -466,23 +677,53 @@ def _find_by_diner(root: Path, suffixes: tuple[str, ...], what: str, dirs: bool 
     return found
 
 
+def _find_speaking(root: Path) -> tuple[dict[str, Path], dict[str, Path]]:
+    """speaking_root -> ({diner: per-diner .csv/.npy}, {session: the reference's per-session {session}.npy})."""
+    per_diner = _find_by_diner(root, (".csv", ".npy"), "speaking")
+    per_session: dict[str, Path] = {}
+    for p in sorted(root.iterdir()):
+        if p.name.startswith(".") or not p.is_file() or p.suffix.lower() != ".npy" or not p.stem.isdigit():
+            continue
+        if len(p.stem) != 2:
+            raise DataError(f"{p}: name: a per-session speaking file is named by the 2-digit session id, "
+                            f"like '09.npy', got {p.name!r}")
+        per_session[p.stem] = p
+    both = sorted({d[:2] for d in per_diner} & set(per_session))
+    if both:
+        raise DataError(f"{root}: session {both[0]} has both a per-session speaking file ({both[0]}.npy) "
+                        "and per-diner ones; keep one kind")
+    return per_diner, per_session
+
+
 def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike, rtgene_root: str | os.PathLike,
                 speaking_root: str | os.PathLike | None, eaf_root: str | os.PathLike | Mapping[str, os.PathLike],
                 sessions: list[str] | None = None, label_table: str | os.PathLike | None = None,
-                max_pad_seconds: float | None = 60.0) -> Path:
+                max_pad_seconds: float | None = 60.0, overwrite: bool = False) -> Path:
     """Read the real HHCD files and write a sessions directory (source "hhcd", 30 fps).
 
     Layout (docs/formats.md): openpose_root/{diner}/*.json (or {diner}.mp4/), rtgene_root/{diner}.csv,
-    speaking_root/{diner}.csv or .npy, eaf_root/{diner}.eaf (or a mapping diner -> .eaf path).
+    speaking_root/{session}.npy (the reference's seat status) or {diner}.csv / .npy,
+    eaf_root/{diner}.eaf (or a mapping diner -> .eaf path).
     A session's length is its longest stream (OpenPose frame count, speaking length, last RT-GENE frame);
     shorter OpenPose/speaking streams are NaN-padded with a warning, and a shortfall over
     ``max_pad_seconds`` is an error. A session with no speaking files gets has_speaking=False.
-    Labels: derived from the food_lifted events (derive_labels), or read from ``label_table``.
+    Infinite input values are read as missing; their count per session goes into meta.json
+    ("inf_read_as_missing"). Labels: derived from the food_lifted events (derive_labels), or read
+    from ``label_table``. Output policy as write_sessions_dir (an existing sessions directory is
+    replaced only with ``overwrite``; the inputs are protected); checked before any file is read.
     """
+    from sonnet_jax.io.outdir import check_output
     op_root, rt_root = Path(openpose_root), Path(rtgene_root)
+    protect = tuple(Path(p) for p in (openpose_root, rtgene_root, speaking_root, label_table) if p is not None)
+    if not isinstance(eaf_root, Mapping):
+        protect += (Path(eaf_root),)
+    out_dir = Path(out_dir)
+    if check_output(out_dir, "sessions", protect=protect, what="the sessions directory") == "same" and not overwrite:
+        raise DataError(f"{out_dir}: holds a sessions directory already; pass --overwrite to replace it, "
+                        "or choose another --out")
     op = _find_by_diner(op_root, (), "OpenPose", dirs=True)
     rt = _find_by_diner(rt_root, (".csv",), "RT-GENE")
-    sp = _find_by_diner(Path(speaking_root), (".csv", ".npy"), "speaking") if speaking_root is not None else {}
+    sp, sp_sess = _find_speaking(Path(speaking_root)) if speaking_root is not None else ({}, {})
     if isinstance(eaf_root, Mapping):
         eafs = {}
         for d, p in eaf_root.items():
@@ -499,6 +740,10 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
             if d[:2] not in available:
                 raise DataError(f"{p}: {what} file for diner {d}, but session {d[:2]} has no OpenPose "
                                 f"directories in {op_root} (unknown session id)")
+    for s, p in sp_sess.items():
+        if s not in available:
+            raise DataError(f"{p}: speaking status for session {s}, which has no OpenPose directories in {op_root} "
+                            "(unknown session id)")
     if sessions is None:
         selected = available
     else:
@@ -511,7 +756,7 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
             selected.append(s)
         selected = sorted(set(selected))
 
-    out_sessions, all_events, n_by_session = [], [], {}
+    out_sessions, all_events, n_by_session, inf_by_session = [], [], {}, {}
     sl = group_slices()
     # body and face are adjacent, and so are gaze and headpose (spec.FEATURE_GROUPS order)
     assert sl["body"].stop == sl["face"].start and sl["gaze"].stop == sl["headpose"].start
@@ -527,17 +772,21 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
         if any(have_sp) and not all(have_sp):
             raise DataError(f"{speaking_root}: session {s} has speaking files for "
                             f"{[d for d, h in zip(diners, have_sp) if h]} but not for the others")
-        has_speaking = all(have_sp)
+        has_speaking = all(have_sp) or s in sp_sess
         if not has_speaking and s not in NO_SPEAKING_SESSIONS and speaking_root is not None:
             warnings.warn(f"{speaking_root}: no speaking files for session {s}; has_speaking=False", stacklevel=2)
-        streams = {}
-        for d in diners:
-            streams[(d, "openpose")] = (op[d], load_openpose_dir(op[d]))
-            streams[(d, "rtgene")] = (rt[d], load_rtgene_csv(rt[d], diner=d))
-            if has_speaking:
+        streams, stats = {}, {"inf": 0}
+        if s in sp_sess:
+            status = load_speaking_status(sp_sess[s])
+        for k, d in enumerate(diners):
+            streams[(d, "openpose")] = (op[d], load_openpose_dir(op[d], stats=stats))
+            streams[(d, "rtgene")] = (rt[d], load_rtgene_csv(rt[d], diner=d, stats=stats))
+            if s in sp_sess:
+                streams[(d, "speaking")] = (sp_sess[s], speaking_of(status, k + 1))
+            elif has_speaking:
                 streams[(d, "speaking")] = (sp[d], load_speaking(sp[d]))
         n = max(len(a) for _, a in streams.values())
-        short = [(str(p), len(a)) for (d, kind), (p, a) in streams.items() if kind != "rtgene" and len(a) < n]
+        short = sorted({(str(p), len(a)) for (d, kind), (p, a) in streams.items() if kind != "rtgene" and len(a) < n})
         if short:
             worst = n - min(k for _, k in short)
             if max_pad_seconds is not None and worst > max_pad_seconds * SOURCE_FPS:
@@ -555,6 +804,7 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
                 feats[k, :len(v), sl["speaking"].start] = v
         out_sessions.append(Session(session=s, fps=SOURCE_FPS, features=feats, has_speaking=has_speaking))
         n_by_session[s] = n
+        inf_by_session[s] = int(stats["inf"])
         for d in diners:
             all_events.append(load_eaf(eafs[d], d))
     events = check_events(pd.concat(all_events, ignore_index=True), "events") if all_events else None
@@ -580,4 +830,6 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
               "eaf_root": ({d: str(p) for d, p in eafs.items()} if isinstance(eaf_root, Mapping) else str(eaf_root)),
               "label_table": None if label_table is None else str(label_table),
               "sessions": selected, "alignment": "longest stream, NaN-padded", "max_pad_seconds": max_pad_seconds}
-    return write_sessions_dir(out_dir, out_sessions, events, labels, source="hhcd", params=params)
+    return write_sessions_dir(out_dir, out_sessions, events, labels, source="hhcd", params=params,
+                              overwrite=overwrite, protect=protect,
+                              extra_meta={"inf_read_as_missing": inf_by_session})

@@ -3,18 +3,26 @@
 A sessions directory (written by `sonnet-jax synth` or `sonnet-jax import`):
 
     DIR/meta.json          {"format": "sonnet-jax-sessions/1", "fps": 30.0, "source": ..., "params": {...},
-                            "sessions": ["01", ...]}
+                            "sessions": ["01", ...]}; an import adds "inf_read_as_missing":
+                           {session: number of infinite input values its readers turned into missing}
     DIR/sessions/SS.npz    features: float32 (3, n_frames, 173) at `fps`, rows = positions 1, 2, 3,
-                           NaN where a detector found nothing; has_speaking: bool
+                           NaN where a detector found nothing; has_speaking: bool; fps: float64
+                           (stored uncompressed with fixed zip timestamps: same arrays, same bytes)
     DIR/events.csv         one row per annotation: session, diner, tier, start_ms, end_ms, value
-    DIR/labels.csv         the reference pipeline's label table (see sonnet_jax.data.formats)
+    DIR/labels.csv         the reference pipeline's label table (see sonnet_jax.data.labels)
 
+The directory is written whole into a temporary sibling and swapped in (write_sessions_dir), so a
+folder with meta.json is always complete. Every reader names the file and the field it refuses.
 All ids are strings ("09", "09_2"), never numbers.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
+import shutil
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,30 +79,61 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
 
 
+def follow_link(path: Path) -> Path:
+    """An output path that is a symbolic link to an existing folder -> the folder it points to (the
+    product is written there and the link stays valid); anything else unchanged."""
+    path = Path(path)
+    return path.resolve() if path.is_symlink() and path.is_dir() else path
+
+
 def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: pd.DataFrame,
-                       labels: pd.DataFrame | None, *, source: str, params: dict) -> Path:
-    """Write atomically-ish: every file goes to a temp name first; meta.json is written last."""
-    out = Path(out)
-    (out / "sessions").mkdir(parents=True, exist_ok=True)
-    meta_path = out / "meta.json"
-    if meta_path.exists():
-        meta_path.unlink()  # an interrupted rewrite must not look whole
-    for s in sessions:
-        tmp = out / "sessions" / f".{s.session}.tmp.npz"
-        _savez_deterministic(tmp, features=s.features, has_speaking=np.bool_(s.has_speaking), fps=np.float64(s.fps))
-        os.replace(tmp, out / "sessions" / f"{s.session}.npz")
-    _write_csv_atomic(check_events(events), out / "events.csv")
-    if labels is not None:
-        from sonnet_jax.data.labels import write_label_table
-        write_label_table(labels, out / "labels.csv")
-    fps = {s.fps for s in sessions}
+                       labels: pd.DataFrame | None, *, source: str, params: dict, overwrite: bool = True,
+                       protect: tuple = (), extra_meta: dict | None = None) -> Path:
+    """Write a sessions directory under the output policy of sonnet_jax.io.outdir.
+
+    `out` must be new, an empty folder or a sessions directory (replaced only with ``overwrite``);
+    it may not be, hold or lie inside a path of `protect` (the inputs). A symbolic link to a folder
+    is followed. Under the folder's lock every file goes into a temporary sibling ``.tmp-NAME-PID``
+    (meta.json last), which is then swapped in with two renames: an interrupted write leaves the
+    old directory (or nothing) in place, never a half-written one. `extra_meta`: more top-level
+    meta.json keys (e.g. inf_read_as_missing).
+    """
+    from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
+
+    out = follow_link(Path(out))
+    fps = {float(s.fps) for s in sessions}
     if len(fps) > 1:
         raise DataError(f"sessions have different frame rates {sorted(fps)}")
-    meta = {"format": FORMAT, "fps": float(fps.pop()) if fps else None, "source": source, "params": params,
-            "sessions": [s.session for s in sessions]}
-    tmp = out / ".meta.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    os.replace(tmp, meta_path)
+    ids = [s.session for s in sessions]
+    if len(set(ids)) != len(ids):
+        raise DataError(f"session ids appear more than once: {sorted(i for i in set(ids) if ids.count(i) > 1)}")
+    events = check_events(events)
+
+    def _check():
+        if check_output(out, "sessions", protect=protect, what="the sessions directory") == "same" and not overwrite:
+            raise OutputError(f"{out}: holds a sessions directory already; pass --overwrite to replace it, "
+                              "or choose another --out")
+
+    _check()
+    with LockedOutput(out, "sessions"):
+        _check()
+        tmp = temp_sibling(out)
+        try:
+            (tmp / "sessions").mkdir()
+            for s in sessions:
+                _savez_deterministic(tmp / "sessions" / f"{s.session}.npz", features=s.features,
+                                     has_speaking=np.bool_(s.has_speaking), fps=np.float64(s.fps))
+            _write_csv_atomic(events, tmp / "events.csv")
+            if labels is not None:
+                from sonnet_jax.data.labels import write_label_table
+                write_label_table(labels, tmp / "labels.csv")
+            meta = {"format": FORMAT, "fps": fps.pop() if fps else None, "source": source, "params": params,
+                    "sessions": ids, **(extra_meta or {})}
+            (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True), encoding="utf-8")
+            replace_dir(tmp, out, "sessions")
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     return out
 
 
@@ -114,30 +153,105 @@ def _write_csv_atomic(df: pd.DataFrame, path: Path, index: bool = False) -> None
     os.replace(tmp, path)
 
 
+def _read_json(p: Path, what: str):
+    try:
+        return json.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise DataError(f"{p}: {what} is not UTF-8 text ({e})") from None
+    except json.JSONDecodeError as e:
+        raise DataError(f"{p}: {what} is not valid JSON ({e})") from None
+    except OSError as e:
+        raise DataError(f"{p}: cannot read {what} ({e})") from None
+
+
 def read_meta(root: str | os.PathLike) -> dict:
+    """meta.json of a sessions directory, checked: format, fps (finite, > 0), source, params and the
+    list of unique 2-digit session ids; a message names the file and the field otherwise."""
     root = Path(root)
     p = root / "meta.json"
-    if not p.exists():
+    if not p.is_file():
         raise DataError(f"{root}: not a sessions directory (no meta.json; an interrupted write leaves none). "
                         "Create one with `sonnet-jax synth --out DIR` or `sonnet-jax import ... --out DIR`.")
-    meta = json.loads(p.read_text())
+    meta = _read_json(p, "meta.json")
+    if not isinstance(meta, dict):
+        raise DataError(f"{p}: not a JSON object")
     if meta.get("format") != FORMAT:
-        raise DataError(f"{p}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        raise DataError(f"{p}: field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
+    missing = [k for k in ("fps", "source", "params", "sessions") if k not in meta]
+    if missing:
+        raise DataError(f"{p}: missing field(s) {missing}")
+    fps = meta["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise DataError(f"{p}: field 'fps' must be a finite number > 0, got {fps!r}")
+    sess = meta["sessions"]
+    if not isinstance(sess, list) or not all(isinstance(s, str) and len(s) == 2 and s.isdigit() for s in sess):
+        raise DataError(f"{p}: field 'sessions' must be a list of 2-digit strings like \"09\", got {sess!r}")
+    if len(set(sess)) != len(sess):
+        raise DataError(f"{p}: field 'sessions' lists a session more than once: {sess}")
+    if not isinstance(meta["source"], str):
+        raise DataError(f"{p}: field 'source' must be a string, got {meta['source']!r}")
+    if not isinstance(meta["params"], dict):
+        raise DataError(f"{p}: field 'params' must be an object")
     return meta
 
 
+_NPZ_KEYS = ("features", "has_speaking", "fps")
+
+
 def load_session(root: str | os.PathLike, session: str, mmap: bool = False) -> Session:
+    """sessions/SS.npz -> Session. A damaged file (truncated, empty, not a zip, a missing or
+    wrong-shaped array) is a DataError naming the file and the array."""
     p = Path(root) / "sessions" / f"{session}.npz"
-    if not p.exists():
+    if not p.is_file():
         raise DataError(f"{p}: no such session file (unknown session id {session!r}?)")
-    with np.load(p) as z:
-        return Session(session=session, fps=float(z["fps"]), features=z["features"],
-                       has_speaking=bool(z["has_speaking"]))
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            missing = [k for k in _NPZ_KEYS if k not in z.files]
+            if missing:
+                raise DataError(f"{p}: missing array(s) {missing}; a session file holds {list(_NPZ_KEYS)}")
+            arrays = {k: z[k] for k in _NPZ_KEYS}
+    except DataError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zlib.error) as e:
+        raise DataError(f"{p}: not a readable session file (truncated or damaged .npz: {e})") from None
+    for k in ("has_speaking", "fps"):
+        if arrays[k].shape != ():
+            raise DataError(f"{p}: array {k!r} must be a scalar, got shape {arrays[k].shape}")
+    fps = float(arrays["fps"])
+    if not math.isfinite(fps) or fps <= 0:
+        raise DataError(f"{p}: array 'fps' must be a finite number > 0, got {fps}")
+    if not np.issubdtype(arrays["features"].dtype, np.floating):
+        raise DataError(f"{p}: array 'features' has dtype {arrays['features'].dtype}, expected float32")
+    try:
+        return Session(session=session, fps=fps, features=arrays["features"], has_speaking=bool(arrays["has_speaking"]))
+    except DataError as e:
+        raise DataError(f"{p}: array 'features': {e}") from None
 
 
 def load_events(root: str | os.PathLike) -> pd.DataFrame:
+    """events.csv of a sessions directory -> the checked events table."""
     p = Path(root) / "events.csv"
-    if not p.exists():
+    if not p.is_file():
         raise DataError(f"{p}: missing events table")
-    ev = pd.read_csv(p, dtype={"session": str, "diner": str, "tier": str, "value": str}, keep_default_na=False)
-    return check_events(ev, str(p))
+    try:
+        ev = pd.read_csv(p, dtype={"session": str, "diner": str, "tier": str, "value": str}, keep_default_na=False,
+                         encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise DataError(f"{p}: not UTF-8 text ({e})") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{p}: empty file (expected the header {list(EVENT_COLUMNS)})") from None
+    except (pd.errors.ParserError, ValueError) as e:
+        raise DataError(f"{p}: not a readable CSV ({e})") from None
+    for c in ("start_ms", "end_ms"):
+        if c in ev.columns and not pd.api.types.is_integer_dtype(ev[c]):
+            v = pd.to_numeric(ev[c], errors="coerce")
+            bad = v.isna() | (v != v.round())
+            if bad.any():
+                k = int(np.flatnonzero(bad.to_numpy())[0])
+                raise DataError(f"{p}: column {c!r} line {k + 2}: {ev[c].iloc[k]!r} is not a whole number of ms")
+    try:
+        return check_events(ev, str(p))
+    except DataError:
+        raise
+    except (ValueError, TypeError, OverflowError) as e:
+        raise DataError(f"{p}: {e}") from None
