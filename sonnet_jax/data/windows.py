@@ -313,8 +313,10 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
     x.flush()
     del x
     if no_bites:
-        warnings.warn(f"{root / 'events.csv'}: no {BITE_TIER} annotations for diner(s) {no_bites}: their "
-                      "num_bites stays 0 and time_since_last_bite is the time since the recording began", stacklevel=3)
+        names = ", ".join(no_bites[:6]) + (", ..." if len(no_bites) > 6 else "")
+        warnings.warn(f"{root / 'events.csv'}: no {BITE_TIER} annotations for {len(no_bites)} diner(s) with windows "
+                      f"({names}): their num_bites stays 0 and time_since_last_bite is the time since the recording "
+                      "began", stacklevel=3)
     np.save(tmp / "bite.npy", bite)
     np.save(tmp / "label.npy", labels["label"].to_numpy(np.int8))
     np.save(tmp / "session.npy", labels["Session Number"].to_numpy().astype("<U2"))
