@@ -2,77 +2,32 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import warnings
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax.data.formats import (EAF_TIERS, import_real, load_all_samples, load_eaf, load_openpose_dir,
-                                     load_rtgene_csv, load_speaking)
+from sonnet_jax.data.formats import (import_real, load_all_samples, load_eaf,
+                                     load_openpose_dir, load_rtgene_csv, load_speaking, load_speaking_status,
+                                     speaking_of)
 from sonnet_jax.data.labels import derive_labels, read_label_table, write_label_table
 from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
-from sonnet_jax.spec import BODY25_KEEP, FEATURE_GROUPS, FRAME_WIDTH, group_slices
+from sonnet_jax.spec import FEATURE_GROUPS, FRAME_WIDTH, codiners, group_slices
+from tests.hhcd_fixtures import REFERENCE_SIDES, expected_openpose_row, person, write_eaf, write_openpose
+from tests.hhcd_fixtures import write_rtgene as _write_rtgene
 
 SL = group_slices()
 
 
-# ----------------------------------------------------------------------------------------- fixture writers
-
 def _person(rng, zero_body=(), zero_face=()):
-    """Random OpenPose person: values on a 0.5 grid (exact in float32), confidences in (0, 1]."""
-    body = np.column_stack([rng.integers(-300, 1600, 25) / 2, rng.integers(-200, 900, 25) / 2,
-                            rng.integers(1, 10, 25) / 10])
-    face = np.column_stack([rng.integers(-200, 900, 70) / 2, rng.integers(-200, 900, 70) / 2,
-                            rng.integers(1, 10, 70) / 10])
-    body[list(zero_body)] = 0.0
-    face[list(zero_face)] = 0.0
-    return body, face
-
-
-def write_openpose(d, diner, people, *, name_fmt="{diner}_{i:012d}_keypoints.json"):
-    """people: list of None (no detection) or (body (25,3), face (70,3))."""
-    d.mkdir(parents=True, exist_ok=True)
-    for i, p in enumerate(people):
-        doc = {"version": 1.3, "people": []}
-        if p is not None:
-            doc["people"].append({"person_id": [-1], "pose_keypoints_2d": p[0].ravel().tolist(),
-                                  "face_keypoints_2d": p[1].ravel().tolist(),
-                                  "hand_left_keypoints_2d": [], "hand_right_keypoints_2d": []})
-        (d / name_fmt.format(diner=diner, i=i)).write_text(json.dumps(doc))
-    return d
-
-
-def expected_openpose_row(p):
-    if p is None:
-        return np.full(168, np.nan)
-    body, face = p
-    b = body[list(BODY25_KEEP)].copy()
-    f = face.copy()
-    b[b[:, 2] == 0, :2] = np.nan
-    f[f[:, 2] == 0, :2] = np.nan
-    return np.concatenate([b[:, 0], b[:, 1], f[:, 0], f[:, 1]])
+    return person(rng, zero_body, zero_face)
 
 
 def write_rtgene(path, diner, frames, gaze, head):
-    rows = [{"name": f"{diner}_{f:05d}", "gaze": f"[{g[0]}, {g[1]}]", "headpose": f"[{h[0]}, {h[1]}]"}
-            for f, g, h in zip(frames, gaze, head)]
-    pd.DataFrame(rows, columns=["name", "gaze", "headpose"]).to_csv(path)
-    return path
-
-
-def write_eaf(path, tiers: dict, all_tiers=True):
-    import pympi
-    e = pympi.Elan.Eaf()
-    for t in (EAF_TIERS if all_tiers else ()):
-        e.add_tier(t)
-    for t, anns in tiers.items():
-        if t not in e.get_tier_names():
-            e.add_tier(t)
-        for a in anns:
-            e.add_annotation(t, *a)
-    e.to_file(str(path))
-    return path
+    return _write_rtgene(path, diner, frames, gaze, head, names="video", index=True)
 
 
 # ----------------------------------------------------------------------------------------- OpenPose
@@ -287,6 +242,12 @@ def _frame(side_dict):
     return np.concatenate(cols, axis=1)
 
 
+def _file_side(pos, k):
+    """Which of the file's sides (main/left/right, the reference's naming) fills cache row k (spec.codiners)."""
+    seat = (pos, *codiners(pos))[k]
+    return "main" if seat == pos else ("left" if seat == REFERENCE_SIDES[pos][0] else "right")
+
+
 def _save_samples(path, samples):
     arr = np.empty(len(samples), dtype=object)
     arr[:] = samples
@@ -308,7 +269,8 @@ def test_all_samples_layout_and_14_2_repair(tmp_path):
     assert d["label"].dtype == np.int8 and d["label"].tolist() == [1, 0, 0]
     assert d["start_frame"].dtype == np.int64 and d["start_frame"].tolist() == [300, 900, 5000]
     for n, s in zip(range(3), (samples[0], samples[1], samples[3])):
-        for k, side in enumerate(("main", "left", "right")):
+        for k in range(3):
+            side = _file_side(int(s["main_id"][3]), k)
             full = _frame(s[side])
             if len(full) < 180:  # the documented repair: pad with the last frame
                 full = np.concatenate([full, np.repeat(full[-1:], 180 - len(full), axis=0)])
@@ -318,8 +280,9 @@ def test_all_samples_layout_and_14_2_repair(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         d30, d5 = load_all_samples(p, fps=30), load_all_samples(p, fps=5)
-    np.testing.assert_array_equal(d30["x"][0, 2], _frame(samples[0]["right"]).astype(np.float32))
-    np.testing.assert_array_equal(d5["x"][0, 2], _frame(samples[0]["right"])[::6].astype(np.float32))
+    r = _file_side(2, 2)
+    np.testing.assert_array_equal(d30["x"][0, 2], _frame(samples[0][r]).astype(np.float32))
+    np.testing.assert_array_equal(d5["x"][0, 2], _frame(samples[0][r])[::6].astype(np.float32))
     with pytest.raises(ValueError, match="fps"):
         load_all_samples(p, fps=7)
     # speaking lands in the speaking column
@@ -429,9 +392,10 @@ def test_import_real_round_trip(tmp_path):
         ["07_1", 7000, "fork"], ["07_1", 26000, "spoon"], ["07_2", 9000, "hand"]]
     assert len(ev[ev["tier"] == "mouth_open"]) == 6
     lab = read_label_table(out / "labels.csv")
-    l07 = lab[lab["Session Number"] == "07"]
-    assert l07[["Name", "Start Frame", "label"]].values.tolist() == [
-        ["07_1", 30, 1], ["07_1", 390, 0], ["07_1", 600, 1], ["07_2", 90, 1]]
+    expect = derive_labels(ev, fps=30, n_frames={"07": N07, "09": N07})
+    assert lab.values.tolist() == expect.values.tolist()
+    l07 = lab[(lab["Session Number"] == "07") & (lab["label"] == 1)]
+    assert l07[["Name", "Start Frame"]].values.tolist() == [["07_1", 30], ["07_1", 600], ["07_2", 90]]
 
 
 def _tiny_real(root, n=200):
@@ -509,3 +473,274 @@ def test_import_real_eaf_mapping(tmp_path):
     ev = load_events(out)
     assert ev[ev["tier"] == "food_lifted"]["start_ms"].tolist() == [7000, 26000, 9000]
     assert sorted(read_meta(out)["params"]["eaf_root"]) == ["07_1", "07_2", "07_3"]
+
+
+# ----------------------------------------------------------------------------------------- real layouts
+
+def test_openpose_empty_face_list_null_and_infinity(tmp_path):
+    rng = np.random.default_rng(20)
+    people = [person(rng), (person(rng)[0], None), person(rng)]
+    d = write_openpose(tmp_path / "07_2", "07_2", people)
+    f2 = sorted(d.iterdir())[2]
+    doc = json.loads(f2.read_text())
+    doc["people"][0]["pose_keypoints_2d"][3 * 3] = None               # body point 3: x is null
+    doc["people"][0]["face_keypoints_2d"][5 * 3 + 2] = float("inf")   # face point 5: confidence Infinity
+    doc["people"][0]["face_keypoints_2d"][6 * 3 + 1] = float("-inf")  # face point 6: y -Infinity
+    f2.write_text(json.dumps(doc))
+    assert "Infinity" in f2.read_text() and "null" in f2.read_text()
+    stats = {}
+    with pytest.warns(UserWarning, match="07_2: 2 infinite keypoint value"):
+        a = load_openpose_dir(d, stats=stats)
+    assert stats["inf"] == 2
+    np.testing.assert_array_equal(a[0], expected_openpose_row(people[0]).astype(np.float32))
+    np.testing.assert_array_equal(a[1], expected_openpose_row(people[1]).astype(np.float32))
+    assert np.isfinite(a[1, :28]).all() and np.isnan(a[1, 28:]).all()   # empty face list: face missing only
+    want = expected_openpose_row(people[2])
+    want[[3, 17]] = np.nan                              # body point 3 (kept index 3): x and y
+    want[[28 + 5, 98 + 5, 28 + 6, 98 + 6]] = np.nan     # face points 5 and 6
+    np.testing.assert_array_equal(a[2], want.astype(np.float32))
+
+
+@pytest.mark.parametrize("value,shown", [(True, "true"), ("12.5", '"12.5"'), ([1], "[1]")])
+def test_openpose_non_numbers_refused(tmp_path, value, shown):
+    rng = np.random.default_rng(21)
+    d = write_openpose(tmp_path / "07_2", "07_2", [person(rng), person(rng)])
+    f = sorted(d.iterdir())[1]
+    doc = json.loads(f.read_text())
+    doc["people"][0]["pose_keypoints_2d"][4] = value
+    f.write_text(json.dumps(doc))
+    with pytest.raises(DataError, match=rf"{f.name}: people\[0\].pose_keypoints_2d\[4\] is {re.escape(shown)}"):
+        load_openpose_dir(d)
+
+
+def test_rtgene_plain_frame_numbers_as_the_reference_reads_them(tmp_path):
+    gaze = [(0.125, -0.25), (0.5, 0.375), (-0.0625, 1.25)]
+    head = [(1.5, -3.0), (0.25, 0.75), (-1.5, 0.5)]
+    ref = load_rtgene_csv(write_rtgene(tmp_path / "a.csv", "07_2", [0, 1, 3], gaze, head), n_frames=5)
+    for index in (False, True):
+        p = _write_rtgene(tmp_path / f"07_2_{index}.csv", "07_2", [0, 1, 3], gaze, head, names="plain", index=index)
+        assert pd.read_csv(p)["name"].tolist() == [0, 1, 3]    # what the reference's int(name) reads
+        np.testing.assert_array_equal(load_rtgene_csv(p, n_frames=5), ref)
+    p = _write_rtgene(tmp_path / "mixed.csv", "07_2", [0, 1, 3], gaze, head, names="plain")
+    df = pd.read_csv(p, dtype=str)
+    df.loc[1, "name"] = "07_2_00001"
+    df.to_csv(p, index=False)
+    with pytest.raises(DataError, match="mixed.csv: 'name' mixes plain frame numbers"):
+        load_rtgene_csv(p)
+
+
+def test_rtgene_inf_read_as_missing(tmp_path):
+    p = tmp_path / "07_2.csv"
+    pd.DataFrame({"name": ["0", "1", "2"], "gaze": ["[0.5, inf]", "[0.25, 0.5]", "[-Infinity, 0.125]"],
+                  "headpose": ["[1.0, 2.0]", "[inf, -inf]", "[0.5, 0.5]"]}).to_csv(p, index=False)
+    stats = {}
+    with pytest.warns(UserWarning, match=r"07_2.csv: 4 infinite gaze/head-pose value\(s\) read as missing"):
+        a = load_rtgene_csv(p, stats=stats)
+    assert stats["inf"] == 4
+    expect = np.array([[0.5, np.nan, 1, 2], [0.25, 0.5, np.nan, np.nan], [np.nan, 0.125, 0.5, 0.5]], np.float32)
+    np.testing.assert_array_equal(a, expect)
+
+
+def test_speaking_status_per_session(tmp_path):
+    p = tmp_path / "07.npy"
+    np.save(p, np.array([0, 1, 2, 3, 3, 0, 2]))
+    st = load_speaking_status(p)
+    for seat in (1, 2, 3):
+        np.testing.assert_array_equal(speaking_of(st, seat), (np.array([0, 1, 2, 3, 3, 0, 2]) == seat))
+    np.save(p, np.array([0.0, np.nan, 2.0]))
+    v = speaking_of(load_speaking_status(p), 2)
+    assert v[0] == 0 and np.isnan(v[1]) and v[2] == 1
+    for bad, frag in [(np.array([0, 4]), "got 4.0 at frame 1"), (np.array([0, 2.5]), "got 2.5 at frame 1"),
+                      (np.array([1, -1]), "at frame 1"), (np.array([0, np.inf]), "got inf at frame 1"),
+                      (np.array([True, False]), "dtype bool")]:
+        np.save(p, bad)
+        with pytest.raises(DataError, match=rf"07.npy: .*{re.escape(frag)}"):
+            load_speaking_status(p)
+
+
+def _reference_raw(root, n=300):
+    """Two sessions in the reference's layouts: OpenPose JSON folders, RT-GENE CSVs with plain frame
+    numbers, speaking/{session}.npy seat status (none for 09), one ELAN file per diner."""
+    rng = np.random.default_rng(22)
+    truth = {"status": {}}
+    for s in ("07", "09"):
+        st = rng.integers(0, 4, n)
+        if s != "09":
+            (root / "speaking").mkdir(parents=True, exist_ok=True)
+            np.save(root / "speaking" / f"{s}.npy", st)
+            truth["status"][s] = st
+        for pos in (1, 2, 3):
+            d = f"{s}_{pos}"
+            people = [None if i % 60 == 9 else (person(rng)[0], None) if i % 45 == 4 else person(rng)
+                      for i in range(n)]
+            write_openpose(root / "openpose" / d, d, people)
+            frames = [f for f in range(n) if f % 25 != 3]
+            gaze = rng.integers(-40, 40, (len(frames), 2)) / 64
+            head = rng.integers(-100, 100, (len(frames), 2)) / 32
+            (root / "rtgene").mkdir(parents=True, exist_ok=True)
+            _write_rtgene(root / "rtgene" / f"{d}.csv", d, frames, gaze, head, names="plain")
+            (root / "eaf").mkdir(parents=True, exist_ok=True)
+            write_eaf(root / "eaf" / f"{d}.eaf", {"food_lifted": [(7000, 7300, "fork")],
+                                                  "food_to_mouth": [(8100, 8600, "")]})
+            truth[d] = (people, frames, gaze, head)
+    f = root / "openpose" / "07_3" / "07_3_000000000010_keypoints.json"
+    doc = json.loads(f.read_text())
+    doc["people"][0]["pose_keypoints_2d"][0] = float("inf")
+    f.write_text(json.dumps(doc))
+    return truth
+
+
+def test_import_reference_layout_and_cache(tmp_path):
+    from sonnet_jax.data.windows import build_windows, load_windows
+    raw = tmp_path / "raw"
+    truth = _reference_raw(raw)
+    with pytest.warns(UserWarning, match="infinite keypoint"):
+        out = import_real(tmp_path / "out", **_roots(raw))
+    meta = read_meta(out)
+    assert meta["inf_read_as_missing"] == {"07": 1, "09": 0}
+    s07, s09 = load_session(out, "07"), load_session(out, "09")
+    assert s07.has_speaking and not s09.has_speaking
+    for s in (s07, s09):
+        for k in range(3):
+            d = f"{s.session}_{k + 1}"
+            people, frames, gaze, head = truth[d]
+            f = s.features[k]
+            for i in (0, 4, 9, 49, 299):
+                want = expected_openpose_row(people[i])
+                np.testing.assert_array_equal(f[i, :168], want.astype(np.float32))
+            np.testing.assert_array_equal(f[frames, SL["gaze"]], gaze.astype(np.float32))
+            np.testing.assert_array_equal(f[frames, SL["headpose"]], head.astype(np.float32))
+            spk = f[:, SL["speaking"].start]
+            if s.session == "09":
+                assert np.isnan(spk).all()
+            else:
+                np.testing.assert_array_equal(spk, (truth["status"]["07"] == k + 1).astype(np.float32))
+    assert np.isnan(s07.features[2, 10, [0, 14]]).all()      # the Infinity point is missing
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cache = build_windows(out, tmp_path / "cache", fps=15.0)
+    w, _ = load_windows(cache)
+    assert len(w) > 0 and np.isfinite(np.asarray(w.x)).all()
+    assert w.manifest["nonfinite_per_session"]["07"]["inf"] == 1
+    assert w.manifest["sessions_without_speaking"] == ["09"]
+
+
+def test_import_refuses_both_speaking_kinds(tmp_path):
+    raw = tmp_path / "raw"
+    _reference_raw(raw, n=120)
+    np.save(raw / "speaking" / "07_1.npy", np.zeros(120))
+    with pytest.raises(DataError, match="session 07 has both a per-session speaking file"):
+        import_real(tmp_path / "out", **_roots(raw))
+    (raw / "speaking" / "07_1.npy").unlink()
+    np.save(raw / "speaking" / "7.npy", np.zeros(120))
+    with pytest.raises(DataError, match=r"7.npy: name: .*2-digit session id"):
+        import_real(tmp_path / "out", **_roots(raw))
+
+
+def _reference_world(rng, sessions=("14", "09"), n=900):
+    feats, status, rows, lab = {}, {}, [], []
+    for s in sessions:
+        f = (rng.integers(-400, 400, (3, n, FRAME_WIDTH)) / 4).astype(np.float64)
+        f[:, 50:60, :SL["face"].stop] = np.nan
+        st = rng.integers(0, 4, n) if s != "09" else None
+        for q in (1, 2, 3):
+            rows += [(s, f"{s}_{q}", "food_lifted", 6000 + 1000 * q, 6300 + 1000 * q, "fork"),
+                     (s, f"{s}_{q}", "food_to_mouth", 7000 + 1000 * q, 7300 + 1000 * q, "")]
+            lab += [(f"{s}_{q}", s, q, start, k % 2) for k, start in enumerate((0, 240, 600))]
+        feats[s], status[s] = f, st
+    ev = pd.DataFrame(rows, columns=["session", "diner", "tier", "start_ms", "end_ms", "value"])
+    labels = pd.DataFrame(lab, columns=["Name", "Session Number", "Person Number", "Start Frame", "label"])
+    return feats, status, ev, labels
+
+
+def test_all_samples_reference_layout(tmp_path):
+    """all_samples.npy as the reference writes it: None speaking in session 09, the one shorter left
+    co-diner array of 14_2, an Inf value; co-diners land in spec.codiners's order."""
+    from tests.hhcd_fixtures import reference_samples, save_samples
+    rng = np.random.default_rng(23)
+    feats, status, ev, labels = _reference_world(rng)
+    samples = reference_samples(feats, ev, labels, status)
+    k142 = [i for i, s in enumerate(samples) if s["main_id"] == "14_2"][1]
+    for g in ("body", "face", "gaze", "headpose", "speaking"):
+        samples[k142]["left"][g] = samples[k142]["left"][g][:177]
+    samples[0]["main"]["gaze"][5, 1] = np.inf
+    p = save_samples(tmp_path / "all_samples.npy", samples)
+    report = {}
+    with pytest.warns(UserWarning) as rec:
+        d = load_all_samples(p, fps=30, report=report)
+    msgs = " ".join(str(r.message) for r in rec)
+    assert "14_2" in msgs and "1 infinite feature value" in msgs
+    assert report["sessions_without_speaking"] == ["09"]
+    assert report["nonfinite_per_session"]["14"]["inf"] == 1
+    x = d["x"]
+    assert np.isnan(x[0, 0, 5, SL["gaze"].start + 1]) and not np.isinf(x).any()
+    for n, s in enumerate(samples):
+        pos = int(s["main_id"][3])
+        start = int(s["start_frame"])
+        for k, seat in enumerate((pos, *codiners(pos))):
+            want = feats[s["main_id"][:2]][seat - 1, start:start + 180].copy()
+            if s["main_id"][:2] == "09":
+                want[:, SL["speaking"].start] = np.nan
+            else:
+                want[:, SL["speaking"].start] = status[s["main_id"][:2]][start:start + 180] == seat
+            if n == k142 and _file_side(pos, k) == "left":
+                want[177:] = want[176]
+            if n == 0 and k == 0:
+                want[5, SL["gaze"].start + 1] = np.nan
+            np.testing.assert_array_equal(x[n, k], want.astype(np.float32))
+        assert d["bite"][n].tolist() == pytest.approx(
+            [s["main"]["time_since_last_bite"][-1], s["main"]["num_bites"][-1]])
+    # the food_to_mouth column, not the food_lifted one the file also holds
+    assert any(abs(s["main"]["time_since_last_lifted"][-1] - d["bite"][n, 0]) > 0.5 for n, s in enumerate(samples))
+
+
+class _Evil:
+    """Pickles as a call to os.system: what a hostile all_samples.npy would hold."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+class _EvilEval:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (eval, (f"open({str(self.marker)!r}, 'w')",))
+
+
+@pytest.mark.parametrize("cls,shown", [(_Evil, "posix.system"), (_EvilEval, "builtins.eval")])
+def test_all_samples_malicious_pickle_does_not_run(tmp_path, cls, shown):
+    from sonnet_jax.cli import main
+    marker = tmp_path / "pwned"
+    rng = np.random.default_rng(24)
+    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "07_1", 600, 0)]
+    samples[1]["label"] = cls(marker)
+    p = tmp_path / "evil.npy"
+    np.save(p, np.array(samples, dtype=object), allow_pickle=True)
+    np.load(p, allow_pickle=True)           # numpy's own loader runs the payload: the file is hostile
+    assert marker.exists()
+    marker.unlink()
+    with pytest.raises(DataError, match=rf"evil.npy: unsafe or damaged pickle: refuses to import {shown}"):
+        load_all_samples(p)
+    assert main(["windows", str(p), "--out", str(tmp_path / "cache"), "--quiet"]) == 2
+    assert not marker.exists() and not (tmp_path / "cache").exists()
+
+
+def test_all_samples_not_an_object_array(tmp_path):
+    p = tmp_path / "all_samples.npy"
+    np.save(p, np.zeros((3, 4)))
+    with pytest.raises(DataError, match=r"all_samples.npy: holds a float64 array of shape \(3, 4\)"):
+        load_all_samples(p)
+    p.write_bytes(b"not numpy at all")
+    with pytest.raises(DataError, match="all_samples.npy: not a readable .npy file"):
+        load_all_samples(p)
+    rng = np.random.default_rng(25)
+    samples = [_sample(rng, "09_2", 300, 1), _sample(rng, "09_1", 600, 0)]
+    samples[1]["main"]["speaking"] = None
+    np.save(p, np.array(samples, dtype=object), allow_pickle=True)
+    with pytest.raises(DataError, match=r"sample 1 \(diner 09_1\): speaking is None for \['main'\]"):
+        load_all_samples(p)

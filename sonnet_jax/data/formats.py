@@ -200,7 +200,7 @@ def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series, sta
     out = np.empty((len(s), 2), dtype=np.float64)
     for j in range(2):
         tok = parts.str[j].str.strip()
-        v = pd.to_numeric(tok, errors="coerce").to_numpy(np.float64)
+        v = pd.to_numeric(tok, errors="coerce").to_numpy(np.float64, copy=True)
         bad = np.isnan(v) & (tok.str.lower() != "nan").to_numpy()
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
@@ -339,7 +339,7 @@ def load_speaking(path: str | os.PathLike, n_frames: int | None = None) -> np.nd
     bad = ~np.isnan(v) & (v != 0) & (v != 1)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{path}: speaking status must be 0 or 1, got {v[k]!r} at frame {k}")
+        raise DataError(f"{path}: speaking status must be 0 or 1, got {float(v[k])!r} at frame {k}")
     if n_frames is not None:
         if len(v) > n_frames:
             raise DataError(f"{path}: {len(v)} frames of speaking status but the video has {n_frames}")
@@ -362,7 +362,8 @@ def load_speaking_status(path: str | os.PathLike) -> np.ndarray:
     bad = ~np.isnan(v) & ~np.isin(v, (0, 1, 2, 3))
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{path}: speaking status must be a seat 1-3 or 0 (nobody), got {v[k]!r} at frame {k}")
+        raise DataError(f"{path}: speaking status must be a seat 1-3 or 0 (nobody), got {float(v[k])!r} "
+                        f"at frame {k}")
     return v.astype(np.float32)
 
 
