@@ -153,15 +153,15 @@ def _write_csv_atomic(df: pd.DataFrame, path: Path, index: bool = False) -> None
     os.replace(tmp, path)
 
 
-def _read_json(p: Path, what: str):
+def _read_json(p: Path):
     try:
         return json.loads(p.read_bytes().decode("utf-8"))
     except UnicodeDecodeError as e:
-        raise DataError(f"{p}: {what} is not UTF-8 text ({e})") from None
+        raise DataError(f"{p}: not UTF-8 text ({e})") from None
     except json.JSONDecodeError as e:
-        raise DataError(f"{p}: {what} is not valid JSON ({e})") from None
+        raise DataError(f"{p}: not valid JSON ({e})") from None
     except OSError as e:
-        raise DataError(f"{p}: cannot read {what} ({e})") from None
+        raise DataError(f"{p}: cannot be read ({e})") from None
 
 
 def read_meta(root: str | os.PathLike) -> dict:
@@ -172,7 +172,7 @@ def read_meta(root: str | os.PathLike) -> dict:
     if not p.is_file():
         raise DataError(f"{root}: not a sessions directory (no meta.json; an interrupted write leaves none). "
                         "Create one with `sonnet-jax synth --out DIR` or `sonnet-jax import ... --out DIR`.")
-    meta = _read_json(p, "meta.json")
+    meta = _read_json(p)
     if not isinstance(meta, dict):
         raise DataError(f"{p}: not a JSON object")
     if meta.get("format") != FORMAT:

@@ -262,6 +262,9 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
     unknown = sorted(set(labels["Session Number"]) - known)
     if unknown:
         raise DataError(f"{root / 'labels.csv'}: unknown session id(s) {unknown} (sessions here: {sorted(known)})")
+    if not len(labels):
+        raise DataError(f"{root / 'labels.csv'}: no windows to cut (the label table has no rows with Start Frame >= 0; "
+                        "events without food_lifted annotations give none)")
     labels = labels.sort_values(["Session Number", "Name", "Start Frame"], kind="stable").reset_index(drop=True)
     n, T = len(labels), spec.frames
     cols = np.array(spec.columns())
@@ -331,6 +334,8 @@ def _build_from_samples(path: Path, tmp: Path, spec: FeatureSpec) -> dict:
 
     report: dict = {}
     d = load_all_samples(path, fps=spec.fps, report=report)
+    if not len(d["label"]):
+        raise DataError(f"{path}: no samples with start_frame >= 0: nothing to cache")
     cols = np.array(spec.columns())
     n, T = d["x"].shape[0], d["x"].shape[2]
     x = np.lib.format.open_memmap(tmp / "x.npy", mode="w+", dtype=np.float32, shape=(n, 3, T, len(cols)))
