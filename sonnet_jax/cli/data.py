@@ -28,8 +28,9 @@ def cmd_import(a) -> int:
 
 def cmd_windows(a) -> int:
     from sonnet_jax.data.windows import build_windows, load_windows
-    from sonnet_jax.io.outdir import kind_of
-    if kind_of(a.source) == "windows":  # `windows CACHE --verify`: check an existing cache
+    src = Path(a.source)
+    # a folder with a manifest.json and no meta.json is a window cache (perhaps a damaged one): check it
+    if src.is_dir() and (src / "manifest.json").is_file() and not (src / "meta.json").exists():
         if not a.verify:
             print(f"error: {a.source} is a window cache already; `sonnet-jax windows CACHE --verify` checks it",
                   file=sys.stderr)

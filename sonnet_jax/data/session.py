@@ -248,7 +248,8 @@ def load_events(root: str | os.PathLike) -> pd.DataFrame:
             bad = v.isna() | (v != v.round())
             if bad.any():
                 k = int(np.flatnonzero(bad.to_numpy())[0])
-                raise DataError(f"{p}: column {c!r} line {k + 2}: {ev[c].iloc[k]!r} is not a whole number of ms")
+                raise DataError(f"{p}: column {c!r} line {k + 2}: {str(ev[c].iloc[k])!r} is not a whole number "
+                                "of ms")
     try:
         return check_events(ev, str(p))
     except DataError:

@@ -476,9 +476,6 @@ def _open_arrays(cache: Path, m: dict, mmap: bool, verify: bool) -> dict:
         if size != e["bytes"]:
             raise DataError(f"{p}: {size} bytes, but the manifest's 'arrays.{a}.bytes' says {e['bytes']} "
                             "(truncated or replaced file); rebuild the cache")
-        if verify and _file_hash(p) != e["sha256"]:
-            raise DataError(f"{p}: content differs from the build (sha256 does not match 'arrays.{a}.sha256'); "
-                            "rebuild the cache")
         try:
             arr = np.load(p, mmap_mode="r" if mmap and a == "x" else None, allow_pickle=False)
         except (ValueError, OSError, EOFError) as err:
@@ -487,6 +484,9 @@ def _open_arrays(cache: Path, m: dict, mmap: bool, verify: bool) -> dict:
         if dt != e["dtype"] or list(arr.shape) != e["shape"]:
             raise DataError(f"{p}: holds {dt} {list(arr.shape)}, but the manifest's 'arrays.{a}' says "
                             f"{e['dtype']} {e['shape']}")
+        if verify and _file_hash(p) != e["sha256"]:
+            raise DataError(f"{p}: content differs from the build (sha256 does not match 'arrays.{a}.sha256'); "
+                            "rebuild the cache")
         out[a] = arr
     return out
 
