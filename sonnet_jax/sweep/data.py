@@ -26,7 +26,7 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
                                     f"(data source of {cfg.source or 'the sweep'})")
         cache_dir = droot / f"windows-{p.name}-{fps:g}fps"
         with FileLock(droot.parent / f".{droot.name}.lock", wait=True):
-            return build_windows(p, cache_dir, fps=fps, progress=not quiet).resolve()
+            return build_windows(p, cache_dir, fps=fps, overwrite=True, progress=not quiet).resolve()
     from dataclasses import asdict
     from sonnet_jax.data.session import read_meta
     from sonnet_jax.data.synth import SynthConfig, write_synth
@@ -44,5 +44,5 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
             if not quiet:
                 print(f"[sweep] generating synthetic sessions ({synth}, seed {seed}) -> {sdir}", file=sys.stderr)
             write_synth(sdir, scfg)
-        return build_windows(sdir, droot / f"windows-{sdir.name}-{fps:g}fps", fps=fps,
+        return build_windows(sdir, droot / f"windows-{sdir.name}-{fps:g}fps", fps=fps, overwrite=True,
                              progress=not quiet).resolve()
