@@ -93,13 +93,15 @@ def _keypoints(person: dict, key: str, n_points: int, path: Path, stats: dict) -
                                 "for a missing value)")
         v = [math.nan if e is None else e for e in v]
     a = np.asarray(v, dtype=np.float64).reshape(n_points, 3)
-    finite = np.isfinite(a)
-    if not finite.all():
-        stats["inf"] = stats.get("inf", 0) + int(np.isinf(a).sum())
-        if np.isinf(a).any():
-            stats.setdefault("inf_file", path)
     xy = a[:, :2].copy()
-    missing = ~(a[:, 2] > 0) | ~finite.all(axis=1)   # confidence 0: OpenPose did not find the point
+    missing = ~(a[:, 2] > 0)                         # confidence 0: OpenPose did not find the point
+    bad = ~np.isfinite(a)
+    if bad.any():                                    # rare: null, NaN or Infinity somewhere
+        n_inf = int(np.isinf(a).sum())
+        if n_inf:
+            stats["inf"] = stats.get("inf", 0) + n_inf
+            stats.setdefault("inf_file", path)
+        missing |= bad.any(axis=1)
     xy[missing] = np.nan
     return xy
 
@@ -140,7 +142,7 @@ def load_openpose_dir(path: str | os.PathLike, *, stats: dict | None = None) -> 
     for i, f in enumerate(files):
         try:
             with open(f, "rb") as fh:
-                doc = json.loads(fh.read().decode("utf-8"), parse_constant=_json_constant)
+                doc = json.loads(fh.read(), parse_constant=_json_constant)  # bytes: UTF-8/16/32 as JSON allows
         except UnicodeDecodeError as e:
             raise DataError(f"{f}: not UTF-8 text ({e})") from None
         except json.JSONDecodeError as e:
