@@ -744,3 +744,19 @@ def test_all_samples_not_an_object_array(tmp_path):
     np.save(p, np.array(samples, dtype=object), allow_pickle=True)
     with pytest.raises(DataError, match=r"sample 1 \(diner 09_1\): speaking is None for \['main'\]"):
         load_all_samples(p)
+
+
+def test_all_samples_written_by_numpy_1(tmp_path):
+    """The reference ran numpy 1.x, whose pickles name numpy.core.multiarray: read the same."""
+    rng = np.random.default_rng(26)
+    p = tmp_path / "all_samples.npy"
+    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "07_1", 600, 0)]
+    np.save(p, np.array(samples, dtype=object), allow_pickle=True)
+    new = load_all_samples(p)
+    b = p.read_bytes()
+    assert b"\x8cnumpy._core.multiarray".replace(b"\x8c", b"\x8c\x16") in b
+    p.write_bytes(b.replace(b"\x8c\x16numpy._core.multiarray", b"\x8c\x15numpy.core.multiarray"))
+    assert b"numpy._core" not in p.read_bytes()
+    old = load_all_samples(p)
+    for k in new:
+        np.testing.assert_array_equal(old[k], new[k])

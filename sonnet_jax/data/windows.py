@@ -149,8 +149,10 @@ def source_key(source: Path, fps: float, groups: tuple[str, ...]) -> dict:
     return key
 
 
-def default_cache_dir(source: Path, fps: float, groups: tuple[str, ...], root: Path = Path("data_cache")) -> Path:
-    k = source_key(source, fps, groups)["key"][:12]
+def default_cache_dir(source: Path, fps: float, groups: tuple[str, ...], root: Path = Path("data_cache"),
+                      key: str | None = None) -> Path:
+    """data_cache/windows-NAME-FPSfps-KEY12 (`key`: the source_key already computed, if any)."""
+    k = (key or source_key(source, fps, groups)["key"])[:12]
     return root / f"windows-{Path(source).name}-{fps:g}fps-{k}"
 
 
@@ -192,7 +194,7 @@ def build_windows(source: str | os.PathLike, out: str | os.PathLike | None = Non
     spec = FeatureSpec.from_drop(tuple(d for d in drop if d != "bite"), fps=fps)
     groups = spec.groups
     key = source_key(source, fps, groups)
-    out = follow_link(Path(out) if out is not None else default_cache_dir(source, fps, groups))
+    out = follow_link(Path(out) if out is not None else default_cache_dir(source, fps, groups, key=key["key"]))
     check_output(out, "windows", protect=(source,), what="the window cache")
     with LockedOutput(out, "windows", wait=wait):
         if check_output(out, "windows", protect=(source,), what="the window cache") == "same" and not force:
