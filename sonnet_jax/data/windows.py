@@ -193,9 +193,13 @@ def build_windows(source: str | os.PathLike, out: str | os.PathLike | None = Non
                         "`sonnet-jax windows CACHE --verify`)")
     spec = FeatureSpec.from_drop(tuple(d for d in drop if d != "bite"), fps=fps)
     groups = spec.groups
+    if out is not None:  # refuse a wrong --out before reading (hashing) the inputs
+        out = follow_link(Path(out))
+        check_output(out, "windows", protect=(source,), what="the window cache")
     key = source_key(source, fps, groups)
-    out = follow_link(Path(out) if out is not None else default_cache_dir(source, fps, groups, key=key["key"]))
-    check_output(out, "windows", protect=(source,), what="the window cache")
+    if out is None:
+        out = follow_link(default_cache_dir(source, fps, groups, key=key["key"]))
+        check_output(out, "windows", protect=(source,), what="the window cache")
     with LockedOutput(out, "windows", wait=wait):
         if check_output(out, "windows", protect=(source,), what="the window cache") == "same" and not force:
             old = _peek_manifest(out)
