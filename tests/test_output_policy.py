@@ -16,7 +16,7 @@ import pytest
 from sonnet_jax.cli import main
 from sonnet_jax.data import windows as W
 from sonnet_jax.data.formats import import_real
-from sonnet_jax.data.session import DataError, read_meta, write_sessions_dir
+from sonnet_jax.data.session import read_meta, write_sessions_dir
 from sonnet_jax.io.outdir import LockedOutput, OutputError
 from tests.conftest import make_sessions
 
@@ -193,7 +193,7 @@ def test_import_policy(tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out = import_real(tmp_path / "out", **_roots(raw))
-        with pytest.raises(DataError, match="holds a sessions directory already; pass --overwrite"):
+        with pytest.raises(OutputError, match="holds a sessions directory already; pass --overwrite"):
             import_real(out, **_roots(raw))
         import_real(out, **_roots(raw), overwrite=True)
     args = ["import", "--openpose", str(raw / "openpose"), "--rtgene", str(raw / "rtgene"), "--speaking",

@@ -715,15 +715,14 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
     from ``label_table``. Output policy as write_sessions_dir (an existing sessions directory is
     replaced only with ``overwrite``; the inputs are protected); checked before any file is read.
     """
-    from sonnet_jax.io.outdir import check_output
+    from sonnet_jax.io.outdir import OutputError, check_output
     op_root, rt_root = Path(openpose_root), Path(rtgene_root)
     protect = tuple(Path(p) for p in (openpose_root, rtgene_root, speaking_root, label_table) if p is not None)
-    if not isinstance(eaf_root, Mapping):
-        protect += (Path(eaf_root),)
+    protect += tuple(Path(p) for p in eaf_root.values()) if isinstance(eaf_root, Mapping) else (Path(eaf_root),)
     out_dir = Path(out_dir)
     if check_output(out_dir, "sessions", protect=protect, what="the sessions directory") == "same" and not overwrite:
-        raise DataError(f"{out_dir}: holds a sessions directory already; pass --overwrite to replace it, "
-                        "or choose another --out")
+        raise OutputError(f"{out_dir}: holds a sessions directory already; pass --overwrite to replace it, "
+                          "or choose another --out")
     op = _find_by_diner(op_root, (), "OpenPose", dirs=True)
     rt = _find_by_diner(rt_root, (".csv",), "RT-GENE")
     sp, sp_sess = _find_speaking(Path(speaking_root)) if speaking_root is not None else ({}, {})
