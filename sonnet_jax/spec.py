@@ -56,9 +56,25 @@ def parse_diner_id(name: str) -> tuple[str, int]:
     return parts[0], int(parts[1])
 
 
+# (left, right) co-diner positions per target position: the order of the reference pipeline's window
+# builder (process_all_op in src/preprocessing/Untitled.ipynb), which made the windows the paper's
+# models were trained on. An older reference script used (2, 3), (1, 3), (1, 2); the Couplet models'
+# two branches, and any reference weights or scalers, are not interchangeable between the two.
+CODINERS: dict[int, tuple[int, int]] = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
+
+
 def codiners(position: int) -> tuple[int, int]:
-    """(left, right) co-diner positions for a target at `position` (hhcd.md)."""
-    return {1: (2, 3), 2: (1, 3), 3: (1, 2)}[int(position)]
+    """(left, right) co-diner positions for a target at `position`: (3, 2), (1, 3), (2, 1) for 1, 2, 3."""
+    try:
+        return CODINERS[int(position)]
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"diner position must be 1, 2 or 3, got {position!r}") from None
+
+
+def codiner_order_text() -> str:
+    """One line stating the order, for manifests and docs."""
+    return "target at position p: (left, right) = " + ", ".join(
+        f"({a}, {b}) for p={p}" for p, (a, b) in CODINERS.items())
 
 
 @dataclass(frozen=True)

@@ -9,11 +9,40 @@ from sonnet_jax.cli.common import csv_list
 
 def cmd_synth(a) -> int:
     from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
     overrides = {k: v for k, v in {"sessions": a.sessions, "seed": a.seed, "social_strength": a.social_strength,
-                                   "fps": a.fps, "duration_scale": a.duration_scale}.items() if v is not None}
+                                   "fps": a.fps, "duration_scale": a.duration_scale,
+                                   "negatives": a.negatives}.items() if v is not None}
     cfg = SynthConfig.preset(a.preset, **overrides)
-    out = write_synth(a.out, cfg)
-    print(f"wrote synthetic sessions ({cfg.sessions} sessions, preset {a.preset}) to {out}")
+    out = Path(a.out)
+    with LockedOutput(out, "sessions"):
+        if check_output(out, "sessions") == "same" and not a.overwrite:
+            raise OutputError(f"{out}: already a sessions directory; pass --overwrite to replace it")
+        tmp = temp_sibling(out)
+        write_synth(tmp, cfg)
+        replace_dir(tmp, out, "sessions")
+    print(f"wrote synthetic sessions ({cfg.sessions} sessions, preset {a.preset}, {cfg.negatives} negatives) to {out}")
+    return 0
+
+
+def cmd_labels(a) -> int:
+    from sonnet_jax.data.labels import derive_labels, label_counts, read_events_table, write_label_file
+    events = read_events_table(a.events)
+    if not (events["tier"] == "food_lifted").any():
+        raise ValueError(f"{a.events}: no food_lifted annotations, so no windows to label")
+    labels = derive_labels(events, negatives=a.negatives, seed=a.seed)
+    out = write_label_file(labels, a.out, overwrite=a.overwrite, protect=(a.events,))
+    c = label_counts(labels, events)
+    n = c["positives"] + c["negatives"]
+    share = f"{100.0 * c['positives'] / n:.1f} % positive" if n else "no windows"
+    print(f"wrote {out}: {n} windows, {c['positives']} positives, {c['negatives']} negatives ({share}; "
+          f"{a.negatives} negatives) from {c['lifts']} food_lifted")
+    if c["dropped_positives"]:
+        print(f"  {c['dropped_positives']} positive(s) dropped: the window would start before the recording")
+    if c["merged_lifts"]:
+        print(f"  {c['merged_lifts']} food_lifted share a frame with another of the same diner: one positive each")
+    for s, r in c["per_session"].items():
+        print(f"  session {s}: {r['positives']} positives, {r['negatives']} negatives")
     return 0
 
 
@@ -43,7 +72,20 @@ def register(sub) -> None:
     s.add_argument("--social-strength", type=float, help="0..1: how much co-diner signals tell about a diner's bites")
     s.add_argument("--fps", type=float, help="frame rate of the generated features")
     s.add_argument("--duration-scale", type=float, help="multiply session lengths (small presets)")
+    s.add_argument("--negatives", choices=("reference", "random"),
+                   help="negative windows: the reference rule (default) or the seeded random placement")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing sessions directory at --out")
     s.set_defaults(fn=cmd_synth)
+
+    s = sub.add_parser("labels", help="derive the label table (positive/negative windows) from an events table")
+    s.add_argument("--events", required=True, help="events CSV: session, diner, tier, start_ms, end_ms, value")
+    s.add_argument("--out", required=True, help="label table CSV to write (refused if it exists, unless --overwrite)")
+    s.add_argument("--negatives", choices=("reference", "random"), default="reference",
+                   help="reference: the reference pipeline's rule (default); random: same counts, seeded random "
+                        "places (the bite features then do not give the label away)")
+    s.add_argument("--seed", type=int, default=0, help="seed of --negatives random (default 0)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing label table at --out")
+    s.set_defaults(fn=cmd_labels)
 
     s = sub.add_parser("import", help="turn real HHCD files (OpenPose, RT-GENE, speaking, ELAN) into a sessions directory")
     s.add_argument("--openpose", required=True, help="root with one OpenPose JSON folder per diner (DINER_ID/)")

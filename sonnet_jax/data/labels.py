@@ -1,25 +1,42 @@
-"""Positive/negative windows from food_lifted events, and the reference label table.
+"""Label windows from food_lifted events, and the reference pipeline's label table.
 
-Label table (CSV, the reference pipeline's format): an unnamed row index, then
-`Name` ("01_1"), `Session Number` ("01"), `Person Number` (1-3), `Start Frame`
-(30 fps index of the window's first frame; negative rows are dropped), `label` (1/0).
+Label table (CSV, the reference pipeline's format): an unnamed row index, then `Name` ("01_1"),
+`Session Number` ("01"), `Person Number` (1-3), `Start Frame` (30 fps index of the window's first
+frame), `label` (1/0). `write_label_table` writes the rows sorted by (Name, Start Frame, label);
+the reference's own labels.csv lists its positives, then its negatives, each with its own index.
 
-Windows (hhcd.md): a positive is the window that ends where a food_lifted
-annotation starts. A negative lies between two consecutive food_lifted events of
-the same diner: one per gap, starting one window after the earlier event, only
-where it also ends at least one window before the later event (gap >= 3 windows),
-so it is away from both. This reading reproduces HHCD's totals (6,830 positives,
-2,486 negatives, 73 % positive); filling long gaps with a negative every window
-would give about 33 % positive on HHCD's gap distribution. `negatives_per_gap`
-other than 1 ("all" = every window that fits) is available for experiments.
+`read_label_table` reads every field as text and accepts only what it can read exactly: ids as
+strings ("09", "09_2", never 9), `Person Number`, `Start Frame` and `label` as plain integers
+(`1204`; `1204.7`, `0.7`, `1e3` or an empty cell are errors), frames within +-2**31, labels 0 or 1,
+no row twice and no window labelled both 0 and 1. Errors name the file, the line and the field.
+Rows with a negative `Start Frame` (a window that would start before the recording) are dropped,
+as the reference does.
 
-Placement (`negative_start`): "reference" starts the negative(s) one window after the earlier
-event, as the reference does. Every such negative then has `time_since_last_bite` = 12 s exactly
-at its last frame, which a nonlinear model reads off the bite features alone (on the synthetic
-quick preset a gradient-boosted classifier on the two bite features reached nMCC 0.997).
-"random" keeps the same count and spacing but shifts them by a seeded uniform offset within the
-gap's free span, so a negative's time since the last bite is spread over [12 s, gap - 6 s]. The
-synthetic generator uses "random" (docs/synthetic.md); real data defaults to "reference".
+Windows (`derive_labels`). Frames are 30 fps indices truncated as the reference computes them,
+`int(ms * 0.030)`. For each diner, with L the sorted food_lifted start frames:
+
+- positive: the 6 s window that ends where a food_lifted starts, `Start Frame = L[i] - 180`;
+- negatives, `negatives="reference"` (the default; the rule that made the reference's published
+  negative_labels.csv, src/preprocessing/elan_dataset_extraction.ipynb): for each pair of
+  consecutive lifts, `n = int((L[i+1] - L[i]) / 931)` windows starting at `L[i] + 465 * (j + 1)`,
+  j = 0..n-1. A gap shorter than 931 frames (31.03 s) has none, one of 62.1 s has two;
+- windows that start before the recording are dropped; with `n_frames`, so are windows that end
+  after it. Two food_lifted annotations of one diner in the same frame give one positive (the
+  reference would write the row twice, which `read_label_table` refuses).
+
+At another `fps` (frames of that rate) every constant is scaled from its 30 fps value: frame =
+`floor(ms * fps / 1000)`, window `round(6 * fps)`, minimum gap `931 * fps / 30` frames, step
+`465 * fps / 30` frames (the j-th offset truncated), so fps=30 is exactly the reference.
+
+`negatives="random"` (the project's alternative): the same number of negatives in each gap, but
+at seeded random places. WHY: the reference's fixed offsets put every negative's last frame
+21.47 s after a lift, then at +15.5 s steps, so a model can read the label off the bite features
+(time since the last bite) alone, and its score then says little about the social signals. The
+random placement draws the n windows uniformly (sorted, non-overlapping) over the whole free span
+of the gap, from one window after the earlier lift to one window before the next lift (the
+negative ends before the next positive begins), so their times since the last bite spread over
+[12 s, gap - 6 s] instead of sitting on a fixed grid. `seed` and the diner id seed each diner's
+draws, so a diner's negatives do not depend on the other diners.
 """
 from __future__ import annotations
 
@@ -30,101 +47,264 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.data.session import DataError
+from sonnet_jax.data.session import DataError, check_events
 from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS, parse_diner_id
 
 LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "label")
+NEGATIVES = ("reference", "random")
+# The reference rule's constants, in 30 fps frames (hhcd.md "Samples").
+REF_FPS = 30.0
+NEG_MIN_GAP_30 = 931   # frames between two lifts per negative
+NEG_STEP_30 = 465      # frames from the earlier lift to the first negative, and between negatives
+MAX_FRAME = 2 ** 31    # |Start Frame| must stay below this (a label table of a 2-year recording at 30 fps)
+_INT_RE = r"[+-]?\d+"
 
 
-def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, window_seconds: float = WINDOW_SECONDS,
-                  n_frames: dict[str, int] | None = None, negatives_per_gap: int | str = 1,
-                  negative_start: str = "reference", seed: int = 0) -> pd.DataFrame:
-    """Label table from an events table (columns session, diner, tier, start_ms, ...).
+# ============================================================================ deriving windows
 
-    `n_frames` (session -> frames at `fps`) drops windows that run past the recording's end.
-    `negative_start` "reference" | "random" (module docstring); `seed` drives "random" (per diner).
+def frames_of_ms(ms, fps: float = SOURCE_FPS) -> np.ndarray:
+    """Frame indices of times in ms, truncated: `int(ms * 0.030)` at 30 fps (int64)."""
+    return np.floor(np.asarray(ms, dtype=np.float64) * (float(fps) / 1000.0)).astype(np.int64)
+
+
+def window_frames(fps: float = SOURCE_FPS) -> int:
+    return int(round(WINDOW_SECONDS * float(fps)))
+
+
+def reference_negative_starts(lifts: np.ndarray, fps: float = SOURCE_FPS) -> np.ndarray:
+    """Start frames of the reference rule's negatives for one diner's sorted lift frames."""
+    gap_div = NEG_MIN_GAP_30 * float(fps) / REF_FPS
+    step = NEG_STEP_30 * float(fps) / REF_FPS
+    out = []
+    for a, b in zip(lifts[:-1], lifts[1:]):
+        n = int((int(b) - int(a)) / gap_div)
+        out += [int(a) + int((j + 1) * step) for j in range(n)]
+    return np.asarray(out, dtype=np.int64)
+
+
+def random_negative_starts(lifts: np.ndarray, rng: np.random.Generator, fps: float = SOURCE_FPS) -> np.ndarray:
+    """As many negatives per gap as the reference rule, placed uniformly at random (sorted,
+    non-overlapping) with starts in [L[i] + W, L[i+1] - 2W] (W = one window)."""
+    gap_div = NEG_MIN_GAP_30 * float(fps) / REF_FPS
+    w = window_frames(fps)
+    out = []
+    for a, b in zip(lifts[:-1], lifts[1:]):
+        a, b = int(a), int(b)
+        n = int((b - a) / gap_div)
+        lo, hi = a + w, b - 2 * w
+        if n == 0 or hi < lo:
+            continue
+        n = min(n, (hi - lo) // w + 1)          # only binds at odd frame rates: the reference's n always fits
+        slack = (hi - lo) - (n - 1) * w          # room left once n windows sit back to back
+        u = np.sort(rng.integers(0, slack + 1, n))
+        out += [lo + int(u[k]) + k * w for k in range(n)]
+    return np.asarray(out, dtype=np.int64)
+
+
+def diner_rng(seed: int, diner: str) -> np.random.Generator:
+    return np.random.default_rng([int(seed), zlib.crc32(str(diner).encode())])
+
+
+def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, n_frames: dict[str, int] | None = None,
+                  negatives: str = "reference", seed: int = 0) -> pd.DataFrame:
+    """Label table from an events table (columns session, diner, tier, start_ms, ...; module docstring).
+
+    `n_frames` (session -> frames at `fps`) also drops windows that run past the recording's end.
+    `negatives` "reference" | "random"; `seed` drives "random". Rows sorted by (Name, Start Frame, label).
     """
-    if negative_start not in ("reference", "random"):
-        raise ValueError(f"negative_start must be 'reference' or 'random', got {negative_start!r}")
-    if negatives_per_gap != "all" and (not isinstance(negatives_per_gap, (int, np.integer)) or negatives_per_gap < 0):
-        raise ValueError(f"negatives_per_gap must be an int >= 0 or 'all', got {negatives_per_gap!r}")
-    win = int(round(window_seconds * fps))
-    limit = float("inf") if negatives_per_gap == "all" else int(negatives_per_gap)
+    if negatives not in NEGATIVES:
+        raise ValueError(f"negatives must be one of {NEGATIVES}, got {negatives!r}")
+    if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
+    w = window_frames(fps)
     rows = []
     lifted = events[events["tier"] == "food_lifted"]
     for diner, ev in lifted.groupby("diner", sort=True):
         session, pos = parse_diner_id(diner)
-        rng = np.random.default_rng([int(seed), zlib.crc32(str(diner).encode())])
-        frames = np.sort(np.round(ev["start_ms"].to_numpy(np.float64) / 1000.0 * fps).astype(np.int64))
-        for f in frames:
-            rows.append((diner, session, pos, int(f - win), 1))
-        for f1, f2 in zip(frames[:-1], frames[1:]):
-            # n negatives one window apart in [f1 + win, f2 - win]: the k-th starts at f1 + k * win
-            n = 0
-            while n + 1 <= limit and f1 + win * (n + 1) + win <= f2 - win:
-                n += 1
-            if n == 0:
-                continue
-            slack = int((f2 - win) - (f1 + win * n + win))  # frames the block can move right
-            off = int(rng.integers(0, slack + 1)) if negative_start == "random" else 0
-            for k in range(1, n + 1):
-                rows.append((diner, session, pos, int(f1 + win * k + off), 0))
+        lifts = np.unique(frames_of_ms(ev["start_ms"].to_numpy(), fps))
+        neg = reference_negative_starts(lifts, fps) if negatives == "reference" else \
+            random_negative_starts(lifts, diner_rng(seed, diner), fps)
+        rows += [(diner, session, pos, int(f - w), 1) for f in lifts]
+        rows += [(diner, session, pos, int(f), 0) for f in neg]
     df = pd.DataFrame(rows, columns=list(LABEL_COLUMNS))
     df = df[df["Start Frame"] >= 0]
     if n_frames is not None:
         limit = df["Session Number"].map(n_frames)
         if limit.isna().any():
-            raise DataError(f"events name session(s) without features: {sorted(df.loc[limit.isna(), 'Session Number'].unique())}")
-        df = df[df["Start Frame"] + win <= limit]
+            raise DataError(f"events name session(s) without features: "
+                            f"{sorted(df.loc[limit.isna(), 'Session Number'].unique())}")
+        df = df[df["Start Frame"] + w <= limit]
     df = df.sort_values(["Name", "Start Frame", "label"], kind="stable").reset_index(drop=True)
-    df["Person Number"] = df["Person Number"].astype("int64")
+    for c in ("Person Number", "Start Frame", "label"):
+        df[c] = df[c].astype("int64")
     return df
 
 
-def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
-    """Read and validate a reference label table. Ids stay strings; negative start frames are dropped."""
+def label_counts(labels: pd.DataFrame, events: pd.DataFrame, fps: float = SOURCE_FPS) -> dict:
+    """Counts for a derived table: positives, negatives, positives dropped (window before the
+    recording or past its end), lifts merged (same diner, same frame), and per session."""
+    lifted = events[events["tier"] == "food_lifted"]
+    frames = pd.Series(frames_of_ms(lifted["start_ms"].to_numpy(), fps), index=lifted.index)
+    unique_lifts = int(pd.DataFrame({"d": lifted["diner"], "f": frames}).drop_duplicates().shape[0])
+    pos = int((labels["label"] == 1).sum())
+    per = labels.groupby("Session Number")["label"].agg(["sum", "count"])
+    return {"positives": pos, "negatives": int((labels["label"] == 0).sum()),
+            "lifts": int(len(lifted)), "merged_lifts": int(len(lifted)) - unique_lifts,
+            "dropped_positives": unique_lifts - pos,
+            "per_session": {s: {"positives": int(r["sum"]), "negatives": int(r["count"] - r["sum"])}
+                            for s, r in per.iterrows()}}
+
+
+# ============================================================================ events table file
+
+def read_events_table(path: str | os.PathLike) -> pd.DataFrame:
+    """An events.csv (columns session, diner, tier, start_ms, end_ms, value; ids as text), checked:
+    `session.check_events` plus diner ids that parse and belong to the row's session."""
     path = Path(path)
+    df = _read_csv_text(path, "events table", index_col=None)
+    ev = check_events(df, str(path))
+    pairs = df.loc[:, ["session", "diner"]].drop_duplicates()
+    for k, (sess, d) in zip(pairs.index, pairs.itertuples(index=False)):
+        try:
+            s, _ = parse_diner_id(d)
+        except ValueError as e:
+            raise DataError(f"{path}: line {k + 2}, column 'diner': {e}") from None
+        if s != sess:
+            raise DataError(f"{path}: line {k + 2}: diner {d!r} is not in session {sess!r}")
+    return ev
+
+
+# ============================================================================ label table file
+
+def _read_csv_text(path: Path, what: str, index_col) -> pd.DataFrame:
     if not path.exists():
-        raise DataError(f"{path}: no such label table")
+        raise DataError(f"{path}: no such {what}")
+    if not path.is_file():
+        raise DataError(f"{path}: not a file (expected a {what} CSV)")
     try:
-        df = pd.read_csv(path, index_col=0, dtype={"Name": str, "Session Number": str}, keep_default_na=False)
+        return pd.read_csv(path, index_col=index_col, dtype=str, keep_default_na=False, encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise DataError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}); expected a {what} CSV") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: empty file (expected a {what} CSV with a header row)") from None
     except pd.errors.ParserError as e:
-        raise DataError(f"{path}: not a readable CSV ({e})") from e
-    except pd.errors.EmptyDataError as e:
-        raise DataError(f"{path}: empty file") from e
+        raise DataError(f"{path}: not a readable CSV ({e})") from None
+
+
+def _exact_ints(df: pd.DataFrame, col: str, path: Path, bound: int) -> np.ndarray:
+    """Column `col` as int64; every cell must be a plain integer (no decimals, exponent or blank) below `bound`."""
+    s = df[col].astype(str).str.strip()
+    bad = ~s.str.fullmatch(_INT_RE)
+    if bad.any():
+        k = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DataError(f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is not an integer "
+                        "(a whole number written without decimals)")
+    big = s.str.lstrip("+-").str.lstrip("0").str.len() > len(str(bound))
+    vals = np.array([int(v) for v in s.where(~big, "0")], dtype=object)
+    over = big.to_numpy() | (np.abs(vals.astype(float)) >= bound)
+    if over.any():
+        k = int(np.flatnonzero(over)[0])
+        raise DataError(f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is out of range "
+                        f"(|value| must be below {bound})")
+    return vals.astype(np.int64)
+
+
+def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
+    """Read and validate a reference label table (module docstring). Negative start frames are dropped."""
+    path = Path(path)
+    df = _read_csv_text(path, "label table", index_col=0)
     missing = [c for c in LABEL_COLUMNS if c not in df.columns]
     if missing:
         raise DataError(f"{path}: missing column(s) {missing}; expected {list(LABEL_COLUMNS)} after an unnamed index")
     sess = df["Session Number"].astype(str)
     bad = ~sess.str.fullmatch(r"\d\d")
     if bad.any():
-        raise DataError(f"{path}: 'Session Number' must be a zero-padded 2-digit string like '09', got "
-                        f"{sess[bad].iloc[0]!r} (row {df.index[bad][0]}); was the file saved with ids as numbers?")
-    for name in df["Name"].unique():
+        k = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DataError(f"{path}: line {k + 2}, column 'Session Number': must be a zero-padded 2-digit string "
+                        f"like '09', got {sess.iloc[k]!r}; was the file saved with ids as numbers?")
+    for k, name in enumerate(df["Name"]):
         try:
             parse_diner_id(name)
         except ValueError as e:
-            raise DataError(f"{path}: column 'Name': {e}") from None
-    mismatch = df["Name"].str[:2] != sess
+            raise DataError(f"{path}: line {k + 2}, column 'Name': {e}") from None
+    mismatch = (df["Name"].str[:2] != sess).to_numpy()
     if mismatch.any():
-        r = df[mismatch].iloc[0]
-        raise DataError(f"{path}: row with Name {r['Name']!r} has Session Number {r['Session Number']!r}")
-    for c in ("Person Number", "Start Frame", "label"):
-        v = pd.to_numeric(df[c], errors="coerce")
-        if v.isna().any():
-            raise DataError(f"{path}: column {c!r} has non-numeric or empty values (row {df.index[v.isna()][0]})")
-        df[c] = v.astype("int64")
-    if not df["label"].isin([0, 1]).all():
-        raise DataError(f"{path}: column 'label' must be 0 or 1, got {sorted(df.loc[~df['label'].isin([0, 1]), 'label'].unique())}")
-    if not (df["Name"].str[3].astype(int) == df["Person Number"]).all():
-        raise DataError(f"{path}: 'Person Number' disagrees with the position in 'Name'")
-    df["Session Number"] = sess
-    df = df[df["Start Frame"] >= 0].reset_index(drop=True)
-    return df.loc[:, list(LABEL_COLUMNS)]
+        k = int(np.flatnonzero(mismatch)[0])
+        raise DataError(f"{path}: line {k + 2}: Name {df['Name'].iloc[k]!r} has Session Number {sess.iloc[k]!r}")
+    out = pd.DataFrame({"Name": df["Name"].to_numpy(), "Session Number": sess.to_numpy()})
+    out["Person Number"] = _exact_ints(df, "Person Number", path, 10)
+    out["Start Frame"] = _exact_ints(df, "Start Frame", path, MAX_FRAME)
+    out["label"] = _exact_ints(df, "label", path, 10)
+    bad = (~out["label"].isin([0, 1])).to_numpy()
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{path}: line {k + 2}, column 'label': must be 0 or 1, got {df['label'].iloc[k]!r}")
+    bad = (out["Name"].str[3].astype(int) != out["Person Number"]).to_numpy()
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{path}: line {k + 2}: 'Person Number' {out['Person Number'].iloc[k]} disagrees with "
+                        f"the position in Name {out['Name'].iloc[k]!r}")
+    _refuse_repeats(out, ["Name", "Start Frame", "label"], path, "the same row appears twice")
+    _refuse_repeats(out, ["Name", "Start Frame"], path, "one window is labelled both 0 and 1")
+    out = out[out["Start Frame"] >= 0].reset_index(drop=True)
+    return out.loc[:, list(LABEL_COLUMNS)]
+
+
+def _refuse_repeats(df: pd.DataFrame, key: list[str], path: Path, what: str) -> None:
+    dup = df.duplicated(key, keep=False).to_numpy()
+    if dup.any():
+        k = int(np.flatnonzero(dup)[0])
+        same = (df.loc[:, key] == df.loc[k, key]).all(axis=1).to_numpy()
+        lines = ", ".join(str(i + 2) for i in np.flatnonzero(same)[:5])
+        desc = ", ".join(f"{c} {df[c].iloc[k]!r}" for c in key)
+        raise DataError(f"{path}: {what} ({desc}) at lines {lines}")
 
 
 def write_label_table(df: pd.DataFrame, path: str | os.PathLike) -> None:
+    """Write (or replace) a label table atomically: a temporary sibling, then one rename."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.loc[:, list(LABEL_COLUMNS)].reset_index(drop=True).to_csv(tmp, index=True, lineterminator="\n")
-    os.replace(tmp, path)
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
+    try:
+        df.loc[:, list(LABEL_COLUMNS)].reset_index(drop=True).to_csv(tmp, index=True, lineterminator="\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def is_label_table(path: str | os.PathLike) -> bool:
+    """Does the file's header row say it is a label table (what `write_label_table` writes)?"""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            head = fh.readline().rstrip("\r\n")
+    except (OSError, UnicodeDecodeError):
+        return False
+    cols = [c.strip().strip('"') for c in head.split(",")]
+    return cols[1:] == list(LABEL_COLUMNS)
+
+
+def write_label_file(df: pd.DataFrame, path: str | os.PathLike, *, overwrite: bool = False,
+                     protect: tuple = ()) -> Path:
+    """`write_label_table` under the output policy for a file (sonnet_jax/io/outdir.py's, for a file):
+    an existing file is replaced only with `overwrite` and only if it is a label table itself; never
+    a folder, never one of the `protect` inputs. Stale temporaries of dead processes are removed."""
+    from sonnet_jax.io.outdir import OutputError, clean_stale_temps
+    path = Path(path)
+    for src in protect:
+        if src is not None and Path(src).resolve() == path.resolve():
+            raise OutputError(f"{path}: is the input {src}; choose another --out")
+    if path.is_symlink() and not path.exists():
+        raise OutputError(f"{path}: a dangling symbolic link; remove it or choose another --out")
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; the label table is a file: choose a file name for --out")
+    if path.exists():
+        if not is_label_table(path):
+            raise OutputError(f"{path}: exists and is not a label table (its header is not "
+                              f"',{','.join(LABEL_COLUMNS)}'); it is left as it is: choose another --out")
+        if not overwrite:
+            raise OutputError(f"{path}: exists; pass --overwrite to replace it")
+    if not path.parent.is_dir():
+        raise OutputError(f"{path.parent}: no such folder for --out")
+    clean_stale_temps(path)
+    write_label_table(df, path)
+    return path
+

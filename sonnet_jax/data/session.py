@@ -66,8 +66,14 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
     if len(bad):
         raise DataError(f"{source}: session ids must be 2-digit strings (read with dtype=str), got {bad['session'].iloc[0]!r}")
     ev["value"] = ev["value"].fillna("").astype(str)
-    ev["start_ms"] = ev["start_ms"].astype("int64")
-    ev["end_ms"] = ev["end_ms"].astype("int64")
+    for c in ("start_ms", "end_ms"):  # whole, non-negative ms that float64 holds exactly; row k is CSV line k + 2
+        v = pd.to_numeric(ev[c], errors="coerce").to_numpy(np.float64)
+        bad = ~(np.isfinite(v) & (v >= 0) & (v == np.floor(v)) & (v < 2.0 ** 53))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise DataError(f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {ev[c].iloc[k]!r} is not "
+                            "a whole, non-negative number of milliseconds")
+        ev[c] = v.astype("int64")
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
 
 

@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import lfilter
 
-from sonnet_jax.data.labels import derive_labels
+from sonnet_jax.data.labels import NEGATIVES, derive_labels
 from sonnet_jax.data.session import EVENT_COLUMNS, Session, check_events, write_sessions_dir
 from sonnet_jax.spec import FRAME_WIDTH, NO_SPEAKING_SESSIONS, POSITIONS, SOURCE_FPS, WINDOW_SECONDS, codiners, \
     diner_id, group_slices
@@ -64,9 +64,9 @@ class SynthConfig:
     duration_mean_min: float = 37.0
     duration_sd_min: float = 9.0
     duration_scale: float = 1.0                    # multiplies session length (and the meal curve's time axis)
-    # --- labels.csv: where a gap's negative window sits (labels.derive_labels). "random" avoids the
-    # reference placement's leak (every negative 12 s after a bite); "reference" reproduces it.
-    negative_start: str = "random"
+    # --- labels.csv: the negative windows (labels.derive_labels): "reference" (the reference pipeline's
+    # rule, as for real data) or "random" (same counts, seeded random places; docs/synthetic.md)
+    negatives: str = "reference"
     # --- couplings between a diner's bites and the others' signals: all scaled by this (0..1)
     social_strength: float = 1.0
     speak_suppression: float = 2.0                 # log-speed of the eating clock lost while the diner speaks
@@ -74,14 +74,15 @@ class SynthConfig:
     bite_sync: float = 1.5                         # relative speed-up after a co-diner's food_lifted
     bite_sync_window_s: tuple[float, float] = (1.0, 5.0)  # ... from/to this long after it
     # --- bite timing (eating-clock seconds) and the meal curve
-    gap_bulk_mean_s: float = 6.5                   # usual clock amount between two food_lifted
+    gap_bulk_mean_s: float = 6.25                  # usual clock amount between two food_lifted
     gap_bulk_shape: float = 3.0                    # gamma shape of that bulk
-    gap_long_prob: float = 0.12                    # fraction of long pauses between bites
+    gap_long_prob: float = 0.10                    # fraction of long pauses between bites
     gap_long_median_s: float = 45.0                # their lognormal median
-    gap_long_sigma: float = 0.8                    # and log-sd (heavy tail)
+    gap_long_sigma: float = 0.6                    # and log-sd (heavy tail)
     eating_peak_min: float = 3.5                   # the clock speed rises until here (min, scaled) ...
     eating_start_rate: float = 0.35                # ... from this clock speed at the start ...
     eating_end_rate: float = 0.45                  # ... and falls to this at the diner's last bite
+    diner_rate_sigma: float = 0.75                 # log-sd of a per-diner eating speed (mean 1): fast and slow eaters
     meal_end_fraction: float = 0.15                # mean fraction of the session after a diner's last bite
     lift_to_mouth_mean_s: float = 1.8              # food_lifted -> food_to_mouth (HHCD 1.8 +- 4.0)
     lift_to_mouth_sd_s: float = 4.0
@@ -108,12 +109,18 @@ class SynthConfig:
     reach_hidden_prob: float = 0.35                # share of reaches that are small (hand already near the plate)
     decoy_rate_per_min: float = 2.0                # unannotated reach-like hand movements
     gesture_px: float = 12.0                       # wrist gesturing while speaking (sd, px)
-    mouth_open_px: float = 10.0                    # lower lip drop during mouth_open
+    mouth_open_px: float = 18.0                    # lower lip drop during mouth_open (inner lips 62-66 then ~25 px apart)
     # --- detector gaps
     openpose_miss_per_min: float = 1.0             # runs with no OpenPose person (body+face NaN)
     openpose_miss_mean_s: float = 0.6
     rtgene_miss_per_min: float = 2.0               # extra runs with no RT-GENE output (gaze+headpose NaN)
     rtgene_miss_mean_s: float = 0.8
+    # --- detector errors (the real ranges' extremes): a keypoint put somewhere else in the image for a
+    # few frames, and RT-GENE head-pose fits that flip (first angle + pi, second to about +-pi/2)
+    keypoint_glitch_per_min: float = 2.0           # runs of one misplaced OpenPose point, per diner-minute
+    keypoint_glitch_mean_s: float = 0.15
+    headpose_flip_per_min: float = 0.5             # runs of a flipped head pose, per diner-minute
+    headpose_flip_mean_s: float = 0.5
 
     def __post_init__(self):
         if not (isinstance(self.sessions, int) and 1 <= self.sessions <= 99):
@@ -125,8 +132,14 @@ class SynthConfig:
         lo, hi = self.duration_min
         if not 0 < lo <= hi:
             raise ValueError(f"duration_min must be (low, high) minutes with 0 < low <= high, got {self.duration_min}")
-        if self.negative_start not in ("reference", "random"):
-            raise ValueError(f"negative_start must be 'reference' or 'random', got {self.negative_start!r}")
+        if self.negatives not in NEGATIVES:
+            raise ValueError(f"negatives must be one of {NEGATIVES}, got {self.negatives!r}")
+        if not self.diner_rate_sigma >= 0:
+            raise ValueError(f"diner_rate_sigma must be >= 0, got {self.diner_rate_sigma}")
+        for name in ("keypoint_glitch_per_min", "keypoint_glitch_mean_s", "headpose_flip_per_min",
+                     "headpose_flip_mean_s", "mouth_open_px"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.duration_scale > 0:
             raise ValueError(f"duration_scale must be > 0, got {self.duration_scale}")
         for name in ("gaze_to_speaker", "plate_gaze_prob", "gap_long_prob", "entered_prob", "lull_prob", "same_speaker_prob",
@@ -287,13 +300,15 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
     t_end = duration * (1.0 - np.minimum(0.6, after))
     w0, w1 = cfg.bite_sync_window_s
     sync_frac = 2.0 * (w1 - w0) / 23.6  # expected share of time a diner's clock is boosted by a co-diner
+    sg = cfg.diner_rate_sigma
+    rate = rng.lognormal(-sg * sg / 2.0, sg, 3) if sg > 0 else np.ones(3)
     speed = np.empty((3, n))
     for i in range(3):
         other = spk[[j for j in range(3) if j != i]].any(0)
         m = np.exp(s * (-cfg.speak_suppression * spk[i] + cfg.listen_boost * other))
         on = t < t_end[i]
         m /= m[on].mean() if on.any() else 1.0
-        speed[i] = DT * _meal_curve(cfg, t, t_end[i]) * m / (1.0 + s * cfg.bite_sync * sync_frac)
+        speed[i] = DT * rate[i] * _meal_curve(cfg, t, t_end[i]) * m / (1.0 + s * cfg.bite_sync * sync_frac)
     lifts, mouth, mouth_end, back = ([[] for _ in range(3)] for _ in range(4))
     start = np.array([int(rng.uniform(3.0, 25.0) * cfg.duration_scale ** 0.5 / DT) for _ in range(3)])
     theta = np.array([_gap_draw(cfg, rng) * 0.5 for _ in range(3)])
@@ -659,6 +674,8 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         # ---- detector gaps
         op = _runs(rg, n, fps, plan.duration, cfg.openpose_miss_per_min, cfg.openpose_miss_mean_s)
         rt = _runs(rg, n, fps, plan.duration, cfg.rtgene_miss_per_min, cfg.rtgene_miss_mean_s) | op
+        _glitch_keypoints(rg, body, face, fps, plan.duration, cfg.keypoint_glitch_per_min, cfg.keypoint_glitch_mean_s)
+        head = _flip_headpose(rg, head, fps, plan.duration, cfg.headpose_flip_per_min, cfg.headpose_flip_mean_s)
         f = feats[i]
         f[:, sl["body"]] = np.concatenate([body[..., 0], body[..., 1]], 1)
         f[:, sl["face"]] = np.concatenate([face[..., 0], face[..., 1]], 1)
@@ -668,6 +685,39 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         f[op, :sl["face"].stop] = np.nan
         f[rt, sl["gaze"].start:sl["headpose"].stop] = np.nan
     return Session(plan.session, fps, feats, has_speaking=has_sp)
+
+
+# Image boxes of the keypoint glitches: the ranges seen in HHCD (hhcd.md), px.
+BODY_BOX = (-150.0, 800.0)
+FACE_BOX = (-100.0, 450.0)
+
+
+def _glitch_keypoints(rng, body: np.ndarray, face: np.ndarray, fps: float, duration: float, per_min: float,
+                      mean_s: float) -> None:
+    """In place: short runs in which one body or face point sits at a random place of its image box
+    (OpenPose attaching a point to the wrong blob), the source of the real ranges' extremes."""
+    n = body.shape[0]
+    k = int(rng.poisson(per_min * duration / 60.0))
+    starts = rng.uniform(0, duration, k)
+    lengths = rng.exponential(mean_s, k) + 1.0 / fps
+    is_face = rng.random(k) < 0.5
+    point = np.where(is_face, rng.integers(0, 70, k), rng.integers(0, 14, k))
+    where = rng.random((k, 2))
+    for a, ln, f, p, w in zip(starts, lengths, is_face, point, where):
+        fa, fb = int(math.ceil(a * fps)), min(n, int(math.ceil((a + ln) * fps)))
+        lo, hi = FACE_BOX if f else BODY_BOX
+        (face if f else body)[fa:fb, p] = lo + w * (hi - lo)
+
+
+def _flip_headpose(rng, head: np.ndarray, fps: float, duration: float, per_min: float, mean_s: float) -> np.ndarray:
+    """Runs in which the head-pose fit flips: first angle + pi (wrapped to [-pi, pi)), second angle
+    reflected toward +-pi/2. Gives the real ranges (about +-pi and +-pi/2)."""
+    flip = _runs(rng, head.shape[0], fps, duration, per_min, mean_s)
+    out = head.copy()
+    out[flip, 0] = (head[flip, 0] + 2.0 * np.pi) % (2.0 * np.pi) - np.pi
+    h1 = head[flip, 1]
+    out[flip, 1] = np.clip(np.where(h1 >= 0, np.pi / 2, -np.pi / 2) - h1, -np.pi / 2, np.pi / 2)
+    return out
 
 
 def _runs(rng, n: int, fps: float, duration: float, per_min: float, mean_s: float) -> np.ndarray:
@@ -709,8 +759,8 @@ def write_synth(out_dir: str | os.PathLike, cfg: SynthConfig | None = None) -> P
     """Generate and write a sessions directory (features, events.csv, labels.csv, meta.json)."""
     cfg = cfg or SynthConfig()
     sessions, events = generate(cfg)
-    labels = derive_labels(events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions),
-                           negative_start=cfg.negative_start, seed=cfg.seed)
+    labels = derive_labels(events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions), negatives=cfg.negatives,
+                           seed=cfg.seed)
     return write_sessions_dir(out_dir, sessions, events, labels, source="synthetic", params=dataclasses.asdict(cfg))
 
 
@@ -757,9 +807,8 @@ def summary_stats(events: pd.DataFrame, durations: dict[str, float] | None = Non
     out["entered_to_lifted_mean_s"], out["entered_to_lifted_sd_s"] = ms(e2l)
     out["lifted_to_mouth_mean_s"], out["lifted_to_mouth_sd_s"] = ms(l2m)
     out["open_to_mouth_mean_s"], out["open_to_mouth_sd_s"] = ms(o2m)
-    # share of gaps longer than three windows (18 s): with one negative per such gap, HHCD's
-    # 2,486 negatives / 6,830 positives correspond to about 0.37.
-    out["frac_gaps_over_18s"] = float((gaps > 3 * WINDOW_SECONDS).mean()) if len(gaps) else math.nan
+    per = np.array([len(lifted[d]) for d in lifted] or [0])
+    out["bites_per_diner"] = {"min": int(per.min()), "median": float(np.median(per)), "max": int(per.max())}
     # eating rate: food_to_mouth per minute per diner
     mins = int(max((max(durations.values()) if durations else 0.0),
                    (ev["start_ms"].max() / 1000.0 if len(ev) else 0.0)) // 60) + 1

@@ -21,7 +21,7 @@ import numpy as np
 
 from sonnet_jax.runtime.bundle import (FORMAT, FORMAT_VERSION, MANIFEST, WEIGHTS, BundleError, file_sha256, flatten,
                                        load_bundle, manifest_digest, write_safetensors)
-from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec
+from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 
 DECISION_THRESHOLD = 0.5
 TSLB_FACTOR = 1.0 / 5.0      # the robot feeds 5x slower than a person eats (paper, user study)
@@ -131,7 +131,7 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
         "architecture": arch,
         "inputs": {
             "diner_order": ["target", "left", "right"],
-            "codiners": "target at position p: (left, right) = (2, 3) for p=1, (1, 3) for p=2, (1, 2) for p=3",
+            "codiners": codiner_order_text(),
             "groups": groups,
             "width": spec.width,
             "full_frame": [{"name": g, "width": w} for g, w in FEATURE_GROUPS],
