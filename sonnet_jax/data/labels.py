@@ -256,7 +256,8 @@ def _refuse_repeats(df: pd.DataFrame, key: list[str], path: Path, what: str) -> 
         k = int(np.flatnonzero(dup)[0])
         same = (df.loc[:, key] == df.loc[k, key]).all(axis=1).to_numpy()
         lines = ", ".join(str(i + 2) for i in np.flatnonzero(same)[:5])
-        desc = ", ".join(f"{c} {df[c].iloc[k]!r}" for c in key)
+        desc = ", ".join(f"{c} {v!r}" if isinstance(v, str) else f"{c} {int(v)}"
+                         for c, v in ((c, df[c].iloc[k]) for c in key))
         raise DataError(f"{path}: {what} ({desc}) at lines {lines}")
 
 
