@@ -56,7 +56,9 @@ def test_presets_and_validation():
     assert SynthConfig.preset("quick", seed=3, social_strength=0.0).seed == 3
     for bad in (lambda: SynthConfig.preset("huge"), lambda: SynthConfig.preset("tiny", sesions=3),
                 lambda: SynthConfig(social_strength=1.5), lambda: SynthConfig(sessions=0),
-                lambda: SynthConfig(fps=0.0), lambda: SynthConfig(duration_min=(30.0, 20.0))):
+                lambda: SynthConfig(fps=0.0), lambda: SynthConfig(duration_min=(30.0, 20.0)),
+                lambda: SynthConfig(negatives="middle"), lambda: SynthConfig(diner_rate_sigma=-0.1),
+                lambda: SynthConfig(keypoint_glitch_per_min=-1.0)):
         with pytest.raises(ValueError):
             bad()
     cfg = SynthConfig.preset("quick", seed=5)
@@ -76,8 +78,10 @@ def test_timing_statistics_match_hhcd(hhcd_events):
     assert abs(st["counts"]["food_entered"] / st["counts"]["food_lifted"] - 6000 / 6830) < 0.05
     assert st["counts"]["food_to_mouth"] == st["counts"]["food_lifted"] > 0
     assert st["counts"]["drink_lifted"] > 0
-    # share of gaps longer than 3 windows: HHCD's 2,486 negatives over ~6,740 gaps (one per long gap)
-    assert 0.30 <= st["frac_gaps_over_18s"] <= 0.44
+    # the reference rule's windows on these events: HHCD has 6,830 positives (19 dropped) and 2,486 negatives
+    assert abs(st["negatives"] - 2486) <= 0.2 * 2486 and abs(st["positive_fraction"] - 0.733) < 0.03
+    # fast and slow eaters: some diners take several hundred bites, some a few dozen
+    assert st["bites_per_diner"]["max"] >= 200 and st["bites_per_diner"]["min"] < 40
     minutes = np.array(list(durations.values())) / 60.0
     assert len(minutes) == 30 and minutes.min() >= 21 and minutes.max() <= 55
     assert abs(minutes.mean() - 37) < 4.5 and 5 < minutes.std() < 13
@@ -115,9 +119,10 @@ def test_summary_stats_on_a_known_table():
     assert st["entered_to_lifted_mean_s"] == pytest.approx(2.0)
     assert st["lifted_to_mouth_mean_s"] == pytest.approx(1.0)
     assert st["open_to_mouth_mean_s"] == pytest.approx(0.3)
-    assert st["frac_gaps_over_18s"] == pytest.approx(2 / 3)
-    # windows: the lift at 5 s has no full window before it; each 30 s gap (>= 18 s) gets one negative
-    assert (st["positives"], st["negatives"]) == (4, 2)
+    assert st["bites_per_diner"] == {"min": 2, "median": 2.5, "max": 3}
+    # windows (reference rule): the lift at 5 s has no full window before it; a 30 s gap (900 frames < 931)
+    # has no negative
+    assert (st["positives"], st["negatives"]) == (4, 0)
     assert st["eating_rate_per_min"][0] == pytest.approx(2.5)       # 5 food_to_mouth in minute 1, 2 diners
 
 
@@ -155,19 +160,24 @@ def test_write_synth_files_and_determinism(tmp_path):
         assert (lab["Start Frame"] >= 0).all() and (lab["Start Frame"] + 180 <= n30).all()
         # label frames are 30 fps frames: each positive window ends where a food_lifted starts
         lifted = events[(events["session"] == sid) & (events["tier"] == "food_lifted")]
-        ends = set(zip(lifted["diner"], np.round(lifted["start_ms"] / 1000 * 30).astype(int)))
+        ends = set(zip(lifted["diner"], [int(ms * 0.030) for ms in lifted["start_ms"]]))
         pos = lab[lab["label"] == 1]
         assert len(pos) > 0 and all((n, f + 180) in ends for n, f in zip(pos["Name"], pos["Start Frame"]))
-    # negatives: the generator's placement ("random"), seeded, same count as the reference's
-    assert cfg.negative_start == "random"
+    # labels.csv is derive_labels of the written events (the path real data takes), reference rule by default;
+    # negatives="random" keeps the positives and the counts, not the places
+    assert cfg.negatives == "reference"
     from sonnet_jax.data.labels import derive_labels
     n30 = {sid: round(load_session(a, sid).n_frames * 30 / 15) for sid in meta["sessions"]}
-    ref = derive_labels(events, n_frames=n30)
-    rnd = derive_labels(events, n_frames=n30, negative_start="random", seed=cfg.seed)
-    written = labels.reset_index(drop=True)
-    pd.testing.assert_frame_equal(written[list(rnd.columns)], rnd, check_dtype=False)
-    assert (written.label == 0).sum() == (ref.label == 0).sum() > 0
-    assert not written[written.label == 0]["Start Frame"].equals(ref[ref.label == 0]["Start Frame"].reset_index(drop=True))
+    pd.testing.assert_frame_equal(labels, derive_labels(events, n_frames=n30), check_dtype=False)
+    assert (labels.label == 0).sum() > 0
+    r = write_synth(tmp_path / "r", dataclasses.replace(cfg, negatives="random"))
+    rnd = read_label_table(r / "labels.csv")
+    pd.testing.assert_frame_equal(rnd, derive_labels(events, n_frames=n30, negatives="random", seed=cfg.seed),
+                                  check_dtype=False)
+    assert rnd[rnd.label == 1].values.tolist() == labels[labels.label == 1].values.tolist()
+    assert (rnd.label == 0).sum() == (labels.label == 0).sum()
+    assert set(rnd.loc[rnd.label == 0, "Start Frame"]) != set(labels.loc[labels.label == 0, "Start Frame"])
+    assert (r / "events.csv").read_bytes() == (a / "events.csv").read_bytes()
 
 
 def test_sessions_do_not_depend_on_count_or_fps(tiny):
@@ -207,7 +217,7 @@ def test_feature_widths_ranges_and_smoothness(tiny):
         assert -100 <= np.nanmin(face) and np.nanmax(face) <= 450
         assert -0.8 <= np.nanmin(gaze[..., 0]) and np.nanmax(gaze[..., 0]) <= 1.4
         assert -0.65 <= np.nanmin(gaze[..., 1]) and np.nanmax(gaze[..., 1]) <= 0.7
-        assert np.nanmax(np.abs(head[..., 0])) <= np.pi and np.nanmax(np.abs(head[..., 1])) <= 1.57
+        assert np.nanmax(np.abs(head[..., 0])) <= np.pi and np.nanmax(np.abs(head[..., 1])) <= np.pi / 2
         assert np.isin(sp, (0.0, 1.0)).all()
         for d in range(3):
             share = sp[d].mean()
@@ -271,3 +281,63 @@ def test_social_strength_switch(medium):
     # the conversation itself is the same at both strengths (bites do not drive it)
     s_on, s_off = medium[1.0][0][0], medium[0.0][0][0]
     np.testing.assert_array_equal(s_on.features[:, :, SL["speaking"]], s_off.features[:, :, SL["speaking"]])
+
+
+def test_ranges_reach_hhcd_extremes(medium):
+    # hhcd.md: body about -150..800 px, face -100..450, head pose about +-pi and +-pi/2; the extremes come
+    # from rare detector errors, the bulk stays inside the seat template's span
+    sessions = medium[1.0][0]
+    f = np.concatenate([s.features.reshape(-1, FRAME_WIDTH) for s in sessions])
+    body, face, head = f[:, SL["body"]], f[:, SL["face"]], f[:, SL["headpose"]]
+    assert -150 <= np.nanmin(body) < -50 and 700 < np.nanmax(body) <= 800
+    assert -100 <= np.nanmin(face) < 0 and 350 < np.nanmax(face) <= 460
+    assert np.nanmax(np.abs(head[:, 0])) > 3.0 and np.nanmax(np.abs(head[:, 1])) > 1.45
+    assert np.nanmax(np.abs(head[:, 0])) <= np.pi and np.nanmax(np.abs(head[:, 1])) <= np.pi / 2
+    assert 0.0 < np.nanmean(np.abs(head[:, 0]) > 2.0) < 0.02              # flips are rare
+    assert 0 < np.nanpercentile(body, 0.1) and np.nanpercentile(body, 99.9) < 720
+
+
+def _in_intervals(t, starts, ends):
+    inside = np.zeros(len(t), bool)
+    for a, b in zip(starts, ends):
+        inside |= (t >= a) & (t < b)
+    return inside
+
+
+def test_mouth_opens_during_mouth_open(tiny):
+    # OpenPose face points 62 and 66 (inner lips): the reference's mouth-opening measure is y66 - y62
+    sessions, events = tiny
+    inside, outside = [], []
+    for s in sessions:
+        t = np.arange(s.n_frames) / s.fps
+        for i in range(3):
+            y = s.features[i][:, SL["face"].start + 70:SL["face"].stop]
+            gap = y[:, 66] - y[:, 62]
+            mo = events[(events["diner"] == f"{s.session}_{i + 1}") & (events["tier"] == "mouth_open")]
+            m = _in_intervals(t, mo["start_ms"] / 1000.0, mo["end_ms"] / 1000.0)
+            ok = np.isfinite(gap)
+            inside.append(gap[m & ok])
+            outside.append(gap[~m & ok])
+    inside, outside = np.concatenate(inside), np.concatenate(outside)
+    assert len(inside) > 100
+    assert np.median(inside) > np.median(outside) + 12
+    assert np.percentile(inside, 10) > np.percentile(outside, 90)
+    assert 20 < np.median(inside) < 35                                     # the reference's "open" band is 25-35 px
+
+
+def test_every_lift_has_its_food_to_mouth(hhcd_events):
+    # bite features count food_to_mouth: each food_lifted is followed by one food_to_mouth before the next
+    # lift, and each food_to_mouth by a mouth_open just before it (hhcd.md timings)
+    events, _ = hhcd_events
+    l2m, o2m = [], []
+    for d, g in events.groupby("diner"):
+        lift, mouth, opened = (np.sort(g.loc[g["tier"] == t, "start_ms"].to_numpy() / 1000.0)
+                               for t in ("food_lifted", "food_to_mouth", "mouth_open"))
+        assert len(lift) == len(mouth) == len(opened) > 0, d
+        assert (lift < mouth).all() and (mouth[:-1] < lift[1:]).all(), d
+        assert (opened <= mouth).all() and (opened[1:] > mouth[:-1]).all(), d
+        l2m.append(mouth - lift)
+        o2m.append(mouth - opened)
+    l2m, o2m = np.concatenate(l2m), np.concatenate(o2m)
+    assert abs(l2m.mean() - 1.8) < 0.3 and 2.0 < l2m.std() < 5.0
+    assert abs(o2m.mean() - 0.3) < 0.05 and 0.1 < o2m.std() < 0.3
