@@ -430,8 +430,9 @@ def test_import_real_round_trip(tmp_path):
     assert len(ev[ev["tier"] == "mouth_open"]) == 6
     lab = read_label_table(out / "labels.csv")
     l07 = lab[lab["Session Number"] == "07"]
+    # reference rule: the 19 s gap of 07_1 (570 frames < 931) has no negative
     assert l07[["Name", "Start Frame", "label"]].values.tolist() == [
-        ["07_1", 30, 1], ["07_1", 390, 0], ["07_1", 600, 1], ["07_2", 90, 1]]
+        ["07_1", 30, 1], ["07_1", 600, 1], ["07_2", 90, 1]]
 
 
 def _tiny_real(root, n=200):

@@ -88,7 +88,9 @@ def test_runtime_runs_without_jax(env, tmp_path):
     w, _ = load_windows(env["cache"])
     x = np.asarray(w.x[:6])
     feats = _session(env).features[:, : 15 * 20]  # 20 s, raw (with NaN gaps)
-    np.savez(tmp_path / "in.npz", target=x[:, 0], left=x[:, 1], right=x[:, 2], bite=w.bite[:6], frames=feats)
+    l, r = codiners(1)  # the script pushes rows 0, 1, 2 as target, left, right of the diner at seat 1
+    np.savez(tmp_path / "in.npz", target=x[:, 0], left=x[:, 1], right=x[:, 2], bite=w.bite[:6],
+             frames=feats[[0, l - 1, r - 1]])
     r = subprocess.run([sys.executable, "-c", NOJAX_SCRIPT, str(env["bundle"]), str(tmp_path / "in.npz"),
                         ",".join(BLOCKED)], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=tmp_path)
