@@ -341,3 +341,22 @@ def test_every_lift_has_its_food_to_mouth(hhcd_events):
     l2m, o2m = np.concatenate(l2m), np.concatenate(o2m)
     assert abs(l2m.mean() - 1.8) < 0.3 and 2.0 < l2m.std() < 5.0
     assert abs(o2m.mean() - 0.3) < 0.05 and 0.1 < o2m.std() < 0.3
+
+
+def test_synth_command_output_policy(tmp_path, capsys):
+    from sonnet_jax.cli import main
+    out = tmp_path / "s"
+    args = ["synth", "--preset", "tiny", "--sessions", "1", "--duration-scale", "0.02", "--out", str(out)]
+    assert main(args) == 0 and read_meta(out)["params"]["negatives"] == "reference"
+    before = (out / "labels.csv").read_bytes()
+    assert main(args + ["--negatives", "random"]) == 2                     # an existing product: only with --overwrite
+    assert "--overwrite" in capsys.readouterr().err and (out / "labels.csv").read_bytes() == before
+    assert main(args + ["--negatives", "random", "--overwrite"]) == 0
+    assert read_meta(out)["params"]["negatives"] == "random"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    assert main(args[:-1] + [str(mine), "--overwrite"]) == 2                # never a folder that is not a product
+    assert "not a sonnet-jax sessions" in capsys.readouterr().err
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".s.lock")) == ["mine", "s"]

@@ -750,6 +750,38 @@ def generate(cfg: SynthConfig) -> tuple[list[Session], pd.DataFrame]:
     return sessions, _events_frame(rows)
 
 
+def range_stats(cfg: SynthConfig) -> dict:
+    """Value ranges of the rendered features, one session at a time (constant memory; the `hhcd`
+    preset takes about 90 s): per group (body, face, gaze theta/phi, headpose 0/1) the min, max and
+    0.1 / 99.9 percentiles over every finite value; the speaking share per diner (min, max)."""
+    sl = group_slices()
+    cols = {"body": sl["body"], "face": sl["face"], "gaze theta": sl["gaze"].start, "gaze phi": sl["gaze"].start + 1,
+            "headpose 0": sl["headpose"].start, "headpose 1": sl["headpose"].start + 1}
+    lo = {k: [] for k in cols}
+    hi = {k: [] for k in cols}
+    samples = {k: [] for k in cols}
+    speak = []
+    for idx in range(cfg.sessions):
+        s = _render(cfg, _plan(cfg, idx), idx)
+        f = s.features.reshape(-1, FRAME_WIDTH)
+        sub = np.random.default_rng(idx).random(len(f)) < 0.05   # a 5 % subsample for the percentiles
+        for k, c in cols.items():
+            v = f[:, c]
+            lo[k].append(float(np.nanmin(v)))
+            hi[k].append(float(np.nanmax(v)))
+            v = v[sub].ravel()
+            samples[k].append(v[np.isfinite(v)])
+        if s.has_speaking:
+            speak += [float(np.nanmean(s.features[i, :, sl["speaking"].start])) for i in range(3)]
+    out = {}
+    for k in cols:
+        v = np.concatenate(samples[k])
+        out[k] = {"min": min(lo[k]), "max": max(hi[k]), "p0.1": float(np.percentile(v, 0.1)),
+                  "p99.9": float(np.percentile(v, 99.9))}
+    out["speaking share"] = {"min": min(speak), "max": max(speak)} if speak else None
+    return out
+
+
 def n_frames_30(sessions: list[Session]) -> dict[str, int]:
     """Session -> number of 30 fps frames (the label table's frame rate), whatever the sessions' fps."""
     return {s.session: int(round(s.n_frames * SOURCE_FPS / s.fps)) for s in sessions}
