@@ -100,6 +100,11 @@ def test_label_table_round_trip_keeps_string_ids(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["l.csv"]       # no temporary left behind
 
 
+def _negatives_between(lab, name, a, b):
+    s = lab[(lab.Name == name) & (lab.label == 0)]["Start Frame"]
+    return sorted(s[(s >= a) & (s < b)])
+
+
 def test_random_placement():
     lifts = {"01_1": [10_000, 60_000, 75_000, 200_000, 262_100], "01_2": [5_000, 31_000, 90_000],
              "01_3": [12_000, 300_000]}
@@ -113,10 +118,7 @@ def test_random_placement():
     for name, ms in lifts.items():
         f = sorted(int(m * 0.030) for m in ms)
         for a, b in zip(f[:-1], f[1:]):
-            def in_gap(d):
-                s = d[(d.Name == name) & (d.label == 0)]["Start Frame"]
-                return sorted(s[(s >= a) & (s < b)])
-            r, q = in_gap(rnd), in_gap(ref)
+            r, q = (_negatives_between(d, name, a, b) for d in (rnd, ref))
             assert len(r) == len(q) == int((b - a) / 931)
             assert all(a + 180 <= s and s + 180 <= b - 180 for s in r)
             assert all(y - x >= 180 for x, y in zip(r[:-1], r[1:]))
