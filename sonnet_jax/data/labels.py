@@ -52,7 +52,7 @@ from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS, parse_diner_id
 
 LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "label")
 NEGATIVES = ("reference", "random")
-# The reference rule's constants, in 30 fps frames (hhcd.md "Samples").
+# The reference rule's constants, in 30 fps frames (the reference pipeline, elan_dataset_extraction.ipynb).
 REF_FPS = 30.0
 NEG_MIN_GAP_30 = 931   # frames between two lifts per negative
 NEG_STEP_30 = 465      # frames from the earlier lift to the first negative, and between negatives

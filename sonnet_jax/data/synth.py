@@ -1,9 +1,10 @@
 """Synthetic HHCD-like sessions: three diners, a conversation, bites, and the per-frame features.
 
 `generate(cfg)` returns `(sessions, events)`; `write_synth(out, cfg)` writes a sessions directory
-(see `sonnet_jax.data.session`) with `labels.csv` from `derive_labels`. `docs/synthetic.md`
+(see `sonnet_jax.data.session`) with `labels.csv` derived from its events by `labels.derive_labels`,
+the path real annotations take (the reference rule by default; `cfg.negatives`). `docs/synthetic.md`
 describes the model, every parameter and what it plants; `summary_stats(events)` gives the
-timing statistics that the tests compare against HHCD (`shared/reference/hhcd.md`).
+timing statistics that the tests compare against HHCD (the paper, the reference pipeline).
 
 How a session is made (all times in seconds):
 
@@ -12,17 +13,20 @@ How a session is made (all times in seconds):
    pauses, sometimes a long lull), plus short backchannels of listeners.
 3. Bites, on a 0.1 s grid: each diner has an "eating clock" that runs at
    speed r(t) * social(t) * sync(t); a food_lifted happens when the clock has run a drawn amount
-   (gamma bulk + lognormal tail). r(t) is the meal curve (rising to `eating_peak_min`, then
-   falling, zero after the diner's last bite); social(t) slows the clock while the diner speaks
-   and speeds it while a co-diner speaks; sync(t) speeds it shortly after a co-diner's
-   food_lifted. `social_strength` scales every one of those couplings (at 0 the clock runs at r(t):
-   a diner's bites are then independent of the conversation and of the co-diners).
-4. Annotations around each food_lifted: food_entered, food_to_mouth, mouth_open, and drink_*.
+   (gamma bulk + lognormal tail); a per-diner factor makes fast and slow eaters. r(t) is the meal
+   curve (rising to `eating_peak_min`, then falling, zero after the diner's last bite); social(t)
+   slows the clock while the diner speaks and speeds it while a co-diner speaks; sync(t) speeds it
+   shortly after a co-diner's food_lifted. `social_strength` scales every one of those couplings
+   (at 0 the clock runs at r(t): a diner's bites are then independent of the conversation and of
+   the co-diners).
+4. Annotations around each food_lifted: food_entered, one food_to_mouth (before the next lift),
+   mouth_open just before it, and drink_*.
 5. Rendering at `cfg.fps`: body/face keypoints (seat template + sway + jitter + head motion +
    a reach of the dominant wrist/elbow before each food_lifted, the hand to the mouth and back,
    speech gestures, unannotated decoy reaches, mouth opening/chewing/speech), gaze (fixations,
    looking at the current speaker, at the plate around own bites), head pose (gaze, lagged and
-   noisy), speaking status (NaN in session 09), and detector gaps (NaN runs).
+   noisy), speaking status (NaN in session 09), detector gaps (NaN runs) and detector errors
+   (keypoint glitches, head-pose flips: the real ranges' extremes).
 
 Determinism: one `SeedSequence(seed, spawn_key=(session_index,))` per session, split into
 independent streams (length, conversation, bites, annotations, rendering, gaps), so a session
@@ -109,7 +113,7 @@ class SynthConfig:
     reach_hidden_prob: float = 0.35                # share of reaches that are small (hand already near the plate)
     decoy_rate_per_min: float = 2.0                # unannotated reach-like hand movements
     gesture_px: float = 12.0                       # wrist gesturing while speaking (sd, px)
-    mouth_open_px: float = 18.0                    # lower lip drop during mouth_open (inner lips 62-66 then ~25 px apart)
+    mouth_open_px: float = 18.0                    # lower lip drop during mouth_open (lips 62-66 then ~25 px apart)
     # --- detector gaps
     openpose_miss_per_min: float = 1.0             # runs with no OpenPose person (body+face NaN)
     openpose_miss_mean_s: float = 0.6
@@ -687,7 +691,7 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
     return Session(plan.session, fps, feats, has_speaking=has_sp)
 
 
-# Image boxes of the keypoint glitches: the ranges seen in HHCD (hhcd.md), px.
+# Image boxes of the keypoint glitches: the ranges seen in HHCD, px.
 BODY_BOX = (-150.0, 800.0)
 FACE_BOX = (-100.0, 450.0)
 
