@@ -114,8 +114,13 @@ def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, n_frames: di
     """
     if negatives not in NEGATIVES:
         raise ValueError(f"negatives must be one of {NEGATIVES}, got {negatives!r}")
-    if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+    try:
+        ok = bool(np.isfinite(float(fps)) and float(fps) > 0)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
         raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
+    fps = float(fps)
     w = window_frames(fps)
     rows = []
     lifted = events[events["tier"] == "food_lifted"]
