@@ -394,8 +394,10 @@ def test_import_real_round_trip(tmp_path):
     lab = read_label_table(out / "labels.csv")
     expect = derive_labels(ev, fps=30, n_frames={"07": N07, "09": N07})
     assert lab.values.tolist() == expect.values.tolist()
-    l07 = lab[(lab["Session Number"] == "07") & (lab["label"] == 1)]
-    assert l07[["Name", "Start Frame"]].values.tolist() == [["07_1", 30], ["07_1", 600], ["07_2", 90]]
+    l07 = lab[lab["Session Number"] == "07"]
+    # reference rule: the 19 s gap of 07_1 (570 frames < 931) has no negative
+    assert l07[["Name", "Start Frame", "label"]].values.tolist() == [
+        ["07_1", 30, 1], ["07_1", 600, 1], ["07_2", 90, 1]]
 
 
 def _tiny_real(root, n=200):
