@@ -183,7 +183,8 @@ CASES = [
     ("events_not_utf8", S, lambda r: (r / "events.csv").write_bytes(b"session,diner\n\xff\xfe,1\n"), _windows,
      r"events.csv: not UTF-8 text"),
     ("events_fractional_ms", S, lambda r: _events_edit(r, lambda e: e.assign(start_ms=e["start_ms"].where(
-        e.index != 2, "1250.5"))), _windows, r"events.csv: column 'start_ms' line 4: '1250.5' is not a whole number"),
+        e.index != 2, "1250.5"))), _windows,
+     r"events.csv: row 3 \(line 4 of a CSV\), column 'start_ms': '1250.5' is not a whole, non-negative number"),
     ("events_empty", S, lambda r: (r / "events.csv").write_text(""), _windows, r"events.csv: empty file"),
     ("events_deleted", S, lambda r: (r / "events.csv").unlink(), _windows, r"events.csv: missing"),
     ("fps_zero", S, None, lambda r, t: _windows(r, t)[:-3] + ["--fps", "0"], r"fps must be a finite number > 0"),

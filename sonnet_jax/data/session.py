@@ -79,7 +79,7 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
         bad = ~(np.isfinite(v) & (v >= 0) & (v == np.floor(v)) & (v < 2.0 ** 53))
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise DataError(f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {ev[c].iloc[k]!r} is not "
+            raise DataError(f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {str(ev[c].iloc[k])!r} is not "
                             "a whole, non-negative number of milliseconds")
         ev[c] = v.astype("int64")
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
@@ -248,14 +248,6 @@ def load_events(root: str | os.PathLike) -> pd.DataFrame:
         raise DataError(f"{p}: empty file (expected the header {list(EVENT_COLUMNS)})") from None
     except (pd.errors.ParserError, ValueError) as e:
         raise DataError(f"{p}: not a readable CSV ({e})") from None
-    for c in ("start_ms", "end_ms"):
-        if c in ev.columns and not pd.api.types.is_integer_dtype(ev[c]):
-            v = pd.to_numeric(ev[c], errors="coerce")
-            bad = v.isna() | (v != v.round())
-            if bad.any():
-                k = int(np.flatnonzero(bad.to_numpy())[0])
-                raise DataError(f"{p}: column {c!r} line {k + 2}: {str(ev[c].iloc[k])!r} is not a whole number "
-                                "of ms")
     try:
         return check_events(ev, str(p))
     except DataError:
