@@ -23,9 +23,17 @@ def _pads(n: int, k: int, s: int, padding: str) -> tuple[int, int]:
     return (total // 2, total - total // 2)
 
 
+# im2col working set per chunk of output rows: small enough to stay in a core's L2 cache
+IM2COL_CHUNK_BYTES = 1 << 20
+
+
 def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *, stride=(1, 1),
            padding: str = "same", dilation=(1, 1)) -> np.ndarray:
-    """(B, H, W, Cin) x (kh, kw, Cin, Cout) -> (B, Ho, Wo, Cout), TF/Keras "same"/"valid" rules."""
+    """(B, H, W, Cin) x (kh, kw, Cin, Cout) -> (B, Ho, Wo, Cout), TF/Keras "same"/"valid" rules.
+
+    im2col by chunks of output rows: the (rows x Wo, kh * kw * Cin) patch matrix of a chunk (about
+    ``IM2COL_CHUNK_BYTES``) times the (kh * kw * Cin, Cout) kernel, one matrix product per chunk,
+    written into the output in place (float32 accumulation in BLAS)."""
     if isinstance(stride, int):
         stride = (stride, stride)
     if isinstance(dilation, int):
@@ -42,26 +50,45 @@ def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *,
         raise ValueError(f"conv2d: input {H}x{W} too small for kernel {kh}x{kw}, stride {stride}, padding {padding!r}")
     ph, pw = _pads(H, ekh, sh, padding), _pads(W, ekw, sw, padding)
     if ph != (0, 0) or pw != (0, 0):
-        x = np.pad(x, ((0, 0), ph, pw, (0, 0)))
-    y = None
-    for i in range(kh):
-        for j in range(kw):
-            tap = x[:, i * dh: i * dh + sh * (ho - 1) + 1: sh, j * dw: j * dw + sw * (wo - 1) + 1: sw, :]
-            t = tap @ kernel[i, j]
-            y = t if y is None else y + t
+        xp = np.zeros((B, H + sum(ph), W + sum(pw), C), x.dtype)
+        xp[:, ph[0]:ph[0] + H, pw[0]:pw[0] + W] = x
+        x = xp
+    dtype = np.result_type(x.dtype, kernel.dtype)
+    kk = kh * kw * C
+    kmat = np.ascontiguousarray(kernel.reshape(kk, cout), dtype)
+    y = np.empty((B, ho, wo, cout), dtype)
+    if kh == kw == 1 and sh == sw == 1:
+        np.matmul(x.reshape(B * ho * wo, C), kmat, out=y.reshape(B * ho * wo, cout))
+    else:
+        rows = max(1, min(ho, IM2COL_CHUNK_BYTES // max(1, wo * kk * x.dtype.itemsize)))
+        patches = np.empty((rows, wo, kh, kw, C), x.dtype)
+        for b in range(B):
+            for r0 in range(0, ho, rows):
+                n = min(ho, r0 + rows) - r0
+                for i in range(kh):
+                    h0 = r0 * sh + i * dh
+                    for j in range(kw):
+                        w0 = j * dw
+                        patches[:n, :, i, j, :] = x[b, h0: h0 + sh * (n - 1) + 1: sh, w0: w0 + sw * (wo - 1) + 1: sw]
+                np.matmul(patches[:n].reshape(n * wo, kk), kmat, out=y[b, r0:r0 + n].reshape(n * wo, cout))
     if bias is not None:
-        y = y + bias
+        y += bias
     return y
 
 
-def relu(x: np.ndarray) -> np.ndarray:
-    return np.maximum(x, 0)
+def relu(x: np.ndarray, inplace: bool = False) -> np.ndarray:
+    return np.maximum(x, 0, out=x) if inplace else np.maximum(x, 0)
 
 
-def batchnorm(x: np.ndarray, p: dict, s: dict, eps: float = BN_EPS) -> np.ndarray:
-    """Inference-mode BN over the last axis with the running statistics."""
+def batchnorm(x: np.ndarray, p: dict, s: dict, eps: float = BN_EPS, inplace: bool = False) -> np.ndarray:
+    """Inference-mode BN over the last axis with the running statistics (``inplace``: overwrite x)."""
     inv = (1.0 / np.sqrt(s["var"] + eps)) * p["scale"]
-    return x * inv + (p["bias"] - s["mean"] * inv)
+    shift = p["bias"] - s["mean"] * inv
+    if not inplace:
+        return x * inv + shift
+    x *= inv
+    x += shift
+    return x
 
 
 def maxpool2d(x: np.ndarray, pool: int) -> np.ndarray:
