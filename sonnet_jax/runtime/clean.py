@@ -3,6 +3,10 @@
 RT-GENE columns (gaze, head pose) with gaps are interpolated linearly over time (edges hold the
 nearest value; a column with no value at all becomes 0); every other missing value (OpenPose
 points, speaking status) becomes 0.
+
+Missing means NaN or infinite: a detector that writes ``Infinity`` delivered no value, and an
+infinite feature would otherwise become +-3.4e38 and saturate the model (one such value made
+the streaming predictor feed with p = 1).
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ def interp_columns(groups_widths) -> list[int]:
 
 
 def clean_frames(features: np.ndarray, groups_widths) -> np.ndarray:
-    """(..., n_frames, W) with NaN -> cleaned float32 copy; the time axis is the second to last.
+    """(..., n_frames, W) with NaN or +-Inf -> cleaned float32 copy; the time axis is the second to last.
 
     ``groups_widths`` is the frame layout, e.g. the bundle's ``[("body", 28), ...]``; W must be its
     total width.
@@ -31,6 +35,7 @@ def clean_frames(features: np.ndarray, groups_widths) -> np.ndarray:
     width = sum(int(w) for _, w in groups_widths)
     if f.ndim < 2 or f.shape[-1] != width:
         raise ValueError(f"clean_frames: frames must be (..., n_frames, {width}), got {f.shape}")
+    f[np.isinf(f)] = np.nan
     rt = interp_columns(groups_widths)
     if rt:
         lead = f.reshape((-1,) + f.shape[-2:])  # view: (D, n, W)

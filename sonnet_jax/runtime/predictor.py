@@ -1,42 +1,118 @@
-"""Batched numpy prediction from a bundle: the JAX model's output on the same windows."""
+"""Batched prediction from a bundle: the JAX model's output on the same windows, in numpy or ONNX Runtime.
+
+Backends (``Predictor(bundle, backend=...)``):
+
+- ``"numpy"``: the forward passes of ``sonnet_jax.runtime.models`` (numpy only, always available);
+- ``"onnx"``: the bundle's ONNX graph (``export --onnx``) in ONNX Runtime (``pip install
+  onnxruntime``); the graph holds the scaler, so it takes the same unscaled windows;
+- ``"auto"`` (default): ``"onnx"`` when onnxruntime is importable and the bundle has a graph,
+  else ``"numpy"``.
+
+Both give the JAX model's probabilities to 1e-5 (tests/test_onnx.py). Inputs are validated the
+same way for both: NaN or infinite values in windows or bite features are refused (``ValueError``
+naming the input, the window and the count): batch windows must be cleaned first
+(``clean_frames``), and a bite vector has no "missing" value to fill in.
+"""
 from __future__ import annotations
 
+import importlib.util
 import os
 
 import numpy as np
 
-from .bundle import Bundle, load_bundle
+from .bundle import ONNX_INPUTS, ONNX_OUTPUT, Bundle, BundleError, load_bundle
 from .models import sonnet_forward, tcn_forward
 from .nn import BN_EPS, sigmoid
+
+BACKENDS = ("auto", "numpy", "onnx")
+
+
+def onnxruntime_available() -> bool:
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+def _nonfinite(name: str, x: np.ndarray, what: str) -> None:
+    bad = ~np.isfinite(x)
+    if bad.any():
+        rows = np.nonzero(bad.reshape(bad.shape[0], -1).any(axis=1))[0]
+        n_nan, n_inf = int(np.isnan(x).sum()), int(np.isinf(x).sum())
+        raise ValueError(f"{name!r} {what} hold {n_nan} NaN and {n_inf} infinite value(s) (window(s) "
+                         f"{rows[:5].tolist()}{' ...' if rows.size > 5 else ''}): "
+                         + ("clean them first (sonnet_jax.runtime.clean_frames fills detector gaps as in training;"
+                            " infinite values are not features)" if what == "windows" else
+                            "bite features must be finite (seconds since the last bite, number of bites)"))
 
 
 class Predictor:
     """``predict_proba(target, left, right, bite)`` for windows at the bundle's fps and layout.
 
-    Diner windows are (B, T, W) (or (T, W) for one window), cleaned (no NaN, see
+    Diner windows are (B, T, W) (or (T, W) for one window), cleaned (finite, see
     ``sonnet_jax.runtime.clean_frames``) and *unscaled*: the bundle's min-max scaler is applied
-    here when the model was trained with one. ``bite`` is (B, 2) (time since last bite in s,
-    number of bites) as the model saw them in training: no robot factor is applied here (the
-    streaming predictor does that).
+    here (numpy) or in the graph (onnx) when the model was trained with one. ``bite`` is (B, 2)
+    (time since last bite in s, number of bites, both >= 0) as the model saw them in training: no
+    robot factor is applied here (the streaming predictor does that).
+
+    ``threads``: ONNX Runtime's intra-op threads (None: its default, all cores); the numpy backend
+    uses BLAS's own setting (``OPENBLAS_NUM_THREADS`` or threadpoolctl).
     """
 
-    def __init__(self, bundle: Bundle | str | os.PathLike, *, expected_spec=None, dtype=np.float32):
+    def __init__(self, bundle: Bundle | str | os.PathLike, *, expected_spec=None, dtype=np.float32,
+                 backend: str = "auto", threads: int | None = None):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle, expected_spec)
         self.dtype = np.dtype(dtype)
         b = self.bundle
-        cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, self.dtype) for k, v in t.items()}
+        if backend == "auto":
+            backend = "onnx" if (b.has_onnx and onnxruntime_available() and self.dtype == np.float32) else "numpy"
+        if backend == "onnx":
+            self._session = self._onnx_session(threads)
+        self.backend = backend
+        cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, self.dtype) for k, v in t.items()}  # noqa: E731
         self._params, self._stats = cast(b.params), cast(b.batch_stats)
         lo = np.asarray(b.scaler_lo, self.dtype)
-        self._lo, self._span = lo, np.maximum(np.asarray(b.scaler_hi, self.dtype) - lo, self.dtype.type(1e-6))
+        self._lo = lo
+        self._span = np.maximum(np.asarray(b.scaler_hi, self.dtype) - lo, self.dtype.type(b.scaler_eps))
         self._eps = float(b.manifest.get("architecture", {}).get("bn_eps", BN_EPS))
         self._pool = b.manifest.get("architecture", {}).get("pool")
         self.triplet = b.model_name.startswith("triplet")
+
+    def _onnx_session(self, threads):
+        b = self.bundle
+        if not b.has_onnx:
+            raise BundleError(f"{b.path}: the bundle has no ONNX graph; re-export it with "
+                              "`sonnet-jax export RUN --out BUNDLE --onnx`, or use backend='numpy'")
+        if self.dtype != np.float32:
+            raise ValueError(f"the ONNX graph is float32; dtype {self.dtype} needs backend='numpy'")
+        if not onnxruntime_available():
+            raise ImportError("backend='onnx' needs onnxruntime (pip install onnxruntime, or the sonnet-jax "
+                              "[onnx] extra); backend='numpy' needs nothing")
+        import onnxruntime as ort
+        so = ort.SessionOptions()
+        if threads is not None:
+            so.intra_op_num_threads = int(threads)
+            so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.log_severity_level = 3
+        sess = ort.InferenceSession(b.onnx_bytes, so, providers=["CPUExecutionProvider"])
+        names = [i.name for i in sess.get_inputs()]
+        outs = [o.name for o in sess.get_outputs()]
+        if names != list(ONNX_INPUTS) or outs != [ONNX_OUTPUT]:
+            raise BundleError(f"{b.path}: the ONNX graph has inputs {names} and outputs {outs}; expected "
+                              f"{list(ONNX_INPUTS)} and [{ONNX_OUTPUT!r}]")
+        for i in sess.get_inputs()[:3]:
+            if list(i.shape[1:]) != [b.frames, b.width]:
+                raise BundleError(f"{b.path}: the ONNX graph's input {i.name!r} is {i.shape}, the manifest says "
+                                  f"(B, {b.frames}, {b.width})")
+        return sess
 
     @property
     def threshold(self) -> float:
         return self.bundle.threshold
 
-    def _window(self, x, name: str, slot: int) -> np.ndarray:
+    def _window(self, x, name: str) -> np.ndarray:
         b = self.bundle
         x = np.asarray(x, self.dtype)
         if x.ndim == 2:
@@ -44,27 +120,47 @@ class Predictor:
         if x.ndim != 3 or x.shape[1:] != (b.frames, b.width):
             raise ValueError(f"{name!r} windows must be (B, {b.frames}, {b.width}) (frames at {b.fps:g} fps x "
                              f"features {b.groups}), got {tuple(np.shape(x))}")
-        if np.isnan(x).any():
-            raise ValueError(f"{name!r} windows contain NaN: clean them first (sonnet_jax.runtime.clean_frames)")
-        if b.scaled:
-            x = (x - self._lo[slot]) / self._span[slot]
+        _nonfinite(name, x, "windows")
         return x
+
+    def _inputs(self, target, left, right, bite) -> dict[str, np.ndarray]:
+        """Validated, unscaled inputs {target, left, right, bite} (target zeros for a Couplet model
+        called without one)."""
+        batch = {"left": self._window(left, "left"), "right": self._window(right, "right")}
+        B = batch["left"].shape[0]
+        if target is not None:
+            batch["target"] = self._window(target, "target")  # Couplet models check its shape only
+        elif self.triplet:
+            raise ValueError("a Triplet model needs the target's windows")
+        else:
+            batch["target"] = np.zeros_like(batch["left"])
+        if bite is None:
+            bite = np.zeros((B, 2))
+        bite = np.asarray(bite, self.dtype)
+        if bite.size % 2 or (bite.ndim == 2 and bite.shape[1] != 2) or bite.ndim > 2:
+            raise ValueError(f"bite must be (B, 2) (time since the last bite in s, number of bites), got {bite.shape}")
+        bite = bite.reshape(-1, 2)
+        if any(v.shape[0] != B for v in batch.values()) or bite.shape[0] != B:
+            raise ValueError(f"batch sizes differ: diners {[v.shape[0] for v in batch.values()]}, bite {bite.shape[0]}")
+        _nonfinite("bite", bite, "features")
+        if (bite < 0).any():
+            raise ValueError(f"bite features must be >= 0 (seconds since the last bite, number of bites), got "
+                             f"{bite[(bite < 0).any(axis=1)][:3].tolist()}")
+        batch["bite"] = bite if self.bundle.use_bite else np.zeros_like(bite)
+        return batch
 
     def logits(self, target, left, right, bite) -> np.ndarray:
         b = self.bundle
-        batch = {"left": self._window(left, "left", 1), "right": self._window(right, "right", 2)}
-        B = batch["left"].shape[0]
-        if self.triplet:
-            batch["target"] = self._window(target, "target", 0)
-        elif target is not None:
-            self._window(target, "target", 0)  # shape check only: Couplet models ignore it
-        bite = np.asarray(bite if bite is not None else np.zeros((B, 2)), self.dtype).reshape(-1, 2)
-        if bite.shape[0] != B or any(v.shape[0] != B for v in batch.values()):
-            raise ValueError(f"batch sizes differ: diners {[v.shape[0] for v in batch.values()]}, bite {bite.shape[0]}")
-        batch["bite"] = bite if b.use_bite else np.zeros_like(bite)
+        batch = self._inputs(target, left, right, bite)
+        if self.backend == "onnx":
+            feeds = {k: np.ascontiguousarray(batch[k], np.float32) for k in ONNX_INPUTS}
+            return np.asarray(self._session.run(None, feeds)[0], np.float64).reshape(-1)
+        if b.scaled:
+            for slot, k in enumerate(("target", "left", "right")):
+                batch[k] = (batch[k] - self._lo[slot]) / self._span[slot]
         cfg = b.model_config
-        common = dict(gamma=b.gamma, frames=b.frames, width=b.width, use_bite=b.use_bite, triplet=self.triplet,
-                      dtype=self.dtype, bite_scale=tuple(cfg.get("bite_scale", (1.0, 1.0))))
+        common = {"gamma": b.gamma, "frames": b.frames, "width": b.width, "use_bite": b.use_bite,
+                  "triplet": self.triplet, "dtype": self.dtype, "bite_scale": tuple(cfg.get("bite_scale", (1.0, 1.0)))}
         if "sonnet" in b.model_name:
             z = sonnet_forward(self._params, self._stats, batch, pool=self._pool, bn_eps=self._eps, **common)
         else:

@@ -19,11 +19,29 @@ window it decides on like this, at tick time ``tau``:
 
 Policies never look at frames after ``tau``. A tick is evaluated as soon as a frame at or after
 it arrives, or when ``advance(now)`` passes it (frames that never come count as missing).
+
+Inputs a robot can get wrong, and what happens:
+
+- a NaN in a pushed frame is a detector gap (cleaned as above); an infinite value is treated the
+  same way (a detector that wrote ``Infinity`` delivered no value; cleaning it to +-3.4e38 made
+  the model feed with p = 1): it is counted in ``nonfinite_values`` and warned about once;
+- non-finite timestamps, clock values or bite times raise ``ValueError``; so does a clock going
+  back (``advance(now)`` earlier than a time already seen, or one diner's frames out of order);
+- a clock jump over more than ``max_catchup_ticks`` ticks (default ``MAX_CATCHUP_TICKS`` = 10,
+  30 s) decides only the newest ``max_catchup_ticks`` ticks and warns (``RuntimeWarning``) how
+  many were skipped: decisions for moments long past are of no use to the robot;
+- every setting is checked at construction (finite; positive where a duration or period).
+
+``feed_duration_s`` (default 0): after a feed the robot is busy this long (picking food and
+approaching, about 14 s in the paper's user study); ticks inside it return ``feed=False``,
+``busy=True``. The fixed interval counts from the end of the busy time (the paper's 44.5 s is the
+wait at the robot's waiting position).
 """
 from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,7 +52,24 @@ from .predictor import Predictor
 
 DINERS = ("target", "left", "right")
 FIXED_INTERVAL_S = 44.5
+MAX_CATCHUP_TICKS = 10
 _EPS = 1e-6
+
+
+def check_setting(name: str, value, *, minimum: float | None = 0.0, strict: bool = True,
+                  maximum: float | None = None) -> float:
+    """``value`` as a float; ValueError unless finite, > minimum (>= when not strict), <= maximum."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if minimum is not None and (v <= minimum if strict else v < minimum):
+        raise ValueError(f"{name} must be {'>' if strict else '>='} {minimum:g}, got {value!r}")
+    if maximum is not None and v > maximum:
+        raise ValueError(f"{name} must be <= {maximum:g}, got {value!r}")
+    return v
 
 
 @dataclass
@@ -47,51 +82,46 @@ class Decision:
     num_bites: int
     model_bite: tuple = ()        # the bite features that entered the model (after the factor)
     missing: float = 0.0          # share of (diner, frame) samples of the window that had no frame
+    busy: bool = False            # inside the feed duration of an earlier feed: no feed possible
+    mouth_opening: float | None = None   # Mouth-Open policy: the measure that triggered the feed
 
 
-class _Ticker:
-    """Tick clock and bite log shared by every policy."""
+class _Clock:
+    """Stream clock (finite, never backwards), bite log and busy time shared by every policy."""
 
     policy = "base"
 
-    def __init__(self, *, sample_every_s: float = 3.0, window_seconds: float = 6.0, start_time: float | None = None,
-                 first_decision_at: float | None = None):
-        if not sample_every_s > 0:
-            raise ValueError(f"sample_every_s must be > 0, got {sample_every_s}")
-        self.sample_every_s = float(sample_every_s)
-        self.window_seconds = float(window_seconds)
-        self.start_time = None if start_time is None else float(start_time)
-        self._first = None if first_decision_at is None else float(first_decision_at)
-        self._next: float | None = None
-        self._k = 0
+    def __init__(self, *, start_time: float | None = None, feed_duration_s: float = 0.0):
+        self.start_time = None if start_time is None else check_setting("start_time", start_time, minimum=None)
+        self.feed_duration_s = check_setting("feed_duration_s", feed_duration_s, strict=False)
+        self._now: float | None = None
+        self._busy_until: float | None = None
         self.bites: list[float] = []
         self.decisions: list[Decision] = []
 
-    # clock ---------------------------------------------------------------------------------
-    def _ensure_clock(self, t: float) -> None:
+    def _clock(self, now, what: str = "advance(now)") -> float:
+        try:
+            now = float(now)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}: stream time must be a number of seconds, got {now!r}") from None
+        if not math.isfinite(now):
+            raise ValueError(f"{what}: stream time must be finite, got {now}")
+        if self._now is not None and now < self._now - _EPS:
+            raise ValueError(f"{what}: the clock went back: {now:.3f} s after {self._now:.3f} s "
+                             "(stream times must not decrease)")
         if self.start_time is None:
-            self.start_time = float(t)
-        if self._next is None:
-            self._first = self._first if self._first is not None else self.start_time + self.window_seconds
-            self._next = self._first
+            self.start_time = now
+        self._now = now if self._now is None else max(self._now, now)
+        return now
 
-    @property
-    def next_decision_at(self) -> float | None:
-        return self._next
+    def busy_at(self, t: float) -> bool:
+        """Inside the feed duration of the last feed."""
+        return self._busy_until is not None and t < self._busy_until - _EPS
 
-    def advance(self, now: float) -> list[Decision]:
-        """Evaluate every tick at or before ``now`` (stream time); returns the new decisions."""
-        self._ensure_clock(now)
-        out = []
-        while self._next <= now + _EPS:
-            d = self._decide(self._next)
-            self.decisions.append(d)
-            out.append(d)
-            self._k += 1
-            self._next = self._first + self._k * self.sample_every_s
-        return out
+    def _fed(self, t: float) -> None:
+        if self.feed_duration_s > 0:
+            self._busy_until = t + self.feed_duration_s
 
-    # bites ---------------------------------------------------------------------------------
     def push_bite(self, t: float) -> None:
         """The robot fed (or the diner took a bite) at stream time ``t``."""
         t = float(t)
@@ -106,72 +136,144 @@ class _Ticker:
         last = self.bites[n - 1] if n > 0 else (self.start_time if self.start_time is not None else tau)
         return float(tau - last), n
 
+
+class _Ticker(_Clock):
+    """A decision every ``sample_every_s`` from ``first_decision_at`` (default start + window)."""
+
+    def __init__(self, *, sample_every_s: float = 3.0, window_seconds: float = 6.0, start_time: float | None = None,
+                 first_decision_at: float | None = None, feed_duration_s: float = 0.0,
+                 max_catchup_ticks: int = MAX_CATCHUP_TICKS):
+        super().__init__(start_time=start_time, feed_duration_s=feed_duration_s)
+        self.sample_every_s = check_setting("sample_every_s", sample_every_s)
+        self.window_seconds = check_setting("window_seconds", window_seconds)
+        self._first = None if first_decision_at is None else check_setting("first_decision_at", first_decision_at,
+                                                                            minimum=None)
+        if isinstance(max_catchup_ticks, bool) or not isinstance(max_catchup_ticks, int) or max_catchup_ticks < 1:
+            raise ValueError(f"max_catchup_ticks must be a positive integer, got {max_catchup_ticks!r}")
+        self.max_catchup_ticks = max_catchup_ticks
+        self._next: float | None = None
+        self._k = 0
+        self.skipped_ticks = 0
+
+    def _ensure_ticks(self) -> None:
+        if self._next is None:
+            self._first = self._first if self._first is not None else self.start_time + self.window_seconds
+            self._next = self._first
+
+    @property
+    def next_decision_at(self) -> float | None:
+        return self._next
+
+    def advance(self, now: float) -> list[Decision]:
+        """Evaluate every tick at or before ``now`` (stream time); returns the new decisions."""
+        now = self._clock(now)
+        return self._run_ticks(now)
+
+    def _run_ticks(self, now: float) -> list[Decision]:
+        self._ensure_ticks()
+        due = math.floor((now + _EPS - self._next) / self.sample_every_s) + 1 if now + _EPS >= self._next else 0
+        if due > self.max_catchup_ticks:
+            skip = due - self.max_catchup_ticks
+            t0 = self._next
+            self._k += skip
+            self._next = self._first + self._k * self.sample_every_s
+            self.skipped_ticks += skip
+            warnings.warn(f"{self.policy}: the clock jumped to {now:.3f} s; {skip} decision(s) from {t0:.3f} s to "
+                          f"{self._next - self.sample_every_s:.3f} s skipped, only the newest {self.max_catchup_ticks} "
+                          "are decided (max_catchup_ticks)", RuntimeWarning, stacklevel=3)
+        out = []
+        while self._next <= now + _EPS:
+            tau = self._next
+            d = self._decide(tau, self.busy_at(tau))
+            if d.feed:
+                self._fed(tau)
+            self.decisions.append(d)
+            out.append(d)
+            self._k += 1
+            self._next = self._first + self._k * self.sample_every_s
+        return out
+
     # frames (baselines ignore their content) -----------------------------------------------
     def push_frames(self, t, target=None, left=None, right=None) -> list[Decision]:
         t = np.atleast_1d(np.asarray(t, np.float64))
         if t.size == 0:
             return []
-        self._ensure_clock(float(t[0]))
-        return self.advance(float(t.max()))
+        if t.ndim != 1 or not np.isfinite(t).all():
+            raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
+        self._clock(float(t.max()), "push_frames")
+        return self._run_ticks(self._now)
 
-    def _decide(self, tau: float) -> Decision:
+    def _decide(self, tau: float, busy: bool) -> Decision:
         raise NotImplementedError
 
 
 class AlwaysFeedPolicy(_Ticker):
-    """Feeds at every tick (the paper's Always Feed baseline)."""
+    """Feeds at every tick (the paper's Always Feed baseline), except while busy feeding."""
 
     policy = "always-feed"
 
-    def _decide(self, tau: float) -> Decision:
+    def _decide(self, tau: float, busy: bool) -> Decision:
         s, n = self.bite_state(tau)
-        return Decision(tau, True, 1.0, self.policy, s, n)
+        return Decision(tau, not busy, 0.0 if busy else 1.0, self.policy, s, n, busy=busy)
 
 
 class FixedIntervalPolicy(_Ticker):
     """Feeds at the first tick at least ``interval_s`` (44.5 s, the paper's user-study baseline)
-    after its previous feed or pushed bite (or the stream's start)."""
+    after the end of its previous feed (feed time + ``feed_duration_s``), its last pushed bite,
+    or the stream's start."""
 
     policy = "fixed-interval"
 
     def __init__(self, interval_s: float = FIXED_INTERVAL_S, **kw):
         super().__init__(**kw)
-        if not interval_s > 0:
-            raise ValueError(f"interval_s must be > 0, got {interval_s}")
-        self.interval_s = float(interval_s)
+        self.interval_s = check_setting("interval_s", interval_s)
         self._last_feed: float | None = None
 
-    def _decide(self, tau: float) -> Decision:
+    def _decide(self, tau: float, busy: bool) -> Decision:
         s, n = self.bite_state(tau)
-        ref = max(v for v in (self._last_feed, self.bites[n - 1] if n else None, self.start_time) if v is not None)
-        feed = tau - ref >= self.interval_s - _EPS
+        refs = [self.start_time, self.bites[n - 1] if n else None,
+                None if self._last_feed is None else self._last_feed + self.feed_duration_s]
+        ref = max(v for v in refs if v is not None)
+        feed = not busy and tau - ref >= self.interval_s - _EPS
         if feed:
             self._last_feed = tau
-        return Decision(tau, bool(feed), 1.0 if feed else 0.0, self.policy, s, n)
+        return Decision(tau, bool(feed), 1.0 if feed else 0.0, self.policy, s, n, busy=busy)
 
 
 class StreamingPredictor(_Ticker):
-    """The learned policy: a bundle's model sampled every 3 s on the last 6 s (module doc)."""
+    """The learned policy: a bundle's model sampled every 3 s on the last 6 s (module doc).
+
+    ``backend`` / ``threads``: as :class:`Predictor` ("auto": ONNX Runtime when the bundle has a
+    graph and onnxruntime is installed, else numpy)."""
 
     policy = "learned"
 
     def __init__(self, bundle: Bundle | Predictor | str | os.PathLike, *, expected_spec=None,
                  sample_every_s: float | None = None, tslb_factor: float | None = None,
                  start_time: float | None = None, first_decision_at: float | None = None,
-                 max_frame_age_s: float = 0.5, context_s: float | None = None):
-        self.predictor = bundle if isinstance(bundle, Predictor) else Predictor(bundle, expected_spec=expected_spec)
+                 max_frame_age_s: float = 0.5, context_s: float | None = None, feed_duration_s: float = 0.0,
+                 max_catchup_ticks: int = MAX_CATCHUP_TICKS, backend: str = "auto", threads: int | None = None):
+        max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s)
+        if context_s is not None:
+            context_s = check_setting("context_s", context_s, strict=False, maximum=3600.0)
+        if tslb_factor is not None:
+            tslb_factor = check_setting("tslb_factor", tslb_factor)
+        self.predictor = bundle if isinstance(bundle, Predictor) else Predictor(
+            bundle, expected_spec=expected_spec, backend=backend, threads=threads)
         b = self.bundle = self.predictor.bundle
         super().__init__(sample_every_s=b.sample_every_s if sample_every_s is None else sample_every_s,
-                         window_seconds=b.window_seconds, start_time=start_time, first_decision_at=first_decision_at)
-        self.tslb_factor = b.tslb_factor if tslb_factor is None else float(tslb_factor)
+                         window_seconds=b.window_seconds, start_time=start_time, first_decision_at=first_decision_at,
+                         feed_duration_s=feed_duration_s, max_catchup_ticks=max_catchup_ticks)
+        self.tslb_factor = b.tslb_factor if tslb_factor is None else tslb_factor
         self.fps, self.frames, self.width = b.fps, b.frames, b.width
-        self.max_frame_age_s = float(max_frame_age_s)
-        self.context = int(round((b.window_seconds if context_s is None else context_s) * b.fps))
+        self.max_frame_age_s = max_frame_age_s
+        self.context = round((b.window_seconds if context_s is None else context_s) * b.fps)
         self._full_cols = np.asarray(b.full_frame_columns()) if b.full_frame_groups else None
         self._full_width = sum(w for _, w in b.full_frame_groups)
         self._t = {d: [] for d in DINERS}      # per diner: chunks of timestamps (n,)
         self._x = {d: [] for d in DINERS}      # ... and frames (n, W)
         self._last_t = {d: -math.inf for d in DINERS}
+        self.nonfinite_values = 0
         self.last_window = None
 
     # frames --------------------------------------------------------------------------------
@@ -184,11 +286,21 @@ class StreamingPredictor(_Ticker):
                              f"{tuple(np.shape(rows))} for {n} timestamp(s)")
         if a.shape[1] != self.width:
             if a.shape[1] == self._full_width and self._full_cols is not None and self._full_width != self.width:
-                return a[:, self._full_cols]
-            raise ValueError(f"{name!r} frames are {a.shape[1]} features wide; the bundle ({self.bundle.path}) expects "
-                             f"{self.width} per diner: {self.bundle.groups}"
-                             + (f" (or a full {self._full_width}-wide extractor frame)"
-                                if self._full_width != self.width else ""))
+                a = a[:, self._full_cols]
+            else:
+                raise ValueError(f"{name!r} frames are {a.shape[1]} features wide; the bundle ({self.bundle.path}) "
+                                 f"expects {self.width} per diner: {self.bundle.groups}"
+                                 + (f" (or a full {self._full_width}-wide extractor frame)"
+                                    if self._full_width != self.width else ""))
+        inf = np.isinf(a)
+        if inf.any():
+            if self.nonfinite_values == 0:
+                cols = sorted(set(np.nonzero(inf)[1].tolist()))
+                warnings.warn(f"{name!r} frame(s) hold infinite values (columns {cols[:6]}): treated as missing "
+                              "detections and cleaned like NaN; counted in nonfinite_values", RuntimeWarning,
+                              stacklevel=3)
+            self.nonfinite_values += int(inf.sum())
+            a = np.where(inf, np.float32(np.nan), a)
         return a
 
     def push_frames(self, t, target=None, left=None, right=None) -> list[Decision]:
@@ -200,18 +312,23 @@ class StreamingPredictor(_Ticker):
             raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
         if (np.diff(t) < 0).any():
             raise ValueError("frame timestamps must not decrease within one push")
-        self._ensure_clock(float(t[0]))
-        for name, rows in zip(DINERS, (target, left, right)):
-            if rows is None:
+        rows = {}
+        for name, r in zip(DINERS, (target, left, right)):
+            if r is None:
                 continue
-            a = self._rows(name, rows, t.size)
+            rows[name] = self._rows(name, r, t.size)
             if t[0] < self._last_t[name] - _EPS:
                 raise ValueError(f"{name!r} frame at t={t[0]:.3f} s arrived after one at t={self._last_t[name]:.3f} s: "
                                  "timestamps must not go back")
+        if self.start_time is None:
+            self.start_time = float(t[0])
+        if self._now is None or t[-1] > self._now:
+            self._clock(float(t[-1]), "push_frames")
+        for name, a in rows.items():
             self._t[name].append(t.copy())
             self._x[name].append(a)
             self._last_t[name] = float(t[-1])
-        return self.advance(float(t[-1]))
+        return self._run_ticks(self._now)
 
     def _compact(self, name: str, keep_from: float) -> tuple[np.ndarray, np.ndarray]:
         if not self._t[name]:
@@ -240,12 +357,12 @@ class StreamingPredictor(_Ticker):
         clean = clean_frames(raw, self.bundle.groups)[:, self.context:]
         return dict(zip(DINERS, clean)), ~got[:, self.context:]
 
-    def _decide(self, tau: float) -> Decision:
+    def _decide(self, tau: float, busy: bool) -> Decision:
         win, missing = self.window_at(tau)
         s, n = self.bite_state(tau)
         bite = np.array([[s * self.tslb_factor, n]], np.float32)
         p = float(self.predictor.predict_proba(win["target"], win["left"], win["right"], bite)[0])
         self.last_window = win
         used = slice(0, 3) if self.predictor.triplet else slice(1, 3)
-        return Decision(tau, p >= self.predictor.threshold, p, self.policy, s, n,
-                        (float(bite[0, 0]), float(bite[0, 1])), float(missing[used].mean()))
+        return Decision(tau, p >= self.predictor.threshold and not busy, p, self.policy, s, n,
+                        (float(bite[0, 0]), float(bite[0, 1])), float(missing[used].mean()), busy=busy)
