@@ -4,23 +4,34 @@
                                 per-diner feature layout (diner order, groups, widths), fps and
                                 window length, gamma, scaler description, decision threshold,
                                 robot settings (time-since-last-bite factor 1/5, sampling every 3 s),
-                                the training config and provenance, the sha256 of every other file
-                                and ``manifest_sha256`` over the manifest itself
+                                the training config and provenance, the sha256 and size of every
+                                other file and ``manifest_sha256`` over the manifest itself
     BUNDLE/weights.safetensors  params, BN statistics and the scaler (``sonnet_jax.runtime.bundle``)
+    BUNDLE/model.onnx           with ``onnx=True`` (``--onnx``): the model as an ONNX graph
+                                (``sonnet_jax.deploy.onnx``), listed and checksummed in the manifest
 
-The bundle is read by ``sonnet_jax.runtime`` (numpy only). See docs/deploy.md.
+The output folder follows sonnet_jax/io/outdir.py (kind "bundle"): a new or empty folder is
+written; an existing bundle is replaced only with ``overwrite`` (``--overwrite``); anything else
+(a window cache, a run, a folder of other files, a file) is refused and left as it is, as is any
+folder that holds or lies in the run. The bundle is written in a temporary sibling under the
+folder's lock, verified with the runtime loader, then swapped in with renames.
+
+The bundle is read by ``sonnet_jax.runtime`` (numpy, or ONNX Runtime for the graph). See docs/deploy.md.
 """
 from __future__ import annotations
 
 import json
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sonnet_jax.runtime.bundle import (FORMAT, FORMAT_VERSION, MANIFEST, WEIGHTS, BundleError, file_sha256, flatten,
-                                       load_bundle, manifest_digest, write_safetensors)
+from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
+from sonnet_jax.runtime.bundle import (FORMAT, FORMAT_VERSION, MANIFEST, ONNX, ONNX_INPUTS, ONNX_OUTPUT, WEIGHTS,
+                                       BundleError, file_sha256, flatten, load_bundle, manifest_digest,
+                                       write_safetensors)
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec
 
 DECISION_THRESHOLD = 0.5
@@ -56,17 +67,29 @@ def _pick_checkpoint(run: Path, fold: str | None) -> Path:
     return ck / f"fold-{fold}"
 
 
-def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: str | None = None, *,
-                  overwrite: bool = True) -> Path:
-    """Write the bundle of ``run_dir``'s checkpoint (fold "all" of a train-deploy run by default,
-    or LOSO fold ``fold``) to ``out_dir``; verifies it with the runtime loader before returning."""
-    from sonnet_jax.models import sonnet as sonnet_mod
-    from sonnet_jax.models.registry import ModelConfig, get_model
+@dataclass
+class ModelParts:
+    """What a bundle is made of: the model, its variables and scaler, and where they came from."""
+
+    name: str
+    mcfg: object               # sonnet_jax.models.registry.ModelConfig
+    spec: FeatureSpec
+    variables: dict            # {"params": ..., "batch_stats": ...} (numpy)
+    lo: np.ndarray             # (3, W) scaler (identity 0/1 when not scaled)
+    hi: np.ndarray
+    scaled: bool
+    training: dict             # provenance for the manifest's "training" field
+
+
+def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
+    """The checkpoint of ``run_dir`` (fold "all" of a train-deploy run by default, or LOSO fold
+    ``fold``), checked against the model's variable shapes."""
+    from sonnet_jax.models.registry import ModelConfig
     from sonnet_jax.train.config import TrainConfig
     from sonnet_jax.train.engine import uses_scaling
     from sonnet_jax.train.rundir import load_fold_checkpoint
 
-    run, out = Path(run_dir), Path(out_dir)
+    run = Path(run_dir)
     cpath = run / "config.json"
     if not cpath.is_file():
         raise BundleError(f"{run}: not a run directory (no config.json)")
@@ -88,22 +111,42 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
         raise BundleError(f"{ckpt}: scaler has shapes {lo.shape}/{hi.shape}, expected (3, {spec.width})")
     if not scaled:  # identity (what the trainer stores when it does not scale): make it exact
         lo, hi = np.zeros_like(lo), np.ones_like(hi)
+    deploy = json.loads((run / "deploy.json").read_text()) if (run / "deploy.json").exists() else None
+    fold_meta_p = ckpt.with_name(ckpt.name + ".json")
+    fold_meta = json.loads(fold_meta_p.read_text()) if fold_meta_p.exists() else {}
+    fold_meta.pop("curves", None)
+    training = {"run_dir": str(run), "checkpoint": ckpt.name, "fold": ckpt.name[5:],
+                "mode": config.get("mode", "loso"), "preset": config.get("preset"),
+                "train_config": config.get("train_config"), "feature_spec": config.get("feature_spec"),
+                "drop": config.get("drop", []), "cache_key": config.get("cache_key"),
+                "versions": config.get("versions"), "deploy": deploy, "fold_meta": fold_meta}
+    parts = ModelParts(name, mcfg, spec, {"params": variables["params"],
+                                          "batch_stats": variables.get("batch_stats", {})}, lo, hi, scaled, training)
+    check_variables(parts, where=ckpt)
+    return parts
 
-    # the JAX model accepts these variables (shapes) before anything is written
+
+def check_variables(parts: ModelParts, where) -> None:
+    """The JAX model accepts these variables (names and shapes), before anything is written."""
     import jax
-    want = jax.eval_shape(lambda: get_model(name).init(jax.random.PRNGKey(0), mcfg, spec))
-    flat_have = flatten({"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}, "v")
-    flat_want = flatten({"params": jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), want["params"]),
-                         "batch_stats": jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype),
-                                                               want.get("batch_stats", {}))}, "v")
+
+    from sonnet_jax.models.registry import get_model
+    want = jax.eval_shape(lambda: get_model(parts.name).init(jax.random.PRNGKey(0), parts.mcfg, parts.spec))
+    zeros = lambda t: jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), t)  # noqa: E731
+    flat_have = flatten(parts.variables, "v")
+    flat_want = flatten({"params": zeros(want["params"]), "batch_stats": zeros(want.get("batch_stats", {}))}, "v")
     bad = sorted(k for k in set(flat_have) | set(flat_want)
                  if k not in flat_have or k not in flat_want or flat_have[k].shape != flat_want[k].shape)
     if bad:
-        raise BundleError(f"{ckpt}: variables do not match {name} with {mcfg} on {spec}: {bad[:5]}")
+        raise BundleError(f"{where}: variables do not match {parts.name} with {parts.mcfg} on {parts.spec}: {bad[:5]}")
 
-    tensors = {k[2:]: np.asarray(v, np.float32) for k, v in flat_have.items()}
-    tensors["scaler/lo"], tensors["scaler/hi"] = lo, hi
 
+def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
+    """The manifest without ``files`` and ``manifest_sha256`` (see the module doc)."""
+    from sonnet_jax.models import sonnet as sonnet_mod
+    from sonnet_jax.models.registry import get_model
+
+    name, mcfg, spec = parts.name, parts.mcfg, parts.spec
     widths = dict(FEATURE_GROUPS)
     groups, start = [], 0
     for g in spec.groups:
@@ -117,11 +160,7 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
         from sonnet_jax.models.tcn import receptive_field
         arch.update({"tcn_filters": mcfg.tcn_filters, "tcn_kernel": mcfg.tcn_kernel,
                      "tcn_dilations": list(mcfg.tcn_dilations), "receptive_field": receptive_field(mcfg)})
-    deploy = json.loads((run / "deploy.json").read_text()) if (run / "deploy.json").exists() else None
-    fold_meta_p = ckpt.with_name(ckpt.name + ".json")
-    fold_meta = json.loads(fold_meta_p.read_text()) if fold_meta_p.exists() else {}
-    fold_meta.pop("curves", None)
-    manifest = {
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "sonnet_jax_version": _version(),
@@ -142,9 +181,9 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
             "bite_features": list(BITE_FEATURES),
             "bite_units": ["seconds", "count"],
             "cleaning": "RT-GENE (gaze, headpose) gaps interpolated linearly over time, edges held; other missing "
-                        "values (OpenPose, speaking) 0",
+                        "values (OpenPose, speaking) 0; infinite values count as missing",
         },
-        "scaler": {"applied": bool(scaled), "kind": "minmax" if scaled else "identity",
+        "scaler": {"applied": bool(parts.scaled), "kind": "minmax" if parts.scaled else "identity",
                    "tensors": {"lo": "scaler/lo", "hi": "scaler/hi"}, "shape": [3, spec.width],
                    "slots": ["target", "left", "right"], "eps": SCALER_EPS,
                    "formula": "(x - lo[slot]) / max(hi[slot] - lo[slot], eps) per column; bite features never scaled"},
@@ -152,31 +191,68 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: 
         "robot": {"time_since_last_bite_factor": TSLB_FACTOR, "sample_every_s": SAMPLE_EVERY_S,
                   "note": "the robot feeds 5x slower than a person eats: at run time the time since the last "
                           "bite is multiplied by this factor before it enters the model"},
-        "training": {"run_dir": str(run), "checkpoint": ckpt.name, "fold": ckpt.name[5:],
-                     "mode": config.get("mode", "loso"), "preset": config.get("preset"),
-                     "train_config": config.get("train_config"), "feature_spec": config.get("feature_spec"),
-                     "drop": config.get("drop", []), "cache_key": config.get("cache_key"),
-                     "versions": config.get("versions"), "deploy": deploy, "fold_meta": fold_meta},
+        "training": parts.training,
         "tensors": {k: list(v.shape) for k, v in sorted(tensors.items())},
     }
 
-    tmp = out.parent / f".tmp-{out.name}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
-        write_safetensors(tmp / WEIGHTS, tensors, {"format": FORMAT, "model": name})
-        manifest["files"] = {WEIGHTS: {"sha256": file_sha256(tmp / WEIGHTS), "bytes": (tmp / WEIGHTS).stat().st_size}}
-        manifest["manifest_sha256"] = manifest_digest(manifest)
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
-        load_bundle(tmp, expected_spec=spec)  # what we wrote, the runtime accepts
-        if out.exists():
-            if not overwrite:
-                raise BundleError(f"{out}: exists (pass overwrite=True to replace it)")
-            if not (out / MANIFEST).exists() and any(out.iterdir()):
-                raise BundleError(f"{out}: exists and is not a bundle; refusing to replace it")
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = False) -> dict:
+    """Write the bundle files of ``parts`` into the existing empty ``folder``; returns the manifest.
+    With ``onnx`` also the ONNX graph, checked against the numpy runtime first."""
+    folder = Path(folder)
+    flat = flatten(parts.variables, "v")
+    tensors = {k[2:]: np.asarray(v, np.float32) for k, v in flat.items()}
+    tensors["scaler/lo"], tensors["scaler/hi"] = np.asarray(parts.lo, np.float32), np.asarray(parts.hi, np.float32)
+    manifest = build_manifest(parts, tensors)
+    write_safetensors(folder / WEIGHTS, tensors, {"format": FORMAT, "model": parts.name})
+    files = {WEIGHTS: folder / WEIGHTS}
+    if onnx:
+        from sonnet_jax.deploy import onnx as onnx_mod
+        from sonnet_jax.runtime import Predictor
+        graph = onnx_mod.onnx_graph(parts.name, parts.mcfg, parts.spec, parts.variables, parts.lo, parts.hi,
+                                    parts.scaled, SCALER_EPS)
+        _seal(folder, manifest, files)   # a numpy-only bundle first: the graph is checked against it
+        err = onnx_mod.check_graph(graph, Predictor(load_bundle(folder), backend="numpy"))
+        (folder / ONNX).write_bytes(graph)
+        files[ONNX] = folder / ONNX
+        manifest["onnx"] = {"file": ONNX, "opset": onnx_mod.OPSET, "inputs": list(ONNX_INPUTS),
+                            "output": ONNX_OUTPUT, "includes_scaler": True, "conv_impl": "lax",
+                            "shapes": {"target": ["B", parts.spec.frames, parts.spec.width],
+                                       "left": ["B", parts.spec.frames, parts.spec.width],
+                                       "right": ["B", parts.spec.frames, parts.spec.width],
+                                       "bite": ["B", 2], "logit": ["B"]},
+                            "exporter": onnx_mod.versions(), "logit_rel_diff_vs_numpy": err}
+    _seal(folder, manifest, files)
+    return manifest
+
+
+def _seal(folder: Path, manifest: dict, files: dict[str, Path]) -> None:
+    manifest["files"] = {n: {"sha256": file_sha256(p), "bytes": p.stat().st_size} for n, p in files.items()}
+    manifest.pop("manifest_sha256", None)
+    manifest["manifest_sha256"] = manifest_digest(manifest)
+    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+
+
+def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: str | None = None, *,
+                  onnx: bool = False, overwrite: bool = False) -> Path:
+    """Write the bundle of ``run_dir``'s checkpoint (fold "all" of a train-deploy run by default,
+    or LOSO fold ``fold``) to ``out_dir`` (the module doc's output policy); verifies it with the
+    runtime loader before it replaces anything."""
+    run, out = Path(run_dir), Path(out_dir)
+    state = check_output(out, "bundle", protect=(run,), what="the bundle")
+    if state == "same" and not overwrite:
+        raise OutputError(f"{out}: already holds a bundle; pass --overwrite to replace it, or choose another --out")
+    parts = read_run(run, fold)
+    with LockedOutput(out, "bundle"):
+        state = check_output(out, "bundle", protect=(run,), what="the bundle")  # under the lock, again
+        if state == "same" and not overwrite:
+            raise OutputError(f"{out}: already holds a bundle; pass --overwrite to replace it")
+        tmp = temp_sibling(out)
+        try:
+            write_bundle(tmp, parts, onnx=onnx)
+            load_bundle(tmp, expected_spec=parts.spec)  # what we wrote, the runtime accepts
+            replace_dir(tmp, out, "bundle")
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     return out

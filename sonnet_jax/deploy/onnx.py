@@ -1,0 +1,116 @@
+"""The ONNX graph of a bundle's model (``sonnet-jax export --onnx``), made with jax2onnx.
+
+The graph is traced from the JAX model itself (``sonnet_jax.models``) with the plain XLA
+convolution path (``conv_impl="lax"``, float32), so it holds only standard ONNX operators (Conv,
+Gemm, Relu, ReduceMax, ...: no custom calls, which ``export_onnx`` checks). Interface, the same
+as the numpy runtime's ``Predictor``::
+
+    inputs   target, left, right   float32 (B, T, W)   cleaned, unscaled diner windows
+             bite                  float32 (B, 2)      (time since the last bite [s], number of bites)
+                                                       as the model sees them (robot factor applied)
+    output   logit                 float32 (B,)        P(feed now) = sigmoid(logit)
+
+B is dynamic. The min-max scaler (for TCNs trained with it) is part of the graph, so a robot
+stack feeds it the same windows as the numpy runtime. A Couplet model's graph has the ``target``
+input too (unused), so that every graph has one interface.
+
+Needs the ``onnx`` extra (jax2onnx, onnx, onnxruntime). The exporter checks the graph with
+onnx.checker and runs it in ONNX Runtime against the numpy runtime before the bundle is written.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata as md
+import logging
+
+import numpy as np
+
+from sonnet_jax.runtime.bundle import ONNX_INPUTS, ONNX_OUTPUT, BundleError
+
+OPSET = 17
+STANDARD_DOMAINS = ("", "ai.onnx")
+
+
+def _require() -> None:
+    missing = []
+    for mod in ("jax2onnx", "onnx", "onnxruntime"):
+        try:
+            __import__(mod)
+        except ImportError:
+            missing.append(mod)
+    if missing:
+        raise BundleError(f"export --onnx needs {', '.join(missing)}: pip install 'sonnet-jax[onnx]' "
+                          "(or export without --onnx: the numpy runtime needs nothing)")
+
+
+def versions() -> dict:
+    out = {}
+    for pkg in ("jax2onnx", "onnx", "onnxruntime"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def onnx_graph(name: str, mcfg, spec, variables: dict, lo: np.ndarray, hi: np.ndarray, scaled: bool,
+               eps: float) -> bytes:
+    """The serialised ONNX model (module doc) of model ``name`` with ``variables`` and the scaler."""
+    _require()
+    import jax
+    import jax.numpy as jnp
+    import onnx
+    from jax2onnx import to_onnx
+
+    from sonnet_jax.models.registry import get_model
+
+    cfg = dataclasses.replace(mcfg, conv_impl="lax", conv_precision="float32")
+    model = get_model(name)
+    v = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), variables)
+    lo32 = jnp.asarray(lo, jnp.float32)
+    span = jnp.asarray(np.maximum(np.asarray(hi, np.float32) - np.asarray(lo, np.float32), np.float32(eps)))
+
+    def fn(target, left, right, bite):
+        xs = [target, left, right]
+        if scaled:
+            xs = [(x - lo32[i]) / span[i] for i, x in enumerate(xs)]
+        batch = {"target": xs[0], "left": xs[1], "right": xs[2], "bite": bite}
+        return model.apply(v, batch, cfg=cfg, spec=spec, train=False)[0]
+
+    T, W = spec.frames, spec.width
+    quiet = [logging.getLogger(n) for n in ("onnx_ir", "onnx_ir.serde", "jax2onnx")]
+    levels = [lg.level for lg in quiet]
+    for lg in quiet:
+        lg.setLevel(logging.ERROR)
+    try:
+        proto = to_onnx(fn, [("B", T, W)] * 3 + [("B", 2)], model_name=f"sonnet_jax_{name.replace('-', '_')}",
+                        opset=OPSET, input_names=list(ONNX_INPUTS), output_names=[ONNX_OUTPUT])
+    finally:
+        for lg, lev in zip(quiet, levels):
+            lg.setLevel(lev)
+    custom = sorted({f"{n.domain}:{n.op_type}" for n in proto.graph.node if n.domain not in STANDARD_DOMAINS})
+    if custom or len(proto.functions):
+        raise BundleError(f"the ONNX graph of {name} holds non-standard operators {custom} or "
+                          f"{len(proto.functions)} local functions; refusing to write it")
+    onnx.checker.check_model(proto, full_check=True)
+    return proto.SerializeToString()
+
+
+def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0, tol: float = 1e-4) -> float:
+    """Max |z_onnx - z_numpy| / (1 + |z_numpy|) of the logits on ``n`` random windows (pixel-scale
+    features, bite features in their real ranges); BundleError above ``tol``. A check of the
+    export, not the parity test (tests/test_onnx.py compares on real windows to 1e-5)."""
+    from sonnet_jax.runtime import Predictor
+
+    b = predictor_numpy.bundle
+    rng = np.random.default_rng(seed)
+    x = [np.abs(rng.normal(100.0, 50.0, (n, b.frames, b.width))).astype(np.float32) for _ in range(3)]
+    bite = np.stack([rng.uniform(0, 120, n), rng.integers(0, 60, n)], 1).astype(np.float32)
+    b2 = dataclasses.replace(b, onnx_bytes=data)
+    zo = Predictor(b2, backend="onnx", threads=1).logits(*x, bite)
+    zn = predictor_numpy.logits(*x, bite)
+    err = float((np.abs(zo - zn) / (1.0 + np.abs(zn))).max())
+    if not err <= tol:
+        raise BundleError(f"the ONNX graph of {b.model_name} differs from the numpy runtime: relative logit "
+                          f"error {err:.2e} (tolerance {tol:g}); refusing to write it")
+    return err
