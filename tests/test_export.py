@@ -303,7 +303,7 @@ def test_replay_tiny_session(bundle_couplet, tiny_data, tmp_path):
     out, _ = bundle_couplet
     sess, _ = tiny_data
     png = tmp_path / "timeline.png"
-    s = replay(out, sess, "02", tolerance_s=2.0, plot=png)
+    s = replay(out, sess, "02", tolerance_s=2.0, plot=png, feed_duration_s=0.0)  # instantaneous feeds
     assert set(s["per_diner"]) == {"02_1", "02_2", "02_3"} and s["policies"] == list(POLICIES)
     for p in POLICIES:
         m = s["overall"][p]
@@ -330,7 +330,7 @@ def test_replay_tiny_session(bundle_couplet, tiny_data, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert "fixed-interval" in format_summary(s)
     # real-bite features: human speed (factor 1) and the diner's own food_lifted count
-    r = replay(out, sess, "02", target=1, tolerance_s=2.0, bite_source="real")
+    r = replay(out, sess, "02", target=1, tolerance_s=2.0, bite_source="real", feed_duration_s=0.0)
     assert list(r["per_diner"]) == ["02_1"] and r["tslb_factor"] == 1.0
     bites = np.asarray(r["timelines"]["02_1"]["bites"])
     for t, (_, n) in zip(r["timelines"]["02_1"]["ticks"], r["timelines"]["02_1"]["model_bite"]):

@@ -1,11 +1,20 @@
 """`sonnet-jax replay`: run the robot's policies over a recorded (or synthetic) session.
 
 For each target diner of a session the frames of the three diners are pushed, in time order and
-at the session's frame rate, into three policies that share one 3 s tick grid:
+at the session's frame rate, into the four policies (the paper's user-study conditions plus
+always feed), which share one 3 s tick grid where they have ticks:
 
 - ``learned``: the bundle's :class:`~sonnet_jax.runtime.StreamingPredictor`,
-- ``fixed-interval``: a feed every 44.5 s (the paper's user-study baseline),
-- ``always-feed``: a feed at every tick.
+- ``fixed-interval``: a feed 44.5 s after the robot is back at its waiting position (the paper's
+  user-study baseline),
+- ``mouth-open``: :class:`~sonnet_jax.runtime.MouthOpenPolicy` on the target's face keypoints,
+  a feed when the mouth opens (hysteresis thresholds, a prompt-to-feed delay),
+- ``always-feed``: a feed at every tick the robot is free.
+
+A feed takes ``feed_duration_s`` (default ``FEED_DURATION_S`` = 14 s: the paper's user study
+says the robot takes roughly 5 s to move to its waiting position after picking the food (Sec. 5,
+Fixed-Interval Timing) and about 9 s to approach the user (appendix, Bite Timing Strategy
+Details)); no policy can start a new feed during it, and the fixed interval counts from its end.
 
 Bite features of the learned policy (``bite_source``):
 
@@ -18,16 +27,20 @@ Bite features of the learned policy (``bite_source``):
 
 Scoring against the diner's real food_lifted times (``tolerance_s``, default 3 s: one tick):
 
-- ``served_within_tol``: share of real bites with a feed within +-tolerance;
-- ``mean_delay_s`` / ``median_delay_s``: per real bite, first feed at or after (bite - tolerance)
-  minus the bite time (how long the diner waited; negative = fed up to `tolerance` early);
-  bites with no later feed count in ``unserved``;
+- ``served_within_tol`` / ``bites_served``: real bites with a feed within +-tolerance (on time);
+- ``mean_delay_s`` / ``median_delay_s`` (waiting time): per real bite, first feed at or after
+  (bite - tolerance) minus the bite time (how long the diner waited; negative = fed up to
+  `tolerance` early); bites with no later feed count in ``unserved``;
 - each feed is classed by its nearest real bite: ``on_time`` (within tolerance), ``too_early``
   (the nearest bite is more than `tolerance` later: fed before the diner was ready; feeds with no
   bite at all count here too) or ``late``.
 
 Only real bites from (first tick - tolerance) to (last tick + tolerance) are scored: the policies
 cannot act before their first full window.
+
+Replay is open loop with respect to the humans: a recorded diner does not react to the robot.
+For Mouth-Open this is optimistic: in a recording the target opens their mouth just before
+their own bites (HHCD: 0.3 s before food_to_mouth), whereas a robot user opens it when prompted.
 """
 from __future__ import annotations
 
@@ -38,12 +51,15 @@ from pathlib import Path
 import numpy as np
 
 from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
-from sonnet_jax.runtime import (FIXED_INTERVAL_S, AlwaysFeedPolicy, Bundle, FixedIntervalPolicy, StreamingPredictor,
-                                load_bundle)
-from sonnet_jax.spec import codiners, diner_id, group_slices, parse_diner_id
+from sonnet_jax.runtime import (FIXED_INTERVAL_S, AlwaysFeedPolicy, Bundle, FixedIntervalPolicy, MouthOpenPolicy,
+                                StreamingPredictor, load_bundle, mouth_opening)
+from sonnet_jax.runtime.mouth import CLOSE_THRESHOLD, OPEN_THRESHOLD, PROMPT_TO_FEED_S
+from sonnet_jax.runtime.stream import check_setting
+from sonnet_jax.spec import FEATURE_GROUPS, codiners, diner_id, group_slices, parse_diner_id
 
-POLICIES = ("learned", "fixed-interval", "always-feed")
+POLICIES = ("learned", "fixed-interval", "mouth-open", "always-feed")
 BITE_SOURCES = ("policy", "real")
+FEED_DURATION_S = 14.0      # ~5 s to the waiting position after picking food + ~9 s approach (paper, user study)
 
 
 def score_feeds(feeds, bites, tolerance_s: float, t_from: float, t_to: float) -> dict:
@@ -121,8 +137,10 @@ def _positions(target, session: str) -> list[int]:
 
 def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.ndarray, position: int, *,
                  bite_source: str = "policy", tslb_factor: float | None = None,
-                 interval_s: float = FIXED_INTERVAL_S) -> dict:
-    """Run the three policies for the target at ``position`` over a session's (3, n, 173) raw
+                 interval_s: float = FIXED_INTERVAL_S, feed_duration_s: float = FEED_DURATION_S,
+                 mouth_open: float = OPEN_THRESHOLD, mouth_close: float = CLOSE_THRESHOLD,
+                 prompt_to_feed_s: float = PROMPT_TO_FEED_S, backend: str = "auto") -> dict:
+    """Run the four policies for the target at ``position`` over a session's (3, n, 173) raw
     features at ``fps``; returns the timeline {"ticks", "probability", "feeds": {policy: times}, ...}."""
     if bite_source not in BITE_SOURCES:
         raise ValueError(f"bite_source must be one of {BITE_SOURCES}, got {bite_source!r}")
@@ -130,22 +148,31 @@ def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.nda
     left, right = codiners(position)
     cols = np.asarray(bundle.full_frame_columns())
     rows = [features[p - 1][:, cols] for p in (position, left, right)]
+    target_full = features[position - 1]
     n = features.shape[1]
     times = np.arange(n) / float(fps)
-    learned = StreamingPredictor(bundle, tslb_factor=factor, start_time=0.0)
-    kw = dict(sample_every_s=learned.sample_every_s, window_seconds=bundle.window_seconds, start_time=0.0)
+    learned = StreamingPredictor(bundle, tslb_factor=factor, start_time=0.0, feed_duration_s=feed_duration_s,
+                                 backend=backend)
+    kw = {"sample_every_s": learned.sample_every_s, "window_seconds": bundle.window_seconds, "start_time": 0.0,
+          "feed_duration_s": feed_duration_s}
     baselines = {"fixed-interval": FixedIntervalPolicy(interval_s, **kw), "always-feed": AlwaysFeedPolicy(**kw)}
+    mouth = MouthOpenPolicy(open_threshold=mouth_open, close_threshold=mouth_close, prompt_to_feed_s=prompt_to_feed_s,
+                            feed_duration_s=feed_duration_s, start_time=0.0,
+                            first_decision_at=bundle.window_seconds)  # as the tick policies: a full window first
     if bite_source == "real":
         for b in bites:
             learned.push_bite(b)
-    decisions = []
+    decisions, mouth_feeds = [], []
     for k in range(n):
         for d in learned.push_frames(times[k], rows[0][k], rows[1][k], rows[2][k]):
             decisions.append(d)
             if d.feed and bite_source == "policy":
                 learned.push_bite(d.time)
+        for d in mouth.push_frames(times[k], target_full[k]):
+            mouth.push_bite(d.time)
+            mouth_feeds.append(d.time)
     ticks = np.array([d.time for d in decisions])
-    feeds = {"learned": [d.time for d in decisions if d.feed]}
+    feeds = {"learned": [d.time for d in decisions if d.feed], "mouth-open": mouth_feeds}
     for name, pol in baselines.items():
         out = []
         for tau in ticks:
@@ -155,16 +182,23 @@ def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.nda
                     out.append(d.time)
         feeds[name] = out
     return {"ticks": ticks.tolist(), "probability": [d.probability for d in decisions],
+            "busy": [d.busy for d in decisions],
             "missing": [d.missing for d in decisions], "model_bite": [list(d.model_bite) for d in decisions],
-            "feeds": feeds, "bites": [float(b) for b in bites], "tslb_factor": factor}
+            "feeds": {p: feeds[p] for p in POLICIES}, "bites": [float(b) for b in bites], "tslb_factor": factor,
+            "mouth_opening": np.nan_to_num(mouth_opening(target_full, FEATURE_GROUPS), nan=-1.0).tolist(),
+            "mouth_thresholds": [mouth_close, mouth_open]}
 
 
 def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, session: str | list[str],
            target=None, tolerance_s: float = 3.0, *, bite_source: str = "policy", tslb_factor: float | None = None,
            interval_s: float = FIXED_INTERVAL_S, plot: str | os.PathLike | None = None,
-           plot_diner: str | None = None) -> dict:
+           plot_diner: str | None = None, feed_duration_s: float = FEED_DURATION_S,
+           mouth_open: float = OPEN_THRESHOLD, mouth_close: float = CLOSE_THRESHOLD,
+           prompt_to_feed_s: float = PROMPT_TO_FEED_S, backend: str = "auto") -> dict:
     """Replay held-out session(s) per target diner; returns the summary (module doc) and writes
     the timeline plot of one diner (``plot_diner``, default the first) to ``plot`` (PNG)."""
+    feed_duration_s = check_setting("feed_duration_s", feed_duration_s, strict=False)
+    tolerance_s = check_setting("tolerance_s", tolerance_s)
     b = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
     root = Path(sessions_dir)
     read_meta(root)
@@ -174,8 +208,6 @@ def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, 
         raise ValueError("replay needs at least one session id")
     if target is not None and len(sessions) > 1:
         raise ValueError("target selects one diner: give a single session with it")
-    if tolerance_s <= 0:
-        raise ValueError(f"tolerance_s must be > 0, got {tolerance_s}")
     per_diner, timelines, notes = {}, {}, []
     speaking_col = group_slices()["speaking"].start
     for sid in sessions:
@@ -188,7 +220,8 @@ def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, 
             ev = events[(events["diner"] == did) & (events["tier"] == "food_lifted")]
             bites = np.sort(ev["start_ms"].to_numpy(np.float64) / 1000.0)
             tl = replay_diner(b, s.features, s.fps, bites, pos, bite_source=bite_source, tslb_factor=tslb_factor,
-                              interval_s=interval_s)
+                              interval_s=interval_s, feed_duration_s=feed_duration_s, mouth_open=mouth_open,
+                              mouth_close=mouth_close, prompt_to_feed_s=prompt_to_feed_s, backend=backend)
             if not tl["ticks"]:
                 raise DataError(f"{root}: session {sid} is shorter than one window ({b.window_seconds:g} s)")
             t_from, t_to = tl["ticks"][0], tl["ticks"][-1]
@@ -197,12 +230,15 @@ def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, 
             tl["speaking"] = {k: np.nan_to_num(s.features[q - 1, :, speaking_col]).tolist()
                               for k, q in (("target", pos), ("left", l), ("right", r))}
             tl["fps"] = s.fps
+            tl["feed_duration_s"] = feed_duration_s
             timelines[did] = tl
     summary = {
         "bundle": str(b.path), "model": b.model_name, "sessions_dir": str(root), "sessions": sessions,
         "tolerance_s": float(tolerance_s), "bite_source": bite_source,
         "tslb_factor": next(iter(timelines.values()))["tslb_factor"], "interval_s": float(interval_s),
-        "sample_every_s": b.sample_every_s, "policies": list(POLICIES),
+        "sample_every_s": b.sample_every_s, "policies": list(POLICIES), "feed_duration_s": feed_duration_s,
+        "mouth_open": {"open_threshold": mouth_open, "close_threshold": mouth_close,
+                       "prompt_to_feed_s": prompt_to_feed_s},
         "overall": {p: _pool([per_diner[d][p] for d in per_diner]) for p in POLICIES},
         "per_diner": {d: {p: _public(m) for p, m in v.items()} for d, v in per_diner.items()},
         "notes": notes, "plot": None,
@@ -219,14 +255,15 @@ def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, 
 
 
 def plot_timeline(tl: dict, path: str | os.PathLike, *, title: str = "replay", threshold: float = 0.5) -> Path:
-    """PNG: speaking of the three diners, the learned probability, each policy's feeds, real bites."""
+    """PNG: speaking of the three diners, the learned probability, the target's mouth opening, each
+    policy's feeds (with their feed durations), real bites."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(3, 1, figsize=(12, 6.5), sharex=True, gridspec_kw={"height_ratios": [1.2, 2, 1.3]})
+    fig, axes = plt.subplots(4, 1, figsize=(12, 8), sharex=True, gridspec_kw={"height_ratios": [1.2, 2, 1.3, 1.6]})
     t = np.arange(len(tl["speaking"]["target"])) / float(tl["fps"])
     for i, (k, c) in enumerate((("target", "tab:blue"), ("left", "tab:orange"), ("right", "tab:green"))):
         sp = np.asarray(tl["speaking"][k]) > 0.5
@@ -238,16 +275,30 @@ def plot_timeline(tl: dict, path: str | os.PathLike, *, title: str = "replay", t
     axes[1].set_ylim(-0.02, 1.02)
     axes[1].set_ylabel("probability")
     axes[1].legend(loc="upper right", fontsize=8)
-    colors = {"learned": "tab:purple", "fixed-interval": "tab:red", "always-feed": "tab:gray"}
+    mo = np.asarray(tl.get("mouth_opening", []), float)
+    if mo.size:
+        mo = np.where(mo < 0, np.nan, mo)
+        axes[2].plot(np.arange(mo.size) / float(tl["fps"]), mo, lw=0.7, color="tab:brown", label="mouth opening")
+        lo, hi = tl.get("mouth_thresholds", (CLOSE_THRESHOLD, OPEN_THRESHOLD))
+        axes[2].axhline(hi, color="gray", ls="--", lw=1, label=f"open {hi:g}")
+        axes[2].axhline(lo, color="gray", ls=":", lw=1, label=f"closed {lo:g}")
+        axes[2].legend(loc="upper right", fontsize=8)
+    axes[2].set_ylabel("target mouth")
+    colors = {"learned": "tab:purple", "fixed-interval": "tab:red", "mouth-open": "tab:brown",
+              "always-feed": "tab:gray"}
+    dur = float(tl.get("feed_duration_s", 0.0))
     for i, p in enumerate(POLICIES):
-        axes[2].eventplot([tl["feeds"][p]], lineoffsets=i, linelengths=0.7, colors=colors[p])
-    axes[2].set_yticks(range(len(POLICIES)), POLICIES)
-    axes[2].set_ylabel("feeds")
-    axes[2].set_xlabel("time (s)")
+        f = tl["feeds"].get(p, [])
+        if dur > 0 and f:
+            axes[3].broken_barh([(x, dur) for x in f], (i - 0.3, 0.6), color=colors[p], alpha=0.25, lw=0)
+        axes[3].eventplot([f], lineoffsets=i, linelengths=0.7, colors=colors[p])
+    axes[3].set_yticks(range(len(POLICIES)), POLICIES)
+    axes[3].set_ylabel("feeds")
+    axes[3].set_xlabel("time (s)")
     for ax in axes:
         for bt in tl["bites"]:
             ax.axvline(bt, color="black", lw=0.8, alpha=0.5)
-    axes[0].set_title(f"{title}  (black lines: real food_lifted)")
+    axes[0].set_title(f"{title}  (black lines: real food_lifted; shaded: feed duration {dur:g} s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -256,16 +307,23 @@ def plot_timeline(tl: dict, path: str | os.PathLike, *, title: str = "replay", t
 
 def format_summary(summary: dict) -> str:
     """Markdown table of the pooled metrics, one row per policy."""
+    mo = summary.get("mouth_open", {})
     head = (f"replay of {', '.join(summary['sessions'])} with {summary['model']} "
-            f"(tolerance {summary['tolerance_s']:g} s, bite features from {summary['bite_source']}, "
-            f"time-since-last-bite factor {summary['tslb_factor']:g}, {len(summary['per_diner'])} diners)")
-    rows = ["| policy | bites | feeds | feeds/min | served within tol | too early | late | mean delay (s) | median delay (s) | unserved |",
+            f"(tolerance {summary['tolerance_s']:g} s, feed duration {summary.get('feed_duration_s', 0):g} s, "
+            f"bite features from {summary['bite_source']}, "
+            f"time-since-last-bite factor {summary['tslb_factor']:g}, fixed interval {summary['interval_s']:g} s, "
+            f"mouth open/closed at {mo.get('open_threshold', OPEN_THRESHOLD):g}/"
+            f"{mo.get('close_threshold', CLOSE_THRESHOLD):g} for {mo.get('prompt_to_feed_s', PROMPT_TO_FEED_S):g} s, "
+            f"{len(summary['per_diner'])} diners)")
+    rows = ["| policy | bites | feeds | feeds/min | bites served on time | too-early feeds | late feeds | "
+            "mean wait (s) | median wait (s) | unserved |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for p in summary["policies"]:
         m = summary["overall"][p]
         rows.append(f"| {p} | {m['n_bites']} | {m['n_feeds']} | {m['feeds_per_min']:.1f} | "
-                    f"{m['served_within_tol']:.3f} | {m['feeds_too_early']} ({m['too_early_frac']:.2f}) | "
-                    f"{m['feeds_late']} | {m['mean_delay_s']:.1f} | {m['median_delay_s']:.1f} | {m['unserved']} |")
+                    f"{m['bites_served']} ({m['served_within_tol']:.2f}) | {m['feeds_too_early']} "
+                    f"({m['too_early_frac']:.2f}) | {m['feeds_late']} | {m['mean_delay_s']:.1f} | "
+                    f"{m['median_delay_s']:.1f} | {m['unserved']} |")
     out = head + "\n\n" + "\n".join(rows)
     if summary.get("notes"):
         out += "\n\n" + "\n".join(f"note: {n}" for n in summary["notes"])

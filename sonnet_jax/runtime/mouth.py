@@ -27,7 +27,8 @@ does not trigger a feed; and the mouth must stay open (not below the close thres
 ``prompt_to_feed_s`` (0.2 s, three frames at 15 fps) after it crosses the open threshold: the
 delay from the user's prompt to the feed, which also ignores a single noisy frame. While busy
 (``feed_duration_s`` after a feed) openings are ignored and the policy disarms. A gap in the face
-detection longer than ``max_frame_age_s`` cancels an opening in progress.
+detection longer than ``max_frame_age_s`` cancels an opening in progress. With
+``first_decision_at`` no feed comes before that time (frames before it still arm the policy).
 
 Decisions come only when it feeds (a :class:`Decision` at the frame's time, ``probability`` 1,
 ``mouth_opening`` the measure); ``push_frames``, ``advance``, ``push_bite`` and ``decisions``
@@ -96,8 +97,11 @@ class MouthOpenPolicy(_Clock):
 
     def __init__(self, *, open_threshold: float = OPEN_THRESHOLD, close_threshold: float = CLOSE_THRESHOLD,
                  prompt_to_feed_s: float = PROMPT_TO_FEED_S, feed_duration_s: float = 0.0,
-                 max_frame_age_s: float = 0.5, groups=DEFAULT_LAYOUT, start_time: float | None = None):
+                 max_frame_age_s: float = 0.5, groups=DEFAULT_LAYOUT, start_time: float | None = None,
+                 first_decision_at: float | None = None):
         super().__init__(start_time=start_time, feed_duration_s=feed_duration_s)
+        self.first_decision_at = None if first_decision_at is None else check_setting(
+            "first_decision_at", first_decision_at, minimum=None)
         self.open_threshold = check_setting("open_threshold", open_threshold, maximum=10.0)
         self.close_threshold = check_setting("close_threshold", close_threshold, strict=False, maximum=10.0)
         if not self.close_threshold < self.open_threshold:
@@ -179,6 +183,8 @@ class MouthOpenPolicy(_Clock):
                 return None
         if t - self.opening_since < self.prompt_to_feed_s - _EPS:
             return None
+        if self.first_decision_at is not None and t < self.first_decision_at - _EPS:
+            return None  # not deciding yet: the opening stays pending
         s, n = self.bite_state(t)
         self.armed, self.opening_since = False, None
         self._fed(t)
