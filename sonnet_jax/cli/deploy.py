@@ -32,8 +32,10 @@ def cmd_replay(a) -> int:
     from sonnet_jax.deploy.replay import format_summary, replay, summary_json
     s = replay(a.bundle, a.sessions, list(csv_list(a.session)), target=a.target, tolerance_s=a.tolerance,
                bite_source=a.bite_source, tslb_factor=a.tslb_factor, interval_s=a.interval, plot=a.plot,
-               plot_diner=a.plot_diner, feed_duration_s=a.feed_duration, mouth_open=a.mouth_open,
-               mouth_close=a.mouth_close, prompt_to_feed_s=a.prompt_to_feed, backend=a.backend)
+               plot_diner=a.plot_diner, backend=a.backend,
+               **{k: v for k, v in (("feed_duration_s", a.feed_duration), ("mouth_open", a.mouth_open),
+                                    ("mouth_close", a.mouth_close), ("prompt_to_feed_s", a.prompt_to_feed))
+                  if v is not None})
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(summary_json(s))
@@ -79,14 +81,14 @@ def register(sub) -> None:
                    help="time-since-last-bite factor (default: the bundle's 1/5 with policy bites, 1 with real bites)")
     s.add_argument("--interval", type=float, default=44.5,
                    help="fixed-interval wait in s after the robot is back at its waiting position (default 44.5)")
-    s.add_argument("--feed-duration", type=float, default=14.0,
+    s.add_argument("--feed-duration", type=float,
                    help="seconds a feed takes, during which no new feed can start (default 14: the paper's ~5 s to "
                         "the waiting position after picking food + ~9 s approach)")
-    s.add_argument("--mouth-open", type=float, default=0.25,
-                   help="Mouth-Open policy: opening (|p66 - p62| / |p45 - p36|) that counts as open (default 0.25)")
-    s.add_argument("--mouth-close", type=float, default=0.15,
-                   help="Mouth-Open policy: opening below which the mouth counts as closed (default 0.15)")
-    s.add_argument("--prompt-to-feed", type=float, default=0.2,
+    s.add_argument("--mouth-open", type=float,
+                   help="Mouth-Open policy: opening (|p66 - p62| / |p45 - p36|) that counts as open (default 0.22)")
+    s.add_argument("--mouth-close", type=float,
+                   help="Mouth-Open policy: opening below which the mouth counts as closed (default 0.16)")
+    s.add_argument("--prompt-to-feed", type=float,
                    help="Mouth-Open policy: seconds the mouth must stay open before the robot feeds (default 0.2)")
     s.add_argument("--backend", choices=("auto", "numpy", "onnx"), default="auto",
                    help="learned policy's runtime backend (default auto: ONNX Runtime when the bundle has a graph)")

@@ -14,14 +14,17 @@ measured from the target's OpenPose face keypoints, as the reference pipeline's 
   when the mouth opens or the jaw drops, and it scales with the face's distance to the camera,
   so the measure is the same for a near and a far diner. An adult's outer eye corners are about
   9 cm apart and a mouth opened for a bite 2-4 cm, so an open mouth measures about 0.2-0.45,
-  a closed one below 0.1; talking and chewing stay lower than a bite;
+  a closed one below 0.1; talking and chewing stay lower than a bite. The default thresholds
+  sit between the synthetic generator's levels (sonnet_jax/data/synth.py: closed about 0.11,
+  chewing and talking up to about 0.16, a bite's mouth_open about 0.25-0.33) and are
+  settings: tune them on the robot's camera;
 - a point OpenPose did not find is NaN or (x, y) = (0, 0) (OpenPose writes zeros with
   confidence 0; the cleaning also writes 0): the measure is then NaN (unknown), as it is when
   the eye corners are less than 1 px apart.
 
 The policy (:class:`MouthOpenPolicy`) is a state machine on the target's frames, with
-hysteresis: the mouth counts as open from ``open_threshold`` (0.25) up and as closed below
-``close_threshold`` (0.15); it must have been seen closed after the robot became ready (the
+hysteresis: the mouth counts as open from ``open_threshold`` (0.22) up and as closed below
+``close_threshold`` (0.16); it must have been seen closed after the robot became ready (the
 prompt) before an opening counts, so a mouth already open, or still open from the last bite,
 does not trigger a feed; and the mouth must stay open (not below the close threshold) for
 ``prompt_to_feed_s`` (0.2 s, three frames at 15 fps) after it crosses the open threshold: the
@@ -47,8 +50,8 @@ from .stream import _EPS, Decision, _Clock, check_setting
 MOUTH_POINTS = (62, 66)      # inner lips: upper middle, lower middle (OpenPose face points)
 EYE_CORNERS = (36, 45)       # outer eye corners (right, left): the face size
 N_FACE = 70
-OPEN_THRESHOLD = 0.25
-CLOSE_THRESHOLD = 0.15
+OPEN_THRESHOLD = 0.22
+CLOSE_THRESHOLD = 0.16
 PROMPT_TO_FEED_S = 0.2
 DEFAULT_LAYOUT = FEATURE_GROUPS   # the extractor's full 173-wide frame
 

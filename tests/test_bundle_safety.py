@@ -1,0 +1,259 @@
+"""Untrusted bundles: tampered files and manifests (with recomputed digests) are refused at load, with a
+clear BundleError; `export --out` follows the output-directory policy."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from sonnet_jax.deploy.export import export_bundle
+from sonnet_jax.io.outdir import OutputError
+from sonnet_jax.models.registry import MODEL_NAMES, get_model, model_preset
+from sonnet_jax.runtime import BundleError, load_bundle, read_safetensors, write_safetensors
+from sonnet_jax.runtime.bundle import file_sha256, flatten, manifest_digest
+from sonnet_jax.runtime.models import expected_shapes
+from sonnet_jax.spec import FeatureSpec
+from tests.test_export import make_run, tiny_data  # noqa: F401
+
+
+@pytest.fixture(scope="module")
+def good(tiny_data, tmp_path_factory):  # noqa: F811
+    _, cache = tiny_data
+    root = tmp_path_factory.mktemp("safety")
+    run = make_run(root / "run", cache, "couplet-sonnet")
+    return export_bundle(run, root / "bundle"), run, cache
+
+
+def tampered(src: Path, dst: Path, *, manifest=None, tensors=None, files=None) -> Path:
+    """A copy of bundle `src` edited by `manifest(m)` / `tensors(t)` / `files(dst)`, with the weights'
+    sha256 and size and the manifest digest recomputed (an edit, not an accident)."""
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    if tensors is not None:
+        t, meta = read_safetensors(dst / "weights.safetensors")
+        tensors(t)
+        write_safetensors(dst / "weights.safetensors", t, meta)
+        m["files"]["weights.safetensors"] = {"sha256": file_sha256(dst / "weights.safetensors"),
+                                             "bytes": (dst / "weights.safetensors").stat().st_size}
+    if files is not None:
+        files(dst, m)
+    if manifest is not None:
+        manifest(m)
+    m["manifest_sha256"] = manifest_digest(m)
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def _set(path: str, value):
+    def f(m):
+        node = m
+        keys = path.split(".")
+        for k in keys[:-1]:
+            node = node[k]
+        node[keys[-1]] = value
+    return f
+
+
+def _del(path: str):
+    def f(m):
+        node = m
+        keys = path.split(".")
+        for k in keys[:-1]:
+            node = node[k]
+        del node[keys[-1]]
+    return f
+
+
+MANIFEST_CASES = [
+    ("missing inputs.full_frame", _del("inputs.full_frame"), "lacks 'inputs.full_frame'"),
+    ("missing robot.sample_every_s", _del("robot.sample_every_s"), "lacks 'robot.sample_every_s'"),
+    ("missing decision", _del("decision"), "lacks 'decision.threshold'"),
+    ("threshold NaN", _set("decision.threshold", float("nan")), "'decision.threshold' must be a finite number"),
+    ("threshold 0.01", _set("decision.threshold", 0.01), r"'decision.threshold' must be a finite number in \[0.1, 0.9\]"),
+    ("threshold 1.5", _set("decision.threshold", 1.5), "'decision.threshold'"),
+    ("threshold text", _set("decision.threshold", "0.5"), "'decision.threshold'"),
+    ("threshold bool", _set("decision.threshold", True), "'decision.threshold'"),
+    ("sample_every_s 0", _set("robot.sample_every_s", 0), "'robot.sample_every_s'"),
+    ("sample_every_s inf", _set("robot.sample_every_s", float("inf")), "'robot.sample_every_s'"),
+    ("tslb factor negative", _set("robot.time_since_last_bite_factor", -0.2), "'robot.time_since_last_bite_factor'"),
+    ("fps 0", _set("inputs.fps", 0.0), "'inputs.fps'"),
+    ("frames not fps x seconds", _set("inputs.window_frames", 31), "is not fps x window_seconds"),
+    ("width", _set("inputs.width", 172), "do not add up"),
+    ("use_bite as 1", _set("inputs.use_bite", 1), "'inputs.use_bite' must be true or false"),
+    ("diner order", _set("inputs.diner_order", ["left", "target", "right"]), "diner_order"),
+    ("unknown model", _set("model.name", "gpt"), "unknown model 'gpt'"),
+    ("gamma differs", _set("model.gamma", 5), "differs from 'model.config.gamma'"),
+    ("w negative", _set("model.config.w", -1.0), "'model.config.w'"),
+    ("bite_scale NaN", _set("model.config.bite_scale", [float("nan"), 1.0]), "bite_scale"),
+    ("bn_eps 0", _set("architecture.bn_eps", 0.0), "'architecture.bn_eps'"),
+    ("scaler applied text", _set("scaler.applied", "yes"), "'scaler.applied'"),
+    ("group not in full frame", _set("inputs.full_frame", [{"name": "body", "width": 28}]), "not in 'inputs.full_frame'"),
+    ("files parent path", lambda m: m["files"].update({"../../etc/hostname": m["files"]["weights.safetensors"]}),
+     "'../../etc/hostname' is not a plain file name"),
+    ("files absolute path", lambda m: m["files"].update({"/etc/hostname": m["files"]["weights.safetensors"]}),
+     "'/etc/hostname' is not a plain file name"),
+    ("files subfolder", lambda m: m["files"].update({"sub/x.bin": m["files"]["weights.safetensors"]}),
+     "'sub/x.bin' is not a plain file name"),
+    ("files bad sha", lambda m: m["files"]["weights.safetensors"].update({"sha256": "abc"}), "64-hex"),
+    ("tensors list edited", lambda m: m["tensors"].update({"params/out/bias": [2]}), "'tensors' differs"),
+    ("onnx section without file", _set("onnx", {"file": "model.onnx", "inputs": ["target", "left", "right", "bite"],
+                                                "output": "logit", "includes_scaler": True}), "'onnx.file'"),
+]
+
+
+@pytest.mark.parametrize("case,edit,match", MANIFEST_CASES, ids=[c[0] for c in MANIFEST_CASES])
+def test_manifest_fields_checked(good, tmp_path, case, edit, match):
+    b = tampered(good[0], tmp_path / "b", manifest=edit)
+    with pytest.raises(BundleError, match=match) as e:
+        load_bundle(b)
+    assert "manifest.json" in str(e.value)
+
+
+def _nan_kernel(t):
+    t["params/conv_a1/kernel"][0, 0, 0, 0] = np.nan
+
+
+def _inf_scaler(t):
+    t["scaler/hi"][1, 5] = np.inf
+
+
+def _neg_var(t):
+    t["batch_stats/bn_a1/var"][0] = -1.0
+
+
+def _wrong_shape(t):
+    t["params/dense2/kernel"] = np.zeros((32, 9), np.float32)
+
+
+def _extra(t):
+    t["params/evil/kernel"] = np.zeros((2, 2), np.float32)
+
+
+def _missing(t):
+    del t["batch_stats/bn_head/mean"]
+
+
+def _f64(t):
+    t["params/out/bias"] = t["params/out/bias"].astype(np.float64)
+
+
+TENSOR_CASES = [
+    ("NaN weight", _nan_kernel, r"'params/conv_a1/kernel' holds 1 non-finite"),
+    ("Inf scaler", _inf_scaler, r"'scaler/hi' holds 1 non-finite"),
+    ("negative BN variance", _neg_var, "negative values"),
+    ("shape against config", _wrong_shape, r"params/dense2/kernel is \(32, 9\), the model config implies \(32, 8\)"),
+    ("extra tensor", _extra, "unexpected"),
+    ("missing tensor", _missing, "missing"),
+    ("float64 tensor", _f64, "float64, expected float32"),
+]
+
+
+@pytest.mark.parametrize("case,edit,match", TENSOR_CASES, ids=[c[0] for c in TENSOR_CASES])
+def test_tensors_checked(good, tmp_path, case, edit, match):
+    def fix_list(m):  # the manifest's tensor list follows the edit, so that only the checked property differs
+        t, _ = read_safetensors(tmp_path / "b" / "weights.safetensors")
+        m["tensors"] = {k: list(v.shape) for k, v in t.items()}
+    b = tampered(good[0], tmp_path / "b", tensors=edit, manifest=fix_list)
+    with pytest.raises(BundleError, match=match) as e:
+        load_bundle(b)
+    assert "weights.safetensors" in str(e.value)
+
+
+def test_listed_files_stay_in_the_bundle(good, tmp_path):
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(b"secret")
+
+    def link_weights(dst, m):  # weights replaced by a link to a file outside (same bytes: checksum agrees)
+        real = tmp_path / "elsewhere.safetensors"
+        shutil.move(dst / "weights.safetensors", real)
+        os.symlink(real, dst / "weights.safetensors")
+    b = tampered(good[0], tmp_path / "b1", files=link_weights)
+    with pytest.raises(BundleError, match="symbolic link"):
+        load_bundle(b)
+    # a listed plain name that is a symlink to a file outside
+    def extra_link(dst, m):
+        os.symlink(outside, dst / "extra.bin")
+        m["files"]["extra.bin"] = {"sha256": file_sha256(outside), "bytes": 6}
+    b = tampered(good[0], tmp_path / "b2", files=extra_link)
+    with pytest.raises(BundleError, match="extra.bin: a symbolic link"):
+        load_bundle(b)
+    # a size differing from the manifest's is refused before hashing
+    b = tampered(good[0], tmp_path / "b3", manifest=lambda m: m["files"]["weights.safetensors"].update(
+        {"bytes": m["files"]["weights.safetensors"]["bytes"] + 1}))
+    with pytest.raises(BundleError, match="bytes, the manifest says"):
+        load_bundle(b)
+    load_bundle(good[0])  # the original still loads
+
+
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+@pytest.mark.parametrize("drop", [(), ("body_face",), ("body_face", "speaking"), ("bite",)])
+def test_expected_shapes_equal_the_jax_models(preset, drop):
+    """The runtime's numpy shape rules (used at load) against jax.eval_shape of every model's init."""
+    spec = FeatureSpec.from_drop(drop, fps=5.0)
+    for name in MODEL_NAMES:
+        cfg = model_preset(name, preset)
+        v = jax.eval_shape(lambda: get_model(name).init(jax.random.PRNGKey(0), cfg, spec))  # noqa: B023
+        z = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, np.float32), v)
+        have = {k[2:]: tuple(a.shape) for k, a in flatten({"params": z["params"], "batch_stats": z["batch_stats"]},
+                                                         "v").items()}
+        want = expected_shapes(name, cfg.to_dict(), frames=spec.frames, width=spec.width, use_bite=spec.use_bite)
+        assert {k: s for k, s in want.items() if not k.startswith("scaler/")} == have, (name, preset, drop)
+        assert want["scaler/lo"] == (3, spec.width)
+
+
+# ------------------------------------------------------------------------------------------- export --out
+
+
+def test_export_output_policy(good, tmp_path):
+    bundle, run, cache = good
+    # a window cache is never replaced, nor a folder of the user's files, nor the run itself
+    with pytest.raises(OutputError, match="holds a sonnet-jax windows product"):
+        export_bundle(run, cache)
+    assert (cache / "manifest.json").exists()
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "notes.txt").write_text("keep me")
+    with pytest.raises(OutputError, match="non-empty folder that is not a sonnet-jax bundle"):
+        export_bundle(run, user)
+    assert (user / "notes.txt").read_text() == "keep me"
+    with pytest.raises(OutputError, match="overlap the input"):
+        export_bundle(run, run / "bundle")
+    # --out FILE: a clear error, the file kept
+    f = tmp_path / "file.txt"
+    f.write_text("x")
+    with pytest.raises(OutputError, match="exists and is not a folder"):
+        export_bundle(run, f)
+    assert f.read_text() == "x"
+    # an existing bundle: refused without overwrite, replaced with it (atomically: a new manifest)
+    out = export_bundle(run, tmp_path / "b")
+    before = (out / "manifest.json").read_text()
+    with pytest.raises(OutputError, match="pass --overwrite"):
+        export_bundle(run, out)
+    assert (out / "manifest.json").read_text() == before
+    os.utime(out / "manifest.json", (0, 0))
+    export_bundle(run, out, overwrite=True)
+    assert (out / "manifest.json").stat().st_mtime > 0 and load_bundle(out)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]  # no temporary folder left
+    # an empty folder is fine
+    (tmp_path / "empty").mkdir()
+    assert load_bundle(export_bundle(run, tmp_path / "empty"))
+
+
+def test_export_cli_errors(good, tmp_path, capsys):
+    from sonnet_jax.cli import main
+    _, run, cache = good
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["export", str(run), "--out", str(f)]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    assert main(["export", str(run), "--out", str(cache)]) == 2
+    assert "windows product" in capsys.readouterr().err
+    assert main(["export", str(run), "--out", str(tmp_path / "b")]) == 0
+    assert main(["export", str(run), "--out", str(tmp_path / "b")]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["export", str(run), "--out", str(tmp_path / "b"), "--overwrite"]) == 0
