@@ -31,7 +31,8 @@ def clean_frames(features: np.ndarray, groups_widths) -> np.ndarray:
     ``groups_widths`` is the frame layout, e.g. the bundle's ``[("body", 28), ...]``; W must be its
     total width.
     """
-    f = np.array(features, dtype=np.float32, copy=True)
+    with np.errstate(over="ignore"):  # a float64 beyond the float32 range becomes inf: missing, below
+        f = np.array(features, dtype=np.float32, copy=True)
     width = sum(int(w) for _, w in groups_widths)
     if f.ndim < 2 or f.shape[-1] != width:
         raise ValueError(f"clean_frames: frames must be (..., n_frames, {width}), got {f.shape}")
