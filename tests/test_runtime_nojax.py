@@ -1,6 +1,7 @@
 """The robot runtime: importable and usable without JAX; streaming decisions; baseline policies."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -16,7 +17,7 @@ from sonnet_jax.spec import FEATURE_GROUPS, codiners
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCKED = ("jax", "jaxlib", "flax", "optax", "orbax", "pandas", "scipy", "sklearn", "matplotlib", "safetensors",
-           "tensorflow", "keras")
+           "tensorflow", "keras", "onnx", "jax2onnx")
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +79,12 @@ dec = []
 for k in range(d["frames"].shape[1]):
     for x in sp.push_frames(k / 15.0, d["frames"][0, k], d["frames"][1, k], d["frames"][2, k]):
         dec.append([x.time, x.probability, bool(x.feed)])
+ort = None
+if len(sys.argv) > 4:  # a bundle with an ONNX graph: the onnxruntime backend needs no JAX (nor the onnx package)
+    pr = Predictor(sys.argv[4], backend="onnx", threads=1)
+    ort = {"backend": pr.backend, "p": pr.predict_proba(d["target"], d["left"], d["right"], d["bite"]).tolist()}
 leaked = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
-print(json.dumps({"p": p.tolist(), "decisions": dec, "leaked": leaked}))
+print(json.dumps({"p": p.tolist(), "decisions": dec, "leaked": leaked, "onnx": ort}))
 """
 
 
@@ -89,12 +94,23 @@ def test_runtime_runs_without_jax(env, tmp_path):
     x = np.asarray(w.x[:6])
     feats = _session(env).features[:, : 15 * 20]  # 20 s, raw (with NaN gaps)
     np.savez(tmp_path / "in.npz", target=x[:, 0], left=x[:, 1], right=x[:, 2], bite=w.bite[:6], frames=feats)
+    extra = []
+    have_onnx = all(importlib.util.find_spec(m) for m in ("onnxruntime", "jax2onnx", "onnx"))
+    if have_onnx:
+        from sonnet_jax.deploy.export import export_bundle
+        from tests.test_export import make_run
+        extra = [str(export_bundle(make_run(tmp_path / "run", env["cache"], "couplet-sonnet"), tmp_path / "b-onnx",
+                                   onnx=True))]
     r = subprocess.run([sys.executable, "-c", NOJAX_SCRIPT, str(env["bundle"]), str(tmp_path / "in.npz"),
-                        ",".join(BLOCKED)], capture_output=True, text=True, timeout=120,
+                        ",".join(BLOCKED)] + extra, capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["leaked"] == []
+    if have_onnx:
+        assert out["onnx"]["backend"] == "onnx"
+        ref = Predictor(extra[0], backend="numpy").predict_proba(x[:, 0], x[:, 1], x[:, 2], w.bite[:6])
+        np.testing.assert_allclose(out["onnx"]["p"], ref, atol=1e-5)
     # same numbers as in this (JAX-importing) process
     np.testing.assert_allclose(out["p"], Predictor(env["bundle"]).predict_proba(x[:, 0], x[:, 1], x[:, 2], w.bite[:6]),
                                atol=1e-7)
