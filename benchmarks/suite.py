@@ -21,6 +21,8 @@ Sections
   skipped, and said so in the report, when Keras/TensorFlow/keras-tcn are not installed.
 - ``demo``: end-to-end wall time of the demo (``sonnet_jax.demo.run_demo``): the tiny preset at
   ``--size ci`` (labelled as such), the quick preset at ``--size full``.
+- ``latency``: the robot-side decision latency, one window on one thread, each model at paper size,
+  numpy and ONNX Runtime side by side (benchmarks/bench_latency.py; not at ``--size smoke``).
 
 A time budget (``--budget-s``) guards CI: once it is spent the remaining cases are skipped and
 listed as skipped (slowness never fails the run; only a crash does).
@@ -636,6 +638,20 @@ def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, bu
             keras_cases([item])
         else:
             run_demo_item(*item[1:])
+    # ---- latency (benchmarks/bench_latency.py): numpy and ONNX Runtime side by side ---------------------
+    res["latency"] = None
+    if size == "smoke":
+        res["skipped"].append({"label": "latency", "why": "not at --size smoke (paper-size models)"})
+    elif elapsed() > budget:
+        res["skipped"].append({"label": "latency", "why": "time budget spent"})
+    else:
+        try:
+            from benchmarks.bench_latency import run_latency
+            res["latency"] = run_latency(ticks=20 if size == "full" else 7, log=log)
+        except Exception as e:  # noqa: BLE001
+            res["errors"].append({"label": "latency", "error": f"{type(e).__name__}: {e}",
+                                  "traceback": traceback.format_exc()[-2000:]})
+    # ---- end latency -----------------------------------------------------------------------------------
     res["wall_s"] = elapsed()
     res["machine"]["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     add_derived(res)
@@ -873,6 +889,15 @@ def render_report(res: dict) -> str:
         L.append("")
     else:
         L += ["Not run in this report.", ""]
+
+    # ---- latency section (benchmarks/bench_latency.py) ----
+    L += ["## Robot-side latency: one window, one thread (benchmarks/bench_latency.py)", ""]
+    if res.get("latency"):
+        from benchmarks.bench_latency import render as render_latency
+        L += [render_latency(res["latency"]), ""]
+    else:
+        L += ["Not measured in this report (see Missing parts).", ""]
+    # ---- end latency section ----
 
     L += ["## Machine roofline", "",
           f"fp32 2048 x 2048 matmul under jax.jit: **{_f(roof, '{:.1f}')} GFLOP/s** (median of 3 best-of-5 "
