@@ -14,11 +14,15 @@ one window (B = 1) is predicted, in one run and one thread:
 - ``tick (onnxruntime)``: a whole streaming decision (``StreamingPredictor``: window from the
   pushed frames, cleaning, bite features, prediction) with the onnxruntime backend.
 
-numpy's BLAS is held to one thread with threadpoolctl (``threadpool_limits(1)``). Each figure is the
-median of ``--ticks`` calls after two warm-up calls, the variants timed round-robin so that all
-see the same machine load. GFLOP per window: the convolutions' and dense layers' multiply-adds x 2,
-counted from the shapes while the numpy forward runs. Share of peak: GFLOP/s over the
-single-thread fp32 matmul peak measured in the same run (numpy 2048 x 2048, best of 5, one thread).
+numpy's BLAS is held to one thread with threadpoolctl (``threadpool_limits(1)``) and ONNX Runtime
+runs its one intra-op thread on the calling thread, so all the work of a call is on the calling
+thread: each call is timed by that thread's CPU time (``time.thread_time``), which is what the
+call costs on a core of its own even when other processes share the machine, and by wall time
+(``wall_ms``, which on a loaded machine includes the time spent waiting for a core). Each figure
+is the median of ``--ticks`` calls after two warm-up calls, the variants timed round-robin.
+GFLOP per window: the convolutions' and dense layers' multiply-adds x 2, counted from the shapes
+while the numpy forward runs. Share of peak: GFLOP/s over the single-thread fp32 matmul peak
+measured in the same run the same way (numpy 2048 x 2048, best of 5, one thread, CPU time).
 """
 from __future__ import annotations
 
@@ -54,21 +58,24 @@ def single_thread_peak(n: int = 2048, reps: int = 5) -> float:
     a = np.random.default_rng(0).standard_normal((n, n)).astype(np.float32)
     with one_blas_thread():
         a @ a
-        best = min(_time(lambda: a @ a) for _ in range(reps))
+        best = min(_time(lambda: a @ a)[1] for _ in range(reps))
     return 2 * n ** 3 / best / 1e9
 
 
-def _time(fn) -> float:
-    t = time.perf_counter()
+def _time(fn) -> tuple[float, float]:
+    """(wall seconds, this thread's CPU seconds) of one call."""
+    t, c = time.perf_counter(), time.thread_time()
     fn()
-    return time.perf_counter() - t
+    return time.perf_counter() - t, time.thread_time() - c
 
 
 # ------------------------------------------------------------------------------ the per-tap baseline
 
 
-def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilation=(1, 1)):
-    """The numpy runtime's convolution before im2col: one strided matmul per kernel tap."""
+def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilation=(1, 1), relu=False,
+                   affine=None):
+    """The numpy runtime's convolution before im2col: one strided matmul per kernel tap; ReLU and BN
+    (``affine``) as separate passes on fresh arrays, as the runtime ran them then."""
     from sonnet_jax.runtime.nn import _pads, out_size
     stride = (stride, stride) if isinstance(stride, int) else stride
     dilation = (dilation, dilation) if isinstance(dilation, int) else dilation
@@ -86,7 +93,12 @@ def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilat
             tap = x[:, i * dh: i * dh + sh * (ho - 1) + 1: sh, j * dw: j * dw + sw * (wo - 1) + 1: sw, :]
             t = tap @ kernel[i, j]
             y = t if y is None else y + t
-    return y if bias is None else y + bias
+    y = y if bias is None else y + bias
+    if relu:
+        y = np.maximum(y, 0)
+    if affine is not None:
+        y = y * affine[0] + affine[1]
+    return y
 
 
 def _bn_fresh(x, p, s, eps=1e-3, inplace=False):
@@ -117,7 +129,7 @@ def count_flops(counter: list):
     saved = models.conv2d, models.dense, models._causal_conv1d
 
     def conv(x, k, b=None, **kw):
-        y = saved[0](x, k, b, **kw)
+        y = saved[0](x, k, b, **kw)  # (the epilogue's elementwise work is not counted)
         counter[0] += 2.0 * np.prod(y.shape[:3]) * np.prod(k.shape[:3]) * k.shape[3]
         return y
 
@@ -200,6 +212,7 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
         import onnxruntime
         res["onnxruntime"] = onnxruntime.__version__
     res["peak_gflops"] = single_thread_peak()
+    res["loadavg_start"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     log(f"[latency] single-thread fp32 matmul peak {res['peak_gflops']:.1f} GFLOP/s")
     with tempfile.TemporaryDirectory() as tmp, one_blas_thread() as how:
         res["threads"] = f"numpy: {how}; onnxruntime: intra_op_num_threads=1, inter_op 1, sequential"
@@ -219,11 +232,13 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
                 calls["tick (onnxruntime)"] = _stream(b, "onnx")
             counter = [0.0]
             with count_flops(counter):
-                p_now = pn.predict_proba(*x)
-            p_tap = per_tap()
-            agree = {"per tap vs numpy": float(abs(p_tap - p_now).max())}
+                z_now = pn.logits(*x)
+            with per_tap_runtime():
+                z_tap = pn.logits(*x)
+            rel = lambda z: float((abs(z - z_now) / (1.0 + abs(z_now))).max())  # noqa: E731
+            agree = {"per tap vs numpy (relative logit)": rel(z_tap)}
             if have_onnx:
-                agree["onnxruntime vs numpy"] = float(abs(calls["onnxruntime"]() - p_now).max())
+                agree["onnxruntime vs numpy (relative logit)"] = rel(po.logits(*x))
             for f in calls.values():          # warm-up
                 f()
                 f()
@@ -234,14 +249,16 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
             row = {"model": name, "gflop": counter[0] / 1e9, "agree": agree}
             for k in VARIANTS:
                 if k in times:
-                    ms = 1000.0 * float(np.median(times[k]))
-                    row[k] = {"ms": ms, "gflops": counter[0] / 1e9 / (ms / 1000.0),
+                    ms = 1000.0 * float(np.median([c for _, c in times[k]]))
+                    row[k] = {"ms": ms, "wall_ms": 1000.0 * float(np.median([w for w, _ in times[k]])),
+                              "gflops": counter[0] / 1e9 / (ms / 1000.0),
                               "peak_share": counter[0] / 1e9 / (ms / 1000.0) / res["peak_gflops"]}
             row["numpy_speedup"] = row["numpy, per tap"]["ms"] / row["numpy"]["ms"]
             if have_onnx:
                 row["onnx_vs_per_tap"] = row["numpy, per tap"]["ms"] / row["onnxruntime"]["ms"]
             res["rows"].append(row)
             log(f"[latency] {name}: " + ", ".join(f"{k} {row[k]['ms']:.1f} ms" for k in VARIANTS if k in row))
+    res["loadavg_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     return res
 
 
@@ -258,10 +275,13 @@ def render(res: dict) -> str:
     for r in res["rows"]:
         L.append(f"| {r['model']} | {r['gflop']:.2f} | " + " | ".join(cell(r, k) for k in VARIANTS)
                  + f" | {r['numpy_speedup']:.2f}x |")
-    L += ["", f"One window (B = 1), paper size (w = 2, 15 fps, 90 x 173), one thread ({res['threads']}); median of "
-          f"{res['ticks']} calls, variants timed round-robin. In brackets: share of the single-thread fp32 matmul "
-          f"peak measured in the same run ({res['peak_gflops']:.1f} GFLOP/s). Goal: Couplet-SoNNET under "
-          f"{res['goal_ms']:.0f} ms with ONNX Runtime."]
+    load = "" if res.get("loadavg_start") is None else \
+        f" Load average {res['loadavg_start']:.1f} at the start, {res.get('loadavg_end') or 0:.1f} at the end."
+    L += ["", f"One window (B = 1), paper size (w = 2, 15 fps, 90 x 173), one thread ({res['threads']}); the "
+          f"calling thread's CPU time per call, median of {res['ticks']} calls, variants timed round-robin "
+          f"(wall-clock medians in the JSON). In brackets: share of the single-thread fp32 matmul peak measured "
+          f"in the same run ({res['peak_gflops']:.1f} GFLOP/s). Goal: Couplet-SoNNET under "
+          f"{res['goal_ms']:.0f} ms with ONNX Runtime.{load}"]
     return "\n".join(L)
 
 

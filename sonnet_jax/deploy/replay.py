@@ -186,7 +186,7 @@ def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.nda
             "missing": [d.missing for d in decisions], "model_bite": [list(d.model_bite) for d in decisions],
             "feeds": {p: feeds[p] for p in POLICIES}, "bites": [float(b) for b in bites], "tslb_factor": factor,
             "mouth_opening": np.nan_to_num(mouth_opening(target_full, FEATURE_GROUPS), nan=-1.0).tolist(),
-            "mouth_thresholds": [mouth_close, mouth_open]}
+            "mouth_thresholds": [mouth_close, mouth_open], "backend": learned.predictor.backend}
 
 
 def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, session: str | list[str],
@@ -236,6 +236,7 @@ def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, 
         "bundle": str(b.path), "model": b.model_name, "sessions_dir": str(root), "sessions": sessions,
         "tolerance_s": float(tolerance_s), "bite_source": bite_source,
         "tslb_factor": next(iter(timelines.values()))["tslb_factor"], "interval_s": float(interval_s),
+        "backend": next(iter(timelines.values()))["backend"],
         "sample_every_s": b.sample_every_s, "policies": list(POLICIES), "feed_duration_s": feed_duration_s,
         "mouth_open": {"open_threshold": mouth_open, "close_threshold": mouth_close,
                        "prompt_to_feed_s": prompt_to_feed_s},
@@ -314,7 +315,7 @@ def format_summary(summary: dict) -> str:
             f"time-since-last-bite factor {summary['tslb_factor']:g}, fixed interval {summary['interval_s']:g} s, "
             f"mouth open/closed at {mo.get('open_threshold', OPEN_THRESHOLD):g}/"
             f"{mo.get('close_threshold', CLOSE_THRESHOLD):g} for {mo.get('prompt_to_feed_s', PROMPT_TO_FEED_S):g} s, "
-            f"{len(summary['per_diner'])} diners)")
+            f"{len(summary['per_diner'])} diners, learned policy on {summary.get('backend', 'numpy')})")
     rows = ["| policy | bites | feeds | feeds/min | bites served on time | too-early feeds | late feeds | "
             "mean wait (s) | median wait (s) | unserved |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

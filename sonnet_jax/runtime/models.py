@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .nn import BN_EPS, batchnorm, conv2d, dense, maxpool2d, out_size, relu
+from .nn import BN_EPS, batchnorm, bn_affine, conv2d, dense, maxpool2d, out_size, relu
 
 MODEL_NAMES = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
 
@@ -115,20 +115,22 @@ def sonnet_forward(params: dict, stats: dict, batch: dict, *, gamma: int, frames
     def bn(name, x, inplace=True):  # in place on the fresh outputs of conv and pool
         return batchnorm(x, p[name], s[name], bn_eps, inplace=inplace)
 
-    def conv(name, x, stride=1, padding="same"):
-        return relu(conv2d(x, p[name]["kernel"], p[name]["bias"], stride=stride, padding=padding), inplace=True)
+    def conv(name, x, stride=1, padding="same", bn_name=None):
+        """relu(conv(x)), and the BN ``bn_name`` after it, fused into the conv's chunk loop."""
+        aff = bn_affine(p[bn_name], s[bn_name], bn_eps) if bn_name else None
+        return conv2d(x, p[name]["kernel"], p[name]["bias"], stride=stride, padding=padding, relu=True, affine=aff)
 
     names = ("target", "left", "right") if triplet else ("left", "right")
     xs = dict(zip(names, (x[..., None] for x in _windows(batch, names, frames, width, dtype))))
 
     a0 = bn("bn_x1", xs["left"], False)
-    a1 = bn("bn_a1", conv("conv_a1", a0))
-    a2 = bn("bn_a2", conv("conv_a2", a1))
-    a3 = bn("bn_a3", conv("conv_a3", a2))
+    a1 = conv("conv_a1", a0, bn_name="bn_a1")
+    a2 = conv("conv_a2", a1, bn_name="bn_a2")
+    a3 = conv("conv_a3", a2, bn_name="bn_a3")
     b0 = bn("bn_x2", xs["right"], False)
-    b1 = bn("bn_b1", conv("conv_b1", b0 + a1 + a3))
-    b2 = bn("bn_b2", conv("conv_b2", b1 + a2))
-    b3 = bn("bn_b3", conv("conv_b3", b2 + a3))
+    b1 = conv("conv_b1", b0 + a1 + a3, bn_name="bn_b1")
+    b2 = conv("conv_b2", b1 + a2, bn_name="bn_b2")
+    b3 = conv("conv_b3", b2 + a3, bn_name="bn_b3")
 
     r = bn("bn_ar1", maxpool2d(conv("conv_ar", a3, 2, "valid"), pool))
     flats = [bn("bn_ar2", maxpool2d(conv("conv_ar2", r, 2, "valid"), pool))]
@@ -136,9 +138,9 @@ def sonnet_forward(params: dict, stats: dict, batch: dict, *, gamma: int, frames
     flats.append(bn("bn_br2", maxpool2d(conv("conv_br", r, 2, "valid"), pool)))
     if triplet:
         c0 = bn("bn_x3", xs["target"], False)
-        c1 = bn("bn_c1", conv("conv_c1", c0 + b1 + b3))
-        c2 = bn("bn_c2", conv("conv_c2", c1 + b2))
-        c3 = bn("bn_c3", conv("conv_c3", c2 + b3))
+        c1 = conv("conv_c1", c0 + b1 + b3, bn_name="bn_c1")
+        c2 = conv("conv_c2", c1 + b2, bn_name="bn_c2")
+        c3 = conv("conv_c3", c2 + b3, bn_name="bn_c3")
         r = bn("bn_cr1", maxpool2d(conv("conv_cr", c3, 2, "valid"), pool))
         flats.append(bn("bn_cr2", maxpool2d(r, pool)))
     B = flats[0].shape[0]

@@ -28,12 +28,14 @@ IM2COL_CHUNK_BYTES = 1 << 20
 
 
 def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *, stride=(1, 1),
-           padding: str = "same", dilation=(1, 1)) -> np.ndarray:
+           padding: str = "same", dilation=(1, 1), relu: bool = False, affine=None) -> np.ndarray:
     """(B, H, W, Cin) x (kh, kw, Cin, Cout) -> (B, Ho, Wo, Cout), TF/Keras "same"/"valid" rules.
 
     im2col by chunks of output rows: the (rows x Wo, kh * kw * Cin) patch matrix of a chunk (about
     ``IM2COL_CHUNK_BYTES``) times the (kh * kw * Cin, Cout) kernel, one matrix product per chunk,
-    written into the output in place (float32 accumulation in BLAS)."""
+    written into the output in place (float32 accumulation in BLAS). The epilogue runs on each
+    chunk while it is in cache: + bias, then ReLU (``relu``), then ``y * scale + shift``
+    (``affine=(scale, shift)``, an inference BN: ``bn_affine``)."""
     if isinstance(stride, int):
         stride = (stride, stride)
     if isinstance(dilation, int):
@@ -57,8 +59,19 @@ def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *,
     kk = kh * kw * C
     kmat = np.ascontiguousarray(kernel.reshape(kk, cout), dtype)
     y = np.empty((B, ho, wo, cout), dtype)
+
+    def epilogue(c):
+        if bias is not None:
+            c += bias
+        if relu:
+            np.maximum(c, 0, out=c)
+        if affine is not None:
+            c *= affine[0]
+            c += affine[1]
+
     if kh == kw == 1 and sh == sw == 1:
         np.matmul(x.reshape(B * ho * wo, C), kmat, out=y.reshape(B * ho * wo, cout))
+        epilogue(y)
     else:
         rows = max(1, min(ho, IM2COL_CHUNK_BYTES // max(1, wo * kk * x.dtype.itemsize)))
         patches = np.empty((rows, wo, kh, kw, C), x.dtype)
@@ -70,9 +83,9 @@ def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *,
                     for j in range(kw):
                         w0 = j * dw
                         patches[:n, :, i, j, :] = x[b, h0: h0 + sh * (n - 1) + 1: sh, w0: w0 + sw * (wo - 1) + 1: sw]
-                np.matmul(patches[:n].reshape(n * wo, kk), kmat, out=y[b, r0:r0 + n].reshape(n * wo, cout))
-    if bias is not None:
-        y += bias
+                out = y[b, r0:r0 + n].reshape(n * wo, cout)
+                np.matmul(patches[:n].reshape(n * wo, kk), kmat, out=out)
+                epilogue(out)
     return y
 
 
@@ -80,10 +93,15 @@ def relu(x: np.ndarray, inplace: bool = False) -> np.ndarray:
     return np.maximum(x, 0, out=x) if inplace else np.maximum(x, 0)
 
 
+def bn_affine(p: dict, s: dict, eps: float = BN_EPS) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, shift) of inference-mode BN: x * scale + shift."""
+    inv = (1.0 / np.sqrt(s["var"] + eps)) * p["scale"]
+    return inv, p["bias"] - s["mean"] * inv
+
+
 def batchnorm(x: np.ndarray, p: dict, s: dict, eps: float = BN_EPS, inplace: bool = False) -> np.ndarray:
     """Inference-mode BN over the last axis with the running statistics (``inplace``: overwrite x)."""
-    inv = (1.0 / np.sqrt(s["var"] + eps)) * p["scale"]
-    shift = p["bias"] - s["mean"] * inv
+    inv, shift = bn_affine(p, s, eps)
     if not inplace:
         return x * inv + shift
     x *= inv
