@@ -79,7 +79,7 @@ def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilat
     from sonnet_jax.runtime.nn import _pads, out_size
     stride = (stride, stride) if isinstance(stride, int) else stride
     dilation = (dilation, dilation) if isinstance(dilation, int) else dilation
-    B, H, W, C = x.shape
+    _, H, W, _ = x.shape
     kh, kw, _, _ = kernel.shape
     (sh, sw), (dh, dw) = stride, dilation
     ekh, ekw = (kh - 1) * dh + 1, (kw - 1) * dw + 1
@@ -170,8 +170,9 @@ def paper_bundle(name: str, folder: Path, onnx: bool):
     stats = {k: {"mean": rng.normal(0, 0.1, s["mean"].shape).astype(np.float32),
                  "var": rng.uniform(0.5, 2.0, s["var"].shape).astype(np.float32)} for k, s in v["batch_stats"].items()}
     scaled = "tcn" in name
-    lo = np.zeros((3, spec.width), np.float32) if not scaled else rng.uniform(-10, 0, (3, spec.width)).astype(np.float32)
-    hi = np.ones((3, spec.width), np.float32) if not scaled else rng.uniform(100, 500, (3, spec.width)).astype(np.float32)
+    shape = (3, spec.width)
+    lo = rng.uniform(-10, 0, shape).astype(np.float32) if scaled else np.zeros(shape, np.float32)
+    hi = rng.uniform(100, 500, shape).astype(np.float32) if scaled else np.ones(shape, np.float32)
     parts = ModelParts(name, cfg, spec, {"params": v["params"], "batch_stats": stats}, lo, hi, scaled,
                        {"note": "random weights for the latency benchmark"})
     folder.mkdir(parents=True, exist_ok=True)
@@ -199,12 +200,8 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
     """The latency table (module doc) as a dict: {"rows": [...], "peak_gflops", "threads", ...}."""
     from sonnet_jax.runtime import Predictor, onnxruntime_available
 
-    have_onnx = onnxruntime_available()
-    try:
-        import jax2onnx  # noqa: F401
-        import onnx  # noqa: F401
-    except ImportError:
-        have_onnx = False
+    import importlib.util
+    have_onnx = onnxruntime_available() and all(importlib.util.find_spec(m) for m in ("jax2onnx", "onnx"))
     res = {"ticks": int(ticks), "machine": {"cpu": platform.processor() or platform.machine(),
                                             "cpus": os.cpu_count()},
            "onnx": have_onnx, "rows": [], "goal_ms": GOAL_MS}
@@ -220,7 +217,7 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
             b = paper_bundle(name, Path(tmp) / name, onnx=have_onnx)
             x = _window(b)
             pn = Predictor(b, backend="numpy")
-            calls = {"numpy": lambda: pn.predict_proba(*x)}
+            calls = {"numpy": lambda pn=pn, x=x: pn.predict_proba(*x)}
 
             def per_tap(pn=pn, x=x):
                 with per_tap_runtime():
@@ -235,7 +232,8 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
                 z_now = pn.logits(*x)
             with per_tap_runtime():
                 z_tap = pn.logits(*x)
-            rel = lambda z: float((abs(z - z_now) / (1.0 + abs(z_now))).max())  # noqa: E731
+            def rel(z, ref=z_now):
+                return float((abs(z - ref) / (1.0 + abs(ref))).max())
             agree = {"per tap vs numpy (relative logit)": rel(z_tap)}
             if have_onnx:
                 agree["onnxruntime vs numpy (relative logit)"] = rel(po.logits(*x))

@@ -18,7 +18,7 @@ from sonnet_jax.runtime import BundleError, load_bundle, read_safetensors, write
 from sonnet_jax.runtime.bundle import file_sha256, flatten, manifest_digest
 from sonnet_jax.runtime.models import expected_shapes
 from sonnet_jax.spec import FeatureSpec
-from tests.test_export import make_run, tiny_data  # noqa: F401
+from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +74,8 @@ MANIFEST_CASES = [
     ("missing robot.sample_every_s", _del("robot.sample_every_s"), "lacks 'robot.sample_every_s'"),
     ("missing decision", _del("decision"), "lacks 'decision.threshold'"),
     ("threshold NaN", _set("decision.threshold", float("nan")), "'decision.threshold' must be a finite number"),
-    ("threshold 0.01", _set("decision.threshold", 0.01), r"'decision.threshold' must be a finite number in \[0.1, 0.9\]"),
+    ("threshold 0.01", _set("decision.threshold", 0.01),
+     r"'decision.threshold' must be a finite number in \[0.1, 0.9\]"),
     ("threshold 1.5", _set("decision.threshold", 1.5), "'decision.threshold'"),
     ("threshold text", _set("decision.threshold", "0.5"), "'decision.threshold'"),
     ("threshold bool", _set("decision.threshold", True), "'decision.threshold'"),
@@ -92,7 +93,8 @@ MANIFEST_CASES = [
     ("bite_scale NaN", _set("model.config.bite_scale", [float("nan"), 1.0]), "bite_scale"),
     ("bn_eps 0", _set("architecture.bn_eps", 0.0), "'architecture.bn_eps'"),
     ("scaler applied text", _set("scaler.applied", "yes"), "'scaler.applied'"),
-    ("group not in full frame", _set("inputs.full_frame", [{"name": "body", "width": 28}]), "not in 'inputs.full_frame'"),
+    ("group not in full frame", _set("inputs.full_frame", [{"name": "body", "width": 28}]),
+     "not in 'inputs.full_frame'"),
     ("files parent path", lambda m: m["files"].update({"../../etc/hostname": m["files"]["weights.safetensors"]}),
      "'../../etc/hostname' is not a plain file name"),
     ("files absolute path", lambda m: m["files"].update({"/etc/hostname": m["files"]["weights.safetensors"]}),
@@ -197,7 +199,7 @@ def test_expected_shapes_equal_the_jax_models(preset, drop):
     spec = FeatureSpec.from_drop(drop, fps=5.0)
     for name in MODEL_NAMES:
         cfg = model_preset(name, preset)
-        v = jax.eval_shape(lambda: get_model(name).init(jax.random.PRNGKey(0), cfg, spec))  # noqa: B023
+        v = jax.eval_shape(lambda: get_model(name).init(jax.random.PRNGKey(0), cfg, spec))
         z = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, np.float32), v)
         have = {k[2:]: tuple(a.shape) for k, a in flatten({"params": z["params"], "batch_stats": z["batch_stats"]},
                                                          "v").items()}
@@ -210,7 +212,7 @@ def test_expected_shapes_equal_the_jax_models(preset, drop):
 
 
 def test_export_output_policy(good, tmp_path):
-    bundle, run, cache = good
+    _, run, cache = good
     # a window cache is never replaced, nor a folder of the user's files, nor the run itself
     with pytest.raises(OutputError, match="holds a sonnet-jax windows product"):
         export_bundle(run, cache)

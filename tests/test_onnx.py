@@ -11,12 +11,12 @@ pytest.importorskip("jax2onnx")
 onnx = pytest.importorskip("onnx")
 pytestmark = pytest.mark.slow   # the module's fixture exports four models (about 20 s on 2 cores)
 
-from sonnet_jax.data.windows import load_windows  # noqa: E402
-from sonnet_jax.deploy.export import export_bundle  # noqa: E402
-from sonnet_jax.models.registry import MODEL_NAMES  # noqa: E402
-from sonnet_jax.runtime import BundleError, Predictor, StreamingPredictor, load_bundle  # noqa: E402
-from sonnet_jax.spec import FeatureSpec  # noqa: E402
-from tests.test_export import jax_proba, make_run, tiny_data  # noqa: E402, F401
+from sonnet_jax.data.windows import load_windows
+from sonnet_jax.deploy.export import export_bundle
+from sonnet_jax.models.registry import MODEL_NAMES
+from sonnet_jax.runtime import BundleError, Predictor, StreamingPredictor, load_bundle
+from sonnet_jax.spec import FeatureSpec
+from tests.test_export import jax_proba, make_run, tiny_data  # noqa: F401 (a fixture)
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,7 @@ def test_onnx_equals_jax_and_numpy(onnx_bundles, tiny_data, model):  # noqa: F81
 
 
 def test_graph_has_standard_ops_only_and_is_listed(onnx_bundles):
-    for model, (_, bdir) in onnx_bundles.items():
+    for _, bdir in onnx_bundles.values():
         m = json.loads((bdir / "manifest.json").read_text())
         assert set(m["files"]) == {"weights.safetensors", "model.onnx"}
         assert m["onnx"]["file"] == "model.onnx" and m["onnx"]["includes_scaler"] is True

@@ -14,7 +14,7 @@ from sonnet_jax.runtime import (MAX_CATCHUP_TICKS, AlwaysFeedPolicy, FixedInterv
                                 StreamingPredictor, clean_frames, load_bundle)
 from sonnet_jax.runtime.bundle import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS
-from tests.test_export import make_run, tiny_data  # noqa: F401
+from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
 
 
 @pytest.fixture(scope="module")

@@ -397,7 +397,8 @@ def check_manifest(manifest: dict, where: Path) -> None:
             raise BundleError(f"{where}: 'files' entry {name!r} is not a plain file name inside the bundle folder "
                               "(no folders, no '..', no absolute paths); refusing to open it")
         if not (isinstance(info, dict) and isinstance(info.get("sha256"), str)
-                and re.fullmatch(r"[0-9a-f]{64}", info["sha256"]) and _is_int(info.get("bytes")) and info["bytes"] >= 0):
+                and re.fullmatch(r"[0-9a-f]{64}", info["sha256"])
+                and _is_int(info.get("bytes")) and info["bytes"] >= 0):
             raise BundleError(f"{where}: 'files' entry {name!r} needs a 64-hex 'sha256' and an integer 'bytes'")
     tensors = _field(manifest, "tensors", where)
     if not isinstance(tensors, dict) or not all(isinstance(v, list) and all(_is_int(d) and d >= 0 for d in v)

@@ -39,6 +39,7 @@ are the interface of the other policies.
 """
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -170,7 +171,7 @@ class MouthOpenPolicy(_Clock):
         if self.busy_at(t):
             self.armed, self.opening_since = False, None
             return None
-        if m != m:  # NaN: the mouth is not visible
+        if math.isnan(m):  # the mouth is not visible
             if self.opening_since is not None and self._last_seen is not None \
                     and t - self._last_seen > self.max_frame_age_s + _EPS:
                 self.opening_since = None

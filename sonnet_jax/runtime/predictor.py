@@ -70,7 +70,7 @@ class Predictor:
         if backend == "onnx":
             self._session = self._onnx_session(threads)
         self.backend = backend
-        cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, self.dtype) for k, v in t.items()}  # noqa: E731
+        cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, self.dtype) for k, v in t.items()}
         self._params, self._stats = cast(b.params), cast(b.batch_stats)
         lo = np.asarray(b.scaler_lo, self.dtype)
         self._lo = lo
