@@ -93,6 +93,10 @@ def onnx_graph(name: str, mcfg, spec, variables: dict, lo: np.ndarray, hi: np.nd
     if custom or len(proto.functions):
         raise BundleError(f"the ONNX graph of {name} holds non-standard operators {custom} or "
                           f"{len(proto.functions)} local functions; refusing to write it")
+    # jax2onnx records some intermediate shapes of flax's BatchNorm in the wrong layout (NHWC vs NCHW
+    # value_info around its Transposes; the computed values are right). The value_info annotations
+    # are optional: drop them and let the checker (and ONNX Runtime) infer every shape itself.
+    del proto.graph.value_info[:]
     onnx.checker.check_model(proto, full_check=True)
     return proto.SerializeToString()
 

@@ -28,7 +28,11 @@ def load_run(path: Path) -> dict:
     if not (path / "summary.json").exists():
         raise ValueError(f"{path}: no summary.json (not a finished run directory)")
     cfg = json.loads((path / "config.json").read_text()) if (path / "config.json").exists() else {}
-    return {"path": path, "config": cfg, "summary": json.loads((path / "summary.json").read_text())}
+    run = cfg.get("run", {})
+    # the paper's ablations a run makes ("face" alone is the small presets' speed setting, not one)
+    ablation = sorted(set(run.get("data", {}).get("drop", [])) & {"speaking", "gaze", "body_face", "bite"})
+    view = {"model": run.get("model", {}).get("name", path.name), "drop": ablation}
+    return {"path": path, "config": {**cfg, **view}, "summary": json.loads((path / "summary.json").read_text())}
 
 
 def _label(run: dict) -> str:
