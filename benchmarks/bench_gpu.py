@@ -31,6 +31,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,11 @@ PEAK_TFLOPS = [  # first match in the device name wins (order matters)
     ("A10", (31.2, 62.5, 125.0)),
 ]
 PRECISIONS = {"fp32": ("highest", 0), "tf32": ("tensorfloat32", 1), "bf16": ("bfloat16", 2)}
+
+
+def _plain(d: dict) -> dict:
+    """A config section as JSON-ready values (tuples as lists)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
 def peak_tflops(device_name: str, precision: str) -> float | None:
@@ -75,12 +81,24 @@ def _device_memory(dev) -> float:
         return float("nan")
 
 
+def gpu_configs(mcfg, batch: int):
+    """(RunConfig, ExecConfig) of the GPU epoch: the paper preset's training recipe at batch `batch`
+    with model config `mcfg`, folds vmapped, the backend's default conv formulation ("auto": lax)."""
+    from dataclasses import replace
+
+    from sonnet_jax.config import resolve
+
+    run, exe = resolve("paper", mcfg.name, {"train.batch_size": batch, "exec.strategy": "vmap"})
+    return replace(run, model=mcfg), exe
+
+
 def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, deadline, mem_budget, log,
                   seed=0, chunk=None):
     import jax
     import jax.numpy as jnp
+
+    from benchmarks.loso_case import epoch_compiled, flops_per_step
     from sonnet_jax.models.registry import get_model
-    from sonnet_jax.train.config import train_preset
     from sonnet_jax.train.engine import Engine
 
     tmap = jax.tree_util.tree_map
@@ -89,14 +107,13 @@ def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, dead
     x = rng.standard_normal((n_windows, 3, spec.frames, spec.width), dtype=np.float32)
     bite = rng.uniform(0, 3, (n_windows, 2)).astype(np.float32)
     y = (rng.uniform(size=n_windows) < 0.33).astype(np.int32)
-    tcfg = train_preset("paper", batch_size=batch, strategy="vmap")
+    run, exe = gpu_configs(mcfg, batch)
     out = {"precision": precision, "matmul_precision": prec}
     with jax.default_matmul_precision(prec):
-        eng = Engine(get_model(mcfg.name), mcfg, spec, tcfg, x, bite, y, scale=False)
+        eng = Engine(get_model(mcfg.name), run, spec, x, bite, y, exe=exe, scale=False)
         # one fold: its memory (for the chunk size) and the useful flops of one step
         one_bytes = eng.epoch_memory_bytes(1, steps)
-        from benchmarks.suite import _epoch_compiled, _flops_per_step
-        one_flops = _flops_per_step(_epoch_compiled(eng))
+        one_flops = flops_per_step(epoch_compiled(eng))
         c = chunk or divisor_chunk(folds, one_bytes * 1.1, mem_budget)
         need = one_bytes if c == 1 else eng.epoch_memory_bytes(c, steps)
         while need > mem_budget and c > 1 and not chunk:  # the linear estimate was optimistic: shrink
@@ -185,27 +202,28 @@ def main(argv=None) -> int:
               "Run it through benchmarks/gpu.sh on a machine with an NVIDIA GPU (it installs jax[cuda12]); "
               "nothing else in sonnet-jax needs a GPU.", file=sys.stderr)
         return 2
-    from sonnet_jax.models.registry import model_preset
+    from sonnet_jax.models.registry import model_config
     from sonnet_jax.spec import FeatureSpec
 
     dev = jax.devices()[0]
     name = getattr(dev, "device_kind", str(dev))
     if a.smoke:
-        from benchmarks.suite import shape_spec
-        spec, mcfg = shape_spec("quick")[0], model_preset("triplet-sonnet", "quick")
+        from benchmarks.cases import shape_spec
+        spec, mcfg = shape_spec("quick")[0], model_config("triplet-sonnet", "quick")
         a.folds, a.steps, a.batch, a.windows = min(a.folds, 4), min(a.steps, 2), min(a.batch, 32), min(a.windows, 512)
     else:
-        spec, mcfg = FeatureSpec(fps=15.0), model_preset("triplet-sonnet", "paper", w=a.w)
+        spec, mcfg = FeatureSpec(fps=15.0), model_config("triplet-sonnet", "paper", w=a.w)
     mem = _device_memory(dev)
     if not math.isfinite(mem):
-        from benchmarks.suite import available_bytes
+        from benchmarks.machine import available_bytes
         mem = available_bytes()
     budget = a.mem_fraction * mem
     log(f"[gpu] device {name} ({backend}), memory {mem / 2**30:.1f} GiB; Triplet-SoNNET w={mcfg.w:g}, "
         f"T={spec.frames}, F={spec.width}, B={a.batch}, {a.folds} folds x {a.steps} steps")
     precs = ["tf32", "bf16"] if a.precision == "both" else [a.precision]
     res = {"device": name, "backend": backend, "jax": jax.__version__, "memory_bytes": mem,
-           "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "model": mcfg.to_dict(), "frames": spec.frames,
+           "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "model": _plain(asdict(mcfg)),
+           "exec": _plain(asdict(gpu_configs(mcfg, a.batch)[1])), "frames": spec.frames,
            "features": spec.width, "batch": a.batch, "folds": a.folds, "steps": a.steps, "runs": []}
     n_left = len(precs)
     for p in precs:
@@ -226,8 +244,9 @@ def main(argv=None) -> int:
         la, lb = np.asarray(a_["fold_losses"]), np.asarray(b_["fold_losses"])
         n = min(len(la), len(lb))
         ga, gb = a_["_logits"], b_["_logits"]
+        rel = np.abs(la[:n] - lb[:n]) / np.maximum(np.abs(la[:n]), 1e-8)
         res["agreement"] = {"reference": a_["precision"], "other": b_["precision"],
-                            "max_rel_loss_diff": float(np.max(np.abs(la[:n] - lb[:n]) / np.maximum(np.abs(la[:n]), 1e-8))),
+                            "max_rel_loss_diff": float(np.max(rel)),
                             "decision_agreement": float(np.mean((ga >= 0) == (gb >= 0))),
                             "max_abs_logit_diff": float(np.max(np.abs(ga - gb)))}
         g = res["agreement"]
@@ -239,8 +258,8 @@ def main(argv=None) -> int:
     for r in res["runs"]:
         r.pop("_logits", None)
     res["wall_s"] = time.perf_counter() - t0
-    from benchmarks.suite import _jsonable
-    Path(a.out).write_text(json.dumps(_jsonable(res), indent=2))
+    from benchmarks.report import jsonable
+    Path(a.out).write_text(json.dumps(jsonable(res), indent=2))
     log(f"[gpu] total {res['wall_s']:.0f} s; wrote {a.out}")
     return 0
 

@@ -5,8 +5,10 @@
 
 Trains the same gamma x lr grid over every LOSO fold twice: every point its own `run_loso`
 (its own compiled programs), then all points as one `run_loso_grid` job (one program whose slots
-are (point, fold) pairs). Prints wall time of each, the ratio, and the largest per-point
-difference in mean test nMCC between the two (they should agree: tests/test_grid_batch.py).
+are (point, fold) pairs). Each point is the preset's RunConfig of the model with ``model.gamma``
+and ``train.lr`` overridden; both runs use the preset's ExecConfig. Prints wall time of each, the
+ratio, and the largest per-point difference in mean test nMCC between the two (they should agree:
+tests/test_grid_batch.py).
 Early stopping is switched off (patience = max epochs) so both do the same number of fold-epochs.
 """
 from __future__ import annotations
@@ -18,16 +20,14 @@ import time
 from pathlib import Path
 
 
-def default_cache(preset: str) -> Path:
-    """The demo's window cache for `preset` (generated like the demo does when missing)."""
+def default_cache(data_cfg) -> Path:
+    """The demo's window cache for a DataConfig (generated like the demo does when missing)."""
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
-    from sonnet_jax.train.config import DATA_PRESETS
-    dp = DATA_PRESETS[preset]
-    data = Path("data_cache") / f"synth-{dp['synth']}-seed0"
+    data = Path("data_cache") / f"synth-{data_cfg.synth}-seed{data_cfg.synth_seed}"
     if not (data / "meta.json").exists():
-        write_synth(data, SynthConfig.preset(dp["synth"], seed=0))
-    return Path(build_windows(data, fps=dp["fps"], progress=False))
+        write_synth(data, SynthConfig.preset(data_cfg.synth, seed=data_cfg.synth_seed))
+    return Path(build_windows(data, fps=data_cfg.fps, progress=False))
 
 
 def main(argv=None) -> int:
@@ -40,22 +40,26 @@ def main(argv=None) -> int:
     ap.add_argument("--cache")
     ap.add_argument("--json", help="also write the figures here")
     a = ap.parse_args(argv)
+    from sonnet_jax.config import resolve
+    from sonnet_jax.ops import onednn
     from sonnet_jax.train.runners import run_loso, run_loso_grid
 
-    cache = Path(a.cache) if a.cache else default_cache(a.preset)
+    onednn.ensure_built()  # as the sonnet-jax command on first use
+    base, exe = resolve(a.preset, a.model, {"train.max_epochs": a.max_epochs, "train.patience": a.max_epochs})
+    cache = Path(a.cache) if a.cache else default_cache(base.data)
     grid = [{"gamma": int(g), "lr": float(lr)} for g in a.gammas.split(",") for lr in a.lrs.split(",")]
-    kw = dict(preset=a.preset, max_epochs=a.max_epochs, patience=a.max_epochs, quiet=True)
+    runs = [base.override(f"model.gamma={g['gamma']}", f"train.lr={g['lr']!r}") for g in grid]
     out = {"model": a.model, "preset": a.preset, "grid": grid, "max_epochs": a.max_epochs, "cache": str(cache)}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        single = [run_loso(cache, a.model, Path(tmp) / f"p{i}", gamma=g["gamma"], lr=g["lr"], **kw)
-                  for i, g in enumerate(grid)]
+        single = [run_loso(cache, run, Path(tmp) / f"p{i}", exe, quiet=True) for i, run in enumerate(runs)]
         out["per_point_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        batched = run_loso_grid(cache, a.model, [Path(tmp) / f"b{i}" for i in range(len(grid))], grid,
-                                state_dir=Path(tmp) / "group", **kw)
+        batched = run_loso_grid(cache, runs, [Path(tmp) / f"b{i}" for i in range(len(grid))], exe,
+                                state_dir=Path(tmp) / "group", quiet=True)
         out["batched_s"] = time.perf_counter() - t0
-        out["fold_epochs_batched"] = json.loads((Path(tmp) / "b0" / "timings.json").read_text())["fold_epochs"] * len(grid)
+        timings = json.loads((Path(tmp) / "b0" / "timings.json").read_text())
+        out["fold_epochs_batched"] = timings["fold_epochs"] * len(grid)
     out["speedup"] = out["per_point_s"] / out["batched_s"]
     out["nmcc_per_point"] = [s["mean"]["nmcc"] for s in single]
     out["nmcc_batched"] = [s["mean"]["nmcc"] for s in batched]

@@ -7,13 +7,17 @@ Sections (one run, side by side; absolute numbers drift on shared machines, comp
 2. one Triplet-SoNNET training step (fwd + bwd + Adam) at paper shapes (T=90, F=173, B=128) for each
    conv impl and for Keras 3 (TF backend, same architecture: benchmarks/keras_ref.py), per w, all
    compiled first and then timed in --steps interleaved rounds ("vs Keras": median over rounds of
-   the per-round ratio); GFLOP/s from XLA's cost analysis of the same step with conv_impl="lax";
+   the per-round ratio); GFLOP/s from XLA's cost analysis of the same step with ConvSpec("lax");
 3. N folds (default 8) in one vmapped step vs N sequential single-fold steps, at the quick preset
-   (its own window shape, w and batch size: sonnet_jax.train.config) and at paper T/F with a small
+   (its own window shape, w and batch size: sonnet_jax.config.PRESETS) and at paper T/F with a small
    per-fold batch (--fold-batch) and --fold-w; the sequential steps use each of --seq-impls ("auto"
    = the per-shape CPU choice of conv.resolve_impl). All variants of a setting are compiled first,
    then timed in --rounds interleaved rounds (each once per round), and "vs sequential" is the
    median over rounds of the fastest sequential variant's time / this variant's time.
+
+A conv implementation (an --impls entry) is a ``ConvSpec(impl, precision)`` (sonnet_jax/ops/conv.py)
+passed to the model next to its ModelConfig, as ``exec.conv_impl`` / ``exec.conv_precision`` reach
+the trainer's models.
 
 Prints a Markdown table and writes JSON (--out).
 """
@@ -26,15 +30,16 @@ import os
 import platform
 import sys
 import time
-from dataclasses import replace
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sonnet_jax.models.registry import get_model, model_preset
+from sonnet_jax.models.registry import get_model, model_config
+from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
+
+LAX = ConvSpec("lax", "float32")  # the formulation XLA's cost analysis counts in full
 
 
 def _sync(x):
@@ -64,13 +69,13 @@ def make_batch(spec, B, seed=0, folds=None):
     return {k: jnp.asarray(v) for k, v in b.items()}, jnp.asarray(y)
 
 
-def make_step(model, cfg, spec, lr=1e-4):
+def make_step(model, cfg, spec, lr=1e-4, conv: ConvSpec = ConvSpec()):
     opt = optax.adam(lr)
 
     def step(params, stats, opt_state, batch, y, rng):
         def loss_fn(p):
             logits, new_stats = model.apply({"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec,
-                                            train=True, rng=rng)
+                                            train=True, rng=rng, conv=conv)
             loss = jnp.mean(optax.sigmoid_binary_cross_entropy(logits, y)) + model.l2_penalty(p, cfg)
             return loss, new_stats
 
@@ -110,29 +115,29 @@ def available_gb() -> float:
 _LAX_GFLOP: dict = {}
 
 
-def lax_gflop(shape_key, step_fn, cfg, *args) -> float:
-    """GFLOP of the same step with conv_impl="lax": what every impl computes. XLA cannot count a
+def lax_gflop(shape_key, step_fn, cfg, conv: ConvSpec, *args) -> float:
+    """GFLOP of the same step with ConvSpec("lax"): what every impl computes. XLA cannot count a
     custom call's work (oneDNN) and counts a lax.scan body once (lax_dw's blocked kernel gradient),
-    so GFLOP/s for every row use this count. step_fn(cfg) -> the function to lower; shape_key
-    (model, spec, B, folds) with the reference cfg keys the count, so every impl of a setting
-    shares one compile."""
-    if cfg.conv_impl == "lax":
+    so GFLOP/s for every row use this count (NaN for a "lax" row: its own count is that one).
+    step_fn(conv) -> the function to lower; shape_key (model, spec, B, folds) with cfg keys the
+    count, so every impl of a setting shares one compile."""
+    if conv.impl == "lax":
         return float("nan")
-    ref = replace(cfg, conv_impl="lax", conv_precision="float32")
-    key = (shape_key, ref)
+    key = (shape_key, cfg)
     if key not in _LAX_GFLOP:
-        _LAX_GFLOP[key] = _flops(jax.jit(step_fn(ref)).lower(*args).compile()) / 1e9
+        _LAX_GFLOP[key] = _flops(jax.jit(step_fn(LAX)).lower(*args).compile()) / 1e9
     return _LAX_GFLOP[key]
 
 
-def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
-    """Compile one training step (AOT) -> (run, info). run() does one step on the carried state and
-    returns its loss (synced). folds: that many folds in one vmapped step. info has compile_s,
-    gflop_per_step, mem_gb, or "error" when XLA's plan does not fit in memory (run is then None)."""
+def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0, conv: ConvSpec = ConvSpec()):
+    """Compile one training step (AOT) with conv formulation `conv` -> (run, info). run() does one
+    step on the carried state and returns its loss (synced). folds: that many folds in one vmapped
+    step. info has compile_s, gflop_per_step, mem_gb, or "error" when XLA's plan does not fit in
+    memory (run is then None)."""
     model = get_model(name)
-    opt, step = make_step(model, cfg, spec)
+    opt, step = make_step(model, cfg, spec, conv=conv)
     keys = jax.random.split(jax.random.PRNGKey(seed), folds or 1)
-    init = lambda k: model.init(k, cfg, spec)  # noqa: E731
+    init = lambda k: model.init(k, cfg, spec, conv=conv)  # noqa: E731
     if folds:
         v = jax.vmap(init)(keys)
         opt_state = jax.vmap(opt.init)(v["params"])
@@ -150,8 +155,8 @@ def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
     info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": _flops(compiled) / 1e9,
             "mem_gb": _mem_gb(compiled), "n_windows": B * (folds or 1)}
     wrap = jax.vmap if folds else (lambda f: f)
-    info["gflop_lax"] = lax_gflop((name, spec, B, folds), lambda c: wrap(make_step(model, c, spec)[1]), cfg,
-                                  v["params"], v["batch_stats"], opt_state, batch, y, rngs)
+    info["gflop_lax"] = lax_gflop((name, spec, B, folds), lambda c: wrap(make_step(model, cfg, spec, conv=c)[1]),
+                                  cfg, conv, v["params"], v["batch_stats"], opt_state, batch, y, rngs)
     avail = available_gb()
     if info["mem_gb"] > 0.9 * avail:
         return None, {**info, "error": f"skipped: XLA needs {info['mem_gb']:.1f} GB, {avail:.1f} GB available"}
@@ -165,15 +170,15 @@ def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0):
     return run, info
 
 
-def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0):
+def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0, conv: ConvSpec = ConvSpec()):
     """N independent single-fold steps one after another (one compile, reused) -> (run, info).
 
     Fold f gets the same init key, batch and dropout key as fold f of the vmapped step, so both do
     the same work (tests/test_benchmarks.py checks the losses agree)."""
     model = get_model(name)
-    opt, step = make_step(model, cfg, spec)
+    opt, step = make_step(model, cfg, spec, conv=conv)
     keys = jax.random.split(jax.random.PRNGKey(seed), folds)
-    vs = [model.init(k, cfg, spec) for k in keys]
+    vs = [model.init(k, cfg, spec, conv=conv) for k in keys]
     states = [(v["params"], v["batch_stats"], opt.init(v["params"])) for v in vs]
     batch, y = make_batch(spec, B, seed, folds)
     batches = [({k: a[i] for k, a in batch.items()}, y[i]) for i in range(folds)]
@@ -182,8 +187,8 @@ def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0):
     compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rngs[0]).compile()
     info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": folds * _flops(compiled) / 1e9,
             "n_windows": B * folds}
-    info["gflop_lax"] = folds * lax_gflop((name, spec, B, None), lambda c: make_step(model, c, spec)[1], cfg,
-                                          *states[0], *batches[0], rngs[0])
+    info["gflop_lax"] = folds * lax_gflop((name, spec, B, None), lambda c: make_step(model, cfg, spec, conv=c)[1],
+                                          cfg, conv, *states[0], *batches[0], rngs[0])
 
     def run():
         losses = []
@@ -226,11 +231,11 @@ def bench_fold_setting(name, cfg, spec, B, folds, rounds, seq_impls, fold_impls,
     rows, runners = [], {}
     for mode, impls in (("sequential", seq_impls), ("vmapped", fold_impls)):
         for impl in impls:
-            c = replace(cfg, conv_impl=impl)
+            conv = ConvSpec(impl)
             if mode == "sequential":
-                run, info = prepare_sequential_folds(name, c, spec, B, folds, seed)
+                run, info = prepare_sequential_folds(name, cfg, spec, B, folds, seed, conv=conv)
             else:
-                run, info = prepare_jax_step(name, c, spec, B, folds, seed)
+                run, info = prepare_jax_step(name, cfg, spec, B, folds, seed, conv=conv)
             rows.append({"mode": f"{folds} {mode}", "impl": impl, **info})
             if run is not None:
                 runners[len(rows) - 1] = run
@@ -271,12 +276,12 @@ def prepare_keras_step(cfg, spec, B, seed=0, jax_mem_gb=None):
     return (lambda: float(np.asarray(model.train_on_batch(xs, y)).ravel()[0])), info
 
 
-def impl_cfg(cfg, impl: str):
-    """cfg with conv impl `impl`; "IMPL:bf16" also sets conv_precision="bfloat16" (mixed precision)."""
+def impl_conv(impl: str) -> ConvSpec:
+    """The ConvSpec of an --impls entry: "IMPL" (float32) or "IMPL:bf16" (bfloat16 mixed precision)."""
     base, _, prec = impl.partition(":")
     if prec not in ("", "bf16"):
         raise ValueError(f"impl suffix must be ':bf16', got {impl!r}")
-    return replace(cfg, conv_impl=base, conv_precision="bfloat16" if prec else "float32")
+    return ConvSpec(base, "bfloat16" if prec else "float32")
 
 
 def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
@@ -286,7 +291,7 @@ def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
     drift of the machine's speed during the run cancels (the rows are not minutes apart)."""
     rows, runners = [], {}
     for impl in impls:
-        run, info = prepare_jax_step(name, impl_cfg(cfg, impl), spec, B)
+        run, info = prepare_jax_step(name, cfg, spec, B, conv=impl_conv(impl))
         rows.append({**info, "framework": "jax", "impl": impl})
         if run is not None:
             runners[impl] = run
@@ -310,8 +315,10 @@ def main(argv=None):
     if argv is None:  # as `python -m benchmarks.bench_models`: the sonnet-jax command's process settings
         from sonnet_jax.hostenv import reexec_with_hugepages
         reexec_with_hugepages("benchmarks.bench_models", sys.argv[1:])
+    from sonnet_jax.ops import onednn
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=2, help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)")
+    ap.add_argument("--steps", type=int, default=2,
+                    help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)")
     ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--impls", default="lax,lax_dw", help="conv impls for the single-fold step (lax_loop = lax there; "
@@ -328,6 +335,7 @@ def main(argv=None):
     ap.add_argument("--no-folds", action="store_true", help="skip the folds section")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     a = ap.parse_args(argv)
+    onednn.ensure_built()  # as the sonnet-jax command on first use: "auto" and "onednn" need the library
 
     name = "triplet-sonnet"
     paper_spec = FeatureSpec()  # 15 fps, 90 frames, 173 features
@@ -339,8 +347,9 @@ def main(argv=None):
 
     if not a.no_paper:
         for w in [float(x) for x in a.w.split(",") if x]:
-            print(f"paper shapes, w={w:g}: compiling {a.impls} and Keras, then {a.steps} interleaved rounds", flush=True)
-            for r in bench_paper_setting(name, model_preset(name, "paper", w=w), paper_spec, a.batch, a.steps,
+            print(f"paper shapes, w={w:g}: compiling {a.impls} and Keras, then {a.steps} interleaved rounds",
+                  flush=True)
+            for r in bench_paper_setting(name, model_config(name, "paper", w=w), paper_spec, a.batch, a.steps,
                                          a.impls.split(","), keras=not a.no_keras):
                 r["w"] = w
                 res["paper"].append(r)
@@ -348,10 +357,11 @@ def main(argv=None):
 
     if not a.no_folds:
         seq_impls, fold_impls = a.seq_impls.split(","), a.fold_impls.split(",")
-        from benchmarks.suite import shape_spec
+        from benchmarks.cases import shape_spec
         quick_spec, quick_B = shape_spec("quick")
-        settings = [("quick", model_preset(name, "quick"), quick_spec, quick_B),
-                    (f"paper T/F, w={a.fold_w:g}", model_preset(name, "paper", w=a.fold_w), paper_spec, a.fold_batch)]
+        settings = [("quick", model_config(name, "quick"), quick_spec, quick_B),
+                    (f"paper T/F, w={a.fold_w:g}", model_config(name, "paper", w=a.fold_w), paper_spec,
+                     a.fold_batch)]
         for label, cfg, spec, B in settings:
             print(f"folds, {label}: compiling {len(seq_impls) + len(fold_impls)} variants, "
                   f"then {a.rounds} interleaved rounds", flush=True)

@@ -1,7 +1,8 @@
 """Keras 3 (TensorFlow backend) references for the parity tests and the benchmark.
 
-- :func:`build_keras_sonnet`: Triplet/Couplet-SoNNET written layer by layer from
-  reference/models.md, with layer names equal to this project's parameter names.
+- :func:`build_keras_sonnet`: Triplet/Couplet-SoNNET written layer by layer after the reference
+  pipeline (empriselab/social-dining, src/models/interleaved_net.py), with layer names equal to this
+  project's parameter names.
 - :func:`build_keras_tcn`: keras-tcn's ``tcn.TCN`` block + bite concat + Dense 1 (the reference).
 - :func:`jax_to_keras_sonnet` / :func:`jax_to_keras_tcn`: copy a JAX variables dict into the Keras
   model (identical weights incl. BN moving statistics).

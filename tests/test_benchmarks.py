@@ -70,10 +70,10 @@ def test_fold_comparison_times_the_same_work_interleaved():
     import numpy as np
 
     from benchmarks import bench_models
-    from sonnet_jax.models.registry import model_preset
+    from sonnet_jax.models.registry import model_config
 
     spec, B = suite.shape_spec("tiny")
-    cfg = model_preset("couplet-tcn", "tiny")
+    cfg = model_config("couplet-tcn", "tiny")
     rows = bench_models.bench_fold_setting(
         "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"],
         fold_impls=["im2col", "lax_loop"])
@@ -97,10 +97,10 @@ def test_paper_setting_times_jax_and_keras_interleaved():
     import numpy as np
 
     from benchmarks import bench_models
-    from sonnet_jax.models.registry import model_preset
+    from sonnet_jax.models.registry import model_config
 
     spec, B = suite.shape_spec("tiny")
-    rows = bench_models.bench_paper_setting("triplet-sonnet", model_preset("triplet-sonnet", "tiny"), spec, B,
+    rows = bench_models.bench_paper_setting("triplet-sonnet", model_config("triplet-sonnet", "tiny"), spec, B,
                                             steps=2, impls=["lax", "im2col"], keras=True)
     assert [r["impl"] for r in rows] == ["lax", "im2col", "keras"]
     keras_times = np.asarray(rows[-1]["times"])
