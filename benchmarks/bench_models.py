@@ -30,6 +30,7 @@ import os
 import platform
 import sys
 import time
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,6 +41,7 @@ from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 
 LAX = ConvSpec("lax", "float32")  # the formulation XLA's cost analysis counts in full
+AUTO = ConvSpec()  # the default: "auto", float32
 
 
 def _sync(x):
@@ -69,7 +71,7 @@ def make_batch(spec, B, seed=0, folds=None):
     return {k: jnp.asarray(v) for k, v in b.items()}, jnp.asarray(y)
 
 
-def make_step(model, cfg, spec, lr=1e-4, conv: ConvSpec = ConvSpec()):
+def make_step(model, cfg, spec, lr=1e-4, conv: ConvSpec = AUTO):
     opt = optax.adam(lr)
 
     def step(params, stats, opt_state, batch, y, rng):
@@ -129,7 +131,7 @@ def lax_gflop(shape_key, step_fn, cfg, conv: ConvSpec, *args) -> float:
     return _LAX_GFLOP[key]
 
 
-def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0, conv: ConvSpec = ConvSpec()):
+def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0, conv: ConvSpec = AUTO):
     """Compile one training step (AOT) with conv formulation `conv` -> (run, info). run() does one
     step on the carried state and returns its loss (synced). folds: that many folds in one vmapped
     step. info has compile_s, gflop_per_step, mem_gb, or "error" when XLA's plan does not fit in
@@ -170,7 +172,7 @@ def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0, conv: ConvSpec = Co
     return run, info
 
 
-def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0, conv: ConvSpec = ConvSpec()):
+def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0, conv: ConvSpec = AUTO):
     """N independent single-fold steps one after another (one compile, reused) -> (run, info).
 
     Fold f gets the same init key, batch and dropout key as fold f of the vmapped step, so both do
@@ -260,8 +262,9 @@ def prepare_keras_step(cfg, spec, B, seed=0, jax_mem_gb=None):
         return None, {"error": f"skipped: Keras would need about {KERAS_MEM_FACTOR * jax_mem_gb:.0f} GB, "
                                f"{available_gb():.1f} GB available (try --batch 32)"}
     try:
-        from benchmarks import keras_ref
         import keras
+
+        from benchmarks import keras_ref
     except ImportError as e:  # the [keras] extra is optional
         return None, {"error": f"keras not installed ({e})"}
     model = keras_ref.build_keras_sonnet(cfg, spec, triplet=True)
@@ -361,7 +364,7 @@ def main(argv=None):
         quick_spec, quick_B = shape_spec("quick")
         settings = [("quick", model_config(name, "quick"), quick_spec, quick_B),
                     (f"paper T/F, w={a.fold_w:g}", model_config(name, "paper", w=a.fold_w), paper_spec,
-                     a.fold_batch)]
+                      a.fold_batch)]
         for label, cfg, spec, B in settings:
             print(f"folds, {label}: compiling {len(seq_impls) + len(fold_impls)} variants, "
                   f"then {a.rounds} interleaved rounds", flush=True)
@@ -389,9 +392,9 @@ def report(res) -> str:
     roof = res["roofline_gflops"]
     lines = [f"matmul roofline: {roof:.1f} GFLOP/s ({res['machine']['cpus']} CPUs, jax {res['machine']['jax']})", ""]
     if res["paper"]:
-        lines += ["Triplet-SoNNET training step, T=90 F=173 B=%d (GFLOP: XLA's count of the lax step; all rows "
-                  "of a w timed in interleaved rounds, vs Keras = median over rounds of Keras' time / this "
-                  "row's)" % res["args"]["batch"], "",
+        lines += [(f"Triplet-SoNNET training step, T=90 F=173 B={res['args']['batch']} (GFLOP: XLA's count of the lax "
+                   "step; all rows of a w timed in interleaved rounds, vs Keras = median over rounds of Keras' time / "
+                   "this row's)"), "",
                   "| w | impl | s/step | windows/s | vs Keras | GFLOP/step (XLA) | GFLOP/s | % roofline | peak GB |",
                   "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         for w in sorted({r["w"] for r in res["paper"]}, reverse=True):
@@ -413,8 +416,8 @@ def report(res) -> str:
                              f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |")
         lines.append("")
     if res["folds"]:
-        lines += ["Folds: vmapped vs sequential, interleaved round by round (\"vs sequential\": median over rounds "
-                  "of the fastest sequential row's time / this row's time; > 1 = faster per fold)", "",
+        lines += [("Folds: vmapped vs sequential, interleaved round by round (\"vs sequential\": median over rounds "
+                   "of the fastest sequential row's time / this row's time; > 1 = faster per fold)"), "",
                   "| setting | mode | impl | B/fold | s/step | fold-windows/s | vs sequential | GFLOP/s |",
                   "|---|---|---|---:|---:|---:|---:|---:|"]
         for setting in dict.fromkeys(r["setting"] for r in res["folds"]):

@@ -40,8 +40,9 @@ def needs(kc: KerasCase) -> tuple[str, ...]:
 def run_keras_case(kc: KerasCase, data: RandomWindows, deadline: float | None = None) -> dict:
     """One fold's epoch of S steps with keras `fit` (the reference's way), median of reps after a warm-up fit."""
     os.environ.setdefault("KERAS_BACKEND", "tensorflow")
-    from benchmarks import keras_ref
     import keras
+
+    from benchmarks import keras_ref
     from sonnet_jax.models.registry import model_config
 
     cfg = model_config(kc.model, SHAPES[kc.shapes]["preset"])

@@ -138,7 +138,7 @@ def run_epoch_case(case: Case, data: RandomWindows, *, per_fold_bytes: float | N
             break
         chunk = max(1, min(chunk // 2, int(chunk * budget / mem)))  # too big: smaller chunk, recompile
         out.update(chunk=chunk, n_chunks=math.ceil(K / chunk))
-        st = tmap(lambda a: a[:chunk], st)
+        st = tmap(lambda a, n=chunk: a[:n], st)
         sc = tuple(a[:chunk] for a in sc)
         idx, active, fold_ids, epochs = idx[:, :chunk], active[:, :chunk], fold_ids[:chunk], epochs[:chunk]
     out["compile_s"] = engine.compile_seconds

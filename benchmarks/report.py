@@ -65,13 +65,13 @@ def _header(res: dict) -> list[str]:
     m = res["machine"]
     load0, load1 = (m.get("loadavg_start") or [None])[0], (m.get("loadavg_end") or [None])[0]
     return [f"# sonnet-jax benchmark report (`--size {res['size']}`)", "",
-            f"Measured {res['started']} in {_f(res.get('wall_s'), '{:.0f}')} s on {m['cpus_usable']} of "
-            f"{m['cpus']} CPUs ({m['cpu']}, {_f(m['mem_total_gib'], '{:.0f}')} GiB), jax {m['jax']} "
-            f"({m['backend']}), Python {m['python']}; load average at start "
-            f"{_f(load0, '{:.1f}')}, at end {_f(load1, '{:.1f}')}; "
-            f"GLIBC_TUNABLES={m.get('glibc_tunables', '')!r} (sonnet_jax/hostenv.py).",
-            "Every figure below was measured in this run (medians of repeated calls after a warm-up); on a shared "
-            "machine absolute times drift, so compare the ratios, which were measured side by side.", ""]
+            (f"Measured {res['started']} in {_f(res.get('wall_s'), '{:.0f}')} s on {m['cpus_usable']} of "
+             f"{m['cpus']} CPUs ({m['cpu']}, {_f(m['mem_total_gib'], '{:.0f}')} GiB), jax {m['jax']} "
+             f"({m['backend']}), Python {m['python']}; load average at start "
+             f"{_f(load0, '{:.1f}')}, at end {_f(load1, '{:.1f}')}; "
+             f"GLIBC_TUNABLES={m.get('glibc_tunables', '')!r} (sonnet_jax/hostenv.py)."),
+            ("Every figure below was measured in this run (medians of repeated calls after a warm-up); on a shared "
+             "machine absolute times drift, so compare the ratios, which were measured side by side."), ""]
 
 
 def _headline(res: dict) -> list[str]:
@@ -105,20 +105,20 @@ def _headline(res: dict) -> list[str]:
 
 def _loso(res: dict) -> list[str]:
     L = ["## Training throughput: one LOSO epoch call", "",
-         "Synthetic random windows; one `Engine.run_epoch` call (S steps for K fold slots). "
-         "Sequential = one fold's epoch call; K folds take K calls, so its fold-windows/s holds for any K. "
-         "Driver = the trainer's epoch driver (`exec.epoch_driver`): scan = the whole epoch in one "
-         "program, loop = the jitted step called once per batch; rows marked forced override the default "
-         f"of this backend ({auto_driver()}) as a side-by-side check. vs sequential (vmap rows) = per-fold time "
-         "of the sequential case with the same model, shapes and driver, which is timed again right after "
-         "each of this row's calls (paired, so both see the same machine load), over this row's per-fold "
-         "time, median over the calls; > 1: batching the folds is faster. "
-         f"Shapes: {shapes_text()}. A quick epoch has about 29 steps per fold, a paper one about 55: S here is "
-         "a few steps of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, "
-         "the same for both strategies). Memory: XLA's planned temp bytes of the epoch program plus 3x the train "
-         "state (per fold chunk), and the process peak RSS during the case.", "",
-         "| model | shapes | strategy | driver | K | chunk | S | s / call | fold-windows/s | vs sequential | "
-         "vs Keras | compile s | XLA MiB / chunk | peak RSS MiB | GFLOP/s | % roofline |",
+         ("Synthetic random windows; one `Engine.run_epoch` call (S steps for K fold slots). "
+          "Sequential = one fold's epoch call; K folds take K calls, so its fold-windows/s holds for any K. "
+          "Driver = the trainer's epoch driver (`exec.epoch_driver`): scan = the whole epoch in one "
+          "program, loop = the jitted step called once per batch; rows marked forced override the default "
+          f"of this backend ({auto_driver()}) as a side-by-side check. vs sequential (vmap rows) = per-fold time "
+          "of the sequential case with the same model, shapes and driver, which is timed again right after "
+          "each of this row's calls (paired, so both see the same machine load), over this row's per-fold "
+          "time, median over the calls; > 1: batching the folds is faster. "
+          f"Shapes: {shapes_text()}. A quick epoch has about 29 steps per fold, a paper one about 55: S here is "
+          "a few steps of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, "
+          "the same for both strategies). Memory: XLA's planned temp bytes of the epoch program plus 3x the train "
+          "state (per fold chunk), and the process peak RSS during the case."), "",
+         ("| model | shapes | strategy | driver | K | chunk | S | s / call | fold-windows/s | vs sequential | "
+          "vs Keras | compile s | XLA MiB / chunk | peak RSS MiB | GFLOP/s | % roofline |"),
          "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["loso"]:
         c = r["case"]
@@ -149,25 +149,25 @@ def _compile_growth(res: dict) -> list[str]:
     for x in res["compile_growth"]:
         by = ", ".join(f"K={k}: {v:.1f}" for k, v in x["by_k"].items())
         L.append(f"| {x['model']} | {x['shapes']} | {_f(x['sequential_s'], '{:.1f}')} | {by} | {x['growth']:.2f}x |")
-    return L + ["", "One compile per (model, shapes, K); the sequential strategy compiles once for any number of "
-                "folds. A K_max / K_min near 1 means compile time does not grow with the folds. Conv formulation "
-                f"(`conv_impl=\"auto\"` on this backend): `{res['machine'].get('conv_impl_auto', '?')}`.", ""]
+    return L + ["", ("One compile per (model, shapes, K); the sequential strategy compiles once for any number of "
+                 "folds. A K_max / K_min near 1 means compile time does not grow with the folds. Conv formulation "
+                 f"(`conv_impl=\"auto\"` on this backend): `{res['machine'].get('conv_impl_auto', '?')}`."), ""]
 
 
 def _keras(res: dict) -> list[str]:
     L = ["## Keras 3 / TensorFlow reference (one fold after another)", ""]
     if not res["keras"]:
         return L + ["Not measured (see Missing parts).", ""]
-    L += ["| model | shapes | S | B | s / epoch (fit) | windows/s | first fit s (trace) | GFLOP/s | % roofline "
-          "| params |",
+    L += [("| model | shapes | S | B | s / epoch (fit) | windows/s | first fit s (trace) | GFLOP/s | % roofline "
+           "| params |"),
           "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for k in res["keras"]:
         c = k["case"]
         L.append(f"| {c['model']} | {c['shapes']} | {c['steps']} | {k['batch']} | {k['epoch_s']:.2f} | "
                  f"{k['windows_per_s']:.1f} | {k['first_fit_s']:.1f} | {_f(k.get('useful_gflop_per_s'))} | "
                  f"{_pct(k.get('roofline_fraction'))} | {k['params']:,} |")
-    return L + ["", f"Keras {res['keras'][0]['keras']}, `model.fit(epochs=1)` on S x B windows, `jit_compile=False` "
-                "(the reference trained without XLA); same layer sizes (benchmarks/keras_ref.py).", ""]
+    return L + ["", (f"Keras {res['keras'][0]['keras']}, `model.fit(epochs=1)` on S x B windows, `jit_compile=False` "
+                 "(the reference trained without XLA); same layer sizes (benchmarks/keras_ref.py)."), ""]
 
 
 def _demo(res: dict) -> list[str]:
@@ -175,8 +175,8 @@ def _demo(res: dict) -> list[str]:
     d = res.get("demo")
     if not d:
         return L + ["Not run in this report.", ""]
-    L += [f"`run_demo(preset={d['preset']!r})`, models {', '.join(d['models'])}: **{d['wall_s']:.1f} s** wall "
-          f"(synthetic data generation, window cache, LOSO of each model, report). {d['note']}.", "",
+    L += [(f"`run_demo(preset={d['preset']!r})`, models {', '.join(d['models'])}: **{d['wall_s']:.1f} s** wall "
+           f"(synthetic data generation, window cache, LOSO of each model, report). {d['note']}."), "",
           "| model | compile s | train s | evaluate s | total s | fold-windows trained |",
           "|---|---:|---:|---:|---:|---:|"]
     for mname, t in d["per_model"].items():
@@ -188,8 +188,8 @@ def _demo(res: dict) -> list[str]:
 
 def _roofline(res: dict) -> list[str]:
     return ["## Machine roofline", "",
-            f"fp32 2048 x 2048 matmul under jax.jit: **{_f(res['roofline_gflops'], '{:.1f}')} GFLOP/s** (median of 3 "
-            "best-of-5 measurements, benchmarks/bench_models.py `matmul_roofline`).", ""]
+            (f"fp32 2048 x 2048 matmul under jax.jit: **{_f(res['roofline_gflops'], '{:.1f}')} GFLOP/s** (median of 3 "
+             "best-of-5 measurements, benchmarks/bench_models.py `matmul_roofline`)."), ""]
 
 
 def _missing(res: dict) -> list[str]:
@@ -213,11 +213,11 @@ def _gpu(res: dict) -> list[str]:
     L = ["## GPU (benchmarks/gpu.sh)", ""]
     g = res.get("gpu_report")
     if not g:
-        return L + ["Not measured: no GPU on this machine; run `bash benchmarks/gpu.sh` on one (it writes "
-                    "benchmarks/gpu_report.json, which this report then shows with its own date and device).", ""]
-    L += [f"From `benchmarks/gpu_report.json`, written by `benchmarks/gpu.sh` on {g.get('started')} on "
-          f"{g.get('device')} (jax {g.get('jax')}), **not in this run**: Triplet-SoNNET w={g['model']['w']:g}, "
-          f"T={g['frames']}, F={g['features']}, B={g['batch']}, {g['folds']} folds x {g['steps']} steps.", "",
+        return L + [("Not measured: no GPU on this machine; run `bash benchmarks/gpu.sh` on one (it writes "
+                     "benchmarks/gpu_report.json, which this report then shows with its own date and device)."), ""]
+    L += [(f"From `benchmarks/gpu_report.json`, written by `benchmarks/gpu.sh` on {g.get('started')} on "
+           f"{g.get('device')} (jax {g.get('jax')}), **not in this run**: Triplet-SoNNET w={g['model']['w']:g}, "
+           f"T={g['frames']}, F={g['features']}, B={g['batch']}, {g['folds']} folds x {g['steps']} steps."), "",
           "| precision | chunk | epoch s | fold-windows/s | TFLOP/s | peak TFLOP/s | % of peak | compile s |",
           "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in g.get("runs", []):

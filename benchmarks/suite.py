@@ -45,8 +45,19 @@ import traceback
 import numpy as np
 
 from benchmarks.cases import (  # noqa: F401 (re-exported: the suite's public names)
-    DEMO_MODELS, NEURAL, SHAPES, SIZES, Case, DemoCase, KerasCase, auto_driver, other_driver, shape_spec,
-    shapes_text, size_plan)
+    DEMO_MODELS,
+    NEURAL,
+    SHAPES,
+    SIZES,
+    Case,
+    DemoCase,
+    KerasCase,
+    auto_driver,
+    other_driver,
+    shape_spec,
+    shapes_text,
+    size_plan,
+)
 from benchmarks.demo_case import run_demo_case
 from benchmarks.derived import add_derived
 from benchmarks.keras_case import keras_status, needs, run_keras_case

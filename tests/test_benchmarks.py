@@ -7,6 +7,7 @@ from benchmarks import __main__ as bench_main
 from benchmarks import suite
 
 
+@pytest.mark.slow
 def test_smoke_suite_measures_and_reports(tmp_path):
     res = suite.run_suite("smoke", tmp_path, keras=False, demo=False, log=lambda *a: None)
     assert res["errors"] == []
@@ -63,6 +64,7 @@ def test_a_crashing_keras_reference_does_not_fail_the_run(tmp_path, monkeypatch)
     assert "tensorflow exploded" in (tmp_path / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_fold_comparison_times_the_same_work_interleaved():
     """bench_models' vmapped and sequential fold steps start from the same folds (init key, batch,
     dropout key per fold), so after the same number of steps their losses agree; the ratio column is
@@ -90,6 +92,7 @@ def test_fold_comparison_times_the_same_work_interleaved():
     assert table.count("| tiny |") == 3 and "interleaved" in table
 
 
+@pytest.mark.slow
 @pytest.mark.keras
 def test_paper_setting_times_jax_and_keras_interleaved():
     """bench_models' Keras comparison: every row timed in the same rounds, vs Keras per round."""
