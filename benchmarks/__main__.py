@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out-dir", default=os.path.dirname(os.path.abspath(__file__)),
                    help="where report.md and report.json go (default: benchmarks/)")
     r.add_argument("--budget-s", type=float, default=None,
-                   help="skip the remaining cases once this many seconds are spent (ci default 330)")
+                   help="skip the remaining cases once this many seconds are spent "
+                        "(default: the size's own budget: smoke 300, ci 420, full 6 h)")
     r.add_argument("--no-keras", action="store_true", help="skip the Keras/TensorFlow reference")
     r.add_argument("--no-demo", action="store_true", help="skip the end-to-end demo")
     sub.add_parser("gpu", help="paper-size 30-fold epoch on one GPU (python -m benchmarks gpu --help)")
