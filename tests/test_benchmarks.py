@@ -7,6 +7,7 @@ from benchmarks import __main__ as bench_main
 from benchmarks import suite
 
 
+@pytest.mark.slow
 def test_smoke_suite_measures_and_reports(tmp_path):
     res = suite.run_suite("smoke", tmp_path, keras=False, demo=False, log=lambda *a: None)
     assert res["errors"] == []
@@ -63,6 +64,7 @@ def test_a_crashing_keras_reference_does_not_fail_the_run(tmp_path, monkeypatch)
     assert "tensorflow exploded" in (tmp_path / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_fold_comparison_times_the_same_work_interleaved():
     """bench_models' vmapped and sequential fold steps start from the same folds (init key, batch,
     dropout key per fold), so after the same number of steps their losses agree; the ratio column is
@@ -70,10 +72,10 @@ def test_fold_comparison_times_the_same_work_interleaved():
     import numpy as np
 
     from benchmarks import bench_models
-    from sonnet_jax.models.registry import model_preset
+    from sonnet_jax.models.registry import model_config
 
     spec, B = suite.shape_spec("tiny")
-    cfg = model_preset("couplet-tcn", "tiny")
+    cfg = model_config("couplet-tcn", "tiny")
     rows = bench_models.bench_fold_setting(
         "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"],
         fold_impls=["im2col", "lax_loop"])
@@ -90,6 +92,7 @@ def test_fold_comparison_times_the_same_work_interleaved():
     assert table.count("| tiny |") == 3 and "interleaved" in table
 
 
+@pytest.mark.slow
 @pytest.mark.keras
 def test_paper_setting_times_jax_and_keras_interleaved():
     """bench_models' Keras comparison: every row timed in the same rounds, vs Keras per round."""
@@ -97,10 +100,10 @@ def test_paper_setting_times_jax_and_keras_interleaved():
     import numpy as np
 
     from benchmarks import bench_models
-    from sonnet_jax.models.registry import model_preset
+    from sonnet_jax.models.registry import model_config
 
     spec, B = suite.shape_spec("tiny")
-    rows = bench_models.bench_paper_setting("triplet-sonnet", model_preset("triplet-sonnet", "tiny"), spec, B,
+    rows = bench_models.bench_paper_setting("triplet-sonnet", model_config("triplet-sonnet", "tiny"), spec, B,
                                             steps=2, impls=["lax", "im2col"], keras=True)
     assert [r["impl"] for r in rows] == ["lax", "im2col", "keras"]
     keras_times = np.asarray(rows[-1]["times"])
