@@ -84,6 +84,10 @@ class DemoCase:
     preset: str                       # sonnet_jax.config preset the demo runs at
     models: tuple[str, ...] = DEMO_MODELS
 
+    @property
+    def label(self) -> str:
+        return f"demo ({self.preset} preset)"
+
 
 @dataclass(frozen=True)
 class LatencyCase:
@@ -94,10 +98,6 @@ class LatencyCase:
     @property
     def label(self) -> str:
         return f"latency ({self.ticks} ticks)"
-
-    @property
-    def label(self) -> str:
-        return f"demo ({self.preset} preset)"
 
 
 def _loso_cases(models, shapes, ks, steps, reps):
