@@ -1,10 +1,15 @@
 #!/usr/bin/env python3
 """Bootstrap with nothing but Python 3.11+: creates .venv, installs the project, runs a task.
 
-    python3 tasks.py demo     # install, then the main job: quick LOSO on synthetic HHCD, Table 2
-    python3 tasks.py test     # install with the test extras (Keras/keras-tcn parity, Ray), run pytest
-                              # (every task also tries the optional [onednn] extra: fast CPU convolutions)
-    python3 tasks.py bench    # install, run the CI-size benchmark suite (writes benchmarks/report.md)
+    python3 tasks.py demo               # install, then the main job: quick LOSO on synthetic HHCD, Table 2
+    python3 tasks.py test [PYTEST ARGS] # install with the test extras, run pytest (every test)
+    python3 tasks.py test -m "not slow" # the fast subset (the inner loop)
+    python3 tasks.py lint               # ruff check and ruff format --check
+    python3 tasks.py bench              # install, run the CI-size benchmark suite (writes benchmarks/report.md)
+
+Every task also tries the optional extras (in their own pip calls, so that an index without them
+leaves a working install): [onednn] (fast CPU convolutions, built once with g++) and, for tests and
+benchmarks, [onnx] (the ONNX export and ONNX Runtime backend).
 """
 from __future__ import annotations
 
@@ -17,32 +22,34 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
 VENV = Path(os.environ.get("SONNET_JAX_VENV", ROOT / ".venv"))
-EXTRAS = {"demo": "", "test": "[test,keras,ray]", "bench": "[test,keras]"}
-# Installed after the task's extras, in its own pip call: oneDNN only speeds the convolutions up
-# (docs/models.md), so an index without the wheels leaves a working install on XLA's own convs.
-OPTIONAL = "[onednn]"
+EXTRAS = {"demo": "", "test": "[test,keras,ray]", "bench": "[test,keras]", "lint": "[lint]"}
+OPTIONAL = {"demo": ("[onednn]",), "test": ("[onednn]", "[onnx]"), "bench": ("[onednn]", "[onnx]"), "lint": ()}
 
 
 def _bin(name: str) -> Path:
     return VENV / ("Scripts" if os.name == "nt" else "bin") / name
 
 
-def install(extras: str) -> None:
+def install(task: str) -> None:
     if sys.version_info < (3, 11):
         sys.exit(f"sonnet-jax needs Python >= 3.11 (this is {sys.version.split()[0]})")
     if not _bin("python").exists():
         print(f"[tasks] creating {VENV}", flush=True)
         venv.EnvBuilder(with_pip=True).create(VENV)
-    stamp = VENV / f".installed{extras}"
+    extras = EXTRAS[task]
+    stamp = VENV / f".installed-{task}"
     digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
     if stamp.exists() and stamp.read_text() == digest:
         return
     py = str(_bin("python"))
     subprocess.check_call([py, "-m", "pip", "install", "-q", "--upgrade", "pip"])
     subprocess.check_call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{extras}"])
-    if subprocess.call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{OPTIONAL}"]) != 0:
-        print(f"[tasks] could not install the optional {OPTIONAL} extra: convolutions run on XLA's own "
-              "kernels (slower on CPU; `sonnet-jax env` shows what is used)", flush=True)
+    for opt in OPTIONAL[task]:
+        if subprocess.call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{opt}"]) != 0:
+            print(f"[tasks] could not install the optional {opt} extra; the rest works without it "
+                  "(`sonnet-jax env` shows what is used)", flush=True)
+    if "[onednn]" in OPTIONAL[task]:  # build the oneDNN convolutions once (cached; quiet if it cannot)
+        subprocess.call([str(_bin("sonnet-jax")), "env", "--build"], stdout=subprocess.DEVNULL)
     stamp.write_text(digest)
 
 
@@ -51,15 +58,17 @@ def main() -> int:
     rest = sys.argv[2:]
     if task not in EXTRAS:
         sys.exit(f"unknown task {task!r}; choose from {sorted(EXTRAS)}")
-    install(EXTRAS[task])
+    install(task)
     os.chdir(ROOT)
     if task == "demo":
-        cmd = [str(_bin("sonnet-jax")), "demo", "--preset", "quick", *rest]
-    elif task == "test":
-        cmd = [str(_bin("python")), "-m", "pytest", "-q", *rest]
-    else:
-        cmd = [str(_bin("python")), "-m", "benchmarks", "run", "--size", "ci", *rest]
-    return subprocess.call(cmd)
+        return subprocess.call([str(_bin("sonnet-jax")), "demo", "--preset", "quick", *rest])
+    if task == "test":
+        return subprocess.call([str(_bin("python")), "-m", "pytest", "-q", *rest])
+    if task == "lint":
+        ruff = str(_bin("ruff"))
+        rc = subprocess.call([ruff, "check", *(rest or ["."])])
+        return rc or subprocess.call([ruff, "format", "--check", *(rest or ["."])])
+    return subprocess.call([str(_bin("python")), "-m", "benchmarks", "run", "--size", "ci", *rest])
 
 
 if __name__ == "__main__":
