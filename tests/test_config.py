@@ -35,8 +35,8 @@ def _run(model="triplet-sonnet", **sets):
 # ------------------------------------------------------------------------------------ the probes
 # Each probe maps (RunConfig, ExecConfig) -> something a trainer, model or data path computes from
 # them; overriding the field with the alternative value must change it.
-def _model_shapes(run, exe, spec=None):
-    spec = spec or FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)
+def _model_shapes(cache, run, exe):
+    spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)
     v = jax.eval_shape(lambda: get_model(run.model.name).init(jax.random.PRNGKey(0), run.model, spec))
     return jax.tree_util.tree_map(lambda a: a.shape, v)
 
@@ -100,7 +100,7 @@ def _windows(cache, run, exe):
 def _stopping(cache, run, exe):
     from sonnet_jax.train.scheduler import StopRecord
     rec = StopRecord()
-    hist = [(0.7, 0.5), (0.72, 0.8), (0.71, 0.6), (0.73, 0.55), (0.74, 0.9), (0.75, 0.2)]
+    hist = [(0.7, 0.5), (0.72, 0.8), (0.71, 0.6), (0.73, 0.85), (0.74, 0.9), (0.75, 0.2), (0.76, 0.1)]
     out = []
     for vl, f1 in hist:
         rec.observe(vl, f1, run.train.criterion, run.train.checkpoint_criterion)
@@ -119,7 +119,7 @@ def _init_state(cache, run, exe):
     eng, w, _ = _engine(cache, run, exe)
     st = eng.init_fold(0, np.arange(len(w))[:20])
     return (np.asarray(st["params"]["out"]["bias"]).tolist(), np.asarray(st["class_w"]).tolist(),
-            float(np.ravel(jax.tree_util.tree_leaves(st["params"])[0])[0]))
+            np.asarray(st["params"]["dense1"]["kernel"][:3, 0]).tolist())
 
 
 def _scaling(cache, run, exe):
@@ -176,11 +176,11 @@ PROBES = {
     "model.dropout": (0.5, lambda c, r, e: _forward(r, e, train=True)),
     "model.l2": (0.01, lambda c, r, e: _forward(r, e, what="l2")),
     "model.l2_dense": (True, lambda c, r, e: _forward(r, e, what="l2")),
-    "model.tcn_filters": (5, lambda c, r, e: _model_shapes(dataclasses.replace(r, model=dataclasses.replace(
+    "model.tcn_filters": (5, lambda c, r, e: _model_shapes(c, dataclasses.replace(r, model=dataclasses.replace(
         r.model, name="triplet-tcn")), e)),
-    "model.tcn_kernel": (2, lambda c, r, e: _model_shapes(dataclasses.replace(r, model=dataclasses.replace(
+    "model.tcn_kernel": (2, lambda c, r, e: _model_shapes(c, dataclasses.replace(r, model=dataclasses.replace(
         r.model, name="triplet-tcn")), e)),
-    "model.tcn_dilations": ([1, 3, 9], lambda c, r, e: _model_shapes(dataclasses.replace(r, model=dataclasses.replace(
+    "model.tcn_dilations": ([1, 3, 9], lambda c, r, e: _model_shapes(c, dataclasses.replace(r, model=dataclasses.replace(
         r.model, name="triplet-tcn")), e)),
     "model.svm_alpha": (0.1, _svm),
     "train.lr": (3e-3, _first_update),
@@ -211,7 +211,8 @@ PROBES = {
 BASE = {"train.lr_decay_steps": {"train.lr_schedule": "exponential"},
         "train.lr_decay_rate": {"train.lr_schedule": "exponential"},
         "model.l2_dense": {"model.l2": 0.5}, "model.svm_alpha": {"model.name": "svm"},
-        "train.patience": {"train.max_epochs": 10}, "train.max_epochs": {"train.patience": 10}}
+        "train.patience": {"train.max_epochs": 10}, "train.max_epochs": {"train.patience": 10},
+        "train.criterion": {"train.max_epochs": 10}, "train.checkpoint_criterion": {"train.max_epochs": 10}}
 
 
 def test_every_field_has_a_probe():

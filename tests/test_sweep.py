@@ -422,3 +422,41 @@ def test_quick_sweep_runs_what_the_demo_runs():
     assert cfg.preset == "quick" and set(cfg.grid["model"]) == set(DEMO_MODELS)
     for p in S.expand_grid(cfg):
         assert run_key(p.resolve("quick")[0]) == run_key(resolve("quick", p.model)[0])
+
+
+def test_grid_size_limit_and_plain_names(monkeypatch):
+    from sonnet_jax.sweep import config as SC
+    monkeypatch.setattr(SC, "MAX_POINTS", 10)
+    with pytest.raises(ValueError, match="more than 10 points"):
+        S.sweep_from_dict({"name": "big", "preset": "tiny", "grid": {"model": ["svm"], "gamma": list(range(1, 12))}})
+    for bad in ("../../x", "/abs", ".hidden", "a b"):
+        with pytest.raises(ValueError, match="plain name"):
+            S.sweep_from_dict({"name": bad, "preset": "tiny", "grid": {"model": ["svm"]}})
+
+
+def test_synthetic_data_is_not_regenerated_when_fresh(tmp_path, monkeypatch):
+    """The freshness check compares the generator's settings canonically (JSON lists vs tuples):
+    a second start reuses the sessions instead of generating them again."""
+    import sonnet_jax.data.synth as synth
+    calls = []
+    real = synth.write_synth
+
+    def spy(*a, **k):
+        calls.append(a[0])
+        return real(*a, **k)
+
+    monkeypatch.setattr(synth, "write_synth", spy)
+    cfg = S.sweep_from_dict({"name": "fresh", "preset": "tiny", "data": {"source": "synth", "seed": 1},
+                             "grid": {"model": ["always-feed"]}})
+    S.run_sweep(cfg, tmp_path / "sw", quiet=True)
+    S.run_sweep(cfg, tmp_path / "sw", quiet=True)
+    assert len(calls) == 1
+
+
+def test_sweep_out_never_touches_foreign_folders(cache, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("keep")
+    with pytest.raises(ValueError, match="not a sonnet-jax sweep"):
+        S.run_sweep(_cfg(cache), mine, quiet=True)
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
