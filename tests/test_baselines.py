@@ -157,3 +157,85 @@ def test_nan_features_are_imputed_and_bad_input_rejected():
         B.svm_loso(x, bite, y, np.array([1] * len(y)))
     with pytest.raises(ValueError, match="each class"):
         B.svm_fit(x, bite, np.ones_like(y))
+
+
+# --------------------------------------------------------------------------- logistic regression by SGD
+
+def _sklearn_oracle(x_tr, b_tr, y_tr, x_te, b_te, gamma, seed, alpha=1e-3):
+    """The same design built by scikit-learn itself: flatten + bite, StandardScaler, NaN -> 0,
+    bite columns repeated gamma times, SGDClassifier(loss="log_loss")."""
+    from sklearn.linear_model import SGDClassifier
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import FunctionTransformer, StandardScaler
+
+    def raw(x, b):
+        return np.concatenate([x.reshape(len(x), -1), b], axis=1).astype(np.float32)
+
+    def repeat(z):
+        z = np.nan_to_num(z, nan=0.0)
+        return np.concatenate([z[:, :-2], np.tile(z[:, -2:], (1, gamma))], axis=1)
+
+    pipe = make_pipeline(StandardScaler(), FunctionTransformer(repeat),
+                         SGDClassifier(loss="log_loss", penalty="l2", alpha=alpha, max_iter=1000, tol=1e-3,
+                                       early_stopping=True, validation_fraction=0.2, n_iter_no_change=5,
+                                       random_state=seed))
+    pipe.fit(raw(x_tr, b_tr), y_tr)
+    return pipe.predict(raw(x_te, b_te)), pipe.predict_proba(raw(x_te, b_te))[:, 1]
+
+
+def test_logistic_sgd_matches_sklearn_pipeline():
+    x, bite, y, session = synthetic(seed=6, noise=1.0)
+    x = x.copy()
+    x[::9, 2] = np.nan
+    tr, te = session != "04", session == "04"
+    model = B.svm_fit(x[tr], bite[tr], y[tr], gamma=3, alpha=1e-3, seed=5, loss="log_loss")
+    assert model.loss == "log_loss" and model.clf.loss == "log_loss"
+    scores = B.svm_decision(model, x[te], bite[te])
+    pred, prob = _sklearn_oracle(x[tr], bite[tr], y[tr], x[te], bite[te], gamma=3, seed=5)
+    np.testing.assert_array_equal(pred, (scores > 0).astype(int))
+    np.testing.assert_allclose(1 / (1 + np.exp(-scores)), prob, atol=1e-5)
+    assert ((scores >= 0) == y[te]).mean() > 0.8
+    # a different model from the SVM on the same design
+    svm = B.svm_fit(x[tr], bite[tr], y[tr], gamma=3, alpha=1e-3, seed=5)
+    assert not np.allclose(svm.clf.coef_, model.clf.coef_)
+    with pytest.raises(ValueError, match="loss must be"):
+        B.svm_fit(x[tr], bite[tr], y[tr], loss="log")
+
+
+def test_logistic_sgd_scaler_sees_training_sessions_only():
+    x, bite, y, session = synthetic(seed=7)
+    x2, bite2 = x.copy(), bite.copy()
+    test = session == "02"
+    x2[test] = x2[test] * 1000.0 + 5.0
+    bite2[test] -= 1e4
+    kw = {"test_sessions": ["02"], "gamma": 4, "alpha": 1e-3, "seed": 0, "return_models": True, "loss": "log_loss"}
+    _, m1 = B.svm_loso(x, bite, y, session, **kw)
+    _, m2 = B.svm_loso(x2, bite2, y, session, **kw)
+    np.testing.assert_array_equal(m1[0].scaler.mean_, m2[0].scaler.mean_)
+    np.testing.assert_array_equal(m1[0].scaler.scale_, m2[0].scaler.scale_)
+    np.testing.assert_array_equal(m1[0].clf.coef_, m2[0].clf.coef_)
+    x3 = x.copy()
+    x3[session == "03"] += 50.0   # a training session: the scaler moves
+    _, m3 = B.svm_loso(x3, bite, y, session, **kw)
+    assert not np.allclose(m3[0].scaler.mean_, m1[0].scaler.mean_)
+
+
+def test_loso_runs_logistic_sgd_on_the_loso_folds(tmp_path):
+    from conftest import make_sessions
+
+    from sonnet_jax.data.windows import build_windows
+    from sonnet_jax.train import runners
+
+    root, _, _ = make_sessions(tmp_path / "s", n_sessions=4, minutes=1.0)
+    cache = build_windows(root, tmp_path / "cache", fps=2.5)
+    summary = runners.run_loso(cache, "logistic-sgd", tmp_path / "run", preset="tiny", gamma=3, quiet=True)
+    windows, _ = runners._load(cache, "tiny", (), ())
+    folds = B.svm_loso(np.asarray(windows.x), windows.bite, windows.label.astype(np.int64), windows.session,
+                       gamma=3, seed=0, loss="log_loss")
+    assert summary["folds"] == len(folds) == 3   # session 03 has no speaking status
+    for got, want in zip(summary["per_fold"], folds):
+        assert got["session"] == want["session"]
+        for k in M.METRIC_NAMES:
+            assert got[k] == pytest.approx(want[k], abs=1e-6), k
+    pred = pd.read_csv(tmp_path / "run" / "predictions.csv", dtype={"session": str})
+    assert pred.probability.between(0, 1).all() and set(pred.session) == {"01", "02", "04"}

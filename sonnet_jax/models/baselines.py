@@ -1,15 +1,20 @@
-"""Baselines of the paper's Table 2: "Always Feed" and a linear SVM trained with SGD.
+"""Baselines of the paper's Table 2: "Always Feed" and linear models trained with SGD.
 
 Always Feed predicts 1 for every window; it is evaluated per test session (LOSO) and
 averaged over sessions like every other model.
 
-The linear SVM (scikit-learn SGDClassifier, hinge loss, L2 penalty) sees one window as
-the flattened (3, T, F) features of target, left and right diner, followed by the two
-bite features (time since last bite, number of bites) repeated `gamma` times. A
-StandardScaler is fitted on the training windows only (all training windows, including
-the 20 % that early stopping holds out); the repeated bite copies are scaled like the
-bite columns they copy. Missing values (NaN) become the training mean (0 after
-scaling); +-inf is an error.
+Two linear models share one design and one fitting procedure (scikit-learn SGDClassifier,
+L2 penalty) and differ only in the loss (`LOSSES`): "svm" is the linear SVM (hinge loss),
+"logistic-sgd" is logistic regression by SGD (log loss; the reference pipeline's
+`SGDClassifier(loss='log')` in src/models/ml_models.py, `loss="log_loss"` in current
+scikit-learn). Which of the two produced the paper's "Linear SVM (SGD)" row is not stated.
+Both see one window as the flattened (3, T, F) features of target, left and right diner,
+followed by the two bite features (time since last bite, number of bites) repeated `gamma`
+times. A StandardScaler is fitted on the training windows only (all training windows,
+including the 20 % that early stopping holds out); the repeated bite copies are scaled like
+the bite columns they copy. Missing values (NaN) become the training mean (0 after
+scaling); +-inf is an error. The reference ran SGDClassifier with its defaults (no early
+stopping); here both losses use the early stopping described below.
 
 Memory: `x` may be a np.memmap. Rows are read and scaled chunk by chunk (`chunk_bytes`
 of float32 at a time). When the scaled float32 training matrix fits in `memory_bytes`,
@@ -37,6 +42,7 @@ from sklearn.preprocessing import StandardScaler
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.data.session import DataError
 
+LOSSES = {"svm": "hinge", "logistic-sgd": "log_loss"}   # baseline name -> SGDClassifier loss
 MEMORY_BYTES = 4 << 30   # scaled training matrix larger than this -> out-of-core partial_fit
 CHUNK_BYTES = 64 << 20   # float32 bytes of flattened rows read / scaled at a time
 
@@ -83,17 +89,27 @@ def always_feed_loso(labels: pd.DataFrame, exclude_sessions: Sequence[str] = ("0
     return M.aggregate(M.split_folds([s for s, _ in groups], m))
 
 
-# --------------------------------------------------------------------------- linear SVM
+# --------------------------------------------------------------------------- linear SVM, logistic SGD
 
 @dataclass
-class LinearSVM:
-    """A fitted baseline: the scaler (over flattened window + 2 bite columns) and the classifier."""
+class LinearSGD:
+    """A fitted linear baseline: the scaler (over flattened window + 2 bite columns) and the classifier."""
     scaler: StandardScaler
     clf: SGDClassifier
     gamma: int
     window_shape: tuple[int, ...]   # (3, T, F)
     n_iter: int                     # epochs run
     out_of_core: bool
+    loss: str = "hinge"             # SGDClassifier loss: "hinge" (linear SVM) or "log_loss" (logistic)
+
+
+LinearSVM = LinearSGD   # the name the SVM baseline was introduced under
+
+
+def _check_loss(loss: str) -> str:
+    if loss not in LOSSES.values():
+        raise ValueError(f"loss must be one of {sorted(LOSSES.values())} (baselines {list(LOSSES)}), got {loss!r}")
+    return loss
 
 
 def _check_inputs(x, bite, y=None, gamma: int = 0, name: str = "x"):
@@ -175,12 +191,14 @@ def _design(scaler, gamma, x, bite, idx, chunk_bytes) -> np.ndarray:
 def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e-4, seed: int = 0,
             max_iter: int = 1000, tol: float = 1e-3, n_iter_no_change: int = 5,
             validation_fraction: float = 0.2, index: np.ndarray | None = None,
-            memory_bytes: int = MEMORY_BYTES, chunk_bytes: int = CHUNK_BYTES) -> LinearSVM:
-    """Fit the SGD linear SVM on windows x (N, 3, T, F), bite (N, 2), labels y (N,) in {0, 1}.
+            memory_bytes: int = MEMORY_BYTES, chunk_bytes: int = CHUNK_BYTES, loss: str = "hinge") -> LinearSGD:
+    """Fit the SGD linear model on windows x (N, 3, T, F), bite (N, 2), labels y (N,) in {0, 1}.
 
+    `loss` "hinge" is the linear SVM, "log_loss" logistic regression (`LOSSES`).
     `index` (optional) selects the training rows of x / bite / y without copying x (use it
     with a np.memmap). Deterministic for a given `seed`.
     """
+    _check_loss(loss)
     bite_train, y_all = _check_inputs(x_train, bite_train, y_train, gamma, "x_train")
     idx = np.arange(x_train.shape[0]) if index is None else np.asarray(index, dtype=np.int64)
     if idx.ndim != 1 or len(idx) == 0:
@@ -191,7 +209,7 @@ def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e
         raise ValueError(f"svm_fit: training data needs at least 2 windows of each class, got {counts.tolist()}")
     gamma = int(gamma)
     scaler = _fit_scaler(x_train, bite_train, idx, gamma > 0, chunk_bytes)
-    clf = SGDClassifier(loss="hinge", penalty="l2", alpha=alpha, max_iter=max_iter, tol=tol,
+    clf = SGDClassifier(loss=loss, penalty="l2", alpha=alpha, max_iter=max_iter, tol=tol,
                         early_stopping=True, validation_fraction=validation_fraction,
                         n_iter_no_change=n_iter_no_change, random_state=seed)
     d = int(np.prod(x_train.shape[1:])) + 2 * gamma
@@ -206,8 +224,8 @@ def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e
         n_iter, ooc = _fit_out_of_core(clf, scaler, gamma, x_train, bite_train, idx, y, seed=seed,
                                        max_iter=max_iter, tol=tol, n_iter_no_change=n_iter_no_change,
                                        validation_fraction=validation_fraction, chunk_bytes=chunk_bytes), True
-    return LinearSVM(scaler=scaler, clf=clf, gamma=gamma, window_shape=tuple(x_train.shape[1:]),
-                     n_iter=n_iter, out_of_core=ooc)
+    return LinearSGD(scaler=scaler, clf=clf, gamma=gamma, window_shape=tuple(x_train.shape[1:]),
+                     n_iter=n_iter, out_of_core=ooc, loss=loss)
 
 
 def _fit_out_of_core(clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol, n_iter_no_change,
@@ -240,9 +258,10 @@ def _fit_out_of_core(clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol
     return epoch
 
 
-def svm_decision(model: LinearSVM, x, bite, *, index: np.ndarray | None = None,
+def svm_decision(model: LinearSGD, x, bite, *, index: np.ndarray | None = None,
                  chunk_bytes: int = CHUNK_BYTES) -> np.ndarray:
-    """Margin scores (float32, (N,) or (len(index),)); score >= 0 <-> class 1.
+    """Margin scores (float32, (N,) or (len(index),)); score >= 0 <-> class 1. For the log loss
+    the score is the logit of the fitted probability.
 
     Use as logits: metrics.metrics_from_logits(y, scores, threshold=0.5) predicts score >= 0.
     (sklearn's predict uses score > 0; they differ only for a score of exactly 0.)
@@ -263,15 +282,17 @@ def svm_decision(model: LinearSVM, x, bite, *, index: np.ndarray | None = None,
 
 
 def svm_loso(x, bite, y, session, *, test_sessions: Sequence[str] | None = None, gamma: int = 100,
-             alpha: float = 1e-4, seed: int = 0, return_models: bool = False, **fit_kwargs):
-    """Leave-one-session-out linear SVM: for each test session, fit on all other sessions, test on it.
+             alpha: float = 1e-4, seed: int = 0, return_models: bool = False, loss: str = "hinge", **fit_kwargs):
+    """Leave-one-session-out linear SGD model (`loss` as in svm_fit; default the linear SVM):
+    for each test session, fit on all other sessions, test on it.
 
     `session` (N,) holds each window's 2-digit session id. `test_sessions` defaults to every
     session present. Returns a list of per-fold dicts {"session", "n_train", "n_test",
     accuracy, precision, recall, f1, mcc, nmcc} (feed it to metrics.aggregate), and with
-    `return_models` also the list of fitted LinearSVM models (same order).
+    `return_models` also the list of fitted LinearSGD models (same order).
     Extra keyword arguments go to svm_fit (max_iter, tol, memory_bytes, chunk_bytes, ...).
     """
+    _check_loss(loss)
     bite, y = _check_inputs(x, bite, y, gamma)
     session = np.asarray(session).astype(object)
     if session.shape != (x.shape[0],):
@@ -292,7 +313,7 @@ def svm_loso(x, bite, y, session, *, test_sessions: Sequence[str] | None = None,
     for s in test_sessions:
         test = np.flatnonzero(session == s)
         train = np.flatnonzero(session != s)
-        model = svm_fit(x, bite, y, gamma=gamma, alpha=alpha, seed=seed, index=train, **fit_kwargs)
+        model = svm_fit(x, bite, y, gamma=gamma, alpha=alpha, seed=seed, index=train, loss=loss, **fit_kwargs)
         scores = svm_decision(model, x, bite, index=test, chunk_bytes=fit_kwargs.get("chunk_bytes", CHUNK_BYTES))
         m = M.metrics_from_logits(y[test], scores, threshold=0.5)
         folds.append({"session": s, "n_train": int(len(train)), "n_test": int(len(test)),

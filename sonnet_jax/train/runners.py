@@ -34,7 +34,7 @@ from sonnet_jax.train.rundir import RunDir, _versions, _write_csv, _write_json
 NEURAL = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
 
 
-BASELINES = ("svm", "always-feed")
+BASELINES = ("svm", "logistic-sgd", "always-feed")
 
 
 ALL_MODELS = NEURAL + BASELINES
@@ -238,8 +238,8 @@ def run_loso_grid(cache: str | os.PathLike, model: str, outs: list, grid: list[d
 
 def _run_baseline(model, windows: Windows, spec, plans, tcfg, gamma):
     per_fold, probs = [], []
-    if model == "svm":
-        from sonnet_jax.models.baselines import svm_decision, svm_fit
+    if model != "always-feed":  # svm, logistic-sgd: one design, the loss differs (models/baselines.py)
+        from sonnet_jax.models.baselines import LOSSES, svm_decision, svm_fit
     for p in plans:
         y = windows.label[p.test_idx].astype(np.int32)
         if model == "always-feed":
@@ -247,12 +247,13 @@ def _run_baseline(model, windows: Windows, spec, plans, tcfg, gamma):
         else:
             tr = np.sort(np.concatenate([p.train_idx, p.val_idx]))  # SGD's own early stopping splits off validation
             bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-            clf = svm_fit(windows.x[tr], bite[tr], windows.label[tr], gamma=gamma, seed=tcfg.seed)
+            clf = svm_fit(windows.x[tr], bite[tr], windows.label[tr], gamma=gamma, seed=tcfg.seed,
+                          loss=LOSSES[model])
             score = svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
         m = M.binary_metrics(y, (score > 0).astype(np.int32))
         per_fold.append({"session": p.test_session, **{n: float(m[n]) for n in M.METRIC_NAMES},
                          "n_train": len(p.train_idx), "n_val": len(p.val_idx), "n_test": len(p.test_idx)})
-        probs.append(1.0 / (1.0 + np.exp(-np.clip(score, -50, 50))) if model == "svm" else score)
+        probs.append(1.0 / (1.0 + np.exp(-np.clip(score, -50, 50))) if model != "always-feed" else score)
     return per_fold, probs
 
 
