@@ -1,4 +1,13 @@
-"""The main job: synthetic HHCD -> window cache -> LOSO of each model -> paper's Table 2."""
+"""The main job: synthetic HHCD -> window cache -> LOSO of each model -> paper's Table 2.
+
+The report (OUT/report.md) puts each measured row beside the paper's (eval/report.py), the
+shortcut audit of the same cache below them (bite-features-only models under the same folds,
+eval/audit.py; also OUT/audit.json), and one line per finding of the paper saying whether this
+run reproduces it and, where not, the measured facts behind that (model width at the preset,
+epochs run against the cap, the share of windows predicted positive, AUC). The data are
+synthetic and the quick preset's models are far smaller than the paper's: the demo shows the
+pipeline end to end, not the paper's numbers.
+"""
 from __future__ import annotations
 
 import time
@@ -17,9 +26,10 @@ DEMO_RUN_OVERRIDES = {
 }
 
 def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False, seed: int = 0) -> str:
-    from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.session import read_meta
+    from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
+    from sonnet_jax.eval.audit import audit_cache, write_audit
     from sonnet_jax.eval.report import report_runs
     from sonnet_jax.train.runners import run_loso
 
@@ -43,7 +53,10 @@ def run_demo(out: Path, *, preset: str = "quick", models=(), quiet: bool = False
                  **DEMO_RUN_OVERRIDES.get(preset, {}).get(m, {}))
         print(f"[demo] {m}: {time.perf_counter() - t:.1f} s", flush=True)
         runs.append(out / m)
-    text = report_runs(runs, plot=str(out / "per_fold.png"), title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")
+    audit = audit_cache(cache, seed=seed)
+    write_audit(audit, out / "audit.json")
+    text = report_runs(runs, plot=str(out / "per_fold.png"), audit=audit,
+                       title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")
     (out / "report.md").write_text(text + "\n")
     print(text)
     print(f"[demo] total {time.perf_counter() - t0:.1f} s; report in {out / 'report.md'}")

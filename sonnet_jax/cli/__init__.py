@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sonnet_jax.cli import data, deploy, env, train
+from sonnet_jax.cli import audit, data, deploy, env, train
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sonnet-jax", description="Fast LOSO sweeps of SoNNET bite-timing models (HHCD).")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for mod in (data, train, deploy, env):
+    for mod in (data, train, deploy, env, audit):
         mod.register(sub)
     return p
 

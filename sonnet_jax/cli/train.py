@@ -54,8 +54,10 @@ def cmd_report(a) -> int:
         from sonnet_jax.sweep.report import report_sweep
         print(report_sweep(a.runs[0], plots=True))
         return 0
+    from sonnet_jax.eval.audit import read_audit
     from sonnet_jax.eval.report import report_runs
-    print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title))
+    audit = read_audit(a.audit) if a.audit else None
+    print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title, audit=audit))
     return 0
 
 
@@ -119,6 +121,7 @@ def register(sub) -> None:
     s.add_argument("runs", nargs="+", help="run directories, or one sweep directory")
     s.add_argument("--plot", help="write a per-fold metrics plot (PNG) here")
     s.add_argument("--title", default="LOSO results")
+    s.add_argument("--audit", help="shortcut audit JSON (sonnet-jax audit --json) to print beside Table 2")
     s.set_defaults(fn=cmd_report)
 
     s = sub.add_parser("models", help="print parameter counts of every model at a preset")

@@ -1,4 +1,15 @@
-"""Paper-style Markdown tables and plots from run directories."""
+"""Paper-style Markdown tables and plots from run directories, beside the paper's own numbers.
+
+`report_runs` prints, for finished `loso` run directories:
+- the Table 2 layout: each measured row (mean ± std over test sessions) with the paper's row
+  beside it (PAPER_TABLE2, the one place the paper's numbers live), and, given a shortcut audit
+  (sonnet_jax.eval.audit), the bite-features-only rows below them;
+- one line per finding of the paper (PAPER_FINDINGS) saying whether the measured table
+  reproduces it, computed from the measured means; where it does not, the measured facts that
+  bear on it (model width against the paper's, epochs run against the cap, the share of test
+  windows predicted positive against the share that is positive, threshold-free AUC);
+- the Table 1 layout for ablation runs.
+"""
 from __future__ import annotations
 
 import json
@@ -6,12 +17,35 @@ from pathlib import Path
 
 from sonnet_jax.eval.metrics import METRIC_NAMES
 
-PAPER_NAMES = {"always-feed": "Always Feed", "svm": "Linear SVM (SGD)", "triplet-tcn": "Triplet-TCN",
-               "triplet-sonnet": "Triplet-SoNNET", "couplet-tcn": "Couplet-TCN", "couplet-sonnet": "Couplet-SoNNET"}
-TABLE2_ORDER = ("always-feed", "svm", "triplet-tcn", "triplet-sonnet", "couplet-tcn", "couplet-sonnet")
+PAPER_NAMES = {"always-feed": "Always Feed", "svm": "Linear SVM (SGD)", "logistic-sgd": "Logistic regression (SGD)",
+               "triplet-tcn": "Triplet-TCN", "triplet-sonnet": "Triplet-SoNNET", "couplet-tcn": "Couplet-TCN",
+               "couplet-sonnet": "Couplet-SoNNET"}
+TABLE2_ORDER = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "triplet-sonnet", "couplet-tcn",
+                "couplet-sonnet")
+NEURAL = ("triplet-tcn", "triplet-sonnet", "couplet-tcn", "couplet-sonnet")
 HEAD = ("Accuracy", "Precision", "Recall", "F1", "nMCC")
 ABLATION_NAMES = {"": "all features", "speaking": "- speaking status", "gaze": "- gaze and head pose",
                   "body_face": "- body and face", "bite": "- bite features"}
+
+# The paper's Table 2 ("Model comparison on LOSO cross-validation over 29 sessions"): mean over test
+# sessions of accuracy, precision, recall, F1, nMCC. Its "Linear SVM (SGD)" row is keyed "svm".
+PAPER_TABLE2_SOURCE = "the paper's Table 2 (LOSO over 29 sessions)"
+PAPER_TABLE2 = {
+    "always-feed": (0.72, 0.72, 1.0, 0.83, 0.5),
+    "svm": (0.68, 0.82, 0.77, 0.74, 0.64),
+    "triplet-tcn": (0.82, 0.82, 0.96, 0.88, 0.72),
+    "triplet-sonnet": (0.82, 0.86, 0.87, 0.86, 0.77),
+    "couplet-tcn": (0.73, 0.73, 0.98, 0.83, 0.55),
+    "couplet-sonnet": (0.76, 0.78, 0.96, 0.85, 0.66),
+}
+AUDIT_NAMES = {"always-feed": "Always Feed (audit folds)", "bite-logistic": "bite-logistic (bite features only)",
+               "bite-boosting": "bite-boosting (bite features only)"}
+
+
+def paper_row(model: str) -> dict[str, float] | None:
+    """The paper's Table 2 row of `model` as {metric: value}, or None where the paper has none."""
+    row = PAPER_TABLE2.get(model)
+    return None if row is None else dict(zip(METRIC_NAMES, row))
 
 
 def summary_table(rows: dict[str, dict]) -> str:
@@ -20,6 +54,32 @@ def summary_table(rows: dict[str, dict]) -> str:
     for name, s in rows.items():
         cells = [f"{s['mean'][m]:.3f} ± {s['std'][m]:.3f}" for m in METRIC_NAMES]
         out.append(f"| {name} | {s['folds']} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def audit_table(audit: dict[str, dict]) -> str:
+    """The shortcut audit as a Markdown table (sonnet_jax.eval.audit's {model: summary})."""
+    return summary_table({AUDIT_NAMES.get(m, m): s for m, s in audit.items()})
+
+
+def _paper_cell(model: str | None) -> str:
+    row = paper_row(model) if model else None
+    return " / ".join(f"{row[m]:g}" for m in METRIC_NAMES) if row else "—"
+
+
+def table2(runs: list[dict], audit: dict[str, dict] | None = None) -> str:
+    """Measured Table 2 rows, each with the paper's row beside it; then the audit's rows."""
+    out = ["| model | folds | " + " | ".join(HEAD) + " | paper: " + " / ".join(HEAD) + " |",
+           "|---|---|" + "---|" * (len(HEAD) + 1)]
+
+    def row(name, s, model):
+        cells = [f"{s['mean'][m]:.3f} ± {s['std'][m]:.3f}" for m in METRIC_NAMES]
+        out.append(f"| {name} | {s['folds']} | " + " | ".join(cells) + f" | {_paper_cell(model)} |")
+
+    for r in runs:
+        row(_label(r), r["summary"], r["config"].get("model"))
+    for m, s in (audit or {}).items():
+        row(AUDIT_NAMES.get(m, m), s, None)
     return "\n".join(out)
 
 
@@ -39,15 +99,195 @@ def _label(run: dict) -> str:
     return f"{name} ({ABLATION_NAMES.get(drop, '- ' + drop)})" if drop else name
 
 
-def report_runs(paths: list[Path], plot: str | None = None, title: str = "LOSO results") -> str:
+# --------------------------------------------------------------------------- measured facts of a run
+
+def _param_counts(cfg: dict) -> tuple[int, int] | None:
+    """(trainable parameters at the run's model config, at the paper preset), or None."""
+    mc = cfg.get("model_config")
+    if not mc or not cfg.get("feature_spec"):
+        return None
+    try:
+        from sonnet_jax.models.registry import (
+            ModelConfig,
+            abstract_variables,
+            model_preset,
+            param_count,
+        )
+        from sonnet_jax.spec import FeatureSpec
+        spec = FeatureSpec.from_dict(cfg["feature_spec"])
+        mcfg = ModelConfig.from_dict(mc)
+        paper = model_preset(mcfg.name, "paper")
+        return param_count(abstract_variables(mcfg, spec)), param_count(abstract_variables(paper, spec))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _session_auc(pred) -> float:
+    """Mean over test sessions of the ROC AUC of the predicted probability (sessions with one class skipped)."""
+    from sklearn.metrics import roc_auc_score
+    aucs = [roc_auc_score(g["label"], g["probability"]) for _, g in pred.groupby("session")
+            if g["label"].nunique() == 2]
+    return float(sum(aucs) / len(aucs)) if aucs else float("nan")
+
+
+def run_facts(run: dict) -> dict:
+    """Measured facts of a finished run that explain its operating point and training:
+    params / paper_params (neural models), epochs_mean / folds_at_cap / max_epochs, pred_pos_rate
+    and test_pos_rate (shares of test windows predicted positive / labelled positive, pooled over
+    sessions), auc (threshold-free, mean over sessions), class_weight, preset."""
+    import pandas as pd
+    cfg = run["config"]
+    tc = cfg.get("train_config") or {}
+    facts = {"model": cfg.get("model"), "preset": cfg.get("preset"), "class_weight": tc.get("class_weight"),
+             "max_epochs": tc.get("max_epochs"), "nmcc": run["summary"]["mean"]["nmcc"],
+             "nmcc_std": run["summary"]["std"]["nmcc"], "accuracy": run["summary"]["mean"]["accuracy"]}
+    pc = _param_counts(cfg) if cfg.get("model") in NEURAL else None
+    if pc:
+        facts["params"], facts["paper_params"] = pc
+    pf_path, pr_path = run["path"] / "per_fold.csv", run["path"] / "predictions.csv"
+    if pf_path.exists():
+        pf = pd.read_csv(pf_path, dtype={"session": str})
+        if "epochs" in pf.columns and facts["max_epochs"]:
+            facts["epochs_mean"] = float(pf["epochs"].mean())
+            facts["folds_at_cap"] = int((pf["epochs"] >= facts["max_epochs"]).sum())
+            facts["n_folds"] = len(pf)
+    if pr_path.exists():
+        pr = pd.read_csv(pr_path, dtype={"session": str})
+        facts["pred_pos_rate"] = float((pr["probability"] >= 0.5).mean())
+        facts["test_pos_rate"] = float(pr["label"].mean())
+        if cfg.get("model") != "always-feed":
+            facts["auc"] = _session_auc(pr)
+    return facts
+
+
+def _name(model: str) -> str:
+    return PAPER_NAMES.get(model, model)
+
+
+def describe_facts(f: dict) -> str:
+    """The measured facts of one run as a short phrase list."""
+    parts = []
+    if "params" in f:
+        parts.append(f"{f['params']:,} parameters at the {f['preset']} preset ({f['paper_params']:,} at paper)")
+    if "epochs_mean" in f:
+        parts.append(f"{f['epochs_mean']:.1f} epochs on average (cap {f['max_epochs']}; "
+                     f"{f['folds_at_cap']}/{f['n_folds']} folds hit it)")
+    if "pred_pos_rate" in f:
+        cw = f", class_weight={f['class_weight']}" if f.get("class_weight") not in (None, "none") else ""
+        parts.append(f"predicts positive for {f['pred_pos_rate']:.0%} of test windows, "
+                     f"{f['test_pos_rate']:.0%} are positive{cw}")
+    if f.get("auc") == f.get("auc") and "auc" in f:   # not NaN
+        parts.append(f"AUC {f['auc']:.3f}")
+    return f"{_name(f['model'])}: " + ", ".join(parts) if parts else _name(f["model"])
+
+
+# --------------------------------------------------------------------------- the paper's findings
+
+def _beats(facts, a, b, metric):
+    """(reproduced?, text) for "a beats b in metric"; None where either is not measured."""
+    if a not in facts or b not in facts:
+        return None
+    va, vb = facts[a][metric], facts[b][metric]
+    ok = va > vb
+    text = f"{_name(a)} {va:.3f} vs {_name(b)} {vb:.3f}"
+    if not ok:
+        extra = []
+        if "auc" in facts[a] and "auc" in facts[b] and facts[a]["auc"] > facts[b]["auc"]:
+            extra.append(f"by AUC {_name(a)} ranks windows better ({facts[a]['auc']:.3f} vs {facts[b]['auc']:.3f}): "
+                         "the 0.5 threshold reverses the order")
+        if metric == "nmcc":
+            spread = max(facts[a]["nmcc_std"], facts[b]["nmcc_std"])
+            if vb - va < spread:
+                extra.append(f"the gap {vb - va:.3f} is below the std over sessions ({spread:.3f})")
+        text += "; " + "; ".join(extra + [describe_facts(facts[a]), describe_facts(facts[b])])
+    return ok, text
+
+
+def _finding_best_nmcc(facts):
+    if "triplet-sonnet" not in facts:
+        return None
+    rivals = [m for m in facts if m != "triplet-sonnet" and m in PAPER_TABLE2]
+    if not rivals:
+        return None
+    best = max(rivals, key=lambda m: facts[m]["nmcc"])
+    ok, text = _beats(facts, "triplet-sonnet", best, "nmcc")
+    return ok, ("best of the measured models: " if ok else "") + text
+
+
+def _finding_neural_accuracy(facts):
+    if "always-feed" not in facts:
+        return None
+    neural = [m for m in NEURAL if m in facts]
+    if not neural:
+        return None
+    base = facts["always-feed"]["accuracy"]
+    below = [m for m in neural if facts[m]["accuracy"] <= base]
+    if not below:
+        return True, f"all {len(neural)} above Always Feed's {base:.3f}: " + ", ".join(
+            f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in neural)
+    return False, (f"Always Feed {base:.3f}; not above it: " + "; ".join(
+        f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in below) + ". " + "; ".join(
+        describe_facts(facts[m]) for m in below))
+
+
+def _finding_pairs(facts, pairs):
+    res = [r for r in (_beats(facts, a, b, "nmcc") for a, b in pairs) if r is not None]
+    if not res:
+        return None
+    return all(ok for ok, _ in res), " | ".join(t for _, t in res) + (
+        "" if len(res) == len(pairs) else " (one pair not measured)")
+
+
+# (key, the paper's finding, function of {model: facts} -> (reproduced, text) or None = not measured)
+PAPER_FINDINGS = (
+    ("best-nmcc", "Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72)", _finding_best_nmcc),
+    ("neural-accuracy", "the neural models beat Always Feed in accuracy (paper 0.73-0.82 vs 0.72)",
+     _finding_neural_accuracy),
+    ("triplet-couplet", "Triplet beats Couplet in nMCC, for SoNNET (0.77 vs 0.66) and TCN (0.72 vs 0.55)",
+     lambda f: _finding_pairs(f, [("triplet-sonnet", "couplet-sonnet"), ("triplet-tcn", "couplet-tcn")])),
+    ("sonnet-tcn", "SoNNET beats TCN in nMCC, Triplet (0.77 vs 0.72) and Couplet (0.66 vs 0.55)",
+     lambda f: _finding_pairs(f, [("triplet-sonnet", "triplet-tcn"), ("couplet-sonnet", "couplet-tcn")])),
+    ("svm-nmcc", "the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5)",
+     lambda f: _beats(f, "svm", "always-feed", "nmcc")),
+)
+
+
+def findings(facts: dict[str, dict], audit: dict[str, dict] | None = None) -> list[str]:
+    """One line per paper finding: reproduced / NOT reproduced / not measured, with the measured reason;
+    then, given an audit, how the bite-features-only models compare."""
+    lines = []
+    for _, claim, fn in PAPER_FINDINGS:
+        r = fn(facts)
+        if r is None:
+            lines.append(f"- {claim}: not measured (model missing)")
+        else:
+            ok, text = r
+            lines.append(f"- {claim}: {'reproduced' if ok else 'NOT reproduced'} ({text})")
+    if audit and "bite-boosting" in audit:
+        a = audit["bite-boosting"]["mean"]["nmcc"]
+        at_or_below = [m for m in facts if m in PAPER_TABLE2 and m != "always-feed" and facts[m]["nmcc"] <= a]
+        lines.append(f"- label placement: the bite features alone (bite-boosting) reach nMCC {a:.3f}; "
+                     + (f"at or below it: {', '.join(_name(m) for m in at_or_below)}" if at_or_below
+                        else "every measured model is above it"))
+    return lines
+
+
+def report_runs(paths: list[Path], plot: str | None = None, title: str = "LOSO results",
+                audit: dict[str, dict] | None = None) -> str:
+    """Markdown report of finished run directories (module docstring); `audit` is a shortcut audit
+    ({model: summary}, sonnet_jax.eval.audit) printed beside Table 2 and used in the findings."""
     runs = [load_run(p) for p in paths]
     full = [r for r in runs if not r["config"].get("drop")]
     abl = [r for r in runs if r["config"].get("drop")]
     full.sort(key=lambda r: TABLE2_ORDER.index(r["config"].get("model")) if r["config"].get("model") in TABLE2_ORDER else 99)
     parts = [f"## {title}", ""]
-    if full:
-        parts += ["Table 2 layout (LOSO; mean ± std over test sessions):", "",
-                  summary_table({_label(r): r["summary"] for r in full}), ""]
+    if full or audit:
+        parts += [f"Table 2 layout (LOSO; mean ± std over test sessions), beside {PAPER_TABLE2_SOURCE}"
+                  + ("; the audit rows see the two bite features only" if audit else "") + ":", "",
+                  table2(full, audit), ""]
+    facts = {r["config"]["model"]: run_facts(r) for r in full if r["config"].get("model") in TABLE2_ORDER}
+    if any(m in PAPER_TABLE2 for m in facts):
+        parts += ["The paper's findings, checked on the table above:", "", *findings(facts, audit), ""]
     if abl:
         base = [r for r in full if r["config"].get("model") == abl[0]["config"].get("model")]
         parts += ["Table 1 layout (ablations):", "", summary_table({_label(r): r["summary"] for r in base + abl}), ""]
