@@ -151,12 +151,14 @@ def audit_loso(bite, label, session, *, models: Sequence[str] = AUDIT_MODELS, se
     for k, (_, _, te) in enumerate(folds):
         y[k, :len(te)] = label[te]
         mask[k, :len(te)] = True
+    from threadpoolctl import threadpool_limits
     out, preds = {}, {}
     for m in models:
         pred = np.zeros_like(y)
         flat = np.zeros(n, np.int32)
         for k, (_, tr, te) in enumerate(folds):
-            pred[k, :len(te)] = flat[te] = _fit_predict(m, bite[tr], label[tr], bite[te], seed)
+            with threadpool_limits(limits=1):   # thousands of rows, 2 columns: threads only add overhead
+                pred[k, :len(te)] = flat[te] = _fit_predict(m, bite[tr], label[tr], bite[te], seed)
         out[m] = M.aggregate(M.split_folds([s for s, _, _ in folds], M.binary_metrics(y, pred, mask)))
         preds[m] = flat
     return (out, preds) if return_predictions else out
