@@ -2,8 +2,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax.eval import metrics as M
 from sonnet_jax.data.session import DataError
+from sonnet_jax.eval import metrics as M
 from sonnet_jax.models import baselines as B
 
 
@@ -76,7 +76,7 @@ def test_svm_beats_chance_and_always_feed():
 
 
 def test_svm_decision_sign_matches_sklearn_predict_and_fit_api():
-    x, bite, y, session = synthetic(seed=1)
+    x, bite, y, _session = synthetic(seed=1)
     model = B.svm_fit(x[:300], bite[:300], y[:300], gamma=3, alpha=1e-3, seed=0)
     scores = B.svm_decision(model, x[300:], bite[300:])
     assert scores.shape == (100,) and scores.dtype == np.float32
@@ -95,9 +95,9 @@ def test_scaler_and_model_see_training_sessions_only():
     test = session == "03"
     x2[test] *= 1000.0
     bite2[test] += 1e5
-    kw = dict(test_sessions=["03"], gamma=4, alpha=1e-3, seed=0, return_models=True)
-    f1, m1 = B.svm_loso(x, bite, y, session, **kw)
-    f2, m2 = B.svm_loso(x2, bite2, y, session, **kw)
+    kw = {"test_sessions": ["03"], "gamma": 4, "alpha": 1e-3, "seed": 0, "return_models": True}
+    _f1, m1 = B.svm_loso(x, bite, y, session, **kw)
+    _f2, m2 = B.svm_loso(x2, bite2, y, session, **kw)
     np.testing.assert_array_equal(m1[0].clf.coef_, m2[0].clf.coef_)
     np.testing.assert_array_equal(m1[0].clf.intercept_, m2[0].clf.intercept_)
     np.testing.assert_array_equal(m1[0].scaler.mean_, m2[0].scaler.mean_)
@@ -109,7 +109,7 @@ def test_scaler_and_model_see_training_sessions_only():
 
 
 def test_deterministic_with_seed_and_seed_matters():
-    x, bite, y, session = synthetic(seed=3, noise=3.0)
+    x, bite, y, _session = synthetic(seed=3, noise=3.0)
     a = B.svm_fit(x, bite, y, gamma=2, seed=7)
     b = B.svm_fit(x, bite, y, gamma=2, seed=7)
     c = B.svm_fit(x, bite, y, gamma=2, seed=8)
@@ -123,7 +123,7 @@ def test_out_of_core_path_with_memmap(tmp_path):
     mm[:] = x
     mm.flush()
     mm = np.load(tmp_path / "x.npy", mmap_mode="r")
-    kw = dict(gamma=5, alpha=1e-3, seed=0, return_models=True, memory_bytes=1024, chunk_bytes=4096)
+    kw = {"gamma": 5, "alpha": 1e-3, "seed": 0, "return_models": True, "memory_bytes": 1024, "chunk_bytes": 4096}
     folds, models = B.svm_loso(mm, bite, y, session, **kw)
     assert all(m.out_of_core for m in models)
     s = M.aggregate(folds)

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from sonnet_jax.eval.metrics import METRIC_NAMES
@@ -176,7 +177,7 @@ def describe_facts(f: dict) -> str:
         cw = f", class_weight={f['class_weight']}" if f.get("class_weight") not in (None, "none") else ""
         parts.append(f"predicts positive for {f['pred_pos_rate']:.0%} of test windows, "
                      f"{f['test_pos_rate']:.0%} are positive{cw}")
-    if f.get("auc") == f.get("auc") and "auc" in f:   # not NaN
+    if "auc" in f and not math.isnan(f["auc"]):
         parts.append(f"AUC {f['auc']:.3f}")
     return f"{_name(f['model'])}: " + ", ".join(parts) if parts else _name(f["model"])
 
@@ -192,7 +193,7 @@ def _beats(facts, a, b, metric):
     text = f"{_name(a)} {va:.3f} vs {_name(b)} {vb:.3f}"
     if not ok:
         extra = []
-        if "auc" in facts[a] and "auc" in facts[b] and facts[a]["auc"] > facts[b]["auc"]:
+        if facts[a].get("auc", math.nan) > facts[b].get("auc", math.nan):
             extra.append(f"by AUC {_name(a)} ranks windows better ({facts[a]['auc']:.3f} vs {facts[b]['auc']:.3f}): "
                          "the 0.5 threshold reverses the order")
         if metric == "nmcc":

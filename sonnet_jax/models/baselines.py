@@ -29,8 +29,8 @@ algorithm but not bit-identical (partial_fit restarts the per-call shuffling).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -39,8 +39,8 @@ from sklearn.linear_model import SGDClassifier
 from sklearn.model_selection import StratifiedShuffleSplit
 from sklearn.preprocessing import StandardScaler
 
-from sonnet_jax.eval import metrics as M
 from sonnet_jax.data.session import DataError
+from sonnet_jax.eval import metrics as M
 
 LOSSES = {"svm": "hinge", "logistic-sgd": "log_loss"}   # baseline name -> SGDClassifier loss
 MEMORY_BYTES = 4 << 30   # scaled training matrix larger than this -> out-of-core partial_fit
@@ -316,7 +316,7 @@ def svm_loso(x, bite, y, session, *, test_sessions: Sequence[str] | None = None,
         model = svm_fit(x, bite, y, gamma=gamma, alpha=alpha, seed=seed, index=train, loss=loss, **fit_kwargs)
         scores = svm_decision(model, x, bite, index=test, chunk_bytes=fit_kwargs.get("chunk_bytes", CHUNK_BYTES))
         m = M.metrics_from_logits(y[test], scores, threshold=0.5)
-        folds.append({"session": s, "n_train": int(len(train)), "n_test": int(len(test)),
+        folds.append({"session": s, "n_train": len(train), "n_test": len(test),
                       **{k: float(v) for k, v in m.items()}})
         models.append(model)
     return (folds, models) if return_models else folds
