@@ -226,7 +226,7 @@ def test_report_prints_paper_rows_audit_and_computed_findings(tmp_path):
     found = {k: next(line for line in lines if line.startswith(f"- {claim}"))
              for k, claim, _ in R.PAPER_FINDINGS}
     assert "NOT reproduced" in found["best-nmcc"] and "Triplet-TCN 0.700" in found["best-nmcc"]
-    assert "20.0 epochs on average (cap 20; 2/2 folds hit it)" in found["best-nmcc"]
+    assert "stopped by the 20-epoch cap in 2/2 folds" in found["best-nmcc"]
     assert "class_weight=balanced" in found["best-nmcc"]
     assert "NOT reproduced" in found["neural-accuracy"] and "Triplet-SoNNET 0.650" in found["neural-accuracy"]
     assert "NOT reproduced" in found["sonnet-tcn"]            # 0.60 < 0.70 for the Triplets

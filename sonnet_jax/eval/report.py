@@ -103,7 +103,8 @@ def _label(run: dict) -> str:
 # --------------------------------------------------------------------------- measured facts of a run
 
 def _param_counts(cfg: dict) -> tuple[int, int] | None:
-    """(trainable parameters at the run's model config, at the paper preset), or None."""
+    """(trainable parameters at the run's model config, at the paper preset's widths on the run's
+    inputs), or None."""
     mc = cfg.get("model_config")
     if not mc or not cfg.get("feature_spec"):
         return None
@@ -139,10 +140,12 @@ def run_facts(run: dict) -> dict:
     import pandas as pd
     cfg = run["config"]
     tc = cfg.get("train_config") or {}
-    facts = {"model": cfg.get("model"), "preset": cfg.get("preset"), "class_weight": tc.get("class_weight"),
+    neural = cfg.get("model") in NEURAL   # the baselines ignore the trainer's class weighting
+    facts = {"model": cfg.get("model"), "preset": cfg.get("preset"),
+             "class_weight": tc.get("class_weight") if neural else None,
              "max_epochs": tc.get("max_epochs"), "nmcc": run["summary"]["mean"]["nmcc"],
              "nmcc_std": run["summary"]["std"]["nmcc"], "accuracy": run["summary"]["mean"]["accuracy"]}
-    pc = _param_counts(cfg) if cfg.get("model") in NEURAL else None
+    pc = _param_counts(cfg) if neural else None
     if pc:
         facts["params"], facts["paper_params"] = pc
     pf_path, pr_path = run["path"] / "per_fold.csv", run["path"] / "predictions.csv"
@@ -165,21 +168,41 @@ def _name(model: str) -> str:
     return PAPER_NAMES.get(model, model)
 
 
-def describe_facts(f: dict) -> str:
-    """The measured facts of one run as a short phrase list."""
-    parts = []
-    if "params" in f:
-        parts.append(f"{f['params']:,} parameters at the {f['preset']} preset ({f['paper_params']:,} at paper)")
-    if "epochs_mean" in f:
-        parts.append(f"{f['epochs_mean']:.1f} epochs on average (cap {f['max_epochs']}; "
-                     f"{f['folds_at_cap']}/{f['n_folds']} folds hit it)")
-    if "pred_pos_rate" in f:
+def facts_table(facts: dict[str, dict]) -> str:
+    """Markdown table of the measured facts of each run (run_facts)."""
+    out = [("| model | trainable params (paper widths, same inputs) | epochs run (cap; folds at cap) "
+            "| predicted positive / positive | AUC |"), "|---|---|---|---|---|"]
+    for m, f in facts.items():
+        params = f"{f['params']:,} ({f['paper_params']:,})" if "params" in f else "—"
+        ep = (f"{f['epochs_mean']:.1f} ({f['max_epochs']}; {f['folds_at_cap']}/{f['n_folds']})"
+              if "epochs_mean" in f else "—")
         cw = f", class_weight={f['class_weight']}" if f.get("class_weight") not in (None, "none") else ""
-        parts.append(f"predicts positive for {f['pred_pos_rate']:.0%} of test windows, "
-                     f"{f['test_pos_rate']:.0%} are positive{cw}")
-    if "auc" in f and not math.isnan(f["auc"]):
-        parts.append(f"AUC {f['auc']:.3f}")
-    return f"{_name(f['model'])}: " + ", ".join(parts) if parts else _name(f["model"])
+        rate = f"{f['pred_pos_rate']:.0%} / {f['test_pos_rate']:.0%}{cw}" if "pred_pos_rate" in f else "—"
+        auc = f"{f['auc']:.3f}" if not math.isnan(f.get("auc", math.nan)) else "—"
+        out.append(f"| {_name(m)} | {params} | {ep} | {rate} | {auc} |")
+    return "\n".join(out)
+
+
+def reasons(f: dict) -> list[str]:
+    """The measured facts of one run that depart from the paper's setting (short phrases):
+    fewer parameters than at the paper preset, most folds stopped by the epoch cap, an operating
+    point 10 points or more away from the test positive rate."""
+    out = []
+    if f.get("params") and f.get("paper_params", 0) > f["params"]:
+        out.append(f"{f['paper_params'] / f['params']:.0f}x fewer parameters than the paper's widths have "
+                   "on the same inputs")
+    if "folds_at_cap" in f and 2 * f["folds_at_cap"] >= f["n_folds"]:
+        out.append(f"stopped by the {f['max_epochs']}-epoch cap in {f['folds_at_cap']}/{f['n_folds']} folds")
+    if "pred_pos_rate" in f and abs(f["pred_pos_rate"] - f["test_pos_rate"]) >= 0.1:
+        cw = f"; class_weight={f['class_weight']}" if f.get("class_weight") not in (None, "none") else ""
+        out.append(f"predicts positive for {f['pred_pos_rate']:.0%} of test windows ({f['test_pos_rate']:.0%} "
+                   f"are positive{cw})")
+    return out
+
+
+def _with_reasons(model: str, f: dict) -> str:
+    r = reasons(f)
+    return f"{_name(model)}: " + ", ".join(r) if r else ""
 
 
 # --------------------------------------------------------------------------- the paper's findings
@@ -193,14 +216,16 @@ def _beats(facts, a, b, metric):
     text = f"{_name(a)} {va:.3f} vs {_name(b)} {vb:.3f}"
     if not ok:
         extra = []
-        if facts[a].get("auc", math.nan) > facts[b].get("auc", math.nan):
-            extra.append(f"by AUC {_name(a)} ranks windows better ({facts[a]['auc']:.3f} vs {facts[b]['auc']:.3f}): "
-                         "the 0.5 threshold reverses the order")
         if metric == "nmcc":
             spread = max(facts[a]["nmcc_std"], facts[b]["nmcc_std"])
             if vb - va < spread:
-                extra.append(f"the gap {vb - va:.3f} is below the std over sessions ({spread:.3f})")
-        text += "; " + "; ".join(extra + [describe_facts(facts[a]), describe_facts(facts[b])])
+                extra.append(f"gap {vb - va:.3f}, below the std over sessions ({spread:.3f})")
+        auc_a, auc_b = facts[a].get("auc", math.nan), facts[b].get("auc", math.nan)
+        if not (math.isnan(auc_a) or math.isnan(auc_b)):
+            extra.append(f"AUC {auc_a:.3f} vs {auc_b:.3f}" + (" (the ranking agrees with the paper; the 0.5 "
+                                                             "threshold does not)" if auc_a > auc_b else ""))
+        extra += [t for t in (_with_reasons(a, facts[a]),) if t]
+        text += "; " + "; ".join(extra)
     return ok, text
 
 
@@ -212,7 +237,7 @@ def _finding_best_nmcc(facts):
         return None
     best = max(rivals, key=lambda m: facts[m]["nmcc"])
     ok, text = _beats(facts, "triplet-sonnet", best, "nmcc")
-    return ok, ("best of the measured models: " if ok else "") + text
+    return ok, ("next best: " if ok else "") + text
 
 
 def _finding_neural_accuracy(facts):
@@ -226,9 +251,17 @@ def _finding_neural_accuracy(facts):
     if not below:
         return True, f"all {len(neural)} above Always Feed's {base:.3f}: " + ", ".join(
             f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in neural)
-    return False, (f"Always Feed {base:.3f}; not above it: " + "; ".join(
-        f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in below) + ". " + "; ".join(
-        describe_facts(facts[m]) for m in below))
+    parts = []
+    for m in below:
+        f = facts[m]
+        extra = [f"predicts {f['pred_pos_rate']:.0%} positive"] if "pred_pos_rate" in f else []
+        if not math.isnan(f.get("auc", math.nan)):
+            extra.append(f"AUC {f['auc']:.3f}")
+        parts.append(f"{_name(m)} {f['accuracy']:.3f}" + (f" ({', '.join(extra)})" if extra else ""))
+    rate = facts["always-feed"].get("test_pos_rate")
+    cws = sorted({str(facts[m].get("class_weight")) for m in below})
+    return False, (f"Always Feed {base:.3f}" + (f", {rate:.0%} of test windows positive" if rate else "")
+                   + f"; at or below it: {'; '.join(parts)}; class_weight {'/'.join(cws)}")
 
 
 def _finding_pairs(facts, pairs):
@@ -255,7 +288,7 @@ PAPER_FINDINGS = (
 
 def findings(facts: dict[str, dict], audit: dict[str, dict] | None = None) -> list[str]:
     """One line per paper finding: reproduced / NOT reproduced / not measured, with the measured reason;
-    then, given an audit, how the bite-features-only models compare."""
+    then, given an audit, which models the bite features alone match."""
     lines = []
     for _, claim, fn in PAPER_FINDINGS:
         r = fn(facts)
@@ -280,7 +313,8 @@ def report_runs(paths: list[Path], plot: str | None = None, title: str = "LOSO r
     runs = [load_run(p) for p in paths]
     full = [r for r in runs if not r["config"].get("drop")]
     abl = [r for r in runs if r["config"].get("drop")]
-    full.sort(key=lambda r: TABLE2_ORDER.index(r["config"].get("model")) if r["config"].get("model") in TABLE2_ORDER else 99)
+    full.sort(key=lambda r: TABLE2_ORDER.index(r["config"].get("model")) if r["config"].get("model") in TABLE2_ORDER
+              else 99)
     parts = [f"## {title}", ""]
     if full or audit:
         parts += [f"Table 2 layout (LOSO; mean ± std over test sessions), beside {PAPER_TABLE2_SOURCE}"
@@ -288,7 +322,9 @@ def report_runs(paths: list[Path], plot: str | None = None, title: str = "LOSO r
                   table2(full, audit), ""]
     facts = {r["config"]["model"]: run_facts(r) for r in full if r["config"].get("model") in TABLE2_ORDER}
     if any(m in PAPER_TABLE2 for m in facts):
-        parts += ["The paper's findings, checked on the table above:", "", *findings(facts, audit), ""]
+        parts += ["The paper's findings, checked on the table above:", "", *findings(facts, audit), "",
+                  ("Measured facts of each run (predictions at threshold 0.5, pooled over test sessions; AUC "
+                   "threshold-free, mean over sessions):"), "", facts_table(facts), ""]
     if abl:
         base = [r for r in full if r["config"].get("model") == abl[0]["config"].get("model")]
         parts += ["Table 1 layout (ablations):", "", summary_table({_label(r): r["summary"] for r in base + abl}), ""]
