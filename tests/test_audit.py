@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 from sklearn import metrics as skm
 from sklearn.ensemble import HistGradientBoostingClassifier
+from threadpoolctl import threadpool_limits
 
 from sonnet_jax.cli import main
 from sonnet_jax.data.labels import write_label_table
@@ -95,7 +96,8 @@ def test_folds_metrics_and_training_data_against_sklearn():
                 assert f[k] == pytest.approx(v, abs=1e-6), (m, f["session"], k)
     # the boosting fold is a fit on the other sessions only: refit it here and compare
     te = sess == "02"
-    clf = HistGradientBoostingClassifier(early_stopping=False, random_state=3).fit(bite[~te], y[~te])
+    with threadpool_limits(limits=1):   # OpenMP threads make this tiny fit seconds slower on a busy box
+        clf = HistGradientBoostingClassifier(early_stopping=False, random_state=3).fit(bite[~te], y[~te])
     np.testing.assert_array_equal(pred["bite-boosting"][te], clf.predict(bite[te]))
     # the test session's labels never reach its fold: flipping them leaves its predictions as they are
     y2 = y.copy()
