@@ -1,11 +1,21 @@
 """The main job: synthetic HHCD -> window cache -> LOSO of each model at the quick preset -> the
-paper's Table 2."""
+paper's Table 2.
+
+The report (OUT/report.md) puts each measured row beside the paper's (eval/report.py), the
+shortcut audit of the same cache below them (bite-features-only models under the same folds,
+eval/audit.py; also OUT/audit.json), and one line per finding of the paper saying whether this
+run reproduces it and, where not, the measured facts behind that (model width at the preset,
+epochs run against the cap, the share of windows predicted positive, AUC). The data are
+synthetic and the quick preset's models are far smaller than the paper's: the demo shows the
+pipeline end to end, not the paper's numbers.
+"""
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
-DEMO_MODELS = ("always-feed", "svm", "triplet-tcn", "couplet-tcn", "triplet-sonnet", "couplet-sonnet")
+DEMO_MODELS = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "couplet-tcn", "triplet-sonnet",
+               "couplet-sonnet")
 
 
 def run_demo(out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: bool = False, seed: int | None = None) -> str:
@@ -17,6 +27,7 @@ def run_demo(out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: boo
     from sonnet_jax.data.session import read_meta
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
+    from sonnet_jax.eval.audit import audit_cache, write_audit
     from sonnet_jax.eval.report import report_runs
     from sonnet_jax.ops import onednn
     from sonnet_jax.sweep.data import _same_params
@@ -45,7 +56,12 @@ def run_demo(out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: boo
         run_loso(cache, run, out / m, exe, quiet=quiet)
         print(f"[demo] {m}: {time.perf_counter() - t:.1f} s", flush=True)
         runs.append(out / m)
-    text = report_runs(runs, plot=str(out / "per_fold.png"), title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")
+    t = time.perf_counter()
+    audit = audit_cache(cache, seed=data_cfg.synth_seed)
+    write_audit(audit, out / "audit.json")
+    print(f"[demo] audit: {time.perf_counter() - t:.1f} s", flush=True)
+    text = report_runs(runs, plot=str(out / "per_fold.png"), audit=audit,
+                       title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")
     (out / "report.md").write_text(text + "\n")
     print(text)
     print(f"[demo] total {time.perf_counter() - t0:.1f} s; report in {out / 'report.md'}")

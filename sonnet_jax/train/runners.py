@@ -109,8 +109,9 @@ def run_loso(cache: str | os.PathLike, run: RunConfig, out: str | os.PathLike, e
 
 
 def _run_baseline(run: RunConfig, windows: Windows, spec, plans):
-    from sonnet_jax.models.baselines import svm_decision, svm_fit
     name, gamma = run.model.name, run.model.gamma
+    if name != "always-feed":  # svm, logistic-sgd: one design, the loss differs (models/baselines.py)
+        from sonnet_jax.models.baselines import LOSSES, svm_decision, svm_fit
     per_fold, probs = [], []
     for p in plans:
         y = windows.label[p.test_idx].astype(np.int32)
@@ -120,7 +121,7 @@ def _run_baseline(run: RunConfig, windows: Windows, spec, plans):
             tr = np.sort(np.concatenate([p.train_idx, p.val_idx]))  # SGD's own early stopping splits off validation
             bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
             clf = svm_fit(windows.x[tr], bite[tr], windows.label[tr], gamma=gamma, alpha=run.model.svm_alpha,
-                          seed=run.train.seed)
+                          seed=run.train.seed, loss=LOSSES[name])
             score = svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
         m = M.binary_metrics(y, (score > 0).astype(np.int32))
         per_fold.append({"session": p.test_session, **{n: float(m[n]) for n in M.METRIC_NAMES},
