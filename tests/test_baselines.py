@@ -228,8 +228,10 @@ def test_loso_runs_logistic_sgd_on_the_loso_folds(tmp_path):
 
     root, _, _ = make_sessions(tmp_path / "s", n_sessions=4, minutes=1.0)
     cache = build_windows(root, tmp_path / "cache", fps=2.5)
-    summary = runners.run_loso(cache, "logistic-sgd", tmp_path / "run", preset="tiny", gamma=3, quiet=True)
-    windows, _ = runners._load(cache, "tiny", (), ())
+    from sonnet_jax.config import resolve
+    run, exe = resolve("tiny", "logistic-sgd", {"data.fps": 2.5, "model.gamma": 3})
+    summary = runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
+    windows, _ = runners.load_run_data(cache, run)
     folds = B.svm_loso(np.asarray(windows.x), windows.bite, windows.label.astype(np.int64), windows.session,
                        gamma=3, seed=0, loss="log_loss")
     assert summary["folds"] == len(folds) == 3   # session 03 has no speaking status
