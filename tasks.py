@@ -11,6 +11,7 @@ Every task also tries the optional extras (in their own pip calls, so that an in
 leaves a working install): [onednn] (fast CPU convolutions, built once with g++) and, for tests and
 benchmarks, [onnx] (the ONNX export and ONNX Runtime backend).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -46,8 +47,11 @@ def install(task: str) -> None:
     subprocess.check_call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{extras}"])
     for opt in OPTIONAL[task]:
         if subprocess.call([py, "-m", "pip", "install", "-q", "-e", f"{ROOT}{opt}"]) != 0:
-            print(f"[tasks] could not install the optional {opt} extra; the rest works without it "
-                  "(`sonnet-jax env` shows what is used)", flush=True)
+            print(
+                f"[tasks] could not install the optional {opt} extra; the rest works without it "
+                "(`sonnet-jax env` shows what is used)",
+                flush=True,
+            )
     if "[onednn]" in OPTIONAL[task]:  # build the oneDNN convolutions once (cached; quiet if it cannot)
         subprocess.call([str(_bin("sonnet-jax")), "env", "--build"], stdout=subprocess.DEVNULL)
     stamp.write_text(digest)

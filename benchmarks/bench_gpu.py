@@ -24,6 +24,7 @@ metrics stay equal within noise needs a real LOSO run: the env var
 Without a GPU it stops with a clear message (``--allow-cpu --smoke`` runs a tiny CPU version,
 for checking the script itself).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,7 +43,7 @@ PEAK_TFLOPS = [  # first match in the device name wins (order matters)
     ("H200", (67.0, 494.7, 989.4)),
     ("H100 NVL", (60.0, 417.5, 835.0)),
     ("H100 PCIE", (51.2, 378.0, 756.0)),
-    ("H100", (67.0, 494.7, 989.4)),        # SXM5 (e.g. "NVIDIA H100 80GB HBM3")
+    ("H100", (67.0, 494.7, 989.4)),  # SXM5 (e.g. "NVIDIA H100 80GB HBM3")
     ("H800", (67.0, 494.7, 989.4)),
     ("A100", (19.5, 156.0, 312.0)),
     ("L40S", (91.6, 183.0, 362.0)),
@@ -92,8 +93,9 @@ def gpu_configs(mcfg, batch: int):
     return replace(run, model=mcfg), exe
 
 
-def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, deadline, mem_budget, log,
-                  seed=0, chunk=None):
+def run_precision(
+    precision, *, folds, steps, batch, n_windows, spec, mcfg, deadline, mem_budget, log, seed=0, chunk=None
+):
     import jax
     import jax.numpy as jnp
 
@@ -120,11 +122,18 @@ def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, dead
             smaller = divisor_chunk(folds, need / c * 1.1, mem_budget)
             c = smaller if smaller < c else max(d for d in range(1, c) if folds % d == 0)
             need = one_bytes if c == 1 else eng.epoch_memory_bytes(c, steps)
-        out.update(chunk=c, n_chunks=math.ceil(folds / c),
-                   one_fold_bytes=one_bytes, chunk_bytes=float(need), gflop_per_fold_step=one_flops / 1e9,
-                   compile_s=eng.compile_seconds)
-        log(f"[gpu] {precision}: chunk {c} folds ({out['n_chunks']} calls), XLA {need / 2**30:.1f} GiB per chunk, "
-            f"{one_flops / 1e9:.0f} GFLOP per fold-step, compile {eng.compile_seconds:.1f} s")
+        out.update(
+            chunk=c,
+            n_chunks=math.ceil(folds / c),
+            one_fold_bytes=one_bytes,
+            chunk_bytes=float(need),
+            gflop_per_fold_step=one_flops / 1e9,
+            compile_s=eng.compile_seconds,
+        )
+        log(
+            f"[gpu] {precision}: chunk {c} folds ({out['n_chunks']} calls), XLA {need / 2**30:.1f} GiB per chunk, "
+            f"{one_flops / 1e9:.0f} GFLOP per fold-step, compile {eng.compile_seconds:.1f} s"
+        )
         init = [tmap(np.asarray, eng.init_fold(f)) for f in range(folds)]
         F = spec.width
         sc = (jnp.zeros((c, 3, F), jnp.float32), jnp.ones((c, 3, F), jnp.float32))
@@ -164,9 +173,16 @@ def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, dead
         t_done = float(sum(times))
         t_epoch = t_done * folds / max(done, 1)
         fw = folds * steps * batch / t_epoch
-        out.update(chunk_s=times, folds_timed=done, epoch_s=t_epoch, extrapolated=done < folds,
-                   fold_windows_per_s=fw, tflops=one_flops * folds * steps / t_epoch / 1e12,
-                   fold_losses=losses, loss_finite=bool(np.all(np.isfinite(losses))))
+        out.update(
+            chunk_s=times,
+            folds_timed=done,
+            epoch_s=t_epoch,
+            extrapolated=done < folds,
+            fold_windows_per_s=fw,
+            tflops=one_flops * folds * steps / t_epoch / 1e12,
+            fold_losses=losses,
+            loss_finite=bool(np.all(np.isfinite(losses))),
+        )
         # decisions of chunk 0's trained folds on held-out random windows (for the precision check)
         ev = rng.integers(0, n_windows, size=(c, min(1024, n_windows))).astype(np.int32)
         logits = eng.logits({"params": finals["params"], "batch_stats": finals["batch_stats"]}, sc, ev)
@@ -175,12 +191,17 @@ def run_precision(precision, *, folds, steps, batch, n_windows, spec, mcfg, dead
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks gpu", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks gpu", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--precision", default="both", choices=("both", "fp32", "tf32", "bf16"))
     ap.add_argument("--folds", type=int, default=30)
-    ap.add_argument("--steps", type=int, default=55,
-                    help="steps per fold epoch (default 55: HHCD's ~7,000 training windows per fold / B=128)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=55,
+        help="steps per fold epoch (default 55: HHCD's ~7,000 training windows per fold / B=128)",
+    )
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--windows", type=int, default=8192, help="synthetic windows held on the device")
     ap.add_argument("--w", type=float, default=2.0, help="SoNNET filter scale (paper: 2)")
@@ -196,11 +217,15 @@ def main(argv=None) -> int:
     log = lambda s: print(s, flush=True)  # noqa: E731
 
     import jax
+
     backend = jax.default_backend()
     if backend != "gpu" and not a.allow_cpu:
-        print(f"benchmarks gpu: no GPU visible to JAX (backend {backend!r}, devices {jax.devices()}). "
-              "Run it through benchmarks/gpu.sh on a machine with an NVIDIA GPU (it installs jax[cuda12]); "
-              "nothing else in sonnet-jax needs a GPU.", file=sys.stderr)
+        print(
+            f"benchmarks gpu: no GPU visible to JAX (backend {backend!r}, devices {jax.devices()}). "
+            "Run it through benchmarks/gpu.sh on a machine with an NVIDIA GPU (it installs jax[cuda12]); "
+            "nothing else in sonnet-jax needs a GPU.",
+            file=sys.stderr,
+        )
         return 2
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.spec import FeatureSpec
@@ -209,6 +234,7 @@ def main(argv=None) -> int:
     name = getattr(dev, "device_kind", str(dev))
     if a.smoke:
         from benchmarks.cases import shape_spec
+
         spec, mcfg = shape_spec("quick")[0], model_config("triplet-sonnet", "quick")
         a.folds, a.steps, a.batch, a.windows = min(a.folds, 4), min(a.steps, 2), min(a.batch, 32), min(a.windows, 512)
     else:
@@ -216,49 +242,85 @@ def main(argv=None) -> int:
     mem = _device_memory(dev)
     if not math.isfinite(mem):
         from benchmarks.machine import available_bytes
+
         mem = available_bytes()
     budget = a.mem_fraction * mem
-    log(f"[gpu] device {name} ({backend}), memory {mem / 2**30:.1f} GiB; Triplet-SoNNET w={mcfg.w:g}, "
-        f"T={spec.frames}, F={spec.width}, B={a.batch}, {a.folds} folds x {a.steps} steps")
+    log(
+        f"[gpu] device {name} ({backend}), memory {mem / 2**30:.1f} GiB; Triplet-SoNNET w={mcfg.w:g}, "
+        f"T={spec.frames}, F={spec.width}, B={a.batch}, {a.folds} folds x {a.steps} steps"
+    )
     precs = ["tf32", "bf16"] if a.precision == "both" else [a.precision]
-    res = {"device": name, "backend": backend, "jax": jax.__version__, "memory_bytes": mem,
-           "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "model": _plain(asdict(mcfg)),
-           "exec": _plain(asdict(gpu_configs(mcfg, a.batch)[1])), "frames": spec.frames,
-           "features": spec.width, "batch": a.batch, "folds": a.folds, "steps": a.steps, "runs": []}
+    res = {
+        "device": name,
+        "backend": backend,
+        "jax": jax.__version__,
+        "memory_bytes": mem,
+        "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "model": _plain(asdict(mcfg)),
+        "exec": _plain(asdict(gpu_configs(mcfg, a.batch)[1])),
+        "frames": spec.frames,
+        "features": spec.width,
+        "batch": a.batch,
+        "folds": a.folds,
+        "steps": a.steps,
+        "runs": [],
+    }
     n_left = len(precs)
     for p in precs:
         deadline = t0 + a.deadline_s * (1 - (n_left - 1) / (len(precs) + 0.5))
-        r = run_precision(p, folds=a.folds, steps=a.steps, batch=a.batch, n_windows=a.windows, spec=spec,
-                          mcfg=mcfg, deadline=deadline, mem_budget=budget, log=log, chunk=a.chunk or None)
+        r = run_precision(
+            p,
+            folds=a.folds,
+            steps=a.steps,
+            batch=a.batch,
+            n_windows=a.windows,
+            spec=spec,
+            mcfg=mcfg,
+            deadline=deadline,
+            mem_budget=budget,
+            log=log,
+            chunk=a.chunk or None,
+        )
         n_left -= 1
         peak = a.peak_tflops or peak_tflops(name, p)
         r["peak_tflops"] = peak
         r["peak_fraction"] = r["tflops"] / peak if peak else None
         res["runs"].append(r)
-        log(f"[gpu] {p}: {r['fold_windows_per_s']:,.0f} fold-windows/s, epoch of {a.folds} folds "
+        log(
+            f"[gpu] {p}: {r['fold_windows_per_s']:,.0f} fold-windows/s, epoch of {a.folds} folds "
             f"{r['epoch_s']:.1f} s{' (extrapolated)' if r['extrapolated'] else ''}, {r['tflops']:.1f} TFLOP/s = "
-            + (f"{100 * r['peak_fraction']:.1f} % of the {peak:g} TFLOP/s {p} dense peak" if peak else
-               "peak unknown for this device (pass --peak-tflops)"))
+            + (
+                f"{100 * r['peak_fraction']:.1f} % of the {peak:g} TFLOP/s {p} dense peak"
+                if peak
+                else "peak unknown for this device (pass --peak-tflops)"
+            )
+        )
     if len(res["runs"]) == 2:
         a_, b_ = res["runs"]
         la, lb = np.asarray(a_["fold_losses"]), np.asarray(b_["fold_losses"])
         n = min(len(la), len(lb))
         ga, gb = a_["_logits"], b_["_logits"]
         rel = np.abs(la[:n] - lb[:n]) / np.maximum(np.abs(la[:n]), 1e-8)
-        res["agreement"] = {"reference": a_["precision"], "other": b_["precision"],
-                            "max_rel_loss_diff": float(np.max(rel)),
-                            "decision_agreement": float(np.mean((ga >= 0) == (gb >= 0))),
-                            "max_abs_logit_diff": float(np.max(np.abs(ga - gb)))}
+        res["agreement"] = {
+            "reference": a_["precision"],
+            "other": b_["precision"],
+            "max_rel_loss_diff": float(np.max(rel)),
+            "decision_agreement": float(np.mean((ga >= 0) == (gb >= 0))),
+            "max_abs_logit_diff": float(np.max(np.abs(ga - gb))),
+        }
         g = res["agreement"]
-        log(f"[gpu] {b_['precision']} vs {a_['precision']} after one epoch from the same init and batches: "
+        log(
+            f"[gpu] {b_['precision']} vs {a_['precision']} after one epoch from the same init and batches: "
             f"per-fold epoch loss within {100 * g['max_rel_loss_diff']:.2f} %, decisions agree on "
-            f"{100 * g['decision_agreement']:.2f} % of held-out windows (max logit diff {g['max_abs_logit_diff']:.3g})")
+            f"{100 * g['decision_agreement']:.2f} % of held-out windows (max logit diff {g['max_abs_logit_diff']:.3g})"
+        )
         res["speedup"] = b_["fold_windows_per_s"] / a_["fold_windows_per_s"]
         log(f"[gpu] {b_['precision']} / {a_['precision']} throughput: {res['speedup']:.2f}x")
     for r in res["runs"]:
         r.pop("_logits", None)
     res["wall_s"] = time.perf_counter() - t0
     from benchmarks.report import jsonable
+
     Path(a.out).write_text(json.dumps(jsonable(res), indent=2))
     log(f"[gpu] total {res['wall_s']:.0f} s; wrote {a.out}")
     return 0

@@ -11,6 +11,7 @@ ratio, and the largest per-point difference in mean test nMCC between the two (t
 tests/test_grid_batch.py).
 Early stopping is switched off (patience = max epochs) so both do the same number of fold-epochs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,6 +25,7 @@ def default_cache(data_cfg) -> Path:
     """The demo's window cache for a DataConfig (generated like the demo does when missing)."""
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
+
     data = Path("data_cache") / f"synth-{data_cfg.synth}-seed{data_cfg.synth_seed}"
     if not (data / "meta.json").exists():
         write_synth(data, SynthConfig.preset(data_cfg.synth, seed=data_cfg.synth_seed))
@@ -55,8 +57,9 @@ def main(argv=None) -> int:
         single = [run_loso(cache, run, Path(tmp) / f"p{i}", exe, quiet=True) for i, run in enumerate(runs)]
         out["per_point_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        batched = run_loso_grid(cache, runs, [Path(tmp) / f"b{i}" for i in range(len(grid))], exe,
-                                state_dir=Path(tmp) / "group", quiet=True)
+        batched = run_loso_grid(
+            cache, runs, [Path(tmp) / f"b{i}" for i in range(len(grid))], exe, state_dir=Path(tmp) / "group", quiet=True
+        )
         out["batched_s"] = time.perf_counter() - t0
         timings = json.loads((Path(tmp) / "b0" / "timings.json").read_text())
         out["fold_epochs_batched"] = timings["fold_epochs"] * len(grid)
@@ -67,8 +70,10 @@ def main(argv=None) -> int:
     print(f"{a.model} {len(grid)} points x {single[0]['folds']} folds, {a.max_epochs} epochs, preset {a.preset}:")
     print(f"  one run per point: {out['per_point_s']:.1f} s")
     print(f"  batched grid:      {out['batched_s']:.1f} s   ({out['speedup']:.2f}x)")
-    print("  mean test nMCC per point, per-point vs batched: "
-          + ", ".join(f"{x:.3f}/{y:.3f}" for x, y in zip(out["nmcc_per_point"], out["nmcc_batched"])))
+    print(
+        "  mean test nMCC per point, per-point vs batched: "
+        + ", ".join(f"{x:.3f}/{y:.3f}" for x, y in zip(out["nmcc_per_point"], out["nmcc_batched"]))
+    )
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=2))
     return 0

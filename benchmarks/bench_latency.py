@@ -24,6 +24,7 @@ GFLOP per window: the convolutions' and dense layers' multiply-adds x 2, counted
 while the numpy forward runs. Share of peak: GFLOP/s over the single-thread fp32 matmul peak
 measured in the same run the same way (numpy 2048 x 2048, best of 5, one thread, CPU time).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,7 +60,7 @@ def single_thread_peak(n: int = 2048, reps: int = 5) -> float:
     with one_blas_thread():
         a @ a
         best = min(_time(lambda: a @ a)[1] for _ in range(reps))
-    return 2 * n ** 3 / best / 1e9
+    return 2 * n**3 / best / 1e9
 
 
 def _time(fn) -> tuple[float, float]:
@@ -72,11 +73,11 @@ def _time(fn) -> tuple[float, float]:
 # ------------------------------------------------------------------------------ the per-tap baseline
 
 
-def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilation=(1, 1), relu=False,
-                   affine=None):
+def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilation=(1, 1), relu=False, affine=None):
     """The numpy runtime's convolution before im2col: one strided matmul per kernel tap; ReLU and BN
     (``affine``) as separate passes on fresh arrays, as the runtime ran them then."""
     from sonnet_jax.runtime.nn import _pads, out_size
+
     stride = (stride, stride) if isinstance(stride, int) else stride
     dilation = (dilation, dilation) if isinstance(dilation, int) else dilation
     _, H, W, _ = x.shape
@@ -90,7 +91,7 @@ def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilat
     y = None
     for i in range(kh):
         for j in range(kw):
-            tap = x[:, i * dh: i * dh + sh * (ho - 1) + 1: sh, j * dw: j * dw + sw * (wo - 1) + 1: sw, :]
+            tap = x[:, i * dh : i * dh + sh * (ho - 1) + 1 : sh, j * dw : j * dw + sw * (wo - 1) + 1 : sw, :]
             t = tap @ kernel[i, j]
             y = t if y is None else y + t
     y = y if bias is None else y + bias
@@ -114,6 +115,7 @@ def _relu_fresh(x, inplace=False):
 def per_tap_runtime():
     """The runtime's numpy forward with the old layers (per-tap conv, fresh BN/ReLU arrays)."""
     from sonnet_jax.runtime import models
+
     saved = models.conv2d, models.batchnorm, models.relu
     models.conv2d, models.batchnorm, models.relu = conv2d_per_tap, _bn_fresh, _relu_fresh
     try:
@@ -126,6 +128,7 @@ def per_tap_runtime():
 def count_flops(counter: list):
     """Adds 2 x multiply-adds of every conv, causal conv and dense layer of the numpy forward to counter[0]."""
     from sonnet_jax.runtime import models
+
     saved = models.conv2d, models.dense, models._causal_conv1d
 
     def conv(x, k, b=None, **kw):
@@ -164,18 +167,31 @@ def paper_bundle(name: str, folder: Path, onnx: bool):
     from sonnet_jax.runtime import load_bundle
     from sonnet_jax.spec import FeatureSpec
 
-    spec = FeatureSpec()                                   # 15 fps, 90 frames, all 173 features
+    spec = FeatureSpec()  # 15 fps, 90 frames, all 173 features
     cfg = model_config(name, "paper")
     v = jax.tree_util.tree_map(np.asarray, get_model(name).init(jax.random.PRNGKey(0), cfg, spec, conv=ConvSpec("lax")))
     rng = np.random.default_rng(0)
-    stats = {k: {"mean": rng.normal(0, 0.1, s["mean"].shape).astype(np.float32),
-                 "var": rng.uniform(0.5, 2.0, s["var"].shape).astype(np.float32)} for k, s in v["batch_stats"].items()}
+    stats = {
+        k: {
+            "mean": rng.normal(0, 0.1, s["mean"].shape).astype(np.float32),
+            "var": rng.uniform(0.5, 2.0, s["var"].shape).astype(np.float32),
+        }
+        for k, s in v["batch_stats"].items()
+    }
     scaled = "tcn" in name
     shape = (3, spec.width)
     lo = rng.uniform(-10, 0, shape).astype(np.float32) if scaled else np.zeros(shape, np.float32)
     hi = rng.uniform(100, 500, shape).astype(np.float32) if scaled else np.ones(shape, np.float32)
-    parts = ModelParts(name, cfg, spec, {"params": v["params"], "batch_stats": stats}, lo, hi, scaled,
-                       {"note": "random weights for the latency benchmark"})
+    parts = ModelParts(
+        name,
+        cfg,
+        spec,
+        {"params": v["params"], "batch_stats": stats},
+        lo,
+        hi,
+        scaled,
+        {"note": "random weights for the latency benchmark"},
+    )
     folder.mkdir(parents=True, exist_ok=True)
     write_bundle(folder, parts, onnx=onnx)
     return load_bundle(folder)
@@ -189,25 +205,32 @@ def _window(b, seed=0):
 
 def _stream(b, backend):
     from sonnet_jax.runtime import StreamingPredictor
+
     sp = StreamingPredictor(b, start_time=0.0, backend=backend, threads=1)
     rng = np.random.default_rng(1)
     fr = np.abs(rng.normal(150, 60, (3, 15 * 13, 173))).astype(np.float32)
-    for k in range(fr.shape[1] - 1):              # 13 s of 15 fps frames: the tick at 12 s decides on them
+    for k in range(fr.shape[1] - 1):  # 13 s of 15 fps frames: the tick at 12 s decides on them
         sp.push_frames(k / 15.0, fr[0, k], fr[1, k], fr[2, k])
     return lambda: sp._decide(12.0, False)
 
 
 def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
     """The latency table (module doc) as a dict: {"rows": [...], "peak_gflops", "threads", ...}."""
+    import importlib.util
+
     from sonnet_jax.runtime import Predictor, onnxruntime_available
 
-    import importlib.util
     have_onnx = onnxruntime_available() and all(importlib.util.find_spec(m) for m in ("jax2onnx", "onnx"))
-    res = {"ticks": int(ticks), "machine": {"cpu": platform.processor() or platform.machine(),
-                                            "cpus": os.cpu_count()},
-           "onnx": have_onnx, "rows": [], "goal_ms": GOAL_MS}
+    res = {
+        "ticks": int(ticks),
+        "machine": {"cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
+        "onnx": have_onnx,
+        "rows": [],
+        "goal_ms": GOAL_MS,
+    }
     if have_onnx:
         import onnxruntime
+
         res["onnxruntime"] = onnxruntime.__version__
     res["peak_gflops"] = single_thread_peak()
     res["loadavg_start"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
@@ -223,6 +246,7 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
             def per_tap(pn=pn, x=x):
                 with per_tap_runtime():
                     return pn.predict_proba(*x)
+
             calls["numpy, per tap"] = per_tap
             if have_onnx:
                 po = Predictor(b, backend="onnx", threads=1)
@@ -233,12 +257,14 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
                 z_now = pn.logits(*x)
             with per_tap_runtime():
                 z_tap = pn.logits(*x)
+
             def rel(z, ref=z_now):
                 return float((abs(z - ref) / (1.0 + abs(ref))).max())
+
             agree = {"per tap vs numpy (relative logit)": rel(z_tap)}
             if have_onnx:
                 agree["onnxruntime vs numpy (relative logit)"] = rel(po.logits(*x))
-            for f in calls.values():          # warm-up
+            for f in calls.values():  # warm-up
                 f()
                 f()
             times = {k: [] for k in calls}
@@ -249,9 +275,12 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
             for k in VARIANTS:
                 if k in times:
                     ms = 1000.0 * float(np.median([c for _, c in times[k]]))
-                    row[k] = {"ms": ms, "wall_ms": 1000.0 * float(np.median([w for w, _ in times[k]])),
-                              "gflops": counter[0] / 1e9 / (ms / 1000.0),
-                              "peak_share": counter[0] / 1e9 / (ms / 1000.0) / res["peak_gflops"]}
+                    row[k] = {
+                        "ms": ms,
+                        "wall_ms": 1000.0 * float(np.median([w for w, _ in times[k]])),
+                        "gflops": counter[0] / 1e9 / (ms / 1000.0),
+                        "peak_share": counter[0] / 1e9 / (ms / 1000.0) / res["peak_gflops"],
+                    }
             row["numpy_speedup"] = row["numpy, per tap"]["ms"] / row["numpy"]["ms"]
             if have_onnx:
                 row["onnx_vs_per_tap"] = row["numpy, per tap"]["ms"] / row["onnxruntime"]["ms"]
@@ -263,24 +292,36 @@ def run_latency(models=MODELS, ticks: int = 20, log=print) -> dict:
 
 def render(res: dict) -> str:
     """Markdown: one row per model, the backends side by side."""
+
     def cell(row, k):
         if k not in row:
             return "not measured" + ("" if res["onnx"] else " (onnx extra not installed)")
         v = row[k]
         return f"{v['ms']:.1f} ms ({100 * v['peak_share']:.0f} %)"
 
-    L = ["| model | GFLOP / window | " + " | ".join(VARIANTS) + " | numpy im2col vs per tap |",
-         "|---|---:|" + "---:|" * len(VARIANTS) + "---:|"]
+    L = [
+        "| model | GFLOP / window | " + " | ".join(VARIANTS) + " | numpy im2col vs per tap |",
+        "|---|---:|" + "---:|" * len(VARIANTS) + "---:|",
+    ]
     for r in res["rows"]:
-        L.append(f"| {r['model']} | {r['gflop']:.2f} | " + " | ".join(cell(r, k) for k in VARIANTS)
-                 + f" | {r['numpy_speedup']:.2f}x |")
-    load = "" if res.get("loadavg_start") is None else \
-        f" Load average {res['loadavg_start']:.1f} at the start, {res.get('loadavg_end') or 0:.1f} at the end."
-    L += ["", f"One window (B = 1), paper size (w = 2, 15 fps, 90 x 173), one thread ({res['threads']}); the "
-          f"calling thread's CPU time per call, median of {res['ticks']} calls, variants timed round-robin "
-          f"(wall-clock medians in the JSON). In brackets: share of the single-thread fp32 matmul peak measured "
-          f"in the same run ({res['peak_gflops']:.1f} GFLOP/s). Goal: Couplet-SoNNET under "
-          f"{res['goal_ms']:.0f} ms with ONNX Runtime.{load}"]
+        L.append(
+            f"| {r['model']} | {r['gflop']:.2f} | "
+            + " | ".join(cell(r, k) for k in VARIANTS)
+            + f" | {r['numpy_speedup']:.2f}x |"
+        )
+    load = (
+        ""
+        if res.get("loadavg_start") is None
+        else f" Load average {res['loadavg_start']:.1f} at the start, {res.get('loadavg_end') or 0:.1f} at the end."
+    )
+    L += [
+        "",
+        f"One window (B = 1), paper size (w = 2, 15 fps, 90 x 173), one thread ({res['threads']}); the "
+        f"calling thread's CPU time per call, median of {res['ticks']} calls, variants timed round-robin "
+        f"(wall-clock medians in the JSON). In brackets: share of the single-thread fp32 matmul peak measured "
+        f"in the same run ({res['peak_gflops']:.1f} GFLOP/s). Goal: Couplet-SoNNET under "
+        f"{res['goal_ms']:.0f} ms with ONNX Runtime.{load}",
+    ]
     return "\n".join(L)
 
 

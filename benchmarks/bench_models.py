@@ -21,6 +21,7 @@ the trainer's models.
 
 Prints a Markdown table and writes JSON (--out).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,7 +54,7 @@ def matmul_roofline(n=2048, reps=5) -> float:
     f = jax.jit(lambda a, b: a @ b)
     _sync(f(a, a))
     best = min(_timeit(lambda: _sync(f(a, a))) for _ in range(reps))
-    return 2 * n ** 3 / best / 1e9
+    return 2 * n**3 / best / 1e9
 
 
 def _timeit(fn) -> float:
@@ -76,8 +77,9 @@ def make_step(model, cfg, spec, lr=1e-4, conv: ConvSpec = AUTO):
 
     def step(params, stats, opt_state, batch, y, rng):
         def loss_fn(p):
-            logits, new_stats = model.apply({"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec,
-                                            train=True, rng=rng, conv=conv)
+            logits, new_stats = model.apply(
+                {"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=True, rng=rng, conv=conv
+            )
             loss = jnp.mean(optax.sigmoid_binary_cross_entropy(logits, y)) + model.l2_penalty(p, cfg)
             return loss, new_stats
 
@@ -98,7 +100,7 @@ def _flops(compiled) -> float:
 def _mem_gb(compiled) -> float:
     try:
         m = compiled.memory_analysis()
-        return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2 ** 30
+        return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2**30
     except Exception:  # noqa: BLE001 - not every backend reports it
         return float("nan")
 
@@ -108,7 +110,7 @@ def available_gb() -> float:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) / 2 ** 20
+                    return int(line.split()[1]) / 2**20
     except OSError:
         pass
     return float("inf")
@@ -152,13 +154,28 @@ def prepare_jax_step(name, cfg, spec, B, folds=None, seed=0, conv: ConvSpec = AU
         rngs = jax.random.PRNGKey(seed + 1)
     batch, y = make_batch(spec, B, seed, folds)
     t0 = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=(0, 1, 2)).lower(v["params"], v["batch_stats"], opt_state, batch, y,
-                                                           rngs).compile()
-    info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": _flops(compiled) / 1e9,
-            "mem_gb": _mem_gb(compiled), "n_windows": B * (folds or 1)}
+    compiled = (
+        jax.jit(fn, donate_argnums=(0, 1, 2)).lower(v["params"], v["batch_stats"], opt_state, batch, y, rngs).compile()
+    )
+    info = {
+        "compile_s": time.perf_counter() - t0,
+        "gflop_per_step": _flops(compiled) / 1e9,
+        "mem_gb": _mem_gb(compiled),
+        "n_windows": B * (folds or 1),
+    }
     wrap = jax.vmap if folds else (lambda f: f)
-    info["gflop_lax"] = lax_gflop((name, spec, B, folds), lambda c: wrap(make_step(model, cfg, spec, conv=c)[1]),
-                                  cfg, conv, v["params"], v["batch_stats"], opt_state, batch, y, rngs)
+    info["gflop_lax"] = lax_gflop(
+        (name, spec, B, folds),
+        lambda c: wrap(make_step(model, cfg, spec, conv=c)[1]),
+        cfg,
+        conv,
+        v["params"],
+        v["batch_stats"],
+        opt_state,
+        batch,
+        y,
+        rngs,
+    )
     avail = available_gb()
     if info["mem_gb"] > 0.9 * avail:
         return None, {**info, "error": f"skipped: XLA needs {info['mem_gb']:.1f} GB, {avail:.1f} GB available"}
@@ -187,10 +204,20 @@ def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0, conv: ConvSpec =
     rngs = jax.random.split(jax.random.PRNGKey(seed + 1), folds)  # as the vmapped step: fold f, key f
     t0 = time.perf_counter()
     compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*states[0], *batches[0], rngs[0]).compile()
-    info = {"compile_s": time.perf_counter() - t0, "gflop_per_step": folds * _flops(compiled) / 1e9,
-            "n_windows": B * folds}
-    info["gflop_lax"] = folds * lax_gflop((name, spec, B, None), lambda c: make_step(model, cfg, spec, conv=c)[1],
-                                          cfg, conv, *states[0], *batches[0], rngs[0])
+    info = {
+        "compile_s": time.perf_counter() - t0,
+        "gflop_per_step": folds * _flops(compiled) / 1e9,
+        "n_windows": B * folds,
+    }
+    info["gflop_lax"] = folds * lax_gflop(
+        (name, spec, B, None),
+        lambda c: make_step(model, cfg, spec, conv=c)[1],
+        cfg,
+        conv,
+        *states[0],
+        *batches[0],
+        rngs[0],
+    )
 
     def run():
         losses = []
@@ -206,8 +233,13 @@ def prepare_sequential_folds(name, cfg, spec, B, folds, seed=0, conv: ConvSpec =
 def _summary(times, info, loss) -> dict:
     """The prepare step's info plus the timings of its runs (median seconds per step)."""
     dt = float(np.median(times))
-    return {**info, "s_per_step": dt, "windows_per_s": info["n_windows"] / dt, "gflops": info["gflop_per_step"] / dt,
-            "loss_finite": bool(np.all(np.isfinite(np.asarray(loss))))}
+    return {
+        **info,
+        "s_per_step": dt,
+        "windows_per_s": info["n_windows"] / dt,
+        "gflops": info["gflop_per_step"] / dt,
+        "loss_finite": bool(np.all(np.isfinite(np.asarray(loss)))),
+    }
 
 
 def interleaved(runners: dict, rounds: int) -> dict:
@@ -259,8 +291,10 @@ def prepare_keras_step(cfg, spec, B, seed=0, jax_mem_gb=None):
     """The same Triplet-SoNNET step in Keras 3 / TF (benchmarks/keras_ref.py) -> (run, info), like
     prepare_jax_step: run() does one train_on_batch (after one untimed tracing step in here)."""
     if jax_mem_gb is not None and KERAS_MEM_FACTOR * jax_mem_gb > 0.9 * available_gb():
-        return None, {"error": f"skipped: Keras would need about {KERAS_MEM_FACTOR * jax_mem_gb:.0f} GB, "
-                               f"{available_gb():.1f} GB available (try --batch 32)"}
+        return None, {
+            "error": f"skipped: Keras would need about {KERAS_MEM_FACTOR * jax_mem_gb:.0f} GB, "
+            f"{available_gb():.1f} GB available (try --batch 32)"
+        }
     try:
         import keras
 
@@ -268,8 +302,9 @@ def prepare_keras_step(cfg, spec, B, seed=0, jax_mem_gb=None):
     except ImportError as e:  # the [keras] extra is optional
         return None, {"error": f"keras not installed ({e})"}
     model = keras_ref.build_keras_sonnet(cfg, spec, triplet=True)
-    model.compile(optimizer=keras.optimizers.Adam(1e-4),
-                  loss=keras.losses.BinaryCrossentropy(from_logits=True), jit_compile=False)
+    model.compile(
+        optimizer=keras.optimizers.Adam(1e-4), loss=keras.losses.BinaryCrossentropy(from_logits=True), jit_compile=False
+    )
     batch, y = make_batch(spec, B, seed)
     xs = keras_ref.sonnet_inputs({k: np.asarray(a) for k, a in batch.items()})
     y = np.asarray(y)[:, None]
@@ -317,20 +352,31 @@ def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
 def main(argv=None):
     if argv is None:  # as `python -m benchmarks.bench_models`: the sonnet-jax command's process settings
         from sonnet_jax.hostenv import reexec_with_hugepages
+
         reexec_with_hugepages("benchmarks.bench_models", sys.argv[1:])
     from sonnet_jax.ops import onednn
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=2,
-                    help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=2,
+        help="timed steps per configuration, after one untimed warm-up step (JAX and Keras)",
+    )
     ap.add_argument("--w", default="2,1", help="SoNNET filter scales for the paper-shape step, comma-separated")
     ap.add_argument("--batch", type=int, default=128)
-    ap.add_argument("--impls", default="lax,lax_dw", help="conv impls for the single-fold step (lax_loop = lax there; "
-                                                         "IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)")
+    ap.add_argument(
+        "--impls",
+        default="lax,lax_dw",
+        help="conv impls for the single-fold step (lax_loop = lax there; "
+        "IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)",
+    )
     ap.add_argument("--fold-impls", default="lax_loop,lax_dw,im2col", help="conv impls for the vmapped-folds step")
     ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")
     ap.add_argument("--folds", type=int, default=8)
-    ap.add_argument("--rounds", type=int, default=5,
-                    help="interleaved rounds of the folds section (each variant once per round)")
+    ap.add_argument(
+        "--rounds", type=int, default=5, help="interleaved rounds of the folds section (each variant once per round)"
+    )
     ap.add_argument("--fold-batch", type=int, default=8, help="per-fold batch for the paper-T/F fold comparison")
     ap.add_argument("--fold-w", type=float, default=1.0, help="w for the paper-T/F fold comparison")
     ap.add_argument("--no-keras", action="store_true")
@@ -342,18 +388,36 @@ def main(argv=None):
 
     name = "triplet-sonnet"
     paper_spec = FeatureSpec()  # 15 fps, 90 frames, 173 features
-    res = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "cpus": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
-                       "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")},
-           "args": vars(a), "roofline_gflops": matmul_roofline(), "paper": [], "folds": []}
+    res = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+            "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+        },
+        "args": vars(a),
+        "roofline_gflops": matmul_roofline(),
+        "paper": [],
+        "folds": [],
+    }
     print(f"matmul roofline (2048^2 fp32): {res['roofline_gflops']:.1f} GFLOP/s", flush=True)
 
     if not a.no_paper:
         for w in [float(x) for x in a.w.split(",") if x]:
-            print(f"paper shapes, w={w:g}: compiling {a.impls} and Keras, then {a.steps} interleaved rounds",
-                  flush=True)
-            for r in bench_paper_setting(name, model_config(name, "paper", w=w), paper_spec, a.batch, a.steps,
-                                         a.impls.split(","), keras=not a.no_keras):
+            print(
+                f"paper shapes, w={w:g}: compiling {a.impls} and Keras, then {a.steps} interleaved rounds", flush=True
+            )
+            for r in bench_paper_setting(
+                name,
+                model_config(name, "paper", w=w),
+                paper_spec,
+                a.batch,
+                a.steps,
+                a.impls.split(","),
+                keras=not a.no_keras,
+            ):
                 r["w"] = w
                 res["paper"].append(r)
                 print({k: v for k, v in r.items() if k != "times"}, flush=True)
@@ -361,13 +425,18 @@ def main(argv=None):
     if not a.no_folds:
         seq_impls, fold_impls = a.seq_impls.split(","), a.fold_impls.split(",")
         from benchmarks.cases import shape_spec
+
         quick_spec, quick_B = shape_spec("quick")
-        settings = [("quick", model_config(name, "quick"), quick_spec, quick_B),
-                    (f"paper T/F, w={a.fold_w:g}", model_config(name, "paper", w=a.fold_w), paper_spec,
-                      a.fold_batch)]
+        settings = [
+            ("quick", model_config(name, "quick"), quick_spec, quick_B),
+            (f"paper T/F, w={a.fold_w:g}", model_config(name, "paper", w=a.fold_w), paper_spec, a.fold_batch),
+        ]
         for label, cfg, spec, B in settings:
-            print(f"folds, {label}: compiling {len(seq_impls) + len(fold_impls)} variants, "
-                  f"then {a.rounds} interleaved rounds", flush=True)
+            print(
+                f"folds, {label}: compiling {len(seq_impls) + len(fold_impls)} variants, "
+                f"then {a.rounds} interleaved rounds",
+                flush=True,
+            )
             for r in bench_fold_setting(name, cfg, spec, B, a.folds, a.rounds, seq_impls, fold_impls):
                 r.update(setting=label, B=B, T=spec.frames, w=cfg.w)
                 res["folds"].append(r)
@@ -392,11 +461,16 @@ def report(res) -> str:
     roof = res["roofline_gflops"]
     lines = [f"matmul roofline: {roof:.1f} GFLOP/s ({res['machine']['cpus']} CPUs, jax {res['machine']['jax']})", ""]
     if res["paper"]:
-        lines += [(f"Triplet-SoNNET training step, T=90 F=173 B={res['args']['batch']} (GFLOP: XLA's count of the lax "
-                   "step; all rows of a w timed in interleaved rounds, vs Keras = median over rounds of Keras' time / "
-                   "this row's)"), "",
-                  "| w | impl | s/step | windows/s | vs Keras | GFLOP/step (XLA) | GFLOP/s | % roofline | peak GB |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            (
+                f"Triplet-SoNNET training step, T=90 F=173 B={res['args']['batch']} (GFLOP: XLA's count of the lax "
+                "step; all rows of a w timed in interleaved rounds, vs Keras = median over rounds of Keras' time / "
+                "this row's)"
+            ),
+            "",
+            "| w | impl | s/step | windows/s | vs Keras | GFLOP/step (XLA) | GFLOP/s | % roofline | peak GB |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for w in sorted({r["w"] for r in res["paper"]}, reverse=True):
             rows = [r for r in res["paper"] if r["w"] == w]
             ker = next((r for r in rows if r["impl"] == "keras" and "s_per_step" in r), None)
@@ -405,21 +479,35 @@ def report(res) -> str:
             flop = next((_ref_gflop(r) for r in rows if not math.isnan(_ref_gflop(r))), float("nan"))
             for r in rows:
                 if "s_per_step" not in r:
-                    lines.append(f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | "
-                                 f"{r.get('mem_gb', float('nan')):.1f} |")
+                    lines.append(
+                        f"| {w:g} | {r['impl']} | {r.get('error', '')} | | | | | | "
+                        f"{r.get('mem_gb', float('nan')):.1f} |"
+                    )
                     continue
                 g = r.get("gflop_per_step", flop) if math.isnan(flop) else flop
                 gps = g / r["s_per_step"]
-                vs = (f"{r['vs_keras']:.2f}x" if "vs_keras" in r
-                      else f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x" if ker else "")
-                lines.append(f"| {w:g} | {r['impl']} | {r['s_per_step']:.2f} | {r['windows_per_s']:.2f} | {vs} | "
-                             f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |")
+                vs = (
+                    f"{r['vs_keras']:.2f}x"
+                    if "vs_keras" in r
+                    else f"{r['windows_per_s'] / ker['windows_per_s']:.2f}x"
+                    if ker
+                    else ""
+                )
+                lines.append(
+                    f"| {w:g} | {r['impl']} | {r['s_per_step']:.2f} | {r['windows_per_s']:.2f} | {vs} | "
+                    f"{g:.0f} | {gps:.1f} | {100 * gps / roof:.0f}% | {r.get('mem_gb', float('nan')):.1f} |"
+                )
         lines.append("")
     if res["folds"]:
-        lines += [("Folds: vmapped vs sequential, interleaved round by round (\"vs sequential\": median over rounds "
-                   "of the fastest sequential row's time / this row's time; > 1 = faster per fold)"), "",
-                  "| setting | mode | impl | B/fold | s/step | fold-windows/s | vs sequential | GFLOP/s |",
-                  "|---|---|---|---:|---:|---:|---:|---:|"]
+        lines += [
+            (
+                'Folds: vmapped vs sequential, interleaved round by round ("vs sequential": median over rounds '
+                "of the fastest sequential row's time / this row's time; > 1 = faster per fold)"
+            ),
+            "",
+            "| setting | mode | impl | B/fold | s/step | fold-windows/s | vs sequential | GFLOP/s |",
+            "|---|---|---|---:|---:|---:|---:|---:|",
+        ]
         for setting in dict.fromkeys(r["setting"] for r in res["folds"]):
             rows = [r for r in res["folds"] if r["setting"] == setting]
             seqs = [r for r in rows if "sequential" in r["mode"] and "s_per_step" in r]
@@ -429,9 +517,11 @@ def report(res) -> str:
                 if "s_per_step" not in r:
                     lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['error']} | | | |")
                     continue
-                lines.append(f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['s_per_step']:.3f} | "
-                             f"{r['windows_per_s']:.1f} | {r['vs_seq']:.2f}x | "
-                             f"{(flop / r['s_per_step']) if flop else r['gflops']:.1f} |")
+                lines.append(
+                    f"| {setting} | {r['mode']} | {r['impl']} | {r['B']} | {r['s_per_step']:.3f} | "
+                    f"{r['windows_per_s']:.1f} | {r['vs_seq']:.2f}x | "
+                    f"{(flop / r['s_per_step']) if flop else r['gflops']:.1f} |"
+                )
     return "\n".join(lines)
 
 

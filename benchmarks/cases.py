@@ -10,6 +10,7 @@ that order (most important first: the time budget skips from the end). Case type
 Shapes (:data:`SHAPES`) name a project preset (sonnet_jax.config.PRESETS: its window frame rate,
 dropped feature groups, batch size and model widths) plus how many synthetic windows to hold.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -34,31 +35,33 @@ def shape_spec(shapes: str):
     from sonnet_jax.spec import FeatureSpec
 
     run = get_preset(SHAPES[shapes]["preset"]).run
-    return (FeatureSpec.from_drop(run.data.drop, fps=run.data.fps),
-            SHAPES[shapes].get("batch", run.train.batch_size))
+    return (FeatureSpec.from_drop(run.data.drop, fps=run.data.fps), SHAPES[shapes].get("batch", run.train.batch_size))
 
 
 def shapes_text() -> str:
     from sonnet_jax.models.registry import model_config
+
     parts = []
     for k, v in SHAPES.items():
         spec, B = shape_spec(k)
         sm, tm = model_config("triplet-sonnet", v["preset"]), model_config("triplet-tcn", v["preset"])
-        parts.append(f"{k} = T={spec.frames} frames ({spec.fps:g} fps), F={spec.width} features per diner, B={B}, "
-                     f"SoNNET w={sm.w:g}, TCN {tm.tcn_filters} filters")
+        parts.append(
+            f"{k} = T={spec.frames} frames ({spec.fps:g} fps), F={spec.width} features per diner, B={B}, "
+            f"SoNNET w={sm.w:g}, TCN {tm.tcn_filters} filters"
+        )
     return "; ".join(parts)
 
 
 @dataclass(frozen=True)
 class Case:
     model: str
-    shapes: str      # key of SHAPES
-    strategy: str    # "vmap" | "sequential" (exec.strategy)
-    folds: int       # K fold slots in one call (sequential: 1)
-    steps: int       # S optimizer steps per epoch call
-    reps: int        # timed calls after the warm-up call
+    shapes: str  # key of SHAPES
+    strategy: str  # "vmap" | "sequential" (exec.strategy)
+    folds: int  # K fold slots in one call (sequential: 1)
+    steps: int  # S optimizer steps per epoch call
+    reps: int  # timed calls after the warm-up call
     compile_only: bool = False  # compile, memory and flops only (too slow to run at this size)
-    driver: str = "auto"         # the trainer's exec.epoch_driver: "auto" (its default) | "scan" | "loop"
+    driver: str = "auto"  # the trainer's exec.epoch_driver: "auto" (its default) | "scan" | "loop"
 
     @property
     def label(self) -> str:
@@ -81,7 +84,7 @@ class KerasCase:
 
 @dataclass(frozen=True)
 class DemoCase:
-    preset: str                       # sonnet_jax.config preset the demo runs at
+    preset: str  # sonnet_jax.config preset the demo runs at
     models: tuple[str, ...] = DEMO_MODELS
 
     @property
@@ -93,6 +96,7 @@ class DemoCase:
 class LatencyCase:
     """The robot-side decision latency (benchmarks/bench_latency.py): one window, one thread, every
     model at paper size, numpy and ONNX Runtime side by side, median of `ticks` decisions."""
+
     ticks: int = 7
 
     @property
@@ -114,6 +118,7 @@ def auto_driver() -> str:
 
     from sonnet_jax.config import ExecConfig
     from sonnet_jax.train.engine import Engine
+
     return Engine.epoch_driver.fget(SimpleNamespace(exe=ExecConfig()))
 
 
@@ -136,30 +141,43 @@ def size_plan(size: str) -> dict:
 
         def q(m, st, k, d="auto", reps=3):
             return Case(m, "quick", st, k, 29 if "tcn" in m else 4, reps, driver=d)
-        order = [q("triplet-tcn", "sequential", 1), q("triplet-tcn", "sequential", 1, alt),
-                 q("triplet-tcn", "vmap", 1), q("triplet-tcn", "vmap", 4), q("triplet-tcn", "vmap", 8),
-                 q("triplet-tcn", "vmap", 8, alt),
-                 KerasCase("triplet-tcn", "quick", 29, 3),
-                 q("triplet-sonnet", "sequential", 1), q("triplet-sonnet", "sequential", 1, alt),
-                 KerasCase("triplet-sonnet", "quick", 4, 3),
-                 DemoCase("tiny", ("always-feed", "svm", "triplet-tcn", "triplet-sonnet")),
-                 LatencyCase(7),
-                 Case("triplet-tcn", "paper", "sequential", 1, 1, 2),
-                 Case("triplet-tcn", "paper", "sequential", 1, 1, 2, driver=alt),
-                 KerasCase("triplet-tcn", "paper", 2, 2),
-                 q("couplet-tcn", "sequential", 1), q("couplet-tcn", "vmap", 8),
-                 q("triplet-sonnet", "vmap", 8, reps=2), q("triplet-sonnet", "vmap", 4, reps=2),
-                 q("couplet-sonnet", "sequential", 1),
-                 Case("triplet-tcn", "paper", "vmap", 4, 1, 1),
-                 Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True),
-                 Case("triplet-sonnet", "paper-b8", "sequential", 1, 2, 1),
-                 Case("triplet-sonnet", "paper-b8", "vmap", 2, 2, 1)]
+
+        order = [
+            q("triplet-tcn", "sequential", 1),
+            q("triplet-tcn", "sequential", 1, alt),
+            q("triplet-tcn", "vmap", 1),
+            q("triplet-tcn", "vmap", 4),
+            q("triplet-tcn", "vmap", 8),
+            q("triplet-tcn", "vmap", 8, alt),
+            KerasCase("triplet-tcn", "quick", 29, 3),
+            q("triplet-sonnet", "sequential", 1),
+            q("triplet-sonnet", "sequential", 1, alt),
+            KerasCase("triplet-sonnet", "quick", 4, 3),
+            DemoCase("tiny", ("always-feed", "svm", "triplet-tcn", "triplet-sonnet")),
+            LatencyCase(7),
+            Case("triplet-tcn", "paper", "sequential", 1, 1, 2),
+            Case("triplet-tcn", "paper", "sequential", 1, 1, 2, driver=alt),
+            KerasCase("triplet-tcn", "paper", 2, 2),
+            q("couplet-tcn", "sequential", 1),
+            q("couplet-tcn", "vmap", 8),
+            q("triplet-sonnet", "vmap", 8, reps=2),
+            q("triplet-sonnet", "vmap", 4, reps=2),
+            q("couplet-sonnet", "sequential", 1),
+            Case("triplet-tcn", "paper", "vmap", 4, 1, 1),
+            Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True),
+            Case("triplet-sonnet", "paper-b8", "sequential", 1, 2, 1),
+            Case("triplet-sonnet", "paper-b8", "vmap", 2, 2, 1),
+        ]
         return {"order": order, "budget_s": 420.0}
     if size == "smoke":
         # seconds, for the test suite: every code path of the suite at the tiny preset
-        order = [Case("triplet-tcn", "tiny", "sequential", 1, 2, 1), Case("triplet-tcn", "tiny", "vmap", 2, 2, 1),
-                 Case("couplet-sonnet", "tiny", "sequential", 1, 1, 1), Case("couplet-sonnet", "tiny", "vmap", 2, 1, 1),
-                 Case("couplet-sonnet", "tiny", "sequential", 1, 1, 0, compile_only=True)]
+        order = [
+            Case("triplet-tcn", "tiny", "sequential", 1, 2, 1),
+            Case("triplet-tcn", "tiny", "vmap", 2, 2, 1),
+            Case("couplet-sonnet", "tiny", "sequential", 1, 1, 1),
+            Case("couplet-sonnet", "tiny", "vmap", 2, 1, 1),
+            Case("couplet-sonnet", "tiny", "sequential", 1, 1, 0, compile_only=True),
+        ]
         return {"order": order, "budget_s": 300.0}
     if size == "full":
         alt = other_driver()

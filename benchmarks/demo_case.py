@@ -4,6 +4,7 @@ cache, LOSO of each model, report) in a temporary folder, with each model's timi
 Result (report.json's ``demo``): ``preset``, ``models``, ``wall_s``, ``per_model`` (model ->
 its run directory's timings.json) and ``note`` (what the run stands for).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -33,7 +34,15 @@ def run_demo_case(dc: DemoCase) -> dict:
             if p.exists():
                 per_model[m] = json.loads(p.read_text())
     reduced = preset == "tiny" or models != DEMO_MODELS
-    return {"preset": preset, "models": list(models), "wall_s": wall, "per_model": per_model,
-            "note": (f"tiny preset (4 sessions, at most 3 epochs), {len(models)} of the demo's {len(DEMO_MODELS)} "
-                     "models: a reduced stand-in for the quick demo sweep (`--size full` runs that)"
-                     if reduced else "the quick demo sweep (`sonnet-jax demo`)")}
+    return {
+        "preset": preset,
+        "models": list(models),
+        "wall_s": wall,
+        "per_model": per_model,
+        "note": (
+            f"tiny preset (4 sessions, at most 3 epochs), {len(models)} of the demo's {len(DEMO_MODELS)} "
+            "models: a reduced stand-in for the quick demo sweep (`--size full` runs that)"
+            if reduced
+            else "the quick demo sweep (`sonnet-jax demo`)"
+        ),
+    }

@@ -8,6 +8,7 @@ and, for a forced driver, ``vs_default_driver``; on each ``keras`` row ``useful_
 ``roofline_fraction``; top level ``compile_growth`` (list) and ``headline`` (dict of lists:
 ``vs_keras``, ``vmap_vs_sequential``, ``roofline``, ``loop_vs_scan``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -52,45 +53,89 @@ def add_derived(res: dict) -> None:
     # compile seconds against K, per (model, shapes, strategy)
     comp = []
     for key in dict.fromkeys((r["case"]["model"], r["case"]["shapes"]) for r in scan):
-        rows = sorted((r for r in scan if (r["case"]["model"], r["case"]["shapes"]) == key
-                       and r["case"]["strategy"] == "vmap"), key=lambda r: r["case"]["folds"])
+        rows = sorted(
+            (r for r in scan if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"]["strategy"] == "vmap"),
+            key=lambda r: r["case"]["folds"],
+        )
         s = seq.get(key)
         if len(rows) >= 2:
-            comp.append({"model": key[0], "shapes": key[1], "sequential_s": s["compile_s"] if s else None,
-                         "by_k": {r["case"]["folds"]: r["compile_s"] for r in rows},
-                         "growth": rows[-1]["compile_s"] / rows[0]["compile_s"],
-                         "k_range": [rows[0]["case"]["folds"], rows[-1]["case"]["folds"]]})
+            comp.append(
+                {
+                    "model": key[0],
+                    "shapes": key[1],
+                    "sequential_s": s["compile_s"] if s else None,
+                    "by_k": {r["case"]["folds"]: r["compile_s"] for r in rows},
+                    "growth": rows[-1]["compile_s"] / rows[0]["compile_s"],
+                    "k_range": [rows[0]["case"]["folds"], rows[-1]["case"]["folds"]],
+                }
+            )
     res["compile_growth"] = comp
 
     head = {"vs_keras": [], "vmap_vs_sequential": [], "roofline": [], "loop_vs_scan": []}
     for r in ok:
         c = r["case"]
         if c.get("driver", "auto") != "auto":
-            twin = next((q for q in scan if q["case"]["model"] == c["model"] and q["case"]["shapes"] == c["shapes"]
-                         and q["case"]["strategy"] == c["strategy"] and q["case"]["folds"] == c["folds"]), None)
+            twin = next(
+                (
+                    q
+                    for q in scan
+                    if q["case"]["model"] == c["model"]
+                    and q["case"]["shapes"] == c["shapes"]
+                    and q["case"]["strategy"] == c["strategy"]
+                    and q["case"]["folds"] == c["folds"]
+                ),
+                None,
+            )
             if twin and twin.get("driver") != r.get("driver"):
                 r["vs_default_driver"] = r["fold_windows_per_s"] / twin["fold_windows_per_s"]
-                head["loop_vs_scan"].append({"label": r["label"], "driver": r.get("driver"),
-                                             "default": twin.get("driver"), "ratio": r["vs_default_driver"]})
+                head["loop_vs_scan"].append(
+                    {
+                        "label": r["label"],
+                        "driver": r.get("driver"),
+                        "default": twin.get("driver"),
+                        "ratio": r["vs_default_driver"],
+                    }
+                )
     for key, s in seq.items():
         vm = [r for r in scan if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"]["strategy"] == "vmap"]
-        loops = [r for r in ok if (r["case"]["model"], r["case"]["shapes"]) == key
-                 and r["case"].get("driver", "auto") != "auto"]
+        loops = [
+            r
+            for r in ok
+            if (r["case"]["model"], r["case"]["shapes"]) == key and r["case"].get("driver", "auto") != "auto"
+        ]
         best_trainer = max([s] + vm, key=lambda r: r["fold_windows_per_s"])
         best = max([s] + vm + loops, key=lambda r: r["fold_windows_per_s"])
         if vm:
             top = max(vm, key=lambda r: r["case"]["folds"])
-            head["vmap_vs_sequential"].append({"model": key[0], "shapes": key[1], "K": top["case"]["folds"],
-                                               "ratio": top["vs_sequential"],
-                                               "method": top.get("vs_sequential_method")})
+            head["vmap_vs_sequential"].append(
+                {
+                    "model": key[0],
+                    "shapes": key[1],
+                    "K": top["case"]["folds"],
+                    "ratio": top["vs_sequential"],
+                    "method": top.get("vs_sequential_method"),
+                }
+            )
         k = ker.get(key)
         if k:
-            head["vs_keras"].append({"model": key[0], "shapes": key[1], "best": best_trainer["label"],
-                                     "ratio": best_trainer["fold_windows_per_s"] / k["windows_per_s"],
-                                     "sequential_ratio": s["fold_windows_per_s"] / k["windows_per_s"],
-                                     "best_any": best["label"],
-                                     "best_any_ratio": best["fold_windows_per_s"] / k["windows_per_s"]})
-        head["roofline"].append({"model": key[0], "shapes": key[1], "best": best["label"],
-                                 "gflops": best["useful_gflop_per_s"], "fraction": best["roofline_fraction"]})
+            head["vs_keras"].append(
+                {
+                    "model": key[0],
+                    "shapes": key[1],
+                    "best": best_trainer["label"],
+                    "ratio": best_trainer["fold_windows_per_s"] / k["windows_per_s"],
+                    "sequential_ratio": s["fold_windows_per_s"] / k["windows_per_s"],
+                    "best_any": best["label"],
+                    "best_any_ratio": best["fold_windows_per_s"] / k["windows_per_s"],
+                }
+            )
+        head["roofline"].append(
+            {
+                "model": key[0],
+                "shapes": key[1],
+                "best": best["label"],
+                "gflops": best["useful_gflop_per_s"],
+                "fraction": best["roofline_fraction"],
+            }
+        )
     res["headline"] = head
-

@@ -6,6 +6,7 @@ Result fields (report.json's ``keras`` list): ``case``, ``label``, ``batch``, ``
 first fit traces: never a timing), ``build_and_trace_s``, ``call_s``, ``epoch_s`` (median),
 ``windows_per_s``, ``params``, ``peak_rss_bytes``, ``keras`` (version).
 """
+
 from __future__ import annotations
 
 import os
@@ -62,8 +63,9 @@ def run_keras_case(kc: KerasCase, data: RandomWindows, deadline: float | None = 
         model = keras_ref.build_keras_tcn(cfg, data.spec, triplet=triplet)
         xs = keras_ref.tcn_inputs(batch, triplet=triplet, use_bite=data.spec.use_bite)
     # the reference's Keras (2.x era) ran without XLA: jit_compile=False
-    model.compile(optimizer=keras.optimizers.Adam(1e-4), loss=keras.losses.BinaryCrossentropy(from_logits=True),
-                  jit_compile=False)
+    model.compile(
+        optimizer=keras.optimizers.Adam(1e-4), loss=keras.losses.BinaryCrossentropy(from_logits=True), jit_compile=False
+    )
 
     def fit():
         t = time.perf_counter()
@@ -74,9 +76,18 @@ def run_keras_case(kc: KerasCase, data: RandomWindows, deadline: float | None = 
     build_s = time.perf_counter() - t0
     times = [fit() for _ in range(max(1, reps_within(kc.reps, t_first, deadline)))]  # the first fit traces
     t = float(np.median(times))
-    out = {"case": asdict(kc), "label": f"{kc.model} {kc.shapes} keras3-tf sequential", "batch": B,
-           "first_fit_s": t_first, "build_and_trace_s": build_s, "call_s": times, "epoch_s": t,
-           "windows_per_s": S * B / t, "params": int(model.count_params()), "peak_rss_bytes": peak_rss_bytes(),
-           "keras": keras.__version__}
+    out = {
+        "case": asdict(kc),
+        "label": f"{kc.model} {kc.shapes} keras3-tf sequential",
+        "batch": B,
+        "first_fit_s": t_first,
+        "build_and_trace_s": build_s,
+        "call_s": times,
+        "epoch_s": t,
+        "windows_per_s": S * B / t,
+        "params": int(model.count_params()),
+        "peak_rss_bytes": peak_rss_bytes(),
+        "keras": keras.__version__,
+    }
     keras.backend.clear_session()
     return out

@@ -9,6 +9,7 @@
 
 Needs the ``[keras]`` extra (tensorflow-cpu, keras, keras-tcn). Outputs are logits (no sigmoid).
 """
+
 from __future__ import annotations
 
 import os
@@ -21,6 +22,7 @@ import numpy as np  # noqa: E402
 
 def _keras():
     import keras  # noqa: F401
+
     return keras
 
 
@@ -36,8 +38,17 @@ def build_keras_sonnet(cfg, spec, triplet: bool = True):
     reg = keras.regularizers.l2(cfg.l2) if cfg.l2 > 0 else None
 
     def conv(name, c, kk, stride=1, padding="same"):
-        return L.Conv2D(c, kk, strides=stride, padding=padding, activation="relu", kernel_initializer="he_normal",
-                        kernel_regularizer=reg, bias_regularizer=reg, name=name)
+        return L.Conv2D(
+            c,
+            kk,
+            strides=stride,
+            padding=padding,
+            activation="relu",
+            kernel_initializer="he_normal",
+            kernel_regularizer=reg,
+            bias_regularizer=reg,
+            name=name,
+        )
 
     def bn(name):
         return L.BatchNormalization(momentum=0.99, epsilon=1e-3, name=name)
@@ -86,8 +97,9 @@ def jax_to_keras_sonnet(model, variables):
     for layer in model.layers:
         n = layer.name
         if n in s:  # BatchNormalization
-            layer.set_weights([np.asarray(p[n]["scale"]), np.asarray(p[n]["bias"]),
-                               np.asarray(s[n]["mean"]), np.asarray(s[n]["var"])])
+            layer.set_weights(
+                [np.asarray(p[n]["scale"]), np.asarray(p[n]["bias"]), np.asarray(s[n]["mean"]), np.asarray(s[n]["var"])]
+            )
         elif n in p:
             layer.set_weights([np.asarray(p[n]["kernel"]), np.asarray(p[n]["bias"])])
 
@@ -109,10 +121,21 @@ def build_keras_tcn(cfg, spec, triplet: bool = True):
     n = 3 if triplet else 2
     xs = keras.Input((spec.frames, n * spec.width), name="frames")
     xb = keras.Input((2,), name="bite")
-    t = TCN(nb_filters=cfg.tcn_filters, kernel_size=cfg.tcn_kernel, nb_stacks=1, dilations=list(cfg.tcn_dilations),
-            padding="causal", use_skip_connections=True, dropout_rate=cfg.dropout, return_sequences=False,
-            activation="relu", kernel_initializer="he_normal", use_batch_norm=False, use_layer_norm=False,
-            name="tcn")(xs)
+    t = TCN(
+        nb_filters=cfg.tcn_filters,
+        kernel_size=cfg.tcn_kernel,
+        nb_stacks=1,
+        dilations=list(cfg.tcn_dilations),
+        padding="causal",
+        use_skip_connections=True,
+        dropout_rate=cfg.dropout,
+        return_sequences=False,
+        activation="relu",
+        kernel_initializer="he_normal",
+        use_batch_norm=False,
+        use_layer_norm=False,
+        name="tcn",
+    )(xs)
     inputs = [xs]
     if spec.use_bite:
         t = L.Concatenate()([t] + [xb] * cfg.gamma)
@@ -131,8 +154,7 @@ def jax_to_keras_tcn(model, variables):
         for j, c in enumerate(convs):
             c.set_weights([np.asarray(q[f"conv{j}"]["kernel"])[:, 0], np.asarray(q[f"conv{j}"]["bias"])])
         if "match" in q:
-            blk.shape_match_conv.set_weights([np.asarray(q["match"]["kernel"])[:, 0],
-                                              np.asarray(q["match"]["bias"])])
+            blk.shape_match_conv.set_weights([np.asarray(q["match"]["kernel"])[:, 0], np.asarray(q["match"]["bias"])])
         else:
             assert not blk.shape_match_conv.get_weights()
     model.get_layer("out").set_weights([np.asarray(p["out"]["kernel"]), np.asarray(p["out"]["bias"])])

@@ -10,6 +10,7 @@ Result fields (one dict per case, in report.json's ``loso`` list): ``case`` (the
 ``call_median_s``, ``epoch_s``, ``fold_windows_per_s``, ``loss_finite``, ``peak_rss_bytes``,
 ``rss_before_bytes``, ``warmup_only`` and, with a sequential partner, ``paired_seq_call_s``.
 """
+
 from __future__ import annotations
 
 import math
@@ -60,8 +61,12 @@ def xla_miscounts(conv_impl: str, params) -> bool:
     import jax
 
     from sonnet_jax.ops.conv import resolve_impl
-    kernels = [leaf for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]
-               if getattr(path[-1], "key", None) == "kernel" and getattr(leaf, "ndim", 0) == 4]
+
+    kernels = [
+        leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]
+        if getattr(path[-1], "key", None) == "kernel" and getattr(leaf, "ndim", 0) == 4
+    ]
     return any(resolve_impl(conv_impl, k.shape) in ("lax_dw", "onednn") for k in kernels)
 
 
@@ -80,8 +85,7 @@ def make_engine(case: Case, data: RandomWindows, conv_impl: str | None = None):
     from sonnet_jax.train.engine import Engine, uses_scaling
 
     run, exe = case_configs(case, data.batch, conv_impl)
-    return Engine(get_model(case.model), run, data.spec, data.x, data.bite, data.y, exe=exe,
-                  scale=uses_scaling(run))
+    return Engine(get_model(case.model), run, data.spec, data.x, data.bite, data.y, exe=exe, scale=uses_scaling(run))
 
 
 def reps_within(case_reps: int, t_warm: float, deadline: float | None) -> int:
@@ -92,8 +96,15 @@ def reps_within(case_reps: int, t_warm: float, deadline: float | None) -> int:
     return max(0, min(case_reps, int((deadline - time.perf_counter()) / max(t_warm, 1e-9))))
 
 
-def run_epoch_case(case: Case, data: RandomWindows, *, per_fold_bytes: float | None = None,
-                   mem_budget: float | None = None, deadline: float | None = None, partner=None):
+def run_epoch_case(
+    case: Case,
+    data: RandomWindows,
+    *,
+    per_fold_bytes: float | None = None,
+    mem_budget: float | None = None,
+    deadline: float | None = None,
+    partner=None,
+):
     """Compile and time one epoch call of `case` (K folds in chunks that fit memory) -> (result, call):
     call() times one more epoch call (None when nothing ran).
 
@@ -112,8 +123,15 @@ def run_epoch_case(case: Case, data: RandomWindows, *, per_fold_bytes: float | N
     chunk = K
     if per_fold_bytes and per_fold_bytes * K > budget:
         chunk = max(1, int(budget // per_fold_bytes))
-    out = {"case": asdict(case), "label": case.label, "chunk": chunk, "n_chunks": math.ceil(K / chunk),
-           "batch": B, "frames": data.spec.frames, "features": data.spec.width}
+    out = {
+        "case": asdict(case),
+        "label": case.label,
+        "chunk": chunk,
+        "n_chunks": math.ceil(K / chunk),
+        "batch": B,
+        "frames": data.spec.frames,
+        "features": data.spec.width,
+    }
     reset_peak_rss()
     rss0 = peak_rss_bytes()
     engine = make_engine(case, data)
@@ -159,8 +177,10 @@ def run_epoch_case(case: Case, data: RandomWindows, *, per_fold_bytes: float | N
     if case.compile_only:
         out["peak_rss_bytes"] = peak_rss_bytes()
         if mem > budget:
-            out["memory_note"] = (f"XLA plans {mem / 2**30:.1f} GiB for one fold: more than the "
-                                  f"{budget / 2**30:.1f} GiB a run may use here")
+            out["memory_note"] = (
+                f"XLA plans {mem / 2**30:.1f} GiB for one fold: more than the "
+                f"{budget / 2**30:.1f} GiB a run may use here"
+            )
         return out, None
 
     def call():
@@ -181,7 +201,14 @@ def run_epoch_case(case: Case, data: RandomWindows, *, per_fold_bytes: float | N
     out["warmup_only"] = not times
     t_call = float(np.median(times or [t_warm]))
     t_epoch = t_call * out["n_chunks"]  # K folds = ceil(K / chunk) calls of the chunk
-    out.update(warmup_s=t_warm, call_s=times, call_median_s=t_call, epoch_s=t_epoch,
-               fold_windows_per_s=K * S * B / t_epoch, loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
-               peak_rss_bytes=peak_rss_bytes(), rss_before_bytes=rss0)
+    out.update(
+        warmup_s=t_warm,
+        call_s=times,
+        call_median_s=t_call,
+        epoch_s=t_epoch,
+        fold_windows_per_s=K * S * B / t_epoch,
+        loss_finite=bool(np.all(np.isfinite(np.asarray(loss)))),
+        peak_rss_bytes=peak_rss_bytes(),
+        rss_before_bytes=rss0,
+    )
     return out, call

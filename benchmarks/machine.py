@@ -1,5 +1,6 @@
 """The machine the suite runs on: CPU, memory, load, the process's peak RSS, the conv formulation
 ``exec.conv_impl="auto"`` picks here. Linux /proc where available, portable fallbacks otherwise."""
+
 from __future__ import annotations
 
 import os
@@ -53,6 +54,7 @@ def loadavg() -> list[float] | None:
 
 def machine_info() -> dict:
     import jax
+
     cpu = platform.processor() or ""
     try:
         with open("/proc/cpuinfo") as f:
@@ -66,11 +68,20 @@ def machine_info() -> dict:
         n_aff = len(os.sched_getaffinity(0))
     except AttributeError:
         n_aff = os.cpu_count()
-    return {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(), "cpus_usable": n_aff,
-            "python": sys.version.split()[0], "jax": jax.__version__, "backend": jax.default_backend(),
-            "devices": [str(d) for d in jax.devices()], "mem_total_gib": _mem_total_gib(),
-            "conv_impl_auto": _conv_auto(), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
-            "loadavg_start": loadavg()}
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "cpus_usable": n_aff,
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "mem_total_gib": _mem_total_gib(),
+        "conv_impl_auto": _conv_auto(),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+        "loadavg_start": loadavg(),
+    }
 
 
 def _conv_auto() -> str:
@@ -79,11 +90,14 @@ def _conv_auto() -> str:
 
         from sonnet_jax.ops import onednn
         from sonnet_jax.ops.conv import WIDE_CHANNELS, resolve_impl
+
         if resolve_impl("auto") == "onednn":
             return f"onednn (oneDNN {onednn.version()}) for every conv"
         why = f" (oneDNN unavailable: {onednn.unavailable_reason()})" if jax.default_backend() == "cpu" else ""
-        return (f"{resolve_impl('auto')}; {resolve_impl('auto', (3, 3, WIDE_CHANNELS, WIDE_CHANNELS))} for 2-D "
-                f"kernels with >= {WIDE_CHANNELS} channels in and out{why}")
+        return (
+            f"{resolve_impl('auto')}; {resolve_impl('auto', (3, 3, WIDE_CHANNELS, WIDE_CHANNELS))} for 2-D "
+            f"kernels with >= {WIDE_CHANNELS} channels in and out{why}"
+        )
     except Exception:  # noqa: BLE001
         return "?"
 

@@ -37,6 +37,7 @@ report section (report.SECTIONS). The names below are looked up here at run time
 replace ``suite.size_plan``, ``suite.run_epoch_case``, ``suite.run_keras_case`` or
 ``suite.keras_status``.
 """
+
 from __future__ import annotations
 
 import math
@@ -83,7 +84,7 @@ class _Run:
         self.datas: dict[str, RandomWindows] = {}
         self.per_fold_bytes: dict[tuple, float] = {}
         self.seq_calls: dict[tuple, object] = {}  # (model, shapes, driver) -> one more call of the sequential case
-        self.per_step: dict[tuple, float] = {}    # (model, shapes, driver) -> seconds per fold-step measured so far
+        self.per_step: dict[tuple, float] = {}  # (model, shapes, driver) -> seconds per fold-step measured so far
         self.compile_max: dict[tuple, float] = {}  # (model, shapes) -> longest compile measured so far
 
     def elapsed(self) -> float:
@@ -116,17 +117,23 @@ class _Run:
             return self.skip(c.label, "time budget spent")
         est = self.estimate(c)
         if est is not None and est > left:
-            self.skip(c.label, f"would overrun the time budget (estimated {est:.0f} s from the cases measured, "
-                               f"{left:.0f} s left)")
+            self.skip(
+                c.label,
+                f"would overrun the time budget (estimated {est:.0f} s from the cases measured, {left:.0f} s left)",
+            )
             self.log(f"[bench] {c.label}: skipped (estimated {est:.0f} s, {left:.0f} s left)")
             return
         data = self.data(c.shapes)
         try:
             load0 = load()
             twin = (c.model, c.shapes, c.driver)
-            r, call = run_epoch_case(c, data, per_fold_bytes=self.per_fold_bytes.get((c.model, c.shapes)),
-                                     deadline=self.deadline,
-                                     partner=self.seq_calls.get(twin) if c.strategy == "vmap" else None)
+            r, call = run_epoch_case(
+                c,
+                data,
+                per_fold_bytes=self.per_fold_bytes.get((c.model, c.shapes)),
+                deadline=self.deadline,
+                partner=self.seq_calls.get(twin) if c.strategy == "vmap" else None,
+            )
             if c.strategy == "sequential" and call is not None:
                 self.seq_calls[twin] = call  # timed again next to each vmap case of the same model
             r["loadavg"] = load0
@@ -134,8 +141,12 @@ class _Run:
             res["errors"].append(_error(c.label, e))
             self.log(f"[bench] {c.label}: ERROR {e}")
             return
-        if (c.strategy == "vmap" and c.folds == 1 and "fold_windows_per_s" in r
-                and math.isfinite(r.get("xla_epoch_bytes", float("nan")))):
+        if (
+            c.strategy == "vmap"
+            and c.folds == 1
+            and "fold_windows_per_s" in r
+            and math.isfinite(r.get("xla_epoch_bytes", float("nan")))
+        ):
             self.per_fold_bytes[(c.model, c.shapes)] = r["xla_epoch_bytes"]
         res["loso"].append(r)
         if "compile_s" in r:
@@ -145,11 +156,15 @@ class _Run:
             K = c.folds if c.strategy == "vmap" else 1
             key = (c.model, c.shapes, c.driver)
             self.per_step[key] = max(self.per_step.get(key, 0.0), r["epoch_s"] / (K * c.steps))
-            msg = (f"{r['fold_windows_per_s']:.1f} fold-windows/s, compile {r['compile_s']:.1f} s, "
-                   f"call {r['call_median_s']:.2f} s (chunk {r['chunk']})")
+            msg = (
+                f"{r['fold_windows_per_s']:.1f} fold-windows/s, compile {r['compile_s']:.1f} s, "
+                f"call {r['call_median_s']:.2f} s (chunk {r['chunk']})"
+            )
         else:
-            msg = r.get("error") or (f"compile {r['compile_s']:.1f} s, XLA {r['xla_epoch_bytes'] / 2**30:.2f} GiB, "
-                                     f"{r['xla_gflop_per_step']:.1f} GFLOP/step")
+            msg = r.get("error") or (
+                f"compile {r['compile_s']:.1f} s, XLA {r['xla_epoch_bytes'] / 2**30:.2f} GiB, "
+                f"{r['xla_gflop_per_step']:.1f} GFLOP/step"
+            )
         self.log(f"[bench] {c.label}: {msg} [{self.elapsed():.0f} s]")
 
     def keras_case(self, k: KerasCase) -> None:
@@ -186,12 +201,12 @@ class _Run:
         except Exception as e:  # noqa: BLE001
             self.res["errors"].append(_error("demo", e))
 
-
     def latency_case(self, c: LatencyCase) -> None:
         if self.elapsed() > self.budget:
             return self.skip(c.label, "time budget spent")
         try:
             from benchmarks.bench_latency import run_latency
+
             self.res["latency"] = run_latency(ticks=c.ticks, log=self.log)
             self.log(f"[bench] {c.label} [{self.elapsed():.0f} s]")
         except Exception as e:  # noqa: BLE001
@@ -202,8 +217,15 @@ class _Run:
 RUNNERS = {Case: _Run.loso, KerasCase: _Run.keras_case, DemoCase: _Run.demo_case, LatencyCase: _Run.latency_case}
 
 
-def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, budget_s: float | None = None,
-              keras: bool = True, demo: bool = True, log=print) -> dict:
+def run_suite(
+    size: str = "ci",
+    out_dir: str | os.PathLike = "benchmarks",
+    *,
+    budget_s: float | None = None,
+    keras: bool = True,
+    demo: bool = True,
+    log=print,
+) -> dict:
     """Run the plan of `size`, write OUT/report.json and OUT/report.md, and return the results."""
     from benchmarks.bench_models import matmul_roofline
     from sonnet_jax.ops import onednn
@@ -211,13 +233,25 @@ def run_suite(size: str = "ci", out_dir: str | os.PathLike = "benchmarks", *, bu
     plan = size_plan(size)
     budget = plan["budget_s"] if budget_s is None else float(budget_s)
     onednn.ensure_built()  # as the sonnet-jax command on first use: exec.conv_impl="auto" may pick it
-    res = {"size": size, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "machine": machine_info(),
-           "budget_s": budget, "roofline_gflops": None, "loso": [], "keras": [], "demo": None, "latency": None,
-           "skipped": [],
-           "errors": [], "keras_status": None}
+    res = {
+        "size": size,
+        "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "machine": machine_info(),
+        "budget_s": budget,
+        "roofline_gflops": None,
+        "loso": [],
+        "keras": [],
+        "demo": None,
+        "latency": None,
+        "skipped": [],
+        "errors": [],
+        "keras_status": None,
+    }
     run = _Run(res, budget, keras=keras, demo=demo, log=log)
-    log(f"[bench] size {size}, budget {budget:.0f} s, {res['machine']['cpus']} CPUs, "
-        f"backend {res['machine']['backend']}")
+    log(
+        f"[bench] size {size}, budget {budget:.0f} s, {res['machine']['cpus']} CPUs, "
+        f"backend {res['machine']['backend']}"
+    )
     res["roofline_gflops"] = float(np.median([matmul_roofline() for _ in range(3)]))
     log(f"[bench] matmul roofline {res['roofline_gflops']:.1f} GFLOP/s")
     for item in plan["order"]:

@@ -30,6 +30,7 @@ Adding a hyperparameter = one field (with its doc comment) in one dataclass belo
 files, config.json and the run key pick it up. The trainer or data path that reads it is the only
 other place to touch.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -66,15 +67,16 @@ def _choice(section: str, key: str, v: str, allowed) -> None:
 # ---------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DataConfig:
-    fps: float = 15.0                    # window frame rate (6 s windows: 90 frames at 15 fps)
-    drop: tuple[str, ...] = ()           # feature groups left out (speaking, gaze, body_face, bite, face)
-    synth: str = "paper"                 # synthetic generator preset when the data source is "synth"
-    synth_seed: int = 0                  # synthetic generator seed
+    fps: float = 15.0  # window frame rate (6 s windows: 90 frames at 15 fps)
+    drop: tuple[str, ...] = ()  # feature groups left out (speaking, gaze, body_face, bite, face)
+    synth: str = "paper"  # synthetic generator preset when the data source is "synth"
+    synth_seed: int = 0  # synthetic generator seed
     test_sessions: tuple[str, ...] = ()  # only these LOSO folds (empty: one fold per session)
     exclude_sessions: tuple[str, ...] = ()  # sessions left out of the run entirely
 
     def __post_init__(self):
         from sonnet_jax.spec import DROPPABLE
+
         _finite("data", fps=self.fps)
         if self.fps <= 0:
             raise ConfigError(f"data.fps must be > 0, got {self.fps}")
@@ -98,32 +100,37 @@ def _session_id(s, key: str) -> str:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    name: str = "triplet-sonnet"         # one of ALL_MODELS
-    w: float = 2.0                       # SoNNET filter scale: filters round(32w), round(16w), round(8w)
-    gamma: int = 100                     # bite-feature repeat (SoNNET, TCN, SVM, logistic SGD)
+    name: str = "triplet-sonnet"  # one of ALL_MODELS
+    w: float = 2.0  # SoNNET filter scale: filters round(32w), round(16w), round(8w)
+    gamma: int = 100  # bite-feature repeat (SoNNET, TCN, SVM, logistic SGD)
     bite_scale: tuple[float, ...] = (1.0, 1.0)  # multipliers on (time since last bite [s], bites) before the repeat
-    bn_momentum: float = 0.99            # BN running-average momentum (Keras default)
+    bn_momentum: float = 0.99  # BN running-average momentum (Keras default)
     dropout: float = 0.05
-    l2: float = 1e-4                     # L2 factor on SoNNET conv kernels and biases (Keras l2: l2 * sum w^2)
-    l2_dense: bool = False               # also on the SoNNET's two hidden Dense layers (the reference code)
+    l2: float = 1e-4  # L2 factor on SoNNET conv kernels and biases (Keras l2: l2 * sum w^2)
+    l2_dense: bool = False  # also on the SoNNET's two hidden Dense layers (the reference code)
     tcn_filters: int = 50
     tcn_kernel: int = 7
     tcn_dilations: tuple[int, ...] = (1, 2, 4, 8)
-    svm_alpha: float = 1e-4              # SGD regularisation of the linear baselines (scikit-learn alpha)
+    svm_alpha: float = 1e-4  # SGD regularisation of the linear baselines (scikit-learn alpha)
 
     def __post_init__(self):
         _choice("model", "name", self.name, ALL_MODELS)
-        _finite("model", w=self.w, bn_momentum=self.bn_momentum, dropout=self.dropout, l2=self.l2,
-                svm_alpha=self.svm_alpha)
+        _finite(
+            "model", w=self.w, bn_momentum=self.bn_momentum, dropout=self.dropout, l2=self.l2, svm_alpha=self.svm_alpha
+        )
         if self.w <= 0 or self.gamma < 0 or not (0.0 <= self.dropout < 1.0) or self.l2 < 0 or self.svm_alpha <= 0:
-            raise ConfigError(f"model: need w > 0, gamma >= 0, 0 <= dropout < 1, l2 >= 0, svm_alpha > 0 "
-                              f"(got w={self.w}, gamma={self.gamma}, dropout={self.dropout}, l2={self.l2}, "
-                              f"svm_alpha={self.svm_alpha})")
+            raise ConfigError(
+                f"model: need w > 0, gamma >= 0, 0 <= dropout < 1, l2 >= 0, svm_alpha > 0 "
+                f"(got w={self.w}, gamma={self.gamma}, dropout={self.dropout}, l2={self.l2}, "
+                f"svm_alpha={self.svm_alpha})"
+            )
         if not 0.0 <= self.bn_momentum < 1.0:
             raise ConfigError(f"model.bn_momentum must be in [0, 1), got {self.bn_momentum}")
         if self.tcn_filters < 1 or self.tcn_kernel < 1 or not self.tcn_dilations or min(self.tcn_dilations) < 1:
-            raise ConfigError(f"model: TCN filters, kernel and dilations must be >= 1, got {self.tcn_filters}, "
-                              f"{self.tcn_kernel}, {self.tcn_dilations}")
+            raise ConfigError(
+                f"model: TCN filters, kernel and dilations must be >= 1, got {self.tcn_filters}, "
+                f"{self.tcn_kernel}, {self.tcn_dilations}"
+            )
         object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
         bs = tuple(float(v) for v in self.bite_scale)
         if len(bs) != 2 or not all(math.isfinite(v) and v > 0 for v in bs):
@@ -137,21 +144,21 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    lr: float = 1e-4                     # Adam learning rate (the schedule's initial value)
-    lr_schedule: str = "constant"        # "constant" | "exponential": lr * decay_rate ** (step / decay_steps)
-    lr_decay_steps: int = 1000           # exponential schedule: steps per factor decay_rate (continuous)
+    lr: float = 1e-4  # Adam learning rate (the schedule's initial value)
+    lr_schedule: str = "constant"  # "constant" | "exponential": lr * decay_rate ** (step / decay_steps)
+    lr_decay_steps: int = 1000  # exponential schedule: steps per factor decay_rate (continuous)
     lr_decay_rate: float = 0.5
     batch_size: int = 128
     max_epochs: int = 200
-    patience: int = 10                   # epochs without improvement of `criterion` before a fold stops
-    criterion: str = "val_loss"          # early stopping: "val_loss" (lower) | "val_f1" (higher)
+    patience: int = 10  # epochs without improvement of `criterion` before a fold stops
+    criterion: str = "val_loss"  # early stopping: "val_loss" (lower) | "val_f1" (higher)
     checkpoint_criterion: str = "val_loss"  # which epoch's parameters a fold keeps: "val_loss" | "val_f1"
     val_fraction: float = 0.2
-    val_split: str = "random"            # "random": a share of training windows; "sessions": whole sessions
-    scale: str = "auto"                  # "none" | "minmax" | "auto" (minmax for TCNs, none for SoNNETs)
+    val_split: str = "random"  # "random": a share of training windows; "sessions": whole sessions
+    scale: str = "auto"  # "none" | "minmax" | "auto" (minmax for TCNs, none for SoNNETs)
     seed: int = 0
-    prior_bias: bool = False             # start the output bias at the logit of the fold's training positive rate
-    class_weight: str = "none"           # "none" | "balanced": BCE weights 0.5/p, 0.5/(1-p) from training labels
+    prior_bias: bool = False  # start the output bias at the logit of the fold's training positive rate
+    class_weight: str = "none"  # "none" | "balanced": BCE weights 0.5/p, 0.5/(1-p) from training labels
 
     def __post_init__(self):
         _finite("train", lr=self.lr, lr_decay_rate=self.lr_decay_rate, val_fraction=self.val_fraction)
@@ -164,26 +171,31 @@ class TrainConfig:
         if not 0.0 < self.val_fraction < 1.0:
             raise ConfigError(f"train.val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.lr <= 0 or not 0 < self.lr_decay_rate <= 1 or self.lr_decay_steps < 1:
-            raise ConfigError(f"train: need lr > 0, 0 < lr_decay_rate <= 1, lr_decay_steps >= 1 (got {self.lr}, "
-                              f"{self.lr_decay_rate}, {self.lr_decay_steps})")
+            raise ConfigError(
+                f"train: need lr > 0, 0 < lr_decay_rate <= 1, lr_decay_steps >= 1 (got {self.lr}, "
+                f"{self.lr_decay_rate}, {self.lr_decay_steps})"
+            )
         if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1 or self.seed < 0:
-            raise ConfigError(f"train: need batch_size >= 2, max_epochs >= 1, patience >= 1, seed >= 0 (got "
-                              f"{self.batch_size}, {self.max_epochs}, {self.patience}, {self.seed})")
+            raise ConfigError(
+                f"train: need batch_size >= 2, max_epochs >= 1, patience >= 1, seed >= 0 (got "
+                f"{self.batch_size}, {self.max_epochs}, {self.patience}, {self.seed})"
+            )
 
 
 @dataclass(frozen=True)
 class ExecConfig:
-    strategy: str = "vmap"               # "vmap" (folds batched) | "sequential" (one fold after another)
-    fold_chunk: int = 0                  # folds trained at once; 0 = as many as fit in memory_gib
-    memory_gib: float = 0.0              # memory budget of the fold chunking (0 = 60 % of this machine's RAM)
-    epoch_driver: str = "auto"           # "scan" (an epoch in one program) | "loop" (jitted step per batch) | "auto"
-    conv_impl: str = "auto"              # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "onednn" (ops/conv.py)
-    conv_precision: str = "float32"      # "float32" | "bfloat16" (oneDNN mixed precision; needs native bf16)
-    eval_batch: int = 256                # windows per fold and evaluation call
-    checkpoint_every: int = 1            # epochs between resume checkpoints (0 = never)
+    strategy: str = "vmap"  # "vmap" (folds batched) | "sequential" (one fold after another)
+    fold_chunk: int = 0  # folds trained at once; 0 = as many as fit in memory_gib
+    memory_gib: float = 0.0  # memory budget of the fold chunking (0 = 60 % of this machine's RAM)
+    epoch_driver: str = "auto"  # "scan" (an epoch in one program) | "loop" (jitted step per batch) | "auto"
+    conv_impl: str = "auto"  # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "onednn" (ops/conv.py)
+    conv_precision: str = "float32"  # "float32" | "bfloat16" (oneDNN mixed precision; needs native bf16)
+    eval_batch: int = 256  # windows per fold and evaluation call
+    checkpoint_every: int = 1  # epochs between resume checkpoints (0 = never)
 
     def __post_init__(self):
         from sonnet_jax.ops.conv import IMPLS, PRECISIONS
+
         _choice("exec", "strategy", self.strategy, ("vmap", "sequential"))
         _choice("exec", "epoch_driver", self.epoch_driver, ("auto", "scan", "loop"))
         _choice("exec", "conv_impl", self.conv_impl, ("auto",) + IMPLS)
@@ -280,15 +292,17 @@ FIELD_MAP = _field_map()
 
 
 def canonical_key(key: str) -> str:
-    """"lr" -> "train.lr"; "train.lr" -> "train.lr"; ConfigError for an unknown key."""
+    """ "lr" -> "train.lr"; "train.lr" -> "train.lr"; ConfigError for an unknown key."""
     k = key.strip().replace("-", "_")
     if k not in FIELD_MAP:
         ambiguous = [f"{s}.{k}" for s, cls in SECTIONS.items() if k in {f.name for f in fields(cls)}]
         if ambiguous:
             raise ConfigError(f"{key!r} is a field of several sections; write one of {ambiguous}")
         near = sorted(n for n in FIELD_MAP if "." in n and (k in n or n.split(".")[1].startswith(k[:3])))[:8]
-        raise ConfigError(f"unknown setting {key!r}" + (f"; did you mean one of {near}?" if near else
-                                                         "; `sonnet-jax config --list` lists every key"))
+        raise ConfigError(
+            f"unknown setting {key!r}"
+            + (f"; did you mean one of {near}?" if near else "; `sonnet-jax config --list` lists every key")
+        )
     s, f = FIELD_MAP[k]
     return f"{s}.{f}"
 
@@ -352,7 +366,7 @@ def _scalar(t, value: Any, where: str):
 
 
 def parse_set(item: str) -> tuple[str, str]:
-    """"train.lr=1e-3" -> ("train.lr", "1e-3")."""
+    """ "train.lr=1e-3" -> ("train.lr", "1e-3")."""
     if "=" not in item:
         raise ConfigError(f"--set wants KEY=VALUE (e.g. train.lr=1e-3), got {item!r}")
     k, v = item.split("=", 1)
@@ -383,6 +397,7 @@ def split_overrides(sets: dict) -> tuple[dict, dict]:
 def describe_keys() -> str:
     """Every override key with its default and doc comment (`sonnet-jax config --list`)."""
     import inspect
+
     lines = []
     for s, cls in SECTIONS.items():
         src = inspect.getsource(cls).splitlines()
@@ -403,6 +418,7 @@ def describe_keys() -> str:
 @dataclass(frozen=True)
 class Preset:
     """A RunConfig and ExecConfig for every model, with per-model overrides (model name -> {key: value})."""
+
     run: RunConfig
     exec: ExecConfig
     per_model: dict = field(default_factory=dict)
@@ -416,41 +432,62 @@ _LINEAR = {"model.gamma": 100}
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
-        RunConfig(DataConfig(fps=2.5, drop=("face",), synth="tiny"), _TINY_MODEL,
-                  TrainConfig(batch_size=16, max_epochs=3, patience=2)),
+        RunConfig(
+            DataConfig(fps=2.5, drop=("face",), synth="tiny"),
+            _TINY_MODEL,
+            TrainConfig(batch_size=16, max_epochs=3, patience=2),
+        ),
         ExecConfig(eval_batch=64),
         per_model={"svm": _LINEAR, "logistic-sgd": _LINEAR},
-        doc="tests: a few small sessions, tiny widths, 3 epochs"),
+        doc="tests: a few small sessions, tiny widths, 3 epochs",
+    ),
     # XLA's CPU convolutions cost about the same for 1-16 channels and scale with the T x F map, so
     # the quick preset shrinks the map (2.5 fps: 15 frames; no face keypoints: 33 of 173 columns) as
     # well as the filters. Its training recipe is not the paper's: a 2-core box cannot afford 30
     # epochs of batch 128 at lr 1e-4; lr 1e-3 with class-balanced BCE and the output bias at the
     # training prior keeps the small models from collapsing to "always feed" (docs/models.md).
     "quick": Preset(
-        RunConfig(DataConfig(fps=2.5, drop=("face",), synth="quick"),
-                  ModelConfig(w=0.125, gamma=10, tcn_filters=16),
-                  TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, prior_bias=True,
-                              class_weight="balanced")),
+        RunConfig(
+            DataConfig(fps=2.5, drop=("face",), synth="quick"),
+            ModelConfig(w=0.125, gamma=10, tcn_filters=16),
+            TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, prior_bias=True, class_weight="balanced"),
+        ),
         ExecConfig(eval_batch=256),
-        per_model={"triplet-sonnet": _QUICK_SONNET, "couplet-sonnet": _QUICK_SONNET, "svm": _LINEAR,
-                   "logistic-sgd": _LINEAR},
-        doc="the demo: 2-core box, quick synthetic sessions, small widths"),
+        per_model={
+            "triplet-sonnet": _QUICK_SONNET,
+            "couplet-sonnet": _QUICK_SONNET,
+            "svm": _LINEAR,
+            "logistic-sgd": _LINEAR,
+        },
+        doc="the demo: 2-core box, quick synthetic sessions, small widths",
+    ),
     # The paper's text (section "Model Evaluation"): Adam lr 1e-4, batch 128, early stopping on
     # validation loss with patience 10, gamma 100, w = 2, 15 fps, L2 1e-4 on the SoNNET convs.
     "paper": Preset(
         RunConfig(DataConfig(fps=15.0), ModelConfig(), TrainConfig()),
         ExecConfig(eval_batch=256),
-        doc="the paper's text"),
+        doc="the paper's text",
+    ),
     # The reference code as its job scripts ran it (empriselab/social-dining src/models/
     # interleaved_net.py, tcn_model.py, train_*.sbatch): Adam with ExponentialDecay(1e-3, 1000, 0.5)
     # (continuous), L2 1e-4 on every SoNNET conv and both hidden Dense layers, batch 128, patience 10
     # on validation loss, the checkpoint of the best validation F1, seed 42.
     "reference": Preset(
-        RunConfig(DataConfig(fps=15.0), ModelConfig(l2_dense=True),
-                  TrainConfig(lr=1e-3, lr_schedule="exponential", lr_decay_steps=1000, lr_decay_rate=0.5,
-                              checkpoint_criterion="val_f1", seed=42)),
+        RunConfig(
+            DataConfig(fps=15.0),
+            ModelConfig(l2_dense=True),
+            TrainConfig(
+                lr=1e-3,
+                lr_schedule="exponential",
+                lr_decay_steps=1000,
+                lr_decay_rate=0.5,
+                checkpoint_criterion="val_f1",
+                seed=42,
+            ),
+        ),
         ExecConfig(eval_batch=256),
-        doc="the reference code as run"),
+        doc="the reference code as run",
+    ),
 }
 PRESET_NAMES = tuple(PRESETS)
 

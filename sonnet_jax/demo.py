@@ -9,16 +9,18 @@ epochs run against the cap, the share of windows predicted positive, AUC). The d
 synthetic and the quick preset's models are far smaller than the paper's: the demo shows the
 pipeline end to end, not the paper's numbers.
 """
+
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
-DEMO_MODELS = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "couplet-tcn", "triplet-sonnet",
-               "couplet-sonnet")
+DEMO_MODELS = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "couplet-tcn", "triplet-sonnet", "couplet-sonnet")
 
 
-def run_demo(out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: bool = False, seed: int | None = None) -> str:
+def run_demo(
+    out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: bool = False, seed: int | None = None
+) -> str:
     """Every model of `models` at `preset` (sonnet_jax.config.PRESETS: the demo is the quick preset,
     nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
     from dataclasses import asdict
@@ -60,8 +62,9 @@ def run_demo(out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: boo
     audit = audit_cache(cache, seed=data_cfg.synth_seed)
     write_audit(audit, out / "audit.json")
     print(f"[demo] audit: {time.perf_counter() - t:.1f} s", flush=True)
-    text = report_runs(runs, plot=str(out / "per_fold.png"), audit=audit,
-                       title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)")
+    text = report_runs(
+        runs, plot=str(out / "per_fold.png"), audit=audit, title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)"
+    )
     (out / "report.md").write_text(text + "\n")
     print(text)
     print(f"[demo] total {time.perf_counter() - t0:.1f} s; report in {out / 'report.md'}")

@@ -9,6 +9,7 @@ tunable once, at process start, so the ``sonnet-jax`` command re-executes itself
 set (:func:`reexec_with_hugepages`). ``SONNET_JAX_HUGEPAGES=0`` turns that off; nothing happens
 off Linux/glibc, when the kernel's THP mode is ``never``, or when the tunable is already set.
 """
+
 from __future__ import annotations
 
 import os
@@ -27,7 +28,7 @@ def thp_mode(path: str = THP_PATH) -> str | None:
     except OSError:
         return None
     start, end = text.find("["), text.find("]")
-    return text[start + 1:end] if 0 <= start < end else None
+    return text[start + 1 : end] if 0 <= start < end else None
 
 
 def _glibc_at_least(major: int, minor: int) -> bool:
@@ -77,15 +78,21 @@ def describe() -> str:
 
     from sonnet_jax.ops import conv, onednn
 
-    lines = [f"python {sys.version.split()[0]} ({sys.executable})", f"platform {platform.platform()}",
-             f"cpus {os.cpu_count()}", f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}"]
+    lines = [
+        f"python {sys.version.split()[0]} ({sys.executable})",
+        f"platform {platform.platform()}",
+        f"cpus {os.cpu_count()}",
+        f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}",
+    ]
     if onednn.available():
         lines.append(f"oneDNN convolution: available (oneDNN {onednn.version()}, {onednn.library_path()})")
     else:
         lines.append(f"oneDNN convolution: unavailable ({onednn.unavailable_reason()})")
     native, why = onednn.native_bf16()
     lines.append(f"bfloat16 convolutions (exec.conv_precision=bfloat16): {'native' if native else 'refused'} ({why})")
-    lines.append(f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
-                 f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow)")
+    lines.append(
+        f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
+        f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow)"
+    )
     lines.append(f"transparent huge pages: {thp_mode()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
     return "\n".join(lines)

@@ -2,17 +2,18 @@
 
 Everything that knows "which column is what" reads it from here.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 # Per-frame feature groups of one diner, in column order (hhcd.md).
 FEATURE_GROUPS: tuple[tuple[str, int], ...] = (
-    ("body", 28),      # 14 upper-body OpenPose BODY_25 points, x then y (pixels)
-    ("face", 140),     # 70 OpenPose face points, x then y (pixels)
-    ("gaze", 2),       # RT-GENE gaze (theta, phi), radians
-    ("headpose", 2),   # RT-GENE head pose, radians
-    ("speaking", 1),   # binary speaking status
+    ("body", 28),  # 14 upper-body OpenPose BODY_25 points, x then y (pixels)
+    ("face", 140),  # 70 OpenPose face points, x then y (pixels)
+    ("gaze", 2),  # RT-GENE gaze (theta, phi), radians
+    ("headpose", 2),  # RT-GENE head pose, radians
+    ("speaking", 1),  # binary speaking status
 )
 FRAME_WIDTH = sum(w for _, w in FEATURE_GROUPS)  # 173
 # BODY_25 indices kept for "body" (legs and feet 10,11,13,14,18-24 removed).
@@ -47,7 +48,7 @@ def diner_id(session: str | int, position: int) -> str:
 
 
 def parse_diner_id(name: str) -> tuple[str, int]:
-    """"07_2" -> ("07", 2). Raises ValueError on anything else."""
+    """ "07_2" -> ("07", 2). Raises ValueError on anything else."""
     if not isinstance(name, str):
         raise ValueError(f"diner id must be a string like '07_2', got {name!r} ({type(name).__name__})")
     parts = name.split("_")
@@ -74,7 +75,8 @@ def codiners(position: int) -> tuple[int, int]:
 def codiner_order_text() -> str:
     """One line stating the order, for manifests and docs."""
     return "target at position p: (left, right) = " + ", ".join(
-        f"({a}, {b}) for p={p}" for p, (a, b) in CODINERS.items())
+        f"({a}, {b}) for p={p}" for p, (a, b) in CODINERS.items()
+    )
 
 
 @dataclass(frozen=True)
@@ -116,10 +118,20 @@ class FeatureSpec:
         return [i for g in self.groups for i in range(sl[g].start, sl[g].stop)]
 
     def to_dict(self) -> dict:
-        return {"groups": list(self.groups), "fps": self.fps, "window_seconds": self.window_seconds,
-                "use_bite": self.use_bite, "frames": self.frames, "width": self.width}
+        return {
+            "groups": list(self.groups),
+            "fps": self.fps,
+            "window_seconds": self.window_seconds,
+            "use_bite": self.use_bite,
+            "frames": self.frames,
+            "width": self.width,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> "FeatureSpec":
-        return cls(groups=tuple(d["groups"]), fps=float(d["fps"]), window_seconds=float(d["window_seconds"]),
-                   use_bite=bool(d["use_bite"]))
+        return cls(
+            groups=tuple(d["groups"]),
+            fps=float(d["fps"]),
+            window_seconds=float(d["window_seconds"]),
+            use_bite=bool(d["use_bite"]),
+        )

@@ -1,4 +1,5 @@
 """Shared fixtures: a small hand-made sessions directory (independent of the generator)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,9 +20,9 @@ def make_sessions(root, *, n_sessions=4, minutes=1.5, fps=10.0, seed=0, no_speak
         sid = f"{i:02d}"
         n = int(minutes * 60 * fps)
         f = rng.normal(100, 20, size=(3, n, FRAME_WIDTH)).astype(np.float32)
-        f[..., sl["speaking"]] = (rng.random((3, n, 1)) < 0.3)
-        f[0, 10:15, sl["gaze"]] = np.nan            # RT-GENE gap
-        f[1, 20:25, : sl["face"].stop] = np.nan     # OpenPose miss
+        f[..., sl["speaking"]] = rng.random((3, n, 1)) < 0.3
+        f[0, 10:15, sl["gaze"]] = np.nan  # RT-GENE gap
+        f[1, 20:25, : sl["face"].stop] = np.nan  # OpenPose miss
         has_sp = sid not in no_speaking
         if not has_sp:
             f[..., sl["speaking"]] = np.nan

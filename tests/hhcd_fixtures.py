@@ -4,6 +4,7 @@ src/preprocessing/*.ipynb) reads them, plus independent re-computations used as 
 Nothing here calls the code under test: the per-frame bite features follow the reference's own
 frame loop (extract_time_features / extract_count_features), not sonnet_jax.data.windows.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,18 +18,32 @@ from sonnet_jax.spec import BODY25_KEEP, FEATURE_GROUPS
 # The reference window builder's (left, right) seats for a target at seat 1, 2, 3 (how its
 # all_samples.npy names the co-diners): a fact of the file layout, written out here on purpose.
 REFERENCE_SIDES = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
-EAF_TIERS = ("mouth_open", "food_to_mouth", "food_entered", "food_lifted", "drink_to_mouth", "drink_entered",
-             "drink_lifted", "napkin_to_mouth", "napkin_entered", "napkin_lifted", "disruption")
+EAF_TIERS = (
+    "mouth_open",
+    "food_to_mouth",
+    "food_entered",
+    "food_lifted",
+    "drink_to_mouth",
+    "drink_entered",
+    "drink_lifted",
+    "napkin_to_mouth",
+    "napkin_entered",
+    "napkin_lifted",
+    "disruption",
+)
 
 
 # ----------------------------------------------------------------------------------------- OpenPose
 
+
 def person(rng, zero_body=(), zero_face=()):
     """Random OpenPose person: values on a 0.5 grid (exact in float32), confidences in (0, 1]."""
-    body = np.column_stack([rng.integers(-300, 1600, 25) / 2, rng.integers(-200, 900, 25) / 2,
-                            rng.integers(1, 10, 25) / 10])
-    face = np.column_stack([rng.integers(-200, 900, 70) / 2, rng.integers(-200, 900, 70) / 2,
-                            rng.integers(1, 10, 70) / 10])
+    body = np.column_stack(
+        [rng.integers(-300, 1600, 25) / 2, rng.integers(-200, 900, 25) / 2, rng.integers(1, 10, 25) / 10]
+    )
+    face = np.column_stack(
+        [rng.integers(-200, 900, 70) / 2, rng.integers(-200, 900, 70) / 2, rng.integers(1, 10, 70) / 10]
+    )
     body[list(zero_body)] = 0.0
     face[list(zero_face)] = 0.0
     return body, face
@@ -41,9 +56,15 @@ def write_openpose(d: Path, diner: str, people, *, name_fmt="{diner}_{i:012d}_ke
     for i, p in enumerate(people):
         doc = {"version": 1.3, "people": []}
         if p is not None:
-            doc["people"].append({"person_id": [-1], "pose_keypoints_2d": p[0].ravel().tolist(),
-                                  "face_keypoints_2d": [] if p[1] is None else p[1].ravel().tolist(),
-                                  "hand_left_keypoints_2d": [], "hand_right_keypoints_2d": []})
+            doc["people"].append(
+                {
+                    "person_id": [-1],
+                    "pose_keypoints_2d": p[0].ravel().tolist(),
+                    "face_keypoints_2d": [] if p[1] is None else p[1].ravel().tolist(),
+                    "hand_left_keypoints_2d": [],
+                    "hand_right_keypoints_2d": [],
+                }
+            )
         (d / name_fmt.format(diner=diner, i=i)).write_text(json.dumps(doc))
     return d
 
@@ -65,23 +86,30 @@ def expected_openpose_row(p):
 
 # ----------------------------------------------------------------------------------------- RT-GENE
 
+
 def write_rtgene(path: Path, diner: str, frames, gaze, head, *, names: str = "plain", index: bool = False):
     """RT-GENE CSV: `name` a plain frame number (what the reference reads with int(name)) or
     '{diner}_{frame:05d}'; gaze and headpose as '[a, b]' text."""
+
     def name(f):
         return str(int(f)) if names == "plain" else f"{diner}_{int(f):05d}"
-    rows = [{"name": name(f), "gaze": f"[{g[0]}, {g[1]}]", "headpose": f"[{h[0]}, {h[1]}]"}
-            for f, g, h in zip(frames, gaze, head)]
+
+    rows = [
+        {"name": name(f), "gaze": f"[{g[0]}, {g[1]}]", "headpose": f"[{h[0]}, {h[1]}]"}
+        for f, g, h in zip(frames, gaze, head)
+    ]
     pd.DataFrame(rows, columns=["name", "gaze", "headpose"]).to_csv(path, index=index)
     return path
 
 
 # ----------------------------------------------------------------------------------------- ELAN
 
+
 def write_eaf(path: Path, tiers: dict, all_tiers=True):
     import pympi
+
     e = pympi.Elan.Eaf()
-    for t in (EAF_TIERS if all_tiers else ()):
+    for t in EAF_TIERS if all_tiers else ():
         e.add_tier(t)
     for t, anns in tiers.items():
         if t not in e.get_tier_names():
@@ -93,6 +121,7 @@ def write_eaf(path: Path, tiers: dict, all_tiers=True):
 
 
 # ----------------------------------------------------------------------------------------- bite oracle
+
 
 def reference_time_count(starts_ms, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Per 30 fps frame k: (seconds since the start of the last annotation that started at or
@@ -112,6 +141,7 @@ def reference_time_count(starts_ms, n_frames: int) -> tuple[np.ndarray, np.ndarr
 
 # ----------------------------------------------------------------------------------------- all_samples.npy
 
+
 def reference_samples(features: dict, events: pd.DataFrame, labels: pd.DataFrame, status: dict) -> list[dict]:
     """all_samples.npy's list of dicts, built the way the reference's map_samples_to_labels does.
 
@@ -130,20 +160,33 @@ def reference_samples(features: dict, events: pd.DataFrame, labels: pd.DataFrame
         left, right = REFERENCE_SIDES[seat]
 
         def side(q):
-            d = {g: f[q - 1, start:start + 180, offs[g]:offs[g] + widths[g]].astype(float)
-                 for g in ("body", "face", "gaze", "headpose")}
+            d = {
+                g: f[q - 1, start : start + 180, offs[g] : offs[g] + widths[g]].astype(float)
+                for g in ("body", "face", "gaze", "headpose")
+            }
             st = status.get(sess)
-            d["speaking"] = None if st is None else np.array(st == q)[start:start + 180].reshape(-1, 1)
+            d["speaking"] = None if st is None else np.array(st == q)[start : start + 180].reshape(-1, 1)
             diner = f"{sess}_{q}"
             ev = events[events["diner"] == diner]
             tb, nb = reference_time_count(ev.loc[ev["tier"] == "food_to_mouth", "start_ms"], n)
             tl, nl = reference_time_count(ev.loc[ev["tier"] == "food_lifted", "start_ms"], n)
-            d["time_since_last_bite"], d["num_bites"] = tb[start:start + 180], nb[start:start + 180].astype(np.int64)
-            d["time_since_last_lifted"], d["num_lifted"] = tl[start:start + 180], nl[start:start + 180]
+            d["time_since_last_bite"], d["num_bites"] = (
+                tb[start : start + 180],
+                nb[start : start + 180].astype(np.int64),
+            )
+            d["time_since_last_lifted"], d["num_lifted"] = tl[start : start + 180], nl[start : start + 180]
             return d
 
-        out.append({"main": side(seat), "left": side(left), "right": side(right), "label": np.int64(r["label"]),
-                    "main_id": f"{sess}_{seat}", "start_frame": np.int64(start)})
+        out.append(
+            {
+                "main": side(seat),
+                "left": side(left),
+                "right": side(right),
+                "label": np.int64(r["label"]),
+                "main_id": f"{sess}_{seat}",
+                "start_frame": np.int64(start),
+            }
+        )
     return out
 
 

@@ -1,4 +1,5 @@
 """Hooks the tests hand to code that runs in other processes (importable there as tests.hooks)."""
+
 import os
 from pathlib import Path
 

@@ -1,4 +1,5 @@
 """The shortcut audit (eval/audit.py, `sonnet-jax audit`) and the report beside the paper's Table 2."""
+
 import itertools
 import json
 
@@ -24,7 +25,7 @@ def lift_table(placement: str, *, n_sessions=4, minutes=12.0, seed=0, first=None
     """Label table built from drawn lifts (30 fps frames): positives end at a lift; negatives in every
     gap of >= 931 frames, int(gap / 931) of them, at L + 465 (j + 1) ("reference", the published
     rule) or at uniform starts inside the gap ("random"). Returns (table, lifts per diner)."""
-    rng, place = np.random.default_rng(seed), np.random.default_rng([seed, 1])   # lifts, random placement
+    rng, place = np.random.default_rng(seed), np.random.default_rng([seed, 1])  # lifts, random placement
     rows, lifts_of = [], {}
     for s in range(1, n_sessions + 1):
         sid = f"{s:02d}"
@@ -33,7 +34,7 @@ def lift_table(placement: str, *, n_sessions=4, minutes=12.0, seed=0, first=None
             t = float(first if first is not None else rng.uniform(0, 300))
             lifts = []
             while t < minutes * 60 * 30 - 200:
-                lifts.append(3 * int(t // 3))   # frames on multiples of 3: whole 100 ms
+                lifts.append(3 * int(t // 3))  # frames on multiples of 3: whole 100 ms
                 long_gap = rng.random() < 0.25
                 t += 30 * (rng.uniform(31, 90) if long_gap else rng.exponential(8.0) + 2.0)
             lifts_of[d] = np.array(lifts)
@@ -57,8 +58,10 @@ def test_bite_from_lifts_against_a_loop():
 
 
 def test_label_bite_features_count_early_lifts_and_drop_their_rows():
-    table = pd.DataFrame([("01_1", "01", 1, -90, 1), ("01_1", "01", 1, 300, 1), ("01_1", "01", 1, 700, 0),
-                          ("01_2", "01", 2, 10, 0)], columns=COLS)
+    table = pd.DataFrame(
+        [("01_1", "01", 1, -90, 1), ("01_1", "01", 1, 300, 1), ("01_1", "01", 1, 700, 0), ("01_2", "01", 2, 10, 0)],
+        columns=COLS,
+    )
     windows, bite = A.label_bite_features(table)
     assert windows["Start Frame"].tolist() == [300, 700, 10]
     # lifts of 01_1 at frames 90 and 480; 01_2 has none
@@ -68,14 +71,15 @@ def test_label_bite_features_count_early_lifts_and_drop_their_rows():
 def test_reference_placement_gives_the_label_away_random_does_not():
     ref, _ = lift_table("reference", seed=1)
     rnd, _ = lift_table("random", seed=1)
-    assert abs(ref.label.mean() - rnd.label.mean()) < 0.02   # same counts, only the placement differs
+    assert abs(ref.label.mean() - rnd.label.mean()) < 0.02  # same counts, only the placement differs
     a_ref, a_rnd = A.audit_labels(ref), A.audit_labels(rnd)
     assert set(a_ref) == set(A.AUDIT_MODELS)
     assert a_ref["bite-boosting"]["mean"]["nmcc"] > 0.95, a_ref["bite-boosting"]["mean"]
     assert a_rnd["bite-boosting"]["mean"]["nmcc"] < 0.75, a_rnd["bite-boosting"]["mean"]
     assert a_ref["always-feed"]["mean"]["nmcc"] == 0.5 and a_ref["always-feed"]["mean"]["recall"] == 1.0
     assert a_ref["always-feed"]["mean"]["accuracy"] == pytest.approx(
-        ref[ref["Start Frame"] >= 0].groupby("Session Number")["label"].mean().mean())
+        ref[ref["Start Frame"] >= 0].groupby("Session Number")["label"].mean().mean()
+    )
 
 
 def test_folds_metrics_and_training_data_against_sklearn():
@@ -88,15 +92,18 @@ def test_folds_metrics_and_training_data_against_sklearn():
         for f in out[m]["per_fold"]:
             te = sess == f["session"]
             yt, yp = y[te], pred[m][te]
-            want = {"accuracy": skm.accuracy_score(yt, yp),
-                    "precision": skm.precision_score(yt, yp, zero_division=0),
-                    "recall": skm.recall_score(yt, yp, zero_division=0), "f1": skm.f1_score(yt, yp, zero_division=0),
-                    "nmcc": (skm.matthews_corrcoef(yt, yp) + 1) / 2}
+            want = {
+                "accuracy": skm.accuracy_score(yt, yp),
+                "precision": skm.precision_score(yt, yp, zero_division=0),
+                "recall": skm.recall_score(yt, yp, zero_division=0),
+                "f1": skm.f1_score(yt, yp, zero_division=0),
+                "nmcc": (skm.matthews_corrcoef(yt, yp) + 1) / 2,
+            }
             for k, v in want.items():
                 assert f[k] == pytest.approx(v, abs=1e-6), (m, f["session"], k)
     # the boosting fold is a fit on the other sessions only: refit it here and compare
     te = sess == "02"
-    with threadpool_limits(limits=1):   # OpenMP threads make this tiny fit seconds slower on a busy box
+    with threadpool_limits(limits=1):  # OpenMP threads make this tiny fit seconds slower on a busy box
         clf = HistGradientBoostingClassifier(early_stopping=False, random_state=3).fit(bite[~te], y[~te])
     np.testing.assert_array_equal(pred["bite-boosting"][te], clf.predict(bite[te]))
     # the test session's labels never reach its fold: flipping them leaves its predictions as they are
@@ -128,14 +135,15 @@ def _sessions_from_table(root, table, lifts_of, minutes, fps=10.0, no_speaking=(
                     rows.append((sid, f"{sid}_{pos}", tier, ms, ms + 300, "fork"))
     events = pd.DataFrame(rows, columns=["session", "diner", "tier", "start_ms", "end_ms", "value"])
     write_sessions_dir(root, sessions, events, None, source="test", params={})
-    write_label_table(table, root / "labels.csv")   # every row, the early lifts' negative Start Frames too
+    write_label_table(table, root / "labels.csv")  # every row, the early lifts' negative Start Frames too
     return root
 
 
 def test_cache_and_label_table_paths_agree(tmp_path, capsys):
     from sonnet_jax.data.windows import build_windows, load_windows
+
     table, lifts_of = lift_table("reference", n_sessions=4, minutes=6.0, seed=4, first=90)
-    assert (table["Start Frame"] < 0).sum() == 12   # every diner's first lift is in the first 6 s
+    assert (table["Start Frame"] < 0).sum() == 12  # every diner's first lift is in the first 6 s
     root = _sessions_from_table(tmp_path / "s", table, lifts_of, minutes=6.0)
     cache = build_windows(root, tmp_path / "cache", fps=2.5)
     w, _ = load_windows(cache)
@@ -146,7 +154,7 @@ def test_cache_and_label_table_paths_agree(tmp_path, capsys):
     assert len(both) == len(key) == len(mine)
     np.testing.assert_allclose(both["t"], both["t2"], rtol=1e-6)
     np.testing.assert_array_equal(both["n"], both["n2"])
-    from_cache = A.audit_cache(cache)                        # 03 lacks speaking status: left out as loso does
+    from_cache = A.audit_cache(cache)  # 03 lacks speaking status: left out as loso does
     from_labels = A.audit_labels(root / "labels.csv", exclude_sessions=["03"])
     assert from_cache["bite-boosting"]["folds"] == 3
     for m in A.AUDIT_MODELS:
@@ -188,15 +196,21 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
 
 # --------------------------------------------------------------------------- the report beside the paper
 
+
 def _fake_run(root, model, nmcc, acc, *, pred_pos=0.7, epochs=(5, 20), max_epochs=20, class_weight="none"):
     """A finished run directory with given means (summary), per-fold epochs and predictions."""
     d = root / model
     d.mkdir(parents=True)
     per = [{"session": s, **dict.fromkeys(METRIC_NAMES, 0.5), "accuracy": acc, "nmcc": nmcc} for s in ("01", "02")]
-    summary = {"folds": 2, "mean": {**dict.fromkeys(METRIC_NAMES, 0.5), "accuracy": acc, "nmcc": nmcc},
-               "std": dict.fromkeys(METRIC_NAMES, 0.01), "per_fold": per}
+    summary = {
+        "folds": 2,
+        "mean": {**dict.fromkeys(METRIC_NAMES, 0.5), "accuracy": acc, "nmcc": nmcc},
+        "std": dict.fromkeys(METRIC_NAMES, 0.01),
+        "per_fold": per,
+    }
     (d / "summary.json").write_text(json.dumps(summary))
     from sonnet_jax.config import resolve
+
     run, _ = resolve("quick", model, {"train.max_epochs": max_epochs, "train.class_weight": class_weight})
     (d / "config.json").write_text(json.dumps({"format": "sonnet-jax-run/1", "run": run.to_dict()}))
     pd.DataFrame({"session": ["01", "02"], "epochs": list(epochs)}).to_csv(d / "per_fold.csv", index=False)
@@ -204,44 +218,53 @@ def _fake_run(root, model, nmcc, acc, *, pred_pos=0.7, epochs=(5, 20), max_epoch
     lab = (rng.random(200) < 0.7).astype(int)
     prob = np.where(rng.random(200) < pred_pos, 0.9, 0.1)
     pd.DataFrame({"session": ["01"] * 100 + ["02"] * 100, "label": lab, "probability": prob}).to_csv(
-        d / "predictions.csv", index=False)
+        d / "predictions.csv", index=False
+    )
     return d
 
 
 def test_report_prints_paper_rows_audit_and_computed_findings(tmp_path):
-    runs = [_fake_run(tmp_path, "always-feed", 0.5, 0.72, pred_pos=1.0),
-            _fake_run(tmp_path, "svm", 0.55, 0.7),
-            _fake_run(tmp_path, "triplet-sonnet", 0.60, 0.65, pred_pos=0.5, epochs=(20, 20), class_weight="balanced"),
-            _fake_run(tmp_path, "triplet-tcn", 0.70, 0.80),
-            _fake_run(tmp_path, "couplet-sonnet", 0.58, 0.74),
-            _fake_run(tmp_path, "couplet-tcn", 0.52, 0.75)]
-    audit = {m: {"folds": 2, "mean": {**dict.fromkeys(METRIC_NAMES, 0.6), "nmcc": v},
-                 "std": dict.fromkeys(METRIC_NAMES, 0.0)} for m, v in
-             (("always-feed", 0.5), ("bite-logistic", 0.56), ("bite-boosting", 0.62))}
+    runs = [
+        _fake_run(tmp_path, "always-feed", 0.5, 0.72, pred_pos=1.0),
+        _fake_run(tmp_path, "svm", 0.55, 0.7),
+        _fake_run(tmp_path, "triplet-sonnet", 0.60, 0.65, pred_pos=0.5, epochs=(20, 20), class_weight="balanced"),
+        _fake_run(tmp_path, "triplet-tcn", 0.70, 0.80),
+        _fake_run(tmp_path, "couplet-sonnet", 0.58, 0.74),
+        _fake_run(tmp_path, "couplet-tcn", 0.52, 0.75),
+    ]
+    audit = {
+        m: {
+            "folds": 2,
+            "mean": {**dict.fromkeys(METRIC_NAMES, 0.6), "nmcc": v},
+            "std": dict.fromkeys(METRIC_NAMES, 0.0),
+        }
+        for m, v in (("always-feed", 0.5), ("bite-logistic", 0.56), ("bite-boosting", 0.62))
+    }
     text = R.report_runs(runs, audit=audit)
     lines = text.splitlines()
     row = next(line for line in lines if line.startswith("| Triplet-SoNNET |"))
-    assert row.endswith("| 0.82 / 0.86 / 0.87 / 0.86 / 0.77 |")          # the paper's row beside it
+    assert row.endswith("| 0.82 / 0.86 / 0.87 / 0.86 / 0.77 |")  # the paper's row beside it
     assert next(line for line in lines if line.startswith("| Always Feed |")).endswith("0.72 / 0.72 / 1 / 0.83 / 0.5 |")
-    assert any(line.startswith("| bite-boosting (bite features only) | 2 |") and line.endswith("| — |")
-               for line in lines)
-    found = {k: next(line for line in lines if line.startswith(f"- {claim}"))
-             for k, claim, _ in R.PAPER_FINDINGS}
+    assert any(
+        line.startswith("| bite-boosting (bite features only) | 2 |") and line.endswith("| — |") for line in lines
+    )
+    found = {k: next(line for line in lines if line.startswith(f"- {claim}")) for k, claim, _ in R.PAPER_FINDINGS}
     assert "NOT reproduced" in found["best-nmcc"] and "Triplet-TCN 0.700" in found["best-nmcc"]
     assert "stopped by the 20-epoch cap in 2/2 folds" in found["best-nmcc"]
     assert "class_weight=balanced" in found["best-nmcc"]
     assert "NOT reproduced" in found["neural-accuracy"] and "Triplet-SoNNET 0.650" in found["neural-accuracy"]
-    assert "NOT reproduced" in found["sonnet-tcn"]            # 0.60 < 0.70 for the Triplets
-    assert ": reproduced" in found["triplet-couplet"]        # 0.60 > 0.58 and 0.70 > 0.52
+    assert "NOT reproduced" in found["sonnet-tcn"]  # 0.60 < 0.70 for the Triplets
+    assert ": reproduced" in found["triplet-couplet"]  # 0.60 > 0.58 and 0.70 > 0.52
     assert ": reproduced" in found["svm-nmcc"]
     placement = next(line for line in lines if line.startswith("- label placement"))
     assert "0.620" in placement and "Triplet-SoNNET" in placement and "Triplet-TCN" not in placement
     # flip the measured order and the verdicts follow the numbers
     (tmp_path / "b").mkdir()
-    runs2 = [_fake_run(tmp_path / "b", "always-feed", 0.5, 0.72, pred_pos=1.0),
-             _fake_run(tmp_path / "b", "triplet-sonnet", 0.80, 0.85),
-             _fake_run(tmp_path / "b", "triplet-tcn", 0.70, 0.80)]
+    runs2 = [
+        _fake_run(tmp_path / "b", "always-feed", 0.5, 0.72, pred_pos=1.0),
+        _fake_run(tmp_path / "b", "triplet-sonnet", 0.80, 0.85),
+        _fake_run(tmp_path / "b", "triplet-tcn", 0.70, 0.80),
+    ]
     text2 = R.report_runs(runs2)
     assert "- Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72): reproduced" in text2
     assert "the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5): not measured" in text2
-

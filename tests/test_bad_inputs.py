@@ -1,6 +1,7 @@
 """Bad inputs to every reader of the data commands, one row each: how the bad file is made, the
 command run on it, and what the message must say. Every row must end in a clear message naming
 the file (exit 2, no traceback), or, for rows marked ok, in a normal run."""
+
 from __future__ import annotations
 
 import json
@@ -21,6 +22,7 @@ from tests.conftest import make_sessions
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     from tests.test_formats import _sample, _tiny_real
+
     b = tmp_path_factory.mktemp("bad")
     sessions, _, _ = make_sessions(b / "sessions", n_sessions=2, minutes=1.0)
     with warnings.catch_warnings():
@@ -35,6 +37,7 @@ def base(tmp_path_factory):
 
 # --------------------------------------------------------------------------------------------- damage helpers
 
+
 def _copy(base, tmp, name):
     src = base / name
     dst = tmp / name
@@ -44,7 +47,7 @@ def _copy(base, tmp, name):
 
 def _cut(p: Path, keep: float):
     b = p.read_bytes()
-    p.write_bytes(b[:int(len(b) * keep)])
+    p.write_bytes(b[: int(len(b) * keep)])
 
 
 def _npz_rewrite(p: Path, **changes):
@@ -94,6 +97,7 @@ def _eaf_dangling(raw: Path):
 
 def _eaf_no_lifts(raw: Path):
     from tests.test_formats import write_eaf
+
     for pos in (1, 2, 3):
         write_eaf(raw / "eaf" / f"07_{pos}.eaf", {"mouth_open": [(6700, 6900, "")]})
 
@@ -117,6 +121,7 @@ def _seat_status(raw: Path, values):
 
 def _samples_edit(p: Path, fn):
     from sonnet_jax.data.formats import read_sample_array
+
     s = list(read_sample_array(p))
     fn(s)  # edits the sample dicts in place
     np.save(p, np.array(s, dtype=object), allow_pickle=True)
@@ -125,6 +130,7 @@ def _samples_edit(p: Path, fn):
 class _Evil:
     def __reduce__(self):
         import os
+
         return (os.system, ("true",))
 
 
@@ -136,6 +142,7 @@ def _set(d, path, value):
 
 # --------------------------------------------------------------------------------------------- the table
 
+
 def _windows(src, tmp, *extra):
     return ["windows", str(src), "--out", str(tmp / "out_cache"), "--fps", "5", "--quiet", *extra]
 
@@ -145,117 +152,328 @@ def _verify(cache, tmp):
 
 
 def _import(raw, tmp):
-    return ["import", "--openpose", str(raw / "openpose"), "--rtgene", str(raw / "rtgene"), "--speaking",
-            str(raw / "speaking"), "--eaf", str(raw / "eaf"), "--out", str(tmp / "out_sessions")]
+    return [
+        "import",
+        "--openpose",
+        str(raw / "openpose"),
+        "--rtgene",
+        str(raw / "rtgene"),
+        "--speaking",
+        str(raw / "speaking"),
+        "--eaf",
+        str(raw / "eaf"),
+        "--out",
+        str(tmp / "out_sessions"),
+    ]
 
 
 S, C, R, A = "sessions", "cache", "raw", "all_samples.npy"
 # id, copied base, damage(copy), command(copy, tmp), expected message (regex), or "ok" for a normal run
 CASES = [
     # ---- sessions directory -> windows
-    ("npz_truncated", S, lambda r: _cut(r / "sessions/01.npz", 0.5), _windows,
-     r"01.npz: not a readable session file \(truncated or damaged"),
+    (
+        "npz_truncated",
+        S,
+        lambda r: _cut(r / "sessions/01.npz", 0.5),
+        _windows,
+        r"01.npz: not a readable session file \(truncated or damaged",
+    ),
     ("npz_empty", S, lambda r: (r / "sessions/01.npz").write_bytes(b""), _windows, r"01.npz: not a readable session"),
-    ("npz_missing_array", S, lambda r: _npz_rewrite(r / "sessions/01.npz", fps=None), _windows,
-     r"01.npz: missing array\(s\) \['fps'\]"),
-    ("npz_narrow_features", S, lambda r: _npz_rewrite(r / "sessions/01.npz", features=np.zeros((3, 600, 172),
-                                                                                                np.float32)),
-     _windows, r"01.npz: array 'features': .*must be \(3, n_frames, 173\)"),
-    ("npz_fps_mismatch", S, lambda r: _npz_rewrite(r / "sessions/01.npz", fps=np.float64(15)), _windows,
-     r"01.npz: fps 15, but meta.json says 10"),
+    (
+        "npz_missing_array",
+        S,
+        lambda r: _npz_rewrite(r / "sessions/01.npz", fps=None),
+        _windows,
+        r"01.npz: missing array\(s\) \['fps'\]",
+    ),
+    (
+        "npz_narrow_features",
+        S,
+        lambda r: _npz_rewrite(r / "sessions/01.npz", features=np.zeros((3, 600, 172), np.float32)),
+        _windows,
+        r"01.npz: array 'features': .*must be \(3, n_frames, 173\)",
+    ),
+    (
+        "npz_fps_mismatch",
+        S,
+        lambda r: _npz_rewrite(r / "sessions/01.npz", fps=np.float64(15)),
+        _windows,
+        r"01.npz: fps 15, but meta.json says 10",
+    ),
     ("npz_deleted", S, lambda r: (r / "sessions/02.npz").unlink(), _windows, r"02.npz: missing"),
-    ("npz_not_zip", S, lambda r: (r / "sessions/01.npz").write_text("hello"), _windows,
-     r"01.npz: not a readable session file"),
-    ("meta_missing_key", S, lambda r: _meta_edit(r, lambda m: m.pop("fps")), _windows,
-     r"meta.json: missing field\(s\) \['fps'\]"),
-    ("meta_invalid_json", S, lambda r: (r / "meta.json").write_text('{"format": '), _windows,
-     r"meta.json: not valid JSON"),
-    ("meta_not_utf8", S, lambda r: (r / "meta.json").write_bytes(b'{"format": "\xe9"}'), _windows,
-     r"meta.json: not UTF-8 text"),
-    ("meta_fps_zero", S, lambda r: _meta_edit(r, lambda m: m.update(fps=0)), _windows,
-     r"meta.json: field 'fps' must be a finite number > 0, got 0"),
-    ("meta_sessions_numbers", S, lambda r: _meta_edit(r, lambda m: m.update(sessions=[1, 2])), _windows,
-     r"meta.json: field 'sessions' must be a list of 2-digit strings"),
+    (
+        "npz_not_zip",
+        S,
+        lambda r: (r / "sessions/01.npz").write_text("hello"),
+        _windows,
+        r"01.npz: not a readable session file",
+    ),
+    (
+        "meta_missing_key",
+        S,
+        lambda r: _meta_edit(r, lambda m: m.pop("fps")),
+        _windows,
+        r"meta.json: missing field\(s\) \['fps'\]",
+    ),
+    (
+        "meta_invalid_json",
+        S,
+        lambda r: (r / "meta.json").write_text('{"format": '),
+        _windows,
+        r"meta.json: not valid JSON",
+    ),
+    (
+        "meta_not_utf8",
+        S,
+        lambda r: (r / "meta.json").write_bytes(b'{"format": "\xe9"}'),
+        _windows,
+        r"meta.json: not UTF-8 text",
+    ),
+    (
+        "meta_fps_zero",
+        S,
+        lambda r: _meta_edit(r, lambda m: m.update(fps=0)),
+        _windows,
+        r"meta.json: field 'fps' must be a finite number > 0, got 0",
+    ),
+    (
+        "meta_sessions_numbers",
+        S,
+        lambda r: _meta_edit(r, lambda m: m.update(sessions=[1, 2])),
+        _windows,
+        r"meta.json: field 'sessions' must be a list of 2-digit strings",
+    ),
     ("meta_deleted", S, lambda r: (r / "meta.json").unlink(), _windows, r"sessions: not a sessions directory"),
-    ("events_without_food_lifted", S, lambda r: _events_edit(r, lambda e: e[e["tier"] != "food_lifted"]),
-     _windows, "ok"),
+    (
+        "events_without_food_lifted",
+        S,
+        lambda r: _events_edit(r, lambda e: e[e["tier"] != "food_lifted"]),
+        _windows,
+        "ok",
+    ),
     ("no_windows", S, _labels_header_only, _windows, r"labels.csv: no windows to cut"),
-    ("events_not_utf8", S, lambda r: (r / "events.csv").write_bytes(b"session,diner\n\xff\xfe,1\n"), _windows,
-     r"events.csv: not UTF-8 text"),
-    ("events_fractional_ms", S, lambda r: _events_edit(r, lambda e: e.assign(start_ms=e["start_ms"].where(
-        e.index != 2, "1250.5"))), _windows,
-     r"events.csv: row 3 \(line 4 of a CSV\), column 'start_ms': '1250.5' is not a whole, non-negative number"),
+    (
+        "events_not_utf8",
+        S,
+        lambda r: (r / "events.csv").write_bytes(b"session,diner\n\xff\xfe,1\n"),
+        _windows,
+        r"events.csv: not UTF-8 text",
+    ),
+    (
+        "events_fractional_ms",
+        S,
+        lambda r: _events_edit(r, lambda e: e.assign(start_ms=e["start_ms"].where(e.index != 2, "1250.5"))),
+        _windows,
+        r"events.csv: row 3 \(line 4 of a CSV\), column 'start_ms': '1250.5' is not a whole, non-negative number",
+    ),
     ("events_empty", S, lambda r: (r / "events.csv").write_text(""), _windows, r"events.csv: empty file"),
     ("events_deleted", S, lambda r: (r / "events.csv").unlink(), _windows, r"events.csv: missing"),
     ("fps_zero", S, None, lambda r, t: _windows(r, t)[:-3] + ["--fps", "0"], r"fps must be a finite number > 0"),
     ("fps_negative", S, None, lambda r, t: _windows(r, t)[:-3] + ["--fps", "-15"], r"fps must be a finite number"),
     ("fps_nan", S, None, lambda r, t: _windows(r, t)[:-3] + ["--fps", "nan"], r"fps must be a finite number"),
     ("fps_not_dividing", S, None, lambda r, t: _windows(r, t)[:-3] + ["--fps", "4"], r"integer ratio"),
-    ("out_is_source", S, None, lambda r, t: ["windows", str(r), "--out", str(r), "--overwrite"],
-     r"would overlap the input"),
+    (
+        "out_is_source",
+        S,
+        None,
+        lambda r, t: ["windows", str(r), "--out", str(r), "--overwrite"],
+        r"would overlap the input",
+    ),
     # ---- window cache -> windows --verify (and loso reads it through the same load_windows)
     ("label_truncated", C, lambda c: _cut(c / "label.npy", 0.9), _verify, r"label.npy: \d+ bytes, but the manifest"),
     ("x_narrow", C, _narrow_x, _verify, r"x.npy: \d+ bytes, but the manifest's 'arrays.x.bytes'"),
     ("x_mmap_past_end", C, _mmap_past_end, _verify, r"x.npy: not a readable .npy array \(mmap length is greater"),
-    ("manifest_invalid_json", C, lambda c: (c / "manifest.json").write_text("{"), _verify,
-     r"manifest.json: invalid JSON"),
-    ("manifest_not_utf8", C, lambda c: (c / "manifest.json").write_bytes(b"\xff\xfe{}"), _verify,
-     r"manifest.json: not UTF-8 text"),
-    ("manifest_fps_edited", C, lambda c: _manifest_redigest(c, lambda m: m.update(fps=7.5)), _verify,
-     r"manifest.json: field 'frames' is 30, but 7.5 fps"),
-    ("cache_bytes_flipped", C, lambda c: (c / "bite.npy").write_bytes((c / "bite.npy").read_bytes()[:-1] + b"\x01"),
-     _verify, r"bite.npy: content differs from the build"),
-    ("loso_truncated_label", C, lambda c: _cut(c / "label.npy", 0.9),
-     lambda c, t: ["loso", "--model", "svm", "--cache", str(c), "--out", str(t / "run"), "--preset", "tiny",
-                   "--quiet"], r"label.npy: \d+ bytes, but the manifest"),
+    (
+        "manifest_invalid_json",
+        C,
+        lambda c: (c / "manifest.json").write_text("{"),
+        _verify,
+        r"manifest.json: invalid JSON",
+    ),
+    (
+        "manifest_not_utf8",
+        C,
+        lambda c: (c / "manifest.json").write_bytes(b"\xff\xfe{}"),
+        _verify,
+        r"manifest.json: not UTF-8 text",
+    ),
+    (
+        "manifest_fps_edited",
+        C,
+        lambda c: _manifest_redigest(c, lambda m: m.update(fps=7.5)),
+        _verify,
+        r"manifest.json: field 'frames' is 30, but 7.5 fps",
+    ),
+    (
+        "cache_bytes_flipped",
+        C,
+        lambda c: (c / "bite.npy").write_bytes((c / "bite.npy").read_bytes()[:-1] + b"\x01"),
+        _verify,
+        r"bite.npy: content differs from the build",
+    ),
+    (
+        "loso_truncated_label",
+        C,
+        lambda c: _cut(c / "label.npy", 0.9),
+        lambda c, t: [
+            "loso",
+            "--model",
+            "svm",
+            "--cache",
+            str(c),
+            "--out",
+            str(t / "run"),
+            "--preset",
+            "tiny",
+            "--quiet",
+        ],
+        r"label.npy: \d+ bytes, but the manifest",
+    ),
     # ---- real HHCD files -> import
-    ("eaf_dangling_time_slot", R, _eaf_dangling, _import,
-     r"07_1.eaf: tier '\w+' refers to time slot or annotation 'ts999'.*dangling"),
-    ("eaf_not_xml", R, lambda r: (r / "eaf/07_1.eaf").write_text("<ANNOTATION_DOC"), _import,
-     r"07_1.eaf: not a readable ELAN .eaf file"),
+    (
+        "eaf_dangling_time_slot",
+        R,
+        _eaf_dangling,
+        _import,
+        r"07_1.eaf: tier '\w+' refers to time slot or annotation 'ts999'.*dangling",
+    ),
+    (
+        "eaf_not_xml",
+        R,
+        lambda r: (r / "eaf/07_1.eaf").write_text("<ANNOTATION_DOC"),
+        _import,
+        r"07_1.eaf: not a readable ELAN .eaf file",
+    ),
     ("eaf_without_food_lifted", R, _eaf_no_lifts, _import, "ok"),
-    ("openpose_not_utf8", R, lambda r: _openpose_frame(r, text=b'{"people": "\xff"}'), _import,
-     r"07_2_000000000003_keypoints.json: not UTF-8 text"),
-    ("openpose_invalid_json", R, lambda r: _openpose_frame(r, text=b'{"people": [{"pose_'), _import,
-     r"07_2_000000000003_keypoints.json: invalid or truncated JSON"),
-    ("openpose_true", R, lambda r: _openpose_frame(r, edit=lambda d: _set(d, ["people", 0, "face_keypoints_2d", 7],
-                                                                         True)),
-     _import, r"07_2_000000000003_keypoints.json: people\[0\].face_keypoints_2d\[7\] is true"),
-    ("openpose_people_not_list", R, lambda r: _openpose_frame(r, edit=lambda d: d.update(people={})), _import,
-     r"07_2_000000000003_keypoints.json: not an OpenPose frame"),
-    ("rtgene_not_utf8", R,
-     lambda r: (r / "rtgene/07_1.csv").write_bytes(b",name,gaze,headpose\n0,\xff,[0, 0],[0, 0]\n"),
-     _import, r"07_1.csv: RT-GENE file is not UTF-8 text"),
-    ("rtgene_bad_name", R,
-     lambda r: (r / "rtgene/07_1.csv").write_text('name,gaze,headpose\nabc,"[0, 0]","[0, 0]"\n'),
-     _import, r"07_1.csv: 'name' 'abc' \(line 2\) is neither a frame number"),
-    ("speaking_npy_truncated", R, lambda r: _cut(r / "speaking/07_2.npy", 0.5), _import,
-     r"07_2.npy: not a readable .npy array"),
-    ("speaking_seat_out_of_range", R, lambda r: _seat_status(r, np.array([0, 1, 7, 2])), _import,
-     r"07.npy: speaking status must be a seat 1-3 or 0 \(nobody\), got 7.0 at frame 2"),
-    ("import_out_is_input", R, None, lambda r, t: _import(r, t)[:-1] + [str(r / "openpose")],
-     r"would overlap the input"),
+    (
+        "openpose_not_utf8",
+        R,
+        lambda r: _openpose_frame(r, text=b'{"people": "\xff"}'),
+        _import,
+        r"07_2_000000000003_keypoints.json: not UTF-8 text",
+    ),
+    (
+        "openpose_invalid_json",
+        R,
+        lambda r: _openpose_frame(r, text=b'{"people": [{"pose_'),
+        _import,
+        r"07_2_000000000003_keypoints.json: invalid or truncated JSON",
+    ),
+    (
+        "openpose_true",
+        R,
+        lambda r: _openpose_frame(r, edit=lambda d: _set(d, ["people", 0, "face_keypoints_2d", 7], True)),
+        _import,
+        r"07_2_000000000003_keypoints.json: people\[0\].face_keypoints_2d\[7\] is true",
+    ),
+    (
+        "openpose_people_not_list",
+        R,
+        lambda r: _openpose_frame(r, edit=lambda d: d.update(people={})),
+        _import,
+        r"07_2_000000000003_keypoints.json: not an OpenPose frame",
+    ),
+    (
+        "rtgene_not_utf8",
+        R,
+        lambda r: (r / "rtgene/07_1.csv").write_bytes(b",name,gaze,headpose\n0,\xff,[0, 0],[0, 0]\n"),
+        _import,
+        r"07_1.csv: RT-GENE file is not UTF-8 text",
+    ),
+    (
+        "rtgene_bad_name",
+        R,
+        lambda r: (r / "rtgene/07_1.csv").write_text('name,gaze,headpose\nabc,"[0, 0]","[0, 0]"\n'),
+        _import,
+        r"07_1.csv: 'name' 'abc' \(line 2\) is neither a frame number",
+    ),
+    (
+        "speaking_npy_truncated",
+        R,
+        lambda r: _cut(r / "speaking/07_2.npy", 0.5),
+        _import,
+        r"07_2.npy: not a readable .npy array",
+    ),
+    (
+        "speaking_seat_out_of_range",
+        R,
+        lambda r: _seat_status(r, np.array([0, 1, 7, 2])),
+        _import,
+        r"07.npy: speaking status must be a seat 1-3 or 0 \(nobody\), got 7.0 at frame 2",
+    ),
+    (
+        "import_out_is_input",
+        R,
+        None,
+        lambda r, t: _import(r, t)[:-1] + [str(r / "openpose")],
+        r"would overlap the input",
+    ),
     # ---- all_samples.npy -> windows
-    ("samples_truncated", A, lambda p: _cut(p, 0.6), _windows, r"all_samples.npy: (unsafe or damaged pickle|not a "
-                                                                r"readable .npy file)"),
-    ("samples_float_array", A, lambda p: np.save(p, np.zeros(4)), _windows,
-     r"all_samples.npy: holds a float64 array"),
-    ("samples_no_main", A, lambda p: _samples_edit(p, lambda s: s[1].pop("main")), _windows,
-     r"all_samples.npy: sample 1 has no 'main'"),
-    ("samples_start_true", A, lambda p: _samples_edit(p, lambda s: s[1].update(start_frame=True)), _windows,
-     r"all_samples.npy: sample 1: start_frame True is not a frame number"),
-    ("samples_start_nan", A, lambda p: _samples_edit(p, lambda s: s[2].update(start_frame=float("nan"))), _windows,
-     r"all_samples.npy: sample 2: start_frame nan is not a whole frame number"),
-    ("samples_label_half", A, lambda p: _samples_edit(p, lambda s: s[0].update(label=0.5)), _windows,
-     r"all_samples.npy: sample 0 \(diner 07_2\): label 0.5 is not 0 or 1"),
-    ("samples_partial_none_speaking", A, lambda p: _samples_edit(p, lambda s: s[0]["left"].update(speaking=None)),
-     _windows, r"all_samples.npy: sample 0 \(diner 07_2\): speaking is None for \['left'\]"),
-    ("samples_numeric_id", A, lambda p: _samples_edit(p, lambda s: s[0].update(main_id="7_2")), _windows,
-     r"all_samples.npy: sample 0 main_id"),
-    ("samples_all_negative", A, lambda p: _samples_edit(p, lambda s: [x.update(start_frame=-5) for x in s]),
-     _windows, r"all_samples.npy: no samples with start_frame >= 0"),
-    ("samples_code", A, lambda p: _samples_edit(p, lambda s: s[1].update(label=_Evil())), _windows,
-     r"all_samples.npy: unsafe or damaged pickle: refuses to import posix.system"),
+    (
+        "samples_truncated",
+        A,
+        lambda p: _cut(p, 0.6),
+        _windows,
+        r"all_samples.npy: (unsafe or damaged pickle|not a "
+        r"readable .npy file)",
+    ),
+    ("samples_float_array", A, lambda p: np.save(p, np.zeros(4)), _windows, r"all_samples.npy: holds a float64 array"),
+    (
+        "samples_no_main",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[1].pop("main")),
+        _windows,
+        r"all_samples.npy: sample 1 has no 'main'",
+    ),
+    (
+        "samples_start_true",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[1].update(start_frame=True)),
+        _windows,
+        r"all_samples.npy: sample 1: start_frame True is not a frame number",
+    ),
+    (
+        "samples_start_nan",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[2].update(start_frame=float("nan"))),
+        _windows,
+        r"all_samples.npy: sample 2: start_frame nan is not a whole frame number",
+    ),
+    (
+        "samples_label_half",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[0].update(label=0.5)),
+        _windows,
+        r"all_samples.npy: sample 0 \(diner 07_2\): label 0.5 is not 0 or 1",
+    ),
+    (
+        "samples_partial_none_speaking",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[0]["left"].update(speaking=None)),
+        _windows,
+        r"all_samples.npy: sample 0 \(diner 07_2\): speaking is None for \['left'\]",
+    ),
+    (
+        "samples_numeric_id",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[0].update(main_id="7_2")),
+        _windows,
+        r"all_samples.npy: sample 0 main_id",
+    ),
+    (
+        "samples_all_negative",
+        A,
+        lambda p: _samples_edit(p, lambda s: [x.update(start_frame=-5) for x in s]),
+        _windows,
+        r"all_samples.npy: no samples with start_frame >= 0",
+    ),
+    (
+        "samples_code",
+        A,
+        lambda p: _samples_edit(p, lambda s: s[1].update(label=_Evil())),
+        _windows,
+        r"all_samples.npy: unsafe or damaged pickle: refuses to import posix.system",
+    ),
 ]
 
 

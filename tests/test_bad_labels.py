@@ -1,4 +1,5 @@
 """Bad label tables and events tables: each is refused with a DataError naming the file, the line and the field."""
+
 import pandas as pd
 import pytest
 
@@ -51,8 +52,11 @@ def test_bad_label_rows_are_refused(tmp_path, case, row, says):
 
 
 BAD_FILES = [
-    ("missing column", lambda p: p.write_text(",Name,Session Number,Start Frame,label\n0,01_1,01,5,1\n"),
-     ["missing column(s) ['Person Number']"]),
+    (
+        "missing column",
+        lambda p: p.write_text(",Name,Session Number,Start Frame,label\n0,01_1,01,5,1\n"),
+        ["missing column(s) ['Person Number']"],
+    ),
     ("empty file", lambda p: p.write_text(""), ["empty file"]),
     ("not UTF-8", lambda p: p.write_bytes(HEADER.encode() + b"0,01_1,01,1,\xff\xfe,1\n"), ["not UTF-8"]),
     ("a folder", lambda p: p.mkdir(), ["not a file"]),
@@ -73,8 +77,12 @@ def test_bad_label_files_are_refused(tmp_path, case, make, says):
 def test_good_table_reads_exactly(tmp_path):
     lab = read_label_table(_table(tmp_path, GOOD + ["3,01_3,01,3,+5,0", "4,09_3,09, 3 ,7,1"]))
     # the negative-start row is dropped; ids stay strings, values exact
-    assert lab.values.tolist() == [["01_1", "01", 1, 1024, 1], ["01_1", "01", 1, 2000, 0], ["01_3", "01", 3, 5, 0],
-                                   ["09_3", "09", 3, 7, 1]]
+    assert lab.values.tolist() == [
+        ["01_1", "01", 1, 1024, 1],
+        ["01_1", "01", 1, 2000, 0],
+        ["01_3", "01", 3, 5, 0],
+        ["09_3", "09", 3, 7, 1],
+    ]
 
 
 # ------------------------------------------------------------------------------- events tables

@@ -26,7 +26,7 @@ def test_always_feed_hand_computed():
     acc = [0.75, 0.5, 0.5]
     for f, a in zip(s["per_fold"], acc):
         assert f["accuracy"] == pytest.approx(a)
-        assert f["precision"] == pytest.approx(a)       # positive fraction
+        assert f["precision"] == pytest.approx(a)  # positive fraction
         assert f["recall"] == 1.0
         assert f["f1"] == pytest.approx(2 * a / (1 + a))
         assert f["nmcc"] == 0.5
@@ -60,7 +60,7 @@ def synthetic(n_sessions=4, per=100, t=4, f=3, seed=0, noise=0.3):
     w = rng.normal(size=3 * t * f)
     score = (x.reshape(n, -1) / x.reshape(n, -1).std(0)) @ w + 2.0 * (bite[:, 0] - 20) / 20
     score += rng.normal(scale=noise, size=n)
-    y = (score > np.quantile(score, 0.3)).astype(np.int64)   # ~70 % positive
+    y = (score > np.quantile(score, 0.3)).astype(np.int64)  # ~70 % positive
     session = np.repeat([f"{i + 1:02d}" for i in range(n_sessions)], per)
     return x, bite, y, session
 
@@ -141,7 +141,7 @@ def test_out_of_core_path_with_memmap(tmp_path):
 def test_nan_features_are_imputed_and_bad_input_rejected():
     x, bite, y, session = synthetic(seed=5)
     x = x.copy()
-    x[::7, 1] = np.nan   # missing left co-diner in some windows
+    x[::7, 1] = np.nan  # missing left co-diner in some windows
     folds = B.svm_loso(x, bite, y, session, gamma=5, alpha=1e-3)
     assert all(np.isfinite(f["accuracy"]) for f in folds)
     x[0, 0, 0, 0] = np.inf
@@ -161,6 +161,7 @@ def test_nan_features_are_imputed_and_bad_input_rejected():
 
 # --------------------------------------------------------------------------- logistic regression by SGD
 
+
 def _sklearn_oracle(x_tr, b_tr, y_tr, x_te, b_te, gamma, seed, alpha=1e-3):
     """The same design built by scikit-learn itself: flatten + bite, StandardScaler, NaN -> 0,
     bite columns repeated gamma times, SGDClassifier(loss="log_loss")."""
@@ -175,10 +176,21 @@ def _sklearn_oracle(x_tr, b_tr, y_tr, x_te, b_te, gamma, seed, alpha=1e-3):
         z = np.nan_to_num(z, nan=0.0)
         return np.concatenate([z[:, :-2], np.tile(z[:, -2:], (1, gamma))], axis=1)
 
-    pipe = make_pipeline(StandardScaler(), FunctionTransformer(repeat),
-                         SGDClassifier(loss="log_loss", penalty="l2", alpha=alpha, max_iter=1000, tol=1e-3,
-                                       early_stopping=True, validation_fraction=0.2, n_iter_no_change=5,
-                                       random_state=seed))
+    pipe = make_pipeline(
+        StandardScaler(),
+        FunctionTransformer(repeat),
+        SGDClassifier(
+            loss="log_loss",
+            penalty="l2",
+            alpha=alpha,
+            max_iter=1000,
+            tol=1e-3,
+            early_stopping=True,
+            validation_fraction=0.2,
+            n_iter_no_change=5,
+            random_state=seed,
+        ),
+    )
     pipe.fit(raw(x_tr, b_tr), y_tr)
     return pipe.predict(raw(x_te, b_te)), pipe.predict_proba(raw(x_te, b_te))[:, 1]
 
@@ -215,7 +227,7 @@ def test_logistic_sgd_scaler_sees_training_sessions_only():
     np.testing.assert_array_equal(m1[0].scaler.scale_, m2[0].scaler.scale_)
     np.testing.assert_array_equal(m1[0].clf.coef_, m2[0].clf.coef_)
     x3 = x.copy()
-    x3[session == "03"] += 50.0   # a training session: the scaler moves
+    x3[session == "03"] += 50.0  # a training session: the scaler moves
     _, m3 = B.svm_loso(x3, bite, y, session, **kw)
     assert not np.allclose(m3[0].scaler.mean_, m1[0].scaler.mean_)
 
@@ -229,12 +241,20 @@ def test_loso_runs_logistic_sgd_on_the_loso_folds(tmp_path):
     root, _, _ = make_sessions(tmp_path / "s", n_sessions=4, minutes=1.0)
     cache = build_windows(root, tmp_path / "cache", fps=2.5)
     from sonnet_jax.config import resolve
+
     run, exe = resolve("tiny", "logistic-sgd", {"data.fps": 2.5, "model.gamma": 3})
     summary = runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
     windows, _ = runners.load_run_data(cache, run)
-    folds = B.svm_loso(np.asarray(windows.x), windows.bite, windows.label.astype(np.int64), windows.session,
-                       gamma=3, seed=0, loss="log_loss")
-    assert summary["folds"] == len(folds) == 3   # session 03 has no speaking status
+    folds = B.svm_loso(
+        np.asarray(windows.x),
+        windows.bite,
+        windows.label.astype(np.int64),
+        windows.session,
+        gamma=3,
+        seed=0,
+        loss="log_loss",
+    )
+    assert summary["folds"] == len(folds) == 3  # session 03 has no speaking status
     for got, want in zip(summary["per_fold"], folds):
         assert got["session"] == want["session"]
         for k in M.METRIC_NAMES:

@@ -1,4 +1,5 @@
 """The benchmark suite's code paths at the smoke size (tiny shapes, seconds), and its exit status."""
+
 import json
 
 import pytest
@@ -39,9 +40,13 @@ def test_smoke_suite_measures_and_reports(tmp_path):
 def test_crashing_case_fails_the_run(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("planted failure")
+
     monkeypatch.setattr(suite, "run_epoch_case", boom)
-    monkeypatch.setattr(suite, "size_plan", lambda size: {"order": [suite.Case("triplet-tcn", "tiny", "vmap", 2, 1, 1)],
-                                                          "budget_s": 60.0})
+    monkeypatch.setattr(
+        suite,
+        "size_plan",
+        lambda size: {"order": [suite.Case("triplet-tcn", "tiny", "vmap", 2, 1, 1)], "budget_s": 60.0},
+    )
     rc = bench_main.main(["run", "--size", "smoke", "--no-keras", "--no-demo", "--out-dir", str(tmp_path)])
     assert rc == 1
     assert "planted failure" in (tmp_path / "report.md").read_text()
@@ -55,10 +60,12 @@ def test_unknown_size_is_refused():
 def test_a_crashing_keras_reference_does_not_fail_the_run(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("tensorflow exploded")
+
     monkeypatch.setattr(suite, "run_keras_case", boom)
     monkeypatch.setattr(suite, "keras_status", lambda: {"tensorflow": True, "keras": True, "tcn": True})
-    monkeypatch.setattr(suite, "size_plan", lambda size: {"order": [suite.KerasCase("triplet-tcn", "tiny", 1, 1)],
-                                                          "budget_s": 60.0})
+    monkeypatch.setattr(
+        suite, "size_plan", lambda size: {"order": [suite.KerasCase("triplet-tcn", "tiny", 1, 1)], "budget_s": 60.0}
+    )
     rc = bench_main.main(["run", "--size", "smoke", "--no-demo", "--out-dir", str(tmp_path)])
     assert rc == 0
     assert "tensorflow exploded" in (tmp_path / "report.md").read_text()
@@ -77,18 +84,28 @@ def test_fold_comparison_times_the_same_work_interleaved():
     spec, B = suite.shape_spec("tiny")
     cfg = model_config("couplet-tcn", "tiny")
     rows = bench_models.bench_fold_setting(
-        "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"],
-        fold_impls=["im2col", "lax_loop"])
-    assert [(r["mode"], r["impl"]) for r in rows] == [("3 sequential", "im2col"), ("3 vmapped", "im2col"),
-                                                      ("3 vmapped", "lax_loop")]
+        "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"], fold_impls=["im2col", "lax_loop"]
+    )
+    assert [(r["mode"], r["impl"]) for r in rows] == [
+        ("3 sequential", "im2col"),
+        ("3 vmapped", "im2col"),
+        ("3 vmapped", "lax_loop"),
+    ]
     ref = rows[0]["last_loss"]
     assert len(ref) == 3 and len(set(np.round(ref, 4))) == 3  # three different folds
     for r in rows:
         assert len(r["times"]) == 2 and r["loss_finite"] and r["vs_seq"] > 0
         np.testing.assert_allclose(r["last_loss"], ref, rtol=1e-4)
     assert rows[0]["vs_seq"] == 1.0  # the only sequential row is the reference
-    table = bench_models.report({"roofline_gflops": 100.0, "machine": {"cpus": 2, "jax": "x"}, "args": {},
-                                 "paper": [], "folds": [dict(r, setting="tiny", B=B) for r in rows]})
+    table = bench_models.report(
+        {
+            "roofline_gflops": 100.0,
+            "machine": {"cpus": 2, "jax": "x"},
+            "args": {},
+            "paper": [],
+            "folds": [dict(r, setting="tiny", B=B) for r in rows],
+        }
+    )
     assert table.count("| tiny |") == 3 and "interleaved" in table
 
 
@@ -103,8 +120,9 @@ def test_paper_setting_times_jax_and_keras_interleaved():
     from sonnet_jax.models.registry import model_config
 
     spec, B = suite.shape_spec("tiny")
-    rows = bench_models.bench_paper_setting("triplet-sonnet", model_config("triplet-sonnet", "tiny"), spec, B,
-                                            steps=2, impls=["lax", "im2col"], keras=True)
+    rows = bench_models.bench_paper_setting(
+        "triplet-sonnet", model_config("triplet-sonnet", "tiny"), spec, B, steps=2, impls=["lax", "im2col"], keras=True
+    )
     assert [r["impl"] for r in rows] == ["lax", "im2col", "keras"]
     keras_times = np.asarray(rows[-1]["times"])
     for r in rows:
@@ -112,6 +130,13 @@ def test_paper_setting_times_jax_and_keras_interleaved():
         assert r["vs_keras"] == pytest.approx(float(np.median(keras_times / np.asarray(r["times"]))))
     assert rows[-1]["vs_keras"] == pytest.approx(1.0)
     assert rows[1]["gflop_lax"] == pytest.approx(rows[0]["gflop_per_step"], rel=1e-6)  # im2col counted as lax
-    table = bench_models.report({"roofline_gflops": 100.0, "machine": {"cpus": 2, "jax": "x"}, "args": {"batch": B},
-                                 "paper": [dict(r, w=0.0625) for r in rows], "folds": []})
+    table = bench_models.report(
+        {
+            "roofline_gflops": 100.0,
+            "machine": {"cpus": 2, "jax": "x"},
+            "args": {"batch": B},
+            "paper": [dict(r, w=0.0625) for r in rows],
+            "folds": [],
+        }
+    )
     assert table.count("| 0.0625 |") == 3 and "interleaved" in table

@@ -1,5 +1,6 @@
 """Untrusted bundles: tampered files and manifests (with recomputed digests) are refused at load, with a
 clear BundleError; `export --out` follows the output-directory policy."""
+
 from __future__ import annotations
 
 import json
@@ -11,9 +12,8 @@ import jax
 import numpy as np
 import pytest
 
-from sonnet_jax.deploy.export import export_bundle
+from sonnet_jax.deploy.export import export_bundle, model_config_dict
 from sonnet_jax.io.outdir import OutputError
-from sonnet_jax.deploy.export import model_config_dict
 from sonnet_jax.models.registry import MODEL_NAMES, get_model, model_config
 from sonnet_jax.runtime import BundleError, load_bundle, read_safetensors, write_safetensors
 from sonnet_jax.runtime.bundle import file_sha256, flatten, manifest_digest
@@ -39,8 +39,10 @@ def tampered(src: Path, dst: Path, *, manifest=None, tensors=None, files=None) -
         t, meta = read_safetensors(dst / "weights.safetensors")
         tensors(t)
         write_safetensors(dst / "weights.safetensors", t, meta)
-        m["files"]["weights.safetensors"] = {"sha256": file_sha256(dst / "weights.safetensors"),
-                                             "bytes": (dst / "weights.safetensors").stat().st_size}
+        m["files"]["weights.safetensors"] = {
+            "sha256": file_sha256(dst / "weights.safetensors"),
+            "bytes": (dst / "weights.safetensors").stat().st_size,
+        }
     if files is not None:
         files(dst, m)
     if manifest is not None:
@@ -57,6 +59,7 @@ def _set(path: str, value):
         for k in keys[:-1]:
             node = node[k]
         node[keys[-1]] = value
+
     return f
 
 
@@ -67,6 +70,7 @@ def _del(path: str):
         for k in keys[:-1]:
             node = node[k]
         del node[keys[-1]]
+
     return f
 
 
@@ -75,8 +79,11 @@ MANIFEST_CASES = [
     ("missing robot.sample_every_s", _del("robot.sample_every_s"), "lacks 'robot.sample_every_s'"),
     ("missing decision", _del("decision"), "lacks 'decision.threshold'"),
     ("threshold NaN", _set("decision.threshold", float("nan")), "'decision.threshold' must be a finite number"),
-    ("threshold 0.01", _set("decision.threshold", 0.01),
-     r"'decision.threshold' must be a finite number in \[0.1, 0.9\]"),
+    (
+        "threshold 0.01",
+        _set("decision.threshold", 0.01),
+        r"'decision.threshold' must be a finite number in \[0.1, 0.9\]",
+    ),
     ("threshold 1.5", _set("decision.threshold", 1.5), "'decision.threshold'"),
     ("threshold text", _set("decision.threshold", "0.5"), "'decision.threshold'"),
     ("threshold bool", _set("decision.threshold", True), "'decision.threshold'"),
@@ -94,18 +101,41 @@ MANIFEST_CASES = [
     ("bite_scale NaN", _set("model.config.bite_scale", [float("nan"), 1.0]), "bite_scale"),
     ("bn_eps 0", _set("architecture.bn_eps", 0.0), "'architecture.bn_eps'"),
     ("scaler applied text", _set("scaler.applied", "yes"), "'scaler.applied'"),
-    ("group not in full frame", _set("inputs.full_frame", [{"name": "body", "width": 28}]),
-     "not in 'inputs.full_frame'"),
-    ("files parent path", lambda m: m["files"].update({"../../etc/hostname": m["files"]["weights.safetensors"]}),
-     "'../../etc/hostname' is not a plain file name"),
-    ("files absolute path", lambda m: m["files"].update({"/etc/hostname": m["files"]["weights.safetensors"]}),
-     "'/etc/hostname' is not a plain file name"),
-    ("files subfolder", lambda m: m["files"].update({"sub/x.bin": m["files"]["weights.safetensors"]}),
-     "'sub/x.bin' is not a plain file name"),
+    (
+        "group not in full frame",
+        _set("inputs.full_frame", [{"name": "body", "width": 28}]),
+        "not in 'inputs.full_frame'",
+    ),
+    (
+        "files parent path",
+        lambda m: m["files"].update({"../../etc/hostname": m["files"]["weights.safetensors"]}),
+        "'../../etc/hostname' is not a plain file name",
+    ),
+    (
+        "files absolute path",
+        lambda m: m["files"].update({"/etc/hostname": m["files"]["weights.safetensors"]}),
+        "'/etc/hostname' is not a plain file name",
+    ),
+    (
+        "files subfolder",
+        lambda m: m["files"].update({"sub/x.bin": m["files"]["weights.safetensors"]}),
+        "'sub/x.bin' is not a plain file name",
+    ),
     ("files bad sha", lambda m: m["files"]["weights.safetensors"].update({"sha256": "abc"}), "64-hex"),
     ("tensors list edited", lambda m: m["tensors"].update({"params/out/bias": [2]}), "'tensors' differs"),
-    ("onnx section without file", _set("onnx", {"file": "model.onnx", "inputs": ["target", "left", "right", "bite"],
-                                                "output": "logit", "includes_scaler": True}), "'onnx.file'"),
+    (
+        "onnx section without file",
+        _set(
+            "onnx",
+            {
+                "file": "model.onnx",
+                "inputs": ["target", "left", "right", "bite"],
+                "output": "logit",
+                "includes_scaler": True,
+            },
+        ),
+        "'onnx.file'",
+    ),
 ]
 
 
@@ -161,6 +191,7 @@ def test_tensors_checked(good, tmp_path, case, edit, match):
     def fix_list(m):  # the manifest's tensor list follows the edit, so that only the checked property differs
         t, _ = read_safetensors(tmp_path / "b" / "weights.safetensors")
         m["tensors"] = {k: list(v.shape) for k, v in t.items()}
+
     b = tampered(good[0], tmp_path / "b", tensors=edit, manifest=fix_list)
     with pytest.raises(BundleError, match=match) as e:
         load_bundle(b)
@@ -175,19 +206,27 @@ def test_listed_files_stay_in_the_bundle(good, tmp_path):
         real = tmp_path / "elsewhere.safetensors"
         shutil.move(dst / "weights.safetensors", real)
         os.symlink(real, dst / "weights.safetensors")
+
     b = tampered(good[0], tmp_path / "b1", files=link_weights)
     with pytest.raises(BundleError, match="symbolic link"):
         load_bundle(b)
+
     # a listed plain name that is a symlink to a file outside
     def extra_link(dst, m):
         os.symlink(outside, dst / "extra.bin")
         m["files"]["extra.bin"] = {"sha256": file_sha256(outside), "bytes": 6}
+
     b = tampered(good[0], tmp_path / "b2", files=extra_link)
     with pytest.raises(BundleError, match="extra.bin: a symbolic link"):
         load_bundle(b)
     # a size differing from the manifest's is refused before hashing
-    b = tampered(good[0], tmp_path / "b3", manifest=lambda m: m["files"]["weights.safetensors"].update(
-        {"bytes": m["files"]["weights.safetensors"]["bytes"] + 1}))
+    b = tampered(
+        good[0],
+        tmp_path / "b3",
+        manifest=lambda m: m["files"]["weights.safetensors"].update(
+            {"bytes": m["files"]["weights.safetensors"]["bytes"] + 1}
+        ),
+    )
     with pytest.raises(BundleError, match="bytes, the manifest says"):
         load_bundle(b)
     load_bundle(good[0])  # the original still loads
@@ -202,9 +241,13 @@ def test_expected_shapes_equal_the_jax_models(preset, drop):
         cfg = model_config(name, preset)
         v = jax.eval_shape(lambda: get_model(name).init(jax.random.PRNGKey(0), cfg, spec))
         z = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, np.float32), v)
-        have = {k[2:]: tuple(a.shape) for k, a in flatten({"params": z["params"], "batch_stats": z["batch_stats"]},
-                                                         "v").items()}
-        want = expected_shapes(name, model_config_dict(cfg), frames=spec.frames, width=spec.width, use_bite=spec.use_bite)
+        have = {
+            k[2:]: tuple(a.shape)
+            for k, a in flatten({"params": z["params"], "batch_stats": z["batch_stats"]}, "v").items()
+        }
+        want = expected_shapes(
+            name, model_config_dict(cfg), frames=spec.frames, width=spec.width, use_bite=spec.use_bite
+        )
         assert {k: s for k, s in want.items() if not k.startswith("scaler/")} == have, (name, preset, drop)
         assert want["scaler/lo"] == (3, spec.width)
 
@@ -249,6 +292,7 @@ def test_export_output_policy(good, tmp_path):
 
 def test_export_cli_errors(good, tmp_path, capsys):
     from sonnet_jax.cli import main
+
     _, run, cache = good
     f = tmp_path / "file"
     f.write_text("x")

@@ -1,5 +1,6 @@
 """A window cache is verified on load: sizes, shapes and every manifest field always, array digests
 with verify=True / `windows CACHE --verify`; a tampered cache is refused naming the file and field."""
+
 from __future__ import annotations
 
 import hashlib
@@ -19,10 +20,11 @@ from sonnet_jax.data.session import DataError
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     from tests.conftest import make_sessions
+
     base = tmp_path_factory.mktemp("integrity")
     root, _, _ = make_sessions(base / "sessions", n_sessions=2, minutes=1.0)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")   # the conftest events have no food_to_mouth
+        warnings.simplefilter("ignore")  # the conftest events have no food_to_mouth
         return root, W.build_windows(root, base / "cache", fps=5.0)
 
 
@@ -50,6 +52,7 @@ def _edit(field_path, value, redigest=False):
             d = d[k]
         d[field_path[-1]] = value(d[field_path[-1]]) if callable(value) else value
         _write_manifest(cache, m, redigest)
+
     return apply
 
 
@@ -57,7 +60,8 @@ def _truncate(name, keep=0.5):
     def apply(cache):
         p = cache / f"{name}.npy"
         b = p.read_bytes()
-        p.write_bytes(b[:int(len(b) * keep)])
+        p.write_bytes(b[: int(len(b) * keep)])
+
     return apply
 
 
@@ -91,25 +95,52 @@ CASES = [
     ("missing_bite", lambda c: (c / "bite.npy").unlink(), r"bite.npy: missing from the window cache"),
     ("mmap_past_end", _mmap_past_end, r"x.npy: not a readable .npy array \(mmap length is greater than file size"),
     ("edited_fps", _edit(["fps"], 10.0), r"manifest.json: field 'fps' was changed after the build"),
-    ("edited_groups", lambda c: _write_manifest(c, _swap_groups(c), False),
-     r"manifest.json: field 'feature_spec' was changed after the build"),
-    ("edited_counts", _edit(["counts_per_session", "01", "positive"], lambda v: v + 1),
-     r"manifest.json: field 'counts_per_session' was changed"),
+    (
+        "edited_groups",
+        lambda c: _write_manifest(c, _swap_groups(c), False),
+        r"manifest.json: field 'feature_spec' was changed after the build",
+    ),
+    (
+        "edited_counts",
+        _edit(["counts_per_session", "01", "positive"], lambda v: v + 1),
+        r"manifest.json: field 'counts_per_session' was changed",
+    ),
     ("redigested_fps", _edit(["fps"], 10.0, redigest=True), r"manifest.json: field 'frames' is 30, but 10 fps"),
-    ("redigested_groups", lambda c: _write_manifest(c, _swap_groups(c), True),
-     r"manifest.json: field 'feature_spec.groups' is \['face', 'body'"),
-    ("redigested_counts", _edit(["counts_per_session", "01", "positive"], lambda v: v + 1, redigest=True),
-     r"manifest.json: field 'counts_per_session' does not match session.npy / label.npy"),
-    ("redigested_n_positive", _edit(["n_positive"], lambda v: v - 1, redigest=True),
-     r"manifest.json: field 'n_positive' is \d+, label.npy has"),
-    ("removed_field", lambda c: _write_manifest(c, {k: v for k, v in _manifest(c).items() if k != "frames"}, False),
-     r"manifest.json: missing field\(s\) \['frames'\]"),
-    ("old_format", _edit(["format"], "sonnet-jax-windows/1", redigest=True),
-     r"manifest.json: field 'format' is 'sonnet-jax-windows/1': built by another sonnet-jax version"),
-    ("invalid_json", lambda c: (c / "manifest.json").write_text('{"format": "sonnet-jax-win'),
-     r"manifest.json: invalid JSON"),
-    ("not_utf8", lambda c: (c / "manifest.json").write_bytes(b'{"format": "\xff\xfe"}'),
-     r"manifest.json: not UTF-8 text"),
+    (
+        "redigested_groups",
+        lambda c: _write_manifest(c, _swap_groups(c), True),
+        r"manifest.json: field 'feature_spec.groups' is \['face', 'body'",
+    ),
+    (
+        "redigested_counts",
+        _edit(["counts_per_session", "01", "positive"], lambda v: v + 1, redigest=True),
+        r"manifest.json: field 'counts_per_session' does not match session.npy / label.npy",
+    ),
+    (
+        "redigested_n_positive",
+        _edit(["n_positive"], lambda v: v - 1, redigest=True),
+        r"manifest.json: field 'n_positive' is \d+, label.npy has",
+    ),
+    (
+        "removed_field",
+        lambda c: _write_manifest(c, {k: v for k, v in _manifest(c).items() if k != "frames"}, False),
+        r"manifest.json: missing field\(s\) \['frames'\]",
+    ),
+    (
+        "old_format",
+        _edit(["format"], "sonnet-jax-windows/1", redigest=True),
+        r"manifest.json: field 'format' is 'sonnet-jax-windows/1': built by another sonnet-jax version",
+    ),
+    (
+        "invalid_json",
+        lambda c: (c / "manifest.json").write_text('{"format": "sonnet-jax-win'),
+        r"manifest.json: invalid JSON",
+    ),
+    (
+        "not_utf8",
+        lambda c: (c / "manifest.json").write_bytes(b'{"format": "\xff\xfe"}'),
+        r"manifest.json: not UTF-8 text",
+    ),
 ]
 
 
@@ -130,7 +161,7 @@ def _flip_byte(p, offset_from_end=3):
 @pytest.mark.parametrize("name", ["bite", "label", "start_frame", "x"])
 def test_same_size_edit_needs_verify(cache, name):
     p = cache / f"{name}.npy"
-    if name == "label":   # a permutation within one session: the counts still match
+    if name == "label":  # a permutation within one session: the counts still match
         lab = np.load(p)
         sess = np.load(cache / "session.npy")
         idx = np.nonzero(sess == sess[0])[0]
@@ -139,7 +170,7 @@ def test_same_size_edit_needs_verify(cache, name):
         np.save(p, lab)
     else:
         _flip_byte(p)
-    W.load_windows(cache)           # the cheap checks cannot see it
+    W.load_windows(cache)  # the cheap checks cannot see it
     with pytest.raises(DataError, match=rf"{name}.npy: content differs from the build \(sha256"):
         W.load_windows(cache, verify=True)
 

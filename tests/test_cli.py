@@ -1,4 +1,5 @@
 """End-to-end through the command line at the tiny preset."""
+
 import json
 import subprocess
 import sys
@@ -20,8 +21,22 @@ def tiny(tmp_path_factory):
 
 
 def test_every_subcommand_has_help():
-    for cmd in ("synth", "import", "windows", "labels", "loso", "config", "report", "models", "demo", "sweep",
-                "train-deploy", "export", "replay", "env"):
+    for cmd in (
+        "synth",
+        "import",
+        "windows",
+        "labels",
+        "loso",
+        "config",
+        "report",
+        "models",
+        "demo",
+        "sweep",
+        "train-deploy",
+        "export",
+        "replay",
+        "env",
+    ):
         r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", cmd, "--help"], capture_output=True, text=True)
         assert r.returncode == 0 and "usage" in r.stdout, cmd
 
@@ -29,8 +44,22 @@ def test_every_subcommand_has_help():
 def test_always_feed_from_events(tiny, tmp_path, capsys):
     out = tmp_path / "af.json"
     labels = tiny / "synth" / "labels.csv"
-    assert main(["loso", "--model", "always-feed", "--events", str(labels), "--set", "data.exclude_sessions=09",
-                 "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "loso",
+                "--model",
+                "always-feed",
+                "--events",
+                str(labels),
+                "--set",
+                "data.exclude_sessions=09",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     s = json.loads(out.read_text())
     assert set(s) >= {"folds", "mean", "std", "per_fold"}
     assert set(s["mean"]) >= set(METRIC_NAMES)
@@ -44,8 +73,27 @@ def test_always_feed_from_events(tiny, tmp_path, capsys):
 
 def test_loso_run_dir_and_report(tiny, tmp_path, capsys):
     run = tmp_path / "run"
-    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
-                 "--out", str(run), "--quiet", "--set", "train.max_epochs=2", "--set", "data.test_sessions=01,02"]) == 0
+    assert (
+        main(
+            [
+                "loso",
+                "--cache",
+                str(tiny / "cache"),
+                "--model",
+                "couplet-tcn",
+                "--preset",
+                "tiny",
+                "--out",
+                str(run),
+                "--quiet",
+                "--set",
+                "train.max_epochs=2",
+                "--set",
+                "data.test_sessions=01,02",
+            ]
+        )
+        == 0
+    )
     for f in ("config.json", "per_fold.csv", "summary.json", "curves.csv", "predictions.csv", "timings.json"):
         assert (run / f).exists(), f
     assert (run / "checkpoints" / "fold-01").is_dir() and not (run / "state").exists()
@@ -57,14 +105,53 @@ def test_loso_run_dir_and_report(tiny, tmp_path, capsys):
     assert t["compile_seconds"] > 0 and t["train_seconds"] > 0
     # same command again: the finished run is reused, not retrained
     mtime = (run / "summary.json").stat().st_mtime_ns
-    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
-                 "--out", str(run), "--quiet", "--set", "max_epochs=2", "--set", "test_sessions=1,2",
-                 "--set", "exec.strategy=sequential"]) == 0       # the same RunConfig under another ExecConfig
+    assert (
+        main(
+            [
+                "loso",
+                "--cache",
+                str(tiny / "cache"),
+                "--model",
+                "couplet-tcn",
+                "--preset",
+                "tiny",
+                "--out",
+                str(run),
+                "--quiet",
+                "--set",
+                "max_epochs=2",
+                "--set",
+                "test_sessions=1,2",
+                "--set",
+                "exec.strategy=sequential",
+            ]
+        )
+        == 0
+    )  # the same RunConfig under another ExecConfig
     assert (run / "summary.json").stat().st_mtime_ns == mtime
     # another config into the same directory is refused (exit 2, the reason on stderr)
     capsys.readouterr()
-    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
-                 "--out", str(run), "--quiet", "--set", "train.max_epochs=3", "--set", "data.test_sessions=01,02"]) == 2
+    assert (
+        main(
+            [
+                "loso",
+                "--cache",
+                str(tiny / "cache"),
+                "--model",
+                "couplet-tcn",
+                "--preset",
+                "tiny",
+                "--out",
+                str(run),
+                "--quiet",
+                "--set",
+                "train.max_epochs=3",
+                "--set",
+                "data.test_sessions=01,02",
+            ]
+        )
+        == 2
+    )
     assert "different configuration" in capsys.readouterr().err
     png = tmp_path / "p.png"
     assert main(["report", str(run), "--plot", str(png)]) == 0
@@ -86,9 +173,33 @@ def test_loso_runs_the_paper_and_reference_recipes(tiny, tmp_path, preset):
     """Both training recipes run end to end (their schedules, L2 and checkpoint rules), shrunk to the
     tiny data: the recipe fields come from the preset, only widths and epochs are overridden."""
     run = tmp_path / preset
-    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-sonnet", "--preset", preset,
-                 "--out", str(run), "--quiet", "--set", "data.drop=face", "--set", "model.w=0.0625",
-                 "--set", "train.max_epochs=2", "--set", "train.batch_size=16", "--set", "data.test_sessions=01"]) == 0
+    assert (
+        main(
+            [
+                "loso",
+                "--cache",
+                str(tiny / "cache"),
+                "--model",
+                "couplet-sonnet",
+                "--preset",
+                preset,
+                "--out",
+                str(run),
+                "--quiet",
+                "--set",
+                "data.drop=face",
+                "--set",
+                "model.w=0.0625",
+                "--set",
+                "train.max_epochs=2",
+                "--set",
+                "train.batch_size=16",
+                "--set",
+                "data.test_sessions=01",
+            ]
+        )
+        == 0
+    )
     cfg = json.loads((run / "config.json").read_text())["run"]
     want = {"paper": ("constant", 1e-4, False, "val_loss", 0), "reference": ("exponential", 1e-3, True, "val_f1", 42)}
     t, m = cfg["train"], cfg["model"]
@@ -98,14 +209,51 @@ def test_loso_runs_the_paper_and_reference_recipes(tiny, tmp_path, preset):
 
 def test_nan_learning_rate_and_training_are_refused(tiny, tmp_path, capsys):
     for bad in ("train.lr=nan", "train.lr=inf"):
-        assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
-                     "--out", str(tmp_path / "r"), "--quiet", "--set", bad]) == 2
+        assert (
+            main(
+                [
+                    "loso",
+                    "--cache",
+                    str(tiny / "cache"),
+                    "--model",
+                    "couplet-tcn",
+                    "--preset",
+                    "tiny",
+                    "--out",
+                    str(tmp_path / "r"),
+                    "--quiet",
+                    "--set",
+                    bad,
+                ]
+            )
+            == 2
+        )
         assert "finite" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
     # a learning rate that makes the loss explode: exit 2 naming the fold and the epoch
-    assert main(["loso", "--cache", str(tiny / "cache"), "--model", "couplet-tcn", "--preset", "tiny",
-                 "--out", str(tmp_path / "r2"), "--quiet", "--set", "train.lr=1e30", "--set", "data.test_sessions=01",
-                 "--set", "model.bite_scale=1000,1000"]) == 2
+    assert (
+        main(
+            [
+                "loso",
+                "--cache",
+                str(tiny / "cache"),
+                "--model",
+                "couplet-tcn",
+                "--preset",
+                "tiny",
+                "--out",
+                str(tmp_path / "r2"),
+                "--quiet",
+                "--set",
+                "train.lr=1e30",
+                "--set",
+                "data.test_sessions=01",
+                "--set",
+                "model.bite_scale=1000,1000",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "the loss is not finite" in err and "fold 01, epoch" in err
     assert not (tmp_path / "r2" / "summary.json").exists()

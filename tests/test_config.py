@@ -1,5 +1,6 @@
 """Settings: every field of every section is reachable by one override syntax and reaches what it
 controls (the compiled step, the model, the data path or the scheduler); presets; the run key."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,7 +44,9 @@ def _model_shapes(cache, run, exe):
 
 def _batch(spec, B=6, seed=0):
     rng = np.random.default_rng(seed)
-    b = {k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("target", "left", "right")}
+    b = {
+        k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("target", "left", "right")
+    }
     b["bite"] = jnp.asarray(rng.uniform(0, 30, (B, 2)), jnp.float32)
     return b
 
@@ -63,6 +66,7 @@ def _forward(run, exe, train=False, what="logits"):
 
 def _engine(cache, run, exe, model=None):
     from sonnet_jax.train.runners import load_run_data, make_engine
+
     w, spec = load_run_data(cache, run)
     return make_engine(run, exe, spec, w), w, spec
 
@@ -70,6 +74,7 @@ def _engine(cache, run, exe, model=None):
 def _first_update(cache, run, exe):
     """The parameter change of the first optimiser steps of fold 0 (the compiled step)."""
     from sonnet_jax.train.folds import epoch_batches, plan_folds
+
     eng, w, spec = _engine(cache, run, exe)
     p = plan_folds(w.session, seed=run.train.seed)[0]
     st = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], eng.init_fold(p.fold_id, p.train_idx))
@@ -82,23 +87,27 @@ def _first_update(cache, run, exe):
 
 def _schedule(cache, run, exe):
     from sonnet_jax.train.engine import lr_multiplier
+
     return [float(lr_multiplier(run)(t)) for t in (0, 500, 2000)]
 
 
 def _plans(cache, run, exe):
     from sonnet_jax.train.runners import _plans, load_run_data
+
     w, _ = load_run_data(cache, run)
     return [(p.test_session, tuple(p.train_idx[:50]), tuple(p.val_idx[:50])) for p in _plans(w, run)]
 
 
 def _windows(cache, run, exe):
     from sonnet_jax.train.runners import load_run_data
+
     w, spec = load_run_data(cache, run)
     return (len(w), spec.groups, spec.frames, spec.use_bite)
 
 
 def _stopping(cache, run, exe):
     from sonnet_jax.train.scheduler import StopRecord
+
     rec = StopRecord()
     hist = [(0.7, 0.5), (0.72, 0.8), (0.71, 0.6), (0.73, 0.85), (0.74, 0.9), (0.75, 0.2), (0.76, 0.1)]
     out = []
@@ -111,6 +120,7 @@ def _stopping(cache, run, exe):
 def _epoch_shape(cache, run, exe):
     from sonnet_jax.train.folds import epoch_batches, plan_folds
     from sonnet_jax.train.runners import load_run_data
+
     w, _ = load_run_data(cache, run)
     return epoch_batches(plan_folds(w.session, seed=0)[0], seed=0, epoch=0, batch_size=run.train.batch_size).shape
 
@@ -118,18 +128,23 @@ def _epoch_shape(cache, run, exe):
 def _init_state(cache, run, exe):
     eng, w, _ = _engine(cache, run, exe)
     st = eng.init_fold(0, np.arange(len(w))[:20])
-    return (np.asarray(st["params"]["out"]["bias"]).tolist(), np.asarray(st["class_w"]).tolist(),
-            np.asarray(st["params"]["dense1"]["kernel"][:3, 0]).tolist())
+    return (
+        np.asarray(st["params"]["out"]["bias"]).tolist(),
+        np.asarray(st["class_w"]).tolist(),
+        np.asarray(st["params"]["dense1"]["kernel"][:3, 0]).tolist(),
+    )
 
 
 def _scaling(cache, run, exe):
     from sonnet_jax.train.engine import uses_scaling
+
     return uses_scaling(run)
 
 
 def _svm(cache, run, exe):
     from sonnet_jax.models.baselines import svm_fit
     from sonnet_jax.train.runners import load_run_data
+
     w, _ = load_run_data(cache, run)
     clf = svm_fit(w.x, w.bite, w.label, gamma=run.model.gamma, alpha=run.model.svm_alpha, seed=run.train.seed)
     return np.round(np.asarray(clf.coef_ if hasattr(clf, "coef_") else clf.clf.coef_).ravel()[:20], 6).tolist()
@@ -142,6 +157,7 @@ def _exec_engine(cache, run, exe):
 
 def _fold_chunk(cache, run, exe):
     from sonnet_jax.train.runners import auto_fold_chunk
+
     eng, _, _ = _engine(cache, run, exe)
     return auto_fold_chunk(eng, 3, 60, exe)
 
@@ -154,9 +170,16 @@ def _checkpointing(cache, run, exe):
 def _synth_dir(cache, run, exe):
     from sonnet_jax.sweep.config import sweep_from_dict
     from sonnet_jax.sweep.data import sweep_data_config
+
     d = run.data
-    cfg = sweep_from_dict({"name": "x", "preset": "tiny", "grid": {"model": ["svm"]},
-                           "data": {"source": "synth", "synth": d.synth, "seed": d.synth_seed}})
+    cfg = sweep_from_dict(
+        {
+            "name": "x",
+            "preset": "tiny",
+            "grid": {"model": ["svm"]},
+            "data": {"source": "synth", "synth": d.synth, "seed": d.synth_seed},
+        }
+    )
     dc = sweep_data_config(cfg)
     return (dc.synth, dc.synth_seed)
 
@@ -176,12 +199,24 @@ PROBES = {
     "model.dropout": (0.5, lambda c, r, e: _forward(r, e, train=True)),
     "model.l2": (0.01, lambda c, r, e: _forward(r, e, what="l2")),
     "model.l2_dense": (True, lambda c, r, e: _forward(r, e, what="l2")),
-    "model.tcn_filters": (5, lambda c, r, e: _model_shapes(c, dataclasses.replace(r, model=dataclasses.replace(
-        r.model, name="triplet-tcn")), e)),
-    "model.tcn_kernel": (2, lambda c, r, e: _model_shapes(c, dataclasses.replace(r, model=dataclasses.replace(
-        r.model, name="triplet-tcn")), e)),
-    "model.tcn_dilations": ([1, 3, 9], lambda c, r, e: _model_shapes(c, dataclasses.replace(r, model=dataclasses.replace(
-        r.model, name="triplet-tcn")), e)),
+    "model.tcn_filters": (
+        5,
+        lambda c, r, e: _model_shapes(
+            c, dataclasses.replace(r, model=dataclasses.replace(r.model, name="triplet-tcn")), e
+        ),
+    ),
+    "model.tcn_kernel": (
+        2,
+        lambda c, r, e: _model_shapes(
+            c, dataclasses.replace(r, model=dataclasses.replace(r.model, name="triplet-tcn")), e
+        ),
+    ),
+    "model.tcn_dilations": (
+        [1, 3, 9],
+        lambda c, r, e: _model_shapes(
+            c, dataclasses.replace(r, model=dataclasses.replace(r.model, name="triplet-tcn")), e
+        ),
+    ),
     "model.svm_alpha": (0.1, _svm),
     "train.lr": (3e-3, _first_update),
     "train.lr_schedule": ("exponential", _schedule),
@@ -208,11 +243,16 @@ PROBES = {
     "exec.checkpoint_every": (0, _checkpointing),
 }
 # settings whose base value the probe needs changed first (the tiny preset's value is the probe's "off")
-BASE = {"train.lr_decay_steps": {"train.lr_schedule": "exponential"},
-        "train.lr_decay_rate": {"train.lr_schedule": "exponential"},
-        "model.l2_dense": {"model.l2": 0.5}, "model.svm_alpha": {"model.name": "svm"},
-        "train.patience": {"train.max_epochs": 10}, "train.max_epochs": {"train.patience": 10},
-        "train.criterion": {"train.max_epochs": 10}, "train.checkpoint_criterion": {"train.max_epochs": 10}}
+BASE = {
+    "train.lr_decay_steps": {"train.lr_schedule": "exponential"},
+    "train.lr_decay_rate": {"train.lr_schedule": "exponential"},
+    "model.l2_dense": {"model.l2": 0.5},
+    "model.svm_alpha": {"model.name": "svm"},
+    "train.patience": {"train.max_epochs": 10},
+    "train.max_epochs": {"train.patience": 10},
+    "train.criterion": {"train.max_epochs": 10},
+    "train.checkpoint_criterion": {"train.max_epochs": 10},
+}
 
 
 def test_every_field_has_a_probe():
@@ -236,32 +276,56 @@ def test_every_override_reaches_what_it_controls(cache, key):
 
 def _equal(a, b) -> bool:
     try:
-        return bool(np.array_equal(np.asarray(a, dtype=object), np.asarray(b, dtype=object))) if not isinstance(
-            a, (tuple, list, dict)) or isinstance(a, np.ndarray) else json.dumps(a, default=str) == json.dumps(
-            b, default=str)
+        return (
+            bool(np.array_equal(np.asarray(a, dtype=object), np.asarray(b, dtype=object)))
+            if not isinstance(a, (tuple, list, dict)) or isinstance(a, np.ndarray)
+            else json.dumps(a, default=str) == json.dumps(b, default=str)
+        )
     except ValueError:
         return False
 
 
 # ------------------------------------------------------------------------------------ syntax
 def test_one_override_syntax_cli_and_toml_alike():
-    run, exe = apply_overrides(RunConfig(), ExecConfig(), ["train.lr=1e-3", "gamma=7", "drop=speaking,gaze",
-                                                           "exec.strategy=sequential", "model.bite_scale=0.1,2"])
+    run, exe = apply_overrides(
+        RunConfig(),
+        ExecConfig(),
+        ["train.lr=1e-3", "gamma=7", "drop=speaking,gaze", "exec.strategy=sequential", "model.bite_scale=0.1,2"],
+    )
     assert run.train.lr == 1e-3 and run.model.gamma == 7 and run.data.drop == ("gaze", "speaking")
     assert exe.strategy == "sequential" and run.model.bite_scale == (0.1, 2.0)
-    same, exe2 = apply_overrides(RunConfig(), ExecConfig(), {"lr": 1e-3, "model.gamma": 7,
-                                                             "data.drop": ["speaking", "gaze"],
-                                                             "exec.strategy": "sequential", "bite_scale": [0.1, 2]})
+    same, exe2 = apply_overrides(
+        RunConfig(),
+        ExecConfig(),
+        {
+            "lr": 1e-3,
+            "model.gamma": 7,
+            "data.drop": ["speaking", "gaze"],
+            "exec.strategy": "sequential",
+            "bite_scale": [0.1, 2],
+        },
+    )
     assert same == run and exe2 == exe
     assert C.canonical_key("batch-size") == "train.batch_size"
 
 
-@pytest.mark.parametrize("item, msg", [
-    ("train.lr=nan", "finite"), ("lr=inf", "finite"), ("lr=-1", "lr > 0"), ("train.lr=fast", "expected a number"),
-    ("gamma=1.5", "integer"), ("train.nope=1", "unknown setting"), ("seed", "KEY=VALUE"),
-    ("train.criterion=test_f1", "criterion must be one of"), ("exec.memory_gib=inf", "finite"),
-    ("prior_bias=maybe", "true or false"), ("data.fps=0", "fps must be > 0"), ("data.test_sessions=1x", "session"),
-])
+@pytest.mark.parametrize(
+    "item, msg",
+    [
+        ("train.lr=nan", "finite"),
+        ("lr=inf", "finite"),
+        ("lr=-1", "lr > 0"),
+        ("train.lr=fast", "expected a number"),
+        ("gamma=1.5", "integer"),
+        ("train.nope=1", "unknown setting"),
+        ("seed", "KEY=VALUE"),
+        ("train.criterion=test_f1", "criterion must be one of"),
+        ("exec.memory_gib=inf", "finite"),
+        ("prior_bias=maybe", "true or false"),
+        ("data.fps=0", "fps must be > 0"),
+        ("data.test_sessions=1x", "session"),
+    ],
+)
 def test_bad_overrides_are_refused_by_name(item, msg):
     with pytest.raises(ConfigError, match=msg):
         apply_overrides(RunConfig(), ExecConfig(), [item])
@@ -271,15 +335,24 @@ def test_presets_are_configs_and_the_reference_recipe_is_the_code_as_run():
     assert set(C.PRESETS) == {"tiny", "quick", "paper", "reference"}
     paper, _ = resolve("paper", "triplet-sonnet")
     ref, _ = resolve("reference", "triplet-sonnet")
-    assert (paper.train.lr, paper.train.lr_schedule, paper.model.l2_dense, paper.train.checkpoint_criterion,
-            paper.train.seed) == (1e-4, "constant", False, "val_loss", 0)
-    assert (ref.train.lr, ref.train.lr_schedule, ref.train.lr_decay_steps, ref.train.lr_decay_rate) == \
-        (1e-3, "exponential", 1000, 0.5)
+    assert (
+        paper.train.lr,
+        paper.train.lr_schedule,
+        paper.model.l2_dense,
+        paper.train.checkpoint_criterion,
+        paper.train.seed,
+    ) == (1e-4, "constant", False, "val_loss", 0)
+    assert (ref.train.lr, ref.train.lr_schedule, ref.train.lr_decay_steps, ref.train.lr_decay_rate) == (
+        1e-3,
+        "exponential",
+        1000,
+        0.5,
+    )
     assert ref.model.l2_dense and ref.train.checkpoint_criterion == "val_f1" and ref.train.criterion == "val_loss"
     assert ref.train.seed == 42 and ref.train.batch_size == paper.train.batch_size == 128
     assert paper.model.w == ref.model.w == 2.0 and paper.model.gamma == 100 and paper.data.fps == 15.0
     quick, _ = resolve("quick", "triplet-sonnet")
-    assert (quick.train.batch_size, quick.train.max_epochs) == (16, 5)      # the demo's SoNNET settings
+    assert (quick.train.batch_size, quick.train.max_epochs) == (16, 5)  # the demo's SoNNET settings
     assert resolve("quick", "triplet-tcn")[0].train.batch_size == 32
     with pytest.raises(ConfigError, match="unknown preset"):
         resolve("huge", "svm")
@@ -302,6 +375,7 @@ def test_resume_under_another_exec_config(cache, tmp_path):
     """A run resumes (here: finds itself finished) under any ExecConfig; another RunConfig is refused."""
     from sonnet_jax.io.outdir import OutputError
     from sonnet_jax.train.runners import run_loso
+
     run, exe = resolve("tiny", "svm", {"data.fps": 5.0})
     s1 = run_loso(cache, run, tmp_path / "r", exe, quiet=True)
     s2 = run_loso(cache, run, tmp_path / "r", dataclasses.replace(exe, strategy="sequential", eval_batch=7), quiet=True)
@@ -326,8 +400,11 @@ def test_describe_keys_lists_every_field_with_its_doc():
 
 def test_config_command_prints_the_resolved_settings(capsys):
     from sonnet_jax.cli import main
-    assert main(["config", "--preset", "reference", "--model", "couplet-sonnet", "--set", "train.seed=1",
-                 "--gamma", "5"]) == 0
+
+    assert (
+        main(["config", "--preset", "reference", "--model", "couplet-sonnet", "--set", "train.seed=1", "--gamma", "5"])
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["run"]["train"]["seed"] == 1 and out["run"]["model"]["gamma"] == 5
     assert out["run"]["train"]["lr_schedule"] == "exponential" and len(out["run_key"]) == 64

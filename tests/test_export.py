@@ -1,4 +1,5 @@
 """Export bundles: round trip, checksums, spec checks, numpy-runtime parity with the JAX models, replay."""
+
 from __future__ import annotations
 
 import json
@@ -10,20 +11,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sonnet_jax.config import ExecConfig, resolve
 from sonnet_jax.data.synth import SynthConfig, write_synth
 from sonnet_jax.data.windows import build_windows, clean_features, load_windows
 from sonnet_jax.deploy.export import export_bundle
-from sonnet_jax.config import ExecConfig, resolve
 from sonnet_jax.models.registry import MODEL_NAMES, get_model
-from sonnet_jax.runtime import (BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle,
-                                read_safetensors)
+from sonnet_jax.ops.conv import ConvSpec
+from sonnet_jax.runtime import BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle, read_safetensors
 from sonnet_jax.runtime.bundle import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec
-from sonnet_jax.train.folds import FoldPlan
-from sonnet_jax.train.scheduler import FoldResult
 from sonnet_jax.train.engine import fit_minmax, uses_scaling
-from sonnet_jax.ops.conv import ConvSpec
+from sonnet_jax.train.folds import FoldPlan
 from sonnet_jax.train.rundir import RunDir, load_fold_checkpoint
+from sonnet_jax.train.scheduler import FoldResult
 
 LAX = ConvSpec("lax")
 
@@ -72,10 +72,16 @@ def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",),
     # shrink the output layer so that probabilities are not all saturated (a meaningful parity check)
     params["out"]["kernel"] = params["out"]["kernel"] * np.float32(0.3)
     params["out"]["bias"] = np.asarray(params["out"]["bias"] + np.float32(0.1), np.float32)
-    variables = {"params": params, "batch_stats": jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32),
-                                                                         v["batch_stats"])}
-    meta = {"mode": "deploy" if folds == ("all",) else "loso", "feature_spec": spec.to_dict(), "cache": str(cache),
-            "cache_key": w.manifest["key"]}
+    variables = {
+        "params": params,
+        "batch_stats": jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), v["batch_stats"]),
+    }
+    meta = {
+        "mode": "deploy" if folds == ("all",) else "loso",
+        "feature_spec": spec.to_dict(),
+        "cache": str(cache),
+        "cache_key": w.manifest["key"],
+    }
     rd = RunDir(run_dir)
     rd.prepare(run, ExecConfig(), meta, overwrite=True)
     for i, f in enumerate(folds):
@@ -90,20 +96,38 @@ def _batch_moments(m, params, batch, cfg, spec):
     Train mode normalises with the batch's moments whatever the running statistics are; one pass
     from mean 0 / var 1 gives new = 0.99 * old + 0.01 * moments, solved here for the moments."""
     from sonnet_jax.models.layers import BN_MOMENTUM as mom
-    init = {k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}
-            for k, p in params.items() if k.startswith("bn_")}
-    fn = jax.jit(lambda b: m.apply({"params": params, "batch_stats": init}, b, cfg=cfg, spec=spec, train=True,
-                                   rng=jax.random.PRNGKey(2), conv=LAX)[1])
+
+    init = {
+        k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}
+        for k, p in params.items()
+        if k.startswith("bn_")
+    }
+    fn = jax.jit(
+        lambda b: m.apply(
+            {"params": params, "batch_stats": init},
+            b,
+            cfg=cfg,
+            spec=spec,
+            train=True,
+            rng=jax.random.PRNGKey(2),
+            conv=LAX,
+        )[1]
+    )
     new = fn(batch)
-    return {k: {"mean": np.asarray(v["mean"], np.float64) / (1 - mom),
-                "var": np.maximum((np.asarray(v["var"], np.float64) - mom) / (1 - mom), 1e-4)}
-            for k, v in new.items()}
+    return {
+        k: {
+            "mean": np.asarray(v["mean"], np.float64) / (1 - mom),
+            "var": np.maximum((np.asarray(v["var"], np.float64) - mom) / (1 - mom), 1e-4),
+        }
+        for k, v in new.items()
+    }
 
 
 def jax_proba(run: Path, windows_x, bite) -> np.ndarray:
     """The JAX model's probabilities for a run's checkpoint (with the trainer's input scaling)."""
     config = json.loads((run / "config.json").read_text())
     from sonnet_jax.config import RunConfig
+
     rcfg = RunConfig.from_dict(config["run"])
     cfg = rcfg.model
     spec = FeatureSpec.from_dict(config["feature_spec"])
@@ -129,9 +153,15 @@ def bundle_couplet(tiny_data, tmp_path_factory):
 # ------------------------------------------------------------------------------------------- parity
 
 
-@pytest.mark.parametrize("model,drop,bite_scale", [(m, (), (1.0, 1.0)) for m in MODEL_NAMES]
-                         + [("triplet-sonnet", ("body_face",), (1.0, 1.0)), ("triplet-sonnet", (), (0.1, 0.5)),
-                            ("couplet-tcn", (), (0.1, 0.5))])
+@pytest.mark.parametrize(
+    "model,drop,bite_scale",
+    [(m, (), (1.0, 1.0)) for m in MODEL_NAMES]
+    + [
+        ("triplet-sonnet", ("body_face",), (1.0, 1.0)),
+        ("triplet-sonnet", (), (0.1, 0.5)),
+        ("couplet-tcn", (), (0.1, 0.5)),
+    ],
+)
 def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop, bite_scale):
     sess, cache = tiny_data
     run = make_run(tmp_path / "run", cache, model, drop=drop, bite_scale=bite_scale)
@@ -178,6 +208,7 @@ def test_bundle_round_trip(bundle_couplet):
     assert m["manifest_sha256"] == manifest_digest(m)
     # tensors: the runtime's reader, the reference safetensors library and the checkpoint agree
     from safetensors.numpy import load_file
+
     mine, meta = read_safetensors(out / "weights.safetensors")
     ref = load_file(str(out / "weights.safetensors"))
     assert set(mine) == set(ref) and meta["model"] == "couplet-sonnet"
@@ -193,6 +224,7 @@ def test_bundle_round_trip(bundle_couplet):
 
 def _copy(src: Path, dst: Path) -> Path:
     import shutil
+
     shutil.copytree(src, dst)
     return dst
 
@@ -270,8 +302,9 @@ def test_export_chooses_checkpoints_and_refuses_baselines(tiny_data, tmp_path):
     b = load_bundle(out)
     assert b.scaler_hi.shape == (3, 173) and (b.scaler_hi >= b.scaler_lo).all() and (b.scaler_hi > b.scaler_lo).any()
     (tmp_path / "svm").mkdir()
-    (tmp_path / "svm" / "config.json").write_text(json.dumps({"format": "sonnet-jax-run/1",
-                                                               "run": resolve("tiny", "svm")[0].to_dict()}))
+    (tmp_path / "svm" / "config.json").write_text(
+        json.dumps({"format": "sonnet-jax-run/1", "run": resolve("tiny", "svm")[0].to_dict()})
+    )
     with pytest.raises(BundleError, match="not a neural model"):
         export_bundle(tmp_path / "svm", tmp_path / "b2")
     with pytest.raises(BundleError, match="not a run directory"):
@@ -281,12 +314,12 @@ def test_export_chooses_checkpoints_and_refuses_baselines(tiny_data, tmp_path):
 def test_clean_frames_equals_clean_features():
     rng = np.random.default_rng(5)
     f = rng.normal(100, 30, size=(3, 80, 173)).astype(np.float32)
-    f[0, 10:15, 168:170] = np.nan        # RT-GENE gap inside
-    f[1, :4, 170:172] = np.nan           # gap at the start (edge hold)
-    f[2, 70:, 168] = np.nan              # gap at the end
-    f[2, :, 171] = np.nan                # never any head pose value -> 0
-    f[1, 20:25, :168] = np.nan           # OpenPose miss -> 0
-    f[0, 30:40, 172] = np.nan            # missing speaking -> 0
+    f[0, 10:15, 168:170] = np.nan  # RT-GENE gap inside
+    f[1, :4, 170:172] = np.nan  # gap at the start (edge hold)
+    f[2, 70:, 168] = np.nan  # gap at the end
+    f[2, :, 171] = np.nan  # never any head pose value -> 0
+    f[1, 20:25, :168] = np.nan  # OpenPose miss -> 0
+    f[0, 30:40, 172] = np.nan  # missing speaking -> 0
     got = clean_frames(f, FEATURE_GROUPS)
     np.testing.assert_array_equal(got, clean_features(f))
     assert not np.isnan(got).any() and np.isnan(f).any()  # input untouched
@@ -345,21 +378,23 @@ def test_replay_tiny_session(bundle_couplet, tiny_data, tmp_path):
 
 def test_score_feeds_by_hand():
     from sonnet_jax.deploy.replay import score_feeds
+
     bites = [10.0, 30.0, 60.0]
     m = score_feeds([9.0, 20.0, 33.5, 70.0], bites, 2.0, 0.0, 80.0)
     assert m["n_bites"] == 3 and m["n_feeds"] == 4
-    assert m["served_within_tol"] == pytest.approx(1 / 3)         # only 10.0 (fed at 9.0)
+    assert m["served_within_tol"] == pytest.approx(1 / 3)  # only 10.0 (fed at 9.0)
     assert (m["feeds_on_time"], m["feeds_too_early"], m["feeds_late"]) == (1, 0, 3)
     # delays: 10 -> 9 (-1), 30 -> 33.5 (3.5), 60 -> 70 (10)
     assert m["mean_delay_s"] == pytest.approx((-1 + 3.5 + 10) / 3) and m["unserved"] == 0
     m = score_feeds([25.0], bites, 2.0, 0.0, 80.0)
-    assert m["feeds_too_early"] == 1 and m["unserved"] == 2       # nothing after 30 - 2: 30 and 60 unserved
+    assert m["feeds_too_early"] == 1 and m["unserved"] == 2  # nothing after 30 - 2: 30 and 60 unserved
     assert m["mean_delay_s"] == pytest.approx(15.0) and m["served_within_tol"] == 0.0
 
 
 def test_replay_other_frame_rate_and_no_speaking(bundle_couplet, sessions_dir, tmp_path):
     """A hand-made sessions dir at 10 fps (resampled to the bundle's 5 fps); session 03 has no speaking."""
     from sonnet_jax.deploy.replay import replay, summary_json
+
     out, _ = bundle_couplet
     root, _, _ = sessions_dir
     s = replay(out, root, ["01", "03"], tolerance_s=1.5)

@@ -1,4 +1,5 @@
 """Loaders for the real HHCD formats: fixtures built here in each format, values checked exactly."""
+
 from __future__ import annotations
 
 import json
@@ -10,9 +11,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax.data.formats import (import_real, load_all_samples, load_eaf,
-                                     load_openpose_dir, load_rtgene_csv, load_speaking, load_speaking_status,
-                                     speaking_of)
+from sonnet_jax.data.formats import (
+    import_real,
+    load_all_samples,
+    load_eaf,
+    load_openpose_dir,
+    load_rtgene_csv,
+    load_speaking,
+    load_speaking_status,
+    speaking_of,
+)
 from sonnet_jax.data.labels import derive_labels, read_label_table, write_label_table
 from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
 from sonnet_jax.spec import FEATURE_GROUPS, FRAME_WIDTH, codiners, group_slices
@@ -32,6 +40,7 @@ def write_rtgene(path, diner, frames, gaze, head):
 
 # ----------------------------------------------------------------------------------------- OpenPose
 
+
 def test_openpose_values_and_missing(tmp_path):
     rng = np.random.default_rng(0)
     people = [_person(rng), None, _person(rng, zero_body=(0, 4, 12, 20), zero_face=(3, 69))]
@@ -47,7 +56,7 @@ def test_openpose_values_and_missing(tmp_path):
     assert a[0, 28] == face[0, 0] and a[0, 28 + 70] == face[0, 1] and a[0, 167] == face[69, 1]
     assert np.isnan(a[1]).all()
     # zero-confidence points: x and y NaN, others intact
-    assert np.isnan(a[2, [0, 14, 4, 18, 10, 24]]).all()          # body 0, 4, 12 (kept index 10)
+    assert np.isnan(a[2, [0, 14, 4, 18, 10, 24]]).all()  # body 0, 4, 12 (kept index 10)
     assert np.isnan(a[2, [28 + 3, 98 + 3, 28 + 69, 98 + 69]]).all()
     assert np.isfinite(a[2, [1, 15]]).all()
 
@@ -95,6 +104,7 @@ def test_openpose_missing_frame_file(tmp_path):
 
 # ----------------------------------------------------------------------------------------- RT-GENE
 
+
 def test_rtgene_values_and_gap(tmp_path):
     gaze = [(0.125, -0.25), (0.5, 0.375), (-0.0625, 1.25)]
     head = [(1.5, -3.0), (0.25, 0.75), (-1.5, 0.5)]
@@ -110,13 +120,16 @@ def test_rtgene_values_and_gap(tmp_path):
         load_rtgene_csv(p, diner="07_1")
 
 
-@pytest.mark.parametrize("damage,match", [
-    ("drop_headpose", "missing column"),
-    ("bad_gaze", "cannot parse"),
-    ("three_gaze", "cannot parse"),
-    ("numeric_id", "7_2"),
-    ("duplicate", "more than once"),
-])
+@pytest.mark.parametrize(
+    "damage,match",
+    [
+        ("drop_headpose", "missing column"),
+        ("bad_gaze", "cannot parse"),
+        ("three_gaze", "cannot parse"),
+        ("numeric_id", "7_2"),
+        ("duplicate", "more than once"),
+    ],
+)
 def test_rtgene_damage(tmp_path, damage, match):
     p = write_rtgene(tmp_path / "07_2.csv", "07_2", [0, 1, 2], [(0.1, 0.2)] * 3, [(0.3, 0.4)] * 3)
     df = pd.read_csv(p, index_col=0, dtype={"name": str, "gaze": str, "headpose": str})
@@ -138,6 +151,7 @@ def test_rtgene_damage(tmp_path, damage, match):
 
 # ----------------------------------------------------------------------------------------- speaking
 
+
 def test_speaking_csv_and_npy(tmp_path):
     c = tmp_path / "07_1.csv"
     pd.DataFrame({"frame": [0, 1, 2, 4], "speaking": [0, 1, 1, 0]}).to_csv(c, index=False)
@@ -153,10 +167,18 @@ def test_speaking_csv_and_npy(tmp_path):
         load_speaking(n, n_frames=2)
 
 
-@pytest.mark.parametrize("damage,match", [
-    ("value2", "0 or 1"), ("text", "0 or 1"), ("nocol", "missing column"), ("negframe", "non-negative"),
-    ("npy2d", "1-D"), ("npyval", "0 or 1"), ("suffix", ".csv"),
-])
+@pytest.mark.parametrize(
+    "damage,match",
+    [
+        ("value2", "0 or 1"),
+        ("text", "0 or 1"),
+        ("nocol", "missing column"),
+        ("negframe", "non-negative"),
+        ("npy2d", "1-D"),
+        ("npyval", "0 or 1"),
+        ("suffix", ".csv"),
+    ],
+)
 def test_speaking_damage(tmp_path, damage, match):
     if damage.startswith("npy"):
         p = tmp_path / "07_1.npy"
@@ -183,12 +205,16 @@ def test_speaking_damage(tmp_path, damage, match):
 
 # ----------------------------------------------------------------------------------------- ELAN
 
+
 def test_eaf_events(tmp_path):
-    p = write_eaf(tmp_path / "07_2.eaf", {
-        "food_lifted": [(7000, 7400, "fork"), (1000, 1500, "Fork "), (20000, 20300, "")],
-        "food_to_mouth": [(8000, 8200, "")],
-        "disruption": [(30000, 31000, "phone")],
-    })
+    p = write_eaf(
+        tmp_path / "07_2.eaf",
+        {
+            "food_lifted": [(7000, 7400, "fork"), (1000, 1500, "Fork "), (20000, 20300, "")],
+            "food_to_mouth": [(8000, 8200, "")],
+            "disruption": [(30000, 31000, "phone")],
+        },
+    )
     ev = load_eaf(p, "07_2")
     assert list(ev.columns) == ["session", "diner", "tier", "start_ms", "end_ms", "value"]
     assert (ev["session"] == "07").all() and (ev["diner"] == "07_2").all()
@@ -201,9 +227,15 @@ def test_eaf_events(tmp_path):
     assert lab[lab["label"] == 1]["Start Frame"].tolist() == [30, 420]  # 1000 ms drops (window before start)
 
 
-@pytest.mark.parametrize("damage,match", [
-    ("badvalue", "spork"), ("missingtier", "missing tier"), ("xml", "not a readable ELAN"), ("diner", "7_2"),
-])
+@pytest.mark.parametrize(
+    "damage,match",
+    [
+        ("badvalue", "spork"),
+        ("missingtier", "missing tier"),
+        ("xml", "not a readable ELAN"),
+        ("diner", "7_2"),
+    ],
+)
 def test_eaf_damage(tmp_path, damage, match):
     p = tmp_path / "07_2.eaf"
     if damage == "missingtier":
@@ -219,6 +251,7 @@ def test_eaf_damage(tmp_path, damage, match):
 
 # ----------------------------------------------------------------------------------------- all_samples.npy
 
+
 def _sample(rng, main_id, start, label, short_left=0, flat_speaking=True):
     def side(n=180):
         d = {}
@@ -230,8 +263,15 @@ def _sample(rng, main_id, start, label, short_left=0, flat_speaking=True):
         d["time_since_start"] = np.arange(n) / 30.0 + 100.0
         d["num_bites"] = np.full(n, 7.0)
         return d
-    return {"main_id": main_id, "start_frame": start, "label": label,
-            "main": side(), "left": side(180 - short_left), "right": side()}
+
+    return {
+        "main_id": main_id,
+        "start_frame": start,
+        "label": label,
+        "main": side(),
+        "left": side(180 - short_left),
+        "right": side(),
+    }
 
 
 def _frame(side_dict):
@@ -257,8 +297,12 @@ def _save_samples(path, samples):
 
 def test_all_samples_layout_and_14_2_repair(tmp_path):
     rng = np.random.default_rng(5)
-    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "14_2", 900, 0, short_left=3, flat_speaking=False),
-               _sample(rng, "03_1", -40, 1), _sample(rng, "09_3", 5000, 0)]
+    samples = [
+        _sample(rng, "07_2", 300, 1),
+        _sample(rng, "14_2", 900, 0, short_left=3, flat_speaking=False),
+        _sample(rng, "03_1", -40, 1),
+        _sample(rng, "09_3", 5000, 0),
+    ]
     samples[3]["main"]["num_bites"] = np.linspace(0, 12, 180)
     p = _save_samples(tmp_path / "all_samples.npy", samples)
     with pytest.warns(UserWarning, match="14_2"):
@@ -286,18 +330,22 @@ def test_all_samples_layout_and_14_2_repair(tmp_path):
     with pytest.raises(ValueError, match="fps"):
         load_all_samples(p, fps=7)
     # speaking lands in the speaking column
-    np.testing.assert_array_equal(d["x"][0, 0, :, SL["speaking"].start],
-                                  np.asarray(samples[0]["main"]["speaking"])[::2].astype(np.float32))
+    np.testing.assert_array_equal(
+        d["x"][0, 0, :, SL["speaking"].start], np.asarray(samples[0]["main"]["speaking"])[::2].astype(np.float32)
+    )
 
 
-@pytest.mark.parametrize("damage,match", [
-    ("short_right", r"sample 1 \(diner 05_3\), right feature 'gaze': 170 frames"),
-    ("short_main_14_2", r"sample 1 \(diner 14_2\), main feature 'face': 179 frames"),
-    ("nan_label", "label"),
-    ("nan_bite", r"sample 1 .*'num_bites'.*finite"),
-    ("numeric_id", "main_id"),
-    ("wrong_width", r"'body'.*shape"),
-])
+@pytest.mark.parametrize(
+    "damage,match",
+    [
+        ("short_right", r"sample 1 \(diner 05_3\), right feature 'gaze': 170 frames"),
+        ("short_main_14_2", r"sample 1 \(diner 14_2\), main feature 'face': 179 frames"),
+        ("nan_label", "label"),
+        ("nan_bite", r"sample 1 .*'num_bites'.*finite"),
+        ("numeric_id", "main_id"),
+        ("wrong_width", r"'body'.*shape"),
+    ],
+)
 def test_all_samples_damage(tmp_path, damage, match):
     rng = np.random.default_rng(6)
     samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "14_2" if "14_2" in damage else "05_3", 600, 0)]
@@ -332,8 +380,7 @@ def _build_real(root, sessions=("07", "09"), n=N07):
     for s in sessions:
         for pos in (1, 2, 3):
             d = f"{s}_{pos}"
-            people = [None if (i % 50 == 7) else _person(rng, zero_body=(1,) if i % 3 == 0 else ())
-                      for i in range(n)]
+            people = [None if (i % 50 == 7) else _person(rng, zero_body=(1,) if i % 3 == 0 else ()) for i in range(n)]
             write_openpose(root / "openpose" / d, d, people)
             frames = [f for f in range(n) if f % 40 != 5]
             gaze = rng.integers(-40, 40, (len(frames), 2)) / 64
@@ -344,10 +391,11 @@ def _build_real(root, sessions=("07", "09"), n=N07):
             if s != "09":
                 (root / "speaking").mkdir(parents=True, exist_ok=True)
                 if pos == 2:
-                    np.save(root / "speaking" / f"{d}.npy", sp[:n - 5])  # 5 frames short: padded + warning
+                    np.save(root / "speaking" / f"{d}.npy", sp[: n - 5])  # 5 frames short: padded + warning
                 else:
                     pd.DataFrame({"frame": np.arange(n), "speaking": sp.astype(int)}).to_csv(
-                        root / "speaking" / f"{d}.csv", index=False)
+                        root / "speaking" / f"{d}.csv", index=False
+                    )
             (root / "eaf").mkdir(parents=True, exist_ok=True)
             write_eaf(root / "eaf" / f"{d}.eaf", {"food_lifted": lifts[pos], "mouth_open": [(6700, 6900, "")]})
             truth[d] = (people, frames, gaze, head, sp)
@@ -355,8 +403,12 @@ def _build_real(root, sessions=("07", "09"), n=N07):
 
 
 def _roots(root):
-    return dict(openpose_root=root / "openpose", rtgene_root=root / "rtgene", speaking_root=root / "speaking",
-                eaf_root=root / "eaf")
+    return dict(
+        openpose_root=root / "openpose",
+        rtgene_root=root / "rtgene",
+        speaking_root=root / "speaking",
+        eaf_root=root / "eaf",
+    )
 
 
 def test_import_real_round_trip(tmp_path):
@@ -378,7 +430,7 @@ def test_import_real_round_trip(tmp_path):
                 np.testing.assert_array_equal(f[i, :168], expected_openpose_row(people[i]).astype(np.float32))
             np.testing.assert_array_equal(f[frames, SL["gaze"]], gaze.astype(np.float32))
             np.testing.assert_array_equal(f[frames, SL["headpose"]], head.astype(np.float32))
-            assert np.isnan(f[5, SL["gaze"].start:SL["headpose"].stop]).all()
+            assert np.isnan(f[5, SL["gaze"].start : SL["headpose"].stop]).all()
             spk = f[:, SL["speaking"].start]
             if s.session == "09":
                 assert np.isnan(spk).all()
@@ -389,15 +441,17 @@ def test_import_real_round_trip(tmp_path):
     ev = load_events(out)
     fl = ev[(ev["tier"] == "food_lifted") & (ev["session"] == "07")]
     assert fl[["diner", "start_ms", "value"]].values.tolist() == [
-        ["07_1", 7000, "fork"], ["07_1", 26000, "spoon"], ["07_2", 9000, "hand"]]
+        ["07_1", 7000, "fork"],
+        ["07_1", 26000, "spoon"],
+        ["07_2", 9000, "hand"],
+    ]
     assert len(ev[ev["tier"] == "mouth_open"]) == 6
     lab = read_label_table(out / "labels.csv")
     expect = derive_labels(ev, fps=30, n_frames={"07": N07, "09": N07})
     assert lab.values.tolist() == expect.values.tolist()
     l07 = lab[lab["Session Number"] == "07"]
     # reference rule: the 19 s gap of 07_1 (570 frames < 931) has no negative
-    assert l07[["Name", "Start Frame", "label"]].values.tolist() == [
-        ["07_1", 30, 1], ["07_1", 600, 1], ["07_2", 90, 1]]
+    assert l07[["Name", "Start Frame", "label"]].values.tolist() == [["07_1", 30, 1], ["07_1", 600, 1], ["07_2", 90, 1]]
 
 
 def _tiny_real(root, n=200):
@@ -407,16 +461,29 @@ def _tiny_real(root, n=200):
 def test_import_real_label_table_and_unknown_session(tmp_path):
     raw = tmp_path / "raw"
     _tiny_real(raw)
-    lt = pd.DataFrame({"Name": ["07_1", "07_3"], "Session Number": ["07", "07"], "Person Number": [1, 3],
-                       "Start Frame": [10, 15], "label": [1, 0]})
+    lt = pd.DataFrame(
+        {
+            "Name": ["07_1", "07_3"],
+            "Session Number": ["07", "07"],
+            "Person Number": [1, 3],
+            "Start Frame": [10, 15],
+            "label": [1, 0],
+        }
+    )
     write_label_table(lt, tmp_path / "labels.csv")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out = import_real(tmp_path / "out", **_roots(raw), label_table=tmp_path / "labels.csv")
     back = read_label_table(out / "labels.csv")
     assert back[["Name", "Start Frame", "label"]].values.tolist() == [["07_1", 10, 1], ["07_3", 15, 0]]
-    lt2 = pd.concat([lt, pd.DataFrame({"Name": ["12_1"], "Session Number": ["12"], "Person Number": [1],
-                                       "Start Frame": [5], "label": [1]})])
+    lt2 = pd.concat(
+        [
+            lt,
+            pd.DataFrame(
+                {"Name": ["12_1"], "Session Number": ["12"], "Person Number": [1], "Start Frame": [5], "label": [1]}
+            ),
+        ]
+    )
     write_label_table(lt2, tmp_path / "labels2.csv")
     with pytest.raises(DataError, match=r"labels2.csv.*\['12'\]"):
         with warnings.catch_warnings():
@@ -424,15 +491,18 @@ def test_import_real_label_table_and_unknown_session(tmp_path):
             import_real(tmp_path / "out2", **_roots(raw), label_table=tmp_path / "labels2.csv")
 
 
-@pytest.mark.parametrize("damage,match", [
-    ("eaf_unknown_session", r"31_1.eaf.*unknown session"),
-    ("numeric_dir", r"7_2.*'7_2'"),
-    ("missing_rtgene", r"no RT-GENE .csv for diner 07_3"),
-    ("partial_speaking", r"speaking files for"),
-    ("truncated_speaking", r"07_1.npy.*max_pad_seconds"),
-    ("both_speaking", r"more than one speaking entry for diner 07_2"),
-    ("unknown_selected", r"session 08"),
-])
+@pytest.mark.parametrize(
+    "damage,match",
+    [
+        ("eaf_unknown_session", r"31_1.eaf.*unknown session"),
+        ("numeric_dir", r"7_2.*'7_2'"),
+        ("missing_rtgene", r"no RT-GENE .csv for diner 07_3"),
+        ("partial_speaking", r"speaking files for"),
+        ("truncated_speaking", r"07_1.npy.*max_pad_seconds"),
+        ("both_speaking", r"more than one speaking entry for diner 07_2"),
+        ("unknown_selected", r"session 08"),
+    ],
+)
 def test_import_real_damage(tmp_path, damage, match):
     raw = tmp_path / "raw"
     _tiny_real(raw)
@@ -479,14 +549,15 @@ def test_import_real_eaf_mapping(tmp_path):
 
 # ----------------------------------------------------------------------------------------- real layouts
 
+
 def test_openpose_empty_face_list_null_and_infinity(tmp_path):
     rng = np.random.default_rng(20)
     people = [person(rng), (person(rng)[0], None), person(rng)]
     d = write_openpose(tmp_path / "07_2", "07_2", people)
     f2 = sorted(d.iterdir())[2]
     doc = json.loads(f2.read_text())
-    doc["people"][0]["pose_keypoints_2d"][3 * 3] = None               # body point 3: x is null
-    doc["people"][0]["face_keypoints_2d"][5 * 3 + 2] = float("inf")   # face point 5: confidence Infinity
+    doc["people"][0]["pose_keypoints_2d"][3 * 3] = None  # body point 3: x is null
+    doc["people"][0]["face_keypoints_2d"][5 * 3 + 2] = float("inf")  # face point 5: confidence Infinity
     doc["people"][0]["face_keypoints_2d"][6 * 3 + 1] = float("-inf")  # face point 6: y -Infinity
     f2.write_text(json.dumps(doc))
     assert "Infinity" in f2.read_text() and "null" in f2.read_text()
@@ -496,10 +567,10 @@ def test_openpose_empty_face_list_null_and_infinity(tmp_path):
     assert stats["inf"] == 2
     np.testing.assert_array_equal(a[0], expected_openpose_row(people[0]).astype(np.float32))
     np.testing.assert_array_equal(a[1], expected_openpose_row(people[1]).astype(np.float32))
-    assert np.isfinite(a[1, :28]).all() and np.isnan(a[1, 28:]).all()   # empty face list: face missing only
+    assert np.isfinite(a[1, :28]).all() and np.isnan(a[1, 28:]).all()  # empty face list: face missing only
     want = expected_openpose_row(people[2])
-    want[[3, 17]] = np.nan                              # body point 3 (kept index 3): x and y
-    want[[28 + 5, 98 + 5, 28 + 6, 98 + 6]] = np.nan     # face points 5 and 6
+    want[[3, 17]] = np.nan  # body point 3 (kept index 3): x and y
+    want[[28 + 5, 98 + 5, 28 + 6, 98 + 6]] = np.nan  # face points 5 and 6
     np.testing.assert_array_equal(a[2], want.astype(np.float32))
 
 
@@ -521,7 +592,7 @@ def test_rtgene_plain_frame_numbers_as_the_reference_reads_them(tmp_path):
     ref = load_rtgene_csv(write_rtgene(tmp_path / "a.csv", "07_2", [0, 1, 3], gaze, head), n_frames=5)
     for index in (False, True):
         p = _write_rtgene(tmp_path / f"07_2_{index}.csv", "07_2", [0, 1, 3], gaze, head, names="plain", index=index)
-        assert pd.read_csv(p)["name"].tolist() == [0, 1, 3]    # what the reference's int(name) reads
+        assert pd.read_csv(p)["name"].tolist() == [0, 1, 3]  # what the reference's int(name) reads
         np.testing.assert_array_equal(load_rtgene_csv(p, n_frames=5), ref)
     p = _write_rtgene(tmp_path / "mixed.csv", "07_2", [0, 1, 3], gaze, head, names="plain")
     df = pd.read_csv(p, dtype=str)
@@ -533,8 +604,13 @@ def test_rtgene_plain_frame_numbers_as_the_reference_reads_them(tmp_path):
 
 def test_rtgene_inf_read_as_missing(tmp_path):
     p = tmp_path / "07_2.csv"
-    pd.DataFrame({"name": ["0", "1", "2"], "gaze": ["[0.5, inf]", "[0.25, 0.5]", "[-Infinity, 0.125]"],
-                  "headpose": ["[1.0, 2.0]", "[inf, -inf]", "[0.5, 0.5]"]}).to_csv(p, index=False)
+    pd.DataFrame(
+        {
+            "name": ["0", "1", "2"],
+            "gaze": ["[0.5, inf]", "[0.25, 0.5]", "[-Infinity, 0.125]"],
+            "headpose": ["[1.0, 2.0]", "[inf, -inf]", "[0.5, 0.5]"],
+        }
+    ).to_csv(p, index=False)
     stats = {}
     with pytest.warns(UserWarning, match=r"07_2.csv: 4 infinite gaze/head-pose value\(s\) read as missing"):
         a = load_rtgene_csv(p, stats=stats)
@@ -552,9 +628,13 @@ def test_speaking_status_per_session(tmp_path):
     np.save(p, np.array([0.0, np.nan, 2.0]))
     v = speaking_of(load_speaking_status(p), 2)
     assert v[0] == 0 and np.isnan(v[1]) and v[2] == 1
-    for bad, frag in [(np.array([0, 4]), "got 4.0 at frame 1"), (np.array([0, 2.5]), "got 2.5 at frame 1"),
-                      (np.array([1, -1]), "at frame 1"), (np.array([0, np.inf]), "got inf at frame 1"),
-                      (np.array([True, False]), "dtype bool")]:
+    for bad, frag in [
+        (np.array([0, 4]), "got 4.0 at frame 1"),
+        (np.array([0, 2.5]), "got 2.5 at frame 1"),
+        (np.array([1, -1]), "at frame 1"),
+        (np.array([0, np.inf]), "got inf at frame 1"),
+        (np.array([True, False]), "dtype bool"),
+    ]:
         np.save(p, bad)
         with pytest.raises(DataError, match=rf"07.npy: .*{re.escape(frag)}"):
             load_speaking_status(p)
@@ -573,8 +653,7 @@ def _reference_raw(root, n=300):
             truth["status"][s] = st
         for pos in (1, 2, 3):
             d = f"{s}_{pos}"
-            people = [None if i % 60 == 9 else (person(rng)[0], None) if i % 45 == 4 else person(rng)
-                      for i in range(n)]
+            people = [None if i % 60 == 9 else (person(rng)[0], None) if i % 45 == 4 else person(rng) for i in range(n)]
             write_openpose(root / "openpose" / d, d, people)
             frames = [f for f in range(n) if f % 25 != 3]
             gaze = rng.integers(-40, 40, (len(frames), 2)) / 64
@@ -582,8 +661,9 @@ def _reference_raw(root, n=300):
             (root / "rtgene").mkdir(parents=True, exist_ok=True)
             _write_rtgene(root / "rtgene" / f"{d}.csv", d, frames, gaze, head, names="plain")
             (root / "eaf").mkdir(parents=True, exist_ok=True)
-            write_eaf(root / "eaf" / f"{d}.eaf", {"food_lifted": [(7000, 7300, "fork")],
-                                                  "food_to_mouth": [(8100, 8600, "")]})
+            write_eaf(
+                root / "eaf" / f"{d}.eaf", {"food_lifted": [(7000, 7300, "fork")], "food_to_mouth": [(8100, 8600, "")]}
+            )
             truth[d] = (people, frames, gaze, head)
     f = root / "openpose" / "07_3" / "07_3_000000000010_keypoints.json"
     doc = json.loads(f.read_text())
@@ -594,6 +674,7 @@ def _reference_raw(root, n=300):
 
 def test_import_reference_layout_and_cache(tmp_path):
     from sonnet_jax.data.windows import build_windows, load_windows
+
     raw = tmp_path / "raw"
     truth = _reference_raw(raw)
     with pytest.warns(UserWarning, match="infinite keypoint"):
@@ -617,7 +698,7 @@ def test_import_reference_layout_and_cache(tmp_path):
                 assert np.isnan(spk).all()
             else:
                 np.testing.assert_array_equal(spk, (truth["status"]["07"] == k + 1).astype(np.float32))
-    assert np.isnan(s07.features[2, 10, [0, 14]]).all()      # the Infinity point is missing
+    assert np.isnan(s07.features[2, 10, [0, 14]]).all()  # the Infinity point is missing
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         cache = build_windows(out, tmp_path / "cache", fps=15.0)
@@ -643,11 +724,13 @@ def _reference_world(rng, sessions=("14", "09"), n=900):
     feats, status, rows, lab = {}, {}, [], []
     for s in sessions:
         f = (rng.integers(-400, 400, (3, n, FRAME_WIDTH)) / 4).astype(np.float64)
-        f[:, 50:60, :SL["face"].stop] = np.nan
+        f[:, 50:60, : SL["face"].stop] = np.nan
         st = rng.integers(0, 4, n) if s != "09" else None
         for q in (1, 2, 3):
-            rows += [(s, f"{s}_{q}", "food_lifted", 6000 + 1000 * q, 6300 + 1000 * q, "fork"),
-                     (s, f"{s}_{q}", "food_to_mouth", 7000 + 1000 * q, 7300 + 1000 * q, "")]
+            rows += [
+                (s, f"{s}_{q}", "food_lifted", 6000 + 1000 * q, 6300 + 1000 * q, "fork"),
+                (s, f"{s}_{q}", "food_to_mouth", 7000 + 1000 * q, 7300 + 1000 * q, ""),
+            ]
             lab += [(f"{s}_{q}", s, q, start, k % 2) for k, start in enumerate((0, 240, 600))]
         feats[s], status[s] = f, st
     ev = pd.DataFrame(rows, columns=["session", "diner", "tier", "start_ms", "end_ms", "value"])
@@ -659,6 +742,7 @@ def test_all_samples_reference_layout(tmp_path):
     """all_samples.npy as the reference writes it: None speaking in session 09, the one shorter left
     co-diner array of 14_2, an Inf value; co-diners land in spec.codiners's order."""
     from tests.hhcd_fixtures import reference_samples, save_samples
+
     rng = np.random.default_rng(23)
     feats, status, ev, labels = _reference_world(rng)
     samples = reference_samples(feats, ev, labels, status)
@@ -680,18 +764,19 @@ def test_all_samples_reference_layout(tmp_path):
         pos = int(s["main_id"][3])
         start = int(s["start_frame"])
         for k, seat in enumerate((pos, *codiners(pos))):
-            want = feats[s["main_id"][:2]][seat - 1, start:start + 180].copy()
+            want = feats[s["main_id"][:2]][seat - 1, start : start + 180].copy()
             if s["main_id"][:2] == "09":
                 want[:, SL["speaking"].start] = np.nan
             else:
-                want[:, SL["speaking"].start] = status[s["main_id"][:2]][start:start + 180] == seat
+                want[:, SL["speaking"].start] = status[s["main_id"][:2]][start : start + 180] == seat
             if n == k142 and _file_side(pos, k) == "left":
                 want[177:] = want[176]
             if n == 0 and k == 0:
                 want[5, SL["gaze"].start + 1] = np.nan
             np.testing.assert_array_equal(x[n, k], want.astype(np.float32))
         assert d["bite"][n].tolist() == pytest.approx(
-            [s["main"]["time_since_last_bite"][-1], s["main"]["num_bites"][-1]])
+            [s["main"]["time_since_last_bite"][-1], s["main"]["num_bites"][-1]]
+        )
     # the food_to_mouth column, not the food_lifted one the file also holds
     assert any(abs(s["main"]["time_since_last_lifted"][-1] - d["bite"][n, 0]) > 0.5 for n, s in enumerate(samples))
 
@@ -717,13 +802,14 @@ class _EvilEval:
 @pytest.mark.parametrize("cls,shown", [(_Evil, "posix.system"), (_EvilEval, "builtins.eval")])
 def test_all_samples_malicious_pickle_does_not_run(tmp_path, cls, shown):
     from sonnet_jax.cli import main
+
     marker = tmp_path / "pwned"
     rng = np.random.default_rng(24)
     samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "07_1", 600, 0)]
     samples[1]["label"] = cls(marker)
     p = tmp_path / "evil.npy"
     np.save(p, np.array(samples, dtype=object), allow_pickle=True)
-    np.load(p, allow_pickle=True)           # numpy's own loader runs the payload: the file is hostile
+    np.load(p, allow_pickle=True)  # numpy's own loader runs the payload: the file is hostile
     assert marker.exists()
     marker.unlink()
     with pytest.raises(DataError, match=rf"evil.npy: unsafe or damaged pickle: refuses to import {shown}"):

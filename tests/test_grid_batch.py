@@ -1,14 +1,15 @@
 """Grid batching: a (gamma, lr) grid trained in one batched program with the folded bite rows must
 equal each point trained alone with the literal gamma repeat (same seed: same batches, inits and
 dropout keys), in parameters, validation losses and test metrics."""
+
 import json
 
 import jax
 import numpy as np
 import pytest
 
-from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.config import resolve
+from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.engine import Engine
@@ -22,6 +23,7 @@ GRID = [{"gamma": 1, "lr": 3e-3}, {"gamma": 6, "lr": 1e-3}, {"gamma": 6, "lr": 3
 @pytest.fixture(scope="module")
 def windows(tmp_path_factory):
     from tests.conftest import make_sessions
+
     root = tmp_path_factory.mktemp("grid") / "sessions"
     make_sessions(root)
     cache = build_windows(root, root.parent / "cache", fps=5.0)
@@ -40,8 +42,9 @@ def test_fold_unfold_roundtrip():
     np.testing.assert_allclose(back["out"]["kernel"], k, rtol=1e-5, atol=1e-6)
     # a moved sum spreads its change evenly over the copies
     moved = {"out": {"kernel": f["out"]["kernel"].at[-2:].add(4.0), "bias": params["out"]["bias"]}}
-    np.testing.assert_allclose(unfold_bite_rows(moved, "out", 4, params)["out"]["kernel"][5:], k[5:] + 1.0,
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        unfold_bite_rows(moved, "out", 4, params)["out"]["kernel"][5:], k[5:] + 1.0, rtol=1e-5, atol=1e-5
+    )
     # gamma 0: no bite rows in the literal layout, two zero rows folded
     z = fold_bite_rows({"out": {"kernel": k[:5], "bias": params["out"]["bias"]}}, "out", 0)
     np.testing.assert_array_equal(z["out"]["kernel"][-2:], 0.0)
@@ -64,15 +67,30 @@ def test_folding_needs_no_l2_on_the_bite_layer(windows):
     equivalence: the folded engine refuses it, and the sweep groups such points per gamma."""
     from sonnet_jax.sweep.config import Point
     from sonnet_jax.sweep.runners import grid_groups
+
     w, spec = windows
     ref, exe = _tiny("couplet-sonnet", **{"model.l2_dense": True})
     assert "l2_dense" in foldable(ref)
-    assert foldable(_tiny("couplet-sonnet")[0]) is None and foldable(_tiny("couplet-tcn", **{"model.l2_dense": True})[0]) is None
+    assert (
+        foldable(_tiny("couplet-sonnet")[0]) is None
+        and foldable(_tiny("couplet-tcn", **{"model.l2_dense": True})[0]) is None
+    )
     with pytest.raises(ValueError, match="folding precondition"):
-        Engine(get_model("couplet-sonnet"), ref, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=False,
-               folded_bite=True)
-    pts = [Point(f"p{i}", {"model": "couplet-sonnet", "model.gamma": g, "train.lr": lr, "model.l2_dense": True}, i)
-           for i, (g, lr) in enumerate([(1, 1e-3), (1, 3e-3), (4, 1e-3), (4, 3e-3)])]
+        Engine(
+            get_model("couplet-sonnet"),
+            ref,
+            spec,
+            np.asarray(w.x),
+            w.bite,
+            w.label,
+            exe=exe,
+            scale=False,
+            folded_bite=True,
+        )
+    pts = [
+        Point(f"p{i}", {"model": "couplet-sonnet", "model.gamma": g, "train.lr": lr, "model.l2_dense": True}, i)
+        for i, (g, lr) in enumerate([(1, 1e-3), (1, 3e-3), (4, 1e-3), (4, 3e-3)])
+    ]
     assert [[p.name for p in g] for g in grid_groups(pts, "tiny")] == [["p0", "p1"], ["p2", "p3"]]
     plain = [Point(p.name, {k: v for k, v in p.params.items() if k != "model.l2_dense"}, p.index) for p in pts]
     assert [[p.name for p in g] for g in grid_groups(plain, "tiny")] == [["p0", "p1", "p2", "p3"]]
@@ -81,8 +99,13 @@ def test_folding_needs_no_l2_on_the_bite_layer(windows):
 @pytest.mark.parametrize("name", ["triplet-tcn", "couplet-sonnet"])
 def test_grid_batched_equals_literal_points(windows, name):
     w, spec = windows
-    sets = {"train.max_epochs": 3, "train.patience": 3, "train.batch_size": 16, "train.class_weight": "balanced",
-            "train.prior_bias": True}
+    sets = {
+        "train.max_epochs": 3,
+        "train.patience": 3,
+        "train.batch_size": 16,
+        "train.class_weight": "balanced",
+        "train.prior_bias": True,
+    }
     run, exe = _tiny(name, **sets)
     plans = plan_folds(w.session, seed=0)
     x = np.asarray(w.x)
@@ -125,8 +148,9 @@ def test_grid_batched_equals_literal_points(windows, name):
         assert [v[:2] for v in vl] == [v[:2] for v in vr]
         np.testing.assert_allclose([v[2] for v in vl], [v[2] for v in vr], rtol=vtol, atol=1e-5)
     # the points really differ (the grid is not one model trained three times)
-    assert grid_metrics[0]["nmcc"] != grid_metrics[len(plans)]["nmcc"] or \
-        not np.allclose(res[0].variables["params"]["out"]["bias"], res[len(plans)].variables["params"]["out"]["bias"])
+    assert grid_metrics[0]["nmcc"] != grid_metrics[len(plans)]["nmcc"] or not np.allclose(
+        res[0].variables["params"]["out"]["bias"], res[len(plans)].variables["params"]["out"]["bias"]
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -138,14 +162,22 @@ class Killed(Exception):
 
 def _sweep_cfg(cache):
     from sonnet_jax import sweep as S
-    return S.sweep_from_dict({"name": "gb", "preset": "tiny", "data": {"source": str(cache)},
-                              "grid": {"model": ["triplet-tcn", "always-feed"], "gamma": [1, 4], "lr": [3e-3, 1e-3]},
-                              "options": {"max_epochs": 3, "patience": 3}})
+
+    return S.sweep_from_dict(
+        {
+            "name": "gb",
+            "preset": "tiny",
+            "data": {"source": str(cache)},
+            "grid": {"model": ["triplet-tcn", "always-feed"], "gamma": [1, 4], "lr": [3e-3, 1e-3]},
+            "options": {"max_epochs": 3, "patience": 3},
+        }
+    )
 
 
 @pytest.fixture(scope="module")
 def sweep_cache(tmp_path_factory):
     from tests.conftest import make_sessions
+
     root = tmp_path_factory.mktemp("gbsweep")
     make_sessions(root / "sessions", n_sessions=4)
     return build_windows(root / "sessions", root / "cache", fps=5.0)
@@ -153,8 +185,9 @@ def sweep_cache(tmp_path_factory):
 
 def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkeypatch):
     import pandas as pd
-    from sonnet_jax import sweep as S
+
     import sonnet_jax.train.runners as run_mod
+    from sonnet_jax import sweep as S
 
     calls = {"grid": 0, "loso": 0}
     real_grid, real_loso = run_mod.run_loso_grid, run_mod.run_loso
@@ -171,7 +204,7 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
     monkeypatch.setattr(run_mod, "run_loso", spy_loso)
     batched = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "batched", quiet=True)
     assert not batched["failed"] and len(batched["ran"]) == 5
-    assert calls == {"grid": 1, "loso": 1}           # 4 TCN points in one job, always-feed alone
+    assert calls == {"grid": 1, "loso": 1}  # 4 TCN points in one job, always-feed alone
     calls.update(grid=0, loso=0)
     single = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "single", quiet=True, batch_grid=False)
     assert calls == {"grid": 0, "loso": 5} and not single["failed"] and len(single["ran"]) == 5
@@ -182,7 +215,7 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
     for m in ("accuracy", "f1", "nmcc"):
         np.testing.assert_allclose(a[m], b[m], atol=1e-6)
     np.testing.assert_allclose(a["val_loss"], b["val_loss"], rtol=1e-4)
-    for p in batched["points"]:                      # each point's run dir is what run_loso writes
+    for p in batched["points"]:  # each point's run dir is what run_loso writes
         ca = json.loads((tmp_path / "batched" / "points" / p.name / "config.json").read_text())
         cb = json.loads((tmp_path / "single" / "points" / p.name / "config.json").read_text())
         for c in (ca, cb):
@@ -211,4 +244,4 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
     pd.testing.assert_frame_equal(c[key + ["best_epoch", "epochs"]], a[key + ["best_epoch", "epochs"]])
     np.testing.assert_allclose(c["nmcc"], a["nmcc"], atol=1e-6)
     np.testing.assert_allclose(c["val_loss"], a["val_loss"], rtol=1e-4)
-    assert not (groups[0] / "state").exists()        # the group's resume state goes when it completes
+    assert not (groups[0] / "state").exists()  # the group's resume state goes when it completes

@@ -1,4 +1,5 @@
 """Host settings: when the CLI re-executes itself with malloc on huge pages, and `sonnet-jax env`."""
+
 import os
 import subprocess
 import sys
@@ -16,8 +17,9 @@ def test_hugepage_env_rules():
     assert hostenv.hugepage_env(base, thp="", glibc_ok=True) is None  # mode unknown
     assert hostenv.hugepage_env(base, thp="madvise", glibc_ok=False) is None
     assert hostenv.hugepage_env({**base, "SONNET_JAX_HUGEPAGES": "0"}, thp="madvise", glibc_ok=True) is None
-    assert hostenv.hugepage_env({**base, "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, thp="madvise",
-                                glibc_ok=True) is None  # the user's own choice wins
+    assert (
+        hostenv.hugepage_env({**base, "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, thp="madvise", glibc_ok=True) is None
+    )  # the user's own choice wins
 
 
 def test_thp_mode_parses_the_sysfs_line(tmp_path):

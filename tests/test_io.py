@@ -1,4 +1,5 @@
 """Locks and the output-directory policy (sonnet_jax.io)."""
+
 from __future__ import annotations
 
 import json
@@ -11,21 +12,36 @@ from pathlib import Path
 import pytest
 
 from sonnet_jax.io.locks import FileLock, pid_alive
-from sonnet_jax.io.outdir import (LockedOutput, OutputError, check_output, clean_stale_temps, kind_of, replace_dir,
-                                  temp_sibling)
+from sonnet_jax.io.outdir import (
+    LockedOutput,
+    OutputError,
+    check_output,
+    clean_stale_temps,
+    kind_of,
+    replace_dir,
+    temp_sibling,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def _py(code: str, **kw):
-    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        **kw,
+    )
 
 
 def test_lock_is_exclusive_and_released_by_death(tmp_path):
     path = tmp_path / "x.lock"
-    holder = _py(f"import time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(path)!r}); "
-                 "assert l.try_acquire(); print('held', flush=True); time.sleep(60)")
+    holder = _py(
+        f"import time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(path)!r}); "
+        "assert l.try_acquire(); print('held', flush=True); time.sleep(60)"
+    )
     try:
         assert holder.stdout.readline().strip() == b"held"
         mine = FileLock(path)
@@ -34,7 +50,7 @@ def test_lock_is_exclusive_and_released_by_death(tmp_path):
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
-    assert path.exists() and mine.is_stale()      # a dead holder's file is left, and nobody holds it
+    assert path.exists() and mine.is_stale()  # a dead holder's file is left, and nobody holds it
     assert mine.try_acquire() and mine.held
     mine.release()
     assert not path.exists() and not mine.held
@@ -44,13 +60,17 @@ def test_stale_lock_race_has_one_winner(tmp_path):
     """Many processes at once on a lock left by a killed holder: the lock is never held twice."""
     path = tmp_path / "p.lock"
     log = tmp_path / "log"
-    dead = _py(f"from sonnet_jax.io.locks import FileLock; l = FileLock({str(path)!r}); assert l.try_acquire(); "
-               "import os; os._exit(0)")  # exits holding: the file stays
+    dead = _py(
+        f"from sonnet_jax.io.locks import FileLock; l = FileLock({str(path)!r}); assert l.try_acquire(); "
+        "import os; os._exit(0)"
+    )  # exits holding: the file stays
     dead.wait()
     assert path.exists()
-    code = (f"import os, time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(path)!r}, wait=True, "
-            f"poll=0.01); l.acquire(); f = open({str(log)!r}, 'a'); f.write(f'in {{os.getpid()}}\\n'); f.flush(); "
-            "time.sleep(0.05); f.write(f'out {os.getpid()}\\n'); f.flush(); l.release()")
+    code = (
+        f"import os, time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(path)!r}, wait=True, "
+        f"poll=0.01); l.acquire(); f = open({str(log)!r}, 'a'); f.write(f'in {{os.getpid()}}\\n'); f.flush(); "
+        "time.sleep(0.05); f.write(f'out {os.getpid()}\\n'); f.flush(); l.release()"
+    )
     procs = [_py(code) for _ in range(8)]
     for p in procs:
         p.wait(timeout=60)
@@ -69,8 +89,12 @@ def test_pid_alive():
 def _product(path: Path, kind: str):
     path.mkdir(parents=True)
     marker = {"sessions": "meta.json", "windows": "manifest.json", "run": "config.json", "sweep": "sweep.json"}[kind]
-    fmt = {"sessions": "sonnet-jax-sessions/1", "windows": "sonnet-jax-windows/1", "run": "sonnet-jax-run/1",
-           "sweep": "sonnet-jax-sweep/1"}[kind]
+    fmt = {
+        "sessions": "sonnet-jax-sessions/1",
+        "windows": "sonnet-jax-windows/1",
+        "run": "sonnet-jax-run/1",
+        "sweep": "sonnet-jax-sweep/1",
+    }[kind]
     (path / marker).write_text(json.dumps({"format": fmt}))
     return path
 

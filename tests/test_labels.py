@@ -1,4 +1,5 @@
 """Label windows (the reference rule and the random placement), the label table file, the `labels` command."""
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -60,11 +61,11 @@ def test_hand_checked_cases():
         lab = derive_labels(_events({diner: lifts_ms}))
         return lab.loc[lab.label == 0, "Start Frame"].tolist()
 
-    assert negatives([10_000, 40_999]) == []                      # 30.999 s gap (929 frames): none
-    assert negatives([10_000, 41_000]) == []                      # 31.0 s = 930 frames < 931: none
-    assert negatives([10_000, 41_034]) == [300 + 465]             # 31.034 s = 931 frames: one, 15.5 s after
+    assert negatives([10_000, 40_999]) == []  # 30.999 s gap (929 frames): none
+    assert negatives([10_000, 41_000]) == []  # 31.0 s = 930 frames < 931: none
+    assert negatives([10_000, 41_034]) == [300 + 465]  # 31.034 s = 931 frames: one, 15.5 s after
     assert negatives([10_000, 72_100]) == [300 + 465, 300 + 930]  # 62.1 s: two
-    lab = derive_labels(_events({"01_1": [3_000, 20_000]}))       # a lift at 3 s: its window starts at -90
+    lab = derive_labels(_events({"01_1": [3_000, 20_000]}))  # a lift at 3 s: its window starts at -90
     assert lab.loc[lab.label == 1, "Start Frame"].tolist() == [600 - 180]
     # frames are truncated: 1033 ms * 0.030 = 30.99 -> 30; 7_033 ms -> 210 (rounding would give 211)
     assert frames_of_ms([1033, 7_033, 999]).tolist() == [30, 210, 29]
@@ -75,7 +76,7 @@ def test_hand_checked_cases():
 def test_windows_past_the_recording_are_dropped():
     lab = derive_labels(_events({"01_1": [10_000, 40_000, 80_000]}), n_frames={"01": 2000})
     assert (lab["Start Frame"] + 180 <= 2000).all()
-    assert lab["Start Frame"].tolist() == [120, 1020, 1200 + 465]   # the positive ending at 2400 is gone
+    assert lab["Start Frame"].tolist() == [120, 1020, 1200 + 465]  # the positive ending at 2400 is gone
     with pytest.raises(DataError, match="without features"):
         derive_labels(_events({"01_1": [10_000]}), n_frames={"02": 1000})
 
@@ -97,7 +98,7 @@ def test_label_table_round_trip_keeps_string_ids(tmp_path):
     back = read_label_table(tmp_path / "l.csv")
     assert back["Session Number"].tolist() == ["01"] * len(lab)
     pd.testing.assert_frame_equal(back, lab)
-    assert [p.name for p in tmp_path.iterdir()] == ["l.csv"]       # no temporary left behind
+    assert [p.name for p in tmp_path.iterdir()] == ["l.csv"]  # no temporary left behind
 
 
 def _negatives_between(lab, name, a, b):
@@ -106,8 +107,11 @@ def _negatives_between(lab, name, a, b):
 
 
 def test_random_placement():
-    lifts = {"01_1": [10_000, 60_000, 75_000, 200_000, 262_100], "01_2": [5_000, 31_000, 90_000],
-             "01_3": [12_000, 300_000]}
+    lifts = {
+        "01_1": [10_000, 60_000, 75_000, 200_000, 262_100],
+        "01_2": [5_000, 31_000, 90_000],
+        "01_3": [12_000, 300_000],
+    }
     ev = _events(lifts)
     ref = derive_labels(ev)
     rnd = derive_labels(ev, negatives="random", seed=1)
@@ -137,7 +141,7 @@ def test_random_placement_breaks_the_fixed_time_since_lift():
     lift_frames = np.array([int((10_000 + 100_000 * k) * 0.030) for k in range(41)])
 
     def since_lift(lab):
-        end = lab.loc[lab.label == 0, "Start Frame"].to_numpy() + 179     # the window's last frame
+        end = lab.loc[lab.label == 0, "Start Frame"].to_numpy() + 179  # the window's last frame
         prev = lift_frames[np.searchsorted(lift_frames, end) - 1]
         return (end - prev) / 30.0
 
@@ -147,6 +151,7 @@ def test_random_placement_breaks_the_fixed_time_since_lift():
 
 
 # ------------------------------------------------------------------------------- the `labels` command
+
 
 def _write_events(path, lifts):
     _events(lifts).to_csv(path, index=False)
@@ -167,8 +172,10 @@ def test_labels_command(tmp_path, capsys):
     before = out.read_bytes()
     assert main(["labels", "--events", str(ev), "--out", str(out), "--negatives", "random"]) == 2
     assert "--overwrite" in capsys.readouterr().err and out.read_bytes() == before
-    assert main(["labels", "--events", str(ev), "--out", str(out), "--negatives", "random", "--seed", "3",
-                 "--overwrite"]) == 0
+    assert (
+        main(["labels", "--events", str(ev), "--out", str(out), "--negatives", "random", "--seed", "3", "--overwrite"])
+        == 0
+    )
     rnd = read_label_table(out)
     neg = lambda d: set(d.loc[d.label == 0, "Start Frame"])  # noqa: E731
     assert (rnd.label == 0).sum() == 4 and neg(rnd) != neg(want)
@@ -176,8 +183,8 @@ def test_labels_command(tmp_path, capsys):
     other.write_text("my,own\n1,2\n")
     assert main(["labels", "--events", str(ev), "--out", str(other), "--overwrite"]) == 2
     assert "not a label table" in capsys.readouterr().err and other.read_text() == "my,own\n1,2\n"
-    assert main(["labels", "--events", str(ev), "--out", str(ev), "--overwrite"]) == 2   # never the input
-    assert main(["labels", "--events", str(ev), "--out", str(tmp_path)]) == 2              # a folder
+    assert main(["labels", "--events", str(ev), "--out", str(ev), "--overwrite"]) == 2  # never the input
+    assert main(["labels", "--events", str(ev), "--out", str(tmp_path)]) == 2  # a folder
     assert sorted(p.name for p in tmp_path.iterdir()) == ["events.csv", "labels.csv", "notes.csv"]
 
 

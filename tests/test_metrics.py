@@ -12,11 +12,14 @@ def sk(y, p):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         mcc = matthews_corrcoef(y, p)
-    return {"accuracy": accuracy_score(y, p),
-            "precision": precision_score(y, p, zero_division=0),
-            "recall": recall_score(y, p, zero_division=0),
-            "f1": f1_score(y, p, zero_division=0),
-            "mcc": mcc, "nmcc": (mcc + 1) / 2}
+    return {
+        "accuracy": accuracy_score(y, p),
+        "precision": precision_score(y, p, zero_division=0),
+        "recall": recall_score(y, p, zero_division=0),
+        "f1": f1_score(y, p, zero_division=0),
+        "mcc": mcc,
+        "nmcc": (mcc + 1) / 2,
+    }
 
 
 def check_close(ours, ref, atol=2e-6):
@@ -26,7 +29,7 @@ def check_close(ours, ref, atol=2e-6):
 
 def test_random_cases_match_sklearn():
     rng = np.random.default_rng(0)
-    for case in range(60):
+    for _case in range(60):
         n = int(rng.choice([1, 2, 5, 17, 100, 1000, 5000]))
         pos, acc = rng.uniform(0, 1), rng.uniform(0, 1)
         y = (rng.uniform(size=n) < pos).astype(np.int32)
@@ -44,8 +47,11 @@ def test_counts_exact_and_types():
     tp, fp, fn, tn = M.confusion(y, p)
     assert tp.dtype == np.int32
     assert (int(tp), int(fp), int(fn), int(tn)) == (
-        int(((y == 1) & (p == 1)).sum()), int(((y == 0) & (p == 1)).sum()),
-        int(((y == 1) & (p == 0)).sum()), int(((y == 0) & (p == 0)).sum()))
+        int(((y == 1) & (p == 1)).sum()),
+        int(((y == 0) & (p == 1)).sum()),
+        int(((y == 1) & (p == 0)).sum()),
+        int(((y == 0) & (p == 0)).sum()),
+    )
     m = M.binary_metrics(y.astype(bool), p.astype(np.float32))
     assert all(v.dtype == np.float32 for v in m.values())
 
@@ -60,23 +66,26 @@ def test_batched_folds_match_per_row():
     m = M.binary_metrics(y, p, mask)
     assert m["f1"].shape == (k,)
     for i in range(k):
-        check_close({kk: v[i] for kk, v in m.items()}, sk(y[i, :lengths[i]], p[i, :lengths[i]]))
+        check_close({kk: v[i] for kk, v in m.items()}, sk(y[i, : lengths[i]], p[i, : lengths[i]]))
     # two leading axes
     m2 = M.binary_metrics(y.reshape(7, 1, n), p.reshape(7, 1, n), mask.reshape(7, 1, n))
     assert m2["nmcc"].shape == (7, 1)
     np.testing.assert_array_equal(np.asarray(m2["nmcc"])[:, 0], np.asarray(m["nmcc"]))
 
 
-@pytest.mark.parametrize("y,p", [
-    ([1, 0, 1, 0, 1], [0, 0, 0, 0, 0]),   # all predictions 0
-    ([1, 1, 1, 1], [1, 0, 1, 0]),         # all labels 1
-    ([0, 0, 0], [1, 0, 1]),               # all labels 0
-    ([0, 0, 0], [0, 0, 0]),               # all labels 0, all correct
-    ([1, 1, 1], [1, 1, 1]),               # all labels 1, all correct
-    ([1, 0, 1, 0], [1, 0, 1, 0]),         # all correct, both classes
-    ([1, 0, 1, 0], [0, 1, 0, 1]),         # all wrong
-    ([1, 0, 1, 1], [1, 1, 1, 1]),         # constant prediction 1
-])
+@pytest.mark.parametrize(
+    "y,p",
+    [
+        ([1, 0, 1, 0, 1], [0, 0, 0, 0, 0]),  # all predictions 0
+        ([1, 1, 1, 1], [1, 0, 1, 0]),  # all labels 1
+        ([0, 0, 0], [1, 0, 1]),  # all labels 0
+        ([0, 0, 0], [0, 0, 0]),  # all labels 0, all correct
+        ([1, 1, 1], [1, 1, 1]),  # all labels 1, all correct
+        ([1, 0, 1, 0], [1, 0, 1, 0]),  # all correct, both classes
+        ([1, 0, 1, 0], [0, 1, 0, 1]),  # all wrong
+        ([1, 0, 1, 1], [1, 1, 1, 1]),  # constant prediction 1
+    ],
+)
 def test_degenerate_cases_match_sklearn(y, p):
     y, p = np.array(y), np.array(p)
     ours = M.binary_metrics(y, p)
@@ -140,6 +149,7 @@ def test_aggregate_layout_mean_and_population_std():
         assert s["std"][name] != pytest.approx(np.std(vals, ddof=1), abs=1e-9) or np.std(vals) == 0
         assert type(s["mean"][name]) is float and type(s["per_fold"][0][name]) is float
     import json
+
     json.dumps(s)
 
 

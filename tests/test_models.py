@@ -2,6 +2,7 @@
 
 Compiles dominate the run time here, so every jitted program is built once (``_vg``) and reused.
 """
+
 import re
 from dataclasses import replace
 from functools import lru_cache
@@ -11,11 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sonnet_jax.ops import conv as C
+from sonnet_jax.config import ConfigError, ModelConfig
 from sonnet_jax.models import layers as L
 from sonnet_jax.models import sonnet, tcn
-from sonnet_jax.config import ConfigError, ModelConfig
 from sonnet_jax.models.registry import MODEL_NAMES, describe_models, get_model, model_config, param_count
+from sonnet_jax.ops import conv as C
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 
@@ -55,8 +56,9 @@ def _vg(cfg, train, vmapped=False, spec=SPEC, conv=LAX):
     m = get_model(cfg.name)
 
     def loss(params, stats, batch, rng):
-        logits, st = m.apply({"params": params, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=train,
-                             rng=rng, conv=conv)
+        logits, st = m.apply(
+            {"params": params, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=train, rng=rng, conv=conv
+        )
         return jnp.mean(jax.nn.softplus(-logits) + 0.3 * logits) + m.l2_penalty(params, cfg), (logits, st)
 
     f = jax.value_and_grad(loss, has_aux=True)
@@ -76,9 +78,9 @@ def _leaves(t):
 
 CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
     ((2, 9, 11, 3), (3, 3, 3, 5), 1, "same", 1),
-    ((2, 10, 11, 3), (3, 3, 3, 5), 2, "valid", 1),   # even/odd sizes, strided valid
-    ((2, 9, 11, 4), (1, 1, 4, 2), 2, "valid", 1),    # 1x1 stride 2
-    ((2, 8, 6, 1), (3, 3, 1, 4), 2, "same", 1),      # 1 input channel, strided same
+    ((2, 10, 11, 3), (3, 3, 3, 5), 2, "valid", 1),  # even/odd sizes, strided valid
+    ((2, 9, 11, 4), (1, 1, 4, 2), 2, "valid", 1),  # 1x1 stride 2
+    ((2, 8, 6, 1), (3, 3, 1, 4), 2, "same", 1),  # 1 input channel, strided same
     ((2, 12, 1, 3), (3, 1, 3, 4), 1, "valid", (2, 1)),  # the TCN's dilated conv
 ]
 
@@ -92,11 +94,14 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
         k = jax.random.normal(jax.random.PRNGKey(3 * n + 1), ks)
         b = jax.random.normal(jax.random.PRNGKey(3 * n + 2), ks[-1:])
+
         def both(x, k, b):  # one compile per case: the impl and the lax oracle, forward and gradient
             out = []
             for im in (impl, "lax"):
+
                 def f(x, k, b, im=im):
                     return C.conv2d(x, k, b, stride=st, padding=pad, dilation=dil, impl=im)
+
                 out.append((f(x, k, b),) + jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), argnums=(0, 1, 2))(x, k, b))
             return out
 
@@ -161,10 +166,17 @@ def test_batchnorm_is_keras_batchnormalization():
     np.testing.assert_allclose(st["bn_x2"]["mean"], [0.01 * x.mean()], rtol=1e-4, atol=1e-8)
     np.testing.assert_allclose(st["bn_x2"]["var"], [0.99 + 0.01 * x.var()], rtol=1e-4)
     import flax.linen as nn
+
     bn = nn.BatchNorm(use_running_average=False, momentum=0.99, epsilon=1e-3, use_fast_variance=False)
     xs = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 3)) * 3 + 1
-    out, new = bn.apply({"params": {"scale": jnp.ones(3), "bias": jnp.zeros(3)},
-                         "batch_stats": {"mean": jnp.zeros(3), "var": jnp.ones(3)}}, xs, mutable=["batch_stats"])
+    out, new = bn.apply(
+        {
+            "params": {"scale": jnp.ones(3), "bias": jnp.zeros(3)},
+            "batch_stats": {"mean": jnp.zeros(3), "var": jnp.ones(3)},
+        },
+        xs,
+        mutable=["batch_stats"],
+    )
     mean, var = xs.mean((0, 1, 2)), xs.var((0, 1, 2))
     np.testing.assert_allclose(out, (xs - mean) / np.sqrt(var + 1e-3), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(new["batch_stats"]["var"], 0.99 + 0.01 * var, rtol=1e-5)
@@ -218,8 +230,7 @@ def test_vmap_over_folds_equals_loop(name):
     rngs = jax.random.split(jax.random.PRNGKey(3), n)
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
     sv = stack(vs)
-    (_, (lo_v, st_v)), g_v = _vg(cfg, True, vmapped=True, conv=auto)(sv["params"], sv["batch_stats"], stack(bs),
-                                                                    rngs)
+    (_, (lo_v, st_v)), g_v = _vg(cfg, True, vmapped=True, conv=auto)(sv["params"], sv["batch_stats"], stack(bs), rngs)
     for i in range(n):
         (_, (lo_i, st_i)), g_i = _run(cfg, vs[i], bs[i], True, rngs[i])
         np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-5)
@@ -259,8 +270,12 @@ def test_bn_running_stats_update_in_train_mode_only():
 
 
 def test_small_input_rules_and_too_small_spec():
-    for drop, (k, pool) in [((), (3, 2)), (("body_face",), (3, 1)), (("body_face", "speaking"), (1, 1)),
-                            (("body_face", "gaze"), (1, 1))]:
+    for drop, (k, pool) in [
+        ((), (3, 2)),
+        (("body_face",), (3, 1)),
+        (("body_face", "speaking"), (1, 1)),
+        (("body_face", "gaze"), (1, 1)),
+    ]:
         spec = FeatureSpec.from_drop(drop, fps=2.5)
         assert sonnet.small_input_rules(spec.width) == (k, pool)
         cfg = _cfg("triplet-sonnet")
@@ -282,12 +297,14 @@ def test_l2_penalty_covers_sonnet_convs_and_with_l2_dense_the_hidden_dense_layer
 
     def sq(keys):
         return sum(float(jnp.sum(p[k]["kernel"] ** 2) + jnp.sum(p[k]["bias"] ** 2)) for k in keys)
+
     want = 0.5 * sq([k for k in p if "conv" in k])
     np.testing.assert_allclose(float(get_model(cfg.name).l2_penalty(p, cfg)), want, rtol=1e-5)
     assert want > 0
     dense = replace(cfg, l2_dense=True)  # the reference code: both hidden Dense layers too, not bn_head/out
-    np.testing.assert_allclose(float(get_model(cfg.name).l2_penalty(p, dense)), want + 0.5 * sq(["dense1", "dense2"]),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        float(get_model(cfg.name).l2_penalty(p, dense)), want + 0.5 * sq(["dense1", "dense2"]), rtol=1e-5
+    )
     cfg_t = _cfg("triplet-tcn", l2=0.5)
     assert float(get_model(cfg_t.name).l2_penalty(_init(cfg_t)["params"], cfg_t)) == 0.0
 
@@ -354,8 +371,11 @@ def test_bn_momentum_sets_the_running_average(momentum):
 @pytest.mark.parametrize("rows", [7, 64])
 def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
     """The blocked kernel gradient with blocks that do not divide the grid (and many blocks)."""
-    cases = [((2, 9, 11, 3), (3, 3, 3, 5), "same", (1, 1)), ((2, 12, 5, 3), (3, 1, 3, 4), "valid", (2, 1)),
-             ((1, 6, 7, 2), (2, 3, 2, 3), "same", (1, 2))]
+    cases = [
+        ((2, 9, 11, 3), (3, 3, 3, 5), "same", (1, 1)),
+        ((2, 12, 5, 3), (3, 1, 3, 4), "valid", (2, 1)),
+        ((1, 6, 7, 2), (2, 3, 2, 3), "same", (1, 2)),
+    ]
     for n, (xs, ks, pad, dil) in enumerate(cases):
         x = jax.random.normal(jax.random.PRNGKey(n), xs)
         k = jax.random.normal(jax.random.PRNGKey(10 + n), ks)
@@ -395,6 +415,7 @@ def test_lax_dw_backward_in_a_scan_uses_hwio_kernels(pad, dil):
 
         def body(c, _):
             return c, jax.grad(loss, argnums=(0, 1))(k, x)
+
         return jax.jit(lambda: jax.lax.scan(body, 0.0, None, length=2)[1])
 
     hlo = grads("lax_dw").lower().compile().as_text()

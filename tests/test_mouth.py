@@ -1,4 +1,5 @@
 """Mouth-Open timing on hand-made face keypoints: the measure, hysteresis, prompt-to-feed delay, busy time."""
+
 from __future__ import annotations
 
 import math
@@ -19,12 +20,12 @@ def face_frame(opening: float, *, eyes=90.0, angle=0.0, scale=1.0, origin=(300.0
     `opening * eyes` apart, rotated by `angle` and scaled by `scale` about `origin`."""
     f = np.zeros(173, np.float32)
     rng = np.random.default_rng(0)
-    pts = rng.uniform(-40, 40, (70, 2))                          # the other points: anywhere on the face
+    pts = rng.uniform(-40, 40, (70, 2))  # the other points: anywhere on the face
     pts[36], pts[45] = (-eyes / 2, -30.0), (eyes / 2, -30.0)
     pts[62], pts[66] = (2.0, 40.0), (2.0, 40.0 + opening * eyes)
     c, s = math.cos(angle), math.sin(angle)
     pts = scale * pts @ np.array([[c, s], [-s, c]]) + np.asarray(origin)
-    f[FACE0:FACE0 + 70], f[FACE0 + 70:FACE0 + 140] = pts[:, 0], pts[:, 1]
+    f[FACE0 : FACE0 + 70], f[FACE0 + 70 : FACE0 + 140] = pts[:, 0], pts[:, 1]
     f[:FACE0] = 123.0
     return f
 
@@ -40,7 +41,7 @@ def test_measure_by_hand():
         assert mouth_opening(face_frame(op, scale=0.4)) == pytest.approx(op, abs=1e-5)
     frames = np.stack([face_frame(0.05), face_frame(0.3)])
     np.testing.assert_allclose(mouth_opening(frames), [0.05, 0.3], atol=1e-6)
-    np.testing.assert_allclose(mouth_opening(frames[None]), [[0.05, 0.3]], atol=1e-6)   # any leading axes
+    np.testing.assert_allclose(mouth_opening(frames[None]), [[0.05, 0.3]], atol=1e-6)  # any leading axes
 
 
 def test_measure_missing_points():
@@ -49,12 +50,12 @@ def test_measure_missing_points():
         f[FACE0 + c + p] = np.nan
         assert np.isnan(mouth_opening(f))
         g = face_frame(0.3)
-        g[FACE0 + p] = g[FACE0 + 70 + p] = 0.0                   # OpenPose's "not found" (and the cleaning's)
+        g[FACE0 + p] = g[FACE0 + 70 + p] = 0.0  # OpenPose's "not found" (and the cleaning's)
         assert np.isnan(mouth_opening(g))
         h = face_frame(0.3)
         h[FACE0 + c + p] = np.inf
         assert np.isnan(mouth_opening(h))
-    assert np.isnan(mouth_opening(face_frame(0.3, eyes=0.5)))    # a face under 1 px
+    assert np.isnan(mouth_opening(face_frame(0.3, eyes=0.5)))  # a face under 1 px
     # other layouts: the face group found by name; none -> a clear error
     sub = [("face", 140), ("gaze", 2), ("headpose", 2), ("speaking", 1)]
     assert mouth_opening(face_frame(0.2)[FACE0:], sub) == pytest.approx(0.2, abs=1e-6)
@@ -87,8 +88,9 @@ def test_feeds_after_the_prompt_to_feed_delay():
     assert feeds == [round(33 / FPS, 6)]
     assert pol.decisions[0].mouth_opening == pytest.approx(0.3, abs=1e-6)
     # a longer delay: later; a delay longer than the opening: no feed
-    assert run(MouthOpenPolicy(start_time=0.0, prompt_to_feed_s=0.4), seq((2, 0.05), (0.6, 0.3))) == \
-        [round(36 / FPS, 6)]
+    assert run(MouthOpenPolicy(start_time=0.0, prompt_to_feed_s=0.4), seq((2, 0.05), (0.6, 0.3))) == [
+        round(36 / FPS, 6)
+    ]
     assert run(MouthOpenPolicy(start_time=0.0, prompt_to_feed_s=1.0), seq((2, 0.05), (0.6, 0.3), (1, 0.05))) == []
 
 
@@ -100,8 +102,10 @@ def test_hysteresis_and_noise():
     # ... but 0.18 alone never opens it
     assert run(MouthOpenPolicy(start_time=0.0), seq((2, 0.05), (2, 0.18))) == []
     # dropping below the close threshold cancels an opening in progress
-    assert run(MouthOpenPolicy(start_time=0.0), seq((2, 0.05), (2 / FPS, 0.3), (1 / FPS, 0.1), (2 / FPS, 0.3),
-                                                    (1, 0.05))) == []
+    assert (
+        run(MouthOpenPolicy(start_time=0.0), seq((2, 0.05), (2 / FPS, 0.3), (1 / FPS, 0.1), (2 / FPS, 0.3), (1, 0.05)))
+        == []
+    )
 
 
 def test_needs_a_closed_mouth_after_the_prompt_and_after_each_feed():
@@ -115,11 +119,17 @@ def test_needs_a_closed_mouth_after_the_prompt_and_after_each_feed():
 
 def test_busy_time_ignores_openings():
     pol = MouthOpenPolicy(start_time=0.0, feed_duration_s=5.0)
-    frames = ([0.05] * 15 + [0.3] * 9       # frames 0-23: opens at 15 (1.0 s), fed at 18 (1.2 s): busy to 6.2 s
-              + [0.05] * 21 + [0.3] * 9     # 24-53: an opening at 45 (3.0 s), while busy: ignored
-              + [0.05] * 30 + [0.3] * 21    # 54-104: opens at 84 (5.6 s), still open when the busy time ends
-              + [0.05] * 9 + [0.3] * 9      # 105-122: closed, then an opening at 114 (7.6 s): fed at 117
-              + [0.05] * 15)
+    frames = (
+        [0.05] * 15
+        + [0.3] * 9  # frames 0-23: opens at 15 (1.0 s), fed at 18 (1.2 s): busy to 6.2 s
+        + [0.05] * 21
+        + [0.3] * 9  # 24-53: an opening at 45 (3.0 s), while busy: ignored
+        + [0.05] * 30
+        + [0.3] * 21  # 54-104: opens at 84 (5.6 s), still open when the busy time ends
+        + [0.05] * 9
+        + [0.3] * 9  # 105-122: closed, then an opening at 114 (7.6 s): fed at 117
+        + [0.05] * 15
+    )
     assert run(pol, frames) == [round(18 / FPS, 6), round(117 / FPS, 6)]
 
 
@@ -150,10 +160,15 @@ def test_interface_and_validation():
         pol.advance(math.nan)
     with pytest.raises(ValueError, match=r"\(173,\) or \(n, 173\)"):
         pol.push_frames(11.0, np.zeros(170))
-    assert pol.push_frames(11.0, None, np.zeros(173), np.zeros(173)) == []   # no target frame: nothing
-    for kw in ({"open_threshold": 0.1, "close_threshold": 0.2}, {"open_threshold": math.nan},
-               {"close_threshold": -1}, {"prompt_to_feed_s": math.inf}, {"feed_duration_s": -2},
-               {"max_frame_age_s": 0}):
+    assert pol.push_frames(11.0, None, np.zeros(173), np.zeros(173)) == []  # no target frame: nothing
+    for kw in (
+        {"open_threshold": 0.1, "close_threshold": 0.2},
+        {"open_threshold": math.nan},
+        {"close_threshold": -1},
+        {"prompt_to_feed_s": math.inf},
+        {"feed_duration_s": -2},
+        {"max_frame_age_s": 0},
+    ):
         with pytest.raises(ValueError):
             MouthOpenPolicy(**kw)
     with pytest.raises(ValueError, match="no 'face' group"):

@@ -1,6 +1,7 @@
 """The oneDNN convolution (``conv_impl="onednn"``): equal to lax.conv forward, backward, under vmap
 and inside a scan; clear errors when it cannot be used. Skipped where it cannot be built (no
 compiler or no oneDNN wheel): the pure-XLA impls cover those machines."""
+
 from __future__ import annotations
 
 import jax
@@ -10,15 +11,17 @@ import pytest
 
 from sonnet_jax.ops import conv, onednn
 
-needs_onednn = pytest.mark.skipif(not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}")
+needs_onednn = pytest.mark.skipif(
+    not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}"
+)
 
 CASES = [  # B, H, W, Cin, Cout, k, stride, padding, dilation
     (2, 9, 11, 3, 5, 3, 1, "same", 1),
     (2, 9, 11, 4, 6, 3, 2, "valid", 1),
-    (3, 10, 7, 1, 8, 3, 1, "same", 1),      # the SoNNET's 1-channel first conv
-    (2, 12, 9, 5, 4, 1, 2, "valid", 1),     # the strided 1x1 reduction
+    (3, 10, 7, 1, 8, 3, 1, "same", 1),  # the SoNNET's 1-channel first conv
+    (2, 12, 9, 5, 4, 1, 2, "valid", 1),  # the strided 1x1 reduction
     (2, 13, 9, 5, 4, 3, 1, "same", 2),
-    (2, 8, 8, 4, 4, 3, 2, "same", 1),       # "same" with an odd total pad
+    (2, 8, 8, 4, 4, 3, 2, "same", 1),  # "same" with an odd total pad
     (2, 7, 6, 3, 2, (3, 1), (2, 1), "valid", 1),
 ]
 
@@ -27,8 +30,10 @@ def _arrays(case, seed=0):
     B, H, W, ci, co, k, *_ = case
     kh, kw = (k, k) if isinstance(k, int) else k
     rng = np.random.default_rng(seed)
-    return (jnp.asarray(rng.normal(size=(B, H, W, ci)), jnp.float32),
-            jnp.asarray(rng.normal(size=(kh, kw, ci, co)), jnp.float32))
+    return (
+        jnp.asarray(rng.normal(size=(B, H, W, ci)), jnp.float32),
+        jnp.asarray(rng.normal(size=(kh, kw, ci, co)), jnp.float32),
+    )
 
 
 def _loss(impl, case):
@@ -36,6 +41,7 @@ def _loss(impl, case):
 
     def f(x, k):
         return jnp.sum(jnp.sin(conv.conv2d(x, k, stride=s, padding=p, dilation=d, impl=impl)))
+
     return f
 
 
@@ -60,7 +66,7 @@ def test_onednn_under_vmap_over_folds(case):
     x, k = _arrays(case)
     X = jnp.stack([x, 2 * x, x - 1])
     K = jnp.stack([k, 0.5 * k, -k])
-    want = jax.vmap(jax.grad(_loss("lax", case), (0, 1)))(X, K)          # per-fold weights
+    want = jax.vmap(jax.grad(_loss("lax", case), (0, 1)))(X, K)  # per-fold weights
     got = jax.jit(jax.vmap(jax.grad(_loss("onednn", case), (0, 1))))(X, K)
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
@@ -85,6 +91,7 @@ def test_onednn_inside_a_scan_matches_lax():
         def body(k, xs):
             l, gk = jax.value_and_grad(lambda k: _loss(impl, case)(xs, k))(k)
             return k - 0.01 * gk, l
+
         return jax.jit(lambda k: jax.lax.scan(body, k, jnp.stack([x, -x, 0.5 * x])))(k)
 
     (k0, l0), (k1, l1) = run("lax"), run("onednn")
@@ -171,8 +178,10 @@ def test_bfloat16_under_vmap_and_in_a_model():
         m = get_model(name)
         v = m.init(jax.random.PRNGKey(0), cfg, spec, conv=convs[0])
         rng = np.random.default_rng(1)
-        batch = {n: jnp.asarray(rng.normal(size=(4, spec.frames, spec.width)), jnp.float32)
-                 for n in ("target", "left", "right")}
+        batch = {
+            n: jnp.asarray(rng.normal(size=(4, spec.frames, spec.width)), jnp.float32)
+            for n in ("target", "left", "right")
+        }
         batch["bite"] = jnp.asarray(rng.uniform(0, 3, size=(4, 2)), jnp.float32)
         (l32, _), (l16, _) = [m.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=c) for c in convs]
         assert np.all(np.isfinite(l16)) and not np.array_equal(l16, l32)
@@ -204,8 +213,11 @@ def test_bfloat16_refused_without_native_support(monkeypatch):
 
 
 def test_native_bf16_reads_the_cpu_flags(tmp_path):
-    for text, want in (("flags\t: fpu avx512f amx_bf16 amx_tile\n", True), ("flags\t: fpu avx2 avx512f\n", False),
-                       ("flags\t: avx512_bf16 avx512f\n", True)):
+    for text, want in (
+        ("flags\t: fpu avx512f amx_bf16 amx_tile\n", True),
+        ("flags\t: fpu avx2 avx512f\n", False),
+        ("flags\t: avx512_bf16 avx512f\n", True),
+    ):
         f = tmp_path / "cpuinfo"
         f.write_text("processor\t: 0\n" + text)
         assert onednn.native_bf16(str(f))[0] is want
@@ -222,4 +234,4 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     assert not onednn.available() and "not built" in onednn.unavailable_reason()
     assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
     monkeypatch.setattr(onednn, "_build_problem", lambda: None)
-    assert onednn.ensure_built() is False and len(built) == 1   # an explicit call tries to build
+    assert onednn.ensure_built() is False and len(built) == 1  # an explicit call tries to build

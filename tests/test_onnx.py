@@ -1,4 +1,5 @@
 """ONNX export: the graph in ONNX Runtime equals the JAX model and the numpy runtime; backends; no custom ops."""
+
 from __future__ import annotations
 
 import json
@@ -9,7 +10,7 @@ import pytest
 pytest.importorskip("onnxruntime")
 pytest.importorskip("jax2onnx")
 onnx = pytest.importorskip("onnx")
-pytestmark = pytest.mark.slow   # the module's fixture exports four models (about 20 s on 2 cores)
+pytestmark = pytest.mark.slow  # the module's fixture exports four models (about 20 s on 2 cores)
 
 from sonnet_jax.data.windows import load_windows
 from sonnet_jax.deploy.export import export_bundle
@@ -46,7 +47,7 @@ def test_onnx_equals_jax_and_numpy(onnx_bundles, tiny_data, model):  # noqa: F81
     po = Predictor(b, backend="onnx", threads=1)
     pn = Predictor(b, backend="numpy")
     assert po.backend == "onnx" and pn.backend == "numpy"
-    assert Predictor(b).backend == "onnx"          # auto: onnxruntime is installed and the bundle has a graph
+    assert Predictor(b).backend == "onnx"  # auto: onnxruntime is installed and the bundle has a graph
     p_onnx = po.predict_proba(x[:, 0], x[:, 1], x[:, 2], bite)
     p_np = pn.predict_proba(x[:, 0], x[:, 1], x[:, 2], bite)
     assert np.abs(p_onnx - pj).max() < 1e-5, np.abs(p_onnx - pj).max()
@@ -55,7 +56,7 @@ def test_onnx_equals_jax_and_numpy(onnx_bundles, tiny_data, model):  # noqa: F81
     # one window, and a batch of another size (the batch axis is dynamic)
     one = po.predict_proba(x[0, 0], x[0, 1], x[0, 2], bite[:1])
     assert abs(one[0] - p_onnx[0]) < 1e-6
-    if model.startswith("couplet"):    # the target input exists in the graph but does not reach the output
+    if model.startswith("couplet"):  # the target input exists in the graph but does not reach the output
         assert np.allclose(po.predict_proba(x[:, 0] * 0 + 5, x[:, 1], x[:, 2], bite), p_onnx, atol=1e-7)
 
 
@@ -93,7 +94,7 @@ def test_backend_choice_and_errors(onnx_bundles, tmp_path):
     run, _ = onnx_bundles["couplet-sonnet"]
     plain = export_bundle(run, tmp_path / "plain")
     assert not load_bundle(plain).has_onnx
-    assert Predictor(plain).backend == "numpy"             # auto without a graph
+    assert Predictor(plain).backend == "numpy"  # auto without a graph
     with pytest.raises(BundleError, match="no ONNX graph.*--onnx"):
         Predictor(plain, backend="onnx")
     with pytest.raises(ValueError, match="backend must be one of"):
@@ -113,6 +114,7 @@ def test_backend_choice_and_errors(onnx_bundles, tmp_path):
 
 def test_onnx_graph_is_checksummed(onnx_bundles, tmp_path):
     import shutil
+
     _, bdir = onnx_bundles["triplet-tcn"]
     bad = shutil.copytree(bdir, tmp_path / "bad")
     data = bytearray((bad / "model.onnx").read_bytes())

@@ -1,5 +1,6 @@
 """`windows --out`, `import --out` and `synth --out` (sessions directories) follow sonnet_jax.io.outdir:
 nothing that is not their own product of the same kind is ever deleted or overwritten."""
+
 from __future__ import annotations
 
 import os
@@ -32,7 +33,7 @@ def src(tmp_path_factory):
 
 def _build(source, out, **kw):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")   # the conftest events have no food_to_mouth
+        warnings.simplefilter("ignore")  # the conftest events have no food_to_mouth
         return W.build_windows(source, out, fps=5.0, **kw)
 
 
@@ -43,7 +44,7 @@ def _snapshot(d: Path) -> dict:
 def _user_folder(d: Path) -> Path:
     d.mkdir(parents=True)
     (d / "thesis.tex").write_text("years of work")
-    (d / "manifest.json").write_text('{"format": "my-own-format"}')   # a marker of something else
+    (d / "manifest.json").write_text('{"format": "my-own-format"}')  # a marker of something else
     return d
 
 
@@ -74,6 +75,7 @@ def test_windows_refuses_other_products_and_files(src, tmp_path):
 
 def _copy_sessions(root, tmp_path):
     import shutil
+
     dst = tmp_path / "other_sessions"
     if not dst.exists():
         shutil.copytree(root, dst)
@@ -108,7 +110,7 @@ def test_windows_symlinked_out_builds_at_the_target(src, tmp_path):
     out = _build(src[0], link)
     assert link.is_symlink() and Path(os.readlink(link)) == target
     assert (target / "manifest.json").exists() and W.load_windows(link)[0].manifest["fps"] == 5.0
-    _build(src[0], link, force=True)        # replaced where it is: the link stays valid
+    _build(src[0], link, force=True)  # replaced where it is: the link stays valid
     assert link.is_symlink() and link.resolve() == target.resolve() and (link / "x.npy").exists()
     leftovers = [p for d in (tmp_path, target.parent) for p in d.iterdir() if p.name.startswith(".tmp-")]
     assert leftovers == [] and out == target.resolve()
@@ -129,12 +131,19 @@ def test_windows_lock_refuses_a_second_writer(src, tmp_path):
 def test_killed_build_temp_is_cleaned_on_next_start(src, tmp_path):
     """kill -9 in the middle of a build leaves .tmp-c-PID; the next build removes it."""
     out = tmp_path / "c"
-    code = ("import time, warnings; warnings.simplefilter('ignore'); from sonnet_jax.data import windows as W; "
-            "real = W.bite_features\n"
-            "def slow(*a, **k):\n    print('building', flush=True); time.sleep(60)\n"
-            f"W.bite_features = slow\nW.build_windows({str(src[0])!r}, {str(out)!r}, fps=5.0)\n")
-    p = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    code = (
+        "import time, warnings; warnings.simplefilter('ignore'); from sonnet_jax.data import windows as W; "
+        "real = W.bite_features\n"
+        "def slow(*a, **k):\n    print('building', flush=True); time.sleep(60)\n"
+        f"W.bite_features = slow\nW.build_windows({str(src[0])!r}, {str(out)!r}, fps=5.0)\n"
+    )
+    p = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         assert p.stdout.readline().strip() == b"building", p.stderr.read().decode()
         tmp = tmp_path / f".tmp-c-{p.pid}"
@@ -149,6 +158,7 @@ def test_killed_build_temp_is_cleaned_on_next_start(src, tmp_path):
 
 
 # --------------------------------------------------------------------------------------------- sessions dirs
+
 
 def test_sessions_dir_policy(src, tmp_path):
     _, sessions, events = src
@@ -180,6 +190,7 @@ def test_synth_cli_never_touches_a_user_folder(tmp_path, capsys):
 
 def test_import_policy(tmp_path, capsys):
     from tests.test_formats import _roots, _tiny_real
+
     raw = tmp_path / "raw"
     _tiny_real(raw, n=150)
     for out in (raw, raw / "openpose", raw / "openpose" / "sub", tmp_path):
@@ -196,8 +207,18 @@ def test_import_policy(tmp_path, capsys):
         with pytest.raises(OutputError, match="holds a sessions directory already; pass --overwrite"):
             import_real(out, **_roots(raw))
         import_real(out, **_roots(raw), overwrite=True)
-    args = ["import", "--openpose", str(raw / "openpose"), "--rtgene", str(raw / "rtgene"), "--speaking",
-            str(raw / "speaking"), "--eaf", str(raw / "eaf"), "--out"]
+    args = [
+        "import",
+        "--openpose",
+        str(raw / "openpose"),
+        "--rtgene",
+        str(raw / "rtgene"),
+        "--speaking",
+        str(raw / "speaking"),
+        "--eaf",
+        str(raw / "eaf"),
+        "--out",
+    ]
     assert main(args + [str(user)]) == 2 and "not a sonnet-jax sessions" in capsys.readouterr().err
     assert main(args + [str(out)]) == 2 and "--overwrite" in capsys.readouterr().err
     with warnings.catch_warnings():

@@ -2,6 +2,7 @@
 
 Skipped unless the [keras] extra (tensorflow-cpu, keras, keras-tcn) is installed.
 """
+
 import os
 import sys
 
@@ -47,9 +48,9 @@ def _batch(spec, B=3, seed=0):
 
 
 SONNET_SPECS = [
-    FeatureSpec(groups=("body", "gaze", "headpose", "speaking"), fps=2.5),   # T=15, F=33 (3x3, pool 2)
-    FeatureSpec(groups=("gaze", "headpose", "speaking"), fps=2.5),           # F=5: pool 1
-    FeatureSpec(groups=("gaze", "headpose"), fps=2.5, use_bite=False),      # F=4: 1x1 kernels, no bite
+    FeatureSpec(groups=("body", "gaze", "headpose", "speaking"), fps=2.5),  # T=15, F=33 (3x3, pool 2)
+    FeatureSpec(groups=("gaze", "headpose", "speaking"), fps=2.5),  # F=5: pool 1
+    FeatureSpec(groups=("gaze", "headpose"), fps=2.5, use_bite=False),  # F=4: 1x1 kernels, no bite
 ]
 
 

@@ -1,4 +1,5 @@
 """Replay of the four policies (learned, fixed interval, Mouth-Open, always feed) with a feed duration."""
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,8 @@ def test_four_policies_with_the_paper_feed_duration(setup, tmp_path):
         ticks = np.asarray(tl["ticks"])
         for p in POLICIES:
             f = np.asarray(tl["feeds"][p])
-            assert np.all(np.diff(f) >= 14.0 - 1e-9), (did, p, f)   # no feed starts during a feed
-            assert f.size == 0 or f[0] >= 6.0 - 1e-9                 # nor before the first full window
+            assert np.all(np.diff(f) >= 14.0 - 1e-9), (did, p, f)  # no feed starts during a feed
+            assert f.size == 0 or f[0] >= 6.0 - 1e-9  # nor before the first full window
         # always feed: the first tick, then the first tick after each feed's 14 s: every 15 s on the 3 s grid
         assert tl["feeds"]["always-feed"] == pytest.approx(list(ticks[::5]))
         fixed = np.asarray(tl["feeds"]["fixed-interval"])
@@ -80,7 +81,7 @@ def test_no_feed_duration_and_settings(setup):
     bundle, sess = setup
     s = replay(bundle, sess, "02", target=1, feed_duration_s=0.0)
     tl = s["timelines"]["02_1"]
-    assert len(tl["feeds"]["always-feed"]) == len(tl["ticks"])   # instantaneous feeds: every tick
+    assert len(tl["feeds"]["always-feed"]) == len(tl["ticks"])  # instantaneous feeds: every tick
     with pytest.raises(ValueError, match="feed_duration_s"):
         replay(bundle, sess, "02", feed_duration_s=float("nan"))
     with pytest.raises(ValueError, match="close_threshold"):
@@ -91,10 +92,30 @@ def test_no_feed_duration_and_settings(setup):
 
 def test_replay_cli(setup, tmp_path, capsys):
     from sonnet_jax.cli import main
+
     bundle, sess = setup
     js = tmp_path / "r.json"
-    assert main(["replay", str(bundle), "--sessions", str(sess), "--session", "01", "--target", "2",
-                 "--feed-duration", "10", "--mouth-open", "0.25", "--json", str(js)]) == 0
+    assert (
+        main(
+            [
+                "replay",
+                str(bundle),
+                "--sessions",
+                str(sess),
+                "--session",
+                "01",
+                "--target",
+                "2",
+                "--feed-duration",
+                "10",
+                "--mouth-open",
+                "0.25",
+                "--json",
+                str(js),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "feed duration 10 s" in out and "mouth open/closed at 0.25/0.16" in out
     assert sum(f"| {p} |" in out for p in POLICIES) == 4

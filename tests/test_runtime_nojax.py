@@ -1,4 +1,5 @@
 """The robot runtime: importable and usable without JAX; streaming decisions; baseline policies."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -11,13 +12,34 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sonnet_jax.runtime import (AlwaysFeedPolicy, BundleError, FixedIntervalPolicy, Predictor, StreamingPredictor,
-                                clean_frames, load_bundle)
+from sonnet_jax.runtime import (
+    AlwaysFeedPolicy,
+    BundleError,
+    FixedIntervalPolicy,
+    Predictor,
+    StreamingPredictor,
+    clean_frames,
+    load_bundle,
+)
 from sonnet_jax.spec import FEATURE_GROUPS, codiners
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCKED = ("jax", "jaxlib", "flax", "optax", "orbax", "pandas", "scipy", "sklearn", "matplotlib", "safetensors",
-           "tensorflow", "keras", "onnx", "jax2onnx")
+BLOCKED = (
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "orbax",
+    "pandas",
+    "scipy",
+    "sklearn",
+    "matplotlib",
+    "safetensors",
+    "tensorflow",
+    "keras",
+    "onnx",
+    "jax2onnx",
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +59,7 @@ def env(tmp_path_factory):
 
 def _session(env, sid="01"):
     from sonnet_jax.data.session import load_session
+
     return load_session(env["sessions"], sid)
 
 
@@ -90,22 +113,40 @@ print(json.dumps({"p": p.tolist(), "decisions": dec, "leaked": leaked, "onnx": o
 
 def test_runtime_runs_without_jax(env, tmp_path):
     from sonnet_jax.data.windows import load_windows
+
     w, _ = load_windows(env["cache"])
     x = np.asarray(w.x[:6])
     feats = _session(env).features[:, : 15 * 20]  # 20 s, raw (with NaN gaps)
     l, r = codiners(1)  # the script pushes rows 0, 1, 2 as target, left, right of the diner at seat 1
-    np.savez(tmp_path / "in.npz", target=x[:, 0], left=x[:, 1], right=x[:, 2], bite=w.bite[:6],
-             frames=feats[[0, l - 1, r - 1]])
+    np.savez(
+        tmp_path / "in.npz",
+        target=x[:, 0],
+        left=x[:, 1],
+        right=x[:, 2],
+        bite=w.bite[:6],
+        frames=feats[[0, l - 1, r - 1]],
+    )
     extra = []
     have_onnx = all(importlib.util.find_spec(m) for m in ("onnxruntime", "jax2onnx", "onnx"))
     if have_onnx:
         from sonnet_jax.deploy.export import export_bundle
         from tests.test_export import make_run
-        extra = [str(export_bundle(make_run(tmp_path / "run", env["cache"], "couplet-sonnet"), tmp_path / "b-onnx",
-                                   onnx=True))]
-    r = subprocess.run([sys.executable, "-c", NOJAX_SCRIPT, str(env["bundle"]), str(tmp_path / "in.npz"),
-                        ",".join(BLOCKED)] + extra, capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=tmp_path)
+
+        extra = [
+            str(
+                export_bundle(
+                    make_run(tmp_path / "run", env["cache"], "couplet-sonnet"), tmp_path / "b-onnx", onnx=True
+                )
+            )
+        ]
+    r = subprocess.run(
+        [sys.executable, "-c", NOJAX_SCRIPT, str(env["bundle"]), str(tmp_path / "in.npz"), ",".join(BLOCKED)] + extra,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["leaked"] == []
@@ -114,16 +155,22 @@ def test_runtime_runs_without_jax(env, tmp_path):
         ref = Predictor(extra[0], backend="numpy").predict_proba(x[:, 0], x[:, 1], x[:, 2], w.bite[:6])
         np.testing.assert_allclose(out["onnx"]["p"], ref, atol=1e-5)
     # same numbers as in this (JAX-importing) process
-    np.testing.assert_allclose(out["p"], Predictor(env["bundle"]).predict_proba(x[:, 0], x[:, 1], x[:, 2], w.bite[:6]),
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        out["p"], Predictor(env["bundle"]).predict_proba(x[:, 0], x[:, 1], x[:, 2], w.bite[:6]), atol=1e-7
+    )
     sp = StreamingPredictor(env["bundle"], start_time=0.0)
     ref = [[d.time, d.probability, d.feed] for d in _push_all(sp, feats, 15.0, 1)]
     assert len(out["decisions"]) == len(ref) == 5  # ticks at 6, 9, 12, 15, 18 s
     np.testing.assert_allclose(np.array(out["decisions"], float), np.array(ref, float), atol=1e-7)
     # the finder really blocks: importing jax in that environment fails
-    r2 = subprocess.run([sys.executable, "-c", NOJAX_SCRIPT.replace("import numpy as np", "import jax"), "x", "y",
-                         ",".join(BLOCKED)], capture_output=True, text=True, timeout=60,
-                        env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=tmp_path)
+    r2 = subprocess.run(
+        [sys.executable, "-c", NOJAX_SCRIPT.replace("import numpy as np", "import jax"), "x", "y", ",".join(BLOCKED)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        cwd=tmp_path,
+    )
     assert r2.returncode != 0 and "blocked import of jax" in r2.stderr
 
 
@@ -132,6 +179,7 @@ def test_runtime_runs_without_jax(env, tmp_path):
 
 def _cache_row(env, diner="01_1"):
     from sonnet_jax.data.windows import load_windows
+
     w, _ = load_windows(env["cache"])
     rows = np.nonzero(w.diner == diner)[0]
     return w, rows[len(rows) // 2]
@@ -141,16 +189,17 @@ def test_stream_cadence_and_equals_cache_window(env):
     """Pushing a session's frames at 15 fps reproduces the cache's 5 fps window at the same time,
     and the decision equals a batch prediction on it (with the robot-scaled bite features)."""
     from sonnet_jax.data.windows import clean_features
+
     w, i = _cache_row(env)
     s = _session(env)
     start_src = int(round(w.start_frame[i] * s.fps / 30.0))
-    tau = (start_src + 87) / s.fps                     # time of the window's last 5 fps sample
+    tau = (start_src + 87) / s.fps  # time of the window's last 5 fps sample
     first = tau - 3.0 * np.floor((tau - 6.0) / 3.0)
     sp = StreamingPredictor(env["bundle"], start_time=0.0, first_decision_at=first)
     assert sp.tslb_factor == pytest.approx(0.2) and sp.sample_every_s == 3.0
     sp.push_bite(tau - 20.0)
     sp.push_bite(tau - 10.0)
-    feats = clean_features(s.features)                 # cleaned on the whole session, as the cache is
+    feats = clean_features(s.features)  # cleaned on the whole session, as the cache is
     dec = _push_all(sp, feats, s.fps, 1)
     times = np.array([d.time for d in dec])
     t_last = (feats.shape[1] - 1) / s.fps
@@ -192,11 +241,11 @@ def test_stream_missing_frames_are_filled_and_cleaned(env):
         for g, t in enumerate(grid):
             if t >= 0 and not drop(t):
                 exp[d_, g] = raw[p - 1, int(round(t * fps))]
-    exp = clean_frames(exp, FEATURE_GROUPS)[:, sp.context:]
+    exp = clean_frames(exp, FEATURE_GROUPS)[:, sp.context :]
     for k, name in enumerate(("target", "left", "right")):
         np.testing.assert_array_equal(sp.last_window[name], exp[k])
     assert not np.isnan(sp.last_window["left"]).any()
-    missing = np.array([drop(t) for t in grid[sp.context:]]).mean()
+    missing = np.array([drop(t) for t in grid[sp.context :]]).mean()
     assert dec[-1].missing == pytest.approx(missing) and dec[-1].missing > 0
     p = Predictor(env["bundle"]).predict_proba(exp[0], exp[1], exp[2], [[tau * 0.2, 0]])[0]
     assert dec[-1].probability == pytest.approx(p, abs=1e-6)
@@ -205,7 +254,7 @@ def test_stream_missing_frames_are_filled_and_cleaned(env):
     hole = tau - 1.0
     _push_all(sp, raw, fps, 2, t_max=tau, skip=lambda t: abs(t - hole) < 1e-6)
     row = sp.last_window["left"][sp.frames - 1 - int(round((tau - hole) * sp.fps))]
-    prev = raw[l - 1, int(round(hole * fps)) - 1]      # the frame 1/15 s before the hole
+    prev = raw[l - 1, int(round(hole * fps)) - 1]  # the frame 1/15 s before the hole
     assert not np.array_equal(prev[:168], raw[l - 1, int(round(hole * fps))][:168])
     np.testing.assert_array_equal(row[:168], np.nan_to_num(prev[:168]))  # OpenPose part (RT-GENE is interpolated)
     # a diner whose frames never arrive: zeros, decisions still come
@@ -231,6 +280,7 @@ def test_stream_errors(env, tmp_path):
         sp.push_frames(0.5, z, z, z)
     # an untrusted bundle is refused before any prediction
     import shutil
+
     bad = shutil.copytree(env["bundle"], tmp_path / "bad")
     data = bytearray((bad / "weights.safetensors").read_bytes())
     data[len(data) // 2] ^= 0xFF
@@ -238,21 +288,24 @@ def test_stream_errors(env, tmp_path):
     with pytest.raises(BundleError, match="checksum mismatch"):
         StreamingPredictor(bad)
     with pytest.raises(BundleError, match="'face' is 140 wide"):
-        StreamingPredictor(env["bundle"], expected_spec=[("body", 28), ("face", 141), ("gaze", 2), ("headpose", 2),
-                                                         ("speaking", 1)])
+        StreamingPredictor(
+            env["bundle"], expected_spec=[("body", 28), ("face", 141), ("gaze", 2), ("headpose", 2), ("speaking", 1)]
+        )
 
 
 def test_stream_accepts_full_frames_for_a_reduced_bundle(env):
     from sonnet_jax.deploy.export import export_bundle
     from tests.test_export import make_run
-    out = export_bundle(make_run(env["root"] / "run-ns", env["cache"], "couplet-tcn", drop=("speaking",)),
-                        env["root"] / "bundle-ns")
+
+    out = export_bundle(
+        make_run(env["root"] / "run-ns", env["cache"], "couplet-tcn", drop=("speaking",)), env["root"] / "bundle-ns"
+    )
     b = load_bundle(out)
     assert b.width == 172 and b.full_frame_columns() == list(range(172))
     s = _session(env)
     a, c = StreamingPredictor(b, start_time=0.0), StreamingPredictor(b, start_time=0.0)
     for k in range(int(9 * s.fps) + 1):
-        da = a.push_frames(k / s.fps, s.features[0, k], s.features[1, k], s.features[2, k])          # 173 wide
+        da = a.push_frames(k / s.fps, s.features[0, k], s.features[1, k], s.features[2, k])  # 173 wide
         dc = c.push_frames(k / s.fps, s.features[0, k, :172], s.features[1, k, :172], s.features[2, k, :172])
         assert [d.probability for d in da] == [d.probability for d in dc]
     assert len(a.decisions) == 2

@@ -1,4 +1,5 @@
 """Streaming and batch inputs a robot can get wrong: non-finite values, clocks, settings; feed duration."""
+
 from __future__ import annotations
 
 import json
@@ -10,8 +11,15 @@ import numpy as np
 import pytest
 
 from sonnet_jax.deploy.export import export_bundle
-from sonnet_jax.runtime import (MAX_CATCHUP_TICKS, AlwaysFeedPolicy, FixedIntervalPolicy, Predictor,
-                                StreamingPredictor, clean_frames, load_bundle)
+from sonnet_jax.runtime import (
+    MAX_CATCHUP_TICKS,
+    AlwaysFeedPolicy,
+    FixedIntervalPolicy,
+    Predictor,
+    StreamingPredictor,
+    clean_frames,
+    load_bundle,
+)
 from sonnet_jax.runtime.bundle import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS
 from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
@@ -72,11 +80,11 @@ def test_clean_frames_treats_inf_as_missing():
     rng = np.random.default_rng(1)
     f = rng.normal(100, 30, (2, 40, 173)).astype(np.float32)
     g = f.copy()
-    f[0, 5, 10], g[0, 5, 10] = np.inf, np.nan          # OpenPose: 0
-    f[1, 7:9, 168], g[1, 7:9, 168] = -np.inf, np.nan   # RT-GENE: interpolated
+    f[0, 5, 10], g[0, 5, 10] = np.inf, np.nan  # OpenPose: 0
+    f[1, 7:9, 168], g[1, 7:9, 168] = -np.inf, np.nan  # RT-GENE: interpolated
     np.testing.assert_array_equal(clean_frames(f, FEATURE_GROUPS), clean_frames(g, FEATURE_GROUPS))
     f64, g2 = f.astype(np.float64), g.copy()
-    f64[0, 6, 11], g2[0, 6, 11] = 1e39, np.nan         # overflows float32: infinite, so missing
+    f64[0, 6, 11], g2[0, 6, 11] = 1e39, np.nan  # overflows float32: infinite, so missing
     np.testing.assert_array_equal(clean_frames(f64, FEATURE_GROUPS), clean_frames(g2, FEATURE_GROUPS))
     assert clean_frames(f, FEATURE_GROUPS)[0, 5, 10] == 0.0
 
@@ -84,10 +92,10 @@ def test_clean_frames_treats_inf_as_missing():
 def test_stream_inf_value_is_a_missing_detection(bundle):
     """One Inf value made the robot feed with p = 1 (cleaned to 3.4e38); now it counts as missing."""
     f = _frames(9.0)
-    k, col = 81, 60                                     # a face x value of the left co-diner at 5.4 s (sampled)
+    k, col = 81, 60  # a face x value of the left co-diner at 5.4 s (sampled)
     with_inf, with_nan, with_max = f.copy(), f.copy(), f.copy()
     with_inf[1, k, col], with_nan[1, k, col] = np.inf, np.nan
-    with_max[1, k, col] = np.finfo(np.float32).max      # what the old cleaning turned Inf into
+    with_max[1, k, col] = np.finfo(np.float32).max  # what the old cleaning turned Inf into
     sp = StreamingPredictor(bundle, start_time=0.0, backend="numpy")
     with pytest.warns(RuntimeWarning, match="infinite values .* treated as missing"):
         d_inf = _push(sp, with_inf)
@@ -122,7 +130,7 @@ def test_clock_going_back_is_refused(bundle):
     assert [d.time for d in sp.advance(12.0)] == [6.0, 9.0, 12.0]
     with pytest.raises(ValueError, match="the clock went back: 11.000 s after 12.000 s"):
         sp.advance(11.0)
-    assert sp.advance(12.0) == []                          # the same time again is fine
+    assert sp.advance(12.0) == []  # the same time again is fine
     pol = AlwaysFeedPolicy(start_time=0.0)
     pol.advance(30.0)
     with pytest.raises(ValueError, match="clock went back"):
@@ -143,7 +151,7 @@ def test_clock_jump_is_capped(bundle):
     assert len(out) == MAX_CATCHUP_TICKS == 10
     assert [d.time for d in out] == pytest.approx([3573.0 + 3 * i for i in range(10)])
     assert sp.skipped_ticks == 1189 and all(d.missing == 1.0 for d in out)
-    assert [d.time for d in sp.advance(3603.0)] == [pytest.approx(3603.0)]   # the grid goes on
+    assert [d.time for d in sp.advance(3603.0)] == [pytest.approx(3603.0)]  # the grid goes on
     pol = FixedIntervalPolicy(start_time=0.0, max_catchup_ticks=2)
     with pytest.warns(RuntimeWarning, match="skipped"):
         out = pol.advance(600.0)
@@ -154,11 +162,23 @@ def test_clock_jump_is_capped(bundle):
 
 
 BAD_SETTINGS = [
-    ("max_frame_age_s", math.nan), ("max_frame_age_s", -0.5), ("max_frame_age_s", 0.0), ("max_frame_age_s", math.inf),
-    ("max_frame_age_s", "x"), ("sample_every_s", math.nan), ("sample_every_s", 0.0), ("start_time", math.inf),
-    ("first_decision_at", math.nan), ("feed_duration_s", -1.0), ("feed_duration_s", math.nan),
-    ("max_catchup_ticks", 0), ("max_catchup_ticks", 1.5), ("tslb_factor", math.nan), ("tslb_factor", -0.2),
-    ("context_s", -1.0), ("context_s", math.inf),
+    ("max_frame_age_s", math.nan),
+    ("max_frame_age_s", -0.5),
+    ("max_frame_age_s", 0.0),
+    ("max_frame_age_s", math.inf),
+    ("max_frame_age_s", "x"),
+    ("sample_every_s", math.nan),
+    ("sample_every_s", 0.0),
+    ("start_time", math.inf),
+    ("first_decision_at", math.nan),
+    ("feed_duration_s", -1.0),
+    ("feed_duration_s", math.nan),
+    ("max_catchup_ticks", 0),
+    ("max_catchup_ticks", 1.5),
+    ("tslb_factor", math.nan),
+    ("tslb_factor", -0.2),
+    ("context_s", -1.0),
+    ("context_s", math.inf),
 ]
 
 
@@ -190,8 +210,10 @@ def test_feed_duration_blocks_new_feeds():
                 fixed.push_bite(d.time)
     # 44.5 s from the start, then 44.5 s after the robot is back (feed + 14 s): 45, then >= 103.5 -> 105, ...
     assert feeds == [45.0, 105.0, 165.0, 225.0]
-    assert [d.time for d in FixedIntervalPolicy(start_time=0.0, max_catchup_ticks=99).advance(100.0)
-            if d.feed] == [45.0, 90.0]   # without a feed duration: every 44.5 s on the 3 s grid
+    assert [d.time for d in FixedIntervalPolicy(start_time=0.0, max_catchup_ticks=99).advance(100.0) if d.feed] == [
+        45.0,
+        90.0,
+    ]  # without a feed duration: every 44.5 s on the 3 s grid
 
 
 def test_learned_policy_respects_feed_duration(bundle, tmp_path):

@@ -4,6 +4,7 @@ Mostly the baselines (always-feed, svm) run here: they exercise the whole sweep 
 `test_neural_configs_run_tiny` runs the neural configs (gamma_lr batched per model, paper_table1) at
 the tiny preset; tests/test_grid_batch.py checks the batching itself.
 """
+
 from __future__ import annotations
 
 import functools
@@ -19,8 +20,8 @@ import pandas as pd
 import pytest
 
 from sonnet_jax import sweep as S
-from sonnet_jax.sweep import report as R
 from sonnet_jax.data.windows import build_windows
+from sonnet_jax.sweep import report as R
 from tests.conftest import make_sessions
 from tests.hooks import crash_once
 
@@ -53,19 +54,31 @@ def test_configs_parse_and_expand():
         assert cfg.preset in ("quick", "paper")
         sizes[name] = S.expand_grid(cfg)
     t2 = sizes["paper_table2"]
-    assert [p.params["model"] for p in t2] == ["always-feed", "svm", "triplet-tcn", "triplet-sonnet",
-                                               "couplet-tcn", "couplet-sonnet"]
+    assert [p.params["model"] for p in t2] == [
+        "always-feed",
+        "svm",
+        "triplet-tcn",
+        "triplet-sonnet",
+        "couplet-tcn",
+        "couplet-sonnet",
+    ]
     neural = [p for p in t2 if p.params["model"] not in ("svm", "always-feed")]
     assert all(p.axis_values()["gamma"] == 100 and p.axis_values()["lr"] == 1e-4 for p in neural)
-    assert "lr" not in t2[1].axis_values() and t2[1].axis_values()["gamma"] == 100          # svm has no lr
-    assert "gamma" not in t2[0].axis_values() and "lr" not in t2[0].axis_values()           # always-feed has neither
+    assert "lr" not in t2[1].axis_values() and t2[1].axis_values()["gamma"] == 100  # svm has no lr
+    assert "gamma" not in t2[0].axis_values() and "lr" not in t2[0].axis_values()  # always-feed has neither
     t1 = sizes["paper_table1"]
-    assert sorted(tuple(p.axis_values().get("drop", ())) for p in t1) == [(), ("bite",), ("body_face",), ("gaze",),
-                                                                   ("speaking",)]
+    assert sorted(tuple(p.axis_values().get("drop", ())) for p in t1) == [
+        (),
+        ("bite",),
+        ("body_face",),
+        ("gaze",),
+        ("speaking",),
+    ]
     g = sizes["gamma_lr"]
     assert len(g) == 4 * 4 * 3
-    assert {(p.axis_values()["gamma"], p.axis_values()["lr"]) for p in g if p.params["model"] == "triplet-sonnet"} == \
-        {(a, b) for a in (1, 25, 50, 100) for b in (1e-4, 3e-4, 1e-3)}
+    assert {(p.axis_values()["gamma"], p.axis_values()["lr"]) for p in g if p.params["model"] == "triplet-sonnet"} == {
+        (a, b) for a in (1, 25, 50, 100) for b in (1e-4, 3e-4, 1e-3)
+    }
     assert len({p.name for p in g}) == len(g)
     assert len(sizes["quick"]) == 6
 
@@ -83,25 +96,33 @@ def test_names_stable_and_sensitive(cache):
 
 
 def test_per_model_overrides(cache):
-    cfg = _cfg(cache, grid={"model": ["svm", "always-feed"], "gamma": [1, 25, 100], "seed": [0, 1]},
-               models={"svm": {"gamma": [100], "seed": []}})
+    cfg = _cfg(
+        cache,
+        grid={"model": ["svm", "always-feed"], "gamma": [1, 25, 100], "seed": [0, 1]},
+        models={"svm": {"gamma": [100], "seed": []}},
+    )
     pts = S.expand_grid(cfg)
-    assert [{"model": p.model, **p.axis_values()} for p in pts] == [{"model": "svm", "gamma": 100},
-                                                                     {"model": "always-feed"}]
+    assert [{"model": p.model, **p.axis_values()} for p in pts] == [
+        {"model": "svm", "gamma": 100},
+        {"model": "always-feed"},
+    ]
 
 
-@pytest.mark.parametrize("raw, msg", [
-    ({"grid": {"model": ["nope"]}}, "unknown model"),
-    ({"grid": {"model": ["svm"], "gama": [1]}}, "gama"),
-    ({"grid": {"model": ["svm"], "gamma": 100}}, "non-empty list"),
-    ({"grid": {"model": ["svm"], "gamma": [-1]}}, "gamma >= 0"),
-    ({"grid": {"model": ["svm"], "lr": ["fast"]}}, "train.lr: expected a number"),
-    ({"grid": {"model": ["svm"], "data.fps": [5, 15]}}, "cannot be a grid axis"),
-    ({"name": "../../x", "grid": {"model": ["svm"]}}, "plain name"),
-    ({"grid": {"model": ["svm"], "drop": ["ears"]}}, "ears"),
-    ({"preset": "huge", "grid": {"model": ["svm"]}}, "preset"),
-    ({"grid": {"model": ["svm"]}, "select": {"criterion": "test_f1"}}, "criterion"),
-])
+@pytest.mark.parametrize(
+    "raw, msg",
+    [
+        ({"grid": {"model": ["nope"]}}, "unknown model"),
+        ({"grid": {"model": ["svm"], "gama": [1]}}, "gama"),
+        ({"grid": {"model": ["svm"], "gamma": 100}}, "non-empty list"),
+        ({"grid": {"model": ["svm"], "gamma": [-1]}}, "gamma >= 0"),
+        ({"grid": {"model": ["svm"], "lr": ["fast"]}}, "train.lr: expected a number"),
+        ({"grid": {"model": ["svm"], "data.fps": [5, 15]}}, "cannot be a grid axis"),
+        ({"name": "../../x", "grid": {"model": ["svm"]}}, "plain name"),
+        ({"grid": {"model": ["svm"], "drop": ["ears"]}}, "ears"),
+        ({"preset": "huge", "grid": {"model": ["svm"]}}, "preset"),
+        ({"grid": {"model": ["svm"]}, "select": {"criterion": "test_f1"}}, "criterion"),
+    ],
+)
 def test_bad_configs(tmp_path, raw, msg):
     f = tmp_path / "bad.toml"
     lines = []
@@ -118,7 +139,7 @@ def test_bad_configs(tmp_path, raw, msg):
 
 
 def test_preset_tables_apply_at_their_preset(cache, tmp_path):
-    t2 = S.load_sweep(SWEEPS / "paper_table2.toml")            # file preset: paper
+    t2 = S.load_sweep(SWEEPS / "paper_table2.toml")  # file preset: paper
     quick = S.sweep_from_dict(t2.raw, t2.source, preset="quick")
     by = lambda cfg: {p.model: p.axis_values() for p in S.expand_grid(cfg)}  # noqa: E731
     paper_p, quick_p = by(t2), by(quick)
@@ -143,21 +164,45 @@ def test_preset_tables_apply_at_their_preset(cache, tmp_path):
 # nested selection
 # ------------------------------------------------------------------------------------------------
 def _table(rows):
-    cols = ["point", "model", "gamma", "lr", "session", "accuracy", "precision", "recall", "f1", "nmcc",
-            "best_epoch", "epochs", "val_loss", "val_f1", "n_train", "n_val", "n_test"]
+    cols = [
+        "point",
+        "model",
+        "gamma",
+        "lr",
+        "session",
+        "accuracy",
+        "precision",
+        "recall",
+        "f1",
+        "nmcc",
+        "best_epoch",
+        "epochs",
+        "val_loss",
+        "val_f1",
+        "n_train",
+        "n_val",
+        "n_test",
+    ]
     out = []
     for point, gamma, lr, session, nmcc, val_loss, val_f1 in rows:
-        out.append([point, "triplet-sonnet", gamma, lr, session, 0.5, 0.5, 0.5, nmcc, nmcc, 1, 2,
-                    val_loss, val_f1, 10, 2, 5])
+        out.append(
+            [point, "triplet-sonnet", gamma, lr, session, 0.5, 0.5, 0.5, nmcc, nmcc, 1, 2, val_loss, val_f1, 10, 2, 5]
+        )
     return pd.DataFrame(out, columns=cols)
 
 
 def test_nested_selection_uses_validation_not_test():
     # point A: good validation, poor test; point B: poor validation, excellent test.
-    df = _table([("A", 1, 1e-3, "01", 0.60, 0.20, 0.8), ("A", 1, 1e-3, "02", 0.55, 0.30, 0.7),
-                 ("A", 1, 1e-3, "03", 0.52, 0.90, 0.1),
-                 ("B", 100, 1e-4, "01", 0.90, 0.50, 0.3), ("B", 100, 1e-4, "02", 0.95, 0.60, 0.2),
-                 ("B", 100, 1e-4, "03", 0.80, 0.40, 0.9)])
+    df = _table(
+        [
+            ("A", 1, 1e-3, "01", 0.60, 0.20, 0.8),
+            ("A", 1, 1e-3, "02", 0.55, 0.30, 0.7),
+            ("A", 1, 1e-3, "03", 0.52, 0.90, 0.1),
+            ("B", 100, 1e-4, "01", 0.90, 0.50, 0.3),
+            ("B", 100, 1e-4, "02", 0.95, 0.60, 0.2),
+            ("B", 100, 1e-4, "03", 0.80, 0.40, 0.9),
+        ]
+    )
     sel = S.nested_select(df, "val_loss", ["gamma", "lr"])
     (only,) = sel.values()
     ch = only["chosen"].set_index("session")
@@ -181,10 +226,12 @@ def test_nested_selection_uses_validation_not_test():
 
 def test_nested_selection_variants_and_missing_validation():
     df = _table([("A", 1, 1e-3, "01", 0.6, 0.2, 0.5), ("B", 100, 1e-3, "01", 0.7, 0.1, 0.5)])
-    df = pd.concat([df, df.assign(model="couplet-sonnet", point=lambda d: d.point + "c",
-                                  val_loss=[0.1, 0.2])], ignore_index=True)
-    svm = df.iloc[:2].assign(model="svm", point=["s1", "s2"], lr=np.nan, val_loss=np.nan, val_f1=np.nan,
-                             nmcc=[0.3, 0.9])
+    df = pd.concat(
+        [df, df.assign(model="couplet-sonnet", point=lambda d: d.point + "c", val_loss=[0.1, 0.2])], ignore_index=True
+    )
+    svm = df.iloc[:2].assign(
+        model="svm", point=["s1", "s2"], lr=np.nan, val_loss=np.nan, val_f1=np.nan, nmcc=[0.3, 0.9]
+    )
     sel = S.nested_select(pd.concat([df, svm], ignore_index=True), "val_loss", ["gamma", "lr"])
     picks = {k[0]: v["chosen"]["point"].tolist() for k, v in sel.items()}
     assert picks == {"triplet-sonnet": ["B"], "couplet-sonnet": ["Ac"], "svm": ["s1"]}
@@ -201,7 +248,7 @@ def test_sweep_runs_table_and_resume(cache, tmp_path, monkeypatch):
     assert len(res["ran"]) == 3 and not res["failed"] and res["skipped"] == 0
     df = S.read_results(out)
     sessions = sorted(df["session"].unique())
-    assert sessions == ["01", "02", "04"]           # session 03 has no speaking status: left out
+    assert sessions == ["01", "02", "04"]  # session 03 has no speaking status: left out
     assert len(df) == 3 * len(sessions)
     assert list(df.columns[:4]) == ["point", "model", "gamma", "session"]
     # each row matches its run directory's per_fold.csv
@@ -215,6 +262,7 @@ def test_sweep_runs_table_and_resume(cache, tmp_path, monkeypatch):
     victim = res["points"][2]
     (out / "points" / victim.name / "summary.json").unlink()
     import sonnet_jax.train.runners as run_mod
+
     calls = []
     real = run_mod.run_loso
 
@@ -241,14 +289,17 @@ def test_locks_busy_and_stale(cache, tmp_path):
     svm = S.expand_grid(cfg, json.loads((out / "sweep.json").read_text())["data_key"])[1]
     lock = out / "points" / f"{svm.name}.lock"
     # a live holder: another process holds the point's lock
-    hold = (f"import sys, time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(lock)!r}); "
-            "assert l.try_acquire(); print('held', flush=True); time.sleep(60)")
-    holder = subprocess.Popen([sys.executable, "-c", hold], stdout=subprocess.PIPE, cwd=ROOT,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    hold = (
+        f"import sys, time; from sonnet_jax.io.locks import FileLock; l = FileLock({str(lock)!r}); "
+        "assert l.try_acquire(); print('held', flush=True); time.sleep(60)"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold], stdout=subprocess.PIPE, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
+    )
     try:
         assert holder.stdout.readline().strip() == b"held"
         res = S.run_sweep(cfg, out, quiet=True, wait_busy=False)
-        assert res["busy"] == [svm.name] and res["ran"] == []          # a live holder: left alone
+        assert res["busy"] == [svm.name] and res["ran"] == []  # a live holder: left alone
         assert not S.is_done(out, svm)
     finally:
         holder.kill()
@@ -264,7 +315,8 @@ def test_two_sweeps_same_dir(cache, tmp_path):
     """Two processes on one sweep directory: every point run by exactly one of them, full table."""
     out = tmp_path / "sw"
     toml = tmp_path / "s.toml"
-    toml.write_text(textwrap.dedent(f"""
+    toml.write_text(
+        textwrap.dedent(f"""
         name = "two"
         preset = "tiny"
         [data]
@@ -272,17 +324,24 @@ def test_two_sweeps_same_dir(cache, tmp_path):
         [grid]
         model = ["svm"]
         gamma = [1, 2, 3, 4, 5, 6]
-    """))
-    code = ("import json, sys; from sonnet_jax.sweep import run_sweep; "
-            f"r = run_sweep({str(toml)!r}, {str(out)!r}, quiet=True); "
-            "assert 'ray' not in sys.modules, 'the local backend imported ray'; print(json.dumps(r['ran']))")
+    """)
+    )
+    code = (
+        "import json, sys; from sonnet_jax.sweep import run_sweep; "
+        f"r = run_sweep({str(toml)!r}, {str(out)!r}, quiet=True); "
+        "assert 'ray' not in sys.modules, 'the local backend imported ray'; print(json.dumps(r['ran']))"
+    )
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
-    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              env=env, cwd=ROOT) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1].decode()[-2000:] for o in outs]
     ran = [json.loads(o[0].decode().strip().splitlines()[-1]) for o in outs]
-    assert sorted(ran[0] + ran[1]) == sorted({*ran[0], *ran[1]})      # nobody ran a point twice
+    assert sorted(ran[0] + ran[1]) == sorted({*ran[0], *ran[1]})  # nobody ran a point twice
     assert len(ran[0]) + len(ran[1]) == 6
     df = S.read_results(out)
     assert sorted(df["gamma"].unique()) == [1, 2, 3, 4, 5, 6] and len(df) == 6 * 3
@@ -293,9 +352,10 @@ def test_two_sweeps_same_dir(cache, tmp_path):
 # report
 # ------------------------------------------------------------------------------------------------
 def test_wilcoxon():
-    assert R.wilcoxon_p([0.5, 0.6, 0.7], [0.5, 0.6, 0.7]) == 1.0          # all differences zero
+    assert R.wilcoxon_p([0.5, 0.6, 0.7], [0.5, 0.6, 0.7]) == 1.0  # all differences zero
     assert np.isnan(R.wilcoxon_p([0.5], [0.6]))
     from scipy.stats import wilcoxon
+
     a, b = [0.61, 0.72, 0.55, 0.80, 0.66, 0.70], [0.50, 0.52, 0.57, 0.51, 0.49, 0.50]
     assert R.wilcoxon_p(a, b) == pytest.approx(wilcoxon(a, b).pvalue)
     assert R.wilcoxon_p(a, b) < 0.2
@@ -303,9 +363,16 @@ def test_wilcoxon():
 
 def _fake_sweep(out: Path, df: pd.DataFrame, over=("gamma", "lr")):
     (out / "points").mkdir(parents=True)
-    (out / "sweep.json").write_text(json.dumps({"name": "fake", "preset": "tiny", "points": [
-        {"name": n} for n in df["point"].unique()], "select": {"criterion": "val_loss", "metric": "nmcc",
-                                                              "over": list(over)}}))
+    (out / "sweep.json").write_text(
+        json.dumps(
+            {
+                "name": "fake",
+                "preset": "tiny",
+                "points": [{"name": n} for n in df["point"].unique()],
+                "select": {"criterion": "val_loss", "metric": "nmcc", "over": list(over)},
+            }
+        )
+    )
     df.to_csv(out / "results.csv", index=False)
 
 
@@ -318,15 +385,43 @@ def test_report_layouts_and_pngs(tmp_path):
         for g, lr in grid:
             for s in sessions:
                 nm = base if model == "always-feed" else base + 0.01 * (g == 100) + rng.normal(0, 0.02)
-                rows.append({"point": f"{model}-{g}-{lr}", "model": model, "gamma": g, "lr": lr, "drop": "",
-                             "session": s, "accuracy": nm, "precision": nm, "recall": nm, "f1": nm, "nmcc": nm,
-                             "val_loss": np.nan if model == "always-feed" else rng.random(), "val_f1": np.nan})
+                rows.append(
+                    {
+                        "point": f"{model}-{g}-{lr}",
+                        "model": model,
+                        "gamma": g,
+                        "lr": lr,
+                        "drop": "",
+                        "session": s,
+                        "accuracy": nm,
+                        "precision": nm,
+                        "recall": nm,
+                        "f1": nm,
+                        "nmcc": nm,
+                        "val_loss": np.nan if model == "always-feed" else rng.random(),
+                        "val_f1": np.nan,
+                    }
+                )
     for drop, d in (("speaking", -0.05), ("bite", -0.15)):
         for s in sessions:
             nm = 0.7 + d + rng.normal(0, 0.01)
-            rows.append({"point": f"abl-{drop}", "model": "triplet-sonnet", "gamma": 100, "lr": 1e-4, "drop": drop,
-                         "session": s, "accuracy": nm, "precision": nm, "recall": nm, "f1": nm, "nmcc": nm,
-                         "val_loss": 0.5, "val_f1": 0.5})
+            rows.append(
+                {
+                    "point": f"abl-{drop}",
+                    "model": "triplet-sonnet",
+                    "gamma": 100,
+                    "lr": 1e-4,
+                    "drop": drop,
+                    "session": s,
+                    "accuracy": nm,
+                    "precision": nm,
+                    "recall": nm,
+                    "f1": nm,
+                    "nmcc": nm,
+                    "val_loss": 0.5,
+                    "val_f1": 0.5,
+                }
+            )
     df = pd.DataFrame(rows)
     _fake_sweep(tmp_path / "sw", df)
     md = R.report_sweep(tmp_path / "sw")
@@ -334,10 +429,10 @@ def test_report_layouts_and_pngs(tmp_path):
     t2 = md.split("### Table 2 layout")[1].split("###")[0]
     assert t2.index("Always Feed") < t2.index("Triplet-SoNNET") < t2.index("Couplet-SoNNET")
     tri = next(line for line in t2.splitlines() if line.startswith("| Triplet-SoNNET |"))
-    assert "| best |" in tri                                     # the highest mean nMCC
+    assert "| best |" in tri  # the highest mean nMCC
     af = next(line for line in t2.splitlines() if line.startswith("| Always Feed |"))
     p = float(af.split("|")[-3])
-    assert 0 < p < 0.05                                          # 6 folds all lower: p = 2/64
+    assert 0 < p < 0.05  # 6 folds all lower: p = 2/64
     assert "0.500 ± 0.000" in af
     t1 = md.split("### Table 1 layout")[1].split("###")[0]
     assert "- speaking status" in t1 and "- bite features" in t1 and "all features" not in t2
@@ -358,7 +453,7 @@ def test_report_of_real_sweep(cache, tmp_path):
     S.run_sweep(_cfg(cache), out, quiet=True)
     md = R.report_sweep(out)
     assert "| Always Feed | 3 |" in md and "| Linear SVM (SGD) | 3 |" in md
-    assert "grid order" in md                                    # baselines have no validation score
+    assert "grid order" in md  # baselines have no validation score
     assert (out / "heatmap_gamma_lr.png").exists() and (out / "per_fold_box.png").exists()
 
 
@@ -367,8 +462,14 @@ def test_report_of_real_sweep(cache, tmp_path):
 # ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["paper_table2", "quick"])
 def test_configs_run_tiny(cache, tmp_path, name):
-    res = S.run_sweep(SWEEPS / f"{name}.toml", tmp_path / name, preset="tiny", data=str(cache),
-                      models=("always-feed", "svm"), quiet=True)
+    res = S.run_sweep(
+        SWEEPS / f"{name}.toml",
+        tmp_path / name,
+        preset="tiny",
+        data=str(cache),
+        models=("always-feed", "svm"),
+        quiet=True,
+    )
     assert not res["failed"] and len(res["ran"]) == 2
     meta = json.loads((tmp_path / name / "sweep.json").read_text())
     assert meta["preset"] == "tiny"
@@ -381,12 +482,13 @@ def test_configs_run_tiny(cache, tmp_path, name):
 def test_neural_configs_run_tiny(cache, tmp_path):
     """gamma_lr (one of its models: its 12 points are one batched job) and paper_table1 (five
     Triplet-SoNNET ablations) at the tiny preset, with the report over both."""
-    glr = S.run_sweep(SWEEPS / "gamma_lr.toml", tmp_path / "glr", preset="tiny", data=str(cache),
-                      models=("triplet-tcn",), quiet=True)
+    glr = S.run_sweep(
+        SWEEPS / "gamma_lr.toml", tmp_path / "glr", preset="tiny", data=str(cache), models=("triplet-tcn",), quiet=True
+    )
     assert not glr["failed"] and len(glr["ran"]) == 12
     df = S.read_results(tmp_path / "glr")
     assert sorted(df["gamma"].unique()) == [1, 25, 50, 100] and sorted(df["lr"].unique()) == [1e-4, 3e-4, 1e-3]
-    assert len(list((tmp_path / "glr").glob("groups/*/state"))) == 0   # group resume states cleaned up
+    assert len(list((tmp_path / "glr").glob("groups/*/state"))) == 0  # group resume states cleaned up
     md = R.report_sweep(tmp_path / "glr")
     assert "nested" in md.lower() and (tmp_path / "glr" / "heatmap_gamma_lr.png").exists()
     t1 = S.run_sweep(SWEEPS / "paper_table1.toml", tmp_path / "t1", preset="tiny", data=str(cache), quiet=True)
@@ -405,12 +507,18 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
     local = S.run_sweep(_cfg(cache), tmp_path / "local", quiet=True)
     fault = tmp_path / "faults"
     fault.mkdir()
-    for name in local["ran"][1:]:                  # a point crashes its worker unless its marker exists:
+    for name in local["ran"][1:]:  # a point crashes its worker unless its marker exists:
         (fault / f"{name}.crashed").write_text("")  # only the first point's first attempt crashes
-    res = S.run_sweep(_cfg(cache), tmp_path / "ray", backend="ray", num_cpus=2, quiet=True,
-                      ray_task_hook=functools.partial(crash_once, str(fault)))  # tests.hooks: importable by workers
+    res = S.run_sweep(
+        _cfg(cache),
+        tmp_path / "ray",
+        backend="ray",
+        num_cpus=2,
+        quiet=True,
+        ray_task_hook=functools.partial(crash_once, str(fault)),
+    )  # tests.hooks: importable by workers
     assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"])
-    assert (fault / f"{local['ran'][0]}.crashed").read_text().isdigit()   # it crashed (pid) and was retried
+    assert (fault / f"{local['ran'][0]}.crashed").read_text().isdigit()  # it crashed (pid) and was retried
     pd.testing.assert_frame_equal(S.read_results(tmp_path / "ray"), S.read_results(tmp_path / "local"))
 
 
@@ -418,6 +526,7 @@ def test_quick_sweep_runs_what_the_demo_runs():
     """sweeps/quick.toml and the demo resolve every model to the same RunConfig (the quick preset)."""
     from sonnet_jax.config import resolve, run_key
     from sonnet_jax.demo import DEMO_MODELS
+
     cfg = S.load_sweep(SWEEPS / "quick.toml")
     assert cfg.preset == "quick" and set(cfg.grid["model"]) == set(DEMO_MODELS)
     for p in S.expand_grid(cfg):
@@ -426,6 +535,7 @@ def test_quick_sweep_runs_what_the_demo_runs():
 
 def test_grid_size_limit_and_plain_names(monkeypatch):
     from sonnet_jax.sweep import config as SC
+
     monkeypatch.setattr(SC, "MAX_POINTS", 10)
     with pytest.raises(ValueError, match="more than 10 points"):
         S.sweep_from_dict({"name": "big", "preset": "tiny", "grid": {"model": ["svm"], "gamma": list(range(1, 12))}})
@@ -438,6 +548,7 @@ def test_synthetic_data_is_not_regenerated_when_fresh(tmp_path, monkeypatch):
     """The freshness check compares the generator's settings canonically (JSON lists vs tuples):
     a second start reuses the sessions instead of generating them again."""
     import sonnet_jax.data.synth as synth
+
     calls = []
     real = synth.write_synth
 
@@ -446,8 +557,9 @@ def test_synthetic_data_is_not_regenerated_when_fresh(tmp_path, monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(synth, "write_synth", spy)
-    cfg = S.sweep_from_dict({"name": "fresh", "preset": "tiny", "data": {"source": "synth", "seed": 1},
-                             "grid": {"model": ["always-feed"]}})
+    cfg = S.sweep_from_dict(
+        {"name": "fresh", "preset": "tiny", "data": {"source": "synth", "seed": 1}, "grid": {"model": ["always-feed"]}}
+    )
     S.run_sweep(cfg, tmp_path / "sw", quiet=True)
     S.run_sweep(cfg, tmp_path / "sw", quiet=True)
     assert len(calls) == 1

@@ -1,4 +1,5 @@
 """The synthetic HHCD-like generator: presets, HHCD timing statistics, determinism, formats, planted cues."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,14 +12,26 @@ import pytest
 
 from sonnet_jax.data.labels import read_label_table
 from sonnet_jax.data.session import load_events, load_session, read_meta
-from sonnet_jax.data.synth import UTENSILS, SynthConfig, cue_stats, generate, generate_events, n_frames_30, \
-    summary_stats, write_synth
+from sonnet_jax.data.synth import (
+    UTENSILS,
+    SynthConfig,
+    cue_stats,
+    generate,
+    generate_events,
+    n_frames_30,
+    summary_stats,
+    write_synth,
+)
 from sonnet_jax.spec import FRAME_WIDTH, group_slices
 
 SL = group_slices()
 # hhcd.md: mean timings (s)
-HHCD_MEANS = {"lift_gap_mean_s": 23.6, "entered_to_lifted_mean_s": 9.9, "lifted_to_mouth_mean_s": 1.8,
-              "open_to_mouth_mean_s": 0.3}
+HHCD_MEANS = {
+    "lift_gap_mean_s": 23.6,
+    "entered_to_lifted_mean_s": 9.9,
+    "lifted_to_mouth_mean_s": 1.8,
+    "open_to_mouth_mean_s": 0.3,
+}
 # a medium configuration for the cue tests: 8 sessions of about 18 min, 5 fps
 MEDIUM = dict(sessions=8, fps=5.0, duration_scale=0.5, seed=0)
 
@@ -44,6 +57,7 @@ def tiny():
 
 # ----------------------------------------------------------------------------------- config
 
+
 def test_presets_and_validation():
     tiny = SynthConfig.preset("tiny")
     assert tiny.sessions == 4 and tiny.fps == 15.0
@@ -54,11 +68,17 @@ def test_presets_and_validation():
     assert SynthConfig.preset("paper") == SynthConfig()
     assert SynthConfig().sessions == 30 and SynthConfig().fps == 30.0 and SynthConfig().duration_min == (21.0, 55.0)
     assert SynthConfig.preset("quick", seed=3, social_strength=0.0).seed == 3
-    for bad in (lambda: SynthConfig.preset("huge"), lambda: SynthConfig.preset("tiny", sesions=3),
-                lambda: SynthConfig(social_strength=1.5), lambda: SynthConfig(sessions=0),
-                lambda: SynthConfig(fps=0.0), lambda: SynthConfig(duration_min=(30.0, 20.0)),
-                lambda: SynthConfig(negatives="middle"), lambda: SynthConfig(diner_rate_sigma=-0.1),
-                lambda: SynthConfig(keypoint_glitch_per_min=-1.0)):
+    for bad in (
+        lambda: SynthConfig.preset("huge"),
+        lambda: SynthConfig.preset("tiny", sesions=3),
+        lambda: SynthConfig(social_strength=1.5),
+        lambda: SynthConfig(sessions=0),
+        lambda: SynthConfig(fps=0.0),
+        lambda: SynthConfig(duration_min=(30.0, 20.0)),
+        lambda: SynthConfig(negatives="middle"),
+        lambda: SynthConfig(diner_rate_sigma=-0.1),
+        lambda: SynthConfig(keypoint_glitch_per_min=-1.0),
+    ):
         with pytest.raises(ValueError):
             bad()
     cfg = SynthConfig.preset("quick", seed=5)
@@ -67,13 +87,14 @@ def test_presets_and_validation():
 
 # ----------------------------------------------------------------------------------- HHCD statistics
 
+
 def test_timing_statistics_match_hhcd(hhcd_events):
     events, durations = hhcd_events
     st = summary_stats(events, durations)
     for key, want in HHCD_MEANS.items():
         assert abs(st[key] - want) <= 0.15 * want, (key, st[key], want)
-    assert 0.7 * 39.8 <= st["lift_gap_sd_s"] <= 1.3 * 39.8          # heavy tailed ...
-    assert st["lift_gap_median_s"] < 0.7 * st["lift_gap_mean_s"]     # ... and skewed
+    assert 0.7 * 39.8 <= st["lift_gap_sd_s"] <= 1.3 * 39.8  # heavy tailed ...
+    assert st["lift_gap_median_s"] < 0.7 * st["lift_gap_mean_s"]  # ... and skewed
     assert abs(st["counts"]["food_lifted"] - 6830) <= 0.2 * 6830
     assert abs(st["counts"]["food_entered"] / st["counts"]["food_lifted"] - 6000 / 6830) < 0.05
     assert st["counts"]["food_to_mouth"] == st["counts"]["food_lifted"] > 0
@@ -93,7 +114,7 @@ def test_timing_statistics_match_hhcd(hhcd_events):
 def test_eating_rate_rises_then_falls(hhcd_events):
     events, durations = hhcd_events
     rate = np.array(summary_stats(events, durations)["eating_rate_per_min"])
-    smooth = np.convolve(rate[:30], np.ones(3) / 3, mode="valid")   # minute k+2 = mean of minutes k+1..k+3
+    smooth = np.convolve(rate[:30], np.ones(3) / 3, mode="valid")  # minute k+2 = mean of minutes k+1..k+3
     peak_minute = int(np.argmax(smooth)) + 2
     assert 3 <= peak_minute <= 8, rate[:12]
     assert rate[3:7].mean() > 1.2 * rate[:2].mean()
@@ -110,10 +131,12 @@ def test_summary_stats_on_a_known_table():
     rows = []
     for d, lifts in (("01_1", [10.0, 20.0, 50.0]), ("01_2", [5.0, 35.0])):
         for t in lifts:
-            rows += [("01", d, "food_entered", int((t - 2) * 1000), int((t - 1.5) * 1000), "fork"),
-                     ("01", d, "food_lifted", int(t * 1000), int((t + 0.5) * 1000), "fork"),
-                     ("01", d, "mouth_open", int((t + 0.7) * 1000), int((t + 1.5) * 1000), "fork"),
-                     ("01", d, "food_to_mouth", int((t + 1.0) * 1000), int((t + 2) * 1000), "fork")]
+            rows += [
+                ("01", d, "food_entered", int((t - 2) * 1000), int((t - 1.5) * 1000), "fork"),
+                ("01", d, "food_lifted", int(t * 1000), int((t + 0.5) * 1000), "fork"),
+                ("01", d, "mouth_open", int((t + 0.7) * 1000), int((t + 1.5) * 1000), "fork"),
+                ("01", d, "food_to_mouth", int((t + 1.0) * 1000), int((t + 2) * 1000), "fork"),
+            ]
     st = summary_stats(pd.DataFrame(rows, columns=["session", "diner", "tier", "start_ms", "end_ms", "value"]))
     assert st["lift_gap_mean_s"] == pytest.approx((10 + 30 + 30) / 3)
     assert st["entered_to_lifted_mean_s"] == pytest.approx(2.0)
@@ -123,10 +146,11 @@ def test_summary_stats_on_a_known_table():
     # windows (reference rule): the lift at 5 s has no full window before it; a 30 s gap (900 frames < 931)
     # has no negative
     assert (st["positives"], st["negatives"]) == (4, 0)
-    assert st["eating_rate_per_min"][0] == pytest.approx(2.5)       # 5 food_to_mouth in minute 1, 2 diners
+    assert st["eating_rate_per_min"][0] == pytest.approx(2.5)  # 5 food_to_mouth in minute 1, 2 diners
 
 
 # ----------------------------------------------------------------------------------- files and determinism
+
 
 def _npz_members(path):
     with zipfile.ZipFile(path) as z:
@@ -167,13 +191,15 @@ def test_write_synth_files_and_determinism(tmp_path):
     # negatives="random" keeps the positives and the counts, not the places
     assert cfg.negatives == "reference"
     from sonnet_jax.data.labels import derive_labels
+
     n30 = {sid: round(load_session(a, sid).n_frames * 30 / 15) for sid in meta["sessions"]}
     pd.testing.assert_frame_equal(labels, derive_labels(events, n_frames=n30), check_dtype=False)
     assert (labels.label == 0).sum() > 0
     r = write_synth(tmp_path / "r", dataclasses.replace(cfg, negatives="random"))
     rnd = read_label_table(r / "labels.csv")
-    pd.testing.assert_frame_equal(rnd, derive_labels(events, n_frames=n30, negatives="random", seed=cfg.seed),
-                                  check_dtype=False)
+    pd.testing.assert_frame_equal(
+        rnd, derive_labels(events, n_frames=n30, negatives="random", seed=cfg.seed), check_dtype=False
+    )
     assert rnd[rnd.label == 1].values.tolist() == labels[labels.label == 1].values.tolist()
     assert (rnd.label == 0).sum() == (labels.label == 0).sum()
     assert set(rnd.loc[rnd.label == 0, "Start Frame"]) != set(labels.loc[labels.label == 0, "Start Frame"])
@@ -206,6 +232,7 @@ def test_session_09_has_no_speaking():
 
 # ----------------------------------------------------------------------------------- per-frame features
 
+
 def test_feature_widths_ranges_and_smoothness(tiny):
     sessions, _ = tiny
     for s in sessions:
@@ -222,11 +249,11 @@ def test_feature_widths_ranges_and_smoothness(tiny):
         for d in range(3):
             share = sp[d].mean()
             assert 0.05 < share < 0.6
-            x = body[d, :, 1]                                         # neck x
+            x = body[d, :, 1]  # neck x
             ok = np.isfinite(x)
             assert np.median(np.abs(np.diff(x[ok]))) < 4.0 < np.nanstd(x)  # smooth, but moving
             assert np.nanstd(gaze[d, :, 1]) > 0.1
-        assert not np.allclose(np.nanmean(body[0], 0), np.nanmean(body[1], 0), atol=2.0)   # own seats
+        assert not np.allclose(np.nanmean(body[0], 0), np.nanmean(body[1], 0), atol=2.0)  # own seats
 
 
 def test_missing_detections(medium):
@@ -240,7 +267,7 @@ def test_missing_detections(medium):
             op = body.all(1)
             assert (body.any(1) == op).all() and (face.all(1) == op).all() and (face.any(1) == op).all()
             assert (gaze.all(1) == head.all(1)).all() and (gaze.any(1) == gaze.all(1)).all()
-            assert gaze.all(1)[op].all()                          # no face, no RT-GENE
+            assert gaze.all(1)[op].all()  # no face, no RT-GENE
             rt_only += int((gaze.all(1) & ~op).sum())
             edges = np.flatnonzero(np.diff(np.r_[0, op.astype(int), 0]))
             op_runs += list(edges[1::2] - edges[::2])
@@ -249,6 +276,7 @@ def test_missing_detections(medium):
 
 
 # ----------------------------------------------------------------------------------- planted cues
+
 
 def test_speaking_suppresses_own_lifts(medium):
     c = medium[1.0][2]
@@ -293,7 +321,7 @@ def test_ranges_reach_hhcd_extremes(medium):
     assert -100 <= np.nanmin(face) < 0 and 350 < np.nanmax(face) <= 460
     assert np.nanmax(np.abs(head[:, 0])) > 3.0 and np.nanmax(np.abs(head[:, 1])) > 1.45
     assert np.nanmax(np.abs(head[:, 0])) <= np.pi and np.nanmax(np.abs(head[:, 1])) <= np.pi / 2
-    assert 0.0 < np.nanmean(np.abs(head[:, 0]) > 2.0) < 0.02              # flips are rare
+    assert 0.0 < np.nanmean(np.abs(head[:, 0]) > 2.0) < 0.02  # flips are rare
     assert 0 < np.nanpercentile(body, 0.1) and np.nanpercentile(body, 99.9) < 720
 
 
@@ -311,7 +339,7 @@ def test_mouth_opens_during_mouth_open(tiny):
     for s in sessions:
         t = np.arange(s.n_frames) / s.fps
         for i in range(3):
-            y = s.features[i][:, SL["face"].start + 70:SL["face"].stop]
+            y = s.features[i][:, SL["face"].start + 70 : SL["face"].stop]
             gap = y[:, 66] - y[:, 62]
             mo = events[(events["diner"] == f"{s.session}_{i + 1}") & (events["tier"] == "mouth_open")]
             m = _in_intervals(t, mo["start_ms"] / 1000.0, mo["end_ms"] / 1000.0)
@@ -322,7 +350,7 @@ def test_mouth_opens_during_mouth_open(tiny):
     assert len(inside) > 100
     assert np.median(inside) > np.median(outside) + 12
     assert np.percentile(inside, 10) > np.percentile(outside, 90)
-    assert 20 < np.median(inside) < 35                                     # the reference's "open" band is 25-35 px
+    assert 20 < np.median(inside) < 35  # the reference's "open" band is 25-35 px
 
 
 def test_every_lift_has_its_food_to_mouth(hhcd_events):
@@ -331,8 +359,10 @@ def test_every_lift_has_its_food_to_mouth(hhcd_events):
     events, _ = hhcd_events
     l2m, o2m = [], []
     for d, g in events.groupby("diner"):
-        lift, mouth, opened = (np.sort(g.loc[g["tier"] == t, "start_ms"].to_numpy() / 1000.0)
-                               for t in ("food_lifted", "food_to_mouth", "mouth_open"))
+        lift, mouth, opened = (
+            np.sort(g.loc[g["tier"] == t, "start_ms"].to_numpy() / 1000.0)
+            for t in ("food_lifted", "food_to_mouth", "mouth_open")
+        )
         assert len(lift) == len(mouth) == len(opened) > 0, d
         assert (lift < mouth).all() and (mouth[:-1] < lift[1:]).all(), d
         assert (opened <= mouth).all() and (opened[1:] > mouth[:-1]).all(), d
@@ -345,18 +375,19 @@ def test_every_lift_has_its_food_to_mouth(hhcd_events):
 
 def test_synth_command_output_policy(tmp_path, capsys):
     from sonnet_jax.cli import main
+
     out = tmp_path / "s"
     args = ["synth", "--preset", "tiny", "--sessions", "1", "--duration-scale", "0.02", "--out", str(out)]
     assert main(args) == 0 and read_meta(out)["params"]["negatives"] == "reference"
     before = (out / "labels.csv").read_bytes()
-    assert main(args + ["--negatives", "random"]) == 2                     # an existing product: only with --overwrite
+    assert main(args + ["--negatives", "random"]) == 2  # an existing product: only with --overwrite
     assert "--overwrite" in capsys.readouterr().err and (out / "labels.csv").read_bytes() == before
     assert main(args + ["--negatives", "random", "--overwrite"]) == 0
     assert read_meta(out)["params"]["negatives"] == "random"
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
-    assert main(args[:-1] + [str(mine), "--overwrite"]) == 2                # never a folder that is not a product
+    assert main(args[:-1] + [str(mine), "--overwrite"]) == 2  # never a folder that is not a product
     assert "not a sonnet-jax sessions" in capsys.readouterr().err
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".s.lock")) == ["mine", "s"]

@@ -1,13 +1,12 @@
-
 import jax
 import numpy as np
 import pytest
 
+from sonnet_jax.config import ConfigError, resolve
 from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.config import ConfigError, resolve
-from sonnet_jax.train.folds import epoch_batches, plan_folds
 from sonnet_jax.train.engine import Engine, fit_minmax
+from sonnet_jax.train.folds import epoch_batches, plan_folds
 from sonnet_jax.train.scheduler import evaluate_folds, train_folds
 from tests.toy_model import Toy
 
@@ -25,8 +24,9 @@ def tiny(model="triplet-sonnet", **sets):
 
 
 def _train(w, spec, strategy, n_slots, scale=False, **sets):
-    run, exe = tiny(**{"exec.strategy": strategy, "train.max_epochs": 4, "train.patience": 2,
-                       "train.batch_size": 8, **sets})
+    run, exe = tiny(
+        **{"exec.strategy": strategy, "train.max_epochs": 4, "train.patience": 2, "train.batch_size": 8, **sets}
+    )
     eng = Engine(Toy, run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=scale)
     plans = plan_folds(w.session, seed=run.train.seed)
     res, curves = train_folds(eng, plans, n_slots=n_slots)
@@ -105,8 +105,8 @@ class Killed(Exception):
 
 
 def test_killed_run_resumes_to_same_result(windows, tmp_path):
-    from sonnet_jax.train.scheduler import Progress
     from sonnet_jax.train.rundir import RunDir
+    from sonnet_jax.train.scheduler import Progress
 
     w, spec = windows
     run, exe = tiny(**{"train.max_epochs": 4, "train.patience": 2, "train.batch_size": 8})
@@ -132,8 +132,14 @@ def test_killed_run_resumes_to_same_result(windows, tmp_path):
     done = rd.load_done(plans)
     state = rd.load_state()
     assert state is not None and len(done) < len(plans)
-    res, curves = train_folds(engine(), plans, n_slots=2, resume=state, done=done,
-                              progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state))
+    res, curves = train_folds(
+        engine(),
+        plans,
+        n_slots=2,
+        resume=state,
+        done=done,
+        progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state),
+    )
     assert [r.plan.fold_id for r in res] == [r.plan.fold_id for r in ref]
     for a, b in zip(res, ref):
         assert (a.best_epoch, a.epochs_run) == (b.best_epoch, b.epochs_run)
@@ -152,8 +158,16 @@ def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
     w, spec = load_windows(cache, FeatureSpec.from_drop(("speaking", "face"), fps=5.0))
     out = {}
     for strategy in ("vmap", "sequential"):
-        run, exe = tiny(name, **{"exec.strategy": strategy, "train.max_epochs": 2, "train.patience": 2,
-                                 "train.batch_size": 16, "data.fps": 5.0})
+        run, exe = tiny(
+            name,
+            **{
+                "exec.strategy": strategy,
+                "train.max_epochs": 2,
+                "train.patience": 2,
+                "train.batch_size": 16,
+                "data.fps": 5.0,
+            },
+        )
         eng = Engine(get_model(name), run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale="tcn" in name)
         plans = plan_folds(w.session, seed=0)
         res, _ = train_folds(eng, plans, n_slots=len(plans))
@@ -189,8 +203,18 @@ def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
     from sonnet_jax.models.registry import get_model
 
     w, spec = windows
-    engines = {pb: Engine(get_model(name), tiny(name, **{"train.prior_bias": pb})[0], spec, np.asarray(w.x), w.bite,
-                          w.label, scale=False) for pb in (False, True)}
+    engines = {
+        pb: Engine(
+            get_model(name),
+            tiny(name, **{"train.prior_bias": pb})[0],
+            spec,
+            np.asarray(w.x),
+            w.bite,
+            w.label,
+            scale=False,
+        )
+        for pb in (False, True)
+    }
     y = np.asarray(w.label)
     train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # rate 0.75
     plain, prior = engines[False].init_fold(3, train_idx), engines[True].init_fold(3, train_idx)
@@ -214,8 +238,10 @@ def test_balanced_class_weight_weights_the_loss(windows):
     w, spec = windows
     y = np.asarray(w.label)
     train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # p = 0.75
-    engines = {cw: Engine(Toy, tiny(**{"train.class_weight": cw})[0], spec, np.asarray(w.x), w.bite, w.label,
-                          scale=False) for cw in ("none", "balanced")}
+    engines = {
+        cw: Engine(Toy, tiny(**{"train.class_weight": cw})[0], spec, np.asarray(w.x), w.bite, w.label, scale=False)
+        for cw in ("none", "balanced")
+    }
     st_b = engines["balanced"].init_fold(0, train_idx)
     np.testing.assert_allclose(st_b["class_w"], [0.5 / 0.25, 0.5 / 0.75], rtol=1e-6)
     st_n = engines["none"].init_fold(0, train_idx)
@@ -227,9 +253,16 @@ def test_balanced_class_weight_weights_the_loss(windows):
     sc = (np.zeros((3, spec.width), np.float32), np.ones((3, spec.width), np.float32))
     _, l_b = engines["balanced"]._train_step(st_b, sc, xb, w.bite[:8], yb, key)
     _, l_n = engines["none"]._train_step(st_n, sc, xb, w.bite[:8], yb, key)
-    logits = np.asarray(Toy.apply({"params": st_n["params"], "batch_stats": st_n["batch_stats"]},
-                                  engines["none"]._inputs(xb, w.bite[:8], sc), cfg=None, spec=spec, train=True,
-                                  rng=key)[0])
+    logits = np.asarray(
+        Toy.apply(
+            {"params": st_n["params"], "batch_stats": st_n["batch_stats"]},
+            engines["none"]._inputs(xb, w.bite[:8], sc),
+            cfg=None,
+            spec=spec,
+            train=True,
+            rng=key,
+        )[0]
+    )
     per = np.maximum(logits, 0) - logits * yb + np.log1p(np.exp(-np.abs(logits)))
     np.testing.assert_allclose(float(l_n), per.mean(), rtol=1e-5)
     np.testing.assert_allclose(float(l_b), (per * np.where(yb == 1, 0.5 / 0.75, 0.5 / 0.25)).mean(), rtol=1e-5)
@@ -237,20 +270,30 @@ def test_balanced_class_weight_weights_the_loss(windows):
     np.testing.assert_allclose(vb[0], float(l_b), rtol=1e-5)
     # with balanced weights the prior the loss sees is 0.5: prior_bias starts the bias at 0
     from sonnet_jax.models.registry import get_model
-    eng = Engine(get_model("couplet-tcn"), tiny("couplet-tcn", **{"train.class_weight": "balanced",
-                                                                  "train.prior_bias": True})[0],
-                 spec, np.asarray(w.x), w.bite, w.label, scale=False)
+
+    eng = Engine(
+        get_model("couplet-tcn"),
+        tiny("couplet-tcn", **{"train.class_weight": "balanced", "train.prior_bias": True})[0],
+        spec,
+        np.asarray(w.x),
+        w.bite,
+        w.label,
+        scale=False,
+    )
     assert abs(float(eng.init_fold(0, train_idx)["params"]["out"]["bias"][0])) < 1e-6
     with pytest.raises(ConfigError, match="class_weight"):
         tiny(**{"train.class_weight": "inverse"})
 
 
-@pytest.mark.parametrize("impl,driver,warns", [("lax", "auto", True), ("lax_loop", "scan", True),
-                                               ("lax", "loop", False), ("auto", "auto", False)])
+@pytest.mark.parametrize(
+    "impl,driver,warns",
+    [("lax", "auto", True), ("lax_loop", "scan", True), ("lax", "loop", False), ("auto", "auto", False)],
+)
 def test_engine_warns_about_slow_conv_paths_in_the_cpu_scan(windows, impl, driver, warns):
     import warnings
 
     from sonnet_jax.models.registry import get_model
+
     w, spec = windows
     run, exe = tiny("couplet-sonnet", **{"exec.conv_impl": impl, "exec.epoch_driver": driver})
     with warnings.catch_warnings(record=True) as rec:
@@ -262,6 +305,7 @@ def test_engine_warns_about_slow_conv_paths_in_the_cpu_scan(windows, impl, drive
 
 def test_stop_record_separates_stopping_and_checkpoint_criteria():
     from sonnet_jax.train.scheduler import StopRecord
+
     # validation loss improves at epochs 0 and 2; F1 is best at epoch 1
     epochs = [(0.70, 0.50), (0.72, 0.80), (0.65, 0.60), (0.66, 0.55), (0.69, 0.52)]
     same, split = StopRecord(), StopRecord()
@@ -277,8 +321,13 @@ def test_stop_record_separates_stopping_and_checkpoint_criteria():
 
 def test_checkpoint_criterion_keeps_the_best_f1_epoch(windows):
     w, spec = windows
-    res, curves, _ = _train(w, spec, "vmap", n_slots=4, **{"train.checkpoint_criterion": "val_f1",
-                                                            "train.max_epochs": 5, "train.patience": 5})
+    res, curves, _ = _train(
+        w,
+        spec,
+        "vmap",
+        n_slots=4,
+        **{"train.checkpoint_criterion": "val_f1", "train.max_epochs": 5, "train.patience": 5},
+    )
     for r in res:
         c = [x for x in curves if x["fold_id"] == r.plan.fold_id]
         f1 = [x["val_f1"] for x in c]
@@ -288,6 +337,7 @@ def test_checkpoint_criterion_keeps_the_best_f1_epoch(windows):
 
 def test_non_finite_loss_stops_with_the_fold_and_epoch(windows):
     from sonnet_jax.train.scheduler import TrainingError
+
     w, spec = windows
     x = np.array(w.x)
     plans = plan_folds(w.session, seed=0)
@@ -305,6 +355,7 @@ def test_exponential_schedule_scales_the_adam_step():
     import optax
 
     from sonnet_jax.train.engine import lr_multiplier
+
     run, _ = tiny(**{"train.lr_schedule": "exponential", "train.lr_decay_steps": 4, "train.lr_decay_rate": 0.5})
     tx = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(lr_multiplier(run)))
     plain = optax.scale_by_adam()
@@ -351,8 +402,14 @@ def test_kill_at_every_state_write_point_resumes_to_the_same_result(windows, tmp
     state = rd.load_state()
     assert state is not None  # the first save is complete whatever the second left behind
     assert sorted(e.name for e in rd.state.iterdir()) == sorted(["LATEST.json", R.RunDir(rd.path)._latest_name()])
-    res, _ = train_folds(engine(), plans, n_slots=2, resume=state, done=rd.load_done(plans),
-                         progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state))
+    res, _ = train_folds(
+        engine(),
+        plans,
+        n_slots=2,
+        resume=state,
+        done=rd.load_done(plans),
+        progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state),
+    )
     for a, b in zip(res, ref):
         assert (a.best_epoch, a.epochs_run) == (b.best_epoch, b.epochs_run)
         for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):

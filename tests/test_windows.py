@@ -1,5 +1,6 @@
 """The window cache: content (cleaning, co-diner order, food_to_mouth bite features) on both paths
 into it, reuse and rebuild, killed builds."""
+
 import json
 import warnings
 
@@ -73,8 +74,15 @@ def test_codiner_rows_are_the_seats_spec_names(tmp_path):
     f = np.zeros((3, n, FRAME_WIDTH), np.float32)
     for seat in (1, 2, 3):
         f[seat - 1, :, SL["body"]] = seat
-    labels = pd.DataFrame({"Name": ["01_1", "01_2", "01_3"], "Session Number": ["01"] * 3, "Person Number": [1, 2, 3],
-                           "Start Frame": [0, 30, 60], "label": [1, 0, 1]})
+    labels = pd.DataFrame(
+        {
+            "Name": ["01_1", "01_2", "01_3"],
+            "Session Number": ["01"] * 3,
+            "Person Number": [1, 2, 3],
+            "Start Frame": [0, 30, 60],
+            "label": [1, 0, 1],
+        }
+    )
     ev = pd.DataFrame(columns=["session", "diner", "tier", "start_ms", "end_ms", "value"])
     root = write_sessions_dir(tmp_path / "s", [Session("01", 30.0, f)], ev, labels, source="test", params={})
     with warnings.catch_warnings():
@@ -93,7 +101,7 @@ def test_both_paths_give_the_same_cache(tmp_path):
     feats, status, sessions, rows, lab = {}, {}, [], [], []
     for sess in ("05", "09"):
         f = (rng.integers(-400, 400, (3, n, FRAME_WIDTH)) / 4).astype(np.float32)
-        f[1, 100:130, :SL["face"].stop] = np.nan            # OpenPose found nobody
+        f[1, 100:130, : SL["face"].stop] = np.nan  # OpenPose found nobody
         st = rng.integers(0, 4, n) if sess != "09" else None
         for q in (1, 2, 3):
             f[q - 1, :, SL["speaking"].start] = np.nan if st is None else (st == q)
@@ -124,7 +132,7 @@ def test_both_paths_give_the_same_cache(tmp_path):
         for i in range(len(w)):
             s, pos, start = w.session[i], int(w.diner[i][3]), int(w.start_frame[i])
             for j, q in enumerate((pos, *codiners(pos))):
-                expect = W.clean_features(feats[s])[q - 1, start:start + 180:2]
+                expect = W.clean_features(feats[s])[q - 1, start : start + 180 : 2]
                 np.testing.assert_array_equal(x[i, j], expect)
             since, count = _oracle_bites(root / "events.csv", w.diner[i], start + 179)
             assert (float(w.bite[i, 0]), float(w.bite[i, 1])) == pytest.approx((since, count), abs=1e-4)
@@ -168,7 +176,7 @@ def test_reuse_and_rebuild(sessions_dir, tmp_path):
     assert (out / "manifest.json").stat().st_mtime_ns == m1  # reused
     with pytest.raises(OutputError, match=r"other inputs or settings \(fps 5.0 -> 10.0\).*--overwrite"):
         W.build_windows(root, tmp_path / "c", fps=10.0)
-    assert json.loads((out / "manifest.json").read_text())["fps"] == 5.0   # untouched
+    assert json.loads((out / "manifest.json").read_text())["fps"] == 5.0  # untouched
     W.build_windows(root, tmp_path / "c", fps=10.0, overwrite=True)
     man = json.loads((out / "manifest.json").read_text())
     assert man["fps"] == 10.0 and man["frames"] == 60

@@ -1,4 +1,5 @@
 """A small model with the library's model interface (params, batch stats, dropout), for trainer tests."""
+
 import jax
 import jax.numpy as jnp
 
@@ -8,9 +9,14 @@ class Toy:
     def init(rng, cfg, spec):
         k1, k2 = jax.random.split(rng)
         F = spec.width
-        return {"params": {"w": jax.random.normal(k1, (3, F)) * 0.01, "b": jnp.zeros(()),
-                           "wb": jax.random.normal(k2, (2,)) * 0.01},
-                "batch_stats": {"mean": jnp.zeros((3, F)), "var": jnp.ones((3, F))}}
+        return {
+            "params": {
+                "w": jax.random.normal(k1, (3, F)) * 0.01,
+                "b": jnp.zeros(()),
+                "wb": jax.random.normal(k2, (2,)) * 0.01,
+            },
+            "batch_stats": {"mean": jnp.zeros((3, F)), "var": jnp.ones((3, F))},
+        }
 
     @staticmethod
     def apply(variables, batch, *, cfg, spec, train, rng=None):
@@ -30,4 +36,4 @@ class Toy:
 
     @staticmethod
     def l2_penalty(params, cfg):
-        return 1e-4 * sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(params))
+        return 1e-4 * sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(params))

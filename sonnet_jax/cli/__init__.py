@@ -1,5 +1,6 @@
 """`sonnet-jax` command line: one module per job (data, train, deploy, env), each registering its
 commands. Heavy imports happen inside each command."""
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,7 @@ def entry() -> int:
     """The ``sonnet-jax`` console script: once, re-executes itself with malloc on transparent huge
     pages (sonnet_jax/hostenv.py; ``SONNET_JAX_HUGEPAGES=0`` turns it off), then runs main()."""
     from sonnet_jax.hostenv import reexec_with_hugepages
+
     reexec_with_hugepages("sonnet_jax.cli", sys.argv[1:])
     return main()
 

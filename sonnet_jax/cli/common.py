@@ -1,4 +1,5 @@
 """Helpers shared by the command modules: the run settings every training command takes."""
+
 from __future__ import annotations
 
 import argparse
@@ -25,14 +26,29 @@ class _Shortcut(argparse.Action):
 
 def add_run_options(s: argparse.ArgumentParser, default_preset: str = "quick") -> None:
     """--preset, --set KEY=VALUE (repeatable) and the shorthand flags."""
-    s.add_argument("--preset", default=default_preset, choices=PRESETS,
-                   help=f"settings preset (default {default_preset}); `sonnet-jax config --preset P` shows one")
-    s.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="any setting, e.g. --set train.lr=1e-3 --set model.w=1 --set exec.strategy=sequential "
-                        "(`sonnet-jax config --list` lists every key)")
+    s.add_argument(
+        "--preset",
+        default=default_preset,
+        choices=PRESETS,
+        help=f"settings preset (default {default_preset}); `sonnet-jax config --preset P` shows one",
+    )
+    s.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any setting, e.g. --set train.lr=1e-3 --set model.w=1 --set exec.strategy=sequential "
+        "(`sonnet-jax config --list` lists every key)",
+    )
     for flag, key in SHORTCUTS.items():
-        s.add_argument(f"--{flag}", dest=flag, action=_Shortcut, metavar=key.split(".")[1].upper(),
-                       help=f"the same as --set {key}=...")
+        s.add_argument(
+            f"--{flag}",
+            dest=flag,
+            action=_Shortcut,
+            metavar=key.split(".")[1].upper(),
+            help=f"the same as --set {key}=...",
+        )
 
 
 def cache_fps(cache) -> float | None:
@@ -45,6 +61,7 @@ def cache_fps(cache) -> float | None:
 def resolve_args(a, model: str, cache=None):
     """(RunConfig, ExecConfig) of a command's arguments; data.fps follows the cache unless --set."""
     from sonnet_jax.config import resolve
+
     sets = list(a.sets or [])
     fps = cache_fps(cache) if cache is not None else None
     if fps is not None:

@@ -1,4 +1,5 @@
 """Training and evaluation commands: LOSO runs, sweeps, reports, the demo."""
+
 from __future__ import annotations
 
 import json
@@ -11,8 +12,9 @@ from sonnet_jax.cli.common import PRESETS, add_run_options, csv_list, resolve_ar
 def cmd_loso(a) -> int:
     if a.model == "always-feed" and a.events:
         from sonnet_jax.data.labels import read_label_table
-        from sonnet_jax.models.baselines import always_feed_loso
         from sonnet_jax.eval.report import summary_table
+        from sonnet_jax.models.baselines import always_feed_loso
+
         run, _ = resolve_args(a, a.model)
         summary = always_feed_loso(read_label_table(a.events), exclude_sessions=run.data.exclude_sessions)
         if a.json:
@@ -25,6 +27,7 @@ def cmd_loso(a) -> int:
     from sonnet_jax.eval.report import summary_table
     from sonnet_jax.ops import onednn
     from sonnet_jax.train.runners import run_loso
+
     onednn.ensure_built()
     run, exe = resolve_args(a, a.model, a.cache)
     summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
@@ -37,13 +40,27 @@ def cmd_loso(a) -> int:
 def cmd_sweep(a) -> int:
     from sonnet_jax.ops import onednn
     from sonnet_jax.sweep import run_sweep
+
     onednn.ensure_built()
     from sonnet_jax.sweep.report import report_sweep
-    r = run_sweep(a.config, a.out, preset=a.preset, data=a.data, backend=a.backend, address=a.address,
-                  num_cpus=a.num_cpus, models=csv_list(a.models), quiet=a.quiet, batch_grid=not a.no_batch_grid)
+
+    r = run_sweep(
+        a.config,
+        a.out,
+        preset=a.preset,
+        data=a.data,
+        backend=a.backend,
+        address=a.address,
+        num_cpus=a.num_cpus,
+        models=csv_list(a.models),
+        quiet=a.quiet,
+        batch_grid=not a.no_batch_grid,
+    )
     print(report_sweep(r["out"], plots=not a.no_plots))
-    print(f"sweep {r['out']}: {len(r['ran'])} points run, {r['skipped']} already done, "
-          f"{len(r['failed'])} failed; table {r['out'] / 'results.csv'}")
+    print(
+        f"sweep {r['out']}: {len(r['ran'])} points run, {r['skipped']} already done, "
+        f"{len(r['failed'])} failed; table {r['out'] / 'results.csv'}"
+    )
     for f in r["failed"]:
         print(f"failed: {f['point']}: {f['error']}", file=sys.stderr)
     return 1 if r["failed"] else 0
@@ -51,12 +68,15 @@ def cmd_sweep(a) -> int:
 
 def cmd_report(a) -> int:
     from sonnet_jax.sweep import is_sweep_dir
+
     if len(a.runs) == 1 and is_sweep_dir(a.runs[0]):
         from sonnet_jax.sweep.report import report_sweep
+
         print(report_sweep(a.runs[0], plots=True))
         return 0
     from sonnet_jax.eval.audit import read_audit
     from sonnet_jax.eval.report import report_runs
+
     audit = read_audit(a.audit) if a.audit else None
     print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title, audit=audit))
     return 0
@@ -64,23 +84,31 @@ def cmd_report(a) -> int:
 
 def cmd_config(a) -> int:
     from sonnet_jax.config import describe_keys, run_key
+
     if a.list:
         print(describe_keys())
         return 0
     run, exe = resolve_args(a, a.model)
-    print(json.dumps({"preset": a.preset, "run_key": run_key(run), "run": run.to_dict(), "exec": exe.__dict__},
-                     indent=2, default=list))
+    print(
+        json.dumps(
+            {"preset": a.preset, "run_key": run_key(run), "run": run.to_dict(), "exec": exe.__dict__},
+            indent=2,
+            default=list,
+        )
+    )
     return 0
 
 
 def cmd_models(a) -> int:
     from sonnet_jax.models.registry import describe_models
+
     print(describe_models(preset=a.preset))
     return 0
 
 
 def cmd_demo(a) -> int:
     from sonnet_jax.demo import run_demo
+
     run_demo(Path(a.out), preset=a.preset, models=csv_list(a.models), quiet=a.quiet, seed=a.seed)
     return 0
 
@@ -88,6 +116,7 @@ def cmd_demo(a) -> int:
 def register(sub) -> None:
     from sonnet_jax.config import ALL_MODELS
     from sonnet_jax.demo import DEMO_MODELS
+
     s = sub.add_parser("loso", help="train and evaluate one model on every leave-one-session-out fold")
     s.add_argument("--model", required=True, choices=ALL_MODELS)
     s.add_argument("--cache", help="window cache directory")
@@ -115,9 +144,11 @@ def register(sub) -> None:
     s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
     s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
     s.add_argument("--no-plots", action="store_true", help="no heatmap / box plot PNGs")
-    s.add_argument("--no-batch-grid", action="store_true",
-                   help="train every grid point on its own (default: the gamma x lr points of a model as one "
-                        "batched job)")
+    s.add_argument(
+        "--no-batch-grid",
+        action="store_true",
+        help="train every grid point on its own (default: the gamma x lr points of a model as one batched job)",
+    )
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(fn=cmd_sweep)
 

@@ -11,6 +11,7 @@ Per-frame layout of one diner (spec.FEATURE_GROUPS, 173 values):
 "All x then all y" is the reference pipeline's order (it concatenates the x block
 and the y block). A keypoint with confidence 0 (OpenPose writes 0, 0, 0) is NaN.
 """
+
 from __future__ import annotations
 
 import json
@@ -27,24 +28,59 @@ import pandas as pd
 
 from sonnet_jax.data.labels import derive_labels, read_label_table
 from sonnet_jax.data.session import EVENT_COLUMNS, DataError, Session, check_events, write_sessions_dir
-from sonnet_jax.spec import (BITE_FEATURES, BODY25_KEEP, FEATURE_GROUPS, FRAME_WIDTH, NO_SPEAKING_SESSIONS,
-                             POSITIONS, SOURCE_FPS, WINDOW_SECONDS, codiners, diner_id, group_slices,
-                             parse_diner_id)
+from sonnet_jax.spec import (
+    BITE_FEATURES,
+    BODY25_KEEP,
+    FEATURE_GROUPS,
+    FRAME_WIDTH,
+    NO_SPEAKING_SESSIONS,
+    POSITIONS,
+    SOURCE_FPS,
+    WINDOW_SECONDS,
+    codiners,
+    diner_id,
+    group_slices,
+    parse_diner_id,
+)
 
-__all__ = ["ALL_SAMPLES_CODINERS", "EAF_TIERS", "FOOD_LIFTED_VALUES", "OPENPOSE_WIDTH", "load_openpose_dir",
-           "load_rtgene_csv", "load_speaking_status", "speaking_of", "read_sample_array",
-           "load_speaking", "load_eaf", "find_eaf_files", "load_all_samples", "import_real"]
+__all__ = [
+    "ALL_SAMPLES_CODINERS",
+    "EAF_TIERS",
+    "FOOD_LIFTED_VALUES",
+    "OPENPOSE_WIDTH",
+    "load_openpose_dir",
+    "load_rtgene_csv",
+    "load_speaking_status",
+    "speaking_of",
+    "read_sample_array",
+    "load_speaking",
+    "load_eaf",
+    "find_eaf_files",
+    "load_all_samples",
+    "import_real",
+]
 
 N_BODY25 = 25
 N_FACE = 70
 OPENPOSE_WIDTH = 2 * len(BODY25_KEEP) + 2 * N_FACE  # 168 = body 28 + face 140
 
-EAF_TIERS = ("mouth_open", "food_to_mouth", "food_entered", "food_lifted", "drink_to_mouth", "drink_entered",
-             "drink_lifted", "napkin_to_mouth", "napkin_entered", "napkin_lifted", "disruption")
+EAF_TIERS = (
+    "mouth_open",
+    "food_to_mouth",
+    "food_entered",
+    "food_lifted",
+    "drink_to_mouth",
+    "drink_entered",
+    "drink_lifted",
+    "napkin_to_mouth",
+    "napkin_entered",
+    "napkin_lifted",
+    "disruption",
+)
 # "" (no value) is read as "empty" too.
 FOOD_LIFTED_VALUES = ("fork", "knife", "spoon", "chopsticks", "hand", "empty")
 
-SAMPLE_SIDES = ("main", "left", "right")       # all_samples.npy: target, left, right co-diner
+SAMPLE_SIDES = ("main", "left", "right")  # all_samples.npy: target, left, right co-diner
 SAMPLE_FRAMES = int(round(WINDOW_SECONDS * SOURCE_FPS))  # 180 frames at 30 fps
 # The one documented repair of all_samples.npy (hhcd.md): short `left` arrays of diner 14_2.
 SHORT_LEFT_REPAIR_DINER = "14_2"
@@ -61,6 +97,7 @@ def _check_diner(name: str, where: str) -> tuple[str, int]:
 
 
 # --------------------------------------------------------------------------------------------- OpenPose
+
 
 def _frame_number(name: str) -> int | None:
     m = re.findall(r"\d+", Path(name).stem)
@@ -81,22 +118,24 @@ def _keypoints(person: dict, key: str, n_points: int, path: Path, stats: dict) -
     if not isinstance(v, list):
         raise DataError(f"{path}: people[0].{key} is a {type(v).__name__}, expected a list of numbers")
     if not v:
-        return None                      # OpenPose found the person but not these points: all missing
+        return None  # OpenPose found the person but not these points: all missing
     if len(v) != n_points * 3:
-        raise DataError(f"{path}: people[0].{key} has {len(v)} values, "
-                        f"expected {n_points} x (x, y, confidence) = {n_points * 3}")
+        raise DataError(
+            f"{path}: people[0].{key} has {len(v)} values, expected {n_points} x (x, y, confidence) = {n_points * 3}"
+        )
     types = set(map(type, v))
     if not types <= _NUMBER_TYPES:
         for k, e in enumerate(v):
             if e is not None and type(e) not in _NUMBER_TYPES:
-                raise DataError(f"{path}: people[0].{key}[{k}] is {json.dumps(e)}; expected a number (or null "
-                                "for a missing value)")
+                raise DataError(
+                    f"{path}: people[0].{key}[{k}] is {json.dumps(e)}; expected a number (or null for a missing value)"
+                )
         v = [math.nan if e is None else e for e in v]
     a = np.asarray(v, dtype=np.float64).reshape(n_points, 3)
     xy = a[:, :2].copy()
-    missing = ~(a[:, 2] > 0)                         # confidence 0: OpenPose did not find the point
+    missing = ~(a[:, 2] > 0)  # confidence 0: OpenPose did not find the point
     bad = ~np.isfinite(a)
-    if bad.any():                                    # rare: null, NaN or Infinity somewhere
+    if bad.any():  # rare: null, NaN or Infinity somewhere
         n_inf = int(np.isinf(a).sum())
         if n_inf:
             stats["inf"] = stats.get("inf", 0) + n_inf
@@ -133,8 +172,10 @@ def load_openpose_dir(path: str | os.PathLike, *, stats: dict | None = None) -> 
         steps = np.diff(nums_a)
         if len(steps) and not (steps == 1).all():
             k = int(np.flatnonzero(steps != 1)[0])
-            raise DataError(f"{path}: frame numbers in file names are not consecutive in sorted order: "
-                            f"{files[k].name} is followed by {files[k + 1].name} (missing or unpadded frame files?)")
+            raise DataError(
+                f"{path}: frame numbers in file names are not consecutive in sorted order: "
+                f"{files[k].name} is followed by {files[k + 1].name} (missing or unpadded frame files?)"
+            )
     out = np.full((len(files), OPENPOSE_WIDTH), np.nan, dtype=np.float32)
     keep = list(BODY25_KEEP)
     nb = len(keep)
@@ -161,18 +202,22 @@ def load_openpose_dir(path: str | os.PathLike, *, stats: dict | None = None) -> 
         if body is not None:
             body = body[keep]
             out[i, :nb] = body[:, 0]
-            out[i, nb:2 * nb] = body[:, 1]
+            out[i, nb : 2 * nb] = body[:, 1]
         if face is not None:
-            out[i, 2 * nb:2 * nb + N_FACE] = face[:, 0]
-            out[i, 2 * nb + N_FACE:] = face[:, 1]
+            out[i, 2 * nb : 2 * nb + N_FACE] = face[:, 0]
+            out[i, 2 * nb + N_FACE :] = face[:, 1]
     if local.get("inf"):
         stats["inf"] = stats.get("inf", 0) + local["inf"]
-        warnings.warn(f"{path}: {local['inf']} infinite keypoint value(s) read as missing points "
-                      f"(first in {Path(local['inf_file']).name})", stacklevel=2)
+        warnings.warn(
+            f"{path}: {local['inf']} infinite keypoint value(s) read as missing points "
+            f"(first in {Path(local['inf_file']).name})",
+            stacklevel=2,
+        )
     return out
 
 
 # --------------------------------------------------------------------------------------------- RT-GENE
+
 
 def _read_csv(path: Path, what: str, **kw) -> pd.DataFrame:
     if not path.is_file():
@@ -197,8 +242,10 @@ def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series, sta
     ok &= parts.map(len) == 2
     if not ok.all():
         k = int(np.flatnonzero(~ok.to_numpy())[0])
-        raise DataError(f"{path}: column {column!r} row {rows.iloc[k]!r}: cannot parse {texts.iloc[k]!r} "
-                        "as a 2-list like '[0.1, -0.2]'")
+        raise DataError(
+            f"{path}: column {column!r} row {rows.iloc[k]!r}: cannot parse {texts.iloc[k]!r} "
+            "as a 2-list like '[0.1, -0.2]'"
+        )
     out = np.empty((len(s), 2), dtype=np.float64)
     for j in range(2):
         tok = parts.str[j].str.strip()
@@ -206,8 +253,9 @@ def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series, sta
         bad = np.isnan(v) & (tok.str.lower() != "nan").to_numpy()
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise DataError(f"{path}: column {column!r} row {rows.iloc[k]!r}: cannot parse {texts.iloc[k]!r} "
-                            "as a 2-list of numbers")
+            raise DataError(
+                f"{path}: column {column!r} row {rows.iloc[k]!r}: cannot parse {texts.iloc[k]!r} as a 2-list of numbers"
+            )
         inf = np.isinf(v)
         if inf.any():
             stats["inf"] = stats.get("inf", 0) + int(inf.sum())
@@ -217,8 +265,9 @@ def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series, sta
     return out
 
 
-def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, diner: str | None = None,
-                    stats: dict | None = None) -> np.ndarray:
+def load_rtgene_csv(
+    path: str | os.PathLike, n_frames: int | None = None, *, diner: str | None = None, stats: dict | None = None
+) -> np.ndarray:
     """RT-GENE CSV of one video -> float32 (n_frames, 4): gaze (2), headpose (2), in the file's order.
 
     Rows are matched to frames by ``name``: a plain integer frame number (the reference pipeline
@@ -241,16 +290,19 @@ def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, din
     else:
         if plain.any():
             k = int(np.flatnonzero(plain.to_numpy())[0])
-            raise DataError(f"{path}: 'name' mixes plain frame numbers ({names.iloc[k]!r}) with "
-                            "'{video_id}_{frame:05d}' names")
+            raise DataError(
+                f"{path}: 'name' mixes plain frame numbers ({names.iloc[k]!r}) with '{{video_id}}_{{frame:05d}}' names"
+            )
         split = names.str.rsplit("_", n=1)
         good = split.map(len) == 2
         frame_txt = split.str[-1]
         good &= frame_txt.str.fullmatch(r"\d{5,}").fillna(False)
         if not good.all():
             k = int(np.flatnonzero(~good.to_numpy())[0])
-            raise DataError(f"{path}: 'name' {names.iloc[k]!r} (line {k + 2}) is neither a frame number nor "
-                            "'{video_id}_{frame:05d}'")
+            raise DataError(
+                f"{path}: 'name' {names.iloc[k]!r} (line {k + 2}) is neither a frame number nor "
+                "'{video_id}_{frame:05d}'"
+            )
         vids = split.str[0].unique()
         if len(vids) != 1 and len(df):
             raise DataError(f"{path}: rows name more than one video: {sorted(vids)[:5]}")
@@ -270,8 +322,11 @@ def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, din
     head = _parse_pairs(df["headpose"], path, "headpose", names, local)
     if local.get("inf"):
         stats["inf"] = stats.get("inf", 0) + local["inf"]
-        warnings.warn(f"{path}: {local['inf']} infinite gaze/head-pose value(s) read as missing "
-                      f"(first in row {local['inf_row']!r})", stacklevel=2)
+        warnings.warn(
+            f"{path}: {local['inf']} infinite gaze/head-pose value(s) read as missing "
+            f"(first in row {local['inf_row']!r})",
+            stacklevel=2,
+        )
     n = int(frames.max()) + 1 if (n_frames is None and len(frames)) else int(n_frames or 0)
     if len(frames) and frames.max() >= n:
         raise DataError(f"{path}: row for frame {int(frames.max())} but the video has {n} frames")
@@ -282,6 +337,7 @@ def load_rtgene_csv(path: str | os.PathLike, n_frames: int | None = None, *, din
 
 
 # --------------------------------------------------------------------------------------------- speaking
+
 
 def _load_1d_npy(path: Path, what: str) -> np.ndarray:
     if not path.is_file():
@@ -364,8 +420,7 @@ def load_speaking_status(path: str | os.PathLike) -> np.ndarray:
     bad = ~np.isnan(v) & ~np.isin(v, (0, 1, 2, 3))
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{path}: speaking status must be a seat 1-3 or 0 (nobody), got {float(v[k])!r} "
-                        f"at frame {k}")
+        raise DataError(f"{path}: speaking status must be a seat 1-3 or 0 (nobody), got {float(v[k])!r} at frame {k}")
     return v.astype(np.float32)
 
 
@@ -377,6 +432,7 @@ def speaking_of(status: np.ndarray, position: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------- ELAN
+
 
 def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, ...] = EAF_TIERS) -> pd.DataFrame:
     """One diner's ELAN .eaf -> events table (session, diner, tier, start_ms, end_ms, value).
@@ -409,8 +465,10 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
         try:
             anns = eaf.get_annotation_data_for_tier(tier)
         except KeyError as e:
-            raise DataError(f"{path}: tier {tier!r} refers to time slot or annotation {e.args[0]!r}, which the "
-                            "file does not define (dangling reference)") from None
+            raise DataError(
+                f"{path}: tier {tier!r} refers to time slot or annotation {e.args[0]!r}, which the "
+                "file does not define (dangling reference)"
+            ) from None
         except (ValueError, TypeError, IndexError) as e:
             raise DataError(f"{path}: tier {tier!r} cannot be read ({type(e).__name__}: {e})") from None
         for ann in anns:
@@ -419,14 +477,17 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
                 raise DataError(f"{path}: tier {tier!r} has an annotation without a time (unaligned time slot)")
             start, end = int(start), int(end)
             if start < 0 or end < start:
-                raise DataError(f"{path}: tier {tier!r} annotation {start}-{end} ms: times must satisfy "
-                                "0 <= start <= end")
+                raise DataError(
+                    f"{path}: tier {tier!r} annotation {start}-{end} ms: times must satisfy 0 <= start <= end"
+                )
             value = "" if value is None else str(value).strip()
             if tier == "food_lifted":
                 value = value.lower() or "empty"
                 if value not in FOOD_LIFTED_VALUES:
-                    raise DataError(f"{path}: food_lifted annotation at {start} ms has value {value!r}; "
-                                    f"expected one of {list(FOOD_LIFTED_VALUES)} (or empty)")
+                    raise DataError(
+                        f"{path}: food_lifted annotation at {start} ms has value {value!r}; "
+                        f"expected one of {list(FOOD_LIFTED_VALUES)} (or empty)"
+                    )
             rows.append((session, diner, tier, start, end, value))
     ev = pd.DataFrame(rows, columns=list(EVENT_COLUMNS))
     if not len(ev):
@@ -448,9 +509,12 @@ ALL_SAMPLES_CODINERS = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
 # What a pickled sample array may contain: numpy arrays, dtypes and scalars (besides the dicts,
 # lists, strings, numbers and None that pickle builds without importing anything).
 _SAFE_GLOBALS = {
-    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "scalar"), ("numpy.core.multiarray", "scalar"),
-    ("numpy", "ndarray"), ("numpy", "dtype"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
     ("_codecs", "encode"),  # bytes in protocol-2 pickles
 }
 
@@ -460,10 +524,13 @@ class _SampleUnpickler(pickle.Unpickler):
 
     def find_class(self, module, name):
         if (module, name) not in _SAFE_GLOBALS:
-            raise pickle.UnpicklingError(f"refuses to import {module}.{name} (only numpy arrays, dtypes and scalars, "
-                                         "dicts, lists, strings, numbers and None are allowed)")
+            raise pickle.UnpicklingError(
+                f"refuses to import {module}.{name} (only numpy arrays, dtypes and scalars, "
+                "dicts, lists, strings, numbers and None are allowed)"
+            )
         if module == "_codecs":
             import codecs
+
             return codecs.encode
         if name in ("ndarray", "dtype"):
             return getattr(np, name)
@@ -482,6 +549,7 @@ def read_sample_array(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise DataError(f"{path}: no such file")
     from numpy.lib import format as npformat
+
     try:
         with open(path, "rb") as fh:
             version = npformat.read_magic(fh)
@@ -492,8 +560,10 @@ def read_sample_array(path: str | os.PathLike) -> np.ndarray:
             else:
                 shape, _, dtype = npformat._read_array_header(fh, version)
             if dtype != np.dtype(object):
-                raise DataError(f"{path}: holds a {dtype} array of shape {shape}, expected the pickled sample "
-                                "dicts of all_samples.npy")
+                raise DataError(
+                    f"{path}: holds a {dtype} array of shape {shape}, expected the pickled sample "
+                    "dicts of all_samples.npy"
+                )
             arr = _SampleUnpickler(fh, encoding="ASCII", fix_imports=True).load()
     except DataError:
         raise
@@ -502,8 +572,10 @@ def read_sample_array(path: str | os.PathLike) -> np.ndarray:
     except (ValueError, OSError, EOFError, TypeError, AttributeError, IndexError, KeyError, MemoryError) as e:
         raise DataError(f"{path}: not a readable .npy file ({type(e).__name__}: {e})") from None
     if not isinstance(arr, np.ndarray) or arr.dtype != object or arr.ndim != 1:
-        raise DataError(f"{path}: expected a 1-D object array of sample dicts, got "
-                        f"{getattr(arr, 'dtype', type(arr).__name__)} {getattr(arr, 'shape', '')}")
+        raise DataError(
+            f"{path}: expected a 1-D object array of sample dicts, got "
+            f"{getattr(arr, 'dtype', type(arr).__name__)} {getattr(arr, 'shape', '')}"
+        )
     return arr
 
 
@@ -520,8 +592,10 @@ def _feature_array(value, n_expect_width: int, where: str) -> np.ndarray:
     if a.ndim == 1:
         a = a[:, None]
     if a.ndim != 2 or a.shape[1] != n_expect_width:
-        raise DataError(f"{where}: shape {np.asarray(value).shape}, expected (180, {n_expect_width})"
-                        + (" or (180,)" if n_expect_width == 1 else ""))
+        raise DataError(
+            f"{where}: shape {np.asarray(value).shape}, expected (180, {n_expect_width})"
+            + (" or (180,)" if n_expect_width == 1 else "")
+        )
     return a
 
 
@@ -599,9 +673,11 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15, *, report: dict |
             raise DataError(f"{where0}: speaking is None for {none_here} but not for the other diners")
         sess = did[:2]
         if speaking_none.setdefault(sess, bool(none_here)) != bool(none_here):
-            raise DataError(f"{where0}: speaking is {'None' if none_here else 'present'} here but "
-                            f"{'present' if none_here else 'None'} in an earlier sample of session {sess} "
-                            "(a session has speaking status for all its samples or none)")
+            raise DataError(
+                f"{where0}: speaking is {'None' if none_here else 'present'} here but "
+                f"{'present' if none_here else 'None'} in an earlier sample of session {sess} "
+                "(a session has speaking status for all its samples or none)"
+            )
         for j, name in enumerate(BITE_FEATURES):
             where = f"{where0}, main feature {name!r}"
             if name not in s["main"]:
@@ -615,8 +691,11 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15, *, report: dict |
             bite[n, j] = v
     if repaired:
         idx = sorted({r[0] for r in repaired})
-        warnings.warn(f"{path}: padded the short 'left' arrays of diner {SHORT_LEFT_REPAIR_DINER} "
-                      f"(sample(s) {idx}) with their last frame, as the reference pipeline does", stacklevel=2)
+        warnings.warn(
+            f"{path}: padded the short 'left' arrays of diner {SHORT_LEFT_REPAIR_DINER} "
+            f"(sample(s) {idx}) with their last frame, as the reference pipeline does",
+            stacklevel=2,
+        )
     diner_arr = diners.astype(str)
     session_arr = np.asarray([d[:2] for d in diner_arr]).astype(str)
     nonfinite = {}
@@ -626,8 +705,11 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15, *, report: dict |
     n_inf = sum(c["inf"] for c in nonfinite.values())
     if n_inf:
         x[np.isinf(x)] = np.nan
-        warnings.warn(f"{path}: {n_inf} infinite feature value(s) read as missing (sessions "
-                      f"{[k for k, c in nonfinite.items() if c['inf']]})", stacklevel=2)
+        warnings.warn(
+            f"{path}: {n_inf} infinite feature value(s) read as missing (sessions "
+            f"{[k for k, c in nonfinite.items() if c['inf']]})",
+            stacklevel=2,
+        )
     if report is not None:
         report["sessions_without_speaking"] = sorted(k for k, v in speaking_none.items() if v)
         report["nonfinite_per_session"] = nonfinite
@@ -648,12 +730,13 @@ def _negative_start(s, path: Path, i: int) -> bool:
         f = float(v)
     except (TypeError, ValueError):
         raise DataError(f"{path}: sample {i}: start_frame {v!r} is not a number") from None
-    if not np.isfinite(f) or f != int(f) or abs(f) > 2 ** 53:
+    if not np.isfinite(f) or f != int(f) or abs(f) > 2**53:
         raise DataError(f"{path}: sample {i}: start_frame {v!r} is not a whole frame number")
     return f < 0
 
 
 # --------------------------------------------------------------------------------------------- import_real
+
 
 def _find_by_diner(root: Path, suffixes: tuple[str, ...], what: str, dirs: bool = False) -> dict[str, Path]:
     """Entries of `root` named '{diner_id}{suffix}' (or directories '{diner_id}' / '{diner_id}.mp4')."""
@@ -688,20 +771,32 @@ def _find_speaking(root: Path) -> tuple[dict[str, Path], dict[str, Path]]:
         if p.name.startswith(".") or not p.is_file() or p.suffix.lower() != ".npy" or not p.stem.isdigit():
             continue
         if len(p.stem) != 2:
-            raise DataError(f"{p}: name: a per-session speaking file is named by the 2-digit session id, "
-                            f"like '09.npy', got {p.name!r}")
+            raise DataError(
+                f"{p}: name: a per-session speaking file is named by the 2-digit session id, "
+                f"like '09.npy', got {p.name!r}"
+            )
         per_session[p.stem] = p
     both = sorted({d[:2] for d in per_diner} & set(per_session))
     if both:
-        raise DataError(f"{root}: session {both[0]} has both a per-session speaking file ({both[0]}.npy) "
-                        "and per-diner ones; keep one kind")
+        raise DataError(
+            f"{root}: session {both[0]} has both a per-session speaking file ({both[0]}.npy) "
+            "and per-diner ones; keep one kind"
+        )
     return per_diner, per_session
 
 
-def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike, rtgene_root: str | os.PathLike,
-                speaking_root: str | os.PathLike | None, eaf_root: str | os.PathLike | Mapping[str, os.PathLike],
-                sessions: list[str] | None = None, label_table: str | os.PathLike | None = None,
-                max_pad_seconds: float | None = 60.0, overwrite: bool = False) -> Path:
+def import_real(
+    out_dir: str | os.PathLike,
+    *,
+    openpose_root: str | os.PathLike,
+    rtgene_root: str | os.PathLike,
+    speaking_root: str | os.PathLike | None,
+    eaf_root: str | os.PathLike | Mapping[str, os.PathLike],
+    sessions: list[str] | None = None,
+    label_table: str | os.PathLike | None = None,
+    max_pad_seconds: float | None = 60.0,
+    overwrite: bool = False,
+) -> Path:
     """Read the real HHCD files and write a sessions directory (source "hhcd", 30 fps).
 
     Layout (docs/formats.md): openpose_root/{diner}/*.json (or {diner}.mp4/), rtgene_root/{diner}.csv,
@@ -716,13 +811,15 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
     replaced only with ``overwrite``; the inputs are protected); checked before any file is read.
     """
     from sonnet_jax.io.outdir import OutputError, check_output
+
     op_root, rt_root = Path(openpose_root), Path(rtgene_root)
     protect = tuple(Path(p) for p in (openpose_root, rtgene_root, speaking_root, label_table) if p is not None)
     protect += tuple(Path(p) for p in eaf_root.values()) if isinstance(eaf_root, Mapping) else (Path(eaf_root),)
     out_dir = Path(out_dir)
     if check_output(out_dir, "sessions", protect=protect, what="the sessions directory") == "same" and not overwrite:
-        raise OutputError(f"{out_dir}: holds a sessions directory already; pass --overwrite to replace it, "
-                          "or choose another --out")
+        raise OutputError(
+            f"{out_dir}: holds a sessions directory already; pass --overwrite to replace it, or choose another --out"
+        )
     op = _find_by_diner(op_root, (), "OpenPose", dirs=True)
     rt = _find_by_diner(rt_root, (".csv",), "RT-GENE")
     sp, sp_sess = _find_speaking(Path(speaking_root)) if speaking_root is not None else ({}, {})
@@ -740,12 +837,16 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
     for what, table in (("RT-GENE", rt), ("speaking", sp), ("ELAN", eafs)):
         for d, p in table.items():
             if d[:2] not in available:
-                raise DataError(f"{p}: {what} file for diner {d}, but session {d[:2]} has no OpenPose "
-                                f"directories in {op_root} (unknown session id)")
+                raise DataError(
+                    f"{p}: {what} file for diner {d}, but session {d[:2]} has no OpenPose "
+                    f"directories in {op_root} (unknown session id)"
+                )
     for s, p in sp_sess.items():
         if s not in available:
-            raise DataError(f"{p}: speaking status for session {s}, which has no OpenPose directories in {op_root} "
-                            "(unknown session id)")
+            raise DataError(
+                f"{p}: speaking status for session {s}, which has no OpenPose directories in {op_root} "
+                "(unknown session id)"
+            )
     if sessions is None:
         selected = available
     else:
@@ -765,15 +866,22 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
     for s in selected:
         diners = [diner_id(s, p) for p in POSITIONS]
         for d in diners:
-            for what, table, root in (("OpenPose directory", op, op_root), ("RT-GENE .csv", rt, rt_root),
-                                      ("ELAN .eaf", eafs, eaf_root)):
+            for what, table, root in (
+                ("OpenPose directory", op, op_root),
+                ("RT-GENE .csv", rt, rt_root),
+                ("ELAN .eaf", eafs, eaf_root),
+            ):
                 if d not in table:
-                    raise DataError(f"{root if not isinstance(root, Mapping) else 'eaf mapping'}: "
-                                    f"no {what} for diner {d} (session {s} needs all 3 diners)")
+                    raise DataError(
+                        f"{root if not isinstance(root, Mapping) else 'eaf mapping'}: "
+                        f"no {what} for diner {d} (session {s} needs all 3 diners)"
+                    )
         have_sp = [d in sp for d in diners]
         if any(have_sp) and not all(have_sp):
-            raise DataError(f"{speaking_root}: session {s} has speaking files for "
-                            f"{[d for d, h in zip(diners, have_sp) if h]} but not for the others")
+            raise DataError(
+                f"{speaking_root}: session {s} has speaking files for "
+                f"{[d for d, h in zip(diners, have_sp) if h]} but not for the others"
+            )
         has_speaking = all(have_sp) or s in sp_sess
         if not has_speaking and s not in NO_SPEAKING_SESSIONS and speaking_root is not None:
             warnings.warn(f"{speaking_root}: no speaking files for session {s}; has_speaking=False", stacklevel=2)
@@ -792,18 +900,20 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
         if short:
             worst = n - min(k for _, k in short)
             if max_pad_seconds is not None and worst > max_pad_seconds * SOURCE_FPS:
-                raise DataError(f"session {s}: stream(s) {short} are up to {worst / SOURCE_FPS:.1f} s shorter than "
-                                f"the longest ({n} frames); over max_pad_seconds={max_pad_seconds} (truncated file?)")
+                raise DataError(
+                    f"session {s}: stream(s) {short} are up to {worst / SOURCE_FPS:.1f} s shorter than "
+                    f"the longest ({n} frames); over max_pad_seconds={max_pad_seconds} (truncated file?)"
+                )
             warnings.warn(f"session {s}: NaN-padding shorter stream(s) to {n} frames: {short}", stacklevel=2)
         feats = np.full((3, n, FRAME_WIDTH), np.nan, dtype=np.float32)
         for k, d in enumerate(diners):
             a = streams[(d, "openpose")][1]
-            feats[k, :len(a), sl["body"].start:sl["face"].stop] = a
+            feats[k, : len(a), sl["body"].start : sl["face"].stop] = a
             g = streams[(d, "rtgene")][1]
-            feats[k, :len(g), sl["gaze"].start:sl["headpose"].stop] = g
+            feats[k, : len(g), sl["gaze"].start : sl["headpose"].stop] = g
             if has_speaking:
                 v = streams[(d, "speaking")][1]
-                feats[k, :len(v), sl["speaking"].start] = v
+                feats[k, : len(v), sl["speaking"].start] = v
         out_sessions.append(Session(session=s, fps=SOURCE_FPS, features=feats, has_speaking=has_speaking))
         n_by_session[s] = n
         inf_by_session[s] = int(stats["inf"])
@@ -822,16 +932,31 @@ def import_real(out_dir: str | os.PathLike, *, openpose_root: str | os.PathLike,
         past = labels["Start Frame"] + win > labels["Session Number"].map(n_by_session)
         if past.any():
             r = labels[past].iloc[0]
-            raise DataError(f"{lt_path}: window of {r['Name']} at frame {r['Start Frame']} runs past the end of "
-                            f"session {r['Session Number']} ({n_by_session[r['Session Number']]} frames)")
+            raise DataError(
+                f"{lt_path}: window of {r['Name']} at frame {r['Start Frame']} runs past the end of "
+                f"session {r['Session Number']} ({n_by_session[r['Session Number']]} frames)"
+            )
     else:
         labels = derive_labels(events, fps=SOURCE_FPS, n_frames=n_by_session)
 
-    params = {"openpose_root": str(op_root), "rtgene_root": str(rt_root),
-              "speaking_root": None if speaking_root is None else str(speaking_root),
-              "eaf_root": ({d: str(p) for d, p in eafs.items()} if isinstance(eaf_root, Mapping) else str(eaf_root)),
-              "label_table": None if label_table is None else str(label_table),
-              "sessions": selected, "alignment": "longest stream, NaN-padded", "max_pad_seconds": max_pad_seconds}
-    return write_sessions_dir(out_dir, out_sessions, events, labels, source="hhcd", params=params,
-                              overwrite=overwrite, protect=protect,
-                              extra_meta={"inf_read_as_missing": inf_by_session})
+    params = {
+        "openpose_root": str(op_root),
+        "rtgene_root": str(rt_root),
+        "speaking_root": None if speaking_root is None else str(speaking_root),
+        "eaf_root": ({d: str(p) for d, p in eafs.items()} if isinstance(eaf_root, Mapping) else str(eaf_root)),
+        "label_table": None if label_table is None else str(label_table),
+        "sessions": selected,
+        "alignment": "longest stream, NaN-padded",
+        "max_pad_seconds": max_pad_seconds,
+    }
+    return write_sessions_dir(
+        out_dir,
+        out_sessions,
+        events,
+        labels,
+        source="hhcd",
+        params=params,
+        overwrite=overwrite,
+        protect=protect,
+        extra_meta={"inf_read_as_missing": inf_by_session},
+    )

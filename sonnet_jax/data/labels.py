@@ -38,6 +38,7 @@ negative ends before the next positive begins), so their times since the last bi
 [12 s, gap - 6 s] instead of sitting on a fixed grid. `seed` and the diner id seed each diner's
 draws, so a diner's negatives do not depend on the other diners.
 """
+
 from __future__ import annotations
 
 import os
@@ -54,13 +55,14 @@ LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "labe
 NEGATIVES = ("reference", "random")
 # The reference rule's constants, in 30 fps frames (the reference pipeline, elan_dataset_extraction.ipynb).
 REF_FPS = 30.0
-NEG_MIN_GAP_30 = 931   # frames between two lifts per negative
-NEG_STEP_30 = 465      # frames from the earlier lift to the first negative, and between negatives
-MAX_FRAME = 2 ** 31    # |Start Frame| must stay below this (a label table of a 2-year recording at 30 fps)
+NEG_MIN_GAP_30 = 931  # frames between two lifts per negative
+NEG_STEP_30 = 465  # frames from the earlier lift to the first negative, and between negatives
+MAX_FRAME = 2**31  # |Start Frame| must stay below this (a label table of a 2-year recording at 30 fps)
 _INT_RE = r"[+-]?\d+"
 
 
 # ============================================================================ deriving windows
+
 
 def frames_of_ms(ms, fps: float = SOURCE_FPS) -> np.ndarray:
     """Frame indices of times in ms, truncated: `int(ms * 0.030)` at 30 fps (int64)."""
@@ -94,8 +96,8 @@ def random_negative_starts(lifts: np.ndarray, rng: np.random.Generator, fps: flo
         lo, hi = a + w, b - 2 * w
         if n == 0 or hi < lo:
             continue
-        n = min(n, (hi - lo) // w + 1)          # only binds at odd frame rates: the reference's n always fits
-        slack = (hi - lo) - (n - 1) * w          # room left once n windows sit back to back
+        n = min(n, (hi - lo) // w + 1)  # only binds at odd frame rates: the reference's n always fits
+        slack = (hi - lo) - (n - 1) * w  # room left once n windows sit back to back
         u = np.sort(rng.integers(0, slack + 1, n))
         out += [lo + int(u[k]) + k * w for k in range(n)]
     return np.asarray(out, dtype=np.int64)
@@ -105,8 +107,14 @@ def diner_rng(seed: int, diner: str) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(str(diner).encode())])
 
 
-def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, n_frames: dict[str, int] | None = None,
-                  negatives: str = "reference", seed: int = 0) -> pd.DataFrame:
+def derive_labels(
+    events: pd.DataFrame,
+    *,
+    fps: float = SOURCE_FPS,
+    n_frames: dict[str, int] | None = None,
+    negatives: str = "reference",
+    seed: int = 0,
+) -> pd.DataFrame:
     """Label table from an events table (columns session, diner, tier, start_ms, ...; module docstring).
 
     `n_frames` (session -> frames at `fps`) also drops windows that run past the recording's end.
@@ -127,8 +135,11 @@ def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, n_frames: di
     for diner, ev in lifted.groupby("diner", sort=True):
         session, pos = parse_diner_id(diner)
         lifts = np.unique(frames_of_ms(ev["start_ms"].to_numpy(), fps))
-        neg = reference_negative_starts(lifts, fps) if negatives == "reference" else \
-            random_negative_starts(lifts, diner_rng(seed, diner), fps)
+        neg = (
+            reference_negative_starts(lifts, fps)
+            if negatives == "reference"
+            else random_negative_starts(lifts, diner_rng(seed, diner), fps)
+        )
         rows += [(diner, session, pos, int(f - w), 1) for f in lifts]
         rows += [(diner, session, pos, int(f), 0) for f in neg]
     df = pd.DataFrame(rows, columns=list(LABEL_COLUMNS))
@@ -136,8 +147,9 @@ def derive_labels(events: pd.DataFrame, *, fps: float = SOURCE_FPS, n_frames: di
     if n_frames is not None:
         limit = df["Session Number"].map(n_frames)
         if limit.isna().any():
-            raise DataError(f"events name session(s) without features: "
-                            f"{sorted(df.loc[limit.isna(), 'Session Number'].unique())}")
+            raise DataError(
+                f"events name session(s) without features: {sorted(df.loc[limit.isna(), 'Session Number'].unique())}"
+            )
         df = df[df["Start Frame"] + w <= limit]
     df = df.sort_values(["Name", "Start Frame", "label"], kind="stable").reset_index(drop=True)
     for c in ("Person Number", "Start Frame", "label"):
@@ -153,14 +165,20 @@ def label_counts(labels: pd.DataFrame, events: pd.DataFrame, fps: float = SOURCE
     unique_lifts = int(pd.DataFrame({"d": lifted["diner"], "f": frames}).drop_duplicates().shape[0])
     pos = int((labels["label"] == 1).sum())
     per = labels.groupby("Session Number")["label"].agg(["sum", "count"])
-    return {"positives": pos, "negatives": int((labels["label"] == 0).sum()),
-            "lifts": int(len(lifted)), "merged_lifts": int(len(lifted)) - unique_lifts,
-            "dropped_positives": unique_lifts - pos,
-            "per_session": {s: {"positives": int(r["sum"]), "negatives": int(r["count"] - r["sum"])}
-                            for s, r in per.iterrows()}}
+    return {
+        "positives": pos,
+        "negatives": int((labels["label"] == 0).sum()),
+        "lifts": int(len(lifted)),
+        "merged_lifts": int(len(lifted)) - unique_lifts,
+        "dropped_positives": unique_lifts - pos,
+        "per_session": {
+            s: {"positives": int(r["sum"]), "negatives": int(r["count"] - r["sum"])} for s, r in per.iterrows()
+        },
+    }
 
 
 # ============================================================================ events table file
+
 
 def read_events_table(path: str | os.PathLike) -> pd.DataFrame:
     """An events.csv (columns session, diner, tier, start_ms, end_ms, value; ids as text), checked:
@@ -180,6 +198,7 @@ def read_events_table(path: str | os.PathLike) -> pd.DataFrame:
 
 
 # ============================================================================ label table file
+
 
 def _read_csv_text(path: Path, what: str, index_col) -> pd.DataFrame:
     if not path.exists():
@@ -202,15 +221,18 @@ def _exact_ints(df: pd.DataFrame, col: str, path: Path, bound: int) -> np.ndarra
     bad = ~s.str.fullmatch(_INT_RE)
     if bad.any():
         k = int(np.flatnonzero(bad.to_numpy())[0])
-        raise DataError(f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is not an integer "
-                        "(a whole number written without decimals)")
+        raise DataError(
+            f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is not an integer "
+            "(a whole number written without decimals)"
+        )
     big = s.str.lstrip("+-").str.lstrip("0").str.len() > len(str(bound))
     vals = np.array([int(v) for v in s.where(~big, "0")], dtype=object)
     over = big.to_numpy() | (np.abs(vals.astype(float)) >= bound)
     if over.any():
         k = int(np.flatnonzero(over)[0])
-        raise DataError(f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is out of range "
-                        f"(|value| must be below {bound})")
+        raise DataError(
+            f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is out of range (|value| must be below {bound})"
+        )
     return vals.astype(np.int64)
 
 
@@ -225,8 +247,10 @@ def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
     bad = ~sess.str.fullmatch(r"\d\d")
     if bad.any():
         k = int(np.flatnonzero(bad.to_numpy())[0])
-        raise DataError(f"{path}: line {k + 2}, column 'Session Number': must be a zero-padded 2-digit string "
-                        f"like '09', got {sess.iloc[k]!r}; was the file saved with ids as numbers?")
+        raise DataError(
+            f"{path}: line {k + 2}, column 'Session Number': must be a zero-padded 2-digit string "
+            f"like '09', got {sess.iloc[k]!r}; was the file saved with ids as numbers?"
+        )
     for k, name in enumerate(df["Name"]):
         try:
             parse_diner_id(name)
@@ -247,8 +271,10 @@ def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
     bad = (out["Name"].str[3].astype(int) != out["Person Number"]).to_numpy()
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{path}: line {k + 2}: 'Person Number' {out['Person Number'].iloc[k]} disagrees with "
-                        f"the position in Name {out['Name'].iloc[k]!r}")
+        raise DataError(
+            f"{path}: line {k + 2}: 'Person Number' {out['Person Number'].iloc[k]} disagrees with "
+            f"the position in Name {out['Name'].iloc[k]!r}"
+        )
     _refuse_repeats(out, ["Name", "Start Frame", "label"], path, "the same row appears twice")
     _refuse_repeats(out, ["Name", "Start Frame"], path, "one window is labelled both 0 and 1")
     out = out[out["Start Frame"] >= 0].reset_index(drop=True)
@@ -261,8 +287,9 @@ def _refuse_repeats(df: pd.DataFrame, key: list[str], path: Path, what: str) -> 
         k = int(np.flatnonzero(dup)[0])
         same = (df.loc[:, key] == df.loc[k, key]).all(axis=1).to_numpy()
         lines = ", ".join(str(i + 2) for i in np.flatnonzero(same)[:5])
-        desc = ", ".join(f"{c} {v!r}" if isinstance(v, str) else f"{c} {int(v)}"
-                         for c, v in ((c, df[c].iloc[k]) for c in key))
+        desc = ", ".join(
+            f"{c} {v!r}" if isinstance(v, str) else f"{c} {int(v)}" for c, v in ((c, df[c].iloc[k]) for c in key)
+        )
         raise DataError(f"{path}: {what} ({desc}) at lines {lines}")
 
 
@@ -288,12 +315,14 @@ def is_label_table(path: str | os.PathLike) -> bool:
     return cols[1:] == list(LABEL_COLUMNS)
 
 
-def write_label_file(df: pd.DataFrame, path: str | os.PathLike, *, overwrite: bool = False,
-                     protect: tuple = ()) -> Path:
+def write_label_file(
+    df: pd.DataFrame, path: str | os.PathLike, *, overwrite: bool = False, protect: tuple = ()
+) -> Path:
     """`write_label_table` under the output policy for a file (sonnet_jax/io/outdir.py's, for a file):
     an existing file is replaced only with `overwrite` and only if it is a label table itself; never
     a folder, never one of the `protect` inputs. Stale temporaries of dead processes are removed."""
     from sonnet_jax.io.outdir import OutputError, clean_stale_temps
+
     path = Path(path)
     for src in protect:
         if src is not None and Path(src).resolve() == path.resolve():
@@ -304,8 +333,10 @@ def write_label_file(df: pd.DataFrame, path: str | os.PathLike, *, overwrite: bo
         raise OutputError(f"{path}: is a folder; the label table is a file: choose a file name for --out")
     if path.exists():
         if not is_label_table(path):
-            raise OutputError(f"{path}: exists and is not a label table (its header is not "
-                              f"',{','.join(LABEL_COLUMNS)}'); it is left as it is: choose another --out")
+            raise OutputError(
+                f"{path}: exists and is not a label table (its header is not "
+                f"',{','.join(LABEL_COLUMNS)}'); it is left as it is: choose another --out"
+            )
         if not overwrite:
             raise OutputError(f"{path}: exists; pass --overwrite to replace it")
     if not path.parent.is_dir():
@@ -313,4 +344,3 @@ def write_label_file(df: pd.DataFrame, path: str | os.PathLike, *, overwrite: bo
     clean_stale_temps(path)
     write_label_table(df, path)
     return path
-

@@ -15,6 +15,7 @@ The directory is written whole into a temporary sibling and swapped in (write_se
 folder with meta.json is always complete. Every reader names the file and the field it refuses.
 All ids are strings ("09", "09_2"), never numbers.
 """
+
 from __future__ import annotations
 
 import json
@@ -41,9 +42,9 @@ class DataError(ValueError):
 
 @dataclass
 class Session:
-    session: str                  # "07"
-    fps: float                    # frame rate of `features`
-    features: np.ndarray          # float32 (3, n_frames, FRAME_WIDTH), NaN = missing
+    session: str  # "07"
+    fps: float  # frame rate of `features`
+    features: np.ndarray  # float32 (3, n_frames, FRAME_WIDTH), NaN = missing
     has_speaking: bool = True
 
     def __post_init__(self):
@@ -72,15 +73,19 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
         ev[c] = ev[c].astype("object")
     bad = ev[~ev["session"].map(lambda s: isinstance(s, str) and len(s) == 2 and s.isdigit())]
     if len(bad):
-        raise DataError(f"{source}: session ids must be 2-digit strings (read with dtype=str), got {bad['session'].iloc[0]!r}")
+        raise DataError(
+            f"{source}: session ids must be 2-digit strings (read with dtype=str), got {bad['session'].iloc[0]!r}"
+        )
     ev["value"] = ev["value"].fillna("").astype(str)
     for c in ("start_ms", "end_ms"):  # whole, non-negative ms that float64 holds exactly; row k is CSV line k + 2
         v = pd.to_numeric(ev[c], errors="coerce").to_numpy(np.float64)
-        bad = ~(np.isfinite(v) & (v >= 0) & (v == np.floor(v)) & (v < 2.0 ** 53))
+        bad = ~(np.isfinite(v) & (v >= 0) & (v == np.floor(v)) & (v < 2.0**53))
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise DataError(f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {str(ev[c].iloc[k])!r} is not "
-                            "a whole, non-negative number of milliseconds")
+            raise DataError(
+                f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {str(ev[c].iloc[k])!r} is not "
+                "a whole, non-negative number of milliseconds"
+            )
         ev[c] = v.astype("int64")
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
 
@@ -92,9 +97,18 @@ def follow_link(path: Path) -> Path:
     return path.resolve() if path.is_symlink() and path.is_dir() else path
 
 
-def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: pd.DataFrame,
-                       labels: pd.DataFrame | None, *, source: str, params: dict, overwrite: bool = True,
-                       protect: tuple = (), extra_meta: dict | None = None) -> Path:
+def write_sessions_dir(
+    out: str | os.PathLike,
+    sessions: list[Session],
+    events: pd.DataFrame,
+    labels: pd.DataFrame | None,
+    *,
+    source: str,
+    params: dict,
+    overwrite: bool = True,
+    protect: tuple = (),
+    extra_meta: dict | None = None,
+) -> Path:
     """Write a sessions directory under the output policy of sonnet_jax.io.outdir.
 
     `out` must be new, an empty folder or a sessions directory (replaced only with ``overwrite``);
@@ -117,8 +131,9 @@ def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: 
 
     def _check():
         if check_output(out, "sessions", protect=protect, what="the sessions directory") == "same" and not overwrite:
-            raise OutputError(f"{out}: holds a sessions directory already; pass --overwrite to replace it, "
-                              "or choose another --out")
+            raise OutputError(
+                f"{out}: holds a sessions directory already; pass --overwrite to replace it, or choose another --out"
+            )
 
     _check()
     with LockedOutput(out, "sessions"):
@@ -127,14 +142,25 @@ def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: 
         try:
             (tmp / "sessions").mkdir()
             for s in sessions:
-                _savez_deterministic(tmp / "sessions" / f"{s.session}.npz", features=s.features,
-                                     has_speaking=np.bool_(s.has_speaking), fps=np.float64(s.fps))
+                _savez_deterministic(
+                    tmp / "sessions" / f"{s.session}.npz",
+                    features=s.features,
+                    has_speaking=np.bool_(s.has_speaking),
+                    fps=np.float64(s.fps),
+                )
             _write_csv_atomic(events, tmp / "events.csv")
             if labels is not None:
                 from sonnet_jax.data.labels import write_label_table
+
                 write_label_table(labels, tmp / "labels.csv")
-            meta = {"format": FORMAT, "fps": fps.pop() if fps else None, "source": source, "params": params,
-                    "sessions": ids, **(extra_meta or {})}
+            meta = {
+                "format": FORMAT,
+                "fps": fps.pop() if fps else None,
+                "source": source,
+                "params": params,
+                "sessions": ids,
+                **(extra_meta or {}),
+            }
             (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True), encoding="utf-8")
             replace_dir(tmp, out, "sessions")
         except BaseException:
@@ -146,6 +172,7 @@ def write_sessions_dir(out: str | os.PathLike, sessions: list[Session], events: 
 def _savez_deterministic(path: Path, **arrays) -> None:
     """Like np.savez, but with fixed zip timestamps: the same arrays give the same bytes."""
     import zipfile
+
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
         for name, arr in arrays.items():
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
@@ -176,8 +203,10 @@ def read_meta(root: str | os.PathLike) -> dict:
     root = Path(root)
     p = root / "meta.json"
     if not p.is_file():
-        raise DataError(f"{root}: not a sessions directory (no meta.json; an interrupted write leaves none). "
-                        "Create one with `sonnet-jax synth --out DIR` or `sonnet-jax import ... --out DIR`.")
+        raise DataError(
+            f"{root}: not a sessions directory (no meta.json; an interrupted write leaves none). "
+            "Create one with `sonnet-jax synth --out DIR` or `sonnet-jax import ... --out DIR`."
+        )
     meta = _read_json(p)
     if not isinstance(meta, dict):
         raise DataError(f"{p}: not a JSON object")
@@ -240,8 +269,9 @@ def load_events(root: str | os.PathLike) -> pd.DataFrame:
     if not p.is_file():
         raise DataError(f"{p}: missing events table")
     try:
-        ev = pd.read_csv(p, dtype={"session": str, "diner": str, "tier": str, "value": str}, keep_default_na=False,
-                         encoding="utf-8")
+        ev = pd.read_csv(
+            p, dtype={"session": str, "diner": str, "tier": str, "value": str}, keep_default_na=False, encoding="utf-8"
+        )
     except UnicodeDecodeError as e:
         raise DataError(f"{p}: not UTF-8 text ({e})") from None
     except pd.errors.EmptyDataError:

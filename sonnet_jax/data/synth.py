@@ -32,6 +32,7 @@ Determinism: one `SeedSequence(seed, spawn_key=(session_index,))` per session, s
 independent streams (length, conversation, bites, annotations, rendering, gaps), so a session
 does not depend on how many sessions are generated, and the events do not depend on `fps`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,8 +47,16 @@ from scipy.signal import lfilter
 
 from sonnet_jax.data.labels import NEGATIVES, derive_labels
 from sonnet_jax.data.session import EVENT_COLUMNS, Session, check_events, write_sessions_dir
-from sonnet_jax.spec import FRAME_WIDTH, NO_SPEAKING_SESSIONS, POSITIONS, SOURCE_FPS, WINDOW_SECONDS, codiners, \
-    diner_id, group_slices
+from sonnet_jax.spec import (
+    FRAME_WIDTH,
+    NO_SPEAKING_SESSIONS,
+    POSITIONS,
+    SOURCE_FPS,
+    WINDOW_SECONDS,
+    codiners,
+    diner_id,
+    group_slices,
+)
 
 DT = 0.1  # seconds per step of the bite / conversation simulation grid
 
@@ -63,67 +72,67 @@ class SynthConfig:
     # --- size
     sessions: int = 30
     seed: int = 0
-    fps: float = 30.0                              # frame rate of the features (labels are always 30 fps)
+    fps: float = 30.0  # frame rate of the features (labels are always 30 fps)
     duration_min: tuple[float, float] = (21.0, 55.0)  # session length bounds (min)
     duration_mean_min: float = 37.0
     duration_sd_min: float = 9.0
-    duration_scale: float = 1.0                    # multiplies session length (and the meal curve's time axis)
+    duration_scale: float = 1.0  # multiplies session length (and the meal curve's time axis)
     # --- labels.csv: the negative windows (labels.derive_labels): "reference" (the reference pipeline's
     # rule, as for real data) or "random" (same counts, seeded random places; docs/synthetic.md)
     negatives: str = "reference"
     # --- couplings between a diner's bites and the others' signals: all scaled by this (0..1)
     social_strength: float = 1.0
-    speak_suppression: float = 2.0                 # log-speed of the eating clock lost while the diner speaks
-    listen_boost: float = 0.9                      # log-speed gained while a co-diner speaks
-    bite_sync: float = 1.5                         # relative speed-up after a co-diner's food_lifted
+    speak_suppression: float = 2.0  # log-speed of the eating clock lost while the diner speaks
+    listen_boost: float = 0.9  # log-speed gained while a co-diner speaks
+    bite_sync: float = 1.5  # relative speed-up after a co-diner's food_lifted
     bite_sync_window_s: tuple[float, float] = (1.0, 5.0)  # ... from/to this long after it
     # --- bite timing (eating-clock seconds) and the meal curve
-    gap_bulk_mean_s: float = 6.25                  # usual clock amount between two food_lifted
-    gap_bulk_shape: float = 3.0                    # gamma shape of that bulk
-    gap_long_prob: float = 0.10                    # fraction of long pauses between bites
-    gap_long_median_s: float = 45.0                # their lognormal median
-    gap_long_sigma: float = 0.6                    # and log-sd (heavy tail)
-    eating_peak_min: float = 3.5                   # the clock speed rises until here (min, scaled) ...
-    eating_start_rate: float = 0.35                # ... from this clock speed at the start ...
-    eating_end_rate: float = 0.45                  # ... and falls to this at the diner's last bite
-    diner_rate_sigma: float = 0.75                 # log-sd of a per-diner eating speed (mean 1): fast and slow eaters
-    meal_end_fraction: float = 0.15                # mean fraction of the session after a diner's last bite
-    lift_to_mouth_mean_s: float = 1.8              # food_lifted -> food_to_mouth (HHCD 1.8 +- 4.0)
+    gap_bulk_mean_s: float = 6.25  # usual clock amount between two food_lifted
+    gap_bulk_shape: float = 3.0  # gamma shape of that bulk
+    gap_long_prob: float = 0.10  # fraction of long pauses between bites
+    gap_long_median_s: float = 45.0  # their lognormal median
+    gap_long_sigma: float = 0.6  # and log-sd (heavy tail)
+    eating_peak_min: float = 3.5  # the clock speed rises until here (min, scaled) ...
+    eating_start_rate: float = 0.35  # ... from this clock speed at the start ...
+    eating_end_rate: float = 0.45  # ... and falls to this at the diner's last bite
+    diner_rate_sigma: float = 0.75  # log-sd of a per-diner eating speed (mean 1): fast and slow eaters
+    meal_end_fraction: float = 0.15  # mean fraction of the session after a diner's last bite
+    lift_to_mouth_mean_s: float = 1.8  # food_lifted -> food_to_mouth (HHCD 1.8 +- 4.0)
     lift_to_mouth_sd_s: float = 4.0
-    mouth_open_lead_mean_s: float = 0.3            # mouth_open -> food_to_mouth (HHCD 0.3 +- 0.2)
+    mouth_open_lead_mean_s: float = 0.3  # mouth_open -> food_to_mouth (HHCD 0.3 +- 0.2)
     mouth_open_lead_sd_s: float = 0.2
-    entered_prob: float = 0.88                     # share of food_lifted with a food_entered (HHCD 6000/6830)
+    entered_prob: float = 0.88  # share of food_lifted with a food_entered (HHCD 6000/6830)
     entered_beta: tuple[float, float] = (0.55, 0.62)  # food_entered sits this Beta fraction back in the gap
-    drink_gap_mean_s: float = 144.0                # mean time between drink_lifted of a diner
+    drink_gap_mean_s: float = 144.0  # mean time between drink_lifted of a diner
     # --- conversation (turn-taking)
-    turn_mean_s: float = 3.5                       # mean turn length (lognormal, log-sd 0.7)
-    pause_mean_s: float = 0.9                      # mean pause between turns (exponential)
-    lull_prob: float = 0.1                         # share of pauses that are long lulls ...
-    lull_mean_s: float = 8.0                       # ... of this mean length
-    same_speaker_prob: float = 0.3                 # after a pause the same diner goes on
-    backchannel_prob: float = 0.25                 # per listener and turn: a 0.3-0.8 s "mm-hm"
+    turn_mean_s: float = 3.5  # mean turn length (lognormal, log-sd 0.7)
+    pause_mean_s: float = 0.9  # mean pause between turns (exponential)
+    lull_prob: float = 0.1  # share of pauses that are long lulls ...
+    lull_mean_s: float = 8.0  # ... of this mean length
+    same_speaker_prob: float = 0.3  # after a pause the same diner goes on
+    backchannel_prob: float = 0.25  # per listener and turn: a 0.3-0.8 s "mm-hm"
     # --- own-signal cues (not scaled by social_strength)
-    gaze_to_speaker: float = 0.75                  # per turn: a listener looks at the speaker
-    plate_gaze_prob: float = 0.5                   # per bite: the diner looks at the plate from the reach on
-    headpose_lag_s: float = 0.3                    # head pose follows gaze this much later ...
-    headpose_gain: float = 0.7                     # ... with this gain ...
-    headpose_noise: float = 0.05                   # ... plus AR(1) noise (rad)
-    reach_amplitude_px: float = 30.0               # wrist displacement toward the plate before food_lifted
-    reach_s: tuple[float, float] = (1.0, 3.0)      # reach duration (uniform)
-    reach_hidden_prob: float = 0.35                # share of reaches that are small (hand already near the plate)
-    decoy_rate_per_min: float = 2.0                # unannotated reach-like hand movements
-    gesture_px: float = 12.0                       # wrist gesturing while speaking (sd, px)
-    mouth_open_px: float = 18.0                    # lower lip drop during mouth_open (lips 62-66 then ~25 px apart)
+    gaze_to_speaker: float = 0.75  # per turn: a listener looks at the speaker
+    plate_gaze_prob: float = 0.5  # per bite: the diner looks at the plate from the reach on
+    headpose_lag_s: float = 0.3  # head pose follows gaze this much later ...
+    headpose_gain: float = 0.7  # ... with this gain ...
+    headpose_noise: float = 0.05  # ... plus AR(1) noise (rad)
+    reach_amplitude_px: float = 30.0  # wrist displacement toward the plate before food_lifted
+    reach_s: tuple[float, float] = (1.0, 3.0)  # reach duration (uniform)
+    reach_hidden_prob: float = 0.35  # share of reaches that are small (hand already near the plate)
+    decoy_rate_per_min: float = 2.0  # unannotated reach-like hand movements
+    gesture_px: float = 12.0  # wrist gesturing while speaking (sd, px)
+    mouth_open_px: float = 18.0  # lower lip drop during mouth_open (lips 62-66 then ~25 px apart)
     # --- detector gaps
-    openpose_miss_per_min: float = 1.0             # runs with no OpenPose person (body+face NaN)
+    openpose_miss_per_min: float = 1.0  # runs with no OpenPose person (body+face NaN)
     openpose_miss_mean_s: float = 0.6
-    rtgene_miss_per_min: float = 2.0               # extra runs with no RT-GENE output (gaze+headpose NaN)
+    rtgene_miss_per_min: float = 2.0  # extra runs with no RT-GENE output (gaze+headpose NaN)
     rtgene_miss_mean_s: float = 0.8
     # --- detector errors (the real ranges' extremes): a keypoint put somewhere else in the image for a
     # few frames, and RT-GENE head-pose fits that flip (first angle + pi, second to about +-pi/2)
-    keypoint_glitch_per_min: float = 2.0           # runs of one misplaced OpenPose point, per diner-minute
+    keypoint_glitch_per_min: float = 2.0  # runs of one misplaced OpenPose point, per diner-minute
     keypoint_glitch_mean_s: float = 0.15
-    headpose_flip_per_min: float = 0.5             # runs of a flipped head pose, per diner-minute
+    headpose_flip_per_min: float = 0.5  # runs of a flipped head pose, per diner-minute
     headpose_flip_mean_s: float = 0.5
 
     def __post_init__(self):
@@ -140,14 +149,27 @@ class SynthConfig:
             raise ValueError(f"negatives must be one of {NEGATIVES}, got {self.negatives!r}")
         if not self.diner_rate_sigma >= 0:
             raise ValueError(f"diner_rate_sigma must be >= 0, got {self.diner_rate_sigma}")
-        for name in ("keypoint_glitch_per_min", "keypoint_glitch_mean_s", "headpose_flip_per_min",
-                     "headpose_flip_mean_s", "mouth_open_px"):
+        for name in (
+            "keypoint_glitch_per_min",
+            "keypoint_glitch_mean_s",
+            "headpose_flip_per_min",
+            "headpose_flip_mean_s",
+            "mouth_open_px",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.duration_scale > 0:
             raise ValueError(f"duration_scale must be > 0, got {self.duration_scale}")
-        for name in ("gaze_to_speaker", "plate_gaze_prob", "gap_long_prob", "entered_prob", "lull_prob", "same_speaker_prob",
-                     "backchannel_prob", "reach_hidden_prob"):
+        for name in (
+            "gaze_to_speaker",
+            "plate_gaze_prob",
+            "gap_long_prob",
+            "entered_prob",
+            "lull_prob",
+            "same_speaker_prob",
+            "backchannel_prob",
+            "reach_hidden_prob",
+        ):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -160,7 +182,7 @@ class SynthConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "SynthConfig":
-        """"tiny" (unit tests), "quick" (the demo), "paper" (the default, HHCD's size) plus overrides."""
+        """ "tiny" (unit tests), "quick" (the demo), "paper" (the default, HHCD's size) plus overrides."""
         if name not in PRESETS:
             raise ValueError(f"unknown synthetic preset {name!r}; choose from {sorted(PRESETS)}")
         fields = {f.name for f in dataclasses.fields(cls)}
@@ -209,18 +231,19 @@ def _gamma_ms(rng, mean, sd, size=None):
 
 # ============================================================================ simulation (events)
 
+
 @dataclass
 class _Plan:
     """Everything about one session except the rendered frames."""
 
     session: str
-    duration: float                      # seconds (whole seconds)
-    turns: np.ndarray                    # (k, 3): speaker index 0-2, start, end
-    speech: list                         # per diner: (m, 2) speaking intervals (turns + backchannels)
-    bites: list                          # per diner: dict of arrays lift, mouth, reach, amp, hidden, open_start ...
-    drinks: list                         # per diner: (m, 3): entered, lifted, to_mouth
-    decoys: list                         # per diner: (m, 6): start, at plate, leave, back, amplitude, angle
-    rows: list                           # event table rows
+    duration: float  # seconds (whole seconds)
+    turns: np.ndarray  # (k, 3): speaker index 0-2, start, end
+    speech: list  # per diner: (m, 2) speaking intervals (turns + backchannels)
+    bites: list  # per diner: dict of arrays lift, mouth, reach, amp, hidden, open_start ...
+    drinks: list  # per diner: (m, 3): entered, lifted, to_mouth
+    decoys: list  # per diner: (m, 6): start, at plate, leave, back, amplitude, angle
+    rows: list  # event table rows
 
 
 def _duration(cfg: SynthConfig, rng) -> float:
@@ -238,7 +261,7 @@ def _conversation(cfg: SynthConfig, rng, duration: float):
     talk = rng.dirichlet([5.0, 5.0, 5.0])
     turns = []
     t, prev = float(rng.uniform(0.0, 3.0)), -1
-    s2 = math.log(1.0 + 0.7 ** 2)
+    s2 = math.log(1.0 + 0.7**2)
     mu = math.log(cfg.turn_mean_s) - s2 / 2
     while t < duration:
         if prev >= 0 and rng.random() < cfg.same_speaker_prob:
@@ -314,7 +337,7 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
         m /= m[on].mean() if on.any() else 1.0
         speed[i] = DT * rate[i] * _meal_curve(cfg, t, t_end[i]) * m / (1.0 + s * cfg.bite_sync * sync_frac)
     lifts, mouth, mouth_end, back = ([[] for _ in range(3)] for _ in range(4))
-    start = np.array([int(rng.uniform(3.0, 25.0) * cfg.duration_scale ** 0.5 / DT) for _ in range(3)])
+    start = np.array([int(rng.uniform(3.0, 25.0) * cfg.duration_scale**0.5 / DT) for _ in range(3)])
     theta = np.array([_gap_draw(cfg, rng) * 0.5 for _ in range(3)])
     acc = np.zeros(3)
     now = 0
@@ -348,8 +371,9 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
                     acc[j] += speed[j, p:c].sum()
         now = c
         tl = (c + rng.random()) * DT
-        m = min(float(_lognormal_ms(rng, max(cfg.lift_to_mouth_mean_s - 0.45, 0.05), cfg.lift_to_mouth_sd_s)) + 0.45,
-                60.0)
+        m = min(
+            float(_lognormal_ms(rng, max(cfg.lift_to_mouth_mean_s - 0.45, 0.05), cfg.lift_to_mouth_sd_s)) + 0.45, 60.0
+        )
         hold, ret = float(rng.uniform(0.4, 1.2)), float(rng.uniform(0.6, 1.5))
         lifts[i].append(tl)
         mouth[i].append(tl + m)
@@ -361,12 +385,19 @@ def _bites(cfg: SynthConfig, rng, duration: float, speech: list) -> list[dict]:
         if s > 0 and cfg.bite_sync > 0:
             for j in range(3):
                 if j != i:
-                    speed[j, min(n, c + a_steps):min(n, c + b_steps)] *= boost
+                    speed[j, min(n, c + a_steps) : min(n, c + b_steps)] *= boost
         cand = [candidate(j) for j in range(3)]
     out = []
     for i in range(3):
-        out.append({"lift": np.array(lifts[i]), "mouth": np.array(mouth[i]), "mouth_end": np.array(mouth_end[i]),
-                    "back": np.array(back[i]), "t_end": float(t_end[i])})
+        out.append(
+            {
+                "lift": np.array(lifts[i]),
+                "mouth": np.array(mouth[i]),
+                "mouth_end": np.array(mouth_end[i]),
+                "back": np.array(back[i]),
+                "t_end": float(t_end[i]),
+            }
+        )
     return out
 
 
@@ -383,8 +414,9 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
         main = names[int(rng.choice(len(names), p=np.array(list(_MAIN_UTENSIL_P.values()))))]
         onames = list(_OTHER_UTENSIL_P)
         op = np.array(list(_OTHER_UTENSIL_P.values()))
-        utensil = [main if rng.random() < 0.85 else onames[int(rng.choice(len(onames), p=op / op.sum()))]
-                   for _ in range(k)]
+        utensil = [
+            main if rng.random() < 0.85 else onames[int(rng.choice(len(onames), p=op / op.sum()))] for _ in range(k)
+        ]
         reach = rng.uniform(cfg.reach_s[0], cfg.reach_s[1], k)
         prev_free = np.concatenate([[0.0], b["back"][:-1]]) if k else np.zeros(0)  # hand back from the last bite
         reach = np.minimum(reach, np.maximum(0.2, lift - prev_free))
@@ -392,8 +424,10 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
         hidden = rng.random(k) < cfg.reach_hidden_prob
         amp = np.where(hidden, amp * 0.2, amp)
         ang = rng.normal(0.0, 0.35, k)
-        lead = np.minimum(_gamma_ms(rng, cfg.mouth_open_lead_mean_s, cfg.mouth_open_lead_sd_s, k),
-                          np.maximum(mouth - lift - 0.05, 0.02))
+        lead = np.minimum(
+            _gamma_ms(rng, cfg.mouth_open_lead_mean_s, cfg.mouth_open_lead_sd_s, k),
+            np.maximum(mouth - lift - 0.05, 0.02),
+        )
         open_start = mouth - lead
         open_end = mouth + rng.uniform(0.2, 0.6, k)
         has_entered = rng.random(k) < cfg.entered_prob
@@ -409,8 +443,15 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
             rows.append((session, d, "food_lifted", lift[j], lift_end[j], u))
             rows.append((session, d, "mouth_open", open_start[j], open_end[j], u))
             rows.append((session, d, "food_to_mouth", mouth[j], mouth_end[j], u))
-        b.update(reach=reach, amp=amp, ang=ang, open_start=open_start, open_end=open_end,
-                 hand=1 if rng.random() < 0.85 else -1, chew=rng.uniform(4.0, 12.0, k))
+        b.update(
+            reach=reach,
+            amp=amp,
+            ang=ang,
+            open_start=open_start,
+            open_end=open_end,
+            hand=1 if rng.random() < 0.85 else -1,
+            chew=rng.uniform(4.0, 12.0, k),
+        )
         # busy intervals (reach start .. hand back) that drinks and decoys avoid
         busy = np.stack([lift - reach - 1.0, b["back"] + 0.5], 1) if k else np.zeros((0, 2))
 
@@ -442,7 +483,9 @@ def _annotate(cfg: SynthConfig, rng, session: str, duration: float, bites: list)
             hold = rng.uniform(0.2, 1.5)
             back = rng.uniform(0.6, 1.5)
             if free(t, t + up + hold + back):
-                dc.append((t, t + up, t + up + hold, t + up + hold + back, rng.lognormal(0.0, 0.35), rng.normal(0, 0.5)))
+                dc.append(
+                    (t, t + up, t + up + hold, t + up + hold + back, rng.lognormal(0.0, 0.35), rng.normal(0, 0.5))
+                )
             t += rng.exponential(60.0 / cfg.decoy_rate_per_min)
         decoys.append(np.array(dc, dtype=np.float64).reshape(-1, 6))
     return rows, drinks, decoys
@@ -469,36 +512,53 @@ def _events_frame(rows: list) -> pd.DataFrame:
 
 # Body template (neck-relative, px, y down), in spec.BODY25_KEEP order:
 # nose, neck, RShoulder, RElbow, RWrist, LShoulder, LElbow, LWrist, MidHip, RHip, LHip, REye, LEye, REar.
-_BODY = np.array([(0, -70), (0, 0), (-110, 10), (-150, 150), (-110, 270), (110, 10), (150, 150), (110, 270),
-                  (0, 330), (-60, 330), (60, 330), (-20, -90), (20, -90), (-45, -80)], dtype=np.float64)
+_BODY = np.array(
+    [
+        (0, -70),
+        (0, 0),
+        (-110, 10),
+        (-150, 150),
+        (-110, 270),
+        (110, 10),
+        (150, 150),
+        (110, 270),
+        (0, 330),
+        (-60, 330),
+        (60, 330),
+        (-20, -90),
+        (20, -90),
+        (-45, -80),
+    ],
+    dtype=np.float64,
+)
 _HEAD_PTS = [0, 11, 12, 13]
 _R_ELBOW, _R_WRIST, _L_ELBOW, _L_WRIST = 3, 4, 6, 7
-_MOUTH_REL = np.array([0.0, -40.0])     # mouth position relative to the neck
-_FACE_UNIT = 55.0                        # px per face-template unit
+_MOUTH_REL = np.array([0.0, -40.0])  # mouth position relative to the neck
+_FACE_UNIT = 55.0  # px per face-template unit
 
 
 def _face_template() -> np.ndarray:
     """70 OpenPose face points (68 dlib + 2 pupils) relative to the nose tip, in face units, y down."""
     p = []
-    for i in range(17):                                  # jaw
+    for i in range(17):  # jaw
         a = math.pi * i / 16
         p.append((-0.95 * math.cos(a), -0.35 + 1.35 * math.sin(a)))
-    for side in (-1, 1):                                 # brows 17-21 (right), 22-26 (left)
+    for side in (-1, 1):  # brows 17-21 (right), 22-26 (left)
         xs = np.linspace(-0.8, -0.15, 5) if side < 0 else np.linspace(0.15, 0.8, 5)
         for x in xs:
             p.append((x, -0.85 - 0.08 * math.cos((abs(x) - 0.47) * 3)))
-    for y in np.linspace(-0.65, -0.1, 4):                # nose bridge 27-30
+    for y in np.linspace(-0.65, -0.1, 4):  # nose bridge 27-30
         p.append((0.0, y))
-    for x in np.linspace(-0.25, 0.25, 5):                # nose bottom 31-35
+    for x in np.linspace(-0.25, 0.25, 5):  # nose bottom 31-35
         p.append((x, 0.05 - 0.04 * (1 - abs(x) / 0.25)))
-    for cx in (-0.42, 0.42):                             # eyes 36-41, 42-47
+    for cx in (-0.42, 0.42):  # eyes 36-41, 42-47
         for a in np.linspace(0, 2 * math.pi, 6, endpoint=False):
             p.append((cx - 0.14 * math.cos(a), -0.55 - 0.05 * math.sin(a)))
     for a in np.linspace(0, 2 * math.pi, 12, endpoint=False):  # outer mouth 48-59
         p.append((-0.45 * math.cos(a), 0.45 - 0.16 * math.sin(a)))
-    for a in np.linspace(0, 2 * math.pi, 8, endpoint=False):   # inner mouth 60-67
+    for a in np.linspace(0, 2 * math.pi, 8, endpoint=False):  # inner mouth 60-67
         p.append((-0.32 * math.cos(a), 0.45 - 0.06 * math.sin(a)))
-    p.append((-0.42, -0.55))                             # pupils 68, 69
+    p.append((-0.42, -0.55))  # pupils 68, 69
     p.append((0.42, -0.55))
     return np.array(p, dtype=np.float64)
 
@@ -519,7 +579,7 @@ def _ar1(rng, shape, tau_frames: float, sd: float) -> np.ndarray:
 
 def _lowpass(x: np.ndarray, tau_frames: float) -> np.ndarray:
     a = math.exp(-1.0 / max(tau_frames, 1e-6))
-    zi = (a * x[:1])
+    zi = a * x[:1]
     y, _ = lfilter([1.0 - a], [1.0, -a], x, axis=0, zi=zi)
     return y
 
@@ -560,7 +620,7 @@ def _gaze_targets(cfg: SynthConfig, rng, plan: _Plan, i: int, n: int, dirs: dict
             d = dirs["right"]
         else:
             d = np.array([rng.uniform(-0.4, 0.2), rng.uniform(-0.35, 0.5)])
-        out[k:k + length] = d + rng.normal(0, 0.03, 2)
+        out[k : k + length] = d + rng.normal(0, 0.03, 2)
         k += length
     # conversation: listeners look at the speaker, the speaker at an addressee
     for spk, a, b in plan.turns:
@@ -574,15 +634,17 @@ def _gaze_targets(cfg: SynthConfig, rng, plan: _Plan, i: int, n: int, dirs: dict
             t = a
             while t < b:
                 seg = min(b, t + rng.uniform(1.5, 3.5))
-                out[int(t / DT):int(seg / DT)] = dirs["left" if rng.random() < 0.5 else "right"] + rng.normal(0, 0.03, 2)
+                out[int(t / DT) : int(seg / DT)] = dirs["left" if rng.random() < 0.5 else "right"] + rng.normal(
+                    0, 0.03, 2
+                )
                 t = seg
     # own bites and drinks: look at the plate / the drink
     bt = plan.bites[i]
     for lift, reach, mouth in zip(bt["lift"], bt["reach"], bt["mouth"]):
         if rng.random() < cfg.plate_gaze_prob:
-            out[max(0, int((lift - rng.uniform(0.3, 1.0) * reach) / DT)):int((mouth + 0.2) / DT)] = dirs["plate"]
-    for e, l, m in plan.drinks[i]:
-        out[max(0, int((l - 1.0) / DT)):int(m / DT)] = dirs["drink"]
+            out[max(0, int((lift - rng.uniform(0.3, 1.0) * reach) / DT)) : int((mouth + 0.2) / DT)] = dirs["plate"]
+    for _e, l, m in plan.drinks[i]:
+        out[max(0, int((l - 1.0) / DT)) : int(m / DT)] = dirs["drink"]
     return out
 
 
@@ -602,18 +664,23 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         sc = rr.uniform(0.85, 1.15)
         neck = np.array([320.0 + rr.normal(0, 20), 270.0 + rr.normal(0, 15)])
         off = rr.normal(0, 0.06, 4)
-        dirs = {"plate": np.array([0.85 + off[0], 0.0 + off[1]]),
-                "left": np.array([0.05 + off[2], 0.42 + off[3]]),
-                "right": np.array([0.05 + off[2], -0.33 + off[3]]),
-                "drink": np.array([0.55 + off[0], 0.3 * (1 if rr.random() < 0.5 else -1)])}
+        dirs = {
+            "plate": np.array([0.85 + off[0], 0.0 + off[1]]),
+            "left": np.array([0.05 + off[2], 0.42 + off[3]]),
+            "right": np.array([0.05 + off[2], -0.33 + off[3]]),
+            "drink": np.array([0.55 + off[0], 0.3 * (1 if rr.random() < 0.5 else -1)]),
+        }
         # ---- speaking
         speaking = _raster(plan.speech[i], n, 1.0 / fps).astype(np.float64)
         # ---- gaze and head pose
         tgt = _gaze_targets(cfg, rr, plan, i, n_steps, dirs)[step_of]
         gaze = _lowpass(tgt, 0.06 * fps) + _ar1(rr, (n, 2), 0.4 * fps, 0.04) + rr.normal(0, 0.015, (n, 2))
-        hp_src = np.concatenate([np.repeat(gaze[:1], lag, 0), gaze[:n - lag]]) if lag > 0 else gaze
-        head = (cfg.headpose_gain * _lowpass(hp_src, 0.25 * fps) + rr.normal(0, 0.08, 2)
-                + _ar1(rr, (n, 2), 0.8 * fps, cfg.headpose_noise))
+        hp_src = np.concatenate([np.repeat(gaze[:1], lag, 0), gaze[: n - lag]]) if lag > 0 else gaze
+        head = (
+            cfg.headpose_gain * _lowpass(hp_src, 0.25 * fps)
+            + rr.normal(0, 0.08, 2)
+            + _ar1(rr, (n, 2), 0.8 * fps, cfg.headpose_noise)
+        )
         # ---- body
         sway = _ar1(rr, (n, 2), 3.0 * fps, 6.0)
         head_px = np.stack([-head[:, 1] * 70.0, (head[:, 0] - 0.4) * 40.0], 1)
@@ -624,19 +691,24 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         hand = bt["hand"]  # +1 right hand (image left), -1 left hand
         wr, el = (_R_WRIST, _R_ELBOW) if hand > 0 else (_L_WRIST, _L_ELBOW)
         ow, oe = (_L_WRIST, _L_ELBOW) if hand > 0 else (_R_WRIST, _R_ELBOW)
-        arm = np.zeros((n, 2))       # dominant wrist displacement
-        arm2 = np.zeros((n, 2))      # other wrist
+        arm = np.zeros((n, 2))  # dominant wrist displacement
+        arm2 = np.zeros((n, 2))  # other wrist
         plate_dir = np.array([hand * 0.8, 0.6])
         to_mouth = (_MOUTH_REL - _BODY[wr]) * sc + np.array([15.0 * hand, 0.0])
         for j in range(len(bt["lift"])):
             lift, mouth, r = bt["lift"][j], bt["mouth"][j], bt["reach"][j]
             v = _rot(plate_dir, bt["ang"][j] * hand) * bt["amp"][j] * sc
-            keys = [(lift - r, (0.0, 0.0)), (lift, v), (mouth, to_mouth), (bt["mouth_end"][j], to_mouth),
-                    (bt["back"][j], (0.0, 0.0))]
+            keys = [
+                (lift - r, (0.0, 0.0)),
+                (lift, v),
+                (mouth, to_mouth),
+                (bt["mouth_end"][j], to_mouth),
+                (bt["back"][j], (0.0, 0.0)),
+            ]
             if mouth - lift < 0.05:
                 keys = [keys[0], keys[1], (lift + 0.05, to_mouth)] + keys[3:]
             _keyframes(arm, fps, keys)
-        for e, l, m in plan.drinks[i]:
+        for _e, l, m in plan.drinks[i]:
             v = np.array([-hand * 90.0, 40.0]) * sc
             mth = (_MOUTH_REL - _BODY[ow]) * sc
             _keyframes(arm2, fps, [(l - 1.2, (0, 0)), (l, v), (m, mth), (m + 1.0, mth), (m + 2.0, (0, 0))])
@@ -662,8 +734,11 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         mouth_dy = np.zeros(n)
         tmp = np.zeros((n, 2))
         for a, z in zip(bt["open_start"], bt["open_end"]):
-            _keyframes(tmp, fps, [(a - 0.1, (0, 0)), (a + 0.05, (0, cfg.mouth_open_px)), (z, (0, cfg.mouth_open_px)),
-                                  (z + 0.2, (0, 0))])
+            _keyframes(
+                tmp,
+                fps,
+                [(a - 0.1, (0, 0)), (a + 0.05, (0, cfg.mouth_open_px)), (z, (0, cfg.mouth_open_px)), (z + 0.2, (0, 0))],
+            )
         mouth_dy += tmp[:, 1]
         chew = np.zeros(n)
         for me, dur in zip(bt["mouth_end"], bt["chew"]):
@@ -686,8 +761,8 @@ def _render(cfg: SynthConfig, plan: _Plan, idx: int) -> Session:
         f[:, sl["gaze"]] = gaze
         f[:, sl["headpose"]] = head
         f[:, sl["speaking"]] = speaking[:, None] if has_sp else np.nan
-        f[op, :sl["face"].stop] = np.nan
-        f[rt, sl["gaze"].start:sl["headpose"].stop] = np.nan
+        f[op, : sl["face"].stop] = np.nan
+        f[rt, sl["gaze"].start : sl["headpose"].stop] = np.nan
     return Session(plan.session, fps, feats, has_speaking=has_sp)
 
 
@@ -696,8 +771,9 @@ BODY_BOX = (-150.0, 800.0)
 FACE_BOX = (-100.0, 450.0)
 
 
-def _glitch_keypoints(rng, body: np.ndarray, face: np.ndarray, fps: float, duration: float, per_min: float,
-                      mean_s: float) -> None:
+def _glitch_keypoints(
+    rng, body: np.ndarray, face: np.ndarray, fps: float, duration: float, per_min: float, mean_s: float
+) -> None:
     """In place: short runs in which one body or face point sits at a random place of its image box
     (OpenPose attaching a point to the wrong blob), the source of the real ranges' extremes."""
     n = body.shape[0]
@@ -734,6 +810,7 @@ def _runs(rng, n: int, fps: float, duration: float, per_min: float, mean_s: floa
 
 # ============================================================================ public API
 
+
 def generate_events(cfg: SynthConfig) -> tuple[pd.DataFrame, dict[str, float]]:
     """The events table and each session's length in seconds, without rendering frames (fast)."""
     rows, durations = [], {}
@@ -759,8 +836,14 @@ def range_stats(cfg: SynthConfig) -> dict:
     preset takes about 90 s): per group (body, face, gaze theta/phi, headpose 0/1) the min, max and
     0.1 / 99.9 percentiles over every finite value; the speaking share per diner (min, max)."""
     sl = group_slices()
-    cols = {"body": sl["body"], "face": sl["face"], "gaze theta": sl["gaze"].start, "gaze phi": sl["gaze"].start + 1,
-            "headpose 0": sl["headpose"].start, "headpose 1": sl["headpose"].start + 1}
+    cols = {
+        "body": sl["body"],
+        "face": sl["face"],
+        "gaze theta": sl["gaze"].start,
+        "gaze phi": sl["gaze"].start + 1,
+        "headpose 0": sl["headpose"].start,
+        "headpose 1": sl["headpose"].start + 1,
+    }
     lo = {k: [] for k in cols}
     hi = {k: [] for k in cols}
     samples = {k: [] for k in cols}
@@ -768,7 +851,7 @@ def range_stats(cfg: SynthConfig) -> dict:
     for idx in range(cfg.sessions):
         s = _render(cfg, _plan(cfg, idx), idx)
         f = s.features.reshape(-1, FRAME_WIDTH)
-        sub = np.random.default_rng(idx).random(len(f)) < 0.05   # a 5 % subsample for the percentiles
+        sub = np.random.default_rng(idx).random(len(f)) < 0.05  # a 5 % subsample for the percentiles
         for k, c in cols.items():
             v = f[:, c]
             lo[k].append(float(np.nanmin(v)))
@@ -780,8 +863,12 @@ def range_stats(cfg: SynthConfig) -> dict:
     out = {}
     for k in cols:
         v = np.concatenate(samples[k])
-        out[k] = {"min": min(lo[k]), "max": max(hi[k]), "p0.1": float(np.percentile(v, 0.1)),
-                  "p99.9": float(np.percentile(v, 99.9))}
+        out[k] = {
+            "min": min(lo[k]),
+            "max": max(hi[k]),
+            "p0.1": float(np.percentile(v, 0.1)),
+            "p99.9": float(np.percentile(v, 99.9)),
+        }
     out["speaking share"] = {"min": min(speak), "max": max(speak)} if speak else None
     return out
 
@@ -795,8 +882,9 @@ def write_synth(out_dir: str | os.PathLike, cfg: SynthConfig | None = None) -> P
     """Generate and write a sessions directory (features, events.csv, labels.csv, meta.json)."""
     cfg = cfg or SynthConfig()
     sessions, events = generate(cfg)
-    labels = derive_labels(events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions), negatives=cfg.negatives,
-                           seed=cfg.seed)
+    labels = derive_labels(
+        events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions), negatives=cfg.negatives, seed=cfg.seed
+    )
     return write_sessions_dir(out_dir, sessions, events, labels, source="synthetic", params=dataclasses.asdict(cfg))
 
 
@@ -824,8 +912,9 @@ def summary_stats(events: pd.DataFrame, durations: dict[str, float] | None = Non
         e = ev[ev["tier"] == tier]
         return {d: np.sort(g["start_ms"].to_numpy(np.float64) / 1000.0) for d, g in e.groupby("diner")}
 
-    lifted, mouth, entered, opened = (per_diner(t) for t in ("food_lifted", "food_to_mouth", "food_entered",
-                                                              "mouth_open"))
+    lifted, mouth, entered, opened = (
+        per_diner(t) for t in ("food_lifted", "food_to_mouth", "food_entered", "mouth_open")
+    )
     diners = sorted(set(ev["diner"]))
     gaps = np.concatenate([np.diff(lifted[d]) for d in lifted] or [np.zeros(0)])
     e2l = np.concatenate([_next_after(entered[d], lifted.get(d, np.zeros(0))) for d in entered] or [np.zeros(0)])
@@ -836,8 +925,10 @@ def summary_stats(events: pd.DataFrame, durations: dict[str, float] | None = Non
         x = x[np.isfinite(x)]
         return (float(x.mean()) if len(x) else math.nan, float(x.std(ddof=1)) if len(x) > 1 else math.nan)
 
-    out["counts"] = {t: int((ev["tier"] == t).sum()) for t in
-                     ("food_lifted", "food_entered", "food_to_mouth", "mouth_open", "drink_lifted")}
+    out["counts"] = {
+        t: int((ev["tier"] == t).sum())
+        for t in ("food_lifted", "food_entered", "food_to_mouth", "mouth_open", "drink_lifted")
+    }
     out["lift_gap_mean_s"], out["lift_gap_sd_s"] = ms(gaps)
     out["lift_gap_median_s"] = float(np.median(gaps)) if len(gaps) else math.nan
     out["entered_to_lifted_mean_s"], out["entered_to_lifted_sd_s"] = ms(e2l)
@@ -846,8 +937,13 @@ def summary_stats(events: pd.DataFrame, durations: dict[str, float] | None = Non
     per = np.array([len(lifted[d]) for d in lifted] or [0])
     out["bites_per_diner"] = {"min": int(per.min()), "median": float(np.median(per)), "max": int(per.max())}
     # eating rate: food_to_mouth per minute per diner
-    mins = int(max((max(durations.values()) if durations else 0.0),
-                   (ev["start_ms"].max() / 1000.0 if len(ev) else 0.0)) // 60) + 1
+    mins = (
+        int(
+            max((max(durations.values()) if durations else 0.0), (ev["start_ms"].max() / 1000.0 if len(ev) else 0.0))
+            // 60
+        )
+        + 1
+    )
     counts = np.zeros(mins)
     at_risk = np.zeros(mins)
     for d in diners:
@@ -875,10 +971,12 @@ def cue_stats(sessions: list[Session], events: pd.DataFrame) -> dict:
     Speaking-based numbers skip sessions without speaking status. Times in seconds, positions in px.
     """
     sl = group_slices()
-    lifted = {d: np.sort(g["start_ms"].to_numpy(np.float64) / 1000.0)
-              for d, g in events[events["tier"] == "food_lifted"].groupby("diner")}
-    n_state = np.zeros(3)   # frames: self speaking, only others speaking, silence
-    k_state = np.zeros(3)   # lifts in those frames
+    lifted = {
+        d: np.sort(g["start_ms"].to_numpy(np.float64) / 1000.0)
+        for d, g in events[events["tier"] == "food_lifted"].groupby("diner")
+    }
+    n_state = np.zeros(3)  # frames: self speaking, only others speaking, silence
+    k_state = np.zeros(3)  # lifts in those frames
     co_pre, co_base, sync_pre, sync_ctrl, n_lifts = [], [], 0, 0, 0
     reach, ctrl = [], []
     phi_l, phi_r = [], []
@@ -900,15 +998,15 @@ def cue_stats(sessions: list[Session], events: pd.DataFrame) -> dict:
             if s.has_speaking and len(fr):
                 me, oth = spk[i] > 0.5, (spk[others] > 0.5).any(0)
                 span = np.zeros(n, bool)
-                span[:fr.max() + 1] = True
+                span[: fr.max() + 1] = True
                 hit = np.zeros(n, bool)
                 hit[fr] = True
                 for k, m in enumerate((span & me, span & ~me & oth, span & ~me & ~oth)):
                     n_state[k] += m.sum()
                     k_state[k] += hit[m].sum()
-                co_pre += [oth[f - w:f].mean() for f in fr if f >= w]
+                co_pre += [oth[f - w : f].mean() for f in fr if f >= w]
                 if fr.max() > w:
-                    co_base.append(oth[w:fr.max()].mean())
+                    co_base.append(oth[w : fr.max()].mean())
                 left, right = codiners(pos)
                 phi = s.features[i, :, sl["gaze"].start + 1]
                 only_l = (spk[left - 1] > 0.5) & (spk[right - 1] < 0.5) & ~me
@@ -926,7 +1024,7 @@ def cue_stats(sessions: list[Session], events: pd.DataFrame) -> dict:
                 disp[lag2:] = np.fmax(dd[:, 0], dd[:, 1])
                 near = np.zeros(n, bool)
                 for f in fr:
-                    near[max(0, f - int(4 * fps)):f + int(8 * fps)] = True
+                    near[max(0, f - int(4 * fps)) : f + int(8 * fps)] = True
                 reach += [disp[f] for f in fr if f >= lag2]
                 cf = np.arange(lag2, n, max(1, int(fps)))
                 ctrl += list(disp[cf[~near[cf]]])
@@ -938,13 +1036,16 @@ def cue_stats(sessions: list[Session], events: pd.DataFrame) -> dict:
                 lag_num = {"lags": lags / fps, "num": np.zeros(len(lags)), "fps": fps}
             if len(lags) == len(lag_num["lags"]) and n > 4 * fps:
                 for k, L in enumerate(lags):
-                    a = h[max(L, 0):n + min(L, 0)]
-                    c = g[max(-L, 0):n - max(L, 0)]
+                    a = h[max(L, 0) : n + min(L, 0)]
+                    c = g[max(-L, 0) : n - max(L, 0)]
                     ok = np.isfinite(a) & np.isfinite(c)
                     if ok.sum() > 10:
                         lag_num["num"][k] += np.corrcoef(a[ok], c[ok])[0, 1]
-    rate = np.where(n_state > 0, k_state / np.maximum(n_state, 1) * sessions[0].fps * 60.0, np.nan) \
-        if sessions else np.full(3, np.nan)
+    rate = (
+        np.where(n_state > 0, k_state / np.maximum(n_state, 1) * sessions[0].fps * 60.0, np.nan)
+        if sessions
+        else np.full(3, np.nan)
+    )
 
     def mean(x):
         x = np.asarray(x, np.float64)

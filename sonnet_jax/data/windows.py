@@ -35,6 +35,7 @@ diners_without_bites, source_fps, build_seconds, arrays {name: {dtype, shape, by
 fields_sha256 {field: digest of that field's JSON}. `load_windows` always checks the sizes and
 shapes of the arrays and every field's digest, and with ``verify=True`` the arrays' digests too.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -51,7 +52,7 @@ import numpy as np
 
 from sonnet_jax.data.labels import read_label_table
 from sonnet_jax.data.session import DataError, follow_link, load_events, load_session, read_meta
-from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, kind_of, temp_sibling, replace_dir
+from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, kind_of, replace_dir, temp_sibling
 from sonnet_jax.spec import FEATURE_GROUPS, SOURCE_FPS, WINDOW_SECONDS, FeatureSpec, codiners
 
 CACHE_VERSION = 2
@@ -60,10 +61,27 @@ FORMAT_PREFIX = "sonnet-jax-windows/"
 ARRAYS = ("x", "bite", "label", "session", "diner", "start_frame")
 BITE_TIER = "food_to_mouth"
 WINDOW_FRAMES_30 = int(round(WINDOW_SECONDS * SOURCE_FPS))  # 180
-_ARRAY_DTYPES = {"x": "float32", "bite": "float32", "label": "int8", "session": "<U2", "diner": "<U4",
-                 "start_frame": "int64"}
-_REQUIRED = ("format", "key", "fps", "frames", "feature_spec", "n_windows", "n_positive", "counts_per_session",
-             "sessions_without_speaking", "arrays", "fields_sha256")
+_ARRAY_DTYPES = {
+    "x": "float32",
+    "bite": "float32",
+    "label": "int8",
+    "session": "<U2",
+    "diner": "<U4",
+    "start_frame": "int64",
+}
+_REQUIRED = (
+    "format",
+    "key",
+    "fps",
+    "frames",
+    "feature_spec",
+    "n_windows",
+    "n_positive",
+    "counts_per_session",
+    "sessions_without_speaking",
+    "arrays",
+    "fields_sha256",
+)
 
 
 @dataclass
@@ -86,11 +104,19 @@ class Windows:
         return sorted(set(self.session.tolist()))
 
     def take(self, idx: np.ndarray) -> "Windows":
-        return Windows(self.x[idx], self.bite[idx], self.label[idx], self.session[idx], self.diner[idx],
-                       self.start_frame[idx], self.manifest)
+        return Windows(
+            self.x[idx],
+            self.bite[idx],
+            self.label[idx],
+            self.session[idx],
+            self.diner[idx],
+            self.start_frame[idx],
+            self.manifest,
+        )
 
 
 # --------------------------------------------------------------------------------------------- cleaning, bites
+
 
 def clean_features(features: np.ndarray) -> np.ndarray:
     """(..., n, 173) with NaN/Inf -> model-ready values (see module doc). Returns a new array.
@@ -98,6 +124,7 @@ def clean_features(features: np.ndarray) -> np.ndarray:
     Infinite values become missing first; the rest is the numpy-only runtime's cleaning, so the
     robot cleans pushed frames exactly as the cache cleans recorded ones."""
     from sonnet_jax.runtime.clean import clean_frames
+
     f = np.asarray(features, dtype=np.float32)
     if np.isinf(f).any():
         f = np.where(np.isinf(f), np.float32(np.nan), f)
@@ -119,6 +146,7 @@ def bite_features(bite_start_ms: np.ndarray, end_frame: np.ndarray) -> np.ndarra
 
 # --------------------------------------------------------------------------------------------- reuse key
 
+
 def _file_hash(path: Path) -> str:
     h = hashlib.sha256()
     try:
@@ -139,9 +167,13 @@ def source_key(source: Path, fps: float, groups: tuple[str, ...]) -> dict:
     source = Path(source)
     if source.is_dir():
         meta = read_meta(source)
-        src = {"kind": "sessions", "meta": meta, "labels_sha256": _file_hash(source / "labels.csv"),
-               "events_sha256": _file_hash(source / "events.csv"),
-               "sessions_sha256": {s: _file_hash(source / "sessions" / f"{s}.npz") for s in meta["sessions"]}}
+        src = {
+            "kind": "sessions",
+            "meta": meta,
+            "labels_sha256": _file_hash(source / "labels.csv"),
+            "events_sha256": _file_hash(source / "events.csv"),
+            "sessions_sha256": {s: _file_hash(source / "sessions" / f"{s}.npz") for s in meta["sessions"]},
+        }
     else:
         src = {"kind": "all_samples", "sha256": _file_hash(source)}
     key = {"version": CACHE_VERSION, "source": src, "fps": float(fps), "groups": list(groups)}
@@ -149,8 +181,9 @@ def source_key(source: Path, fps: float, groups: tuple[str, ...]) -> dict:
     return key
 
 
-def default_cache_dir(source: Path, fps: float, groups: tuple[str, ...], root: Path = Path("data_cache"),
-                      key: str | None = None) -> Path:
+def default_cache_dir(
+    source: Path, fps: float, groups: tuple[str, ...], root: Path = Path("data_cache"), key: str | None = None
+) -> Path:
     """data_cache/windows-NAME-FPSfps-KEY12 (`key`: the source_key already computed, if any)."""
     k = (key or source_key(source, fps, groups)["key"])[:12]
     return root / f"windows-{Path(source).name}-{fps:g}fps-{k}"
@@ -169,9 +202,18 @@ def check_fps(fps) -> float:
 
 # --------------------------------------------------------------------------------------------- build
 
-def build_windows(source: str | os.PathLike, out: str | os.PathLike | None = None, *, fps: float = 15.0,
-                  drop: tuple[str, ...] = (), force: bool = False, overwrite: bool = False, progress: bool = False,
-                  wait: bool = False) -> Path:
+
+def build_windows(
+    source: str | os.PathLike,
+    out: str | os.PathLike | None = None,
+    *,
+    fps: float = 15.0,
+    drop: tuple[str, ...] = (),
+    force: bool = False,
+    overwrite: bool = False,
+    progress: bool = False,
+    wait: bool = False,
+) -> Path:
     """Build (or reuse) the window cache of a sessions directory or an `all_samples.npy`.
 
     Output policy (sonnet_jax.io.outdir): `out` must be new, empty, or a window cache; it may not be,
@@ -189,8 +231,10 @@ def build_windows(source: str | os.PathLike, out: str | os.PathLike | None = Non
     if not source.exists():
         raise DataError(f"{source}: no such sessions directory or all_samples.npy")
     if kind_of(source) == "windows":
-        raise DataError(f"{source}: is a window cache already (pass it to loso/sweep as it is, or check it with "
-                        "`sonnet-jax windows CACHE --verify`)")
+        raise DataError(
+            f"{source}: is a window cache already (pass it to loso/sweep as it is, or check it with "
+            "`sonnet-jax windows CACHE --verify`)"
+        )
     spec = FeatureSpec.from_drop(tuple(d for d in drop if d != "bite"), fps=fps)
     groups = spec.groups
     if out is not None:  # refuse a wrong --out before reading (hashing) the inputs
@@ -208,12 +252,15 @@ def build_windows(source: str | os.PathLike, out: str | os.PathLike | None = Non
                     load_windows(out)
                     return out
                 except DataError as e:
-                    warnings.warn(f"{out}: the cache matches its inputs but is damaged ({e}); rebuilding it",
-                                  stacklevel=2)
+                    warnings.warn(
+                        f"{out}: the cache matches its inputs but is damaged ({e}); rebuilding it", stacklevel=2
+                    )
             elif not overwrite:
-                raise OutputError(f"{out}: holds a window cache of other inputs or settings "
-                                  f"({_key_difference(old, key)}); pass --overwrite to replace it, "
-                                  "or choose another --out")
+                raise OutputError(
+                    f"{out}: holds a window cache of other inputs or settings "
+                    f"({_key_difference(old, key)}); pass --overwrite to replace it, "
+                    "or choose another --out"
+                )
         tmp = temp_sibling(out)
         t0 = time.perf_counter()
         try:
@@ -259,8 +306,10 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
     src_fps = float(meta["fps"])
     step = src_fps / spec.fps
     if abs(step - round(step)) > 1e-9 or step < 1:
-        raise DataError(f"{root}: cannot resample {src_fps:g} fps sessions to {spec.fps:g} fps "
-                        "(need an integer ratio: --fps must divide the source rate)")
+        raise DataError(
+            f"{root}: cannot resample {src_fps:g} fps sessions to {spec.fps:g} fps "
+            "(need an integer ratio: --fps must divide the source rate)"
+        )
     step = int(round(step))
     labels = read_label_table(root / "labels.csv")
     events = load_events(root)
@@ -269,8 +318,10 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
     if unknown:
         raise DataError(f"{root / 'labels.csv'}: unknown session id(s) {unknown} (sessions here: {sorted(known)})")
     if not len(labels):
-        raise DataError(f"{root / 'labels.csv'}: no windows to cut (the label table has no rows with Start Frame >= 0; "
-                        "events without food_lifted annotations give none)")
+        raise DataError(
+            f"{root / 'labels.csv'}: no windows to cut (the label table has no rows with Start Frame >= 0; "
+            "events without food_lifted annotations give none)"
+        )
     labels = labels.sort_values(["Session Number", "Name", "Start Frame"], kind="stable").reset_index(drop=True)
     n, T = len(labels), spec.frames
     cols = np.array(spec.columns())
@@ -284,6 +335,7 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
     it = labels.groupby("Session Number", sort=True)
     if progress:
         from tqdm import tqdm
+
         it = tqdm(it, total=labels["Session Number"].nunique(), desc="windows", unit="session")
     row = 0
     for sess, lab in it:
@@ -294,15 +346,19 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
         counts["inf"] += int(imported_inf.get(sess, 0))
         nonfinite[sess] = counts
         if counts["inf"]:
-            warnings.warn(f"{root / 'sessions' / f'{sess}.npz'}: {counts['inf']} infinite feature value(s) "
-                          "treated as missing", stacklevel=3)
+            warnings.warn(
+                f"{root / 'sessions' / f'{sess}.npz'}: {counts['inf']} infinite feature value(s) treated as missing",
+                stacklevel=3,
+            )
         feats = clean_features(s.features)
         start30 = lab["Start Frame"].to_numpy(np.int64)
         start_src = np.round(start30 * src_fps / SOURCE_FPS).astype(np.int64)
         past = (start_src + win_src > s.n_frames) | (start_src < 0)
         if past.any():
-            raise DataError(f"{root / 'labels.csv'}: window at Start Frame {start30[past][0]} of session {sess} runs "
-                            f"past the recording ({s.n_frames} frames at {src_fps:g} fps)")
+            raise DataError(
+                f"{root / 'labels.csv'}: window at Start Frame {start30[past][0]} of session {sess} runs "
+                f"past the recording ({s.n_frames} frames at {src_fps:g} fps)"
+            )
         idx = start_src[:, None] + np.arange(0, win_src, step)[None, :T]
         for pos in (1, 2, 3):
             m = (lab["Person Number"] == pos).to_numpy()
@@ -323,16 +379,23 @@ def _build_from_sessions(root: Path, tmp: Path, spec: FeatureSpec, progress: boo
     del x
     if no_bites:
         names = ", ".join(no_bites[:6]) + (", ..." if len(no_bites) > 6 else "")
-        warnings.warn(f"{root / 'events.csv'}: no {BITE_TIER} annotations for {len(no_bites)} diner(s) with windows "
-                      f"({names}): their num_bites stays 0 and time_since_last_bite is the time since the recording "
-                      "began", stacklevel=3)
+        warnings.warn(
+            f"{root / 'events.csv'}: no {BITE_TIER} annotations for {len(no_bites)} diner(s) with windows "
+            f"({names}): their num_bites stays 0 and time_since_last_bite is the time since the recording "
+            "began",
+            stacklevel=3,
+        )
     np.save(tmp / "bite.npy", bite)
     np.save(tmp / "label.npy", labels["label"].to_numpy(np.int8))
     np.save(tmp / "session.npy", labels["Session Number"].to_numpy().astype("<U2"))
     np.save(tmp / "diner.npy", labels["Name"].to_numpy().astype("<U4"))
     np.save(tmp / "start_frame.npy", labels["Start Frame"].to_numpy(np.int64))
-    return {"sessions_without_speaking": dropped_speaking, "source_fps": src_fps, "nonfinite_per_session": nonfinite,
-            "diners_without_bites": no_bites}
+    return {
+        "sessions_without_speaking": dropped_speaking,
+        "source_fps": src_fps,
+        "nonfinite_per_session": nonfinite,
+        "diners_without_bites": no_bites,
+    }
 
 
 def _build_from_samples(path: Path, tmp: Path, spec: FeatureSpec) -> dict:
@@ -346,7 +409,7 @@ def _build_from_samples(path: Path, tmp: Path, spec: FeatureSpec) -> dict:
     n, T = d["x"].shape[0], d["x"].shape[2]
     x = np.lib.format.open_memmap(tmp / "x.npy", mode="w+", dtype=np.float32, shape=(n, 3, T, len(cols)))
     for i in range(0, n, 512):  # cleaned in chunks: all_samples.npy is large already
-        x[i:i + 512] = clean_features(d["x"][i:i + 512])[..., cols]
+        x[i : i + 512] = clean_features(d["x"][i : i + 512])[..., cols]
     x.flush()
     del x
     np.save(tmp / "bite.npy", d["bite"].astype(np.float32))
@@ -354,11 +417,16 @@ def _build_from_samples(path: Path, tmp: Path, spec: FeatureSpec) -> dict:
     np.save(tmp / "session.npy", np.asarray(d["session"]).astype("<U2"))
     np.save(tmp / "diner.npy", np.asarray(d["diner"]).astype("<U4"))
     np.save(tmp / "start_frame.npy", np.asarray(d["start_frame"], dtype=np.int64))
-    return {"sessions_without_speaking": report["sessions_without_speaking"], "source_fps": SOURCE_FPS,
-            "nonfinite_per_session": report["nonfinite_per_session"], "diners_without_bites": []}
+    return {
+        "sessions_without_speaking": report["sessions_without_speaking"],
+        "source_fps": SOURCE_FPS,
+        "nonfinite_per_session": report["nonfinite_per_session"],
+        "diners_without_bites": [],
+    }
 
 
 # --------------------------------------------------------------------------------------------- manifest
+
 
 def _json_digest(value) -> str:
     return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -366,8 +434,12 @@ def _json_digest(value) -> str:
 
 def _array_entry(path: Path) -> dict:
     a = np.load(path, mmap_mode="r")
-    entry = {"dtype": a.dtype.str if a.dtype.kind == "U" else str(a.dtype), "shape": list(a.shape),
-             "bytes": path.stat().st_size, "sha256": _file_hash(path)}
+    entry = {
+        "dtype": a.dtype.str if a.dtype.kind == "U" else str(a.dtype),
+        "shape": list(a.shape),
+        "bytes": path.stat().st_size,
+        "sha256": _file_hash(path),
+    }
     del a
     return entry
 
@@ -375,23 +447,36 @@ def _array_entry(path: Path) -> dict:
 def _write_manifest(tmp: Path, source: Path, key: dict, spec: FeatureSpec, info: dict, t0: float) -> None:
     sess = np.load(tmp / "session.npy")
     lab = np.load(tmp / "label.npy")
-    manifest = {"format": FORMAT, "key": key["key"], "source_path": str(source), "source": key["source"],
-                "fps": float(spec.fps), "frames": spec.frames,
-                "feature_spec": {"groups": list(spec.groups),
-                                 "widths": {g: dict(FEATURE_GROUPS)[g] for g in spec.groups},
-                                 "diner_order": ["target", "left", "right"],
-                                 "bite": ["time_since_last_bite", "num_bites"]},
-                "bite_tier": BITE_TIER, "n_windows": int(len(lab)), "n_positive": int(lab.sum()),
-                "counts_per_session": _session_counts(sess, lab), **info,
-                "arrays": {a: _array_entry(tmp / f"{a}.npy") for a in ARRAYS},
-                "build_seconds": round(time.perf_counter() - t0, 3)}
+    manifest = {
+        "format": FORMAT,
+        "key": key["key"],
+        "source_path": str(source),
+        "source": key["source"],
+        "fps": float(spec.fps),
+        "frames": spec.frames,
+        "feature_spec": {
+            "groups": list(spec.groups),
+            "widths": {g: dict(FEATURE_GROUPS)[g] for g in spec.groups},
+            "diner_order": ["target", "left", "right"],
+            "bite": ["time_since_last_bite", "num_bites"],
+        },
+        "bite_tier": BITE_TIER,
+        "n_windows": int(len(lab)),
+        "n_positive": int(lab.sum()),
+        "counts_per_session": _session_counts(sess, lab),
+        **info,
+        "arrays": {a: _array_entry(tmp / f"{a}.npy") for a in ARRAYS},
+        "build_seconds": round(time.perf_counter() - t0, 3),
+    }
     manifest["fields_sha256"] = {k: _json_digest(v) for k, v in manifest.items()}
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True), encoding="utf-8")
 
 
 def _session_counts(sess: np.ndarray, lab: np.ndarray) -> dict:
-    return {s: {"windows": int((sess == s).sum()), "positive": int(((sess == s) & (lab == 1)).sum())}
-            for s in sorted(set(sess.tolist()))}
+    return {
+        s: {"windows": int((sess == s).sum()), "positive": int(((sess == s) & (lab == 1)).sum())}
+        for s in sorted(set(sess.tolist()))
+    }
 
 
 def read_manifest(cache: str | os.PathLike) -> dict:
@@ -413,9 +498,11 @@ def read_manifest(cache: str | os.PathLike) -> dict:
     if not (isinstance(fmt, str) and fmt.startswith(FORMAT_PREFIX)):
         raise DataError(f"{mpath}: field 'format' is {fmt!r}, not a sonnet-jax window cache")
     if fmt != FORMAT:
-        raise DataError(f"{mpath}: field 'format' is {fmt!r}: built by another sonnet-jax version (this one reads "
-                        f"{FORMAT!r}, whose bite features count food_to_mouth); rebuild it with "
-                        "`sonnet-jax windows SOURCE --out CACHE --overwrite`")
+        raise DataError(
+            f"{mpath}: field 'format' is {fmt!r}: built by another sonnet-jax version (this one reads "
+            f"{FORMAT!r}, whose bite features count food_to_mouth); rebuild it with "
+            "`sonnet-jax windows SOURCE --out CACHE --overwrite`"
+        )
     missing = [k for k in _REQUIRED if k not in manifest]
     if missing:
         raise DataError(f"{mpath}: missing field(s) {missing}")
@@ -428,8 +515,10 @@ def read_manifest(cache: str | os.PathLike) -> dict:
         if k not in digests:
             raise DataError(f"{mpath}: field {k!r} was not written by the build (no digest in 'fields_sha256')")
         if digests[k] != _json_digest(v):
-            raise DataError(f"{mpath}: field {k!r} was changed after the build (its digest in 'fields_sha256' does "
-                            "not match); rebuild the cache with `sonnet-jax windows ... --overwrite`")
+            raise DataError(
+                f"{mpath}: field {k!r} was changed after the build (its digest in 'fields_sha256' does "
+                "not match); rebuild the cache with `sonnet-jax windows ... --overwrite`"
+            )
     gone = [k for k in digests if k not in manifest]
     if gone:
         raise DataError(f"{mpath}: field(s) {gone} were removed after the build")
@@ -445,15 +534,21 @@ def _check_layout(cache: Path, m: dict) -> None:
         raise DataError(f"{mpath}: field 'fps': {e}") from None
     frames = int(round(fps * WINDOW_SECONDS))
     if m["frames"] != frames:
-        raise DataError(f"{mpath}: field 'frames' is {m['frames']!r}, but {fps:g} fps x {WINDOW_SECONDS:g} s "
-                        f"= {frames}")
+        raise DataError(
+            f"{mpath}: field 'frames' is {m['frames']!r}, but {fps:g} fps x {WINDOW_SECONDS:g} s = {frames}"
+        )
     fs = m["feature_spec"]
     groups = fs.get("groups") if isinstance(fs, dict) else None
     order = [g for g, _ in FEATURE_GROUPS]
-    if (not isinstance(groups, list) or not groups or any(g not in order for g in groups)
-            or groups != [g for g in order if g in groups]):
-        raise DataError(f"{mpath}: field 'feature_spec.groups' is {groups!r}; expected feature groups in the order "
-                        f"{order}")
+    if (
+        not isinstance(groups, list)
+        or not groups
+        or any(g not in order for g in groups)
+        or groups != [g for g in order if g in groups]
+    ):
+        raise DataError(
+            f"{mpath}: field 'feature_spec.groups' is {groups!r}; expected feature groups in the order {order}"
+        )
     widths = dict(FEATURE_GROUPS)
     if fs.get("widths") != {g: widths[g] for g in groups}:
         raise DataError(f"{mpath}: field 'feature_spec.widths' is {fs.get('widths')!r}, not the widths of {groups}")
@@ -467,8 +562,10 @@ def _check_layout(cache: Path, m: dict) -> None:
         if not isinstance(e, dict) or any(k not in e for k in ("dtype", "shape", "bytes", "sha256")):
             raise DataError(f"{mpath}: field 'arrays.{a}' needs dtype, shape, bytes and sha256")
         if e["dtype"] != _ARRAY_DTYPES[a] or e["shape"] != want.get(a, [n]):
-            raise DataError(f"{mpath}: field 'arrays.{a}' says {e['dtype']} {e['shape']}, expected "
-                            f"{_ARRAY_DTYPES[a]} {want.get(a, [n])} (n_windows {n}, frames {frames}, groups {groups})")
+            raise DataError(
+                f"{mpath}: field 'arrays.{a}' says {e['dtype']} {e['shape']}, expected "
+                f"{_ARRAY_DTYPES[a]} {want.get(a, [n])} (n_windows {n}, frames {frames}, groups {groups})"
+            )
 
 
 def _open_arrays(cache: Path, m: dict, mmap: bool, verify: bool) -> dict:
@@ -480,19 +577,23 @@ def _open_arrays(cache: Path, m: dict, mmap: bool, verify: bool) -> dict:
             raise DataError(f"{p}: missing from the window cache")
         size = p.stat().st_size
         if size != e["bytes"]:
-            raise DataError(f"{p}: {size} bytes, but the manifest's 'arrays.{a}.bytes' says {e['bytes']} "
-                            "(truncated or replaced file); rebuild the cache")
+            raise DataError(
+                f"{p}: {size} bytes, but the manifest's 'arrays.{a}.bytes' says {e['bytes']} "
+                "(truncated or replaced file); rebuild the cache"
+            )
         try:
             arr = np.load(p, mmap_mode="r" if mmap and a == "x" else None, allow_pickle=False)
         except (ValueError, OSError, EOFError) as err:
             raise DataError(f"{p}: not a readable .npy array ({err})") from None
         dt = arr.dtype.str if arr.dtype.kind == "U" else str(arr.dtype)
         if dt != e["dtype"] or list(arr.shape) != e["shape"]:
-            raise DataError(f"{p}: holds {dt} {list(arr.shape)}, but the manifest's 'arrays.{a}' says "
-                            f"{e['dtype']} {e['shape']}")
+            raise DataError(
+                f"{p}: holds {dt} {list(arr.shape)}, but the manifest's 'arrays.{a}' says {e['dtype']} {e['shape']}"
+            )
         if verify and _file_hash(p) != e["sha256"]:
-            raise DataError(f"{p}: content differs from the build (sha256 does not match 'arrays.{a}.sha256'); "
-                            "rebuild the cache")
+            raise DataError(
+                f"{p}: content differs from the build (sha256 does not match 'arrays.{a}.sha256'); rebuild the cache"
+            )
         out[a] = arr
     return out
 
@@ -510,8 +611,14 @@ def _check_contents(cache: Path, m: dict, arrays: dict) -> None:
         raise DataError(f"{cache / 'bite.npy'}: holds non-finite values")
 
 
-def load_windows(cache: str | os.PathLike, spec: FeatureSpec | None = None, *, mmap: bool = True,
-                 exclude_sessions: tuple[str, ...] = (), verify: bool = False) -> tuple[Windows, FeatureSpec]:
+def load_windows(
+    cache: str | os.PathLike,
+    spec: FeatureSpec | None = None,
+    *,
+    mmap: bool = True,
+    exclude_sessions: tuple[str, ...] = (),
+    verify: bool = False,
+) -> tuple[Windows, FeatureSpec]:
     """Open a cache; with `spec`, select its feature groups (and drop sessions without
     speaking status when speaking is used). Returns the windows and the effective spec.
 

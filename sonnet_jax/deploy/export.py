@@ -18,6 +18,7 @@ folder's lock, verified with the runtime loader, then swapped in with renames.
 
 The bundle is read by ``sonnet_jax.runtime`` (numpy, or ONNX Runtime for the graph). See docs/deploy.md.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,20 +30,33 @@ from pathlib import Path
 import numpy as np
 
 from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
-from sonnet_jax.runtime.bundle import (FORMAT, FORMAT_VERSION, MANIFEST, ONNX, ONNX_INPUTS, ONNX_OUTPUT, WEIGHTS,
-                                       BundleError, file_sha256, flatten, load_bundle, manifest_digest,
-                                       write_safetensors)
+from sonnet_jax.runtime.bundle import (
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST,
+    ONNX,
+    ONNX_INPUTS,
+    ONNX_OUTPUT,
+    WEIGHTS,
+    BundleError,
+    file_sha256,
+    flatten,
+    load_bundle,
+    manifest_digest,
+    write_safetensors,
+)
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 
 DECISION_THRESHOLD = 0.5
-TSLB_FACTOR = 1.0 / 5.0      # the robot feeds 5x slower than a person eats (paper, user study)
+TSLB_FACTOR = 1.0 / 5.0  # the robot feeds 5x slower than a person eats (paper, user study)
 SAMPLE_EVERY_S = 3.0
-SCALER_EPS = 1e-6            # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.engine.Engine._inputs
+SCALER_EPS = 1e-6  # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.engine.Engine._inputs
 
 
 def _version() -> str:
     try:
         import importlib.metadata as md
+
         return md.version("sonnet-jax")
     except Exception:  # not installed (source checkout)
         return "0+unknown"
@@ -57,10 +71,14 @@ def _pick_checkpoint(run: Path, fold: str | None) -> Path:
         if len(folds) == 1:
             return ck / f"fold-{folds[0]}"
         if not folds:
-            raise BundleError(f"{run}: no checkpoints (checkpoints/fold-*); train with `sonnet-jax train-deploy` "
-                              "or `sonnet-jax loso` first")
-        raise BundleError(f"{run}: a LOSO run with folds {folds}: pass --fold SS to choose one "
-                          "(or export a `train-deploy` run, which has fold 'all')")
+            raise BundleError(
+                f"{run}: no checkpoints (checkpoints/fold-*); train with `sonnet-jax train-deploy` "
+                "or `sonnet-jax loso` first"
+            )
+        raise BundleError(
+            f"{run}: a LOSO run with folds {folds}: pass --fold SS to choose one "
+            "(or export a `train-deploy` run, which has fold 'all')"
+        )
     fold = str(fold)
     if fold not in folds:
         raise BundleError(f"{run}: no checkpoint for fold {fold!r}; folds here: {folds}")
@@ -72,13 +90,13 @@ class ModelParts:
     """What a bundle is made of: the model, its variables and scaler, and where they came from."""
 
     name: str
-    mcfg: object               # sonnet_jax.config.ModelConfig
+    mcfg: object  # sonnet_jax.config.ModelConfig
     spec: FeatureSpec
-    variables: dict            # {"params": ..., "batch_stats": ...} (numpy)
-    lo: np.ndarray             # (3, W) scaler (identity 0/1 when not scaled)
+    variables: dict  # {"params": ..., "batch_stats": ...} (numpy)
+    lo: np.ndarray  # (3, W) scaler (identity 0/1 when not scaled)
     hi: np.ndarray
     scaled: bool
-    training: dict             # provenance for the manifest's "training" field
+    training: dict  # provenance for the manifest's "training" field
 
 
 def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
@@ -115,12 +133,29 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
     fold_meta_p = ckpt.with_name(ckpt.name + ".json")
     fold_meta = json.loads(fold_meta_p.read_text()) if fold_meta_p.exists() else {}
     fold_meta.pop("curves", None)
-    training = {"run_dir": str(run), "checkpoint": ckpt.name, "fold": ckpt.name[5:],
-                "mode": config.get("mode", "loso"), "run_key": config.get("run_key"), "run": config["run"],
-                "feature_spec": config.get("feature_spec"), "cache_key": config.get("cache_key"),
-                "versions": config.get("versions"), "deploy": deploy, "fold_meta": fold_meta}
-    parts = ModelParts(name, mcfg, spec, {"params": variables["params"],
-                                          "batch_stats": variables.get("batch_stats", {})}, lo, hi, scaled, training)
+    training = {
+        "run_dir": str(run),
+        "checkpoint": ckpt.name,
+        "fold": ckpt.name[5:],
+        "mode": config.get("mode", "loso"),
+        "run_key": config.get("run_key"),
+        "run": config["run"],
+        "feature_spec": config.get("feature_spec"),
+        "cache_key": config.get("cache_key"),
+        "versions": config.get("versions"),
+        "deploy": deploy,
+        "fold_meta": fold_meta,
+    }
+    parts = ModelParts(
+        name,
+        mcfg,
+        spec,
+        {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})},
+        lo,
+        hi,
+        scaled,
+        training,
+    )
     check_variables(parts, where=ckpt)
     return parts
 
@@ -128,6 +163,7 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
 def model_config_dict(mcfg) -> dict:
     """The ModelConfig as the bundle's manifest records it (tuples as lists)."""
     import dataclasses
+
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mcfg).items()}
 
 
@@ -136,12 +172,16 @@ def check_variables(parts: ModelParts, where) -> None:
     import jax
 
     from sonnet_jax.models.registry import get_model
+
     want = jax.eval_shape(lambda: get_model(parts.name).init(jax.random.PRNGKey(0), parts.mcfg, parts.spec))
     zeros = lambda t: jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), t)  # noqa: E731
     flat_have = flatten(parts.variables, "v")
     flat_want = flatten({"params": zeros(want["params"]), "batch_stats": zeros(want.get("batch_stats", {}))}, "v")
-    bad = sorted(k for k in set(flat_have) | set(flat_want)
-                 if k not in flat_have or k not in flat_want or flat_have[k].shape != flat_want[k].shape)
+    bad = sorted(
+        k
+        for k in set(flat_have) | set(flat_want)
+        if k not in flat_have or k not in flat_want or flat_have[k].shape != flat_want[k].shape
+    )
     if bad:
         raise BundleError(f"{where}: variables do not match {parts.name} with {parts.mcfg} on {parts.spec}: {bad[:5]}")
 
@@ -163,15 +203,26 @@ def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
         arch.update({"kernel": k, "pool": pool, "filters": list(sonnet_mod.filters(mcfg.w))})
     else:
         from sonnet_jax.models.tcn import receptive_field
-        arch.update({"tcn_filters": mcfg.tcn_filters, "tcn_kernel": mcfg.tcn_kernel,
-                     "tcn_dilations": list(mcfg.tcn_dilations), "receptive_field": receptive_field(mcfg)})
+
+        arch.update(
+            {
+                "tcn_filters": mcfg.tcn_filters,
+                "tcn_kernel": mcfg.tcn_kernel,
+                "tcn_dilations": list(mcfg.tcn_dilations),
+                "receptive_field": receptive_field(mcfg),
+            }
+        )
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "sonnet_jax_version": _version(),
-        "model": {"name": name, "config": model_config_dict(mcfg), "gamma": int(mcfg.gamma),
-                  "uses_target_frames": bool(get_model(name).uses_target_frames),
-                  "output": "logit; probability = sigmoid(logit)"},
+        "model": {
+            "name": name,
+            "config": model_config_dict(mcfg),
+            "gamma": int(mcfg.gamma),
+            "uses_target_frames": bool(get_model(name).uses_target_frames),
+            "output": "logit; probability = sigmoid(logit)",
+        },
         "architecture": arch,
         "inputs": {
             "diner_order": ["target", "left", "right"],
@@ -186,16 +237,24 @@ def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
             "bite_features": list(BITE_FEATURES),
             "bite_units": ["seconds", "count"],
             "cleaning": "RT-GENE (gaze, headpose) gaps interpolated linearly over time, edges held; other missing "
-                        "values (OpenPose, speaking) 0; infinite values count as missing",
+            "values (OpenPose, speaking) 0; infinite values count as missing",
         },
-        "scaler": {"applied": bool(parts.scaled), "kind": "minmax" if parts.scaled else "identity",
-                   "tensors": {"lo": "scaler/lo", "hi": "scaler/hi"}, "shape": [3, spec.width],
-                   "slots": ["target", "left", "right"], "eps": SCALER_EPS,
-                   "formula": "(x - lo[slot]) / max(hi[slot] - lo[slot], eps) per column; bite features never scaled"},
+        "scaler": {
+            "applied": bool(parts.scaled),
+            "kind": "minmax" if parts.scaled else "identity",
+            "tensors": {"lo": "scaler/lo", "hi": "scaler/hi"},
+            "shape": [3, spec.width],
+            "slots": ["target", "left", "right"],
+            "eps": SCALER_EPS,
+            "formula": "(x - lo[slot]) / max(hi[slot] - lo[slot], eps) per column; bite features never scaled",
+        },
         "decision": {"threshold": DECISION_THRESHOLD, "rule": "feed when probability >= threshold"},
-        "robot": {"time_since_last_bite_factor": TSLB_FACTOR, "sample_every_s": SAMPLE_EVERY_S,
-                  "note": "the robot feeds 5x slower than a person eats: at run time the time since the last "
-                          "bite is multiplied by this factor before it enters the model"},
+        "robot": {
+            "time_since_last_bite_factor": TSLB_FACTOR,
+            "sample_every_s": SAMPLE_EVERY_S,
+            "note": "the robot feeds 5x slower than a person eats: at run time the time since the last "
+            "bite is multiplied by this factor before it enters the model",
+        },
         "training": parts.training,
         "tensors": {k: list(v.shape) for k, v in sorted(tensors.items())},
     }
@@ -214,19 +273,31 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
     if onnx:
         from sonnet_jax.deploy import onnx as onnx_mod
         from sonnet_jax.runtime import Predictor
-        graph = onnx_mod.onnx_graph(parts.name, parts.mcfg, parts.spec, parts.variables, parts.lo, parts.hi,
-                                    parts.scaled, SCALER_EPS)
-        _seal(folder, manifest, files)   # a numpy-only bundle first: the graph is checked against it
+
+        graph = onnx_mod.onnx_graph(
+            parts.name, parts.mcfg, parts.spec, parts.variables, parts.lo, parts.hi, parts.scaled, SCALER_EPS
+        )
+        _seal(folder, manifest, files)  # a numpy-only bundle first: the graph is checked against it
         err = onnx_mod.check_graph(graph, Predictor(load_bundle(folder), backend="numpy"))
         (folder / ONNX).write_bytes(graph)
         files[ONNX] = folder / ONNX
-        manifest["onnx"] = {"file": ONNX, "opset": onnx_mod.OPSET, "inputs": list(ONNX_INPUTS),
-                            "output": ONNX_OUTPUT, "includes_scaler": True, "conv_impl": "lax",
-                            "shapes": {"target": ["B", parts.spec.frames, parts.spec.width],
-                                       "left": ["B", parts.spec.frames, parts.spec.width],
-                                       "right": ["B", parts.spec.frames, parts.spec.width],
-                                       "bite": ["B", 2], "logit": ["B"]},
-                            "exporter": onnx_mod.versions(), "logit_rel_diff_vs_numpy": err}
+        manifest["onnx"] = {
+            "file": ONNX,
+            "opset": onnx_mod.OPSET,
+            "inputs": list(ONNX_INPUTS),
+            "output": ONNX_OUTPUT,
+            "includes_scaler": True,
+            "conv_impl": "lax",
+            "shapes": {
+                "target": ["B", parts.spec.frames, parts.spec.width],
+                "left": ["B", parts.spec.frames, parts.spec.width],
+                "right": ["B", parts.spec.frames, parts.spec.width],
+                "bite": ["B", 2],
+                "logit": ["B"],
+            },
+            "exporter": onnx_mod.versions(),
+            "logit_rel_diff_vs_numpy": err,
+        }
     _seal(folder, manifest, files)
     return manifest
 
@@ -238,8 +309,14 @@ def _seal(folder: Path, manifest: dict, files: dict[str, Path]) -> None:
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
 
 
-def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, fold: str | None = None, *,
-                  onnx: bool = False, overwrite: bool = False) -> Path:
+def export_bundle(
+    run_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    fold: str | None = None,
+    *,
+    onnx: bool = False,
+    overwrite: bool = False,
+) -> Path:
     """Write the bundle of ``run_dir``'s checkpoint (fold "all" of a train-deploy run by default,
     or LOSO fold ``fold``) to ``out_dir`` (the module doc's output policy); verifies it with the
     runtime loader before it replaces anything."""

@@ -17,6 +17,7 @@ input too (unused), so that every graph has one interface.
 Needs the ``onnx`` extra (jax2onnx, onnx, onnxruntime). The exporter checks the graph with
 onnx.checker and runs it in ONNX Runtime against the numpy runtime before the bundle is written.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,8 +40,10 @@ def _require() -> None:
         except ImportError:
             missing.append(mod)
     if missing:
-        raise BundleError(f"export --onnx needs {', '.join(missing)}: pip install 'sonnet-jax[onnx]' "
-                          "(or export without --onnx: the numpy runtime needs nothing)")
+        raise BundleError(
+            f"export --onnx needs {', '.join(missing)}: pip install 'sonnet-jax[onnx]' "
+            "(or export without --onnx: the numpy runtime needs nothing)"
+        )
 
 
 def versions() -> dict:
@@ -53,8 +56,9 @@ def versions() -> dict:
     return out
 
 
-def onnx_graph(name: str, mcfg, spec, variables: dict, lo: np.ndarray, hi: np.ndarray, scaled: bool,
-               eps: float) -> bytes:
+def onnx_graph(
+    name: str, mcfg, spec, variables: dict, lo: np.ndarray, hi: np.ndarray, scaled: bool, eps: float
+) -> bytes:
     """The serialised ONNX model (module doc) of model ``name`` with ``variables`` and the scaler."""
     _require()
     import jax
@@ -84,15 +88,23 @@ def onnx_graph(name: str, mcfg, spec, variables: dict, lo: np.ndarray, hi: np.nd
     for lg in quiet:
         lg.setLevel(logging.ERROR)
     try:
-        proto = to_onnx(fn, [("B", T, W)] * 3 + [("B", 2)], model_name=f"sonnet_jax_{name.replace('-', '_')}",
-                        opset=OPSET, input_names=list(ONNX_INPUTS), output_names=[ONNX_OUTPUT])
+        proto = to_onnx(
+            fn,
+            [("B", T, W)] * 3 + [("B", 2)],
+            model_name=f"sonnet_jax_{name.replace('-', '_')}",
+            opset=OPSET,
+            input_names=list(ONNX_INPUTS),
+            output_names=[ONNX_OUTPUT],
+        )
     finally:
         for lg, lev in zip(quiet, levels):
             lg.setLevel(lev)
     custom = sorted({f"{n.domain}:{n.op_type}" for n in proto.graph.node if n.domain not in STANDARD_DOMAINS})
     if custom or len(proto.functions):
-        raise BundleError(f"the ONNX graph of {name} holds non-standard operators {custom} or "
-                          f"{len(proto.functions)} local functions; refusing to write it")
+        raise BundleError(
+            f"the ONNX graph of {name} holds non-standard operators {custom} or "
+            f"{len(proto.functions)} local functions; refusing to write it"
+        )
     # jax2onnx records some intermediate shapes of flax's BatchNorm in the wrong layout (NHWC vs NCHW
     # value_info around its Transposes; the computed values are right). The value_info annotations
     # are optional: drop them and let the checker (and ONNX Runtime) infer every shape itself.
@@ -116,6 +128,8 @@ def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0, tol:
     zn = predictor_numpy.logits(*x, bite)
     err = float((np.abs(zo - zn) / (1.0 + np.abs(zn))).max())
     if not err <= tol:
-        raise BundleError(f"the ONNX graph of {b.model_name} differs from the numpy runtime: relative logit "
-                          f"error {err:.2e} (tolerance {tol:g}); refusing to write it")
+        raise BundleError(
+            f"the ONNX graph of {b.model_name} differs from the numpy runtime: relative logit "
+            f"error {err:.2e} (tolerance {tol:g}); refusing to write it"
+        )
     return err

@@ -42,6 +42,7 @@ Replay is open loop with respect to the humans: a recorded diner does not react 
 For Mouth-Open this is optimistic: in a recording the target opens their mouth just before
 their own bites (HHCD: 0.3 s before food_to_mouth), whereas a robot user opens it when prompted.
 """
+
 from __future__ import annotations
 
 import json
@@ -51,15 +52,23 @@ from pathlib import Path
 import numpy as np
 
 from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
-from sonnet_jax.runtime import (FIXED_INTERVAL_S, AlwaysFeedPolicy, Bundle, FixedIntervalPolicy, MouthOpenPolicy,
-                                StreamingPredictor, load_bundle, mouth_opening)
+from sonnet_jax.runtime import (
+    FIXED_INTERVAL_S,
+    AlwaysFeedPolicy,
+    Bundle,
+    FixedIntervalPolicy,
+    MouthOpenPolicy,
+    StreamingPredictor,
+    load_bundle,
+    mouth_opening,
+)
 from sonnet_jax.runtime.mouth import CLOSE_THRESHOLD, OPEN_THRESHOLD, PROMPT_TO_FEED_S
 from sonnet_jax.runtime.stream import check_setting
 from sonnet_jax.spec import FEATURE_GROUPS, codiners, diner_id, group_slices, parse_diner_id
 
 POLICIES = ("learned", "fixed-interval", "mouth-open", "always-feed")
 BITE_SOURCES = ("policy", "real")
-FEED_DURATION_S = 14.0      # ~5 s to the waiting position after picking food + ~9 s approach (paper, user study)
+FEED_DURATION_S = 14.0  # ~5 s to the waiting position after picking food + ~9 s approach (paper, user study)
 
 
 def score_feeds(feeds, bites, tolerance_s: float, t_from: float, t_to: float) -> dict:
@@ -90,13 +99,22 @@ def score_feeds(feeds, bites, tolerance_s: float, t_from: float, t_to: float) ->
             late += 1
     minutes = max(t_to - t_from, 1e-9) / 60.0
     nb, nf = int(bites.size), int(feeds.size)
-    return {"n_bites": nb, "n_feeds": nf, "feeds_per_min": nf / minutes,
-            "served_within_tol": served / nb if nb else float("nan"), "bites_served": served,
-            "feeds_on_time": on_time, "feeds_too_early": early, "feeds_late": late,
-            "too_early_frac": early / nf if nf else float("nan"),
-            "mean_delay_s": float(np.mean(delays)) if delays else float("nan"),
-            "median_delay_s": float(np.median(delays)) if delays else float("nan"),
-            "unserved": nb - len(delays), "_delays": delays, "_minutes": minutes}
+    return {
+        "n_bites": nb,
+        "n_feeds": nf,
+        "feeds_per_min": nf / minutes,
+        "served_within_tol": served / nb if nb else float("nan"),
+        "bites_served": served,
+        "feeds_on_time": on_time,
+        "feeds_too_early": early,
+        "feeds_late": late,
+        "too_early_frac": early / nf if nf else float("nan"),
+        "mean_delay_s": float(np.mean(delays)) if delays else float("nan"),
+        "median_delay_s": float(np.median(delays)) if delays else float("nan"),
+        "unserved": nb - len(delays),
+        "_delays": delays,
+        "_minutes": minutes,
+    }
 
 
 def _pool(rows: list[dict]) -> dict:
@@ -108,13 +126,20 @@ def _pool(rows: list[dict]) -> dict:
     early = sum(r["feeds_too_early"] for r in rows)
     delays = [d for r in rows for d in r["_delays"]]
     minutes = sum(r["_minutes"] for r in rows)
-    return {"n_bites": nb, "n_feeds": nf, "feeds_per_min": nf / minutes if minutes else 0.0,
-            "served_within_tol": served / nb if nb else float("nan"), "bites_served": served,
-            "feeds_on_time": sum(r["feeds_on_time"] for r in rows), "feeds_too_early": early,
-            "feeds_late": sum(r["feeds_late"] for r in rows), "too_early_frac": early / nf if nf else float("nan"),
-            "mean_delay_s": float(np.mean(delays)) if delays else float("nan"),
-            "median_delay_s": float(np.median(delays)) if delays else float("nan"),
-            "unserved": nb - len(delays)}
+    return {
+        "n_bites": nb,
+        "n_feeds": nf,
+        "feeds_per_min": nf / minutes if minutes else 0.0,
+        "served_within_tol": served / nb if nb else float("nan"),
+        "bites_served": served,
+        "feeds_on_time": sum(r["feeds_on_time"] for r in rows),
+        "feeds_too_early": early,
+        "feeds_late": sum(r["feeds_late"] for r in rows),
+        "too_early_frac": early / nf if nf else float("nan"),
+        "mean_delay_s": float(np.mean(delays)) if delays else float("nan"),
+        "median_delay_s": float(np.median(delays)) if delays else float("nan"),
+        "unserved": nb - len(delays),
+    }
 
 
 def _public(m: dict) -> dict:
@@ -135,11 +160,22 @@ def _positions(target, session: str) -> list[int]:
     return [p]
 
 
-def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.ndarray, position: int, *,
-                 bite_source: str = "policy", tslb_factor: float | None = None,
-                 interval_s: float = FIXED_INTERVAL_S, feed_duration_s: float = FEED_DURATION_S,
-                 mouth_open: float = OPEN_THRESHOLD, mouth_close: float = CLOSE_THRESHOLD,
-                 prompt_to_feed_s: float = PROMPT_TO_FEED_S, backend: str = "auto") -> dict:
+def replay_diner(
+    bundle: Bundle,
+    features: np.ndarray,
+    fps: float,
+    bites: np.ndarray,
+    position: int,
+    *,
+    bite_source: str = "policy",
+    tslb_factor: float | None = None,
+    interval_s: float = FIXED_INTERVAL_S,
+    feed_duration_s: float = FEED_DURATION_S,
+    mouth_open: float = OPEN_THRESHOLD,
+    mouth_close: float = CLOSE_THRESHOLD,
+    prompt_to_feed_s: float = PROMPT_TO_FEED_S,
+    backend: str = "auto",
+) -> dict:
     """Run the four policies for the target at ``position`` over a session's (3, n, 173) raw
     features at ``fps``; returns the timeline {"ticks", "probability", "feeds": {policy: times}, ...}."""
     if bite_source not in BITE_SOURCES:
@@ -151,14 +187,24 @@ def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.nda
     target_full = features[position - 1]
     n = features.shape[1]
     times = np.arange(n) / float(fps)
-    learned = StreamingPredictor(bundle, tslb_factor=factor, start_time=0.0, feed_duration_s=feed_duration_s,
-                                 backend=backend)
-    kw = {"sample_every_s": learned.sample_every_s, "window_seconds": bundle.window_seconds, "start_time": 0.0,
-          "feed_duration_s": feed_duration_s}
+    learned = StreamingPredictor(
+        bundle, tslb_factor=factor, start_time=0.0, feed_duration_s=feed_duration_s, backend=backend
+    )
+    kw = {
+        "sample_every_s": learned.sample_every_s,
+        "window_seconds": bundle.window_seconds,
+        "start_time": 0.0,
+        "feed_duration_s": feed_duration_s,
+    }
     baselines = {"fixed-interval": FixedIntervalPolicy(interval_s, **kw), "always-feed": AlwaysFeedPolicy(**kw)}
-    mouth = MouthOpenPolicy(open_threshold=mouth_open, close_threshold=mouth_close, prompt_to_feed_s=prompt_to_feed_s,
-                            feed_duration_s=feed_duration_s, start_time=0.0,
-                            first_decision_at=bundle.window_seconds)  # as the tick policies: a full window first
+    mouth = MouthOpenPolicy(
+        open_threshold=mouth_open,
+        close_threshold=mouth_close,
+        prompt_to_feed_s=prompt_to_feed_s,
+        feed_duration_s=feed_duration_s,
+        start_time=0.0,
+        first_decision_at=bundle.window_seconds,
+    )  # as the tick policies: a full window first
     if bite_source == "real":
         for b in bites:
             learned.push_bite(b)
@@ -181,20 +227,39 @@ def replay_diner(bundle: Bundle, features: np.ndarray, fps: float, bites: np.nda
                     pol.push_bite(d.time)
                     out.append(d.time)
         feeds[name] = out
-    return {"ticks": ticks.tolist(), "probability": [d.probability for d in decisions],
-            "busy": [d.busy for d in decisions],
-            "missing": [d.missing for d in decisions], "model_bite": [list(d.model_bite) for d in decisions],
-            "feeds": {p: feeds[p] for p in POLICIES}, "bites": [float(b) for b in bites], "tslb_factor": factor,
-            "mouth_opening": np.nan_to_num(mouth_opening(target_full, FEATURE_GROUPS), nan=-1.0).tolist(),
-            "mouth_thresholds": [mouth_close, mouth_open], "backend": learned.predictor.backend}
+    return {
+        "ticks": ticks.tolist(),
+        "probability": [d.probability for d in decisions],
+        "busy": [d.busy for d in decisions],
+        "missing": [d.missing for d in decisions],
+        "model_bite": [list(d.model_bite) for d in decisions],
+        "feeds": {p: feeds[p] for p in POLICIES},
+        "bites": [float(b) for b in bites],
+        "tslb_factor": factor,
+        "mouth_opening": np.nan_to_num(mouth_opening(target_full, FEATURE_GROUPS), nan=-1.0).tolist(),
+        "mouth_thresholds": [mouth_close, mouth_open],
+        "backend": learned.predictor.backend,
+    }
 
 
-def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, session: str | list[str],
-           target=None, tolerance_s: float = 3.0, *, bite_source: str = "policy", tslb_factor: float | None = None,
-           interval_s: float = FIXED_INTERVAL_S, plot: str | os.PathLike | None = None,
-           plot_diner: str | None = None, feed_duration_s: float = FEED_DURATION_S,
-           mouth_open: float = OPEN_THRESHOLD, mouth_close: float = CLOSE_THRESHOLD,
-           prompt_to_feed_s: float = PROMPT_TO_FEED_S, backend: str = "auto") -> dict:
+def replay(
+    bundle: Bundle | str | os.PathLike,
+    sessions_dir: str | os.PathLike,
+    session: str | list[str],
+    target=None,
+    tolerance_s: float = 3.0,
+    *,
+    bite_source: str = "policy",
+    tslb_factor: float | None = None,
+    interval_s: float = FIXED_INTERVAL_S,
+    plot: str | os.PathLike | None = None,
+    plot_diner: str | None = None,
+    feed_duration_s: float = FEED_DURATION_S,
+    mouth_open: float = OPEN_THRESHOLD,
+    mouth_close: float = CLOSE_THRESHOLD,
+    prompt_to_feed_s: float = PROMPT_TO_FEED_S,
+    backend: str = "auto",
+) -> dict:
     """Replay held-out session(s) per target diner; returns the summary (module doc) and writes
     the timeline plot of one diner (``plot_diner``, default the first) to ``plot`` (PNG)."""
     feed_duration_s = check_setting("feed_duration_s", feed_duration_s, strict=False)
@@ -213,43 +278,71 @@ def replay(bundle: Bundle | str | os.PathLike, sessions_dir: str | os.PathLike, 
     for sid in sessions:
         s = load_session(root, sid)
         if not s.has_speaking and "speaking" in dict(b.groups):
-            notes.append(f"session {sid} has no speaking status: its speaking columns are 0 (the model was trained "
-                         "without such sessions)")
+            notes.append(
+                f"session {sid} has no speaking status: its speaking columns are 0 (the model was trained "
+                "without such sessions)"
+            )
         for pos in _positions(target, sid):
             did = diner_id(sid, pos)
             ev = events[(events["diner"] == did) & (events["tier"] == "food_lifted")]
             bites = np.sort(ev["start_ms"].to_numpy(np.float64) / 1000.0)
-            tl = replay_diner(b, s.features, s.fps, bites, pos, bite_source=bite_source, tslb_factor=tslb_factor,
-                              interval_s=interval_s, feed_duration_s=feed_duration_s, mouth_open=mouth_open,
-                              mouth_close=mouth_close, prompt_to_feed_s=prompt_to_feed_s, backend=backend)
+            tl = replay_diner(
+                b,
+                s.features,
+                s.fps,
+                bites,
+                pos,
+                bite_source=bite_source,
+                tslb_factor=tslb_factor,
+                interval_s=interval_s,
+                feed_duration_s=feed_duration_s,
+                mouth_open=mouth_open,
+                mouth_close=mouth_close,
+                prompt_to_feed_s=prompt_to_feed_s,
+                backend=backend,
+            )
             if not tl["ticks"]:
                 raise DataError(f"{root}: session {sid} is shorter than one window ({b.window_seconds:g} s)")
             t_from, t_to = tl["ticks"][0], tl["ticks"][-1]
             per_diner[did] = {p: score_feeds(tl["feeds"][p], bites, tolerance_s, t_from, t_to) for p in POLICIES}
             l, r = codiners(pos)
-            tl["speaking"] = {k: np.nan_to_num(s.features[q - 1, :, speaking_col]).tolist()
-                              for k, q in (("target", pos), ("left", l), ("right", r))}
+            tl["speaking"] = {
+                k: np.nan_to_num(s.features[q - 1, :, speaking_col]).tolist()
+                for k, q in (("target", pos), ("left", l), ("right", r))
+            }
             tl["fps"] = s.fps
             tl["feed_duration_s"] = feed_duration_s
             timelines[did] = tl
     summary = {
-        "bundle": str(b.path), "model": b.model_name, "sessions_dir": str(root), "sessions": sessions,
-        "tolerance_s": float(tolerance_s), "bite_source": bite_source,
-        "tslb_factor": next(iter(timelines.values()))["tslb_factor"], "interval_s": float(interval_s),
+        "bundle": str(b.path),
+        "model": b.model_name,
+        "sessions_dir": str(root),
+        "sessions": sessions,
+        "tolerance_s": float(tolerance_s),
+        "bite_source": bite_source,
+        "tslb_factor": next(iter(timelines.values()))["tslb_factor"],
+        "interval_s": float(interval_s),
         "backend": next(iter(timelines.values()))["backend"],
-        "sample_every_s": b.sample_every_s, "policies": list(POLICIES), "feed_duration_s": feed_duration_s,
-        "mouth_open": {"open_threshold": mouth_open, "close_threshold": mouth_close,
-                       "prompt_to_feed_s": prompt_to_feed_s},
+        "sample_every_s": b.sample_every_s,
+        "policies": list(POLICIES),
+        "feed_duration_s": feed_duration_s,
+        "mouth_open": {
+            "open_threshold": mouth_open,
+            "close_threshold": mouth_close,
+            "prompt_to_feed_s": prompt_to_feed_s,
+        },
         "overall": {p: _pool([per_diner[d][p] for d in per_diner]) for p in POLICIES},
         "per_diner": {d: {p: _public(m) for p, m in v.items()} for d, v in per_diner.items()},
-        "notes": notes, "plot": None,
+        "notes": notes,
+        "plot": None,
     }
     if plot is not None:
         diner = plot_diner or next(iter(timelines))
         if diner not in timelines:
             raise ValueError(f"plot_diner {diner!r} was not replayed (replayed: {sorted(timelines)})")
-        summary["plot"] = str(plot_timeline(timelines[diner], plot, title=f"{b.model_name} replay, diner {diner}",
-                                            threshold=b.threshold))
+        summary["plot"] = str(
+            plot_timeline(timelines[diner], plot, title=f"{b.model_name} replay, diner {diner}", threshold=b.threshold)
+        )
         summary["plot_diner"] = diner
     summary["timelines"] = timelines
     return summary
@@ -259,6 +352,7 @@ def plot_timeline(tl: dict, path: str | os.PathLike, *, title: str = "replay", t
     """PNG: speaking of the three diners, the learned probability, the target's mouth opening, each
     policy's feeds (with their feed durations), real bites."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -285,8 +379,12 @@ def plot_timeline(tl: dict, path: str | os.PathLike, *, title: str = "replay", t
         axes[2].axhline(lo, color="gray", ls=":", lw=1, label=f"closed {lo:g}")
         axes[2].legend(loc="upper right", fontsize=8)
     axes[2].set_ylabel("target mouth")
-    colors = {"learned": "tab:purple", "fixed-interval": "tab:red", "mouth-open": "tab:brown",
-              "always-feed": "tab:gray"}
+    colors = {
+        "learned": "tab:purple",
+        "fixed-interval": "tab:red",
+        "mouth-open": "tab:brown",
+        "always-feed": "tab:gray",
+    }
     dur = float(tl.get("feed_duration_s", 0.0))
     for i, p in enumerate(POLICIES):
         f = tl["feeds"].get(p, [])
@@ -309,22 +407,28 @@ def plot_timeline(tl: dict, path: str | os.PathLike, *, title: str = "replay", t
 def format_summary(summary: dict) -> str:
     """Markdown table of the pooled metrics, one row per policy."""
     mo = summary.get("mouth_open", {})
-    head = (f"replay of {', '.join(summary['sessions'])} with {summary['model']} "
-            f"(tolerance {summary['tolerance_s']:g} s, feed duration {summary.get('feed_duration_s', 0):g} s, "
-            f"bite features from {summary['bite_source']}, "
-            f"time-since-last-bite factor {summary['tslb_factor']:g}, fixed interval {summary['interval_s']:g} s, "
-            f"mouth open/closed at {mo.get('open_threshold', OPEN_THRESHOLD):g}/"
-            f"{mo.get('close_threshold', CLOSE_THRESHOLD):g} for {mo.get('prompt_to_feed_s', PROMPT_TO_FEED_S):g} s, "
-            f"{len(summary['per_diner'])} diners, learned policy on {summary.get('backend', 'numpy')})")
-    rows = ["| policy | bites | feeds | feeds/min | bites served on time | too-early feeds | late feeds | "
-            "mean wait (s) | median wait (s) | unserved |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    head = (
+        f"replay of {', '.join(summary['sessions'])} with {summary['model']} "
+        f"(tolerance {summary['tolerance_s']:g} s, feed duration {summary.get('feed_duration_s', 0):g} s, "
+        f"bite features from {summary['bite_source']}, "
+        f"time-since-last-bite factor {summary['tslb_factor']:g}, fixed interval {summary['interval_s']:g} s, "
+        f"mouth open/closed at {mo.get('open_threshold', OPEN_THRESHOLD):g}/"
+        f"{mo.get('close_threshold', CLOSE_THRESHOLD):g} for {mo.get('prompt_to_feed_s', PROMPT_TO_FEED_S):g} s, "
+        f"{len(summary['per_diner'])} diners, learned policy on {summary.get('backend', 'numpy')})"
+    )
+    rows = [
+        "| policy | bites | feeds | feeds/min | bites served on time | too-early feeds | late feeds | "
+        "mean wait (s) | median wait (s) | unserved |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for p in summary["policies"]:
         m = summary["overall"][p]
-        rows.append(f"| {p} | {m['n_bites']} | {m['n_feeds']} | {m['feeds_per_min']:.1f} | "
-                    f"{m['bites_served']} ({m['served_within_tol']:.2f}) | {m['feeds_too_early']} "
-                    f"({m['too_early_frac']:.2f}) | {m['feeds_late']} | {m['mean_delay_s']:.1f} | "
-                    f"{m['median_delay_s']:.1f} | {m['unserved']} |")
+        rows.append(
+            f"| {p} | {m['n_bites']} | {m['n_feeds']} | {m['feeds_per_min']:.1f} | "
+            f"{m['bites_served']} ({m['served_within_tol']:.2f}) | {m['feeds_too_early']} "
+            f"({m['too_early_frac']:.2f}) | {m['feeds_late']} | {m['mean_delay_s']:.1f} | "
+            f"{m['median_delay_s']:.1f} | {m['unserved']} |"
+        )
     out = head + "\n\n" + "\n".join(rows)
     if summary.get("notes"):
         out += "\n\n" + "\n".join(f"note: {n}" for n in summary["notes"])

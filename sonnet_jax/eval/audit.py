@@ -34,6 +34,7 @@ JSON (`sonnet-jax audit ... --json OUT`): `{model: summary}` for each model abov
 is sonnet_jax.eval.metrics.aggregate's `{"folds", "mean", "std", "per_fold"}` (mean and std over
 test sessions of accuracy, precision, recall, f1, nmcc), the layout of a `loso` summary.json.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,16 +50,16 @@ from sonnet_jax.eval import metrics as M
 from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS
 
 AUDIT_MODELS = ("always-feed", "bite-logistic", "bite-boosting")
-WINDOW_FRAMES = round(WINDOW_SECONDS * SOURCE_FPS)   # 180: a window at the label table's 30 fps
+WINDOW_FRAMES = round(WINDOW_SECONDS * SOURCE_FPS)  # 180: a window at the label table's 30 fps
 
 
 # --------------------------------------------------------------------------- bite features from labels
 
+
 def lift_frames(table: pd.DataFrame) -> dict[str, np.ndarray]:
     """Diner id -> sorted 30 fps frames of the lifts the positive rows mark (Start Frame + 180)."""
     pos = table[table["label"] == 1]
-    return {d: np.sort(g["Start Frame"].to_numpy(np.int64) + WINDOW_FRAMES)
-            for d, g in pos.groupby("Name", sort=True)}
+    return {d: np.sort(g["Start Frame"].to_numpy(np.int64) + WINDOW_FRAMES) for d, g in pos.groupby("Name", sort=True)}
 
 
 def bite_from_lifts(lifts: np.ndarray, last_frame: np.ndarray, fps: float = SOURCE_FPS) -> np.ndarray:
@@ -67,7 +68,7 @@ def bite_from_lifts(lifts: np.ndarray, last_frame: np.ndarray, fps: float = SOUR
     `lifts` sorted frame indices; before the first lift the time is the time since frame 0."""
     lifts = np.asarray(lifts, np.int64)
     last_frame = np.asarray(last_frame, np.int64)
-    n = np.searchsorted(lifts, last_frame, side="left")   # lifts strictly before the last frame
+    n = np.searchsorted(lifts, last_frame, side="left")  # lifts strictly before the last frame
     prev = np.where(n > 0, lifts[np.maximum(n - 1, 0)] if len(lifts) else 0, 0)
     return np.stack([(last_frame - prev) / fps, n.astype(np.float64)], axis=1)
 
@@ -90,7 +91,8 @@ def read_audit_labels(path: str | os.PathLike) -> pd.DataFrame:
     Validated by sonnet_jax.data.labels.read_label_table (which names the file and the row of a
     bad value); read_label_table itself drops the negative rows, so they are read back here."""
     from sonnet_jax.data.labels import LABEL_COLUMNS, read_label_table
-    read_label_table(path)   # raises DataError naming the file and row
+
+    read_label_table(path)  # raises DataError naming the file and row
     df = pd.read_csv(path, index_col=0, dtype={"Name": str, "Session Number": str}, keep_default_na=False)
     df = df.loc[:, list(LABEL_COLUMNS)].copy()
     for c in ("Person Number", "Start Frame", "label"):
@@ -100,6 +102,7 @@ def read_audit_labels(path: str | os.PathLike) -> pd.DataFrame:
 
 # --------------------------------------------------------------------------- the audit itself
 
+
 def _fit_predict(model: str, b_tr: np.ndarray, y_tr: np.ndarray, b_te: np.ndarray, seed: int) -> np.ndarray:
     if model == "always-feed":
         return np.ones(len(b_te), np.int32)
@@ -107,9 +110,11 @@ def _fit_predict(model: str, b_tr: np.ndarray, y_tr: np.ndarray, b_te: np.ndarra
         from sklearn.linear_model import LogisticRegression
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
+
         clf = make_pipeline(StandardScaler(), LogisticRegression())
     elif model == "bite-boosting":
         from sklearn.ensemble import HistGradientBoostingClassifier
+
         clf = HistGradientBoostingClassifier(early_stopping=False, random_state=seed)
     else:
         raise ValueError(f"unknown audit model {model!r}; choose from {list(AUDIT_MODELS)}")
@@ -117,8 +122,16 @@ def _fit_predict(model: str, b_tr: np.ndarray, y_tr: np.ndarray, b_te: np.ndarra
     return (clf.predict_proba(b_te)[:, 1] >= 0.5).astype(np.int32)
 
 
-def audit_loso(bite, label, session, *, models: Sequence[str] = AUDIT_MODELS, seed: int = 0,
-               source: str = "audit", return_predictions: bool = False):
+def audit_loso(
+    bite,
+    label,
+    session,
+    *,
+    models: Sequence[str] = AUDIT_MODELS,
+    seed: int = 0,
+    source: str = "audit",
+    return_predictions: bool = False,
+):
     """LOSO over the sessions present: {model: metrics.aggregate summary}. bite (N, 2), label (N,)
     0/1, session (N,) 2-digit strings. `source` names the input in error messages. With
     `return_predictions` also {model: int32 (N,) 0/1 test predictions, in input order}."""
@@ -127,8 +140,9 @@ def audit_loso(bite, label, session, *, models: Sequence[str] = AUDIT_MODELS, se
     session = np.asarray(session).astype(str)
     n = len(label)
     if bite.shape != (n, 2) or session.shape != (n,):
-        raise ValueError(f"{source}: need bite (N, 2), label (N,), session (N,); got {bite.shape}, "
-                         f"{label.shape}, {session.shape}")
+        raise ValueError(
+            f"{source}: need bite (N, 2), label (N,), session (N,); got {bite.shape}, {label.shape}, {session.shape}"
+        )
     bad = np.flatnonzero(~np.isfinite(bite).all(axis=1))
     if len(bad):
         raise DataError(f"{source}: bite features contain NaN or inf (window {int(bad[0])})")
@@ -149,16 +163,17 @@ def audit_loso(bite, label, session, *, models: Sequence[str] = AUDIT_MODELS, se
     y = np.zeros((len(folds), n_max), np.int32)
     mask = np.zeros((len(folds), n_max), bool)
     for k, (_, _, te) in enumerate(folds):
-        y[k, :len(te)] = label[te]
-        mask[k, :len(te)] = True
+        y[k, : len(te)] = label[te]
+        mask[k, : len(te)] = True
     from threadpoolctl import threadpool_limits
+
     out, preds = {}, {}
     for m in models:
         pred = np.zeros_like(y)
         flat = np.zeros(n, np.int32)
         for k, (_, tr, te) in enumerate(folds):
-            with threadpool_limits(limits=1):   # thousands of rows, 2 columns: threads only add overhead
-                pred[k, :len(te)] = flat[te] = _fit_predict(m, bite[tr], label[tr], bite[te], seed)
+            with threadpool_limits(limits=1):  # thousands of rows, 2 columns: threads only add overhead
+                pred[k, : len(te)] = flat[te] = _fit_predict(m, bite[tr], label[tr], bite[te], seed)
         out[m] = M.aggregate(M.split_folds([s for s, _, _ in folds], M.binary_metrics(y, pred, mask)))
         preds[m] = flat
     return (out, preds) if return_predictions else out
@@ -173,10 +188,16 @@ def _exclusions(exclude_sessions) -> set[str]:
     return set(exclude_sessions)
 
 
-def audit_cache(cache: str | os.PathLike, *, exclude_sessions: Sequence[str] = (), seed: int = 0,
-                models: Sequence[str] = AUDIT_MODELS) -> dict[str, dict]:
+def audit_cache(
+    cache: str | os.PathLike,
+    *,
+    exclude_sessions: Sequence[str] = (),
+    seed: int = 0,
+    models: Sequence[str] = AUDIT_MODELS,
+) -> dict[str, dict]:
     """The audit on a window cache's bite array (module docstring for the sessions left out)."""
     from sonnet_jax.data.windows import load_windows
+
     w, _ = load_windows(cache)
     excl = _exclusions(exclude_sessions)
     if "speaking" in w.manifest["feature_spec"]["groups"]:
@@ -187,19 +208,30 @@ def audit_cache(cache: str | os.PathLike, *, exclude_sessions: Sequence[str] = (
     return audit_loso(w.bite[keep], w.label[keep], w.session[keep], models=models, seed=seed, source=str(cache))
 
 
-def audit_labels(labels: str | os.PathLike | pd.DataFrame, *, exclude_sessions: Sequence[str] = (),
-                 seed: int = 0, models: Sequence[str] = AUDIT_MODELS) -> dict[str, dict]:
+def audit_labels(
+    labels: str | os.PathLike | pd.DataFrame,
+    *,
+    exclude_sessions: Sequence[str] = (),
+    seed: int = 0,
+    models: Sequence[str] = AUDIT_MODELS,
+) -> dict[str, dict]:
     """The audit on a label table alone (a path, or a table with every row as read_audit_labels
     returns it); bite vectors from the table's lifts (module docstring)."""
     source = "label table" if isinstance(labels, pd.DataFrame) else str(labels)
     table = labels if isinstance(labels, pd.DataFrame) else read_audit_labels(labels)
     excl = _exclusions(exclude_sessions)
-    windows, bite = label_bite_features(table)   # lifts of excluded sessions do not matter: per diner
+    windows, bite = label_bite_features(table)  # lifts of excluded sessions do not matter: per diner
     keep = ~windows["Session Number"].isin(sorted(excl)).to_numpy()
     if not keep.any():
         raise DataError(f"{source}: no windows left after excluding sessions {sorted(excl)}")
-    return audit_loso(bite[keep], windows["label"].to_numpy()[keep], windows["Session Number"].to_numpy()[keep],
-                      models=models, seed=seed, source=source)
+    return audit_loso(
+        bite[keep],
+        windows["label"].to_numpy()[keep],
+        windows["Session Number"].to_numpy()[keep],
+        models=models,
+        seed=seed,
+        source=source,
+    )
 
 
 def write_audit(result: dict[str, dict], path: str | os.PathLike) -> None:
@@ -223,8 +255,14 @@ def read_audit(path: str | os.PathLike) -> dict[str, dict]:
     if not isinstance(d, dict) or not d:
         raise DataError(f"{path}: expected {{model: summary}}")
     for m, s in d.items():
-        if not (isinstance(s, dict) and isinstance(s.get("mean"), dict)
-                and all(k in s["mean"] for k in M.METRIC_NAMES) and "std" in s and "folds" in s):
-            raise DataError(f"{path}: entry {m!r} is not a LOSO summary (needs folds, mean and std of "
-                            f"{list(M.METRIC_NAMES)})")
+        if not (
+            isinstance(s, dict)
+            and isinstance(s.get("mean"), dict)
+            and all(k in s["mean"] for k in M.METRIC_NAMES)
+            and "std" in s
+            and "folds" in s
+        ):
+            raise DataError(
+                f"{path}: entry {m!r} is not a LOSO summary (needs folds, mean and std of {list(M.METRIC_NAMES)})"
+            )
     return d

@@ -20,6 +20,7 @@ Counts are exact int32 sums; the ratios are float32. MCC is computed as
 (tp*tn - fp*fn) / (sqrt((tp+fp)(tp+fn)) * sqrt((tn+fp)(tn+fn))) in float32, so no
 integer product can overflow; its absolute error is about 1e-7.
 """
+
 from __future__ import annotations
 
 import math
@@ -81,8 +82,14 @@ def _metrics_from_counts(tp, fp, fn, tn) -> dict[str, jax.Array]:
     safe_b = jnp.where(degenerate, 1.0, den_b)
     mcc = jnp.where(degenerate, 0.0, ((tp_ * tn_ - fp_ * fn_) / safe_a) / safe_b)
     mcc = jnp.clip(mcc, -1.0, 1.0)
-    out = {"accuracy": accuracy, "precision": precision, "recall": recall, "f1": f1,
-           "mcc": mcc, "nmcc": (mcc + 1.0) / 2.0}
+    out = {
+        "accuracy": accuracy,
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+        "mcc": mcc,
+        "nmcc": (mcc + 1.0) / 2.0,
+    }
     nan = jnp.float32(jnp.nan)
     return {k: jnp.where(empty, nan, v).astype(f) for k, v in out.items()}
 
@@ -150,8 +157,7 @@ def aggregate(per_fold: Iterable[Mapping[str, Any]]) -> dict:
                 raise ValueError(f"fold {i} (session {s}): missing metric {name!r}")
             v = float(np.asarray(fold[name]))
             if not math.isfinite(v):
-                raise ValueError(f"fold {i} (session {s}): metric {name!r} is {v} "
-                                 "(an empty test fold has no metrics)")
+                raise ValueError(f"fold {i} (session {s}): metric {name!r} is {v} (an empty test fold has no metrics)")
             row[name] = v
         rows.append(row)
     if not rows:
@@ -159,7 +165,9 @@ def aggregate(per_fold: Iterable[Mapping[str, Any]]) -> dict:
     table = np.array([[r[n] for n in METRIC_NAMES] for r in rows], dtype=np.float64)
     mean = table.mean(axis=0)
     std = table.std(axis=0, ddof=0)
-    return {"folds": len(rows),
-            "mean": {n: float(mean[j]) for j, n in enumerate(METRIC_NAMES)},
-            "std": {n: float(std[j]) for j, n in enumerate(METRIC_NAMES)},
-            "per_fold": rows}
+    return {
+        "folds": len(rows),
+        "mean": {n: float(mean[j]) for j, n in enumerate(METRIC_NAMES)},
+        "std": {n: float(std[j]) for j, n in enumerate(METRIC_NAMES)},
+        "per_fold": rows,
+    }

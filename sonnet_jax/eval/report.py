@@ -10,6 +10,7 @@
   windows predicted positive against the share that is positive, threshold-free AUC);
 - the Table 1 layout for ablation runs.
 """
+
 from __future__ import annotations
 
 import json
@@ -18,15 +19,25 @@ from pathlib import Path
 
 from sonnet_jax.eval.metrics import METRIC_NAMES
 
-PAPER_NAMES = {"always-feed": "Always Feed", "svm": "Linear SVM (SGD)", "logistic-sgd": "Logistic regression (SGD)",
-               "triplet-tcn": "Triplet-TCN", "triplet-sonnet": "Triplet-SoNNET", "couplet-tcn": "Couplet-TCN",
-               "couplet-sonnet": "Couplet-SoNNET"}
-TABLE2_ORDER = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "triplet-sonnet", "couplet-tcn",
-                "couplet-sonnet")
+PAPER_NAMES = {
+    "always-feed": "Always Feed",
+    "svm": "Linear SVM (SGD)",
+    "logistic-sgd": "Logistic regression (SGD)",
+    "triplet-tcn": "Triplet-TCN",
+    "triplet-sonnet": "Triplet-SoNNET",
+    "couplet-tcn": "Couplet-TCN",
+    "couplet-sonnet": "Couplet-SoNNET",
+}
+TABLE2_ORDER = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "triplet-sonnet", "couplet-tcn", "couplet-sonnet")
 NEURAL = ("triplet-tcn", "triplet-sonnet", "couplet-tcn", "couplet-sonnet")
 HEAD = ("Accuracy", "Precision", "Recall", "F1", "nMCC")
-ABLATION_NAMES = {"": "all features", "speaking": "- speaking status", "gaze": "- gaze and head pose",
-                  "body_face": "- body and face", "bite": "- bite features"}
+ABLATION_NAMES = {
+    "": "all features",
+    "speaking": "- speaking status",
+    "gaze": "- gaze and head pose",
+    "body_face": "- body and face",
+    "bite": "- bite features",
+}
 
 # The paper's Table 2 ("Model comparison on LOSO cross-validation over 29 sessions"): mean over test
 # sessions of accuracy, precision, recall, F1, nMCC. Its "Linear SVM (SGD)" row is keyed "svm".
@@ -39,8 +50,11 @@ PAPER_TABLE2 = {
     "couplet-tcn": (0.73, 0.73, 0.98, 0.83, 0.55),
     "couplet-sonnet": (0.76, 0.78, 0.96, 0.85, 0.66),
 }
-AUDIT_NAMES = {"always-feed": "Always Feed (audit folds)", "bite-logistic": "bite-logistic (bite features only)",
-               "bite-boosting": "bite-boosting (bite features only)"}
+AUDIT_NAMES = {
+    "always-feed": "Always Feed (audit folds)",
+    "bite-logistic": "bite-logistic (bite features only)",
+    "bite-boosting": "bite-boosting (bite features only)",
+}
 
 
 def paper_row(model: str) -> dict[str, float] | None:
@@ -70,8 +84,10 @@ def _paper_cell(model: str | None) -> str:
 
 def table2(runs: list[dict], audit: dict[str, dict] | None = None) -> str:
     """Measured Table 2 rows, each with the paper's row beside it; then the audit's rows."""
-    out = ["| model | folds | " + " | ".join(HEAD) + " | paper: " + " / ".join(HEAD) + " |",
-           "|---|---|" + "---|" * (len(HEAD) + 1)]
+    out = [
+        "| model | folds | " + " | ".join(HEAD) + " | paper: " + " / ".join(HEAD) + " |",
+        "|---|---|" + "---|" * (len(HEAD) + 1),
+    ]
 
     def row(name, s, model):
         cells = [f"{s['mean'][m]:.3f} ± {s['std'][m]:.3f}" for m in METRIC_NAMES]
@@ -106,6 +122,7 @@ def _label(run: dict) -> str:
 
 # --------------------------------------------------------------------------- measured facts of a run
 
+
 def _param_counts(cfg: dict) -> tuple[int, int] | None:
     """(trainable parameters at the run's model config, at the paper preset's widths on the run's
     inputs), or None."""
@@ -115,6 +132,7 @@ def _param_counts(cfg: dict) -> tuple[int, int] | None:
         from sonnet_jax.config import RunConfig
         from sonnet_jax.models.registry import abstract_variables, model_config, param_count
         from sonnet_jax.spec import FeatureSpec
+
         spec = FeatureSpec.from_dict(cfg["feature_spec"])
         mcfg = RunConfig.from_dict(cfg["run"]).model
         paper = model_config(mcfg.name, "paper")
@@ -126,8 +144,10 @@ def _param_counts(cfg: dict) -> tuple[int, int] | None:
 def _session_auc(pred) -> float:
     """Mean over test sessions of the ROC AUC of the predicted probability (sessions with one class skipped)."""
     from sklearn.metrics import roc_auc_score
-    aucs = [roc_auc_score(g["label"], g["probability"]) for _, g in pred.groupby("session")
-            if g["label"].nunique() == 2]
+
+    aucs = [
+        roc_auc_score(g["label"], g["probability"]) for _, g in pred.groupby("session") if g["label"].nunique() == 2
+    ]
     return float(sum(aucs) / len(aucs)) if aucs else float("nan")
 
 
@@ -137,13 +157,18 @@ def run_facts(run: dict) -> dict:
     and test_pos_rate (shares of test windows predicted positive / labelled positive, pooled over
     sessions), auc (threshold-free, mean over sessions), class_weight, preset."""
     import pandas as pd
+
     cfg = run["config"]
     tc = cfg.get("run", {}).get("train") or {}
-    neural = cfg.get("model") in NEURAL   # the baselines ignore the trainer's class weighting
-    facts = {"model": cfg.get("model"),
-             "class_weight": tc.get("class_weight") if neural else None,
-             "max_epochs": tc.get("max_epochs"), "nmcc": run["summary"]["mean"]["nmcc"],
-             "nmcc_std": run["summary"]["std"]["nmcc"], "accuracy": run["summary"]["mean"]["accuracy"]}
+    neural = cfg.get("model") in NEURAL  # the baselines ignore the trainer's class weighting
+    facts = {
+        "model": cfg.get("model"),
+        "class_weight": tc.get("class_weight") if neural else None,
+        "max_epochs": tc.get("max_epochs"),
+        "nmcc": run["summary"]["mean"]["nmcc"],
+        "nmcc_std": run["summary"]["std"]["nmcc"],
+        "accuracy": run["summary"]["mean"]["accuracy"],
+    }
     pc = _param_counts(cfg) if neural else None
     if pc:
         facts["params"], facts["paper_params"] = pc
@@ -169,12 +194,20 @@ def _name(model: str) -> str:
 
 def facts_table(facts: dict[str, dict]) -> str:
     """Markdown table of the measured facts of each run (run_facts)."""
-    out = [("| model | trainable params (paper widths, same inputs) | epochs run (cap; folds at cap) "
-            "| predicted positive / positive | AUC |"), "|---|---|---|---|---|"]
+    out = [
+        (
+            "| model | trainable params (paper widths, same inputs) | epochs run (cap; folds at cap) "
+            "| predicted positive / positive | AUC |"
+        ),
+        "|---|---|---|---|---|",
+    ]
     for m, f in facts.items():
         params = f"{f['params']:,} ({f['paper_params']:,})" if "params" in f else "—"
-        ep = (f"{f['epochs_mean']:.1f} ({f['max_epochs']}; {f['folds_at_cap']}/{f['n_folds']})"
-              if "epochs_mean" in f else "—")
+        ep = (
+            f"{f['epochs_mean']:.1f} ({f['max_epochs']}; {f['folds_at_cap']}/{f['n_folds']})"
+            if "epochs_mean" in f
+            else "—"
+        )
         cw = f", class_weight={f['class_weight']}" if f.get("class_weight") not in (None, "none") else ""
         rate = f"{f['pred_pos_rate']:.0%} / {f['test_pos_rate']:.0%}{cw}" if "pred_pos_rate" in f else "—"
         auc = f"{f['auc']:.3f}" if not math.isnan(f.get("auc", math.nan)) else "—"
@@ -188,14 +221,17 @@ def reasons(f: dict) -> list[str]:
     point 10 points or more away from the test positive rate."""
     out = []
     if f.get("params") and f.get("paper_params", 0) > f["params"]:
-        out.append(f"{f['paper_params'] / f['params']:.0f}x fewer parameters than the paper's widths have "
-                   "on the same inputs")
+        out.append(
+            f"{f['paper_params'] / f['params']:.0f}x fewer parameters than the paper's widths have on the same inputs"
+        )
     if "folds_at_cap" in f and 2 * f["folds_at_cap"] >= f["n_folds"]:
         out.append(f"stopped by the {f['max_epochs']}-epoch cap in {f['folds_at_cap']}/{f['n_folds']} folds")
     if "pred_pos_rate" in f and abs(f["pred_pos_rate"] - f["test_pos_rate"]) >= 0.1:
         cw = f"; class_weight={f['class_weight']}" if f.get("class_weight") not in (None, "none") else ""
-        out.append(f"predicts positive for {f['pred_pos_rate']:.0%} of test windows ({f['test_pos_rate']:.0%} "
-                   f"are positive{cw})")
+        out.append(
+            f"predicts positive for {f['pred_pos_rate']:.0%} of test windows ({f['test_pos_rate']:.0%} "
+            f"are positive{cw})"
+        )
     return out
 
 
@@ -205,6 +241,7 @@ def _with_reasons(model: str, f: dict) -> str:
 
 
 # --------------------------------------------------------------------------- the paper's findings
+
 
 def _beats(facts, a, b, metric):
     """(reproduced?, text) for "a beats b in metric"; None where either is not measured."""
@@ -221,8 +258,10 @@ def _beats(facts, a, b, metric):
                 extra.append(f"gap {vb - va:.3f}, below the std over sessions ({spread:.3f})")
         auc_a, auc_b = facts[a].get("auc", math.nan), facts[b].get("auc", math.nan)
         if not (math.isnan(auc_a) or math.isnan(auc_b)):
-            extra.append(f"AUC {auc_a:.3f} vs {auc_b:.3f}" + (" (the ranking agrees with the paper; the 0.5 "
-                                                             "threshold does not)" if auc_a > auc_b else ""))
+            extra.append(
+                f"AUC {auc_a:.3f} vs {auc_b:.3f}"
+                + (" (the ranking agrees with the paper; the 0.5 threshold does not)" if auc_a > auc_b else "")
+            )
         extra += [t for t in (_with_reasons(a, facts[a]),) if t]
         text += "; " + "; ".join(extra)
     return ok, text
@@ -249,7 +288,8 @@ def _finding_neural_accuracy(facts):
     below = [m for m in neural if facts[m]["accuracy"] <= base]
     if not below:
         return True, f"all {len(neural)} above Always Feed's {base:.3f}: " + ", ".join(
-            f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in neural)
+            f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in neural
+        )
     parts = []
     for m in below:
         f = facts[m]
@@ -259,8 +299,11 @@ def _finding_neural_accuracy(facts):
         parts.append(f"{_name(m)} {f['accuracy']:.3f}" + (f" ({', '.join(extra)})" if extra else ""))
     rate = facts["always-feed"].get("test_pos_rate")
     cws = sorted({str(facts[m].get("class_weight")) for m in below})
-    return False, (f"Always Feed {base:.3f}" + (f", {rate:.0%} of test windows positive" if rate else "")
-                   + f"; at or below it: {'; '.join(parts)}; class_weight {'/'.join(cws)}")
+    return False, (
+        f"Always Feed {base:.3f}"
+        + (f", {rate:.0%} of test windows positive" if rate else "")
+        + f"; at or below it: {'; '.join(parts)}; class_weight {'/'.join(cws)}"
+    )
 
 
 def _finding_pairs(facts, pairs):
@@ -268,20 +311,33 @@ def _finding_pairs(facts, pairs):
     if not res:
         return None
     return all(ok for ok, _ in res), " | ".join(t for _, t in res) + (
-        "" if len(res) == len(pairs) else " (one pair not measured)")
+        "" if len(res) == len(pairs) else " (one pair not measured)"
+    )
 
 
 # (key, the paper's finding, function of {model: facts} -> (reproduced, text) or None = not measured)
 PAPER_FINDINGS = (
     ("best-nmcc", "Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72)", _finding_best_nmcc),
-    ("neural-accuracy", "the neural models beat Always Feed in accuracy (paper 0.73-0.82 vs 0.72)",
-     _finding_neural_accuracy),
-    ("triplet-couplet", "Triplet beats Couplet in nMCC, for SoNNET (0.77 vs 0.66) and TCN (0.72 vs 0.55)",
-     lambda f: _finding_pairs(f, [("triplet-sonnet", "couplet-sonnet"), ("triplet-tcn", "couplet-tcn")])),
-    ("sonnet-tcn", "SoNNET beats TCN in nMCC, Triplet (0.77 vs 0.72) and Couplet (0.66 vs 0.55)",
-     lambda f: _finding_pairs(f, [("triplet-sonnet", "triplet-tcn"), ("couplet-sonnet", "couplet-tcn")])),
-    ("svm-nmcc", "the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5)",
-     lambda f: _beats(f, "svm", "always-feed", "nmcc")),
+    (
+        "neural-accuracy",
+        "the neural models beat Always Feed in accuracy (paper 0.73-0.82 vs 0.72)",
+        _finding_neural_accuracy,
+    ),
+    (
+        "triplet-couplet",
+        "Triplet beats Couplet in nMCC, for SoNNET (0.77 vs 0.66) and TCN (0.72 vs 0.55)",
+        lambda f: _finding_pairs(f, [("triplet-sonnet", "couplet-sonnet"), ("triplet-tcn", "couplet-tcn")]),
+    ),
+    (
+        "sonnet-tcn",
+        "SoNNET beats TCN in nMCC, Triplet (0.77 vs 0.72) and Couplet (0.66 vs 0.55)",
+        lambda f: _finding_pairs(f, [("triplet-sonnet", "triplet-tcn"), ("couplet-sonnet", "couplet-tcn")]),
+    ),
+    (
+        "svm-nmcc",
+        "the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5)",
+        lambda f: _beats(f, "svm", "always-feed", "nmcc"),
+    ),
 )
 
 
@@ -299,31 +355,53 @@ def findings(facts: dict[str, dict], audit: dict[str, dict] | None = None) -> li
     if audit and "bite-boosting" in audit:
         a = audit["bite-boosting"]["mean"]["nmcc"]
         at_or_below = [m for m in facts if m in PAPER_TABLE2 and m != "always-feed" and facts[m]["nmcc"] <= a]
-        lines.append(f"- label placement: the bite features alone (bite-boosting) reach nMCC {a:.3f}; "
-                     + (f"at or below it: {', '.join(_name(m) for m in at_or_below)}" if at_or_below
-                        else "every measured model is above it"))
+        lines.append(
+            f"- label placement: the bite features alone (bite-boosting) reach nMCC {a:.3f}; "
+            + (
+                f"at or below it: {', '.join(_name(m) for m in at_or_below)}"
+                if at_or_below
+                else "every measured model is above it"
+            )
+        )
     return lines
 
 
-def report_runs(paths: list[Path], plot: str | None = None, title: str = "LOSO results",
-                audit: dict[str, dict] | None = None) -> str:
+def report_runs(
+    paths: list[Path], plot: str | None = None, title: str = "LOSO results", audit: dict[str, dict] | None = None
+) -> str:
     """Markdown report of finished run directories (module docstring); `audit` is a shortcut audit
     ({model: summary}, sonnet_jax.eval.audit) printed beside Table 2 and used in the findings."""
     runs = [load_run(p) for p in paths]
     full = [r for r in runs if not r["config"].get("drop")]
     abl = [r for r in runs if r["config"].get("drop")]
-    full.sort(key=lambda r: TABLE2_ORDER.index(r["config"].get("model")) if r["config"].get("model") in TABLE2_ORDER
-              else 99)
+    full.sort(
+        key=lambda r: TABLE2_ORDER.index(r["config"].get("model")) if r["config"].get("model") in TABLE2_ORDER else 99
+    )
     parts = [f"## {title}", ""]
     if full or audit:
-        parts += [f"Table 2 layout (LOSO; mean ± std over test sessions), beside {PAPER_TABLE2_SOURCE}"
-                  + ("; the audit rows see the two bite features only" if audit else "") + ":", "",
-                  table2(full, audit), ""]
+        parts += [
+            f"Table 2 layout (LOSO; mean ± std over test sessions), beside {PAPER_TABLE2_SOURCE}"
+            + ("; the audit rows see the two bite features only" if audit else "")
+            + ":",
+            "",
+            table2(full, audit),
+            "",
+        ]
     facts = {r["config"]["model"]: run_facts(r) for r in full if r["config"].get("model") in TABLE2_ORDER}
     if any(m in PAPER_TABLE2 for m in facts):
-        parts += ["The paper's findings, checked on the table above:", "", *findings(facts, audit), "",
-                  ("Measured facts of each run (predictions at threshold 0.5, pooled over test sessions; AUC "
-                   "threshold-free, mean over sessions):"), "", facts_table(facts), ""]
+        parts += [
+            "The paper's findings, checked on the table above:",
+            "",
+            *findings(facts, audit),
+            "",
+            (
+                "Measured facts of each run (predictions at threshold 0.5, pooled over test sessions; AUC "
+                "threshold-free, mean over sessions):"
+            ),
+            "",
+            facts_table(facts),
+            "",
+        ]
     if abl:
         base = [r for r in full if r["config"].get("model") == abl[0]["config"].get("model")]
         parts += ["Table 1 layout (ablations):", "", summary_table({_label(r): r["summary"] for r in base + abl}), ""]
@@ -335,6 +413,7 @@ def report_runs(paths: list[Path], plot: str | None = None, title: str = "LOSO r
 
 def plot_per_fold(runs: list[dict], out: str, metrics=("accuracy", "f1", "nmcc")) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

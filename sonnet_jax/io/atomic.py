@@ -1,4 +1,5 @@
 """Atomic file writes (a temporary sibling, then one rename): a killed process never leaves half a file."""
+
 from __future__ import annotations
 
 import dataclasses

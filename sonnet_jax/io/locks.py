@@ -11,6 +11,7 @@ Release: unlink while still holding, then close. On a network file system flock 
 client maps it to byte-range locks (Linux NFSv4 does); a lock file left by a dead holder is simply
 acquired by the next process.
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -65,8 +66,7 @@ class FileLock:
                 os.close(fd)
                 continue
             os.ftruncate(fd, 0)
-            os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                                     "time": time.time()}).encode())
+            os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()}).encode())
             self._fd = fd
             return True
         return False

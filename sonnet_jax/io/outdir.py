@@ -20,6 +20,7 @@ Temporary folders are siblings named ``.tmp-NAME-PID``; `clean_stale_temps` remo
 process is gone (on the next start of any command writing there). Locks: `output_lock` is a
 `FileLock` beside the folder (``.NAME.lock``), so replacing the folder never removes its lock.
 """
+
 from __future__ import annotations
 
 import json
@@ -92,8 +93,10 @@ def check_output(path: str | os.PathLike, kind: str, *, protect: tuple = (), wha
             continue
         rs = Path(src).resolve()
         if _is_within(rs, rp) or _is_within(rp, rs):
-            raise OutputError(f"{path}: {what} would overlap the input {src} (it is, holds or lies inside it); "
-                              "choose an --out outside the input")
+            raise OutputError(
+                f"{path}: {what} would overlap the input {src} (it is, holds or lies inside it); "
+                "choose an --out outside the input"
+            )
     if path.is_symlink() and not path.exists():
         raise OutputError(f"{path}: a dangling symbolic link; remove it or choose another --out")
     if not path.exists():
@@ -107,11 +110,14 @@ def check_output(path: str | os.PathLike, kind: str, *, protect: tuple = (), wha
     if not entries:
         return "new"
     if found is not None:
-        raise OutputError(f"{path}: holds a sonnet-jax {found} product, not a {kind}; it is left as it is: "
-                          "choose another --out")
+        raise OutputError(
+            f"{path}: holds a sonnet-jax {found} product, not a {kind}; it is left as it is: choose another --out"
+        )
     fname, _ = KINDS[kind]
-    raise OutputError(f"{path}: a non-empty folder that is not a sonnet-jax {kind} (no {fname} with a "
-                      f"{KINDS[kind][1]!r} format marker); nothing in it is touched: choose an empty or new --out")
+    raise OutputError(
+        f"{path}: a non-empty folder that is not a sonnet-jax {kind} (no {fname} with a "
+        f"{KINDS[kind][1]!r} format marker); nothing in it is touched: choose an empty or new --out"
+    )
 
 
 def temp_sibling(path: str | os.PathLike, tag: str = "") -> Path:
@@ -160,8 +166,10 @@ def replace_dir(tmp: str | os.PathLike, final: str | os.PathLike, kind: str) -> 
         final.unlink()
     elif final.exists():
         if kind_of(final) != kind and any(not TMP_RE.match(e.name) for e in final.iterdir()):
-            raise OutputError(f"{final}: changed while this command ran; not a {kind} any more: left as it is, "
-                              f"the new product stays in {tmp}")
+            raise OutputError(
+                f"{final}: changed while this command ran; not a {kind} any more: left as it is, "
+                f"the new product stays in {tmp}"
+            )
         old = final.parent / f".tmp-{final.name}-old-{os.getpid()}"
         _remove(old)
         os.replace(final, old)
@@ -189,8 +197,10 @@ class LockedOutput:
     def __enter__(self) -> "LockedOutput":
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if not self.lock.acquire():
-            raise OutputError(f"{self.path}: another sonnet-jax process is writing this {self.kind} "
-                              f"({self.lock.describe_holder()}); wait for it or choose another --out")
+            raise OutputError(
+                f"{self.path}: another sonnet-jax process is writing this {self.kind} "
+                f"({self.lock.describe_holder()}); wait for it or choose another --out"
+            )
         clean_stale_temps(self.path)
         return self
 

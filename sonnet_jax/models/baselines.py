@@ -26,6 +26,7 @@ shuffled chunks with sklearn's stopping rule (stop after `n_iter_no_change` epoc
 whose validation accuracy does not beat the best by `tol`). The two paths are the same
 algorithm but not bit-identical (partial_fit restarts the per-call shuffling).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -42,9 +43,9 @@ from sklearn.preprocessing import StandardScaler
 from sonnet_jax.data.session import DataError
 from sonnet_jax.eval import metrics as M
 
-LOSSES = {"svm": "hinge", "logistic-sgd": "log_loss"}   # baseline name -> SGDClassifier loss
-MEMORY_BYTES = 4 << 30   # scaled training matrix larger than this -> out-of-core partial_fit
-CHUNK_BYTES = 64 << 20   # float32 bytes of flattened rows read / scaled at a time
+LOSSES = {"svm": "hinge", "logistic-sgd": "log_loss"}  # baseline name -> SGDClassifier loss
+MEMORY_BYTES = 4 << 30  # scaled training matrix larger than this -> out-of-core partial_fit
+CHUNK_BYTES = 64 << 20  # float32 bytes of flattened rows read / scaled at a time
 
 
 def _is_session_id(s) -> bool:
@@ -52,6 +53,7 @@ def _is_session_id(s) -> bool:
 
 
 # --------------------------------------------------------------------------- always feed
+
 
 def always_feed_loso(labels: pd.DataFrame, exclude_sessions: Sequence[str] = ("09",)) -> dict:
     """LOSO summary (metrics.aggregate layout) of predicting 1 for every window of each session.
@@ -83,27 +85,29 @@ def always_feed_loso(labels: pd.DataFrame, exclude_sessions: Sequence[str] = ("0
     y = np.zeros((len(groups), n_max), np.int32)
     mask = np.zeros((len(groups), n_max), bool)
     for i, (_, g) in enumerate(groups):
-        y[i, :len(g)] = g
-        mask[i, :len(g)] = True
+        y[i, : len(g)] = g
+        mask[i, : len(g)] = True
     m = M.binary_metrics(y, np.ones_like(y), mask)
     return M.aggregate(M.split_folds([s for s, _ in groups], m))
 
 
 # --------------------------------------------------------------------------- linear SVM, logistic SGD
 
+
 @dataclass
 class LinearSGD:
     """A fitted linear baseline: the scaler (over flattened window + 2 bite columns) and the classifier."""
+
     scaler: StandardScaler
     clf: SGDClassifier
     gamma: int
-    window_shape: tuple[int, ...]   # (3, T, F)
-    n_iter: int                     # epochs run
+    window_shape: tuple[int, ...]  # (3, T, F)
+    n_iter: int  # epochs run
     out_of_core: bool
-    loss: str = "hinge"             # SGDClassifier loss: "hinge" (linear SVM) or "log_loss" (logistic)
+    loss: str = "hinge"  # SGDClassifier loss: "hinge" (linear SVM) or "log_loss" (logistic)
 
 
-LinearSVM = LinearSGD   # the name the SVM baseline was introduced under
+LinearSVM = LinearSGD  # the name the SVM baseline was introduced under
 
 
 def _check_loss(loss: str) -> str:
@@ -138,14 +142,14 @@ def _check_inputs(x, bite, y=None, gamma: int = 0, name: str = "x"):
 def _chunks(idx: np.ndarray, row_floats: int, chunk_bytes: int):
     step = max(1, int(chunk_bytes) // (4 * max(1, row_floats)))
     for i in range(0, len(idx), step):
-        yield idx[i:i + step]
+        yield idx[i : i + step]
 
 
 def _raw_rows(x, bite, rows: np.ndarray, use_bite: bool) -> np.ndarray:
     """Flattened float32 rows (+ 2 bite columns) for sorted row indices (memmap-friendly)."""
-    flat = x.reshape(x.shape[0], -1)        # a view for C-contiguous arrays / memmaps
+    flat = x.reshape(x.shape[0], -1)  # a view for C-contiguous arrays / memmaps
     if len(rows) and rows[-1] - rows[0] + 1 == len(rows):
-        part = flat[rows[0]:rows[-1] + 1]
+        part = flat[rows[0] : rows[-1] + 1]
     else:
         part = flat[rows]
     part = np.asarray(part, dtype=np.float32)
@@ -188,10 +192,23 @@ def _design(scaler, gamma, x, bite, idx, chunk_bytes) -> np.ndarray:
     return out
 
 
-def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e-4, seed: int = 0,
-            max_iter: int = 1000, tol: float = 1e-3, n_iter_no_change: int = 5,
-            validation_fraction: float = 0.2, index: np.ndarray | None = None,
-            memory_bytes: int = MEMORY_BYTES, chunk_bytes: int = CHUNK_BYTES, loss: str = "hinge") -> LinearSGD:
+def svm_fit(
+    x_train,
+    bite_train,
+    y_train,
+    *,
+    gamma: int = 100,
+    alpha: float = 1e-4,
+    seed: int = 0,
+    max_iter: int = 1000,
+    tol: float = 1e-3,
+    n_iter_no_change: int = 5,
+    validation_fraction: float = 0.2,
+    index: np.ndarray | None = None,
+    memory_bytes: int = MEMORY_BYTES,
+    chunk_bytes: int = CHUNK_BYTES,
+    loss: str = "hinge",
+) -> LinearSGD:
     """Fit the SGD linear model on windows x (N, 3, T, F), bite (N, 2), labels y (N,) in {0, 1}.
 
     `loss` "hinge" is the linear SVM, "log_loss" logistic regression (`LOSSES`).
@@ -209,9 +226,17 @@ def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e
         raise ValueError(f"svm_fit: training data needs at least 2 windows of each class, got {counts.tolist()}")
     gamma = int(gamma)
     scaler = _fit_scaler(x_train, bite_train, idx, gamma > 0, chunk_bytes)
-    clf = SGDClassifier(loss=loss, penalty="l2", alpha=alpha, max_iter=max_iter, tol=tol,
-                        early_stopping=True, validation_fraction=validation_fraction,
-                        n_iter_no_change=n_iter_no_change, random_state=seed)
+    clf = SGDClassifier(
+        loss=loss,
+        penalty="l2",
+        alpha=alpha,
+        max_iter=max_iter,
+        tol=tol,
+        early_stopping=True,
+        validation_fraction=validation_fraction,
+        n_iter_no_change=n_iter_no_change,
+        random_state=seed,
+    )
     d = int(np.prod(x_train.shape[1:])) + 2 * gamma
     if len(idx) * d * 4 <= memory_bytes:
         z = _design(scaler, gamma, x_train, bite_train, idx, chunk_bytes)
@@ -220,23 +245,46 @@ def svm_fit(x_train, bite_train, y_train, *, gamma: int = 100, alpha: float = 1e
             clf.fit(z, y)
         n_iter, ooc = int(clf.n_iter_), False
     else:
-        clf.set_params(early_stopping=False)   # partial_fit refuses it; we stop early ourselves
-        n_iter, ooc = _fit_out_of_core(clf, scaler, gamma, x_train, bite_train, idx, y, seed=seed,
-                                       max_iter=max_iter, tol=tol, n_iter_no_change=n_iter_no_change,
-                                       validation_fraction=validation_fraction, chunk_bytes=chunk_bytes), True
-    return LinearSGD(scaler=scaler, clf=clf, gamma=gamma, window_shape=tuple(x_train.shape[1:]),
-                     n_iter=n_iter, out_of_core=ooc, loss=loss)
+        clf.set_params(early_stopping=False)  # partial_fit refuses it; we stop early ourselves
+        n_iter, ooc = (
+            _fit_out_of_core(
+                clf,
+                scaler,
+                gamma,
+                x_train,
+                bite_train,
+                idx,
+                y,
+                seed=seed,
+                max_iter=max_iter,
+                tol=tol,
+                n_iter_no_change=n_iter_no_change,
+                validation_fraction=validation_fraction,
+                chunk_bytes=chunk_bytes,
+            ),
+            True,
+        )
+    return LinearSGD(
+        scaler=scaler,
+        clf=clf,
+        gamma=gamma,
+        window_shape=tuple(x_train.shape[1:]),
+        n_iter=n_iter,
+        out_of_core=ooc,
+        loss=loss,
+    )
 
 
-def _fit_out_of_core(clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol, n_iter_no_change,
-                     validation_fraction, chunk_bytes) -> int:
+def _fit_out_of_core(
+    clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol, n_iter_no_change, validation_fraction, chunk_bytes
+) -> int:
     split = StratifiedShuffleSplit(test_size=validation_fraction, random_state=seed)
     tr, va = next(split.split(np.zeros((len(y), 1)), y))
     rng = np.random.default_rng(seed)
     d = int(np.prod(x.shape[1:])) + 2 * gamma
     classes = np.array([0, 1])
     best, no_improvement, epoch = -np.inf, 0, 0
-    for epoch in range(1, max_iter + 1):
+    for epoch in range(1, max_iter + 1):  # noqa: B007 (the epoch count is returned)
         perm = tr[rng.permutation(len(tr))]
         for part in _chunks(perm, d, chunk_bytes):
             order = np.argsort(idx[part], kind="stable")
@@ -258,8 +306,9 @@ def _fit_out_of_core(clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol
     return epoch
 
 
-def svm_decision(model: LinearSGD, x, bite, *, index: np.ndarray | None = None,
-                 chunk_bytes: int = CHUNK_BYTES) -> np.ndarray:
+def svm_decision(
+    model: LinearSGD, x, bite, *, index: np.ndarray | None = None, chunk_bytes: int = CHUNK_BYTES
+) -> np.ndarray:
     """Margin scores (float32, (N,) or (len(index),)); score >= 0 <-> class 1. For the log loss
     the score is the logit of the fitted probability.
 
@@ -281,8 +330,20 @@ def svm_decision(model: LinearSGD, x, bite, *, index: np.ndarray | None = None,
     return out
 
 
-def svm_loso(x, bite, y, session, *, test_sessions: Sequence[str] | None = None, gamma: int = 100,
-             alpha: float = 1e-4, seed: int = 0, return_models: bool = False, loss: str = "hinge", **fit_kwargs):
+def svm_loso(
+    x,
+    bite,
+    y,
+    session,
+    *,
+    test_sessions: Sequence[str] | None = None,
+    gamma: int = 100,
+    alpha: float = 1e-4,
+    seed: int = 0,
+    return_models: bool = False,
+    loss: str = "hinge",
+    **fit_kwargs,
+):
     """Leave-one-session-out linear SGD model (`loss` as in svm_fit; default the linear SVM):
     for each test session, fit on all other sessions, test on it.
 
@@ -316,7 +377,6 @@ def svm_loso(x, bite, y, session, *, test_sessions: Sequence[str] | None = None,
         model = svm_fit(x, bite, y, gamma=gamma, alpha=alpha, seed=seed, index=train, loss=loss, **fit_kwargs)
         scores = svm_decision(model, x, bite, index=test, chunk_bytes=fit_kwargs.get("chunk_bytes", CHUNK_BYTES))
         m = M.metrics_from_logits(y[test], scores, threshold=0.5)
-        folds.append({"session": s, "n_train": len(train), "n_test": len(test),
-                      **{k: float(v) for k, v in m.items()}})
+        folds.append({"session": s, "n_train": len(train), "n_test": len(test), **{k: float(v) for k, v in m.items()}})
         models.append(model)
     return (folds, models) if return_models else folds

@@ -1,4 +1,5 @@
 """Keras-semantics pieces shared by the Flax models: initialisers, BN constants, max pooling."""
+
 from __future__ import annotations
 
 import jax
@@ -22,5 +23,5 @@ def maxpool2d(x, pool: int):
     ho, wo = h // pool, w // pool
     if ho <= 0 or wo <= 0:
         raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
-    x = x[:, :ho * pool, :wo * pool, :].reshape(b, ho, pool, wo, pool, c)
+    x = x[:, : ho * pool, : wo * pool, :].reshape(b, ho, pool, wo, pool, c)
     return jnp.max(x, axis=(2, 4))

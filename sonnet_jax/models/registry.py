@@ -10,6 +10,7 @@ Every model is a Flax module behind a pair of pure functions over plain dicts of
 "bite": (B, 2)}`` float32. ``apply`` is jit- and vmap-able over a leading fold axis of ``variables``
 and ``batch`` (``ConvSpec("auto")``: on CPU a conv formulation that stays dense under vmap, ops/conv.py).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,17 +21,17 @@ from typing import Callable
 import jax
 import numpy as np
 
-from . import sonnet, tcn
-
 from sonnet_jax.config import NEURAL_MODELS as MODEL_NAMES
 from sonnet_jax.config import ModelConfig, resolve
+
+from . import sonnet, tcn
 
 
 @dataclass(frozen=True)
 class Model:
     name: str
-    init: Callable        # init(rng, cfg, spec) -> {"params": ..., "batch_stats": ...}
-    apply: Callable       # apply(variables, batch, *, cfg, spec, train, rng=None) -> (logits (B,), new_batch_stats)
+    init: Callable  # init(rng, cfg, spec) -> {"params": ..., "batch_stats": ...}
+    apply: Callable  # apply(variables, batch, *, cfg, spec, train, rng=None) -> (logits (B,), new_batch_stats)
     l2_penalty: Callable  # l2_penalty(params, cfg) -> scalar
     uses_target_frames: bool
     # the Dense layer whose last 2 * gamma kernel rows read the repeated bite features
@@ -39,14 +40,28 @@ class Model:
 
 
 _MODELS = {
-    "triplet-sonnet": Model("triplet-sonnet", partial(sonnet.init, triplet=True),
-                            partial(sonnet.apply, triplet=True), sonnet.l2_penalty, True, "dense1"),
-    "couplet-sonnet": Model("couplet-sonnet", partial(sonnet.init, triplet=False),
-                            partial(sonnet.apply, triplet=False), sonnet.l2_penalty, False, "dense1"),
-    "triplet-tcn": Model("triplet-tcn", partial(tcn.init, triplet=True),
-                         partial(tcn.apply, triplet=True), tcn.l2_penalty, True, "out"),
-    "couplet-tcn": Model("couplet-tcn", partial(tcn.init, triplet=False),
-                         partial(tcn.apply, triplet=False), tcn.l2_penalty, False, "out"),
+    "triplet-sonnet": Model(
+        "triplet-sonnet",
+        partial(sonnet.init, triplet=True),
+        partial(sonnet.apply, triplet=True),
+        sonnet.l2_penalty,
+        True,
+        "dense1",
+    ),
+    "couplet-sonnet": Model(
+        "couplet-sonnet",
+        partial(sonnet.init, triplet=False),
+        partial(sonnet.apply, triplet=False),
+        sonnet.l2_penalty,
+        False,
+        "dense1",
+    ),
+    "triplet-tcn": Model(
+        "triplet-tcn", partial(tcn.init, triplet=True), partial(tcn.apply, triplet=True), tcn.l2_penalty, True, "out"
+    ),
+    "couplet-tcn": Model(
+        "couplet-tcn", partial(tcn.init, triplet=False), partial(tcn.apply, triplet=False), tcn.l2_penalty, False, "out"
+    ),
 }
 
 
@@ -83,14 +98,21 @@ def describe_models(preset: str = "paper", spec=None) -> str:
     from ..spec import FeatureSpec
 
     spec = spec or FeatureSpec()
-    rows = ["| model | preset | frames x features | filters / TCN | trainable params | BN stats |",
-            "|---|---|---|---|---:|---:|"]
+    rows = [
+        "| model | preset | frames x features | filters / TCN | trainable params | BN stats |",
+        "|---|---|---|---|---:|---:|",
+    ]
     for name in MODEL_NAMES:
         cfg = model_config(name, preset)
         v = abstract_variables(cfg, spec)
-        width = (f"w={cfg.w:g} ({'/'.join(map(str, sonnet.filters(cfg.w)))})" if "sonnet" in name else
-                 f"{cfg.tcn_filters} filters, k={cfg.tcn_kernel}, d={list(cfg.tcn_dilations)}, "
-                 f"RF {tcn.receptive_field(cfg)}")
-        rows.append(f"| {name} | {preset} | {spec.frames} x {spec.width} | {width} | "
-                    f"{param_count(v):,} | {param_count(v['batch_stats']):,} |")
+        width = (
+            f"w={cfg.w:g} ({'/'.join(map(str, sonnet.filters(cfg.w)))})"
+            if "sonnet" in name
+            else f"{cfg.tcn_filters} filters, k={cfg.tcn_kernel}, d={list(cfg.tcn_dilations)}, "
+            f"RF {tcn.receptive_field(cfg)}"
+        )
+        rows.append(
+            f"| {name} | {preset} | {spec.frames} x {spec.width} | {width} | "
+            f"{param_count(v):,} | {param_count(v['batch_stats']):,} |"
+        )
     return "\n".join(rows)

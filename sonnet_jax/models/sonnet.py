@@ -14,11 +14,11 @@ interleaved convs), ``conv_ar``/``bn_ar1``/``conv_ar2``/``bn_ar2`` (branch 1 red
 ``bn_br1``/``conv_br``/``bn_br2`` (branch 2), ``conv_cr``/``bn_cr1``/``bn_cr2`` (branch 3), then
 ``dense1``, ``dense2``, ``bn_head``, ``out``.
 """
+
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 import flax.linen as nn
+import jax.numpy as jnp
 
 from sonnet_jax.ops.conv import ConvSpec, out_size
 
@@ -39,6 +39,7 @@ def small_input_rules(F: int) -> tuple[int, int]:
 
 def _red_shapes(T: int, F: int, k: int, pool: int):
     """Spatial sizes after each reduction step, per branch. Raises ValueError on empty dims."""
+
     def conv(hw, kk, s, pad):
         return tuple(out_size(n, kk, s, pad) for n in hw)
 
@@ -60,12 +61,17 @@ def check_spec(spec, cfg, triplet: bool = True) -> dict:
     used = ("a", "b", "c") if triplet else ("a", "b")
     for br in used:
         if min(shapes[br]) <= 0:
-            raise ValueError(f"SoNNET input too small: window {T} frames x {F} features (spec groups "
-                             f"{spec.groups}, fps {spec.fps}) gives an empty branch-{br} map {shapes[br]} "
-                             f"(kernel {k}, pool {pool}); use more frames or features")
+            raise ValueError(
+                f"SoNNET input too small: window {T} frames x {F} features (spec groups "
+                f"{spec.groups}, fps {spec.fps}) gives an empty branch-{br} map {shapes[br]} "
+                f"(kernel {k}, pool {pool}); use more frames or features"
+            )
     f32, f16, f8 = filters(cfg.w)
-    return {"a": shapes["a"][0] * shapes["a"][1] * f8, "b": shapes["b"][0] * shapes["b"][1] * f8,
-            "c": shapes["c"][0] * shapes["c"][1] * f16 if triplet else 0}
+    return {
+        "a": shapes["a"][0] * shapes["a"][1] * f8,
+        "b": shapes["b"][0] * shapes["b"][1] * f8,
+        "c": shapes["c"][0] * shapes["c"][1] * f16 if triplet else 0,
+    }
 
 
 def _bite_width(spec, cfg) -> int:
@@ -81,8 +87,8 @@ def bite_input(batch, cfg, spec):
 
 
 class SoNNET(nn.Module):
-    cfg: object            # sonnet_jax.config.ModelConfig
-    spec: object           # sonnet_jax.spec.FeatureSpec
+    cfg: object  # sonnet_jax.config.ModelConfig
+    spec: object  # sonnet_jax.spec.FeatureSpec
     triplet: bool = True
     conv: ConvSpec = ConvSpec()
 
@@ -95,12 +101,26 @@ class SoNNET(nn.Module):
         hook = self.conv.general_dilated()
 
         def bn(name, x):
-            return nn.BatchNorm(use_running_average=not train, momentum=cfg.bn_momentum, epsilon=BN_EPS,
-                                use_fast_variance=False, name=name)(x)
+            return nn.BatchNorm(
+                use_running_average=not train,
+                momentum=cfg.bn_momentum,
+                epsilon=BN_EPS,
+                use_fast_variance=False,
+                name=name,
+            )(x)
 
         def conv(name, x, features, kernel=k, stride=1, padding="SAME"):
-            return nn.relu(nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=padding,
-                                   kernel_init=he_normal, conv_general_dilated=hook, name=name)(x))
+            return nn.relu(
+                nn.Conv(
+                    features,
+                    (kernel, kernel),
+                    strides=(stride, stride),
+                    padding=padding,
+                    kernel_init=he_normal,
+                    conv_general_dilated=hook,
+                    name=name,
+                )(x)
+            )
 
         def img(x):
             x = jnp.asarray(x, jnp.float32)
@@ -172,8 +192,9 @@ def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool =
         return module.apply(v, batch, train=False), variables["batch_stats"]
     if rng is None and cfg.dropout > 0:
         raise ValueError("SoNNET apply(train=True) needs rng for dropout")
-    logits, upd = module.apply(v, batch, train=True, mutable=["batch_stats"],
-                               rngs={"dropout": rng} if rng is not None else {})
+    logits, upd = module.apply(
+        v, batch, train=True, mutable=["batch_stats"], rngs={"dropout": rng} if rng is not None else {}
+    )
     return logits, upd["batch_stats"]
 
 

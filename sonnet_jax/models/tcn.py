@@ -15,6 +15,7 @@ Variables: ``{"params": {"block{i}": {"conv0", "conv1"[, "match"]}, "out": {...}
 conv kernels are ``(k, 1, Cin, Cout)`` (HWIO with W = 1), the same numbers as a Keras Conv1D
 kernel ``(k, Cin, Cout)`` with a unit axis inserted.
 """
+
 from __future__ import annotations
 
 import flax.linen as nn
@@ -48,15 +49,25 @@ class ResidualBlock(nn.Module):
         h = x
         for j in (0, 1):
             h = jnp.pad(h, ((0, 0), ((k - 1) * d, 0), (0, 0), (0, 0)))  # causal: pad the past only
-            h = nn.relu(nn.Conv(self.filters, (k, 1), padding="VALID", kernel_dilation=(d, 1), kernel_init=he_normal,
-                                conv_general_dilated=hook, name=f"conv{j}")(h))
+            h = nn.relu(
+                nn.Conv(
+                    self.filters,
+                    (k, 1),
+                    padding="VALID",
+                    kernel_dilation=(d, 1),
+                    kernel_init=he_normal,
+                    conv_general_dilated=hook,
+                    name=f"conv{j}",
+                )(h)
+            )
             # SpatialDropout1D: one mask per (sample, channel), shared over time
             h = nn.Dropout(self.dropout, broadcast_dims=(1, 2), deterministic=not train)(h)
         h = nn.relu(h)  # keras-tcn's 'Act_Conv_Blocks' (a no-op after ReLU, kept for wiring)
         res = x
         if x.shape[-1] != self.filters:
-            res = nn.Conv(self.filters, (1, 1), padding="SAME", kernel_init=he_normal, conv_general_dilated=hook,
-                          name="match")(x)
+            res = nn.Conv(
+                self.filters, (1, 1), padding="SAME", kernel_init=he_normal, conv_general_dilated=hook, name="match"
+            )(x)
         return nn.relu(res + h), h
 
 

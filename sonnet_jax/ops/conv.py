@@ -42,6 +42,7 @@ outside one (one 3x3 64->32 stride-2 conv at 90 x 173, B = 8: 4 gradient steps 0
 unrolled, 12.4 s in a scan; stride 1, 32 -> 32 channels, ``"lax"``: 0.93 s vs 45 s). The
 trainer's default epoch driver is such a scan, so "auto" keeps those paths out of it on CPU.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -58,7 +59,7 @@ IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn")
 # for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
 # wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
 CPU_DEFAULT = "im2col"
-CPU_WIDE = "lax_dw"   # 2-D convs with at least WIDE_CHANNELS input and output channels, on CPU
+CPU_WIDE = "lax_dw"  # 2-D convs with at least WIDE_CHANNELS input and output channels, on CPU
 WIDE_CHANNELS = 32
 DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel gradient
 
@@ -76,8 +77,12 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
             return "lax"
         if onednn.available():
             return "onednn"
-        if (kernel_shape is not None and min(kernel_shape[0], kernel_shape[1]) > 1
-                and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS and _pair(stride) == (1, 1)):
+        if (
+            kernel_shape is not None
+            and min(kernel_shape[0], kernel_shape[1]) > 1
+            and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS
+            and _pair(stride) == (1, 1)
+        ):
             return CPU_WIDE
         return CPU_DEFAULT
     if impl not in IMPLS:
@@ -122,8 +127,10 @@ def _check(x, kernel, stride, padding, dilation=(1, 1)):
     ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1  # effective (dilated) extent
     ho, wo = out_size(x.shape[1], ekh, sh, padding), out_size(x.shape[2], ekw, sw, padding)
     if ho <= 0 or wo <= 0:
-        raise ValueError(f"conv2d: input {x.shape[1]}x{x.shape[2]} too small for kernel {kh}x{kw} "
-                         f"(dilation {dilation}), stride {stride}, padding {padding!r}")
+        raise ValueError(
+            f"conv2d: input {x.shape[1]}x{x.shape[2]} too small for kernel {kh}x{kw} "
+            f"(dilation {dilation}), stride {stride}, padding {padding!r}"
+        )
     return kh, kw, sh, sw, ho, wo
 
 
@@ -137,8 +144,9 @@ def _padded(x, kh, kw, sh, sw, padding, dilation=(1, 1)):
 
 def _tap(xp, i, j, sh, sw, ho, wo):
     """The input pixels that kernel tap (i, j) multiplies, for every output position."""
-    return lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + sh * (ho - 1) + 1, j + sw * (wo - 1) + 1, xp.shape[3]),
-                     (1, sh, sw, 1))
+    return lax.slice(
+        xp, (0, i, j, 0), (xp.shape[0], i + sh * (ho - 1) + 1, j + sw * (wo - 1) + 1, xp.shape[3]), (1, sh, sw, 1)
+    )
 
 
 def _mm(a, b):
@@ -147,9 +155,14 @@ def _mm(a, b):
 
 
 def _conv_lax(x, kernel, stride, padding, dilation=(1, 1)):
-    return lax.conv_general_dilated(x, kernel, window_strides=stride, padding=padding.upper(),
-                                    rhs_dilation=dilation,
-                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return lax.conv_general_dilated(
+        x,
+        kernel,
+        window_strides=stride,
+        padding=padding.upper(),
+        rhs_dilation=dilation,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
 
 
 @partial(jax.checkpoint, static_argnums=(2, 3, 4))
@@ -160,7 +173,9 @@ def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
     if kh == 1 and kw == 1:
         cols = _tap(xp, 0, 0, sh, sw, ho, wo)
     else:
-        cols = jnp.concatenate([_tap(xp, i * dh, j * dw, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1)
+        cols = jnp.concatenate(
+            [_tap(xp, i * dh, j * dw, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1
+        )
     return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
 
 
@@ -212,8 +227,8 @@ def _kernel_grad_blocked(x, g, kh, kw, padding, dilation, rows=DW_BLOCK_ROWS):
     B, hp, wp, cin = xp.shape
     ho, wo, cout = g.shape[1], g.shape[2], g.shape[3]
     n = B * hp * wp
-    front = (kw - 1) * dw             # G is read up to (kw-1)*dw rows before m
-    m_total = n + front               # m = n + j*dw ranges over [0, n + front)
+    front = (kw - 1) * dw  # G is read up to (kw-1)*dw rows before m
+    m_total = n + front  # m = n + j*dw ranges over [0, n + front)
     nb = -(-m_total // rows)
     xoffs = [i * dh * wp for i in range(kh)]
     goffs = [front - j * dw for j in range(kw)]
@@ -247,8 +262,14 @@ def _input_grad_stride1(x_shape, k, g, padding, dilation):
     ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1
     ph, pw = _pads(x_shape[1], ekh, 1, padding), _pads(x_shape[2], ekw, 1, padding)
     kt = lax.optimization_barrier(jnp.flip(k, (0, 1)).transpose(0, 1, 3, 2))
-    return lax.conv_general_dilated(g, kt, (1, 1), [(ekh - 1 - ph[0], ekh - 1 - ph[1]), (ekw - 1 - pw[0], ekw - 1 - pw[1])],
-                                    rhs_dilation=dilation, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return lax.conv_general_dilated(
+        g,
+        kt,
+        (1, 1),
+        [(ekh - 1 - ph[0], ekh - 1 - ph[1]), (ekw - 1 - pw[0], ekw - 1 - pw[1])],
+        rhs_dilation=dilation,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
 
 
 def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
@@ -322,21 +343,35 @@ def _conv_lax_dw(x, kernel, stride, padding, dilation=(1, 1)):
 
 def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
-    pads = (_pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding),
-            _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding))
+    pads = (
+        _pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding),
+        _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding),
+    )
     if x.shape[2] == 1 and kw == 1 and wo == 1:
         # a 1-D conv along H (the TCN's): oneDNN's brgemm kernels tile the output width, so hand it
         # the same bytes as a 1 x H image (NHWC with W = 1 is laid out like H = 1): measured 3x
         # faster for the TCN's 519 -> 50 input conv and its dilated 50 -> 50 convs at paper shapes
         b, h, _, c = x.shape
-        y = onednn.conv(x.reshape(b, 1, h, c), kernel.reshape(1, kh, *kernel.shape[2:]), (1, sh), ((0, 0), pads[0]),
-                        (1, dilation[0]), (1, ho), bf16)
+        y = onednn.conv(
+            x.reshape(b, 1, h, c),
+            kernel.reshape(1, kh, *kernel.shape[2:]),
+            (1, sh),
+            ((0, 0), pads[0]),
+            (1, dilation[0]),
+            (1, ho),
+            bf16,
+        )
         return y.reshape(b, ho, 1, y.shape[-1])
     return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo), bf16)
 
 
-_IMPL_FN = {"lax": _conv_lax, "im2col": _conv_im2col, "lax_loop": _conv_lax_loop, "lax_dw": _conv_lax_dw,
-            "onednn": _conv_onednn}
+_IMPL_FN = {
+    "lax": _conv_lax,
+    "im2col": _conv_im2col,
+    "lax_loop": _conv_lax_loop,
+    "lax_dw": _conv_lax_dw,
+    "onednn": _conv_onednn,
+}
 
 
 PRECISIONS = ("float32", "bfloat16")
@@ -363,8 +398,11 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
         if not native:
             raise ValueError(f"conv precision 'bfloat16' needs a CPU with native bf16: {why}; use float32")
         if name != "onednn":
-            raise ValueError(f"conv precision 'bfloat16' needs conv impl 'onednn' (here {impl!r} -> {name!r}"
-                             + (f"; oneDNN: {onednn.unavailable_reason()}" if not onednn.available() else "") + ")")
+            raise ValueError(
+                f"conv precision 'bfloat16' needs conv impl 'onednn' (here {impl!r} -> {name!r}"
+                + (f"; oneDNN: {onednn.unavailable_reason()}" if not onednn.available() else "")
+                + ")"
+            )
         y = _conv_onednn(x, kernel, stride, padding, dilation, bf16=True)
     else:
         y = _IMPL_FN[name](x, kernel, stride, padding, dilation)
@@ -385,6 +423,7 @@ def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
 class ConvSpec:
     """How a model's convolutions run (ExecConfig.conv_impl / conv_precision): not part of a run's
     identity, every implementation computes the same function."""
+
     impl: str = "auto"
     precision: str = "float32"
 
@@ -394,14 +433,33 @@ class ConvSpec:
         return partial(_general_dilated, impl=self.impl, conv_precision=self.precision)
 
 
-def _general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
-                     dimension_numbers=None, feature_group_count=1, precision=None, *, impl, conv_precision):
+def _general_dilated(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count=1,
+    precision=None,
+    *,
+    impl,
+    conv_precision,
+):
     if feature_group_count != 1 or (lhs_dilation is not None and tuple(lhs_dilation) != (1,) * len(lhs_dilation)):
         raise ValueError("sonnet_jax convolutions support feature_group_count 1 and no input dilation only")
     if not isinstance(padding, str) or padding.upper() not in ("SAME", "VALID"):
         raise ValueError(f"sonnet_jax convolutions take 'SAME' or 'VALID' padding, got {padding!r}")
     if lhs.ndim != 4:
         raise ValueError(f"sonnet_jax convolutions are 2-D (NHWC), got input shape {lhs.shape}")
-    return conv2d(lhs, rhs, None, stride=tuple(window_strides), padding=padding.lower(),
-                  dilation=tuple(rhs_dilation) if rhs_dilation is not None else 1, impl=impl,
-                  precision=conv_precision)
+    return conv2d(
+        lhs,
+        rhs,
+        None,
+        stride=tuple(window_strides),
+        padding=padding.lower(),
+        dilation=tuple(rhs_dilation) if rhs_dilation is not None else 1,
+        impl=impl,
+        precision=conv_precision,
+    )

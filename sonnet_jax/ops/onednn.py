@@ -21,6 +21,7 @@ backward pass calls the two gradient handlers.
 formulations. Nothing else in the project needs it: without a compiler or the wheel every model
 runs as before.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -39,10 +40,15 @@ import jax.numpy as jnp
 import numpy as np
 
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
-TARGETS = {"fwd": "sonnet_onednn_conv_fwd", "bwd_data": "sonnet_onednn_conv_bwd_data",
-           "bwd_weights": "sonnet_onednn_conv_bwd_weights"}
+TARGETS = {
+    "fwd": "sonnet_onednn_conv_fwd",
+    "bwd_data": "sonnet_onednn_conv_bwd_data",
+    "bwd_weights": "sonnet_onednn_conv_bwd_weights",
+}
 _SYMBOLS = {"fwd": "SonnetConvFwd", "bwd_data": "SonnetConvBwdData", "bwd_weights": "SonnetConvBwdWeights"}
-INSTALL_HINT = "pip install 'sonnet-jax[onednn]' (the onednn-cpu-gomp and onednn-devel-cpu-gomp wheels) and a C++ compiler (g++)"
+INSTALL_HINT = (
+    "pip install 'sonnet-jax[onednn]' (the onednn-cpu-gomp and onednn-devel-cpu-gomp wheels) and a C++ compiler (g++)"
+)
 
 _lock = threading.Lock()
 _state: dict = {}
@@ -65,7 +71,8 @@ def _dnnl_lib(root: Path) -> Path | None:
 
 def cache_dir() -> Path:
     base = os.environ.get("SONNET_JAX_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "sonnet_jax")
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "sonnet_jax"
+    )
     return Path(base) / "ext"
 
 
@@ -87,7 +94,9 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     Raises RuntimeError saying what is missing (compiler, oneDNN headers or library)."""
     root = _dnnl_root()
     if root is None:
-        raise RuntimeError(f"oneDNN headers/library not found under $SONNET_JAX_DNNL_ROOT, {sys.prefix} or /usr: {INSTALL_HINT}")
+        raise RuntimeError(
+            f"oneDNN headers/library not found under $SONNET_JAX_DNNL_ROOT, {sys.prefix} or /usr: {INSTALL_HINT}"
+        )
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError(f"no C++ compiler (g++/c++ or $CXX) to build the oneDNN convolution: {INSTALL_HINT}")
@@ -98,8 +107,22 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     lib = _dnnl_lib(root)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent builders never see half a file
     os.close(fd)
-    cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w", str(SOURCE), "-o", tmp,
-           f"-I{jax.ffi.include_dir()}", f"-I{root / 'include'}", f"-L{lib}", "-ldnnl", f"-Wl,-rpath,{lib}"]
+    cmd = [
+        cxx,
+        "-O2",
+        "-std=c++17",
+        "-shared",
+        "-fPIC",
+        "-w",
+        str(SOURCE),
+        "-o",
+        tmp,
+        f"-I{jax.ffi.include_dir()}",
+        f"-I{root / 'include'}",
+        f"-L{lib}",
+        "-ldnnl",
+        f"-Wl,-rpath,{lib}",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         os.unlink(tmp)
@@ -196,10 +219,15 @@ def _require():
 
 def _call(which, out_shape, a, b, geom):
     stride, pad_lo, pad_hi, dilation, bf16 = geom
-    return jax.ffi.ffi_call(TARGETS[which], jax.ShapeDtypeStruct(out_shape, jnp.float32),
-                            vmap_method="broadcast_all")(
-        a, b, stride=np.asarray(stride, np.int64), pad_lo=np.asarray(pad_lo, np.int64),
-        pad_hi=np.asarray(pad_hi, np.int64), dilation=np.asarray(dilation, np.int64), bf16=np.int64(bf16))
+    return jax.ffi.ffi_call(TARGETS[which], jax.ShapeDtypeStruct(out_shape, jnp.float32), vmap_method="broadcast_all")(
+        a,
+        b,
+        stride=np.asarray(stride, np.int64),
+        pad_lo=np.asarray(pad_lo, np.int64),
+        pad_hi=np.asarray(pad_hi, np.int64),
+        dilation=np.asarray(dilation, np.int64),
+        bf16=np.int64(bf16),
+    )
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -228,6 +256,11 @@ def conv(x, kernel, stride, pads, dilation, out_hw, bf16=False):
     if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
         raise TypeError(f"conv impl 'onednn' is fp32 only; got {x.dtype} x {kernel.dtype}")
     (plh, phh), (plw, phw) = pads
-    geom = ((int(stride[0]), int(stride[1])), (int(plh), int(plw)), (int(phh), int(phw)),
-            (int(dilation[0]), int(dilation[1])), int(bool(bf16)))
+    geom = (
+        (int(stride[0]), int(stride[1])),
+        (int(plh), int(plw)),
+        (int(phh), int(phw)),
+        (int(dilation[0]), int(dilation[1])),
+        int(bool(bf16)),
+    )
     return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))

@@ -12,15 +12,49 @@ Baselines with the same interface: ``FixedIntervalPolicy`` (44.5 s), ``AlwaysFee
 Importing this package never imports jax (tests/test_runtime_nojax.py checks it); onnxruntime is
 imported only by ``Predictor(backend="onnx" | "auto")`` on a bundle with an ONNX graph.
 """
-from .bundle import (FORMAT, FORMAT_VERSION, Bundle, BundleError, SpecMismatchError, check_spec, load_bundle,
-                     read_safetensors, write_safetensors)
+
+from .bundle import (
+    FORMAT,
+    FORMAT_VERSION,
+    Bundle,
+    BundleError,
+    SpecMismatchError,
+    check_spec,
+    load_bundle,
+    read_safetensors,
+    write_safetensors,
+)
 from .clean import clean_frames
 from .mouth import MouthOpenPolicy, mouth_opening
 from .predictor import Predictor, onnxruntime_available
-from .stream import (FIXED_INTERVAL_S, MAX_CATCHUP_TICKS, AlwaysFeedPolicy, Decision, FixedIntervalPolicy,
-                     StreamingPredictor)
+from .stream import (
+    FIXED_INTERVAL_S,
+    MAX_CATCHUP_TICKS,
+    AlwaysFeedPolicy,
+    Decision,
+    FixedIntervalPolicy,
+    StreamingPredictor,
+)
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "Bundle", "BundleError", "SpecMismatchError", "check_spec", "load_bundle",
-           "read_safetensors", "write_safetensors", "clean_frames", "Predictor", "StreamingPredictor",
-           "FixedIntervalPolicy", "AlwaysFeedPolicy", "MouthOpenPolicy", "mouth_opening", "Decision",
-           "FIXED_INTERVAL_S", "MAX_CATCHUP_TICKS", "onnxruntime_available"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "Bundle",
+    "BundleError",
+    "SpecMismatchError",
+    "check_spec",
+    "load_bundle",
+    "read_safetensors",
+    "write_safetensors",
+    "clean_frames",
+    "Predictor",
+    "StreamingPredictor",
+    "FixedIntervalPolicy",
+    "AlwaysFeedPolicy",
+    "MouthOpenPolicy",
+    "mouth_opening",
+    "Decision",
+    "FIXED_INTERVAL_S",
+    "MAX_CATCHUP_TICKS",
+    "onnxruntime_available",
+]

@@ -26,6 +26,7 @@ A bundle is a directory::
 The digest catches accidents, not edits: anyone can recompute it, so every field is checked on
 its own. Files are read once: the bytes that were checksummed are the bytes that are used.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -48,11 +49,23 @@ WEIGHTS = "weights.safetensors"
 ONNX = "model.onnx"
 ONNX_INPUTS = ("target", "left", "right", "bite")
 ONNX_OUTPUT = "logit"
-THRESHOLD_RANGE = (0.1, 0.9)       # a decision threshold outside this is close to always / never feed
+THRESHOLD_RANGE = (0.1, 0.9)  # a decision threshold outside this is close to always / never feed
 FILE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # a plain name: no folder, no "..", no "/"
 
-_DTYPES = {"F16": "<f2", "F32": "<f4", "F64": "<f8", "I8": "i1", "I16": "<i2", "I32": "<i4", "I64": "<i8",
-           "U8": "u1", "U16": "<u2", "U32": "<u4", "U64": "<u8", "BOOL": "?"}
+_DTYPES = {
+    "F16": "<f2",
+    "F32": "<f4",
+    "F64": "<f8",
+    "I8": "i1",
+    "I16": "<i2",
+    "I32": "<i4",
+    "I64": "<i8",
+    "U8": "u1",
+    "U16": "<u2",
+    "U32": "<u4",
+    "U64": "<u8",
+    "BOOL": "?",
+}
 _DTYPE_NAMES = {np.dtype(v).str: k for k, v in _DTYPES.items()}
 
 
@@ -73,8 +86,7 @@ def read_safetensors(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], di
     return parse_safetensors(path.read_bytes(), path)
 
 
-def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple[dict[str, np.ndarray],
-                                                                                 dict[str, str]]:
+def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """(tensors, metadata) of the bytes of a .safetensors file; ``path`` names it in errors."""
     if len(data) < 8:
         raise BundleError(f"{path}: not a safetensors file (only {len(data)} bytes)")
@@ -82,7 +94,7 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
     if n > len(data) - 8:
         raise BundleError(f"{path}: not a safetensors file (header of {n} bytes in a {len(data)}-byte file)")
     try:
-        header = json.loads(data[8:8 + n].decode("utf-8"))
+        header = json.loads(data[8 : 8 + n].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise BundleError(f"{path}: unreadable safetensors header ({e})") from None
     if not isinstance(header, dict):
@@ -90,7 +102,7 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
     meta = header.pop("__metadata__", {}) or {}
     if not isinstance(meta, dict):
         raise BundleError(f"{path}: safetensors __metadata__ is not a JSON object")
-    body = memoryview(data)[8 + n:]
+    body = memoryview(data)[8 + n :]
     out = {}
     for name, info in header.items():
         try:
@@ -102,8 +114,10 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
         except (KeyError, TypeError, ValueError):
             raise BundleError(f"{path}: bad safetensors entry for tensor {name!r}: {info!r}") from None
         if not 0 <= a <= b <= len(body) or (b - a) != dt.itemsize * int(np.prod(shape, dtype=np.int64)):
-            raise BundleError(f"{path}: tensor {name!r} has offsets {a}..{b} that do not fit its shape {shape} "
-                              f"or the file ({len(body)} data bytes)")
+            raise BundleError(
+                f"{path}: tensor {name!r} has offsets {a}..{b} that do not fit its shape {shape} "
+                f"or the file ({len(body)} data bytes)"
+            )
         out[name] = np.frombuffer(body[a:b], dtype=dt).reshape(shape).copy()
     return out, {str(k): str(v) for k, v in meta.items()}
 
@@ -185,9 +199,9 @@ class Bundle:
     manifest: dict
     params: dict
     batch_stats: dict
-    scaler_lo: np.ndarray      # (3, W) per diner slot (target, left, right)
+    scaler_lo: np.ndarray  # (3, W) per diner slot (target, left, right)
     scaler_hi: np.ndarray
-    onnx_bytes: bytes | None = None   # the verified ONNX graph, when the bundle has one
+    onnx_bytes: bytes | None = None  # the verified ONNX graph, when the bundle has one
 
     @property
     def model_name(self) -> str:
@@ -293,8 +307,9 @@ def _int(manifest: dict, dotted: str, where: Path, lo: int | None = None, hi: in
     return v
 
 
-def _num(manifest: dict, dotted: str, where: Path, lo: float, hi: float, *, lo_open: bool = False,
-         hi_open: bool = False) -> float:
+def _num(
+    manifest: dict, dotted: str, where: Path, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
+) -> float:
     """A finite number within [lo, hi] (open ends where asked)."""
     v = _field(manifest, dotted, where)
     ok = _is_num(v) and math.isfinite(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
@@ -319,8 +334,9 @@ def _check_config(manifest: dict, where: Path) -> None:
         raise BundleError(f"{where}: manifest field 'model.config' must be an object")
     gamma = _int(manifest, "model.config.gamma", where, 0, 100_000)
     if _int(manifest, "model.gamma", where, 0, 100_000) != gamma:
-        raise BundleError(f"{where}: 'model.gamma' ({manifest['model']['gamma']}) differs from "
-                          f"'model.config.gamma' ({gamma})")
+        raise BundleError(
+            f"{where}: 'model.gamma' ({manifest['model']['gamma']}) differs from 'model.config.gamma' ({gamma})"
+        )
     bs = _field(manifest, "model.config.bite_scale", where)
     if not (isinstance(bs, list) and len(bs) == 2 and all(_is_num(v) and math.isfinite(v) and v > 0 for v in bs)):
         raise BundleError(f"{where}: 'model.config.bite_scale' must be two finite positive numbers, got {bs!r}")
@@ -331,27 +347,38 @@ def _check_config(manifest: dict, where: Path) -> None:
         w = _num(manifest, "model.config.w", where, 0.0, 64.0, lo_open=True)
         k, pool = small_input_rules(width)
         if arch.get("kernel", k) != k or arch.get("pool", pool) != pool:
-            raise BundleError(f"{where}: 'architecture' kernel/pool {arch.get('kernel')}/{arch.get('pool')} differ "
-                              f"from the model's rule for {width} features ({k}/{pool})")
+            raise BundleError(
+                f"{where}: 'architecture' kernel/pool {arch.get('kernel')}/{arch.get('pool')} differ "
+                f"from the model's rule for {width} features ({k}/{pool})"
+            )
         if "filters" in arch and arch["filters"] != list(sonnet_filters(w)):
-            raise BundleError(f"{where}: 'architecture.filters' {arch['filters']} differ from w = {w:g} "
-                              f"({list(sonnet_filters(w))})")
+            raise BundleError(
+                f"{where}: 'architecture.filters' {arch['filters']} differ from w = {w:g} ({list(sonnet_filters(w))})"
+            )
     else:
         _int(manifest, "model.config.tcn_filters", where, 1, 100_000)
         _int(manifest, "model.config.tcn_kernel", where, 1, 1000)
         d = _field(manifest, "model.config.tcn_dilations", where)
         if not (isinstance(d, list) and d and all(_is_int(v) and 1 <= v <= 100_000 for v in d)):
-            raise BundleError(f"{where}: 'model.config.tcn_dilations' must be a non-empty list of positive "
-                              f"integers, got {d!r}")
+            raise BundleError(
+                f"{where}: 'model.config.tcn_dilations' must be a non-empty list of positive integers, got {d!r}"
+            )
 
 
 def _check_inputs(manifest: dict, where: Path) -> None:
     def layout(dotted):
         v = _field(manifest, dotted, where)
-        if not (isinstance(v, list) and v and all(isinstance(g, dict) and isinstance(g.get("name"), str)
-                                                  and _is_int(g.get("width")) and g["width"] >= 1 for g in v)):
-            raise BundleError(f"{where}: manifest field {dotted!r} must be a non-empty list of "
-                              "{{name, width >= 1}} objects")
+        if not (
+            isinstance(v, list)
+            and v
+            and all(
+                isinstance(g, dict) and isinstance(g.get("name"), str) and _is_int(g.get("width")) and g["width"] >= 1
+                for g in v
+            )
+        ):
+            raise BundleError(
+                f"{where}: manifest field {dotted!r} must be a non-empty list of {{{{name, width >= 1}}}} objects"
+            )
         names = [g["name"] for g in v]
         if len(set(names)) != len(names):
             raise BundleError(f"{where}: manifest field {dotted!r} names a group twice: {names}")
@@ -364,17 +391,18 @@ def _check_inputs(manifest: dict, where: Path) -> None:
     fw = dict(full)
     for n, w in groups:
         if fw.get(n) != w:
-            raise BundleError(f"{where}: kept group {n!r} ({w} wide) is not in 'inputs.full_frame' with that width "
-                              f"({full})")
+            raise BundleError(
+                f"{where}: kept group {n!r} ({w} wide) is not in 'inputs.full_frame' with that width ({full})"
+            )
     if _field(manifest, "inputs.diner_order", where) != ["target", "left", "right"]:
-        raise BundleError(f"{where}: 'inputs.diner_order' must be [target, left, right], got "
-                          f"{manifest['inputs']['diner_order']!r}")
+        raise BundleError(
+            f"{where}: 'inputs.diner_order' must be [target, left, right], got {manifest['inputs']['diner_order']!r}"
+        )
     fps = _num(manifest, "inputs.fps", where, 0.0, 1000.0, lo_open=True)
     secs = _num(manifest, "inputs.window_seconds", where, 0.0, 600.0, lo_open=True)
     frames = _int(manifest, "inputs.window_frames", where, 1, 1_000_000)
     if frames != int(round(fps * secs)):
-        raise BundleError(f"{where}: 'inputs.window_frames' {frames} is not fps x window_seconds "
-                          f"({fps:g} x {secs:g})")
+        raise BundleError(f"{where}: 'inputs.window_frames' {frames} is not fps x window_seconds ({fps:g} x {secs:g})")
     _bool(manifest, "inputs.use_bite", where)
 
 
@@ -394,24 +422,35 @@ def check_manifest(manifest: dict, where: Path) -> None:
         raise BundleError(f"{where}: 'files' must list {WEIGHTS}")
     for name, info in files.items():
         if not FILE_NAME_RE.match(name) or ".." in name:
-            raise BundleError(f"{where}: 'files' entry {name!r} is not a plain file name inside the bundle folder "
-                              "(no folders, no '..', no absolute paths); refusing to open it")
-        if not (isinstance(info, dict) and isinstance(info.get("sha256"), str)
-                and re.fullmatch(r"[0-9a-f]{64}", info["sha256"])
-                and _is_int(info.get("bytes")) and info["bytes"] >= 0):
+            raise BundleError(
+                f"{where}: 'files' entry {name!r} is not a plain file name inside the bundle folder "
+                "(no folders, no '..', no absolute paths); refusing to open it"
+            )
+        if not (
+            isinstance(info, dict)
+            and isinstance(info.get("sha256"), str)
+            and re.fullmatch(r"[0-9a-f]{64}", info["sha256"])
+            and _is_int(info.get("bytes"))
+            and info["bytes"] >= 0
+        ):
             raise BundleError(f"{where}: 'files' entry {name!r} needs a 64-hex 'sha256' and an integer 'bytes'")
     tensors = _field(manifest, "tensors", where)
-    if not isinstance(tensors, dict) or not all(isinstance(v, list) and all(_is_int(d) and d >= 0 for d in v)
-                                                for v in tensors.values()):
+    if not isinstance(tensors, dict) or not all(
+        isinstance(v, list) and all(_is_int(d) and d >= 0 for d in v) for v in tensors.values()
+    ):
         raise BundleError(f"{where}: 'tensors' must map tensor names to shapes (lists of integers)")
     if "onnx" in manifest:
         o = manifest["onnx"]
         if not isinstance(o, dict) or o.get("file") not in files:
-            raise BundleError(f"{where}: 'onnx.file' must name a file listed in 'files', got "
-                              f"{o.get('file') if isinstance(o, dict) else o!r}")
+            raise BundleError(
+                f"{where}: 'onnx.file' must name a file listed in 'files', got "
+                f"{o.get('file') if isinstance(o, dict) else o!r}"
+            )
         if o.get("inputs") != list(ONNX_INPUTS) or o.get("output") != ONNX_OUTPUT:
-            raise BundleError(f"{where}: 'onnx' inputs/output must be {list(ONNX_INPUTS)} / {ONNX_OUTPUT!r}, got "
-                              f"{o.get('inputs')!r} / {o.get('output')!r}")
+            raise BundleError(
+                f"{where}: 'onnx' inputs/output must be {list(ONNX_INPUTS)} / {ONNX_OUTPUT!r}, got "
+                f"{o.get('inputs')!r} / {o.get('output')!r}"
+            )
         if o.get("includes_scaler") is not True:
             raise BundleError(f"{where}: 'onnx.includes_scaler' must be true (the graph takes unscaled windows)")
 
@@ -432,29 +471,42 @@ def _read_listed(root: Path, name: str, info: dict) -> bytes:
         raise BundleError(f"{fp}: missing (listed in {MANIFEST})")
     size = fp.stat().st_size
     if size != info["bytes"]:
-        raise BundleError(f"{fp}: {size} bytes, the manifest says {info['bytes']}: the file was modified or damaged; "
-                          "refusing to use it")
+        raise BundleError(
+            f"{fp}: {size} bytes, the manifest says {info['bytes']}: the file was modified or damaged; "
+            "refusing to use it"
+        )
     data = fp.read_bytes()
     got = hashlib.sha256(data).hexdigest()
     if got != info["sha256"]:
-        raise BundleError(f"{fp}: checksum mismatch (sha256 {got[:16]}..., manifest says {info['sha256'][:16]}...): "
-                          "the file was modified or damaged; refusing to use it")
+        raise BundleError(
+            f"{fp}: checksum mismatch (sha256 {got[:16]}..., manifest says {info['sha256'][:16]}...): "
+            "the file was modified or damaged; refusing to use it"
+        )
     return data
 
 
 def _check_tensors(flat: dict[str, np.ndarray], manifest: dict, wpath: Path, mpath: Path) -> None:
     inp = manifest["inputs"]
-    want = expected_shapes(manifest["model"]["name"], manifest["model"]["config"], frames=inp["window_frames"],
-                           width=inp["width"], use_bite=inp["use_bite"])
+    want = expected_shapes(
+        manifest["model"]["name"],
+        manifest["model"]["config"],
+        frames=inp["window_frames"],
+        width=inp["width"],
+        use_bite=inp["use_bite"],
+    )
     have = {k: tuple(v.shape) for k, v in flat.items()}
     missing = sorted(set(want) - set(have))
     extra = sorted(set(have) - set(want))
     wrong = sorted(k for k in set(want) & set(have) if want[k] != have[k])
     if missing or extra or wrong:
-        parts = ([f"missing {missing[:4]}"] if missing else []) + ([f"unexpected {extra[:4]}"] if extra else []) + \
-                [f"{k} is {have[k]}, the model config implies {want[k]}" for k in wrong[:4]]
-        raise BundleError(f"{wpath}: tensors do not match {manifest['model']['name']} with the manifest's config: "
-                          + "; ".join(parts))
+        parts = (
+            ([f"missing {missing[:4]}"] if missing else [])
+            + ([f"unexpected {extra[:4]}"] if extra else [])
+            + [f"{k} is {have[k]}, the model config implies {want[k]}" for k in wrong[:4]]
+        )
+        raise BundleError(
+            f"{wpath}: tensors do not match {manifest['model']['name']} with the manifest's config: " + "; ".join(parts)
+        )
     listed = {k: tuple(v) for k, v in manifest["tensors"].items()}
     if listed != have:
         diff = sorted(set(listed.items()) ^ set(have.items()))[:4]
@@ -485,16 +537,21 @@ def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise BundleError(f"{mpath}: unreadable manifest ({e})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise BundleError(f"{mpath}: format {manifest.get('format') if isinstance(manifest, dict) else None!r}, "
-                          f"expected {FORMAT!r}")
+        raise BundleError(
+            f"{mpath}: format {manifest.get('format') if isinstance(manifest, dict) else None!r}, expected {FORMAT!r}"
+        )
     version = manifest.get("format_version")
     if version != FORMAT_VERSION:
-        raise BundleError(f"{mpath}: bundle format version {version!r}; this runtime reads version {FORMAT_VERSION} "
-                          "(re-export the run with this sonnet-jax version)")
+        raise BundleError(
+            f"{mpath}: bundle format version {version!r}; this runtime reads version {FORMAT_VERSION} "
+            "(re-export the run with this sonnet-jax version)"
+        )
     want = manifest.get("manifest_sha256")
     if want != manifest_digest(manifest):
-        raise BundleError(f"{mpath}: manifest checksum mismatch: the manifest was modified after export "
-                          "(or is damaged); refusing to use it")
+        raise BundleError(
+            f"{mpath}: manifest checksum mismatch: the manifest was modified after export "
+            "(or is damaged); refusing to use it"
+        )
     check_manifest(manifest, mpath)
     files = manifest["files"]
     data = {name: _read_listed(path, name, info) for name, info in sorted(files.items())}
@@ -502,8 +559,15 @@ def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
     _check_tensors(flat, manifest, path / WEIGHTS, mpath)
     params, stats = unflatten(flat, "params"), unflatten(flat, "batch_stats")
     onnx = data[manifest["onnx"]["file"]] if "onnx" in manifest else None
-    b = Bundle(path=path, manifest=manifest, params=params, batch_stats=stats,
-               scaler_lo=flat["scaler/lo"], scaler_hi=flat["scaler/hi"], onnx_bytes=onnx)
+    b = Bundle(
+        path=path,
+        manifest=manifest,
+        params=params,
+        batch_stats=stats,
+        scaler_lo=flat["scaler/lo"],
+        scaler_hi=flat["scaler/hi"],
+        onnx_bytes=onnx,
+    )
     if expected_spec is not None:
         check_spec(b, expected_spec)
     return b
@@ -513,10 +577,13 @@ def _spec_layout(expected) -> tuple[list[tuple[str, int]], dict]:
     """(layout, extras) from a FeatureSpec, its dict, or [(group, width), ...]."""
     if hasattr(expected, "groups") and hasattr(expected, "fps"):
         from sonnet_jax.spec import FEATURE_GROUPS  # pure python
+
         widths = dict(FEATURE_GROUPS)
-        return [(g, widths[g]) for g in expected.groups], {"fps": float(expected.fps),
-                                                           "use_bite": bool(expected.use_bite),
-                                                           "frames": int(expected.frames)}
+        return [(g, widths[g]) for g in expected.groups], {
+            "fps": float(expected.fps),
+            "use_bite": bool(expected.use_bite),
+            "frames": int(expected.frames),
+        }
     if isinstance(expected, dict):
         groups = expected.get("groups")
         if groups is None:
@@ -527,6 +594,7 @@ def _spec_layout(expected) -> tuple[list[tuple[str, int]], dict]:
             layout = [(g, int(expected["widths"][g])) for g in groups]
         else:
             from sonnet_jax.spec import FEATURE_GROUPS
+
             widths = dict(FEATURE_GROUPS)
             layout = [(g, widths[g]) for g in groups]
         extras = {k: expected[k] for k in ("fps", "use_bite", "frames") if k in expected}
@@ -541,17 +609,22 @@ def check_spec(bundle: Bundle, expected) -> None:
     have = bundle.groups
     where = bundle.path / MANIFEST
     if [n for n, _ in layout] != [n for n, _ in have]:
-        raise SpecMismatchError(f"{where}: feature groups differ: the bundle expects {[n for n, _ in have]} in this "
-                                f"order, the caller sends {[n for n, _ in layout]}")
+        raise SpecMismatchError(
+            f"{where}: feature groups differ: the bundle expects {[n for n, _ in have]} in this "
+            f"order, the caller sends {[n for n, _ in layout]}"
+        )
     for (n, w), (_, wb) in zip(layout, have):
         if w != wb:
             raise SpecMismatchError(f"{where}: feature group {n!r} is {wb} wide in the bundle, the caller's is {w}")
     if "fps" in extras and abs(float(extras["fps"]) - bundle.fps) > 1e-9:
-        raise SpecMismatchError(f"{where}: the bundle's windows are at {bundle.fps:g} fps, the caller's spec at "
-                                f"{float(extras['fps']):g} fps (the streaming predictor resamples; batch windows "
-                                "must be at the bundle's rate)")
+        raise SpecMismatchError(
+            f"{where}: the bundle's windows are at {bundle.fps:g} fps, the caller's spec at "
+            f"{float(extras['fps']):g} fps (the streaming predictor resamples; batch windows "
+            "must be at the bundle's rate)"
+        )
     if "use_bite" in extras and bool(extras["use_bite"]) != bundle.use_bite:
-        raise SpecMismatchError(f"{where}: bundle use_bite={bundle.use_bite}, caller's spec "
-                                f"use_bite={bool(extras['use_bite'])}")
+        raise SpecMismatchError(
+            f"{where}: bundle use_bite={bundle.use_bite}, caller's spec use_bite={bool(extras['use_bite'])}"
+        )
     if "frames" in extras and int(extras["frames"]) != bundle.frames:
         raise SpecMismatchError(f"{where}: bundle windows have {bundle.frames} frames, the caller's {extras['frames']}")

@@ -8,6 +8,7 @@ Missing means NaN or infinite: a detector that writes ``Infinity`` delivered no 
 infinite feature would otherwise become +-3.4e38 and saturate the model (one such value made
 the streaming predictor feed with p = 1).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@ They mirror sonnet_jax/models/sonnet.py and sonnet_jax/models/tcn.py layer by la
 same variable names, so a bundle's tensors plug in unchanged. Inference mode: BN uses the running
 statistics, dropout is the identity.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -67,11 +68,17 @@ def expected_shapes(name: str, config: dict, *, frames: int, width: int, use_bit
             for j in (1, 2, 3):
                 lin(f"conv_{br}{j}", (k, k, 1 if (j == 1 and br == "a") else f32, f32))
                 bn(f"bn_{br}{j}", f32)
-        lin("conv_ar", (k, k, f32, f16)); bn("bn_ar1", f16)
-        lin("conv_ar2", (1, 1, f16, f8)); bn("bn_ar2", f8)
-        bn("bn_br1", f32); lin("conv_br", (1, 1, f32, f8)); bn("bn_br2", f8)
+        lin("conv_ar", (k, k, f32, f16))
+        bn("bn_ar1", f16)
+        lin("conv_ar2", (1, 1, f16, f8))
+        bn("bn_ar2", f8)
+        bn("bn_br1", f32)
+        lin("conv_br", (1, 1, f32, f8))
+        bn("bn_br2", f8)
         if triplet:
-            lin("conv_cr", (k, k, f32, f16)); bn("bn_cr1", f16); bn("bn_cr2", f16)
+            lin("conv_cr", (k, k, f32, f16))
+            bn("bn_cr1", f16)
+            bn("bn_cr2", f16)
         lin("dense1", (sum(_sonnet_flat(frames, width, f16, f8, triplet)) + bite, 32))
         lin("dense2", (32, 8))
         bn("bn_head", 8)
@@ -104,9 +111,21 @@ def _bite(batch: dict, B: int, bite_scale, dtype) -> np.ndarray:
     return np.asarray(batch["bite"], dtype).reshape(B, 2) * np.asarray(bite_scale, dtype)
 
 
-def sonnet_forward(params: dict, stats: dict, batch: dict, *, gamma: int, frames: int, width: int,
-                   use_bite: bool, triplet: bool, pool: int | None = None, bn_eps: float = BN_EPS,
-                   bite_scale=(1.0, 1.0), dtype=np.float32) -> np.ndarray:
+def sonnet_forward(
+    params: dict,
+    stats: dict,
+    batch: dict,
+    *,
+    gamma: int,
+    frames: int,
+    width: int,
+    use_bite: bool,
+    triplet: bool,
+    pool: int | None = None,
+    bn_eps: float = BN_EPS,
+    bite_scale=(1.0, 1.0),
+    dtype=np.float32,
+) -> np.ndarray:
     """Logits (B,) of Triplet-SoNNET (triplet=True) or Couplet-SoNNET."""
     p, s = params, stats
     if pool is None:
@@ -161,13 +180,24 @@ def _causal_conv1d(x: np.ndarray, q: dict, d: int) -> np.ndarray:
     xp = np.pad(x, ((0, 0), ((k - 1) * d, 0), (0, 0)))
     y = None
     for i in range(k):
-        t = xp[:, i * d: i * d + T, :] @ K[i, 0]
+        t = xp[:, i * d : i * d + T, :] @ K[i, 0]
         y = t if y is None else y + t
     return y + q["bias"]
 
 
-def tcn_forward(params: dict, batch: dict, *, gamma: int, frames: int, width: int, use_bite: bool,
-                triplet: bool, dilations, bite_scale=(1.0, 1.0), dtype=np.float32) -> np.ndarray:
+def tcn_forward(
+    params: dict,
+    batch: dict,
+    *,
+    gamma: int,
+    frames: int,
+    width: int,
+    use_bite: bool,
+    triplet: bool,
+    dilations,
+    bite_scale=(1.0, 1.0),
+    dtype=np.float32,
+) -> np.ndarray:
     """Logits (B,) of Triplet-TCN (triplet=True) or Couplet-TCN (keras-tcn wiring, as tcn.py)."""
     names = ("target", "left", "right") if triplet else ("left", "right")
     x = np.concatenate(_windows(batch, names, frames, width, dtype), axis=-1)  # (B, T, C)

@@ -37,6 +37,7 @@ Decisions come only when it feeds (a :class:`Decision` at the frame's time, ``pr
 ``mouth_opening`` the measure); ``push_frames``, ``advance``, ``push_bite`` and ``decisions``
 are the interface of the other policies.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,13 +49,13 @@ from sonnet_jax.spec import FEATURE_GROUPS
 
 from .stream import _EPS, Decision, _Clock, check_setting
 
-MOUTH_POINTS = (62, 66)      # inner lips: upper middle, lower middle (OpenPose face points)
-EYE_CORNERS = (36, 45)       # outer eye corners (right, left): the face size
+MOUTH_POINTS = (62, 66)  # inner lips: upper middle, lower middle (OpenPose face points)
+EYE_CORNERS = (36, 45)  # outer eye corners (right, left): the face size
 N_FACE = 70
 OPEN_THRESHOLD = 0.22
 CLOSE_THRESHOLD = 0.16
 PROMPT_TO_FEED_S = 0.2
-DEFAULT_LAYOUT = FEATURE_GROUPS   # the extractor's full 173-wide frame
+DEFAULT_LAYOUT = FEATURE_GROUPS  # the extractor's full 173-wide frame
 
 
 def face_columns(groups_widths=DEFAULT_LAYOUT) -> dict[str, int]:
@@ -65,11 +66,15 @@ def face_columns(groups_widths=DEFAULT_LAYOUT) -> dict[str, int]:
         if name == "face":
             if int(width) != 2 * N_FACE:
                 raise ValueError(f"the face group must be {2 * N_FACE} wide (70 x, then 70 y), got {width}")
-            return {f"{c}{p}": start + p + (N_FACE if c == "y" else 0)
-                    for p in MOUTH_POINTS + EYE_CORNERS for c in ("x", "y")}
+            return {
+                f"{c}{p}": start + p + (N_FACE if c == "y" else 0)
+                for p in MOUTH_POINTS + EYE_CORNERS
+                for c in ("x", "y")
+            }
         start += int(width)
-    raise ValueError(f"the Mouth-Open measure needs the face keypoints; the frame layout {list(groups_widths)} has "
-                     "no 'face' group")
+    raise ValueError(
+        f"the Mouth-Open measure needs the face keypoints; the frame layout {list(groups_widths)} has no 'face' group"
+    )
 
 
 def mouth_opening(frames, groups_widths=DEFAULT_LAYOUT) -> np.ndarray:
@@ -99,35 +104,48 @@ class MouthOpenPolicy(_Clock):
 
     policy = "mouth-open"
 
-    def __init__(self, *, open_threshold: float = OPEN_THRESHOLD, close_threshold: float = CLOSE_THRESHOLD,
-                 prompt_to_feed_s: float = PROMPT_TO_FEED_S, feed_duration_s: float = 0.0,
-                 max_frame_age_s: float = 0.5, groups=DEFAULT_LAYOUT, start_time: float | None = None,
-                 first_decision_at: float | None = None):
+    def __init__(
+        self,
+        *,
+        open_threshold: float = OPEN_THRESHOLD,
+        close_threshold: float = CLOSE_THRESHOLD,
+        prompt_to_feed_s: float = PROMPT_TO_FEED_S,
+        feed_duration_s: float = 0.0,
+        max_frame_age_s: float = 0.5,
+        groups=DEFAULT_LAYOUT,
+        start_time: float | None = None,
+        first_decision_at: float | None = None,
+    ):
         super().__init__(start_time=start_time, feed_duration_s=feed_duration_s)
-        self.first_decision_at = None if first_decision_at is None else check_setting(
-            "first_decision_at", first_decision_at, minimum=None)
+        self.first_decision_at = (
+            None if first_decision_at is None else check_setting("first_decision_at", first_decision_at, minimum=None)
+        )
         self.open_threshold = check_setting("open_threshold", open_threshold, maximum=10.0)
         self.close_threshold = check_setting("close_threshold", close_threshold, strict=False, maximum=10.0)
         if not self.close_threshold < self.open_threshold:
-            raise ValueError(f"close_threshold ({close_threshold}) must be below open_threshold ({open_threshold}) "
-                             "(hysteresis)")
+            raise ValueError(
+                f"close_threshold ({close_threshold}) must be below open_threshold ({open_threshold}) (hysteresis)"
+            )
         self.prompt_to_feed_s = check_setting("prompt_to_feed_s", prompt_to_feed_s, strict=False, maximum=60.0)
         self.max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s)
         self.groups = tuple((str(n), int(w)) for n, w in groups)
         self.width = sum(w for _, w in self.groups)
         face_columns(self.groups)
-        self.armed = False               # the mouth was seen closed since the robot became ready
+        self.armed = False  # the mouth was seen closed since the robot became ready
         self.opening_since: float | None = None
         self.last_opening = float("nan")
-        self._last_seen: float | None = None   # time of the last frame with a measurable mouth
+        self._last_seen: float | None = None  # time of the last frame with a measurable mouth
         self._last_t = -np.inf
         self.nonfinite_values = 0
 
     def advance(self, now: float) -> list[Decision]:
         """Moves the clock (validated); a Mouth-Open feed needs a frame, so this returns []."""
         now = self._clock(now)
-        if self.opening_since is not None and self._last_seen is not None \
-                and now - self._last_seen > self.max_frame_age_s + _EPS:
+        if (
+            self.opening_since is not None
+            and self._last_seen is not None
+            and now - self._last_seen > self.max_frame_age_s + _EPS
+        ):
             self.opening_since = None
         return []
 
@@ -145,15 +163,22 @@ class MouthOpenPolicy(_Clock):
         if a.ndim == 1:
             a = a[None]
         if a.ndim != 2 or a.shape != (t.size, self.width):
-            raise ValueError(f"'target' frames must be ({self.width},) or (n, {self.width}) for the layout "
-                             f"{list(self.groups)}; got {tuple(np.shape(target))} for {t.size} timestamp(s)")
+            raise ValueError(
+                f"'target' frames must be ({self.width},) or (n, {self.width}) for the layout "
+                f"{list(self.groups)}; got {tuple(np.shape(target))} for {t.size} timestamp(s)"
+            )
         if t[0] < self._last_t - _EPS:
-            raise ValueError(f"'target' frame at t={t[0]:.3f} s arrived after one at t={self._last_t:.3f} s: "
-                             "timestamps must not go back")
+            raise ValueError(
+                f"'target' frame at t={t[0]:.3f} s arrived after one at t={self._last_t:.3f} s: "
+                "timestamps must not go back"
+            )
         if np.isinf(a).any():
             if self.nonfinite_values == 0:
-                warnings.warn("'target' frame(s) hold infinite values: treated as missing detections",
-                              RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    "'target' frame(s) hold infinite values: treated as missing detections",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
             self.nonfinite_values += int(np.isinf(a).sum())
         if self._now is None or t[-1] > self._now:
             self._clock(float(t[-1]), "push_frames")
@@ -172,8 +197,11 @@ class MouthOpenPolicy(_Clock):
             self.armed, self.opening_since = False, None
             return None
         if math.isnan(m):  # the mouth is not visible
-            if self.opening_since is not None and self._last_seen is not None \
-                    and t - self._last_seen > self.max_frame_age_s + _EPS:
+            if (
+                self.opening_since is not None
+                and self._last_seen is not None
+                and t - self._last_seen > self.max_frame_age_s + _EPS
+            ):
                 self.opening_since = None
             return None
         self._last_seen = t
@@ -193,5 +221,3 @@ class MouthOpenPolicy(_Clock):
         self.armed, self.opening_since = False, None
         self._fed(t)
         return Decision(t, True, 1.0, self.policy, s, n, mouth_opening=float(m))
-
-

@@ -2,6 +2,7 @@
 
 Everything here is plain numpy (no JAX): the robot-side runtime runs on it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,17 @@ def _pads(n: int, k: int, s: int, padding: str) -> tuple[int, int]:
 IM2COL_CHUNK_BYTES = 1 << 20
 
 
-def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *, stride=(1, 1),
-           padding: str = "same", dilation=(1, 1), relu: bool = False, affine=None) -> np.ndarray:
+def conv2d(
+    x: np.ndarray,
+    kernel: np.ndarray,
+    bias: np.ndarray | None = None,
+    *,
+    stride=(1, 1),
+    padding: str = "same",
+    dilation=(1, 1),
+    relu: bool = False,
+    affine=None,
+) -> np.ndarray:
     """(B, H, W, Cin) x (kh, kw, Cin, Cout) -> (B, Ho, Wo, Cout), TF/Keras "same"/"valid" rules.
 
     im2col by chunks of output rows: the (rows x Wo, kh * kw * Cin) patch matrix of a chunk (about
@@ -53,7 +63,7 @@ def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *,
     ph, pw = _pads(H, ekh, sh, padding), _pads(W, ekw, sw, padding)
     if ph != (0, 0) or pw != (0, 0):
         xp = np.zeros((B, H + sum(ph), W + sum(pw), C), x.dtype)
-        xp[:, ph[0]:ph[0] + H, pw[0]:pw[0] + W] = x
+        xp[:, ph[0] : ph[0] + H, pw[0] : pw[0] + W] = x
         x = xp
     dtype = np.result_type(x.dtype, kernel.dtype)
     kk = kh * kw * C
@@ -82,8 +92,10 @@ def conv2d(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray | None = None, *,
                     h0 = r0 * sh + i * dh
                     for j in range(kw):
                         w0 = j * dw
-                        patches[:n, :, i, j, :] = x[b, h0: h0 + sh * (n - 1) + 1: sh, w0: w0 + sw * (wo - 1) + 1: sw]
-                out = y[b, r0:r0 + n].reshape(n * wo, cout)
+                        patches[:n, :, i, j, :] = x[
+                            b, h0 : h0 + sh * (n - 1) + 1 : sh, w0 : w0 + sw * (wo - 1) + 1 : sw
+                        ]
+                out = y[b, r0 : r0 + n].reshape(n * wo, cout)
                 np.matmul(patches[:n].reshape(n * wo, kk), kmat, out=out)
                 epilogue(out)
     return y
@@ -116,7 +128,7 @@ def maxpool2d(x: np.ndarray, pool: int) -> np.ndarray:
     ho, wo = h // pool, w // pool
     if ho <= 0 or wo <= 0:
         raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
-    return x[:, :ho * pool, :wo * pool, :].reshape(b, ho, pool, wo, pool, c).max(axis=(2, 4))
+    return x[:, : ho * pool, : wo * pool, :].reshape(b, ho, pool, wo, pool, c).max(axis=(2, 4))
 
 
 def dense(x: np.ndarray, p: dict) -> np.ndarray:

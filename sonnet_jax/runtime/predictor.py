@@ -13,6 +13,7 @@ same way for both: NaN or infinite values in windows or bite features are refuse
 naming the input, the window and the count): batch windows must be cleaned first
 (``clean_frames``), and a bite vector has no "missing" value to fill in.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -36,11 +37,16 @@ def _nonfinite(name: str, x: np.ndarray, what: str) -> None:
     if bad.any():
         rows = np.nonzero(bad.reshape(bad.shape[0], -1).any(axis=1))[0]
         n_nan, n_inf = int(np.isnan(x).sum()), int(np.isinf(x).sum())
-        raise ValueError(f"{name!r} {what} hold {n_nan} NaN and {n_inf} infinite value(s) (window(s) "
-                         f"{rows[:5].tolist()}{' ...' if rows.size > 5 else ''}): "
-                         + ("clean them first (sonnet_jax.runtime.clean_frames fills detector gaps as in training;"
-                            " infinite values are not features)" if what == "windows" else
-                            "bite features must be finite (seconds since the last bite, number of bites)"))
+        raise ValueError(
+            f"{name!r} {what} hold {n_nan} NaN and {n_inf} infinite value(s) (window(s) "
+            f"{rows[:5].tolist()}{' ...' if rows.size > 5 else ''}): "
+            + (
+                "clean them first (sonnet_jax.runtime.clean_frames fills detector gaps as in training;"
+                " infinite values are not features)"
+                if what == "windows"
+                else "bite features must be finite (seconds since the last bite, number of bites)"
+            )
+        )
 
 
 class Predictor:
@@ -56,8 +62,15 @@ class Predictor:
     uses BLAS's own setting (``OPENBLAS_NUM_THREADS`` or threadpoolctl).
     """
 
-    def __init__(self, bundle: Bundle | str | os.PathLike, *, expected_spec=None, dtype=np.float32,
-                 backend: str = "auto", threads: int | None = None):
+    def __init__(
+        self,
+        bundle: Bundle | str | os.PathLike,
+        *,
+        expected_spec=None,
+        dtype=np.float32,
+        backend: str = "auto",
+        threads: int | None = None,
+    ):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
@@ -82,14 +95,19 @@ class Predictor:
     def _onnx_session(self, threads):
         b = self.bundle
         if not b.has_onnx:
-            raise BundleError(f"{b.path}: the bundle has no ONNX graph; re-export it with "
-                              "`sonnet-jax export RUN --out BUNDLE --onnx`, or use backend='numpy'")
+            raise BundleError(
+                f"{b.path}: the bundle has no ONNX graph; re-export it with "
+                "`sonnet-jax export RUN --out BUNDLE --onnx`, or use backend='numpy'"
+            )
         if self.dtype != np.float32:
             raise ValueError(f"the ONNX graph is float32; dtype {self.dtype} needs backend='numpy'")
         if not onnxruntime_available():
-            raise ImportError("backend='onnx' needs onnxruntime (pip install onnxruntime, or the sonnet-jax "
-                              "[onnx] extra); backend='numpy' needs nothing")
+            raise ImportError(
+                "backend='onnx' needs onnxruntime (pip install onnxruntime, or the sonnet-jax "
+                "[onnx] extra); backend='numpy' needs nothing"
+            )
         import onnxruntime as ort
+
         so = ort.SessionOptions()
         if threads is not None:
             so.intra_op_num_threads = int(threads)
@@ -100,12 +118,16 @@ class Predictor:
         names = [i.name for i in sess.get_inputs()]
         outs = [o.name for o in sess.get_outputs()]
         if names != list(ONNX_INPUTS) or outs != [ONNX_OUTPUT]:
-            raise BundleError(f"{b.path}: the ONNX graph has inputs {names} and outputs {outs}; expected "
-                              f"{list(ONNX_INPUTS)} and [{ONNX_OUTPUT!r}]")
+            raise BundleError(
+                f"{b.path}: the ONNX graph has inputs {names} and outputs {outs}; expected "
+                f"{list(ONNX_INPUTS)} and [{ONNX_OUTPUT!r}]"
+            )
         for i in sess.get_inputs()[:3]:
             if list(i.shape[1:]) != [b.frames, b.width]:
-                raise BundleError(f"{b.path}: the ONNX graph's input {i.name!r} is {i.shape}, the manifest says "
-                                  f"(B, {b.frames}, {b.width})")
+                raise BundleError(
+                    f"{b.path}: the ONNX graph's input {i.name!r} is {i.shape}, the manifest says "
+                    f"(B, {b.frames}, {b.width})"
+                )
         return sess
 
     @property
@@ -118,8 +140,10 @@ class Predictor:
         if x.ndim == 2:
             x = x[None]
         if x.ndim != 3 or x.shape[1:] != (b.frames, b.width):
-            raise ValueError(f"{name!r} windows must be (B, {b.frames}, {b.width}) (frames at {b.fps:g} fps x "
-                             f"features {b.groups}), got {tuple(np.shape(x))}")
+            raise ValueError(
+                f"{name!r} windows must be (B, {b.frames}, {b.width}) (frames at {b.fps:g} fps x "
+                f"features {b.groups}), got {tuple(np.shape(x))}"
+            )
         _nonfinite(name, x, "windows")
         return x
 
@@ -144,8 +168,10 @@ class Predictor:
             raise ValueError(f"batch sizes differ: diners {[v.shape[0] for v in batch.values()]}, bite {bite.shape[0]}")
         _nonfinite("bite", bite, "features")
         if (bite < 0).any():
-            raise ValueError(f"bite features must be >= 0 (seconds since the last bite, number of bites), got "
-                             f"{bite[(bite < 0).any(axis=1)][:3].tolist()}")
+            raise ValueError(
+                f"bite features must be >= 0 (seconds since the last bite, number of bites), got "
+                f"{bite[(bite < 0).any(axis=1)][:3].tolist()}"
+            )
         batch["bite"] = bite if self.bundle.use_bite else np.zeros_like(bite)
         return batch
 
@@ -159,8 +185,15 @@ class Predictor:
             for slot, k in enumerate(("target", "left", "right")):
                 batch[k] = (batch[k] - self._lo[slot]) / self._span[slot]
         cfg = b.model_config
-        common = {"gamma": b.gamma, "frames": b.frames, "width": b.width, "use_bite": b.use_bite,
-                  "triplet": self.triplet, "dtype": self.dtype, "bite_scale": tuple(cfg.get("bite_scale", (1.0, 1.0)))}
+        common = {
+            "gamma": b.gamma,
+            "frames": b.frames,
+            "width": b.width,
+            "use_bite": b.use_bite,
+            "triplet": self.triplet,
+            "dtype": self.dtype,
+            "bite_scale": tuple(cfg.get("bite_scale", (1.0, 1.0))),
+        }
         if "sonnet" in b.model_name:
             z = sonnet_forward(self._params, self._stats, batch, pool=self._pool, bn_eps=self._eps, **common)
         else:

@@ -37,6 +37,7 @@ approaching, about 14 s in the paper's user study); ticks inside it return ``fee
 ``busy=True``. The fixed interval counts from the end of the busy time (the paper's 44.5 s is the
 wait at the robot's waiting position).
 """
+
 from __future__ import annotations
 
 import math
@@ -56,8 +57,9 @@ MAX_CATCHUP_TICKS = 10
 _EPS = 1e-6
 
 
-def check_setting(name: str, value, *, minimum: float | None = 0.0, strict: bool = True,
-                  maximum: float | None = None) -> float:
+def check_setting(
+    name: str, value, *, minimum: float | None = 0.0, strict: bool = True, maximum: float | None = None
+) -> float:
     """``value`` as a float; ValueError unless finite, > minimum (>= when not strict), <= maximum."""
     try:
         v = float(value)
@@ -74,16 +76,16 @@ def check_setting(name: str, value, *, minimum: float | None = 0.0, strict: bool
 
 @dataclass
 class Decision:
-    time: float                   # stream time of the tick (s)
+    time: float  # stream time of the tick (s)
     feed: bool
-    probability: float            # P(feed now); 1/0 for the baselines
+    probability: float  # P(feed now); 1/0 for the baselines
     policy: str
-    time_since_last_bite: float   # raw seconds since the last pushed bite (or the stream's start)
+    time_since_last_bite: float  # raw seconds since the last pushed bite (or the stream's start)
     num_bites: int
-    model_bite: tuple = ()        # the bite features that entered the model (after the factor)
-    missing: float = 0.0          # share of (diner, frame) samples of the window that had no frame
-    busy: bool = False            # inside the feed duration of an earlier feed: no feed possible
-    mouth_opening: float | None = None   # Mouth-Open policy: the measure that triggered the feed
+    model_bite: tuple = ()  # the bite features that entered the model (after the factor)
+    missing: float = 0.0  # share of (diner, frame) samples of the window that had no frame
+    busy: bool = False  # inside the feed duration of an earlier feed: no feed possible
+    mouth_opening: float | None = None  # Mouth-Open policy: the measure that triggered the feed
 
 
 class _Clock:
@@ -107,8 +109,9 @@ class _Clock:
         if not math.isfinite(now):
             raise ValueError(f"{what}: stream time must be finite, got {now}")
         if self._now is not None and now < self._now - _EPS:
-            raise ValueError(f"{what}: the clock went back: {now:.3f} s after {self._now:.3f} s "
-                             "(stream times must not decrease)")
+            raise ValueError(
+                f"{what}: the clock went back: {now:.3f} s after {self._now:.3f} s (stream times must not decrease)"
+            )
         if self.start_time is None:
             self.start_time = now
         self._now = now if self._now is None else max(self._now, now)
@@ -140,14 +143,22 @@ class _Clock:
 class _Ticker(_Clock):
     """A decision every ``sample_every_s`` from ``first_decision_at`` (default start + window)."""
 
-    def __init__(self, *, sample_every_s: float = 3.0, window_seconds: float = 6.0, start_time: float | None = None,
-                 first_decision_at: float | None = None, feed_duration_s: float = 0.0,
-                 max_catchup_ticks: int = MAX_CATCHUP_TICKS):
+    def __init__(
+        self,
+        *,
+        sample_every_s: float = 3.0,
+        window_seconds: float = 6.0,
+        start_time: float | None = None,
+        first_decision_at: float | None = None,
+        feed_duration_s: float = 0.0,
+        max_catchup_ticks: int = MAX_CATCHUP_TICKS,
+    ):
         super().__init__(start_time=start_time, feed_duration_s=feed_duration_s)
         self.sample_every_s = check_setting("sample_every_s", sample_every_s)
         self.window_seconds = check_setting("window_seconds", window_seconds)
-        self._first = None if first_decision_at is None else check_setting("first_decision_at", first_decision_at,
-                                                                            minimum=None)
+        self._first = (
+            None if first_decision_at is None else check_setting("first_decision_at", first_decision_at, minimum=None)
+        )
         if isinstance(max_catchup_ticks, bool) or not isinstance(max_catchup_ticks, int) or max_catchup_ticks < 1:
             raise ValueError(f"max_catchup_ticks must be a positive integer, got {max_catchup_ticks!r}")
         self.max_catchup_ticks = max_catchup_ticks
@@ -178,9 +189,13 @@ class _Ticker(_Clock):
             self._k += skip
             self._next = self._first + self._k * self.sample_every_s
             self.skipped_ticks += skip
-            warnings.warn(f"{self.policy}: the clock jumped to {now:.3f} s; {skip} decision(s) from {t0:.3f} s to "
-                          f"{self._next - self.sample_every_s:.3f} s skipped, only the newest {self.max_catchup_ticks} "
-                          "are decided (max_catchup_ticks)", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"{self.policy}: the clock jumped to {now:.3f} s; {skip} decision(s) from {t0:.3f} s to "
+                f"{self._next - self.sample_every_s:.3f} s skipped, only the newest {self.max_catchup_ticks} "
+                "are decided (max_catchup_ticks)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         out = []
         while self._next <= now + _EPS:
             tau = self._next
@@ -231,8 +246,11 @@ class FixedIntervalPolicy(_Ticker):
 
     def _decide(self, tau: float, busy: bool) -> Decision:
         s, n = self.bite_state(tau)
-        refs = [self.start_time, self.bites[n - 1] if n else None,
-                None if self._last_feed is None else self._last_feed + self.feed_duration_s]
+        refs = [
+            self.start_time,
+            self.bites[n - 1] if n else None,
+            None if self._last_feed is None else self._last_feed + self.feed_duration_s,
+        ]
         ref = max(v for v in refs if v is not None)
         feed = not busy and tau - ref >= self.interval_s - _EPS
         if feed:
@@ -248,30 +266,49 @@ class StreamingPredictor(_Ticker):
 
     policy = "learned"
 
-    def __init__(self, bundle: Bundle | Predictor | str | os.PathLike, *, expected_spec=None,
-                 sample_every_s: float | None = None, tslb_factor: float | None = None,
-                 start_time: float | None = None, first_decision_at: float | None = None,
-                 max_frame_age_s: float = 0.5, context_s: float | None = None, feed_duration_s: float = 0.0,
-                 max_catchup_ticks: int = MAX_CATCHUP_TICKS, backend: str = "auto", threads: int | None = None):
+    def __init__(
+        self,
+        bundle: Bundle | Predictor | str | os.PathLike,
+        *,
+        expected_spec=None,
+        sample_every_s: float | None = None,
+        tslb_factor: float | None = None,
+        start_time: float | None = None,
+        first_decision_at: float | None = None,
+        max_frame_age_s: float = 0.5,
+        context_s: float | None = None,
+        feed_duration_s: float = 0.0,
+        max_catchup_ticks: int = MAX_CATCHUP_TICKS,
+        backend: str = "auto",
+        threads: int | None = None,
+    ):
         max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s)
         if context_s is not None:
             context_s = check_setting("context_s", context_s, strict=False, maximum=3600.0)
         if tslb_factor is not None:
             tslb_factor = check_setting("tslb_factor", tslb_factor)
-        self.predictor = bundle if isinstance(bundle, Predictor) else Predictor(
-            bundle, expected_spec=expected_spec, backend=backend, threads=threads)
+        self.predictor = (
+            bundle
+            if isinstance(bundle, Predictor)
+            else Predictor(bundle, expected_spec=expected_spec, backend=backend, threads=threads)
+        )
         b = self.bundle = self.predictor.bundle
-        super().__init__(sample_every_s=b.sample_every_s if sample_every_s is None else sample_every_s,
-                         window_seconds=b.window_seconds, start_time=start_time, first_decision_at=first_decision_at,
-                         feed_duration_s=feed_duration_s, max_catchup_ticks=max_catchup_ticks)
+        super().__init__(
+            sample_every_s=b.sample_every_s if sample_every_s is None else sample_every_s,
+            window_seconds=b.window_seconds,
+            start_time=start_time,
+            first_decision_at=first_decision_at,
+            feed_duration_s=feed_duration_s,
+            max_catchup_ticks=max_catchup_ticks,
+        )
         self.tslb_factor = b.tslb_factor if tslb_factor is None else tslb_factor
         self.fps, self.frames, self.width = b.fps, b.frames, b.width
         self.max_frame_age_s = max_frame_age_s
         self.context = round((b.window_seconds if context_s is None else context_s) * b.fps)
         self._full_cols = np.asarray(b.full_frame_columns()) if b.full_frame_groups else None
         self._full_width = sum(w for _, w in b.full_frame_groups)
-        self._t = {d: [] for d in DINERS}      # per diner: chunks of timestamps (n,)
-        self._x = {d: [] for d in DINERS}      # ... and frames (n, W)
+        self._t = {d: [] for d in DINERS}  # per diner: chunks of timestamps (n,)
+        self._x = {d: [] for d in DINERS}  # ... and frames (n, W)
         self._last_t = {d: -math.inf for d in DINERS}
         self.nonfinite_values = 0
         self.last_window = None
@@ -282,23 +319,33 @@ class StreamingPredictor(_Ticker):
         if a.ndim == 1:
             a = a[None]
         if a.ndim != 2 or a.shape[0] != n:
-            raise ValueError(f"{name!r} frames must be (W,) for one timestamp or (n, W) for n timestamps; got "
-                             f"{tuple(np.shape(rows))} for {n} timestamp(s)")
+            raise ValueError(
+                f"{name!r} frames must be (W,) for one timestamp or (n, W) for n timestamps; got "
+                f"{tuple(np.shape(rows))} for {n} timestamp(s)"
+            )
         if a.shape[1] != self.width:
             if a.shape[1] == self._full_width and self._full_cols is not None and self._full_width != self.width:
                 a = a[:, self._full_cols]
             else:
-                raise ValueError(f"{name!r} frames are {a.shape[1]} features wide; the bundle ({self.bundle.path}) "
-                                 f"expects {self.width} per diner: {self.bundle.groups}"
-                                 + (f" (or a full {self._full_width}-wide extractor frame)"
-                                    if self._full_width != self.width else ""))
+                raise ValueError(
+                    f"{name!r} frames are {a.shape[1]} features wide; the bundle ({self.bundle.path}) "
+                    f"expects {self.width} per diner: {self.bundle.groups}"
+                    + (
+                        f" (or a full {self._full_width}-wide extractor frame)"
+                        if self._full_width != self.width
+                        else ""
+                    )
+                )
         inf = np.isinf(a)
         if inf.any():
             if self.nonfinite_values == 0:
                 cols = sorted(set(np.nonzero(inf)[1].tolist()))
-                warnings.warn(f"{name!r} frame(s) hold infinite values (columns {cols[:6]}): treated as missing "
-                              "detections and cleaned like NaN; counted in nonfinite_values", RuntimeWarning,
-                              stacklevel=3)
+                warnings.warn(
+                    f"{name!r} frame(s) hold infinite values (columns {cols[:6]}): treated as missing "
+                    "detections and cleaned like NaN; counted in nonfinite_values",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
             self.nonfinite_values += int(inf.sum())
             a = np.where(inf, np.float32(np.nan), a)
         return a
@@ -318,8 +365,10 @@ class StreamingPredictor(_Ticker):
                 continue
             rows[name] = self._rows(name, r, t.size)
             if t[0] < self._last_t[name] - _EPS:
-                raise ValueError(f"{name!r} frame at t={t[0]:.3f} s arrived after one at t={self._last_t[name]:.3f} s: "
-                                 "timestamps must not go back")
+                raise ValueError(
+                    f"{name!r} frame at t={t[0]:.3f} s arrived after one at t={self._last_t[name]:.3f} s: "
+                    "timestamps must not go back"
+                )
         if self.start_time is None:
             self.start_time = float(t[0])
         if self._now is None or t[-1] > self._now:
@@ -354,8 +403,8 @@ class StreamingPredictor(_Ticker):
             ok = (idx >= 0) & (grid - t[np.maximum(idx, 0)] <= self.max_frame_age_s + _EPS)
             raw[d, ok] = x[idx[ok]]
             got[d] = ok
-        clean = clean_frames(raw, self.bundle.groups)[:, self.context:]
-        return dict(zip(DINERS, clean)), ~got[:, self.context:]
+        clean = clean_frames(raw, self.bundle.groups)[:, self.context :]
+        return dict(zip(DINERS, clean)), ~got[:, self.context :]
 
     def _decide(self, tau: float, busy: bool) -> Decision:
         win, missing = self.window_at(tau)
@@ -364,5 +413,14 @@ class StreamingPredictor(_Ticker):
         p = float(self.predictor.predict_proba(win["target"], win["left"], win["right"], bite)[0])
         self.last_window = win
         used = slice(0, 3) if self.predictor.triplet else slice(1, 3)
-        return Decision(tau, p >= self.predictor.threshold and not busy, p, self.policy, s, n,
-                        (float(bite[0, 0]), float(bite[0, 1])), float(missing[used].mean()), busy=busy)
+        return Decision(
+            tau,
+            p >= self.predictor.threshold and not busy,
+            p,
+            self.policy,
+            s,
+            n,
+            (float(bite[0, 0]), float(bite[0, 1])),
+            float(missing[used].mean()),
+            busy=busy,
+        )

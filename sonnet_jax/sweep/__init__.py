@@ -36,11 +36,30 @@ compiled program (train/runners.py run_loso_grid; the folded-gamma equivalence i
 tested); each point still gets its own run directory. `batch_grid=False` (CLI `--no-batch-grid`)
 runs every point on its own. Ray runs one point per task.
 """
+
 from sonnet_jax.sweep.config import Point, SweepConfig, expand_grid, load_sweep, point_name, sweep_from_dict
 from sonnet_jax.sweep.results import collect_results, is_done, is_sweep_dir, point_dir, read_results, write_results
 from sonnet_jax.sweep.runners import expand_grid_from_disk, grid_groups, run_sweep
 from sonnet_jax.sweep.select import best_on_test, nested_select, point_axes, variant_columns
 
-__all__ = ["Point", "SweepConfig", "best_on_test", "collect_results", "expand_grid", "expand_grid_from_disk",
-           "grid_groups", "is_done", "is_sweep_dir", "load_sweep", "nested_select", "point_axes", "point_dir",
-           "point_name", "read_results", "run_sweep", "sweep_from_dict", "variant_columns", "write_results"]
+__all__ = [
+    "Point",
+    "SweepConfig",
+    "best_on_test",
+    "collect_results",
+    "expand_grid",
+    "expand_grid_from_disk",
+    "grid_groups",
+    "is_done",
+    "is_sweep_dir",
+    "load_sweep",
+    "nested_select",
+    "point_axes",
+    "point_dir",
+    "point_name",
+    "read_results",
+    "run_sweep",
+    "sweep_from_dict",
+    "variant_columns",
+    "write_results",
+]

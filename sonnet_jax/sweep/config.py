@@ -25,6 +25,7 @@ A point is (model, settings); its identity is the run key of the RunConfig the p
 settings resolve to (sonnet_jax.config.run_key), so two axes values that train the same thing (an
 SVM's learning rate) are one point, and `exec.*` settings never change which point it is.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -36,21 +37,43 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sonnet_jax.config import (ALL_MODELS, PRESET_NAMES, ConfigError, ExecConfig, RunConfig, canonical_key, reads,
-                               resolve, run_key)
+from sonnet_jax.config import (
+    ALL_MODELS,
+    PRESET_NAMES,
+    ConfigError,
+    ExecConfig,
+    RunConfig,
+    canonical_key,
+    reads,
+    resolve,
+    run_key,
+)
 
 AXIS_ORDER = ("model", "gamma", "lr", "drop", "seed")
-FOLD_COLUMNS = ("session", "accuracy", "precision", "recall", "f1", "nmcc", "best_epoch", "epochs", "val_loss",
-                "val_f1", "n_train", "n_val", "n_test")
+FOLD_COLUMNS = (
+    "session",
+    "accuracy",
+    "precision",
+    "recall",
+    "f1",
+    "nmcc",
+    "best_epoch",
+    "epochs",
+    "val_loss",
+    "val_f1",
+    "n_train",
+    "n_val",
+    "n_test",
+)
 CRITERIA = {"val_loss": "min", "val_f1": "max"}
-MAX_POINTS = 10_000          # grid-size limit: a bigger grid is refused before anything runs
+MAX_POINTS = 10_000  # grid-size limit: a bigger grid is refused before anything runs
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 DATA_KEYS = {"source": None, "dir": None, "seed": "data.synth_seed", "synth": "data.synth", "fps": "data.fps"}
 ONE_CACHE = ("data.fps", "data.synth", "data.synth_seed")  # one window cache per sweep: these cannot vary
 
 
 def short_key(key: str) -> str:
-    """"model.gamma" -> "gamma" (the bare name where it is unique), for tables and point names."""
+    """ "model.gamma" -> "gamma" (the bare name where it is unique), for tables and point names."""
     ck = canonical_key(key)
     bare = ck.split(".", 1)[1]
     try:
@@ -62,8 +85,8 @@ def short_key(key: str) -> str:
 @dataclass(frozen=True)
 class Point:
     name: str
-    params: dict          # {"model": NAME, canonical setting key: value}; settings the model ignores left out
-    index: int            # position in grid order
+    params: dict  # {"model": NAME, canonical setting key: value}; settings the model ignores left out
+    index: int  # position in grid order
 
     @property
     def model(self) -> str:
@@ -91,7 +114,7 @@ class SweepConfig:
     select: dict = field(default_factory=dict)
     description: str = ""
     source: str = ""
-    raw: dict = field(default_factory=dict)   # the file as parsed (to re-resolve at another preset)
+    raw: dict = field(default_factory=dict)  # the file as parsed (to re-resolve at another preset)
 
     @property
     def axes(self) -> list[str]:
@@ -99,8 +122,9 @@ class SweepConfig:
         keys = [short_key(k) for k in self.grid if k != "model"]
         for ov in self.models.values():
             keys += [short_key(k) for k in ov if short_key(k) not in keys]
-        return ["model"] + sorted(dict.fromkeys(keys), key=lambda k: (AXIS_ORDER.index(k) if k in AXIS_ORDER
-                                                                       else len(AXIS_ORDER), k))
+        return ["model"] + sorted(
+            dict.fromkeys(keys), key=lambda k: (AXIS_ORDER.index(k) if k in AXIS_ORDER else len(AXIS_ORDER), k)
+        )
 
     @property
     def criterion(self) -> str:
@@ -163,6 +187,7 @@ def _at_preset(raw: dict, preset: str, src) -> dict:
 def _flat(table: dict) -> dict:
     """TOML dotted keys (``train.lr = ...`` or ``[options.train]``) parse as nested tables: flatten them."""
     from sonnet_jax.config import SECTIONS
+
     out = {}
     for k, v in table.items():
         if k in SECTIONS and isinstance(v, dict):
@@ -238,11 +263,21 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
     if select.get("criterion", "val_loss") not in CRITERIA:
         raise _err(src, f"[select] criterion must be one of {list(CRITERIA)}, got {select['criterion']!r}")
     from sonnet_jax.eval.metrics import METRIC_NAMES
+
     if select.get("metric", "nmcc") not in METRIC_NAMES:
         raise _err(src, f"[select] metric must be one of {list(METRIC_NAMES)}, got {select['metric']!r}")
-    cfg = SweepConfig(name=name, preset=preset, data=data, grid={"model": models_axis, **grid}, options=options,
-                      models=models, select=select, description=str(raw.get("description", "")), source=source,
-                      raw=original)
+    cfg = SweepConfig(
+        name=name,
+        preset=preset,
+        data=data,
+        grid={"model": models_axis, **grid},
+        options=options,
+        models=models,
+        select=select,
+        description=str(raw.get("description", "")),
+        source=source,
+        raw=original,
+    )
     expand_grid(cfg)  # validates every value
     return cfg
 

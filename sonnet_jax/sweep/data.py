@@ -1,4 +1,5 @@
 """The window cache a sweep's points read (built once, under a lock)."""
+
 from __future__ import annotations
 
 import json
@@ -26,6 +27,7 @@ def _same_params(a, b) -> bool:
 def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bool = False) -> Path:
     """The window cache every point reads (built once, under a lock, when the sweep makes it)."""
     from sonnet_jax.data.windows import build_windows
+
     dcfg = sweep_data_config(cfg)
     fps = dcfg.fps
     source = data if data is not None else cfg.data.get("source", "synth")
@@ -35,8 +37,10 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
         if (p / "manifest.json").exists():
             return p.resolve()
         if not p.exists():
-            raise FileNotFoundError(f"{p}: no such sessions directory, window cache or all_samples.npy "
-                                    f"(data source of {cfg.source or 'the sweep'})")
+            raise FileNotFoundError(
+                f"{p}: no such sessions directory, window cache or all_samples.npy "
+                f"(data source of {cfg.source or 'the sweep'})"
+            )
         cache_dir = droot / f"windows-{p.name}-{fps:g}fps"
         with FileLock(droot.parent / f".{droot.name}.lock", wait=True):
             return build_windows(p, cache_dir, fps=fps, overwrite=True, progress=not quiet).resolve()
@@ -44,6 +48,7 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
 
     from sonnet_jax.data.session import read_meta
     from sonnet_jax.data.synth import SynthConfig, write_synth
+
     scfg = SynthConfig.preset(dcfg.synth, seed=dcfg.synth_seed)
     sdir = droot / f"synth-{dcfg.synth}-seed{dcfg.synth_seed}"
     droot.mkdir(parents=True, exist_ok=True)
@@ -54,8 +59,11 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
             ok = False
         if not ok:
             if not quiet:
-                print(f"[sweep] generating synthetic sessions ({dcfg.synth}, seed {dcfg.synth_seed}) -> {sdir}",
-                      file=sys.stderr)
+                print(
+                    f"[sweep] generating synthetic sessions ({dcfg.synth}, seed {dcfg.synth_seed}) -> {sdir}",
+                    file=sys.stderr,
+                )
             write_synth(sdir, scfg)
-        return build_windows(sdir, droot / f"windows-{sdir.name}-{fps:g}fps", fps=fps, overwrite=True,
-                             progress=not quiet).resolve()
+        return build_windows(
+            sdir, droot / f"windows-{sdir.name}-{fps:g}fps", fps=fps, overwrite=True, progress=not quiet
+        ).resolve()

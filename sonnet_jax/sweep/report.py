@@ -1,5 +1,6 @@
 """Reports over a sweep directory: the paper's table layouts (nested selection), the optimistic
 best-on-test view, a gamma x lr heatmap, per-fold box plots and Wilcoxon signed-rank tests."""
+
 from __future__ import annotations
 
 import json
@@ -37,16 +38,22 @@ def variant_label(variant: dict, show: tuple[str, ...] | None = None, ablation: 
     drop = "" if _isnan(drop) else str(drop).replace("+", ",")
     if drop or ablation:
         name = f"{name} ({ABLATION_NAMES.get(drop, '- ' + drop)})"
-    extra = [f"{k} {_fmt(v)}" for k, v in variant.items()
-             if k not in ("model", "drop") and not _isnan(v) and (show is None or k in show)]
+    extra = [
+        f"{k} {_fmt(v)}"
+        for k, v in variant.items()
+        if k not in ("model", "drop") and not _isnan(v) and (show is None or k in show)
+    ]
     return f"{name} [{', '.join(extra)}]" if extra else name
 
 
 def _labels(items: dict, keys: list, ablation: bool = False) -> dict:
     """Labels naming only the axes (besides model and drop) that differ between the rows."""
     cols = {c for k in keys for c in items[k]["variant"]}
-    vary = tuple(c for c in cols if len({str(items[k]["variant"].get(c)) for k in keys
-                                         if not _isnan(items[k]["variant"].get(c))}) > 1)
+    vary = tuple(
+        c
+        for c in cols
+        if len({str(items[k]["variant"].get(c)) for k in keys if not _isnan(items[k]["variant"].get(c))}) > 1
+    )
     return {k: variant_label(items[k]["variant"], vary, ablation) for k in keys}
 
 
@@ -54,6 +61,7 @@ def wilcoxon_p(a, b) -> float:
     """Two-sided Wilcoxon signed-rank p-value of paired per-fold scores a vs b.
     1.0 when every difference is zero (nothing to tell apart), NaN with fewer than 2 pairs."""
     from scipy.stats import wilcoxon
+
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) != len(b):
         raise ValueError(f"wilcoxon_p: {len(a)} and {len(b)} scores are not paired")
@@ -114,6 +122,7 @@ def _order(keys, selected):
         v = selected[key]["variant"]
         m = v.get("model")
         return (TABLE2_ORDER.index(m) if m in TABLE2_ORDER else 99, str(v))
+
     return sorted(keys, key=k)
 
 
@@ -121,14 +130,27 @@ def _nested_table(selected, keys, over, metric, ablation: bool = False) -> str:
     best, ps = paired_tests(selected, keys, metric)
     lab = _labels(selected, keys, ablation)
     table = summary_table({lab[k]: selected[k]["summary"] for k in keys})
-    cells = [["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}")]
-             + ([_chosen_text(selected[k]["chosen"], over)] if over else []) for k in keys]
-    return _with_columns(table, cells, [f"p vs best ({METRIC_LABEL[metric]}, Wilcoxon)"]
-                         + (["chosen (" + ", ".join(over) + ") per fold"] if over else []))
+    cells = [
+        ["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}")]
+        + ([_chosen_text(selected[k]["chosen"], over)] if over else [])
+        for k in keys
+    ]
+    return _with_columns(
+        table,
+        cells,
+        [f"p vs best ({METRIC_LABEL[metric]}, Wilcoxon)"]
+        + (["chosen (" + ", ".join(over) + ") per fold"] if over else []),
+    )
 
 
-def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric: str | None = None,
-                 plots: bool = True, write: bool = True) -> str:
+def report_sweep(
+    sweep_dir: str | Path,
+    *,
+    criterion: str | None = None,
+    metric: str | None = None,
+    plots: bool = True,
+    write: bool = True,
+) -> str:
     """Markdown report of a sweep directory; with `plots`, writes heatmap_gamma_lr.png and
     per_fold_box.png next to results.csv (and report.md with `write`)."""
     sweep_dir = Path(sweep_dir)
@@ -144,8 +166,11 @@ def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric:
     parts = [f"## Sweep {meta.get('name', sweep_dir.name)} ({meta.get('preset')} preset)", ""]
     if meta.get("description"):
         parts += [meta["description"], ""]
-    parts += [f"{n_points} of {len(meta.get('points', []))} grid points finished; "
-              f"{df['session'].nunique() if len(df) else 0} test sessions.", ""]
+    parts += [
+        f"{n_points} of {len(meta.get('points', []))} grid points finished; "
+        f"{df['session'].nunique() if len(df) else 0} test sessions.",
+        "",
+    ]
     if not len(df):
         parts.append("No finished grid point yet.")
         return _finish(sweep_dir, parts, write)
@@ -153,9 +178,12 @@ def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric:
     selected = nested_select(df, criterion, over)
     crit_txt = "lowest validation loss" if criterion == "val_loss" else "highest validation F1"
     if over:
-        parts += [f"Nested selection: for each test session, the ({', '.join(over)}) with the {crit_txt} on "
-                  "the validation windows of that fold (drawn from its training sessions only); the fold's "
-                  "score is that point's test score. Mean ± std (population) over test sessions.", ""]
+        parts += [
+            f"Nested selection: for each test session, the ({', '.join(over)}) with the {crit_txt} on "
+            "the validation windows of that fold (drawn from its training sessions only); the fold's "
+            "score is that point's test score. Mean ± std (population) over test sessions.",
+            "",
+        ]
     else:
         parts += ["One grid point per row (nothing to select). Mean ± std (population) over test sessions.", ""]
     keys = list(selected)
@@ -165,20 +193,34 @@ def report_sweep(sweep_dir: str | Path, *, criterion: str | None = None, metric:
         parts += ["### Table 2 layout (nested selection)", "", _nested_table(selected, full, over, metric), ""]
     for m in sorted(abl_models):
         rows = [k for k in keys if selected[k]["variant"]["model"] == m]
-        rows.sort(key=lambda k: list(ABLATION_NAMES).index(selected[k]["variant"].get("drop", ""))
-                  if selected[k]["variant"].get("drop", "") in ABLATION_NAMES else 99)
-        parts += [f"### Table 1 layout: {PAPER_NAMES.get(m, m)} ablations (nested selection)", "",
-                  _nested_table(selected, rows, over, metric, ablation=True), ""]
+        rows.sort(
+            key=lambda k: (
+                list(ABLATION_NAMES).index(selected[k]["variant"].get("drop", ""))
+                if selected[k]["variant"].get("drop", "") in ABLATION_NAMES
+                else 99
+            )
+        )
+        parts += [
+            f"### Table 1 layout: {PAPER_NAMES.get(m, m)} ablations (nested selection)",
+            "",
+            _nested_table(selected, rows, over, metric, ablation=True),
+            "",
+        ]
     opt = best_on_test(df, metric, over)
     okeys = _order(list(opt), {k: v for k, v in opt.items()})
     if any(opt[k]["n_points"] > 1 for k in okeys):
         lab = _labels(opt, okeys)
         table = summary_table({lab[k]: opt[k]["summary"] for k in okeys})
-        cells = [[", ".join(f"{c} {_fmt(v)}" for c, v in opt[k]["params"].items() if not _isnan(v)) or "—"]
-                 for k in okeys]
-        parts += [f"### Best on test (OPTIMISTIC: the point with the best mean test {METRIC_LABEL[metric]}, "
-                  "chosen by looking at the test sessions; not a fair estimate)", "",
-                  _with_columns(table, cells, ["point chosen on test"]), ""]
+        cells = [
+            [", ".join(f"{c} {_fmt(v)}" for c, v in opt[k]["params"].items() if not _isnan(v)) or "—"] for k in okeys
+        ]
+        parts += [
+            f"### Best on test (OPTIMISTIC: the point with the best mean test {METRIC_LABEL[metric]}, "
+            "chosen by looking at the test sessions; not a fair estimate)",
+            "",
+            _with_columns(table, cells, ["point chosen on test"]),
+            "",
+        ]
     if plots:
         hm = plot_heatmap(df, sweep_dir / "heatmap_gamma_lr.png", metric, over)
         bx = plot_boxes(selected, _order(keys, selected), sweep_dir / "per_fold_box.png")
@@ -198,20 +240,21 @@ def _finish(sweep_dir, parts, write) -> str:
 def heatmap_grids(df: pd.DataFrame, metric: str = "nmcc", over=("gamma", "lr")) -> dict:
     """{variant label: DataFrame (rows gamma, columns lr) of each point's mean test metric}."""
     from sonnet_jax.sweep import variant_columns
+
     if "gamma" not in df.columns:
         return {}
     over = [c for c in over if c in df.columns]
     vcols = variant_columns(df, over)
-    means = df.groupby("point", sort=False).agg({metric: "mean", **{c: "first" for c in df.columns
-                                                                    if c in ("gamma", "lr", *vcols)}})
+    means = df.groupby("point", sort=False).agg(
+        {metric: "mean", **{c: "first" for c in df.columns if c in ("gamma", "lr", *vcols)}}
+    )
     out = {}
     groups = [g for _, g in means.groupby(vcols, sort=False, dropna=False) if not g["gamma"].isna().all()]
     items = {i: {"variant": {c: g.iloc[0][c] for c in vcols}} for i, g in enumerate(groups)}
     lab = _labels(items, list(items))
     for i, g in enumerate(groups):
         lr = g["lr"] if "lr" in g.columns else pd.Series(np.nan, index=g.index)
-        t = pd.DataFrame({"gamma": g["gamma"].astype(float), "lr": lr.astype(float).fillna(-1.0),
-                          metric: g[metric]})
+        t = pd.DataFrame({"gamma": g["gamma"].astype(float), "lr": lr.astype(float).fillna(-1.0), metric: g[metric]})
         grid = t.pivot_table(index="gamma", columns="lr", values=metric, aggfunc="mean")
         out[lab[i]] = grid
     return out
@@ -222,8 +265,10 @@ def plot_heatmap(df: pd.DataFrame, path: Path, metric: str = "nmcc", over=("gamm
     if not grids:
         return None
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     n = len(grids)
     cols = min(n, 3)
     rows = math.ceil(n / cols)
@@ -233,8 +278,9 @@ def plot_heatmap(df: pd.DataFrame, path: Path, metric: str = "nmcc", over=("gamm
     im = None
     for ax, (name, g) in zip(axes.ravel(), grids.items()):
         a = g.to_numpy()
-        im = ax.imshow(a, cmap="viridis", vmin=vmin, vmax=vmax if vmax > vmin else vmin + 1e-6, aspect="auto",
-                       origin="lower")
+        im = ax.imshow(
+            a, cmap="viridis", vmin=vmin, vmax=vmax if vmax > vmin else vmin + 1e-6, aspect="auto", origin="lower"
+        )
         ax.set_xticks(range(a.shape[1]), ["—" if c < 0 else f"{c:g}" for c in g.columns])
         ax.set_yticks(range(a.shape[0]), [f"{r:g}" for r in g.index])
         ax.set_xlabel("learning rate")
@@ -246,8 +292,15 @@ def plot_heatmap(df: pd.DataFrame, path: Path, metric: str = "nmcc", over=("gamm
         for i in range(a.shape[0]):
             for j in range(a.shape[1]):
                 if np.isfinite(a[i, j]):
-                    ax.text(j, i, f"{a[i, j]:.3f}", ha="center", va="center", fontsize=7,
-                            color="white" if a[i, j] < (vmin + vmax) / 2 else "black")
+                    ax.text(
+                        j,
+                        i,
+                        f"{a[i, j]:.3f}",
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="white" if a[i, j] < (vmin + vmax) / 2 else "black",
+                    )
     for ax in axes.ravel()[n:]:
         ax.axis("off")
     fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8, label=f"mean test {METRIC_LABEL.get(metric, metric)}")
@@ -260,8 +313,10 @@ def plot_heatmap(df: pd.DataFrame, path: Path, metric: str = "nmcc", over=("gamm
 
 def plot_boxes(selected: dict, keys: list, path: Path, metrics=("accuracy", "f1", "nmcc")) -> Path:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.8), squeeze=False)
     lab = _labels(selected, keys)
     labels = [lab[k] for k in keys]

@@ -1,4 +1,5 @@
 """Grid points on disk and the results table (results.csv)."""
+
 from __future__ import annotations
 
 import json

@@ -13,6 +13,7 @@ gamma and lr train as ONE job (train/runners.py run_loso_grid). Where the foldin
 not hold (sonnet_jax/train/folded_gamma.py: `foldable`, e.g. L2 on the bite layer) the points are
 batched per gamma value over lr only, and the sweep says so. Ray runs one point per task.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -42,6 +43,7 @@ def _write_point_json(out: Path, p: Point, preset: str) -> None:
 
 def _run_point(cache: Path, out: Path, p: Point, preset: str, quiet: bool) -> dict:
     from sonnet_jax.train.runners import run_loso
+
     run, exe = p.resolve(preset)
     summary = run_loso(cache, run, point_dir(out, p), exe, quiet=quiet)
     _write_point_json(out, p, preset)
@@ -76,15 +78,36 @@ def _store_files(out: Path, p: Point, files: dict) -> None:
 def _bar(total, initial, quiet, desc):
     """tqdm bar over grid points (a silent no-op bar when quiet)."""
     from tqdm import tqdm
-    return tqdm(total=total, initial=initial, desc=desc, unit="point", dynamic_ncols=True, file=sys.stderr,
-                position=0, disable=quiet)
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        desc=desc,
+        unit="point",
+        dynamic_ncols=True,
+        file=sys.stderr,
+        position=0,
+        disable=quiet,
+    )
 
 
-def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | None = None, *,
-              preset: str | None = None, data: str | None = None, backend: str = "local",
-              address: str | None = None, num_cpus: int | None = None, cpus_per_point: float = 1.0,
-              models: tuple[str, ...] = (), quiet: bool = False, wait_busy: bool = True,
-              max_retries: int = 2, batch_grid: bool = True, ray_task_hook=None) -> dict:
+def run_sweep(
+    sweep: str | os.PathLike | SweepConfig,
+    out: str | os.PathLike | None = None,
+    *,
+    preset: str | None = None,
+    data: str | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_point: float = 1.0,
+    models: tuple[str, ...] = (),
+    quiet: bool = False,
+    wait_busy: bool = True,
+    max_retries: int = 2,
+    batch_grid: bool = True,
+    ray_task_hook=None,
+) -> dict:
     """Run every grid point not yet done; returns {"out", "cache", "points", "ran", "skipped", "failed",
     "busy", "results"} (results: the DataFrame written to OUT/results.csv). ``ray_task_hook``: a
     picklable callable(point name) run first in each Ray task (tests)."""
@@ -92,8 +115,11 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
     if preset is not None:
         if preset not in PRESET_NAMES:
             raise ConfigError(f"preset {preset!r} is not one of {list(PRESET_NAMES)}")
-        cfg = (sweep_from_dict(cfg.raw, cfg.source, preset=preset) if cfg.raw
-               else SweepConfig(**{**cfg.__dict__, "preset": preset}))
+        cfg = (
+            sweep_from_dict(cfg.raw, cfg.source, preset=preset)
+            if cfg.raw
+            else SweepConfig(**{**cfg.__dict__, "preset": preset})
+        )
     if backend not in ("local", "ray"):
         raise ConfigError(f"backend must be 'local' or 'ray', got {backend!r}")
     out = Path(out if out is not None else Path("runs") / "sweeps" / f"{cfg.name}-{cfg.preset}").absolute()
@@ -108,18 +134,38 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
         cfg = SweepConfig(**{**cfg.__dict__, "data": {**cfg.data, "fps": float(manifest["fps"])}})
     points = expand_grid(cfg, data_key, models=tuple(models))
     axes = cfg.axes
-    write_json(out / "sweep.json", {
-        "format": SWEEP_FORMAT, "name": cfg.name, "description": cfg.description, "source": cfg.source,
-        "preset": cfg.preset, "data": cfg.data, "cache": str(cache), "data_key": data_key, "grid": cfg.grid,
-        "options": cfg.options, "models": cfg.models,
-        "select": {"criterion": cfg.criterion, "over": cfg.over, "metric": cfg.metric},
-        "axes": axes, "points": [{"name": p.name, "params": p.params} for p in points]})
+    write_json(
+        out / "sweep.json",
+        {
+            "format": SWEEP_FORMAT,
+            "name": cfg.name,
+            "description": cfg.description,
+            "source": cfg.source,
+            "preset": cfg.preset,
+            "data": cfg.data,
+            "cache": str(cache),
+            "data_key": data_key,
+            "grid": cfg.grid,
+            "options": cfg.options,
+            "models": cfg.models,
+            "select": {"criterion": cfg.criterion, "over": cfg.over, "metric": cfg.metric},
+            "axes": axes,
+            "points": [{"name": p.name, "params": p.params} for p in points],
+        },
+    )
     todo = [p for p in points if not is_done(out, p)]
     skipped = len(points) - len(todo)
     bar = _bar(len(points), skipped, quiet, f"sweep {cfg.name} ({cfg.preset})")
     runner = _run_local if backend == "local" else _run_ray
-    kw = dict(quiet=quiet, address=address, num_cpus=num_cpus, cpus_per_point=cpus_per_point,
-              max_retries=max_retries, batch_grid=batch_grid, hook=ray_task_hook)
+    kw = dict(
+        quiet=quiet,
+        address=address,
+        num_cpus=num_cpus,
+        cpus_per_point=cpus_per_point,
+        max_retries=max_retries,
+        batch_grid=batch_grid,
+        hook=ray_task_hook,
+    )
     try:
         ran, failed, busy = runner(cfg, out, cache, todo, axes, bar, **kw)
         if busy and wait_busy:  # points another process holds: wait for them, or take them over if it dies
@@ -140,8 +186,16 @@ def run_sweep(sweep: str | os.PathLike | SweepConfig, out: str | os.PathLike | N
     finally:
         bar.close()
     df = write_results(out, points, axes)
-    return {"out": out, "cache": cache, "points": points, "ran": ran, "skipped": skipped, "failed": failed,
-            "busy": [p.name for p in busy], "results": df}
+    return {
+        "out": out,
+        "cache": cache,
+        "points": points,
+        "ran": ran,
+        "skipped": skipped,
+        "failed": failed,
+        "busy": [p.name for p in busy],
+        "results": df,
+    }
 
 
 def _claim(out: Path, p: Point, bar, busy: list):
@@ -162,6 +216,7 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
     sweep says so once per group). Order: first appearance; singletons stay alone."""
     from sonnet_jax.train.folded_gamma import foldable
     from sonnet_jax.train.runners import NEURAL, grid_base
+
     groups: dict[str, list[Point]] = {}
     warned = set()
     for p in points:
@@ -173,8 +228,9 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
         why = foldable(run)
         if why is not None:
             if key not in warned and not quiet:
-                print(f"[sweep] {p.model}: gamma points train one job per gamma (literal layout): {why}",
-                      file=sys.stderr)
+                print(
+                    f"[sweep] {p.model}: gamma points train one job per gamma (literal layout): {why}", file=sys.stderr
+                )
             warned.add(key)
             key += f"|gamma={run.model.gamma}"
         groups.setdefault(key, []).append(p)
@@ -183,10 +239,17 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
 
 def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool) -> None:
     from sonnet_jax.train.runners import run_loso_grid
+
     resolved = [p.resolve(preset) for p in group]
     gid = hashlib.sha1(",".join(sorted(p.name for p in group)).encode()).hexdigest()[:12]
-    run_loso_grid(cache, [r for r, _ in resolved], [point_dir(out, p) for p in group], resolved[0][1],
-                  state_dir=Path(out) / "groups" / gid, quiet=quiet)
+    run_loso_grid(
+        cache,
+        [r for r, _ in resolved],
+        [point_dir(out, p) for p in group],
+        resolved[0][1],
+        state_dir=Path(out) / "groups" / gid,
+        quiet=quiet,
+    )
     for p in group:
         _write_point_json(out, p, preset)
 
@@ -241,10 +304,12 @@ def expand_grid_from_disk(out: Path) -> list[Point]:
     return [Point(q["name"], q["params"], i) for i, q in enumerate(s["points"])]
 
 
-def _run_ray(cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries, hook=None,
-             **_):
+def _run_ray(
+    cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries, hook=None, **_
+):
     """One Ray task per point (grid batching is a local-backend feature: batch_grid is ignored)."""
     import ray
+
     started = False
     if not ray.is_initialized():
         env = {}

@@ -1,4 +1,5 @@
 """Nested model selection over grid points (hyperparameters chosen per fold on validation only)."""
+
 from __future__ import annotations
 
 import math
@@ -37,6 +38,7 @@ def nested_select(df: pd.DataFrame, criterion: str = "val_loss", over: list[str]
     "chosen": DataFrame (one row per fold: the chosen point's row plus selected_by)}}.
     """
     from sonnet_jax.eval import metrics as M
+
     if criterion not in CRITERIA:
         raise ValueError(f"criterion must be one of {list(CRITERIA)}, got {criterion!r}")
     over = [c for c in over if c in df.columns]
@@ -70,6 +72,7 @@ def best_on_test(df: pd.DataFrame, metric: str = "nmcc", over: list[str] = ("gam
     """OPTIMISTIC view: per variant, the point with the best mean TEST `metric` over folds (chosen by
     looking at the test sessions, so it overestimates). {variant_key: {"variant", "point", "summary"}}."""
     from sonnet_jax.eval import metrics as M
+
     over = [c for c in over if c in df.columns]
     vcols = variant_columns(df, over)
     res = {}
@@ -81,7 +84,11 @@ def best_on_test(df: pd.DataFrame, metric: str = "nmcc", over: list[str] = ("gam
     for vk, pts in by_variant.items():
         best = max(pts, key=lambda q: (means[q], -pts.index(q)))
         rows = df[df["point"] == best]
-        res[vk] = {"variant": dict(zip(vcols, vk)), "point": best, "n_points": len(pts),
-                   "params": {c: first.loc[best, c] for c in over},
-                   "summary": M.aggregate(rows[["session", *M.METRIC_NAMES]].to_dict("records"))}
+        res[vk] = {
+            "variant": dict(zip(vcols, vk)),
+            "point": best,
+            "n_points": len(pts),
+            "params": {c: first.loc[best, c] for c in over},
+            "summary": M.aggregate(rows[["session", *M.METRIC_NAMES]].to_dict("records")),
+        }
     return res

@@ -18,6 +18,7 @@ compiled program. The learning rate is a per-slot value of the fold state (times
 ``train.lr_schedule``, an optax schedule on the optimiser's step count); gamma is folded
 (sonnet_jax/train/folded_gamma.py).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,7 +35,6 @@ from sonnet_jax.models.registry import Model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, scale_bite_update, unfold_bite_rows
-
 
 tmap = jax.tree_util.tree_map
 
@@ -73,7 +73,7 @@ def fit_minmax(x: np.ndarray, idx: np.ndarray, chunk: int = 2048) -> tuple[np.nd
     hi = np.full_like(lo, -np.inf)
     idx = np.sort(idx)
     for i in range(0, len(idx), chunk):
-        xb = np.asarray(x[idx[i:i + chunk]])
+        xb = np.asarray(x[idx[i : i + chunk]])
         lo = np.minimum(lo, xb.min(axis=(0, 2)))
         hi = np.maximum(hi, xb.max(axis=(0, 2)))
     return lo, hi
@@ -90,14 +90,29 @@ class Engine:
     ``run`` the RunConfig (model, train); ``exe`` the ExecConfig (strategy, epoch driver, conv impl,
     eval batch)."""
 
-    def __init__(self, model, run: RunConfig, spec: FeatureSpec, x, bite, y, *, exe: ExecConfig = ExecConfig(),
-                 scale: bool, folded_bite: bool = False):
+    def __init__(
+        self,
+        model,
+        run: RunConfig,
+        spec: FeatureSpec,
+        x,
+        bite,
+        y,
+        *,
+        exe: ExecConfig = ExecConfig(),
+        scale: bool,
+        folded_bite: bool = False,
+    ):
         self.model, self.run, self.exe, self.spec, self.scale = model, run, exe, spec, scale
         self.mcfg, self.tcfg = run.model, run.train
         if exe.conv_impl in SLOW_IN_SCAN_ON_CPU and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
-            warnings.warn(f"conv_impl={exe.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
-                          "conv's kernel gradient 20-50x slower inside a scan (docs/models.md); use "
-                          "conv_impl='auto' or epoch_driver='loop'", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"conv_impl={exe.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
+                "conv's kernel gradient 20-50x slower inside a scan (docs/models.md); use "
+                "conv_impl='auto' or epoch_driver='loop'",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         self.x_host, self.y_host = x, np.asarray(y, np.int32)
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
         # Adam's scaling and the schedule here, the (per-slot) learning rate in the step:
@@ -145,21 +160,29 @@ class Engine:
         weights and the slot's hyperparameters {"lr", "gamma"} (``hyper``; default: the configs')."""
         h = {**self.hyper_default(), **(hyper or {})}
         if not self.folded and self.spec.use_bite and int(h["gamma"]) != self.hyper_default()["gamma"]:
-            raise ValueError(f"gamma {h['gamma']} differs from the model config's {self.hyper_default()['gamma']}: "
-                             "per-slot gamma needs Engine(folded_bite=True)")
+            raise ValueError(
+                f"gamma {h['gamma']} differs from the model config's {self.hyper_default()['gamma']}: "
+                "per-slot gamma needs Engine(folded_bite=True)"
+            )
         v, cw = self.literal_init(fold_id, train_idx, int(h["gamma"]))
         params = fold_bite_rows(v["params"], self.bite_layer, int(h["gamma"])) if self.folded else v["params"]
-        return {"params": params, "batch_stats": v.get("batch_stats", {}),
-                "opt": self.tx.init(params), "class_w": jnp.asarray(cw, jnp.float32),
-                "hyper": {"lr": jnp.float32(h["lr"]), "gamma": jnp.float32(h["gamma"])}}
+        return {
+            "params": params,
+            "batch_stats": v.get("batch_stats", {}),
+            "opt": self.tx.init(params),
+            "class_w": jnp.asarray(cw, jnp.float32),
+            "hyper": {"lr": jnp.float32(h["lr"]), "gamma": jnp.float32(h["gamma"])},
+        }
 
     def to_literal(self, variables: dict, fold_id: int, train_idx, gamma: int) -> dict:
         """A folded engine's variables in the literal layout the model config describes."""
         if not self.folded:
             return variables
         init, _ = self.literal_init(fold_id, train_idx, gamma)
-        return {**variables, "params": tmap(np.asarray, unfold_bite_rows(variables["params"], self.bite_layer,
-                                                                         gamma, init["params"]))}
+        return {
+            **variables,
+            "params": tmap(np.asarray, unfold_bite_rows(variables["params"], self.bite_layer, gamma, init["params"])),
+        }
 
     def to_engine_layout(self, variables: dict, gamma: int) -> dict:
         """Literal variables -> the layout this engine applies (folded on a folded engine)."""
@@ -176,8 +199,15 @@ class Engine:
     def _train_step(self, st, scaler, xb, bb, yb, key):
         def loss_fn(params):
             v = {"params": params, "batch_stats": st["batch_stats"]}
-            logits, new_bs = self.model.apply(v, self._inputs(xb, bb, scaler), cfg=self.apply_cfg, spec=self.spec,
-                                              train=True, rng=key, **self._model_kw)
+            logits, new_bs = self.model.apply(
+                v,
+                self._inputs(xb, bb, scaler),
+                cfg=self.apply_cfg,
+                spec=self.spec,
+                train=True,
+                rng=key,
+                **self._model_kw,
+            )
             w = st["class_w"][0] + (st["class_w"][1] - st["class_w"][0]) * yb  # per-window BCE weight
             bce = (w * optax.sigmoid_binary_cross_entropy(logits, yb)).mean()
             return bce + self._l2(params), (bce, new_bs)
@@ -188,12 +218,24 @@ class Engine:
         updates = tmap(lambda u: neg_lr * u, updates)
         if self.folded:
             updates = scale_bite_update(updates, self.bite_layer, st["hyper"]["gamma"])
-        return {"params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt,
-                "class_w": st["class_w"], "hyper": st["hyper"]}, bce
+        return {
+            "params": optax.apply_updates(st["params"], updates),
+            "batch_stats": new_bs,
+            "opt": opt,
+            "class_w": st["class_w"],
+            "hyper": st["hyper"],
+        }, bce
 
     def _predict(self, variables, scaler, xb, bb):
-        logits, _ = self.model.apply(variables, self._inputs(xb, bb, scaler), cfg=self.apply_cfg, spec=self.spec,
-                                     train=False, rng=None, **self._model_kw)
+        logits, _ = self.model.apply(
+            variables,
+            self._inputs(xb, bb, scaler),
+            cfg=self.apply_cfg,
+            spec=self.spec,
+            train=False,
+            rng=None,
+            **self._model_kw,
+        )
         return logits
 
     # ---- fold axis ------------------------------------------------------------------
@@ -204,18 +246,21 @@ class Engine:
         def one(*args):  # sequential: K == 1, the plain single-fold code
             out = fn(*tmap(lambda a: a[0], args))
             return tmap(lambda a: a[None], out)
+
         return one
 
     def _step_fn(self, st, scaler, x, bite, y, idx_s, act_s, s, fold_ids, epochs):
         """One optimizer step for every fold slot; inactive slots keep their state."""
         step = self._over_folds(self._train_step)
-        keys = jax.vmap(lambda f, e: jax.random.fold_in(jax.random.fold_in(
-            jax.random.fold_in(self.base_key, f), e + 1), s))(fold_ids, epochs)
+        keys = jax.vmap(
+            lambda f, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(self.base_key, f), e + 1), s)
+        )(fold_ids, epochs)
         new, loss = step(st, scaler, x[idx_s], bite[idx_s], y[idx_s].astype(jnp.float32), keys)
         return _tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
 
     def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
         """A whole epoch in one program (lax.scan over steps)."""
+
         def body(st, inp):
             idx_s, act_s, s = inp
             return self._step_fn(st, scaler, x, bite, y, idx_s, act_s, s, fold_ids, epochs)
@@ -252,8 +297,18 @@ class Engine:
             return self._compiled("epoch", self._epoch_fn, *args)(*args)
         total = jnp.zeros(idx.shape[1])
         for s in range(idx.shape[0]):
-            args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx[s]), jnp.asarray(active[s]),
-                    jnp.int32(s), fold_ids, epochs)
+            args = (
+                st,
+                scaler,
+                self.x,
+                self.bite,
+                self.y,
+                jnp.asarray(idx[s]),
+                jnp.asarray(active[s]),
+                jnp.int32(s),
+                fold_ids,
+                epochs,
+            )
             st, loss = self._compiled("step", self._step_fn, *args)(*args)
             total = total + loss
         return st, total / np.maximum(np.asarray(active).sum(0), 1)
@@ -265,10 +320,12 @@ class Engine:
         out = np.zeros((K, V), np.float32)
         for c in range(0, V, E):
             chunk = np.zeros((K, E), np.int32)
-            part = idx[:, c:c + E]
-            chunk[:, :part.shape[1]] = part
+            part = idx[:, c : c + E]
+            chunk[:, : part.shape[1]] = part
             args = (variables, scaler, self.x, self.bite, jnp.asarray(chunk))
-            out[:, c:c + part.shape[1]] = np.asarray(self._compiled("eval", self._eval_fn, *args)(*args))[:, :part.shape[1]]
+            out[:, c : c + part.shape[1]] = np.asarray(self._compiled("eval", self._eval_fn, *args)(*args))[
+                :, : part.shape[1]
+            ]
         return out
 
     def epoch_memory_bytes(self, n_slots: int, steps: int) -> int:
@@ -277,8 +334,17 @@ class Engine:
         st = tmap(lambda a: jnp.broadcast_to(jnp.asarray(a), (n_slots,) + jnp.shape(a)), one)
         F = self.spec.width
         sc = (jnp.zeros((n_slots, 3, F)), jnp.ones((n_slots, 3, F)))
-        args = (st, sc, self.x, self.bite, self.y, jnp.zeros((steps, n_slots, self.tcfg.batch_size), jnp.int32),
-                jnp.zeros((steps, n_slots), bool), jnp.zeros(n_slots, jnp.int32), jnp.zeros(n_slots, jnp.int32))
+        args = (
+            st,
+            sc,
+            self.x,
+            self.bite,
+            self.y,
+            jnp.zeros((steps, n_slots, self.tcfg.batch_size), jnp.int32),
+            jnp.zeros((steps, n_slots), bool),
+            jnp.zeros(n_slots, jnp.int32),
+            jnp.zeros(n_slots, jnp.int32),
+        )
         if self.epoch_driver == "scan":
             ma = self._compiled("epoch", self._epoch_fn, *args).memory_analysis()
         else:

@@ -14,6 +14,7 @@ on the layer that reads the bite vector, and an element-wise optimiser. :func:`f
 whether a RunConfig meets it and, if not, why; the sweep then trains that grid in the literal
 layout (one batched job per gamma) instead. tests/test_grid_batch.py checks both.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -30,8 +31,10 @@ def foldable(run) -> str | None:
     if "bite" in run.data.drop:
         return None  # no bite features: gamma changes nothing
     if m.name.endswith("sonnet") and m.l2_dense and m.l2 > 0:
-        return (f"model.l2_dense puts L2 on {BITE_LAYER[m.name]}, the layer that reads the repeated bite vector: "
-                "its copies decay apart, so the folded sum is not exact")
+        return (
+            f"model.l2_dense puts L2 on {BITE_LAYER[m.name]}, the layer that reads the repeated bite vector: "
+            "its copies decay apart, so the folded sum is not exact"
+        )
     return None
 
 
@@ -40,7 +43,7 @@ def fold_bite_rows(params: dict, layer: str, gamma: int) -> dict:
     the two bite rows) -> folded layout (their sum: two rows). gamma = 0: two zero rows."""
     k = jnp.asarray(params[layer]["kernel"])
     if gamma > 0:
-        rest, s = k[:-2 * gamma], k[-2 * gamma:].reshape(gamma, 2, k.shape[-1]).sum(0)
+        rest, s = k[: -2 * gamma], k[-2 * gamma :].reshape(gamma, 2, k.shape[-1]).sum(0)
     else:
         rest, s = k, jnp.zeros((2, k.shape[-1]), k.dtype)
     return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, s])}}
@@ -53,7 +56,7 @@ def unfold_bite_rows(params: dict, layer: str, gamma: int, literal_init: dict) -
     rest, s = k[:-2], k[-2:]
     if gamma == 0:
         return {**params, layer: {**params[layer], "kernel": rest}}
-    k0 = jnp.asarray(literal_init[layer]["kernel"])[-2 * gamma:].reshape(gamma, 2, k.shape[-1])
+    k0 = jnp.asarray(literal_init[layer]["kernel"])[-2 * gamma :].reshape(gamma, 2, k.shape[-1])
     copies = k0 + ((s - k0.sum(0)) / gamma)[None]
     return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, copies.reshape(-1, k.shape[-1])])}}
 

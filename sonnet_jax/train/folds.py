@@ -3,6 +3,7 @@
 Everything random about a fold derives from (seed, fold id, purpose, epoch), so the vmapped and the
 sequential strategies, and a resumed run, see exactly the same splits and batches.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,17 +17,28 @@ _VAL, _EPOCH = 1, 2
 class FoldPlan:
     fold_id: int
     test_session: str
-    train_idx: np.ndarray   # into the window arrays
+    train_idx: np.ndarray  # into the window arrays
     val_idx: np.ndarray
     test_idx: np.ndarray
 
     def to_dict(self) -> dict:
-        return {"fold_id": self.fold_id, "test_session": self.test_session, "n_train": int(len(self.train_idx)),
-                "n_val": int(len(self.val_idx)), "n_test": int(len(self.test_idx))}
+        return {
+            "fold_id": self.fold_id,
+            "test_session": self.test_session,
+            "n_train": int(len(self.train_idx)),
+            "n_val": int(len(self.val_idx)),
+            "n_test": int(len(self.test_idx)),
+        }
 
 
-def plan_folds(session: np.ndarray, *, seed: int, val_fraction: float = 0.2, val_split: str = "random",
-               test_sessions: list[str] | None = None) -> list[FoldPlan]:
+def plan_folds(
+    session: np.ndarray,
+    *,
+    seed: int,
+    val_fraction: float = 0.2,
+    val_split: str = "random",
+    test_sessions: list[str] | None = None,
+) -> list[FoldPlan]:
     """One fold per test session. Validation data come from the training sessions only."""
     session = np.asarray(session)
     all_sessions = sorted(set(session.tolist()))

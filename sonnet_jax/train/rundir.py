@@ -21,6 +21,7 @@ points ``state/LATEST.json`` at it (an atomic replace) and only then removes old
 any point leaves LATEST naming a complete state (or no state, before the first save); leftovers of
 an interrupted save are ignored and removed by the next save or load.
 """
+
 from __future__ import annotations
 
 import json
@@ -70,12 +71,16 @@ class RunDir:
                 return True
             if not overwrite:
                 what = "configuration" if old.get("run_key") != key else "window cache"
-                raise OutputError(f"{self.path}: holds a run of a different {what}; pass --overwrite to replace it "
-                                  "or choose another --out")
+                raise OutputError(
+                    f"{self.path}: holds a run of a different {what}; pass --overwrite to replace it "
+                    "or choose another --out"
+                )
             shutil.rmtree(self.path)
         self.path.mkdir(parents=True, exist_ok=True)
-        write_json(cfg_path, {"format": RUN_FORMAT, "run_key": key, "run": run.to_dict(), "exec": exe, **meta,
-                              "versions": _versions()})
+        write_json(
+            cfg_path,
+            {"format": RUN_FORMAT, "run_key": key, "run": run.to_dict(), "exec": exe, **meta, "versions": _versions()},
+        )
         return False
 
     def config(self) -> dict:
@@ -84,6 +89,7 @@ class RunDir:
     # finished folds --------------------------------------------------------------------
     def save_fold(self, res) -> None:
         import orbax.checkpoint as ocp
+
         self.ckpt.mkdir(exist_ok=True)
         name = f"fold-{res.plan.test_session}"
         target = self.ckpt / name
@@ -95,28 +101,46 @@ class RunDir:
         ck.wait_until_finished()
         shutil.rmtree(target, ignore_errors=True)
         os.replace(tmp, target)
-        write_json(self.ckpt / f"{name}.json", {"fold_id": res.plan.fold_id, "best_epoch": res.best_epoch,
-                                                "epochs_run": res.epochs_run, "best_val_loss": res.best_val_loss,
-                                                "best_val_f1": res.best_val_f1, "curves": res.curves})
+        write_json(
+            self.ckpt / f"{name}.json",
+            {
+                "fold_id": res.plan.fold_id,
+                "best_epoch": res.best_epoch,
+                "epochs_run": res.epochs_run,
+                "best_val_loss": res.best_val_loss,
+                "best_val_f1": res.best_val_f1,
+                "curves": res.curves,
+            },
+        )
 
     def load_done(self, plans: list[FoldPlan], point: int = 0) -> dict:
         """Finished folds: {(point, fold_id): FoldResult}."""
         from sonnet_jax.train.scheduler import FoldResult
+
         done = {}
         for p in plans:
             meta = self.ckpt / f"fold-{p.test_session}.json"
             if meta.exists() and (self.ckpt / f"fold-{p.test_session}").exists():
                 m = json.loads(meta.read_text())
                 tree = load_fold_checkpoint(self.ckpt / f"fold-{p.test_session}")
-                done[(point, p.fold_id)] = FoldResult(p, m["best_epoch"], m["epochs_run"], m["best_val_loss"],
-                                                      m["best_val_f1"], tree["variables"], tree["scaler"],
-                                                      m["curves"], point)
+                done[(point, p.fold_id)] = FoldResult(
+                    p,
+                    m["best_epoch"],
+                    m["epochs_run"],
+                    m["best_val_loss"],
+                    m["best_val_f1"],
+                    tree["variables"],
+                    tree["scaler"],
+                    m["curves"],
+                    point,
+                )
         return done
 
     # resume state ----------------------------------------------------------------------
     def save_state(self, state: dict) -> None:
         """Write the resume state crash-safely (module docstring)."""
         import jax
+
         self.state.mkdir(exist_ok=True)
         latest = self._latest_name()
         seq = (int(latest[2:]) + 1) if latest else 0
@@ -131,8 +155,9 @@ class RunDir:
                 arrays[f"{part}_{i:05d}"] = np.asarray(leaf)
         np.savez(tmp / "arrays.npz", **arrays)
         _fault("arrays")
-        (tmp / "book.json").write_text(json.dumps(jsonable({k: state[k] for k in ("slots", "book", "pending",
-                                                                                   "curves")})))
+        (tmp / "book.json").write_text(
+            json.dumps(jsonable({k: state[k] for k in ("slots", "book", "pending", "curves")}))
+        )
         _fault("book")
         target = self.state / name
         if target.exists():  # an earlier save renamed it but died before the pointer: garbage
@@ -171,8 +196,10 @@ class RunDir:
             return None
         t = self.state / name
         with np.load(t / "arrays.npz") as z:
-            leaves = {part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
-                      for part in ("state", "best", "scaler")}
+            leaves = {
+                part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
+                for part in ("state", "best", "scaler")
+            }
         book = json.loads((t / "book.json").read_text())
         return {**leaves, **book, "flat": True}
 
@@ -183,6 +210,7 @@ class RunDir:
 def load_fold_checkpoint(path: str | os.PathLike) -> dict:
     """{"variables": {"params", "batch_stats"}, "scaler": {"lo", "hi"}} of one fold (numpy)."""
     import orbax.checkpoint as ocp
+
     tree = ocp.StandardCheckpointer().restore(Path(path).absolute())
     tree["variables"].setdefault("batch_stats", {})
     return tree
@@ -190,6 +218,7 @@ def load_fold_checkpoint(path: str | os.PathLike) -> dict:
 
 def _versions() -> dict:
     import importlib.metadata as md
+
     out = {"python": sys.version.split()[0]}
     for p in ("jax", "jaxlib", "flax", "optax", "numpy"):
         try:

@@ -1,6 +1,7 @@
 """Runs: one RunConfig over every LOSO fold (`run_loso`), a gamma x lr grid of one model as one
 batched job (`run_loso_grid`), and the deployable model (`run_deploy`). Each writes a run
 directory (sonnet_jax/train/rundir.py) under the output-directory policy and its lock."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -62,9 +63,11 @@ def load_run_data(cache: str | os.PathLike, run: RunConfig) -> tuple[Windows, Fe
     w0, _ = load_windows(cache)
     fps = float(w0.manifest["fps"])
     if abs(fps - run.data.fps) > 1e-9:
-        raise ConfigError(f"{cache}: the window cache is at {fps:g} fps, the run's data.fps is {run.data.fps:g}; "
-                          f"pass --set data.fps={fps:g} or build a cache with `sonnet-jax windows --fps "
-                          f"{run.data.fps:g}`")
+        raise ConfigError(
+            f"{cache}: the window cache is at {fps:g} fps, the run's data.fps is {run.data.fps:g}; "
+            f"pass --set data.fps={fps:g} or build a cache with `sonnet-jax windows --fps "
+            f"{run.data.fps:g}`"
+        )
     spec = FeatureSpec.from_drop(run.data.drop, fps=fps)
     return load_windows(cache, spec, exclude_sessions=run.data.exclude_sessions)
 
@@ -75,8 +78,13 @@ def _meta(cache, windows: Windows, spec: FeatureSpec, mode: str) -> dict:
 
 def _plans(windows: Windows, run: RunConfig) -> list[FoldPlan]:
     t = run.train
-    return plan_folds(windows.session, seed=t.seed, val_fraction=t.val_fraction, val_split=t.val_split,
-                      test_sessions=list(run.data.test_sessions) or None)
+    return plan_folds(
+        windows.session,
+        seed=t.seed,
+        val_fraction=t.val_fraction,
+        val_split=t.val_split,
+        test_sessions=list(run.data.test_sessions) or None,
+    )
 
 
 def _summary_if_done(rd: RunDir) -> dict | None:
@@ -87,8 +95,15 @@ def _summary_if_done(rd: RunDir) -> dict | None:
 # ---------------------------------------------------------------------------------------------------
 # one run
 # ---------------------------------------------------------------------------------------------------
-def run_loso(cache: str | os.PathLike, run: RunConfig, out: str | os.PathLike, exe: ExecConfig = ExecConfig(), *,
-             quiet: bool = False, overwrite: bool = False) -> dict:
+def run_loso(
+    cache: str | os.PathLike,
+    run: RunConfig,
+    out: str | os.PathLike,
+    exe: ExecConfig = ExecConfig(),
+    *,
+    quiet: bool = False,
+    overwrite: bool = False,
+) -> dict:
     """Train and evaluate `run` on every LOSO fold of a window cache; returns summary.json's content.
     Resumes a killed run of the same RunConfig in `out`; a finished one returns at once."""
     with LockedOutput(out, "run"):
@@ -120,12 +135,26 @@ def _run_baseline(run: RunConfig, windows: Windows, spec, plans):
         else:
             tr = np.sort(np.concatenate([p.train_idx, p.val_idx]))  # SGD's own early stopping splits off validation
             bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-            clf = svm_fit(windows.x[tr], bite[tr], windows.label[tr], gamma=gamma, alpha=run.model.svm_alpha,
-                          seed=run.train.seed, loss=LOSSES[name])
+            clf = svm_fit(
+                windows.x[tr],
+                bite[tr],
+                windows.label[tr],
+                gamma=gamma,
+                alpha=run.model.svm_alpha,
+                seed=run.train.seed,
+                loss=LOSSES[name],
+            )
             score = svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
         m = M.binary_metrics(y, (score > 0).astype(np.int32))
-        per_fold.append({"session": p.test_session, **{n: float(m[n]) for n in M.METRIC_NAMES},
-                         "n_train": len(p.train_idx), "n_val": len(p.val_idx), "n_test": len(p.test_idx)})
+        per_fold.append(
+            {
+                "session": p.test_session,
+                **{n: float(m[n]) for n in M.METRIC_NAMES},
+                "n_train": len(p.train_idx),
+                "n_val": len(p.val_idx),
+                "n_test": len(p.test_idx),
+            }
+        )
         probs.append(score if name == "always-feed" else 1.0 / (1.0 + np.exp(-np.clip(score, -50, 50))))
     return per_fold, probs
 
@@ -133,9 +162,19 @@ def _run_baseline(run: RunConfig, windows: Windows, spec, plans):
 def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, *, folded_bite: bool = False):
     from sonnet_jax.models.registry import get_model
     from sonnet_jax.train.engine import Engine, uses_scaling
+
     bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-    return Engine(get_model(run.model.name), run, spec, np.ascontiguousarray(windows.x), bite, windows.label,
-                  exe=exe, scale=uses_scaling(run), folded_bite=folded_bite)
+    return Engine(
+        get_model(run.model.name),
+        run,
+        spec,
+        np.ascontiguousarray(windows.x),
+        bite,
+        windows.label,
+        exe=exe,
+        scale=uses_scaling(run),
+        folded_bite=folded_bite,
+    )
 
 
 class _FoldBar:
@@ -143,15 +182,19 @@ class _FoldBar:
 
     def __init__(self, total: int, initial: int, desc: str, quiet: bool):
         from tqdm import tqdm
-        self.bar = tqdm(total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr,
-                        disable=quiet)
+
+        self.bar = tqdm(
+            total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr, disable=quiet
+        )
 
     def on_epoch(self, info):
         if not self.bar.disable:
             ep = [b["epoch"] for b in info["book"].values()]
             vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
-            self.bar.set_postfix_str(f"active {info['active']} pending {info['pending']} "
-                                     f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}")
+            self.bar.set_postfix_str(
+                f"active {info['active']} pending {info['pending']} "
+                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}"
+            )
 
     def fold_done(self):
         self.bar.update(1)
@@ -161,10 +204,15 @@ class _FoldBar:
 
 
 def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> dict:
-    return {"compile_seconds": engine.compile_seconds, "train_seconds": t_train, "evaluate_seconds": t_eval,
-            "fold_chunk": n_slots, "strategy": engine.exe.strategy,
-            "fold_epochs": int(sum(r.epochs_run for r in results)),
-            "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in results))}
+    return {
+        "compile_seconds": engine.compile_seconds,
+        "train_seconds": t_train,
+        "evaluate_seconds": t_eval,
+        "fold_chunk": n_slots,
+        "strategy": engine.exe.strategy,
+        "fold_epochs": int(sum(r.epochs_run for r in results)),
+        "fold_windows_trained": int(sum(r.epochs_run * len(r.plan.train_idx) for r in results)),
+    }
 
 
 def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool):
@@ -180,8 +228,9 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
         rd.save_fold(res)
         bar.fold_done()
 
-    prog = Progress(on_epoch=bar.on_epoch, on_fold_done=on_fold_done,
-                    save_state=rd.save_state if exe.checkpoint_every else None)
+    prog = Progress(
+        on_epoch=bar.on_epoch, on_fold_done=on_fold_done, save_state=rd.save_state if exe.checkpoint_every else None
+    )
     t0 = time.perf_counter()
     try:
         results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done)
@@ -201,9 +250,17 @@ def _write_outputs(rd: RunDir, windows, plans, per_fold, probs, curves, timings)
         write_csv(rd.path / "curves.csv", pd.DataFrame(curves))
     rows = []
     for p, pr in zip(plans, probs):
-        rows.append(pd.DataFrame({"session": windows.session[p.test_idx], "diner": windows.diner[p.test_idx],
-                                  "start_frame": windows.start_frame[p.test_idx],
-                                  "label": windows.label[p.test_idx].astype(int), "probability": pr}))
+        rows.append(
+            pd.DataFrame(
+                {
+                    "session": windows.session[p.test_idx],
+                    "diner": windows.diner[p.test_idx],
+                    "start_frame": windows.start_frame[p.test_idx],
+                    "label": windows.label[p.test_idx].astype(int),
+                    "probability": pr,
+                }
+            )
+        )
     write_csv(rd.path / "predictions.csv", pd.concat(rows, ignore_index=True))
     write_json(rd.path / "timings.json", timings)
     summary = M.aggregate(per_fold)
@@ -220,12 +277,21 @@ GRID_FIELDS = (("model", "gamma"), ("train", "lr"))
 
 def grid_base(run: RunConfig) -> RunConfig:
     """`run` with the fields a batched grid may vary (model.gamma, train.lr) at fixed values."""
-    return dataclasses.replace(run, model=dataclasses.replace(run.model, gamma=0),
-                               train=dataclasses.replace(run.train, lr=1.0))
+    return dataclasses.replace(
+        run, model=dataclasses.replace(run.model, gamma=0), train=dataclasses.replace(run.train, lr=1.0)
+    )
 
 
-def run_loso_grid(cache: str | os.PathLike, runs: list[RunConfig], outs: list, exe: ExecConfig = ExecConfig(), *,
-                  state_dir: str | os.PathLike, quiet: bool = False, overwrite: bool = False) -> list[dict]:
+def run_loso_grid(
+    cache: str | os.PathLike,
+    runs: list[RunConfig],
+    outs: list,
+    exe: ExecConfig = ExecConfig(),
+    *,
+    state_dir: str | os.PathLike,
+    quiet: bool = False,
+    overwrite: bool = False,
+) -> list[dict]:
     """Several (gamma, lr) points of one neural model trained as ONE batched job: every (point, fold)
     pair is a slot of the same compiled program. gamma differences need the folding precondition
     (sonnet_jax/train/folded_gamma.py: `foldable`); without it only lr may differ. Each point gets
@@ -279,19 +345,24 @@ def run_loso_grid(cache: str | os.PathLike, runs: list[RunConfig], outs: list, e
                     done[(h, fid)] = r
         resume = group.load_state() if same_group else None
         n_slots = auto_fold_chunk(engine, len(plans) * len(todo), max(len(p.train_idx) for p in plans), exe)
-        bar = _FoldBar(len(plans) * len(todo), len(done), f"{base.model.name} {len(todo)} points x {len(plans)} folds",
-                       quiet)
+        bar = _FoldBar(
+            len(plans) * len(todo), len(done), f"{base.model.name} {len(todo)} points x {len(plans)} folds", quiet
+        )
 
         def on_fold_done(res):
             rds[todo[res.point]].save_fold(res)
             bar.fold_done()
 
-        prog = Progress(on_epoch=bar.on_epoch, on_fold_done=on_fold_done,
-                        save_state=group.save_state if exe.checkpoint_every else None)
+        prog = Progress(
+            on_epoch=bar.on_epoch,
+            on_fold_done=on_fold_done,
+            save_state=group.save_state if exe.checkpoint_every else None,
+        )
         t0 = time.perf_counter()
         try:
-            results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done,
-                                          hypers=hypers)
+            results, curves = train_folds(
+                engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done, hypers=hypers
+            )
         finally:
             bar.close()
         t_train = time.perf_counter() - t0
@@ -300,9 +371,11 @@ def run_loso_grid(cache: str | os.PathLike, runs: list[RunConfig], outs: list, e
             t1 = time.perf_counter()
             per_fold, probs = evaluate_folds(engine, mine, n_slots=n_slots)
             my_curves = [{k: v for k, v in c.items() if k != "point"} for c in curves if c.get("point", 0) == h]
-            timings = {**_timings(engine, mine, n_slots, t_train, time.perf_counter() - t1),
-                       "grid_batched_points": len(todo),
-                       "note": "train_seconds and compile_seconds: the whole batched grid"}
+            timings = {
+                **_timings(engine, mine, n_slots, t_train, time.perf_counter() - t1),
+                "grid_batched_points": len(todo),
+                "note": "train_seconds and compile_seconds: the whole batched grid",
+            }
             timings["total_seconds"] = t_train + timings["evaluate_seconds"]
             summaries[i] = _write_outputs(rds[i], windows, plans, per_fold, probs, my_curves, timings)
         group.clear_state()
@@ -316,12 +389,20 @@ def run_loso_grid(cache: str | os.PathLike, runs: list[RunConfig], outs: list, e
 # ---------------------------------------------------------------------------------------------------
 # the deployable model
 # ---------------------------------------------------------------------------------------------------
-def run_deploy(cache: str | os.PathLike, run: RunConfig, out: str | os.PathLike, exe: ExecConfig = ExecConfig(), *,
-               quiet: bool = False, overwrite: bool = False) -> dict:
+def run_deploy(
+    cache: str | os.PathLike,
+    run: RunConfig,
+    out: str | os.PathLike,
+    exe: ExecConfig = ExecConfig(),
+    *,
+    quiet: bool = False,
+    overwrite: bool = False,
+) -> dict:
     """The deployable model (paper: Couplet-SoNNET): train on a random share (1 - train.val_fraction)
     of all windows, early-stop on the rest, no test fold. Writes RUN/checkpoints/fold-all and
     deploy.json."""
     from sonnet_jax.train.scheduler import Progress, train_folds
+
     if run.model.name not in NEURAL:
         raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
     exe = dataclasses.replace(exe, strategy="sequential")
@@ -336,10 +417,17 @@ def run_deploy(cache: str | os.PathLike, run: RunConfig, out: str | os.PathLike,
         engine = make_engine(run, exe, spec, windows)
         t0 = time.perf_counter()
         (res,), curves = train_folds(engine, [plan], n_slots=1, progress=Progress(on_fold_done=rd.save_fold))
-        info = {"model": run.model.name, "best_epoch": res.best_epoch, "epochs_run": res.epochs_run,
-                "best_val_loss": res.best_val_loss, "best_val_f1": res.best_val_f1, "n_train": len(plan.train_idx),
-                "n_val": len(plan.val_idx), "train_seconds": time.perf_counter() - t0,
-                "checkpoint": str(rd.ckpt / "fold-all")}
+        info = {
+            "model": run.model.name,
+            "best_epoch": res.best_epoch,
+            "epochs_run": res.epochs_run,
+            "best_val_loss": res.best_val_loss,
+            "best_val_f1": res.best_val_f1,
+            "n_train": len(plan.train_idx),
+            "n_val": len(plan.val_idx),
+            "train_seconds": time.perf_counter() - t0,
+            "checkpoint": str(rd.ckpt / "fold-all"),
+        }
         write_csv(rd.path / "curves.csv", pd.DataFrame(curves))
         write_json(rd.path / "deploy.json", info)
         return info

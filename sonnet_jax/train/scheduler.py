@@ -11,6 +11,7 @@ compute. After every epoch ``progress.save_state`` receives everything needed to
 A task whose training or validation loss is not finite stops the run with :class:`TrainingError`
 naming the fold, the grid point and the epoch (the finished folds are already saved).
 """
+
 from __future__ import annotations
 
 import math
@@ -39,10 +40,10 @@ class FoldResult:
     epochs_run: int
     best_val_loss: float
     best_val_f1: float
-    variables: dict          # host numpy {"params", "batch_stats"}, literal gamma layout
-    scaler: dict             # {"lo", "hi"} (3, F) or identity
+    variables: dict  # host numpy {"params", "batch_stats"}, literal gamma layout
+    scaler: dict  # {"lo", "hi"} (3, F) or identity
     curves: list = field(default_factory=list)
-    point: int = 0           # grid batching: index of the point in `hypers`
+    point: int = 0  # grid batching: index of the point in `hypers`
     hyper: dict | None = None  # grid batching: {"gamma", "lr"} of the point; None: the engine's own
 
     @property
@@ -54,11 +55,12 @@ class FoldResult:
 class StopRecord:
     """Early stopping and checkpoint selection of one task. Criterion values are signed so that
     lower is better (validation F1 enters negated)."""
-    epoch: int = 0                 # epochs run so far
-    best_stop: float = math.inf    # best value of the stopping criterion
-    bad: int = 0                   # epochs since the stopping criterion last improved
-    best_keep: float = math.inf    # best value of the checkpoint criterion
-    best_epoch: int = -1           # epoch of the kept parameters
+
+    epoch: int = 0  # epochs run so far
+    best_stop: float = math.inf  # best value of the stopping criterion
+    bad: int = 0  # epochs since the stopping criterion last improved
+    best_keep: float = math.inf  # best value of the checkpoint criterion
+    best_epoch: int = -1  # epoch of the kept parameters
     best_val_loss: float = math.nan
     best_val_f1: float = math.nan  # validation loss and F1 at best_epoch
 
@@ -85,8 +87,8 @@ def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     out = np.zeros((len(idx_list), V), np.int32)
     mask = np.zeros((len(idx_list), V), bool)
     for k, i in enumerate(idx_list):
-        out[k, :len(i)] = i
-        mask[k, :len(i)] = True
+        out[k, : len(i)] = i
+        mask[k, : len(i)] = True
     return out, mask
 
 
@@ -102,6 +104,7 @@ def _bce(logits, y, mask, class_w=None):
 @dataclass
 class Progress:
     """Callbacks a caller may hook (progress bar, checkpoints)."""
+
     on_epoch: Callable[[dict], None] | None = None
     on_fold_done: Callable[[FoldResult], None] | None = None
     save_state: Callable[[dict], None] | None = None
@@ -165,8 +168,9 @@ class _Run:
         self.st = unflat(template, resume["state"])
         self.best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
         self.scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
-        self.book = {k: StopRecord(**v) for k, v in resume["book"].items()
-                     if tuple(int(x) for x in k.split("-")) not in done}
+        self.book = {
+            k: StopRecord(**v) for k, v in resume["book"].items() if tuple(int(x) for x in k.split("-")) not in done
+        }
         self.pending = [tuple(t) for t in resume["pending"] if tuple(t) not in done]
         self.curves = [c for c in resume["curves"] if (c.get("point", 0), c["fold_id"]) not in done]
 
@@ -177,8 +181,11 @@ class _Run:
                 t = self.pending.pop(0)
                 fresh = tmap(jnp.asarray, self.init_task(t))
                 self.st = tmap(lambda a, b: a.at[k].set(b), self.st, fresh)
-                self.best = tmap(lambda a, b: a.at[k].set(b), self.best,
-                                 {"params": fresh["params"], "batch_stats": fresh["batch_stats"]})
+                self.best = tmap(
+                    lambda a, b: a.at[k].set(b),
+                    self.best,
+                    {"params": fresh["params"], "batch_stats": fresh["batch_stats"]},
+                )
                 lo, hi = self.scaler_for(t)
                 self.scaler = (self.scaler[0].at[k].set(lo), self.scaler[1].at[k].set(hi))
                 self.slots[k] = t
@@ -211,8 +218,8 @@ class _Run:
                 continue
             e = self.book[_key(t)].epoch
             b = epoch_batches(self.plan(t), seed=eng.tcfg.seed, epoch=e, batch_size=B)
-            idx[:len(b), k] = b
-            active[:len(b), k] = True
+            idx[: len(b), k] = b
+            active[: len(b), k] = True
             epochs[k] = e
         fold_ids = np.array([t[1] if t is not None else 0 for t in self.slots], np.int32)
         return idx, active, fold_ids, epochs
@@ -239,16 +246,26 @@ class _Run:
                 where = f"point {t[0]} ({self.hyper(t)}), " if self.grid else ""
                 raise TrainingError(
                     f"{where}fold {self.plan(t).test_session}, epoch {rec.epoch}: the loss is not finite (training "
-                    f"{float(train_loss[k])}, validation {float(vloss[k])}); check the learning rate and the inputs")
+                    f"{float(train_loss[k])}, validation {float(vloss[k])}); check the learning rate and the inputs"
+                )
             keep[k] = rec.observe(float(vloss[k]), float(vf1[k]), tcfg.criterion, tcfg.checkpoint_criterion)
-            self.curves.append({"fold_id": t[1], "session": self.plan(t).test_session, "epoch": rec.epoch - 1,
-                                "train_loss": float(train_loss[k]), "val_loss": float(vloss[k]),
-                                "val_f1": float(vf1[k]), "improved": bool(keep[k]),
-                                **({"point": t[0]} if self.grid else {})})
+            self.curves.append(
+                {
+                    "fold_id": t[1],
+                    "session": self.plan(t).test_session,
+                    "epoch": rec.epoch - 1,
+                    "train_loss": float(train_loss[k]),
+                    "val_loss": float(vloss[k]),
+                    "val_f1": float(vf1[k]),
+                    "improved": bool(keep[k]),
+                    **({"point": t[0]} if self.grid else {}),
+                }
+            )
             if rec.finished(tcfg.patience, tcfg.max_epochs):
                 finished.append(k)
-        self.best = _tree_where(jnp.asarray(keep),
-                                {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}, self.best)
+        self.best = _tree_where(
+            jnp.asarray(keep), {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}, self.best
+        )
         return finished
 
     def finish(self, k: int) -> FoldResult:
@@ -257,23 +274,43 @@ class _Run:
         pl = self.plan(t)
         hp = {**eng.hyper_default(), **(self.hyper(t) or {})}
         variables = eng.to_literal(tmap(np.asarray, _slot(self.best, k)), pl.fold_id, pl.train_idx, int(hp["gamma"]))
-        res = FoldResult(pl, rec.best_epoch, rec.epoch, rec.best_val_loss, rec.best_val_f1,
-                         tmap(np.asarray, variables),
-                         {"lo": np.asarray(self.scaler[0][k]), "hi": np.asarray(self.scaler[1][k])},
-                         [c for c in self.curves if (c.get("point", 0), c["fold_id"]) == t], t[0], self.hyper(t))
+        res = FoldResult(
+            pl,
+            rec.best_epoch,
+            rec.epoch,
+            rec.best_val_loss,
+            rec.best_val_f1,
+            tmap(np.asarray, variables),
+            {"lo": np.asarray(self.scaler[0][k]), "hi": np.asarray(self.scaler[1][k])},
+            [c for c in self.curves if (c.get("point", 0), c["fold_id"]) == t],
+            t[0],
+            self.hyper(t),
+        )
         self.slots[k] = None
         return res
 
     def state(self) -> dict:
-        return {"slots": [list(t) if t is not None else None for t in self.slots],
-                "state": tmap(np.asarray, self.st), "best": tmap(np.asarray, self.best),
-                "scaler": tmap(np.asarray, self.scaler), "book": {k: asdict(v) for k, v in self.book.items()},
-                "pending": [list(t) for t in self.pending], "curves": self.curves}
+        return {
+            "slots": [list(t) if t is not None else None for t in self.slots],
+            "state": tmap(np.asarray, self.st),
+            "best": tmap(np.asarray, self.best),
+            "scaler": tmap(np.asarray, self.scaler),
+            "book": {k: asdict(v) for k, v in self.book.items()},
+            "pending": [list(t) for t in self.pending],
+            "curves": self.curves,
+        }
 
 
-def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress: Progress | None = None,
-                resume: dict | None = None, done: dict[TaskId, FoldResult] | None = None,
-                hypers: list[dict] | None = None) -> tuple[list[FoldResult], list[dict]]:
+def train_folds(
+    engine: Engine,
+    plans: list[FoldPlan],
+    *,
+    n_slots: int,
+    progress: Progress | None = None,
+    resume: dict | None = None,
+    done: dict[TaskId, FoldResult] | None = None,
+    hypers: list[dict] | None = None,
+) -> tuple[list[FoldResult], list[dict]]:
     """Train every fold in `plans` with early stopping; returns fold results and learning curves.
 
     ``hypers`` (grid batching): a list of {"gamma", "lr"} points; every point trains every fold, the
@@ -282,8 +319,12 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
     fold id, so each point trains exactly as it would alone. ``resume``: a ``progress.save_state``
     snapshot (as RunDir.load_state returns it)."""
     progress = progress or Progress()
-    if hypers is not None and not engine.folded and engine.spec.use_bite and \
-            len({int(h.get("gamma", engine.hyper_default()["gamma"])) for h in hypers}) > 1:
+    if (
+        hypers is not None
+        and not engine.folded
+        and engine.spec.use_bite
+        and len({int(h.get("gamma", engine.hyper_default()["gamma"])) for h in hypers}) > 1
+    ):
         raise ValueError("a grid over gamma needs Engine(folded_bite=True)")
     run = _Run(engine, plans, hypers)
     done = dict(done or {})
@@ -314,9 +355,16 @@ def train_folds(engine: Engine, plans: list[FoldPlan], *, n_slots: int, progress
                 progress.on_fold_done(res)
         if progress.on_epoch:
             live = run.live()
-            progress.on_epoch({"active": len(live), "pending": len(run.pending), "done": len(results),
-                               "total": len(run.tasks), "val_loss": [float(vloss[k]) for k in live],
-                               "book": {k: asdict(v) for k, v in run.book.items()}})
+            progress.on_epoch(
+                {
+                    "active": len(live),
+                    "pending": len(run.pending),
+                    "done": len(results),
+                    "total": len(run.tasks),
+                    "val_loss": [float(vloss[k]) for k in live],
+                    "book": {k: asdict(v) for k, v in run.book.items()},
+                }
+            )
         if progress.save_state and run.slots:
             progress.save_state(run.state())
     results.sort(key=lambda r: r.task)
@@ -328,21 +376,37 @@ def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -
     per_fold, probs = [], []
     n_slots = 1 if engine.exe.strategy == "sequential" else max(1, n_slots)
     for i in range(0, len(results), n_slots):
-        chunk = results[i:i + n_slots]
+        chunk = results[i : i + n_slots]
         dflt = engine.hyper_default()["gamma"]
-        variables = tmap(jnp.asarray, _stack([tmap(np.asarray, engine.to_engine_layout(
-            r.variables, int((r.hyper or {}).get("gamma", dflt)))) for r in chunk]))
-        scaler = (jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
-                  jnp.asarray(np.stack([r.scaler["hi"] for r in chunk])))
+        variables = tmap(
+            jnp.asarray,
+            _stack(
+                [
+                    tmap(np.asarray, engine.to_engine_layout(r.variables, int((r.hyper or {}).get("gamma", dflt))))
+                    for r in chunk
+                ]
+            ),
+        )
+        scaler = (
+            jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
+            jnp.asarray(np.stack([r.scaler["hi"] for r in chunk])),
+        )
         tidx, tmask = _padded([r.plan.test_idx for r in chunk])
         logits = engine.logits(variables, scaler, tidx)
         y = engine.y_host[tidx]
         m = M.binary_metrics(jnp.asarray(y), jnp.asarray(logits >= 0), jnp.asarray(tmask))
         for k, r in enumerate(chunk):
-            row = {"session": r.plan.test_session, **{n: float(np.asarray(m[n])[k]) for n in M.METRIC_NAMES},
-                   "best_epoch": r.best_epoch, "epochs": r.epochs_run, "val_loss": r.best_val_loss,
-                   "val_f1": r.best_val_f1, "n_train": len(r.plan.train_idx), "n_val": len(r.plan.val_idx),
-                   "n_test": len(r.plan.test_idx)}
+            row = {
+                "session": r.plan.test_session,
+                **{n: float(np.asarray(m[n])[k]) for n in M.METRIC_NAMES},
+                "best_epoch": r.best_epoch,
+                "epochs": r.epochs_run,
+                "val_loss": r.best_val_loss,
+                "val_f1": r.best_val_f1,
+                "n_train": len(r.plan.train_idx),
+                "n_val": len(r.plan.val_idx),
+                "n_test": len(r.plan.test_idx),
+            }
             per_fold.append(row)
-            probs.append(1.0 / (1.0 + np.exp(-logits[k, :len(r.plan.test_idx)])))
+            probs.append(1.0 / (1.0 + np.exp(-logits[k, : len(r.plan.test_idx)])))
     return per_fold, probs
