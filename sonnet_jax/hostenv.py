@@ -2,9 +2,9 @@
 
 XLA CPU allocates a step's buffers afresh on every execution, and glibc hands large blocks back
 to the kernel when they are freed, so every paper-size training step touches its whole working
-set as new 4 KiB pages: about 250k page faults and 0.55 s of system time per 2 s SoNNET step at
-B = 8 on the 2-core box (docs/models.md). glibc >= 2.35 can back malloc with transparent huge
-pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), which cuts the faults ~100x; glibc reads the
+set as new 4 KiB pages (docs/history.md has the page-fault counts measured at paper size).
+glibc >= 2.35 can back malloc with transparent huge pages
+(``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), which removes most of those faults; glibc reads the
 tunable once, at process start, so the ``sonnet-jax`` command re-executes itself once with it
 set (:func:`reexec_with_hugepages`). ``SONNET_JAX_HUGEPAGES=0`` turns that off; nothing happens
 off Linux/glibc, when the kernel's THP mode is ``never``, or when the tunable is already set.

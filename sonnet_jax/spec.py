@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-# Per-frame feature groups of one diner, in column order (hhcd.md).
+# Per-frame feature groups of one diner, in column order (docs/formats.md; the paper, HHCD section).
 FEATURE_GROUPS: tuple[tuple[str, int], ...] = (
     ("body", 28),  # 14 upper-body OpenPose BODY_25 points, x then y (pixels)
     ("face", 140),  # 70 OpenPose face points, x then y (pixels)

@@ -25,7 +25,7 @@ from sonnet_jax.data.synth import (
 from sonnet_jax.spec import FRAME_WIDTH, group_slices
 
 SL = group_slices()
-# hhcd.md: mean timings (s)
+# HHCD mean timings (s), from the paper and the reference data (docs/synthetic.md)
 HHCD_MEANS = {
     "lift_gap_mean_s": 23.6,
     "entered_to_lifted_mean_s": 9.9,
@@ -312,7 +312,7 @@ def test_social_strength_switch(medium):
 
 
 def test_ranges_reach_hhcd_extremes(medium):
-    # hhcd.md: body about -150..800 px, face -100..450, head pose about +-pi and +-pi/2; the extremes come
+    # HHCD (docs/synthetic.md): body about -150..800 px, face -100..450, head pose about +-pi and +-pi/2; the extremes come
     # from rare detector errors, the bulk stays inside the seat template's span
     sessions = medium[1.0][0]
     f = np.concatenate([s.features.reshape(-1, FRAME_WIDTH) for s in sessions])
@@ -355,7 +355,7 @@ def test_mouth_opens_during_mouth_open(tiny):
 
 def test_every_lift_has_its_food_to_mouth(hhcd_events):
     # bite features count food_to_mouth: each food_lifted is followed by one food_to_mouth before the next
-    # lift, and each food_to_mouth by a mouth_open just before it (hhcd.md timings)
+    # lift, and each food_to_mouth by a mouth_open just before it (HHCD timings, docs/synthetic.md)
     events, _ = hhcd_events
     l2m, o2m = [], []
     for d, g in events.groupby("diner"):

@@ -82,7 +82,7 @@ FOOD_LIFTED_VALUES = ("fork", "knife", "spoon", "chopsticks", "hand", "empty")
 
 SAMPLE_SIDES = ("main", "left", "right")  # all_samples.npy: target, left, right co-diner
 SAMPLE_FRAMES = int(round(WINDOW_SECONDS * SOURCE_FPS))  # 180 frames at 30 fps
-# The one documented repair of all_samples.npy (hhcd.md): short `left` arrays of diner 14_2.
+# The one documented repair of all_samples.npy (docs/formats.md): short `left` arrays of diner 14_2.
 SHORT_LEFT_REPAIR_DINER = "14_2"
 
 # Names that look like a diner id but are not one ("7_2", "007_2", "07_4"): ids read as numbers etc.

@@ -6,7 +6,7 @@ row/column after) or ``"valid"``.
 
 Why not just ``lax.conv``: under ``jax.vmap`` over per-fold weights, ``lax.conv`` becomes a grouped
 convolution that XLA's CPU backend runs several times slower than the dense one
-(docs/models.md, reference/performance.md). The formulations here are written with slices,
+(docs/models.md). The formulations here are written with slices,
 concatenations and ``dot_general`` only, so ``vmap`` turns the fold axis into a batch dimension of
 the matmul instead of a feature group.
 
@@ -28,19 +28,18 @@ Implementations (``impl``):
   about a third of the forward's speed. For the wide paper-size convs.
 - ``"onednn"``: oneDNN's convolutions as XLA FFI custom calls (:mod:`.onednn`: forward, input
   gradient and kernel gradient; one dense conv per fold under vmap). Needs the ``[onednn]`` extra
-  and a C++ compiler; the library is built on first use. On the 2-core CPU box, per conv at paper
-  shapes, 1.4x (forward) to 2.3x (forward + gradients) faster than ``lax_dw`` and 5x faster than
-  ``im2col`` for the strided ones; the quick preset's step 1.56x (docs/models.md).
+  and a C++ compiler; the library is built explicitly (``sonnet-jax env --build``, or a training
+  command's first use). The fastest formulation on the CPUs measured (the CI benchmark report,
+  ``python3 tasks.py bench``, and ``python -m benchmarks.bench_models``).
 - ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available; otherwise
   ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
   input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
-  (measured, see docs/models.md); other backends -> lax.
+  (docs/models.md); other backends -> lax.
 
 XLA CPU runs its own convolution kernel gradient (what ``"lax"``, ``"lax_loop"`` and a strided
-``"lax_dw"`` differentiate to) 20-50x slower inside a ``lax.scan`` / while-loop body than
-outside one (one 3x3 64->32 stride-2 conv at 90 x 173, B = 8: 4 gradient steps 0.65 s
-unrolled, 12.4 s in a scan; stride 1, 32 -> 32 channels, ``"lax"``: 0.93 s vs 45 s). The
-trainer's default epoch driver is such a scan, so "auto" keeps those paths out of it on CPU.
+``"lax_dw"`` differentiate to) far slower inside a ``lax.scan`` / while-loop body than outside
+one (docs/history.md has the measurements). The trainer's default epoch driver is such a scan, so
+"auto" keeps those paths out of it on CPU.
 """
 
 from __future__ import annotations
@@ -67,11 +66,10 @@ DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel g
 def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
-    On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`; it is the
-    fastest at every shape measured, docs/models.md). Without it, only stride-1 convs go to
-    CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a strided conv would fall back to
-    XLA's own kernel gradient, which XLA CPU runs 20-50x slower inside a ``lax.scan`` body (the
-    trainer's epoch) than outside one (docs/models.md)."""
+    On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`). Without
+    it, only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a
+    strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs far slower inside
+    a ``lax.scan`` body (the trainer's epoch) than outside one."""
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"

@@ -1,13 +1,13 @@
-"""oneDNN convolutions for XLA CPU, as FFI custom calls (``conv_impl="onednn"``).
+"""oneDNN convolutions for XLA CPU, as FFI custom calls (``exec.conv_impl="onednn"``).
 
-XLA CPU hands convolutions to YNNPACK, which runs the SoNNET's 64-channel 3x3 convs at 40-55 % of
-this box's matmul roofline inside a training step, and differentiates them through a kernel
-gradient several times slower (docs/models.md). oneDNN's brgemm convolutions (what TensorFlow and
-so the Keras reference use) run the same forward conv about 2x faster and the kernel gradient
-4-5x faster. This module compiles ``_onednn_conv.cc`` (three XLA FFI handlers: forward, input
+XLA CPU hands convolutions to YNNPACK, which runs the SoNNET's wide 3x3 convs well below the
+matmul roofline inside a training step and differentiates them through a much slower kernel
+gradient. oneDNN's brgemm convolutions (what TensorFlow and so the Keras reference use) are faster
+at both (the CI benchmark report compares them; docs/history.md has the measurements that chose
+them). This module compiles ``_onednn_conv.cc`` (three XLA FFI handlers: forward, input
 gradient, kernel gradient) against jaxlib's FFI headers and the oneDNN wheel
 (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``) when
-asked (:func:`build`: the ``sonnet-jax`` command does it on first use, ``sonnet-jax env --build``
+asked (:func:`ensure_built`: a training command does it on first use, ``sonnet-jax env --build``
 explicitly; never at import, trace or test collection), caches the shared library by a hash of its
 inputs, and registers the targets when a cached library exists.
 

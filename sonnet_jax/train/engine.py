@@ -108,7 +108,7 @@ class Engine:
         if exe.conv_impl in SLOW_IN_SCAN_ON_CPU and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
             warnings.warn(
                 f"conv_impl={exe.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
-                "conv's kernel gradient 20-50x slower inside a scan (docs/models.md); use "
+                "conv's kernel gradient 20-50x slower inside a scan (docs/history.md); use "
                 "conv_impl='auto' or epoch_driver='loop'",
                 RuntimeWarning,
                 stacklevel=2,
@@ -285,8 +285,8 @@ class Engine:
     @property
     def epoch_driver(self) -> str:
         d = self.exe.epoch_driver
-        # auto = scan: 1.1-1.5x faster than loop at load ~2.5 on the 2-core box, but 6-14x slower
-        # when the cores are oversubscribed (docs/benchmarks.md); "loop" is there for such machines.
+        # auto = scan (the epoch in one program); "loop" (a jitted step per batch) is there for
+        # machines where the scan is slower, e.g. oversubscribed cores (docs/benchmarks.md compares both)
         return "scan" if d == "auto" else d
 
     def run_epoch(self, st, scaler, idx, active, fold_ids, epochs):
