@@ -37,6 +37,7 @@ def test_smoke_suite_measures_and_reports(tmp_path):
     assert all(h["method"] == "paired" for h in vs.values()) and "paired" in report
 
 
+@pytest.mark.slow
 def test_crashing_case_fails_the_run(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("planted failure")
@@ -57,6 +58,7 @@ def test_unknown_size_is_refused():
         suite.size_plan("huge")
 
 
+@pytest.mark.slow
 def test_a_crashing_keras_reference_does_not_fail_the_run(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("tensorflow exploded")

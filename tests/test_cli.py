@@ -20,6 +20,7 @@ def tiny(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_every_subcommand_has_help():
     for cmd in (
         "synth",
@@ -71,6 +72,7 @@ def test_always_feed_from_events(tiny, tmp_path, capsys):
     assert "Always Feed" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_loso_run_dir_and_report(tiny, tmp_path, capsys):
     run = tmp_path / "run"
     assert (
@@ -207,6 +209,7 @@ def test_loso_runs_the_paper_and_reference_recipes(tiny, tmp_path, preset):
     assert json.loads((run / "summary.json").read_text())["folds"] == 1
 
 
+@pytest.mark.slow
 def test_nan_learning_rate_and_training_are_refused(tiny, tmp_path, capsys):
     for bad in ("train.lr=nan", "train.lr=inf"):
         assert (

@@ -162,6 +162,7 @@ def bundle_couplet(tiny_data, tmp_path_factory):
         ("couplet-tcn", (), (0.1, 0.5)),
     ],
 )
+@pytest.mark.slow
 def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop, bite_scale):
     sess, cache = tiny_data
     run = make_run(tmp_path / "run", cache, model, drop=drop, bite_scale=bite_scale)

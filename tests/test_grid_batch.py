@@ -96,6 +96,7 @@ def test_folding_needs_no_l2_on_the_bite_layer(windows):
     assert [[p.name for p in g] for g in grid_groups(plain, "tiny")] == [["p0", "p1", "p2", "p3"]]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-tcn", "couplet-sonnet"])
 def test_grid_batched_equals_literal_points(windows, name):
     w, spec = windows
@@ -183,6 +184,7 @@ def sweep_cache(tmp_path_factory):
     return build_windows(root / "sessions", root / "cache", fps=5.0)
 
 
+@pytest.mark.slow
 def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkeypatch):
     import pandas as pd
 

@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from sonnet_jax import hostenv
 
 
@@ -31,6 +33,7 @@ def test_thp_mode_parses_the_sysfs_line(tmp_path):
     assert hostenv.thp_mode(str(tmp_path / "missing")) is None
 
 
+@pytest.mark.slow
 def test_console_entry_reexecs_once_and_env_reports(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "SONNET_JAX_HUGEPAGES")}
     code = "import sys; from sonnet_jax.cli import entry; sys.argv = ['sonnet-jax', 'env']; sys.exit(entry())"

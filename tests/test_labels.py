@@ -22,7 +22,8 @@ def _events(lifts, session="01"):
 
 
 def _reference_oracle(events):
-    """The reference rule (docs/formats.md, "From events to windows"), written out plainly (independent of sonnet_jax.data.labels)."""
+    """The reference rule (docs/formats.md, "From events to windows"), written out plainly
+    (independent of sonnet_jax.data.labels)."""
     rows = []
     for diner in sorted(set(events["diner"])):
         ms = events[(events["diner"] == diner) & (events["tier"] == "food_lifted")]["start_ms"]

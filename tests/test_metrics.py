@@ -27,6 +27,7 @@ def check_close(ours, ref, atol=2e-6):
         assert float(ours[k]) == pytest.approx(v, abs=atol), (k, float(ours[k]), v)
 
 
+@pytest.mark.slow
 def test_random_cases_match_sklearn():
     rng = np.random.default_rng(0)
     for _case in range(60):

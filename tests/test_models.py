@@ -88,6 +88,7 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(not C.onednn.available(), reason="oneDNN conv unavailable"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", ONEDNN])
 def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
@@ -111,6 +112,7 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4, err_msg=f"{impl} {what} {xs} {ks} {st} {pad}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", ONEDNN])
 def test_conv_impls_under_vmap_of_grad(impl):
     """Per-fold weights: vmap(grad) and grad(vmap) both equal a per-fold loop of lax grads."""
@@ -155,6 +157,7 @@ def test_maxpool_matches_its_definition():
     np.testing.assert_array_equal(L.maxpool2d(x, 1), x)
 
 
+@pytest.mark.slow
 def test_batchnorm_is_keras_batchnormalization():
     """The models' BN (flax BatchNorm as the SoNNET builds it): train mode normalises with the batch's
     biased moments and moves the running averages by 1 - momentum; eval uses them, epsilon 1e-3."""
@@ -185,6 +188,7 @@ def test_batchnorm_is_keras_batchnormalization():
 # ---------------------------------------------------------------------------------------------- models
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])  # the couplets are subsets of these
 def test_shapes_and_no_nan_on_degenerate_inputs(name):
     cfg = _cfg(name)
@@ -200,6 +204,7 @@ def test_shapes_and_no_nan_on_degenerate_inputs(name):
                 assert sum(float(jnp.sum(jnp.abs(a))) for a in _leaves(g)) > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", MODEL_NAMES)
 def test_couplet_ignores_target_frames(name):
     cfg = _cfg(name)
@@ -219,6 +224,7 @@ def test_couplet_ignores_target_frames(name):
     assert get_model(name).uses_target_frames == name.startswith("triplet")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
 def test_vmap_over_folds_equals_loop(name):
     """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop (lax)."""
@@ -239,6 +245,7 @@ def test_vmap_over_folds_equals_loop(name):
     assert not np.allclose(lo_v[0], lo_v[1])  # folds really differ
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
 def test_dropout_only_in_training(name):
     cfg = _cfg(name)
@@ -269,6 +276,7 @@ def test_bn_running_stats_update_in_train_mode_only():
     assert not unchanged
 
 
+@pytest.mark.slow
 def test_small_input_rules_and_too_small_spec():
     for drop, (k, pool) in [
         ((), (3, 2)),
@@ -357,6 +365,7 @@ def test_bite_scale_multiplies_the_bite_features(name):
         _cfg(name, bite_scale=(0.0, 1.0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("momentum", [0.99, 0.5])
 def test_bn_momentum_sets_the_running_average(momentum):
     """After one train-mode call every BN's running mean is m * old + (1 - m) * batch mean."""
@@ -368,6 +377,7 @@ def test_bn_momentum_sets_the_running_average(momentum):
     np.testing.assert_allclose(st["bn_x1"]["mean"], want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rows", [7, 64])
 def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
     """The blocked kernel gradient with blocks that do not divide the grid (and many blocks)."""
@@ -401,6 +411,7 @@ def test_auto_impl_per_backend_and_width(monkeypatch, with_onednn):
     assert C.resolve_impl("im2col", wide) == "im2col"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pad,dil", [("same", (1, 1)), ("valid", (2, 1))])
 def test_lax_dw_backward_in_a_scan_uses_hwio_kernels(pad, dil):
     """Inside a lax.scan body (the trainer's epoch) XLA CPU runs a conv whose kernel dimension

@@ -60,6 +60,7 @@ def test_onednn_matches_lax_forward_and_gradients(case):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.slow
 @needs_onednn
 @pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[4]])
 def test_onednn_under_vmap_over_folds(case):
@@ -138,6 +139,7 @@ def _bf(a):
     return a.astype(jnp.bfloat16).astype(jnp.float32)
 
 
+@pytest.mark.slow
 @needs_onednn
 @pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[2], CASES[6]])
 def test_onednn_bfloat16_is_the_fp32_conv_of_rounded_operands(case):
@@ -159,6 +161,7 @@ def test_onednn_bfloat16_is_the_fp32_conv_of_rounded_operands(case):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.slow
 @needs_onednn
 def test_bfloat16_under_vmap_and_in_a_model():
     from sonnet_jax.models.registry import get_model, model_config

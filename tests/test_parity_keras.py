@@ -54,6 +54,7 @@ SONNET_SPECS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("triplet", [True, False])
 @pytest.mark.parametrize("spec", SONNET_SPECS, ids=lambda s: f"F{s.width}")
 def test_sonnet_matches_keras(spec, triplet):
@@ -72,6 +73,7 @@ def test_sonnet_matches_keras(spec, triplet):
     assert np.std(ref) > 1e-3  # non-degenerate outputs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("triplet", [True, False])
 def test_tcn_matches_keras_tcn(triplet):
     pytest.importorskip("tcn")

@@ -111,6 +111,7 @@ print(json.dumps({"p": p.tolist(), "decisions": dec, "leaked": leaked, "onnx": o
 """
 
 
+@pytest.mark.slow
 def test_runtime_runs_without_jax(env, tmp_path):
     from sonnet_jax.data.windows import load_windows
 

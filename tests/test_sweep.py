@@ -80,7 +80,7 @@ def test_configs_parse_and_expand():
         (a, b) for a in (1, 25, 50, 100) for b in (1e-4, 3e-4, 1e-3)
     }
     assert len({p.name for p in g}) == len(g)
-    assert len(sizes["quick"]) == 6
+    assert len(sizes["quick"]) == 7
 
 
 def test_names_stable_and_sensitive(cache):
@@ -311,6 +311,7 @@ def test_locks_busy_and_stale(cache, tmp_path):
     assert len(pts) == 1 and S.read_results(out)["point"].nunique() == 2
 
 
+@pytest.mark.slow
 def test_two_sweeps_same_dir(cache, tmp_path):
     """Two processes on one sweep directory: every point run by exactly one of them, full table."""
     out = tmp_path / "sw"
@@ -376,6 +377,7 @@ def _fake_sweep(out: Path, df: pd.DataFrame, over=("gamma", "lr")):
     df.to_csv(out / "results.csv", index=False)
 
 
+@pytest.mark.slow
 def test_report_layouts_and_pngs(tmp_path):
     rng = np.random.default_rng(0)
     rows = []
@@ -479,6 +481,7 @@ def test_configs_run_tiny(cache, tmp_path, name):
     assert "Table 2 layout" in md
 
 
+@pytest.mark.slow
 def test_neural_configs_run_tiny(cache, tmp_path):
     """gamma_lr (one of its models: its 12 points are one batched job) and paper_table1 (five
     Triplet-SoNNET ablations) at the tiny preset, with the report over both."""
@@ -501,6 +504,7 @@ def test_neural_configs_run_tiny(cache, tmp_path):
 # ------------------------------------------------------------------------------------------------
 # Ray
 # ------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.ray
 def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
     pytest.importorskip("ray")

@@ -312,8 +312,8 @@ def test_social_strength_switch(medium):
 
 
 def test_ranges_reach_hhcd_extremes(medium):
-    # HHCD (docs/synthetic.md): body about -150..800 px, face -100..450, head pose about +-pi and +-pi/2; the extremes come
-    # from rare detector errors, the bulk stays inside the seat template's span
+    # HHCD (docs/synthetic.md): body about -150..800 px, face -100..450, head pose about +-pi and +-pi/2;
+    # the extremes come from rare detector errors, the bulk stays inside the seat template's span
     sessions = medium[1.0][0]
     f = np.concatenate([s.features.reshape(-1, FRAME_WIDTH) for s in sessions])
     body, face, head = f[:, SL["body"]], f[:, SL["face"]], f[:, SL["headpose"]]

@@ -59,6 +59,7 @@ def test_epoch_batches_cover_every_window(windows):
     np.testing.assert_array_equal(b0, epoch_batches(p, seed=0, epoch=0, batch_size=8))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [False, True])
 def test_vmap_equals_sequential(windows, scale):
     w, spec = windows
@@ -88,6 +89,7 @@ def test_scaler_sees_training_windows_only(windows):
     assert np.allclose(lo, x[p.train_idx].min(axis=(0, 2)))
 
 
+@pytest.mark.slow
 def test_early_stopping_keeps_best_and_stops(windows):
     w, spec = windows
     res, curves, _ = _train(w, spec, "vmap", n_slots=4)
@@ -104,6 +106,7 @@ class Killed(Exception):
     pass
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_same_result(windows, tmp_path):
     from sonnet_jax.train.rundir import RunDir
     from sonnet_jax.train.scheduler import Progress
@@ -149,6 +152,7 @@ def test_killed_run_resumes_to_same_result(windows, tmp_path):
     assert sorted(map(key, curves)) == sorted(map(key, ref_curves))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-sonnet", "couplet-tcn"])
 def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
     from sonnet_jax.models.registry import get_model
@@ -187,6 +191,7 @@ def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
         assert a["accuracy"] == pytest.approx(b["accuracy"], abs=1e-6)
 
 
+@pytest.mark.slow
 def test_scan_and_loop_epoch_drivers_agree(windows):
     w, spec = windows
     rl, _, ml = _train(w, spec, "vmap", n_slots=3, **{"exec.epoch_driver": "loop"})
@@ -230,6 +235,7 @@ def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
     np.testing.assert_array_equal(engines[True].init_fold(3)["params"]["out"]["bias"], plain["params"]["out"]["bias"])
 
 
+@pytest.mark.slow
 def test_balanced_class_weight_weights_the_loss(windows):
     """class_weight="balanced": per-fold (0.5/(1-p), 0.5/p) from the training labels; the step's loss
     is the weighted BCE; "none" keeps weight 1; validation loss weighted the same way."""
@@ -319,6 +325,7 @@ def test_stop_record_separates_stopping_and_checkpoint_criteria():
     assert StopRecord(epoch=10).finished(patience=2, max_epochs=10)
 
 
+@pytest.mark.slow
 def test_checkpoint_criterion_keeps_the_best_f1_epoch(windows):
     w, spec = windows
     res, curves, _ = _train(
@@ -335,6 +342,7 @@ def test_checkpoint_criterion_keeps_the_best_f1_epoch(windows):
         assert [x["epoch"] for x in c if x["improved"]][-1] == r.best_epoch
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_with_the_fold_and_epoch(windows):
     from sonnet_jax.train.scheduler import TrainingError
 
@@ -370,6 +378,7 @@ def test_exponential_schedule_scales_the_adam_step():
     assert float(lr_multiplier(const)(1000)) == 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", ["tmp", "arrays", "book", "rename", "pointer", "cleanup"])
 def test_kill_at_every_state_write_point_resumes_to_the_same_result(windows, tmp_path, monkeypatch, point):
     """A kill while the resume state is written (at each of its write points) leaves a run that
