@@ -411,3 +411,18 @@ def test_config_command_prints_the_resolved_settings(capsys):
     assert main(["config", "--set", "train.lr=nan"]) == 2
     assert "finite" in capsys.readouterr().err
     assert Path  # noqa (used above)
+
+
+def test_two_runs_on_one_out_folder(cache, tmp_path):
+    """A second `loso` on a run folder another process is writing is refused with a clear message."""
+    from sonnet_jax.io.outdir import OutputError, output_lock
+    from sonnet_jax.train.runners import run_loso
+    run, exe = resolve("tiny", "svm", {"data.fps": 5.0})
+    held = output_lock(tmp_path / "r")
+    assert held.try_acquire()
+    try:
+        with pytest.raises(OutputError, match="another sonnet-jax process is writing this run"):
+            run_loso(cache, run, tmp_path / "r", exe, quiet=True)
+    finally:
+        held.release()
+    assert run_loso(cache, run, tmp_path / "r", exe, quiet=True)["folds"] == 3
