@@ -417,6 +417,7 @@ def test_two_runs_on_one_out_folder(cache, tmp_path):
     """A second `loso` on a run folder another process is writing is refused with a clear message."""
     from sonnet_jax.io.outdir import OutputError, output_lock
     from sonnet_jax.train.runners import run_loso
+
     run, exe = resolve("tiny", "svm", {"data.fps": 5.0})
     held = output_lock(tmp_path / "r")
     assert held.try_acquire()
