@@ -72,30 +72,16 @@ def test_always_feed_from_events(tiny, tmp_path, capsys):
     assert "Always Feed" in capsys.readouterr().out
 
 
+def _loso(tiny, out, *sets, model="couplet-tcn", preset="tiny"):
+    """`sonnet-jax loso` on the tiny cache with `--set` for each of `sets`; its exit status."""
+    args = ["loso", "--cache", str(tiny / "cache"), "--model", model, "--preset", preset, "--out", str(out)]
+    return main([*args, "--quiet", *[a for kv in sets for a in ("--set", kv)]])
+
+
 @pytest.mark.slow
 def test_loso_run_dir_and_report(tiny, tmp_path, capsys):
     run = tmp_path / "run"
-    assert (
-        main(
-            [
-                "loso",
-                "--cache",
-                str(tiny / "cache"),
-                "--model",
-                "couplet-tcn",
-                "--preset",
-                "tiny",
-                "--out",
-                str(run),
-                "--quiet",
-                "--set",
-                "train.max_epochs=2",
-                "--set",
-                "data.test_sessions=01,02",
-            ]
-        )
-        == 0
-    )
+    assert _loso(tiny, run, "train.max_epochs=2", "data.test_sessions=01,02") == 0
     for f in ("config.json", "per_fold.csv", "summary.json", "curves.csv", "predictions.csv", "timings.json"):
         assert (run / f).exists(), f
     assert (run / "checkpoints" / "fold-01").is_dir() and not (run / "state").exists()
@@ -105,55 +91,13 @@ def test_loso_run_dir_and_report(tiny, tmp_path, capsys):
     assert set(pred.session) == {"01", "02"} and pred.probability.between(0, 1).all()
     t = json.loads((run / "timings.json").read_text())
     assert t["compile_seconds"] > 0 and t["train_seconds"] > 0
-    # same command again: the finished run is reused, not retrained
+    # same command again, under another ExecConfig: the finished run is reused, not retrained
     mtime = (run / "summary.json").stat().st_mtime_ns
-    assert (
-        main(
-            [
-                "loso",
-                "--cache",
-                str(tiny / "cache"),
-                "--model",
-                "couplet-tcn",
-                "--preset",
-                "tiny",
-                "--out",
-                str(run),
-                "--quiet",
-                "--set",
-                "max_epochs=2",
-                "--set",
-                "test_sessions=1,2",
-                "--set",
-                "exec.strategy=sequential",
-            ]
-        )
-        == 0
-    )  # the same RunConfig under another ExecConfig
+    assert _loso(tiny, run, "max_epochs=2", "test_sessions=1,2", "exec.strategy=sequential") == 0
     assert (run / "summary.json").stat().st_mtime_ns == mtime
     # another config into the same directory is refused (exit 2, the reason on stderr)
     capsys.readouterr()
-    assert (
-        main(
-            [
-                "loso",
-                "--cache",
-                str(tiny / "cache"),
-                "--model",
-                "couplet-tcn",
-                "--preset",
-                "tiny",
-                "--out",
-                str(run),
-                "--quiet",
-                "--set",
-                "train.max_epochs=3",
-                "--set",
-                "data.test_sessions=01,02",
-            ]
-        )
-        == 2
-    )
+    assert _loso(tiny, run, "train.max_epochs=3", "data.test_sessions=01,02") == 2
     assert "different configuration" in capsys.readouterr().err
     png = tmp_path / "p.png"
     assert main(["report", str(run), "--plot", str(png)]) == 0
@@ -175,33 +119,8 @@ def test_loso_runs_the_paper_and_reference_recipes(tiny, tmp_path, preset):
     """Both training recipes run end to end (their schedules, L2 and checkpoint rules), shrunk to the
     tiny data: the recipe fields come from the preset, only widths and epochs are overridden."""
     run = tmp_path / preset
-    assert (
-        main(
-            [
-                "loso",
-                "--cache",
-                str(tiny / "cache"),
-                "--model",
-                "couplet-sonnet",
-                "--preset",
-                preset,
-                "--out",
-                str(run),
-                "--quiet",
-                "--set",
-                "data.drop=face",
-                "--set",
-                "model.w=0.0625",
-                "--set",
-                "train.max_epochs=2",
-                "--set",
-                "train.batch_size=16",
-                "--set",
-                "data.test_sessions=01",
-            ]
-        )
-        == 0
-    )
+    shrink = ("data.drop=face", "model.w=0.0625", "train.max_epochs=2", "train.batch_size=16", "data.test_sessions=01")
+    assert _loso(tiny, run, *shrink, model="couplet-sonnet", preset=preset) == 0
     cfg = json.loads((run / "config.json").read_text())["run"]
     want = {"paper": ("constant", 1e-4, False, "val_loss", 0), "reference": ("exponential", 1e-3, True, "val_f1", 42)}
     t, m = cfg["train"], cfg["model"]
@@ -212,51 +131,11 @@ def test_loso_runs_the_paper_and_reference_recipes(tiny, tmp_path, preset):
 @pytest.mark.slow
 def test_nan_learning_rate_and_training_are_refused(tiny, tmp_path, capsys):
     for bad in ("train.lr=nan", "train.lr=inf"):
-        assert (
-            main(
-                [
-                    "loso",
-                    "--cache",
-                    str(tiny / "cache"),
-                    "--model",
-                    "couplet-tcn",
-                    "--preset",
-                    "tiny",
-                    "--out",
-                    str(tmp_path / "r"),
-                    "--quiet",
-                    "--set",
-                    bad,
-                ]
-            )
-            == 2
-        )
+        assert _loso(tiny, tmp_path / "r", bad) == 2
         assert "finite" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
     # a learning rate that makes the loss explode: exit 2 naming the fold and the epoch
-    assert (
-        main(
-            [
-                "loso",
-                "--cache",
-                str(tiny / "cache"),
-                "--model",
-                "couplet-tcn",
-                "--preset",
-                "tiny",
-                "--out",
-                str(tmp_path / "r2"),
-                "--quiet",
-                "--set",
-                "train.lr=1e30",
-                "--set",
-                "data.test_sessions=01",
-                "--set",
-                "model.bite_scale=1000,1000",
-            ]
-        )
-        == 2
-    )
+    assert _loso(tiny, tmp_path / "r2", "train.lr=1e30", "data.test_sessions=01", "model.bite_scale=1000,1000") == 2
     err = capsys.readouterr().err
     assert "the loss is not finite" in err and "fold 01, epoch" in err
     assert not (tmp_path / "r2" / "summary.json").exists()

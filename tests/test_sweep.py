@@ -164,25 +164,9 @@ def test_preset_tables_apply_at_their_preset(cache, tmp_path):
 # nested selection
 # ------------------------------------------------------------------------------------------------
 def _table(rows):
-    cols = [
-        "point",
-        "model",
-        "gamma",
-        "lr",
-        "session",
-        "accuracy",
-        "precision",
-        "recall",
-        "f1",
-        "nmcc",
-        "best_epoch",
-        "epochs",
-        "val_loss",
-        "val_f1",
-        "n_train",
-        "n_val",
-        "n_test",
-    ]
+    from sonnet_jax.sweep.config import FOLD_COLUMNS
+
+    cols = ["point", "model", "gamma", "lr", *FOLD_COLUMNS]
     out = []
     for point, gamma, lr, session, nmcc, val_loss, val_f1 in rows:
         out.append(
