@@ -398,9 +398,11 @@ def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
 @pytest.mark.parametrize("with_onednn", [False, True])
 def test_auto_impl_per_backend_and_width(monkeypatch, with_onednn):
     wide, narrow, tcn = (3, 3, 64, 64), (3, 3, 4, 4), (7, 1, 50, 50)
+    tcn_narrow, tcn_match = (7, 1, 99, 16), (1, 1, 99, 16)  # the quick preset's TCN
     monkeypatch.setattr(C.onednn, "available", lambda: with_onednn)
     if jax.default_backend() == "cpu" and with_onednn:
         assert {C.resolve_impl("auto", s, st) for s in (wide, narrow, tcn) for st in (1, 2)} == {"onednn"}
+        assert C.resolve_impl("auto", tcn_narrow) == C.resolve_impl("auto", tcn_match) == C.CPU_DEFAULT
     elif jax.default_backend() == "cpu":
         assert C.resolve_impl("auto", wide) == C.resolve_impl("auto", wide, (1, 1)) == C.CPU_WIDE
         assert C.resolve_impl("auto", narrow) == C.resolve_impl("auto", tcn) == C.CPU_DEFAULT

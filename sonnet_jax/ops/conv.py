@@ -31,7 +31,8 @@ Implementations (``impl``):
   and a C++ compiler; the library is built explicitly (``sonnet-jax env --build``, or a training
   command's first use). The fastest formulation on the CPUs measured (the CI benchmark report,
   ``python3 tasks.py bench``, and ``python -m benchmarks.bench_models``).
-- ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available; otherwise
+- ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available (but
+  :data:`CPU_DEFAULT` for 1-D kernels with fewer than :data:`WIDE_CHANNELS` filters); otherwise
   ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
   input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
   (docs/models.md); other backends -> lax.
@@ -66,7 +67,8 @@ DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel g
 def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
-    On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`). Without
+    On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`), except
+    1-D kernels (``kw == 1``, the TCN's) with fewer than WIDE_CHANNELS output channels. Without
     it, only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a
     strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs far slower inside
     a ``lax.scan`` body (the trainer's epoch) than outside one."""
@@ -74,6 +76,10 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
         if jax.default_backend() != "cpu":
             return "lax"
         if onednn.available():
+            # narrow 1-D convs (the small presets' TCN: T x 1 maps, < WIDE_CHANNELS filters) run faster as
+            # im2col matmuls than through oneDNN's per-call overhead (docs/models.md, "How auto picks")
+            if kernel_shape is not None and kernel_shape[1] == 1 and kernel_shape[3] < WIDE_CHANNELS:
+                return CPU_DEFAULT
             return "onednn"
         if (
             kernel_shape is not None
