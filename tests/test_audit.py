@@ -268,3 +268,15 @@ def test_report_prints_paper_rows_audit_and_computed_findings(tmp_path):
     text2 = R.report_runs(runs2)
     assert "- Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72): reproduced" in text2
     assert "the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5): not measured" in text2
+
+
+def test_a_win_within_the_spread_over_sessions_says_so():
+    facts = {
+        "a": {"nmcc": 0.62, "nmcc_std": 0.09},
+        "b": {"nmcc": 0.61, "nmcc_std": 0.08},
+        "c": {"nmcc": 0.40, "nmcc_std": 0.02},
+    }
+    ok, text = R._beats(facts, "a", "b", "nmcc")
+    assert ok and "within the std over sessions, 0.090" in text
+    ok, text = R._beats(facts, "a", "c", "nmcc")
+    assert ok and "within" not in text

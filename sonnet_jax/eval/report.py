@@ -250,6 +250,10 @@ def _beats(facts, a, b, metric):
     va, vb = facts[a][metric], facts[b][metric]
     ok = va > vb
     text = f"{_name(a)} {va:.3f} vs {_name(b)} {vb:.3f}"
+    if ok and metric == "nmcc":  # a win by less than the spread over sessions is not evidence
+        spread = max(facts[a].get("nmcc_std", 0.0), facts[b].get("nmcc_std", 0.0))
+        if va - vb < spread:
+            text += f" (gap {va - vb:.3f}, within the std over sessions, {spread:.3f})"
     if not ok:
         extra = []
         if metric == "nmcc":
