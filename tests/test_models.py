@@ -227,7 +227,10 @@ def test_couplet_ignores_target_frames(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
 def test_vmap_over_folds_equals_loop(name):
-    """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop (lax)."""
+    """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop of
+    the same formulations; the logits also == lax. (Each formulation's gradient equals lax's conv by
+    conv in test_conv_impls_*; through the SoNNET's ReLU -> max-pool ties a change of float order can
+    move a whole gradient entry, so the model-level gradients are compared formulation to itself.)"""
     cfg = _cfg(name)
     auto = ConvSpec("auto")
     n = 3
@@ -238,8 +241,10 @@ def test_vmap_over_folds_equals_loop(name):
     sv = stack(vs)
     (_, (lo_v, st_v)), g_v = _vg(cfg, True, vmapped=True, conv=auto)(sv["params"], sv["batch_stats"], stack(bs), rngs)
     for i in range(n):
-        (_, (lo_i, st_i)), g_i = _run(cfg, vs[i], bs[i], True, rngs[i])
+        (_, (lo_i, st_i)), g_i = _run(cfg, vs[i], bs[i], True, rngs[i], conv=auto)
+        (_, (lo_lax, _)), _ = _run(cfg, vs[i], bs[i], True, rngs[i])
         np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(lo_v[i], lo_lax, rtol=1e-4, atol=1e-5)
         for a, b in zip(_leaves((st_v, g_v)), _leaves((st_i, g_i))):
             np.testing.assert_allclose(a[i], b, rtol=2e-3, atol=2e-5)
     assert not np.allclose(lo_v[0], lo_v[1])  # folds really differ
@@ -402,7 +407,8 @@ def test_auto_impl_per_backend_and_width(monkeypatch, with_onednn):
     monkeypatch.setattr(C.onednn, "available", lambda: with_onednn)
     if jax.default_backend() == "cpu" and with_onednn:
         assert {C.resolve_impl("auto", s, st) for s in (wide, narrow, tcn) for st in (1, 2)} == {"onednn"}
-        assert C.resolve_impl("auto", tcn_narrow) == C.resolve_impl("auto", tcn_match) == C.CPU_DEFAULT
+        assert C.resolve_impl("auto", tcn_narrow) == C.CPU_DEFAULT
+        assert C.resolve_impl("auto", tcn_match) == C.resolve_impl("auto", (1, 1, 2, 1), 2) == "onednn"
     elif jax.default_backend() == "cpu":
         assert C.resolve_impl("auto", wide) == C.resolve_impl("auto", wide, (1, 1)) == C.CPU_WIDE
         assert C.resolve_impl("auto", narrow) == C.resolve_impl("auto", tcn) == C.CPU_DEFAULT

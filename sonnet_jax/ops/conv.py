@@ -32,7 +32,7 @@ Implementations (``impl``):
   command's first use). The fastest formulation on the CPUs measured (the CI benchmark report,
   ``python3 tasks.py bench``, and ``python -m benchmarks.bench_models``).
 - ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available (but
-  :data:`CPU_DEFAULT` for 1-D kernels with fewer than :data:`WIDE_CHANNELS` filters); otherwise
+  :data:`CPU_DEFAULT` for temporal ``k x 1`` kernels with fewer than :data:`WIDE_CHANNELS` filters); otherwise
   ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
   input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
   (docs/models.md); other backends -> lax.
@@ -68,7 +68,7 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
     On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`), except
-    1-D kernels (``kw == 1``, the TCN's) with fewer than WIDE_CHANNELS output channels. Without
+    temporal ``k x 1`` kernels (``k > 1``, the TCN's) with fewer than WIDE_CHANNELS output channels. Without
     it, only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a
     strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs far slower inside
     a ``lax.scan`` body (the trainer's epoch) than outside one."""
@@ -76,9 +76,14 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
         if jax.default_backend() != "cpu":
             return "lax"
         if onednn.available():
-            # narrow 1-D convs (the small presets' TCN: T x 1 maps, < WIDE_CHANNELS filters) run faster as
-            # im2col matmuls than through oneDNN's per-call overhead (docs/models.md, "How auto picks")
-            if kernel_shape is not None and kernel_shape[1] == 1 and kernel_shape[3] < WIDE_CHANNELS:
+            # narrow temporal convs (the small presets' TCN: k x 1 kernels on T x 1 maps, < WIDE_CHANNELS
+            # filters) run faster as im2col matmuls than through oneDNN's per-call overhead (docs/models.md)
+            if (
+                kernel_shape is not None
+                and kernel_shape[0] > 1
+                and kernel_shape[1] == 1
+                and kernel_shape[3] < WIDE_CHANNELS
+            ):
                 return CPU_DEFAULT
             return "onednn"
         if (
