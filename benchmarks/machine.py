@@ -92,7 +92,11 @@ def _conv_auto() -> str:
         from sonnet_jax.ops.conv import WIDE_CHANNELS, resolve_impl
 
         if resolve_impl("auto") == "onednn":
-            return f"onednn (oneDNN {onednn.version()}) for every conv"
+            narrow = resolve_impl("auto", (3, 1, 16, 16))
+            return (
+                f"onednn (oneDNN {onednn.version()}); {narrow} for temporal k x 1 kernels with fewer than "
+                f"{WIDE_CHANNELS} filters (the small presets' TCN)"
+            )
         why = f" (oneDNN unavailable: {onednn.unavailable_reason()})" if jax.default_backend() == "cpu" else ""
         return (
             f"{resolve_impl('auto')}; {resolve_impl('auto', (3, 3, WIDE_CHANNELS, WIDE_CHANNELS))} for 2-D "
