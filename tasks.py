@@ -2,7 +2,7 @@
 """Bootstrap with nothing but Python 3.11+: creates .venv, installs the project, runs a task.
 
     python3 tasks.py demo               # install, then the main job: quick LOSO on synthetic HHCD, Table 2
-    python3 tasks.py test [PYTEST ARGS] # install with the test extras, run pytest (every test)
+    python3 tasks.py test [PYTEST ARGS] # install with the test extras, run pytest (every test; one worker per core)
     python3 tasks.py test -m "not slow" # the fast subset (the inner loop)
     python3 tasks.py lint               # ruff check and ruff format --check
     python3 tasks.py bench              # install, run the CI-size benchmark suite (writes benchmarks/report.md)
@@ -57,6 +57,16 @@ def install(task: str) -> None:
     stamp.write_text(digest)
 
 
+def _workers(rest: list[str]) -> list[str]:
+    """pytest-xdist options: one worker per core, at most 4 (each holds JAX and TensorFlow), whole
+    test files per worker (their module fixtures are built once); none when the arguments choose
+    (``-n``, ``-p no:xdist``) or there is one core."""
+    if any(a == "-n" or a.startswith(("-n", "--numprocesses")) or a == "no:xdist" for a in rest):
+        return []
+    n = min(os.cpu_count() or 1, 4)
+    return ["-n", str(n), "--dist", "loadfile"] if n > 1 else []
+
+
 def main() -> int:
     task = sys.argv[1] if len(sys.argv) > 1 else "demo"
     rest = sys.argv[2:]
@@ -67,7 +77,7 @@ def main() -> int:
     if task == "demo":
         return subprocess.call([str(_bin("sonnet-jax")), "demo", "--preset", "quick", *rest])
     if task == "test":
-        return subprocess.call([str(_bin("python")), "-m", "pytest", "-q", *rest])
+        return subprocess.call([str(_bin("python")), "-m", "pytest", "-q", *_workers(rest), *rest])
     if task == "lint":
         ruff = str(_bin("ruff"))
         rc = subprocess.call([ruff, "check", *(rest or ["."])])

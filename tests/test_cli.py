@@ -20,8 +20,10 @@ def tiny(tmp_path_factory):
     return d
 
 
-@pytest.mark.slow
-def test_every_subcommand_has_help():
+def test_every_subcommand_has_help(capsys):
+    """Each subcommand's --help in process; one of them through ``python -m sonnet_jax.cli`` too."""
+    r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", "loso", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "usage" in r.stdout and "--preset" in r.stdout
     for cmd in (
         "synth",
         "import",
@@ -38,8 +40,10 @@ def test_every_subcommand_has_help():
         "replay",
         "env",
     ):
-        r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", cmd, "--help"], capture_output=True, text=True)
-        assert r.returncode == 0 and "usage" in r.stdout, cmd
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        out = capsys.readouterr().out
+        assert e.value.code == 0 and out.startswith("usage: ") and f" {cmd} " in out.splitlines()[0] + " ", cmd
 
 
 def test_always_feed_from_events(tiny, tmp_path, capsys):

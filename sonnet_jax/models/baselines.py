@@ -7,7 +7,9 @@ Two linear models share one design and one fitting procedure (scikit-learn SGDCl
 L2 penalty) and differ only in the loss (`LOSSES`): "svm" is the linear SVM (hinge loss),
 "logistic-sgd" is logistic regression by SGD (log loss; the reference pipeline's
 `SGDClassifier(loss='log')` in src/models/ml_models.py, `loss="log_loss"` in current
-scikit-learn). Which of the two produced the paper's "Linear SVM (SGD)" row is not stated.
+scikit-learn). The reference's other baseline, "Linear SVM", is an exact `svm.SVC(C=1,
+kernel='linear')`; "svm" here follows the paper's row name, "Linear SVM (SGD)". Which model
+produced that row is not stated.
 Both see one window as the flattened (3, T, F) features of target, left and right diner,
 followed by the two bite features (time since last bite, number of bites) repeated `gamma`
 times. A StandardScaler is fitted on the training windows only (all training windows,

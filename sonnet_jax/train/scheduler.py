@@ -21,6 +21,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.special import expit
 
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.train.engine import Engine, _slot, _stack, _tree_where, fit_minmax, tmap
@@ -408,5 +409,5 @@ def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -
                 "n_test": len(r.plan.test_idx),
             }
             per_fold.append(row)
-            probs.append(1.0 / (1.0 + np.exp(-logits[k, : len(r.plan.test_idx)])))
+            probs.append(expit(logits[k, : len(r.plan.test_idx)]))  # no overflow warning for large |logit|
     return per_fold, probs
