@@ -192,6 +192,33 @@ def test_vmap_equals_sequential_real_models_tiny(sessions_dir, tmp_path, name):
 
 
 @pytest.mark.slow
+def test_same_seed_same_bytes_other_seed_other_weights(windows):
+    """A run is a function of its RunConfig and ExecConfig: the same seed twice gives byte-identical
+    weights, stopping epochs and test probabilities; another train.seed gives other weights."""
+    from sonnet_jax.models.registry import get_model
+
+    w, spec = windows
+
+    def run_once(seed):
+        run, exe = tiny("triplet-tcn", **{"train.seed": seed, "train.max_epochs": 2, "train.batch_size": 16})
+        eng = Engine(get_model("triplet-tcn"), run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=True)
+        plans = plan_folds(w.session, seed=run.train.seed)
+        res, _ = train_folds(eng, plans, n_slots=2)
+        _, probs = evaluate_folds(eng, res, n_slots=2)
+        return res, probs
+
+    (ra, pa), (rb, pb), (rc, _) = run_once(0), run_once(0), run_once(1)
+    for a, b in zip(ra, rb):
+        assert (a.plan.fold_id, a.best_epoch, a.epochs_run) == (b.plan.fold_id, b.best_epoch, b.epochs_run)
+        for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
+            assert np.asarray(la).tobytes() == np.asarray(lb).tobytes()
+    for a, b in zip(pa, pb):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    kernel = lambda r: np.asarray(r.variables["params"]["out"]["kernel"])
+    assert not np.array_equal(kernel(ra[0]), kernel(rc[0]))
+
+
+@pytest.mark.slow
 def test_scan_and_loop_epoch_drivers_agree(windows):
     w, spec = windows
     rl, _, ml = _train(w, spec, "vmap", n_slots=3, **{"exec.epoch_driver": "loop"})
