@@ -14,6 +14,11 @@ from sonnet_jax.ops import conv, onednn
 needs_onednn = pytest.mark.skipif(
     not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}"
 )
+# bf16 convs run only where the CPU has it natively (elsewhere conv2d refuses them, as tested below)
+needs_native_bf16 = pytest.mark.skipif(
+    not (onednn.available() and onednn.native_bf16()[0]),
+    reason=f"bf16 needs oneDNN and a CPU with native bf16 ({onednn.native_bf16()[1]})",
+)
 
 CASES = [  # B, H, W, Cin, Cout, k, stride, padding, dilation
     (2, 9, 11, 3, 5, 3, 1, "same", 1),
@@ -140,7 +145,7 @@ def _bf(a):
 
 
 @pytest.mark.slow
-@needs_onednn
+@needs_native_bf16
 @pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[2], CASES[6]])
 def test_onednn_bfloat16_is_the_fp32_conv_of_rounded_operands(case):
     """Mixed precision: a product of two bfloat16 numbers is exact in fp32, so the bf16 conv equals
@@ -162,7 +167,7 @@ def test_onednn_bfloat16_is_the_fp32_conv_of_rounded_operands(case):
 
 
 @pytest.mark.slow
-@needs_onednn
+@needs_native_bf16
 def test_bfloat16_under_vmap_and_in_a_model():
     from sonnet_jax.models.registry import get_model, model_config
     from sonnet_jax.ops.conv import ConvSpec
@@ -189,6 +194,25 @@ def test_bfloat16_under_vmap_and_in_a_model():
         (l32, _), (l16, _) = [m.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=c) for c in convs]
         assert np.all(np.isfinite(l16)) and not np.array_equal(l16, l32)
         np.testing.assert_allclose(l16, l32, rtol=0.05, atol=0.05)
+
+
+@needs_onednn
+def test_bfloat16_auto_puts_every_conv_on_onednn():
+    """In float32 "auto" runs the TCN's narrow k x 1 convs as im2col; bfloat16 exists only on
+    oneDNN, so "auto" with bfloat16 sends those convs there too instead of refusing the model."""
+    tcn_narrow = (3, 1, 8, 16)
+    assert conv.resolve_impl("auto", tcn_narrow) == conv.CPU_DEFAULT
+    assert conv.resolve_impl("auto", tcn_narrow, 1, "bfloat16") == "onednn"
+
+
+@needs_native_bf16
+def test_bfloat16_auto_runs_the_tcn_conv():
+    tcn_narrow = (3, 1, 8, 16)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, 12, 1, 8)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=tcn_narrow), jnp.float32)
+    got = conv.conv2d(x, k, impl="auto", precision="bfloat16")
+    np.testing.assert_allclose(got, conv.conv2d(_bf(x), _bf(k), impl="lax"), rtol=1e-5, atol=1e-4)
 
 
 def test_bfloat16_needs_onednn_and_a_known_precision(monkeypatch):

@@ -64,11 +64,12 @@ WIDE_CHANNELS = 32
 DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel gradient
 
 
-def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
+def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float32") -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
     On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`), except
-    temporal ``k x 1`` kernels (``k > 1``, the TCN's) with fewer than WIDE_CHANNELS output channels. Without
+    temporal ``k x 1`` kernels (``k > 1``, the TCN's) with fewer than WIDE_CHANNELS output channels
+    in float32 (bfloat16 runs only on oneDNN, so with that precision every conv goes there). Without
     it, only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a
     strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs far slower inside
     a ``lax.scan`` body (the trainer's epoch) than outside one."""
@@ -76,6 +77,8 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1) -> str:
         if jax.default_backend() != "cpu":
             return "lax"
         if onednn.available():
+            if precision == "bfloat16":
+                return "onednn"
             # narrow temporal convs (the small presets' TCN: k x 1 kernels on T x 1 maps, < WIDE_CHANNELS
             # filters) run faster as im2col matmuls than through oneDNN's per-call overhead (docs/models.md)
             if (
@@ -401,7 +404,7 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     _check(x, kernel, stride, padding, dilation)
     if precision not in PRECISIONS:
         raise ValueError(f"conv precision must be one of {PRECISIONS}, got {precision!r}")
-    name = resolve_impl(impl, kernel.shape, stride)
+    name = resolve_impl(impl, kernel.shape, stride, precision)
     if precision == "bfloat16":
         native, why = onednn.native_bf16()
         if not native:
