@@ -225,6 +225,28 @@ def test_couplet_ignores_target_frames(name):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", ["triplet-sonnet", "couplet-sonnet"])
+@pytest.mark.parametrize("impl", ["lax", "im2col", "auto"])
+def test_jit_gradient_equals_the_eager_gradient(name, impl):
+    """jit(grad) of the training loss == the op-by-op gradient (train mode, so BN uses batch moments).
+    Guards the max-pool's gradient: a ``x == max(x)`` mask broke under XLA CPU's fusion (the two
+    sides rounded differently), which took 10-30 % off the SoNNET's jitted gradient with im2col."""
+    cfg = _cfg(name, dropout=0.0)
+    v, batch, conv = _init(cfg, seed=1), _batch(B=8, seed=2), ConvSpec(impl)
+    m = get_model(name)
+
+    def loss(params):
+        logits, _ = m.apply(
+            {"params": params, "batch_stats": v["batch_stats"]}, batch, cfg=cfg, spec=SPEC, train=True, conv=conv
+        )
+        return jnp.mean(jax.nn.softplus(-logits) + 0.3 * logits)
+
+    eager = np.concatenate([np.ravel(g) for g in _leaves(jax.grad(loss)(v["params"]))])
+    jitted = np.concatenate([np.ravel(g) for g in _leaves(jax.jit(jax.grad(loss))(v["params"]))])
+    assert np.linalg.norm(jitted - eager) <= 1e-4 * np.linalg.norm(eager)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["triplet-sonnet", "triplet-tcn"])
 def test_vmap_over_folds_equals_loop(name):
     """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop of

@@ -16,7 +16,13 @@ glorot_uniform = jax.nn.initializers.glorot_uniform(in_axis=-2, out_axis=-1)
 
 def maxpool2d(x, pool: int):
     """Keras MaxPooling2D(pool) (strides = pool, 'valid') on NHWC via reshape: no select-and-scatter
-    in the gradient (flax's nn.max_pool is reduce_window, slower on CPU)."""
+    in the gradient (flax's nn.max_pool is reduce_window, slower on CPU).
+
+    The maximum is selected by its argmax (a one-hot mask), so the gradient goes to the first
+    maximal element of each window, as in TensorFlow. Not ``jnp.max``: its gradient is the mask
+    ``x == max(x)``, and XLA CPU may compute ``x`` in two fusions with different rounding; then the
+    mask misses and whole gradient entries vanish (seen: jit(grad) of the SoNNET with im2col
+    convolutions 10-30 % off the eager gradient; tests/test_models.py checks jit against eager)."""
     if pool == 1:
         return x
     b, h, w, c = x.shape
@@ -24,4 +30,6 @@ def maxpool2d(x, pool: int):
     if ho <= 0 or wo <= 0:
         raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
     x = x[:, : ho * pool, : wo * pool, :].reshape(b, ho, pool, wo, pool, c)
-    return jnp.max(x, axis=(2, 4))
+    x = x.transpose(0, 1, 3, 5, 2, 4).reshape(b, ho, wo, c, pool * pool)
+    first = jnp.argmax(x, axis=-1)[..., None] == jnp.arange(pool * pool)
+    return jnp.sum(jnp.where(first, x, 0.0), axis=-1)
