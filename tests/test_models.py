@@ -265,8 +265,10 @@ def test_vmap_over_folds_equals_loop(name):
     for i in range(n):
         (_, (lo_i, st_i)), g_i = _run(cfg, vs[i], bs[i], True, rngs[i], conv=auto)
         (_, (lo_lax, _)), _ = _run(cfg, vs[i], bs[i], True, rngs[i])
-        np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(lo_v[i], lo_lax, rtol=1e-4, atol=1e-5)
+        # logits are O(1); a batched matmul (im2col without oneDNN) sums in another order than the
+        # per-fold one, which three training-mode BNs amplify to ~2e-5
+        np.testing.assert_allclose(lo_v[i], lo_i, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(lo_v[i], lo_lax, rtol=1e-4, atol=1e-4)
         for a, b in zip(_leaves((st_v, g_v)), _leaves((st_i, g_i))):
             np.testing.assert_allclose(a[i], b, rtol=2e-3, atol=2e-5)
     assert not np.allclose(lo_v[0], lo_v[1])  # folds really differ

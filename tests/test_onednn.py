@@ -255,6 +255,7 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     """available() (import, tracing, 'auto', test collection) only loads a cached library; only
     ensure_built() / build() compile it (the CLI's first use, `sonnet-jax env --build`)."""
     built = []
+    monkeypatch.delenv("SONNET_JAX_ONEDNN", raising=False)  # the off switch would give another reason
     monkeypatch.setattr(onednn, "_state", {})
     monkeypatch.setattr(onednn, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
     monkeypatch.setattr(onednn, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
