@@ -61,7 +61,7 @@ def _workers(rest: list[str]) -> list[str]:
     """pytest-xdist options: one worker per core, at most 4 (each holds JAX and TensorFlow), whole
     test files per worker (their module fixtures are built once); none when the arguments choose
     (``-n``, ``-p no:xdist``) or there is one core."""
-    if any(a == "-n" or a.startswith(("-n", "--numprocesses")) or a == "no:xdist" for a in rest):
+    if any(a.startswith(("-n", "--numprocesses")) or a == "no:xdist" for a in rest):
         return []
     n = min(os.cpu_count() or 1, 4)
     return ["-n", str(n), "--dist", "loadfile"] if n > 1 else []

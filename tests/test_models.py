@@ -251,8 +251,8 @@ def test_jit_gradient_equals_the_eager_gradient(name, impl):
 def test_vmap_over_folds_equals_loop(name):
     """The trainer's pattern jit(vmap(value_and_grad)) over 3 folds (conv impl "auto") == a per-fold loop of
     the same formulations; the logits also == lax. (Each formulation's gradient equals lax's conv by
-    conv in test_conv_impls_*; through the SoNNET's ReLU -> max-pool ties a change of float order can
-    move a whole gradient entry, so the model-level gradients are compared formulation to itself.)"""
+    conv in test_conv_impls_*, and jit's model gradient equals the eager one in
+    test_jit_gradient_equals_the_eager_gradient.)"""
     cfg = _cfg(name)
     auto = ConvSpec("auto")
     n = 3

@@ -15,10 +15,11 @@ needs_onednn = pytest.mark.skipif(
     not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}"
 )
 # bf16 convs run only where the CPU has it natively (elsewhere conv2d refuses them, as tested below)
+_BF16, _BF16_WHY = onednn.native_bf16()
 needs_native_bf16 = pytest.mark.skipif(
-    not (onednn.available() and onednn.native_bf16()[0]),
-    reason=f"bf16 needs oneDNN and a CPU with native bf16 ({onednn.native_bf16()[1]})",
+    not (onednn.available() and _BF16), reason=f"bf16 needs oneDNN and a CPU with native bf16 ({_BF16_WHY})"
 )
+TCN_NARROW = (3, 1, 8, 16)  # a quick-preset-like TCN kernel: float32 "auto" gives it im2col
 
 CASES = [  # B, H, W, Cin, Cout, k, stride, padding, dilation
     (2, 9, 11, 3, 5, 3, 1, "same", 1),
@@ -200,17 +201,15 @@ def test_bfloat16_under_vmap_and_in_a_model():
 def test_bfloat16_auto_puts_every_conv_on_onednn():
     """In float32 "auto" runs the TCN's narrow k x 1 convs as im2col; bfloat16 exists only on
     oneDNN, so "auto" with bfloat16 sends those convs there too instead of refusing the model."""
-    tcn_narrow = (3, 1, 8, 16)
-    assert conv.resolve_impl("auto", tcn_narrow) == conv.CPU_DEFAULT
-    assert conv.resolve_impl("auto", tcn_narrow, 1, "bfloat16") == "onednn"
+    assert conv.resolve_impl("auto", TCN_NARROW) == conv.CPU_DEFAULT
+    assert conv.resolve_impl("auto", TCN_NARROW, 1, "bfloat16") == "onednn"
 
 
 @needs_native_bf16
 def test_bfloat16_auto_runs_the_tcn_conv():
-    tcn_narrow = (3, 1, 8, 16)
     rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=(2, 12, 1, 8)), jnp.float32)
-    k = jnp.asarray(rng.normal(size=tcn_narrow), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(2, 12, 1, TCN_NARROW[2])), jnp.float32)
+    k = jnp.asarray(rng.normal(size=TCN_NARROW), jnp.float32)
     got = conv.conv2d(x, k, impl="auto", precision="bfloat16")
     np.testing.assert_allclose(got, conv.conv2d(_bf(x), _bf(k), impl="lax"), rtol=1e-5, atol=1e-4)
 
