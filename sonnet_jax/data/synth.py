@@ -832,8 +832,8 @@ def generate(cfg: SynthConfig) -> tuple[list[Session], pd.DataFrame]:
 
 
 def range_stats(cfg: SynthConfig) -> dict:
-    """Value ranges of the rendered features, one session at a time (constant memory; the `hhcd`
-    preset takes about 90 s): per group (body, face, gaze theta/phi, headpose 0/1) the min, max and
+    """Value ranges of the rendered features, one session at a time (constant memory; the `paper`
+    preset, HHCD's size, takes the longest): per group (body, face, gaze theta/phi, headpose 0/1) the min, max and
     0.1 / 99.9 percentiles over every finite value; the speaking share per diner (min, max)."""
     sl = group_slices()
     cols = {
