@@ -385,15 +385,6 @@ def apply_overrides(run: RunConfig, exe: ExecConfig, sets) -> tuple[RunConfig, E
     return RunConfig(**parts), (replace(exe, **per["exec"]) if per["exec"] else exe)
 
 
-def split_overrides(sets: dict) -> tuple[dict, dict]:
-    """{key: value} -> (run-section overrides, exec overrides), keys canonical."""
-    run, exe = {}, {}
-    for k, v in sets.items():
-        ck = canonical_key(k)
-        (exe if ck.startswith("exec.") else run)[ck] = v
-    return run, exe
-
-
 def describe_keys() -> str:
     """Every override key with its default and doc comment (`sonnet-jax config --list`)."""
     import inspect

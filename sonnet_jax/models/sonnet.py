@@ -74,10 +74,6 @@ def check_spec(spec, cfg, triplet: bool = True) -> dict:
     }
 
 
-def _bite_width(spec, cfg) -> int:
-    return 2 * cfg.gamma if spec.use_bite else 0
-
-
 def bite_input(batch, cfg, spec):
     """The repeated bite vector ``[b0, b1] * gamma`` (scaled by cfg.bite_scale), or None."""
     if not spec.use_bite:

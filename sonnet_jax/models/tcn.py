@@ -27,10 +27,6 @@ from .layers import glorot_uniform, he_normal
 from .sonnet import bite_input
 
 
-def _in_width(spec, triplet: bool) -> int:
-    return spec.width * (3 if triplet else 2)
-
-
 def receptive_field(cfg) -> int:
     return 1 + 2 * (cfg.tcn_kernel - 1) * sum(cfg.tcn_dilations)
 
