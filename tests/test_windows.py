@@ -68,8 +68,21 @@ def test_cache_matches_direct_slicing(sessions_dir, tmp_path):
     assert w.manifest["bite_tier"] == "food_to_mouth"
 
 
-def test_codiner_rows_are_the_seats_spec_names(tmp_path):
-    """Each seat's frames carry its seat number: the cache's (left, right) rows are spec.codiners's seats."""
+# The reference window builder's (left, right) co-diners of a target at seat 1, 2, 3, written out here
+# (not read from sonnet_jax.spec): change the project's table and these tests fail.
+REFERENCE_CODINERS = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
+
+
+def test_codiner_table_is_the_reference():
+    assert {p: codiners(p) for p in (1, 2, 3)} == REFERENCE_CODINERS
+    with pytest.raises(ValueError, match="position must be 1, 2 or 3"):
+        codiners(4)
+
+
+def test_codiner_rows_are_the_reference_seats_on_both_paths(tmp_path):
+    """Each seat's frames carry its seat number: a sessions directory and an all_samples.npy (whose
+    left/right dicts the fixture fills by its own literal table) both give the cache rows
+    (target, left, right) = (p, *REFERENCE_CODINERS[p])."""
     n = 400
     f = np.zeros((3, n, FRAME_WIDTH), np.float32)
     for seat in (1, 2, 3):
@@ -85,12 +98,16 @@ def test_codiner_rows_are_the_seats_spec_names(tmp_path):
     )
     ev = pd.DataFrame(columns=["session", "diner", "tier", "start_ms", "end_ms", "value"])
     root = write_sessions_dir(tmp_path / "s", [Session("01", 30.0, f)], ev, labels, source="test", params={})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # no food_to_mouth annotations at all: warned
-        w, _ = W.load_windows(W.build_windows(root, tmp_path / "c", fps=15.0))
-    for i in range(3):
-        pos = int(w.diner[i][3])
-        assert [float(w.x[i, j, 0, 0]) for j in range(3)] == [pos, *codiners(pos)]
+    npy = save_samples(tmp_path / "all_samples.npy", reference_samples({"01": f}, ev, labels, {"01": None}))
+    for src, out in ((root, "c"), (npy, "ca")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # no food_to_mouth annotations at all: warned
+            w, _ = W.load_windows(W.build_windows(src, tmp_path / out, fps=15.0))
+        seen = {}
+        for i in range(3):
+            pos = int(w.diner[i][3])
+            seen[pos] = tuple(int(w.x[i, j, 0, 0]) for j in range(3))
+        assert seen == {p: (p, *REFERENCE_CODINERS[p]) for p in (1, 2, 3)}, src
 
 
 def test_both_paths_give_the_same_cache(tmp_path):

@@ -37,14 +37,12 @@ from sonnet_jax.spec import (
     POSITIONS,
     SOURCE_FPS,
     WINDOW_SECONDS,
-    codiners,
     diner_id,
     group_slices,
     parse_diner_id,
 )
 
 __all__ = [
-    "ALL_SAMPLES_CODINERS",
     "EAF_TIERS",
     "FOOD_LIFTED_VALUES",
     "OPENPOSE_WIDTH",
@@ -502,10 +500,6 @@ def find_eaf_files(eaf_root: str | os.PathLike) -> dict[str, Path]:
 
 # --------------------------------------------------------------------------------------------- all_samples.npy
 
-# The reference window builder's (left, right) seats for a target at seat 1, 2, 3: the layout of
-# all_samples.npy's `left` / `right` dicts (a property of the file), mapped onto spec.codiners's order.
-ALL_SAMPLES_CODINERS = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
-
 # What a pickled sample array may contain: numpy arrays, dtypes and scalars (besides the dicts,
 # lists, strings, numbers and None that pickle builds without importing anything).
 _SAFE_GLOBALS = {
@@ -646,10 +640,10 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15, *, report: dict |
         label[n] = int(lab_f)
         diners[n] = did
         start[n] = int(s["start_frame"])
-        seat_side = {pos: "main", ALL_SAMPLES_CODINERS[pos][0]: "left", ALL_SAMPLES_CODINERS[pos][1]: "right"}
         none_here = []
-        for side_k, seat in enumerate((pos, *codiners(pos))):
-            side = seat_side[seat]
+        # all_samples.npy's `left` / `right` dicts hold the seats spec.codiners(pos) gives (the reference
+        # window builder made both): the file's (main, left, right) is the cache's (target, left, right)
+        for side_k, side in enumerate(SAMPLE_SIDES):
             if not isinstance(s.get(side), Mapping):
                 raise DataError(f"{where0}: no {side!r} feature dict")
             feats = s[side]
