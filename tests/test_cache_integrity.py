@@ -1,10 +1,12 @@
-"""A window cache is verified on load: sizes, shapes and every manifest field always, array digests
-with verify=True / `windows CACHE --verify`; a tampered cache is refused naming the file and field."""
+"""A window cache is verified on load: sizes, shapes, every manifest field, every array's digest and
+finite values, always (verified.json spares re-reading unchanged files; `--verify` reads them all);
+a tampered cache is refused naming the file, the array or the field."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -158,21 +160,116 @@ def _flip_byte(p, offset_from_end=3):
     p.write_bytes(bytes(b))
 
 
+def _permute_labels(cache):
+    """A permutation within one session: the counts in the manifest still match."""
+    p = cache / "label.npy"
+    lab = np.load(p)
+    sess = np.load(cache / "session.npy")
+    idx = np.nonzero(sess == sess[0])[0]
+    lab[idx] = lab[idx][::-1].copy()
+    assert not (lab == np.load(p)).all()
+    np.save(p, lab)
+
+
 @pytest.mark.parametrize("name", ["bite", "label", "start_frame", "x"])
-def test_same_size_edit_needs_verify(cache, name):
+@pytest.mark.parametrize("keep_times", [False, True], ids=["", "times_restored"])
+def test_same_size_edit_is_refused_without_verify(cache, name, keep_times):
+    """A same-size edit passes the size and shape checks, and is refused by default anyway (also
+    when the edit puts the file's modification time back)."""
     p = cache / f"{name}.npy"
-    if name == "label":  # a permutation within one session: the counts still match
-        lab = np.load(p)
-        sess = np.load(cache / "session.npy")
-        idx = np.nonzero(sess == sess[0])[0]
-        lab[idx] = lab[idx][::-1].copy()
-        assert not (lab == np.load(p)).all()
-        np.save(p, lab)
-    else:
-        _flip_byte(p)
-    W.load_windows(cache)  # the cheap checks cannot see it
-    with pytest.raises(DataError, match=rf"{name}.npy: content differs from the build \(sha256"):
+    W.load_windows(cache)  # a full check, recorded in verified.json
+    assert (cache / W.STAMP).is_file()
+    st = p.stat()
+    _permute_labels(cache) if name == "label" else _flip_byte(p)
+    if keep_times:
+        os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert p.stat().st_size == st.st_size
+    with pytest.raises(DataError, match=rf"{name}.npy: content differs from the build \(array '{name}' of the window"):
+        W.load_windows(cache)
+    with pytest.raises(DataError, match=rf"{name}.npy: content differs"):
         W.load_windows(cache, verify=True)
+
+
+def _nan_bytes(cache, window=3, redigest=False):
+    """NaN bytes written over part of one window of x.npy (same size); with `redigest` the manifest's
+    sha256 of x is recomputed too, so only the finite-values check can see it."""
+    x = np.load(cache / "x.npy", mmap_mode="r+")
+    x[window, 1, 2, :5] = np.nan
+    x.flush()
+    del x
+    if redigest:
+        m = _manifest(cache)
+        m["arrays"]["x"]["sha256"] = hashlib.sha256((cache / "x.npy").read_bytes()).hexdigest()
+        _write_manifest(cache, m, redigest=True)
+
+
+@pytest.mark.parametrize("redigest", [False, True], ids=["", "redigested"])
+def test_nan_bytes_in_x_are_refused_naming_the_cache(cache, redigest):
+    W.load_windows(cache)
+    _nan_bytes(cache, redigest=redigest)
+    with pytest.raises(DataError) as e:
+        W.load_windows(cache)
+    msg = str(e.value)
+    assert f"{cache / 'x.npy'}: array 'x' of the window cache {cache} holds 5 non-finite value(s)" in msg
+    assert "first in window 3" in msg and "rebuild" in msg
+    assert ("sha256 does not match" in msg) != redigest
+
+
+def test_nan_bytes_fail_the_cli_and_loso_with_the_cache_named(cache, capsys, tmp_path):
+    _nan_bytes(cache)
+    assert main(["windows", str(cache), "--verify"]) == 2
+    err = capsys.readouterr().err
+    assert "x.npy: array 'x' of the window cache" in err and "non-finite" in err and "Traceback" not in err
+    out = str(tmp_path / "r")
+    rc = main(["loso", "--cache", str(cache), "--model", "logistic-sgd", "--preset", "tiny", "--out", out])
+    err = capsys.readouterr().err
+    assert rc == 2 and "x.npy: array 'x' of the window cache" in err and "learning" not in err
+
+
+def test_stamp_spares_the_reread_of_unchanged_files(cache, monkeypatch):
+    """verified.json vouches for files unchanged since a full check (once they are older than the
+    file system's clock tick): those are not read again; a replaced file and --verify are."""
+    scanned = []
+    real = W._scan_array
+    monkeypatch.setattr(W, "_scan_array", lambda p: scanned.append(p.stem) or real(p))
+    W.load_windows(cache)  # the copy is new: every file is read once
+    assert sorted(scanned) == sorted(W.ARRAYS)
+    monkeypatch.setattr(W, "_RACY_NS", -(10**12))  # as if the files were written long before the stamp
+    W.load_windows(cache)  # rewrite the stamp with the files now trusted
+    scanned.clear()
+    W.load_windows(cache)
+    assert scanned == []
+    W.load_windows(cache, verify=True)
+    assert sorted(scanned) == sorted(W.ARRAYS)
+    scanned.clear()
+    tmp = cache / "new-bite.npy"
+    b = np.load(cache / "bite.npy")
+    b[0, 0] += 1.0
+    np.save(tmp, b)
+    os.replace(tmp, cache / "bite.npy")  # same size, new file
+    with pytest.raises(DataError, match="bite.npy: content differs"):
+        W.load_windows(cache)
+    assert scanned == ["bite"]
+
+
+def test_stamp_of_another_manifest_is_not_trusted(cache, monkeypatch):
+    monkeypatch.setattr(W, "_RACY_NS", -(10**12))
+    W.load_windows(cache)
+    W.load_windows(cache)
+    m = _manifest(cache)
+    (cache / "manifest.json").write_text(json.dumps(m, indent=1))  # same fields, other bytes
+    scanned = []
+    real = W._scan_array
+    monkeypatch.setattr(W, "_scan_array", lambda p: scanned.append(p.stem) or real(p))
+    W.load_windows(cache)
+    assert sorted(scanned) == sorted(W.ARRAYS)
+
+
+def test_read_only_cache_loads_without_a_stamp(cache, monkeypatch):
+    monkeypatch.setattr(W.os, "replace", lambda *a: (_ for _ in ()).throw(PermissionError("read-only")))
+    (cache / W.STAMP).unlink()
+    W.load_windows(cache)
+    assert not (cache / W.STAMP).exists() and not list(cache.glob(".verified*"))
 
 
 def test_manifest_records_array_sizes_and_digests(cache):

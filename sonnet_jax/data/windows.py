@@ -33,7 +33,10 @@ nonfinite_per_session {session: {nan, inf}} (missing and infinite values in the 
 before cleaning; an import also counts the infinite values its readers turned into missing),
 diners_without_bites, source_fps, build_seconds, arrays {name: {dtype, shape, bytes, sha256}} and
 fields_sha256 {field: digest of that field's JSON}. `load_windows` always checks the sizes and
-shapes of the arrays and every field's digest, and with ``verify=True`` the arrays' digests too.
+shapes of the arrays, every field's digest, every array's sha256 and the finite values of the float
+arrays; CACHE/verified.json (the stat of each array file at its last full check: size, mtime,
+ctime, inode) lets it skip reading a file that has not changed since, and ``verify=True`` reads
+every file regardless.
 """
 
 from __future__ import annotations
@@ -434,19 +437,133 @@ def _json_digest(value) -> str:
 
 def _array_entry(path: Path) -> dict:
     a = np.load(path, mmap_mode="r")
+    digest, bad, _ = _scan_array(path)
+    if bad:  # the build cleans every feature: a non-finite value here is a bug, never written silently
+        raise DataError(f"{path}: the build wrote {bad} non-finite value(s) into array {path.stem!r}")
     entry = {
         "dtype": a.dtype.str if a.dtype.kind == "U" else str(a.dtype),
         "shape": list(a.shape),
         "bytes": path.stat().st_size,
-        "sha256": _file_hash(path),
+        "sha256": digest,
     }
     del a
     return entry
 
 
+# --------------------------------------------------------------------------------------------- integrity
+
+STAMP = "verified.json"  # the last full check's file stats (see _check_integrity)
+STAMP_FORMAT = "sonnet-jax-windows-verified/1"
+_SCAN_CHUNK = 8 << 20
+# A file changed less than this before the stamp was written is not trusted by the stamp ("racy":
+# a write within one tick of the file system's clock may leave its times unchanged); it is scanned again.
+_RACY_NS = 2_000_000_000
+
+
+def _scan_array(path: Path) -> tuple[str, int, int]:
+    """One read of an .npy file: (sha256 of the whole file, number of non-finite values, flat index
+    of the first one or -1). Only float arrays can hold non-finite values."""
+    h = hashlib.sha256()
+    bad, first, seen = 0, -1, 0
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+            if version not in read_header:
+                raise ValueError(f".npy format version {version} (this build writes 1.0 or 2.0)")
+            _, _, dtype = read_header[version](fh)
+            offset = fh.tell()
+            fh.seek(0)
+            h.update(fh.read(offset))
+            floating = dtype.kind == "f"
+            step = _SCAN_CHUNK - _SCAN_CHUNK % dtype.itemsize if dtype.itemsize else _SCAN_CHUNK
+            for chunk in iter(lambda: fh.read(step), b""):
+                h.update(chunk)
+                if floating:
+                    a = np.frombuffer(chunk, dtype=dtype, count=len(chunk) // dtype.itemsize)
+                    ok = np.isfinite(a)
+                    if not ok.all():
+                        k = np.flatnonzero(~ok)
+                        first = seen + int(k[0]) if first < 0 else first
+                        bad += len(k)
+                    seen += len(a)
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing") from None
+    except (OSError, ValueError) as e:
+        raise DataError(f"{path}: cannot be read ({e})") from None
+    return h.hexdigest(), bad, first
+
+
+def _file_stats(cache: Path) -> dict:
+    out = {}
+    for a in ARRAYS:
+        st = os.stat(cache / f"{a}.npy")
+        out[a] = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev]
+    return out
+
+
+def _trusted_arrays(cache: Path, stats: dict, manifest_sha: str) -> set[str]:
+    """The arrays the stamp vouches for: unchanged since the last full check (size, mtime, ctime,
+    inode and device equal; the ctime changes on any write and cannot be set back), written well
+    before the stamp, and under the same manifest.json."""
+    p = cache / STAMP
+    try:
+        stamp = json.loads(p.read_text(encoding="utf-8"))
+        stamp_ns = p.stat().st_mtime_ns
+    except (OSError, ValueError, UnicodeDecodeError):
+        return set()
+    if not isinstance(stamp, dict) or stamp.get("format") != STAMP_FORMAT or stamp.get("manifest") != manifest_sha:
+        return set()
+    old = stamp.get("arrays")
+    if not isinstance(old, dict):
+        return set()
+    return {a for a in ARRAYS if old.get(a) == stats[a] and stats[a][2] + _RACY_NS < stamp_ns}
+
+
+def _write_stamp(cache: Path, stats: dict, manifest_sha: str) -> None:
+    """Record a passed full check (quietly skipped where the cache is read-only)."""
+    tmp = cache / f".{STAMP}.tmp-{os.getpid()}"
+    try:
+        tmp.write_text(json.dumps({"format": STAMP_FORMAT, "manifest": manifest_sha, "arrays": stats}), "utf-8")
+        os.replace(tmp, cache / STAMP)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+
+
+def _check_integrity(cache: Path, m: dict, verify: bool) -> None:
+    """Each array's sha256 against the manifest and every float array's values finite: one read of
+    each file, skipped for the files a valid stamp vouches for (never with ``verify``)."""
+    manifest_sha = _file_hash(cache / "manifest.json")
+    stats = _file_stats(cache)  # taken before the reads: a write during the check leaves the stamp invalid
+    trusted = set() if verify else _trusted_arrays(cache, stats, manifest_sha)
+    if trusted == set(ARRAYS):
+        return
+    for a in ARRAYS:
+        if a in trusted:
+            continue
+        p = cache / f"{a}.npy"
+        e = m["arrays"][a]
+        digest, bad, first = _scan_array(p)
+        if bad:
+            row = int(np.prod(e["shape"][1:], dtype=np.int64)) or 1
+            raise DataError(
+                f"{p}: array {a!r} of the window cache {cache} holds {bad} non-finite value(s) (NaN or Inf; "
+                f"first in window {first // row}), which a build never writes"
+                + ("" if digest == e["sha256"] else f", and its sha256 does not match 'arrays.{a}.sha256'")
+                + ": the cache is damaged; rebuild it with `sonnet-jax windows SOURCE --out CACHE --force`"
+            )
+        if digest != e["sha256"]:
+            raise DataError(
+                f"{p}: content differs from the build (array {a!r} of the window cache {cache}: sha256 does not "
+                f"match 'arrays.{a}.sha256'); rebuild it with `sonnet-jax windows SOURCE --out CACHE --force`"
+            )
+    _write_stamp(cache, stats, manifest_sha)
+
+
 def _write_manifest(tmp: Path, source: Path, key: dict, spec: FeatureSpec, info: dict, t0: float) -> None:
     sess = np.load(tmp / "session.npy")
     lab = np.load(tmp / "label.npy")
+    stats = _file_stats(tmp)  # before the digests are read: the stamp of this build's own full check
     manifest = {
         "format": FORMAT,
         "key": key["key"],
@@ -470,6 +587,7 @@ def _write_manifest(tmp: Path, source: Path, key: dict, spec: FeatureSpec, info:
     }
     manifest["fields_sha256"] = {k: _json_digest(v) for k, v in manifest.items()}
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True), encoding="utf-8")
+    _write_stamp(tmp, stats, _file_hash(tmp / "manifest.json"))
 
 
 def _session_counts(sess: np.ndarray, lab: np.ndarray) -> dict:
@@ -568,7 +686,7 @@ def _check_layout(cache: Path, m: dict) -> None:
             )
 
 
-def _open_arrays(cache: Path, m: dict, mmap: bool, verify: bool) -> dict:
+def _open_arrays(cache: Path, m: dict, mmap: bool) -> dict:
     out = {}
     for a in ARRAYS:
         p = cache / f"{a}.npy"
@@ -589,10 +707,6 @@ def _open_arrays(cache: Path, m: dict, mmap: bool, verify: bool) -> dict:
         if dt != e["dtype"] or list(arr.shape) != e["shape"]:
             raise DataError(
                 f"{p}: holds {dt} {list(arr.shape)}, but the manifest's 'arrays.{a}' says {e['dtype']} {e['shape']}"
-            )
-        if verify and _file_hash(p) != e["sha256"]:
-            raise DataError(
-                f"{p}: content differs from the build (sha256 does not match 'arrays.{a}.sha256'); rebuild the cache"
             )
         out[a] = arr
     return out
@@ -622,14 +736,16 @@ def load_windows(
     """Open a cache; with `spec`, select its feature groups (and drop sessions without
     speaking status when speaking is used). Returns the windows and the effective spec.
 
-    Always checked (cheap): the manifest (read_manifest), its layout, each array's file size,
-    dtype and shape, the labels and per-session counts. ``verify=True`` also recomputes every
-    array's sha256 (reads the whole cache once)."""
+    Always checked: the manifest (read_manifest), its layout, each array's file size, dtype and
+    shape, the labels and per-session counts, then every array's sha256 and the finite values of
+    its float arrays (_check_integrity: one read of each file, skipped for a file unchanged since
+    the last full check, which `verified.json` records). ``verify=True`` reads every file again."""
     cache = Path(cache)
     manifest = read_manifest(cache)
     _check_layout(cache, manifest)
-    arrays = _open_arrays(cache, manifest, mmap, verify)
+    arrays = _open_arrays(cache, manifest, mmap)
     _check_contents(cache, manifest, arrays)
+    _check_integrity(cache, manifest, verify)
     have = tuple(manifest["feature_spec"]["groups"])
     fps = float(manifest["fps"])
     raw = spec is None  # no spec: every window as stored
