@@ -43,7 +43,8 @@ def make_cache(root: Path, n: int) -> Path:
     np.save(cache / "diner.npy", np.char.add(sessions, "_1").astype("<U4"))
     np.save(cache / "start_frame.npy", np.arange(n, dtype=np.int64))
     key = {"key": "0" * 64, "source": {"kind": "synthetic"}}
-    info = {"sessions_without_speaking": [], "source_fps": 30.0, "nonfinite_per_session": {}, "diners_without_bites": []}
+    info = {"sessions_without_speaking": [], "source_fps": 30.0}
+    info.update(nonfinite_per_session={}, diners_without_bites=[])
     W._write_manifest(cache, Path("synthetic"), key, spec, info, time.perf_counter())
     (cache / W.STAMP).unlink()  # as a cache that was copied or edited: no valid stamp
     return cache
