@@ -52,9 +52,24 @@ def install(task: str) -> None:
                 "(`sonnet-jax env` shows what is used)",
                 flush=True,
             )
-    if "[onednn]" in OPTIONAL[task]:  # build the oneDNN convolutions once (cached; quiet if it cannot)
-        subprocess.call([str(_bin("sonnet-jax")), "env", "--build"], stdout=subprocess.DEVNULL)
+    if "[onednn]" in OPTIONAL[task]:  # build the oneDNN convolutions once (cached)
+        build_onednn()
     stamp.write_text(digest)
+
+
+def build_onednn() -> bool:
+    """`sonnet-jax env --build`, quiet when it works; when it does not, its whole output is shown
+    (the compiler's errors, what is missing), and the pure-XLA convolutions are used."""
+    r = subprocess.run([str(_bin("sonnet-jax")), "env", "--build"], capture_output=True, text=True)
+    if r.returncode == 0 and "oneDNN convolution: built and loaded" in r.stderr:
+        return True
+    print(
+        f"[tasks] the oneDNN convolutions could not be built (exit {r.returncode}); the pure-XLA ones are used. "
+        "Output of `sonnet-jax env --build`:",
+        flush=True,
+    )
+    print(r.stdout + r.stderr, end="", flush=True)
+    return False
 
 
 def _workers(rest: list[str]) -> list[str]:

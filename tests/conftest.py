@@ -1,6 +1,11 @@
-"""Shared fixtures: a small hand-made sessions directory (independent of the generator)."""
+"""Shared fixtures: a small hand-made sessions directory (independent of the generator); and the CI
+guard: with CI=true a skip of a test of an optional part that CI must run (ONNX, oneDNN, Keras /
+TensorFlow / keras-tcn, Ray) is a failure, naming the test and the skip's reason."""
 
 from __future__ import annotations
+
+import os
+import re
 
 import numpy as np
 import pandas as pd
@@ -43,3 +48,70 @@ def make_sessions(root, *, n_sessions=4, minutes=1.5, fps=10.0, seed=0, no_speak
 @pytest.fixture
 def sessions_dir(tmp_path):
     return make_sessions(tmp_path / "sessions")
+
+
+# ---------------------------------------------------------------------------------------------------- CI guard
+
+# A skip whose reason names one of these is a missing part that CI must have (README, "What CI requires").
+CI_REQUIRED = re.compile(r"\b(onnx|onnxruntime|jax2onnx|onednn|keras|tensorflow|tcn|ray)\b", re.IGNORECASE)
+# Skips that depend on the CPU, not on the install: allowed in CI too.
+CI_ALLOWED = ("native bf16",)
+
+
+def ci_enabled() -> bool:
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def _skip_reason(rep) -> str:
+    lr = rep.longrepr
+    text = lr[2] if isinstance(lr, tuple) and len(lr) == 3 else str(lr)
+    return text.removeprefix("Skipped: ")
+
+
+def _required_skip(rep) -> str | None:
+    """The reason of a skip that CI may not have, or None."""
+    if not (ci_enabled() and rep.skipped) or hasattr(rep, "wasxfail"):
+        return None
+    reason = _skip_reason(rep)
+    if not CI_REQUIRED.search(reason) or any(a in reason for a in CI_ALLOWED):
+        return None
+    return reason
+
+
+def _ci_message(reason: str) -> str:
+    return f"CI=true: skipped ({reason}), but CI must run this test (README, 'What CI requires')"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    reason = _required_skip(rep)
+    if reason is not None:
+        rep.outcome = "failed"
+        rep.longrepr = _ci_message(reason)
+
+
+class _CollectSkips:
+    """Whole modules skipped at collection (pytest.importorskip), per session: recorded, and the
+    session fails at its end (collection goes on, so every other test still runs)."""
+
+    def __init__(self):
+        self.skips: dict[str, str] = {}  # node id -> reason (each xdist worker reports the module)
+
+    def pytest_collectreport(self, report):
+        reason = _required_skip(report)
+        if reason is not None:
+            self.skips[report.nodeid] = reason
+
+    def pytest_terminal_summary(self, terminalreporter):
+        for nodeid, reason in self.skips.items():
+            terminalreporter.write_line(f"FAILED {nodeid} - {_ci_message(reason)}", red=True)
+
+    def pytest_sessionfinish(self, session):
+        if self.skips and session.exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED):
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_configure(config):
+    config.pluginmanager.register(_CollectSkips(), "sonnet-jax-ci-collect-skips")

@@ -1,0 +1,129 @@
+"""The CI guard of tests/conftest.py: with CI=true a skip of an ONNX, oneDNN, Keras or Ray test fails
+the run with its reason; other skips, and every skip without CI, stay skips. And tasks.py shows the
+oneDNN build's output when the build fails."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import stat
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest_plugins = ("pytester",)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TESTS = {
+    "test_runtime_skips.py": """
+import pytest
+
+def test_passes():
+    pass
+
+def test_onednn_missing():
+    pytest.skip("oneDNN conv unavailable: no C++ compiler")
+
+@pytest.mark.skipif(True, reason="could not import 'onnxruntime': No module named 'onnxruntime'")
+def test_onnx_missing():
+    pass
+
+def test_keras_missing():
+    pytest.importorskip("keras_not_installed_here", reason="keras is not installed")
+
+def test_bf16_cpu():
+    pytest.skip("bf16 needs oneDNN and a CPU with native bf16 (no avx512_bf16 flag)")
+
+def test_other_skip():
+    pytest.skip("needs a GPU")
+""",
+    "test_module_skip.py": """
+import pytest
+pytest.skip("could not import 'ray': No module named 'ray'", allow_module_level=True)
+
+def test_never_runs():
+    pass
+""",
+}
+
+
+def _run(pytester, monkeypatch, ci):
+    if ci is None:
+        monkeypatch.delenv("CI", raising=False)
+    else:
+        monkeypatch.setenv("CI", ci)
+    pytester.makepyfile(**{k[:-3]: v for k, v in TESTS.items()})
+    return pytester.runpytest("-p", "tests.conftest", "-p", "no:cacheprovider", "-p", "no:xdist", "-rfEs")
+
+
+@pytest.mark.parametrize("ci", ["true", "1"])
+def test_ci_turns_required_skips_into_failures(pytester, monkeypatch, ci):
+    r = _run(pytester, monkeypatch, ci)
+    assert r.ret == pytest.ExitCode.TESTS_FAILED
+    # a skip in the test body fails it; a skipif mark (setup) errors it; bf16-on-this-CPU, the GPU
+    # skip and the module's own SKIPPED line stay skips (the module fails the session below)
+    r.assert_outcomes(passed=1, failed=2, errors=1, skipped=3)
+    out = r.stdout.str()
+    for kind, name, reason in (
+        ("FAILED", "test_onednn_missing", "oneDNN conv unavailable: no C++ compiler"),
+        ("ERROR", "test_onnx_missing", "could not import 'onnxruntime'"),
+        ("FAILED", "test_keras_missing", "keras is not installed"),
+    ):
+        assert f"{kind} test_runtime_skips.py::{name} - CI=true: skipped ({reason}" in out
+    assert "FAILED test_module_skip.py - CI=true: skipped (could not import 'ray'" in out
+    assert "needs a GPU" in out and "native bf16" in out
+
+
+@pytest.mark.parametrize("ci", [None, "", "false"])
+def test_without_ci_skips_stay_skips(pytester, monkeypatch, ci):
+    r = _run(pytester, monkeypatch, ci)
+    assert r.ret == pytest.ExitCode.OK
+    r.assert_outcomes(passed=1, skipped=6)
+    assert "CI=true" not in r.stdout.str()
+
+
+def test_module_skip_alone_fails_the_session_under_ci(pytester, monkeypatch):
+    monkeypatch.setenv("CI", "true")
+    pytester.makepyfile(test_only=TESTS["test_module_skip.py"])
+    r = pytester.runpytest("-p", "tests.conftest", "-p", "no:cacheprovider", "-p", "no:xdist")
+    assert r.ret == pytest.ExitCode.TESTS_FAILED
+    assert "FAILED test_only.py - CI=true: skipped (could not import 'ray'" in r.stdout.str()
+
+
+def _tasks(monkeypatch, tmp_path, stdout, stderr, rc):
+    """tasks.py with a venv whose `sonnet-jax` prints the given build output."""
+    spec = importlib.util.spec_from_file_location("tasks_under_test", ROOT / "tasks.py")
+    tasks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tasks)
+    bindir = tmp_path / "venv" / ("Scripts" if os.name == "nt" else "bin")
+    bindir.mkdir(parents=True)
+    exe = bindir / "sonnet-jax"
+    exe.write_text(
+        f"#!{sys.executable}\nimport sys\nprint({stdout!r})\nprint({stderr!r}, file=sys.stderr)\nsys.exit({rc})\n"
+    )
+    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setattr(tasks, "VENV", tmp_path / "venv")
+    return tasks
+
+
+@pytest.mark.skipif(os.name == "nt", reason="a POSIX script stands in for the venv's sonnet-jax")
+def test_tasks_shows_the_onednn_build_output_when_it_fails(monkeypatch, tmp_path, capsys):
+    tasks = _tasks(
+        monkeypatch,
+        tmp_path,
+        "compiling _onednn_conv.cc: error: dnnl.hpp: No such file",
+        "oneDNN convolution: not available: oneDNN headers/library not found",
+        0,
+    )
+    assert tasks.build_onednn() is False
+    out = capsys.readouterr().out
+    assert "could not be built" in out and "dnnl.hpp: No such file" in out and "headers/library not found" in out
+
+
+@pytest.mark.skipif(os.name == "nt", reason="a POSIX script stands in for the venv's sonnet-jax")
+def test_tasks_is_quiet_when_the_onednn_build_works(monkeypatch, tmp_path, capsys):
+    tasks = _tasks(monkeypatch, tmp_path, "jax backend: cpu", "oneDNN convolution: built and loaded", 0)
+    assert tasks.build_onednn() is True
+    assert capsys.readouterr().out == ""
