@@ -80,6 +80,18 @@ def test_openpose_truncated_json(tmp_path):
     assert "JSON" in str(e.value)
 
 
+def test_openpose_deeply_nested_json_is_one_error(tmp_path):
+    """A frame of 100,000 nested lists (valid JSON) overflows the parser's recursion: a one-line
+    DataError naming the file (what the CLI prints), not a RecursionError."""
+    rng = np.random.default_rng(2)
+    d = write_openpose(tmp_path / "07_2", "07_2", [_person(rng), _person(rng)])
+    bad = sorted(d.iterdir())[1]
+    bad.write_text('{"people": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(DataError) as e:
+        load_openpose_dir(d)
+    assert str(e.value) == f"{bad}: JSON nested too deeply to be an OpenPose frame"
+
+
 def test_openpose_wrong_keypoint_length(tmp_path):
     rng = np.random.default_rng(3)
     d = write_openpose(tmp_path / "07_2", "07_2", [_person(rng), _person(rng)])

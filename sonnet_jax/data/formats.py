@@ -186,6 +186,8 @@ def load_openpose_dir(path: str | os.PathLike, *, stats: dict | None = None) -> 
             raise DataError(f"{f}: not UTF-8 text ({e})") from None
         except json.JSONDecodeError as e:
             raise DataError(f"{f}: invalid or truncated JSON ({e})") from None
+        except RecursionError:
+            raise DataError(f"{f}: JSON nested too deeply to be an OpenPose frame") from None
         except OSError as e:
             raise DataError(f"{f}: cannot be read ({e})") from None
         if not isinstance(doc, dict) or not isinstance(doc.get("people"), list):

@@ -193,6 +193,8 @@ def _read_json(p: Path):
         raise DataError(f"{p}: not UTF-8 text ({e})") from None
     except json.JSONDecodeError as e:
         raise DataError(f"{p}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise DataError(f"{p}: JSON nested too deeply") from None
     except OSError as e:
         raise DataError(f"{p}: cannot be read ({e})") from None
 

@@ -610,6 +610,8 @@ def read_manifest(cache: str | os.PathLike) -> dict:
         raise DataError(f"{mpath}: not UTF-8 text ({e})") from None
     except json.JSONDecodeError as e:
         raise DataError(f"{mpath}: invalid JSON ({e})") from None
+    except RecursionError:
+        raise DataError(f"{mpath}: JSON nested too deeply to be a manifest") from None
     if not isinstance(manifest, dict):
         raise DataError(f"{mpath}: not a JSON object")
     fmt = manifest.get("format")
