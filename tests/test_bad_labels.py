@@ -3,6 +3,7 @@
 import pandas as pd
 import pytest
 
+from sonnet_jax.data import windows as W
 from sonnet_jax.data.labels import read_events_table, read_label_table
 from sonnet_jax.data.session import DataError, load_events
 
@@ -100,6 +101,20 @@ BAD_EVENTS = [
     ("diner id saved as a number", "01,1_2,food_lifted,1000,1400,fork", ["'diner'", "'1_2'", "line 4"]),
     ("diner of another session", "01,02_2,food_lifted,1000,1400,fork", ["'02_2'", "session '01'", "line 4"]),
     ("session saved as a number", "1,01_2,food_lifted,1000,1400,fork", ["2-digit", "'1'"]),
+    # the good rows are rows 1 and 2 (lines 2 and 3); the bad row is row 3 (line 4)
+    (
+        "exact duplicate row",
+        "01,01_1,food_lifted,1000,1400,fork",
+        ["row 3 (line 4 of a CSV) repeats row 1", "food_lifted of diner '01_1' at 1000 ms"],
+    ),
+    (
+        "two events of one tier and diner at one start",
+        "01,01_1,food_to_mouth,2500,3100,spoon",
+        [
+            "row 3 (line 4 of a CSV) starts at the same time as row 2 (end_ms 3000, value 'fork')",
+            "food_to_mouth of diner '01_1' at 2500 ms (end_ms 3100, value 'spoon')",
+        ],
+    ),
 ]
 
 
@@ -111,10 +126,22 @@ def test_bad_events_are_refused(tmp_path, case, row, says):
         read_events_table(p)
     for s in says + [str(p)]:
         assert s in str(e.value), (s, str(e.value))
-    if case.endswith("_ms") or "_ms" in case:
-        # a sessions directory's events.csv goes through the same check (session.check_events)
-        with pytest.raises(DataError, match="whole, non-negative number of milliseconds"):
-            load_events(tmp_path)
+    # a sessions directory's events.csv (windows, replay) goes through the same check (session.check_events)
+    with pytest.raises(DataError) as e2:
+        load_events(tmp_path)
+    # load_events reads start_ms / end_ms as numbers: 1e300 is quoted as pandas prints it
+    assert str(e2.value) == str(e.value).replace("'1e300'", "'1e+300'")
+
+
+def test_events_at_one_start_of_other_diners_or_tiers_are_kept(tmp_path):
+    p = tmp_path / "events.csv"
+    rows = EV_GOOD + [
+        "01,01_2,food_lifted,1000,1400,fork",
+        "01,01_1,mouth_open,1000,1400,",
+        "02,02_1,food_lifted,1000,1400,",
+    ]
+    p.write_text(EV_HEADER + "".join(r + "\n" for r in rows))
+    assert len(read_events_table(p)) == len(load_events(tmp_path)) == 5
 
 
 def test_good_events_read_as_integers(tmp_path):
@@ -124,3 +151,50 @@ def test_good_events_read_as_integers(tmp_path):
     assert ev["start_ms"].tolist() == [1000, 2500, 7000] and str(ev["start_ms"].dtype) == "int64"
     assert ev["value"].tolist() == ["fork", "fork", ""]
     pd.testing.assert_frame_equal(ev, load_events(tmp_path))
+
+
+# ------------------------------------------------------------------------------- every reader of events
+
+
+def _dup_row(lines):
+    return lines[1]
+
+
+def _same_start(lines):
+    sess, diner, tier, start, end, _ = lines[1].split(",")
+    return f"{sess},{diner},{tier},{start},{int(end) + 250},spoon"
+
+
+def _misfiled(lines):
+    return "01,02_1,food_to_mouth,5000,5300,"
+
+
+EVENT_DAMAGE = [
+    # case, the row appended to a good events.csv of N rows (it is row N + 1), what the message says
+    ("exact duplicate row", _dup_row, "repeats row 1: food_lifted of diner '01_1' at"),
+    ("two events of one tier and diner at one start", _same_start, "starts at the same time as row 1 (end_ms"),
+    ("diner filed under another session", _misfiled, "diner '02_1' is not in session '01'"),
+]
+READERS = {
+    "labels": lambda root, tmp: read_events_table(root / "events.csv"),
+    "windows": lambda root, tmp: W.build_windows(root, tmp / "cache", fps=5.0),
+    "replay and every sessions-directory reader": lambda root, tmp: load_events(root),
+}
+
+
+@pytest.mark.parametrize("reader", list(READERS))
+@pytest.mark.parametrize("case,row,says", EVENT_DAMAGE, ids=[c for c, _, _ in EVENT_DAMAGE])
+def test_duplicate_or_misfiled_events_are_refused_by_every_reader(tmp_path, reader, case, row, says):
+    """(The import path: tests/test_formats.py, test_eaf_damage and test_import_real_damage; replay
+    end to end: tests/test_replay.py.)"""
+    from tests.conftest import make_sessions
+
+    root, _, _ = make_sessions(tmp_path / "s", n_sessions=2, minutes=0.5)
+    p = root / "events.csv"
+    lines = p.read_text().splitlines()
+    n = len(lines) - 1
+    p.write_text("\n".join(lines + [row(lines)]) + "\n")
+    with pytest.raises(DataError) as e:
+        READERS[reader](root, tmp_path)
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: row {n + 1} (line {n + 2} of a CSV)") and says in msg, msg

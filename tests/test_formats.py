@@ -246,12 +246,26 @@ def test_eaf_events(tmp_path):
         ("missingtier", "missing tier"),
         ("xml", "not a readable ELAN"),
         ("diner", "7_2"),
+        (
+            "duplicate_annotation",
+            r"07_2.eaf: tier 'food_to_mouth' has two annotations starting at 8000 ms \(8000-8200 ms '' and "
+            r"8000-8200 ms '': a duplicate annotation\)",
+        ),
+        (
+            "two_at_one_start",
+            r"07_2.eaf: tier 'food_lifted' has two annotations starting at 1000 ms \(1000-1200 ms 'fork' and "
+            r"1000-1600 ms 'spoon': two annotations at one start\)",
+        ),
     ],
 )
 def test_eaf_damage(tmp_path, damage, match):
     p = tmp_path / "07_2.eaf"
     if damage == "missingtier":
         write_eaf(p, {"food_lifted": [(1000, 1200, "fork")]}, all_tiers=False)
+    elif damage == "duplicate_annotation":
+        write_eaf(p, {"food_lifted": [(1000, 1200, "fork")], "food_to_mouth": [(8000, 8200, "")] * 2})
+    elif damage == "two_at_one_start":
+        write_eaf(p, {"food_lifted": [(1000, 1200, "fork"), (1000, 1600, "spoon")]})
     else:
         write_eaf(p, {"food_lifted": [(1000, 1200, "spork" if damage == "badvalue" else "fork")]})
     if damage == "xml":
@@ -513,6 +527,7 @@ def test_import_real_label_table_and_unknown_session(tmp_path):
         ("truncated_speaking", r"07_1.npy.*max_pad_seconds"),
         ("both_speaking", r"more than one speaking entry for diner 07_2"),
         ("unknown_selected", r"session 08"),
+        ("duplicate_eaf_annotation", r"07_3.eaf: tier 'food_to_mouth' has two annotations starting at 9000 ms"),
     ],
 )
 def test_import_real_damage(tmp_path, damage, match):
@@ -535,6 +550,10 @@ def test_import_real_damage(tmp_path, damage, match):
         pd.DataFrame({"frame": [0], "speaking": [0]}).to_csv(raw / "speaking" / "07_2.csv", index=False)
     elif damage == "unknown_selected":
         kw["sessions"] = ["07", "08"]
+    elif damage == "duplicate_eaf_annotation":  # a bite annotated twice would double num_bites
+        write_eaf(
+            raw / "eaf" / "07_3.eaf", {"food_lifted": [(7000, 7100, "fork")], "food_to_mouth": [(9000, 9300, "")] * 2}
+        )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with pytest.raises(DataError, match=match):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,3 +123,30 @@ def test_replay_cli(setup, tmp_path, capsys):
     r = json.loads(js.read_text())
     assert r["feed_duration_s"] == 10.0 and r["mouth_open"]["open_threshold"] == 0.25
     assert set(r["overall"]) == set(POLICIES)
+
+
+@pytest.mark.parametrize("damage", ["duplicate", "same_start"])
+def test_replay_refuses_an_event_given_twice(setup, tmp_path, capsys, damage):
+    """A food_lifted row given twice (or a second one at the same start) would count one real bite
+    twice in every policy's score: refused, naming events.csv, the row and the row it repeats."""
+    import shutil
+
+    from sonnet_jax.cli import main
+    from sonnet_jax.data.session import DataError
+
+    bundle, sess = setup
+    copy = Path(shutil.copytree(sess, tmp_path / "s"))
+    p = copy / "events.csv"
+    lines = p.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("01,01_2,food_lifted,"))
+    row = lines[k].split(",")
+    if damage == "same_start":
+        row[4] = str(int(row[4]) + 100)
+    p.write_text("\n".join(lines + [",".join(row)]) + "\n")
+    n = len(lines) - 1
+    what = "repeats" if damage == "duplicate" else "starts at the same time as"
+    with pytest.raises(DataError, match=rf"events.csv: row {n + 1} \(line {n + 2} of a CSV\) {what} row {k}\b"):
+        replay(bundle, copy, ["01"])
+    assert main(["replay", str(bundle), "--sessions", str(copy), "--session", "01"]) == 2
+    err = capsys.readouterr().err
+    assert f"{p}: row {n + 1}" in err and "Traceback" not in err

@@ -489,6 +489,16 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
                         f"expected one of {list(FOOD_LIFTED_VALUES)} (or empty)"
                     )
             rows.append((session, diner, tier, start, end, value))
+    seen: dict[tuple[str, int], tuple[int, str]] = {}
+    for _, _, tier, start, end, value in rows:  # one annotation per tier and start: a bite counts once
+        if (tier, start) in seen:
+            e0, v0 = seen[(tier, start)]
+            kind = "a duplicate annotation" if (e0, v0) == (end, value) else "two annotations at one start"
+            raise DataError(
+                f"{path}: tier {tier!r} has two annotations starting at {start} ms ({start}-{e0} ms {v0!r} "
+                f"and {start}-{end} ms {value!r}: {kind}); remove one in ELAN"
+            )
+        seen[(tier, start)] = (end, value)
     ev = pd.DataFrame(rows, columns=list(EVENT_COLUMNS))
     if not len(ev):
         ev = ev.astype({"start_ms": "int64", "end_ms": "int64"})

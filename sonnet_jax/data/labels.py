@@ -181,20 +181,12 @@ def label_counts(labels: pd.DataFrame, events: pd.DataFrame, fps: float = SOURCE
 
 
 def read_events_table(path: str | os.PathLike) -> pd.DataFrame:
-    """An events.csv (columns session, diner, tier, start_ms, end_ms, value; ids as text), checked:
-    `session.check_events` plus diner ids that parse and belong to the row's session."""
+    """An events.csv (columns session, diner, tier, start_ms, end_ms, value; ids as text), checked by
+    `session.check_events`, as every reader of events does: whole ms, diner ids that parse and belong
+    to the row's session, no duplicate event."""
     path = Path(path)
     df = _read_csv_text(path, "events table", index_col=None)
-    ev = check_events(df, str(path))
-    pairs = df.loc[:, ["session", "diner"]].drop_duplicates()
-    for k, (sess, d) in zip(pairs.index, pairs.itertuples(index=False)):
-        try:
-            s, _ = parse_diner_id(d)
-        except ValueError as e:
-            raise DataError(f"{path}: line {k + 2}, column 'diner': {e}") from None
-        if s != sess:
-            raise DataError(f"{path}: line {k + 2}: diner {d!r} is not in session {sess!r}")
-    return ev
+    return check_events(df, str(path))
 
 
 # ============================================================================ label table file

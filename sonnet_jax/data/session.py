@@ -68,7 +68,7 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
     missing = [c for c in EVENT_COLUMNS if c not in events.columns]
     if missing:
         raise DataError(f"{source}: missing column(s) {missing}; expected {list(EVENT_COLUMNS)}")
-    ev = events.loc[:, list(EVENT_COLUMNS)].copy()
+    ev = events.loc[:, list(EVENT_COLUMNS)].copy().reset_index(drop=True)  # row k: the k-th row given
     for c in ("session", "diner", "tier", "value"):
         ev[c] = ev[c].astype("object")
     bad = ev[~ev["session"].map(lambda s: isinstance(s, str) and len(s) == 2 and s.isdigit())]
@@ -87,7 +87,49 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
                 "a whole, non-negative number of milliseconds"
             )
         ev[c] = v.astype("int64")
+    _check_diners(ev, source)
+    _refuse_duplicate_events(ev, source)
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
+
+
+def _row(k: int) -> str:
+    return f"row {k + 1} (line {k + 2} of a CSV)"
+
+
+def _check_diners(ev: pd.DataFrame, source: str) -> None:
+    """Every diner id parses ("07_2") and belongs to its row's session."""
+    from sonnet_jax.spec import parse_diner_id
+
+    for k, (sess, d) in enumerate(zip(ev["session"].to_numpy(), ev["diner"].to_numpy())):
+        if isinstance(d, str) and len(d) == 4 and d[:2] == sess and d[2] == "_" and d[3] in "123":
+            continue  # the common case, without the exception machinery
+        try:
+            s, _ = parse_diner_id(d)
+        except ValueError as e:
+            raise DataError(f"{source}: {_row(k)}, column 'diner': {e}") from None
+        if s != sess:
+            raise DataError(f"{source}: {_row(k)}: diner {d!r} is not in session {sess!r}")
+
+
+def _refuse_duplicate_events(ev: pd.DataFrame, source: str) -> None:
+    """No row twice, and no two events of one tier and diner at the same start: either would count
+    one bite or lift twice (num_bites, the label table, replay's bites)."""
+    for key, what in (
+        (list(EVENT_COLUMNS), "repeats"),
+        (["diner", "tier", "start_ms"], "starts at the same time as"),
+    ):
+        sub = ev.loc[:, key]
+        dup = sub.duplicated(keep="first").to_numpy()
+        if dup.any():
+            k = int(np.flatnonzero(dup)[0])
+            j = int(np.flatnonzero((sub == sub.iloc[k]).all(axis=1).to_numpy())[0])
+            r, o = ev.iloc[k], ev.iloc[j]
+            extra = "" if what == "repeats" else f" (end_ms {int(o['end_ms'])}, value {o['value']!r})"
+            raise DataError(
+                f"{source}: {_row(k)} {what} row {j + 1}{extra}: {r['tier']} of diner {r['diner']!r} at "
+                f"{int(r['start_ms'])} ms (end_ms {int(r['end_ms'])}, value {r['value']!r}); an event may "
+                "appear once"
+            )
 
 
 def follow_link(path: Path) -> Path:
