@@ -127,3 +127,29 @@ def test_tasks_is_quiet_when_the_onednn_build_works(monkeypatch, tmp_path, capsy
     tasks = _tasks(monkeypatch, tmp_path, "jax backend: cpu", "oneDNN convolution: built and loaded", 0)
     assert tasks.build_onednn() is True
     assert capsys.readouterr().out == ""
+
+
+def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
+    """The reasons the real optional-part tests skip with (their marks, pytest.importorskip's text)
+    are the ones the guard turns into failures; the CPU-dependent bf16 reason is not."""
+    from types import SimpleNamespace
+
+    from tests.conftest import _required_skip
+    from tests.test_onednn import needs_native_bf16, needs_onednn
+
+    def rep(reason):
+        return SimpleNamespace(skipped=True, longrepr=("f.py", 1, f"Skipped: {reason}"))
+
+    with pytest.raises(pytest.skip.Exception) as e:
+        pytest.importorskip("sonnet_jax_no_such_module")
+    missing = str(e.value)  # "could not import 'sonnet_jax_no_such_module': No module named ..."
+    reasons = [needs_onednn.kwargs["reason"], "oneDNN conv unavailable"]  # test_onednn, test_models
+    # the modules test_onnx, test_parity_keras, test_benchmarks and test_sweep import or skip
+    reasons += [missing.replace("sonnet_jax_no_such_module", m) for m in ("onnxruntime", "jax2onnx", "onnx")]
+    reasons += [missing.replace("sonnet_jax_no_such_module", m) for m in ("keras", "tcn", "ray")]
+    monkeypatch.setenv("CI", "true")
+    for r in reasons:
+        assert _required_skip(rep(r)) == r, r
+    assert _required_skip(rep(needs_native_bf16.kwargs["reason"])) is None
+    monkeypatch.delenv("CI")
+    assert all(_required_skip(rep(r)) is None for r in reasons)
