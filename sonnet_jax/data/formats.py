@@ -37,14 +37,12 @@ from sonnet_jax.spec import (
     POSITIONS,
     SOURCE_FPS,
     WINDOW_SECONDS,
-    codiners,
     diner_id,
     group_slices,
     parse_diner_id,
 )
 
 __all__ = [
-    "ALL_SAMPLES_CODINERS",
     "EAF_TIERS",
     "FOOD_LIFTED_VALUES",
     "OPENPOSE_WIDTH",
@@ -188,6 +186,8 @@ def load_openpose_dir(path: str | os.PathLike, *, stats: dict | None = None) -> 
             raise DataError(f"{f}: not UTF-8 text ({e})") from None
         except json.JSONDecodeError as e:
             raise DataError(f"{f}: invalid or truncated JSON ({e})") from None
+        except RecursionError:
+            raise DataError(f"{f}: JSON nested too deeply to be an OpenPose frame") from None
         except OSError as e:
             raise DataError(f"{f}: cannot be read ({e})") from None
         if not isinstance(doc, dict) or not isinstance(doc.get("people"), list):
@@ -489,6 +489,16 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
                         f"expected one of {list(FOOD_LIFTED_VALUES)} (or empty)"
                     )
             rows.append((session, diner, tier, start, end, value))
+    seen: dict[tuple[str, int], tuple[int, str]] = {}
+    for _, _, tier, start, end, value in rows:  # one annotation per tier and start: a bite counts once
+        if (tier, start) in seen:
+            e0, v0 = seen[(tier, start)]
+            kind = "a duplicate annotation" if (e0, v0) == (end, value) else "two annotations at one start"
+            raise DataError(
+                f"{path}: tier {tier!r} has two annotations starting at {start} ms ({start}-{e0} ms {v0!r} "
+                f"and {start}-{end} ms {value!r}: {kind}); remove one in ELAN"
+            )
+        seen[(tier, start)] = (end, value)
     ev = pd.DataFrame(rows, columns=list(EVENT_COLUMNS))
     if not len(ev):
         ev = ev.astype({"start_ms": "int64", "end_ms": "int64"})
@@ -501,10 +511,6 @@ def find_eaf_files(eaf_root: str | os.PathLike) -> dict[str, Path]:
 
 
 # --------------------------------------------------------------------------------------------- all_samples.npy
-
-# The reference window builder's (left, right) seats for a target at seat 1, 2, 3: the layout of
-# all_samples.npy's `left` / `right` dicts (a property of the file), mapped onto spec.codiners's order.
-ALL_SAMPLES_CODINERS = {1: (3, 2), 2: (1, 3), 3: (2, 1)}
 
 # What a pickled sample array may contain: numpy arrays, dtypes and scalars (besides the dicts,
 # lists, strings, numbers and None that pickle builds without importing anything).
@@ -646,10 +652,10 @@ def load_all_samples(path: str | os.PathLike, fps: float = 15, *, report: dict |
         label[n] = int(lab_f)
         diners[n] = did
         start[n] = int(s["start_frame"])
-        seat_side = {pos: "main", ALL_SAMPLES_CODINERS[pos][0]: "left", ALL_SAMPLES_CODINERS[pos][1]: "right"}
         none_here = []
-        for side_k, seat in enumerate((pos, *codiners(pos))):
-            side = seat_side[seat]
+        # all_samples.npy's `left` / `right` dicts hold the seats spec.codiners(pos) gives (the reference
+        # window builder made both): the file's (main, left, right) is the cache's (target, left, right)
+        for side_k, side in enumerate(SAMPLE_SIDES):
             if not isinstance(s.get(side), Mapping):
                 raise DataError(f"{where0}: no {side!r} feature dict")
             feats = s[side]
