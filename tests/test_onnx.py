@@ -16,6 +16,7 @@ from sonnet_jax.data.windows import load_windows
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES
 from sonnet_jax.runtime import BundleError, Predictor, StreamingPredictor, load_bundle
+from sonnet_jax.runtime.bundle import ONNX_INPUTS as ONNX_IN
 from sonnet_jax.spec import FeatureSpec
 from tests.test_export import jax_proba, make_run, tiny_data  # noqa: F401 (a fixture)
 
@@ -122,3 +123,148 @@ def test_onnx_graph_is_checksummed(onnx_bundles, tmp_path):
     (bad / "model.onnx").write_bytes(bytes(data))
     with pytest.raises(BundleError, match="model.onnx: checksum mismatch"):
         load_bundle(bad)
+
+
+# ----------------------------------------------------------------------------------------- graph integrity
+
+
+def _resigned(src, dst, graph: bytes):
+    """A copy of bundle ``src`` with ``graph`` as its model.onnx and the manifest re-signed (sha256,
+    size, digest recomputed: what anyone can do)."""
+    import shutil
+
+    from sonnet_jax.runtime.bundle import file_sha256, manifest_digest
+
+    shutil.copytree(src, dst)
+    (dst / "model.onnx").write_bytes(graph)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["files"]["model.onnx"] = {"sha256": file_sha256(dst / "model.onnx"), "bytes": len(graph)}
+    m["manifest_sha256"] = manifest_digest(m)
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def _constant_feed_graph(frames: int, width: int) -> bytes:
+    """The bundle's interface, but logit = 10 (p = 0.99995: always "feed") whatever the inputs."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    diners = ("target", "left", "right")
+    ins = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["B", frames, width]) for n in diners]
+    ins.append(helper.make_tensor_value_info("bite", TensorProto.FLOAT, ["B", 2]))
+    out = helper.make_tensor_value_info("logit", TensorProto.FLOAT, ["B"])
+    nodes = [
+        helper.make_node("MatMul", ["bite", "zeros"], ["z0"]),
+        helper.make_node("Add", ["z0", "ten"], ["logit"]),
+    ]
+    inits = [numpy_helper.from_array(np.zeros(2, np.float32), "zeros")]
+    inits.append(numpy_helper.from_array(np.float32(10.0), "ten"))
+    g = helper.make_graph(nodes, "feed", ins, [out], inits)
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
+
+
+def _with_nonfinite(graph: bytes, value: float, *, constant: bool = False) -> bytes:
+    from onnx import helper, numpy_helper
+
+    proto = onnx.load_from_string(graph)
+    if constant:  # a NaN hidden in a Constant node feeding an Add with 0 * it (not an initialiser)
+        t = numpy_helper.from_array(np.array([value], np.float32), "c")
+        proto.graph.node.insert(0, helper.make_node("Constant", [], ["hidden_c"], value=t))
+        return proto.SerializeToString()
+    init = max(proto.graph.initializer, key=lambda t: int(np.prod(t.dims)))  # the largest weight tensor
+    a = numpy_helper.to_array(init).copy()
+    a.flat[a.size // 2] = value
+    init.CopyFrom(numpy_helper.from_array(a, init.name))
+    return proto.SerializeToString()
+
+
+def _one_line_refusal(bdir, match, backend="onnx"):
+    with pytest.raises(BundleError, match=match) as e:
+        Predictor(bdir, backend=backend)
+    msg = str(e.value)
+    assert "\n" not in msg and str(bdir) in msg, msg
+    return msg
+
+
+def test_good_graph_passes_the_load_check(onnx_bundles):
+    from sonnet_jax.runtime.graph import CHECK_WINDOWS, check_windows, graph_tensor_problem
+
+    for _, bdir in onnx_bundles.values():
+        b = load_bundle(bdir)
+        assert graph_tensor_problem(b.onnx_bytes) is None
+        po, pn = Predictor(b, backend="onnx"), Predictor(b, backend="numpy")
+        assert po.graph_check_error < 1e-5
+        x = check_windows(b)
+        zn = pn.logits(*x)
+        # the manifest carries the numpy forward's logits on the check windows, and the graph matches them
+        rec = np.asarray(b.manifest["onnx"]["check_logits"])
+        assert rec.shape == (CHECK_WINDOWS,) and np.allclose(rec, zn, rtol=1e-5, atol=1e-5)
+        assert np.allclose(po.logits(*x), zn, rtol=1e-5, atol=1e-5) and zn.std() > 1e-3  # windows that tell apart
+
+
+def test_swapped_graph_is_refused(onnx_bundles, tiny_data, tmp_path):  # noqa: F811
+    _, cache = tiny_data
+    _, target = onnx_bundles["couplet-sonnet"]
+    # another model's graph (same interface), and the same model from another seed's export
+    other_model = load_bundle(onnx_bundles["couplet-tcn"][1]).onnx_bytes
+    run2 = make_run(tmp_path / "run-seed1", cache, "couplet-sonnet", seed=1)
+    other_seed = load_bundle(export_bundle(run2, tmp_path / "seed1", onnx=True)).onnx_bytes
+    for name, graph in (("model", other_model), ("seed", other_seed)):
+        bad = _resigned(target, tmp_path / f"swap-{name}", graph)
+        assert load_bundle(bad).has_onnx  # checksums agree: only running it tells
+        for backend in ("onnx", "auto"):
+            _one_line_refusal(bad, "model.onnx: the ONNX graph does not compute the bundle's model", backend)
+        assert Predictor(bad, backend="numpy").backend == "numpy"  # the weights themselves are fine
+        with pytest.raises(BundleError, match="does not compute"):
+            StreamingPredictor(bad, backend="onnx")
+
+
+def test_constant_feed_graph_is_refused(onnx_bundles, tmp_path):
+    _, target = onnx_bundles["triplet-sonnet"]
+    b = load_bundle(target)
+    graph = _constant_feed_graph(b.frames, b.width)
+    bad = _resigned(target, tmp_path / "feed", graph)
+    import dataclasses
+
+    raw = Predictor.__new__(Predictor)  # what the graph alone would do: feed on every window
+    raw.bundle = dataclasses.replace(b, onnx_bytes=graph)
+    raw.dtype = np.dtype(np.float32)
+    sess = raw._onnx_session(None)
+    z = sess.run(None, {k: np.zeros((3, b.frames, b.width) if k != "bite" else (3, 2), np.float32) for k in ONNX_IN})
+    assert np.allclose(z[0], 10.0)
+    _one_line_refusal(bad, "does not compute the bundle's model")
+
+
+def test_non_finite_graph_tensors_are_refused(onnx_bundles, tmp_path):
+    _, target = onnx_bundles["couplet-tcn"]
+    graph = load_bundle(target).onnx_bytes
+    for i, (value, constant) in enumerate(((np.nan, False), (np.inf, False), (np.nan, True))):
+        bad = _resigned(target, tmp_path / f"nan{i}", _with_nonfinite(graph, value, constant=constant))
+        with pytest.raises(BundleError, match=r"model.onnx: the ONNX graph is refused: .*non-finite") as e:
+            load_bundle(bad)  # refused at load, whatever the backend
+        assert "\n" not in str(e.value) and str(bad) in str(e.value)
+        assert ("Constant node" in str(e.value)) == constant
+
+
+def test_graph_tensor_scan(onnx_bundles):
+    """The scan (no onnx package) reads the tensors onnx itself reads; external data and junk are refused."""
+    from onnx import numpy_helper
+
+    from sonnet_jax.runtime.graph import graph_tensor_problem
+
+    graph = load_bundle(onnx_bundles["triplet-tcn"][1]).onnx_bytes
+    proto = onnx.load_from_string(graph)
+    assert len(proto.graph.initializer) > 5
+    for half in (np.float16, np.float64):  # other float types, stored as raw bytes or typed fields
+        p2 = onnx.load_from_string(graph)
+        p2.graph.initializer.append(numpy_helper.from_array(np.array([1.0, np.inf], half), "extra"))
+        assert "'extra'" in graph_tensor_problem(p2.SerializeToString())
+        p2.graph.initializer[-1].CopyFrom(numpy_helper.from_array(np.array([1.0, 2.0], half), "extra"))
+        assert graph_tensor_problem(p2.SerializeToString()) is None
+    p3 = onnx.load_from_string(graph)
+    t = p3.graph.initializer[0]
+    t.data_location = onnx.TensorProto.EXTERNAL
+    t.ClearField("raw_data")
+    e = t.external_data.add()
+    e.key, e.value = "location", "../../etc/passwd"
+    assert "external data" in graph_tensor_problem(p3.SerializeToString())
+    assert graph_tensor_problem(b"\xff" * 40).startswith("not an ONNX model")

@@ -45,6 +45,7 @@ from sonnet_jax.runtime.bundle import (
     manifest_digest,
     write_safetensors,
 )
+from sonnet_jax.runtime.graph import check_windows
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 
 DECISION_THRESHOLD = 0.5
@@ -278,7 +279,9 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
             parts.name, parts.mcfg, parts.spec, parts.variables, parts.lo, parts.hi, parts.scaled, SCALER_EPS
         )
         _seal(folder, manifest, files)  # a numpy-only bundle first: the graph is checked against it
-        err = onnx_mod.check_graph(graph, Predictor(load_bundle(folder), backend="numpy"))
+        numpy_pred = Predictor(load_bundle(folder), backend="numpy")
+        err = onnx_mod.check_graph(graph, numpy_pred)
+        check_logits = numpy_pred.logits(*check_windows(numpy_pred.bundle))
         (folder / ONNX).write_bytes(graph)
         files[ONNX] = folder / ONNX
         manifest["onnx"] = {
@@ -297,6 +300,7 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
             },
             "exporter": onnx_mod.versions(),
             "logit_rel_diff_vs_numpy": err,
+            "check_logits": [float(v) for v in check_logits],
         }
     _seal(folder, manifest, files)
     return manifest

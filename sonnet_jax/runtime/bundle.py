@@ -21,6 +21,8 @@ A bundle is a directory::
 - a tensor missing, extra, of another dtype than float32 or of another shape than the manifest's
   model config implies (``sonnet_jax.runtime.models.expected_shapes``), non-finite weights or
   scaler, a negative BN variance;
+- an ONNX graph holding non-finite or external tensors (``sonnet_jax.runtime.graph``); the graph's
+  output is checked against the numpy forward when a ``Predictor`` runs it (``backend="onnx"``);
 - a feature layout different from the caller's (``expected_spec``).
 
 The digest catches accidents, not edits: anyone can recompute it, so every field is checked on
@@ -40,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .graph import CHECK_WINDOWS, graph_tensor_problem
 from .models import MODEL_NAMES, expected_shapes, small_input_rules, sonnet_filters
 
 FORMAT = "sonnet-jax-bundle"
@@ -453,6 +456,15 @@ def check_manifest(manifest: dict, where: Path) -> None:
             )
         if o.get("includes_scaler") is not True:
             raise BundleError(f"{where}: 'onnx.includes_scaler' must be true (the graph takes unscaled windows)")
+        if "check_logits" in o:
+            z = o["check_logits"]
+            if not (
+                isinstance(z, list) and len(z) == CHECK_WINDOWS and all(_is_num(v) and math.isfinite(v) for v in z)
+            ):
+                raise BundleError(
+                    f"{where}: 'onnx.check_logits' must be {CHECK_WINDOWS} finite numbers (the numpy forward's "
+                    f"logits on the check windows), got {z!r}"
+                )
 
 
 def _read_listed(root: Path, name: str, info: dict) -> bytes:
@@ -521,6 +533,14 @@ def _check_tensors(flat: dict[str, np.ndarray], manifest: dict, wpath: Path, mpa
             raise BundleError(f"{wpath}: BN variance {k!r} has negative values; refusing the bundle")
 
 
+def check_graph_tensors(data: bytes, where) -> None:
+    """BundleError naming ``where`` when the ONNX graph ``data`` holds non-finite or external tensors
+    (``sonnet_jax.runtime.graph``)."""
+    problem = graph_tensor_problem(data)
+    if problem:
+        raise BundleError(f"{where}: the ONNX graph is refused: {problem}")
+
+
 def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
     """Open and verify a bundle directory; with ``expected_spec`` also check the caller's feature layout.
 
@@ -559,6 +579,8 @@ def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
     _check_tensors(flat, manifest, path / WEIGHTS, mpath)
     params, stats = unflatten(flat, "params"), unflatten(flat, "batch_stats")
     onnx = data[manifest["onnx"]["file"]] if "onnx" in manifest else None
+    if onnx is not None:
+        check_graph_tensors(onnx, path / manifest["onnx"]["file"])
     b = Bundle(
         path=path,
         manifest=manifest,

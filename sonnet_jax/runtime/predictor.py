@@ -8,7 +8,13 @@ Backends (``Predictor(bundle, backend=...)``):
 - ``"auto"`` (default): ``"onnx"`` when onnxruntime is importable and the bundle has a graph,
   else ``"numpy"``.
 
-Both give the JAX model's probabilities to 1e-5 (tests/test_onnx.py). Inputs are validated the
+Both give the JAX model's probabilities to 1e-5 (tests/test_onnx.py). The graph is not trusted
+because its checksum agrees (anyone can re-sign a manifest): before a predictor uses it, it runs
+the graph on the bundle's check windows (``sonnet_jax.runtime.graph``: fixed ones, whose logits
+the exporter recorded, and fresh random ones) and refuses it (``BundleError`` naming the file) unless
+it matches the numpy forward of the checked weights to 1e-4; a graph holding non-finite tensors is
+refused when the bundle is loaded. ``"auto"`` refuses such a bundle too, rather than quietly
+falling back. Inputs are validated the
 same way for both: NaN or infinite values in windows or bite features are refused (``ValueError``
 naming the input, the window and the count): batch windows must be cleaned first
 (``clean_frames``), and a bite vector has no "missing" value to fill in.
@@ -17,11 +23,13 @@ naming the input, the window and the count): batch windows must be cleaned first
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 
 import numpy as np
 
-from .bundle import ONNX_INPUTS, ONNX_OUTPUT, Bundle, BundleError, load_bundle
+from .bundle import ONNX, ONNX_INPUTS, ONNX_OUTPUT, Bundle, BundleError, check_graph_tensors, load_bundle
+from .graph import CHECK_FRESH, CHECK_TOL, check_windows
 from .models import sonnet_forward, tcn_forward
 from .nn import BN_EPS, sigmoid
 
@@ -47,6 +55,11 @@ def _nonfinite(name: str, x: np.ndarray, what: str) -> None:
                 else "bite features must be finite (seconds since the last bite, number of bites)"
             )
         )
+
+
+def _first_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {lines[0][:300] if lines else ''}"
 
 
 class Predictor:
@@ -78,11 +91,6 @@ class Predictor:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle, expected_spec)
         self.dtype = np.dtype(dtype)
         b = self.bundle
-        if backend == "auto":
-            backend = "onnx" if (b.has_onnx and onnxruntime_available() and self.dtype == np.float32) else "numpy"
-        if backend == "onnx":
-            self._session = self._onnx_session(threads)
-        self.backend = backend
         cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, self.dtype) for k, v in t.items()}
         self._params, self._stats = cast(b.params), cast(b.batch_stats)
         lo = np.asarray(b.scaler_lo, self.dtype)
@@ -91,6 +99,13 @@ class Predictor:
         self._eps = float(b.manifest.get("architecture", {}).get("bn_eps", BN_EPS))
         self._pool = b.manifest.get("architecture", {}).get("pool")
         self.triplet = b.model_name.startswith("triplet")
+        self.backend = "numpy"
+        if backend == "auto":
+            backend = "onnx" if (b.has_onnx and onnxruntime_available() and self.dtype == np.float32) else "numpy"
+        if backend == "onnx":
+            self._session = self._onnx_session(threads)
+            self.graph_check_error = self._check_graph()
+            self.backend = "onnx"
 
     def _onnx_session(self, threads):
         b = self.bundle
@@ -114,7 +129,12 @@ class Predictor:
             so.inter_op_num_threads = 1
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.log_severity_level = 3
-        sess = ort.InferenceSession(b.onnx_bytes, so, providers=["CPUExecutionProvider"])
+        where = b.path / b.manifest.get("onnx", {}).get("file", ONNX)
+        check_graph_tensors(b.onnx_bytes, where)
+        try:
+            sess = ort.InferenceSession(b.onnx_bytes, so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime's own exception types
+            raise BundleError(f"{where}: ONNX Runtime cannot load the graph ({_first_line(e)}); refusing it") from None
         names = [i.name for i in sess.get_inputs()]
         outs = [o.name for o in sess.get_outputs()]
         if names != list(ONNX_INPUTS) or outs != [ONNX_OUTPUT]:
@@ -129,6 +149,52 @@ class Predictor:
                     f"(B, {b.frames}, {b.width})"
                 )
         return sess
+
+    def _check_graph(self) -> float:
+        """The graph's logits on the check windows (``sonnet_jax.runtime.graph``: fixed ones and fresh
+        random ones) against the numpy forward of the bundle's weights, and the fixed ones' against the
+        logits the exporter recorded (manifest ``onnx.check_logits``); BundleError when they differ.
+        Returns the largest relative difference."""
+        b = self.bundle
+        where = b.path / b.manifest.get("onnx", {}).get("file", ONNX)
+        fixed = check_windows(b)
+        fresh = check_windows(b, n=CHECK_FRESH, rng=np.random.default_rng())
+        x = [np.concatenate([p, q]) for p, q in zip(fixed, fresh)]
+        batch = self._inputs(*x)
+        n = batch["left"].shape[0]
+        z_np = self._numpy_logits(dict(batch))
+        try:
+            z = self._run_onnx(batch)
+        except Exception as e:
+            raise BundleError(
+                f"{where}: the ONNX graph fails on the check windows ({_first_line(e)}); refusing it"
+            ) from None
+        if z.shape != (n,):
+            raise BundleError(
+                f"{where}: the ONNX graph returns {z.size} logit(s) for {n} check windows, not one per window; "
+                "refusing it"
+            )
+        recorded = b.manifest.get("onnx", {}).get("check_logits")
+        if recorded is not None:
+            rec = np.asarray(recorded, np.float64)
+            e_rec = float((np.abs(z_np[: rec.size] - rec) / (1.0 + np.abs(rec))).max())
+            if not e_rec <= CHECK_TOL:
+                raise BundleError(
+                    f"{where}: the numpy forward of the weights differs from the logits recorded at export "
+                    f"('onnx.check_logits') by {e_rec:.2e} (relative; tolerance {CHECK_TOL:g}); refusing the graph"
+                )
+        err = float((np.abs(z - z_np) / (1.0 + np.abs(z_np))).max()) if np.isfinite(z).all() else math.inf
+        if not err <= CHECK_TOL:
+            raise BundleError(
+                f"{where}: the ONNX graph does not compute the bundle's model: its logits on the check windows "
+                f"differ from the numpy forward of the weights by {err:.2e} (relative; tolerance {CHECK_TOL:g}; "
+                "another model's or export's graph, or an edited one); refusing it (backend='numpy' runs the weights)"
+            )
+        return err
+
+    def _run_onnx(self, batch) -> np.ndarray:
+        feeds = {k: np.ascontiguousarray(batch[k], np.float32) for k in ONNX_INPUTS}
+        return np.asarray(self._session.run(None, feeds)[0], np.float64).reshape(-1)
 
     @property
     def threshold(self) -> float:
@@ -176,11 +242,13 @@ class Predictor:
         return batch
 
     def logits(self, target, left, right, bite) -> np.ndarray:
-        b = self.bundle
         batch = self._inputs(target, left, right, bite)
         if self.backend == "onnx":
-            feeds = {k: np.ascontiguousarray(batch[k], np.float32) for k in ONNX_INPUTS}
-            return np.asarray(self._session.run(None, feeds)[0], np.float64).reshape(-1)
+            return self._run_onnx(batch)
+        return self._numpy_logits(batch)
+
+    def _numpy_logits(self, batch: dict) -> np.ndarray:
+        b = self.bundle
         if b.scaled:
             for slot, k in enumerate(("target", "left", "right")):
                 batch[k] = (batch[k] - self._lo[slot]) / self._span[slot]

@@ -1,0 +1,238 @@
+"""Checks of a bundle's ONNX graph that need no ``onnx`` package: its stored tensors, and the check windows.
+
+``graph_tensor_problem(data)`` reads the graph's protobuf wire format with the standard library
+and numpy and returns what makes its stored tensors untrustworthy (``None`` when nothing does):
+
+- a floating-point tensor (FLOAT, DOUBLE, FLOAT16, BFLOAT16) holding NaN or infinite values, in
+  the graph's initialisers, in a node attribute (``Constant`` values), in a subgraph or in a local
+  function;
+- a tensor stored as external data (a file next to the graph: a bundle's graph is self-contained);
+- bytes that are not an ONNX model.
+
+``check_windows(bundle)`` are the deterministic inputs on which the exporter records the numpy
+forward's logits (manifest ``onnx.check_logits``) and on which ``Predictor(backend="onnx")``
+compares the graph with the numpy forward at load. They come from a fixed integer hash (no random
+generator whose stream could change between numpy versions), with diner values over the bundle's
+scaler range (scaled models) or 0..200 (pixel-scale features), bite features in their real ranges.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CHECK_WINDOWS = 4  # windows whose logits the manifest records
+CHECK_FRESH = 2  # windows drawn anew at each load (a graph cannot be made to recognise them)
+CHECK_SEED = 0x5EED
+CHECK_TOL = 1e-4  # max |z_onnx - z_numpy| / (1 + |z_numpy|) (float32 graph vs float32 numpy: ~1e-6)
+
+# TensorProto.DataType
+_FLOAT, _DOUBLE, _FLOAT16, _BFLOAT16 = 1, 11, 10, 16
+
+
+class _Bad(Exception):
+    pass
+
+
+def _varint(b: bytes, i: int) -> tuple[int, int]:
+    out = shift = 0
+    while True:
+        if i >= len(b):
+            raise _Bad("truncated varint")
+        c = b[i]
+        i += 1
+        out |= (c & 0x7F) << shift
+        if not c & 0x80:
+            return out, i
+        shift += 7
+        if shift > 63:
+            raise _Bad("varint too long")
+
+
+def _fields(b: bytes):
+    """(field number, wire type, value) of one message: ints for varints, bytes for the rest."""
+    i, n = 0, len(b)
+    while i < n:
+        key, i = _varint(b, i)
+        f, wt = key >> 3, key & 7
+        if wt == 0:
+            v, i = _varint(b, i)
+        elif wt == 1:
+            v, i = b[i : i + 8], i + 8
+        elif wt == 5:
+            v, i = b[i : i + 4], i + 4
+        elif wt == 2:
+            ln, i = _varint(b, i)
+            if i + ln > n:
+                raise _Bad("truncated field")
+            v, i = b[i : i + ln], i + ln
+        else:
+            raise _Bad(f"wire type {wt}")
+        if i > n:
+            raise _Bad("truncated field")
+        yield f, wt, v
+
+
+def _tensor_problem(t: bytes, where: str) -> str | None:
+    dtype, name, raw, packed, location, external = None, "", None, [], 0, False
+    for f, wt, v in _fields(t):
+        if f == 2 and wt == 0:
+            dtype = v
+        elif f == 8 and wt == 2:
+            name = bytes(v).decode("utf-8", "replace")
+        elif f == 9 and wt == 2:
+            raw = bytes(v)
+        elif f in (4, 5, 10):
+            packed.append((f, wt, v))
+        elif f == 13:
+            external = True
+        elif f == 14 and wt == 0:
+            location = v
+    label = f"tensor {name!r} ({where})" if name else f"a tensor ({where})"
+    if external or location == 1:
+        return f"{label} is stored as external data (a bundle's graph must hold its own tensors)"
+    vals = []
+    if dtype == _FLOAT:
+        if raw is not None:
+            vals.append(np.frombuffer(raw[: len(raw) // 4 * 4], "<f4"))
+        for f, _wt, v in packed:
+            if f == 4:
+                vals.append(np.frombuffer(bytes(v), "<f4"))
+    elif dtype == _DOUBLE:
+        if raw is not None:
+            vals.append(np.frombuffer(raw[: len(raw) // 8 * 8], "<f8"))
+        for f, _wt, v in packed:
+            if f == 10:
+                vals.append(np.frombuffer(bytes(v), "<f8"))
+    elif dtype in (_FLOAT16, _BFLOAT16):
+        bits = []
+        if raw is not None:
+            bits.append(np.frombuffer(raw[: len(raw) // 2 * 2], "<u2"))
+        for f, wt, v in packed:  # int32_data holds the 16-bit patterns
+            if f == 5:
+                if wt == 2:
+                    j, vv = 0, bytes(v)
+                    while j < len(vv):
+                        x, j = _varint(vv, j)
+                        bits.append(np.array([x & 0xFFFF], np.uint16))
+                else:
+                    bits.append(np.array([v & 0xFFFF], np.uint16))
+        for u in bits:
+            exp_all_ones = (u & 0x7C00) == 0x7C00 if dtype == _FLOAT16 else (u & 0x7F80) == 0x7F80
+            if exp_all_ones.any():
+                return f"{label} holds {int(exp_all_ones.sum())} non-finite value(s) (NaN or Inf)"
+        return None
+    for a in vals:
+        bad = ~np.isfinite(a)
+        if bad.any():
+            return f"{label} holds {int(bad.sum())} non-finite value(s) (NaN or Inf)"
+    return None
+
+
+def _attribute_problem(a: bytes, where: str) -> str | None:
+    for f, wt, v in _fields(a):
+        if f in (2, 7) and wt in (2, 5):  # f, floats (e.g. a NaN epsilon or alpha)
+            x = np.frombuffer(bytes(v)[: len(v) // 4 * 4], "<f4")
+            if (~np.isfinite(x)).any():
+                return f"a float attribute ({where}) is not finite"
+            continue
+        if wt != 2:
+            continue
+        if f in (5, 10):  # t, tensors
+            p = _tensor_problem(v, where)
+        elif f in (6, 11):  # g, graphs
+            p = _graph_problem(v, f"subgraph of {where}")
+        elif f in (22, 23):  # sparse_tensor(s): values (1) and indices (2)
+            p = next((_tensor_problem(x, where) for g, w, x in _fields(v) if g in (1, 2) and w == 2), None)
+        else:
+            p = None
+        if p:
+            return p
+    return None
+
+
+def _node_problem(node: bytes) -> str | None:
+    name = op = ""
+    attrs = []
+    for f, wt, v in _fields(node):
+        if wt != 2:
+            continue
+        if f == 3:
+            name = bytes(v).decode("utf-8", "replace")
+        elif f == 4:
+            op = bytes(v).decode("utf-8", "replace")
+        elif f == 5:
+            attrs.append(v)
+    for a in attrs:
+        p = _attribute_problem(a, f"attribute of {op} node {name!r}")
+        if p:
+            return p
+    return None
+
+
+def _graph_problem(g: bytes, where: str = "initialiser") -> str | None:
+    for f, wt, v in _fields(g):
+        if wt != 2:
+            continue
+        if f == 5:
+            p = _tensor_problem(v, where)
+        elif f == 15:
+            p = next((_tensor_problem(x, where) for h, w, x in _fields(v) if h in (1, 2) and w == 2), None)
+        elif f == 1:
+            p = _node_problem(v)
+        else:
+            p = None
+        if p:
+            return p
+    return None
+
+
+def graph_tensor_problem(data: bytes) -> str | None:
+    """What makes the stored tensors of ONNX model bytes ``data`` untrustworthy (module doc), or None."""
+    try:
+        seen_graph = False
+        for f, wt, v in _fields(memoryview(data).tobytes()):
+            if wt != 2:
+                continue
+            if f == 7:
+                seen_graph = True
+                p = _graph_problem(v)
+            elif f == 25:  # local functions: their nodes
+                p = next((_node_problem(x) for h, w, x in _fields(v) if h == 7 and w == 2), None)
+            else:
+                p = None
+            if p:
+                return p
+        return None if seen_graph else "not an ONNX model (no graph)"
+    except _Bad as e:
+        return f"not an ONNX model (unreadable protobuf: {e})"
+
+
+# ------------------------------------------------------------------------------------------ check windows
+
+
+def _unit(n: int, seed: int) -> np.ndarray:
+    """``n`` floats in [0, 1) from splitmix64 of (seed, 0 .. n-1): exact integer arithmetic."""
+    z = np.arange(n, dtype=np.uint64) + np.uint64(seed) * np.uint64(0x100000001B3)
+    with np.errstate(over="ignore"):
+        z = z * np.uint64(0x9E3779B97F4A7C15)
+        z ^= z >> np.uint64(30)
+        z = z * np.uint64(0xBF58476D1CE4E5B9)
+        z ^= z >> np.uint64(27)
+        z = z * np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+    return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
+def check_windows(bundle, n: int = CHECK_WINDOWS, seed: int = CHECK_SEED, rng=None):
+    """(target, left, right, bite) float32 check inputs of ``bundle`` (module doc); ``rng`` (a numpy
+    Generator) draws them instead of the fixed hash."""
+    T, W = bundle.frames, bundle.width
+    u = (lambda k, s: rng.random(k)) if rng is not None else (lambda k, s: _unit(k, seed * 8 + s))
+    if bundle.scaled:
+        lo = np.asarray(bundle.scaler_lo, np.float64)
+        span = np.maximum(np.asarray(bundle.scaler_hi, np.float64) - lo, 1.0)
+    else:
+        lo, span = np.zeros((3, W)), np.full((3, W), 200.0)
+    xs = [(lo[d] + u(n * T * W, d).reshape(n, T, W) * span[d]).astype(np.float32) for d in range(3)]
+    bite = np.stack([u(n, 3) * 120.0, np.floor(u(n, 4) * 60.0)], axis=1).astype(np.float32)
+    return xs[0], xs[1], xs[2], bite
