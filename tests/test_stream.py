@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import math
 import shutil
+import signal
 import warnings
 
 import numpy as np
@@ -14,13 +17,17 @@ from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.runtime import (
     MAX_CATCHUP_TICKS,
     AlwaysFeedPolicy,
+    BundleError,
     FixedIntervalPolicy,
+    MouthOpenPolicy,
     Predictor,
     StreamingPredictor,
     clean_frames,
     load_bundle,
 )
+from sonnet_jax.runtime import stream as stream_mod
 from sonnet_jax.runtime.bundle import manifest_digest
+from sonnet_jax.runtime.stream import MAX_CATCHUP_LIMIT, MIN_SAMPLE_EVERY_S, STREAM_HORIZON_S
 from sonnet_jax.spec import FEATURE_GROUPS
 from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
 
@@ -179,6 +186,17 @@ BAD_SETTINGS = [
     ("tslb_factor", -0.2),
     ("context_s", -1.0),
     ("context_s", math.inf),
+    # huge finite values (each hung the ticker or grew its memory without bound)
+    ("sample_every_s", 1e-300),
+    ("sample_every_s", 1e-4),
+    ("sample_every_s", 1e9),
+    ("first_decision_at", -1e300),
+    ("first_decision_at", 1e22),
+    ("start_time", 1e22),
+    ("start_time", -1.7e18),
+    ("feed_duration_s", 1e300),
+    ("max_catchup_ticks", 10**12),
+    ("max_frame_age_s", 1e300),
 ]
 
 
@@ -189,6 +207,11 @@ def test_settings_are_validated(bundle, name, value):
     if name in ("sample_every_s", "start_time", "first_decision_at", "feed_duration_s", "max_catchup_ticks"):
         with pytest.raises(ValueError, match=name):
             AlwaysFeedPolicy(**{name: value})
+        with pytest.raises(ValueError, match=name):
+            FixedIntervalPolicy(**{name: value})
+    if name in ("start_time", "first_decision_at", "feed_duration_s", "max_frame_age_s"):
+        with pytest.raises(ValueError, match=name):
+            MouthOpenPolicy(**{name: value})
     with pytest.raises(ValueError, match="interval_s"):
         FixedIntervalPolicy(interval_s=math.nan)
 
@@ -236,3 +259,121 @@ def test_learned_policy_respects_feed_duration(bundle, tmp_path):
         if d.feed:
             last = d.time
     assert any(d.busy and d.probability >= 0.1 for d in ds)  # a feed the busy time really held back
+
+
+# ----------------------------------------------------------------------------------------- clock bounds
+
+
+@contextlib.contextmanager
+def finishes_within(seconds: float):
+    """Fail (TimeoutError) instead of hanging when the body runs longer than ``seconds``."""
+
+    def on_alarm(signum, frame):
+        raise TimeoutError(f"did not finish within {seconds} s (a clock value made a loop run away)")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def _policies(bundle):
+    return [
+        StreamingPredictor(bundle, start_time=0.0, backend="numpy"),
+        AlwaysFeedPolicy(start_time=0.0),
+        FixedIntervalPolicy(start_time=0.0),
+        MouthOpenPolicy(start_time=0.0),
+    ]
+
+
+@pytest.mark.parametrize("value", [1e22, -1e22, 1.7e18, STREAM_HORIZON_S * 1.5])
+def test_clock_beyond_the_horizon_is_refused(bundle, value):
+    z = np.zeros(173, np.float32)
+    with finishes_within(10):
+        for pol in _policies(bundle):
+            with pytest.raises(ValueError, match=r"advance\(now\): stream time .* beyond the clock horizon") as e:
+                pol.advance(value)
+            assert "\n" not in str(e.value) and "nanosecond" in str(e.value)
+            with pytest.raises(ValueError, match=r"push_frames: stream time .* beyond the clock horizon"):
+                pol.push_frames(value, z, z, z)
+            with pytest.raises(ValueError, match=r"push_bite: stream time .* beyond the clock horizon"):
+                pol.push_bite(value)
+            assert pol.decisions == [] and pol.bites == []  # nothing was half-done
+            if not isinstance(pol, MouthOpenPolicy):
+                assert [d.time for d in pol.advance(9.0)] == [6.0, 9.0]  # still usable
+
+
+def test_tiny_sample_period_is_refused_also_from_a_resigned_manifest(bundle, tmp_path):
+    with finishes_within(10):
+        for make in (
+            lambda: StreamingPredictor(bundle, sample_every_s=1e-300, backend="numpy"),
+            lambda: AlwaysFeedPolicy(sample_every_s=1e-300),
+            lambda: FixedIntervalPolicy(sample_every_s=1e-300),
+        ):
+            with pytest.raises(ValueError, match=r"sample_every_s must be >= 0.001"):
+                make()
+        bad = shutil.copytree(bundle, tmp_path / "fast")
+        m = json.loads((bad / "manifest.json").read_text())
+        m["robot"]["sample_every_s"] = 1e-300
+        m["manifest_sha256"] = manifest_digest(m)
+        (bad / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(BundleError, match=r"'robot.sample_every_s' must be a finite number in \[0.001, 600\]"):
+            load_bundle(bad)
+        # a Bundle object edited in memory (no loader) is refused by the streaming predictor itself
+        b = load_bundle(bundle)
+        b2 = dataclasses.replace(b, manifest={**b.manifest, "robot": {**b.manifest["robot"], "sample_every_s": 1e-300}})
+        with pytest.raises(ValueError, match="sample_every_s"):
+            StreamingPredictor(b2, backend="numpy")
+
+
+def test_catch_up_over_the_whole_horizon_is_o1(bundle):
+    """The largest legal jump (2 x horizon / 1 ms = 8.6e12 ticks) decides max_catchup_ticks ticks at once."""
+    with finishes_within(20):
+        for pol in (
+            AlwaysFeedPolicy(first_decision_at=-STREAM_HORIZON_S, sample_every_s=MIN_SAMPLE_EVERY_S),
+            StreamingPredictor(
+                bundle, first_decision_at=-STREAM_HORIZON_S, sample_every_s=MIN_SAMPLE_EVERY_S, backend="numpy"
+            ),
+        ):
+            with pytest.warns(RuntimeWarning, match="skipped"):
+                out = pol.advance(STREAM_HORIZON_S)
+            assert len(out) == MAX_CATCHUP_TICKS
+            assert pol.skipped_ticks == pytest.approx(2 * STREAM_HORIZON_S / MIN_SAMPLE_EVERY_S + 1 - 10, rel=1e-9)
+            t = np.array([d.time for d in out])
+            assert t[-1] == pytest.approx(STREAM_HORIZON_S, abs=1e-3) and np.allclose(np.diff(t), 1e-3, atol=1e-5)
+        # a raised catch-up limit costs O(limit) and is exact; beyond MAX_CATCHUP_LIMIT it is refused
+        pol = AlwaysFeedPolicy(start_time=0.0, max_catchup_ticks=5000)
+        with pytest.warns(RuntimeWarning, match="skipped"):
+            assert len(pol.advance(1e9)) == 5000
+        with pytest.raises(ValueError, match=rf"max_catchup_ticks must be an integer in \[1, {MAX_CATCHUP_LIMIT}\]"):
+            AlwaysFeedPolicy(max_catchup_ticks=MAX_CATCHUP_LIMIT + 1)
+
+
+def test_catch_up_limit_limits_even_without_float_resolution(monkeypatch):
+    """Nanosecond timestamps (refused by the horizon) once gave ~93 decisions per push: with the horizon
+    lifted, where float64 no longer resolves the 3 s grid, a push still decides at most the limit."""
+    monkeypatch.setattr(stream_mod, "STREAM_HORIZON_S", 1e30)
+    t0 = 1.7e18
+    with finishes_within(10):
+        for pol in (AlwaysFeedPolicy(start_time=t0), FixedIntervalPolicy(start_time=t0, max_catchup_ticks=3)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                counts = [len(pol.push_frames(t0 + k * 66_666_667.0)) for k in range(1, 40)]
+            assert max(counts) <= pol.max_catchup_ticks and sum(counts) > 0
+
+
+def test_unix_epoch_seconds_keep_the_cadence(bundle):
+    """Seconds since the epoch (1.7e9) are well inside the horizon: the 3 s grid and the cap hold."""
+    t0 = 1.7e9
+    f = _frames(12.0)
+    sp = StreamingPredictor(bundle, backend="numpy")
+    ts = [d.time - t0 for d in _push(sp, f, t0=t0)]
+    assert ts == pytest.approx([6.0, 9.0, 12.0], abs=1e-6)
+    with pytest.warns(RuntimeWarning, match="skipped"):
+        out = sp.advance(t0 + 3600.0)
+    assert len(out) == MAX_CATCHUP_TICKS and out[-1].time - t0 == pytest.approx(3600.0, abs=1e-6)
+    with pytest.raises(ValueError, match="nanosecond"):
+        sp.push_frames(t0 * 1e9 + 3700e9, f[0, 0], f[1, 0], f[2, 0])

@@ -419,7 +419,7 @@ def check_manifest(manifest: dict, where: Path) -> None:
     lo, hi = THRESHOLD_RANGE
     _num(manifest, "decision.threshold", where, lo, hi)
     _num(manifest, "robot.time_since_last_bite_factor", where, 0.0, 1.0, lo_open=True)
-    _num(manifest, "robot.sample_every_s", where, 0.0, 600.0, lo_open=True)
+    _num(manifest, "robot.sample_every_s", where, 1e-3, 600.0)  # as the streaming predictor's bounds
     files = _field(manifest, "files", where)
     if not isinstance(files, dict) or WEIGHTS not in files:
         raise BundleError(f"{where}: 'files' must list {WEIGHTS}")

@@ -47,7 +47,7 @@ import numpy as np
 
 from sonnet_jax.spec import FEATURE_GROUPS
 
-from .stream import _EPS, Decision, _Clock, check_setting
+from .stream import _EPS, MAX_WINDOW_S, Decision, _Clock, check_setting, check_time, check_timestamps
 
 MOUTH_POINTS = (62, 66)  # inner lips: upper middle, lower middle (OpenPose face points)
 EYE_CORNERS = (36, 45)  # outer eye corners (right, left): the face size
@@ -118,7 +118,7 @@ class MouthOpenPolicy(_Clock):
     ):
         super().__init__(start_time=start_time, feed_duration_s=feed_duration_s)
         self.first_decision_at = (
-            None if first_decision_at is None else check_setting("first_decision_at", first_decision_at, minimum=None)
+            None if first_decision_at is None else check_time("first_decision_at", first_decision_at)
         )
         self.open_threshold = check_setting("open_threshold", open_threshold, maximum=10.0)
         self.close_threshold = check_setting("close_threshold", close_threshold, strict=False, maximum=10.0)
@@ -127,7 +127,7 @@ class MouthOpenPolicy(_Clock):
                 f"close_threshold ({close_threshold}) must be below open_threshold ({open_threshold}) (hysteresis)"
             )
         self.prompt_to_feed_s = check_setting("prompt_to_feed_s", prompt_to_feed_s, strict=False, maximum=60.0)
-        self.max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s)
+        self.max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s, maximum=MAX_WINDOW_S)
         self.groups = tuple((str(n), int(w)) for n, w in groups)
         self.width = sum(w for _, w in self.groups)
         face_columns(self.groups)
@@ -152,11 +152,7 @@ class MouthOpenPolicy(_Clock):
     def push_frames(self, t, target=None, left=None, right=None) -> list[Decision]:
         """The target's frame(s) at time(s) ``t``: (W,) or (n, W), NaN where the detector found
         nothing; ``left``/``right`` are accepted and ignored."""
-        t = np.atleast_1d(np.asarray(t, np.float64))
-        if t.ndim != 1 or t.size == 0 or not np.isfinite(t).all():
-            raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
-        if (np.diff(t) < 0).any():
-            raise ValueError("frame timestamps must not decrease within one push")
+        t = check_timestamps(t)
         if target is None:
             return self.advance(max(float(t[-1]), self._now if self._now is not None else -np.inf))
         a = np.asarray(target, np.float64)

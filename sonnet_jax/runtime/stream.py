@@ -27,10 +27,19 @@ Inputs a robot can get wrong, and what happens:
   the model feed with p = 1): it is counted in ``nonfinite_values`` and warned about once;
 - non-finite timestamps, clock values or bite times raise ``ValueError``; so does a clock going
   back (``advance(now)`` earlier than a time already seen, or one diner's frames out of order);
+- the clock horizon: every stream time (timestamps, ``advance(now)``, bite times, ``start_time``,
+  ``first_decision_at``) must lie within +-``STREAM_HORIZON_S`` = 2^32 s (about 136 years:
+  seconds since the stream's start or the Unix epoch both fit, with float64 still resolving 1 us);
+  beyond it (nanosecond timestamps, 1e22) a ``ValueError`` says so. ``sample_every_s`` lies in
+  [1 ms, 1 h], ``max_frame_age_s``, ``context_s`` and the window in (0, 1 h], ``feed_duration_s``
+  within the horizon;
 - a clock jump over more than ``max_catchup_ticks`` ticks (default ``MAX_CATCHUP_TICKS`` = 10,
-  30 s) decides only the newest ``max_catchup_ticks`` ticks and warns (``RuntimeWarning``) how
-  many were skipped: decisions for moments long past are of no use to the robot;
-- every setting is checked at construction (finite; positive where a duration or period).
+  30 s; at most ``MAX_CATCHUP_LIMIT``) decides only the newest ``max_catchup_ticks`` ticks and
+  warns (``RuntimeWarning``) how many were skipped: decisions for moments long past are of no use
+  to the robot. The skipped ticks are counted, not visited: one call costs O(max_catchup_ticks)
+  whatever the jump, and never decides more than ``max_catchup_ticks`` ticks;
+- every setting is checked at construction (finite; positive where a duration or period; in the
+  ranges above).
 
 ``feed_duration_s`` (default 0): after a feed the robot is busy this long (picking food and
 approaching, about 14 s in the paper's user study); ticks inside it return ``feed=False``,
@@ -40,6 +49,7 @@ wait at the robot's waiting position).
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import warnings
@@ -54,7 +64,40 @@ from .predictor import Predictor
 DINERS = ("target", "left", "right")
 FIXED_INTERVAL_S = 44.5
 MAX_CATCHUP_TICKS = 10
+MAX_CATCHUP_LIMIT = 100_000  # the largest max_catchup_ticks accepted (each tick is one decision)
+STREAM_HORIZON_S = float(2**32)  # |stream time| limit: float64 still resolves 1 us there (~136 years)
+MIN_SAMPLE_EVERY_S = 1e-3  # decision period bounds (s)
+MAX_SAMPLE_EVERY_S = 3600.0
+MAX_WINDOW_S = 3600.0  # window length and frame-age bounds (s)
 _EPS = 1e-6
+
+
+def _horizon_error(what: str, value) -> ValueError:
+    return ValueError(
+        f"{what}: stream time {value!r} s is beyond the clock horizon of +-{STREAM_HORIZON_S:.0f} s (2^32 s, about "
+        "136 years; seconds since the stream's start or the Unix epoch: divide nanosecond or microsecond "
+        "timestamps by 1e9 or 1e6)"
+    )
+
+
+def check_time(name: str, value) -> float:
+    """A stream time setting: a finite number of seconds within +-STREAM_HORIZON_S."""
+    v = check_setting(name, value, minimum=None)
+    if abs(v) > STREAM_HORIZON_S:
+        raise _horizon_error(name, value)
+    return v
+
+
+def check_timestamps(t) -> np.ndarray:
+    """Frame timestamps as a non-empty 1-D float64 array: finite, within the horizon, not decreasing."""
+    t = np.atleast_1d(np.asarray(t, np.float64))
+    if t.ndim != 1 or t.size == 0 or not np.isfinite(t).all():
+        raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
+    if np.abs(t).max() > STREAM_HORIZON_S:
+        raise _horizon_error("push_frames", float(t[np.argmax(np.abs(t))]))
+    if (np.diff(t) < 0).any():
+        raise ValueError("frame timestamps must not decrease within one push")
+    return t
 
 
 def check_setting(
@@ -94,8 +137,8 @@ class _Clock:
     policy = "base"
 
     def __init__(self, *, start_time: float | None = None, feed_duration_s: float = 0.0):
-        self.start_time = None if start_time is None else check_setting("start_time", start_time, minimum=None)
-        self.feed_duration_s = check_setting("feed_duration_s", feed_duration_s, strict=False)
+        self.start_time = None if start_time is None else check_time("start_time", start_time)
+        self.feed_duration_s = check_setting("feed_duration_s", feed_duration_s, strict=False, maximum=STREAM_HORIZON_S)
         self._now: float | None = None
         self._busy_until: float | None = None
         self.bites: list[float] = []
@@ -108,6 +151,8 @@ class _Clock:
             raise ValueError(f"{what}: stream time must be a number of seconds, got {now!r}") from None
         if not math.isfinite(now):
             raise ValueError(f"{what}: stream time must be finite, got {now}")
+        if abs(now) > STREAM_HORIZON_S:
+            raise _horizon_error(what, now)
         if self._now is not None and now < self._now - _EPS:
             raise ValueError(
                 f"{what}: the clock went back: {now:.3f} s after {self._now:.3f} s (stream times must not decrease)"
@@ -127,17 +172,21 @@ class _Clock:
 
     def push_bite(self, t: float) -> None:
         """The robot fed (or the diner took a bite) at stream time ``t``."""
-        t = float(t)
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise ValueError(f"bite time must be a number of seconds, got {t!r}") from None
         if not math.isfinite(t):
             raise ValueError(f"bite time must be finite, got {t}")
-        self.bites.append(t)
-        self.bites.sort()
+        if abs(t) > STREAM_HORIZON_S:
+            raise _horizon_error("push_bite", t)
+        bisect.insort(self.bites, t)
 
     def bite_state(self, tau: float) -> tuple[float, int]:
         """(seconds since the last bite strictly before tau, or since the start; number of such bites)."""
         n = int(np.searchsorted(np.asarray(self.bites, np.float64), tau - _EPS, side="right")) if self.bites else 0
         last = self.bites[n - 1] if n > 0 else (self.start_time if self.start_time is not None else tau)
-        return float(tau - last), n
+        return max(0.0, float(tau - last)), n  # 0 for a tick before the stream's start (first_decision_at)
 
 
 class _Ticker(_Clock):
@@ -154,13 +203,19 @@ class _Ticker(_Clock):
         max_catchup_ticks: int = MAX_CATCHUP_TICKS,
     ):
         super().__init__(start_time=start_time, feed_duration_s=feed_duration_s)
-        self.sample_every_s = check_setting("sample_every_s", sample_every_s)
-        self.window_seconds = check_setting("window_seconds", window_seconds)
-        self._first = (
-            None if first_decision_at is None else check_setting("first_decision_at", first_decision_at, minimum=None)
+        self.sample_every_s = check_setting(
+            "sample_every_s", sample_every_s, minimum=MIN_SAMPLE_EVERY_S, strict=False, maximum=MAX_SAMPLE_EVERY_S
         )
-        if isinstance(max_catchup_ticks, bool) or not isinstance(max_catchup_ticks, int) or max_catchup_ticks < 1:
-            raise ValueError(f"max_catchup_ticks must be a positive integer, got {max_catchup_ticks!r}")
+        self.window_seconds = check_setting("window_seconds", window_seconds, maximum=MAX_WINDOW_S)
+        self._first = None if first_decision_at is None else check_time("first_decision_at", first_decision_at)
+        if (
+            isinstance(max_catchup_ticks, bool)
+            or not isinstance(max_catchup_ticks, int)
+            or not 1 <= max_catchup_ticks <= MAX_CATCHUP_LIMIT
+        ):
+            raise ValueError(
+                f"max_catchup_ticks must be an integer in [1, {MAX_CATCHUP_LIMIT}], got {max_catchup_ticks!r}"
+            )
         self.max_catchup_ticks = max_catchup_ticks
         self._next: float | None = None
         self._k = 0
@@ -181,8 +236,12 @@ class _Ticker(_Clock):
         return self._run_ticks(now)
 
     def _run_ticks(self, now: float) -> list[Decision]:
+        """Ticks ``first + k * period`` at or before ``now``: the count is computed (O(1)), the newest
+        ``max_catchup_ticks`` of them are decided (O(limit)); the loop never runs more often."""
         self._ensure_ticks()
-        due = math.floor((now + _EPS - self._next) / self.sample_every_s) + 1 if now + _EPS >= self._next else 0
+        if now + _EPS < self._next:
+            return []
+        due = math.floor((now + _EPS - self._next) / self.sample_every_s) + 1
         if due > self.max_catchup_ticks:
             skip = due - self.max_catchup_ticks
             t0 = self._next
@@ -197,7 +256,9 @@ class _Ticker(_Clock):
                 stacklevel=3,
             )
         out = []
-        while self._next <= now + _EPS:
+        for _ in range(self.max_catchup_ticks):
+            if self._next > now + _EPS:
+                break
             tau = self._next
             d = self._decide(tau, self.busy_at(tau))
             if d.feed:
@@ -210,11 +271,9 @@ class _Ticker(_Clock):
 
     # frames (baselines ignore their content) -----------------------------------------------
     def push_frames(self, t, target=None, left=None, right=None) -> list[Decision]:
-        t = np.atleast_1d(np.asarray(t, np.float64))
-        if t.size == 0:
+        if np.size(t) == 0:
             return []
-        if t.ndim != 1 or not np.isfinite(t).all():
-            raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
+        t = check_timestamps(t)
         self._clock(float(t.max()), "push_frames")
         return self._run_ticks(self._now)
 
@@ -282,9 +341,9 @@ class StreamingPredictor(_Ticker):
         backend: str = "auto",
         threads: int | None = None,
     ):
-        max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s)
+        max_frame_age_s = check_setting("max_frame_age_s", max_frame_age_s, maximum=MAX_WINDOW_S)
         if context_s is not None:
-            context_s = check_setting("context_s", context_s, strict=False, maximum=3600.0)
+            context_s = check_setting("context_s", context_s, strict=False, maximum=MAX_WINDOW_S)
         if tslb_factor is not None:
             tslb_factor = check_setting("tslb_factor", tslb_factor)
         self.predictor = (
@@ -354,11 +413,7 @@ class StreamingPredictor(_Ticker):
         """Frames at stream time(s) ``t`` (s): each diner (W,) or (n, W), NaN where a detector
         found nothing, ``None`` for a diner whose frame did not come. Returns the decisions of
         every tick this completes."""
-        t = np.atleast_1d(np.asarray(t, np.float64))
-        if t.ndim != 1 or t.size == 0 or not np.isfinite(t).all():
-            raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
-        if (np.diff(t) < 0).any():
-            raise ValueError("frame timestamps must not decrease within one push")
+        t = check_timestamps(t)
         rows = {}
         for name, r in zip(DINERS, (target, left, right)):
             if r is None:
