@@ -44,6 +44,7 @@ from typing import Any
 NEURAL_MODELS = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
 BASELINE_MODELS = ("svm", "logistic-sgd", "always-feed")
 ALL_MODELS = NEURAL_MODELS + BASELINE_MODELS
+MAX_W = 64.0  # the largest SoNNET filter scale model.w (the bundle runtime accepts the same range)
 CRITERIA = ("val_loss", "val_f1")
 
 
@@ -126,6 +127,11 @@ class ModelConfig:
             )
         if not 0.0 <= self.bn_momentum < 1.0:
             raise ConfigError(f"model.bn_momentum must be in [0, 1), got {self.bn_momentum}")
+        if self.w > MAX_W:
+            raise ConfigError(
+                f"model.w must be in (0, {MAX_W:g}] (SoNNET filters round(32w), round(16w), round(8w): "
+                f"{MAX_W:g} gives {round(32 * MAX_W)}/{round(16 * MAX_W)}/{round(8 * MAX_W)}), got {self.w:g}"
+            )
         if self.tcn_filters < 1 or self.tcn_kernel < 1 or not self.tcn_dilations or min(self.tcn_dilations) < 1:
             raise ConfigError(
                 f"model: TCN filters, kernel and dilations must be >= 1, got {self.tcn_filters}, "
@@ -504,4 +510,16 @@ def resolve(preset: str, model: str, sets=()) -> tuple[RunConfig, ExecConfig]:
     _choice("model", "name", model, ALL_MODELS)
     run = replace(p.run, model=replace(p.run.model, name=model))
     run, exe = apply_overrides(run, p.exec, p.per_model.get(model, {}))
-    return apply_overrides(run, exe, sets)
+    run, exe = apply_overrides(run, exe, sets)
+    _check_model_name(run, model)
+    return run, exe
+
+
+def _check_model_name(run: RunConfig, model: str) -> None:
+    """``model.name`` overridden to another model than the one asked for would train that one under
+    the asked model's name (runs, sweeps and reports label it by ``model``)."""
+    if run.model.name != model:
+        raise ConfigError(
+            f"model.name={run.model.name!r} contradicts the model {model!r} (--model or the sweep's model "
+            "axis): choose the model there, not with --set model.name"
+        )

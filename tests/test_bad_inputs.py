@@ -496,3 +496,54 @@ def test_bad_input(base, tmp_path, capsys, name, copy, damage, command, expect):
 
 def test_case_ids_are_unique():
     assert len({c[0] for c in CASES}) == len(CASES)
+
+
+# --------------------------------------------------------------------------------------------- settings
+# id, command (after `loso`/`train-deploy --cache CACHE --out OUT`), environment, expected message (regex).
+# Each is refused before anything is trained or written.
+SETTING_CASES = [
+    ("w_huge", ["--model", "triplet-sonnet", "--set", "model.w=1000"], {}, r"model.w must be in \(0, 64\].*got 1000"),
+    ("w_zero", ["--model", "couplet-sonnet", "--set", "model.w=0"], {}, r"model: need w > 0"),
+    (
+        "model_name_contradicts",
+        ["--model", "triplet-tcn", "--set", "model.name=svm"],
+        {},
+        r"model.name='svm' contradicts the model 'triplet-tcn'",
+    ),
+    (
+        "onednn_unavailable",
+        ["--model", "couplet-tcn", "--set", "exec.conv_impl=onednn"],
+        {"SONNET_JAX_ONEDNN": "0"},
+        r"exec.conv_impl=onednn: conv impl 'onednn' is unavailable: turned off by SONNET_JAX_ONEDNN=0",
+    ),
+]
+
+
+@pytest.mark.parametrize("command", ["loso", "train-deploy"])
+@pytest.mark.parametrize("name,args,env,expect", SETTING_CASES, ids=[c[0] for c in SETTING_CASES])
+def test_bad_setting(base, tmp_path, capsys, monkeypatch, command, name, args, env, expect):
+    from sonnet_jax.ops import onednn
+
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    if env:
+        monkeypatch.setattr(onednn, "_state", {})  # loaded again under this environment
+    out = tmp_path / "run"
+    rc = main([command, "--cache", str(base / C), "--out", str(out), "--preset", "tiny", *args])
+    _, err = capsys.readouterr()
+    assert "Traceback" not in err and rc == 2, err
+    assert err.startswith("error: ") and err.count("\n") == 1 and re.search(expect, err), err
+    assert not out.exists()  # refused before anything was written
+
+
+def test_onednn_unavailable_inside_a_conv_is_a_setting_error(monkeypatch):
+    """Where no CLI check ran (a library call), the conv itself raises the same one-line ValueError."""
+    import jax.numpy as jnp
+
+    from sonnet_jax.ops import conv, onednn
+
+    monkeypatch.setenv("SONNET_JAX_ONEDNN", "0")
+    monkeypatch.setattr(onednn, "_state", {})
+    with pytest.raises(ValueError, match="exec.conv_impl=onednn: .*turned off by SONNET_JAX_ONEDNN=0") as e:
+        conv.conv2d(jnp.ones((1, 5, 5, 2)), jnp.ones((3, 3, 2, 4)), impl="onednn")
+    assert isinstance(e.value, RuntimeError) and "\n" not in str(e.value)

@@ -304,3 +304,49 @@ def test_export_cli_errors(good, tmp_path, capsys):
     assert main(["export", str(run), "--out", str(tmp_path / "b")]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert main(["export", str(run), "--out", str(tmp_path / "b"), "--overwrite"]) == 0
+
+
+def _forged_header(shape, offsets=None):
+    """A files() edit: weights.safetensors whose first tensor's header entry claims ``shape``."""
+    import struct
+
+    def f(dst, m):
+        p = dst / "weights.safetensors"
+        data = p.read_bytes()
+        (n,) = struct.unpack("<Q", data[:8])
+        header = json.loads(data[8 : 8 + n])
+        name = sorted(k for k in header if k != "__metadata__")[0]
+        header[name]["shape"] = shape
+        if offsets is not None:
+            header[name]["data_offsets"] = offsets
+        h = json.dumps(header).encode()
+        h += b" " * (-len(h) % 8)
+        p.write_bytes(struct.pack("<Q", len(h)) + h + data[8 + n :])
+        m["files"]["weights.safetensors"] = {"sha256": file_sha256(p), "bytes": p.stat().st_size}
+
+    return f
+
+
+SAFETENSORS_CASES = [
+    # 2^32 x 2^32 x 4 wraps int64 to 0: with data_offsets [0, 0] the old check passed and numpy's reshape failed
+    ("shape overflows int64", _forged_header([2**32, 2**32, 4], [0, 0]), r"has shape \[4294967296, 4294967296, 4\]"),
+    ("shape overflows, offsets kept", _forged_header([2**62, 2**62]), r"more than the file's"),
+    ("dimension beyond uint64", _forged_header([2**70]), r"more than the file's"),
+    ("fractional dimension", _forged_header([2.5, 2]), r"bad safetensors entry"),
+    ("boolean dimension", _forged_header([True, 64]), r"bad safetensors entry"),
+    ("shape not a list", _forged_header("64"), r"bad safetensors entry"),
+]
+
+
+@pytest.mark.parametrize("case,edit,match", SAFETENSORS_CASES, ids=[c[0] for c in SAFETENSORS_CASES])
+def test_forged_safetensors_header(good, tmp_path, capsys, case, edit, match):
+    b = tampered(good[0], tmp_path / "b", files=edit)
+    with pytest.raises(BundleError, match=match) as e:
+        load_bundle(b)
+    assert "weights.safetensors" in str(e.value) and "\n" not in str(e.value)
+    # the CLI that loads bundles (replay) reports it in one line, naming the file
+    from sonnet_jax.cli import main
+
+    assert main(["replay", str(b), "--sessions", str(tmp_path / "none"), "--session", "01"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("\n") == 1 and "weights.safetensors" in err, err

@@ -66,4 +66,10 @@ def resolve_args(a, model: str, cache=None):
     fps = cache_fps(cache) if cache is not None else None
     if fps is not None:
         sets.insert(0, f"data.fps={fps:g}")
-    return resolve(a.preset, model, sets)
+    run, exe = resolve(a.preset, model, sets)
+    if exe.conv_impl == "onednn":  # refused now, in one line, not as a traceback from inside training
+        from sonnet_jax.ops import onednn
+
+        if not onednn.available():
+            raise onednn.unavailable_error()
+    return run, exe

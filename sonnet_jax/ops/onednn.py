@@ -211,10 +211,22 @@ def version() -> str | None:
     return _load().get("version")
 
 
+class OneDNNUnavailable(ValueError, RuntimeError):
+    """conv impl 'onednn' asked for where the library is not loaded (a setting error: ValueError,
+    so the CLI reports it in one line; also a RuntimeError, as before)."""
+
+
+def unavailable_error() -> OneDNNUnavailable:
+    return OneDNNUnavailable(
+        f"exec.conv_impl=onednn: conv impl 'onednn' is unavailable: {_load().get('error')} "
+        "(`sonnet-jax env` says more; exec.conv_impl=auto uses oneDNN only where it is available)"
+    )
+
+
 def _require():
     st = _load()
     if "lib" not in st:
-        raise RuntimeError(f"conv impl 'onednn' is unavailable: {st['error']}")
+        raise unavailable_error()
 
 
 def _call(which, out_shape, a, b, geom):

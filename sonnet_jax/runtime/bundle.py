@@ -110,13 +110,22 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
     for name, info in header.items():
         try:
             dt = np.dtype(_DTYPES[info["dtype"]])
-            if len(info["data_offsets"]) != 2 or any(int(v) < 0 for v in info["shape"]):
+            offs, shape = info["data_offsets"], info["shape"]
+            if not (isinstance(offs, list) and len(offs) == 2 and isinstance(shape, list)):
                 raise ValueError
-            a, b = (int(v) for v in info["data_offsets"])
-            shape = tuple(int(s) for s in info["shape"])
+            if not all(_is_int(v) and v >= 0 for v in offs + shape):  # whole numbers, not 2.5 or true
+                raise ValueError
+            a, b = offs
+            shape = tuple(shape)
         except (KeyError, TypeError, ValueError):
             raise BundleError(f"{path}: bad safetensors entry for tensor {name!r}: {info!r}") from None
-        if not 0 <= a <= b <= len(body) or (b - a) != dt.itemsize * int(np.prod(shape, dtype=np.int64)):
+        nbytes = dt.itemsize * math.prod(shape)  # exact (Python integers): a huge shape cannot wrap around
+        if nbytes > len(body) or max(shape, default=0) > 2**62:
+            raise BundleError(
+                f"{path}: tensor {name!r} has shape {list(shape)} ({nbytes} bytes), more than the file's "
+                f"{len(body)} data bytes: a damaged or forged header"
+            )
+        if not 0 <= a <= b <= len(body) or (b - a) != nbytes:
             raise BundleError(
                 f"{path}: tensor {name!r} has offsets {a}..{b} that do not fit its shape {shape} "
                 f"or the file ({len(body)} data bytes)"
