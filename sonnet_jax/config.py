@@ -510,16 +510,15 @@ def resolve(preset: str, model: str, sets=()) -> tuple[RunConfig, ExecConfig]:
     _choice("model", "name", model, ALL_MODELS)
     run = replace(p.run, model=replace(p.run.model, name=model))
     run, exe = apply_overrides(run, p.exec, p.per_model.get(model, {}))
-    run, exe = apply_overrides(run, exe, sets)
-    _check_model_name(run, model)
-    return run, exe
+    return apply_overrides(run, exe, sets)
 
 
-def _check_model_name(run: RunConfig, model: str) -> None:
-    """``model.name`` overridden to another model than the one asked for would train that one under
-    the asked model's name (runs, sweeps and reports label it by ``model``)."""
+def check_model_name(run: RunConfig, model: str) -> None:
+    """ConfigError when ``model.name`` was overridden (``--set model.name``) to another model than the
+    one the command was asked for (``--model``): that one would be trained under the asked model's
+    name (runs and reports label it by ``--model``)."""
     if run.model.name != model:
         raise ConfigError(
-            f"model.name={run.model.name!r} contradicts the model {model!r} (--model or the sweep's model "
-            "axis): choose the model there, not with --set model.name"
+            f"model.name={run.model.name!r} contradicts --model {model}: choose the model with --model, "
+            "not with --set model.name"
         )

@@ -508,7 +508,7 @@ SETTING_CASES = [
         "model_name_contradicts",
         ["--model", "triplet-tcn", "--set", "model.name=svm"],
         {},
-        r"model.name='svm' contradicts the model 'triplet-tcn'",
+        r"model.name='svm' contradicts --model triplet-tcn",
     ),
     (
         "onednn_unavailable",

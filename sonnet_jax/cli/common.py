@@ -60,13 +60,14 @@ def cache_fps(cache) -> float | None:
 
 def resolve_args(a, model: str, cache=None):
     """(RunConfig, ExecConfig) of a command's arguments; data.fps follows the cache unless --set."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.config import check_model_name, resolve
 
     sets = list(a.sets or [])
     fps = cache_fps(cache) if cache is not None else None
     if fps is not None:
         sets.insert(0, f"data.fps={fps:g}")
     run, exe = resolve(a.preset, model, sets)
+    check_model_name(run, model)
     if exe.conv_impl == "onednn":  # refused now, in one line, not as a traceback from inside training
         from sonnet_jax.ops import onednn
 
