@@ -8,7 +8,10 @@
                                 other file and ``manifest_sha256`` over the manifest itself
     BUNDLE/weights.safetensors  params, BN statistics and the scaler (``sonnet_jax.runtime.bundle``)
     BUNDLE/model.onnx           with ``onnx=True`` (``--onnx``): the model as an ONNX graph
-                                (``sonnet_jax.deploy.onnx``), listed and checksummed in the manifest
+                                (``sonnet_jax.deploy.onnx``), listed and checksummed in the manifest,
+                                which also records the numpy forward's logits on the bundle's check
+                                windows (``onnx.check_logits``, ``sonnet_jax.runtime.graph``): the
+                                runtime runs the graph on them before using it
 
 The output folder follows sonnet_jax/io/outdir.py (kind "bundle"): a new or empty folder is
 written; an existing bundle is replaced only with ``overwrite`` (``--overwrite``); anything else

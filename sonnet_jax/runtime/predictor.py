@@ -100,6 +100,7 @@ class Predictor:
         self._pool = b.manifest.get("architecture", {}).get("pool")
         self.triplet = b.model_name.startswith("triplet")
         self.backend = "numpy"
+        self.graph_check_error: float | None = None  # onnx: the graph's largest relative logit difference
         if backend == "auto":
             backend = "onnx" if (b.has_onnx and onnxruntime_available() and self.dtype == np.float32) else "numpy"
         if backend == "onnx":
