@@ -8,7 +8,10 @@
                                 other file and ``manifest_sha256`` over the manifest itself
     BUNDLE/weights.safetensors  params, BN statistics and the scaler (``sonnet_jax.runtime.bundle``)
     BUNDLE/model.onnx           with ``onnx=True`` (``--onnx``): the model as an ONNX graph
-                                (``sonnet_jax.deploy.onnx``), listed and checksummed in the manifest
+                                (``sonnet_jax.deploy.onnx``), listed and checksummed in the manifest,
+                                which also records the numpy forward's logits on the bundle's check
+                                windows (``onnx.check_logits``, ``sonnet_jax.runtime.graph``): the
+                                runtime runs the graph on them before using it
 
 The output folder follows sonnet_jax/io/outdir.py (kind "bundle"): a new or empty folder is
 written; an existing bundle is replaced only with ``overwrite`` (``--overwrite``); anything else
@@ -45,6 +48,7 @@ from sonnet_jax.runtime.bundle import (
     manifest_digest,
     write_safetensors,
 )
+from sonnet_jax.runtime.graph import check_windows
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 
 DECISION_THRESHOLD = 0.5
@@ -278,7 +282,9 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
             parts.name, parts.mcfg, parts.spec, parts.variables, parts.lo, parts.hi, parts.scaled, SCALER_EPS
         )
         _seal(folder, manifest, files)  # a numpy-only bundle first: the graph is checked against it
-        err = onnx_mod.check_graph(graph, Predictor(load_bundle(folder), backend="numpy"))
+        numpy_pred = Predictor(load_bundle(folder), backend="numpy")
+        err = onnx_mod.check_graph(graph, numpy_pred)
+        check_logits = numpy_pred.logits(*check_windows(numpy_pred.bundle))
         (folder / ONNX).write_bytes(graph)
         files[ONNX] = folder / ONNX
         manifest["onnx"] = {
@@ -297,6 +303,7 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
             },
             "exporter": onnx_mod.versions(),
             "logit_rel_diff_vs_numpy": err,
+            "check_logits": [float(v) for v in check_logits],
         }
     _seal(folder, manifest, files)
     return manifest

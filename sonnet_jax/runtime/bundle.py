@@ -21,6 +21,8 @@ A bundle is a directory::
 - a tensor missing, extra, of another dtype than float32 or of another shape than the manifest's
   model config implies (``sonnet_jax.runtime.models.expected_shapes``), non-finite weights or
   scaler, a negative BN variance;
+- an ONNX graph holding non-finite or external tensors (``sonnet_jax.runtime.graph``); the graph's
+  output is checked against the numpy forward when a ``Predictor`` runs it (``backend="onnx"``);
 - a feature layout different from the caller's (``expected_spec``).
 
 The digest catches accidents, not edits: anyone can recompute it, so every field is checked on
@@ -40,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .graph import CHECK_WINDOWS, graph_tensor_problem
 from .models import MODEL_NAMES, expected_shapes, small_input_rules, sonnet_filters
 
 FORMAT = "sonnet-jax-bundle"
@@ -107,13 +110,22 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
     for name, info in header.items():
         try:
             dt = np.dtype(_DTYPES[info["dtype"]])
-            if len(info["data_offsets"]) != 2 or any(int(v) < 0 for v in info["shape"]):
+            offs, shape = info["data_offsets"], info["shape"]
+            if not (isinstance(offs, list) and len(offs) == 2 and isinstance(shape, list)):
                 raise ValueError
-            a, b = (int(v) for v in info["data_offsets"])
-            shape = tuple(int(s) for s in info["shape"])
+            if not all(_is_int(v) and v >= 0 for v in offs + shape):  # whole numbers, not 2.5 or true
+                raise ValueError
+            a, b = offs
+            shape = tuple(shape)
         except (KeyError, TypeError, ValueError):
             raise BundleError(f"{path}: bad safetensors entry for tensor {name!r}: {info!r}") from None
-        if not 0 <= a <= b <= len(body) or (b - a) != dt.itemsize * int(np.prod(shape, dtype=np.int64)):
+        nbytes = dt.itemsize * math.prod(shape)  # exact (Python integers): a huge shape cannot wrap around
+        if nbytes > len(body) or max(shape, default=0) > 2**62:
+            raise BundleError(
+                f"{path}: tensor {name!r} has shape {list(shape)} ({nbytes} bytes), more than the file's "
+                f"{len(body)} data bytes: a damaged or forged header"
+            )
+        if not 0 <= a <= b <= len(body) or (b - a) != nbytes:
             raise BundleError(
                 f"{path}: tensor {name!r} has offsets {a}..{b} that do not fit its shape {shape} "
                 f"or the file ({len(body)} data bytes)"
@@ -416,7 +428,7 @@ def check_manifest(manifest: dict, where: Path) -> None:
     lo, hi = THRESHOLD_RANGE
     _num(manifest, "decision.threshold", where, lo, hi)
     _num(manifest, "robot.time_since_last_bite_factor", where, 0.0, 1.0, lo_open=True)
-    _num(manifest, "robot.sample_every_s", where, 0.0, 600.0, lo_open=True)
+    _num(manifest, "robot.sample_every_s", where, 1e-3, 600.0)  # as the streaming predictor's bounds
     files = _field(manifest, "files", where)
     if not isinstance(files, dict) or WEIGHTS not in files:
         raise BundleError(f"{where}: 'files' must list {WEIGHTS}")
@@ -453,6 +465,15 @@ def check_manifest(manifest: dict, where: Path) -> None:
             )
         if o.get("includes_scaler") is not True:
             raise BundleError(f"{where}: 'onnx.includes_scaler' must be true (the graph takes unscaled windows)")
+        if "check_logits" in o:
+            z = o["check_logits"]
+            if not (
+                isinstance(z, list) and len(z) == CHECK_WINDOWS and all(_is_num(v) and math.isfinite(v) for v in z)
+            ):
+                raise BundleError(
+                    f"{where}: 'onnx.check_logits' must be {CHECK_WINDOWS} finite numbers (the numpy forward's "
+                    f"logits on the check windows), got {z!r}"
+                )
 
 
 def _read_listed(root: Path, name: str, info: dict) -> bytes:
@@ -521,6 +542,14 @@ def _check_tensors(flat: dict[str, np.ndarray], manifest: dict, wpath: Path, mpa
             raise BundleError(f"{wpath}: BN variance {k!r} has negative values; refusing the bundle")
 
 
+def check_graph_tensors(data: bytes, where) -> None:
+    """BundleError naming ``where`` when the ONNX graph ``data`` holds non-finite or external tensors
+    (``sonnet_jax.runtime.graph``)."""
+    problem = graph_tensor_problem(data)
+    if problem:
+        raise BundleError(f"{where}: the ONNX graph is refused: {problem}")
+
+
 def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
     """Open and verify a bundle directory; with ``expected_spec`` also check the caller's feature layout.
 
@@ -559,6 +588,8 @@ def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
     _check_tensors(flat, manifest, path / WEIGHTS, mpath)
     params, stats = unflatten(flat, "params"), unflatten(flat, "batch_stats")
     onnx = data[manifest["onnx"]["file"]] if "onnx" in manifest else None
+    if onnx is not None:
+        check_graph_tensors(onnx, path / manifest["onnx"]["file"])
     b = Bundle(
         path=path,
         manifest=manifest,
