@@ -19,7 +19,11 @@ is not a run directory is never touched (sonnet_jax.io.outdir).
 Resume state: each save writes ``state/.tmp-s-N-PID`` completely, renames it to ``state/s-N``, then
 points ``state/LATEST.json`` at it (an atomic replace) and only then removes older states. A kill at
 any point leaves LATEST naming a complete state (or no state, before the first save); leftovers of
-an interrupted save are ignored and removed by the next save or load.
+an interrupted save are ignored and removed by the next save or load. A state that cannot be read
+back (a truncated or edited file, rows that do not fit the model) is reported in one line on stderr
+and set aside whole as ``state.damaged-<UTC time>/`` (never deleted); the run then continues from
+its finished folds. Row r of every saved array is the state of task r of ``slots + parked``
+(sonnet_jax/train/scheduler.py), so a state resumes under any strategy and fold chunk.
 """
 
 from __future__ import annotations
@@ -28,7 +32,10 @@ import json
 import os
 import shutil
 import sys
+import time
+import zipfile
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -38,6 +45,7 @@ from sonnet_jax.io.outdir import KINDS, OutputError, check_output
 from sonnet_jax.train.folds import FoldPlan
 
 RUN_FORMAT = "sonnet-jax-run/1"
+BOOK_KEYS = ("slots", "parked", "layout", "book", "pending", "curves")  # book.json of a resume state
 assert RUN_FORMAT.startswith(KINDS["run"][1])
 
 # Test hook: called with the name of each write point of save_state ("tmp", "arrays", "book",
@@ -155,9 +163,7 @@ class RunDir:
                 arrays[f"{part}_{i:05d}"] = np.asarray(leaf)
         np.savez(tmp / "arrays.npz", **arrays)
         _fault("arrays")
-        (tmp / "book.json").write_text(
-            json.dumps(jsonable({k: state[k] for k in ("slots", "book", "pending", "curves")}))
-        )
+        (tmp / "book.json").write_text(json.dumps(jsonable({k: state[k] for k in BOOK_KEYS if k in state})))
         _fault("book")
         target = self.state / name
         if target.exists():  # an earlier save renamed it but died before the pointer: garbage
@@ -188,20 +194,54 @@ class RunDir:
                 else:
                     e.unlink(missing_ok=True)
 
-    def load_state(self) -> dict | None:
-        """The last complete saved state as flat leaves (train_folds rebuilds the trees), or None."""
-        name = self._latest_name()
-        self._clean(keep=name)
-        if name is None:
+    def load_state(self, check: Callable[[dict], None] | None = None) -> dict | None:
+        """The last complete saved state as flat leaves (train_folds rebuilds the trees), or None.
+        ``check`` may raise ValueError for a state that does not fit the run; such a state, or one
+        that cannot be read, is set aside (module docstring) and None returned."""
+        if not self.state.is_dir():
             return None
+        pointer = self.state / "LATEST.json"
+        name = self._latest_name()
+        if name is None:
+            if pointer.exists():  # a save never leaves a pointer to an incomplete state
+                self._set_aside(f"{pointer} names no complete state")
+            else:
+                self._clean(keep=None)
+            return None
+        self._clean(keep=name)
         t = self.state / name
-        with np.load(t / "arrays.npz") as z:
-            leaves = {
-                part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
-                for part in ("state", "best", "scaler")
-            }
-        book = json.loads((t / "book.json").read_text())
-        return {**leaves, **book, "flat": True}
+        try:
+            with np.load(t / "arrays.npz") as z:
+                leaves = {
+                    part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
+                    for part in ("state", "best", "scaler")
+                }
+            book = json.loads((t / "book.json").read_text())
+            if not isinstance(book, dict):
+                raise ValueError("book.json is not an object")
+            out = {**leaves, **book, "flat": True}
+            rows = len(out["slots"]) + len(out.get("parked", []))
+            if any(len(a) != rows for part in ("state", "best", "scaler") for a in leaves[part]):
+                raise ValueError(f"arrays.npz does not hold {rows} rows in every array")
+            if check is not None:
+                check(out)
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+            why = " ".join(f"{type(e).__name__}: {e}".split())
+            self._set_aside(f"{t}: {why}")
+            return None
+        return out
+
+    def _set_aside(self, why: str) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        dest = self.path / f"state.damaged-{stamp}"
+        n = 1
+        while dest.exists():
+            dest, n = self.path / f"state.damaged-{stamp}-{n}", n + 1
+        os.replace(self.state, dest)
+        print(
+            f"warning: damaged resume state ({why}); set aside as {dest}; training goes on from the finished folds",
+            file=sys.stderr,
+        )
 
     def clear_state(self) -> None:
         shutil.rmtree(self.state, ignore_errors=True)

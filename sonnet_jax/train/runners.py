@@ -29,10 +29,10 @@ ALL_MODELS = NEURAL + BASELINES
 def auto_fold_chunk(engine, n_tasks: int, max_train: int, exe: ExecConfig) -> int:
     """Slots per chunk: exec.fold_chunk if set, else the most tasks whose compiled epoch fits the
     memory budget (XLA's own memory analysis; halving from all tasks, compiles are reused)."""
-    if exe.fold_chunk > 0:
-        return min(exe.fold_chunk, n_tasks)
     if exe.strategy == "sequential" or n_tasks == 1:
         return 1
+    if exe.fold_chunk > 0:
+        return min(exe.fold_chunk, n_tasks)
     if exe.memory_gib > 0:
         budget = exe.memory_gib * 2**30
     else:
@@ -204,6 +204,8 @@ class _FoldBar:
 
 
 def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> dict:
+    """``fold_chunk``: the most slots a training epoch ran with (this process; the chunk when it
+    trained nothing)."""
     return {
         "compile_seconds": engine.compile_seconds,
         "train_seconds": t_train,
@@ -216,11 +218,11 @@ def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> di
 
 
 def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool):
-    from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
+    from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
 
     engine = make_engine(run, exe, spec, windows)
     done = rd.load_done(plans) if resuming else {}
-    resume = rd.load_state() if resuming else None
+    resume = rd.load_state(check=lambda s: check_resume(engine, plans, s)) if resuming else None
     n_slots = auto_fold_chunk(engine, len(plans), max(len(p.train_idx) for p in plans), exe)
     bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet)
 
@@ -228,19 +230,20 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
         rd.save_fold(res)
         bar.fold_done()
 
-    prog = Progress(
-        on_epoch=bar.on_epoch, on_fold_done=on_fold_done, save_state=rd.save_state if exe.checkpoint_every else None
-    )
+    prog = Progress(on_epoch=bar.on_epoch, on_fold_done=on_fold_done, save_state=rd.save_state)
     t0 = time.perf_counter()
+    stats = {}
     try:
-        results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done)
+        results, curves = train_folds(
+            engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done, stats=stats
+        )
     finally:
         bar.close()
     t_train = time.perf_counter() - t0
     t0 = time.perf_counter()
     per_fold, probs = evaluate_folds(engine, results, n_slots=n_slots)
     t_eval = time.perf_counter() - t0
-    return per_fold, probs, curves, _timings(engine, results, n_slots, t_train, t_eval)
+    return per_fold, probs, curves, _timings(engine, results, stats.get("slots") or n_slots, t_train, t_eval)
 
 
 def _write_outputs(rd: RunDir, windows, plans, per_fold, probs, curves, timings) -> dict:
@@ -299,7 +302,7 @@ def run_loso_grid(
     skips the other's runs). ``state_dir`` holds the group's resume state (removed when the group
     completes). Returns each point's summary."""
     from sonnet_jax.train.folded_gamma import foldable
-    from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
+    from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
 
     if not runs or len(outs) != len(runs):
         raise ValueError("one output directory per grid point is required")
@@ -343,7 +346,7 @@ def run_loso_grid(
                 for (_, fid), r in rds[i].load_done(plans, point=h).items():
                     r.hyper = hypers[h]
                     done[(h, fid)] = r
-        resume = group.load_state() if same_group else None
+        resume = group.load_state(check=lambda s: check_resume(engine, plans, s, len(todo))) if same_group else None
         n_slots = auto_fold_chunk(engine, len(plans) * len(todo), max(len(p.train_idx) for p in plans), exe)
         bar = _FoldBar(
             len(plans) * len(todo), len(done), f"{base.model.name} {len(todo)} points x {len(plans)} folds", quiet
@@ -356,12 +359,13 @@ def run_loso_grid(
         prog = Progress(
             on_epoch=bar.on_epoch,
             on_fold_done=on_fold_done,
-            save_state=group.save_state if exe.checkpoint_every else None,
+            save_state=group.save_state,
         )
         t0 = time.perf_counter()
+        stats = {}
         try:
             results, curves = train_folds(
-                engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done, hypers=hypers
+                engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done, hypers=hypers, stats=stats
             )
         finally:
             bar.close()
@@ -372,7 +376,7 @@ def run_loso_grid(
             per_fold, probs = evaluate_folds(engine, mine, n_slots=n_slots)
             my_curves = [{k: v for k, v in c.items() if k != "point"} for c in curves if c.get("point", 0) == h]
             timings = {
-                **_timings(engine, mine, n_slots, t_train, time.perf_counter() - t1),
+                **_timings(engine, mine, stats.get("slots") or n_slots, t_train, time.perf_counter() - t1),
                 "grid_batched_points": len(todo),
                 "note": "train_seconds and compile_seconds: the whole batched grid",
             }

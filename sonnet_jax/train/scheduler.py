@@ -6,7 +6,8 @@ epoch, validates every slot, updates each task's :class:`StopRecord` (early stop
 ``train.criterion``, the kept parameters on ``train.checkpoint_criterion``), hands finished tasks to
 ``progress.on_fold_done`` and refills their slots (same shapes: nothing recompiles). When no task is
 pending and half the slots are idle, the slots are compacted so finished tasks stop costing
-compute. After every epoch ``progress.save_state`` receives everything needed to resume.
+compute. Every ``exec.checkpoint_every`` epochs (and after the last) ``progress.save_state``
+receives everything needed to resume, per task, so a resume may use another strategy or chunk.
 
 A task whose training or validation loss is not finite stops the run with :class:`TrainingError`
 naming the fold, the grid point and the epoch (the finished folds are already saved).
@@ -117,7 +118,13 @@ def _key(t: TaskId) -> str:
 
 class _Run:
     """The mutable state of one train_folds call: slots (device state with a leading slot axis),
-    pending tasks, stop records, curves."""
+    pending tasks, stop records, curves.
+
+    The resume state is kept per task: row r of every saved array belongs to task ``rows[r]`` (a
+    slot's task, ``None`` for an idle slot, then the parked tasks), so a resume may lay the tasks
+    into another number of slots (another ``exec.fold_chunk`` or ``exec.strategy``). Parked tasks
+    are started but hold no slot (more started tasks than the new chunk has slots); they take the
+    next free slot before any pending task, with their saved state."""
 
     def __init__(self, engine: Engine, plans: list[FoldPlan], hypers: list[dict] | None):
         self.engine = engine
@@ -131,7 +138,10 @@ class _Run:
         self.pending: list[TaskId] = []
         self.book: dict[str, StopRecord] = {}
         self.curves: list[dict] = []
+        self.parked: dict[TaskId, tuple] = {}  # started tasks without a slot: (state, best, scaler) rows
         self.st = self.best = self.scaler = None
+        self.n_slots = 1  # the chunk: slots of this run before compaction
+        self.max_slots = 0  # the most slots an epoch ran with
 
     def plan(self, t: TaskId) -> FoldPlan:
         return self.by_fold[t[1]]
@@ -152,6 +162,7 @@ class _Run:
     # ---- slots --------------------------------------------------------------------------
     def start(self, todo: list[TaskId], n_slots: int) -> None:
         K = max(1, min(n_slots, len(todo)))
+        self.n_slots = n_slots
         self.slots, self.pending = list(todo[:K]), list(todo[K:])
         self.st = tmap(jnp.asarray, _stack([tmap(np.asarray, self.init_task(t)) for t in self.slots]))
         self.best = {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}
@@ -159,38 +170,65 @@ class _Run:
         self.scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
         self.book = {_key(t): StopRecord() for t in self.slots}
 
-    def restore(self, resume: dict, done: set) -> None:
-        template = self.engine.init_fold(0)
-
-        def unflat(tree, leaves):
-            return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(tree), [jnp.asarray(a) for a in leaves])
-
-        self.slots = [tuple(t) if t is not None and tuple(t) not in done else None for t in resume["slots"]]
-        self.st = unflat(template, resume["state"])
-        self.best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
-        self.scaler = tuple(jnp.asarray(a) for a in resume["scaler"])
-        self.book = {
-            k: StopRecord(**v) for k, v in resume["book"].items() if tuple(int(x) for x in k.split("-")) not in done
-        }
-        self.pending = [tuple(t) for t in resume["pending"] if tuple(t) not in done]
-        self.curves = [c for c in resume["curves"] if (c.get("point", 0), c["fold_id"]) not in done]
+    def restore(self, resume: dict, done: set, n_slots: int) -> None:
+        """Continue from a saved state. The saved slot layout is kept when the state was saved under
+        the same strategy and chunk (the same float order as an uninterrupted run); otherwise every
+        started task is laid into this run's ``n_slots`` slots by its own saved row."""
+        rows, state, best, scaler = _rows(self.engine, resume)
+        n_saved = len(resume["slots"])
+        alive = {t for t in rows if t is not None and t not in done}
+        self.book = {k: StopRecord(**v) for k, v in resume["book"].items() if _task(k) in alive}
+        pending = [tuple(t) for t in resume["pending"] if tuple(t) not in done and tuple(t) not in alive]
+        self.curves = [c for c in resume["curves"] if (c.get("point", 0), c["fold_id"]) in alive]
+        self.n_slots = n_slots
+        layout = resume.get("layout")
+        if layout is not None:
+            exact = layout == [self.engine.exe.strategy, n_slots]
+        else:  # a state saved before the layout was recorded: a vmap one resumes as it was laid
+            exact = self.engine.exe.strategy == "vmap" and n_saved <= n_slots
+        if exact:
+            sel = list(range(n_saved))
+            self.slots = [t if t in alive else None for t in rows[:n_saved]]
+            parked = [r for r in range(n_saved, len(rows)) if rows[r] in alive]
+        else:
+            started = [r for r, t in enumerate(rows) if t in alive]
+            K = max(1, min(n_slots, len(started) + len(pending)))
+            sel = started[:K]
+            self.slots = [rows[r] for r in sel]
+            parked = started[K:]
+            if len(sel) < K:  # idle slots (filled from the pending tasks next): any valid row will do
+                sel = sel + [sel[0] if sel else -1] * (K - len(sel))
+                self.slots += [None] * (K - len(self.slots))
+        pick = lambda tree, idx: tmap(lambda a: a[np.asarray(idx)], tree)  # noqa: E731
+        if min(sel) < 0:  # nothing started: idle rows from a fresh init
+            fresh = tmap(np.asarray, self.engine.init_fold(0))
+            one = lambda tree: tmap(lambda a: np.repeat(np.asarray(a)[None], len(sel), 0), tree)  # noqa: E731
+            st_k, best_k = one(fresh), one({"params": fresh["params"], "batch_stats": fresh["batch_stats"]})
+            F = self.engine.spec.width
+            sc_k = (np.zeros((len(sel), 3, F), np.float32), np.ones((len(sel), 3, F), np.float32))
+        else:
+            st_k, best_k, sc_k = pick(state, sel), pick(best, sel), pick(scaler, sel)
+        self.st, self.best = tmap(jnp.asarray, st_k), tmap(jnp.asarray, best_k)
+        self.scaler = tuple(jnp.asarray(a) for a in sc_k)
+        self.parked = {rows[r]: (_one(state, r), _one(best, r), _one(scaler, r)) for r in parked}
+        self.pending = [rows[r] for r in parked] + pending
 
     def refill(self) -> None:
         """Pending tasks into free slots: shapes stay, nothing recompiles."""
         for k in range(len(self.slots)):
             if self.slots[k] is None and self.pending:
                 t = self.pending.pop(0)
-                fresh = tmap(jnp.asarray, self.init_task(t))
-                self.st = tmap(lambda a, b: a.at[k].set(b), self.st, fresh)
-                self.best = tmap(
-                    lambda a, b: a.at[k].set(b),
-                    self.best,
-                    {"params": fresh["params"], "batch_stats": fresh["batch_stats"]},
-                )
-                lo, hi = self.scaler_for(t)
+                if t in self.parked:  # a started task: its saved state and stop record
+                    st_t, best_t, (lo, hi) = self.parked.pop(t)
+                else:
+                    st_t = tmap(jnp.asarray, self.init_task(t))
+                    best_t = {"params": st_t["params"], "batch_stats": st_t["batch_stats"]}
+                    lo, hi = self.scaler_for(t)
+                    self.book[_key(t)] = StopRecord()
+                self.st = tmap(lambda a, b: a.at[k].set(b), self.st, st_t)
+                self.best = tmap(lambda a, b: a.at[k].set(b), self.best, best_t)
                 self.scaler = (self.scaler[0].at[k].set(lo), self.scaler[1].at[k].set(hi))
                 self.slots[k] = t
-                self.book[_key(t)] = StopRecord()
 
     def live(self) -> list[int]:
         return [k for k, t in enumerate(self.slots) if t is not None]
@@ -209,7 +247,9 @@ class _Run:
         eng, B = self.engine, self.engine.tcfg.batch_size
         K = len(self.slots)
         S = max(self.steps[t[1]] for t in self.slots if t is not None)
-        if eng.exe.strategy != "vmap":
+        if eng.exe.strategy != "vmap":  # the un-vmapped step runs slot 0 only
+            if K != 1:
+                raise RuntimeError(f"exec.strategy=sequential runs one slot, this run has {K}")
             S = self.steps[self.slots[0][1]]
         idx = np.zeros((S, K, B), np.int32)
         active = np.zeros((S, K), bool)
@@ -291,15 +331,77 @@ class _Run:
         return res
 
     def state(self) -> dict:
+        """The resume state: one row per slot (``slots``), then one per parked task (``parked``)."""
+        rows_st, rows_best = tmap(np.asarray, self.st), tmap(np.asarray, self.best)
+        rows_sc = tmap(np.asarray, self.scaler)
+        parked = list(self.parked)
+        if parked:
+            cat = lambda tree, part: tmap(  # noqa: E731
+                lambda a, *b: np.concatenate([a, np.stack(b)]), tree, *[self.parked[t][part] for t in parked]
+            )
+            rows_st, rows_best, rows_sc = cat(rows_st, 0), cat(rows_best, 1), cat(rows_sc, 2)
         return {
             "slots": [list(t) if t is not None else None for t in self.slots],
-            "state": tmap(np.asarray, self.st),
-            "best": tmap(np.asarray, self.best),
-            "scaler": tmap(np.asarray, self.scaler),
+            "parked": [list(t) for t in parked],
+            "layout": [self.engine.exe.strategy, self.n_slots],
+            "state": rows_st,
+            "best": rows_best,
+            "scaler": rows_sc,
             "book": {k: asdict(v) for k, v in self.book.items()},
             "pending": [list(t) for t in self.pending],
             "curves": self.curves,
         }
+
+
+def _task(key: str) -> TaskId:
+    return tuple(int(x) for x in key.split("-"))
+
+
+def _one(tree, r: int):
+    return tmap(lambda a: np.asarray(a[r]), tree)
+
+
+def _rows(engine: Engine, resume: dict) -> tuple[list, dict, dict, tuple]:
+    """The saved rows' tasks and (state, best, scaler) trees of numpy leaves with a leading row axis."""
+    template = engine.init_fold(0)
+    rows = [tuple(t) if t is not None else None for t in list(resume["slots"]) + list(resume.get("parked", []))]
+
+    def unflat(tree, leaves):
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(tree), [np.asarray(a) for a in leaves])
+
+    state = unflat(template, resume["state"])
+    best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
+    return rows, state, best, tuple(np.asarray(a) for a in resume["scaler"])
+
+
+def check_resume(engine: Engine, plans: list[FoldPlan], resume: dict, n_points: int = 1) -> None:
+    """Raise ValueError (naming what is wrong) unless `resume` is a state this engine can continue:
+    one row per saved task in every array, each leaf of the model's shape, known tasks only."""
+    template = engine.init_fold(0)
+    want = {
+        "state": jax.tree_util.tree_leaves(template),
+        "best": jax.tree_util.tree_leaves({"params": template["params"], "batch_stats": template["batch_stats"]}),
+        "scaler": [np.zeros((3, engine.spec.width))] * 2,
+    }
+    try:
+        rows = list(resume["slots"]) + list(resume.get("parked", []))
+        for k in ("book", "pending", "curves"):
+            resume[k]
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"the book misses {e}") from None
+    if not rows:
+        raise ValueError("no slot rows")
+    for part, leaves in want.items():
+        got = resume.get(part)
+        if got is None or len(got) != len(leaves):
+            raise ValueError(f"{part}: {0 if got is None else len(got)} arrays, the model has {len(leaves)}")
+        for i, (a, b) in enumerate(zip(got, leaves)):
+            if tuple(np.shape(a)) != (len(rows),) + tuple(np.shape(b)):
+                raise ValueError(f"{part} array {i}: shape {np.shape(a)}, expected {(len(rows),) + np.shape(b)}")
+    folds = {p.fold_id for p in plans}
+    for t in rows + list(resume["pending"]):
+        if t is not None and not (len(t) == 2 and 0 <= t[0] < n_points and t[1] in folds):
+            raise ValueError(f"unknown task {t}")
 
 
 def train_folds(
@@ -311,6 +413,7 @@ def train_folds(
     resume: dict | None = None,
     done: dict[TaskId, FoldResult] | None = None,
     hypers: list[dict] | None = None,
+    stats: dict | None = None,
 ) -> tuple[list[FoldResult], list[dict]]:
     """Train every fold in `plans` with early stopping; returns fold results and learning curves.
 
@@ -318,7 +421,10 @@ def train_folds(
     slots hold (point, fold) tasks (``done`` and the results are keyed by ``(point, fold_id)``; each
     result's ``hyper`` names its point). Batches, inits and dropout keys of a task derive from its
     fold id, so each point trains exactly as it would alone. ``resume``: a ``progress.save_state``
-    snapshot (as RunDir.load_state returns it)."""
+    snapshot (as RunDir.load_state returns it), continued under this engine's ExecConfig and
+    ``n_slots`` whatever they were when it was saved. ``progress.save_state`` is called every
+    ``exec.checkpoint_every`` epochs of the scheduler and after the last one (never for 0).
+    ``stats`` (a dict) receives ``"slots"``: the most slots an epoch of this call ran with."""
     progress = progress or Progress()
     if (
         hypers is not None
@@ -331,8 +437,10 @@ def train_folds(
     done = dict(done or {})
     if engine.exe.strategy == "sequential":
         n_slots = 1
+    n_slots = max(1, n_slots)
+    every = engine.exe.checkpoint_every
     if resume is not None:
-        run.restore(resume, set(done))
+        run.restore(resume, set(done), n_slots)
     else:
         todo = [t for t in run.tasks if t not in done]
         if not todo:
@@ -341,11 +449,13 @@ def train_folds(
     results = list(done.values())
     run.curves = [c for r in results for c in r.curves] + run.curves
 
+    n_epochs = 0
     while True:
         run.refill()
         if not run.live():
             break
         run.compact()
+        run.max_slots = max(run.max_slots, len(run.slots))
         idx, active, fold_ids, epochs = run.epoch_inputs()
         run.st, train_loss = engine.run_epoch(run.st, run.scaler, idx, active, fold_ids, epochs)
         vloss, vf1 = run.validate()
@@ -366,9 +476,14 @@ def train_folds(
                     "book": {k: asdict(v) for k, v in run.book.items()},
                 }
             )
-        if progress.save_state and run.slots:
+        n_epochs += 1
+        last = not run.live() and not run.pending
+        if progress.save_state and every and (n_epochs % every == 0 or last):
             progress.save_state(run.state())
     results.sort(key=lambda r: r.task)
+    run.curves.sort(key=lambda c: (c.get("point", 0), c["fold_id"], c["epoch"]))
+    if stats is not None:
+        stats["slots"] = run.max_slots
     return results, run.curves
 
 
