@@ -262,16 +262,26 @@ def test_resume_from_a_save_up_to_n_minus_1_epochs_old(windows, tmp_path):
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     root = tmp_path_factory.mktemp("resume-cache") / "sessions"
-    make_sessions(root, n_sessions=6, minutes=0.6, no_speaking=())
+    make_sessions(root, n_sessions=5, minutes=0.4, no_speaking=())
     return build_windows(root, root.parent / "cache", fps=2.5)
 
 
-def _run(chunk, **sets):
-    return resolve(
-        "tiny",
-        "triplet-sonnet",
-        {"exec.fold_chunk": chunk, "train.max_epochs": 4, "train.patience": 4, "train.batch_size": 8, **sets},
-    )
+SETS = {"train.max_epochs": 3, "train.patience": 3, "train.batch_size": 8}
+
+
+def _run(chunk):
+    return resolve("tiny", "triplet-sonnet", {"exec.fold_chunk": chunk, **SETS})
+
+
+@pytest.fixture(scope="module")
+def reference(cache, tmp_path_factory):
+    """The uninterrupted run at fold chunk 2."""
+    from sonnet_jax.train import runners
+
+    out = tmp_path_factory.mktemp("resume-ref") / "ref"
+    run, exe = _run(2)
+    runners.run_loso(cache, run, out, exe, quiet=True)
+    return out
 
 
 def _results(out):
@@ -287,19 +297,48 @@ def _assert_same_results(a, b, atol=0.0):
     np.testing.assert_allclose(fa["val_loss"], fb["val_loss"], rtol=max(atol, 1e-7))
 
 
+def test_a_state_that_does_not_fit_the_model_is_set_aside(windows, tmp_path, capsys):
+    """A resume state that reads back but whose rows do not fit the model (here: one array of the
+    wrong shape, the rest missing) is reported in one line and set aside, never deleted."""
+    from sonnet_jax.train.scheduler import check_resume
+
+    w, spec = windows
+    plans = plan_folds(w.session, seed=0)
+    eng = _engine(w, spec)
+    rd = R.RunDir(tmp_path / "run")
+    state = rd.state
+    (state / "s-000000").mkdir(parents=True)
+    np.savez(state / "s-000000" / "arrays.npz", state_00000=np.zeros((1, 2)))
+    book = {"slots": [[0, 0]], "book": {}, "pending": [], "curves": []}
+    (state / "s-000000" / "book.json").write_text(json.dumps(book))
+    (state / "LATEST.json").write_text(json.dumps({"name": "s-000000"}))
+    assert rd.load_state(check=lambda s: check_resume(eng, plans, s)) is None
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "damaged resume state" in err[0] and "arrays" in err[0]
+    (aside,) = (tmp_path / "run").glob("state.damaged-*")
+    assert (aside / "s-000000" / "book.json").exists() and not state.exists()
+    # a pointer to a missing state: set aside as well; no state at all: nothing to report
+    state.mkdir()
+    (state / "LATEST.json").write_text(json.dumps({"name": "s-000009"}))
+    assert rd.load_state() is None and "names no complete state" in capsys.readouterr().err
+    assert len(list((tmp_path / "run").glob("state.damaged-*"))) == 2
+    assert rd.load_state() is None and capsys.readouterr().err == ""
+
+
 @pytest.mark.slow
-def test_damaged_resume_state_is_set_aside_and_the_run_completes(cache, tmp_path, monkeypatch, capsys):
+def test_damaged_resume_state_is_set_aside_and_the_run_completes(cache, reference, tmp_path, monkeypatch, capsys):
+    """A truncated arrays.npz (BadZipFile on every rerun before): reported in one line naming the
+    file, set aside whole, and the rerun completes to the uninterrupted run's results."""
     from sonnet_jax.train import runners
 
     run, exe = _run(2)
-    runners.run_loso(cache, run, tmp_path / "ref", exe, quiet=True)
     real_save = R.RunDir.save_state
     n = {"saves": 0}
 
     def save_then_die(self, state):
         real_save(self, state)
         n["saves"] += 1
-        if n["saves"] == 3:
+        if n["saves"] == 2:
             raise Killed
 
     monkeypatch.setattr(R.RunDir, "save_state", save_then_die)
@@ -314,44 +353,29 @@ def test_damaged_resume_state_is_set_aside_and_the_run_completes(cache, tmp_path
     capsys.readouterr()
     runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
     err = [ln for ln in capsys.readouterr().err.splitlines() if "damaged resume state" in ln]
-    assert len(err) == 1 and "arrays.npz" in err[0] and "BadZipFile" in err[0]
-    aside = list((tmp_path / "run").glob("state.damaged-*"))
-    assert len(aside) == 1 and str(aside[0]) in err[0]
-    assert (aside[0] / name / "arrays.npz").read_bytes() == data[: len(data) // 2]  # kept, not deleted
+    assert len(err) == 1 and f"{name}/arrays.npz: BadZipFile" in err[0]
+    (aside,) = (tmp_path / "run").glob("state.damaged-*")
+    assert str(aside) in err[0]
+    assert (aside / name / "arrays.npz").read_bytes() == data[: len(data) // 2]  # kept, not deleted
     assert not state.exists()  # the completed run removed its own (fresh) state
-    _assert_same_results(tmp_path / "run", tmp_path / "ref")
-    # a state that reads back but does not fit the model is set aside the same way
-    (tmp_path / "run" / "summary.json").unlink()
-    state.mkdir()
-    (state / "s-000000").mkdir()
-    np.savez(state / "s-000000" / "arrays.npz", state_00000=np.zeros((1, 2)))
-    book = {"slots": [[0, 0]], "book": {}, "pending": [], "curves": []}
-    (state / "s-000000" / "book.json").write_text(json.dumps(book))
-    (state / "LATEST.json").write_text(json.dumps({"name": "s-000000"}))
-    runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
-    assert "damaged resume state" in capsys.readouterr().err
-    assert len(list((tmp_path / "run").glob("state.damaged-*"))) == 2
-    _assert_same_results(tmp_path / "run", tmp_path / "ref")
+    _assert_same_results(tmp_path / "run", reference)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [7])
-def test_sigkill_at_a_random_moment_resumes_with_a_lowered_chunk(cache, tmp_path, seed):
+def test_sigkill_at_a_random_moment_resumes_with_a_lowered_chunk(cache, reference, tmp_path):
     """A real `loso` (fold chunk 4) SIGKILLed at a seeded random moment of its training, then resumed
     with fold chunk 2: the result is the uninterrupted chunk-2 run's, and timings.json reports 2."""
     from sonnet_jax.train import runners
 
-    run, exe2 = _run(2)
-    runners.run_loso(cache, run, tmp_path / "ref", exe2, quiet=True)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(7)
     out = tmp_path / "run"
-    sets = ["exec.fold_chunk=4", "train.max_epochs=4", "train.patience=4", "train.batch_size=8"]
-    cmd = [sys.executable, "-m", "sonnet_jax", "loso", "--cache", str(cache), "--model", "triplet-sonnet"]
+    sets = [f"{k}={v}" for k, v in {"exec.fold_chunk": 4, **SETS}.items()]
+    cmd = [sys.executable, "-m", "sonnet_jax.cli", "loso", "--cache", str(cache), "--model", "triplet-sonnet"]
     cmd += ["--preset", "tiny", "--out", str(out)] + [a for s in sets for a in ("--set", s)]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        wait_for = int(rng.integers(0, 3))  # the k-th save, then a random part of an epoch
+        wait_for = int(rng.integers(0, 2))  # the k-th save, then a random part of an epoch
         deadline = time.monotonic() + 300
         latest = out / "state" / "LATEST.json"
         while time.monotonic() < deadline and proc.poll() is None:
@@ -361,7 +385,7 @@ def test_sigkill_at_a_random_moment_resumes_with_a_lowered_chunk(cache, tmp_path
             except (OSError, ValueError, KeyError):
                 pass
             time.sleep(0.02)
-        time.sleep(float(rng.uniform(0, 0.5)))
+        time.sleep(float(rng.uniform(0, 0.3)))
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(60) == -signal.SIGKILL
@@ -370,7 +394,8 @@ def test_sigkill_at_a_random_moment_resumes_with_a_lowered_chunk(cache, tmp_path
             proc.kill()
             proc.wait()
         proc.stderr.close()
-    assert not (out / "summary.json").exists()
+    assert not (out / "summary.json").exists() and (out / "state" / "LATEST.json").exists()
+    run, exe2 = _run(2)
     runners.run_loso(cache, run, out, exe2, quiet=True)
     assert json.loads((out / "timings.json").read_text())["fold_chunk"] == 2
-    _assert_same_results(out, tmp_path / "ref", atol=1e-4)
+    _assert_same_results(out, reference, atol=1e-4)

@@ -210,24 +210,27 @@ class RunDir:
             return None
         self._clean(keep=name)
         t = self.state / name
+        where = t / "arrays.npz"
         try:
-            with np.load(t / "arrays.npz") as z:
+            with np.load(where) as z:
                 leaves = {
                     part: [z[k] for k in sorted(z.files) if k.startswith(part + "_")]
                     for part in ("state", "best", "scaler")
                 }
-            book = json.loads((t / "book.json").read_text())
+            where = t / "book.json"
+            book = json.loads(where.read_text())
             if not isinstance(book, dict):
                 raise ValueError("book.json is not an object")
             out = {**leaves, **book, "flat": True}
             rows = len(out["slots"]) + len(out.get("parked", []))
             if any(len(a) != rows for part in ("state", "best", "scaler") for a in leaves[part]):
                 raise ValueError(f"arrays.npz does not hold {rows} rows in every array")
+            where = t
             if check is not None:
                 check(out)
         except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
             why = " ".join(f"{type(e).__name__}: {e}".split())
-            self._set_aside(f"{t}: {why}")
+            self._set_aside(f"{where}: {why}")
             return None
         return out
 
