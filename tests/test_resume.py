@@ -297,6 +297,7 @@ def _assert_same_results(a, b, atol=0.0):
     np.testing.assert_allclose(fa["val_loss"], fb["val_loss"], rtol=max(atol, 1e-7))
 
 
+@pytest.mark.slow
 def test_a_state_that_does_not_fit_the_model_is_set_aside(windows, tmp_path, capsys):
     """A resume state that reads back but whose rows do not fit the model (here: one array of the
     wrong shape, the rest missing) is reported in one line and set aside, never deleted."""
