@@ -176,6 +176,7 @@ def test_same_exec_resume_is_byte_equal(windows, tmp_path):
             assert np.asarray(la).tobytes() == np.asarray(lb).tobytes()
 
 
+@pytest.mark.slow
 def test_sequential_engine_refuses_more_than_one_slot(windows):
     """The un-vmapped step runs slot 0 only: the scheduler refuses to hand it more slots."""
     from sonnet_jax.train.scheduler import _Run
