@@ -25,9 +25,12 @@ def cmd_loso(a) -> int:
     if not a.cache or not a.out:
         raise ValueError("loso needs --cache DIR and --out RUN_DIR (or --model always-feed --events LABELS.csv)")
     from sonnet_jax.eval.report import summary_table
+    from sonnet_jax.io.outdir import check_output, check_run_mode
     from sonnet_jax.ops import onednn
     from sonnet_jax.train.runners import run_loso
 
+    check_output(a.out, "run", protect=(a.cache,), what="the run directory")  # before any data is read
+    check_run_mode(a.out, "loso")
     onednn.ensure_built()
     run, exe = resolve_args(a, a.model, a.cache)
     summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
