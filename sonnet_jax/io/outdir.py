@@ -331,7 +331,11 @@ class LockedOutput:
                 f"{self.path}: another sonnet-jax process is writing this {self.kind} "
                 f"({self.lock.describe_holder()}); wait for it or choose another --out"
             )
-        clean_stale_temps(self.path)
+        try:
+            clean_stale_temps(self.path)
+        except BaseException:
+            self.lock.release()
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
