@@ -225,3 +225,133 @@ def test_import_policy(tmp_path, capsys):
         warnings.simplefilter("ignore")
         assert main(args + [str(out), "--overwrite"]) == 0
     assert _snapshot(user) == before
+
+
+# ------------------------------------------------------------------ no output inside another product (CLI)
+
+
+def _marker(d: Path, kind: str, **extra) -> Path:
+    """A product of `kind` as the policy sees it: its marker file, the format from the writing module."""
+    import json
+
+    from sonnet_jax.io.outdir import KINDS
+    from sonnet_jax.runtime.bundle import FORMAT as BUNDLE_FORMAT
+    from sonnet_jax.train.rundir import RUN_FORMAT
+
+    fmt = {"run": RUN_FORMAT, "bundle": BUNDLE_FORMAT, "windows": W.FORMAT}[kind]
+    d.mkdir(parents=True, exist_ok=True)
+    (d / KINDS[kind][0]).write_text(json.dumps({"format": fmt, **extra}))
+    (d / "payload.bin").write_bytes(b"precious " + kind.encode())
+    return d
+
+
+@pytest.fixture(scope="module")
+def products(tmp_path_factory):
+    """One product of each kind: real sessions and window cache, a real LOSO run (svm, tiny), and a
+    train-deploy run and bundle by their markers."""
+    base = tmp_path_factory.mktemp("products")
+    root, _, _ = make_sessions(base / "sessions", n_sessions=4, minutes=1.0)
+    cache = _build(root, base / "cache")
+    run = base / "run"
+    assert (
+        main(["loso", "--model", "svm", "--preset", "tiny", "--cache", str(cache), "--out", str(run), "--quiet"]) == 0
+    )
+    (run / "curves.csv").write_text("fold,epoch,train_loss\n01,0,0.5\n")  # what train-deploy once overwrote
+    deploy = _marker(base / "deploy", "run", mode="deploy", cache=str(cache))
+    bundle = _marker(base / "bundle", "bundle")
+    return {"sessions": root, "windows": cache, "run": run, "deploy": deploy, "bundle": bundle}
+
+
+# every writing command, as argv for an --out path OUT (the products fixture gives P)
+WRITERS = {
+    "synth": lambda P, out: ["synth", "--out", out, "--preset", "tiny", "--sessions", "1"],
+    "import": lambda P, out: [
+        "import",
+        *("--openpose", str(P["sessions"].parent / "raw" / "op"), "--rtgene", str(P["sessions"].parent / "raw" / "rt")),
+        *("--eaf", str(P["sessions"].parent / "raw" / "eaf"), "--out", out),
+    ],
+    "windows": lambda P, out: ["windows", str(P["sessions"]), "--fps", "5", "--out", out],
+    "loso": lambda P, out: ["loso", "--model", "svm", "--preset", "tiny", "--cache", str(P["windows"]), "--out", out],
+    "train-deploy": lambda P, out: ["train-deploy", "--preset", "tiny", "--cache", str(P["windows"]), "--out", out],
+    "sweep": lambda P, out: [
+        "sweep",
+        str(ROOT / "sweeps" / "quick.toml"),
+        "--preset",
+        "tiny",
+        "--data",
+        str(P["windows"]),
+        "--out",
+        out,
+    ],
+    "export": lambda P, out: ["export", str(P["deploy"]), "--out", out],
+}
+
+
+@pytest.mark.parametrize("outer", ["sessions", "windows", "run", "bundle"])
+@pytest.mark.parametrize("cmd", list(WRITERS))
+def test_no_writer_puts_its_output_inside_a_product(products, capsys, cmd, outer):
+    """`loso --out CACHE/run` (then `windows --force CACHE` deleted the run) and every other writer
+    with an --out inside a sessions directory, a cache, a run or a bundle: one-line refusal, the
+    product untouched, no lock or temporary left in it."""
+    prod = products[outer]
+    before = _snapshot(prod)
+    out = prod / "sub" / "out"
+    for flag in ([], ["--overwrite"]) if cmd != "sweep" else ([],):  # a sweep is never replaced
+        assert main(WRITERS[cmd](products, str(out)) + flag) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error: "), err
+        assert f"lies inside the sonnet-jax {outer}" in err or "overlap the input" in err, err
+    assert _snapshot(prod) == before and not (prod / "sub").exists()
+    assert sorted(p.name for p in prod.iterdir()) == sorted({Path(k).parts[0] for k in before})
+
+
+def _holding(products, tmp_path, outer: str, inner: str) -> Path:
+    """A copy of the `outer` product with an `inner` product inside it (as older versions allowed)."""
+    import shutil
+
+    d = tmp_path / outer
+    shutil.copytree(products[outer], d, symlinks=True)
+    _marker(d / "kept" / inner, inner)
+    return d
+
+
+# product-replacing commands, the outer product they replace, and the flag that asks for it
+REPLACERS = [
+    ("synth", "sessions", "--overwrite"),
+    ("import", "sessions", "--overwrite"),
+    ("windows", "windows", "--force"),
+    ("windows", "windows", "--overwrite"),
+    ("loso", "run", "--overwrite"),
+    ("train-deploy", "deploy", "--overwrite"),
+    ("export", "bundle", "--overwrite"),
+]
+
+
+@pytest.mark.parametrize(("cmd", "outer", "flag"), REPLACERS)
+def test_no_replace_of_a_product_holding_another(products, tmp_path, capsys, cmd, outer, flag):
+    inner = "run" if outer != "run" else "bundle"
+    d = _holding(products, tmp_path, outer, inner)
+    before = _snapshot(d)
+    assert main(WRITERS[cmd](products, str(d)) + [flag]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"holds the sonnet-jax {inner} {d / 'kept' / inner}" in err, err
+    assert _snapshot(d) == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+@pytest.mark.parametrize(
+    ("cmd", "target", "says"),
+    [("train-deploy", "run", "holds a LOSO run"), ("loso", "deploy", "holds a train-deploy run")],
+)
+def test_loso_and_train_deploy_refuse_each_others_run(products, tmp_path, capsys, cmd, target, says):
+    """`train-deploy --out LOSO_RUN` overwrote its curves.csv and mixed a deploy checkpoint into it."""
+    import shutil
+
+    d = tmp_path / target
+    shutil.copytree(products[target], d)
+    before = _snapshot(d)
+    for flag in ([], ["--overwrite"]):
+        assert main(WRITERS[cmd](products, str(d)) + flag) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and says in err, err
+    assert _snapshot(d) == before and not (d / "checkpoints" / "fold-all").exists()

@@ -26,6 +26,7 @@ def cmd_synth(a) -> int:
     }
     cfg = SynthConfig.preset(a.preset, **overrides)
     out = Path(a.out)
+    check_output(out, "sessions")  # refused before the lock is taken beside it
     with LockedOutput(out, "sessions"):
         if check_output(out, "sessions") == "same" and not a.overwrite:
             raise OutputError(f"{out}: already a sessions directory; pass --overwrite to replace it")
