@@ -304,3 +304,97 @@ def test_export_cli_errors(good, tmp_path, capsys):
     assert main(["export", str(run), "--out", str(tmp_path / "b")]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert main(["export", str(run), "--out", str(tmp_path / "b"), "--overwrite"]) == 0
+
+
+# ------------------------------------------------------------------- a replace killed at every step
+
+REPLACE_STEPS = ["aside", "swap", "retire", "delete"]  # sonnet_jax.io.outdir.replace_dir's fault points
+
+
+@pytest.fixture(scope="module")
+def two_runs(good, tmp_path_factory):
+    """Two runs of different weights: the bundle being replaced and its replacement differ byte-wise."""
+    _, run, cache = good
+    other = make_run(tmp_path_factory.mktemp("other") / "run", cache, "couplet-sonnet", seed=1)
+    return run, other
+
+
+def _files(d: Path) -> dict:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _after_the_kill(tmp_path, runs, old, new, capsys):
+    """The next commands: an export to `b` (a prefix of `bundle`) leaves bundle's leftovers alone;
+    an export to `bundle` restores or finishes the replace and refuses without --overwrite; one with
+    --overwrite replaces it, no leftover behind. Returns the bundle found after the kill."""
+    from sonnet_jax.cli import main
+
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp-bundle-"))
+    assert left or _files(tmp_path / "bundle") in (old, new)  # something to recover, or a whole bundle
+    assert main(["export", str(runs[0]), "--out", str(tmp_path / "b")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp-bundle-")) == left
+    assert main(["export", str(runs[0]), "--out", str(tmp_path / "bundle")]) == 2
+    assert "already holds a bundle; pass --overwrite" in capsys.readouterr().err
+    got = _files(tmp_path / "bundle")
+    assert got in (old, new) and load_bundle(tmp_path / "bundle")
+    # a refusal before the lock may leave the retired old copy; the next write under the lock removes it
+    assert main(["export", str(runs[1]), "--out", str(tmp_path / "bundle"), "--overwrite"]) == 0
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+    return got
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("step", REPLACE_STEPS)
+def test_export_interrupted_at_each_replace_step(two_runs, tmp_path, monkeypatch, capsys, step):
+    """Ctrl-C (the process's own clean-up runs) at each step of `export --overwrite`'s replace."""
+    from sonnet_jax.io import outdir
+    from sonnet_jax.io.locks import pid_alive
+
+    run, other = two_runs
+    old = _files(export_bundle(run, tmp_path / "bundle"))
+
+    def hook(p):
+        if p == step:
+            raise KeyboardInterrupt(p)
+
+    monkeypatch.setattr(outdir, "FAULT_HOOK", hook)
+    with pytest.raises(KeyboardInterrupt):
+        export_bundle(other, tmp_path / "bundle", overwrite=True)
+    monkeypatch.setattr(outdir, "FAULT_HOOK", None)
+    new = _files(export_bundle(other, tmp_path / "new"))
+    assert new != old
+    me = os.getpid()
+    monkeypatch.setattr(outdir, "pid_alive", lambda pid: pid != me and pid_alive(pid))  # the killed owner
+    got = _after_the_kill(tmp_path, two_runs, old, _files(tmp_path / "new"), capsys)
+    assert got == (old if step in ("aside", "swap") else new)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("step", ["swap", "retire"])  # between the renames; after the swap
+def test_export_killed_in_its_replace(two_runs, tmp_path, capsys, step):
+    """A real kill (os._exit: no clean-up, the lock dropped by the kernel) in the replace (every step
+    is killed in-process in tests/test_io.py and above); the next commands restore the old bundle or
+    finish the new one, never delete both."""
+    import subprocess
+    import sys
+
+    run, other = two_runs
+    old = _files(export_bundle(run, tmp_path / "bundle"))
+    new = _files(export_bundle(other, tmp_path / "new"))
+    code = (
+        "import os, sys\nfrom sonnet_jax.io import outdir\n"
+        f"outdir.FAULT_HOOK = lambda p: os._exit(137) if p == {step!r} else None\n"
+        "from sonnet_jax.cli import main\n"
+        f"main(['export', {str(other)!r}, '--out', {str(tmp_path / 'bundle')!r}, '--overwrite'])\n"
+    )
+    root = Path(__file__).resolve().parent.parent
+    p = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        capture_output=True,
+        timeout=300,
+    )
+    assert p.returncode == 137, p.stderr.decode()[-2000:]
+    got = _after_the_kill(tmp_path, two_runs, old, new, capsys)
+    assert got == (old if step in ("aside", "swap") else new)
