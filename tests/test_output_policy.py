@@ -355,3 +355,25 @@ def test_loso_and_train_deploy_refuse_each_others_run(products, tmp_path, capsys
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and says in err, err
     assert _snapshot(d) == before and not (d / "checkpoints" / "fold-all").exists()
+
+
+def test_python_api_refuses_the_other_commands_run(products, tmp_path):
+    """The same refusal through the library (RunDir.prepare), not only in the CLI."""
+    import json
+    import shutil
+
+    from sonnet_jax.config import ExecConfig, RunConfig
+    from sonnet_jax.io.outdir import OutputError
+    from sonnet_jax.train.rundir import RunDir
+
+    d = tmp_path / "run"
+    shutil.copytree(products["run"], d)
+    cfg = json.loads((d / "config.json").read_text())
+    run = RunConfig.from_dict(cfg["run"])
+    before = _snapshot(d)
+    meta = {k: cfg[k] for k in ("cache", "cache_key", "feature_spec") if k in cfg}
+    for overwrite in (False, True):
+        with pytest.raises(OutputError, match="holds a LOSO run"):
+            RunDir(d).prepare(run, ExecConfig(), {**meta, "mode": "deploy"}, overwrite)
+    assert _snapshot(d) == before
+    assert RunDir(d).prepare(run, ExecConfig(), {**meta, "mode": "loso"}, False) is True

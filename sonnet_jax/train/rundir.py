@@ -41,7 +41,7 @@ import numpy as np
 
 from sonnet_jax.config import ExecConfig, RunConfig, run_key
 from sonnet_jax.io.atomic import jsonable, write_json
-from sonnet_jax.io.outdir import KINDS, OutputError, check_output
+from sonnet_jax.io.outdir import KINDS, OutputError, check_output, check_run_mode
 from sonnet_jax.train.folds import FoldPlan
 
 RUN_FORMAT = "sonnet-jax-run/1"
@@ -72,6 +72,8 @@ class RunDir:
         cfg_path = self.path / "config.json"
         key = run_key(run)
         if status == "same":
+            if meta.get("mode"):  # loso never trains into a train-deploy run, nor the reverse
+                check_run_mode(self.path, meta["mode"])
             old = json.loads(cfg_path.read_text())
             same = old.get("run_key") == key and old.get("cache_key") == meta.get("cache_key")
             if same and not overwrite:
