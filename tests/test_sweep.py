@@ -121,6 +121,8 @@ def test_per_model_overrides(cache):
         ({"grid": {"model": ["svm"], "drop": ["ears"]}}, "ears"),
         ({"preset": "huge", "grid": {"model": ["svm"]}}, "preset"),
         ({"grid": {"model": ["svm"]}, "select": {"criterion": "test_f1"}}, "criterion"),
+        ({"grid": {"model": ["triplet-tcn"], "name": ["svm"]}}, "model.name is not a setting"),
+        ({"grid": {"model": ["triplet-tcn"]}, "options": {"model.name": "svm"}}, "model.name is not a setting"),
     ],
 )
 def test_bad_configs(tmp_path, raw, msg):

@@ -205,6 +205,8 @@ def _keys(table: dict, where: str, src) -> dict:
             ck = canonical_key(k)
         except ConfigError as e:
             raise _err(src, f"{where}: {e}") from None
+        if ck == "model.name":  # the [grid] model axis names the model; a setting would mislabel it
+            raise _err(src, f"{where}: model.name is not a setting here; list the models in [grid] model")
         if ck in out:
             raise _err(src, f"{where}: {k!r} and another key both name {ck}")
         out[ck] = v
