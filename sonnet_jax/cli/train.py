@@ -22,7 +22,7 @@ def cmd_loso(a) -> int:
             Path(a.json).write_text(json.dumps(summary, indent=2))
         print(summary_table({"Always Feed": summary}))
         return 0
-    if not a.cache or not a.out:
+    if not a.cache or not (a.out or a.dry_run):
         raise ValueError("loso needs --cache DIR and --out RUN_DIR (or --model always-feed --events LABELS.csv)")
     from sonnet_jax.eval.report import summary_table
     from sonnet_jax.ops import onednn
@@ -30,11 +30,47 @@ def cmd_loso(a) -> int:
 
     onednn.ensure_built()
     run, exe = resolve_args(a, a.model, a.cache)
-    summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
+    if a.dry_run:
+        return _print_plan(a, run, exe)
+    if a.backend == "ray":
+        from sonnet_jax.sweep.ray_loso import run_loso_ray
+
+        summary = run_loso_ray(
+            a.cache, run, a.out, exe, address=a.address, num_cpus=a.num_cpus, quiet=a.quiet, overwrite=a.overwrite
+        )
+    else:
+        summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
     if a.json:
         Path(a.json).write_text(json.dumps(summary, indent=2))
     print(summary_table({a.model: summary}))
     return 0
+
+
+def _print_plan(a, run, exe) -> int:
+    from sonnet_jax.plan import format_plan, plan_run
+
+    print(format_plan(plan_run(a.cache, run, exe, nodes=a.nodes, points=a.points, steps=a.steps)))
+    return 0
+
+
+def cmd_plan(a) -> int:
+    from sonnet_jax.ops import onednn
+
+    onednn.ensure_built()
+    run, exe = resolve_args(a, a.model, a.cache)
+    return _print_plan(a, run, exe)
+
+
+def _add_plan_options(s, dry_run: bool) -> None:
+    if dry_run:
+        s.add_argument(
+            "--dry-run",
+            action="store_true",
+            help="train nothing: print the fold-epochs to expect, the step time measured here and the projected "
+            "wall time (as `sonnet-jax plan`)",
+        )
+    s.add_argument("--nodes", type=int, default=1, help="project the wall time on this many Ray nodes too (plan)")
+    s.add_argument("--steps", type=int, default=3, help="steps of the compiled epoch the plan times (default 3)")
 
 
 def cmd_sweep(a) -> int:
@@ -55,7 +91,24 @@ def cmd_sweep(a) -> int:
         models=csv_list(a.models),
         quiet=a.quiet,
         batch_grid=not a.no_batch_grid,
+        dry_run=a.dry_run,
+        nodes=a.nodes,
+        plan_steps=a.steps,
     )
+    if a.dry_run:
+        from sonnet_jax.plan import format_plan, human
+
+        for p in r["plan"]:
+            print(format_plan(p))
+        neural = [p for p in r["plan"] if p.get("neural")]
+        if neural:
+            print(
+                f"sweep {r['out'].name}: {len(r['points'])} points ({r['skipped']} already done); typical "
+                f"{human(sum(p['seconds_typical'] for p in neural))} on this machine, "
+                f"{human(sum(p['ray_seconds_typical'] for p in neural))} on {a.nodes} Ray node(s) "
+                "(groups one after another)"
+            )
+        return 0
     print(report_sweep(r["out"], plots=not a.no_plots))
     print(
         f"sweep {r['out']}: {len(r['ran'])} points run, {r['skipped']} already done, "
@@ -126,7 +179,26 @@ def register(sub) -> None:
     s.add_argument("--json", help="also write the summary JSON here")
     s.add_argument("--overwrite", action="store_true", help="replace a run directory holding another configuration")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(fn=cmd_loso)
+    s.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="ray: the folds in chunks of exec.fold_chunk, one Ray task each, merged into --out",
+    )
+    s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
+    s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    _add_plan_options(s, dry_run=True)
+    s.set_defaults(fn=cmd_loso, points=1)
+
+    s = sub.add_parser(
+        "plan", help="time to result before training: fold-epochs, the step time measured here, projected wall time"
+    )
+    s.add_argument("--model", required=True, choices=ALL_MODELS)
+    s.add_argument("--cache", required=True, help="window cache directory")
+    add_run_options(s)
+    s.add_argument("--points", type=int, default=1, help="grid points of these shapes (e.g. 12 for gamma x lr)")
+    _add_plan_options(s, dry_run=False)
+    s.set_defaults(fn=cmd_plan)
 
     s = sub.add_parser("config", help="the settings a command would run with (resolved preset + --set), or every key")
     s.add_argument("--model", default="triplet-sonnet", choices=ALL_MODELS)
@@ -150,6 +222,7 @@ def register(sub) -> None:
         help="train every grid point on its own (default: the gamma x lr points of a model as one batched job)",
     )
     s.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_plan_options(s, dry_run=True)
     s.set_defaults(fn=cmd_sweep)
 
     s = sub.add_parser("report", help="paper-style tables (Markdown) and plots from run directories")

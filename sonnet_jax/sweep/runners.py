@@ -107,6 +107,9 @@ def run_sweep(
     max_retries: int = 2,
     batch_grid: bool = True,
     ray_task_hook=None,
+    dry_run: bool = False,
+    nodes: int = 1,
+    plan_steps: int = 3,
 ) -> dict:
     """Run every grid point not yet done; returns {"out", "cache", "points", "ran", "skipped", "failed",
     "busy", "results"} (results: the DataFrame written to OUT/results.csv). ``ray_task_hook``: a
@@ -155,6 +158,15 @@ def run_sweep(
     )
     todo = [p for p in points if not is_done(out, p)]
     skipped = len(points) - len(todo)
+    if dry_run:  # the plan of every group of points still to run (sonnet_jax/plan.py); nothing trains
+        from sonnet_jax.plan import plan_run
+
+        groups = grid_groups(todo, cfg.preset, quiet) if batch_grid else [[p] for p in todo]
+        plans = []
+        for grp in groups:
+            run, exe = grp[0].resolve(cfg.preset)
+            plans.append(plan_run(cache, run, exe, nodes=nodes, points=len(grp), steps=plan_steps))
+        return {"out": out, "cache": cache, "points": points, "skipped": skipped, "plan": plans}
     bar = _bar(len(points), skipped, quiet, f"sweep {cfg.name} ({cfg.preset})")
     runner = _run_local if backend == "local" else _run_ray
     kw = dict(

@@ -180,12 +180,32 @@ def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, *, folded_bite: 
 class _FoldBar:
     """tqdm bar over finished folds (tasks) with the trainer's epoch state; silent when quiet."""
 
-    def __init__(self, total: int, initial: int, desc: str, quiet: bool):
+    def __init__(self, total: int, initial: int, desc: str, quiet: bool, tcfg=None):
         from tqdm import tqdm
 
         self.bar = tqdm(
             total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr, disable=quiet
         )
+        self.tcfg, self.t_last, self.epoch_s, self.slots = tcfg, time.perf_counter(), None, 1
+
+    def eta(self, info) -> str:
+        """'eta LO-HI' from the epoch calls timed so far (sonnet_jax/plan.py eta_seconds): LO if no fold
+        improves again, HI if every fold runs to the epoch cap; '' before the second epoch call."""
+        from sonnet_jax.plan import eta_seconds, human
+
+        now = time.perf_counter()
+        dt, self.t_last = now - self.t_last, now
+        self.slots = max(self.slots, info["active"])
+        if self.tcfg is None:
+            return ""
+        if self.epoch_s is None:  # the first call includes the compile
+            self.epoch_s = float("nan")
+            return ""
+        self.epoch_s = dt if self.epoch_s != self.epoch_s else 0.7 * self.epoch_s + 0.3 * dt
+        lo, hi = eta_seconds(
+            info["book"], info["pending"], self.slots, self.tcfg.patience, self.tcfg.max_epochs, self.epoch_s
+        )
+        return f" eta {human(lo)}-{human(hi)}"
 
     def on_epoch(self, info):
         if not self.bar.disable:
@@ -193,7 +213,7 @@ class _FoldBar:
             vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
             self.bar.set_postfix_str(
                 f"active {info['active']} pending {info['pending']} "
-                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}"
+                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}{self.eta(info)}"
             )
 
     def fold_done(self):
@@ -222,7 +242,7 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
     done = rd.load_done(plans) if resuming else {}
     resume = rd.load_state() if resuming else None
     n_slots = auto_fold_chunk(engine, len(plans), max(len(p.train_idx) for p in plans), exe)
-    bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet)
+    bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet, run.train)
 
     def on_fold_done(res):
         rd.save_fold(res)
@@ -346,7 +366,11 @@ def run_loso_grid(
         resume = group.load_state() if same_group else None
         n_slots = auto_fold_chunk(engine, len(plans) * len(todo), max(len(p.train_idx) for p in plans), exe)
         bar = _FoldBar(
-            len(plans) * len(todo), len(done), f"{base.model.name} {len(todo)} points x {len(plans)} folds", quiet
+            len(plans) * len(todo),
+            len(done),
+            f"{base.model.name} {len(todo)} points x {len(plans)} folds",
+            quiet,
+            base.train,
         )
 
         def on_fold_done(res):

@@ -1,0 +1,256 @@
+"""Time to result before anything trains: `sonnet-jax plan`, `loso --dry-run`, `sweep --dry-run`.
+
+Three parts:
+
+- :func:`projection` (pure arithmetic, tested with a given step time): fold-epochs to expect and the
+  wall time on one machine and on N Ray nodes of the same kind.
+- :func:`calibrate`: a few steps of the run's own compiled epoch (the real Engine, the run's fold
+  chunk, batches and shapes), timed after the compile, plus one validation pass of the chunk.
+- :func:`plan_run` / :func:`format_plan`: both for one RunConfig over a window cache.
+
+The model of the time. A LOSO run is ``points x folds`` tasks (a grid point's fold); the trainer
+holds ``fold_chunk`` of them at once in the slots of one compiled step, so one step advances
+``fold_chunk`` tasks by one batch. A task runs until its stopping criterion has not improved for
+``patience`` epochs, or ``epoch_cap`` epochs: at least ``patience + 1`` epochs (the best epoch is the
+first), typically ``best_epoch + patience + 1`` (``best_epoch`` defaults to ``patience``: an
+assumption, stated in the output), at most ``epoch_cap``. Locally the slots are refilled as tasks
+finish, so the run costs ``fold_epochs / fold_chunk`` epoch calls. On Ray the tasks are split into
+``ceil(points x folds / fold_chunk)`` chunks, one Ray task each (sonnet_jax/sweep/ray_loso.py); a
+chunk takes as long as its longest task plus one compile, and ``nodes`` nodes run
+``ceil(chunks / nodes)`` waves of them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+
+def projection(
+    step_time_s: float,
+    steps_per_epoch: int,
+    folds: int,
+    epoch_cap: int,
+    patience: int,
+    fold_chunk: int,
+    nodes: int = 1,
+    *,
+    points: int = 1,
+    val_time_s: float = 0.0,
+    compile_s: float = 0.0,
+    best_epoch: int | None = None,
+) -> dict:
+    """Fold-epochs and wall seconds of a LOSO run (or a grid of ``points`` runs) from a measured step.
+
+    ``step_time_s``: one optimizer step of a full chunk (``fold_chunk`` slots); ``val_time_s``: one
+    validation pass of a full chunk (every epoch ends with one); ``compile_s``: compiling the epoch
+    (once per process: once locally, once per Ray task). Returns fold_epochs_{min,typical,max},
+    epochs_per_task_{min,typical,max}, tasks, chunks, waves, and seconds_{min,typical,max} (this
+    machine, the local backend) and ray_seconds_{min,typical,max} (``nodes`` nodes)."""
+    for name, v in (("step_time_s", step_time_s), ("val_time_s", val_time_s), ("compile_s", compile_s)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    for name, v in (
+        ("steps_per_epoch", steps_per_epoch),
+        ("folds", folds),
+        ("epoch_cap", epoch_cap),
+        ("patience", patience),
+        ("fold_chunk", fold_chunk),
+        ("nodes", nodes),
+        ("points", points),
+    ):
+        if int(v) != v or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v}")
+    best = patience if best_epoch is None else int(best_epoch)
+    if best < 0:
+        raise ValueError(f"best_epoch must be >= 0, got {best_epoch}")
+    tasks = points * folds
+    chunk = min(fold_chunk, tasks)
+    per_task = {
+        "min": min(epoch_cap, patience + 1),
+        "typical": min(epoch_cap, best + patience + 1),
+        "max": epoch_cap,
+    }
+    epoch_call = steps_per_epoch * step_time_s + val_time_s  # one epoch of a full chunk
+    chunks = math.ceil(tasks / chunk)
+    waves = math.ceil(chunks / nodes)
+    out = {
+        "tasks": tasks,
+        "fold_chunk": chunk,
+        "chunks": chunks,
+        "nodes": nodes,
+        "waves": waves,
+        "epoch_call_s": epoch_call,
+        "best_epoch_assumed": best,
+    }
+    for k, e in per_task.items():
+        out[f"epochs_per_task_{k}"] = e
+        out[f"fold_epochs_{k}"] = tasks * e
+        out[f"seconds_{k}"] = compile_s + tasks * e / chunk * epoch_call
+        out[f"ray_seconds_{k}"] = waves * (compile_s + e * epoch_call)
+    return out
+
+
+def eta_seconds(
+    book: dict, pending: int, n_slots: int, patience: int, epoch_cap: int, epoch_call_s: float
+) -> tuple[float, float]:
+    """(least, most) seconds left in a training run, from the stop records of the live tasks
+    (``book``: {task: {"epoch", "bad"}}, as the scheduler's on_epoch reports them), ``pending`` tasks
+    not started, ``n_slots`` slots and the measured seconds of one epoch call. Least: no task
+    improves again; most: every task runs to the epoch cap."""
+    lo = sum(max(0, min(patience - b["bad"], epoch_cap - b["epoch"])) for b in book.values())
+    hi = sum(max(0, epoch_cap - b["epoch"]) for b in book.values())
+    lo += pending * min(epoch_cap, patience + 1)
+    hi += pending * epoch_cap
+    k = max(1, n_slots)
+    return lo / k * epoch_call_s, hi / k * epoch_call_s
+
+
+def human(seconds: float) -> str:
+    """Seconds as a short human duration: 42 s, 3.5 min, 2.1 h, 4.0 d."""
+    if not math.isfinite(seconds):
+        return "-"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.1f} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} d"
+
+
+# ---------------------------------------------------------------------------------------------------
+# calibration: the run's own compiled epoch, a few steps
+# ---------------------------------------------------------------------------------------------------
+def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2) -> dict:
+    """Seconds of one optimizer step and one validation pass for a full chunk of ``n_slots`` folds,
+    with the engine's own compiled program (its epoch driver, conv implementation, shapes), on the
+    first folds' real batches. The epoch is compiled for ``steps`` steps first (compile_s); then
+    ``reps`` calls are timed and the fastest is kept (a shared machine only ever slows a call)."""
+    from sonnet_jax.train.folds import epoch_batches
+    from sonnet_jax.train.scheduler import _Run
+
+    B = engine.tcfg.batch_size
+    chosen = [plans[i % len(plans)] for i in range(n_slots)]
+    run = _Run(engine, list({p.fold_id: p for p in chosen}.values()), None)
+    run.start(run.tasks, n_slots)
+    K = len(run.slots)
+    idx = np.zeros((steps, K, B), np.int32)
+    for k, t in enumerate(run.slots):
+        b = epoch_batches(run.plan(t), seed=engine.tcfg.seed, epoch=0, batch_size=B)
+        idx[:, k] = b[np.arange(steps) % len(b)]
+    active = np.ones((steps, K), bool)
+    fold_ids = np.array([t[1] for t in run.slots], np.int32)
+    epochs = np.zeros(K, np.int32)
+    c0 = engine.compile_seconds
+    t0 = time.perf_counter()
+    st, loss = engine.run_epoch(run.st, run.scaler, idx, active, fold_ids, epochs)
+    np.asarray(loss)
+    first = time.perf_counter() - t0
+    compile_s = engine.compile_seconds - c0
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        st, loss = engine.run_epoch(st, run.scaler, idx, active, fold_ids, epochs)
+        np.asarray(loss)
+        times.append(time.perf_counter() - t0)
+    run.st = st
+    run.validate()  # compiles the evaluation program
+    vt = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        run.validate()
+        vt.append(time.perf_counter() - t0)
+    return {
+        "step_time_s": min(times) / steps,
+        "val_time_s": min(vt),
+        "compile_s": compile_s if compile_s > 0 else first,
+        "calibration_steps": steps,
+        "fold_chunk": K,
+        "loss_finite": bool(np.all(np.isfinite(np.asarray(loss)))),
+    }
+
+
+def plan_run(
+    cache,
+    run,
+    exe,
+    *,
+    nodes: int = 1,
+    points: int = 1,
+    steps: int = 3,
+    best_epoch: int | None = None,
+    windows=None,
+) -> dict:
+    """The plan of `run` (``points`` runs of its shapes, e.g. a gamma x lr grid) over a window cache:
+    what it will train and how long it should take here and on ``nodes`` Ray nodes."""
+    from sonnet_jax.config import BASELINE_MODELS
+    from sonnet_jax.train.folds import steps_per_epoch
+    from sonnet_jax.train.runners import _plans, auto_fold_chunk, load_run_data, make_engine
+
+    if windows is None:
+        windows, spec = load_run_data(cache, run)
+    else:
+        windows, spec = windows
+    plans = _plans(windows, run)
+    t = run.train
+    base = {
+        "model": run.model.name,
+        "folds": len(plans),
+        "points": points,
+        "windows": len(windows),
+        "train_windows_max": max(len(p.train_idx) for p in plans),
+        "batch_size": t.batch_size,
+        "epoch_cap": t.max_epochs,
+        "patience": t.patience,
+        "nodes": nodes,
+    }
+    if run.model.name in BASELINE_MODELS:
+        return {**base, "neural": False}
+    S = steps_per_epoch(base["train_windows_max"], t.batch_size)
+    engine = make_engine(run, exe, spec, windows)
+    chunk = auto_fold_chunk(engine, len(plans) * points, base["train_windows_max"], exe)
+    cal = calibrate(engine, plans, min(chunk, len(plans)), steps=min(steps, S))
+    # a chunk wider than one run's folds (a grid): its step costs about chunk / K times the one measured
+    scale = chunk / cal["fold_chunk"]
+    proj = projection(
+        cal["step_time_s"] * scale,
+        S,
+        len(plans),
+        t.max_epochs,
+        t.patience,
+        chunk,
+        nodes,
+        points=points,
+        val_time_s=cal["val_time_s"] * scale,
+        compile_s=cal["compile_s"],
+        best_epoch=best_epoch,
+    )
+    return {**base, "neural": True, "steps_per_epoch": S, "calibration": cal, "chunk_scale": scale, **proj}
+
+
+def format_plan(p: dict) -> str:
+    """The plan as the lines `sonnet-jax plan` prints."""
+    head = f"{p['model']}: {p['points']} x {p['folds']} folds" if p["points"] > 1 else f"{p['model']}: {p['folds']} folds"
+    if not p.get("neural"):
+        return f"{head}, {p['windows']} windows: a baseline, no training epochs (seconds)"
+    c = p["calibration"]
+    lines = [
+        f"{head}, {p['windows']} windows, at most {p['train_windows_max']} training windows a fold "
+        f"-> {p['steps_per_epoch']} steps of batch {p['batch_size']} an epoch",
+        f"  fold-epochs: at most {p['fold_epochs_max']} ({p['tasks']} tasks x epoch cap {p['epoch_cap']}); "
+        f"at least {p['fold_epochs_min']} (patience {p['patience']}); typical {p['fold_epochs_typical']} "
+        f"(assuming the best epoch at {p['best_epoch_assumed']})",
+        f"  step time here: {c['step_time_s']:.4g} s per step of {c['fold_chunk']} fold slots "
+        f"({c['calibration_steps']} steps of the compiled epoch timed after a {c['compile_s']:.1f} s compile); "
+        f"validation {c['val_time_s']:.3g} s an epoch",
+        f"  fold chunk {p['fold_chunk']}" + (f" (step scaled x{p['chunk_scale']:.2g})" if p["chunk_scale"] != 1 else ""),
+        f"  this machine: typical {human(p['seconds_typical'])} "
+        f"(at least {human(p['seconds_min'])}, at most {human(p['seconds_max'])})",
+        f"  {p['nodes']} Ray node{'s' if p['nodes'] > 1 else ''} of this kind: {p['chunks']} tasks in "
+        f"{p['waves']} wave{'s' if p['waves'] > 1 else ''}, typical {human(p['ray_seconds_typical'])} "
+        f"(at least {human(p['ray_seconds_min'])}, at most {human(p['ray_seconds_max'])})",
+    ]
+    return "\n".join(lines)

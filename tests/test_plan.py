@@ -1,0 +1,114 @@
+"""`sonnet-jax plan`: the projection's arithmetic with a given step time (no timing here), the ETA,
+and the commands wiring a calibration into it without training anything."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from sonnet_jax import plan as P
+
+
+def test_projection_by_hand():
+    p = P.projection(2.0, 10, 29, 200, 10, 8, 3, val_time_s=1.0, compile_s=5.0)
+    # per task: at least patience + 1 = 11 epochs, typically best (= patience) + patience + 1 = 21, at most 200
+    assert (p["epochs_per_task_min"], p["epochs_per_task_typical"], p["epochs_per_task_max"]) == (11, 21, 200)
+    assert (p["fold_epochs_min"], p["fold_epochs_typical"], p["fold_epochs_max"]) == (29 * 11, 29 * 21, 29 * 200)
+    assert p["epoch_call_s"] == 21.0  # 10 steps x 2 s + 1 s validation
+    assert (p["chunks"], p["waves"]) == (4, 2)  # ceil(29 / 8) chunks on 3 nodes
+    assert p["seconds_typical"] == pytest.approx(5 + 29 * 21 / 8 * 21)
+    assert p["ray_seconds_typical"] == pytest.approx(2 * (5 + 21 * 21))
+    assert p["ray_seconds_max"] == pytest.approx(2 * (5 + 200 * 21))
+
+
+def test_projection_grid_nodes_cap_and_best_epoch():
+    one = P.projection(1.0, 4, 6, 5, 3, 6, 1)
+    assert one["epochs_per_task_typical"] == 5  # 3 + 3 + 1 = 7, capped at 5 epochs
+    assert one["seconds_max"] == pytest.approx(6 * 5 / 6 * 4)
+    grid = P.projection(1.0, 4, 6, 5, 3, 6, 1, points=12)  # a 12-point grid: 12 x the fold-epochs
+    assert grid["fold_epochs_max"] == 12 * one["fold_epochs_max"] and grid["chunks"] == 12
+    assert grid["seconds_max"] == pytest.approx(12 * one["seconds_max"])
+    many = P.projection(1.0, 4, 6, 5, 3, 6, 12, points=12)  # a node per chunk: one wave
+    assert many["waves"] == 1 and many["ray_seconds_max"] == pytest.approx(one["ray_seconds_max"])
+    early = P.projection(1.0, 4, 6, 50, 3, 6, 1, best_epoch=0)
+    assert early["epochs_per_task_typical"] == early["epochs_per_task_min"] == 4
+    assert P.projection(1.0, 4, 6, 50, 3, 100, 1)["fold_chunk"] == 6  # a chunk is at most every task
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{"step_time_s": -1.0}, {"step_time_s": math.nan}, {"folds": 0}, {"fold_chunk": 0}, {"nodes": 0}, {"points": 1.5}],
+)
+def test_projection_refuses_bad_input(kw):
+    args = {"step_time_s": 1.0, "steps_per_epoch": 3, "folds": 4, "epoch_cap": 5, "patience": 2, "fold_chunk": 2}
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        P.projection(**{**args, **kw})
+
+
+def test_eta_bounds():
+    book = {"0-0": {"epoch": 3, "bad": 1}, "0-1": {"epoch": 9, "bad": 0}}
+    lo, hi = P.eta_seconds(book, pending=2, n_slots=2, patience=4, epoch_cap=10, epoch_call_s=6.0)
+    # live: min(4 - 1, 10 - 3) + min(4 - 0, 10 - 9) = 3 + 1; pending: 2 x (4 + 1); over 2 slots, 6 s a call
+    assert lo == pytest.approx((3 + 1 + 10) / 2 * 6.0)
+    assert hi == pytest.approx((7 + 1 + 2 * 10) / 2 * 6.0)
+    assert P.human(30) == "30 s" and P.human(7200) == "2.0 h" and P.human(3 * 86400) == "3.0 d"
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory):
+    from sonnet_jax.data.windows import build_windows
+    from tests.conftest import make_sessions
+
+    root = tmp_path_factory.mktemp("plandata")
+    make_sessions(root / "sessions", n_sessions=4)
+    return build_windows(root / "sessions", root / "cache", fps=5.0)
+
+
+@pytest.mark.slow
+def test_plan_wires_calibration_into_projection(tiny_cache, monkeypatch):
+    """plan_run calibrates at the run's own chunk and shapes and hands the measured step to projection."""
+    from sonnet_jax.config import resolve
+
+    seen = {}
+
+    def fake_calibrate(engine, plans, n_slots, *, steps=3, reps=2):
+        seen.update(n_slots=n_slots, steps=steps, batch=engine.tcfg.batch_size, folds=len(plans))
+        return {"step_time_s": 0.5, "val_time_s": 0.25, "compile_s": 2.0, "calibration_steps": steps, "fold_chunk": 2}
+
+    monkeypatch.setattr(P, "calibrate", fake_calibrate)
+    run, exe = resolve("tiny", "triplet-tcn", {"data.fps": 5.0, "exec.fold_chunk": 2})
+    p = P.plan_run(tiny_cache, run, exe, nodes=2, steps=2)
+    assert seen == {"n_slots": 2, "steps": 2, "batch": 16, "folds": p["folds"]} and p["folds"] >= 2
+    want = P.projection(0.5, p["steps_per_epoch"], p["folds"], 3, 2, 2, 2, val_time_s=0.25, compile_s=2.0)
+    assert {k: p[k] for k in want} == want
+    assert "2 Ray nodes" in P.format_plan(p)
+
+
+@pytest.mark.slow
+def test_plan_command_and_loso_dry_run_train_nothing(tiny_cache, tmp_path, capsys):
+    from sonnet_jax.cli import main
+
+    run_dir = tmp_path / "run"
+    args = ["loso", "--cache", str(tiny_cache), "--model", "triplet-tcn", "--preset", "tiny", "--out", str(run_dir)]
+    assert main([*args, "--dry-run", "--steps", "1", "--nodes", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "fold-epochs: at most 9 (3 tasks x epoch cap 3)" in out and "3 Ray nodes" in out  # 3 folds have speaking
+    assert "step time here" in out
+    assert not run_dir.exists()  # nothing trained, nothing written
+    assert main(["plan", "--cache", str(tiny_cache), "--model", "svm", "--preset", "tiny"]) == 0
+    assert "no training epochs" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_real_calibration_is_finite(tiny_cache):
+    """The calibration runs the engine's own compiled epoch (a few steps) and times it."""
+    from sonnet_jax.config import resolve
+    from sonnet_jax.train.runners import _plans, load_run_data, make_engine
+
+    run, exe = resolve("tiny", "triplet-tcn", {"data.fps": 5.0})
+    windows, spec = load_run_data(tiny_cache, run)
+    engine = make_engine(run, exe, spec, windows)
+    c = P.calibrate(engine, _plans(windows, run), 2, steps=2, reps=1)
+    assert c["fold_chunk"] == 2 and c["loss_finite"] and c["step_time_s"] > 0 and c["val_time_s"] > 0
+    assert ("epoch" in {k[0] for k in engine._cache}) and c["compile_s"] > 0
