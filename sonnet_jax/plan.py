@@ -233,7 +233,8 @@ def plan_run(
 
 def format_plan(p: dict) -> str:
     """The plan as the lines `sonnet-jax plan` prints."""
-    head = f"{p['model']}: {p['points']} x {p['folds']} folds" if p["points"] > 1 else f"{p['model']}: {p['folds']} folds"
+    pts = f"{p['points']} x " if p["points"] > 1 else ""
+    head = f"{p['model']}: {pts}{p['folds']} folds"
     if not p.get("neural"):
         return f"{head}, {p['windows']} windows: a baseline, no training epochs (seconds)"
     c = p["calibration"]
@@ -246,7 +247,8 @@ def format_plan(p: dict) -> str:
         f"  step time here: {c['step_time_s']:.4g} s per step of {c['fold_chunk']} fold slots "
         f"({c['calibration_steps']} steps of the compiled epoch timed after a {c['compile_s']:.1f} s compile); "
         f"validation {c['val_time_s']:.3g} s an epoch",
-        f"  fold chunk {p['fold_chunk']}" + (f" (step scaled x{p['chunk_scale']:.2g})" if p["chunk_scale"] != 1 else ""),
+        f"  fold chunk {p['fold_chunk']}"
+        + (f" (step scaled x{p['chunk_scale']:.2g})" if p["chunk_scale"] != 1 else ""),
         f"  this machine: typical {human(p['seconds_typical'])} "
         f"(at least {human(p['seconds_min'])}, at most {human(p['seconds_max'])})",
         f"  {p['nodes']} Ray node{'s' if p['nodes'] > 1 else ''} of this kind: {p['chunks']} tasks in "
