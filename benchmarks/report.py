@@ -328,7 +328,13 @@ def _latency(res: dict) -> list[str]:
     return out + ["Not measured in this report (see Missing parts).", ""]
 
 
-SECTIONS = (_headline, _loso, _compile_growth, _keras, _demo, _latency, _roofline, _missing, _gpu)
+def _paper_scale(res: dict) -> list[str]:
+    from benchmarks.paper_scale import paper_scale_section
+
+    return paper_scale_section(res)
+
+
+SECTIONS = (_headline, _loso, _compile_growth, _keras, _paper_scale, _demo, _latency, _roofline, _missing, _gpu)
 
 
 def render_report(res: dict) -> str:

@@ -69,6 +69,9 @@ from benchmarks.loso_case import RandomWindows, run_epoch_case
 from benchmarks.machine import load, loadavg, machine_info
 from benchmarks.report import jsonable, render_report, write_report  # noqa: F401
 
+# sizes with the "paper scale on this machine" table, and the seconds it may add (starts no case after that)
+PAPER_SCALE_SIZES = {"ci": 150.0, "full": 3600.0}
+
 
 def _error(label: str, e: Exception) -> dict:
     return {"label": label, "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()[-2000:]}
@@ -259,6 +262,15 @@ def run_suite(
         if handler is None:
             raise TypeError(f"size {size!r}: no runner for plan item {item!r}")
         handler(run, item)
+    if size in PAPER_SCALE_SIZES:  # its own budget, after the plan (benchmarks/paper_scale.py)
+        from benchmarks.paper_scale import run_paper_scale
+
+        try:
+            res["paper_scale"] = run_paper_scale(
+                keras=keras, log=log, deadline=time.perf_counter() + PAPER_SCALE_SIZES[size]
+            )
+        except Exception as e:  # noqa: BLE001
+            res["errors"].append(_error("paper scale", e))
     res["wall_s"] = run.elapsed()
     res["machine"]["loadavg_end"] = loadavg()
     add_derived(res)
