@@ -103,9 +103,15 @@ def run_loso(
     *,
     quiet: bool = False,
     overwrite: bool = False,
+    remote=None,
 ) -> dict:
     """Train and evaluate `run` on every LOSO fold of a window cache; returns summary.json's content.
-    Resumes a killed run of the same RunConfig in `out`; a finished one returns at once."""
+    Resumes a killed run of the same RunConfig in `out`; a finished one returns at once.
+
+    ``remote(plans, n_slots, save)``: trains the folds not yet done elsewhere (e.g. Ray tasks of
+    :func:`train_fold_chunk`, sonnet_jax/sweep/ray_loso.py) and hands each FoldResult to ``save`` as it
+    arrives (saved into the run directory: a killed driver resumes from them); evaluation and every
+    result file are then the local run's own."""
     with LockedOutput(out, "run"):
         windows, spec = load_run_data(cache, run)
         rd = RunDir(out)
@@ -118,7 +124,7 @@ def run_loso(
             per_fold, probs = _run_baseline(run, windows, spec, plans)
             curves, timings = [], {"train_seconds": time.perf_counter() - t_all}
         else:
-            per_fold, probs, curves, timings = _run_neural(run, exe, spec, windows, plans, rd, resuming, quiet)
+            per_fold, probs, curves, timings = _run_neural(run, exe, spec, windows, plans, rd, resuming, quiet, remote)
         timings["total_seconds"] = time.perf_counter() - t_all
         return _write_outputs(rd, windows, plans, per_fold, probs, curves, timings)
 
@@ -235,13 +241,19 @@ def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> di
     }
 
 
-def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool):
+def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool, remote=None):
     from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
 
     engine = make_engine(run, exe, spec, windows)
     done = rd.load_done(plans) if resuming else {}
     resume = rd.load_state() if resuming else None
     n_slots = auto_fold_chunk(engine, len(plans), max(len(p.train_idx) for p in plans), exe)
+    if remote is not None:  # train elsewhere, fold chunk by fold chunk; each result saved as it comes
+        t0 = time.perf_counter()
+        remote([p for p in plans if (0, p.fold_id) not in done], n_slots, rd.save_fold)
+        rd.clear_state()  # a local partial state does not apply to folds trained elsewhere
+        done, resume = rd.load_done(plans), None
+        t_remote = time.perf_counter() - t0
     bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet, run.train)
 
     def on_fold_done(res):
@@ -256,11 +268,26 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
         results, curves = train_folds(engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done)
     finally:
         bar.close()
-    t_train = time.perf_counter() - t0
+    t_train = time.perf_counter() - t0 + (t_remote if remote is not None else 0.0)
     t0 = time.perf_counter()
     per_fold, probs = evaluate_folds(engine, results, n_slots=n_slots)
     t_eval = time.perf_counter() - t0
     return per_fold, probs, curves, _timings(engine, results, n_slots, t_train, t_eval)
+
+
+def train_fold_chunk(cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, fold_ids) -> list:
+    """One chunk of a LOSO run's folds trained as the local run trains them (one fold-batched job,
+    every fold of the chunk in a slot); returns their FoldResults (host numpy). A Ray task's body."""
+    from sonnet_jax.train.scheduler import train_folds
+
+    windows, spec = load_run_data(cache, run)
+    want = {int(f) for f in fold_ids}
+    plans = [p for p in _plans(windows, run) if p.fold_id in want]
+    if len(plans) != len(want):
+        raise ValueError(f"{cache}: folds {sorted(want - {p.fold_id for p in plans})} are not in this cache's plan")
+    engine = make_engine(run, exe, spec, windows)
+    results, _ = train_folds(engine, plans, n_slots=len(plans))
+    return results
 
 
 def _write_outputs(rd: RunDir, windows, plans, per_fold, probs, curves, timings) -> dict:
