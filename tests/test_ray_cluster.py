@@ -82,7 +82,8 @@ def test_node_removed_mid_run_is_retried_and_matches_local(cache, run_exe, local
 
     def drive():
         try:
-            box["summary"] = run_loso_ray(cache, run, out, exe, quiet=True, hook=functools.partial(hold_chunk, str(marks)))
+            hook = functools.partial(hold_chunk, str(marks))
+            box["summary"] = run_loso_ray(cache, run, out, exe, quiet=True, hook=hook)
         except Exception as e:  # noqa: BLE001
             box["error"] = e
 

@@ -91,7 +91,13 @@ def run_loso_ray(
     started = ray_init(address, num_cpus, quiet)
     try:
         remote = ray_fold_runner(
-            Path(cache).absolute(), run, exe, cpus_per_task=cpus_per_task, max_retries=max_retries, hook=hook, quiet=quiet
+            Path(cache).absolute(),
+            run,
+            exe,
+            cpus_per_task=cpus_per_task,
+            max_retries=max_retries,
+            hook=hook,
+            quiet=quiet,
         )
         return run_loso(cache, run, out, exe, quiet=quiet, overwrite=overwrite, remote=remote)
     finally:
