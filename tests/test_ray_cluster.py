@@ -134,3 +134,26 @@ def test_killed_driver_resumes_from_finished_tasks(cache, run_exe, local, cluste
     again = sorted(int(f) for p in marks.glob("ran-*") for f in p.name.split("-")[1:-1])
     assert again == sorted({0, 1, 2} - set(saved))  # only the folds not saved ran again
     _same_run(out, local)
+
+
+def test_sweep_on_cluster_matches_local(cache, cluster, tmp_path):
+    """A batched lr grid of a neural model as (grid points, fold chunk) tasks: the same results table."""
+    from sonnet_jax import sweep as S
+
+    raw = {
+        "name": "c",
+        "preset": "tiny",
+        "data": {"source": str(cache), "fps": 5.0},
+        "grid": {"model": ["triplet-tcn"], "lr": [1e-3, 3e-3]},
+        "options": {"exec.fold_chunk": 2, "train.max_epochs": 2},
+    }
+    local = S.run_sweep(S.sweep_from_dict(raw), tmp_path / "local", quiet=True)
+    res = S.run_sweep(S.sweep_from_dict(raw), tmp_path / "ray", backend="ray", quiet=True)
+    assert not res["failed"] and sorted(res["ran"]) == sorted(local["ran"]) and len(res["ran"]) == 2
+    a, b = S.read_results(tmp_path / "ray"), S.read_results(tmp_path / "local")
+    num = [c for c in a.columns if a[c].dtype.kind == "f"]
+    pd.testing.assert_frame_equal(a.drop(columns=num), b.drop(columns=num))
+    assert (a[num] - b[num]).abs().max().max() < 1e-5
+    for p in local["points"]:  # both points in every task: the batched grid's own job, as locally
+        assert json.loads((S.point_dir(tmp_path / "ray", p) / "timings.json").read_text())["grid_batched_points"] == 2
+        _same_run(S.point_dir(tmp_path / "ray", p), S.point_dir(tmp_path / "local", p))

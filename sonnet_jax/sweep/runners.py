@@ -11,7 +11,9 @@ SWEEP_DIR/
 Grid batching (local backend, default on): the points of one neural model that differ only in
 gamma and lr train as ONE job (train/runners.py run_loso_grid). Where the folding precondition does
 not hold (sonnet_jax/train/folded_gamma.py: `foldable`, e.g. L2 on the bite layer) the points are
-batched per gamma value over lr only, and the sweep says so. Ray runs one point per task.
+batched per gamma value over lr only, and the sweep says so. On Ray a neural point, or a batched group
+of points, runs as tasks of (its points, a chunk of folds) (sonnet_jax/sweep/ray_loso.py), a
+baseline point as one task.
 """
 
 from __future__ import annotations
@@ -41,11 +43,11 @@ def _write_point_json(out: Path, p: Point, preset: str) -> None:
     write_json(point_dir(out, p) / "point.json", {"name": p.name, "params": p.params, "preset": preset})
 
 
-def _run_point(cache: Path, out: Path, p: Point, preset: str, quiet: bool) -> dict:
+def _run_point(cache: Path, out: Path, p: Point, preset: str, quiet: bool, remote=None) -> dict:
     from sonnet_jax.train.runners import run_loso
 
     run, exe = p.resolve(preset)
-    summary = run_loso(cache, run, point_dir(out, p), exe, quiet=quiet)
+    summary = run_loso(cache, run, point_dir(out, p), exe, quiet=quiet, remote=remote(run, exe) if remote else None)
     _write_point_json(out, p, preset)
     return summary
 
@@ -249,10 +251,11 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
     return list(groups.values())
 
 
-def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool) -> None:
+def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool, remote=None) -> None:
     from sonnet_jax.train.runners import run_loso_grid
 
     resolved = [p.resolve(preset) for p in group]
+    rem = remote(*resolved[0]) if remote else None
     gid = hashlib.sha1(",".join(sorted(p.name for p in group)).encode()).hexdigest()[:12]
     run_loso_grid(
         cache,
@@ -261,6 +264,7 @@ def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: b
         resolved[0][1],
         state_dir=Path(out) / "groups" / gid,
         quiet=quiet,
+        remote=rem,
     )
     for p in group:
         _write_point_json(out, p, preset)
@@ -317,10 +321,26 @@ def expand_grid_from_disk(out: Path) -> list[Point]:
 
 
 def _run_ray(
-    cfg, out, cache, todo, axes, bar, *, quiet, address, num_cpus, cpus_per_point, max_retries, hook=None, **_
+    cfg,
+    out,
+    cache,
+    todo,
+    axes,
+    bar,
+    *,
+    quiet,
+    address,
+    num_cpus,
+    cpus_per_point,
+    max_retries,
+    hook=None,
+    batch_grid=True,
+    **_,
 ):
-    """One Ray task per point (grid batching is a local-backend feature: batch_grid is ignored)."""
+    """Neural points as (grid points, fold chunk) tasks, baselines as one task per point."""
     import ray
+
+    from sonnet_jax.train.runners import NEURAL
 
     started = False
     if not ray.is_initialized():
@@ -337,6 +357,11 @@ def _run_ray(
     all_points = expand_grid_from_disk(out)
     ran, failed, busy, locks, pending = [], [], [], {}, {}
     task = ray.remote(num_cpus=cpus_per_point, max_retries=max_retries, retry_exceptions=True)(_ray_point)
+    neural = [p for p in todo if p.model in NEURAL]
+    todo = [p for p in todo if p.model not in NEURAL]  # baselines: one task a point
+    threads = _ray_neural_groups(
+        cfg, out, cache, neural, bar, busy, ran, failed, cpus_per_point, max_retries, quiet, batch_grid
+    )
     try:
         for p in todo:
             lock = _claim(out, p, bar, busy)
@@ -361,9 +386,57 @@ def _run_ray(
                 locks.pop(p.name).release()
             bar.update(1)
             write_results(out, all_points or todo, axes)
+        for th in threads:
+            th.join()
+        write_results(out, all_points or todo, axes)
     finally:
+        for th in threads:
+            th.join()
         for lock in locks.values():
             lock.release()
         if started:
             ray.shutdown()
     return ran, failed, busy
+
+
+def _ray_neural_groups(cfg, out, cache, points, bar, busy, ran, failed, cpus, max_retries, quiet, batch_grid=True):
+    """Neural points on Ray as tasks of (grid points, fold chunk) (sonnet_jax/sweep/ray_loso.py): each group
+    of points the local backend would batch is driven by a thread of this process, which submits its
+    fold-chunk tasks, saves the results into the points' run directories and evaluates them; the
+    threads' tasks share the cluster. Returns the started threads (the caller joins them)."""
+    import threading
+
+    from sonnet_jax.sweep.ray_loso import ray_fold_runner
+
+    def remote(run, exe):
+        return ray_fold_runner(cache, run, exe, cpus_per_task=cpus, max_retries=max_retries, quiet=True)
+
+    def drive(grp, locks):
+        label = grp[0].name if len(grp) == 1 else f"{len(grp)} points of {grp[0].model} batched"
+        try:
+            if len(grp) == 1:
+                _run_point(cache, out, grp[0], cfg.preset, True, remote=remote)
+            else:
+                _run_group(cache, out, grp, cfg.preset, True, remote=remote)
+            ran.extend(p.name for p in grp)
+        except Exception as e:  # noqa: BLE001 - one bad group does not stop the sweep
+            failed.extend({"point": p.name, "error": f"{type(e).__name__}: {e}"} for p in grp)
+            print(f"[sweep] {label} failed on Ray: {type(e).__name__}: {e}", file=sys.stderr)
+        finally:
+            for lock in locks:
+                lock.release()
+            bar.update(len(grp))
+
+    threads = []
+    for grp in grid_groups(points, cfg.preset, quiet) if batch_grid else [[p] for p in points]:
+        locks, mine = [], []
+        for p in grp:
+            lock = _claim(out, p, bar, busy)
+            if lock is not None:
+                locks.append(lock)
+                mine.append(p)
+        if mine:
+            th = threading.Thread(target=drive, args=(mine, locks), daemon=True)
+            th.start()
+            threads.append(th)
+    return threads

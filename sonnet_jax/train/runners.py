@@ -275,9 +275,12 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
     return per_fold, probs, curves, _timings(engine, results, n_slots, t_train, t_eval)
 
 
-def train_fold_chunk(cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, fold_ids) -> list:
+def train_fold_chunk(
+    cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, fold_ids, hypers=None, folded: bool = False
+) -> list:
     """One chunk of a LOSO run's folds trained as the local run trains them (one fold-batched job,
-    every fold of the chunk in a slot); returns their FoldResults (host numpy). A Ray task's body."""
+    every fold of the chunk in a slot; with ``hypers``, every (point, fold) pair of a batched grid as in
+    run_loso_grid); returns their FoldResults (host numpy). A Ray task's body."""
     from sonnet_jax.train.scheduler import train_folds
 
     windows, spec = load_run_data(cache, run)
@@ -285,8 +288,8 @@ def train_fold_chunk(cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, 
     plans = [p for p in _plans(windows, run) if p.fold_id in want]
     if len(plans) != len(want):
         raise ValueError(f"{cache}: folds {sorted(want - {p.fold_id for p in plans})} are not in this cache's plan")
-    engine = make_engine(run, exe, spec, windows)
-    results, _ = train_folds(engine, plans, n_slots=len(plans))
+    engine = make_engine(run, exe, spec, windows, folded_bite=folded)
+    results, _ = train_folds(engine, plans, n_slots=len(plans) * len(hypers or [0]), hypers=hypers)
     return results
 
 
@@ -338,13 +341,15 @@ def run_loso_grid(
     state_dir: str | os.PathLike,
     quiet: bool = False,
     overwrite: bool = False,
+    remote=None,
 ) -> list[dict]:
     """Several (gamma, lr) points of one neural model trained as ONE batched job: every (point, fold)
     pair is a slot of the same compiled program. gamma differences need the folding precondition
     (sonnet_jax/train/folded_gamma.py: `foldable`); without it only lr may differ. Each point gets
     the run directory `run_loso` would write for it (same config.json, so either command resumes or
     skips the other's runs). ``state_dir`` holds the group's resume state (removed when the group
-    completes). Returns each point's summary."""
+    completes). ``remote(plans, folds_per_task, save, hypers=, folded=)``: as run_loso's, every point
+    of the group in each task (sonnet_jax/sweep/ray_loso.py). Returns each point's summary."""
     from sonnet_jax.train.folded_gamma import foldable
     from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
 
@@ -384,14 +389,29 @@ def run_loso_grid(
         if not same_group:  # another set of points: an old group state does not apply
             group.clear_state()
             write_json(gfile, {"points": names, "hypers": hypers})
-        done = {}
-        for h, i in enumerate(todo):
-            if resuming[i]:
-                for (_, fid), r in rds[i].load_done(plans, point=h).items():
-                    r.hyper = hypers[h]
-                    done[(h, fid)] = r
+
+        def load_done():
+            done = {}
+            for h, i in enumerate(todo):
+                if resuming[i] or remote is not None:
+                    for (_, fid), r in rds[i].load_done(plans, point=h).items():
+                        r.hyper = hypers[h]
+                        done[(h, fid)] = r
+            return done
+
+        done = load_done()
         resume = group.load_state() if same_group else None
         n_slots = auto_fold_chunk(engine, len(plans) * len(todo), max(len(p.train_idx) for p in plans), exe)
+        if remote is not None:  # every point of the group x a chunk of folds, one remote task each
+
+            def save(res):
+                if (res.point, res.plan.fold_id) not in done:
+                    rds[todo[res.point]].save_fold(res)
+
+            todo_plans = [p for p in plans if any((h, p.fold_id) not in done for h in range(len(todo)))]
+            remote(todo_plans, max(1, n_slots // len(todo)), save, hypers=hypers, folded=folded, run_=base)
+            group.clear_state()
+            done, resume = load_done(), None
         bar = _FoldBar(
             len(plans) * len(todo),
             len(done),
