@@ -112,3 +112,20 @@ def test_real_calibration_is_finite(tiny_cache):
     c = P.calibrate(engine, _plans(windows, run), 2, steps=2, reps=1)
     assert c["fold_chunk"] == 2 and c["loss_finite"] and c["step_time_s"] > 0 and c["val_time_s"] > 0
     assert ("epoch" in {k[0] for k in engine._cache}) and c["compile_s"] > 0
+
+
+def test_paper_scale_table_and_grid():
+    """The benchmark table reads the grid from sweeps/gamma_lr.toml and puts sonnet-jax beside Keras."""
+    from benchmarks.paper_scale import grid_points, paper_scale_section, paper_steps_per_epoch
+
+    assert grid_points() == (12, "gamma 4 x lr 3")
+    assert paper_steps_per_epoch(128, 0.2) == 54  # (8834 x 28 / 29) x 0.8 = 6823 windows
+    row = {"s_per_fold_epoch": 0.0, "hours_loso_typical": 1.0, "hours_loso_max": 9.0, "hours_grid_typical": 12.0}
+    rows = [
+        {**row, "model": "triplet-sonnet", "framework": "sonnet-jax", "s_per_step": 2.0},
+        {**row, "model": "triplet-sonnet", "framework": "keras", "s_per_step": 5.0},
+    ]
+    ps = {"rows": rows, "skipped": [{"label": "couplet-tcn keras", "why": "time budget spent"}], "folds": 29}
+    text = "\n".join(paper_scale_section({"paper_scale": {**ps, "grid": "gamma 4 x lr 3", "grid_points": 12}}))
+    assert "## Paper scale on this machine" in text and "| 2.50x |" in text
+    assert "skipped couplet-tcn keras: time budget spent" in text
