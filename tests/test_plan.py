@@ -129,3 +129,24 @@ def test_paper_scale_table_and_grid():
     text = "\n".join(paper_scale_section({"paper_scale": {**ps, "grid": "gamma 4 x lr 3", "grid_points": 12}}))
     assert "## Paper scale on this machine" in text and "| 2.50x |" in text
     assert "skipped couplet-tcn keras: time budget spent" in text
+
+
+@pytest.mark.slow
+def test_sweep_dry_run_plans_each_group_and_trains_nothing(tiny_cache, tmp_path, monkeypatch):
+    from sonnet_jax import sweep as S
+
+    steps = []
+    real = P.calibrate
+    monkeypatch.setattr(P, "calibrate", lambda *a, **k: steps.append(k["steps"]) or real(*a, **k))
+    raw = {
+        "name": "dry",
+        "preset": "tiny",
+        "data": {"source": str(tiny_cache), "fps": 5.0},
+        "grid": {"model": ["svm", "triplet-tcn"], "lr": [1e-3, 3e-3]},
+    }
+    r = S.run_sweep(S.sweep_from_dict(raw), tmp_path / "sw", quiet=True, dry_run=True, nodes=2, plan_steps=1)
+    by = {p["model"]: p for p in r["plan"]}
+    assert set(by) == {"svm", "triplet-tcn"} and not by["svm"]["neural"]
+    assert by["triplet-tcn"]["points"] == 2 and by["triplet-tcn"]["tasks"] == 2 * by["triplet-tcn"]["folds"]
+    assert steps == [1]  # one calibration for the batched group of two lr points
+    assert not any((tmp_path / "sw" / "points").rglob("summary.json"))  # nothing trained
