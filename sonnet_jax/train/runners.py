@@ -103,9 +103,15 @@ def run_loso(
     *,
     quiet: bool = False,
     overwrite: bool = False,
+    remote=None,
 ) -> dict:
     """Train and evaluate `run` on every LOSO fold of a window cache; returns summary.json's content.
-    Resumes a killed run of the same RunConfig in `out`; a finished one returns at once."""
+    Resumes a killed run of the same RunConfig in `out`; a finished one returns at once.
+
+    ``remote(plans, n_slots, save)``: trains the folds not yet done elsewhere (e.g. Ray tasks of
+    :func:`train_fold_chunk`, sonnet_jax/sweep/ray_loso.py) and hands each FoldResult to ``save`` as it
+    arrives (saved into the run directory: a killed driver resumes from them); evaluation and every
+    result file are then the local run's own."""
     with LockedOutput(out, "run"):
         windows, spec = load_run_data(cache, run)
         rd = RunDir(out)
@@ -118,7 +124,7 @@ def run_loso(
             per_fold, probs = _run_baseline(run, windows, spec, plans)
             curves, timings = [], {"train_seconds": time.perf_counter() - t_all}
         else:
-            per_fold, probs, curves, timings = _run_neural(run, exe, spec, windows, plans, rd, resuming, quiet)
+            per_fold, probs, curves, timings = _run_neural(run, exe, spec, windows, plans, rd, resuming, quiet, remote)
         timings["total_seconds"] = time.perf_counter() - t_all
         return _write_outputs(rd, windows, plans, per_fold, probs, curves, timings)
 
@@ -180,12 +186,32 @@ def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, *, folded_bite: 
 class _FoldBar:
     """tqdm bar over finished folds (tasks) with the trainer's epoch state; silent when quiet."""
 
-    def __init__(self, total: int, initial: int, desc: str, quiet: bool):
+    def __init__(self, total: int, initial: int, desc: str, quiet: bool, tcfg=None):
         from tqdm import tqdm
 
         self.bar = tqdm(
             total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr, disable=quiet
         )
+        self.tcfg, self.t_last, self.epoch_s, self.slots = tcfg, time.perf_counter(), None, 1
+
+    def eta(self, info) -> str:
+        """'eta LO-HI' from the epoch calls timed so far (sonnet_jax/plan.py eta_seconds): LO if no fold
+        improves again, HI if every fold runs to the epoch cap; '' before the second epoch call."""
+        from sonnet_jax.plan import eta_seconds, human
+
+        now = time.perf_counter()
+        dt, self.t_last = now - self.t_last, now
+        self.slots = max(self.slots, info["active"])
+        if self.tcfg is None:
+            return ""
+        if self.epoch_s is None:  # the first call includes the compile
+            self.epoch_s = float("nan")
+            return ""
+        self.epoch_s = dt if self.epoch_s != self.epoch_s else 0.7 * self.epoch_s + 0.3 * dt
+        lo, hi = eta_seconds(
+            info["book"], info["pending"], self.slots, self.tcfg.patience, self.tcfg.max_epochs, self.epoch_s
+        )
+        return f" eta {human(lo)}-{human(hi)}"
 
     def on_epoch(self, info):
         if not self.bar.disable:
@@ -193,7 +219,7 @@ class _FoldBar:
             vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
             self.bar.set_postfix_str(
                 f"active {info['active']} pending {info['pending']} "
-                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}"
+                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}{self.eta(info)}"
             )
 
     def fold_done(self):
@@ -217,14 +243,20 @@ def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> di
     }
 
 
-def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool):
+def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool, remote=None):
     from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
 
     engine = make_engine(run, exe, spec, windows)
     done = rd.load_done(plans) if resuming else {}
     resume = rd.load_state(check=lambda s: check_resume(engine, plans, s)) if resuming else None
     n_slots = auto_fold_chunk(engine, len(plans), max(len(p.train_idx) for p in plans), exe)
-    bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet)
+    if remote is not None:  # train elsewhere, fold chunk by fold chunk; each result saved as it comes
+        t0 = time.perf_counter()
+        remote([p for p in plans if (0, p.fold_id) not in done], n_slots, rd.save_fold)
+        rd.clear_state()  # a local partial state does not apply to folds trained elsewhere
+        done, resume = rd.load_done(plans), None
+        t_remote = time.perf_counter() - t0
+    bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet, run.train)
 
     def on_fold_done(res):
         rd.save_fold(res)
@@ -239,11 +271,29 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
         )
     finally:
         bar.close()
-    t_train = time.perf_counter() - t0
+    t_train = time.perf_counter() - t0 + (t_remote if remote is not None else 0.0)
     t0 = time.perf_counter()
     per_fold, probs = evaluate_folds(engine, results, n_slots=n_slots)
     t_eval = time.perf_counter() - t0
     return per_fold, probs, curves, _timings(engine, results, stats.get("slots") or n_slots, t_train, t_eval)
+
+
+def train_fold_chunk(
+    cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, fold_ids, hypers=None, folded: bool = False
+) -> list:
+    """One chunk of a LOSO run's folds trained as the local run trains them (one fold-batched job,
+    every fold of the chunk in a slot; with ``hypers``, every (point, fold) pair of a batched grid as in
+    run_loso_grid); returns their FoldResults (host numpy). A Ray task's body."""
+    from sonnet_jax.train.scheduler import train_folds
+
+    windows, spec = load_run_data(cache, run)
+    want = {int(f) for f in fold_ids}
+    plans = [p for p in _plans(windows, run) if p.fold_id in want]
+    if len(plans) != len(want):
+        raise ValueError(f"{cache}: folds {sorted(want - {p.fold_id for p in plans})} are not in this cache's plan")
+    engine = make_engine(run, exe, spec, windows, folded_bite=folded)
+    results, _ = train_folds(engine, plans, n_slots=len(plans) * len(hypers or [0]), hypers=hypers)
+    return results
 
 
 def _write_outputs(rd: RunDir, windows, plans, per_fold, probs, curves, timings) -> dict:
@@ -294,13 +344,15 @@ def run_loso_grid(
     state_dir: str | os.PathLike,
     quiet: bool = False,
     overwrite: bool = False,
+    remote=None,
 ) -> list[dict]:
     """Several (gamma, lr) points of one neural model trained as ONE batched job: every (point, fold)
     pair is a slot of the same compiled program. gamma differences need the folding precondition
     (sonnet_jax/train/folded_gamma.py: `foldable`); without it only lr may differ. Each point gets
     the run directory `run_loso` would write for it (same config.json, so either command resumes or
     skips the other's runs). ``state_dir`` holds the group's resume state (removed when the group
-    completes). Returns each point's summary."""
+    completes). ``remote(plans, folds_per_task, save, hypers=, folded=)``: as run_loso's, every point
+    of the group in each task (sonnet_jax/sweep/ray_loso.py). Returns each point's summary."""
     from sonnet_jax.train.folded_gamma import foldable
     from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
 
@@ -340,16 +392,35 @@ def run_loso_grid(
         if not same_group:  # another set of points: an old group state does not apply
             group.clear_state()
             write_json(gfile, {"points": names, "hypers": hypers})
-        done = {}
-        for h, i in enumerate(todo):
-            if resuming[i]:
-                for (_, fid), r in rds[i].load_done(plans, point=h).items():
-                    r.hyper = hypers[h]
-                    done[(h, fid)] = r
+
+        def load_done():
+            done = {}
+            for h, i in enumerate(todo):
+                if resuming[i] or remote is not None:
+                    for (_, fid), r in rds[i].load_done(plans, point=h).items():
+                        r.hyper = hypers[h]
+                        done[(h, fid)] = r
+            return done
+
+        done = load_done()
         resume = group.load_state(check=lambda s: check_resume(engine, plans, s, len(todo))) if same_group else None
         n_slots = auto_fold_chunk(engine, len(plans) * len(todo), max(len(p.train_idx) for p in plans), exe)
+        if remote is not None:  # every point of the group x a chunk of folds, one remote task each
+
+            def save(res):
+                if (res.point, res.plan.fold_id) not in done:
+                    rds[todo[res.point]].save_fold(res)
+
+            todo_plans = [p for p in plans if any((h, p.fold_id) not in done for h in range(len(todo)))]
+            remote(todo_plans, max(1, n_slots // len(todo)), save, hypers=hypers, folded=folded, run_=base)
+            group.clear_state()
+            done, resume = load_done(), None
         bar = _FoldBar(
-            len(plans) * len(todo), len(done), f"{base.model.name} {len(todo)} points x {len(plans)} folds", quiet
+            len(plans) * len(todo),
+            len(done),
+            f"{base.model.name} {len(todo)} points x {len(plans)} folds",
+            quiet,
+            base.train,
         )
 
         def on_fold_done(res):
