@@ -72,6 +72,25 @@ def reexec_with_hugepages(module: str, argv: list[str]) -> None:
         return
 
 
+def _winograd_lines(conv) -> list[str]:
+    """What "auto" picks for the paper-shape wide 3x3 convs and why, and this machine's calibrations."""
+    from sonnet_jax.ops import winograd
+
+    out = []
+    for c in (64, 32):  # the SoNNET's full-resolution convs at w = 2 and w = 1 (T = 90, F = 173)
+        shape = (1, 90, 173, c)
+        name = conv.resolve_impl("auto", (3, 3, c, c), 1, x_shape=shape)
+        _, why = conv.auto_choice((3, 3, c, c), 1, "float32", shape)
+        out.append(f"conv_impl 'auto' for 3x3 stride-1 convs at 90x173, {c}->{c}: {name} ({why})")
+    recs = winograd.load_calibration()
+    if recs:
+        out.append(f"conv calibrations of this machine ({winograd.calibration_path()}):")
+        for key, rec in sorted(recs.items()):
+            t = ", ".join(f"{k} {v:.3f} s" for k, v in rec.get("times", {}).items())
+            out.append(f"  {key} -> {rec.get('choice')} ({t} fwd+bwd at B={rec.get('batch')}, {rec.get('when')})")
+    return out
+
+
 def describe() -> str:
     """What this process runs on and with: for bug reports and benchmark notes (``sonnet-jax env``)."""
     import jax
@@ -94,5 +113,6 @@ def describe() -> str:
         f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
         f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow)"
     )
+    lines.extend(_winograd_lines(conv))
     lines.append(f"transparent huge pages: {thp_mode()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
     return "\n".join(lines)

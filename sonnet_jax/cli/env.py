@@ -16,6 +16,13 @@ def cmd_env(a) -> int:
             f"oneDNN convolution: {'built and loaded' if ok else 'not available: ' + str(onednn.unavailable_reason())}",
             file=sys.stderr,
         )
+    if a.calibrate:
+        from sonnet_jax.ops import onednn, winograd
+
+        onednn.ensure_built()
+        for c in (64, 32):  # the SoNNET's full-resolution 3x3 convs at the paper window, w = 2 and w = 1
+            rec = winograd.calibrate((90, 173), c, c)
+            print(f"calibrated 90x173:{c}->{c}: {rec['choice']} ({rec['times']})", file=sys.stderr)
     print(describe())
     return 0
 
@@ -26,5 +33,11 @@ def register(sub) -> None:
         "--build",
         action="store_true",
         help="build (once, cached) the oneDNN convolutions when a C++ compiler and the oneDNN wheel are here",
+    )
+    s.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="time the Winograd convs against the default at the paper shapes (about a minute) and cache "
+        "which one conv_impl='auto' uses on this machine (SONNET_JAX_CONV_CALIBRATE=1: any shape on first use)",
     )
     s.set_defaults(fn=cmd_env)

@@ -31,7 +31,14 @@ Implementations (``impl``):
   and a C++ compiler; the library is built explicitly (``sonnet-jax env --build``, or a training
   command's first use). The fastest formulation on the CPUs measured (the CI benchmark report,
   ``python3 tasks.py bench``, and ``python -m benchmarks.bench_models``).
-- ``"auto"``: per backend and shape: on CPU ``"onednn"`` when it is available (but
+- ``"winograd"``: Winograd F(4x4, 3x3) (:mod:`.winograd`): input transform, one batched GEMM per
+  transform point, output transform, as pure XLA ops (4x fewer multiplications than direct
+  convolution; autodiff and vmap as for the others). For 3x3 kernels at stride 1 without dilation;
+  any other conv falls back to what "auto" picks without Winograd.
+- ``"auto"``: per backend and shape: on CPU, for float32 3x3 stride-1 convs with at least
+  :data:`WIDE_CHANNELS` input and output channels, ``"winograd"`` where a calibration on this
+  machine measured it faster for that shape (:func:`winograd.calibrated_choice`; ``sonnet-jax env
+  --calibrate``); otherwise ``"onednn"`` when it is available (but
   :data:`CPU_DEFAULT` for temporal ``k x 1`` kernels with fewer than :data:`WIDE_CHANNELS` filters); otherwise
   ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
   input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
@@ -52,9 +59,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import onednn
+from . import onednn, winograd
 
-IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn")
+IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd")
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): im2col is fastest
 # for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
 # wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
@@ -64,8 +71,12 @@ WIDE_CHANNELS = 32
 DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel gradient
 
 
-def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float32") -> str:
+def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float32", x_shape=None, dilation=1) -> str:
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
+
+    With the input shape ``x_shape`` (NHWC) too, a float32 3x3 stride-1 undilated conv with at least
+    WIDE_CHANNELS input and output channels goes to "winograd" when this machine's calibration of
+    that shape chose it (:func:`auto_choice` says why); without ``x_shape`` Winograd is never picked.
 
     On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`), except
     temporal ``k x 1`` kernels (``k > 1``, the TCN's) with fewer than WIDE_CHANNELS output channels
@@ -76,6 +87,8 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"
+        if x_shape is not None and auto_choice(kernel_shape, stride, precision, x_shape, dilation)[0] == "winograd":
+            return "winograd"
         if onednn.available():
             if precision == "bfloat16":
                 return "onednn"
@@ -100,6 +113,25 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float
     if impl not in IMPLS:
         raise ValueError(f"unknown conv impl {impl!r}; choose from {('auto',) + IMPLS}")
     return impl
+
+
+def auto_choice(kernel_shape, stride, precision, x_shape, dilation=1) -> tuple[str | None, str]:
+    """("winograd" or None, why) for a conv of input ``x_shape`` under "auto" on CPU: Winograd only for
+    float32 3x3 stride-1 undilated convs with >= WIDE_CHANNELS channels each way whose calibration on
+    this machine measured it at under winograd.MARGIN of the other formulation's fwd+bwd time."""
+    if precision != "float32" or kernel_shape is None or x_shape is None:
+        return None, "not a float32 conv of known shape"
+    if not winograd.applicable(kernel_shape, _pair(stride), _pair(dilation)):
+        return None, "not a 3x3 stride-1 undilated kernel"
+    cin, cout = kernel_shape[2], kernel_shape[3]
+    if min(cin, cout) < WIDE_CHANNELS:
+        return None, f"fewer than {WIDE_CHANNELS} channels"
+    rec = winograd.calibrated_choice(x_shape[1:3], cin, cout)
+    if rec is None:
+        return None, "not calibrated on this machine (sonnet-jax env --calibrate)"
+    t = rec.get("times", {})
+    why = ", ".join(f"{k} {v:.3f} s" for k, v in t.items()) + f" fwd+bwd at B={rec.get('batch')} ({rec.get('when')})"
+    return ("winograd" if rec.get("choice") == "winograd" else None), why
 
 
 def _pair(v) -> tuple[int, int]:
@@ -377,12 +409,20 @@ def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo), bf16)
 
 
+def _conv_winograd(x, kernel, stride, padding, dilation=(1, 1)):
+    if not winograd.applicable(kernel.shape, stride, dilation):
+        # strided, dilated or non-3x3 convs: what "auto" picks for them without Winograd
+        return _IMPL_FN[resolve_impl("auto", kernel.shape, stride)](x, kernel, stride, padding, dilation)
+    return winograd.conv3x3(x, kernel, padding, winograd.DEFAULT_TILE, remat=False)
+
+
 _IMPL_FN = {
     "lax": _conv_lax,
     "im2col": _conv_im2col,
     "lax_loop": _conv_lax_loop,
     "lax_dw": _conv_lax_dw,
     "onednn": _conv_onednn,
+    "winograd": _conv_winograd,
 }
 
 
@@ -393,7 +433,7 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "onednn"
+    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd"
     ("auto" picks per backend and channel count: :func:`resolve_impl`). ``precision``: "float32",
     or "bfloat16" (mixed precision: operands rounded to bfloat16, fp32 accumulation and output;
     oneDNN only, where it runs on the CPU's AMX/AVX-512-BF16 units). Raises ValueError when the
@@ -404,7 +444,7 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     _check(x, kernel, stride, padding, dilation)
     if precision not in PRECISIONS:
         raise ValueError(f"conv precision must be one of {PRECISIONS}, got {precision!r}")
-    name = resolve_impl(impl, kernel.shape, stride, precision)
+    name = resolve_impl(impl, kernel.shape, stride, precision, x_shape=x.shape, dilation=dilation)
     if precision == "bfloat16":
         native, why = onednn.native_bf16()
         if not native:

@@ -1,0 +1,290 @@
+"""Winograd against direct convolution: effective GFLOP/s of the SoNNET's full-resolution conv, and the
+Triplet-SoNNET paper step against the reference Keras model, side by side in one process.
+
+    python -m benchmarks.bench_winograd --conv-batch 8 --rounds 3 --w 2,1 --batch 32 --out wino.json
+
+1. conv: one forward + backward (input and kernel gradient) of the SoNNET's full-resolution 3x3
+   stride-1 "same" conv at the paper window (90 x 173, C -> C channels, C = 64 at w = 2, 32 at w = 1),
+   per conv formulation (``--conv-impls``), interleaved round by round; "effective GFLOP/s" is
+   direct convolution's FLOPs (3 x 2 x B x H x W x 9 x Cin x Cout: forward, input and kernel
+   gradient) over the time, beside the fp32 matmul roofline measured in the same run. Above 100 %
+   of the roofline a formulation does fewer multiplications than direct convolution. The timings
+   are stored as this machine's conv calibration when it has none for that shape (what
+   ``sonnet-jax env --calibrate`` measures), so ``exec.conv_impl = "auto"`` uses the winner.
+2. step: one Triplet-SoNNET training step (forward, backward, Adam) at T = 90, F = 173, per ``--w`` and
+   ``--step-impls`` (``auto`` = what a training run picks here), beside Keras 3 / TF on the same
+   architecture (benchmarks/keras_ref.py, ``jit_compile=False`` as the reference), all compiled
+   first, then timed in interleaved rounds; "vs Keras" is the median over rounds of Keras' time
+   over the row's time in the same round.
+
+The CI benchmark suite runs a small :class:`WinogradCase` (``--size ci``: the conv part at B = 4 and
+the w = 2 step at B = 8, 2 rounds) and reports it in its own section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+HW = (90, 173)  # the paper window: T = 90 frames x F = 173 features
+
+
+@dataclass(frozen=True)
+class WinogradCase:
+    """A suite case (benchmarks/suite.py): the conv part at ``conv_batch``, then the step part (per w in
+    ``ws``, at ``batch``) while the suite's budget leaves room."""
+
+    conv_batch: int = 4
+    rounds: int = 2
+    channels: tuple = (64, 32)
+    ws: tuple = (2.0,)
+    batch: int = 8
+    conv_impls: tuple = ("lax", "onednn", "winograd")
+    step_impls: tuple = ("onednn", "winograd")
+
+    @property
+    def label(self) -> str:
+        return f"winograd (conv B={self.conv_batch}, step B={self.batch}, w={','.join(f'{w:g}' for w in self.ws)})"
+
+
+def _interleaved(fns: dict, rounds: int) -> dict:
+    """{label: [seconds per round]} after one untimed call each; every round calls each in turn."""
+    for f in fns.values():
+        f()
+    times = {k: [] for k in fns}
+    for _ in range(max(rounds, 1)):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+    return times
+
+
+def conv_part(
+    roofline: float,
+    batch: int = 8,
+    channels=(64, 32),
+    impls=("lax", "onednn", "winograd"),
+    rounds=3,
+    calibrate: bool = True,
+    log=print,
+) -> list[dict]:
+    """Rows {channels, impl, batch, s (best), times, eff_gflops, pct_roofline} of the paper-window conv."""
+    import jax
+    import jax.numpy as jnp
+
+    from sonnet_jax.ops import conv, onednn, winograd
+
+    rows = []
+    for c in channels:
+        rng = np.random.default_rng(c)
+        x = jnp.asarray(rng.normal(size=(batch, *HW, c)), jnp.float32)
+        k = jnp.asarray(rng.normal(size=(3, 3, c, c)) / np.sqrt(9 * c), jnp.float32)
+        g = jnp.asarray(rng.normal(size=(batch, *HW, c)), jnp.float32)
+        flop = 3 * conv.conv_flops(x.shape, k.shape)
+        fns, compile_s = {}, {}
+        for impl in impls:
+            if impl == "onednn" and not onednn.available():
+                rows.append({"channels": c, "impl": impl, "error": f"unavailable: {onednn.unavailable_reason()}"})
+                continue
+            f = jax.jit(jax.grad(lambda x, k, g, impl=impl: jnp.vdot(conv.conv2d(x, k, impl=impl), g), (0, 1)))
+            t0 = time.perf_counter()
+            f = f.lower(x, k, g).compile()
+            compile_s[impl] = time.perf_counter() - t0
+            fns[impl] = lambda f=f: jax.block_until_ready(f(x, k, g))
+        times = _interleaved(fns, rounds)
+        best = {i: min(t) for i, t in times.items()}
+        for impl, t in times.items():
+            eff = flop / best[impl] / 1e9
+            rows.append(
+                {
+                    "channels": c,
+                    "impl": impl,
+                    "batch": batch,
+                    "s": best[impl],
+                    "times": t,
+                    "compile_s": compile_s[impl],
+                    "direct_gflop": flop / 1e9,
+                    "eff_gflops": eff,
+                    "pct_roofline": 100 * eff / roofline if roofline else float("nan"),
+                }
+            )
+            log(f"[winograd] conv 90x173 {c}->{c} B={batch} {impl}: {best[impl]:.3f} s, {eff:.1f} effective GFLOP/s")
+        base = conv.resolve_impl("auto", (3, 3, c, c), 1)
+        if calibrate and base in best and "winograd" in best and winograd.calibrated_choice(HW, c, c) is None:
+            rec = winograd.store_calibration(HW, c, c, {base: best[base], "winograd": best["winograd"]}, base, batch)
+            log(f"[winograd] stored the calibration of 90x173:{c}->{c}: {rec['choice']}")
+    return rows
+
+
+def _prepare_step(cfg, spec, B, impl):
+    """One compiled Triplet-SoNNET training step -> (run, compile seconds); impl "auto" = the trainer's choice."""
+    import jax
+
+    from benchmarks.bench_models import make_batch, make_step
+    from sonnet_jax.models.registry import get_model
+    from sonnet_jax.ops.conv import ConvSpec
+
+    model = get_model("triplet-sonnet")
+    conv = ConvSpec(impl)
+    opt, step = make_step(model, cfg, spec, conv=conv)
+    v = model.init(jax.random.PRNGKey(0), cfg, spec, conv=conv)
+    state = [v["params"], v["batch_stats"], opt.init(v["params"])]
+    batch, y = make_batch(spec, B, 0)
+    rng = jax.random.PRNGKey(1)
+    t0 = time.perf_counter()
+    compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*state, batch, y, rng).compile()
+    dt = time.perf_counter() - t0
+
+    def run():
+        p, s, o, loss = compiled(*state, batch, y, rng)
+        state[:] = [p, s, o]
+        return jax.block_until_ready(loss)
+
+    return run, dt
+
+
+def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, keras=True, log=print) -> list[dict]:
+    """Rows {w, impl, batch, s_per_step (median), times, vs_keras} of the paper-shape training step."""
+    from benchmarks.bench_models import prepare_keras_step
+    from sonnet_jax.models.registry import model_config
+    from sonnet_jax.ops.conv import resolve_impl
+    from sonnet_jax.spec import FeatureSpec
+
+    spec = FeatureSpec()
+    rows = []
+    for w in ws:
+        cfg = model_config("triplet-sonnet", "paper", w=w)
+        runs, info = {}, {}
+        for impl in impls:
+            runs[impl], c = _prepare_step(cfg, spec, batch, impl)
+            ch = int(round(32 * w))
+            info[impl] = {
+                "compile_s": c,
+                "wide_conv": resolve_impl(impl, (3, 3, ch, ch), 1, x_shape=(batch, *HW, ch)),
+            }
+        if keras:
+            run, kinfo = prepare_keras_step(cfg, spec, batch)
+            if run is None:
+                rows.append({"w": w, "impl": "keras", "batch": batch, "error": kinfo.get("error")})
+            else:
+                runs["keras"], info["keras"] = run, kinfo
+        times = _interleaved(runs, rounds)
+        for impl, t in times.items():
+            r = {"w": w, "impl": impl, "batch": batch, "s_per_step": float(np.median(t)), "times": t, **info[impl]}
+            if "keras" in times:
+                r["vs_keras"] = float(np.median(np.asarray(times["keras"]) / np.asarray(t)))
+            rows.append(r)
+            log(
+                f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {r.get('vs_keras', float('nan')):.2f}x"
+            )
+    return rows
+
+
+def run_winograd_case(
+    case: WinogradCase, roofline: float, deadline: float | None = None, keras: bool = True, log=print
+) -> dict:
+    """The suite's case: the conv part, then the step part when the suite's deadline leaves room for it
+    (estimated from the conv part: about 60x the slowest Winograd conv call, compiles included)."""
+    out = {
+        "conv": conv_part(roofline, case.conv_batch, case.channels, case.conv_impls, case.rounds, log=log),
+        "step": [],
+        "roofline_gflops": roofline,
+    }
+    wt = [r["s"] for r in out["conv"] if r.get("impl") == "winograd" and "s" in r]
+    need = 60 * max(wt) * case.batch / case.conv_batch if wt else 60.0
+    if deadline is not None and time.perf_counter() + need > deadline:
+        out["step_skipped"] = f"would overrun the time budget (about {need:.0f} s needed)"
+        return out
+    out["step"] = step_part(case.ws, case.batch, case.step_impls, case.rounds, keras, log=log)
+    return out
+
+
+def render(res: dict) -> str:
+    """Markdown tables of a :func:`run_winograd_case` / script result."""
+    roof = res.get("roofline_gflops") or float("nan")
+    L = [
+        f"Full-resolution 3x3 conv at the paper window (90 x 173), forward + input and kernel gradient; "
+        f"effective GFLOP/s = direct convolution's FLOPs / time; matmul roofline {roof:.1f} GFLOP/s.",
+        "",
+        "| channels | impl | B | s (best) | effective GFLOP/s | % roofline |",
+        "|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in res.get("conv", []):
+        if "s" not in r:
+            L.append(f"| {r['channels']} | {r['impl']} | | {r.get('error', '')} | | |")
+            continue
+        L.append(
+            f"| {r['channels']} | {r['impl']} | {r['batch']} | {r['s']:.3f} | {r['eff_gflops']:.1f} | "
+            f"{r['pct_roofline']:.0f}% |"
+        )
+    if res.get("step"):
+        L += [
+            "",
+            "Triplet-SoNNET training step (fwd + bwd + Adam) at T = 90, F = 173, beside Keras 3 / TF "
+            "(interleaved rounds; vs Keras = median over rounds of Keras' time / this row's):",
+            "",
+            "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras |",
+            "|---:|---:|---|---|---:|---:|",
+        ]
+        for r in res["step"]:
+            if "s_per_step" not in r:
+                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | |")
+                continue
+            vs = f"{r['vs_keras']:.2f}x" if "vs_keras" in r else ""
+            L.append(
+                f"| {r['w']:g} | {r['batch']} | {r['impl']} | {r.get('wide_conv', '')} | {r['s_per_step']:.2f} | {vs} |"
+            )
+    elif res.get("step_skipped"):
+        L += ["", f"Training step not measured: {res['step_skipped']}."]
+    return "\n".join(L)
+
+
+def main(argv=None) -> dict:
+    if argv is None:  # as `python -m benchmarks.bench_winograd`: the sonnet-jax command's process settings
+        from sonnet_jax.hostenv import reexec_with_hugepages
+
+        reexec_with_hugepages("benchmarks.bench_winograd", sys.argv[1:])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--conv-batch", type=int, default=8)
+    ap.add_argument("--channels", default="64,32")
+    ap.add_argument("--conv-impls", default="lax,onednn,winograd")
+    ap.add_argument("--w", default="2,1", help="SoNNET widths of the step part ('' = no step part)")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--step-impls", default="onednn,winograd")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--no-keras", action="store_true")
+    ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    a = ap.parse_args(argv)
+    from benchmarks.bench_models import matmul_roofline
+    from sonnet_jax.ops import onednn, winograd
+
+    onednn.ensure_built()
+    roof = float(np.median([matmul_roofline() for _ in range(3)]))
+    res = {"cpu": winograd.cpu_model(), "roofline_gflops": roof, "args": vars(a)}
+    print(f"[winograd] CPU {res['cpu']}, matmul roofline {roof:.1f} GFLOP/s", flush=True)
+    split = lambda s: [v for v in s.split(",") if v]  # noqa: E731
+    res["conv"] = conv_part(
+        roof,
+        a.conv_batch,
+        [int(c) for c in split(a.channels)],
+        split(a.conv_impls),
+        a.rounds,
+        calibrate=not a.no_calibrate,
+    )
+    res["step"] = step_part([float(w) for w in split(a.w)], a.batch, split(a.step_impls), a.rounds, not a.no_keras)
+    print(render(res))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(res, f, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()

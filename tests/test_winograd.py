@@ -1,0 +1,278 @@
+"""Winograd convolutions (sonnet_jax/ops/winograd.py, conv_impl="winograd") against lax.conv_general_dilated:
+forward, input and kernel gradients for every conv shape the models use, under vmap, and the "auto" choice."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from sonnet_jax.models.registry import get_model, model_config
+from sonnet_jax.ops import conv as C
+from sonnet_jax.ops import winograd as W
+from sonnet_jax.spec import FeatureSpec
+
+TOL = 2e-5  # max |error| / max |reference|: fp32 rounding of F(4x4, 3x3)'s transforms (F(2x2) is ~1e-7)
+
+
+def _ref(x, k, stride, padding, dilation):
+    return lax.conv_general_dilated(
+        x,
+        k,
+        stride,
+        padding.upper(),
+        rhs_dilation=dilation,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=lax.Precision.HIGHEST,
+    )
+
+
+def _close(got, ref, what):
+    got, ref = np.asarray(got), np.asarray(ref)
+    assert got.shape == ref.shape, what
+    err = np.max(np.abs(got - ref)) / max(np.max(np.abs(ref)), 1e-30)
+    assert err < TOL, f"{what}: relative error {err:.2e}"
+
+
+def _parity(x_shape, k_shape, stride=(1, 1), padding="same", dilation=(1, 1), seed=0, impl="winograd"):
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
+    k = jnp.asarray(rng.normal(size=k_shape) / np.sqrt(np.prod(k_shape[:3])), jnp.float32)
+    ref = _ref(x, k, stride, padding, dilation)
+    g = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+
+    def loss(f):
+        return lambda x, k: jnp.vdot(f(x, k), g)
+
+    ours = lambda x, k: C.conv2d(x, k, stride=stride, padding=padding, dilation=dilation, impl=impl)  # noqa: E731
+    what = f"{x_shape} * {k_shape} stride {stride} {padding} dilation {dilation}"
+    _close(ours(x, k), ref, "forward " + what)
+    rx, rk = jax.grad(loss(lambda x, k: _ref(x, k, stride, padding, dilation)), (0, 1))(x, k)
+    gx, gk = jax.jit(jax.grad(loss(ours), (0, 1)))(x, k)
+    _close(gx, rx, "input gradient " + what)
+    _close(gk, rk, "kernel gradient " + what)
+
+
+@pytest.mark.parametrize("m", W.TILES)
+def test_transforms_are_exact_in_1d(m):
+    """A^T [(G g) * (B^T d)] is the correlation of d with g, in float64 (the matrices, not fp32 rounding)."""
+    BT, G, AT = W.matrices(m)
+    rng = np.random.default_rng(m)
+    for _ in range(5):
+        d, g = rng.normal(size=m + 2), rng.normal(size=3)
+        want = np.array([d[i : i + 3] @ g for i in range(m)])
+        np.testing.assert_allclose(AT @ ((G @ g) * (BT @ d)), want, rtol=1e-12, atol=1e-12)
+
+
+def test_bad_inputs_are_refused():
+    x = jnp.zeros((1, 5, 5, 2))
+    with pytest.raises(ValueError, match="tile"):
+        W.conv3x3(x, jnp.zeros((3, 3, 2, 2)), m=3)
+    with pytest.raises(ValueError, match="channel"):
+        W.conv3x3(x, jnp.zeros((3, 3, 4, 2)))
+    with pytest.raises(ValueError, match="3x3"):
+        W.conv3x3(x, jnp.zeros((5, 5, 2, 2)))
+
+
+def _model_convs(name, preset, spec, **over):
+    """Every conv the model calls, as (x shape, kernel shape, stride, padding, dilation), batch 2."""
+    seen = []
+    real = C.conv2d
+
+    def spy(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto", precision="float32"):
+        seen.append((x.shape, kernel.shape, C._pair(stride), padding, C._pair(dilation)))
+        return real(x, kernel, bias, stride=stride, padding=padding, dilation=dilation, impl="lax")
+
+    cfg = model_config(name, preset, **over)
+    model = get_model(name)
+    B = 2
+    z = jnp.zeros((B, spec.frames, spec.width), jnp.float32)
+    batch = {"target": z, "left": z, "right": z, "bite": jnp.zeros((B, 2), jnp.float32)}
+    try:
+        C.conv2d = spy
+        v = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), cfg, spec))
+        seen.clear()
+        jax.eval_shape(lambda v: model.apply(v, batch, cfg=cfg, spec=spec, train=False), v)
+    finally:
+        C.conv2d = real
+    return sorted(set(seen), key=str)
+
+
+PAPER = FeatureSpec()  # T = 90, F = 173
+QUICK = FeatureSpec(groups=("body", "gaze", "headpose", "speaking"), fps=2.5)  # T = 15, F = 33
+MODEL_CASES = [
+    ("triplet-sonnet", "tiny", QUICK, {}),
+    ("couplet-sonnet", "quick", QUICK, {}),
+    ("triplet-sonnet", "quick", QUICK, {"w": 1.0}),  # 32 channels at the quick window
+    # the small-input rules: F = 5 -> pool 1; F = 4 -> 1x1 kernels (not Winograd's: they fall back)
+    ("triplet-sonnet", "tiny", FeatureSpec(groups=("gaze", "headpose", "speaking"), fps=2.5), {}),
+    ("triplet-sonnet", "tiny", FeatureSpec(groups=("gaze", "headpose"), fps=2.5, use_bite=False), {}),
+    ("triplet-tcn", "tiny", QUICK, {}),  # k x 1 temporal convs: fall back
+]
+
+
+@pytest.mark.parametrize("name,preset,spec,over", MODEL_CASES, ids=lambda c: getattr(c, "width", c))
+def test_every_model_conv_matches_lax(name, preset, spec, over):
+    convs = _model_convs(name, preset, spec, **over)
+    assert convs, "no conv seen"
+    if name.endswith("sonnet") and spec.width > 4:
+        assert any(W.applicable(k, s, d) for _, k, s, _, d in convs)  # the case exercises Winograd itself
+    for i, (xs, ks, s, p, d) in enumerate(convs):
+        _parity(xs, ks, s, p, d, seed=i)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("w", [2.0, 1.0])
+def test_paper_shape_convs_match_lax(w):
+    """The paper preset's convs (T = 90, F = 173: odd width 173, 44 tiles of 4 with 3 columns cropped)."""
+    convs = _model_convs("triplet-sonnet", "paper", PAPER, w=w)
+    assert any(W.applicable(k, s, d) and k[2] == k[3] == int(32 * w) for _, k, s, _, d in convs)
+    for i, (xs, ks, s, p, d) in enumerate(convs):
+        _parity((1,) + tuple(xs[1:]), ks, s, p, d, seed=i)
+
+
+@pytest.mark.parametrize("hw", [(1, 1), (2, 3), (3, 3), (7, 5), (9, 13)])
+@pytest.mark.parametrize("padding", ["same", "valid"])
+def test_edge_sizes_both_paddings(hw, padding):
+    if padding == "valid" and min(hw) < 3:
+        pytest.skip("empty output")
+    _parity((2,) + hw + (3,), (3, 3, 3, 4), padding=padding)
+
+
+@pytest.mark.parametrize("m", W.TILES)
+def test_both_tile_sizes_with_and_without_remat(m):
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(2, 11, 14, 5)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 5, 6)), jnp.float32)
+    _close(W.conv3x3(x, k, "same", m), _ref(x, k, (1, 1), "same", (1, 1)), f"F({m})")
+    g = jax.grad(lambda x, k: jnp.sum(jnp.sin(W.conv3x3(x, k, "valid", m, remat=True))), (0, 1))(x, k)
+    h = jax.grad(lambda x, k: jnp.sum(jnp.sin(W.conv3x3(x, k, "valid", m, remat=False))), (0, 1))(x, k)
+    r = jax.grad(lambda x, k: jnp.sum(jnp.sin(_ref(x, k, (1, 1), "valid", (1, 1)))), (0, 1))(x, k)
+    for a, b, c in zip(g, h, r):
+        _close(a, c, "remat")
+        _close(b, c, "no remat")
+
+
+def _prims(fn, *args):
+    """Names (and dot batch sizes) of the primitives in fn's jaxpr, sub-jaxprs included."""
+    out = []
+
+    def walk(jaxpr):
+        for e in jaxpr.eqns:
+            out.append(e.primitive.name)
+            if e.primitive.name == "dot_general":
+                (_, _), (lb, _) = e.params["dimension_numbers"]
+                out.append(("dot_batch", tuple(e.invars[0].aval.shape[i] for i in lb)))
+            for p in e.params.values():
+                for sub in p if isinstance(p, (list, tuple)) else [p]:
+                    if hasattr(sub, "jaxpr"):
+                        walk(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr)
+                    elif hasattr(sub, "eqns"):
+                        walk(sub)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return out
+
+
+def test_vmap_over_folds_is_batched_gemms():
+    """Per-fold kernels under vmap: each fold's result equals its own conv, and the program is GEMMs with
+    the fold and the 36 transform points as batch dims (no grouped convolution)."""
+    F = 3
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(F, 2, 9, 17, 4)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(F, 3, 3, 4, 5)), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(F, 2, 9, 17, 5)), jnp.float32)
+
+    def loss(impl):
+        return lambda x, k, g: jnp.vdot(C.conv2d(x, k, impl=impl), g)
+
+    vy = jax.vmap(lambda x, k: C.conv2d(x, k, impl="winograd"))(x, k)
+    vg = jax.vmap(jax.grad(loss("winograd"), (0, 1)))(x, k, g)
+    gv = jax.grad(lambda x, k: jnp.sum(jax.vmap(loss("winograd"))(x, k, g)), (0, 1))(x, k)
+    for f in range(F):
+        _close(vy[f], _ref(x[f], k[f], (1, 1), "same", (1, 1)), f"fold {f} forward")
+        rx, rk = jax.grad(loss("lax"), (0, 1))(x[f], k[f], g[f])
+        for got in (vg, gv):
+            _close(got[0][f], rx, f"fold {f} input gradient")
+            _close(got[1][f], rk, f"fold {f} kernel gradient")
+    prims = _prims(jax.vmap(jax.grad(loss("winograd"), (0, 1))), x, k, g)
+    assert "conv_general_dilated" not in prims
+    assert ("dot_batch", (F, 36)) in prims or ("dot_batch", (36, F)) in prims
+    # shared weights (only x batched) work too
+    sy = jax.vmap(lambda x: C.conv2d(x, k[0], impl="winograd"))(x)
+    _close(sy[1], _ref(x[1], k[0], (1, 1), "same", (1, 1)), "shared kernel")
+
+
+def test_other_convs_fall_back():
+    """Strided, dilated and non-3x3 convs under impl="winograd" are computed by another formulation."""
+    x = jnp.ones((1, 9, 9, 4))
+    assert "conv_general_dilated" not in _prims(lambda x, k: C.conv2d(x, k, impl="winograd"), x, jnp.ones((3, 3, 4, 4)))
+    for ks, s, d in [((3, 3, 4, 4), (2, 2), (1, 1)), ((1, 1, 4, 4), (1, 1), (1, 1)), ((3, 3, 4, 4), (1, 1), (2, 2))]:
+        prims = _prims(lambda x, k: C.conv2d(x, k, stride=s, dilation=d, impl="winograd"), x, jnp.ones(ks))
+        assert ("dot_batch", (36,)) not in prims
+        _parity((2, 9, 11, 4), ks, s, "same", d)
+        _parity((2, 9, 11, 4), ks, s, "valid", d)
+
+
+# ---------------------------------------------------------------------------------------------
+# "auto": Winograd only where this machine's calibration measured it faster
+
+
+def _plant(tmp_path, monkeypatch, records, fp=None):
+    path = tmp_path / "calib.json"
+    path.write_text(json.dumps({fp or W.fingerprint(): records}))
+    monkeypatch.setattr(W, "calibration_path", lambda: path)
+    monkeypatch.delenv("SONNET_JAX_CONV_CALIBRATE", raising=False)
+    return path
+
+
+def _winograd_in_program(x, k):
+    return ("dot_batch", (36,)) in _prims(lambda x, k: C.conv2d(x, k, impl="auto"), x, k)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
+def test_auto_follows_the_calibration(tmp_path, monkeypatch):
+    x, k = jnp.zeros((2, 10, 12, 32)), jnp.zeros((3, 3, 32, 32))
+    key = W.shape_key((10, 12), 32, 32)
+    rec = {"choice": "winograd", "baseline": "onednn", "times": {"onednn": 2.0, "winograd": 1.0}, "batch": 8}
+    _plant(tmp_path, monkeypatch, {key: rec})
+    assert _winograd_in_program(x, k)
+    choice, why = C.auto_choice(k.shape, 1, "float32", x.shape)
+    assert choice == "winograd" and "winograd 1.000 s" in why
+    # other shapes, narrow channels, strides and bf16 are not Winograd's
+    assert not _winograd_in_program(jnp.zeros((2, 10, 13, 32)), k)
+    assert C.resolve_impl("auto", (3, 3, 32, 32), 2, x_shape=x.shape) != "winograd"
+    assert C.resolve_impl("auto", (3, 3, 32, 32), 1, "bfloat16", x_shape=x.shape) != "winograd"
+    assert C.resolve_impl("auto", (3, 3, 32, 32), 1) != "winograd"  # no input shape: never
+    narrow = {W.shape_key((10, 12), 4, 4): rec}
+    _plant(tmp_path, monkeypatch, narrow)
+    assert not _winograd_in_program(jnp.zeros((2, 10, 12, 4)), jnp.zeros((3, 3, 4, 4)))
+    # a record that chose the other formulation, or one from another machine, keeps the default
+    _plant(tmp_path, monkeypatch, {key: {**rec, "choice": "onednn"}})
+    assert not _winograd_in_program(x, k)
+    _plant(tmp_path, monkeypatch, {key: rec}, fp="another CPU|cpus=64")
+    assert not _winograd_in_program(x, k)
+    assert "not calibrated" in C.auto_choice(k.shape, 1, "float32", x.shape)[1]
+
+
+def test_decide_needs_the_margin():
+    assert W.decide({"onednn": 1.0, "winograd": 0.85}, "onednn") == "winograd"
+    assert W.decide({"onednn": 1.0, "winograd": 0.95}, "onednn") == "onednn"
+    assert W.decide({"onednn": 1.0}, "onednn") == "onednn"
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
+def test_calibrate_records_and_env_reports(tmp_path, monkeypatch):
+    from sonnet_jax import hostenv
+
+    path = _plant(tmp_path, monkeypatch, {})
+    rec = W.calibrate((6, 7), 32, 32, batch=1, rounds=1)
+    assert set(rec["times"]) == {rec["baseline"], "winograd"}
+    assert rec["choice"] == W.decide(rec["times"], rec["baseline"])
+    assert json.loads(path.read_text())[W.fingerprint()][W.shape_key((6, 7), 32, 32)] == rec
+    x, k = jnp.zeros((1, 6, 7, 32)), jnp.zeros((3, 3, 32, 32))
+    assert _winograd_in_program(x, k) == (rec["choice"] == "winograd")
+    text = hostenv.describe()
+    assert "6x7:32->32" in text and f"-> {rec['choice']}" in text
