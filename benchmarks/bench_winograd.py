@@ -180,9 +180,8 @@ def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, k
             if "keras" in times:
                 r["vs_keras"] = float(np.median(np.asarray(times["keras"]) / np.asarray(t)))
             rows.append(r)
-            log(
-                f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {r.get('vs_keras', float('nan')):.2f}x"
-            )
+            vs = r.get("vs_keras", float("nan"))
+            log(f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x")
     return rows
 
 
