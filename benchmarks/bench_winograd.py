@@ -287,3 +287,15 @@ def main(argv=None) -> dict:
 
 if __name__ == "__main__":
     main()
+
+
+def with_winograd(order: list, size: str) -> list:
+    """The suite plan of ``size`` with its Winograd case: at ci the small one, right after the latency
+    case (before the paper-size SoNNET cases, which then run with the calibration it stores); at full
+    the whole script's default (w = 2 and 1, B = 32). Smoke sizes get none."""
+    if size not in ("ci", "full"):
+        return list(order)
+    case = WinogradCase() if size == "ci" else WinogradCase(conv_batch=8, rounds=3, ws=(2.0, 1.0), batch=32)
+    names = [type(c).__name__ for c in order]
+    at = names.index("LatencyCase") + 1 if "LatencyCase" in names else len(order)
+    return list(order[:at]) + [case] + list(order[at:])

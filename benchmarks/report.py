@@ -328,7 +328,16 @@ def _latency(res: dict) -> list[str]:
     return out + ["Not measured in this report (see Missing parts).", ""]
 
 
-SECTIONS = (_headline, _loso, _compile_growth, _keras, _demo, _latency, _roofline, _missing, _gpu)
+def _winograd(res: dict) -> list[str]:
+    out = ["## Winograd convolutions at the paper window (benchmarks/bench_winograd.py)", ""]
+    if res.get("winograd"):
+        from benchmarks.bench_winograd import render as render_winograd
+
+        return out + [render_winograd(res["winograd"]), ""]
+    return out + ["Not measured in this report (see Missing parts).", ""]
+
+
+SECTIONS = (_headline, _loso, _compile_growth, _keras, _demo, _latency, _winograd, _roofline, _missing, _gpu)
 
 
 def render_report(res: dict) -> str:

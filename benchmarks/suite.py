@@ -63,6 +63,7 @@ from benchmarks.cases import (  # noqa: F401 (re-exported: the suite's public na
     size_plan,
 )
 from benchmarks.demo_case import run_demo_case
+from benchmarks.bench_winograd import WinogradCase, run_winograd_case, with_winograd
 from benchmarks.derived import add_derived
 from benchmarks.keras_case import keras_status, needs, run_keras_case
 from benchmarks.loso_case import RandomWindows, run_epoch_case
@@ -213,8 +214,26 @@ class _Run:
             self.res["errors"].append(_error("latency", e))
 
 
+    def winograd_case(self, c: WinogradCase) -> None:
+        if self.elapsed() > self.budget:
+            return self.skip(c.label, "time budget spent")
+        try:
+            self.res["winograd"] = run_winograd_case(
+                c, self.res["roofline_gflops"], deadline=self.deadline, keras=self.keras, log=self.log
+            )
+            self.log(f"[bench] {c.label} [{self.elapsed():.0f} s]")
+        except Exception as e:  # noqa: BLE001
+            self.res["errors"].append(_error("winograd", e))
+
+
 # case type -> the _Run handler that runs it
-RUNNERS = {Case: _Run.loso, KerasCase: _Run.keras_case, DemoCase: _Run.demo_case, LatencyCase: _Run.latency_case}
+RUNNERS = {
+    Case: _Run.loso,
+    KerasCase: _Run.keras_case,
+    DemoCase: _Run.demo_case,
+    LatencyCase: _Run.latency_case,
+    WinogradCase: _Run.winograd_case,
+}
 
 
 def run_suite(
@@ -243,6 +262,7 @@ def run_suite(
         "keras": [],
         "demo": None,
         "latency": None,
+        "winograd": None,
         "skipped": [],
         "errors": [],
         "keras_status": None,
@@ -254,7 +274,7 @@ def run_suite(
     )
     res["roofline_gflops"] = float(np.median([matmul_roofline() for _ in range(3)]))
     log(f"[bench] matmul roofline {res['roofline_gflops']:.1f} GFLOP/s")
-    for item in plan["order"]:
+    for item in with_winograd(plan["order"], size):
         handler = RUNNERS.get(type(item))
         if handler is None:
             raise TypeError(f"size {size!r}: no runner for plan item {item!r}")

@@ -67,7 +67,7 @@ def test_sonnet_matches_keras(spec, triplet):
     assert kmodel.count_params() == sum(x.size for x in jax.tree_util.tree_leaves(v))
     batch = _batch(spec)
     ref = np.asarray(kmodel(keras_ref.sonnet_inputs(batch, triplet, spec.use_bite), training=False))[:, 0]
-    for impl in ("lax", "im2col"):  # (lax_loop is lax outside vmap)
+    for impl in ("lax", "im2col", "winograd"):  # (lax_loop is lax outside vmap)
         out, _ = model.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=ConvSpec(impl))
         np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
     assert np.std(ref) > 1e-3  # non-degenerate outputs

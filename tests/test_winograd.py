@@ -205,6 +205,7 @@ def test_vmap_over_folds_is_batched_gemms():
     _close(sy[1], _ref(x[1], k[0], (1, 1), "same", (1, 1)), "shared kernel")
 
 
+@pytest.mark.slow
 def test_other_convs_fall_back():
     """Strided, dilated and non-3x3 convs under impl="winograd" are computed by another formulation."""
     x = jnp.ones((1, 9, 9, 4))
@@ -263,6 +264,7 @@ def test_decide_needs_the_margin():
     assert W.decide({"onednn": 1.0}, "onednn") == "onednn"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
 def test_calibrate_records_and_env_reports(tmp_path, monkeypatch):
     from sonnet_jax import hostenv
