@@ -47,6 +47,7 @@ import traceback
 
 import numpy as np
 
+from benchmarks.bench_winograd import WinogradCase, run_winograd_case, with_winograd
 from benchmarks.cases import (  # noqa: F401 (re-exported: the suite's public names)
     DEMO_MODELS,
     NEURAL,
@@ -63,7 +64,6 @@ from benchmarks.cases import (  # noqa: F401 (re-exported: the suite's public na
     size_plan,
 )
 from benchmarks.demo_case import run_demo_case
-from benchmarks.bench_winograd import WinogradCase, run_winograd_case, with_winograd
 from benchmarks.derived import add_derived
 from benchmarks.keras_case import keras_status, needs, run_keras_case
 from benchmarks.loso_case import RandomWindows, run_epoch_case
@@ -212,7 +212,6 @@ class _Run:
             self.log(f"[bench] {c.label} [{self.elapsed():.0f} s]")
         except Exception as e:  # noqa: BLE001
             self.res["errors"].append(_error("latency", e))
-
 
     def winograd_case(self, c: WinogradCase) -> None:
         if self.elapsed() > self.budget:

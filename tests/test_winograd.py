@@ -278,3 +278,28 @@ def test_calibrate_records_and_env_reports(tmp_path, monkeypatch):
     assert _winograd_in_program(x, k) == (rec["choice"] == "winograd")
     text = hostenv.describe()
     assert "6x7:32->32" in text and f"-> {rec['choice']}" in text
+
+
+def test_suite_plan_and_report_section():
+    """The CI plan runs the Winograd case right after the latency case (before the paper-size SoNNET cases,
+    which then see its calibration); smoke has none; the report renders its rows and a skipped step."""
+    from benchmarks import bench_winograd as BW
+    from benchmarks.cases import LatencyCase, size_plan
+
+    ci = BW.with_winograd(size_plan("ci")["order"], "ci")
+    at = [i for i, c in enumerate(ci) if isinstance(c, BW.WinogradCase)]
+    assert len(at) == 1 and isinstance(ci[at[0] - 1], LatencyCase)
+    smoke = size_plan("smoke")["order"]
+    assert BW.with_winograd(smoke, "smoke") == list(smoke)
+    res = {
+        "roofline_gflops": 100.0,
+        "conv": [
+            {"channels": 64, "impl": "winograd", "batch": 4, "s": 0.5, "eff_gflops": 150.0, "pct_roofline": 150.0},
+            {"channels": 64, "impl": "onednn", "error": "unavailable: not built"},
+        ],
+        "step": [],
+        "step_skipped": "would overrun the time budget",
+    }
+    text = BW.render(res)
+    assert "| 64 | winograd | 4 | 0.500 | 150.0 | 150% |" in text and "unavailable: not built" in text
+    assert "Training step not measured: would overrun" in text

@@ -19,8 +19,10 @@ F(2x2, 3x3) and 1/4 for F(4x4, 3x3). Every step is a linear map of jnp ops, so a
 backward pass in the same reduced form (the input gradient is a Winograd correlation with the
 transposed transforms, the kernel gradient one ``V[p]^T dM[p]`` GEMM per point, contracting over the
 tiles), and ``jax.vmap`` over folds turns the fold axis into a batch dimension of those GEMMs.
-The transformed input is recomputed in the backward pass (``jax.checkpoint``) rather than kept:
-it is 2.25x (F4) to 4x (F2) the input's size.
+The transformed input (2.25x the input's size for F4, 4x for F2) is kept for the backward pass;
+``conv3x3(..., remat=True)`` recomputes it there instead (``jax.checkpoint``), which saves that memory
+at the cost of one more input transform (measured about 1.35x slower forward + backward at the
+paper window, B = 8, on the 2-core AMD EPYC box; ``conv_impl="winograd"`` keeps it).
 
 Only 3x3 kernels, stride 1, no dilation: :func:`applicable`; ``conv2d`` (``conv.py``) sends
 everything else to another formulation. fp32 rounding: F(2x2) is as exact as direct convolution;
