@@ -141,6 +141,7 @@ def test_edge_sizes_both_paddings(hw, padding):
     _parity((2,) + hw + (3,), (3, 3, 3, 4), padding=padding)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("m", W.TILES)
 def test_both_tile_sizes_with_and_without_remat(m):
     rng = np.random.default_rng(1)
