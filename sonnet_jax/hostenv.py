@@ -111,7 +111,7 @@ def describe() -> str:
     lines.append(f"bfloat16 convolutions (exec.conv_precision=bfloat16): {'native' if native else 'refused'} ({why})")
     lines.append(
         f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
-        f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow)"
+        f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow), where no calibration applies"
     )
     lines.extend(_winograd_lines(conv))
     lines.append(f"transparent huge pages: {thp_mode()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
