@@ -102,14 +102,19 @@ def _model_convs(name, preset, spec, **over):
 
 PAPER = FeatureSpec()  # T = 90, F = 173
 QUICK = FeatureSpec(groups=("body", "gaze", "headpose", "speaking"), fps=2.5)  # T = 15, F = 33
+_SLOW = pytest.mark.slow
 MODEL_CASES = [
     ("triplet-sonnet", "tiny", QUICK, {}),
-    ("couplet-sonnet", "quick", QUICK, {}),
-    ("triplet-sonnet", "quick", QUICK, {"w": 1.0}),  # 32 channels at the quick window
+    pytest.param("couplet-sonnet", "quick", QUICK, {}, marks=_SLOW),
+    pytest.param("triplet-sonnet", "quick", QUICK, {"w": 1.0}, marks=_SLOW),  # 32 channels at the quick window
     # the small-input rules: F = 5 -> pool 1; F = 4 -> 1x1 kernels (not Winograd's: they fall back)
-    ("triplet-sonnet", "tiny", FeatureSpec(groups=("gaze", "headpose", "speaking"), fps=2.5), {}),
-    ("triplet-sonnet", "tiny", FeatureSpec(groups=("gaze", "headpose"), fps=2.5, use_bite=False), {}),
-    ("triplet-tcn", "tiny", QUICK, {}),  # k x 1 temporal convs: fall back
+    pytest.param(
+        "triplet-sonnet", "tiny", FeatureSpec(groups=("gaze", "headpose", "speaking"), fps=2.5), {}, marks=_SLOW
+    ),
+    pytest.param(
+        "triplet-sonnet", "tiny", FeatureSpec(groups=("gaze", "headpose"), fps=2.5, use_bite=False), {}, marks=_SLOW
+    ),
+    pytest.param("triplet-tcn", "tiny", QUICK, {}, marks=_SLOW),  # k x 1 temporal convs: fall back
 ]
 
 
