@@ -334,7 +334,28 @@ def _paper_scale(res: dict) -> list[str]:
     return paper_scale_section(res)
 
 
-SECTIONS = (_headline, _loso, _compile_growth, _keras, _paper_scale, _demo, _latency, _roofline, _missing, _gpu)
+def _winograd(res: dict) -> list[str]:
+    out = ["## Winograd convolutions at the paper window (benchmarks/bench_winograd.py)", ""]
+    if res.get("winograd"):
+        from benchmarks.bench_winograd import render as render_winograd
+
+        return out + [render_winograd(res["winograd"]), ""]
+    return out + ["Not measured in this report (see Missing parts).", ""]
+
+
+SECTIONS = (
+    _headline,
+    _loso,
+    _compile_growth,
+    _keras,
+    _paper_scale,
+    _demo,
+    _latency,
+    _winograd,
+    _roofline,
+    _missing,
+    _gpu,
+)
 
 
 def render_report(res: dict) -> str:
