@@ -73,6 +73,12 @@ class DataConfig:
     synth_seed: int = 0  # synthetic generator seed
     test_sessions: tuple[str, ...] = ()  # only these LOSO folds (empty: one fold per session)
     exclude_sessions: tuple[str, ...] = ()  # sessions left out of the run entirely
+    # "aligned": every window gets its own bite features. "reference": the reference's index slip
+    # (src/models/interleaved_net.py, the fold's train/val split): the bite array of all windows, in
+    # the reference's order (all positives, then all negatives), indexed with fold-relative indices,
+    # so the k-th training/validation window of a fold gets the bite features of the k-th window
+    # overall; test windows keep their own (sonnet_jax/data/windows.py: reference_bite_source)
+    bite_alignment: str = "aligned"  # "aligned" | "reference" (the SoNNET runs' bite slip, see above)
 
     def __post_init__(self):
         from sonnet_jax.spec import DROPPABLE
@@ -89,6 +95,7 @@ class DataConfig:
             object.__setattr__(self, key, ids)
         if self.synth_seed < 0:
             raise ConfigError(f"data.synth_seed must be >= 0, got {self.synth_seed}")
+        _choice("data", "bite_alignment", self.bite_alignment, ("aligned", "reference"))
 
 
 def _session_id(s, key: str) -> str:
@@ -159,6 +166,20 @@ class TrainConfig:
     seed: int = 0
     prior_bias: bool = False  # start the output bias at the logit of the fold's training positive rate
     class_weight: str = "none"  # "none" | "balanced": BCE weights 0.5/p, 0.5/(1-p) from training labels
+    # "split": early stopping and the kept checkpoint watch the validation windows (val_split).
+    # "test-session": they watch the fold's TEST session, as the reference's TCN did
+    # (src/models/tcn_model.py: fit(..., validation_data=(test_inp, y_test))); training windows unchanged
+    validation: str = "split"  # "split" | "test-session" (the TCN runs' selection on the test session)
+    # min-max scaler columns: "column" (one min/max per diner slot and feature column) | "frame-column"
+    # (one per diner slot, frame and column: the reference TCN's MinMaxScaler on video.reshape(N, -1))
+    scaler_granularity: str = "column"  # "column" | "frame-column" (the TCN runs' per (frame, column) scaler)
+    # windows the scaler is fitted on: "train" (the fold's) | "all" (the reference TCN's, test session included)
+    scaler_fit: str = "train"  # "train" | "all" (the TCN runs' fit on every window)
+    val_loss_l2: bool = False  # validation loss includes the L2 penalty (Keras' val_loss, the reference's)
+    # validation F1 (checkpoint / val_f1 criterion): "global" (over all validation windows) | "batch-mean"
+    # (the reference's get_f1: per batch of batch_size windows on rounded predictions, averaged over batches)
+    checkpoint_f1: str = "global"  # "global" | "batch-mean" (the reference's batch-averaged get_f1)
+    adam_eps: float = 1e-8  # Adam epsilon (optax's default); the reference: Keras' 1e-7
 
     def __post_init__(self):
         _finite("train", lr=self.lr, lr_decay_rate=self.lr_decay_rate, val_fraction=self.val_fraction)
@@ -168,6 +189,13 @@ class TrainConfig:
         _choice("train", "val_split", self.val_split, ("random", "sessions"))
         _choice("train", "scale", self.scale, ("none", "minmax", "auto"))
         _choice("train", "class_weight", self.class_weight, ("none", "balanced"))
+        _choice("train", "validation", self.validation, ("split", "test-session"))
+        _choice("train", "scaler_granularity", self.scaler_granularity, ("column", "frame-column"))
+        _choice("train", "scaler_fit", self.scaler_fit, ("train", "all"))
+        _choice("train", "checkpoint_f1", self.checkpoint_f1, ("global", "batch-mean"))
+        _finite("train", adam_eps=self.adam_eps)
+        if self.adam_eps <= 0:
+            raise ConfigError(f"train.adam_eps must be > 0, got {self.adam_eps}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ConfigError(f"train.val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.lr <= 0 or not 0 < self.lr_decay_rate <= 1 or self.lr_decay_steps < 1:
@@ -240,7 +268,8 @@ class RunConfig:
                 cls = SECTIONS[s]
                 keep = {f.name: getattr(getattr(self, s), f.name) for f in fields(cls) if f"{s}.{f.name}" in used}
                 parts[s] = cls(**({"name": name} if s == "model" else {}), **keep)
-            return RunConfig(self.data, parts["model"], parts["train"])
+            data = replace(self.data, bite_alignment=DataConfig.bite_alignment)  # a trainer switch
+            return RunConfig(data, parts["model"], parts["train"])
         return self
 
     def key(self) -> str:
@@ -489,6 +518,36 @@ PRESETS: dict[str, Preset] = {
         doc="the reference code as run",
     ),
 }
+
+# The reference code's behaviours beyond its arguments (shared/reference/models.md), each a setting in
+# its reference position: the TCN runs' (src/models/tcn_model.py) and the SoNNET runs'
+# (src/models/interleaved_net.py) differ; the rest is Keras' own (val_loss, get_f1, Adam, --epoch).
+AS_RAN = {
+    "common": {
+        "train.val_loss_l2": True,
+        "train.checkpoint_f1": "batch-mean",
+        "train.adam_eps": 1e-7,
+        "train.max_epochs": 1000,
+    },
+    "tcn": {"train.validation": "test-session", "train.scaler_granularity": "frame-column", "train.scaler_fit": "all"},
+    "sonnet": {"data.bite_alignment": "reference"},
+}
+
+
+def as_ran_settings(model: str) -> dict:
+    """The switches that turn `model` at the reference preset into the reference code as it ran."""
+    kind = "tcn" if "tcn" in model else ("sonnet" if "sonnet" in model else None)
+    return {**AS_RAN["common"], **(AS_RAN[kind] if kind else {})} if model in NEURAL_MODELS else {}
+
+
+_REF = PRESETS["reference"]
+PRESETS["reference-as-ran"] = Preset(
+    apply_overrides(_REF.run, _REF.exec, AS_RAN["common"])[0],
+    _REF.exec,
+    per_model={m: {k: v for k, v in as_ran_settings(m).items() if k not in AS_RAN["common"]} for m in NEURAL_MODELS},
+    doc="the reference code as it ran: `reference` plus its hidden test-session selection, bite slip, "
+    "all-window per-frame TCN scaler, L2 in val_loss, batch-mean F1, Keras' Adam eps and epoch cap",
+)
 PRESET_NAMES = tuple(PRESETS)
 
 

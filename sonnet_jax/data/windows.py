@@ -657,3 +657,27 @@ def load_windows(
         cols = np.concatenate([np.arange(offs[g], offs[g] + widths[g]) for g in spec.groups])
         w.x = np.ascontiguousarray(w.x[..., cols])
     return w, spec
+
+
+# --------------------------------------------------------------------------------------------- reference bite slip
+def reference_order(label: np.ndarray) -> np.ndarray:
+    """The window order of the reference's arrays (src/models/data_utils.py reads all_samples.npy, whose
+    samples are all positives, then all negatives): this cache's windows, positives first, each class in
+    cache order."""
+    return np.argsort(-np.asarray(label).astype(np.int64), kind="stable")
+
+
+def reference_bite_source(label: np.ndarray, test_idx: np.ndarray) -> np.ndarray:
+    """(N,) int: the window whose bite features each window gets under ``data.bite_alignment="reference"``
+    in the LOSO fold whose test windows are ``test_idx``.
+
+    The reference (src/models/interleaved_net.py) takes the fold's training windows F (every window not
+    in the test session, in its array order R) and splits ``range(len(F))`` into training and validation
+    indices k; their features are ``X[F][k]`` but their bite features ``global_feats[k]``, i.e. those of
+    R[k], the k-th window overall. So window F[k] gets the bites of R[k], whichever side of the split k
+    falls on, and the test windows (``global_feats[test ids]``) keep their own."""
+    R = reference_order(label)
+    F = R[~np.isin(R, np.asarray(test_idx))]
+    src = np.arange(len(R))
+    src[F] = R[: len(F)]
+    return src

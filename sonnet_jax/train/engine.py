@@ -67,16 +67,39 @@ def lr_multiplier(run: RunConfig):
     return optax.constant_schedule(1.0)
 
 
-def fit_minmax(x: np.ndarray, idx: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """Per (diner slot, column) min and max over the windows `idx` only (a fold's training windows)."""
-    lo = np.full(x.shape[1:2] + x.shape[3:], np.inf, np.float32)
+def fit_minmax(
+    x: np.ndarray, idx: np.ndarray, chunk: int = 2048, per_frame: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max over the windows `idx` only (a fold's training windows): per (diner slot, column),
+    shape (3, F); with ``per_frame`` per (diner slot, frame, column), shape (3, T, F) (the reference
+    TCN's MinMaxScaler on the flattened window)."""
+    lo = np.full(x.shape[1:] if per_frame else x.shape[1:2] + x.shape[3:], np.inf, np.float32)
     hi = np.full_like(lo, -np.inf)
     idx = np.sort(idx)
+    axes = (0,) if per_frame else (0, 2)
     for i in range(0, len(idx), chunk):
         xb = np.asarray(x[idx[i : i + chunk]])
-        lo = np.minimum(lo, xb.min(axis=(0, 2)))
-        hi = np.maximum(hi, xb.max(axis=(0, 2)))
+        lo = np.minimum(lo, xb.min(axis=axes))
+        hi = np.maximum(hi, xb.max(axis=axes))
     return lo, hi
+
+
+def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_size: int) -> np.ndarray:
+    """(K,) the reference's checkpoint metric: Keras' get_f1 (tp / predicted and actual positives of the
+    rounded predictions, K.epsilon() = 1e-7 in each ratio) per batch of `batch_size` validation windows
+    in order, averaged over the batches (Keras' mean of a batch-level metric)."""
+    out = np.zeros(len(logits))
+    for k in range(len(logits)):
+        n = int(mask[k].sum())
+        pred, yy = (logits[k, :n] > 0).astype(np.float64), y[k, :n].astype(np.float64)
+        vals = []
+        for b in range(0, n, batch_size):
+            p, t = pred[b : b + batch_size], yy[b : b + batch_size]
+            tp = (p * t).sum()
+            prec, rec = tp / (p.sum() + 1e-7), tp / (t.sum() + 1e-7)
+            vals.append(2 * prec * rec / (prec + rec + 1e-7))
+        out[k] = np.mean(vals) if vals else 0.0
+    return out
 
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
@@ -117,7 +140,11 @@ class Engine:
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
         # Adam's scaling and the schedule here, the (per-slot) learning rate in the step:
         # optax.adam(schedule) is chain(scale_by_adam(), scale_by_schedule(-schedule))
-        self.tx = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(lr_multiplier(run)))
+        self.tx = optax.chain(optax.scale_by_adam(eps=run.train.adam_eps), optax.scale_by_schedule(lr_multiplier(run)))
+        # data.bite_alignment="reference": each fold state carries the window whose bites each window gets
+        self.bite_slip = run.data.bite_alignment == "reference" and spec.use_bite
+        self.per_frame = self.scale and run.train.scaler_granularity == "frame-column"
+        self.scaler_shape = (3,) + tuple(np.shape(x)[2:] if self.per_frame else np.shape(x)[3:])
         self.folded = bool(folded_bite and spec.use_bite)
         self.bite_layer = BITE_LAYER.get(run.model.name, "out")
         if self.folded:
@@ -155,9 +182,19 @@ class Engine:
             v = dict(v, params=dict(v["params"], out=out))
         return v, cw
 
-    def init_fold(self, fold_id: int, train_idx=None, hyper: dict | None = None) -> dict:
+    def fit_scaler(self, train_idx) -> tuple[np.ndarray, np.ndarray]:
+        """A fold's (lo, hi): min-max over its training windows (``train.scaler_fit="all"``: every
+        window, the test session's included), per column or per (frame, column); identity unscaled."""
+        if not self.scale:
+            return np.zeros(self.scaler_shape, np.float32), np.ones(self.scaler_shape, np.float32)
+        idx = np.arange(len(self.x_host)) if self.tcfg.scaler_fit == "all" else np.asarray(train_idx)
+        return fit_minmax(self.x_host, idx, per_frame=self.per_frame)
+
+    def init_fold(self, fold_id: int, train_idx=None, hyper: dict | None = None, test_idx=None) -> dict:
         """Fresh fold state: variables (folded layout on a folded engine), optimizer state, class
-        weights and the slot's hyperparameters {"lr", "gamma"} (``hyper``; default: the configs')."""
+        weights and the slot's hyperparameters {"lr", "gamma"} (``hyper``; default: the configs').
+        With ``data.bite_alignment="reference"`` also "bite_src" (N,): the window whose bite features
+        each window gets in the fold whose test windows are ``test_idx``."""
         h = {**self.hyper_default(), **(hyper or {})}
         if not self.folded and self.spec.use_bite and int(h["gamma"]) != self.hyper_default()["gamma"]:
             raise ValueError(
@@ -166,13 +203,19 @@ class Engine:
             )
         v, cw = self.literal_init(fold_id, train_idx, int(h["gamma"]))
         params = fold_bite_rows(v["params"], self.bite_layer, int(h["gamma"])) if self.folded else v["params"]
-        return {
+        st = {
             "params": params,
             "batch_stats": v.get("batch_stats", {}),
             "opt": self.tx.init(params),
             "class_w": jnp.asarray(cw, jnp.float32),
             "hyper": {"lr": jnp.float32(h["lr"]), "gamma": jnp.float32(h["gamma"])},
         }
+        if self.bite_slip:
+            from sonnet_jax.data.windows import reference_bite_source
+
+            test = np.zeros(0, np.int64) if test_idx is None else np.asarray(test_idx)
+            st["bite_src"] = jnp.asarray(reference_bite_source(self.y_host, test), jnp.int32)
+        return st
 
     def to_literal(self, variables: dict, fold_id: int, train_idx, gamma: int) -> dict:
         """A folded engine's variables in the literal layout the model config describes."""
@@ -193,7 +236,9 @@ class Engine:
     def _inputs(self, xb, bb, scaler):
         if self.scale:
             lo, hi = scaler
-            xb = (xb - lo[None, :, None, :]) / jnp.maximum(hi - lo, 1e-6)[None, :, None, :]
+            if lo.ndim == 2:  # per column: broadcast over frames
+                lo, hi = lo[:, None, :], hi[:, None, :]
+            xb = (xb - lo[None]) / jnp.maximum(hi - lo, 1e-6)[None]
         return {"target": xb[:, 0], "left": xb[:, 1], "right": xb[:, 2], "bite": bb}
 
     def _train_step(self, st, scaler, xb, bb, yb, key):
@@ -218,13 +263,7 @@ class Engine:
         updates = tmap(lambda u: neg_lr * u, updates)
         if self.folded:
             updates = scale_bite_update(updates, self.bite_layer, st["hyper"]["gamma"])
-        return {
-            "params": optax.apply_updates(st["params"], updates),
-            "batch_stats": new_bs,
-            "opt": opt,
-            "class_w": st["class_w"],
-            "hyper": st["hyper"],
-        }, bce
+        return {**st, "params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt}, bce
 
     def _predict(self, variables, scaler, xb, bb):
         logits, _ = self.model.apply(
@@ -255,7 +294,8 @@ class Engine:
         keys = jax.vmap(
             lambda f, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(self.base_key, f), e + 1), s)
         )(fold_ids, epochs)
-        new, loss = step(st, scaler, x[idx_s], bite[idx_s], y[idx_s].astype(jnp.float32), keys)
+        bidx = jnp.take_along_axis(st["bite_src"], idx_s, axis=1) if "bite_src" in st else idx_s
+        new, loss = step(st, scaler, x[idx_s], bite[bidx], y[idx_s].astype(jnp.float32), keys)
         return _tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
 
     def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
@@ -269,9 +309,10 @@ class Engine:
         n = jnp.maximum(active.sum(0), 1)
         return st, losses.sum(0) / n
 
-    def _eval_fn(self, variables, scaler, x, bite, idx):
-        """idx (K, E) -> logits (K, E): one chunk; callers loop over chunks (one compile per K)."""
-        return self._over_folds(self._predict)(variables, scaler, x[idx], bite[idx])
+    def _eval_fn(self, variables, scaler, x, bite, idx, bidx):
+        """idx (K, E) -> logits (K, E): one chunk (bite rows `bidx`); callers loop over chunks (one
+        compile per K)."""
+        return self._over_folds(self._predict)(variables, scaler, x[idx], bite[bidx])
 
     def _compiled(self, name, fn, *args):
         shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args))
@@ -313,27 +354,49 @@ class Engine:
             total = total + loss
         return st, total / np.maximum(np.asarray(active).sum(0), 1)
 
-    def logits(self, variables, scaler, idx: np.ndarray) -> np.ndarray:
-        """idx (K, V) -> logits (K, V), evaluated in chunks of eval_batch windows per fold."""
+    def logits(self, variables, scaler, idx: np.ndarray, bite_src=None) -> np.ndarray:
+        """idx (K, V) -> logits (K, V), evaluated in chunks of eval_batch windows per fold. ``bite_src``
+        (K, N): the window whose bite features each window gets (default: its own)."""
         K, V = idx.shape
+        bidx_all = idx if bite_src is None else np.take_along_axis(np.asarray(bite_src), idx, axis=1)
         E = self.exe.eval_batch
         out = np.zeros((K, V), np.float32)
         for c in range(0, V, E):
             chunk = np.zeros((K, E), np.int32)
             part = idx[:, c : c + E]
             chunk[:, : part.shape[1]] = part
-            args = (variables, scaler, self.x, self.bite, jnp.asarray(chunk))
+            bchunk = np.zeros((K, E), np.int32)
+            bchunk[:, : part.shape[1]] = bidx_all[:, c : c + E]
+            args = (variables, scaler, self.x, self.bite, jnp.asarray(chunk), jnp.asarray(bchunk))
             out[:, c : c + part.shape[1]] = np.asarray(self._compiled("eval", self._eval_fn, *args)(*args))[
                 :, : part.shape[1]
             ]
         return out
 
+    def validation_scores(self, st, scaler, vidx: np.ndarray, vmask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) validation loss and F1 of every slot (eval-mode BN, no dropout) on windows vidx (K, V).
+        ``train.val_loss_l2`` adds each slot's L2 penalty to the loss (Keras' val_loss);
+        ``train.checkpoint_f1="batch-mean"`` gives the reference's batch-averaged get_f1."""
+        from sonnet_jax.eval import metrics as M
+        from sonnet_jax.train.scheduler import _bce
+
+        variables = {"params": st["params"], "batch_stats": st["batch_stats"]}
+        vlog = self.logits(variables, scaler, vidx, st.get("bite_src"))
+        vy = self.y_host[vidx]
+        vloss = _bce(vlog, vy, vmask, st["class_w"])
+        if self.tcfg.val_loss_l2:
+            pen = self._compiled("l2", jax.vmap(self._l2), st["params"])(st["params"])
+            vloss = vloss + np.asarray(pen, np.float64)
+        if self.tcfg.checkpoint_f1 == "batch-mean":
+            return vloss, batch_mean_f1(vlog, vy, vmask, self.tcfg.batch_size)
+        vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
+        return vloss, np.asarray(vm["f1"])
+
     def epoch_memory_bytes(self, n_slots: int, steps: int) -> int:
         """Peak temporary bytes XLA plans for one epoch call with `n_slots` folds (compiles and caches it)."""
         one = self.init_fold(0)
         st = tmap(lambda a: jnp.broadcast_to(jnp.asarray(a), (n_slots,) + jnp.shape(a)), one)
-        F = self.spec.width
-        sc = (jnp.zeros((n_slots, 3, F)), jnp.ones((n_slots, 3, F)))
+        sc = (jnp.zeros((n_slots,) + self.scaler_shape), jnp.ones((n_slots,) + self.scaler_shape))
         args = (
             st,
             sc,

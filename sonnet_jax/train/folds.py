@@ -38,8 +38,14 @@ def plan_folds(
     val_fraction: float = 0.2,
     val_split: str = "random",
     test_sessions: list[str] | None = None,
+    validation: str = "split",
 ) -> list[FoldPlan]:
-    """One fold per test session. Validation data come from the training sessions only."""
+    """One fold per test session. Validation data come from the training sessions only, except with
+    ``validation="test-session"`` (the reference TCN's leak, src/models/tcn_model.py): the split of the
+    training sessions is made as usual (the same training windows) and the validation windows are the
+    test session's own."""
+    if validation not in ("split", "test-session"):
+        raise ValueError(f"validation must be 'split' or 'test-session', got {validation!r}")
     session = np.asarray(session)
     all_sessions = sorted(set(session.tolist()))
     if len(all_sessions) < 3:
@@ -65,6 +71,8 @@ def plan_folds(
             val_s = rng.choice(others, size=n_val, replace=False)
             in_val = np.isin(session[rest], val_s)
             val_idx, train_idx = rest[in_val], rest[~in_val]
+        if validation == "test-session":
+            val_idx = test_idx
         plans.append(FoldPlan(fold_id, s, train_idx, val_idx, test_idx))
     return plans
 

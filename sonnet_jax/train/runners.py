@@ -84,6 +84,7 @@ def _plans(windows: Windows, run: RunConfig) -> list[FoldPlan]:
         val_fraction=t.val_fraction,
         val_split=t.val_split,
         test_sessions=list(run.data.test_sessions) or None,
+        validation=t.validation if run.model.name in NEURAL else "split",  # a baseline trains on train + val
     )
 
 

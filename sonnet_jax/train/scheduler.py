@@ -24,7 +24,7 @@ import numpy as np
 from scipy.special import expit
 
 from sonnet_jax.eval import metrics as M
-from sonnet_jax.train.engine import Engine, _slot, _stack, _tree_where, fit_minmax, tmap
+from sonnet_jax.train.engine import Engine, _slot, _stack, _tree_where, tmap
 from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
 
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
@@ -141,13 +141,10 @@ class _Run:
 
     def init_task(self, t: TaskId) -> dict:
         p = self.plan(t)
-        return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t))
+        return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t), test_idx=p.test_idx)
 
     def scaler_for(self, t: TaskId):
-        if self.engine.scale:
-            return fit_minmax(self.engine.x_host, self.plan(t).train_idx)
-        F = self.engine.spec.width
-        return np.zeros((3, F), np.float32), np.ones((3, F), np.float32)
+        return self.engine.fit_scaler(self.plan(t).train_idx)
 
     # ---- slots --------------------------------------------------------------------------
     def start(self, todo: list[TaskId], n_slots: int) -> None:
@@ -227,13 +224,8 @@ class _Run:
 
     def validate(self) -> tuple[np.ndarray, np.ndarray]:
         """Validation loss and F1 of every slot (eval-mode BN, no dropout)."""
-        eng = self.engine
         vidx, vmask = _padded([self.plan(t).val_idx if t is not None else np.zeros(0, np.int64) for t in self.slots])
-        vlog = eng.logits({"params": self.st["params"], "batch_stats": self.st["batch_stats"]}, self.scaler, vidx)
-        vy = eng.y_host[vidx]
-        vloss = _bce(vlog, vy, vmask, self.st["class_w"])
-        vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
-        return vloss, np.asarray(vm["f1"])
+        return self.engine.validation_scores(self.st, self.scaler, vidx, vmask)
 
     def record(self, train_loss: np.ndarray, vloss: np.ndarray, vf1: np.ndarray) -> list[int]:
         """Update every live task's StopRecord and the kept parameters; the slots that finished."""
