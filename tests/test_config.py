@@ -184,6 +184,29 @@ def _synth_dir(cache, run, exe):
     return (dc.synth, dc.synth_seed)
 
 
+def _val_scores(cache, run, exe):
+    """Fold 0's validation loss and F1 at init as the scheduler computes them (bites, L2, F1 mode)."""
+    from sonnet_jax.train.runners import _plans
+
+    eng, w, _ = _engine(cache, run, exe)
+    p = _plans(w, run)[0]
+    one = eng.init_fold(p.fold_id, p.train_idx, test_idx=p.test_idx)
+    st = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], one)
+    sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
+    v = np.asarray(p.val_idx)[None]
+    loss, f1 = eng.validation_scores(st, sc, v, np.ones_like(v, bool))
+    return [float(loss[0]), float(f1[0])]
+
+
+def _scaler_fit(cache, run, exe):
+    """Fold 0's min-max scaler as the trainer fits it."""
+    from sonnet_jax.train.runners import _plans
+
+    eng, w, _ = _engine(cache, run, exe)
+    lo, hi = eng.fit_scaler(_plans(w, run)[0].train_idx)
+    return [lo.shape, np.asarray(lo).ravel()[:40].tolist(), np.asarray(hi).ravel()[:40].tolist()]
+
+
 PROBES = {
     "data.fps": (2.5, lambda c, r, e: (r.data.fps, FeatureSpec.from_drop(r.data.drop, fps=r.data.fps).frames)),
     "data.drop": (["face", "gaze"], _windows),
@@ -241,6 +264,13 @@ PROBES = {
     "exec.conv_precision": ("bfloat16", _exec_engine),
     "exec.eval_batch": (8, _exec_engine),
     "exec.checkpoint_every": (0, _checkpointing),
+    "data.bite_alignment": ("reference", _val_scores),
+    "train.validation": ("test-session", _plans),
+    "train.scaler_granularity": ("frame-column", _scaler_fit),
+    "train.scaler_fit": ("all", _scaler_fit),
+    "train.val_loss_l2": (True, _val_scores),
+    "train.checkpoint_f1": ("batch-mean", _val_scores),
+    "train.adam_eps": (10.0, _first_update),
 }
 # settings whose base value the probe needs changed first (the tiny preset's value is the probe's "off")
 BASE = {
@@ -252,6 +282,10 @@ BASE = {
     "train.max_epochs": {"train.patience": 10},
     "train.criterion": {"train.max_epochs": 10},
     "train.checkpoint_criterion": {"train.max_epochs": 10},
+    "train.scaler_granularity": {"train.scale": "minmax"},
+    "train.scaler_fit": {"train.scale": "minmax"},
+    "train.val_loss_l2": {"model.l2": 0.05},
+    "train.checkpoint_f1": {"train.batch_size": 4},
 }
 
 
@@ -332,7 +366,7 @@ def test_bad_overrides_are_refused_by_name(item, msg):
 
 
 def test_presets_are_configs_and_the_reference_recipe_is_the_code_as_run():
-    assert set(C.PRESETS) == {"tiny", "quick", "paper", "reference"}
+    assert set(C.PRESETS) == {"tiny", "quick", "paper", "reference", "reference-as-ran"}
     paper, _ = resolve("paper", "triplet-sonnet")
     ref, _ = resolve("reference", "triplet-sonnet")
     assert (
