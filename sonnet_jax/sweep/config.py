@@ -20,6 +20,13 @@ A sweep file (see sweeps/*.toml and docs/sweeps.md)::
     criterion = "val_loss"           # nested selection: val_loss (lower) or val_f1 (higher)
     over = ["gamma", "lr"]           # the settings chosen per fold; the other axes name variants
     metric = "nmcc"                  # best-on-test view, heatmap, Wilcoxon
+    [variants.NAME]                  # optional named setting sets: every model x variant x grid point
+    models = ["triplet-tcn"]         # (optional) the models the variant applies to
+    label = "reference-as-ran"       # (optional) the name in the table (default NAME; tables may share one)
+    "train.validation" = "test-session"
+
+With ``[variants]`` the results table has a ``variant`` column; the variant named ``reference`` is
+what the report's "What the reference's deviations do" section compares the others with.
 
 A point is (model, settings); its identity is the run key of the RunConfig the preset and the
 settings resolve to (sonnet_jax.config.run_key), so two axes values that train the same thing (an
@@ -87,6 +94,7 @@ class Point:
     name: str
     params: dict  # {"model": NAME, canonical setting key: value}; settings the model ignores left out
     index: int  # position in grid order
+    variant: str = ""  # the [variants] entry the point belongs to ("" without variants)
 
     @property
     def model(self) -> str:
@@ -100,7 +108,8 @@ class Point:
 
     def axis_values(self) -> dict:
         """{short key: value} for the results table (the sweep-wide data settings left out)."""
-        return {short_key(k): v for k, v in self.settings().items() if k not in ONE_CACHE}
+        out = {short_key(k): v for k, v in self.settings().items() if k not in ONE_CACHE}
+        return {"variant": self.variant, **out} if self.variant else out
 
 
 @dataclass
@@ -112,6 +121,7 @@ class SweepConfig:
     options: dict = field(default_factory=dict)
     models: dict = field(default_factory=dict)
     select: dict = field(default_factory=dict)
+    variants: dict = field(default_factory=dict)  # name -> {"models": [...] or None, "settings": {key: value}}
     description: str = ""
     source: str = ""
     raw: dict = field(default_factory=dict)  # the file as parsed (to re-resolve at another preset)
@@ -122,8 +132,12 @@ class SweepConfig:
         keys = [short_key(k) for k in self.grid if k != "model"]
         for ov in self.models.values():
             keys += [short_key(k) for k in ov if short_key(k) not in keys]
-        return ["model"] + sorted(
-            dict.fromkeys(keys), key=lambda k: (AXIS_ORDER.index(k) if k in AXIS_ORDER else len(AXIS_ORDER), k)
+        return (
+            ["model"]
+            + (["variant"] if self.variants else [])
+            + sorted(
+                dict.fromkeys(keys), key=lambda k: (AXIS_ORDER.index(k) if k in AXIS_ORDER else len(AXIS_ORDER), k)
+            )
         )
 
     @property
@@ -168,19 +182,23 @@ def _at_preset(raw: dict, preset: str, src) -> dict:
     for name, tab in per.items():
         if name not in PRESET_NAMES:
             raise _err(src, f"[presets.{name}]: {name!r} is not one of {list(PRESET_NAMES)}")
-        bad = sorted(set(tab) - {"grid", "options", "models"})
+        bad = sorted(set(tab) - {"grid", "options", "models", "variants"})
         if bad:
-            raise _err(src, f"[presets.{name}] key(s) {bad} unknown; allowed: grid, options, models")
+            raise _err(src, f"[presets.{name}] key(s) {bad} unknown; allowed: grid, options, models, variants")
     over = per.get(preset, {})
     out = {k: v for k, v in raw.items() if k != "presets"}
     for part in ("grid", "options"):
         if part in over:
             out[part] = {**dict(raw.get(part, {})), **over[part]}
-    if "models" in over:
-        models = {m: dict(v) for m, v in dict(raw.get("models", {})).items()}
-        for m, v in over["models"].items():
-            models[m] = {**models.get(m, {}), **v}
-        out["models"] = models
+    for part in ("models", "variants"):
+        if part in over:
+            tabs = {m: dict(v) for m, v in dict(raw.get(part, {})).items()}
+            for m, v in over[part].items():
+                if v is False and part == "variants":  # `NAME = false`: no such variant at this preset
+                    tabs.pop(m, None)
+                    continue
+                tabs[m] = {**tabs.get(m, {}), **v}
+            out[part] = tabs
     return out
 
 
@@ -214,7 +232,7 @@ def _keys(table: dict, where: str, src) -> dict:
 def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = None) -> SweepConfig:
     """Validate a sweep; `preset` (default: the file's) also applies its ``[presets.NAME]`` table."""
     src = source
-    known = {"name", "description", "preset", "data", "grid", "options", "models", "select", "presets"}
+    known = {"name", "description", "preset", "data", "grid", "options", "models", "select", "presets", "variants"}
     bad = sorted(set(raw) - known)
     if bad:
         raise _err(src, f"unknown top-level key(s) {bad}; allowed: {sorted(known)}")
@@ -248,6 +266,22 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
         if m not in models_axis:
             raise _err(src, f"[models.{m}] names a model that is not in [grid] model")
         models[m] = _keys(dict(ov), f"[models.{m}]", src)
+    variants = {}
+    for vname, tab in dict(raw.get("variants", {})).items():
+        if not NAME_RE.match(str(vname)) or not isinstance(tab, dict):
+            raise _err(src, f"[variants.{vname}] must be a table under a plain name")
+        tab = dict(tab)
+        vm = tab.pop("models", None)
+        label = str(tab.pop("label", vname))
+        if not NAME_RE.match(label):
+            raise _err(src, f"[variants.{vname}] label {label!r} must be a plain name")
+        if vm is not None and (not isinstance(vm, list) or any(m not in ALL_MODELS for m in vm)):
+            raise _err(src, f"[variants.{vname}] models must be a list of models {list(ALL_MODELS)}, got {vm!r}")
+        vs = _keys(tab, f"[variants.{vname}]", src)
+        for k in vs:
+            if k in grid or k in ONE_CACHE:
+                raise _err(src, f"[variants.{vname}]: {short_key(k)!r} is a [grid] axis or a [data] setting")
+        variants[str(vname)] = {"models": vm, "settings": vs, "label": label}
     for k in ONE_CACHE:
         if k in grid or any(k in ov and isinstance(ov[k], list) for ov in models.values()):
             raise _err(src, f"{k} cannot be a grid axis: a sweep reads one window cache (set it in [data])")
@@ -274,6 +308,7 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
         options=options,
         models=models,
         select=select,
+        variants=variants,
         description=str(raw.get("description", "")),
         source=source,
         raw=original,
@@ -286,10 +321,10 @@ def _canon(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def point_name(params: dict, key: str) -> str:
+def point_name(params: dict, key: str, variant: str = "") -> str:
     """Stable short name: readable settings plus 8 hex digits of the point's identity `key`."""
     s = {short_key(k): v for k, v in params.items() if k != "model"}
-    parts = [params["model"]]
+    parts = [params["model"]] + ([variant] if variant else [])
     if s.get("gamma") is not None:
         parts.append(f"g{s['gamma']}")
     if s.get("lr") is not None:
@@ -324,22 +359,27 @@ def expand_grid(cfg: SweepConfig, data_key: str = "", models: tuple[str, ...] = 
             else:
                 axes[k] = [v]
         keys = list(axes)
-        n_total += max(1, int(_prod(len(axes[k]) for k in keys)))
+        vlist = [
+            (v.get("label", n), v["settings"])
+            for n, v in cfg.variants.items()
+            if v["models"] is None or model in v["models"]
+        ] or ([] if cfg.variants else [("", {})])
+        n_total += max(1, int(_prod(len(axes[k]) for k in keys))) * len(vlist)
         if n_total > MAX_POINTS:
             raise _err(src, f"the grid has more than {MAX_POINTS} points; split it into several sweeps")
-        for combo in itertools.product(*(axes[k] for k in keys)):
-            params = {**fixed, **dict(zip(keys, combo))}
+        for (vname, vset), combo in itertools.product(vlist, itertools.product(*(axes[k] for k in keys))):
+            params = {**fixed, **vset, **dict(zip(keys, combo))}
             try:
                 run, exe = resolve(cfg.preset, model, params)
             except ConfigError as e:
-                raise _err(src, f"model {model}: {e}") from None
+                raise _err(src, f"model {model}{' variant ' + vname if vname else ''}: {e}") from None
             kept = {k: v for k, v in _canonical_values(run, exe, _relevant(model, params)).items() if v != []}
             key = hashlib.sha256(f"{run_key(run)}|{data_key}".encode()).hexdigest()
             if key in seen:
                 continue
             seen.add(key)
             p = {"model": model, **kept}
-            points.append(Point(point_name(p, key), p, len(points)))
+            points.append(Point(point_name(p, key, vname), p, len(points), vname))
     if models and not points:
         raise _err(src, f"none of the models {list(models)} is in the sweep's grid {cfg.grid['model']}")
     return points

@@ -150,7 +150,8 @@ def run_sweep(
             "models": cfg.models,
             "select": {"criterion": cfg.criterion, "over": cfg.over, "metric": cfg.metric},
             "axes": axes,
-            "points": [{"name": p.name, "params": p.params} for p in points],
+            "variants": cfg.variants,
+            "points": [{"name": p.name, "params": p.params, "variant": p.variant} for p in points],
         },
     )
     todo = [p for p in points if not is_done(out, p)]
@@ -301,7 +302,7 @@ def expand_grid_from_disk(out: Path) -> list[Point]:
         s = json.loads((Path(out) / "sweep.json").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return []
-    return [Point(q["name"], q["params"], i) for i, q in enumerate(s["points"])]
+    return [Point(q["name"], q["params"], i, q.get("variant", "")) for i, q in enumerate(s["points"])]
 
 
 def _run_ray(
