@@ -324,3 +324,69 @@ def test_adam_eps_reaches_the_compiled_step(cache):
     # Adam's first step is lr * g / (|g| + eps): eps 10 shrinks it, 1e-7 moves the tiny-gradient weights
     assert np.abs(steps[10.0]).max() < 0.1 * np.abs(steps[1e-8]).max()
     assert not np.array_equal(steps[1e-8], steps[1e-7])
+
+
+# ------------------------------------------------------------------------------ the errata sweep
+def test_errata_section_pairs_sessions_against_reference():
+    from scipy.stats import wilcoxon
+
+    from sonnet_jax.sweep.report import errata_section
+
+    rng = np.random.default_rng(1)
+    sessions = [f"{i:02d}" for i in range(1, 9)]
+
+    def summ(vals, acc):
+        pf = [{"session": s, "nmcc": v, "accuracy": a} for s, v, a in zip(sessions, vals, acc)]
+        return {
+            "summary": {
+                "mean": {"nmcc": np.mean(vals), "accuracy": np.mean(acc)},
+                "std": {"nmcc": np.std(vals), "accuracy": np.std(acc)},
+                "per_fold": pf,
+            }
+        }
+
+    ref_n, ref_a = rng.uniform(0.5, 0.7, 8), rng.uniform(0.6, 0.8, 8)
+    ran_n, ran_a = ref_n + rng.uniform(0.0, 0.1, 8), ref_a - rng.uniform(0.0, 0.05, 8)
+    sel = {
+        ("triplet-tcn", "reference"): {
+            "variant": {"model": "triplet-tcn", "variant": "reference"},
+            **summ(ref_n, ref_a),
+        },
+        ("triplet-tcn", "reference-as-ran"): {
+            "variant": {"model": "triplet-tcn", "variant": "reference-as-ran"},
+            **summ(ran_n, ran_a),
+        },
+    }
+    lines = errata_section(sel, list(sel))
+    row = next(x for x in lines if x.startswith("| reference-as-ran"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert float(cells[4]) == pytest.approx(np.mean(ran_n - ref_n), abs=1e-3)
+    assert float(cells[5]) == pytest.approx(wilcoxon(ran_n, ref_n).pvalue, rel=1e-2)
+    assert float(cells[6]) == pytest.approx(np.mean(ran_a - ref_a), abs=1e-3)
+    assert float(cells[7]) == pytest.approx(wilcoxon(ran_a, ref_a).pvalue, rel=1e-2)
+
+
+@pytest.mark.slow
+def test_errata_sweep_runs_at_the_tiny_preset(cache, tmp_path):
+    from pathlib import Path
+
+    from sonnet_jax import sweep as S
+    from sonnet_jax.sweep.report import report_sweep
+
+    path = Path(__file__).resolve().parent.parent / "sweeps" / "errata.toml"
+    res = S.run_sweep(path, tmp_path / "e", preset="tiny", data=str(cache), quiet=True)
+    assert not res["failed"] and len(res["ran"]) == 13
+    df = S.read_results(tmp_path / "e")
+    tcn = set(df[df["model"] == "triplet-tcn"]["variant"])
+    son = set(df[df["model"] == "triplet-sonnet"]["variant"])
+    common = {"reference", "reference-as-ran", "val-loss-l2", "batch-mean-f1", "adam-eps"}
+    assert tcn == common | {"test-session", "scaler"} and son == common | {"bite-slip"}
+    # on the same folds; the test-session variant validated on the test session itself
+    assert len({tuple(sorted(g["session"])) for _, g in df.groupby(["model", "variant"])}) == 1
+    ts = df[(df["model"] == "triplet-tcn") & (df["variant"] == "test-session")]
+    assert (ts["n_val"] == ts["n_test"]).all()
+    ref = df[(df["model"] == "triplet-tcn") & (df["variant"] == "reference")]
+    assert (ref["n_val"] != ref["n_test"]).any()
+    md = report_sweep(tmp_path / "e", plots=False)
+    assert "### What the reference's deviations do" in md
+    assert "| reference-as-ran |" in md and "| bite-slip |" in md and "| test-session |" in md

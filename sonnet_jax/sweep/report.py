@@ -187,6 +187,8 @@ def report_sweep(
     else:
         parts += ["One grid point per row (nothing to select). Mean ± std (population) over test sessions.", ""]
     keys = list(selected)
+    if "variant" in df.columns and (df["variant"] == "reference").any():
+        parts += errata_section(selected, keys)
     full = _order([k for k in keys if _isnan(selected[k]["variant"].get("drop", ""))], selected)
     abl_models = {selected[k]["variant"]["model"] for k in keys if not _isnan(selected[k]["variant"].get("drop", ""))}
     if full:
@@ -228,6 +230,55 @@ def report_sweep(
             parts.append(f"Heatmap of mean test {METRIC_LABEL[metric]} over gamma x lr: {hm.name}")
         parts.append(f"Per-fold box plots (nested selection): {bx.name}")
     return _finish(sweep_dir, parts, write)
+
+
+def errata_section(selected: dict, keys: list) -> list[str]:
+    """Report lines "What the reference's deviations do": per model, every variant's nMCC and accuracy
+    and its paired per-session difference from the variant ``reference`` (mean over the test sessions
+    both have, two-sided Wilcoxon signed-rank p)."""
+    out = [
+        "### What the reference's deviations do",
+        "",
+        "Each variant is the sweep's preset with the named reference-code behaviours switched on "
+        '(README "Differences from the reference pipeline"); Δ is the mean over test sessions of the '
+        "variant's score minus `reference`'s on the same session, p the two-sided Wilcoxon signed-rank "
+        "p-value of those paired differences.",
+        "",
+    ]
+    models = [m for m in TABLE2_ORDER if any(selected[k]["variant"].get("model") == m for k in keys)]
+    models += sorted({selected[k]["variant"].get("model") for k in keys} - set(models))
+    for m in models:
+        mine = {
+            selected[k]["variant"].get("variant"): selected[k] for k in keys if selected[k]["variant"]["model"] == m
+        }
+        if "reference" not in mine:
+            continue
+        ref = {r["session"]: r for r in mine["reference"]["summary"]["per_fold"]}
+        order = ["reference", "reference-as-ran"] + sorted(set(mine) - {"reference", "reference-as-ran"})
+        out += [
+            f"**{PAPER_NAMES.get(m, m)}**",
+            "",
+            "| variant | sessions | nMCC | accuracy | Δ nMCC | p (nMCC) | Δ accuracy | p (accuracy) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for v in [v for v in order if v in mine]:
+            summ = mine[v]["summary"]
+            rows = {r["session"]: r for r in summ["per_fold"]}
+            common = sorted(set(rows) & set(ref))
+            cells = [v, str(len(rows))]
+            for met in ("nmcc", "accuracy"):
+                cells.append(f"{summ['mean'][met]:.3f} ± {summ['std'][met]:.3f}")
+            for met in ("nmcc", "accuracy"):
+                if v == "reference":
+                    cells += ["—", "—"]
+                    continue
+                a = [rows[s][met] for s in common]
+                b = [ref[s][met] for s in common]
+                p = wilcoxon_p(a, b)
+                cells += [f"{np.mean(np.subtract(a, b)):+.3f}", "—" if math.isnan(p) else f"{p:.3g}"]
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+    return out
 
 
 def _finish(sweep_dir, parts, write) -> str:
