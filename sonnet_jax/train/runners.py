@@ -406,6 +406,8 @@ def run_deploy(
 
     if run.model.name not in NEURAL:
         raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
+    if run.train.validation == "test-session":
+        raise ConfigError("train.validation=test-session: train-deploy has no test session; use 'split'")
     exe = dataclasses.replace(exe, strategy="sequential")
     with LockedOutput(out, "run"):
         windows, spec = load_run_data(cache, run)
