@@ -374,13 +374,18 @@ def test_errata_sweep_runs_at_the_tiny_preset(cache, tmp_path):
     from sonnet_jax.sweep.report import report_sweep
 
     path = Path(__file__).resolve().parent.parent / "sweeps" / "errata.toml"
-    res = S.run_sweep(path, tmp_path / "e", preset="tiny", data=str(cache), quiet=True)
-    assert not res["failed"] and len(res["ran"]) == 13
-    df = S.read_results(tmp_path / "e")
-    tcn = set(df[df["model"] == "triplet-tcn"]["variant"])
-    son = set(df[df["model"] == "triplet-sonnet"]["variant"])
     common = {"reference", "reference-as-ran", "val-loss-l2", "batch-mean-f1", "adam-eps"}
-    assert tcn == common | {"test-session", "scaler"} and son == common | {"bite-slip"}
+    import tomllib
+
+    from sonnet_jax.sweep.config import expand_grid, sweep_from_dict
+
+    tiny = expand_grid(sweep_from_dict(tomllib.loads(path.read_text()), str(path), preset="tiny"))
+    assert {p.variant for p in tiny if p.model == "triplet-sonnet"} == common | {"bite-slip"}
+    # the CI run: the TCN's seven variants (the SoNNET's run in the slow switch tests above)
+    res = S.run_sweep(path, tmp_path / "e", preset="tiny", data=str(cache), models=("triplet-tcn",), quiet=True)
+    assert not res["failed"] and len(res["ran"]) == 7
+    df = S.read_results(tmp_path / "e")
+    assert set(df["variant"]) == common | {"test-session", "scaler"}
     # on the same folds; the test-session variant validated on the test session itself
     assert len({tuple(sorted(g["session"])) for _, g in df.groupby(["model", "variant"])}) == 1
     ts = df[(df["model"] == "triplet-tcn") & (df["variant"] == "test-session")]
@@ -389,4 +394,4 @@ def test_errata_sweep_runs_at_the_tiny_preset(cache, tmp_path):
     assert (ref["n_val"] != ref["n_test"]).any()
     md = report_sweep(tmp_path / "e", plots=False)
     assert "### What the reference's deviations do" in md
-    assert "| reference-as-ran |" in md and "| bite-slip |" in md and "| test-session |" in md
+    assert "| reference-as-ran |" in md and "| scaler |" in md and "| test-session |" in md
