@@ -104,7 +104,7 @@ def _validated(cache, monkeypatch, run, exe):
 def test_test_session_validation_reads_the_test_fold_and_the_default_never_does(cache, monkeypatch):
     w, plans, seen, trained = _validated(cache, *_run_args(monkeypatch, "split"))
     by = {p.test_session: p for p in plans}
-    assert {s for s, _ in seen} == set(by) == {"02", "03"}
+    assert {s for s, _ in seen} == set(by) == {"01", "02"}
     for s, idx in seen:  # default: the fold's own validation windows, never a test-session window
         assert idx == set(by[s].val_idx.tolist()) and not (set(w.session[list(idx)]) & {s})
     w2, plans2, seen2, trained2 = _validated(cache, *_run_args(monkeypatch, "test-session"))
@@ -119,7 +119,7 @@ def test_test_session_validation_reads_the_test_fold_and_the_default_never_does(
 
 def _run_args(monkeypatch, validation):
     run, exe = _run(
-        "triplet-tcn", **{"train.validation": validation, "train.max_epochs": 2, "data.test_sessions": ["02", "03"]}
+        "triplet-tcn", **{"train.validation": validation, "train.max_epochs": 2, "data.test_sessions": ["01", "02"]}
     )
     return monkeypatch, run, dataclasses.replace(exe, strategy="sequential")
 
