@@ -84,6 +84,7 @@ def _plans(windows: Windows, run: RunConfig) -> list[FoldPlan]:
         val_fraction=t.val_fraction,
         val_split=t.val_split,
         test_sessions=list(run.data.test_sessions) or None,
+        validation=t.validation if run.model.name in NEURAL else "split",  # a baseline trains on train + val
     )
 
 
@@ -480,6 +481,8 @@ def run_deploy(
 
     if run.model.name not in NEURAL:
         raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
+    if run.train.validation == "test-session":
+        raise ConfigError("train.validation=test-session: train-deploy has no test session; use 'split'")
     exe = dataclasses.replace(exe, strategy="sequential")
     with LockedOutput(out, "run"):
         windows, spec = load_run_data(cache, run)
