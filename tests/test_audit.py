@@ -197,13 +197,15 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
 # --------------------------------------------------------------------------- the report beside the paper
 
 
-def _fake_run(root, model, nmcc, acc, *, pred_pos=0.7, epochs=(5, 20), max_epochs=20, class_weight="none"):
-    """A finished run directory with given means (summary), per-fold epochs and predictions."""
+def _fake_run(root, model, nmcc, acc, *, pred_pos=0.7, epochs=(5, 20), max_epochs=20, class_weight="none", sessions=2):
+    """A finished run directory with given means (summary; every session alike), per-fold epochs and
+    predictions (of the first two sessions)."""
     d = root / model
     d.mkdir(parents=True)
-    per = [{"session": s, **dict.fromkeys(METRIC_NAMES, 0.5), "accuracy": acc, "nmcc": nmcc} for s in ("01", "02")]
+    ids = [f"{i:02d}" for i in range(1, sessions + 1)]
+    per = [{"session": s, **dict.fromkeys(METRIC_NAMES, 0.5), "accuracy": acc, "nmcc": nmcc} for s in ids]
     summary = {
-        "folds": 2,
+        "folds": sessions,
         "mean": {**dict.fromkeys(METRIC_NAMES, 0.5), "accuracy": acc, "nmcc": nmcc},
         "std": dict.fromkeys(METRIC_NAMES, 0.01),
         "per_fold": per,
@@ -249,34 +251,23 @@ def test_report_prints_paper_rows_audit_and_computed_findings(tmp_path):
         line.startswith("| bite-boosting (bite features only) | 2 |") and line.endswith("| — |") for line in lines
     )
     found = {k: next(line for line in lines if line.startswith(f"- {claim}")) for k, claim, _ in R.PAPER_FINDINGS}
-    assert "NOT reproduced" in found["best-nmcc"] and "Triplet-TCN 0.700" in found["best-nmcc"]
+    # two sessions: no paired test can tell any two models apart (tests/test_verdicts.py has the rule)
+    assert all(": not distinguishable (" in line for line in found.values()), found
+    assert "Triplet-TCN 0.700" in found["best-nmcc"] and "over 2 sessions" in found["best-nmcc"]
     assert "stopped by the 20-epoch cap in 2/2 folds" in found["best-nmcc"]
     assert "class_weight=balanced" in found["best-nmcc"]
-    assert "NOT reproduced" in found["neural-accuracy"] and "Triplet-SoNNET 0.650" in found["neural-accuracy"]
-    assert "NOT reproduced" in found["sonnet-tcn"]  # 0.60 < 0.70 for the Triplets
-    assert ": reproduced" in found["triplet-couplet"]  # 0.60 > 0.58 and 0.70 > 0.52
-    assert ": reproduced" in found["svm-nmcc"]
+    assert "Triplet-SoNNET 0.650" in found["neural-accuracy"] and "predicts" in found["neural-accuracy"]
     placement = next(line for line in lines if line.startswith("- label placement"))
     assert "0.620" in placement and "Triplet-SoNNET" in placement and "Triplet-TCN" not in placement
-    # flip the measured order and the verdicts follow the numbers
+    # eight sessions, each one way: the verdicts follow the numbers
     (tmp_path / "b").mkdir()
     runs2 = [
-        _fake_run(tmp_path / "b", "always-feed", 0.5, 0.72, pred_pos=1.0),
-        _fake_run(tmp_path / "b", "triplet-sonnet", 0.80, 0.85),
-        _fake_run(tmp_path / "b", "triplet-tcn", 0.70, 0.80),
+        _fake_run(tmp_path / "b", "always-feed", 0.5, 0.72, pred_pos=1.0, sessions=8),
+        _fake_run(tmp_path / "b", "triplet-sonnet", 0.80, 0.85, sessions=8),
+        _fake_run(tmp_path / "b", "triplet-tcn", 0.70, 0.80, sessions=8),
     ]
     text2 = R.report_runs(runs2)
     assert "- Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72): reproduced" in text2
     assert "the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5): not measured" in text2
-
-
-def test_a_win_within_the_spread_over_sessions_says_so():
-    facts = {
-        "a": {"nmcc": 0.62, "nmcc_std": 0.09},
-        "b": {"nmcc": 0.61, "nmcc_std": 0.08},
-        "c": {"nmcc": 0.40, "nmcc_std": 0.02},
-    }
-    ok, text = R._beats(facts, "a", "b", "nmcc")
-    assert ok and "within the std over sessions, 0.090" in text
-    ok, text = R._beats(facts, "a", "c", "nmcc")
-    assert ok and "within" not in text
+    runs3 = [_fake_run(tmp_path / "c", m, v, 0.8, sessions=8) for m, v in (("triplet-sonnet", 0.6), ("svm", 0.7))]
+    assert "- Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72): reversed" in R.report_runs(runs3)

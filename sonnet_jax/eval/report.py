@@ -4,10 +4,11 @@
 - the Table 2 layout: each measured row (mean ± std over test sessions) with the paper's row
   beside it (PAPER_TABLE2, the one place the paper's numbers live), and, given a shortcut audit
   (sonnet_jax.eval.audit), the bite-features-only rows below them;
-- one line per finding of the paper (PAPER_FINDINGS) saying whether the measured table
-  reproduces it, computed from the measured means; where it does not, the measured facts that
-  bear on it (model width against the paper's, epochs run against the cap, the share of test
-  windows predicted positive against the share that is positive, threshold-free AUC);
+- one line per finding of the paper (PAPER_FINDINGS): reproduced, not distinguishable or reversed
+  by a two-sided Wilcoxon signed-rank test over the per-session score pairs (p < 0.05 in the
+  paper's direction / p >= 0.05 / p < 0.05 against it; paired_verdict), with p; where it is not
+  reproduced, the measured facts that bear on it (model width against the paper's, epochs run
+  against the cap, the share of test windows predicted positive against the share that is positive, threshold-free AUC);
 - the Table 1 layout for ablation runs.
 """
 
@@ -168,6 +169,10 @@ def run_facts(run: dict) -> dict:
         "nmcc": run["summary"]["mean"]["nmcc"],
         "nmcc_std": run["summary"]["std"]["nmcc"],
         "accuracy": run["summary"]["mean"]["accuracy"],
+        "sessions": {  # per-session scores, the pairs of the verdicts' paired tests
+            m: {str(r["session"]): r[m] for r in run["summary"].get("per_fold", []) if "session" in r}
+            for m in ("nmcc", "accuracy")
+        },
     }
     pc = _param_counts(cfg) if neural else None
     if pc:
@@ -243,23 +248,57 @@ def _with_reasons(model: str, f: dict) -> str:
 # --------------------------------------------------------------------------- the paper's findings
 
 
+ALPHA = 0.05  # a finding is reproduced / reversed when its paired test's two-sided p is below this
+MIN_SESSIONS = 6  # the exact two-sided signed-rank p of n pairs is at least 2 / 2**n: 0.0625 for n = 5
+
+
+def paired_verdict(a: dict, b: dict) -> dict:
+    """The verdict on a claim "a beats b" from per-session scores ({session: score}, paired over the
+    sessions both have): the two-sided Wilcoxon signed-rank test (sweep.report.wilcoxon_p, zero
+    differences dropped). outcome: "reproduced" (p < ALPHA, a above b), "reversed" (p < ALPHA, b above
+    a) or "not distinguishable"; with p (NaN below 2 pairs), n (paired sessions), diff (mean a - b)."""
+    from sonnet_jax.sweep.report import wilcoxon_p
+
+    common = sorted(set(a) & set(b))
+    xa, xb = [float(a[s]) for s in common], [float(b[s]) for s in common]
+    p = wilcoxon_p(xa, xb) if common else math.nan
+    outcome = "not distinguishable"
+    if not math.isnan(p) and p < ALPHA:
+        above = wilcoxon_p(xa, xb, "greater") < wilcoxon_p(xa, xb, "less")
+        outcome = "reproduced" if above else "reversed"
+    diff = sum(x - y for x, y in zip(xa, xb)) / len(common) if common else math.nan
+    return {"outcome": outcome, "p": p, "n": len(common), "diff": diff}
+
+
+def _p_text(v: dict) -> str:
+    if math.isnan(v["p"]):
+        return f"no test: {v['n']} paired session{'s' if v['n'] != 1 else ''}"
+    few = f"; fewer than {MIN_SESSIONS} sessions cannot reach p < {ALPHA:g}" if v["n"] < MIN_SESSIONS else ""
+    return f"Wilcoxon p = {v['p']:.2g} over {v['n']} sessions{few}"
+
+
+def _combine(outcomes) -> str:
+    """A finding of several paired claims: reproduced when all are, reversed when any is."""
+    outcomes = list(outcomes)
+    if all(o == "reproduced" for o in outcomes):
+        return "reproduced"
+    return "reversed" if "reversed" in outcomes else "not distinguishable"
+
+
+def _scores(f: dict, metric: str) -> dict:
+    return f.get("sessions", {}).get(metric, {})
+
+
 def _beats(facts, a, b, metric):
-    """(reproduced?, text) for "a beats b in metric"; None where either is not measured."""
+    """(outcome, text) for the claim "a beats b in metric", by the paired test over sessions
+    (paired_verdict); None where either is not measured."""
     if a not in facts or b not in facts:
         return None
     va, vb = facts[a][metric], facts[b][metric]
-    ok = va > vb
-    text = f"{_name(a)} {va:.3f} vs {_name(b)} {vb:.3f}"
-    if ok and metric == "nmcc":  # a win by less than the spread over sessions is not evidence
-        spread = max(facts[a].get("nmcc_std", 0.0), facts[b].get("nmcc_std", 0.0))
-        if va - vb < spread:
-            text += f" (gap {va - vb:.3f}, within the std over sessions, {spread:.3f})"
-    if not ok:
+    v = paired_verdict(_scores(facts[a], metric), _scores(facts[b], metric))
+    text = f"{_name(a)} {va:.3f} vs {_name(b)} {vb:.3f}, {_p_text(v)}"
+    if v["outcome"] != "reproduced":
         extra = []
-        if metric == "nmcc":
-            spread = max(facts[a]["nmcc_std"], facts[b]["nmcc_std"])
-            if vb - va < spread:
-                extra.append(f"gap {vb - va:.3f}, below the std over sessions ({spread:.3f})")
         auc_a, auc_b = facts[a].get("auc", math.nan), facts[b].get("auc", math.nan)
         if not (math.isnan(auc_a) or math.isnan(auc_b)):
             extra.append(
@@ -267,19 +306,18 @@ def _beats(facts, a, b, metric):
                 + (" (the ranking agrees with the paper; the 0.5 threshold does not)" if auc_a > auc_b else "")
             )
         extra += [t for t in (_with_reasons(a, facts[a]),) if t]
-        text += "; " + "; ".join(extra)
-    return ok, text
+        text += "".join(f"; {t}" for t in extra)
+    return v["outcome"], text
 
 
 def _finding_best_nmcc(facts):
     if "triplet-sonnet" not in facts:
         return None
-    rivals = [m for m in facts if m != "triplet-sonnet" and m in PAPER_TABLE2]
+    rivals = sorted((m for m in facts if m != "triplet-sonnet" and m in PAPER_TABLE2), key=lambda m: -facts[m]["nmcc"])
     if not rivals:
         return None
-    best = max(rivals, key=lambda m: facts[m]["nmcc"])
-    ok, text = _beats(facts, "triplet-sonnet", best, "nmcc")
-    return ok, ("next best: " if ok else "") + text
+    res = [_beats(facts, "triplet-sonnet", m, "nmcc") for m in rivals]
+    return _combine(o for o, _ in res), "against each: " + " | ".join(t for _, t in res)
 
 
 def _finding_neural_accuracy(facts):
@@ -289,24 +327,23 @@ def _finding_neural_accuracy(facts):
     if not neural:
         return None
     base = facts["always-feed"]["accuracy"]
-    below = [m for m in neural if facts[m]["accuracy"] <= base]
-    if not below:
-        return True, f"all {len(neural)} above Always Feed's {base:.3f}: " + ", ".join(
-            f"{_name(m)} {facts[m]['accuracy']:.3f}" for m in neural
-        )
-    parts = []
-    for m in below:
+    parts, outcomes = [], []
+    for m in neural:
         f = facts[m]
-        extra = [f"predicts {f['pred_pos_rate']:.0%} positive"] if "pred_pos_rate" in f else []
-        if not math.isnan(f.get("auc", math.nan)):
-            extra.append(f"AUC {f['auc']:.3f}")
-        parts.append(f"{_name(m)} {f['accuracy']:.3f}" + (f" ({', '.join(extra)})" if extra else ""))
+        v = paired_verdict(_scores(f, "accuracy"), _scores(facts["always-feed"], "accuracy"))
+        outcomes.append(v["outcome"])
+        extra = [_p_text(v)]
+        if v["outcome"] != "reproduced":
+            extra += [f"predicts {f['pred_pos_rate']:.0%} positive"] if "pred_pos_rate" in f else []
+            if not math.isnan(f.get("auc", math.nan)):
+                extra.append(f"AUC {f['auc']:.3f}")
+        parts.append(f"{_name(m)} {f['accuracy']:.3f} ({', '.join(extra)})")
     rate = facts["always-feed"].get("test_pos_rate")
-    cws = sorted({str(facts[m].get("class_weight")) for m in below})
-    return False, (
+    cws = sorted({str(facts[m].get("class_weight")) for m in neural})
+    return _combine(outcomes), (
         f"Always Feed {base:.3f}"
         + (f", {rate:.0%} of test windows positive" if rate else "")
-        + f"; at or below it: {'; '.join(parts)}; class_weight {'/'.join(cws)}"
+        + f"; {'; '.join(parts)}; class_weight {'/'.join(cws)}"
     )
 
 
@@ -314,12 +351,12 @@ def _finding_pairs(facts, pairs):
     res = [r for r in (_beats(facts, a, b, "nmcc") for a, b in pairs) if r is not None]
     if not res:
         return None
-    return all(ok for ok, _ in res), " | ".join(t for _, t in res) + (
+    return _combine(o for o, _ in res), " | ".join(t for _, t in res) + (
         "" if len(res) == len(pairs) else " (one pair not measured)"
     )
 
 
-# (key, the paper's finding, function of {model: facts} -> (reproduced, text) or None = not measured)
+# (key, the paper's finding, function of {model: facts} -> (outcome, text) or None = not measured)
 PAPER_FINDINGS = (
     ("best-nmcc", "Triplet-SoNNET has the best nMCC (paper 0.77; next Triplet-TCN 0.72)", _finding_best_nmcc),
     (
@@ -346,16 +383,17 @@ PAPER_FINDINGS = (
 
 
 def findings(facts: dict[str, dict], audit: dict[str, dict] | None = None) -> list[str]:
-    """One line per paper finding: reproduced / NOT reproduced / not measured, with the measured reason;
-    then, given an audit, which models the bite features alone match."""
+    """One line per paper finding: reproduced / not distinguishable / reversed by the paired test over
+    test sessions (paired_verdict), with p and the measured reasons, or not measured; then, given an
+    audit, which models the bite features alone match."""
     lines = []
     for _, claim, fn in PAPER_FINDINGS:
         r = fn(facts)
         if r is None:
             lines.append(f"- {claim}: not measured (model missing)")
         else:
-            ok, text = r
-            lines.append(f"- {claim}: {'reproduced' if ok else 'NOT reproduced'} ({text})")
+            outcome, text = r
+            lines.append(f"- {claim}: {outcome} ({text})")
     if audit and "bite-boosting" in audit:
         a = audit["bite-boosting"]["mean"]["nmcc"]
         at_or_below = [m for m in facts if m in PAPER_TABLE2 and m != "always-feed" and facts[m]["nmcc"] <= a]
@@ -394,7 +432,8 @@ def report_runs(
     facts = {r["config"]["model"]: run_facts(r) for r in full if r["config"].get("model") in TABLE2_ORDER}
     if any(m in PAPER_TABLE2 for m in facts):
         parts += [
-            "The paper's findings, checked on the table above:",
+            "The paper's findings, each checked by a two-sided Wilcoxon signed-rank test over the per-session "
+            f"pairs (p < {ALPHA:g}: reproduced, or reversed when against the paper):",
             "",
             *findings(facts, audit),
             "",

@@ -57,9 +57,11 @@ def _labels(items: dict, keys: list, ablation: bool = False) -> dict:
     return {k: variant_label(items[k]["variant"], vary, ablation) for k in keys}
 
 
-def wilcoxon_p(a, b) -> float:
-    """Two-sided Wilcoxon signed-rank p-value of paired per-fold scores a vs b.
-    1.0 when every difference is zero (nothing to tell apart), NaN with fewer than 2 pairs."""
+def wilcoxon_p(a, b, alternative: str = "two-sided") -> float:
+    """Wilcoxon signed-rank p-value of paired per-session scores a vs b (scipy, zero_method "wilcox":
+    zero differences are dropped; ties of |a - b| get the normal approximation's tie correction).
+    `alternative` "greater" tests a > b, "less" a < b. 1.0 when every difference is zero (nothing to
+    tell apart), NaN with fewer than 2 pairs. The sweep report's and the paper verdicts' one test."""
     from scipy.stats import wilcoxon
 
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -73,7 +75,7 @@ def wilcoxon_p(a, b) -> float:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            return float(wilcoxon(a, b).pvalue)
+            return float(wilcoxon(a, b, zero_method="wilcox", alternative=alternative).pvalue)
         except ValueError:
             return float("nan")
 
