@@ -3,8 +3,9 @@ paper's Table 2.
 
 The report (OUT/report.md) puts each measured row beside the paper's (eval/report.py), the
 shortcut audit of the same cache below them (bite-features-only models under the same folds,
-eval/audit.py; also OUT/audit.json), and one line per finding of the paper saying whether this
-run reproduces it and, where not, the measured facts behind that (model width at the preset,
+eval/audit.py; also OUT/audit.json), and one line per finding of the paper: reproduced, not
+distinguishable or reversed by a two-sided Wilcoxon signed-rank test over the per-session pairs,
+with its p, and, where not reproduced, the measured facts behind that (model width at the preset,
 epochs run against the cap, the share of windows predicted positive, AUC). The data are
 synthetic and the quick preset's models are far smaller than the paper's: the demo shows the
 pipeline end to end, not the paper's numbers.
