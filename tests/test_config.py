@@ -3,22 +3,20 @@ controls (the compiled step, the model, the data path or the scheduler); presets
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from sonnet_jax import config as C
 from sonnet_jax.config import ConfigError, ExecConfig, RunConfig, apply_overrides, resolve, run_key
 from sonnet_jax.data.windows import build_windows
-from sonnet_jax.models.registry import get_model
-from sonnet_jax.ops.conv import ConvSpec
-from sonnet_jax.spec import FeatureSpec
 from tests.conftest import make_sessions
 
 
@@ -34,58 +32,55 @@ def _run(model="triplet-sonnet", **sets):
 
 
 # ------------------------------------------------------------------------------------ the probes
-# Each probe maps (RunConfig, ExecConfig) -> something a trainer, model or data path computes from
-# them; overriding the field with the alternative value must change it.
-def _model_shapes(cache, run, exe):
-    spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)
-    v = jax.eval_shape(lambda: get_model(run.model.name).init(jax.random.PRNGKey(0), run.model, spec))
-    return jax.tree_util.tree_map(lambda a: a.shape, v)
-
-
-def _batch(spec, B=6, seed=0):
-    rng = np.random.default_rng(seed)
-    b = {
-        k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("target", "left", "right")
-    }
-    b["bite"] = jnp.asarray(rng.uniform(0, 30, (B, 2)), jnp.float32)
-    return b
-
-
-def _forward(run, exe, train=False, what="logits"):
-    spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)
-    m = get_model(run.model.name)
-    conv = ConvSpec(exe.conv_impl if exe.conv_impl != "auto" else "lax", exe.conv_precision)
-    v = m.init(jax.random.PRNGKey(0), run.model, spec, conv=conv)
-    out, st = m.apply(v, _batch(spec), cfg=run.model, spec=spec, train=train, rng=jax.random.PRNGKey(1), conv=conv)
-    if what == "stats":
-        return np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(st)])
-    if what == "l2":
-        return float(m.l2_penalty(v["params"], run.model))
-    return np.asarray(out)
-
-
-def _engine(cache, run, exe, model=None):
+# Each probe maps (cache, RunConfig, ExecConfig) -> something the project's own code computes from
+# them (the windows read, the folds planned, the layers built, the compiled step's update, the
+# programs compiled and their jaxprs, the scheduler's stopping, the saves made, the files written);
+# overriding the field with the alternative value must change it. A probe hands the whole configs
+# to project code and never reads a setting itself: test_every_override_reaches_what_it_controls
+# fails a probe that does (_no_read_back).
+def _engine(cache, run, exe):
     from sonnet_jax.train.runners import load_run_data, make_engine
 
     w, spec = load_run_data(cache, run)
     return make_engine(run, exe, spec, w), w, spec
 
 
-def _first_update(cache, run, exe):
-    """The parameter change of the first optimiser steps of fold 0 (the compiled step)."""
-    from sonnet_jax.train.folds import epoch_batches, plan_folds
+def _scheduler(cache, run, exe):
+    """The scheduler of the run's folds (as `loso` plans them) with its first fold in one slot."""
+    from sonnet_jax.train.runners import _plans
+    from sonnet_jax.train.scheduler import _Run
 
-    eng, w, spec = _engine(cache, run, exe)
-    p = plan_folds(w.session, seed=run.train.seed)[0]
-    st = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], eng.init_fold(p.fold_id, p.train_idx))
-    b = epoch_batches(p, seed=run.train.seed, epoch=0, batch_size=run.train.batch_size)[:2]
-    sc = (jnp.zeros((1, 3, spec.width)), jnp.ones((1, 3, spec.width)))
-    new, _ = eng.run_epoch(st, sc, b[:, None], np.ones((len(b), 1), bool), [p.fold_id], [0])
-    d = jax.tree_util.tree_map(lambda a, b: np.asarray(a - b).ravel(), new["params"], st["params"])
-    return np.concatenate(jax.tree_util.tree_leaves(d))
+    eng, w, _ = _engine(cache, run, exe)
+    sched = _Run(eng, _plans(w, run), None)
+    sched.start(sched.tasks[:1], 1)
+    return eng, sched
+
+
+def _model_shapes(cache, run, exe):
+    """The parameter shapes of a fold's model as the engine builds it."""
+    eng, _, _ = _engine(cache, run, exe)
+    return jax.tree_util.tree_map(lambda a: a.shape, eng.init_fold(0)["params"])
+
+
+def _first_update(cache, run, exe):
+    """The first three optimiser steps of the first fold through the compiled epoch program, on the
+    batches, scaler and fold state the scheduler gives it: the batch indices, the parameter change,
+    the batch statistics and the training loss."""
+    eng, sched = _scheduler(cache, run, exe)
+    idx, active, fold_ids, epochs = sched.epoch_inputs()
+    new, loss = eng.run_epoch(sched.st, sched.scaler, idx[:3], active[:3], fold_ids, epochs)
+    d = jax.tree_util.tree_map(lambda a, b: np.asarray(a - b).ravel(), new["params"], sched.st["params"])
+    stats = [np.asarray(x).ravel() for x in jax.tree_util.tree_leaves(new["batch_stats"])]
+    return (
+        idx.shape,
+        np.concatenate(jax.tree_util.tree_leaves(d)).tolist(),
+        np.concatenate(stats).tolist() if stats else [],
+        np.asarray(loss).tolist(),
+    )
 
 
 def _schedule(cache, run, exe):
+    """The learning-rate multiplier of the engine's optimiser (its schedule) at three step counts."""
     from sonnet_jax.train.engine import lr_multiplier
 
     return [float(lr_multiplier(run)(t)) for t in (0, 500, 2000)]
@@ -105,24 +100,18 @@ def _windows(cache, run, exe):
     return (len(w), spec.groups, spec.frames, spec.use_bite)
 
 
+VAL_HISTORY = [(0.7, 0.5), (0.72, 0.8), (0.71, 0.6), (0.73, 0.85), (0.74, 0.9), (0.75, 0.2), (0.76, 0.1)]
+
+
 def _stopping(cache, run, exe):
-    from sonnet_jax.train.scheduler import StopRecord
-
-    rec = StopRecord()
-    hist = [(0.7, 0.5), (0.72, 0.8), (0.71, 0.6), (0.73, 0.85), (0.74, 0.9), (0.75, 0.2), (0.76, 0.1)]
-    out = []
-    for vl, f1 in hist:
-        rec.observe(vl, f1, run.train.criterion, run.train.checkpoint_criterion)
-        out.append(rec.finished(run.train.patience, run.train.max_epochs))
-    return (rec.best_epoch, tuple(out))
-
-
-def _epoch_shape(cache, run, exe):
-    from sonnet_jax.train.folds import epoch_batches, plan_folds
-    from sonnet_jax.train.runners import load_run_data
-
-    w, _ = load_run_data(cache, run)
-    return epoch_batches(plan_folds(w.session, seed=0)[0], seed=0, epoch=0, batch_size=run.train.batch_size).shape
+    """The scheduler's early stopping and kept epoch on a fixed validation history: the epoch it
+    ends the fold at and the epoch whose parameters it keeps."""
+    _, sched = _scheduler(cache, run, exe)
+    for e, (vl, f1) in enumerate(VAL_HISTORY):
+        if sched.record(np.zeros(1), np.array([vl]), np.array([f1])):
+            res = sched.finish(0)
+            return (e, res.best_epoch, res.epochs_run)
+    return (None, sched.book[next(iter(sched.book))].best_epoch, len(VAL_HISTORY))
 
 
 def _init_state(cache, run, exe):
@@ -135,124 +124,199 @@ def _init_state(cache, run, exe):
     )
 
 
-def _scaling(cache, run, exe):
-    from sonnet_jax.train.engine import uses_scaling
-
-    return uses_scaling(run)
-
-
-def _svm(cache, run, exe):
-    from sonnet_jax.models.baselines import svm_fit
-    from sonnet_jax.train.runners import load_run_data
-
-    w, _ = load_run_data(cache, run)
-    clf = svm_fit(w.x, w.bite, w.label, gamma=run.model.gamma, alpha=run.model.svm_alpha, seed=run.train.seed)
-    return np.round(np.asarray(clf.coef_ if hasattr(clf, "coef_") else clf.clf.coef_).ravel()[:20], 6).tolist()
+def _scaler(cache, run, exe):
+    """The input scaler the scheduler fits for the first fold."""
+    _, sched = _scheduler(cache, run, exe)
+    return [np.asarray(a).ravel()[:40].tolist() for a in sched.scaler]
 
 
-def _exec_engine(cache, run, exe):
-    eng, _, _ = _engine(cache, run, exe)
-    return (eng.exe.strategy, eng.epoch_driver, eng._model_kw["conv"], eng.exe.eval_batch)
+def _baseline(cache, run, exe):
+    """A baseline's per-fold scores and first test probabilities as `loso` computes them."""
+    from sonnet_jax.train.runners import _plans, _run_baseline, load_run_data
+
+    w, spec = load_run_data(cache, run)
+    per_fold, probs = _run_baseline(run, w, spec, _plans(w, run)[:2])
+    return [sorted(f.items()) for f in per_fold], np.round(probs[0][:30], 6).tolist()
 
 
-def _fold_chunk(cache, run, exe):
-    from sonnet_jax.train.runners import auto_fold_chunk
-
-    eng, _, _ = _engine(cache, run, exe)
-    return auto_fold_chunk(eng, 3, 60, exe)
+_TRACES: dict = {}
 
 
-def _checkpointing(cache, run, exe):
-    """What _run_neural hands the scheduler: a save_state callback when checkpoint_every > 0."""
-    return bool(exe.checkpoint_every)
+def _loso_trace(cache, run, exe):
+    """A whole `loso` run in a fresh folder, watched: every program the engine compiles (name, input
+    shapes and dtypes, the primitives of its jaxpr and their dtypes), the resume-state saves, the
+    per-fold epochs; or the error the run stops with. Memoised per (cache, run, exe)."""
+    import tempfile
+    from unittest import mock
+
+    from sonnet_jax.train.engine import Engine
+    from sonnet_jax.train.rundir import RunDir
+    from sonnet_jax.train.runners import run_loso
+
+    key = (str(cache), run, exe)
+    if key in _TRACES:
+        return _TRACES[key]
+    programs, saves, seen = [], [], set()
+    real_compiled, real_save = Engine._compiled, RunDir.save_state
+
+    def compiled(self, name, fn, *args):
+        shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args))
+        if (name, shapes) in seen:  # a program already compiled: the real cache answers
+            return real_compiled(self, name, fn, *args)
+        seen.add((name, shapes))
+        jaxpr = jax.make_jaxpr(fn)(*args)
+        prims = set()
+
+        def walk(j):
+            for eqn in j.eqns:
+                prims.add((eqn.primitive.name, tuple(sorted({str(v.aval.dtype) for v in eqn.outvars}))))
+                for v in eqn.params.values():
+                    for sub in v if isinstance(v, (tuple, list)) else (v,):
+                        inner = sub if hasattr(sub, "eqns") else getattr(sub, "jaxpr", None)
+                        if hasattr(inner, "eqns"):
+                            walk(inner)
+
+        walk(jaxpr.jaxpr)
+        programs.append((name, shapes, tuple(sorted(prims))))
+        return real_compiled(self, name, fn, *args)
+
+    def save_state(self, state):
+        saves.append(sorted(state["book"].items()))
+        return real_save(self, state)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        with mock.patch.object(Engine, "_compiled", compiled), mock.patch.object(RunDir, "save_state", save_state):
+            try:
+                run_loso(cache, run, Path(tmp) / "r", exe, quiet=True)
+                epochs = Path(tmp, "r", "per_fold.csv").read_text()
+            except ValueError as e:
+                programs, epochs = [], f"{type(e).__name__}: {e}"
+    out = {"programs": sorted(set(programs)), "saves": len(saves), "per_fold": epochs}
+    _TRACES[key] = out
+    return out
 
 
-def _synth_dir(cache, run, exe):
+def _programs(cache, run, exe):
+    """The programs the engine compiled in a `loso` run (or the error it stopped with)."""
+    t = _loso_trace(cache, run, exe)
+    return t["programs"] or t["per_fold"]
+
+
+def _saves(cache, run, exe):
+    """How many resume states a `loso` run saved."""
+    return _loso_trace(cache, run, exe)["saves"]
+
+
+def _prepared_data(cache, run, exe):
+    """The files the sweep's data step writes for a sweep at the run's data settings: the folders,
+    the synthetic sessions' digest, the window cache's frame rate and windows."""
+    import hashlib
+    import tempfile
+
     from sonnet_jax.sweep.config import sweep_from_dict
-    from sonnet_jax.sweep.data import sweep_data_config
+    from sonnet_jax.sweep.data import prepare_data
 
-    d = run.data
-    cfg = sweep_from_dict(
-        {
-            "name": "x",
-            "preset": "tiny",
-            "grid": {"model": ["svm"]},
-            "data": {"source": "synth", "synth": d.synth, "seed": d.synth_seed},
-        }
-    )
-    dc = sweep_data_config(cfg)
-    return (dc.synth, dc.synth_seed)
+    opts = {f"data.{k}": v for k, v in run.to_dict()["data"].items()}  # the whole section, as a sweep file has it
+    cfg = sweep_from_dict({"name": "x", "preset": "tiny", "grid": {"model": ["svm"]}, "options": opts})
+    with tempfile.TemporaryDirectory() as tmp:
+        c = prepare_data(cfg, Path(tmp), quiet=True)
+        man = json.loads((c / "manifest.json").read_text())
+        synth = sorted(p for p in Path(tmp, "data").iterdir() if p.name.startswith("synth-"))
+        digest = hashlib.sha256(b"".join(f.read_bytes() for f in sorted(synth[0].rglob("*")) if f.is_file()))
+        names = sorted(p.name for p in Path(tmp, "data").iterdir())
+        return (names, digest.hexdigest(), man["fps"], man["n_windows"])
 
 
 PROBES = {
-    "data.fps": (2.5, lambda c, r, e: (r.data.fps, FeatureSpec.from_drop(r.data.drop, fps=r.data.fps).frames)),
+    "data.fps": (2.5, _prepared_data),
     "data.drop": (["face", "gaze"], _windows),
-    "data.synth": ("quick", _synth_dir),
-    "data.synth_seed": (3, _synth_dir),
+    "data.synth": ("quick", _prepared_data),
+    "data.synth_seed": (3, _prepared_data),
     "data.test_sessions": (["02"], _plans),
     "data.exclude_sessions": (["01"], _windows),
     "model.name": ("couplet-sonnet", _model_shapes),
     "model.w": (0.125, _model_shapes),
     "model.gamma": (7, _model_shapes),
-    "model.bite_scale": ([0.1, 2.0], lambda c, r, e: _forward(r, e)),
-    "model.bn_momentum": (0.5, lambda c, r, e: _forward(r, e, train=True, what="stats")),
-    "model.dropout": (0.5, lambda c, r, e: _forward(r, e, train=True)),
-    "model.l2": (0.01, lambda c, r, e: _forward(r, e, what="l2")),
-    "model.l2_dense": (True, lambda c, r, e: _forward(r, e, what="l2")),
-    "model.tcn_filters": (
-        5,
-        lambda c, r, e: _model_shapes(
-            c, dataclasses.replace(r, model=dataclasses.replace(r.model, name="triplet-tcn")), e
-        ),
-    ),
-    "model.tcn_kernel": (
-        2,
-        lambda c, r, e: _model_shapes(
-            c, dataclasses.replace(r, model=dataclasses.replace(r.model, name="triplet-tcn")), e
-        ),
-    ),
-    "model.tcn_dilations": (
-        [1, 3, 9],
-        lambda c, r, e: _model_shapes(
-            c, dataclasses.replace(r, model=dataclasses.replace(r.model, name="triplet-tcn")), e
-        ),
-    ),
-    "model.svm_alpha": (0.1, _svm),
+    "model.bite_scale": ([0.1, 2.0], _first_update),
+    "model.bn_momentum": (0.5, _first_update),
+    "model.dropout": (0.5, _first_update),
+    "model.l2": (0.01, _first_update),
+    "model.l2_dense": (True, _first_update),
+    "model.tcn_filters": (5, _model_shapes),
+    "model.tcn_kernel": (2, _model_shapes),
+    "model.tcn_dilations": ([1, 3, 9], _model_shapes),
+    "model.svm_alpha": (0.1, _baseline),
     "train.lr": (3e-3, _first_update),
     "train.lr_schedule": ("exponential", _schedule),
     "train.lr_decay_steps": (10, _schedule),
     "train.lr_decay_rate": (0.9, _schedule),
-    "train.batch_size": (4, _epoch_shape),
+    "train.batch_size": (4, _first_update),
     "train.max_epochs": (2, _stopping),
     "train.patience": (4, _stopping),
     "train.criterion": ("val_f1", _stopping),
     "train.checkpoint_criterion": ("val_f1", _stopping),
     "train.val_fraction": (0.5, _plans),
     "train.val_split": ("sessions", _plans),
-    "train.scale": ("minmax", _scaling),
+    "train.scale": ("minmax", _scaler),
     "train.seed": (5, _init_state),
     "train.prior_bias": (True, _init_state),
     "train.class_weight": ("balanced", _init_state),
-    "exec.strategy": ("sequential", _exec_engine),
-    "exec.fold_chunk": (2, _fold_chunk),
-    "exec.memory_gib": (1e-6, _fold_chunk),
-    "exec.epoch_driver": ("loop", _exec_engine),
-    "exec.conv_impl": ("im2col", _exec_engine),
-    "exec.conv_precision": ("bfloat16", _exec_engine),
-    "exec.eval_batch": (8, _exec_engine),
-    "exec.checkpoint_every": (0, _checkpointing),
+    "exec.strategy": ("sequential", _programs),
+    "exec.fold_chunk": (2, _programs),
+    "exec.memory_gib": (1e-6, _programs),
+    "exec.epoch_driver": ("loop", _programs),
+    "exec.conv_impl": ("lax_dw", _programs),
+    "exec.conv_precision": ("bfloat16", _programs),
+    "exec.eval_batch": (8, _programs),
+    "exec.checkpoint_every": (0, _saves),
 }
 # settings whose base value the probe needs changed first (the tiny preset's value is the probe's "off")
+_TCN = {"model.name": "triplet-tcn"}
 BASE = {
     "train.lr_decay_steps": {"train.lr_schedule": "exponential"},
     "train.lr_decay_rate": {"train.lr_schedule": "exponential"},
     "model.l2_dense": {"model.l2": 0.5},
     "model.svm_alpha": {"model.name": "svm"},
+    "model.tcn_filters": _TCN,
+    "model.tcn_kernel": _TCN,
+    "model.tcn_dilations": _TCN,
     "train.patience": {"train.max_epochs": 10},
     "train.max_epochs": {"train.patience": 10},
     "train.criterion": {"train.max_epochs": 10},
     "train.checkpoint_criterion": {"train.max_epochs": 10},
 }
+
+
+class ReadBack(AssertionError):
+    pass
+
+
+@contextlib.contextmanager
+def _no_read_back():
+    """Inside: reading a field of a settings section from this test module (a probe reading its
+    setting back, or taking a value to hand on itself) raises ReadBack; project code reads freely."""
+    here = __file__
+    names = {cls: {f.name for f in dataclasses.fields(cls)} for cls in C.SECTIONS.values()}
+    saved = {cls: cls.__dict__.get("__getattribute__") for cls in names}
+
+    def guard(cls):
+        def __getattribute__(self, name):
+            if name in names[cls] and sys._getframe(1).f_code.co_filename == here:
+                raise ReadBack(f"a probe read {cls.__name__}.{name} itself")
+            return object.__getattribute__(self, name)
+
+        return __getattribute__
+
+    for cls in names:
+        cls.__getattribute__ = guard(cls)
+    try:
+        yield
+    finally:
+        for cls, old in saved.items():
+            if old is None:
+                del cls.__getattribute__
+            else:
+                cls.__getattribute__ = old
 
 
 def test_every_field_has_a_probe():
@@ -270,8 +334,22 @@ def test_every_override_reaches_what_it_controls(cache, key):
     s, f = key.split(".")
     got = getattr(exe1 if s == "exec" else getattr(run1, s), f)
     assert (list(got) if isinstance(got, tuple) else got) == alt  # the override landed in the config
-    a, b = probe(cache, run0, exe0), probe(cache, run1, exe1)
+    with _no_read_back():
+        a, b = probe(cache, run0, exe0), probe(cache, run1, exe1)
     assert not _equal(a, b), f"{key}={alt!r} changed nothing: {a!r}"
+
+
+def test_a_probe_that_reads_its_setting_back_is_refused(cache):
+    run, exe = _run()
+    with _no_read_back(), pytest.raises(ReadBack, match="TrainConfig.lr"):
+        (lambda c, r, e: r.train.lr)(cache, run, exe)
+    with _no_read_back(), pytest.raises(ReadBack, match="ExecConfig.checkpoint_every"):
+        (lambda c, r, e: bool(e.checkpoint_every))(cache, run, exe)
+    with _no_read_back(), pytest.raises(ReadBack, match="DataConfig.fps"):
+        (lambda c, r, e, name="fps": getattr(r.data, name))(cache, run, exe)
+    with _no_read_back():  # project code reads the settings it is handed
+        assert _windows(cache, run, exe)[2] == 30
+    assert run.train.lr > 0  # and outside, the guard is gone
 
 
 def _equal(a, b) -> bool:
@@ -352,8 +430,9 @@ def test_presets_are_configs_and_the_reference_recipe_is_the_code_as_run():
     assert ref.train.seed == 42 and ref.train.batch_size == paper.train.batch_size == 128
     assert paper.model.w == ref.model.w == 2.0 and paper.model.gamma == 100 and paper.data.fps == 15.0
     quick, _ = resolve("quick", "triplet-sonnet")
-    assert (quick.train.batch_size, quick.train.max_epochs) == (16, 5)  # the demo's SoNNET settings
-    assert resolve("quick", "triplet-tcn")[0].train.batch_size == 32
+    # the demo's neural models: one recipe, early stopping within a 20-epoch cap
+    assert (quick.train.batch_size, quick.train.max_epochs, quick.train.patience) == (32, 20, 4)
+    assert resolve("quick", "triplet-tcn")[0].train == quick.train
     with pytest.raises(ConfigError, match="unknown preset"):
         resolve("huge", "svm")
 
