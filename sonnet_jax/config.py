@@ -426,7 +426,6 @@ class Preset:
 
 
 _TINY_MODEL = ModelConfig(w=1 / 16, gamma=4, tcn_filters=4, tcn_kernel=3, tcn_dilations=(1, 2))
-_QUICK_SONNET = {"train.batch_size": 16, "train.max_epochs": 5}
 # the linear baselines keep the paper's gamma at the small presets (their design matrix is scaled)
 _LINEAR = {"model.gamma": 100}
 
@@ -445,7 +444,9 @@ PRESETS: dict[str, Preset] = {
     # the quick preset shrinks the map (2.5 fps: 15 frames; no face keypoints: 33 of 173 columns) as
     # well as the filters. Its training recipe is not the paper's: a 2-core box cannot afford 30
     # epochs of batch 128 at lr 1e-4; lr 1e-3 with class-balanced BCE and the output bias at the
-    # training prior keeps the small models from collapsing to "always feed" (docs/models.md).
+    # training prior keeps the small models from collapsing to "always feed" (docs/models.md). Every
+    # neural model trains at batch 32 for at most 20 epochs with patience 4, so that early stopping,
+    # not the cap, ends most folds.
     "quick": Preset(
         RunConfig(
             DataConfig(fps=2.5, drop=("face",), synth="quick"),
@@ -454,8 +455,6 @@ PRESETS: dict[str, Preset] = {
         ),
         ExecConfig(eval_batch=256),
         per_model={
-            "triplet-sonnet": _QUICK_SONNET,
-            "couplet-sonnet": _QUICK_SONNET,
             "svm": _LINEAR,
             "logistic-sgd": _LINEAR,
         },
