@@ -445,8 +445,8 @@ PRESETS: dict[str, Preset] = {
     # well as the filters. Its training recipe is not the paper's: a 2-core box cannot afford 30
     # epochs of batch 128 at lr 1e-4; lr 1e-3 with class-balanced BCE and the output bias at the
     # training prior keeps the small models from collapsing to "always feed" (docs/models.md). Every
-    # neural model trains at batch 32 for at most 20 epochs with patience 4, so that early stopping,
-    # not the cap, ends most folds.
+    # neural model trains at batch 32 for at most 20 epochs with patience 4 (early stopping on
+    # validation loss ends a fold before the cap in about half of the SoNNET folds or more).
     "quick": Preset(
         RunConfig(
             DataConfig(fps=2.5, drop=("face",), synth="quick"),
