@@ -321,8 +321,11 @@ def test_adam_eps_reaches_the_compiled_step(cache):
         new, _ = eng.run_epoch(st, sc, b[:, None], np.ones((1, 1), bool), [p.fold_id], [0])
         d = jax.tree_util.tree_map(lambda a, c: np.asarray(a - c).ravel(), new["params"], st["params"])
         steps[eps] = np.concatenate(jax.tree_util.tree_leaves(d))
-    # Adam's first step is lr * g / (|g| + eps): eps 10 shrinks it, 1e-7 moves the tiny-gradient weights
-    assert np.abs(steps[10.0]).max() < 0.1 * np.abs(steps[1e-8]).max()
+    # Adam's first step is lr * g / (|g| + eps): eps 10 shrinks every step, most of them by far (the
+    # gradients are mostly well below 10), and 1e-7 moves the tiny-gradient weights
+    nz = np.abs(steps[1e-8]) > 0
+    ratio = np.abs(steps[10.0])[nz] / np.abs(steps[1e-8])[nz]
+    assert nz.any() and np.all(ratio <= 1 + 1e-5) and np.median(ratio) < 0.5
     assert not np.array_equal(steps[1e-8], steps[1e-7])
 
 
