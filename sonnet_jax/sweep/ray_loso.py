@@ -42,7 +42,8 @@ def ray_init(address: str | None, num_cpus: int | None, quiet: bool) -> bool:
     if address:
         ray.init(address=address, **kw)
     else:
-        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, **kw)
+        # address="local": a new instance of this process's own, never one another process started
+        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, **kw)
     return True
 
 

@@ -341,20 +341,10 @@ def _run_ray(
     """Neural points as (grid points, fold chunk) tasks, baselines as one task per point."""
     import ray
 
+    from sonnet_jax.sweep.ray_loso import ray_init
     from sonnet_jax.train.runners import NEURAL
 
-    started = False
-    if not ray.is_initialized():
-        env = {}
-        if not address:  # a local instance: workers import sonnet_jax from this checkout
-            pkg_root = str(Path(__file__).resolve().parent.parent.parent)
-            env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, os.environ.get("PYTHONPATH", "")) if x)
-        kw = {"runtime_env": {"env_vars": env}, "logging_level": "ERROR", "log_to_driver": not quiet}
-        if address:
-            ray.init(address=address, **kw)
-        else:
-            ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, **kw)
-        started = True
+    started = ray_init(address, num_cpus, quiet)
     all_points = expand_grid_from_disk(out)
     ran, failed, busy, locks, pending = [], [], [], {}, {}
     task = ray.remote(num_cpus=cpus_per_point, max_retries=max_retries, retry_exceptions=True)(_ray_point)
