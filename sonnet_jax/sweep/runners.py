@@ -276,12 +276,7 @@ def _run_local(cfg, out, cache, todo, axes, bar, *, quiet, batch_grid=True, **_)
     all_points = expand_grid_from_disk(out)
     groups = grid_groups(todo, cfg.preset, quiet) if batch_grid else [[p] for p in todo]
     for grp in groups:
-        locks, mine = [], []
-        for p in grp:
-            lock = _claim(out, p, bar, busy)
-            if lock is not None:
-                locks.append(lock)
-                mine.append(p)
+        locks, mine = _claim_group(out, grp, bar, busy)
         try:
             for p in [q for q in mine if is_done(out, q)]:  # finished by another process meanwhile
                 mine.remove(p)
@@ -319,6 +314,17 @@ def expand_grid_from_disk(out: Path) -> list[Point]:
     except (FileNotFoundError, json.JSONDecodeError):
         return []
     return [Point(q["name"], q["params"], i, q.get("variant", "")) for i, q in enumerate(s["points"])]
+
+
+def _claim_group(out, grp, bar, busy) -> tuple[list, list]:
+    """The locks and points of `grp` that this process claimed (the others are busy elsewhere)."""
+    locks, mine = [], []
+    for p in grp:
+        lock = _claim(out, p, bar, busy)
+        if lock is not None:
+            locks.append(lock)
+            mine.append(p)
+    return locks, mine
 
 
 def _run_ray(
@@ -420,12 +426,7 @@ def _ray_neural_groups(cfg, out, cache, points, bar, busy, ran, failed, cpus, ma
 
     threads = []
     for grp in grid_groups(points, cfg.preset, quiet) if batch_grid else [[p] for p in points]:
-        locks, mine = [], []
-        for p in grp:
-            lock = _claim(out, p, bar, busy)
-            if lock is not None:
-                locks.append(lock)
-                mine.append(p)
+        locks, mine = _claim_group(out, grp, bar, busy)
         if mine:
             th = threading.Thread(target=drive, args=(mine, locks), daemon=True)
             th.start()
