@@ -16,6 +16,21 @@ from sonnet_jax.data.session import Session, write_sessions_dir
 from sonnet_jax.spec import FRAME_WIDTH, group_slices
 
 
+def tiny_cache(root):
+    """A window cache at 5 fps of four small synthetic sessions under `root`."""
+    from sonnet_jax.data.windows import build_windows
+
+    make_sessions(root / "sessions", n_sessions=4)
+    return build_windows(root / "sessions", root / "cache", fps=5.0)
+
+
+def tiny_run(model="triplet-sonnet", **sets):
+    """(RunConfig, ExecConfig) of the tiny preset at the tiny cache's 5 fps, with `sets` applied."""
+    from sonnet_jax.config import resolve
+
+    return resolve("tiny", model, {"data.fps": 5.0, **sets})
+
+
 def make_sessions(root, *, n_sessions=4, minutes=1.5, fps=10.0, seed=0, no_speaking=("03",)):
     """Random features (with NaN gaps) and regular food_lifted events; returns (root, sessions, events)."""
     rng = np.random.default_rng(seed)

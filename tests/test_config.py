@@ -17,19 +17,15 @@ import pytest
 
 from sonnet_jax import config as C
 from sonnet_jax.config import ConfigError, ExecConfig, RunConfig, apply_overrides, resolve, run_key
-from sonnet_jax.data.windows import build_windows
-from tests.conftest import make_sessions
+from tests.conftest import tiny_cache, tiny_run
 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cfgdata")
-    make_sessions(root / "sessions", n_sessions=4)
-    return build_windows(root / "sessions", root / "cache", fps=5.0)
+    return tiny_cache(tmp_path_factory.mktemp("cfgdata"))
 
 
-def _run(model="triplet-sonnet", **sets):
-    return resolve("tiny", model, {"data.fps": 5.0, **sets})
+_run = tiny_run
 
 
 # ------------------------------------------------------------------------------------ the probes

@@ -15,19 +15,16 @@ from sklearn.preprocessing import MinMaxScaler
 
 from sonnet_jax import config as C
 from sonnet_jax.config import resolve, run_key
-from sonnet_jax.data.windows import build_windows, reference_bite_source
-from tests.conftest import make_sessions
+from sonnet_jax.data.windows import reference_bite_source
+from tests.conftest import tiny_cache, tiny_run
 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    root = tmp_path_factory.mktemp("refsw")
-    make_sessions(root / "sessions", n_sessions=4)
-    return build_windows(root / "sessions", root / "cache", fps=5.0)
+    return tiny_cache(tmp_path_factory.mktemp("refsw"))
 
 
-def _run(model="triplet-sonnet", **sets):
-    return resolve("tiny", model, {"data.fps": 5.0, **sets})
+_run = tiny_run
 
 
 def _engine(cache, run, exe):
