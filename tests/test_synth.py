@@ -15,14 +15,14 @@ from sonnet_jax.data.session import load_events, load_session, read_meta
 from sonnet_jax.data.synth import (
     UTENSILS,
     SynthConfig,
-    cue_stats,
     generate,
     generate_events,
     n_frames_30,
-    summary_stats,
     write_synth,
 )
+from sonnet_jax.data.synth_stats import summary_stats
 from sonnet_jax.spec import FRAME_WIDTH, group_slices
+from tests.synth_cues import cue_stats
 
 SL = group_slices()
 # HHCD mean timings (s), from the paper and the reference data (docs/synthetic.md)

@@ -3,8 +3,8 @@
 `generate(cfg)` returns `(sessions, events)`; `write_synth(out, cfg)` writes a sessions directory
 (see `sonnet_jax.data.session`) with `labels.csv` derived from its events by `labels.derive_labels`,
 the path real annotations take (the reference rule by default; `cfg.negatives`). `docs/synthetic.md`
-describes the model, every parameter and what it plants; `summary_stats(events)` gives the
-timing statistics that the tests compare against HHCD (the paper, the reference pipeline).
+describes the model, every parameter and what it plants. Statistics of the output (timing
+statistics compared against HHCD, feature ranges) are in `sonnet_jax.data.synth_stats`.
 
 How a session is made (all times in seconds):
 
@@ -52,7 +52,6 @@ from sonnet_jax.spec import (
     NO_SPEAKING_SESSIONS,
     POSITIONS,
     SOURCE_FPS,
-    WINDOW_SECONDS,
     codiners,
     diner_id,
     group_slices,
@@ -831,46 +830,9 @@ def generate(cfg: SynthConfig) -> tuple[list[Session], pd.DataFrame]:
     return sessions, _events_frame(rows)
 
 
-def range_stats(cfg: SynthConfig) -> dict:
-    """Value ranges of the rendered features, one session at a time (constant memory; the `paper`
-    preset, HHCD's size, takes the longest): per group (body, face, gaze theta/phi, headpose 0/1) the min, max and
-    0.1 / 99.9 percentiles over every finite value; the speaking share per diner (min, max)."""
-    sl = group_slices()
-    cols = {
-        "body": sl["body"],
-        "face": sl["face"],
-        "gaze theta": sl["gaze"].start,
-        "gaze phi": sl["gaze"].start + 1,
-        "headpose 0": sl["headpose"].start,
-        "headpose 1": sl["headpose"].start + 1,
-    }
-    lo = {k: [] for k in cols}
-    hi = {k: [] for k in cols}
-    samples = {k: [] for k in cols}
-    speak = []
-    for idx in range(cfg.sessions):
-        s = _render(cfg, _plan(cfg, idx), idx)
-        f = s.features.reshape(-1, FRAME_WIDTH)
-        sub = np.random.default_rng(idx).random(len(f)) < 0.05  # a 5 % subsample for the percentiles
-        for k, c in cols.items():
-            v = f[:, c]
-            lo[k].append(float(np.nanmin(v)))
-            hi[k].append(float(np.nanmax(v)))
-            v = v[sub].ravel()
-            samples[k].append(v[np.isfinite(v)])
-        if s.has_speaking:
-            speak += [float(np.nanmean(s.features[i, :, sl["speaking"].start])) for i in range(3)]
-    out = {}
-    for k in cols:
-        v = np.concatenate(samples[k])
-        out[k] = {
-            "min": min(lo[k]),
-            "max": max(hi[k]),
-            "p0.1": float(np.percentile(v, 0.1)),
-            "p99.9": float(np.percentile(v, 99.9)),
-        }
-    out["speaking share"] = {"min": min(speak), "max": max(speak)} if speak else None
-    return out
+def generate_session(cfg: SynthConfig, idx: int) -> Session:
+    """Session `idx` (0-based) alone, rendered as `generate(cfg)` renders it (it does not depend on the others)."""
+    return _render(cfg, _plan(cfg, idx), idx)
 
 
 def n_frames_30(sessions: list[Session]) -> dict[str, int]:
@@ -886,189 +848,3 @@ def write_synth(out_dir: str | os.PathLike, cfg: SynthConfig | None = None) -> P
         events, fps=SOURCE_FPS, n_frames=n_frames_30(sessions), negatives=cfg.negatives, seed=cfg.seed
     )
     return write_sessions_dir(out_dir, sessions, events, labels, source="synthetic", params=dataclasses.asdict(cfg))
-
-
-def _next_after(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """For each time in a, the first time in b that is >= it, minus it (NaN when there is none)."""
-    b = np.sort(b)
-    k = np.searchsorted(b, a, side="left")
-    ok = k < len(b)
-    out = np.full(len(a), np.nan)
-    out[ok] = b[k[ok]] - a[ok]
-    return out
-
-
-def summary_stats(events: pd.DataFrame, durations: dict[str, float] | None = None) -> dict:
-    """HHCD-style timing statistics (seconds) of an events table.
-
-    Gaps are per diner, to the next annotation of that tier (or the next food_lifted /
-    food_to_mouth). `durations` (session -> seconds) limits the per-minute eating rate to the
-    diners still recorded in that minute and drops label windows past a session's end.
-    """
-    ev = events
-    out: dict = {}
-
-    def per_diner(tier):
-        e = ev[ev["tier"] == tier]
-        return {d: np.sort(g["start_ms"].to_numpy(np.float64) / 1000.0) for d, g in e.groupby("diner")}
-
-    lifted, mouth, entered, opened = (
-        per_diner(t) for t in ("food_lifted", "food_to_mouth", "food_entered", "mouth_open")
-    )
-    diners = sorted(set(ev["diner"]))
-    gaps = np.concatenate([np.diff(lifted[d]) for d in lifted] or [np.zeros(0)])
-    e2l = np.concatenate([_next_after(entered[d], lifted.get(d, np.zeros(0))) for d in entered] or [np.zeros(0)])
-    l2m = np.concatenate([_next_after(lifted[d], mouth.get(d, np.zeros(0))) for d in lifted] or [np.zeros(0)])
-    o2m = np.concatenate([_next_after(opened[d], mouth.get(d, np.zeros(0))) for d in opened] or [np.zeros(0)])
-
-    def ms(x):
-        x = x[np.isfinite(x)]
-        return (float(x.mean()) if len(x) else math.nan, float(x.std(ddof=1)) if len(x) > 1 else math.nan)
-
-    out["counts"] = {
-        t: int((ev["tier"] == t).sum())
-        for t in ("food_lifted", "food_entered", "food_to_mouth", "mouth_open", "drink_lifted")
-    }
-    out["lift_gap_mean_s"], out["lift_gap_sd_s"] = ms(gaps)
-    out["lift_gap_median_s"] = float(np.median(gaps)) if len(gaps) else math.nan
-    out["entered_to_lifted_mean_s"], out["entered_to_lifted_sd_s"] = ms(e2l)
-    out["lifted_to_mouth_mean_s"], out["lifted_to_mouth_sd_s"] = ms(l2m)
-    out["open_to_mouth_mean_s"], out["open_to_mouth_sd_s"] = ms(o2m)
-    per = np.array([len(lifted[d]) for d in lifted] or [0])
-    out["bites_per_diner"] = {"min": int(per.min()), "median": float(np.median(per)), "max": int(per.max())}
-    # eating rate: food_to_mouth per minute per diner
-    mins = (
-        int(
-            max((max(durations.values()) if durations else 0.0), (ev["start_ms"].max() / 1000.0 if len(ev) else 0.0))
-            // 60
-        )
-        + 1
-    )
-    counts = np.zeros(mins)
-    at_risk = np.zeros(mins)
-    for d in diners:
-        m = mouth.get(d, np.zeros(0))
-        counts += np.bincount((m // 60).astype(np.int64), minlength=mins)[:mins]
-        if durations is not None:
-            at_risk += np.arange(mins) * 60.0 + 60.0 <= durations[d[:2]] + 1e-9
-        else:
-            at_risk += 1.0
-    rate = np.where(at_risk > 0, counts / np.maximum(at_risk, 1), np.nan)
-    out["eating_rate_per_min"] = [float(x) for x in rate]
-    out["eating_peak_minute"] = int(np.nanargmax(rate)) + 1 if np.isfinite(rate).any() else None
-    n30 = {s: int(round(v * SOURCE_FPS)) for s, v in durations.items()} if durations else None
-    lab = derive_labels(ev, fps=SOURCE_FPS, n_frames=n30)
-    out["windows"] = int(len(lab))
-    out["positives"] = int(lab["label"].sum())
-    out["negatives"] = int(len(lab) - lab["label"].sum())
-    out["positive_fraction"] = float(lab["label"].mean()) if len(lab) else math.nan
-    return out
-
-
-def cue_stats(sessions: list[Session], events: pd.DataFrame) -> dict:
-    """Measure the planted cues in generated (or any) sessions; docs/synthetic.md lists what each means.
-
-    Speaking-based numbers skip sessions without speaking status. Times in seconds, positions in px.
-    """
-    sl = group_slices()
-    lifted = {
-        d: np.sort(g["start_ms"].to_numpy(np.float64) / 1000.0)
-        for d, g in events[events["tier"] == "food_lifted"].groupby("diner")
-    }
-    n_state = np.zeros(3)  # frames: self speaking, only others speaking, silence
-    k_state = np.zeros(3)  # lifts in those frames
-    co_pre, co_base, sync_pre, sync_ctrl, n_lifts = [], [], 0, 0, 0
-    reach, ctrl = [], []
-    phi_l, phi_r = [], []
-    lag_num = None
-    for s in sessions:
-        fps, n = s.fps, s.n_frames
-        w = int(round(WINDOW_SECONDS * fps))
-        spk = s.features[:, :, sl["speaking"].start]
-        for i, pos in enumerate(POSITIONS):
-            lift = lifted.get(diner_id(s.session, pos), np.zeros(0))
-            fr = np.round(lift * fps).astype(np.int64)
-            fr = fr[fr < n]
-            others = [j for j in range(3) if j != i]
-            co_l = np.concatenate([lifted.get(diner_id(s.session, POSITIONS[j]), np.zeros(0)) for j in others])
-            for t in lift:
-                sync_pre += int(((co_l > t - 6.0) & (co_l < t - 0.5)).sum())
-                sync_ctrl += int(((co_l > t - 36.0) & (co_l < t - 30.5)).sum())
-                n_lifts += 1
-            if s.has_speaking and len(fr):
-                me, oth = spk[i] > 0.5, (spk[others] > 0.5).any(0)
-                span = np.zeros(n, bool)
-                span[: fr.max() + 1] = True
-                hit = np.zeros(n, bool)
-                hit[fr] = True
-                for k, m in enumerate((span & me, span & ~me & oth, span & ~me & ~oth)):
-                    n_state[k] += m.sum()
-                    k_state[k] += hit[m].sum()
-                co_pre += [oth[f - w : f].mean() for f in fr if f >= w]
-                if fr.max() > w:
-                    co_base.append(oth[w : fr.max()].mean())
-                left, right = codiners(pos)
-                phi = s.features[i, :, sl["gaze"].start + 1]
-                only_l = (spk[left - 1] > 0.5) & (spk[right - 1] < 0.5) & ~me
-                only_r = (spk[right - 1] > 0.5) & (spk[left - 1] < 0.5) & ~me
-                phi_l.append(np.nanmean(phi[only_l]) if only_l.any() else np.nan)
-                phi_r.append(np.nanmean(phi[only_r]) if only_r.any() else np.nan)
-            # reach: largest wrist displacement over the 2 s up to the frame
-            b = s.features[i][:, sl["body"]]
-            nb = b.shape[1] // 2
-            xy = np.stack([b[:, [4, 7]], b[:, [nb + 4, nb + 7]]], -1)  # (n, 2 wrists, 2)
-            lag2 = int(round(2.0 * fps))
-            if n > lag2:
-                disp = np.full(n, np.nan)
-                dd = np.linalg.norm(xy[lag2:] - xy[:-lag2], axis=-1)
-                disp[lag2:] = np.fmax(dd[:, 0], dd[:, 1])
-                near = np.zeros(n, bool)
-                for f in fr:
-                    near[max(0, f - int(4 * fps)) : f + int(8 * fps)] = True
-                reach += [disp[f] for f in fr if f >= lag2]
-                cf = np.arange(lag2, n, max(1, int(fps)))
-                ctrl += list(disp[cf[~near[cf]]])
-            # head pose vs gaze (phi), lagged cross-correlation
-            g = s.features[i, :, sl["gaze"].start + 1].astype(np.float64)
-            h = s.features[i, :, sl["headpose"].start + 1].astype(np.float64)
-            lags = np.arange(-int(fps), int(fps) + 1)
-            if lag_num is None:
-                lag_num = {"lags": lags / fps, "num": np.zeros(len(lags)), "fps": fps}
-            if len(lags) == len(lag_num["lags"]) and n > 4 * fps:
-                for k, L in enumerate(lags):
-                    a = h[max(L, 0) : n + min(L, 0)]
-                    c = g[max(-L, 0) : n - max(L, 0)]
-                    ok = np.isfinite(a) & np.isfinite(c)
-                    if ok.sum() > 10:
-                        lag_num["num"][k] += np.corrcoef(a[ok], c[ok])[0, 1]
-    rate = (
-        np.where(n_state > 0, k_state / np.maximum(n_state, 1) * sessions[0].fps * 60.0, np.nan)
-        if sessions
-        else np.full(3, np.nan)
-    )
-
-    def mean(x):
-        x = np.asarray(x, np.float64)
-        x = x[np.isfinite(x)]
-        return float(x.mean()) if len(x) else math.nan
-
-    def median(x):
-        x = np.asarray(x, np.float64)
-        x = x[np.isfinite(x)]
-        return float(np.median(x)) if len(x) else math.nan
-
-    return {
-        "lift_rate_self_speaking_per_min": float(rate[0]),
-        "lift_rate_other_speaking_per_min": float(rate[1]),
-        "lift_rate_silence_per_min": float(rate[2]),
-        "codiner_speaking_before_lift": mean(co_pre),
-        "codiner_speaking_baseline": mean(co_base),
-        "codiner_lifts_in_6s_before_lift": sync_pre / max(n_lifts, 1),
-        "codiner_lifts_control_30s_earlier": sync_ctrl / max(n_lifts, 1),
-        "wrist_displacement_2s_before_lift_px": median(reach),
-        "wrist_displacement_elsewhere_px": median(ctrl),
-        "gaze_phi_left_speaks": mean(phi_l),
-        "gaze_phi_right_speaks": mean(phi_r),
-        "headpose_lag_s": float(lag_num["lags"][int(np.argmax(lag_num["num"]))]) if lag_num else math.nan,
-        "lifts": n_lifts,
-    }
