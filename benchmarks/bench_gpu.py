@@ -185,7 +185,7 @@ def run_precision(
         )
         # decisions of chunk 0's trained folds on held-out random windows (for the precision check)
         ev = rng.integers(0, n_windows, size=(c, min(1024, n_windows))).astype(np.int32)
-        logits = eng.logits({"params": finals["params"], "batch_stats": finals["batch_stats"]}, sc, ev)
+        logits = eng.logits(finals.variables, sc, ev)
         out["_logits"] = logits
     return out
 

@@ -138,7 +138,7 @@ def run_epoch_case(
     engine = make_engine(case, data)
     out["driver"] = engine.epoch_driver
     one = engine.init_fold(0)
-    out["params"] = param_count(one)
+    out["params"] = param_count(one.params)
     st = tmap(lambda *a: jnp.stack(a), *[engine.init_fold(f) for f in range(chunk)])
     F = data.spec.width
     sc = (jnp.zeros((chunk, 3, F), jnp.float32), jnp.ones((chunk, 3, F), jnp.float32))
@@ -166,7 +166,7 @@ def run_epoch_case(
         out["error"] = f"skipped: XLA plans {mem / 2**30:.1f} GiB for one fold, {budget / 2**30:.1f} GiB allowed"
         return out, None
     flops = flops_per_step(epoch_compiled(engine))
-    if xla_miscounts(engine.exe.conv_impl, one["params"]):
+    if xla_miscounts(engine.exe.conv_impl, one.params):
         # count the same arithmetic on the plain lax.conv program (compiled, not run)
         with warnings.catch_warnings():  # compiled only: the scan-speed warning does not apply
             warnings.simplefilter("ignore", RuntimeWarning)

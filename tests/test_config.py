@@ -56,7 +56,7 @@ def _scheduler(cache, run, exe):
 def _model_shapes(cache, run, exe):
     """The parameter shapes of a fold's model as the engine builds it."""
     eng, _, _ = _engine(cache, run, exe)
-    return jax.tree_util.tree_map(lambda a: a.shape, eng.init_fold(0)["params"])
+    return jax.tree_util.tree_map(lambda a: a.shape, eng.init_fold(0).params)
 
 
 def _first_update(cache, run, exe):
@@ -66,8 +66,8 @@ def _first_update(cache, run, exe):
     eng, sched = _scheduler(cache, run, exe)
     idx, active, fold_ids, epochs = sched.epoch_inputs()
     new, loss = eng.run_epoch(sched.st, sched.scaler, idx[:3], active[:3], fold_ids, epochs)
-    d = jax.tree_util.tree_map(lambda a, b: np.asarray(a - b).ravel(), new["params"], sched.st["params"])
-    stats = [np.asarray(x).ravel() for x in jax.tree_util.tree_leaves(new["batch_stats"])]
+    d = jax.tree_util.tree_map(lambda a, b: np.asarray(a - b).ravel(), new.params, sched.st.params)
+    stats = [np.asarray(x).ravel() for x in jax.tree_util.tree_leaves(new.batch_stats)]
     return (
         idx.shape,
         np.concatenate(jax.tree_util.tree_leaves(d)).tolist(),
@@ -78,9 +78,9 @@ def _first_update(cache, run, exe):
 
 def _schedule(cache, run, exe):
     """The learning-rate multiplier of the engine's optimiser (its schedule) at three step counts."""
-    from sonnet_jax.train.engine import lr_multiplier
+    from sonnet_jax.train.step import lr_multiplier
 
-    return [float(lr_multiplier(run)(t)) for t in (0, 500, 2000)]
+    return [float(lr_multiplier(run.train)(t)) for t in (0, 500, 2000)]
 
 
 def _plans(cache, run, exe):
@@ -115,9 +115,9 @@ def _init_state(cache, run, exe):
     eng, w, _ = _engine(cache, run, exe)
     st = eng.init_fold(0, np.arange(len(w))[:20])
     return (
-        np.asarray(st["params"]["out"]["bias"]).tolist(),
-        np.asarray(st["class_w"]).tolist(),
-        np.asarray(st["params"]["dense1"]["kernel"][:3, 0]).tolist(),
+        np.asarray(st.params["out"]["bias"]).tolist(),
+        np.asarray(st.class_w).tolist(),
+        np.asarray(st.params["dense1"]["kernel"][:3, 0]).tolist(),
     )
 
 

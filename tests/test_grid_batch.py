@@ -16,8 +16,9 @@ from sonnet_jax.train.engine import Engine
 from sonnet_jax.train.folded_gamma import fold_bite_rows, foldable, unfold_bite_rows
 from sonnet_jax.train.folds import plan_folds
 from sonnet_jax.train.scheduler import evaluate_folds, train_folds
+from sonnet_jax.train.step import GridPoint
 
-GRID = [{"gamma": 1, "lr": 3e-3}, {"gamma": 6, "lr": 1e-3}, {"gamma": 6, "lr": 3e-3}]
+GRID = [GridPoint(1, 3e-3), GridPoint(6, 1e-3), GridPoint(6, 3e-3)]
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,7 @@ def test_literal_engine_refuses_a_gamma_grid(windows):
     run, exe = _tiny("triplet-tcn")
     eng = Engine(get_model("triplet-tcn"), run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=True)
     with pytest.raises(ValueError, match="folded_bite"):
-        train_folds(eng, plan_folds(w.session, seed=0)[:1], n_slots=2, hypers=GRID[:2])
+        train_folds(eng, plan_folds(w.session, seed=0)[:1], n_slots=2, points=GRID[:2])
 
 
 def test_folding_needs_no_l2_on_the_bite_layer(windows):
@@ -114,11 +115,11 @@ def test_grid_batched_equals_literal_points(windows, name):
     vtol = 1e-4 if "tcn" in name else 5e-3  # SoNNET: eval-mode BN reads running means of noisy biases (below)
     grid_eng = Engine(get_model(name), run, spec, x, w.bite, w.label, exe=exe, scale=scale, folded_bite=True)
     # 5 slots for 12 tasks: refills and compaction mix points inside one batch
-    res, curves = train_folds(grid_eng, plans, n_slots=5, hypers=GRID)
+    res, curves = train_folds(grid_eng, plans, n_slots=5, points=GRID)
     assert [r.task for r in res] == sorted((h, p.fold_id) for h in range(len(GRID)) for p in plans)
     grid_metrics, grid_probs = evaluate_folds(grid_eng, res, n_slots=5)
     for h, hp in enumerate(GRID):
-        run_h, _ = _tiny(name, **sets, **{"model.gamma": hp["gamma"], "train.lr": hp["lr"]})
+        run_h, _ = _tiny(name, **sets, **{"model.gamma": hp.gamma, "train.lr": hp.lr})
         eng = Engine(get_model(name), run_h, spec, x, w.bite, w.label, exe=exe, scale=scale)
         ref, ref_curves = train_folds(eng, plans, n_slots=len(plans))
         ref_metrics, ref_probs = evaluate_folds(eng, ref, n_slots=len(plans))

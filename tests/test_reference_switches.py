@@ -199,10 +199,10 @@ def test_reference_bite_alignment_reaches_training_and_validation_not_test(cache
     act = np.ones((len(bt), 1), bool)
     n1, _ = eng.run_epoch(st, sc, bt[:, None], act, [p.fold_id], [0])
     n2, _ = moved.run_epoch(st2, sc, bt[:, None], act, [p.fold_id], [0])
-    for x, y in zip(jax.tree_util.tree_leaves(n1["params"]), jax.tree_util.tree_leaves(n2["params"])):
+    for x, y in zip(jax.tree_util.tree_leaves(n1.params), jax.tree_util.tree_leaves(n2.params)):
         assert np.allclose(x, y, atol=1e-5)
     t = np.asarray(p.test_idx)[None]
-    var = {"params": st["params"], "batch_stats": st["batch_stats"]}
+    var = st.variables
     assert np.allclose(eng.logits(var, sc, t), plain.logits(var, sc, t), atol=1e-6)  # the evaluation path
 
 
@@ -255,7 +255,7 @@ def test_val_loss_l2_adds_the_penalty_to_the_validation_loss(cache):
         sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
         v = np.asarray(p.val_idx)[None]
         vals[on] = eng.validation_scores(st, sc, v, np.ones_like(v, bool))[0][0]
-        pen = float(eng.model.l2_penalty(jax.tree_util.tree_map(lambda a: a[0], st["params"]), eng.mcfg))
+        pen = float(eng.model.l2_penalty(jax.tree_util.tree_map(lambda a: a[0], st.params), eng.mcfg))
     assert pen > 0 and vals[True] - vals[False] == pytest.approx(pen, rel=1e-4)
 
 
@@ -296,7 +296,7 @@ def test_batch_mean_f1_reaches_the_validation_scores(cache):
         sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
         v = np.asarray(p.val_idx)[None]
         out[mode] = eng.validation_scores(st, sc, v, np.ones_like(v, bool))[1][0]
-        logits = eng.logits({"params": st["params"], "batch_stats": st["batch_stats"]}, sc, v)[0]
+        logits = eng.logits(st.variables, sc, v)[0]
         yv = w.label[p.val_idx]
     want = np.mean([f1_score(yv[b : b + 4], logits[b : b + 4] > 0, zero_division=0) for b in range(0, len(yv), 4)])
     assert out["batch-mean"] == pytest.approx(want, abs=1e-6)
@@ -316,7 +316,7 @@ def test_adam_eps_reaches_the_compiled_step(cache):
         sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
         b = epoch_batches(p, seed=0, epoch=0, batch_size=run.train.batch_size)[:1]
         new, _ = eng.run_epoch(st, sc, b[:, None], np.ones((1, 1), bool), [p.fold_id], [0])
-        d = jax.tree_util.tree_map(lambda a, c: np.asarray(a - c).ravel(), new["params"], st["params"])
+        d = jax.tree_util.tree_map(lambda a, c: np.asarray(a - c).ravel(), new.params, st.params)
         steps[eps] = np.concatenate(jax.tree_util.tree_leaves(d))
     # Adam's first step is lr * g / (|g| + eps): eps 10 shrinks every step, most of them by far (the
     # gradients are mostly well below 10), and 1e-7 moves the tiny-gradient weights

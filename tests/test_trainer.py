@@ -250,23 +250,23 @@ def test_prior_bias_starts_at_the_training_positive_rate(windows, name):
     y = np.asarray(w.label)
     train_idx = np.nonzero(y == 1)[0][:9].tolist() + np.nonzero(y == 0)[0][:3].tolist()  # rate 0.75
     plain, prior = engines[False].init_fold(3, train_idx), engines[True].init_fold(3, train_idx)
-    assert float(prior["params"]["out"]["bias"][0]) == pytest.approx(np.log(0.75 / 0.25), rel=1e-6)
-    assert float(plain["params"]["out"]["bias"][0]) != pytest.approx(np.log(3.0))
+    assert float(prior.params["out"]["bias"][0]) == pytest.approx(np.log(0.75 / 0.25), rel=1e-6)
+    assert float(plain.params["out"]["bias"][0]) != pytest.approx(np.log(3.0))
     # every other leaf is the same initialisation
-    pa = jax.tree_util.tree_leaves_with_path(plain["params"])
-    pb_ = dict(jax.tree_util.tree_leaves_with_path(prior["params"]))
+    pa = jax.tree_util.tree_leaves_with_path(plain.params)
+    pb_ = dict(jax.tree_util.tree_leaves_with_path(prior.params))
     for path, leaf in pa:
         if "out" not in jax.tree_util.keystr(path):
             np.testing.assert_array_equal(leaf, pb_[path])
     # no training indices (e.g. a template): the plain initialisation
-    np.testing.assert_array_equal(engines[True].init_fold(3)["params"]["out"]["bias"], plain["params"]["out"]["bias"])
+    np.testing.assert_array_equal(engines[True].init_fold(3).params["out"]["bias"], plain.params["out"]["bias"])
 
 
 @pytest.mark.slow
 def test_balanced_class_weight_weights_the_loss(windows):
     """class_weight="balanced": per-fold (0.5/(1-p), 0.5/p) from the training labels; the step's loss
     is the weighted BCE; "none" keeps weight 1; validation loss weighted the same way."""
-    from sonnet_jax.train.scheduler import _bce
+    from sonnet_jax.train.step import masked_mean_bce
 
     w, spec = windows
     y = np.asarray(w.label)
@@ -276,9 +276,9 @@ def test_balanced_class_weight_weights_the_loss(windows):
         for cw in ("none", "balanced")
     }
     st_b = engines["balanced"].init_fold(0, train_idx)
-    np.testing.assert_allclose(st_b["class_w"], [0.5 / 0.25, 0.5 / 0.75], rtol=1e-6)
+    np.testing.assert_allclose(st_b.class_w, [0.5 / 0.25, 0.5 / 0.75], rtol=1e-6)
     st_n = engines["none"].init_fold(0, train_idx)
-    np.testing.assert_array_equal(st_n["class_w"], [1.0, 1.0])
+    np.testing.assert_array_equal(st_n.class_w, [1.0, 1.0])
     xb = np.asarray(w.x[:8])
     yb = np.asarray(y[:8], np.float32)
     assert 0 < yb.sum() < 8
@@ -288,7 +288,7 @@ def test_balanced_class_weight_weights_the_loss(windows):
     _, l_n = engines["none"]._train_step(st_n, sc, xb, w.bite[:8], yb, key)
     logits = np.asarray(
         Toy.apply(
-            {"params": st_n["params"], "batch_stats": st_n["batch_stats"]},
+            st_n.variables,
             engines["none"]._inputs(xb, w.bite[:8], sc),
             cfg=None,
             spec=spec,
@@ -299,7 +299,7 @@ def test_balanced_class_weight_weights_the_loss(windows):
     per = np.maximum(logits, 0) - logits * yb + np.log1p(np.exp(-np.abs(logits)))
     np.testing.assert_allclose(float(l_n), per.mean(), rtol=1e-5)
     np.testing.assert_allclose(float(l_b), (per * np.where(yb == 1, 0.5 / 0.75, 0.5 / 0.25)).mean(), rtol=1e-5)
-    vb = _bce(logits[None], yb[None], np.ones((1, 8)), np.asarray(st_b["class_w"])[None])
+    vb = masked_mean_bce(logits[None], yb[None], np.ones((1, 8)), np.asarray(st_b.class_w)[None])
     np.testing.assert_allclose(vb[0], float(l_b), rtol=1e-5)
     # with balanced weights the prior the loss sees is 0.5: prior_bias starts the bias at 0
     from sonnet_jax.models.registry import get_model
@@ -313,7 +313,7 @@ def test_balanced_class_weight_weights_the_loss(windows):
         w.label,
         scale=False,
     )
-    assert abs(float(eng.init_fold(0, train_idx)["params"]["out"]["bias"][0])) < 1e-6
+    assert abs(float(eng.init_fold(0, train_idx).params["out"]["bias"][0])) < 1e-6
     with pytest.raises(ConfigError, match="class_weight"):
         tiny(**{"train.class_weight": "inverse"})
 
@@ -384,25 +384,28 @@ def test_non_finite_loss_stops_with_the_fold_and_epoch(windows):
 
 
 def test_exponential_schedule_scales_the_adam_step():
-    """train.lr_schedule="exponential": step t moves lr * decay_rate ** (t / decay_steps) times Adam's
-    direction (Keras ExponentialDecay, continuous), the constant schedule lr times it."""
+    """train.lr_schedule="exponential": step t moves -lr * decay_rate ** (t / decay_steps) times Adam's
+    direction (Keras ExponentialDecay, continuous), the constant schedule -lr times it; lr is the
+    slot's own (injected) learning rate."""
     import jax.numpy as jnp
     import optax
 
-    from sonnet_jax.train.engine import lr_multiplier
+    from sonnet_jax.train.step import GridPoint, make_optimizer, with_point
 
     run, _ = tiny(**{"train.lr_schedule": "exponential", "train.lr_decay_steps": 4, "train.lr_decay_rate": 0.5})
-    tx = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(lr_multiplier(run)))
-    plain = optax.scale_by_adam()
+    const, _ = tiny()
     p = {"w": jnp.ones(3)}
-    s1, s2 = tx.init(p), plain.init(p)
+    plain = optax.scale_by_adam(eps=run.train.adam_eps)
+    txs = {"exp": make_optimizer(run.train), "const": make_optimizer(const.train)}
+    states = {k: with_point(tx.init(p), GridPoint(1, 2.0)) for k, tx in txs.items()}
+    s2 = plain.init(p)
     for t in range(10):
         g = {"w": jnp.asarray([0.1, -0.3, 0.7]) * (t + 1)}
-        u1, s1 = tx.update(g, s1, p)
         u2, s2 = plain.update(g, s2, p)
-        np.testing.assert_allclose(u1["w"], u2["w"] * 0.5 ** (t / 4), rtol=1e-6)
-    const, _ = tiny()
-    assert float(lr_multiplier(const)(1000)) == 1.0
+        u_exp, states["exp"] = txs["exp"].update(g, states["exp"], p)
+        u_const, states["const"] = txs["const"].update(g, states["const"], p)
+        np.testing.assert_allclose(u_exp["w"], -2.0 * u2["w"] * 0.5 ** (t / 4), rtol=1e-6)
+        np.testing.assert_allclose(u_const["w"], -2.0 * u2["w"], rtol=1e-6)
 
 
 @pytest.mark.slow

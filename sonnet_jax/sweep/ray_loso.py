@@ -19,13 +19,13 @@ from pathlib import Path
 from sonnet_jax.config import ExecConfig, RunConfig
 
 
-def _chunk_task(cache: str, run: RunConfig, exe: ExecConfig, fold_ids: list[int], hook=None, hypers=None, folded=False):
+def _chunk_task(cache: str, run: RunConfig, exe: ExecConfig, fold_ids: list[int], hook=None, points=None, folded=False):
     """Ray task body; ``hook(fold_ids)`` runs first (tests: to hold or crash a task)."""
     if hook is not None:
         hook(fold_ids)
     from sonnet_jax.train.runners import train_fold_chunk
 
-    return train_fold_chunk(cache, run, exe, fold_ids, hypers=hypers, folded=folded)
+    return train_fold_chunk(cache, run, exe, fold_ids, points=points, folded=folded)
 
 
 def ray_init(address: str | None, num_cpus: int | None, quiet: bool) -> bool:
@@ -53,11 +53,11 @@ def ray_fold_runner(cache, run: RunConfig, exe: ExecConfig, *, cpus_per_task=1.0
 
     task = ray.remote(num_cpus=cpus_per_task, max_retries=max_retries)(_chunk_task)
 
-    def remote(plans, n_slots, save, hypers=None, folded=False, run_=None):
+    def remote(plans, n_slots, save, points=None, folded=False, run_=None):
         r = run if run_ is None else run_
         ids = [p.fold_id for p in plans]
         chunks = [ids[i : i + n_slots] for i in range(0, len(ids), max(1, n_slots))]
-        pending = {task.remote(str(cache), r, exe, c, hook, hypers, folded): c for c in chunks}
+        pending = {task.remote(str(cache), r, exe, c, hook, points, folded): c for c in chunks}
         if not quiet:
             print(f"[ray] {len(ids)} folds in {len(chunks)} tasks of up to {n_slots}", file=sys.stderr)
         while pending:

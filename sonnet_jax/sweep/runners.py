@@ -230,7 +230,7 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
     equal, the vmap strategy; and, where the folding precondition fails, the same gamma too (the
     sweep says so once per group). Order: first appearance; singletons stay alone."""
     from sonnet_jax.train.folded_gamma import foldable
-    from sonnet_jax.train.runners import NEURAL, grid_base
+    from sonnet_jax.train.runners import NEURAL, grid_invariant
 
     groups: dict[str, list[Point]] = {}
     warned = set()
@@ -239,7 +239,7 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
         if p.model not in NEURAL or exe.strategy == "sequential":
             groups[f"single:{p.name}"] = [p]
             continue
-        key = _canon({"run": grid_base(run).to_dict(), "exec": exe.__dict__})
+        key = _canon({"run": grid_invariant(run), "exec": exe.__dict__})
         why = foldable(run)
         if why is not None:
             if key not in warned and not quiet:

@@ -12,11 +12,11 @@ another: the equivalence oracle and the benchmark baseline. Batch orders, splits
 and dropout keys derive from (seed, fold id, epoch, step) only, so both strategies and a
 resumed run give the same parameters up to float tolerance.
 
-Grid batching (``Engine(folded_bite=True)`` with ``train_folds(hypers=...)``): the slots may also
+Grid batching (``Engine(folded_bite=True)`` with ``train_folds(points=...)``): the slots may also
 hold different (gamma, learning rate) points of a sweep, so a whole gamma x lr grid shares one
-compiled program. The learning rate is a per-slot value of the fold state (times the schedule of
-``train.lr_schedule``, an optax schedule on the optimiser's step count); gamma is folded
-(sonnet_jax/train/folded_gamma.py).
+compiled program. Each slot's learning rate and gamma are injected hyperparameters of its optimizer
+state (sonnet_jax/train/step.py: the learning rate times the schedule of ``train.lr_schedule``);
+gamma is folded (sonnet_jax/train/folded_gamma.py).
 """
 
 from __future__ import annotations
@@ -28,28 +28,23 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from sonnet_jax.config import ExecConfig, RunConfig
 from sonnet_jax.models.registry import Model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, scale_bite_update, unfold_bite_rows
+from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, unfold_bite_rows
+from sonnet_jax.train.step import (
+    FoldState,
+    GridPoint,
+    make_optimizer,
+    masked_mean_bce,
+    train_step,
+    tree_where,
+    with_point,
+)
 
 tmap = jax.tree_util.tree_map
-
-
-def _tree_where(mask, new, old):
-    """Per-slot select: mask (K,) bool; leaves with leading K."""
-    return tmap(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
-
-
-def _stack(trees):
-    return tmap(lambda *xs: np.stack(xs), *trees)
-
-
-def _slot(tree, k):
-    return tmap(lambda x: x[k], tree)
 
 
 def uses_scaling(run: RunConfig) -> bool:
@@ -57,14 +52,6 @@ def uses_scaling(run: RunConfig) -> bool:
     if run.train.scale == "auto":
         return "tcn" in run.model.name
     return run.train.scale == "minmax"
-
-
-def lr_multiplier(run: RunConfig):
-    """The optax schedule that multiplies each slot's learning rate, as a function of the step count."""
-    t = run.train
-    if t.lr_schedule == "exponential":  # Keras ExponentialDecay(lr, decay_steps, decay_rate), continuous
-        return optax.exponential_decay(1.0, transition_steps=t.lr_decay_steps, decay_rate=t.lr_decay_rate)
-    return optax.constant_schedule(1.0)
 
 
 def fit_minmax(
@@ -138,9 +125,6 @@ class Engine:
             )
         self.x_host, self.y_host = x, np.asarray(y, np.int32)
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
-        # Adam's scaling and the schedule here, the (per-slot) learning rate in the step:
-        # optax.adam(schedule) is chain(scale_by_adam(), scale_by_schedule(-schedule))
-        self.tx = optax.chain(optax.scale_by_adam(eps=run.train.adam_eps), optax.scale_by_schedule(lr_multiplier(run)))
         # data.bite_alignment="reference": each fold state carries the window whose bites each window gets
         self.bite_slip = run.data.bite_alignment == "reference" and spec.use_bite
         self.per_frame = self.scale and run.train.scaler_granularity == "frame-column"
@@ -151,6 +135,9 @@ class Engine:
             why = foldable(run)
             if why is not None:
                 raise ValueError(f"a folded-gamma engine needs the folding precondition: {why}")
+        # Adam x schedule x the slot's learning rate (x its gamma on the folded bite rows): per-slot
+        # hyperparameters are optimizer state (sonnet_jax/train/step.py)
+        self.tx = make_optimizer(run.train, self.bite_layer if self.folded else None)
         self.apply_cfg = dataclasses.replace(run.model, gamma=1) if self.folded else run.model
         self._model_kw = {"conv": ConvSpec(exe.conv_impl, exe.conv_precision)} if isinstance(model, Model) else {}
         self.base_key = jax.random.PRNGKey(run.train.seed)
@@ -159,8 +146,10 @@ class Engine:
         self._l2 = lambda p: model.l2_penalty(p, run.model)
 
     # ---- single-fold pure functions -------------------------------------------------
-    def hyper_default(self) -> dict:
-        return {"gamma": int(self.mcfg.gamma), "lr": float(self.tcfg.lr)}
+    @property
+    def default_point(self) -> GridPoint:
+        """The (gamma, lr) of the run config: what a slot holds outside a grid."""
+        return GridPoint.of(self.run)
 
     def literal_init(self, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
         """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
@@ -190,32 +179,32 @@ class Engine:
         idx = np.arange(len(self.x_host)) if self.tcfg.scaler_fit == "all" else np.asarray(train_idx)
         return fit_minmax(self.x_host, idx, per_frame=self.per_frame)
 
-    def init_fold(self, fold_id: int, train_idx=None, hyper: dict | None = None, test_idx=None) -> dict:
-        """Fresh fold state: variables (folded layout on a folded engine), optimizer state, class
-        weights and the slot's hyperparameters {"lr", "gamma"} (``hyper``; default: the configs').
-        With ``data.bite_alignment="reference"`` also "bite_src" (N,): the window whose bite features
-        each window gets in the fold whose test windows are ``test_idx``."""
-        h = {**self.hyper_default(), **(hyper or {})}
-        if not self.folded and self.spec.use_bite and int(h["gamma"]) != self.hyper_default()["gamma"]:
+    def init_fold(self, fold_id: int, train_idx=None, point: GridPoint | None = None, test_idx=None) -> FoldState:
+        """Fresh fold state: variables (folded layout on a folded engine), optimizer state holding the
+        slot's (gamma, lr) (``point``; default: the run config's), class weights. With
+        ``data.bite_alignment="reference"`` also ``bite_src`` (N,): the window whose bite features each
+        window gets in the fold whose test windows are ``test_idx``."""
+        point = point or self.default_point
+        if not self.folded and self.spec.use_bite and point.gamma != self.default_point.gamma:
             raise ValueError(
-                f"gamma {h['gamma']} differs from the model config's {self.hyper_default()['gamma']}: "
+                f"gamma {point.gamma} differs from the model config's {self.default_point.gamma}: "
                 "per-slot gamma needs Engine(folded_bite=True)"
             )
-        v, cw = self.literal_init(fold_id, train_idx, int(h["gamma"]))
-        params = fold_bite_rows(v["params"], self.bite_layer, int(h["gamma"])) if self.folded else v["params"]
-        st = {
-            "params": params,
-            "batch_stats": v.get("batch_stats", {}),
-            "opt": self.tx.init(params),
-            "class_w": jnp.asarray(cw, jnp.float32),
-            "hyper": {"lr": jnp.float32(h["lr"]), "gamma": jnp.float32(h["gamma"])},
-        }
+        v, cw = self.literal_init(fold_id, train_idx, point.gamma)
+        params = fold_bite_rows(v["params"], self.bite_layer, point.gamma) if self.folded else v["params"]
+        bite_src = None
         if self.bite_slip:
             from sonnet_jax.data.windows import reference_bite_source
 
             test = np.zeros(0, np.int64) if test_idx is None else np.asarray(test_idx)
-            st["bite_src"] = jnp.asarray(reference_bite_source(self.y_host, test), jnp.int32)
-        return st
+            bite_src = jnp.asarray(reference_bite_source(self.y_host, test), jnp.int32)
+        return FoldState(
+            params=params,
+            batch_stats=v.get("batch_stats", {}),
+            opt_state=with_point(self.tx.init(params), point),
+            class_w=jnp.asarray(cw, jnp.float32),
+            bite_src=bite_src,
+        )
 
     def to_literal(self, variables: dict, fold_id: int, train_idx, gamma: int) -> dict:
         """A folded engine's variables in the literal layout the model config describes."""
@@ -241,41 +230,18 @@ class Engine:
             xb = (xb - lo[None]) / jnp.maximum(hi - lo, 1e-6)[None]
         return {"target": xb[:, 0], "left": xb[:, 1], "right": xb[:, 2], "bite": bb}
 
-    def _train_step(self, st, scaler, xb, bb, yb, key):
-        def loss_fn(params):
-            v = {"params": params, "batch_stats": st["batch_stats"]}
-            logits, new_bs = self.model.apply(
-                v,
-                self._inputs(xb, bb, scaler),
-                cfg=self.apply_cfg,
-                spec=self.spec,
-                train=True,
-                rng=key,
-                **self._model_kw,
-            )
-            w = st["class_w"][0] + (st["class_w"][1] - st["class_w"][0]) * yb  # per-window BCE weight
-            bce = (w * optax.sigmoid_binary_cross_entropy(logits, yb)).mean()
-            return bce + self._l2(params), (bce, new_bs)
+    def _apply(self, variables, inputs, train, rng):
+        return self.model.apply(
+            variables, inputs, cfg=self.apply_cfg, spec=self.spec, train=train, rng=rng, **self._model_kw
+        )
 
-        (_, (bce, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(st["params"])
-        updates, opt = self.tx.update(grads, st["opt"], st["params"])
-        neg_lr = -st["hyper"]["lr"]
-        updates = tmap(lambda u: neg_lr * u, updates)
-        if self.folded:
-            updates = scale_bite_update(updates, self.bite_layer, st["hyper"]["gamma"])
-        return {**st, "params": optax.apply_updates(st["params"], updates), "batch_stats": new_bs, "opt": opt}, bce
+    def _train_step(self, st: FoldState, scaler, xb, bb, yb, key):
+        batch = {**self._inputs(xb, bb, scaler), "y": yb}
+        new, metrics = train_step(st, batch, key, apply_fn=self._apply, tx=self.tx, l2_fn=self._l2)
+        return new, metrics["loss"]
 
     def _predict(self, variables, scaler, xb, bb):
-        logits, _ = self.model.apply(
-            variables,
-            self._inputs(xb, bb, scaler),
-            cfg=self.apply_cfg,
-            spec=self.spec,
-            train=False,
-            rng=None,
-            **self._model_kw,
-        )
-        return logits
+        return self._apply(variables, self._inputs(xb, bb, scaler), False, None)[0]
 
     # ---- fold axis ------------------------------------------------------------------
     def _over_folds(self, fn):
@@ -294,9 +260,9 @@ class Engine:
         keys = jax.vmap(
             lambda f, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(self.base_key, f), e + 1), s)
         )(fold_ids, epochs)
-        bidx = jnp.take_along_axis(st["bite_src"], idx_s, axis=1) if "bite_src" in st else idx_s
+        bidx = idx_s if st.bite_src is None else jnp.take_along_axis(st.bite_src, idx_s, axis=1)
         new, loss = step(st, scaler, x[idx_s], bite[bidx], y[idx_s].astype(jnp.float32), keys)
-        return _tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
+        return tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
 
     def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
         """A whole epoch in one program (lax.scan over steps)."""
@@ -373,19 +339,20 @@ class Engine:
             ]
         return out
 
-    def validation_scores(self, st, scaler, vidx: np.ndarray, vmask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def validation_scores(
+        self, st: FoldState, scaler, vidx: np.ndarray, vmask: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(K,) validation loss and F1 of every slot (eval-mode BN, no dropout) on windows vidx (K, V).
         ``train.val_loss_l2`` adds each slot's L2 penalty to the loss (Keras' val_loss);
         ``train.checkpoint_f1="batch-mean"`` gives the reference's batch-averaged get_f1."""
         from sonnet_jax.eval import metrics as M
-        from sonnet_jax.train.scheduler import _bce
 
-        variables = {"params": st["params"], "batch_stats": st["batch_stats"]}
-        vlog = self.logits(variables, scaler, vidx, st.get("bite_src"))
+        vlog = self.logits(st.variables, scaler, vidx, st.bite_src)
         vy = self.y_host[vidx]
-        vloss = _bce(vlog, vy, vmask, st["class_w"])
+        args = (jnp.asarray(vlog), jnp.asarray(vy, jnp.float32), jnp.asarray(vmask, jnp.float32), st.class_w)
+        vloss = np.asarray(self._compiled("val_loss", masked_mean_bce, *args)(*args), np.float64)
         if self.tcfg.val_loss_l2:
-            pen = self._compiled("l2", jax.vmap(self._l2), st["params"])(st["params"])
+            pen = self._compiled("l2", jax.vmap(self._l2), st.params)(st.params)
             vloss = vloss + np.asarray(pen, np.float64)
         if self.tcfg.checkpoint_f1 == "batch-mean":
             return vloss, batch_mean_f1(vlog, vy, vmask, self.tcfg.batch_size)

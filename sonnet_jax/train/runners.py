@@ -280,10 +280,10 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
 
 
 def train_fold_chunk(
-    cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, fold_ids, hypers=None, folded: bool = False
+    cache: str | os.PathLike, run: RunConfig, exe: ExecConfig, fold_ids, points=None, folded: bool = False
 ) -> list:
     """One chunk of a LOSO run's folds trained as the local run trains them (one fold-batched job,
-    every fold of the chunk in a slot; with ``hypers``, every (point, fold) pair of a batched grid as in
+    every fold of the chunk in a slot; with ``points``, every (point, fold) pair of a batched grid as in
     run_loso_grid); returns their FoldResults (host numpy). A Ray task's body."""
     from sonnet_jax.train.scheduler import train_folds
 
@@ -293,7 +293,7 @@ def train_fold_chunk(
     if len(plans) != len(want):
         raise ValueError(f"{cache}: folds {sorted(want - {p.fold_id for p in plans})} are not in this cache's plan")
     engine = make_engine(run, exe, spec, windows, folded_bite=folded)
-    results, _ = train_folds(engine, plans, n_slots=len(plans) * len(hypers or [0]), hypers=hypers)
+    results, _ = train_folds(engine, plans, n_slots=len(plans) * len(points or [0]), points=points)
     return results
 
 
@@ -329,11 +329,13 @@ def _write_outputs(rd: RunDir, windows, plans, per_fold, probs, curves, timings)
 GRID_FIELDS = (("model", "gamma"), ("train", "lr"))
 
 
-def grid_base(run: RunConfig) -> RunConfig:
-    """`run` with the fields a batched grid may vary (model.gamma, train.lr) at fixed values."""
-    return dataclasses.replace(
-        run, model=dataclasses.replace(run.model, gamma=0), train=dataclasses.replace(run.train, lr=1.0)
-    )
+def grid_invariant(run: RunConfig) -> dict:
+    """`run` as a dict without the fields a batched grid may vary (model.gamma, train.lr): the points
+    of one batched grid have equal invariants."""
+    d = run.to_dict()
+    for section, name in GRID_FIELDS:
+        d[section] = {k: v for k, v in d[section].items() if k != name}
+    return d
 
 
 def run_loso_grid(
@@ -352,10 +354,11 @@ def run_loso_grid(
     (sonnet_jax/train/folded_gamma.py: `foldable`); without it only lr may differ. Each point gets
     the run directory `run_loso` would write for it (same config.json, so either command resumes or
     skips the other's runs). ``state_dir`` holds the group's resume state (removed when the group
-    completes). ``remote(plans, folds_per_task, save, hypers=, folded=)``: as run_loso's, every point
+    completes). ``remote(plans, folds_per_task, save, points=, folded=)``: as run_loso's, every point
     of the group in each task (sonnet_jax/sweep/ray_loso.py). Returns each point's summary."""
     from sonnet_jax.train.folded_gamma import foldable
     from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
+    from sonnet_jax.train.step import GridPoint
 
     if not runs or len(outs) != len(runs):
         raise ValueError("one output directory per grid point is required")
@@ -363,7 +366,7 @@ def run_loso_grid(
         raise ValueError(f"grid batching trains a neural model; choose from {list(NEURAL)}")
     if exe.strategy == "sequential":
         raise ValueError("grid batching needs the vmap strategy")
-    if len({grid_base(r) for r in runs}) != 1:
+    if any(grid_invariant(r) != grid_invariant(runs[0]) for r in runs):
         raise ValueError("points of a batched grid may differ in model.gamma and train.lr only")
     gammas = {r.model.gamma for r in runs}
     folded = len(gammas) > 1
@@ -382,7 +385,7 @@ def run_loso_grid(
         if not todo:
             return summaries
         base = runs[todo[0]]
-        hypers = [{"gamma": int(runs[i].model.gamma), "lr": float(runs[i].train.lr)} for i in todo]
+        points = [GridPoint.of(runs[i]) for i in todo]
         plans = _plans(windows, base)
         engine = make_engine(base, exe, spec, windows, folded_bite=folded)
         group = RunDir(state_dir)
@@ -392,14 +395,14 @@ def run_loso_grid(
         same_group = gfile.exists() and json.loads(gfile.read_text()).get("points") == names
         if not same_group:  # another set of points: an old group state does not apply
             group.clear_state()
-            write_json(gfile, {"points": names, "hypers": hypers})
+            write_json(gfile, {"points": names, "hypers": [p._asdict() for p in points]})
 
         def load_done():
             done = {}
             for h, i in enumerate(todo):
                 if resuming[i] or remote is not None:
                     for (_, fid), r in rds[i].load_done(plans, point=h).items():
-                        r.hyper = hypers[h]
+                        r.hyper = points[h]
                         done[(h, fid)] = r
             return done
 
@@ -413,7 +416,7 @@ def run_loso_grid(
                     rds[todo[res.point]].save_fold(res)
 
             todo_plans = [p for p in plans if any((h, p.fold_id) not in done for h in range(len(todo)))]
-            remote(todo_plans, max(1, n_slots // len(todo)), save, hypers=hypers, folded=folded, run_=base)
+            remote(todo_plans, max(1, n_slots // len(todo)), save, points=points, folded=folded, run_=base)
             group.clear_state()
             done, resume = load_done(), None
         bar = _FoldBar(
@@ -437,7 +440,7 @@ def run_loso_grid(
         stats = {}
         try:
             results, curves = train_folds(
-                engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done, hypers=hypers, stats=stats
+                engine, plans, n_slots=n_slots, progress=prog, resume=resume, done=done, points=points, stats=stats
             )
         finally:
             bar.close()

@@ -25,8 +25,9 @@ import numpy as np
 from scipy.special import expit
 
 from sonnet_jax.eval import metrics as M
-from sonnet_jax.train.engine import Engine, _slot, _stack, _tree_where, tmap
+from sonnet_jax.train.engine import Engine
 from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
+from sonnet_jax.train.step import GridPoint, stack_trees, tmap, tree_row, tree_where
 
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
 
@@ -45,8 +46,8 @@ class FoldResult:
     variables: dict  # host numpy {"params", "batch_stats"}, literal gamma layout
     scaler: dict  # {"lo", "hi"} (3, F) or identity
     curves: list = field(default_factory=list)
-    point: int = 0  # grid batching: index of the point in `hypers`
-    hyper: dict | None = None  # grid batching: {"gamma", "lr"} of the point; None: the engine's own
+    point: int = 0  # grid batching: index of the point in `points`
+    hyper: GridPoint | None = None  # grid batching: (gamma, lr) of the point; None: the engine's own
 
     @property
     def task(self) -> TaskId:
@@ -94,15 +95,6 @@ def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return out, mask
 
 
-def _bce(logits, y, mask, class_w=None):
-    """Mean (optionally class-weighted) BCE per slot; class_w (K, 2) = (negative, positive) weights."""
-    loss = np.maximum(logits, 0) - logits * y + np.log1p(np.exp(-np.abs(logits)))
-    if class_w is not None:
-        cw = np.asarray(class_w)
-        loss = loss * (cw[:, :1] + (cw[:, 1:] - cw[:, :1]) * y)
-    return (loss * mask).sum(1) / np.maximum(mask.sum(1), 1)
-
-
 @dataclass
 class Progress:
     """Callbacks a caller may hook (progress bar, checkpoints)."""
@@ -126,12 +118,12 @@ class _Run:
     are started but hold no slot (more started tasks than the new chunk has slots); they take the
     next free slot before any pending task, with their saved state."""
 
-    def __init__(self, engine: Engine, plans: list[FoldPlan], hypers: list[dict] | None):
+    def __init__(self, engine: Engine, plans: list[FoldPlan], points: list[GridPoint] | None):
         self.engine = engine
         self.by_fold = {p.fold_id: p for p in plans}
-        self.hypers = hypers
-        self.grid = hypers is not None
-        points = range(len(hypers)) if self.grid else (0,)
+        self.points = points
+        self.grid = points is not None
+        points = range(len(points)) if self.grid else (0,)
         self.tasks: list[TaskId] = [(h, p.fold_id) for h in points for p in plans]
         self.steps = {p.fold_id: steps_per_epoch(len(p.train_idx), engine.tcfg.batch_size) for p in plans}
         self.slots: list[TaskId | None] = []
@@ -146,10 +138,10 @@ class _Run:
     def plan(self, t: TaskId) -> FoldPlan:
         return self.by_fold[t[1]]
 
-    def hyper(self, t: TaskId) -> dict | None:
-        return dict(self.hypers[t[0]]) if self.grid else None
+    def hyper(self, t: TaskId) -> GridPoint | None:
+        return self.points[t[0]] if self.grid else None
 
-    def init_task(self, t: TaskId) -> dict:
+    def init_task(self, t: TaskId):
         p = self.plan(t)
         return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t), test_idx=p.test_idx)
 
@@ -161,8 +153,8 @@ class _Run:
         K = max(1, min(n_slots, len(todo)))
         self.n_slots = n_slots
         self.slots, self.pending = list(todo[:K]), list(todo[K:])
-        self.st = tmap(jnp.asarray, _stack([tmap(np.asarray, self.init_task(t)) for t in self.slots]))
-        self.best = {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}
+        self.st = tmap(jnp.asarray, stack_trees([tmap(np.asarray, self.init_task(t)) for t in self.slots]))
+        self.best = self.st.variables
         scs = [self.scaler_for(t) for t in self.slots]
         self.scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
         self.book = {_key(t): StopRecord() for t in self.slots}
@@ -200,7 +192,7 @@ class _Run:
         if min(sel) < 0:  # nothing started: idle rows from a fresh init
             fresh = tmap(np.asarray, self.engine.init_fold(0))
             one = lambda tree: tmap(lambda a: np.repeat(np.asarray(a)[None], len(sel), 0), tree)  # noqa: E731
-            st_k, best_k = one(fresh), one({"params": fresh["params"], "batch_stats": fresh["batch_stats"]})
+            st_k, best_k = one(fresh), one(fresh.variables)
             F = self.engine.spec.width
             sc_k = (np.zeros((len(sel), 3, F), np.float32), np.ones((len(sel), 3, F), np.float32))
         else:
@@ -219,7 +211,7 @@ class _Run:
                     st_t, best_t, (lo, hi) = self.parked.pop(t)
                 else:
                     st_t = tmap(jnp.asarray, self.init_task(t))
-                    best_t = {"params": st_t["params"], "batch_stats": st_t["batch_stats"]}
+                    best_t = st_t.variables
                     lo, hi = self.scaler_for(t)
                     self.book[_key(t)] = StopRecord()
                 self.st = tmap(lambda a, b: a.at[k].set(b), self.st, st_t)
@@ -296,17 +288,15 @@ class _Run:
             )
             if rec.finished(tcfg.patience, tcfg.max_epochs):
                 finished.append(k)
-        self.best = _tree_where(
-            jnp.asarray(keep), {"params": self.st["params"], "batch_stats": self.st["batch_stats"]}, self.best
-        )
+        self.best = tree_where(jnp.asarray(keep), self.st.variables, self.best)
         return finished
 
     def finish(self, k: int) -> FoldResult:
         eng, t = self.engine, self.slots[k]
         rec = self.book.pop(_key(t))
         pl = self.plan(t)
-        hp = {**eng.hyper_default(), **(self.hyper(t) or {})}
-        variables = eng.to_literal(tmap(np.asarray, _slot(self.best, k)), pl.fold_id, pl.train_idx, int(hp["gamma"]))
+        gamma = (self.hyper(t) or eng.default_point).gamma
+        variables = eng.to_literal(tmap(np.asarray, tree_row(self.best, k)), pl.fold_id, pl.train_idx, gamma)
         res = FoldResult(
             pl,
             rec.best_epoch,
@@ -362,7 +352,7 @@ def _rows(engine: Engine, resume: dict) -> tuple[list, dict, dict, tuple]:
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(tree), [np.asarray(a) for a in leaves])
 
     state = unflat(template, resume["state"])
-    best = unflat({"params": template["params"], "batch_stats": template["batch_stats"]}, resume["best"])
+    best = unflat(template.variables, resume["best"])
     return rows, state, best, tuple(np.asarray(a) for a in resume["scaler"])
 
 
@@ -372,7 +362,7 @@ def check_resume(engine: Engine, plans: list[FoldPlan], resume: dict, n_points: 
     template = engine.init_fold(0)
     want = {
         "state": jax.tree_util.tree_leaves(template),
-        "best": jax.tree_util.tree_leaves({"params": template["params"], "batch_stats": template["batch_stats"]}),
+        "best": jax.tree_util.tree_leaves(template.variables),
         "scaler": [np.zeros((3, engine.spec.width))] * 2,
     }
     try:
@@ -404,12 +394,12 @@ def train_folds(
     progress: Progress | None = None,
     resume: dict | None = None,
     done: dict[TaskId, FoldResult] | None = None,
-    hypers: list[dict] | None = None,
+    points: list[GridPoint] | None = None,
     stats: dict | None = None,
 ) -> tuple[list[FoldResult], list[dict]]:
     """Train every fold in `plans` with early stopping; returns fold results and learning curves.
 
-    ``hypers`` (grid batching): a list of {"gamma", "lr"} points; every point trains every fold, the
+    ``points`` (grid batching): a list of (gamma, lr) GridPoints; every point trains every fold, the
     slots hold (point, fold) tasks (``done`` and the results are keyed by ``(point, fold_id)``; each
     result's ``hyper`` names its point). Batches, inits and dropout keys of a task derive from its
     fold id, so each point trains exactly as it would alone. ``resume``: a ``progress.save_state``
@@ -418,14 +408,11 @@ def train_folds(
     ``exec.checkpoint_every`` epochs of the scheduler and after the last one (never for 0).
     ``stats`` (a dict) receives ``"slots"``: the most slots an epoch of this call ran with."""
     progress = progress or Progress()
-    if (
-        hypers is not None
-        and not engine.folded
-        and engine.spec.use_bite
-        and len({int(h.get("gamma", engine.hyper_default()["gamma"])) for h in hypers}) > 1
-    ):
+    if points is not None:
+        points = [GridPoint(int(g), float(lr)) for g, lr in points]
+    if points is not None and not engine.folded and engine.spec.use_bite and len({h.gamma for h in points}) > 1:
         raise ValueError("a grid over gamma needs Engine(folded_bite=True)")
-    run = _Run(engine, plans, hypers)
+    run = _Run(engine, plans, points)
     done = dict(done or {})
     if engine.exe.strategy == "sequential":
         n_slots = 1
@@ -485,15 +472,10 @@ def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -
     n_slots = 1 if engine.exe.strategy == "sequential" else max(1, n_slots)
     for i in range(0, len(results), n_slots):
         chunk = results[i : i + n_slots]
-        dflt = engine.hyper_default()["gamma"]
+        gammas = [(r.hyper or engine.default_point).gamma for r in chunk]
         variables = tmap(
             jnp.asarray,
-            _stack(
-                [
-                    tmap(np.asarray, engine.to_engine_layout(r.variables, int((r.hyper or {}).get("gamma", dflt))))
-                    for r in chunk
-                ]
-            ),
+            stack_trees([tmap(np.asarray, engine.to_engine_layout(r.variables, g)) for r, g in zip(chunk, gammas)]),
         )
         scaler = (
             jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
