@@ -188,13 +188,13 @@ def plan_run(
     what it will train and how long it should take here and on ``nodes`` Ray nodes."""
     from sonnet_jax.config import BASELINE_MODELS
     from sonnet_jax.train.folds import steps_per_epoch
-    from sonnet_jax.train.runners import _plans, auto_fold_chunk, load_run_data, make_engine
+    from sonnet_jax.train.runners import auto_fold_chunk, fold_plans, load_run_data, make_engine
 
     if windows is None:
         windows, spec = load_run_data(cache, run)
     else:
         windows, spec = windows
-    plans = _plans(windows, run)
+    plans = fold_plans(windows, run)
     t = run.train
     base = {
         "model": run.model.name,

@@ -44,11 +44,11 @@ def _engine(cache, run, exe):
 
 def _scheduler(cache, run, exe):
     """The scheduler of the run's folds (as `loso` plans them) with its first fold in one slot."""
-    from sonnet_jax.train.runners import _plans
+    from sonnet_jax.train.runners import fold_plans
     from sonnet_jax.train.scheduler import _Run
 
     eng, w, _ = _engine(cache, run, exe)
-    sched = _Run(eng, _plans(w, run), None)
+    sched = _Run(eng, fold_plans(w, run), None)
     sched.start(sched.tasks[:1], 1)
     return eng, sched
 
@@ -84,10 +84,10 @@ def _schedule(cache, run, exe):
 
 
 def _plans(cache, run, exe):
-    from sonnet_jax.train.runners import _plans, load_run_data
+    from sonnet_jax.train.runners import fold_plans, load_run_data
 
     w, _ = load_run_data(cache, run)
-    return [(p.test_session, tuple(p.train_idx[:50]), tuple(p.val_idx[:50])) for p in _plans(w, run)]
+    return [(p.test_session, tuple(p.train_idx[:50]), tuple(p.val_idx[:50])) for p in fold_plans(w, run)]
 
 
 def _windows(cache, run, exe):
@@ -129,10 +129,10 @@ def _scaler(cache, run, exe):
 
 def _baseline(cache, run, exe):
     """A baseline's per-fold scores and first test probabilities as `loso` computes them."""
-    from sonnet_jax.train.runners import _plans, _run_baseline, load_run_data
+    from sonnet_jax.train.runners import fold_plans, load_run_data, run_baseline
 
     w, spec = load_run_data(cache, run)
-    per_fold, probs = _run_baseline(run, w, spec, _plans(w, run)[:2])
+    per_fold, probs = run_baseline(run, w, spec, fold_plans(w, run)[:2])
     return [sorted(f.items()) for f in per_fold], np.round(probs[0][:30], 6).tolist()
 
 
@@ -226,10 +226,10 @@ def _prepared_data(cache, run, exe):
 
 def _val_scores(cache, run, exe):
     """Fold 0's validation loss and F1 at init as the scheduler computes them (bites, L2, F1 mode)."""
-    from sonnet_jax.train.runners import _plans
+    from sonnet_jax.train.runners import fold_plans
 
     eng, w, _ = _engine(cache, run, exe)
-    p = _plans(w, run)[0]
+    p = fold_plans(w, run)[0]
     one = eng.init_fold(p.fold_id, p.train_idx, test_idx=p.test_idx)
     st = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], one)
     sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
@@ -240,10 +240,10 @@ def _val_scores(cache, run, exe):
 
 def _scaler_fit(cache, run, exe):
     """Fold 0's min-max scaler as the trainer fits it."""
-    from sonnet_jax.train.runners import _plans
+    from sonnet_jax.train.runners import fold_plans
 
     eng, w, _ = _engine(cache, run, exe)
-    lo, hi = eng.fit_scaler(_plans(w, run)[0].train_idx)
+    lo, hi = eng.fit_scaler(fold_plans(w, run)[0].train_idx)
     return [lo.shape, np.asarray(lo).ravel()[:40].tolist(), np.asarray(hi).ravel()[:40].tolist()]
 
 

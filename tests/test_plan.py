@@ -104,12 +104,12 @@ def test_plan_command_and_loso_dry_run_train_nothing(tiny_cache, tmp_path, capsy
 def test_real_calibration_is_finite(tiny_cache):
     """The calibration runs the engine's own compiled epoch (a few steps) and times it."""
     from sonnet_jax.config import resolve
-    from sonnet_jax.train.runners import _plans, load_run_data, make_engine
+    from sonnet_jax.train.runners import fold_plans, load_run_data, make_engine
 
     run, exe = resolve("tiny", "triplet-tcn", {"data.fps": 5.0})
     windows, spec = load_run_data(tiny_cache, run)
     engine = make_engine(run, exe, spec, windows)
-    c = P.calibrate(engine, _plans(windows, run), 2, steps=2, reps=1)
+    c = P.calibrate(engine, fold_plans(windows, run), 2, steps=2, reps=1)
     assert c["fold_chunk"] == 2 and c["loss_finite"] and c["step_time_s"] > 0 and c["val_time_s"] > 0
     assert ("epoch" in {k[0] for k in engine._cache}) and c["compile_s"] > 0
 

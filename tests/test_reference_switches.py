@@ -28,10 +28,10 @@ _run = tiny_run
 
 
 def _engine(cache, run, exe):
-    from sonnet_jax.train.runners import _plans, load_run_data, make_engine
+    from sonnet_jax.train.runners import fold_plans, load_run_data, make_engine
 
     w, spec = load_run_data(cache, run)
-    return make_engine(run, exe, spec, w), w, _plans(w, run)
+    return make_engine(run, exe, spec, w), w, fold_plans(w, run)
 
 
 def _slot(tree):
@@ -122,16 +122,16 @@ def _run_args(monkeypatch, validation):
 
 
 def test_test_session_validation_leaves_the_trained_windows_alone(cache):
-    from sonnet_jax.train.runners import _plans, load_run_data
+    from sonnet_jax.train.runners import fold_plans, load_run_data
 
     run, _ = _run("triplet-tcn")
     w, _ = load_run_data(cache, run)
-    a, b = _plans(w, run), _plans(w, run.override("train.validation=test-session"))
+    a, b = fold_plans(w, run), fold_plans(w, run.override("train.validation=test-session"))
     for p, q in zip(a, b):
         assert np.array_equal(p.train_idx, q.train_idx) and np.array_equal(q.val_idx, p.test_idx)
         assert not np.isin(p.val_idx, p.test_idx).any()
     svm, _ = _run("svm")  # a baseline trains on train + val: it never takes the test session as validation
-    for p in _plans(w, svm.override("train.validation=test-session")):
+    for p in fold_plans(w, svm.override("train.validation=test-session")):
         assert not np.isin(p.val_idx, p.test_idx).any()
 
 

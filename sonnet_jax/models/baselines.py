@@ -109,9 +109,6 @@ class LinearSGD:
     loss: str = "hinge"  # SGDClassifier loss: "hinge" (linear SVM) or "log_loss" (logistic)
 
 
-LinearSVM = LinearSGD  # the name the SVM baseline was introduced under
-
-
 def _check_loss(loss: str) -> str:
     if loss not in LOSSES.values():
         raise ValueError(f"loss must be one of {sorted(LOSSES.values())} (baselines {list(LOSSES)}), got {loss!r}")
@@ -311,11 +308,11 @@ def _fit_out_of_core(
 def svm_decision(
     model: LinearSGD, x, bite, *, index: np.ndarray | None = None, chunk_bytes: int = CHUNK_BYTES
 ) -> np.ndarray:
-    """Margin scores (float32, (N,) or (len(index),)); score >= 0 <-> class 1. For the log loss
-    the score is the logit of the fitted probability.
+    """Margin scores (float32, (N,) or (len(index),)). For the log loss the score is the logit of
+    the fitted probability.
 
-    Use as logits: metrics.metrics_from_logits(y, scores, threshold=0.5) predicts score >= 0.
-    (sklearn's predict uses score > 0; they differ only for a score of exactly 0.)
+    The LOSO runner (sonnet_jax/train/runners.py: run_baseline) predicts class 1 for score > 0, as
+    sklearn's predict does, and writes sigmoid(score) as the probability.
     """
     bite, _ = _check_inputs(x, bite, None, model.gamma)
     if tuple(x.shape[1:]) != model.window_shape:
@@ -330,55 +327,3 @@ def svm_decision(
         out[pos + order] = model.clf.decision_function(z).astype(np.float32)
         pos += len(rows)
     return out
-
-
-def svm_loso(
-    x,
-    bite,
-    y,
-    session,
-    *,
-    test_sessions: Sequence[str] | None = None,
-    gamma: int = 100,
-    alpha: float = 1e-4,
-    seed: int = 0,
-    return_models: bool = False,
-    loss: str = "hinge",
-    **fit_kwargs,
-):
-    """Leave-one-session-out linear SGD model (`loss` as in svm_fit; default the linear SVM):
-    for each test session, fit on all other sessions, test on it.
-
-    `session` (N,) holds each window's 2-digit session id. `test_sessions` defaults to every
-    session present. Returns a list of per-fold dicts {"session", "n_train", "n_test",
-    accuracy, precision, recall, f1, mcc, nmcc} (feed it to metrics.aggregate), and with
-    `return_models` also the list of fitted LinearSGD models (same order).
-    Extra keyword arguments go to svm_fit (max_iter, tol, memory_bytes, chunk_bytes, ...).
-    """
-    _check_loss(loss)
-    bite, y = _check_inputs(x, bite, y, gamma)
-    session = np.asarray(session).astype(object)
-    if session.shape != (x.shape[0],):
-        raise ValueError(f"session must have shape ({x.shape[0]},), got {session.shape}")
-    bad = [s for s in set(session.tolist()) if not _is_session_id(s)]
-    if bad:
-        raise DataError(f"svm_loso: session ids must be 2-digit strings like '07', got {bad[0]!r}")
-    present = sorted(set(session.tolist()))
-    if test_sessions is None:
-        test_sessions = present
-    test_sessions = list(test_sessions)
-    missing = [s for s in test_sessions if s not in present]
-    if missing:
-        raise DataError(f"svm_loso: test session(s) {missing} have no windows (present: {present})")
-    if len(present) < 2:
-        raise DataError("svm_loso: LOSO needs at least 2 sessions")
-    folds, models = [], []
-    for s in test_sessions:
-        test = np.flatnonzero(session == s)
-        train = np.flatnonzero(session != s)
-        model = svm_fit(x, bite, y, gamma=gamma, alpha=alpha, seed=seed, index=train, loss=loss, **fit_kwargs)
-        scores = svm_decision(model, x, bite, index=test, chunk_bytes=fit_kwargs.get("chunk_bytes", CHUNK_BYTES))
-        m = M.metrics_from_logits(y[test], scores, threshold=0.5)
-        folds.append({"session": s, "n_train": len(train), "n_test": len(test), **{k: float(v) for k, v in m.items()}})
-        models.append(model)
-    return (folds, models) if return_models else folds

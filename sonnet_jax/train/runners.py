@@ -76,7 +76,7 @@ def _meta(cache, windows: Windows, spec: FeatureSpec, mode: str) -> dict:
     return {"mode": mode, "cache": str(cache), "cache_key": windows.manifest["key"], "feature_spec": spec.to_dict()}
 
 
-def _plans(windows: Windows, run: RunConfig) -> list[FoldPlan]:
+def fold_plans(windows: Windows, run: RunConfig) -> list[FoldPlan]:
     t = run.train
     return plan_folds(
         windows.session,
@@ -119,10 +119,10 @@ def run_loso(
         resuming = rd.prepare(run, exe, _meta(cache, windows, spec, "loso"), overwrite)
         if resuming and (summary := _summary_if_done(rd)) is not None:
             return summary
-        plans = _plans(windows, run)
+        plans = fold_plans(windows, run)
         t_all = time.perf_counter()
         if run.model.name in BASELINES:
-            per_fold, probs = _run_baseline(run, windows, spec, plans)
+            per_fold, probs = run_baseline(run, windows, spec, plans)
             curves, timings = [], {"train_seconds": time.perf_counter() - t_all}
         else:
             per_fold, probs, curves, timings = _run_neural(run, exe, spec, windows, plans, rd, resuming, quiet, remote)
@@ -130,7 +130,7 @@ def run_loso(
         return _write_outputs(rd, windows, plans, per_fold, probs, curves, timings)
 
 
-def _run_baseline(run: RunConfig, windows: Windows, spec, plans):
+def run_baseline(run: RunConfig, windows: Windows, spec, plans):
     name, gamma = run.model.name, run.model.gamma
     if name != "always-feed":  # svm, logistic-sgd: one design, the loss differs (models/baselines.py)
         from sonnet_jax.models.baselines import LOSSES, svm_decision, svm_fit
@@ -289,7 +289,7 @@ def train_fold_chunk(
 
     windows, spec = load_run_data(cache, run)
     want = {int(f) for f in fold_ids}
-    plans = [p for p in _plans(windows, run) if p.fold_id in want]
+    plans = [p for p in fold_plans(windows, run) if p.fold_id in want]
     if len(plans) != len(want):
         raise ValueError(f"{cache}: folds {sorted(want - {p.fold_id for p in plans})} are not in this cache's plan")
     engine = make_engine(run, exe, spec, windows, folded_bite=folded)
@@ -383,7 +383,7 @@ def run_loso_grid(
             return summaries
         base = runs[todo[0]]
         hypers = [{"gamma": int(runs[i].model.gamma), "lr": float(runs[i].train.lr)} for i in todo]
-        plans = _plans(windows, base)
+        plans = fold_plans(windows, base)
         engine = make_engine(base, exe, spec, windows, folded_bite=folded)
         group = RunDir(state_dir)
         group.path.mkdir(parents=True, exist_ok=True)
