@@ -1,4 +1,6 @@
-"""Helpers shared by the command modules: the run settings every training command takes."""
+"""Helpers shared by the command modules: the run settings (--preset, --set, the shorthand flags) that
+`loso`, `plan`, `train-deploy` and `config` take; `sweep` and `demo` take a preset, and a sweep file
+sets the rest."""
 
 from __future__ import annotations
 

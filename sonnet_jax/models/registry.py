@@ -34,9 +34,6 @@ class Model:
     apply: Callable  # apply(variables, batch, *, cfg, spec, train, rng=None) -> (logits (B,), new_batch_stats)
     l2_penalty: Callable  # l2_penalty(params, cfg) -> scalar
     uses_target_frames: bool
-    # the Dense layer whose last 2 * gamma kernel rows read the repeated bite features
-    # (``[b0, b1] * gamma`` at the end of its input): the trainer's folded-gamma form sums them
-    bite_layer: str = "out"
 
 
 _MODELS = {
@@ -46,7 +43,6 @@ _MODELS = {
         partial(sonnet.apply, triplet=True),
         sonnet.l2_penalty,
         True,
-        "dense1",
     ),
     "couplet-sonnet": Model(
         "couplet-sonnet",
@@ -54,13 +50,12 @@ _MODELS = {
         partial(sonnet.apply, triplet=False),
         sonnet.l2_penalty,
         False,
-        "dense1",
     ),
     "triplet-tcn": Model(
-        "triplet-tcn", partial(tcn.init, triplet=True), partial(tcn.apply, triplet=True), tcn.l2_penalty, True, "out"
+        "triplet-tcn", partial(tcn.init, triplet=True), partial(tcn.apply, triplet=True), tcn.l2_penalty, True
     ),
     "couplet-tcn": Model(
-        "couplet-tcn", partial(tcn.init, triplet=False), partial(tcn.apply, triplet=False), tcn.l2_penalty, False, "out"
+        "couplet-tcn", partial(tcn.init, triplet=False), partial(tcn.apply, triplet=False), tcn.l2_penalty, False
     ),
 }
 
@@ -70,10 +65,6 @@ def get_model(name: str) -> Model:
         return _MODELS[name]
     except KeyError:
         raise ValueError(f"unknown model {name!r}; choose from {MODEL_NAMES}") from None
-
-
-def l2_penalty(params, cfg: ModelConfig):
-    return get_model(cfg.name).l2_penalty(params, cfg)
 
 
 def param_count(variables) -> int:
