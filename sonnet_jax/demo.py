@@ -33,7 +33,7 @@ def run_demo(
     from sonnet_jax.eval.audit import audit_cache, write_audit
     from sonnet_jax.eval.report import report_runs
     from sonnet_jax.ops import onednn
-    from sonnet_jax.sweep.data import _same_params
+    from sonnet_jax.sweep.data import same_params
     from sonnet_jax.train.runners import run_loso
 
     onednn.ensure_built()
@@ -44,7 +44,7 @@ def run_demo(
     data = Path("data_cache") / f"synth-{data_cfg.synth}-seed{data_cfg.synth_seed}"
     cfg = SynthConfig.preset(data_cfg.synth, seed=data_cfg.synth_seed)
     try:
-        ok = _same_params(read_meta(data)["params"], asdict(cfg))
+        ok = same_params(read_meta(data)["params"], asdict(cfg))
     except (ValueError, KeyError, OSError):
         ok = False
     if not ok:

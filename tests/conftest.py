@@ -1,4 +1,6 @@
-"""Shared fixtures: a small hand-made sessions directory (independent of the generator); and the CI
+"""Shared fixtures and helpers: a small hand-made sessions directory (independent of the generator),
+its 5 fps window cache and tiny-preset run settings (tiny_cache, tiny_run), the tiny synthetic
+sessions and cache of one test module (tiny_data); and the CI
 guard: with CI=true a skip of a test of an optional part that CI must run (ONNX, oneDNN, Keras /
 TensorFlow / keras-tcn, Ray) is a failure, naming the test and the skip's reason."""
 
@@ -60,6 +62,18 @@ def make_sessions(root, *, n_sessions=4, minutes=1.5, fps=10.0, seed=0, no_speak
     return root, sessions, events
 
 
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """Tiny synthetic sessions (15 fps) and their 5 fps window cache (one per test module)."""
+    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.windows import build_windows
+
+    root = tmp_path_factory.mktemp("tiny")
+    sess = write_synth(root / "sessions", SynthConfig.preset("tiny", seed=3))
+    cache = build_windows(sess, root / "cache", fps=5.0)
+    return sess, cache
+
+
 @pytest.fixture
 def sessions_dir(tmp_path):
     return make_sessions(tmp_path / "sessions")
@@ -83,7 +97,7 @@ def _skip_reason(rep) -> str:
     return text.removeprefix("Skipped: ")
 
 
-def _required_skip(rep) -> str | None:
+def required_skip(rep) -> str | None:
     """The reason of a skip that CI may not have, or None."""
     if not (ci_enabled() and rep.skipped) or hasattr(rep, "wasxfail"):
         return None
@@ -101,7 +115,7 @@ def _ci_message(reason: str) -> str:
 def pytest_runtest_makereport(item, call):
     outcome = yield
     rep = outcome.get_result()
-    reason = _required_skip(rep)
+    reason = required_skip(rep)
     if reason is not None:
         rep.outcome = "failed"
         rep.longrepr = _ci_message(reason)
@@ -115,7 +129,7 @@ class _CollectSkips:
         self.skips: dict[str, str] = {}  # node id -> reason (each xdist worker reports the module)
 
     def pytest_collectreport(self, report):
-        reason = _required_skip(report)
+        reason = required_skip(report)
         if reason is not None:
             self.skips[report.nodeid] = reason
 

@@ -194,3 +194,80 @@ def save_samples(path: Path, samples: list) -> Path:
     """np.save of the Python list of dicts, as the reference writes all_samples.npy."""
     np.save(path, samples, allow_pickle=True)
     return path
+
+
+# ----------------------------------------------------------------------------------------- whole inputs
+
+
+def sample_entry(rng, main_id, start, label, short_left=0, flat_speaking=True):
+    """One all_samples.npy entry (main/left/right feature dicts of 180 frames at 30 fps, label,
+    main_id, start_frame) with random features; `short_left` frames fewer on the left side."""
+
+    def side(n=180):
+        d = {}
+        for name, w in FEATURE_GROUPS:
+            a = rng.integers(-100, 100, (n, w)) / 4
+            d[name] = a[:, 0].copy() if (w == 1 and flat_speaking) else a
+        d["speaking"] = (d["speaking"] > 0).astype(float)
+        d["time_since_last_bite"] = np.arange(n) / 30.0 + 2.0
+        d["time_since_start"] = np.arange(n) / 30.0 + 100.0
+        d["num_bites"] = np.full(n, 7.0)
+        return d
+
+    return {
+        "main_id": main_id,
+        "start_frame": start,
+        "label": label,
+        "main": side(),
+        "left": side(180 - short_left),
+        "right": side(),
+    }
+
+
+N07 = 800  # 26.7 s at 30 fps: room for one negative window
+
+
+def build_real(root, sessions=("07", "09"), n=N07):
+    """Real-HHCD raw files under `root` (openpose/, rtgene/, speaking/ except session 09, eaf/) for
+    `sessions`, `n` frames each; returns {diner: (people, rtgene frames, gaze, head, speaking)}."""
+    rng = np.random.default_rng(7)
+    truth = {}
+    lifts = {1: [(7000, 7300, "fork"), (26000, 26500, "spoon")], 2: [(9000, 9100, "hand")], 3: []}
+    for s in sessions:
+        for pos in (1, 2, 3):
+            d = f"{s}_{pos}"
+            people = [None if (i % 50 == 7) else person(rng, zero_body=(1,) if i % 3 == 0 else ()) for i in range(n)]
+            write_openpose(root / "openpose" / d, d, people)
+            frames = [f for f in range(n) if f % 40 != 5]
+            gaze = rng.integers(-40, 40, (len(frames), 2)) / 64
+            head = rng.integers(-100, 100, (len(frames), 2)) / 32
+            (root / "rtgene").mkdir(parents=True, exist_ok=True)
+            write_rtgene(root / "rtgene" / f"{d}.csv", d, frames, gaze, head, names="video", index=True)
+            sp = (rng.random(n) > 0.6).astype(float)
+            if s != "09":
+                (root / "speaking").mkdir(parents=True, exist_ok=True)
+                if pos == 2:
+                    np.save(root / "speaking" / f"{d}.npy", sp[: n - 5])  # 5 frames short: padded + warning
+                else:
+                    pd.DataFrame({"frame": np.arange(n), "speaking": sp.astype(int)}).to_csv(
+                        root / "speaking" / f"{d}.csv", index=False
+                    )
+            (root / "eaf").mkdir(parents=True, exist_ok=True)
+            write_eaf(root / "eaf" / f"{d}.eaf", {"food_lifted": lifts[pos], "mouth_open": [(6700, 6900, "")]})
+            truth[d] = (people, frames, gaze, head, sp)
+    return truth
+
+
+def real_roots(root):
+    """import_real's root arguments for the files build_real wrote under `root`."""
+    return dict(
+        openpose_root=root / "openpose",
+        rtgene_root=root / "rtgene",
+        speaking_root=root / "speaking",
+        eaf_root=root / "eaf",
+    )
+
+
+def tiny_real(root, n=200):
+    """build_real for session 07 alone, `n` frames."""
+    return build_real(root, sessions=("07",), n=n)

@@ -21,16 +21,16 @@ from tests.conftest import make_sessions
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    from tests.test_formats import _sample, _tiny_real
+    from tests.hhcd_fixtures import sample_entry, tiny_real
 
     b = tmp_path_factory.mktemp("bad")
     sessions, _, _ = make_sessions(b / "sessions", n_sessions=2, minutes=1.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         W.build_windows(sessions, b / "cache", fps=5.0)
-    _tiny_real(b / "raw", n=120)
+    tiny_real(b / "raw", n=120)
     rng = np.random.default_rng(0)
-    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "07_1", 600, 0), _sample(rng, "07_3", 900, 1)]
+    samples = [sample_entry(rng, "07_2", 300, 1), sample_entry(rng, "07_1", 600, 0), sample_entry(rng, "07_3", 900, 1)]
     np.save(b / "all_samples.npy", np.array(samples, dtype=object), allow_pickle=True)
     return b
 
@@ -96,7 +96,7 @@ def _eaf_dangling(raw: Path):
 
 
 def _eaf_no_lifts(raw: Path):
-    from tests.test_formats import write_eaf
+    from tests.hhcd_fixtures import write_eaf
 
     for pos in (1, 2, 3):
         write_eaf(raw / "eaf" / f"07_{pos}.eaf", {"mouth_open": [(6700, 6900, "")]})

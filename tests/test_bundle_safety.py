@@ -19,7 +19,7 @@ from sonnet_jax.runtime import BundleError, load_bundle, read_safetensors, write
 from sonnet_jax.runtime.bundle import file_sha256, flatten, manifest_digest
 from sonnet_jax.runtime.models import expected_shapes
 from sonnet_jax.spec import FeatureSpec
-from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
+from tests.run_fixtures import make_run
 
 
 @pytest.fixture(scope="module")

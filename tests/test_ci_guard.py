@@ -134,8 +134,8 @@ def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
     are the ones the guard turns into failures; the CPU-dependent bf16 reason is not."""
     from types import SimpleNamespace
 
-    from tests.conftest import _required_skip
-    from tests.test_onednn import needs_native_bf16, needs_onednn
+    from tests.conftest import required_skip
+    from tests.marks import needs_native_bf16, needs_onednn
 
     def rep(reason):
         return SimpleNamespace(skipped=True, longrepr=("f.py", 1, f"Skipped: {reason}"))
@@ -149,7 +149,7 @@ def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
     reasons += [missing.replace("sonnet_jax_no_such_module", m) for m in ("keras", "tcn", "ray")]
     monkeypatch.setenv("CI", "true")
     for r in reasons:
-        assert _required_skip(rep(r)) == r, r
-    assert _required_skip(rep(needs_native_bf16.kwargs["reason"])) is None
+        assert required_skip(rep(r)) == r, r
+    assert required_skip(rep(needs_native_bf16.kwargs["reason"])) is None
     monkeypatch.delenv("CI")
-    assert all(_required_skip(rep(r)) is None for r in reasons)
+    assert all(required_skip(rep(r)) is None for r in reasons)

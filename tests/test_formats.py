@@ -24,7 +24,18 @@ from sonnet_jax.data.formats import (
 from sonnet_jax.data.labels import derive_labels, read_label_table, write_label_table
 from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
 from sonnet_jax.spec import FEATURE_GROUPS, FRAME_WIDTH, codiners, group_slices
-from tests.hhcd_fixtures import REFERENCE_SIDES, expected_openpose_row, person, write_eaf, write_openpose
+from tests.hhcd_fixtures import (
+    N07,
+    REFERENCE_SIDES,
+    build_real,
+    expected_openpose_row,
+    person,
+    real_roots,
+    sample_entry,
+    tiny_real,
+    write_eaf,
+    write_openpose,
+)
 from tests.hhcd_fixtures import write_rtgene as _write_rtgene
 
 SL = group_slices()
@@ -278,28 +289,6 @@ def test_eaf_damage(tmp_path, damage, match):
 # ----------------------------------------------------------------------------------------- all_samples.npy
 
 
-def _sample(rng, main_id, start, label, short_left=0, flat_speaking=True):
-    def side(n=180):
-        d = {}
-        for name, w in FEATURE_GROUPS:
-            a = rng.integers(-100, 100, (n, w)) / 4
-            d[name] = a[:, 0].copy() if (w == 1 and flat_speaking) else a
-        d["speaking"] = (d["speaking"] > 0).astype(float)
-        d["time_since_last_bite"] = np.arange(n) / 30.0 + 2.0
-        d["time_since_start"] = np.arange(n) / 30.0 + 100.0
-        d["num_bites"] = np.full(n, 7.0)
-        return d
-
-    return {
-        "main_id": main_id,
-        "start_frame": start,
-        "label": label,
-        "main": side(),
-        "left": side(180 - short_left),
-        "right": side(),
-    }
-
-
 def _frame(side_dict):
     cols = []
     for name, w in FEATURE_GROUPS:
@@ -324,10 +313,10 @@ def _save_samples(path, samples):
 def test_all_samples_layout_and_14_2_repair(tmp_path):
     rng = np.random.default_rng(5)
     samples = [
-        _sample(rng, "07_2", 300, 1),
-        _sample(rng, "14_2", 900, 0, short_left=3, flat_speaking=False),
-        _sample(rng, "03_1", -40, 1),
-        _sample(rng, "09_3", 5000, 0),
+        sample_entry(rng, "07_2", 300, 1),
+        sample_entry(rng, "14_2", 900, 0, short_left=3, flat_speaking=False),
+        sample_entry(rng, "03_1", -40, 1),
+        sample_entry(rng, "09_3", 5000, 0),
     ]
     samples[3]["main"]["num_bites"] = np.linspace(0, 12, 180)
     p = _save_samples(tmp_path / "all_samples.npy", samples)
@@ -374,7 +363,7 @@ def test_all_samples_layout_and_14_2_repair(tmp_path):
 )
 def test_all_samples_damage(tmp_path, damage, match):
     rng = np.random.default_rng(6)
-    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "14_2" if "14_2" in damage else "05_3", 600, 0)]
+    samples = [sample_entry(rng, "07_2", 300, 1), sample_entry(rng, "14_2" if "14_2" in damage else "05_3", 600, 0)]
     s = samples[1]
     if damage == "short_right":
         s["right"]["gaze"] = s["right"]["gaze"][:170]
@@ -396,51 +385,11 @@ def test_all_samples_damage(tmp_path, damage, match):
 
 # ----------------------------------------------------------------------------------------- import_real
 
-N07 = 800  # 26.7 s at 30 fps: room for one negative window
-
-
-def _build_real(root, sessions=("07", "09"), n=N07):
-    rng = np.random.default_rng(7)
-    truth = {}
-    lifts = {1: [(7000, 7300, "fork"), (26000, 26500, "spoon")], 2: [(9000, 9100, "hand")], 3: []}
-    for s in sessions:
-        for pos in (1, 2, 3):
-            d = f"{s}_{pos}"
-            people = [None if (i % 50 == 7) else _person(rng, zero_body=(1,) if i % 3 == 0 else ()) for i in range(n)]
-            write_openpose(root / "openpose" / d, d, people)
-            frames = [f for f in range(n) if f % 40 != 5]
-            gaze = rng.integers(-40, 40, (len(frames), 2)) / 64
-            head = rng.integers(-100, 100, (len(frames), 2)) / 32
-            (root / "rtgene").mkdir(parents=True, exist_ok=True)
-            write_rtgene(root / "rtgene" / f"{d}.csv", d, frames, gaze, head)
-            sp = (rng.random(n) > 0.6).astype(float)
-            if s != "09":
-                (root / "speaking").mkdir(parents=True, exist_ok=True)
-                if pos == 2:
-                    np.save(root / "speaking" / f"{d}.npy", sp[: n - 5])  # 5 frames short: padded + warning
-                else:
-                    pd.DataFrame({"frame": np.arange(n), "speaking": sp.astype(int)}).to_csv(
-                        root / "speaking" / f"{d}.csv", index=False
-                    )
-            (root / "eaf").mkdir(parents=True, exist_ok=True)
-            write_eaf(root / "eaf" / f"{d}.eaf", {"food_lifted": lifts[pos], "mouth_open": [(6700, 6900, "")]})
-            truth[d] = (people, frames, gaze, head, sp)
-    return truth
-
-
-def _roots(root):
-    return dict(
-        openpose_root=root / "openpose",
-        rtgene_root=root / "rtgene",
-        speaking_root=root / "speaking",
-        eaf_root=root / "eaf",
-    )
-
 
 def test_import_real_round_trip(tmp_path):
-    truth = _build_real(tmp_path / "raw")
+    truth = build_real(tmp_path / "raw")
     with pytest.warns(UserWarning, match="NaN-padding"):
-        out = import_real(tmp_path / "out", **_roots(tmp_path / "raw"))
+        out = import_real(tmp_path / "out", **real_roots(tmp_path / "raw"))
     meta = read_meta(out)
     assert meta["sessions"] == ["07", "09"] and meta["source"] == "hhcd" and meta["fps"] == 30.0
     assert meta["params"]["openpose_root"] == str(tmp_path / "raw" / "openpose")
@@ -480,13 +429,9 @@ def test_import_real_round_trip(tmp_path):
     assert l07[["Name", "Start Frame", "label"]].values.tolist() == [["07_1", 30, 1], ["07_1", 600, 1], ["07_2", 90, 1]]
 
 
-def _tiny_real(root, n=200):
-    return _build_real(root, sessions=("07",), n=n)
-
-
 def test_import_real_label_table_and_unknown_session(tmp_path):
     raw = tmp_path / "raw"
-    _tiny_real(raw)
+    tiny_real(raw)
     lt = pd.DataFrame(
         {
             "Name": ["07_1", "07_3"],
@@ -499,7 +444,7 @@ def test_import_real_label_table_and_unknown_session(tmp_path):
     write_label_table(lt, tmp_path / "labels.csv")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out = import_real(tmp_path / "out", **_roots(raw), label_table=tmp_path / "labels.csv")
+        out = import_real(tmp_path / "out", **real_roots(raw), label_table=tmp_path / "labels.csv")
     back = read_label_table(out / "labels.csv")
     assert back[["Name", "Start Frame", "label"]].values.tolist() == [["07_1", 10, 1], ["07_3", 15, 0]]
     lt2 = pd.concat(
@@ -514,7 +459,7 @@ def test_import_real_label_table_and_unknown_session(tmp_path):
     with pytest.raises(DataError, match=r"labels2.csv.*\['12'\]"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            import_real(tmp_path / "out2", **_roots(raw), label_table=tmp_path / "labels2.csv")
+            import_real(tmp_path / "out2", **real_roots(raw), label_table=tmp_path / "labels2.csv")
 
 
 @pytest.mark.parametrize(
@@ -532,7 +477,7 @@ def test_import_real_label_table_and_unknown_session(tmp_path):
 )
 def test_import_real_damage(tmp_path, damage, match):
     raw = tmp_path / "raw"
-    _tiny_real(raw)
+    tiny_real(raw)
     kw = {}
     if damage == "eaf_unknown_session":
         write_eaf(raw / "eaf" / "31_1.eaf", {"food_lifted": [(9000, 9100, "fork")]})
@@ -557,13 +502,13 @@ def test_import_real_damage(tmp_path, damage, match):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with pytest.raises(DataError, match=match):
-            import_real(tmp_path / "out", **_roots(raw), **kw)
+            import_real(tmp_path / "out", **real_roots(raw), **kw)
     assert not (tmp_path / "out" / "meta.json").exists()
 
 
 def test_import_real_eaf_mapping(tmp_path):
     raw = tmp_path / "raw"
-    _tiny_real(raw, n=250)
+    tiny_real(raw, n=250)
     mapping = {}
     for pos in (1, 2, 3):
         src = raw / "eaf" / f"07_{pos}.eaf"
@@ -572,7 +517,7 @@ def test_import_real_eaf_mapping(tmp_path):
         mapping[f"07_{pos}"] = dst
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out = import_real(tmp_path / "out", **{**_roots(raw), "eaf_root": mapping})
+        out = import_real(tmp_path / "out", **{**real_roots(raw), "eaf_root": mapping})
     ev = load_events(out)
     assert ev[ev["tier"] == "food_lifted"]["start_ms"].tolist() == [7000, 26000, 9000]
     assert sorted(read_meta(out)["params"]["eaf_root"]) == ["07_1", "07_2", "07_3"]
@@ -709,7 +654,7 @@ def test_import_reference_layout_and_cache(tmp_path):
     raw = tmp_path / "raw"
     truth = _reference_raw(raw)
     with pytest.warns(UserWarning, match="infinite keypoint"):
-        out = import_real(tmp_path / "out", **_roots(raw))
+        out = import_real(tmp_path / "out", **real_roots(raw))
     meta = read_meta(out)
     assert meta["inf_read_as_missing"] == {"07": 1, "09": 0}
     s07, s09 = load_session(out, "07"), load_session(out, "09")
@@ -744,11 +689,11 @@ def test_import_refuses_both_speaking_kinds(tmp_path):
     _reference_raw(raw, n=120)
     np.save(raw / "speaking" / "07_1.npy", np.zeros(120))
     with pytest.raises(DataError, match="session 07 has both a per-session speaking file"):
-        import_real(tmp_path / "out", **_roots(raw))
+        import_real(tmp_path / "out", **real_roots(raw))
     (raw / "speaking" / "07_1.npy").unlink()
     np.save(raw / "speaking" / "7.npy", np.zeros(120))
     with pytest.raises(DataError, match=r"7.npy: name: .*2-digit session id"):
-        import_real(tmp_path / "out", **_roots(raw))
+        import_real(tmp_path / "out", **real_roots(raw))
 
 
 def _reference_world(rng, sessions=("14", "09"), n=900):
@@ -836,7 +781,7 @@ def test_all_samples_malicious_pickle_does_not_run(tmp_path, cls, shown):
 
     marker = tmp_path / "pwned"
     rng = np.random.default_rng(24)
-    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "07_1", 600, 0)]
+    samples = [sample_entry(rng, "07_2", 300, 1), sample_entry(rng, "07_1", 600, 0)]
     samples[1]["label"] = cls(marker)
     p = tmp_path / "evil.npy"
     np.save(p, np.array(samples, dtype=object), allow_pickle=True)
@@ -858,7 +803,7 @@ def test_all_samples_not_an_object_array(tmp_path):
     with pytest.raises(DataError, match="all_samples.npy: not a readable .npy file"):
         load_all_samples(p)
     rng = np.random.default_rng(25)
-    samples = [_sample(rng, "09_2", 300, 1), _sample(rng, "09_1", 600, 0)]
+    samples = [sample_entry(rng, "09_2", 300, 1), sample_entry(rng, "09_1", 600, 0)]
     samples[1]["main"]["speaking"] = None
     np.save(p, np.array(samples, dtype=object), allow_pickle=True)
     with pytest.raises(DataError, match=r"sample 1 \(diner 09_1\): speaking is None for \['main'\]"):
@@ -869,7 +814,7 @@ def test_all_samples_written_by_numpy_1(tmp_path):
     """The reference ran numpy 1.x, whose pickles name numpy.core.multiarray: read the same."""
     rng = np.random.default_rng(26)
     p = tmp_path / "all_samples.npy"
-    samples = [_sample(rng, "07_2", 300, 1), _sample(rng, "07_1", 600, 0)]
+    samples = [sample_entry(rng, "07_2", 300, 1), sample_entry(rng, "07_1", 600, 0)]
     np.save(p, np.array(samples, dtype=object), allow_pickle=True)
     new = load_all_samples(p)
     b = p.read_bytes()

@@ -10,15 +10,8 @@ import numpy as np
 import pytest
 
 from sonnet_jax.ops import conv, onednn
+from tests.marks import needs_native_bf16, needs_onednn
 
-needs_onednn = pytest.mark.skipif(
-    not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}"
-)
-# bf16 convs run only where the CPU has it natively (elsewhere conv2d refuses them, as tested below)
-_BF16, _BF16_WHY = onednn.native_bf16()
-needs_native_bf16 = pytest.mark.skipif(
-    not (onednn.available() and _BF16), reason=f"bf16 needs oneDNN and a CPU with native bf16 ({_BF16_WHY})"
-)
 TCN_NARROW = (3, 1, 8, 16)  # a quick-preset-like TCN kernel: float32 "auto" gives it im2col
 
 CASES = [  # B, H, W, Cin, Cout, k, stride, padding, dilation

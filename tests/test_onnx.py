@@ -18,7 +18,7 @@ from sonnet_jax.models.registry import MODEL_NAMES
 from sonnet_jax.runtime import BundleError, Predictor, StreamingPredictor, load_bundle
 from sonnet_jax.runtime.bundle import ONNX_INPUTS as ONNX_IN
 from sonnet_jax.spec import FeatureSpec
-from tests.test_export import jax_proba, make_run, tiny_data  # noqa: F401 (a fixture)
+from tests.run_fixtures import jax_proba, make_run
 
 
 @pytest.fixture(scope="module")

@@ -189,24 +189,24 @@ def test_synth_cli_never_touches_a_user_folder(tmp_path, capsys):
 
 
 def test_import_policy(tmp_path, capsys):
-    from tests.test_formats import _roots, _tiny_real
+    from tests.hhcd_fixtures import real_roots, tiny_real
 
     raw = tmp_path / "raw"
-    _tiny_real(raw, n=150)
+    tiny_real(raw, n=150)
     for out in (raw, raw / "openpose", raw / "openpose" / "sub", tmp_path):
         with pytest.raises(OutputError, match="would overlap the input"):
-            import_real(out, **_roots(raw))
+            import_real(out, **real_roots(raw))
     user = _user_folder(tmp_path / "mine")
     before = _snapshot(user)
     with pytest.raises(OutputError, match="not a sonnet-jax sessions"):
-        import_real(user, **_roots(raw))
+        import_real(user, **real_roots(raw))
     assert _snapshot(user) == before
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out = import_real(tmp_path / "out", **_roots(raw))
+        out = import_real(tmp_path / "out", **real_roots(raw))
         with pytest.raises(OutputError, match="holds a sessions directory already; pass --overwrite"):
-            import_real(out, **_roots(raw))
-        import_real(out, **_roots(raw), overwrite=True)
+            import_real(out, **real_roots(raw))
+        import_real(out, **real_roots(raw), overwrite=True)
     args = [
         "import",
         "--openpose",

@@ -11,7 +11,7 @@ import pytest
 from sonnet_jax.data.session import load_events
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.deploy.replay import FEED_DURATION_S, POLICIES, format_summary, replay
-from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
+from tests.run_fixtures import make_run
 
 
 @pytest.fixture(scope="module")

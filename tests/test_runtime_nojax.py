@@ -48,7 +48,7 @@ def env(tmp_path_factory):
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.deploy.export import export_bundle
-    from tests.test_export import make_run
+    from tests.run_fixtures import make_run
 
     root = tmp_path_factory.mktemp("rt")
     sess = write_synth(root / "sessions", SynthConfig.preset("tiny", seed=4))
@@ -131,7 +131,7 @@ def test_runtime_runs_without_jax(env, tmp_path):
     have_onnx = all(importlib.util.find_spec(m) for m in ("onnxruntime", "jax2onnx", "onnx"))
     if have_onnx:
         from sonnet_jax.deploy.export import export_bundle
-        from tests.test_export import make_run
+        from tests.run_fixtures import make_run
 
         extra = [
             str(
@@ -296,7 +296,7 @@ def test_stream_errors(env, tmp_path):
 
 def test_stream_accepts_full_frames_for_a_reduced_bundle(env):
     from sonnet_jax.deploy.export import export_bundle
-    from tests.test_export import make_run
+    from tests.run_fixtures import make_run
 
     out = export_bundle(
         make_run(env["root"] / "run-ns", env["cache"], "couplet-tcn", drop=("speaking",)), env["root"] / "bundle-ns"

@@ -319,7 +319,8 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
     return cfg
 
 
-def _canon(obj) -> str:
+def canonical_json(obj) -> str:
+    """Compact JSON with sorted keys: equal settings give equal text (identity keys, comparisons)."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 

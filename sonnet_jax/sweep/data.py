@@ -19,7 +19,7 @@ def sweep_data_config(cfg: SweepConfig) -> DataConfig:
     return run.data
 
 
-def _same_params(a, b) -> bool:
+def same_params(a, b) -> bool:
     """Canonical comparison (tuples and lists alike, key order ignored)."""
     return json.dumps(jsonable(a), sort_keys=True) == json.dumps(jsonable(b), sort_keys=True)
 
@@ -54,7 +54,7 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
     droot.mkdir(parents=True, exist_ok=True)
     with FileLock(droot.parent / f".{droot.name}.lock", wait=True):
         try:
-            ok = _same_params(read_meta(sdir)["params"], asdict(scfg))
+            ok = same_params(read_meta(sdir)["params"], asdict(scfg))
         except (ValueError, KeyError, OSError):
             ok = False
         if not ok:

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from sonnet_jax.io.atomic import write_csv
-from sonnet_jax.sweep.config import FOLD_COLUMNS, Point, _canon
+from sonnet_jax.sweep.config import FOLD_COLUMNS, Point, canonical_json
 
 
 def point_dir(out: Path, p: Point) -> Path:
@@ -27,7 +27,7 @@ def is_done(out: Path, p: Point) -> bool:
         info = json.loads((d / "point.json").read_text())
     except json.JSONDecodeError:
         return False
-    return _canon(info.get("params")) == _canon(p.params)
+    return canonical_json(info.get("params")) == canonical_json(p.params)
 
 
 def _read_csv(path) -> pd.DataFrame:

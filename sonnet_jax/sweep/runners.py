@@ -30,7 +30,7 @@ from sonnet_jax.config import PRESET_NAMES, ConfigError
 from sonnet_jax.io.atomic import write_bytes, write_json
 from sonnet_jax.io.locks import FileLock
 from sonnet_jax.io.outdir import check_output
-from sonnet_jax.sweep.config import Point, SweepConfig, _canon, expand_grid, load_sweep, sweep_from_dict
+from sonnet_jax.sweep.config import Point, SweepConfig, canonical_json, expand_grid, load_sweep, sweep_from_dict
 from sonnet_jax.sweep.data import prepare_data
 from sonnet_jax.sweep.results import is_done, point_dir, write_results
 
@@ -239,7 +239,7 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
         if p.model not in NEURAL or exe.strategy == "sequential":
             groups[f"single:{p.name}"] = [p]
             continue
-        key = _canon({"run": grid_base(run).to_dict(), "exec": exe.__dict__})
+        key = canonical_json({"run": grid_base(run).to_dict(), "exec": exe.__dict__})
         why = foldable(run)
         if why is not None:
             if key not in warned and not quiet:
