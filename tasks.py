@@ -4,7 +4,7 @@
     python3 tasks.py demo               # install, then the main job: quick LOSO on synthetic HHCD, Table 2
     python3 tasks.py test [PYTEST ARGS] # install with the test extras, run pytest (every test; one worker per core)
     python3 tasks.py test -m "not slow" # the fast subset (the inner loop)
-    python3 tasks.py lint               # ruff check and ruff format --check
+    python3 tasks.py lint               # ruff check, the private-import check, ruff format --check
     python3 tasks.py bench              # install, run the CI-size benchmark suite (writes benchmarks/report.md)
 
 Every task also tries the optional extras (in their own pip calls, so that an index without them
@@ -14,10 +14,13 @@ benchmarks, [onnx] (the ONNX export and ONNX Runtime backend).
 
 from __future__ import annotations
 
+import ast
+import fnmatch
 import hashlib
 import os
 import subprocess
 import sys
+import tomllib
 import venv
 from pathlib import Path
 
@@ -82,6 +85,49 @@ def _workers(rest: list[str]) -> list[str]:
     return ["-n", str(n), "--dist", "loadfile"] if n > 1 else []
 
 
+PROJECT_MODULES = ("sonnet_jax", "tests", "benchmarks")
+PRIVATE_RULE = "PLC2701"  # ruff's import-private-name, whose ignores this check shares
+
+
+def private_imports(paths: list[str], root: Path = ROOT) -> list[str]:
+    """`from M import _name` where M is one of the project's modules (or a relative import): a private
+    name used outside the module that defines it. Ruff's PLC2701 (pyproject.toml) checks imports from
+    other packages but exempts those within one (sonnet_jax.sweep.results importing a private name of
+    sonnet_jax.sweep.config); this check covers those. It honours ruff's per-file-ignores for
+    PLC2701, its extend-exclude, and ``# noqa: PLC2701`` on the line. Paths are relative to `root`."""
+    cfg = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["ruff"]
+    exclude = set(cfg.get("extend-exclude", ()))
+    ignored = [pat for pat, rules in cfg["lint"].get("per-file-ignores", {}).items() if PRIVATE_RULE in rules]
+    files = []
+    for p in map(Path, paths):
+        p = p if p.is_absolute() else root / p
+        files += [p] if p.is_file() else sorted(p.rglob("*.py"))
+    found = []
+    for f in files:
+        rel = f.resolve().relative_to(root.resolve()).as_posix()
+        if any(part in exclude or part.startswith(".") for part in Path(rel).parts[:-1]):
+            continue
+        if any(fnmatch.fnmatch(rel, pat) for pat in ignored):
+            continue
+        text = f.read_text(encoding="utf-8")
+        lines = text.splitlines()
+        for node in ast.walk(ast.parse(text, rel)):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            if node.level == 0 and (node.module or "").split(".")[0] not in PROJECT_MODULES:
+                continue
+            for a in node.names:
+                name = a.name
+                if not name.startswith("_") or (name.startswith("__") and name.endswith("__")):
+                    continue
+                line = lines[a.lineno - 1]
+                if "# noqa" in line and PRIVATE_RULE in line.split("# noqa", 1)[1]:
+                    continue
+                src = "." * node.level + (node.module or "")
+                found.append(f"{rel}:{a.lineno}:{a.col_offset + 1}: private name `{name}` imported from `{src}`")
+    return found
+
+
 def main() -> int:
     task = sys.argv[1] if len(sys.argv) > 1 else "demo"
     rest = sys.argv[2:]
@@ -96,6 +142,12 @@ def main() -> int:
     if task == "lint":
         ruff = str(_bin("ruff"))
         rc = subprocess.call([ruff, "check", *(rest or ["."])])
+        private = private_imports(rest or ["."])
+        for msg in private:
+            print(msg)
+        if private:
+            print(f"[tasks] {len(private)} private name(s) imported across modules: make them public or move them")
+            rc = rc or 1
         return rc or subprocess.call([ruff, "format", "--check", *(rest or ["."])])
     return subprocess.call([str(_bin("python")), "-m", "benchmarks", "run", "--size", "ci", *rest])
 

@@ -130,7 +130,7 @@ def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2) -> 
     first folds' real batches. The epoch is compiled for ``steps`` steps first (compile_s); then
     ``reps`` calls are timed and the fastest is kept (a shared machine only ever slows a call)."""
     from sonnet_jax.train.folds import epoch_batches
-    from sonnet_jax.train.scheduler import _Run
+    from sonnet_jax.train.scheduler import _Run  # noqa: PLC2701 (until scheduler.py, being rewritten, makes it public)
 
     B = engine.tcfg.batch_size
     chosen = [plans[i % len(plans)] for i in range(n_slots)]

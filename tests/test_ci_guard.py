@@ -153,3 +153,40 @@ def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
     assert required_skip(rep(needs_native_bf16.kwargs["reason"])) is None
     monkeypatch.delenv("CI")
     assert all(required_skip(rep(r)) is None for r in reasons)
+
+
+def test_lint_refuses_private_names_imported_across_modules(tmp_path):
+    """`tasks.py lint`'s check: `from M import _name` of a project module (absolute or relative) is
+    reported, with the line; dunders, other packages' names, `# noqa: PLC2701`, per-file-ignores for
+    PLC2701 and ruff's extend-exclude are not. The project itself passes it."""
+    spec = importlib.util.spec_from_file_location("tasks_under_test", ROOT / "tasks.py")
+    tasks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tasks)
+    assert tasks.private_imports(["."]) == []
+    (tmp_path / "pyproject.toml").write_text(
+        '[tool.ruff]\nextend-exclude = ["build"]\n[tool.ruff.lint.per-file-ignores]\n'
+        '"sonnet_jax/old.py" = ["PLC2701"]\n"sonnet_jax/other.py" = ["E402"]\n'
+    )
+    pkg = tmp_path / "sonnet_jax"
+    (pkg / "sub").mkdir(parents=True)
+    (tmp_path / "build").mkdir()
+    body = "from sonnet_jax.b import _x, y\n"
+    (pkg / "old.py").write_text(body)
+    (tmp_path / "build" / "gen.py").write_text(body)
+    (pkg / "other.py").write_text(
+        "from __future__ import annotations\n"
+        "from numpy import _globals\n"
+        "from sonnet_jax import __version__\n"
+        "from sonnet_jax.b import _q  # noqa: PLC2701 (until b.py makes it public)\n"
+        "from sonnet_jax.b import _r  # noqa: E501\n"
+        "from tests.helpers import (\n    public,\n    _helper,\n)\n"
+    )
+    (pkg / "sub" / "c.py").write_text("def f():\n    from .d import _canon\n")
+    assert tasks.private_imports(["."], root=tmp_path) == [
+        "sonnet_jax/other.py:5:26: private name `_r` imported from `sonnet_jax.b`",
+        "sonnet_jax/other.py:8:5: private name `_helper` imported from `tests.helpers`",
+        "sonnet_jax/sub/c.py:2:20: private name `_canon` imported from `.d`",
+    ]
+    assert tasks.private_imports(["sonnet_jax/sub"], root=tmp_path) == [
+        "sonnet_jax/sub/c.py:2:20: private name `_canon` imported from `.d`"
+    ]

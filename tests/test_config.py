@@ -45,7 +45,7 @@ def _engine(cache, run, exe):
 def _scheduler(cache, run, exe):
     """The scheduler of the run's folds (as `loso` plans them) with its first fold in one slot."""
     from sonnet_jax.train.runners import fold_plans
-    from sonnet_jax.train.scheduler import _Run
+    from sonnet_jax.train.scheduler import _Run  # noqa: PLC2701 (until scheduler.py, being rewritten, makes it public)
 
     eng, w, _ = _engine(cache, run, exe)
     sched = _Run(eng, fold_plans(w, run), None)

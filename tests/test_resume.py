@@ -179,7 +179,7 @@ def test_same_exec_resume_is_byte_equal(windows, tmp_path):
 @pytest.mark.slow
 def test_sequential_engine_refuses_more_than_one_slot(windows):
     """The un-vmapped step runs slot 0 only: the scheduler refuses to hand it more slots."""
-    from sonnet_jax.train.scheduler import _Run
+    from sonnet_jax.train.scheduler import _Run  # noqa: PLC2701 (until scheduler.py, being rewritten, makes it public)
 
     w, spec = windows
     plans = plan_folds(w.session, seed=0)[:3]
