@@ -1,8 +1,8 @@
 """Shared fixtures and helpers: a small hand-made sessions directory (independent of the generator),
 its 5 fps window cache and tiny-preset run settings (tiny_cache, tiny_run), the tiny synthetic
-sessions and cache of one test module (tiny_data); and the CI
-guard: with CI=true a skip of a test of an optional part that CI must run (ONNX, oneDNN, Keras /
-TensorFlow / keras-tcn, Ray) is a failure, naming the test and the skip's reason."""
+sessions and cache of one test module (tiny_data); and the CI guard: with CI=true a skip of a test
+of an optional part that CI must run (ONNX, oneDNN, Keras / TensorFlow / keras-tcn, Ray) is a
+failure, naming the test and the skip's reason."""
 
 from __future__ import annotations
 
