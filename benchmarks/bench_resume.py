@@ -107,7 +107,9 @@ def run(model: str, preset: str, slots: int, rounds: int) -> dict:
             mgr.wait_until_finished()
             times["orbax"]["save"].append(time.perf_counter() - t)
             t = time.perf_counter()
-            mgr.restore(r, args=ocp.args.Composite(arrays=ocp.args.StandardRestore(arrays), book=ocp.args.JsonRestore()))
+            mgr.restore(
+                r, args=ocp.args.Composite(arrays=ocp.args.StandardRestore(arrays), book=ocp.args.JsonRestore())
+            )
             times["orbax"]["restore"].append(time.perf_counter() - t)
         mgr.close()
         sizes = {"rundir": _size(rd.state), "orbax": _size(root / "orbax")}

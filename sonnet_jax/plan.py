@@ -130,11 +130,11 @@ def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2) -> 
     first folds' real batches. The epoch is compiled for ``steps`` steps first (compile_s); then
     ``reps`` calls are timed and the fastest is kept (a shared machine only ever slows a call)."""
     from sonnet_jax.train.folds import epoch_batches
-    from sonnet_jax.train.scheduler import _Run
+    from sonnet_jax.train.scheduler import SlotRun
 
     B = engine.tcfg.batch_size
     chosen = [plans[i % len(plans)] for i in range(n_slots)]
-    run = _Run(engine, list({p.fold_id: p for p in chosen}.values()), None)
+    run = SlotRun(engine, list({p.fold_id: p for p in chosen}.values()), None)
     run.start(run.tasks, n_slots)
     K = len(run.slots)
     idx = np.zeros((steps, K, B), np.int32)
@@ -188,13 +188,13 @@ def plan_run(
     what it will train and how long it should take here and on ``nodes`` Ray nodes."""
     from sonnet_jax.config import BASELINE_MODELS
     from sonnet_jax.train.folds import steps_per_epoch
-    from sonnet_jax.train.runners import _plans, auto_fold_chunk, load_run_data, make_engine
+    from sonnet_jax.train.runners import auto_fold_chunk, fold_plans, load_run_data, make_engine
 
     if windows is None:
         windows, spec = load_run_data(cache, run)
     else:
         windows, spec = windows
-    plans = _plans(windows, run)
+    plans = fold_plans(windows, run)
     t = run.train
     base = {
         "model": run.model.name,

@@ -179,11 +179,11 @@ def test_same_exec_resume_is_byte_equal(windows, tmp_path):
 @pytest.mark.slow
 def test_sequential_engine_refuses_more_than_one_slot(windows):
     """The un-vmapped step runs slot 0 only: the scheduler refuses to hand it more slots."""
-    from sonnet_jax.train.scheduler import _Run
+    from sonnet_jax.train.scheduler import SlotRun
 
     w, spec = windows
     plans = plan_folds(w.session, seed=0)[:3]
-    run = _Run(_engine(w, spec, "sequential"), plans, None)
+    run = SlotRun(_engine(w, spec, "sequential"), plans, None)
     run.start([(0, p.fold_id) for p in plans], 3)
     with pytest.raises(RuntimeError, match="sequential runs one slot"):
         run.epoch_inputs()

@@ -108,7 +108,7 @@ def _key(t: TaskId) -> str:
     return f"{t[0]}-{t[1]}"
 
 
-class _Run:
+class SlotRun:
     """The mutable state of one train_folds call: slots (device state with a leading slot axis),
     pending tasks, stop records, curves.
 
@@ -412,7 +412,7 @@ def train_folds(
         points = [GridPoint(int(g), float(lr)) for g, lr in points]
     if points is not None and not engine.folded and engine.spec.use_bite and len({h.gamma for h in points}) > 1:
         raise ValueError("a grid over gamma needs Engine(folded_bite=True)")
-    run = _Run(engine, plans, points)
+    run = SlotRun(engine, plans, points)
     done = dict(done or {})
     if engine.exe.strategy == "sequential":
         n_slots = 1
