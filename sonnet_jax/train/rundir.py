@@ -24,6 +24,15 @@ back (a truncated or edited file, rows that do not fit the model) is reported in
 and set aside whole as ``state.damaged-<UTC time>/`` (never deleted); the run then continues from
 its finished folds. Row r of every saved array is the state of task r of ``slots + parked``
 (sonnet_jax/train/scheduler.py), so a state resumes under any strategy and fold chunk.
+
+Why the resume state is not an ``orbax.checkpoint.CheckpointManager`` (the finished folds are Orbax
+checkpoints): the state is saved every ``exec.checkpoint_every`` scheduler epochs, and at the small
+presets an epoch takes seconds. Measured side by side (``python -m benchmarks.bench_resume``, 2-core
+AMD EPYC, AVX2): a Triplet-SoNNET state of 29 quick-preset slots (364 arrays, 1.6 MB) saves in
+0.028 s here and 0.32 s through CheckpointManager (11x), restores in 0.045 s against 0.63 s (14x);
+8 paper-preset slots (93 MB): 0.09 s against 0.58 s save (6x), 0.10 s against 1.5 s restore (14x).
+The write order above also gives the kill tests (tests/test_trainer.py, a kill at every write
+point) a hook at each step, which Orbax's asynchronous finalisation does not expose.
 """
 
 from __future__ import annotations
