@@ -63,6 +63,22 @@ def test_literal_engine_refuses_a_gamma_grid(windows):
         train_folds(eng, plan_folds(w.session, seed=0)[:1], n_slots=2, points=GRID[:2])
 
 
+def test_folding_needs_an_optimiser_that_moves_equal_gradient_copies_alike():
+    """The folding precondition checks the optimiser itself: the trainer's (Adam x schedule x the
+    slot's lr), Adam and SGD with momentum move equal-gradient copies alike; weight decay, which
+    reads the parameters, does not."""
+    import optax
+
+    from sonnet_jax.train.folded_gamma import moves_copies_alike
+    from sonnet_jax.train.step import make_optimizer
+
+    run, _ = _tiny("triplet-tcn", **{"train.lr_schedule": "exponential"})
+    assert moves_copies_alike(make_optimizer(run.train))
+    assert moves_copies_alike(optax.adam(1e-3)) and moves_copies_alike(optax.sgd(0.1, momentum=0.9))
+    assert not moves_copies_alike(optax.adamw(1e-3, weight_decay=0.1))
+    assert not moves_copies_alike(optax.add_decayed_weights(1e-2))
+
+
 def test_folding_needs_no_l2_on_the_bite_layer(windows):
     """The reference recipe's L2 on the SoNNET's hidden Dense layers breaks the folded-gamma
     equivalence: the folded engine refuses it, and the sweep groups such points per gamma."""

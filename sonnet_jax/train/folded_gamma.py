@@ -23,8 +23,31 @@ import jax.numpy as jnp
 BITE_LAYER = {"triplet-sonnet": "dense1", "couplet-sonnet": "dense1", "triplet-tcn": "out", "couplet-tcn": "out"}
 
 
+def moves_copies_alike(tx) -> bool:
+    """Whether the optax transformation ``tx`` gives two parameters with the same gradient history
+    the same update whatever their values (what folding needs of the optimiser: true of Adam, false
+    of weight decay or anything else that reads the parameters). Checked on a small probe: three
+    steps of equal gradients for copies that start apart."""
+    import jax.numpy as jnp
+
+    params = {"k": jnp.asarray([[0.5, -2.0], [0.5, 3.0]], jnp.float32)}  # column = two copies
+    state = tx.init(params)
+    for g in (0.3, -1.0, 0.7):
+        grads = {"k": jnp.full((2, 2), g, jnp.float32)}
+        updates, state = tx.update(grads, state, params)
+        u = updates["k"]
+        if not bool(jnp.allclose(u[:, 0], u[:, 1], rtol=1e-6, atol=0.0)):
+            return False
+        params = {"k": params["k"] + u}
+    return True
+
+
 def foldable(run) -> str | None:
-    """None when a gamma grid of `run` (a RunConfig) may train folded; else the reason it may not."""
+    """None when a gamma grid of `run` (a RunConfig) may train folded; else the reason it may not:
+    no L2 in the loss on the layer reading the bite vector, and an optimiser (the one
+    sonnet_jax/train/step.py builds from ``run.train``) that moves equal-gradient copies alike."""
+    from sonnet_jax.train.step import make_optimizer
+
     m = run.model
     if m.name not in BITE_LAYER:
         return f"{m.name} has no bite Dense layer"
@@ -35,6 +58,8 @@ def foldable(run) -> str | None:
             f"model.l2_dense puts L2 on {BITE_LAYER[m.name]}, the layer that reads the repeated bite vector: "
             "its copies decay apart, so the folded sum is not exact"
         )
+    if not moves_copies_alike(make_optimizer(run.train)):
+        return "the optimiser moves parameters with equal gradients differently (it reads their values)"
     return None
 
 
