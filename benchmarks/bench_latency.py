@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sonnet_jax.arch import BN_EPS
+
 MODELS = ("couplet-sonnet", "triplet-sonnet", "couplet-tcn", "triplet-tcn")
 VARIANTS = ("numpy, per tap", "numpy", "onnxruntime", "tick (onnxruntime)")
 GOAL_MS = 100.0
@@ -76,16 +78,14 @@ def _time(fn) -> tuple[float, float]:
 def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilation=(1, 1), relu=False, affine=None):
     """The numpy runtime's convolution before im2col: one strided matmul per kernel tap; ReLU and BN
     (``affine``) as separate passes on fresh arrays, as the runtime ran them then."""
-    from sonnet_jax.runtime.nn import _pads, out_size
+    from sonnet_jax.arch import conv_axis
 
     stride = (stride, stride) if isinstance(stride, int) else stride
     dilation = (dilation, dilation) if isinstance(dilation, int) else dilation
     _, H, W, _ = x.shape
     kh, kw, _, _ = kernel.shape
     (sh, sw), (dh, dw) = stride, dilation
-    ekh, ekw = (kh - 1) * dh + 1, (kw - 1) * dw + 1
-    ho, wo = out_size(H, ekh, sh, padding), out_size(W, ekw, sw, padding)
-    ph, pw = _pads(H, ekh, sh, padding), _pads(W, ekw, sw, padding)
+    (ho, ph), (wo, pw) = conv_axis(H, kh, sh, padding, dh), conv_axis(W, kw, sw, padding, dw)
     if ph != (0, 0) or pw != (0, 0):
         x = np.pad(x, ((0, 0), ph, pw, (0, 0)))
     y = None
@@ -102,7 +102,7 @@ def conv2d_per_tap(x, kernel, bias=None, *, stride=(1, 1), padding="same", dilat
     return y
 
 
-def _bn_fresh(x, p, s, eps=1e-3, inplace=False):
+def _bn_fresh(x, p, s, eps=BN_EPS, inplace=False):
     inv = (1.0 / np.sqrt(s["var"] + eps)) * p["scale"]
     return x * inv + (p["bias"] - s["mean"] * inv)
 

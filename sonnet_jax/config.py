@@ -41,7 +41,8 @@ import typing
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
-NEURAL_MODELS = ("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
+from sonnet_jax.arch import MODEL_NAMES as NEURAL_MODELS
+
 BASELINE_MODELS = ("svm", "logistic-sgd", "always-feed")
 ALL_MODELS = NEURAL_MODELS + BASELINE_MODELS
 MAX_W = 64.0  # the largest SoNNET filter scale model.w (the bundle runtime accepts the same range)
@@ -228,7 +229,7 @@ class ExecConfig:
     checkpoint_every: int = 1  # epochs between resume checkpoints (0 = never)
 
     def __post_init__(self):
-        from sonnet_jax.ops.conv import IMPLS, PRECISIONS
+        from sonnet_jax.ops import IMPLS, PRECISIONS  # names only: no JAX
 
         _choice("exec", "strategy", self.strategy, ("vmap", "sequential"))
         _choice("exec", "epoch_driver", self.epoch_driver, ("auto", "scan", "loop"))

@@ -12,12 +12,12 @@ import jax
 import numpy as np
 import pytest
 
-from sonnet_jax.deploy.export import export_bundle, model_config_dict
+from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.io.outdir import OutputError
 from sonnet_jax.models.registry import MODEL_NAMES, get_model, model_config
 from sonnet_jax.runtime import BundleError, load_bundle, read_safetensors, write_safetensors
-from sonnet_jax.runtime.bundle import file_sha256, flatten, manifest_digest
-from sonnet_jax.runtime.models import expected_shapes
+from sonnet_jax.runtime.codec import flatten
+from sonnet_jax.runtime.manifest import expected_shapes, file_sha256, manifest_digest
 from sonnet_jax.spec import FeatureSpec
 from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)
 
@@ -96,10 +96,14 @@ MANIFEST_CASES = [
     ("use_bite as 1", _set("inputs.use_bite", 1), "'inputs.use_bite' must be true or false"),
     ("diner order", _set("inputs.diner_order", ["left", "target", "right"]), "diner_order"),
     ("unknown model", _set("model.name", "gpt"), "unknown model 'gpt'"),
-    ("gamma differs", _set("model.gamma", 5), "differs from 'model.config.gamma'"),
-    ("w negative", _set("model.config.w", -1.0), "'model.config.w'"),
+    ("gamma negative", _set("model.config.gamma", -1), r"'model.config' is not a valid couplet-sonnet config.*gamma"),
+    ("w negative", _set("model.config.w", -1.0), r"'model.config' is not a valid couplet-sonnet config.*w=-1"),
+    ("w too large", _set("model.config.w", 1000.0), r"'model.config'.*model.w must be in \(0, 64\]"),
+    ("gamma text", _set("model.config.gamma", "many"), r"'model.config'.*model.gamma: expected an integer"),
+    ("unknown config field", _set("model.config.depth", 3), r"'model.config'.*unknown field\(s\) \['depth'\]"),
+    ("name in config", _set("model.config.name", "triplet-tcn"), r"'model.config' must not hold 'name'"),
     ("bite_scale NaN", _set("model.config.bite_scale", [float("nan"), 1.0]), "bite_scale"),
-    ("bn_eps 0", _set("architecture.bn_eps", 0.0), "'architecture.bn_eps'"),
+    ("format version 1", _set("format_version", 1), "bundle format version 1; this runtime reads version 2"),
     ("scaler applied text", _set("scaler.applied", "yes"), "'scaler.applied'"),
     (
         "group not in full frame",
@@ -122,7 +126,6 @@ MANIFEST_CASES = [
         "'sub/x.bin' is not a plain file name",
     ),
     ("files bad sha", lambda m: m["files"]["weights.safetensors"].update({"sha256": "abc"}), "64-hex"),
-    ("tensors list edited", lambda m: m["tensors"].update({"params/out/bias": [2]}), "'tensors' differs"),
     (
         "onnx section without file",
         _set(
@@ -188,14 +191,25 @@ TENSOR_CASES = [
 
 @pytest.mark.parametrize("case,edit,match", TENSOR_CASES, ids=[c[0] for c in TENSOR_CASES])
 def test_tensors_checked(good, tmp_path, case, edit, match):
-    def fix_list(m):  # the manifest's tensor list follows the edit, so that only the checked property differs
-        t, _ = read_safetensors(tmp_path / "b" / "weights.safetensors")
-        m["tensors"] = {k: list(v.shape) for k, v in t.items()}
-
-    b = tampered(good[0], tmp_path / "b", tensors=edit, manifest=fix_list)
+    b = tampered(good[0], tmp_path / "b", tensors=edit)
     with pytest.raises(BundleError, match=match) as e:
         load_bundle(b)
     assert "weights.safetensors" in str(e.value)
+
+
+CONFIG_EDITS = [  # a valid config that is not the weights' (the manifest lists no shapes: they derive from it)
+    ("gamma", _set("model.config.gamma", 5), r"params/dense1/kernel is \(\d+, 32\), the model config implies"),
+    ("w", _set("model.config.w", 2.0), r"batch_stats/bn_a1/mean is \(2,\), the model config implies \(64,\)"),
+    ("use_bite", _set("inputs.use_bite", False), r"params/dense1/kernel is"),
+]
+
+
+@pytest.mark.parametrize("case,edit,match", CONFIG_EDITS, ids=[c[0] for c in CONFIG_EDITS])
+def test_weights_checked_against_the_config(good, tmp_path, case, edit, match):
+    b = tampered(good[0], tmp_path / "b", manifest=edit)
+    with pytest.raises(BundleError, match=match) as e:
+        load_bundle(b)
+    assert "weights.safetensors: tensors do not match couplet-sonnet with the manifest's config" in str(e.value)
 
 
 def test_listed_files_stay_in_the_bundle(good, tmp_path):
@@ -245,9 +259,7 @@ def test_expected_shapes_equal_the_jax_models(preset, drop):
             k[2:]: tuple(a.shape)
             for k, a in flatten({"params": z["params"], "batch_stats": z["batch_stats"]}, "v").items()
         }
-        want = expected_shapes(
-            name, model_config_dict(cfg), frames=spec.frames, width=spec.width, use_bite=spec.use_bite
-        )
+        want = expected_shapes(name, cfg, frames=spec.frames, width=spec.width, use_bite=spec.use_bite)
         assert {k: s for k, s in want.items() if not k.startswith("scaler/")} == have, (name, preset, drop)
         assert want["scaler/lo"] == (3, spec.width)
 

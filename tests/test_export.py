@@ -18,7 +18,7 @@ from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES, get_model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.runtime import BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle, read_safetensors
-from sonnet_jax.runtime.bundle import manifest_digest
+from sonnet_jax.runtime.manifest import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec
 from sonnet_jax.train.engine import fit_minmax, uses_scaling
 from sonnet_jax.train.folds import FoldPlan
@@ -95,7 +95,7 @@ def _batch_moments(m, params, batch, cfg, spec):
 
     Train mode normalises with the batch's moments whatever the running statistics are; one pass
     from mean 0 / var 1 gives new = 0.99 * old + 0.01 * moments, solved here for the moments."""
-    from sonnet_jax.models.layers import BN_MOMENTUM as mom
+    from sonnet_jax.arch import BN_MOMENTUM as mom
 
     init = {
         k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}
@@ -195,8 +195,8 @@ def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop, bite_scale):
 def test_bundle_round_trip(bundle_couplet):
     out, run = bundle_couplet
     m = json.loads((out / "manifest.json").read_text())
-    assert m["format"] == "sonnet-jax-bundle" and m["format_version"] == 1
-    assert m["model"]["name"] == "couplet-sonnet" and m["model"]["gamma"] == 4
+    assert m["format"] == "sonnet-jax-bundle" and m["format_version"] == 2
+    assert m["model"]["name"] == "couplet-sonnet" and m["model"]["config"]["gamma"] == 4
     assert m["inputs"]["diner_order"] == ["target", "left", "right"]
     assert [(g["name"], g["width"]) for g in m["inputs"]["groups"]] == list(FEATURE_GROUPS)
     assert m["inputs"]["width"] == 173 and m["inputs"]["fps"] == 5.0 and m["inputs"]["window_frames"] == 30

@@ -16,7 +16,7 @@ from sonnet_jax.data.windows import load_windows
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES
 from sonnet_jax.runtime import BundleError, Predictor, StreamingPredictor, load_bundle
-from sonnet_jax.runtime.bundle import ONNX_INPUTS as ONNX_IN
+from sonnet_jax.runtime.manifest import ONNX_INPUTS as ONNX_IN
 from sonnet_jax.spec import FeatureSpec
 from tests.test_export import jax_proba, make_run, tiny_data  # noqa: F401 (a fixture)
 
@@ -133,7 +133,7 @@ def _resigned(src, dst, graph: bytes):
     size, digest recomputed: what anyone can do)."""
     import shutil
 
-    from sonnet_jax.runtime.bundle import file_sha256, manifest_digest
+    from sonnet_jax.runtime.manifest import file_sha256, manifest_digest
 
     shutil.copytree(src, dst)
     (dst / "model.onnx").write_bytes(graph)

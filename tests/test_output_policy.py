@@ -235,7 +235,7 @@ def _marker(d: Path, kind: str, **extra) -> Path:
     import json
 
     from sonnet_jax.io.outdir import KINDS
-    from sonnet_jax.runtime.bundle import FORMAT as BUNDLE_FORMAT
+    from sonnet_jax.runtime.manifest import FORMAT as BUNDLE_FORMAT
     from sonnet_jax.train.rundir import RUN_FORMAT
 
     fmt = {"run": RUN_FORMAT, "bundle": BUNDLE_FORMAT, "windows": W.FORMAT}[kind]

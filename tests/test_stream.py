@@ -26,7 +26,7 @@ from sonnet_jax.runtime import (
     load_bundle,
 )
 from sonnet_jax.runtime import stream as stream_mod
-from sonnet_jax.runtime.bundle import manifest_digest
+from sonnet_jax.runtime.manifest import manifest_digest
 from sonnet_jax.runtime.stream import MAX_CATCHUP_LIMIT, MIN_SAMPLE_EVERY_S, STREAM_HORIZON_S
 from sonnet_jax.spec import FEATURE_GROUPS
 from tests.test_export import make_run, tiny_data  # noqa: F401 (a fixture)

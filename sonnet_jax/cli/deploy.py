@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from sonnet_jax.arch import MODEL_NAMES
 from sonnet_jax.cli.common import add_run_options, csv_list, resolve_args
 
 
@@ -74,9 +75,7 @@ def register(sub) -> None:
     s = sub.add_parser("train-deploy", help="train the deployable model on 80 %% of all windows (20 %% early stopping)")
     s.add_argument("--cache", required=True, help="window cache directory")
     s.add_argument("--out", required=True, help="run directory")
-    s.add_argument(
-        "--model", default="couplet-sonnet", choices=("triplet-sonnet", "couplet-sonnet", "triplet-tcn", "couplet-tcn")
-    )
+    s.add_argument("--model", default="couplet-sonnet", choices=MODEL_NAMES)
     add_run_options(s)
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")

@@ -2,7 +2,7 @@
 
     BUNDLE/manifest.json        format + version, model name and config, sonnet-jax version,
                                 per-diner feature layout (diner order, groups, widths), fps and
-                                window length, gamma, scaler description, decision threshold,
+                                window length, scaler description, decision threshold,
                                 robot settings (time-since-last-bite factor 1/5, sampling every 3 s),
                                 the training config and provenance, the sha256 and size of every
                                 other file and ``manifest_sha256`` over the manifest itself
@@ -33,7 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
-from sonnet_jax.runtime.bundle import (
+from sonnet_jax.runtime.bundle import load_bundle
+from sonnet_jax.runtime.codec import BundleError, flatten, write_safetensors
+from sonnet_jax.runtime.graph import check_windows
+from sonnet_jax.runtime.manifest import (
     FORMAT,
     FORMAT_VERSION,
     MANIFEST,
@@ -41,14 +44,9 @@ from sonnet_jax.runtime.bundle import (
     ONNX_INPUTS,
     ONNX_OUTPUT,
     WEIGHTS,
-    BundleError,
     file_sha256,
-    flatten,
-    load_bundle,
     manifest_digest,
-    write_safetensors,
 )
-from sonnet_jax.runtime.graph import check_windows
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 
 DECISION_THRESHOLD = 0.5
@@ -165,10 +163,11 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
 
 
 def model_config_dict(mcfg) -> dict:
-    """The ModelConfig as the bundle's manifest records it (tuples as lists)."""
+    """The ModelConfig as the bundle's manifest records it (``model.config``: every field but the
+    name, which is ``model.name``; tuples as lists)."""
     import dataclasses
 
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mcfg).items()}
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mcfg).items() if k != "name"}
 
 
 def check_variables(parts: ModelParts, where) -> None:
@@ -190,32 +189,16 @@ def check_variables(parts: ModelParts, where) -> None:
         raise BundleError(f"{where}: variables do not match {parts.name} with {parts.mcfg} on {parts.spec}: {bad[:5]}")
 
 
-def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
-    """The manifest without ``files`` and ``manifest_sha256`` (see the module doc)."""
-    from sonnet_jax.models import sonnet as sonnet_mod
-    from sonnet_jax.models.registry import get_model
-
+def build_manifest(parts: ModelParts) -> dict:
+    """The manifest without ``files`` and ``manifest_sha256`` (see the module doc): what the runtime
+    cannot derive. The architecture (filters, kernel and pool sizes, BN epsilon) and every tensor's
+    shape follow from ``model.config`` and ``inputs`` by sonnet_jax.arch, on both sides."""
     name, mcfg, spec = parts.name, parts.mcfg, parts.spec
     widths = dict(FEATURE_GROUPS)
     groups, start = [], 0
     for g in spec.groups:
         groups.append({"name": g, "width": widths[g], "columns": [start, start + widths[g]]})
         start += widths[g]
-    arch = {"bn_eps": 1e-3}
-    if "sonnet" in name:
-        k, pool = sonnet_mod.small_input_rules(spec.width)
-        arch.update({"kernel": k, "pool": pool, "filters": list(sonnet_mod.filters(mcfg.w))})
-    else:
-        from sonnet_jax.models.tcn import receptive_field
-
-        arch.update(
-            {
-                "tcn_filters": mcfg.tcn_filters,
-                "tcn_kernel": mcfg.tcn_kernel,
-                "tcn_dilations": list(mcfg.tcn_dilations),
-                "receptive_field": receptive_field(mcfg),
-            }
-        )
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -223,11 +206,8 @@ def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
         "model": {
             "name": name,
             "config": model_config_dict(mcfg),
-            "gamma": int(mcfg.gamma),
-            "uses_target_frames": bool(get_model(name).uses_target_frames),
             "output": "logit; probability = sigmoid(logit)",
         },
-        "architecture": arch,
         "inputs": {
             "diner_order": ["target", "left", "right"],
             "codiners": codiner_order_text(),
@@ -247,7 +227,6 @@ def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
             "applied": bool(parts.scaled),
             "kind": "minmax" if parts.scaled else "identity",
             "tensors": {"lo": "scaler/lo", "hi": "scaler/hi"},
-            "shape": [3, spec.width],
             "slots": ["target", "left", "right"],
             "eps": SCALER_EPS,
             "formula": "(x - lo[slot]) / max(hi[slot] - lo[slot], eps) per column; bite features never scaled",
@@ -260,7 +239,6 @@ def build_manifest(parts: ModelParts, tensors: dict[str, np.ndarray]) -> dict:
             "bite is multiplied by this factor before it enters the model",
         },
         "training": parts.training,
-        "tensors": {k: list(v.shape) for k, v in sorted(tensors.items())},
     }
 
 
@@ -271,7 +249,7 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
     flat = flatten(parts.variables, "v")
     tensors = {k[2:]: np.asarray(v, np.float32) for k, v in flat.items()}
     tensors["scaler/lo"], tensors["scaler/hi"] = np.asarray(parts.lo, np.float32), np.asarray(parts.hi, np.float32)
-    manifest = build_manifest(parts, tensors)
+    manifest = build_manifest(parts)
     write_safetensors(folder / WEIGHTS, tensors, {"format": FORMAT, "model": parts.name})
     files = {WEIGHTS: folder / WEIGHTS}
     if onnx:

@@ -26,7 +26,8 @@ import logging
 
 import numpy as np
 
-from sonnet_jax.runtime.bundle import ONNX_INPUTS, ONNX_OUTPUT, BundleError
+from sonnet_jax.runtime.codec import BundleError
+from sonnet_jax.runtime.manifest import ONNX_INPUTS, ONNX_OUTPUT
 
 OPSET = 17
 STANDARD_DOMAINS = ("", "ai.onnx")

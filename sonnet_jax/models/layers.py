@@ -1,12 +1,10 @@
-"""Keras-semantics pieces shared by the Flax models: initialisers, BN constants, max pooling."""
+"""Keras-semantics pieces shared by the Flax models: initialisers and max pooling (the BN
+constants are sonnet_jax.arch's)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-
-BN_MOMENTUM = 0.99  # Keras BatchNormalization defaults
-BN_EPS = 1e-3
 
 # Keras he_normal (truncated normal, stddev sqrt(2 / fan_in)) and glorot_uniform (the Dense
 # default), as flax initialisers (key, shape, dtype): fan_in = prod(shape[:-1]) for HWIO and (in, out).

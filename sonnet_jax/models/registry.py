@@ -21,7 +21,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from sonnet_jax.config import NEURAL_MODELS as MODEL_NAMES
+from sonnet_jax.arch import MODEL_NAMES
 from sonnet_jax.config import ModelConfig, resolve
 
 from . import sonnet, tcn

@@ -20,58 +20,20 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from sonnet_jax.ops.conv import ConvSpec, out_size
+from sonnet_jax.arch import BITE_FEATURES, BN_EPS, SONNET_HEAD, small_input_rules, sonnet_flat_widths
+from sonnet_jax.arch import sonnet_filters as filters
+from sonnet_jax.ops.conv import ConvSpec
 
-from .layers import BN_EPS, glorot_uniform, he_normal, maxpool2d
+from .layers import glorot_uniform, he_normal, maxpool2d
 
-
-def filters(w: float) -> tuple[int, int, int]:
-    """(32w, 16w, 8w), rounded, at least 1."""
-    return tuple(max(1, int(round(base * w))) for base in (32, 16, 8))
-
-
-def small_input_rules(F: int) -> tuple[int, int]:
-    """(kernel size of the '3x3' convs, pool size) for feature width F (models.md)."""
-    k = 1 if F <= 4 else 3
-    pool = 1 if F <= 5 else 2
-    return k, pool
-
-
-def _red_shapes(T: int, F: int, k: int, pool: int):
-    """Spatial sizes after each reduction step, per branch. Raises ValueError on empty dims."""
-
-    def conv(hw, kk, s, pad):
-        return tuple(out_size(n, kk, s, pad) for n in hw)
-
-    def pl(hw):
-        return tuple(n // pool for n in hw)
-
-    hw = (T, F)
-    a = pl(conv(pl(conv(hw, k, 2, "valid")), 1, 2, "valid"))
-    b = pl(conv(pl(hw), 1, 2, "valid"))
-    c = pl(pl(conv(hw, k, 2, "valid")))
-    return {"a": a, "b": b, "c": c}
+__all__ = ["SoNNET", "apply", "bite_input", "check_spec", "filters", "init", "l2_penalty", "small_input_rules"]
 
 
 def check_spec(spec, cfg, triplet: bool = True) -> dict:
-    """Flattened widths of each branch; ValueError naming the spec when a dim would be empty."""
-    T, F = spec.frames, spec.width
-    k, pool = small_input_rules(F)
-    shapes = _red_shapes(T, F, k, pool)
-    used = ("a", "b", "c") if triplet else ("a", "b")
-    for br in used:
-        if min(shapes[br]) <= 0:
-            raise ValueError(
-                f"SoNNET input too small: window {T} frames x {F} features (spec groups "
-                f"{spec.groups}, fps {spec.fps}) gives an empty branch-{br} map {shapes[br]} "
-                f"(kernel {k}, pool {pool}); use more frames or features"
-            )
-    f32, f16, f8 = filters(cfg.w)
-    return {
-        "a": shapes["a"][0] * shapes["a"][1] * f8,
-        "b": shapes["b"][0] * shapes["b"][1] * f8,
-        "c": shapes["c"][0] * shapes["c"][1] * f16 if triplet else 0,
-    }
+    """Flattened widths of each branch (sonnet_jax.arch.sonnet_flat_widths); ValueError naming the
+    spec when a map would be empty."""
+    where = f" (spec groups {spec.groups}, fps {spec.fps})"
+    return sonnet_flat_widths(spec.frames, spec.width, cfg.w, triplet, where)
 
 
 def bite_input(batch, cfg, spec):
@@ -161,15 +123,16 @@ class SoNNET(nn.Module):
         def dense(name, x, n):
             return nn.Dense(n, kernel_init=glorot_uniform, name=name)(x)
 
-        h = nn.Dropout(cfg.dropout, deterministic=not train)(nn.relu(dense("dense1", h, 32)))
-        h = nn.Dropout(cfg.dropout, deterministic=not train)(nn.relu(dense("dense2", h, 8)))
+        h1, h2 = SONNET_HEAD
+        h = nn.Dropout(cfg.dropout, deterministic=not train)(nn.relu(dense("dense1", h, h1)))
+        h = nn.Dropout(cfg.dropout, deterministic=not train)(nn.relu(dense("dense2", h, h2)))
         h = bn("bn_head", h)
         return dense("out", h, 1)[:, 0]
 
 
 def _dummy_batch(spec, B: int = 1) -> dict:
     z = jnp.zeros((B, spec.frames, spec.width), jnp.float32)
-    return {"target": z, "left": z, "right": z, "bite": jnp.zeros((B, 2), jnp.float32)}
+    return {"target": z, "left": z, "right": z, "bite": jnp.zeros((B, BITE_FEATURES), jnp.float32)}
 
 
 def init(rng, cfg, spec, triplet: bool = True, conv: ConvSpec = ConvSpec()):

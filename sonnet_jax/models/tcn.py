@@ -21,14 +21,14 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from sonnet_jax.arch import BITE_FEATURES, diners
+from sonnet_jax.arch import tcn_receptive_field as receptive_field
 from sonnet_jax.ops.conv import ConvSpec
 
 from .layers import glorot_uniform, he_normal
 from .sonnet import bite_input
 
-
-def receptive_field(cfg) -> int:
-    return 1 + 2 * (cfg.tcn_kernel - 1) * sum(cfg.tcn_dilations)
+__all__ = ["TCN", "ResidualBlock", "apply", "init", "l2_penalty", "receptive_field"]
 
 
 class ResidualBlock(nn.Module):
@@ -76,9 +76,8 @@ class TCN(nn.Module):
     @nn.compact
     def __call__(self, batch, train: bool):
         cfg, spec = self.cfg, self.spec
-        names = ("target", "left", "right") if self.triplet else ("left", "right")
         xs = []
-        for n in names:
+        for n in diners(self.triplet):
             x = jnp.asarray(batch[n], jnp.float32)
             if x.ndim != 3 or x.shape[1:] != (spec.frames, spec.width):
                 raise ValueError(f"TCN expects diner windows (B, {spec.frames}, {spec.width}) for {n!r}, got {x.shape}")
@@ -99,7 +98,7 @@ def init(rng, cfg, spec, triplet: bool = True, conv: ConvSpec = ConvSpec()):
     if spec.frames < 1:
         raise ValueError(f"TCN needs at least one frame per window, spec gives {spec.frames}")
     z = jnp.zeros((1, spec.frames, spec.width), jnp.float32)
-    batch = {"target": z, "left": z, "right": z, "bite": jnp.zeros((1, 2), jnp.float32)}
+    batch = {"target": z, "left": z, "right": z, "bite": jnp.zeros((1, BITE_FEATURES), jnp.float32)}
     v = TCN(cfg, spec, triplet, conv).init({"params": rng}, batch, train=False)
     return {"params": v["params"], "batch_stats": {}}
 

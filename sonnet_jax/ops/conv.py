@@ -59,9 +59,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import onednn, winograd
+from sonnet_jax.arch import conv_axis, out_size
 
-IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd")
+from . import IMPLS, PRECISIONS, onednn, winograd
+
 # Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): im2col is fastest
 # for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
 # wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
@@ -143,24 +144,6 @@ def _pair(v) -> tuple[int, int]:
     return v
 
 
-def out_size(n: int, k: int, s: int, padding: str) -> int:
-    """Output length of a conv/pool along one axis (Keras/TF rules)."""
-    p = padding.lower()
-    if p == "same":
-        return -(-n // s)
-    if p == "valid":
-        return (n - k) // s + 1 if n >= k else 0
-    raise ValueError(f"padding must be 'same' or 'valid', got {padding!r}")
-
-
-def _pads(n: int, k: int, s: int, padding: str) -> tuple[int, int]:
-    if padding.lower() == "valid":
-        return (0, 0)
-    o = out_size(n, k, s, "same")
-    total = max((o - 1) * s + k - n, 0)
-    return (total // 2, total - total // 2)
-
-
 def _check(x, kernel, stride, padding, dilation=(1, 1)):
     if x.ndim != 4 or kernel.ndim != 4:
         raise ValueError(f"conv2d wants x (B,H,W,C) and kernel (kh,kw,Cin,Cout); got {x.shape}, {kernel.shape}")
@@ -168,8 +151,8 @@ def _check(x, kernel, stride, padding, dilation=(1, 1)):
         raise ValueError(f"conv2d channel mismatch: x has {x.shape[-1]}, kernel expects {kernel.shape[2]}")
     kh, kw = kernel.shape[:2]
     sh, sw = stride
-    ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1  # effective (dilated) extent
-    ho, wo = out_size(x.shape[1], ekh, sh, padding), out_size(x.shape[2], ekw, sw, padding)
+    ho, _ = conv_axis(x.shape[1], kh, sh, padding, dilation[0])
+    wo, _ = conv_axis(x.shape[2], kw, sw, padding, dilation[1])
     if ho <= 0 or wo <= 0:
         raise ValueError(
             f"conv2d: input {x.shape[1]}x{x.shape[2]} too small for kernel {kh}x{kw} "
@@ -178,9 +161,15 @@ def _check(x, kernel, stride, padding, dilation=(1, 1)):
     return kh, kw, sh, sw, ho, wo
 
 
+def _conv_pads(x_shape, kh, kw, sh, sw, padding, dilation=(1, 1)):
+    """((top, bottom), (left, right)) zero padding of an NHWC input (sonnet_jax.arch.conv_axis)."""
+    _, ph = conv_axis(x_shape[1], kh, sh, padding, dilation[0])
+    _, pw = conv_axis(x_shape[2], kw, sw, padding, dilation[1])
+    return ph, pw
+
+
 def _padded(x, kh, kw, sh, sw, padding, dilation=(1, 1)):
-    ph = _pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding)
-    pw = _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding)
+    ph, pw = _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation)
     if ph == (0, 0) and pw == (0, 0):
         return x
     return jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
@@ -304,7 +293,7 @@ def _input_grad_stride1(x_shape, k, g, padding, dilation):
     0.05-0.1 s per 64-channel conv at paper shapes, B = 8), outside one it picks YNNPACK."""
     kh, kw = k.shape[:2]
     ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1
-    ph, pw = _pads(x_shape[1], ekh, 1, padding), _pads(x_shape[2], ekw, 1, padding)
+    ph, pw = _conv_pads(x_shape, kh, kw, 1, 1, padding, dilation)
     kt = lax.optimization_barrier(jnp.flip(k, (0, 1)).transpose(0, 1, 3, 2))
     return lax.conv_general_dilated(
         g,
@@ -387,10 +376,7 @@ def _conv_lax_dw(x, kernel, stride, padding, dilation=(1, 1)):
 
 def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
-    pads = (
-        _pads(x.shape[1], (kh - 1) * dilation[0] + 1, sh, padding),
-        _pads(x.shape[2], (kw - 1) * dilation[1] + 1, sw, padding),
-    )
+    pads = _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation)
     if x.shape[2] == 1 and kw == 1 and wo == 1:
         # a 1-D conv along H (the TCN's): oneDNN's brgemm kernels tile the output width, so hand it
         # the same bytes as a 1 x H image (NHWC with W = 1 is laid out like H = 1): measured 3x
@@ -424,9 +410,6 @@ _IMPL_FN = {
     "onednn": _conv_onednn,
     "winograd": _conv_winograd,
 }
-
-
-PRECISIONS = ("float32", "bfloat16")
 
 
 def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto", precision="float32"):

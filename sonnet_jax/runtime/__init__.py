@@ -13,18 +13,10 @@ Importing this package never imports jax (tests/test_runtime_nojax.py checks it)
 imported only by ``Predictor(backend="onnx" | "auto")`` on a bundle with an ONNX graph.
 """
 
-from .bundle import (
-    FORMAT,
-    FORMAT_VERSION,
-    Bundle,
-    BundleError,
-    SpecMismatchError,
-    check_spec,
-    load_bundle,
-    read_safetensors,
-    write_safetensors,
-)
+from .bundle import Bundle, SpecMismatchError, check_spec, load_bundle
 from .clean import clean_frames
+from .codec import BundleError, read_safetensors, write_safetensors
+from .manifest import FORMAT, FORMAT_VERSION
 from .mouth import MouthOpenPolicy, mouth_opening
 from .predictor import Predictor, onnxruntime_available
 from .stream import (

@@ -1,28 +1,14 @@
 """NumPy layers with the JAX models' semantics (sonnet_jax/ops/conv.py): NHWC, HWIO, Keras padding.
 
-Everything here is plain numpy (no JAX): the robot-side runtime runs on it.
+Everything here is plain numpy (no JAX): the robot-side runtime runs on it. Output sizes, pads and
+the BN epsilon are sonnet_jax.arch's.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-BN_EPS = 1e-3  # Keras BatchNormalization default, as the trainer uses
-
-
-def out_size(n: int, k: int, s: int, padding: str) -> int:
-    if padding == "same":
-        return -(-n // s)
-    return (n - k) // s + 1 if n >= k else 0
-
-
-def _pads(n: int, k: int, s: int, padding: str) -> tuple[int, int]:
-    if padding == "valid":
-        return (0, 0)
-    o = out_size(n, k, s, "same")
-    total = max((o - 1) * s + k - n, 0)
-    return (total // 2, total - total // 2)
-
+from sonnet_jax.arch import BN_EPS, conv_axis
 
 # im2col working set per chunk of output rows: small enough to stay in a core's L2 cache
 IM2COL_CHUNK_BYTES = 1 << 20
@@ -56,11 +42,9 @@ def conv2d(
         raise ValueError(f"conv2d channel mismatch: input has {C} channels, kernel expects {cin}")
     sh, sw = stride
     dh, dw = dilation
-    ekh, ekw = (kh - 1) * dh + 1, (kw - 1) * dw + 1
-    ho, wo = out_size(H, ekh, sh, padding), out_size(W, ekw, sw, padding)
+    (ho, ph), (wo, pw) = conv_axis(H, kh, sh, padding, dh), conv_axis(W, kw, sw, padding, dw)
     if ho <= 0 or wo <= 0:
         raise ValueError(f"conv2d: input {H}x{W} too small for kernel {kh}x{kw}, stride {stride}, padding {padding!r}")
-    ph, pw = _pads(H, ekh, sh, padding), _pads(W, ekw, sw, padding)
     if ph != (0, 0) or pw != (0, 0):
         xp = np.zeros((B, H + sum(ph), W + sum(pw), C), x.dtype)
         xp[:, ph[0] : ph[0] + H, pw[0] : pw[0] + W] = x

@@ -28,10 +28,13 @@ import os
 
 import numpy as np
 
-from .bundle import ONNX, ONNX_INPUTS, ONNX_OUTPUT, Bundle, BundleError, check_graph_tensors, load_bundle
+from sonnet_jax.arch import is_sonnet, is_triplet
+
+from .bundle import Bundle, BundleError, check_graph_tensors, load_bundle
 from .graph import CHECK_FRESH, CHECK_TOL, check_windows
+from .manifest import ONNX, ONNX_INPUTS, ONNX_OUTPUT
 from .models import sonnet_forward, tcn_forward
-from .nn import BN_EPS, sigmoid
+from .nn import sigmoid
 
 BACKENDS = ("auto", "numpy", "onnx")
 
@@ -96,9 +99,7 @@ class Predictor:
         lo = np.asarray(b.scaler_lo, self.dtype)
         self._lo = lo
         self._span = np.maximum(np.asarray(b.scaler_hi, self.dtype) - lo, self.dtype.type(b.scaler_eps))
-        self._eps = float(b.manifest.get("architecture", {}).get("bn_eps", BN_EPS))
-        self._pool = b.manifest.get("architecture", {}).get("pool")
-        self.triplet = b.model_name.startswith("triplet")
+        self.triplet = is_triplet(b.model_name)
         self.backend = "numpy"
         self.graph_check_error: float | None = None  # onnx: the graph's largest relative logit difference
         if backend == "auto":
@@ -253,20 +254,11 @@ class Predictor:
         if b.scaled:
             for slot, k in enumerate(("target", "left", "right")):
                 batch[k] = (batch[k] - self._lo[slot]) / self._span[slot]
-        cfg = b.model_config
-        common = {
-            "gamma": b.gamma,
-            "frames": b.frames,
-            "width": b.width,
-            "use_bite": b.use_bite,
-            "triplet": self.triplet,
-            "dtype": self.dtype,
-            "bite_scale": tuple(cfg.get("bite_scale", (1.0, 1.0))),
-        }
-        if "sonnet" in b.model_name:
-            z = sonnet_forward(self._params, self._stats, batch, pool=self._pool, bn_eps=self._eps, **common)
+        common = {"frames": b.frames, "width": b.width, "use_bite": b.use_bite, "triplet": self.triplet}
+        if is_sonnet(b.model_name):
+            z = sonnet_forward(self._params, self._stats, batch, b.config, dtype=self.dtype, **common)
         else:
-            z = tcn_forward(self._params, batch, dilations=cfg["tcn_dilations"], **common)
+            z = tcn_forward(self._params, batch, b.config, dtype=self.dtype, **common)
         return np.asarray(z, np.float64)
 
     def predict_proba(self, target, left, right, bite) -> np.ndarray:
