@@ -7,7 +7,7 @@ The Flax modules (``sonnet_jax/models/``), the convolution formulations' shape r
 - the model names and their input diners (:data:`MODEL_NAMES`, :func:`diners`);
 - Keras' BatchNormalization constants (:data:`BN_EPS`, :data:`BN_MOMENTUM`);
 - conv and pool output sizes and "same" pads (:func:`out_size`, :func:`pads`, :func:`conv_axis`,
-  :func:`pool_size`), Keras/TF rules;
+  :func:`pool_size`, :func:`pool_output`), Keras/TF rules;
 - the SoNNET's filter widths, small-input rules and branch map sizes (:func:`sonnet_filters`,
   :func:`small_input_rules`, :func:`sonnet_branch_maps`, :func:`sonnet_flat_widths`);
 - the TCN's receptive field (:func:`tcn_receptive_field`);
@@ -82,6 +82,14 @@ def pool_size(n: int, pool: int) -> int:
     return n // pool
 
 
+def pool_output(h: int, w: int, pool: int) -> tuple[int, int]:
+    """(height, width) after MaxPooling2D(pool); ValueError when the map would be empty."""
+    ho, wo = pool_size(h, pool), pool_size(w, pool)
+    if ho <= 0 or wo <= 0:
+        raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
+    return ho, wo
+
+
 # ------------------------------------------------------------------------------------------ SoNNET
 
 
@@ -141,10 +149,11 @@ def bite_width(cfg, use_bite: bool) -> int:
     return BITE_FEATURES * int(cfg.gamma) if use_bite else 0
 
 
-def param_shapes(name: str, cfg, *, frames: int, width: int, use_bite: bool) -> dict[str, tuple[int, ...]]:
-    """Every variable of model ``name`` with config ``cfg`` on (frames x width) windows, flattened as
-    a bundle stores them: ``{"params/conv_a1/kernel": (3, 3, 1, 64), ..., "batch_stats/bn_x1/mean":
+def param_shapes(cfg, *, frames: int, width: int, use_bite: bool) -> dict[str, tuple[int, ...]]:
+    """Every variable of model ``cfg.name`` with config ``cfg`` on (frames x width) windows, flattened
+    as a bundle stores them: ``{"params/conv_a1/kernel": (3, 3, 1, 64), ..., "batch_stats/bn_x1/mean":
     (1,), ...}``. Equal to the Flax modules' init (tests/test_bundle_safety.py)."""
+    name = cfg.name
     triplet = is_triplet(name)
     bite = bite_width(cfg, use_bite)
     out: dict[str, tuple[int, ...]] = {}

@@ -259,7 +259,7 @@ def test_expected_shapes_equal_the_jax_models(preset, drop):
             k[2:]: tuple(a.shape)
             for k, a in flatten({"params": z["params"], "batch_stats": z["batch_stats"]}, "v").items()
         }
-        want = expected_shapes(name, cfg, frames=spec.frames, width=spec.width, use_bite=spec.use_bite)
+        want = expected_shapes(cfg, frames=spec.frames, width=spec.width, use_bite=spec.use_bite)
         assert {k: s for k, s in want.items() if not k.startswith("scaler/")} == have, (name, preset, drop)
         assert want["scaler/lo"] == (3, spec.width)
 

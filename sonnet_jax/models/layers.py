@@ -6,6 +6,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from sonnet_jax.arch import pool_output
+
 # Keras he_normal (truncated normal, stddev sqrt(2 / fan_in)) and glorot_uniform (the Dense
 # default), as flax initialisers (key, shape, dtype): fan_in = prod(shape[:-1]) for HWIO and (in, out).
 he_normal = jax.nn.initializers.he_normal(in_axis=-2, out_axis=-1)
@@ -24,9 +26,7 @@ def maxpool2d(x, pool: int):
     if pool == 1:
         return x
     b, h, w, c = x.shape
-    ho, wo = h // pool, w // pool
-    if ho <= 0 or wo <= 0:
-        raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
+    ho, wo = pool_output(h, w, pool)
     x = x[:, : ho * pool, : wo * pool, :].reshape(b, ho, pool, wo, pool, c)
     x = x.transpose(0, 1, 3, 5, 2, 4).reshape(b, ho, wo, c, pool * pool)
     first = jnp.argmax(x, axis=-1)[..., None] == jnp.arange(pool * pool)

@@ -243,19 +243,19 @@ def check_manifest(manifest: dict, where: Path):
 # ------------------------------------------------------------------------------------------ tensors
 
 
-def expected_shapes(name: str, cfg, *, frames: int, width: int, use_bite: bool) -> dict[str, tuple]:
-    """Every tensor a bundle of model ``name`` with ModelConfig ``cfg`` holds, with its shape: the
+def expected_shapes(cfg, *, frames: int, width: int, use_bite: bool) -> dict[str, tuple]:
+    """Every tensor a bundle of model ``cfg.name`` with ModelConfig ``cfg`` holds, with its shape: the
     model's variables (:func:`sonnet_jax.arch.param_shapes`) and the scaler (``scaler/lo``,
     ``scaler/hi``: (3, width), one row per diner slot)."""
     scaler = {"scaler/lo": (3, width), "scaler/hi": (3, width)}
-    return {**param_shapes(name, cfg, frames=frames, width=width, use_bite=use_bite), **scaler}
+    return {**param_shapes(cfg, frames=frames, width=width, use_bite=use_bite), **scaler}
 
 
 def check_tensors(flat: dict[str, np.ndarray], manifest: dict, cfg, wpath: Path) -> None:
     """The weights ``flat`` against what the manifest's model and inputs imply (BundleError naming ``wpath``)."""
-    name, inp = manifest["model"]["name"], manifest["inputs"]
+    inp = manifest["inputs"]
     try:
-        want = expected_shapes(name, cfg, frames=inp["window_frames"], width=inp["width"], use_bite=inp["use_bite"])
+        want = expected_shapes(cfg, frames=inp["window_frames"], width=inp["width"], use_bite=inp["use_bite"])
     except ValueError as e:  # a SoNNET input too small for its reductions
         raise BundleError(f"{wpath.parent / MANIFEST}: {e}") from None
     have = {k: tuple(v.shape) for k, v in flat.items()}
@@ -268,7 +268,7 @@ def check_tensors(flat: dict[str, np.ndarray], manifest: dict, cfg, wpath: Path)
             + ([f"unexpected {extra[:4]}"] if extra else [])
             + [f"{k} is {have[k]}, the model config implies {want[k]}" for k in wrong[:4]]
         )
-        raise BundleError(f"{wpath}: tensors do not match {name} with the manifest's config: " + "; ".join(parts))
+        raise BundleError(f"{wpath}: tensors do not match {cfg.name} with the manifest's config: " + "; ".join(parts))
     for k, v in sorted(flat.items()):
         if v.dtype != np.float32:
             raise BundleError(f"{wpath}: tensor {k!r} is {v.dtype}, expected float32")

@@ -11,17 +11,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from sonnet_jax.arch import BN_EPS, diners, small_input_rules
+from sonnet_jax.arch import BN_EPS, diners, is_sonnet, is_triplet, small_input_rules
 
 from .nn import batchnorm, bn_affine, conv2d, dense, maxpool2d, relu
 
 
-def _windows(batch: dict, triplet: bool, frames: int, width: int, dtype) -> list[np.ndarray]:
+def forward(params: dict, stats: dict, batch: dict, cfg, spec, dtype=np.float32) -> np.ndarray:
+    """Logits (B,) of model ``cfg.name`` (ModelConfig ``cfg``) on ``batch`` ({"target", "left",
+    "right": (B, T, W), "bite": (B, 2)}, scaled as in training); ``spec`` gives ``frames``,
+    ``width`` and ``use_bite`` (a FeatureSpec, or a Bundle), as the Flax models' ``apply``."""
+    if is_sonnet(cfg.name):
+        return sonnet_forward(params, stats, batch, cfg, spec, dtype)
+    return tcn_forward(params, batch, cfg, spec, dtype)
+
+
+def _windows(batch: dict, cfg, spec, dtype) -> list[np.ndarray]:
     out = []
-    for n in diners(triplet):
+    for n in diners(is_triplet(cfg.name)):
         x = np.asarray(batch[n], dtype)
-        if x.ndim != 3 or x.shape[1:] != (frames, width):
-            raise ValueError(f"expected diner windows (B, {frames}, {width}) for {n!r}, got {x.shape}")
+        if x.ndim != 3 or x.shape[1:] != (spec.frames, spec.width):
+            raise ValueError(f"expected diner windows (B, {spec.frames}, {spec.width}) for {n!r}, got {x.shape}")
         out.append(x)
     return out
 
@@ -32,21 +41,11 @@ def _bite(batch: dict, B: int, cfg, dtype) -> np.ndarray:
     return np.tile(bite, (1, cfg.gamma))
 
 
-def sonnet_forward(
-    params: dict,
-    stats: dict,
-    batch: dict,
-    cfg,
-    *,
-    frames: int,
-    width: int,
-    use_bite: bool,
-    triplet: bool,
-    dtype=np.float32,
-) -> np.ndarray:
-    """Logits (B,) of Triplet-SoNNET (triplet=True) or Couplet-SoNNET with ModelConfig ``cfg``."""
+def sonnet_forward(params: dict, stats: dict, batch: dict, cfg, spec, dtype=np.float32) -> np.ndarray:
+    """Logits (B,) of Triplet-SoNNET or Couplet-SoNNET (:func:`forward`)."""
     p, s = params, stats
-    pool = small_input_rules(width)[1]
+    pool = small_input_rules(spec.width)[1]
+    triplet = is_triplet(cfg.name)
 
     def bn(name, x, inplace=True):  # in place on the fresh outputs of conv and pool
         return batchnorm(x, p[name], s[name], BN_EPS, inplace=inplace)
@@ -56,7 +55,7 @@ def sonnet_forward(
         aff = bn_affine(p[bn_name], s[bn_name], BN_EPS) if bn_name else None
         return conv2d(x, p[name]["kernel"], p[name]["bias"], stride=stride, padding=padding, relu=True, affine=aff)
 
-    xs = dict(zip(diners(triplet), (x[..., None] for x in _windows(batch, triplet, frames, width, dtype))))
+    xs = dict(zip(diners(triplet), (x[..., None] for x in _windows(batch, cfg, spec, dtype))))
 
     a0 = bn("bn_x1", xs["left"], False)
     a1 = conv("conv_a1", a0, bn_name="bn_a1")
@@ -80,7 +79,7 @@ def sonnet_forward(
         flats.append(bn("bn_cr2", maxpool2d(r, pool)))
     B = flats[0].shape[0]
     h = [f.reshape(B, -1) for f in flats]
-    if use_bite:
+    if spec.use_bite:
         h.append(_bite(batch, B, cfg, dtype))
     h = np.concatenate(h, axis=-1)
     h = relu(dense(h, p["dense1"]))
@@ -102,19 +101,9 @@ def _causal_conv1d(x: np.ndarray, q: dict, d: int) -> np.ndarray:
     return y + q["bias"]
 
 
-def tcn_forward(
-    params: dict,
-    batch: dict,
-    cfg,
-    *,
-    frames: int,
-    width: int,
-    use_bite: bool,
-    triplet: bool,
-    dtype=np.float32,
-) -> np.ndarray:
-    """Logits (B,) of Triplet-TCN (triplet=True) or Couplet-TCN (keras-tcn wiring, as tcn.py)."""
-    x = np.concatenate(_windows(batch, triplet, frames, width, dtype), axis=-1)  # (B, T, C)
+def tcn_forward(params: dict, batch: dict, cfg, spec, dtype=np.float32) -> np.ndarray:
+    """Logits (B,) of Triplet-TCN or Couplet-TCN (keras-tcn wiring, as tcn.py; :func:`forward`)."""
+    x = np.concatenate(_windows(batch, cfg, spec, dtype), axis=-1)  # (B, T, C)
     skip = None
     for i, d in enumerate(cfg.tcn_dilations):
         blk = params[f"block{i}"]
@@ -128,7 +117,6 @@ def tcn_forward(
         x = relu(res + h)
         skip = h if skip is None else skip + h
     out = skip[:, -1, :]
-    if use_bite:
-        B = out.shape[0]
-        out = np.concatenate([out, _bite(batch, B, cfg, dtype)], axis=-1)
+    if spec.use_bite:
+        out = np.concatenate([out, _bite(batch, out.shape[0], cfg, dtype)], axis=-1)
     return dense(out, params["out"])[:, 0]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sonnet_jax.arch import BN_EPS, conv_axis
+from sonnet_jax.arch import BN_EPS, conv_axis, pool_output
 
 # im2col working set per chunk of output rows: small enough to stay in a core's L2 cache
 IM2COL_CHUNK_BYTES = 1 << 20
@@ -109,9 +109,7 @@ def maxpool2d(x: np.ndarray, pool: int) -> np.ndarray:
     if pool == 1:
         return x
     b, h, w, c = x.shape
-    ho, wo = h // pool, w // pool
-    if ho <= 0 or wo <= 0:
-        raise ValueError(f"maxpool {pool}x{pool}: input {h}x{w} too small")
+    ho, wo = pool_output(h, w, pool)
     return x[:, : ho * pool, : wo * pool, :].reshape(b, ho, pool, wo, pool, c).max(axis=(2, 4))
 
 

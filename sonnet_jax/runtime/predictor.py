@@ -28,12 +28,12 @@ import os
 
 import numpy as np
 
-from sonnet_jax.arch import is_sonnet, is_triplet
+from sonnet_jax.arch import is_triplet
 
 from .bundle import Bundle, BundleError, check_graph_tensors, load_bundle
 from .graph import CHECK_FRESH, CHECK_TOL, check_windows
 from .manifest import ONNX, ONNX_INPUTS, ONNX_OUTPUT
-from .models import sonnet_forward, tcn_forward
+from .models import forward
 from .nn import sigmoid
 
 BACKENDS = ("auto", "numpy", "onnx")
@@ -254,12 +254,7 @@ class Predictor:
         if b.scaled:
             for slot, k in enumerate(("target", "left", "right")):
                 batch[k] = (batch[k] - self._lo[slot]) / self._span[slot]
-        common = {"frames": b.frames, "width": b.width, "use_bite": b.use_bite, "triplet": self.triplet}
-        if is_sonnet(b.model_name):
-            z = sonnet_forward(self._params, self._stats, batch, b.config, dtype=self.dtype, **common)
-        else:
-            z = tcn_forward(self._params, batch, b.config, dtype=self.dtype, **common)
-        return np.asarray(z, np.float64)
+        return np.asarray(forward(self._params, self._stats, batch, b.config, b, self.dtype), np.float64)
 
     def predict_proba(self, target, left, right, bite) -> np.ndarray:
         """P(feed now) per window, (B,) float64."""
