@@ -79,7 +79,7 @@ def _batch_moments(m, params, batch, cfg, spec):
 
     Train mode normalises with the batch's moments whatever the running statistics are; one pass
     from mean 0 / var 1 gives new = 0.99 * old + 0.01 * moments, solved here for the moments."""
-    from sonnet_jax.models.layers import BN_MOMENTUM as mom
+    from sonnet_jax.arch import BN_MOMENTUM as mom
 
     init = {
         k: {"mean": jnp.zeros_like(p["scale"]), "var": jnp.ones_like(p["scale"])}

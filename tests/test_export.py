@@ -14,7 +14,7 @@ from sonnet_jax.data.windows import clean_features, load_windows
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES
 from sonnet_jax.runtime import BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle, read_safetensors
-from sonnet_jax.runtime.bundle import manifest_digest
+from sonnet_jax.runtime.manifest import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec
 from sonnet_jax.train.rundir import load_fold_checkpoint
 from tests.run_fixtures import jax_proba, make_run
@@ -73,8 +73,8 @@ def test_runtime_equals_jax_model(tiny_data, tmp_path, model, drop, bite_scale):
 def test_bundle_round_trip(bundle_couplet):
     out, run = bundle_couplet
     m = json.loads((out / "manifest.json").read_text())
-    assert m["format"] == "sonnet-jax-bundle" and m["format_version"] == 1
-    assert m["model"]["name"] == "couplet-sonnet" and m["model"]["gamma"] == 4
+    assert m["format"] == "sonnet-jax-bundle" and m["format_version"] == 2
+    assert m["model"]["name"] == "couplet-sonnet" and m["model"]["config"]["gamma"] == 4
     assert m["inputs"]["diner_order"] == ["target", "left", "right"]
     assert [(g["name"], g["width"]) for g in m["inputs"]["groups"]] == list(FEATURE_GROUPS)
     assert m["inputs"]["width"] == 173 and m["inputs"]["fps"] == 5.0 and m["inputs"]["window_frames"] == 30

@@ -47,7 +47,7 @@ import numpy as np
 
 from sonnet_jax.spec import FEATURE_GROUPS
 
-from .stream import _EPS, MAX_WINDOW_S, Decision, _Clock, check_setting, check_time, check_timestamps
+from .stream import CLOCK_EPS, MAX_WINDOW_S, Clock, Decision, check_setting, check_time, check_timestamps
 
 MOUTH_POINTS = (62, 66)  # inner lips: upper middle, lower middle (OpenPose face points)
 EYE_CORNERS = (36, 45)  # outer eye corners (right, left): the face size
@@ -98,7 +98,7 @@ def mouth_opening(frames, groups_widths=DEFAULT_LAYOUT) -> np.ndarray:
     return np.hypot(x66 - x62, y66 - y62) / face
 
 
-class MouthOpenPolicy(_Clock):
+class MouthOpenPolicy(Clock):
     """Feeds when the target's mouth opens (module doc). Only the target's frames are read;
     full 173-wide extractor frames by default (``groups``: another layout with a face group)."""
 
@@ -144,7 +144,7 @@ class MouthOpenPolicy(_Clock):
         if (
             self.opening_since is not None
             and self._last_seen is not None
-            and now - self._last_seen > self.max_frame_age_s + _EPS
+            and now - self._last_seen > self.max_frame_age_s + CLOCK_EPS
         ):
             self.opening_since = None
         return []
@@ -163,7 +163,7 @@ class MouthOpenPolicy(_Clock):
                 f"'target' frames must be ({self.width},) or (n, {self.width}) for the layout "
                 f"{list(self.groups)}; got {tuple(np.shape(target))} for {t.size} timestamp(s)"
             )
-        if t[0] < self._last_t - _EPS:
+        if t[0] < self._last_t - CLOCK_EPS:
             raise ValueError(
                 f"'target' frame at t={t[0]:.3f} s arrived after one at t={self._last_t:.3f} s: "
                 "timestamps must not go back"
@@ -196,7 +196,7 @@ class MouthOpenPolicy(_Clock):
             if (
                 self.opening_since is not None
                 and self._last_seen is not None
-                and t - self._last_seen > self.max_frame_age_s + _EPS
+                and t - self._last_seen > self.max_frame_age_s + CLOCK_EPS
             ):
                 self.opening_since = None
             return None
@@ -209,9 +209,9 @@ class MouthOpenPolicy(_Clock):
                 self.opening_since = t
             else:
                 return None
-        if t - self.opening_since < self.prompt_to_feed_s - _EPS:
+        if t - self.opening_since < self.prompt_to_feed_s - CLOCK_EPS:
             return None
-        if self.first_decision_at is not None and t < self.first_decision_at - _EPS:
+        if self.first_decision_at is not None and t < self.first_decision_at - CLOCK_EPS:
             return None  # not deciding yet: the opening stays pending
         s, n = self.bite_state(t)
         self.armed, self.opening_since = False, None

@@ -69,7 +69,7 @@ STREAM_HORIZON_S = float(2**32)  # |stream time| limit: float64 still resolves 1
 MIN_SAMPLE_EVERY_S = 1e-3  # decision period bounds (s)
 MAX_SAMPLE_EVERY_S = 3600.0
 MAX_WINDOW_S = 3600.0  # window length and frame-age bounds (s)
-_EPS = 1e-6
+CLOCK_EPS = 1e-6
 
 
 def _horizon_error(what: str, value) -> ValueError:
@@ -131,7 +131,7 @@ class Decision:
     mouth_opening: float | None = None  # Mouth-Open policy: the measure that triggered the feed
 
 
-class _Clock:
+class Clock:
     """Stream clock (finite, never backwards), bite log and busy time shared by every policy."""
 
     policy = "base"
@@ -153,7 +153,7 @@ class _Clock:
             raise ValueError(f"{what}: stream time must be finite, got {now}")
         if abs(now) > STREAM_HORIZON_S:
             raise _horizon_error(what, now)
-        if self._now is not None and now < self._now - _EPS:
+        if self._now is not None and now < self._now - CLOCK_EPS:
             raise ValueError(
                 f"{what}: the clock went back: {now:.3f} s after {self._now:.3f} s (stream times must not decrease)"
             )
@@ -164,7 +164,7 @@ class _Clock:
 
     def busy_at(self, t: float) -> bool:
         """Inside the feed duration of the last feed."""
-        return self._busy_until is not None and t < self._busy_until - _EPS
+        return self._busy_until is not None and t < self._busy_until - CLOCK_EPS
 
     def _fed(self, t: float) -> None:
         if self.feed_duration_s > 0:
@@ -184,12 +184,12 @@ class _Clock:
 
     def bite_state(self, tau: float) -> tuple[float, int]:
         """(seconds since the last bite strictly before tau, or since the start; number of such bites)."""
-        n = int(np.searchsorted(np.asarray(self.bites, np.float64), tau - _EPS, side="right")) if self.bites else 0
+        n = int(np.searchsorted(np.asarray(self.bites, np.float64), tau - CLOCK_EPS, side="right")) if self.bites else 0
         last = self.bites[n - 1] if n > 0 else (self.start_time if self.start_time is not None else tau)
         return max(0.0, float(tau - last)), n  # 0 for a tick before the stream's start (first_decision_at)
 
 
-class _Ticker(_Clock):
+class _Ticker(Clock):
     """A decision every ``sample_every_s`` from ``first_decision_at`` (default start + window)."""
 
     def __init__(
@@ -239,9 +239,9 @@ class _Ticker(_Clock):
         """Ticks ``first + k * period`` at or before ``now``: the count is computed (O(1)), the newest
         ``max_catchup_ticks`` of them are decided (O(limit)); the loop never runs more often."""
         self._ensure_ticks()
-        if now + _EPS < self._next:
+        if now + CLOCK_EPS < self._next:
             return []
-        due = math.floor((now + _EPS - self._next) / self.sample_every_s) + 1
+        due = math.floor((now + CLOCK_EPS - self._next) / self.sample_every_s) + 1
         if due > self.max_catchup_ticks:
             skip = due - self.max_catchup_ticks
             t0 = self._next
@@ -257,7 +257,7 @@ class _Ticker(_Clock):
             )
         out = []
         for _ in range(self.max_catchup_ticks):
-            if self._next > now + _EPS:
+            if self._next > now + CLOCK_EPS:
                 break
             tau = self._next
             d = self._decide(tau, self.busy_at(tau))
@@ -311,7 +311,7 @@ class FixedIntervalPolicy(_Ticker):
             None if self._last_feed is None else self._last_feed + self.feed_duration_s,
         ]
         ref = max(v for v in refs if v is not None)
-        feed = not busy and tau - ref >= self.interval_s - _EPS
+        feed = not busy and tau - ref >= self.interval_s - CLOCK_EPS
         if feed:
             self._last_feed = tau
         return Decision(tau, bool(feed), 1.0 if feed else 0.0, self.policy, s, n, busy=busy)
@@ -419,7 +419,7 @@ class StreamingPredictor(_Ticker):
             if r is None:
                 continue
             rows[name] = self._rows(name, r, t.size)
-            if t[0] < self._last_t[name] - _EPS:
+            if t[0] < self._last_t[name] - CLOCK_EPS:
                 raise ValueError(
                     f"{name!r} frame at t={t[0]:.3f} s arrived after one at t={self._last_t[name]:.3f} s: "
                     "timestamps must not go back"
@@ -454,8 +454,8 @@ class StreamingPredictor(_Ticker):
             t, x = self._compact(name, grid[0] - self.max_frame_age_s)
             if t.size == 0:
                 continue
-            idx = np.searchsorted(t, grid + _EPS, side="right") - 1
-            ok = (idx >= 0) & (grid - t[np.maximum(idx, 0)] <= self.max_frame_age_s + _EPS)
+            idx = np.searchsorted(t, grid + CLOCK_EPS, side="right") - 1
+            ok = (idx >= 0) & (grid - t[np.maximum(idx, 0)] <= self.max_frame_age_s + CLOCK_EPS)
             raw[d, ok] = x[idx[ok]]
             got[d] = ok
         clean = clean_frames(raw, self.bundle.groups)[:, self.context :]
