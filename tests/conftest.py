@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
+import sys
+import tempfile
 
 import numpy as np
 import pandas as pd
@@ -142,5 +145,31 @@ class _CollectSkips:
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
+def _share_xla_cache() -> None:
+    """One persistent XLA compilation cache for the whole test session: the pytest process, its
+    xdist workers (started after this) and every subprocess a test starts inherit it from the
+    environment, so a program that many tests compile (the tiny models' epochs) is compiled once.
+    A cache the caller chose is kept; one made here is removed at the end (pytest_unconfigure)."""
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="sonnet-jax-tests-xla-")
+        os.environ["SONNET_JAX_TESTS_XLA_CACHE_OWNER"] = str(os.getpid())
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    if "jax" in sys.modules:  # imported already: jax read its environment before this
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update(
+            "jax_persistent_cache_min_compile_time_secs",
+            float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")),
+        )
+
+
 def pytest_configure(config):
+    _share_xla_cache()
     config.pluginmanager.register(_CollectSkips(), "sonnet-jax-ci-collect-skips")
+
+
+def pytest_unconfigure(config):
+    """The process that made the session's XLA cache (not an xdist worker) removes it."""
+    if os.environ.get("SONNET_JAX_TESTS_XLA_CACHE_OWNER") == str(os.getpid()):
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)

@@ -366,8 +366,20 @@ def test_every_override_reaches_what_it_controls(cache, key):
     got = getattr(exe1 if s == "exec" else getattr(run1, s), f)
     assert (list(got) if isinstance(got, tuple) else got) == alt  # the override landed in the config
     with _no_read_back():
-        a, b = probe(cache, run0, exe0), probe(cache, run1, exe1)
+        a, b = _observed(probe, cache, run0, exe0), _observed(probe, cache, run1, exe1)
     assert not _equal(a, b), f"{key}={alt!r} changed nothing: {a!r}"
+
+
+_OBSERVED: dict = {}
+
+
+def _observed(probe, cache, run, exe):
+    """probe(cache, run, exe), computed once per (probe, cache, run, exe): the fields that share a
+    base configuration share its observation (the configs are frozen, so equal keys mean equal runs)."""
+    key = (probe.__name__, str(cache), run, exe)
+    if key not in _OBSERVED:
+        _OBSERVED[key] = probe(cache, run, exe)
+    return _OBSERVED[key]
 
 
 def test_a_probe_that_reads_its_setting_back_is_refused(cache):
