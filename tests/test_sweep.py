@@ -467,12 +467,26 @@ def test_configs_run_tiny(cache, tmp_path, name):
     assert "Table 2 layout" in md
 
 
+def _one_epoch_at_tiny(path: Path):
+    """The sweep file at the tiny preset with one epoch per fold (every point still runs whole)."""
+    from sonnet_jax.sweep.config import load_sweep, sweep_from_dict
+
+    cfg = load_sweep(path)
+    raw = json.loads(json.dumps(cfg.raw))
+    raw.setdefault("options", {})["train.max_epochs"] = 1
+    return sweep_from_dict(raw, cfg.source, preset="tiny")
+
+
 @pytest.mark.slow
 def test_neural_configs_run_tiny(cache, tmp_path):
     """gamma_lr (one of its models: its 12 points are one batched job) and paper_table1 (five
     Triplet-SoNNET ablations) at the tiny preset, with the report over both."""
     glr = S.run_sweep(
-        SWEEPS / "gamma_lr.toml", tmp_path / "glr", preset="tiny", data=str(cache), models=("triplet-tcn",), quiet=True
+        _one_epoch_at_tiny(SWEEPS / "gamma_lr.toml"),
+        tmp_path / "glr",
+        data=str(cache),
+        models=("triplet-tcn",),
+        quiet=True,
     )
     assert not glr["failed"] and len(glr["ran"]) == 12
     df = S.read_results(tmp_path / "glr")
@@ -480,7 +494,7 @@ def test_neural_configs_run_tiny(cache, tmp_path):
     assert len(list((tmp_path / "glr").glob("groups/*/state"))) == 0  # group resume states cleaned up
     md = R.report_sweep(tmp_path / "glr")
     assert "nested" in md.lower() and (tmp_path / "glr" / "heatmap_gamma_lr.png").exists()
-    t1 = S.run_sweep(SWEEPS / "paper_table1.toml", tmp_path / "t1", preset="tiny", data=str(cache), quiet=True)
+    t1 = S.run_sweep(_one_epoch_at_tiny(SWEEPS / "paper_table1.toml"), tmp_path / "t1", data=str(cache), quiet=True)
     assert not t1["failed"] and len(t1["ran"]) == 5
     drops = sorted(S.read_results(tmp_path / "t1")["drop"].unique())
     assert drops == ["", "bite", "body_face", "gaze", "speaking"]

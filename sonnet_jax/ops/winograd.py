@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from sonnet_jax.arch import conv_axis
+
 TILES = (2, 4)  # supported output tile sizes m of F(m x m, 3 x 3)
 DEFAULT_TILE = 4
 
@@ -96,12 +98,9 @@ def _combine(coeffs, terms):
 
 
 def _out_and_pads(n: int, padding: str) -> tuple[int, int]:
-    """(output length, low padding) of a 3-tap stride-1 conv along one axis (Keras rules)."""
-    if padding == "same":
-        return n, 1  # total padding 2: one before, one after
-    if padding == "valid":
-        return n - 2, 0
-    raise ValueError(f"padding must be 'same' or 'valid', got {padding!r}")
+    """(output length, low padding) of a 3-tap stride-1 conv along one axis (sonnet_jax/arch.py)."""
+    out, (low, _) = conv_axis(n, 3, 1, padding)
+    return out, low
 
 
 def transform_kernel(kernel, m: int = DEFAULT_TILE):
