@@ -18,6 +18,7 @@ import numpy as np
 import optax
 
 from sonnet_jax.config import TrainConfig
+from sonnet_jax.train.folded_gamma import scale_bite_update
 
 tmap = jax.tree_util.tree_map
 
@@ -58,8 +59,6 @@ def lr_multiplier(train: TrainConfig):
 def scale_bite_rows(layer: str, gamma) -> optax.GradientTransformation:
     """Folded gamma (sonnet_jax/train/folded_gamma.py): the folded bite rows of ``layer`` move gamma
     times one copy's update."""
-    from sonnet_jax.train.folded_gamma import scale_bite_update
-
     return optax.stateless(lambda updates, params=None: scale_bite_update(updates, layer, gamma))
 
 
@@ -85,12 +84,6 @@ def with_point(opt_state, point: GridPoint):
     """``opt_state`` of :func:`make_optimizer` holding ``point``'s learning rate and gamma."""
     hp = {**opt_state.hyperparams, "learning_rate": jnp.float32(point.lr), "gamma": jnp.float32(point.gamma)}
     return opt_state._replace(hyperparams=hp)
-
-
-def point_of(opt_state) -> GridPoint:
-    """The (gamma, lr) a single slot's optimizer state holds."""
-    hp = opt_state.hyperparams
-    return GridPoint(int(round(float(hp["gamma"]))), float(hp["learning_rate"]))
 
 
 def weighted_bce(logits, y, class_w):
