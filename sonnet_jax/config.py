@@ -530,6 +530,19 @@ AS_RAN = {
     "sonnet": {"data.bite_alignment": "reference"},
 }
 
+# What each switch reproduces, in a few words (the report's one-line summary; README "Differences
+# from the reference pipeline" has the long form with each behaviour's file).
+AS_RAN_DOC = {
+    "train.validation": "TCNs stopped and checkpointed on the test session",
+    "train.scaler_granularity": "TCN scaler per (frame, column)",
+    "train.scaler_fit": "TCN scaler fitted on all windows",
+    "data.bite_alignment": "SoNNETs given other windows' bite features",
+    "train.val_loss_l2": "L2 in the validation loss",
+    "train.checkpoint_f1": "batch-mean F1 checkpoint",
+    "train.adam_eps": "Keras' Adam epsilon",
+    "train.max_epochs": "1000-epoch cap",
+}
+
 
 def as_ran_settings(model: str) -> dict:
     """The switches that turn `model` at the reference preset into the reference code as it ran."""

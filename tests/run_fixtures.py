@@ -24,20 +24,32 @@ from sonnet_jax.train.scheduler import FoldResult
 LAX = ConvSpec("lax")
 
 
-def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",), seed=0, bite_scale=(1.0, 1.0)) -> Path:
+def make_run(
+    run_dir: Path,
+    cache: Path,
+    model: str,
+    *,
+    drop=(),
+    folds=("all",),
+    seed=0,
+    bite_scale=(1.0, 1.0),
+    scaler="column",
+) -> Path:
     """A run directory as `train-deploy` (folds ("all",)) or `loso` writes it, with weights from
-    model.init and BN statistics from one train-mode pass over real windows (no training: fast)."""
+    model.init and BN statistics from one train-mode pass over real windows (no training: fast).
+    ``scaler`` is train.scaler_granularity (a TCN's min/max per column or per (frame, column))."""
     spec0 = FeatureSpec.from_drop(tuple(drop), fps=5.0)
     w, spec = load_windows(cache, spec0)
-    run, _ = resolve("tiny", model, {"data.fps": 5.0, "data.drop": list(drop), "model.bite_scale": list(bite_scale)})
+    over = {"data.fps": 5.0, "data.drop": list(drop), "model.bite_scale": list(bite_scale)}
+    run, _ = resolve("tiny", model, {**over, "train.scaler_granularity": scaler})
     cfg = run.model
     m = get_model(model)
     v = m.init(jax.random.PRNGKey(seed), cfg, spec, conv=LAX)
     x = np.asarray(w.x[:32])
     scale = uses_scaling(run)
     if scale:
-        lo, hi = fit_minmax(np.asarray(w.x), np.arange(len(w)))
-        xs = (x - lo[None, :, None, :]) / np.maximum(hi - lo, 1e-6)[None, :, None, :]
+        lo, hi = fit_minmax(np.asarray(w.x), np.arange(len(w)), per_frame=scaler == "frame-column")
+        xs = _scaled(x, lo, hi)
     else:
         lo, hi = np.zeros((3, spec.width), np.float32), np.ones((3, spec.width), np.float32)
         xs = x
@@ -72,6 +84,14 @@ def make_run(run_dir: Path, cache: Path, model: str, *, drop=(), folds=("all",),
         plan = FoldPlan(i, f, np.arange(3), np.arange(3, 4), np.zeros(0, np.int64))
         rd.save_fold(FoldResult(plan, 1, 2, 0.5, 0.5, variables, {"lo": lo, "hi": hi}, []))
     return run_dir
+
+
+def _scaled(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Windows (B, 3, T, F) min-max scaled by a (3, F) or (3, T, F) scaler, as the trainer does."""
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    if lo.ndim == 2:
+        lo, hi = lo[:, None, :], hi[:, None, :]
+    return (x - lo[None]) / np.maximum(hi - lo, 1e-6)[None]
 
 
 def _batch_moments(m, params, batch, cfg, spec):
@@ -119,7 +139,7 @@ def jax_proba(run: Path, windows_x, bite) -> np.ndarray:
     lo, hi = tree["scaler"]["lo"], tree["scaler"]["hi"]
     x = np.asarray(windows_x, np.float32)
     if uses_scaling(rcfg):
-        x = (x - lo[None, :, None, :]) / np.maximum(hi - lo, 1e-6)[None, :, None, :]
+        x = _scaled(x, lo, hi)
     batch = {"target": x[:, 0], "left": x[:, 1], "right": x[:, 2], "bite": np.asarray(bite, np.float32)}
     fn = jax.jit(lambda v, b: get_model(cfg.name).apply(v, b, cfg=cfg, spec=spec, train=False, conv=LAX)[0])
     logits = np.asarray(fn(tree["variables"], batch), np.float64)

@@ -90,6 +90,37 @@ def test_scaled_tcn_graph_holds_the_scaler(onnx_bundles, tiny_data, tmp_path):  
     assert np.abs(po - pn).max() < 1e-5 and po.std() > 1e-4
 
 
+def test_frame_column_scaler_exports_and_runs(tiny_data, tmp_path):  # noqa: F811
+    """The reference TCN's per-(frame, column) scaler (train.scaler_granularity=frame-column) goes
+    into the bundle as (3, T, W) and both runtimes apply it per frame, as the trainer did."""
+    from sonnet_jax.runtime.codec import parse_safetensors
+    from sonnet_jax.runtime.manifest import check_tensors
+
+    _, cache = tiny_data
+    run = make_run(tmp_path / "run", cache, "triplet-tcn", scaler="frame-column")
+    bdir = export_bundle(run, tmp_path / "b", onnx=True)
+    w, spec = load_windows(cache, FeatureSpec(fps=5.0))
+    b = load_bundle(bdir, expected_spec=spec)
+    m = json.loads((bdir / "manifest.json").read_text())
+    assert m["scaler"]["granularity"] == "frame-column" and b.scaled
+    assert b.scaler_lo.shape == (3, spec.frames, spec.width) == b.scaler_hi.shape
+    assert (np.ptp(b.scaler_lo, axis=1) > 0).any(), "per-frame minima all equal: the test would be vacuous"
+    x = np.asarray(w.x[:12])
+    bite = np.asarray(w.bite[:12])
+    pj = jax_proba(run, x, bite)
+    pn = Predictor(b, backend="numpy").predict_proba(x[:, 0], x[:, 1], x[:, 2], bite)
+    po = Predictor(b, backend="onnx").predict_proba(x[:, 0], x[:, 1], x[:, 2], bite)
+    assert np.abs(pn - pj).max() < 1e-5 and np.abs(po - pj).max() < 1e-5 and pj.std() > 1e-4
+    # the same weights with the scaler collapsed per column give other probabilities
+    b.scaler_lo, b.scaler_hi = b.scaler_lo.min(axis=1), b.scaler_hi.max(axis=1)
+    assert np.abs(Predictor(b, backend="numpy").predict_proba(x[:, 0], x[:, 1], x[:, 2], bite) - pn).max() > 1e-4
+    # a manifest that says "column" does not fit (3, T, W) scaler tensors
+    flat, _ = parse_safetensors((bdir / "weights.safetensors").read_bytes(), bdir / "weights.safetensors")
+    m["scaler"]["granularity"] = "column"
+    with pytest.raises(BundleError, match=r"scaler/lo is \(3, \d+, \d+\), the model config implies \(3, \d+\)"):
+        check_tensors(flat, m, b.config, bdir / "weights.safetensors")
+
+
 def test_backend_choice_and_errors(onnx_bundles, tmp_path):
     _, with_graph = onnx_bundles["couplet-sonnet"]
     run, _ = onnx_bundles["couplet-sonnet"]

@@ -155,3 +155,25 @@ def test_the_report_of_too_few_sessions_is_not_distinguishable(tmp_path):
     ]
     line = next(t for t in R.report_runs(runs).splitlines() if t.startswith("- Triplet-SoNNET has the best nMCC"))
     assert ": not distinguishable (" in line and "over 3 sessions; fewer than 6 sessions" in line
+
+
+def test_report_line_names_the_reference_behaviours_each_run_reproduces():
+    """The line beside Table 2 reads each run's own settings: a reference-as-ran TCN shows the TCN
+    switches on for that model, a default SoNNET none, and every switch is named either way."""
+    from sonnet_jax.config import AS_RAN, AS_RAN_DOC, resolve
+
+    def fake(preset, model, sets=()):
+        return {"config": {"model": model, "run": resolve(preset, model, sets)[0].to_dict()}}
+
+    line = R.as_ran_line([fake("quick", "triplet-sonnet"), fake("quick", "svm")])
+    assert "none is on in these runs" in line
+    assert all(AS_RAN_DOC[k] in line for part in AS_RAN.values() for k in part)
+    line = R.as_ran_line([fake("reference-as-ran", "triplet-tcn"), fake("reference", "couplet-sonnet")])
+    on, off = line.split("; off: ")
+    for k in [*AS_RAN["common"], *AS_RAN["tcn"]]:
+        assert f"`{k}`: Triplet-TCN)" in on, k
+    assert AS_RAN_DOC["data.bite_alignment"] in off and "Couplet-SoNNET" not in line
+    # one switch alone, on a SoNNET
+    line = R.as_ran_line([fake("reference", "couplet-sonnet", {"data.bite_alignment": "reference"})])
+    assert "(`data.bite_alignment`: Couplet-SoNNET)" in line.split("; off: ")[0]
+    assert AS_RAN_DOC["train.validation"] in line.split("; off: ")[1]

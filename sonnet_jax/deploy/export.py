@@ -46,6 +46,7 @@ from sonnet_jax.runtime.manifest import (
     WEIGHTS,
     file_sha256,
     manifest_digest,
+    scaler_shape,
 )
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 
@@ -95,7 +96,7 @@ class ModelParts:
     mcfg: object  # sonnet_jax.config.ModelConfig
     spec: FeatureSpec
     variables: dict  # {"params": ..., "batch_stats": ...} (numpy)
-    lo: np.ndarray  # (3, W) scaler (identity 0/1 when not scaled)
+    lo: np.ndarray  # (3, W) scaler, or (3, T, W) per frame (identity 0/1 when not scaled)
     hi: np.ndarray
     scaled: bool
     training: dict  # provenance for the manifest's "training" field
@@ -105,7 +106,7 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
     """The checkpoint of ``run_dir`` (fold "all" of a train-deploy run by default, or LOSO fold
     ``fold``), checked against the model's variable shapes."""
     from sonnet_jax.config import RunConfig
-    from sonnet_jax.train.engine import uses_scaling
+    from sonnet_jax.train.engine import scaler_granularity, uses_scaling
     from sonnet_jax.train.rundir import load_fold_checkpoint
 
     run = Path(run_dir)
@@ -127,8 +128,9 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
     scaled = uses_scaling(rcfg)
     lo = np.asarray(tree["scaler"]["lo"], np.float32)
     hi = np.asarray(tree["scaler"]["hi"], np.float32)
-    if lo.shape != (3, spec.width) or hi.shape != (3, spec.width):
-        raise BundleError(f"{ckpt}: scaler has shapes {lo.shape}/{hi.shape}, expected (3, {spec.width})")
+    want = scaler_shape(scaler_granularity(rcfg), frames=spec.frames, width=spec.width)
+    if lo.shape != want or hi.shape != want:
+        raise BundleError(f"{ckpt}: scaler has shapes {lo.shape}/{hi.shape}, expected {want}")
     if not scaled:  # identity (what the trainer stores when it does not scale): make it exact
         lo, hi = np.zeros_like(lo), np.ones_like(hi)
     deploy = json.loads((run / "deploy.json").read_text()) if (run / "deploy.json").exists() else None
@@ -194,6 +196,7 @@ def build_manifest(parts: ModelParts) -> dict:
     cannot derive. The architecture (filters, kernel and pool sizes, BN epsilon) and every tensor's
     shape follow from ``model.config`` and ``inputs`` by sonnet_jax.arch, on both sides."""
     name, mcfg, spec = parts.name, parts.mcfg, parts.spec
+    granularity = "frame-column" if np.ndim(parts.lo) == 3 else "column"
     widths = dict(FEATURE_GROUPS)
     groups, start = [], 0
     for g in spec.groups:
@@ -226,10 +229,13 @@ def build_manifest(parts: ModelParts) -> dict:
         "scaler": {
             "applied": bool(parts.scaled),
             "kind": "minmax" if parts.scaled else "identity",
+            "granularity": granularity,
             "tensors": {"lo": "scaler/lo", "hi": "scaler/hi"},
             "slots": ["target", "left", "right"],
             "eps": SCALER_EPS,
-            "formula": "(x - lo[slot]) / max(hi[slot] - lo[slot], eps) per column; bite features never scaled",
+            "formula": "(x - lo[slot]) / max(hi[slot] - lo[slot], eps) per "
+            + ("column" if granularity == "column" else "(frame, column)")
+            + "; bite features never scaled",
         },
         "decision": {"threshold": DECISION_THRESHOLD, "rule": "feed when probability >= threshold"},
         "robot": {

@@ -101,6 +101,33 @@ def table2(runs: list[dict], audit: dict[str, dict] | None = None) -> str:
     return "\n".join(out)
 
 
+def _setting(run: dict, dotted: str):
+    section, key = dotted.split(".")
+    return run.get(section, {}).get(key)
+
+
+def as_ran_line(runs: list[dict]) -> str:
+    """One line: which of the reference code's hidden behaviours (config.AS_RAN) these runs
+    reproduce, per model kind, and where each is measured."""
+    from sonnet_jax.config import AS_RAN, AS_RAN_DOC, as_ran_settings
+
+    on: dict[str, list[str]] = {}
+    for r in runs:
+        run = r["config"].get("run") or {}
+        for k, v in as_ran_settings(r["config"].get("model", "")).items():
+            if _setting(run, k) == v:
+                on.setdefault(k, []).append(PAPER_NAMES.get(r["config"]["model"], r["config"]["model"]))
+    every = [k for part in AS_RAN.values() for k in part]
+    off = [AS_RAN_DOC[k] for k in every if k not in on]
+    have = [f"{AS_RAN_DOC[k]} (`{k}`: {', '.join(on[k])})" for k in every if k in on]
+    return (
+        'The reference code\'s hidden behaviours (README "Differences from the reference pipeline"; '
+        "`--preset reference-as-ran` turns all on, `sweeps/errata.toml` measures each, docs/audit.md): "
+        + (f"on in these runs: {'; '.join(have)}" if have else "none is on in these runs")
+        + (f"; off: {', '.join(off)}." if off else ".")
+    )
+
+
 def load_run(path: Path) -> dict:
     path = Path(path)
     if not (path / "summary.json").exists():
@@ -427,6 +454,8 @@ def report_runs(
             + ":",
             "",
             table2(full, audit),
+            "",
+            as_ran_line(full),
             "",
         ]
     facts = {r["config"]["model"]: run_facts(r) for r in full if r["config"].get("model") in TABLE2_ORDER}

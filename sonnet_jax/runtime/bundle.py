@@ -6,7 +6,7 @@ A bundle is a directory::
                                 size of every other file, and ``manifest_sha256`` over its own content
     BUNDLE/weights.safetensors  parameters and BN statistics ("params/conv_a1/kernel",
                                 "batch_stats/bn_x1/mean", ...) and the input scaler ("scaler/lo",
-                                "scaler/hi", (3, W) per diner slot target/left/right)
+                                "scaler/hi", (3, W), or (3, T, W) per frame, per diner slot target/left/right)
     BUNDLE/model.onnx           optional (``export --onnx``): the same model as an ONNX graph, inputs
                                 target/left/right (B, T, W) cleaned and unscaled, bite (B, 2); output
                                 logit (B,); the scaler is inside the graph (manifest field ``onnx``)
@@ -59,7 +59,7 @@ class Bundle:
     config: object  # sonnet_jax.config.ModelConfig of model.name and model.config
     params: dict
     batch_stats: dict
-    scaler_lo: np.ndarray  # (3, W) per diner slot (target, left, right)
+    scaler_lo: np.ndarray  # (3, W) or (3, T, W) per diner slot (target, left, right)
     scaler_hi: np.ndarray
     onnx_bytes: bytes | None = None  # the verified ONNX graph, when the bundle has one
 

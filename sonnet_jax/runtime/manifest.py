@@ -228,6 +228,11 @@ def check_manifest(manifest: dict, where: Path):
     _check_inputs(manifest, where)
     cfg = model_config(manifest, where)
     _bool(manifest, "scaler.applied", where)
+    if manifest["scaler"].get("granularity", "column") not in SCALER_GRANULARITIES:
+        raise BundleError(
+            f"{where}: 'scaler.granularity' must be one of {list(SCALER_GRANULARITIES)}, "
+            f"got {manifest['scaler']['granularity']!r}"
+        )
     if "eps" in manifest["scaler"]:
         _num(manifest, "scaler.eps", where, 0.0, 1.0, lo_open=True)
     lo, hi = THRESHOLD_RANGE
@@ -243,19 +248,35 @@ def check_manifest(manifest: dict, where: Path):
 # ------------------------------------------------------------------------------------------ tensors
 
 
-def expected_shapes(cfg, *, frames: int, width: int, use_bite: bool) -> dict[str, tuple]:
+SCALER_GRANULARITIES = ("column", "frame-column")
+
+
+def scaler_shape(granularity: str, *, frames: int, width: int) -> tuple[int, ...]:
+    """The shape of ``scaler/lo`` and ``scaler/hi``: one row per diner slot, one min/max per column
+    ("column": (3, width)) or per (frame, column) ("frame-column": (3, frames, width), the reference
+    TCN's scaler on the flattened window)."""
+    return (3, width) if granularity == "column" else (3, frames, width)
+
+
+def expected_shapes(cfg, *, frames: int, width: int, use_bite: bool, granularity: str = "column") -> dict[str, tuple]:
     """Every tensor a bundle of model ``cfg.name`` with ModelConfig ``cfg`` holds, with its shape: the
     model's variables (:func:`sonnet_jax.arch.param_shapes`) and the scaler (``scaler/lo``,
-    ``scaler/hi``: (3, width), one row per diner slot)."""
-    scaler = {"scaler/lo": (3, width), "scaler/hi": (3, width)}
-    return {**param_shapes(cfg, frames=frames, width=width, use_bite=use_bite), **scaler}
+    ``scaler/hi``: :func:`scaler_shape`)."""
+    s = scaler_shape(granularity, frames=frames, width=width)
+    return {**param_shapes(cfg, frames=frames, width=width, use_bite=use_bite), "scaler/lo": s, "scaler/hi": s}
 
 
 def check_tensors(flat: dict[str, np.ndarray], manifest: dict, cfg, wpath: Path) -> None:
     """The weights ``flat`` against what the manifest's model and inputs imply (BundleError naming ``wpath``)."""
     inp = manifest["inputs"]
     try:
-        want = expected_shapes(cfg, frames=inp["window_frames"], width=inp["width"], use_bite=inp["use_bite"])
+        want = expected_shapes(
+            cfg,
+            frames=inp["window_frames"],
+            width=inp["width"],
+            use_bite=inp["use_bite"],
+            granularity=manifest["scaler"].get("granularity", "column"),
+        )
     except ValueError as e:  # a SoNNET input too small for its reductions
         raise BundleError(f"{wpath.parent / MANIFEST}: {e}") from None
     have = {k: tuple(v.shape) for k, v in flat.items()}

@@ -54,6 +54,12 @@ def uses_scaling(run: RunConfig) -> bool:
     return run.train.scale == "minmax"
 
 
+def scaler_granularity(run: RunConfig) -> str:
+    """What a fold's min/max scaler holds: "column" (3, F) or "frame-column" (3, T, F); an unscaled
+    run's identity scaler is per column."""
+    return run.train.scaler_granularity if uses_scaling(run) else "column"
+
+
 def fit_minmax(
     x: np.ndarray, idx: np.ndarray, chunk: int = 2048, per_frame: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -127,7 +133,7 @@ class Engine:
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
         # data.bite_alignment="reference": each fold state carries the window whose bites each window gets
         self.bite_slip = run.data.bite_alignment == "reference" and spec.use_bite
-        self.per_frame = self.scale and run.train.scaler_granularity == "frame-column"
+        self.per_frame = scaler_granularity(run) == "frame-column"
         self.scaler_shape = (3,) + tuple(np.shape(x)[2:] if self.per_frame else np.shape(x)[3:])
         self.folded = bool(folded_bite and spec.use_bite)
         self.bite_layer = BITE_LAYER.get(run.model.name, "out")
