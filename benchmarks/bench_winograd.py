@@ -5,7 +5,8 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 
 1. conv: one forward + backward (input and kernel gradient) of the SoNNET's full-resolution 3x3
    stride-1 "same" conv at the paper window (90 x 173, C -> C channels, C = 64 at w = 2, 32 at w = 1),
-   per conv formulation (``--conv-impls``), interleaved round by round; "effective GFLOP/s" is
+   per conv formulation (``--conv-impls``; ``onednn-wconv`` is oneDNN with its own backward-weights
+   convolution instead of the GEMM kernel gradient, SONNET_JAX_ONEDNN_WGRAD=conv), interleaved round by round; "effective GFLOP/s" is
    direct convolution's FLOPs (3 x 2 x B x H x W x 9 x Cin x Cout: forward, input and kernel
    gradient) over the time, beside the fp32 matmul roofline measured in the same run. Above 100 %
    of the roofline a formulation does fewer multiplications than direct convolution. The timings
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 
 HW = (90, 173)  # the paper window: T = 90 frames x F = 173 features
+
+
+WCONV = "onednn-wconv"  # oneDNN with its own backward-weights convolution (SONNET_JAX_ONEDNN_WGRAD=conv)
 
 
 @dataclass(frozen=True)
@@ -44,12 +49,37 @@ class WinogradCase:
     channels: tuple = (64, 32)
     ws: tuple = (2.0,)
     batch: int = 8
-    conv_impls: tuple = ("lax", "onednn", "winograd")
-    step_impls: tuple = ("onednn", "winograd")
+    conv_impls: tuple = ("lax", "onednn", WCONV, "winograd")
+    step_impls: tuple = ("onednn", WCONV, "winograd")
 
     @property
     def label(self) -> str:
         return f"winograd (conv B={self.conv_batch}, step B={self.batch}, w={','.join(f'{w:g}' for w in self.ws)})"
+
+
+def _impl_of(label: str) -> tuple[str, str | None]:
+    """(conv impl, SONNET_JAX_ONEDNN_WGRAD value or None) of a row label."""
+    return ("onednn", "conv") if label == WCONV else (label, None)
+
+
+def _with_wgrad(fn, mode):
+    """``fn`` run with SONNET_JAX_ONEDNN_WGRAD=mode (read by the oneDNN library at each call)."""
+    if mode is None:
+        return fn
+    from sonnet_jax.ops.onednn import WGRAD_ENV
+
+    def run():
+        old = os.environ.get(WGRAD_ENV)
+        os.environ[WGRAD_ENV] = mode
+        try:
+            return fn()
+        finally:
+            if old is None:
+                os.environ.pop(WGRAD_ENV, None)
+            else:
+                os.environ[WGRAD_ENV] = old
+
+    return run
 
 
 def _interleaved(fns: dict, rounds: int) -> dict:
@@ -88,15 +118,16 @@ def conv_part(
         g = jnp.asarray(rng.normal(size=(batch, *HW, c)), jnp.float32)
         flop = 3 * conv.conv_flops(x.shape, k.shape)
         fns, compile_s = {}, {}
-        for impl in impls:
+        for label in impls:
+            impl, wgrad = _impl_of(label)
             if impl == "onednn" and not onednn.available():
-                rows.append({"channels": c, "impl": impl, "error": f"unavailable: {onednn.unavailable_reason()}"})
+                rows.append({"channels": c, "impl": label, "error": f"unavailable: {onednn.unavailable_reason()}"})
                 continue
             f = jax.jit(jax.grad(lambda x, k, g, impl=impl: jnp.vdot(conv.conv2d(x, k, impl=impl), g), (0, 1)))
             t0 = time.perf_counter()
             f = f.lower(x, k, g).compile()
-            compile_s[impl] = time.perf_counter() - t0
-            fns[impl] = lambda f=f: jax.block_until_ready(f(x, k, g))
+            compile_s[label] = time.perf_counter() - t0
+            fns[label] = _with_wgrad(lambda f=f: jax.block_until_ready(f(x, k, g)), wgrad)
         times = _interleaved(fns, rounds)
         best = {i: min(t) for i, t in times.items()}
         for impl, t in times.items():
@@ -161,13 +192,13 @@ def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, k
     for w in ws:
         cfg = model_config("triplet-sonnet", "paper", w=w)
         runs, info = {}, {}
-        for impl in impls:
-            runs[impl], c = _prepare_step(cfg, spec, batch, impl)
+        for label in impls:
+            impl, wgrad = _impl_of(label)
+            run, c = _prepare_step(cfg, spec, batch, impl)
+            runs[label] = _with_wgrad(run, wgrad)
             ch = int(round(32 * w))
-            info[impl] = {
-                "compile_s": c,
-                "wide_conv": resolve_impl(impl, (3, 3, ch, ch), 1, x_shape=(batch, *HW, ch)),
-            }
+            wide = resolve_impl(impl, (3, 3, ch, ch), 1, x_shape=(batch, *HW, ch))
+            info[label] = {"compile_s": c, "wide_conv": wide + (" (oneDNN kernel gradient)" if wgrad else "")}
         if keras:
             run, kinfo = prepare_keras_step(cfg, spec, batch)
             if run is None:
@@ -252,10 +283,10 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--conv-batch", type=int, default=8)
     ap.add_argument("--channels", default="64,32")
-    ap.add_argument("--conv-impls", default="lax,onednn,winograd")
+    ap.add_argument("--conv-impls", default=f"lax,onednn,{WCONV},winograd")
     ap.add_argument("--w", default="2,1", help="SoNNET widths of the step part ('' = no step part)")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--step-impls", default="onednn,winograd")
+    ap.add_argument("--step-impls", default=f"onednn,{WCONV},winograd")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")

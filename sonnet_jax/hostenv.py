@@ -105,6 +105,13 @@ def describe() -> str:
     ]
     if onednn.available():
         lines.append(f"oneDNN convolution: available (oneDNN {onednn.version()}, {onednn.library_path()})")
+        for c in (64, 32):
+            gemm, impl = onednn.wgrad_plan((90, 173), c, c)
+            lines.append(
+                f"oneDNN kernel gradient, 90 x 173 x {c} 3x3 conv: "
+                + (f"GEMMs (oneDNN's backward-weights convolution here is {impl})" if gemm else f"oneDNN {impl}")
+                + f" [{onednn.WGRAD_ENV}={os.environ.get(onednn.WGRAD_ENV, 'auto')}]"
+            )
     else:
         lines.append(f"oneDNN convolution: unavailable ({onednn.unavailable_reason()})")
     native, why = onednn.native_bf16()

@@ -255,3 +255,72 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
     monkeypatch.setattr(onednn, "_build_problem", lambda: None)
     assert onednn.ensure_built() is False and len(built) == 1  # an explicit call tries to build
+
+
+# ----------------------------------------------------------------- the kernel gradient as GEMMs
+WGRAD_CASES = [  # B, H, W, Cin, Cout, k, stride, padding, dilation: every stride-1 shape class the models use
+    (2, 18, 173, 16, 16, 3, 1, "same", 1),  # the paper window's odd width, 16 channels
+    (3, 9, 11, 3, 5, 3, 1, "same", 1),
+    (2, 10, 7, 1, 8, 3, 1, "same", 1),  # the SoNNET's 1-channel first conv
+    (2, 9, 11, 16, 16, 3, 1, "valid", 1),
+    (2, 6, 5, 4, 6, 1, 1, "valid", 1),  # 1x1
+    (2, 7, 6, 3, 2, (3, 1), 1, "valid", 1),  # the TCN's temporal kernel
+    (2, 23, 9, 4, 3, 3, 1, "same", 1),  # more output rows than one band (8), the last one short
+]
+
+
+@needs_onednn
+@pytest.mark.parametrize("case", WGRAD_CASES)
+def test_gemm_kernel_gradient_matches_lax(case, monkeypatch):
+    """SONNET_JAX_ONEDNN_WGRAD=gemm computes every stride-1 kernel gradient by the GEMMs (the call
+    counter moves), =conv by oneDNN's convolution (it does not); both equal lax's gradient."""
+    x, k = _arrays(case)
+    g0 = jax.grad(_loss("lax", case), (0, 1))(x, k)
+    f = jax.jit(jax.grad(_loss("onednn", case), (0, 1)))
+    for mode, moves in (("gemm", 1), ("conv", 0)):
+        monkeypatch.setenv(onednn.WGRAD_ENV, mode)
+        n0 = onednn.wgrad_gemm_calls()
+        g1 = f(x, k)
+        jax.block_until_ready(g1)
+        assert onednn.wgrad_gemm_calls() - n0 == moves, mode
+        for a, b in zip(g1, g0):  # fp32 sums over every pixel: the tolerance scales with the largest entry
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(np.abs(b).max()))
+
+
+@needs_onednn
+def test_gemm_kernel_gradient_under_vmap_and_where_it_does_not_fit(monkeypatch):
+    """Per-fold weights: one GEMM kernel gradient per fold; strided and dilated convs keep oneDNN's
+    convolution even when the GEMMs are asked for."""
+    monkeypatch.setenv(onednn.WGRAD_ENV, "gemm")
+    case = WGRAD_CASES[1]
+    x, k = _arrays(case)
+    X, K = jnp.stack([x, 2 * x, x - 1]), jnp.stack([k, 0.5 * k, -k])
+    want = jax.vmap(jax.grad(_loss("lax", case), (0, 1)))(X, K)
+    n0 = onednn.wgrad_gemm_calls()
+    got = jax.block_until_ready(jax.jit(jax.vmap(jax.grad(_loss("onednn", case), (0, 1))))(X, K))
+    assert onednn.wgrad_gemm_calls() - n0 == 3
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+    for case in (CASES[1], CASES[4]):  # stride 2, dilation 2
+        x, k = _arrays(case)
+        n0 = onednn.wgrad_gemm_calls()
+        jax.block_until_ready(jax.jit(jax.grad(_loss("onednn", case), (0, 1)))(x, k))
+        assert onednn.wgrad_gemm_calls() == n0, case
+
+
+@needs_onednn
+def test_auto_kernel_gradient_follows_onednns_kernel_choice(monkeypatch):
+    """auto: GEMMs for wide stride-1 convs exactly where oneDNN's backward-weights convolution is not a
+    brgemm kernel (what `sonnet-jax env` reports); narrow convs keep oneDNN's."""
+    monkeypatch.delenv(onednn.WGRAD_ENV, raising=False)
+    case = WGRAD_CASES[0]
+    gemm, impl = onednn.wgrad_plan(case[1:3], 16, 16, batch=case[0])
+    assert impl and gemm == ("brg" not in impl)
+    x, k = _arrays(case)
+    n0 = onednn.wgrad_gemm_calls()
+    jax.block_until_ready(jax.jit(jax.grad(_loss("onednn", case), (0, 1)))(x, k))
+    assert onednn.wgrad_gemm_calls() - n0 == int(gemm)
+    assert onednn.wgrad_plan((10, 7), 1, 8)[0] is False  # the 1-channel first conv
+    monkeypatch.setenv(onednn.WGRAD_ENV, "fast")
+    with pytest.raises(ValueError, match="SONNET_JAX_ONEDNN_WGRAD='fast'"):
+        jax.grad(_loss("onednn", case), (0, 1))(x, k)

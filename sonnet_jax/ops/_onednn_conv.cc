@@ -7,7 +7,12 @@
 // pad_hi, dilation (each two int64; dilation in XLA's convention, 1 = none), bf16. Buffers are fp32;
 // with bf16 = 1 the operands (x, kernel, incoming gradient) are rounded to bfloat16 inside the
 // call and the products accumulated in fp32 (AMX on CPUs that have it); outputs stay fp32.
+#include <algorithm>
+#include <cstdio>
+#include <stdexcept>
+#include <atomic>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <map>
 #include <memory>
@@ -15,6 +20,8 @@
 #include <string>
 #include <tuple>
 #include <vector>
+
+#include <omp.h>
 
 #include "dnnl.hpp"
 #include "xla/ffi/api/ffi.h"
@@ -216,6 +223,89 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
   });
 }
 
+// The kernel gradient as kh * kw GEMMs, for stride 1, no dilation, fp32 and non-negative pads:
+//   dK[i, j] = Xp_ij^T Gp   (Cin x Cout per kernel tap (i, j))
+// Gp is dL/dy on the padded grid (Hp, Wp) = (Ho + kh - 1, Wo + kw - 1), zero outside (Ho, Wo); Xp is
+// x zero-padded into the same grid; both are flattened over (image, row, column). Xp_ij is Xp shifted
+// by i rows and j columns, which in the flat buffer is one offset, (i * Wp + j) rows: a row of Gp
+// that holds an output position (h, w) meets the input pixel (h + i, w + j) it saw, and the rows of Gp
+// outside (Ho, Wo) are zero, so what their shifted reads meet counts nothing. The pixels are cut
+// into bands of 8 output rows of one image, spread over the OpenMP threads, each thread summing its
+// bands' kh * kw GEMMs into its own accumulator. Used where oneDNN has no brgemm backward-weights convolution (oneDNN 3.2 on AVX2-only
+// CPUs runs its older direct kernel there, about 3x the forward's time).
+struct WgradPlan {
+  bool gemm = false;
+  std::string conv_impl;
+};
+
+std::atomic<long> g_wgrad_gemm_calls{0};
+
+bool wgrad_gemm_fits(const Geometry& g, int64_t bf16) {
+  return !bf16 && g.strides[0] == 1 && g.strides[1] == 1 && g.dil[0] == 0 && g.dil[1] == 0 && g.pad_l[0] >= 0 &&
+         g.pad_l[1] >= 0 && g.pad_r[0] >= 0 && g.pad_r[1] >= 0;
+}
+
+// SONNET_JAX_ONEDNN_WGRAD: "conv" (always oneDNN's convolution), "gemm" (the GEMMs wherever they
+// fit), "auto" (default: the GEMMs where they fit, both channel counts are >= 16 and oneDNN's
+// backward-weights convolution is not a brgemm kernel).
+bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& conv_impl) {
+  const char* env = std::getenv("SONNET_JAX_ONEDNN_WGRAD");
+  const std::string mode = env ? env : "auto";
+  if (mode == "conv" || !wgrad_gemm_fits(g, bf16)) return false;
+  if (mode == "gemm") return true;
+  return g.cin >= 16 && g.cout >= 16 && conv_impl.find("brg") == std::string::npos;
+}
+
+void wgrad_gemm(const Geometry& g, const float* x, const float* gy, float* dk) {
+  const int64_t Wp = g.wo + g.kw - 1;
+  const int64_t band = 8;  // output rows per work unit: its x and dL/dy bands stay in cache for the kh*kw GEMMs
+  const int64_t bands = (g.ho + band - 1) / band, units = g.n * bands;
+  const int64_t kk = g.k_size();
+  const int nthr = std::max<int64_t>(1, std::min<int64_t>(omp_get_max_threads(), units));
+  std::vector<float> acc(size_t(nthr) * kk, 0.f);  // one accumulator per thread, summed at the end
+  std::atomic<bool> failed{false};
+#pragma omp parallel num_threads(nthr)
+  {
+    const int t = omp_get_thread_num(), nt = omp_get_num_threads();
+    float* mine = acc.data() + size_t(t) * kk;
+    // the band's padded input rows, plus the rows the last shifted view reads past them
+    std::vector<float> xb(((band + g.kh - 1) * Wp + g.kw) * g.cin), gb(band * Wp * g.cout);
+    for (int64_t u = t; u < units; u += nt) {
+      const int64_t b = u / bands, h0 = (u % bands) * band, nh = std::min(band, g.ho - h0);
+      std::fill(gb.begin(), gb.end(), 0.f);
+      for (int64_t r = 0; r < nh; ++r)
+        std::memcpy(&gb[r * Wp * g.cout], gy + ((b * g.ho + h0 + r) * g.wo) * g.cout, sizeof(float) * g.wo * g.cout);
+      std::fill(xb.begin(), xb.end(), 0.f);
+      for (int64_t r = 0; r < nh + g.kh - 1; ++r) {
+        const int64_t hin = h0 + r - g.pad_l[0];
+        if (hin >= 0 && hin < g.h)
+          std::memcpy(&xb[(r * Wp + g.pad_l[1]) * g.cin], x + ((b * g.h + hin) * g.w) * g.cin,
+                      sizeof(float) * g.w * g.cin);
+      }
+      for (int64_t i = 0; i < g.kh; ++i)
+        for (int64_t j = 0; j < g.kw; ++j)  // inside this parallel region oneDNN runs each sgemm on one thread
+          if (dnnl_sgemm('T', 'N', g.cin, g.cout, nh * Wp, 1.f, &xb[(i * Wp + j) * g.cin], g.cin, gb.data(), g.cout,
+                         1.f, mine + (i * g.kw + j) * g.cin * g.cout, g.cout) != dnnl_success)
+            failed = true;
+    }
+  }
+  if (failed) throw std::runtime_error("dnnl_sgemm failed in the kernel gradient");
+  for (int64_t k = 0; k < kk; ++k) {
+    float v = 0.f;
+    for (int t = 0; t < nthr; ++t) v += acc[size_t(t) * kk + k];
+    dk[k] = v;
+  }
+  g_wgrad_gemm_calls.fetch_add(1);
+}
+
+dnnl::convolution_backward_weights::primitive_desc bwd_weights_pd(const Geometry& g, int64_t bf16) {
+  Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
+  memory::desc k_any32({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::any);
+  return dnnl::convolution_backward_weights::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x,
+                                                            k_any32, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
+                                                            fwd_hint(g, s), user_scratchpad());
+}
+
 // dK (HWIO) from x and g = dL/dy.
 ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dk,
                               ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
@@ -231,18 +321,18 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       return ffi::Error::Success();
     }
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
-    memory::desc k_any32({g.cout, g.cin, g.kh, g.kw}, dt::f32, tag::any);
-    auto c = cached<dnnl::convolution_backward_weights>(g.key(2, bf16), [&] {
-      return dnnl::convolution_backward_weights::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x,
-                                                                k_any32, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
-                                                                fwd_hint(g, s), user_scratchpad());
-    });
+    auto c = cached<dnnl::convolution_backward_weights>(g.key(2, bf16), [&] { return bwd_weights_pd(g, bf16); });
     auto& pd = c->pd;
+    const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
+    if (wgrad_use_gemm(g, bf16, pd.impl_info_str())) {
+      for (int64_t i = 0; i < g.groups; ++i)
+        wgrad_gemm(g, x.typed_data() + i * xs, gy.typed_data() + i * ys, dk->typed_data() + i * ks);
+      return ffi::Error::Success();
+    }
     dnnl::stream st(cpu_engine());
     memory scratch(pd.scratchpad_desc(), cpu_engine());
     const bool direct = pd.diff_weights_desc() == s.k_user;
     memory DKb = direct ? memory() : memory(pd.diff_weights_desc(), cpu_engine());
-    const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
     for (int64_t i = 0; i < g.groups; ++i) {
       memory X = as(st, s.x32, x.typed_data() + i * xs, pd.src_desc());
       memory G = as(st, s.y32, gy.typed_data() + i * ys, pd.diff_dst_desc());
@@ -277,3 +367,26 @@ extern "C" int sonnet_onednn_version() {
   const dnnl_version_t* v = dnnl_version();
   return static_cast<int>(v->major * 10000 + v->minor * 100 + v->patch);
 }
+
+// How the kernel gradient of a stride-1 (B, H, W, cin) x (kh, kw, cin, cout) conv with pads
+// (pt, pl, pb, pr) runs here: writes oneDNN's backward-weights implementation name into buf and
+// returns 1 when the GEMM path is taken (SONNET_JAX_ONEDNN_WGRAD as set now), 0 when oneDNN's
+// convolution is, -1 on error.
+extern "C" int sonnet_onednn_wgrad_plan(int64_t n, int64_t h, int64_t w, int64_t cin, int64_t cout, int64_t kh,
+                                        int64_t kw, int64_t pt, int64_t pl, int64_t pb, int64_t pr, char* buf,
+                                        int len) {
+  try {
+    Geometry g;
+    g.n = n; g.h = h; g.w = w; g.cin = cin; g.cout = cout; g.kh = kh; g.kw = kw;
+    g.ho = h + pt + pb - kh + 1; g.wo = w + pl + pr - kw + 1;
+    g.strides = {1, 1}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
+    const std::string impl = bwd_weights_pd(g, 0).impl_info_str();
+    std::snprintf(buf, len, "%s", impl.c_str());
+    return wgrad_use_gemm(g, 0, impl) ? 1 : 0;
+  } catch (...) {
+    return -1;
+  }
+}
+
+// How many kernel gradients (per group) the GEMM path computed in this process.
+extern "C" long sonnet_onednn_wgrad_gemm_calls() { return g_wgrad_gemm_calls.load(); }

@@ -11,6 +11,13 @@ asked (:func:`ensure_built`: a training command does it on first use, ``sonnet-j
 explicitly; never at import, trace or test collection), caches the shared library by a hash of its
 inputs, and registers the targets when a cached library exists.
 
+The kernel gradient of a stride-1 fp32 conv runs as kh x kw GEMMs over bands of output rows
+(oneDNN's sgemm, one band per OpenMP thread at a time) where oneDNN has no brgemm
+backward-weights convolution, i.e. on AVX2-only CPUs with oneDNN 3.2, whose older direct kernel
+takes about 3x the forward's time there (docs/benchmarks.md). ``SONNET_JAX_ONEDNN_WGRAD`` =
+``auto`` (default) | ``gemm`` (wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always),
+read at each call; :func:`wgrad_plan` says what a shape gets here.
+
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
 dimension (``vmap_method="broadcast_all"``) and run one dense oneDNN convolution per fold, so
 per-fold weights never become a grouped convolution. The VJP is a ``jax.custom_vjp`` whose
@@ -111,6 +118,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         cxx,
         "-O2",
         "-std=c++17",
+        "-fopenmp",
         "-shared",
         "-fPIC",
         "-w",
@@ -223,6 +231,42 @@ def unavailable_error() -> OneDNNUnavailable:
     )
 
 
+WGRAD_ENV = "SONNET_JAX_ONEDNN_WGRAD"
+WGRAD_MODES = ("auto", "gemm", "conv")
+
+
+def _wgrad_mode() -> str:
+    mode = os.environ.get(WGRAD_ENV, "auto")
+    if mode not in WGRAD_MODES:
+        raise ValueError(f"{WGRAD_ENV}={mode!r}: choose one of {list(WGRAD_MODES)}")
+    return mode
+
+
+def wgrad_plan(hw, cin: int, cout: int, kernel=(3, 3), pads=((1, 1), (1, 1)), batch: int = 8) -> tuple[bool, str]:
+    """How the kernel gradient of a stride-1 (batch, *hw, cin) x (*kernel, cin, cout) conv with
+    ``pads`` ((top, bottom), (left, right)) runs on this machine now: (True when by GEMMs, oneDNN's
+    backward-weights convolution implementation here, e.g. "jit:avx2" or "brgconv_bwd_w:avx512_core")."""
+    _require()
+    _wgrad_mode()
+    lib = _load()["lib"]
+    buf = ctypes.create_string_buffer(256)
+    i64 = ctypes.c_int64
+    (pt, pb), (pl, pr) = pads
+    dims = (batch, hw[0], hw[1], cin, cout, kernel[0], kernel[1], pt, pl, pb, pr)
+    r = lib.sonnet_onednn_wgrad_plan(*(i64(int(v)) for v in dims), buf, ctypes.c_int(len(buf)))
+    if r < 0:
+        raise RuntimeError(f"oneDNN refused a backward-weights convolution of {dims}")
+    return bool(r), buf.value.decode()
+
+
+def wgrad_gemm_calls() -> int:
+    """Kernel gradients (one per vmapped group) the GEMM path has computed in this process."""
+    _require()
+    fn = _load()["lib"].sonnet_onednn_wgrad_gemm_calls
+    fn.restype = ctypes.c_long
+    return int(fn())
+
+
 def _require():
     st = _load()
     if "lib" not in st:
@@ -252,6 +296,7 @@ def _conv_fwd(x, k, geom, out_hw):
 
 
 def _conv_bwd(geom, out_hw, res, g):
+    _wgrad_mode()  # a mistyped SONNET_JAX_ONEDNN_WGRAD fails here, not silently in C++
     x, k = res
     return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
 

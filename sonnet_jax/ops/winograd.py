@@ -286,14 +286,16 @@ def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
 
 
 def fingerprint() -> str:
-    """What a calibration holds for: this CPU model and core count, jax, oneDNN, this formulation."""
+    """What a calibration holds for: this CPU model and core count, jax, oneDNN and the library built
+    on it, this formulation."""
     import hashlib
     import os
 
     from . import onednn
 
     src = hashlib.sha256(open(__file__, "rb").read()).hexdigest()[:12]
-    return f"{cpu_model()}|cpus={os.cpu_count()}|jax={jax.__version__}|onednn={onednn.version()}|winograd={src}"
+    lib = onednn.library_path().stem if onednn.available() else "none"  # its name hashes the conv source
+    return f"{cpu_model()}|cpus={os.cpu_count()}|jax={jax.__version__}|onednn={onednn.version()}:{lib}|winograd={src}"
 
 
 def calibration_path():
