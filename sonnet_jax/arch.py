@@ -202,3 +202,15 @@ def param_shapes(cfg, *, frames: int, width: int, use_bite: bool) -> dict[str, t
             cin = nf
         lin("out", (nf + bite, 1))
     return out
+
+
+# ------------------------------------------------------------------------------------ input scaler
+
+SCALER_GRANULARITIES = ("column", "frame-column")
+
+
+def scaler_shape(granularity: str, *, frames: int, width: int) -> tuple[int, ...]:
+    """The shape of ``scaler/lo`` and ``scaler/hi``: one row per diner slot, one min/max per column
+    ("column": (3, width)) or per (frame, column) ("frame-column": (3, frames, width), the reference
+    TCN's scaler on the flattened window)."""
+    return (3, width) if granularity == "column" else (3, frames, width)

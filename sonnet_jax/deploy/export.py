@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sonnet_jax.arch import scaler_shape
 from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
 from sonnet_jax.runtime.bundle import load_bundle
 from sonnet_jax.runtime.codec import BundleError, flatten, write_safetensors
@@ -46,7 +47,6 @@ from sonnet_jax.runtime.manifest import (
     WEIGHTS,
     file_sha256,
     manifest_digest,
-    scaler_shape,
 )
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
 

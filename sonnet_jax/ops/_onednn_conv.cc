@@ -8,15 +8,15 @@
 // with bf16 = 1 the operands (x, kernel, incoming gradient) are rounded to bfloat16 inside the
 // call and the products accumulated in fp32 (AMX on CPUs that have it); outputs stay fp32.
 #include <algorithm>
-#include <cstdio>
-#include <stdexcept>
 #include <atomic>
 #include <cstdint>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <map>
 #include <memory>
 #include <mutex>
+#include <stdexcept>
 #include <string>
 #include <tuple>
 #include <vector>
@@ -272,10 +272,10 @@ void wgrad_gemm(const Geometry& g, const float* x, const float* gy, float* dk) {
     std::vector<float> xb(((band + g.kh - 1) * Wp + g.kw) * g.cin), gb(band * Wp * g.cout);
     for (int64_t u = t; u < units; u += nt) {
       const int64_t b = u / bands, h0 = (u % bands) * band, nh = std::min(band, g.ho - h0);
-      std::fill(gb.begin(), gb.end(), 0.f);
+      // gb's columns >= wo are never written (zero from the start); rows >= nh are not read
       for (int64_t r = 0; r < nh; ++r)
         std::memcpy(&gb[r * Wp * g.cout], gy + ((b * g.ho + h0 + r) * g.wo) * g.cout, sizeof(float) * g.wo * g.cout);
-      std::fill(xb.begin(), xb.end(), 0.f);
+      std::fill(xb.begin(), xb.end(), 0.f);  // the rows that fall in the top/bottom padding differ per band
       for (int64_t r = 0; r < nh + g.kh - 1; ++r) {
         const int64_t hin = h0 + r - g.pad_l[0];
         if (hin >= 0 && hin < g.h)

@@ -156,6 +156,7 @@ def _load():
             lib = ctypes.CDLL(str(path))
             for key, sym in _SYMBOLS.items():
                 jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+            lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
             v = lib.sonnet_onednn_version()
             _state["lib"], _state["version"] = lib, f"{v // 10000}.{v // 100 % 100}.{v % 100}"
         except (RuntimeError, OSError, AttributeError) as e:
@@ -262,9 +263,7 @@ def wgrad_plan(hw, cin: int, cout: int, kernel=(3, 3), pads=((1, 1), (1, 1)), ba
 def wgrad_gemm_calls() -> int:
     """Kernel gradients (one per vmapped group) the GEMM path has computed in this process."""
     _require()
-    fn = _load()["lib"].sonnet_onednn_wgrad_gemm_calls
-    fn.restype = ctypes.c_long
-    return int(fn())
+    return int(_load()["lib"].sonnet_onednn_wgrad_gemm_calls())
 
 
 def _require():

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sonnet_jax.arch import MODEL_NAMES, param_shapes
+from sonnet_jax.arch import MODEL_NAMES, SCALER_GRANULARITIES, param_shapes, scaler_shape
 from sonnet_jax.config import ConfigError, RunConfig  # pure python, as sonnet_jax.spec
 
 from .codec import BundleError, is_int
@@ -228,7 +228,7 @@ def check_manifest(manifest: dict, where: Path):
     _check_inputs(manifest, where)
     cfg = model_config(manifest, where)
     _bool(manifest, "scaler.applied", where)
-    if manifest["scaler"].get("granularity", "column") not in SCALER_GRANULARITIES:
+    if scaler_granularity_of(manifest) not in SCALER_GRANULARITIES:
         raise BundleError(
             f"{where}: 'scaler.granularity' must be one of {list(SCALER_GRANULARITIES)}, "
             f"got {manifest['scaler']['granularity']!r}"
@@ -248,14 +248,9 @@ def check_manifest(manifest: dict, where: Path):
 # ------------------------------------------------------------------------------------------ tensors
 
 
-SCALER_GRANULARITIES = ("column", "frame-column")
-
-
-def scaler_shape(granularity: str, *, frames: int, width: int) -> tuple[int, ...]:
-    """The shape of ``scaler/lo`` and ``scaler/hi``: one row per diner slot, one min/max per column
-    ("column": (3, width)) or per (frame, column) ("frame-column": (3, frames, width), the reference
-    TCN's scaler on the flattened window)."""
-    return (3, width) if granularity == "column" else (3, frames, width)
+def scaler_granularity_of(manifest: dict) -> str:
+    """The manifest's ``scaler.granularity``; a manifest without the field has a per-column scaler."""
+    return manifest["scaler"].get("granularity", "column")
 
 
 def expected_shapes(cfg, *, frames: int, width: int, use_bite: bool, granularity: str = "column") -> dict[str, tuple]:
@@ -275,7 +270,7 @@ def check_tensors(flat: dict[str, np.ndarray], manifest: dict, cfg, wpath: Path)
             frames=inp["window_frames"],
             width=inp["width"],
             use_bite=inp["use_bite"],
-            granularity=manifest["scaler"].get("granularity", "column"),
+            granularity=scaler_granularity_of(manifest),
         )
     except ValueError as e:  # a SoNNET input too small for its reductions
         raise BundleError(f"{wpath.parent / MANIFEST}: {e}") from None

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sonnet_jax.arch import scaler_shape
 from sonnet_jax.config import ExecConfig, RunConfig
 from sonnet_jax.models.registry import Model
 from sonnet_jax.ops.conv import ConvSpec
@@ -133,8 +134,9 @@ class Engine:
         self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
         # data.bite_alignment="reference": each fold state carries the window whose bites each window gets
         self.bite_slip = run.data.bite_alignment == "reference" and spec.use_bite
-        self.per_frame = scaler_granularity(run) == "frame-column"
-        self.scaler_shape = (3,) + tuple(np.shape(x)[2:] if self.per_frame else np.shape(x)[3:])
+        granularity = scaler_granularity(run)
+        self.per_frame = granularity == "frame-column"
+        self.scaler_shape = scaler_shape(granularity, frames=np.shape(x)[2], width=np.shape(x)[3])
         self.folded = bool(folded_bite and spec.use_bite)
         self.bite_layer = BITE_LAYER.get(run.model.name, "out")
         if self.folded:
