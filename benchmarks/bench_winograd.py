@@ -123,7 +123,7 @@ def conv_part(
             if impl == "onednn" and not onednn.available():
                 rows.append({"channels": c, "impl": label, "error": f"unavailable: {onednn.unavailable_reason()}"})
                 continue
-            f = jax.jit(jax.grad(lambda x, k, g, impl=impl: jnp.vdot(conv.conv2d(x, k, impl=impl), g), (0, 1)))
+            f = winograd.fwd_bwd(impl)
             t0 = time.perf_counter()
             f = f.lower(x, k, g).compile()
             compile_s[label] = time.perf_counter() - t0
@@ -221,7 +221,10 @@ def run_winograd_case(
 ) -> dict:
     """The suite's case: the conv part, then the step part when the suite's deadline leaves room for it
     (estimated from the conv part: about 60x the slowest Winograd conv call, compiles included)."""
+    from benchmarks.machine import fma_peak
+
     out = {
+        "fma_peak": fma_peak(),
         "conv": conv_part(roofline, case.conv_batch, case.channels, case.conv_impls, case.rounds, log=log),
         "step": [],
         "roofline_gflops": roofline,
@@ -238,20 +241,29 @@ def run_winograd_case(
 def render(res: dict) -> str:
     """Markdown tables of a :func:`run_winograd_case` / script result."""
     roof = res.get("roofline_gflops") or float("nan")
+    pk = res.get("fma_peak") or {}
+    peak = pk.get("gflops")
+    peak_txt = (
+        f"fp32 FMA peak {peak:.0f} GFLOP/s ({pk['isa']} x {pk['threads']} threads, measured)"
+        if peak
+        else f"fp32 FMA peak not measured ({pk.get('error', 'not recorded')})"
+    )
     L = [
         f"Full-resolution 3x3 conv at the paper window (90 x 173), forward + input and kernel gradient; "
-        f"effective GFLOP/s = direct convolution's FLOPs / time; matmul roofline {roof:.1f} GFLOP/s.",
+        f"effective GFLOP/s = direct convolution's FLOPs / time; matmul roofline {roof:.1f} GFLOP/s; "
+        f"{peak_txt}. Above 100 % of the FMA peak only a formulation with fewer multiplications can go.",
         "",
-        "| channels | impl | B | s (best) | effective GFLOP/s | % roofline |",
-        "|---:|---|---:|---:|---:|---:|",
+        "| channels | impl | B | s (best) | effective GFLOP/s | % roofline | % FMA peak |",
+        "|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in res.get("conv", []):
         if "s" not in r:
-            L.append(f"| {r['channels']} | {r['impl']} | | {r.get('error', '')} | | |")
+            L.append(f"| {r['channels']} | {r['impl']} | | {r.get('error', '')} | | | |")
             continue
+        pct_peak = f"{100 * r['eff_gflops'] / peak:.0f}%" if peak else ""
         L.append(
             f"| {r['channels']} | {r['impl']} | {r['batch']} | {r['s']:.3f} | {r['eff_gflops']:.1f} | "
-            f"{r['pct_roofline']:.0f}% |"
+            f"{r['pct_roofline']:.0f}% | {pct_peak} |"
         )
     if res.get("step"):
         L += [
@@ -293,12 +305,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     a = ap.parse_args(argv)
     from benchmarks.bench_models import matmul_roofline
-    from sonnet_jax.ops import onednn, winograd
+    from sonnet_jax.ops import onednn
 
     onednn.ensure_built()
     roof = float(np.median([matmul_roofline() for _ in range(3)]))
-    res = {"cpu": winograd.cpu_model(), "roofline_gflops": roof, "args": vars(a)}
-    print(f"[winograd] CPU {res['cpu']}, matmul roofline {roof:.1f} GFLOP/s", flush=True)
+    from benchmarks.machine import fma_peak
+    from sonnet_jax.hostenv import cpu_line
+
+    res = {"cpu": cpu_line(), "roofline_gflops": roof, "fma_peak": fma_peak(), "args": vars(a)}
+    pk = res["fma_peak"].get("gflops", float("nan"))
+    print(f"[winograd] {res['cpu']}; matmul roofline {roof:.1f}, FMA peak {pk:.0f} GFLOP/s", flush=True)
     split = lambda s: [v for v in s.split(",") if v]  # noqa: E731
     res["conv"] = conv_part(
         roof,

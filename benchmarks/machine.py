@@ -55,22 +55,17 @@ def loadavg() -> list[float] | None:
 def machine_info() -> dict:
     import jax
 
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from sonnet_jax.hostenv import cpu_line, cpu_name
+
     try:
         n_aff = len(os.sched_getaffinity(0))
     except AttributeError:
         n_aff = os.cpu_count()
     return {
         "platform": platform.platform(),
-        "cpu": cpu,
+        "cpu": cpu_name(),
+        "cpu_line": cpu_line(),
+        "fma_peak": fma_peak(),
         "cpus": os.cpu_count(),
         "cpus_usable": n_aff,
         "python": sys.version.split()[0],
@@ -82,6 +77,18 @@ def machine_info() -> dict:
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
         "loadavg_start": loadavg(),
     }
+
+
+def fma_peak(seconds: float = 0.5) -> dict:
+    """sonnet_jax.ops.onednn.fma_peak, or {"error": why} where the native library is not here."""
+    from sonnet_jax.ops import onednn
+
+    if not onednn.available():
+        return {"error": f"oneDNN library unavailable: {onednn.unavailable_reason()}"}
+    try:
+        return onednn.fma_peak(seconds)
+    except RuntimeError as e:
+        return {"error": str(e)}
 
 
 def _conv_auto() -> str:

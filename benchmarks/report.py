@@ -62,19 +62,32 @@ def _pct(frac):
     return _f(100 * frac if frac is not None else None, "{:.1f}")
 
 
+def _peak_line(m: dict) -> str:
+    pk = m.get("fma_peak") or {}
+    if "gflops" not in pk:
+        return f"fp32 FMA peak: not measured ({pk.get('error', 'not recorded')})."
+    return (
+        f"fp32 FMA peak of this CPU, measured at the start (`sonnet_jax.ops.onednn.fma_peak`: independent "
+        f"{pk['isa']} FMA chains on {pk['threads']} threads): {pk['gflops']:.0f} GFLOP/s, the ceiling of any "
+        "direct convolution."
+    )
+
+
 def _header(res: dict) -> list[str]:
     m = res["machine"]
     load0, load1 = (m.get("loadavg_start") or [None])[0], (m.get("loadavg_end") or [None])[0]
+    cpu = m.get("cpu_line") or m["cpu"]
     return [
         f"# sonnet-jax benchmark report (`--size {res['size']}`)",
         "",
         (
             f"Measured {res['started']} in {_f(res.get('wall_s'), '{:.0f}')} s on {m['cpus_usable']} of "
-            f"{m['cpus']} CPUs ({m['cpu']}, {_f(m['mem_total_gib'], '{:.0f}')} GiB), jax {m['jax']} "
+            f"{m['cpus']} CPUs ({cpu}, {_f(m['mem_total_gib'], '{:.0f}')} GiB), jax {m['jax']} "
             f"({m['backend']}), Python {m['python']}; load average at start "
             f"{_f(load0, '{:.1f}')}, at end {_f(load1, '{:.1f}')}; "
             f"GLIBC_TUNABLES={m.get('glibc_tunables', '')!r} (sonnet_jax/hostenv.py)."
         ),
+        _peak_line(m),
         (
             "Every figure below was measured in this run (medians of repeated calls after a warm-up); on a shared "
             "machine absolute times drift, so compare the ratios, which were measured side by side."

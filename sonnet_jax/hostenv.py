@@ -20,6 +20,48 @@ HUGETLB = "glibc.malloc.hugetlb=1"
 THP_PATH = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 
+CPUINFO = "/proc/cpuinfo"
+VECTOR_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")  # what changes the conv kernels
+
+
+def cpuinfo_fields(path: str = CPUINFO) -> dict | None:
+    """The first processor's fields of ``/proc/cpuinfo`` ({"model name": ..., "flags": ...}), None
+    where it cannot be read (not Linux)."""
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError:
+        return None
+    out = {}
+    for line in text.split("\n\n", 1)[0].splitlines():
+        key, sep, val = line.partition(":")
+        if sep:
+            out.setdefault(key.strip(), val.strip())
+    return out
+
+
+def cpu_flags(path: str = CPUINFO) -> set[str] | None:
+    fields = cpuinfo_fields(path)
+    return None if fields is None else set(fields.get("flags", "").split())
+
+
+def cpu_name(path: str = CPUINFO) -> str:
+    """The CPU's model name ("AMD EPYC", "Intel(R) Xeon(R) ..."), or the platform's processor string."""
+    fields = cpuinfo_fields(path) or {}
+    return fields.get("model name") or platform.processor() or platform.machine()
+
+
+def cpu_line(path: str = CPUINFO) -> str:
+    """The CPU named for a benchmark note: model name, family/model and the vector ISAs it reports."""
+    fields = cpuinfo_fields(path)
+    if fields is None:
+        return f"cpu {cpu_name(path)} (no {path})"
+    have = set(fields.get("flags", "").split())
+    isas = ", ".join(f for f in VECTOR_FLAGS if f in have) or "none of " + ", ".join(VECTOR_FLAGS)
+    fam = f"family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
+    return f"cpu {cpu_name(path)} ({fam}; {isas}), {os.cpu_count()} cpus"
+
+
 def thp_mode(path: str = THP_PATH) -> str | None:
     """The kernel's transparent-huge-page mode ("always", "madvise", "never"), None if unknown."""
     try:
@@ -100,11 +142,16 @@ def describe() -> str:
     lines = [
         f"python {sys.version.split()[0]} ({sys.executable})",
         f"platform {platform.platform()}",
-        f"cpus {os.cpu_count()}",
+        cpu_line(),
         f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}",
     ]
     if onednn.available():
         lines.append(f"oneDNN convolution: available (oneDNN {onednn.version()}, {onednn.library_path()})")
+        try:
+            pk = onednn.fma_peak(0.3)
+            lines.append(f"fp32 FMA peak, measured: {pk['gflops']:.0f} GFLOP/s ({pk['isa']} x {pk['threads']} threads)")
+        except RuntimeError as e:
+            lines.append(f"fp32 FMA peak: not measured ({e})")
         for c in (64, 32):
             gemm, impl = onednn.wgrad_plan((90, 173), c, c)
             lines.append(

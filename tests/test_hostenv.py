@@ -33,6 +33,35 @@ def test_thp_mode_parses_the_sysfs_line(tmp_path):
     assert hostenv.thp_mode(str(tmp_path / "missing")) is None
 
 
+CPUINFO = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 23
+model\t\t: 49
+model name\t: AMD EPYC 7B12
+flags\t\t: fpu sse2 avx fma avx2 bmi2
+
+processor\t: 1
+model name\t: another CPU
+flags\t\t: fpu avx512f amx_tile
+"""
+
+
+def test_cpu_is_named_by_model_family_and_vector_isas(tmp_path):
+    p = tmp_path / "cpuinfo"
+    p.write_text(CPUINFO)
+    assert hostenv.cpuinfo_fields(str(p))["model name"] == "AMD EPYC 7B12"  # the first processor's block
+    assert hostenv.cpu_flags(str(p)) == {"fpu", "sse2", "avx", "fma", "avx2", "bmi2"}
+    line = hostenv.cpu_line(str(p))
+    assert line.startswith("cpu AMD EPYC 7B12 (family 23 model 49; avx2, fma)") and "avx512" not in line
+    p.write_text(CPUINFO.split("\n\n")[1].replace("processor", "\nprocessor"))
+    assert "(family ? model ?; avx512f, amx_tile)" in hostenv.cpu_line(str(p))
+    p.write_text("model name\t: plain\n")
+    assert "none of avx2, fma" in hostenv.cpu_line(str(p))
+    missing = str(tmp_path / "missing")
+    assert hostenv.cpuinfo_fields(missing) is None and hostenv.cpu_flags(missing) is None
+    assert f"(no {missing})" in hostenv.cpu_line(missing)
+
+
 @pytest.mark.slow
 def test_console_entry_reexecs_once_and_env_reports(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "SONNET_JAX_HUGEPAGES")}
@@ -40,6 +69,7 @@ def test_console_entry_reexecs_once_and_env_reports(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "conv_impl 'auto' resolves to:" in out.stdout and "oneDNN convolution:" in out.stdout
+    assert hostenv.cpu_line() in out.stdout.splitlines()  # the CPU is named
     expect = hostenv.hugepage_env(env)
     line = next(x for x in out.stdout.splitlines() if x.startswith("transparent huge pages"))
     if expect is None:

@@ -243,6 +243,24 @@ def test_native_bf16_reads_the_cpu_flags(tmp_path):
     assert onednn.native_bf16(str(tmp_path / "missing")) == (False, f"CPU flags unreadable ({tmp_path / 'missing'})")
 
 
+@needs_onednn
+def test_fma_peak_uses_the_widest_isa_the_cpu_reports():
+    """The FMA-peak probe runs AVX-512 chains where the CPU has AVX-512F, AVX2 chains otherwise, on
+    the convolutions' OpenMP threads; it refuses a non-positive duration."""
+    from sonnet_jax.hostenv import cpu_flags
+
+    flags = cpu_flags() or set()
+    want = "avx512" if "avx512f" in flags else "avx2" if {"avx2", "fma"} <= flags else None
+    if want is None:
+        with pytest.raises(RuntimeError, match="neither AVX-512F nor AVX2"):
+            onednn.fma_peak(0.05)
+        return
+    pk = onednn.fma_peak(0.05)
+    assert pk["isa"] == want and pk["threads"] >= 1 and pk["gflops"] > 0
+    with pytest.raises(ValueError, match="seconds must be > 0"):
+        onednn.fma_peak(0)
+
+
 def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     """available() (import, tracing, 'auto', test collection) only loads a cached library; only
     ensure_built() / build() compile it (the CLI's first use, `sonnet-jax env --build`)."""

@@ -13,6 +13,7 @@ from sonnet_jax.models.registry import get_model, model_config
 from sonnet_jax.ops import conv as C
 from sonnet_jax.ops import winograd as W
 from sonnet_jax.spec import FeatureSpec
+from tests.marks import needs_onednn
 
 TOL = 2e-5  # max |error| / max |reference|: fp32 rounding of F(4x4, 3x3)'s transforms (F(2x2) is ~1e-7)
 
@@ -307,5 +308,28 @@ def test_suite_plan_and_report_section():
         "step_skipped": "would overrun the time budget",
     }
     text = BW.render(res)
-    assert "| 64 | winograd | 4 | 0.500 | 150.0 | 150% |" in text and "unavailable: not built" in text
+    assert "| 64 | winograd | 4 | 0.500 | 150.0 | 150% |  |" in text and "unavailable: not built" in text
     assert "Training step not measured: would overrun" in text
+    assert "fp32 FMA peak not measured (not recorded)" in text
+    res["fma_peak"] = {"gflops": 200.0, "isa": "avx2", "threads": 2}  # the conv rows as shares of the peak
+    text = BW.render(res)
+    assert "| 64 | winograd | 4 | 0.500 | 150.0 | 150% | 75% |" in text and "FMA peak 200 GFLOP/s (avx2 x 2" in text
+
+
+def test_timed_conv_work_keeps_the_forward():
+    """What the calibration and bench_winograd time is a conv layer's training work: the forward
+    as well as the input and kernel gradient (jax.grad alone lets XLA drop the forward as dead code)."""
+    x, k, g = jnp.ones((1, 6, 7, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((1, 6, 7, 4))
+    text = W.fwd_bwd("lax").lower(x, k, g).compile().as_text()
+    assert text.count(" convolution(") == 3, text
+    v, (dx, dk) = W.fwd_bwd("lax")(x, k, g)
+    np.testing.assert_allclose(v, jnp.vdot(_ref(x, k, (1, 1), "same", (1, 1)), g), rtol=1e-5)
+    assert dx.shape == x.shape and dk.shape == k.shape
+
+
+@needs_onednn
+def test_timed_onednn_conv_work_keeps_the_forward():
+    x, k, g = jnp.ones((1, 6, 7, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((1, 6, 7, 4))
+    text = W.fwd_bwd("onednn").lower(x, k, g).compile().as_text()
+    for part in ("fwd", "bwd_data", "bwd_weights"):
+        assert f'custom_call_target="sonnet_onednn_conv_{part}"' in text, part

@@ -21,7 +21,10 @@
 #include <tuple>
 #include <vector>
 
+#include <immintrin.h>
 #include <omp.h>
+
+#include <chrono>
 
 #include "dnnl.hpp"
 #include "xla/ffi/api/ffi.h"
@@ -390,3 +393,65 @@ extern "C" int sonnet_onednn_wgrad_plan(int64_t n, int64_t h, int64_t w, int64_t
 
 // How many kernel gradients (per group) the GEMM path computed in this process.
 extern "C" long sonnet_onednn_wgrad_gemm_calls() { return g_wgrad_gemm_calls.load(); }
+
+// ---------------------------------------------------------------------------------------------
+// The fp32 FMA peak of this CPU, measured: every OpenMP thread runs independent chains of vector
+// FMAs (enough of them to cover the FMA latency on two pipes) for about `seconds`. The widest
+// vector ISA the CPU reports is used (AVX-512F, else AVX2 + FMA); *isa gets 512, 256 or 0 (none:
+// nothing measured, returns 0). Returns GFLOP/s (an FMA is 2 FLOPs) over all threads.
+namespace {
+
+__attribute__((target("avx2,fma"))) double fma_chains_avx2(int64_t iters) {
+  __m256 a[12];
+  for (int j = 0; j < 12; ++j) a[j] = _mm256_set1_ps(1.0f + 1e-3f * j);
+  const __m256 m = _mm256_set1_ps(0.999999f), c = _mm256_set1_ps(1e-7f);
+  for (int64_t i = 0; i < iters; ++i) {
+#pragma GCC unroll 12
+    for (int j = 0; j < 12; ++j) a[j] = _mm256_fmadd_ps(a[j], m, c);
+  }
+  __m256 s = a[0];
+  for (int j = 1; j < 12; ++j) s = _mm256_add_ps(s, a[j]);
+  float out[8];
+  _mm256_storeu_ps(out, s);
+  volatile float sink = out[0];
+  (void)sink;
+  return 2.0 * 8 * 12 * static_cast<double>(iters);
+}
+
+__attribute__((target("avx512f"))) double fma_chains_avx512(int64_t iters) {
+  __m512 a[16];
+  for (int j = 0; j < 16; ++j) a[j] = _mm512_set1_ps(1.0f + 1e-3f * j);
+  const __m512 m = _mm512_set1_ps(0.999999f), c = _mm512_set1_ps(1e-7f);
+  for (int64_t i = 0; i < iters; ++i) {
+#pragma GCC unroll 16
+    for (int j = 0; j < 16; ++j) a[j] = _mm512_fmadd_ps(a[j], m, c);
+  }
+  __m512 s = a[0];
+  for (int j = 1; j < 16; ++j) s = _mm512_add_ps(s, a[j]);
+  volatile float sink = _mm512_reduce_add_ps(s);
+  (void)sink;
+  return 2.0 * 16 * 16 * static_cast<double>(iters);
+}
+
+}  // namespace
+
+extern "C" double sonnet_fma_peak_gflops(double seconds, int* isa, int* threads) {
+  __builtin_cpu_init();
+  const int width = __builtin_cpu_supports("avx512f")                                    ? 512
+                    : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) ? 256
+                                                                                       : 0;
+  *isa = width;
+  *threads = omp_get_max_threads();
+  if (width == 0) return 0.0;
+  double flops = 0.0;
+  const auto t0 = std::chrono::steady_clock::now();
+#pragma omp parallel reduction(+ : flops)
+  {
+    const int64_t block = 1 << 20;  // a few ms of FMAs between clock reads
+    do {
+      flops += width == 512 ? fma_chains_avx512(block) : fma_chains_avx2(block);
+    } while (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < seconds);
+  }
+  const double dt = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return flops / dt / 1e9;
+}

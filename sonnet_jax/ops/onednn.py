@@ -46,6 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sonnet_jax.hostenv import CPUINFO, cpu_flags
+
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
@@ -157,6 +159,7 @@ def _load():
             for key, sym in _SYMBOLS.items():
                 jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
             lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
+            lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
             v = lib.sonnet_onednn_version()
             _state["lib"], _state["version"] = lib, f"{v // 10000}.{v // 100 % 100}.{v % 100}"
         except (RuntimeError, OSError, AttributeError) as e:
@@ -195,16 +198,11 @@ def available() -> bool:
     return "lib" in _load()
 
 
-def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> tuple[bool, str]:
+def native_bf16(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
     """Whether this CPU computes bfloat16 natively (AMX-BF16 or AVX512-BF16), and the evidence.
     oneDNN runs bf16 convolutions on other CPUs too, emulated and several times slower than fp32."""
-    try:
-        flags = set()
-        for line in Path(cpuinfo).read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
+    flags = cpu_flags(cpuinfo)
+    if flags is None:
         return False, f"CPU flags unreadable ({cpuinfo})"
     have = sorted(flags & {"amx_bf16", "avx512_bf16"})
     if have:
@@ -264,6 +262,24 @@ def wgrad_gemm_calls() -> int:
     """Kernel gradients (one per vmapped group) the GEMM path has computed in this process."""
     _require()
     return int(_load()["lib"].sonnet_onednn_wgrad_gemm_calls())
+
+
+def fma_peak(seconds: float = 0.5) -> dict:
+    """This CPU's fp32 FMA peak, measured: {"gflops", "isa" ("avx512" / "avx2"), "threads"}.
+
+    Every OpenMP thread (as many as the convolutions use) runs independent chains of vector FMAs
+    for about ``seconds``, with the widest vector ISA the CPU reports (AVX-512F, else AVX2 + FMA),
+    so the figure includes the clock the CPU holds under that load. The ceiling of any direct
+    convolution: "effective GFLOP/s" above it needs fewer multiplications. RuntimeError on a CPU
+    with neither ISA (nothing is emulated)."""
+    _require()
+    if not seconds > 0:
+        raise ValueError(f"seconds must be > 0, got {seconds!r}")
+    isa, threads = ctypes.c_int(0), ctypes.c_int(0)
+    g = _load()["lib"].sonnet_fma_peak_gflops(ctypes.c_double(seconds), ctypes.byref(isa), ctypes.byref(threads))
+    if isa.value == 0:
+        raise RuntimeError("this CPU reports neither AVX-512F nor AVX2 + FMA: no FMA peak measured")
+    return {"gflops": float(g), "isa": {512: "avx512", 256: "avx2"}[isa.value], "threads": int(threads.value)}
 
 
 def _require():

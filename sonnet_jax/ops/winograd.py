@@ -41,6 +41,7 @@ import numpy as np
 from jax import lax
 
 from sonnet_jax.arch import conv_axis
+from sonnet_jax.hostenv import CPUINFO, cpu_name
 
 TILES = (2, 4)  # supported output tile sizes m of F(m x m, 3 x 3)
 DEFAULT_TILE = 4
@@ -271,18 +272,9 @@ CALIBRATION_BATCH = 8
 CALIBRATION_ROUNDS = 3
 
 
-def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+def cpu_model(cpuinfo: str = CPUINFO) -> str:
     """The CPU's model name ("AMD EPYC", "Intel(R) Xeon(R) ..."), or the platform's processor string."""
-    import platform
-
-    try:
-        with open(cpuinfo) as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return cpu_name(cpuinfo)
 
 
 def fingerprint() -> str:
@@ -379,6 +371,16 @@ def decide(times: dict, baseline: str, margin: float = MARGIN) -> str:
     return baseline
 
 
+def fwd_bwd(impl: str):
+    """jit(x, k, g) -> (<conv(x, k), g>, d/dx, d/dk) of a "same" conv with ``impl``: the work one
+    conv layer does in a training step (forward, input and kernel gradient), for timing. The
+    forward's value is returned, so XLA cannot drop the forward conv as dead code (with ``jax.grad``
+    alone it does: the cotangent ``g`` does not depend on the forward's output)."""
+    from . import conv
+
+    return jax.jit(jax.value_and_grad(lambda x, k, g: jnp.vdot(conv.conv2d(x, k, impl=impl), g), (0, 1)))
+
+
 def calibrate(hw, cin: int, cout: int, batch: int = CALIBRATION_BATCH, rounds: int = CALIBRATION_ROUNDS, path=None):
     """Time one forward + backward (input and kernel gradient) of a 3x3 "same" conv at this shape,
     Winograd against what "auto" picks without it, interleaved round by round (best of ``rounds``);
@@ -394,8 +396,7 @@ def calibrate(hw, cin: int, cout: int, batch: int = CALIBRATION_BATCH, rounds: i
     g = jnp.asarray(rng.normal(size=(batch, hw[0], hw[1], cout)), jnp.float32)
     fns = {}
     for impl in (baseline, "winograd"):
-        f = partial(conv.conv2d, impl=impl)
-        fns[impl] = jax.jit(jax.grad(lambda x, k, g, f=f: jnp.vdot(f(x, k), g), (0, 1)))
+        fns[impl] = fwd_bwd(impl)
         jax.block_until_ready(fns[impl](x, k, g))
     times = {i: [] for i in fns}
     for _ in range(rounds):
