@@ -12,13 +12,24 @@ import shutil
 import sys
 import tempfile
 
-import numpy as np
-import pandas as pd
-import pytest
+# The test session compiles its XLA programs with LLVM's optimisation off: the tests check what the
+# programs compute, compiling is most of their time, and XLA:CPU's arithmetic is the same IEEE
+# arithmetic at every optimisation level (it does not use fast-math). Set here, before any test
+# initialises a JAX backend; xdist workers and test subprocesses inherit it. The benchmarks, the
+# demo and every user command compile at XLA's default level. SONNET_JAX_TESTS_XLA_OPT=default (or
+# an optimisation level of your own in XLA_FLAGS) keeps the default.
+if os.environ.get("SONNET_JAX_TESTS_XLA_OPT", "0") != "default" and "xla_backend_optimization_level" not in (
+    os.environ.get("XLA_FLAGS", "")
+):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 
-from sonnet_jax.data.labels import derive_labels
-from sonnet_jax.data.session import Session, write_sessions_dir
-from sonnet_jax.spec import FRAME_WIDTH, group_slices
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+
+from sonnet_jax.data.labels import derive_labels  # noqa: E402
+from sonnet_jax.data.session import Session, write_sessions_dir  # noqa: E402
+from sonnet_jax.spec import FRAME_WIDTH, group_slices  # noqa: E402
 
 
 def tiny_cache(root):
