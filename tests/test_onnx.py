@@ -232,6 +232,37 @@ def test_good_graph_passes_the_load_check(onnx_bundles):
         assert np.allclose(po.logits(*x), zn, rtol=1e-5, atol=1e-5) and zn.std() > 1e-3  # windows that tell apart
 
 
+def test_load_check_tolerance_follows_the_models_float32_rounding(onnx_bundles, monkeypatch):
+    """The graph is compared with the float64 numpy forward; it may differ from it by CHECK_TOL, or
+    by CHECK_MARGIN times the float32 numpy forward's own difference where that is larger (a deep
+    untrained model on pixel-scale inputs rounds that much). Simulated: the float32 forward rounds
+    by a relative ``noise`` and the graph's logits are off by ``off``."""
+    import sonnet_jax.runtime.predictor as P
+    from sonnet_jax.runtime.graph import CHECK_MARGIN, CHECK_TOL
+
+    b = load_bundle(onnx_bundles["couplet-sonnet"][1])
+    true_forward, true_run = P.forward, P.Predictor._run_onnx
+
+    def check(noise, off):
+        def forward(params, stats, batch, cfg, spec, dtype=np.float32):
+            z = np.asarray(true_forward(params, stats, batch, cfg, spec, dtype), np.float64)
+            return z + noise * (1 + np.abs(z)) if np.dtype(dtype) == np.float32 else z
+
+        monkeypatch.setattr(P, "forward", forward)
+        monkeypatch.setattr(P.Predictor, "_run_onnx", lambda self, x: (z := true_run(self, x)) + off * (1 + np.abs(z)))
+        try:
+            return Predictor(b, backend="onnx").graph_check_error
+        except BundleError as e:
+            assert "does not compute the bundle's model" in str(e)
+            return None
+
+    assert check(0.0, 0.3 * CHECK_TOL) is not None
+    assert check(0.0, 3 * CHECK_TOL) is None  # an exact float32 forward leaves the graph CHECK_TOL
+    noise = 5 * CHECK_TOL
+    assert check(noise, 0.5 * CHECK_MARGIN * noise) is not None  # a float32 forward that rounds this much
+    assert check(noise, 2 * CHECK_MARGIN * noise) is None
+
+
 def test_swapped_graph_is_refused(onnx_bundles, tiny_data, tmp_path):  # noqa: F811
     _, cache = tiny_data
     _, target = onnx_bundles["couplet-sonnet"]

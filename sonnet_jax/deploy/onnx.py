@@ -114,11 +114,13 @@ def onnx_graph(
     return proto.SerializeToString()
 
 
-def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0, tol: float = 1e-4) -> float:
-    """Max |z_onnx - z_numpy| / (1 + |z_numpy|) of the logits on ``n`` random windows (pixel-scale
-    features, bite features in their real ranges); BundleError above ``tol``. A check of the
-    export, not the parity test (tests/test_onnx.py compares on real windows to 1e-5)."""
+def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0) -> float:
+    """Max |z_onnx - z| / (1 + |z|) of the logits on ``n`` random windows (pixel-scale features,
+    bite features in their real ranges), z the float64 numpy forward; BundleError above
+    ``sonnet_jax.runtime.graph.logit_tolerance`` (the load check's rule). A check of the export, not
+    the parity test (tests/test_onnx.py compares on real windows to 1e-5)."""
     from sonnet_jax.runtime import Predictor
+    from sonnet_jax.runtime.graph import logit_error, logit_tolerance
 
     b = predictor_numpy.bundle
     rng = np.random.default_rng(seed)
@@ -126,11 +128,12 @@ def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0, tol:
     bite = np.stack([rng.uniform(0, 120, n), rng.integers(0, 60, n)], 1).astype(np.float32)
     b2 = dataclasses.replace(b, onnx_bytes=data)
     zo = Predictor(b2, backend="onnx", threads=1).logits(*x, bite)
-    zn = predictor_numpy.logits(*x, bite)
-    err = float((np.abs(zo - zn) / (1.0 + np.abs(zn))).max())
+    z32 = predictor_numpy.logits(*x, bite)
+    z64 = Predictor(b, backend="numpy", dtype=np.float64).logits(*x, bite)
+    err, tol = logit_error(zo, z64), logit_tolerance(z32, z64)
     if not err <= tol:
         raise BundleError(
             f"the ONNX graph of {b.model_name} differs from the numpy runtime: relative logit "
-            f"error {err:.2e} (tolerance {tol:g}); refusing to write it"
+            f"error {err:.2e} (tolerance {tol:.2g}); refusing to write it"
         )
     return err

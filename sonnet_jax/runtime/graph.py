@@ -23,7 +23,23 @@ import numpy as np
 CHECK_WINDOWS = 4  # windows whose logits the manifest records
 CHECK_FRESH = 2  # windows drawn anew at each load (a graph cannot be made to recognise them)
 CHECK_SEED = 0x5EED
-CHECK_TOL = 1e-4  # max |z_onnx - z_numpy| / (1 + |z_numpy|) (float32 graph vs float32 numpy: ~1e-6)
+CHECK_TOL = 1e-4  # max |z_onnx - z_exact| / (1 + |z_exact|) (float32 graph vs the float64 numpy forward) ...
+CHECK_MARGIN = 10.0  # ... or this times the float32 numpy forward's own difference from it, if larger
+
+
+def logit_error(z, ref) -> float:
+    """max |z - ref| / (1 + |ref|) over the windows (inf where z is not finite)."""
+    z, ref = np.asarray(z, np.float64), np.asarray(ref, np.float64)
+    return float((np.abs(z - ref) / (1.0 + np.abs(ref))).max()) if np.isfinite(z).all() else float("inf")
+
+
+def logit_tolerance(z32, z64) -> float:
+    """How far a float32 forward's logits may be from the exact (float64) ones ``z64``: CHECK_TOL, or
+    CHECK_MARGIN times the float32 numpy forward's (``z32``) own error where that is larger. float32
+    rounding grows with a model's depth and its activations' range: an untrained paper-size SoNNET
+    on pixel-scale inputs has reached 1.2e-4 against numpy's float32 forward."""
+    return max(CHECK_TOL, CHECK_MARGIN * logit_error(z32, z64))
+
 
 # TensorProto.DataType
 _FLOAT, _DOUBLE, _FLOAT16, _BFLOAT16 = 1, 11, 10, 16

@@ -23,7 +23,6 @@ naming the input, the window and the count): batch windows must be cleaned first
 from __future__ import annotations
 
 import importlib.util
-import math
 import os
 
 import numpy as np
@@ -31,7 +30,7 @@ import numpy as np
 from sonnet_jax.arch import is_triplet
 
 from .bundle import Bundle, BundleError, check_graph_tensors, load_bundle
-from .graph import CHECK_FRESH, CHECK_TOL, check_windows
+from .graph import CHECK_FRESH, check_windows, logit_error, logit_tolerance
 from .manifest import ONNX, ONNX_INPUTS, ONNX_OUTPUT
 from .models import forward
 from .nn import sigmoid
@@ -94,11 +93,7 @@ class Predictor:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle, expected_spec)
         self.dtype = np.dtype(dtype)
         b = self.bundle
-        cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, self.dtype) for k, v in t.items()}
-        self._params, self._stats = cast(b.params), cast(b.batch_stats)
-        lo = np.asarray(b.scaler_lo, self.dtype)
-        self._lo = lo
-        self._span = np.maximum(np.asarray(b.scaler_hi, self.dtype) - lo, self.dtype.type(b.scaler_eps))
+        self._params, self._stats, self._lo, self._span = self._weights(self.dtype)
         self.triplet = is_triplet(b.model_name)
         self.backend = "numpy"
         self.graph_check_error: float | None = None  # onnx: the graph's largest relative logit difference
@@ -152,6 +147,18 @@ class Predictor:
                 )
         return sess
 
+    def _weights(self, dtype) -> tuple:
+        """(params, batch stats, scaler lo, scaler span) of the bundle as ``dtype`` arrays."""
+        b = self.bundle
+        cast = lambda t: {k: cast(v) if isinstance(v, dict) else np.asarray(v, dtype) for k, v in t.items()}  # noqa: E731
+        lo = np.asarray(b.scaler_lo, dtype)
+        return (
+            cast(b.params),
+            cast(b.batch_stats),
+            lo,
+            np.maximum(np.asarray(b.scaler_hi, dtype) - lo, dtype.type(b.scaler_eps)),
+        )
+
     def _check_graph(self) -> float:
         """The graph's logits on the check windows (``sonnet_jax.runtime.graph``: fixed ones and fresh
         random ones) against the numpy forward of the bundle's weights, and the fixed ones' against the
@@ -165,6 +172,8 @@ class Predictor:
         batch = self._inputs(*x)
         n = batch["left"].shape[0]
         z_np = self._numpy_logits(dict(batch))
+        z64 = self._numpy_logits(dict(batch), np.float64)
+        tol = logit_tolerance(z_np, z64)
         try:
             z = self._run_onnx(batch)
         except Exception as e:
@@ -179,17 +188,17 @@ class Predictor:
         recorded = b.manifest.get("onnx", {}).get("check_logits")
         if recorded is not None:
             rec = np.asarray(recorded, np.float64)
-            e_rec = float((np.abs(z_np[: rec.size] - rec) / (1.0 + np.abs(rec))).max())
-            if not e_rec <= CHECK_TOL:
+            e_rec = logit_error(rec, z64[: rec.size])
+            if not e_rec <= tol:
                 raise BundleError(
                     f"{where}: the numpy forward of the weights differs from the logits recorded at export "
-                    f"('onnx.check_logits') by {e_rec:.2e} (relative; tolerance {CHECK_TOL:g}); refusing the graph"
+                    f"('onnx.check_logits') by {e_rec:.2e} (relative; tolerance {tol:.2g}); refusing the graph"
                 )
-        err = float((np.abs(z - z_np) / (1.0 + np.abs(z_np))).max()) if np.isfinite(z).all() else math.inf
-        if not err <= CHECK_TOL:
+        err = logit_error(z, z64)
+        if not err <= tol:
             raise BundleError(
                 f"{where}: the ONNX graph does not compute the bundle's model: its logits on the check windows "
-                f"differ from the numpy forward of the weights by {err:.2e} (relative; tolerance {CHECK_TOL:g}; "
+                f"differ from the numpy forward of the weights by {err:.2e} (relative; tolerance {tol:.2g}; "
                 "another model's or export's graph, or an edited one); refusing it (backend='numpy' runs the weights)"
             )
         return err
@@ -249,12 +258,17 @@ class Predictor:
             return self._run_onnx(batch)
         return self._numpy_logits(batch)
 
-    def _numpy_logits(self, batch: dict) -> np.ndarray:
+    def _numpy_logits(self, batch: dict, dtype=None) -> np.ndarray:
         b = self.bundle
+        dt = self.dtype if dtype is None else np.dtype(dtype)
+        params, stats, lo, span = (
+            (self._params, self._stats, self._lo, self._span) if dt == self.dtype else self._weights(dt)
+        )
+        batch = {k: np.asarray(v, dt) for k, v in batch.items()}
         if b.scaled:
             for slot, k in enumerate(("target", "left", "right")):
-                batch[k] = (batch[k] - self._lo[slot]) / self._span[slot]
-        return np.asarray(forward(self._params, self._stats, batch, b.config, b, self.dtype), np.float64)
+                batch[k] = (batch[k] - lo[slot]) / span[slot]
+        return np.asarray(forward(params, stats, batch, b.config, b, dt), np.float64)
 
     def predict_proba(self, target, left, right, bite) -> np.ndarray:
         """P(feed now) per window, (B,) float64."""
