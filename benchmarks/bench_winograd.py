@@ -217,14 +217,18 @@ def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, k
 
 
 def run_winograd_case(
-    case: WinogradCase, roofline: float, deadline: float | None = None, keras: bool = True, log=print
+    case: WinogradCase,
+    roofline: float,
+    fma_peak: dict,
+    deadline: float | None = None,
+    keras: bool = True,
+    log=print,
 ) -> dict:
     """The suite's case: the conv part, then the step part when the suite's deadline leaves room for it
-    (estimated from the conv part: about 60x the slowest Winograd conv call, compiles included)."""
-    from benchmarks.machine import fma_peak
-
+    (estimated from the conv part: about 60x the slowest Winograd conv call, compiles included).
+    ``roofline`` and ``fma_peak`` (benchmarks.machine.fma_peak) are the suite's own measurements."""
     out = {
-        "fma_peak": fma_peak(),
+        "fma_peak": fma_peak,
         "conv": conv_part(roofline, case.conv_batch, case.channels, case.conv_impls, case.rounds, log=log),
         "step": [],
         "roofline_gflops": roofline,
@@ -305,13 +309,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     a = ap.parse_args(argv)
     from benchmarks.bench_models import matmul_roofline
+    from benchmarks.machine import fma_peak
+    from sonnet_jax.hostenv import cpu_line
     from sonnet_jax.ops import onednn
 
     onednn.ensure_built()
     roof = float(np.median([matmul_roofline() for _ in range(3)]))
-    from benchmarks.machine import fma_peak
-    from sonnet_jax.hostenv import cpu_line
-
     res = {"cpu": cpu_line(), "roofline_gflops": roof, "fma_peak": fma_peak(), "args": vars(a)}
     pk = res["fma_peak"].get("gflops", float("nan"))
     print(f"[winograd] {res['cpu']}; matmul roofline {roof:.1f}, FMA peak {pk:.0f} GFLOP/s", flush=True)

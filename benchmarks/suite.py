@@ -221,7 +221,12 @@ class _Run:
             return self.skip(c.label, "time budget spent")
         try:
             self.res["winograd"] = run_winograd_case(
-                c, self.res["roofline_gflops"], deadline=self.deadline, keras=self.keras, log=self.log
+                c,
+                self.res["roofline_gflops"],
+                self.res["machine"]["fma_peak"],
+                deadline=self.deadline,
+                keras=self.keras,
+                log=self.log,
             )
             self.log(f"[bench] {c.label} [{self.elapsed():.0f} s]")
         except Exception as e:  # noqa: BLE001

@@ -47,7 +47,10 @@ def cpu_flags(path: str = CPUINFO) -> set[str] | None:
 
 def cpu_name(path: str = CPUINFO) -> str:
     """The CPU's model name ("AMD EPYC", "Intel(R) Xeon(R) ..."), or the platform's processor string."""
-    fields = cpuinfo_fields(path) or {}
+    return _name(cpuinfo_fields(path) or {})
+
+
+def _name(fields: dict) -> str:
     return fields.get("model name") or platform.processor() or platform.machine()
 
 
@@ -55,11 +58,11 @@ def cpu_line(path: str = CPUINFO) -> str:
     """The CPU named for a benchmark note: model name, family/model and the vector ISAs it reports."""
     fields = cpuinfo_fields(path)
     if fields is None:
-        return f"cpu {cpu_name(path)} (no {path})"
+        return f"cpu {_name({})} (no {path})"
     have = set(fields.get("flags", "").split())
     isas = ", ".join(f for f in VECTOR_FLAGS if f in have) or "none of " + ", ".join(VECTOR_FLAGS)
     fam = f"family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
-    return f"cpu {cpu_name(path)} ({fam}; {isas}), {os.cpu_count()} cpus"
+    return f"cpu {_name(fields)} ({fam}; {isas}), {os.cpu_count()} cpus"
 
 
 def thp_mode(path: str = THP_PATH) -> str | None:

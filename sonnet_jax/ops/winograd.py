@@ -41,7 +41,7 @@ import numpy as np
 from jax import lax
 
 from sonnet_jax.arch import conv_axis
-from sonnet_jax.hostenv import CPUINFO, cpu_name
+from sonnet_jax.hostenv import cpu_name
 
 TILES = (2, 4)  # supported output tile sizes m of F(m x m, 3 x 3)
 DEFAULT_TILE = 4
@@ -272,11 +272,6 @@ CALIBRATION_BATCH = 8
 CALIBRATION_ROUNDS = 3
 
 
-def cpu_model(cpuinfo: str = CPUINFO) -> str:
-    """The CPU's model name ("AMD EPYC", "Intel(R) Xeon(R) ..."), or the platform's processor string."""
-    return cpu_name(cpuinfo)
-
-
 def fingerprint() -> str:
     """What a calibration holds for: this CPU model and core count, jax, oneDNN and the library built
     on it, this formulation."""
@@ -287,7 +282,7 @@ def fingerprint() -> str:
 
     src = hashlib.sha256(open(__file__, "rb").read()).hexdigest()[:12]
     lib = onednn.library_path().stem if onednn.available() else "none"  # its name hashes the conv source
-    return f"{cpu_model()}|cpus={os.cpu_count()}|jax={jax.__version__}|onednn={onednn.version()}:{lib}|winograd={src}"
+    return f"{cpu_name()}|cpus={os.cpu_count()}|jax={jax.__version__}|onednn={onednn.version()}:{lib}|winograd={src}"
 
 
 def calibration_path():
