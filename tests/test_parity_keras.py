@@ -73,6 +73,29 @@ def test_sonnet_matches_keras(spec, triplet):
     assert np.std(ref) > 1e-3  # non-degenerate outputs
 
 
+@pytest.mark.parametrize("triplet", [True, False])
+def test_sonnet_matches_keras_with_native_winograd(triplet):
+    """conv_impl="winograd_native" at 16 channels (w = 0.5), where its native kernels run."""
+    from sonnet_jax.ops import onednn
+
+    ok, why = onednn.winograd_native_support()
+    if not ok:
+        pytest.skip(f"native Winograd conv unavailable: {why}")
+    spec = SONNET_SPECS[0]
+    name = "triplet-sonnet" if triplet else "couplet-sonnet"
+    cfg = model_config(name, "tiny", w=0.5, gamma=3)
+    model = get_model(name)
+    v = _perturb(model.init(jax.random.PRNGKey(1), cfg, spec), seed=2)
+    kmodel = keras_ref.build_keras_sonnet(cfg, spec, triplet)
+    keras_ref.jax_to_keras_sonnet(kmodel, v)
+    batch = _batch(spec)
+    ref = np.asarray(kmodel(keras_ref.sonnet_inputs(batch, triplet, spec.use_bite), training=False))[:, 0]
+    fn = jax.jit(lambda v, b: model.apply(v, b, cfg=cfg, spec=spec, train=False, conv=ConvSpec("winograd_native"))[0])
+    assert 'custom_call_target="sonnet_winograd_f2_fwd"' in fn.lower(v, batch).compile().as_text()
+    np.testing.assert_allclose(np.asarray(fn(v, batch)), ref, rtol=1e-5, atol=1e-5)
+    assert np.std(ref) > 1e-3
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("triplet", [True, False])
 def test_tcn_matches_keras_tcn(triplet):

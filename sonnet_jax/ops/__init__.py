@@ -4,5 +4,5 @@ The names of the formulations and precisions are here, without JAX, for the conf
 (sonnet_jax.config.ExecConfig), which the JAX-free runtime imports.
 """
 
-IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd")  # ops/conv.py's formulations
+IMPLS = ("lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd", "winograd_native")  # ops/conv.py's formulations
 PRECISIONS = ("float32", "bfloat16")

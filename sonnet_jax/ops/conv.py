@@ -76,8 +76,9 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float
     """Map "auto" to a concrete implementation for the current default backend (and conv shape).
 
     With the input shape ``x_shape`` (NHWC) too, a float32 3x3 stride-1 undilated conv with at least
-    WIDE_CHANNELS input and output channels goes to "winograd" when this machine's calibration of
-    that shape chose it (:func:`auto_choice` says why); without ``x_shape`` Winograd is never picked.
+    WIDE_CHANNELS input and output channels goes to "winograd" or "winograd_native" when this
+    machine's calibration of that shape chose it (:func:`auto_choice` says why); without ``x_shape``
+    Winograd is never picked.
 
     On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`), except
     temporal ``k x 1`` kernels (``k > 1``, the TCN's) with fewer than WIDE_CHANNELS output channels
@@ -88,8 +89,10 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"
-        if x_shape is not None and auto_choice(kernel_shape, stride, precision, x_shape, dilation)[0] == "winograd":
-            return "winograd"
+        if x_shape is not None:
+            choice = auto_choice(kernel_shape, stride, precision, x_shape, dilation)[0]
+            if choice is not None:
+                return choice
         if onednn.available():
             if precision == "bfloat16":
                 return "onednn"
@@ -117,9 +120,10 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float
 
 
 def auto_choice(kernel_shape, stride, precision, x_shape, dilation=1) -> tuple[str | None, str]:
-    """("winograd" or None, why) for a conv of input ``x_shape`` under "auto" on CPU: Winograd only for
-    float32 3x3 stride-1 undilated convs with >= WIDE_CHANNELS channels each way whose calibration on
-    this machine measured it at under winograd.MARGIN of the other formulation's fwd+bwd time."""
+    """("winograd", "winograd_native" or None, why) for a conv of input ``x_shape`` under "auto" on
+    CPU: a Winograd formulation only for float32 3x3 stride-1 undilated convs with >= WIDE_CHANNELS
+    channels each way whose calibration on this machine measured it at under winograd.MARGIN of the
+    other formulation's fwd+bwd time (the fastest of them: winograd.decide)."""
     if precision != "float32" or kernel_shape is None or x_shape is None:
         return None, "not a float32 conv of known shape"
     if not winograd.applicable(kernel_shape, _pair(stride), _pair(dilation)):
@@ -132,7 +136,12 @@ def auto_choice(kernel_shape, stride, precision, x_shape, dilation=1) -> tuple[s
         return None, "not calibrated on this machine (sonnet-jax env --calibrate)"
     t = rec.get("times", {})
     why = ", ".join(f"{k} {v:.3f} s" for k, v in t.items()) + f" fwd+bwd at B={rec.get('batch')} ({rec.get('when')})"
-    return ("winograd" if rec.get("choice") == "winograd" else None), why
+    choice = rec.get("choice")
+    if choice == "winograd_native" and not (
+        onednn.winograd_native_support()[0] and onednn.winograd_native_fits(kernel_shape, (1, 1), (1, 1))
+    ):
+        return None, f"calibrated to winograd_native, which cannot run here ({why})"
+    return (choice if choice in winograd.FAST else None), why
 
 
 def _pair(v) -> tuple[int, int]:
@@ -395,6 +404,14 @@ def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo), bf16)
 
 
+def _conv_winograd_native(x, kernel, stride, padding, dilation=(1, 1)):
+    if not onednn.winograd_native_fits(kernel.shape, stride, dilation):
+        # strided, dilated, non-3x3 or odd-channel convs: what "auto" picks for them without Winograd
+        return _IMPL_FN[resolve_impl("auto", kernel.shape, stride)](x, kernel, stride, padding, dilation)
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    return onednn.winograd_conv(x, kernel, _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation), (ho, wo))
+
+
 def _conv_winograd(x, kernel, stride, padding, dilation=(1, 1)):
     if not winograd.applicable(kernel.shape, stride, dilation):
         # strided, dilated or non-3x3 convs: what "auto" picks for them without Winograd
@@ -409,6 +426,7 @@ _IMPL_FN = {
     "lax_dw": _conv_lax_dw,
     "onednn": _conv_onednn,
     "winograd": _conv_winograd,
+    "winograd_native": _conv_winograd_native,
 }
 
 
@@ -416,8 +434,8 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd"
-    ("auto" picks per backend and channel count: :func:`resolve_impl`). ``precision``: "float32",
+    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd",
+    "winograd_native" ("auto" picks per backend and channel count: :func:`resolve_impl`). ``precision``: "float32",
     or "bfloat16" (mixed precision: operands rounded to bfloat16, fp32 accumulation and output;
     oneDNN only, where it runs on the CPU's AMX/AVX-512-BF16 units). Raises ValueError when the
     output would be empty or the precision is not available with the impl.

@@ -49,12 +49,24 @@ import numpy as np
 from sonnet_jax.hostenv import CPUINFO, cpu_flags
 
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
+SOURCES = (SOURCE, Path(__file__).with_name("_winograd_f2.h"))  # what the library is built from
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
     "bwd_data": "sonnet_onednn_conv_bwd_data",
     "bwd_weights": "sonnet_onednn_conv_bwd_weights",
+    "wino_fwd": "sonnet_winograd_f2_fwd",
+    "wino_bwd_data": "sonnet_winograd_f2_bwd_data",
+    "wino_bwd_weights": "sonnet_winograd_f2_bwd_weights",
 }
-_SYMBOLS = {"fwd": "SonnetConvFwd", "bwd_data": "SonnetConvBwdData", "bwd_weights": "SonnetConvBwdWeights"}
+_SYMBOLS = {
+    "fwd": "SonnetConvFwd",
+    "bwd_data": "SonnetConvBwdData",
+    "bwd_weights": "SonnetConvBwdWeights",
+    "wino_fwd": "SonnetWinoFwd",
+    "wino_bwd_data": "SonnetWinoBwdData",
+    "wino_bwd_weights": "SonnetWinoBwdWeights",
+}
+WINOGRAD_CHANNELS = 16  # the native Winograd kernels take channel counts in multiples of this
 INSTALL_HINT = (
     "pip install 'sonnet-jax[onednn]' (the onednn-cpu-gomp and onednn-devel-cpu-gomp wheels) and a C++ compiler (g++)"
 )
@@ -92,7 +104,7 @@ def _compiler() -> str | None:
 def library_path() -> Path:
     """The cached shared library for this source, jaxlib and oneDNN (it may not exist yet)."""
     root = _dnnl_root()
-    h = hashlib.sha256(SOURCE.read_bytes())
+    h = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES))
     h.update(f"{jax.__version__}|{root}|{sys.platform}".encode())
     return cache_dir() / f"libsonnet_onednn-{h.hexdigest()[:16]}.so"
 
@@ -289,8 +301,8 @@ def _require():
 
 
 def _call(which, out_shape, a, b, geom):
-    stride, pad_lo, pad_hi, dilation, bf16 = geom
-    return jax.ffi.ffi_call(TARGETS[which], jax.ShapeDtypeStruct(out_shape, jnp.float32), vmap_method="broadcast_all")(
+    stride, pad_lo, pad_hi, dilation, bf16, algo = geom
+    return jax.ffi.ffi_call(TARGETS[("wino_" if algo == "winograd" else "") + which], jax.ShapeDtypeStruct(out_shape, jnp.float32), vmap_method="broadcast_all")(
         a,
         b,
         stride=np.asarray(stride, np.int64),
@@ -334,5 +346,56 @@ def conv(x, kernel, stride, pads, dilation, out_hw, bf16=False):
         (int(phh), int(phw)),
         (int(dilation[0]), int(dilation[1])),
         int(bool(bf16)),
+        "direct",
     )
+    return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))
+
+
+def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
+    """Whether the native Winograd convolution (conv impl "winograd_native") runs here, and why not:
+    it needs the built library and a CPU reporting AVX2 and FMA (its kernels use them; nothing is
+    emulated)."""
+    flags = cpu_flags(cpuinfo)
+    if flags is None:
+        return False, f"CPU flags unreadable ({cpuinfo})"
+    if not {"avx2", "fma"} <= flags:
+        return False, "the CPU lacks AVX2 + FMA, which the native Winograd kernels use"
+    if not available():
+        return False, f"the oneDNN extension library is not loaded: {unavailable_reason()}"
+    return True, "AVX2 + FMA"
+
+
+def winograd_native_fits(kernel_shape, stride, dilation) -> bool:
+    """Whether a conv has the shape the native Winograd F(2x2, 3x3) kernels take: 3x3, stride 1, no
+    dilation, input and output channels in multiples of WINOGRAD_CHANNELS."""
+    kh, kw, cin, cout = kernel_shape
+    return (
+        (kh, kw) == (3, 3)
+        and tuple(stride) == (1, 1)
+        and tuple(dilation) == (1, 1)
+        and cin % WINOGRAD_CHANNELS == 0
+        and cout % WINOGRAD_CHANNELS == 0
+    )
+
+
+def winograd_conv(x, kernel, pads, out_hw):
+    """NHWC x HWIO (3x3, stride 1) -> NHWC convolution by native Winograd F(2x2, 3x3)
+    (``_winograd_f2.h``): 2.25x fewer multiplications than direct convolution in the forward, the
+    input gradient and the kernel gradient. ``pads`` ((top, bottom), (left, right)) each 0..2, e.g.
+    Keras "same" (1, 1) and "valid" (0, 0). ValueError where the CPU or the shape does not fit
+    (:func:`winograd_native_support`, :func:`winograd_native_fits`)."""
+    ok, why = winograd_native_support()
+    if not ok:
+        raise ValueError(f"conv impl 'winograd_native' cannot run here: {why}")
+    if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+        raise TypeError(f"conv impl 'winograd_native' is fp32 only; got {x.dtype} x {kernel.dtype}")
+    if not winograd_native_fits(kernel.shape, (1, 1), (1, 1)):
+        raise ValueError(
+            f"conv impl 'winograd_native' takes 3x3 kernels with channels in multiples of {WINOGRAD_CHANNELS}; "
+            f"got {kernel.shape}"
+        )
+    (plh, phh), (plw, phw) = pads
+    if not all(0 <= int(p) <= 2 for p in (plh, phh, plw, phw)):
+        raise ValueError(f"conv impl 'winograd_native' takes pads 0..2; got {pads}")
+    geom = ((1, 1), (int(plh), int(plw)), (int(phh), int(phw)), (1, 1), 0, "winograd")
     return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))

@@ -359,10 +359,17 @@ def _save_record(key: str, rec: dict, path=None) -> None:
     os.replace(tmp, p)  # atomic: concurrent calibrations never leave half a file
 
 
+FAST = ("winograd", "winograd_native")  # what a calibration may choose over the baseline
+
+
 def decide(times: dict, baseline: str, margin: float = MARGIN) -> str:
-    """The formulation to use from best fwd+bwd times {impl: s}: winograd only below margin x baseline."""
-    if "winograd" in times and baseline in times and times["winograd"] < margin * times[baseline]:
-        return "winograd"
+    """The formulation to use from best fwd+bwd times {impl: s}: the fastest Winograd formulation
+    measured (FAST), only below margin x the baseline's time; else the baseline."""
+    fast = {i: t for i, t in times.items() if i in FAST}
+    if fast and baseline in times:
+        best = min(fast, key=fast.get)
+        if fast[best] < margin * times[baseline]:
+            return best
     return baseline
 
 
@@ -378,11 +385,12 @@ def fwd_bwd(impl: str):
 
 def calibrate(hw, cin: int, cout: int, batch: int = CALIBRATION_BATCH, rounds: int = CALIBRATION_ROUNDS, path=None):
     """Time one forward + backward (input and kernel gradient) of a 3x3 "same" conv at this shape,
-    Winograd against what "auto" picks without it, interleaved round by round (best of ``rounds``);
-    store and return the record {"choice", "baseline", "times", "batch", "when"}."""
+    the Winograd formulations (XLA ops; native F(2x2, 3x3) where this CPU and shape take it) against
+    what "auto" picks without them, interleaved round by round (best of ``rounds``); store and
+    return the record {"choice", "baseline", "times", "batch", "when"}."""
     import time
 
-    from . import conv
+    from . import conv, onednn
 
     baseline = conv.resolve_impl("auto", (3, 3, cin, cout), 1)
     rng = np.random.default_rng(0)
@@ -390,7 +398,8 @@ def calibrate(hw, cin: int, cout: int, batch: int = CALIBRATION_BATCH, rounds: i
     k = jnp.asarray(rng.normal(size=(3, 3, cin, cout)) * 0.05, jnp.float32)
     g = jnp.asarray(rng.normal(size=(batch, hw[0], hw[1], cout)), jnp.float32)
     fns = {}
-    for impl in (baseline, "winograd"):
+    native = onednn.winograd_native_support()[0] and onednn.winograd_native_fits((3, 3, cin, cout), (1, 1), (1, 1))
+    for impl in (baseline, "winograd") + (("winograd_native",) if native else ()):
         fns[impl] = fwd_bwd(impl)
         jax.block_until_ready(fns[impl](x, k, g))
     times = {i: [] for i in fns}
