@@ -302,7 +302,11 @@ def _require():
 
 def _call(which, out_shape, a, b, geom):
     stride, pad_lo, pad_hi, dilation, bf16, algo = geom
-    return jax.ffi.ffi_call(TARGETS[("wino_" if algo == "winograd" else "") + which], jax.ShapeDtypeStruct(out_shape, jnp.float32), vmap_method="broadcast_all")(
+    return jax.ffi.ffi_call(
+        TARGETS[("wino_" if algo == "winograd" else "") + which],
+        jax.ShapeDtypeStruct(out_shape, jnp.float32),
+        vmap_method="broadcast_all",
+    )(
         a,
         b,
         stride=np.asarray(stride, np.int64),
