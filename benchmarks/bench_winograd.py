@@ -49,8 +49,8 @@ class WinogradCase:
     channels: tuple = (64, 32)
     ws: tuple = (2.0,)
     batch: int = 8
-    conv_impls: tuple = ("lax", "onednn", WCONV, "winograd")
-    step_impls: tuple = ("onednn", WCONV, "winograd")
+    conv_impls: tuple = ("lax", "onednn", WCONV, "winograd", "winograd_native")
+    step_impls: tuple = ("onednn", "winograd", "winograd_native")
 
     @property
     def label(self) -> str:
@@ -82,6 +82,18 @@ def _with_wgrad(fn, mode):
     return run
 
 
+def _unavailable(impl: str) -> str | None:
+    """Why a conv formulation cannot run on this machine (a row says so instead of timing it), or None."""
+    from sonnet_jax.ops import onednn
+
+    if impl == "onednn" and not onednn.available():
+        return f"unavailable: {onednn.unavailable_reason()}"
+    if impl == "winograd_native":
+        ok, why = onednn.winograd_native_support()
+        return None if ok else f"unavailable: {why}"
+    return None
+
+
 def _interleaved(fns: dict, rounds: int) -> dict:
     """{label: [seconds per round]} after one untimed call each; every round calls each in turn."""
     for f in fns.values():
@@ -108,7 +120,7 @@ def conv_part(
     import jax
     import jax.numpy as jnp
 
-    from sonnet_jax.ops import conv, onednn, winograd
+    from sonnet_jax.ops import conv, winograd
 
     rows = []
     for c in channels:
@@ -120,8 +132,9 @@ def conv_part(
         fns, compile_s = {}, {}
         for label in impls:
             impl, wgrad = _impl_of(label)
-            if impl == "onednn" and not onednn.available():
-                rows.append({"channels": c, "impl": label, "error": f"unavailable: {onednn.unavailable_reason()}"})
+            why = _unavailable(impl)
+            if why:
+                rows.append({"channels": c, "impl": label, "error": why})
                 continue
             f = winograd.fwd_bwd(impl)
             t0 = time.perf_counter()
@@ -147,8 +160,9 @@ def conv_part(
             )
             log(f"[winograd] conv 90x173 {c}->{c} B={batch} {impl}: {best[impl]:.3f} s, {eff:.1f} effective GFLOP/s")
         base = conv.resolve_impl("auto", (3, 3, c, c), 1)
-        if calibrate and base in best and "winograd" in best and winograd.calibrated_choice(HW, c, c) is None:
-            rec = winograd.store_calibration(HW, c, c, {base: best[base], "winograd": best["winograd"]}, base, batch)
+        fast = {i: best[i] for i in winograd.FAST if i in best}
+        if calibrate and base in best and "winograd" in fast and winograd.calibrated_choice(HW, c, c) is None:
+            rec = winograd.store_calibration(HW, c, c, {base: best[base], **fast}, base, batch)
             log(f"[winograd] stored the calibration of 90x173:{c}->{c}: {rec['choice']}")
     return rows
 
@@ -194,6 +208,10 @@ def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, k
         runs, info = {}, {}
         for label in impls:
             impl, wgrad = _impl_of(label)
+            why = _unavailable(impl)
+            if why:
+                rows.append({"w": w, "impl": label, "batch": batch, "error": why})
+                continue
             run, c = _prepare_step(cfg, spec, batch, impl)
             runs[label] = _with_wgrad(run, wgrad)
             ch = int(round(32 * w))
@@ -299,10 +317,10 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--conv-batch", type=int, default=8)
     ap.add_argument("--channels", default="64,32")
-    ap.add_argument("--conv-impls", default=f"lax,onednn,{WCONV},winograd")
+    ap.add_argument("--conv-impls", default=f"lax,onednn,{WCONV},winograd,winograd_native")
     ap.add_argument("--w", default="2,1", help="SoNNET widths of the step part ('' = no step part)")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--step-impls", default=f"onednn,{WCONV},winograd")
+    ap.add_argument("--step-impls", default="onednn,winograd,winograd_native")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")

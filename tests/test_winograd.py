@@ -445,14 +445,38 @@ def test_native_kernels_refuse_what_they_cannot_compute():
     """The FFI handlers check the geometry themselves (a caller that skips conv2d's checks gets an error,
     not a wrong result)."""
     x, k = jnp.ones((1, 5, 5, 8)), jnp.ones((3, 3, 8, 8))
-    geom = ((1, 1), (1, 1), (1, 1), (1, 1), 0, "winograd")
+    geom = ((1, 1), (1, 1), (1, 1), (1, 1), 0, onednn.NATIVE_TILE)
     with pytest.raises(Exception, match="channels are not multiples of 16"):
         jax.block_until_ready(onednn._conv(x, k, geom, (5, 5)))
     x, k = jnp.ones((1, 5, 5, 16)), jnp.ones((3, 3, 16, 16))
     with pytest.raises(Exception, match="output size does not match"):
         jax.block_until_ready(onednn._conv(x, k, geom, (4, 5)))
+    with pytest.raises(Exception, match="the tile is not 2 or 4"):
+        jax.block_until_ready(onednn._conv(x, k, geom[:-1] + (3,), (5, 5)))
     with pytest.raises(ValueError, match="pads 0..2"):
         onednn.winograd_conv(x, k, ((3, 0), (1, 1)), (6, 5))
+    with pytest.raises(ValueError, match="tile must be 2 or 4"):
+        onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (5, 5), tile=3)
+
+
+@needs_native
+@pytest.mark.parametrize("tile", [2, 4])
+@pytest.mark.parametrize("hw,padding", [((9, 13), "same"), ((10, 7), "valid"), ((1, 1), "same"), ((6, 9), "same")])
+def test_native_both_tiles_match_lax(tile, hw, padding):
+    """F(2x2, 3x3) and F(4x4, 3x3) (tile 4 is what conv_impl="winograd_native" runs), crops of both."""
+    rng = np.random.default_rng(tile)
+    x = jnp.asarray(rng.normal(size=(2, *hw, 16)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 16, 32)) / 12, jnp.float32)
+    p = 1 if padding == "same" else 0
+    out_hw = (hw[0] + 2 * p - 2, hw[1] + 2 * p - 2)
+    ref = _ref(x, k, (1, 1), padding, (1, 1))
+    g = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+    ours = lambda x, k: onednn.winograd_conv(x, k, ((p, p), (p, p)), out_hw, tile=tile)  # noqa: E731
+    _close(ours(x, k), ref, f"F({tile}) forward")
+    got = jax.grad(lambda x, k: jnp.vdot(ours(x, k), g), (0, 1))(x, k)
+    want = jax.grad(lambda x, k: jnp.vdot(_ref(x, k, (1, 1), padding, (1, 1)), g), (0, 1))(x, k)
+    _close(got[0], want[0], f"F({tile}) input gradient")
+    _close(got[1], want[1], f"F({tile}) kernel gradient")
 
 
 def test_native_on_a_cpu_without_avx2_is_refused_by_name(tmp_path, monkeypatch):

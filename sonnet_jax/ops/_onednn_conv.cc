@@ -351,14 +351,14 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 }
 
 
-// Winograd F(2x2, 3x3) (_winograd_f2.h): 3x3 kernels, stride 1, no dilation, fp32, channels in
-// multiples of 16, pads 0..2, on a CPU with AVX2 + FMA; anything else is refused here (the Python
-// side sends only what fits: onednn.winograd_native_fits).
-const char* wino_refusal(const Geometry& g, int64_t bf16) {
+// Winograd F(m x m, 3x3), m = 2 or 4 (_winograd_f2.h): 3x3 kernels, stride 1, no dilation, fp32,
+// channels in multiples of 16, pads 0..2, on a CPU with AVX2 + FMA; anything else is refused here
+// (the Python side sends only what fits: onednn.winograd_native_fits).
+const char* wino_refusal(const Geometry& g, int64_t tile) {
   if (!(__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))) return "the CPU lacks AVX2 + FMA";
+  if (tile != 2 && tile != 4) return "the tile is not 2 or 4";
   if (g.kh != 3 || g.kw != 3) return "the kernel is not 3x3";
   if (g.strides[0] != 1 || g.strides[1] != 1 || g.dil[0] != 0 || g.dil[1] != 0) return "stride or dilation is not 1";
-  if (bf16) return "bf16 is not supported";
   if (g.cin % 16 || g.cout % 16) return "channels are not multiples of 16";
   for (int i = 0; i < 2; ++i)
     if (g.pad_l[i] < 0 || g.pad_l[i] > 2 || g.pad_r[i] < 0 || g.pad_r[i] > 2) return "pads are outside 0..2";
@@ -369,17 +369,17 @@ const char* wino_refusal(const Geometry& g, int64_t bf16) {
 
 ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
+                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
   if (auto e = geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, &g);
       e.failure())
     return e;
-  if (const char* why = wino_refusal(g, bf16)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
+  if (const char* why = wino_refusal(g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   if (y->element_count() == 0) return ffi::Error::Success();
-  wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1]};
-  std::vector<float> U(16 * g.cin * g.cout);
+  wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+  std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
   for (int64_t i = 0; i < g.groups; ++i) {
-    wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, false, U.data());
+    wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, false, wg.m, U.data());
     wino::fwd(wg, x.typed_data() + i * g.x_size(), U.data(), y->typed_data() + i * g.y_size());
   }
   return ffi::Error::Success();
@@ -387,18 +387,18 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
 
 ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
+                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
   if (auto e = geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
       e.failure())
     return e;
-  if (const char* why = wino_refusal(g, bf16)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
+  if (const char* why = wino_refusal(g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   if (dx->element_count() == 0) return ffi::Error::Success();
   // dx = dy (padded by 2 - pad) correlated with the kernel flipped in space, Ci and Co swapped
-  wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1]};
-  std::vector<float> U(16 * g.cin * g.cout);
+  wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
+  std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
   for (int64_t i = 0; i < g.groups; ++i) {
-    wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, U.data());
+    wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, wg.m, U.data());
     wino::fwd(wg, gy.typed_data() + i * g.y_size(), U.data(), dx->typed_data() + i * g.x_size());
   }
   return ffi::Error::Success();
@@ -406,14 +406,14 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
 
 ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dk,
                               ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                              ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
+                              ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
   if (auto e = geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
       e.failure())
     return e;
-  if (const char* why = wino_refusal(g, bf16)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
+  if (const char* why = wino_refusal(g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   if (dk->element_count() == 0) return ffi::Error::Success();
-  wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1]};
+  wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
   for (int64_t i = 0; i < g.groups; ++i)
     wino::wgrad(wg, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), dk->typed_data() + i * g.k_size());
   return ffi::Error::Success();
@@ -435,9 +435,20 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdWeights, ConvBwdWeightsImpl, SONNET_CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING);
+#define SONNET_WINO_BINDING                                                                         \
+  ffi::Ffi::Bind()                                                                                  \
+      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Ret<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Attr<ffi::Span<const int64_t>>("stride")                                                     \
+      .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
+      .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
+      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
+      .Attr<int64_t>("tile")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_WINO_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_WINO_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_WINO_BINDING);
 
 extern "C" int sonnet_onednn_version() {
   const dnnl_version_t* v = dnnl_version();
