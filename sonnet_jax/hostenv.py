@@ -119,13 +119,17 @@ def reexec_with_hugepages(module: str, argv: list[str]) -> None:
 
 def _winograd_lines(conv) -> list[str]:
     """What "auto" picks for the paper-shape wide 3x3 convs and why, and this machine's calibrations."""
-    from sonnet_jax.ops import winograd
+    from sonnet_jax.ops import onednn, winograd
 
-    out = []
+    ok, why = onednn.winograd_native_support()
+    out = [
+        f"native Winograd F(4x4, 3x3) convolution (conv_impl 'winograd_native'): {'runs' if ok else 'refused'} ({why})"
+    ]
     for c in (64, 32):  # the SoNNET's full-resolution convs at w = 2 and w = 1 (T = 90, F = 173)
         shape = (1, 90, 173, c)
-        name = conv.resolve_impl("auto", (3, 3, c, c), 1, x_shape=shape)
-        _, why = conv.auto_choice((3, 3, c, c), 1, "float32", shape)
+        with winograd.no_calibration():  # describing what "auto" picks measures nothing
+            name = conv.resolve_impl("auto", (3, 3, c, c), 1, x_shape=shape)
+            _, why = conv.auto_choice((3, 3, c, c), 1, "float32", shape)
         out.append(f"conv_impl 'auto' for 3x3 stride-1 convs at 90x173, {c}->{c}: {name} ({why})")
     recs = winograd.load_calibration()
     if recs:

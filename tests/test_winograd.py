@@ -234,7 +234,7 @@ def _plant(tmp_path, monkeypatch, records, fp=None):
     path = tmp_path / "calib.json"
     path.write_text(json.dumps({fp or W.fingerprint(): records}))
     monkeypatch.setattr(W, "calibration_path", lambda: path)
-    monkeypatch.delenv("SONNET_JAX_CONV_CALIBRATE", raising=False)
+    monkeypatch.setenv("SONNET_JAX_CONV_CALIBRATE", "0")
     return path
 
 
@@ -265,6 +265,30 @@ def test_auto_follows_the_calibration(tmp_path, monkeypatch):
     _plant(tmp_path, monkeypatch, {key: rec}, fp="another CPU|cpus=64")
     assert not _winograd_in_program(x, k)
     assert "not calibrated" in C.auto_choice(k.shape, 1, "float32", x.shape)[1]
+
+
+def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatch):
+    """Under SONNET_JAX_CONV_CALIBRATE=auto (the default) a missing paper-window shape is timed once, in
+    a subprocess; the small presets' shapes are not; =0 never, =1 always."""
+    import subprocess
+
+    _plant(tmp_path, monkeypatch, {})
+    calls = []
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append((cmd, kw["env"][W.CALIBRATE_ENV])))
+    monkeypatch.delenv(W.CALIBRATE_ENV)
+    assert W.calibrated_choice((90, 173), 64, 64) is None  # the stub wrote no record
+    assert W.calibrated_choice((90, 173), 32, 32) is None
+    assert W.calibrated_choice((15, 33), 32, 32) is None
+    assert [c[0][-4:] for c in calls] == [["90", "173", "64", "64"], ["90", "173", "32", "32"]]
+    assert all(c[0][1:4] == ["-m", "sonnet_jax.ops.winograd", "calibrate"] and c[1] == "0" for c in calls)
+    monkeypatch.setenv(W.CALIBRATE_ENV, "0")
+    W.calibrated_choice((90, 173), 64, 64)
+    monkeypatch.setenv(W.CALIBRATE_ENV, "1")
+    W.calibrated_choice((15, 33), 32, 32)
+    assert len(calls) == 3 and calls[-1][0][-4:] == ["15", "33", "32", "32"]
+    monkeypatch.setenv(W.CALIBRATE_ENV, "sometimes")
+    with pytest.raises(ValueError, match="choose auto, 1 or 0"):
+        W.calibrated_choice((15, 33), 32, 32)
 
 
 def test_decide_needs_the_margin():

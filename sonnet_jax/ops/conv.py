@@ -35,11 +35,17 @@ Implementations (``impl``):
   transform point, output transform, as pure XLA ops (4x fewer multiplications than direct
   convolution; autodiff and vmap as for the others). For 3x3 kernels at stride 1 without dilation;
   any other conv falls back to what "auto" picks without Winograd.
+- ``"winograd_native"``: Winograd F(4x4, 3x3) in native AVX2 + FMA code (``_winograd_f2.h``, built
+  into the oneDNN extension library: :func:`onednn.winograd_conv`): forward, input and kernel
+  gradient with 4x fewer multiplications, the transforms fused with the GEMMs per cache-sized block
+  of tiles. For 3x3 stride-1 undilated convs with channels in multiples of 16 (others fall back as
+  for ``"winograd"``); refused on a CPU without AVX2 + FMA.
 - ``"auto"``: per backend and shape: on CPU, for float32 3x3 stride-1 convs with at least
-  :data:`WIDE_CHANNELS` input and output channels, ``"winograd"`` where a calibration on this
-  machine measured it faster for that shape (:func:`winograd.calibrated_choice`; ``sonnet-jax env
-  --calibrate``); otherwise ``"onednn"`` when it is available (but
-  :data:`CPU_DEFAULT` for temporal ``k x 1`` kernels with fewer than :data:`WIDE_CHANNELS` filters); otherwise
+  :data:`WIDE_CHANNELS` input and output channels, ``"winograd_native"`` or ``"winograd"`` where a
+  calibration on this machine measured it faster for that shape (:func:`winograd.calibrated_choice`,
+  which times a paper-size shape on first use; ``sonnet-jax env --calibrate``); otherwise
+  ``"onednn"`` when it is available (but :data:`CPU_DEFAULT` for temporal ``k x 1`` kernels with
+  fewer than :data:`WIDE_CHANNELS` filters); otherwise
   ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
   input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
   (docs/models.md); other backends -> lax.

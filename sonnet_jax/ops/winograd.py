@@ -32,6 +32,7 @@ F(4x4)'s transforms have entries up to 8 and 1/24, which costs about one decimal
 
 from __future__ import annotations
 
+import os
 from fractions import Fraction as Fr
 from functools import partial
 
@@ -276,7 +277,6 @@ def fingerprint() -> str:
     """What a calibration holds for: this CPU model and core count, jax, oneDNN and the library built
     on it, this formulation."""
     import hashlib
-    import os
 
     from . import onednn
 
@@ -309,19 +309,65 @@ def load_calibration(path=None) -> dict:
     return got if isinstance(got, dict) else {}
 
 
+CALIBRATE_ENV = "SONNET_JAX_CONV_CALIBRATE"
+# under "auto" (the default) a missing shape is calibrated on first use when one image's forward conv
+# is at least this many FLOPs: the paper window's convs (90 x 173 at 32 and 64 channels: 0.29 and
+# 1.15 GFLOP), where a run takes hours, not the small presets' (15 x 33 x 32: 9 MFLOP)
+AUTO_CALIBRATE_FLOPS = 1e8
+
+
+def calibration_mode() -> str:
+    """``SONNET_JAX_CONV_CALIBRATE``: "auto" (default), "1" (every shape), "0" (never); ValueError otherwise."""
+    v = os.environ.get(CALIBRATE_ENV, "auto").lower()
+    if v in ("1", "true", "yes", "on"):
+        return "1"
+    if v in ("0", "false", "no", "off"):
+        return "0"
+    if v != "auto":
+        raise ValueError(f"{CALIBRATE_ENV}={v!r}: choose auto, 1 or 0")
+    return v
+
+
+class no_calibration:
+    """Context manager: no conv shape is timed on first use inside it (for reports of what "auto"
+    picks, which must not start measurements themselves)."""
+
+    def __enter__(self):
+        self._old = os.environ.get(CALIBRATE_ENV)
+        os.environ[CALIBRATE_ENV] = "0"
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is None:
+            os.environ.pop(CALIBRATE_ENV, None)
+        else:
+            os.environ[CALIBRATE_ENV] = self._old
+        return False
+
+
+def wants_calibration(hw, cin: int, cout: int) -> bool:
+    """Whether a conv shape missing from this machine's calibration is measured on first use."""
+    mode = calibration_mode()
+    return mode == "1" or (mode == "auto" and 2 * hw[0] * hw[1] * 9 * cin * cout >= AUTO_CALIBRATE_FLOPS)
+
+
 def calibrated_choice(hw, cin: int, cout: int, path=None):
     """The calibration record of this conv shape on this machine, or None when it was not measured.
 
-    With ``SONNET_JAX_CONV_CALIBRATE=1`` a missing shape is measured first, in a subprocess
-    (``python -m sonnet_jax.ops.winograd calibrate H W CIN COUT``: about half a minute), so a
-    training command calibrates the shapes it meets on first use."""
-    import os
-
+    A missing shape is measured first where :func:`wants_calibration` says so, in a subprocess
+    (``python -m sonnet_jax.ops.winograd calibrate H W CIN COUT``: about half a minute, once per
+    machine; a line on stderr says so), so a paper-size run picks its fastest conv by itself."""
     rec = load_calibration(path).get(shape_key(hw, cin, cout))
-    if rec is None and os.environ.get("SONNET_JAX_CONV_CALIBRATE", "0").lower() in ("1", "true", "yes", "on"):
+    if rec is None and wants_calibration(hw, cin, cout):
         import subprocess
         import sys
 
+        print(
+            f"sonnet-jax: timing the conv formulations for {shape_key(hw, cin, cout)} on this machine "
+            f"(once; {CALIBRATE_ENV}=0 skips it) ...",
+            file=sys.stderr,
+            flush=True,
+        )
         cmd = [
             sys.executable,
             "-m",
@@ -332,7 +378,7 @@ def calibrated_choice(hw, cin: int, cout: int, path=None):
             str(cin),
             str(cout),
         ]
-        env = {**os.environ, "SONNET_JAX_CONV_CALIBRATE": "0"}
+        env = {**os.environ, CALIBRATE_ENV: "0"}
         subprocess.run(cmd, env=env, check=False, stdout=subprocess.DEVNULL)
         rec = load_calibration(path).get(shape_key(hw, cin, cout))
     return rec
@@ -340,7 +386,6 @@ def calibrated_choice(hw, cin: int, cout: int, path=None):
 
 def _save_record(key: str, rec: dict, path=None) -> None:
     import json
-    import os
     import tempfile
 
     p = calibration_path() if path is None else path
