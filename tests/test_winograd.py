@@ -291,6 +291,23 @@ def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatc
         W.calibrated_choice((15, 33), 32, 32)
 
 
+def test_env_report_measures_nothing(tmp_path, monkeypatch):
+    """`sonnet-jax env` says what "auto" picks for the paper window without timing anything itself."""
+    import subprocess
+
+    from sonnet_jax import hostenv
+
+    _plant(tmp_path, monkeypatch, {})
+    calls = []
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(cmd))
+    monkeypatch.setenv(W.CALIBRATE_ENV, "auto")
+    lines = hostenv._winograd_lines(C)
+    assert not calls
+    assert any(line.startswith("native Winograd F(4x4, 3x3) convolution") for line in lines)
+    assert sum("not calibrated on this machine" in line for line in lines) == 2
+    assert W.calibration_mode() == "auto"  # restored
+
+
 def test_decide_needs_the_margin():
     assert W.decide({"onednn": 1.0, "winograd": 0.85}, "onednn") == "winograd"
     assert W.decide({"onednn": 1.0, "winograd": 0.95}, "onednn") == "onednn"
