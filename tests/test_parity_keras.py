@@ -91,7 +91,7 @@ def test_sonnet_matches_keras_with_native_winograd(triplet):
     batch = _batch(spec)
     ref = np.asarray(kmodel(keras_ref.sonnet_inputs(batch, triplet, spec.use_bite), training=False))[:, 0]
     fn = jax.jit(lambda v, b: model.apply(v, b, cfg=cfg, spec=spec, train=False, conv=ConvSpec("winograd_native"))[0])
-    assert 'custom_call_target="sonnet_winograd_f2_fwd"' in fn.lower(v, batch).compile().as_text()
+    assert 'custom_call_target="sonnet_winograd_fwd"' in fn.lower(v, batch).compile().as_text()
     np.testing.assert_allclose(np.asarray(fn(v, batch)), ref, rtol=1e-5, atol=1e-5)
     assert np.std(ref) > 1e-3
 

@@ -380,7 +380,7 @@ def test_timed_onednn_conv_work_keeps_the_forward():
 
 
 # ---------------------------------------------------------------------------------------------
-# Native Winograd F(2x2, 3x3) (sonnet_jax/ops/_winograd_f2.h, conv_impl="winograd_native"): the same
+# Native Winograd F(4x4, 3x3) and F(2x2, 3x3) (sonnet_jax/ops/_winograd.h, conv_impl="winograd_native"): the same
 # parity with lax, the vmapped folds, what falls back, what is refused, the "auto" choice (its Keras
 # parity check: tests/test_parity_keras.py)
 
@@ -388,7 +388,7 @@ _NATIVE_OK, _NATIVE_WHY = onednn.winograd_native_support()
 # a CPU without AVX2 + FMA may skip; a missing oneDNN extension (the reason then names it) fails CI
 needs_native = pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
 
-TARGET = 'custom_call_target="sonnet_winograd_f2_'
+TARGET = 'custom_call_target="sonnet_winograd_'
 
 
 def _compiled(fn, *args) -> str:

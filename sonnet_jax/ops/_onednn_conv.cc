@@ -27,7 +27,7 @@
 #include <chrono>
 
 #include "dnnl.hpp"
-#include "_winograd_f2.h"
+#include "_winograd.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -351,7 +351,7 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 }
 
 
-// Winograd F(m x m, 3x3), m = 2 or 4 (_winograd_f2.h): 3x3 kernels, stride 1, no dilation, fp32,
+// Winograd F(m x m, 3x3), m = 2 or 4 (_winograd.h): 3x3 kernels, stride 1, no dilation, fp32,
 // channels in multiples of 16, pads 0..2, on a CPU with AVX2 + FMA; anything else is refused here
 // (the Python side sends only what fits: onednn.winograd_native_fits).
 const char* wino_refusal(const Geometry& g, int64_t tile) {

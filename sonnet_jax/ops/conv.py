@@ -35,7 +35,7 @@ Implementations (``impl``):
   transform point, output transform, as pure XLA ops (4x fewer multiplications than direct
   convolution; autodiff and vmap as for the others). For 3x3 kernels at stride 1 without dilation;
   any other conv falls back to what "auto" picks without Winograd.
-- ``"winograd_native"``: Winograd F(4x4, 3x3) in native AVX2 + FMA code (``_winograd_f2.h``, built
+- ``"winograd_native"``: Winograd F(4x4, 3x3) in native AVX2 + FMA code (``_winograd.h``, built
   into the oneDNN extension library: :func:`onednn.winograd_conv`): forward, input and kernel
   gradient with 4x fewer multiplications, the transforms fused with the GEMMs per cache-sized block
   of tiles. For 3x3 stride-1 undilated convs with channels in multiples of 16 (others fall back as

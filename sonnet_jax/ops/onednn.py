@@ -49,14 +49,14 @@ import numpy as np
 from sonnet_jax.hostenv import CPUINFO, cpu_flags
 
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
-SOURCES = (SOURCE, Path(__file__).with_name("_winograd_f2.h"))  # what the library is built from
+SOURCES = (SOURCE, Path(__file__).with_name("_winograd.h"))  # what the library is built from
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
     "bwd_data": "sonnet_onednn_conv_bwd_data",
     "bwd_weights": "sonnet_onednn_conv_bwd_weights",
-    "wino_fwd": "sonnet_winograd_f2_fwd",
-    "wino_bwd_data": "sonnet_winograd_f2_bwd_data",
-    "wino_bwd_weights": "sonnet_winograd_f2_bwd_weights",
+    "wino_fwd": "sonnet_winograd_fwd",
+    "wino_bwd_data": "sonnet_winograd_bwd_data",
+    "wino_bwd_weights": "sonnet_winograd_bwd_weights",
 }
 _SYMBOLS = {
     "fwd": "SonnetConvFwd",
@@ -387,7 +387,7 @@ def winograd_native_fits(kernel_shape, stride, dilation) -> bool:
 
 def winograd_conv(x, kernel, pads, out_hw, tile: int = NATIVE_TILE):
     """NHWC x HWIO (3x3, stride 1) -> NHWC convolution by native Winograd F(m x m, 3 x 3), m = ``tile``
-    (``_winograd_f2.h``): 4x (m = 4) or 2.25x (m = 2) fewer multiplications than direct convolution
+    (``_winograd.h``): 4x (m = 4) or 2.25x (m = 2) fewer multiplications than direct convolution
     in the forward, the input gradient and the kernel gradient. ``pads`` ((top, bottom), (left,
     right)) each 0..2, e.g. Keras "same" (1, 1) and "valid" (0, 0). ValueError where the CPU or the
     shape does not fit (:func:`winograd_native_support`, :func:`winograd_native_fits`)."""
