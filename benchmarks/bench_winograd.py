@@ -161,7 +161,8 @@ def conv_part(
             log(f"[winograd] conv 90x173 {c}->{c} B={batch} {impl}: {best[impl]:.3f} s, {eff:.1f} effective GFLOP/s")
         base = conv.resolve_impl("auto", (3, 3, c, c), 1)
         fast = {i: best[i] for i in winograd.FAST if i in best}
-        if calibrate and base in best and "winograd" in fast and winograd.calibrated_choice(HW, c, c) is None:
+        known = winograd.load_calibration().get(winograd.shape_key(HW, c, c))  # (no timing on a miss)
+        if calibrate and base in best and "winograd" in fast and known is None:
             rec = winograd.store_calibration(HW, c, c, {base: best[base], **fast}, base, batch)
             log(f"[winograd] stored the calibration of 90x173:{c}->{c}: {rec['choice']}")
     return rows

@@ -79,16 +79,18 @@ def machine_info() -> dict:
     }
 
 
-def fma_peak(seconds: float = 0.5) -> dict:
-    """sonnet_jax.ops.onednn.fma_peak, or {"error": why} where the native library is not here."""
+def fma_peak(seconds: float = 0.5, repeats: int = 3) -> dict:
+    """The best of ``repeats`` sonnet_jax.ops.onednn.fma_peak measurements (a shared box's neighbours
+    pull single ones down), or {"error": why} where the native library is not here."""
     from sonnet_jax.ops import onednn
 
     if not onednn.available():
         return {"error": f"oneDNN library unavailable: {onednn.unavailable_reason()}"}
     try:
-        return onednn.fma_peak(seconds)
+        runs = [onednn.fma_peak(seconds) for _ in range(max(1, repeats))]
     except RuntimeError as e:
         return {"error": str(e)}
+    return max(runs, key=lambda r: r["gflops"])
 
 
 def _conv_auto() -> str:

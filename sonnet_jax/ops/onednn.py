@@ -373,7 +373,7 @@ def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
 
 
 def winograd_native_fits(kernel_shape, stride, dilation) -> bool:
-    """Whether a conv has the shape the native Winograd F(2x2, 3x3) kernels take: 3x3, stride 1, no
+    """Whether a conv has the shape the native Winograd kernels take: 3x3, stride 1, no
     dilation, input and output channels in multiples of WINOGRAD_CHANNELS."""
     kh, kw, cin, cout = kernel_shape
     return (
