@@ -73,6 +73,7 @@ def test_sonnet_matches_keras(spec, triplet):
     assert np.std(ref) > 1e-3  # non-degenerate outputs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("triplet", [True, False])
 def test_sonnet_matches_keras_with_native_winograd(triplet):
     """conv_impl="winograd_native" at 16 channels (w = 0.5), where its native kernels run."""

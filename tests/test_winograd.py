@@ -417,6 +417,7 @@ def test_native_matches_lax_forward_and_both_gradients(x_shape, cout, padding):
 
 
 @needs_native
+@pytest.mark.slow
 @pytest.mark.parametrize("w", [2.0, 1.0])
 def test_native_paper_shape_convs_match_lax(w):
     """Every conv of the paper-size Triplet-SoNNET (T = 90, F = 173) under winograd_native; the wide
