@@ -54,12 +54,11 @@ SONNET_SPECS = [
 ]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("triplet", [True, False])
-@pytest.mark.parametrize("spec", SONNET_SPECS, ids=lambda s: f"F{s.width}")
-def test_sonnet_matches_keras(spec, triplet):
+def _sonnet_and_keras(spec, triplet, w):
+    """(model, cfg, perturbed variables, batch, the Keras twin's logits on the batch) of a tiny SoNNET
+    at width ``w``, the Keras model given the same weights."""
     name = "triplet-sonnet" if triplet else "couplet-sonnet"
-    cfg = model_config(name, "tiny", w=0.25, gamma=3)
+    cfg = model_config(name, "tiny", w=w, gamma=3)
     model = get_model(name)
     v = _perturb(model.init(jax.random.PRNGKey(1), cfg, spec), seed=2)
     kmodel = keras_ref.build_keras_sonnet(cfg, spec, triplet)
@@ -67,10 +66,18 @@ def test_sonnet_matches_keras(spec, triplet):
     assert kmodel.count_params() == sum(x.size for x in jax.tree_util.tree_leaves(v))
     batch = _batch(spec)
     ref = np.asarray(kmodel(keras_ref.sonnet_inputs(batch, triplet, spec.use_bite), training=False))[:, 0]
+    assert np.std(ref) > 1e-3  # non-degenerate outputs
+    return model, cfg, v, batch, ref
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("triplet", [True, False])
+@pytest.mark.parametrize("spec", SONNET_SPECS, ids=lambda s: f"F{s.width}")
+def test_sonnet_matches_keras(spec, triplet):
+    model, cfg, v, batch, ref = _sonnet_and_keras(spec, triplet, w=0.25)
     for impl in ("lax", "im2col", "winograd"):  # (lax_loop is lax outside vmap)
         out, _ = model.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=ConvSpec(impl))
         np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
-    assert np.std(ref) > 1e-3  # non-degenerate outputs
 
 
 @pytest.mark.slow
@@ -83,18 +90,10 @@ def test_sonnet_matches_keras_with_native_winograd(triplet):
     if not ok:
         pytest.skip(f"native Winograd conv unavailable: {why}")
     spec = SONNET_SPECS[0]
-    name = "triplet-sonnet" if triplet else "couplet-sonnet"
-    cfg = model_config(name, "tiny", w=0.5, gamma=3)
-    model = get_model(name)
-    v = _perturb(model.init(jax.random.PRNGKey(1), cfg, spec), seed=2)
-    kmodel = keras_ref.build_keras_sonnet(cfg, spec, triplet)
-    keras_ref.jax_to_keras_sonnet(kmodel, v)
-    batch = _batch(spec)
-    ref = np.asarray(kmodel(keras_ref.sonnet_inputs(batch, triplet, spec.use_bite), training=False))[:, 0]
+    model, cfg, v, batch, ref = _sonnet_and_keras(spec, triplet, w=0.5)
     fn = jax.jit(lambda v, b: model.apply(v, b, cfg=cfg, spec=spec, train=False, conv=ConvSpec("winograd_native"))[0])
     assert 'custom_call_target="sonnet_winograd_fwd"' in fn.lower(v, batch).compile().as_text()
     np.testing.assert_allclose(np.asarray(fn(v, batch)), ref, rtol=1e-5, atol=1e-5)
-    assert np.std(ref) > 1e-3
 
 
 @pytest.mark.slow

@@ -367,14 +367,23 @@ const char* wino_refusal(const Geometry& g, int64_t tile) {
   return nullptr;
 }
 
+// The Winograd handlers' geometry (x, kernel, y dimensions as for oneDNN's), refused where it does not fit.
+ffi::Error wino_geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
+                         ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                         ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
+                         Geometry* g) {
+  if (auto e = geometry(xd, kd, yd, stride, pad_lo, pad_hi, dilation, g); e.failure()) return e;
+  if (const char* why = wino_refusal(*g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
+  return ffi::Error::Success();
+}
+
 ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                        ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
-  if (auto e = geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, &g);
+  if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g);
       e.failure())
     return e;
-  if (const char* why = wino_refusal(g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   if (y->element_count() == 0) return ffi::Error::Success();
   wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
   std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
@@ -389,10 +398,9 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                            ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
-  if (auto e = geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
+  if (auto e = wino_geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g);
       e.failure())
     return e;
-  if (const char* why = wino_refusal(g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   if (dx->element_count() == 0) return ffi::Error::Success();
   // dx = dy (padded by 2 - pad) correlated with the kernel flipped in space, Ci and Co swapped
   wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
@@ -408,10 +416,9 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
                               ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                               ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
-  if (auto e = geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
+  if (auto e = wino_geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g);
       e.failure())
     return e;
-  if (const char* why = wino_refusal(g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   if (dk->element_count() == 0) return ffi::Error::Success();
   wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
   for (int64_t i = 0; i < g.groups; ++i)
@@ -421,7 +428,9 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 
 }  // namespace
 
-#define SONNET_CONV_BINDING                                                                \
+// The handlers' signature: two fp32 operands, one fp32 result, the conv geometry, then one int64
+// attribute: "bf16" for oneDNN's convolutions, "tile" for the Winograd ones.
+#define SONNET_CONV_BINDING(LAST)                                                                   \
   ffi::Ffi::Bind()                                                                                  \
       .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
       .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
@@ -430,25 +439,14 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
       .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
       .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
-      .Attr<int64_t>("bf16")
+      .Attr<int64_t>(LAST)
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdWeights, ConvBwdWeightsImpl, SONNET_CONV_BINDING);
-#define SONNET_WINO_BINDING                                                                         \
-  ffi::Ffi::Bind()                                                                                  \
-      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Ret<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Attr<ffi::Span<const int64_t>>("stride")                                                     \
-      .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
-      .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
-      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
-      .Attr<int64_t>("tile")
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_WINO_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_WINO_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_WINO_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING("bf16"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING("bf16"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdWeights, ConvBwdWeightsImpl, SONNET_CONV_BINDING("bf16"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING("tile"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING("tile"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING("tile"));
 
 extern "C" int sonnet_onednn_version() {
   const dnnl_version_t* v = dnnl_version();

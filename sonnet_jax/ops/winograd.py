@@ -32,6 +32,7 @@ F(4x4)'s transforms have entries up to 8 and 1/24, which costs about one decimal
 
 from __future__ import annotations
 
+import contextlib
 import os
 from fractions import Fraction as Fr
 from functools import partial
@@ -328,27 +329,27 @@ def calibration_mode() -> str:
     return v
 
 
-class no_calibration:
-    """Context manager: no conv shape is timed on first use inside it (for reports of what "auto"
-    picks, which must not start measurements themselves)."""
-
-    def __enter__(self):
-        self._old = os.environ.get(CALIBRATE_ENV)
-        os.environ[CALIBRATE_ENV] = "0"
-        return self
-
-    def __exit__(self, *exc):
-        if self._old is None:
+@contextlib.contextmanager
+def no_calibration():
+    """No conv shape is timed on first use inside this (for reports of what "auto" picks, which must
+    not start measurements themselves)."""
+    old = os.environ.get(CALIBRATE_ENV)
+    os.environ[CALIBRATE_ENV] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
             os.environ.pop(CALIBRATE_ENV, None)
         else:
-            os.environ[CALIBRATE_ENV] = self._old
-        return False
+            os.environ[CALIBRATE_ENV] = old
 
 
 def wants_calibration(hw, cin: int, cout: int) -> bool:
     """Whether a conv shape missing from this machine's calibration is measured on first use."""
+    from .conv import conv_flops
+
     mode = calibration_mode()
-    return mode == "1" or (mode == "auto" and 2 * hw[0] * hw[1] * 9 * cin * cout >= AUTO_CALIBRATE_FLOPS)
+    return mode == "1" or (mode == "auto" and conv_flops((1, *hw, cin), (3, 3, cin, cout)) >= AUTO_CALIBRATE_FLOPS)
 
 
 def calibrated_choice(hw, cin: int, cout: int, path=None):
