@@ -115,12 +115,15 @@ class ModelConfig:
     bite_scale: tuple[float, ...] = (1.0, 1.0)  # multipliers on (time since last bite [s], bites) before the repeat
     bn_momentum: float = 0.99  # BN running-average momentum (Keras default)
     dropout: float = 0.05
-    l2: float = 1e-4  # L2 factor on SoNNET conv kernels and biases (Keras l2: l2 * sum w^2)
+    l2: float = 1e-4  # L2 factor on SoNNET conv kernels and biases (Keras l2: l2 * sum w^2; TCNs have none)
     l2_dense: bool = False  # also on the SoNNET's two hidden Dense layers (the reference code)
     tcn_filters: int = 50
     tcn_kernel: int = 7
     tcn_dilations: tuple[int, ...] = (1, 2, 4, 8)
     svm_alpha: float = 1e-4  # SGD regularisation of the linear baselines (scikit-learn alpha)
+    # linear baselines: SGDClassifier's early stopping on a val_fraction share of the training windows;
+    # false: SGDClassifier's default (no validation share, stop on the training loss), the reference's
+    svm_early_stopping: bool = True  # linear baselines: SGD early stopping (false: sklearn's default, the reference's)
 
     def __post_init__(self):
         _choice("model", "name", self.name, ALL_MODELS)
@@ -168,8 +171,16 @@ class TrainConfig:
     criterion: str = "val_loss"  # early stopping: "val_loss" (lower) | "val_f1" (higher)
     checkpoint_criterion: str = "val_loss"  # which epoch's parameters a fold keeps: "val_loss" | "val_f1"
     val_fraction: float = 0.2
-    val_split: str = "random"  # "random": a share of training windows; "sessions": whole sessions
-    scale: str = "auto"  # "none" | "minmax" | "auto" (minmax for TCNs, none for SoNNETs)
+    # validation windows: "random" (a val_fraction share of the training windows), "sessions" (whole
+    # training sessions) or "reference": the reference's 80/20 splits replayed exactly (numpy's global
+    # stream seeded with train.seed, one KFold(10, shuffle=True) over all windows, then per fold in
+    # session order train_test_split(test_size=val_fraction) of the fold's windows, positives first;
+    # sonnet_jax/train/folds.py: reference_splits)
+    val_split: str = "random"  # "random" | "sessions" | "reference" (the reference's splits replayed)
+    scale: str = "auto"  # "none" | "minmax" | "auto" (minmax for TCNs, none for SoNNETs, standard for linear baselines)
+    # linear baselines: the bite columns scaled like the window columns (false: raw, as the reference's
+    # ml_models.py); neural models never scale them
+    scale_bite: bool = True  # linear baselines: scale the bite columns (false: raw, the reference's)
     seed: int = 0
     prior_bias: bool = False  # start the output bias at the logit of the fold's training positive rate
     class_weight: str = "none"  # "none" | "balanced": BCE weights 0.5/p, 0.5/(1-p) from training labels
@@ -182,7 +193,10 @@ class TrainConfig:
     scaler_granularity: str = "column"  # "column" | "frame-column" (the TCN runs' per (frame, column) scaler)
     # windows the scaler is fitted on: "train" (the fold's) | "all" (the reference TCN's, test session included)
     scaler_fit: str = "train"  # "train" | "all" (the TCN runs' fit on every window)
-    val_loss_l2: bool = False  # validation loss includes the L2 penalty (Keras' val_loss, the reference's)
+    # validation loss includes the L2 penalty (Keras' val_loss). The reference's L2 factor was 0 (its
+    # l2 argument never reached the model), so under `reference` and `reference-as-ran` (model.l2 = 0)
+    # this changes nothing for either model; TCNs have no L2 at all
+    val_loss_l2: bool = False  # validation loss includes the L2 penalty (Keras' val_loss; 0 as the reference ran)
     # validation F1 (checkpoint / val_f1 criterion): "global" (over all validation windows) | "batch-mean"
     # (the reference's get_f1: per batch of batch_size windows on rounded predictions, averaged over batches)
     checkpoint_f1: str = "global"  # "global" | "batch-mean" (the reference's batch-averaged get_f1)
@@ -193,7 +207,7 @@ class TrainConfig:
         _choice("train", "lr_schedule", self.lr_schedule, ("constant", "exponential"))
         _choice("train", "criterion", self.criterion, CRITERIA)
         _choice("train", "checkpoint_criterion", self.checkpoint_criterion, CRITERIA)
-        _choice("train", "val_split", self.val_split, ("random", "sessions"))
+        _choice("train", "val_split", self.val_split, ("random", "sessions", "reference"))
         _choice("train", "scale", self.scale, ("none", "minmax", "auto"))
         _choice("train", "class_weight", self.class_weight, ("none", "balanced"))
         _choice("train", "validation", self.validation, ("split", "test-session"))
@@ -242,7 +256,19 @@ class ExecConfig:
 
 SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "exec": ExecConfig}
 # The model and train fields a baseline reads (every data field counts); neural models read all.
-_LINEAR_READS = frozenset({"model.gamma", "model.svm_alpha", "train.seed", "train.val_fraction", "train.val_split"})
+_LINEAR_READS = frozenset(
+    {
+        "model.gamma",
+        "model.svm_alpha",
+        "model.svm_early_stopping",
+        "train.seed",
+        "train.val_fraction",
+        "train.val_split",
+        "train.scale",
+        "train.scaler_fit",
+        "train.scale_bite",
+    }
+)
 READS = {"always-feed": frozenset(), "svm": _LINEAR_READS, "logistic-sgd": _LINEAR_READS}
 
 
@@ -496,12 +522,15 @@ PRESETS: dict[str, Preset] = {
     ),
     # The reference code as its job scripts ran it (empriselab/social-dining src/models/
     # interleaved_net.py, tcn_model.py, train_*.sbatch): Adam with ExponentialDecay(1e-3, 1000, 0.5)
-    # (continuous), L2 1e-4 on every SoNNET conv and both hidden Dense layers, batch 128, patience 10
-    # on validation loss, the checkpoint of the best validation F1, seed 42.
+    # (continuous), batch 128, patience 10 on validation loss, the checkpoint of the best validation
+    # F1, seed 42, and no L2: every SoNNET conv and both hidden Dense layers carry an l2(l2_value)
+    # regulariser, but PazNet's l2_value defaults to 0 and the call that builds it does not pass the
+    # script's --l2_value (1e-4, used in file names only); the TCN has none (errata variant l2-arg:
+    # what 1e-4 would have done).
     "reference": Preset(
         RunConfig(
             DataConfig(fps=15.0),
-            ModelConfig(l2_dense=True),
+            ModelConfig(l2=0.0, l2_dense=True),
             TrainConfig(
                 lr=1e-3,
                 lr_schedule="exponential",
@@ -526,8 +555,24 @@ AS_RAN = {
         "train.adam_eps": 1e-7,
         "train.max_epochs": 1000,
     },
-    "tcn": {"train.validation": "test-session", "train.scaler_granularity": "frame-column", "train.scaler_fit": "all"},
-    "sonnet": {"data.bite_alignment": "reference"},
+    "tcn": {
+        "train.validation": "test-session",
+        "train.scaler_granularity": "frame-column",
+        "train.scaler_fit": "all",
+        "train.val_split": "reference",
+    },
+    "sonnet": {"data.bite_alignment": "reference", "train.val_split": "reference"},
+    # the linear baselines (src/models/ml_models.py): a MinMaxScaler per (diner, frame, column) fitted
+    # on all windows, the bite features once and raw, SGDClassifier's defaults (no validation share),
+    # 30 fps windows (organize_data is called without the 15 fps flag): needs a 30 fps window cache
+    "baseline": {
+        "train.scale": "minmax",
+        "train.scaler_fit": "all",
+        "train.scale_bite": False,
+        "model.gamma": 1,
+        "model.svm_early_stopping": False,
+        "data.fps": 30.0,
+    },
 }
 
 # What each switch reproduces, in a few words (the report's one-line summary; README "Differences
@@ -535,9 +580,15 @@ AS_RAN = {
 AS_RAN_DOC = {
     "train.validation": "TCNs stopped and checkpointed on the test session",
     "train.scaler_granularity": "TCN scaler per (frame, column)",
-    "train.scaler_fit": "TCN scaler fitted on all windows",
+    "train.scaler_fit": "scaler fitted on all windows (TCNs, linear baselines)",
+    "train.val_split": "80/20 splits replayed from seed 42",
+    "train.scale": "baselines min-max scaled",
+    "train.scale_bite": "baselines' bite features unscaled",
+    "model.gamma": "baselines' bite features once",
+    "model.svm_early_stopping": "baselines without a validation share",
+    "data.fps": "baselines at 30 fps",
     "data.bite_alignment": "SoNNETs given other windows' bite features",
-    "train.val_loss_l2": "L2 in the validation loss",
+    "train.val_loss_l2": "L2 in the validation loss (0 as run)",
     "train.checkpoint_f1": "batch-mean F1 checkpoint",
     "train.adam_eps": "Keras' Adam epsilon",
     "train.max_epochs": "1000-epoch cap",
@@ -546,6 +597,8 @@ AS_RAN_DOC = {
 
 def as_ran_settings(model: str) -> dict:
     """The switches that turn `model` at the reference preset into the reference code as it ran."""
+    if model in ("svm", "logistic-sgd"):
+        return dict(AS_RAN["baseline"])
     kind = "tcn" if "tcn" in model else ("sonnet" if "sonnet" in model else None)
     return {**AS_RAN["common"], **(AS_RAN[kind] if kind else {})} if model in NEURAL_MODELS else {}
 
@@ -554,9 +607,13 @@ _REF = PRESETS["reference"]
 PRESETS["reference-as-ran"] = Preset(
     apply_overrides(_REF.run, _REF.exec, AS_RAN["common"])[0],
     _REF.exec,
-    per_model={m: {k: v for k, v in as_ran_settings(m).items() if k not in AS_RAN["common"]} for m in NEURAL_MODELS},
+    per_model={
+        m: {k: v for k, v in as_ran_settings(m).items() if k not in AS_RAN["common"]}
+        for m in NEURAL_MODELS + ("svm", "logistic-sgd")
+    },
     doc="the reference code as it ran: `reference` plus its hidden test-session selection, bite slip, "
-    "all-window per-frame TCN scaler, L2 in val_loss, batch-mean F1, Keras' Adam eps and epoch cap",
+    "all-window per-frame TCN scaler, replayed 80/20 splits, batch-mean F1, Keras' Adam eps and epoch "
+    "cap, and the baselines' all-window min-max scaler, raw bite features, SGD defaults and 30 fps",
 )
 PRESET_NAMES = tuple(PRESETS)
 

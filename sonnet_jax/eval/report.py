@@ -117,7 +117,7 @@ def as_ran_line(runs: list[dict]) -> str:
         for k, v in as_ran_settings(r["config"].get("model", "")).items():
             if _setting(run, k) == v:
                 on.setdefault(k, []).append(PAPER_NAMES.get(r["config"]["model"], r["config"]["model"]))
-    every = [k for part in AS_RAN.values() for k in part]
+    every = list(dict.fromkeys(k for part in AS_RAN.values() for k in part))
     off = [AS_RAN_DOC[k] for k in every if k not in on]
     have = [f"{AS_RAN_DOC[k]} (`{k}`: {', '.join(on[k])})" for k in every if k in on]
     return (

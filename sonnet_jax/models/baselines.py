@@ -40,12 +40,13 @@ import pandas as pd
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.linear_model import SGDClassifier
 from sklearn.model_selection import StratifiedShuffleSplit
-from sklearn.preprocessing import StandardScaler
+from sklearn.preprocessing import MinMaxScaler, StandardScaler
 
 from sonnet_jax.data.session import DataError
 from sonnet_jax.eval import metrics as M
 
 LOSSES = {"svm": "hinge", "logistic-sgd": "log_loss"}  # baseline name -> SGDClassifier loss
+SCALERS = ("standard", "minmax", "none")  # the design columns' scaler (fitted per flattened column)
 MEMORY_BYTES = 4 << 30  # scaled training matrix larger than this -> out-of-core partial_fit
 CHUNK_BYTES = 64 << 20  # float32 bytes of flattened rows read / scaled at a time
 
@@ -100,13 +101,14 @@ def always_feed_loso(labels: pd.DataFrame, exclude_sessions: Sequence[str] = ("0
 class LinearSGD:
     """A fitted linear baseline: the scaler (over flattened window + 2 bite columns) and the classifier."""
 
-    scaler: StandardScaler
+    scaler: StandardScaler | MinMaxScaler | None  # None: unscaled
     clf: SGDClassifier
     gamma: int
     window_shape: tuple[int, ...]  # (3, T, F)
     n_iter: int  # epochs run
     out_of_core: bool
     loss: str = "hinge"  # SGDClassifier loss: "hinge" (linear SVM) or "log_loss" (logistic)
+    scale_bite: bool = True  # the bite columns scaled like the window columns (False: raw)
 
 
 def _check_loss(loss: str) -> str:
@@ -159,36 +161,73 @@ def _raw_rows(x, bite, rows: np.ndarray, use_bite: bool) -> np.ndarray:
     return part
 
 
-def _fit_scaler(x, bite, idx, use_bite, chunk_bytes) -> StandardScaler:
-    sc = StandardScaler()
+def _fit_scaler(x, bite, idx, use_bite, chunk_bytes, kind: str = "standard"):
+    """The design's scaler fitted chunk by chunk on rows `idx`: one per flattened column, i.e. per
+    (diner, frame, feature) and bite column; None for ``kind="none"``."""
+    if kind == "none":
+        return None
+    sc = StandardScaler() if kind == "standard" else MinMaxScaler()
     width = int(np.prod(x.shape[1:])) + 2 * use_bite
     for rows in _chunks(np.sort(idx), width, chunk_bytes):
         sc.partial_fit(_raw_rows(x, bite, rows, use_bite))
     return sc
 
 
-def _scaled_rows(model_scaler, gamma, x, bite, rows) -> np.ndarray:
-    """Scaled design rows (len(rows), D + 2*gamma) float32, NaN -> 0 (the training mean)."""
+def _affine(scaler, width: int, scale_bite: bool, use_bite: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(shift, divisor) float32 of a fitted scaler: z = (raw - shift) / divisor. StandardScaler: mean and
+    standard deviation; MinMaxScaler: min and range (a constant column: range 1, as scikit-learn);
+    None: the identity. ``scale_bite=False`` leaves the two bite columns raw."""
+    if scaler is None:
+        shift, div = np.zeros(width, np.float32), np.ones(width, np.float32)
+    elif isinstance(scaler, MinMaxScaler):
+        rng = np.asarray(scaler.data_range_, np.float64)
+        shift, div = np.asarray(scaler.data_min_, np.float32), np.where(rng == 0, 1.0, rng).astype(np.float32)
+    else:
+        shift, div = scaler.mean_.astype(np.float32), scaler.scale_.astype(np.float32)
+    if use_bite and not scale_bite:
+        shift, div = shift.copy(), div.copy()
+        shift[-2:], div[-2:] = 0.0, 1.0
+    return shift, div
+
+
+def _scaled_rows(model_scaler, gamma, x, bite, rows, scale_bite: bool = True) -> np.ndarray:
+    """Scaled design rows (len(rows), D + 2*gamma) float32, NaN -> 0 (the training mean under the
+    standard scaler, the minimum under min-max; a window cache holds no NaN)."""
     use_bite = gamma > 0
     z = _raw_rows(x, bite, rows, use_bite)
-    z -= model_scaler.mean_.astype(np.float32)
-    z /= model_scaler.scale_.astype(np.float32)
+    shift, div = _affine(model_scaler, z.shape[1], scale_bite, use_bite)
+    z -= shift
+    z /= div
     np.nan_to_num(z, copy=False, nan=0.0)
     if use_bite:
         z = np.concatenate([z[:, :-2], np.tile(z[:, -2:], (1, int(gamma)))], axis=1)
     return z
 
 
-def _design(scaler, gamma, x, bite, idx, chunk_bytes) -> np.ndarray:
+def _design(scaler, gamma, x, bite, idx, chunk_bytes, scale_bite: bool = True) -> np.ndarray:
     d = int(np.prod(x.shape[1:])) + 2 * int(gamma)
     out = np.empty((len(idx), d), np.float32)
     pos = 0
     for rows in _chunks(idx, d, chunk_bytes):
         order = np.argsort(rows, kind="stable")
-        block = _scaled_rows(scaler, gamma, x, bite, rows[order])
+        block = _scaled_rows(scaler, gamma, x, bite, rows[order], scale_bite)
         out[pos + order] = block
         pos += len(rows)
     return out
+
+
+def linear_options(run) -> dict:
+    """The svm_fit keywords a RunConfig sets beyond gamma, alpha, seed and loss: the scaler
+    (``train.scale``: "auto" is the standard scaler), where it is fitted (``train.scaler_fit``),
+    whether the bite columns are scaled (``train.scale_bite``), SGD's early stopping and its share
+    (``model.svm_early_stopping``, ``train.val_fraction``)."""
+    return {
+        "scaler": {"auto": "standard", "minmax": "minmax", "none": "none"}[run.train.scale],
+        "scaler_fit": run.train.scaler_fit,
+        "scale_bite": run.train.scale_bite,
+        "early_stopping": run.model.svm_early_stopping,
+        "validation_fraction": run.train.val_fraction,
+    }
 
 
 def svm_fit(
@@ -207,14 +246,26 @@ def svm_fit(
     memory_bytes: int = MEMORY_BYTES,
     chunk_bytes: int = CHUNK_BYTES,
     loss: str = "hinge",
+    scaler: str = "standard",
+    scaler_fit: str = "train",
+    scale_bite: bool = True,
+    early_stopping: bool = True,
 ) -> LinearSGD:
     """Fit the SGD linear model on windows x (N, 3, T, F), bite (N, 2), labels y (N,) in {0, 1}.
 
     `loss` "hinge" is the linear SVM, "log_loss" logistic regression (`LOSSES`).
     `index` (optional) selects the training rows of x / bite / y without copying x (use it
     with a np.memmap). Deterministic for a given `seed`.
+
+    `scaler` ("standard" | "minmax" | "none", one per flattened column) is fitted on the training
+    rows, or with ``scaler_fit="all"`` on every row of x (the reference's, test rows included);
+    ``scale_bite=False`` leaves the bite columns raw. ``early_stopping=False`` is SGDClassifier's
+    default: no validation share, every training row is fitted, and the epochs stop when the training
+    loss stops improving by `tol` (out of core: the loss evaluated after each epoch).
     """
     _check_loss(loss)
+    if scaler not in SCALERS or scaler_fit not in ("train", "all"):
+        raise ValueError(f"scaler must be one of {SCALERS} and scaler_fit 'train' or 'all', got {scaler!r}, {scaler_fit!r}")
     bite_train, y_all = _check_inputs(x_train, bite_train, y_train, gamma, "x_train")
     idx = np.arange(x_train.shape[0]) if index is None else np.asarray(index, dtype=np.int64)
     if idx.ndim != 1 or len(idx) == 0:
@@ -224,21 +275,22 @@ def svm_fit(
     if counts.min() < 2:
         raise ValueError(f"svm_fit: training data needs at least 2 windows of each class, got {counts.tolist()}")
     gamma = int(gamma)
-    scaler = _fit_scaler(x_train, bite_train, idx, gamma > 0, chunk_bytes)
+    fit_rows = np.arange(x_train.shape[0]) if scaler_fit == "all" else idx
+    sc = _fit_scaler(x_train, bite_train, fit_rows, gamma > 0, chunk_bytes, scaler)
     clf = SGDClassifier(
         loss=loss,
         penalty="l2",
         alpha=alpha,
         max_iter=max_iter,
         tol=tol,
-        early_stopping=True,
+        early_stopping=early_stopping,
         validation_fraction=validation_fraction,
         n_iter_no_change=n_iter_no_change,
         random_state=seed,
     )
     d = int(np.prod(x_train.shape[1:])) + 2 * gamma
     if len(idx) * d * 4 <= memory_bytes:
-        z = _design(scaler, gamma, x_train, bite_train, idx, chunk_bytes)
+        z = _design(sc, gamma, x_train, bite_train, idx, chunk_bytes, scale_bite)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             clf.fit(z, y)
@@ -248,7 +300,7 @@ def svm_fit(
         n_iter, ooc = (
             _fit_out_of_core(
                 clf,
-                scaler,
+                sc,
                 gamma,
                 x_train,
                 bite_train,
@@ -260,25 +312,48 @@ def svm_fit(
                 n_iter_no_change=n_iter_no_change,
                 validation_fraction=validation_fraction,
                 chunk_bytes=chunk_bytes,
+                scale_bite=scale_bite,
+                early_stopping=early_stopping,
             ),
             True,
         )
     return LinearSGD(
-        scaler=scaler,
+        scaler=sc,
         clf=clf,
         gamma=gamma,
         window_shape=tuple(x_train.shape[1:]),
         n_iter=n_iter,
         out_of_core=ooc,
         loss=loss,
+        scale_bite=scale_bite,
     )
 
 
 def _fit_out_of_core(
-    clf, scaler, gamma, x, bite, idx, y, *, seed, max_iter, tol, n_iter_no_change, validation_fraction, chunk_bytes
+    clf,
+    scaler,
+    gamma,
+    x,
+    bite,
+    idx,
+    y,
+    *,
+    seed,
+    max_iter,
+    tol,
+    n_iter_no_change,
+    validation_fraction,
+    chunk_bytes,
+    scale_bite=True,
+    early_stopping=True,
 ) -> int:
-    split = StratifiedShuffleSplit(test_size=validation_fraction, random_state=seed)
-    tr, va = next(split.split(np.zeros((len(y), 1)), y))
+    """Epochs of partial_fit with sklearn's stopping rule: on a stratified validation share's accuracy
+    (early stopping), or on the mean training loss after each epoch (no early stopping)."""
+    if early_stopping:
+        split = StratifiedShuffleSplit(test_size=validation_fraction, random_state=seed)
+        tr, va = next(split.split(np.zeros((len(y), 1)), y))
+    else:
+        tr = va = np.arange(len(y))
     rng = np.random.default_rng(seed)
     d = int(np.prod(x.shape[1:])) + 2 * gamma
     classes = np.array([0, 1])
@@ -287,14 +362,19 @@ def _fit_out_of_core(
         perm = tr[rng.permutation(len(tr))]
         for part in _chunks(perm, d, chunk_bytes):
             order = np.argsort(idx[part], kind="stable")
-            z = _scaled_rows(scaler, gamma, x, bite, idx[part][order])
+            z = _scaled_rows(scaler, gamma, x, bite, idx[part][order], scale_bite)
             clf.partial_fit(z, y[part][order], classes=classes)
-        correct = 0
+        total = 0.0
         for part in _chunks(va, d, chunk_bytes):
             order = np.argsort(idx[part], kind="stable")
-            z = _scaled_rows(scaler, gamma, x, bite, idx[part][order])
-            correct += int((clf.predict(z) == y[part][order]).sum())
-        score = correct / len(va)
+            z = _scaled_rows(scaler, gamma, x, bite, idx[part][order], scale_bite)
+            if early_stopping:
+                total += float((clf.predict(z) == y[part][order]).sum())
+            else:  # minus the training loss: sklearn's rule "loss > best - tol" is "score < best + tol"
+                margin = (2.0 * y[part][order] - 1.0) * clf.decision_function(z)
+                loss = np.maximum(0.0, 1.0 - margin) if clf.loss == "hinge" else np.logaddexp(0.0, -margin)
+                total -= float(loss.sum())
+        score = total / len(va)
         if score < best + tol:
             no_improvement += 1
         else:
@@ -323,7 +403,7 @@ def svm_decision(
     pos = 0
     for rows in _chunks(idx, d, chunk_bytes):
         order = np.argsort(rows, kind="stable")
-        z = _scaled_rows(model.scaler, model.gamma, x, bite, rows[order])
+        z = _scaled_rows(model.scaler, model.gamma, x, bite, rows[order], model.scale_bite)
         out[pos + order] = model.clf.decision_function(z).astype(np.float32)
         pos += len(rows)
     return out

@@ -6,6 +6,9 @@ RUN_DIR/
   per_fold.csv         test metrics per fold (plus best epoch, validation scores, sizes)
   curves.csv           per fold and epoch: train loss, validation loss and F1
   predictions.csv      per test window: session, diner, start_frame, label, probability
+  splits.csv.gz        every fold's training and validation windows (write_splits): test_session,
+                       role ("train" | "val"), position (the order the plan holds them in), session,
+                       diner, start_frame; a linear baseline fits its train and val rows together
   timings.json         compile, train, evaluate seconds
   summary.json         {"folds", "mean", "std", "per_fold"} (sonnet_jax.eval.metrics.aggregate); written
                        last: its presence marks a finished run
@@ -101,6 +104,33 @@ class RunDir:
             {"format": RUN_FORMAT, "run_key": key, "run": run.to_dict(), "exec": exe, **meta, "versions": _versions()},
         )
         return False
+
+    def write_splits(self, windows, plans: list[FoldPlan]) -> None:
+        """splits.csv.gz (gzip-compressed CSV, written whole then renamed): one row per (fold, role,
+        window) for each plan's training and validation windows, in the plan's order, named by
+        (session, diner, start_frame) so that any split can be audited against the data."""
+        import pandas as pd
+
+        parts = []
+        for p in plans:
+            for role, idx in (("train", p.train_idx), ("val", p.val_idx)):
+                idx = np.asarray(idx, np.int64)
+                parts.append(
+                    pd.DataFrame(
+                        {
+                            "test_session": p.test_session,
+                            "role": role,
+                            "position": np.arange(len(idx)),
+                            "session": np.asarray(windows.session)[idx],
+                            "diner": np.asarray(windows.diner)[idx],
+                            "start_frame": np.asarray(windows.start_frame)[idx],
+                        }
+                    )
+                )
+        path = self.path / "splits.csv.gz"
+        tmp = self.path / f".tmp-splits-{os.getpid()}.csv.gz"
+        pd.concat(parts, ignore_index=True).to_csv(tmp, index=False, compression="gzip", lineterminator="\n")
+        os.replace(tmp, path)
 
     def config(self) -> dict:
         return json.loads((self.path / "config.json").read_text())

@@ -85,6 +85,8 @@ def fold_plans(windows: Windows, run: RunConfig) -> list[FoldPlan]:
         val_split=t.val_split,
         test_sessions=list(run.data.test_sessions) or None,
         validation=t.validation if run.model.name in NEURAL else "split",  # a baseline trains on train + val
+        label=windows.label,
+        reference_val_order=t.checkpoint_f1 == "batch-mean",  # the reference TCN's class-sorted batches
     )
 
 
@@ -120,6 +122,7 @@ def run_loso(
         if resuming and (summary := _summary_if_done(rd)) is not None:
             return summary
         plans = fold_plans(windows, run)
+        rd.write_splits(windows, plans)
         t_all = time.perf_counter()
         if run.model.name in BASELINES:
             per_fold, probs = run_baseline(run, windows, spec, plans)
@@ -133,7 +136,7 @@ def run_loso(
 def run_baseline(run: RunConfig, windows: Windows, spec, plans):
     name, gamma = run.model.name, run.model.gamma
     if name != "always-feed":  # svm, logistic-sgd: one design, the loss differs (models/baselines.py)
-        from sonnet_jax.models.baselines import LOSSES, svm_decision, svm_fit
+        from sonnet_jax.models.baselines import LOSSES, linear_options, svm_decision, svm_fit
     per_fold, probs = [], []
     for p in plans:
         y = windows.label[p.test_idx].astype(np.int32)
@@ -143,13 +146,15 @@ def run_baseline(run: RunConfig, windows: Windows, spec, plans):
             tr = np.sort(np.concatenate([p.train_idx, p.val_idx]))  # SGD's own early stopping splits off validation
             bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
             clf = svm_fit(
-                windows.x[tr],
-                bite[tr],
-                windows.label[tr],
+                windows.x,
+                bite,
+                windows.label,
+                index=tr,
                 gamma=gamma,
                 alpha=run.model.svm_alpha,
                 seed=run.train.seed,
                 loss=LOSSES[name],
+                **linear_options(run),
             )
             score = svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
         m = M.binary_metrics(y, (score > 0).astype(np.int32))
@@ -387,6 +392,8 @@ def run_loso_grid(
         base = runs[todo[0]]
         points = [GridPoint.of(runs[i]) for i in todo]
         plans = fold_plans(windows, base)
+        for rd in rds:
+            rd.write_splits(windows, plans)
         engine = make_engine(base, exe, spec, windows, folded_bite=folded)
         group = RunDir(state_dir)
         group.path.mkdir(parents=True, exist_ok=True)
@@ -495,6 +502,7 @@ def run_deploy(
         perm = rng.permutation(len(windows))
         n_val = max(1, int(round(run.train.val_fraction * len(perm))))
         plan = FoldPlan(0, "all", np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64))
+        rd.write_splits(windows, [plan])
         engine = make_engine(run, exe, spec, windows)
         t0 = time.perf_counter()
         (res,), curves = train_folds(engine, [plan], n_slots=1, progress=Progress(on_fold_done=rd.save_fold))
