@@ -265,7 +265,9 @@ def svm_fit(
     """
     _check_loss(loss)
     if scaler not in SCALERS or scaler_fit not in ("train", "all"):
-        raise ValueError(f"scaler must be one of {SCALERS} and scaler_fit 'train' or 'all', got {scaler!r}, {scaler_fit!r}")
+        raise ValueError(
+            f"scaler must be one of {SCALERS} and scaler_fit 'train' or 'all', got {scaler!r}, {scaler_fit!r}"
+        )
     bite_train, y_all = _check_inputs(x_train, bite_train, y_train, gamma, "x_train")
     idx = np.arange(x_train.shape[0]) if index is None else np.asarray(index, dtype=np.int64)
     if idx.ndim != 1 or len(idx) == 0:
