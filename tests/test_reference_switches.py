@@ -374,13 +374,13 @@ def test_errata_sweep_runs_at_the_tiny_preset(cache, tmp_path):
     from sonnet_jax.sweep.report import report_sweep
 
     path = Path(__file__).resolve().parent.parent / "sweeps" / "errata.toml"
-    common = {"reference", "reference-as-ran", "val-loss-l2", "batch-mean-f1", "adam-eps"}
+    common = {"reference", "reference-as-ran", "split-replay", "batch-mean-f1", "adam-eps"}
     import tomllib
 
     from sonnet_jax.sweep.config import expand_grid, sweep_from_dict
 
     tiny = expand_grid(sweep_from_dict(tomllib.loads(path.read_text()), str(path), preset="tiny"))
-    assert {p.variant for p in tiny if p.model == "triplet-sonnet"} == common | {"bite-slip"}
+    assert {p.variant for p in tiny if p.model == "triplet-sonnet"} == common | {"bite-slip", "l2-arg"}
     # the CI run: the TCN's seven variants (the SoNNET's run in the slow switch tests above)
     res = S.run_sweep(path, tmp_path / "e", preset="tiny", data=str(cache), models=("triplet-tcn",), quiet=True)
     assert not res["failed"] and len(res["ran"]) == 7
