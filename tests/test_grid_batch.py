@@ -80,7 +80,7 @@ def test_folding_needs_an_optimiser_that_moves_equal_gradient_copies_alike():
 
 
 def test_folding_needs_no_l2_on_the_bite_layer(windows):
-    """The reference recipe's L2 on the SoNNET's hidden Dense layers breaks the folded-gamma
+    """L2 on the SoNNET's hidden Dense layers (model.l2_dense with model.l2 > 0) breaks the folded-gamma
     equivalence: the folded engine refuses it, and the sweep groups such points per gamma."""
     from sonnet_jax.sweep.config import Point
     from sonnet_jax.sweep.runners import grid_groups

@@ -7,26 +7,53 @@ Two linear models share one design and one fitting procedure (scikit-learn SGDCl
 L2 penalty) and differ only in the loss (`LOSSES`): "svm" is the linear SVM (hinge loss),
 "logistic-sgd" is logistic regression by SGD (log loss; the reference pipeline's
 `SGDClassifier(loss='log')` in src/models/ml_models.py, `loss="log_loss"` in current
-scikit-learn). The reference's other baseline, "Linear SVM", is an exact `svm.SVC(C=1,
-kernel='linear')`; "svm" here follows the paper's row name, "Linear SVM (SGD)". Which model
-produced that row is not stated.
-Both see one window as the flattened (3, T, F) features of target, left and right diner,
-followed by the two bite features (time since last bite, number of bites) repeated `gamma`
-times. A StandardScaler is fitted on the training windows only (all training windows,
-including the 20 % that early stopping holds out); the repeated bite copies are scaled like
-the bite columns they copy. Missing values (NaN) become the training mean (0 after
-scaling); +-inf is an error. The reference ran SGDClassifier with its defaults (no early
-stopping); here both losses use the early stopping described below.
+scikit-learn). Both see one window as the flattened (3, T, F) features of target, left and
+right diner, followed by the two bite features (time since last bite, number of bites)
+repeated `gamma` times.
+
+By default (`svm_fit`'s defaults; every preset but `reference-as-ran`): a StandardScaler per
+flattened column, i.e. per (diner, frame, feature), and per bite column, fitted on the
+fold's training windows only (all of them, including the share that early stopping holds
+out); the repeated bite copies are scaled like the bite columns they copy; SGDClassifier
+with early stopping on a stratified `validation_fraction` share (below).
+
+How that differs from the reference's ml_models.py (at e948ccb), and what reproduces it
+(`reference-as-ran` sets all of it for both linear models; `linear_options` maps a RunConfig
+to the keywords):
+- Scaler: the reference fits a MinMaxScaler per diner on `window.reshape(N, -1)`, one column
+  per (frame, feature), on *all* windows, the test session's included: `scaler="minmax"`,
+  `scaler_fit="all"` (`train.scale=minmax`, `train.scaler_fit=all`).
+- Bite features: the reference appends them once (`--num_global_feats_repeat` defaults to 0
+  there) and raw: `gamma=1`, `scale_bite=False` (`model.gamma=1`, `train.scale_bite=false`).
+- No validation split: `SGDClassifier(loss='log')` with every default (`early_stopping=False`,
+  `max_iter=1000`, `tol=1e-3`, `alpha=1e-4`), fitted on all of the fold's training windows and
+  stopped on the training loss: `early_stopping=False` (`model.svm_early_stopping=false`). Its
+  `random_state` is None there (numpy's global stream); here it is `seed`.
+- Frame rate: ml_models.py calls `organize_data` without the 15 fps flag, so its windows are
+  the 180-frame 30 fps ones: `reference-as-ran` sets `data.fps=30` for the linear models and
+  needs a 30 fps window cache (`sonnet-jax windows SOURCE --fps 30`; a 15 fps cache is refused
+  with that advice). At HHCD size (8,834 windows with speaking status) a row has
+  3 x 180 x 173 + 2 = 93,422 columns: the float32 design is 3.3 GB, in memory under
+  `MEMORY_BYTES`.
+- The reference's "Linear SVM" is an exact `svm.SVC(C=1, kernel='linear')` (libsvm), not
+  reproduced: scikit-learn documents its fit time as at least quadratic in the number of
+  windows, with 93,422 columns each at paper size. "svm" here is the paper's row name,
+  "Linear SVM (SGD)", taken literally (hinge loss by SGD); which model produced that row is
+  not stated.
+- The reference asserts that its arrays hold no NaN; a window cache holds none either.
+  NaN, if present, becomes 0 after scaling (the training mean under the standard scaler);
+  +-inf is an error.
 
 Memory: `x` may be a np.memmap. Rows are read and scaled chunk by chunk (`chunk_bytes`
 of float32 at a time). When the scaled float32 training matrix fits in `memory_bytes`,
 it is built once and SGDClassifier.fit runs with its own early stopping
-(validation_fraction=0.2, stratified, random_state=seed). Otherwise the same procedure
-runs out of core: a stratified 20 % validation split (StratifiedShuffleSplit with the
-same seed, i.e. the split SGDClassifier would make), then epochs of partial_fit over
-shuffled chunks with sklearn's stopping rule (stop after `n_iter_no_change` epochs
-whose validation accuracy does not beat the best by `tol`). The two paths are the same
-algorithm but not bit-identical (partial_fit restarts the per-call shuffling).
+(validation_fraction=0.2, stratified, random_state=seed) or without it. Otherwise the same
+procedure runs out of core: a stratified 20 % validation split (StratifiedShuffleSplit with
+the same seed, i.e. the split SGDClassifier would make), then epochs of partial_fit over
+shuffled chunks with sklearn's stopping rule (stop after `n_iter_no_change` epochs whose
+validation accuracy, or without early stopping the mean training loss evaluated after the
+epoch, does not beat the best by `tol`). The two paths are the same algorithm but not
+bit-identical (partial_fit restarts the per-call shuffling).
 """
 
 from __future__ import annotations
