@@ -31,15 +31,34 @@ def cache(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------ 1. no L2
-def test_reference_presets_train_the_sonnets_without_l2(capsys):
-    """Both reference presets: the L2 term the training step adds is 0 for every model (PazNet's
-    l2_value was never passed); the paper preset's is not; the errata's l2-arg variant puts 1e-4 back
-    on the SoNNETs only, which a folded gamma grid then cannot take."""
+def test_reference_presets_give_every_model_l2_zero_and_the_errata_keep_the_argument(capsys):
+    """`sonnet-jax config` at both reference presets shows model.l2 0 for every neural model; the errata's
+    l2-arg variant puts 1e-4 back on the SoNNETs only, which a folded gamma grid then cannot take,
+    while the reference recipe now can."""
     from sonnet_jax.cli import main
-    from sonnet_jax.models.registry import get_model
-    from sonnet_jax.spec import FeatureSpec
     from sonnet_jax.sweep.config import expand_grid, sweep_from_dict
     from sonnet_jax.train.folded_gamma import foldable
+
+    for preset in ("reference", "reference-as-ran"):
+        for m in C.NEURAL_MODELS:
+            assert main(["config", "--preset", preset, "--model", m]) == 0
+            assert json.loads(capsys.readouterr().out)["run"]["model"]["l2"] == 0.0, (preset, m)
+    raw = tomllib.loads(ERRATA.read_text())
+    points = expand_grid(sweep_from_dict(raw, str(ERRATA)))
+    l2 = {p.model: p.params for p in points if p.variant == "l2-arg"}
+    assert set(l2) == {"triplet-sonnet", "couplet-sonnet"}
+    assert all(v["model.l2"] == 1e-4 and v["train.val_loss_l2"] for v in l2.values())
+    assert "val-loss-l2" not in {p.variant for p in points}  # at L2 0 it would change nothing
+    ref, _ = resolve("reference", "triplet-sonnet")
+    assert foldable(ref) is None and "l2_dense" in foldable(ref.override("model.l2=1e-4"))
+
+
+@pytest.mark.slow
+def test_reference_presets_add_no_l2_term_to_the_loss():
+    """The L2 term each model's loss gets (the penalty the training step adds) is 0 at both reference
+    presets for every model, and not at the paper preset's SoNNETs."""
+    from sonnet_jax.models.registry import get_model
+    from sonnet_jax.spec import FeatureSpec
 
     spec = FeatureSpec.from_drop(("face",), fps=2.5)
     for m in C.NEURAL_MODELS:
@@ -51,16 +70,6 @@ def test_reference_presets_train_the_sonnets_without_l2(capsys):
             penalties[preset] = float(model.l2_penalty(params, run.model))
         assert penalties["reference"] == penalties["reference-as-ran"] == 0.0
         assert (penalties["paper"] > 0) == ("sonnet" in m), (m, penalties)
-        assert main(["config", "--preset", "reference", "--model", m]) == 0
-        assert json.loads(capsys.readouterr().out)["run"]["model"]["l2"] == 0.0
-    raw = tomllib.loads(ERRATA.read_text())
-    points = expand_grid(sweep_from_dict(raw, str(ERRATA)))
-    l2 = {p.model: p.params for p in points if p.variant == "l2-arg"}
-    assert set(l2) == {"triplet-sonnet", "couplet-sonnet"}
-    assert all(v["model.l2"] == 1e-4 and v["train.val_loss_l2"] for v in l2.values())
-    assert "val-loss-l2" not in {p.variant for p in points}  # at L2 0 it would change nothing
-    ref, _ = resolve("reference", "triplet-sonnet")
-    assert foldable(ref) is None and "l2_dense" in foldable(ref.override("model.l2=1e-4"))
 
 
 # ------------------------------------------------------------------------------ 2. class-sorted checkpoint batches
