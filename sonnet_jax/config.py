@@ -17,7 +17,8 @@ it, a sweep point is named by it and an exported bundle carries it. Fields a mod
 :meth:`RunConfig.canonical`, so two configs that train the same thing have the same key.
 
 Presets (``tiny`` for tests, ``quick`` for the demo, ``paper`` for the paper's text, ``reference``
-for the reference code as its job scripts ran it) live in :data:`PRESETS`, one :class:`Preset`
+for the reference code as its job scripts ran it, ``reference-as-ran`` for that code with its hidden
+behaviours, :data:`AS_RAN`) live in :data:`PRESETS`, one :class:`Preset`
 each: a RunConfig plus per-model overrides. :func:`resolve` turns (preset, model, overrides) into
 the (RunConfig, ExecConfig) a command runs.
 
