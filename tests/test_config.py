@@ -167,6 +167,9 @@ def _loso_trace(cache, run, exe):
         def walk(j):
             for eqn in j.eqns:
                 prims.add((eqn.primitive.name, tuple(sorted({str(v.aval.dtype) for v in eqn.outvars}))))
+                if eqn.primitive.name == "ffi_call":  # a native conv: its target and scalar attributes
+                    attrs = tuple((k, int(v)) for k, v in eqn.params["attributes"] if isinstance(v, (int, np.integer)))
+                    prims.add(("ffi:" + eqn.params["target_name"], attrs))
                 for v in eqn.params.values():
                     for sub in v if isinstance(v, (tuple, list)) else (v,):
                         inner = sub if hasattr(sub, "eqns") else getattr(sub, "jaxpr", None)
