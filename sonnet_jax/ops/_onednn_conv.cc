@@ -351,11 +351,19 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 }
 
 
+// Whether the CPU runs AVX2 + FMA. SONNET_JAX_CPU_NO_AVX2 set to anything but "" or "0" (read at
+// each call) says it does not: the refusal a CPU without them gets, testable on one that has them.
+bool cpu_has_avx2_fma() {
+  const char* no = std::getenv("SONNET_JAX_CPU_NO_AVX2");
+  if (no && *no && std::strcmp(no, "0") != 0) return false;
+  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+}
+
 // Winograd F(m x m, 3x3), m = 2 or 4 (_winograd.h): 3x3 kernels, stride 1, no dilation, fp32,
 // channels in multiples of 16, pads 0..2, on a CPU with AVX2 + FMA; anything else is refused here
 // (the Python side sends only what fits: onednn.winograd_native_fits).
 const char* wino_refusal(const Geometry& g, int64_t tile) {
-  if (!(__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))) return "the CPU lacks AVX2 + FMA";
+  if (!cpu_has_avx2_fma()) return "the CPU lacks AVX2 + FMA";
   if (tile != 2 && tile != 4) return "the tile is not 2 or 4";
   if (g.kh != 3 || g.kw != 3) return "the kernel is not 3x3";
   if (g.strides[0] != 1 || g.strides[1] != 1 || g.dil[0] != 0 || g.dil[1] != 0) return "stride or dilation is not 1";

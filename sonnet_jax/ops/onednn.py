@@ -39,6 +39,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from functools import partial
 from pathlib import Path
 
@@ -112,10 +113,85 @@ def library_path() -> Path:
     return cache_dir() / f"libsonnet_onednn-{h.hexdigest()[:16]}.so"
 
 
-def build(force: bool = False, verbose: bool = False) -> Path:
-    """Compile the FFI library (a few seconds) unless a cached one exists; return its path.
+def build_record_path(lib: Path) -> Path:
+    """The record written next to a built library: its size and sha256 (checked before every load)."""
+    return lib.with_suffix(".sha256")
 
-    Raises RuntimeError saying what is missing (compiler, oneDNN headers or library)."""
+
+def build_error_path(lib: Path) -> Path:
+    """The record of the last failed build of ``lib`` (why it failed, for ``sonnet-jax env``)."""
+    return lib.with_suffix(".build-error")
+
+
+def _digest(path: Path) -> dict:
+    with open(path, "rb") as f:
+        return {"bytes": os.fstat(f.fileno()).st_size, "sha256": hashlib.sha256(f.read()).hexdigest()}
+
+
+def library_problem(path: Path) -> str | None:
+    """Why the cached library ``path`` must not be loaded, or None: it must be a regular file of the
+    size and sha256 recorded when it was built (a truncated or damaged shared library kills the
+    process that maps it with SIGBUS, before any Python error could say so)."""
+    import json
+
+    if not path.is_file():
+        return "not a regular file" if path.exists() else "missing"
+    rec = build_record_path(path)
+    try:
+        want = json.loads(rec.read_text())
+        want = {"bytes": int(want["bytes"]), "sha256": str(want["sha256"])}
+    except FileNotFoundError:
+        return f"no build record ({rec.name}: its size and sha256 when it was built)"
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        return f"its build record {rec.name} is unreadable ({type(e).__name__})"
+    try:
+        got = _digest(path)
+    except OSError as e:
+        return f"unreadable ({e.strerror or e})"
+    if got["bytes"] != want["bytes"]:
+        return f"{got['bytes']} bytes, {want['bytes']} when it was built (truncated or damaged)"
+    if got["sha256"] != want["sha256"]:
+        return "its sha256 differs from the one recorded when it was built (damaged)"
+    return None
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o644)  # readable by whoever may load the library
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+class _BuildLock:
+    """An exclusive lock (flock) on ``LIB.lock`` around a build: concurrent builders build once."""
+
+    def __init__(self, lib: Path):
+        self.path = lib.with_suffix(".lock")
+
+    def __enter__(self):
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            import fcntl
+
+            fcntl.flock(self.fd, fcntl.LOCK_EX)
+        except ImportError:  # not POSIX: no lock (the atomic renames still keep every file whole)
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        os.close(self.fd)  # releases the lock
+
+
+def build(force: bool = False, verbose: bool = False) -> Path:
+    """Compile the FFI library (a few seconds) unless a verified cached one exists (:func:`library_problem`);
+    return its path. The library's size and sha256 go into a record next to it.
+
+    Raises RuntimeError saying what is missing (compiler, oneDNN headers or library) or why the
+    compiler failed (also recorded next to the library, for ``sonnet-jax env``); OSError where the
+    cache directory cannot be written."""
+    import json
+
     root = _dnnl_root()
     if root is None:
         raise RuntimeError(
@@ -125,41 +201,67 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     if cxx is None:
         raise RuntimeError(f"no C++ compiler (g++/c++ or $CXX) to build the oneDNN convolution: {INSTALL_HINT}")
     out = library_path()
-    if out.is_file() and not force:
+    if not force and library_problem(out) is None:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    lib = _dnnl_lib(root)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent builders never see half a file
-    os.close(fd)
-    cmd = [
-        cxx,
-        "-O3",  # the Winograd transforms: measured about 1.35x faster than at -O2
-        "-std=c++17",
-        "-fopenmp",
-        "-shared",
-        "-fPIC",
-        "-w",
-        str(SOURCE),
-        "-o",
-        tmp,
-        f"-I{jax.ffi.include_dir()}",
-        f"-I{root / 'include'}",
-        f"-L{lib}",
-        "-ldnnl",
-        f"-Wl,-rpath,{lib}",
-    ]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        os.unlink(tmp)
-        raise RuntimeError(f"building the oneDNN convolution failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
+    with _BuildLock(out):
+        if not force and library_problem(out) is None:  # built by another process while this one waited
+            return out
+        lib = _dnnl_lib(root)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent loaders never see half a file
+        os.close(fd)
+        cmd = [
+            cxx,
+            "-O3",  # the Winograd transforms: measured about 1.35x faster than at -O2
+            "-std=c++17",
+            "-fopenmp",
+            "-shared",
+            "-fPIC",
+            "-w",
+            str(SOURCE),
+            "-o",
+            tmp,
+            f"-I{jax.ffi.include_dir()}",
+            f"-I{root / 'include'}",
+            f"-L{lib}",
+            "-ldnnl",
+            f"-Wl,-rpath,{lib}",
+        ]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+        except OSError as e:  # $CXX is not an executable
+            proc = subprocess.CompletedProcess(cmd, 127, "", f"cannot run {cxx}: {e.strerror or e}")
+        if proc.returncode != 0:
+            os.unlink(tmp)
+            said = proc.stderr.strip()[-4000:] or proc.stdout.strip()[-4000:] or "no output"
+            msg = (
+                f"building the oneDNN convolution failed: {cxx} exited with status {proc.returncode} "
+                f"({' '.join(cmd)}):\n{said}"
+            )
+            when = time.strftime("%Y-%m-%d %H:%M:%S")
+            _write_atomic(build_error_path(out), json.dumps({"when": when, "error": msg}))
+            raise RuntimeError(msg)
+        _write_atomic(build_record_path(out), json.dumps(_digest(Path(tmp))))
+        os.replace(tmp, out)
+        build_error_path(out).unlink(missing_ok=True)
     if verbose:
         print(f"built {out}", file=sys.stderr)
-    os.replace(tmp, out)
     return out
 
 
+def last_build_error(lib: Path | None = None) -> str | None:
+    """Why the last build of this library failed (recorded by :func:`build`), or None."""
+    import json
+
+    try:
+        rec = json.loads(build_error_path(lib or library_path()).read_text())
+        return f"the last build, at {rec['when']}, failed: {rec['error']}"
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+
+
 def _load():
-    """Load and register the cached library if it exists (never builds it)."""
+    """Load and register the cached library if it exists and is intact (never builds it)."""
     with _lock:
         if "lib" in _state or "error" in _state:
             return _state
@@ -168,8 +270,16 @@ def _load():
             return _state
         try:
             path = library_path()
-            if not path.is_file():
-                raise RuntimeError(f"not built ({_build_problem() or 'run `sonnet-jax env --build`'})")
+            if not path.exists():
+                why = last_build_error(path) or _build_problem() or "run `sonnet-jax env --build`"
+                raise RuntimeError(f"not built ({why})")
+            problem = library_problem(path)
+            if problem is not None:
+                failed = last_build_error(path)
+                raise RuntimeError(
+                    f"{path} is not loaded: {problem}"
+                    + (f"; {failed}" if failed else " (`sonnet-jax env --build` rebuilds it)")
+                )
             lib = ctypes.CDLL(str(path))
             for key, sym in _SYMBOLS.items():
                 jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
@@ -191,17 +301,30 @@ def _build_problem() -> str | None:
 
 
 def ensure_built(verbose: bool = False) -> bool:
-    """Build the library when it can be built and is not cached yet, then load it. Returns
-    whether oneDNN convolutions are available. Called by the CLI on first use; quiet on failure
-    (``sonnet-jax env`` says why)."""
+    """Build the library when it can be built and no intact one is cached (a damaged one is rebuilt),
+    then load it. Returns whether oneDNN convolutions are available. Called by the CLI on first use;
+    quiet when there is nothing to build with (``sonnet-jax env`` says why); one line on stderr when
+    the cache directory cannot be written (the pure-XLA convolutions are used)."""
     if os.environ.get("SONNET_JAX_ONEDNN", "1").lower() in ("0", "false", "no", "off"):
         return False
-    if not library_path().is_file() and _build_problem() is None:
+    with _lock:
+        if "lib" in _state:
+            return True
+    if library_problem(library_path()) is not None and _build_problem() is None:
         try:
             build(verbose=verbose)
         except RuntimeError as e:
             with _lock:
-                _state.setdefault("error", str(e))
+                _state["error"] = str(e)
+            return False
+        except OSError as e:  # a read-only or full cache directory
+            msg = (
+                f"the oneDNN extension cache {cache_dir()} cannot be written ({e.strerror or e}): set "
+                "SONNET_JAX_CACHE to a writable directory; the pure-XLA convolutions are used"
+            )
+            with _lock:
+                _state["error"] = msg
+            print(f"sonnet-jax: {msg}", file=sys.stderr, flush=True)
             return False
         with _lock:
             _state.pop("error", None)
@@ -358,10 +481,21 @@ def conv(x, kernel, stride, pads, dilation, out_hw, bf16=False):
     return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))
 
 
+# Set to anything but "" or "0", this tells the native library (and this module) that the CPU lacks
+# AVX2 + FMA: the Winograd handlers then refuse every call, as they do on such a CPU (read at each call).
+NO_AVX2_ENV = "SONNET_JAX_CPU_NO_AVX2"
+
+
+def no_avx2_said() -> bool:
+    return os.environ.get(NO_AVX2_ENV, "") not in ("", "0")
+
+
 def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
     """Whether the native Winograd convolution (conv impl "winograd_native") runs here, and why not:
     it needs the built library and a CPU reporting AVX2 and FMA (its kernels use them; nothing is
-    emulated)."""
+    emulated; ``SONNET_JAX_CPU_NO_AVX2=1`` says the CPU lacks them)."""
+    if no_avx2_said():
+        return False, f"the CPU lacks AVX2 + FMA, which the native Winograd kernels use ({NO_AVX2_ENV} says so)"
     flags = cpu_flags(cpuinfo)
     if flags is None:
         return False, f"CPU flags unreadable ({cpuinfo})"
