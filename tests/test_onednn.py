@@ -4,6 +4,12 @@ compiler or no oneDNN wheel): the pure-XLA impls cover those machines."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -227,8 +233,22 @@ def test_bfloat16_refused_without_native_support(monkeypatch):
     monkeypatch.setattr(onednn, "native_bf16", lambda: (False, "the CPU has neither amx_bf16 nor avx512_bf16"))
     with pytest.raises(ValueError, match="needs a CPU with native bf16: the CPU has neither"):
         conv.conv2d(x, k, impl="onednn", precision="bfloat16")
-    flags = onednn.native_bf16()
-    assert isinstance(flags[0], bool) and flags[1]
+
+
+def test_bfloat16_follows_the_cpu_flags_it_reads(monkeypatch, tmp_path):
+    """conv2d's bf16 decision comes from the CPU flags native_bf16 reads: a CPU that reports
+    AVX512-BF16 is let through to oneDNN, one that reports only AVX-512F is refused by name."""
+    real = onednn.native_bf16
+    x, k = _arrays(CASES[0])
+    info = tmp_path / "cpuinfo"
+    monkeypatch.setattr(onednn, "native_bf16", lambda: real(str(info)))
+    info.write_text("processor\t: 0\nflags\t: fpu avx2 avx512f\n")
+    with pytest.raises(ValueError, match="native bf16: the CPU has neither amx_bf16 nor avx512_bf16"):
+        conv.conv2d(x, k, impl="onednn", precision="bfloat16")
+    info.write_text("processor\t: 0\nflags\t: fpu avx2 avx512f avx512_bf16\n")
+    monkeypatch.setattr(onednn, "_state", {"error": "not built (test)"})  # past the bf16 check: oneDNN itself
+    with pytest.raises(RuntimeError, match="conv impl 'onednn' is unavailable: not built \\(test\\)"):
+        conv.conv2d(x, k, impl="onednn", precision="bfloat16")
 
 
 def test_native_bf16_reads_the_cpu_flags(tmp_path):
@@ -273,6 +293,106 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
     monkeypatch.setattr(onednn, "_build_problem", lambda: None)
     assert onednn.ensure_built() is False and len(built) == 1  # an explicit call tries to build
+
+
+# ----------------------------------------------------------------- the extension cache (a temporary one)
+
+
+def _fake_dnnl(root):
+    """A oneDNN install the build finds (headers and library files; the fake compilers never read them)."""
+    (root / "include").mkdir(parents=True)
+    (root / "include" / "dnnl.hpp").write_text("")
+    (root / "lib").mkdir()
+    (root / "lib" / "libdnnl.so").write_text("")
+    return root
+
+
+def _fake_compiler(path, copy_from=None):
+    """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so)."""
+    act = f'cp "{copy_from}" "$2"; exit 0' if copy_from else 'echo "fake-cxx: error: no space for the test" >&2; exit 3'
+    path.write_text(f'#!/bin/sh\nwhile [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n')
+    path.chmod(0o755)
+    return path
+
+
+def _cache_env(tmp_path, **extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("SONNET_JAX_ONEDNN", "CXX")}
+    return {**env, "SONNET_JAX_CACHE": str(tmp_path / "cache"), **extra}
+
+
+def _python(code, env):
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+
+@needs_onednn
+def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
+    """A truncated or edited library in the cache is refused before it is loaded (mapping a truncated
+    shared library kills the process with SIGBUS) and the next command's build replaces it."""
+    good = onednn.library_path()  # this process's (intact, loaded) library
+    env = _cache_env(tmp_path)
+    name = _python("from sonnet_jax.ops import onednn; print(onednn.library_path())", env).stdout.strip()
+    lib = Path(name)
+    assert lib.name == good.name and lib.parent == tmp_path / "cache" / "ext"
+    lib.parent.mkdir(parents=True)
+    for damage in ("truncate", "flip"):
+        shutil.copy(good, lib)
+        shutil.copy(onednn.build_record_path(good), onednn.build_record_path(lib))
+        data = bytearray(lib.read_bytes())
+        if damage == "truncate":
+            lib.write_bytes(data[: len(data) // 2])
+        else:
+            data[len(data) // 2] ^= 0xFF
+            lib.write_bytes(bytes(data))
+        r = _python(
+            "from sonnet_jax.ops import onednn; print(onednn.available()); print(onednn.unavailable_reason())", env
+        )
+        assert r.returncode == 0, (damage, r.returncode, r.stderr[-2000:])
+        assert r.stdout.splitlines()[0] == "False"
+        assert "is not loaded" in r.stdout and ("truncated" if damage == "truncate" else "sha256 differs") in r.stdout
+    # every command's ensure_built rebuilds it (here with a "compiler" that writes the intact library)
+    cxx = _fake_compiler(tmp_path / "cxx", copy_from=good)
+    r = _python(
+        "from sonnet_jax.ops import onednn; print(onednn.ensure_built(), onednn.version())", {**env, "CXX": str(cxx)}
+    )
+    assert r.returncode == 0 and r.stdout.split()[0] == "True", r.stderr[-2000:]
+    assert lib.read_bytes() == good.read_bytes() and onednn.library_problem(lib) is None
+
+
+def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
+    """After a build that failed (in another process), `sonnet-jax env` says how it failed, not
+    "run env --build"."""
+    root = _fake_dnnl(tmp_path / "dnnl")
+    cxx = _fake_compiler(tmp_path / "cxx")
+    env = _cache_env(tmp_path, SONNET_JAX_DNNL_ROOT=str(root), CXX=str(cxx))
+    r = _python("from sonnet_jax.ops import onednn; print(onednn.ensure_built())", env)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr[-2000:]
+    r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", "env"], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = next(x for x in r.stdout.splitlines() if x.startswith("oneDNN convolution:"))
+    assert "exited with status 3" in line and "env --build" not in line, line
+    assert "fake-cxx: error: no space for the test" in r.stdout
+
+
+def test_an_unwritable_cache_falls_back_with_one_message(tmp_path, monkeypatch, capsys):
+    """ensure_built (every training command's first step) on a cache it cannot write: False, one line
+    naming the directory and SONNET_JAX_CACHE, the pure-XLA convs (no traceback)."""
+    root = _fake_dnnl(tmp_path / "dnnl")
+    monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(root))
+    monkeypatch.setenv("CXX", str(_fake_compiler(tmp_path / "cxx", copy_from=tmp_path / "nothing")))
+    monkeypatch.delenv("SONNET_JAX_ONEDNN", raising=False)
+    (tmp_path / "file").write_text("")
+    places = [tmp_path / "file" / "cache"]  # a cache path under a regular file: no directory can be made
+    if os.geteuid() != 0:  # root writes into read-only directories
+        (tmp_path / "ro").mkdir(mode=0o555)
+        places.append(tmp_path / "ro")
+    for place in places:
+        monkeypatch.setenv("SONNET_JAX_CACHE", str(place))
+        monkeypatch.setattr(onednn, "_state", {})
+        assert onednn.ensure_built() is False
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "cannot be written" in err[0] and "SONNET_JAX_CACHE" in err[0], err
+        assert str(place) in err[0] and "cannot be written" in onednn.unavailable_reason()
+        assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn"
 
 
 # ----------------------------------------------------------------- the kernel gradient as GEMMs

@@ -532,6 +532,30 @@ def test_native_on_a_cpu_without_avx2_is_refused_by_name(tmp_path, monkeypatch):
 
 
 @needs_native
+def test_native_kernels_refuse_a_cpu_said_to_lack_avx2(monkeypatch):
+    """The C++ handlers' own AVX2 + FMA check (what a caller skipping the Python check meets on such a
+    CPU): told by SONNET_JAX_CPU_NO_AVX2 that the CPU lacks them, every pass returns an error that
+    reaches Python as an exception naming it; the process lives on and the conv runs once it is unset."""
+    x, k = jnp.ones((1, 5, 5, 16)), jnp.ones((3, 3, 16, 16))
+    geom = ((1, 1), (1, 1), (1, 1), (1, 1), 0, onednn.NATIVE_TILE)
+    g = jnp.ones((1, 5, 5, 16))
+    fwd = jax.jit(lambda x, k: onednn._conv(x, k, geom, (5, 5)))
+    bwd = jax.jit(jax.grad(lambda x, k: jnp.vdot(onednn._conv(x, k, geom, (5, 5)), g), (0, 1)))
+    monkeypatch.setenv(onednn.NO_AVX2_ENV, "1")
+    assert onednn.winograd_native_support() == (
+        False,
+        f"the CPU lacks AVX2 + FMA, which the native Winograd kernels use ({onednn.NO_AVX2_ENV} says so)",
+    )
+    for fn in (fwd, bwd):
+        with pytest.raises(Exception, match="winograd conv: the CPU lacks AVX2 \\+ FMA"):
+            jax.block_until_ready(fn(x, k))
+    with pytest.raises(ValueError, match="cannot run here: the CPU lacks AVX2"):
+        C.conv2d(x, k, impl="winograd_native")
+    monkeypatch.setenv(onednn.NO_AVX2_ENV, "0")
+    _close(fwd(x, k), _ref(x, k, (1, 1), "same", (1, 1)), "forward once the CPU is said to have AVX2")
+
+
+@needs_native
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
 def test_auto_follows_a_calibration_that_chose_native(tmp_path, monkeypatch):
     x, k = jnp.zeros((2, 10, 12, 32)), jnp.zeros((3, 3, 32, 32))
