@@ -267,6 +267,69 @@ def test_auto_follows_the_calibration(tmp_path, monkeypatch):
     assert "not calibrated" in C.auto_choice(k.shape, 1, "float32", x.shape)[1]
 
 
+BAD_RECORDS = {  # what a damaged or hand-edited calibration file may hold in place of a record
+    "list": [1, 2],
+    "string": "winograd",
+    "times-list": {"choice": "winograd", "baseline": "onednn", "times": [1.0, 2.0], "batch": 8},
+    "time-string": {
+        "choice": "winograd",
+        "baseline": "onednn",
+        "times": {"onednn": "2.0", "winograd": 1.0},
+        "batch": 8,
+    },
+}
+
+
+@pytest.mark.parametrize("bad", sorted(BAD_RECORDS))
+def test_bad_calibration_records_are_ignored_with_one_warning(tmp_path, monkeypatch, bad):
+    """A record that does not fit the schema is skipped by `env` and by "auto" (the paper-size conv
+    path) with one warning naming the file; the other records are still used."""
+    from sonnet_jax import hostenv
+
+    key = W.shape_key((90, 173), 64, 64)
+    good = {"choice": "winograd", "baseline": "onednn", "times": {"onednn": 2.0, "winograd": 1.0}, "batch": 8}
+    monkeypatch.setattr(W, "_warned", set())
+    path = _plant(tmp_path, monkeypatch, {key: BAD_RECORDS[bad], W.shape_key((90, 173), 32, 32): good})
+    with pytest.warns(UserWarning) as got:
+        lines = hostenv._winograd_lines(C)
+        choice, why = C.auto_choice((3, 3, 64, 64), 1, "float32", (1, 90, 173, 64))
+    msgs = [str(w.message) for w in got if "calibration" in str(w.message)]
+    assert len(msgs) == 1 and str(path) in msgs[0] and "1 record(s) ignored" in msgs[0], msgs
+    assert choice is None and "not calibrated" in why  # the bad record is as good as none
+    assert any("90x173:32->32 -> winograd" in line for line in lines)  # the good one still counts
+    assert C.auto_choice((3, 3, 32, 32), 1, "float32", (1, 90, 173, 32))[0] == "winograd"
+
+
+def _within(seconds, fn):
+    """fn()'s result, or AssertionError when it blocks longer than ``seconds`` (a daemon thread)."""
+    import threading
+
+    out = []
+    t = threading.Thread(target=lambda: out.append(fn()), daemon=True)
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), f"blocked for more than {seconds} s"
+    return out[0]
+
+
+def test_a_fifo_in_place_of_the_calibration_file_never_blocks(tmp_path, monkeypatch):
+    import os
+
+    from sonnet_jax import hostenv
+
+    monkeypatch.setattr(W, "_warned", set())
+    path = tmp_path / "calib.json"
+    os.mkfifo(path)
+    monkeypatch.setattr(W, "calibration_path", lambda: path)
+    monkeypatch.setenv("SONNET_JAX_CONV_CALIBRATE", "0")
+    with pytest.warns(UserWarning, match=f"{path}: not a regular file"):
+        assert _within(10, W.load_calibration) == {}
+        _within(10, lambda: hostenv._winograd_lines(C))
+    times = {"onednn": 2.0, "winograd": 1.0}
+    rec = _within(10, lambda: W.store_calibration((6, 7), 32, 32, times, "onednn", 1))  # replaces it
+    assert path.is_file() and W.load_calibration() == {W.shape_key((6, 7), 32, 32): rec}
+
+
 def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatch):
     """Under SONNET_JAX_CONV_CALIBRATE=auto (the default) a missing paper-window shape is timed once, in
     a subprocess; the small presets' shapes are not; =0 never, =1 always."""

@@ -36,6 +36,7 @@ import contextlib
 import os
 from fractions import Fraction as Fr
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -281,7 +282,7 @@ def fingerprint() -> str:
 
     from . import onednn
 
-    src = hashlib.sha256(open(__file__, "rb").read()).hexdigest()[:12]
+    src = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
     lib = onednn.library_path().stem if onednn.available() else "none"  # its name hashes the conv source
     return f"{cpu_name()}|cpus={os.cpu_count()}|jax={jax.__version__}|onednn={onednn.version()}:{lib}|winograd={src}"
 
@@ -296,18 +297,104 @@ def shape_key(hw, cin: int, cout: int) -> str:
     return f"{int(hw[0])}x{int(hw[1])}:{int(cin)}->{int(cout)}"
 
 
-def load_calibration(path=None) -> dict:
-    """{shape key: record} measured on this machine (records of other machines are ignored)."""
-    import json
+CALIBRATION_MAX_BYTES = 1 << 20  # a calibration file holds a few records: anything larger is not one
+_warned: set = set()  # (file, problem) already warned about in this process
 
-    p = calibration_path() if path is None else path
+
+def _warn_once(path, problem: str) -> None:
+    import warnings
+
+    if (str(path), problem) not in _warned:
+        _warned.add((str(path), problem))
+        warnings.warn(f"conv calibration file {path}: {problem}", stacklevel=3)
+
+
+def _read_calibration_file(path) -> tuple[dict, str | None]:
+    """(the file's JSON object, None), or ({}, why it is not used): missing, not a regular file (a
+    FIFO or a device is never opened for reading, so nothing blocks), too large, not JSON, not an object."""
+    import json
+    import stat
+
     try:
-        with open(p) as f:
-            data = json.load(f)
-    except (OSError, ValueError):
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        return {}, None
+    except OSError as e:
+        return {}, f"unreadable ({e.strerror or e}); ignored"
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            return {}, "not a regular file; ignored"
+        if st.st_size > CALIBRATION_MAX_BYTES:
+            return {}, f"{st.st_size} bytes, more than a calibration file holds ({CALIBRATION_MAX_BYTES}); ignored"
+        with os.fdopen(fd, "rb") as f:
+            fd = None
+            raw = f.read(CALIBRATION_MAX_BYTES + 1)
+    except OSError as e:
+        return {}, f"unreadable ({e.strerror or e}); ignored"
+    finally:
+        if fd is not None:
+            os.close(fd)
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        return {}, f"not JSON ({type(e).__name__}); ignored"
+    if not isinstance(data, dict):
+        return {}, f"holds a JSON {type(data).__name__}, not an object; ignored"
+    return data, None
+
+
+def _number(v) -> bool:
+    import math
+
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+
+
+def record_problem(rec) -> str | None:
+    """What makes a calibration record unusable, naming the field, or None. A record is
+    {"choice": impl, "baseline": impl, "times": {impl: seconds >= 0}, "batch": int >= 1, "when": text}."""
+    if not isinstance(rec, dict):
+        return f"a JSON {type(rec).__name__}, not an object"
+    for field in ("choice", "baseline"):
+        if not isinstance(rec.get(field), str):
+            return f"'{field}' is {rec.get(field)!r:.40}, not a conv impl name"
+    times = rec.get("times")
+    if not isinstance(times, dict) or not times:
+        return f"'times' is {times!r:.40}, not an object of seconds per impl"
+    for k, v in times.items():
+        if not _number(v):
+            return f"'times.{k:.40}' is {v!r:.40}, not a number of seconds >= 0"
+    b = rec.get("batch")
+    if not (isinstance(b, int) and not isinstance(b, bool) and b >= 1):
+        return f"'batch' is {b!r:.40}, not a whole number >= 1"
+    if not isinstance(rec.get("when", ""), str):
+        return f"'when' is {rec.get('when')!r:.40}, not text"
+    return None
+
+
+def load_calibration(path=None) -> dict:
+    """{shape key: record} measured on this machine (records of other machines are ignored). A record
+    that does not fit the schema (:func:`record_problem`) is ignored with one warning naming the file
+    and the field; so is a file that is not a regular JSON file (nothing is read from a FIFO)."""
+    p = calibration_path() if path is None else path
+    data, problem = _read_calibration_file(p)
+    if problem:
+        _warn_once(p, problem)
         return {}
-    got = data.get(fingerprint(), {}) if isinstance(data, dict) else {}
-    return got if isinstance(got, dict) else {}
+    got = data.get(fingerprint(), {})
+    if not isinstance(got, dict):
+        _warn_once(p, f"this machine's entry is a JSON {type(got).__name__}, not an object of records; ignored")
+        return {}
+    out, bad = {}, []
+    for key, rec in got.items():
+        why = record_problem(rec)
+        if why is None:
+            out[key] = rec
+        else:
+            bad.append(f"{key!r:.60}: {why}")
+    if bad:
+        _warn_once(p, f"{len(bad)} record(s) ignored ({'; '.join(bad[:3])}{' ...' if len(bad) > 3 else ''})")
+    return out
 
 
 CALIBRATE_ENV = "SONNET_JAX_CONV_CALIBRATE"
@@ -391,14 +478,10 @@ def _save_record(key: str, rec: dict, path=None) -> None:
 
     p = calibration_path() if path is None else path
     p.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(p) as f:
-            data = json.load(f)
-        if not isinstance(data, dict):
-            data = {}
-    except (OSError, ValueError):
-        data = {}
-    data.setdefault(fingerprint(), {})[key] = rec
+    data, _ = _read_calibration_file(p)  # what cannot be read is replaced (a FIFO is never read)
+    mine = data.get(fingerprint())
+    mine = {k: v for k, v in mine.items() if record_problem(v) is None} if isinstance(mine, dict) else {}
+    data[fingerprint()] = {**mine, key: rec}
     fd, tmp = tempfile.mkstemp(suffix=".json", dir=p.parent)
     with os.fdopen(fd, "w") as f:
         json.dump(data, f, indent=1)
