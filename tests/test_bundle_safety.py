@@ -74,6 +74,12 @@ def _del(path: str):
     return f
 
 
+def _swap(groups: list, a: str, b: str) -> None:
+    """Swap groups ``a`` and ``b`` (of equal width) in a manifest layout list, in place."""
+    i, j = (next(k for k, g in enumerate(groups) if g["name"] == n) for n in (a, b))
+    groups[i], groups[j] = groups[j], groups[i]
+
+
 MANIFEST_CASES = [
     ("missing inputs.full_frame", _del("inputs.full_frame"), "lacks 'inputs.full_frame'"),
     ("missing robot.sample_every_s", _del("robot.sample_every_s"), "lacks 'robot.sample_every_s'"),
@@ -109,6 +115,17 @@ MANIFEST_CASES = [
         "group not in full frame",
         _set("inputs.full_frame", [{"name": "body", "width": 28}]),
         "not in 'inputs.full_frame'",
+    ),
+    ("groups swapped", lambda m: _swap(m["inputs"]["groups"], "gaze", "headpose"), "groups swapped in the manifest"),
+    (
+        "groups and full frame swapped",
+        lambda m: [_swap(m["inputs"][k], "gaze", "headpose") for k in ("groups", "full_frame")],
+        "not the extractor's frame layout",
+    ),
+    (
+        "group columns moved",
+        lambda m: m["inputs"]["groups"][2].update(columns=[170, 172]),
+        r"'gaze' says columns \[170, 172\]; its place in the layout gives \[168, 170\]",
     ),
     (
         "files parent path",
@@ -339,7 +356,36 @@ def _forged_header(shape, offsets=None):
     return f
 
 
+def _aliased(name: str, onto: str):
+    """A files() edit: tensor ``name``'s header entry points at the bytes of ``onto`` (same shape and dtype)."""
+    import struct
+
+    def f(dst, m):
+        p = dst / "weights.safetensors"
+        data = p.read_bytes()
+        (n,) = struct.unpack("<Q", data[:8])
+        header = json.loads(data[8 : 8 + n])
+        assert header[name]["shape"] == header[onto]["shape"]
+        header[name]["data_offsets"] = header[onto]["data_offsets"]
+        h = json.dumps(header).encode()
+        h += b" " * (-len(h) % 8)
+        p.write_bytes(struct.pack("<Q", len(h)) + h + data[8 + n :])
+        m["files"]["weights.safetensors"] = {"sha256": file_sha256(p), "bytes": p.stat().st_size}
+
+    return f
+
+
+def _trailing(dst, m):
+    """A files() edit: bytes after the last tensor's (data no tensor accounts for)."""
+    p = dst / "weights.safetensors"
+    p.write_bytes(p.read_bytes() + b"\0" * 16)
+    m["files"]["weights.safetensors"] = {"sha256": file_sha256(p), "bytes": p.stat().st_size}
+
+
 SAFETENSORS_CASES = [
+    ("trailing bytes", _trailing, r"bytes \d+\.\.\d+ belong to no tensor"),
+    # scaler/hi read from scaler/lo's bytes: every span 0, and backend="numpy" ran it
+    ("overlapping offsets", _aliased("scaler/hi", "scaler/lo"), r"'scaler/(hi|lo)' has offsets \d+\.\.\d+ that overlap tensor 'scaler/(lo|hi)'"),
     # 2^32 x 2^32 x 4 wraps int64 to 0: with data_offsets [0, 0] the old check passed and numpy's reshape failed
     ("shape overflows int64", _forged_header([2**32, 2**32, 4], [0, 0]), r"has shape \[4294967296, 4294967296, 4\]"),
     ("shape overflows, offsets kept", _forged_header([2**62, 2**62]), r"more than the file's"),

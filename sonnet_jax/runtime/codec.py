@@ -68,7 +68,7 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
     if not isinstance(meta, dict):
         raise BundleError(f"{path}: safetensors __metadata__ is not a JSON object")
     body = memoryview(data)[8 + n :]
-    out = {}
+    out, spans = {}, []
     for name, info in header.items():
         try:
             dt = np.dtype(_DTYPES[info["dtype"]])
@@ -92,7 +92,24 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
                 f"{path}: tensor {name!r} has offsets {a}..{b} that do not fit its shape {shape} "
                 f"or the file ({len(body)} data bytes)"
             )
+        spans.append((a, b, name))
         out[name] = np.frombuffer(body[a:b], dtype=dt).reshape(shape).copy()
+    # every data byte belongs to exactly one tensor, as safetensors itself requires: no overlaps, no holes
+    end, last = 0, None
+    for a, b, name in sorted(spans):
+        if a < end:
+            raise BundleError(
+                f"{path}: tensor {name!r} has offsets {a}..{b} that overlap tensor {last!r} (which ends at {end}): "
+                "a damaged or forged header"
+            )
+        end, last = max(end, b), name if b > a else last
+    end = 0
+    for a, b, name in sorted(spans):
+        if a != end:
+            raise BundleError(f"{path}: bytes {end}..{a} belong to no tensor: a damaged or forged header")
+        end = b
+    if end != len(body):
+        raise BundleError(f"{path}: bytes {end}..{len(body)} belong to no tensor: a damaged or forged header")
     return out, {str(k): str(v) for k, v in meta.items()}
 
 

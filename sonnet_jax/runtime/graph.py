@@ -13,7 +13,14 @@ and numpy and returns what makes its stored tensors untrustworthy (``None`` when
 forward's logits (manifest ``onnx.check_logits``) and on which ``Predictor(backend="onnx")``
 compares the graph with the numpy forward at load. They come from a fixed integer hash (no random
 generator whose stream could change between numpy versions), with diner values over the bundle's
-scaler range (scaled models) or 0..200 (pixel-scale features), bite features in their real ranges.
+feature range: the scaler's per-column (or per-frame) min..max for scaled models, 0..200 for
+pixel-scale features (an identity scaler says nothing about the range), bite features in their real
+ranges. ``range_windows(bundle)`` reach beyond it: one window per factor r of CHECK_REACH (2 to
+16384) with every value drawn over [lo - r span, hi + r span] and bite features up to (1 + r) times
+their range, so a graph that changes its output only where some input leaves the training range
+(``logit + 30 [max(target) > 1500]``) meets a window that sets it off, at a magnitude within a
+factor 4 of its trigger; ``fresh_windows`` draws windows anew at each load, at random reaches.
+The graph must agree with the numpy forward on all of them.
 """
 
 from __future__ import annotations
@@ -22,6 +29,8 @@ import numpy as np
 
 CHECK_WINDOWS = 4  # windows whose logits the manifest records
 CHECK_FRESH = 2  # windows drawn anew at each load (a graph cannot be made to recognise them)
+# range windows: values reach this many feature ranges beyond the range (below and above), one window each
+CHECK_REACH = (2.0, 8.0, 32.0, 128.0, 512.0, 2048.0, 8192.0, 16384.0)
 CHECK_SEED = 0x5EED
 CHECK_TOL = 1e-4  # max |z_onnx - z_exact| / (1 + |z_exact|) (float32 graph vs the float64 numpy forward) ...
 CHECK_MARGIN = 10.0  # ... or this times the float32 numpy forward's own difference from it, if larger
@@ -239,9 +248,11 @@ def _unit(n: int, seed: int) -> np.ndarray:
     return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
 
 
-def check_windows(bundle, n: int = CHECK_WINDOWS, seed: int = CHECK_SEED, rng=None):
+def check_windows(bundle, n: int = CHECK_WINDOWS, seed: int = CHECK_SEED, rng=None, reach=0.0):
     """(target, left, right, bite) float32 check inputs of ``bundle`` (module doc); ``rng`` (a numpy
-    Generator) draws them instead of the fixed hash."""
+    Generator) draws them instead of the fixed hash. ``reach`` (a number, or one per window): the
+    values of a window lie in [lo - reach span, hi + reach span] (0: the feature range itself), its
+    bite features in (1 + reach) times their range."""
     T, W = bundle.frames, bundle.width
     u = (lambda k, s: rng.random(k)) if rng is not None else (lambda k, s: _unit(k, seed * 8 + s))
     if bundle.scaled:
@@ -249,6 +260,24 @@ def check_windows(bundle, n: int = CHECK_WINDOWS, seed: int = CHECK_SEED, rng=No
         span = np.maximum(np.asarray(bundle.scaler_hi, np.float64) - lo, 1.0)
     else:
         lo, span = np.zeros((3, W)), np.full((3, W), 200.0)
-    xs = [(lo[d] + u(n * T * W, d).reshape(n, T, W) * span[d]).astype(np.float32) for d in range(3)]
-    bite = np.stack([u(n, 3) * 120.0, np.floor(u(n, 4) * 60.0)], axis=1).astype(np.float32)
+    r = np.broadcast_to(np.asarray(reach, np.float64), (n,))
+    r3 = r[:, None, None]
+    xs = [
+        (lo[d] - r3 * span[d] + u(n * T * W, d).reshape(n, T, W) * (1 + 2 * r3) * span[d]).astype(np.float32)
+        for d in range(3)
+    ]
+    bite = np.stack([u(n, 3) * 120.0 * (1 + r), np.floor(u(n, 4) * 60.0 * (1 + r))], axis=1).astype(np.float32)
     return xs[0], xs[1], xs[2], bite
+
+
+def range_windows(bundle, seed: int = CHECK_SEED + 1):
+    """One deterministic check window per reach of CHECK_REACH (module doc)."""
+    return check_windows(bundle, n=len(CHECK_REACH), seed=seed, reach=np.asarray(CHECK_REACH))
+
+
+def fresh_windows(bundle, rng, n: int = CHECK_FRESH):
+    """``n`` check windows drawn by ``rng``, at reaches drawn log-uniformly up to the largest of
+    CHECK_REACH (a quarter of them, on average, inside the feature range)."""
+    top = np.log2(max(CHECK_REACH))
+    reach = np.where(rng.random(n) < 0.25, 0.0, 2.0 ** rng.uniform(-2.0, top, n))
+    return check_windows(bundle, n=n, rng=rng, reach=reach)

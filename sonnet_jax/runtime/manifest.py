@@ -27,6 +27,7 @@ import numpy as np
 
 from sonnet_jax.arch import MODEL_NAMES, SCALER_GRANULARITIES, param_shapes, scaler_shape
 from sonnet_jax.config import ConfigError, RunConfig  # pure python, as sonnet_jax.spec
+from sonnet_jax.spec import FEATURE_GROUPS
 
 from .codec import BundleError, is_int
 from .graph import CHECK_WINDOWS
@@ -148,6 +149,26 @@ def _check_inputs(manifest: dict, where: Path) -> None:
             raise BundleError(
                 f"{where}: kept group {n!r} ({w} wide) is not in 'inputs.full_frame' with that width ({full})"
             )
+    if full != list(FEATURE_GROUPS):
+        raise BundleError(
+            f"{where}: 'inputs.full_frame' is {full}, not the extractor's frame layout this runtime reads "
+            f"({list(FEATURE_GROUPS)}): a bundle of another layout, or groups swapped in the manifest"
+        )
+    order = [n for n, _ in full]
+    if [n for n, _ in groups] != [n for n in order if n in dict(groups)]:
+        raise BundleError(
+            f"{where}: 'inputs.groups' {[n for n, _ in groups]} are not in the frame's order {order} "
+            "(the model was trained on the kept groups in that order): groups swapped in the manifest"
+        )
+    start = 0
+    for g in manifest["inputs"]["groups"]:
+        cols = g.get("columns", [start, start + g["width"]])
+        if cols != [start, start + g["width"]]:
+            raise BundleError(
+                f"{where}: 'inputs.groups' {g['name']!r} says columns {cols!r}; its place in the layout "
+                f"gives [{start}, {start + g['width']}]"
+            )
+        start += g["width"]
     if _field(manifest, "inputs.diner_order", where) != ["target", "left", "right"]:
         raise BundleError(
             f"{where}: 'inputs.diner_order' must be [target, left, right], got {manifest['inputs']['diner_order']!r}"

@@ -10,9 +10,10 @@ Backends (``Predictor(bundle, backend=...)``):
 
 Both give the JAX model's probabilities to 1e-5 (tests/test_onnx.py). The graph is not trusted
 because its checksum agrees (anyone can re-sign a manifest): before a predictor uses it, it runs
-the graph on the bundle's check windows (``sonnet_jax.runtime.graph``: fixed ones, whose logits
-the exporter recorded, and fresh random ones) and refuses it (``BundleError`` naming the file) unless
-it matches the numpy forward of the checked weights to 1e-4; a graph holding non-finite tensors is
+the graph on the bundle's check windows (``sonnet_jax.runtime.graph``: fixed ones over the
+features' range, whose logits the exporter recorded, ones reaching far beyond that range, and
+fresh random ones) and refuses it (``BundleError`` naming the file) unless it matches the numpy
+forward of the checked weights to 1e-4 on every one; a graph holding non-finite tensors is
 refused when the bundle is loaded. ``"auto"`` refuses such a bundle too, rather than quietly
 falling back. Inputs are validated the
 same way for both: NaN or infinite values in windows or bite features are refused (``ValueError``
@@ -30,7 +31,7 @@ import numpy as np
 from sonnet_jax.arch import is_triplet
 
 from .bundle import Bundle, BundleError, check_graph_tensors, load_bundle
-from .graph import CHECK_FRESH, check_windows, logit_error, logit_tolerance
+from .graph import check_windows, fresh_windows, logit_error, logit_tolerance, range_windows
 from .manifest import ONNX, ONNX_INPUTS, ONNX_OUTPUT
 from .models import forward
 from .nn import sigmoid
@@ -160,15 +161,14 @@ class Predictor:
         )
 
     def _check_graph(self) -> float:
-        """The graph's logits on the check windows (``sonnet_jax.runtime.graph``: fixed ones and fresh
-        random ones) against the numpy forward of the bundle's weights, and the fixed ones' against the
-        logits the exporter recorded (manifest ``onnx.check_logits``); BundleError when they differ.
-        Returns the largest relative difference."""
+        """The graph's logits on the check windows (``sonnet_jax.runtime.graph``: fixed ones in the
+        features' range, range windows beyond it and fresh random ones) against the numpy forward of
+        the bundle's weights, and the fixed ones' against the logits the exporter recorded (manifest
+        ``onnx.check_logits``); BundleError when they differ. Returns the largest relative difference."""
         b = self.bundle
         where = b.path / b.manifest.get("onnx", {}).get("file", ONNX)
-        fixed = check_windows(b)
-        fresh = check_windows(b, n=CHECK_FRESH, rng=np.random.default_rng())
-        x = [np.concatenate([p, q]) for p, q in zip(fixed, fresh)]
+        parts = (check_windows(b), range_windows(b), fresh_windows(b, np.random.default_rng()))
+        x = [np.concatenate(p) for p in zip(*parts)]
         batch = self._inputs(*x)
         n = batch["left"].shape[0]
         z_np = self._numpy_logits(dict(batch))
