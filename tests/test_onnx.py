@@ -280,6 +280,88 @@ def test_swapped_graph_is_refused(onnx_bundles, tiny_data, tmp_path):  # noqa: F
             StreamingPredictor(bad, backend="onnx")
 
 
+def _feeds_above(graph: bytes, level: float, shift: float = 30.0) -> bytes:
+    """The bundle's own graph plus ``shift * [max(target) > level]`` on its logit: the same model
+    wherever every frame value stays below ``level``, feeding beyond it."""
+    from onnx import helper, numpy_helper
+
+    proto = onnx.load_from_string(graph)
+    for node in proto.graph.node:
+        node.output[:] = ["logit_raw" if o == "logit" else o for o in node.output]
+    proto.graph.initializer.extend(
+        [
+            numpy_helper.from_array(np.float32(level), "trigger_level"),
+            numpy_helper.from_array(np.float32(shift), "shift"),
+        ]
+    )
+    proto.graph.node.extend(
+        [
+            helper.make_node("ReduceMax", ["target"], ["target_max"], axes=[1, 2], keepdims=0),
+            helper.make_node("Greater", ["target_max", "trigger_level"], ["above"]),
+            helper.make_node("Cast", ["above"], ["above_f"], to=onnx.TensorProto.FLOAT),
+            helper.make_node("Mul", ["above_f", "shift"], ["bump"]),
+            helper.make_node("Add", ["logit_raw", "bump"], ["logit"]),
+        ]
+    )
+    onnx.checker.check_model(proto)
+    return proto.SerializeToString()
+
+
+@pytest.mark.parametrize("model,level", [("triplet-sonnet", 1500.0), ("triplet-tcn", 1500.0), ("triplet-sonnet", 3e5)])
+def test_graph_that_changes_beyond_the_feature_range_is_refused(onnx_bundles, tmp_path, model, level):
+    """A re-signed graph equal to the model on every input within the features' range (the fixed check
+    windows) but adding 30 to the logit where a target frame value exceeds ``level`` is refused at
+    load: the range windows reach beyond the range."""
+    import dataclasses
+
+    from sonnet_jax.runtime.graph import check_windows
+
+    _, target = onnx_bundles[model]
+    b = load_bundle(target)
+    graph = _feeds_above(b.onnx_bytes, level)
+    fixed = check_windows(b)
+    assert fixed[0].max() < level  # the windows in the range do not set it off: the old check passed it
+    raw = Predictor.__new__(Predictor)  # the edited graph is the model where values stay below the level
+    raw.bundle = dataclasses.replace(b, onnx_bytes=graph)
+    raw.dtype = np.dtype(np.float32)
+    sess = raw._onnx_session(None)
+    feeds = dict(zip(ONNX_IN, fixed))
+    z_edit = sess.run(None, feeds)[0]
+    z_good = Predictor(b, backend="onnx").logits(*fixed)
+    assert np.allclose(z_edit, z_good, atol=1e-5)
+    feeds["target"] = feeds["target"] + np.float32(level)
+    assert np.all(sess.run(None, feeds)[0] > Predictor(b, backend="numpy").logits(*feeds.values()) + 29)
+    bad = _resigned(target, tmp_path / "feeds-above", graph)
+    _one_line_refusal(bad, "does not compute the bundle's model")
+
+
+def test_range_windows_cover_the_feature_range_and_beyond(onnx_bundles, tiny_data, tmp_path):  # noqa: F811
+    """Per slot and column, the range windows reach from below the scaler's min to far above its max
+    (unscaled bundles: the pixel range 0..200 and beyond), bite features included."""
+    from sonnet_jax.runtime.graph import CHECK_REACH, check_windows, range_windows
+
+    _, cache = tiny_data
+    run = make_run(tmp_path / "loso", cache, "couplet-tcn", folds=("01",))
+    scaled = load_bundle(export_bundle(run, tmp_path / "b", fold="01", onnx=True))
+    unscaled = load_bundle(onnx_bundles["triplet-sonnet"][1])
+    assert scaled.scaled and not unscaled.scaled
+    for b in (scaled, unscaled):
+        lo = np.asarray(b.scaler_lo, np.float64) if b.scaled else np.zeros((3, b.width))
+        hi = np.asarray(b.scaler_hi, np.float64) if b.scaled else np.full((3, b.width), 200.0)
+        span = np.maximum(hi - lo, 1.0)
+        *xs, bite = range_windows(b)
+        assert bite.shape == (len(CHECK_REACH), 2) and bite[:, 0].max() > 120 * CHECK_REACH[-1] / 2
+        for d, x in enumerate(xs):
+            assert x.shape == (len(CHECK_REACH), b.frames, b.width)
+            top = x.max(axis=(1, 2)) - hi[d].max()
+            assert np.all(np.diff(top) > 0) and top[0] > 0  # every window beyond the range, each further
+            far = 0.5 * CHECK_REACH[-1] * span[d]  # the last window: every column far above and far below
+            assert np.all(x[-1].max(axis=0) > hi[d] + far) and np.all(x[-1].min(axis=0) < lo[d] - far)
+        *ys, _ = check_windows(b)
+        for d, y in enumerate(ys):
+            assert np.all(y >= lo[d] - 1e-3) and np.all(y <= hi[d] + np.maximum(1.0, hi[d] - lo[d]) + 1e-3)
+
+
 def test_constant_feed_graph_is_refused(onnx_bundles, tmp_path):
     _, target = onnx_bundles["triplet-sonnet"]
     b = load_bundle(target)
