@@ -18,7 +18,9 @@ A bundle is a directory::
   absolute path, a symbolic link), missing, of another size or checksum than the manifest says;
 - a manifest field that is missing, of the wrong type or out of range (``.manifest.check_manifest``:
   e.g. a decision threshold outside [0.1, 0.9], a non-positive fps or sampling period, a
-  ``model.config`` that ``sonnet_jax.config.ModelConfig`` refuses);
+  ``model.config`` that ``sonnet_jax.config.ModelConfig`` refuses, feature groups out of the
+  extractor's order);
+- a safetensors file whose tensors overlap or leave bytes unused (``.codec``);
 - a tensor missing, extra, of another dtype than float32 or of another shape than the manifest's
   model config implies (``.manifest.check_tensors``: the shapes ``sonnet_jax.arch.param_shapes``
   derives), non-finite weights or scaler, a negative BN variance;

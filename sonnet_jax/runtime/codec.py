@@ -6,7 +6,7 @@
 The reader refuses a damaged or forged file with a :class:`BundleError` naming it: a header that
 is not a JSON object, an entry whose shape is not a list of whole numbers, offsets that do not fit
 the shape or the file, a byte count (computed exactly, so that 2^32 x 2^32 x 4 cannot wrap around
-to 0) beyond the file. ``flatten``/``unflatten`` convert between nested dicts and the flat
+to 0) beyond the file, tensors whose bytes overlap or data bytes that belong to no tensor. ``flatten``/``unflatten`` convert between nested dicts and the flat
 ``"params/conv_a1/kernel"`` names a bundle stores.
 """
 
