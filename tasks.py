@@ -4,6 +4,7 @@
     python3 tasks.py demo               # install, then the main job: quick LOSO on synthetic HHCD, Table 2
     python3 tasks.py test [PYTEST ARGS] # install with the test extras, run pytest (every test; one worker per core)
     python3 tasks.py test -m "not slow" # the fast subset (the inner loop)
+    python3 tasks.py test-prod          # the production-compile subset, at XLA's default optimisation level
     python3 tasks.py lint               # ruff check, the private-import check, ruff format --check
     python3 tasks.py bench              # install, run the CI-size benchmark suite (writes benchmarks/report.md)
 
@@ -28,6 +29,32 @@ ROOT = Path(__file__).resolve().parent
 VENV = Path(os.environ.get("SONNET_JAX_VENV", ROOT / ".venv"))
 EXTRAS = {"demo": "", "test": "[test,keras,ray]", "bench": "[test,keras]", "lint": "[lint]"}
 OPTIONAL = {"demo": ("[onednn]",), "test": ("[onednn]", "[onnx]"), "bench": ("[onednn]", "[onnx]"), "lint": ()}
+
+
+# `tasks.py test-prod`: every other test compiles with XLA's backend (LLVM) optimisation off
+# (tests/conftest.py); these compile at XLA's default level, the code users run: the native, oneDNN and
+# Winograd parity tests, one batched-vs-sequential trainer oracle, one resume test, and the check that
+# the code XLA emits for them is optimised. About 90 s on the 2-core box.
+PROD_TESTS = (
+    "tests/test_ci_guard.py::test_the_tests_compile_at_the_level_asked",
+    "tests/test_onednn.py::test_onednn_matches_lax_forward_and_gradients",
+    "tests/test_winograd.py::test_native_matches_lax_forward_and_both_gradients",
+    "tests/test_winograd.py::test_native_both_tiles_match_lax",
+    "tests/test_winograd.py::test_every_model_conv_matches_lax",
+    "tests/test_trainer.py::test_vmap_equals_sequential[False]",
+    "tests/test_resume.py::test_same_exec_resume_is_byte_equal",
+)
+XLA_OPT_FLAG = "--xla_backend_optimization_level"
+
+
+def prod_env(environ=None) -> dict:
+    """The environment of `test-prod`: SONNET_JAX_TESTS_XLA_OPT=default (tests/conftest.py then keeps
+    XLA's level) and no optimisation level of the caller's in XLA_FLAGS."""
+    env = dict(os.environ if environ is None else environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(XLA_OPT_FLAG)]
+    env["XLA_FLAGS"] = " ".join(flags)
+    env["SONNET_JAX_TESTS_XLA_OPT"] = "default"
+    return env
 
 
 def _bin(name: str) -> Path:
@@ -131,10 +158,13 @@ def private_imports(paths: list[str], root: Path = ROOT) -> list[str]:
 def main() -> int:
     task = sys.argv[1] if len(sys.argv) > 1 else "demo"
     rest = sys.argv[2:]
-    if task not in EXTRAS:
-        sys.exit(f"unknown task {task!r}; choose from {sorted(EXTRAS)}")
-    install(task)
+    if task not in EXTRAS and task != "test-prod":
+        sys.exit(f"unknown task {task!r}; choose from {sorted([*EXTRAS, 'test-prod'])}")
+    install("test" if task == "test-prod" else task)
     os.chdir(ROOT)
+    if task == "test-prod":
+        cmd = [str(_bin("python")), "-m", "pytest", "-q", *_workers(rest), *PROD_TESTS, *rest]
+        return subprocess.call(cmd, env=prod_env())
     if task == "demo":
         return subprocess.call([str(_bin("sonnet-jax")), "demo", "--preset", "quick", *rest])
     if task == "test":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import stat
 import sys
 from pathlib import Path
@@ -190,3 +191,69 @@ def test_lint_refuses_private_names_imported_across_modules(tmp_path):
     assert tasks.private_imports(["sonnet_jax/sub"], root=tmp_path) == [
         "sonnet_jax/sub/c.py:2:20: private name `_canon` imported from `.d`"
     ]
+
+
+# ------------------------------------------------------------------ the production-compile subset
+
+
+def _emits_vector_code(tmp_path, env) -> bool:
+    """Whether XLA, in a process with ``env`` (and this process's XLA_FLAGS where ``env`` has none),
+    emits vector instructions for an elementwise kernel: LLVM vectorises only when it optimises."""
+    import subprocess
+
+    dump = tmp_path / "xla-dump"
+    env = {k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"}  # compile, not a cache hit
+    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_dump_to={dump}".strip()
+    code = "import jax, jax.numpy as jnp; jax.jit(lambda x: jnp.sin(x) * 2 + 1)(jnp.ones(4096)).block_until_ready()"
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    irs = list(dump.glob("*.ir-with-opt.ll"))
+    assert irs, f"XLA dumped no optimised IR into {dump}"
+    return any(re.search(r"<\d+ x float>", p.read_text()) for p in irs)
+
+
+def test_the_tests_compile_at_the_level_asked(tmp_path):
+    """The suite's processes compile with LLVM's optimisation off (tests/conftest.py); under
+    SONNET_JAX_TESTS_XLA_OPT=default (`tasks.py test-prod`) at XLA's default level: watched in the
+    code XLA emits for a process that inherits this one's environment."""
+    vector = _emits_vector_code(tmp_path, dict(os.environ))
+    assert vector == (os.environ.get("SONNET_JAX_TESTS_XLA_OPT") == "default")
+
+
+@pytest.mark.slow
+def test_test_prod_runs_its_subset_at_xlas_default_level(monkeypatch, tmp_path):
+    """`tasks.py test-prod` runs PROD_TESTS, every one of which names a test that exists, in an
+    environment whose pytest compiles at XLA's default level (its own check, run there, passes)."""
+    import ast
+    import subprocess
+
+    spec = importlib.util.spec_from_file_location("tasks_under_test", ROOT / "tasks.py")
+    tasks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tasks)
+    for node in tasks.PROD_TESTS:
+        path, name = node.split("::")
+        tree = ast.parse((ROOT / path).read_text())
+        assert name.split("[")[0] in {f.name for f in tree.body if isinstance(f, ast.FunctionDef)}, node
+    calls = []
+    monkeypatch.setattr(tasks, "install", lambda task: None)
+    monkeypatch.setattr(tasks.subprocess, "call", lambda cmd, **kw: calls.append((cmd, kw)) or 0)
+    monkeypatch.setattr(sys, "argv", ["tasks.py", "test-prod"])
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_dump_hlo_as_text")
+    assert tasks.main() == 0
+    ((cmd, kw),) = calls
+    assert cmd[1:4] == ["-m", "pytest", "-q"] and all(t in cmd for t in tasks.PROD_TESTS)
+    env = {**kw["env"], "CI": "false"}
+    assert env["XLA_FLAGS"] == "--xla_dump_hlo_as_text"  # the caller's other flags are kept
+    check = "tests/test_ci_guard.py::test_the_tests_compile_at_the_level_asked"
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider", check],
+        env={
+            k: v for k, v in env.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "SONNET_JAX_TESTS_XLA_CACHE_OWNER")
+        },
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
