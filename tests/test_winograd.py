@@ -354,6 +354,23 @@ def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatc
         W.calibrated_choice((15, 33), 32, 32)
 
 
+def test_no_timing_starts_where_its_result_cannot_be_stored(tmp_path, monkeypatch):
+    """A calibration folder that cannot be written (here: under a regular file) gives one warning
+    naming it, and no timing subprocess (whose result would be lost, at every run)."""
+    import subprocess
+
+    (tmp_path / "file").write_text("")
+    path = tmp_path / "file" / "calib.json"
+    monkeypatch.setattr(W, "calibration_path", lambda: path)
+    monkeypatch.setattr(W, "_warned", set())
+    monkeypatch.setenv(W.CALIBRATE_ENV, "1")
+    calls = []
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(cmd))
+    with pytest.warns(UserWarning, match=f"{path}: its folder cannot be written"):
+        assert W.calibrated_choice((15, 33), 32, 32) is None
+    assert calls == []
+
+
 def test_env_report_measures_nothing(tmp_path, monkeypatch):
     """`sonnet-jax env` says what "auto" picks for the paper window without timing anything itself."""
     import subprocess

@@ -446,7 +446,7 @@ def calibrated_choice(hw, cin: int, cout: int, path=None):
     (``python -m sonnet_jax.ops.winograd calibrate H W CIN COUT``: about half a minute, once per
     machine; a line on stderr says so), so a paper-size run picks its fastest conv by itself."""
     rec = load_calibration(path).get(shape_key(hw, cin, cout))
-    if rec is None and wants_calibration(hw, cin, cout):
+    if rec is None and wants_calibration(hw, cin, cout) and _writable(calibration_path() if path is None else path):
         import subprocess
         import sys
 
@@ -470,6 +470,20 @@ def calibrated_choice(hw, cin: int, cout: int, path=None):
         subprocess.run(cmd, env=env, check=False, stdout=subprocess.DEVNULL)
         rec = load_calibration(path).get(shape_key(hw, cin, cout))
     return rec
+
+
+def _writable(path) -> bool:
+    """Whether a calibration can be stored at ``path`` (a timing whose result cannot be kept is not
+    started: one warning naming the folder instead)."""
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            return True
+    except OSError as e:
+        _warn_once(path, f"its folder cannot be written ({e.strerror or e}); conv shapes are not calibrated")
+        return False
 
 
 def _save_record(key: str, rec: dict, path=None) -> None:
@@ -566,10 +580,16 @@ def _main(argv=None) -> int:
         c.add_argument(n, type=int)
     c.add_argument("--batch", type=int, default=CALIBRATION_BATCH)
     a = ap.parse_args(argv)
+    import sys
+
     from . import onednn
 
     onednn.ensure_built()
-    rec = calibrate((a.height, a.width), a.cin, a.cout, a.batch)
+    try:
+        rec = calibrate((a.height, a.width), a.cin, a.cout, a.batch)
+    except OSError as e:
+        print(f"calibration not stored in {calibration_path()}: {e.strerror or e}", file=sys.stderr)
+        return 1
     print(f"{shape_key((a.height, a.width), a.cin, a.cout)}: {rec}")
     return 0
 
