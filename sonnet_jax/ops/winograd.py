@@ -317,7 +317,7 @@ def _read_calibration_file(path) -> tuple[dict, str | None]:
 
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # no calibration file there
         return {}, None
     except OSError as e:
         return {}, f"unreadable ({e.strerror or e}); ignored"
