@@ -71,6 +71,8 @@ def install(task: str) -> None:
     stamp = VENV / f".installed-{task}"
     digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
     if stamp.exists() and stamp.read_text() == digest:
+        if "[onednn]" in OPTIONAL[task]:  # a changed C++ source (or a damaged cached library) builds anew
+            build_onednn()
         return
     py = str(_bin("python"))
     subprocess.check_call([py, "-m", "pip", "install", "-q", "--upgrade", "pip"])

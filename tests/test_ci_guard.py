@@ -4,6 +4,7 @@ oneDNN build's output when the build fails."""
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
 import re
@@ -128,6 +129,23 @@ def test_tasks_is_quiet_when_the_onednn_build_works(monkeypatch, tmp_path, capsy
     tasks = _tasks(monkeypatch, tmp_path, "jax backend: cpu", "oneDNN convolution: built and loaded", 0)
     assert tasks.build_onednn() is True
     assert capsys.readouterr().out == ""
+
+
+@pytest.mark.skipif(os.name == "nt", reason="a POSIX script stands in for the venv's sonnet-jax")
+def test_tasks_builds_the_library_on_an_installed_venv_too(monkeypatch, tmp_path, capsys):
+    """An install whose stamp is current still runs `env --build` (a no-op when the cached library is
+    intact): a changed C++ source gets a library of its own hash before the tests look for it."""
+    tasks = _tasks(monkeypatch, tmp_path, "", "oneDNN convolution: built and loaded", 0)
+    (tmp_path / "venv" / "bin" / "python").write_text("")
+    digest = hashlib.sha256((tasks.ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    for task in ("test", "lint"):
+        (tmp_path / "venv" / f".installed-{task}").write_text(digest)
+    built = []
+    monkeypatch.setattr(tasks, "build_onednn", lambda: built.append(1) or True)
+    monkeypatch.setattr(tasks.subprocess, "check_call", lambda *a, **k: pytest.fail("reinstalled"))
+    tasks.install("test")
+    tasks.install("lint")  # no [onednn] extra: nothing to build
+    assert built == [1]
 
 
 def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
