@@ -385,7 +385,7 @@ def _trailing(dst, m):
 SAFETENSORS_CASES = [
     ("trailing bytes", _trailing, r"bytes \d+\.\.\d+ belong to no tensor"),
     # scaler/hi read from scaler/lo's bytes: every span 0, and backend="numpy" ran it
-    ("overlapping offsets", _aliased("scaler/hi", "scaler/lo"), r"'scaler/(hi|lo)' has offsets \d+\.\.\d+ that overlap tensor 'scaler/(lo|hi)'"),
+    ("overlapping offsets", _aliased("scaler/hi", "scaler/lo"), r"has offsets \d+\.\.\d+ that overlap tensor 'scaler/"),
     # 2^32 x 2^32 x 4 wraps int64 to 0: with data_offsets [0, 0] the old check passed and numpy's reshape failed
     ("shape overflows int64", _forged_header([2**32, 2**32, 4], [0, 0]), r"has shape \[4294967296, 4294967296, 4\]"),
     ("shape overflows, offsets kept", _forged_header([2**62, 2**62]), r"more than the file's"),

@@ -6,8 +6,9 @@
 The reader refuses a damaged or forged file with a :class:`BundleError` naming it: a header that
 is not a JSON object, an entry whose shape is not a list of whole numbers, offsets that do not fit
 the shape or the file, a byte count (computed exactly, so that 2^32 x 2^32 x 4 cannot wrap around
-to 0) beyond the file, tensors whose bytes overlap or data bytes that belong to no tensor. ``flatten``/``unflatten`` convert between nested dicts and the flat
-``"params/conv_a1/kernel"`` names a bundle stores.
+to 0) beyond the file, tensors whose bytes overlap or data bytes that belong to no tensor.
+``flatten``/``unflatten`` convert between nested dicts and the flat ``"params/conv_a1/kernel"``
+names a bundle stores.
 """
 
 from __future__ import annotations
@@ -104,7 +105,7 @@ def parse_safetensors(data: bytes, path: str | os.PathLike = "<bytes>") -> tuple
             )
         end, last = max(end, b), name if b > a else last
     end = 0
-    for a, b, name in sorted(spans):
+    for a, b, _ in sorted(spans):
         if a != end:
             raise BundleError(f"{path}: bytes {end}..{a} belong to no tensor: a damaged or forged header")
         end = b
