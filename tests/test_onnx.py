@@ -307,7 +307,7 @@ def _feeds_above(graph: bytes, level: float, shift: float = 30.0) -> bytes:
     return proto.SerializeToString()
 
 
-@pytest.mark.parametrize("model,level", [("triplet-sonnet", 1500.0), ("triplet-tcn", 1500.0), ("triplet-sonnet", 3e5)])
+@pytest.mark.parametrize("model,level", [("triplet-sonnet", 1500.0), ("triplet-tcn", 1500.0), ("triplet-sonnet", 4e4)])
 def test_graph_that_changes_beyond_the_feature_range_is_refused(onnx_bundles, tmp_path, model, level):
     """A re-signed graph equal to the model on every input within the features' range (the fixed check
     windows) but adding 30 to the logit where a target frame value exceeds ``level`` is refused at

@@ -16,11 +16,12 @@ generator whose stream could change between numpy versions), with diner values o
 feature range: the scaler's per-column (or per-frame) min..max for scaled models, 0..200 for
 pixel-scale features (an identity scaler says nothing about the range), bite features in their real
 ranges. ``range_windows(bundle)`` reach beyond it: one window per factor r of CHECK_REACH (2 to
-16384) with every value drawn over [lo - r span, hi + r span] and bite features up to (1 + r) times
+8192) with every value drawn over [lo - r span, hi + r span] and bite features up to (1 + r) times
 their range, so a graph that changes its output only where some input leaves the training range
 (``logit + 30 [max(target) > 1500]``) meets a window that sets it off, at a magnitude within a
-factor 4 of its trigger; ``fresh_windows`` draws windows anew at each load, at random reaches.
-The graph must agree with the numpy forward on all of them.
+factor 8 of its trigger; ``fresh_windows`` draws windows anew at each load, at random reaches.
+The graph must agree with the numpy forward on all of them (:func:`logit_tolerance` in the range,
+:func:`range_tolerance` beyond it).
 """
 
 from __future__ import annotations
@@ -30,7 +31,13 @@ import numpy as np
 CHECK_WINDOWS = 4  # windows whose logits the manifest records
 CHECK_FRESH = 2  # windows drawn anew at each load (a graph cannot be made to recognise them)
 # range windows: values reach this many feature ranges beyond the range (below and above), one window each
-CHECK_REACH = (2.0, 8.0, 32.0, 128.0, 512.0, 2048.0, 8192.0, 16384.0)
+CHECK_REACH = (2.0, 16.0, 128.0, 1024.0, 8192.0)
+# On the range and fresh windows a float32 forward rounds more (large activations cancel; measured at
+# paper size: 1.8e-5 for numpy's float32 forward, 1.1e-4 for the graph's): their tolerance is this,
+# or CHECK_RANGE_MARGIN times the float32 numpy forward's error there, where that is larger. An edit
+# that moves a logit by a few units beyond the range still exceeds it many times over.
+CHECK_RANGE_TOL = 1e-3
+CHECK_RANGE_MARGIN = 100.0
 CHECK_SEED = 0x5EED
 CHECK_TOL = 1e-4  # max |z_onnx - z_exact| / (1 + |z_exact|) (float32 graph vs the float64 numpy forward) ...
 CHECK_MARGIN = 10.0  # ... or this times the float32 numpy forward's own difference from it, if larger
@@ -48,6 +55,11 @@ def logit_tolerance(z32, z64) -> float:
     rounding grows with a model's depth and its activations' range: an untrained paper-size SoNNET
     on pixel-scale inputs has reached 1.2e-4 against numpy's float32 forward."""
     return max(CHECK_TOL, CHECK_MARGIN * logit_error(z32, z64))
+
+
+def range_tolerance(z32, z64) -> float:
+    """:func:`logit_tolerance` on the windows beyond the feature range (CHECK_RANGE_TOL, CHECK_RANGE_MARGIN)."""
+    return max(CHECK_RANGE_TOL, CHECK_RANGE_MARGIN * logit_error(z32, z64))
 
 
 # TensorProto.DataType

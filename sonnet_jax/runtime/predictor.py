@@ -31,7 +31,7 @@ import numpy as np
 from sonnet_jax.arch import is_triplet
 
 from .bundle import Bundle, BundleError, check_graph_tensors, load_bundle
-from .graph import check_windows, fresh_windows, logit_error, logit_tolerance, range_windows
+from .graph import check_windows, fresh_windows, logit_error, logit_tolerance, range_tolerance, range_windows
 from .manifest import ONNX, ONNX_INPUTS, ONNX_OUTPUT
 from .models import forward
 from .nn import sigmoid
@@ -169,11 +169,12 @@ class Predictor:
         where = b.path / b.manifest.get("onnx", {}).get("file", ONNX)
         parts = (check_windows(b), range_windows(b), fresh_windows(b, np.random.default_rng()))
         x = [np.concatenate(p) for p in zip(*parts)]
+        k = len(parts[0][0])  # the fixed windows, in the features' range; then the ones reaching beyond it
         batch = self._inputs(*x)
         n = batch["left"].shape[0]
         z_np = self._numpy_logits(dict(batch))
         z64 = self._numpy_logits(dict(batch), np.float64)
-        tol = logit_tolerance(z_np, z64)
+        tol, tol_far = logit_tolerance(z_np[:k], z64[:k]), range_tolerance(z_np[k:], z64[k:])
         try:
             z = self._run_onnx(batch)
         except Exception as e:
@@ -194,14 +195,16 @@ class Predictor:
                     f"{where}: the numpy forward of the weights differs from the logits recorded at export "
                     f"('onnx.check_logits') by {e_rec:.2e} (relative; tolerance {tol:.2g}); refusing the graph"
                 )
-        err = logit_error(z, z64)
-        if not err <= tol:
-            raise BundleError(
-                f"{where}: the ONNX graph does not compute the bundle's model: its logits on the check windows "
-                f"differ from the numpy forward of the weights by {err:.2e} (relative; tolerance {tol:.2g}; "
-                "another model's or export's graph, or an edited one); refusing it (backend='numpy' runs the weights)"
-            )
-        return err
+        err, err_far = logit_error(z[:k], z64[:k]), logit_error(z[k:], z64[k:])
+        for e, t, which in ((err, tol, "in the features' range"), (err_far, tol_far, "beyond the features' range")):
+            if not e <= t:
+                raise BundleError(
+                    f"{where}: the ONNX graph does not compute the bundle's model: its logits on the check windows "
+                    f"{which} differ from the numpy forward of the weights by {e:.2e} (relative; tolerance {t:.2g}; "
+                    "another model's or export's graph, or an edited one); refusing it (backend='numpy' runs the "
+                    "weights)"
+                )
+        return max(err, err_far)
 
     def _run_onnx(self, batch) -> np.ndarray:
         feeds = {k: np.ascontiguousarray(batch[k], np.float32) for k in ONNX_INPUTS}
