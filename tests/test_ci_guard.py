@@ -235,8 +235,13 @@ def test_the_tests_compile_at_the_level_asked(tmp_path):
     """The suite's processes compile with LLVM's optimisation off (tests/conftest.py); under
     SONNET_JAX_TESTS_XLA_OPT=default (`tasks.py test-prod`) at XLA's default level: watched in the
     code XLA emits for a process that inherits this one's environment."""
-    vector = _emits_vector_code(tmp_path, dict(os.environ))
-    assert vector == (os.environ.get("SONNET_JAX_TESTS_XLA_OPT") == "default")
+    default = os.environ.get("SONNET_JAX_TESTS_XLA_OPT") == "default"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if ("--xla_backend_optimization_level" in flags) == default or (
+        not default and "--xla_backend_optimization_level=0" not in flags
+    ):
+        pytest.skip("XLA_FLAGS sets an optimisation level of its own")
+    assert _emits_vector_code(tmp_path, dict(os.environ)) == default
 
 
 @pytest.mark.slow
