@@ -235,8 +235,8 @@ def build(force: bool = False, verbose: bool = False) -> Path:
             os.unlink(tmp)
             said = proc.stderr.strip()[-4000:] or proc.stdout.strip()[-4000:] or "no output"
             msg = (
-                f"building the oneDNN convolution failed: {cxx} exited with status {proc.returncode} "
-                f"({' '.join(cmd)}):\n{said}"
+                f"building the oneDNN convolution failed: {cxx} exited with status {proc.returncode}: {said}\n"
+                f"(the command: {' '.join(cmd)})"
             )
             when = time.strftime("%Y-%m-%d %H:%M:%S")
             _write_atomic(build_error_path(out), json.dumps({"when": when, "error": msg}))
