@@ -34,7 +34,7 @@ OPTIONAL = {"demo": ("[onednn]",), "test": ("[onednn]", "[onnx]"), "bench": ("[o
 # `tasks.py test-prod`: every other test compiles with XLA's backend (LLVM) optimisation off
 # (tests/conftest.py); these compile at XLA's default level, the code users run: the native, oneDNN and
 # Winograd parity tests, one batched-vs-sequential trainer oracle, one resume test, and the check that
-# the code XLA emits for them is optimised. About 90 s on the 2-core box.
+# the code XLA emits for them is optimised. 94 s in one process on the 2-core box (README).
 PROD_TESTS = (
     "tests/test_ci_guard.py::test_the_tests_compile_at_the_level_asked",
     "tests/test_onednn.py::test_onednn_matches_lax_forward_and_gradients",
