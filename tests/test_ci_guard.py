@@ -4,8 +4,10 @@ oneDNN build's output when the build fails."""
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
+import re
 import stat
 import sys
 from pathlib import Path
@@ -129,6 +131,23 @@ def test_tasks_is_quiet_when_the_onednn_build_works(monkeypatch, tmp_path, capsy
     assert capsys.readouterr().out == ""
 
 
+@pytest.mark.skipif(os.name == "nt", reason="a POSIX script stands in for the venv's sonnet-jax")
+def test_tasks_builds_the_library_on_an_installed_venv_too(monkeypatch, tmp_path, capsys):
+    """An install whose stamp is current still runs `env --build` (a no-op when the cached library is
+    intact): a changed C++ source gets a library of its own hash before the tests look for it."""
+    tasks = _tasks(monkeypatch, tmp_path, "", "oneDNN convolution: built and loaded", 0)
+    (tmp_path / "venv" / "bin" / "python").write_text("")
+    digest = hashlib.sha256((tasks.ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    for task in ("test", "lint"):
+        (tmp_path / "venv" / f".installed-{task}").write_text(digest)
+    built = []
+    monkeypatch.setattr(tasks, "build_onednn", lambda: built.append(1) or True)
+    monkeypatch.setattr(tasks.subprocess, "check_call", lambda *a, **k: pytest.fail("reinstalled"))
+    tasks.install("test")
+    tasks.install("lint")  # no [onednn] extra: nothing to build
+    assert built == [1]
+
+
 def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
     """The reasons the real optional-part tests skip with (their marks, pytest.importorskip's text)
     are the ones the guard turns into failures; the CPU-dependent bf16 reason is not."""
@@ -190,3 +209,74 @@ def test_lint_refuses_private_names_imported_across_modules(tmp_path):
     assert tasks.private_imports(["sonnet_jax/sub"], root=tmp_path) == [
         "sonnet_jax/sub/c.py:2:20: private name `_canon` imported from `.d`"
     ]
+
+
+# ------------------------------------------------------------------ the production-compile subset
+
+
+def _emits_vector_code(tmp_path, env) -> bool:
+    """Whether XLA, in a process with ``env`` (and this process's XLA_FLAGS where ``env`` has none),
+    emits vector instructions for an elementwise kernel: LLVM vectorises only when it optimises."""
+    import subprocess
+
+    dump = tmp_path / "xla-dump"
+    env = {k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"}  # compile, not a cache hit
+    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_dump_to={dump}".strip()
+    code = "import jax, jax.numpy as jnp; jax.jit(lambda x: jnp.sin(x) * 2 + 1)(jnp.ones(4096)).block_until_ready()"
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    irs = list(dump.glob("*.ir-with-opt.ll"))
+    assert irs, f"XLA dumped no optimised IR into {dump}"
+    return any(re.search(r"<\d+ x float>", p.read_text()) for p in irs)
+
+
+def test_the_tests_compile_at_the_level_asked(tmp_path):
+    """The suite's processes compile with LLVM's optimisation off (tests/conftest.py); under
+    SONNET_JAX_TESTS_XLA_OPT=default (`tasks.py test-prod`) at XLA's default level: watched in the
+    code XLA emits for a process that inherits this one's environment."""
+    default = os.environ.get("SONNET_JAX_TESTS_XLA_OPT") == "default"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if ("--xla_backend_optimization_level" in flags) == default or (
+        not default and "--xla_backend_optimization_level=0" not in flags
+    ):
+        pytest.skip("XLA_FLAGS sets an optimisation level of its own")
+    assert _emits_vector_code(tmp_path, dict(os.environ)) == default
+
+
+@pytest.mark.slow
+def test_test_prod_runs_its_subset_at_xlas_default_level(monkeypatch, tmp_path):
+    """`tasks.py test-prod` runs PROD_TESTS, every one of which names a test that exists, in an
+    environment whose pytest compiles at XLA's default level (its own check, run there, passes)."""
+    import ast
+    import subprocess
+
+    spec = importlib.util.spec_from_file_location("tasks_under_test", ROOT / "tasks.py")
+    tasks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tasks)
+    for node in tasks.PROD_TESTS:
+        path, name = node.split("::")
+        tree = ast.parse((ROOT / path).read_text())
+        assert name.split("[")[0] in {f.name for f in tree.body if isinstance(f, ast.FunctionDef)}, node
+    calls = []
+    monkeypatch.setattr(tasks, "install", lambda task: None)
+    monkeypatch.setattr(tasks.subprocess, "call", lambda cmd, **kw: calls.append((cmd, kw)) or 0)
+    monkeypatch.setattr(sys, "argv", ["tasks.py", "test-prod"])
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_dump_hlo_as_text")
+    assert tasks.main() == 0
+    ((cmd, kw),) = calls
+    assert cmd[1:4] == ["-m", "pytest", "-q"] and all(t in cmd for t in tasks.PROD_TESTS)
+    env = {**kw["env"], "CI": "false"}
+    assert env["XLA_FLAGS"] == "--xla_dump_hlo_as_text"  # the caller's other flags are kept
+    check = "tests/test_ci_guard.py::test_the_tests_compile_at_the_level_asked"
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider", check],
+        env={
+            k: v for k, v in env.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "SONNET_JAX_TESTS_XLA_CACHE_OWNER")
+        },
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]

@@ -267,6 +267,69 @@ def test_auto_follows_the_calibration(tmp_path, monkeypatch):
     assert "not calibrated" in C.auto_choice(k.shape, 1, "float32", x.shape)[1]
 
 
+BAD_RECORDS = {  # what a damaged or hand-edited calibration file may hold in place of a record
+    "list": [1, 2],
+    "string": "winograd",
+    "times-list": {"choice": "winograd", "baseline": "onednn", "times": [1.0, 2.0], "batch": 8},
+    "time-string": {
+        "choice": "winograd",
+        "baseline": "onednn",
+        "times": {"onednn": "2.0", "winograd": 1.0},
+        "batch": 8,
+    },
+}
+
+
+@pytest.mark.parametrize("bad", sorted(BAD_RECORDS))
+def test_bad_calibration_records_are_ignored_with_one_warning(tmp_path, monkeypatch, bad):
+    """A record that does not fit the schema is skipped by `env` and by "auto" (the paper-size conv
+    path) with one warning naming the file; the other records are still used."""
+    from sonnet_jax import hostenv
+
+    key = W.shape_key((90, 173), 64, 64)
+    good = {"choice": "winograd", "baseline": "onednn", "times": {"onednn": 2.0, "winograd": 1.0}, "batch": 8}
+    monkeypatch.setattr(W, "_warned", set())
+    path = _plant(tmp_path, monkeypatch, {key: BAD_RECORDS[bad], W.shape_key((90, 173), 32, 32): good})
+    with pytest.warns(UserWarning) as got:
+        lines = hostenv._winograd_lines(C)
+        choice, why = C.auto_choice((3, 3, 64, 64), 1, "float32", (1, 90, 173, 64))
+    msgs = [str(w.message) for w in got if "calibration" in str(w.message)]
+    assert len(msgs) == 1 and str(path) in msgs[0] and "1 record(s) ignored" in msgs[0], msgs
+    assert choice is None and "not calibrated" in why  # the bad record is as good as none
+    assert any("90x173:32->32 -> winograd" in line for line in lines)  # the good one still counts
+    assert C.auto_choice((3, 3, 32, 32), 1, "float32", (1, 90, 173, 32))[0] == "winograd"
+
+
+def _within(seconds, fn):
+    """fn()'s result, or AssertionError when it blocks longer than ``seconds`` (a daemon thread)."""
+    import threading
+
+    out = []
+    t = threading.Thread(target=lambda: out.append(fn()), daemon=True)
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), f"blocked for more than {seconds} s"
+    return out[0]
+
+
+def test_a_fifo_in_place_of_the_calibration_file_never_blocks(tmp_path, monkeypatch):
+    import os
+
+    from sonnet_jax import hostenv
+
+    monkeypatch.setattr(W, "_warned", set())
+    path = tmp_path / "calib.json"
+    os.mkfifo(path)
+    monkeypatch.setattr(W, "calibration_path", lambda: path)
+    monkeypatch.setenv("SONNET_JAX_CONV_CALIBRATE", "0")
+    with pytest.warns(UserWarning, match=f"{path}: not a regular file"):
+        assert _within(10, W.load_calibration) == {}
+        _within(10, lambda: hostenv._winograd_lines(C))
+    times = {"onednn": 2.0, "winograd": 1.0}
+    rec = _within(10, lambda: W.store_calibration((6, 7), 32, 32, times, "onednn", 1))  # replaces it
+    assert path.is_file() and W.load_calibration() == {W.shape_key((6, 7), 32, 32): rec}
+
+
 def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatch):
     """Under SONNET_JAX_CONV_CALIBRATE=auto (the default) a missing paper-window shape is timed once, in
     a subprocess; the small presets' shapes are not; =0 never, =1 always."""
@@ -289,6 +352,23 @@ def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatc
     monkeypatch.setenv(W.CALIBRATE_ENV, "sometimes")
     with pytest.raises(ValueError, match="choose auto, 1 or 0"):
         W.calibrated_choice((15, 33), 32, 32)
+
+
+def test_no_timing_starts_where_its_result_cannot_be_stored(tmp_path, monkeypatch):
+    """A calibration folder that cannot be written (here: under a regular file) gives one warning
+    naming it, and no timing subprocess (whose result would be lost, at every run)."""
+    import subprocess
+
+    (tmp_path / "file").write_text("")
+    path = tmp_path / "file" / "calib.json"
+    monkeypatch.setattr(W, "calibration_path", lambda: path)
+    monkeypatch.setattr(W, "_warned", set())
+    monkeypatch.setenv(W.CALIBRATE_ENV, "1")
+    calls = []
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(cmd))
+    with pytest.warns(UserWarning, match=f"{path}: its folder cannot be written"):
+        assert W.calibrated_choice((15, 33), 32, 32) is None
+    assert calls == []
 
 
 def test_env_report_measures_nothing(tmp_path, monkeypatch):
@@ -529,6 +609,30 @@ def test_native_on_a_cpu_without_avx2_is_refused_by_name(tmp_path, monkeypatch):
     monkeypatch.setattr(onednn, "winograd_native_support", lambda: (False, why))
     with pytest.raises(ValueError, match="cannot run here: the CPU lacks AVX2"):
         C.conv2d(jnp.ones((1, 5, 5, 16)), jnp.ones((3, 3, 16, 16)), impl="winograd_native")
+
+
+@needs_native
+def test_native_kernels_refuse_a_cpu_said_to_lack_avx2(monkeypatch):
+    """The C++ handlers' own AVX2 + FMA check (what a caller skipping the Python check meets on such a
+    CPU): told by SONNET_JAX_CPU_NO_AVX2 that the CPU lacks them, every pass returns an error that
+    reaches Python as an exception naming it; the process lives on and the conv runs once it is unset."""
+    x, k = jnp.ones((1, 5, 5, 16)), jnp.ones((3, 3, 16, 16))
+    geom = ((1, 1), (1, 1), (1, 1), (1, 1), 0, onednn.NATIVE_TILE)
+    g = jnp.ones((1, 5, 5, 16))
+    fwd = jax.jit(lambda x, k: onednn._conv(x, k, geom, (5, 5)))
+    bwd = jax.jit(jax.grad(lambda x, k: jnp.vdot(onednn._conv(x, k, geom, (5, 5)), g), (0, 1)))
+    monkeypatch.setenv(onednn.NO_AVX2_ENV, "1")
+    assert onednn.winograd_native_support() == (
+        False,
+        f"the CPU lacks AVX2 + FMA, which the native Winograd kernels use ({onednn.NO_AVX2_ENV} says so)",
+    )
+    for fn in (fwd, bwd):
+        with pytest.raises(Exception, match="winograd conv: the CPU lacks AVX2 \\+ FMA"):
+            jax.block_until_ready(fn(x, k))
+    with pytest.raises(ValueError, match="cannot run here: the CPU lacks AVX2"):
+        C.conv2d(x, k, impl="winograd_native")
+    monkeypatch.setenv(onednn.NO_AVX2_ENV, "0")
+    _close(fwd(x, k), _ref(x, k, (1, 1), "same", (1, 1)), "forward once the CPU is said to have AVX2")
 
 
 @needs_native
