@@ -401,3 +401,82 @@ def test_sigkill_at_a_random_moment_resumes_with_a_lowered_chunk(cache, referenc
     runners.run_loso(cache, run, out, exe2, quiet=True)
     assert json.loads((out / "timings.json").read_text())["fold_chunk"] == 2
     _assert_same_results(out, reference, atol=1e-4)
+
+
+# every scaler mode with a real model: unscaled (identity, per column), per column, per (frame, column)
+SCALER_MODES = {
+    "unscaled": ("triplet-sonnet", {}),
+    "column": ("triplet-tcn", {"train.scale": "minmax", "train.scaler_granularity": "column"}),
+    "frame-column": ("triplet-tcn", {"train.scale": "minmax", "train.scaler_granularity": "frame-column"}),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", list(SCALER_MODES))
+def test_killed_run_resumes_in_every_scaler_mode(cache, tmp_path, monkeypatch, capsys, mode):
+    """A real model's `loso` killed after its first resume-state save resumes from that state in every
+    scaler mode (no "damaged resume state", no state.damaged-* folder, the saved epochs not retrained)
+    and ends with the uninterrupted run's results."""
+    from sonnet_jax.train import runners
+    from sonnet_jax.train import scheduler as S
+
+    model, sets = SCALER_MODES[mode]
+    run, exe = resolve("tiny", model, {"exec.fold_chunk": 2, **SETS, **sets})
+    runners.run_loso(cache, run, tmp_path / "ref", exe, quiet=True)
+    real_save = R.RunDir.save_state
+
+    def save_then_die(self, state):
+        real_save(self, state)
+        raise Killed
+
+    monkeypatch.setattr(R.RunDir, "save_state", save_then_die)
+    with pytest.raises(Killed):
+        runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
+    monkeypatch.setattr(R.RunDir, "save_state", real_save)
+    restored = []
+    real_restore = S.SlotRun.restore
+    monkeypatch.setattr(S.SlotRun, "restore", lambda self, *a: restored.append(1) or real_restore(self, *a))
+    capsys.readouterr()
+    runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
+    assert "damaged resume state" not in capsys.readouterr().err
+    assert not list((tmp_path / "run").glob("state.damaged-*"))
+    assert restored == [1]  # continued from the saved state, not retrained from the finished folds
+    _assert_same_results(tmp_path / "run", tmp_path / "ref")
+
+
+@pytest.mark.slow
+def test_killed_grid_group_resumes_with_the_frame_column_scaler(cache, tmp_path, monkeypatch, capsys):
+    """A sweep group's state (two learning rates of a per-(frame, column)-scaled TCN batched in one job)
+    resumes from its saved state, not from the finished folds, to the uninterrupted group's results."""
+    from sonnet_jax.train import runners
+    from sonnet_jax.train import scheduler as S
+
+    sets = {"exec.fold_chunk": 4, **SETS, "train.scale": "minmax", "train.scaler_granularity": "frame-column"}
+    runs = [resolve("tiny", "triplet-tcn", {**sets, "train.lr": lr})[0] for lr in (3e-3, 1e-3)]
+    exe = resolve("tiny", "triplet-tcn", sets)[1]
+
+    def grid(root):
+        outs = [tmp_path / root / f"p{i}" for i in range(2)]
+        runners.run_loso_grid(cache, runs, outs, exe, state_dir=tmp_path / root / "group", quiet=True)
+        return outs
+
+    ref = grid("ref")
+    real_save = R.RunDir.save_state
+
+    def save_then_die(self, state):
+        real_save(self, state)
+        raise Killed
+
+    monkeypatch.setattr(R.RunDir, "save_state", save_then_die)
+    with pytest.raises(Killed):
+        grid("run")
+    monkeypatch.setattr(R.RunDir, "save_state", real_save)
+    restored = []
+    real_restore = S.SlotRun.restore
+    monkeypatch.setattr(S.SlotRun, "restore", lambda self, *a: restored.append(1) or real_restore(self, *a))
+    capsys.readouterr()
+    outs = grid("run")
+    assert "damaged resume state" not in capsys.readouterr().err
+    assert not list((tmp_path / "run" / "group").glob("state.damaged-*")) and restored == [1]
+    for a, b in zip(outs, ref):
+        _assert_same_results(a, b)

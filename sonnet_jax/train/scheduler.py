@@ -44,7 +44,7 @@ class FoldResult:
     best_val_loss: float
     best_val_f1: float
     variables: dict  # host numpy {"params", "batch_stats"}, literal gamma layout
-    scaler: dict  # {"lo", "hi"} (3, F) or identity
+    scaler: dict  # {"lo", "hi"}: the engine's scaler_shape, (3, F) or (3, T, F); identity unscaled
     curves: list = field(default_factory=list)
     point: int = 0  # grid batching: index of the point in `points`
     hyper: GridPoint | None = None  # grid batching: (gamma, lr) of the point; None: the engine's own
@@ -363,7 +363,7 @@ def check_resume(engine: Engine, plans: list[FoldPlan], resume: dict, n_points: 
     want = {
         "state": jax.tree_util.tree_leaves(template),
         "best": jax.tree_util.tree_leaves(template.variables),
-        "scaler": [np.zeros((3, engine.spec.width))] * 2,
+        "scaler": [np.zeros(engine.scaler_shape)] * 2,  # (3, F), or (3, T, F) per (frame, column)
     }
     try:
         rows = list(resume["slots"]) + list(resume.get("parked", []))
