@@ -576,3 +576,36 @@ def test_sweep_out_never_touches_foreign_folders(cache, tmp_path):
     with pytest.raises(ValueError, match="not a sonnet-jax sweep"):
         S.run_sweep(_cfg(cache), mine, quiet=True)
     assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+
+
+@pytest.mark.slow
+def test_report_labels_selection_on_the_test_session(cache, tmp_path):
+    """A variant whose points validated on the test session (train.validation="test-session") chose its
+    (lr) per fold on test data: the report says so on that row and in words, and never claims its
+    validation windows came from the training sessions; the split variant keeps the fair wording."""
+    cfg = S.sweep_from_dict(
+        {
+            "name": "ontest",
+            "preset": "tiny",
+            "data": {"source": str(cache), "fps": 5.0},
+            "grid": {"model": ["triplet-tcn"], "lr": [3e-3, 1e-3]},
+            "options": {"train.max_epochs": 1},
+            "select": {"over": ["gamma", "lr"]},
+            "variants": {"split": {}, "ontest": {"train.validation": "test-session"}},
+        }
+    )
+    res = S.run_sweep(cfg, tmp_path / "sw", quiet=True)
+    assert not res["failed"] and len(res["ran"]) == 4
+    md = R.report_sweep(tmp_path / "sw", plots=False)
+    nested = md.split("### Table 2 layout")[1].split("### Best on test")[0]
+    rows = [ln.split("|")[1].strip() for ln in nested.splitlines() if ln.startswith("| Triplet-TCN")]
+    (ontest,) = [k for k in rows if "ontest" in k]
+    (split,) = [k for k in rows if "split" in k]
+    assert "TEST-SET SELECTION" in ontest and "TEST-SET SELECTION" not in split
+    assert "training sessions only, except in the rows marked TEST-SET SELECTION" in md
+    assert "chosen on the test session" in md
+    # a sweep of test-session points only: no claim of training-session validation anywhere
+    only = dict(cfg.raw, variants={"ontest": {"train.validation": "test-session"}})
+    S.run_sweep(S.sweep_from_dict(only), tmp_path / "only", quiet=True)
+    md = R.report_sweep(tmp_path / "only", plots=False)
+    assert "training sessions only" not in md and "TEST-SET SELECTION" in md

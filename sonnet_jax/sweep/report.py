@@ -128,9 +128,28 @@ def _order(keys, selected):
     return sorted(keys, key=k)
 
 
-def _nested_table(selected, keys, over, metric, ablation: bool = False) -> str:
+TEST_SELECTION = "TEST-SET SELECTION"
+
+
+def points_validated_on_test(sweep_dir: Path) -> set[str]:
+    """The names of the sweep's points whose runs validated on their test session
+    (``train.validation = "test-session"`` in the run's config.json): their validation scores are test
+    scores, so a selection over them is a selection on test data."""
+    out = set()
+    for cfg in sorted(Path(sweep_dir).glob("points/*/config.json")):
+        try:
+            train = json.loads(cfg.read_text())["run"]["train"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if isinstance(train, dict) and train.get("validation") == "test-session":
+            out.add(cfg.parent.name)
+    return out
+
+
+def _nested_table(selected, keys, over, metric, ablation: bool = False, on_test: frozenset = frozenset()) -> str:
     best, ps = paired_tests(selected, keys, metric)
     lab = _labels(selected, keys, ablation)
+    lab = {k: f"{v} — {TEST_SELECTION}" if k in on_test else v for k, v in lab.items()}
     table = summary_table({lab[k]: selected[k]["summary"] for k in keys})
     cells = [
         ["best" if ps[k] is None else ("—" if math.isnan(ps[k]) else f"{ps[k]:.3g}")]
@@ -179,22 +198,45 @@ def report_sweep(
     over = [c for c in over if c in df.columns]
     selected = nested_select(df, criterion, over)
     crit_txt = "lowest validation loss" if criterion == "val_loss" else "highest validation F1"
+    keys = list(selected)
+    tested = points_validated_on_test(sweep_dir)
+    on_test = frozenset(k for k in keys if tested & set(selected[k]["points"])) if over else frozenset()
     if over:
+        axes = ", ".join(over)
+        if on_test and len(on_test) == len(keys):
+            where = (
+                f'**{TEST_SELECTION}: every point ran with train.validation = "test-session", so each '
+                f"fold's validation windows are its test session and the ({axes}) was chosen on the test "
+                "session: these scores are optimistic, not a fair estimate.** "
+            )
+        elif on_test:
+            where = (
+                "The validation windows are drawn from the fold's training sessions only, except in the "
+                f'rows marked {TEST_SELECTION}: their points ran with train.validation = "test-session", '
+                f"so their ({axes}) was chosen on the test session and their scores are optimistic, not a "
+                "fair estimate. "
+            )
+        else:
+            where = "The validation windows are drawn from the fold's training sessions only. "
         parts += [
-            f"Nested selection: for each test session, the ({', '.join(over)}) with the {crit_txt} on "
-            "the validation windows of that fold (drawn from its training sessions only); the fold's "
-            "score is that point's test score. Mean ± std (population) over test sessions.",
+            f"Nested selection: for each test session, the ({axes}) with the {crit_txt} on the validation "
+            f"windows of that fold; the fold's score is that point's test score. {where}"
+            "Mean ± std (population) over test sessions.",
             "",
         ]
     else:
         parts += ["One grid point per row (nothing to select). Mean ± std (population) over test sessions.", ""]
-    keys = list(selected)
     if "variant" in df.columns and (df["variant"] == "reference").any():
         parts += errata_section(selected, keys)
     full = _order([k for k in keys if _isnan(selected[k]["variant"].get("drop", ""))], selected)
     abl_models = {selected[k]["variant"]["model"] for k in keys if not _isnan(selected[k]["variant"].get("drop", ""))}
     if full:
-        parts += ["### Table 2 layout (nested selection)", "", _nested_table(selected, full, over, metric), ""]
+        parts += [
+            "### Table 2 layout (nested selection)",
+            "",
+            _nested_table(selected, full, over, metric, on_test=on_test),
+            "",
+        ]
     for m in sorted(abl_models):
         rows = [k for k in keys if selected[k]["variant"]["model"] == m]
         rows.sort(
@@ -207,7 +249,7 @@ def report_sweep(
         parts += [
             f"### Table 1 layout: {PAPER_NAMES.get(m, m)} ablations (nested selection)",
             "",
-            _nested_table(selected, rows, over, metric, ablation=True),
+            _nested_table(selected, rows, over, metric, ablation=True, on_test=on_test),
             "",
         ]
     opt = best_on_test(df, metric, over)

@@ -30,12 +30,14 @@ def _key(row, cols) -> tuple:
 def nested_select(df: pd.DataFrame, criterion: str = "val_loss", over: list[str] = ("gamma", "lr")) -> dict:
     """Nested selection: for every variant (model, drop, ...) and outer fold (test session), choose the
     grid point with the best validation score of THAT fold (val_loss lowest, or val_f1 highest; the
-    validation windows come from the fold's training sessions only); the reported score of the fold is
-    the chosen point's test score. Ties and all-missing validation scores (baselines have none) go to
-    the first point in grid order, flagged with selected_by="grid-order".
+    validation windows come from the fold's training sessions only, unless the points ran with
+    train.validation="test-session": the report marks such rows as test-set selection); the reported
+    score of the fold is the chosen point's test score. Ties and all-missing validation scores
+    (baselines have none) go to the first point in grid order, flagged with selected_by="grid-order".
 
     Returns {variant_key: {"variant": {col: value}, "summary": metrics.aggregate(...),
-    "chosen": DataFrame (one row per fold: the chosen point's row plus selected_by)}}.
+    "chosen": DataFrame (one row per fold: the chosen point's row plus selected_by),
+    "points": the variant's point names}}.
     """
     from sonnet_jax.eval import metrics as M
 
@@ -64,7 +66,8 @@ def nested_select(df: pd.DataFrame, criterion: str = "val_loss", over: list[str]
             chosen.append(r)
         ch = pd.DataFrame(chosen).reset_index(drop=True)
         summary = M.aggregate(ch[["session", *M.METRIC_NAMES]].to_dict("records"))
-        out[vk] = {"variant": dict(zip(vcols, vk)), "summary": summary, "chosen": ch}
+        points = list(dict.fromkeys(sub["point"])) if "point" in sub.columns else []
+        out[vk] = {"variant": dict(zip(vcols, vk)), "summary": summary, "chosen": ch, "points": points}
     return out
 
 
