@@ -9,6 +9,7 @@ import json
 import os
 import sys
 import time
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -28,7 +29,8 @@ ALL_MODELS = NEURAL + BASELINES
 
 def auto_fold_chunk(engine, n_tasks: int, max_train: int, exe: ExecConfig) -> int:
     """Slots per chunk: exec.fold_chunk if set, else the most tasks whose compiled epoch fits the
-    memory budget (XLA's own memory analysis; halving from all tasks, compiles are reused)."""
+    memory budget (XLA's own memory analysis; halving from all tasks, compiles are reused). When the
+    analysis fails, one slot (the smallest footprint) with a warning naming the reason."""
     if exe.strategy == "sequential" or n_tasks == 1:
         return 1
     if exe.fold_chunk > 0:
@@ -46,8 +48,15 @@ def auto_fold_chunk(engine, n_tasks: int, max_train: int, exe: ExecConfig) -> in
     while k > 1:
         try:
             need = engine.epoch_memory_bytes(k, steps)
-        except Exception:  # memory analysis is best effort on some backends
-            return k
+        except Exception as e:  # memory analysis is best effort on some backends: the smallest chunk
+            warnings.warn(
+                f"exec.fold_chunk=0: XLA's memory analysis of a {k}-slot epoch failed "
+                f"({type(e).__name__}: {str(e)[:200]}); training one task at a time. Set "
+                "exec.fold_chunk to choose the chunk",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return 1
         if need <= budget:
             return k
         k = max(1, min(k // 2, int(k * budget / max(need, 1))))
