@@ -190,6 +190,9 @@ def plan_run(
     from sonnet_jax.train.folds import steps_per_epoch
     from sonnet_jax.train.runners import auto_fold_chunk, fold_plans, load_run_data, make_engine
 
+    for name, v in (("nodes", nodes), ("points", points), ("steps", steps)):
+        if isinstance(v, bool) or int(v) != v or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
     if windows is None:
         windows, spec = load_run_data(cache, run)
     else:

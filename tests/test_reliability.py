@@ -46,3 +46,40 @@ def test_failed_memory_analysis_gives_one_slot_and_a_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert auto_fold_chunk(_fake_engine(fails), 12, 100, ExecConfig(fold_chunk=3)) == 3
+
+
+# ---------------------------------------------------------------------------------------------------
+# plan: --steps, --nodes, --points must be positive
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["plan", "--steps", "0"],
+        ["plan", "--steps", "-1"],
+        ["plan", "--nodes", "0"],
+        ["plan", "--points", "-2"],
+        ["loso", "--dry-run", "--nodes", "-1"],
+        ["sweep", "sweeps/quick.toml", "--dry-run", "--steps", "0"],
+    ],
+)
+def test_plan_counts_must_be_positive(argv, tmp_path, capsys):
+    """Refused by the parser with the option and the value, before any data is read (the cache
+    named here does not exist)."""
+    from sonnet_jax.cli import main
+
+    opt, val = argv[-2], argv[-1]
+    if argv[0] != "sweep":
+        argv += ["--model", "triplet-tcn", "--cache", str(tmp_path / "nothing")]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {opt}: must be an integer >= 1, got {val!r}" in err
+
+
+def test_plan_run_refuses_non_positive_steps():
+    from sonnet_jax.plan import plan_run
+
+    for kw in ({"steps": 0}, {"nodes": -1}, {"points": 0}):
+        with pytest.raises(ValueError, match=f"{next(iter(kw))} must be an integer >= 1"):
+            plan_run("no-such-cache", None, None, **kw)

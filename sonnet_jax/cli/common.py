@@ -15,6 +15,17 @@ PRESETS = PRESET_NAMES
 SHORTCUTS = {"gamma": "model.gamma", "lr": "train.lr", "seed": "train.seed", "drop": "data.drop"}
 
 
+def positive_int(s: str) -> int:
+    """An argparse type: an integer >= 1 (a count of steps, nodes, points)."""
+    try:
+        v = int(s)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {s!r}")
+    return v
+
+
 def csv_list(s: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in s.split(",") if x.strip()) if s else ()
 

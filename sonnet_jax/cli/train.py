@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from sonnet_jax.cli.common import PRESETS, add_run_options, csv_list, resolve_args
+from sonnet_jax.cli.common import PRESETS, add_run_options, csv_list, positive_int, resolve_args
 
 
 def cmd_loso(a) -> int:
@@ -72,8 +72,12 @@ def _add_plan_options(s, dry_run: bool) -> None:
             help="train nothing: print the fold-epochs to expect, the step time measured here and the projected "
             "wall time (as `sonnet-jax plan`)",
         )
-    s.add_argument("--nodes", type=int, default=1, help="project the wall time on this many Ray nodes too (plan)")
-    s.add_argument("--steps", type=int, default=3, help="steps of the compiled epoch the plan times (default 3)")
+    s.add_argument(
+        "--nodes", type=positive_int, default=1, help="project the wall time on this many Ray nodes too (plan)"
+    )
+    s.add_argument(
+        "--steps", type=positive_int, default=3, help="steps of the compiled epoch the plan times (default 3)"
+    )
 
 
 def cmd_sweep(a) -> int:
@@ -199,7 +203,9 @@ def register(sub) -> None:
     s.add_argument("--model", required=True, choices=ALL_MODELS)
     s.add_argument("--cache", required=True, help="window cache directory")
     add_run_options(s)
-    s.add_argument("--points", type=int, default=1, help="grid points of these shapes (e.g. 12 for gamma x lr)")
+    s.add_argument(
+        "--points", type=positive_int, default=1, help="grid points of these shapes (e.g. 12 for gamma x lr)"
+    )
     _add_plan_options(s, dry_run=False)
     s.set_defaults(fn=cmd_plan)
 
