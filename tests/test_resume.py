@@ -413,10 +413,13 @@ SCALER_MODES = {
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", list(SCALER_MODES))
-def test_killed_run_resumes_in_every_scaler_mode(cache, tmp_path, monkeypatch, capsys, mode):
-    """A real model's `loso` killed after its first resume-state save resumes from that state in every
-    scaler mode (no "damaged resume state", no state.damaged-* folder, the saved epochs not retrained)
-    and ends with the uninterrupted run's results."""
+@pytest.mark.parametrize("kill_at,chunk", [(1, 2), (3, 3)], ids=["same-chunk", "idle-rows-new-chunk"])
+def test_killed_run_resumes_in_every_scaler_mode(cache, tmp_path, monkeypatch, capsys, mode, kill_at, chunk):
+    """A real model's `loso` (fold chunk 2) killed after a resume-state save resumes from that state in
+    every scaler mode (no "damaged resume state", no state.damaged-* folder, the saved epochs not
+    retrained) and ends with the uninterrupted run's results. Killed after the first save, it resumes
+    with the same chunk; after the third (the first two folds done, the others not started), with
+    chunk 3, whose slots start from identity rows."""
     from sonnet_jax.train import runners
     from sonnet_jax.train import scheduler as S
 
@@ -424,10 +427,13 @@ def test_killed_run_resumes_in_every_scaler_mode(cache, tmp_path, monkeypatch, c
     run, exe = resolve("tiny", model, {"exec.fold_chunk": 2, **SETS, **sets})
     runners.run_loso(cache, run, tmp_path / "ref", exe, quiet=True)
     real_save = R.RunDir.save_state
+    n = {"saves": 0}
 
     def save_then_die(self, state):
         real_save(self, state)
-        raise Killed
+        n["saves"] += 1
+        if n["saves"] == kill_at:
+            raise Killed
 
     monkeypatch.setattr(R.RunDir, "save_state", save_then_die)
     with pytest.raises(Killed):
@@ -437,11 +443,12 @@ def test_killed_run_resumes_in_every_scaler_mode(cache, tmp_path, monkeypatch, c
     real_restore = S.SlotRun.restore
     monkeypatch.setattr(S.SlotRun, "restore", lambda self, *a: restored.append(1) or real_restore(self, *a))
     capsys.readouterr()
-    runners.run_loso(cache, run, tmp_path / "run", exe, quiet=True)
+    exe2 = resolve("tiny", model, {"exec.fold_chunk": chunk, **SETS, **sets})[1]
+    runners.run_loso(cache, run, tmp_path / "run", exe2, quiet=True)
     assert "damaged resume state" not in capsys.readouterr().err
     assert not list((tmp_path / "run").glob("state.damaged-*"))
     assert restored == [1]  # continued from the saved state, not retrained from the finished folds
-    _assert_same_results(tmp_path / "run", tmp_path / "ref")
+    _assert_same_results(tmp_path / "run", tmp_path / "ref", atol=0.0 if chunk == 2 else 1e-4)
 
 
 @pytest.mark.slow

@@ -193,8 +193,8 @@ class SlotRun:
             fresh = tmap(np.asarray, self.engine.init_fold(0))
             one = lambda tree: tmap(lambda a: np.repeat(np.asarray(a)[None], len(sel), 0), tree)  # noqa: E731
             st_k, best_k = one(fresh), one(fresh.variables)
-            F = self.engine.spec.width
-            sc_k = (np.zeros((len(sel), 3, F), np.float32), np.ones((len(sel), 3, F), np.float32))
+            shape = (len(sel),) + self.engine.scaler_shape  # identity rows, replaced as tasks are laid in
+            sc_k = (np.zeros(shape, np.float32), np.ones(shape, np.float32))
         else:
             st_k, best_k, sc_k = pick(state, sel), pick(best, sel), pick(scaler, sel)
         self.st, self.best = tmap(jnp.asarray, st_k), tmap(jnp.asarray, best_k)
