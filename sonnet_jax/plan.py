@@ -41,15 +41,33 @@ def projection(
     val_time_s: float = 0.0,
     compile_s: float = 0.0,
     best_epoch: int | None = None,
+    save_time_s: float = 0.0,
+    setup_s: float = 0.0,
+    task_s: float = 0.0,
+    recompiles_typical: int = 0,
+    recompiles_max: int = 0,
 ) -> dict:
     """Fold-epochs and wall seconds of a LOSO run (or a grid of ``points`` runs) from a measured step.
 
     ``step_time_s``: one optimizer step of a full chunk (``fold_chunk`` slots); ``val_time_s``: one
     validation pass of a full chunk (every epoch ends with one); ``compile_s``: compiling the epoch
-    (once per process: once locally, once per Ray task). Returns fold_epochs_{min,typical,max},
+    (once per process: once locally, once per Ray task). ``save_time_s``: the resume checkpoints of one
+    epoch call (a save over ``exec.checkpoint_every``); ``setup_s``: the first use of the host-side
+    programs (a fold's init, its slot's update, validation and test metrics), once per process;
+    ``task_s``: what a task costs beyond its epochs (init into a slot, the fold checkpoint, evaluation
+    at its shapes); ``recompiles_typical`` / ``recompiles_max``: further compiles of the epoch (each
+    ``compile_s``) for the other steps-per-epoch and slot counts it may meet (every distinct one
+    typically, every pairing at most). Returns fold_epochs_{min,typical,max},
     epochs_per_task_{min,typical,max}, tasks, chunks, waves, and seconds_{min,typical,max} (this
     machine, the local backend) and ray_seconds_{min,typical,max} (``nodes`` nodes)."""
-    for name, v in (("step_time_s", step_time_s), ("val_time_s", val_time_s), ("compile_s", compile_s)):
+    for name, v in (
+        ("step_time_s", step_time_s),
+        ("val_time_s", val_time_s),
+        ("compile_s", compile_s),
+        ("save_time_s", save_time_s),
+        ("setup_s", setup_s),
+        ("task_s", task_s),
+    ):
         if not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be finite and >= 0, got {v}")
     for name, v in (
@@ -63,6 +81,8 @@ def projection(
     ):
         if int(v) != v or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {v}")
+    if not (0 <= recompiles_typical <= recompiles_max):
+        raise ValueError(f"need 0 <= recompiles_typical <= recompiles_max, got {recompiles_typical}, {recompiles_max}")
     best = patience if best_epoch is None else int(best_epoch)
     if best < 0:
         raise ValueError(f"best_epoch must be >= 0, got {best_epoch}")
@@ -73,7 +93,7 @@ def projection(
         "typical": min(epoch_cap, best + patience + 1),
         "max": epoch_cap,
     }
-    epoch_call = steps_per_epoch * step_time_s + val_time_s  # one epoch of a full chunk
+    epoch_call = steps_per_epoch * step_time_s + val_time_s + save_time_s  # one epoch of a full chunk
     chunks = math.ceil(tasks / chunk)
     waves = math.ceil(chunks / nodes)
     out = {
@@ -84,12 +104,17 @@ def projection(
         "waves": waves,
         "epoch_call_s": epoch_call,
         "best_epoch_assumed": best,
+        "recompiles_typical": recompiles_typical,
+        "recompiles_max": recompiles_max,
     }
+    once = setup_s + compile_s  # a process's (a Ray task's) first compiles
+    recompiles = {"min": 0, "typical": recompiles_typical, "max": recompiles_max}
     for k, e in per_task.items():
+        extra = recompiles[k] * compile_s
         out[f"epochs_per_task_{k}"] = e
         out[f"fold_epochs_{k}"] = tasks * e
-        out[f"seconds_{k}"] = compile_s + tasks * e / chunk * epoch_call
-        out[f"ray_seconds_{k}"] = waves * (compile_s + e * epoch_call)
+        out[f"seconds_{k}"] = once + extra + tasks * e / chunk * epoch_call + tasks * task_s
+        out[f"ray_seconds_{k}"] = waves * (once + extra + e * epoch_call + chunk * task_s)
     return out
 
 
@@ -124,18 +149,21 @@ def human(seconds: float) -> str:
 # ---------------------------------------------------------------------------------------------------
 # calibration: the run's own compiled epoch, a few steps
 # ---------------------------------------------------------------------------------------------------
-def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2) -> dict:
+def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2, rehearse: bool = False) -> dict:
     """Seconds of one optimizer step and one validation pass for a full chunk of ``n_slots`` folds,
     with the engine's own compiled program (its epoch driver, conv implementation, shapes), on the
     first folds' real batches. The epoch is compiled for ``steps`` steps first (compile_s); then
-    ``reps`` calls are timed and the fastest is kept (a shared machine only ever slows a call)."""
+    ``reps`` calls are timed and the fastest is kept (a shared machine only ever slows a call).
+    With ``rehearse``, also what the run costs beyond its epochs (:func:`rehearse_tasks`)."""
     from sonnet_jax.train.folds import epoch_batches
     from sonnet_jax.train.scheduler import SlotRun
 
     B = engine.tcfg.batch_size
     chosen = [plans[i % len(plans)] for i in range(n_slots)]
     run = SlotRun(engine, list({p.fold_id: p for p in chosen}.values()), None)
+    t0 = time.perf_counter()
     run.start(run.tasks, n_slots)
+    start_s = time.perf_counter() - t0
     K = len(run.slots)
     idx = np.zeros((steps, K, B), np.int32)
     for k, t in enumerate(run.slots):
@@ -163,13 +191,60 @@ def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2) -> 
         t0 = time.perf_counter()
         run.validate()
         vt.append(time.perf_counter() - t0)
-    return {
+    out = {
         "step_time_s": min(times) / steps,
         "val_time_s": min(vt),
         "compile_s": compile_s if compile_s > 0 else first,
         "calibration_steps": steps,
         "fold_chunk": K,
         "loss_finite": bool(np.all(np.isfinite(np.asarray(loss)))),
+    }
+    if rehearse:
+        out.update(rehearse_tasks(engine, plans, run, K, steps, start_s, epoch_s=min(times) + min(vt)))
+    return out
+
+
+def rehearse_tasks(engine, plans, run, K: int, steps: int, start_s: float, epoch_s: float) -> dict:
+    """What a run costs beyond its epochs, measured: a resume checkpoint of the calibration's slots
+    (``save_s``), then twice K whole tasks of one epoch of ``steps`` steps (the folds' own validation
+    and test windows, their fold checkpoints and evaluation, into a temporary run directory). The
+    second round's time less its epoch call is ``task_s`` x K; the first round's surplus over the
+    second, plus the first slot fill, is ``setup_s`` (first use of the host-side programs)."""
+    import copy
+    import dataclasses
+    import tempfile
+
+    from sonnet_jax.train.rundir import RunDir
+    from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
+
+    B = engine.tcfg.batch_size
+    eng = copy.copy(engine)  # one epoch a task; the compiled programs are shared
+    eng.tcfg = dataclasses.replace(engine.tcfg, max_epochs=1)
+    short = [dataclasses.replace(p, train_idx=np.asarray(p.train_idx)[: steps * B]) for p in plans]
+    with tempfile.TemporaryDirectory(prefix="sonnet-jax-plan-") as tmp:
+        rd = RunDir(tmp)
+        state = run.state()
+        rd.save_state(state)  # the first write imports and opens what the later ones reuse
+        t0 = time.perf_counter()
+        rd.save_state(state)
+        save_s = time.perf_counter() - t0
+        rounds = []
+        for r in range(2):
+            part = [short[(r * K + i) % len(short)] for i in range(K)]
+            part = list({p.fold_id: p for p in part}.values())
+            t0 = time.perf_counter()
+            res, _ = train_folds(
+                eng, part, n_slots=K, progress=Progress(on_fold_done=rd.save_fold, save_state=rd.save_state)
+            )
+            evaluate_folds(eng, res, n_slots=K)
+            rounds.append((time.perf_counter() - t0, len(part)))
+    (t1, n1), (t2, n2) = rounds
+    task_s = max(0.0, t2 - epoch_s - save_s) / n2
+    return {
+        "save_s": save_s,
+        "task_s": task_s,
+        "setup_s": start_s + max(0.0, t1 - t2 * n1 / n2),
+        "rehearsed_tasks": n1 + n2,
     }
 
 
@@ -205,6 +280,7 @@ def plan_run(
         "points": points,
         "windows": len(windows),
         "train_windows_max": max(len(p.train_idx) for p in plans),
+        "train_windows": [len(p.train_idx) for p in plans],
         "batch_size": t.batch_size,
         "epoch_cap": t.max_epochs,
         "patience": t.patience,
@@ -215,9 +291,11 @@ def plan_run(
     S = steps_per_epoch(base["train_windows_max"], t.batch_size)
     engine = make_engine(run, exe, spec, windows)
     chunk = auto_fold_chunk(engine, len(plans) * points, base["train_windows_max"], exe)
-    cal = calibrate(engine, plans, min(chunk, len(plans)), steps=min(steps, S))
+    cal = calibrate(engine, plans, min(chunk, len(plans)), steps=min(steps, S), rehearse=True)
     # a chunk wider than one run's folds (a grid): its step costs about chunk / K times the one measured
     scale = chunk / cal["fold_chunk"]
+    every = exe.checkpoint_every
+    typ, most = epoch_shapes(plans, t.batch_size, min(chunk, len(plans) * points))
     proj = projection(
         cal["step_time_s"] * scale,
         S,
@@ -230,8 +308,27 @@ def plan_run(
         val_time_s=cal["val_time_s"] * scale,
         compile_s=cal["compile_s"],
         best_epoch=best_epoch,
+        save_time_s=cal["save_s"] * scale / every if every else 0.0,
+        setup_s=cal["setup_s"],
+        task_s=cal["task_s"],
+        recompiles_typical=typ - 1,
+        recompiles_max=most - 1,
     )
     return {**base, "neural": True, "steps_per_epoch": S, "calibration": cal, "chunk_scale": scale, **proj}
+
+
+def epoch_shapes(plans, batch_size: int, chunk: int) -> tuple[int, int]:
+    """How many epoch programs a run compiles: typically one per distinct steps-per-epoch of its folds
+    (an epoch call runs its slots' longest); at most that times the slot counts compaction halves the
+    chunk to (sonnet_jax/train/scheduler.py)."""
+    from sonnet_jax.train.folds import steps_per_epoch
+
+    n_steps = len({steps_per_epoch(len(p.train_idx), batch_size) for p in plans})
+    sizes, k = 1, chunk
+    while k > 1:
+        k //= 2
+        sizes += 1
+    return n_steps, n_steps * sizes
 
 
 def format_plan(p: dict) -> str:
@@ -252,6 +349,9 @@ def format_plan(p: dict) -> str:
         f"validation {c['val_time_s']:.3g} s an epoch",
         f"  fold chunk {p['fold_chunk']}"
         + (f" (step scaled x{p['chunk_scale']:.2g})" if p["chunk_scale"] != 1 else ""),
+        f"  beyond the epochs (rehearsed on {c['rehearsed_tasks']} one-epoch tasks): {c['setup_s']:.1f} s first use, "
+        f"{c['task_s']:.2g} s a task (init, fold checkpoint, evaluation), {c['save_s']:.2g} s a resume checkpoint; "
+        f"at most {p['recompiles_max']} more compiles of the epoch ({p['recompiles_typical']} typical)",
         f"  this machine: typical {human(p['seconds_typical'])} "
         f"(at least {human(p['seconds_min'])}, at most {human(p['seconds_max'])})",
         f"  {p['nodes']} Ray node{'s' if p['nodes'] > 1 else ''} of this kind: {p['chunks']} tasks in "

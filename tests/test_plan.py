@@ -36,9 +36,48 @@ def test_projection_grid_nodes_cap_and_best_epoch():
     assert P.projection(1.0, 4, 6, 50, 3, 100, 1)["fold_chunk"] == 6  # a chunk is at most every task
 
 
+def test_projection_counts_what_lies_beyond_the_epochs():
+    """Checkpoints each epoch call, a first use once per process, a cost per task, and re-compiles of
+    the epoch (typical and at most) go into the seconds; locally once, on Ray once per task."""
+    base = P.projection(1.0, 4, 6, 5, 3, 2, 1)
+    p = P.projection(
+        1.0,
+        4,
+        6,
+        5,
+        3,
+        2,
+        1,
+        save_time_s=0.5,
+        setup_s=7.0,
+        task_s=0.25,
+        recompiles_typical=1,
+        recompiles_max=3,
+        compile_s=2.0,
+    )
+    assert p["epoch_call_s"] == base["epoch_call_s"] + 0.5
+    # 6 tasks x 4 epochs (min: patience + 1) or 5 (typical and max: the cap) over 2 slots: 12 or 15 epoch
+    # calls of 4.5 s; + 6 x 0.25 s; + 7 s + 2 s once; + the re-compiles of 2 s
+    assert p["seconds_min"] == pytest.approx(7 + 2 + 12 * 4.5 + 6 * 0.25)
+    assert p["seconds_typical"] == pytest.approx(7 + 2 + 15 * 4.5 + 6 * 0.25 + 1 * 2.0)
+    assert p["seconds_max"] == pytest.approx(7 + 2 + 15 * 4.5 + 6 * 0.25 + 3 * 2.0)
+    assert p["ray_seconds_min"] == pytest.approx(3 * (7 + 2 + 4 * 4.5 + 2 * 0.25))  # 3 chunks in 3 waves
+    with pytest.raises(ValueError, match="recompiles"):
+        P.projection(1.0, 4, 6, 5, 3, 2, 1, recompiles_typical=2, recompiles_max=1)
+
+
 @pytest.mark.parametrize(
     "kw",
-    [{"step_time_s": -1.0}, {"step_time_s": math.nan}, {"folds": 0}, {"fold_chunk": 0}, {"nodes": 0}, {"points": 1.5}],
+    [
+        {"step_time_s": -1.0},
+        {"step_time_s": math.nan},
+        {"folds": 0},
+        {"fold_chunk": 0},
+        {"nodes": 0},
+        {"points": 1.5},
+        {"task_s": -1.0},
+        {"setup_s": math.inf},
+    ],
 )
 def test_projection_refuses_bad_input(kw):
     args = {"step_time_s": 1.0, "steps_per_epoch": 3, "folds": 4, "epoch_cap": 5, "patience": 2, "fold_chunk": 2}
@@ -72,15 +111,34 @@ def test_plan_wires_calibration_into_projection(tiny_cache, monkeypatch):
 
     seen = {}
 
-    def fake_calibrate(engine, plans, n_slots, *, steps=3, reps=2):
-        seen.update(n_slots=n_slots, steps=steps, batch=engine.tcfg.batch_size, folds=len(plans))
-        return {"step_time_s": 0.5, "val_time_s": 0.25, "compile_s": 2.0, "calibration_steps": steps, "fold_chunk": 2}
+    def fake_calibrate(engine, plans, n_slots, *, steps=3, reps=2, rehearse=False):
+        seen.update(n_slots=n_slots, steps=steps, batch=engine.tcfg.batch_size, folds=len(plans), rehearse=rehearse)
+        cal = {"step_time_s": 0.5, "val_time_s": 0.25, "compile_s": 2.0, "calibration_steps": steps, "fold_chunk": 2}
+        return {**cal, "save_s": 0.125, "setup_s": 3.0, "task_s": 0.75, "rehearsed_tasks": 4}
 
     monkeypatch.setattr(P, "calibrate", fake_calibrate)
     run, exe = resolve("tiny", "triplet-tcn", {"data.fps": 5.0, "exec.fold_chunk": 2})
     p = P.plan_run(tiny_cache, run, exe, nodes=2, steps=2)
-    assert seen == {"n_slots": 2, "steps": 2, "batch": 16, "folds": p["folds"]} and p["folds"] >= 2
-    want = P.projection(0.5, p["steps_per_epoch"], p["folds"], 3, 2, 2, 2, val_time_s=0.25, compile_s=2.0)
+    assert seen == {"n_slots": 2, "steps": 2, "batch": 16, "folds": p["folds"], "rehearse": True} and p["folds"] >= 2
+    # every distinct steps-per-epoch of the folds typically; x the chunk and its half (compaction) at most
+    n_steps = len({math.ceil(n / 16) for n in p["train_windows"]})
+    assert (p["recompiles_typical"], p["recompiles_max"]) == (n_steps - 1, 2 * n_steps - 1)
+    want = P.projection(
+        0.5,
+        p["steps_per_epoch"],
+        p["folds"],
+        3,
+        2,
+        2,
+        2,
+        val_time_s=0.25,
+        compile_s=2.0,
+        save_time_s=0.125,  # a resume checkpoint every epoch (exec.checkpoint_every = 1)
+        setup_s=3.0,
+        task_s=0.75,
+        recompiles_typical=n_steps - 1,
+        recompiles_max=2 * n_steps - 1,
+    )
     assert {k: p[k] for k in want} == want
     assert "2 Ray nodes" in P.format_plan(p)
 
@@ -127,7 +185,7 @@ def test_paper_scale_table_and_grid():
     ]
     ps = {"rows": rows, "skipped": [{"label": "couplet-tcn keras", "why": "time budget spent"}], "folds": 29}
     text = "\n".join(paper_scale_section({"paper_scale": {**ps, "grid": "gamma 4 x lr 3", "grid_points": 12}}))
-    assert "## Paper scale on this machine" in text and "| 2.50x |" in text
+    assert "## Paper scale on this machine" in text and "| 20x |" in text
     assert "skipped couplet-tcn keras: time budget spent" in text
 
 
@@ -150,3 +208,41 @@ def test_sweep_dry_run_plans_each_group_and_trains_nothing(tiny_cache, tmp_path,
     assert by["triplet-tcn"]["points"] == 2 and by["triplet-tcn"]["tasks"] == 2 * by["triplet-tcn"]["folds"]
     assert steps == [1]  # one calibration for the batched group of two lr points
     assert not any((tmp_path / "sw" / "points").rglob("summary.json"))  # nothing trained
+
+
+@pytest.mark.slow
+def test_projection_agrees_with_a_real_run(tiny_cache):
+    """`plan` in one process, the `loso` it plans in another (each pays its own first compiles, as a
+    user's commands do): the run's training and evaluation seconds are within a factor of 2 of the
+    projection (tiny preset, fold chunk 1: every fold runs the epoch cap, so the fold-epochs are exact
+    and only the time per fold-epoch and what lies beyond it are projected). Without the first use, the
+    per-task costs and the checkpoints the projection was 3-5x below the run here."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    # no shared persistent compilation cache: each process compiles, as a user's commands do
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"} | {"PYTHONPATH": str(root)}
+    sets = {"data.fps": 5.0, "exec.fold_chunk": 1}
+    code = (
+        "import json, sys; from sonnet_jax.config import resolve; from sonnet_jax.plan import plan_run; "
+        f"run, exe = resolve('tiny', 'triplet-tcn', {sets!r}); p = plan_run(sys.argv[1], run, exe); "
+        "print(json.dumps({k: p[k] for k in ('seconds_min', 'seconds_max', 'fold_epochs_typical')}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(tiny_cache)], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    plan = json.loads(out.stdout.strip().splitlines()[-1])
+    run_dir = Path(tiny_cache).parent / "planned-run"
+    cmd = [sys.executable, "-m", "sonnet_jax.cli", "loso", "--cache", str(tiny_cache), "--model", "triplet-tcn"]
+    cmd += ["--preset", "tiny", "--out", str(run_dir), "--quiet"] + [
+        x for k, v in sets.items() for x in ("--set", f"{k}={v}")
+    ]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    t = json.loads((run_dir / "timings.json").read_text())
+    assert t["fold_epochs"] == plan["fold_epochs_typical"]
+    real = t["train_seconds"] + t["evaluate_seconds"]
+    assert plan["seconds_min"] / 2 <= real <= plan["seconds_max"] * 2, (real, plan)
