@@ -47,13 +47,26 @@ def diner_id(session: str | int, position: int) -> str:
     return f"{int(session):02d}_{int(position)}"
 
 
+SHOWN_CHARS = 40  # the most characters of an input value an error message quotes
+
+
+def shown(value, limit: int = SHOWN_CHARS) -> str:
+    """``repr(value)`` for an error message, cut to its first ``limit`` characters (with the length of
+    the whole) so that a huge or damaged input value never makes a huge message."""
+    text = value if isinstance(value, str) else None
+    if text is not None and len(text) > limit:
+        return f"{text[:limit]!r}... ({len(text)} characters)"
+    r = repr(value)
+    return r if len(r) <= limit + 2 else f"{r[: limit + 2]}... ({len(r)} characters)"
+
+
 def parse_diner_id(name: str) -> tuple[str, int]:
     """ "07_2" -> ("07", 2). Raises ValueError on anything else."""
     if not isinstance(name, str):
-        raise ValueError(f"diner id must be a string like '07_2', got {name!r} ({type(name).__name__})")
+        raise ValueError(f"diner id must be a string like '07_2', got {shown(name)} ({type(name).__name__})")
     parts = name.split("_")
     if len(parts) != 2 or len(parts[0]) != 2 or not parts[0].isdigit() or parts[1] not in ("1", "2", "3"):
-        raise ValueError(f"diner id must look like '07_2' (session 2 digits, position 1-3), got {name!r}")
+        raise ValueError(f"diner id must look like '07_2' (session 2 digits, position 1-3), got {shown(name)}")
     return parts[0], int(parts[1])
 
 

@@ -83,3 +83,70 @@ def test_plan_run_refuses_non_positive_steps():
     for kw in ({"steps": 0}, {"nodes": -1}, {"points": 0}):
         with pytest.raises(ValueError, match=f"{next(iter(kw))} must be an integer >= 1"):
             plan_run("no-such-cache", None, None, **kw)
+
+
+# ---------------------------------------------------------------------------------------------------
+# a sparse, NUL-filled events.csv; quoted values in error messages are cut
+# ---------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    from tests.conftest import make_sessions
+
+    root = tmp_path_factory.mktemp("rel") / "sessions"
+    make_sessions(root, n_sessions=2, minutes=0.3, no_speaking=())
+    return root
+
+
+def _copy_sessions(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.mark.parametrize("header", [False, True], ids=["all-nul", "header-then-nul"])
+def test_sparse_nul_events_are_refused_at_once_with_a_short_message(sessions, tmp_path, capsys, header):
+    """A 1 GB sparse events.csv (zeros; a header first, or not): `windows` and `labels` refuse it at
+    its first NUL byte, naming the file and the byte, in a short message and in about no time (the
+    file is never parsed: before, 13.7 GB of memory and a 2.1 GB message)."""
+    import os
+    import time
+
+    from sonnet_jax.cli import main
+
+    root = _copy_sessions(sessions, tmp_path / "s")
+    ev = root / "events.csv"
+    head = ev.read_text().splitlines()[0] + "\n" if header else ""
+    ev.write_text(head)
+    os.truncate(ev, 2**30)  # sparse: no disk blocks
+    t0 = time.perf_counter()
+    assert main(["windows", str(root), "--out", str(tmp_path / "cache"), "--fps", "5", "--quiet"]) == 2
+    assert main(["labels", "--events", str(ev), "--out", str(tmp_path / "labels.csv")]) == 2
+    assert time.perf_counter() - t0 < 20
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(f"{ev}: byte {len(head)} of {2**30} is a NUL byte" in e for e in err)
+    assert max(map(len, err)) < 300
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "labels.csv").exists()
+
+
+def test_a_huge_value_is_quoted_in_a_few_dozen_characters(sessions, tmp_path, capsys):
+    """A 1 MB session id (no NUL) is refused naming the field, quoting 40 characters and the length."""
+    from sonnet_jax.cli import main
+
+    ev = tmp_path / "events.csv"
+    lines = (sessions / "events.csv").read_text().splitlines()
+    ev.write_text("\n".join([lines[0], "A" * 2**20 + lines[1][lines[1].index(",") :]]) + "\n")
+    assert main(["labels", "--events", str(ev), "--out", str(tmp_path / "labels.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "session ids must be 2-digit strings" in err and f"'{'A' * 40}'... ({2**20} characters)" in err
+    assert len(err) < 300
+
+
+def test_short_message_cuts_every_long_quoted_value():
+    from sonnet_jax.cli import short_message
+
+    msg = f"f.csv: line 2: got {'x' * 500!r} and {'y' * 70!r}; the diner's id 'ok'"
+    out = short_message(msg)
+    cut = f"got '{'x' * 60}...' (500 characters) and '{'y' * 60}...' (70 characters)"
+    assert out == f"f.csv: line 2: {cut}; the diner's id 'ok'"
+    assert short_message("a" * 10_000).endswith("... (10000 characters)") and len(short_message("a" * 10_000)) < 4100

@@ -4,6 +4,7 @@ commands. Heavy imports happen inside each command."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from sonnet_jax.cli import audit, data, deploy, env, train
@@ -22,8 +23,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.fn(args)
     except (ValueError, FileNotFoundError) as e:  # DataError is a ValueError
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {short_message(str(e))}", file=sys.stderr)
         return 2
+
+
+# a quoted value (as repr writes it); an apostrophe inside a word ("file's") opens or closes none
+_QUOTED = re.compile(
+    r"(?<![A-Za-z])'(?:[^'\\\n]|\\.){61,}'(?![A-Za-z])" + "|" + r'(?<![A-Za-z])"(?:[^"\\\n]|\\.){61,}"(?![A-Za-z])'
+)
+
+
+def short_message(msg: str, limit: int = 60, most: int = 4000) -> str:
+    """An error message as the command prints it: every quoted value longer than ``limit`` characters
+    cut to its first ``limit`` (the raising code quotes input values with ``spec.shown``; this catches
+    the rest), and the whole cut to ``most`` characters."""
+    msg = _QUOTED.sub(lambda m: f"{m.group(0)[: limit + 1]}...{m.group(0)[0]} ({len(m.group(0)) - 2} characters)", msg)
+    return msg if len(msg) <= most else f"{msg[:most]}... ({len(msg)} characters)"
 
 
 def entry() -> int:

@@ -48,8 +48,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.data.session import DataError, check_events
-from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS, parse_diner_id
+from sonnet_jax.data.session import DataError, check_events, check_text_bytes
+from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS, parse_diner_id, shown
 
 LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "label")
 NEGATIVES = ("reference", "random")
@@ -197,6 +197,7 @@ def _read_csv_text(path: Path, what: str, index_col) -> pd.DataFrame:
         raise DataError(f"{path}: no such {what}")
     if not path.is_file():
         raise DataError(f"{path}: not a file (expected a {what} CSV)")
+    check_text_bytes(path, f"{what} CSV")
     try:
         return pd.read_csv(path, index_col=index_col, dtype=str, keep_default_na=False, encoding="utf-8")
     except UnicodeDecodeError as e:
@@ -214,7 +215,7 @@ def _exact_ints(df: pd.DataFrame, col: str, path: Path, bound: int) -> np.ndarra
     if bad.any():
         k = int(np.flatnonzero(bad.to_numpy())[0])
         raise DataError(
-            f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is not an integer "
+            f"{path}: line {k + 2}, column {col!r}: {shown(df[col].iloc[k])} is not an integer "
             "(a whole number written without decimals)"
         )
     big = s.str.lstrip("+-").str.lstrip("0").str.len() > len(str(bound))
@@ -223,7 +224,8 @@ def _exact_ints(df: pd.DataFrame, col: str, path: Path, bound: int) -> np.ndarra
     if over.any():
         k = int(np.flatnonzero(over)[0])
         raise DataError(
-            f"{path}: line {k + 2}, column {col!r}: {df[col].iloc[k]!r} is out of range (|value| must be below {bound})"
+            f"{path}: line {k + 2}, column {col!r}: {shown(df[col].iloc[k])} is out of range "
+            f"(|value| must be below {bound})"
         )
     return vals.astype(np.int64)
 
@@ -241,7 +243,7 @@ def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
         k = int(np.flatnonzero(bad.to_numpy())[0])
         raise DataError(
             f"{path}: line {k + 2}, column 'Session Number': must be a zero-padded 2-digit string "
-            f"like '09', got {sess.iloc[k]!r}; was the file saved with ids as numbers?"
+            f"like '09', got {shown(sess.iloc[k])}; was the file saved with ids as numbers?"
         )
     for k, name in enumerate(df["Name"]):
         try:
@@ -251,7 +253,9 @@ def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
     mismatch = (df["Name"].str[:2] != sess).to_numpy()
     if mismatch.any():
         k = int(np.flatnonzero(mismatch)[0])
-        raise DataError(f"{path}: line {k + 2}: Name {df['Name'].iloc[k]!r} has Session Number {sess.iloc[k]!r}")
+        raise DataError(
+            f"{path}: line {k + 2}: Name {shown(df['Name'].iloc[k])} has Session Number {shown(sess.iloc[k])}"
+        )
     out = pd.DataFrame({"Name": df["Name"].to_numpy(), "Session Number": sess.to_numpy()})
     out["Person Number"] = _exact_ints(df, "Person Number", path, 10)
     out["Start Frame"] = _exact_ints(df, "Start Frame", path, MAX_FRAME)
@@ -259,7 +263,7 @@ def read_label_table(path: str | os.PathLike) -> pd.DataFrame:
     bad = (~out["label"].isin([0, 1])).to_numpy()
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{path}: line {k + 2}, column 'label': must be 0 or 1, got {df['label'].iloc[k]!r}")
+        raise DataError(f"{path}: line {k + 2}, column 'label': must be 0 or 1, got {shown(df['label'].iloc[k])}")
     bad = (out["Name"].str[3].astype(int) != out["Person Number"]).to_numpy()
     if bad.any():
         k = int(np.flatnonzero(bad)[0])

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.spec import FRAME_WIDTH
+from sonnet_jax.spec import FRAME_WIDTH, shown
 
 FORMAT = "sonnet-jax-sessions/1"
 EVENT_COLUMNS = ("session", "diner", "tier", "start_ms", "end_ms", "value")
@@ -38,6 +38,22 @@ EVENT_COLUMNS = ("session", "diner", "tier", "start_ms", "end_ms", "value")
 
 class DataError(ValueError):
     """Bad or damaged input; the message names the file and the problem."""
+
+
+def check_text_bytes(path: Path, what: str, block: int = 1 << 20) -> None:
+    """Refuse a CSV holding a NUL byte before any parser reads it: text never has one, and a damaged
+    or sparse file of zeros would otherwise be parsed into one field as long as the file. Reads the
+    file once, a block at a time, and stops at the first NUL (memory: one block)."""
+    with open(path, "rb") as f:
+        at = 0
+        while chunk := f.read(block):
+            k = chunk.find(b"\0")
+            if k >= 0:
+                raise DataError(
+                    f"{path}: byte {at + k} of {os.fstat(f.fileno()).st_size} is a NUL byte: not a text {what} "
+                    "(a damaged, truncated-then-extended or sparse file?)"
+                )
+            at += len(chunk)
 
 
 @dataclass
@@ -74,7 +90,7 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
     bad = ev[~ev["session"].map(lambda s: isinstance(s, str) and len(s) == 2 and s.isdigit())]
     if len(bad):
         raise DataError(
-            f"{source}: session ids must be 2-digit strings (read with dtype=str), got {bad['session'].iloc[0]!r}"
+            f"{source}: session ids must be 2-digit strings (read with dtype=str), got {shown(bad['session'].iloc[0])}"
         )
     ev["value"] = ev["value"].fillna("").astype(str)
     for c in ("start_ms", "end_ms"):  # whole, non-negative ms that float64 holds exactly; row k is CSV line k + 2
@@ -83,7 +99,7 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             raise DataError(
-                f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {str(ev[c].iloc[k])!r} is not "
+                f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {shown(str(ev[c].iloc[k]))} is not "
                 "a whole, non-negative number of milliseconds"
             )
         ev[c] = v.astype("int64")
@@ -108,7 +124,7 @@ def _check_diners(ev: pd.DataFrame, source: str) -> None:
         except ValueError as e:
             raise DataError(f"{source}: {_row(k)}, column 'diner': {e}") from None
         if s != sess:
-            raise DataError(f"{source}: {_row(k)}: diner {d!r} is not in session {sess!r}")
+            raise DataError(f"{source}: {_row(k)}: diner {shown(d)} is not in session {sess!r}")
 
 
 def _refuse_duplicate_events(ev: pd.DataFrame, source: str) -> None:
@@ -124,10 +140,10 @@ def _refuse_duplicate_events(ev: pd.DataFrame, source: str) -> None:
             k = int(np.flatnonzero(dup)[0])
             j = int(np.flatnonzero((sub == sub.iloc[k]).all(axis=1).to_numpy())[0])
             r, o = ev.iloc[k], ev.iloc[j]
-            extra = "" if what == "repeats" else f" (end_ms {int(o['end_ms'])}, value {o['value']!r})"
+            extra = "" if what == "repeats" else f" (end_ms {int(o['end_ms'])}, value {shown(o['value'])})"
             raise DataError(
-                f"{source}: {_row(k)} {what} row {j + 1}{extra}: {r['tier']} of diner {r['diner']!r} at "
-                f"{int(r['start_ms'])} ms (end_ms {int(r['end_ms'])}, value {r['value']!r}); an event may "
+                f"{source}: {_row(k)} {what} row {j + 1}{extra}: {r['tier']} of diner {shown(r['diner'])} at "
+                f"{int(r['start_ms'])} ms (end_ms {int(r['end_ms'])}, value {shown(r['value'])}); an event may "
                 "appear once"
             )
 
@@ -312,6 +328,7 @@ def load_events(root: str | os.PathLike) -> pd.DataFrame:
     p = Path(root) / "events.csv"
     if not p.is_file():
         raise DataError(f"{p}: missing events table")
+    check_text_bytes(p, "events CSV")
     try:
         ev = pd.read_csv(
             p, dtype={"session": str, "diner": str, "tier": str, "value": str}, keep_default_na=False, encoding="utf-8"

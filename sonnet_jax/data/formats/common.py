@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from sonnet_jax.data.session import DataError
+from sonnet_jax.data.session import DataError, check_text_bytes
 from sonnet_jax.spec import parse_diner_id
 
 # Names that look like a diner id but are not one ("7_2", "007_2", "07_4"): ids read as numbers etc.
@@ -26,6 +26,7 @@ def read_csv(path: Path, what: str, **kw) -> pd.DataFrame:
     """A UTF-8 CSV as text columns (no NA conversion), raising DataError naming the file."""
     if not path.is_file():
         raise DataError(f"{path}: no such {what} file")
+    check_text_bytes(path, f"{what} CSV")
     try:
         return pd.read_csv(path, dtype=str, keep_default_na=False, encoding="utf-8", **kw)
     except pd.errors.EmptyDataError:
