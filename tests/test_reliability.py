@@ -150,3 +150,38 @@ def test_short_message_cuts_every_long_quoted_value():
     cut = f"got '{'x' * 60}...' (500 characters) and '{'y' * 60}...' (70 characters)"
     assert out == f"f.csv: line 2: {cut}; the diner's id 'ok'"
     assert short_message("a" * 10_000).endswith("... (10000 characters)") and len(short_message("a" * 10_000)) < 4100
+
+
+# ---------------------------------------------------------------------------------------------------
+# two lifts or bites of one diner closer than the minimum gap
+# ---------------------------------------------------------------------------------------------------
+def _events(rows):
+    import pandas as pd
+
+    from sonnet_jax.data.session import EVENT_COLUMNS
+
+    return pd.DataFrame(rows, columns=list(EVENT_COLUMNS)).astype({"start_ms": "int64", "end_ms": "int64"})
+
+
+@pytest.mark.parametrize("tier", ["food_to_mouth", "food_lifted"])
+def test_a_second_bite_100_ms_after_the_first_is_refused_naming_both_rows(sessions, tmp_path, capsys, tier):
+    from sonnet_jax.cli import main
+    from sonnet_jax.data.session import MIN_EVENT_GAP_MS, DataError, check_events
+
+    ok = [
+        ("01", "01_1", tier, 10_000, 10_400, "fork"),
+        ("01", "01_2", tier, 10_100, 10_500, "fork"),  # another diner: fine
+        ("01", "01_1", "mouth_open", 10_100, 10_300, ""),  # another tier: fine
+        ("01", "01_1", tier, 10_000 + MIN_EVENT_GAP_MS, 11_000, "fork"),  # exactly the gap: fine
+    ]
+    assert len(check_events(_events(ok))) == 4
+    bad = ok + [("01", "01_1", tier, 10_100, 10_600, "spoon")]
+    with pytest.raises(
+        DataError, match=rf"row 5 .* starts 100 ms from row 1: {tier} of diner '01_1' at 10000 and 10100 ms"
+    ):
+        check_events(_events(bad), "ev.csv")
+    # through the command that reads the file: named the same way
+    ev = tmp_path / "events.csv"
+    _events(bad).to_csv(ev, index=False)
+    assert main(["labels", "--events", str(ev), "--out", str(tmp_path / "l.csv")]) == 2
+    assert "starts 100 ms from row 1" in capsys.readouterr().err and not (tmp_path / "l.csv").exists()

@@ -105,6 +105,7 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
         ev[c] = v.astype("int64")
     _check_diners(ev, source)
     _refuse_duplicate_events(ev, source)
+    _refuse_close_events(ev, source)
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
 
 
@@ -146,6 +147,38 @@ def _refuse_duplicate_events(ev: pd.DataFrame, source: str) -> None:
                 f"{int(r['start_ms'])} ms (end_ms {int(r['end_ms'])}, value {shown(r['value'])}); an event may "
                 "appear once"
             )
+
+
+# The tiers that are counted (food_lifted: a positive window each; food_to_mouth: a bite in num_bites and
+# time_since_last_bite) and the least time between two starts of one diner in one of them. HHCD's bite
+# takes 1.8 +- 4.0 s from food_lifted to food_to_mouth, and 23.6 +- 39.8 s from lift to lift
+# (shared/reference/hhcd.md): two lifts, or two bites, of one diner half a second apart are one
+# action annotated twice, not two.
+COUNTED_TIERS = ("food_lifted", "food_to_mouth")
+MIN_EVENT_GAP_MS = 500
+
+
+def _refuse_close_events(ev: pd.DataFrame, source: str) -> None:
+    """No two events of one counted tier and diner starting less than MIN_EVENT_GAP_MS apart."""
+    sub = ev[ev["tier"].isin(COUNTED_TIERS)]
+    if not len(sub):
+        return
+    order = sub.sort_values(["diner", "tier", "start_ms"], kind="stable")
+    same = (order["diner"].to_numpy()[1:] == order["diner"].to_numpy()[:-1]) & (
+        order["tier"].to_numpy()[1:] == order["tier"].to_numpy()[:-1]
+    )
+    gap = np.diff(order["start_ms"].to_numpy())
+    close = np.flatnonzero(same & (gap < MIN_EVENT_GAP_MS))
+    if len(close):
+        i = int(close[0])
+        j, k = sorted((int(order.index[i]), int(order.index[i + 1])))
+        a, b = ev.iloc[j], ev.iloc[k]
+        raise DataError(
+            f"{source}: {_row(k)} starts {abs(int(b['start_ms']) - int(a['start_ms']))} ms from row {j + 1}: "
+            f"{a['tier']} of diner {shown(a['diner'])} at {int(a['start_ms'])} and {int(b['start_ms'])} ms; two "
+            f"{' or '.join(COUNTED_TIERS)} events of one diner must start at least {MIN_EVENT_GAP_MS} ms apart "
+            "(one action annotated twice would count twice)"
+        )
 
 
 def follow_link(path: Path) -> Path:
