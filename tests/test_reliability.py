@@ -185,3 +185,29 @@ def test_a_second_bite_100_ms_after_the_first_is_refused_naming_both_rows(sessio
     _events(bad).to_csv(ev, index=False)
     assert main(["labels", "--events", str(ev), "--out", str(tmp_path / "l.csv")]) == 2
     assert "starts 100 ms from row 1" in capsys.readouterr().err and not (tmp_path / "l.csv").exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# data.exclude_sessions naming a session the cache does not have
+# ---------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cache(sessions, tmp_path_factory):
+    from sonnet_jax.data.windows import build_windows
+
+    return build_windows(sessions, tmp_path_factory.mktemp("relcache") / "cache", fps=5.0)
+
+
+def test_excluding_a_session_the_cache_lacks_is_refused_naming_its_sessions(cache, tmp_path, capsys):
+    from sonnet_jax.cli import main
+    from sonnet_jax.data.session import DataError
+    from sonnet_jax.data.windows import load_windows
+
+    w, _ = load_windows(cache, exclude_sessions=("02",))
+    assert set(w.session) == {"01"}  # a session it has: left out
+    with pytest.raises(DataError, match=r"exclude_sessions names session\(s\) \['99'\] .* it has \['01', '02'\]"):
+        load_windows(cache, exclude_sessions=("01", "99"))
+    out = tmp_path / "run"
+    argv = ["loso", "--cache", str(cache), "--model", "svm", "--preset", "tiny", "--set", "data.fps=5"]
+    assert main([*argv, "--set", "data.exclude_sessions=99", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "['99'] the cache does not have; it has ['01', '02']" in err and not (out / "summary.json").exists()

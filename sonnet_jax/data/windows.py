@@ -760,6 +760,12 @@ def load_windows(
         raise DataError(f"{cache}: cache has no {missing} columns (it holds {list(have)})")
     w = Windows(**arrays, manifest=manifest)
     excl = set(exclude_sessions)
+    unknown = sorted(excl - set(np.unique(w.session).tolist()))
+    if unknown:
+        raise DataError(
+            f"{cache}: data.exclude_sessions names session(s) {unknown} the cache does not have; it has "
+            f"{sorted(set(np.unique(w.session).tolist()))}"
+        )
     if spec.uses_speaking and not raw:
         excl |= set(manifest.get("sessions_without_speaking", []))
     if excl:
