@@ -150,3 +150,14 @@ def test_replay_refuses_an_event_given_twice(setup, tmp_path, capsys, damage):
     assert main(["replay", str(bundle), "--sessions", str(copy), "--session", "01"]) == 2
     err = capsys.readouterr().err
     assert f"{p}: row {n + 1}" in err and "Traceback" not in err
+
+
+def test_replay_refuses_a_tslb_factor_beyond_its_bound(setup, capsys):
+    """`replay --tslb-factor 1e300` (finite, but the bite feature it makes is not) is refused naming the
+    setting and its bound, before any tick runs."""
+    from sonnet_jax.cli import main
+
+    bundle, sess = setup
+    args = ["replay", str(bundle), "--sessions", str(sess), "--session", "01", "--target", "2"]
+    assert main([*args, "--tslb-factor", "1e300"]) == 2
+    assert "tslb_factor must be <= 1000, got 1e+300" in capsys.readouterr().err

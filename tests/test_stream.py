@@ -197,6 +197,8 @@ BAD_SETTINGS = [
     ("feed_duration_s", 1e300),
     ("max_catchup_ticks", 10**12),
     ("max_frame_age_s", 1e300),
+    ("tslb_factor", 1e300),  # finite, but time since the last bite x 1e300 is not in float32
+    ("tslb_factor", 0.0),
 ]
 
 
@@ -377,3 +379,30 @@ def test_unix_epoch_seconds_keep_the_cadence(bundle):
     assert len(out) == MAX_CATCHUP_TICKS and out[-1].time - t0 == pytest.approx(3600.0, abs=1e-6)
     with pytest.raises(ValueError, match="nanosecond"):
         sp.push_frames(t0 * 1e9 + 3700e9, f[0, 0], f[1, 0], f[2, 0])
+
+
+# ----------------------------------------------------------------------------------------- input types
+@pytest.mark.parametrize(
+    "frame", [["abc"] * 173, np.array(["1.0"] * 172 + ["x"]), [object()] * 173], ids=["str", "numpy-str", "object"]
+)
+def test_frames_that_are_not_numbers_are_refused_naming_the_diner(bundle, frame):
+    sp = StreamingPredictor(bundle, backend="numpy")
+    with pytest.raises(ValueError, match=r"'left' frames must hold numbers \(features as floats"):
+        sp.push_frames(0.0, _frames(0.0)[0, 0], frame, None)
+    assert sp.push_frames(0.0, _frames(0.0)[0, 0], None, None) == []  # nothing of the refused push was kept
+
+
+@pytest.mark.parametrize("t", [object(), "noon", [1.0, object()], {"t": 1.0}], ids=["object", "str", "list", "dict"])
+def test_a_timestamp_that_is_not_a_number_is_refused(bundle, t):
+    f = _frames(0.0)[:, 0]
+    for policy in (StreamingPredictor(bundle, backend="numpy"), AlwaysFeedPolicy(), FixedIntervalPolicy()):
+        with pytest.raises(
+            ValueError, match=r"frame timestamps must be numbers of seconds .*\((object|str|list|dict)\)"
+        ):
+            policy.push_frames(t, *f)
+
+
+def test_tslb_factor_has_a_bound():
+    from sonnet_jax.runtime.stream import MAX_TSLB_FACTOR
+
+    assert MAX_TSLB_FACTOR * STREAM_HORIZON_S < np.finfo(np.float32).max  # a bite feature stays finite

@@ -52,6 +52,7 @@ from __future__ import annotations
 import bisect
 import math
 import os
+import reprlib
 import warnings
 from dataclasses import dataclass
 
@@ -69,6 +70,9 @@ STREAM_HORIZON_S = float(2**32)  # |stream time| limit: float64 still resolves 1
 MIN_SAMPLE_EVERY_S = 1e-3  # decision period bounds (s)
 MAX_SAMPLE_EVERY_S = 3600.0
 MAX_WINDOW_S = 3600.0  # window length and frame-age bounds (s)
+# time-since-last-bite factor bound: the robot 5x slower than a human gives 1/5; 1000 leaves room for
+# any robot while a bite feature (<= 2^32 s x factor) stays far inside float32
+MAX_TSLB_FACTOR = 1000.0
 CLOCK_EPS = 1e-6
 
 
@@ -90,7 +94,13 @@ def check_time(name: str, value) -> float:
 
 def check_timestamps(t) -> np.ndarray:
     """Frame timestamps as a non-empty 1-D float64 array: finite, within the horizon, not decreasing."""
-    t = np.atleast_1d(np.asarray(t, np.float64))
+    try:
+        t = np.atleast_1d(np.asarray(t, np.float64))
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"frame timestamps must be numbers of seconds (a float or a 1-D array of floats), got "
+            f"{reprlib.repr(t)} ({type(t).__name__})"
+        ) from None
     if t.ndim != 1 or t.size == 0 or not np.isfinite(t).all():
         raise ValueError(f"frame timestamps must be a finite scalar or 1-D array, got {t!r}")
     if np.abs(t).max() > STREAM_HORIZON_S:
@@ -345,7 +355,7 @@ class StreamingPredictor(_Ticker):
         if context_s is not None:
             context_s = check_setting("context_s", context_s, strict=False, maximum=MAX_WINDOW_S)
         if tslb_factor is not None:
-            tslb_factor = check_setting("tslb_factor", tslb_factor)
+            tslb_factor = check_setting("tslb_factor", tslb_factor, maximum=MAX_TSLB_FACTOR)
         self.predictor = (
             bundle
             if isinstance(bundle, Predictor)
@@ -374,7 +384,13 @@ class StreamingPredictor(_Ticker):
 
     # frames --------------------------------------------------------------------------------
     def _rows(self, name: str, rows, n: int) -> np.ndarray:
-        a = np.asarray(rows, np.float32)
+        try:
+            a = np.asarray(rows, np.float32)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"{name!r} frames must hold numbers (features as floats, NaN where a detector found nothing), "
+                f"got {reprlib.repr(rows)}: {str(e)[:80]}"
+            ) from None
         if a.ndim == 1:
             a = a[None]
         if a.ndim != 2 or a.shape[0] != n:
