@@ -211,3 +211,51 @@ def test_excluding_a_session_the_cache_lacks_is_refused_naming_its_sessions(cach
     assert main([*argv, "--set", "data.exclude_sessions=99", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "['99'] the cache does not have; it has ['01', '02']" in err and not (out / "summary.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# errors that say what is wrong: a session of zero frames, always-feed on a header-only label table
+# ---------------------------------------------------------------------------------------------------
+def test_a_session_with_zero_frames_is_refused_naming_the_file(sessions, tmp_path, capsys):
+    from sonnet_jax.cli import main
+
+    root = _copy_sessions(sessions, tmp_path / "s")
+    npz = root / "sessions" / "01.npz"
+    arrays = dict(np.load(npz))
+    arrays["features"] = np.zeros((3, 0, 173), np.float32)
+    np.savez(npz, **arrays)
+    assert main(["windows", str(root), "--out", str(tmp_path / "cache"), "--fps", "5", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{npz}: array 'features': session 01: features hold no frames (shape (3, 0, 173))" in err
+
+
+def test_always_feed_on_a_header_only_label_table_says_so(sessions, tmp_path, capsys):
+    from sonnet_jax.cli import main
+    from sonnet_jax.data.labels import read_label_table
+    from sonnet_jax.data.session import DataError
+    from sonnet_jax.models.baselines import always_feed_loso
+
+    table = tmp_path / "labels.csv"
+    table.write_text((sessions / "labels.csv").read_text().splitlines()[0] + "\n")
+    assert main(["loso", "--model", "always-feed", "--events", str(table)]) == 2
+    assert f"{table}: the label table holds no rows (a header only?)" in capsys.readouterr().err
+    with pytest.raises(DataError, match="holds no rows"):
+        always_feed_loso(read_label_table(table))
+    # a session to exclude that the table does not have: refused, naming the table's sessions
+    assert (
+        main(
+            [
+                "loso",
+                "--model",
+                "always-feed",
+                "--events",
+                str(sessions / "labels.csv"),
+                "--set",
+                "data.exclude_sessions=07",
+            ]
+        )
+        == 2
+    )
+    assert "['07'] the label table does not have; it has ['01', '02']" in capsys.readouterr().err
+    full = read_label_table(sessions / "labels.csv")
+    assert always_feed_loso(full, exclude_sessions=("07",))["folds"] == 2  # the library ignores absent ids

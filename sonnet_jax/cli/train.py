@@ -16,7 +16,16 @@ def cmd_loso(a) -> int:
         from sonnet_jax.models.baselines import always_feed_loso
 
         run, _ = resolve_args(a, a.model)
-        summary = always_feed_loso(read_label_table(a.events), exclude_sessions=run.data.exclude_sessions)
+        labels = read_label_table(a.events)
+        if not len(labels):
+            raise ValueError(f"{a.events}: the label table holds no rows (a header only?): no window to predict")
+        unknown = sorted(set(run.data.exclude_sessions) - set(labels["Session Number"]))
+        if unknown:
+            raise ValueError(
+                f"{a.events}: data.exclude_sessions names session(s) {unknown} the label table does not have; "
+                f"it has {sorted(set(labels['Session Number']))}"
+            )
+        summary = always_feed_loso(labels, exclude_sessions=run.data.exclude_sessions)
         if a.json:
             Path(a.json).parent.mkdir(parents=True, exist_ok=True)
             Path(a.json).write_text(json.dumps(summary, indent=2))

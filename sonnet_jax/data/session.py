@@ -69,6 +69,11 @@ class Session:
         f = np.asarray(self.features)
         if f.ndim != 3 or f.shape[0] != 3 or f.shape[2] != FRAME_WIDTH:
             raise DataError(f"session {self.session}: features must be (3, n_frames, {FRAME_WIDTH}), got {f.shape}")
+        if f.shape[1] == 0:
+            raise DataError(
+                f"session {self.session}: features hold no frames (shape {f.shape}); a session needs at "
+                "least one frame of each diner"
+            )
         self.features = f.astype(np.float32, copy=False)
 
     @property

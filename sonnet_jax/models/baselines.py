@@ -79,6 +79,8 @@ def always_feed_loso(labels: pd.DataFrame, exclude_sessions: Sequence[str] = ("0
     lab = pd.to_numeric(labels["label"], errors="coerce")
     if not lab.isin([0, 1]).all():
         raise DataError("always_feed_loso: column 'label' must be 0 or 1")
+    if not len(labels):
+        raise DataError("always_feed_loso: the label table holds no rows (a header only?): no window to predict")
     keep = ~sess.isin(list(exclude_sessions))
     groups = [(s, g.to_numpy(np.int32)) for s, g in lab[keep].groupby(sess[keep], sort=True)]
     if not groups:
