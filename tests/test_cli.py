@@ -58,7 +58,7 @@ def test_always_feed_from_events(tiny, tmp_path, capsys):
                 "--events",
                 str(labels),
                 "--set",
-                "data.exclude_sessions=09",
+                "data.exclude_sessions=04",  # a session the table has (one it lacks is refused)
                 "--json",
                 str(out),
             ]
@@ -69,8 +69,8 @@ def test_always_feed_from_events(tiny, tmp_path, capsys):
     assert set(s) >= {"folds", "mean", "std", "per_fold"}
     assert set(s["mean"]) >= set(METRIC_NAMES)
     lab = read_label_table(labels)
-    per = lab.groupby("Session Number")["label"].mean()
-    assert s["folds"] == len(per)
+    per = lab[lab["Session Number"] != "04"].groupby("Session Number")["label"].mean()
+    assert s["folds"] == len(per) and "04" not in {f["session"] for f in s["per_fold"]}
     assert s["mean"]["accuracy"] == pytest.approx(per.mean(), abs=1e-6)
     assert s["mean"]["recall"] == 1.0 and s["mean"]["nmcc"] == 0.5
     assert "Always Feed" in capsys.readouterr().out
