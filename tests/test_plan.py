@@ -185,7 +185,7 @@ def test_paper_scale_table_and_grid():
     ]
     ps = {"rows": rows, "skipped": [{"label": "couplet-tcn keras", "why": "time budget spent"}], "folds": 29}
     text = "\n".join(paper_scale_section({"paper_scale": {**ps, "grid": "gamma 4 x lr 3", "grid_points": 12}}))
-    assert "## Paper scale on this machine" in text and "| 20x |" in text
+    assert "## Paper scale on this machine" in text and "| 2.50x |" in text
     assert "skipped couplet-tcn keras: time budget spent" in text
 
 
