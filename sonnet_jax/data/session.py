@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.spec import FRAME_WIDTH
+from sonnet_jax.spec import FRAME_WIDTH, shown
 
 FORMAT = "sonnet-jax-sessions/1"
 EVENT_COLUMNS = ("session", "diner", "tier", "start_ms", "end_ms", "value")
@@ -38,6 +38,22 @@ EVENT_COLUMNS = ("session", "diner", "tier", "start_ms", "end_ms", "value")
 
 class DataError(ValueError):
     """Bad or damaged input; the message names the file and the problem."""
+
+
+def check_text_bytes(path: Path, what: str, block: int = 1 << 20) -> None:
+    """Refuse a CSV holding a NUL byte before any parser reads it: text never has one, and a damaged
+    or sparse file of zeros would otherwise be parsed into one field as long as the file. Reads the
+    file once, a block at a time, and stops at the first NUL (memory: one block)."""
+    with open(path, "rb") as f:
+        at = 0
+        while chunk := f.read(block):
+            k = chunk.find(b"\0")
+            if k >= 0:
+                raise DataError(
+                    f"{path}: byte {at + k} of {os.fstat(f.fileno()).st_size} is a NUL byte: not a text {what} "
+                    "(a damaged, truncated-then-extended or sparse file?)"
+                )
+            at += len(chunk)
 
 
 @dataclass
@@ -53,6 +69,11 @@ class Session:
         f = np.asarray(self.features)
         if f.ndim != 3 or f.shape[0] != 3 or f.shape[2] != FRAME_WIDTH:
             raise DataError(f"session {self.session}: features must be (3, n_frames, {FRAME_WIDTH}), got {f.shape}")
+        if f.shape[1] == 0:
+            raise DataError(
+                f"session {self.session}: features hold no frames (shape {f.shape}); a session needs at "
+                "least one frame of each diner"
+            )
         self.features = f.astype(np.float32, copy=False)
 
     @property
@@ -74,7 +95,7 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
     bad = ev[~ev["session"].map(lambda s: isinstance(s, str) and len(s) == 2 and s.isdigit())]
     if len(bad):
         raise DataError(
-            f"{source}: session ids must be 2-digit strings (read with dtype=str), got {bad['session'].iloc[0]!r}"
+            f"{source}: session ids must be 2-digit strings (read with dtype=str), got {shown(bad['session'].iloc[0])}"
         )
     ev["value"] = ev["value"].fillna("").astype(str)
     for c in ("start_ms", "end_ms"):  # whole, non-negative ms that float64 holds exactly; row k is CSV line k + 2
@@ -83,12 +104,13 @@ def check_events(events: pd.DataFrame, source: str = "events") -> pd.DataFrame:
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             raise DataError(
-                f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {str(ev[c].iloc[k])!r} is not "
+                f"{source}: row {k + 1} (line {k + 2} of a CSV), column {c!r}: {shown(str(ev[c].iloc[k]))} is not "
                 "a whole, non-negative number of milliseconds"
             )
         ev[c] = v.astype("int64")
     _check_diners(ev, source)
     _refuse_duplicate_events(ev, source)
+    _refuse_close_events(ev, source)
     return ev.sort_values(["session", "diner", "tier", "start_ms"], kind="stable").reset_index(drop=True)
 
 
@@ -108,7 +130,7 @@ def _check_diners(ev: pd.DataFrame, source: str) -> None:
         except ValueError as e:
             raise DataError(f"{source}: {_row(k)}, column 'diner': {e}") from None
         if s != sess:
-            raise DataError(f"{source}: {_row(k)}: diner {d!r} is not in session {sess!r}")
+            raise DataError(f"{source}: {_row(k)}: diner {shown(d)} is not in session {sess!r}")
 
 
 def _refuse_duplicate_events(ev: pd.DataFrame, source: str) -> None:
@@ -124,12 +146,44 @@ def _refuse_duplicate_events(ev: pd.DataFrame, source: str) -> None:
             k = int(np.flatnonzero(dup)[0])
             j = int(np.flatnonzero((sub == sub.iloc[k]).all(axis=1).to_numpy())[0])
             r, o = ev.iloc[k], ev.iloc[j]
-            extra = "" if what == "repeats" else f" (end_ms {int(o['end_ms'])}, value {o['value']!r})"
+            extra = "" if what == "repeats" else f" (end_ms {int(o['end_ms'])}, value {shown(o['value'])})"
             raise DataError(
-                f"{source}: {_row(k)} {what} row {j + 1}{extra}: {r['tier']} of diner {r['diner']!r} at "
-                f"{int(r['start_ms'])} ms (end_ms {int(r['end_ms'])}, value {r['value']!r}); an event may "
+                f"{source}: {_row(k)} {what} row {j + 1}{extra}: {r['tier']} of diner {shown(r['diner'])} at "
+                f"{int(r['start_ms'])} ms (end_ms {int(r['end_ms'])}, value {shown(r['value'])}); an event may "
                 "appear once"
             )
+
+
+# The tiers that are counted (food_lifted: a positive window each; food_to_mouth: a bite in num_bites and
+# time_since_last_bite) and the least time between two starts of one diner in one of them. HHCD's bite
+# takes 1.8 +- 4.0 s from food_lifted to food_to_mouth, and 23.6 +- 39.8 s from lift to lift
+# (shared/reference/hhcd.md): two lifts, or two bites, of one diner half a second apart are one
+# action annotated twice, not two.
+COUNTED_TIERS = ("food_lifted", "food_to_mouth")
+MIN_EVENT_GAP_MS = 500
+
+
+def _refuse_close_events(ev: pd.DataFrame, source: str) -> None:
+    """No two events of one counted tier and diner starting less than MIN_EVENT_GAP_MS apart."""
+    sub = ev[ev["tier"].isin(COUNTED_TIERS)]
+    if not len(sub):
+        return
+    order = sub.sort_values(["diner", "tier", "start_ms"], kind="stable")
+    same = (order["diner"].to_numpy()[1:] == order["diner"].to_numpy()[:-1]) & (
+        order["tier"].to_numpy()[1:] == order["tier"].to_numpy()[:-1]
+    )
+    gap = np.diff(order["start_ms"].to_numpy())
+    close = np.flatnonzero(same & (gap < MIN_EVENT_GAP_MS))
+    if len(close):
+        i = int(close[0])
+        j, k = sorted((int(order.index[i]), int(order.index[i + 1])))
+        a, b = ev.iloc[j], ev.iloc[k]
+        raise DataError(
+            f"{source}: {_row(k)} starts {abs(int(b['start_ms']) - int(a['start_ms']))} ms from row {j + 1}: "
+            f"{a['tier']} of diner {shown(a['diner'])} at {int(a['start_ms'])} and {int(b['start_ms'])} ms; two "
+            f"{' or '.join(COUNTED_TIERS)} events of one diner must start at least {MIN_EVENT_GAP_MS} ms apart "
+            "(one action annotated twice would count twice)"
+        )
 
 
 def follow_link(path: Path) -> Path:
@@ -312,6 +366,7 @@ def load_events(root: str | os.PathLike) -> pd.DataFrame:
     p = Path(root) / "events.csv"
     if not p.is_file():
         raise DataError(f"{p}: missing events table")
+    check_text_bytes(p, "events CSV")
     try:
         ev = pd.read_csv(
             p, dtype={"session": str, "diner": str, "tier": str, "value": str}, keep_default_na=False, encoding="utf-8"
