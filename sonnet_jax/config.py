@@ -47,6 +47,7 @@ BASELINE_MODELS = ("svm", "logistic-sgd", "always-feed")
 ALL_MODELS = NEURAL_MODELS + BASELINE_MODELS
 MAX_W = 64.0  # the largest SoNNET filter scale model.w (the bundle runtime accepts the same range)
 CRITERIA = ("val_loss", "val_f1")
+REMAT_MODES = ("auto", "off", "conv", "full")
 
 
 class ConfigError(ValueError):
@@ -227,6 +228,14 @@ class ExecConfig:
     conv_precision: str = "float32"  # "float32" | "bfloat16" (oneDNN mixed precision; needs native bf16)
     eval_batch: int = 256  # windows per fold and evaluation call
     checkpoint_every: int = 1  # epochs between resume checkpoints (0 = never)
+    # Ray backend: CPUs a fold-chunk task asks for, and the XLA and OpenMP threads it runs with
+    # (0 = derived: each node runs as many tasks as its memory holds and shares its CPUs among them)
+    cpus_per_task: int = 0  # Ray: CPUs (and threads) per task; 0 = from the task's memory estimate and the nodes
+    task_memory_gib: float = 0.0  # Ray: memory a task asks for; 0 = XLA's plan of its epoch + its windows + 1 GiB
+    # rematerialisation of the SoNNET conv blocks in the backward pass (jax.checkpoint): "off"; "conv"
+    # (keep each conv's output, recompute ReLU and BN); "full" (keep each block's output, recompute the
+    # convs too); "auto" ("conv" where one fold's epoch would not fit memory_gib / this machine, else "off")
+    remat: str = "auto"  # "auto" | "off" | "conv" | "full" (SoNNET conv blocks recomputed in the backward pass)
 
     def __post_init__(self):
         from sonnet_jax.ops import IMPLS, PRECISIONS  # names only: no JAX
@@ -235,7 +244,13 @@ class ExecConfig:
         _choice("exec", "epoch_driver", self.epoch_driver, ("auto", "scan", "loop"))
         _choice("exec", "conv_impl", self.conv_impl, ("auto",) + IMPLS)
         _choice("exec", "conv_precision", self.conv_precision, PRECISIONS)
-        _finite("exec", memory_gib=self.memory_gib)
+        _choice("exec", "remat", self.remat, REMAT_MODES)
+        _finite("exec", memory_gib=self.memory_gib, task_memory_gib=self.task_memory_gib)
+        if self.cpus_per_task < 0 or self.task_memory_gib < 0:
+            raise ConfigError(
+                f"exec: need cpus_per_task >= 0 and task_memory_gib >= 0 (0 = derived), got "
+                f"{self.cpus_per_task} and {self.task_memory_gib}"
+            )
         if self.fold_chunk < 0 or self.memory_gib < 0 or self.eval_batch < 1 or self.checkpoint_every < 0:
             raise ConfigError("exec: need fold_chunk >= 0, memory_gib >= 0, eval_batch >= 1, checkpoint_every >= 0")
 

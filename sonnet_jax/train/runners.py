@@ -253,7 +253,7 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
     n_slots = auto_fold_chunk(engine, len(plans), max(len(p.train_idx) for p in plans), exe)
     if remote is not None:  # train elsewhere, fold chunk by fold chunk; each result saved as it comes
         t0 = time.perf_counter()
-        remote([p for p in plans if (0, p.fold_id) not in done], n_slots, rd.save_fold)
+        remote([p for p in plans if (0, p.fold_id) not in done], n_slots, rd.save_fold, engine=engine)
         rd.clear_state()  # a local partial state does not apply to folds trained elsewhere
         done, resume = rd.load_done(plans), None
         t_remote = time.perf_counter() - t0
@@ -416,7 +416,7 @@ def run_loso_grid(
                     rds[todo[res.point]].save_fold(res)
 
             todo_plans = [p for p in plans if any((h, p.fold_id) not in done for h in range(len(todo)))]
-            remote(todo_plans, max(1, n_slots // len(todo)), save, points=points, folded=folded, run_=base)
+            remote(todo_plans, max(1, n_slots // len(todo)), save, points=points, folded=folded, run_=base, engine=engine)
             group.clear_state()
             done, resume = load_done(), None
         bar = _FoldBar(
