@@ -39,7 +39,15 @@ def cmd_loso(a) -> int:
         from sonnet_jax.sweep.ray_loso import run_loso_ray
 
         summary = run_loso_ray(
-            a.cache, run, a.out, exe, address=a.address, num_cpus=a.num_cpus, quiet=a.quiet, overwrite=a.overwrite
+            a.cache,
+            run,
+            a.out,
+            exe,
+            address=a.address,
+            num_cpus=a.num_cpus,
+            quiet=a.quiet,
+            overwrite=a.overwrite,
+            timeout=a.connect_timeout,
         )
     else:
         summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
@@ -97,6 +105,7 @@ def cmd_sweep(a) -> int:
         dry_run=a.dry_run,
         nodes=a.nodes,
         plan_steps=a.steps,
+        connect_timeout=a.connect_timeout,
     )
     if a.dry_run:
         from sonnet_jax.plan import format_plan, human
@@ -190,6 +199,12 @@ def register(sub) -> None:
     )
     s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
     s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    s.add_argument(
+        "--connect-timeout",
+        type=float,
+        help="seconds connecting to --address may take before the command fails (default: $SONNET_JAX_RAY_TIMEOUT "
+        "or 30)",
+    )
     _add_plan_options(s, dry_run=True)
     s.set_defaults(fn=cmd_loso, points=1)
 
@@ -218,6 +233,12 @@ def register(sub) -> None:
     s.add_argument("--backend", choices=("local", "ray"), default="local")
     s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
     s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    s.add_argument(
+        "--connect-timeout",
+        type=float,
+        help="seconds connecting to --address may take before the command fails (default: $SONNET_JAX_RAY_TIMEOUT "
+        "or 30)",
+    )
     s.add_argument("--no-plots", action="store_true", help="no heatmap / box plot PNGs")
     s.add_argument(
         "--no-batch-grid",

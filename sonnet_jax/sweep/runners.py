@@ -112,10 +112,13 @@ def run_sweep(
     dry_run: bool = False,
     nodes: int = 1,
     plan_steps: int = 3,
+    connect_timeout: float | None = None,
 ) -> dict:
     """Run every grid point not yet done; returns {"out", "cache", "points", "ran", "skipped", "failed",
     "busy", "results"} (results: the DataFrame written to OUT/results.csv). ``ray_task_hook``: a
-    picklable callable(point name) run first in each Ray task (tests)."""
+    picklable callable(point name) run first in each Ray task (tests). ``cpus_per_point``: a baseline
+    point's Ray task; a neural point's fold-chunk tasks are sized by its exec.cpus_per_task
+    (sonnet_jax/sweep/ray_loso.py). ``connect_timeout``: seconds connecting to ``address`` may take."""
     cfg = load_sweep(sweep) if not isinstance(sweep, SweepConfig) else sweep
     if preset is not None:
         if preset not in PRESET_NAMES:
@@ -180,6 +183,7 @@ def run_sweep(
         max_retries=max_retries,
         batch_grid=batch_grid,
         hook=ray_task_hook,
+        connect_timeout=connect_timeout,
     )
     try:
         ran, failed, busy = runner(cfg, out, cache, todo, axes, bar, **kw)
@@ -342,6 +346,7 @@ def _run_ray(
     max_retries,
     hook=None,
     batch_grid=True,
+    connect_timeout=None,
     **_,
 ):
     """Neural points as (grid points, fold chunk) tasks, baselines as one task per point."""
@@ -350,7 +355,7 @@ def _run_ray(
     from sonnet_jax.sweep.ray_loso import ray_init
     from sonnet_jax.train.runners import NEURAL
 
-    started = ray_init(address, num_cpus, quiet)
+    started = ray_init(address, num_cpus, quiet, connect_timeout)
     all_points = expand_grid_from_disk(out)
     ran, failed, busy, locks, pending = [], [], [], {}, {}
     task = ray.remote(num_cpus=cpus_per_point, max_retries=max_retries, retry_exceptions=True)(_ray_point)
@@ -403,10 +408,10 @@ def _ray_neural_groups(cfg, out, cache, points, bar, busy, ran, failed, cpus, ma
     threads' tasks share the cluster. Returns the started threads (the caller joins them)."""
     import threading
 
-    from sonnet_jax.sweep.ray_loso import ray_fold_runner
+    from sonnet_jax.sweep.ray_loso import TASKS_DIR, ray_fold_runner
 
-    def remote(run, exe):
-        return ray_fold_runner(cache, run, exe, cpus_per_task=cpus, max_retries=max_retries, quiet=True)
+    def remote(run, exe):  # tasks sized by the point's exec.cpus_per_task and memory estimate
+        return ray_fold_runner(cache, run, exe, max_retries=max_retries, quiet=True, record_dir=out / TASKS_DIR)
 
     def drive(grp, locks):
         label = grp[0].name if len(grp) == 1 else f"{len(grp)} points of {grp[0].model} batched"
