@@ -62,12 +62,14 @@ class Case:
     reps: int  # timed calls after the warm-up call
     compile_only: bool = False  # compile, memory and flops only (too slow to run at this size)
     driver: str = "auto"  # the trainer's exec.epoch_driver: "auto" (its default) | "scan" | "loop"
+    remat: str = "off"  # exec.remat: "off" | "conv" | "full" (the SoNNET blocks recomputed in the backward)
 
     @property
     def label(self) -> str:
         k = f"K={self.folds}" if self.strategy == "vmap" else "1 fold"
         d = f", {self.driver} driver" if self.driver != "auto" else ""
-        return f"{self.model} {self.shapes} {self.strategy} {k}{d}" + (" (compile only)" if self.compile_only else "")
+        r = f", remat {self.remat}" if self.remat != "off" else ""
+        return f"{self.model} {self.shapes} {self.strategy} {k}{d}{r}" + (" (compile only)" if self.compile_only else "")
 
 
 @dataclass(frozen=True)
@@ -167,6 +169,10 @@ def size_plan(size: str) -> dict:
             Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True),
             Case("triplet-sonnet", "paper-b8", "sequential", 1, 2, 1),
             Case("triplet-sonnet", "paper-b8", "vmap", 2, 2, 1),
+            # what one paper fold's memory costs in step time (exec.remat): XLA's plan at B = 128 and the
+            # step at B = 8, per mode, side by side (the "off" rows are the two cases above)
+            *(Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True, remat=m) for m in ("conv", "full")),
+            *(Case("triplet-sonnet", "paper-b8", "sequential", 1, 2, 1, remat=m) for m in ("conv", "full")),
         ]
         return {"order": order, "budget_s": 420.0}
     if size == "smoke":

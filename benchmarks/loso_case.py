@@ -76,7 +76,12 @@ def case_configs(case: Case, batch: int, conv_impl: str | None = None):
     case's strategy and epoch driver, and optionally another conv formulation."""
     from sonnet_jax.config import resolve
 
-    sets = {"train.batch_size": batch, "exec.strategy": case.strategy, "exec.epoch_driver": case.driver}
+    sets = {
+        "train.batch_size": batch,
+        "exec.strategy": case.strategy,
+        "exec.epoch_driver": case.driver,
+        "exec.remat": case.remat,
+    }
     run, exe = resolve(SHAPES[case.shapes]["preset"], case.model, sets)
     return run, (replace(exe, conv_impl=conv_impl) if conv_impl else exe)
 

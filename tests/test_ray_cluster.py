@@ -1,6 +1,8 @@
 """One LOSO run across a Ray cluster (sonnet_jax/sweep/ray_loso.py) on a 2-node cluster simulated on
 this machine (ray.cluster_utils.Cluster, 1 CPU a node): the same predictions and report as a local
-run with the same fold chunk, a node removed mid-run, a killed driver resuming from finished tasks."""
+run with the same fold chunk, a node removed mid-run, a killed driver resuming from finished tasks.
+On nodes that declare CPUs and memory (2 CPUs, 4 GiB each): `sonnet-jax loso --backend ray --address`
+places the tasks by memory, each runs its threads on the CPUs it was given, and says so in its record."""
 
 from __future__ import annotations
 
@@ -157,3 +159,53 @@ def test_sweep_on_cluster_matches_local(cache, cluster, tmp_path):
     for p in local["points"]:  # both points in every task: the batched grid's own job, as locally
         assert json.loads((S.point_dir(tmp_path / "ray", p) / "timings.json").read_text())["grid_batched_points"] == 2
         _same_run(S.point_dir(tmp_path / "ray", p), S.point_dir(tmp_path / "local", p))
+
+
+@pytest.fixture
+def sized_cluster():
+    """Two nodes of 2 CPUs and 4 GiB each; the test connects through --address (no ray.init here)."""
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    node = {"num_cpus": 2, "memory": 4 * 2**30, "object_store_memory": 100 * 2**20}
+    c = Cluster(initialize_head=True, head_node_args=node)
+    c.add_node(**node)
+    c.wait_for_nodes()
+    try:
+        yield c
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        c.shutdown()
+
+
+def test_cli_on_sized_nodes_places_tasks_by_memory_with_threads_equal_to_cpus(cache, sized_cluster, tmp_path):
+    """3 GiB tasks on 4 GiB nodes: one task a node at a time, so it gets both CPUs (derived), and its
+    XLA and OpenMP threads are 2; the predictions are the local run's (same fold chunk)."""
+    from sonnet_jax.cli import main
+    from sonnet_jax.ops import onednn
+    from sonnet_jax.sweep.ray_loso import TASKS_DIR, read_task_records
+    from sonnet_jax.train.runners import run_loso
+    from tests.conftest import tiny_run
+
+    sets = {"exec.fold_chunk": 1, "train.max_epochs": 2, "exec.task_memory_gib": 3}
+    run, exe = tiny_run("triplet-tcn", **sets)
+    run_loso(cache, run, tmp_path / "local", exe, quiet=True)
+    argv = ["loso", "--model", "triplet-tcn", "--preset", "tiny", "--cache", str(cache), "--out", str(tmp_path / "ray")]
+    argv += ["--set", "data.fps=5"] + [x for k, v in sets.items() for x in ("--set", f"{k}={v}")]
+    assert main(argv + ["--backend", "ray", "--address", sized_cluster.address, "--quiet"]) == 0
+    _same_run(tmp_path / "ray", tmp_path / "local")
+    recs = read_task_records(tmp_path / "ray" / TASKS_DIR)
+    folds = sorted(f for r in recs for f in r["folds"])
+    assert len(folds) == len(set(folds)) == len(pd.read_csv(tmp_path / "local" / "per_fold.csv")) == len(recs) >= 3
+    nodes = {n.node_id for n in [sized_cluster.head_node, *sized_cluster.worker_nodes]}
+    for r in recs:
+        assert r["node_id"] in nodes and r["requested"] == {"num_cpus": 2, "memory": 3 * 2**30}
+        assert r["cpus_given"] == 2 and r["cpus_assigned"]["CPU"] == 2
+        assert r["xla_threads"] == r["cpus_given"]
+        if onednn.available():
+            assert r["conv_threads"] == r["cpus_given"]
+        assert r["peak_rss_bytes"] > 50 * 2**20 and r["seconds"] > 0
+    for node in nodes:  # 4 GiB holds one 3 GiB task: a node never runs two at once
+        spans = sorted((r["started_unix"], r["finished_unix"]) for r in recs if r["node_id"] == node)
+        assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:])), spans

@@ -13,12 +13,18 @@ Layer names: ``bn_x{1,2,3}`` (input BNs), ``conv_{a,b,c}{1,2,3}`` / ``bn_{a,b,c}
 interleaved convs), ``conv_ar``/``bn_ar1``/``conv_ar2``/``bn_ar2`` (branch 1 reduction),
 ``bn_br1``/``conv_br``/``bn_br2`` (branch 2), ``conv_cr``/``bn_cr1``/``bn_cr2`` (branch 3), then
 ``dense1``, ``dense2``, ``bn_head``, ``out``.
+
+Rematerialisation (``exec.remat``, sonnet_jax/train/engine.py): every conv's output is named
+:data:`CONV_OUT` and every block's output (the BN after it) :data:`BLOCK_OUT` (``checkpoint_name``:
+the identity unless a ``jax.checkpoint`` policy saves by name), so a policy can keep either and
+recompute the rest in the backward pass.
 """
 
 from __future__ import annotations
 
 import flax.linen as nn
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from sonnet_jax.arch import BITE_FEATURES, BN_EPS, SONNET_HEAD, small_input_rules, sonnet_flat_widths
 from sonnet_jax.arch import sonnet_filters as filters
@@ -26,7 +32,9 @@ from sonnet_jax.ops.conv import ConvSpec
 
 from .layers import glorot_uniform, he_normal, maxpool2d
 
-__all__ = ["SoNNET", "apply", "bite_input", "check_spec", "filters", "init", "l2_penalty", "small_input_rules"]
+CONV_OUT, BLOCK_OUT = "sonnet_conv_out", "sonnet_block_out"  # the names remat policies keep
+
+__all__ = ["BLOCK_OUT", "CONV_OUT", "SoNNET", "apply", "bite_input", "check_spec", "filters", "init", "l2_penalty", "small_input_rules"]
 
 
 def check_spec(spec, cfg, triplet: bool = True) -> dict:
@@ -59,26 +67,26 @@ class SoNNET(nn.Module):
         hook = self.conv.general_dilated()
 
         def bn(name, x):
-            return nn.BatchNorm(
+            y = nn.BatchNorm(
                 use_running_average=not train,
                 momentum=cfg.bn_momentum,
                 epsilon=BN_EPS,
                 use_fast_variance=False,
                 name=name,
             )(x)
+            return checkpoint_name(y, BLOCK_OUT)
 
         def conv(name, x, features, kernel=k, stride=1, padding="SAME"):
-            return nn.relu(
-                nn.Conv(
-                    features,
-                    (kernel, kernel),
-                    strides=(stride, stride),
-                    padding=padding,
-                    kernel_init=he_normal,
-                    conv_general_dilated=hook,
-                    name=name,
-                )(x)
-            )
+            y = nn.Conv(
+                features,
+                (kernel, kernel),
+                strides=(stride, stride),
+                padding=padding,
+                kernel_init=he_normal,
+                conv_general_dilated=hook,
+                name=name,
+            )(x)
+            return nn.relu(checkpoint_name(y, CONV_OUT))
 
         def img(x):
             x = jnp.asarray(x, jnp.float32)

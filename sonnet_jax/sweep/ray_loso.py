@@ -187,7 +187,12 @@ def set_task_threads(cpus: int) -> None:
 
 
 def xla_threads() -> int:
-    """Threads of XLA's intra-op (Eigen) pool in this process, counted by name (/proc/self/task)."""
+    """Threads of XLA's intra-op (Eigen) pool in this process, counted by name (/proc/self/task); starts
+    JAX's CPU client. Count before a native convolution runs: OpenMP threads started from an XLA thread
+    inherit its name."""
+    import jax
+
+    jax.devices()
     n = 0
     try:
         for t in os.listdir("/proc/self/task"):
@@ -235,6 +240,7 @@ def _chunk_task(
     runs first (tests: to hold or crash a task)."""
     set_task_threads(cpus)
     t0, started = time.perf_counter(), time.time()
+    n_xla = xla_threads()
     if hook is not None:
         hook(fold_ids)
     import ray
@@ -251,7 +257,7 @@ def _chunk_task(
         "pid": os.getpid(),
         "cpus_given": cpus,
         "cpus_assigned": {k: float(v) for k, v in ctx.get_assigned_resources().items()},
-        "xla_threads": xla_threads(),
+        "xla_threads": n_xla,
         "conv_threads": conv_threads(),
         "omp_num_threads_env": os.environ.get("OMP_NUM_THREADS"),
         "peak_rss_bytes": _peak_rss_bytes(),

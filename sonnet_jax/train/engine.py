@@ -22,6 +22,7 @@ gamma is folded (sonnet_jax/train/folded_gamma.py).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import warnings
 
@@ -32,6 +33,7 @@ import numpy as np
 from sonnet_jax.arch import scaler_shape
 from sonnet_jax.config import ExecConfig, RunConfig
 from sonnet_jax.models.registry import Model
+from sonnet_jax.models.sonnet import BLOCK_OUT, CONV_OUT
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, unfold_bite_rows
@@ -98,6 +100,43 @@ def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_siz
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
 SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
+# exec.remat -> the named values a jax.checkpoint policy keeps for the backward pass (the SoNNET's
+# sonnet_jax/models/sonnet.py names them); everything else in the forward is recomputed there
+REMAT_KEEP = {"conv": CONV_OUT, "full": BLOCK_OUT}
+# full-resolution (T x F x round(32w)) activations XLA keeps per SoNNET block and window, without remat:
+# fitted to XLA's plan at the paper shapes (benchmarks: triplet-sonnet paper, remat off)
+ACTIVATIONS_PER_BLOCK = 5
+
+
+def memory_budget_bytes(exe: ExecConfig, x_bytes: int = 0) -> float:
+    """The bytes a run may plan for: exec.memory_gib, else 60 % of this machine's RAM less the windows."""
+    if exe.memory_gib > 0:
+        return exe.memory_gib * 2**30
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError):
+        total = 16 * 2**30
+    return 0.6 * total - x_bytes
+
+
+def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec) -> int:
+    """A SoNNET fold's activations in one training step without remat (0 for other models): blocks x
+    ACTIVATIONS_PER_BLOCK x batch x T x F x round(32w) float32 values."""
+    from sonnet_jax.arch import sonnet_filters
+
+    name = run.model.name
+    if "sonnet" not in name:
+        return 0
+    blocks = 9 if name.startswith("triplet") else 6
+    c = sonnet_filters(run.model.w)[0]
+    return blocks * ACTIVATIONS_PER_BLOCK * run.train.batch_size * spec.frames * spec.width * c * 4
+
+
+def resolve_remat(run: RunConfig, exe: ExecConfig, spec: FeatureSpec, x_bytes: int = 0) -> str:
+    """exec.remat, with "auto" = "conv" where one SoNNET fold's step would not fit the memory budget."""
+    if exe.remat != "auto":
+        return exe.remat
+    return "conv" if sonnet_fold_bytes(run, spec) > memory_budget_bytes(exe, x_bytes) else "off"
 
 
 class Engine:
@@ -152,6 +191,7 @@ class Engine:
         self.compile_seconds = 0.0
         self._cache: dict = {}
         self._l2 = lambda p: model.l2_penalty(p, run.model)
+        self.remat = resolve_remat(run, exe, spec, np.asarray(x).nbytes)  # "off" | "conv" | "full"
 
     # ---- single-fold pure functions -------------------------------------------------
     @property
@@ -243,9 +283,17 @@ class Engine:
             variables, inputs, cfg=self.apply_cfg, spec=self.spec, train=train, rng=rng, **self._model_kw
         )
 
+    def _train_apply(self, variables, inputs, train, rng):
+        """The training forward; under exec.remat a jax.checkpoint keeping only REMAT_KEEP's values."""
+        if self.remat not in REMAT_KEEP:
+            return self._apply(variables, inputs, train, rng)
+        policy = jax.checkpoint_policies.save_only_these_names(REMAT_KEEP[self.remat])
+        fwd = jax.checkpoint(lambda v, i, r: self._apply(v, i, train, r), policy=policy)
+        return fwd(variables, inputs, rng)
+
     def _train_step(self, st: FoldState, scaler, xb, bb, yb, key):
         batch = {**self._inputs(xb, bb, scaler), "y": yb}
-        new, metrics = train_step(st, batch, key, apply_fn=self._apply, tx=self.tx, l2_fn=self._l2)
+        new, metrics = train_step(st, batch, key, apply_fn=self._train_apply, tx=self.tx, l2_fn=self._l2)
         return new, metrics["loss"]
 
     def _predict(self, variables, scaler, xb, bb):

@@ -1,0 +1,80 @@
+"""exec.remat (sonnet_jax/train/engine.py): the SoNNET conv blocks recomputed in the backward pass train
+the same function (equal weights, BN statistics and losses after the same steps) through a different
+compiled program (jax.checkpoint's optimisation barriers, fewer bytes planned); ``auto`` turns it on
+where one fold's step would not fit the memory budget."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from sonnet_jax.config import resolve
+from sonnet_jax.spec import FeatureSpec
+
+
+def _engine(tiny_data, remat: str, model="triplet-sonnet", **sets):
+    from sonnet_jax.train.runners import load_run_data, make_engine
+
+    _, cache = tiny_data
+    run, exe = resolve("tiny", model, {"data.fps": 5.0, "exec.remat": remat, "model.dropout": 0.2, **sets})
+    w, spec = load_run_data(cache, run)
+    return make_engine(run, exe, spec, w), w, run
+
+
+def _steps(eng, w, run):
+    """Three optimiser steps of the first fold through the compiled epoch: the new state and losses."""
+    import jax.numpy as jnp
+
+    from sonnet_jax.train.folds import epoch_batches
+    from sonnet_jax.train.runners import fold_plans
+
+    p = fold_plans(w, run)[0]
+    st = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], eng.init_fold(p.fold_id, p.train_idx))
+    sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
+    bt = epoch_batches(p, seed=0, epoch=0, batch_size=run.train.batch_size)[:3]
+    act = np.ones((len(bt), 1), bool)
+    args = (st, sc, eng.x, eng.bite, eng.y, jnp.asarray(bt[:, None]), jnp.asarray(act))
+    text = jax.jit(eng._epoch_fn).lower(*args, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)).as_text()
+    new, loss = eng.run_epoch(st, sc, bt[:, None], act, [p.fold_id], [0])
+    return new, np.asarray(loss), text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["conv", "full"])
+def test_remat_trains_the_same_function_through_another_program(tiny_data, mode):
+    base, w, run = _engine(tiny_data, "off")
+    other, _, _ = _engine(tiny_data, mode)
+    assert (base.remat, other.remat) == ("off", mode)
+    n0, l0, t0 = _steps(base, w, run)
+    n1, l1, t1 = _steps(other, w, run)
+    assert "optimization_barrier" in t1 and "optimization_barrier" not in t0  # the checkpointed forward
+    np.testing.assert_allclose(l1, l0, rtol=1e-5, atol=1e-6)
+    moved = 0.0
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(t) for t in (n0.params, n1.params, base.init_fold(0).params))):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6)
+        moved = max(moved, float(np.abs(np.asarray(a)[0] - np.asarray(c)).max()))
+    assert moved > 1e-6  # the steps changed the weights: equal weights are not two untouched inits
+    for a, b in zip(jax.tree_util.tree_leaves(n0.batch_stats), jax.tree_util.tree_leaves(n1.batch_stats)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_full_remat_plans_fewer_bytes_than_none(tiny_data):
+    """XLA's own plan of one fold's epoch (compile only) at a batch where the activations dominate."""
+    sets = {"train.batch_size": 64, "model.w": 0.25}
+    plans = {m: _engine(tiny_data, m, **sets)[0].epoch_memory_bytes(1, 2) for m in ("off", "full")}
+    assert plans["full"] < plans["off"], plans
+
+
+def test_auto_remat_follows_the_memory_budget():
+    from sonnet_jax.train.engine import resolve_remat, sonnet_fold_bytes
+
+    run, exe = resolve("paper", "triplet-sonnet", {"exec.memory_gib": 64})
+    spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)
+    need = sonnet_fold_bytes(run, spec)
+    assert 8 * 2**30 < need < 32 * 2**30  # a paper fold's step: XLA plans about 15 GB
+    assert resolve_remat(run, exe, spec) == "off"
+    assert resolve_remat(run, resolve("paper", "triplet-sonnet", {"exec.memory_gib": 8})[1], spec) == "conv"
+    tcn, exe8 = resolve("paper", "triplet-tcn", {"exec.memory_gib": 1})
+    assert resolve_remat(tcn, exe8, spec) == "off"  # only the SoNNET's blocks are checkpointed
