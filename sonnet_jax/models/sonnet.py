@@ -14,17 +14,18 @@ interleaved convs), ``conv_ar``/``bn_ar1``/``conv_ar2``/``bn_ar2`` (branch 1 red
 ``bn_br1``/``conv_br``/``bn_br2`` (branch 2), ``conv_cr``/``bn_cr1``/``bn_cr2`` (branch 3), then
 ``dense1``, ``dense2``, ``bn_head``, ``out``.
 
-Rematerialisation (``exec.remat``, sonnet_jax/train/engine.py): every conv's output is named
-:data:`CONV_OUT` and every block's output (the BN after it) :data:`BLOCK_OUT` (``checkpoint_name``:
-the identity unless a ``jax.checkpoint`` policy saves by name), so a policy can keep either and
-recompute the rest in the backward pass.
+Rematerialisation (``remat``, from ``exec.remat``; training only): each full-resolution block (the
+sum of its inputs, conv, ReLU, BN) keeps less for the backward pass, which recomputes the rest one
+block at a time (:func:`remat_block`): ``"full"`` keeps the block's inputs only (the conv runs again),
+``"conv"`` also the conv's output (ReLU, BN and the sum run again). The same layers, parameters and
+values in every mode.
 """
 
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
-from jax.ad_checkpoint import checkpoint_name
 
 from sonnet_jax.arch import BITE_FEATURES, BN_EPS, SONNET_HEAD, small_input_rules, sonnet_flat_widths
 from sonnet_jax.arch import sonnet_filters as filters
@@ -32,9 +33,9 @@ from sonnet_jax.ops.conv import ConvSpec
 
 from .layers import glorot_uniform, he_normal, maxpool2d
 
-CONV_OUT, BLOCK_OUT = "sonnet_conv_out", "sonnet_block_out"  # the names remat policies keep
+REMAT_MODES = ("off", "conv", "full")
 
-__all__ = ["BLOCK_OUT", "CONV_OUT", "SoNNET", "apply", "bite_input", "check_spec", "filters", "init", "l2_penalty", "small_input_rules"]
+__all__ = ["REMAT_MODES", "SoNNET", "remat_block", "apply", "bite_input", "check_spec", "filters", "init", "l2_penalty", "small_input_rules"]
 
 
 def check_spec(spec, cfg, triplet: bool = True) -> dict:
@@ -57,6 +58,7 @@ class SoNNET(nn.Module):
     spec: object  # sonnet_jax.spec.FeatureSpec
     triplet: bool = True
     conv: ConvSpec = ConvSpec()
+    remat: str = "off"  # "off" | "conv" | "full" (see the module docstring)
 
     @nn.compact
     def __call__(self, batch, train: bool):
@@ -67,26 +69,43 @@ class SoNNET(nn.Module):
         hook = self.conv.general_dilated()
 
         def bn(name, x):
-            y = nn.BatchNorm(
+            return nn.BatchNorm(
                 use_running_average=not train,
                 momentum=cfg.bn_momentum,
                 epsilon=BN_EPS,
                 use_fast_variance=False,
                 name=name,
             )(x)
-            return checkpoint_name(y, BLOCK_OUT)
 
         def conv(name, x, features, kernel=k, stride=1, padding="SAME"):
-            y = nn.Conv(
-                features,
-                (kernel, kernel),
-                strides=(stride, stride),
-                padding=padding,
-                kernel_init=he_normal,
-                conv_general_dilated=hook,
-                name=name,
-            )(x)
-            return nn.relu(checkpoint_name(y, CONV_OUT))
+            return nn.relu(
+                nn.Conv(
+                    features,
+                    (kernel, kernel),
+                    strides=(stride, stride),
+                    padding=padding,
+                    kernel_init=he_normal,
+                    conv_general_dilated=hook,
+                    name=name,
+                )(x)
+            )
+
+        conv_kw = dict(padding="SAME", kernel_init=he_normal, conv_general_dilated=hook)
+        bn_kw = dict(use_running_average=not train, momentum=cfg.bn_momentum, epsilon=BN_EPS, use_fast_variance=False)
+
+        def block(name, *xs):  # BN(ReLU(conv(sum of xs))): layers conv_<name>, bn_<name>
+            if self.remat == "off" or not train or self.is_initializing():
+                x = xs[0]
+                for other in xs[1:]:
+                    x = x + other
+                return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
+            pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
+            mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), nn.BatchNorm(parent=None, **bn_kw)  # unbound: pure
+            y, stats = remat_block(self.remat, *mods)(
+                pc, pb, self.get_variable("batch_stats", f"bn_{name}"), tuple(xs)
+            )
+            self.put_variable("batch_stats", f"bn_{name}", stats)
+            return y
 
         def img(x):
             x = jnp.asarray(x, jnp.float32)
@@ -96,14 +115,14 @@ class SoNNET(nn.Module):
 
         # Branch 1 (left co-diner)
         a0 = bn("bn_x1", img(batch["left"]))
-        a1 = bn("bn_a1", conv("conv_a1", a0, f32))
-        a2 = bn("bn_a2", conv("conv_a2", a1, f32))
-        a3 = bn("bn_a3", conv("conv_a3", a2, f32))
+        a1 = block("a1", a0)
+        a2 = block("a2", a1)
+        a3 = block("a3", a2)
         # Branch 2 (right co-diner), interleaved with branch 1 (1-channel b0 broadcasts over channels)
         b0 = bn("bn_x2", img(batch["right"]))
-        b1 = bn("bn_b1", conv("conv_b1", b0 + a1 + a3, f32))
-        b2 = bn("bn_b2", conv("conv_b2", b1 + a2, f32))
-        b3 = bn("bn_b3", conv("conv_b3", b2 + a3, f32))
+        b1 = block("b1", b0, a1, a3)
+        b2 = block("b2", b1, a2)
+        b3 = block("b3", b2, a3)
         # Branch 1 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> conv1x1(8w, s2) -> pool -> BN
         r = bn("bn_ar1", maxpool2d(conv("conv_ar", a3, f16, stride=2, padding="VALID"), pool))
         r = maxpool2d(conv("conv_ar2", r, f8, kernel=1, stride=2, padding="VALID"), pool)
@@ -115,9 +134,9 @@ class SoNNET(nn.Module):
         if self.triplet:
             # Branch 3 (target), interleaved with branch 2
             c0 = bn("bn_x3", img(batch["target"]))
-            c1 = bn("bn_c1", conv("conv_c1", c0 + b1 + b3, f32))
-            c2 = bn("bn_c2", conv("conv_c2", c1 + b2, f32))
-            c3 = bn("bn_c3", conv("conv_c3", c2 + b3, f32))
+            c1 = block("c1", c0, b1, b3)
+            c2 = block("c2", c1, b2)
+            c3 = block("c3", c2, b3)
             # Branch 3 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> pool -> BN
             r = bn("bn_cr1", maxpool2d(conv("conv_cr", c3, f16, stride=2, padding="VALID"), pool))
             flats.append(bn("bn_cr2", maxpool2d(r, pool)))
@@ -138,6 +157,59 @@ class SoNNET(nn.Module):
         return dense("out", h, 1)[:, 0]
 
 
+def _after_cotangent(tree, ct):
+    """``tree`` plus zero times one element of ``ct``: the same values, computable only once ``ct`` is
+    (a data dependence no XLA pass removes: x * 0 is not folded for floats)."""
+    z = jnp.ravel(ct)[0] * 0
+    return jax.tree_util.tree_map(lambda a: a + z.astype(a.dtype), tree)
+
+
+def remat_block(mode: str, conv_mod: nn.Module, bn_mod: nn.Module):
+    """``f(conv params, bn params, bn stats, xs) -> (BN(ReLU(conv(sum xs))), new bn stats)`` whose VJP
+    keeps ``xs`` (and with mode "conv" the conv's output) and recomputes the rest in the backward pass.
+
+    A ``jax.checkpoint`` (with any policy) saves no memory on XLA CPU: the CPU pipeline drops the
+    optimisation barriers that keep the recomputation apart, and schedules it as soon as its inputs
+    exist, during the forward pass, so every block's intermediates are live at once as without it
+    (jax-ml/jax#19822; measured here: the same XLA plan and peak RSS, byte for byte). This VJP makes
+    the recomputation's inputs depend on the block's incoming cotangent (:func:`_after_cotangent`), so
+    it runs when the backward pass reaches the block, and its intermediates die with it."""
+
+    def conv_f(pc, xs):
+        x = xs[0]
+        for other in xs[1:]:
+            x = x + other
+        return conv_mod.apply({"params": pc}, x)
+
+    def bn_f(pb, stats, y):
+        out, upd = bn_mod.apply({"params": pb, "batch_stats": stats}, nn.relu(y), mutable=["batch_stats"])
+        return out, upd["batch_stats"]
+
+    def whole(pc, pb, stats, xs):
+        return bn_f(pb, stats, conv_f(pc, xs))
+
+    @jax.custom_vjp
+    def f(pc, pb, stats, xs):
+        return whole(pc, pb, stats, xs)
+
+    def fwd(pc, pb, stats, xs):
+        y = conv_f(pc, xs)
+        out = bn_f(pb, stats, y)
+        return out, (pc, pb, stats, xs, y if mode == "conv" else None)
+
+    def bwd(res, ct):
+        pc, pb, stats, xs, y = res
+        xs, y = _after_cotangent((xs, y), ct[0])
+        if y is None:  # "full": the whole block again, now that its cotangent exists
+            return jax.vjp(whole, pc, pb, stats, xs)[1](ct)
+        g_pb, g_stats, g_y = jax.vjp(bn_f, pb, stats, y)[1](ct)
+        g_pc, g_xs = jax.vjp(conv_f, pc, xs)[1](g_y)
+        return g_pc, g_pb, g_stats, g_xs
+
+    f.defvjp(fwd, bwd)
+    return f
+
+
 def _dummy_batch(spec, B: int = 1) -> dict:
     z = jnp.zeros((B, spec.frames, spec.width), jnp.float32)
     return {"target": z, "left": z, "right": z, "bite": jnp.zeros((B, BITE_FEATURES), jnp.float32)}
@@ -150,10 +222,24 @@ def init(rng, cfg, spec, triplet: bool = True, conv: ConvSpec = ConvSpec()):
     return {"params": v["params"], "batch_stats": v["batch_stats"]}
 
 
-def apply(variables, batch, *, cfg, spec, train: bool, rng=None, triplet: bool = True, conv: ConvSpec = ConvSpec()):
+def apply(
+    variables,
+    batch,
+    *,
+    cfg,
+    spec,
+    train: bool,
+    rng=None,
+    triplet: bool = True,
+    conv: ConvSpec = ConvSpec(),
+    remat: str = "off",
+):
     """(logits (B,), new batch_stats): train=True normalises with batch moments, moves the running
-    averages and applies dropout (needs ``rng``); train=False uses the running averages."""
-    module = SoNNET(cfg, spec, triplet, conv)
+    averages and applies dropout (needs ``rng``); train=False uses the running averages. ``remat``:
+    the blocks' rematerialisation in a backward pass (the same values in every mode)."""
+    if remat not in REMAT_MODES:
+        raise ValueError(f"SoNNET remat must be one of {list(REMAT_MODES)}, got {remat!r}")
+    module = SoNNET(cfg, spec, triplet, conv, remat)
     v = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
     if not train:
         return module.apply(v, batch, train=False), variables["batch_stats"]

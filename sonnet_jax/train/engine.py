@@ -33,7 +33,6 @@ import numpy as np
 from sonnet_jax.arch import scaler_shape
 from sonnet_jax.config import ExecConfig, RunConfig
 from sonnet_jax.models.registry import Model
-from sonnet_jax.models.sonnet import BLOCK_OUT, CONV_OUT
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, unfold_bite_rows
@@ -100,9 +99,6 @@ def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_siz
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
 SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
-# exec.remat -> the named values a jax.checkpoint policy keeps for the backward pass (the SoNNET's
-# sonnet_jax/models/sonnet.py names them); everything else in the forward is recomputed there
-REMAT_KEEP = {"conv": CONV_OUT, "full": BLOCK_OUT}
 # full-resolution (T x F x round(32w)) activations XLA keeps per SoNNET block and window, without remat:
 # fitted to XLA's plan at the paper shapes (benchmarks: triplet-sonnet paper, remat off)
 ACTIVATIONS_PER_BLOCK = 5
@@ -133,7 +129,10 @@ def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec) -> int:
 
 
 def resolve_remat(run: RunConfig, exe: ExecConfig, spec: FeatureSpec, x_bytes: int = 0) -> str:
-    """exec.remat, with "auto" = "conv" where one SoNNET fold's step would not fit the memory budget."""
+    """exec.remat for this run's model: "off" for models without conv blocks (the TCNs, the baselines);
+    "auto" = "conv" where one SoNNET fold's step would not fit the memory budget."""
+    if "sonnet" not in run.model.name:
+        return "off"
     if exe.remat != "auto":
         return exe.remat
     return "conv" if sonnet_fold_bytes(run, spec) > memory_budget_bytes(exe, x_bytes) else "off"
@@ -284,12 +283,12 @@ class Engine:
         )
 
     def _train_apply(self, variables, inputs, train, rng):
-        """The training forward; under exec.remat a jax.checkpoint keeping only REMAT_KEEP's values."""
-        if self.remat not in REMAT_KEEP:
+        """The training forward: a SoNNET's blocks rematerialised under exec.remat (sonnet_jax/models/sonnet.py)."""
+        if self.remat == "off":
             return self._apply(variables, inputs, train, rng)
-        policy = jax.checkpoint_policies.save_only_these_names(REMAT_KEEP[self.remat])
-        fwd = jax.checkpoint(lambda v, i, r: self._apply(v, i, train, r), policy=policy)
-        return fwd(variables, inputs, rng)
+        return self.model.apply(
+            variables, inputs, cfg=self.apply_cfg, spec=self.spec, train=train, rng=rng, remat=self.remat, **self._model_kw
+        )
 
     def _train_step(self, st: FoldState, scaler, xb, bb, yb, key):
         batch = {**self._inputs(xb, bb, scaler), "y": yb}
