@@ -99,9 +99,10 @@ def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_siz
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
 SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
-# full-resolution (T x F x round(32w)) activations XLA keeps per SoNNET block and window, without remat:
-# fitted to XLA's plan at the paper shapes (benchmarks: triplet-sonnet paper, remat off)
-ACTIVATIONS_PER_BLOCK = 5
+# full-resolution (T x F x round(32w)) float32 maps XLA plans per SoNNET block and window, per exec.remat
+# mode: fitted to XLA's plan of one paper Triplet-SoNNET fold step (B = 128, w = 2, 90 x 173; compile
+# only): off 14.35 GiB, conv 7.13 GiB, full 6.18 GiB (docs/sweeps.md)
+ACTIVATIONS_PER_BLOCK = {"off": 3.36, "conv": 1.67, "full": 1.45}
 
 
 def memory_budget_bytes(exe: ExecConfig, x_bytes: int = 0) -> float:
@@ -115,9 +116,9 @@ def memory_budget_bytes(exe: ExecConfig, x_bytes: int = 0) -> float:
     return 0.6 * total - x_bytes
 
 
-def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec) -> int:
-    """A SoNNET fold's activations in one training step without remat (0 for other models): blocks x
-    ACTIVATIONS_PER_BLOCK x batch x T x F x round(32w) float32 values."""
+def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec, remat: str = "off") -> int:
+    """A SoNNET fold's training step as XLA plans it under ``remat`` (0 for other models): blocks x
+    ACTIVATIONS_PER_BLOCK[remat] x batch x T x F x round(32w) float32 values."""
     from sonnet_jax.arch import sonnet_filters
 
     name = run.model.name
@@ -125,17 +126,18 @@ def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec) -> int:
         return 0
     blocks = 9 if name.startswith("triplet") else 6
     c = sonnet_filters(run.model.w)[0]
-    return blocks * ACTIVATIONS_PER_BLOCK * run.train.batch_size * spec.frames * spec.width * c * 4
+    return int(blocks * ACTIVATIONS_PER_BLOCK[remat] * run.train.batch_size * spec.frames * spec.width * c * 4)
 
 
 def resolve_remat(run: RunConfig, exe: ExecConfig, spec: FeatureSpec, x_bytes: int = 0) -> str:
     """exec.remat for this run's model: "off" for models without conv blocks (the TCNs, the baselines);
-    "auto" = "conv" where one SoNNET fold's step would not fit the memory budget."""
+    "auto" = the first of off, conv, full whose fold step fits the memory budget (full if none does)."""
     if "sonnet" not in run.model.name:
         return "off"
     if exe.remat != "auto":
         return exe.remat
-    return "conv" if sonnet_fold_bytes(run, spec) > memory_budget_bytes(exe, x_bytes) else "off"
+    budget = memory_budget_bytes(exe, x_bytes)
+    return next((m for m in ("off", "conv") if sonnet_fold_bytes(run, spec, m) <= budget), "full")
 
 
 class Engine:
