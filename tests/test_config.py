@@ -127,6 +127,24 @@ def _scaler(cache, run, exe):
     return [np.asarray(a).ravel()[:40].tolist() for a in sched.scaler]
 
 
+def _epoch_plan(cache, run, exe):
+    """The bytes XLA plans for one fold's compiled epoch of two steps (compile only)."""
+    eng, _, _ = _engine(cache, run, exe)
+    return eng.epoch_memory_bytes(1, 2)
+
+
+def _ray_request(cache, run, exe):
+    """The CPUs and memory a Ray fold-chunk task of the run's first fold would ask for on two nodes of
+    8 CPUs and 16 GiB (sonnet_jax/sweep/ray_loso.py: what ray_fold_runner passes to Ray)."""
+    from sonnet_jax.sweep.ray_loso import task_request
+    from sonnet_jax.train.runners import fold_plans
+
+    eng, w, _ = _engine(cache, run, exe)
+    nodes = [{"cpus": 8, "memory": 16 * 2**30}] * 2
+    r = task_request(eng, exe, 1, fold_plans(w, run)[:1], nodes=nodes)
+    return (r["cpus_per_task"], r["memory"], r["tasks_per_node"])
+
+
 def _baseline(cache, run, exe):
     """A baseline's per-fold scores and first test probabilities as `loso` computes them."""
     from sonnet_jax.train.runners import fold_plans, load_run_data, run_baseline
@@ -289,6 +307,9 @@ PROBES = {
     "exec.conv_precision": ("bfloat16", _programs),
     "exec.eval_batch": (8, _programs),
     "exec.checkpoint_every": (0, _saves),
+    "exec.cpus_per_task": (3, _ray_request),
+    "exec.task_memory_gib": (2.5, _ray_request),
+    "exec.remat": ("full", _epoch_plan),
     "data.bite_alignment": ("reference", _val_scores),
     "train.validation": ("test-session", _plans),
     "train.scaler_granularity": ("frame-column", _scaler_fit),

@@ -303,7 +303,7 @@ def ray_fold_runner(
             return
         step = max(1, n_slots)
         chunks = [ids[i : i + step] for i in range(0, len(ids), step)]
-        sizing = _sizing(engine, exe, step * (len(points) if points else 1), plans, cpus_per_task)
+        sizing = task_request(engine, exe, step * (len(points) if points else 1), plans, cpus_per_task)
         opts = {"num_cpus": sizing["cpus_per_task"]}
         if sizing["memory"]:
             opts["memory"] = sizing["memory"]
@@ -332,8 +332,10 @@ def ray_fold_runner(
     return remote
 
 
-def _sizing(engine, exe: ExecConfig, slots: int, plans, cpus_per_task) -> dict:
-    """size_tasks for one task of ``slots`` slots on the connected cluster's nodes."""
+def task_request(engine, exe: ExecConfig, slots: int, plans, cpus_per_task=None, nodes=None) -> dict:
+    """:func:`size_tasks` for one task of ``slots`` slots on ``nodes`` (default: the connected cluster's):
+    CPUs from ``cpus_per_task`` or exec.cpus_per_task, memory from exec.task_memory_gib or the
+    engine's estimate (:func:`task_memory_bytes`)."""
     cpus = int(exe.cpus_per_task if cpus_per_task is None else cpus_per_task)
     need = int(exe.task_memory_gib * 2**30)
     if need <= 0:
@@ -342,7 +344,7 @@ def _sizing(engine, exe: ExecConfig, slots: int, plans, cpus_per_task) -> dict:
         except Exception as e:  # noqa: BLE001 - memory analysis is best effort on some backends
             warnings.warn(f"no memory estimate for the Ray tasks ({type(e).__name__}: {e}); none requested")
             need = 0
-    nodes = node_resources()
+    nodes = node_resources() if nodes is None else nodes
     if need <= 0:
         s = size_tasks(1, [{**n, "memory": 0} for n in nodes], cpus if cpus > 0 else 1)
         return {**s, "memory": 0}
