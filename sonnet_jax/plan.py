@@ -173,6 +173,27 @@ def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2) -> 
     }
 
 
+def node_projection(proj: dict, sizing: dict, nodes: int, compile_s: float, here_cpus: int) -> dict:
+    """Wall seconds on ``nodes`` Ray nodes whose tasks are sized by ``sizing`` (sonnet_jax/sweep/ray_loso.py:
+    size_tasks): ``tasks_per_node`` tasks of ``cpus_per_task`` CPUs at once on each node, so
+    ``ceil(chunks / (nodes x tasks_per_node))`` waves, and a task's epoch takes the one measured here
+    (``here_cpus`` CPUs) times here_cpus / cpus_per_task (assumed: the step time scales with the CPUs)."""
+    per_node = max(1, min(sizing["tasks_per_node"]))
+    waves = math.ceil(proj["chunks"] / (nodes * per_node))
+    speed = here_cpus / max(1, sizing["cpus_per_task"])
+    out = {
+        "node_tasks_per_node": per_node,
+        "node_cpus_per_task": sizing["cpus_per_task"],
+        "node_task_memory": sizing["memory"],
+        "node_task_memory_capped": sizing["capped"],
+        "node_waves": waves,
+        "node_speed_factor": speed,
+    }
+    for k in ("min", "typical", "max"):
+        out[f"node_seconds_{k}"] = waves * (compile_s + proj[f"epochs_per_task_{k}"] * proj["epoch_call_s"] * speed)
+    return out
+
+
 def plan_run(
     cache,
     run,
@@ -183,9 +204,12 @@ def plan_run(
     steps: int = 3,
     best_epoch: int | None = None,
     windows=None,
+    node_cpus: int | None = None,
+    node_memory_gib: float | None = None,
 ) -> dict:
     """The plan of `run` (``points`` runs of its shapes, e.g. a gamma x lr grid) over a window cache:
-    what it will train and how long it should take here and on ``nodes`` Ray nodes."""
+    what it will train and how long it should take here and on ``nodes`` Ray nodes; with ``node_cpus``
+    and ``node_memory_gib`` also how its Ray tasks fit such nodes (:func:`node_projection`)."""
     from sonnet_jax.config import BASELINE_MODELS
     from sonnet_jax.train.folds import steps_per_epoch
     from sonnet_jax.train.runners import auto_fold_chunk, fold_plans, load_run_data, make_engine
@@ -228,7 +252,21 @@ def plan_run(
         compile_s=cal["compile_s"],
         best_epoch=best_epoch,
     )
-    return {**base, "neural": True, "steps_per_epoch": S, "calibration": cal, "chunk_scale": scale, **proj}
+    out = {**base, "neural": True, "steps_per_epoch": S, "calibration": cal, "chunk_scale": scale, **proj}
+    if node_cpus is not None or node_memory_gib is not None:
+        import os
+
+        from sonnet_jax.sweep.ray_loso import size_tasks, task_memory_bytes
+
+        for name, v in (("node_cpus", node_cpus), ("node_memory_gib", node_memory_gib)):
+            if v is None or not v > 0:
+                raise ValueError(f"plan: --node-cpus and --node-memory-gib go together, each > 0 (got {name}={v})")
+        need = exe.task_memory_gib * 2**30 or task_memory_bytes(engine, chunk, base["train_windows_max"])
+        node = {"cpus": int(node_cpus), "memory": int(node_memory_gib * 2**30)}
+        sizing = size_tasks(need, [node] * nodes, exe.cpus_per_task)
+        out.update(node_cpus=int(node_cpus), node_memory_gib=float(node_memory_gib), node_task_need=int(need))
+        out.update(node_projection(proj, sizing, nodes, cal["compile_s"], os.cpu_count() or 1))
+    return out
 
 
 def format_plan(p: dict) -> str:
@@ -255,4 +293,15 @@ def format_plan(p: dict) -> str:
         f"{p['waves']} wave{'s' if p['waves'] > 1 else ''}, typical {human(p['ray_seconds_typical'])} "
         f"(at least {human(p['ray_seconds_min'])}, at most {human(p['ray_seconds_max'])})",
     ]
+    if "node_tasks_per_node" in p:
+        gib = 2**30
+        lines.append(
+            f"  {p['nodes']} node{'s' if p['nodes'] > 1 else ''} of {p['node_cpus']} CPUs and {p['node_memory_gib']:g} GiB: "
+            f"a task needs {p['node_task_need'] / gib:.1f} GiB and asks for {p['node_task_memory'] / gib:.1f} GiB"
+            + (" (capped at the node's: it may not fit)" if p["node_task_memory_capped"] else "")
+            + f" and {p['node_cpus_per_task']} CPUs; {p['node_tasks_per_node']} tasks per node at once, "
+            f"{p['node_waves']} wave{'s' if p['node_waves'] > 1 else ''}, typical {human(p['node_seconds_typical'])} "
+            f"(at least {human(p['node_seconds_min'])}, at most {human(p['node_seconds_max'])}; "
+            f"a task's step assumed {p['node_speed_factor']:.2g}x the one measured here)"
+        )
     return "\n".join(lines)

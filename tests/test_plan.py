@@ -150,3 +150,29 @@ def test_sweep_dry_run_plans_each_group_and_trains_nothing(tiny_cache, tmp_path,
     assert by["triplet-tcn"]["points"] == 2 and by["triplet-tcn"]["tasks"] == 2 * by["triplet-tcn"]["folds"]
     assert steps == [1]  # one calibration for the batched group of two lr points
     assert not any((tmp_path / "sw" / "points").rglob("summary.json"))  # nothing trained
+
+
+def test_node_projection_by_hand():
+    """Tasks sized to the nodes: 6 chunks on 2 nodes of 2 tasks each are 2 waves; a task of 1 CPU
+    against the 2 measured here takes twice the epoch."""
+    proj = {"chunks": 6, "epoch_call_s": 3.0, "epochs_per_task_min": 3, "epochs_per_task_typical": 5}
+    proj["epochs_per_task_max"] = 10
+    sizing = {"cpus_per_task": 1, "memory": 2**30, "tasks_per_node": [2, 2], "capped": False}
+    p = P.node_projection(proj, sizing, 2, 4.0, 2)
+    assert (p["node_waves"], p["node_tasks_per_node"], p["node_speed_factor"]) == (2, 2, 2.0)
+    assert p["node_seconds_typical"] == 2 * (4.0 + 5 * 3.0 * 2.0) and p["node_seconds_max"] == 2 * (4.0 + 60.0)
+
+
+@pytest.mark.slow
+def test_plan_with_node_resources_prints_tasks_per_node(tiny_cache, capsys):
+    from sonnet_jax.cli import main
+
+    args = ["plan", "--cache", str(tiny_cache), "--model", "triplet-tcn", "--preset", "tiny", "--steps", "1"]
+    args += ["--set", "exec.task_memory_gib=1.2", "--nodes", "2", "--node-cpus", "4", "--node-memory-gib", "3"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    # 3 GiB holds two 1.2 GiB tasks: each gets half of the 4 CPUs
+    assert "2 nodes of 4 CPUs and 3 GiB: a task needs 1.2 GiB and asks for 1.2 GiB and 2 CPUs" in out
+    assert "2 tasks per node at once" in out
+    assert main(args[:-2]) == 2  # CPUs without memory
+    assert "--node-memory-gib" in capsys.readouterr().err

@@ -60,7 +60,8 @@ def cmd_loso(a) -> int:
 def _print_plan(a, run, exe) -> int:
     from sonnet_jax.plan import format_plan, plan_run
 
-    print(format_plan(plan_run(a.cache, run, exe, nodes=a.nodes, points=a.points, steps=a.steps)))
+    nodes = {"node_cpus": getattr(a, "node_cpus", None), "node_memory_gib": getattr(a, "node_memory_gib", None)}
+    print(format_plan(plan_run(a.cache, run, exe, nodes=a.nodes, points=a.points, steps=a.steps, **nodes)))
     return 0
 
 
@@ -82,6 +83,9 @@ def _add_plan_options(s, dry_run: bool) -> None:
         )
     s.add_argument("--nodes", type=int, default=1, help="project the wall time on this many Ray nodes too (plan)")
     s.add_argument("--steps", type=int, default=3, help="steps of the compiled epoch the plan times (default 3)")
+    if not dry_run:
+        s.add_argument("--node-cpus", type=int, help="CPUs of each Ray node: prints the tasks per node (with --node-memory-gib)")
+        s.add_argument("--node-memory-gib", type=float, help="memory Ray offers on each node, GiB (with --node-cpus)")
 
 
 def cmd_sweep(a) -> int:
