@@ -69,7 +69,9 @@ class Case:
         k = f"K={self.folds}" if self.strategy == "vmap" else "1 fold"
         d = f", {self.driver} driver" if self.driver != "auto" else ""
         r = f", remat {self.remat}" if self.remat != "off" else ""
-        return f"{self.model} {self.shapes} {self.strategy} {k}{d}{r}" + (" (compile only)" if self.compile_only else "")
+        return f"{self.model} {self.shapes} {self.strategy} {k}{d}{r}" + (
+            " (compile only)" if self.compile_only else ""
+        )
 
 
 @dataclass(frozen=True)
@@ -171,7 +173,10 @@ def size_plan(size: str) -> dict:
             Case("triplet-sonnet", "paper-b8", "vmap", 2, 2, 1),
             # what one paper fold's memory costs in step time (exec.remat): XLA's plan at B = 128 and the
             # step at B = 8, per mode, side by side (the "off" rows are the two cases above)
-            *(Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True, remat=m) for m in ("conv", "full")),
+            *(
+                Case("triplet-sonnet", "paper", "sequential", 1, 1, 0, compile_only=True, remat=m)
+                for m in ("conv", "full")
+            ),
             *(Case("triplet-sonnet", "paper-b8", "sequential", 1, 2, 1, remat=m) for m in ("conv", "full")),
         ]
         return {"order": order, "budget_s": 420.0}

@@ -296,7 +296,8 @@ def format_plan(p: dict) -> str:
     if "node_tasks_per_node" in p:
         gib = 2**30
         lines.append(
-            f"  {p['nodes']} node{'s' if p['nodes'] > 1 else ''} of {p['node_cpus']} CPUs and {p['node_memory_gib']:g} GiB: "
+            f"  {p['nodes']} node{'s' if p['nodes'] > 1 else ''} of {p['node_cpus']} CPUs and "
+            f"{p['node_memory_gib']:g} GiB: "
             f"a task needs {p['node_task_need'] / gib:.1f} GiB and asks for {p['node_task_memory'] / gib:.1f} GiB"
             + (" (capped at the node's: it may not fit)" if p["node_task_memory_capped"] else "")
             + f" and {p['node_cpus_per_task']} CPUs; {p['node_tasks_per_node']} tasks per node at once, "

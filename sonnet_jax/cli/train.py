@@ -84,7 +84,9 @@ def _add_plan_options(s, dry_run: bool) -> None:
     s.add_argument("--nodes", type=int, default=1, help="project the wall time on this many Ray nodes too (plan)")
     s.add_argument("--steps", type=int, default=3, help="steps of the compiled epoch the plan times (default 3)")
     if not dry_run:
-        s.add_argument("--node-cpus", type=int, help="CPUs of each Ray node: prints the tasks per node (with --node-memory-gib)")
+        s.add_argument(
+            "--node-cpus", type=int, help="CPUs of each Ray node: prints the tasks per node (with --node-memory-gib)"
+        )
         s.add_argument("--node-memory-gib", type=float, help="memory Ray offers on each node, GiB (with --node-cpus)")
 
 

@@ -35,7 +35,18 @@ from .layers import glorot_uniform, he_normal, maxpool2d
 
 REMAT_MODES = ("off", "conv", "full")
 
-__all__ = ["REMAT_MODES", "SoNNET", "remat_block", "apply", "bite_input", "check_spec", "filters", "init", "l2_penalty", "small_input_rules"]
+__all__ = [
+    "REMAT_MODES",
+    "SoNNET",
+    "remat_block",
+    "apply",
+    "bite_input",
+    "check_spec",
+    "filters",
+    "init",
+    "l2_penalty",
+    "small_input_rules",
+]
 
 
 def check_spec(spec, cfg, triplet: bool = True) -> dict:
@@ -101,9 +112,7 @@ class SoNNET(nn.Module):
                 return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
             pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
             mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), nn.BatchNorm(parent=None, **bn_kw)  # unbound: pure
-            y, stats = remat_block(self.remat, *mods)(
-                pc, pb, self.get_variable("batch_stats", f"bn_{name}"), tuple(xs)
-            )
+            y, stats = remat_block(self.remat, *mods)(pc, pb, self.get_variable("batch_stats", f"bn_{name}"), tuple(xs))
             self.put_variable("batch_stats", f"bn_{name}", stats)
             return y
 

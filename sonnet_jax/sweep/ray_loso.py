@@ -164,9 +164,7 @@ def size_tasks(need_bytes: int, nodes: list[dict], cpus_per_task: int = 0) -> di
             fit = max(1, min(n["cpus"], n["memory"] // memory if n["memory"] > 0 else n["cpus"]))
             share.append(max(1, n["cpus"] // fit))
         cpus = min(share)
-    per_node = [
-        min(n["cpus"] // cpus, n["memory"] // memory if n["memory"] > 0 else n["cpus"]) for n in nodes
-    ]
+    per_node = [min(n["cpus"] // cpus, n["memory"] // memory if n["memory"] > 0 else n["cpus"]) for n in nodes]
     return {"cpus_per_task": int(cpus), "memory": int(memory), "tasks_per_node": per_node, "capped": capped}
 
 
@@ -342,7 +340,9 @@ def task_request(engine, exe: ExecConfig, slots: int, plans, cpus_per_task=None,
         try:
             need = task_memory_bytes(engine, slots, max(len(p.train_idx) for p in plans)) if engine else 0
         except Exception as e:  # noqa: BLE001 - memory analysis is best effort on some backends
-            warnings.warn(f"no memory estimate for the Ray tasks ({type(e).__name__}: {e}); none requested")
+            warnings.warn(
+                f"no memory estimate for the Ray tasks ({type(e).__name__}: {e}); none requested", stacklevel=2
+            )
             need = 0
     nodes = node_resources() if nodes is None else nodes
     if need <= 0:
@@ -353,7 +353,8 @@ def task_request(engine, exe: ExecConfig, slots: int, plans, cpus_per_task=None,
         warnings.warn(
             f"a Ray task needs about {need / 2**30:.1f} GiB, more than any node offers Ray "
             f"({max(n['memory'] for n in nodes) / 2**30:.1f} GiB): it asks for the largest node's; lower "
-            "exec.fold_chunk or turn on exec.remat to fit"
+            "exec.fold_chunk or turn on exec.remat to fit",
+            stacklevel=2,
         )
     return s
 

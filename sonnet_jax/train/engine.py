@@ -289,7 +289,14 @@ class Engine:
         if self.remat == "off":
             return self._apply(variables, inputs, train, rng)
         return self.model.apply(
-            variables, inputs, cfg=self.apply_cfg, spec=self.spec, train=train, rng=rng, remat=self.remat, **self._model_kw
+            variables,
+            inputs,
+            cfg=self.apply_cfg,
+            spec=self.spec,
+            train=train,
+            rng=rng,
+            remat=self.remat,
+            **self._model_kw,
         )
 
     def _train_step(self, st: FoldState, scaler, xb, bb, yb, key):

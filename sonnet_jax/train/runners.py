@@ -416,7 +416,9 @@ def run_loso_grid(
                     rds[todo[res.point]].save_fold(res)
 
             todo_plans = [p for p in plans if any((h, p.fold_id) not in done for h in range(len(todo)))]
-            remote(todo_plans, max(1, n_slots // len(todo)), save, points=points, folded=folded, run_=base, engine=engine)
+            remote(
+                todo_plans, max(1, n_slots // len(todo)), save, points=points, folded=folded, run_=base, engine=engine
+            )
             group.clear_state()
             done, resume = load_done(), None
         bar = _FoldBar(
