@@ -70,6 +70,37 @@ def _jax_step_s(name: str, B: int, reps: int) -> tuple[float, float]:
     return min(times), compile_s
 
 
+NODE = {"cpus": 16, "memory": 15 * 2**30}  # a 16-core 16 GB Ray node (`ray start --memory` 15 GiB)
+
+
+def node_fit(name: str) -> dict | None:
+    """How one paper fold of a SoNNET (a Ray task of fold chunk 1) fits a :data:`NODE`: exec.remat's
+    auto choice for the node's budget, the task's memory (sonnet_jax/train/engine.py: sonnet_fold_bytes,
+    fitted to XLA's plan, plus HHCD's windows and the process) and sonnet_jax/sweep/ray_loso.py:
+    size_tasks. None for the TCNs (no estimate without compiling)."""
+    from dataclasses import replace
+
+    from sonnet_jax.config import resolve
+    from sonnet_jax.spec import FeatureSpec
+    from sonnet_jax.sweep.ray_loso import TASK_OVERHEAD_BYTES, size_tasks
+    from sonnet_jax.train.engine import resolve_remat, sonnet_fold_bytes
+
+    if "sonnet" not in name:
+        return None
+    run, exe = resolve("paper", name, {})
+    spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)
+    windows = HHCD_WINDOWS * 3 * spec.frames * spec.width * 4
+    remat = resolve_remat(run, replace(exe, memory_gib=0.6 * NODE["memory"] / 2**30), spec, windows)
+    need = sonnet_fold_bytes(run, spec, remat) + windows + TASK_OVERHEAD_BYTES
+    s = size_tasks(need, [NODE])
+    return {
+        "remat": remat,
+        "task_gib": need / 2**30,
+        "tasks_per_node": s["tasks_per_node"][0],
+        "cpus": s["cpus_per_task"],
+    }
+
+
 def _keras_step_s(name: str, B: int, reps: int) -> float:
     """Seconds per train_on_batch of the reference Keras model at paper shapes, batch B."""
     os.environ.setdefault("KERAS_BACKEND", "tensorflow")
@@ -157,6 +188,7 @@ def run_paper_scale(*, keras: bool = True, reps: int = 1, log=print, deadline: f
                     "hours_loso_max": p1["seconds_max"] / 3600,
                     "hours_grid_typical": pg["seconds_typical"] / 3600,
                     "epochs_per_fold_typical": p1["epochs_per_task_typical"],
+                    "node_fit": node_fit(name) if fw == "sonnet-jax" else None,
                 }
             )
             log(
@@ -184,20 +216,27 @@ def paper_scale_section(res: dict) -> list[str]:
             f"({2 * ps.get('patience', 0) + 1} epochs a fold), at most = the epoch cap "
             f"({ps.get('epoch_cap', '-')}); the grid is sweeps/gamma_lr.toml ({ps['grid']} = "
             f"{ps['grid_points']} runs a model). On N Ray nodes divide by about N "
-            "(`sonnet-jax plan --nodes N`)."
+            "(`sonnet-jax plan --nodes N --node-cpus C --node-memory-gib M`). Ray tasks per 16-core 16 GB node "
+            "(15 GiB for Ray): one fold a task, its memory the fitted XLA plan under `exec.remat=auto` plus the "
+            "windows and the process, its CPUs the node's shared among them (sonnet_jax/sweep/ray_loso.py)."
         ),
         "",
         "| model | framework | s/step (B=128) | s per fold-epoch | h per LOSO run (typical) | h per LOSO run "
-        "(epoch cap) | h per gamma x lr grid (typical) | vs Keras |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "(epoch cap) | h per gamma x lr grid (typical) | vs Keras | Ray tasks per 16-core 16 GB node |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     keras = {r["model"]: r for r in ps["rows"] if r["framework"] == "keras"}
     for r in ps["rows"]:
         k = keras.get(r["model"])
         vs = f"{k['s_per_step'] / r['s_per_step']:.2f}x" if k and r["framework"] == "sonnet-jax" else ""
+        nf = r.get("node_fit")
+        fit = (
+            f"{nf['tasks_per_node']} x {nf['cpus']} CPUs ({nf['task_gib']:.1f} GiB, remat {nf['remat']})" if nf else ""
+        )
         L.append(
             f"| {r['model']} | {r['framework']} | {r['s_per_step']:.3g} | {r['s_per_fold_epoch']:,.0f} | "
-            f"{r['hours_loso_typical']:,.1f} | {r['hours_loso_max']:,.0f} | {r['hours_grid_typical']:,.0f} | {vs} |"
+            f"{r['hours_loso_typical']:,.1f} | {r['hours_loso_max']:,.0f} | {r['hours_grid_typical']:,.0f} | {vs} | "
+            f"{fit} |"
         )
     for s in ps["skipped"]:
         L.append(f"- skipped {s['label']}: {s['why']}")
