@@ -156,7 +156,9 @@ def _loso(res: dict) -> list[str]:
             f"Shapes: {shapes_text()}. A quick epoch has about 29 steps per fold, a paper one about 55: S here is "
             "a few steps of it. GFLOP/s: XLA cost-analysis flops of one single-fold step x K x S / time (useful work, "
             "the same for both strategies). Memory: XLA's planned temp bytes of the epoch program plus 3x the train "
-            "state (per fold chunk), and the process peak RSS during the case."
+            'state (per fold chunk), and the process peak RSS during the case. Strategy "remat M" = '
+            "`exec.remat=M` (the SoNNET blocks recomputed in the backward pass): beside the rows without it, what "
+            "a fold's memory costs in step time."
         ),
         "",
         (
@@ -169,7 +171,11 @@ def _loso(res: dict) -> list[str]:
         c = r["case"]
         K = c["folds"] if c["strategy"] == "vmap" else 1
         forced = "" if c.get("driver", "auto") == "auto" else " (forced)"
-        lead = f"| {c['model']} | {c['shapes']} | {c['strategy']} | {r.get('driver', c.get('driver'))}{forced} | {K} | "
+        remat = f", remat {c['remat']}" if c.get("remat", "off") != "off" else ""  # exec.remat
+        lead = (
+            f"| {c['model']} | {c['shapes']} | {c['strategy']}{remat} | {r.get('driver', c.get('driver'))}{forced} | "
+            f"{K} | "
+        )
         if "fold_windows_per_s" not in r:
             note = r.get("error") or (
                 f"compile only ({_f(r.get('xla_gflop_per_step'), '{:.0f}')} GFLOP per step"
