@@ -234,7 +234,7 @@ class ExecConfig:
     task_memory_gib: float = 0.0  # Ray: memory a task asks for; 0 = XLA's plan of its epoch + its windows + 1 GiB
     # rematerialisation of the SoNNET conv blocks in the backward pass (jax.checkpoint): "off"; "conv"
     # (keep each conv's output, recompute ReLU and BN); "full" (keep each block's output, recompute the
-    # convs too); "auto" ("conv" where one fold's epoch would not fit memory_gib / this machine, else "off")
+    # convs too); "auto" ("full" where one fold's step would not fit memory_gib / this machine, else "off")
     remat: str = "auto"  # "auto" | "off" | "conv" | "full" (SoNNET conv blocks recomputed in the backward pass)
 
     def __post_init__(self):

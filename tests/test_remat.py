@@ -86,8 +86,9 @@ def test_paper_fold_plans_within_8_gib_under_auto_on_a_16_gb_node():
         exe = resolve("paper", "triplet-sonnet", {"exec.remat": remat, "exec.memory_gib": 0.6 * 16e9 / 2**30})[1]
         eng = Engine(get_model("triplet-sonnet"), run, spec, x, bite, y, exe=exe, scale=False)
         plans[eng.remat] = eng.epoch_memory_bytes(1, 1)
-    assert set(plans) == {"off", "conv"}
-    assert plans["conv"] <= 8 * 2**30 < plans["off"], {k: v / 2**30 for k, v in plans.items()}
+    assert set(plans) == {"off", "full"}
+    # 6.2 GiB: with the process (about 0.9 GB) and a few sessions' windows, under 8 GB resident
+    assert plans["full"] <= 7 * 2**30 and plans["off"] > 8 * 2**30, {k: v / 2**30 for k, v in plans.items()}
 
 
 def test_auto_remat_follows_the_memory_budget():
@@ -98,7 +99,6 @@ def test_auto_remat_follows_the_memory_budget():
     need = sonnet_fold_bytes(run, spec)
     assert 8 * 2**30 < need < 32 * 2**30  # a paper fold's step: XLA plans about 15 GB
     assert resolve_remat(run, exe, spec) == "off"
-    assert resolve_remat(run, resolve("paper", "triplet-sonnet", {"exec.memory_gib": 9})[1], spec) == "conv"
-    assert resolve_remat(run, resolve("paper", "triplet-sonnet", {"exec.memory_gib": 7})[1], spec) == "full"
+    assert resolve_remat(run, resolve("paper", "triplet-sonnet", {"exec.memory_gib": 9})[1], spec) == "full"
     tcn, exe8 = resolve("paper", "triplet-tcn", {"exec.memory_gib": 1})
     assert resolve_remat(tcn, exe8, spec) == "off"  # only the SoNNET's blocks are checkpointed

@@ -131,13 +131,14 @@ def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec, remat: str = "off") -> 
 
 def resolve_remat(run: RunConfig, exe: ExecConfig, spec: FeatureSpec, x_bytes: int = 0) -> str:
     """exec.remat for this run's model: "off" for models without conv blocks (the TCNs, the baselines);
-    "auto" = the first of off, conv, full whose fold step fits the memory budget (full if none does)."""
+    "auto" = "full" where one SoNNET fold's step without remat would not fit the memory budget, else
+    "off". (Full over conv: it keeps the least, and its step cost the same as conv's where measured,
+    docs/sweeps.md.)"""
     if "sonnet" not in run.model.name:
         return "off"
     if exe.remat != "auto":
         return exe.remat
-    budget = memory_budget_bytes(exe, x_bytes)
-    return next((m for m in ("off", "conv") if sonnet_fold_bytes(run, spec, m) <= budget), "full")
+    return "off" if sonnet_fold_bytes(run, spec) <= memory_budget_bytes(exe, x_bytes) else "full"
 
 
 class Engine:
