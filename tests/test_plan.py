@@ -189,4 +189,6 @@ def test_paper_scale_table_names_ray_tasks_per_node():
     row = {"s_per_fold_epoch": 0.0, "hours_loso_typical": 1.0, "hours_loso_max": 9.0, "hours_grid_typical": 12.0}
     rows = [{**row, "model": "triplet-sonnet", "framework": "sonnet-jax", "s_per_step": 2.0, "node_fit": t}]
     ps = {"rows": rows, "skipped": [], "folds": 29, "grid": "gamma 4 x lr 3", "grid_points": 12}
-    assert f"| 1 x 16 CPUs ({t['task_gib']:.1f} GiB, remat full) |" in "\n".join(paper_scale_section({"paper_scale": ps}))
+    assert f"| 1 x 16 CPUs ({t['task_gib']:.1f} GiB, remat full) |" in "\n".join(
+        paper_scale_section({"paper_scale": ps})
+    )
