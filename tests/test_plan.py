@@ -246,3 +246,45 @@ def test_projection_agrees_with_a_real_run(tiny_cache):
     assert t["fold_epochs"] == plan["fold_epochs_typical"]
     real = t["train_seconds"] + t["evaluate_seconds"]
     assert plan["seconds_min"] / 2 <= real <= plan["seconds_max"] * 2, (real, plan)
+
+
+def test_node_projection_by_hand():
+    """Tasks sized to the nodes: 6 chunks on 2 nodes of 2 tasks each are 2 waves; a task of 1 CPU
+    against the 2 measured here takes twice the epoch."""
+    proj = {"chunks": 6, "epoch_call_s": 3.0, "epochs_per_task_min": 3, "epochs_per_task_typical": 5}
+    proj["epochs_per_task_max"] = 10
+    sizing = {"cpus_per_task": 1, "memory": 2**30, "tasks_per_node": [2, 2], "capped": False}
+    p = P.node_projection(proj, sizing, 2, 4.0, 2)
+    assert (p["node_waves"], p["node_tasks_per_node"], p["node_speed_factor"]) == (2, 2, 2.0)
+    assert p["node_seconds_typical"] == 2 * (4.0 + 5 * 3.0 * 2.0) and p["node_seconds_max"] == 2 * (4.0 + 60.0)
+
+
+@pytest.mark.slow
+def test_plan_with_node_resources_prints_tasks_per_node(tiny_cache, capsys):
+    from sonnet_jax.cli import main
+
+    args = ["plan", "--cache", str(tiny_cache), "--model", "triplet-tcn", "--preset", "tiny", "--steps", "1"]
+    args += ["--set", "exec.task_memory_gib=1.2", "--nodes", "2", "--node-cpus", "4", "--node-memory-gib", "3"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    # 3 GiB holds two 1.2 GiB tasks: each gets half of the 4 CPUs
+    assert "2 nodes of 4 CPUs and 3 GiB: a task needs 1.2 GiB and asks for 1.2 GiB and 2 CPUs" in out
+    assert "2 tasks per node at once" in out
+    assert main(args[:-2]) == 2  # CPUs without memory
+    assert "--node-memory-gib" in capsys.readouterr().err
+
+
+def test_paper_scale_table_names_ray_tasks_per_node():
+    """A paper Triplet-SoNNET fold fits one task per 16-core 16 GB node (with remat), with all 16 CPUs;
+    a Couplet-SoNNET fold (two branches' blocks) two of 8; the table prints it."""
+    from benchmarks.paper_scale import node_fit, paper_scale_section
+
+    t, c = node_fit("triplet-sonnet"), node_fit("couplet-sonnet")
+    assert (t["tasks_per_node"], t["cpus"], t["remat"]) == (1, 16, "full") and t["task_gib"] <= 15
+    assert (c["tasks_per_node"], c["cpus"]) == (2, 8) and node_fit("triplet-tcn") is None
+    row = {"s_per_fold_epoch": 0.0, "hours_loso_typical": 1.0, "hours_loso_max": 9.0, "hours_grid_typical": 12.0}
+    rows = [{**row, "model": "triplet-sonnet", "framework": "sonnet-jax", "s_per_step": 2.0, "node_fit": t}]
+    ps = {"rows": rows, "skipped": [], "folds": 29, "grid": "gamma 4 x lr 3", "grid_points": 12}
+    assert f"| 1 x 16 CPUs ({t['task_gib']:.1f} GiB, remat full) |" in "\n".join(
+        paper_scale_section({"paper_scale": ps})
+    )

@@ -48,7 +48,15 @@ def cmd_loso(a) -> int:
         from sonnet_jax.sweep.ray_loso import run_loso_ray
 
         summary = run_loso_ray(
-            a.cache, run, a.out, exe, address=a.address, num_cpus=a.num_cpus, quiet=a.quiet, overwrite=a.overwrite
+            a.cache,
+            run,
+            a.out,
+            exe,
+            address=a.address,
+            num_cpus=a.num_cpus,
+            quiet=a.quiet,
+            overwrite=a.overwrite,
+            timeout=a.connect_timeout,
         )
     else:
         summary = run_loso(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
@@ -61,7 +69,8 @@ def cmd_loso(a) -> int:
 def _print_plan(a, run, exe) -> int:
     from sonnet_jax.plan import format_plan, plan_run
 
-    print(format_plan(plan_run(a.cache, run, exe, nodes=a.nodes, points=a.points, steps=a.steps)))
+    nodes = {"node_cpus": getattr(a, "node_cpus", None), "node_memory_gib": getattr(a, "node_memory_gib", None)}
+    print(format_plan(plan_run(a.cache, run, exe, nodes=a.nodes, points=a.points, steps=a.steps, **nodes)))
     return 0
 
 
@@ -87,6 +96,13 @@ def _add_plan_options(s, dry_run: bool) -> None:
     s.add_argument(
         "--steps", type=positive_int, default=3, help="steps of the compiled epoch the plan times (default 3)"
     )
+    if not dry_run:
+        s.add_argument(
+            "--node-cpus",
+            type=positive_int,
+            help="CPUs of each Ray node: prints the tasks per node (with --node-memory-gib)",
+        )
+        s.add_argument("--node-memory-gib", type=float, help="memory Ray offers on each node, GiB (with --node-cpus)")
 
 
 def cmd_sweep(a) -> int:
@@ -110,6 +126,7 @@ def cmd_sweep(a) -> int:
         dry_run=a.dry_run,
         nodes=a.nodes,
         plan_steps=a.steps,
+        connect_timeout=a.connect_timeout,
     )
     if a.dry_run:
         from sonnet_jax.plan import format_plan, human
@@ -203,6 +220,12 @@ def register(sub) -> None:
     )
     s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
     s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    s.add_argument(
+        "--connect-timeout",
+        type=float,
+        help="seconds connecting to --address may take before the command fails (default: $SONNET_JAX_RAY_TIMEOUT "
+        "or 30)",
+    )
     _add_plan_options(s, dry_run=True)
     s.set_defaults(fn=cmd_loso, points=1)
 
@@ -233,6 +256,12 @@ def register(sub) -> None:
     s.add_argument("--backend", choices=("local", "ray"), default="local")
     s.add_argument("--address", help="Ray cluster address (auto or host:port); default: start a local instance")
     s.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    s.add_argument(
+        "--connect-timeout",
+        type=float,
+        help="seconds connecting to --address may take before the command fails (default: $SONNET_JAX_RAY_TIMEOUT "
+        "or 30)",
+    )
     s.add_argument("--no-plots", action="store_true", help="no heatmap / box plot PNGs")
     s.add_argument(
         "--no-batch-grid",

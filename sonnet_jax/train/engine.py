@@ -22,6 +22,7 @@ gamma is folded (sonnet_jax/train/folded_gamma.py).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import warnings
 
@@ -98,6 +99,46 @@ def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_siz
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
 SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
+# full-resolution (T x F x round(32w)) float32 maps XLA plans per SoNNET block and window, per exec.remat
+# mode: fitted to XLA's plan of one paper Triplet-SoNNET fold step (B = 128, w = 2, 90 x 173; compile
+# only): off 14.35 GiB, conv 7.13 GiB, full 6.18 GiB (docs/sweeps.md)
+ACTIVATIONS_PER_BLOCK = {"off": 3.36, "conv": 1.67, "full": 1.45}
+
+
+def memory_budget_bytes(exe: ExecConfig, x_bytes: int = 0) -> float:
+    """The bytes a run may plan for: exec.memory_gib, else 60 % of this machine's RAM less the windows."""
+    if exe.memory_gib > 0:
+        return exe.memory_gib * 2**30
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError):
+        total = 16 * 2**30
+    return 0.6 * total - x_bytes
+
+
+def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec, remat: str = "off") -> int:
+    """A SoNNET fold's training step as XLA plans it under ``remat`` (0 for other models): blocks x
+    ACTIVATIONS_PER_BLOCK[remat] x batch x T x F x round(32w) float32 values."""
+    from sonnet_jax.arch import sonnet_filters
+
+    name = run.model.name
+    if "sonnet" not in name:
+        return 0
+    blocks = 9 if name.startswith("triplet") else 6
+    c = sonnet_filters(run.model.w)[0]
+    return int(blocks * ACTIVATIONS_PER_BLOCK[remat] * run.train.batch_size * spec.frames * spec.width * c * 4)
+
+
+def resolve_remat(run: RunConfig, exe: ExecConfig, spec: FeatureSpec, x_bytes: int = 0) -> str:
+    """exec.remat for this run's model: "off" for models without conv blocks (the TCNs, the baselines);
+    "auto" = "full" where one SoNNET fold's step without remat would not fit the memory budget, else
+    "off". (Full over conv: it keeps the least, and its step cost the same as conv's where measured,
+    docs/sweeps.md.)"""
+    if "sonnet" not in run.model.name:
+        return "off"
+    if exe.remat != "auto":
+        return exe.remat
+    return "off" if sonnet_fold_bytes(run, spec) <= memory_budget_bytes(exe, x_bytes) else "full"
 
 
 class Engine:
@@ -152,6 +193,7 @@ class Engine:
         self.compile_seconds = 0.0
         self._cache: dict = {}
         self._l2 = lambda p: model.l2_penalty(p, run.model)
+        self.remat = resolve_remat(run, exe, spec, np.asarray(x).nbytes)  # "off" | "conv" | "full"
 
     # ---- single-fold pure functions -------------------------------------------------
     @property
@@ -243,9 +285,24 @@ class Engine:
             variables, inputs, cfg=self.apply_cfg, spec=self.spec, train=train, rng=rng, **self._model_kw
         )
 
+    def _train_apply(self, variables, inputs, train, rng):
+        """The training forward: a SoNNET's blocks rematerialised under exec.remat (sonnet_jax/models/sonnet.py)."""
+        if self.remat == "off":
+            return self._apply(variables, inputs, train, rng)
+        return self.model.apply(
+            variables,
+            inputs,
+            cfg=self.apply_cfg,
+            spec=self.spec,
+            train=train,
+            rng=rng,
+            remat=self.remat,
+            **self._model_kw,
+        )
+
     def _train_step(self, st: FoldState, scaler, xb, bb, yb, key):
         batch = {**self._inputs(xb, bb, scaler), "y": yb}
-        new, metrics = train_step(st, batch, key, apply_fn=self._apply, tx=self.tx, l2_fn=self._l2)
+        new, metrics = train_step(st, batch, key, apply_fn=self._train_apply, tx=self.tx, l2_fn=self._l2)
         return new, metrics["loss"]
 
     def _predict(self, variables, scaler, xb, bb):
