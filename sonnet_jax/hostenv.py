@@ -2,7 +2,7 @@
 
 XLA CPU allocates a step's buffers afresh on every execution, and glibc hands large blocks back
 to the kernel when they are freed, so every paper-size training step touches its whole working
-set as new 4 KiB pages (docs/history.md has the page-fault counts measured at paper size).
+set as new 4 KiB pages (``git log -- docs/history.md`` has the page-fault counts measured at paper size).
 glibc >= 2.35 can back malloc with transparent huge pages
 (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), which removes most of those faults; glibc reads the
 tunable once, at process start, so the ``sonnet-jax`` command re-executes itself once with it

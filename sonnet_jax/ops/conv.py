@@ -52,7 +52,7 @@ Implementations (``impl``):
 
 XLA CPU runs its own convolution kernel gradient (what ``"lax"``, ``"lax_loop"`` and a strided
 ``"lax_dw"`` differentiate to) far slower inside a ``lax.scan`` / while-loop body than outside
-one (docs/history.md has the measurements). The trainer's default epoch driver is such a scan, so
+one (``git log -- docs/history.md`` has the measurements). The trainer's default epoch driver is such a scan, so
 "auto" keeps those paths out of it on CPU.
 """
 

@@ -3,7 +3,7 @@
 XLA CPU hands convolutions to YNNPACK, which runs the SoNNET's wide 3x3 convs well below the
 matmul roofline inside a training step and differentiates them through a much slower kernel
 gradient. oneDNN's brgemm convolutions (what TensorFlow and so the Keras reference use) are faster
-at both (the CI benchmark report compares them; docs/history.md has the measurements that chose
+at both (the CI benchmark report compares them; ``git log -- docs/history.md`` has the measurements that chose
 them). This module compiles ``_onednn_conv.cc`` (three XLA FFI handlers: forward, input
 gradient, kernel gradient) against jaxlib's FFI headers and the oneDNN wheel
 (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``) when

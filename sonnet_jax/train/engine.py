@@ -166,7 +166,7 @@ class Engine:
         if exe.conv_impl in SLOW_IN_SCAN_ON_CPU and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
             warnings.warn(
                 f"conv_impl={exe.conv_impl!r} under the scan epoch driver on CPU: XLA CPU runs that "
-                "conv's kernel gradient 20-50x slower inside a scan (docs/history.md); use "
+                "conv's kernel gradient 20-50x slower inside a scan; use "
                 "conv_impl='auto' or epoch_driver='loop'",
                 RuntimeWarning,
                 stacklevel=2,
