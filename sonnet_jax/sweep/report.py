@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from sonnet_jax.eval.report import ABLATION_NAMES, PAPER_NAMES, TABLE2_ORDER, summary_table
+from sonnet_jax.io.tensorboard import TB_DIR, write_hparams
 from sonnet_jax.sweep import best_on_test, is_sweep_dir, nested_select, read_results
 
 METRIC_LABEL = {"accuracy": "Accuracy", "precision": "Precision", "recall": "Recall", "f1": "F1", "nmcc": "nMCC"}
@@ -225,6 +226,8 @@ def report_sweep(
             _with_columns(table, cells, ["point chosen on test"]),
             "",
         ]
+    if write:
+        write_hparams(sweep_dir / TB_DIR, hparams_sessions(df, selected, over, metric))
     if plots:
         hm = plot_heatmap(df, sweep_dir / "heatmap_gamma_lr.png", metric, over)
         bx = plot_boxes(selected, _order(keys, selected), sweep_dir / "per_fold_box.png")
@@ -232,6 +235,42 @@ def report_sweep(
             parts.append(f"Heatmap of mean test {METRIC_LABEL[metric]} over gamma x lr: {hm.name}")
         parts.append(f"Per-fold box plots (nested selection): {bx.name}")
     return _finish(sweep_dir, parts, write)
+
+
+def hparams_sessions(df: pd.DataFrame, selected: dict, over: list[str], metric: str = "nmcc") -> list[dict]:
+    """One TensorBoard hparams session per grid point (sonnet_jax/io/tensorboard.py write_hparams):
+    hparams gamma, lr and the variant (its report label); metrics the point's mean test `metric`
+    over its folds, its variant's nested-selection `metric`, the mean validation loss and the number of
+    folds whose nested selection chose the point."""
+    from sonnet_jax.sweep import variant_columns
+
+    vcols = variant_columns(df, over)
+    labels = _labels(selected, list(selected))
+    out = []
+    for name, g in df.groupby("point", sort=False):
+        first = g.iloc[0]
+        vk = next(k for k, v in selected.items() if all(str(v["variant"][c]) == str(_key_of(first, c)) for c in vcols))
+        chosen = selected[vk]["chosen"]
+        hp = {c: float(first[c]) for c in ("gamma", "lr") if c in g.columns and not _isnan(first[c])}
+        vl = pd.to_numeric(g["val_loss"], errors="coerce") if "val_loss" in g.columns else pd.Series(dtype=float)
+        out.append(
+            {
+                "name": str(name),
+                "hparams": {**hp, "variant": labels[vk]},
+                "metrics": {
+                    f"hparam/{metric}": float(g[metric].mean()),
+                    f"hparam/nested_{metric}": float(selected[vk]["summary"]["mean"][metric]),
+                    "hparam/val_loss": float(vl.mean()) if vl.notna().any() else math.nan,
+                    "hparam/chosen_folds": float((chosen["point"] == name).sum()),
+                },
+            }
+        )
+    return out
+
+
+def _key_of(row, c):
+    v = row[c]
+    return "" if _isnan(v) else v
 
 
 def errata_section(selected: dict, keys: list) -> list[str]:

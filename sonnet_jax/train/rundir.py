@@ -4,7 +4,10 @@ RUN_DIR/
   config.json          {"format": "sonnet-jax-run/1", "run_key", "run": RunConfig, "exec": ExecConfig,
                         "cache", "cache_key", "feature_spec", "mode", "versions"}
   per_fold.csv         test metrics per fold (plus best epoch, validation scores, sizes)
-  curves.csv           per fold and epoch: train loss, validation loss and F1
+  curves.csv           per fold and epoch: train loss, validation loss and F1, learning rate, stopping
+                       counter, whether the kept parameters improved
+  tb/fold-SS/          the same per epoch, and the fold's test metrics, as TensorBoard event files
+                       (sonnet_jax/io/tensorboard.py; with the [tensorboard] extra)
   predictions.csv      per test window: session, diner, start_frame, label, probability
   timings.json         compile, train, evaluate seconds
   summary.json         {"folds", "mean", "std", "per_fold"} (sonnet_jax.eval.metrics.aggregate); written
@@ -150,7 +153,7 @@ class RunDir:
                     m["best_val_f1"],
                     tree["variables"],
                     tree["scaler"],
-                    m["curves"],
+                    [_as_point(c, point) for c in m["curves"]],
                     point,
                 )
         return done
@@ -259,6 +262,13 @@ class RunDir:
 
     def clear_state(self) -> None:
         shutil.rmtree(self.state, ignore_errors=True)
+
+
+def _as_point(row: dict, point: int) -> dict:
+    """A saved curves row under the grid point index of this job (a fold saved by a grid job of other
+    points, or by a single run, keeps its curves under the index it is loaded as)."""
+    row = {k: v for k, v in row.items() if k != "point"}
+    return {**row, "point": point} if point else row
 
 
 def load_fold_checkpoint(path: str | os.PathLike) -> dict:

@@ -18,6 +18,7 @@ from sonnet_jax.data.windows import Windows, load_windows
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.io.atomic import write_csv, write_json
 from sonnet_jax.io.outdir import LockedOutput
+from sonnet_jax.io.tensorboard import RunEvents
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.folds import FoldPlan, plan_folds, steps_per_epoch
 from sonnet_jax.train.rundir import RunDir
@@ -124,6 +125,9 @@ def run_loso(
         if run.model.name in BASELINES:
             per_fold, probs = run_baseline(run, windows, spec, plans)
             curves, timings = [], {"train_seconds": time.perf_counter() - t_all}
+            events = RunEvents({0: rd.path}, quiet)
+            events.restart([])
+            events.test_metrics(per_fold, M.METRIC_NAMES)
         else:
             per_fold, probs, curves, timings = _run_neural(run, exe, spec, windows, plans, rd, resuming, quiet, remote)
         timings["total_seconds"] = time.perf_counter() - t_all
@@ -263,7 +267,8 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
         rd.save_fold(res)
         bar.fold_done()
 
-    prog = Progress(on_epoch=bar.on_epoch, on_fold_done=on_fold_done, save_state=rd.save_state)
+    events = RunEvents({0: rd.path}, quiet)
+    prog = Progress(bar.on_epoch, on_fold_done, rd.save_state, events.on_curves)
     t0 = time.perf_counter()
     stats = {}
     try:
@@ -276,6 +281,7 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
     t0 = time.perf_counter()
     per_fold, probs = evaluate_folds(engine, results, n_slots=n_slots)
     t_eval = time.perf_counter() - t0
+    events.test_metrics(per_fold, M.METRIC_NAMES)
     return per_fold, probs, curves, _timings(engine, results, stats.get("slots") or n_slots, t_train, t_eval)
 
 
@@ -431,11 +437,8 @@ def run_loso_grid(
             rds[todo[res.point]].save_fold(res)
             bar.fold_done()
 
-        prog = Progress(
-            on_epoch=bar.on_epoch,
-            on_fold_done=on_fold_done,
-            save_state=group.save_state,
-        )
+        events = RunEvents({h: rds[i].path for h, i in enumerate(todo)}, quiet)
+        prog = Progress(bar.on_epoch, on_fold_done, group.save_state, events.on_curves)
         t0 = time.perf_counter()
         stats = {}
         try:
@@ -449,6 +452,7 @@ def run_loso_grid(
             mine = [r for r in results if r.point == h]
             t1 = time.perf_counter()
             per_fold, probs = evaluate_folds(engine, mine, n_slots=n_slots)
+            events.test_metrics(per_fold, M.METRIC_NAMES, point=h)
             my_curves = [{k: v for k, v in c.items() if k != "point"} for c in curves if c.get("point", 0) == h]
             timings = {
                 **_timings(engine, mine, stats.get("slots") or n_slots, t_train, time.perf_counter() - t1),
@@ -497,7 +501,9 @@ def run_deploy(
         plan = FoldPlan(0, "all", np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64))
         engine = make_engine(run, exe, spec, windows)
         t0 = time.perf_counter()
-        (res,), curves = train_folds(engine, [plan], n_slots=1, progress=Progress(on_fold_done=rd.save_fold))
+        events = RunEvents({0: rd.path}, quiet)
+        prog = Progress(on_fold_done=rd.save_fold, on_curves=events.on_curves)
+        (res,), curves = train_folds(engine, [plan], n_slots=1, progress=prog)
         info = {
             "model": run.model.name,
             "best_epoch": res.best_epoch,

@@ -27,7 +27,7 @@ from scipy.special import expit
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.train.engine import Engine
 from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
-from sonnet_jax.train.step import GridPoint, stack_trees, tmap, tree_row, tree_where
+from sonnet_jax.train.step import GridPoint, lr_multiplier, stack_trees, tmap, tree_row, tree_where
 
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
 
@@ -102,6 +102,9 @@ class Progress:
     on_epoch: Callable[[dict], None] | None = None
     on_fold_done: Callable[[FoldResult], None] | None = None
     save_state: Callable[[dict], None] | None = None
+    # (rows, restart): the run's record of curves rows at the start (restart=True; a resumed run's
+    # record ends at its saved state), then each epoch's new rows (sonnet_jax/io/tensorboard.py)
+    on_curves: Callable[[list[dict], bool], None] | None = None
 
 
 def _key(t: TaskId) -> str:
@@ -134,6 +137,7 @@ class SlotRun:
         self.st = self.best = self.scaler = None
         self.n_slots = 1  # the chunk: slots of this run before compaction
         self.max_slots = 0  # the most slots an epoch ran with
+        self.lr_mult = lr_multiplier(engine.tcfg)
 
     def plan(self, t: TaskId) -> FoldPlan:
         return self.by_fold[t[1]]
@@ -144,6 +148,11 @@ class SlotRun:
     def init_task(self, t: TaskId):
         p = self.plan(t)
         return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t), test_idx=p.test_idx)
+
+    def lr_at(self, t: TaskId, epoch: int) -> float:
+        """The learning rate of the first step of ``epoch`` of task t: the slot's rate times the
+        schedule at the optimizer's step count (every step of an epoch updates: epoch x steps)."""
+        return (self.hyper(t) or self.engine.default_point).lr * float(self.lr_mult(epoch * self.steps[t[1]]))
 
     def scaler_for(self, t: TaskId):
         return self.engine.fit_scaler(self.plan(t).train_idx)
@@ -282,6 +291,8 @@ class SlotRun:
                     "train_loss": float(train_loss[k]),
                     "val_loss": float(vloss[k]),
                     "val_f1": float(vf1[k]),
+                    "lr": self.lr_at(t, rec.epoch - 1),
+                    "stop_counter": rec.bad,  # epochs since the stopping criterion last improved
                     "improved": bool(keep[k]),
                     **({"point": t[0]} if self.grid else {}),
                 }
@@ -423,10 +434,15 @@ def train_folds(
     else:
         todo = [t for t in run.tasks if t not in done]
         if not todo:
-            return sorted(done.values(), key=lambda r: r.task), [c for r in done.values() for c in r.curves]
+            record = [c for r in done.values() for c in r.curves]
+            if progress.on_curves:
+                progress.on_curves(record, True)
+            return sorted(done.values(), key=lambda r: r.task), record
         run.start(todo, n_slots)
     results = list(done.values())
     run.curves = [c for r in results for c in r.curves] + run.curves
+    if progress.on_curves:
+        progress.on_curves(list(run.curves), True)
 
     n_epochs = 0
     while True:
@@ -438,7 +454,11 @@ def train_folds(
         idx, active, fold_ids, epochs = run.epoch_inputs()
         run.st, train_loss = engine.run_epoch(run.st, run.scaler, idx, active, fold_ids, epochs)
         vloss, vf1 = run.validate()
-        for k in run.record(np.asarray(train_loss), vloss, vf1):
+        n_rows = len(run.curves)
+        finished = run.record(np.asarray(train_loss), vloss, vf1)
+        if progress.on_curves:
+            progress.on_curves(run.curves[n_rows:], False)
+        for k in finished:
             res = run.finish(k)
             results.append(res)
             if progress.on_fold_done:
