@@ -1,7 +1,8 @@
 """The main job: synthetic HHCD -> window cache -> LOSO of each model at the quick preset -> the
 paper's Table 2.
 
-The report (OUT/report.md) puts each measured row beside the paper's (eval/report.py), the
+The terminal gets Table 2 and the findings as a short table (finding, paper, here, paired p,
+verdict); the report (OUT/report.md) puts each measured row beside the paper's (eval/report.py), the
 shortcut audit of the same cache below them (bite-features-only models under the same folds,
 eval/audit.py; also OUT/audit.json), and one line per finding of the paper: reproduced, not
 distinguishable or reversed by a two-sided Wilcoxon signed-rank test over the per-session pairs,
@@ -31,7 +32,7 @@ def run_demo(
     from sonnet_jax.data.synth import SynthConfig, write_synth
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.eval.audit import audit_cache, write_audit
-    from sonnet_jax.eval.report import report_runs
+    from sonnet_jax.eval.report import build_report
     from sonnet_jax.ops import onednn
     from sonnet_jax.sweep.data import same_params
     from sonnet_jax.train.runners import run_loso
@@ -63,10 +64,14 @@ def run_demo(
     audit = audit_cache(cache, seed=data_cfg.synth_seed)
     write_audit(audit, out / "audit.json")
     print(f"[demo] audit: {time.perf_counter() - t:.1f} s", flush=True)
-    text = report_runs(
-        runs, plot=str(out / "per_fold.png"), audit=audit, title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)"
+    short, text = build_report(
+        runs,
+        plot=str(out / "per_fold.png"),
+        audit=audit,
+        title=f"sonnet-jax demo ({preset} preset, synthetic HHCD)",
+        details=str(out / "report.md"),
     )
     (out / "report.md").write_text(text + "\n")
-    print(text)
+    print(short)
     print(f"[demo] total {time.perf_counter() - t0:.1f} s; report in {out / 'report.md'}")
     return text

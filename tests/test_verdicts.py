@@ -177,3 +177,98 @@ def test_report_line_names_the_reference_behaviours_each_run_reproduces():
     line = R.as_ran_line([fake("reference", "couplet-sonnet", {"data.bite_alignment": "reference"})])
     assert "(`data.bite_alignment`: Couplet-SoNNET)" in line.split("; off: ")[0]
     assert AS_RAN_DOC["train.validation"] in line.split("; off: ")[1]
+
+
+# --------------------------------------------------------------------------- what the terminal prints
+
+
+def _table2_rows(lines: list[str]) -> set[int]:
+    """Indices of the Table 2 block's lines (its header, rule and rows): the one exemption from the limit."""
+    start = next(i for i, t in enumerate(lines) if t.startswith("| model | folds |") and "paper:" in t)
+    end = next(i for i in range(start, len(lines)) if not lines[i].startswith("|"))
+    return set(range(start, end))
+
+
+def test_terminal_report_is_a_short_table_and_the_details_are_in_the_full_one(tmp_path):
+    rng = np.random.default_rng(1)
+    base = 0.6 + rng.uniform(-0.1, 0.1, 10)
+    up = np.linspace(0.01, 0.1, 10)
+    acc = np.full(10, 0.8)
+    runs = [
+        _run_dir(tmp_path, "always-feed", np.full(10, 0.5), np.full(10, 0.9)),
+        _run_dir(tmp_path, "svm", base, acc),
+        _run_dir(tmp_path, "triplet-tcn", base + up, acc),
+        _run_dir(tmp_path, "triplet-sonnet", base + 2 * up, acc),
+        _run_dir(tmp_path, "couplet-sonnet", base + up / 2, acc),
+        _run_dir(tmp_path, "couplet-tcn", base - up, acc),
+    ]
+    short, full = R.build_report(runs, details="DETAILS.md")
+    assert full == R.report_runs(runs)
+    lines = short.splitlines()
+    exempt = _table2_rows(lines)
+    assert len(exempt) == 2 + 6
+    assert [t for i, t in enumerate(lines) if i not in exempt and len(t) >= R.LINE_LIMIT] == []
+    assert max(len(t) for t in full.splitlines()) > 300  # the full findings (pairwise tests, AUC) stay there
+    head = next(t for t in lines if t.startswith("| finding "))
+    assert [c.strip() for c in head.strip("|").split("|")] == ["finding", "paper", "here", "paired p", "verdict"]
+    rows = {
+        t.split("|")[1].strip(): [c.strip() for c in t.strip("|").split("|")]
+        for t in lines[lines.index(head) + 2 :]
+        if t.startswith("|")
+    }
+    # Triplet-SoNNET above every rival in every session: reproduced; its p against Triplet-TCN, the next
+    best = rows["Triplet-SoNNET has the best nMCC"]
+    v = R.paired_verdict(dict(zip(SESSIONS, base + 2 * up)), dict(zip(SESSIONS, base + up)))
+    assert best[1:] == [
+        "0.77 vs 0.72",
+        f"{np.mean(base + 2 * up):.3f} vs {np.mean(base + up):.3f}",
+        R.p_short(v),
+        "reproduced",
+    ]
+    assert rows["SoNNET beats TCN, nMCC: Couplet"][4] == "reproduced"
+    assert rows["linear SVM beats Always Feed, nMCC"][4] == "reproduced"
+    assert rows["neural beat Always Feed, accuracy"][4] == "reversed"
+    assert lines[-2:] == ["The details (every paired test, AUC, parameter counts, epochs run):", "  DETAILS.md"]
+    # what the terminal leaves out is in the full report: every finding's line with its pairwise tests
+    for _, claim, _ in R.PAPER_FINDINGS:
+        assert any(t.startswith(f"- {claim}: ") for t in full.splitlines())
+        assert not any(t.startswith(f"- {claim}") for t in lines)
+
+
+def test_report_command_prints_the_short_report_and_writes_the_details(tmp_path, capsys):
+    from sonnet_jax.cli import main
+
+    acc = np.full(8, 0.8)
+    runs = [
+        _run_dir(tmp_path, "always-feed", np.full(8, 0.5), acc),
+        _run_dir(tmp_path, "svm", np.linspace(0.5, 0.7, 8), acc),
+    ]
+    assert main(["report", *map(str, runs)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    exempt = _table2_rows(out)
+    assert [t for i, t in enumerate(out) if i not in exempt and len(t) >= R.LINE_LIMIT] == []
+    md = (tmp_path / "report.md").read_text()
+    assert md == R.report_runs(runs) + "\n" and out[-1].endswith(str(tmp_path / "report.md"))
+    line = next(t for t in md.splitlines() if t.startswith("- the linear SVM beats Always Feed in nMCC"))
+    assert "Wilcoxon p = " in line and line not in out
+
+
+@pytest.mark.slow
+def test_demo_prints_short_lines_and_writes_the_details(tmp_path, monkeypatch, capsys):
+    """`sonnet-jax demo` (tiny preset, two baselines and Triplet-SoNNET): every line it prints is under
+    the limit but Table 2's rows; the findings' details and the reference line are in report.md."""
+    from sonnet_jax.cli import main
+
+    monkeypatch.chdir(tmp_path)  # the demo's data_cache/ goes here
+    models = "always-feed,svm,triplet-sonnet"
+    assert main(["demo", "--preset", "tiny", "--models", models, "--out", "runs/demo", "--quiet"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    exempt = _table2_rows(out)
+    assert len(exempt) == 2 + 3 + 3  # three models, three audit rows
+    assert [t for i, t in enumerate(out) if i not in exempt and len(t) >= R.LINE_LIMIT] == []
+    assert any(t.startswith("| Triplet-SoNNET has the best nMCC ") for t in out)
+    md = (tmp_path / "runs" / "demo" / "report.md").read_text().splitlines()
+    assert any(t.startswith("- Triplet-SoNNET has the best nMCC") and "Wilcoxon" in t for t in md)
+    assert any(t.startswith("The reference code's hidden behaviours") for t in md)
+    assert not any(t.startswith("The reference code's hidden behaviours") for t in out)
+    assert "  runs/demo/report.md" in out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -131,10 +132,20 @@ def cmd_report(a) -> int:
         print(report_sweep(a.runs[0], plots=True))
         return 0
     from sonnet_jax.eval.audit import read_audit
-    from sonnet_jax.eval.report import report_runs
+    from sonnet_jax.eval.report import build_report
+    from sonnet_jax.io.atomic import write_text
 
     audit = read_audit(a.audit) if a.audit else None
-    print(report_runs([Path(p) for p in a.runs], plot=a.plot, title=a.title, audit=audit))
+    paths = [Path(p) for p in a.runs]
+    if a.md:
+        md = Path(a.md)
+    else:  # one run: its own report.md; several: beside them
+        md = (
+            paths[0] if len(paths) == 1 else Path(os.path.commonpath([p.absolute().parent for p in paths]))
+        ) / "report.md"
+    short, full = build_report(paths, plot=a.plot, title=a.title, audit=audit, details=str(md))
+    write_text(md, full + "\n")
+    print(short)
     return 0
 
 
@@ -233,6 +244,11 @@ def register(sub) -> None:
     s.add_argument("--plot", help="write a per-fold metrics plot (PNG) here")
     s.add_argument("--title", default="LOSO results")
     s.add_argument("--audit", help="shortcut audit JSON (sonnet-jax audit --json) to print beside Table 2")
+    s.add_argument(
+        "--md",
+        help="write the full report (every paired test, AUC, parameter counts) here (default: RUN/report.md for one "
+        "run, report.md beside several); the terminal gets Table 2 and the findings table",
+    )
     s.set_defaults(fn=cmd_report)
 
     s = sub.add_parser("models", help="print parameter counts of every model at a preset")

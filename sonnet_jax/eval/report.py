@@ -10,6 +10,10 @@
   reproduced, the measured facts that bear on it (model width against the paper's, epochs run
   against the cap, the share of test windows predicted positive against the share that is positive, threshold-free AUC);
 - the Table 1 layout for ablation runs.
+
+`build_report` also returns what a terminal prints (the demo, `sonnet-jax report`): Table 2 and the
+findings as a short table (finding_rows: finding, paper, here, paired p, verdict; one paired test a
+row), every line but Table 2's rows under LINE_LIMIT characters, and the path of the full report.
 """
 
 from __future__ import annotations
@@ -435,11 +439,126 @@ def findings(facts: dict[str, dict], audit: dict[str, dict] | None = None) -> li
     return lines
 
 
+# --------------------------------------------------------------------------- the terminal's findings table
+
+
+LINE_LIMIT = 120  # every line the terminal report prints but Table 2's rows is shorter than this
+
+
+def p_short(v: dict) -> str:
+    """A paired verdict's p as a table cell: "<0.001", two significant digits, or "—" (no test)."""
+    if math.isnan(v["p"]):
+        return "—"
+    return "<0.001" if v["p"] < 0.001 else f"{v['p']:.2g}"
+
+
+def _pair_row(facts, label: str, a: str, b: str, metric: str = "nmcc") -> dict:
+    """One finding-table row for the claim "a beats b in metric": the paper's pair, the measured
+    pair, the paired test's p and outcome (paired_verdict)."""
+    pa, pb = paper_row(a), paper_row(b)
+    row = {"finding": label, "paper": f"{pa[metric]:g} vs {pb[metric]:g}" if pa and pb else "—"}
+    if a not in facts or b not in facts:
+        return {**row, "here": "not measured", "p": "—", "verdict": "—"}
+    v = paired_verdict(_scores(facts[a], metric), _scores(facts[b], metric))
+    here = f"{facts[a][metric]:.3f} vs {facts[b][metric]:.3f}"
+    return {**row, "here": here, "p": p_short(v), "verdict": v["outcome"], "n": v["n"]}
+
+
+def finding_rows(facts: dict[str, dict], audit: dict[str, dict] | None = None) -> tuple[list[dict], list[str]]:
+    """The paper's findings as short rows {finding, paper, here, p, verdict} (one paired test a row;
+    a finding of two pairs has a row per pair), and the notes that the rows need."""
+    rows, notes = [], []
+    rivals = sorted((m for m in facts if m != "triplet-sonnet" and m in PAPER_TABLE2), key=lambda m: -facts[m]["nmcc"])
+    if "triplet-sonnet" in facts and rivals:
+        paper_next = max((m for m in PAPER_TABLE2 if m != "triplet-sonnet"), key=lambda m: PAPER_TABLE2[m][4])
+        r = _pair_row(facts, "Triplet-SoNNET has the best nMCC", "triplet-sonnet", rivals[0])
+        r["paper"] = _pair_row({}, "", "triplet-sonnet", paper_next)["paper"]
+        r["verdict"] = _finding_best_nmcc(facts)[0]
+        rows.append(r)
+        notes.append(
+            f"best nMCC: here and p against the strongest rival ({_name(rivals[0])}; paper: {_name(paper_next)}); "
+            "the verdict covers every rival."
+        )
+    else:
+        rows.append(_pair_row(facts, "Triplet-SoNNET has the best nMCC", "triplet-sonnet", "triplet-tcn"))
+    neural = [m for m in NEURAL if m in facts]
+    acc = [PAPER_TABLE2[m][0] for m in NEURAL if m in PAPER_TABLE2]
+    row = {
+        "finding": "neural beat Always Feed, accuracy",
+        "paper": f"{min(acc):g}-{max(acc):g} vs {PAPER_TABLE2['always-feed'][0]:g}",
+    }
+    if neural and "always-feed" in facts:
+        vs = [paired_verdict(_scores(facts[m], "accuracy"), _scores(facts["always-feed"], "accuracy")) for m in neural]
+        got = [facts[m]["accuracy"] for m in neural]
+        ps = [v["p"] for v in vs if not math.isnan(v["p"])]
+        row["here"] = f"{min(got):.3f}-{max(got):.3f} vs {facts['always-feed']['accuracy']:.3f}"
+        row["p"] = ("≤ " + p_short({"p": max(ps)}).lstrip("<")) if len(ps) > 1 else (p_short(vs[0]))
+        row["verdict"] = _combine(v["outcome"] for v in vs)
+        if len(neural) > 1:
+            notes.append(f"neural accuracy: the range over {len(neural)} models; p the largest of their tests.")
+    else:
+        row.update(here="not measured", p="—", verdict="—")
+    rows.append(row)
+    for name, a, b in (
+        ("Triplet beats Couplet, nMCC: SoNNET", "triplet-sonnet", "couplet-sonnet"),
+        ("Triplet beats Couplet, nMCC: TCN", "triplet-tcn", "couplet-tcn"),
+        ("SoNNET beats TCN, nMCC: Triplet", "triplet-sonnet", "triplet-tcn"),
+        ("SoNNET beats TCN, nMCC: Couplet", "couplet-sonnet", "couplet-tcn"),
+        ("linear SVM beats Always Feed, nMCC", "svm", "always-feed"),
+    ):
+        rows.append(_pair_row(facts, name, a, b))
+    if audit and "bite-boosting" in audit:
+        a = audit["bite-boosting"]["mean"]["nmcc"]
+        trained = [m for m in facts if m in PAPER_TABLE2 and m != "always-feed"]
+        below = [m for m in trained if facts[m]["nmcc"] <= a]
+        rows.append(
+            {
+                "finding": "bite features alone (audit), nMCC",
+                "paper": "—",
+                "here": f"{a:.3f}",
+                "p": "—",
+                "verdict": f"≥ {len(below)} of {len(trained)} models",
+            }
+        )
+    n = sorted({r["n"] for r in rows if "n" in r})
+    if n:
+        notes.insert(0, f"p: two-sided Wilcoxon signed-rank test over {'/'.join(map(str, n))} paired test sessions.")
+    if audit and "bite-boosting" in audit:
+        notes.append("bite features alone: how many trained models its nMCC reaches or passes (docs/audit.md).")
+    return rows, notes
+
+
+def text_table(rows: list[dict], cols: tuple[str, ...], heads: tuple[str, ...]) -> str:
+    """A Markdown table with its columns padded to their widths (readable as plain text)."""
+    cells = [list(heads)] + [[str(r.get(c, "")) for c in cols] for r in rows]
+    w = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+    line = lambda row: "| " + " | ".join(x.ljust(w[i]) for i, x in enumerate(row)) + " |"  # noqa: E731
+    return "\n".join([line(cells[0]), "|" + "|".join("-" * (x + 2) for x in w) + "|", *map(line, cells[1:])])
+
+
+FINDING_COLUMNS = ("finding", "paper", "here", "p", "verdict")
+FINDING_HEADS = ("finding", "paper", "here", "paired p", "verdict")
+
+
 def report_runs(
     paths: list[Path], plot: str | None = None, title: str = "LOSO results", audit: dict[str, dict] | None = None
 ) -> str:
     """Markdown report of finished run directories (module docstring); `audit` is a shortcut audit
     ({model: summary}, sonnet_jax.eval.audit) printed beside Table 2 and used in the findings."""
+    return build_report(paths, plot, title, audit)[1]
+
+
+def build_report(
+    paths: list[Path],
+    plot: str | None = None,
+    title: str = "LOSO results",
+    audit: dict[str, dict] | None = None,
+    details: str | None = None,
+) -> tuple[str, str]:
+    """(what the terminal prints, the full report). The terminal's: Table 2 and the findings as a short
+    table (finding, paper, here, paired p, verdict), every line but Table 2's rows under LINE_LIMIT
+    characters, and where the details are (``details``: the full report's path). The full report
+    (report.md): everything, each finding with every pairwise comparison, AUC, parameter counts."""
     runs = [load_run(p) for p in paths]
     full = [r for r in runs if not r["config"].get("drop")]
     abl = [r for r in runs if r["config"].get("drop")]
@@ -474,13 +593,38 @@ def report_runs(
             facts_table(facts),
             "",
         ]
+    short = [f"## {title}", ""]
+    if full or audit:
+        short += [
+            "Table 2 (LOSO; mean ± std over test sessions), the paper's row on the right"
+            + ("; audit rows: bite features only" if audit else "")
+            + ":",
+            "",
+            table2(full, audit),
+            "",
+        ]
+    if any(m in PAPER_TABLE2 for m in facts):
+        rows, notes = finding_rows(facts, audit)
+        short += [
+            "The paper's findings (p < 0.05 in the paper's direction: reproduced; against it: reversed):",
+            "",
+            text_table(rows, FINDING_COLUMNS, FINDING_HEADS),
+            "",
+            *notes,
+            "",
+        ]
     if abl:
         base = [r for r in full if r["config"].get("model") == abl[0]["config"].get("model")]
-        parts += ["Table 1 layout (ablations):", "", summary_table({_label(r): r["summary"] for r in base + abl}), ""]
+        t1 = ["Table 1 layout (ablations):", "", summary_table({_label(r): r["summary"] for r in base + abl}), ""]
+        parts += t1
+        short += t1
     if plot:
         plot_per_fold(runs, plot)
         parts.append(f"Per-fold plot: {plot}")
-    return "\n".join(parts)
+        short.append(f"Per-fold plot: {plot}")
+    if details:
+        short += ["The details (every paired test, AUC, parameter counts, epochs run):", f"  {details}"]
+    return "\n".join(short).rstrip(), "\n".join(parts)
 
 
 def plot_per_fold(runs: list[dict], out: str, metrics=("accuracy", "f1", "nmcc")) -> None:
