@@ -453,3 +453,31 @@ def test_kill_at_every_state_write_point_resumes_to_the_same_result(windows, tmp
         assert (a.best_epoch, a.epochs_run) == (b.best_epoch, b.epochs_run)
         for la, lb in zip(jax.tree_util.tree_leaves(a.variables), jax.tree_util.tree_leaves(b.variables)):
             np.testing.assert_allclose(la, lb, rtol=1e-5, atol=1e-6)
+
+
+def test_slots_compact_once_a_third_is_idle(windows):
+    """No task pending: the batch shrinks to the live tasks once they fill at most 2/3 of the slots."""
+    from sonnet_jax.train.scheduler import COMPACT_AT, SlotRun
+
+    w, spec = windows
+    run, exe = tiny(**{"train.batch_size": 8})
+    eng = Engine(Toy, run, spec, np.asarray(w.x), w.bite, w.label, exe=exe, scale=True)  # a scaler per fold
+    plans = plan_folds(w.session, seed=0)
+    assert len(plans) >= 4 and COMPACT_AT == 2 / 3
+    sr = SlotRun(eng, plans[:4], None)
+    sr.start([(0, p.fold_id) for p in plans[:4]], 4)
+    sr.slots[0] = None  # 3 of 4 live: kept
+    sr.compact()
+    assert len(sr.slots) == 4 and np.shape(sr.scaler[0])[0] == 4
+    sr = SlotRun(eng, plans[:3], None)
+    sr.start([(0, p.fold_id) for p in plans[:3]], 3)
+    sr.slots[1] = None  # 2 of 3 live (half the slots would still hold them): compacted, their rows kept
+    keep = [np.asarray(sr.scaler[0][k]) for k in (0, 2)]
+    assert not np.array_equal(*keep)
+    sr.compact()
+    assert sr.slots == [(0, plans[0].fold_id), (0, plans[2].fold_id)]
+    for a, b in zip(keep, np.asarray(sr.scaler[0])):
+        np.testing.assert_array_equal(a, b)
+    sr.slots[0] = None  # 1 of 2 live
+    sr.compact()
+    assert sr.slots == [(0, plans[2].fold_id)]

@@ -5,8 +5,8 @@ The engine's epoch runs K slots at once. The scheduler fills the slots with pend
 epoch, validates every slot, updates each task's :class:`StopRecord` (early stopping on
 ``train.criterion``, the kept parameters on ``train.checkpoint_criterion``), hands finished tasks to
 ``progress.on_fold_done`` and refills their slots (same shapes: nothing recompiles). When no task is
-pending and half the slots are idle, the slots are compacted so finished tasks stop costing
-compute. Every ``exec.checkpoint_every`` epochs (and after the last) ``progress.save_state``
+pending and a third of the slots are idle (COMPACT_AT), the slots are compacted so finished tasks
+stop costing compute. Every ``exec.checkpoint_every`` epochs (and after the last) ``progress.save_state``
 receives everything needed to resume, per task, so a resume may use another strategy or chunk.
 
 A task whose training or validation loss is not finite stops the run with :class:`TrainingError`
@@ -30,6 +30,10 @@ from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
 from sonnet_jax.train.step import GridPoint, lr_multiplier, stack_trees, tmap, tree_row, tree_where
 
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
+# Compact the slots once the live tasks fill at most this share of them: an idle slot still costs its
+# share of every epoch. On the demo's Triplet-SoNNET (29 folds, 5 to 20 epochs each) 2/3 runs 490
+# slot-epochs where 1/2 ran 564, with the same one recompile (docs/demo.md).
+COMPACT_AT = 2 / 3
 
 
 class TrainingError(ValueError):
@@ -232,9 +236,9 @@ class SlotRun:
         return [k for k, t in enumerate(self.slots) if t is not None]
 
     def compact(self) -> None:
-        """Finished tasks leave the batch once half the slots are idle (one recompile per size)."""
+        """Finished tasks leave the batch once a third of the slots are idle (one recompile per size)."""
         live = self.live()
-        if live and len(live) <= len(self.slots) // 2:
+        if live and len(live) < len(self.slots) and len(live) <= int(len(self.slots) * COMPACT_AT):
             sel = jnp.asarray(live)
             self.st, self.best = (tmap(lambda a: a[sel], t) for t in (self.st, self.best))
             self.scaler = tuple(a[sel] for a in self.scaler)
