@@ -32,7 +32,7 @@ from sonnet_jax.train.step import GridPoint, lr_multiplier, stack_trees, tmap, t
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
 # Compact the slots once the live tasks fill at most this share of them: an idle slot still costs its
 # share of every epoch. On the demo's Triplet-SoNNET (29 folds, 5 to 20 epochs each) 2/3 runs 490
-# slot-epochs where 1/2 ran 564, with the same one recompile (docs/demo.md).
+# slot-epochs where 1/2 would run 564, with the same one recompile (docs/demo.md).
 COMPACT_AT = 2 / 3
 
 
