@@ -157,7 +157,7 @@ def test_without_the_writer_the_run_says_once_how_to_get_curves(monkeypatch, tmp
         ev.restart([{"session": "01", "epoch": 0, "train_loss": 1.0}])
         ev.test_metrics([{"session": "01", "nmcc": 0.5}], ["nmcc"])
     err = capsys.readouterr().err.splitlines()
-    assert err == [TB.INSTALL_HINT] and "sonnet-jax[tensorboard]" in err[0]
+    assert err == [TB.INSTALL_HINT] and "sonnet-jax[tensorboard]" in err[0] and len(err[0]) < 120
     assert not (tmp_path / TB.TB_DIR).exists()
 
 

@@ -48,10 +48,7 @@ CURVE_TAGS = {
 }
 TEST_PREFIX = "test/"
 TB_DIR = "tb"  # inside a run directory (per fold) and a sweep directory (hparams sessions)
-INSTALL_HINT = (
-    "[tensorboard] no TensorBoard event files: pip install 'sonnet-jax[tensorboard]' to watch the folds' "
-    "curves; curves.csv has them"
-)
+INSTALL_HINT = "[tensorboard] no event files: pip install 'sonnet-jax[tensorboard]' for curves in TensorBoard"
 _hinted = False
 
 
