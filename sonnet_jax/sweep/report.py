@@ -250,7 +250,7 @@ def hparams_sessions(df: pd.DataFrame, selected: dict, over: list[str], metric: 
     for name, g in df.groupby("point", sort=False):
         first = g.iloc[0]
         vk = next(k for k, v in selected.items() if all(str(v["variant"][c]) == str(_key_of(first, c)) for c in vcols))
-        chosen = selected[vk]["chosen"]
+        chosen = selected[vk]["chosen"]  # nested_select groups every point into its variant
         hp = {c: float(first[c]) for c in ("gamma", "lr") if c in g.columns and not _isnan(first[c])}
         vl = pd.to_numeric(g["val_loss"], errors="coerce") if "val_loss" in g.columns else pd.Series(dtype=float)
         out.append(
