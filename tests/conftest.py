@@ -99,8 +99,8 @@ def sessions_dir(tmp_path):
 
 # ---------------------------------------------------------------------------------------------------- CI guard
 
-# A skip whose reason names one of these is a missing part that CI must have (README, "What CI requires").
-CI_REQUIRED = re.compile(r"\b(onnx|onnxruntime|jax2onnx|onednn|keras|tensorflow|tcn|ray)\b", re.IGNORECASE)
+# A skip whose reason names one of these is a missing part that CI must have (README, "CI").
+CI_REQUIRED = re.compile(r"\b(onnx|onnxruntime|jax2onnx|onednn|keras|tensorflow|tcn|ray|tensorboard|tensorboardX)\b", re.IGNORECASE)
 # Skips that depend on the CPU, not on the install: allowed in CI too.
 CI_ALLOWED = ("native bf16",)
 
@@ -126,7 +126,7 @@ def required_skip(rep) -> str | None:
 
 
 def _ci_message(reason: str) -> str:
-    return f"CI=true: skipped ({reason}), but CI must run this test (README, 'What CI requires')"
+    return f"CI=true: skipped ({reason}), but CI must run this test (README, 'CI')"
 
 
 @pytest.hookimpl(hookwrapper=True)

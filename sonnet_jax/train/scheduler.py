@@ -5,8 +5,8 @@ The engine's epoch runs K slots at once. The scheduler fills the slots with pend
 epoch, validates every slot, updates each task's :class:`StopRecord` (early stopping on
 ``train.criterion``, the kept parameters on ``train.checkpoint_criterion``), hands finished tasks to
 ``progress.on_fold_done`` and refills their slots (same shapes: nothing recompiles). When no task is
-pending and half the slots are idle, the slots are compacted so finished tasks stop costing
-compute. Every ``exec.checkpoint_every`` epochs (and after the last) ``progress.save_state``
+pending and a third of the slots are idle (COMPACT_AT), the slots are compacted so finished tasks
+stop costing compute. Every ``exec.checkpoint_every`` epochs (and after the last) ``progress.save_state``
 receives everything needed to resume, per task, so a resume may use another strategy or chunk.
 
 A task whose training or validation loss is not finite stops the run with :class:`TrainingError`
@@ -27,9 +27,13 @@ from scipy.special import expit
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.train.engine import Engine
 from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
-from sonnet_jax.train.step import GridPoint, stack_trees, tmap, tree_row, tree_where
+from sonnet_jax.train.step import GridPoint, lr_multiplier, stack_trees, tmap, tree_row, tree_where
 
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
+# Compact the slots once the live tasks fill at most this share of them: an idle slot still costs its
+# share of every epoch. On the demo's Triplet-SoNNET (29 folds, 5 to 20 epochs each) 2/3 runs 490
+# slot-epochs where 1/2 would run 564, with the same one recompile (docs/demo.md).
+COMPACT_AT = 2 / 3
 
 
 class TrainingError(ValueError):
@@ -102,6 +106,9 @@ class Progress:
     on_epoch: Callable[[dict], None] | None = None
     on_fold_done: Callable[[FoldResult], None] | None = None
     save_state: Callable[[dict], None] | None = None
+    # (rows, restart): the run's record of curves rows at the start (restart=True; a resumed run's
+    # record ends at its saved state), then each epoch's new rows (sonnet_jax/io/tensorboard.py)
+    on_curves: Callable[[list[dict], bool], None] | None = None
 
 
 def _key(t: TaskId) -> str:
@@ -134,6 +141,7 @@ class SlotRun:
         self.st = self.best = self.scaler = None
         self.n_slots = 1  # the chunk: slots of this run before compaction
         self.max_slots = 0  # the most slots an epoch ran with
+        self.lr_mult = lr_multiplier(engine.tcfg)
 
     def plan(self, t: TaskId) -> FoldPlan:
         return self.by_fold[t[1]]
@@ -144,6 +152,11 @@ class SlotRun:
     def init_task(self, t: TaskId):
         p = self.plan(t)
         return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t), test_idx=p.test_idx)
+
+    def lr_at(self, t: TaskId, epoch: int) -> float:
+        """The learning rate of the first step of ``epoch`` of task t: the slot's rate times the
+        schedule at the optimizer's step count (every step of an epoch updates: epoch x steps)."""
+        return (self.hyper(t) or self.engine.default_point).lr * float(self.lr_mult(epoch * self.steps[t[1]]))
 
     def scaler_for(self, t: TaskId):
         return self.engine.fit_scaler(self.plan(t).train_idx)
@@ -223,9 +236,9 @@ class SlotRun:
         return [k for k, t in enumerate(self.slots) if t is not None]
 
     def compact(self) -> None:
-        """Finished tasks leave the batch once half the slots are idle (one recompile per size)."""
+        """Finished tasks leave the batch once a third of the slots are idle (one recompile per size)."""
         live = self.live()
-        if live and len(live) <= len(self.slots) // 2:
+        if live and len(live) < len(self.slots) and len(live) <= int(len(self.slots) * COMPACT_AT):
             sel = jnp.asarray(live)
             self.st, self.best = (tmap(lambda a: a[sel], t) for t in (self.st, self.best))
             self.scaler = tuple(a[sel] for a in self.scaler)
@@ -282,6 +295,8 @@ class SlotRun:
                     "train_loss": float(train_loss[k]),
                     "val_loss": float(vloss[k]),
                     "val_f1": float(vf1[k]),
+                    "lr": self.lr_at(t, rec.epoch - 1),
+                    "stop_counter": rec.bad,  # epochs since the stopping criterion last improved
                     "improved": bool(keep[k]),
                     **({"point": t[0]} if self.grid else {}),
                 }
@@ -423,10 +438,15 @@ def train_folds(
     else:
         todo = [t for t in run.tasks if t not in done]
         if not todo:
-            return sorted(done.values(), key=lambda r: r.task), [c for r in done.values() for c in r.curves]
+            record = [c for r in done.values() for c in r.curves]
+            if progress.on_curves:
+                progress.on_curves(record, True)
+            return sorted(done.values(), key=lambda r: r.task), record
         run.start(todo, n_slots)
     results = list(done.values())
     run.curves = [c for r in results for c in r.curves] + run.curves
+    if progress.on_curves:
+        progress.on_curves(list(run.curves), True)
 
     n_epochs = 0
     while True:
@@ -438,7 +458,11 @@ def train_folds(
         idx, active, fold_ids, epochs = run.epoch_inputs()
         run.st, train_loss = engine.run_epoch(run.st, run.scaler, idx, active, fold_ids, epochs)
         vloss, vf1 = run.validate()
-        for k in run.record(np.asarray(train_loss), vloss, vf1):
+        n_rows = len(run.curves)
+        finished = run.record(np.asarray(train_loss), vloss, vf1)
+        if progress.on_curves:
+            progress.on_curves(run.curves[n_rows:], False)
+        for k in finished:
             res = run.finish(k)
             results.append(res)
             if progress.on_fold_done:
