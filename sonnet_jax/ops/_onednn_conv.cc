@@ -352,10 +352,12 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 
 
 // Winograd F(m x m, 3x3), m = 2 or 4 (_winograd.h): 3x3 kernels, stride 1, no dilation, fp32,
-// channels in multiples of 16, pads 0..2, on a CPU with AVX2 + FMA; anything else is refused here
-// (the Python side sends only what fits: onednn.winograd_native_fits).
-const char* wino_refusal(const Geometry& g, int64_t tile) {
-  if (!(__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))) return "the CPU lacks AVX2 + FMA";
+// channels in multiples of 16, pads 0..2, on a CPU with AVX-512F or AVX2 + FMA (wino::choose_isa:
+// *isa gets the one this call runs); anything else is refused here (the Python side sends only
+// what fits: onednn.winograd_native_fits).
+const char* wino_refusal(const Geometry& g, int64_t tile, int* isa) {
+  const char* why = nullptr;
+  if (!(*isa = wino::choose_isa(&why))) return why;
   if (tile != 2 && tile != 4) return "the tile is not 2 or 4";
   if (g.kh != 3 || g.kw != 3) return "the kernel is not 3x3";
   if (g.strides[0] != 1 || g.strides[1] != 1 || g.dil[0] != 0 || g.dil[1] != 0) return "stride or dilation is not 1";
@@ -371,9 +373,9 @@ const char* wino_refusal(const Geometry& g, int64_t tile) {
 ffi::Error wino_geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
                          ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                          ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
-                         Geometry* g) {
+                         Geometry* g, int* isa) {
   if (auto e = geometry(xd, kd, yd, stride, pad_lo, pad_hi, dilation, g); e.failure()) return e;
-  if (const char* why = wino_refusal(*g, tile)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
+  if (const char* why = wino_refusal(*g, tile, isa)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
   return ffi::Error::Success();
 }
 
@@ -381,7 +383,8 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                        ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
-  if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g);
+  int isa = 0;
+  if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g, &isa);
       e.failure())
     return e;
   if (y->element_count() == 0) return ffi::Error::Success();
@@ -389,7 +392,7 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
   std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
   for (int64_t i = 0; i < g.groups; ++i) {
     wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, false, wg.m, U.data());
-    wino::fwd(wg, x.typed_data() + i * g.x_size(), U.data(), y->typed_data() + i * g.y_size());
+    wino::fwd(wg, x.typed_data() + i * g.x_size(), U.data(), y->typed_data() + i * g.y_size(), isa);
   }
   return ffi::Error::Success();
 }
@@ -398,7 +401,8 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                            ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
-  if (auto e = wino_geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g);
+  int isa = 0;
+  if (auto e = wino_geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g, &isa);
       e.failure())
     return e;
   if (dx->element_count() == 0) return ffi::Error::Success();
@@ -407,7 +411,7 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
   std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
   for (int64_t i = 0; i < g.groups; ++i) {
     wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, wg.m, U.data());
-    wino::fwd(wg, gy.typed_data() + i * g.y_size(), U.data(), dx->typed_data() + i * g.x_size());
+    wino::fwd(wg, gy.typed_data() + i * g.y_size(), U.data(), dx->typed_data() + i * g.x_size(), isa);
   }
   return ffi::Error::Success();
 }
@@ -416,13 +420,14 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
                               ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                               ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   Geometry g;
-  if (auto e = wino_geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g);
+  int isa = 0;
+  if (auto e = wino_geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g, &isa);
       e.failure())
     return e;
   if (dk->element_count() == 0) return ffi::Error::Success();
   wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
   for (int64_t i = 0; i < g.groups; ++i)
-    wino::wgrad(wg, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), dk->typed_data() + i * g.k_size());
+    wino::wgrad(wg, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), dk->typed_data() + i * g.k_size(), isa);
   return ffi::Error::Success();
 }
 
@@ -472,6 +477,10 @@ extern "C" int sonnet_onednn_wgrad_plan(int64_t n, int64_t h, int64_t w, int64_t
     return -1;
   }
 }
+
+// How many native Winograd passes (per group) ran with the AVX-512F kernels (avx512 != 0) or the
+// AVX2 + FMA ones in this process.
+extern "C" long sonnet_winograd_isa_calls(int avx512) { return wino::isa_calls[avx512 != 0].load(); }
 
 // How many kernel gradients (per group) the GEMM path computed in this process.
 extern "C" long sonnet_onednn_wgrad_gemm_calls() { return g_wgrad_gemm_calls.load(); }

@@ -49,7 +49,7 @@ import numpy as np
 from sonnet_jax.hostenv import CPUINFO, cpu_flags
 
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
-SOURCES = (SOURCE, Path(__file__).with_name("_winograd.h"))  # what the library is built from
+SOURCES = (SOURCE, Path(__file__).with_name("_winograd.h"), Path(__file__).with_name("_winograd_simd.h"))  # built from
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
     "bwd_data": "sonnet_onednn_conv_bwd_data",
@@ -174,6 +174,7 @@ def _load():
             for key, sym in _SYMBOLS.items():
                 jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
             lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
+            lib.sonnet_winograd_isa_calls.restype = ctypes.c_long
             lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
             v = lib.sonnet_onednn_version()
             _state["lib"], _state["version"] = lib, f"{v // 10000}.{v // 100 % 100}.{v % 100}"
@@ -358,18 +359,50 @@ def conv(x, kernel, stride, pads, dilation, out_hw, bf16=False):
     return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))
 
 
-def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
-    """Whether the native Winograd convolution (conv impl "winograd_native") runs here, and why not:
-    it needs the built library and a CPU reporting AVX2 and FMA (its kernels use them; nothing is
-    emulated)."""
+WINOGRAD_ISA_ENV = "SONNET_JAX_WINOGRAD_ISA"
+WINOGRAD_ISAS = ("auto", "avx512", "avx2")
+
+
+def winograd_native_isa(cpuinfo: str = CPUINFO) -> tuple[str | None, str]:
+    """Which kernels the native Winograd convolution runs on this CPU: ("avx512" (AVX-512F, 16 lanes),
+    "avx2" (AVX2 + FMA, 8 lanes) or None, and the evidence), from the CPU's flags and
+    ``SONNET_JAX_WINOGRAD_ISA`` = auto (default: AVX-512F where the CPU has it) | avx512 | avx2, which
+    the library also reads at each call. ValueError on another value."""
+    mode = os.environ.get(WINOGRAD_ISA_ENV, "auto") or "auto"
+    if mode not in WINOGRAD_ISAS:
+        raise ValueError(f"{WINOGRAD_ISA_ENV}={mode!r}: choose one of {list(WINOGRAD_ISAS)}")
     flags = cpu_flags(cpuinfo)
     if flags is None:
-        return False, f"CPU flags unreadable ({cpuinfo})"
-    if not {"avx2", "fma"} <= flags:
-        return False, "the CPU lacks AVX2 + FMA, which the native Winograd kernels use"
+        return None, f"CPU flags unreadable ({cpuinfo})"
+    has512, has2 = "avx512f" in flags, {"avx2", "fma"} <= flags
+    how = f"{WINOGRAD_ISA_ENV}={mode}" if mode != "auto" else "the widest the CPU reports"
+    if mode in ("auto", "avx512") and has512:
+        return "avx512", f"AVX-512F kernels ({how})"
+    if mode == "avx512":
+        return None, f"{WINOGRAD_ISA_ENV}=avx512 but the CPU lacks AVX-512F"
+    if has2:
+        return "avx2", f"AVX2 + FMA kernels ({how}{'' if has512 or mode != 'auto' else '; no avx512f'})"
+    return None, "the CPU lacks AVX2 + FMA, which the native Winograd kernels use"
+
+
+def winograd_isa_calls() -> dict:
+    """Native Winograd passes (forward, input or kernel gradient, per vmapped group) run in this process,
+    per kernel ISA: {"avx512": n, "avx2": n}."""
+    _require()
+    lib = _load()["lib"]
+    return {"avx512": int(lib.sonnet_winograd_isa_calls(1)), "avx2": int(lib.sonnet_winograd_isa_calls(0))}
+
+
+def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
+    """Whether the native Winograd convolution (conv impl "winograd_native") runs here, and why (not):
+    it needs the built library and a CPU reporting AVX-512F or AVX2 + FMA (:func:`winograd_native_isa`:
+    its kernels use them; nothing is emulated)."""
+    isa, why = winograd_native_isa(cpuinfo)
+    if isa is None:
+        return False, why
     if not available():
         return False, f"the oneDNN extension library is not loaded: {unavailable_reason()}"
-    return True, "AVX2 + FMA"
+    return True, why
 
 
 def winograd_native_fits(kernel_shape, stride, dilation) -> bool:

@@ -1,0 +1,293 @@
+// The vector half of the native Winograd kernels (_winograd.h, which includes this file once per
+// instruction set, under its #pragma GCC target): WINO_W fp32 lanes (8: AVX2 + FMA, 16: AVX-512F)
+// in namespace wino::WINO_NS. No include guard on purpose.
+namespace wino {
+namespace WINO_NS {
+
+#if WINO_W == 16
+using vf = __m512;
+inline vf vload(const float* p) { return _mm512_loadu_ps(p); }
+inline void vstore(float* p, vf v) { _mm512_storeu_ps(p, v); }
+inline vf vzero() { return _mm512_setzero_ps(); }
+inline vf vset1(float f) { return _mm512_set1_ps(f); }
+inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
+inline vf vsub(vf a, vf b) { return _mm512_sub_ps(a, b); }
+inline vf vmul(vf a, vf b) { return _mm512_mul_ps(a, b); }
+inline vf vfmadd(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }    // a b + c
+inline vf vfnmadd(vf a, vf b, vf c) { return _mm512_fnmadd_ps(a, b, c); }  // c - a b
+constexpr int RB = 12;  // GEMM register block: 12 rows x 2 vectors = 24 accumulators of 32 zmm registers
+#else
+using vf = __m256;
+inline vf vload(const float* p) { return _mm256_loadu_ps(p); }
+inline void vstore(float* p, vf v) { _mm256_storeu_ps(p, v); }
+inline vf vzero() { return _mm256_setzero_ps(); }
+inline vf vset1(float f) { return _mm256_set1_ps(f); }
+inline vf vadd(vf a, vf b) { return _mm256_add_ps(a, b); }
+inline vf vsub(vf a, vf b) { return _mm256_sub_ps(a, b); }
+inline vf vmul(vf a, vf b) { return _mm256_mul_ps(a, b); }
+inline vf vfmadd(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
+inline vf vfnmadd(vf a, vf b, vf c) { return _mm256_fnmadd_ps(a, b, c); }
+constexpr int RB = 6;  // 6 rows x 2 vectors = 12 accumulators of 16 ymm registers
+#endif
+constexpr int W = WINO_W;
+
+// C(r, 0:NV*W) (+)= sum_k A(r, k) B(k, 0:NV*W) for r < R; A(r, k) = a[r * ars + k * aks]
+template <int R, int NV, bool ACC>
+inline void mk(const float* a, int64_t ars, int64_t aks, const float* b, int64_t ldb, float* c, int64_t ldc,
+               int64_t K) {
+  vf acc[R][NV];
+#pragma GCC unroll 16
+  for (int r = 0; r < R; r++)
+#pragma GCC unroll 2
+    for (int v = 0; v < NV; v++) acc[r][v] = ACC ? vload(c + r * ldc + v * W) : vzero();
+  for (int64_t k = 0; k < K; k++) {
+    vf bv[NV];
+#pragma GCC unroll 2
+    for (int v = 0; v < NV; v++) bv[v] = vload(b + k * ldb + v * W);
+    const float* ak = a + k * aks;
+#pragma GCC unroll 16
+    for (int r = 0; r < R; r++) {
+      const vf av = vset1(ak[r * ars]);
+#pragma GCC unroll 2
+      for (int v = 0; v < NV; v++) acc[r][v] = vfmadd(av, bv[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 16
+  for (int r = 0; r < R; r++)
+#pragma GCC unroll 2
+    for (int v = 0; v < NV; v++) vstore(c + r * ldc + v * W, acc[r][v]);
+}
+
+// the last rows (fewer than RB) of a column strip
+template <int R, int NV, bool ACC>
+inline void mk_rows(int rows, const float* a, int64_t ars, int64_t aks, const float* b, int64_t ldb, float* c,
+                    int64_t ldc, int64_t K) {
+  if constexpr (R > 0) {
+    if (rows == R)
+      mk<R, NV, ACC>(a, ars, aks, b, ldb, c, ldc, K);
+    else
+      mk_rows<R - 1, NV, ACC>(rows, a, ars, aks, b, ldb, c, ldc, K);
+  }
+}
+
+// one strip of NV * W columns of C
+template <int NV, bool ACC>
+inline void strip(int64_t M, int64_t K, const float* a, int64_t ars, int64_t aks, const float* b, int64_t ldb,
+                  float* c, int64_t ldc) {
+  int64_t r0 = 0;
+  for (; r0 + RB <= M; r0 += RB) mk<RB, NV, ACC>(a + r0 * ars, ars, aks, b, ldb, c + r0 * ldc, ldc, K);
+  mk_rows<RB - 1, NV, ACC>((int)(M - r0), a + r0 * ars, ars, aks, b, ldb, c + r0 * ldc, ldc, K);
+}
+
+// C (M x N) (+)= A (M x K) B (K x N), N a multiple of 16
+template <bool ACC>
+inline void gemm(int64_t M, int64_t N, int64_t K, const float* a, int64_t ars, int64_t aks, const float* b,
+                 int64_t ldb, float* c, int64_t ldc) {
+  int64_t c0 = 0;
+  for (; c0 + 2 * W <= N; c0 += 2 * W) strip<2, ACC>(M, K, a, ars, aks, b + c0, ldb, c + c0, ldc);
+  if (c0 < N) strip<1, ACC>(M, K, a, ars, aks, b + c0, ldb, c + c0, ldc);  // AVX-512: the last 16 columns
+}
+
+// The 1-D transforms, applied to vectors of W channels. B^T d (input):
+template <int m>
+inline void bt(const vf* d, vf* u);
+template <>
+inline void bt<2>(const vf* d, vf* u) {
+  u[0] = vsub(d[0], d[2]);
+  u[1] = vadd(d[1], d[2]);
+  u[2] = vsub(d[2], d[1]);
+  u[3] = vsub(d[1], d[3]);
+}
+template <>
+inline void bt<4>(const vf* d, vf* u) {
+  const vf c2 = vset1(2.f), c4 = vset1(4.f), c5 = vset1(5.f);
+  vf p = vfnmadd(c4, d[2], d[4]);  // d4 - 4 d2
+  vf q = vfnmadd(c4, d[1], d[3]);  // d3 - 4 d1
+  vf r = vsub(d[4], d[2]);
+  vf s = vmul(c2, vsub(d[3], d[1]));
+  u[0] = vfmadd(c4, d[0], vfnmadd(c5, d[2], d[4]));
+  u[1] = vadd(p, q);
+  u[2] = vsub(p, q);
+  u[3] = vadd(r, s);
+  u[4] = vsub(r, s);
+  u[5] = vfmadd(c4, d[1], vfnmadd(c5, d[3], d[5]));
+}
+// A^T v (output: a -> m)
+template <int m>
+inline void at(const vf* v, vf* y);
+template <>
+inline void at<2>(const vf* v, vf* y) {
+  y[0] = vadd(vadd(v[0], v[1]), v[2]);
+  y[1] = vsub(vsub(v[1], v[2]), v[3]);
+}
+template <>
+inline void at<4>(const vf* v, vf* y) {
+  const vf c2 = vset1(2.f), c4 = vset1(4.f), c8 = vset1(8.f);
+  vf s12 = vadd(v[1], v[2]), d12 = vsub(v[1], v[2]);
+  vf s34 = vadd(v[3], v[4]), d34 = vsub(v[3], v[4]);
+  y[0] = vadd(vadd(v[0], s12), s34);
+  y[1] = vfmadd(c2, d34, d12);
+  y[2] = vfmadd(c4, s34, s12);
+  y[3] = vadd(vfmadd(c8, d34, d12), v[5]);
+}
+// A e (the transposed output transform, for dL/dy: m -> a)
+template <int m>
+inline void ae(const vf* e, vf* v);
+template <>
+inline void ae<2>(const vf* e, vf* v) {
+  v[0] = e[0];
+  v[1] = vadd(e[0], e[1]);
+  v[2] = vsub(e[0], e[1]);
+  v[3] = vsub(vzero(), e[1]);
+}
+template <>
+inline void ae<4>(const vf* e, vf* v) {
+  const vf c2 = vset1(2.f), c4 = vset1(4.f), c8 = vset1(8.f);
+  vf s02 = vadd(e[0], e[2]), s13 = vadd(e[1], e[3]);
+  vf q02 = vfmadd(c4, e[2], e[0]), q13 = vfmadd(c8, e[3], vmul(c2, e[1]));
+  v[0] = e[0];
+  v[1] = vadd(s02, s13);
+  v[2] = vsub(s02, s13);
+  v[3] = vadd(q02, q13);
+  v[4] = vsub(q02, q13);
+  v[5] = e[3];
+}
+
+// V[p][t][c] = (B^T d B)[p] for the tiles t0 .. t0 + nt of x (zero outside the image)
+template <int m>
+inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, float* V) {
+  constexpr int a = m + 2;
+  const int64_t C = g.ci, ps = (int64_t)g.tb() * C;
+  const vf z = vzero();
+  for (int t = 0; t < nt; t++) {
+    int64_t b, ty, tx;
+    tile_of(g, t0 + t, &b, &ty, &tx);
+    const int64_t y0 = m * ty - g.pt, x0 = m * tx - g.pl;
+    bool rin[a], cin[a];
+    for (int i = 0; i < a; i++) {
+      rin[i] = y0 + i >= 0 && y0 + i < g.h;
+      cin[i] = x0 + i >= 0 && x0 + i < g.w;
+    }
+    const float* base = x + ((b * g.h + y0) * g.w + x0) * C;
+    float* o = V + (int64_t)t * C;
+    for (int64_t c = 0; c < C; c += W) {
+      vf u[a][a];  // u = B^T d, column by column
+      for (int j = 0; j < a; j++) {
+        vf d[a];
+        for (int i = 0; i < a; i++) d[i] = (rin[i] && cin[j]) ? vload(base + (i * g.w + j) * C + c) : z;
+        vf col[a];
+        bt<m>(d, col);
+        for (int i = 0; i < a; i++) u[i][j] = col[i];
+      }
+      for (int i = 0; i < a; i++) {  // (B^T d) B, row by row
+        vf v[a];
+        bt<m>(u[i], v);
+        for (int j = 0; j < a; j++) vstore(o + (a * i + j) * ps + c, v[j]);
+      }
+    }
+  }
+}
+
+// y tiles = A^T M A, cropped to ho x wo
+template <int m>
+inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, float* y) {
+  constexpr int a = m + 2;
+  const int64_t C = g.co, ps = (int64_t)g.tb() * C;
+  for (int t = 0; t < nt; t++) {
+    int64_t b, ty, tx;
+    tile_of(g, t0 + t, &b, &ty, &tx);
+    const int64_t oy = m * ty, ox = m * tx;
+    const int rows = (int)std::min<int64_t>(m, g.ho - oy), cols = (int)std::min<int64_t>(m, g.wo - ox);
+    float* out = y + ((b * g.ho + oy) * g.wo + ox) * C;
+    const float* mt = M + (int64_t)t * C;
+    for (int64_t c = 0; c < C; c += W) {
+      vf s[m][a];  // A^T M, column by column
+      for (int j = 0; j < a; j++) {
+        vf v[a], r[m];
+        for (int i = 0; i < a; i++) v[i] = vload(mt + (a * i + j) * ps + c);
+        at<m>(v, r);
+        for (int i = 0; i < m; i++) s[i][j] = r[i];
+      }
+      for (int i = 0; i < rows; i++) {
+        vf r[m];
+        at<m>(s[i], r);
+        for (int j = 0; j < cols; j++) vstore(out + (i * g.wo + j) * C + c, r[j]);
+      }
+    }
+  }
+}
+
+// dM[p][t][co] = (A dY A^T)[p] from the m x m tiles of dy (zero outside ho x wo)
+template <int m>
+inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int nt, float* dM) {
+  constexpr int a = m + 2;
+  const int64_t C = g.co, ps = (int64_t)g.tb() * C;
+  const vf z = vzero();
+  for (int t = 0; t < nt; t++) {
+    int64_t b, ty, tx;
+    tile_of(g, t0 + t, &b, &ty, &tx);
+    const int64_t oy = m * ty, ox = m * tx;
+    const int rows = (int)std::min<int64_t>(m, g.ho - oy), cols = (int)std::min<int64_t>(m, g.wo - ox);
+    const float* in = dy + ((b * g.ho + oy) * g.wo + ox) * C;
+    float* o = dM + (int64_t)t * C;
+    for (int64_t c = 0; c < C; c += W) {
+      vf q[a][m];  // A e, column by column
+      for (int j = 0; j < m; j++) {
+        vf e[m], v[a];
+        for (int i = 0; i < m; i++) e[i] = (i < rows && j < cols) ? vload(in + (i * g.wo + j) * C + c) : z;
+        ae<m>(e, v);
+        for (int i = 0; i < a; i++) q[i][j] = v[i];
+      }
+      for (int i = 0; i < a; i++) {
+        vf v[a];
+        ae<m>(q[i], v);
+        for (int j = 0; j < a; j++) vstore(o + (a * i + j) * ps + c, v[j]);
+      }
+    }
+  }
+}
+
+template <int m>
+inline void fwd_t(const Geo& g, const float* x, const float* U, float* y) {
+  const int P = g.points(), TB = g.tb();
+  const int64_t T = g.tiles(), nb = (T + TB - 1) / TB;
+#pragma omp parallel
+  {
+    std::vector<float> V((size_t)P * TB * g.ci), M((size_t)P * TB * g.co);
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < nb; blk++) {
+      const int64_t t0 = blk * TB;
+      const int nt = (int)std::min<int64_t>(TB, T - t0);
+      input_transform<m>(g, x, t0, nt, V.data());
+      for (int p = 0; p < P; p++)
+        gemm<false>(nt, g.co, g.ci, V.data() + (int64_t)p * TB * g.ci, g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
+                    M.data() + (int64_t)p * TB * g.co, g.co);
+      output_transform<m>(g, M.data(), t0, nt, y);
+    }
+  }
+}
+
+// dU[thread][p] += V[p]^T (A dY A^T)[p] over the tiles, nth accumulators of a^2 x ci x co (zeroed)
+template <int m>
+inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, int nth) {
+  const int P = g.points(), TB = g.tb();
+  const int64_t T = g.tiles(), nb = (T + TB - 1) / TB, S = g.ci * g.co, UC = (int64_t)P * S;
+#pragma omp parallel num_threads(nth)
+  {
+    std::vector<float> V((size_t)P * TB * g.ci), M((size_t)P * TB * g.co);
+    float* acc = dU + (size_t)omp_get_thread_num() * UC;
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < nb; blk++) {
+      const int64_t t0 = blk * TB;
+      const int nt = (int)std::min<int64_t>(TB, T - t0);
+      input_transform<m>(g, x, t0, nt, V.data());
+      grad_output_transform<m>(g, dy, t0, nt, M.data());
+      for (int p = 0; p < P; p++)
+        gemm<true>(g.ci, g.co, nt, V.data() + (int64_t)p * TB * g.ci, 1, g.ci, M.data() + (int64_t)p * TB * g.co,
+                   g.co, acc + (int64_t)p * S, g.co);
+    }
+  }
+}
+
+}  // namespace WINO_NS
+}  // namespace wino
