@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from jax import lax
 
+from sonnet_jax.hostenv import cpu_flags
 from sonnet_jax.models.registry import get_model, model_config
 from sonnet_jax.ops import conv as C
 from sonnet_jax.ops import onednn
@@ -553,3 +554,96 @@ def test_decide_takes_the_fastest_winograd_below_the_margin():
     assert W.decide({"onednn": 1.0, "winograd": 0.8, "winograd_native": 0.6}, "onednn") == "winograd_native"
     assert W.decide({"onednn": 1.0, "winograd": 0.6, "winograd_native": 0.8}, "onednn") == "winograd"
     assert W.decide({"onednn": 1.0, "winograd": 0.95, "winograd_native": 0.93}, "onednn") == "onednn"
+
+
+# The kernels' ISA (SONNET_JAX_WINOGRAD_ISA, read by the library at each call; "auto" takes AVX-512F
+# where the CPU has it): AVX-512F where the CPU has it, AVX2 + FMA everywhere the native conv runs.
+_FLAGS = cpu_flags() or set()
+needs_native_avx512 = pytest.mark.skipif(
+    not (_NATIVE_OK and "avx512f" in _FLAGS),
+    reason=_NATIVE_WHY if not _NATIVE_OK else "the CPU lacks AVX-512F: the AVX-512 Winograd kernels cannot run here",
+)
+
+
+def _native_passes(x, k, g, tile):
+    """Forward, input and kernel gradient of the native conv ("same", F(tile x tile, 3x3)), jitted once."""
+    out_hw = x.shape[1:3]
+
+    @jax.jit
+    def run(x, k):
+        y, vjp = jax.vjp(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), out_hw, tile=tile), x, k)
+        return (y, *vjp(g))
+
+    return run
+
+
+@needs_native_avx512
+@pytest.mark.parametrize("tile", [4, 2])
+@pytest.mark.parametrize(
+    "x_shape,cout",
+    [
+        ((2, 9, 13, 16), 16),  # one 16-lane vector of channels; the GEMM's 16-column strip
+        ((2, 15, 33, 32), 48),  # two-vector strips and a 16-column tail; rows past the 12-row block
+        ((1, 18, 35, 64), 64),  # the w = 2 paper conv's channels
+    ],
+)
+def test_native_avx512_matches_lax_and_the_avx2_kernels(monkeypatch, tile, x_shape, cout):
+    rng = np.random.default_rng(tile + cout)
+    x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, x_shape[-1], cout)) / np.sqrt(9 * x_shape[-1]), jnp.float32)
+    ref = _ref(x, k, (1, 1), "same", (1, 1))
+    g = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+    want = (ref, *jax.grad(lambda x, k: jnp.vdot(_ref(x, k, (1, 1), "same", (1, 1)), g), (0, 1))(x, k))
+    run = _native_passes(x, k, g, tile)
+    got = {}
+    for isa in ("avx512", "avx2"):
+        monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, isa)
+        before = onednn.winograd_isa_calls()
+        got[isa] = [np.asarray(a) for a in run(x, k)]
+        after = onednn.winograd_isa_calls()
+        other = "avx2" if isa == "avx512" else "avx512"
+        assert after[isa] - before[isa] == 3 and after[other] == before[other], (isa, before, after)
+    for i, what in enumerate(("forward", "input gradient", "kernel gradient")):
+        _close(got["avx512"][i], want[i], f"AVX-512 F({tile}) {what} {x_shape} -> {cout}")
+        _close(got["avx512"][i], got["avx2"][i], f"AVX-512 vs AVX2 F({tile}) {what}")
+
+
+@needs_native_avx512
+def test_native_auto_runs_avx512_where_the_cpu_has_it(monkeypatch):
+    monkeypatch.delenv(onednn.WINOGRAD_ISA_ENV, raising=False)
+    assert onednn.winograd_native_isa()[0] == "avx512"
+    x = jnp.ones((1, 6, 6, 16))
+    before = onednn.winograd_isa_calls()
+    jax.block_until_ready(C.conv2d(x, jnp.ones((3, 3, 16, 16)), impl="winograd_native"))
+    after = onednn.winograd_isa_calls()
+    assert (after["avx512"] - before["avx512"], after["avx2"] - before["avx2"]) == (1, 0)
+
+
+@needs_native
+def test_native_isa_setting_is_checked_by_the_library(monkeypatch):
+    x, k = jnp.ones((1, 6, 6, 16)), jnp.ones((3, 3, 16, 16))
+    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (6, 6)))
+    fn(x, k)  # traced and compiled: the library reads the setting at each call, past Python's own check
+    monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, "sse")
+    with pytest.raises(Exception, match="SONNET_JAX_WINOGRAD_ISA is not one of"):
+        jax.block_until_ready(fn(x, k))
+    with pytest.raises(ValueError, match="SONNET_JAX_WINOGRAD_ISA='sse'"):
+        onednn.winograd_native_support()
+
+
+def test_native_isa_follows_the_cpu_flags_and_the_setting(tmp_path, monkeypatch):
+    def isa(flags, mode=None):
+        info = tmp_path / "cpuinfo"
+        info.write_text(f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu sse2 {flags}\n")
+        if mode is None:
+            monkeypatch.delenv(onednn.WINOGRAD_ISA_ENV, raising=False)
+        else:
+            monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, mode)
+        return onednn.winograd_native_isa(str(info))
+
+    assert isa("avx2 fma avx512f avx512bw")[0] == "avx512"
+    assert isa("avx2 fma")[0] == "avx2"
+    assert isa("avx2 fma avx512f", "avx2")[0] == "avx2"
+    got, why = isa("avx2 fma", "avx512")
+    assert got is None and "lacks AVX-512F" in why
+    assert isa("avx", "avx2")[0] is None
