@@ -57,39 +57,52 @@ class WinogradCase:
         return f"winograd (conv B={self.conv_batch}, step B={self.batch}, w={','.join(f'{w:g}' for w in self.ws)})"
 
 
-def _impl_of(label: str) -> tuple[str, str | None]:
-    """(conv impl, SONNET_JAX_ONEDNN_WGRAD value or None) of a row label."""
-    return ("onednn", "conv") if label == WCONV else (label, None)
+ISA_SUFFIXES = ("avx512", "avx2")  # a label "IMPL-avx2" runs IMPL with the native Winograd kernels of that ISA
 
 
-def _with_wgrad(fn, mode):
-    """``fn`` run with SONNET_JAX_ONEDNN_WGRAD=mode (read by the oneDNN library at each call)."""
-    if mode is None:
+def _impl_of(label: str) -> tuple[str, dict]:
+    """(conv impl, {environment variable: value} the row runs with) of a row label: ``onednn-wconv``
+    sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
+    read by the library at each call, so one compiled step serves both)."""
+    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV
+
+    if label == WCONV:
+        return "onednn", {WGRAD_ENV: "conv"}
+    base, _, isa = label.rpartition("-")
+    if base and isa in ISA_SUFFIXES:
+        return base, {WINOGRAD_ISA_ENV: isa}
+    return label, {}
+
+
+def _with_env(fn, env: dict):
+    """``fn`` run with the environment variables ``env`` set (restored after each call)."""
+    if not env:
         return fn
-    from sonnet_jax.ops.onednn import WGRAD_ENV
 
     def run():
-        old = os.environ.get(WGRAD_ENV)
-        os.environ[WGRAD_ENV] = mode
+        old = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
         try:
             return fn()
         finally:
-            if old is None:
-                os.environ.pop(WGRAD_ENV, None)
-            else:
-                os.environ[WGRAD_ENV] = old
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
     return run
 
 
-def _unavailable(impl: str) -> str | None:
-    """Why a conv formulation cannot run on this machine (a row says so instead of timing it), or None."""
+def _unavailable(impl: str, env: dict | None = None) -> str | None:
+    """Why a conv formulation cannot run on this machine with ``env`` (a row says so instead of timing
+    it), or None."""
     from sonnet_jax.ops import onednn
 
     if impl == "onednn" and not onednn.available():
         return f"unavailable: {onednn.unavailable_reason()}"
-    if impl == "winograd_native":
-        ok, why = onednn.winograd_native_support()
+    if impl == "winograd_native" or onednn.WINOGRAD_ISA_ENV in (env or {}):
+        ok, why = _with_env(onednn.winograd_native_support, env or {})()
         return None if ok else f"unavailable: {why}"
     return None
 
@@ -131,16 +144,16 @@ def conv_part(
         flop = 3 * conv.conv_flops(x.shape, k.shape)
         fns, compile_s = {}, {}
         for label in impls:
-            impl, wgrad = _impl_of(label)
-            why = _unavailable(impl)
+            impl, env = _impl_of(label)
+            why = _unavailable(impl, env)
             if why:
                 rows.append({"channels": c, "impl": label, "error": why})
                 continue
             f = winograd.fwd_bwd(impl)
             t0 = time.perf_counter()
-            f = f.lower(x, k, g).compile()
+            f = _with_env(lambda f=f: f.lower(x, k, g).compile(), env)()
             compile_s[label] = time.perf_counter() - t0
-            fns[label] = _with_wgrad(lambda f=f: jax.block_until_ready(f(x, k, g)), wgrad)
+            fns[label] = _with_env(lambda f=f: jax.block_until_ready(f(x, k, g)), env)
         times = _interleaved(fns, rounds)
         best = {i: min(t) for i, t in times.items()}
         for impl, t in times.items():
@@ -169,7 +182,8 @@ def conv_part(
 
 
 def _prepare_step(cfg, spec, B, impl):
-    """One compiled Triplet-SoNNET training step -> (run, compile seconds); impl "auto" = the trainer's choice."""
+    """One compiled Triplet-SoNNET training step -> (run, compile seconds, compiled); impl "auto" = the
+    trainer's choice."""
     import jax
 
     from benchmarks.bench_models import make_batch, make_step
@@ -192,13 +206,18 @@ def _prepare_step(cfg, spec, B, impl):
         state[:] = [p, s, o]
         return jax.block_until_ready(loss)
 
-    return run, dt
+    return run, dt, compiled
 
 
-def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, keras=True, log=print) -> list[dict]:
-    """Rows {w, impl, batch, s_per_step (median), times, vs_keras} of the paper-shape training step."""
+def step_part(
+    ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, keras=True, log=print, profile=None
+) -> list[dict]:
+    """Rows {w, impl, batch, s_per_step (median), times, vs_keras} of the paper-shape training step;
+    with ``profile`` (a directory), each row's step is then run once more under ``jax.profiler``
+    (benchmarks/opprofile.py) and the row gets "profile": where its time went, per part of the step."""
     from benchmarks.bench_models import prepare_keras_step
     from sonnet_jax.models.registry import model_config
+    from sonnet_jax.ops import onednn
     from sonnet_jax.ops.conv import resolve_impl
     from sonnet_jax.spec import FeatureSpec
 
@@ -206,18 +225,23 @@ def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, k
     rows = []
     for w in ws:
         cfg = model_config("triplet-sonnet", "paper", w=w)
-        runs, info = {}, {}
+        runs, info, compiled = {}, {}, {}
         for label in impls:
-            impl, wgrad = _impl_of(label)
-            why = _unavailable(impl)
+            impl, env = _impl_of(label)
+            why = _unavailable(impl, env)
             if why:
                 rows.append({"w": w, "impl": label, "batch": batch, "error": why})
                 continue
-            run, c = _prepare_step(cfg, spec, batch, impl)
-            runs[label] = _with_wgrad(run, wgrad)
+            run, c, compiled[label] = _with_env(lambda impl=impl: _prepare_step(cfg, spec, batch, impl), env)()
+            runs[label] = _with_env(run, env)
             ch = int(round(32 * w))
-            wide = resolve_impl(impl, (3, 3, ch, ch), 1, x_shape=(batch, *HW, ch))
-            info[label] = {"compile_s": c, "wide_conv": wide + (" (oneDNN kernel gradient)" if wgrad else "")}
+            wide = _with_env(
+                lambda impl=impl, ch=ch: resolve_impl(impl, (3, 3, ch, ch), 1, x_shape=(batch, *HW, ch)), env
+            )()
+            how = " (oneDNN kernel gradient)" if label == WCONV else ""
+            if wide == "winograd_native":  # which kernels: the ISA the row's setting picks here
+                how = f" ({_with_env(onednn.winograd_native_isa, env)()[0]} kernels)"
+            info[label] = {"compile_s": c, "wide_conv": wide + how}
         if keras:
             run, kinfo = prepare_keras_step(cfg, spec, batch)
             if run is None:
@@ -232,6 +256,12 @@ def step_part(ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, k
             rows.append(r)
             vs = r.get("vs_keras", float("nan"))
             log(f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x")
+            if profile and impl in compiled:
+                from benchmarks import opprofile
+
+                d = os.path.join(profile, f"w{w:g}-B{batch}-{impl}")
+                r["profile"] = opprofile.profile_compiled(compiled[impl], runs[impl], d)
+                log(opprofile.render(r["profile"], f"[winograd] profile of the step w={w:g} B={batch} {impl}"))
     return rows
 
 
@@ -325,6 +355,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")
+    ap.add_argument(
+        "--profile",
+        default=None,
+        metavar="DIR",
+        help="after the timed rounds, run each step row once under jax.profiler (traces under DIR) and "
+        "print where its time went, per part of the step",
+    )
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     a = ap.parse_args(argv)
     from benchmarks.bench_models import matmul_roofline
@@ -346,7 +383,9 @@ def main(argv=None) -> dict:
         a.rounds,
         calibrate=not a.no_calibrate,
     )
-    res["step"] = step_part([float(w) for w in split(a.w)], a.batch, split(a.step_impls), a.rounds, not a.no_keras)
+    res["step"] = step_part(
+        [float(w) for w in split(a.w)], a.batch, split(a.step_impls), a.rounds, not a.no_keras, profile=a.profile
+    )
     print(render(res))
     if a.out:
         with open(a.out, "w") as f:
