@@ -108,14 +108,17 @@ def _unavailable(impl: str, env: dict | None = None) -> str | None:
 
 
 def _interleaved(fns: dict, rounds: int) -> dict:
-    """{label: [seconds per round]} after one untimed call each; every round calls each in turn."""
+    """{label: [seconds per round]} after one untimed call each; every round calls each in turn, round r
+    starting at the r-th (so no row always runs right after the same other one, e.g. after Keras)."""
     for f in fns.values():
         f()
     times = {k: [] for k in fns}
-    for _ in range(max(rounds, 1)):
-        for k, f in fns.items():
+    keys = list(fns)
+    for r in range(max(rounds, 1)):
+        i = r % max(len(keys), 1)
+        for k in keys[i:] + keys[:i]:
             t = time.perf_counter()
-            f()
+            fns[k]()
             times[k].append(time.perf_counter() - t)
     return times
 

@@ -142,3 +142,35 @@ def test_paper_setting_times_jax_and_keras_interleaved():
         }
     )
     assert table.count("| 0.0625 |") == 3 and "interleaved" in table
+
+
+def test_step_profile_splits_the_time_by_part_and_pass(tmp_path):
+    """bench_winograd --profile: a jax.profiler trace of a compiled step, summed per part (the layer path
+    of each op) and pass; the parts' shares add up to the op time."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import opprofile
+
+    def model(w, x):
+        with jax.named_scope("bn_a1"):
+            h = x @ w
+            h = (h - h.mean(0)) / jnp.sqrt(h.var(0) + 1e-3)
+        with jax.named_scope("dense1"):
+            return jnp.sum(jnp.tanh(h @ w) ** 2)
+
+    def step(w, x):  # forward + backward under jvp / transpose, then an update outside the model
+        g = jax.grad(lambda w: model(w, x))(w)
+        return w - 0.1 * g * jnp.sqrt(jnp.abs(g) + 1.0)
+
+    w, x = jnp.ones((256, 256)) / 16, jnp.ones((512, 256))
+    compiled = jax.jit(step).lower(w, x).compile()
+    compiled(w, x).block_until_ready()
+    prof = opprofile.profile_compiled(compiled, lambda: compiled(w, x).block_until_ready(), str(tmp_path), steps=2)
+    rows = {r["category"]: r for r in prof["rows"]}
+    assert {"batch norm", "dense layers", "loss and optimizer update"} <= set(rows)
+    assert rows["batch norm"]["forward_ms"] > 0 and rows["batch norm"]["backward_ms"] > 0
+    assert rows["loss and optimizer update"]["update_ms"] > 0 and rows["dense layers"]["update_ms"] == 0
+    assert sum(r["pct"] for r in prof["rows"]) == pytest.approx(100)
+    assert 0 < prof["op_ms"] and prof["wall_s"] > 0
+    assert "| batch norm |" in opprofile.render(prof, "step")
