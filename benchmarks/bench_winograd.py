@@ -18,6 +18,13 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
    first, then timed in interleaved rounds; "vs Keras" is the median over rounds of Keras' time
    over the row's time in the same round.
 
+A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
+the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
+function serves both); the rounds rotate which row goes first. ``--profile DIR`` then runs each step row
+once more under ``jax.profiler`` (traces under DIR) and prints where its time went per part of the step
+(benchmarks/opprofile.py: the native and oneDNN convs per pass, batch norm, ReLU and pools, the sums,
+the dense layers, the optimizer update).
+
 The CI benchmark suite runs a small :class:`WinogradCase` (``--size ci``: the conv part at B = 4 and
 the w = 2 step at B = 8, 2 rounds) and reports it in its own section.
 """
@@ -107,9 +114,11 @@ def _unavailable(impl: str, env: dict | None = None) -> str | None:
     return None
 
 
-def _interleaved(fns: dict, rounds: int) -> dict:
+def _interleaved(fns: dict, rounds: int, settle: bool = False) -> dict:
     """{label: [seconds per round]} after one untimed call each; every round calls each in turn, round r
-    starting at the r-th (so no row always runs right after the same other one, e.g. after Keras)."""
+    starting at the r-th. ``settle``: each timed call right after an untimed call of the same row, so
+    that it runs as in training (after a step of its own) and does not pay for what the previous row
+    left behind (a step right after a Keras step pays for page faults)."""
     for f in fns.values():
         f()
     times = {k: [] for k in fns}
@@ -117,6 +126,8 @@ def _interleaved(fns: dict, rounds: int) -> dict:
     for r in range(max(rounds, 1)):
         i = r % max(len(keys), 1)
         for k in keys[i:] + keys[:i]:
+            if settle:
+                fns[k]()
             t = time.perf_counter()
             fns[k]()
             times[k].append(time.perf_counter() - t)
@@ -251,7 +262,7 @@ def step_part(
                 rows.append({"w": w, "impl": "keras", "batch": batch, "error": kinfo.get("error")})
             else:
                 runs["keras"], info["keras"] = run, kinfo
-        times = _interleaved(runs, rounds)
+        times = _interleaved(runs, rounds, settle=True)
         for impl, t in times.items():
             r = {"w": w, "impl": impl, "batch": batch, "s_per_step": float(np.median(t)), "times": t, **info[impl]}
             if "keras" in times:

@@ -109,11 +109,13 @@ def breakdown(events: list, ops: dict, steps: int = 1) -> list[dict]:
 
 
 def profile_compiled(compiled, run, logdir: str, steps: int = 1) -> dict:
-    """``run()`` (one call of ``compiled``, blocking) ``steps`` times under ``jax.profiler.trace(logdir)``
+    """``run()`` (one call of ``compiled``, blocking) ``steps`` times under ``jax.profiler.trace(logdir)``,
+    after one untimed call (so the traced steps follow a step of their own, as in training)
     -> {"logdir", "wall_s" (per step), "op_ms" (summed op time per step), "rows" (:func:`breakdown`)}."""
     import jax
 
     os.makedirs(logdir, exist_ok=True)
+    run()
     with jax.profiler.trace(logdir, create_perfetto_trace=True):
         t0 = time.perf_counter()
         for _ in range(steps):

@@ -1,6 +1,7 @@
 """The benchmark suite's code paths at the smoke size (tiny shapes, seconds), and its exit status."""
 
 import json
+import os
 
 import pytest
 
@@ -174,3 +175,19 @@ def test_step_profile_splits_the_time_by_part_and_pass(tmp_path):
     assert sum(r["pct"] for r in prof["rows"]) == pytest.approx(100)
     assert 0 < prof["op_ms"] and prof["wall_s"] > 0
     assert "| batch norm |" in opprofile.render(prof, "step")
+
+
+def test_winograd_rounds_rotate_and_isa_rows_set_the_kernels(monkeypatch):
+    """bench_winograd's interleaved rounds start one row further along each round (no row always follows
+    the same one), and an IMPL-avx2 row runs with SONNET_JAX_WINOGRAD_ISA=avx2 set only during its calls."""
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.ops import onednn
+
+    calls = []
+    times = BW._interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, 3)
+    assert calls == list("abc" + "abc" + "bca" + "cab") and all(len(t) == 3 for t in times.values())
+    monkeypatch.delenv(onednn.WINOGRAD_ISA_ENV, raising=False)
+    impl, env = BW._impl_of("winograd_native-avx2")
+    seen = BW._with_env(lambda: os.environ.get(onednn.WINOGRAD_ISA_ENV), env)()
+    assert (impl, seen, os.environ.get(onednn.WINOGRAD_ISA_ENV)) == ("winograd_native", "avx2", None)
+    assert BW._impl_of("winograd_native") == ("winograd_native", {})
