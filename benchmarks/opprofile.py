@@ -64,10 +64,10 @@ def category(op: dict) -> str:
         return "convs, XLA"
     if pass_of(name) == "update":
         return "loss and optimizer update"
-    layer = name.split("/")
+    layer = re.findall(r"\w+", name)  # the path's names, out of jit( / jvp( / transpose( wrappers
     if any(p.startswith("bn_") for p in layer):
         return "batch norm"
-    if any(p.startswith(("dense", "out")) for p in layer):
+    if any(p.startswith("dense") or p == "out" for p in layer):
         return "dense layers"
     if "relu" in name or oc in ("reduce-window", "select-and-scatter") or "reduce_window" in name:
         return "ReLU, max pools"
