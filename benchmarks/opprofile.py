@@ -3,7 +3,7 @@
 
 The XLA CPU runtime records one trace event per executed op (thunk), named as the op in the
 compiled HLO. :func:`profile_compiled` runs a compiled executable under ``jax.profiler.trace`` (the
-trace stays in the directory, for Perfetto / TensorBoard), :func:`hlo_ops` reads each op's opcode,
+trace stays in the directory, for Perfetto / TensorBoard, beside the HLO text as ``hlo.txt``), :func:`hlo_ops` reads each op's opcode,
 custom-call target and ``op_name`` metadata (the Flax layer path: ``jvp(SoNNET)/bn_a1/...`` forward,
 ``transpose(jvp(SoNNET))/...`` backward) from the HLO text, and :func:`breakdown` sums the op events
 per category ("3x3 conv, native Winograd", "batch norm", "ReLU", ...) and per pass. Percentages are
@@ -121,7 +121,10 @@ def profile_compiled(compiled, run, logdir: str, steps: int = 1) -> dict:
         for _ in range(steps):
             run()
         wall = (time.perf_counter() - t0) / steps
-    rows = breakdown(trace_events(logdir), hlo_ops(compiled.as_text()), steps)
+    hlo = compiled.as_text()
+    with open(os.path.join(logdir, "hlo.txt"), "w") as f:  # the op names the trace's events refer to
+        f.write(hlo)
+    rows = breakdown(trace_events(logdir), hlo_ops(hlo), steps)
     return {"logdir": logdir, "wall_s": wall, "op_ms": sum(r["ms"] for r in rows), "rows": rows}
 
 

@@ -175,6 +175,10 @@ def test_step_profile_splits_the_time_by_part_and_pass(tmp_path):
     assert sum(r["pct"] for r in prof["rows"]) == pytest.approx(100)
     assert 0 < prof["op_ms"] and prof["wall_s"] > 0
     assert "| batch norm |" in opprofile.render(prof, "step")
+    assert (tmp_path / "hlo.txt").read_text() == compiled.as_text()  # the trace's op names, kept beside it
+    assert opprofile.hlo_ops((tmp_path / "hlo.txt").read_text()).keys() >= {
+        e["name"] for e in opprofile.trace_events(str(tmp_path)) if e["name"] in opprofile.hlo_ops(compiled.as_text())
+    }
 
 
 def test_winograd_rounds_rotate_and_isa_rows_set_the_kernels(monkeypatch):
