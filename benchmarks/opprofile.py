@@ -1,14 +1,14 @@
 """Where a compiled step's time goes, per XLA op, from a ``jax.profiler`` trace (bench_winograd.py
 ``--profile DIR``).
 
-The XLA CPU runtime records one trace event per executed op (thunk), named as the op in the
-compiled HLO. :func:`profile_compiled` runs a compiled executable under ``jax.profiler.trace`` (the
-trace stays in the directory, for Perfetto / TensorBoard, beside the HLO text as ``hlo.txt``),
+The XLA CPU runtime records one trace event per executed op (thunk), named as the op in the compiled
+HLO. :func:`profile_compiled` runs a compiled executable under ``jax.profiler.trace`` (the trace
+stays in the directory, for Perfetto / TensorBoard, beside the HLO text as ``hlo.txt``),
 :func:`hlo_ops` reads each op's opcode, custom-call target and ``op_name`` metadata (the Flax layer
 path: ``jvp(SoNNET)/bn_a1/...`` forward, ``transpose(jvp(SoNNET))/...`` backward) from the HLO text,
-and :func:`breakdown` sums the op events per category ("3x3 conv, native Winograd", "batch norm", "ReLU", ...) and per pass. Percentages are
-of the summed op time (ops on different threads can overlap, so the sum can exceed the wall time,
-which is reported beside it).
+and :func:`breakdown` sums the op events per category ("3x3 conv, native Winograd", "batch norm",
+"ReLU", ...) and per pass. Percentages are of the summed op time (ops on different threads can
+overlap, so the sum can exceed the wall time, which is reported beside it).
 """
 
 from __future__ import annotations
