@@ -377,11 +377,11 @@ def winograd_native_isa(cpuinfo: str = CPUINFO) -> tuple[str | None, str]:
     has512, has2 = "avx512f" in flags, {"avx2", "fma"} <= flags
     how = f"{WINOGRAD_ISA_ENV}={mode}" if mode != "auto" else "the widest the CPU reports"
     if mode in ("auto", "avx512") and has512:
-        return "avx512", f"AVX-512F kernels ({how})"
+        return "avx512", f"AVX-512F kernels: {how}"
     if mode == "avx512":
         return None, f"{WINOGRAD_ISA_ENV}=avx512 but the CPU lacks AVX-512F"
     if has2:
-        return "avx2", f"AVX2 + FMA kernels ({how}{'' if has512 or mode != 'auto' else '; no avx512f'})"
+        return "avx2", f"AVX2 + FMA kernels: {how}{'' if has512 or mode != 'auto' else ' (no avx512f)'}"
     return None, "the CPU lacks AVX2 + FMA, which the native Winograd kernels use"
 
 
