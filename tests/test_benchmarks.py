@@ -1,6 +1,7 @@
 """The benchmark suite's code paths at the smoke size (tiny shapes, seconds), and its exit status."""
 
 import json
+import os
 
 import pytest
 
@@ -142,3 +143,55 @@ def test_paper_setting_times_jax_and_keras_interleaved():
         }
     )
     assert table.count("| 0.0625 |") == 3 and "interleaved" in table
+
+
+def test_step_profile_splits_the_time_by_part_and_pass(tmp_path):
+    """bench_winograd --profile: a jax.profiler trace of a compiled step, summed per part (the layer path
+    of each op) and pass; the parts' shares add up to the op time."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import opprofile
+
+    def model(w, x):
+        with jax.named_scope("bn_a1"):
+            h = x @ w
+            h = (h - h.mean(0)) / jnp.sqrt(h.var(0) + 1e-3)
+        with jax.named_scope("dense1"):
+            return jnp.sum(jnp.tanh(h @ w) ** 2)
+
+    def step(w, x):  # forward + backward under jvp / transpose, then an update outside the model
+        g = jax.grad(lambda w: model(w, x))(w)
+        return w - 0.1 * g * jnp.sqrt(jnp.abs(g) + 1.0)
+
+    w, x = jnp.ones((256, 256)) / 16, jnp.ones((512, 256))
+    compiled = jax.jit(step).lower(w, x).compile()
+    compiled(w, x).block_until_ready()
+    prof = opprofile.profile_compiled(compiled, lambda: compiled(w, x).block_until_ready(), str(tmp_path), steps=2)
+    rows = {r["category"]: r for r in prof["rows"]}
+    assert {"batch norm", "dense layers", "loss and optimizer update"} <= set(rows)
+    assert rows["batch norm"]["forward_ms"] > 0 and rows["batch norm"]["backward_ms"] > 0
+    assert rows["loss and optimizer update"]["update_ms"] > 0 and rows["dense layers"]["update_ms"] == 0
+    assert sum(r["pct"] for r in prof["rows"]) == pytest.approx(100)
+    assert 0 < prof["op_ms"] and prof["wall_s"] > 0
+    assert "| batch norm |" in opprofile.render(prof, "step")
+    assert (tmp_path / "hlo.txt").read_text() == compiled.as_text()  # the trace's op names, kept beside it
+    assert opprofile.hlo_ops((tmp_path / "hlo.txt").read_text()).keys() >= {
+        e["name"] for e in opprofile.trace_events(str(tmp_path)) if e["name"] in opprofile.hlo_ops(compiled.as_text())
+    }
+
+
+def test_winograd_rounds_rotate_and_isa_rows_set_the_kernels(monkeypatch):
+    """bench_winograd's interleaved rounds start one row further along each round (no row always follows
+    the same one), and an IMPL-avx2 row runs with SONNET_JAX_WINOGRAD_ISA=avx2 set only during its calls."""
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.ops import onednn
+
+    calls = []
+    times = BW._interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, 3)
+    assert calls == list("abc" + "abc" + "bca" + "cab") and all(len(t) == 3 for t in times.values())
+    monkeypatch.delenv(onednn.WINOGRAD_ISA_ENV, raising=False)
+    impl, env = BW._impl_of("winograd_native-avx2")
+    seen = BW._with_env(lambda: os.environ.get(onednn.WINOGRAD_ISA_ENV), env)()
+    assert (impl, seen, os.environ.get(onednn.WINOGRAD_ISA_ENV)) == ("winograd_native", "avx2", None)
+    assert BW._impl_of("winograd_native") == ("winograd_native", {})
