@@ -100,7 +100,9 @@ def sessions_dir(tmp_path):
 # ---------------------------------------------------------------------------------------------------- CI guard
 
 # A skip whose reason names one of these is a missing part that CI must have (README, "CI").
-CI_REQUIRED = re.compile(r"\b(onnx|onnxruntime|jax2onnx|onednn|keras|tensorflow|tcn|ray|tensorboard|tensorboardX)\b", re.IGNORECASE)
+CI_REQUIRED = re.compile(
+    r"\b(onnx|onnxruntime|jax2onnx|onednn|keras|tensorflow|tcn|ray|tensorboard|tensorboardX)\b", re.IGNORECASE
+)
 # Skips that depend on the CPU, not on the install: allowed in CI too.
 CI_ALLOWED = ("native bf16",)
 
