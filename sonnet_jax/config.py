@@ -498,6 +498,11 @@ _TINY_MODEL = ModelConfig(w=1 / 16, gamma=4, tcn_filters=4, tcn_kernel=3, tcn_di
 # the linear baselines keep the paper's gamma at the small presets (their design matrix is scaled)
 _LINEAR = {"model.gamma": 100}
 
+# The quick SoNNETs train at lr 3e-3: at 1e-3 about half of the demo's SoNNET folds were still
+# improving at a 20-epoch cap; at 3e-3 every fold stops early within 30 epochs (docs/demo.md). The
+# TCNs keep lr 1e-3 (3e-3 did not shorten them); their slowest demo fold stops after 54 epochs.
+_QUICK_SONNET = {"train.lr": 3e-3}
+
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
         RunConfig(
@@ -514,18 +519,20 @@ PRESETS: dict[str, Preset] = {
     # well as the filters. Its training recipe is not the paper's: a 2-core box cannot afford 30
     # epochs of batch 128 at lr 1e-4; lr 1e-3 with class-balanced BCE and the output bias at the
     # training prior keeps the small models from collapsing to "always feed" (docs/models.md). Every
-    # neural model trains at batch 32 for at most 20 epochs with patience 4 (early stopping on
-    # validation loss ends a fold before the cap in about half of the SoNNET folds or more).
+    # neural model trains at batch 32 with patience 4 and a 60-epoch cap, which early stopping on
+    # validation loss ends every fold of the demo before.
     "quick": Preset(
         RunConfig(
             DataConfig(fps=2.5, drop=("face",), synth="quick"),
             ModelConfig(w=0.125, gamma=10, tcn_filters=16),
-            TrainConfig(lr=1e-3, batch_size=32, max_epochs=20, patience=4, prior_bias=True, class_weight="balanced"),
+            TrainConfig(lr=1e-3, batch_size=32, max_epochs=60, patience=4, prior_bias=True, class_weight="balanced"),
         ),
         ExecConfig(eval_batch=256),
         per_model={
             "svm": _LINEAR,
             "logistic-sgd": _LINEAR,
+            "triplet-sonnet": _QUICK_SONNET,
+            "couplet-sonnet": _QUICK_SONNET,
         },
         doc="the demo: 2-core box, quick synthetic sessions, small widths",
     ),

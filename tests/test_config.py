@@ -501,9 +501,11 @@ def test_presets_are_configs_and_the_reference_recipe_is_the_code_as_run():
     assert ref.train.seed == 42 and ref.train.batch_size == paper.train.batch_size == 128
     assert paper.model.w == ref.model.w == 2.0 and paper.model.gamma == 100 and paper.data.fps == 15.0
     quick, _ = resolve("quick", "triplet-sonnet")
-    # the demo's neural models: one recipe, early stopping within a 20-epoch cap
-    assert (quick.train.batch_size, quick.train.max_epochs, quick.train.patience) == (32, 20, 4)
-    assert resolve("quick", "triplet-tcn")[0].train == quick.train
+    # the demo's neural models: batch 32, early stopping within a 60-epoch cap; the SoNNETs at lr 3e-3
+    assert (quick.train.batch_size, quick.train.max_epochs, quick.train.patience, quick.train.lr) == (32, 60, 4, 3e-3)
+    tcn = resolve("quick", "triplet-tcn")[0].train
+    assert tcn == dataclasses.replace(quick.train, lr=1e-3)
+    assert resolve("quick", "couplet-sonnet")[0].train == quick.train
     with pytest.raises(ConfigError, match="unknown preset"):
         resolve("huge", "svm")
 

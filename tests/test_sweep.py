@@ -151,7 +151,7 @@ def test_preset_tables_apply_at_their_preset(cache, tmp_path):
     assert quick_p["svm"]["gamma"] == 10
     # the batch and epoch cap come from the quick preset itself, not from the file
     ts = {p.model: p.resolve("quick")[0] for p in S.expand_grid(quick)}
-    assert (ts["triplet-sonnet"].train.batch_size, ts["triplet-sonnet"].train.max_epochs) == (32, 20)
+    assert (ts["triplet-sonnet"].train.batch_size, ts["triplet-sonnet"].train.max_epochs) == (32, 60)
     assert ts["triplet-tcn"].train.batch_size == 32
     # run_sweep(preset=...) re-resolves the file at that preset (tiny: no table, the paper values)
     res = S.run_sweep(t2, tmp_path / "t2", preset="tiny", data=str(cache), models=("svm",), quiet=True)
