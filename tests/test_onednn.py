@@ -308,9 +308,14 @@ def _fake_dnnl(root):
 
 
 def _fake_compiler(path, copy_from=None):
-    """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so)."""
+    """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so), and
+    answers ``--version`` as this machine's compiler does (so it names the same cached library)."""
     act = f'cp "{copy_from}" "$2"; exit 0' if copy_from else 'echo "fake-cxx: error: no space for the test" >&2; exit 3'
-    path.write_text(f'#!/bin/sh\nwhile [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n')
+    real = onednn._compiler() or "false"
+    path.write_text(
+        f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n'
+        f'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n'
+    )
     path.chmod(0o755)
     return path
 
@@ -356,6 +361,37 @@ def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
     )
     assert r.returncode == 0 and r.stdout.split()[0] == "True", r.stderr[-2000:]
     assert lib.read_bytes() == good.read_bytes() and onednn.library_problem(lib) is None
+
+
+def test_the_library_key_covers_the_compiler_and_onednns_version(tmp_path, monkeypatch):
+    """Another compiler (its --version) or another oneDNN version header names another cached library,
+    so neither loads a library that the other built; the same compiler named by $CXX keeps the name."""
+    monkeypatch.delenv("CXX", raising=False)
+    base = onednn.library_path()
+    real = shutil.which("g++") or shutil.which("c++")
+    if real is not None and onednn._compiler() == real:
+        monkeypatch.setenv("CXX", real)
+        assert onednn.library_path() == base
+    fake = tmp_path / "fake-c++"
+    fake.write_text('#!/bin/sh\necho "fake-c++ (sonnet-jax test) 99.0"\n')
+    fake.chmod(0o755)
+    monkeypatch.setenv("CXX", str(fake))
+    other_cxx = onednn.library_path()
+    assert other_cxx != base and other_cxx.parent == base.parent
+    monkeypatch.delenv("CXX")
+    root = onednn._dnnl_root()
+    if root is None:
+        pytest.skip("oneDNN not installed: no version header to vary")
+    fake_root = tmp_path / "dnnl"
+    (fake_root / "include" / "oneapi" / "dnnl").mkdir(parents=True)
+    shutil.copy(root / "include" / "dnnl.hpp", fake_root / "include" / "dnnl.hpp")
+    (fake_root / "lib").symlink_to(onednn._dnnl_lib(root))
+    header = fake_root / "include" / "oneapi" / "dnnl" / "dnnl_version.h"
+    header.write_bytes(onednn._dnnl_version(root))
+    monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(fake_root))
+    same_version = onednn.library_path()  # another location of the same version: its own name too
+    header.write_bytes(onednn._dnnl_version(root) + b"\n#define DNNL_VERSION_PATCH_SONNET_TEST 1\n")
+    assert onednn.library_path() not in (base, same_version, other_cxx)
 
 
 def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):

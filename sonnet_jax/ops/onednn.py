@@ -40,7 +40,7 @@ import sys
 import tempfile
 import threading
 import time
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
@@ -105,11 +105,50 @@ def _compiler() -> str | None:
     return os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
 
 
+# The compiler flags of the build (beside the include and library paths): part of the cache key.
+CXXFLAGS = (
+    "-O3",  # the Winograd transforms: measured about 1.35x faster than at -O2
+    "-std=c++17",
+    "-fopenmp",
+    "-shared",
+    "-fPIC",
+    "-w",
+)
+
+
+@lru_cache(maxsize=8)
+def _compiler_identity(cxx: str | None) -> str:
+    """What ``cxx --version`` says (its first line), or why it cannot be run: part of the cache key, so
+    that another compiler or another version of it builds its own library."""
+    if cxx is None:
+        return "no compiler"
+    try:
+        proc = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError) as e:
+        return f"{cxx}: {e}"
+    said = (proc.stdout or proc.stderr).strip()
+    return said.splitlines()[0] if said else f"{cxx}: exit {proc.returncode}"
+
+
+def _dnnl_version(root: Path | None) -> bytes:
+    """oneDNN's version header (``oneapi/dnnl/dnnl_version.h``) under ``root``: part of the cache key."""
+    if root is None:
+        return b"no oneDNN"
+    for rel in ("include/oneapi/dnnl/dnnl_version.h", "include/dnnl_version.h"):
+        f = root / rel
+        if f.is_file():
+            return f.read_bytes()
+    return b"no version header"
+
+
 def library_path() -> Path:
-    """The cached shared library for this source, jaxlib and oneDNN (it may not exist yet)."""
+    """The cached shared library for these sources, jaxlib, oneDNN (its location and version), the
+    compiler (its ``--version``) and its flags (it may not exist yet)."""
     root = _dnnl_root()
     h = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES))
-    h.update(f"{jax.__version__}|{root}|{sys.platform}".encode())
+    h.update(f"{jax.__version__}|{root}|{sys.platform}|{' '.join(CXXFLAGS)}".encode())
+    h.update(_compiler_identity(_compiler()).encode())
+    h.update(_dnnl_version(root))
     return cache_dir() / f"libsonnet_onednn-{h.hexdigest()[:16]}.so"
 
 
@@ -212,12 +251,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         os.close(fd)
         cmd = [
             cxx,
-            "-O3",  # the Winograd transforms: measured about 1.35x faster than at -O2
-            "-std=c++17",
-            "-fopenmp",
-            "-shared",
-            "-fPIC",
-            "-w",
+            *CXXFLAGS,
             str(SOURCE),
             "-o",
             tmp,
