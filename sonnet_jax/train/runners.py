@@ -36,14 +36,9 @@ def auto_fold_chunk(engine, n_tasks: int, max_train: int, exe: ExecConfig) -> in
         return 1
     if exe.fold_chunk > 0:
         return min(exe.fold_chunk, n_tasks)
-    if exe.memory_gib > 0:
-        budget = exe.memory_gib * 2**30
-    else:
-        try:
-            total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-        except (ValueError, OSError):
-            total = 16 * 2**30
-        budget = 0.6 * total - engine.x_host.nbytes
+    from sonnet_jax.train.engine import memory_budget_bytes
+
+    budget = memory_budget_bytes(exe, engine.x_host.nbytes)
     steps = steps_per_epoch(max_train, engine.tcfg.batch_size)
     k = n_tasks
     while k > 1:
