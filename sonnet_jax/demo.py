@@ -15,7 +15,18 @@ pipeline end to end, not the paper's numbers.
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from pathlib import Path
+
+from sonnet_jax.config import resolve
+from sonnet_jax.data.session import read_meta
+from sonnet_jax.data.synth import SynthConfig, write_synth
+from sonnet_jax.data.windows import build_windows
+from sonnet_jax.eval.audit import audit_cache, write_audit
+from sonnet_jax.eval.report import build_report
+from sonnet_jax.ops import onednn
+from sonnet_jax.sweep.data import same_params
+from sonnet_jax.train.runners import run_loso
 
 DEMO_MODELS = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "couplet-tcn", "triplet-sonnet", "couplet-sonnet")
 
@@ -25,18 +36,6 @@ def run_demo(
 ) -> str:
     """Every model of `models` at `preset` (sonnet_jax.config.PRESETS: the demo is the quick preset,
     nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
-    from dataclasses import asdict
-
-    from sonnet_jax.config import resolve
-    from sonnet_jax.data.session import read_meta
-    from sonnet_jax.data.synth import SynthConfig, write_synth
-    from sonnet_jax.data.windows import build_windows
-    from sonnet_jax.eval.audit import audit_cache, write_audit
-    from sonnet_jax.eval.report import build_report
-    from sonnet_jax.ops import onednn
-    from sonnet_jax.sweep.data import same_params
-    from sonnet_jax.train.runners import run_loso
-
     onednn.ensure_built()
     t0 = time.perf_counter()
     models = tuple(models) or DEMO_MODELS

@@ -14,6 +14,7 @@ from sonnet_jax.cli import main
 from sonnet_jax.data.labels import write_label_table
 from sonnet_jax.data.session import DataError, Session, write_sessions_dir
 from sonnet_jax.eval import audit as A
+from sonnet_jax.eval import findings as F
 from sonnet_jax.eval import report as R
 from sonnet_jax.eval.metrics import METRIC_NAMES
 from sonnet_jax.spec import FRAME_WIDTH, group_slices
@@ -250,7 +251,7 @@ def test_report_prints_paper_rows_audit_and_computed_findings(tmp_path):
     assert any(
         line.startswith("| bite-boosting (bite features only) | 2 |") and line.endswith("| — |") for line in lines
     )
-    found = {k: next(line for line in lines if line.startswith(f"- {claim}")) for k, claim, _ in R.PAPER_FINDINGS}
+    found = {k: next(line for line in lines if line.startswith(f"- {claim}")) for k, claim, _ in F.PAPER_FINDINGS}
     # two sessions: no paired test can tell any two models apart (tests/test_verdicts.py has the rule)
     assert all(": not distinguishable (" in line for line in found.values()), found
     assert "Triplet-TCN 0.700" in found["best-nmcc"] and "over 2 sessions" in found["best-nmcc"]

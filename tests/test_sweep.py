@@ -21,6 +21,7 @@ import pytest
 
 from sonnet_jax import sweep as S
 from sonnet_jax.data.windows import build_windows
+from sonnet_jax.eval.stats import wilcoxon_p
 from sonnet_jax.sweep import report as R
 from tests.conftest import make_sessions
 from tests.hooks import crash_once
@@ -339,13 +340,13 @@ def test_two_sweeps_same_dir(cache, tmp_path):
 # report
 # ------------------------------------------------------------------------------------------------
 def test_wilcoxon():
-    assert R.wilcoxon_p([0.5, 0.6, 0.7], [0.5, 0.6, 0.7]) == 1.0  # all differences zero
-    assert np.isnan(R.wilcoxon_p([0.5], [0.6]))
+    assert wilcoxon_p([0.5, 0.6, 0.7], [0.5, 0.6, 0.7]) == 1.0  # all differences zero
+    assert np.isnan(wilcoxon_p([0.5], [0.6]))
     from scipy.stats import wilcoxon
 
     a, b = [0.61, 0.72, 0.55, 0.80, 0.66, 0.70], [0.50, 0.52, 0.57, 0.51, 0.49, 0.50]
-    assert R.wilcoxon_p(a, b) == pytest.approx(wilcoxon(a, b).pvalue)
-    assert R.wilcoxon_p(a, b) < 0.2
+    assert wilcoxon_p(a, b) == pytest.approx(wilcoxon(a, b).pvalue)
+    assert wilcoxon_p(a, b) < 0.2
 
 
 def _fake_sweep(out: Path, df: pd.DataFrame, over=("gamma", "lr")):

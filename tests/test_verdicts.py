@@ -11,9 +11,11 @@ import pandas as pd
 import pytest
 from scipy.stats import wilcoxon
 
+from sonnet_jax.eval import findings as F
 from sonnet_jax.eval import report as R
+from sonnet_jax.eval import stats as S
 from sonnet_jax.eval.metrics import METRIC_NAMES
-from sonnet_jax.sweep.report import wilcoxon_p
+from sonnet_jax.eval.stats import wilcoxon_p
 
 SESSIONS = [f"{i:02d}" for i in range(1, 13)]
 
@@ -29,15 +31,15 @@ def _pairs(diffs, base=0.6):
 def test_three_outcomes_from_constructed_pairs():
     up = [0.05, 0.08, 0.02, 0.11, 0.04, 0.07, 0.03, 0.09, 0.06, 0.01]
     a, b = _pairs(up)
-    v = R.paired_verdict(a, b)
+    v = S.paired_verdict(a, b)
     assert v["outcome"] == "reproduced" and v["n"] == 10 and v["p"] < 0.05 and v["diff"] > 0
     assert v["p"] == pytest.approx(wilcoxon(list(a.values()), list(b.values())).pvalue)
     a, b = _pairs([-d for d in up])
-    v = R.paired_verdict(a, b)
+    v = S.paired_verdict(a, b)
     assert v["outcome"] == "reversed" and v["p"] < 0.05 and v["diff"] < 0
     # a mean gap in the paper's direction that the sessions do not support
     a, b = _pairs([0.30, -0.02, 0.03, -0.04, 0.01, -0.05, 0.02, -0.01, 0.04, -0.03])
-    v = R.paired_verdict(a, b)
+    v = S.paired_verdict(a, b)
     assert v["diff"] > 0 and v["p"] >= 0.05 and v["outcome"] == "not distinguishable"
 
 
@@ -45,37 +47,37 @@ def test_pairing_follows_the_session_ids_not_the_order():
     up = [0.05, 0.08, 0.02, 0.11, 0.04, 0.07, 0.03, 0.09]
     a, b = _pairs(up)
     shuffled = dict(reversed(list(b.items())))
-    assert R.paired_verdict(a, shuffled) == R.paired_verdict(a, b)
+    assert S.paired_verdict(a, shuffled) == S.paired_verdict(a, b)
     # a session only one side has is left out of the pairs
-    v = R.paired_verdict({**a, "99": 0.0}, b)
+    v = S.paired_verdict({**a, "99": 0.0}, b)
     assert v["n"] == len(up) and v["outcome"] == "reproduced"
 
 
 def test_ties_and_zero_differences_do_not_crash():
     # equal |differences| (ties) and zero differences (dropped, scipy zero_method "wilcox")
     a, b = _pairs([0.05, 0.05, 0.05, 0.0, 0.0, 0.05, 0.05, 0.05, 0.05, 0.05])
-    v = R.paired_verdict(a, b)
+    v = S.paired_verdict(a, b)
     assert v["outcome"] == "reproduced" and 0 < v["p"] < 0.05
     assert v["p"] == pytest.approx(wilcoxon(list(a.values()), list(b.values()), zero_method="wilcox").pvalue)
-    v = R.paired_verdict(*_pairs([0.0] * 8))  # every pair equal: nothing to tell apart
+    v = S.paired_verdict(*_pairs([0.0] * 8))  # every pair equal: nothing to tell apart
     assert v["outcome"] == "not distinguishable" and v["p"] == 1.0
     # Always Feed's nMCC is 0.5 in every session: a constant side is fine
     same = dict.fromkeys(SESSIONS[:8], 0.5)
-    assert R.paired_verdict(same, dict(same))["outcome"] == "not distinguishable"
-    assert R.paired_verdict({**same, "01": 0.7}, same)["outcome"] == "not distinguishable"  # one non-zero pair
+    assert S.paired_verdict(same, dict(same))["outcome"] == "not distinguishable"
+    assert S.paired_verdict({**same, "01": 0.7}, same)["outcome"] == "not distinguishable"  # one non-zero pair
 
 
 def test_fewer_sessions_than_a_test_needs():
     a, b = _pairs([0.1, 0.2, 0.15, 0.12, 0.3])  # 5 sessions all one way: exact p = 2/32 = 0.0625
-    v = R.paired_verdict(a, b)
+    v = S.paired_verdict(a, b)
     assert v["outcome"] == "not distinguishable" and v["p"] == pytest.approx(0.0625)
-    assert "fewer than 6 sessions cannot reach p < 0.05" in R._p_text(v)
+    assert "fewer than 6 sessions cannot reach p < 0.05" in F._p_text(v)
     a6, b6 = _pairs([0.1, 0.2, 0.15, 0.12, 0.3, 0.11])  # 6 sessions: 2/64 < 0.05
-    assert R.paired_verdict(a6, b6)["outcome"] == "reproduced"
-    v = R.paired_verdict({"01": 0.9}, {"01": 0.1})
+    assert S.paired_verdict(a6, b6)["outcome"] == "reproduced"
+    v = S.paired_verdict({"01": 0.9}, {"01": 0.1})
     assert v["n"] == 1 and math.isnan(v["p"]) and v["outcome"] == "not distinguishable"
-    assert R._p_text(v) == "no test: 1 paired session"
-    v = R.paired_verdict({"01": 0.9}, {"02": 0.1})
+    assert F._p_text(v) == "no test: 1 paired session"
+    v = S.paired_verdict({"01": 0.9}, {"02": 0.1})
     assert v["n"] == 0 and v["outcome"] == "not distinguishable" and math.isnan(v["diff"])
     assert math.isnan(wilcoxon_p([0.5], [0.6])) and wilcoxon_p([0.5, 0.6], [0.5, 0.6]) == 1.0
 
@@ -129,7 +131,7 @@ def test_report_lines_carry_the_outcome_and_p(tmp_path):
         _run_dir(tmp_path, "couplet-tcn", base + noise - up / 2, acc),
     ]
     text = R.report_runs(runs)
-    found = {k: next(t for t in text.splitlines() if t.startswith(f"- {claim}")) for k, claim, _ in R.PAPER_FINDINGS}
+    found = {k: next(t for t in text.splitlines() if t.startswith(f"- {claim}")) for k, claim, _ in F.PAPER_FINDINGS}
     assert "Wilcoxon" in text.split("- ")[0]  # the heading names the test
     # Triplet-SoNNET is above each rival session by session
     assert ": reproduced (against each: " in found["best-nmcc"] and found["best-nmcc"].count("Wilcoxon p = ") == 5
@@ -139,7 +141,7 @@ def test_report_lines_carry_the_outcome_and_p(tmp_path):
     p = wilcoxon(base + noise - up, base + noise - up / 2).pvalue  # Couplet-SoNNET vs Couplet-TCN: a loss
     assert f"p = {p:.2g}" in found["sonnet-tcn"]
     # SVM vs Always Feed: the outcome and p of the paired test
-    svm = R.paired_verdict(dict(zip(SESSIONS, base)), dict.fromkeys(SESSIONS[:10], 0.5))
+    svm = S.paired_verdict(dict(zip(SESSIONS, base)), dict.fromkeys(SESSIONS[:10], 0.5))
     assert found["svm-nmcc"].startswith(
         f"- the linear SVM beats Always Feed in nMCC (paper 0.64 vs 0.5): {svm['outcome']} ("
     )
@@ -218,11 +220,11 @@ def test_terminal_report_is_a_short_table_and_the_details_are_in_the_full_one(tm
     }
     # Triplet-SoNNET above every rival in every session: reproduced; its p against Triplet-TCN, the next
     best = rows["Triplet-SoNNET has the best nMCC"]
-    v = R.paired_verdict(dict(zip(SESSIONS, base + 2 * up)), dict(zip(SESSIONS, base + up)))
+    v = S.paired_verdict(dict(zip(SESSIONS, base + 2 * up)), dict(zip(SESSIONS, base + up)))
     assert best[1:] == [
         "0.77 vs 0.72",
         f"{np.mean(base + 2 * up):.3f} vs {np.mean(base + up):.3f}",
-        R.p_short(v),
+        F.p_short(v),
         "reproduced",
     ]
     assert rows["SoNNET beats TCN, nMCC: Couplet"][4] == "reproduced"
@@ -230,7 +232,7 @@ def test_terminal_report_is_a_short_table_and_the_details_are_in_the_full_one(tm
     assert rows["neural beat Always Feed, accuracy"][4] == "reversed"
     assert lines[-2:] == ["The details (every paired test, AUC, parameter counts, epochs run):", "  DETAILS.md"]
     # what the terminal leaves out is in the full report: every finding's line with its pairwise tests
-    for _, claim, _ in R.PAPER_FINDINGS:
+    for _, claim, _ in F.PAPER_FINDINGS:
         assert any(t.startswith(f"- {claim}: ") for t in full.splitlines())
         assert not any(t.startswith(f"- {claim}") for t in lines)
 

@@ -24,16 +24,23 @@ The bundle is read by ``sonnet_jax.runtime`` (numpy, or ONNX Runtime for the gra
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.metadata as md
 import json
 import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from sonnet_jax.arch import scaler_shape
+from sonnet_jax.config import RunConfig
+from sonnet_jax.deploy import onnx as onnx_mod
 from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
+from sonnet_jax.models.registry import get_model
+from sonnet_jax.runtime import Predictor
 from sonnet_jax.runtime.bundle import load_bundle
 from sonnet_jax.runtime.codec import BundleError, flatten, write_safetensors
 from sonnet_jax.runtime.graph import check_windows
@@ -49,6 +56,8 @@ from sonnet_jax.runtime.manifest import (
     manifest_digest,
 )
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
+from sonnet_jax.train.engine import scaler_granularity, uses_scaling
+from sonnet_jax.train.rundir import load_fold_checkpoint
 
 DECISION_THRESHOLD = 0.5
 TSLB_FACTOR = 1.0 / 5.0  # the robot feeds 5x slower than a person eats (paper, user study)
@@ -58,8 +67,6 @@ SCALER_EPS = 1e-6  # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.engine.En
 
 def _version() -> str:
     try:
-        import importlib.metadata as md
-
         return md.version("sonnet-jax")
     except Exception:  # not installed (source checkout)
         return "0+unknown"
@@ -105,10 +112,6 @@ class ModelParts:
 def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
     """The checkpoint of ``run_dir`` (fold "all" of a train-deploy run by default, or LOSO fold
     ``fold``), checked against the model's variable shapes."""
-    from sonnet_jax.config import RunConfig
-    from sonnet_jax.train.engine import scaler_granularity, uses_scaling
-    from sonnet_jax.train.rundir import load_fold_checkpoint
-
     run = Path(run_dir)
     cpath = run / "config.json"
     if not cpath.is_file():
@@ -167,17 +170,11 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
 def model_config_dict(mcfg) -> dict:
     """The ModelConfig as the bundle's manifest records it (``model.config``: every field but the
     name, which is ``model.name``; tuples as lists)."""
-    import dataclasses
-
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(mcfg).items() if k != "name"}
 
 
 def check_variables(parts: ModelParts, where) -> None:
     """The JAX model accepts these variables (names and shapes), before anything is written."""
-    import jax
-
-    from sonnet_jax.models.registry import get_model
-
     want = jax.eval_shape(lambda: get_model(parts.name).init(jax.random.PRNGKey(0), parts.mcfg, parts.spec))
     zeros = lambda t: jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), t)  # noqa: E731
     flat_have = flatten(parts.variables, "v")
@@ -259,9 +256,6 @@ def write_bundle(folder: str | os.PathLike, parts: ModelParts, *, onnx: bool = F
     write_safetensors(folder / WEIGHTS, tensors, {"format": FORMAT, "model": parts.name})
     files = {WEIGHTS: folder / WEIGHTS}
     if onnx:
-        from sonnet_jax.deploy import onnx as onnx_mod
-        from sonnet_jax.runtime import Predictor
-
         graph = onnx_mod.onnx_graph(
             parts.name, parts.mcfg, parts.spec, parts.variables, parts.lo, parts.hi, parts.scaled, SCALER_EPS
         )

@@ -24,9 +24,15 @@ import dataclasses
 import importlib.metadata as md
 import logging
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from sonnet_jax.models.registry import get_model
+from sonnet_jax.ops.conv import ConvSpec
+from sonnet_jax.runtime import Predictor
 from sonnet_jax.runtime.codec import BundleError
+from sonnet_jax.runtime.graph import logit_error, logit_tolerance
 from sonnet_jax.runtime.manifest import ONNX_INPUTS, ONNX_OUTPUT
 
 OPSET = 17
@@ -62,13 +68,8 @@ def onnx_graph(
 ) -> bytes:
     """The serialised ONNX model (module doc) of model ``name`` with ``variables`` and the scaler."""
     _require()
-    import jax
-    import jax.numpy as jnp
     import onnx
     from jax2onnx import to_onnx
-
-    from sonnet_jax.models.registry import get_model
-    from sonnet_jax.ops.conv import ConvSpec
 
     cfg, conv = mcfg, ConvSpec("lax", "float32")  # plain XLA convolutions: standard ONNX Conv nodes
     model = get_model(name)
@@ -119,9 +120,6 @@ def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0) -> f
     bite features in their real ranges), z the float64 numpy forward; BundleError above
     ``sonnet_jax.runtime.graph.logit_tolerance`` (the load check's rule). A check of the export, not
     the parity test (tests/test_onnx.py compares on real windows to 1e-5)."""
-    from sonnet_jax.runtime import Predictor
-    from sonnet_jax.runtime.graph import logit_error, logit_tolerance
-
     b = predictor_numpy.bundle
     rng = np.random.default_rng(seed)
     x = [np.abs(rng.normal(100.0, 50.0, (n, b.frames, b.width))).astype(np.float32) for _ in range(3)]

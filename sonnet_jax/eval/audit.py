@@ -44,8 +44,15 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from sklearn.ensemble import HistGradientBoostingClassifier
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
 
+from sonnet_jax.data.labels import LABEL_COLUMNS, read_label_table
 from sonnet_jax.data.session import DataError
+from sonnet_jax.data.windows import load_windows
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS
 
@@ -90,8 +97,6 @@ def read_audit_labels(path: str | os.PathLike) -> pd.DataFrame:
 
     Validated by sonnet_jax.data.labels.read_label_table (which names the file and the row of a
     bad value); read_label_table itself drops the negative rows, so they are read back here."""
-    from sonnet_jax.data.labels import LABEL_COLUMNS, read_label_table
-
     read_label_table(path)  # raises DataError naming the file and row
     df = pd.read_csv(path, index_col=0, dtype={"Name": str, "Session Number": str}, keep_default_na=False)
     df = df.loc[:, list(LABEL_COLUMNS)].copy()
@@ -107,14 +112,8 @@ def _fit_predict(model: str, b_tr: np.ndarray, y_tr: np.ndarray, b_te: np.ndarra
     if model == "always-feed":
         return np.ones(len(b_te), np.int32)
     if model == "bite-logistic":
-        from sklearn.linear_model import LogisticRegression
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
-
         clf = make_pipeline(StandardScaler(), LogisticRegression())
     elif model == "bite-boosting":
-        from sklearn.ensemble import HistGradientBoostingClassifier
-
         clf = HistGradientBoostingClassifier(early_stopping=False, random_state=seed)
     else:
         raise ValueError(f"unknown audit model {model!r}; choose from {list(AUDIT_MODELS)}")
@@ -165,8 +164,6 @@ def audit_loso(
     for k, (_, _, te) in enumerate(folds):
         y[k, : len(te)] = label[te]
         mask[k, : len(te)] = True
-    from threadpoolctl import threadpool_limits
-
     out, preds = {}, {}
     for m in models:
         pred = np.zeros_like(y)
@@ -196,8 +193,6 @@ def audit_cache(
     models: Sequence[str] = AUDIT_MODELS,
 ) -> dict[str, dict]:
     """The audit on a window cache's bite array (module docstring for the sessions left out)."""
-    from sonnet_jax.data.windows import load_windows
-
     w, _ = load_windows(cache)
     excl = _exclusions(exclude_sessions)
     if "speaking" in w.manifest["feature_spec"]["groups"]:

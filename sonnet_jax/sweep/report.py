@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.eval.report import ABLATION_NAMES, PAPER_NAMES, TABLE2_ORDER, summary_table
+from sonnet_jax.eval.paper import ABLATION_NAMES, PAPER_NAMES, TABLE2_ORDER
+from sonnet_jax.eval.report import summary_table
+from sonnet_jax.eval.stats import wilcoxon_p
 from sonnet_jax.io.tensorboard import TB_DIR, write_hparams
-from sonnet_jax.sweep import best_on_test, is_sweep_dir, nested_select, read_results
+from sonnet_jax.sweep.results import is_sweep_dir, read_results
+from sonnet_jax.sweep.select import best_on_test, nested_select, variant_columns
 
 METRIC_LABEL = {"accuracy": "Accuracy", "precision": "Precision", "recall": "Recall", "f1": "F1", "nmcc": "nMCC"}
 
@@ -56,29 +58,6 @@ def _labels(items: dict, keys: list, ablation: bool = False) -> dict:
         if len({str(items[k]["variant"].get(c)) for k in keys if not _isnan(items[k]["variant"].get(c))}) > 1
     )
     return {k: variant_label(items[k]["variant"], vary, ablation) for k in keys}
-
-
-def wilcoxon_p(a, b, alternative: str = "two-sided") -> float:
-    """Wilcoxon signed-rank p-value of paired per-session scores a vs b (scipy, zero_method "wilcox":
-    zero differences are dropped; ties of |a - b| get the normal approximation's tie correction).
-    `alternative` "greater" tests a > b, "less" a < b. 1.0 when every difference is zero (nothing to
-    tell apart), NaN with fewer than 2 pairs. The sweep report's and the paper verdicts' one test."""
-    from scipy.stats import wilcoxon
-
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if len(a) != len(b):
-        raise ValueError(f"wilcoxon_p: {len(a)} and {len(b)} scores are not paired")
-    d = a - b
-    if len(d) < 2:
-        return float("nan")
-    if np.all(np.abs(d) < 1e-12):
-        return 1.0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            return float(wilcoxon(a, b, zero_method="wilcox", alternative=alternative).pvalue)
-        except ValueError:
-            return float("nan")
 
 
 def paired_tests(selected: dict, keys: list, metric: str = "nmcc") -> tuple[object, dict]:
@@ -284,8 +263,6 @@ def hparams_sessions(df: pd.DataFrame, selected: dict, over: list[str], metric: 
     hparams gamma, lr and the variant (its report label); metrics the point's mean test `metric`
     over its folds, its variant's nested-selection `metric`, the mean validation loss and the number of
     folds whose nested selection chose the point."""
-    from sonnet_jax.sweep import variant_columns
-
     vcols = variant_columns(df, over)
     labels = _labels(selected, list(selected))
     out = []
@@ -373,8 +350,6 @@ def _finish(sweep_dir, parts, write) -> str:
 
 def heatmap_grids(df: pd.DataFrame, metric: str = "nmcc", over=("gamma", "lr")) -> dict:
     """{variant label: DataFrame (rows gamma, columns lr) of each point's mean test metric}."""
-    from sonnet_jax.sweep import variant_columns
-
     if "gamma" not in df.columns:
         return {}
     over = [c for c in over if c in df.columns]

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from sonnet_jax.eval import metrics as M
 from sonnet_jax.sweep.config import CRITERIA
 
 
@@ -39,8 +40,6 @@ def nested_select(df: pd.DataFrame, criterion: str = "val_loss", over: list[str]
     "chosen": DataFrame (one row per fold: the chosen point's row plus selected_by),
     "points": the variant's point names}}.
     """
-    from sonnet_jax.eval import metrics as M
-
     if criterion not in CRITERIA:
         raise ValueError(f"criterion must be one of {list(CRITERIA)}, got {criterion!r}")
     over = [c for c in over if c in df.columns]
@@ -74,8 +73,6 @@ def nested_select(df: pd.DataFrame, criterion: str = "val_loss", over: list[str]
 def best_on_test(df: pd.DataFrame, metric: str = "nmcc", over: list[str] = ("gamma", "lr")) -> dict:
     """OPTIMISTIC view: per variant, the point with the best mean TEST `metric` over folds (chosen by
     looking at the test sessions, so it overestimates). {variant_key: {"variant", "point", "summary"}}."""
-    from sonnet_jax.eval import metrics as M
-
     over = [c for c in over if c in df.columns]
     vcols = variant_columns(df, over)
     res = {}
