@@ -199,7 +199,7 @@ def paper_bundle(name: str, folder: Path, onnx: bool):
 
 def _window(b, seed=0):
     rng = np.random.default_rng(seed)
-    x = [np.abs(rng.normal(150, 60, (1, b.frames, b.width))).astype(np.float32) for _ in range(3)]
+    x = [np.abs(rng.normal(150, 60, (1, b.inputs.frames, b.inputs.width))).astype(np.float32) for _ in range(3)]
     return x + [np.array([[12.0, 4.0]], np.float32)]
 
 

@@ -98,7 +98,7 @@ def test_bundle_round_trip(bundle_couplet):
     np.testing.assert_array_equal(mine["batch_stats/bn_x1/var"], ck["variables"]["batch_stats"]["bn_x1"]["var"])
     assert "params/conv_c1/kernel" not in mine  # Couplet: no target branch
     b = load_bundle(out)
-    assert b.frames == 30 and b.tslb_factor == pytest.approx(0.2) and b.model_name == "couplet-sonnet"
+    assert b.inputs.frames == 30 and b.tslb_factor == pytest.approx(0.2) and b.model_name == "couplet-sonnet"
 
 
 def _copy(src: Path, dst: Path) -> Path:

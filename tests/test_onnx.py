@@ -346,13 +346,13 @@ def test_range_windows_cover_the_feature_range_and_beyond(onnx_bundles, tiny_dat
     unscaled = load_bundle(onnx_bundles["triplet-sonnet"][1])
     assert scaled.scaled and not unscaled.scaled
     for b in (scaled, unscaled):
-        lo = np.asarray(b.scaler_lo, np.float64) if b.scaled else np.zeros((3, b.width))
-        hi = np.asarray(b.scaler_hi, np.float64) if b.scaled else np.full((3, b.width), 200.0)
+        lo = np.asarray(b.scaler_lo, np.float64) if b.scaled else np.zeros((3, b.inputs.width))
+        hi = np.asarray(b.scaler_hi, np.float64) if b.scaled else np.full((3, b.inputs.width), 200.0)
         span = np.maximum(hi - lo, 1.0)
         *xs, bite = range_windows(b)
         assert bite.shape == (len(CHECK_REACH), 2) and bite[:, 0].max() > 120 * CHECK_REACH[-1] / 2
         for d, x in enumerate(xs):
-            assert x.shape == (len(CHECK_REACH), b.frames, b.width)
+            assert x.shape == (len(CHECK_REACH), b.inputs.frames, b.inputs.width)
             top = x.max(axis=(1, 2)) - hi[d].max()
             assert np.all(np.diff(top) > 0) and top[0] > 0  # every window beyond the range, each further
             far = 0.5 * CHECK_REACH[-1] * span[d]  # the last window: every column far above and far below
@@ -365,7 +365,7 @@ def test_range_windows_cover_the_feature_range_and_beyond(onnx_bundles, tiny_dat
 def test_constant_feed_graph_is_refused(onnx_bundles, tmp_path):
     _, target = onnx_bundles["triplet-sonnet"]
     b = load_bundle(target)
-    graph = _constant_feed_graph(b.frames, b.width)
+    graph = _constant_feed_graph(b.inputs.frames, b.inputs.width)
     bad = _resigned(target, tmp_path / "feed", graph)
     import dataclasses
 
@@ -373,7 +373,8 @@ def test_constant_feed_graph_is_refused(onnx_bundles, tmp_path):
     raw.bundle = dataclasses.replace(b, onnx_bytes=graph)
     raw.dtype = np.dtype(np.float32)
     sess = raw._onnx_session(None)
-    z = sess.run(None, {k: np.zeros((3, b.frames, b.width) if k != "bite" else (3, 2), np.float32) for k in ONNX_IN})
+    shape = (3, b.inputs.frames, b.inputs.width)
+    z = sess.run(None, {k: np.zeros(shape if k != "bite" else (3, 2), np.float32) for k in ONNX_IN})
     assert np.allclose(z[0], 10.0)
     _one_line_refusal(bad, "does not compute the bundle's model")
 

@@ -302,7 +302,7 @@ def test_stream_accepts_full_frames_for_a_reduced_bundle(env):
         make_run(env["root"] / "run-ns", env["cache"], "couplet-tcn", drop=("speaking",)), env["root"] / "bundle-ns"
     )
     b = load_bundle(out)
-    assert b.width == 172 and b.full_frame_columns() == list(range(172))
+    assert b.inputs.width == 172 and b.inputs.full_frame_columns() == list(range(172))
     s = _session(env)
     a, c = StreamingPredictor(b, start_time=0.0), StreamingPredictor(b, start_time=0.0)
     for k in range(int(9 * s.fps) + 1):

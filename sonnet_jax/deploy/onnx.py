@@ -122,7 +122,7 @@ def check_graph(data: bytes, predictor_numpy, *, n: int = 4, seed: int = 0) -> f
     the parity test (tests/test_onnx.py compares on real windows to 1e-5)."""
     b = predictor_numpy.bundle
     rng = np.random.default_rng(seed)
-    x = [np.abs(rng.normal(100.0, 50.0, (n, b.frames, b.width))).astype(np.float32) for _ in range(3)]
+    x = [np.abs(rng.normal(100.0, 50.0, (n, b.inputs.frames, b.inputs.width))).astype(np.float32) for _ in range(3)]
     bite = np.stack([rng.uniform(0, 120, n), rng.integers(0, 60, n)], 1).astype(np.float32)
     b2 = dataclasses.replace(b, onnx_bytes=data)
     zo = Predictor(b2, backend="onnx", threads=1).logits(*x, bite)

@@ -182,7 +182,7 @@ def replay_diner(
         raise ValueError(f"bite_source must be one of {BITE_SOURCES}, got {bite_source!r}")
     factor = tslb_factor if tslb_factor is not None else (bundle.tslb_factor if bite_source == "policy" else 1.0)
     left, right = codiners(position)
-    cols = np.asarray(bundle.full_frame_columns())
+    cols = np.asarray(bundle.inputs.full_frame_columns())
     rows = [features[p - 1][:, cols] for p in (position, left, right)]
     target_full = features[position - 1]
     n = features.shape[1]
@@ -192,7 +192,7 @@ def replay_diner(
     )
     kw = {
         "sample_every_s": learned.sample_every_s,
-        "window_seconds": bundle.window_seconds,
+        "window_seconds": bundle.inputs.window_seconds,
         "start_time": 0.0,
         "feed_duration_s": feed_duration_s,
     }
@@ -203,7 +203,7 @@ def replay_diner(
         prompt_to_feed_s=prompt_to_feed_s,
         feed_duration_s=feed_duration_s,
         start_time=0.0,
-        first_decision_at=bundle.window_seconds,
+        first_decision_at=bundle.inputs.window_seconds,
     )  # as the tick policies: a full window first
     if bite_source == "real":
         for b in bites:
@@ -277,7 +277,7 @@ def replay(
     speaking_col = group_slices()["speaking"].start
     for sid in sessions:
         s = load_session(root, sid)
-        if not s.has_speaking and "speaking" in dict(b.groups):
+        if not s.has_speaking and "speaking" in dict(b.inputs.groups):
             notes.append(
                 f"session {sid} has no speaking status: its speaking columns are 0 (the model was trained "
                 "without such sessions)"
@@ -302,7 +302,7 @@ def replay(
                 backend=backend,
             )
             if not tl["ticks"]:
-                raise DataError(f"{root}: session {sid} is shorter than one window ({b.window_seconds:g} s)")
+                raise DataError(f"{root}: session {sid} is shorter than one window ({b.inputs.window_seconds:g} s)")
             t_from, t_to = tl["ticks"][0], tl["ticks"][-1]
             per_diner[did] = {p: score_feeds(tl["feeds"][p], bites, tolerance_s, t_from, t_to) for p in POLICIES}
             l, r = codiners(pos)

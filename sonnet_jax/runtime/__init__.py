@@ -2,6 +2,7 @@
 
     from sonnet_jax.runtime import load_bundle, Predictor, StreamingPredictor
     bundle = load_bundle("bundle/", expected_spec=my_feature_layout)   # checksums, fields, shapes, layout
+    bundle.inputs.frames, bundle.inputs.fps, bundle.inputs.groups      # what a window must be
     p = Predictor(bundle).predict_proba(target, left, right, bite)    # batched windows
     stream = StreamingPredictor(bundle)                               # every 3 s on the last 6 s
     for d in stream.push_frames(t, target_row, left_row, right_row): ...
@@ -13,7 +14,7 @@ Importing this package never imports jax (tests/test_runtime_nojax.py checks it)
 imported only by ``Predictor(backend="onnx" | "auto")`` on a bundle with an ONNX graph.
 """
 
-from .bundle import Bundle, SpecMismatchError, check_spec, load_bundle
+from .bundle import Bundle, Inputs, SpecMismatchError, check_spec, load_bundle
 from .clean import clean_frames
 from .codec import BundleError, read_safetensors, write_safetensors
 from .manifest import FORMAT, FORMAT_VERSION
@@ -33,6 +34,7 @@ __all__ = [
     "FORMAT_VERSION",
     "Bundle",
     "BundleError",
+    "Inputs",
     "SpecMismatchError",
     "check_spec",
     "load_bundle",

@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sonnet_jax.spec import FEATURE_GROUPS
+
 from .codec import BundleError, parse_safetensors, unflatten
 from .graph import graph_tensor_problem
 from .manifest import MANIFEST, WEIGHTS, check_manifest, check_tensors, check_version
@@ -52,13 +54,50 @@ class SpecMismatchError(BundleError):
     """The caller's feature layout differs from the bundle's."""
 
 
+@dataclass(frozen=True)
+class Inputs:
+    """What the model expects of a window (the manifest's ``inputs``): the per-diner frame layout,
+    its rate and length, and whether the bite features are used."""
+
+    groups: list[tuple[str, int]]  # per-diner frame layout, in column order: [(group, width), ...]
+    full_frame_groups: list[tuple[str, int]]  # the extractor's complete frame the kept groups come from
+    width: int
+    fps: float
+    frames: int
+    window_seconds: float
+    use_bite: bool
+
+    @classmethod
+    def from_manifest(cls, manifest: dict) -> Inputs:
+        i = manifest["inputs"]
+        return cls(
+            groups=[(g["name"], int(g["width"])) for g in i["groups"]],
+            full_frame_groups=[(g["name"], int(g["width"])) for g in i["full_frame"]],
+            width=int(i["width"]),
+            fps=float(i["fps"]),
+            frames=int(i["window_frames"]),
+            window_seconds=float(i["window_seconds"]),
+            use_bite=bool(i["use_bite"]),
+        )
+
+    def full_frame_columns(self) -> list[int]:
+        """Indices of the kept columns within a full extractor frame."""
+        offs, o = {}, 0
+        for name, w in self.full_frame_groups:
+            offs[name] = (o, o + w)
+            o += w
+        return [c for name, _ in self.groups for c in range(*offs[name])]
+
+
 @dataclass
 class Bundle:
-    """A verified bundle: its manifest, weights (numpy) and the derived input description."""
+    """A verified bundle: its manifest, weights (numpy), the input description (``inputs``) and the
+    decision and robot settings."""
 
     path: Path
     manifest: dict
     config: object  # sonnet_jax.config.ModelConfig of model.name and model.config
+    inputs: Inputs
     params: dict
     batch_stats: dict
     scaler_lo: np.ndarray  # (3, W) or (3, T, W) per diner slot (target, left, right)
@@ -68,36 +107,6 @@ class Bundle:
     @property
     def model_name(self) -> str:
         return self.manifest["model"]["name"]
-
-    @property
-    def groups(self) -> list[tuple[str, int]]:
-        """Per-diner frame layout, in column order: [(group, width), ...]."""
-        return [(g["name"], int(g["width"])) for g in self.manifest["inputs"]["groups"]]
-
-    @property
-    def width(self) -> int:
-        return int(self.manifest["inputs"]["width"])
-
-    @property
-    def full_frame_groups(self) -> list[tuple[str, int]]:
-        """The extractor's complete frame layout the kept groups are selected from."""
-        return [(g["name"], int(g["width"])) for g in self.manifest["inputs"]["full_frame"]]
-
-    @property
-    def fps(self) -> float:
-        return float(self.manifest["inputs"]["fps"])
-
-    @property
-    def frames(self) -> int:
-        return int(self.manifest["inputs"]["window_frames"])
-
-    @property
-    def window_seconds(self) -> float:
-        return float(self.manifest["inputs"]["window_seconds"])
-
-    @property
-    def use_bite(self) -> bool:
-        return bool(self.manifest["inputs"]["use_bite"])
 
     @property
     def gamma(self) -> int:
@@ -127,14 +136,6 @@ class Bundle:
     @property
     def has_onnx(self) -> bool:
         return self.onnx_bytes is not None
-
-    def full_frame_columns(self) -> list[int]:
-        """Indices of the kept columns within a full extractor frame."""
-        offs, o = {}, 0
-        for name, w in self.full_frame_groups:
-            offs[name] = (o, o + w)
-            o += w
-        return [c for name, _ in self.groups for c in range(*offs[name])]
 
 
 def _read_listed(root: Path, name: str, info: dict) -> bytes:
@@ -203,6 +204,7 @@ def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
         path=path,
         manifest=manifest,
         config=cfg,
+        inputs=Inputs.from_manifest(manifest),
         params=unflatten(flat, "params"),
         batch_stats=unflatten(flat, "batch_stats"),
         scaler_lo=flat["scaler/lo"],
@@ -217,8 +219,6 @@ def load_bundle(path: str | os.PathLike, expected_spec=None) -> Bundle:
 def _spec_layout(expected) -> tuple[list[tuple[str, int]], dict]:
     """(layout, extras) from a FeatureSpec, its dict, or [(group, width), ...]."""
     if hasattr(expected, "groups") and hasattr(expected, "fps"):
-        from sonnet_jax.spec import FEATURE_GROUPS  # pure python
-
         widths = dict(FEATURE_GROUPS)
         return [(g, widths[g]) for g in expected.groups], {
             "fps": float(expected.fps),
@@ -234,8 +234,6 @@ def _spec_layout(expected) -> tuple[list[tuple[str, int]], dict]:
         elif "widths" in expected:
             layout = [(g, int(expected["widths"][g])) for g in groups]
         else:
-            from sonnet_jax.spec import FEATURE_GROUPS
-
             widths = dict(FEATURE_GROUPS)
             layout = [(g, widths[g]) for g in groups]
         extras = {k: expected[k] for k in ("fps", "use_bite", "frames") if k in expected}
@@ -247,7 +245,8 @@ def _spec_layout(expected) -> tuple[list[tuple[str, int]], dict]:
 def check_spec(bundle: Bundle, expected) -> None:
     """Raise SpecMismatchError naming the difference between the caller's layout and the bundle's."""
     layout, extras = _spec_layout(expected)
-    have = bundle.groups
+    inp = bundle.inputs
+    have = inp.groups
     where = bundle.path / MANIFEST
     if [n for n, _ in layout] != [n for n, _ in have]:
         raise SpecMismatchError(
@@ -257,15 +256,15 @@ def check_spec(bundle: Bundle, expected) -> None:
     for (n, w), (_, wb) in zip(layout, have):
         if w != wb:
             raise SpecMismatchError(f"{where}: feature group {n!r} is {wb} wide in the bundle, the caller's is {w}")
-    if "fps" in extras and abs(float(extras["fps"]) - bundle.fps) > 1e-9:
+    if "fps" in extras and abs(float(extras["fps"]) - inp.fps) > 1e-9:
         raise SpecMismatchError(
-            f"{where}: the bundle's windows are at {bundle.fps:g} fps, the caller's spec at "
+            f"{where}: the bundle's windows are at {inp.fps:g} fps, the caller's spec at "
             f"{float(extras['fps']):g} fps (the streaming predictor resamples; batch windows "
             "must be at the bundle's rate)"
         )
-    if "use_bite" in extras and bool(extras["use_bite"]) != bundle.use_bite:
+    if "use_bite" in extras and bool(extras["use_bite"]) != inp.use_bite:
         raise SpecMismatchError(
-            f"{where}: bundle use_bite={bundle.use_bite}, caller's spec use_bite={bool(extras['use_bite'])}"
+            f"{where}: bundle use_bite={inp.use_bite}, caller's spec use_bite={bool(extras['use_bite'])}"
         )
-    if "frames" in extras and int(extras["frames"]) != bundle.frames:
-        raise SpecMismatchError(f"{where}: bundle windows have {bundle.frames} frames, the caller's {extras['frames']}")
+    if "frames" in extras and int(extras["frames"]) != inp.frames:
+        raise SpecMismatchError(f"{where}: bundle windows have {inp.frames} frames, the caller's {extras['frames']}")

@@ -265,7 +265,7 @@ def check_windows(bundle, n: int = CHECK_WINDOWS, seed: int = CHECK_SEED, rng=No
     Generator) draws them instead of the fixed hash. ``reach`` (a number, or one per window): the
     values of a window lie in [lo - reach span, hi + reach span] (0: the feature range itself), its
     bite features in (1 + reach) times their range."""
-    T, W = bundle.frames, bundle.width
+    T, W = bundle.inputs.frames, bundle.inputs.width
     u = (lambda k, s: rng.random(k)) if rng is not None else (lambda k, s: _unit(k, seed * 8 + s))
     if bundle.scaled:
         lo = np.asarray(bundle.scaler_lo, np.float64)

@@ -141,10 +141,10 @@ class Predictor:
                 f"{list(ONNX_INPUTS)} and [{ONNX_OUTPUT!r}]"
             )
         for i in sess.get_inputs()[:3]:
-            if list(i.shape[1:]) != [b.frames, b.width]:
+            if list(i.shape[1:]) != [b.inputs.frames, b.inputs.width]:
                 raise BundleError(
                     f"{b.path}: the ONNX graph's input {i.name!r} is {i.shape}, the manifest says "
-                    f"(B, {b.frames}, {b.width})"
+                    f"(B, {b.inputs.frames}, {b.inputs.width})"
                 )
         return sess
 
@@ -219,10 +219,10 @@ class Predictor:
         x = np.asarray(x, self.dtype)
         if x.ndim == 2:
             x = x[None]
-        if x.ndim != 3 or x.shape[1:] != (b.frames, b.width):
+        if x.ndim != 3 or x.shape[1:] != (b.inputs.frames, b.inputs.width):
             raise ValueError(
-                f"{name!r} windows must be (B, {b.frames}, {b.width}) (frames at {b.fps:g} fps x "
-                f"features {b.groups}), got {tuple(np.shape(x))}"
+                f"{name!r} windows must be (B, {b.inputs.frames}, {b.inputs.width}) (frames at {b.inputs.fps:g} fps x "
+                f"features {b.inputs.groups}), got {tuple(np.shape(x))}"
             )
         _nonfinite(name, x, "windows")
         return x
@@ -252,7 +252,7 @@ class Predictor:
                 f"bite features must be >= 0 (seconds since the last bite, number of bites), got "
                 f"{bite[(bite < 0).any(axis=1)][:3].tolist()}"
             )
-        batch["bite"] = bite if self.bundle.use_bite else np.zeros_like(bite)
+        batch["bite"] = bite if self.bundle.inputs.use_bite else np.zeros_like(bite)
         return batch
 
     def logits(self, target, left, right, bite) -> np.ndarray:

@@ -364,18 +364,18 @@ class StreamingPredictor(_Ticker):
         b = self.bundle = self.predictor.bundle
         super().__init__(
             sample_every_s=b.sample_every_s if sample_every_s is None else sample_every_s,
-            window_seconds=b.window_seconds,
+            window_seconds=b.inputs.window_seconds,
             start_time=start_time,
             first_decision_at=first_decision_at,
             feed_duration_s=feed_duration_s,
             max_catchup_ticks=max_catchup_ticks,
         )
         self.tslb_factor = b.tslb_factor if tslb_factor is None else tslb_factor
-        self.fps, self.frames, self.width = b.fps, b.frames, b.width
+        self.fps, self.frames, self.width = b.inputs.fps, b.inputs.frames, b.inputs.width
         self.max_frame_age_s = max_frame_age_s
-        self.context = round((b.window_seconds if context_s is None else context_s) * b.fps)
-        self._full_cols = np.asarray(b.full_frame_columns()) if b.full_frame_groups else None
-        self._full_width = sum(w for _, w in b.full_frame_groups)
+        self.context = round((b.inputs.window_seconds if context_s is None else context_s) * b.inputs.fps)
+        self._full_cols = np.asarray(b.inputs.full_frame_columns()) if b.inputs.full_frame_groups else None
+        self._full_width = sum(w for _, w in b.inputs.full_frame_groups)
         self._t = {d: [] for d in DINERS}  # per diner: chunks of timestamps (n,)
         self._x = {d: [] for d in DINERS}  # ... and frames (n, W)
         self._last_t = {d: -math.inf for d in DINERS}
@@ -404,7 +404,7 @@ class StreamingPredictor(_Ticker):
             else:
                 raise ValueError(
                     f"{name!r} frames are {a.shape[1]} features wide; the bundle ({self.bundle.path}) "
-                    f"expects {self.width} per diner: {self.bundle.groups}"
+                    f"expects {self.width} per diner: {self.bundle.inputs.groups}"
                     + (
                         f" (or a full {self._full_width}-wide extractor frame)"
                         if self._full_width != self.width
@@ -474,7 +474,7 @@ class StreamingPredictor(_Ticker):
             ok = (idx >= 0) & (grid - t[np.maximum(idx, 0)] <= self.max_frame_age_s + CLOCK_EPS)
             raw[d, ok] = x[idx[ok]]
             got[d] = ok
-        clean = clean_frames(raw, self.bundle.groups)[:, self.context :]
+        clean = clean_frames(raw, self.bundle.inputs.groups)[:, self.context :]
         return dict(zip(DINERS, clean)), ~got[:, self.context :]
 
     def _decide(self, tau: float, busy: bool) -> Decision:
