@@ -324,7 +324,3 @@ def main(argv=None) -> int:
     Path(a.out).write_text(json.dumps(jsonable(res), indent=2))
     log(f"[gpu] total {res['wall_s']:.0f} s; wrote {a.out}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Grid batching vs one run per grid point, side by side in one process.
 
-    python -m benchmarks.bench_grid [--model triplet-tcn] [--gammas 1,10] [--lrs 3e-4,1e-3]
+    python -m benchmarks grid [--model triplet-tcn] [--gammas 1,10] [--lrs 3e-4,1e-3]
                                     [--max-epochs 4] [--preset quick] [--cache DIR]
 
 Trains the same gamma x lr grid over every LOSO fold twice: every point its own `run_loso`
@@ -33,7 +33,7 @@ def default_cache(data_cfg) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks grid", description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="triplet-tcn")
     ap.add_argument("--gammas", default="1,10")
     ap.add_argument("--lrs", default="3e-4,1e-3")
@@ -77,7 +77,3 @@ def main(argv=None) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=2))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Robot-side latency: one window, one thread, each model at paper size, numpy and ONNX Runtime side by side.
 
-    python -m benchmarks.bench_latency [--ticks 20] [--models couplet-sonnet,...] [--json latency.json]
+    python -m benchmarks latency [--ticks 20] [--models couplet-sonnet,...] [--json latency.json]
 
 For each of the four models at the paper's size (w = 2, gamma = 100, TCN 50 filters; 15 fps,
 T = 90 frames x F = 173 features per diner), with random weights (latency does not depend on
@@ -326,7 +326,7 @@ def render(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_latency", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks latency", description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20, help="timed calls per variant (median reported)")
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--json", help="also write the figures here")
@@ -336,7 +336,3 @@ def main(argv=None) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Training-step throughput of the SoNNET in JAX (per conv impl) vs Keras 3 / TF, and folds vmapped vs sequential.
 
-    python -m benchmarks.bench_models --steps 2 --w 2,1 --out bench.json
+    python -m benchmarks models --steps 2 --w 2,1 --out bench.json
 
 Sections (one run, side by side; absolute numbers drift on shared machines, compare ratios):
 1. roofline: measured 2048 x 2048 fp32 matmul GFLOP/s;
@@ -29,7 +29,6 @@ import json
 import math
 import os
 import platform
-import sys
 import time
 
 import jax
@@ -350,13 +349,11 @@ def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
 
 
 def main(argv=None):
-    if argv is None:  # as `python -m benchmarks.bench_models`: the sonnet-jax command's process settings
-        from sonnet_jax.hostenv import reexec_with_hugepages
-
-        reexec_with_hugepages("benchmarks.bench_models", sys.argv[1:])
     from sonnet_jax.ops import onednn
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks models", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument(
         "--steps",
         type=int,
@@ -523,7 +520,3 @@ def report(res) -> str:
                     f"{(flop / r['s_per_step']) if flop else r['gflops']:.1f} |"
                 )
     return "\n".join(lines)
-
-
-if __name__ == "__main__":
-    main()

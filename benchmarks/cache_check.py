@@ -1,6 +1,6 @@
 """Cost of the window cache's integrity check at the paper's size (docs/formats.md, section 7).
 
-    python -m benchmarks.cache_check [--dir DIR] [--windows 9297]
+    python -m benchmarks cache-check [--dir DIR] [--windows 9297]
 
 Writes a synthetic cache shaped like HHCD's at 15 fps (9,316 label rows less the 19 that start
 before the recording; 3 diners x 90 frames x 173 columns, float32: 1.74 GB of x.npy) with its
@@ -50,11 +50,11 @@ def make_cache(root: Path, n: int) -> Path:
     return cache
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks cache-check", description=__doc__.splitlines()[0])
     ap.add_argument("--dir", default=None, help="where to write the synthetic cache (default: a temporary folder)")
     ap.add_argument("--windows", type=int, default=PAPER_WINDOWS)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     root = Path(tempfile.mkdtemp(dir=a.dir, prefix="cache-check-"))
     try:
         cache = make_cache(root, a.windows)
@@ -83,13 +83,10 @@ def main() -> None:
         print(f"  full check reads {gb / full:.2f} GB/s")
     finally:
         shutil.rmtree(root, ignore_errors=True)
+    return 0
 
 
 def _time(fn) -> float:
     t = time.perf_counter()
     fn()
     return time.perf_counter() - t
-
-
-if __name__ == "__main__":
-    main()

@@ -271,7 +271,7 @@ class Predictor:
         if b.scaled:
             for slot, k in enumerate(("target", "left", "right")):
                 batch[k] = (batch[k] - lo[slot]) / span[slot]
-        return np.asarray(forward(params, stats, batch, b.config, b, dt), np.float64)
+        return np.asarray(forward(params, stats, batch, b.config, b.inputs, dt), np.float64)
 
     def predict_proba(self, target, left, right, bite) -> np.ndarray:
         """P(feed now) per window, (B,) float64."""
