@@ -195,3 +195,46 @@ def test_winograd_rounds_rotate_and_isa_rows_set_the_kernels(monkeypatch):
     seen = BW._with_env(lambda: os.environ.get(onednn.WINOGRAD_ISA_ENV), env)()
     assert (impl, seen, os.environ.get(onednn.WINOGRAD_ISA_ENV)) == ("winograd_native", "avx2", None)
     assert BW._impl_of("winograd_native") == ("winograd_native", {})
+
+
+def test_list_prints_the_plan_of_a_size(capsys):
+    assert bench_main.main(["list", "--size", "smoke"]) == 0
+    out = capsys.readouterr().out
+    labels = [c.label for c in suite.size_plan("smoke")["order"]]
+    listed = [line.split(". ", 1)[1] for line in out.splitlines() if line[:4].strip().rstrip(".").isdigit()]
+    assert listed == labels
+    assert all(name in out for name in bench_main.CASES)
+
+
+def test_a_case_runs_from_the_entry_point_with_its_arguments(monkeypatch):
+    from benchmarks import bench_latency
+
+    seen = []
+    monkeypatch.setattr(bench_latency, "main", lambda argv: seen.append(argv) or 3)
+    assert bench_main.main(["latency", "--ticks", "2", "--models", "triplet-tcn"]) == 3
+    assert seen == [["--ticks", "2", "--models", "triplet-tcn"]]
+
+
+@pytest.mark.parametrize("name", sorted(bench_main.CASES))
+def test_every_case_answers_help_from_the_entry_point(name, capsys):
+    with pytest.raises(SystemExit) as e:
+        bench_main.main([name, "--help"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.startswith("usage: ")
+
+
+def test_the_benchmarks_have_one_entry_point():
+    """Every module of benchmarks/ with a main() is a case of `python -m benchmarks`; none is a script of its
+    own but bench_winograd (`python -m benchmarks.bench_winograd` is kept)."""
+    root = os.path.dirname(bench_main.__file__)
+    with_main, scripts = set(), set()
+    for f in sorted(os.listdir(root)):
+        if not f.endswith(".py") or f in ("__main__.py", "__init__.py"):
+            continue
+        text = open(os.path.join(root, f)).read()
+        if "\ndef main(" in text:
+            with_main.add(f[:-3])
+        if 'if __name__ == "__main__"' in text:
+            scripts.add(f[:-3])
+    assert with_main == {mod for mod, _ in bench_main.CASES.values()}
+    assert scripts == {"bench_winograd"}

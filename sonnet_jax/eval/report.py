@@ -2,12 +2,12 @@
 
 `report_runs` prints, for finished `loso` run directories:
 - the Table 2 layout: each measured row (mean ± std over test sessions) with the paper's row
-  beside it (PAPER_TABLE2, the one place the paper's numbers live), and, given a shortcut audit
+  beside it (eval/paper.py's PAPER_TABLE2, the one place the paper's numbers live), and, given a shortcut audit
   (sonnet_jax.eval.audit), the bite-features-only rows below them;
-- one line per finding of the paper (PAPER_FINDINGS): reproduced, not distinguishable or reversed
+- one line per finding of the paper (eval/findings.py's PAPER_FINDINGS): reproduced, not distinguishable or reversed
   by a two-sided Wilcoxon signed-rank test over the per-session score pairs (p < 0.05 in the
-  paper's direction / p >= 0.05 / p < 0.05 against it; paired_verdict), with p; where it is not
-  reproduced, the measured facts that bear on it (model width against the paper's, epochs run
+  paper's direction / p >= 0.05 / p < 0.05 against it; eval/stats.py's paired_verdict), with p; where
+  it is not reproduced, the measured facts that bear on it (eval/facts.py: model width against the paper's, epochs run
   against the cap, the share of test windows predicted positive against the share that is positive, threshold-free AUC);
 - the Table 1 layout for ablation runs.
 
