@@ -212,7 +212,6 @@ def cmd_demo(a) -> int:
 
 def register(sub) -> None:
     from sonnet_jax.config import ALL_MODELS
-    from sonnet_jax.demo import DEMO_MODELS
 
     s = sub.add_parser("loso", help="train and evaluate one model on every leave-one-session-out fold")
     s.add_argument("--model", required=True, choices=ALL_MODELS)
@@ -302,7 +301,9 @@ def register(sub) -> None:
     s = sub.add_parser("demo", help="the main job: synthetic data -> window cache -> LOSO of every model -> Table 2")
     s.add_argument("--out", default="runs/demo", help="output directory")
     s.add_argument("--preset", default="quick", choices=PRESETS)
-    s.add_argument("--models", default=",".join(DEMO_MODELS), help="comma-separated models (default: Table 2's)")
+    s.add_argument(
+        "--models", default="", help="comma-separated models (default: Table 2's, sonnet_jax.demo.DEMO_MODELS)"
+    )
     s.add_argument("--seed", type=int, help="training and synthetic-data seed (default: the preset's)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_demo)
