@@ -11,8 +11,9 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 from threadpoolctl import threadpool_limits
 
 from sonnet_jax.cli import main
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import write_label_table
-from sonnet_jax.data.session import DataError, Session, write_sessions_dir
+from sonnet_jax.data.session import Session, write_sessions_dir
 from sonnet_jax.eval import audit as A
 from sonnet_jax.eval import report as R
 from sonnet_jax.eval.metrics import METRIC_NAMES

@@ -4,8 +4,9 @@ import pandas as pd
 import pytest
 
 from sonnet_jax.data import windows as W
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import read_events_table, read_label_table
-from sonnet_jax.data.session import DataError, load_events
+from sonnet_jax.data.session import load_events
 
 HEADER = ",Name,Session Number,Person Number,Start Frame,label\n"
 GOOD = ["0,01_1,01,1,1024,1", "1,01_1,01,1,2000,0", "2,01_2,01,2,-29,1"]

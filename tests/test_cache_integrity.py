@@ -16,7 +16,7 @@ import pytest
 
 from sonnet_jax.cli import main
 from sonnet_jax.data import windows as W
-from sonnet_jax.data.session import DataError
+from sonnet_jax.data.errors import DataError
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.formats import (
     import_real,
     load_all_samples,
@@ -22,7 +23,7 @@ from sonnet_jax.data.formats import (
     speaking_of,
 )
 from sonnet_jax.data.labels import derive_labels, read_label_table, write_label_table
-from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
+from sonnet_jax.data.session import load_events, load_session, read_meta
 from sonnet_jax.spec import FEATURE_GROUPS, FRAME_WIDTH, codiners, group_slices
 from tests.hhcd_fixtures import (
     N07,

@@ -5,8 +5,8 @@ import pandas as pd
 import pytest
 
 from sonnet_jax.cli import main
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import LABEL_COLUMNS, derive_labels, frames_of_ms, read_label_table, write_label_table
-from sonnet_jax.data.session import DataError
 
 EVENT_COLUMNS = ["session", "diner", "tier", "start_ms", "end_ms", "value"]
 

@@ -158,7 +158,7 @@ def test_short_message_cuts_every_long_quoted_value():
 def _events(rows):
     import pandas as pd
 
-    from sonnet_jax.data.session import EVENT_COLUMNS
+    from sonnet_jax.data.events import EVENT_COLUMNS
 
     return pd.DataFrame(rows, columns=list(EVENT_COLUMNS)).astype({"start_ms": "int64", "end_ms": "int64"})
 
@@ -166,7 +166,8 @@ def _events(rows):
 @pytest.mark.parametrize("tier", ["food_to_mouth", "food_lifted"])
 def test_a_second_bite_100_ms_after_the_first_is_refused_naming_both_rows(sessions, tmp_path, capsys, tier):
     from sonnet_jax.cli import main
-    from sonnet_jax.data.session import MIN_EVENT_GAP_MS, DataError, check_events
+    from sonnet_jax.data.errors import DataError
+    from sonnet_jax.data.events import MIN_EVENT_GAP_MS, check_events
 
     ok = [
         ("01", "01_1", tier, 10_000, 10_400, "fork"),
@@ -199,7 +200,7 @@ def cache(sessions, tmp_path_factory):
 
 def test_excluding_a_session_the_cache_lacks_is_refused_naming_its_sessions(cache, tmp_path, capsys):
     from sonnet_jax.cli import main
-    from sonnet_jax.data.session import DataError
+    from sonnet_jax.data.errors import DataError
     from sonnet_jax.data.windows import load_windows
 
     w, _ = load_windows(cache, exclude_sessions=("02",))
@@ -231,8 +232,8 @@ def test_a_session_with_zero_frames_is_refused_naming_the_file(sessions, tmp_pat
 
 def test_always_feed_on_a_header_only_label_table_says_so(sessions, tmp_path, capsys):
     from sonnet_jax.cli import main
+    from sonnet_jax.data.errors import DataError
     from sonnet_jax.data.labels import read_label_table
-    from sonnet_jax.data.session import DataError
     from sonnet_jax.models.baselines import always_feed_loso
 
     table = tmp_path / "labels.csv"

@@ -132,7 +132,7 @@ def test_replay_refuses_an_event_given_twice(setup, tmp_path, capsys, damage):
     import shutil
 
     from sonnet_jax.cli import main
-    from sonnet_jax.data.session import DataError
+    from sonnet_jax.data.errors import DataError
 
     bundle, sess = setup
     copy = Path(shutil.copytree(sess, tmp_path / "s"))

@@ -9,8 +9,9 @@ import pandas as pd
 import pytest
 
 from sonnet_jax.data import windows as W
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import read_label_table
-from sonnet_jax.data.session import DataError, Session, write_sessions_dir
+from sonnet_jax.data.session import Session, write_sessions_dir
 from sonnet_jax.io.outdir import OutputError
 from sonnet_jax.spec import FRAME_WIDTH, FeatureSpec, codiners, group_slices
 from tests.hhcd_fixtures import reference_samples, reference_time_count, save_samples

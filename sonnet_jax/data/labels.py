@@ -48,7 +48,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.data.session import DataError, check_events, check_text_bytes
+from sonnet_jax.data.errors import DataError, check_text_bytes
+from sonnet_jax.data.events import check_events
+from sonnet_jax.io.outdir import OutputError, clean_stale_temps
 from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS, parse_diner_id, shown
 
 LABEL_COLUMNS = ("Name", "Session Number", "Person Number", "Start Frame", "label")
@@ -182,7 +184,7 @@ def label_counts(labels: pd.DataFrame, events: pd.DataFrame, fps: float = SOURCE
 
 def read_events_table(path: str | os.PathLike) -> pd.DataFrame:
     """An events.csv (columns session, diner, tier, start_ms, end_ms, value; ids as text), checked by
-    `session.check_events`, as every reader of events does: whole ms, diner ids that parse and belong
+    `events.check_events`, as every reader of events does: whole ms, diner ids that parse and belong
     to the row's session, no duplicate event."""
     path = Path(path)
     df = _read_csv_text(path, "events table", index_col=None)
@@ -317,8 +319,6 @@ def write_label_file(
     """`write_label_table` under the output policy for a file (sonnet_jax/io/outdir.py's, for a file):
     an existing file is replaced only with `overwrite` and only if it is a label table itself; never
     a folder, never one of the `protect` inputs. Stale temporaries of dead processes are removed."""
-    from sonnet_jax.io.outdir import OutputError, clean_stale_temps
-
     path = Path(path)
     for src in protect:
         if src is not None and Path(src).resolve() == path.resolve():

@@ -45,8 +45,9 @@ import numpy as np
 import pandas as pd
 from scipy.signal import lfilter
 
+from sonnet_jax.data.events import EVENT_COLUMNS, check_events
 from sonnet_jax.data.labels import NEGATIVES, derive_labels
-from sonnet_jax.data.session import EVENT_COLUMNS, Session, check_events, write_sessions_dir
+from sonnet_jax.data.session import Session, write_sessions_dir
 from sonnet_jax.spec import (
     FRAME_WIDTH,
     NO_SPEAKING_SESSIONS,

@@ -53,8 +53,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import read_label_table
-from sonnet_jax.data.session import DataError, follow_link, load_events, load_session, read_meta
+from sonnet_jax.data.session import follow_link, load_events, load_session, read_meta
 from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, kind_of, replace_dir, temp_sibling
 from sonnet_jax.spec import FEATURE_GROUPS, SOURCE_FPS, WINDOW_SECONDS, FeatureSpec, codiners
 

@@ -51,7 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sonnet_jax.data.session import DataError, load_events, load_session, read_meta
+from sonnet_jax.data.errors import DataError
+from sonnet_jax.data.session import load_events, load_session, read_meta
 from sonnet_jax.runtime import (
     FIXED_INTERVAL_S,
     AlwaysFeedPolicy,

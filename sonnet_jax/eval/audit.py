@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sonnet_jax.data.session import DataError
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS
 

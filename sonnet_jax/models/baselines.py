@@ -69,7 +69,7 @@ from sklearn.linear_model import SGDClassifier
 from sklearn.model_selection import StratifiedShuffleSplit
 from sklearn.preprocessing import MinMaxScaler, StandardScaler
 
-from sonnet_jax.data.session import DataError
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.eval import metrics as M
 
 LOSSES = {"svm": "hinge", "logistic-sgd": "log_loss"}  # baseline name -> SGDClassifier loss

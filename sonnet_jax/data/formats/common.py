@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from sonnet_jax.data.session import DataError, check_text_bytes
+from sonnet_jax.data.errors import DataError, check_text_bytes
 from sonnet_jax.spec import parse_diner_id
 
 # Names that look like a diner id but are not one ("7_2", "007_2", "07_4"): ids read as numbers etc.

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pandas as pd
 
+from sonnet_jax.data.errors import DataError
+from sonnet_jax.data.events import EVENT_COLUMNS, check_events
 from sonnet_jax.data.formats.common import check_diner, find_by_diner
-from sonnet_jax.data.session import EVENT_COLUMNS, DataError, check_events
 
 EAF_TIERS = (
     "mouth_open",

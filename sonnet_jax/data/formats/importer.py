@@ -17,13 +17,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from sonnet_jax.data.errors import DataError
+from sonnet_jax.data.events import check_events
 from sonnet_jax.data.formats.common import check_diner, find_by_diner
 from sonnet_jax.data.formats.elan import find_eaf_files, load_eaf
 from sonnet_jax.data.formats.openpose import load_openpose_dir
 from sonnet_jax.data.formats.rtgene import load_rtgene_csv
 from sonnet_jax.data.formats.speaking import find_speaking, load_speaking, load_speaking_status, speaking_of
 from sonnet_jax.data.labels import derive_labels, read_label_table
-from sonnet_jax.data.session import DataError, Session, check_events, write_sessions_dir
+from sonnet_jax.data.session import Session, write_sessions_dir
 from sonnet_jax.spec import (
     FRAME_WIDTH,
     NO_SPEAKING_SESSIONS,

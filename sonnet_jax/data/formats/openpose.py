@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sonnet_jax.data.session import DataError
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.spec import BODY25_KEEP
 
 N_BODY25 = 25

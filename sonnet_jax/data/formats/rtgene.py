@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.formats.common import check_diner, read_csv
-from sonnet_jax.data.session import DataError
 
 
 def _parse_pairs(texts: pd.Series, path: Path, column: str, rows: pd.Series, stats: dict) -> np.ndarray:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.formats.common import check_diner
-from sonnet_jax.data.session import DataError
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FRAME_WIDTH, SOURCE_FPS, WINDOW_SECONDS, group_slices
 
 SAMPLE_SIDES = ("main", "left", "right")  # all_samples.npy: target, left, right co-diner

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.formats.common import find_by_diner, read_csv
-from sonnet_jax.data.session import DataError
 
 
 def _load_1d_npy(path: Path, what: str) -> np.ndarray:
