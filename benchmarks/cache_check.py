@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sonnet_jax.data import windows as W
+from sonnet_jax.data import cache as C
+from sonnet_jax.data import integrity as I
 from sonnet_jax.spec import FeatureSpec
 
 PAPER_WINDOWS = 9316 - 19
@@ -45,8 +46,8 @@ def make_cache(root: Path, n: int) -> Path:
     key = {"key": "0" * 64, "source": {"kind": "synthetic"}}
     info = {"sessions_without_speaking": [], "source_fps": 30.0}
     info.update(nonfinite_per_session={}, diners_without_bites=[])
-    W._write_manifest(cache, Path("synthetic"), key, spec, info, time.perf_counter())
-    (cache / W.STAMP).unlink()  # as a cache that was copied or edited: no valid stamp
+    C.write_manifest(cache, Path("synthetic"), key, spec, info, time.perf_counter())
+    (cache / I.STAMP).unlink()  # as a cache that was copied or edited: no valid stamp
     return cache
 
 
@@ -60,19 +61,19 @@ def main() -> None:
         cache = make_cache(root, a.windows)
         gb = sum(p.stat().st_size for p in cache.glob("*.npy")) / 1e9
         time.sleep(2.5)  # older than the file system's tick: a stamp written now vouches for the files
-        m = W.read_manifest(cache)
+        m = C.read_manifest(cache)
 
         def cheap():
-            mm = W.read_manifest(cache)
-            W._check_layout(cache, mm)
-            W._check_contents(cache, mm, W._open_arrays(cache, mm, True))
+            mm = C.read_manifest(cache)
+            C._check_layout(cache, mm)
+            C._check_contents(cache, mm, C._open_arrays(cache, mm, True))
 
         rows = []
         for name, fn in (
             ("checks without array data", cheap),
-            ("full check (first use, --verify)", lambda: W._check_integrity(cache, m, verify=True)),
-            ("stamp-vouched check", lambda: W._check_integrity(cache, m, verify=False)),
-            ("load_windows (stamp valid)", lambda: W.load_windows(cache)),
+            ("full check (first use, --verify)", lambda: I.check_integrity(cache, m, C.ARRAYS, verify=True)),
+            ("stamp-vouched check", lambda: I.check_integrity(cache, m, C.ARRAYS, verify=False)),
+            ("load_windows (stamp valid)", lambda: C.load_windows(cache)),
         ):
             best = min(_time(fn) for _ in range(3))
             rows.append((name, best))

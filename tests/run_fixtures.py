@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sonnet_jax.config import ExecConfig, resolve
-from sonnet_jax.data.windows import load_windows
+from sonnet_jax.data.cache import load_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec

@@ -141,7 +141,8 @@ def _sessions_from_table(root, table, lifts_of, minutes, fps=10.0, no_speaking=(
 
 
 def test_cache_and_label_table_paths_agree(tmp_path, capsys):
-    from sonnet_jax.data.windows import build_windows, load_windows
+    from sonnet_jax.data.cache import load_windows
+    from sonnet_jax.data.windows import build_windows
 
     table, lifts_of = lift_table("reference", n_sessions=4, minutes=6.0, seed=4, first=90)
     assert (table["Start Frame"] < 0).sum() == 12  # every diner's first lift is in the first 6 s

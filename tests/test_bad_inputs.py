@@ -16,6 +16,7 @@ import pytest
 
 from sonnet_jax.cli import main
 from sonnet_jax.data import windows as W
+from sonnet_jax.data.cache import json_digest
 from tests.conftest import make_sessions
 
 
@@ -75,7 +76,7 @@ def _labels_header_only(root: Path):
 def _manifest_redigest(cache: Path, fn):
     m = json.loads((cache / "manifest.json").read_text())
     fn(m)
-    m["fields_sha256"] = {k: W._json_digest(v) for k, v in m.items() if k != "fields_sha256"}
+    m["fields_sha256"] = {k: json_digest(v) for k, v in m.items() if k != "fields_sha256"}
     (cache / "manifest.json").write_text(json.dumps(m))
 
 

@@ -3,8 +3,8 @@ import pandas as pd
 import pytest
 
 from sonnet_jax.config import resolve
+from sonnet_jax.data.cache import Windows
 from sonnet_jax.data.errors import DataError
-from sonnet_jax.data.windows import Windows
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.models import baselines as B
 from sonnet_jax.spec import FeatureSpec

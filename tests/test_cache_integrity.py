@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 from sonnet_jax.cli import main
+from sonnet_jax.data import cache as C
+from sonnet_jax.data import integrity as I
 from sonnet_jax.data import windows as W
 from sonnet_jax.data.errors import DataError
 
@@ -42,7 +44,7 @@ def _manifest(cache):
 
 def _write_manifest(cache, m, redigest: bool):
     if redigest:  # a deliberate edit that also recomputes the field digests
-        m["fields_sha256"] = {k: W._json_digest(v) for k, v in m.items() if k != "fields_sha256"}
+        m["fields_sha256"] = {k: C.json_digest(v) for k, v in m.items() if k != "fields_sha256"}
     (cache / "manifest.json").write_text(json.dumps(m))
 
 
@@ -148,10 +150,10 @@ CASES = [
 
 @pytest.mark.parametrize("name,tamper,fragment", CASES, ids=[c[0] for c in CASES])
 def test_tampered_cache_is_refused(cache, name, tamper, fragment):
-    W.load_windows(cache)
+    C.load_windows(cache)
     tamper(cache)
     with pytest.raises(DataError, match=fragment):
-        W.load_windows(cache)
+        C.load_windows(cache)
 
 
 def _flip_byte(p, offset_from_end=3):
@@ -177,17 +179,17 @@ def test_same_size_edit_is_refused_without_verify(cache, name, keep_times):
     """A same-size edit passes the size and shape checks, and is refused by default anyway (also
     when the edit puts the file's modification time back)."""
     p = cache / f"{name}.npy"
-    W.load_windows(cache)  # a full check, recorded in verified.json
-    assert (cache / W.STAMP).is_file()
+    C.load_windows(cache)  # a full check, recorded in verified.json
+    assert (cache / I.STAMP).is_file()
     st = p.stat()
     _permute_labels(cache) if name == "label" else _flip_byte(p)
     if keep_times:
         os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert p.stat().st_size == st.st_size
     with pytest.raises(DataError, match=rf"{name}.npy: content differs from the build \(array '{name}' of the window"):
-        W.load_windows(cache)
+        C.load_windows(cache)
     with pytest.raises(DataError, match=rf"{name}.npy: content differs"):
-        W.load_windows(cache, verify=True)
+        C.load_windows(cache, verify=True)
 
 
 def _nan_bytes(cache, window=3, redigest=False):
@@ -205,10 +207,10 @@ def _nan_bytes(cache, window=3, redigest=False):
 
 @pytest.mark.parametrize("redigest", [False, True], ids=["", "redigested"])
 def test_nan_bytes_in_x_are_refused_naming_the_cache(cache, redigest):
-    W.load_windows(cache)
+    C.load_windows(cache)
     _nan_bytes(cache, redigest=redigest)
     with pytest.raises(DataError) as e:
-        W.load_windows(cache)
+        C.load_windows(cache)
     msg = str(e.value)
     assert f"{cache / 'x.npy'}: array 'x' of the window cache {cache} holds 5 non-finite value(s)" in msg
     assert "first in window 3" in msg and "rebuild" in msg
@@ -230,17 +232,17 @@ def test_stamp_spares_the_reread_of_unchanged_files(cache, monkeypatch):
     """verified.json vouches for files unchanged since a full check (once they are older than the
     file system's clock tick): those are not read again; a replaced file and --verify are."""
     scanned = []
-    real = W._scan_array
-    monkeypatch.setattr(W, "_scan_array", lambda p: scanned.append(p.stem) or real(p))
-    W.load_windows(cache)  # the copy is new: every file is read once
-    assert sorted(scanned) == sorted(W.ARRAYS)
-    monkeypatch.setattr(W, "_RACY_NS", -(10**12))  # as if the files were written long before the stamp
-    W.load_windows(cache)  # rewrite the stamp with the files now trusted
+    real = I.scan_array
+    monkeypatch.setattr(I, "scan_array", lambda p: scanned.append(p.stem) or real(p))
+    C.load_windows(cache)  # the copy is new: every file is read once
+    assert sorted(scanned) == sorted(C.ARRAYS)
+    monkeypatch.setattr(I, "_RACY_NS", -(10**12))  # as if the files were written long before the stamp
+    C.load_windows(cache)  # rewrite the stamp with the files now trusted
     scanned.clear()
-    W.load_windows(cache)
+    C.load_windows(cache)
     assert scanned == []
-    W.load_windows(cache, verify=True)
-    assert sorted(scanned) == sorted(W.ARRAYS)
+    C.load_windows(cache, verify=True)
+    assert sorted(scanned) == sorted(C.ARRAYS)
     scanned.clear()
     tmp = cache / "new-bite.npy"
     b = np.load(cache / "bite.npy")
@@ -248,33 +250,33 @@ def test_stamp_spares_the_reread_of_unchanged_files(cache, monkeypatch):
     np.save(tmp, b)
     os.replace(tmp, cache / "bite.npy")  # same size, new file
     with pytest.raises(DataError, match="bite.npy: content differs"):
-        W.load_windows(cache)
+        C.load_windows(cache)
     assert scanned == ["bite"]
 
 
 def test_stamp_of_another_manifest_is_not_trusted(cache, monkeypatch):
-    monkeypatch.setattr(W, "_RACY_NS", -(10**12))
-    W.load_windows(cache)
-    W.load_windows(cache)
+    monkeypatch.setattr(I, "_RACY_NS", -(10**12))
+    C.load_windows(cache)
+    C.load_windows(cache)
     m = _manifest(cache)
     (cache / "manifest.json").write_text(json.dumps(m, indent=1))  # same fields, other bytes
     scanned = []
-    real = W._scan_array
-    monkeypatch.setattr(W, "_scan_array", lambda p: scanned.append(p.stem) or real(p))
-    W.load_windows(cache)
-    assert sorted(scanned) == sorted(W.ARRAYS)
+    real = I.scan_array
+    monkeypatch.setattr(I, "scan_array", lambda p: scanned.append(p.stem) or real(p))
+    C.load_windows(cache)
+    assert sorted(scanned) == sorted(C.ARRAYS)
 
 
 def test_read_only_cache_loads_without_a_stamp(cache, monkeypatch):
-    monkeypatch.setattr(W.os, "replace", lambda *a: (_ for _ in ()).throw(PermissionError("read-only")))
-    (cache / W.STAMP).unlink()
-    W.load_windows(cache)
-    assert not (cache / W.STAMP).exists() and not list(cache.glob(".verified*"))
+    monkeypatch.setattr(I.os, "replace", lambda *a: (_ for _ in ()).throw(PermissionError("read-only")))
+    (cache / I.STAMP).unlink()
+    C.load_windows(cache)
+    assert not (cache / I.STAMP).exists() and not list(cache.glob(".verified*"))
 
 
 def test_manifest_records_array_sizes_and_digests(cache):
     m = _manifest(cache)
-    for a in W.ARRAYS:
+    for a in C.ARRAYS:
         p = cache / f"{a}.npy"
         e = m["arrays"][a]
         assert e["bytes"] == p.stat().st_size
@@ -300,4 +302,4 @@ def test_damaged_matching_cache_is_rebuilt(built, tmp_path):
     _truncate("x")(cache)
     with pytest.warns(UserWarning, match="damaged.*rebuilding"):
         W.build_windows(root, cache, fps=5.0)
-    W.load_windows(cache, verify=True)
+    C.load_windows(cache, verify=True)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from sonnet_jax.config import resolve
-from sonnet_jax.data.windows import clean_features, load_windows
+from sonnet_jax.data.cache import load_windows
+from sonnet_jax.data.windows import clean_features
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES
 from sonnet_jax.runtime import BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle, read_safetensors

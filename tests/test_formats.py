@@ -650,7 +650,8 @@ def _reference_raw(root, n=300):
 
 
 def test_import_reference_layout_and_cache(tmp_path):
-    from sonnet_jax.data.windows import build_windows, load_windows
+    from sonnet_jax.data.cache import load_windows
+    from sonnet_jax.data.windows import build_windows
 
     raw = tmp_path / "raw"
     truth = _reference_raw(raw)

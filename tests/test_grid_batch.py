@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sonnet_jax.config import resolve
-from sonnet_jax.data.windows import build_windows, load_windows
+from sonnet_jax.data.cache import load_windows
+from sonnet_jax.data.windows import build_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.engine import Engine

@@ -12,7 +12,7 @@ pytest.importorskip("jax2onnx")
 onnx = pytest.importorskip("onnx")
 pytestmark = pytest.mark.slow  # the module's fixture exports four models (about 20 s on 2 cores)
 
-from sonnet_jax.data.windows import load_windows
+from sonnet_jax.data.cache import load_windows
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES
 from sonnet_jax.runtime import BundleError, Predictor, StreamingPredictor, load_bundle

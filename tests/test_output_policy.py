@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from sonnet_jax.cli import main
+from sonnet_jax.data import cache as C
 from sonnet_jax.data import windows as W
 from sonnet_jax.data.formats import import_real
 from sonnet_jax.data.session import read_meta, write_sessions_dir
@@ -109,7 +110,7 @@ def test_windows_symlinked_out_builds_at_the_target(src, tmp_path):
     link.symlink_to(target)
     out = _build(src[0], link)
     assert link.is_symlink() and Path(os.readlink(link)) == target
-    assert (target / "manifest.json").exists() and W.load_windows(link)[0].manifest["fps"] == 5.0
+    assert (target / "manifest.json").exists() and C.load_windows(link)[0].manifest["fps"] == 5.0
     _build(src[0], link, force=True)  # replaced where it is: the link stays valid
     assert link.is_symlink() and link.resolve() == target.resolve() and (link / "x.npy").exists()
     leftovers = [p for d in (tmp_path, target.parent) for p in d.iterdir() if p.name.startswith(".tmp-")]
@@ -238,7 +239,7 @@ def _marker(d: Path, kind: str, **extra) -> Path:
     from sonnet_jax.runtime.manifest import FORMAT as BUNDLE_FORMAT
     from sonnet_jax.train.rundir import RUN_FORMAT
 
-    fmt = {"run": RUN_FORMAT, "bundle": BUNDLE_FORMAT, "windows": W.FORMAT}[kind]
+    fmt = {"run": RUN_FORMAT, "bundle": BUNDLE_FORMAT, "windows": C.FORMAT}[kind]
     d.mkdir(parents=True, exist_ok=True)
     (d / KINDS[kind][0]).write_text(json.dumps({"format": fmt, **extra}))
     (d / "payload.bin").write_bytes(b"precious " + kind.encode())

@@ -200,8 +200,8 @@ def cache(sessions, tmp_path_factory):
 
 def test_excluding_a_session_the_cache_lacks_is_refused_naming_its_sessions(cache, tmp_path, capsys):
     from sonnet_jax.cli import main
+    from sonnet_jax.data.cache import load_windows
     from sonnet_jax.data.errors import DataError
-    from sonnet_jax.data.windows import load_windows
 
     w, _ = load_windows(cache, exclude_sessions=("02",))
     assert set(w.session) == {"01"}  # a session it has: left out

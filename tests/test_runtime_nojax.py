@@ -113,7 +113,7 @@ print(json.dumps({"p": p.tolist(), "decisions": dec, "leaked": leaked, "onnx": o
 
 @pytest.mark.slow
 def test_runtime_runs_without_jax(env, tmp_path):
-    from sonnet_jax.data.windows import load_windows
+    from sonnet_jax.data.cache import load_windows
 
     w, _ = load_windows(env["cache"])
     x = np.asarray(w.x[:6])
@@ -179,7 +179,7 @@ def test_runtime_runs_without_jax(env, tmp_path):
 
 
 def _cache_row(env, diner="01_1"):
-    from sonnet_jax.data.windows import load_windows
+    from sonnet_jax.data.cache import load_windows
 
     w, _ = load_windows(env["cache"])
     rows = np.nonzero(w.diner == diner)[0]

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from sonnet_jax.data import cache as C
 from sonnet_jax.data import windows as W
 from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import read_label_table
@@ -47,7 +48,7 @@ def _with_bites(sessions_dir, tmp_path, seed=3):
 def test_cache_matches_direct_slicing(sessions_dir, tmp_path):
     root, sessions, events = _with_bites(sessions_dir, tmp_path)
     out = W.build_windows(root, tmp_path / "cache", fps=5.0)
-    w, spec = W.load_windows(out)
+    w, spec = C.load_windows(out)
     labels = read_label_table(root / "labels.csv")
     assert len(w) == len(labels) and w.x.shape[1:] == (3, 30, 173)
     by_id = {s.session: W.clean_features(s.features) for s in sessions}
@@ -103,7 +104,7 @@ def test_codiner_rows_are_the_reference_seats_on_both_paths(tmp_path):
     for src, out in ((root, "c"), (npy, "ca")):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # no food_to_mouth annotations at all: warned
-            w, _ = W.load_windows(W.build_windows(src, tmp_path / out, fps=15.0))
+            w, _ = C.load_windows(W.build_windows(src, tmp_path / out, fps=15.0))
         seen = {}
         for i in range(3):
             pos = int(w.diner[i][3])
@@ -137,8 +138,8 @@ def test_both_paths_give_the_same_cache(tmp_path):
     labels = pd.DataFrame(lab, columns=["Name", "Session Number", "Person Number", "Start Frame", "label"])
     root = write_sessions_dir(tmp_path / "s", sessions, ev, labels, source="test", params={})
     npy = save_samples(tmp_path / "all_samples.npy", reference_samples(feats, ev, labels, status))
-    a, _ = W.load_windows(W.build_windows(root, tmp_path / "ca", fps=15.0))
-    b, _ = W.load_windows(W.build_windows(npy, tmp_path / "cb", fps=15.0))
+    a, _ = C.load_windows(W.build_windows(root, tmp_path / "ca", fps=15.0))
+    b, _ = C.load_windows(W.build_windows(npy, tmp_path / "cb", fps=15.0))
     for name in ("label", "session", "diner", "start_frame"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
@@ -179,7 +180,7 @@ def test_inf_in_a_session_is_missing_and_counted(sessions_dir, tmp_path):
     r2 = write_sessions_dir(tmp_path / "inf", bad, events, read_label_table(root / "labels.csv"), source="t", params={})
     with pytest.warns(UserWarning, match=r"4 infinite feature value"):
         out = W.build_windows(r2, tmp_path / "c", fps=5.0)
-    w, _ = W.load_windows(out)
+    w, _ = C.load_windows(out)
     assert np.isfinite(np.asarray(w.x)).all()
     counts = w.manifest["nonfinite_per_session"]
     assert counts[s.session] == {"nan": int(np.isnan(f).sum()), "inf": 4}
@@ -235,7 +236,7 @@ def test_killed_build_leaves_no_cache(sessions_dir, tmp_path, monkeypatch):
     assert not (tmp_path / "c").exists()
     assert not list(tmp_path.glob(".tmp-*"))
     with pytest.raises(DataError, match="not a window cache"):
-        W.load_windows(tmp_path / "c")
+        C.load_windows(tmp_path / "c")
     monkeypatch.setattr(W, "bite_features", real)
     out = W.build_windows(root, tmp_path / "c", fps=5.0)
     assert (out / "manifest.json").exists()
@@ -253,20 +254,20 @@ def test_stale_temp_folder_is_removed(sessions_dir, tmp_path):
 def test_feature_drop_and_speaking_sessions(sessions_dir, tmp_path):
     root, _, _ = sessions_dir
     out = W.build_windows(root, tmp_path / "c", fps=5.0)
-    full, _ = W.load_windows(out, FeatureSpec.from_drop((), fps=5.0))
+    full, _ = C.load_windows(out, FeatureSpec.from_drop((), fps=5.0))
     assert "03" not in full.sessions  # speaking used -> the session without speaking status is dropped
-    nosp, spec = W.load_windows(out, FeatureSpec.from_drop(("speaking",), fps=5.0))
+    nosp, spec = C.load_windows(out, FeatureSpec.from_drop(("speaking",), fps=5.0))
     assert "03" in nosp.sessions and nosp.x.shape[-1] == 172 and spec.width == 172
-    bf, spec = W.load_windows(out, FeatureSpec.from_drop(("body_face", "speaking"), fps=5.0))
+    bf, spec = C.load_windows(out, FeatureSpec.from_drop(("body_face", "speaking"), fps=5.0))
     assert bf.x.shape[-1] == 4
     i = 0
     np.testing.assert_array_equal(bf.x[i], nosp.x[i][..., 168:172])
     # a cache built without a group cannot serve a run that needs it
     small = W.build_windows(root, tmp_path / "small", fps=5.0, drop=("body_face",))
     with pytest.raises(DataError, match="no \\['body'"):
-        W.load_windows(small, FeatureSpec.from_drop((), fps=5.0))
+        C.load_windows(small, FeatureSpec.from_drop((), fps=5.0))
     with pytest.raises(DataError, match="fps"):
-        W.load_windows(out, FeatureSpec.from_drop((), fps=15.0))
+        C.load_windows(out, FeatureSpec.from_drop((), fps=15.0))
 
 
 def test_bad_sources(tmp_path, sessions_dir):

@@ -79,7 +79,8 @@ def cmd_import(a) -> int:
 
 
 def cmd_windows(a) -> int:
-    from sonnet_jax.data.windows import build_windows, load_windows
+    from sonnet_jax.data.cache import load_windows
+    from sonnet_jax.data.windows import build_windows
 
     src = Path(a.source)
     # a folder with a manifest.json and no meta.json is a window cache (perhaps a damaged one): check it

@@ -196,7 +196,7 @@ def audit_cache(
     models: Sequence[str] = AUDIT_MODELS,
 ) -> dict[str, dict]:
     """The audit on a window cache's bite array (module docstring for the sessions left out)."""
-    from sonnet_jax.data.windows import load_windows
+    from sonnet_jax.data.cache import load_windows
 
     w, _ = load_windows(cache)
     excl = _exclusions(exclude_sessions)

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from sonnet_jax.config import BASELINE_MODELS, NEURAL_MODELS, ConfigError, ExecConfig, RunConfig, run_key
-from sonnet_jax.data.windows import Windows, load_windows
+from sonnet_jax.data.cache import Windows, load_windows
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.io.atomic import write_csv, write_json
 from sonnet_jax.io.outdir import LockedOutput
