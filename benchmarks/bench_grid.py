@@ -23,7 +23,8 @@ from pathlib import Path
 
 def default_cache(data_cfg) -> Path:
     """The demo's window cache for a DataConfig (generated like the demo does when missing)."""
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.data.windows import build_windows
 
     data = Path("data_cache") / f"synth-{data_cfg.synth}-seed{data_cfg.synth_seed}"

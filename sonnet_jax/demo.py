@@ -29,7 +29,8 @@ def run_demo(
 
     from sonnet_jax.config import resolve
     from sonnet_jax.data.session import read_meta
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.eval.audit import audit_cache, write_audit
     from sonnet_jax.eval.report import build_report

@@ -83,7 +83,8 @@ def make_sessions(root, *, n_sessions=4, minutes=1.5, fps=10.0, seed=0, no_speak
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """Tiny synthetic sessions (15 fps) and their 5 fps window cache (one per test module)."""
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.data.windows import build_windows
 
     root = tmp_path_factory.mktemp("tiny")

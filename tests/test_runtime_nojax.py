@@ -45,7 +45,8 @@ BLOCKED = (
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     """A tiny synthetic sessions dir, its cache, and a Couplet-SoNNET bundle (exported with JAX here)."""
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.deploy.export import export_bundle
     from tests.run_fixtures import make_run

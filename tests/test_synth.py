@@ -12,14 +12,9 @@ import pytest
 
 from sonnet_jax.data.labels import read_label_table
 from sonnet_jax.data.session import load_events, load_session, read_meta
-from sonnet_jax.data.synth import (
-    UTENSILS,
-    SynthConfig,
-    generate,
-    generate_events,
-    n_frames_30,
-    write_synth,
-)
+from sonnet_jax.data.synth import generate, generate_events, n_frames_30, write_synth
+from sonnet_jax.data.synth_config import SynthConfig
+from sonnet_jax.data.synth_events import UTENSILS
 from sonnet_jax.data.synth_stats import summary_stats
 from sonnet_jax.spec import FRAME_WIDTH, group_slices
 from tests.synth_cues import cue_stats

@@ -9,7 +9,8 @@ from sonnet_jax.cli.common import csv_list
 
 
 def cmd_synth(a) -> int:
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
 
     overrides = {

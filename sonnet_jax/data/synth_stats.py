@@ -13,7 +13,8 @@ import numpy as np
 import pandas as pd
 
 from sonnet_jax.data.labels import derive_labels
-from sonnet_jax.data.synth import SynthConfig, generate_session
+from sonnet_jax.data.synth import generate_session
+from sonnet_jax.data.synth_config import SynthConfig
 from sonnet_jax.spec import FRAME_WIDTH, SOURCE_FPS, group_slices
 
 

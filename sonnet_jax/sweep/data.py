@@ -47,7 +47,8 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
     from dataclasses import asdict
 
     from sonnet_jax.data.session import read_meta
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
 
     scfg = SynthConfig.preset(dcfg.synth, seed=dcfg.synth_seed)
     sdir = droot / f"synth-{dcfg.synth}-seed{dcfg.synth_seed}"
