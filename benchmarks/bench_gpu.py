@@ -87,7 +87,7 @@ def gpu_configs(mcfg, batch: int):
     with model config `mcfg`, folds vmapped, the backend's default conv formulation ("auto": lax)."""
     from dataclasses import replace
 
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     run, exe = resolve("paper", mcfg.name, {"train.batch_size": batch, "exec.strategy": "vmap"})
     return replace(run, model=mcfg), exe

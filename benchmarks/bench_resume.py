@@ -29,8 +29,8 @@ def scheduler_state(model: str, preset: str, slots: int) -> dict:
     at the preset's frame rate), as ``_Run.state()`` builds it."""
     import jax
 
-    from sonnet_jax.config import resolve
     from sonnet_jax.models.registry import get_model
+    from sonnet_jax.presets import resolve
     from sonnet_jax.spec import FeatureSpec
     from sonnet_jax.train.engine import Engine
     from sonnet_jax.train.step import stack_trees

@@ -31,7 +31,7 @@ SHAPES = {
 def shape_spec(shapes: str):
     """(FeatureSpec, batch size) of a shapes key, from the preset's own RunConfig (every model of a
     preset shares the window shape; the batch is the preset's, not a per-model override)."""
-    from sonnet_jax.config import get_preset
+    from sonnet_jax.presets import get_preset
     from sonnet_jax.spec import FeatureSpec
 
     run = get_preset(SHAPES[shapes]["preset"]).run

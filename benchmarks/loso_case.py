@@ -74,7 +74,7 @@ def xla_miscounts(conv_impl: str, params) -> bool:
 def case_configs(case: Case, batch: int, conv_impl: str | None = None):
     """(RunConfig, ExecConfig) of a case: its model at its shapes' preset, the data's batch size, the
     case's strategy and epoch driver, and optionally another conv formulation."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     sets = {
         "train.batch_size": batch,

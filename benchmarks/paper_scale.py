@@ -80,7 +80,7 @@ def node_fit(name: str) -> dict | None:
     size_tasks. None for the TCNs (no estimate without compiling)."""
     from dataclasses import replace
 
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
     from sonnet_jax.spec import FeatureSpec
     from sonnet_jax.sweep.ray_loso import TASK_OVERHEAD_BYTES, size_tasks
     from sonnet_jax.train.engine import resolve_remat, sonnet_fold_bytes
@@ -140,8 +140,9 @@ def run_paper_scale(*, keras: bool = True, reps: int = 1, log=print, deadline: f
     """Rows {model, framework, batch_timed, s_per_step (at batch 128), s_per_fold_epoch, hours_loso,
     hours_grid} plus the assumptions; a model whose framework is missing or over the deadline is listed
     in "skipped"."""
-    from sonnet_jax.config import NEURAL_MODELS, resolve
+    from sonnet_jax.config import NEURAL_MODELS
     from sonnet_jax.plan import projection
+    from sonnet_jax.presets import resolve
 
     points, grid_text = grid_points()
     out = {"rows": [], "skipped": [], "grid": grid_text, "grid_points": points, "folds": HHCD_FOLDS}

@@ -1,4 +1,4 @@
-"""Every experiment setting as data, the presets, and the one override syntax.
+"""Every experiment setting as data: the sections of a run, their checks, and the run key.
 
 A run is described by a :class:`RunConfig` of three frozen sections, and executed under an
 :class:`ExecConfig`:
@@ -14,18 +14,13 @@ A run is described by a :class:`RunConfig` of three frozen sections, and execute
 The RunConfig is the identity of a run (``run_key``): ``config.json`` records it, resume compares
 it, a sweep point is named by it and an exported bundle carries it. Fields a model does not read
 (an SVM's learning rate, always feed's everything) are reset to their defaults by
-:meth:`RunConfig.canonical`, so two configs that train the same thing have the same key.
+:meth:`RunConfig.canonical`, so two configs that train the same thing have the same key. Values
+from TOML, JSON or the command line are parsed by the field's type (:func:`coerce`: tuples from
+comma-separated text; non-finite numbers are refused).
 
-Presets (``tiny`` for tests, ``quick`` for the demo, ``paper`` for the paper's text, ``reference``
-for the reference code as its job scripts ran it, ``reference-as-ran`` for that code with its hidden
-behaviours, :data:`AS_RAN`) live in :data:`PRESETS`, one :class:`Preset`
-each: a RunConfig plus per-model overrides. :func:`resolve` turns (preset, model, overrides) into
-the (RunConfig, ExecConfig) a command runs.
-
-Overrides are ``KEY=VALUE`` strings (CLI ``--set train.lr=1e-3``) or TOML values under the same
-keys (sweep files). ``KEY`` is ``section.field`` (``data``, ``model``, ``train``, ``exec``) or a bare
-field name where only one section has it (``lr``, ``gamma``, ``batch_size``...). Values are parsed
-by the field's type; tuples from comma-separated text; non-finite numbers are refused.
+The presets are :mod:`sonnet_jax.presets`; the ``KEY=VALUE`` override syntax is
+:mod:`sonnet_jax.overrides`. Pure Python (no JAX): the robot runtime validates a bundle's model
+config with :class:`ModelConfig` itself.
 
 Adding a hyperparameter = one field (with its doc comment) in one dataclass below; the CLI, sweep
 files, config.json and the run key pick it up. The trainer or data path that reads it is the only
@@ -34,7 +29,6 @@ other place to touch.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -43,6 +37,8 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from sonnet_jax.arch import MODEL_NAMES as NEURAL_MODELS
+from sonnet_jax.ops import IMPLS, PRECISIONS
+from sonnet_jax.spec import DROPPABLE
 
 BASELINE_MODELS = ("svm", "logistic-sgd", "always-feed")
 ALL_MODELS = NEURAL_MODELS + BASELINE_MODELS
@@ -61,7 +57,7 @@ def _finite(section: str, **values: float) -> None:
             raise ConfigError(f"{section}.{k} must be a finite number, got {v!r}")
 
 
-def _choice(section: str, key: str, v: str, allowed) -> None:
+def check_choice(section: str, key: str, v: str, allowed) -> None:
     if v not in allowed:
         raise ConfigError(f"{section}.{key} must be one of {list(allowed)}, got {v!r}")
 
@@ -85,8 +81,6 @@ class DataConfig:
     bite_alignment: str = "aligned"  # "aligned" | "reference" (the SoNNET runs' bite slip, see above)
 
     def __post_init__(self):
-        from sonnet_jax.spec import DROPPABLE
-
         _finite("data", fps=self.fps)
         if self.fps <= 0:
             raise ConfigError(f"data.fps must be > 0, got {self.fps}")
@@ -99,7 +93,7 @@ class DataConfig:
             object.__setattr__(self, key, ids)
         if self.synth_seed < 0:
             raise ConfigError(f"data.synth_seed must be >= 0, got {self.synth_seed}")
-        _choice("data", "bite_alignment", self.bite_alignment, ("aligned", "reference"))
+        check_choice("data", "bite_alignment", self.bite_alignment, ("aligned", "reference"))
 
 
 def _session_id(s, key: str) -> str:
@@ -128,7 +122,7 @@ class ModelConfig:
     svm_early_stopping: bool = True  # linear baselines: SGD early stopping (false: sklearn's default, the reference's)
 
     def __post_init__(self):
-        _choice("model", "name", self.name, ALL_MODELS)
+        check_choice("model", "name", self.name, ALL_MODELS)
         _finite(
             "model", w=self.w, bn_momentum=self.bn_momentum, dropout=self.dropout, l2=self.l2, svm_alpha=self.svm_alpha
         )
@@ -206,16 +200,16 @@ class TrainConfig:
 
     def __post_init__(self):
         _finite("train", lr=self.lr, lr_decay_rate=self.lr_decay_rate, val_fraction=self.val_fraction)
-        _choice("train", "lr_schedule", self.lr_schedule, ("constant", "exponential"))
-        _choice("train", "criterion", self.criterion, CRITERIA)
-        _choice("train", "checkpoint_criterion", self.checkpoint_criterion, CRITERIA)
-        _choice("train", "val_split", self.val_split, ("random", "sessions", "reference"))
-        _choice("train", "scale", self.scale, ("none", "minmax", "auto"))
-        _choice("train", "class_weight", self.class_weight, ("none", "balanced"))
-        _choice("train", "validation", self.validation, ("split", "test-session"))
-        _choice("train", "scaler_granularity", self.scaler_granularity, ("column", "frame-column"))
-        _choice("train", "scaler_fit", self.scaler_fit, ("train", "all"))
-        _choice("train", "checkpoint_f1", self.checkpoint_f1, ("global", "batch-mean"))
+        check_choice("train", "lr_schedule", self.lr_schedule, ("constant", "exponential"))
+        check_choice("train", "criterion", self.criterion, CRITERIA)
+        check_choice("train", "checkpoint_criterion", self.checkpoint_criterion, CRITERIA)
+        check_choice("train", "val_split", self.val_split, ("random", "sessions", "reference"))
+        check_choice("train", "scale", self.scale, ("none", "minmax", "auto"))
+        check_choice("train", "class_weight", self.class_weight, ("none", "balanced"))
+        check_choice("train", "validation", self.validation, ("split", "test-session"))
+        check_choice("train", "scaler_granularity", self.scaler_granularity, ("column", "frame-column"))
+        check_choice("train", "scaler_fit", self.scaler_fit, ("train", "all"))
+        check_choice("train", "checkpoint_f1", self.checkpoint_f1, ("global", "batch-mean"))
         _finite("train", adam_eps=self.adam_eps)
         if self.adam_eps <= 0:
             raise ConfigError(f"train.adam_eps must be > 0, got {self.adam_eps}")
@@ -253,13 +247,11 @@ class ExecConfig:
     remat: str = "auto"  # "auto" | "off" | "conv" | "full" (SoNNET conv blocks recomputed in the backward pass)
 
     def __post_init__(self):
-        from sonnet_jax.ops import IMPLS, PRECISIONS  # names only: no JAX
-
-        _choice("exec", "strategy", self.strategy, ("vmap", "sequential"))
-        _choice("exec", "epoch_driver", self.epoch_driver, ("auto", "scan", "loop"))
-        _choice("exec", "conv_impl", self.conv_impl, ("auto",) + IMPLS)
-        _choice("exec", "conv_precision", self.conv_precision, PRECISIONS)
-        _choice("exec", "remat", self.remat, REMAT_MODES)
+        check_choice("exec", "strategy", self.strategy, ("vmap", "sequential"))
+        check_choice("exec", "epoch_driver", self.epoch_driver, ("auto", "scan", "loop"))
+        check_choice("exec", "conv_impl", self.conv_impl, ("auto",) + IMPLS)
+        check_choice("exec", "conv_precision", self.conv_precision, PRECISIONS)
+        check_choice("exec", "remat", self.remat, REMAT_MODES)
         _finite("exec", memory_gib=self.memory_gib, task_memory_gib=self.task_memory_gib)
         if self.cpus_per_task < 0 or self.task_memory_gib < 0:
             raise ConfigError(
@@ -324,10 +316,6 @@ class RunConfig:
     def key(self) -> str:
         return run_key(self)
 
-    def override(self, *sets) -> "RunConfig":
-        run, _ = apply_overrides(self, ExecConfig(), sets)
-        return run
-
 
 def _section_dict(obj) -> dict:
     return {f.name: (list(v) if isinstance(v := getattr(obj, f.name), tuple) else v) for f in fields(obj)}
@@ -340,7 +328,7 @@ def _section_from_dict(cls, d: dict, section: str):
     bad = sorted(set(d) - names)
     if bad:
         raise ConfigError(f"{section}: unknown field(s) {bad}; fields are {sorted(names)}")
-    return cls(**{k: _coerce(cls, k, v, f"{section}.{k}") for k, v in d.items()})
+    return cls(**{k: coerce(cls, k, v, f"{section}.{k}") for k, v in d.items()})
 
 
 def run_key(cfg: RunConfig) -> str:
@@ -349,43 +337,7 @@ def run_key(cfg: RunConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-# ---------------------------------------------------------------------------------------------------
-# overrides
-# ---------------------------------------------------------------------------------------------------
-def _field_map() -> dict[str, tuple[str, str]]:
-    """Every accepted key -> (section, field): "section.field" always, bare "field" when unique."""
-    out: dict[str, tuple[str, str]] = {}
-    seen: dict[str, list[str]] = {}
-    for s, cls in SECTIONS.items():
-        for f in fields(cls):
-            out[f"{s}.{f.name}"] = (s, f.name)
-            seen.setdefault(f.name, []).append(s)
-    for name, secs in seen.items():
-        if len(secs) == 1:
-            out[name] = (secs[0], name)
-    return out
-
-
-FIELD_MAP = _field_map()
-
-
-def canonical_key(key: str) -> str:
-    """ "lr" -> "train.lr"; "train.lr" -> "train.lr"; ConfigError for an unknown key."""
-    k = key.strip().replace("-", "_")
-    if k not in FIELD_MAP:
-        ambiguous = [f"{s}.{k}" for s, cls in SECTIONS.items() if k in {f.name for f in fields(cls)}]
-        if ambiguous:
-            raise ConfigError(f"{key!r} is a field of several sections; write one of {ambiguous}")
-        near = sorted(n for n in FIELD_MAP if "." in n and (k in n or n.split(".")[1].startswith(k[:3])))[:8]
-        raise ConfigError(
-            f"unknown setting {key!r}"
-            + (f"; did you mean one of {near}?" if near else "; `sonnet-jax config --list` lists every key")
-        )
-    s, f = FIELD_MAP[k]
-    return f"{s}.{f}"
-
-
-def _coerce(cls, name: str, value: Any, where: str):
+def coerce(cls, name: str, value: Any, where: str):
     """A TOML/JSON/CLI value for field `name` of `cls`, converted to the field's type."""
     hint = typing.get_type_hints(cls)[name]
     origin = typing.get_origin(hint)
@@ -441,227 +393,3 @@ def _scalar(t, value: Any, where: str):
             raise ConfigError(f"{where}: expected text, got {value!r}")
         return str(value)
     raise TypeError(f"unsupported field type {t}")
-
-
-def parse_set(item: str) -> tuple[str, str]:
-    """ "train.lr=1e-3" -> ("train.lr", "1e-3")."""
-    if "=" not in item:
-        raise ConfigError(f"--set wants KEY=VALUE (e.g. train.lr=1e-3), got {item!r}")
-    k, v = item.split("=", 1)
-    return canonical_key(k), v
-
-
-def apply_overrides(run: RunConfig, exe: ExecConfig, sets) -> tuple[RunConfig, ExecConfig]:
-    """Apply overrides: an iterable of "KEY=VALUE" strings or (key, value) pairs, or a mapping."""
-    items = sets.items() if isinstance(sets, dict) else sets
-    per: dict[str, dict] = {s: {} for s in SECTIONS}
-    for it in items:
-        k, v = parse_set(it) if isinstance(it, str) else (canonical_key(it[0]), it[1])
-        s, f = k.split(".")
-        per[s][f] = _coerce(SECTIONS[s], f, v, k)
-    parts = {s: (replace(getattr(run, s), **per[s]) if per[s] else getattr(run, s)) for s in ("data", "model", "train")}
-    return RunConfig(**parts), (replace(exe, **per["exec"]) if per["exec"] else exe)
-
-
-def describe_keys() -> str:
-    """Every override key with its default and doc comment (`sonnet-jax config --list`)."""
-    import inspect
-
-    lines = []
-    for s, cls in SECTIONS.items():
-        src = inspect.getsource(cls).splitlines()
-        docs = {}
-        for line in src:
-            t = line.strip()
-            if ":" in t and "#" in t and not t.startswith(("def", "#", "@")):
-                docs[t.split(":")[0].strip()] = t.split("#", 1)[1].strip()
-        for f in fields(cls):
-            d = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            lines.append(f"{s}.{f.name} = {d!r}" + (f"    # {docs[f.name]}" if f.name in docs else ""))
-    return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------------------------
-# presets
-# ---------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Preset:
-    """A RunConfig and ExecConfig for every model, with per-model overrides (model name -> {key: value})."""
-
-    run: RunConfig
-    exec: ExecConfig
-    per_model: dict = field(default_factory=dict)
-    doc: str = ""
-
-
-_TINY_MODEL = ModelConfig(w=1 / 16, gamma=4, tcn_filters=4, tcn_kernel=3, tcn_dilations=(1, 2))
-# the linear baselines keep the paper's gamma at the small presets (their design matrix is scaled)
-_LINEAR = {"model.gamma": 100}
-
-# The quick SoNNETs train at lr 3e-3: at 1e-3 about half of the demo's SoNNET folds were still
-# improving at a 20-epoch cap; at 3e-3 every fold stops early within 30 epochs (docs/demo.md). The
-# TCNs keep lr 1e-3 (3e-3 did not shorten them); their slowest demo fold stops after 54 epochs.
-_QUICK_SONNET = {"train.lr": 3e-3}
-
-PRESETS: dict[str, Preset] = {
-    "tiny": Preset(
-        RunConfig(
-            DataConfig(fps=2.5, drop=("face",), synth="tiny"),
-            _TINY_MODEL,
-            TrainConfig(batch_size=16, max_epochs=3, patience=2),
-        ),
-        ExecConfig(eval_batch=64),
-        per_model={"svm": _LINEAR, "logistic-sgd": _LINEAR},
-        doc="tests: a few small sessions, tiny widths, 3 epochs",
-    ),
-    # XLA's CPU convolutions cost about the same for 1-16 channels and scale with the T x F map, so
-    # the quick preset shrinks the map (2.5 fps: 15 frames; no face keypoints: 33 of 173 columns) as
-    # well as the filters. Its training recipe is not the paper's: a 2-core box cannot afford 30
-    # epochs of batch 128 at lr 1e-4; lr 1e-3 with class-balanced BCE and the output bias at the
-    # training prior keeps the small models from collapsing to "always feed" (docs/models.md). Every
-    # neural model trains at batch 32 with patience 4 and a 60-epoch cap, which early stopping on
-    # validation loss ends every fold of the demo before.
-    "quick": Preset(
-        RunConfig(
-            DataConfig(fps=2.5, drop=("face",), synth="quick"),
-            ModelConfig(w=0.125, gamma=10, tcn_filters=16),
-            TrainConfig(lr=1e-3, batch_size=32, max_epochs=60, patience=4, prior_bias=True, class_weight="balanced"),
-        ),
-        ExecConfig(eval_batch=256),
-        per_model={
-            "svm": _LINEAR,
-            "logistic-sgd": _LINEAR,
-            "triplet-sonnet": _QUICK_SONNET,
-            "couplet-sonnet": _QUICK_SONNET,
-        },
-        doc="the demo: 2-core box, quick synthetic sessions, small widths",
-    ),
-    # The paper's text (section "Model Evaluation"): Adam lr 1e-4, batch 128, early stopping on
-    # validation loss with patience 10, gamma 100, w = 2, 15 fps, L2 1e-4 on the SoNNET convs.
-    "paper": Preset(
-        RunConfig(DataConfig(fps=15.0), ModelConfig(), TrainConfig()),
-        ExecConfig(eval_batch=256),
-        doc="the paper's text",
-    ),
-    # The reference code as its job scripts ran it (empriselab/social-dining src/models/
-    # interleaved_net.py, tcn_model.py, train_*.sbatch): Adam with ExponentialDecay(1e-3, 1000, 0.5)
-    # (continuous), batch 128, patience 10 on validation loss, the checkpoint of the best validation
-    # F1, seed 42, and no L2: every SoNNET conv and both hidden Dense layers carry an l2(l2_value)
-    # regulariser, but PazNet's l2_value defaults to 0 and the call that builds it does not pass the
-    # script's --l2_value (1e-4, used in file names only); the TCN has none (errata variant l2-arg:
-    # what 1e-4 would have done).
-    "reference": Preset(
-        RunConfig(
-            DataConfig(fps=15.0),
-            ModelConfig(l2=0.0, l2_dense=True),
-            TrainConfig(
-                lr=1e-3,
-                lr_schedule="exponential",
-                lr_decay_steps=1000,
-                lr_decay_rate=0.5,
-                checkpoint_criterion="val_f1",
-                seed=42,
-            ),
-        ),
-        ExecConfig(eval_batch=256),
-        doc="the reference code as run",
-    ),
-}
-
-# The reference code's behaviours beyond its arguments (shared/reference/models.md), each a setting in
-# its reference position: the TCN runs' (src/models/tcn_model.py) and the SoNNET runs'
-# (src/models/interleaved_net.py) differ; the rest is Keras' own (val_loss, get_f1, Adam, --epoch).
-AS_RAN = {
-    "common": {
-        "train.val_loss_l2": True,
-        "train.checkpoint_f1": "batch-mean",
-        "train.adam_eps": 1e-7,
-        "train.max_epochs": 1000,
-    },
-    "tcn": {
-        "train.validation": "test-session",
-        "train.scaler_granularity": "frame-column",
-        "train.scaler_fit": "all",
-        "train.val_split": "reference",
-    },
-    "sonnet": {"data.bite_alignment": "reference", "train.val_split": "reference"},
-    # the linear baselines (src/models/ml_models.py): a MinMaxScaler per (diner, frame, column) fitted
-    # on all windows, the bite features once and raw, SGDClassifier's defaults (no validation share),
-    # 30 fps windows (organize_data is called without the 15 fps flag): needs a 30 fps window cache
-    "baseline": {
-        "train.scale": "minmax",
-        "train.scaler_fit": "all",
-        "train.scale_bite": False,
-        "model.gamma": 1,
-        "model.svm_early_stopping": False,
-        "data.fps": 30.0,
-    },
-}
-
-# What each switch reproduces, in a few words (the report's one-line summary; README "Differences
-# from the reference pipeline" has the long form with each behaviour's file).
-AS_RAN_DOC = {
-    "train.validation": "TCNs stopped and checkpointed on the test session",
-    "train.scaler_granularity": "TCN scaler per (frame, column)",
-    "train.scaler_fit": "scaler fitted on all windows (TCNs, linear baselines)",
-    "train.val_split": "80/20 splits replayed from seed 42",
-    "train.scale": "baselines min-max scaled",
-    "train.scale_bite": "baselines' bite features unscaled",
-    "model.gamma": "baselines' bite features once",
-    "model.svm_early_stopping": "baselines without a validation share",
-    "data.fps": "baselines at 30 fps",
-    "data.bite_alignment": "SoNNETs given other windows' bite features",
-    "train.val_loss_l2": "L2 in the validation loss (0 as run)",
-    "train.checkpoint_f1": "batch-mean F1 checkpoint",
-    "train.adam_eps": "Keras' Adam epsilon",
-    "train.max_epochs": "1000-epoch cap",
-}
-
-
-def as_ran_settings(model: str) -> dict:
-    """The switches that turn `model` at the reference preset into the reference code as it ran."""
-    if model in ("svm", "logistic-sgd"):
-        return dict(AS_RAN["baseline"])
-    kind = "tcn" if "tcn" in model else ("sonnet" if "sonnet" in model else None)
-    return {**AS_RAN["common"], **(AS_RAN[kind] if kind else {})} if model in NEURAL_MODELS else {}
-
-
-_REF = PRESETS["reference"]
-PRESETS["reference-as-ran"] = Preset(
-    apply_overrides(_REF.run, _REF.exec, AS_RAN["common"])[0],
-    _REF.exec,
-    per_model={
-        m: {k: v for k, v in as_ran_settings(m).items() if k not in AS_RAN["common"]}
-        for m in NEURAL_MODELS + ("svm", "logistic-sgd")
-    },
-    doc="the reference code as it ran: `reference` plus its hidden test-session selection, bite slip, "
-    "all-window per-frame TCN scaler, replayed 80/20 splits, batch-mean F1, Keras' Adam eps and epoch "
-    "cap, and the baselines' all-window min-max scaler, raw bite features, SGD defaults and 30 fps",
-)
-PRESET_NAMES = tuple(PRESETS)
-
-
-def get_preset(name: str) -> Preset:
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; choose from {list(PRESETS)}")
-    return PRESETS[name]
-
-
-def resolve(preset: str, model: str, sets=()) -> tuple[RunConfig, ExecConfig]:
-    """The (RunConfig, ExecConfig) of `model` at `preset` with overrides `sets` applied last."""
-    p = get_preset(preset)
-    _choice("model", "name", model, ALL_MODELS)
-    run = replace(p.run, model=replace(p.run.model, name=model))
-    run, exe = apply_overrides(run, p.exec, p.per_model.get(model, {}))
-    return apply_overrides(run, exe, sets)
-
-
-def check_model_name(run: RunConfig, model: str) -> None:
-    """ConfigError when ``model.name`` was overridden (``--set model.name``) to another model than the
-    one the command was asked for (``--model``): that one would be trained under the asked model's
-    name (runs and reports label it by ``--model``)."""
-    if run.model.name != model:
-        raise ConfigError(
-            f"model.name={run.model.name!r} contradicts --model {model}: choose the model with --model, "
-            "not with --set model.name"
-        )

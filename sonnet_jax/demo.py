@@ -27,7 +27,6 @@ def run_demo(
     nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
     from dataclasses import asdict
 
-    from sonnet_jax.config import resolve
     from sonnet_jax.data.session import read_meta
     from sonnet_jax.data.synth import write_synth
     from sonnet_jax.data.synth_config import SynthConfig
@@ -35,6 +34,7 @@ def run_demo(
     from sonnet_jax.eval.audit import audit_cache, write_audit
     from sonnet_jax.eval.report import build_report
     from sonnet_jax.ops import onednn
+    from sonnet_jax.presets import resolve
     from sonnet_jax.sweep.data import same_params
     from sonnet_jax.train.runners import run_loso
 

@@ -46,7 +46,7 @@ def tiny_cache(root):
 
 def tiny_run(model="triplet-sonnet", **sets):
     """(RunConfig, ExecConfig) of the tiny preset at the tiny cache's 5 fps, with `sets` applied."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     return resolve("tiny", model, {"data.fps": 5.0, **sets})
 

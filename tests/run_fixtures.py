@@ -11,10 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sonnet_jax.config import ExecConfig, resolve
+from sonnet_jax.config import ExecConfig
 from sonnet_jax.data.cache import load_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.ops.conv import ConvSpec
+from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.engine import fit_minmax, uses_scaling
 from sonnet_jax.train.folds import FoldPlan

@@ -213,7 +213,7 @@ def _fake_run(root, model, nmcc, acc, *, pred_pos=0.7, epochs=(5, 20), max_epoch
         "per_fold": per,
     }
     (d / "summary.json").write_text(json.dumps(summary))
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     run, _ = resolve("quick", model, {"train.max_epochs": max_epochs, "train.class_weight": class_weight})
     (d / "config.json").write_text(json.dumps({"format": "sonnet-jax-run/1", "run": run.to_dict()}))

@@ -2,11 +2,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax.config import resolve
 from sonnet_jax.data.cache import Windows
 from sonnet_jax.data.errors import DataError
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.models import baselines as B
+from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train import runners
 

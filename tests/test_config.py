@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from sonnet_jax import config as C
-from sonnet_jax.config import ConfigError, ExecConfig, RunConfig, apply_overrides, resolve, run_key
+from sonnet_jax.config import ConfigError, ExecConfig, RunConfig, run_key
+from sonnet_jax.overrides import apply_overrides, canonical_key, describe_keys, override
+from sonnet_jax.presets import PRESETS, resolve
 from tests.conftest import tiny_cache, tiny_run
 
 
@@ -455,7 +457,7 @@ def test_one_override_syntax_cli_and_toml_alike():
         },
     )
     assert same == run and exe2 == exe
-    assert C.canonical_key("batch-size") == "train.batch_size"
+    assert canonical_key("batch-size") == "train.batch_size"
 
 
 @pytest.mark.parametrize(
@@ -481,7 +483,7 @@ def test_bad_overrides_are_refused_by_name(item, msg):
 
 
 def test_presets_are_configs_and_the_reference_recipe_is_the_code_as_run():
-    assert set(C.PRESETS) == {"tiny", "quick", "paper", "reference", "reference-as-ran"}
+    assert set(PRESETS) == {"tiny", "quick", "paper", "reference", "reference-as-ran"}
     paper, _ = resolve("paper", "triplet-sonnet")
     ref, _ = resolve("reference", "triplet-sonnet")
     assert (
@@ -515,12 +517,12 @@ def test_run_key_is_the_run_config_alone():
     other_exec = dataclasses.replace(exe, strategy="sequential", fold_chunk=3, conv_impl="im2col")
     assert run_key(run) == run_key(RunConfig.from_dict(json.loads(json.dumps(run.to_dict()))))
     assert other_exec != exe  # exec settings are not part of the key: nothing to compare them with
-    assert run_key(run) != run_key(run.override("train.lr=0.5"))
+    assert run_key(run) != run_key(override(run, "train.lr=0.5"))
     # a baseline's key ignores what it does not read
     svm, _ = resolve("tiny", "svm")
-    assert run_key(svm) == run_key(svm.override("train.lr=0.5", "model.w=3")) != run_key(svm.override("gamma=3"))
+    assert run_key(svm) == run_key(override(svm, "train.lr=0.5", "model.w=3")) != run_key(override(svm, "gamma=3"))
     af, _ = resolve("tiny", "always-feed")
-    assert run_key(af) == run_key(af.override("gamma=3", "train.seed=9")) != run_key(af.override("drop=gaze"))
+    assert run_key(af) == run_key(override(af, "gamma=3", "train.seed=9")) != run_key(override(af, "drop=gaze"))
 
 
 def test_resume_under_another_exec_config(cache, tmp_path):
@@ -534,7 +536,7 @@ def test_resume_under_another_exec_config(cache, tmp_path):
     assert s1 == s2
     assert json.loads((tmp_path / "r" / "config.json").read_text())["exec"]["eval_batch"] == 7
     with pytest.raises(OutputError, match="different configuration"):
-        run_loso(cache, run.override("gamma=3"), tmp_path / "r", exe, quiet=True)
+        run_loso(cache, override(run, "gamma=3"), tmp_path / "r", exe, quiet=True)
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep")
     with pytest.raises(OutputError, match="not a sonnet-jax run"):
@@ -543,7 +545,7 @@ def test_resume_under_another_exec_config(cache, tmp_path):
 
 
 def test_describe_keys_lists_every_field_with_its_doc():
-    text = C.describe_keys()
+    text = describe_keys()
     for s, cls in C.SECTIONS.items():
         for f in dataclasses.fields(cls):
             assert f"{s}.{f.name} = " in text

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sonnet_jax.config import resolve
 from sonnet_jax.data.cache import load_windows
 from sonnet_jax.data.windows import clean_features
 from sonnet_jax.deploy.export import export_bundle
 from sonnet_jax.models.registry import MODEL_NAMES
+from sonnet_jax.presets import resolve
 from sonnet_jax.runtime import BundleError, Predictor, SpecMismatchError, clean_frames, load_bundle, read_safetensors
 from sonnet_jax.runtime.manifest import manifest_digest
 from sonnet_jax.spec import FEATURE_GROUPS, FeatureSpec

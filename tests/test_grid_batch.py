@@ -8,10 +8,10 @@ import jax
 import numpy as np
 import pytest
 
-from sonnet_jax.config import resolve
 from sonnet_jax.data.cache import load_windows
 from sonnet_jax.data.windows import build_windows
 from sonnet_jax.models.registry import get_model
+from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.engine import Engine
 from sonnet_jax.train.folded_gamma import fold_bite_rows, foldable, unfold_bite_rows

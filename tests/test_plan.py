@@ -107,7 +107,7 @@ def tiny_cache(tmp_path_factory):
 @pytest.mark.slow
 def test_plan_wires_calibration_into_projection(tiny_cache, monkeypatch):
     """plan_run calibrates at the run's own chunk and shapes and hands the measured step to projection."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     seen = {}
 
@@ -161,7 +161,7 @@ def test_plan_command_and_loso_dry_run_train_nothing(tiny_cache, tmp_path, capsy
 @pytest.mark.slow
 def test_real_calibration_is_finite(tiny_cache):
     """The calibration runs the engine's own compiled epoch (a few steps) and times it."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
     from sonnet_jax.train.runners import fold_plans, load_run_data, make_engine
 
     run, exe = resolve("tiny", "triplet-tcn", {"data.fps": 5.0})

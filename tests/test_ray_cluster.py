@@ -33,7 +33,7 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run_exe():
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     return resolve("tiny", "triplet-tcn", {"data.fps": 5.0, "exec.fold_chunk": 2, "train.max_epochs": 2})
 

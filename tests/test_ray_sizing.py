@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from sonnet_jax.config import ConfigError, resolve
+from sonnet_jax.config import ConfigError
+from sonnet_jax.presets import resolve
 
 GIB = 2**30
 ROOT = Path(__file__).resolve().parent.parent

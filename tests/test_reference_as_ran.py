@@ -19,7 +19,8 @@ from sklearn.model_selection import KFold, train_test_split
 from sklearn.preprocessing import MinMaxScaler
 
 from sonnet_jax import config as C
-from sonnet_jax.config import resolve
+from sonnet_jax.overrides import override
+from sonnet_jax.presets import resolve
 from tests.conftest import tiny_cache, tiny_run
 
 ERRATA = Path(__file__).resolve().parent.parent / "sweeps" / "errata.toml"
@@ -50,7 +51,7 @@ def test_reference_presets_give_every_model_l2_zero_and_the_errata_keep_the_argu
     assert all(v["model.l2"] == 1e-4 and v["train.val_loss_l2"] for v in l2.values())
     assert "val-loss-l2" not in {p.variant for p in points}  # at L2 0 it would change nothing
     ref, _ = resolve("reference", "triplet-sonnet")
-    assert foldable(ref) is None and "l2_dense" in foldable(ref.override("model.l2=1e-4"))
+    assert foldable(ref) is None and "l2_dense" in foldable(override(ref, "model.l2=1e-4"))
 
 
 @pytest.mark.slow
@@ -165,7 +166,7 @@ def test_reference_split_replay_equals_sklearn_in_the_reference_call_sequence(ca
     oracle = _oracle_splits(w.label, w.session, seed=42)
     assert {p.test_session: p.val_idx.tolist() for p in fold_plans(w, run)} == {s: oracle[s][1] for s in ("02", "04")}
     other = _oracle_splits(w.label, w.session, seed=7)
-    plans7 = fold_plans(w, run.override("train.seed=7"))
+    plans7 = fold_plans(w, override(run, "train.seed=7"))
     assert plans7[0].val_idx.tolist() == other["02"][1] != oracle["02"][1]
 
 

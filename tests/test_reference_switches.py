@@ -14,8 +14,10 @@ from sklearn.metrics import f1_score
 from sklearn.preprocessing import MinMaxScaler
 
 from sonnet_jax import config as C
-from sonnet_jax.config import resolve, run_key
+from sonnet_jax.config import run_key
 from sonnet_jax.data.windows import reference_bite_source
+from sonnet_jax.overrides import override
+from sonnet_jax.presets import as_ran_settings, resolve
 from tests.conftest import tiny_cache, tiny_run
 
 
@@ -43,7 +45,7 @@ def test_reference_as_ran_is_reference_plus_every_switch(capsys):
     for m in C.NEURAL_MODELS:
         ref, _ = resolve("reference", m)
         ran, _ = resolve("reference-as-ran", m)
-        assert run_key(ran) == run_key(ref.override(*(f"{k}={v}" for k, v in C.as_ran_settings(m).items())))
+        assert run_key(ran) == run_key(override(ref, *(f"{k}={v}" for k, v in as_ran_settings(m).items())))
         assert ran.train.max_epochs == 1000 and ran.train.adam_eps == 1e-7 and ran.train.val_loss_l2
         assert ran.train.checkpoint_f1 == "batch-mean"
         tcn = "tcn" in m
@@ -126,12 +128,12 @@ def test_test_session_validation_leaves_the_trained_windows_alone(cache):
 
     run, _ = _run("triplet-tcn")
     w, _ = load_run_data(cache, run)
-    a, b = fold_plans(w, run), fold_plans(w, run.override("train.validation=test-session"))
+    a, b = fold_plans(w, run), fold_plans(w, override(run, "train.validation=test-session"))
     for p, q in zip(a, b):
         assert np.array_equal(p.train_idx, q.train_idx) and np.array_equal(q.val_idx, p.test_idx)
         assert not np.isin(p.val_idx, p.test_idx).any()
     svm, _ = _run("svm")  # a baseline trains on train + val: it never takes the test session as validation
-    for p in fold_plans(w, svm.override("train.validation=test-session")):
+    for p in fold_plans(w, override(svm, "train.validation=test-session")):
         assert not np.isin(p.val_idx, p.test_idx).any()
 
 
@@ -179,7 +181,7 @@ def test_reference_bite_alignment_reaches_training_and_validation_not_test(cache
     p = plans[1]
     src = np.asarray(_oracle_pairing(w.label, w.session, p.test_session))
     assert (src != np.arange(len(w))).any()
-    arun = run.override("data.bite_alignment=aligned")
+    arun = override(run, "data.bite_alignment=aligned")
     from sonnet_jax.train.runners import load_run_data
 
     w2, spec = load_run_data(cache, arun)
@@ -233,7 +235,7 @@ def test_scaler_fit_all_is_one_scaler_for_every_fold_and_reaches_the_folds(cache
     from sonnet_jax.train.scheduler import train_folds
 
     run, exe = _run("triplet-tcn", **{"train.scaler_fit": "all", "train.scaler_granularity": "frame-column"})
-    eng, w, plans = _engine(cache, run.override("train.max_epochs=1"), exe)
+    eng, w, plans = _engine(cache, override(run, "train.max_epochs=1"), exe)
     res, _ = train_folds(eng, plans, n_slots=len(plans))
     los = [r.scaler["lo"] for r in res]
     assert los[0].shape == (3, w.x.shape[2], w.x.shape[3]) and all(np.array_equal(los[0], a) for a in los)
@@ -249,7 +251,7 @@ def test_val_loss_l2_adds_the_penalty_to_the_validation_loss(cache):
     base, exe = _run("triplet-sonnet", **{"model.l2": 0.05})
     vals = {}
     for on in (False, True):
-        eng, w, plans = _engine(cache, base.override(f"train.val_loss_l2={on}"), exe)
+        eng, w, plans = _engine(cache, override(base, f"train.val_loss_l2={on}"), exe)
         p = plans[0]
         st = _slot(eng.init_fold(p.fold_id, p.train_idx))
         sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
@@ -290,7 +292,7 @@ def test_batch_mean_f1_reaches_the_validation_scores(cache):
     base, exe = _run("triplet-tcn", **{"train.batch_size": 4})
     out = {}
     for mode in ("global", "batch-mean"):
-        eng, w, plans = _engine(cache, base.override(f"train.checkpoint_f1={mode}"), exe)
+        eng, w, plans = _engine(cache, override(base, f"train.checkpoint_f1={mode}"), exe)
         p = plans[0]
         st = _slot(eng.init_fold(p.fold_id, p.train_idx))
         sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))

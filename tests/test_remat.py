@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from sonnet_jax.config import resolve
+from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
 
 

@@ -20,9 +20,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax.config import resolve
 from sonnet_jax.data.cache import load_windows
 from sonnet_jax.data.windows import build_windows
+from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train import rundir as R
 from sonnet_jax.train.engine import Engine

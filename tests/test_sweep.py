@@ -528,8 +528,9 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
 
 def test_quick_sweep_runs_what_the_demo_runs():
     """sweeps/quick.toml and the demo resolve every model to the same RunConfig (the quick preset)."""
-    from sonnet_jax.config import resolve, run_key
+    from sonnet_jax.config import run_key
     from sonnet_jax.demo import DEMO_MODELS
+    from sonnet_jax.presets import resolve
 
     cfg = S.load_sweep(SWEEPS / "quick.toml")
     assert cfg.preset == "quick" and set(cfg.grid["model"]) == set(DEMO_MODELS)

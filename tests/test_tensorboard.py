@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sonnet_jax.config import resolve
 from sonnet_jax.data.windows import build_windows
 from sonnet_jax.eval.metrics import METRIC_NAMES
 from sonnet_jax.io import tensorboard as TB
+from sonnet_jax.presets import resolve
 from tests.conftest import make_sessions
 
 pytest.importorskip("tensorboardX", reason="the [tensorboard] extra writes the event files")

@@ -2,9 +2,10 @@ import jax
 import numpy as np
 import pytest
 
-from sonnet_jax.config import ConfigError, resolve
+from sonnet_jax.config import ConfigError
 from sonnet_jax.data.cache import load_windows
 from sonnet_jax.data.windows import build_windows
+from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.engine import Engine, fit_minmax
 from sonnet_jax.train.folds import epoch_batches, plan_folds

@@ -106,7 +106,7 @@ def _run_dir(root, model, nmcc, acc):
         "per_fold": per,
     }
     (d / "summary.json").write_text(json.dumps(summary))
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     run, _ = resolve("quick", model)
     (d / "config.json").write_text(json.dumps({"format": "sonnet-jax-run/1", "run": run.to_dict()}))
@@ -160,7 +160,7 @@ def test_the_report_of_too_few_sessions_is_not_distinguishable(tmp_path):
 def test_report_line_names_the_reference_behaviours_each_run_reproduces():
     """The line beside Table 2 reads each run's own settings: a reference-as-ran TCN shows the TCN
     switches on for that model, a default SoNNET none, and every switch is named either way."""
-    from sonnet_jax.config import AS_RAN, AS_RAN_DOC, resolve
+    from sonnet_jax.presets import AS_RAN, AS_RAN_DOC, resolve
 
     def fake(preset, model, sets=()):
         return {"config": {"model": model, "run": resolve(preset, model, sets)[0].to_dict()}}

@@ -8,7 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sonnet_jax.config import PRESET_NAMES
+from sonnet_jax.presets import PRESET_NAMES
 
 PRESETS = PRESET_NAMES
 # shorthand flags, each the same as one --set
@@ -73,7 +73,7 @@ def cache_fps(cache) -> float | None:
 
 def resolve_args(a, model: str, cache=None):
     """(RunConfig, ExecConfig) of a command's arguments; data.fps follows the cache unless --set."""
-    from sonnet_jax.config import check_model_name, resolve
+    from sonnet_jax.presets import check_model_name, resolve
 
     sets = list(a.sets or [])
     fps = cache_fps(cache) if cache is not None else None

@@ -180,7 +180,8 @@ def cmd_report(a) -> int:
 
 
 def cmd_config(a) -> int:
-    from sonnet_jax.config import describe_keys, run_key
+    from sonnet_jax.config import run_key
+    from sonnet_jax.overrides import describe_keys
 
     if a.list:
         print(describe_keys())

@@ -22,7 +22,8 @@ import jax
 import numpy as np
 
 from sonnet_jax.arch import MODEL_NAMES
-from sonnet_jax.config import ModelConfig, resolve
+from sonnet_jax.config import ModelConfig
+from sonnet_jax.presets import resolve
 
 from . import sonnet, tcn
 

@@ -44,17 +44,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sonnet_jax.config import (
-    ALL_MODELS,
-    PRESET_NAMES,
-    ConfigError,
-    ExecConfig,
-    RunConfig,
-    canonical_key,
-    reads,
-    resolve,
-    run_key,
-)
+from sonnet_jax.config import ALL_MODELS, SECTIONS, ConfigError, ExecConfig, RunConfig, reads, run_key
+from sonnet_jax.eval.metrics import METRIC_NAMES
+from sonnet_jax.overrides import canonical_key
+from sonnet_jax.presets import PRESET_NAMES, resolve
 
 AXIS_ORDER = ("model", "gamma", "lr", "drop", "seed")
 FOLD_COLUMNS = (
@@ -204,8 +197,6 @@ def _at_preset(raw: dict, preset: str, src) -> dict:
 
 def _flat(table: dict) -> dict:
     """TOML dotted keys (``train.lr = ...`` or ``[options.train]``) parse as nested tables: flatten them."""
-    from sonnet_jax.config import SECTIONS
-
     out = {}
     for k, v in table.items():
         if k in SECTIONS and isinstance(v, dict):
@@ -298,8 +289,6 @@ def sweep_from_dict(raw: dict, source: str = "<sweep>", preset: str | None = Non
             raise _err(src, f"[select] key {k!r} unknown; allowed: criterion, over, metric")
     if select.get("criterion", "val_loss") not in CRITERIA:
         raise _err(src, f"[select] criterion must be one of {list(CRITERIA)}, got {select['criterion']!r}")
-    from sonnet_jax.eval.metrics import METRIC_NAMES
-
     if select.get("metric", "nmcc") not in METRIC_NAMES:
         raise _err(src, f"[select] metric must be one of {list(METRIC_NAMES)}, got {select['metric']!r}")
     cfg = SweepConfig(

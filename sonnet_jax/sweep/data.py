@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
-from sonnet_jax.config import DataConfig, ExecConfig, apply_overrides, get_preset
+from sonnet_jax.config import DataConfig, ExecConfig
+from sonnet_jax.data.session import read_meta
+from sonnet_jax.data.synth import write_synth
+from sonnet_jax.data.synth_config import SynthConfig
+from sonnet_jax.data.windows import build_windows
 from sonnet_jax.io.atomic import jsonable
 from sonnet_jax.io.locks import FileLock
+from sonnet_jax.overrides import apply_overrides
+from sonnet_jax.presets import get_preset
 from sonnet_jax.sweep.config import SweepConfig
 
 
@@ -26,8 +33,6 @@ def same_params(a, b) -> bool:
 
 def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bool = False) -> Path:
     """The window cache every point reads (built once, under a lock, when the sweep makes it)."""
-    from sonnet_jax.data.windows import build_windows
-
     dcfg = sweep_data_config(cfg)
     fps = dcfg.fps
     source = data if data is not None else cfg.data.get("source", "synth")
@@ -44,12 +49,6 @@ def prepare_data(cfg: SweepConfig, out: Path, data: str | None = None, quiet: bo
         cache_dir = droot / f"windows-{p.name}-{fps:g}fps"
         with FileLock(droot.parent / f".{droot.name}.lock", wait=True):
             return build_windows(p, cache_dir, fps=fps, overwrite=True, progress=not quiet).resolve()
-    from dataclasses import asdict
-
-    from sonnet_jax.data.session import read_meta
-    from sonnet_jax.data.synth import write_synth
-    from sonnet_jax.data.synth_config import SynthConfig
-
     scfg = SynthConfig.preset(dcfg.synth, seed=dcfg.synth_seed)
     sdir = droot / f"synth-{dcfg.synth}-seed{dcfg.synth_seed}"
     droot.mkdir(parents=True, exist_ok=True)

@@ -26,10 +26,11 @@ import sys
 import time
 from pathlib import Path
 
-from sonnet_jax.config import PRESET_NAMES, ConfigError
+from sonnet_jax.config import ConfigError
 from sonnet_jax.io.atomic import write_bytes, write_json
 from sonnet_jax.io.locks import FileLock
 from sonnet_jax.io.outdir import check_output
+from sonnet_jax.presets import PRESET_NAMES
 from sonnet_jax.sweep.config import Point, SweepConfig, canonical_json, expand_grid, load_sweep, sweep_from_dict
 from sonnet_jax.sweep.data import prepare_data
 from sonnet_jax.sweep.results import is_done, point_dir, write_results

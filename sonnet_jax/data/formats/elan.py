@@ -7,6 +7,7 @@ import warnings
 from pathlib import Path
 
 import pandas as pd
+import pympi  # pympi-ling
 
 from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.events import EVENT_COLUMNS, check_events
@@ -37,8 +38,6 @@ def load_eaf(path: str | os.PathLike, diner: str, *, required_tiers: tuple[str, 
     food_lifted values are lower-cased, '' becomes 'empty', and must be one of FOOD_LIFTED_VALUES.
     An annotation whose time slot is not defined in the file's TIME_ORDER, or has no time, is an error.
     """
-    import pympi  # pympi-ling
-
     path = Path(path)
     session, _ = check_diner(diner, f"{path}: diner")
     if not path.is_file():

@@ -26,6 +26,7 @@ from sonnet_jax.data.formats.rtgene import load_rtgene_csv
 from sonnet_jax.data.formats.speaking import find_speaking, load_speaking, load_speaking_status, speaking_of
 from sonnet_jax.data.labels import derive_labels, read_label_table
 from sonnet_jax.data.session import Session, write_sessions_dir
+from sonnet_jax.io.outdir import OutputError, check_output
 from sonnet_jax.spec import (
     FRAME_WIDTH,
     NO_SPEAKING_SESSIONS,
@@ -125,8 +126,6 @@ class _Inputs:
 
 def _check_out_dir(out_dir: Path, protect: tuple[Path, ...], overwrite: bool) -> None:
     """The output policy (sonnet_jax.io.outdir), checked before any input file is read."""
-    from sonnet_jax.io.outdir import OutputError, check_output
-
     if check_output(out_dir, "sessions", protect=protect, what="the sessions directory") == "same" and not overwrite:
         raise OutputError(
             f"{out_dir}: holds a sessions directory already; pass --overwrite to replace it, or choose another --out"

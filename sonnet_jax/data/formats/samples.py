@@ -3,6 +3,7 @@ the window-cache layout, read without executing code (docs/formats.md)."""
 
 from __future__ import annotations
 
+import codecs
 import os
 import pickle
 import warnings
@@ -10,6 +11,12 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+from numpy.lib import format as npformat
+
+try:
+    from numpy._core import multiarray  # numpy >= 2 (numpy.core is its deprecated alias)
+except ImportError:  # numpy 1.x
+    from numpy.core import multiarray
 
 from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.formats.common import check_diner
@@ -44,15 +51,9 @@ class _SampleUnpickler(pickle.Unpickler):
                 "dicts, lists, strings, numbers and None are allowed)"
             )
         if module == "_codecs":
-            import codecs
-
             return codecs.encode
         if name in ("ndarray", "dtype"):
             return getattr(np, name)
-        try:
-            from numpy._core import multiarray  # numpy >= 2 (numpy.core is its deprecated alias)
-        except ImportError:  # numpy 1.x
-            from numpy.core import multiarray
         return getattr(multiarray, name)
 
 
@@ -63,8 +64,6 @@ def read_sample_array(path: str | os.PathLike) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    from numpy.lib import format as npformat
-
     try:
         with open(path, "rb") as fh:
             version = npformat.read_magic(fh)
