@@ -9,7 +9,7 @@ Sections (one run, side by side; absolute numbers drift on shared machines, comp
    compiled first and then timed in --steps interleaved rounds ("vs Keras": median over rounds of
    the per-round ratio); GFLOP/s from XLA's cost analysis of the same step with ConvSpec("lax");
 3. N folds (default 8) in one vmapped step vs N sequential single-fold steps, at the quick preset
-   (its own window shape, w and batch size: sonnet_jax.config.PRESETS) and at paper T/F with a small
+   (its own window shape, w and batch size: sonnet_jax.presets.PRESETS) and at paper T/F with a small
    per-fold batch (--fold-batch) and --fold-w; the sequential steps use each of --seq-impls ("auto"
    = the per-shape CPU choice of conv.resolve_impl). All variants of a setting are compiled first,
    then timed in --rounds interleaved rounds (each once per round), and "vs sequential" is the

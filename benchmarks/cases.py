@@ -7,7 +7,7 @@ that order (most important first: the time budget skips from the end). Case type
 - :class:`KerasCase`: one fold's epoch of the Keras 3 reference (benchmarks/keras_case.py);
 - :class:`DemoCase`: the end-to-end demo (benchmarks/demo_case.py).
 
-Shapes (:data:`SHAPES`) name a project preset (sonnet_jax.config.PRESETS: its window frame rate,
+Shapes (:data:`SHAPES`) name a project preset (sonnet_jax.presets.PRESETS: its window frame rate,
 dropped feature groups, batch size and model widths) plus how many synthetic windows to hold.
 """
 

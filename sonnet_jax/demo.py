@@ -23,7 +23,7 @@ DEMO_MODELS = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "couplet-tcn
 def run_demo(
     out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: bool = False, seed: int | None = None
 ) -> str:
-    """Every model of `models` at `preset` (sonnet_jax.config.PRESETS: the demo is the quick preset,
+    """Every model of `models` at `preset` (sonnet_jax.presets.PRESETS: the demo is the quick preset,
     nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
     from dataclasses import asdict
 

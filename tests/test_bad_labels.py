@@ -127,7 +127,7 @@ def test_bad_events_are_refused(tmp_path, case, row, says):
         read_events_table(p)
     for s in says + [str(p)]:
         assert s in str(e.value), (s, str(e.value))
-    # a sessions directory's events.csv (windows, replay) goes through the same check (session.check_events)
+    # a sessions directory's events.csv (windows, replay) goes through the same check (events.check_events)
     with pytest.raises(DataError) as e2:
         load_events(tmp_path)
     # load_events reads start_ms / end_ms as numbers: 1e300 is quoted as pandas prints it

@@ -111,7 +111,7 @@ def _setting(run: dict, dotted: str):
 
 
 def as_ran_line(runs: list[dict]) -> str:
-    """One line: which of the reference code's hidden behaviours (config.AS_RAN) these runs
+    """One line: which of the reference code's hidden behaviours (presets.AS_RAN) these runs
     reproduce, per model kind, and where each is measured."""
     from sonnet_jax.presets import AS_RAN, AS_RAN_DOC, as_ran_settings
 

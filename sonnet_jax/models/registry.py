@@ -75,7 +75,7 @@ def param_count(variables) -> int:
 
 
 def model_config(name: str, preset: str = "paper", **fields) -> ModelConfig:
-    """The ModelConfig of model ``name`` at ``preset`` (sonnet_jax.config.PRESETS), with field overrides."""
+    """The ModelConfig of model ``name`` at ``preset`` (sonnet_jax.presets.PRESETS), with field overrides."""
     get_model(name)
     return replace(resolve(preset, name)[0].model, **fields)
 
