@@ -32,6 +32,7 @@ _STREAMS = ("length", "conversation", "bites", "annotations", "render", "gaps")
 
 
 def rngs(cfg: SynthConfig, idx: int) -> dict[str, np.random.Generator]:
+    """Session `idx`'s independent random streams, one per stage (_STREAMS), from `cfg.seed` alone."""
     ss = np.random.SeedSequence(entropy=int(cfg.seed), spawn_key=(int(idx),))
     return {k: np.random.default_rng(c) for k, c in zip(_STREAMS, ss.spawn(len(_STREAMS)))}
 

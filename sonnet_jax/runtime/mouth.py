@@ -15,7 +15,7 @@ measured from the target's OpenPose face keypoints, as the reference pipeline's 
   so the measure is the same for a near and a far diner. An adult's outer eye corners are about
   9 cm apart and a mouth opened for a bite 2-4 cm, so an open mouth measures about 0.2-0.45,
   a closed one below 0.1; talking and chewing stay lower than a bite. The default thresholds
-  sit between the synthetic generator's levels (sonnet_jax/data/synth.py: closed about 0.11,
+  sit between the synthetic generator's levels (sonnet_jax/data/synth_render.py: closed about 0.11,
   chewing and talking up to about 0.16, a bite's mouth_open about 0.25-0.33) and are
   settings: tune them on the robot's camera;
 - a point OpenPose did not find is NaN or (x, y) = (0, 0) (OpenPose writes zeros with
