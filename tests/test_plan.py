@@ -228,7 +228,7 @@ def test_projection_agrees_with_a_real_run(tiny_cache):
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"} | {"PYTHONPATH": str(root)}
     sets = {"data.fps": 5.0, "exec.fold_chunk": 1}
     code = (
-        "import json, sys; from sonnet_jax.config import resolve; from sonnet_jax.plan import plan_run; "
+        "import json, sys; from sonnet_jax.presets import resolve; from sonnet_jax.plan import plan_run; "
         f"run, exe = resolve('tiny', 'triplet-tcn', {sets!r}); p = plan_run(sys.argv[1], run, exe); "
         "print(json.dumps({k: p[k] for k in ('seconds_min', 'seconds_max', 'fold_epochs_typical')}))"
     )
