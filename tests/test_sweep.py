@@ -552,16 +552,16 @@ def test_grid_size_limit_and_plain_names(monkeypatch):
 def test_synthetic_data_is_not_regenerated_when_fresh(tmp_path, monkeypatch):
     """The freshness check compares the generator's settings canonically (JSON lists vs tuples):
     a second start reuses the sessions instead of generating them again."""
-    import sonnet_jax.data.synth as synth
+    import sonnet_jax.sweep.data as sweep_data
 
     calls = []
-    real = synth.write_synth
+    real = sweep_data.write_synth
 
     def spy(*a, **k):
         calls.append(a[0])
         return real(*a, **k)
 
-    monkeypatch.setattr(synth, "write_synth", spy)
+    monkeypatch.setattr(sweep_data, "write_synth", spy)  # the name the sweep calls
     cfg = S.sweep_from_dict(
         {"name": "fresh", "preset": "tiny", "data": {"source": "synth", "seed": 1}, "grid": {"model": ["always-feed"]}}
     )
