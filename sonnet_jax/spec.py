@@ -125,10 +125,14 @@ class FeatureSpec:
     def uses_speaking(self) -> bool:
         return "speaking" in self.groups
 
-    def columns(self) -> list[int]:
-        """Column indices into the full 173-wide frame, in order."""
-        sl = group_slices()
-        return [i for g in self.groups for i in range(sl[g].start, sl[g].stop)]
+    def columns(self, within: tuple[str, ...] | None = None) -> list[int]:
+        """Column indices of this spec's groups, in order, into a frame holding the groups `within`
+        (in FEATURE_GROUPS order; default: all of them, the full 173-wide frame)."""
+        widths = dict(FEATURE_GROUPS)
+        start, at = {}, 0
+        for g in within if within is not None else tuple(widths):
+            start[g], at = at, at + widths[g]
+        return [i for g in self.groups for i in range(start[g], start[g] + widths[g])]
 
     def to_dict(self) -> dict:
         return {

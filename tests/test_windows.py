@@ -270,6 +270,22 @@ def test_feature_drop_and_speaking_sessions(sessions_dir, tmp_path):
         C.load_windows(out, FeatureSpec.from_drop((), fps=15.0))
 
 
+def test_columns_within_a_cache_of_fewer_groups_are_the_same_features():
+    """FeatureSpec.columns(within=have) picks, from a frame holding only the groups `have` (a cache
+    built with some dropped), the same values as columns() picks from the full 173-wide frame."""
+    frame = np.arange(FRAME_WIDTH) * 10
+    for have_drop, want_drop in [
+        ((), ("face",)),
+        (("face",), ("face", "gaze")),
+        (("body_face",), ("body_face", "speaking")),
+    ]:
+        have = FeatureSpec.from_drop(have_drop).groups
+        want = FeatureSpec.from_drop(want_drop)
+        stored = frame[FeatureSpec(groups=have).columns()]
+        np.testing.assert_array_equal(stored[want.columns(within=have)], frame[want.columns()])
+    assert FeatureSpec().columns() == list(range(FRAME_WIDTH))
+
+
 def test_bad_sources(tmp_path, sessions_dir):
     root, _, _ = sessions_dir
     with pytest.raises(DataError, match="no such"):

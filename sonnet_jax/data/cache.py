@@ -340,11 +340,5 @@ def load_windows(
         if not keep.all():
             w = w.take(np.nonzero(keep)[0])
     if spec.groups != have:
-        widths = dict(FEATURE_GROUPS)
-        offs, o = {}, 0
-        for g in have:
-            offs[g] = o
-            o += widths[g]
-        cols = np.concatenate([np.arange(offs[g], offs[g] + widths[g]) for g in spec.groups])
-        w.x = np.ascontiguousarray(w.x[..., cols])
+        w.x = np.ascontiguousarray(w.x[..., spec.columns(within=have)])
     return w, spec
