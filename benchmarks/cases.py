@@ -7,7 +7,7 @@ that order (most important first: the time budget skips from the end). Case type
 - :class:`KerasCase`: one fold's epoch of the Keras 3 reference (benchmarks/keras_case.py);
 - :class:`DemoCase`: the end-to-end demo (benchmarks/demo_case.py).
 
-Shapes (:data:`SHAPES`) name a project preset (sonnet_jax.config.PRESETS: its window frame rate,
+Shapes (:data:`SHAPES`) name a project preset (sonnet_jax.presets.PRESETS: its window frame rate,
 dropped feature groups, batch size and model widths) plus how many synthetic windows to hold.
 """
 
@@ -31,7 +31,7 @@ SHAPES = {
 def shape_spec(shapes: str):
     """(FeatureSpec, batch size) of a shapes key, from the preset's own RunConfig (every model of a
     preset shares the window shape; the batch is the preset's, not a per-model override)."""
-    from sonnet_jax.config import get_preset
+    from sonnet_jax.presets import get_preset
     from sonnet_jax.spec import FeatureSpec
 
     run = get_preset(SHAPES[shapes]["preset"]).run

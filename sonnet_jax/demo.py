@@ -18,13 +18,14 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from sonnet_jax.config import resolve
 from sonnet_jax.data.session import read_meta
-from sonnet_jax.data.synth import SynthConfig, write_synth
+from sonnet_jax.data.synth import write_synth
+from sonnet_jax.data.synth_config import SynthConfig
 from sonnet_jax.data.windows import build_windows
 from sonnet_jax.eval.audit import audit_cache, write_audit
 from sonnet_jax.eval.report import build_report
 from sonnet_jax.ops import onednn
+from sonnet_jax.presets import resolve
 from sonnet_jax.sweep.data import same_params
 from sonnet_jax.train.runners import run_loso
 
@@ -34,7 +35,7 @@ DEMO_MODELS = ("always-feed", "svm", "logistic-sgd", "triplet-tcn", "couplet-tcn
 def run_demo(
     out: Path, *, preset: str = "quick", models=DEMO_MODELS, quiet: bool = False, seed: int | None = None
 ) -> str:
-    """Every model of `models` at `preset` (sonnet_jax.config.PRESETS: the demo is the quick preset,
+    """Every model of `models` at `preset` (sonnet_jax.presets.PRESETS: the demo is the quick preset,
     nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
     onednn.ensure_built()
     t0 = time.perf_counter()

@@ -11,8 +11,9 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 from threadpoolctl import threadpool_limits
 
 from sonnet_jax.cli import main
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import write_label_table
-from sonnet_jax.data.session import DataError, Session, write_sessions_dir
+from sonnet_jax.data.session import Session, write_sessions_dir
 from sonnet_jax.eval import audit as A
 from sonnet_jax.eval import findings as F
 from sonnet_jax.eval import report as R
@@ -141,7 +142,8 @@ def _sessions_from_table(root, table, lifts_of, minutes, fps=10.0, no_speaking=(
 
 
 def test_cache_and_label_table_paths_agree(tmp_path, capsys):
-    from sonnet_jax.data.windows import build_windows, load_windows
+    from sonnet_jax.data.cache import load_windows
+    from sonnet_jax.data.windows import build_windows
 
     table, lifts_of = lift_table("reference", n_sessions=4, minutes=6.0, seed=4, first=90)
     assert (table["Start Frame"] < 0).sum() == 12  # every diner's first lift is in the first 6 s
@@ -212,7 +214,7 @@ def _fake_run(root, model, nmcc, acc, *, pred_pos=0.7, epochs=(5, 20), max_epoch
         "per_fold": per,
     }
     (d / "summary.json").write_text(json.dumps(summary))
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     run, _ = resolve("quick", model, {"train.max_epochs": max_epochs, "train.class_weight": class_weight})
     (d / "config.json").write_text(json.dumps({"format": "sonnet-jax-run/1", "run": run.to_dict()}))

@@ -4,8 +4,9 @@ import pandas as pd
 import pytest
 
 from sonnet_jax.data import windows as W
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import read_events_table, read_label_table
-from sonnet_jax.data.session import DataError, load_events
+from sonnet_jax.data.session import load_events
 
 HEADER = ",Name,Session Number,Person Number,Start Frame,label\n"
 GOOD = ["0,01_1,01,1,1024,1", "1,01_1,01,1,2000,0", "2,01_2,01,2,-29,1"]
@@ -126,7 +127,7 @@ def test_bad_events_are_refused(tmp_path, case, row, says):
         read_events_table(p)
     for s in says + [str(p)]:
         assert s in str(e.value), (s, str(e.value))
-    # a sessions directory's events.csv (windows, replay) goes through the same check (session.check_events)
+    # a sessions directory's events.csv (windows, replay) goes through the same check (events.check_events)
     with pytest.raises(DataError) as e2:
         load_events(tmp_path)
     # load_events reads start_ms / end_ms as numbers: 1e300 is quoted as pandas prints it

@@ -107,7 +107,7 @@ def tiny_cache(tmp_path_factory):
 @pytest.mark.slow
 def test_plan_wires_calibration_into_projection(tiny_cache, monkeypatch):
     """plan_run calibrates at the run's own chunk and shapes and hands the measured step to projection."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
 
     seen = {}
 
@@ -161,7 +161,7 @@ def test_plan_command_and_loso_dry_run_train_nothing(tiny_cache, tmp_path, capsy
 @pytest.mark.slow
 def test_real_calibration_is_finite(tiny_cache):
     """The calibration runs the engine's own compiled epoch (a few steps) and times it."""
-    from sonnet_jax.config import resolve
+    from sonnet_jax.presets import resolve
     from sonnet_jax.train.runners import fold_plans, load_run_data, make_engine
 
     run, exe = resolve("tiny", "triplet-tcn", {"data.fps": 5.0})
@@ -228,7 +228,7 @@ def test_projection_agrees_with_a_real_run(tiny_cache):
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"} | {"PYTHONPATH": str(root)}
     sets = {"data.fps": 5.0, "exec.fold_chunk": 1}
     code = (
-        "import json, sys; from sonnet_jax.config import resolve; from sonnet_jax.plan import plan_run; "
+        "import json, sys; from sonnet_jax.presets import resolve; from sonnet_jax.plan import plan_run; "
         f"run, exe = resolve('tiny', 'triplet-tcn', {sets!r}); p = plan_run(sys.argv[1], run, exe); "
         "print(json.dumps({k: p[k] for k in ('seconds_min', 'seconds_max', 'fold_epochs_typical')}))"
     )

@@ -45,7 +45,8 @@ BLOCKED = (
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     """A tiny synthetic sessions dir, its cache, and a Couplet-SoNNET bundle (exported with JAX here)."""
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.deploy.export import export_bundle
     from tests.run_fixtures import make_run
@@ -113,7 +114,7 @@ print(json.dumps({"p": p.tolist(), "decisions": dec, "leaked": leaked, "onnx": o
 
 @pytest.mark.slow
 def test_runtime_runs_without_jax(env, tmp_path):
-    from sonnet_jax.data.windows import load_windows
+    from sonnet_jax.data.cache import load_windows
 
     w, _ = load_windows(env["cache"])
     x = np.asarray(w.x[:6])
@@ -179,7 +180,7 @@ def test_runtime_runs_without_jax(env, tmp_path):
 
 
 def _cache_row(env, diner="01_1"):
-    from sonnet_jax.data.windows import load_windows
+    from sonnet_jax.data.cache import load_windows
 
     w, _ = load_windows(env["cache"])
     rows = np.nonzero(w.diner == diner)[0]

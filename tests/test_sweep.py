@@ -529,8 +529,9 @@ def test_ray_backend_matches_local(cache, tmp_path, monkeypatch):
 
 def test_quick_sweep_runs_what_the_demo_runs():
     """sweeps/quick.toml and the demo resolve every model to the same RunConfig (the quick preset)."""
-    from sonnet_jax.config import resolve, run_key
+    from sonnet_jax.config import run_key
     from sonnet_jax.demo import DEMO_MODELS
+    from sonnet_jax.presets import resolve
 
     cfg = S.load_sweep(SWEEPS / "quick.toml")
     assert cfg.preset == "quick" and set(cfg.grid["model"]) == set(DEMO_MODELS)
@@ -552,16 +553,16 @@ def test_grid_size_limit_and_plain_names(monkeypatch):
 def test_synthetic_data_is_not_regenerated_when_fresh(tmp_path, monkeypatch):
     """The freshness check compares the generator's settings canonically (JSON lists vs tuples):
     a second start reuses the sessions instead of generating them again."""
-    import sonnet_jax.data.synth as synth
+    import sonnet_jax.sweep.data as sweep_data
 
     calls = []
-    real = synth.write_synth
+    real = sweep_data.write_synth
 
     def spy(*a, **k):
         calls.append(a[0])
         return real(*a, **k)
 
-    monkeypatch.setattr(synth, "write_synth", spy)
+    monkeypatch.setattr(sweep_data, "write_synth", spy)  # the name the sweep calls
     cfg = S.sweep_from_dict(
         {"name": "fresh", "preset": "tiny", "data": {"source": "synth", "seed": 1}, "grid": {"model": ["always-feed"]}}
     )

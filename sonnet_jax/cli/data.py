@@ -9,7 +9,8 @@ from sonnet_jax.cli.common import csv_list
 
 
 def cmd_synth(a) -> int:
-    from sonnet_jax.data.synth import SynthConfig, write_synth
+    from sonnet_jax.data.synth import write_synth
+    from sonnet_jax.data.synth_config import SynthConfig
     from sonnet_jax.io.outdir import LockedOutput, OutputError, check_output, replace_dir, temp_sibling
 
     overrides = {
@@ -79,7 +80,8 @@ def cmd_import(a) -> int:
 
 
 def cmd_windows(a) -> int:
-    from sonnet_jax.data.windows import build_windows, load_windows
+    from sonnet_jax.data.cache import load_windows
+    from sonnet_jax.data.windows import build_windows
 
     src = Path(a.source)
     # a folder with a manifest.json and no meta.json is a window cache (perhaps a damaged one): check it

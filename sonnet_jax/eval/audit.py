@@ -50,9 +50,9 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
+from sonnet_jax.data.cache import load_windows
+from sonnet_jax.data.errors import DataError
 from sonnet_jax.data.labels import LABEL_COLUMNS, read_label_table
-from sonnet_jax.data.session import DataError
-from sonnet_jax.data.windows import load_windows
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.spec import SOURCE_FPS, WINDOW_SECONDS
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sonnet_jax.config import AS_RAN, AS_RAN_DOC, as_ran_settings
 from sonnet_jax.eval.facts import facts_table, run_facts
 from sonnet_jax.eval.findings import FINDING_COLUMNS, FINDING_HEADS, finding_rows, findings
 from sonnet_jax.eval.metrics import METRIC_NAMES
@@ -35,6 +34,7 @@ from sonnet_jax.eval.paper import (
     paper_row,
 )
 from sonnet_jax.eval.stats import ALPHA
+from sonnet_jax.presets import AS_RAN, AS_RAN_DOC, as_ran_settings
 
 HEAD = ("Accuracy", "Precision", "Recall", "F1", "nMCC")
 LINE_LIMIT = 120  # every line the terminal report prints but Table 2's rows is shorter than this
@@ -83,7 +83,7 @@ def _setting(run: dict, dotted: str):
 
 
 def as_ran_line(runs: list[dict]) -> str:
-    """One line: which of the reference code's hidden behaviours (config.AS_RAN) these runs
+    """One line: which of the reference code's hidden behaviours (presets.AS_RAN) these runs
     reproduce, per model kind, and where each is measured."""
     on: dict[str, list[str]] = {}
     for r in runs:
