@@ -75,15 +75,14 @@ NODE = {"cpus": 16, "memory": 15 * 2**30}  # a 16-core 16 GB Ray node (`ray star
 
 def node_fit(name: str) -> dict | None:
     """How one paper fold of a SoNNET (a Ray task of fold chunk 1) fits a :data:`NODE`: exec.remat's
-    auto choice for the node's budget, the task's memory (sonnet_jax/train/engine.py: sonnet_fold_bytes,
+    auto choice for the node's budget, the task's memory (sonnet_jax/train/memory.py: sonnet_fold_bytes,
     fitted to XLA's plan, plus HHCD's windows and the process) and sonnet_jax/sweep/ray_loso.py:
     size_tasks. None for the TCNs (no estimate without compiling)."""
     from dataclasses import replace
 
     from sonnet_jax.config import resolve
     from sonnet_jax.spec import FeatureSpec
-    from sonnet_jax.sweep.ray_loso import TASK_OVERHEAD_BYTES, size_tasks
-    from sonnet_jax.train.engine import resolve_remat, sonnet_fold_bytes
+    from sonnet_jax.train.memory import TASK_OVERHEAD_BYTES, resolve_remat, size_tasks, sonnet_fold_bytes
 
     if "sonnet" not in name:
         return None

@@ -22,10 +22,22 @@ chunk takes as long as its longest task plus one compile, and ``nodes`` nodes ru
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
+import os
+import tempfile
 import time
 
 import numpy as np
+
+from sonnet_jax.config import BASELINE_MODELS
+from sonnet_jax.train.folds import epoch_batches, steps_per_epoch
+from sonnet_jax.train.memory import auto_fold_chunk, size_tasks, task_memory_bytes
+from sonnet_jax.train.progress import human
+from sonnet_jax.train.rundir import RunDir
+from sonnet_jax.train.runners import fold_plans, load_run_data, make_engine
+from sonnet_jax.train.scheduler import Progress, SlotRun, evaluate_folds, train_folds
 
 
 def projection(
@@ -118,34 +130,6 @@ def projection(
     return out
 
 
-def eta_seconds(
-    book: dict, pending: int, n_slots: int, patience: int, epoch_cap: int, epoch_call_s: float
-) -> tuple[float, float]:
-    """(least, most) seconds left in a training run, from the stop records of the live tasks
-    (``book``: {task: {"epoch", "bad"}}, as the scheduler's on_epoch reports them), ``pending`` tasks
-    not started, ``n_slots`` slots and the measured seconds of one epoch call. Least: no task
-    improves again; most: every task runs to the epoch cap."""
-    lo = sum(max(0, min(patience - b["bad"], epoch_cap - b["epoch"])) for b in book.values())
-    hi = sum(max(0, epoch_cap - b["epoch"]) for b in book.values())
-    lo += pending * min(epoch_cap, patience + 1)
-    hi += pending * epoch_cap
-    k = max(1, n_slots)
-    return lo / k * epoch_call_s, hi / k * epoch_call_s
-
-
-def human(seconds: float) -> str:
-    """Seconds as a short human duration: 42 s, 3.5 min, 2.1 h, 4.0 d."""
-    if not math.isfinite(seconds):
-        return "-"
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 90 * 60:
-        return f"{seconds / 60:.1f} min"
-    if seconds < 48 * 3600:
-        return f"{seconds / 3600:.1f} h"
-    return f"{seconds / 86400:.1f} d"
-
-
 # ---------------------------------------------------------------------------------------------------
 # calibration: the run's own compiled epoch, a few steps
 # ---------------------------------------------------------------------------------------------------
@@ -155,9 +139,6 @@ def calibrate(engine, plans, n_slots: int, *, steps: int = 3, reps: int = 2, reh
     first folds' real batches. The epoch is compiled for ``steps`` steps first (compile_s); then
     ``reps`` calls are timed and the fastest is kept (a shared machine only ever slows a call).
     With ``rehearse``, also what the run costs beyond its epochs (:func:`rehearse_tasks`)."""
-    from sonnet_jax.train.folds import epoch_batches
-    from sonnet_jax.train.scheduler import SlotRun
-
     B = engine.tcfg.batch_size
     chosen = [plans[i % len(plans)] for i in range(n_slots)]
     run = SlotRun(engine, list({p.fold_id: p for p in chosen}.values()), None)
@@ -210,13 +191,6 @@ def rehearse_tasks(engine, plans, run, K: int, steps: int, start_s: float, epoch
     and test windows, their fold checkpoints and evaluation, into a temporary run directory). The
     second round's time less its epoch call is ``task_s`` x K; the first round's surplus over the
     second, plus the first slot fill, is ``setup_s`` (first use of the host-side programs)."""
-    import copy
-    import dataclasses
-    import tempfile
-
-    from sonnet_jax.train.rundir import RunDir
-    from sonnet_jax.train.scheduler import Progress, evaluate_folds, train_folds
-
     B = engine.tcfg.batch_size
     eng = copy.copy(engine)  # one epoch a task; the compiled programs are shared
     eng.tcfg = dataclasses.replace(engine.tcfg, max_epochs=1)
@@ -285,10 +259,6 @@ def plan_run(
     """The plan of `run` (``points`` runs of its shapes, e.g. a gamma x lr grid) over a window cache:
     what it will train and how long it should take here and on ``nodes`` Ray nodes; with ``node_cpus``
     and ``node_memory_gib`` also how its Ray tasks fit such nodes (:func:`node_projection`)."""
-    from sonnet_jax.config import BASELINE_MODELS
-    from sonnet_jax.train.folds import steps_per_epoch
-    from sonnet_jax.train.runners import auto_fold_chunk, fold_plans, load_run_data, make_engine
-
     for name, v in (("nodes", nodes), ("points", points), ("steps", steps)):
         if isinstance(v, bool) or int(v) != v or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -340,10 +310,6 @@ def plan_run(
     )
     out = {**base, "neural": True, "steps_per_epoch": S, "calibration": cal, "chunk_scale": scale, **proj}
     if node_cpus is not None or node_memory_gib is not None:
-        import os
-
-        from sonnet_jax.sweep.ray_loso import size_tasks, task_memory_bytes
-
         for name, v in (("node_cpus", node_cpus), ("node_memory_gib", node_memory_gib)):
             if v is None or not v > 0:
                 raise ValueError(f"plan: --node-cpus and --node-memory-gib go together, each > 0 (got {name}={v})")
@@ -359,8 +325,6 @@ def epoch_shapes(plans, batch_size: int, chunk: int) -> tuple[int, int]:
     """How many epoch programs a run compiles: typically one per distinct steps-per-epoch of its folds
     (an epoch call runs its slots' longest); at most that times the slot counts compaction halves the
     chunk to (sonnet_jax/train/scheduler.py)."""
-    from sonnet_jax.train.folds import steps_per_epoch
-
     n_steps = len({steps_per_epoch(len(p.train_idx), batch_size) for p in plans})
     sizes, k = 1, chunk
     while k > 1:

@@ -209,7 +209,9 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
     from sonnet_jax import sweep as S
 
     calls = {"grid": 0, "loso": 0}
-    real_grid, real_loso = run_mod.run_loso_grid, run_mod.run_loso
+    import sonnet_jax.sweep.runners as sweep_run  # the sweep calls the runs through its own module
+
+    real_grid, real_loso = sweep_run.run_loso_grid, sweep_run.run_loso
 
     def spy_grid(*a, **k):
         calls["grid"] += 1
@@ -219,8 +221,8 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
         calls["loso"] += 1
         return real_loso(*a, **k)
 
-    monkeypatch.setattr(run_mod, "run_loso_grid", spy_grid)
-    monkeypatch.setattr(run_mod, "run_loso", spy_loso)
+    monkeypatch.setattr(sweep_run, "run_loso_grid", spy_grid)
+    monkeypatch.setattr(sweep_run, "run_loso", spy_loso)
     batched = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "batched", quiet=True)
     assert not batched["failed"] and len(batched["ran"]) == 5
     assert calls == {"grid": 1, "loso": 1}  # 4 TCN points in one job, always-feed alone

@@ -8,6 +8,7 @@ import math
 import pytest
 
 from sonnet_jax import plan as P
+from sonnet_jax.train.progress import eta_seconds
 
 
 def test_projection_by_hand():
@@ -87,7 +88,7 @@ def test_projection_refuses_bad_input(kw):
 
 def test_eta_bounds():
     book = {"0-0": {"epoch": 3, "bad": 1}, "0-1": {"epoch": 9, "bad": 0}}
-    lo, hi = P.eta_seconds(book, pending=2, n_slots=2, patience=4, epoch_cap=10, epoch_call_s=6.0)
+    lo, hi = eta_seconds(book, pending=2, n_slots=2, patience=4, epoch_cap=10, epoch_call_s=6.0)
     # live: min(4 - 1, 10 - 3) + min(4 - 0, 10 - 9) = 3 + 1; pending: 2 x (4 + 1); over 2 slots, 6 s a call
     assert lo == pytest.approx((3 + 1 + 10) / 2 * 6.0)
     assert hi == pytest.approx((7 + 1 + 2 * 10) / 2 * 6.0)

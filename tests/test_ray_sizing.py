@@ -1,4 +1,4 @@
-"""Ray tasks sized to their node (sonnet_jax/sweep/ray_loso.py: size_tasks) and a Ray address that does
+"""Ray tasks sized to their node (sonnet_jax/train/memory.py: size_tasks) and a Ray address that does
 not answer failing within its timeout, naming the address (issue 36 item 7)."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_derived_cpus_share_each_node_among_the_folds_its_memory_holds():
-    from sonnet_jax.sweep.ray_loso import size_tasks
+    from sonnet_jax.train.memory import size_tasks
 
     # a paper fold (15 GB) on 16-core 16 GB nodes: one task a node, with all its cores
     s = size_tasks(15 * GIB, [{"cpus": 16, "memory": 16 * GIB}] * 3)
@@ -36,14 +36,14 @@ def test_derived_cpus_share_each_node_among_the_folds_its_memory_holds():
 
 
 def test_a_task_larger_than_every_node_asks_for_the_largest_and_says_so():
-    from sonnet_jax.sweep.ray_loso import size_tasks
+    from sonnet_jax.train.memory import size_tasks
 
     s = size_tasks(20 * GIB, [{"cpus": 8, "memory": 6 * GIB}, {"cpus": 8, "memory": 12 * GIB}])
     assert s["capped"] and s["memory"] == 12 * GIB and s["tasks_per_node"] == [0, 1]
 
 
 def test_set_cpus_per_task_is_used_and_refused_beyond_every_node():
-    from sonnet_jax.sweep.ray_loso import size_tasks
+    from sonnet_jax.train.memory import size_tasks
 
     _, exe = resolve("tiny", "triplet-sonnet", ["exec.cpus_per_task=3"])
     s = size_tasks(GIB, [{"cpus": 8, "memory": 32 * GIB}], exe.cpus_per_task)

@@ -26,7 +26,7 @@ def _fake_engine(memory):
 
 
 def test_failed_memory_analysis_gives_one_slot_and_a_warning():
-    from sonnet_jax.train.runners import auto_fold_chunk
+    from sonnet_jax.train.memory import auto_fold_chunk
 
     exe = ExecConfig(memory_gib=1.0)
     asked = []

@@ -92,7 +92,7 @@ def test_paper_fold_plans_within_8_gib_under_auto_on_a_16_gb_node():
 
 
 def test_auto_remat_follows_the_memory_budget():
-    from sonnet_jax.train.engine import resolve_remat, sonnet_fold_bytes
+    from sonnet_jax.train.memory import resolve_remat, sonnet_fold_bytes
 
     run, exe = resolve("paper", "triplet-sonnet", {"exec.memory_gib": 64})
     spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)

@@ -247,7 +247,7 @@ def test_sweep_runs_table_and_resume(cache, tmp_path, monkeypatch):
     # kill simulation: one point lost its summary; a restart runs exactly that point
     victim = res["points"][2]
     (out / "points" / victim.name / "summary.json").unlink()
-    import sonnet_jax.train.runners as run_mod
+    import sonnet_jax.sweep.runners as run_mod  # the sweep calls run_loso through its own module
 
     calls = []
     real = run_mod.run_loso

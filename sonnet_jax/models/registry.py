@@ -23,6 +23,7 @@ import numpy as np
 
 from sonnet_jax.arch import MODEL_NAMES
 from sonnet_jax.config import ModelConfig, resolve
+from sonnet_jax.spec import FeatureSpec
 
 from . import sonnet, tcn
 
@@ -86,8 +87,6 @@ def abstract_variables(cfg: ModelConfig, spec):
 
 def describe_models(preset: str = "paper", spec=None) -> str:
     """Markdown table of every model's parameter count at ``preset`` (default spec: all features, 15 fps)."""
-    from ..spec import FeatureSpec
-
     spec = spec or FeatureSpec()
     rows = [
         "| model | preset | frames x features | filters / TCN | trainable params | BN stats |",

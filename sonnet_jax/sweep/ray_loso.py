@@ -12,8 +12,10 @@ shared filesystem, or the same path on every node); nothing else is shared.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
+import resource
 import socket
 import sys
 import threading
@@ -21,11 +23,16 @@ import time
 import warnings
 from pathlib import Path
 
+import jax
+
 from sonnet_jax.config import ConfigError, ExecConfig, RunConfig
+from sonnet_jax.io.atomic import write_json
+from sonnet_jax.ops import onednn
+from sonnet_jax.train.memory import size_tasks, task_memory_bytes
+from sonnet_jax.train.runners import run_loso, train_fold_chunk
 
 CONNECT_TIMEOUT_S = 30.0  # how long connecting to a Ray cluster (--address) may take before it fails
 TIMEOUT_ENV = "SONNET_JAX_RAY_TIMEOUT"  # seconds; overrides CONNECT_TIMEOUT_S
-TASK_OVERHEAD_BYTES = 1 << 30  # a task's process beyond XLA's plan and the windows: Python, JAX, the runtime
 TASKS_DIR = "ray_tasks"  # under the run directory: one JSON record per finished Ray task
 
 
@@ -135,48 +142,6 @@ def node_resources() -> list[dict]:
     return [n for n in out if n["cpus"] > 0]
 
 
-def size_tasks(need_bytes: int, nodes: list[dict], cpus_per_task: int = 0) -> dict:
-    """How the tasks of one fold chunk fit the nodes (pure arithmetic; ``plan --nodes`` prints it).
-
-    ``need_bytes``: one task's memory (its chunk's estimate); ``nodes``: [{"cpus", "memory"}];
-    ``cpus_per_task``: the setting (0 = derived). Derived: every node runs as many tasks as its memory
-    holds (at most one a CPU) and shares its CPUs among them; a task asks for the least such share over
-    the nodes, so it fits on each. Returns {"cpus_per_task", "memory" (bytes a task requests: the need,
-    capped at the largest node's), "tasks_per_node" [per node], "capped" (the need exceeded every node)}.
-    """
-    if not nodes:
-        raise ConfigError("the Ray cluster has no alive node with CPUs")
-    need = max(int(need_bytes), 1)
-    biggest = max(n["memory"] for n in nodes)
-    capped = biggest > 0 and need > biggest
-    memory = min(need, biggest) if biggest > 0 else need
-    if cpus_per_task > 0:
-        most = max(n["cpus"] for n in nodes)
-        if cpus_per_task > most:
-            raise ConfigError(
-                f"exec.cpus_per_task={cpus_per_task}: no node of the cluster has that many CPUs (the most is "
-                f"{most}); a task asking for them would never start"
-            )
-        cpus = cpus_per_task
-    else:
-        share = []
-        for n in nodes:
-            fit = max(1, min(n["cpus"], n["memory"] // memory if n["memory"] > 0 else n["cpus"]))
-            share.append(max(1, n["cpus"] // fit))
-        cpus = min(share)
-    per_node = [min(n["cpus"] // cpus, n["memory"] // memory if n["memory"] > 0 else n["cpus"]) for n in nodes]
-    return {"cpus_per_task": int(cpus), "memory": int(memory), "tasks_per_node": per_node, "capped": capped}
-
-
-def task_memory_bytes(engine, n_slots: int, max_train: int) -> int:
-    """One task's memory: XLA's plan for its compiled epoch (``engine.epoch_memory_bytes``), its copy of
-    the windows and TASK_OVERHEAD_BYTES."""
-    from sonnet_jax.train.folds import steps_per_epoch
-
-    steps = steps_per_epoch(max_train, engine.tcfg.batch_size)
-    return int(engine.epoch_memory_bytes(n_slots, steps)) + int(engine.x_host.nbytes) + TASK_OVERHEAD_BYTES
-
-
 def set_task_threads(cpus: int) -> None:
     """Before JAX starts its CPU client or the native convolutions load OpenMP: both use ``cpus``
     threads (XLA's intra-op pool reads PJRT_NPROC, libgomp OMP_NUM_THREADS)."""
@@ -188,8 +153,6 @@ def xla_threads() -> int:
     """Threads of XLA's intra-op (Eigen) pool in this process, counted by name (/proc/self/task); starts
     JAX's CPU client. Count before a native convolution runs: OpenMP threads started from an XLA thread
     inherit its name."""
-    import jax
-
     jax.devices()
     n = 0
     try:
@@ -207,10 +170,6 @@ def xla_threads() -> int:
 def conv_threads() -> int | None:
     """The OpenMP threads a native convolution started now would run with (None: not loaded here). Asked
     from a new thread, as XLA's threads that run the convolutions are."""
-    import ctypes
-
-    from sonnet_jax.ops import onednn
-
     if not onednn.available():
         return None
     try:
@@ -225,8 +184,6 @@ def conv_threads() -> int | None:
 
 
 def _peak_rss_bytes() -> int:
-    import resource
-
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # KiB on Linux
 
 
@@ -242,8 +199,6 @@ def _chunk_task(
     if hook is not None:
         hook(fold_ids)
     import ray
-
-    from sonnet_jax.train.runners import train_fold_chunk
 
     results = train_fold_chunk(cache, run, exe, fold_ids, points=points, folded=folded)
     ctx = ray.get_runtime_context()
@@ -268,8 +223,6 @@ def _chunk_task(
 
 def write_task_record(record_dir: Path, record: dict) -> Path:
     """RUN/ray_tasks/task-<folds>-<pid>.json (atomic)."""
-    from sonnet_jax.io.atomic import write_json
-
     name = f"task-{'-'.join(map(str, record['folds']))}-p{record['points']}-{record['pid']}.json"
     path = Path(record_dir) / name
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -378,8 +331,6 @@ def run_loso_ray(
     ``cpus_per_task`` (None: ``exec.cpus_per_task``) as in :func:`ray_fold_runner`; each task's record
     goes to OUT/ray_tasks/; ``timeout``: connecting to ``address`` (:func:`ray_init`)."""
     import ray
-
-    from sonnet_jax.train.runners import run_loso
 
     started = ray_init(address, num_cpus, quiet, timeout)
     try:

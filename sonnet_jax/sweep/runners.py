@@ -23,16 +23,23 @@ import json
 import os
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
+
+from tqdm import tqdm
 
 from sonnet_jax.config import PRESET_NAMES, ConfigError
 from sonnet_jax.io.atomic import write_bytes, write_json
 from sonnet_jax.io.locks import FileLock
 from sonnet_jax.io.outdir import check_output
+from sonnet_jax.plan import plan_run
 from sonnet_jax.sweep.config import Point, SweepConfig, canonical_json, expand_grid, load_sweep, sweep_from_dict
 from sonnet_jax.sweep.data import prepare_data
+from sonnet_jax.sweep.ray_loso import TASKS_DIR, ray_fold_runner, ray_init
 from sonnet_jax.sweep.results import is_done, point_dir, write_results
+from sonnet_jax.train.folded_gamma import foldable
+from sonnet_jax.train.runners import NEURAL, grid_invariant, run_loso, run_loso_grid
 
 SWEEP_FORMAT = "sonnet-jax-sweep/1"
 RESULT_FILES = ("config.json", "per_fold.csv", "curves.csv", "predictions.csv", "timings.json", "summary.json")
@@ -44,8 +51,6 @@ def _write_point_json(out: Path, p: Point, preset: str) -> None:
 
 
 def _run_point(cache: Path, out: Path, p: Point, preset: str, quiet: bool, remote=None) -> dict:
-    from sonnet_jax.train.runners import run_loso
-
     run, exe = p.resolve(preset)
     summary = run_loso(cache, run, point_dir(out, p), exe, quiet=quiet, remote=remote(run, exe) if remote else None)
     _write_point_json(out, p, preset)
@@ -79,8 +84,6 @@ def _store_files(out: Path, p: Point, files: dict) -> None:
 
 def _bar(total, initial, quiet, desc):
     """tqdm bar over grid points (a silent no-op bar when quiet)."""
-    from tqdm import tqdm
-
     return tqdm(
         total=total,
         initial=initial,
@@ -165,8 +168,6 @@ def run_sweep(
     todo = [p for p in points if not is_done(out, p)]
     skipped = len(points) - len(todo)
     if dry_run:  # the plan of every group of points still to run (sonnet_jax/plan.py); nothing trains
-        from sonnet_jax.plan import plan_run
-
         groups = grid_groups(todo, cfg.preset, quiet) if batch_grid else [[p] for p in todo]
         plans = []
         for grp in groups:
@@ -233,9 +234,6 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
     """Points that may train as one batched job: same neural model, every setting but gamma and lr
     equal, the vmap strategy; and, where the folding precondition fails, the same gamma too (the
     sweep says so once per group). Order: first appearance; singletons stay alone."""
-    from sonnet_jax.train.folded_gamma import foldable
-    from sonnet_jax.train.runners import NEURAL, grid_invariant
-
     groups: dict[str, list[Point]] = {}
     warned = set()
     for p in points:
@@ -257,8 +255,6 @@ def grid_groups(points: list[Point], preset: str, quiet: bool = True) -> list[li
 
 
 def _run_group(cache: Path, out: Path, group: list[Point], preset: str, quiet: bool, remote=None) -> None:
-    from sonnet_jax.train.runners import run_loso_grid
-
     resolved = [p.resolve(preset) for p in group]
     rem = remote(*resolved[0]) if remote else None
     gid = hashlib.sha1(",".join(sorted(p.name for p in group)).encode()).hexdigest()[:12]
@@ -352,9 +348,6 @@ def _run_ray(
     """Neural points as (grid points, fold chunk) tasks, baselines as one task per point."""
     import ray
 
-    from sonnet_jax.sweep.ray_loso import ray_init
-    from sonnet_jax.train.runners import NEURAL
-
     started = ray_init(address, num_cpus, quiet, connect_timeout)
     all_points = expand_grid_from_disk(out)
     ran, failed, busy, locks, pending = [], [], [], {}, {}
@@ -406,9 +399,6 @@ def _ray_neural_groups(cfg, out, cache, points, bar, busy, ran, failed, cpus, ma
     of points the local backend would batch is driven by a thread of this process, which submits its
     fold-chunk tasks, saves the results into the points' run directories and evaluates them; the
     threads' tasks share the cluster. Returns the started threads (the caller joins them)."""
-    import threading
-
-    from sonnet_jax.sweep.ray_loso import TASKS_DIR, ray_fold_runner
 
     def remote(run, exe):  # tasks sized by the point's exec.cpus_per_task and memory estimate
         return ray_fold_runner(cache, run, exe, max_retries=max_retries, quiet=True, record_dir=out / TASKS_DIR)

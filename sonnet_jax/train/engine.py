@@ -22,7 +22,6 @@ gamma is folded (sonnet_jax/train/folded_gamma.py).
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 import warnings
 
@@ -32,10 +31,13 @@ import numpy as np
 
 from sonnet_jax.arch import scaler_shape
 from sonnet_jax.config import ExecConfig, RunConfig
+from sonnet_jax.data.windows import reference_bite_source
+from sonnet_jax.eval import metrics as M
 from sonnet_jax.models.registry import Model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, unfold_bite_rows
+from sonnet_jax.train.memory import resolve_remat
 from sonnet_jax.train.step import (
     FoldState,
     GridPoint,
@@ -99,46 +101,6 @@ def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_siz
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
 SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
-# full-resolution (T x F x round(32w)) float32 maps XLA plans per SoNNET block and window, per exec.remat
-# mode: fitted to XLA's plan of one paper Triplet-SoNNET fold step (B = 128, w = 2, 90 x 173; compile
-# only): off 14.35 GiB, conv 7.13 GiB, full 6.18 GiB (docs/sweeps.md)
-ACTIVATIONS_PER_BLOCK = {"off": 3.36, "conv": 1.67, "full": 1.45}
-
-
-def memory_budget_bytes(exe: ExecConfig, x_bytes: int = 0) -> float:
-    """The bytes a run may plan for: exec.memory_gib, else 60 % of this machine's RAM less the windows."""
-    if exe.memory_gib > 0:
-        return exe.memory_gib * 2**30
-    try:
-        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError):
-        total = 16 * 2**30
-    return 0.6 * total - x_bytes
-
-
-def sonnet_fold_bytes(run: RunConfig, spec: FeatureSpec, remat: str = "off") -> int:
-    """A SoNNET fold's training step as XLA plans it under ``remat`` (0 for other models): blocks x
-    ACTIVATIONS_PER_BLOCK[remat] x batch x T x F x round(32w) float32 values."""
-    from sonnet_jax.arch import sonnet_filters
-
-    name = run.model.name
-    if "sonnet" not in name:
-        return 0
-    blocks = 9 if name.startswith("triplet") else 6
-    c = sonnet_filters(run.model.w)[0]
-    return int(blocks * ACTIVATIONS_PER_BLOCK[remat] * run.train.batch_size * spec.frames * spec.width * c * 4)
-
-
-def resolve_remat(run: RunConfig, exe: ExecConfig, spec: FeatureSpec, x_bytes: int = 0) -> str:
-    """exec.remat for this run's model: "off" for models without conv blocks (the TCNs, the baselines);
-    "auto" = "full" where one SoNNET fold's step without remat would not fit the memory budget, else
-    "off". (Full over conv: it keeps the least, and its step cost the same as conv's where measured,
-    docs/sweeps.md.)"""
-    if "sonnet" not in run.model.name:
-        return "off"
-    if exe.remat != "auto":
-        return exe.remat
-    return "off" if sonnet_fold_bytes(run, spec) <= memory_budget_bytes(exe, x_bytes) else "full"
 
 
 class Engine:
@@ -244,8 +206,6 @@ class Engine:
         params = fold_bite_rows(v["params"], self.bite_layer, point.gamma) if self.folded else v["params"]
         bite_src = None
         if self.bite_slip:
-            from sonnet_jax.data.windows import reference_bite_source
-
             test = np.zeros(0, np.int64) if test_idx is None else np.asarray(test_idx)
             bite_src = jnp.asarray(reference_bite_source(self.y_host, test), jnp.int32)
         return FoldState(
@@ -410,8 +370,6 @@ class Engine:
         """(K,) validation loss and F1 of every slot (eval-mode BN, no dropout) on windows vidx (K, V).
         ``train.val_loss_l2`` adds each slot's L2 penalty to the loss (Keras' val_loss);
         ``train.checkpoint_f1="batch-mean"`` gives the reference's batch-averaged get_f1."""
-        from sonnet_jax.eval import metrics as M
-
         vlog = self.logits(st.variables, scaler, vidx, st.bite_src)
         vy = self.y_host[vidx]
         args = (jnp.asarray(vlog), jnp.asarray(vy, jnp.float32), jnp.asarray(vmask, jnp.float32), st.class_w)

@@ -5,7 +5,7 @@ copies ``K_i`` of its two bite rows. Every copy gets the same gradient ``b^T del
 element-wise optimiser (Adam; any optax transformation that acts on each parameter element alone
 given its own gradient history) gives every copy the same update ``u``. So ``S = sum_i K_i`` evolves
 as ``S += gamma * u``: the folded form keeps only ``S`` (two rows, the gamma = 1 shape), multiplies
-its update by the slot's gamma (:func:`scale_bite_update`), starts at the sum of the literal init
+its update by the slot's gamma (sonnet_jax/train/step.py: ``scale_bite_update``), starts at the sum of the literal init
 (:func:`fold_bite_rows`) and, when a fold finishes, writes the literal layout back
 (:func:`unfold_bite_rows`: ``K_i = K_i(0) + (S - S(0)) / gamma``).
 
@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from sonnet_jax.train.step import make_optimizer
+
 # the Dense layer whose last 2 * gamma kernel rows read the repeated bite features, per model
 BITE_LAYER = {"triplet-sonnet": "dense1", "couplet-sonnet": "dense1", "triplet-tcn": "out", "couplet-tcn": "out"}
 
@@ -28,8 +30,6 @@ def moves_copies_alike(tx) -> bool:
     the same update whatever their values (what folding needs of the optimiser: true of Adam, false
     of weight decay or anything else that reads the parameters). Checked on a small probe: three
     steps of equal gradients for copies that start apart."""
-    import jax.numpy as jnp
-
     params = {"k": jnp.asarray([[0.5, -2.0], [0.5, 3.0]], jnp.float32)}  # column = two copies
     state = tx.init(params)
     for g in (0.3, -1.0, 0.7):
@@ -46,8 +46,6 @@ def foldable(run) -> str | None:
     """None when a gamma grid of `run` (a RunConfig) may train folded; else the reason it may not:
     no L2 in the loss on the layer reading the bite vector, and an optimiser (the one
     sonnet_jax/train/step.py builds from ``run.train``) that moves equal-gradient copies alike."""
-    from sonnet_jax.train.step import make_optimizer
-
     m = run.model
     if m.name not in BITE_LAYER:
         return f"{m.name} has no bite Dense layer"
@@ -84,9 +82,3 @@ def unfold_bite_rows(params: dict, layer: str, gamma: int, literal_init: dict) -
     k0 = jnp.asarray(literal_init[layer]["kernel"])[-2 * gamma :].reshape(gamma, 2, k.shape[-1])
     copies = k0 + ((s - k0.sum(0)) / gamma)[None]
     return {**params, layer: {**params[layer], "kernel": jnp.concatenate([rest, copies.reshape(-1, k.shape[-1])])}}
-
-
-def scale_bite_update(updates: dict, layer: str, gamma) -> dict:
-    """The folded sum S moves gamma times one copy's update."""
-    k = updates[layer]["kernel"]
-    return {**updates, layer: {**updates[layer], "kernel": k.at[-2:].multiply(gamma)}}

@@ -43,6 +43,7 @@ point) a hook at each step, which Orbax's asynchronous finalisation does not exp
 
 from __future__ import annotations
 
+import importlib.metadata as md
 import json
 import os
 import shutil
@@ -52,12 +53,16 @@ import zipfile
 from pathlib import Path
 from typing import Callable
 
+import jax
 import numpy as np
+import orbax.checkpoint as ocp
+import pandas as pd
 
 from sonnet_jax.config import ExecConfig, RunConfig, run_key
 from sonnet_jax.io.atomic import jsonable, write_json
 from sonnet_jax.io.outdir import KINDS, OutputError, check_output, check_run_mode
 from sonnet_jax.train.folds import FoldPlan
+from sonnet_jax.train.scheduler import FoldResult
 
 RUN_FORMAT = "sonnet-jax-run/1"
 BOOK_KEYS = ("slots", "parked", "layout", "book", "pending", "curves")  # book.json of a resume state
@@ -112,8 +117,6 @@ class RunDir:
         """splits.csv.gz (gzip-compressed CSV, written whole then renamed): one row per (fold, role,
         window) for each plan's training and validation windows, in the plan's order, named by
         (session, diner, start_frame) so that any split can be audited against the data."""
-        import pandas as pd
-
         parts = []
         for p in plans:
             for role, idx in (("train", p.train_idx), ("val", p.val_idx)):
@@ -140,8 +143,6 @@ class RunDir:
 
     # finished folds --------------------------------------------------------------------
     def save_fold(self, res) -> None:
-        import orbax.checkpoint as ocp
-
         self.ckpt.mkdir(exist_ok=True)
         name = f"fold-{res.plan.test_session}"
         target = self.ckpt / name
@@ -167,8 +168,6 @@ class RunDir:
 
     def load_done(self, plans: list[FoldPlan], point: int = 0) -> dict:
         """Finished folds: {(point, fold_id): FoldResult}."""
-        from sonnet_jax.train.scheduler import FoldResult
-
         done = {}
         for p in plans:
             meta = self.ckpt / f"fold-{p.test_session}.json"
@@ -191,8 +190,6 @@ class RunDir:
     # resume state ----------------------------------------------------------------------
     def save_state(self, state: dict) -> None:
         """Write the resume state crash-safely (module docstring)."""
-        import jax
-
         self.state.mkdir(exist_ok=True)
         latest = self._latest_name()
         seq = (int(latest[2:]) + 1) if latest else 0
@@ -303,16 +300,12 @@ def _as_point(row: dict, point: int) -> dict:
 
 def load_fold_checkpoint(path: str | os.PathLike) -> dict:
     """{"variables": {"params", "batch_stats"}, "scaler": {"lo", "hi"}} of one fold (numpy)."""
-    import orbax.checkpoint as ocp
-
     tree = ocp.StandardCheckpointer().restore(Path(path).absolute())
     tree["variables"].setdefault("batch_stats", {})
     return tree
 
 
 def _versions() -> dict:
-    import importlib.metadata as md
-
     out = {"python": sys.version.split()[0]}
     for p in ("jax", "jaxlib", "flax", "optax", "numpy"):
         try:

@@ -7,9 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import sys
 import time
-import warnings
 
 import numpy as np
 import pandas as pd
@@ -20,43 +18,20 @@ from sonnet_jax.eval import metrics as M
 from sonnet_jax.io.atomic import write_csv, write_json
 from sonnet_jax.io.outdir import LockedOutput
 from sonnet_jax.io.tensorboard import RunEvents
+from sonnet_jax.models import baselines
+from sonnet_jax.models.registry import get_model
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.folds import FoldPlan, plan_folds, steps_per_epoch
+from sonnet_jax.train.engine import Engine, uses_scaling
+from sonnet_jax.train.folded_gamma import foldable
+from sonnet_jax.train.folds import FoldPlan, plan_folds
+from sonnet_jax.train.memory import auto_fold_chunk
+from sonnet_jax.train.progress import FoldBar
 from sonnet_jax.train.rundir import RunDir
+from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
+from sonnet_jax.train.step import GridPoint
 
 NEURAL, BASELINES = NEURAL_MODELS, BASELINE_MODELS
 ALL_MODELS = NEURAL + BASELINES
-
-
-def auto_fold_chunk(engine, n_tasks: int, max_train: int, exe: ExecConfig) -> int:
-    """Slots per chunk: exec.fold_chunk if set, else the most tasks whose compiled epoch fits the
-    memory budget (XLA's own memory analysis; halving from all tasks, compiles are reused). When the
-    analysis fails, one slot (the smallest footprint) with a warning naming the reason."""
-    if exe.strategy == "sequential" or n_tasks == 1:
-        return 1
-    if exe.fold_chunk > 0:
-        return min(exe.fold_chunk, n_tasks)
-    from sonnet_jax.train.engine import memory_budget_bytes
-
-    budget = memory_budget_bytes(exe, engine.x_host.nbytes)
-    steps = steps_per_epoch(max_train, engine.tcfg.batch_size)
-    k = n_tasks
-    while k > 1:
-        try:
-            need = engine.epoch_memory_bytes(k, steps)
-        except Exception as e:  # memory analysis is best effort on some backends: the smallest chunk
-            warnings.warn(
-                f"exec.fold_chunk=0: XLA's memory analysis of a {k}-slot epoch failed "
-                f"({type(e).__name__}: {str(e)[:200]}); training one task at a time. Set "
-                "exec.fold_chunk to choose the chunk",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            return 1
-        if need <= budget:
-            return k
-        k = max(1, min(k // 2, int(k * budget / max(need, 1))))
-    return 1
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -143,8 +118,6 @@ def run_loso(
 
 def run_baseline(run: RunConfig, windows: Windows, spec, plans):
     name, gamma = run.model.name, run.model.gamma
-    if name != "always-feed":  # svm, logistic-sgd: one design, the loss differs (models/baselines.py)
-        from sonnet_jax.models.baselines import LOSSES, linear_options, svm_decision, svm_fit
     per_fold, probs = [], []
     for p in plans:
         y = windows.label[p.test_idx].astype(np.int32)
@@ -153,7 +126,7 @@ def run_baseline(run: RunConfig, windows: Windows, spec, plans):
         else:
             tr = np.sort(np.concatenate([p.train_idx, p.val_idx]))  # SGD's own early stopping splits off validation
             bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-            clf = svm_fit(
+            clf = baselines.svm_fit(
                 windows.x,
                 bite,
                 windows.label,
@@ -161,10 +134,10 @@ def run_baseline(run: RunConfig, windows: Windows, spec, plans):
                 gamma=gamma,
                 alpha=run.model.svm_alpha,
                 seed=run.train.seed,
-                loss=LOSSES[name],
-                **linear_options(run),
+                loss=baselines.LOSSES[name],
+                **baselines.linear_options(run),
             )
-            score = svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
+            score = baselines.svm_decision(clf, windows.x[p.test_idx], bite[p.test_idx])
         m = M.binary_metrics(y, (score > 0).astype(np.int32))
         per_fold.append(
             {
@@ -180,9 +153,6 @@ def run_baseline(run: RunConfig, windows: Windows, spec, plans):
 
 
 def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, *, folded_bite: bool = False):
-    from sonnet_jax.models.registry import get_model
-    from sonnet_jax.train.engine import Engine, uses_scaling
-
     bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
     return Engine(
         get_model(run.model.name),
@@ -195,52 +165,6 @@ def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, *, folded_bite: 
         scale=uses_scaling(run),
         folded_bite=folded_bite,
     )
-
-
-class _FoldBar:
-    """tqdm bar over finished folds (tasks) with the trainer's epoch state; silent when quiet."""
-
-    def __init__(self, total: int, initial: int, desc: str, quiet: bool, tcfg=None):
-        from tqdm import tqdm
-
-        self.bar = tqdm(
-            total=total, desc=desc, unit="fold", initial=initial, dynamic_ncols=True, file=sys.stderr, disable=quiet
-        )
-        self.tcfg, self.t_last, self.epoch_s, self.slots = tcfg, time.perf_counter(), None, 1
-
-    def eta(self, info) -> str:
-        """'eta LO-HI' from the epoch calls timed so far (sonnet_jax/plan.py eta_seconds): LO if no fold
-        improves again, HI if every fold runs to the epoch cap; '' before the second epoch call."""
-        from sonnet_jax.plan import eta_seconds, human
-
-        now = time.perf_counter()
-        dt, self.t_last = now - self.t_last, now
-        self.slots = max(self.slots, info["active"])
-        if self.tcfg is None:
-            return ""
-        if self.epoch_s is None:  # the first call includes the compile
-            self.epoch_s = float("nan")
-            return ""
-        self.epoch_s = dt if self.epoch_s != self.epoch_s else 0.7 * self.epoch_s + 0.3 * dt
-        lo, hi = eta_seconds(
-            info["book"], info["pending"], self.slots, self.tcfg.patience, self.tcfg.max_epochs, self.epoch_s
-        )
-        return f" eta {human(lo)}-{human(hi)}"
-
-    def on_epoch(self, info):
-        if not self.bar.disable:
-            ep = [b["epoch"] for b in info["book"].values()]
-            vl = min(info["val_loss"]) if info["val_loss"] else float("nan")
-            self.bar.set_postfix_str(
-                f"active {info['active']} pending {info['pending']} "
-                f"epoch {min(ep) if ep else '-'}-{max(ep) if ep else '-'} best-val-loss {vl:.4f}{self.eta(info)}"
-            )
-
-    def fold_done(self):
-        self.bar.update(1)
-
-    def close(self):
-        self.bar.close()
 
 
 def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> dict:
@@ -258,8 +182,6 @@ def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> di
 
 
 def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool, remote=None):
-    from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
-
     engine = make_engine(run, exe, spec, windows)
     done = rd.load_done(plans) if resuming else {}
     resume = rd.load_state(check=lambda s: check_resume(engine, plans, s)) if resuming else None
@@ -270,7 +192,7 @@ def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quie
         rd.clear_state()  # a local partial state does not apply to folds trained elsewhere
         done, resume = rd.load_done(plans), None
         t_remote = time.perf_counter() - t0
-    bar = _FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet, run.train)
+    bar = FoldBar(len(plans), len(done), f"{run.model.name} folds", quiet, run.train)
 
     def on_fold_done(res):
         rd.save_fold(res)
@@ -300,8 +222,6 @@ def train_fold_chunk(
     """One chunk of a LOSO run's folds trained as the local run trains them (one fold-batched job,
     every fold of the chunk in a slot; with ``points``, every (point, fold) pair of a batched grid as in
     run_loso_grid); returns their FoldResults (host numpy). A Ray task's body."""
-    from sonnet_jax.train.scheduler import train_folds
-
     windows, spec = load_run_data(cache, run)
     want = {int(f) for f in fold_ids}
     plans = [p for p in fold_plans(windows, run) if p.fold_id in want]
@@ -371,10 +291,6 @@ def run_loso_grid(
     skips the other's runs). ``state_dir`` holds the group's resume state (removed when the group
     completes). ``remote(plans, folds_per_task, save, points=, folded=)``: as run_loso's, every point
     of the group in each task (sonnet_jax/sweep/ray_loso.py). Returns each point's summary."""
-    from sonnet_jax.train.folded_gamma import foldable
-    from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
-    from sonnet_jax.train.step import GridPoint
-
     if not runs or len(outs) != len(runs):
         raise ValueError("one output directory per grid point is required")
     if any(r.model.name not in NEURAL for r in runs):
@@ -438,7 +354,7 @@ def run_loso_grid(
             )
             group.clear_state()
             done, resume = load_done(), None
-        bar = _FoldBar(
+        bar = FoldBar(
             len(plans) * len(todo),
             len(done),
             f"{base.model.name} {len(todo)} points x {len(plans)} folds",
@@ -497,8 +413,6 @@ def run_deploy(
     """The deployable model (paper: Couplet-SoNNET): train on a random share (1 - train.val_fraction)
     of all windows, early-stop on the rest, no test fold. Writes RUN/checkpoints/fold-all and
     deploy.json."""
-    from sonnet_jax.train.scheduler import Progress, train_folds
-
     if run.model.name not in NEURAL:
         raise ValueError(f"train-deploy trains a neural model; choose from {list(NEURAL)}")
     if run.train.validation == "test-session":

@@ -18,7 +18,6 @@ import numpy as np
 import optax
 
 from sonnet_jax.config import TrainConfig
-from sonnet_jax.train.folded_gamma import scale_bite_update
 
 tmap = jax.tree_util.tree_map
 
@@ -54,6 +53,12 @@ def lr_multiplier(train: TrainConfig):
     if train.lr_schedule == "exponential":  # Keras ExponentialDecay(lr, decay_steps, decay_rate), continuous
         return optax.exponential_decay(1.0, transition_steps=train.lr_decay_steps, decay_rate=train.lr_decay_rate)
     return optax.constant_schedule(1.0)
+
+
+def scale_bite_update(updates: dict, layer: str, gamma) -> dict:
+    """Folded gamma: the folded sum S of the bite rows moves gamma times one copy's update."""
+    k = updates[layer]["kernel"]
+    return {**updates, layer: {**updates[layer], "kernel": k.at[-2:].multiply(gamma)}}
 
 
 def scale_bite_rows(layer: str, gamma) -> optax.GradientTransformation:
