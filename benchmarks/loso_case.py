@@ -88,7 +88,8 @@ def case_configs(case: Case, batch: int, conv_impl: str | None = None):
 
 def make_engine(case: Case, data: RandomWindows, conv_impl: str | None = None):
     from sonnet_jax.models.registry import get_model
-    from sonnet_jax.train.engine import Engine, uses_scaling
+    from sonnet_jax.train.engine import Engine
+    from sonnet_jax.train.folddata import uses_scaling
 
     run, exe = case_configs(case, data.batch, conv_impl)
     return Engine(get_model(case.model), run, data.spec, data.x, data.bite, data.y, exe=exe, scale=uses_scaling(run))
@@ -190,8 +191,9 @@ def run_epoch_case(
         return out, None
 
     def call():
+        nonlocal st  # run_epoch donates the state: each call runs on the last one's
         t = time.perf_counter()
-        _, loss = engine.run_epoch(st, sc, idx, active, fold_ids, epochs)
+        st, loss = engine.run_epoch(st, sc, idx, active, fold_ids, epochs)
         loss = jax.block_until_ready(loss)
         return time.perf_counter() - t, loss
 

@@ -16,7 +16,7 @@ from sonnet_jax.data.windows import load_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import fit_minmax, uses_scaling
+from sonnet_jax.train.folddata import fit_minmax, uses_scaling
 from sonnet_jax.train.folds import FoldPlan
 from sonnet_jax.train.rundir import RunDir, load_fold_checkpoint
 from sonnet_jax.train.scheduler import FoldResult

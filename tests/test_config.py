@@ -65,8 +65,9 @@ def _first_update(cache, run, exe):
     the batch statistics and the training loss."""
     eng, sched = _scheduler(cache, run, exe)
     idx, active, fold_ids, epochs = sched.epoch_inputs()
+    before = jax.tree_util.tree_map(np.asarray, sched.st.params)  # run_epoch donates the state
     new, loss = eng.run_epoch(sched.st, sched.scaler, idx[:3], active[:3], fold_ids, epochs)
-    d = jax.tree_util.tree_map(lambda a, b: np.asarray(a - b).ravel(), new.params, sched.st.params)
+    d = jax.tree_util.tree_map(lambda a, b: np.asarray(a - b).ravel(), new.params, before)
     stats = [np.asarray(x).ravel() for x in jax.tree_util.tree_leaves(new.batch_stats)]
     return (
         idx.shape,

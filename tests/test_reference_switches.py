@@ -197,7 +197,7 @@ def test_reference_bite_alignment_reaches_training_and_validation_not_test(cache
 
     bt = epoch_batches(p, seed=0, epoch=0, batch_size=run.train.batch_size)[:2]
     act = np.ones((len(bt), 1), bool)
-    n1, _ = eng.run_epoch(st, sc, bt[:, None], act, [p.fold_id], [0])
+    n1, _ = eng.run_epoch(jax.tree_util.tree_map(jnp.copy, st), sc, bt[:, None], act, [p.fold_id], [0])  # donated
     n2, _ = moved.run_epoch(st2, sc, bt[:, None], act, [p.fold_id], [0])
     for x, y in zip(jax.tree_util.tree_leaves(n1.params), jax.tree_util.tree_leaves(n2.params)):
         assert np.allclose(x, y, atol=1e-5)
@@ -216,7 +216,7 @@ def test_scaler_modes_match_sklearn(cache, gran, fit):
     lo, hi = eng.fit_scaler(p.train_idx)
     fit_idx = np.arange(len(w)) if fit == "all" else p.train_idx
     x = np.asarray(w.x)
-    got = np.asarray(eng._inputs(jnp.asarray(x[p.test_idx]), None, (jnp.asarray(lo), jnp.asarray(hi)))["left"])
+    got = np.asarray(eng.programs.inputs(jnp.asarray(x[p.test_idx]), None, (jnp.asarray(lo), jnp.asarray(hi)))["left"])
     N, _, T, F = x.shape
     if gran == "column":  # every frame of the fit windows is a sample
         sk = MinMaxScaler().fit(x[fit_idx, 1].reshape(-1, F))
@@ -315,7 +315,9 @@ def test_adam_eps_reaches_the_compiled_step(cache):
         st = _slot(eng.init_fold(p.fold_id, p.train_idx))
         sc = tuple(jnp.asarray(a)[None] for a in eng.fit_scaler(p.train_idx))
         b = epoch_batches(p, seed=0, epoch=0, batch_size=run.train.batch_size)[:1]
+        before = jax.tree_util.tree_map(np.asarray, st)  # run_epoch donates st
         new, _ = eng.run_epoch(st, sc, b[:, None], np.ones((1, 1), bool), [p.fold_id], [0])
+        st = before
         d = jax.tree_util.tree_map(lambda a, c: np.asarray(a - c).ravel(), new.params, st.params)
         steps[eps] = np.concatenate(jax.tree_util.tree_leaves(d))
     # Adam's first step is lr * g / (|g| + eps): eps 10 shrinks every step, most of them by far (the

@@ -35,7 +35,7 @@ def _steps(eng, w, run):
     bt = epoch_batches(p, seed=0, epoch=0, batch_size=run.train.batch_size)[:3]
     act = np.ones((len(bt), 1), bool)
     args = (st, sc, eng.x, eng.bite, eng.y, jnp.asarray(bt[:, None]), jnp.asarray(act))
-    text = jax.jit(eng._epoch_fn).lower(*args, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)).as_text("hlo")
+    text = eng.programs.epoch.lower(*args, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)).as_text("hlo")
     new, loss = eng.run_epoch(st, sc, bt[:, None], act, [p.fold_id], [0])
     return new, np.asarray(loss), text
 

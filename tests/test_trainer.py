@@ -5,7 +5,8 @@ import pytest
 from sonnet_jax.config import ConfigError, resolve
 from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine, fit_minmax
+from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.folddata import fit_minmax
 from sonnet_jax.train.folds import epoch_batches, plan_folds
 from sonnet_jax.train.scheduler import evaluate_folds, train_folds
 from tests.toy_model import Toy
@@ -284,12 +285,12 @@ def test_balanced_class_weight_weights_the_loss(windows):
     assert 0 < yb.sum() < 8
     key = jax.random.PRNGKey(0)
     sc = (np.zeros((3, spec.width), np.float32), np.ones((3, spec.width), np.float32))
-    _, l_b = engines["balanced"]._train_step(st_b, sc, xb, w.bite[:8], yb, key)
-    _, l_n = engines["none"]._train_step(st_n, sc, xb, w.bite[:8], yb, key)
+    _, l_b = engines["balanced"].programs.fold_step(st_b, sc, xb, w.bite[:8], yb, key)
+    _, l_n = engines["none"].programs.fold_step(st_n, sc, xb, w.bite[:8], yb, key)
     logits = np.asarray(
         Toy.apply(
             st_n.variables,
-            engines["none"]._inputs(xb, w.bite[:8], sc),
+            engines["none"].programs.inputs(xb, w.bite[:8], sc),
             cfg=None,
             spec=spec,
             train=True,

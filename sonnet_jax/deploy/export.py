@@ -53,7 +53,7 @@ from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_
 DECISION_THRESHOLD = 0.5
 TSLB_FACTOR = 1.0 / 5.0  # the robot feeds 5x slower than a person eats (paper, user study)
 SAMPLE_EVERY_S = 3.0
-SCALER_EPS = 1e-6  # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.engine.Engine._inputs
+SCALER_EPS = 1e-6  # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.program.model_inputs
 
 
 def _version() -> str:
@@ -106,7 +106,7 @@ def read_run(run_dir: str | os.PathLike, fold: str | None = None) -> ModelParts:
     """The checkpoint of ``run_dir`` (fold "all" of a train-deploy run by default, or LOSO fold
     ``fold``), checked against the model's variable shapes."""
     from sonnet_jax.config import RunConfig
-    from sonnet_jax.train.engine import scaler_granularity, uses_scaling
+    from sonnet_jax.train.folddata import scaler_granularity, uses_scaling
     from sonnet_jax.train.rundir import load_fold_checkpoint
 
     run = Path(run_dir)

@@ -29,56 +29,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sonnet_jax.arch import scaler_shape
 from sonnet_jax.config import ExecConfig, RunConfig
 from sonnet_jax.data.windows import reference_bite_source
 from sonnet_jax.eval import metrics as M
 from sonnet_jax.models.registry import Model
 from sonnet_jax.ops.conv import ConvSpec
 from sonnet_jax.spec import FeatureSpec
+from sonnet_jax.train import folddata
+from sonnet_jax.train.folddata import FoldData
 from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, unfold_bite_rows
 from sonnet_jax.train.memory import resolve_remat
-from sonnet_jax.train.step import (
-    FoldState,
-    GridPoint,
-    make_optimizer,
-    masked_mean_bce,
-    train_step,
-    tree_where,
-    with_point,
-)
+from sonnet_jax.train.program import build_programs
+from sonnet_jax.train.step import FoldState, GridPoint, lr_multiplier, make_optimizer, with_point
 
 tmap = jax.tree_util.tree_map
 
-
-def uses_scaling(run: RunConfig) -> bool:
-    """Min-max scaling of the window features (fitted per fold on its training windows)."""
-    if run.train.scale == "auto":
-        return "tcn" in run.model.name
-    return run.train.scale == "minmax"
-
-
-def scaler_granularity(run: RunConfig) -> str:
-    """What a fold's min/max scaler holds: "column" (3, F) or "frame-column" (3, T, F); an unscaled
-    run's identity scaler is per column."""
-    return run.train.scaler_granularity if uses_scaling(run) else "column"
-
-
-def fit_minmax(
-    x: np.ndarray, idx: np.ndarray, chunk: int = 2048, per_frame: bool = False
-) -> tuple[np.ndarray, np.ndarray]:
-    """Min and max over the windows `idx` only (a fold's training windows): per (diner slot, column),
-    shape (3, F); with ``per_frame`` per (diner slot, frame, column), shape (3, T, F) (the reference
-    TCN's MinMaxScaler on the flattened window)."""
-    lo = np.full(x.shape[1:] if per_frame else x.shape[1:2] + x.shape[3:], np.inf, np.float32)
-    hi = np.full_like(lo, -np.inf)
-    idx = np.sort(idx)
-    axes = (0,) if per_frame else (0, 2)
-    for i in range(0, len(idx), chunk):
-        xb = np.asarray(x[idx[i : i + chunk]])
-        lo = np.minimum(lo, xb.min(axis=axes))
-        hi = np.maximum(hi, xb.max(axis=axes))
-    return lo, hi
+# conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
+SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
 
 
 def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_size: int) -> np.ndarray:
@@ -99,31 +66,31 @@ def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_siz
     return out
 
 
-# conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
-SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
-
-
 class Engine:
-    """Compiled pieces for one (model, run config, data) combination.
+    """The compiled programs for one (model, run config, data) combination, and the fold states they
+    run on.
 
     ``model``: a registry :class:`Model` (or any object with the same init/apply/l2_penalty);
     ``run`` the RunConfig (model, train); ``exe`` the ExecConfig (strategy, epoch driver, conv impl,
-    eval batch)."""
+    eval batch). The data: ``data`` (a :class:`FoldData`), else the arrays ``x, bite, y`` with
+    ``scale`` (min-max scaling on). The programs (sonnet_jax/train/program.py) are built and jitted
+    once here; ``_compiled`` lowers and compiles each for the shapes it meets (``compile_seconds``)."""
 
     def __init__(
         self,
         model,
         run: RunConfig,
         spec: FeatureSpec,
-        x,
-        bite,
-        y,
+        x=None,
+        bite=None,
+        y=None,
         *,
         exe: ExecConfig = ExecConfig(),
-        scale: bool,
+        scale: bool | None = None,
         folded_bite: bool = False,
+        data: FoldData | None = None,
     ):
-        self.model, self.run, self.exe, self.spec, self.scale = model, run, exe, spec, scale
+        self.model, self.run, self.exe, self.spec = model, run, exe, spec
         self.mcfg, self.tcfg = run.model, run.train
         if exe.conv_impl in SLOW_IN_SCAN_ON_CPU and self.epoch_driver == "scan" and jax.default_backend() == "cpu":
             warnings.warn(
@@ -133,13 +100,12 @@ class Engine:
                 RuntimeWarning,
                 stacklevel=2,
             )
-        self.x_host, self.y_host = x, np.asarray(y, np.int32)
-        self.x, self.bite, self.y = jnp.asarray(x), jnp.asarray(bite, jnp.float32), jnp.asarray(self.y_host)
+        self.data = data if data is not None else folddata.fold_data(x, bite, y, run, scale=scale)
+        d = self.data
+        self.scale, self.scaler_shape = d.scale, d.scaler_shape
+        self.x, self.bite, self.y, self.x_host, self.y_host = d.x, d.bite, d.y, d.x_host, d.y_host
         # data.bite_alignment="reference": each fold state carries the window whose bites each window gets
         self.bite_slip = run.data.bite_alignment == "reference" and spec.use_bite
-        granularity = scaler_granularity(run)
-        self.per_frame = granularity == "frame-column"
-        self.scaler_shape = scaler_shape(granularity, frames=np.shape(x)[2], width=np.shape(x)[3])
         self.folded = bool(folded_bite and spec.use_bite)
         self.bite_layer = BITE_LAYER.get(run.model.name, "out")
         if self.folded:
@@ -149,47 +115,34 @@ class Engine:
         # Adam x schedule x the slot's learning rate (x its gamma on the folded bite rows): per-slot
         # hyperparameters are optimizer state (sonnet_jax/train/step.py)
         self.tx = make_optimizer(run.train, self.bite_layer if self.folded else None)
-        self.apply_cfg = dataclasses.replace(run.model, gamma=1) if self.folded else run.model
-        self._model_kw = {"conv": ConvSpec(exe.conv_impl, exe.conv_precision)} if isinstance(model, Model) else {}
+        self.lr_multiplier = lr_multiplier(run.train)  # step count -> the schedule's factor
+        self.model_kw = {"conv": ConvSpec(exe.conv_impl, exe.conv_precision)} if isinstance(model, Model) else {}
         self.base_key = jax.random.PRNGKey(run.train.seed)
+        self.remat = resolve_remat(run, exe, spec, np.asarray(d.x_host).nbytes)  # "off" | "conv" | "full"
+        self.programs = build_programs(
+            model,
+            run,
+            exe,
+            spec,
+            tx=self.tx,
+            scale=self.scale,
+            folded=self.folded,
+            remat=self.remat,
+            model_kw=self.model_kw,
+        )
         self.compile_seconds = 0.0
         self._cache: dict = {}
-        self._l2 = lambda p: model.l2_penalty(p, run.model)
-        self.remat = resolve_remat(run, exe, spec, np.asarray(x).nbytes)  # "off" | "conv" | "full"
 
-    # ---- single-fold pure functions -------------------------------------------------
     @property
     def default_point(self) -> GridPoint:
         """The (gamma, lr) of the run config: what a slot holds outside a grid."""
         return GridPoint.of(self.run)
 
-    def literal_init(self, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
-        """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
-        With ``train.prior_bias`` and the fold's training windows, the output unit's bias starts at
-        logit(positive rate the loss sees), so the first epochs are not spent learning the class
-        prior (training labels only: no leak)."""
-        key = jax.random.fold_in(jax.random.fold_in(self.base_key, fold_id), 0x1417)
-        cfg = self.mcfg
-        if gamma is not None and int(gamma) != cfg.gamma:
-            cfg = dataclasses.replace(cfg, gamma=int(gamma))
-        v = self.model.init(key, cfg, self.spec, **self._model_kw)
-        have = train_idx is not None and len(train_idx) > 0
-        p = float(np.clip(self.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
-        # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
-        cw = (0.5 / (1 - p), 0.5 / p) if self.tcfg.class_weight == "balanced" and have else (1.0, 1.0)
-        if self.tcfg.prior_bias and have and "out" in v["params"]:
-            pw = p * cw[1] / (p * cw[1] + (1 - p) * cw[0])  # the positive rate the weighted loss sees
-            out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(pw / (1 - pw))))
-            v = dict(v, params=dict(v["params"], out=out))
-        return v, cw
-
     def fit_scaler(self, train_idx) -> tuple[np.ndarray, np.ndarray]:
-        """A fold's (lo, hi): min-max over its training windows (``train.scaler_fit="all"``: every
-        window, the test session's included), per column or per (frame, column); identity unscaled."""
-        if not self.scale:
-            return np.zeros(self.scaler_shape, np.float32), np.ones(self.scaler_shape, np.float32)
-        idx = np.arange(len(self.x_host)) if self.tcfg.scaler_fit == "all" else np.asarray(train_idx)
-        return fit_minmax(self.x_host, idx, per_frame=self.per_frame)
+        """A fold's (lo, hi) (sonnet_jax/train/folddata.py: fit_scaler): min-max over its training
+        windows (``train.scaler_fit="all"``: every window), per column or per (frame, column); identity
+        unscaled."""
+        return folddata.fit_scaler(self.data, train_idx)
 
     def init_fold(self, fold_id: int, train_idx=None, point: GridPoint | None = None, test_idx=None) -> FoldState:
         """Fresh fold state: variables (folded layout on a folded engine), optimizer state holding the
@@ -202,7 +155,7 @@ class Engine:
                 f"gamma {point.gamma} differs from the model config's {self.default_point.gamma}: "
                 "per-slot gamma needs Engine(folded_bite=True)"
             )
-        v, cw = self.literal_init(fold_id, train_idx, point.gamma)
+        v, cw = literal_init(self, fold_id, train_idx, point.gamma)
         params = fold_bite_rows(v["params"], self.bite_layer, point.gamma) if self.folded else v["params"]
         bite_src = None
         if self.bite_slip:
@@ -220,7 +173,7 @@ class Engine:
         """A folded engine's variables in the literal layout the model config describes."""
         if not self.folded:
             return variables
-        init, _ = self.literal_init(fold_id, train_idx, gamma)
+        init, _ = literal_init(self, fold_id, train_idx, gamma)
         return {
             **variables,
             "params": tmap(np.asarray, unfold_bite_rows(variables["params"], self.bite_layer, gamma, init["params"])),
@@ -232,85 +185,13 @@ class Engine:
             return variables
         return {**variables, "params": fold_bite_rows(variables["params"], self.bite_layer, gamma)}
 
-    def _inputs(self, xb, bb, scaler):
-        if self.scale:
-            lo, hi = scaler
-            if lo.ndim == 2:  # per column: broadcast over frames
-                lo, hi = lo[:, None, :], hi[:, None, :]
-            xb = (xb - lo[None]) / jnp.maximum(hi - lo, 1e-6)[None]
-        return {"target": xb[:, 0], "left": xb[:, 1], "right": xb[:, 2], "bite": bb}
-
-    def _apply(self, variables, inputs, train, rng):
-        return self.model.apply(
-            variables, inputs, cfg=self.apply_cfg, spec=self.spec, train=train, rng=rng, **self._model_kw
-        )
-
-    def _train_apply(self, variables, inputs, train, rng):
-        """The training forward: a SoNNET's blocks rematerialised under exec.remat (sonnet_jax/models/sonnet.py)."""
-        if self.remat == "off":
-            return self._apply(variables, inputs, train, rng)
-        return self.model.apply(
-            variables,
-            inputs,
-            cfg=self.apply_cfg,
-            spec=self.spec,
-            train=train,
-            rng=rng,
-            remat=self.remat,
-            **self._model_kw,
-        )
-
-    def _train_step(self, st: FoldState, scaler, xb, bb, yb, key):
-        batch = {**self._inputs(xb, bb, scaler), "y": yb}
-        new, metrics = train_step(st, batch, key, apply_fn=self._train_apply, tx=self.tx, l2_fn=self._l2)
-        return new, metrics["loss"]
-
-    def _predict(self, variables, scaler, xb, bb):
-        return self._apply(variables, self._inputs(xb, bb, scaler), False, None)[0]
-
-    # ---- fold axis ------------------------------------------------------------------
-    def _over_folds(self, fn):
-        if self.exe.strategy == "vmap":
-            return jax.vmap(fn)
-
-        def one(*args):  # sequential: K == 1, the plain single-fold code
-            out = fn(*tmap(lambda a: a[0], args))
-            return tmap(lambda a: a[None], out)
-
-        return one
-
-    def _step_fn(self, st, scaler, x, bite, y, idx_s, act_s, s, fold_ids, epochs):
-        """One optimizer step for every fold slot; inactive slots keep their state."""
-        step = self._over_folds(self._train_step)
-        keys = jax.vmap(
-            lambda f, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(self.base_key, f), e + 1), s)
-        )(fold_ids, epochs)
-        bidx = idx_s if st.bite_src is None else jnp.take_along_axis(st.bite_src, idx_s, axis=1)
-        new, loss = step(st, scaler, x[idx_s], bite[bidx], y[idx_s].astype(jnp.float32), keys)
-        return tree_where(act_s, new, st), jnp.where(act_s, loss, 0.0)
-
-    def _epoch_fn(self, st, scaler, x, bite, y, idx, active, fold_ids, epochs):
-        """A whole epoch in one program (lax.scan over steps)."""
-
-        def body(st, inp):
-            idx_s, act_s, s = inp
-            return self._step_fn(st, scaler, x, bite, y, idx_s, act_s, s, fold_ids, epochs)
-
-        st, losses = jax.lax.scan(body, st, (idx, active, jnp.arange(idx.shape[0])))
-        n = jnp.maximum(active.sum(0), 1)
-        return st, losses.sum(0) / n
-
-    def _eval_fn(self, variables, scaler, x, bite, idx, bidx):
-        """idx (K, E) -> logits (K, E): one chunk (bite rows `bidx`); callers loop over chunks (one
-        compile per K)."""
-        return self._over_folds(self._predict)(variables, scaler, x[idx], bite[bidx])
-
     def _compiled(self, name, fn, *args):
+        """``fn`` (one of ``self.programs``) lowered and compiled for these arguments' shapes, once."""
         shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args))
         key = (name, shapes)
         if key not in self._cache:
             t0 = time.perf_counter()
-            self._cache[key] = jax.jit(fn).lower(*args).compile()
+            self._cache[key] = fn.lower(*args).compile()
             self.compile_seconds += time.perf_counter() - t0
         return self._cache[key]
 
@@ -322,26 +203,19 @@ class Engine:
         return "scan" if d == "auto" else d
 
     def run_epoch(self, st, scaler, idx, active, fold_ids, epochs):
+        """One epoch of every slot: ``st`` (stacked FoldState) is DONATED (its buffers become the new
+        state's: do not use it afterwards); returns (new state, (K,) mean training loss)."""
         fold_ids = jnp.asarray(fold_ids, jnp.int32)
         epochs = jnp.asarray(epochs, jnp.int32)
+        p = self.programs
         if self.epoch_driver == "scan":
             args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx), jnp.asarray(active), fold_ids, epochs)
-            return self._compiled("epoch", self._epoch_fn, *args)(*args)
+            return self._compiled("epoch", p.epoch, *args)(*args)
         total = jnp.zeros(idx.shape[1])
         for s in range(idx.shape[0]):
-            args = (
-                st,
-                scaler,
-                self.x,
-                self.bite,
-                self.y,
-                jnp.asarray(idx[s]),
-                jnp.asarray(active[s]),
-                jnp.int32(s),
-                fold_ids,
-                epochs,
-            )
-            st, loss = self._compiled("step", self._step_fn, *args)(*args)
+            args = (st, scaler, self.x, self.bite, self.y, jnp.asarray(idx[s]), jnp.asarray(active[s]))
+            args = args + (jnp.int32(s), fold_ids, epochs)
+            st, loss = self._compiled("step", p.step, *args)(*args)
             total = total + loss
         return st, total / np.maximum(np.asarray(active).sum(0), 1)
 
@@ -359,9 +233,8 @@ class Engine:
             bchunk = np.zeros((K, E), np.int32)
             bchunk[:, : part.shape[1]] = bidx_all[:, c : c + E]
             args = (variables, scaler, self.x, self.bite, jnp.asarray(chunk), jnp.asarray(bchunk))
-            out[:, c : c + part.shape[1]] = np.asarray(self._compiled("eval", self._eval_fn, *args)(*args))[
-                :, : part.shape[1]
-            ]
+            got = self._compiled("eval", self.programs.predict, *args)(*args)
+            out[:, c : c + part.shape[1]] = np.asarray(got)[:, : part.shape[1]]
         return out
 
     def validation_scores(
@@ -370,13 +243,13 @@ class Engine:
         """(K,) validation loss and F1 of every slot (eval-mode BN, no dropout) on windows vidx (K, V).
         ``train.val_loss_l2`` adds each slot's L2 penalty to the loss (Keras' val_loss);
         ``train.checkpoint_f1="batch-mean"`` gives the reference's batch-averaged get_f1."""
+        p = self.programs
         vlog = self.logits(st.variables, scaler, vidx, st.bite_src)
         vy = self.y_host[vidx]
         args = (jnp.asarray(vlog), jnp.asarray(vy, jnp.float32), jnp.asarray(vmask, jnp.float32), st.class_w)
-        vloss = np.asarray(self._compiled("val_loss", masked_mean_bce, *args)(*args), np.float64)
+        vloss = np.asarray(self._compiled("val_loss", p.val_loss, *args)(*args), np.float64)
         if self.tcfg.val_loss_l2:
-            pen = self._compiled("l2", jax.vmap(self._l2), st.params)(st.params)
-            vloss = vloss + np.asarray(pen, np.float64)
+            vloss = vloss + np.asarray(self._compiled("l2", p.l2, st.params)(st.params), np.float64)
         if self.tcfg.checkpoint_f1 == "batch-mean":
             return vloss, batch_mean_f1(vlog, vy, vmask, self.tcfg.batch_size)
         vm = M.binary_metrics(jnp.asarray(vy), jnp.asarray(vlog >= 0), jnp.asarray(vmask))
@@ -387,21 +260,35 @@ class Engine:
         one = self.init_fold(0)
         st = tmap(lambda a: jnp.broadcast_to(jnp.asarray(a), (n_slots,) + jnp.shape(a)), one)
         sc = (jnp.zeros((n_slots,) + self.scaler_shape), jnp.ones((n_slots,) + self.scaler_shape))
-        args = (
-            st,
-            sc,
-            self.x,
-            self.bite,
-            self.y,
-            jnp.zeros((steps, n_slots, self.tcfg.batch_size), jnp.int32),
-            jnp.zeros((steps, n_slots), bool),
-            jnp.zeros(n_slots, jnp.int32),
-            jnp.zeros(n_slots, jnp.int32),
-        )
+        idx = jnp.zeros((steps, n_slots, self.tcfg.batch_size), jnp.int32)
+        active = jnp.zeros((steps, n_slots), bool)
+        ids = jnp.zeros(n_slots, jnp.int32)
         if self.epoch_driver == "scan":
-            ma = self._compiled("epoch", self._epoch_fn, *args).memory_analysis()
+            args = (st, sc, self.x, self.bite, self.y, idx, active, ids, ids)
+            ma = self._compiled("epoch", self.programs.epoch, *args).memory_analysis()
         else:
-            a1 = (st, sc, self.x, self.bite, self.y, args[5][0], args[6][0], jnp.int32(0), args[7], args[8])
-            ma = self._compiled("step", self._step_fn, *a1).memory_analysis()
+            args = (st, sc, self.x, self.bite, self.y, idx[0], active[0], jnp.int32(0), ids, ids)
+            ma = self._compiled("step", self.programs.step, *args).memory_analysis()
         state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree_util.tree_leaves(st))
         return int(ma.temp_size_in_bytes) + 3 * state_bytes
+
+
+def literal_init(engine: Engine, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
+    """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
+    With ``train.prior_bias`` and the fold's training windows, the output unit's bias starts at
+    logit(positive rate the loss sees), so the first epochs are not spent learning the class
+    prior (training labels only: no leak)."""
+    key = jax.random.fold_in(jax.random.fold_in(engine.base_key, fold_id), 0x1417)
+    cfg, tcfg = engine.mcfg, engine.tcfg
+    if gamma is not None and int(gamma) != cfg.gamma:
+        cfg = dataclasses.replace(cfg, gamma=int(gamma))
+    v = engine.model.init(key, cfg, engine.spec, **engine.model_kw)
+    have = train_idx is not None and len(train_idx) > 0
+    p = float(np.clip(engine.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
+    # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
+    cw = (0.5 / (1 - p), 0.5 / p) if tcfg.class_weight == "balanced" and have else (1.0, 1.0)
+    if tcfg.prior_bias and have and "out" in v["params"]:
+        pw = p * cw[1] / (p * cw[1] + (1 - p) * cw[0])  # the positive rate the weighted loss sees
+        out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(pw / (1 - pw))))
+        v = dict(v, params=dict(v["params"], out=out))
+    return v, cw

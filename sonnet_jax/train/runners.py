@@ -21,7 +21,8 @@ from sonnet_jax.io.tensorboard import RunEvents
 from sonnet_jax.models import baselines
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine, uses_scaling
+from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.folddata import load_fold_data
 from sonnet_jax.train.folded_gamma import foldable
 from sonnet_jax.train.folds import FoldPlan, plan_folds
 from sonnet_jax.train.memory import auto_fold_chunk
@@ -152,19 +153,11 @@ def run_baseline(run: RunConfig, windows: Windows, spec, plans):
     return per_fold, probs
 
 
-def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, *, folded_bite: bool = False):
-    bite = windows.bite if spec.use_bite else np.zeros_like(windows.bite)
-    return Engine(
-        get_model(run.model.name),
-        run,
-        spec,
-        np.ascontiguousarray(windows.x),
-        bite,
-        windows.label,
-        exe=exe,
-        scale=uses_scaling(run),
-        folded_bite=folded_bite,
-    )
+def make_engine(run: RunConfig, exe: ExecConfig, spec, windows, plans=(), *, folded_bite: bool = False) -> Engine:
+    """The run's Engine on the windows, with the scalers of ``plans``' folds (each on its training
+    windows; a fold not in ``plans`` is fitted when it starts)."""
+    data = load_fold_data(windows, spec, run, plans)
+    return Engine(get_model(run.model.name), run, spec, exe=exe, folded_bite=folded_bite, data=data)
 
 
 def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> dict:
@@ -182,8 +175,9 @@ def _timings(engine, results, n_slots: int, t_train: float, t_eval: float) -> di
 
 
 def _run_neural(run, exe, spec, windows, plans, rd: RunDir, resuming: bool, quiet: bool, remote=None):
-    engine = make_engine(run, exe, spec, windows)
     done = rd.load_done(plans) if resuming else {}
+    local = [p for p in plans if (0, p.fold_id) not in done] if remote is None else []  # the folds trained here
+    engine = make_engine(run, exe, spec, windows, local)
     resume = rd.load_state(check=lambda s: check_resume(engine, plans, s)) if resuming else None
     n_slots = auto_fold_chunk(engine, len(plans), max(len(p.train_idx) for p in plans), exe)
     if remote is not None:  # train elsewhere, fold chunk by fold chunk; each result saved as it comes
@@ -227,7 +221,7 @@ def train_fold_chunk(
     plans = [p for p in fold_plans(windows, run) if p.fold_id in want]
     if len(plans) != len(want):
         raise ValueError(f"{cache}: folds {sorted(want - {p.fold_id for p in plans})} are not in this cache's plan")
-    engine = make_engine(run, exe, spec, windows, folded_bite=folded)
+    engine = make_engine(run, exe, spec, windows, plans, folded_bite=folded)
     results, _ = train_folds(engine, plans, n_slots=len(plans) * len(points or [0]), points=points)
     return results
 
@@ -320,7 +314,7 @@ def run_loso_grid(
         plans = fold_plans(windows, base)
         for rd in rds:
             rd.write_splits(windows, plans)
-        engine = make_engine(base, exe, spec, windows, folded_bite=folded)
+        engine = make_engine(base, exe, spec, windows, plans if remote is None else [], folded_bite=folded)
         group = RunDir(state_dir)
         group.path.mkdir(parents=True, exist_ok=True)
         names = [run_key(runs[i]) for i in todo]
@@ -427,7 +421,7 @@ def run_deploy(
         n_val = max(1, int(round(run.train.val_fraction * len(perm))))
         plan = FoldPlan(0, "all", np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64))
         rd.write_splits(windows, [plan])
-        engine = make_engine(run, exe, spec, windows)
+        engine = make_engine(run, exe, spec, windows, [plan])
         t0 = time.perf_counter()
         events = RunEvents({0: rd.path}, quiet)
         prog = Progress(on_fold_done=rd.save_fold, on_curves=events.on_curves)

@@ -159,7 +159,7 @@ class SlotRun:
         return (self.hyper(t) or self.engine.default_point).lr * float(self.lr_mult(epoch * self.steps[t[1]]))
 
     def scaler_for(self, t: TaskId):
-        return self.engine.fit_scaler(self.plan(t).train_idx)
+        return self.engine.data.scaler(t[1], self.plan(t).train_idx)
 
     # ---- slots --------------------------------------------------------------------------
     def start(self, todo: list[TaskId], n_slots: int) -> None:
@@ -167,7 +167,7 @@ class SlotRun:
         self.n_slots = n_slots
         self.slots, self.pending = list(todo[:K]), list(todo[K:])
         self.st = tmap(jnp.asarray, stack_trees([tmap(np.asarray, self.init_task(t)) for t in self.slots]))
-        self.best = self.st.variables
+        self.best = tmap(jnp.copy, self.st.variables)  # its own buffers: the epoch donates st's
         scs = [self.scaler_for(t) for t in self.slots]
         self.scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
         self.book = {_key(t): StopRecord() for t in self.slots}

@@ -111,12 +111,14 @@ def train_step(
     apply_fn: Callable,
     tx: optax.GradientTransformation,
     l2_fn: Callable = lambda params: 0.0,
+    cfg: TrainConfig = TrainConfig(),
 ) -> tuple[FoldState, dict]:
     """One optimizer step of one fold.
 
     ``batch``: the model inputs {"target", "left", "right", "bite"} (already scaled) and "y" (B,);
     ``apply_fn(variables, inputs, train, rng) -> (logits, new batch_stats)``; ``l2_fn(params)`` the
-    penalty added to the loss. Returns the new state and {"loss": mean weighted BCE (no penalty)}."""
+    penalty added to the loss; ``cfg`` the run's TrainConfig (static: a setting of the loss is read
+    here). Returns the new state and {"loss": mean weighted BCE (no penalty)}."""
     inputs = {k: v for k, v in batch.items() if k != "y"}
 
     def loss_fn(params):
