@@ -32,12 +32,13 @@ import time
 import numpy as np
 
 from sonnet_jax.config import BASELINE_MODELS
+from sonnet_jax.train.engine import evaluate_folds
 from sonnet_jax.train.folds import epoch_batches, steps_per_epoch
 from sonnet_jax.train.memory import auto_fold_chunk, size_tasks, task_memory_bytes
 from sonnet_jax.train.progress import human
 from sonnet_jax.train.rundir import RunDir
 from sonnet_jax.train.runners import fold_plans, load_run_data, make_engine
-from sonnet_jax.train.scheduler import Progress, SlotRun, evaluate_folds, train_folds
+from sonnet_jax.train.scheduler import Progress, SlotRun, train_folds
 
 
 def projection(

@@ -12,11 +12,10 @@ from sonnet_jax.config import resolve
 from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.engine import Engine, evaluate_folds
 from sonnet_jax.train.folded_gamma import fold_bite_rows, foldable, unfold_bite_rows
-from sonnet_jax.train.folds import plan_folds
-from sonnet_jax.train.scheduler import evaluate_folds, train_folds
-from sonnet_jax.train.step import GridPoint
+from sonnet_jax.train.folds import GridPoint, plan_folds
+from sonnet_jax.train.scheduler import train_folds
 
 GRID = [GridPoint(1, 3e-3), GridPoint(6, 1e-3), GridPoint(6, 3e-3)]
 

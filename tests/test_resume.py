@@ -302,7 +302,7 @@ def _assert_same_results(a, b, atol=0.0):
 def test_a_state_that_does_not_fit_the_model_is_set_aside(windows, tmp_path, capsys):
     """A resume state that reads back but whose rows do not fit the model (here: one array of the
     wrong shape, the rest missing) is reported in one line and set aside, never deleted."""
-    from sonnet_jax.train.scheduler import check_resume
+    from sonnet_jax.train.slots import check_resume
 
     w, spec = windows
     plans = plan_folds(w.session, seed=0)

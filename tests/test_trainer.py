@@ -5,10 +5,10 @@ import pytest
 from sonnet_jax.config import ConfigError, resolve
 from sonnet_jax.data.windows import build_windows, load_windows
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.engine import Engine, evaluate_folds
 from sonnet_jax.train.folddata import fit_minmax
 from sonnet_jax.train.folds import epoch_batches, plan_folds
-from sonnet_jax.train.scheduler import evaluate_folds, train_folds
+from sonnet_jax.train.scheduler import train_folds
 from tests.toy_model import Toy
 
 
@@ -391,7 +391,8 @@ def test_exponential_schedule_scales_the_adam_step():
     import jax.numpy as jnp
     import optax
 
-    from sonnet_jax.train.step import GridPoint, make_optimizer, with_point
+    from sonnet_jax.train.folds import GridPoint
+    from sonnet_jax.train.step import make_optimizer, with_point
 
     run, _ = tiny(**{"train.lr_schedule": "exponential", "train.lr_decay_steps": 4, "train.lr_decay_rate": 0.5})
     const, _ = tiny()

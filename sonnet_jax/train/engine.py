@@ -28,6 +28,7 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.special import expit
 
 from sonnet_jax.config import ExecConfig, RunConfig
 from sonnet_jax.data.windows import reference_bite_source
@@ -38,9 +39,11 @@ from sonnet_jax.spec import FeatureSpec
 from sonnet_jax.train import folddata
 from sonnet_jax.train.folddata import FoldData
 from sonnet_jax.train.folded_gamma import BITE_LAYER, fold_bite_rows, foldable, unfold_bite_rows
+from sonnet_jax.train.folds import GridPoint, padded
 from sonnet_jax.train.memory import resolve_remat
 from sonnet_jax.train.program import build_programs
-from sonnet_jax.train.step import FoldState, GridPoint, lr_multiplier, make_optimizer, with_point
+from sonnet_jax.train.slots import JAX_OPS
+from sonnet_jax.train.step import FoldState, lr_multiplier, make_optimizer, stack_trees, with_point
 
 tmap = jax.tree_util.tree_map
 
@@ -74,7 +77,10 @@ class Engine:
     ``run`` the RunConfig (model, train); ``exe`` the ExecConfig (strategy, epoch driver, conv impl,
     eval batch). The data: ``data`` (a :class:`FoldData`), else the arrays ``x, bite, y`` with
     ``scale`` (min-max scaling on). The programs (sonnet_jax/train/program.py) are built and jitted
-    once here; ``_compiled`` lowers and compiles each for the shapes it meets (``compile_seconds``)."""
+    once here; ``_compiled`` lowers and compiles each for the shapes it meets (``compile_seconds``).
+    ``ops``: the pure functions the scheduler changes the slot arrays with (sonnet_jax/train/slots.py)."""
+
+    ops = JAX_OPS
 
     def __init__(
         self,
@@ -292,3 +298,40 @@ def literal_init(engine: Engine, fold_id: int, train_idx=None, gamma: int | None
         out = dict(v["params"]["out"], bias=jnp.full_like(v["params"]["out"]["bias"], np.log(pw / (1 - pw))))
         v = dict(v, params=dict(v["params"], out=out))
     return v, cw
+
+
+def evaluate_folds(engine: Engine, results: list, *, n_slots: int) -> tuple[list[dict], list[np.ndarray]]:
+    """Test metrics of each fold's kept parameters (FoldResults of the scheduler) on its test session,
+    batched over folds; and each fold's test probabilities."""
+    per_fold, probs = [], []
+    n_slots = 1 if engine.exe.strategy == "sequential" else max(1, n_slots)
+    for i in range(0, len(results), n_slots):
+        chunk = results[i : i + n_slots]
+        gammas = [(r.hyper or engine.default_point).gamma for r in chunk]
+        variables = tmap(
+            jnp.asarray,
+            stack_trees([tmap(np.asarray, engine.to_engine_layout(r.variables, g)) for r, g in zip(chunk, gammas)]),
+        )
+        scaler = (
+            jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
+            jnp.asarray(np.stack([r.scaler["hi"] for r in chunk])),
+        )
+        tidx, tmask = padded([r.plan.test_idx for r in chunk])
+        logits = engine.logits(variables, scaler, tidx)
+        y = engine.y_host[tidx]
+        m = M.binary_metrics(jnp.asarray(y), jnp.asarray(logits >= 0), jnp.asarray(tmask))
+        for k, r in enumerate(chunk):
+            row = {
+                "session": r.plan.test_session,
+                **{n: float(np.asarray(m[n])[k]) for n in M.METRIC_NAMES},
+                "best_epoch": r.best_epoch,
+                "epochs": r.epochs_run,
+                "val_loss": r.best_val_loss,
+                "val_f1": r.best_val_f1,
+                "n_train": len(r.plan.train_idx),
+                "n_val": len(r.plan.val_idx),
+                "n_test": len(r.plan.test_idx),
+            }
+            per_fold.append(row)
+            probs.append(expit(logits[k, : len(r.plan.test_idx)]))  # no overflow warning for large |logit|
+    return per_fold, probs

@@ -8,12 +8,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from sonnet_jax.data.windows import reference_order
 
 _VAL, _EPOCH = 1, 2
+
+
+class GridPoint(NamedTuple):
+    """One (gamma, learning rate) point of a sweep grid: the hyperparameters a slot may hold. A task of
+    a run is a (point, fold) pair."""
+
+    gamma: int
+    lr: float
+
+    @classmethod
+    def of(cls, run) -> GridPoint:
+        """The point a RunConfig describes."""
+        return cls(int(run.model.gamma), float(run.train.lr))
 
 
 @dataclass(frozen=True)
@@ -136,3 +150,14 @@ def epoch_batches(plan: FoldPlan, *, seed: int, epoch: int, batch_size: int) -> 
     steps = steps_per_epoch(len(perm), batch_size)
     reps = -(-steps * batch_size // len(perm))
     return np.tile(perm, reps)[: steps * batch_size].reshape(steps, batch_size)
+
+
+def padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Index lists of unequal length -> (K, V) int32 indices (0 past each list's end) and their mask."""
+    V = max(1, max(len(i) for i in idx_list))
+    out = np.zeros((len(idx_list), V), np.int32)
+    mask = np.zeros((len(idx_list), V), bool)
+    for k, i in enumerate(idx_list):
+        out[k, : len(i)] = i
+        mask[k, : len(i)] = True
+    return out, mask

@@ -21,15 +21,15 @@ from sonnet_jax.io.tensorboard import RunEvents
 from sonnet_jax.models import baselines
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.engine import Engine, evaluate_folds
 from sonnet_jax.train.folddata import load_fold_data
 from sonnet_jax.train.folded_gamma import foldable
-from sonnet_jax.train.folds import FoldPlan, plan_folds
+from sonnet_jax.train.folds import FoldPlan, GridPoint, plan_folds
 from sonnet_jax.train.memory import auto_fold_chunk
 from sonnet_jax.train.progress import FoldBar
 from sonnet_jax.train.rundir import RunDir
-from sonnet_jax.train.scheduler import Progress, check_resume, evaluate_folds, train_folds
-from sonnet_jax.train.step import GridPoint
+from sonnet_jax.train.scheduler import Progress, train_folds
+from sonnet_jax.train.slots import check_resume
 
 NEURAL, BASELINES = NEURAL_MODELS, BASELINE_MODELS
 ALL_MODELS = NEURAL + BASELINES

@@ -11,6 +11,12 @@ receives everything needed to resume, per task, so a resume may use another stra
 
 A task whose training or validation loss is not finite stops the run with :class:`TrainingError`
 naming the fold, the grid point and the epoch (the finished folds are already saved).
+
+The slot table is host bookkeeping: this module imports no JAX. The arrays it holds for the slots
+(stacked fold states, kept parameters, scalers) are changed only through the engine's ``ops``
+(a :class:`sonnet_jax.train.slots.SlotOps` of pure functions) and its compiled programs
+(``engine.run_epoch``, ``engine.validation_scores``), so the table can be driven, and tested, with
+numpy arrays.
 """
 
 from __future__ import annotations
@@ -19,15 +25,9 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-from scipy.special import expit
 
-from sonnet_jax.eval import metrics as M
-from sonnet_jax.train.engine import Engine
-from sonnet_jax.train.folds import FoldPlan, epoch_batches, steps_per_epoch
-from sonnet_jax.train.step import GridPoint, lr_multiplier, stack_trees, tmap, tree_row, tree_where
+from sonnet_jax.train.folds import FoldPlan, GridPoint, epoch_batches, padded, steps_per_epoch
 
 TaskId = tuple  # (grid point index, fold id); point 0 without a grid
 # Compact the slots once the live tasks fill at most this share of them: an idle slot still costs its
@@ -89,16 +89,6 @@ class StopRecord:
         return self.bad >= patience or self.epoch >= max_epochs
 
 
-def _padded(idx_list: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    V = max(1, max(len(i) for i in idx_list))
-    out = np.zeros((len(idx_list), V), np.int32)
-    mask = np.zeros((len(idx_list), V), bool)
-    for k, i in enumerate(idx_list):
-        out[k, : len(i)] = i
-        mask[k, : len(i)] = True
-    return out, mask
-
-
 @dataclass
 class Progress:
     """Callbacks a caller may hook (progress bar, checkpoints)."""
@@ -125,8 +115,8 @@ class SlotRun:
     are started but hold no slot (more started tasks than the new chunk has slots); they take the
     next free slot before any pending task, with their saved state."""
 
-    def __init__(self, engine: Engine, plans: list[FoldPlan], points: list[GridPoint] | None):
-        self.engine = engine
+    def __init__(self, engine, plans: list[FoldPlan], points: list[GridPoint] | None):
+        self.engine, self.ops = engine, engine.ops
         self.by_fold = {p.fold_id: p for p in plans}
         self.points = points
         self.grid = points is not None
@@ -141,42 +131,27 @@ class SlotRun:
         self.st = self.best = self.scaler = None
         self.n_slots = 1  # the chunk: slots of this run before compaction
         self.max_slots = 0  # the most slots an epoch ran with
-        self.lr_mult = lr_multiplier(engine.tcfg)
 
     def plan(self, t: TaskId) -> FoldPlan:
         return self.by_fold[t[1]]
-
-    def hyper(self, t: TaskId) -> GridPoint | None:
-        return self.points[t[0]] if self.grid else None
-
-    def init_task(self, t: TaskId):
-        p = self.plan(t)
-        return self.engine.init_fold(p.fold_id, p.train_idx, self.hyper(t), test_idx=p.test_idx)
-
-    def lr_at(self, t: TaskId, epoch: int) -> float:
-        """The learning rate of the first step of ``epoch`` of task t: the slot's rate times the
-        schedule at the optimizer's step count (every step of an epoch updates: epoch x steps)."""
-        return (self.hyper(t) or self.engine.default_point).lr * float(self.lr_mult(epoch * self.steps[t[1]]))
-
-    def scaler_for(self, t: TaskId):
-        return self.engine.data.scaler(t[1], self.plan(t).train_idx)
 
     # ---- slots --------------------------------------------------------------------------
     def start(self, todo: list[TaskId], n_slots: int) -> None:
         K = max(1, min(n_slots, len(todo)))
         self.n_slots = n_slots
         self.slots, self.pending = list(todo[:K]), list(todo[K:])
-        self.st = tmap(jnp.asarray, stack_trees([tmap(np.asarray, self.init_task(t)) for t in self.slots]))
-        self.best = tmap(jnp.copy, self.st.variables)  # its own buffers: the epoch donates st's
-        scs = [self.scaler_for(t) for t in self.slots]
-        self.scaler = (jnp.asarray(np.stack([s[0] for s in scs])), jnp.asarray(np.stack([s[1] for s in scs])))
+        self.st = self.ops.stack([_init(self, t) for t in self.slots])
+        self.best = self.ops.copy(self.st.variables)  # its own buffers: the epoch donates st's
+        scs = [_scaler(self, t) for t in self.slots]
+        self.scaler = self.ops.device((np.stack([s[0] for s in scs]), np.stack([s[1] for s in scs])))
         self.book = {_key(t): StopRecord() for t in self.slots}
 
     def restore(self, resume: dict, done: set, n_slots: int) -> None:
         """Continue from a saved state. The saved slot layout is kept when the state was saved under
         the same strategy and chunk (the same float order as an uninterrupted run); otherwise every
         started task is laid into this run's ``n_slots`` slots by its own saved row."""
-        rows, state, best, scaler = _rows(self.engine, resume)
+        ops = self.ops
+        rows, state, best, scaler = ops.unpack(self.engine, resume)
         n_saved = len(resume["slots"])
         alive = {t for t in rows if t is not None and t not in done}
         self.book = {k: StopRecord(**v) for k, v in resume["book"].items() if _task(k) in alive}
@@ -201,18 +176,15 @@ class SlotRun:
             if len(sel) < K:  # idle slots (filled from the pending tasks next): any valid row will do
                 sel = sel + [sel[0] if sel else -1] * (K - len(sel))
                 self.slots += [None] * (K - len(self.slots))
-        pick = lambda tree, idx: tmap(lambda a: a[np.asarray(idx)], tree)  # noqa: E731
         if min(sel) < 0:  # nothing started: idle rows from a fresh init
-            fresh = tmap(np.asarray, self.engine.init_fold(0))
-            one = lambda tree: tmap(lambda a: np.repeat(np.asarray(a)[None], len(sel), 0), tree)  # noqa: E731
-            st_k, best_k = one(fresh), one(fresh.variables)
+            fresh = ops.host(self.engine.init_fold(0))
+            st_k, best_k = ops.repeat(fresh, len(sel)), ops.repeat(fresh.variables, len(sel))
             shape = (len(sel),) + self.engine.scaler_shape  # identity rows, replaced as tasks are laid in
             sc_k = (np.zeros(shape, np.float32), np.ones(shape, np.float32))
         else:
-            st_k, best_k, sc_k = pick(state, sel), pick(best, sel), pick(scaler, sel)
-        self.st, self.best = tmap(jnp.asarray, st_k), tmap(jnp.asarray, best_k)
-        self.scaler = tuple(jnp.asarray(a) for a in sc_k)
-        self.parked = {rows[r]: (_one(state, r), _one(best, r), _one(scaler, r)) for r in parked}
+            st_k, best_k, sc_k = ops.take(state, sel), ops.take(best, sel), ops.take(scaler, sel)
+        self.st, self.best, self.scaler = ops.device(st_k), ops.device(best_k), ops.device(tuple(sc_k))
+        self.parked = {rows[r]: (ops.row(state, r), ops.row(best, r), ops.row(scaler, r)) for r in parked}
         self.pending = [rows[r] for r in parked] + pending
 
     def refill(self) -> None:
@@ -223,13 +195,13 @@ class SlotRun:
                 if t in self.parked:  # a started task: its saved state and stop record
                     st_t, best_t, (lo, hi) = self.parked.pop(t)
                 else:
-                    st_t = tmap(jnp.asarray, self.init_task(t))
+                    st_t = _init(self, t)
                     best_t = st_t.variables
-                    lo, hi = self.scaler_for(t)
+                    lo, hi = _scaler(self, t)
                     self.book[_key(t)] = StopRecord()
-                self.st = tmap(lambda a, b: a.at[k].set(b), self.st, st_t)
-                self.best = tmap(lambda a, b: a.at[k].set(b), self.best, best_t)
-                self.scaler = (self.scaler[0].at[k].set(lo), self.scaler[1].at[k].set(hi))
+                self.st = self.ops.put(self.st, k, st_t)
+                self.best = self.ops.put(self.best, k, best_t)
+                self.scaler = self.ops.put(self.scaler, k, (lo, hi))
                 self.slots[k] = t
 
     def live(self) -> list[int]:
@@ -239,9 +211,7 @@ class SlotRun:
         """Finished tasks leave the batch once a third of the slots are idle (one recompile per size)."""
         live = self.live()
         if live and len(live) < len(self.slots) and len(live) <= int(len(self.slots) * COMPACT_AT):
-            sel = jnp.asarray(live)
-            self.st, self.best = (tmap(lambda a: a[sel], t) for t in (self.st, self.best))
-            self.scaler = tuple(a[sel] for a in self.scaler)
+            self.st, self.best, self.scaler = (self.ops.take(t, live) for t in (self.st, self.best, self.scaler))
             self.slots = [self.slots[k] for k in live]
 
     # ---- one epoch ----------------------------------------------------------------------
@@ -269,7 +239,7 @@ class SlotRun:
 
     def validate(self) -> tuple[np.ndarray, np.ndarray]:
         """Validation loss and F1 of every slot (eval-mode BN, no dropout)."""
-        vidx, vmask = _padded([self.plan(t).val_idx if t is not None else np.zeros(0, np.int64) for t in self.slots])
+        vidx, vmask = padded([self.plan(t).val_idx if t is not None else np.zeros(0, np.int64) for t in self.slots])
         return self.engine.validation_scores(self.st, self.scaler, vidx, vmask)
 
     def record(self, train_loss: np.ndarray, vloss: np.ndarray, vf1: np.ndarray) -> list[int]:
@@ -281,7 +251,7 @@ class SlotRun:
             t = self.slots[k]
             rec = self.book[_key(t)]
             if not (math.isfinite(float(train_loss[k])) and math.isfinite(float(vloss[k]))):
-                where = f"point {t[0]} ({self.hyper(t)}), " if self.grid else ""
+                where = f"point {t[0]} ({_hyper(self, t)}), " if self.grid else ""
                 raise TrainingError(
                     f"{where}fold {self.plan(t).test_session}, epoch {rec.epoch}: the loss is not finite (training "
                     f"{float(train_loss[k])}, validation {float(vloss[k])}); check the learning rate and the inputs"
@@ -295,7 +265,7 @@ class SlotRun:
                     "train_loss": float(train_loss[k]),
                     "val_loss": float(vloss[k]),
                     "val_f1": float(vf1[k]),
-                    "lr": self.lr_at(t, rec.epoch - 1),
+                    "lr": _lr_at(self, t, rec.epoch - 1),
                     "stop_counter": rec.bad,  # epochs since the stopping criterion last improved
                     "improved": bool(keep[k]),
                     **({"point": t[0]} if self.grid else {}),
@@ -303,40 +273,38 @@ class SlotRun:
             )
             if rec.finished(tcfg.patience, tcfg.max_epochs):
                 finished.append(k)
-        self.best = tree_where(jnp.asarray(keep), self.st.variables, self.best)
+        self.best = self.ops.where(keep, self.st.variables, self.best)
         return finished
 
     def finish(self, k: int) -> FoldResult:
         eng, t = self.engine, self.slots[k]
         rec = self.book.pop(_key(t))
         pl = self.plan(t)
-        gamma = (self.hyper(t) or eng.default_point).gamma
-        variables = eng.to_literal(tmap(np.asarray, tree_row(self.best, k)), pl.fold_id, pl.train_idx, gamma)
+        gamma = (_hyper(self, t) or eng.default_point).gamma
+        variables = eng.to_literal(self.ops.row(self.best, k), pl.fold_id, pl.train_idx, gamma)
+        lo, hi = self.ops.row(self.scaler, k)
         res = FoldResult(
             pl,
             rec.best_epoch,
             rec.epoch,
             rec.best_val_loss,
             rec.best_val_f1,
-            tmap(np.asarray, variables),
-            {"lo": np.asarray(self.scaler[0][k]), "hi": np.asarray(self.scaler[1][k])},
+            self.ops.host(variables),
+            {"lo": lo, "hi": hi},
             [c for c in self.curves if (c.get("point", 0), c["fold_id"]) == t],
             t[0],
-            self.hyper(t),
+            _hyper(self, t),
         )
         self.slots[k] = None
         return res
 
     def state(self) -> dict:
         """The resume state: one row per slot (``slots``), then one per parked task (``parked``)."""
-        rows_st, rows_best = tmap(np.asarray, self.st), tmap(np.asarray, self.best)
-        rows_sc = tmap(np.asarray, self.scaler)
+        rows = [self.ops.host(t) for t in (self.st, self.best, self.scaler)]
         parked = list(self.parked)
         if parked:
-            cat = lambda tree, part: tmap(  # noqa: E731
-                lambda a, *b: np.concatenate([a, np.stack(b)]), tree, *[self.parked[t][part] for t in parked]
-            )
-            rows_st, rows_best, rows_sc = cat(rows_st, 0), cat(rows_best, 1), cat(rows_sc, 2)
+            rows = [self.ops.append(tree, [self.parked[t][part] for t in parked]) for part, tree in enumerate(rows)]
+        rows_st, rows_best, rows_sc = rows
         return {
             "slots": [list(t) if t is not None else None for t in self.slots],
             "parked": [list(t) for t in parked],
@@ -354,55 +322,30 @@ def _task(key: str) -> TaskId:
     return tuple(int(x) for x in key.split("-"))
 
 
-def _one(tree, r: int):
-    return tmap(lambda a: np.asarray(a[r]), tree)
+def _hyper(run: SlotRun, t: TaskId) -> GridPoint | None:
+    return run.points[t[0]] if run.grid else None
 
 
-def _rows(engine: Engine, resume: dict) -> tuple[list, dict, dict, tuple]:
-    """The saved rows' tasks and (state, best, scaler) trees of numpy leaves with a leading row axis."""
-    template = engine.init_fold(0)
-    rows = [tuple(t) if t is not None else None for t in list(resume["slots"]) + list(resume.get("parked", []))]
-
-    def unflat(tree, leaves):
-        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(tree), [np.asarray(a) for a in leaves])
-
-    state = unflat(template, resume["state"])
-    best = unflat(template.variables, resume["best"])
-    return rows, state, best, tuple(np.asarray(a) for a in resume["scaler"])
+def _init(run: SlotRun, t: TaskId):
+    """Task t's fresh fold state (the engine's init: its fold, point and test windows)."""
+    p = run.plan(t)
+    return run.engine.init_fold(p.fold_id, p.train_idx, _hyper(run, t), test_idx=p.test_idx)
 
 
-def check_resume(engine: Engine, plans: list[FoldPlan], resume: dict, n_points: int = 1) -> None:
-    """Raise ValueError (naming what is wrong) unless `resume` is a state this engine can continue:
-    one row per saved task in every array, each leaf of the model's shape, known tasks only."""
-    template = engine.init_fold(0)
-    want = {
-        "state": jax.tree_util.tree_leaves(template),
-        "best": jax.tree_util.tree_leaves(template.variables),
-        "scaler": [np.zeros(engine.scaler_shape)] * 2,  # (3, F), or (3, T, F) per (frame, column)
-    }
-    try:
-        rows = list(resume["slots"]) + list(resume.get("parked", []))
-        for k in ("book", "pending", "curves"):
-            resume[k]
-    except (KeyError, TypeError) as e:
-        raise ValueError(f"the book misses {e}") from None
-    if not rows:
-        raise ValueError("no slot rows")
-    for part, leaves in want.items():
-        got = resume.get(part)
-        if got is None or len(got) != len(leaves):
-            raise ValueError(f"{part}: {0 if got is None else len(got)} arrays, the model has {len(leaves)}")
-        for i, (a, b) in enumerate(zip(got, leaves)):
-            if tuple(np.shape(a)) != (len(rows),) + tuple(np.shape(b)):
-                raise ValueError(f"{part} array {i}: shape {np.shape(a)}, expected {(len(rows),) + np.shape(b)}")
-    folds = {p.fold_id for p in plans}
-    for t in rows + list(resume["pending"]):
-        if t is not None and not (len(t) == 2 and 0 <= t[0] < n_points and t[1] in folds):
-            raise ValueError(f"unknown task {t}")
+def _scaler(run: SlotRun, t: TaskId):
+    """Task t's fold scaler: FoldData's, fitted on the fold's training windows."""
+    return run.engine.data.scaler(t[1], run.plan(t).train_idx)
+
+
+def _lr_at(run: SlotRun, t: TaskId, epoch: int) -> float:
+    """The learning rate of the first step of ``epoch`` of task t: the slot's rate times the schedule
+    at the optimizer's step count (every step of an epoch updates: epoch x steps)."""
+    point = _hyper(run, t) or run.engine.default_point
+    return point.lr * float(run.engine.lr_multiplier(epoch * run.steps[t[1]]))
 
 
 def train_folds(
-    engine: Engine,
+    engine,
     plans: list[FoldPlan],
     *,
     n_slots: int,
@@ -488,39 +431,3 @@ def train_folds(
     if stats is not None:
         stats["slots"] = run.max_slots
     return results, run.curves
-
-
-def evaluate_folds(engine: Engine, results: list[FoldResult], *, n_slots: int) -> tuple[list[dict], list[np.ndarray]]:
-    """Test metrics of each fold's best parameters on its test session (batched over folds)."""
-    per_fold, probs = [], []
-    n_slots = 1 if engine.exe.strategy == "sequential" else max(1, n_slots)
-    for i in range(0, len(results), n_slots):
-        chunk = results[i : i + n_slots]
-        gammas = [(r.hyper or engine.default_point).gamma for r in chunk]
-        variables = tmap(
-            jnp.asarray,
-            stack_trees([tmap(np.asarray, engine.to_engine_layout(r.variables, g)) for r, g in zip(chunk, gammas)]),
-        )
-        scaler = (
-            jnp.asarray(np.stack([r.scaler["lo"] for r in chunk])),
-            jnp.asarray(np.stack([r.scaler["hi"] for r in chunk])),
-        )
-        tidx, tmask = _padded([r.plan.test_idx for r in chunk])
-        logits = engine.logits(variables, scaler, tidx)
-        y = engine.y_host[tidx]
-        m = M.binary_metrics(jnp.asarray(y), jnp.asarray(logits >= 0), jnp.asarray(tmask))
-        for k, r in enumerate(chunk):
-            row = {
-                "session": r.plan.test_session,
-                **{n: float(np.asarray(m[n])[k]) for n in M.METRIC_NAMES},
-                "best_epoch": r.best_epoch,
-                "epochs": r.epochs_run,
-                "val_loss": r.best_val_loss,
-                "val_f1": r.best_val_f1,
-                "n_train": len(r.plan.train_idx),
-                "n_val": len(r.plan.val_idx),
-                "n_test": len(r.plan.test_idx),
-            }
-            per_fold.append(row)
-            probs.append(expit(logits[k, : len(r.plan.test_idx)]))  # no overflow warning for large |logit|
-    return per_fold, probs

@@ -18,20 +18,9 @@ import numpy as np
 import optax
 
 from sonnet_jax.config import TrainConfig
+from sonnet_jax.train.folds import GridPoint
 
 tmap = jax.tree_util.tree_map
-
-
-class GridPoint(NamedTuple):
-    """One (gamma, learning rate) point of a sweep grid: the hyperparameters a slot may hold."""
-
-    gamma: int
-    lr: float
-
-    @classmethod
-    def of(cls, run) -> GridPoint:
-        """The point a RunConfig describes."""
-        return cls(int(run.model.gamma), float(run.train.lr))
 
 
 class FoldState(NamedTuple):
