@@ -1,1 +1,2 @@
-"""The batched-fold LOSO trainer : engine (compiled step), scheduler (slots), rundir (disk), runners (commands)."""
+"""The batched-fold LOSO trainer: program (the jitted pure epoch), engine (programs, fold data, init), scheduler
+(the slot table, no JAX), rundir (disk), runners (commands)."""

@@ -1,11 +1,11 @@
-"""The batched-fold LOSO trainer.
+"""The batched-fold LOSO trainer: the Engine of one (model, run config, data).
 
 One model configuration is trained on every LOSO fold by one compiled program:
-params, optimizer state, batch statistics and early-stopping state carry a leading
-fold ("slot") axis, one jitted call runs a whole epoch (lax.scan over steps) for every
-fold in the slots, and each fold gathers its own batches from the one shared copy of the
-window arrays. Folds that stop early leave their slot to a pending fold, and when no
-fold is pending the slots are compacted (halved) so finished folds stop costing compute.
+params, optimizer state and batch statistics carry a leading fold ("slot") axis, one jitted
+call runs a whole epoch (lax.scan over steps, sonnet_jax/train/program.py) for every fold in
+the slots, the stacked state donated, and each fold gathers its own batches from the one shared
+copy of the window arrays (sonnet_jax/train/folddata.py). Folds that stop early leave their slot
+to a pending fold (sonnet_jax/train/scheduler.py).
 
 `strategy="sequential"` runs the same single-fold step, un-vmapped, one fold after
 another: the equivalence oracle and the benchmark baseline. Batch orders, splits, inits
