@@ -13,11 +13,10 @@ from sonnet_jax.data.windows import build_windows
 from sonnet_jax.models.registry import get_model
 from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine
+from sonnet_jax.train.engine import Engine, evaluate_folds
 from sonnet_jax.train.folded_gamma import fold_bite_rows, foldable, unfold_bite_rows
-from sonnet_jax.train.folds import plan_folds
-from sonnet_jax.train.scheduler import evaluate_folds, train_folds
-from sonnet_jax.train.step import GridPoint
+from sonnet_jax.train.folds import GridPoint, plan_folds
+from sonnet_jax.train.scheduler import train_folds
 
 GRID = [GridPoint(1, 3e-3), GridPoint(6, 1e-3), GridPoint(6, 3e-3)]
 
@@ -210,7 +209,9 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
     from sonnet_jax import sweep as S
 
     calls = {"grid": 0, "loso": 0}
-    real_grid, real_loso = run_mod.run_loso_grid, run_mod.run_loso
+    import sonnet_jax.sweep.runners as sweep_run  # the sweep calls the runs through its own module
+
+    real_grid, real_loso = sweep_run.run_loso_grid, sweep_run.run_loso
 
     def spy_grid(*a, **k):
         calls["grid"] += 1
@@ -220,8 +221,8 @@ def test_sweep_batches_grid_same_table_and_resumes(sweep_cache, tmp_path, monkey
         calls["loso"] += 1
         return real_loso(*a, **k)
 
-    monkeypatch.setattr(run_mod, "run_loso_grid", spy_grid)
-    monkeypatch.setattr(run_mod, "run_loso", spy_loso)
+    monkeypatch.setattr(sweep_run, "run_loso_grid", spy_grid)
+    monkeypatch.setattr(sweep_run, "run_loso", spy_loso)
     batched = S.run_sweep(_sweep_cfg(sweep_cache), tmp_path / "batched", quiet=True)
     assert not batched["failed"] and len(batched["ran"]) == 5
     assert calls == {"grid": 1, "loso": 1}  # 4 TCN points in one job, always-feed alone

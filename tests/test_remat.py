@@ -35,7 +35,7 @@ def _steps(eng, w, run):
     bt = epoch_batches(p, seed=0, epoch=0, batch_size=run.train.batch_size)[:3]
     act = np.ones((len(bt), 1), bool)
     args = (st, sc, eng.x, eng.bite, eng.y, jnp.asarray(bt[:, None]), jnp.asarray(act))
-    text = jax.jit(eng._epoch_fn).lower(*args, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)).as_text("hlo")
+    text = eng.programs.epoch.lower(*args, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)).as_text("hlo")
     new, loss = eng.run_epoch(st, sc, bt[:, None], act, [p.fold_id], [0])
     return new, np.asarray(loss), text
 
@@ -92,7 +92,7 @@ def test_paper_fold_plans_within_8_gib_under_auto_on_a_16_gb_node():
 
 
 def test_auto_remat_follows_the_memory_budget():
-    from sonnet_jax.train.engine import resolve_remat, sonnet_fold_bytes
+    from sonnet_jax.train.memory import resolve_remat, sonnet_fold_bytes
 
     run, exe = resolve("paper", "triplet-sonnet", {"exec.memory_gib": 64})
     spec = FeatureSpec.from_drop(run.data.drop, fps=run.data.fps)

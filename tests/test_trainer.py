@@ -7,9 +7,10 @@ from sonnet_jax.data.cache import load_windows
 from sonnet_jax.data.windows import build_windows
 from sonnet_jax.presets import resolve
 from sonnet_jax.spec import FeatureSpec
-from sonnet_jax.train.engine import Engine, fit_minmax
+from sonnet_jax.train.engine import Engine, evaluate_folds
+from sonnet_jax.train.folddata import fit_minmax
 from sonnet_jax.train.folds import epoch_batches, plan_folds
-from sonnet_jax.train.scheduler import evaluate_folds, train_folds
+from sonnet_jax.train.scheduler import train_folds
 from tests.toy_model import Toy
 
 
@@ -286,12 +287,12 @@ def test_balanced_class_weight_weights_the_loss(windows):
     assert 0 < yb.sum() < 8
     key = jax.random.PRNGKey(0)
     sc = (np.zeros((3, spec.width), np.float32), np.ones((3, spec.width), np.float32))
-    _, l_b = engines["balanced"]._train_step(st_b, sc, xb, w.bite[:8], yb, key)
-    _, l_n = engines["none"]._train_step(st_n, sc, xb, w.bite[:8], yb, key)
+    _, l_b = engines["balanced"].programs.fold_step(st_b, sc, xb, w.bite[:8], yb, key)
+    _, l_n = engines["none"].programs.fold_step(st_n, sc, xb, w.bite[:8], yb, key)
     logits = np.asarray(
         Toy.apply(
             st_n.variables,
-            engines["none"]._inputs(xb, w.bite[:8], sc),
+            engines["none"].programs.inputs(xb, w.bite[:8], sc),
             cfg=None,
             spec=spec,
             train=True,
@@ -392,7 +393,8 @@ def test_exponential_schedule_scales_the_adam_step():
     import jax.numpy as jnp
     import optax
 
-    from sonnet_jax.train.step import GridPoint, make_optimizer, with_point
+    from sonnet_jax.train.folds import GridPoint
+    from sonnet_jax.train.step import make_optimizer, with_point
 
     run, _ = tiny(**{"train.lr_schedule": "exponential", "train.lr_decay_steps": 4, "train.lr_decay_rate": 0.5})
     const, _ = tiny()

@@ -56,13 +56,13 @@ from sonnet_jax.runtime.manifest import (
     manifest_digest,
 )
 from sonnet_jax.spec import BITE_FEATURES, FEATURE_GROUPS, FeatureSpec, codiner_order_text
-from sonnet_jax.train.engine import scaler_granularity, uses_scaling
+from sonnet_jax.train.folddata import scaler_granularity, uses_scaling
 from sonnet_jax.train.rundir import load_fold_checkpoint
 
 DECISION_THRESHOLD = 0.5
 TSLB_FACTOR = 1.0 / 5.0  # the robot feeds 5x slower than a person eats (paper, user study)
 SAMPLE_EVERY_S = 3.0
-SCALER_EPS = 1e-6  # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.engine.Engine._inputs
+SCALER_EPS = 1e-6  # (x - lo) / max(hi - lo, eps), as sonnet_jax.train.program.model_inputs
 
 
 def _version() -> str:

@@ -18,21 +18,9 @@ import numpy as np
 import optax
 
 from sonnet_jax.config import TrainConfig
-from sonnet_jax.train.folded_gamma import scale_bite_update
+from sonnet_jax.train.folds import GridPoint
 
 tmap = jax.tree_util.tree_map
-
-
-class GridPoint(NamedTuple):
-    """One (gamma, learning rate) point of a sweep grid: the hyperparameters a slot may hold."""
-
-    gamma: int
-    lr: float
-
-    @classmethod
-    def of(cls, run) -> GridPoint:
-        """The point a RunConfig describes."""
-        return cls(int(run.model.gamma), float(run.train.lr))
 
 
 class FoldState(NamedTuple):
@@ -54,6 +42,12 @@ def lr_multiplier(train: TrainConfig):
     if train.lr_schedule == "exponential":  # Keras ExponentialDecay(lr, decay_steps, decay_rate), continuous
         return optax.exponential_decay(1.0, transition_steps=train.lr_decay_steps, decay_rate=train.lr_decay_rate)
     return optax.constant_schedule(1.0)
+
+
+def scale_bite_update(updates: dict, layer: str, gamma) -> dict:
+    """Folded gamma: the folded sum S of the bite rows moves gamma times one copy's update."""
+    k = updates[layer]["kernel"]
+    return {**updates, layer: {**updates[layer], "kernel": k.at[-2:].multiply(gamma)}}
 
 
 def scale_bite_rows(layer: str, gamma) -> optax.GradientTransformation:
@@ -106,12 +100,14 @@ def train_step(
     apply_fn: Callable,
     tx: optax.GradientTransformation,
     l2_fn: Callable = lambda params: 0.0,
+    cfg: TrainConfig = TrainConfig(),
 ) -> tuple[FoldState, dict]:
     """One optimizer step of one fold.
 
     ``batch``: the model inputs {"target", "left", "right", "bite"} (already scaled) and "y" (B,);
     ``apply_fn(variables, inputs, train, rng) -> (logits, new batch_stats)``; ``l2_fn(params)`` the
-    penalty added to the loss. Returns the new state and {"loss": mean weighted BCE (no penalty)}."""
+    penalty added to the loss; ``cfg`` the run's TrainConfig (static: a setting of the loss is read
+    here). Returns the new state and {"loss": mean weighted BCE (no penalty)}."""
     inputs = {k: v for k, v in batch.items() if k != "y"}
 
     def loss_fn(params):
