@@ -20,7 +20,8 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 
 A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
 the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
-function serves both); the rounds rotate which row goes first. ``--profile DIR`` then runs each step row
+function serves both); a step row ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused batch
+norm + ReLU would run (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which row goes first. ``--profile DIR`` then runs each step row
 once more under ``jax.profiler`` (traces under DIR) and prints where its time went per part of the step
 (benchmarks/opprofile.py: the native and oneDNN convs per pass, batch norm, ReLU and pools, the sums,
 the dense layers, the optimizer update).
@@ -65,20 +66,28 @@ class WinogradCase:
 
 
 ISA_SUFFIXES = ("avx512", "avx2")  # a label "IMPL-avx2" runs IMPL with the native Winograd kernels of that ISA
+XLA_BN = "xlabn"  # a label "IMPL[-ISA]-xlabn": XLA's batch norm instead of the native fused one (SONNET_JAX_FUSED_BN=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
     """(conv impl, {environment variable: value} the row runs with) of a row label: ``onednn-wconv``
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
-    read by the library at each call, so one compiled step serves both)."""
+    read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
+    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm)."""
     from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV
+
+    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV
 
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}
+    env = {}
+    base, _, last = label.rpartition("-")
+    if base and last == XLA_BN:
+        env[FUSED_BN_ENV], label = "0", base
     base, _, isa = label.rpartition("-")
     if base and isa in ISA_SUFFIXES:
-        return base, {WINOGRAD_ISA_ENV: isa}
-    return label, {}
+        return base, {**env, WINOGRAD_ISA_ENV: isa}
+    return label, env
 
 
 def _with_env(fn, env: dict):
@@ -114,11 +123,21 @@ def _unavailable(impl: str, env: dict | None = None) -> str | None:
     return None
 
 
-def _interleaved(fns: dict, rounds: int, settle: bool = False) -> dict:
+def minor_faults() -> int:
+    """This process's minor page faults so far (getrusage; 0 where there is no resource module)."""
+    try:
+        import resource
+    except ImportError:
+        return 0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def _interleaved(fns: dict, rounds: int, settle: bool = False, faults: dict | None = None) -> dict:
     """{label: [seconds per round]} after one untimed call each; every round calls each in turn, round r
     starting at the r-th. ``settle``: each timed call right after an untimed call of the same row, so
     that it runs as in training (after a step of its own) and does not pay for what the previous row
-    left behind (a step right after a Keras step pays for page faults)."""
+    left behind (a step right after a Keras step pays for page faults). ``faults``: filled with
+    {label: [minor page faults of each timed call]} (fresh pages the call touched)."""
     for f in fns.values():
         f()
     times = {k: [] for k in fns}
@@ -128,9 +147,11 @@ def _interleaved(fns: dict, rounds: int, settle: bool = False) -> dict:
         for k in keys[i:] + keys[:i]:
             if settle:
                 fns[k]()
-            t = time.perf_counter()
+            n, t = minor_faults(), time.perf_counter()
             fns[k]()
             times[k].append(time.perf_counter() - t)
+            if faults is not None:
+                faults.setdefault(k, []).append(minor_faults() - n)
     return times
 
 
@@ -262,14 +283,19 @@ def step_part(
                 rows.append({"w": w, "impl": "keras", "batch": batch, "error": kinfo.get("error")})
             else:
                 runs["keras"], info["keras"] = run, kinfo
-        times = _interleaved(runs, rounds, settle=True)
+        faults = {}
+        times = _interleaved(runs, rounds, settle=True, faults=faults)
         for impl, t in times.items():
             r = {"w": w, "impl": impl, "batch": batch, "s_per_step": float(np.median(t)), "times": t, **info[impl]}
+            r["minor_faults"] = int(np.median(faults[impl]))
             if "keras" in times:
                 r["vs_keras"] = float(np.median(np.asarray(times["keras"]) / np.asarray(t)))
             rows.append(r)
             vs = r.get("vs_keras", float("nan"))
-            log(f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x")
+            log(
+                f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x, "
+                f"{r['minor_faults']} minor page faults/step"
+            )
             if profile and impl in compiled:
                 from benchmarks import opprofile
 

@@ -31,7 +31,7 @@ from sonnet_jax.arch import BITE_FEATURES, BN_EPS, SONNET_HEAD, small_input_rule
 from sonnet_jax.arch import sonnet_filters as filters
 from sonnet_jax.ops.conv import ConvSpec
 
-from .layers import glorot_uniform, he_normal, maxpool2d
+from .layers import BatchNormReLU, fused_bn_relu_applies, glorot_uniform, he_normal, maxpool2d
 
 REMAT_MODES = ("off", "conv", "full")
 
@@ -109,12 +109,18 @@ class SoNNET(nn.Module):
                 x = xs[0]
                 for other in xs[1:]:
                     x = x + other
+                if fused:  # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
+                    y = nn.Conv(f32, (k, k), name=f"conv_{name}", **conv_kw)(x)
+                    return BatchNormReLU(cfg.bn_momentum, BN_EPS, name=f"bn_{name}")(y)
                 return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
             pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
             mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), nn.BatchNorm(parent=None, **bn_kw)  # unbound: pure
             y, stats = remat_block(self.remat, *mods)(pc, pb, self.get_variable("batch_stats", f"bn_{name}"), tuple(xs))
             self.put_variable("batch_stats", f"bn_{name}", stats)
             return y
+
+        shape = (jnp.shape(batch["left"])[0], spec.frames, spec.width, f32)
+        fused = train and not self.is_initializing() and fused_bn_relu_applies(self.conv, f32, shape)
 
         def img(x):
             x = jnp.asarray(x, jnp.float32)

@@ -51,6 +51,7 @@ from sonnet_jax.hostenv import CPUINFO, cpu_flags
 
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
 SOURCES = (SOURCE, Path(__file__).with_name("_winograd.h"), Path(__file__).with_name("_winograd_simd.h"))  # built from
+SOURCES += (Path(__file__).with_name("_bn_relu.cc"), Path(__file__).with_name("_bn_relu_simd.h"))  # ops/bnrelu.py
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
     "bwd_data": "sonnet_onednn_conv_bwd_data",
@@ -58,6 +59,8 @@ TARGETS = {
     "wino_fwd": "sonnet_winograd_fwd",
     "wino_bwd_data": "sonnet_winograd_bwd_data",
     "wino_bwd_weights": "sonnet_winograd_bwd_weights",
+    "bnrelu_fwd": "sonnet_bnrelu_fwd",
+    "bnrelu_bwd": "sonnet_bnrelu_bwd",
 }
 _SYMBOLS = {
     "fwd": "SonnetConvFwd",
@@ -66,6 +69,8 @@ _SYMBOLS = {
     "wino_fwd": "SonnetWinoFwd",
     "wino_bwd_data": "SonnetWinoBwdData",
     "wino_bwd_weights": "SonnetWinoBwdWeights",
+    "bnrelu_fwd": "SonnetBnReluFwd",
+    "bnrelu_bwd": "SonnetBnReluBwd",
 }
 WINOGRAD_CHANNELS = 16  # the native Winograd kernels take channel counts in multiples of this
 # conv impl "winograd_native" runs F(4x4, 3x3): measured 1.6x faster than F(2x2, 3x3) per conv at the
@@ -252,7 +257,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         cmd = [
             cxx,
             *CXXFLAGS,
-            str(SOURCE),
+            *(str(p) for p in SOURCES if p.suffix == ".cc"),
             "-o",
             tmp,
             f"-I{jax.ffi.include_dir()}",

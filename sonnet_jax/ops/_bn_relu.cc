@@ -1,0 +1,330 @@
+// Batch norm of a ReLU, in training mode (batch statistics), forward and backward, as XLA FFI
+// custom calls: out = (z - mean) / sqrt(var + eps) * gamma + beta with z = max(y, 0) and mean, var
+// (biased) over every row of y per channel. Built into the native library with _onednn_conv.cc
+// (sonnet_jax/ops/onednn.py); the Python side is sonnet_jax/ops/bnrelu.py.
+//
+// Layout: y (G..., R..., C) channels last; gamma, beta, mean, var (G..., C): the leading axes of
+// gamma are groups (vmapped folds), each with its own statistics over the rows of its block of y.
+// Each pass streams y once: forward = one pass for the sums of z and z^2 (fp32 partials of 64
+// rows, accumulated in double), one for the normalised output; backward = one pass for the sums of
+// dout and dout z, one for dy. Vector kernels for AVX-512F and AVX2 + FMA (_bn_relu_simd.h, channel
+// counts of 1, 2, 4 or 8 vectors), picked at each call: AVX-512F where the CPU has it and
+// SONNET_JAX_WINOGRAD_ISA is not "avx2" (the native convolutions' setting); plain code otherwise.
+#include <immintrin.h>
+#include <omp.h>
+
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace bnrelu {
+
+constexpr int64_t BLOCK = 64;  // rows per fp32 partial sum
+
+// Sums over rows [r0, r1) of y (C channels): s += sum z, q += sum z * b where z = max(y, 0) and b
+// = z (forward: the sum of squares) or b = dout (backward: the sum of dout z); with dout, s sums dout.
+template <int CC, bool BWD>
+inline __attribute__((always_inline)) void sums(const float* __restrict y, const float* __restrict d, int64_t r0,
+                                                int64_t r1, int64_t Crt, double* __restrict s, double* __restrict q) {
+  const int64_t C = CC ? CC : Crt;
+  float fs[CC ? CC : 1], fq[CC ? CC : 1];
+  std::vector<float> vs(CC ? 0 : C), vq(CC ? 0 : C);
+  float* ps = CC ? fs : vs.data();
+  float* pq = CC ? fq : vq.data();
+  for (int64_t r = r0; r < r1; r += BLOCK) {
+    for (int64_t c = 0; c < C; ++c) ps[c] = pq[c] = 0.f;
+    const int64_t e = r + BLOCK < r1 ? r + BLOCK : r1;
+    for (int64_t i = r; i < e; ++i) {
+      const float* p = y + i * C;
+      const float* g = BWD ? d + i * C : nullptr;
+#pragma GCC ivdep
+      for (int64_t c = 0; c < C; ++c) {
+        const float z = p[c] > 0.f ? p[c] : 0.f;
+        if (BWD) {
+          ps[c] += g[c];
+          pq[c] += g[c] * z;
+        } else {
+          ps[c] += z;
+          pq[c] += z * z;
+        }
+      }
+    }
+    for (int64_t c = 0; c < C; ++c) {
+      s[c] += ps[c];
+      q[c] += pq[c];
+    }
+  }
+}
+
+// out = z a + b (forward) or dy = y > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1).
+template <int CC, bool BWD>
+inline __attribute__((always_inline)) void apply(const float* __restrict y, const float* __restrict d,
+                                                 float* __restrict o, int64_t r0, int64_t r1, int64_t Crt,
+                                                 const float* __restrict a, const float* __restrict b,
+                                                 const float* __restrict k) {
+  const int64_t C = CC ? CC : Crt;
+  for (int64_t i = r0; i < r1; ++i) {
+    const float* p = y + i * C;
+    float* q = o + i * C;
+    if (BWD) {
+      const float* g = d + i * C;
+#pragma GCC ivdep
+      for (int64_t c = 0; c < C; ++c) q[c] = p[c] > 0.f ? g[c] * a[c] + p[c] * b[c] + k[c] : 0.f;
+    } else {
+#pragma GCC ivdep
+      for (int64_t c = 0; c < C; ++c) q[c] = (p[c] > 0.f ? p[c] : 0.f) * a[c] + b[c];
+    }
+  }
+}
+
+// One ISA's per-thread kernels (rows [r0, r1) of one group): the sums (forward: z, z^2; backward:
+// dout, dout z) and the elementwise pass. Compiled per target below; the OpenMP regions that call
+// them are target-independent code (GCC outlines a parallel region before inlining, so a region
+// inside a target-specific inline function would not get that target).
+using SumsFn = void (*)(const float*, const float*, int64_t, int64_t, int64_t, double*, double*);
+using ApplyFn = void (*)(const float*, const float*, float*, int64_t, int64_t, int64_t, const float*, const float*,
+                         const float*);
+struct Kernels {
+  SumsFn sums_fwd, sums_bwd;
+  ApplyFn apply_fwd, apply_bwd;
+};
+
+#define BNRELU_DISPATCH(FN, BWD, ...)                  \
+  switch (C) {                                         \
+    case 16: return FN<16, BWD>(__VA_ARGS__);          \
+    case 32: return FN<32, BWD>(__VA_ARGS__);          \
+    case 64: return FN<64, BWD>(__VA_ARGS__);          \
+    default: return FN<0, BWD>(__VA_ARGS__);           \
+  }
+
+#define BNRELU_VARIANT(NAME, ATTR)                                                                             \
+  ATTR void sums_fwd_##NAME(const float* y, const float* d, int64_t r0, int64_t r1, int64_t C, double* s,       \
+                            double* q) {                                                                       \
+    BNRELU_DISPATCH(sums, false, y, d, r0, r1, C, s, q)                                                        \
+  }                                                                                                            \
+  ATTR void sums_bwd_##NAME(const float* y, const float* d, int64_t r0, int64_t r1, int64_t C, double* s,       \
+                            double* q) {                                                                       \
+    BNRELU_DISPATCH(sums, true, y, d, r0, r1, C, s, q)                                                         \
+  }                                                                                                            \
+  ATTR void apply_fwd_##NAME(const float* y, const float* d, float* o, int64_t r0, int64_t r1, int64_t C,       \
+                             const float* a, const float* b, const float* k) {                                 \
+    BNRELU_DISPATCH(apply, false, y, d, o, r0, r1, C, a, b, k)                                                 \
+  }                                                                                                            \
+  ATTR void apply_bwd_##NAME(const float* y, const float* d, float* o, int64_t r0, int64_t r1, int64_t C,       \
+                             const float* a, const float* b, const float* k) {                                 \
+    BNRELU_DISPATCH(apply, true, y, d, o, r0, r1, C, a, b, k)                                                  \
+  }                                                                                                            \
+  const Kernels kernels_##NAME{sums_fwd_##NAME, sums_bwd_##NAME, apply_fwd_##NAME, apply_bwd_##NAME};
+
+BNRELU_VARIANT(plain, )  // any channel count, any CPU: vectorised by the compiler for the baseline ISA
+}  // namespace bnrelu
+
+// The vector kernels (channel counts of 1, 2, 4 or 8 vectors), per instruction set.
+#pragma GCC push_options
+#pragma GCC target("avx512f")
+#define BN_W 16
+#define BN_NS avx512
+#include "_bn_relu_simd.h"
+#undef BN_NS
+#undef BN_W
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+#define BN_W 8
+#define BN_NS avx2
+#include "_bn_relu_simd.h"
+#undef BN_NS
+#undef BN_W
+#pragma GCC pop_options
+
+namespace bnrelu {
+const Kernels kernels_avx512{avx512::sums_c<false>, avx512::sums_c<true>, avx512::apply_c<false>, avx512::apply_c<true>};
+const Kernels kernels_avx2{avx2::sums_c<false>, avx2::sums_c<true>, avx2::apply_c<false>, avx2::apply_c<true>};
+
+// The row range of thread t of nt over R rows.
+inline void split(int64_t R, int t, int nt, int64_t* r0, int64_t* r1) {
+  *r0 = R * t / nt;
+  *r1 = R * (t + 1) / nt;
+}
+
+// Per-channel sums over all R rows of one group (threads each sum a contiguous range; their double
+// partials are added in thread order, so the result does not depend on scheduling).
+void reduce(SumsFn fn, const float* y, const float* d, int64_t R, int64_t C, double* s, double* q) {
+  const int nt = omp_get_max_threads();
+  std::vector<double> part((size_t)nt * 2 * C, 0.0);
+#pragma omp parallel num_threads(nt)
+  {
+    const int t = omp_get_thread_num(), n = omp_get_num_threads();
+    int64_t r0, r1;
+    split(R, t, n, &r0, &r1);
+    fn(y, d, r0, r1, C, part.data() + (size_t)t * 2 * C, part.data() + (size_t)t * 2 * C + C);
+  }
+  for (int64_t c = 0; c < C; ++c) s[c] = q[c] = 0.0;
+  for (int t = 0; t < nt; ++t)
+    for (int64_t c = 0; c < C; ++c) {
+      s[c] += part[(size_t)t * 2 * C + c];
+      q[c] += part[(size_t)t * 2 * C + C + c];
+    }
+}
+
+void apply_all(ApplyFn fn, const float* y, const float* d, float* o, int64_t R, int64_t C, const float* a,
+               const float* b, const float* k) {
+#pragma omp parallel
+  {
+    int64_t r0, r1;
+    split(R, omp_get_thread_num(), omp_get_num_threads(), &r0, &r1);
+    fn(y, d, o, r0, r1, C, a, b, k);
+  }
+}
+
+// One group's forward: mean, var of z over R rows; out = (z - mean) * gamma / sqrt(var + eps) + beta.
+void fwd_group(const Kernels& K, const float* y, int64_t R, int64_t C, const float* gamma, const float* beta,
+               float eps, float* out, float* mean, float* var) {
+  std::vector<double> s(C), q(C);
+  reduce(K.sums_fwd, y, nullptr, R, C, s.data(), q.data());
+  std::vector<float> a(C), b(C);
+  for (int64_t c = 0; c < C; ++c) {
+    const double m = R ? s[c] / R : 0.0;
+    double v = R ? q[c] / R - m * m : 0.0;
+    v = v > 0.0 ? v : 0.0;
+    mean[c] = (float)m;
+    var[c] = (float)v;
+    const double inv = 1.0 / std::sqrt(v + (double)eps);
+    a[c] = (float)(gamma[c] * inv);
+    b[c] = (float)(beta[c] - m * gamma[c] * inv);
+  }
+  apply_all(K.apply_fwd, y, nullptr, out, R, C, a.data(), b.data(), nullptr);
+}
+
+// One group's backward, from dout and the cotangents of mean and var (dmean, dvar): dy, dgamma, dbeta.
+void bwd_group(const Kernels& K, const float* y, const float* dout, int64_t R, int64_t C, const float* gamma,
+               const float* mean, const float* var, const float* dmean, const float* dvar, float eps, float* dy,
+               float* dgamma, float* dbeta) {
+  std::vector<double> s(C), q(C);
+  reduce(K.sums_bwd, y, dout, R, C, s.data(), q.data());
+  std::vector<float> a(C), b(C), k(C);
+  const double n = R ? (double)R : 1.0;
+  for (int64_t c = 0; c < C; ++c) {
+    const double m = mean[c], inv = 1.0 / std::sqrt((double)var[c] + (double)eps);
+    const double db = s[c], dg = inv * (q[c] - m * s[c]);  // sum dout, sum dout xhat
+    dbeta[c] = (float)db;
+    dgamma[c] = (float)dg;
+    const double kk = gamma[c] * inv;
+    const double bz = -kk * inv * dg / n + 2.0 * dvar[c] / n;  // the coefficient of (z - mean)
+    a[c] = (float)kk;
+    b[c] = (float)bz;
+    k[c] = (float)(-kk * db / n + dmean[c] / n - bz * m);
+  }
+  apply_all(K.apply_bwd, y, dout, dy, R, C, a.data(), b.data(), k.data());
+}
+
+// 2: AVX-512F, 1: AVX2 + FMA, 0: neither (plain code); SONNET_JAX_WINOGRAD_ISA=avx2 stops at AVX2.
+int isa() {
+  const char* want = std::getenv("SONNET_JAX_WINOGRAD_ISA");
+  const bool only2 = want && std::strcmp(want, "avx2") == 0;
+  if (!only2 && __builtin_cpu_supports("avx512f")) return 2;
+  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return 1;
+  return 0;
+}
+
+// Groups and rows of y for per-channel vectors p (G..., C): y's dimensions begin with p's leading ones
+// and end with C.
+ffi::Error shape(ffi::Span<const int64_t> yd, ffi::Span<const int64_t> pd, int64_t* G, int64_t* R, int64_t* C) {
+  if (pd.size() < 1 || yd.size() < pd.size() || yd.back() != pd.back())
+    return ffi::Error::InvalidArgument("bn_relu: y must be (G..., rows..., C) and gamma (G..., C)");
+  *G = 1;
+  for (size_t i = 0; i + 1 < pd.size(); ++i) {
+    if (yd[i] != pd[i]) return ffi::Error::InvalidArgument("bn_relu: y's leading (group) axes differ from gamma's");
+    *G *= pd[i];
+  }
+  *C = pd.back();
+  int64_t rows = 1;
+  for (size_t i = pd.size() - 1; i + 1 < yd.size(); ++i) rows *= yd[i];
+  *R = rows;
+  return ffi::Error::Success();
+}
+
+// The kernels a call with C channels runs on ISA `which` (lowered to the plain ones where the vector
+// kernels do not take C); *which gets the one used.
+const Kernels& kernels(int* which, int64_t C) {
+  if (*which == 2 && avx512::fits(C)) return kernels_avx512;
+  if (*which >= 1 && avx2::fits(C)) return *which = 1, kernels_avx2;
+  *which = 0;
+  return kernels_plain;
+}
+
+std::atomic<long> calls[3];
+
+ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer<ffi::F32> beta,
+               ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> mean, ffi::ResultBuffer<ffi::F32> var,
+               float eps) {
+  int64_t G, R, C;
+  if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
+  int which = isa();
+  const Kernels& K = kernels(&which, C);
+  calls[which]++;
+  for (int64_t g = 0; g < G; ++g) {
+    const float* yp = y.typed_data() + g * R * C;
+    const float *gp = gamma.typed_data() + g * C, *bp = beta.typed_data() + g * C;
+    float *op = out->typed_data() + g * R * C, *mp = mean->typed_data() + g * C, *vp = var->typed_data() + g * C;
+    fwd_group(K, yp, R, C, gp, bp, eps, op, mp, vp);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer<ffi::F32> mean,
+               ffi::Buffer<ffi::F32> var, ffi::Buffer<ffi::F32> dout, ffi::Buffer<ffi::F32> dmean,
+               ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dgamma,
+               ffi::ResultBuffer<ffi::F32> dbeta, float eps) {
+  int64_t G, R, C;
+  if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
+  int which = isa();
+  const Kernels& K = kernels(&which, C);
+  calls[which]++;
+  for (int64_t g = 0; g < G; ++g) {
+    const int64_t o = g * R * C, p = g * C;
+    const float *yp = y.typed_data() + o, *dp = dout.typed_data() + o;
+    const float *gp = gamma.typed_data() + p, *mp = mean.typed_data() + p, *vp = var.typed_data() + p;
+    const float *dmp = dmean.typed_data() + p, *dvp = dvar.typed_data() + p;
+    float *dyp = dy->typed_data() + o, *dgp = dgamma->typed_data() + p, *dbp = dbeta->typed_data() + p;
+    bwd_group(K, yp, dp, R, C, gp, mp, vp, dmp, dvp, eps, dyp, dgp, dbp);
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace bnrelu
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluFwd, bnrelu::Fwd,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("eps"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluBwd, bnrelu::Bwd,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("eps"));
+
+// Forward and backward calls so far, per kernel ISA (2: AVX-512F, 1: AVX2 + FMA, 0: plain).
+extern "C" long sonnet_bnrelu_isa_calls(int which) { return bnrelu::calls[which < 0 || which > 2 ? 0 : which].load(); }

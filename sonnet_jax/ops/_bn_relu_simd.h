@@ -1,0 +1,123 @@
+// The vector kernels of the fused batch norm + ReLU (_bn_relu.cc includes this file once per instruction
+// set, under its #pragma GCC target): BN_W fp32 lanes (8: AVX2 + FMA, 16: AVX-512F) in namespace
+// bnrelu::BN_NS, for C = NV * BN_W channels. Output rows are written with streaming stores where they
+// are 64-byte aligned (the tensors are far larger than the caches). No include guard on purpose.
+namespace bnrelu {
+namespace BN_NS {
+
+#if BN_W == 16
+using vf = __m512;
+inline vf vload(const float* p) { return _mm512_loadu_ps(p); }
+inline void vstore(float* p, vf v) { _mm512_storeu_ps(p, v); }
+inline void vstream(float* p, vf v) { _mm512_stream_ps(p, v); }
+inline vf vzero() { return _mm512_setzero_ps(); }
+inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
+inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }
+inline vf vfmadd(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }
+inline vf vpos(vf y, vf v) { return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(y, vzero(), _CMP_GT_OQ), v); }  // y > 0 ? v : 0
+#else
+using vf = __m256;
+inline vf vload(const float* p) { return _mm256_loadu_ps(p); }
+inline void vstore(float* p, vf v) { _mm256_storeu_ps(p, v); }
+inline void vstream(float* p, vf v) { _mm256_stream_ps(p, v); }
+inline vf vzero() { return _mm256_setzero_ps(); }
+inline vf vadd(vf a, vf b) { return _mm256_add_ps(a, b); }
+inline vf vmax(vf a, vf b) { return _mm256_max_ps(a, b); }
+inline vf vfmadd(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
+inline vf vpos(vf y, vf v) { return _mm256_and_ps(_mm256_cmp_ps(y, vzero(), _CMP_GT_OQ), v); }
+#endif
+constexpr int W = BN_W;
+
+// s += sum z, q += sum z^2 (forward) or s += sum dout, q += sum dout z (backward) over rows [r0, r1).
+template <int NV, bool BWD>
+void sums(const float* y, const float* d, int64_t r0, int64_t r1, double* s, double* q) {
+  constexpr int C = NV * W;
+  for (int64_t r = r0; r < r1; r += BLOCK) {
+    vf as[NV], aq[NV];
+    for (int v = 0; v < NV; ++v) as[v] = aq[v] = vzero();
+    const int64_t e = r + BLOCK < r1 ? r + BLOCK : r1;
+    for (int64_t i = r; i < e; ++i) {
+#pragma GCC unroll 8
+      for (int v = 0; v < NV; ++v) {
+        const vf z = vmax(vload(y + i * C + v * W), vzero());
+        if (BWD) {
+          const vf g = vload(d + i * C + v * W);
+          as[v] = vadd(as[v], g);
+          aq[v] = vfmadd(g, z, aq[v]);
+        } else {
+          as[v] = vadd(as[v], z);
+          aq[v] = vfmadd(z, z, aq[v]);
+        }
+      }
+    }
+    alignas(64) float fs[C], fq[C];
+    for (int v = 0; v < NV; ++v) {
+      vstore(fs + v * W, as[v]);
+      vstore(fq + v * W, aq[v]);
+    }
+    for (int c = 0; c < C; ++c) {
+      s[c] += fs[c];
+      q[c] += fq[c];
+    }
+  }
+}
+
+// out = z a + b (forward) or dy = y > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1).
+template <int NV, bool BWD, bool STREAM>
+void apply(const float* y, const float* d, float* o, int64_t r0, int64_t r1, const float* a, const float* b,
+           const float* k) {
+  constexpr int C = NV * W;
+  vf va[NV], vb[NV], vk[NV];
+  for (int v = 0; v < NV; ++v) {
+    va[v] = vload(a + v * W);
+    vb[v] = vload(b + v * W);
+    vk[v] = BWD ? vload(k + v * W) : vzero();
+  }
+  for (int64_t i = r0; i < r1; ++i) {
+#pragma GCC unroll 8
+    for (int v = 0; v < NV; ++v) {
+      const vf yv = vload(y + i * C + v * W);
+      vf out;
+      if (BWD)
+        out = vpos(yv, vfmadd(vload(d + i * C + v * W), va[v], vfmadd(yv, vb[v], vk[v])));
+      else
+        out = vfmadd(vmax(yv, vzero()), va[v], vb[v]);
+      if (STREAM)
+        vstream(o + i * C + v * W, out);
+      else
+        vstore(o + i * C + v * W, out);
+    }
+  }
+  if (STREAM) _mm_sfence();
+}
+
+// The per-thread kernels for C channels (a multiple of W, at most 8 vectors), or false.
+template <bool BWD>
+void sums_c(const float* y, const float* d, int64_t r0, int64_t r1, int64_t C, double* s, double* q) {
+  switch (C / W) {
+    case 1: return sums<1, BWD>(y, d, r0, r1, s, q);
+    case 2: return sums<2, BWD>(y, d, r0, r1, s, q);
+    case 4: return sums<4, BWD>(y, d, r0, r1, s, q);
+    case 8: return sums<8, BWD>(y, d, r0, r1, s, q);
+  }
+}
+
+template <bool BWD>
+void apply_c(const float* y, const float* d, float* o, int64_t r0, int64_t r1, int64_t C, const float* a,
+             const float* b, const float* k) {
+  const bool stream = reinterpret_cast<uintptr_t>(o) % 64 == 0 && (C * 4) % 64 == 0;
+#define BN_APPLY(NV) \
+  return stream ? apply<NV, BWD, true>(y, d, o, r0, r1, a, b, k) : apply<NV, BWD, false>(y, d, o, r0, r1, a, b, k)
+  switch (C / W) {
+    case 1: BN_APPLY(1);
+    case 2: BN_APPLY(2);
+    case 4: BN_APPLY(4);
+    case 8: BN_APPLY(8);
+  }
+#undef BN_APPLY
+}
+
+inline bool fits(int64_t C) { return C % W == 0 && (C / W == 1 || C / W == 2 || C / W == 4 || C / W == 8); }
+
+}  // namespace BN_NS
+}  // namespace bnrelu

@@ -1,0 +1,103 @@
+"""Batch norm of a ReLU in training mode, fused and native: ``BN(ReLU(y))`` with batch statistics, the
+SoNNET's ``BN(Conv2D(..., activation="relu"))``, as two XLA FFI calls (``_bn_relu.cc``, built into the
+native library by sonnet_jax/ops/onednn.py) instead of XLA's chain of fusions.
+
+:func:`bn_relu` ``(y, gamma, beta, eps) -> (out, mean, var)``: ``z = max(y, 0)``, ``mean``/``var`` (biased)
+of ``z`` over every axis of ``y`` but the last (channels), ``out = (z - mean) / sqrt(var + eps) * gamma +
+beta``, as flax's ``nn.BatchNorm(use_running_average=False)(nn.relu(y))`` computes it; differentiable
+(custom VJP, one fused native backward: the BN and ReLU gradients in two passes over ``y``). Under
+``jax.vmap`` (folds) the calls take the vmapped axis as a group axis (``vmap_method="broadcast_all"``,
+as the native convolutions do): one call, each fold with its own statistics.
+
+Used by the SoNNET's full-resolution blocks in training when their convolution runs natively
+(sonnet_jax/models/layers.py :func:`~sonnet_jax.models.layers.fused_bn_relu_applies`);
+``SONNET_JAX_FUSED_BN=0`` turns it off (read when a step is traced).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sonnet_jax.ops import onednn
+
+FUSED_BN_ENV = "SONNET_JAX_FUSED_BN"
+
+
+def fused_bn_enabled() -> bool:
+    """Whether ``SONNET_JAX_FUSED_BN`` leaves the fused batch norm on (default on)."""
+    return os.environ.get(FUSED_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
+
+
+def support() -> tuple[bool, str]:
+    """Whether the native fused batch norm + ReLU runs here, and why (not)."""
+    if not fused_bn_enabled():
+        return False, f"turned off by {FUSED_BN_ENV}=0"
+    if not onednn.available():
+        return False, f"the native library is not loaded: {onednn.unavailable_reason()}"
+    return True, "native library loaded"
+
+
+def isa_calls() -> dict:
+    """Fused batch norm calls (forward or backward, one per vmapped batch) run in this process, per
+    kernel ISA: {"avx512": n, "avx2": n, "plain": n}."""
+    if not onednn.available():
+        raise onednn.unavailable_error()
+    lib = ctypes.CDLL(str(onednn.library_path()))  # the loaded library (dlopen hands back the same handle)
+    lib.sonnet_bnrelu_isa_calls.restype = ctypes.c_long
+    return {k: int(lib.sonnet_bnrelu_isa_calls(i)) for i, k in ((2, "avx512"), (1, "avx2"), (0, "plain"))}
+
+
+def _fwd_call(y, gamma, beta, eps):
+    p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
+    return jax.ffi.ffi_call(
+        onednn.TARGETS["bnrelu_fwd"],
+        (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p),
+        vmap_method="broadcast_all",
+    )(y, gamma, beta, eps=np.float32(eps))
+
+
+def _bwd_call(y, gamma, mean, var, g, gmean, gvar, eps):
+    p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
+    return jax.ffi.ffi_call(
+        onednn.TARGETS["bnrelu_bwd"],
+        (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p),
+        vmap_method="broadcast_all",
+    )(y, gamma, mean, var, g, gmean, gvar, eps=np.float32(eps))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _bn_relu(y, gamma, beta, eps):
+    return tuple(_fwd_call(y, gamma, beta, eps))
+
+
+def _bn_relu_fwd(y, gamma, beta, eps):
+    out, mean, var = _fwd_call(y, gamma, beta, eps)
+    return (out, mean, var), (y, gamma, mean, var)
+
+
+def _bn_relu_bwd(eps, res, cts):
+    y, gamma, mean, var = res
+    g, gmean, gvar = cts  # the cotangents of mean and var: zero in a training step, not assumed
+    dy, dgamma, dbeta = _bwd_call(y, gamma, mean, var, g, gmean, gvar, eps)
+    return dy, dgamma, dbeta
+
+
+_bn_relu.defvjp(_bn_relu_fwd, _bn_relu_bwd)
+
+
+def bn_relu(y, gamma, beta, eps: float):
+    """``(out, mean, var)`` of batch norm (batch statistics over all axes but the last) of ``relu(y)``;
+    fp32. ValueError where the native library is not loaded (:func:`support`)."""
+    ok, why = support()
+    if not ok:
+        raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
+    if y.ndim < 2 or gamma.shape != y.shape[-1:] or beta.shape != gamma.shape:
+        raise ValueError(f"bn_relu takes y (..., C) and gamma, beta (C,); got {y.shape}, {gamma.shape}, {beta.shape}")
+    f32 = jnp.float32
+    return _bn_relu(jnp.asarray(y, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps))

@@ -1,0 +1,197 @@
+"""The native fused batch norm + ReLU (sonnet_jax/ops/bnrelu.py, _bn_relu.cc) against flax's
+``nn.BatchNorm(nn.relu(y))`` in training mode: forward, batch statistics, gradients (the statistics'
+cotangents included), vmapped folds, both kernel ISAs, and the SoNNET training step that uses it."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sonnet_jax.arch import BN_EPS
+from sonnet_jax.hostenv import cpu_flags
+from sonnet_jax.ops import bnrelu
+
+_OK, _WHY = bnrelu.support()
+needs_native = pytest.mark.skipif(not _OK, reason=f"native fused batch norm unavailable: {_WHY}")
+_FLAGS = cpu_flags() or set()
+
+
+def _flax(y, g, b, momentum=0.9):
+    """flax's BN(ReLU(y)) in training mode -> (out, new running mean, new running var)."""
+    bn = nn.BatchNorm(use_running_average=False, momentum=momentum, epsilon=BN_EPS, use_fast_variance=False)
+    c = y.shape[-1]
+    v = {"params": {"scale": g, "bias": b}, "batch_stats": {"mean": jnp.full((c,), 0.5), "var": jnp.full((c,), 2.0)}}
+    out, upd = bn.apply(v, nn.relu(y), mutable=["batch_stats"])
+    return out, upd["batch_stats"]["mean"], upd["batch_stats"]["var"]
+
+
+def _data(shape, seed=0):
+    rng = np.random.default_rng(seed)
+    c = shape[-1]
+    y = jnp.asarray(rng.normal(size=shape) + 0.3, jnp.float32)
+    g = jnp.asarray(1 + 0.3 * rng.normal(size=(c,)), jnp.float32)
+    b = jnp.asarray(0.2 * rng.normal(size=(c,)), jnp.float32)
+    ct = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    return y, g, b, ct
+
+
+def _close(a, b, rtol=2e-5, atol=2e-5):
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=atol * max(1.0, float(np.abs(b).max())))
+
+
+@needs_native
+@pytest.mark.parametrize("shape", [(3, 9, 17, 32), (2, 5, 7, 64), (4, 6, 5, 24)])  # 24: the plain kernels
+def test_forward_and_gradients_match_flax(shape):
+    y, g, b, ct = _data(shape)
+    out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS)
+    ref, rmean, rvar = _flax(y, g, b, momentum=0.0)  # momentum 0: the new running stats are the batch's
+    _close(out, ref)
+    _close(mean, rmean)
+    _close(var, rvar)
+    ours = jax.grad(lambda *a: jnp.vdot(bnrelu.bn_relu(*a, BN_EPS)[0], ct), (0, 1, 2))(y, g, b)
+    theirs = jax.grad(lambda *a: jnp.vdot(_flax(*a)[0], ct), (0, 1, 2))(y, g, b)
+    for o, t in zip(ours, theirs):
+        _close(o, t, rtol=1e-4, atol=1e-5)
+
+
+@needs_native
+def test_gradients_through_the_batch_statistics():
+    """The cotangents of mean and var reach dy (zero in a training step, but not assumed)."""
+    y, g, b, ct = _data((2, 8, 9, 16), seed=3)
+    wm, wv = jnp.linspace(-1, 1, 16), jnp.linspace(2, 0, 16)
+
+    def ours(y):
+        out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS)
+        return jnp.vdot(out, ct) + jnp.vdot(mean, wm) + jnp.vdot(var, wv)
+
+    def theirs(y):
+        z = nn.relu(y)
+        m = jnp.mean(z, axis=(0, 1, 2))
+        v = jnp.mean(jnp.square(z - m), axis=(0, 1, 2))
+        return jnp.vdot(_flax(y, g, b)[0], ct) + jnp.vdot(m, wm) + jnp.vdot(v, wv)
+
+    _close(jax.grad(ours)(y), jax.grad(theirs)(y), rtol=1e-4, atol=1e-5)
+
+
+@needs_native
+def test_vmapped_folds_have_their_own_statistics_in_one_call():
+    """Under vmap over folds (per-fold y and gamma, shared beta) each fold is normalised by its own
+    batch statistics, in one native call per pass (the fold axis is a group axis of the call)."""
+    folds = 3
+    y, _, b, ct = _data((folds, 2, 6, 7, 32), seed=5)
+    g = jnp.asarray(np.random.default_rng(6).normal(size=(folds, 32)) + 1, jnp.float32)
+
+    def f(y, g, ct):
+        out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS)
+        return jnp.vdot(out, ct), (out, mean, var)
+
+    before = sum(bnrelu.isa_calls().values())
+    (vals, (out, mean, var)), (dy, dg) = jax.vmap(jax.value_and_grad(f, (0, 1), has_aux=True))(y, g, ct)
+    assert sum(bnrelu.isa_calls().values()) - before == 2  # one forward and one backward call for all folds
+    for i in range(folds):
+        ref, rmean, rvar = _flax(y[i], g[i], b, momentum=0.0)
+        _close(out[i], ref)
+        _close(mean[i], rmean)
+        _close(var[i], rvar)
+        rdy, rdg = jax.grad(lambda y, g: jnp.vdot(_flax(y, g, b)[0], ct[i]), (0, 1))(y[i], g[i])
+        _close(dy[i], rdy, rtol=1e-4, atol=1e-5)
+        _close(dg[i], rdg, rtol=1e-4, atol=1e-5)
+
+
+@needs_native
+@pytest.mark.skipif("avx512f" not in _FLAGS, reason="the CPU lacks AVX-512F: only the AVX2 kernels run here")
+def test_avx2_and_avx512_kernels_agree(monkeypatch):
+    y, g, b, ct = _data((2, 9, 11, 64), seed=7)
+    fn = jax.jit(jax.value_and_grad(lambda *a: jnp.vdot(bnrelu.bn_relu(*a, BN_EPS)[0], ct), (0, 1, 2)))
+    res = {}
+    for isa in ("avx512", "avx2"):
+        monkeypatch.setenv("SONNET_JAX_WINOGRAD_ISA", isa if isa == "avx2" else "auto")
+        before = bnrelu.isa_calls()[isa]
+        res[isa] = jax.block_until_ready(fn(y, g, b))
+        assert bnrelu.isa_calls()[isa] - before == 2, isa
+    for a, c in zip(jax.tree_util.tree_leaves(res["avx2"]), jax.tree_util.tree_leaves(res["avx512"])):
+        _close(a, c, rtol=1e-5, atol=1e-6)
+
+
+def test_refused_where_the_library_is_off(monkeypatch):
+    monkeypatch.setenv(bnrelu.FUSED_BN_ENV, "0")
+    assert bnrelu.support() == (False, f"turned off by {bnrelu.FUSED_BN_ENV}=0")
+    with pytest.raises(ValueError, match="cannot run here"):
+        bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((16,)), jnp.zeros((16,)), BN_EPS)
+
+
+@needs_native
+def test_bad_shapes_are_refused():
+    with pytest.raises(ValueError, match=r"gamma, beta \(C,\)"):
+        bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((8,)), jnp.zeros((8,)), BN_EPS)
+
+
+def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None):
+    """Loss, gradients and new batch stats of one SoNNET training step (w = 0.5: 16-channel convs),
+    with the fused batch norm on or off, optionally vmapped over folds; and the compiled HLO text."""
+    from sonnet_jax.config import ModelConfig
+    from sonnet_jax.models import sonnet
+    from sonnet_jax.ops.conv import ConvSpec
+    from sonnet_jax.spec import FeatureSpec
+
+    monkeypatch.setenv(bnrelu.FUSED_BN_ENV, "1" if fused else "0")
+    cfg, spec, conv = ModelConfig(w=0.5, dropout=0.0), FeatureSpec(), ConvSpec(conv_impl)
+    rng = np.random.default_rng(0)
+    B = 8
+    batch = {k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("left", "right", "target")}
+    batch["bite"] = jnp.asarray(rng.normal(size=(B, 2)), jnp.float32)
+    v = sonnet.init(jax.random.PRNGKey(0), cfg, spec, conv=conv)
+
+    def loss(p, stats, batch):
+        logits, new = sonnet.apply({"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=True, conv=conv)
+        return jnp.mean(jnp.square(logits - 0.5)), new
+
+    step = jax.value_and_grad(loss, has_aux=True)
+    if folds:
+        stack = lambda t: jax.tree_util.tree_map(lambda a: jnp.stack([a * (1 + 0.1 * i) for i in range(folds)]), t)  # noqa: E731
+        args = (stack(v["params"]), stack(v["batch_stats"]), stack(batch))
+        step = jax.vmap(step)
+    else:
+        args = (v["params"], v["batch_stats"], batch)
+    compiled = jax.jit(step).lower(*args).compile()
+    return compiled(*args), compiled.as_text()
+
+
+@needs_native
+@pytest.mark.slow
+@pytest.mark.parametrize("folds", [None, 2])
+def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
+    """exec.conv_impl = winograd_native: the training step runs the fused batch norm (the compiled step
+    calls it) and gives XLA's batch norm's loss, gradients and running statistics, vmapped over folds too."""
+    from sonnet_jax.ops import onednn
+
+    if not onednn.winograd_native_support()[0]:
+        pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
+    (fused, text), (plain, text_plain) = (
+        _sonnet_step("winograd_native", monkeypatch, f, folds) for f in (True, False)
+    )
+    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9  # the nine full-resolution blocks
+    assert 'custom_call_target="sonnet_bnrelu_bwd"' in text
+    assert "sonnet_bnrelu" not in text_plain
+    (loss, stats), grads = fused
+    (loss0, stats0), grads0 = plain
+    _close(loss, loss0, rtol=1e-4, atol=1e-6)  # the native Winograd convs' own error is about 1e-5
+    for a, b in zip(jax.tree_util.tree_leaves(stats), jax.tree_util.tree_leaves(stats0)):
+        _close(a, b, rtol=1e-4, atol=1e-5)
+    # the gradients of a 9-block BN net move by ~1e-3 per ulp of the forward (as the Winograd convs'
+    # against lax's do), so as one vector: relative distance 1e-2
+    flat = lambda t: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)])  # noqa: E731
+    g, g0 = flat(grads), flat(grads0)
+    assert np.linalg.norm(g - g0) < 1e-2 * np.linalg.norm(g0)
+
+
+@needs_native
+@pytest.mark.slow
+def test_sonnet_step_keeps_xla_batch_norm_without_native_convs(monkeypatch):
+    """conv_impl = lax: the native fused batch norm is not used."""
+    _, text = _sonnet_step("lax", monkeypatch, True)
+    assert "sonnet_bnrelu" not in text
