@@ -123,13 +123,15 @@ def _unavailable(impl: str, env: dict | None = None) -> str | None:
     return None
 
 
-def minor_faults() -> int:
-    """This process's minor page faults so far (getrusage; 0 where there is no resource module)."""
+def usage() -> tuple[int, float]:
+    """This process's (minor page faults, CPU seconds: user + system, all threads) so far (getrusage;
+    (0, 0.0) where there is no resource module)."""
     try:
         import resource
     except ImportError:
-        return 0
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        return 0, 0.0
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_minflt, r.ru_utime + r.ru_stime
 
 
 def _interleaved(fns: dict, rounds: int, settle: bool = False, faults: dict | None = None) -> dict:
@@ -137,7 +139,8 @@ def _interleaved(fns: dict, rounds: int, settle: bool = False, faults: dict | No
     starting at the r-th. ``settle``: each timed call right after an untimed call of the same row, so
     that it runs as in training (after a step of its own) and does not pay for what the previous row
     left behind (a step right after a Keras step pays for page faults). ``faults``: filled with
-    {label: [minor page faults of each timed call]} (fresh pages the call touched)."""
+    {label: [(minor page faults, CPU seconds) of each timed call]} (the fresh pages the call touched,
+    and its CPU time: on a shared machine steadier than the wall time)."""
     for f in fns.values():
         f()
     times = {k: [] for k in fns}
@@ -147,11 +150,12 @@ def _interleaved(fns: dict, rounds: int, settle: bool = False, faults: dict | No
         for k in keys[i:] + keys[:i]:
             if settle:
                 fns[k]()
-            n, t = minor_faults(), time.perf_counter()
+            (n, c), t = usage(), time.perf_counter()
             fns[k]()
             times[k].append(time.perf_counter() - t)
             if faults is not None:
-                faults.setdefault(k, []).append(minor_faults() - n)
+                n1, c1 = usage()
+                faults.setdefault(k, []).append((n1 - n, c1 - c))
     return times
 
 
@@ -287,14 +291,15 @@ def step_part(
         times = _interleaved(runs, rounds, settle=True, faults=faults)
         for impl, t in times.items():
             r = {"w": w, "impl": impl, "batch": batch, "s_per_step": float(np.median(t)), "times": t, **info[impl]}
-            r["minor_faults"] = int(np.median(faults[impl]))
+            r["minor_faults"] = int(np.median([f for f, _ in faults[impl]]))
+            r["cpu_s_per_step"] = float(np.median([c for _, c in faults[impl]]))
             if "keras" in times:
                 r["vs_keras"] = float(np.median(np.asarray(times["keras"]) / np.asarray(t)))
             rows.append(r)
             vs = r.get("vs_keras", float("nan"))
             log(
                 f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x, "
-                f"{r['minor_faults']} minor page faults/step"
+                f"CPU {r['cpu_s_per_step']:.2f} s/step, {r['minor_faults']} minor page faults/step"
             )
             if profile and impl in compiled:
                 from benchmarks import opprofile

@@ -58,6 +58,8 @@ def category(op: dict) -> str:
     t, name, oc = op["target"], op["op_name"], op["opcode"]
     if t.startswith("sonnet_winograd_"):
         return f"3x3 conv, native Winograd: {_WINO_PASS.get(t[len('sonnet_winograd_') :], t)}"
+    if t.startswith("sonnet_bnrelu_"):
+        return "batch norm + ReLU, native fused (sonnet_jax/ops/bnrelu.py)"
     if t.startswith("sonnet_onednn_conv_"):
         return "other convs (1-channel, strided, 1x1), oneDNN"
     if oc == "convolution":
