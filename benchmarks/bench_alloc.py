@@ -36,13 +36,13 @@ def child(w: float, batch: int, steps: int, impl: str) -> dict:
     import resource
     import time
 
-    from benchmarks.bench_winograd import _prepare_step
+    from benchmarks.bench_winograd import prepare_step
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.ops import onednn
     from sonnet_jax.spec import FeatureSpec
 
     onednn.ensure_built()
-    run, _, _ = _prepare_step(model_config("triplet-sonnet", "paper", w=w), FeatureSpec(), batch, impl)
+    run, _, _ = prepare_step(model_config("triplet-sonnet", "paper", w=w), FeatureSpec(), batch, impl)
     run()
     times, faults, sys_s, user_s = [], [], [], []
     for _ in range(steps):

@@ -39,7 +39,9 @@ def _fns(batch: int, c: int):
     stats = {"mean": jnp.zeros((c,)), "var": jnp.ones((c,))}
 
     def xla(y, g, b):
-        out, _ = bn.apply({"params": {"scale": g, "bias": b}, "batch_stats": stats}, nn.relu(y), mutable=["batch_stats"])
+        out, _ = bn.apply(
+            {"params": {"scale": g, "bias": b}, "batch_stats": stats}, nn.relu(y), mutable=["batch_stats"]
+        )
         return jnp.vdot(out, ct)
 
     def native(y, g, b):

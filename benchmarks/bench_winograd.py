@@ -20,8 +20,9 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 
 A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
 the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
-function serves both); a step row ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused batch
-norm + ReLU would run (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which row goes first. ``--profile DIR`` then runs each step row
+function serves both); a step row ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused
+batch norm + ReLU would run (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which
+row goes first. ``--profile DIR`` then runs each step row
 once more under ``jax.profiler`` (traces under DIR) and prints where its time went per part of the step
 (benchmarks/opprofile.py: the native and oneDNN convs per pass, batch norm, ReLU and pools, the sums,
 the dense layers, the optimizer update).
@@ -74,9 +75,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
     read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
     SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm)."""
-    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV
-
     from sonnet_jax.ops.bnrelu import FUSED_BN_ENV
+    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV
 
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}
@@ -220,7 +220,7 @@ def conv_part(
     return rows
 
 
-def _prepare_step(cfg, spec, B, impl):
+def prepare_step(cfg, spec, B, impl):
     """One compiled Triplet-SoNNET training step -> (run, compile seconds, compiled); impl "auto" = the
     trainer's choice."""
     import jax
@@ -271,7 +271,7 @@ def step_part(
             if why:
                 rows.append({"w": w, "impl": label, "batch": batch, "error": why})
                 continue
-            run, c, compiled[label] = _with_env(lambda impl=impl: _prepare_step(cfg, spec, batch, impl), env)()
+            run, c, compiled[label] = _with_env(lambda impl=impl: prepare_step(cfg, spec, batch, impl), env)()
             runs[label] = _with_env(run, env)
             ch = int(round(32 * w))
             wide = _with_env(

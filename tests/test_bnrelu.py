@@ -142,12 +142,16 @@ def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None):
     cfg, spec, conv = ModelConfig(w=0.5, dropout=0.0), FeatureSpec(), ConvSpec(conv_impl)
     rng = np.random.default_rng(0)
     B = 8
-    batch = {k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("left", "right", "target")}
+    batch = {
+        k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("left", "right", "target")
+    }
     batch["bite"] = jnp.asarray(rng.normal(size=(B, 2)), jnp.float32)
     v = sonnet.init(jax.random.PRNGKey(0), cfg, spec, conv=conv)
 
     def loss(p, stats, batch):
-        logits, new = sonnet.apply({"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=True, conv=conv)
+        logits, new = sonnet.apply(
+            {"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=True, conv=conv
+        )
         return jnp.mean(jnp.square(logits - 0.5)), new
 
     step = jax.value_and_grad(loss, has_aux=True)
@@ -171,9 +175,7 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
 
     if not onednn.winograd_native_support()[0]:
         pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
-    (fused, text), (plain, text_plain) = (
-        _sonnet_step("winograd_native", monkeypatch, f, folds) for f in (True, False)
-    )
+    (fused, text), (plain, text_plain) = (_sonnet_step("winograd_native", monkeypatch, f, folds) for f in (True, False))
     assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9  # the nine full-resolution blocks
     assert 'custom_call_target="sonnet_bnrelu_bwd"' in text
     assert "sonnet_bnrelu" not in text_plain
