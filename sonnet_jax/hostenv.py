@@ -16,6 +16,8 @@ import os
 import platform
 import sys
 
+from sonnet_jax.allocenv import with_keep
+
 HUGETLB = "glibc.malloc.hugetlb=1"
 THP_PATH = "/sys/kernel/mm/transparent_hugepage/enabled"
 
@@ -99,7 +101,7 @@ def hugepage_env(environ=None, thp: str | None = None, glibc_ok: bool | None = N
         return None
     if (thp_mode() if thp is None else thp) not in ("always", "madvise"):
         return None
-    env["GLIBC_TUNABLES"] = f"{tunables}:{HUGETLB}" if tunables else HUGETLB
+    env["GLIBC_TUNABLES"] = with_keep(f"{tunables}:{HUGETLB}" if tunables else HUGETLB, env)  # allocenv.py
     env["SONNET_JAX_HUGEPAGES"] = "0"  # never twice, whatever the child does with GLIBC_TUNABLES
     return env
 
