@@ -8,9 +8,11 @@ XLA CPU allocates a step's buffers at every execution; glibc serves blocks above
 (at most 32 MiB) with fresh mmaps and unmaps them when freed, so each step faults its whole working set
 in again. The settings (``GLIBC_TUNABLES``): ``default`` (none, huge pages off), ``hugetlb`` (what the
 ``sonnet-jax`` command sets: transparent huge pages behind malloc, sonnet_jax/hostenv.py),
-``nommap`` (``glibc.malloc.mmap_max=0`` and a trim threshold above the working set: every block comes
-from the heap and freed memory stays there for the next step; sonnet_jax/allocenv.py) and
-``hugetlb+nommap`` (both).
+``nommap`` (``glibc.malloc.mmap_max=0`` and a trim threshold above the working set: not enough alone,
+a thread's arena still mmaps a block larger than its heap), ``keep`` (those and
+``glibc.malloc.arena_max=1``: every block comes from the main heap and freed memory stays there for the
+next step; sonnet_jax/allocenv.py) and ``hugetlb+keep`` (what ``SONNET_JAX_MALLOC_KEEP=1`` gives the
+``sonnet-jax`` command). Peak RSS is the child's maximum resident set.
 """
 
 from __future__ import annotations
@@ -21,13 +23,16 @@ import os
 import subprocess
 import sys
 
+from sonnet_jax.allocenv import KEEP_TUNABLES
+from sonnet_jax.hostenv import HUGETLB
+
+KEEP = ":".join(KEEP_TUNABLES)
 SETTINGS = {
     "default": "",
-    "hugetlb": "glibc.malloc.hugetlb=1",
-    "nommap": "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736",
-    "nommap+arena1": "glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736",
-    "hugetlb+nommap+arena1": "glibc.malloc.hugetlb=1:glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:"
-    "glibc.malloc.trim_threshold=68719476736",
+    "hugetlb": HUGETLB,
+    "nommap": "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736",  # without arena_max=1
+    "keep": KEEP,
+    "hugetlb+keep": f"{HUGETLB}:{KEEP}",  # what SONNET_JAX_MALLOC_KEEP=1 gives the sonnet-jax command
 }
 
 

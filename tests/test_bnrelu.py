@@ -197,3 +197,29 @@ def test_sonnet_step_keeps_xla_batch_norm_without_native_convs(monkeypatch):
     """conv_impl = lax: the native fused batch norm is not used."""
     _, text = _sonnet_step("lax", monkeypatch, True)
     assert "sonnet_bnrelu" not in text
+
+
+@needs_native
+@pytest.mark.slow
+def test_bench_rows_with_and_without_the_fused_batch_norm():
+    """bench_winograd's step row ``winograd_native-xlabn`` compiles the paper step with XLA's batch norm,
+    ``winograd_native`` with the fused one; both count their page faults and CPU time per step."""
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.models.registry import model_config
+    from sonnet_jax.ops import onednn
+    from sonnet_jax.spec import FeatureSpec
+
+    if not onednn.winograd_native_support()[0]:
+        pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
+    cfg = model_config("triplet-sonnet", "paper", w=1.0)
+    texts = {}
+    for label in ("winograd_native", "winograd_native-avx2-xlabn"):
+        impl, env = BW._impl_of(label)
+        _, _, compiled = BW._with_env(lambda impl=impl: BW.prepare_step(cfg, FeatureSpec(), 1, impl), env)()
+        texts[label] = compiled.as_text()
+    assert texts["winograd_native"].count('custom_call_target="sonnet_bnrelu_fwd"') == 9
+    assert "sonnet_bnrelu" not in texts["winograd_native-avx2-xlabn"]
+    assert 'custom_call_target="sonnet_winograd_fwd"' in texts["winograd_native-avx2-xlabn"]
+    faults = {}
+    BW._interleaved({"a": lambda: np.ones(16 << 20, np.float32)}, 2, faults=faults)  # 64 MiB of fresh pages
+    assert len(faults["a"]) == 2 and all(n >= 16 and c >= 0 for n, c in faults["a"])  # >= 16 even in 2 MiB pages
