@@ -59,6 +59,22 @@ def test_forward_and_gradients_match_flax(shape):
 
 
 @needs_native
+@pytest.mark.parametrize("c", [64, 24])  # the vector kernels and the plain ones
+def test_a_nan_propagates_as_in_flax(c):
+    """A NaN in y makes its channel's statistics and outputs NaN, as flax's ReLU + BN does (a diverged
+    step must not look finite), and leaves the other channels alone."""
+    y, g, b, _ = _data((2, 5, 6, c), seed=9)
+    y = y.at[1, 2, 3, 5].set(jnp.nan)
+    out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS)
+    ref, rmean, _ = _flax(y, g, b, momentum=0.0)
+    assert np.isnan(np.asarray(mean)[5]) and np.isnan(np.asarray(var)[5]) and np.isnan(np.asarray(rmean)[5])
+    assert np.isnan(np.asarray(out)[..., 5]).all() and np.isnan(np.asarray(ref)[..., 5]).all()
+    keep = np.arange(c) != 5
+    _close(np.asarray(out)[..., keep], np.asarray(ref)[..., keep])
+    assert np.isfinite(np.asarray(var)[keep]).all()
+
+
+@needs_native
 def test_gradients_through_the_batch_statistics():
     """The cotangents of mean and var reach dy (zero in a training step, but not assumed)."""
     y, g, b, ct = _data((2, 8, 9, 16), seed=3)

@@ -47,7 +47,7 @@ inline __attribute__((always_inline)) void sums(const float* __restrict y, const
       const float* g = BWD ? d + i * C : nullptr;
 #pragma GCC ivdep
       for (int64_t c = 0; c < C; ++c) {
-        const float z = p[c] > 0.f ? p[c] : 0.f;
+        const float z = p[c] < 0.f ? 0.f : p[c];
         if (BWD) {
           ps[c] += g[c];
           pq[c] += g[c] * z;
@@ -80,7 +80,7 @@ inline __attribute__((always_inline)) void apply(const float* __restrict y, cons
       for (int64_t c = 0; c < C; ++c) q[c] = p[c] > 0.f ? g[c] * a[c] + p[c] * b[c] + k[c] : 0.f;
     } else {
 #pragma GCC ivdep
-      for (int64_t c = 0; c < C; ++c) q[c] = (p[c] > 0.f ? p[c] : 0.f) * a[c] + b[c];
+      for (int64_t c = 0; c < C; ++c) q[c] = (p[c] < 0.f ? 0.f : p[c]) * a[c] + b[c];
     }
   }
 }
@@ -194,7 +194,7 @@ void fwd_group(const Kernels& K, const float* y, int64_t R, int64_t C, const flo
   for (int64_t c = 0; c < C; ++c) {
     const double m = R ? s[c] / R : 0.0;
     double v = R ? q[c] / R - m * m : 0.0;
-    v = v > 0.0 ? v : 0.0;
+    v = v < 0.0 ? 0.0 : v;  // (a NaN stays NaN)
     mean[c] = (float)m;
     var[c] = (float)v;
     const double inv = 1.0 / std::sqrt(v + (double)eps);

@@ -12,7 +12,7 @@ inline void vstore(float* p, vf v) { _mm512_storeu_ps(p, v); }
 inline void vstream(float* p, vf v) { _mm512_stream_ps(p, v); }
 inline vf vzero() { return _mm512_setzero_ps(); }
 inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
-inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }
+inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }  // b where either is NaN: vmax(0, y) keeps a NaN y
 inline vf vfmadd(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }
 inline vf vpos(vf y, vf v) { return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(y, vzero(), _CMP_GT_OQ), v); }  // y > 0 ? v : 0
 #else
@@ -39,7 +39,7 @@ void sums(const float* y, const float* d, int64_t r0, int64_t r1, double* s, dou
     for (int64_t i = r; i < e; ++i) {
 #pragma GCC unroll 8
       for (int v = 0; v < NV; ++v) {
-        const vf z = vmax(vload(y + i * C + v * W), vzero());
+        const vf z = vmax(vzero(), vload(y + i * C + v * W));
         if (BWD) {
           const vf g = vload(d + i * C + v * W);
           as[v] = vadd(as[v], g);
@@ -81,7 +81,7 @@ void apply(const float* y, const float* d, float* o, int64_t r0, int64_t r1, con
       if (BWD)
         out = vpos(yv, vfmadd(vload(d + i * C + v * W), va[v], vfmadd(yv, vb[v], vk[v])));
       else
-        out = vfmadd(vmax(yv, vzero()), va[v], vb[v]);
+        out = vfmadd(vmax(vzero(), yv), va[v], vb[v]);
       if (STREAM)
         vstream(o + i * C + v * W, out);
       else
