@@ -369,16 +369,18 @@ def render(res: dict) -> str:
             "Triplet-SoNNET training step (fwd + bwd + Adam) at T = 90, F = 173, beside Keras 3 / TF "
             "(interleaved rounds; vs Keras = median over rounds of Keras' time / this row's):",
             "",
-            "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras |",
-            "|---:|---:|---|---|---:|---:|",
+            "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras | CPU s/step | minor faults/step |",
+            "|---:|---:|---|---|---:|---:|---:|---:|",
         ]
         for r in res["step"]:
             if "s_per_step" not in r:
-                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | |")
+                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | | | |")
                 continue
             vs = f"{r['vs_keras']:.2f}x" if "vs_keras" in r else ""
+            cpu = f"{r['cpu_s_per_step']:.2f}" if "cpu_s_per_step" in r else ""
             L.append(
-                f"| {r['w']:g} | {r['batch']} | {r['impl']} | {r.get('wide_conv', '')} | {r['s_per_step']:.2f} | {vs} |"
+                f"| {r['w']:g} | {r['batch']} | {r['impl']} | {r.get('wide_conv', '')} | {r['s_per_step']:.2f} | "
+                f"{vs} | {cpu} | {r.get('minor_faults', '')} |"
             )
     elif res.get("step_skipped"):
         L += ["", f"Training step not measured: {res['step_skipped']}."]
