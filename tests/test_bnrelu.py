@@ -146,7 +146,7 @@ def test_bad_shapes_are_refused():
         bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((8,)), jnp.zeros((8,)), BN_EPS)
 
 
-def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None, remat: str = "off"):
+def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None):
     """Loss, gradients and new batch stats of one SoNNET training step (w = 0.5: 16-channel convs),
     with the fused batch norm on or off, optionally vmapped over folds; and the compiled HLO text."""
     from sonnet_jax.config import ModelConfig
@@ -165,8 +165,9 @@ def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None, 
     v = sonnet.init(jax.random.PRNGKey(0), cfg, spec, conv=conv)
 
     def loss(p, stats, batch):
-        v = {"params": p, "batch_stats": stats}
-        logits, new = sonnet.apply(v, batch, cfg=cfg, spec=spec, train=True, conv=conv, remat=remat)
+        logits, new = sonnet.apply(
+            {"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=True, conv=conv
+        )
         return jnp.mean(jnp.square(logits - 0.5)), new
 
     step = jax.value_and_grad(loss, has_aux=True)
@@ -182,20 +183,16 @@ def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None, 
 
 @needs_native
 @pytest.mark.slow
-@pytest.mark.parametrize("folds,remat", [(None, "off"), (2, "off"), (None, "conv"), (None, "full")])
-def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds, remat):
+@pytest.mark.parametrize("folds", [None, 2])
+def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     """exec.conv_impl = winograd_native: the training step runs the fused batch norm (the compiled step
-    calls it) and gives XLA's batch norm's loss, gradients and running statistics, vmapped over folds
-    too, and in the remat modes (which run it again in the backward pass)."""
+    calls it) and gives XLA's batch norm's loss, gradients and running statistics, vmapped over folds too."""
     from sonnet_jax.ops import onednn
 
     if not onednn.winograd_native_support()[0]:
         pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
-    (fused, text), (plain, text_plain) = (
-        _sonnet_step("winograd_native", monkeypatch, f, folds, remat) for f in (True, False)
-    )
-    # the nine full-resolution blocks, and under remat their recomputation in the backward pass
-    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == (9 if remat == "off" else 18)
+    (fused, text), (plain, text_plain) = (_sonnet_step("winograd_native", monkeypatch, f, folds) for f in (True, False))
+    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9  # the nine full-resolution blocks
     assert 'custom_call_target="sonnet_bnrelu_bwd"' in text
     assert "sonnet_bnrelu" not in text_plain
     (loss, stats), grads = fused

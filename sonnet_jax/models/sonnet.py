@@ -114,12 +114,8 @@ class SoNNET(nn.Module):
                     return BatchNormReLU(cfg.bn_momentum, BN_EPS, name=f"bn_{name}")(y)
                 return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
             pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
-            bn_mod = (
-                BatchNormReLU(cfg.bn_momentum, BN_EPS, parent=None) if fused else nn.BatchNorm(parent=None, **bn_kw)
-            )
-            mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), bn_mod  # unbound: pure
-            stats = self.get_variable("batch_stats", f"bn_{name}")
-            y, stats = remat_block(self.remat, *mods, relu=not fused)(pc, pb, stats, tuple(xs))
+            mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), nn.BatchNorm(parent=None, **bn_kw)  # unbound: pure
+            y, stats = remat_block(self.remat, *mods)(pc, pb, self.get_variable("batch_stats", f"bn_{name}"), tuple(xs))
             self.put_variable("batch_stats", f"bn_{name}", stats)
             return y
 
@@ -183,10 +179,9 @@ def _after_cotangent(tree, ct):
     return jax.tree_util.tree_map(lambda a: a + z.astype(a.dtype), tree)
 
 
-def remat_block(mode: str, conv_mod: nn.Module, bn_mod: nn.Module, relu: bool = True):
+def remat_block(mode: str, conv_mod: nn.Module, bn_mod: nn.Module):
     """``f(conv params, bn params, bn stats, xs) -> (BN(ReLU(conv(sum xs))), new bn stats)`` whose VJP
     keeps ``xs`` (and with mode "conv" the conv's output) and recomputes the rest in the backward pass.
-    ``relu=False``: ``bn_mod`` applies the ReLU itself (layers.BatchNormReLU).
 
     A ``jax.checkpoint`` (with any policy) saves no memory on XLA CPU: the CPU pipeline drops the
     optimisation barriers that keep the recomputation apart, and schedules it as soon as its inputs
@@ -202,9 +197,7 @@ def remat_block(mode: str, conv_mod: nn.Module, bn_mod: nn.Module, relu: bool = 
         return conv_mod.apply({"params": pc}, x)
 
     def bn_f(pb, stats, y):
-        out, upd = bn_mod.apply(
-            {"params": pb, "batch_stats": stats}, nn.relu(y) if relu else y, mutable=["batch_stats"]
-        )
+        out, upd = bn_mod.apply({"params": pb, "batch_stats": stats}, nn.relu(y), mutable=["batch_stats"])
         return out, upd["batch_stats"]
 
     def whole(pc, pb, stats, xs):
