@@ -146,7 +146,7 @@ def test_bad_shapes_are_refused():
         bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((8,)), jnp.zeros((8,)), BN_EPS)
 
 
-def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None):
+def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None, remat: str = "off"):
     """Loss, gradients and new batch stats of one SoNNET training step (w = 0.5: 16-channel convs),
     with the fused batch norm on or off, optionally vmapped over folds; and the compiled HLO text."""
     from sonnet_jax.config import ModelConfig
@@ -165,9 +165,8 @@ def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None):
     v = sonnet.init(jax.random.PRNGKey(0), cfg, spec, conv=conv)
 
     def loss(p, stats, batch):
-        logits, new = sonnet.apply(
-            {"params": p, "batch_stats": stats}, batch, cfg=cfg, spec=spec, train=True, conv=conv
-        )
+        v = {"params": p, "batch_stats": stats}
+        logits, new = sonnet.apply(v, batch, cfg=cfg, spec=spec, train=True, conv=conv, remat=remat)
         return jnp.mean(jnp.square(logits - 0.5)), new
 
     step = jax.value_and_grad(loss, has_aux=True)
@@ -213,6 +212,19 @@ def test_sonnet_step_keeps_xla_batch_norm_without_native_convs(monkeypatch):
     """conv_impl = lax: the native fused batch norm is not used."""
     _, text = _sonnet_step("lax", monkeypatch, True)
     assert "sonnet_bnrelu" not in text
+
+
+@needs_native
+@pytest.mark.slow
+def test_the_remat_modes_keep_xla_batch_norm(monkeypatch):
+    """exec.remat = conv: the blocks keep XLA's batch norm (the fused one raised the planned memory of
+    that mode: docs/models.md), with the native convs."""
+    from sonnet_jax.ops import onednn
+
+    if not onednn.winograd_native_support()[0]:
+        pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
+    _, text = _sonnet_step("winograd_native", monkeypatch, True, remat="conv")
+    assert "sonnet_bnrelu" not in text and 'custom_call_target="sonnet_winograd_fwd"' in text
 
 
 @needs_native
