@@ -21,6 +21,8 @@ CASES = {
     "latency": ("bench_latency", "the robot-side decision latency, numpy and ONNX Runtime"),
     "grid": ("bench_grid", "a batched gamma x lr grid against one run per point"),
     "cache-check": ("cache_check", "the window cache's integrity check at the paper's size"),
+    "bnrelu": ("bench_bnrelu", "the fused batch norm + ReLU against XLA's at the SoNNET's block shapes"),
+    "alloc": ("bench_alloc", "page faults and time per training step, per glibc malloc setting"),
     "gpu": ("bench_gpu", "the paper-size 30-fold epoch on one GPU (benchmarks/gpu.sh)"),
 }
 SIZES = ("smoke", "ci", "full")

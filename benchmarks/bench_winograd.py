@@ -20,7 +20,9 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 
 A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
 the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
-function serves both); the rounds rotate which row goes first. ``--profile DIR`` then runs each step row
+function serves both); a step row ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused
+batch norm + ReLU would run (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which
+row goes first. ``--profile DIR`` then runs each step row
 once more under ``jax.profiler`` (traces under DIR) and prints where its time went per part of the step
 (benchmarks/opprofile.py: the native and oneDNN convs per pass, batch norm, ReLU and pools, the sums,
 the dense layers, the optimizer update).
@@ -65,20 +67,27 @@ class WinogradCase:
 
 
 ISA_SUFFIXES = ("avx512", "avx2")  # a label "IMPL-avx2" runs IMPL with the native Winograd kernels of that ISA
+XLA_BN = "xlabn"  # a label "IMPL[-ISA]-xlabn": XLA's batch norm instead of the native fused one (SONNET_JAX_FUSED_BN=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
     """(conv impl, {environment variable: value} the row runs with) of a row label: ``onednn-wconv``
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
-    read by the library at each call, so one compiled step serves both)."""
+    read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
+    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm)."""
+    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV
     from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV
 
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}
+    env = {}
+    base, _, last = label.rpartition("-")
+    if base and last == XLA_BN:
+        env[FUSED_BN_ENV], label = "0", base
     base, _, isa = label.rpartition("-")
     if base and isa in ISA_SUFFIXES:
-        return base, {WINOGRAD_ISA_ENV: isa}
-    return label, {}
+        return base, {**env, WINOGRAD_ISA_ENV: isa}
+    return label, env
 
 
 def _with_env(fn, env: dict):
@@ -114,11 +123,24 @@ def _unavailable(impl: str, env: dict | None = None) -> str | None:
     return None
 
 
-def _interleaved(fns: dict, rounds: int, settle: bool = False) -> dict:
+def usage() -> tuple[int, float]:
+    """This process's (minor page faults, CPU seconds: user + system, all threads) so far (getrusage;
+    (0, 0.0) where there is no resource module)."""
+    try:
+        import resource
+    except ImportError:
+        return 0, 0.0
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_minflt, r.ru_utime + r.ru_stime
+
+
+def _interleaved(fns: dict, rounds: int, settle: bool = False, faults: dict | None = None) -> dict:
     """{label: [seconds per round]} after one untimed call each; every round calls each in turn, round r
     starting at the r-th. ``settle``: each timed call right after an untimed call of the same row, so
     that it runs as in training (after a step of its own) and does not pay for what the previous row
-    left behind (a step right after a Keras step pays for page faults)."""
+    left behind (a step right after a Keras step pays for page faults). ``faults``: filled with
+    {label: [(minor page faults, CPU seconds) of each timed call]} (the fresh pages the call touched,
+    and its CPU time: on a shared machine steadier than the wall time)."""
     for f in fns.values():
         f()
     times = {k: [] for k in fns}
@@ -128,9 +150,12 @@ def _interleaved(fns: dict, rounds: int, settle: bool = False) -> dict:
         for k in keys[i:] + keys[:i]:
             if settle:
                 fns[k]()
-            t = time.perf_counter()
+            (n, c), t = usage(), time.perf_counter()
             fns[k]()
             times[k].append(time.perf_counter() - t)
+            if faults is not None:
+                n1, c1 = usage()
+                faults.setdefault(k, []).append((n1 - n, c1 - c))
     return times
 
 
@@ -195,7 +220,7 @@ def conv_part(
     return rows
 
 
-def _prepare_step(cfg, spec, B, impl):
+def prepare_step(cfg, spec, B, impl):
     """One compiled Triplet-SoNNET training step -> (run, compile seconds, compiled); impl "auto" = the
     trainer's choice."""
     import jax
@@ -246,7 +271,7 @@ def step_part(
             if why:
                 rows.append({"w": w, "impl": label, "batch": batch, "error": why})
                 continue
-            run, c, compiled[label] = _with_env(lambda impl=impl: _prepare_step(cfg, spec, batch, impl), env)()
+            run, c, compiled[label] = _with_env(lambda impl=impl: prepare_step(cfg, spec, batch, impl), env)()
             runs[label] = _with_env(run, env)
             ch = int(round(32 * w))
             wide = _with_env(
@@ -262,14 +287,20 @@ def step_part(
                 rows.append({"w": w, "impl": "keras", "batch": batch, "error": kinfo.get("error")})
             else:
                 runs["keras"], info["keras"] = run, kinfo
-        times = _interleaved(runs, rounds, settle=True)
+        faults = {}
+        times = _interleaved(runs, rounds, settle=True, faults=faults)
         for impl, t in times.items():
             r = {"w": w, "impl": impl, "batch": batch, "s_per_step": float(np.median(t)), "times": t, **info[impl]}
+            r["minor_faults"] = int(np.median([f for f, _ in faults[impl]]))
+            r["cpu_s_per_step"] = float(np.median([c for _, c in faults[impl]]))
             if "keras" in times:
                 r["vs_keras"] = float(np.median(np.asarray(times["keras"]) / np.asarray(t)))
             rows.append(r)
             vs = r.get("vs_keras", float("nan"))
-            log(f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x")
+            log(
+                f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x, "
+                f"CPU {r['cpu_s_per_step']:.2f} s/step, {r['minor_faults']} minor page faults/step"
+            )
             if profile and impl in compiled:
                 from benchmarks import opprofile
 
@@ -338,16 +369,18 @@ def render(res: dict) -> str:
             "Triplet-SoNNET training step (fwd + bwd + Adam) at T = 90, F = 173, beside Keras 3 / TF "
             "(interleaved rounds; vs Keras = median over rounds of Keras' time / this row's):",
             "",
-            "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras |",
-            "|---:|---:|---|---|---:|---:|",
+            "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras | CPU s/step | minor faults/step |",
+            "|---:|---:|---|---|---:|---:|---:|---:|",
         ]
         for r in res["step"]:
             if "s_per_step" not in r:
-                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | |")
+                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | | | |")
                 continue
             vs = f"{r['vs_keras']:.2f}x" if "vs_keras" in r else ""
+            cpu = f"{r['cpu_s_per_step']:.2f}" if "cpu_s_per_step" in r else ""
             L.append(
-                f"| {r['w']:g} | {r['batch']} | {r['impl']} | {r.get('wide_conv', '')} | {r['s_per_step']:.2f} | {vs} |"
+                f"| {r['w']:g} | {r['batch']} | {r['impl']} | {r.get('wide_conv', '')} | {r['s_per_step']:.2f} | "
+                f"{vs} | {cpu} | {r.get('minor_faults', '')} |"
             )
     elif res.get("step_skipped"):
         L += ["", f"Training step not measured: {res['step_skipped']}."]
