@@ -43,10 +43,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the figures here")
     a = ap.parse_args(argv)
     from sonnet_jax.config import resolve
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
     from sonnet_jax.train.runners import run_loso, run_loso_grid
 
-    onednn.ensure_built()  # as the sonnet-jax command on first use
+    native.ensure_built()  # as the sonnet-jax command on first use
     base, exe = resolve(a.preset, a.model, {"train.max_epochs": a.max_epochs, "train.patience": a.max_epochs})
     cache = Path(a.cache) if a.cache else default_cache(base.data)
     grid = [{"gamma": int(g), "lr": float(lr)} for g in a.gammas.split(",") for lr in a.lrs.split(",")]

@@ -354,7 +354,7 @@ def main(argv=None):
         from sonnet_jax.hostenv import reexec_with_hugepages
 
         reexec_with_hugepages("benchmarks.bench_models", sys.argv[1:])
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
@@ -384,7 +384,7 @@ def main(argv=None):
     ap.add_argument("--no-folds", action="store_true", help="skip the folds section")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     a = ap.parse_args(argv)
-    onednn.ensure_built()  # as the sonnet-jax command on first use: "auto" and "onednn" need the library
+    native.ensure_built()  # as the sonnet-jax command on first use: "auto" and "onednn" need the library
 
     name = "triplet-sonnet"
     paper_spec = FeatureSpec()  # 15 fps, 90 frames, 173 features

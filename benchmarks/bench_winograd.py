@@ -5,7 +5,8 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 
 1. conv: one forward + backward (input and kernel gradient) of the SoNNET's full-resolution 3x3
    stride-1 "same" conv at the paper window (90 x 173, C -> C channels, C = 64 at w = 2, 32 at w = 1),
-   per conv formulation (``--conv-impls``; ``onednn-wconv`` is oneDNN with its own backward-weights
+   per conv formulation (``--conv-impls``; ``winograd`` is the pure-XLA Winograd of
+   benchmarks/xla_winograd.py, not a formulation of the package; ``onednn-wconv`` is oneDNN with its own backward-weights
    convolution instead of the GEMM kernel gradient, SONNET_JAX_ONEDNN_WGRAD=conv), interleaved round
    by round; "effective GFLOP/s" is direct convolution's FLOPs (3 x 2 x B x H x W x 9 x Cin x Cout:
    forward, input and kernel gradient) over the time, beside the fp32 matmul roofline measured in
@@ -57,7 +58,7 @@ class WinogradCase:
     ws: tuple = (2.0,)
     batch: int = 8
     conv_impls: tuple = ("lax", "onednn", WCONV, "winograd", "winograd_native")
-    step_impls: tuple = ("onednn", "winograd", "winograd_native")
+    step_impls: tuple = ("onednn", "winograd_native")
 
     @property
     def label(self) -> str:
@@ -104,10 +105,10 @@ def _with_env(fn, env: dict):
 def _unavailable(impl: str, env: dict | None = None) -> str | None:
     """Why a conv formulation cannot run on this machine with ``env`` (a row says so instead of timing
     it), or None."""
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native, onednn
 
-    if impl == "onednn" and not onednn.available():
-        return f"unavailable: {onednn.unavailable_reason()}"
+    if impl == "onednn" and not native.available():
+        return f"unavailable: {native.unavailable_reason()}"
     if impl == "winograd_native" or onednn.WINOGRAD_ISA_ENV in (env or {}):
         ok, why = _with_env(onednn.winograd_native_support, env or {})()
         return None if ok else f"unavailable: {why}"
@@ -147,7 +148,15 @@ def conv_part(
     import jax
     import jax.numpy as jnp
 
-    from sonnet_jax.ops import conv, winograd
+    from benchmarks import xla_winograd
+    from sonnet_jax.arch import conv_flops
+    from sonnet_jax.ops import calibration, conv, tuning
+
+    def fwd_bwd(impl):  # "winograd": the pure-XLA Winograd of benchmarks/xla_winograd.py, for comparison
+        if impl != "winograd":
+            return tuning.fwd_bwd(impl)
+        f = lambda x, k, g: jnp.vdot(xla_winograd.conv3x3(x, k, "same", remat=False), g)  # noqa: E731
+        return jax.jit(jax.value_and_grad(f, (0, 1)))
 
     rows = []
     for c in channels:
@@ -155,7 +164,7 @@ def conv_part(
         x = jnp.asarray(rng.normal(size=(batch, *HW, c)), jnp.float32)
         k = jnp.asarray(rng.normal(size=(3, 3, c, c)) / np.sqrt(9 * c), jnp.float32)
         g = jnp.asarray(rng.normal(size=(batch, *HW, c)), jnp.float32)
-        flop = 3 * conv.conv_flops(x.shape, k.shape)
+        flop = 3 * conv_flops(x.shape, k.shape)
         fns, compile_s = {}, {}
         for label in impls:
             impl, env = _impl_of(label)
@@ -163,7 +172,7 @@ def conv_part(
             if why:
                 rows.append({"channels": c, "impl": label, "error": why})
                 continue
-            f = winograd.fwd_bwd(impl)
+            f = fwd_bwd(impl)
             t0 = time.perf_counter()
             f = _with_env(lambda f=f: f.lower(x, k, g).compile(), env)()
             compile_s[label] = time.perf_counter() - t0
@@ -187,10 +196,10 @@ def conv_part(
             )
             log(f"[winograd] conv 90x173 {c}->{c} B={batch} {impl}: {best[impl]:.3f} s, {eff:.1f} effective GFLOP/s")
         base = conv.resolve_impl("auto", (3, 3, c, c), 1)
-        fast = {i: best[i] for i in winograd.FAST if i in best}
-        known = winograd.load_calibration().get(winograd.shape_key(HW, c, c))  # (no timing on a miss)
-        if calibrate and base in best and "winograd" in fast and known is None:
-            rec = winograd.store_calibration(HW, c, c, {base: best[base], **fast}, base, batch)
+        fast = {i: best[i] for i in calibration.FAST if i in best}
+        known = calibration.load_calibration().get(calibration.shape_key(HW, c, c))
+        if calibrate and base in best and fast and known is None:
+            rec = calibration.store_calibration(HW, c, c, {base: best[base], **fast}, base, batch)
             log(f"[winograd] stored the calibration of 90x173:{c}->{c}: {rec['choice']}")
     return rows
 
@@ -224,7 +233,7 @@ def _prepare_step(cfg, spec, B, impl):
 
 
 def step_part(
-    ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd"), rounds=3, keras=True, log=print, profile=None
+    ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd_native"), rounds=3, keras=True, log=print, profile=None
 ) -> list[dict]:
     """Rows {w, impl, batch, s_per_step (median), times, vs_keras} of the paper-shape training step;
     with ``profile`` (a directory), each row's step is then run once more under ``jax.profiler``
@@ -365,7 +374,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--conv-impls", default=f"lax,onednn,{WCONV},winograd,winograd_native")
     ap.add_argument("--w", default="2,1", help="SoNNET widths of the step part ('' = no step part)")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--step-impls", default="onednn,winograd,winograd_native")
+    ap.add_argument("--step-impls", default="onednn,winograd_native")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")
@@ -381,9 +390,9 @@ def main(argv=None) -> dict:
     from benchmarks.bench_models import matmul_roofline
     from benchmarks.machine import fma_peak
     from sonnet_jax.hostenv import cpu_line
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
-    onednn.ensure_built()
+    native.ensure_built()
     roof = float(np.median([matmul_roofline() for _ in range(3)]))
     res = {"cpu": cpu_line(), "roofline_gflops": roof, "fma_peak": fma_peak(), "args": vars(a)}
     pk = res["fma_peak"].get("gflops", float("nan"))

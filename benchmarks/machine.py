@@ -82,10 +82,10 @@ def machine_info() -> dict:
 def fma_peak(seconds: float = 0.5, repeats: int = 3) -> dict:
     """The best of ``repeats`` sonnet_jax.ops.onednn.fma_peak measurements (a shared box's neighbours
     pull single ones down), or {"error": why} where the native library is not here."""
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native, onednn
 
-    if not onednn.available():
-        return {"error": f"oneDNN library unavailable: {onednn.unavailable_reason()}"}
+    if not native.available():
+        return {"error": f"oneDNN library unavailable: {native.unavailable_reason()}"}
     try:
         runs = [onednn.fma_peak(seconds) for _ in range(max(1, repeats))]
     except RuntimeError as e:
@@ -97,16 +97,16 @@ def _conv_auto() -> str:
     try:
         import jax
 
-        from sonnet_jax.ops import onednn
+        from sonnet_jax.ops import native
         from sonnet_jax.ops.conv import WIDE_CHANNELS, resolve_impl
 
         if resolve_impl("auto") == "onednn":
             narrow = resolve_impl("auto", (3, 1, 16, 16))
             return (
-                f"onednn (oneDNN {onednn.version()}); {narrow} for temporal k x 1 kernels with fewer than "
+                f"onednn (oneDNN {native.version()}); {narrow} for temporal k x 1 kernels with fewer than "
                 f"{WIDE_CHANNELS} filters (the small presets' TCN)"
             )
-        why = f" (oneDNN unavailable: {onednn.unavailable_reason()})" if jax.default_backend() == "cpu" else ""
+        why = f" (oneDNN unavailable: {native.unavailable_reason()})" if jax.default_backend() == "cpu" else ""
         return (
             f"{resolve_impl('auto')}; {resolve_impl('auto', (3, 3, WIDE_CHANNELS, WIDE_CHANNELS))} for 2-D "
             f"kernels with >= {WIDE_CHANNELS} channels in and out{why}"

@@ -254,11 +254,11 @@ def run_suite(
 ) -> dict:
     """Run the plan of `size`, write OUT/report.json and OUT/report.md, and return the results."""
     from benchmarks.bench_models import matmul_roofline
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
     plan = size_plan(size)
     budget = plan["budget_s"] if budget_s is None else float(budget_s)
-    onednn.ensure_built()  # as the sonnet-jax command on first use: exec.conv_impl="auto" may pick it
+    native.ensure_built()  # as the sonnet-jax command on first use: exec.conv_impl="auto" may pick it
     res = {
         "size": size,
         "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),

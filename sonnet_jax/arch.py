@@ -77,6 +77,14 @@ def conv_axis(n: int, k: int, s: int, padding: str, dilation: int = 1) -> tuple[
     return out_size(n, ek, s, padding), pads(n, ek, s, padding)
 
 
+def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
+    """Multiply-add FLOPs (2 per MAC) of one forward NHWC x HWIO conv; ``stride`` an int or pair."""
+    sh, sw = (stride, stride) if isinstance(stride, int) else tuple(int(v) for v in stride)
+    kh, kw, cin, cout = kernel_shape
+    ho, wo = out_size(x_shape[1], kh, sh, padding), out_size(x_shape[2], kw, sw, padding)
+    return 2 * x_shape[0] * ho * wo * kh * kw * cin * cout
+
+
 def pool_size(n: int, pool: int) -> int:
     """Output length of MaxPooling(pool) (stride pool, "valid")."""
     return n // pool

@@ -33,11 +33,11 @@ def run_demo(
     from sonnet_jax.data.windows import build_windows
     from sonnet_jax.eval.audit import audit_cache, write_audit
     from sonnet_jax.eval.report import build_report
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
     from sonnet_jax.sweep.data import same_params
     from sonnet_jax.train.runners import run_loso
 
-    onednn.ensure_built()
+    native.ensure_built()
     t0 = time.perf_counter()
     models = tuple(models) or DEMO_MODELS
     seed_set = [f"train.seed={seed}", f"data.synth_seed={seed}"] if seed is not None else []

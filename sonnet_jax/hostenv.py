@@ -1,4 +1,6 @@
-"""Process-level settings of the host that change training speed, and a report of them.
+"""Facts of the host CPU (cpuinfo, vector ISA flags) and the process-level settings that change
+training speed (transparent huge pages for malloc). A leaf: no JAX, nothing of the package;
+``sonnet-jax env`` (sonnet_jax/cli/env.py) reports them.
 
 XLA CPU allocates a step's buffers afresh on every execution, and glibc hands large blocks back
 to the kernel when they are freed, so every paper-size training step touches its whole working
@@ -115,65 +117,3 @@ def reexec_with_hugepages(module: str, argv: list[str]) -> None:
         os.execve(sys.executable, [sys.executable, "-m", module, *argv], env)
     except OSError:  # cannot re-execute (odd embedding): run on without huge pages
         return
-
-
-def _winograd_lines(conv) -> list[str]:
-    """What "auto" picks for the paper-shape wide 3x3 convs and why, and this machine's calibrations."""
-    from sonnet_jax.ops import onednn, winograd
-
-    ok, why = onednn.winograd_native_support()
-    out = [
-        f"native Winograd F(4x4, 3x3) convolution (conv_impl 'winograd_native'): {'runs' if ok else 'refused'} ({why})"
-    ]
-    for c in (64, 32):  # the SoNNET's full-resolution convs at w = 2 and w = 1 (T = 90, F = 173)
-        shape = (1, 90, 173, c)
-        with winograd.no_calibration():  # describing what "auto" picks measures nothing
-            name = conv.resolve_impl("auto", (3, 3, c, c), 1, x_shape=shape)
-            _, why = conv.auto_choice((3, 3, c, c), 1, "float32", shape)
-        out.append(f"conv_impl 'auto' for 3x3 stride-1 convs at 90x173, {c}->{c}: {name} ({why})")
-    recs = winograd.load_calibration()
-    if recs:
-        out.append(f"conv calibrations of this machine ({winograd.calibration_path()}):")
-        for key, rec in sorted(recs.items()):
-            t = ", ".join(f"{k} {v:.3f} s" for k, v in rec.get("times", {}).items())
-            out.append(f"  {key} -> {rec.get('choice')} ({t} fwd+bwd at B={rec.get('batch')}, {rec.get('when')})")
-    return out
-
-
-def describe() -> str:
-    """What this process runs on and with: for bug reports and benchmark notes (``sonnet-jax env``)."""
-    import jax
-
-    from sonnet_jax.ops import conv, onednn
-
-    lines = [
-        f"python {sys.version.split()[0]} ({sys.executable})",
-        f"platform {platform.platform()}",
-        cpu_line(),
-        f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}",
-    ]
-    if onednn.available():
-        lines.append(f"oneDNN convolution: available (oneDNN {onednn.version()}, {onednn.library_path()})")
-        try:
-            pk = onednn.fma_peak(0.3)
-            lines.append(f"fp32 FMA peak, measured: {pk['gflops']:.0f} GFLOP/s ({pk['isa']} x {pk['threads']} threads)")
-        except RuntimeError as e:
-            lines.append(f"fp32 FMA peak: not measured ({e})")
-        for c in (64, 32):
-            gemm, impl = onednn.wgrad_plan((90, 173), c, c)
-            lines.append(
-                f"oneDNN kernel gradient, 90 x 173 x {c} 3x3 conv: "
-                + (f"GEMMs (oneDNN's backward-weights convolution here is {impl})" if gemm else f"oneDNN {impl}")
-                + f" [{onednn.WGRAD_ENV}={os.environ.get(onednn.WGRAD_ENV, 'auto')}]"
-            )
-    else:
-        lines.append(f"oneDNN convolution: unavailable ({onednn.unavailable_reason()})")
-    native, why = onednn.native_bf16()
-    lines.append(f"bfloat16 convolutions (exec.conv_precision=bfloat16): {'native' if native else 'refused'} ({why})")
-    lines.append(
-        f"conv_impl 'auto' resolves to: {conv.resolve_impl('auto', (3, 3, 64, 64))} "
-        f"(wide 3x3), {conv.resolve_impl('auto', (3, 3, 4, 4))} (narrow), where no calibration applies"
-    )
-    lines.extend(_winograd_lines(conv))
-    lines.append(f"transparent huge pages: {thp_mode()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
-    return "\n".join(lines)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from sonnet_jax.ops import onednn
+from sonnet_jax.ops import native, onednn
 
 needs_onednn = pytest.mark.skipif(
-    not onednn.available(), reason=f"oneDNN conv unavailable: {onednn.unavailable_reason()}"
+    not native.available(), reason=f"oneDNN conv unavailable: {native.unavailable_reason()}"
 )
 # bf16 convs run only where the CPU has it natively (elsewhere conv2d refuses them, as tested in test_onednn)
 _BF16, _BF16_WHY = onednn.native_bf16()
 needs_native_bf16 = pytest.mark.skipif(
-    not (onednn.available() and _BF16), reason=f"bf16 needs oneDNN and a CPU with native bf16 ({_BF16_WHY})"
+    not (native.available() and _BF16), reason=f"bf16 needs oneDNN and a CPU with native bf16 ({_BF16_WHY})"
 )

@@ -85,7 +85,7 @@ CONV_CASES = [  # (x shape, kernel shape, stride, padding, dilation)
 ]
 
 
-ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(not C.onednn.available(), reason="oneDNN conv unavailable"))
+ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(not C.native.available(), reason="oneDNN conv unavailable"))
 
 
 @pytest.mark.slow

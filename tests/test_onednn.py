@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sonnet_jax.ops import conv, onednn
+from sonnet_jax.ops import conv, native, onednn
 from tests.marks import needs_native_bf16, needs_onednn
 
 TCN_NARROW = (3, 1, 8, 16)  # a quick-preset-like TCN kernel: float32 "auto" gives it im2col
@@ -133,11 +133,11 @@ def test_build_reports_what_is_missing(monkeypatch, tmp_path):
     monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(tmp_path))
     monkeypatch.setattr(onednn, "_dnnl_root", lambda: None)
     with pytest.raises(RuntimeError, match="oneDNN headers/library not found"):
-        onednn.build()
+        native.build()
     monkeypatch.setattr(onednn, "_dnnl_root", lambda: tmp_path)
     monkeypatch.setattr(onednn, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
-        onednn.build()
+        native.build()
 
 
 def _bf(a):
@@ -289,10 +289,10 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     monkeypatch.setattr(onednn, "_state", {})
     monkeypatch.setattr(onednn, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
     monkeypatch.setattr(onednn, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
-    assert not onednn.available() and "not built" in onednn.unavailable_reason()
+    assert not native.available() and "not built" in native.unavailable_reason()
     assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
     monkeypatch.setattr(onednn, "_build_problem", lambda: None)
-    assert onednn.ensure_built() is False and len(built) == 1  # an explicit call tries to build
+    assert native.ensure_built() is False and len(built) == 1  # an explicit call tries to build
 
 
 # ----------------------------------------------------------------- the extension cache (a temporary one)
@@ -311,7 +311,7 @@ def _fake_compiler(path, copy_from=None):
     """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so), and
     answers ``--version`` as this machine's compiler does (so it names the same cached library)."""
     act = f'cp "{copy_from}" "$2"; exit 0' if copy_from else 'echo "fake-cxx: error: no space for the test" >&2; exit 3'
-    real = onednn._compiler() or "false"
+    real = native._compiler() or "false"
     path.write_text(
         f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n'
         f'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n'
@@ -333,15 +333,15 @@ def _python(code, env):
 def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
     """A truncated or edited library in the cache is refused before it is loaded (mapping a truncated
     shared library kills the process with SIGBUS) and the next command's build replaces it."""
-    good = onednn.library_path()  # this process's (intact, loaded) library
+    good = native.library_path()  # this process's (intact, loaded) library
     env = _cache_env(tmp_path)
-    name = _python("from sonnet_jax.ops import onednn; print(onednn.library_path())", env).stdout.strip()
+    name = _python("from sonnet_jax.ops import native; print(native.library_path())", env).stdout.strip()
     lib = Path(name)
     assert lib.name == good.name and lib.parent == tmp_path / "cache" / "ext"
     lib.parent.mkdir(parents=True)
     for damage in ("truncate", "flip"):
         shutil.copy(good, lib)
-        shutil.copy(onednn.build_record_path(good), onednn.build_record_path(lib))
+        shutil.copy(native.build_record_path(good), native.build_record_path(lib))
         data = bytearray(lib.read_bytes())
         if damage == "truncate":
             lib.write_bytes(data[: len(data) // 2])
@@ -349,7 +349,7 @@ def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
             data[len(data) // 2] ^= 0xFF
             lib.write_bytes(bytes(data))
         r = _python(
-            "from sonnet_jax.ops import onednn; print(onednn.available()); print(onednn.unavailable_reason())", env
+            "from sonnet_jax.ops import native; print(native.available()); print(native.unavailable_reason())", env
         )
         assert r.returncode == 0, (damage, r.returncode, r.stderr[-2000:])
         assert r.stdout.splitlines()[0] == "False"
@@ -357,41 +357,41 @@ def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
     # every command's ensure_built rebuilds it (here with a "compiler" that writes the intact library)
     cxx = _fake_compiler(tmp_path / "cxx", copy_from=good)
     r = _python(
-        "from sonnet_jax.ops import onednn; print(onednn.ensure_built(), onednn.version())", {**env, "CXX": str(cxx)}
+        "from sonnet_jax.ops import native; print(native.ensure_built(), native.version())", {**env, "CXX": str(cxx)}
     )
     assert r.returncode == 0 and r.stdout.split()[0] == "True", r.stderr[-2000:]
-    assert lib.read_bytes() == good.read_bytes() and onednn.library_problem(lib) is None
+    assert lib.read_bytes() == good.read_bytes() and native.library_problem(lib) is None
 
 
 def test_the_library_key_covers_the_compiler_and_onednns_version(tmp_path, monkeypatch):
     """Another compiler (its --version) or another oneDNN version header names another cached library,
     so neither loads a library that the other built; the same compiler named by $CXX keeps the name."""
     monkeypatch.delenv("CXX", raising=False)
-    base = onednn.library_path()
+    base = native.library_path()
     real = shutil.which("g++") or shutil.which("c++")
-    if real is not None and onednn._compiler() == real:
+    if real is not None and native._compiler() == real:
         monkeypatch.setenv("CXX", real)
-        assert onednn.library_path() == base
+        assert native.library_path() == base
     fake = tmp_path / "fake-c++"
     fake.write_text('#!/bin/sh\necho "fake-c++ (sonnet-jax test) 99.0"\n')
     fake.chmod(0o755)
     monkeypatch.setenv("CXX", str(fake))
-    other_cxx = onednn.library_path()
+    other_cxx = native.library_path()
     assert other_cxx != base and other_cxx.parent == base.parent
     monkeypatch.delenv("CXX")
-    root = onednn._dnnl_root()
+    root = native._dnnl_root()
     if root is None:
         pytest.skip("oneDNN not installed: no version header to vary")
     fake_root = tmp_path / "dnnl"
     (fake_root / "include" / "oneapi" / "dnnl").mkdir(parents=True)
     shutil.copy(root / "include" / "dnnl.hpp", fake_root / "include" / "dnnl.hpp")
-    (fake_root / "lib").symlink_to(onednn._dnnl_lib(root))
+    (fake_root / "lib").symlink_to(native._dnnl_lib(root))
     header = fake_root / "include" / "oneapi" / "dnnl" / "dnnl_version.h"
-    header.write_bytes(onednn._dnnl_version(root))
+    header.write_bytes(native._dnnl_version(root))
     monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(fake_root))
-    same_version = onednn.library_path()  # another location of the same version: its own name too
-    header.write_bytes(onednn._dnnl_version(root) + b"\n#define DNNL_VERSION_PATCH_SONNET_TEST 1\n")
-    assert onednn.library_path() not in (base, same_version, other_cxx)
+    same_version = native.library_path()  # another location of the same version: its own name too
+    header.write_bytes(native._dnnl_version(root) + b"\n#define DNNL_VERSION_PATCH_SONNET_TEST 1\n")
+    assert native.library_path() not in (base, same_version, other_cxx)
 
 
 def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
@@ -400,7 +400,7 @@ def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
     root = _fake_dnnl(tmp_path / "dnnl")
     cxx = _fake_compiler(tmp_path / "cxx")
     env = _cache_env(tmp_path, SONNET_JAX_DNNL_ROOT=str(root), CXX=str(cxx))
-    r = _python("from sonnet_jax.ops import onednn; print(onednn.ensure_built())", env)
+    r = _python("from sonnet_jax.ops import native; print(native.ensure_built())", env)
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr[-2000:]
     r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", "env"], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -424,10 +424,10 @@ def test_an_unwritable_cache_falls_back_with_one_message(tmp_path, monkeypatch, 
     for place in places:
         monkeypatch.setenv("SONNET_JAX_CACHE", str(place))
         monkeypatch.setattr(onednn, "_state", {})
-        assert onednn.ensure_built() is False
+        assert native.ensure_built() is False
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "cannot be written" in err[0] and "SONNET_JAX_CACHE" in err[0], err
-        assert str(place) in err[0] and "cannot be written" in onednn.unavailable_reason()
+        assert str(place) in err[0] and "cannot be written" in native.unavailable_reason()
         assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn"
 
 

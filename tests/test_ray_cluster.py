@@ -183,7 +183,7 @@ def test_cli_on_sized_nodes_places_tasks_by_memory_with_threads_equal_to_cpus(ca
     """3 GiB tasks on 4 GiB nodes: one task a node at a time, so it gets both CPUs (derived), and its
     XLA and OpenMP threads are 2; the predictions are the local run's (same fold chunk)."""
     from sonnet_jax.cli import main
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
     from sonnet_jax.sweep.ray_loso import TASKS_DIR, read_task_records
     from sonnet_jax.train.runners import run_loso
     from tests.conftest import tiny_run
@@ -203,7 +203,7 @@ def test_cli_on_sized_nodes_places_tasks_by_memory_with_threads_equal_to_cpus(ca
         assert r["node_id"] in nodes and r["requested"] == {"num_cpus": 2, "memory": 3 * 2**30}
         assert r["cpus_given"] == 2 and r["cpus_assigned"]["CPU"] == 2
         assert r["xla_threads"] == r["cpus_given"]
-        if onednn.available():
+        if native.available():
             assert r["conv_threads"] == r["cpus_given"]
         assert r["peak_rss_bytes"] > 50 * 2**20 and r["seconds"] > 0
     for node in nodes:  # 4 GiB holds one 3 GiB task: a node never runs two at once

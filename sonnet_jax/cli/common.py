@@ -82,8 +82,8 @@ def resolve_args(a, model: str, cache=None):
     run, exe = resolve(a.preset, model, sets)
     check_model_name(run, model)
     if exe.conv_impl == "onednn":  # refused now, in one line, not as a traceback from inside training
-        from sonnet_jax.ops import onednn
+        from sonnet_jax.ops import native
 
-        if not onednn.available():
-            raise onednn.unavailable_error()
+        if not native.available():
+            raise native.unavailable_error()
     return run, exe

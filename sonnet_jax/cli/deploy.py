@@ -11,12 +11,12 @@ from sonnet_jax.cli.common import add_run_options, csv_list, resolve_args
 
 def cmd_train_deploy(a) -> int:
     from sonnet_jax.io.outdir import check_output, check_run_mode
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
     from sonnet_jax.train.runners import run_deploy
 
     check_output(a.out, "run", protect=(a.cache,), what="the run directory")  # before any data is read
     check_run_mode(a.out, "deploy")
-    onednn.ensure_built()
+    native.ensure_built()
     run, exe = resolve_args(a, a.model, a.cache)
     info = run_deploy(a.cache, run, a.out, exe, quiet=a.quiet, overwrite=a.overwrite)
     print(json.dumps(info, indent=2))

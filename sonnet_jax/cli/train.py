@@ -36,13 +36,15 @@ def cmd_loso(a) -> int:
         raise ValueError("loso needs --cache DIR and --out RUN_DIR (or --model always-feed --events LABELS.csv)")
     from sonnet_jax.eval.report import summary_table
     from sonnet_jax.io.outdir import check_output, check_run_mode
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
+    from sonnet_jax.ops.record import calibrate_run
     from sonnet_jax.train.runners import run_loso
 
     check_output(a.out, "run", protect=(a.cache,), what="the run directory")  # before any data is read
     check_run_mode(a.out, "loso")
-    onednn.ensure_built()
+    native.ensure_built()
     run, exe = resolve_args(a, a.model, a.cache)
+    calibrate_run(run, exe)  # before anything is traced: paper-size conv shapes without a calibration
     if a.dry_run:
         return _print_plan(a, run, exe)
     if a.backend == "ray":
@@ -76,10 +78,12 @@ def _print_plan(a, run, exe) -> int:
 
 
 def cmd_plan(a) -> int:
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
+    from sonnet_jax.ops.record import calibrate_run
 
-    onednn.ensure_built()
+    native.ensure_built()
     run, exe = resolve_args(a, a.model, a.cache)
+    calibrate_run(run, exe)  # before anything is traced: paper-size conv shapes without a calibration
     return _print_plan(a, run, exe)
 
 
@@ -107,10 +111,10 @@ def _add_plan_options(s, dry_run: bool) -> None:
 
 
 def cmd_sweep(a) -> int:
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
     from sonnet_jax.sweep import run_sweep
 
-    onednn.ensure_built()
+    native.ensure_built()
     from sonnet_jax.sweep.report import report_sweep
 
     r = run_sweep(

@@ -1,63 +1,40 @@
-"""2-D convolution in several formulations, numerically equal to ``lax.conv_general_dilated``.
+"""2-D convolution in three formulations, numerically equal to ``lax.conv_general_dilated``.
 
 Layout: inputs NHWC ``(B, H, W, Cin)``, kernels HWIO ``(kh, kw, Cin, Cout)``, bias ``(Cout,)``.
 Padding follows Keras/TF: ``"same"`` (``pad_total = max((out-1)*s + k - n, 0)``, the extra
 row/column after) or ``"valid"``.
 
 Why not just ``lax.conv``: under ``jax.vmap`` over per-fold weights, ``lax.conv`` becomes a grouped
-convolution that XLA's CPU backend runs several times slower than the dense one
-(docs/models.md). The formulations here are written with slices,
-concatenations and ``dot_general`` only, so ``vmap`` turns the fold axis into a batch dimension of
-the matmul instead of a feature group.
+convolution that XLA's CPU backend runs several times slower than the dense one, and XLA CPU runs its
+own convolution kernel gradient far slower inside a ``lax.scan`` body (the trainer's epoch) than
+outside one (docs/models.md).
 
-Implementations (``impl``):
+Implementations (``impl``, :data:`sonnet_jax.ops.IMPLS`):
 
-- ``"lax"``: ``lax.conv_general_dilated`` (the oracle; the default on GPU/TPU). Under vmap over
-  per-fold weights it becomes a grouped conv (slow on CPU).
-- ``"lax_loop"``: the same dense ``lax.conv`` with a custom vmap rule (``jax.custom_batching``) and
-  a custom VJP: under vmap with per-fold weights it runs one dense conv per fold (unrolled, the
-  fold count is static); with shared weights the fold axis merges into the conv batch. Without
-  vmap it is exactly "lax".
-- ``"im2col"``: patches from kh*kw shifted strided slices concatenated on the channel axis, then one
-  matmul with the ``(kh*kw*Cin, Cout)`` kernel.  The patches are recomputed in the backward pass
-  (``jax.checkpoint``) instead of being kept for it: at paper size one layer's patches are
-  ~4.6 GB.
-- ``"lax_dw"``: ``lax_loop`` (XLA's dense conv forward and input gradient, one dense conv per fold
-  under vmap) with the kernel gradient of stride-1 convs computed as cache-sized patch matmuls
-  (:func:`_kernel_grad_blocked`) instead of XLA CPU's backward-filter convolution, which runs at
-  about a third of the forward's speed. For the wide paper-size convs.
-- ``"onednn"``: oneDNN's convolutions as XLA FFI custom calls (:mod:`.onednn`: forward, input
-  gradient and kernel gradient; one dense conv per fold under vmap). Needs the ``[onednn]`` extra
-  and a C++ compiler; the library is built explicitly (``sonnet-jax env --build``, or a training
-  command's first use). The fastest formulation on the CPUs measured (the CI benchmark report,
-  ``python3 tasks.py bench``, and ``python -m benchmarks.bench_models``).
-- ``"winograd"``: Winograd F(4x4, 3x3) (:mod:`.winograd`): input transform, one batched GEMM per
-  transform point, output transform, as pure XLA ops (4x fewer multiplications than direct
-  convolution; autodiff and vmap as for the others). For 3x3 kernels at stride 1 without dilation;
-  any other conv falls back to what "auto" picks without Winograd.
-- ``"winograd_native"``: Winograd F(4x4, 3x3) in native AVX2 + FMA code (``_winograd.h``, built
-  into the oneDNN extension library: :func:`onednn.winograd_conv`): forward, input and kernel
-  gradient with 4x fewer multiplications, the transforms fused with the GEMMs per cache-sized block
-  of tiles. For 3x3 stride-1 undilated convs with channels in multiples of 16 (others fall back as
-  for ``"winograd"``); refused on a CPU without AVX2 + FMA.
-- ``"auto"``: per backend and shape: on CPU, for float32 3x3 stride-1 convs with at least
-  :data:`WIDE_CHANNELS` input and output channels, ``"winograd_native"`` or ``"winograd"`` where a
-  calibration on this machine measured it faster for that shape (:func:`winograd.calibrated_choice`,
-  which times a paper-size shape on first use; ``sonnet-jax env --calibrate``); otherwise
-  ``"onednn"`` when it is available (but :data:`CPU_DEFAULT` for temporal ``k x 1`` kernels with
-  fewer than :data:`WIDE_CHANNELS` filters); otherwise
-  ``"lax_dw"`` for stride-1 2-D kernels (both sides > 1) with at least :data:`WIDE_CHANNELS`
-  input and output channels (the SoNNET's main convs at w >= 1), else :data:`CPU_DEFAULT`
-  (docs/models.md); other backends -> lax.
+- ``"lax"``: ``lax.conv_general_dilated`` (the oracle; the default on GPU/TPU).
+- ``"im2col"``: the pure-XLA CPU formulation: patches from kh*kw shifted strided slices
+  concatenated on the channel axis, then one matmul with the ``(kh*kw*Cin, Cout)`` kernel (under
+  vmap a batched matmul, so per-fold weights stay dense; its gradients are matmuls too). The patches
+  are recomputed in the backward pass (``jax.checkpoint``) instead of being kept for it.
+- the native kernels, XLA FFI custom calls (:mod:`.onednn`; the library is built explicitly:
+  ``sonnet-jax env --build``, or a training command's first use):
+  ``"onednn"``: oneDNN's convolutions (forward, input and kernel gradient; one dense conv per fold
+  under vmap); ``"winograd_native"``: Winograd F(4x4, 3x3) in native AVX2 / AVX-512 code for 3x3
+  stride-1 undilated convs with channels in multiples of 16 (any other conv falls back to what
+  "auto" picks for it without Winograd); refused on a CPU without AVX2 + FMA.
+- ``"auto"``: per backend and shape (:func:`resolve_impl`): off CPU ``"lax"``; on CPU
+  ``"winograd_native"`` where this machine's calibration of the shape chose it
+  (:mod:`.calibration`, only read here: ``sonnet-jax env --calibrate`` or ``plan`` / ``loso``
+  measure), else ``"onednn"`` where the library is loaded (``"im2col"`` for the TCN's narrow
+  ``k x 1`` convs, where oneDNN's per-call overhead dominates), else ``"im2col"``.
 
-XLA CPU runs its own convolution kernel gradient (what ``"lax"``, ``"lax_loop"`` and a strided
-``"lax_dw"`` differentiate to) far slower inside a ``lax.scan`` / while-loop body than outside
-one (``git log -- docs/history.md`` has the measurements). The trainer's default epoch driver is such a scan, so
-"auto" keeps those paths out of it on CPU.
+:func:`recording` collects the formulation each conv call resolved to while a program is traced
+(:mod:`.record` writes them into a run directory).
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from functools import partial
 
@@ -65,33 +42,27 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sonnet_jax.arch import conv_axis, out_size
+from sonnet_jax.arch import conv_axis
 
-from . import IMPLS, PRECISIONS, onednn, winograd
+from . import IMPLS, PRECISIONS, calibration, native, onednn
 
-# Chosen from benchmarks/bench_models.py on the 2-core CPU box (docs/models.md): im2col is fastest
-# for the narrow convs of the small presets (vmapped over folds); for wide 2-D convs XLA's dense conv
-# wins once its slow kernel gradient is replaced by the blocked one (lax_dw).
-CPU_DEFAULT = "im2col"
-CPU_WIDE = "lax_dw"  # 2-D convs with at least WIDE_CHANNELS input and output channels, on CPU
-WIDE_CHANNELS = 32
-DW_BLOCK_ROWS = 1024  # output positions per patch block of the blocked kernel gradient
+WIDE_CHANNELS = 32  # "auto" looks for a calibrated Winograd choice at 3x3 convs this wide (in and out)
+NARROW_TEMPORAL = "im2col"  # "auto" for the TCN's narrow k x 1 convs, also where oneDNN is loaded
+_RECORDERS: list = []  # the open recording() lists
 
 
 def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float32", x_shape=None, dilation=1) -> str:
-    """Map "auto" to a concrete implementation for the current default backend (and conv shape).
+    """Map "auto" to a concrete implementation for the current default backend (and conv shape);
+    ValueError naming the valid ones for an unknown ``impl``.
 
     With the input shape ``x_shape`` (NHWC) too, a float32 3x3 stride-1 undilated conv with at least
-    WIDE_CHANNELS input and output channels goes to "winograd" or "winograd_native" when this
-    machine's calibration of that shape chose it (:func:`auto_choice` says why); without ``x_shape``
-    Winograd is never picked.
+    WIDE_CHANNELS input and output channels goes to "winograd_native" when this machine's
+    calibration of that shape chose it (:func:`auto_choice` says why); without ``x_shape`` it never does.
 
-    On CPU: "onednn" whenever the oneDNN library is available (:func:`onednn.available`), except
+    On CPU: "onednn" whenever the native library is loaded (:func:`native.available`), except
     temporal ``k x 1`` kernels (``k > 1``, the TCN's) with fewer than WIDE_CHANNELS output channels
-    in float32 (bfloat16 runs only on oneDNN, so with that precision every conv goes there). Without
-    it, only stride-1 convs go to CPU_WIDE: lax_dw's blocked kernel gradient is for stride 1, a
-    strided conv would fall back to XLA's own kernel gradient, which XLA CPU runs far slower inside
-    a ``lax.scan`` body (the trainer's epoch) than outside one."""
+    in float32 (bfloat16 runs only on oneDNN, so with that precision every conv goes there), which
+    go to "im2col"; without the library, "im2col"."""
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"
@@ -99,55 +70,64 @@ def resolve_impl(impl: str, kernel_shape=None, stride=1, precision: str = "float
             choice = auto_choice(kernel_shape, stride, precision, x_shape, dilation)[0]
             if choice is not None:
                 return choice
-        if onednn.available():
-            if precision == "bfloat16":
-                return "onednn"
-            # narrow temporal convs (the small presets' TCN: k x 1 kernels on T x 1 maps, < WIDE_CHANNELS
-            # filters) run faster as im2col matmuls than through oneDNN's per-call overhead (docs/models.md)
-            if (
-                kernel_shape is not None
-                and kernel_shape[0] > 1
-                and kernel_shape[1] == 1
-                and kernel_shape[3] < WIDE_CHANNELS
-            ):
-                return CPU_DEFAULT
+        if not native.available():
+            return "im2col"
+        if precision == "bfloat16":
             return "onednn"
-        if (
+        narrow_temporal = (
             kernel_shape is not None
-            and min(kernel_shape[0], kernel_shape[1]) > 1
-            and min(kernel_shape[2], kernel_shape[3]) >= WIDE_CHANNELS
-            and _pair(stride) == (1, 1)
-        ):
-            return CPU_WIDE
-        return CPU_DEFAULT
+            and kernel_shape[0] > 1
+            and kernel_shape[1] == 1
+            and kernel_shape[3] < WIDE_CHANNELS
+        )
+        return NARROW_TEMPORAL if narrow_temporal else "onednn"
     if impl not in IMPLS:
-        raise ValueError(f"unknown conv impl {impl!r}; choose from {('auto',) + IMPLS}")
+        raise ValueError(f"unknown conv impl {impl!r}; choose one of {['auto', *IMPLS]}")
     return impl
 
 
 def auto_choice(kernel_shape, stride, precision, x_shape, dilation=1) -> tuple[str | None, str]:
-    """("winograd", "winograd_native" or None, why) for a conv of input ``x_shape`` under "auto" on
-    CPU: a Winograd formulation only for float32 3x3 stride-1 undilated convs with >= WIDE_CHANNELS
-    channels each way whose calibration on this machine measured it at under winograd.MARGIN of the
-    other formulation's fwd+bwd time (the fastest of them: winograd.decide)."""
+    """("winograd_native" or None, why) for a conv of input ``x_shape`` under "auto" on CPU: only for
+    float32 3x3 stride-1 undilated convs with >= WIDE_CHANNELS channels each way (in multiples of
+    16) whose calibration on this machine measured the native Winograd kernels at under
+    calibration.MARGIN of oneDNN's fwd+bwd time. Reads the calibration file; never times anything."""
     if precision != "float32" or kernel_shape is None or x_shape is None:
         return None, "not a float32 conv of known shape"
-    if not winograd.applicable(kernel_shape, _pair(stride), _pair(dilation)):
-        return None, "not a 3x3 stride-1 undilated kernel"
+    if not onednn.winograd_native_fits(kernel_shape, _pair(stride), _pair(dilation)):
+        return None, "not a 3x3 stride-1 undilated kernel with channels in multiples of 16"
     cin, cout = kernel_shape[2], kernel_shape[3]
     if min(cin, cout) < WIDE_CHANNELS:
         return None, f"fewer than {WIDE_CHANNELS} channels"
-    rec = winograd.calibrated_choice(x_shape[1:3], cin, cout)
+    rec = calibration.load_calibration().get(calibration.shape_key(x_shape[1:3], cin, cout))
     if rec is None:
         return None, "not calibrated on this machine (sonnet-jax env --calibrate)"
     t = rec.get("times", {})
     why = ", ".join(f"{k} {v:.3f} s" for k, v in t.items()) + f" fwd+bwd at B={rec.get('batch')} ({rec.get('when')})"
     choice = rec.get("choice")
-    if choice == "winograd_native" and not (
-        onednn.winograd_native_support()[0] and onednn.winograd_native_fits(kernel_shape, (1, 1), (1, 1))
-    ):
+    if choice == "winograd_native" and not onednn.winograd_native_support()[0]:
         return None, f"calibrated to winograd_native, which cannot run here ({why})"
-    return (choice if choice in winograd.FAST else None), why
+    return (choice if choice in calibration.FAST else None), why
+
+
+@contextlib.contextmanager
+def recording():
+    """Inside, every conv2d call (at trace time) appends {"shape", "impl", "resolved", "args"} to the
+    list this yields: ``shape`` names the input's H x W x Cin, the kernel, stride, dilation and
+    precision (:func:`shape_name`); ``args`` = (x shape, kernel shape, stride, dilation, precision)."""
+    seen: list = []
+    _RECORDERS.append(seen)
+    try:
+        yield seen
+    finally:
+        _RECORDERS.remove(seen)
+
+
+def shape_name(x_shape, kernel_shape, stride, dilation, precision) -> str:
+    """A conv's shape as a record key, e.g. ``90x173x32 * 3x3->32 s1x1 d1x1 float32`` (no batch size)."""
+    (sh, sw), (dh, dw) = _pair(stride), _pair(dilation)
+    kh, kw, _, cout = kernel_shape
+    h, w, c = x_shape[1:]
+    return f"{h}x{w}x{c} * {kh}x{kw}->{cout} s{sh}x{sw} d{dh}x{dw} {precision}"
 
 
 def _pair(v) -> tuple[int, int]:
@@ -227,166 +207,29 @@ def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
     return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
 
 
-# ---------------------------------------------------------------------------------------------
-# "lax_loop": dense lax.conv, with a custom vmap rule that never produces a grouped conv.
-#
-# Under vmap over the fold axis:
-#   - weights not batched (only x): the fold axis is merged into the conv's batch dimension;
-#   - weights batched: one dense lax.conv per fold (unrolled; the fold count is static).
-# The backward pass is a custom_vjp whose residual computation is itself custom-vmapped the same
-# way, so vmap(grad(...)) and grad(vmap(...)) both stay dense.
-
-
-def _bcast(a, batched, n):
-    return a if batched else jnp.broadcast_to(a, (n,) + a.shape)
-
-
-def _per_fold(fn, axis_size, in_batched, args, merge_ok):
-    """Apply ``fn`` (arrays -> array or tuple) once per fold, or once with folds merged into B."""
-    x_b, rest_b = in_batched[0], in_batched[1:]
-    if merge_ok and x_b and not any(rest_b):
-        x = args[0]
-        flat = x.reshape((-1,) + x.shape[2:])
-        out = fn(flat, *args[1:])
-        outs = out if isinstance(out, tuple) else (out,)
-        return outs, x.shape[:2]
-    args = [_bcast(a, b, axis_size) for a, b in zip(args, in_batched)]
-    res = [fn(*[a[i] for a in args]) for i in range(axis_size)]
-    if isinstance(res[0], tuple):
-        return tuple(jnp.stack(r) for r in zip(*res)), None
-    return (jnp.stack(res),), None
-
-
-def _kernel_grad_blocked(x, g, kh, kw, padding, dilation, rows=DW_BLOCK_ROWS):
-    """dK of a stride-1 conv, ``sum over positions of patch^T g``, in blocks of ``rows`` positions.
-
-    On the flattened padded grid (``n = (b*Hp + h)*Wp + w``) kernel tap (i, j) pairs input row
-    ``n + i*dh*Wp + j*dw`` with gradient row ``n``; the gradient is zero-padded onto the same grid
-    (no output there), which keeps every tap inside its own image. Substituting ``m = n + j*dw``,
-    ``dK[i, j] = sum_m X[m + i*dh*Wp]^T G[m - j*dw]``, so with the kh row-shifted copies of X side
-    by side (``rows x kh*Cin``) and the kw shifted copies of G side by side (``rows x kw*Cout``) one
-    matmul per block gives every tap at once: block (i, j) of the ``(kh*Cin, kw*Cout)`` product.
-    Blocks stay in cache and are accumulated over a ``lax.scan``: this avoids both writing a whole
-    patch matrix (memory-bound on the CPU box) and XLA CPU's backward-filter convolution, which runs
-    at about a third of the forward's speed. Under vmap over folds the matmuls become batched.
-    """
-    dh, dw = dilation
-    xp = _padded(x, kh, kw, 1, 1, padding, dilation)
-    B, hp, wp, cin = xp.shape
-    ho, wo, cout = g.shape[1], g.shape[2], g.shape[3]
-    n = B * hp * wp
-    front = (kw - 1) * dw  # G is read up to (kw-1)*dw rows before m
-    m_total = n + front  # m = n + j*dw ranges over [0, n + front)
-    nb = -(-m_total // rows)
-    xoffs = [i * dh * wp for i in range(kh)]
-    goffs = [front - j * dw for j in range(kw)]
-    X = jnp.pad(xp.reshape(n, cin), ((0, nb * rows - n + xoffs[-1]), (0, 0)))
-    gp = jnp.pad(g, ((0, 0), (0, hp - ho), (0, wp - wo), (0, 0))).reshape(n, cout)
-    G = jnp.pad(gp, ((front, nb * rows - n), (0, 0)))  # G[k] = g[k - front]
-    base = jnp.arange(rows)[:, None]
-    xidx, gidx = base + jnp.asarray(xoffs)[None, :], base + jnp.asarray(goffs)[None, :]
-
-    def block(acc, s):
-        st = s * rows
-        # the shifted copies side by side, as one gather each (measured faster than slices + concat
-        # at 32 channels, equal at 64); every index is in bounds by construction
-        xc = X.at[st + xidx].get(mode="promise_in_bounds").reshape(rows, kh * cin)
-        gc = G.at[st + gidx].get(mode="promise_in_bounds").reshape(rows, kw * cout)
-        return acc + lax.dot_general(xc, gc, (((0,), (0,)), ((), ()))), None
-
-    acc, _ = lax.scan(block, jnp.zeros((kh * cin, kw * cout), jnp.float32), jnp.arange(nb))
-    # acc[i*Cin + c, j*Cout + d] = dK[i, j, c, d]
-    return acc.reshape(kh, cin, kw, cout).transpose(0, 2, 1, 3).astype(x.dtype)
-
-
-def _input_grad_stride1(x_shape, k, g, padding, dilation):
-    """dx of a stride-1 conv as the dense conv of g with the flipped, in/out-swapped kernel.
-
-    What autodiff of lax.conv gives, written out so that the swapped kernel is a real HWIO array
-    (the barrier stops XLA from folding the transpose into the conv's dimension numbers): inside
-    a while-loop body XLA CPU runs an ``01oi``-kernel conv on its slow generic path (0.4 s vs
-    0.05-0.1 s per 64-channel conv at paper shapes, B = 8), outside one it picks YNNPACK."""
-    kh, kw = k.shape[:2]
-    ekh, ekw = (kh - 1) * dilation[0] + 1, (kw - 1) * dilation[1] + 1
-    ph, pw = _conv_pads(x_shape, kh, kw, 1, 1, padding, dilation)
-    kt = lax.optimization_barrier(jnp.flip(k, (0, 1)).transpose(0, 1, 3, 2))
+def _conv_lax(x, kernel, stride, padding, dilation=(1, 1)):
     return lax.conv_general_dilated(
-        g,
-        kt,
-        (1, 1),
-        [(ekh - 1 - ph[0], ekh - 1 - ph[1]), (ekw - 1 - pw[0], ekw - 1 - pw[1])],
+        x,
+        kernel,
+        window_strides=stride,
+        padding=padding.upper(),
         rhs_dilation=dilation,
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
     )
 
 
-def _make_lax_loop(stride, padding, dilation, blocked_dw=False):
-    def dense(x, k):
-        return _conv_lax(x, k, stride, padding, dilation)
-
-    def dense_vjp(x, k, g):
-        _, pull = jax.vjp(dense, x, k)
-        return pull(g)
-
-    @jax.custom_batching.custom_vmap
-    def fwd_core(x, k):
-        return dense(x, k)
-
-    @fwd_core.def_vmap
-    def _fwd_rule(axis_size, in_batched, x, k):
-        (y,), lead = _per_fold(fwd_core, axis_size, in_batched, (x, k), merge_ok=True)
-        if lead is not None:
-            y = y.reshape(lead + y.shape[1:])
-        return y, True
-
-    @jax.custom_batching.custom_vmap
-    def bwd_core(x, k, g):
-        return dense_vjp(x, k, g)
-
-    @bwd_core.def_vmap
-    def _bwd_rule(axis_size, in_batched, x, k, g):
-        # dk is needed per batched item, so no merging into the conv batch: one dense vjp per fold.
-        outs, _ = _per_fold(bwd_core, axis_size, in_batched, (x, k, g), merge_ok=False)
-        return outs, (True, True)
-
-    @jax.custom_batching.custom_vmap
-    def dx_core(x, k, g):  # used by the blocked-dw backward only, which is for stride 1
-        return _input_grad_stride1(x.shape, k, g, padding, dilation)
-
-    @dx_core.def_vmap
-    def _dx_rule(axis_size, in_batched, x, k, g):
-        (dx,), _ = _per_fold(dx_core, axis_size, in_batched, (x, k, g), merge_ok=False)
-        return dx, True
-
-    @jax.custom_vjp
-    def conv(x, k):
-        return fwd_core(x, k)
-
-    def conv_fwd(x, k):
-        return fwd_core(x, k), (x, k)
-
-    def conv_bwd(res, g):
-        x, k = res
-        if blocked_dw and stride == (1, 1):
-            return dx_core(x, k, g), _kernel_grad_blocked(x, g, k.shape[0], k.shape[1], padding, dilation)
-        return bwd_core(x, k, g)
-
-    conv.defvjp(conv_fwd, conv_bwd)
-    return conv
-
-
-_LAX_LOOP_CACHE: dict = {}
-
-
-def _conv_lax_loop(x, kernel, stride, padding, dilation=(1, 1), blocked_dw=False):
-    key = (stride, padding, dilation, blocked_dw)
-    if key not in _LAX_LOOP_CACHE:
-        _LAX_LOOP_CACHE[key] = _make_lax_loop(stride, padding, dilation, blocked_dw)
-    return _LAX_LOOP_CACHE[key](x, kernel)
-
-
-def _conv_lax_dw(x, kernel, stride, padding, dilation=(1, 1)):
-    return _conv_lax_loop(x, kernel, stride, padding, dilation, blocked_dw=True)
+@partial(jax.checkpoint, static_argnums=(2, 3, 4))
+def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    dh, dw = dilation
+    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
+    if kh == 1 and kw == 1:
+        cols = _tap(xp, 0, 0, sh, sw, ho, wo)
+    else:
+        cols = jnp.concatenate(
+            [_tap(xp, i * dh, j * dw, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1
+        )
+    return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
 
 
 def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
@@ -418,20 +261,18 @@ def _conv_winograd_native(x, kernel, stride, padding, dilation=(1, 1)):
     return onednn.winograd_conv(x, kernel, _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation), (ho, wo))
 
 
-def _conv_winograd(x, kernel, stride, padding, dilation=(1, 1)):
-    if not winograd.applicable(kernel.shape, stride, dilation):
-        # strided, dilated or non-3x3 convs: what "auto" picks for them without Winograd
+def _conv_winograd_native(x, kernel, stride, padding, dilation=(1, 1)):
+    if not onednn.winograd_native_fits(kernel.shape, stride, dilation):
+        # strided, dilated, non-3x3 or odd-channel convs: what "auto" picks for them without Winograd
         return _IMPL_FN[resolve_impl("auto", kernel.shape, stride)](x, kernel, stride, padding, dilation)
-    return winograd.conv3x3(x, kernel, padding, winograd.DEFAULT_TILE, remat=False)
+    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
+    return onednn.winograd_conv(x, kernel, _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation), (ho, wo))
 
 
 _IMPL_FN = {
     "lax": _conv_lax,
     "im2col": _conv_im2col,
-    "lax_loop": _conv_lax_loop,
-    "lax_dw": _conv_lax_dw,
     "onednn": _conv_onednn,
-    "winograd": _conv_winograd,
     "winograd_native": _conv_winograd_native,
 }
 
@@ -440,11 +281,11 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
     ``stride``/``dilation`` an int or pair; ``padding`` "same" or "valid" (Keras semantics);
-    ``impl`` one of "auto", "lax", "lax_loop", "lax_dw", "im2col", "onednn", "winograd",
-    "winograd_native" ("auto" picks per backend and channel count: :func:`resolve_impl`). ``precision``: "float32",
-    or "bfloat16" (mixed precision: operands rounded to bfloat16, fp32 accumulation and output;
-    oneDNN only, where it runs on the CPU's AMX/AVX-512-BF16 units). Raises ValueError when the
-    output would be empty or the precision is not available with the impl.
+    ``impl`` one of "auto", "lax", "im2col", "onednn", "winograd_native" ("auto" picks per backend
+    and shape: :func:`resolve_impl`). ``precision``: "float32", or "bfloat16" (mixed precision:
+    operands rounded to bfloat16, fp32 accumulation and output; oneDNN only, where it runs on the
+    CPU's AMX/AVX-512-BF16 units). Raises ValueError when the output would be empty or the
+    precision is not available with the impl.
     """
     stride, dilation = _pair(stride), _pair(dilation)
     padding = padding.lower()
@@ -452,14 +293,17 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     if precision not in PRECISIONS:
         raise ValueError(f"conv precision must be one of {PRECISIONS}, got {precision!r}")
     name = resolve_impl(impl, kernel.shape, stride, precision, x_shape=x.shape, dilation=dilation)
+    for seen in _RECORDERS:
+        args = (x.shape, kernel.shape, stride, dilation, precision)
+        seen.append({"shape": shape_name(*args), "impl": impl, "resolved": name, "args": args})
     if precision == "bfloat16":
-        native, why = onednn.native_bf16()
-        if not native:
+        ok, why = onednn.native_bf16()
+        if not ok:
             raise ValueError(f"conv precision 'bfloat16' needs a CPU with native bf16: {why}; use float32")
         if name != "onednn":
             raise ValueError(
                 f"conv precision 'bfloat16' needs conv impl 'onednn' (here {impl!r} -> {name!r}"
-                + (f"; oneDNN: {onednn.unavailable_reason()}" if not onednn.available() else "")
+                + (f"; oneDNN: {native.unavailable_reason()}" if not native.available() else "")
                 + ")"
             )
         y = _conv_onednn(x, kernel, stride, padding, dilation, bf16=True)
@@ -468,14 +312,6 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     if bias is not None:
         y = y + bias
     return y
-
-
-def conv_flops(x_shape, kernel_shape, stride=1, padding="same") -> int:
-    """Multiply-add FLOPs (2 per MAC) of one forward conv."""
-    sh, sw = _pair(stride)
-    kh, kw, cin, cout = kernel_shape
-    ho, wo = out_size(x_shape[1], kh, sh, padding), out_size(x_shape[2], kw, sw, padding)
-    return 2 * x_shape[0] * ho * wo * kh * kw * cin * cout
 
 
 @dataclass(frozen=True)

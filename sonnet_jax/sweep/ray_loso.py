@@ -209,9 +209,9 @@ def conv_threads() -> int | None:
     from a new thread, as XLA's threads that run the convolutions are."""
     import ctypes
 
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
-    if not onednn.available():
+    if not native.available():
         return None
     try:
         gomp = ctypes.CDLL("libgomp.so.1", mode=os.RTLD_NOLOAD)

@@ -2,7 +2,8 @@
 
 RUN_DIR/
   config.json          {"format": "sonnet-jax-run/1", "run_key", "run": RunConfig, "exec": ExecConfig,
-                        "cache", "cache_key", "feature_spec", "mode", "versions"}
+                        "cache", "cache_key", "feature_spec", "mode", "versions", "conv_resolved": the
+                        formulation each conv shape resolved to (sonnet_jax/ops/record.py)}
   per_fold.csv         test metrics per fold (plus best epoch, validation scores, sizes)
   curves.csv           per fold and epoch: train loss, validation loss and F1, learning rate, stopping
                        counter, whether the kept parameters improved
@@ -57,6 +58,7 @@ import numpy as np
 from sonnet_jax.config import ExecConfig, RunConfig, run_key
 from sonnet_jax.io.atomic import jsonable, write_json
 from sonnet_jax.io.outdir import KINDS, OutputError, check_output, check_run_mode
+from sonnet_jax.ops.record import note_run
 from sonnet_jax.train.folds import FoldPlan
 
 RUN_FORMAT = "sonnet-jax-run/1"
@@ -93,6 +95,7 @@ class RunDir:
             same = old.get("run_key") == key and old.get("cache_key") == meta.get("cache_key")
             if same and not overwrite:
                 write_json(cfg_path, {**old, "exec": exe, "versions": _versions()})  # how it runs now
+                note_run(self.path, run, exe, resuming=True)  # each conv shape's formulation; warns on a change
                 return True
             if not overwrite:
                 what = "configuration" if old.get("run_key") != key else "window cache"
@@ -106,6 +109,7 @@ class RunDir:
             cfg_path,
             {"format": RUN_FORMAT, "run_key": key, "run": run.to_dict(), "exec": exe, **meta, "versions": _versions()},
         )
+        note_run(self.path, run, exe, resuming=False)
         return False
 
     def write_splits(self, windows, plans: list[FoldPlan]) -> None:
