@@ -1,8 +1,10 @@
-"""Winograd convolutions (conv_impl="winograd": XLA ops, sonnet_jax/ops/winograd.py; "winograd_native":
-native code) against lax.conv_general_dilated: forward, input and kernel gradients for every conv shape
-the models use, under vmap, and the "auto" choice."""
+"""Winograd convolutions against lax.conv_general_dilated: the native kernels (conv_impl="winograd_native")
+and the pure-XLA comparison of the benchmarks (benchmarks/xla_winograd.py): forward, input and kernel
+gradients for every conv shape the models use, under vmap; the calibration "auto" reads and the
+explicit step that writes it."""
 
 import json
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -10,13 +12,19 @@ import numpy as np
 import pytest
 from jax import lax
 
+from benchmarks import xla_winograd as W
+from sonnet_jax.cli import env as E
 from sonnet_jax.hostenv import cpu_flags
 from sonnet_jax.models.registry import get_model, model_config
+from sonnet_jax.ops import calibration as CAL
 from sonnet_jax.ops import conv as C
-from sonnet_jax.ops import onednn
-from sonnet_jax.ops import winograd as W
+from sonnet_jax.ops import onednn, tuning
 from sonnet_jax.spec import FeatureSpec
 from tests.marks import needs_onednn
+
+_NATIVE_OK, _NATIVE_WHY = onednn.winograd_native_support()
+# a CPU without AVX2 + FMA may skip; a missing oneDNN extension (the reason then names it) fails CI
+needs_native = pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
 
 TOL = 2e-5  # max |error| / max |reference|: fp32 rounding of F(4x4, 3x3)'s transforms (F(2x2) is ~1e-7)
 
@@ -40,7 +48,12 @@ def _close(got, ref, what):
     assert err < TOL, f"{what}: relative error {err:.2e}"
 
 
-def _parity(x_shape, k_shape, stride=(1, 1), padding="same", dilation=(1, 1), seed=0, impl="winograd"):
+def _xla_winograd(padding):
+    return lambda x, k: W.conv3x3(x, k, padding, remat=False)
+
+
+def _parity(x_shape, k_shape, stride=(1, 1), padding="same", dilation=(1, 1), seed=0, impl="winograd_native"):
+    """``impl`` a conv impl name (through conv2d) or a function (x, k) -> y."""
     rng = np.random.default_rng(seed)
     x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
     k = jnp.asarray(rng.normal(size=k_shape) / np.sqrt(np.prod(k_shape[:3])), jnp.float32)
@@ -50,7 +63,7 @@ def _parity(x_shape, k_shape, stride=(1, 1), padding="same", dilation=(1, 1), se
     def loss(f):
         return lambda x, k: jnp.vdot(f(x, k), g)
 
-    ours = lambda x, k: C.conv2d(x, k, stride=stride, padding=padding, dilation=dilation, impl=impl)  # noqa: E731
+    ours = impl if callable(impl) else partial(C.conv2d, stride=stride, padding=padding, dilation=dilation, impl=impl)
     what = f"{x_shape} * {k_shape} stride {stride} {padding} dilation {dilation}"
     _close(ours(x, k), ref, "forward " + what)
     rx, rk = jax.grad(loss(lambda x, k: _ref(x, k, stride, padding, dilation)), (0, 1))(x, k)
@@ -124,22 +137,17 @@ MODEL_CASES = [
 
 @pytest.mark.parametrize("name,preset,spec,over", MODEL_CASES, ids=lambda c: getattr(c, "width", c))
 def test_every_model_conv_matches_lax(name, preset, spec, over):
+    """Every conv of the model under the XLA Winograd where it applies (3x3 stride 1), and under
+    conv_impl="winograd_native" (native where it fits, the fallback elsewhere) where it runs here."""
     convs = _model_convs(name, preset, spec, **over)
     assert convs, "no conv seen"
     if name.endswith("sonnet") and spec.width > 4:
         assert any(W.applicable(k, s, d) for _, k, s, _, d in convs)  # the case exercises Winograd itself
     for i, (xs, ks, s, p, d) in enumerate(convs):
-        _parity(xs, ks, s, p, d, seed=i)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("w", [2.0, 1.0])
-def test_paper_shape_convs_match_lax(w):
-    """The paper preset's convs (T = 90, F = 173: odd width 173, 44 tiles of 4 with 3 columns cropped)."""
-    convs = _model_convs("triplet-sonnet", "paper", PAPER, w=w)
-    assert any(W.applicable(k, s, d) and k[2] == k[3] == int(32 * w) for _, k, s, _, d in convs)
-    for i, (xs, ks, s, p, d) in enumerate(convs):
-        _parity((1,) + tuple(xs[1:]), ks, s, p, d, seed=i)
+        if W.applicable(ks, s, d):
+            _parity(xs, ks, s, p, d, seed=i, impl=_xla_winograd(p))
+        if _NATIVE_OK:
+            _parity(xs, ks, s, p, d, seed=i)
 
 
 @pytest.mark.parametrize("hw", [(1, 1), (2, 3), (3, 3), (7, 5), (9, 13)])
@@ -147,7 +155,7 @@ def test_paper_shape_convs_match_lax(w):
 def test_edge_sizes_both_paddings(hw, padding):
     if padding == "valid" and min(hw) < 3:
         pytest.skip("empty output")
-    _parity((2,) + hw + (3,), (3, 3, 3, 4), padding=padding)
+    _parity((2,) + hw + (3,), (3, 3, 3, 4), padding=padding, impl=_xla_winograd(padding))
 
 
 @pytest.mark.slow
@@ -196,9 +204,10 @@ def test_vmap_over_folds_is_batched_gemms():
     g = jnp.asarray(rng.normal(size=(F, 2, 9, 17, 5)), jnp.float32)
 
     def loss(impl):
-        return lambda x, k, g: jnp.vdot(C.conv2d(x, k, impl=impl), g)
+        f = _xla_winograd("same") if impl == "winograd" else partial(C.conv2d, impl=impl)
+        return lambda x, k, g: jnp.vdot(f(x, k), g)
 
-    vy = jax.vmap(lambda x, k: C.conv2d(x, k, impl="winograd"))(x, k)
+    vy = jax.vmap(_xla_winograd("same"))(x, k)
     vg = jax.vmap(jax.grad(loss("winograd"), (0, 1)))(x, k, g)
     gv = jax.grad(lambda x, k: jnp.sum(jax.vmap(loss("winograd"))(x, k, g)), (0, 1))(x, k)
     for f in range(F):
@@ -211,71 +220,30 @@ def test_vmap_over_folds_is_batched_gemms():
     assert "conv_general_dilated" not in prims
     assert ("dot_batch", (F, 36)) in prims or ("dot_batch", (36, F)) in prims
     # shared weights (only x batched) work too
-    sy = jax.vmap(lambda x: C.conv2d(x, k[0], impl="winograd"))(x)
+    sy = jax.vmap(lambda x: _xla_winograd("same")(x, k[0]))(x)
     _close(sy[1], _ref(x[1], k[0], (1, 1), "same", (1, 1)), "shared kernel")
 
 
-@pytest.mark.slow
-def test_other_convs_fall_back():
-    """Strided, dilated and non-3x3 convs under impl="winograd" are computed by another formulation."""
-    x = jnp.ones((1, 9, 9, 4))
-    assert "conv_general_dilated" not in _prims(lambda x, k: C.conv2d(x, k, impl="winograd"), x, jnp.ones((3, 3, 4, 4)))
-    for ks, s, d in [((3, 3, 4, 4), (2, 2), (1, 1)), ((1, 1, 4, 4), (1, 1), (1, 1)), ((3, 3, 4, 4), (1, 1), (2, 2))]:
-        prims = _prims(lambda x, k: C.conv2d(x, k, stride=s, dilation=d, impl="winograd"), x, jnp.ones(ks))
-        assert ("dot_batch", (36,)) not in prims
-        _parity((2, 9, 11, 4), ks, s, "same", d)
-        _parity((2, 9, 11, 4), ks, s, "valid", d)
-
-
 # ---------------------------------------------------------------------------------------------
-# "auto": Winograd only where this machine's calibration measured it faster
+# "auto" reads this machine's calibration; only an explicit step (env --calibrate, plan, loso) writes it
 
 
 def _plant(tmp_path, monkeypatch, records, fp=None):
     path = tmp_path / "calib.json"
-    path.write_text(json.dumps({fp or W.fingerprint(): records}))
-    monkeypatch.setattr(W, "calibration_path", lambda: path)
-    monkeypatch.setenv("SONNET_JAX_CONV_CALIBRATE", "0")
+    path.write_text(json.dumps({fp or CAL.fingerprint(): records}))
+    monkeypatch.setattr(CAL, "calibration_path", lambda: path)
     return path
 
 
-def _winograd_in_program(x, k):
-    return ("dot_batch", (36,)) in _prims(lambda x, k: C.conv2d(x, k, impl="auto"), x, k)
-
-
-@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
-def test_auto_follows_the_calibration(tmp_path, monkeypatch):
-    x, k = jnp.zeros((2, 10, 12, 32)), jnp.zeros((3, 3, 32, 32))
-    key = W.shape_key((10, 12), 32, 32)
-    rec = {"choice": "winograd", "baseline": "onednn", "times": {"onednn": 2.0, "winograd": 1.0}, "batch": 8}
-    _plant(tmp_path, monkeypatch, {key: rec})
-    assert _winograd_in_program(x, k)
-    choice, why = C.auto_choice(k.shape, 1, "float32", x.shape)
-    assert choice == "winograd" and "winograd 1.000 s" in why
-    # other shapes, narrow channels, strides and bf16 are not Winograd's
-    assert not _winograd_in_program(jnp.zeros((2, 10, 13, 32)), k)
-    assert C.resolve_impl("auto", (3, 3, 32, 32), 2, x_shape=x.shape) != "winograd"
-    assert C.resolve_impl("auto", (3, 3, 32, 32), 1, "bfloat16", x_shape=x.shape) != "winograd"
-    assert C.resolve_impl("auto", (3, 3, 32, 32), 1) != "winograd"  # no input shape: never
-    narrow = {W.shape_key((10, 12), 4, 4): rec}
-    _plant(tmp_path, monkeypatch, narrow)
-    assert not _winograd_in_program(jnp.zeros((2, 10, 12, 4)), jnp.zeros((3, 3, 4, 4)))
-    # a record that chose the other formulation, or one from another machine, keeps the default
-    _plant(tmp_path, monkeypatch, {key: {**rec, "choice": "onednn"}})
-    assert not _winograd_in_program(x, k)
-    _plant(tmp_path, monkeypatch, {key: rec}, fp="another CPU|cpus=64")
-    assert not _winograd_in_program(x, k)
-    assert "not calibrated" in C.auto_choice(k.shape, 1, "float32", x.shape)[1]
-
-
+GOOD = {"choice": "winograd_native", "baseline": "onednn", "times": {"onednn": 2.0, "winograd_native": 1.0}, "batch": 8}
 BAD_RECORDS = {  # what a damaged or hand-edited calibration file may hold in place of a record
     "list": [1, 2],
-    "string": "winograd",
-    "times-list": {"choice": "winograd", "baseline": "onednn", "times": [1.0, 2.0], "batch": 8},
+    "string": "winograd_native",
+    "times-list": {"choice": "winograd_native", "baseline": "onednn", "times": [1.0, 2.0], "batch": 8},
     "time-string": {
-        "choice": "winograd",
+        "choice": "winograd_native",
         "baseline": "onednn",
-        "times": {"onednn": "2.0", "winograd": 1.0},
+        "times": {"onednn": "2.0", "winograd_native": 1.0},
         "batch": 8,
     },
 }
@@ -285,20 +253,17 @@ BAD_RECORDS = {  # what a damaged or hand-edited calibration file may hold in pl
 def test_bad_calibration_records_are_ignored_with_one_warning(tmp_path, monkeypatch, bad):
     """A record that does not fit the schema is skipped by `env` and by "auto" (the paper-size conv
     path) with one warning naming the file; the other records are still used."""
-    from sonnet_jax import hostenv
-
-    key = W.shape_key((90, 173), 64, 64)
-    good = {"choice": "winograd", "baseline": "onednn", "times": {"onednn": 2.0, "winograd": 1.0}, "batch": 8}
-    monkeypatch.setattr(W, "_warned", set())
-    path = _plant(tmp_path, monkeypatch, {key: BAD_RECORDS[bad], W.shape_key((90, 173), 32, 32): good})
+    key = CAL.shape_key((90, 173), 64, 64)
+    monkeypatch.setattr(CAL, "_warned", set())
+    path = _plant(tmp_path, monkeypatch, {key: BAD_RECORDS[bad], CAL.shape_key((90, 173), 32, 32): GOOD})
     with pytest.warns(UserWarning) as got:
-        lines = hostenv._winograd_lines(C)
+        lines = E.winograd_lines()
         choice, why = C.auto_choice((3, 3, 64, 64), 1, "float32", (1, 90, 173, 64))
     msgs = [str(w.message) for w in got if "calibration" in str(w.message)]
     assert len(msgs) == 1 and str(path) in msgs[0] and "1 record(s) ignored" in msgs[0], msgs
     assert choice is None and "not calibrated" in why  # the bad record is as good as none
-    assert any("90x173:32->32 -> winograd" in line for line in lines)  # the good one still counts
-    assert C.auto_choice((3, 3, 32, 32), 1, "float32", (1, 90, 173, 32))[0] == "winograd"
+    assert any("90x173:32->32 -> winograd_native" in line for line in lines)  # the good one still counts
+    assert CAL.load_calibration() == {CAL.shape_key((90, 173), 32, 32): GOOD}
 
 
 def _within(seconds, fn):
@@ -316,99 +281,140 @@ def _within(seconds, fn):
 def test_a_fifo_in_place_of_the_calibration_file_never_blocks(tmp_path, monkeypatch):
     import os
 
-    from sonnet_jax import hostenv
-
-    monkeypatch.setattr(W, "_warned", set())
+    monkeypatch.setattr(CAL, "_warned", set())
     path = tmp_path / "calib.json"
     os.mkfifo(path)
-    monkeypatch.setattr(W, "calibration_path", lambda: path)
-    monkeypatch.setenv("SONNET_JAX_CONV_CALIBRATE", "0")
+    monkeypatch.setattr(CAL, "calibration_path", lambda: path)
     with pytest.warns(UserWarning, match=f"{path}: not a regular file"):
-        assert _within(10, W.load_calibration) == {}
-        _within(10, lambda: hostenv._winograd_lines(C))
-    times = {"onednn": 2.0, "winograd": 1.0}
-    rec = _within(10, lambda: W.store_calibration((6, 7), 32, 32, times, "onednn", 1))  # replaces it
-    assert path.is_file() and W.load_calibration() == {W.shape_key((6, 7), 32, 32): rec}
+        assert _within(10, CAL.load_calibration) == {}
+        _within(10, E.winograd_lines)
+    times = {"onednn": 2.0, "winograd_native": 1.0}
+    rec = _within(10, lambda: CAL.store_calibration((6, 7), 32, 32, times, "onednn", 1))  # replaces it
+    assert path.is_file() and CAL.load_calibration() == {CAL.shape_key((6, 7), 32, 32): rec}
 
 
-def test_paper_size_convs_calibrate_themselves_on_first_use(tmp_path, monkeypatch):
-    """Under SONNET_JAX_CONV_CALIBRATE=auto (the default) a missing paper-window shape is timed once, in
-    a subprocess; the small presets' shapes are not; =0 never, =1 always."""
+def _no_timing(monkeypatch):
+    """Record every subprocess start and every timing; returns the list."""
     import subprocess
 
-    _plant(tmp_path, monkeypatch, {})
     calls = []
-    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append((cmd, kw["env"][W.CALIBRATE_ENV])))
-    monkeypatch.delenv(W.CALIBRATE_ENV)
-    assert W.calibrated_choice((90, 173), 64, 64) is None  # the stub wrote no record
-    assert W.calibrated_choice((90, 173), 32, 32) is None
-    assert W.calibrated_choice((15, 33), 32, 32) is None
-    assert [c[0][-4:] for c in calls] == [["90", "173", "64", "64"], ["90", "173", "32", "32"]]
-    assert all(c[0][1:4] == ["-m", "sonnet_jax.ops.winograd", "calibrate"] and c[1] == "0" for c in calls)
-    monkeypatch.setenv(W.CALIBRATE_ENV, "0")
-    W.calibrated_choice((90, 173), 64, 64)
-    monkeypatch.setenv(W.CALIBRATE_ENV, "1")
-    W.calibrated_choice((15, 33), 32, 32)
-    assert len(calls) == 3 and calls[-1][0][-4:] == ["15", "33", "32", "32"]
-    monkeypatch.setenv(W.CALIBRATE_ENV, "sometimes")
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(("subprocess", cmd)))
+    monkeypatch.setattr(subprocess, "Popen", lambda cmd, **kw: calls.append(("subprocess", cmd)))
+    monkeypatch.setattr(tuning, "calibrate", lambda *a, **kw: calls.append(("calibrate", a)))
+    return calls
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
+@pytest.mark.parametrize("mode", ["auto", "1"])
+def test_tracing_a_paper_size_conv_without_a_record_times_nothing(tmp_path, monkeypatch, mode):
+    """conv_impl="auto" at a paper-size 3x3 shape this machine has no calibration of: tracing (and the
+    env report) reads the file, starts no subprocess and times nothing, whatever SONNET_JAX_CONV_CALIBRATE
+    says; "auto" then uses the default."""
+    _plant(tmp_path, monkeypatch, {})
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, mode)
+    calls = _no_timing(monkeypatch)
+    x, k = jnp.zeros((2, 90, 173, 64)), jnp.zeros((3, 3, 64, 64))
+    jax.make_jaxpr(jax.grad(lambda x, k: jnp.sum(C.conv2d(x, k, impl="auto")), (0, 1)))(x, k)
+    assert C.resolve_impl("auto", k.shape, 1, x_shape=x.shape) == C.resolve_impl("auto", k.shape, 1)
+    lines = E.winograd_lines()
+    assert calls == []
+    assert sum("not calibrated on this machine" in line for line in lines) == 2
+
+
+def test_which_shapes_the_explicit_step_calibrates(tmp_path, monkeypatch):
+    """tuning.missing: the 3x3 stride-1 float32 convs with >= 32 channels in multiples of 16 that have
+    no record; under SONNET_JAX_CONV_CALIBRATE=auto only the paper-size ones (>= 0.1 GFLOP per image),
+    =1 every such shape, =0 none; nothing where the native Winograd kernels cannot run."""
+    _plant(tmp_path, monkeypatch, {CAL.shape_key((90, 173), 32, 32): GOOD})
+    monkeypatch.setattr(onednn, "winograd_native_support", lambda: (True, "test"))
+    convs = [
+        ((8, 90, 173, 64), (3, 3, 64, 64), (1, 1), (1, 1), "float32"),
+        ((8, 90, 173, 64), (3, 3, 64, 64), (1, 1), (1, 1), "float32"),  # twice: once
+        ((8, 90, 173, 32), (3, 3, 32, 32), (1, 1), (1, 1), "float32"),  # has a record
+        ((8, 15, 33, 32), (3, 3, 32, 32), (1, 1), (1, 1), "float32"),  # small
+        ((8, 90, 173, 64), (3, 3, 64, 64), (2, 2), (1, 1), "float32"),  # strided
+        ((8, 90, 173, 64), (3, 3, 64, 64), (1, 1), (1, 1), "bfloat16"),
+        ((8, 90, 173, 16), (3, 3, 16, 16), (1, 1), (1, 1), "float32"),  # narrow
+        ((8, 90, 173, 40), (3, 3, 40, 40), (1, 1), (1, 1), "float32"),  # not multiples of 16
+    ]
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "auto")
+    assert tuning.missing(convs) == [((90, 173), 64, 64)]
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "1")
+    assert tuning.missing(convs) == [((90, 173), 64, 64), ((15, 33), 32, 32)]
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "0")
+    assert tuning.missing(convs) == []
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "sometimes")
     with pytest.raises(ValueError, match="choose auto, 1 or 0"):
-        W.calibrated_choice((15, 33), 32, 32)
+        tuning.missing(convs)
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "1")
+    monkeypatch.setattr(onednn, "winograd_native_support", lambda: (False, "test"))
+    assert tuning.missing(convs) == []
 
 
 def test_no_timing_starts_where_its_result_cannot_be_stored(tmp_path, monkeypatch):
     """A calibration folder that cannot be written (here: under a regular file) gives one warning
-    naming it, and no timing subprocess (whose result would be lost, at every run)."""
-    import subprocess
-
+    naming it, and no timing (whose result would be lost, at every run)."""
     (tmp_path / "file").write_text("")
     path = tmp_path / "file" / "calib.json"
-    monkeypatch.setattr(W, "calibration_path", lambda: path)
-    monkeypatch.setattr(W, "_warned", set())
-    monkeypatch.setenv(W.CALIBRATE_ENV, "1")
-    calls = []
-    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(cmd))
+    monkeypatch.setattr(CAL, "calibration_path", lambda: path)
+    monkeypatch.setattr(CAL, "_warned", set())
+    monkeypatch.setattr(onednn, "winograd_native_support", lambda: (True, "test"))
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "1")
+    calls = _no_timing(monkeypatch)
     with pytest.warns(UserWarning, match=f"{path}: its folder cannot be written"):
-        assert W.calibrated_choice((15, 33), 32, 32) is None
+        assert tuning.calibrate_missing([((8, 15, 33, 32), (3, 3, 32, 32), (1, 1), (1, 1), "float32")]) == []
     assert calls == []
 
 
-def test_env_report_measures_nothing(tmp_path, monkeypatch):
-    """`sonnet-jax env` says what "auto" picks for the paper window without timing anything itself."""
-    import subprocess
+@needs_native
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
+def test_the_explicit_step_writes_the_record_once(tmp_path, monkeypatch):
+    """ops.record.calibrate_run (what `plan` and `loso` run before anything is traced) times the
+    model's wide 3x3 shapes that have no record, says so in one line each, and writes the records;
+    a second call finds them and times nothing; "auto" then follows them."""
+    from sonnet_jax.config import resolve
+    from sonnet_jax.ops import record
 
-    from sonnet_jax import hostenv
-
-    _plant(tmp_path, monkeypatch, {})
-    calls = []
-    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(cmd))
-    monkeypatch.setenv(W.CALIBRATE_ENV, "auto")
-    lines = hostenv._winograd_lines(C)
-    assert not calls
-    assert any(line.startswith("native Winograd F(4x4, 3x3) convolution") for line in lines)
-    assert sum("not calibrated on this machine" in line for line in lines) == 2
-    assert W.calibration_mode() == "auto"  # restored
+    path = _plant(tmp_path, monkeypatch, {})
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "1")  # the quick window's shapes too (not only paper-size ones)
+    monkeypatch.setattr(tuning, "CALIBRATION_ROUNDS", 1)
+    run, exe = resolve("quick", "triplet-sonnet", {"model.w": 1.0})
+    said = []
+    recs = record.calibrate_run(run, exe, log=said.append)
+    stored = json.loads(path.read_text())[CAL.fingerprint()]
+    assert recs and len(said) == len(recs) == len(stored), (said, stored)
+    assert all("no conv calibration of" in line and "timing it now" in line for line in said)
+    assert any(k.endswith(":32->32") for k in stored), stored
+    assert all(set(r["times"]) == {"onednn", "winograd_native"} for r in stored.values())
+    calls = _no_timing(monkeypatch)
+    assert record.calibrate_run(run, exe, log=said.append) == [] and calls == []
+    for shape, rec in stored.items():
+        hw, ch = shape.split(":")
+        h, w = (int(v) for v in hw.split("x"))
+        c = int(ch.split("->")[0])
+        assert C.resolve_impl("auto", (3, 3, c, c), 1, x_shape=(1, h, w, c)) == rec["choice"]
+    monkeypatch.setenv(tuning.CALIBRATE_ENV, "0")
+    path.write_text("{}")
+    assert record.calibrate_run(run, exe) == []
 
 
 def test_decide_needs_the_margin():
-    assert W.decide({"onednn": 1.0, "winograd": 0.85}, "onednn") == "winograd"
-    assert W.decide({"onednn": 1.0, "winograd": 0.95}, "onednn") == "onednn"
-    assert W.decide({"onednn": 1.0}, "onednn") == "onednn"
+    assert CAL.decide({"onednn": 1.0, "winograd_native": 0.85}, "onednn") == "winograd_native"
+    assert CAL.decide({"onednn": 1.0, "winograd_native": 0.95}, "onednn") == "onednn"
+    assert CAL.decide({"onednn": 1.0}, "onednn") == "onednn"
+    assert CAL.decide({"onednn": 1.0, "im2col": 0.1}, "onednn") == "onednn"  # only Winograd is chosen over it
 
 
 @pytest.mark.slow
+@needs_native
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
 def test_calibrate_records_and_env_reports(tmp_path, monkeypatch):
-    from sonnet_jax import hostenv
-
     path = _plant(tmp_path, monkeypatch, {})
-    rec = W.calibrate((6, 7), 32, 32, batch=1, rounds=1)
-    native = ("winograd_native",) if onednn.winograd_native_support()[0] else ()  # where this CPU runs it
-    assert set(rec["times"]) == {rec["baseline"], "winograd", *native}
-    assert rec["choice"] == W.decide(rec["times"], rec["baseline"])
-    assert json.loads(path.read_text())[W.fingerprint()][W.shape_key((6, 7), 32, 32)] == rec
-    x, k = jnp.zeros((1, 6, 7, 32)), jnp.zeros((3, 3, 32, 32))
-    assert _winograd_in_program(x, k) == (rec["choice"] == "winograd")
-    text = hostenv.describe()
+    rec = tuning.calibrate((6, 7), 32, 32, batch=1, rounds=1)
+    assert set(rec["times"]) == {rec["baseline"], "winograd_native"}
+    assert rec["choice"] == CAL.decide(rec["times"], rec["baseline"])
+    assert json.loads(path.read_text())[CAL.fingerprint()][CAL.shape_key((6, 7), 32, 32)] == rec
+    text = E.describe()
     assert "6x7:32->32" in text and f"-> {rec['choice']}" in text
 
 
@@ -445,9 +451,9 @@ def test_timed_conv_work_keeps_the_forward():
     """What the calibration and bench_winograd time is a conv layer's training work: the forward
     as well as the input and kernel gradient (jax.grad alone lets XLA drop the forward as dead code)."""
     x, k, g = jnp.ones((1, 6, 7, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((1, 6, 7, 4))
-    text = W.fwd_bwd("lax").lower(x, k, g).compile().as_text()
+    text = tuning.fwd_bwd("lax").lower(x, k, g).compile().as_text()
     assert text.count(" convolution(") == 3, text
-    v, (dx, dk) = W.fwd_bwd("lax")(x, k, g)
+    v, (dx, dk) = tuning.fwd_bwd("lax")(x, k, g)
     np.testing.assert_allclose(v, jnp.vdot(_ref(x, k, (1, 1), "same", (1, 1)), g), rtol=1e-5)
     assert dx.shape == x.shape and dk.shape == k.shape
 
@@ -455,7 +461,7 @@ def test_timed_conv_work_keeps_the_forward():
 @needs_onednn
 def test_timed_onednn_conv_work_keeps_the_forward():
     x, k, g = jnp.ones((1, 6, 7, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((1, 6, 7, 4))
-    text = W.fwd_bwd("onednn").lower(x, k, g).compile().as_text()
+    text = tuning.fwd_bwd("onednn").lower(x, k, g).compile().as_text()
     for part in ("fwd", "bwd_data", "bwd_weights"):
         assert f'custom_call_target="sonnet_onednn_conv_{part}"' in text, part
 
@@ -464,10 +470,6 @@ def test_timed_onednn_conv_work_keeps_the_forward():
 # Native Winograd F(4x4, 3x3) and F(2x2, 3x3) (sonnet_jax/ops/_winograd.h, conv_impl="winograd_native"): the same
 # parity with lax, the vmapped folds, what falls back, what is refused, the "auto" choice (its Keras
 # parity check: tests/test_parity_keras.py)
-
-_NATIVE_OK, _NATIVE_WHY = onednn.winograd_native_support()
-# a CPU without AVX2 + FMA may skip; a missing oneDNN extension (the reason then names it) fails CI
-needs_native = pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
 
 TARGET = 'custom_call_target="sonnet_winograd_'
 
@@ -513,8 +515,8 @@ def test_native_paper_shape_convs_match_lax(w):
 @needs_native
 def test_native_runs_all_three_passes():
     x, k, g = jnp.ones((1, 6, 7, 16)), jnp.ones((3, 3, 16, 32)), jnp.ones((1, 6, 7, 32))
-    assert _native_parts(W.fwd_bwd("winograd_native"), x, k, g) == {"fwd", "bwd_data", "bwd_weights"}
-    assert " convolution(" not in _compiled(W.fwd_bwd("winograd_native"), x, k, g)
+    assert _native_parts(tuning.fwd_bwd("winograd_native"), x, k, g) == {"fwd", "bwd_data", "bwd_weights"}
+    assert " convolution(" not in _compiled(tuning.fwd_bwd("winograd_native"), x, k, g)
 
 
 @needs_native
@@ -640,24 +642,36 @@ def test_native_kernels_refuse_a_cpu_said_to_lack_avx2(monkeypatch):
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the calibrated choice is for CPU")
 def test_auto_follows_a_calibration_that_chose_native(tmp_path, monkeypatch):
     x, k = jnp.zeros((2, 10, 12, 32)), jnp.zeros((3, 3, 32, 32))
-    times = {"onednn": 2.0, "winograd": 1.5, "winograd_native": 1.0}
-    rec = {"choice": W.decide(times, "onednn"), "baseline": "onednn", "times": times, "batch": 8}
+    times = {"onednn": 2.0, "winograd_native": 1.0}
+    rec = {"choice": CAL.decide(times, "onednn"), "baseline": "onednn", "times": times, "batch": 8}
     assert rec["choice"] == "winograd_native"
-    _plant(tmp_path, monkeypatch, {W.shape_key((10, 12), 32, 32): rec})
-    auto = lambda x, k: C.conv2d(x, k, impl="auto")  # noqa: E731
-    assert _native_parts(auto, x, k) == {"fwd"}
-    assert C.auto_choice(k.shape, 1, "float32", x.shape)[0] == "winograd_native"
+    key = CAL.shape_key((10, 12), 32, 32)
+    _plant(tmp_path, monkeypatch, {key: rec})
+    def auto(x, k):
+        return C.conv2d(x, k, impl="auto")
+
+    assert _native_parts(lambda x, k: auto(x, k), x, k) == {"fwd"}
+    choice, why = C.auto_choice(k.shape, 1, "float32", x.shape)
+    assert choice == "winograd_native" and "winograd_native 1.000 s" in why
+    # other shapes, narrow channels, strides and bf16 are not Winograd's; nor is a conv of unknown input
+    assert not _native_parts(lambda x, k: auto(x, k), jnp.zeros((2, 10, 13, 32)), k)
+    assert C.resolve_impl("auto", (3, 3, 32, 32), 2, x_shape=x.shape) != "winograd_native"
+    assert C.resolve_impl("auto", (3, 3, 32, 32), 1, "bfloat16", x_shape=x.shape) != "winograd_native"
+    assert C.resolve_impl("auto", (3, 3, 32, 32), 1) != "winograd_native"
+    _plant(tmp_path, monkeypatch, {CAL.shape_key((10, 12), 16, 16): rec})
+    assert not _native_parts(lambda x, k: auto(x, k), jnp.zeros((2, 10, 12, 16)), jnp.zeros((3, 3, 16, 16)))
+    # a record that chose the other formulation, or one from another machine, keeps the default
+    _plant(tmp_path, monkeypatch, {key: {**rec, "choice": "onednn"}})
+    assert not _native_parts(lambda x, k: auto(x, k), x, k)
+    _plant(tmp_path, monkeypatch, {key: rec}, fp="another CPU|cpus=64")
+    assert not _native_parts(lambda x, k: auto(x, k), x, k)
+    assert "not calibrated" in C.auto_choice(k.shape, 1, "float32", x.shape)[1]
+    _plant(tmp_path, monkeypatch, {key: rec})
     # where it cannot run, the record is not followed
     monkeypatch.setattr(onednn, "winograd_native_support", lambda: (False, "no AVX2"))
     choice, why = C.auto_choice(k.shape, 1, "float32", x.shape)
     assert choice is None and "cannot run here" in why
     assert not _native_parts(lambda x, k: C.conv2d(x, k, impl="auto"), x, k)  # a new function: traced anew
-
-
-def test_decide_takes_the_fastest_winograd_below_the_margin():
-    assert W.decide({"onednn": 1.0, "winograd": 0.8, "winograd_native": 0.6}, "onednn") == "winograd_native"
-    assert W.decide({"onednn": 1.0, "winograd": 0.6, "winograd_native": 0.8}, "onednn") == "winograd"
-    assert W.decide({"onednn": 1.0, "winograd": 0.95, "winograd_native": 0.93}, "onednn") == "onednn"
 
 
 # The kernels' ISA (SONNET_JAX_WINOGRAD_ISA, read by the library at each call; "auto" takes AVX-512F
