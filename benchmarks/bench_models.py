@@ -121,7 +121,7 @@ _LAX_GFLOP: dict = {}
 
 def lax_gflop(shape_key, step_fn, cfg, conv: ConvSpec, *args) -> float:
     """GFLOP of the same step with ConvSpec("lax"): what every impl computes. XLA cannot count a
-    custom call's work (oneDNN) and counts a lax.scan body once (lax_dw's blocked kernel gradient),
+    custom call's work (oneDNN, the native Winograd),
     so GFLOP/s for every row use this count (NaN for a "lax" row: its own count is that one).
     step_fn(conv) -> the function to lower; shape_key (model, spec, B, folds) with cfg keys the
     count, so every impl of a setting shares one compile."""
@@ -367,11 +367,11 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument(
         "--impls",
-        default="lax,lax_dw",
-        help="conv impls for the single-fold step (lax_loop = lax there; "
+        default="lax,im2col",
+        help="conv impls for the single-fold step ("
         "IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)",
     )
-    ap.add_argument("--fold-impls", default="lax_loop,lax_dw,im2col", help="conv impls for the vmapped-folds step")
+    ap.add_argument("--fold-impls", default="lax,im2col", help="conv impls for the vmapped-folds step")
     ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")
     ap.add_argument("--folds", type=int, default=8)
     ap.add_argument(

@@ -55,9 +55,7 @@ def flops_per_step(compiled) -> float:
 
 def xla_miscounts(conv_impl: str, params) -> bool:
     """True when some conv of the model may resolve to an impl whose flops XLA's cost analysis does
-    not see: "onednn" (custom calls count as 0) or "lax_dw" (its blocked kernel gradient is a
-    lax.scan, counted once), or counts in reduced form: "winograd" (the useful work is direct
-    convolution's). The kernel shape does not carry the stride, so a strided wide conv
+    not see: the native kernels "onednn" and "winograd_native" (custom calls count as 0). The kernel shape does not carry the stride, so a strided wide conv
     counts too: at worst one extra compile of the lax program for the recount."""
     import jax
 
@@ -68,7 +66,7 @@ def xla_miscounts(conv_impl: str, params) -> bool:
         for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]
         if getattr(path[-1], "key", None) == "kernel" and getattr(leaf, "ndim", 0) == 4
     ]
-    return any(resolve_impl(conv_impl, k.shape) in ("lax_dw", "onednn", "winograd") for k in kernels)
+    return any(resolve_impl(conv_impl, k.shape) in ("onednn", "winograd_native") for k in kernels)
 
 
 def case_configs(case: Case, batch: int, conv_impl: str | None = None):

@@ -239,7 +239,7 @@ class ExecConfig:
     fold_chunk: int = 0  # folds trained at once; 0 = as many as fit in memory_gib
     memory_gib: float = 0.0  # memory budget of the fold chunking (0 = 60 % of this machine's RAM)
     epoch_driver: str = "auto"  # "scan" (an epoch in one program) | "loop" (jitted step per batch) | "auto"
-    conv_impl: str = "auto"  # "auto" | "lax" | "lax_loop" | "lax_dw" | "im2col" | "onednn" | "winograd" (ops/conv.py)
+    conv_impl: str = "auto"  # "auto" | "lax" | "im2col" | "onednn" | "winograd_native" (ops/conv.py)
     conv_precision: str = "float32"  # "float32" | "bfloat16" (oneDNN mixed precision; needs native bf16)
     eval_batch: int = 256  # windows per fold and evaluation call
     checkpoint_every: int = 1  # epochs between resume checkpoints (0 = never)

@@ -522,12 +522,12 @@ SETTING_CASES = [
 @pytest.mark.parametrize("command", ["loso", "train-deploy"])
 @pytest.mark.parametrize("name,args,env,expect", SETTING_CASES, ids=[c[0] for c in SETTING_CASES])
 def test_bad_setting(base, tmp_path, capsys, monkeypatch, command, name, args, env, expect):
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
     for k, v in env.items():
         monkeypatch.setenv(k, v)
     if env:
-        monkeypatch.setattr(onednn, "_state", {})  # loaded again under this environment
+        monkeypatch.setattr(native, "_state", {})  # loaded again under this environment
     out = tmp_path / "run"
     rc = main([command, "--cache", str(base / C), "--out", str(out), "--preset", "tiny", *args])
     _, err = capsys.readouterr()
@@ -540,10 +540,10 @@ def test_onednn_unavailable_inside_a_conv_is_a_setting_error(monkeypatch):
     """Where no CLI check ran (a library call), the conv itself raises the same one-line ValueError."""
     import jax.numpy as jnp
 
-    from sonnet_jax.ops import conv, onednn
+    from sonnet_jax.ops import conv, native
 
     monkeypatch.setenv("SONNET_JAX_ONEDNN", "0")
-    monkeypatch.setattr(onednn, "_state", {})
+    monkeypatch.setattr(native, "_state", {})
     with pytest.raises(ValueError, match="exec.conv_impl=onednn: .*turned off by SONNET_JAX_ONEDNN=0") as e:
         conv.conv2d(jnp.ones((1, 5, 5, 2)), jnp.ones((3, 3, 2, 4)), impl="onednn")
     assert isinstance(e.value, RuntimeError) and "\n" not in str(e.value)

@@ -87,12 +87,12 @@ def test_fold_comparison_times_the_same_work_interleaved():
     spec, B = suite.shape_spec("tiny")
     cfg = model_config("couplet-tcn", "tiny")
     rows = bench_models.bench_fold_setting(
-        "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"], fold_impls=["im2col", "lax_loop"]
+        "couplet-tcn", cfg, spec, B, folds=3, rounds=2, seq_impls=["im2col"], fold_impls=["im2col", "lax"]
     )
     assert [(r["mode"], r["impl"]) for r in rows] == [
         ("3 sequential", "im2col"),
         ("3 vmapped", "im2col"),
-        ("3 vmapped", "lax_loop"),
+        ("3 vmapped", "lax"),
     ]
     ref = rows[0]["last_loss"]
     assert len(ref) == 3 and len(set(np.round(ref, 4))) == 3  # three different folds

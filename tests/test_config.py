@@ -308,7 +308,7 @@ PROBES = {
     "exec.fold_chunk": (2, _programs),
     "exec.memory_gib": (1e-6, _programs),
     "exec.epoch_driver": ("loop", _programs),
-    "exec.conv_impl": ("lax_dw", _programs),
+    "exec.conv_impl": ("lax", _programs),
     "exec.conv_precision": ("bfloat16", _programs),
     "exec.eval_batch": (8, _programs),
     "exec.checkpoint_every": (0, _saves),

@@ -3,7 +3,6 @@
 Compiles dominate the run time here, so every jitted program is built once (``_vg``) and reused.
 """
 
-import re
 from dataclasses import replace
 from functools import lru_cache
 
@@ -12,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sonnet_jax.config import ConfigError, ModelConfig
+from sonnet_jax.config import ConfigError, ExecConfig, ModelConfig
 from sonnet_jax.models import layers as L
 from sonnet_jax.models import sonnet, tcn
 from sonnet_jax.models.registry import MODEL_NAMES, describe_models, get_model, model_config, param_count
@@ -89,7 +88,7 @@ ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(not C.native.available(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", ONEDNN])
+@pytest.mark.parametrize("impl", ["im2col", ONEDNN])
 def test_conv_impls_equal_lax_forward_and_grad(impl):
     for n, (xs, ks, st, pad, dil) in enumerate(CONV_CASES):
         x = jax.random.normal(jax.random.PRNGKey(3 * n), xs)
@@ -113,7 +112,7 @@ def test_conv_impls_equal_lax_forward_and_grad(impl):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("impl", ["lax_loop", "lax_dw", "im2col", ONEDNN])
+@pytest.mark.parametrize("impl", ["im2col", ONEDNN])
 def test_conv_impls_under_vmap_of_grad(impl):
     """Per-fold weights: vmap(grad) and grad(vmap) both equal a per-fold loop of lax grads."""
     xs = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7, 9, 3))
@@ -146,6 +145,14 @@ def test_conv_errors():
         C.conv2d(x, jnp.zeros((3, 3, 2, 2)), impl="lax")
     with pytest.raises(ValueError, match="impl"):
         C.conv2d(x, jnp.zeros((1, 1, 1, 2)), impl="fft")
+    # formulations that are no longer the package's are refused by name, listing the valid ones
+    for gone in ("lax_loop", "lax_dw", "winograd"):
+        with pytest.raises(ValueError, match=rf"unknown conv impl '{gone}'; choose one of \['auto', 'lax', 'im2col', "):
+            C.conv2d(x, jnp.zeros((1, 1, 1, 2)), impl=gone)
+        with pytest.raises(
+            ConfigError, match=rf"exec.conv_impl must be one of \['auto', 'lax', 'im2col', .*got '{gone}'"
+        ):
+            ExecConfig(conv_impl=gone)
     assert C.resolve_impl("auto") in C.IMPLS
 
 
@@ -406,63 +413,17 @@ def test_bn_momentum_sets_the_running_average(momentum):
     np.testing.assert_allclose(st["bn_x1"]["mean"], want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("rows", [7, 64])
-def test_blocked_kernel_grad_equals_lax_across_block_edges(rows):
-    """The blocked kernel gradient with blocks that do not divide the grid (and many blocks)."""
-    cases = [
-        ((2, 9, 11, 3), (3, 3, 3, 5), "same", (1, 1)),
-        ((2, 12, 5, 3), (3, 1, 3, 4), "valid", (2, 1)),
-        ((1, 6, 7, 2), (2, 3, 2, 3), "same", (1, 2)),
-    ]
-    for n, (xs, ks, pad, dil) in enumerate(cases):
-        x = jax.random.normal(jax.random.PRNGKey(n), xs)
-        k = jax.random.normal(jax.random.PRNGKey(10 + n), ks)
-        y, pull = jax.vjp(lambda k: C.conv2d(x, k, padding=pad, dilation=dil, impl="lax"), k)
-        g = jax.random.normal(jax.random.PRNGKey(20 + n), y.shape)
-        got = C._kernel_grad_blocked(x, g, ks[0], ks[1], pad, dil, rows=rows)
-        np.testing.assert_allclose(got, pull(g)[0], rtol=1e-4, atol=1e-4, err_msg=f"{xs} {ks} {pad} {dil}")
-
-
 @pytest.mark.parametrize("with_onednn", [False, True])
 def test_auto_impl_per_backend_and_width(monkeypatch, with_onednn):
     wide, narrow, tcn = (3, 3, 64, 64), (3, 3, 4, 4), (7, 1, 50, 50)
     tcn_narrow, tcn_match = (7, 1, 99, 16), (1, 1, 99, 16)  # the quick preset's TCN
-    monkeypatch.setattr(C.onednn, "available", lambda: with_onednn)
+    monkeypatch.setattr(C.native, "available", lambda: with_onednn)
     if jax.default_backend() == "cpu" and with_onednn:
         assert {C.resolve_impl("auto", s, st) for s in (wide, narrow, tcn) for st in (1, 2)} == {"onednn"}
-        assert C.resolve_impl("auto", tcn_narrow) == C.CPU_DEFAULT
+        assert C.resolve_impl("auto", tcn_narrow) == "im2col"
         assert C.resolve_impl("auto", tcn_match) == C.resolve_impl("auto", (1, 1, 2, 1), 2) == "onednn"
-    elif jax.default_backend() == "cpu":
-        assert C.resolve_impl("auto", wide) == C.resolve_impl("auto", wide, (1, 1)) == C.CPU_WIDE
-        assert C.resolve_impl("auto", narrow) == C.resolve_impl("auto", tcn) == C.CPU_DEFAULT
-        # strided wide convs: lax_dw would differentiate them with XLA's own kernel gradient
-        assert C.resolve_impl("auto", wide, 2) == C.resolve_impl("auto", wide, (2, 1)) == C.CPU_DEFAULT
+    elif jax.default_backend() == "cpu":  # the one pure-XLA CPU formulation, for every shape and stride
+        assert {C.resolve_impl("auto", s, st) for s in (wide, narrow, tcn, tcn_narrow) for st in (1, 2)} == {"im2col"}
     else:
         assert {C.resolve_impl("auto", s) for s in (wide, narrow, tcn)} == {"lax"}
     assert C.resolve_impl("im2col", wide) == "im2col"
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("pad,dil", [("same", (1, 1)), ("valid", (2, 1))])
-def test_lax_dw_backward_in_a_scan_uses_hwio_kernels(pad, dil):
-    """Inside a lax.scan body (the trainer's epoch) XLA CPU runs a conv whose kernel dimension
-    labels are swapped (``01oi``, what autodiff of lax.conv gives for the input gradient) on a slow
-    generic path; lax_dw's input gradient must reach XLA as a plain HWIO conv, and still be right."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 9, 11, 5))
-    k = jax.random.normal(jax.random.PRNGKey(1), (3, 3, 5, 6)) * 0.3
-
-    def grads(impl):
-        def loss(k, x):
-            return jnp.sum(jnp.tanh(C.conv2d(x, k, padding=pad, dilation=dil, impl=impl)))
-
-        def body(c, _):
-            return c, jax.grad(loss, argnums=(0, 1))(k, x)
-
-        return jax.jit(lambda: jax.lax.scan(body, 0.0, None, length=2)[1])
-
-    hlo = grads("lax_dw").lower().compile().as_text()
-    labels = set(re.findall(r"dim_labels=([^,\s]+)", hlo))
-    assert labels and all("_01io->" in lab for lab in labels), labels
-    for got, want in zip(grads("lax_dw")(), grads("lax")()):
-        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)

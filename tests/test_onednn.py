@@ -122,7 +122,7 @@ def test_onednn_rejects_non_fp32():
 
 
 def test_unavailable_onednn_raises_a_clear_error(monkeypatch):
-    monkeypatch.setattr(onednn, "_state", {"error": "no C++ compiler (test)"})
+    monkeypatch.setattr(native, "_state", {"error": "no C++ compiler (test)"})
     x, k = _arrays(CASES[0])
     with pytest.raises(RuntimeError, match="unavailable: no C\\+\\+ compiler"):
         conv.conv2d(x, k, impl="onednn")
@@ -131,11 +131,11 @@ def test_unavailable_onednn_raises_a_clear_error(monkeypatch):
 
 def test_build_reports_what_is_missing(monkeypatch, tmp_path):
     monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(tmp_path))
-    monkeypatch.setattr(onednn, "_dnnl_root", lambda: None)
+    monkeypatch.setattr(native, "_dnnl_root", lambda: None)
     with pytest.raises(RuntimeError, match="oneDNN headers/library not found"):
         native.build()
-    monkeypatch.setattr(onednn, "_dnnl_root", lambda: tmp_path)
-    monkeypatch.setattr(onednn, "_compiler", lambda: None)
+    monkeypatch.setattr(native, "_dnnl_root", lambda: tmp_path)
+    monkeypatch.setattr(native, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
         native.build()
 
@@ -200,7 +200,7 @@ def test_bfloat16_under_vmap_and_in_a_model():
 def test_bfloat16_auto_puts_every_conv_on_onednn():
     """In float32 "auto" runs the TCN's narrow k x 1 convs as im2col; bfloat16 exists only on
     oneDNN, so "auto" with bfloat16 sends those convs there too instead of refusing the model."""
-    assert conv.resolve_impl("auto", TCN_NARROW) == conv.CPU_DEFAULT
+    assert conv.resolve_impl("auto", TCN_NARROW) == "im2col"
     assert conv.resolve_impl("auto", TCN_NARROW, 1, "bfloat16") == "onednn"
 
 
@@ -246,7 +246,7 @@ def test_bfloat16_follows_the_cpu_flags_it_reads(monkeypatch, tmp_path):
     with pytest.raises(ValueError, match="native bf16: the CPU has neither amx_bf16 nor avx512_bf16"):
         conv.conv2d(x, k, impl="onednn", precision="bfloat16")
     info.write_text("processor\t: 0\nflags\t: fpu avx2 avx512f avx512_bf16\n")
-    monkeypatch.setattr(onednn, "_state", {"error": "not built (test)"})  # past the bf16 check: oneDNN itself
+    monkeypatch.setattr(native, "_state", {"error": "not built (test)"})  # past the bf16 check: oneDNN itself
     with pytest.raises(RuntimeError, match="conv impl 'onednn' is unavailable: not built \\(test\\)"):
         conv.conv2d(x, k, impl="onednn", precision="bfloat16")
 
@@ -286,12 +286,12 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     ensure_built() / build() compile it (the CLI's first use, `sonnet-jax env --build`)."""
     built = []
     monkeypatch.delenv("SONNET_JAX_ONEDNN", raising=False)  # the off switch would give another reason
-    monkeypatch.setattr(onednn, "_state", {})
-    monkeypatch.setattr(onednn, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
-    monkeypatch.setattr(onednn, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
+    monkeypatch.setattr(native, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
     assert not native.available() and "not built" in native.unavailable_reason()
     assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
-    monkeypatch.setattr(onednn, "_build_problem", lambda: None)
+    monkeypatch.setattr(native, "_build_problem", lambda: None)
     assert native.ensure_built() is False and len(built) == 1  # an explicit call tries to build
 
 
@@ -423,7 +423,7 @@ def test_an_unwritable_cache_falls_back_with_one_message(tmp_path, monkeypatch, 
         places.append(tmp_path / "ro")
     for place in places:
         monkeypatch.setenv("SONNET_JAX_CACHE", str(place))
-        monkeypatch.setattr(onednn, "_state", {})
+        monkeypatch.setattr(native, "_state", {})
         assert native.ensure_built() is False
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "cannot be written" in err[0] and "SONNET_JAX_CACHE" in err[0], err

@@ -75,7 +75,7 @@ def _sonnet_and_keras(spec, triplet, w):
 @pytest.mark.parametrize("spec", SONNET_SPECS, ids=lambda s: f"F{s.width}")
 def test_sonnet_matches_keras(spec, triplet):
     model, cfg, v, batch, ref = _sonnet_and_keras(spec, triplet, w=0.25)
-    for impl in ("lax", "im2col", "winograd"):  # (lax_loop is lax outside vmap)
+    for impl in ("lax", "im2col"):
         out, _ = model.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=ConvSpec(impl))
         np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
 
@@ -110,7 +110,7 @@ def test_tcn_matches_keras_tcn(triplet):
     assert kmodel.count_params() == sum(x.size for x in jax.tree_util.tree_leaves(v))
     batch = _batch(spec, B=4, seed=5)
     ref = np.asarray(kmodel(keras_ref.tcn_inputs(batch, triplet), training=False))[:, 0]
-    for impl in ("lax", "lax_loop", "im2col"):
+    for impl in ("lax", "im2col"):
         out, _ = model.apply(v, batch, cfg=cfg, spec=spec, train=False, conv=ConvSpec(impl))
         np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
     assert np.std(ref) > 1e-3

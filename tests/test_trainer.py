@@ -320,7 +320,7 @@ def test_balanced_class_weight_weights_the_loss(windows):
 
 @pytest.mark.parametrize(
     "impl,driver,warns",
-    [("lax", "auto", True), ("lax_loop", "scan", True), ("lax", "loop", False), ("auto", "auto", False)],
+    [("lax", "auto", True), ("lax", "scan", True), ("lax", "loop", False), ("auto", "auto", False)],
 )
 def test_engine_warns_about_slow_conv_paths_in_the_cpu_scan(windows, impl, driver, warns):
     import warnings
