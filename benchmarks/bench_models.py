@@ -368,8 +368,7 @@ def main(argv=None):
     ap.add_argument(
         "--impls",
         default="lax,im2col",
-        help="conv impls for the single-fold step ("
-        "IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)",
+        help="conv impls for the single-fold step (IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)",
     )
     ap.add_argument("--fold-impls", default="lax,im2col", help="conv impls for the vmapped-folds step")
     ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")

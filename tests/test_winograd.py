@@ -647,6 +647,7 @@ def test_auto_follows_a_calibration_that_chose_native(tmp_path, monkeypatch):
     assert rec["choice"] == "winograd_native"
     key = CAL.shape_key((10, 12), 32, 32)
     _plant(tmp_path, monkeypatch, {key: rec})
+
     def auto(x, k):
         return C.conv2d(x, k, impl="auto")
 
