@@ -1,7 +1,8 @@
 // oneDNN 2-D convolution (forward, input gradient, kernel gradient) as XLA FFI custom calls.
 //
-// Built on demand by sonnet_jax/models/onednn.py (g++ against jaxlib's FFI headers and the
-// onednn-devel-cpu-gomp wheel). Layout: x (G..., N, H, W, Cin) NHWC, kernel (G..., kh, kw, Cin,
+// Built on demand by sonnet_jax/ops/native.py (g++ against jaxlib's FFI headers and the
+// onednn-devel-cpu-gomp wheel), into one library with _winograd_ffi.cc (the native Winograd
+// handlers, which need no oneDNN). Portable: no x86 intrinsics here. Layout: x (G..., N, H, W, Cin) NHWC, kernel (G..., kh, kw, Cin,
 // Cout) HWIO, y (G..., N, Ho, Wo, Cout); every dimension before the last four is a group (vmapped
 // folds) and is looped over here, one dense convolution per group. Attributes: stride, pad_lo,
 // pad_hi, dilation (each two int64; dilation in XLA's convention, 1 = none), bf16. Buffers are fp32;
@@ -21,16 +22,14 @@
 #include <tuple>
 #include <vector>
 
-#include <immintrin.h>
 #include <omp.h>
 
-#include <chrono>
-
+#include "_native_common.h"
 #include "dnnl.hpp"
-#include "_winograd.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
+using sonnet::Geometry;
 using dnnl::memory;
 using tag = dnnl::memory::format_tag;
 using dt = dnnl::memory::data_type;
@@ -74,48 +73,7 @@ std::shared_ptr<Cached<P>> cached(const Key& key, Make&& make) {
   return cache.emplace(key, c).first->second;
 }
 
-struct Geometry {
-  int64_t groups = 1, n, h, w, cin, kh, kw, cout, ho, wo;
-  memory::dims strides, pad_l, pad_r, dil;
-  // elements of one group's x, kernel and y
-  int64_t x_size() const { return n * h * w * cin; }
-  int64_t k_size() const { return kh * kw * cin * cout; }
-  int64_t y_size() const { return n * ho * wo * cout; }
-  Key key(int64_t op, int64_t bf16) const {
-    return {op, bf16, n, h, w, cin, kh, kw, cout, ho, wo, strides[0], strides[1], pad_l[0], pad_l[1],
-            pad_r[0], pad_r[1], dil[0], dil[1]};
-  }
-};
-
-int64_t prod(ffi::Span<const int64_t> d, size_t upto) {
-  int64_t p = 1;
-  for (size_t i = 0; i < upto; ++i) p *= d[i];
-  return p;
-}
-
-ffi::Error geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
-                    ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                    ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, Geometry* g) {
-  size_t r = xd.size();
-  if (r < 4 || kd.size() != r || yd.size() != r)
-    return ffi::Error::InvalidArgument("onednn conv: x, kernel and y need the same rank >= 4");
-  if (stride.size() != 2 || pad_lo.size() != 2 || pad_hi.size() != 2 || dilation.size() != 2)
-    return ffi::Error::InvalidArgument("onednn conv: stride, pad_lo, pad_hi, dilation need 2 values each");
-  for (size_t i = 0; i + 4 < r; ++i)
-    if (xd[i] != kd[i] || xd[i] != yd[i])
-      return ffi::Error::InvalidArgument("onednn conv: group dimensions of x, kernel and y differ");
-  g->groups = prod(xd, r - 4);
-  g->n = xd[r - 4]; g->h = xd[r - 3]; g->w = xd[r - 2]; g->cin = xd[r - 1];
-  g->kh = kd[r - 4]; g->kw = kd[r - 3]; g->cout = kd[r - 1];
-  g->ho = yd[r - 3]; g->wo = yd[r - 2];
-  if (kd[r - 2] != g->cin || yd[r - 1] != g->cout || yd[r - 4] != g->n)
-    return ffi::Error::InvalidArgument("onednn conv: channel or batch sizes of x, kernel and y disagree");
-  g->strides = {stride[0], stride[1]};
-  g->pad_l = {pad_lo[0], pad_lo[1]};
-  g->pad_r = {pad_hi[0], pad_hi[1]};
-  g->dil = {dilation[0] - 1, dilation[1] - 1};  // oneDNN counts the gaps
-  return ffi::Error::Success();
-}
+using sonnet::geometry;
 
 // x, y: the compute type (f32 or bf16) in NHWC; x32, y32, k_user: the fp32 buffers XLA hands over.
 struct Descs {
@@ -149,21 +107,25 @@ memory as(dnnl::stream& st, const memory::desc& user_md, void* ptr, const memory
   return out;
 }
 
+// A handler body with no exception escaping it (sonnet::guarded), oneDNN's errors named as such,
+// and oneDNN's OpenMP team on this thread set to the call's share of the thread budget.
 template <typename F>
-ffi::Error guarded(F&& f) {
-  try {
-    return f();
-  } catch (const dnnl::error& e) {
-    return ffi::Error::Internal(std::string("oneDNN: ") + e.what());
-  } catch (const std::exception& e) {
-    return ffi::Error::Internal(std::string("onednn conv: ") + e.what());
-  }
+ffi::Error guarded(F&& f) noexcept {
+  return sonnet::guarded("onednn conv", [&]() -> ffi::Error {
+    try {
+      sonnet::Team team(sonnet::thread_budget());
+      omp_set_num_threads(team.size());  // this (XLA) thread's next parallel regions: oneDNN's
+      return f(team.size());
+    } catch (const dnnl::error& e) {
+      return ffi::Error::Internal(std::string("oneDNN: ") + e.what());
+    }
+  });
 }
 
 ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                        ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
-  return guarded([&]() -> ffi::Error {
+  return guarded([&](int nthr) -> ffi::Error {
     Geometry g;
     if (auto e = geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, &g);
         e.failure())
@@ -194,7 +156,7 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
 ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                            ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
-  return guarded([&]() -> ffi::Error {
+  return guarded([&](int nthr) -> ffi::Error {
     Geometry g;
     if (auto e = geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
         e.failure())
@@ -260,26 +222,31 @@ bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& conv_imp
   return g.cin >= 16 && g.cout >= 16 && conv_impl.find("brg") == std::string::npos;
 }
 
-void wgrad_gemm(const Geometry& g, const float* x, const float* gy, float* dk) {
+// the per-thread buffers (accumulator, input band, gradient band) are taken before the parallel region
+void wgrad_gemm(const Geometry& g, const float* x, const float* gy, float* dk, int budget) {
   const int64_t Wp = g.wo + g.kw - 1;
   const int64_t band = 8;  // output rows per work unit: its x and dL/dy bands stay in cache for the kh*kw GEMMs
   const int64_t bands = (g.ho + band - 1) / band, units = g.n * bands;
   const int64_t kk = g.k_size();
-  const int nthr = std::max<int64_t>(1, std::min<int64_t>(omp_get_max_threads(), units));
-  std::vector<float> acc(size_t(nthr) * kk, 0.f);  // one accumulator per thread, summed at the end
+  const int nthr = std::max<int64_t>(1, std::min<int64_t>(budget, units));
+  // the band's padded input rows, plus the rows the last shifted view reads past them
+  const size_t xbn = ((band + g.kh - 1) * Wp + g.kw) * g.cin, gbn = band * Wp * g.cout;
+  sonnet::Scratch sc;
+  std::vector<float> acc = sc.floats(size_t(nthr) * kk);  // one accumulator per thread, summed at the end
+  std::vector<float> xbs = sc.floats(size_t(nthr) * xbn), gbs = sc.floats(size_t(nthr) * gbn);
   std::atomic<bool> failed{false};
 #pragma omp parallel num_threads(nthr)
   {
     const int t = omp_get_thread_num(), nt = omp_get_num_threads();
     float* mine = acc.data() + size_t(t) * kk;
-    // the band's padded input rows, plus the rows the last shifted view reads past them
-    std::vector<float> xb(((band + g.kh - 1) * Wp + g.kw) * g.cin), gb(band * Wp * g.cout);
+    float* xb = xbs.data() + size_t(t) * xbn;
+    float* gb = gbs.data() + size_t(t) * gbn;
     for (int64_t u = t; u < units; u += nt) {
       const int64_t b = u / bands, h0 = (u % bands) * band, nh = std::min(band, g.ho - h0);
       // gb's columns >= wo are never written (zero from the start); rows >= nh are not read
       for (int64_t r = 0; r < nh; ++r)
         std::memcpy(&gb[r * Wp * g.cout], gy + ((b * g.ho + h0 + r) * g.wo) * g.cout, sizeof(float) * g.wo * g.cout);
-      std::fill(xb.begin(), xb.end(), 0.f);  // the rows that fall in the top/bottom padding differ per band
+      std::fill(xb, xb + xbn, 0.f);  // the rows that fall in the top/bottom padding differ per band
       for (int64_t r = 0; r < nh + g.kh - 1; ++r) {
         const int64_t hin = h0 + r - g.pad_l[0];
         if (hin >= 0 && hin < g.h)
@@ -288,7 +255,7 @@ void wgrad_gemm(const Geometry& g, const float* x, const float* gy, float* dk) {
       }
       for (int64_t i = 0; i < g.kh; ++i)
         for (int64_t j = 0; j < g.kw; ++j)  // inside this parallel region oneDNN runs each sgemm on one thread
-          if (dnnl_sgemm('T', 'N', g.cin, g.cout, nh * Wp, 1.f, &xb[(i * Wp + j) * g.cin], g.cin, gb.data(), g.cout,
+          if (dnnl_sgemm('T', 'N', g.cin, g.cout, nh * Wp, 1.f, &xb[(i * Wp + j) * g.cin], g.cin, gb, g.cout,
                          1.f, mine + (i * g.kw + j) * g.cin * g.cout, g.cout) != dnnl_success)
             failed = true;
     }
@@ -314,7 +281,7 @@ dnnl::convolution_backward_weights::primitive_desc bwd_weights_pd(const Geometry
 ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dk,
                               ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                               ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
-  return guarded([&]() -> ffi::Error {
+  return guarded([&](int nthr) -> ffi::Error {
     Geometry g;
     if (auto e = geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, &g);
         e.failure())
@@ -330,7 +297,7 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
     const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
     if (wgrad_use_gemm(g, bf16, pd.impl_info_str())) {
       for (int64_t i = 0; i < g.groups; ++i)
-        wgrad_gemm(g, x.typed_data() + i * xs, gy.typed_data() + i * ys, dk->typed_data() + i * ks);
+        wgrad_gemm(g, x.typed_data() + i * xs, gy.typed_data() + i * ys, dk->typed_data() + i * ks, nthr);
       return ffi::Error::Success();
     }
     dnnl::stream st(cpu_engine());
@@ -351,99 +318,9 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 }
 
 
-// Whether the CPU runs AVX2 + FMA. SONNET_JAX_CPU_NO_AVX2 set to anything but "" or "0" (read at
-// each call) says it does not: the refusal a CPU without them gets, testable on one that has them.
-bool cpu_has_avx2_fma() {
-  const char* no = std::getenv("SONNET_JAX_CPU_NO_AVX2");
-  if (no && *no && std::strcmp(no, "0") != 0) return false;
-  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-}
-
-// Winograd F(m x m, 3x3), m = 2 or 4 (_winograd.h): 3x3 kernels, stride 1, no dilation, fp32,
-// channels in multiples of 16, pads 0..2, on a CPU with AVX-512F or AVX2 + FMA (wino::choose_isa:
-// *isa gets the one this call runs); anything else is refused here (the Python side sends only
-// what fits: onednn.winograd_native_fits).
-const char* wino_refusal(const Geometry& g, int64_t tile, int* isa) {
-  if (!cpu_has_avx2_fma()) return "the CPU lacks AVX2 + FMA";
-  const char* why = nullptr;
-  if (!(*isa = wino::choose_isa(&why))) return why;
-  if (tile != 2 && tile != 4) return "the tile is not 2 or 4";
-  if (g.kh != 3 || g.kw != 3) return "the kernel is not 3x3";
-  if (g.strides[0] != 1 || g.strides[1] != 1 || g.dil[0] != 0 || g.dil[1] != 0) return "stride or dilation is not 1";
-  if (g.cin % 16 || g.cout % 16) return "channels are not multiples of 16";
-  for (int i = 0; i < 2; ++i)
-    if (g.pad_l[i] < 0 || g.pad_l[i] > 2 || g.pad_r[i] < 0 || g.pad_r[i] > 2) return "pads are outside 0..2";
-  if (g.ho != g.h + g.pad_l[0] + g.pad_r[0] - 2 || g.wo != g.w + g.pad_l[1] + g.pad_r[1] - 2)
-    return "the output size does not match the pads";
-  return nullptr;
-}
-
-// The Winograd handlers' geometry (x, kernel, y dimensions as for oneDNN's), refused where it does not fit.
-ffi::Error wino_geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
-                         ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                         ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
-                         Geometry* g, int* isa) {
-  if (auto e = geometry(xd, kd, yd, stride, pad_lo, pad_hi, dilation, g); e.failure()) return e;
-  if (const char* why = wino_refusal(*g, tile, isa)) return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
-  return ffi::Error::Success();
-}
-
-ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
-                       ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
-  Geometry g;
-  int isa = 0;
-  if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g, &isa);
-      e.failure())
-    return e;
-  if (y->element_count() == 0) return ffi::Error::Success();
-  wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
-  std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
-  for (int64_t i = 0; i < g.groups; ++i) {
-    wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, false, wg.m, U.data());
-    wino::fwd(wg, x.typed_data() + i * g.x_size(), U.data(), y->typed_data() + i * g.y_size(), isa);
-  }
-  return ffi::Error::Success();
-}
-
-ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
-                           ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
-  Geometry g;
-  int isa = 0;
-  if (auto e = wino_geometry(dx->dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g, &isa);
-      e.failure())
-    return e;
-  if (dx->element_count() == 0) return ffi::Error::Success();
-  // dx = dy (padded by 2 - pad) correlated with the kernel flipped in space, Ci and Co swapped
-  wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
-  std::vector<float> U((size_t)wg.points() * g.cin * g.cout);
-  for (int64_t i = 0; i < g.groups; ++i) {
-    wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, wg.m, U.data());
-    wino::fwd(wg, gy.typed_data() + i * g.y_size(), U.data(), dx->typed_data() + i * g.x_size(), isa);
-  }
-  return ffi::Error::Success();
-}
-
-ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dk,
-                              ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
-                              ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
-  Geometry g;
-  int isa = 0;
-  if (auto e = wino_geometry(x.dimensions(), dk->dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile, &g, &isa);
-      e.failure())
-    return e;
-  if (dk->element_count() == 0) return ffi::Error::Success();
-  wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
-  for (int64_t i = 0; i < g.groups; ++i)
-    wino::wgrad(wg, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), dk->typed_data() + i * g.k_size(), isa);
-  return ffi::Error::Success();
-}
-
 }  // namespace
 
-// The handlers' signature: two fp32 operands, one fp32 result, the conv geometry, then one int64
-// attribute: "bf16" for oneDNN's convolutions, "tile" for the Winograd ones.
+// The handlers' signature: two fp32 operands, one fp32 result, the conv geometry, then "bf16".
 #define SONNET_CONV_BINDING(LAST)                                                                   \
   ffi::Ffi::Bind()                                                                                  \
       .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
@@ -458,9 +335,6 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING("bf16"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING("bf16"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdWeights, ConvBwdWeightsImpl, SONNET_CONV_BINDING("bf16"));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING("tile"));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING("tile"));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING("tile"));
 
 extern "C" int sonnet_onednn_version() {
   const dnnl_version_t* v = dnnl_version();
@@ -487,71 +361,5 @@ extern "C" int sonnet_onednn_wgrad_plan(int64_t n, int64_t h, int64_t w, int64_t
   }
 }
 
-// How many native Winograd passes (per group) ran with the AVX-512F kernels (avx512 != 0) or the
-// AVX2 + FMA ones in this process.
-extern "C" long sonnet_winograd_isa_calls(int avx512) { return wino::isa_calls[avx512 != 0].load(); }
-
 // How many kernel gradients (per group) the GEMM path computed in this process.
 extern "C" long sonnet_onednn_wgrad_gemm_calls() { return g_wgrad_gemm_calls.load(); }
-
-// ---------------------------------------------------------------------------------------------
-// The fp32 FMA peak of this CPU, measured: every OpenMP thread runs independent chains of vector
-// FMAs (enough of them to cover the FMA latency on two pipes) for about `seconds`. The widest
-// vector ISA the CPU reports is used (AVX-512F, else AVX2 + FMA); *isa gets 512, 256 or 0 (none:
-// nothing measured, returns 0). Returns GFLOP/s (an FMA is 2 FLOPs) over all threads.
-namespace {
-
-__attribute__((target("avx2,fma"))) double fma_chains_avx2(int64_t iters) {
-  __m256 a[12];
-  for (int j = 0; j < 12; ++j) a[j] = _mm256_set1_ps(1.0f + 1e-3f * j);
-  const __m256 m = _mm256_set1_ps(0.999999f), c = _mm256_set1_ps(1e-7f);
-  for (int64_t i = 0; i < iters; ++i) {
-#pragma GCC unroll 12
-    for (int j = 0; j < 12; ++j) a[j] = _mm256_fmadd_ps(a[j], m, c);
-  }
-  __m256 s = a[0];
-  for (int j = 1; j < 12; ++j) s = _mm256_add_ps(s, a[j]);
-  float out[8];
-  _mm256_storeu_ps(out, s);
-  volatile float sink = out[0];
-  (void)sink;
-  return 2.0 * 8 * 12 * static_cast<double>(iters);
-}
-
-__attribute__((target("avx512f"))) double fma_chains_avx512(int64_t iters) {
-  __m512 a[16];
-  for (int j = 0; j < 16; ++j) a[j] = _mm512_set1_ps(1.0f + 1e-3f * j);
-  const __m512 m = _mm512_set1_ps(0.999999f), c = _mm512_set1_ps(1e-7f);
-  for (int64_t i = 0; i < iters; ++i) {
-#pragma GCC unroll 16
-    for (int j = 0; j < 16; ++j) a[j] = _mm512_fmadd_ps(a[j], m, c);
-  }
-  __m512 s = a[0];
-  for (int j = 1; j < 16; ++j) s = _mm512_add_ps(s, a[j]);
-  volatile float sink = _mm512_reduce_add_ps(s);
-  (void)sink;
-  return 2.0 * 16 * 16 * static_cast<double>(iters);
-}
-
-}  // namespace
-
-extern "C" double sonnet_fma_peak_gflops(double seconds, int* isa, int* threads) {
-  __builtin_cpu_init();
-  const int width = __builtin_cpu_supports("avx512f")                                    ? 512
-                    : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) ? 256
-                                                                                       : 0;
-  *isa = width;
-  *threads = omp_get_max_threads();
-  if (width == 0) return 0.0;
-  double flops = 0.0;
-  const auto t0 = std::chrono::steady_clock::now();
-#pragma omp parallel reduction(+ : flops)
-  {
-    const int64_t block = 1 << 20;  // a few ms of FMAs between clock reads
-    do {
-      flops += width == 512 ? fma_chains_avx512(block) : fma_chains_avx2(block);
-    } while (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < seconds);
-  }
-  const double dt = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return flops / dt / 1e9;
-}

@@ -1,7 +1,7 @@
 // Winograd F(m x m, 3x3) convolutions, m = 2 or 4 (forward, input gradient, kernel gradient), fp32,
 // one image batch: x (N, H, W, Ci) NHWC, kernel (3, 3, Ci, Co) HWIO, y (N, Ho, Wo, Co), stride 1,
 // any top/left pads (rows and columns outside the image read as zero). Included by
-// _onednn_conv.cc, which exposes it as XLA FFI handlers (conv impl "winograd_native",
+// _winograd_ffi.cc, which exposes it as XLA FFI handlers (conv impl "winograd_native",
 // sonnet_jax/ops/onednn.py). Lavin and Gray 2016: Y = A^T [(G k G^T) (.) (B^T d B)] A per m x m
 // output tile, with a = m + 2 input rows and columns per tile and a^2 transform points. The tiles
 // (image, tile row, tile column, flattened) are cut into blocks of tb; per block and OpenMP thread:
@@ -37,6 +37,7 @@ struct Geo {
   int a() const { return m + 2; }
   int points() const { return a() * a(); }
   int tb() const { return m == 2 ? 36 : 24; }  // tiles per block: the block's V and M stay in L2 (measured on a 2-core Zen 3 EPYC)
+  size_t work_floats() const { return (size_t)points() * tb() * (ci + co); }  // one thread's V and M
 };
 
 inline void tile_of(const Geo& g, int64_t id, int64_t* b, int64_t* ty, int64_t* tx) {
@@ -80,7 +81,7 @@ inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk
   const int a = m + 2;
   const int64_t UC = (int64_t)a * a * S;
   const double* G = gmat(m);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(nth)
   for (int64_t e = 0; e < S; e++) {
     double u[6][6], v[3][6];
     for (int p = 0; p < a * a; p++) {
@@ -154,25 +155,28 @@ inline int choose_isa(const char** why) {
   return 0;
 }
 
-// y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa)
-inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa) {
+// y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
+// threads; work: nth * g.work_floats() floats taken by the caller
+inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   if (isa == ISA_AVX512)
-    g.m == 4 ? avx512::fwd_t<4>(g, x, U, y) : avx512::fwd_t<2>(g, x, U, y);
+    g.m == 4 ? avx512::fwd_t<4>(g, x, U, y, nth, work) : avx512::fwd_t<2>(g, x, U, y, nth, work);
   else
-    g.m == 4 ? avx2::fwd_t<4>(g, x, U, y) : avx2::fwd_t<2>(g, x, U, y);
+    g.m == 4 ? avx2::fwd_t<4>(g, x, U, y, nth, work) : avx2::fwd_t<2>(g, x, U, y, nth, work);
 }
 
-// dk[a][b][ci][co] = d loss / d k from x and dy = d loss / d y, by the kernels of isa
-inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int isa) {
+// The floats wgrad's per-thread accumulators take: nth * a^2 * ci * co.
+inline size_t wgrad_acc_floats(const Geo& g, int nth) { return (size_t)nth * g.points() * g.ci * g.co; }
+
+// dk[a][b][ci][co] = d loss / d k from x and dy = d loss / d y, by the kernels of isa, on nth threads;
+// dU: wgrad_acc_floats zeroed floats, work: nth * g.work_floats(), both taken by the caller
+inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
-  const int nth = omp_get_max_threads();
-  std::vector<float> dU((size_t)nth * g.points() * g.ci * g.co, 0.f);
   if (isa == ISA_AVX512)
-    g.m == 4 ? avx512::wgrad_t<4>(g, x, dy, dU.data(), nth) : avx512::wgrad_t<2>(g, x, dy, dU.data(), nth);
+    g.m == 4 ? avx512::wgrad_t<4>(g, x, dy, dU, nth, work) : avx512::wgrad_t<2>(g, x, dy, dU, nth, work);
   else
-    g.m == 4 ? avx2::wgrad_t<4>(g, x, dy, dU.data(), nth) : avx2::wgrad_t<2>(g, x, dy, dU.data(), nth);
-  kernel_from_dU(g.m, g.ci * g.co, nth, dU.data(), dk);
+    g.m == 4 ? avx2::wgrad_t<4>(g, x, dy, dU, nth, work) : avx2::wgrad_t<2>(g, x, dy, dU, nth, work);
+  kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
 }
 
 }  // namespace wino

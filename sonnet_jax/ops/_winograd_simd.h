@@ -247,44 +247,47 @@ inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int
   }
 }
 
+// work: nth blocks of g.work_floats() (the threads' V and M), taken by the caller before this region
 template <int m>
-inline void fwd_t(const Geo& g, const float* x, const float* U, float* y) {
+inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nth, float* work) {
   const int P = g.points(), TB = g.tb();
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB;
-#pragma omp parallel
+#pragma omp parallel num_threads(nth)
   {
-    std::vector<float> V((size_t)P * TB * g.ci), M((size_t)P * TB * g.co);
+    float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
+    float* M = V + (size_t)P * TB * g.ci;
 #pragma omp for schedule(static)
     for (int64_t blk = 0; blk < nb; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
-      input_transform<m>(g, x, t0, nt, V.data());
+      input_transform<m>(g, x, t0, nt, V);
       for (int p = 0; p < P; p++)
-        gemm<false>(nt, g.co, g.ci, V.data() + (int64_t)p * TB * g.ci, g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
-                    M.data() + (int64_t)p * TB * g.co, g.co);
-      output_transform<m>(g, M.data(), t0, nt, y);
+        gemm<false>(nt, g.co, g.ci, V + (int64_t)p * TB * g.ci, g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
+                    M + (int64_t)p * TB * g.co, g.co);
+      output_transform<m>(g, M, t0, nt, y);
     }
   }
 }
 
 // dU[thread][p] += V[p]^T (A dY A^T)[p] over the tiles, nth accumulators of a^2 x ci x co (zeroed)
 template <int m>
-inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, int nth) {
+inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, int nth, float* work) {
   const int P = g.points(), TB = g.tb();
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB, S = g.ci * g.co, UC = (int64_t)P * S;
 #pragma omp parallel num_threads(nth)
   {
-    std::vector<float> V((size_t)P * TB * g.ci), M((size_t)P * TB * g.co);
+    float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
+    float* M = V + (size_t)P * TB * g.ci;
     float* acc = dU + (size_t)omp_get_thread_num() * UC;
 #pragma omp for schedule(static)
     for (int64_t blk = 0; blk < nb; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
-      input_transform<m>(g, x, t0, nt, V.data());
-      grad_output_transform<m>(g, dy, t0, nt, M.data());
+      input_transform<m>(g, x, t0, nt, V);
+      grad_output_transform<m>(g, dy, t0, nt, M);
       for (int p = 0; p < P; p++)
-        gemm<true>(g.ci, g.co, nt, V.data() + (int64_t)p * TB * g.ci, 1, g.ci, M.data() + (int64_t)p * TB * g.co,
-                   g.co, acc + (int64_t)p * S, g.co);
+        gemm<true>(g.ci, g.co, nt, V + (int64_t)p * TB * g.ci, 1, g.ci, M + (int64_t)p * TB * g.co, g.co,
+                   acc + (int64_t)p * S, g.co);
     }
   }
 }

@@ -1,7 +1,9 @@
 """The native convolution library: its build, its cache and loading it (``sonnet-jax env --build``).
 
-``_onednn_conv.cc`` (the oneDNN convolutions, and with them the native Winograd kernels of
-``_winograd.h`` / ``_winograd_simd.h``: XLA FFI handlers) is compiled against jaxlib's FFI headers and
+Two translation units, XLA FFI handlers: ``_onednn_conv.cc`` (oneDNN's convolutions) and
+``_winograd_ffi.cc`` (the native Winograd kernels of ``_winograd.h`` / ``_winograd_simd.h``, which
+need no oneDNN; with ``_native_common.h``, what both share: the FFI geometry, the exception guard,
+the scratch allocation and the OpenMP thread budget). They are compiled into one library against jaxlib's FFI headers and
 the oneDNN wheel (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``)
 when asked (:func:`ensure_built`: a training command does it on first use, ``sonnet-jax env --build``
 explicitly; never at import, trace or test collection). The shared library is cached under
@@ -30,8 +32,10 @@ from pathlib import Path
 
 import jax
 
-SOURCE = Path(__file__).with_name("_onednn_conv.cc")
-SOURCES = (SOURCE, Path(__file__).with_name("_winograd.h"), Path(__file__).with_name("_winograd_simd.h"))  # built from
+_HERE = Path(__file__).parent
+# the translation units: oneDNN's convolutions, and the native Winograd kernels (which need no oneDNN)
+UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc")
+SOURCES = UNITS + tuple(_HERE / h for h in ("_native_common.h", "_winograd.h", "_winograd_simd.h"))  # hashed
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
     "bwd_data": "sonnet_onednn_conv_bwd_data",
@@ -220,7 +224,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         cmd = [
             cxx,
             *CXXFLAGS,
-            str(SOURCE),
+            *(str(u) for u in UNITS),
             "-o",
             tmp,
             f"-I{jax.ffi.include_dir()}",
@@ -286,6 +290,8 @@ def _load():
             lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
             lib.sonnet_winograd_isa_calls.restype = ctypes.c_long
             lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
+            lib.sonnet_native_set_threads.restype = ctypes.c_int
+            lib.sonnet_native_last_team.restype = ctypes.c_int
             v = lib.sonnet_onednn_version()
             _state["lib"], _state["version"] = lib, f"{v // 10000}.{v // 100 % 100}.{v % 100}"
         except (RuntimeError, OSError, AttributeError) as e:

@@ -1,0 +1,146 @@
+// What the native convolution translation units share (_onednn_conv.cc, _winograd_ffi.cc): the conv
+// geometry of an FFI call, the handlers' exception guard, the scratch allocator and the OpenMP
+// thread budget. Portable C++17 (no x86 intrinsics, no oneDNN).
+//
+// Thread budget: each native conv runs its OpenMP team with its share of the process's budget:
+// SONNET_JAX_NATIVE_THREADS (read at each call) or else sonnet_native_set_threads(n) or else
+// omp_get_max_threads() (OMP_NUM_THREADS, else all cores). Convs that run at the same time (XLA
+// runs independent custom calls on several of its threads) split it: a call takes what the calls
+// already running leave, at least 1 thread.
+//
+// Scratch: every buffer a handler needs is taken (sonnet::scratch) before its parallel region, never
+// inside one; SONNET_JAX_NATIVE_SCRATCH_MB (read at each call) caps one call's scratch, beyond which
+// the call fails with std::bad_alloc, which the guard turns into an error for XLA (as any real
+// allocation failure).
+#pragma once
+#include <omp.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cstdint>
+#include <cstdlib>
+#include <new>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace sonnet {
+
+namespace ffi = xla::ffi;
+
+struct Geometry {
+  int64_t groups = 1, n, h, w, cin, kh, kw, cout, ho, wo;
+  std::vector<int64_t> strides, pad_l, pad_r, dil;  // dil: oneDNN's convention (0 = no dilation)
+  // elements of one group's x, kernel and y
+  int64_t x_size() const { return n * h * w * cin; }
+  int64_t k_size() const { return kh * kw * cin * cout; }
+  int64_t y_size() const { return n * ho * wo * cout; }
+  std::vector<int64_t> key(int64_t op, int64_t bf16) const {
+    return {op, bf16, n, h, w, cin, kh, kw, cout, ho, wo, strides[0], strides[1], pad_l[0], pad_l[1],
+            pad_r[0], pad_r[1], dil[0], dil[1]};
+  }
+};
+
+inline int64_t prod(ffi::Span<const int64_t> d, size_t upto) {
+  int64_t p = 1;
+  for (size_t i = 0; i < upto; ++i) p *= d[i];
+  return p;
+}
+
+// x (G..., N, H, W, Cin), kernel (G..., kh, kw, Cin, Cout), y (G..., N, Ho, Wo, Cout); every
+// dimension before the last four is a group (vmapped folds).
+inline ffi::Error geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
+                           ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                           ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, Geometry* g) {
+  size_t r = xd.size();
+  if (r < 4 || kd.size() != r || yd.size() != r)
+    return ffi::Error::InvalidArgument("native conv: x, kernel and y need the same rank >= 4");
+  if (stride.size() != 2 || pad_lo.size() != 2 || pad_hi.size() != 2 || dilation.size() != 2)
+    return ffi::Error::InvalidArgument("native conv: stride, pad_lo, pad_hi, dilation need 2 values each");
+  for (size_t i = 0; i + 4 < r; ++i)
+    if (xd[i] != kd[i] || xd[i] != yd[i])
+      return ffi::Error::InvalidArgument("native conv: group dimensions of x, kernel and y differ");
+  g->groups = prod(xd, r - 4);
+  g->n = xd[r - 4]; g->h = xd[r - 3]; g->w = xd[r - 2]; g->cin = xd[r - 1];
+  g->kh = kd[r - 4]; g->kw = kd[r - 3]; g->cout = kd[r - 1];
+  g->ho = yd[r - 3]; g->wo = yd[r - 2];
+  if (kd[r - 2] != g->cin || yd[r - 1] != g->cout || yd[r - 4] != g->n)
+    return ffi::Error::InvalidArgument("native conv: channel or batch sizes of x, kernel and y disagree");
+  g->strides = {stride[0], stride[1]};
+  g->pad_l = {pad_lo[0], pad_lo[1]};
+  g->pad_r = {pad_hi[0], pad_hi[1]};
+  g->dil = {dilation[0] - 1, dilation[1] - 1};  // oneDNN counts the gaps
+  return ffi::Error::Success();
+}
+
+inline std::atomic<int> g_set_threads{0};  // sonnet_native_set_threads
+inline std::atomic<int> g_threads_in_use{0};
+inline std::atomic<int> g_last_team{0};  // the team size the last call ran with (for tests and reports)
+
+// The process's thread budget for the native convs (see the top of this file).
+inline int thread_budget() {
+  if (const char* e = std::getenv("SONNET_JAX_NATIVE_THREADS")) {
+    const int n = std::atoi(e);
+    if (n > 0) return n;
+  }
+  const int set = g_set_threads.load();
+  return set > 0 ? set : std::max(1, omp_get_max_threads());
+}
+
+// One call's share of the budget, held while it lives: at most `want` (its units of work) threads,
+// what the calls running now leave of the budget, at least 1.
+class Team {
+ public:
+  explicit Team(int64_t want) {
+    const int left = thread_budget() - g_threads_in_use.load();
+    n_ = (int)std::max<int64_t>(1, std::min<int64_t>(std::max(left, 1), std::max<int64_t>(want, 1)));
+    g_threads_in_use.fetch_add(n_);
+    g_last_team.store(n_);
+  }
+  ~Team() { g_threads_in_use.fetch_sub(n_); }
+  Team(const Team&) = delete;
+  Team& operator=(const Team&) = delete;
+  int size() const { return n_; }
+
+ private:
+  int n_;
+};
+
+// A call's scratch: `count` floats (zeroed), or std::bad_alloc beyond SONNET_JAX_NATIVE_SCRATCH_MB.
+class Scratch {
+ public:
+  void check(size_t more) {
+    bytes_ += more * sizeof(float);
+    if (const char* e = std::getenv("SONNET_JAX_NATIVE_SCRATCH_MB")) {
+      const double mb = std::atof(e);
+      if (mb > 0 && bytes_ > mb * 1048576.0) throw std::bad_alloc();
+    }
+  }
+  std::vector<float> floats(size_t count) {
+    check(count);
+    return std::vector<float>(count, 0.f);
+  }
+
+ private:
+  size_t bytes_ = 0;
+};
+
+// Runs a handler body; an exception (std::bad_alloc, a oneDNN error, ...) becomes an error for XLA,
+// never an exception through the FFI boundary (which would end the process).
+template <typename F>
+ffi::Error guarded(const char* what, F&& f) noexcept {
+  try {
+    return f();
+  } catch (const std::bad_alloc&) {
+    return ffi::Error(ffi::ErrorCode::kResourceExhausted,
+                      std::string(what) + ": out of memory for its scratch buffers (std::bad_alloc)");
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal(std::string(what) + ": " + e.what());
+  } catch (...) {
+    return ffi::Error::Internal(std::string(what) + ": an unknown C++ exception");
+  }
+}
+
+}  // namespace sonnet
