@@ -15,6 +15,14 @@
 #pragma once
 #include <omp.h>
 
+// The x86-64 code (intrinsics, CPU flag checks) is compiled where this is 1; SONNET_NO_X86 leaves it
+// out on x86-64 too (how the tests build what another CPU gets).
+#if defined(__x86_64__) && !defined(SONNET_NO_X86)
+#define SONNET_X86 1
+#else
+#define SONNET_X86 0
+#endif
+
 #include <algorithm>
 #include <atomic>
 #include <cstdint>

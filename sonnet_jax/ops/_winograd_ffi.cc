@@ -2,7 +2,8 @@
 // "winograd_native", sonnet_jax/ops/onednn.py), and the process-level helpers of the native library:
 // the fp32 FMA peak, the thread budget (_native_common.h). Its own translation unit: it needs neither
 // oneDNN's headers nor its library, and its x86-only code (the AVX2 / AVX-512 kernels, the CPU flag
-// checks) is compiled only for x86-64; elsewhere the handlers return an error saying so.
+// checks) is compiled only for x86-64 (SONNET_X86, _native_common.h); elsewhere the handlers return
+// an error saying so.
 //
 // Layout and attributes as for the oneDNN handlers (_onednn_conv.cc): x (G..., N, H, W, Cin) NHWC,
 // kernel (G..., 3, 3, Cin, Cout) HWIO, y (G..., N, Ho, Wo, Cout), one convolution per group; stride,
@@ -15,9 +16,9 @@
 #include <string>
 #include <vector>
 
-#include "_native_common.h"
+#include "_native_common.h"  // SONNET_X86
 
-#if defined(__x86_64__)
+#if SONNET_X86
 #include <immintrin.h>
 
 #include "_winograd.h"
@@ -28,7 +29,7 @@ using sonnet::Geometry;
 
 namespace {
 
-#if defined(__x86_64__)
+#if SONNET_X86
 // Whether the CPU runs AVX2 + FMA. SONNET_JAX_CPU_NO_AVX2 set to anything but "" or "0" (read at
 // each call) says it does not: the refusal a CPU without them gets, testable on one that has them.
 bool cpu_has_avx2_fma() {
@@ -69,7 +70,7 @@ ffi::Error wino_geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> k
   return ffi::Error::Success();
 }
 
-#if defined(__x86_64__)
+#if SONNET_X86
 // One pass over the groups: the forward (or, flip, the input gradient: the same kernel on dL/dy with
 // the kernel flipped in space and Ci, Co swapped) of each group's input `in` with kernel k into out.
 ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const float* in, int64_t in_size,
@@ -97,7 +98,7 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
         e.failure())
       return e;
     if (y->element_count() == 0) return ffi::Error::Success();
-#if defined(__x86_64__)
+#if SONNET_X86
     wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
     return wino_forward(wg, g, false, x.typed_data(), g.x_size(), k.typed_data(), y->typed_data(), g.y_size(), isa);
 #else
@@ -117,7 +118,7 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
         e.failure())
       return e;
     if (dx->element_count() == 0) return ffi::Error::Success();
-#if defined(__x86_64__)
+#if SONNET_X86
     // dx = dy (padded by 2 - pad) correlated with the kernel flipped in space, Ci and Co swapped
     wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
     return wino_forward(wg, g, true, gy.typed_data(), g.y_size(), k.typed_data(), dx->typed_data(), g.x_size(), isa);
@@ -138,7 +139,7 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
         e.failure())
       return e;
     if (dk->element_count() == 0) return ffi::Error::Success();
-#if defined(__x86_64__)
+#if SONNET_X86
     wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
     sonnet::Scratch sc;
     sonnet::Team team((wg.tiles() + wg.tb() - 1) / wg.tb());
@@ -177,7 +178,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_W
 // How many native Winograd passes (per group) ran with the AVX-512F kernels (avx512 != 0) or the
 // AVX2 + FMA ones in this process.
 extern "C" long sonnet_winograd_isa_calls(int avx512) {
-#if defined(__x86_64__)
+#if SONNET_X86
   return wino::isa_calls[avx512 != 0].load();
 #else
   (void)avx512;
@@ -200,7 +201,7 @@ extern "C" int sonnet_native_last_team() { return sonnet::g_last_team.load(); }
 // vector FMAs (enough of them to cover the FMA latency on two pipes) for about `seconds`. The widest
 // vector ISA the CPU reports is used (AVX-512F, else AVX2 + FMA); *isa gets 512, 256 or 0 (none, or
 // not x86-64: nothing measured, returns 0). Returns GFLOP/s (an FMA is 2 FLOPs) over all threads.
-#if defined(__x86_64__)
+#if SONNET_X86
 namespace {
 
 __attribute__((target("avx2,fma"))) double fma_chains_avx2(int64_t iters) {
@@ -240,7 +241,7 @@ __attribute__((target("avx512f"))) double fma_chains_avx512(int64_t iters) {
 
 extern "C" double sonnet_fma_peak_gflops(double seconds, int* isa, int* threads) {
   *threads = sonnet::thread_budget();
-#if defined(__x86_64__)
+#if SONNET_X86
   __builtin_cpu_init();
   const int width = __builtin_cpu_supports("avx512f")                                    ? 512
                     : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) ? 256
@@ -251,7 +252,7 @@ extern "C" double sonnet_fma_peak_gflops(double seconds, int* isa, int* threads)
   *isa = width;
   if (width == 0) return 0.0;
   double flops = 0.0;
-#if defined(__x86_64__)
+#if SONNET_X86
   const auto t0 = std::chrono::steady_clock::now();
 #pragma omp parallel num_threads(*threads) reduction(+ : flops)
   {

@@ -1,0 +1,161 @@
+"""The native library's C++ (sonnet_jax/ops/_*.cc, _*.h): the Winograd translation unit builds without
+oneDNN and without its x86-64 code; a handler that cannot allocate returns an error Python sees as an
+exception (the process lives on); the OpenMP team size follows the process's thread budget."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sonnet_jax.ops import native, onednn
+from tests.marks import needs_onednn
+
+CXX = native._compiler()
+needs_cxx = pytest.mark.skipif(CXX is None, reason="no C++ compiler (g++/c++ or $CXX)")
+WINO_UNIT = next(u for u in native.UNITS if u.name == "_winograd_ffi.cc")
+_NATIVE_OK, _NATIVE_WHY = onednn.winograd_native_support()
+needs_native = pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
+
+
+def _build_winograd_unit(tmp_path, *defines) -> str:
+    """Compile _winograd_ffi.cc alone (the build's flags at -O0), with jaxlib's FFI headers only: no
+    oneDNN include path, no -ldnnl. Returns the library's path."""
+    out = str(tmp_path / "libwino.so")
+    cmd = [CXX, *native.CXXFLAGS, "-O0", str(WINO_UNIT), "-o", out, f"-I{jax.ffi.include_dir()}", *defines]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out
+
+
+def _symbols(lib: str, *flags) -> str:
+    return subprocess.run(["nm", "-D", *flags, lib], capture_output=True, text=True, check=True).stdout
+
+
+@pytest.mark.slow
+@needs_cxx
+@pytest.mark.skipif(shutil.which("nm") is None, reason="no nm (binutils)")
+def test_the_winograd_unit_builds_without_onednn(tmp_path):
+    lib = _build_winograd_unit(tmp_path)
+    defined = _symbols(lib, "--defined-only")
+    for sym in ("SonnetWinoFwd", "SonnetWinoBwdData", "SonnetWinoBwdWeights", "sonnet_fma_peak_gflops"):
+        assert sym in defined, sym
+    assert "dnnl" not in _symbols(lib, "--undefined-only").lower()  # nothing of oneDNN is needed
+
+
+_CALL_WITHOUT_X86 = """
+import ctypes, sys
+import jax, jax.numpy as jnp, numpy as np
+lib = ctypes.CDLL(sys.argv[1])
+jax.ffi.register_ffi_target("test_wino_fwd", jax.ffi.pycapsule(lib.SonnetWinoFwd), platform="cpu")
+isa, threads = ctypes.c_int(-1), ctypes.c_int(0)
+lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
+print("peak", lib.sonnet_fma_peak_gflops(ctypes.c_double(0.01), ctypes.byref(isa), ctypes.byref(threads)), isa.value)
+x, k = jnp.ones((1, 5, 5, 16)), jnp.ones((3, 3, 16, 16))
+a = lambda v: np.asarray(v, np.int64)
+call = jax.ffi.ffi_call("test_wino_fwd", jax.ShapeDtypeStruct((1, 5, 5, 16), jnp.float32))
+try:
+    geom = dict(stride=a((1, 1)), pad_lo=a((1, 1)), pad_hi=a((1, 1)), dilation=a((1, 1)), tile=np.int64(4))
+    jax.block_until_ready(call(x, k, **geom))
+    print("ran")
+except Exception as e:
+    print("refused:", e)
+"""
+
+
+@pytest.mark.slow
+@needs_cxx
+def test_without_the_x86_code_the_winograd_unit_builds_and_refuses_by_name(tmp_path):
+    """SONNET_NO_X86 compiles the unit as for another CPU: no AVX code in it (where objdump can say),
+    and its handlers load and return an error naming the reason, which Python raises."""
+    lib = _build_winograd_unit(tmp_path, "-DSONNET_NO_X86")
+    if shutil.which("objdump"):
+        asm = subprocess.run(["objdump", "-d", lib], capture_output=True, text=True, check=True).stdout
+        assert "ymm" not in asm and "zmm" not in asm
+    proc = subprocess.run([sys.executable, "-c", _CALL_WITHOUT_X86, lib], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "peak 0.0 0" in proc.stdout  # nothing measured: no x86 vector ISA compiled in
+    assert "refused:" in proc.stdout and "the native Winograd kernels need an x86-64 CPU" in proc.stdout
+
+
+_OUT_OF_SCRATCH = """
+import os
+import jax, jax.numpy as jnp, numpy as np
+from sonnet_jax.ops import conv
+from sonnet_jax.ops import native
+
+assert native.available(), native.unavailable_reason()
+x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 12, 13, 16)), jnp.float32)
+k = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3, 16, 16)), jnp.float32)
+want = conv.conv2d(x, k, impl="lax")
+def run(impl):
+    return jax.jit(jax.value_and_grad(lambda x, k: jnp.sum(conv.conv2d(x, k, impl=impl)), (0, 1)))
+runs = {"winograd_native": run("winograd_native"), "onednn": run("onednn")}
+os.environ["SONNET_JAX_ONEDNN_WGRAD"] = "gemm"  # the kernel gradient's own GEMM path and its buffers
+for name, f in runs.items():
+    os.environ["SONNET_JAX_NATIVE_SCRATCH_MB"] = "0.001"  # 1 KB: no call fits
+    try:
+        jax.block_until_ready(f(x, k))
+        print(name, "ran")
+    except Exception as e:
+        print(name, "raised", type(e).__name__, str(e).splitlines()[0][:300])
+    os.environ.pop("SONNET_JAX_NATIVE_SCRATCH_MB")
+    v, _ = f(x, k)
+    print(name, "then", bool(np.isclose(float(v), float(jnp.sum(want)), rtol=1e-4)))
+print("alive")
+"""
+
+
+@needs_onednn
+@pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
+def test_a_failed_allocation_is_an_exception_and_the_process_lives_on():
+    """SONNET_JAX_NATIVE_SCRATCH_MB caps one call's scratch: over it the allocation fails with
+    std::bad_alloc inside the handler, which returns an error instead (a C++ exception through the FFI
+    boundary would end the process); Python raises it, and the next call, uncapped, runs."""
+    env = {**os.environ, "SONNET_JAX_CONV_CALIBRATE": "0"}
+    proc = subprocess.run([sys.executable, "-c", _OUT_OF_SCRATCH], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout
+    for name in ("winograd_native", "onednn"):
+        line = next(s for s in out.splitlines() if s.startswith(f"{name} raised"))
+        assert "out of memory for its scratch buffers (std::bad_alloc)" in line, out
+        assert f"{name} then True" in out, out
+    assert out.rstrip().endswith("alive")
+
+
+@needs_native
+def test_the_team_size_follows_the_thread_budget(monkeypatch):
+    """SONNET_JAX_NATIVE_THREADS (read at each call), else sonnet_native_set_threads, else
+    OMP_NUM_THREADS / the cores: the OpenMP team a native conv runs with (never more than its work)."""
+    lib = native.lib()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 24, 40, 16)), jnp.float32)
+    k = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3, 16, 16)), jnp.float32)
+    runs = {
+        "winograd": jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (24, 40))),
+        "onednn": jax.jit(lambda x, k: onednn.conv(x, k, (1, 1), ((1, 1), (1, 1)), (1, 1), (24, 40))),
+    }
+
+    def team(f):
+        jax.block_until_ready(f(x, k))
+        return lib.sonnet_native_last_team()
+
+    try:
+        for name, f in runs.items():
+            monkeypatch.setenv("SONNET_JAX_NATIVE_THREADS", "1")
+            assert team(f) == 1, name
+            monkeypatch.delenv("SONNET_JAX_NATIVE_THREADS")
+            assert lib.sonnet_native_set_threads(1) == 1
+            assert team(f) == 1, name
+            assert lib.sonnet_native_set_threads(0) >= 1  # back to OMP_NUM_THREADS / the cores
+            if (os.cpu_count() or 1) >= 2:
+                monkeypatch.setenv("SONNET_JAX_NATIVE_THREADS", "2")
+                assert team(f) == 2, name
+                monkeypatch.delenv("SONNET_JAX_NATIVE_THREADS")
+    finally:
+        lib.sonnet_native_set_threads(0)
