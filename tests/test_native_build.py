@@ -159,3 +159,45 @@ def test_the_team_size_follows_the_thread_budget(monkeypatch):
                 monkeypatch.delenv("SONNET_JAX_NATIVE_THREADS")
     finally:
         lib.sonnet_native_set_threads(0)
+
+
+_WITHOUT_ONEDNN = """
+import jax, jax.numpy as jnp, numpy as np
+from sonnet_jax.ops import conv, native, onednn
+
+native._dnnl_root = lambda: None  # as on a machine without the [onednn] extra
+assert native.ensure_built() is False  # no oneDNN convolutions ...
+assert native.loaded(), native.library_reason()  # ... but the library, with the Winograd kernels
+print("reason:", native.unavailable_reason())
+x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 13, 16)), jnp.float32)
+k = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3, 16, 32)) / 12, jnp.float32)
+g = jnp.asarray(np.random.default_rng(2).normal(size=(2, 9, 13, 32)), jnp.float32)
+for impl in ("winograd_native", "lax"):
+    v, (dx, dk) = jax.value_and_grad(lambda x, k: jnp.vdot(conv.conv2d(x, k, impl=impl), g), (0, 1))(x, k)
+    print(impl, float(v), float(jnp.sum(dx * dx)), float(jnp.sum(dk * dk)))
+print("isa calls", sum(onednn.winograd_isa_calls().values()))
+print("auto", conv.resolve_impl("auto", (3, 3, 64, 64), 1))
+try:
+    conv.conv2d(x, k, impl="onednn")
+except ValueError as e:
+    print("onednn refused:", e)
+"""
+
+
+@pytest.mark.slow
+@needs_cxx
+@pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
+def test_without_onednn_the_library_holds_the_winograd_kernels(tmp_path):
+    """Where oneDNN's headers and library are not found, the build compiles the Winograd unit alone:
+    conv_impl="winograd_native" runs (and matches lax, both gradients too), "onednn" is refused
+    saying why, "auto" uses im2col where no calibration chose Winograd."""
+    env = {**os.environ, "SONNET_JAX_CACHE": str(tmp_path / "cache"), "SONNET_JAX_CONV_CALIBRATE": "0"}
+    proc = subprocess.run([sys.executable, "-c", _WITHOUT_ONEDNN], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = {line.split()[0]: line.split()[1:] for line in proc.stdout.splitlines()}
+    np.testing.assert_allclose(np.array(rows["winograd_native"], float), np.array(rows["lax"], float), rtol=1e-4)
+    assert int(rows["isa"][-1]) == 3  # forward, input and kernel gradient ran natively
+    assert rows["auto"] == ["im2col"]
+    assert "built without oneDNN" in proc.stdout and "onednn refused:" in proc.stdout
+    built = list((tmp_path / "cache" / "ext").glob("*.so"))
+    assert len(built) == 1 and "dnnl" not in _symbols(str(built[0]), "--undefined-only").lower()

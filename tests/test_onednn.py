@@ -130,10 +130,8 @@ def test_unavailable_onednn_raises_a_clear_error(monkeypatch):
 
 
 def test_build_reports_what_is_missing(monkeypatch, tmp_path):
-    monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(tmp_path))
-    monkeypatch.setattr(native, "_dnnl_root", lambda: None)
-    with pytest.raises(RuntimeError, match="oneDNN headers/library not found"):
-        native.build()
+    """No compiler: nothing to build with, said by name (without oneDNN the Winograd kernels are
+    built alone: tests/test_native_build.py)."""
     monkeypatch.setattr(native, "_dnnl_root", lambda: tmp_path)
     monkeypatch.setattr(native, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):

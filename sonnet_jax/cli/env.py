@@ -44,13 +44,14 @@ def describe() -> str:
         cpu_line(),
         f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}",
     ]
-    if native.available():
-        lines.append(f"oneDNN convolution: available (oneDNN {native.version()}, {native.library_path()})")
+    if native.loaded():
         try:
             pk = onednn.fma_peak(0.3)
             lines.append(f"fp32 FMA peak, measured: {pk['gflops']:.0f} GFLOP/s ({pk['isa']} x {pk['threads']} threads)")
         except RuntimeError as e:
             lines.append(f"fp32 FMA peak: not measured ({e})")
+    if native.available():
+        lines.append(f"oneDNN convolution: available (oneDNN {native.version()}, {native.library_path()})")
         for c in (64, 32):
             gemm, impl = onednn.wgrad_plan((90, 173), c, c)
             lines.append(

@@ -34,7 +34,7 @@ def fingerprint() -> str:
     """What a calibration holds for: this CPU model and core count, jax, oneDNN and the library built
     on it (its name hashes the native sources), this module."""
     src = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
-    lib = native.library_path().stem if native.available() else "none"
+    lib = native.library_path().stem if native.loaded() else "none"
     return f"{cpu_name()}|cpus={os.cpu_count()}|jax={jax.__version__}|onednn={native.version()}:{lib}|calibration={src}"
 
 

@@ -1,17 +1,19 @@
 """The native convolution library: its build, its cache and loading it (``sonnet-jax env --build``).
 
-Two translation units, XLA FFI handlers: ``_onednn_conv.cc`` (oneDNN's convolutions) and
+Two translation units of XLA FFI handlers: ``_onednn_conv.cc`` (oneDNN's convolutions) and
 ``_winograd_ffi.cc`` (the native Winograd kernels of ``_winograd.h`` / ``_winograd_simd.h``, which
-need no oneDNN; with ``_native_common.h``, what both share: the FFI geometry, the exception guard,
-the scratch allocation and the OpenMP thread budget). They are compiled into one library against jaxlib's FFI headers and
-the oneDNN wheel (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp``)
-when asked (:func:`ensure_built`: a training command does it on first use, ``sonnet-jax env --build``
-explicitly; never at import, trace or test collection). The shared library is cached under
-``$SONNET_JAX_CACHE/ext`` (default ``~/.cache/sonnet_jax/ext``) by a hash of its sources, jaxlib,
-oneDNN (location and version header), the compiler's ``--version`` and the flags; a record of its
-size and sha256 sits next to it and is checked before every load (a damaged library is never
-mapped). :func:`available` says whether it is loaded here (and :func:`unavailable_reason` why not);
-``SONNET_JAX_ONEDNN=0`` turns it off. The FFI ops that call it are in :mod:`.onednn`.
+need no oneDNN); ``_native_common.h`` holds what both share: the FFI geometry, the exception guard,
+the scratch allocation and the OpenMP thread budget. Both are compiled into one library against
+jaxlib's FFI headers and the oneDNN wheel (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp``
++ ``onednn-devel-cpu-gomp``); where oneDNN's headers and library are not found, the library holds
+the Winograd kernels alone (:func:`loaded` without :func:`available`). It is built when asked
+(:func:`ensure_built`: a training command does it on first use, ``sonnet-jax env --build``
+explicitly; never at import, trace or test collection) and cached under ``$SONNET_JAX_CACHE/ext``
+(default ``~/.cache/sonnet_jax/ext``) by a hash of its sources, jaxlib, oneDNN (location and version
+header), the compiler's ``--version`` and the flags; a record of its size and sha256 sits next to it
+and is checked before every load (a damaged library is never mapped). :func:`available` says
+whether oneDNN's convolutions are loaded here (and :func:`unavailable_reason` why not);
+``SONNET_JAX_ONEDNN=0`` turns the library off. The FFI ops that call it are in :mod:`.onednn`.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import jax
 _HERE = Path(__file__).parent
 # the translation units: oneDNN's convolutions, and the native Winograd kernels (which need no oneDNN)
 UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc")
+WINOGRAD_UNIT = UNITS[1]  # all that is built where oneDNN's headers and library are not found
 SOURCES = UNITS + tuple(_HERE / h for h in ("_native_common.h", "_winograd.h", "_winograd_simd.h"))  # hashed
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
@@ -122,12 +125,19 @@ def _dnnl_version(root: Path | None) -> bytes:
     return b"no version header"
 
 
+def _units(root: Path | None) -> tuple[Path, ...]:
+    """The translation units built: both with oneDNN, the Winograd kernels alone without it."""
+    return UNITS if root is not None else (WINOGRAD_UNIT,)
+
+
 def library_path() -> Path:
-    """The cached shared library for these sources, jaxlib, oneDNN (its location and version), the
-    compiler (its ``--version``) and its flags (it may not exist yet)."""
+    """The cached shared library for these sources, jaxlib, oneDNN (its location and version, or its
+    absence: then a library of the Winograd kernels alone), the compiler (its ``--version``) and its
+    flags (it may not exist yet)."""
     root = _dnnl_root()
     h = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES))
-    h.update(f"{jax.__version__}|{root}|{sys.platform}|{' '.join(CXXFLAGS)}".encode())
+    units = ",".join(u.name for u in _units(root))
+    h.update(f"{jax.__version__}|{root}|{units}|{sys.platform}|{' '.join(CXXFLAGS)}".encode())
     h.update(_compiler_identity(_compiler()).encode())
     h.update(_dnnl_version(root))
     return cache_dir() / f"libsonnet_onednn-{h.hexdigest()[:16]}.so"
@@ -200,14 +210,11 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     """Compile the FFI library (a few seconds) unless a verified cached one exists (:func:`library_problem`);
     return its path. The library's size and sha256 go into a record next to it.
 
-    Raises RuntimeError saying what is missing (compiler, oneDNN headers or library) or why the
-    compiler failed (also recorded next to the library, for ``sonnet-jax env``); OSError where the
-    cache directory cannot be written."""
+    Without oneDNN's headers and library (under $SONNET_JAX_DNNL_ROOT, the Python prefix or /usr) the
+    library holds the native Winograd kernels alone. Raises RuntimeError saying what is missing (a
+    compiler) or why the compiler failed (also recorded next to the library, for ``sonnet-jax
+    env``); OSError where the cache directory cannot be written."""
     root = _dnnl_root()
-    if root is None:
-        raise RuntimeError(
-            f"oneDNN headers/library not found under $SONNET_JAX_DNNL_ROOT, {sys.prefix} or /usr: {INSTALL_HINT}"
-        )
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError(f"no C++ compiler (g++/c++ or $CXX) to build the oneDNN convolution: {INSTALL_HINT}")
@@ -218,21 +225,12 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     with _BuildLock(out):
         if not force and library_problem(out) is None:  # built by another process while this one waited
             return out
-        lib = _dnnl_lib(root)
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent loaders never see half a file
         os.close(fd)
-        cmd = [
-            cxx,
-            *CXXFLAGS,
-            *(str(u) for u in UNITS),
-            "-o",
-            tmp,
-            f"-I{jax.ffi.include_dir()}",
-            f"-I{root / 'include'}",
-            f"-L{lib}",
-            "-ldnnl",
-            f"-Wl,-rpath,{lib}",
-        ]
+        cmd = [cxx, *CXXFLAGS, *(str(u) for u in _units(root)), "-o", tmp, f"-I{jax.ffi.include_dir()}"]
+        if root is not None:
+            lib = _dnnl_lib(root)
+            cmd += [f"-I{root / 'include'}", f"-L{lib}", "-ldnnl", f"-Wl,-rpath,{lib}"]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         except OSError as e:  # $CXX is not an executable
@@ -285,23 +283,27 @@ def _load():
                     + (f"; {failed}" if failed else " (`sonnet-jax env --build` rebuilds it)")
                 )
             lib = ctypes.CDLL(str(path))
+            has_onednn = hasattr(lib, "sonnet_onednn_version")  # else the Winograd kernels alone
             for key, sym in _SYMBOLS.items():
-                jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
-            lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
+                if has_onednn or key.startswith("wino_"):
+                    jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
             lib.sonnet_winograd_isa_calls.restype = ctypes.c_long
             lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
             lib.sonnet_native_set_threads.restype = ctypes.c_int
             lib.sonnet_native_last_team.restype = ctypes.c_int
-            v = lib.sonnet_onednn_version()
-            _state["lib"], _state["version"] = lib, f"{v // 10000}.{v // 100 % 100}.{v % 100}"
+            _state["lib"] = lib
+            if has_onednn:
+                lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
+                v = lib.sonnet_onednn_version()
+                _state["version"] = f"{v // 10000}.{v // 100 % 100}.{v % 100}"
+            else:
+                _state["onednn_error"] = f"built without oneDNN, whose headers/library were not found: {INSTALL_HINT}"
         except (RuntimeError, OSError, AttributeError) as e:
             _state["error"] = str(e)
         return _state
 
 
 def _build_problem() -> str | None:
-    if _dnnl_root() is None:
-        return f"oneDNN headers/library not found: {INSTALL_HINT}"
     if _compiler() is None:
         return f"no C++ compiler (g++/c++ or $CXX): {INSTALL_HINT}"
     return None
@@ -316,7 +318,7 @@ def ensure_built(verbose: bool = False) -> bool:
         return False
     with _lock:
         if "lib" in _state:
-            return True
+            return available()
     if library_problem(library_path()) is not None and _build_problem() is None:
         try:
             build(verbose=verbose)
@@ -339,11 +341,24 @@ def ensure_built(verbose: bool = False) -> bool:
 
 
 def available() -> bool:
-    """True when the built library is loaded and registered (does not build it)."""
+    """True when the built library is loaded with oneDNN's convolutions (does not build it)."""
+    st = _load()
+    return "lib" in st and "onednn_error" not in st
+
+
+def loaded() -> bool:
+    """True when the built library is loaded, with or without oneDNN: the native Winograd kernels."""
     return "lib" in _load()
 
 
 def unavailable_reason() -> str | None:
+    """Why oneDNN's convolutions are not available here (None where they are)."""
+    st = _load()
+    return st.get("error") or st.get("onednn_error")
+
+
+def library_reason() -> str | None:
+    """Why the native library is not loaded here (None where it is)."""
     return _load().get("error")
 
 
@@ -351,10 +366,11 @@ def version() -> str | None:
     return _load().get("version")
 
 
-def lib():
-    """The loaded library (ctypes), or OneDNNUnavailable saying why it is not loaded."""
+def lib(onednn: bool = True):
+    """The loaded library (ctypes); OneDNNUnavailable saying why where it is not loaded, or (``onednn``)
+    where it was built without oneDNN."""
     st = _load()
-    if "lib" not in st:
+    if "lib" not in st or (onednn and not available()):
         raise unavailable_error()
     return st["lib"]
 
@@ -366,6 +382,6 @@ class OneDNNUnavailable(ValueError, RuntimeError):
 
 def unavailable_error() -> OneDNNUnavailable:
     return OneDNNUnavailable(
-        f"exec.conv_impl=onednn: conv impl 'onednn' is unavailable: {_load().get('error')} "
+        f"exec.conv_impl=onednn: conv impl 'onednn' is unavailable: {unavailable_reason()} "
         "(`sonnet-jax env` says more; exec.conv_impl=auto uses oneDNN only where it is available)"
     )

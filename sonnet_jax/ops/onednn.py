@@ -32,7 +32,7 @@ import numpy as np
 
 from sonnet_jax.hostenv import CPUINFO, cpu_flags
 
-from .native import TARGETS, available, lib, unavailable_reason
+from .native import TARGETS, lib, library_reason, loaded
 
 WINOGRAD_CHANNELS = 16  # the native Winograd kernels take channel counts in multiples of this
 # conv impl "winograd_native" runs F(4x4, 3x3): measured 1.6x faster than F(2x2, 3x3) per conv at the
@@ -92,7 +92,7 @@ def fma_peak(seconds: float = 0.5) -> dict:
     so the figure includes the clock the CPU holds under that load. The ceiling of any direct
     convolution: "effective GFLOP/s" above it needs fewer multiplications. RuntimeError on a CPU
     with neither ISA (nothing is emulated)."""
-    lb = lib()
+    lb = lib(onednn=False)
     if not seconds > 0:
         raise ValueError(f"seconds must be > 0, got {seconds!r}")
     isa, threads = ctypes.c_int(0), ctypes.c_int(0)
@@ -197,7 +197,7 @@ def winograd_native_isa(cpuinfo: str = CPUINFO) -> tuple[str | None, str]:
 def winograd_isa_calls() -> dict:
     """Native Winograd passes (forward, input or kernel gradient, per vmapped group) run in this process,
     per kernel ISA: {"avx512": n, "avx2": n}."""
-    lb = lib()
+    lb = lib(onednn=False)
     return {"avx512": int(lb.sonnet_winograd_isa_calls(1)), "avx2": int(lb.sonnet_winograd_isa_calls(0))}
 
 
@@ -208,8 +208,8 @@ def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
     isa, why = winograd_native_isa(cpuinfo)
     if isa is None:
         return False, why
-    if not available():
-        return False, f"the oneDNN extension library is not loaded: {unavailable_reason()}"
+    if not loaded():
+        return False, f"the native convolution library is not loaded: {library_reason()}"
     return True, why
 
 
