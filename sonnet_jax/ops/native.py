@@ -317,8 +317,9 @@ def ensure_built(verbose: bool = False) -> bool:
     if os.environ.get("SONNET_JAX_ONEDNN", "1").lower() in ("0", "false", "no", "off"):
         return False
     with _lock:
-        if "lib" in _state:
-            return available()
+        loaded_now = "lib" in _state
+    if loaded_now:
+        return available()
     if library_problem(library_path()) is not None and _build_problem() is None:
         try:
             build(verbose=verbose)
