@@ -6,8 +6,9 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 1. conv: one forward + backward (input and kernel gradient) of the SoNNET's full-resolution 3x3
    stride-1 "same" conv at the paper window (90 x 173, C -> C channels, C = 64 at w = 2, 32 at w = 1),
    per conv formulation (``--conv-impls``; ``winograd`` is the pure-XLA Winograd of
-   benchmarks/xla_winograd.py, not a formulation of the package; ``onednn-wconv`` is oneDNN with its own backward-weights
-   convolution instead of the GEMM kernel gradient, SONNET_JAX_ONEDNN_WGRAD=conv), interleaved round
+   benchmarks/xla_winograd.py, not a formulation of the package; ``onednn-wconv`` is oneDNN with its
+   own backward-weights convolution instead of the GEMM kernel gradient,
+   SONNET_JAX_ONEDNN_WGRAD=conv), interleaved round
    by round; "effective GFLOP/s" is direct convolution's FLOPs (3 x 2 x B x H x W x 9 x Cin x Cout:
    forward, input and kernel gradient) over the time, beside the fp32 matmul roofline measured in
    the same run (XLA's own matmul, not the CPU's peak: oneDNN's kernels can exceed it). The timings

@@ -55,8 +55,9 @@ def flops_per_step(compiled) -> float:
 
 def xla_miscounts(conv_impl: str, params) -> bool:
     """True when some conv of the model may resolve to an impl whose flops XLA's cost analysis does
-    not see: the native kernels "onednn" and "winograd_native" (custom calls count as 0). The kernel shape does not carry the stride, so a strided wide conv
-    counts too: at worst one extra compile of the lax program for the recount."""
+    not see: the native kernels "onednn" and "winograd_native" (custom calls count as 0). The kernel
+    shape does not carry the stride, so a strided wide conv counts too: at worst one extra compile of
+    the lax program for the recount."""
     import jax
 
     from sonnet_jax.ops.conv import resolve_impl

@@ -22,9 +22,9 @@ if os.environ.get("SONNET_JAX_TESTS_XLA_OPT", "0") != "default" and "xla_backend
     os.environ.get("XLA_FLAGS", "")
 ):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
-# No test times conv formulations behind its own back (a paper-size conv under "auto" would otherwise
-# calibrate itself on first use, sonnet_jax.ops.winograd.wants_calibration); the calibration tests set
-# the variable themselves.
+# No test times conv formulations behind its own back (`plan` and `loso` would otherwise calibrate a
+# paper-size conv shape this machine has no record of, sonnet_jax.ops.tuning.wants_calibration); the
+# calibration tests set the variable themselves.
 os.environ.setdefault("SONNET_JAX_CONV_CALIBRATE", "0")
 
 import numpy as np  # noqa: E402
