@@ -43,10 +43,10 @@ def child(w: float, batch: int, steps: int, impl: str) -> dict:
 
     from benchmarks.bench_winograd import prepare_step
     from sonnet_jax.models.registry import model_config
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
     from sonnet_jax.spec import FeatureSpec
 
-    onednn.ensure_built()
+    native.ensure_built()
     run, _, _ = prepare_step(model_config("triplet-sonnet", "paper", w=w), FeatureSpec(), batch, impl)
     run()
     times, faults, sys_s, user_s = [], [], [], []

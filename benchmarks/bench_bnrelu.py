@@ -66,9 +66,9 @@ def main(argv=None) -> list:
     ap.add_argument("--rounds", type=int, default=7)
     a = ap.parse_args(argv)
     from sonnet_jax.hostenv import cpu_line
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
-    onednn.ensure_built()
+    native.ensure_built()
     print(f"[bnrelu] {cpu_line()}")
     rows = []
     for c in (int(v) for v in a.channels.split(",")):

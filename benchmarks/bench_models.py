@@ -120,7 +120,7 @@ _LAX_GFLOP: dict = {}
 
 def lax_gflop(shape_key, step_fn, cfg, conv: ConvSpec, *args) -> float:
     """GFLOP of the same step with ConvSpec("lax"): what every impl computes. XLA cannot count a
-    custom call's work (oneDNN) and counts a lax.scan body once (lax_dw's blocked kernel gradient),
+    custom call's work (oneDNN, the native Winograd),
     so GFLOP/s for every row use this count (NaN for a "lax" row: its own count is that one).
     step_fn(conv) -> the function to lower; shape_key (model, spec, B, folds) with cfg keys the
     count, so every impl of a setting shares one compile."""
@@ -349,7 +349,7 @@ def bench_paper_setting(name, cfg, spec, B, steps, impls, keras=True):
 
 
 def main(argv=None):
-    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops import native
 
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks models", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -364,11 +364,10 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument(
         "--impls",
-        default="lax,lax_dw",
-        help="conv impls for the single-fold step (lax_loop = lax there; "
-        "IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)",
+        default="lax,im2col",
+        help="conv impls for the single-fold step (IMPL:bf16 = conv_precision bfloat16, e.g. onednn:bf16)",
     )
-    ap.add_argument("--fold-impls", default="lax_loop,lax_dw,im2col", help="conv impls for the vmapped-folds step")
+    ap.add_argument("--fold-impls", default="lax,im2col", help="conv impls for the vmapped-folds step")
     ap.add_argument("--seq-impls", default="lax,auto", help="conv impls for the sequential single-fold steps")
     ap.add_argument("--folds", type=int, default=8)
     ap.add_argument(
@@ -381,7 +380,7 @@ def main(argv=None):
     ap.add_argument("--no-folds", action="store_true", help="skip the folds section")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     a = ap.parse_args(argv)
-    onednn.ensure_built()  # as the sonnet-jax command on first use: "auto" and "onednn" need the library
+    native.ensure_built()  # as the sonnet-jax command on first use: "auto" and "onednn" need the library
 
     name = "triplet-sonnet"
     paper_spec = FeatureSpec()  # 15 fps, 90 frames, 173 features

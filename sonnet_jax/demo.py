@@ -24,7 +24,7 @@ from sonnet_jax.data.synth_config import SynthConfig
 from sonnet_jax.data.windows import build_windows
 from sonnet_jax.eval.audit import audit_cache, write_audit
 from sonnet_jax.eval.report import build_report
-from sonnet_jax.ops import onednn
+from sonnet_jax.ops import native
 from sonnet_jax.presets import resolve
 from sonnet_jax.sweep.data import same_params
 from sonnet_jax.train.runners import run_loso
@@ -37,7 +37,7 @@ def run_demo(
 ) -> str:
     """Every model of `models` at `preset` (sonnet_jax.presets.PRESETS: the demo is the quick preset,
     nothing added) on the preset's synthetic sessions; writes OUT/MODEL run dirs and OUT/report.md."""
-    onednn.ensure_built()
+    native.ensure_built()
     t0 = time.perf_counter()
     models = tuple(models) or DEMO_MODELS
     seed_set = [f"train.seed={seed}", f"data.synth_seed={seed}"] if seed is not None else []

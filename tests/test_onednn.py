@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sonnet_jax.ops import conv, onednn
+from sonnet_jax.ops import conv, native, onednn
 from tests.marks import needs_native_bf16, needs_onednn
 
 TCN_NARROW = (3, 1, 8, 16)  # a quick-preset-like TCN kernel: float32 "auto" gives it im2col
@@ -122,7 +122,7 @@ def test_onednn_rejects_non_fp32():
 
 
 def test_unavailable_onednn_raises_a_clear_error(monkeypatch):
-    monkeypatch.setattr(onednn, "_state", {"error": "no C++ compiler (test)"})
+    monkeypatch.setattr(native, "_state", {"error": "no C++ compiler (test)"})
     x, k = _arrays(CASES[0])
     with pytest.raises(RuntimeError, match="unavailable: no C\\+\\+ compiler"):
         conv.conv2d(x, k, impl="onednn")
@@ -130,14 +130,12 @@ def test_unavailable_onednn_raises_a_clear_error(monkeypatch):
 
 
 def test_build_reports_what_is_missing(monkeypatch, tmp_path):
-    monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(tmp_path))
-    monkeypatch.setattr(onednn, "_dnnl_root", lambda: None)
-    with pytest.raises(RuntimeError, match="oneDNN headers/library not found"):
-        onednn.build()
-    monkeypatch.setattr(onednn, "_dnnl_root", lambda: tmp_path)
-    monkeypatch.setattr(onednn, "_compiler", lambda: None)
+    """No compiler: nothing to build with, said by name (without oneDNN the Winograd kernels are
+    built alone: tests/test_native_build.py)."""
+    monkeypatch.setattr(native, "_dnnl_root", lambda: tmp_path)
+    monkeypatch.setattr(native, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
-        onednn.build()
+        native.build()
 
 
 def _bf(a):
@@ -200,7 +198,7 @@ def test_bfloat16_under_vmap_and_in_a_model():
 def test_bfloat16_auto_puts_every_conv_on_onednn():
     """In float32 "auto" runs the TCN's narrow k x 1 convs as im2col; bfloat16 exists only on
     oneDNN, so "auto" with bfloat16 sends those convs there too instead of refusing the model."""
-    assert conv.resolve_impl("auto", TCN_NARROW) == conv.CPU_DEFAULT
+    assert conv.resolve_impl("auto", TCN_NARROW) == "im2col"
     assert conv.resolve_impl("auto", TCN_NARROW, 1, "bfloat16") == "onednn"
 
 
@@ -246,7 +244,7 @@ def test_bfloat16_follows_the_cpu_flags_it_reads(monkeypatch, tmp_path):
     with pytest.raises(ValueError, match="native bf16: the CPU has neither amx_bf16 nor avx512_bf16"):
         conv.conv2d(x, k, impl="onednn", precision="bfloat16")
     info.write_text("processor\t: 0\nflags\t: fpu avx2 avx512f avx512_bf16\n")
-    monkeypatch.setattr(onednn, "_state", {"error": "not built (test)"})  # past the bf16 check: oneDNN itself
+    monkeypatch.setattr(native, "_state", {"error": "not built (test)"})  # past the bf16 check: oneDNN itself
     with pytest.raises(RuntimeError, match="conv impl 'onednn' is unavailable: not built \\(test\\)"):
         conv.conv2d(x, k, impl="onednn", precision="bfloat16")
 
@@ -286,13 +284,13 @@ def test_nothing_builds_the_library_but_an_explicit_call(monkeypatch, tmp_path):
     ensure_built() / build() compile it (the CLI's first use, `sonnet-jax env --build`)."""
     built = []
     monkeypatch.delenv("SONNET_JAX_ONEDNN", raising=False)  # the off switch would give another reason
-    monkeypatch.setattr(onednn, "_state", {})
-    monkeypatch.setattr(onednn, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
-    monkeypatch.setattr(onednn, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
-    assert not onednn.available() and "not built" in onednn.unavailable_reason()
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "library_path", lambda: tmp_path / "libsonnet_onednn-test.so")
+    monkeypatch.setattr(native, "build", lambda **kw: built.append(kw) or (_ for _ in ()).throw(RuntimeError("x")))
+    assert not native.available() and "not built" in native.unavailable_reason()
     assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn" and built == []
-    monkeypatch.setattr(onednn, "_build_problem", lambda: None)
-    assert onednn.ensure_built() is False and len(built) == 1  # an explicit call tries to build
+    monkeypatch.setattr(native, "_build_problem", lambda: None)
+    assert native.ensure_built() is False and len(built) == 1  # an explicit call tries to build
 
 
 # ----------------------------------------------------------------- the extension cache (a temporary one)
@@ -311,7 +309,7 @@ def _fake_compiler(path, copy_from=None):
     """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so), and
     answers ``--version`` as this machine's compiler does (so it names the same cached library)."""
     act = f'cp "{copy_from}" "$2"; exit 0' if copy_from else 'echo "fake-cxx: error: no space for the test" >&2; exit 3'
-    real = onednn._compiler() or "false"
+    real = native._compiler() or "false"
     path.write_text(
         f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n'
         f'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n'
@@ -333,15 +331,15 @@ def _python(code, env):
 def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
     """A truncated or edited library in the cache is refused before it is loaded (mapping a truncated
     shared library kills the process with SIGBUS) and the next command's build replaces it."""
-    good = onednn.library_path()  # this process's (intact, loaded) library
+    good = native.library_path()  # this process's (intact, loaded) library
     env = _cache_env(tmp_path)
-    name = _python("from sonnet_jax.ops import onednn; print(onednn.library_path())", env).stdout.strip()
+    name = _python("from sonnet_jax.ops import native; print(native.library_path())", env).stdout.strip()
     lib = Path(name)
     assert lib.name == good.name and lib.parent == tmp_path / "cache" / "ext"
     lib.parent.mkdir(parents=True)
     for damage in ("truncate", "flip"):
         shutil.copy(good, lib)
-        shutil.copy(onednn.build_record_path(good), onednn.build_record_path(lib))
+        shutil.copy(native.build_record_path(good), native.build_record_path(lib))
         data = bytearray(lib.read_bytes())
         if damage == "truncate":
             lib.write_bytes(data[: len(data) // 2])
@@ -349,7 +347,7 @@ def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
             data[len(data) // 2] ^= 0xFF
             lib.write_bytes(bytes(data))
         r = _python(
-            "from sonnet_jax.ops import onednn; print(onednn.available()); print(onednn.unavailable_reason())", env
+            "from sonnet_jax.ops import native; print(native.available()); print(native.unavailable_reason())", env
         )
         assert r.returncode == 0, (damage, r.returncode, r.stderr[-2000:])
         assert r.stdout.splitlines()[0] == "False"
@@ -357,41 +355,41 @@ def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
     # every command's ensure_built rebuilds it (here with a "compiler" that writes the intact library)
     cxx = _fake_compiler(tmp_path / "cxx", copy_from=good)
     r = _python(
-        "from sonnet_jax.ops import onednn; print(onednn.ensure_built(), onednn.version())", {**env, "CXX": str(cxx)}
+        "from sonnet_jax.ops import native; print(native.ensure_built(), native.version())", {**env, "CXX": str(cxx)}
     )
     assert r.returncode == 0 and r.stdout.split()[0] == "True", r.stderr[-2000:]
-    assert lib.read_bytes() == good.read_bytes() and onednn.library_problem(lib) is None
+    assert lib.read_bytes() == good.read_bytes() and native.library_problem(lib) is None
 
 
 def test_the_library_key_covers_the_compiler_and_onednns_version(tmp_path, monkeypatch):
     """Another compiler (its --version) or another oneDNN version header names another cached library,
     so neither loads a library that the other built; the same compiler named by $CXX keeps the name."""
     monkeypatch.delenv("CXX", raising=False)
-    base = onednn.library_path()
+    base = native.library_path()
     real = shutil.which("g++") or shutil.which("c++")
-    if real is not None and onednn._compiler() == real:
+    if real is not None and native._compiler() == real:
         monkeypatch.setenv("CXX", real)
-        assert onednn.library_path() == base
+        assert native.library_path() == base
     fake = tmp_path / "fake-c++"
     fake.write_text('#!/bin/sh\necho "fake-c++ (sonnet-jax test) 99.0"\n')
     fake.chmod(0o755)
     monkeypatch.setenv("CXX", str(fake))
-    other_cxx = onednn.library_path()
+    other_cxx = native.library_path()
     assert other_cxx != base and other_cxx.parent == base.parent
     monkeypatch.delenv("CXX")
-    root = onednn._dnnl_root()
+    root = native._dnnl_root()
     if root is None:
         pytest.skip("oneDNN not installed: no version header to vary")
     fake_root = tmp_path / "dnnl"
     (fake_root / "include" / "oneapi" / "dnnl").mkdir(parents=True)
     shutil.copy(root / "include" / "dnnl.hpp", fake_root / "include" / "dnnl.hpp")
-    (fake_root / "lib").symlink_to(onednn._dnnl_lib(root))
+    (fake_root / "lib").symlink_to(native._dnnl_lib(root))
     header = fake_root / "include" / "oneapi" / "dnnl" / "dnnl_version.h"
-    header.write_bytes(onednn._dnnl_version(root))
+    header.write_bytes(native._dnnl_version(root))
     monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(fake_root))
-    same_version = onednn.library_path()  # another location of the same version: its own name too
-    header.write_bytes(onednn._dnnl_version(root) + b"\n#define DNNL_VERSION_PATCH_SONNET_TEST 1\n")
-    assert onednn.library_path() not in (base, same_version, other_cxx)
+    same_version = native.library_path()  # another location of the same version: its own name too
+    header.write_bytes(native._dnnl_version(root) + b"\n#define DNNL_VERSION_PATCH_SONNET_TEST 1\n")
+    assert native.library_path() not in (base, same_version, other_cxx)
 
 
 def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
@@ -400,7 +398,7 @@ def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
     root = _fake_dnnl(tmp_path / "dnnl")
     cxx = _fake_compiler(tmp_path / "cxx")
     env = _cache_env(tmp_path, SONNET_JAX_DNNL_ROOT=str(root), CXX=str(cxx))
-    r = _python("from sonnet_jax.ops import onednn; print(onednn.ensure_built())", env)
+    r = _python("from sonnet_jax.ops import native; print(native.ensure_built())", env)
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr[-2000:]
     r = subprocess.run([sys.executable, "-m", "sonnet_jax.cli", "env"], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -423,11 +421,11 @@ def test_an_unwritable_cache_falls_back_with_one_message(tmp_path, monkeypatch, 
         places.append(tmp_path / "ro")
     for place in places:
         monkeypatch.setenv("SONNET_JAX_CACHE", str(place))
-        monkeypatch.setattr(onednn, "_state", {})
-        assert onednn.ensure_built() is False
+        monkeypatch.setattr(native, "_state", {})
+        assert native.ensure_built() is False
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "cannot be written" in err[0] and "SONNET_JAX_CACHE" in err[0], err
-        assert str(place) in err[0] and "cannot be written" in onednn.unavailable_reason()
+        assert str(place) in err[0] and "cannot be written" in native.unavailable_reason()
         assert conv.resolve_impl("auto", (3, 3, 64, 64)) != "onednn"
 
 

@@ -1,7 +1,7 @@
 // Batch norm of a ReLU, in training mode (batch statistics), forward and backward, as XLA FFI
 // custom calls: out = (z - mean) / sqrt(var + eps) * gamma + beta with z = max(y, 0) and mean, var
-// (biased) over every row of y per channel. Built into the native library with _onednn_conv.cc
-// (sonnet_jax/ops/onednn.py); the Python side is sonnet_jax/ops/bnrelu.py.
+// (biased) over every row of y per channel. Its own translation unit of the native
+// library (sonnet_jax/ops/native.py), built with or without oneDNN; the Python side is sonnet_jax/ops/bnrelu.py.
 //
 // Layout: y (G..., R..., C) channels last; gamma, beta, mean, var (G..., C): the leading axes of
 // gamma are groups (vmapped folds), each with its own statistics over the rows of its block of y.
@@ -10,7 +10,10 @@
 // dout and dout z, one for dy. Vector kernels for AVX-512F and AVX2 + FMA (_bn_relu_simd.h, channel
 // counts of 1, 2, 4 or 8 vectors), picked at each call: AVX-512F where the CPU has it and
 // SONNET_JAX_WINOGRAD_ISA is not "avx2" (the native convolutions' setting); plain code otherwise.
+#include "_native_common.h"  // SONNET_X86, the exception guard, the thread budget
+#if SONNET_X86
 #include <immintrin.h>
+#endif
 #include <omp.h>
 
 #include <atomic>
@@ -127,7 +130,8 @@ struct Kernels {
 BNRELU_VARIANT(plain, )  // any channel count, any CPU: vectorised by the compiler for the baseline ISA
 }  // namespace bnrelu
 
-// The vector kernels (channel counts of 1, 2, 4 or 8 vectors), per instruction set.
+// The vector kernels (channel counts of 1, 2, 4 or 8 vectors), per instruction set (x86-64 only).
+#if SONNET_X86
 #pragma GCC push_options
 #pragma GCC target("avx512f")
 #define BN_W 16
@@ -148,6 +152,10 @@ BNRELU_VARIANT(plain, )  // any channel count, any CPU: vectorised by the compil
 namespace bnrelu {
 const Kernels kernels_avx512{avx512::sums_c<false>, avx512::sums_c<true>, avx512::apply_c<false>, avx512::apply_c<true>};
 const Kernels kernels_avx2{avx2::sums_c<false>, avx2::sums_c<true>, avx2::apply_c<false>, avx2::apply_c<true>};
+}  // namespace bnrelu
+#endif
+
+namespace bnrelu {
 
 // The row range of thread t of nt over R rows.
 inline void split(int64_t R, int t, int nt, int64_t* r0, int64_t* r1) {
@@ -158,7 +166,8 @@ inline void split(int64_t R, int t, int nt, int64_t* r0, int64_t* r1) {
 // Per-channel sums over all R rows of one group (threads each sum a contiguous range; their double
 // partials are added in thread order, so the result does not depend on scheduling).
 void reduce(SumsFn fn, const float* y, const float* d, int64_t R, int64_t C, double* s, double* q) {
-  const int nt = omp_get_max_threads();
+  sonnet::Team team(std::max<int64_t>(1, R / BLOCK));  // its share of the thread budget
+  const int nt = team.size();
   std::vector<double> part((size_t)nt * 2 * C, 0.0);
 #pragma omp parallel num_threads(nt)
   {
@@ -177,7 +186,8 @@ void reduce(SumsFn fn, const float* y, const float* d, int64_t R, int64_t C, dou
 
 void apply_all(ApplyFn fn, const float* y, const float* d, float* o, int64_t R, int64_t C, const float* a,
                const float* b, const float* k) {
-#pragma omp parallel
+  sonnet::Team team(std::max<int64_t>(1, R / BLOCK));
+#pragma omp parallel num_threads(team.size())
   {
     int64_t r0, r1;
     split(R, omp_get_thread_num(), omp_get_num_threads(), &r0, &r1);
@@ -230,8 +240,11 @@ void bwd_group(const Kernels& K, const float* y, const float* dout, int64_t R, i
 int isa() {
   const char* want = std::getenv("SONNET_JAX_WINOGRAD_ISA");
   const bool only2 = want && std::strcmp(want, "avx2") == 0;
+#if SONNET_X86
   if (!only2 && __builtin_cpu_supports("avx512f")) return 2;
   if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return 1;
+#endif
+  (void)only2;
   return 0;
 }
 
@@ -255,8 +268,10 @@ ffi::Error shape(ffi::Span<const int64_t> yd, ffi::Span<const int64_t> pd, int64
 // The kernels a call with C channels runs on ISA `which` (lowered to the plain ones where the vector
 // kernels do not take C); *which gets the one used.
 const Kernels& kernels(int* which, int64_t C) {
+#if SONNET_X86
   if (*which == 2 && avx512::fits(C)) return kernels_avx512;
   if (*which >= 1 && avx2::fits(C)) return *which = 1, kernels_avx2;
+#endif
   *which = 0;
   return kernels_plain;
 }
@@ -266,6 +281,7 @@ std::atomic<long> calls[3];
 ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer<ffi::F32> beta,
                ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> mean, ffi::ResultBuffer<ffi::F32> var,
                float eps) {
+  return sonnet::guarded("bn_relu forward", [&]() -> ffi::Error {
   int64_t G, R, C;
   if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
   int which = isa();
@@ -278,12 +294,14 @@ ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer
     fwd_group(K, yp, R, C, gp, bp, eps, op, mp, vp);
   }
   return ffi::Error::Success();
+  });
 }
 
 ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer<ffi::F32> mean,
                ffi::Buffer<ffi::F32> var, ffi::Buffer<ffi::F32> dout, ffi::Buffer<ffi::F32> dmean,
                ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dgamma,
                ffi::ResultBuffer<ffi::F32> dbeta, float eps) {
+  return sonnet::guarded("bn_relu backward", [&]() -> ffi::Error {
   int64_t G, R, C;
   if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
   int which = isa();
@@ -298,6 +316,7 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer
     bwd_group(K, yp, dp, R, C, gp, mp, vp, dmp, dvp, eps, dyp, dgp, dbp);
   }
   return ffi::Error::Success();
+  });
 }
 
 }  // namespace bnrelu

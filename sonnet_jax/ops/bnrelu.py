@@ -1,6 +1,6 @@
 """Batch norm of a ReLU in training mode, fused and native: ``BN(ReLU(y))`` with batch statistics, the
 SoNNET's ``BN(Conv2D(..., activation="relu"))``, as two XLA FFI calls (``_bn_relu.cc``, built into the
-native library by sonnet_jax/ops/onednn.py) instead of XLA's chain of fusions.
+native library by sonnet_jax/ops/native.py) instead of XLA's chain of fusions.
 
 :func:`bn_relu` ``(y, gamma, beta, eps) -> (out, mean, var)``: ``z = max(y, 0)``, ``mean``/``var`` (biased)
 of ``z`` over every axis of ``y`` but the last (channels), ``out = (z - mean) / sqrt(var + eps) * gamma +
@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sonnet_jax.ops import onednn
+from sonnet_jax.ops import native
 
 FUSED_BN_ENV = "SONNET_JAX_FUSED_BN"
 
@@ -38,17 +38,15 @@ def support() -> tuple[bool, str]:
     """Whether the native fused batch norm + ReLU runs here, and why (not)."""
     if not fused_bn_enabled():
         return False, f"turned off by {FUSED_BN_ENV}=0"
-    if not onednn.available():
-        return False, f"the native library is not loaded: {onednn.unavailable_reason()}"
+    if not native.loaded():
+        return False, f"the native library is not loaded: {native.library_reason()}"
     return True, "native library loaded"
 
 
 def isa_calls() -> dict:
     """Fused batch norm calls (forward or backward, one per vmapped batch) run in this process, per
     kernel ISA: {"avx512": n, "avx2": n, "plain": n}."""
-    if not onednn.available():
-        raise onednn.unavailable_error()
-    lib = ctypes.CDLL(str(onednn.library_path()))  # the loaded library (dlopen hands back the same handle)
+    lib = native.lib(onednn=False)
     lib.sonnet_bnrelu_isa_calls.restype = ctypes.c_long
     return {k: int(lib.sonnet_bnrelu_isa_calls(i)) for i, k in ((2, "avx512"), (1, "avx2"), (0, "plain"))}
 
@@ -56,7 +54,7 @@ def isa_calls() -> dict:
 def _fwd_call(y, gamma, beta, eps):
     p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
     return jax.ffi.ffi_call(
-        onednn.TARGETS["bnrelu_fwd"],
+        native.TARGETS["bnrelu_fwd"],
         (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p),
         vmap_method="broadcast_all",
     )(y, gamma, beta, eps=np.float32(eps))
@@ -65,7 +63,7 @@ def _fwd_call(y, gamma, beta, eps):
 def _bwd_call(y, gamma, mean, var, g, gmean, gvar, eps):
     p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
     return jax.ffi.ffi_call(
-        onednn.TARGETS["bnrelu_bwd"],
+        native.TARGETS["bnrelu_bwd"],
         (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p),
         vmap_method="broadcast_all",
     )(y, gamma, mean, var, g, gmean, gvar, eps=np.float32(eps))

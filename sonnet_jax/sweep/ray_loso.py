@@ -27,7 +27,7 @@ import jax
 
 from sonnet_jax.config import ConfigError, ExecConfig, RunConfig
 from sonnet_jax.io.atomic import write_json
-from sonnet_jax.ops import onednn
+from sonnet_jax.ops import native
 from sonnet_jax.train.memory import size_tasks, task_memory_bytes
 from sonnet_jax.train.runners import run_loso, train_fold_chunk
 
@@ -170,7 +170,7 @@ def xla_threads() -> int:
 def conv_threads() -> int | None:
     """The OpenMP threads a native convolution started now would run with (None: not loaded here). Asked
     from a new thread, as XLA's threads that run the convolutions are."""
-    if not onednn.available():
+    if not native.available():
         return None
     try:
         gomp = ctypes.CDLL("libgomp.so.1", mode=os.RTLD_NOLOAD)

@@ -48,7 +48,7 @@ from sonnet_jax.train.step import FoldState, lr_multiplier, make_optimizer, stac
 tmap = jax.tree_util.tree_map
 
 # conv impls that differentiate through XLA's own convolution kernel gradient (docs/models.md)
-SLOW_IN_SCAN_ON_CPU = ("lax", "lax_loop")
+SLOW_IN_SCAN_ON_CPU = ("lax",)
 
 
 def batch_mean_f1(logits: np.ndarray, y: np.ndarray, mask: np.ndarray, batch_size: int) -> np.ndarray:
