@@ -201,3 +201,41 @@ def test_without_onednn_the_library_holds_the_winograd_kernels(tmp_path):
     assert "built without oneDNN" in proc.stdout and "onednn refused:" in proc.stdout
     built = list((tmp_path / "cache" / "ext").glob("*.so"))
     assert len(built) == 1 and "dnnl" not in _symbols(str(built[0]), "--undefined-only").lower()
+
+
+BN_UNIT = next(u for u in native.UNITS if u.name == "_bn_relu.cc")
+
+_BN_WITHOUT_X86 = """
+import ctypes, sys
+import jax, jax.numpy as jnp, numpy as np
+lib = ctypes.CDLL(sys.argv[1])
+jax.ffi.register_ffi_target("test_bn_fwd", jax.ffi.pycapsule(lib.SonnetBnReluFwd), platform="cpu")
+y = np.random.default_rng(0).normal(size=(4, 6, 32)).astype(np.float32)
+g, b = np.full(32, 1.5, np.float32), np.full(32, 0.25, np.float32)
+p = jax.ShapeDtypeStruct((32,), jnp.float32)
+out, mean, var = jax.ffi.ffi_call("test_bn_fwd", (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p))(
+    y, g, b, eps=np.float32(1e-5))
+z = np.maximum(y, 0).reshape(-1, 32)
+want = (z - z.mean(0)) / np.sqrt(z.var(0) + 1e-5) * g + b
+print("err", float(np.abs(np.asarray(out).reshape(-1, 32) - want).max()), lib.sonnet_bnrelu_isa_calls(0))
+"""
+
+
+@pytest.mark.slow
+@needs_cxx
+def test_the_fused_batch_norm_unit_builds_without_onednn_and_x86_and_runs_its_plain_kernels(tmp_path):
+    """_bn_relu.cc alone with SONNET_NO_X86, as another CPU gets it: no AVX code, no oneDNN, and the
+    plain kernels give batch norm of ReLU (numpy's) on their one call."""
+    out = str(tmp_path / "libbn.so")
+    cmd = [CXX, *native.CXXFLAGS, "-O0", str(BN_UNIT), "-o", out, f"-I{jax.ffi.include_dir()}", "-DSONNET_NO_X86"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    if shutil.which("objdump"):
+        asm = subprocess.run(["objdump", "-d", out], capture_output=True, text=True, check=True).stdout
+        assert "ymm" not in asm and "zmm" not in asm
+    if shutil.which("nm"):
+        assert "dnnl" not in _symbols(out, "--undefined-only").lower()
+    proc = subprocess.run([sys.executable, "-c", _BN_WITHOUT_X86, out], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    err, plain_calls = proc.stdout.split()[1:3]
+    assert float(err) < 1e-4 and int(plain_calls) == 1
