@@ -496,3 +496,30 @@ def test_auto_kernel_gradient_follows_onednns_kernel_choice(monkeypatch):
     monkeypatch.setenv(onednn.WGRAD_ENV, "fast")
     with pytest.raises(ValueError, match="SONNET_JAX_ONEDNN_WGRAD='fast'"):
         jax.grad(_loss("onednn", case), (0, 1))(x, k)
+
+
+def test_a_failed_build_is_said_once_and_not_retried_by_every_command(tmp_path):
+    """A build that fails: the command that falls back says so in one line on stderr (however often it
+    asks), the next command does not run the compiler again but says the same, and `env --build`
+    tries again."""
+    root = _fake_dnnl(tmp_path / "dnnl")
+    log = tmp_path / "cxx.log"
+    real = native._compiler() or "false"
+    cxx = tmp_path / "cxx"
+    cxx.write_text(
+        f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n'
+        f'echo build >> "{log}"; echo "fake-cxx: error: no space for the test" >&2; exit 3\n'
+    )
+    cxx.chmod(0o755)
+    env = _cache_env(tmp_path, SONNET_JAX_DNNL_ROOT=str(root), CXX=str(cxx))
+    code = "from sonnet_jax.ops import native; print(native.ensure_built(), native.ensure_built())"
+    for attempt in (1, 2):
+        r = _python(code, env)
+        assert r.returncode == 0 and r.stdout.split() == ["False", "False"], r.stderr[-2000:]
+        said = [x for x in r.stderr.splitlines() if "did not build" in x]
+        assert len(said) == 1 and "status 3" in said[0] and "pure-XLA" in said[0], r.stderr
+        assert log.read_text().count("build") == 1, attempt  # the second command compiled nothing
+    r = subprocess.run(
+        [sys.executable, "-m", "sonnet_jax.cli", "env", "--build"], env=env, capture_output=True, text=True
+    )
+    assert log.read_text().count("build") == 2, r.stderr[-2000:]

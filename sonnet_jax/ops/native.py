@@ -315,11 +315,31 @@ def _build_problem() -> str | None:
     return None
 
 
+_said: list = []
+
+
+def _say_fallback(why: str) -> None:
+    """One line on stderr, once per process: the library did not build, and what runs instead."""
+    if _said:
+        return
+    _said.append(why)
+    first = why.splitlines()[0] if why else "no reason recorded"
+    first = first if len(first) <= 240 else first[:237] + "..."
+    print(
+        f"sonnet-jax: the native convolution library did not build ({first}); the pure-XLA convolutions "
+        "are used (`sonnet-jax env --build` tries again and shows the compiler's output)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def ensure_built(verbose: bool = False) -> bool:
     """Build the library when it can be built and no intact one is cached (a damaged one is rebuilt),
     then load it. Returns whether oneDNN convolutions are available. Called by the CLI on first use;
-    quiet when there is nothing to build with (``sonnet-jax env`` says why); one line on stderr when
-    the cache directory cannot be written (the pure-XLA convolutions are used)."""
+    quiet when there is nothing to build with (``sonnet-jax env`` says why); one line on stderr, once
+    per process, when the build fails or the cache directory cannot be written (the pure-XLA
+    convolutions are used). A library whose last build failed (the same sources, compiler and flags:
+    its cache key) is not rebuilt by every command, only by ``verbose`` (``sonnet-jax env --build``)."""
     if os.environ.get("SONNET_JAX_ONEDNN", "1").lower() in ("0", "false", "no", "off"):
         return False
     with _lock:
@@ -327,11 +347,18 @@ def ensure_built(verbose: bool = False) -> bool:
     if loaded_now:
         return available()
     if library_problem(library_path()) is not None and _build_problem() is None:
+        failed = None if verbose else last_build_error(library_path())
+        if failed is not None:  # these sources, compiler and flags failed before: not again on every command
+            with _lock:
+                _state["error"] = failed
+            _say_fallback(failed)
+            return False
         try:
             build(verbose=verbose)
         except RuntimeError as e:
             with _lock:
                 _state["error"] = str(e)
+            _say_fallback(str(e))
             return False
         except OSError as e:  # a read-only or full cache directory
             msg = (
