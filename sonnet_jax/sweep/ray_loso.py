@@ -170,7 +170,7 @@ def xla_threads() -> int:
 def conv_threads() -> int | None:
     """The OpenMP threads a native convolution started now would run with (None: not loaded here). Asked
     from a new thread, as XLA's threads that run the convolutions are."""
-    if not native.available():
+    if not native.loaded():  # with or without oneDNN: the Winograd kernels run OpenMP teams too
         return None
     try:
         gomp = ctypes.CDLL("libgomp.so.1", mode=os.RTLD_NOLOAD)
