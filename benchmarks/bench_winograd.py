@@ -22,12 +22,13 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 
 A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
 the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
-function serves both); a step row ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused
-batch norm + ReLU would run (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which
-row goes first. ``--profile DIR`` then runs each step row
-once more under ``jax.profiler`` (traces under DIR) and prints where its time went per part of the step
-(benchmarks/opprofile.py: the native and oneDNN convs per pass, batch norm, ReLU and pools, the sums,
-the dense layers, the optimizer update).
+function serves both), a suffix ``-tbN`` with N tiles per block (SONNET_JAX_WINOGRAD_TB, also read at each
+call; ``--tile-blocks 24,36`` adds a conv row ``winograd_native-tbN`` per N); a step row
+``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused batch norm + ReLU would run
+(sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which row goes first.
+``--profile DIR`` then runs each step row once more under ``jax.profiler`` (traces under DIR) and prints
+where its time went per part of the step (benchmarks/opprofile.py: the native and oneDNN convs per pass,
+batch norm, ReLU and pools, the sums, the dense layers, the optimizer update).
 
 The CI benchmark suite runs a small :class:`WinogradCase` (``--size ci``: the conv part at B = 4 and
 the w = 2 step at B = 8, 2 rounds) and reports it in its own section.
@@ -76,9 +77,10 @@ def _impl_of(label: str) -> tuple[str, dict]:
     """(conv impl, {environment variable: value} the row runs with) of a row label: ``onednn-wconv``
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
     read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
-    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm)."""
+    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm), a suffix ``-tbN``
+    before it SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
     from sonnet_jax.ops.bnrelu import FUSED_BN_ENV
-    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV
+    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV, WINOGRAD_TB_ENV
 
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}
@@ -86,6 +88,9 @@ def _impl_of(label: str) -> tuple[str, dict]:
     base, _, last = label.rpartition("-")
     if base and last == XLA_BN:
         env[FUSED_BN_ENV], label = "0", base
+    base, _, last = label.rpartition("-")
+    if base and last.startswith("tb") and last[2:].isdigit():
+        env[WINOGRAD_TB_ENV], label = last[2:], base
     base, _, isa = label.rpartition("-")
     if base and isa in ISA_SUFFIXES:
         return base, {**env, WINOGRAD_ISA_ENV: isa}
@@ -406,6 +411,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--conv-batch", type=int, default=8)
     ap.add_argument("--channels", default="64,32")
     ap.add_argument("--conv-impls", default=f"lax,onednn,{WCONV},winograd,winograd_native")
+    ap.add_argument(
+        "--tile-blocks", default="", help="add a native Winograd conv row per tiles-per-block N (e.g. 24,36)"
+    )
     ap.add_argument("--w", default="2,1", help="SoNNET widths of the step part ('' = no step part)")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--step-impls", default="onednn,winograd_native")
@@ -436,7 +444,7 @@ def main(argv=None) -> dict:
         roof,
         a.conv_batch,
         [int(c) for c in split(a.channels)],
-        split(a.conv_impls),
+        split(a.conv_impls) + [f"winograd_native-tb{int(n)}" for n in split(a.tile_blocks)],
         a.rounds,
         calibrate=not a.no_calibrate,
     )

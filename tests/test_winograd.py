@@ -766,3 +766,95 @@ def test_native_isa_follows_the_cpu_flags_and_the_setting(tmp_path, monkeypatch)
     got, why = isa("avx2 fma", "avx512")
     assert got is None and "lacks AVX-512F" in why
     assert isa("avx", "avx2")[0] is None
+
+
+# Tiles per block (wino::choose_tb, SONNET_JAX_WINOGRAD_TB read by the library at each call): every block
+# the setting allows keeps the parity; the default follows the ISA and the channels; what is not a
+# multiple of the ISA's register block is refused; the scratch is sized from the block.
+TILE_BLOCKS = [("avx512", tb) for tb in (12, 24, 36, 48, 240)] + [("avx2", tb) for tb in (6, 18, 24, 36)]
+
+
+def _native_isa_ok(isa):
+    return _NATIVE_OK and (isa == "avx2" or "avx512f" in _FLAGS)
+
+
+@needs_native
+@pytest.mark.parametrize("tile", [4, 2])
+@pytest.mark.parametrize("isa,tb", TILE_BLOCKS, ids=lambda v: str(v))
+def test_native_every_tile_block_matches_lax(monkeypatch, isa, tb, tile):
+    """(2, 18, 35) at F(4x4) is 90 tiles, at F(2x2) 324: a last block cut short by every block size but 6
+    and 18, and one block of 240 that is not full."""
+    if not _native_isa_ok(isa):
+        pytest.skip(f"the CPU lacks AVX-512F: the {isa} kernels cannot run here")
+    monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, isa)
+    monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, str(tb))
+    rng = np.random.default_rng(tb)
+    x = jnp.asarray(rng.normal(size=(2, 18, 35, 64)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 64, 32)) / 24, jnp.float32)
+    ref = _ref(x, k, (1, 1), "same", (1, 1))
+    g = jnp.asarray(rng.normal(size=ref.shape), jnp.float32)
+    want = (ref, *jax.grad(lambda x, k: jnp.vdot(_ref(x, k, (1, 1), "same", (1, 1)), g), (0, 1))(x, k))
+    got = _native_passes(x, k, g, tile)(x, k)
+    assert onednn.winograd_last_tile_block() == tb
+    for i, what in enumerate(("forward", "input gradient", "kernel gradient")):
+        _close(got[i], want[i], f"{isa} F({tile}) {tb} tiles per block: {what}")
+
+
+@needs_native
+def test_native_default_tile_block_follows_the_isa_and_the_channels(monkeypatch):
+    monkeypatch.delenv(onednn.WINOGRAD_TB_ENV, raising=False)
+
+    def block(isa, cin, cout, tile=4):
+        monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, isa)
+        x, k = jnp.ones((1, 8, 8, cin)), jnp.ones((3, 3, cin, cout))
+        jax.block_until_ready(onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (8, 8), tile=tile))
+        return onednn.winograd_last_tile_block()
+
+    assert block("avx2", 64, 64) == 24
+    assert block("avx2", 32, 32) == 24
+    assert block("avx2", 64, 64, tile=2) == 36
+    if "avx512f" in _FLAGS:
+        assert block("avx512", 64, 64) == 36  # measured on a Zen 5 EPYC (wino::choose_tb)
+        assert block("avx512", 32, 32) == 24
+        assert block("avx512", 16, 64) == 24
+        assert block("avx512", 32, 32, tile=2) == 36
+
+
+@needs_native
+@pytest.mark.parametrize("bad", ["25", "0", "-12", "252", "12x", "many"])
+def test_native_tile_block_setting_is_refused_by_the_library(monkeypatch, bad):
+    x, k = jnp.ones((1, 6, 6, 16)), jnp.ones((3, 3, 16, 16))
+    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (6, 6)))
+    fn(x, k)  # compiled once: the library reads the setting at each call
+    monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, "avx2")
+    monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, bad)
+    with pytest.raises(Exception, match=f"SONNET_JAX_WINOGRAD_TB is not a multiple of 6.*got '{bad}'"):
+        jax.block_until_ready(fn(x, k))
+
+
+@needs_native_avx512
+def test_native_avx512_tile_block_is_a_multiple_of_its_register_block(monkeypatch):
+    x, k = jnp.ones((1, 6, 6, 16)), jnp.ones((3, 3, 16, 16))
+    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (6, 6)))
+    monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, "18")  # 3 register blocks of the AVX2 kernels, 1.5 of AVX-512's
+    monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, "avx2")
+    jax.block_until_ready(fn(x, k))
+    assert onednn.winograd_last_tile_block() == 18
+    monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, "avx512")
+    with pytest.raises(Exception, match="SONNET_JAX_WINOGRAD_TB is not a multiple of 12.*got '18'"):
+        jax.block_until_ready(fn(x, k))
+
+
+@needs_native
+def test_native_scratch_is_sized_from_the_tile_block(monkeypatch):
+    """16 tiles of 64 -> 64 channels under a 3 MB scratch cap: blocks of 12 take the kernel's 0.6 MB and
+    two threads' 0.2 MB of V and M, one block of 240 takes 4.4 MB and is refused."""
+    x, k = jnp.ones((1, 16, 16, 64)), jnp.ones((3, 3, 64, 64))
+    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (16, 16)))
+    monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, "avx2")
+    monkeypatch.setenv("SONNET_JAX_NATIVE_SCRATCH_MB", "3")
+    monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, "12")
+    jax.block_until_ready(fn(x, k))
+    monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, "240")
+    with pytest.raises(Exception, match="out of memory for its scratch"):
+        jax.block_until_ready(fn(x, k))

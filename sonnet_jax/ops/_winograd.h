@@ -31,12 +31,15 @@ namespace wino {
 struct Geo {
   int64_t n, h, w, ci, co, ho, wo, pt, pl;  // input n x h x w x ci, output n x ho x wo x co, pads top/left
   int m;                                    // output tile size: 2 or 4
+  int tbk = 0;                              // tiles per block (choose_tb); 0: the default of m
   int64_t th() const { return (ho + m - 1) / m; }
   int64_t tw() const { return (wo + m - 1) / m; }
   int64_t tiles() const { return n * th() * tw(); }
   int a() const { return m + 2; }
   int points() const { return a() * a(); }
-  int tb() const { return m == 2 ? 36 : 24; }  // tiles per block: the block's V and M stay in L2 (measured on a 2-core Zen 3 EPYC)
+  // tiles per block: the block's V and M stay in L2; the caller sets tbk (choose_tb) before it sizes the
+  // threads' scratch (work_floats), which the kernels then cut with the same tb()
+  int tb() const { return tbk > 0 ? tbk : m == 2 ? 36 : 24; }
   size_t work_floats() const { return (size_t)points() * tb() * (ci + co); }  // one thread's V and M
 };
 
@@ -155,10 +158,36 @@ inline int choose_isa(const char** why) {
   return 0;
 }
 
+// The tiles per block of a call, read at each call: SONNET_JAX_WINOGRAD_TB = N (a positive multiple of the
+// ISA's GEMM register block, 12 rows for AVX-512, 6 for AVX2, at most TB_MAX), else the measured default:
+// F(2x2) 36 (a 2-core Zen 3 EPYC); F(4x4) 36 on the AVX-512 kernels for 64 -> 64 channels and 24 elsewhere
+// (a 2-core Zen 5 EPYC, family 26 model 2: 36 beat 24 by about 8 % at 64 channels, not at 32; 48 was worse
+// at both). 0 with *why set where the setting is refused.
+constexpr int TB_MAX = 240;
+inline int choose_tb(const Geo& g, int isa, const char** why) {
+  const char* env = std::getenv("SONNET_JAX_WINOGRAD_TB");
+  if (env == nullptr || !*env) {
+    if (g.m == 4 && isa == ISA_AVX512 && g.ci == 64 && g.co == 64) return 36;
+    return g.m == 2 ? 36 : 24;
+  }
+  char* end = nullptr;
+  const long v = std::strtol(env, &end, 10);
+  const int rb = isa == ISA_AVX512 ? avx512::RB : avx2::RB;
+  if (*end || v <= 0 || v > TB_MAX || v % rb) {
+    *why = isa == ISA_AVX512
+               ? "SONNET_JAX_WINOGRAD_TB is not a multiple of 12 (the AVX-512 kernels' register block) in 12..240"
+               : "SONNET_JAX_WINOGRAD_TB is not a multiple of 6 (the AVX2 kernels' register block) in 6..240";
+    return 0;
+  }
+  return (int)v;
+}
+inline std::atomic<int> last_tb{0};  // the tiles per block of the last native Winograd pass in this process
+
 // y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
 // threads; work: nth * g.work_floats() floats taken by the caller
 inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
+  last_tb.store(g.tb());
   if (isa == ISA_AVX512)
     g.m == 4 ? avx512::fwd_t<4>(g, x, U, y, nth, work) : avx512::fwd_t<2>(g, x, U, y, nth, work);
   else
@@ -172,6 +201,7 @@ inline size_t wgrad_acc_floats(const Geo& g, int nth) { return (size_t)nth * g.p
 // dU: wgrad_acc_floats zeroed floats, work: nth * g.work_floats(), both taken by the caller
 inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
+  last_tb.store(g.tb());
   if (isa == ISA_AVX512)
     g.m == 4 ? avx512::wgrad_t<4>(g, x, dy, dU, nth, work) : avx512::wgrad_t<2>(g, x, dy, dU, nth, work);
   else

@@ -71,6 +71,15 @@ ffi::Error wino_geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> k
 }
 
 #if SONNET_X86
+// wg's tiles per block for this call (wino::choose_tb), before any scratch is sized from it.
+ffi::Error wino_blocks(int isa, wino::Geo* wg) {
+  const char* why = nullptr;
+  if (!(wg->tbk = wino::choose_tb(*wg, isa, &why)))
+    return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why + ", got '" +
+                                       std::getenv("SONNET_JAX_WINOGRAD_TB") + "'");
+  return ffi::Error::Success();
+}
+
 // One pass over the groups: the forward (or, flip, the input gradient: the same kernel on dL/dy with
 // the kernel flipped in space and Ci, Co swapped) of each group's input `in` with kernel k into out.
 ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const float* in, int64_t in_size,
@@ -100,6 +109,7 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
     if (y->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
     wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+    if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
     return wino_forward(wg, g, false, x.typed_data(), g.x_size(), k.typed_data(), y->typed_data(), g.y_size(), isa);
 #else
     return ffi::Error::Internal("winograd conv: not built for this CPU");
@@ -121,6 +131,7 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
 #if SONNET_X86
     // dx = dy (padded by 2 - pad) correlated with the kernel flipped in space, Ci and Co swapped
     wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
+    if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
     return wino_forward(wg, g, true, gy.typed_data(), g.y_size(), k.typed_data(), dx->typed_data(), g.x_size(), isa);
 #else
     return ffi::Error::Internal("winograd conv: not built for this CPU");
@@ -141,6 +152,7 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
     if (dk->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
     wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+    if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
     sonnet::Scratch sc;
     sonnet::Team team((wg.tiles() + wg.tb() - 1) / wg.tb());
     std::vector<float> work = sc.floats((size_t)team.size() * wg.work_floats());
@@ -182,6 +194,15 @@ extern "C" long sonnet_winograd_isa_calls(int avx512) {
   return wino::isa_calls[avx512 != 0].load();
 #else
   (void)avx512;
+  return 0;
+#endif
+}
+
+// The tiles per block (wino::choose_tb) of the last native Winograd pass in this process (0: none ran yet).
+extern "C" int sonnet_winograd_last_tile_block() {
+#if SONNET_X86
+  return wino::last_tb.load();
+#else
   return 0;
 #endif
 }

@@ -201,6 +201,18 @@ def winograd_isa_calls() -> dict:
     return {"avx512": int(lb.sonnet_winograd_isa_calls(1)), "avx2": int(lb.sonnet_winograd_isa_calls(0))}
 
 
+# The native Winograd kernels' tiles per block, read by the library at each call: a positive multiple of the
+# GEMM register block (12 rows on the AVX-512 kernels, 6 on the AVX2 ones), at most 240; unset, the measured
+# default (36 for the AVX-512 kernels' 64 -> 64 channel F(4x4) convs, 24 for the other F(4x4), 36 for F(2x2)).
+# A value the library refuses fails the call with an error that names it.
+WINOGRAD_TB_ENV = "SONNET_JAX_WINOGRAD_TB"
+
+
+def winograd_last_tile_block() -> int:
+    """The tiles per block the last native Winograd pass in this process ran with (0: none ran yet)."""
+    return int(lib(onednn=False).sonnet_winograd_last_tile_block())
+
+
 def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
     """Whether the native Winograd convolution (conv impl "winograd_native") runs here, and why (not):
     it needs the built library and a CPU reporting AVX-512F or AVX2 + FMA (:func:`winograd_native_isa`:
