@@ -161,6 +161,39 @@ def test_the_team_size_follows_the_thread_budget(monkeypatch):
         lib.sonnet_native_set_threads(0)
 
 
+_BUDGET_AFTER_A_SMALL_TEAM = """
+import jax, jax.numpy as jnp, numpy as np
+from sonnet_jax.ops import native, onednn
+
+lib = native.lib()
+x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 24, 40, 16)), jnp.float32)
+k = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3, 16, 16)), jnp.float32)
+dnn = jax.jit(lambda x, k: onednn.conv(x, k, (1, 1), ((1, 1), (1, 1)), (1, 1), (24, 40)))
+wino = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (24, 40)))
+teams = []
+for budget in (1, 0, 1, 0):  # 0: back to the process's own budget (OMP_NUM_THREADS)
+    lib.sonnet_native_set_threads(budget)
+    for f in (dnn, wino):
+        jax.block_until_ready(f(x, k))
+        teams.append(lib.sonnet_native_last_team())
+print(*teams)
+"""
+
+
+@needs_onednn
+@needs_native
+def test_a_small_onednn_team_does_not_shrink_the_budget_of_later_calls():
+    """A oneDNN call sets its XLA thread's OpenMP team to its share; once the budget is back, every
+    later call on that thread (oneDNN's or Winograd's) gets the whole budget again, not that share."""
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    env.pop("SONNET_JAX_NATIVE_THREADS", None)
+    proc = subprocess.run(
+        [sys.executable, "-c", _BUDGET_AFTER_A_SMALL_TEAM], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["1", "1", "2", "2", "1", "1", "2", "2"]
+
+
 _WITHOUT_ONEDNN = """
 import jax, jax.numpy as jnp, numpy as np
 from sonnet_jax.ops import conv, native, onednn

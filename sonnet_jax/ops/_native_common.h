@@ -87,6 +87,15 @@ inline std::atomic<int> g_set_threads{0};  // sonnet_native_set_threads
 inline std::atomic<int> g_threads_in_use{0};
 inline std::atomic<int> g_last_team{0};  // the team size the last call ran with (for tests and reports)
 
+// OMP_NUM_THREADS, else the cores: OpenMP's default team as the process started, read once, before
+// any call lowered a thread's own setting (the oneDNN handlers set theirs with omp_set_num_threads,
+// which stays with that XLA thread: reading omp_get_max_threads() there later would shrink the
+// budget of every later call on it to that call's share).
+inline int process_threads() {
+  static const int n = std::max(1, omp_get_max_threads());
+  return n;
+}
+
 // The process's thread budget for the native convs (see the top of this file).
 inline int thread_budget() {
   if (const char* e = std::getenv("SONNET_JAX_NATIVE_THREADS")) {
@@ -94,7 +103,7 @@ inline int thread_budget() {
     if (n > 0) return n;
   }
   const int set = g_set_threads.load();
-  return set > 0 ? set : std::max(1, omp_get_max_threads());
+  return set > 0 ? set : process_threads();
 }
 
 // One call's share of the budget, held while it lives: at most `want` (its units of work) threads,

@@ -114,7 +114,12 @@ ffi::Error guarded(F&& f) noexcept {
   return sonnet::guarded("onednn conv", [&]() -> ffi::Error {
     try {
       sonnet::Team team(sonnet::thread_budget());
+      const int before = omp_get_max_threads();
       omp_set_num_threads(team.size());  // this (XLA) thread's next parallel regions: oneDNN's
+      struct Restore {
+        int n;
+        ~Restore() { omp_set_num_threads(n); }  // the thread's own setting back, however f ends
+      } restore{before};
       return f(team.size());
     } catch (const dnnl::error& e) {
       return ffi::Error::Internal(std::string("oneDNN: ") + e.what());
