@@ -217,13 +217,15 @@ def _one_line_refusal(bdir, match, backend="onnx"):
 
 
 def test_good_graph_passes_the_load_check(onnx_bundles):
-    from sonnet_jax.runtime.graph import CHECK_WINDOWS, check_windows, graph_tensor_problem
+    from sonnet_jax.runtime.graph import CHECK_TOL, CHECK_WINDOWS, check_windows, graph_tensor_problem
 
     for _, bdir in onnx_bundles.values():
         b = load_bundle(bdir)
         assert graph_tensor_problem(b.onnx_bytes) is None
         po, pn = Predictor(b, backend="onnx"), Predictor(b, backend="numpy")
-        assert po.graph_check_error < 1e-5
+        # inside the load check's floor on every window it draws (fresh random ones each load, and
+        # windows beyond the features' range, where float32 rounding grows: about 1e-5 relative here)
+        assert po.graph_check_error < CHECK_TOL
         x = check_windows(b)
         zn = pn.logits(*x)
         # the manifest carries the numpy forward's logits on the check windows, and the graph matches them
