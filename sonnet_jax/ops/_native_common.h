@@ -161,3 +161,16 @@ ffi::Error guarded(const char* what, F&& f) noexcept {
 }
 
 }  // namespace sonnet
+
+// The handlers' signature: two fp32 operands, one fp32 result, the conv geometry, then one int64 attribute
+// LAST ("bf16" for oneDNN's, "tile" for the Winograd kernels).
+#define SONNET_CONV_BINDING(LAST)                                                                   \
+  ffi::Ffi::Bind()                                                                                  \
+      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Ret<ffi::Buffer<ffi::F32>>()                                                                 \
+      .Attr<ffi::Span<const int64_t>>("stride")                                                     \
+      .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
+      .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
+      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
+      .Attr<int64_t>(LAST)

@@ -325,17 +325,6 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 
 }  // namespace
 
-// The handlers' signature: two fp32 operands, one fp32 result, the conv geometry, then "bf16".
-#define SONNET_CONV_BINDING(LAST)                                                                   \
-  ffi::Ffi::Bind()                                                                                  \
-      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Ret<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Attr<ffi::Span<const int64_t>>("stride")                                                     \
-      .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
-      .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
-      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
-      .Attr<int64_t>(LAST)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvFwd, ConvFwdImpl, SONNET_CONV_BINDING("bf16"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConvBwdData, ConvBwdDataImpl, SONNET_CONV_BINDING("bf16"));

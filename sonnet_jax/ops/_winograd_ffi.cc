@@ -171,21 +171,10 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 
 }  // namespace
 
-// The handlers' signature: two fp32 operands, one fp32 result, the conv geometry, then the tile.
-#define SONNET_WINO_BINDING                                                                         \
-  ffi::Ffi::Bind()                                                                                  \
-      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Arg<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Ret<ffi::Buffer<ffi::F32>>()                                                                 \
-      .Attr<ffi::Span<const int64_t>>("stride")                                                     \
-      .Attr<ffi::Span<const int64_t>>("pad_lo")                                                     \
-      .Attr<ffi::Span<const int64_t>>("pad_hi")                                                     \
-      .Attr<ffi::Span<const int64_t>>("dilation")                                                   \
-      .Attr<int64_t>("tile")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_WINO_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_WINO_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_WINO_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING("tile"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING("tile"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING("tile"));
 
 // How many native Winograd passes (per group) ran with the AVX-512F kernels (avx512 != 0) or the
 // AVX2 + FMA ones in this process.

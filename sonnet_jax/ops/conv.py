@@ -207,31 +207,6 @@ def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
     return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
 
 
-def _conv_lax(x, kernel, stride, padding, dilation=(1, 1)):
-    return lax.conv_general_dilated(
-        x,
-        kernel,
-        window_strides=stride,
-        padding=padding.upper(),
-        rhs_dilation=dilation,
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
-
-
-@partial(jax.checkpoint, static_argnums=(2, 3, 4))
-def _conv_im2col(x, kernel, stride, padding, dilation=(1, 1)):
-    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
-    dh, dw = dilation
-    xp = _padded(x, kh, kw, sh, sw, padding, dilation)
-    if kh == 1 and kw == 1:
-        cols = _tap(xp, 0, 0, sh, sw, ho, wo)
-    else:
-        cols = jnp.concatenate(
-            [_tap(xp, i * dh, j * dw, sh, sw, ho, wo) for i in range(kh) for j in range(kw)], axis=-1
-        )
-    return _mm(cols, kernel.reshape(kh * kw * kernel.shape[2], kernel.shape[3]))
-
-
 def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
     kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
     pads = _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation)
@@ -251,14 +226,6 @@ def _conv_onednn(x, kernel, stride, padding, dilation=(1, 1), bf16=False):
         )
         return y.reshape(b, ho, 1, y.shape[-1])
     return onednn.conv(x, kernel, stride, pads, dilation, (ho, wo), bf16)
-
-
-def _conv_winograd_native(x, kernel, stride, padding, dilation=(1, 1)):
-    if not onednn.winograd_native_fits(kernel.shape, stride, dilation):
-        # strided, dilated, non-3x3 or odd-channel convs: what "auto" picks for them without Winograd
-        return _IMPL_FN[resolve_impl("auto", kernel.shape, stride)](x, kernel, stride, padding, dilation)
-    kh, kw, sh, sw, ho, wo = _check(x, kernel, stride, padding, dilation)
-    return onednn.winograd_conv(x, kernel, _conv_pads(x.shape, kh, kw, sh, sw, padding, dilation), (ho, wo))
 
 
 def _conv_winograd_native(x, kernel, stride, padding, dilation=(1, 1)):
