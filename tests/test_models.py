@@ -164,6 +164,46 @@ def test_maxpool_matches_its_definition():
     np.testing.assert_array_equal(L.maxpool2d(x, 1), x)
 
 
+def _maxpool_oracle(x, p):
+    """numpy: per window, the first maximal element (row-major; the first NaN where there is one) and
+    the gradient of sum(g * pool(x)) that goes to it alone."""
+    b, h, w, c = x.shape
+    ho, wo = h // p, w // p
+    y, grad_to = np.zeros((b, ho, wo, c), x.dtype), np.zeros(x.shape, bool)
+    for n, i, j, ch in np.ndindex(b, ho, wo, c):
+        win = x[n, i * p : (i + 1) * p, j * p : (j + 1) * p, ch].ravel()
+        k = int(np.argmax(win))  # numpy's argmax: the first maximum, the first NaN if any
+        y[n, i, j, ch] = win[k]
+        grad_to[n, i * p + k // p, j * p + k % p, ch] = True
+    return y, grad_to
+
+
+@pytest.mark.parametrize("pool", [2, 3])
+def test_maxpool_gradient_goes_to_the_first_maximal_element(pool):
+    """Ties (the zeros after a ReLU), NaN and a cropped edge: forward and gradient against numpy, jitted
+    and eager, and under vmap (the folds)."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, 7, 8, 3)).astype(np.float32)
+    x[0, :3, :3, 0] = 0.0  # a window of ties
+    x[1, 1, 1, 1] = np.nan
+    x[1, 0, 1, 2] = x[1, 1, 0, 2] = 5.0  # a tie for the maximum
+    g = rng.normal(size=(2, 7 // pool, 8 // pool, 3)).astype(np.float32)
+    want_y, to = _maxpool_oracle(x, pool)
+    want_dx = np.zeros_like(x)
+    for n, i, j, ch in zip(*np.nonzero(to)):
+        want_dx[n, i, j, ch] = g[n, i // pool, j // pool, ch]
+
+    def grad(x):  # the cotangent g straight through the pool (NaN included)
+        return jax.vjp(lambda a: L.maxpool2d(a, pool), x)[1](jnp.asarray(g))[0]
+
+    for run in (grad, jax.jit(grad)):
+        np.testing.assert_array_equal(np.asarray(run(jnp.asarray(x))), want_dx)
+    np.testing.assert_array_equal(np.asarray(jax.jit(L.maxpool2d, static_argnums=1)(x, pool)), want_y)
+    folds = jnp.stack([jnp.asarray(x), jnp.asarray(-x)])
+    got = jax.vmap(lambda a: L.maxpool2d(a, pool))(folds)
+    np.testing.assert_array_equal(np.asarray(got[1]), _maxpool_oracle(-x, pool)[0])
+
+
 @pytest.mark.slow
 def test_batchnorm_is_keras_batchnormalization():
     """The models' BN (flax BatchNorm as the SoNNET builds it): train mode normalises with the batch's

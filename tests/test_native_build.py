@@ -161,6 +161,50 @@ def test_the_team_size_follows_the_thread_budget(monkeypatch):
         lib.sonnet_native_set_threads(0)
 
 
+@needs_onednn
+@needs_native
+def test_native_calls_at_the_same_time_wait_for_threads_instead_of_oversubscribing():
+    """Two native convs called at once (as XLA runs independent custom calls on two of its threads):
+    together they never hold more threads than the budget; the later one waits for the earlier one's
+    threads (two OpenMP teams on the same cores made a 40 ms oneDNN pass take 260 ms), and both results
+    are right."""
+    import threading
+
+    lib = native.lib()
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(8, 64, 96, 32)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 32, 32)) / 17, jnp.float32)
+    runs = {
+        "onednn": jax.jit(lambda x, k: onednn.conv(x, k, (1, 1), ((1, 1), (1, 1)), (1, 1), (64, 96))),
+        "winograd": jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (64, 96))),
+    }
+    want = {name: np.asarray(f(x, k)) for name, f in runs.items()}
+    out, errors = {}, []
+
+    def hammer(name):
+        try:
+            for _ in range(12):
+                out[name] = np.asarray(jax.block_until_ready(runs[name](x, k)))
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    try:
+        assert lib.sonnet_native_set_threads(2) == 2
+        waits, _ = lib.sonnet_native_team_waits(), lib.sonnet_native_peak_threads(1)
+        threads = [threading.Thread(target=hammer, args=(name,)) for name in runs]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors, errors
+        assert lib.sonnet_native_peak_threads(0) == 2  # one call's whole team at a time, never 2 + 1
+        assert lib.sonnet_native_team_waits() > waits  # the calls did meet, and one waited
+        for name in runs:
+            np.testing.assert_array_equal(out[name], want[name])
+    finally:
+        lib.sonnet_native_set_threads(0)
+
+
 _BUDGET_AFTER_A_SMALL_TEAM = """
 import jax, jax.numpy as jnp, numpy as np
 from sonnet_jax.ops import native, onednn

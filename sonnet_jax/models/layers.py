@@ -3,6 +3,8 @@ batch norm of a ReLU (the BN constants are sonnet_jax.arch's)."""
 
 from __future__ import annotations
 
+from functools import partial
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -18,22 +20,54 @@ glorot_uniform = jax.nn.initializers.glorot_uniform(in_axis=-2, out_axis=-1)
 
 
 def maxpool2d(x, pool: int):
-    """Keras MaxPooling2D(pool) (strides = pool, 'valid') on NHWC via reshape: no select-and-scatter
-    in the gradient (flax's nn.max_pool is reduce_window, slower on CPU).
+    """Keras MaxPooling2D(pool) (strides = pool, 'valid') on NHWC.
 
-    The maximum is selected by its argmax (a one-hot mask), so the gradient goes to the first
-    maximal element of each window, as in TensorFlow. Not ``jnp.max``: its gradient is the mask
-    ``x == max(x)``, and XLA CPU may compute ``x`` in two fusions with different rounding; then the
-    mask misses and whole gradient entries vanish (seen: jit(grad) of the SoNNET with im2col
-    convolutions 10-30 % off the eager gradient; tests/test_models.py checks jit against eager)."""
+    The window's pool x pool phases are strided slices of x (``x[:, i::pool, j::pool]``, cropped to
+    the output), compared in row-major order: the output is the first maximal element of each window
+    (the first NaN, where the window holds one), and its index in the window is kept (int8) for the
+    gradient, which goes to that element alone, as in TensorFlow. Output and index are computed once
+    (an optimization barrier): XLA would otherwise recompute the pool inside each consumer's fusion
+    (a batch norm's two reductions and its normalisation read the 4x larger input three times).
+    Not ``jnp.max``, whose gradient is the mask ``x == max(x)``: where XLA CPU computes ``x`` in two
+    fusions with different rounding that mask misses and gradient entries vanish (tests/test_models.py
+    checks jit against eager). Measured: pool + batch norm forward and backward at the SoNNET's branch-2
+    shape (32 x 90 x 173 x 64) 2.2x faster than the former argmax-over-a-transposed-window version
+    (docs/benchmarks.md)."""
     if pool == 1:
         return x
-    b, h, w, c = x.shape
-    ho, wo = pool_output(h, w, pool)
-    x = x[:, : ho * pool, : wo * pool, :].reshape(b, ho, pool, wo, pool, c)
-    x = x.transpose(0, 1, 3, 5, 2, 4).reshape(b, ho, wo, c, pool * pool)
-    first = jnp.argmax(x, axis=-1)[..., None] == jnp.arange(pool * pool)
-    return jnp.sum(jnp.where(first, x, 0.0), axis=-1)
+    return _maxpool(x, int(pool))
+
+
+def _phases(x, p):
+    ho, wo = pool_output(x.shape[1], x.shape[2], p)
+    return [x[:, i : ho * p : p, j : wo * p : p, :] for i in range(p) for j in range(p)]
+
+
+def _maxpool_fwd(x, p):
+    ph = _phases(x, p)
+    m, idx = ph[0], jnp.zeros(ph[0].shape, jnp.int8 if p * p < 128 else jnp.int32)
+    for k, v in enumerate(ph[1:], 1):
+        later = (v > m) | (jnp.isnan(v) & ~jnp.isnan(m))  # a later element wins only if strictly larger
+        m = jnp.where(later, v, m)
+        idx = jnp.where(later, jnp.asarray(k, idx.dtype), idx)
+    m, idx = jax.lax.optimization_barrier((m, idx))
+    return m, (idx, x.shape)
+
+
+def _maxpool_bwd(p, res, g):
+    idx, (b, h, w, c) = res
+    ho, wo = g.shape[1], g.shape[2]
+    parts = jnp.stack([jnp.where(idx == k, g, jnp.zeros((), g.dtype)) for k in range(p * p)])
+    dx = parts.reshape(p, p, b, ho, wo, c).transpose(2, 3, 0, 4, 1, 5).reshape(b, ho * p, wo * p, c)
+    return (jnp.pad(dx, ((0, 0), (0, h - ho * p), (0, w - wo * p), (0, 0))),)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _maxpool(x, p):
+    return _maxpool_fwd(x, p)[0]
+
+
+_maxpool.defvjp(_maxpool_fwd, _maxpool_bwd)
 
 
 def fused_bn_relu_applies(conv: ConvSpec, channels: int, x_shape) -> bool:

@@ -4,9 +4,13 @@
 //
 // Thread budget: each native conv runs its OpenMP team with its share of the process's budget:
 // SONNET_JAX_NATIVE_THREADS (read at each call) or else sonnet_native_set_threads(n) or else
-// omp_get_max_threads() (OMP_NUM_THREADS, else all cores). Convs that run at the same time (XLA
-// runs independent custom calls on several of its threads) split it: a call takes what the calls
-// already running leave, at least 1 thread.
+// omp_get_max_threads() (OMP_NUM_THREADS, else all cores). A call takes as many threads as it has
+// units of work, up to the budget. Calls that XLA runs at the same time (independent custom calls on
+// several of its threads) never oversubscribe the budget: a call that finds too few threads free
+// waits (asleep, on a condition variable) until the running calls hand theirs back. Splitting the
+// budget instead left two OpenMP teams on the same cores, whose barriers then waited on a preempted
+// thread: a strided oneDNN input gradient that takes 40 ms alone took 260 ms beside a kernel
+// gradient in the SoNNET step.
 //
 // Scratch: every buffer a handler needs is taken (sonnet::scratch) before its parallel region, never
 // inside one; SONNET_JAX_NATIVE_SCRATCH_MB (read at each call) caps one call's scratch, beyond which
@@ -25,8 +29,10 @@
 
 #include <algorithm>
 #include <atomic>
+#include <condition_variable>
 #include <cstdint>
 #include <cstdlib>
+#include <mutex>
 #include <new>
 #include <stdexcept>
 #include <string>
@@ -84,8 +90,12 @@ inline ffi::Error geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t>
 }
 
 inline std::atomic<int> g_set_threads{0};  // sonnet_native_set_threads
-inline std::atomic<int> g_threads_in_use{0};
 inline std::atomic<int> g_last_team{0};  // the team size the last call ran with (for tests and reports)
+inline std::mutex g_team_mu;
+inline std::condition_variable g_team_cv;
+inline int g_threads_in_use = 0;  // under g_team_mu
+inline std::atomic<int> g_peak_in_use{0};  // the most threads the calls held at once (for tests)
+inline std::atomic<long> g_team_waits{0};  // how many calls waited for threads
 
 // OMP_NUM_THREADS, else the cores: OpenMP's default team as the process started, read once, before
 // any call lowered a thread's own setting (the oneDNN handlers set theirs with omp_set_num_threads,
@@ -106,17 +116,30 @@ inline int thread_budget() {
   return set > 0 ? set : process_threads();
 }
 
-// One call's share of the budget, held while it lives: at most `want` (its units of work) threads,
-// what the calls running now leave of the budget, at least 1.
+// One call's threads, held while it lives: `want` (its units of work), at most the budget, at least
+// 1; taken once the calls running now leave that many free (waiting until they do).
 class Team {
  public:
   explicit Team(int64_t want) {
-    const int left = thread_budget() - g_threads_in_use.load();
-    n_ = (int)std::max<int64_t>(1, std::min<int64_t>(std::max(left, 1), std::max<int64_t>(want, 1)));
-    g_threads_in_use.fetch_add(n_);
+    const int budget = thread_budget();
+    n_ = (int)std::max<int64_t>(1, std::min<int64_t>(budget, want));
+    std::unique_lock<std::mutex> lock(g_team_mu);
+    if (g_threads_in_use > 0 && g_threads_in_use + n_ > budget) {
+      g_team_waits.fetch_add(1);
+      // a running call always finishes (no call waits while it holds threads), so this wait ends
+      g_team_cv.wait(lock, [&] { return g_threads_in_use == 0 || g_threads_in_use + n_ <= thread_budget(); });
+    }
+    g_threads_in_use += n_;
+    g_peak_in_use.store(std::max(g_peak_in_use.load(), g_threads_in_use));
     g_last_team.store(n_);
   }
-  ~Team() { g_threads_in_use.fetch_sub(n_); }
+  ~Team() {
+    {
+      std::lock_guard<std::mutex> lock(g_team_mu);
+      g_threads_in_use -= n_;
+    }
+    g_team_cv.notify_all();
+  }
   Team(const Team&) = delete;
   Team& operator=(const Team&) = delete;
   int size() const { return n_; }

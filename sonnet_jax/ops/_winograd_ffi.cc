@@ -206,6 +206,13 @@ extern "C" int sonnet_native_set_threads(int n) {
 // The OpenMP team size the last native conv call ran with (0: none ran yet).
 extern "C" int sonnet_native_last_team() { return sonnet::g_last_team.load(); }
 
+// The most threads the native calls held at once since the last reset (reset = 1 sets it to 0), and
+// how many calls waited for threads to come free.
+extern "C" int sonnet_native_peak_threads(int reset) {
+  return reset ? sonnet::g_peak_in_use.exchange(0) : sonnet::g_peak_in_use.load();
+}
+extern "C" long sonnet_native_team_waits() { return sonnet::g_team_waits.load(); }
+
 // ---------------------------------------------------------------------------------------------
 // The fp32 FMA peak of this CPU, measured: every thread of the budget runs independent chains of
 // vector FMAs (enough of them to cover the FMA latency on two pipes) for about `seconds`. The widest

@@ -297,6 +297,8 @@ def _load():
             lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
             lib.sonnet_native_set_threads.restype = ctypes.c_int
             lib.sonnet_native_last_team.restype = ctypes.c_int
+            lib.sonnet_native_peak_threads.restype = ctypes.c_int
+            lib.sonnet_native_team_waits.restype = ctypes.c_long
             _state["lib"] = lib
             if has_onednn:
                 lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
