@@ -14,11 +14,14 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
    the same run (XLA's own matmul, not the CPU's peak: oneDNN's kernels can exceed it). The timings
    are stored as this machine's conv calibration when it has none for that shape (what
    ``sonnet-jax env --calibrate`` measures), so ``exec.conv_impl = "auto"`` uses the winner.
-2. step: one Triplet-SoNNET training step (forward, backward, Adam) at T = 90, F = 173, per ``--w`` and
+2. step: the Triplet-SoNNET training step (forward, backward, Adam) at T = 90, F = 173, per ``--w`` and
    ``--step-impls`` (``auto`` = what a training run picks here), beside Keras 3 / TF on the same
    architecture (benchmarks/keras_ref.py, ``jit_compile=False`` as the reference), all compiled
    first, then timed in interleaved rounds; "vs Keras" is the median over rounds of Keras' time
-   over the row's time in the same round.
+   over the row's time in the same round. A timed call runs ``--steps-per-call`` steps (default 4):
+   one program that scans them, as the trainer's epoch driver does, and as many Keras
+   ``train_on_batch`` calls; figures are per step. ``--steps-per-call 1`` times the bare step, which
+   also pays for XLA allocating its temporaries afresh (page faults, kernel zeroing) every step.
 
 A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
 the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
@@ -46,6 +49,9 @@ from dataclasses import dataclass
 import numpy as np
 
 HW = (90, 173)  # the paper window: T = 90 frames x F = 173 features
+# Steps per timed call of the step part: the trainer runs an epoch's steps as one scanned program, whose
+# temporaries are allocated once per call; a bare step allocates (and the kernel zeroes) them every step.
+STEPS_PER_CALL = 4
 
 
 WCONV = "onednn-wconv"  # oneDNN with its own backward-weights convolution (SONNET_JAX_ONEDNN_WGRAD=conv)
@@ -235,9 +241,10 @@ def conv_part(
     return rows
 
 
-def prepare_step(cfg, spec, B, impl):
-    """One compiled Triplet-SoNNET training step -> (run, compile seconds, compiled); impl "auto" = the
-    trainer's choice."""
+def prepare_step(cfg, spec, B, impl, steps: int = 1):
+    """One compiled Triplet-SoNNET training program of ``steps`` steps (a ``lax.scan``, as the trainer's
+    default epoch driver runs them; 1: the bare step) -> (run, compile seconds, compiled); impl "auto" =
+    the trainer's choice. run() runs one call (all ``steps`` steps)."""
     import jax
 
     from benchmarks.bench_models import make_batch, make_step
@@ -251,8 +258,20 @@ def prepare_step(cfg, spec, B, impl):
     state = [v["params"], v["batch_stats"], opt.init(v["params"])]
     batch, y = make_batch(spec, B, 0)
     rng = jax.random.PRNGKey(1)
+
+    def program(p, s, o, batch, y, rng):
+        if steps == 1:
+            return step(p, s, o, batch, y, rng)
+
+        def body(carry, _):
+            p, s, o, loss = step(*carry, batch, y, rng)
+            return (p, s, o), loss
+
+        (p, s, o), losses = jax.lax.scan(body, (p, s, o), None, length=steps)
+        return p, s, o, losses[-1]
+
     t0 = time.perf_counter()
-    compiled = jax.jit(step, donate_argnums=(0, 1, 2)).lower(*state, batch, y, rng).compile()
+    compiled = jax.jit(program, donate_argnums=(0, 1, 2)).lower(*state, batch, y, rng).compile()
     dt = time.perf_counter() - t0
 
     def run():
@@ -264,11 +283,20 @@ def prepare_step(cfg, spec, B, impl):
 
 
 def step_part(
-    ws=(2.0, 1.0), batch=32, impls=("onednn", "winograd_native"), rounds=3, keras=True, log=print, profile=None
+    ws=(2.0, 1.0),
+    batch=32,
+    impls=("onednn", "winograd_native"),
+    rounds=3,
+    keras=True,
+    log=print,
+    profile=None,
+    steps_per_call=STEPS_PER_CALL,
 ) -> list[dict]:
-    """Rows {w, impl, batch, s_per_step (median), times, vs_keras} of the paper-shape training step;
-    with ``profile`` (a directory), each row's step is then run once more under ``jax.profiler``
-    (benchmarks/opprofile.py) and the row gets "profile": where its time went, per part of the step."""
+    """Rows {w, impl, batch, steps_per_call, s_per_step (median), times (per step), vs_keras} of the
+    paper-shape training step. Each timed call runs ``steps_per_call`` steps: one program of that many
+    (a ``lax.scan``, as the trainer's epoch runs them), and as many ``train_on_batch`` calls of Keras.
+    With ``profile`` (a directory), each row's program is then run once more under ``jax.profiler``
+    (benchmarks/opprofile.py) and the row gets "profile": where its time went, per part of a step."""
     from benchmarks.bench_models import prepare_keras_step
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.ops import onednn
@@ -286,7 +314,9 @@ def step_part(
             if why:
                 rows.append({"w": w, "impl": label, "batch": batch, "error": why})
                 continue
-            run, c, compiled[label] = _with_env(lambda impl=impl: prepare_step(cfg, spec, batch, impl), env)()
+            run, c, compiled[label] = _with_env(
+                lambda impl=impl: prepare_step(cfg, spec, batch, impl, steps_per_call), env
+            )()
             runs[label] = _with_env(run, env)
             ch = int(round(32 * w))
             wide = _with_env(
@@ -301,13 +331,15 @@ def step_part(
             if run is None:
                 rows.append({"w": w, "impl": "keras", "batch": batch, "error": kinfo.get("error")})
             else:
-                runs["keras"], info["keras"] = run, kinfo
+                runs["keras"], info["keras"] = (lambda run=run: [run() for _ in range(steps_per_call)][-1]), kinfo
         faults = {}
-        times = _interleaved(runs, rounds, settle=True, faults=faults)
+        per_call = _interleaved(runs, rounds, settle=True, faults=faults)
+        times = {k: [v / steps_per_call for v in t] for k, t in per_call.items()}
         for impl, t in times.items():
-            r = {"w": w, "impl": impl, "batch": batch, "s_per_step": float(np.median(t)), "times": t, **info[impl]}
-            r["minor_faults"] = int(np.median([f for f, _ in faults[impl]]))
-            r["cpu_s_per_step"] = float(np.median([c for _, c in faults[impl]]))
+            r = {"w": w, "impl": impl, "batch": batch, "steps_per_call": steps_per_call, **info[impl]}
+            r.update(s_per_step=float(np.median(t)), times=t)
+            r["minor_faults"] = int(np.median([f for f, _ in faults[impl]]) / steps_per_call)
+            r["cpu_s_per_step"] = float(np.median([c for _, c in faults[impl]]) / steps_per_call)
             if "keras" in times:
                 r["vs_keras"] = float(np.median(np.asarray(times["keras"]) / np.asarray(t)))
             rows.append(r)
@@ -320,7 +352,7 @@ def step_part(
                 from benchmarks import opprofile
 
                 d = os.path.join(profile, f"w{w:g}-B{batch}-{impl}")
-                r["profile"] = opprofile.profile_compiled(compiled[impl], runs[impl], d)
+                r["profile"] = opprofile.profile_compiled(compiled[impl], runs[impl], d, per_call=steps_per_call)
                 log(opprofile.render(r["profile"], f"[winograd] profile of the step w={w:g} B={batch} {impl}"))
     return rows
 
@@ -379,10 +411,14 @@ def render(res: dict) -> str:
             f"{r['pct_roofline']:.0f}% | {pct_peak} |"
         )
     if res.get("step"):
+        per = res["step"][0].get("steps_per_call", 1)
+        how = "one step per call"
+        if per > 1:
+            how = f"{per} steps per timed call: one scanned program, as the trainer's epoch"
         L += [
             "",
             "Triplet-SoNNET training step (fwd + bwd + Adam) at T = 90, F = 173, beside Keras 3 / TF "
-            "(interleaved rounds; vs Keras = median over rounds of Keras' time / this row's):",
+            f"({how}; interleaved rounds; vs Keras = median over rounds of Keras' time / this row's):",
             "",
             "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras | CPU s/step | minor faults/step |",
             "|---:|---:|---|---|---:|---:|---:|---:|",
@@ -418,6 +454,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--step-impls", default="onednn,winograd_native")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument(
+        "--steps-per-call",
+        type=int,
+        default=STEPS_PER_CALL,
+        help="training steps per timed call: one scanned program, as the trainer's epoch (1: the bare step)",
+    )
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")
     ap.add_argument(
@@ -449,7 +491,13 @@ def main(argv=None) -> dict:
         calibrate=not a.no_calibrate,
     )
     res["step"] = step_part(
-        [float(w) for w in split(a.w)], a.batch, split(a.step_impls), a.rounds, not a.no_keras, profile=a.profile
+        [float(w) for w in split(a.w)],
+        a.batch,
+        split(a.step_impls),
+        a.rounds,
+        not a.no_keras,
+        profile=a.profile,
+        steps_per_call=a.steps_per_call,
     )
     print(render(res))
     if a.out:

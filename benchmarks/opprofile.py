@@ -110,10 +110,11 @@ def breakdown(events: list, ops: dict, steps: int = 1) -> list[dict]:
     return sorted(rows, key=lambda r: -r["ms"])
 
 
-def profile_compiled(compiled, run, logdir: str, steps: int = 1) -> dict:
-    """``run()`` (one call of ``compiled``, blocking) ``steps`` times under ``jax.profiler.trace(logdir)``,
-    after one untimed call (so the traced steps follow a step of their own, as in training)
-    -> {"logdir", "wall_s" (per step), "op_ms" (summed op time per step), "rows" (:func:`breakdown`)}."""
+def profile_compiled(compiled, run, logdir: str, steps: int = 1, per_call: int = 1) -> dict:
+    """``run()`` (one call of ``compiled``, blocking, ``per_call`` training steps) ``steps`` times under
+    ``jax.profiler.trace(logdir)``, after one untimed call (so the traced calls follow one of their own, as
+    in training) -> {"logdir", "wall_s" (per step), "op_ms" (summed op time per step), "rows"
+    (:func:`breakdown`, per step)}."""
     import jax
 
     os.makedirs(logdir, exist_ok=True)
@@ -122,11 +123,11 @@ def profile_compiled(compiled, run, logdir: str, steps: int = 1) -> dict:
         t0 = time.perf_counter()
         for _ in range(steps):
             run()
-        wall = (time.perf_counter() - t0) / steps
+        wall = (time.perf_counter() - t0) / (steps * per_call)
     hlo = compiled.as_text()
     with open(os.path.join(logdir, "hlo.txt"), "w") as f:  # the op names the trace's events refer to
         f.write(hlo)
-    rows = breakdown(trace_events(logdir), hlo_ops(hlo), steps)
+    rows = breakdown(trace_events(logdir), hlo_ops(hlo), steps * per_call)
     return {"logdir": logdir, "wall_s": wall, "op_ms": sum(r["ms"] for r in rows), "rows": rows}
 
 

@@ -238,3 +238,22 @@ def test_the_benchmarks_have_one_entry_point():
             scripts.add(f[:-3])
     assert with_main == {mod for mod, _ in bench_main.CASES.values()}
     assert scripts == {"bench_winograd"}
+
+
+@pytest.mark.slow
+def test_a_step_call_of_several_steps_is_that_many_training_steps():
+    """bench_winograd's step rows time calls of ``--steps-per-call`` steps (one scanned program, as the
+    trainer's epoch): one call of 3 steps ends at the loss that 3 calls of the bare step end at."""
+    import numpy as np
+
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.models.registry import model_config
+    from sonnet_jax.spec import FeatureSpec
+
+    cfg = model_config("triplet-sonnet", "paper", w=0.5)
+    one, _, _ = BW.prepare_step(cfg, FeatureSpec(), 2, "lax", steps=1)
+    three, _, _ = BW.prepare_step(cfg, FeatureSpec(), 2, "lax", steps=3)
+    first = float(one())
+    losses = [first, float(one()), float(one())]
+    assert len(set(losses)) == 3  # the bare step moves: each call is one more step
+    np.testing.assert_allclose(float(three()), losses[-1], rtol=1e-4)
