@@ -513,6 +513,32 @@ def test_native_paper_shape_convs_match_lax(w):
 
 
 @needs_native
+def test_native_passes_are_reproducible_bit_for_bit():
+    """The forward and the input gradient hand their tile blocks out dynamically (a thread slowed by other
+    work takes fewer), the kernel gradient statically (its per-thread sums then cover the same blocks at
+    every call): on two threads, all three are bitwise the same at every call."""
+    from sonnet_jax.ops import native
+
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(4, 30, 41, 32)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 32, 32)) / 17, jnp.float32)
+    g = jnp.asarray(rng.normal(size=(4, 30, 41, 32)), jnp.float32)
+    f = jax.jit(lambda x, k: jax.vjp(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (30, 41)), x, k))
+    lib = native.lib(onednn=False)
+    try:
+        lib.sonnet_native_set_threads(2)
+        runs = []
+        for _ in range(8):
+            y, vjp = f(x, k)
+            runs.append([np.asarray(a) for a in (y, *vjp(g))])
+    finally:
+        lib.sonnet_native_set_threads(0)
+    for later in runs[1:]:
+        for a, b in zip(runs[0], later):
+            np.testing.assert_array_equal(a, b)
+
+
+@needs_native
 def test_native_runs_all_three_passes():
     x, k, g = jnp.ones((1, 6, 7, 16)), jnp.ones((3, 3, 16, 32)), jnp.ones((1, 6, 7, 32))
     assert _native_parts(tuning.fwd_bwd("winograd_native"), x, k, g) == {"fwd", "bwd_data", "bwd_weights"}

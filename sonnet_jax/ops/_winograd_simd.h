@@ -256,7 +256,9 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
   {
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
     float* M = V + (size_t)P * TB * g.ci;
-#pragma omp for schedule(static)
+    // dynamic: a thread that XLA's other work (a fusion on the same cores) slows down takes fewer blocks;
+    // each block writes its own output tiles, so the result does not depend on who took which
+#pragma omp for schedule(dynamic, 1)
     for (int64_t blk = 0; blk < nb; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
@@ -279,6 +281,7 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
     float* M = V + (size_t)P * TB * g.ci;
     float* acc = dU + (size_t)omp_get_thread_num() * UC;
+    // static: each thread sums the same blocks at every call, so the kernel gradient is reproducible
 #pragma omp for schedule(static)
     for (int64_t blk = 0; blk < nb; blk++) {
       const int64_t t0 = blk * TB;
