@@ -59,6 +59,37 @@ def test_forward_and_gradients_match_flax(shape):
 
 
 @needs_native
+@pytest.mark.parametrize("shape", [(3, 9, 17, 32), (2, 5, 7, 64), (4, 6, 5, 24)])  # 24: the plain kernels
+def test_the_conv_bias_shift_matches_flax_and_gets_its_gradient(shape):
+    """``shift`` (the conv's bias, added in the kernels): flax's BN(ReLU(y + shift)) in value and in the
+    gradients of y, gamma, beta and shift, with nonzero cotangents of the statistics too."""
+    y, g, b, ct = _data(shape, seed=4)
+    c = shape[-1]
+    h = jnp.asarray(np.random.default_rng(8).normal(size=(c,)) * 0.5, jnp.float32)
+    wm, wv = jnp.linspace(-1, 1, c), jnp.linspace(2, 0, c)
+    out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS, shift=h)
+    ref, rmean, rvar = _flax(y + h, g, b, momentum=0.0)
+    _close(out, ref)
+    _close(mean, rmean)
+    _close(var, rvar)
+
+    def ours(y, g, b, h):
+        out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS, shift=h)
+        return jnp.vdot(out, ct) + jnp.vdot(mean, wm) + jnp.vdot(var, wv)
+
+    def theirs(y, g, b, h):
+        z = nn.relu(y + h)
+        m = jnp.mean(z, axis=tuple(range(y.ndim - 1)))
+        v = jnp.mean(jnp.square(z - m), axis=tuple(range(y.ndim - 1)))
+        return jnp.vdot(_flax(y + h, g, b)[0], ct) + jnp.vdot(m, wm) + jnp.vdot(v, wv)
+
+    for o, t in zip(jax.grad(ours, (0, 1, 2, 3))(y, g, b, h), jax.grad(theirs, (0, 1, 2, 3))(y, g, b, h)):
+        _close(o, t, rtol=1e-4, atol=1e-5)
+    folds = jax.vmap(lambda y, h: bnrelu.bn_relu(y, g, b, BN_EPS, shift=h)[0])(jnp.stack([y, y]), jnp.stack([h, -h]))
+    _close(folds[1], _flax(y - h, g, b, momentum=0.0)[0])  # each fold its own shift
+
+
+@needs_native
 @pytest.mark.parametrize("c", [64, 24])  # the vector kernels and the plain ones
 def test_a_nan_propagates_as_in_flax(c):
     """A NaN in y makes its channel's statistics and outputs NaN, as flax's ReLU + BN does (a diverged
@@ -142,8 +173,10 @@ def test_refused_where_the_library_is_off(monkeypatch):
 
 @needs_native
 def test_bad_shapes_are_refused():
-    with pytest.raises(ValueError, match=r"gamma, beta \(C,\)"):
+    with pytest.raises(ValueError, match=r"gamma, beta, shift \(C,\)"):
         bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((8,)), jnp.zeros((8,)), BN_EPS)
+    with pytest.raises(ValueError, match=r"gamma, beta, shift \(C,\)"):
+        bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((16,)), jnp.zeros((16,)), BN_EPS, shift=jnp.zeros((8,)))
 
 
 def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None, remat: str = "off"):

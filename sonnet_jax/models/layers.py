@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from sonnet_jax.arch import pool_output
 from sonnet_jax.ops import bnrelu
-from sonnet_jax.ops.conv import ConvSpec, resolve_impl
+from sonnet_jax.ops.conv import ConvSpec, conv2d, resolve_impl
 
 # Keras he_normal (truncated normal, stddev sqrt(2 / fan_in)) and glorot_uniform (the Dense
 # default), as flax initialisers (key, shape, dtype): fan_in = prod(shape[:-1]) for HWIO and (in, out).
@@ -80,22 +80,41 @@ def fused_bn_relu_applies(conv: ConvSpec, channels: int, x_shape) -> bool:
     return resolve_impl(conv.impl, (3, 3, channels, channels), 1, conv.precision, x_shape) == "winograd_native"
 
 
+class ConvAndBias(nn.Module):
+    """``nn.Conv(features, (k, k), padding="SAME")``'s variables (``kernel`` HWIO, ``bias``) and convolution,
+    returning the conv without its bias and the bias, for the caller to add where it reads the output
+    anyway (:class:`BatchNormReLU`'s ``shift``: no XLA pass over the conv's output of its own, forward
+    or backward)."""
+
+    features: int
+    kernel_size: int
+    conv: ConvSpec
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.kernel_size
+        kernel = self.param("kernel", he_normal, (k, k, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        return conv2d(x, kernel, padding="same", impl=self.conv.impl, precision=self.conv.precision), bias
+
+
 class BatchNormReLU(nn.Module):
-    """``nn.BatchNorm(use_running_average=False, use_fast_variance=False)(nn.relu(y))`` as one native fused
-    op (batch statistics, training mode only), with flax BatchNorm's variables: params ``scale``, ``bias``
-    and batch_stats ``mean``, ``var`` (updated by ``momentum`` as flax does, with the biased variance)."""
+    """``nn.BatchNorm(use_running_average=False, use_fast_variance=False)(nn.relu(y + shift))`` as one native
+    fused op (batch statistics, training mode only), with flax BatchNorm's variables: params ``scale``,
+    ``bias`` and batch_stats ``mean``, ``var`` (updated by ``momentum`` as flax does, with the biased
+    variance). ``shift``: the bias of the conv that made ``y`` (:class:`ConvAndBias`), or none."""
 
     momentum: float
     epsilon: float
 
     @nn.compact
-    def __call__(self, y):
+    def __call__(self, y, shift=None):
         c = y.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
-        out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon)
+        out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift)
         if not self.is_initializing():
             ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
             ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var

@@ -1,13 +1,15 @@
 // Batch norm of a ReLU, in training mode (batch statistics), forward and backward, as XLA FFI
-// custom calls: out = (z - mean) / sqrt(var + eps) * gamma + beta with z = max(y, 0) and mean, var
-// (biased) over every row of y per channel. Its own translation unit of the native
+// custom calls: out = (z - mean) / sqrt(var + eps) * gamma + beta with z = max(y + h, 0) (h: the bias of
+// the conv that made y, added here instead of in a pass of its own) and mean, var (biased) over every row
+// of y per channel. Its own translation unit of the native
 // library (sonnet_jax/ops/native.py), built with or without oneDNN; the Python side is sonnet_jax/ops/bnrelu.py.
 //
-// Layout: y (G..., R..., C) channels last; gamma, beta, mean, var (G..., C): the leading axes of
+// Layout: y (G..., R..., C) channels last; h, gamma, beta, mean, var (G..., C): the leading axes of
 // gamma are groups (vmapped folds), each with its own statistics over the rows of its block of y.
 // Each pass streams y once: forward = one pass for the sums of z and z^2 (fp32 partials of 64
 // rows, accumulated in double), one for the normalised output; backward = one pass for the sums of
-// dout and dout z, one for dy. Vector kernels for AVX-512F and AVX2 + FMA (_bn_relu_simd.h, channel
+// dout and dout z (and what the bias's gradient is made of), one for dy. Vector kernels for
+// AVX-512F and AVX2 + FMA (_bn_relu_simd.h, channel
 // counts of 1, 2, 4 or 8 vectors), picked at each call: AVX-512F where the CPU has it and
 // SONNET_JAX_WINOGRAD_ISA is not "avx2" (the native convolutions' setting); plain code otherwise.
 #include "_native_common.h"  // SONNET_X86, the exception guard, the thread budget
@@ -32,47 +34,58 @@ namespace bnrelu {
 
 constexpr int64_t BLOCK = 64;  // rows per fp32 partial sum
 
-// Sums over rows [r0, r1) of y (C channels): s += sum z, q += sum z * b where z = max(y, 0) and b
-// = z (forward: the sum of squares) or b = dout (backward: the sum of dout z); with dout, s sums dout.
+// Sums over rows [r0, r1) of y (C channels), with z = max(y + h, 0) (h: the conv bias, per channel):
+// forward s += sum z, q += sum z^2; backward s += sum dout, q += sum dout z, and x (3 C) += the sums of dout
+// where y + h > 0, of z, and the count where y + h > 0.
 template <int CC, bool BWD>
-inline __attribute__((always_inline)) void sums(const float* __restrict y, const float* __restrict d, int64_t r0,
-                                                int64_t r1, int64_t Crt, double* __restrict s, double* __restrict q) {
+inline __attribute__((always_inline)) void sums(const float* __restrict y, const float* __restrict d,
+                                                const float* __restrict h, int64_t r0, int64_t r1, int64_t Crt,
+                                                double* __restrict s, double* __restrict q, double* __restrict x) {
   const int64_t C = CC ? CC : Crt;
-  float fs[CC ? CC : 1], fq[CC ? CC : 1];
-  std::vector<float> vs(CC ? 0 : C), vq(CC ? 0 : C);
-  float* ps = CC ? fs : vs.data();
-  float* pq = CC ? fq : vq.data();
+  const int64_t N = BWD ? 5 : 2;  // partial sums per channel
+  float fp[CC ? 5 * CC : 1];
+  std::vector<float> vp(CC ? 0 : N * C);
+  float* pp = CC ? fp : vp.data();
   for (int64_t r = r0; r < r1; r += BLOCK) {
-    for (int64_t c = 0; c < C; ++c) ps[c] = pq[c] = 0.f;
+    for (int64_t c = 0; c < N * C; ++c) pp[c] = 0.f;
     const int64_t e = r + BLOCK < r1 ? r + BLOCK : r1;
     for (int64_t i = r; i < e; ++i) {
       const float* p = y + i * C;
       const float* g = BWD ? d + i * C : nullptr;
 #pragma GCC ivdep
       for (int64_t c = 0; c < C; ++c) {
-        const float z = p[c] < 0.f ? 0.f : p[c];
+        const float yh = p[c] + h[c];
+        const float z = yh < 0.f ? 0.f : yh;  // (a NaN stays NaN)
         if (BWD) {
-          ps[c] += g[c];
-          pq[c] += g[c] * z;
+          pp[c] += g[c];
+          pp[C + c] += g[c] * z;
+          pp[2 * C + c] += yh > 0.f ? g[c] : 0.f;
+          pp[3 * C + c] += z;
+          pp[4 * C + c] += yh > 0.f ? 1.f : 0.f;
         } else {
-          ps[c] += z;
-          pq[c] += z * z;
+          pp[c] += z;
+          pp[C + c] += z * z;
         }
       }
     }
     for (int64_t c = 0; c < C; ++c) {
-      s[c] += ps[c];
-      q[c] += pq[c];
+      s[c] += pp[c];
+      q[c] += pp[C + c];
+      if (BWD) {
+        x[c] += pp[2 * C + c];
+        x[C + c] += pp[3 * C + c];
+        x[2 * C + c] += pp[4 * C + c];
+      }
     }
   }
 }
 
-// out = z a + b (forward) or dy = y > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1).
+// out = z a + b (forward) or dy = y + h > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1); z = max(y + h, 0).
 template <int CC, bool BWD>
 inline __attribute__((always_inline)) void apply(const float* __restrict y, const float* __restrict d,
-                                                 float* __restrict o, int64_t r0, int64_t r1, int64_t Crt,
-                                                 const float* __restrict a, const float* __restrict b,
-                                                 const float* __restrict k) {
+                                                 const float* __restrict h, float* __restrict o, int64_t r0,
+                                                 int64_t r1, int64_t Crt, const float* __restrict a,
+                                                 const float* __restrict b, const float* __restrict k) {
   const int64_t C = CC ? CC : Crt;
   for (int64_t i = r0; i < r1; ++i) {
     const float* p = y + i * C;
@@ -80,10 +93,16 @@ inline __attribute__((always_inline)) void apply(const float* __restrict y, cons
     if (BWD) {
       const float* g = d + i * C;
 #pragma GCC ivdep
-      for (int64_t c = 0; c < C; ++c) q[c] = p[c] > 0.f ? g[c] * a[c] + p[c] * b[c] + k[c] : 0.f;
+      for (int64_t c = 0; c < C; ++c) {
+        const float yh = p[c] + h[c];
+        q[c] = yh > 0.f ? g[c] * a[c] + yh * b[c] + k[c] : 0.f;
+      }
     } else {
 #pragma GCC ivdep
-      for (int64_t c = 0; c < C; ++c) q[c] = (p[c] < 0.f ? 0.f : p[c]) * a[c] + b[c];
+      for (int64_t c = 0; c < C; ++c) {
+        const float yh = p[c] + h[c];
+        q[c] = (yh < 0.f ? 0.f : yh) * a[c] + b[c];
+      }
     }
   }
 }
@@ -92,9 +111,10 @@ inline __attribute__((always_inline)) void apply(const float* __restrict y, cons
 // dout, dout z) and the elementwise pass. Compiled per target below; the OpenMP regions that call
 // them are target-independent code (GCC outlines a parallel region before inlining, so a region
 // inside a target-specific inline function would not get that target).
-using SumsFn = void (*)(const float*, const float*, int64_t, int64_t, int64_t, double*, double*);
-using ApplyFn = void (*)(const float*, const float*, float*, int64_t, int64_t, int64_t, const float*, const float*,
-                         const float*);
+using SumsFn = void (*)(const float*, const float*, const float*, int64_t, int64_t, int64_t, double*, double*,
+                        double*);
+using ApplyFn = void (*)(const float*, const float*, const float*, float*, int64_t, int64_t, int64_t, const float*,
+                         const float*, const float*);
 struct Kernels {
   SumsFn sums_fwd, sums_bwd;
   ApplyFn apply_fwd, apply_bwd;
@@ -109,21 +129,21 @@ struct Kernels {
   }
 
 #define BNRELU_VARIANT(NAME, ATTR)                                                                             \
-  ATTR void sums_fwd_##NAME(const float* y, const float* d, int64_t r0, int64_t r1, int64_t C, double* s,       \
-                            double* q) {                                                                       \
-    BNRELU_DISPATCH(sums, false, y, d, r0, r1, C, s, q)                                                        \
+  ATTR void sums_fwd_##NAME(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, int64_t C,  \
+                            double* s, double* q, double* x) {                                                 \
+    BNRELU_DISPATCH(sums, false, y, d, h, r0, r1, C, s, q, x)                                                  \
   }                                                                                                            \
-  ATTR void sums_bwd_##NAME(const float* y, const float* d, int64_t r0, int64_t r1, int64_t C, double* s,       \
-                            double* q) {                                                                       \
-    BNRELU_DISPATCH(sums, true, y, d, r0, r1, C, s, q)                                                         \
+  ATTR void sums_bwd_##NAME(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, int64_t C,  \
+                            double* s, double* q, double* x) {                                                 \
+    BNRELU_DISPATCH(sums, true, y, d, h, r0, r1, C, s, q, x)                                                   \
   }                                                                                                            \
-  ATTR void apply_fwd_##NAME(const float* y, const float* d, float* o, int64_t r0, int64_t r1, int64_t C,       \
-                             const float* a, const float* b, const float* k) {                                 \
-    BNRELU_DISPATCH(apply, false, y, d, o, r0, r1, C, a, b, k)                                                 \
+  ATTR void apply_fwd_##NAME(const float* y, const float* d, const float* h, float* o, int64_t r0, int64_t r1,  \
+                             int64_t C, const float* a, const float* b, const float* k) {                      \
+    BNRELU_DISPATCH(apply, false, y, d, h, o, r0, r1, C, a, b, k)                                              \
   }                                                                                                            \
-  ATTR void apply_bwd_##NAME(const float* y, const float* d, float* o, int64_t r0, int64_t r1, int64_t C,       \
-                             const float* a, const float* b, const float* k) {                                 \
-    BNRELU_DISPATCH(apply, true, y, d, o, r0, r1, C, a, b, k)                                                  \
+  ATTR void apply_bwd_##NAME(const float* y, const float* d, const float* h, float* o, int64_t r0, int64_t r1,  \
+                             int64_t C, const float* a, const float* b, const float* k) {                      \
+    BNRELU_DISPATCH(apply, true, y, d, h, o, r0, r1, C, a, b, k)                                               \
   }                                                                                                            \
   const Kernels kernels_##NAME{sums_fwd_##NAME, sums_bwd_##NAME, apply_fwd_##NAME, apply_bwd_##NAME};
 
@@ -164,42 +184,51 @@ inline void split(int64_t R, int t, int nt, int64_t* r0, int64_t* r1) {
 }
 
 // Per-channel sums over all R rows of one group (threads each sum a contiguous range; their double
-// partials are added in thread order, so the result does not depend on scheduling).
-void reduce(SumsFn fn, const float* y, const float* d, int64_t R, int64_t C, double* s, double* q) {
+// partials are added in thread order, so the result does not depend on scheduling): s, q (C each) and,
+// backward, x (3 C).
+void reduce(SumsFn fn, const float* y, const float* d, const float* h, int64_t R, int64_t C, double* s, double* q,
+            double* x) {
   sonnet::Team team(std::max<int64_t>(1, R / BLOCK));  // its share of the thread budget
   const int nt = team.size();
-  std::vector<double> part((size_t)nt * 2 * C, 0.0);
+  std::vector<double> part((size_t)nt * 5 * C, 0.0);
 #pragma omp parallel num_threads(nt)
   {
     const int t = omp_get_thread_num(), n = omp_get_num_threads();
     int64_t r0, r1;
     split(R, t, n, &r0, &r1);
-    fn(y, d, r0, r1, C, part.data() + (size_t)t * 2 * C, part.data() + (size_t)t * 2 * C + C);
+    double* mine = part.data() + (size_t)t * 5 * C;
+    fn(y, d, h, r0, r1, C, mine, mine + C, mine + 2 * C);
   }
   for (int64_t c = 0; c < C; ++c) s[c] = q[c] = 0.0;
-  for (int t = 0; t < nt; ++t)
+  if (x)
+    for (int64_t c = 0; c < 3 * C; ++c) x[c] = 0.0;
+  for (int t = 0; t < nt; ++t) {
+    const double* mine = part.data() + (size_t)t * 5 * C;
     for (int64_t c = 0; c < C; ++c) {
-      s[c] += part[(size_t)t * 2 * C + c];
-      q[c] += part[(size_t)t * 2 * C + C + c];
+      s[c] += mine[c];
+      q[c] += mine[C + c];
     }
+    if (x)
+      for (int64_t c = 0; c < 3 * C; ++c) x[c] += mine[2 * C + c];
+  }
 }
 
-void apply_all(ApplyFn fn, const float* y, const float* d, float* o, int64_t R, int64_t C, const float* a,
-               const float* b, const float* k) {
+void apply_all(ApplyFn fn, const float* y, const float* d, const float* h, float* o, int64_t R, int64_t C,
+               const float* a, const float* b, const float* k) {
   sonnet::Team team(std::max<int64_t>(1, R / BLOCK));
 #pragma omp parallel num_threads(team.size())
   {
     int64_t r0, r1;
     split(R, omp_get_thread_num(), omp_get_num_threads(), &r0, &r1);
-    fn(y, d, o, r0, r1, C, a, b, k);
+    fn(y, d, h, o, r0, r1, C, a, b, k);
   }
 }
 
-// One group's forward: mean, var of z over R rows; out = (z - mean) * gamma / sqrt(var + eps) + beta.
-void fwd_group(const Kernels& K, const float* y, int64_t R, int64_t C, const float* gamma, const float* beta,
-               float eps, float* out, float* mean, float* var) {
+// One group's forward: mean, var of z = max(y + h, 0) over R rows; out = (z - mean) * gamma / sqrt(var + eps) + beta.
+void fwd_group(const Kernels& K, const float* y, const float* h, int64_t R, int64_t C, const float* gamma,
+               const float* beta, float eps, float* out, float* mean, float* var) {
   std::vector<double> s(C), q(C);
-  reduce(K.sums_fwd, y, nullptr, R, C, s.data(), q.data());
+  reduce(K.sums_fwd, y, nullptr, h, R, C, s.data(), q.data(), nullptr);
   std::vector<float> a(C), b(C);
   for (int64_t c = 0; c < C; ++c) {
     const double m = R ? s[c] / R : 0.0;
@@ -211,15 +240,17 @@ void fwd_group(const Kernels& K, const float* y, int64_t R, int64_t C, const flo
     a[c] = (float)(gamma[c] * inv);
     b[c] = (float)(beta[c] - m * gamma[c] * inv);
   }
-  apply_all(K.apply_fwd, y, nullptr, out, R, C, a.data(), b.data(), nullptr);
+  apply_all(K.apply_fwd, y, nullptr, h, out, R, C, a.data(), b.data(), nullptr);
 }
 
-// One group's backward, from dout and the cotangents of mean and var (dmean, dvar): dy, dgamma, dbeta.
-void bwd_group(const Kernels& K, const float* y, const float* dout, int64_t R, int64_t C, const float* gamma,
-               const float* mean, const float* var, const float* dmean, const float* dvar, float eps, float* dy,
-               float* dgamma, float* dbeta) {
-  std::vector<double> s(C), q(C);
-  reduce(K.sums_bwd, y, dout, R, C, s.data(), q.data());
+// One group's backward, from dout and the cotangents of mean and var (dmean, dvar): dy, dgamma, dbeta and
+// dh = sum of dy over the rows, from the first pass's sums: dy = [y + h > 0] (dout a + z b + k), so
+// dh = a sum[y+h>0] dout + b sum z + k count[y+h>0].
+void bwd_group(const Kernels& K, const float* y, const float* h, const float* dout, int64_t R, int64_t C,
+               const float* gamma, const float* mean, const float* var, const float* dmean, const float* dvar,
+               float eps, float* dy, float* dgamma, float* dbeta, float* dh) {
+  std::vector<double> s(C), q(C), x(3 * C);
+  reduce(K.sums_bwd, y, dout, h, R, C, s.data(), q.data(), x.data());
   std::vector<float> a(C), b(C), k(C);
   const double n = R ? (double)R : 1.0;
   for (int64_t c = 0; c < C; ++c) {
@@ -229,11 +260,13 @@ void bwd_group(const Kernels& K, const float* y, const float* dout, int64_t R, i
     dgamma[c] = (float)dg;
     const double kk = gamma[c] * inv;
     const double bz = -kk * inv * dg / n + 2.0 * dvar[c] / n;  // the coefficient of (z - mean)
+    const double k0 = -kk * db / n + dmean[c] / n - bz * m;
     a[c] = (float)kk;
     b[c] = (float)bz;
-    k[c] = (float)(-kk * db / n + dmean[c] / n - bz * m);
+    k[c] = (float)k0;
+    dh[c] = (float)(kk * x[c] + bz * x[C + c] + k0 * x[2 * C + c]);
   }
-  apply_all(K.apply_bwd, y, dout, dy, R, C, a.data(), b.data(), k.data());
+  apply_all(K.apply_bwd, y, dout, h, dy, R, C, a.data(), b.data(), k.data());
 }
 
 // 2: AVX-512F, 1: AVX2 + FMA, 0: neither (plain code); SONNET_JAX_WINOGRAD_ISA=avx2 stops at AVX2.
@@ -265,6 +298,13 @@ ffi::Error shape(ffi::Span<const int64_t> yd, ffi::Span<const int64_t> pd, int64
   return ffi::Error::Success();
 }
 
+// The conv bias h has gamma's shape.
+ffi::Error same(ffi::Span<const int64_t> hd, ffi::Span<const int64_t> pd) {
+  bool eq = hd.size() == pd.size();
+  for (size_t i = 0; eq && i < hd.size(); ++i) eq = hd[i] == pd[i];
+  return eq ? ffi::Error::Success() : ffi::Error::InvalidArgument("bn_relu: the conv bias must have gamma's shape");
+}
+
 // The kernels a call with C channels runs on ISA `which` (lowered to the plain ones where the vector
 // kernels do not take C); *which gets the one used.
 const Kernels& kernels(int* which, int64_t C) {
@@ -278,42 +318,47 @@ const Kernels& kernels(int* which, int64_t C) {
 
 std::atomic<long> calls[3];
 
-ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer<ffi::F32> beta,
-               ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> mean, ffi::ResultBuffer<ffi::F32> var,
+ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> gamma,
+               ffi::Buffer<ffi::F32> beta, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> mean, ffi::ResultBuffer<ffi::F32> var,
                float eps) {
   return sonnet::guarded("bn_relu forward", [&]() -> ffi::Error {
   int64_t G, R, C;
   if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
+  if (auto e = same(h.dimensions(), gamma.dimensions()); e.failure()) return e;
   int which = isa();
   const Kernels& K = kernels(&which, C);
   calls[which]++;
   for (int64_t g = 0; g < G; ++g) {
     const float* yp = y.typed_data() + g * R * C;
-    const float *gp = gamma.typed_data() + g * C, *bp = beta.typed_data() + g * C;
+    const float *gp = gamma.typed_data() + g * C, *bp = beta.typed_data() + g * C, *hp = h.typed_data() + g * C;
     float *op = out->typed_data() + g * R * C, *mp = mean->typed_data() + g * C, *vp = var->typed_data() + g * C;
-    fwd_group(K, yp, R, C, gp, bp, eps, op, mp, vp);
+    fwd_group(K, yp, hp, R, C, gp, bp, eps, op, mp, vp);
   }
   return ffi::Error::Success();
   });
 }
 
-ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer<ffi::F32> mean,
-               ffi::Buffer<ffi::F32> var, ffi::Buffer<ffi::F32> dout, ffi::Buffer<ffi::F32> dmean,
-               ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dgamma,
-               ffi::ResultBuffer<ffi::F32> dbeta, float eps) {
+ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> gamma,
+               ffi::Buffer<ffi::F32> mean, ffi::Buffer<ffi::F32> var, ffi::Buffer<ffi::F32> dout,
+               ffi::Buffer<ffi::F32> dmean, ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> dy,
+               ffi::ResultBuffer<ffi::F32> dgamma, ffi::ResultBuffer<ffi::F32> dbeta, ffi::ResultBuffer<ffi::F32> dh,
+               float eps) {
   return sonnet::guarded("bn_relu backward", [&]() -> ffi::Error {
   int64_t G, R, C;
   if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
+  if (auto e = same(h.dimensions(), gamma.dimensions()); e.failure()) return e;
   int which = isa();
   const Kernels& K = kernels(&which, C);
   calls[which]++;
   for (int64_t g = 0; g < G; ++g) {
     const int64_t o = g * R * C, p = g * C;
+    const float* hp = h.typed_data() + p;
+    float* dhp = dh->typed_data() + p;
     const float *yp = y.typed_data() + o, *dp = dout.typed_data() + o;
     const float *gp = gamma.typed_data() + p, *mp = mean.typed_data() + p, *vp = var.typed_data() + p;
     const float *dmp = dmean.typed_data() + p, *dvp = dvar.typed_data() + p;
     float *dyp = dy->typed_data() + o, *dgp = dgamma->typed_data() + p, *dbp = dbeta->typed_data() + p;
-    bwd_group(K, yp, dp, R, C, gp, mp, vp, dmp, dvp, eps, dyp, dgp, dbp);
+    bwd_group(K, yp, hp, dp, R, C, gp, mp, vp, dmp, dvp, eps, dyp, dgp, dbp, dhp);
   }
   return ffi::Error::Success();
   });
@@ -323,6 +368,7 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> gamma, ffi::Buffer
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluFwd, bnrelu::Fwd,
                               ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
@@ -340,6 +386,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluBwd, bnrelu::Bwd,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()

@@ -11,6 +11,7 @@ inline vf vload(const float* p) { return _mm512_loadu_ps(p); }
 inline void vstore(float* p, vf v) { _mm512_storeu_ps(p, v); }
 inline void vstream(float* p, vf v) { _mm512_stream_ps(p, v); }
 inline vf vzero() { return _mm512_setzero_ps(); }
+inline vf vset1(float f) { return _mm512_set1_ps(f); }
 inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
 inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }  // b where either is NaN: vmax(0, y) keeps a NaN y
 inline vf vfmadd(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }
@@ -21,6 +22,7 @@ inline vf vload(const float* p) { return _mm256_loadu_ps(p); }
 inline void vstore(float* p, vf v) { _mm256_storeu_ps(p, v); }
 inline void vstream(float* p, vf v) { _mm256_stream_ps(p, v); }
 inline vf vzero() { return _mm256_setzero_ps(); }
+inline vf vset1(float f) { return _mm256_set1_ps(f); }
 inline vf vadd(vf a, vf b) { return _mm256_add_ps(a, b); }
 inline vf vmax(vf a, vf b) { return _mm256_max_ps(a, b); }
 inline vf vfmadd(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
@@ -28,55 +30,74 @@ inline vf vpos(vf y, vf v) { return _mm256_and_ps(_mm256_cmp_ps(y, vzero(), _CMP
 #endif
 constexpr int W = BN_W;
 
-// s += sum z, q += sum z^2 (forward) or s += sum dout, q += sum dout z (backward) over rows [r0, r1).
+// Over rows [r0, r1), with z = max(y + h, 0) (h: the conv bias, per channel): forward s += sum z, q += sum
+// z^2; backward s += sum dout, q += sum dout z, and in x (3 C doubles) the sums of dout where y + h > 0, of
+// z and the count where y + h > 0 (the conv bias's gradient is made of them: _bn_relu.cc bwd_group).
 template <int NV, bool BWD>
-void sums(const float* y, const float* d, int64_t r0, int64_t r1, double* s, double* q) {
+void sums(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, double* s, double* q, double* x) {
   constexpr int C = NV * W;
+  vf vh[NV];
+  for (int v = 0; v < NV; ++v) vh[v] = vload(h + v * W);
   for (int64_t r = r0; r < r1; r += BLOCK) {
-    vf as[NV], aq[NV];
-    for (int v = 0; v < NV; ++v) as[v] = aq[v] = vzero();
+    vf as[NV], aq[NV], am[NV], az[NV], an[NV];
+    for (int v = 0; v < NV; ++v) as[v] = aq[v] = am[v] = az[v] = an[v] = vzero();
     const int64_t e = r + BLOCK < r1 ? r + BLOCK : r1;
     for (int64_t i = r; i < e; ++i) {
 #pragma GCC unroll 8
       for (int v = 0; v < NV; ++v) {
-        const vf z = vmax(vzero(), vload(y + i * C + v * W));
+        const vf yh = vadd(vload(y + i * C + v * W), vh[v]);
+        const vf z = vmax(vzero(), yh);
         if (BWD) {
           const vf g = vload(d + i * C + v * W);
           as[v] = vadd(as[v], g);
           aq[v] = vfmadd(g, z, aq[v]);
+          am[v] = vadd(am[v], vpos(yh, g));
+          az[v] = vadd(az[v], z);
+          an[v] = vadd(an[v], vpos(yh, vset1(1.f)));
         } else {
           as[v] = vadd(as[v], z);
           aq[v] = vfmadd(z, z, aq[v]);
         }
       }
     }
-    alignas(64) float fs[C], fq[C];
+    alignas(64) float fs[C], fq[C], fm[C], fz[C], fn[C];
     for (int v = 0; v < NV; ++v) {
       vstore(fs + v * W, as[v]);
       vstore(fq + v * W, aq[v]);
+      if (BWD) {
+        vstore(fm + v * W, am[v]);
+        vstore(fz + v * W, az[v]);
+        vstore(fn + v * W, an[v]);
+      }
     }
     for (int c = 0; c < C; ++c) {
       s[c] += fs[c];
       q[c] += fq[c];
+      if (BWD) {
+        x[c] += fm[c];
+        x[C + c] += fz[c];
+        x[2 * C + c] += fn[c];
+      }
     }
   }
 }
 
-// out = z a + b (forward) or dy = y > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1).
+// out = z a + b (forward) or dy = y + h > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1); z = max(y + h, 0).
 template <int NV, bool BWD, bool STREAM>
-void apply(const float* y, const float* d, float* o, int64_t r0, int64_t r1, const float* a, const float* b,
-           const float* k) {
+void apply(const float* y, const float* d, const float* h, float* o, int64_t r0, int64_t r1, const float* a,
+           const float* b, const float* k) {
   constexpr int C = NV * W;
-  vf va[NV], vb[NV], vk[NV];
+  vf va[NV], vb[NV], vk[NV], vh[NV];
   for (int v = 0; v < NV; ++v) {
     va[v] = vload(a + v * W);
     vb[v] = vload(b + v * W);
     vk[v] = BWD ? vload(k + v * W) : vzero();
+    vh[v] = vload(h + v * W);
   }
   for (int64_t i = r0; i < r1; ++i) {
 #pragma GCC unroll 8
     for (int v = 0; v < NV; ++v) {
-      const vf yv = vload(y + i * C + v * W);
+      const vf yv = vadd(vload(y + i * C + v * W), vh[v]);
       vf out;
       if (BWD)
         out = vpos(yv, vfmadd(vload(d + i * C + v * W), va[v], vfmadd(yv, vb[v], vk[v])));
@@ -93,21 +114,23 @@ void apply(const float* y, const float* d, float* o, int64_t r0, int64_t r1, con
 
 // The per-thread kernels for C channels (a multiple of W, at most 8 vectors), or false.
 template <bool BWD>
-void sums_c(const float* y, const float* d, int64_t r0, int64_t r1, int64_t C, double* s, double* q) {
+void sums_c(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, int64_t C, double* s, double* q,
+            double* x) {
   switch (C / W) {
-    case 1: return sums<1, BWD>(y, d, r0, r1, s, q);
-    case 2: return sums<2, BWD>(y, d, r0, r1, s, q);
-    case 4: return sums<4, BWD>(y, d, r0, r1, s, q);
-    case 8: return sums<8, BWD>(y, d, r0, r1, s, q);
+    case 1: return sums<1, BWD>(y, d, h, r0, r1, s, q, x);
+    case 2: return sums<2, BWD>(y, d, h, r0, r1, s, q, x);
+    case 4: return sums<4, BWD>(y, d, h, r0, r1, s, q, x);
+    case 8: return sums<8, BWD>(y, d, h, r0, r1, s, q, x);
   }
 }
 
 template <bool BWD>
-void apply_c(const float* y, const float* d, float* o, int64_t r0, int64_t r1, int64_t C, const float* a,
-             const float* b, const float* k) {
+void apply_c(const float* y, const float* d, const float* h, float* o, int64_t r0, int64_t r1, int64_t C,
+             const float* a, const float* b, const float* k) {
   const bool stream = reinterpret_cast<uintptr_t>(o) % 64 == 0 && (C * 4) % 64 == 0;
-#define BN_APPLY(NV) \
-  return stream ? apply<NV, BWD, true>(y, d, o, r0, r1, a, b, k) : apply<NV, BWD, false>(y, d, o, r0, r1, a, b, k)
+#define BN_APPLY(NV)                                                      \
+  return stream ? apply<NV, BWD, true>(y, d, h, o, r0, r1, a, b, k)       \
+                : apply<NV, BWD, false>(y, d, h, o, r0, r1, a, b, k)
   switch (C / W) {
     case 1: BN_APPLY(1);
     case 2: BN_APPLY(2);

@@ -2,7 +2,8 @@
 SoNNET's ``BN(Conv2D(..., activation="relu"))``, as two XLA FFI calls (``_bn_relu.cc``, built into the
 native library by sonnet_jax/ops/native.py) instead of XLA's chain of fusions.
 
-:func:`bn_relu` ``(y, gamma, beta, eps) -> (out, mean, var)``: ``z = max(y, 0)``, ``mean``/``var`` (biased)
+:func:`bn_relu` ``(y, gamma, beta, eps, shift) -> (out, mean, var)``: ``z = max(y + shift, 0)`` (``shift``: the
+bias of the conv that made ``y``, added here), ``mean``/``var`` (biased)
 of ``z`` over every axis of ``y`` but the last (channels), ``out = (z - mean) / sqrt(var + eps) * gamma +
 beta``, as flax's ``nn.BatchNorm(use_running_average=False)(nn.relu(y))`` computes it; differentiable
 (custom VJP, one fused native backward: the BN and ReLU gradients in two passes over ``y``). Under
@@ -51,51 +52,59 @@ def isa_calls() -> dict:
     return {k: int(lib.sonnet_bnrelu_isa_calls(i)) for i, k in ((2, "avx512"), (1, "avx2"), (0, "plain"))}
 
 
-def _fwd_call(y, gamma, beta, eps):
+def _fwd_call(y, h, gamma, beta, eps):
     p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
     return jax.ffi.ffi_call(
         native.TARGETS["bnrelu_fwd"],
         (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p),
         vmap_method="broadcast_all",
-    )(y, gamma, beta, eps=np.float32(eps))
+    )(y, h, gamma, beta, eps=np.float32(eps))
 
 
-def _bwd_call(y, gamma, mean, var, g, gmean, gvar, eps):
+def _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps):
     p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
     return jax.ffi.ffi_call(
         native.TARGETS["bnrelu_bwd"],
-        (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p),
+        (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p, p),
         vmap_method="broadcast_all",
-    )(y, gamma, mean, var, g, gmean, gvar, eps=np.float32(eps))
+    )(y, h, gamma, mean, var, g, gmean, gvar, eps=np.float32(eps))
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _bn_relu(y, gamma, beta, eps):
-    return tuple(_fwd_call(y, gamma, beta, eps))
+@partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _bn_relu(y, h, gamma, beta, eps):
+    return tuple(_fwd_call(y, h, gamma, beta, eps))
 
 
-def _bn_relu_fwd(y, gamma, beta, eps):
-    out, mean, var = _fwd_call(y, gamma, beta, eps)
-    return (out, mean, var), (y, gamma, mean, var)
+def _bn_relu_fwd(y, h, gamma, beta, eps):
+    out, mean, var = _fwd_call(y, h, gamma, beta, eps)
+    return (out, mean, var), (y, h, gamma, mean, var)
 
 
 def _bn_relu_bwd(eps, res, cts):
-    y, gamma, mean, var = res
+    y, h, gamma, mean, var = res
     g, gmean, gvar = cts  # the cotangents of mean and var: zero in a training step, not assumed
-    dy, dgamma, dbeta = _bwd_call(y, gamma, mean, var, g, gmean, gvar, eps)
-    return dy, dgamma, dbeta
+    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
+    return dy, dh, dgamma, dbeta
 
 
 _bn_relu.defvjp(_bn_relu_fwd, _bn_relu_bwd)
 
 
-def bn_relu(y, gamma, beta, eps: float):
-    """``(out, mean, var)`` of batch norm (batch statistics over all axes but the last) of ``relu(y)``;
-    fp32. ValueError where the native library is not loaded (:func:`support`)."""
+def bn_relu(y, gamma, beta, eps: float, shift=None):
+    """``(out, mean, var)`` of batch norm (batch statistics over all axes but the last) of ``relu(y + shift)``;
+    fp32. ``shift`` (C,): the bias of the conv that made ``y`` (default none), added inside the kernels
+    instead of in an XLA pass over ``y`` of its own, its gradient (the sum of ``y``'s) summed in the backward
+    pass's first sweep. ValueError where the native library is not loaded (:func:`support`)."""
     ok, why = support()
     if not ok:
         raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
-    if y.ndim < 2 or gamma.shape != y.shape[-1:] or beta.shape != gamma.shape:
-        raise ValueError(f"bn_relu takes y (..., C) and gamma, beta (C,); got {y.shape}, {gamma.shape}, {beta.shape}")
+    shift = jnp.zeros_like(gamma) if shift is None else shift
+    if y.ndim < 2 or gamma.shape != y.shape[-1:] or beta.shape != gamma.shape or jnp.shape(shift) != gamma.shape:
+        raise ValueError(
+            f"bn_relu takes y (..., C) and gamma, beta, shift (C,); got {y.shape}, {gamma.shape}, {beta.shape}, "
+            f"{jnp.shape(shift)}"
+        )
     f32 = jnp.float32
-    return _bn_relu(jnp.asarray(y, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps))
+    return _bn_relu(
+        jnp.asarray(y, f32), jnp.asarray(shift, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps)
+    )
