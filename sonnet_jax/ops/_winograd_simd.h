@@ -8,6 +8,7 @@ namespace WINO_NS {
 using vf = __m512;
 inline vf vload(const float* p) { return _mm512_loadu_ps(p); }
 inline void vstore(float* p, vf v) { _mm512_storeu_ps(p, v); }
+inline void vstream(float* p, vf v) { _mm512_stream_ps(p, v); }  // p 64-byte aligned
 inline vf vzero() { return _mm512_setzero_ps(); }
 inline vf vset1(float f) { return _mm512_set1_ps(f); }
 inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
@@ -20,6 +21,7 @@ constexpr int RB = 12;  // GEMM register block: 12 rows x 2 vectors = 24 accumul
 using vf = __m256;
 inline vf vload(const float* p) { return _mm256_loadu_ps(p); }
 inline void vstore(float* p, vf v) { _mm256_storeu_ps(p, v); }
+inline void vstream(float* p, vf v) { _mm256_stream_ps(p, v); }  // p 32-byte aligned
 inline vf vzero() { return _mm256_setzero_ps(); }
 inline vf vset1(float f) { return _mm256_set1_ps(f); }
 inline vf vadd(vf a, vf b) { return _mm256_add_ps(a, b); }
@@ -188,8 +190,9 @@ inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, fl
   }
 }
 
-// y tiles = A^T M A, cropped to ho x wo
-template <int m>
+// y tiles = A^T M A, cropped to ho x wo; STREAM: non-temporal stores (y aligned to the vector width: the
+// output is far larger than the caches, and a plain store would first read each line it fills)
+template <int m, bool STREAM>
 inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, float* y) {
   constexpr int a = m + 2;
   const int64_t C = g.co, ps = (int64_t)g.tb() * C;
@@ -211,7 +214,12 @@ inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, f
       for (int i = 0; i < rows; i++) {
         vf r[m];
         at<m>(s[i], r);
-        for (int j = 0; j < cols; j++) vstore(out + (i * g.wo + j) * C + c, r[j]);
+        for (int j = 0; j < cols; j++) {
+          if constexpr (STREAM)
+            vstream(out + (i * g.wo + j) * C + c, r[j]);
+          else
+            vstore(out + (i * g.wo + j) * C + c, r[j]);
+        }
       }
     }
   }
@@ -252,6 +260,9 @@ template <int m>
 inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nth, float* work) {
   const int P = g.points(), TB = g.tb();
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB;
+  // streamed output where y is vector-aligned (XLA's buffers are): the w = 2, B = 32 step took 0.93x the
+  // time of plain stores, w = 1 0.96x (a 2-core Zen 5 EPYC, interleaved in one process)
+  const bool stream = reinterpret_cast<uintptr_t>(y) % (W * sizeof(float)) == 0;
 #pragma omp parallel num_threads(nth)
   {
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
@@ -266,8 +277,12 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
       for (int p = 0; p < P; p++)
         gemm<false>(nt, g.co, g.ci, V + (int64_t)p * TB * g.ci, g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
                     M + (int64_t)p * TB * g.co, g.co);
-      output_transform<m>(g, M, t0, nt, y);
+      if (stream)
+        output_transform<m, true>(g, M, t0, nt, y);
+      else
+        output_transform<m, false>(g, M, t0, nt, y);
     }
+    if (stream) _mm_sfence();  // this thread's streamed stores, visible before the region ends
   }
 }
 
