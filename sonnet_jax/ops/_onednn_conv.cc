@@ -24,6 +24,7 @@
 
 #include <omp.h>
 
+#include "_conv_gemm.h"
 #include "_native_common.h"
 #include "dnnl.hpp"
 #include "xla/ffi/api/ffi.h"
@@ -157,6 +158,35 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
   });
 }
 
+// The backward passes as per-tap GEMMs (_conv_gemm.h), where oneDNN's own kernel for the pass is not a
+// brgemm one: oneDNN 3.2 (the wheel) has brgemm backward-weights convolutions for AVX-512 and AMX CPUs
+// only (on AVX2-only ones its older direct kernel takes about 3x the forward's time), and for strided
+// convs it runs its older direct jit kernels for both backward passes even on AVX-512.
+// SONNET_JAX_ONEDNN_WGRAD (kernel gradient) and SONNET_JAX_ONEDNN_DGRAD (input gradient), read at each
+// call: "conv" (always oneDNN's convolution), "gemm" (the GEMMs wherever they fit: fp32, no
+// dilation, non-negative pads), "auto" (default: where they fit, both channel counts are >= 16 and
+// oneDNN's kernel for the pass is not a brgemm one).
+bool use_gemm(const char* env_name, const Geometry& g, int64_t bf16, const std::string& conv_impl) {
+  const char* env = std::getenv(env_name);
+  const std::string mode = env ? env : "auto";
+  if (mode == "conv" || !sonnet::convgemm::fits(g, bf16)) return false;
+  if (mode == "gemm") return true;
+  return g.cin >= 16 && g.cout >= 16 && conv_impl.find("brg") == std::string::npos;
+}
+bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& impl) {
+  return use_gemm("SONNET_JAX_ONEDNN_WGRAD", g, bf16, impl);
+}
+bool dgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& impl) {
+  return use_gemm("SONNET_JAX_ONEDNN_DGRAD", g, bf16, impl);
+}
+
+dnnl::convolution_backward_data::primitive_desc bwd_data_pd(const Geometry& g, int64_t bf16) {
+  Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
+  return dnnl::convolution_backward_data::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x32,
+                                                         s.k_any, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
+                                                         fwd_hint(g, s), user_scratchpad());
+}
+
 // dx from g = dL/dy and the kernel.
 ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
@@ -172,12 +202,14 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
       return ffi::Error::Success();
     }
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
-    auto c = cached<dnnl::convolution_backward_data>(g.key(1, bf16), [&] {
-      return dnnl::convolution_backward_data::primitive_desc(cpu_engine(), dnnl::algorithm::convolution_direct, s.x32,
-                                                             s.k_any, s.y, g.strides, g.dil, g.pad_l, g.pad_r,
-                                                             fwd_hint(g, s),
-                                                             user_scratchpad());
-    });
+    auto c = cached<dnnl::convolution_backward_data>(g.key(1, bf16), [&] { return bwd_data_pd(g, bf16); });
+    if (dgrad_use_gemm(g, bf16, c->pd.impl_info_str())) {
+      const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
+      for (int64_t i = 0; i < g.groups; ++i)
+        sonnet::convgemm::dgrad(g, gy.typed_data() + i * ys, k.typed_data() + i * ks, dx->typed_data() + i * xs,
+                                nthr);
+      return ffi::Error::Success();
+    }
     auto& pd = c->pd;
     dnnl::stream st(cpu_engine());
     memory scratch(pd.scratchpad_desc(), cpu_engine());
@@ -192,86 +224,6 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
     st.wait();
     return ffi::Error::Success();
   });
-}
-
-// The kernel gradient as kh * kw GEMMs, for stride 1, no dilation, fp32 and non-negative pads:
-//   dK[i, j] = Xp_ij^T Gp   (Cin x Cout per kernel tap (i, j))
-// Gp is dL/dy on the padded grid (Hp, Wp) = (Ho + kh - 1, Wo + kw - 1), zero outside (Ho, Wo); Xp is
-// x zero-padded into the same grid; both are flattened over (image, row, column). Xp_ij is Xp shifted
-// by i rows and j columns, which in the flat buffer is one offset, (i * Wp + j) rows: a row of Gp
-// that holds an output position (h, w) meets the input pixel (h + i, w + j) it saw, and the rows of Gp
-// outside (Ho, Wo) are zero, so what their shifted reads meet counts nothing. The pixels are cut
-// into bands of 8 output rows of one image, spread over the OpenMP threads, each thread summing its
-// bands' kh * kw GEMMs into its own accumulator. Used where oneDNN has no brgemm backward-weights convolution (oneDNN 3.2 on AVX2-only
-// CPUs runs its older direct kernel there, about 3x the forward's time).
-struct WgradPlan {
-  bool gemm = false;
-  std::string conv_impl;
-};
-
-std::atomic<long> g_wgrad_gemm_calls{0};
-
-bool wgrad_gemm_fits(const Geometry& g, int64_t bf16) {
-  return !bf16 && g.strides[0] == 1 && g.strides[1] == 1 && g.dil[0] == 0 && g.dil[1] == 0 && g.pad_l[0] >= 0 &&
-         g.pad_l[1] >= 0 && g.pad_r[0] >= 0 && g.pad_r[1] >= 0;
-}
-
-// SONNET_JAX_ONEDNN_WGRAD: "conv" (always oneDNN's convolution), "gemm" (the GEMMs wherever they
-// fit), "auto" (default: the GEMMs where they fit, both channel counts are >= 16 and oneDNN's
-// backward-weights convolution is not a brgemm kernel).
-bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& conv_impl) {
-  const char* env = std::getenv("SONNET_JAX_ONEDNN_WGRAD");
-  const std::string mode = env ? env : "auto";
-  if (mode == "conv" || !wgrad_gemm_fits(g, bf16)) return false;
-  if (mode == "gemm") return true;
-  return g.cin >= 16 && g.cout >= 16 && conv_impl.find("brg") == std::string::npos;
-}
-
-// the per-thread buffers (accumulator, input band, gradient band) are taken before the parallel region
-void wgrad_gemm(const Geometry& g, const float* x, const float* gy, float* dk, int budget) {
-  const int64_t Wp = g.wo + g.kw - 1;
-  const int64_t band = 8;  // output rows per work unit: its x and dL/dy bands stay in cache for the kh*kw GEMMs
-  const int64_t bands = (g.ho + band - 1) / band, units = g.n * bands;
-  const int64_t kk = g.k_size();
-  const int nthr = std::max<int64_t>(1, std::min<int64_t>(budget, units));
-  // the band's padded input rows, plus the rows the last shifted view reads past them
-  const size_t xbn = ((band + g.kh - 1) * Wp + g.kw) * g.cin, gbn = band * Wp * g.cout;
-  sonnet::Scratch sc;
-  std::vector<float> acc = sc.floats(size_t(nthr) * kk);  // one accumulator per thread, summed at the end
-  std::vector<float> xbs = sc.floats(size_t(nthr) * xbn), gbs = sc.floats(size_t(nthr) * gbn);
-  std::atomic<bool> failed{false};
-#pragma omp parallel num_threads(nthr)
-  {
-    const int t = omp_get_thread_num(), nt = omp_get_num_threads();
-    float* mine = acc.data() + size_t(t) * kk;
-    float* xb = xbs.data() + size_t(t) * xbn;
-    float* gb = gbs.data() + size_t(t) * gbn;
-    for (int64_t u = t; u < units; u += nt) {
-      const int64_t b = u / bands, h0 = (u % bands) * band, nh = std::min(band, g.ho - h0);
-      // gb's columns >= wo are never written (zero from the start); rows >= nh are not read
-      for (int64_t r = 0; r < nh; ++r)
-        std::memcpy(&gb[r * Wp * g.cout], gy + ((b * g.ho + h0 + r) * g.wo) * g.cout, sizeof(float) * g.wo * g.cout);
-      std::fill(xb, xb + xbn, 0.f);  // the rows that fall in the top/bottom padding differ per band
-      for (int64_t r = 0; r < nh + g.kh - 1; ++r) {
-        const int64_t hin = h0 + r - g.pad_l[0];
-        if (hin >= 0 && hin < g.h)
-          std::memcpy(&xb[(r * Wp + g.pad_l[1]) * g.cin], x + ((b * g.h + hin) * g.w) * g.cin,
-                      sizeof(float) * g.w * g.cin);
-      }
-      for (int64_t i = 0; i < g.kh; ++i)
-        for (int64_t j = 0; j < g.kw; ++j)  // inside this parallel region oneDNN runs each sgemm on one thread
-          if (dnnl_sgemm('T', 'N', g.cin, g.cout, nh * Wp, 1.f, &xb[(i * Wp + j) * g.cin], g.cin, gb, g.cout,
-                         1.f, mine + (i * g.kw + j) * g.cin * g.cout, g.cout) != dnnl_success)
-            failed = true;
-    }
-  }
-  if (failed) throw std::runtime_error("dnnl_sgemm failed in the kernel gradient");
-  for (int64_t k = 0; k < kk; ++k) {
-    float v = 0.f;
-    for (int t = 0; t < nthr; ++t) v += acc[size_t(t) * kk + k];
-    dk[k] = v;
-  }
-  g_wgrad_gemm_calls.fetch_add(1);
 }
 
 dnnl::convolution_backward_weights::primitive_desc bwd_weights_pd(const Geometry& g, int64_t bf16) {
@@ -302,7 +254,8 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
     const int64_t xs = g.x_size(), ks = g.k_size(), ys = g.y_size();
     if (wgrad_use_gemm(g, bf16, pd.impl_info_str())) {
       for (int64_t i = 0; i < g.groups; ++i)
-        wgrad_gemm(g, x.typed_data() + i * xs, gy.typed_data() + i * ys, dk->typed_data() + i * ks, nthr);
+        sonnet::convgemm::wgrad(g, x.typed_data() + i * xs, gy.typed_data() + i * ys, dk->typed_data() + i * ks,
+                                nthr);
       return ffi::Error::Success();
     }
     dnnl::stream st(cpu_engine());
@@ -335,25 +288,26 @@ extern "C" int sonnet_onednn_version() {
   return static_cast<int>(v->major * 10000 + v->minor * 100 + v->patch);
 }
 
-// How the kernel gradient of a stride-1 (B, H, W, cin) x (kh, kw, cin, cout) conv with pads
-// (pt, pl, pb, pr) runs here: writes oneDNN's backward-weights implementation name into buf and
-// returns 1 when the GEMM path is taken (SONNET_JAX_ONEDNN_WGRAD as set now), 0 when oneDNN's
-// convolution is, -1 on error.
-extern "C" int sonnet_onednn_wgrad_plan(int64_t n, int64_t h, int64_t w, int64_t cin, int64_t cout, int64_t kh,
-                                        int64_t kw, int64_t pt, int64_t pl, int64_t pb, int64_t pr, char* buf,
-                                        int len) {
+// How a backward pass (op 1: input gradient, 2: kernel gradient) of an fp32 (B, H, W, cin) x (kh, kw,
+// cin, cout) conv with strides (sh, sw) and pads (pt, pl, pb, pr) runs here: writes oneDNN's
+// implementation name for the pass into buf and returns 1 when the GEMM path is taken
+// (SONNET_JAX_ONEDNN_DGRAD / _WGRAD as set now), 0 when oneDNN's convolution is, -1 on error.
+extern "C" int sonnet_onednn_gemm_plan(int op, int64_t n, int64_t h, int64_t w, int64_t cin, int64_t cout,
+                                       int64_t kh, int64_t kw, int64_t sh, int64_t sw, int64_t pt, int64_t pl,
+                                       int64_t pb, int64_t pr, char* buf, int len) {
   try {
     Geometry g;
     g.n = n; g.h = h; g.w = w; g.cin = cin; g.cout = cout; g.kh = kh; g.kw = kw;
-    g.ho = h + pt + pb - kh + 1; g.wo = w + pl + pr - kw + 1;
-    g.strides = {1, 1}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
-    const std::string impl = bwd_weights_pd(g, 0).impl_info_str();
+    g.ho = (h + pt + pb - kh) / sh + 1; g.wo = (w + pl + pr - kw) / sw + 1;
+    g.strides = {sh, sw}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
+    const std::string impl = op == 1 ? bwd_data_pd(g, 0).impl_info_str() : bwd_weights_pd(g, 0).impl_info_str();
     std::snprintf(buf, len, "%s", impl.c_str());
-    return wgrad_use_gemm(g, 0, impl) ? 1 : 0;
+    return (op == 1 ? dgrad_use_gemm(g, 0, impl) : wgrad_use_gemm(g, 0, impl)) ? 1 : 0;
   } catch (...) {
     return -1;
   }
 }
 
-// How many kernel gradients (per group) the GEMM path computed in this process.
-extern "C" long sonnet_onednn_wgrad_gemm_calls() { return g_wgrad_gemm_calls.load(); }
+// How many kernel / input gradients (per group) the GEMM paths computed in this process.
+extern "C" long sonnet_onednn_wgrad_gemm_calls() { return sonnet::convgemm::g_wgrad_calls.load(); }
+extern "C" long sonnet_onednn_dgrad_gemm_calls() { return sonnet::convgemm::g_dgrad_calls.load(); }

@@ -1,6 +1,7 @@
 """The native convolution library: its build, its cache and loading it (``sonnet-jax env --build``).
 
-Two translation units of XLA FFI handlers: ``_onednn_conv.cc`` (oneDNN's convolutions) and
+Two translation units of XLA FFI handlers: ``_onednn_conv.cc`` (oneDNN's convolutions, with the
+backward passes as per-tap GEMMs of ``_conv_gemm.h`` where those are faster) and
 ``_winograd_ffi.cc`` (the native Winograd kernels of ``_winograd.h`` / ``_winograd_simd.h``, which
 need no oneDNN); ``_native_common.h`` holds what both share: the FFI geometry, the exception guard,
 the scratch allocation and the OpenMP thread budget. Both are compiled into one library against
@@ -39,7 +40,7 @@ _HERE = Path(__file__).parent
 UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc", _HERE / "_bn_relu.cc")  # + the fused batch norm
 WINOGRAD_UNIT = UNITS[1]
 NO_ONEDNN_UNITS = UNITS[1:]  # all that is built where oneDNN's headers and library are not found
-HEADERS = ("_native_common.h", "_winograd.h", "_winograd_simd.h", "_bn_relu_simd.h")
+HEADERS = ("_native_common.h", "_conv_gemm.h", "_winograd.h", "_winograd_simd.h", "_bn_relu_simd.h")
 SOURCES = UNITS + tuple(_HERE / h for h in HEADERS)  # hashed
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
@@ -302,6 +303,7 @@ def _load():
             _state["lib"] = lib
             if has_onednn:
                 lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
+                lib.sonnet_onednn_dgrad_gemm_calls.restype = ctypes.c_long
                 v = lib.sonnet_onednn_version()
                 _state["version"] = f"{v // 10000}.{v // 100 % 100}.{v % 100}"
             else:

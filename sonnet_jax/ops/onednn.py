@@ -7,12 +7,14 @@ gradient. oneDNN's brgemm convolutions (what TensorFlow and so the Keras referen
 at both (the CI benchmark report compares them). The library of FFI handlers (forward, input
 gradient, kernel gradient of each) is built, cached and loaded by :mod:`.native`.
 
-The kernel gradient of a stride-1 fp32 conv runs as kh x kw GEMMs over bands of output rows
-(oneDNN's sgemm, one band per OpenMP thread at a time) where oneDNN has no brgemm
-backward-weights convolution, i.e. on AVX2-only CPUs with oneDNN 3.2, whose older direct kernel
-takes about 3x the forward's time there (docs/benchmarks.md). ``SONNET_JAX_ONEDNN_WGRAD`` =
+The backward passes of an fp32 conv (any stride, no dilation) run as per-tap GEMMs over bands of
+rows (oneDNN's sgemm, one band per OpenMP thread at a time; ``_conv_gemm.h``) where oneDNN's own
+kernel for the pass is not a brgemm one: its kernel gradient on AVX2-only CPUs with oneDNN 3.2,
+whose older direct kernel takes about 3x the forward's time there, and both backward passes of
+strided convs, for which oneDNN runs its older direct jit kernels on AVX-512 too (docs/models.md).
+``SONNET_JAX_ONEDNN_WGRAD`` (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD`` (input gradient) =
 ``auto`` (default) | ``gemm`` (wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always),
-read at each call; :func:`wgrad_plan` says what a shape gets here.
+read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape gets here.
 
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
 dimension (``vmap_method="broadcast_all"``) and run one dense convolution per fold, so per-fold
@@ -53,35 +55,61 @@ def native_bf16(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
 
 
 WGRAD_ENV = "SONNET_JAX_ONEDNN_WGRAD"
-WGRAD_MODES = ("auto", "gemm", "conv")
+DGRAD_ENV = "SONNET_JAX_ONEDNN_DGRAD"
+GEMM_MODES = ("auto", "gemm", "conv")
 
 
-def _wgrad_mode() -> str:
-    mode = os.environ.get(WGRAD_ENV, "auto")
-    if mode not in WGRAD_MODES:
-        raise ValueError(f"{WGRAD_ENV}={mode!r}: choose one of {list(WGRAD_MODES)}")
-    return mode
+def _gemm_modes() -> tuple[str, str]:
+    """SONNET_JAX_ONEDNN_WGRAD and SONNET_JAX_ONEDNN_DGRAD as set now; ValueError naming a bad one."""
+    modes = []
+    for env in (WGRAD_ENV, DGRAD_ENV):
+        mode = os.environ.get(env, "auto")
+        if mode not in GEMM_MODES:
+            raise ValueError(f"{env}={mode!r}: choose one of {list(GEMM_MODES)}")
+        modes.append(mode)
+    return modes[0], modes[1]
 
 
-def wgrad_plan(hw, cin: int, cout: int, kernel=(3, 3), pads=((1, 1), (1, 1)), batch: int = 8) -> tuple[bool, str]:
-    """How the kernel gradient of a stride-1 (batch, *hw, cin) x (*kernel, cin, cout) conv with
-    ``pads`` ((top, bottom), (left, right)) runs on this machine now: (True when by GEMMs, oneDNN's
-    backward-weights convolution implementation here, e.g. "jit:avx2" or "brgconv_bwd_w:avx512_core")."""
-    _wgrad_mode()
+def _gemm_plan(op: int, hw, cin, cout, kernel, stride, pads, batch) -> tuple[bool, str]:
+    _gemm_modes()
     lb = lib()
     buf = ctypes.create_string_buffer(256)
     i64 = ctypes.c_int64
     (pt, pb), (pl, pr) = pads
-    dims = (batch, hw[0], hw[1], cin, cout, kernel[0], kernel[1], pt, pl, pb, pr)
-    r = lb.sonnet_onednn_wgrad_plan(*(i64(int(v)) for v in dims), buf, ctypes.c_int(len(buf)))
+    dims = (batch, hw[0], hw[1], cin, cout, kernel[0], kernel[1], stride[0], stride[1], pt, pl, pb, pr)
+    r = lb.sonnet_onednn_gemm_plan(ctypes.c_int(op), *(i64(int(v)) for v in dims), buf, ctypes.c_int(len(buf)))
     if r < 0:
-        raise RuntimeError(f"oneDNN refused a backward-weights convolution of {dims}")
+        what = ("backward-data", "backward-weights")[op - 1]
+        raise RuntimeError(f"oneDNN refused a {what} convolution of {dims}")
     return bool(r), buf.value.decode()
+
+
+def wgrad_plan(
+    hw, cin: int, cout: int, kernel=(3, 3), pads=((1, 1), (1, 1)), batch: int = 8, stride=(1, 1)
+) -> tuple[bool, str]:
+    """How the kernel gradient of a (batch, *hw, cin) x (*kernel, cin, cout) conv with ``stride`` and
+    ``pads`` ((top, bottom), (left, right)) runs on this machine now: (True when by GEMMs, oneDNN's
+    backward-weights convolution implementation here, e.g. "jit:avx2" or "brgconv_bwd_w:avx512_core")."""
+    return _gemm_plan(2, hw, cin, cout, kernel, stride, pads, batch)
+
+
+def dgrad_plan(
+    hw, cin: int, cout: int, kernel=(3, 3), pads=((0, 0), (0, 0)), batch: int = 8, stride=(2, 2)
+) -> tuple[bool, str]:
+    """How the input gradient of a (batch, *hw, cin) x (*kernel, cin, cout) conv with ``stride`` and
+    ``pads`` runs on this machine now: (True when by GEMMs, oneDNN's backward-data convolution
+    implementation here, e.g. "jit:avx512_core")."""
+    return _gemm_plan(1, hw, cin, cout, kernel, stride, pads, batch)
 
 
 def wgrad_gemm_calls() -> int:
     """Kernel gradients (one per vmapped group) the GEMM path has computed in this process."""
     return int(lib().sonnet_onednn_wgrad_gemm_calls())
+
+
+def dgrad_gemm_calls() -> int:
+    """Input gradients (one per vmapped group) the GEMM path has computed in this process."""
+    return int(lib().sonnet_onednn_dgrad_gemm_calls())
 
 
 def fma_peak(seconds: float = 0.5) -> dict:
@@ -129,7 +157,7 @@ def _conv_fwd(x, k, geom, out_hw):
 
 
 def _conv_bwd(geom, out_hw, res, g):
-    _wgrad_mode()  # a mistyped SONNET_JAX_ONEDNN_WGRAD fails here, not silently in C++
+    _gemm_modes()  # a mistyped SONNET_JAX_ONEDNN_WGRAD / _DGRAD fails here, not silently in C++
     x, k = res
     return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
 
