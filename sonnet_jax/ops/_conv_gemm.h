@@ -45,15 +45,13 @@ inline bool fits(const Geometry& g, int64_t bf16) {
          g.pad_r[1] >= 0 && g.strides[0] >= 1 && g.strides[1] >= 1;
 }
 
-// Rows per work unit: its buffers (about `per_row` floats a row) near 256 KB, so that the taps' GEMMs
-// of one unit find them in L2; SONNET_JAX_GEMM_BAND (read at each call) sets it instead.
-inline int64_t band_rows(int64_t per_row, int64_t rows) {
-  if (const char* e = std::getenv("SONNET_JAX_GEMM_BAND")) {
-    const int64_t v = std::atoll(e);
-    if (v > 0) return std::min<int64_t>(v, std::max<int64_t>(rows, 1));
-  }
-  const int64_t want = (256 * 1024 / 4) / std::max<int64_t>(per_row, 1);
-  return std::max<int64_t>(1, std::min<int64_t>({want, 16, std::max<int64_t>(rows, 1)}));
+// Rows per work unit (output rows of the kernel gradient, phase rows of the input gradient): 8, so that
+// a unit's buffers stay in cache for its taps' GEMMs while each GEMM has hundreds of rows;
+// SONNET_JAX_GEMM_BAND (read at each call) sets it instead.
+inline int64_t band_rows(int64_t rows) {
+  int64_t v = 8;
+  if (const char* e = std::getenv("SONNET_JAX_GEMM_BAND")) v = std::max<int64_t>(1, std::atoll(e));
+  return std::max<int64_t>(1, std::min<int64_t>(v, rows));
 }
 
 struct Phases {
@@ -95,7 +93,7 @@ inline void wgrad(const Geometry& g, const float* x, const float* gy, float* dk,
   const Phases p(g);
   const int64_t cin = g.cin, cout = g.cout, kk = g.k_size();
   // a phase band: its rows, plus the qw pixels the last shifted view reads past them
-  const int64_t band = band_rows(p.sh * p.sw * p.wq * cin + p.wq * cout, g.ho);
+  const int64_t band = band_rows(g.ho);
   const int64_t bands = (g.ho + band - 1) / band, units = g.n * bands;
   const int nthr = (int)std::max<int64_t>(1, std::min<int64_t>(budget, units));
   const size_t pn = ((band + p.qh) * p.wq + p.qw) * cin, xbn = size_t(p.ph * p.pw) * pn, gbn = band * p.wq * cout;
@@ -144,11 +142,13 @@ inline void dgrad(const Geometry& g, const float* gy, const float* k, float* dx,
   const Phases p(g);
   const int64_t cin = g.cin, cout = g.cout;
   const int64_t rows = (g.pad_l[0] + g.h + p.sh - 1) / p.sh;  // phase rows that hold rows of dx
-  const int64_t band = band_rows(p.ph * p.pw * p.wq * cin + p.wq * cout, rows);
+  const int64_t band = band_rows(rows);
   const int64_t bands = (rows + band - 1) / band, units = g.n * bands;
   const int nthr = (int)std::max<int64_t>(1, std::min<int64_t>(budget, units));
   // gb: qw zero pixels (what the most shifted view reads before the band), then qh + band rows of dL/dy
-  const size_t gbn = (p.qw + (p.qh + band) * p.wq) * cout, dn = band * p.wq * cin, dbn = size_t(p.ph * p.pw) * dn;
+  // db: per phase row parity a < ph, the band's phase rows with the sw column phases interleaved (pixel
+  // sw c + b of a dxp row at (sw c + b) cin: a dx row is one contiguous run); phases b >= pw stay zero
+  const size_t gbn = (p.qw + (p.qh + band) * p.wq) * cout, dn = band * p.wq * p.sw * cin, dbn = size_t(p.ph) * dn;
   Scratch sc;
   std::vector<float> gbs = sc.floats(size_t(nthr) * gbn), dbs = sc.floats(size_t(nthr) * dbn);
   std::atomic<bool> failed{false};
@@ -171,13 +171,13 @@ inline void dgrad(const Geometry& g, const float* gy, const float* k, float* dx,
       }
       for (int64_t a = 0; a < p.ph; ++a)
         for (int64_t b = 0; b < p.pw; ++b) {
-          float* d = db + (a * p.pw + b) * dn;
+          float* d = db + a * dn + b * cin;
           bool first = true;
           for (int64_t i = a; i < g.kh; i += p.sh)
             for (int64_t j = b; j < g.kw; j += p.sw) {
               const int64_t qi = i / p.sh, qj = j / p.sw;
               sgemm('N', 'T', nr * p.wq, cin, cout, g0 + ((p.qh - qi) * p.wq - qj) * cout, cout,
-                    k + (i * g.kw + j) * cin * cout, cout, first ? 0.f : 1.f, d, cin, failed);
+                    k + (i * g.kw + j) * cin * cout, cout, first ? 0.f : 1.f, d, p.sw * cin, failed);
               first = false;
             }
         }
@@ -191,13 +191,9 @@ inline void dgrad(const Geometry& g, const float* gy, const float* k, float* dx,
             std::fill(out, out + g.w * cin, 0.f);
             continue;
           }
-          for (int64_t w = 0; w < g.w; ++w) {
-            const int64_t col = w + g.pad_l[1], b = col % p.sw, c = col / p.sw;
-            if (b < p.pw && c < p.wq)
-              std::memcpy(out + w * cin, db + (a * p.pw + b) * dn + (q * p.wq + c) * cin, sizeof(float) * cin);
-            else
-              std::fill(out + w * cin, out + (w + 1) * cin, 0.f);
-          }
+          const int64_t got = std::clamp<int64_t>(p.wq * p.sw - g.pad_l[1], 0, g.w);  // dx columns inside db
+          std::memcpy(out, db + a * dn + (q * p.wq * p.sw + g.pad_l[1]) * cin, sizeof(float) * got * cin);
+          std::fill(out + got * cin, out + g.w * cin, 0.f);
         }
     }
   }
