@@ -461,8 +461,8 @@ def test_gemm_kernel_gradient_matches_lax(case, monkeypatch):
 
 @needs_onednn
 def test_gemm_kernel_gradient_under_vmap_and_where_it_does_not_fit(monkeypatch):
-    """Per-fold weights: one GEMM kernel gradient per fold; strided and dilated convs keep oneDNN's
-    convolution even when the GEMMs are asked for."""
+    """Per-fold weights: one GEMM kernel gradient per fold; strided convs take the GEMMs too
+    (tests/test_strided_gemm.py), dilated convs keep oneDNN's convolution even when they are asked for."""
     monkeypatch.setenv(onednn.WGRAD_ENV, "gemm")
     case = WGRAD_CASES[1]
     x, k = _arrays(case)
@@ -473,11 +473,11 @@ def test_gemm_kernel_gradient_under_vmap_and_where_it_does_not_fit(monkeypatch):
     assert onednn.wgrad_gemm_calls() - n0 == 3
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
-    for case in (CASES[1], CASES[4]):  # stride 2, dilation 2
+    for case, moves in ((CASES[1], 1), (CASES[4], 0)):  # stride 2, dilation 2
         x, k = _arrays(case)
         n0 = onednn.wgrad_gemm_calls()
         jax.block_until_ready(jax.jit(jax.grad(_loss("onednn", case), (0, 1)))(x, k))
-        assert onednn.wgrad_gemm_calls() == n0, case
+        assert onednn.wgrad_gemm_calls() - n0 == moves, case
 
 
 @needs_onednn

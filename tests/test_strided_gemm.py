@@ -1,0 +1,160 @@
+"""The backward passes of oneDNN convs as per-tap GEMMs over stride phases (``_conv_gemm.h``): the
+input gradient (SONNET_JAX_ONEDNN_DGRAD) and the kernel gradient (SONNET_JAX_ONEDNN_WGRAD) of strided
+convs equal lax's under every switch value, the GEMM path is the one taken exactly where it should
+be, and empty shapes give zeros. Skipped where the oneDNN library cannot be built."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sonnet_jax.ops import conv, onednn
+from tests.marks import needs_onednn
+
+MODES = ("auto", "gemm", "conv")
+ENVS = (onednn.DGRAD_ENV, onednn.WGRAD_ENV)
+
+CASES = [  # B, H, W, Cin, Cout, kernel, stride, padding
+    (3, 9, 11, 4, 6, 3, 2, "valid"),  # an uncovered last column and row (VALID, even extent)
+    (1, 19, 23, 64, 32, 3, 2, "valid"),  # the SoNNET's conv_ar / conv_cr channels, odd sizes
+    (3, 10, 13, 16, 16, 3, 2, "same"),
+    (1, 13, 17, 5, 3, (2, 3), 3, "same"),  # kernel narrower than the stride along H: dx rows no tap reaches
+    (3, 12, 9, 5, 4, 1, 2, "valid"),  # the strided 1x1 reduction: three of four phases are zero
+    (1, 11, 10, 7, 9, 3, 3, "valid"),
+    (3, 8, 7, 3, 2, (3, 1), (2, 1), "same"),  # different strides along H and W
+]
+
+
+def _arrays(case, seed=0):
+    B, H, W, ci, co, k, *_ = case
+    kh, kw = (k, k) if isinstance(k, int) else k
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=(B, H, W, ci)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(kh, kw, ci, co)) / np.sqrt(kh * kw * ci), jnp.float32)
+    return x, kernel
+
+
+def _loss(impl, case):
+    *_, s, p = case
+    return lambda x, k: jnp.sum(jnp.sin(conv.conv2d(x, k, stride=s, padding=p, impl=impl)))
+
+
+def _close(got, want):
+    for a, b in zip(got, want):  # fp32 sums over pixels and taps: the tolerance scales with the largest entry
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-5 * float(np.abs(b).max()))
+
+
+def _counts():
+    return onednn.dgrad_gemm_calls(), onednn.wgrad_gemm_calls()
+
+
+def _plans(case):
+    """(input gradient by GEMMs?, kernel gradient by GEMMs?) for ``case`` under the switches as set now."""
+    B, H, W, ci, co, k, s, p = case
+    kh, kw = (k, k) if isinstance(k, int) else k
+    sh, sw = (s, s) if isinstance(s, int) else s
+    pads = conv._conv_pads((B, H, W, ci), kh, kw, sh, sw, p)
+    kw_ = dict(kernel=(kh, kw), pads=pads, batch=B, stride=(sh, sw))
+    return onednn.dgrad_plan((H, W), ci, co, **kw_)[0], onednn.wgrad_plan((H, W), ci, co, **kw_)[0]
+
+
+@needs_onednn
+@pytest.mark.parametrize("case", CASES)
+def test_strided_backward_passes_match_lax_under_every_switch(case, monkeypatch):
+    """Forward value, input gradient and kernel gradient equal lax's with both switches at auto, gemm
+    and conv; the GEMM counters move by one per pass exactly where gemm (always, these convs fit) or
+    auto (where the plan says so) puts the pass, and never under conv."""
+    x, k = _arrays(case)
+    *_, s, p = case
+    y0 = conv.conv2d(x, k, stride=s, padding=p, impl="lax")
+    y1 = jax.jit(lambda x, k: conv.conv2d(x, k, stride=s, padding=p, impl="onednn"))(x, k)
+    np.testing.assert_allclose(y1, y0, rtol=1e-5, atol=1e-5)
+    want = jax.grad(_loss("lax", case), (0, 1))(x, k)
+    f = jax.jit(jax.grad(_loss("onednn", case), (0, 1)))
+    for mode in MODES:
+        for env in ENVS:
+            monkeypatch.setenv(env, mode)
+        moves = {"gemm": (1, 1), "conv": (0, 0), "auto": tuple(int(v) for v in _plans(case))}[mode]
+        n0 = _counts()
+        got = jax.block_until_ready(f(x, k))
+        assert tuple(b - a for a, b in zip(n0, _counts())) == moves, mode
+        _close(got, want)
+
+
+@needs_onednn
+def test_each_switch_moves_its_own_pass(monkeypatch):
+    """SONNET_JAX_ONEDNN_DGRAD puts the input gradient alone on the GEMMs, _WGRAD the kernel gradient
+    alone; what the plans report is what runs."""
+    case = CASES[2]
+    x, k = _arrays(case)
+    want = jax.grad(_loss("lax", case), (0, 1))(x, k)
+    f = jax.jit(jax.grad(_loss("onednn", case), (0, 1)))
+    for dmode, wmode in (("gemm", "conv"), ("conv", "gemm")):
+        monkeypatch.setenv(onednn.DGRAD_ENV, dmode)
+        monkeypatch.setenv(onednn.WGRAD_ENV, wmode)
+        assert _plans(case) == (dmode == "gemm", wmode == "gemm")
+        n0 = _counts()
+        got = jax.block_until_ready(f(x, k))
+        assert tuple(b - a for a, b in zip(n0, _counts())) == (int(dmode == "gemm"), int(wmode == "gemm"))
+        _close(got, want)
+
+
+@needs_onednn
+@pytest.mark.parametrize("case", [CASES[0], CASES[3]])
+def test_strided_gemm_passes_under_vmap_over_folds(case, monkeypatch):
+    """Per-fold weights (the trainer's fold axis, 2 folds): one GEMM pass per fold, each equal to lax's."""
+    x, k = _arrays(case)
+    X, K = jnp.stack([x, 0.5 - x]), jnp.stack([k, -2 * k])
+    want = jax.vmap(jax.grad(_loss("lax", case), (0, 1)))(X, K)
+    f = jax.jit(jax.vmap(jax.grad(_loss("onednn", case), (0, 1))))
+    for mode, moves in (("gemm", (2, 2)), ("conv", (0, 0))):
+        for env in ENVS:
+            monkeypatch.setenv(env, mode)
+        n0 = _counts()
+        got = jax.block_until_ready(f(X, K))
+        assert tuple(b - a for a, b in zip(n0, _counts())) == moves, mode
+        _close(got, want)
+
+
+@needs_onednn
+def test_gemm_passes_of_empty_shapes_are_zeros(monkeypatch):
+    """An empty batch gives empty gradients, a conv whose output is empty (the input smaller than the
+    kernel) a zero input gradient and a zero kernel gradient; nothing crashes."""
+    for env in ENVS:
+        monkeypatch.setenv(env, "gemm")
+    x, k = _arrays(CASES[0])
+    loss = lambda x, k: jnp.sum(conv.conv2d(x, k, stride=2, padding="valid", impl="onednn"))
+    gx, gk = jax.jit(jax.grad(loss, (0, 1)))(x[:0], k)
+    assert gx.shape == (0,) + x.shape[1:] and gk.shape == k.shape and not np.any(np.asarray(gk))
+    small = x[:, :2, :2]  # 2 x 2 input, 3 x 3 kernel, VALID: a 0 x 0 output (conv2d refuses it; the op takes it)
+    empty = lambda x, k: jnp.sum(onednn.conv(x, k, (2, 2), ((0, 0), (0, 0)), (1, 1), (0, 0)))
+    gx, gk = jax.jit(jax.grad(empty, (0, 1)))(small, k)
+    assert gx.shape == small.shape and not np.any(np.asarray(gx)) and not np.any(np.asarray(gk))
+
+
+@needs_onednn
+def test_auto_follows_onednns_kernel_choice_and_bad_values_are_refused(monkeypatch):
+    """auto: the GEMMs exactly where oneDNN's kernel for the pass is not a brgemm one and both channel
+    counts are >= 16; dilated convs never take them; a mistyped switch is a ValueError naming it."""
+    for env in ENVS:
+        monkeypatch.delenv(env, raising=False)
+    for plan in (onednn.dgrad_plan, onednn.wgrad_plan):
+        gemm, impl = plan((90, 173), 64, 32, kernel=(3, 3), pads=((0, 0), (0, 0)), batch=4, stride=(2, 2))
+        assert impl and gemm == ("brg" not in impl), (plan.__name__, impl)
+        assert plan((19, 23), 4, 6, pads=((0, 0), (0, 0)), stride=(2, 2))[0] is False  # narrow: oneDNN's
+    case = (2, 13, 9, 5, 4, 3, 1, "same")
+    x, k = _arrays(case)
+    f = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, padding="same", dilation=2, impl="onednn")), (0, 1)))
+    for env in ENVS:
+        monkeypatch.setenv(env, "gemm")
+    n0 = _counts()
+    jax.block_until_ready(f(x, k))
+    assert _counts() == n0  # dilation: oneDNN's convolution even when the GEMMs are asked for
+    for env in ENVS:
+        monkeypatch.setenv(env, "fast")
+        with pytest.raises(ValueError, match=f"{env}='fast'"):
+            jax.grad(_loss("onednn", CASES[0]), (0, 1))(*_arrays(CASES[0]))
+        monkeypatch.setenv(env, "auto")
