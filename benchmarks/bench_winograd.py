@@ -30,6 +30,11 @@ call; ``--tile-blocks 24,36`` adds a conv row ``winograd_native-tbN`` per N); a 
 where its time went per part of the step (benchmarks/opprofile.py: the native and oneDNN convs per pass,
 batch norm, ReLU and pools, the sums, the dense layers, the optimizer update).
 
+``--strided 2,1`` adds a third part: the input and kernel gradient of the SoNNET's strided 3x3 convs
+(``conv_ar`` / ``conv_cr``: 90 x 173 x 32w -> 44 x 86 x 16w, stride 2, VALID) at ``--batch``, each pass
+alone, per SONNET_JAX_ONEDNN_DGRAD / _WGRAD value (``conv``: oneDNN's kernel, ``gemm``: the per-tap
+GEMMs of sonnet_jax/ops/_conv_gemm.h, ``auto``: what a run gets here), interleaved round by round.
+
 The CI benchmark suite runs a small :class:`WinogradCase` (``--size ci``: the conv part at B = 4 and
 the w = 2 step at B = 8, 2 rounds) and reports it in its own section.
 """
@@ -235,6 +240,59 @@ def conv_part(
     return rows
 
 
+STRIDED_MODES = ("conv", "gemm", "auto")  # SONNET_JAX_ONEDNN_DGRAD / _WGRAD values the strided part times
+STRIDED_OUT = (44, 86)  # the strided 3x3 VALID conv's output at the paper window
+
+
+def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print) -> list[dict]:
+    """Rows {w, pass, mode, batch, x, kernel, s (best), median_s, times, gflops, pct_peak, gemm (the
+    pass ran by GEMMs), onednn_kernel} of the backward passes of the SoNNET's strided 3x3 conv, each
+    pass alone (a VJP whose other cotangent XLA drops), per mode, interleaved; ``peak``: the FMA peak
+    in GFLOP/s (for % peak)."""
+    import jax
+    import jax.numpy as jnp
+
+    from sonnet_jax.ops import native, onednn
+
+    if not native.available():
+        return [{"w": w, "pass": "", "mode": "", "error": f"unavailable: {native.unavailable_reason()}"} for w in ws]
+    rows = []
+    pads, stride = ((0, 0), (0, 0)), (2, 2)
+    for w in ws:
+        ci, co = int(round(32 * w)), int(round(16 * w))
+        rng = np.random.default_rng(ci)
+        x = jnp.asarray(rng.normal(size=(batch, *HW, ci)), jnp.float32)
+        k = jnp.asarray(rng.normal(size=(3, 3, ci, co)) / np.sqrt(9 * ci), jnp.float32)
+        g = jnp.asarray(rng.normal(size=(batch, *STRIDED_OUT, co)), jnp.float32)
+        conv = lambda x, k: onednn.conv(x, k, stride, pads, (1, 1), STRIDED_OUT)  # noqa: E731
+        passes = {
+            "bwd_data": (jax.jit(lambda g, k: jax.vjp(lambda x: conv(x, k), x)[1](g)[0]), (g, k)),
+            "bwd_weights": (jax.jit(lambda x, g: jax.vjp(lambda k: conv(x, k), k)[1](g)[0]), (x, g)),
+        }
+        flop = 2 * batch * STRIDED_OUT[0] * STRIDED_OUT[1] * 9 * ci * co
+        fns, meta = {}, {}
+        for name, (f, args) in passes.items():
+            plan = onednn.dgrad_plan if name == "bwd_data" else onednn.wgrad_plan
+            for mode in STRIDED_MODES:
+                env = {onednn.DGRAD_ENV: mode, onednn.WGRAD_ENV: mode}
+                gemm, impl = _with_env(lambda plan=plan: plan(HW, ci, co, pads=pads, batch=batch, stride=stride), env)()
+                fns[(name, mode)] = _with_env(lambda f=f, args=args: jax.block_until_ready(f(*args)), env)
+                meta[(name, mode)] = {"gemm": gemm, "onednn_kernel": impl}
+        times = _interleaved(fns, rounds)
+        for (name, mode), t in times.items():
+            best = min(t)
+            r = {"w": w, "pass": name, "mode": mode, "batch": batch, "x": [batch, *HW, ci], "kernel": [3, 3, ci, co]}
+            r.update(s=best, median_s=float(np.median(t)), times=t, gflops=flop / best / 1e9, **meta[(name, mode)])
+            r["pct_peak"] = 100 * r["gflops"] / peak if peak else float("nan")
+            rows.append(r)
+            how = "GEMMs" if r["gemm"] else r["onednn_kernel"]
+            log(
+                f"[winograd] strided conv w={w:g} B={batch} {name} {mode}: {1e3 * best:.1f} ms best, "
+                f"{1e3 * r['median_s']:.1f} median, {r['gflops']:.0f} GFLOP/s ({how})"
+            )
+    return rows
+
+
 def prepare_step(cfg, spec, B, impl):
     """One compiled Triplet-SoNNET training step -> (run, compile seconds, compiled); impl "auto" = the
     trainer's choice."""
@@ -378,6 +436,26 @@ def render(res: dict) -> str:
             f"| {r['channels']} | {r['impl']} | {r['batch']} | {r['s']:.3f} | {r['eff_gflops']:.1f} | "
             f"{r['pct_roofline']:.0f}% | {pct_peak} |"
         )
+    if res.get("strided"):
+        L += [
+            "",
+            "Backward passes of the SoNNET's strided 3x3 conv (90 x 173 x Cin -> 44 x 86 x Cout, stride 2, VALID), "
+            "each pass alone, per SONNET_JAX_ONEDNN_DGRAD / _WGRAD value (conv: oneDNN's kernel, gemm: the per-tap "
+            "GEMMs, auto: what runs here); GFLOP/s = 2 x B x 44 x 86 x 9 x Cin x Cout / best time:",
+            "",
+            "| w | B | Cin -> Cout | pass | mode | runs as | ms (best) | ms (median) | GFLOP/s | % FMA peak |",
+            "|---:|---:|---|---|---|---|---:|---:|---:|---:|",
+        ]
+        for r in res["strided"]:
+            if "s" not in r:
+                L.append(f"| {r['w']:g} | | | | | {r.get('error', '')} | | | | |")
+                continue
+            how = "GEMMs" if r["gemm"] else f"oneDNN {r['onednn_kernel']}"
+            pct = f"{r['pct_peak']:.0f}%" if r["pct_peak"] == r["pct_peak"] else ""
+            L.append(
+                f"| {r['w']:g} | {r['batch']} | {r['kernel'][2]} -> {r['kernel'][3]} | {r['pass']} | {r['mode']} | "
+                f"{how} | {1e3 * r['s']:.1f} | {1e3 * r['median_s']:.1f} | {r['gflops']:.0f} | {pct} |"
+            )
     if res.get("step"):
         L += [
             "",
@@ -418,6 +496,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--step-impls", default="onednn,winograd_native")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument(
+        "--strided",
+        default="",
+        metavar="W",
+        help="SoNNET widths (e.g. 2,1) whose strided 3x3 conv's backward passes to time per "
+        "SONNET_JAX_ONEDNN_DGRAD / _WGRAD value, at --batch ('' = none)",
+    )
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")
     ap.add_argument(
@@ -448,6 +533,7 @@ def main(argv=None) -> dict:
         a.rounds,
         calibrate=not a.no_calibrate,
     )
+    res["strided"] = strided_part([float(w) for w in split(a.strided)], a.batch, max(a.rounds, 1), pk)
     res["step"] = step_part(
         [float(w) for w in split(a.w)], a.batch, split(a.step_impls), a.rounds, not a.no_keras, profile=a.profile
     )

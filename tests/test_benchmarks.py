@@ -7,6 +7,7 @@ import pytest
 
 from benchmarks import __main__ as bench_main
 from benchmarks import suite
+from tests.marks import needs_onednn
 
 
 @pytest.mark.slow
@@ -238,3 +239,26 @@ def test_the_benchmarks_have_one_entry_point():
             scripts.add(f[:-3])
     assert with_main == {mod for mod, _ in bench_main.CASES.values()}
     assert scripts == {"bench_winograd"}
+
+
+@needs_onednn
+def test_strided_part_times_each_backward_pass_alone_per_switch():
+    """bench_winograd --strided: each row runs its pass alone (the other cotangent's custom call is dropped:
+    only its own GEMM counter moves) with the switch value it names (gemm rows by GEMMs, conv rows by oneDNN)."""
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.ops import onednn
+
+    n0 = onednn.dgrad_gemm_calls(), onednn.wgrad_gemm_calls()
+    rows = BW.strided_part(ws=(0.5,), batch=1, rounds=1, peak=100.0, log=lambda *a: None)
+    moved = onednn.dgrad_gemm_calls() - n0[0], onednn.wgrad_gemm_calls() - n0[1]
+    assert {(r["pass"], r["mode"]) for r in rows} == {
+        (p, m) for p in ("bwd_data", "bwd_weights") for m in BW.STRIDED_MODES
+    }
+    by = {(r["pass"], r["mode"]): r for r in rows}
+    for p in ("bwd_data", "bwd_weights"):
+        assert by[(p, "gemm")]["gemm"] and not by[(p, "conv")]["gemm"]
+        assert all(by[(p, m)]["s"] > 0 and by[(p, m)]["gflops"] > 0 for m in BW.STRIDED_MODES)
+    # one untimed and one timed call per row: 2 per row that ran by GEMMs, on its own pass's counter only
+    want = tuple(2 * sum(by[(p, m)]["gemm"] for m in BW.STRIDED_MODES) for p in ("bwd_data", "bwd_weights"))
+    assert moved == want
+    assert "| bwd_data | gemm | GEMMs |" in BW.render({"strided": rows})
