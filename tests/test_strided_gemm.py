@@ -137,14 +137,21 @@ def test_gemm_passes_of_empty_shapes_are_zeros(monkeypatch):
 
 @needs_onednn
 def test_auto_follows_onednns_kernel_choice_and_bad_values_are_refused(monkeypatch):
-    """auto: the GEMMs exactly where oneDNN's kernel for the pass is not a brgemm one and both channel
-    counts are >= 16; dilated convs never take them; a mistyped switch is a ValueError naming it."""
+    """auto: the kernel gradient of a strided conv by GEMMs exactly where oneDNN's kernel is not a brgemm
+    one and both channel counts are >= 32 (the SoNNET's 64 -> 32 conv_ar, not its 32 -> 16 at w = 1, where
+    oneDNN's was as fast); the input gradient keeps oneDNN's; dilated convs never take the GEMMs; a
+    mistyped switch is a ValueError naming it."""
     for env in ENVS:
         monkeypatch.delenv(env, raising=False)
-    for plan in (onednn.dgrad_plan, onednn.wgrad_plan):
-        gemm, impl = plan((90, 173), 64, 32, kernel=(3, 3), pads=((0, 0), (0, 0)), batch=4, stride=(2, 2))
-        assert impl and gemm == ("brg" not in impl), (plan.__name__, impl)
-        assert plan((19, 23), 4, 6, pads=((0, 0), (0, 0)), stride=(2, 2))[0] is False  # narrow: oneDNN's
+    strided = dict(kernel=(3, 3), pads=((0, 0), (0, 0)), batch=4, stride=(2, 2))
+    gemm, impl = onednn.wgrad_plan((90, 173), 64, 32, **strided)
+    assert impl and gemm == ("brg" not in impl), impl
+    assert onednn.wgrad_plan((90, 173), 32, 16, **strided)[0] is False
+    gemm, impl = onednn.dgrad_plan((90, 173), 64, 32, **strided)
+    assert impl and gemm is False, impl
+    monkeypatch.setenv(onednn.DGRAD_ENV, "gemm")
+    assert onednn.dgrad_plan((90, 173), 64, 32, **strided) == (True, impl)
+    monkeypatch.delenv(onednn.DGRAD_ENV)
     case = (2, 13, 9, 5, 4, 3, 1, "same")
     x, k = _arrays(case)
     f = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, padding="same", dilation=2, impl="onednn")), (0, 1)))

@@ -158,26 +158,34 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
   });
 }
 
-// The backward passes as per-tap GEMMs (_conv_gemm.h), where oneDNN's own kernel for the pass is not a
-// brgemm one: oneDNN 3.2 (the wheel) has brgemm backward-weights convolutions for AVX-512 and AMX CPUs
-// only (on AVX2-only ones its older direct kernel takes about 3x the forward's time), and for strided
-// convs it runs its older direct jit kernels for both backward passes even on AVX-512.
-// SONNET_JAX_ONEDNN_WGRAD (kernel gradient) and SONNET_JAX_ONEDNN_DGRAD (input gradient), read at each
-// call: "conv" (always oneDNN's convolution), "gemm" (the GEMMs wherever they fit: fp32, no
-// dilation, non-negative pads), "auto" (default: where they fit, both channel counts are >= 16 and
-// oneDNN's kernel for the pass is not a brgemm one).
-bool use_gemm(const char* env_name, const Geometry& g, int64_t bf16, const std::string& conv_impl) {
+// The backward passes as per-tap GEMMs (_conv_gemm.h). SONNET_JAX_ONEDNN_WGRAD (kernel gradient) and
+// SONNET_JAX_ONEDNN_DGRAD (input gradient), read at each call: "conv" (always oneDNN's convolution),
+// "gemm" (the GEMMs wherever they fit: fp32, no dilation, non-negative pads), "auto" (default: where
+// measured faster, below).
+bool gemm_mode(const char* env_name, const Geometry& g, int64_t bf16, bool* forced) {
   const char* env = std::getenv(env_name);
   const std::string mode = env ? env : "auto";
-  if (mode == "conv" || !sonnet::convgemm::fits(g, bf16)) return false;
-  if (mode == "gemm") return true;
-  return g.cin >= 16 && g.cout >= 16 && conv_impl.find("brg") == std::string::npos;
+  *forced = mode != "auto";
+  return mode != "conv" && sonnet::convgemm::fits(g, bf16);
 }
+// auto: the kernel gradient by GEMMs where they fit, oneDNN's backward-weights kernel is not a brgemm
+// one and the channels are >= 16 (stride 1) or >= 32 (strided). oneDNN 3.2 (the wheel) has brgemm
+// backward-weights kernels for AVX-512 and AMX CPUs only; its older direct kernels (jit:avx2, and
+// jit:avx512_core for 3x3 stride-2 convs on AVX-512) took 2.4x the GEMMs' time at the SoNNET's strided
+// 64 -> 32 conv on Zen 5, but less at 32 -> 16 (docs/benchmarks.md).
 bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& impl) {
-  return use_gemm("SONNET_JAX_ONEDNN_WGRAD", g, bf16, impl);
+  bool forced;
+  if (!gemm_mode("SONNET_JAX_ONEDNN_WGRAD", g, bf16, &forced)) return false;
+  if (forced) return true;
+  const bool strided = g.strides[0] > 1 || g.strides[1] > 1;
+  const int64_t least = strided ? 32 : 16;
+  return g.cin >= least && g.cout >= least && impl.find("brg") == std::string::npos;
 }
-bool dgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& impl) {
-  return use_gemm("SONNET_JAX_ONEDNN_DGRAD", g, bf16, impl);
+// auto: the input gradient keeps oneDNN's kernels: the GEMMs were slower than oneDNN's jit:avx512_core
+// for the SoNNET's strided convs on Zen 5 (and than its brgemm kernels at stride 1).
+bool dgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string&) {
+  bool forced;
+  return gemm_mode("SONNET_JAX_ONEDNN_DGRAD", g, bf16, &forced) && forced;
 }
 
 dnnl::convolution_backward_data::primitive_desc bwd_data_pd(const Geometry& g, int64_t bf16) {
