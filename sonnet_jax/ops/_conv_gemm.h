@@ -1,6 +1,6 @@
 // The two backward passes of an fp32 convolution (any stride, no dilation, non-negative pads) as
-// per-tap GEMMs (oneDNN's dnnl_sgemm), for _onednn_conv.cc: where oneDNN's own backward kernels are
-// not its brgemm ones (its older direct jit kernels), these run at GEMM speed. Portable C++17.
+// per-tap GEMMs (oneDNN's dnnl_sgemm), for _onednn_conv.cc, which picks them per pass (SONNET_JAX_ONEDNN_WGRAD
+// / _DGRAD and its `auto` rules) over oneDNN's older direct kernels. Portable C++17.
 //
 // Stride phases. With x zero-padded to xp (pads pt, pl), y[h, w] = sum_ij xp[sh h + i, sw w + j] K[i, j].
 // Tap (i, j) = (sh qi + a, sw qj + b) reads only the phase image (a, b) of xp, P_ab[r, c] =

@@ -7,14 +7,16 @@ gradient. oneDNN's brgemm convolutions (what TensorFlow and so the Keras referen
 at both (the CI benchmark report compares them). The library of FFI handlers (forward, input
 gradient, kernel gradient of each) is built, cached and loaded by :mod:`.native`.
 
-The backward passes of an fp32 conv (any stride, no dilation) run as per-tap GEMMs over bands of
-rows (oneDNN's sgemm, one band per OpenMP thread at a time; ``_conv_gemm.h``) where oneDNN's own
-kernel for the pass is not a brgemm one: its kernel gradient on AVX2-only CPUs with oneDNN 3.2,
-whose older direct kernel takes about 3x the forward's time there, and both backward passes of
-strided convs, for which oneDNN runs its older direct jit kernels on AVX-512 too (docs/models.md).
-``SONNET_JAX_ONEDNN_WGRAD`` (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD`` (input gradient) =
-``auto`` (default) | ``gemm`` (wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always),
-read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape gets here.
+The backward passes of an fp32 conv (any stride, no dilation) can run as per-tap GEMMs over bands of
+rows (oneDNN's sgemm, one band per OpenMP thread at a time; ``_conv_gemm.h``). By default (``auto``)
+the kernel gradient does where oneDNN's own kernel for it is not a brgemm one (channels >= 16 at
+stride 1, >= 32 strided): on AVX2-only CPUs with oneDNN 3.2, whose older direct kernel takes about 3x
+the forward's time there, and for strided convs, whose kernel gradient oneDNN runs with its older
+direct kernel on AVX-512 too; the input gradient keeps oneDNN's kernels, faster where measured
+(docs/models.md). ``SONNET_JAX_ONEDNN_WGRAD`` (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD``
+(input gradient) = ``auto`` (default) | ``gemm`` (wherever the GEMMs fit) | ``conv`` (oneDNN's
+convolution always), read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape
+gets here.
 
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
 dimension (``vmap_method="broadcast_all"``) and run one dense convolution per fold, so per-fold
