@@ -59,6 +59,19 @@ def describe() -> str:
                 + (f"GEMMs (oneDNN's backward-weights convolution here is {impl})" if gemm else f"oneDNN {impl}")
                 + f" [{onednn.WGRAD_ENV}={os.environ.get(onednn.WGRAD_ENV, 'auto')}]"
             )
+        strided = dict(kernel=(3, 3), pads=((0, 0), (0, 0)), stride=(2, 2))
+        for ci, co in ((64, 32), (32, 16)):  # the SoNNET's strided 3x3 convs at w = 2 and 1
+            how = [
+                "GEMMs" if gemm else f"oneDNN {impl}"
+                for gemm, impl in (
+                    plan((90, 173), ci, co, **strided) for plan in (onednn.wgrad_plan, onednn.dgrad_plan)
+                )
+            ]
+            modes = ", ".join(f"{e}={os.environ.get(e, 'auto')}" for e in (onednn.WGRAD_ENV, onednn.DGRAD_ENV))
+            lines.append(
+                f"oneDNN strided 3x3 conv 90 x 173 x {ci} -> {co} (stride 2): kernel gradient {how[0]}, "
+                f"input gradient {how[1]} [{modes}]"
+            )
     else:
         lines.append(f"oneDNN convolution: unavailable ({native.unavailable_reason()})")
     ok, why = onednn.native_bf16()
