@@ -97,7 +97,8 @@ want = conv.conv2d(x, k, impl="lax")
 def run(impl):
     return jax.jit(jax.value_and_grad(lambda x, k: jnp.sum(conv.conv2d(x, k, impl=impl)), (0, 1)))
 runs = {"winograd_native": run("winograd_native"), "onednn": run("onednn")}
-os.environ["SONNET_JAX_ONEDNN_WGRAD"] = "gemm"  # the kernel gradient's own GEMM path and its buffers
+os.environ["SONNET_JAX_ONEDNN_WGRAD"] = "gemm"  # the GEMM backward passes and their buffers
+os.environ["SONNET_JAX_ONEDNN_DGRAD"] = "gemm"
 for name, f in runs.items():
     os.environ["SONNET_JAX_NATIVE_SCRATCH_MB"] = "0.001"  # 1 KB: no call fits
     try:
