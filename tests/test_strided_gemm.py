@@ -24,6 +24,7 @@ CASES = [  # B, H, W, Cin, Cout, kernel, stride, padding
     (3, 12, 9, 5, 4, 1, 2, "valid"),  # the strided 1x1 reduction: three of four phases are zero
     (1, 11, 10, 7, 9, 3, 3, "valid"),
     (3, 8, 7, 3, 2, (3, 1), (2, 1), "same"),  # different strides along H and W
+    (2, 7, 1, 3, 2, 3, 3, "same"),  # one column: a column phase that falls wholly in the padding
 ]
 
 

@@ -77,7 +77,8 @@ inline void gather_phase_row(const Geometry& g, const Phases& p, const float* im
   // the columns c with 0 <= sw c + b - pl < w
   const int64_t off = g.pad_l[1] - b;
   const int64_t c0 = std::min(p.wq, off > 0 ? (off + p.sw - 1) / p.sw : 0);
-  const int64_t c1 = std::max(c0, std::min(p.wq, (g.w - 1 + off) / p.sw + 1));
+  const int64_t last = g.w - 1 + off;  // sw c <= last (none where it is negative: C++ division truncates)
+  const int64_t c1 = last < 0 ? c0 : std::max(c0, std::min(p.wq, last / p.sw + 1));
   std::fill(dst, dst + c0 * cin, 0.f);
   std::fill(dst + c1 * cin, dst + p.wq * cin, 0.f);
   const float* row = img + hin * g.w * cin;
