@@ -248,12 +248,12 @@ def test_a_step_call_of_several_steps_is_that_many_training_steps():
     import numpy as np
 
     from benchmarks import bench_winograd as BW
+    from benchmarks.cases import shape_spec
     from sonnet_jax.models.registry import model_config
-    from sonnet_jax.spec import FeatureSpec
 
-    cfg = model_config("triplet-sonnet", "paper", w=0.5)
-    one, _, _ = BW.prepare_step(cfg, FeatureSpec(), 2, "lax", steps=1)
-    three, _, _ = BW.prepare_step(cfg, FeatureSpec(), 2, "lax", steps=3)
+    cfg, (spec, _) = model_config("triplet-sonnet", "tiny"), shape_spec("tiny")  # small: compiles fast
+    one, _, _ = BW.prepare_step(cfg, spec, 2, "lax", steps=1)
+    three, _, _ = BW.prepare_step(cfg, spec, 2, "lax", steps=3)
     first = float(one())
     losses = [first, float(one()), float(one())]
     assert len(set(losses)) == 3  # the bare step moves: each call is one more step

@@ -290,10 +290,11 @@ lib = ctypes.CDLL(sys.argv[1])
 jax.ffi.register_ffi_target("test_bn_fwd", jax.ffi.pycapsule(lib.SonnetBnReluFwd), platform="cpu")
 y = np.random.default_rng(0).normal(size=(4, 6, 32)).astype(np.float32)
 g, b = np.full(32, 1.5, np.float32), np.full(32, 0.25, np.float32)
+h = np.linspace(-0.5, 0.5, 32).astype(np.float32)  # the conv bias, added before the ReLU
 p = jax.ShapeDtypeStruct((32,), jnp.float32)
 out, mean, var = jax.ffi.ffi_call("test_bn_fwd", (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p))(
-    y, g, b, eps=np.float32(1e-5))
-z = np.maximum(y, 0).reshape(-1, 32)
+    y, h, g, b, eps=np.float32(1e-5))
+z = np.maximum(y + h, 0).reshape(-1, 32)
 want = (z - z.mean(0)) / np.sqrt(z.var(0) + 1e-5) * g + b
 print("err", float(np.abs(np.asarray(out).reshape(-1, 32) - want).max()), lib.sonnet_bnrelu_isa_calls(0))
 """
