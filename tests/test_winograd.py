@@ -841,7 +841,8 @@ def test_native_default_tile_block_follows_the_isa_and_the_channels(monkeypatch)
     assert block("avx2", 64, 64, tile=2) == 36
     if "avx512f" in _FLAGS:
         assert block("avx512", 64, 64) == 36  # measured on a Zen 5 EPYC (wino::choose_tb)
-        assert block("avx512", 32, 32) == 24
+        assert block("avx512", 32, 32) == 36
+        assert block("avx512", 48, 48) == 24
         assert block("avx512", 16, 64) == 24
         assert block("avx512", 32, 32, tile=2) == 36
 

@@ -160,14 +160,15 @@ inline int choose_isa(const char** why) {
 
 // The tiles per block of a call, read at each call: SONNET_JAX_WINOGRAD_TB = N (a positive multiple of the
 // ISA's GEMM register block, 12 rows for AVX-512, 6 for AVX2, at most TB_MAX), else the measured default:
-// F(2x2) 36 (a 2-core Zen 3 EPYC); F(4x4) 36 on the AVX-512 kernels for 64 -> 64 channels and 24 elsewhere
-// (a 2-core Zen 5 EPYC, family 26 model 2: 36 beat 24 by about 8 % at 64 channels, not at 32; 48 was worse
-// at both). 0 with *why set where the setting is refused.
+// F(2x2) 36 (a 2-core Zen 3 EPYC); F(4x4) 36 on the AVX-512 kernels for 64 -> 64 and 32 -> 32 channels and
+// 24 elsewhere (a 2-core Zen 5 EPYC, family 26 model 2: 36 beat 24 by about 8 % per conv at 64 channels;
+// at 32 the w = 1 training step took 0.97x the time with 36; 48 was worse at both). 0 with *why set where
+// the setting is refused.
 constexpr int TB_MAX = 240;
 inline int choose_tb(const Geo& g, int isa, const char** why) {
   const char* env = std::getenv("SONNET_JAX_WINOGRAD_TB");
   if (env == nullptr || !*env) {
-    if (g.m == 4 && isa == ISA_AVX512 && g.ci == 64 && g.co == 64) return 36;
+    if (g.m == 4 && isa == ISA_AVX512 && g.ci == g.co && (g.ci == 64 || g.ci == 32)) return 36;
     return g.m == 2 ? 36 : 24;
   }
   char* end = nullptr;
