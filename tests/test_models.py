@@ -178,16 +178,17 @@ def _maxpool_oracle(x, p):
     return y, grad_to
 
 
+@pytest.mark.parametrize("channels", [3, L.PHASE_POOL_CHANNELS])  # both formulations of the pool
 @pytest.mark.parametrize("pool", [2, 3])
-def test_maxpool_gradient_goes_to_the_first_maximal_element(pool):
+def test_maxpool_gradient_goes_to_the_first_maximal_element(pool, channels):
     """Ties (the zeros after a ReLU), NaN and a cropped edge: forward and gradient against numpy, jitted
     and eager, and under vmap (the folds)."""
     rng = np.random.default_rng(3)
-    x = rng.normal(size=(2, 7, 8, 3)).astype(np.float32)
+    x = rng.normal(size=(2, 7, 8, channels)).astype(np.float32)
     x[0, :3, :3, 0] = 0.0  # a window of ties
     x[1, 1, 1, 1] = np.nan
     x[1, 0, 1, 2] = x[1, 1, 0, 2] = 5.0  # a tie for the maximum
-    g = rng.normal(size=(2, 7 // pool, 8 // pool, 3)).astype(np.float32)
+    g = rng.normal(size=(2, 7 // pool, 8 // pool, channels)).astype(np.float32)
     want_y, to = _maxpool_oracle(x, pool)
     want_dx = np.zeros_like(x)
     for n, i, j, ch in zip(*np.nonzero(to)):

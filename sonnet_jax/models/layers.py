@@ -35,7 +35,26 @@ def maxpool2d(x, pool: int):
     (docs/benchmarks.md)."""
     if pool == 1:
         return x
+    if x.shape[-1] < PHASE_POOL_CHANNELS:
+        return _maxpool_window(x, int(pool))
     return _maxpool(x, int(pool))
+
+
+# Below this many channels the pool takes the argmax over each window's transposed elements instead: at
+# the quick preset's 4 channels, vmapped over 29 folds, the phases made the Triplet-SoNNET step 1.05x and
+# 1.16x slower in two interleaved runs (each phase slice moves 16 bytes per pixel); at the paper's 64
+# channels they made it 1.17x faster (a 2-core Zen 5 EPYC).
+PHASE_POOL_CHANNELS = 16
+
+
+def _maxpool_window(x, p):
+    """The same pool (first maximum, its gradient to it alone) by argmax over each window's p * p elements."""
+    b, h, w, c = x.shape
+    ho, wo = pool_output(h, w, p)
+    x = x[:, : ho * p, : wo * p, :].reshape(b, ho, p, wo, p, c)
+    x = x.transpose(0, 1, 3, 5, 2, 4).reshape(b, ho, wo, c, p * p)
+    first = jnp.argmax(x, axis=-1)[..., None] == jnp.arange(p * p)
+    return jnp.sum(jnp.where(first, x, 0.0), axis=-1)
 
 
 def _phases(x, p):
