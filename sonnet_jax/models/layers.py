@@ -19,6 +19,13 @@ he_normal = jax.nn.initializers.he_normal(in_axis=-2, out_axis=-1)
 glorot_uniform = jax.nn.initializers.glorot_uniform(in_axis=-2, out_axis=-1)
 
 
+# Below this many channels the pool takes the argmax over each window's transposed elements instead: at
+# the quick preset's 4 channels, vmapped over 29 folds, the phases made the Triplet-SoNNET step 1.05x and
+# 1.16x slower in two interleaved runs (each phase slice moves 16 bytes per pixel); at the paper's 64
+# channels they made it 1.17x faster (a 2-core Zen 5 EPYC).
+PHASE_POOL_CHANNELS = 16
+
+
 def maxpool2d(x, pool: int):
     """Keras MaxPooling2D(pool) (strides = pool, 'valid') on NHWC.
 
@@ -31,20 +38,14 @@ def maxpool2d(x, pool: int):
     Not ``jnp.max``, whose gradient is the mask ``x == max(x)``: where XLA CPU computes ``x`` in two
     fusions with different rounding that mask misses and gradient entries vanish (tests/test_models.py
     checks jit against eager). Measured: pool + batch norm forward and backward at the SoNNET's branch-2
-    shape (32 x 90 x 173 x 64) 2.2x faster than the former argmax-over-a-transposed-window version
-    (docs/benchmarks.md)."""
+    shape (32 x 90 x 173 x 64) 2.2x faster than the argmax over each window's transposed elements,
+    which inputs of fewer than PHASE_POOL_CHANNELS channels still take (same output and gradient;
+    docs/models.md)."""
     if pool == 1:
         return x
     if x.shape[-1] < PHASE_POOL_CHANNELS:
         return _maxpool_window(x, int(pool))
     return _maxpool(x, int(pool))
-
-
-# Below this many channels the pool takes the argmax over each window's transposed elements instead: at
-# the quick preset's 4 channels, vmapped over 29 folds, the phases made the Triplet-SoNNET step 1.05x and
-# 1.16x slower in two interleaved runs (each phase slice moves 16 bytes per pixel); at the paper's 64
-# channels they made it 1.17x faster (a 2-core Zen 5 EPYC).
-PHASE_POOL_CHANNELS = 16
 
 
 def _maxpool_window(x, p):
