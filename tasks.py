@@ -39,7 +39,7 @@ PROD_TESTS = (
     "tests/test_ci_guard.py::test_the_tests_compile_at_the_level_asked",
     "tests/test_onednn.py::test_onednn_matches_lax_forward_and_gradients",
     "tests/test_winograd.py::test_native_matches_lax_forward_and_both_gradients",
-    "tests/test_winograd.py::test_native_both_tiles_match_lax",
+    "tests/test_winograd.py::test_native_every_tile_matches_lax",
     "tests/test_winograd.py::test_every_model_conv_matches_lax",
     "tests/test_trainer.py::test_vmap_equals_sequential[False]",
     "tests/test_resume.py::test_same_exec_resume_is_byte_equal",

@@ -26,7 +26,9 @@ Triplet-SoNNET paper step against the reference Keras model, side by side in one
 A row label ``IMPL-avx512`` / ``IMPL-avx2`` (e.g. ``winograd_native-avx2``, in either part) runs IMPL with
 the native Winograd kernels of that ISA (SONNET_JAX_WINOGRAD_ISA, read at each call: the same compiled
 function serves both), a suffix ``-tbN`` with N tiles per block (SONNET_JAX_WINOGRAD_TB, also read at each
-call; ``--tile-blocks 24,36`` adds a conv row ``winograd_native-tbN`` per N); a step row
+call; ``--tile-blocks 24,36`` adds a conv row ``winograd_native-tbN`` per N), a suffix ``-fM`` the output
+tile F(M x M, 3x3) (SONNET_JAX_WINOGRAD_TILE, read when the conv is traced; ``--tiles 4,6`` adds a conv row
+``winograd_native-fM`` per M, e.g. ``--step-impls winograd_native-f4`` a step row); a step row
 ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused batch norm + ReLU would run
 (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0); the rounds rotate which row goes first.
 ``--profile DIR`` then runs each step row once more under ``jax.profiler`` (traces under DIR) and prints
@@ -88,10 +90,11 @@ def _impl_of(label: str) -> tuple[str, dict]:
     """(conv impl, {environment variable: value} the row runs with) of a row label: ``onednn-wconv``
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
     read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
-    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm), a suffix ``-tbN``
-    before it SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
+    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm), a suffix ``-fM``
+    before it SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN`` before that
+    SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
     from sonnet_jax.ops.bnrelu import FUSED_BN_ENV
-    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV, WINOGRAD_TB_ENV
+    from sonnet_jax.ops.onednn import WGRAD_ENV, WINOGRAD_ISA_ENV, WINOGRAD_TB_ENV, WINOGRAD_TILE_ENV
 
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}
@@ -99,6 +102,9 @@ def _impl_of(label: str) -> tuple[str, dict]:
     base, _, last = label.rpartition("-")
     if base and last == XLA_BN:
         env[FUSED_BN_ENV], label = "0", base
+    base, _, last = label.rpartition("-")
+    if base and last[:1] == "f" and last[1:].isdigit():
+        env[WINOGRAD_TILE_ENV], label = last[1:], base
     base, _, last = label.rpartition("-")
     if base and last.startswith("tb") and last[2:].isdigit():
         env[WINOGRAD_TB_ENV], label = last[2:], base
@@ -528,6 +534,7 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--tile-blocks", default="", help="add a native Winograd conv row per tiles-per-block N (e.g. 24,36)"
     )
+    ap.add_argument("--tiles", default="", help="add a native Winograd conv row per output tile M (2, 4, 6; e.g. 4,6)")
     ap.add_argument("--w", default="2,1", help="SoNNET widths of the step part ('' = no step part)")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--step-impls", default="onednn,winograd_native")
@@ -571,7 +578,9 @@ def main(argv=None) -> dict:
         roof,
         a.conv_batch,
         [int(c) for c in split(a.channels)],
-        split(a.conv_impls) + [f"winograd_native-tb{int(n)}" for n in split(a.tile_blocks)],
+        split(a.conv_impls)
+        + [f"winograd_native-tb{int(n)}" for n in split(a.tile_blocks)]
+        + [f"winograd_native-f{int(m)}" for m in split(a.tiles)],
         a.rounds,
         calibrate=not a.no_calibrate,
     )

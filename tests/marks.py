@@ -14,3 +14,7 @@ _BF16, _BF16_WHY = onednn.native_bf16()
 needs_native_bf16 = pytest.mark.skipif(
     not (native.available() and _BF16), reason=f"bf16 needs oneDNN and a CPU with native bf16 ({_BF16_WHY})"
 )
+# the native Winograd kernels: a CPU without AVX2 + FMA may skip; a missing library build (the reason then
+# names oneDNN's extension) fails CI
+_WINO_OK, _WINO_WHY = onednn.winograd_native_support()
+needs_native_winograd = pytest.mark.skipif(not _WINO_OK, reason=f"native Winograd conv unavailable: {_WINO_WHY}")

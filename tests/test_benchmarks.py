@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks import __main__ as bench_main
 from benchmarks import suite
-from tests.marks import needs_onednn
+from tests.marks import needs_native_winograd, needs_onednn
 
 
 @pytest.mark.slow
@@ -196,6 +196,28 @@ def test_winograd_rounds_rotate_and_isa_rows_set_the_kernels(monkeypatch):
     seen = BW._with_env(lambda: os.environ.get(onednn.WINOGRAD_ISA_ENV), env)()
     assert (impl, seen, os.environ.get(onednn.WINOGRAD_ISA_ENV)) == ("winograd_native", "avx2", None)
     assert BW._impl_of("winograd_native") == ("winograd_native", {})
+
+
+@needs_native_winograd
+def test_winograd_tile_rows_compile_their_tile():
+    """A row IMPL-fM (``--tiles``) compiles its convs with the native Winograd tile M, and a row without
+    the suffix with the default; the setting is gone after the row's calls."""
+    import jax.numpy as jnp
+
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.ops import onednn, tuning
+
+    x, k, g = jnp.ones((1, 8, 9, 16)), jnp.ones((3, 3, 16, 16)), jnp.ones((1, 8, 9, 16))
+
+    def tiles(label):
+        impl, env = BW._impl_of(label)
+        text = BW._with_env(lambda: tuning.fwd_bwd(impl).lower(x, k, g).compile().as_text(), env)()
+        return {ln.split("tile = ")[1].split(" ")[0] for ln in text.splitlines() if "sonnet_winograd_" in ln}
+
+    assert tiles("winograd_native-f4") == {"4"}
+    assert tiles("winograd_native-avx2-tb18-f2") == {"2"}
+    assert tiles("winograd_native") == {str(onednn.NATIVE_TILE)}
+    assert onednn.WINOGRAD_TILE_ENV not in os.environ
 
 
 def test_list_prints_the_plan_of_a_size(capsys):

@@ -20,13 +20,12 @@ from sonnet_jax.ops import calibration as CAL
 from sonnet_jax.ops import conv as C
 from sonnet_jax.ops import onednn, tuning
 from sonnet_jax.spec import FeatureSpec
+from tests.marks import needs_native_winograd as needs_native
 from tests.marks import needs_onednn
 
 _NATIVE_OK, _NATIVE_WHY = onednn.winograd_native_support()
-# a CPU without AVX2 + FMA may skip; a missing oneDNN extension (the reason then names it) fails CI
-needs_native = pytest.mark.skipif(not _NATIVE_OK, reason=f"native Winograd conv unavailable: {_NATIVE_WHY}")
 
-TOL = 2e-5  # max |error| / max |reference|: fp32 rounding of F(4x4, 3x3)'s transforms (F(2x2) is ~1e-7)
+TOL = 2e-5  # max |error| / max |reference|: fp32 rounding of F(4x4) and F(6x6, 3x3)'s transforms (F(2x2) is ~1e-7)
 
 
 def _ref(x, k, stride, padding, dilation):
@@ -467,9 +466,9 @@ def test_timed_onednn_conv_work_keeps_the_forward():
 
 
 # ---------------------------------------------------------------------------------------------
-# Native Winograd F(4x4, 3x3) and F(2x2, 3x3) (sonnet_jax/ops/_winograd.h, conv_impl="winograd_native"): the same
-# parity with lax, the vmapped folds, what falls back, what is refused, the "auto" choice (its Keras
-# parity check: tests/test_parity_keras.py)
+# Native Winograd F(6x6, 3x3), F(4x4, 3x3) and F(2x2, 3x3) (sonnet_jax/ops/_winograd.h,
+# conv_impl="winograd_native"): the same parity with lax, the vmapped folds, what falls back, what is
+# refused, the "auto" choice (its Keras parity check: tests/test_parity_keras.py)
 
 TARGET = 'custom_call_target="sonnet_winograd_'
 
@@ -602,19 +601,20 @@ def test_native_kernels_refuse_what_they_cannot_compute():
     x, k = jnp.ones((1, 5, 5, 16)), jnp.ones((3, 3, 16, 16))
     with pytest.raises(Exception, match="output size does not match"):
         jax.block_until_ready(onednn._conv(x, k, geom, (4, 5)))
-    with pytest.raises(Exception, match="the tile is not 2 or 4"):
+    with pytest.raises(Exception, match="the tile is not 2, 4 or 6"):
         jax.block_until_ready(onednn._conv(x, k, geom[:-1] + (3,), (5, 5)))
     with pytest.raises(ValueError, match="pads 0..2"):
         onednn.winograd_conv(x, k, ((3, 0), (1, 1)), (6, 5))
-    with pytest.raises(ValueError, match="tile must be 2 or 4"):
+    with pytest.raises(ValueError, match="tile must be 2, 4 or 6"):
         onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (5, 5), tile=3)
 
 
 @needs_native
-@pytest.mark.parametrize("tile", [2, 4])
+@pytest.mark.parametrize("tile", [2, 4, 6])
 @pytest.mark.parametrize("hw,padding", [((9, 13), "same"), ((10, 7), "valid"), ((1, 1), "same"), ((6, 9), "same")])
-def test_native_both_tiles_match_lax(tile, hw, padding):
-    """F(2x2, 3x3) and F(4x4, 3x3) (tile 4 is what conv_impl="winograd_native" runs), crops of both."""
+def test_native_every_tile_matches_lax(tile, hw, padding):
+    """F(2x2, 3x3), F(4x4, 3x3) and F(6x6, 3x3) (onednn.NATIVE_TILE is what conv_impl="winograd_native"
+    runs), crops of each."""
     rng = np.random.default_rng(tile)
     x = jnp.asarray(rng.normal(size=(2, *hw, 16)), jnp.float32)
     k = jnp.asarray(rng.normal(size=(3, 3, 16, 32)) / 12, jnp.float32)
@@ -628,6 +628,28 @@ def test_native_both_tiles_match_lax(tile, hw, padding):
     want = jax.grad(lambda x, k: jnp.vdot(_ref(x, k, (1, 1), padding, (1, 1)), g), (0, 1))(x, k)
     _close(got[0], want[0], f"F({tile}) input gradient")
     _close(got[1], want[1], f"F({tile}) kernel gradient")
+
+
+@needs_native
+def test_native_tile_setting_picks_the_compiled_tile(monkeypatch):
+    """SONNET_JAX_WINOGRAD_TILE, read when a conv is traced, is the tile attribute of all three compiled
+    passes (unset: onednn.NATIVE_TILE); a value outside 2, 4, 6 fails the trace naming the setting."""
+    x, k, g = jnp.ones((1, 8, 9, 16)), jnp.ones((3, 3, 16, 32)), jnp.ones((1, 8, 9, 32))
+
+    def tiles():
+        text = _compiled(tuning.fwd_bwd("winograd_native"), x, k, g)
+        lines = [ln for ln in text.splitlines() if TARGET in ln]
+        assert len(lines) == 3
+        return {int(ln.split("tile = ")[1].split(" ")[0]) for ln in lines}
+
+    monkeypatch.delenv(onednn.WINOGRAD_TILE_ENV, raising=False)
+    assert tiles() == {onednn.NATIVE_TILE}
+    for tile in (2, 4, 6):
+        monkeypatch.setenv(onednn.WINOGRAD_TILE_ENV, str(tile))
+        assert tiles() == {tile}
+    monkeypatch.setenv(onednn.WINOGRAD_TILE_ENV, "8")
+    with pytest.raises(ValueError, match="SONNET_JAX_WINOGRAD_TILE must be one of 2, 4, 6; got '8'"):
+        C.conv2d(x, k, impl="winograd_native")
 
 
 def test_native_on_a_cpu_without_avx2_is_refused_by_name(tmp_path, monkeypatch):
@@ -805,11 +827,11 @@ def _native_isa_ok(isa):
 
 
 @needs_native
-@pytest.mark.parametrize("tile", [4, 2])
+@pytest.mark.parametrize("tile", [6, 4, 2])
 @pytest.mark.parametrize("isa,tb", TILE_BLOCKS, ids=lambda v: str(v))
 def test_native_every_tile_block_matches_lax(monkeypatch, isa, tb, tile):
-    """(2, 18, 35) at F(4x4) is 90 tiles, at F(2x2) 324: a last block cut short by every block size but 6
-    and 18, and one block of 240 that is not full."""
+    """(2, 18, 35) at F(6x6) is 36 tiles, at F(4x4) 90, at F(2x2) 324: a last block cut short by most
+    block sizes, and one block of 240 that is not full."""
     if not _native_isa_ok(isa):
         pytest.skip(f"the CPU lacks AVX-512F: the {isa} kernels cannot run here")
     monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, isa)
@@ -830,7 +852,7 @@ def test_native_every_tile_block_matches_lax(monkeypatch, isa, tb, tile):
 def test_native_default_tile_block_follows_the_isa_and_the_channels(monkeypatch):
     monkeypatch.delenv(onednn.WINOGRAD_TB_ENV, raising=False)
 
-    def block(isa, cin, cout, tile=4):
+    def block(isa, cin, cout, tile=4):  # F(4x4): its block depends on the channels
         monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, isa)
         x, k = jnp.ones((1, 8, 8, cin)), jnp.ones((3, 3, cin, cout))
         jax.block_until_ready(onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (8, 8), tile=tile))
@@ -839,12 +861,16 @@ def test_native_default_tile_block_follows_the_isa_and_the_channels(monkeypatch)
     assert block("avx2", 64, 64) == 24
     assert block("avx2", 32, 32) == 24
     assert block("avx2", 64, 64, tile=2) == 36
+    assert block("avx2", 64, 64, tile=6) == 36
+    assert block("avx2", 16, 48, tile=6) == 36
     if "avx512f" in _FLAGS:
         assert block("avx512", 64, 64) == 36  # measured on a Zen 5 EPYC (wino::choose_tb)
         assert block("avx512", 32, 32) == 36
         assert block("avx512", 48, 48) == 24
         assert block("avx512", 16, 64) == 24
         assert block("avx512", 32, 32, tile=2) == 36
+        assert block("avx512", 64, 64, tile=6) == 36
+        assert block("avx512", 16, 64, tile=6) == 36
 
 
 @needs_native
@@ -877,7 +903,7 @@ def test_native_scratch_is_sized_from_the_tile_block(monkeypatch):
     """16 tiles of 64 -> 64 channels under a 3 MB scratch cap: blocks of 12 take the kernel's 0.6 MB and
     two threads' 0.2 MB of V and M, one block of 240 takes 4.4 MB and is refused."""
     x, k = jnp.ones((1, 16, 16, 64)), jnp.ones((3, 3, 64, 64))
-    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (16, 16)))
+    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (16, 16), tile=4))
     monkeypatch.setenv(onednn.WINOGRAD_ISA_ENV, "avx2")
     monkeypatch.setenv("SONNET_JAX_NATIVE_SCRATCH_MB", "3")
     monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, "12")

@@ -1,4 +1,4 @@
-// Winograd F(m x m, 3x3) convolutions, m = 2 or 4 (forward, input gradient, kernel gradient), fp32,
+// Winograd F(m x m, 3x3) convolutions, m = 2, 4 or 6 (forward, input gradient, kernel gradient), fp32,
 // one image batch: x (N, H, W, Ci) NHWC, kernel (3, 3, Ci, Co) HWIO, y (N, Ho, Wo, Co), stride 1,
 // any top/left pads (rows and columns outside the image read as zero). Included by
 // _winograd_ffi.cc, which exposes it as XLA FFI handlers (conv impl "winograd_native",
@@ -30,7 +30,7 @@ namespace wino {
 
 struct Geo {
   int64_t n, h, w, ci, co, ho, wo, pt, pl;  // input n x h x w x ci, output n x ho x wo x co, pads top/left
-  int m;                                    // output tile size: 2 or 4
+  int m;                                    // output tile size: 2, 4 or 6
   int tbk = 0;                              // tiles per block (choose_tb); 0: the default of m
   int64_t th() const { return (ho + m - 1) / m; }
   int64_t tw() const { return (wo + m - 1) / m; }
@@ -39,8 +39,10 @@ struct Geo {
   int points() const { return a() * a(); }
   // tiles per block: the block's V and M stay in L2; the caller sets tbk (choose_tb) before it sizes the
   // threads' scratch (work_floats), which the kernels then cut with the same tb()
-  int tb() const { return tbk > 0 ? tbk : m == 2 ? 36 : 24; }
-  size_t work_floats() const { return (size_t)points() * tb() * (ci + co); }  // one thread's V and M
+  int tb() const { return tbk > 0 ? tbk : m == 4 ? 24 : 36; }
+  int64_t vstride() const { return (int64_t)tb() * ci; }  // floats between the point planes of V
+  int64_t mstride() const { return (int64_t)tb() * co; }  // and of M
+  size_t work_floats() const { return (size_t)points() * (vstride() + mstride()); }  // one thread's V and M
 };
 
 inline void tile_of(const Geo& g, int64_t id, int64_t* b, int64_t* ty, int64_t* tx) {
@@ -56,17 +58,24 @@ inline const double* gmat(int m) {
   static const double g4[6 * 3] = {1. / 4,  0,        0,       -1. / 6, -1. / 6, -1. / 6,
                                    -1. / 6, 1. / 6,   -1. / 6, 1. / 24, 1. / 12, 1. / 6,
                                    1. / 24, -1. / 12, 1. / 6,  0,       0,       1};
-  return m == 2 ? g2 : g4;
+  // F(6, 3), the points 0, 1, -1, 2, -2, 1/2, -1/2 and infinity (Lavin and Gray 2016; NNPACK's 8x8 tiles)
+  static const double g6[8 * 3] = {1,          0,          0,         -2. / 9,   -2. / 9,  -2. / 9,
+                                   -2. / 9,    2. / 9,     -2. / 9,   1. / 90,   1. / 45,  2. / 45,
+                                   1. / 90,    -1. / 45,   2. / 45,   32. / 45,  16. / 45, 8. / 45,
+                                   32. / 45,   -16. / 45,  8. / 45,   0,         0,        1};
+  return m == 2 ? g2 : m == 4 ? g4 : g6;
 }
 
-// U[p][i][o] = (G k G^T)[p] of k[a][b][ci][co]; flip: of k[2-a][2-b][o][i] (the input gradient's kernel)
-inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, int m, float* U) {
+// U[p][i][o] = (G k G^T)[p] of k[a][b][ci][co]; flip: of k[2-a][2-b][o][i] (the input gradient's kernel),
+// on nth threads (F(6x6) at 64 -> 64 channels: 2 ms of a 26 ms forward on one thread)
+inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, int m, float* U, int nth) {
   const int a = m + 2;
   const double* G = gmat(m);
   const int64_t CI = flip ? co : ci, CO = flip ? ci : co;
+#pragma omp parallel for schedule(static) num_threads(nth)
   for (int64_t i = 0; i < CI; i++)
     for (int64_t o = 0; o < CO; o++) {
-      double kk[3][3], u[6][3];
+      double kk[3][3], u[8][3];
       for (int r = 0; r < 3; r++)
         for (int s = 0; s < 3; s++)
           kk[r][s] = flip ? k[(((2 - r) * 3 + (2 - s)) * ci + o) * co + i] : k[((r * 3 + s) * ci + i) * co + o];
@@ -86,7 +95,7 @@ inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk
   const double* G = gmat(m);
 #pragma omp parallel for schedule(static) num_threads(nth)
   for (int64_t e = 0; e < S; e++) {
-    double u[6][6], v[3][6];
+    double u[8][8], v[3][8];
     for (int p = 0; p < a * a; p++) {
       double s = 0;
       for (int t = 0; t < nth; t++) s += dU[(size_t)t * UC + (int64_t)p * S + e];
@@ -169,7 +178,7 @@ inline int choose_tb(const Geo& g, int isa, const char** why) {
   const char* env = std::getenv("SONNET_JAX_WINOGRAD_TB");
   if (env == nullptr || !*env) {
     if (g.m == 4 && isa == ISA_AVX512 && g.ci == g.co && (g.ci == 64 || g.ci == 32)) return 36;
-    return g.m == 2 ? 36 : 24;
+    return g.m == 4 ? 24 : 36;
   }
   char* end = nullptr;
   const long v = std::strtol(env, &end, 10);
@@ -190,9 +199,13 @@ inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa,
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
   if (isa == ISA_AVX512)
-    g.m == 4 ? avx512::fwd_t<4>(g, x, U, y, nth, work) : avx512::fwd_t<2>(g, x, U, y, nth, work);
+    g.m == 6   ? avx512::fwd_t<6>(g, x, U, y, nth, work)
+    : g.m == 4 ? avx512::fwd_t<4>(g, x, U, y, nth, work)
+               : avx512::fwd_t<2>(g, x, U, y, nth, work);
   else
-    g.m == 4 ? avx2::fwd_t<4>(g, x, U, y, nth, work) : avx2::fwd_t<2>(g, x, U, y, nth, work);
+    g.m == 6   ? avx2::fwd_t<6>(g, x, U, y, nth, work)
+    : g.m == 4 ? avx2::fwd_t<4>(g, x, U, y, nth, work)
+               : avx2::fwd_t<2>(g, x, U, y, nth, work);
 }
 
 // The floats wgrad's per-thread accumulators take: nth * a^2 * ci * co.
@@ -204,9 +217,13 @@ inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int 
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
   if (isa == ISA_AVX512)
-    g.m == 4 ? avx512::wgrad_t<4>(g, x, dy, dU, nth, work) : avx512::wgrad_t<2>(g, x, dy, dU, nth, work);
+    g.m == 6   ? avx512::wgrad_t<6>(g, x, dy, dU, nth, work)
+    : g.m == 4 ? avx512::wgrad_t<4>(g, x, dy, dU, nth, work)
+               : avx512::wgrad_t<2>(g, x, dy, dU, nth, work);
   else
-    g.m == 4 ? avx2::wgrad_t<4>(g, x, dy, dU, nth, work) : avx2::wgrad_t<2>(g, x, dy, dU, nth, work);
+    g.m == 6   ? avx2::wgrad_t<6>(g, x, dy, dU, nth, work)
+    : g.m == 4 ? avx2::wgrad_t<4>(g, x, dy, dU, nth, work)
+               : avx2::wgrad_t<2>(g, x, dy, dU, nth, work);
   kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
 }
 

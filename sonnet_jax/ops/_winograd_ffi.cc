@@ -7,7 +7,7 @@
 //
 // Layout and attributes as for the oneDNN handlers (_onednn_conv.cc): x (G..., N, H, W, Cin) NHWC,
 // kernel (G..., 3, 3, Cin, Cout) HWIO, y (G..., N, Ho, Wo, Cout), one convolution per group; stride,
-// pad_lo, pad_hi, dilation (two int64 each), tile (2 or 4). Every handler returns an ffi::Error for
+// pad_lo, pad_hi, dilation (two int64 each), tile (2, 4 or 6). Every handler returns an ffi::Error for
 // what it cannot do (a geometry that does not fit, a CPU without AVX2 + FMA, an allocation that
 // fails): no exception leaves it.
 #include <chrono>
@@ -38,7 +38,7 @@ bool cpu_has_avx2_fma() {
   return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 }
 
-// Winograd F(m x m, 3x3), m = 2 or 4: 3x3 kernels, stride 1, no dilation, fp32, channels in
+// Winograd F(m x m, 3x3), m = 2, 4 or 6: 3x3 kernels, stride 1, no dilation, fp32, channels in
 // multiples of 16, pads 0..2, on a CPU with AVX-512F or AVX2 + FMA (wino::choose_isa: *isa gets the
 // one this call runs); anything else is refused here (the Python side sends only what fits:
 // onednn.winograd_native_fits).
@@ -46,7 +46,7 @@ const char* wino_refusal(const Geometry& g, int64_t tile, int* isa) {
   if (!cpu_has_avx2_fma()) return "the CPU lacks AVX2 + FMA";
   const char* why = nullptr;
   if (!(*isa = wino::choose_isa(&why))) return why;
-  if (tile != 2 && tile != 4) return "the tile is not 2 or 4";
+  if (tile != 2 && tile != 4 && tile != 6) return "the tile is not 2, 4 or 6";
   if (g.kh != 3 || g.kw != 3) return "the kernel is not 3x3";
   if (g.strides[0] != 1 || g.strides[1] != 1 || g.dil[0] != 0 || g.dil[1] != 0) return "stride or dilation is not 1";
   if (g.cin % 16 || g.cout % 16) return "channels are not multiples of 16";
@@ -89,7 +89,7 @@ ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const
   std::vector<float> U = sc.floats((size_t)wg.points() * g.cin * g.cout);
   std::vector<float> work = sc.floats((size_t)team.size() * wg.work_floats());
   for (int64_t i = 0; i < g.groups; ++i) {
-    wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, flip, wg.m, U.data());
+    wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, flip, wg.m, U.data(), team.size());
     wino::fwd(wg, in + i * in_size, U.data(), out + i * out_size, isa, team.size(), work.data());
   }
   return ffi::Error::Success();

@@ -114,6 +114,24 @@ inline void bt<4>(const vf* d, vf* u) {
   u[4] = vsub(r, s);
   u[5] = vfmadd(c4, d[1], vfnmadd(c5, d[3], d[5]));
 }
+template <>
+inline void bt<6>(const vf* d, vf* u) {  // B^T of F(6, 3), the even and odd halves of each row pair
+  const vf c025 = vset1(.25f), c05 = vset1(.5f), c125 = vset1(1.25f), c2 = vset1(2.f), c25 = vset1(2.5f),
+           c4 = vset1(4.f), c425 = vset1(4.25f), c5 = vset1(5.f), c525 = vset1(5.25f);
+  u[0] = vfmadd(c525, vsub(d[4], d[2]), vsub(d[0], d[6]));
+  u[7] = vfmadd(c525, vsub(d[3], d[5]), vsub(d[7], d[1]));
+  vf e = vfnmadd(c425, d[4], vadd(d[2], d[6])), o = vfnmadd(c425, d[3], vadd(d[1], d[5]));
+  u[1] = vadd(e, o);
+  u[2] = vsub(e, o);
+  e = vfnmadd(c125, d[4], vfmadd(c025, d[2], d[6]));
+  o = vfmadd(c2, d[5], vfnmadd(c25, d[3], vmul(c05, d[1])));
+  u[3] = vadd(e, o);
+  u[4] = vsub(e, o);
+  e = vfnmadd(c5, d[4], vfmadd(c4, d[2], d[6]));
+  o = vfmadd(c05, d[5], vfnmadd(c25, d[3], vmul(c2, d[1])));
+  u[5] = vadd(e, o);
+  u[6] = vsub(e, o);
+}
 // A^T v (output: a -> m)
 template <int m>
 inline void at(const vf* v, vf* y);
@@ -131,6 +149,19 @@ inline void at<4>(const vf* v, vf* y) {
   y[1] = vfmadd(c2, d34, d12);
   y[2] = vfmadd(c4, s34, s12);
   y[3] = vadd(vfmadd(c8, d34, d12), v[5]);
+}
+template <>
+inline void at<6>(const vf* v, vf* y) {
+  const vf c2 = vset1(2.f), c4 = vset1(4.f), c8 = vset1(8.f), c16 = vset1(16.f), c32 = vset1(32.f);
+  const vf h2 = vset1(.5f), h4 = vset1(.25f), h8 = vset1(.125f), h16 = vset1(.0625f), h32 = vset1(.03125f);
+  const vf s12 = vadd(v[1], v[2]), d12 = vsub(v[1], v[2]), s34 = vadd(v[3], v[4]), d34 = vsub(v[3], v[4]);
+  const vf s56 = vadd(v[5], v[6]), d56 = vsub(v[5], v[6]);
+  y[0] = vadd(vadd(v[0], s12), vadd(s34, s56));
+  y[1] = vfmadd(h2, d56, vfmadd(c2, d34, d12));
+  y[2] = vfmadd(h4, s56, vfmadd(c4, s34, s12));
+  y[3] = vfmadd(h8, d56, vfmadd(c8, d34, d12));
+  y[4] = vfmadd(h16, s56, vfmadd(c16, s34, s12));
+  y[5] = vadd(vfmadd(h32, d56, vfmadd(c32, d34, d12)), v[7]);
 }
 // A e (the transposed output transform, for dL/dy: m -> a)
 template <int m>
@@ -154,12 +185,30 @@ inline void ae<4>(const vf* e, vf* v) {
   v[4] = vsub(q02, q13);
   v[5] = e[3];
 }
+template <>
+inline void ae<6>(const vf* e, vf* v) {
+  const vf c2 = vset1(2.f), c4 = vset1(4.f), c8 = vset1(8.f), c16 = vset1(16.f), c32 = vset1(32.f);
+  const vf h2 = vset1(.5f), h4 = vset1(.25f), h8 = vset1(.125f), h16 = vset1(.0625f), h32 = vset1(.03125f);
+  vf E = vadd(vadd(e[0], e[2]), e[4]), O = vadd(vadd(e[1], e[3]), e[5]);
+  v[0] = e[0];
+  v[1] = vadd(E, O);
+  v[2] = vsub(E, O);
+  E = vfmadd(c16, e[4], vfmadd(c4, e[2], e[0]));
+  O = vfmadd(c32, e[5], vfmadd(c8, e[3], vmul(c2, e[1])));
+  v[3] = vadd(E, O);
+  v[4] = vsub(E, O);
+  E = vfmadd(h16, e[4], vfmadd(h4, e[2], e[0]));
+  O = vfmadd(h32, e[5], vfmadd(h8, e[3], vmul(h2, e[1])));
+  v[5] = vadd(E, O);
+  v[6] = vsub(E, O);
+  v[7] = e[5];
+}
 
 // V[p][t][c] = (B^T d B)[p] for the tiles t0 .. t0 + nt of x (zero outside the image)
 template <int m>
 inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, float* V) {
   constexpr int a = m + 2;
-  const int64_t C = g.ci, ps = (int64_t)g.tb() * C;
+  const int64_t C = g.ci, ps = g.vstride();
   const vf z = vzero();
   for (int t = 0; t < nt; t++) {
     int64_t b, ty, tx;
@@ -195,7 +244,7 @@ inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, fl
 template <int m, bool STREAM>
 inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, float* y) {
   constexpr int a = m + 2;
-  const int64_t C = g.co, ps = (int64_t)g.tb() * C;
+  const int64_t C = g.co, ps = g.mstride();
   for (int t = 0; t < nt; t++) {
     int64_t b, ty, tx;
     tile_of(g, t0 + t, &b, &ty, &tx);
@@ -229,7 +278,7 @@ inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, f
 template <int m>
 inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int nt, float* dM) {
   constexpr int a = m + 2;
-  const int64_t C = g.co, ps = (int64_t)g.tb() * C;
+  const int64_t C = g.co, ps = g.mstride();
   const vf z = vzero();
   for (int t = 0; t < nt; t++) {
     int64_t b, ty, tx;
@@ -266,7 +315,7 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
 #pragma omp parallel num_threads(nth)
   {
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
-    float* M = V + (size_t)P * TB * g.ci;
+    float* M = V + (size_t)P * g.vstride();
     // dynamic: a thread that XLA's other work (a fusion on the same cores) slows down takes fewer blocks;
     // each block writes its own output tiles, so the result does not depend on who took which
 #pragma omp for schedule(dynamic, 1)
@@ -275,8 +324,8 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
       const int nt = (int)std::min<int64_t>(TB, T - t0);
       input_transform<m>(g, x, t0, nt, V);
       for (int p = 0; p < P; p++)
-        gemm<false>(nt, g.co, g.ci, V + (int64_t)p * TB * g.ci, g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
-                    M + (int64_t)p * TB * g.co, g.co);
+        gemm<false>(nt, g.co, g.ci, V + (int64_t)p * g.vstride(), g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
+                    M + (int64_t)p * g.mstride(), g.co);
       if (stream)
         output_transform<m, true>(g, M, t0, nt, y);
       else
@@ -294,7 +343,7 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
 #pragma omp parallel num_threads(nth)
   {
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
-    float* M = V + (size_t)P * TB * g.ci;
+    float* M = V + (size_t)P * g.vstride();
     float* acc = dU + (size_t)omp_get_thread_num() * UC;
     // static: each thread sums the same blocks at every call, so the kernel gradient is reproducible
 #pragma omp for schedule(static)
@@ -304,7 +353,7 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
       input_transform<m>(g, x, t0, nt, V);
       grad_output_transform<m>(g, dy, t0, nt, M);
       for (int p = 0; p < P; p++)
-        gemm<true>(g.ci, g.co, nt, V + (int64_t)p * TB * g.ci, 1, g.ci, M + (int64_t)p * TB * g.co, g.co,
+        gemm<true>(g.ci, g.co, nt, V + (int64_t)p * g.vstride(), 1, g.ci, M + (int64_t)p * g.mstride(), g.co,
                    acc + (int64_t)p * S, g.co);
     }
   }

@@ -1,5 +1,5 @@
 """The native convolutions as XLA FFI custom calls: oneDNN's (``exec.conv_impl="onednn"``) and the
-native Winograd F(4x4, 3x3) kernels (``"winograd_native"``).
+native Winograd F(6x6, 3x3) kernels (``"winograd_native"``).
 
 XLA CPU hands convolutions to YNNPACK, which runs the SoNNET's wide 3x3 convs well below the
 matmul roofline inside a training step and differentiates them through a much slower kernel
@@ -39,9 +39,26 @@ from sonnet_jax.hostenv import CPUINFO, cpu_flags
 from .native import TARGETS, lib, library_reason, loaded
 
 WINOGRAD_CHANNELS = 16  # the native Winograd kernels take channel counts in multiples of this
-# conv impl "winograd_native" runs F(4x4, 3x3): measured 1.6x faster than F(2x2, 3x3) per conv at the
-# paper window (2-core Zen 3 EPYC), at about 1e-5 relative fp32 error instead of 1e-6
-NATIVE_TILE = 4
+# conv impl "winograd_native" runs F(6x6, 3x3): 64 multiplications per 36 outputs against F(4x4)'s 36 per
+# 16, at about 1e-5 relative fp32 error (F(4x4) about 5e-6, F(2x2) 1e-7). Measured on a 2-core Zen 5 EPYC
+# (family 26 model 2), B = 32 at the paper window, 64 -> 64 channels: the forward 0.87x and the kernel
+# gradient 0.90x the time of F(4x4); the w = 2 training step 0.96x (docs/models.md). F(4x4) was 1.6x
+# faster than F(2x2) (a 2-core Zen 3 EPYC).
+NATIVE_TILE = 6
+NATIVE_TILES = (2, 4, 6)
+# The native Winograd output tile m, read when a conv is traced (the tile is part of the compiled call):
+# 2, 4 or 6; unset, NATIVE_TILE. A value outside NATIVE_TILES fails the trace with a ValueError naming it.
+WINOGRAD_TILE_ENV = "SONNET_JAX_WINOGRAD_TILE"
+
+
+def native_tile() -> int:
+    """The output tile of a native Winograd conv traced now (WINOGRAD_TILE_ENV, else NATIVE_TILE)."""
+    v = os.environ.get(WINOGRAD_TILE_ENV, "").strip()
+    if not v:
+        return NATIVE_TILE
+    if v not in tuple(str(t) for t in NATIVE_TILES):
+        raise ValueError(f"{WINOGRAD_TILE_ENV} must be one of {', '.join(map(str, NATIVE_TILES))}; got {v!r}")
+    return int(v)
 
 
 def native_bf16(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
@@ -233,7 +250,8 @@ def winograd_isa_calls() -> dict:
 
 # The native Winograd kernels' tiles per block, read by the library at each call: a positive multiple of the
 # GEMM register block (12 rows on the AVX-512 kernels, 6 on the AVX2 ones), at most 240; unset, the measured
-# default (36 for the AVX-512 kernels' 64 -> 64 channel F(4x4) convs, 24 for the other F(4x4), 36 for F(2x2)).
+# default (36 for F(6x6) and F(2x2); for F(4x4) 36 on the AVX-512 kernels' 64 -> 64 and 32 -> 32 channel
+# convs, 24 for the others).
 # A value the library refuses fails the call with an error that names it.
 WINOGRAD_TB_ENV = "SONNET_JAX_WINOGRAD_TB"
 
@@ -268,14 +286,16 @@ def winograd_native_fits(kernel_shape, stride, dilation) -> bool:
     )
 
 
-def winograd_conv(x, kernel, pads, out_hw, tile: int = NATIVE_TILE):
+def winograd_conv(x, kernel, pads, out_hw, tile: int | None = None):
     """NHWC x HWIO (3x3, stride 1) -> NHWC convolution by native Winograd F(m x m, 3 x 3), m = ``tile``
-    (``_winograd.h``): 4x (m = 4) or 2.25x (m = 2) fewer multiplications than direct convolution
+    (``_winograd.h``): 5.06x (m = 6), 4x (m = 4) or 2.25x (m = 2) fewer multiplications than direct convolution
     in the forward, the input gradient and the kernel gradient. ``pads`` ((top, bottom), (left,
     right)) each 0..2, e.g. Keras "same" (1, 1) and "valid" (0, 0). ValueError where the CPU or the
-    shape does not fit (:func:`winograd_native_support`, :func:`winograd_native_fits`)."""
-    if tile not in (2, 4):
-        raise ValueError(f"native Winograd tile must be 2 or 4, got {tile!r}")
+    shape does not fit (:func:`winograd_native_support`, :func:`winograd_native_fits`). ``tile`` None:
+    :func:`native_tile`."""
+    tile = native_tile() if tile is None else tile
+    if tile not in NATIVE_TILES:
+        raise ValueError(f"native Winograd tile must be 2, 4 or 6, got {tile!r}")
     ok, why = winograd_native_support()
     if not ok:
         raise ValueError(f"conv impl 'winograd_native' cannot run here: {why}")
