@@ -14,8 +14,9 @@ def winograd_lines() -> list[str]:
     from sonnet_jax.ops import calibration, conv, onednn, tuning
 
     ok, why = onednn.winograd_native_support()
+    m = onednn.native_tile()
     out = [
-        f"native Winograd F(4x4, 3x3) convolution (conv_impl 'winograd_native'): {'runs' if ok else 'refused'} ({why})"
+        f"native Winograd F({m}x{m}, 3x3) convolution (conv_impl 'winograd_native'): {'runs' if ok else 'refused'} ({why})"
     ]
     for hw, cin, cout in tuning.PAPER_SHAPES:
         shape = (1, *hw, cin)

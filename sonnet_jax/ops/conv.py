@@ -19,7 +19,7 @@ Implementations (``impl``, :data:`sonnet_jax.ops.IMPLS`):
 - the native kernels, XLA FFI custom calls (:mod:`.onednn`; the library is built explicitly:
   ``sonnet-jax env --build``, or a training command's first use):
   ``"onednn"``: oneDNN's convolutions (forward, input and kernel gradient; one dense conv per fold
-  under vmap); ``"winograd_native"``: Winograd F(4x4, 3x3) in native AVX2 / AVX-512 code for 3x3
+  under vmap); ``"winograd_native"``: Winograd F(6x6, 3x3) in native AVX2 / AVX-512 code for 3x3
   stride-1 undilated convs with channels in multiples of 16 (any other conv falls back to what
   "auto" picks for it without Winograd); refused on a CPU without AVX2 + FMA.
 - ``"auto"``: per backend and shape (:func:`resolve_impl`): off CPU ``"lax"``; on CPU
