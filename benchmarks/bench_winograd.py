@@ -305,6 +305,50 @@ def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print) -> lis
     return rows
 
 
+def _eqn_flops(eqn) -> float:
+    """Multiply-add FLOPs (2 per MAC) of a conv or matmul jaxpr equation, as direct computation does them."""
+    name = eqn.primitive.name
+    if name == "conv_general_dilated":
+        dn = eqn.params["dimension_numbers"]
+        k = eqn.invars[1].aval.shape
+        window = int(np.prod([k[d] for d in dn.rhs_spec[2:]]))
+        cin = k[dn.rhs_spec[1]]
+        return 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * window * cin
+    if name == "dot_general":
+        (lc, _), _ = eqn.params["dimension_numbers"]
+        a = eqn.invars[0].aval.shape
+        return 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * float(np.prod([a[d] for d in lc]))
+    return 0.0
+
+
+def _jaxpr_flops(jaxpr) -> float:
+    import jax
+
+    tot = 0.0
+    for eqn in jaxpr.eqns:
+        tot += _eqn_flops(eqn)
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            tot += _jaxpr_flops(sub)
+    return tot
+
+
+def step_direct_flops(cfg, spec, B) -> float:
+    """FLOPs of one Triplet-SoNNET training step as direct convolution computes it: three times (the
+    forward, the input gradient, the kernel gradient) the convs and matmuls of the forward, counted from
+    its jaxpr with lax convs (the "effective GFLOP/s" of a step row)."""
+    import jax
+
+    from benchmarks.bench_models import make_batch
+    from sonnet_jax.models.registry import get_model
+    from sonnet_jax.ops.conv import ConvSpec
+
+    model, conv = get_model("triplet-sonnet"), ConvSpec("lax")
+    v = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), cfg, spec, conv=conv))
+    batch, _ = make_batch(spec, B, 0)
+    fwd = jax.make_jaxpr(lambda v, b: model.apply(v, b, cfg=cfg, spec=spec, train=False, conv=conv)[0])(v, batch)
+    return 3.0 * _jaxpr_flops(fwd.jaxpr)
+
+
 def prepare_step(cfg, spec, B, impl, steps: int = 1):
     """One compiled Triplet-SoNNET training program of ``steps`` steps (a ``lax.scan``, as the trainer's
     default epoch driver runs them; 1: the bare step) -> (run, compile seconds, compiled); impl "auto" =
@@ -355,10 +399,13 @@ def step_part(
     log=print,
     profile=None,
     steps_per_call=STEPS_PER_CALL,
+    peak=None,
 ) -> list[dict]:
-    """Rows {w, impl, batch, steps_per_call, s_per_step (median), times (per step), vs_keras} of the
-    paper-shape training step. Each timed call runs ``steps_per_call`` steps: one program of that many
-    (a ``lax.scan``, as the trainer's epoch runs them), and as many ``train_on_batch`` calls of Keras.
+    """Rows {w, impl, batch, steps_per_call, s_per_step (median), times (per step), vs_keras, direct_gflop,
+    eff_gflops, pct_peak} of the paper-shape training step (effective GFLOP/s: :func:`step_direct_flops`
+    over the median step time; ``peak``: the FMA peak in GFLOP/s, for % peak). Each timed call runs
+    ``steps_per_call`` steps: one program of that many (a ``lax.scan``, as the trainer's epoch runs
+    them), and as many ``train_on_batch`` calls of Keras.
     With ``profile`` (a directory), each row's program is then run once more under ``jax.profiler``
     (benchmarks/opprofile.py) and the row gets "profile": where its time went, per part of a step."""
     from benchmarks.bench_models import prepare_keras_step
@@ -371,6 +418,7 @@ def step_part(
     rows = []
     for w in ws:
         cfg = model_config("triplet-sonnet", "paper", w=w)
+        flop = step_direct_flops(cfg, spec, batch)
         runs, info, compiled = {}, {}, {}
         for label in impls:
             impl, env = _impl_of(label)
@@ -401,7 +449,9 @@ def step_part(
         times = {k: [v / steps_per_call for v in t] for k, t in per_call.items()}
         for impl, t in times.items():
             r = {"w": w, "impl": impl, "batch": batch, "steps_per_call": steps_per_call, **info[impl]}
-            r.update(s_per_step=float(np.median(t)), times=t)
+            r.update(s_per_step=float(np.median(t)), times=t, direct_gflop=flop / 1e9)
+            r["eff_gflops"] = flop / r["s_per_step"] / 1e9
+            r["pct_peak"] = 100 * r["eff_gflops"] / peak if peak else float("nan")
             r["minor_faults"] = int(np.median([f for f, _ in faults[impl]]) / steps_per_call)
             r["cpu_s_per_step"] = float(np.median([c for _, c in faults[impl]]) / steps_per_call)
             if "keras" in times:
@@ -409,7 +459,8 @@ def step_part(
             rows.append(r)
             vs = r.get("vs_keras", float("nan"))
             log(
-                f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step, vs Keras {vs:.2f}x, "
+                f"[winograd] step w={w:g} B={batch} {impl}: {r['s_per_step']:.2f} s/step "
+                f"({r['eff_gflops']:.0f} effective GFLOP/s), vs Keras {vs:.2f}x, "
                 f"CPU {r['cpu_s_per_step']:.2f} s/step, {r['minor_faults']} minor page faults/step"
             )
             if profile and impl in compiled:
@@ -443,7 +494,9 @@ def run_winograd_case(
     if deadline is not None and time.perf_counter() + need > deadline:
         out["step_skipped"] = f"would overrun the time budget (about {need:.0f} s needed)"
         return out
-    out["step"] = step_part(case.ws, case.batch, case.step_impls, case.rounds, keras, log=log)
+    out["step"] = step_part(
+        case.ws, case.batch, case.step_impls, case.rounds, keras, log=log, peak=fma_peak.get("gflops")
+    )
     return out
 
 
@@ -504,18 +557,24 @@ def render(res: dict) -> str:
             "Triplet-SoNNET training step (fwd + bwd + Adam) at T = 90, F = 173, beside Keras 3 / TF "
             f"({how}; interleaved rounds; vs Keras = median over rounds of Keras' time / this row's):",
             "",
-            "| w | B | impl | wide 3x3 conv runs as | s/step | vs Keras | CPU s/step | minor faults/step |",
-            "|---:|---:|---|---|---:|---:|---:|---:|",
+            "Effective GFLOP/s: the step's convs and matmuls as direct convolution computes them (3x the "
+            "forward's) over the step time.",
+            "",
+            "| w | B | impl | wide 3x3 conv runs as | s/step | effective GFLOP/s | % FMA peak | vs Keras "
+            "| CPU s/step | minor faults/step |",
+            "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|",
         ]
         for r in res["step"]:
             if "s_per_step" not in r:
-                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | | | |")
+                L.append(f"| {r['w']:g} | {r['batch']} | {r['impl']} | | {r.get('error', '')} | | | | | |")
                 continue
             vs = f"{r['vs_keras']:.2f}x" if "vs_keras" in r else ""
             cpu = f"{r['cpu_s_per_step']:.2f}" if "cpu_s_per_step" in r else ""
+            eff = f"{r['eff_gflops']:.0f}" if "eff_gflops" in r else ""
+            pct = f"{r['pct_peak']:.0f}%" if r.get("pct_peak", float("nan")) == r.get("pct_peak") else ""
             L.append(
                 f"| {r['w']:g} | {r['batch']} | {r['impl']} | {r.get('wide_conv', '')} | {r['s_per_step']:.2f} | "
-                f"{vs} | {cpu} | {r.get('minor_faults', '')} |"
+                f"{eff} | {pct} | {vs} | {cpu} | {r.get('minor_faults', '')} |"
             )
     elif res.get("step_skipped"):
         L += ["", f"Training step not measured: {res['step_skipped']}."]
@@ -593,6 +652,7 @@ def main(argv=None) -> dict:
         not a.no_keras,
         profile=a.profile,
         steps_per_call=a.steps_per_call,
+        peak=pk,
     )
     print(render(res))
     if a.out:

@@ -220,6 +220,31 @@ def test_winograd_tile_rows_compile_their_tile():
     assert onednn.WINOGRAD_TILE_ENV not in os.environ
 
 
+def test_step_rows_count_the_flops_of_direct_convolution():
+    """The step rows' effective GFLOP/s count 3x the forward's convs and matmuls, nested jaxprs included:
+    one strided conv and one matmul inside a jit against the hand count; the paper step at w = 2 is
+    dominated by its eight 64 -> 64 full-resolution 3x3 convs."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.arch import conv_flops
+    from sonnet_jax.models.registry import model_config
+    from sonnet_jax.spec import FeatureSpec
+
+    x, k, a, b = jnp.ones((2, 9, 11, 3)), jnp.ones((3, 3, 3, 5)), jnp.ones((4, 6)), jnp.ones((6, 7))
+    conv = lambda x, k: jax.lax.conv_general_dilated(x, k, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))  # noqa: E731
+    f = jax.jit(lambda x, k, a, b: (conv(x, k), a @ b))
+    got = BW._jaxpr_flops(jax.make_jaxpr(f)(x, k, a, b).jaxpr)
+    assert got == conv_flops(x.shape, k.shape, 2, "valid") + 2 * 4 * 6 * 7
+    total = BW.step_direct_flops(model_config("triplet-sonnet", "paper", w=2.0), FeatureSpec(), 1)
+    wide = 3 * 8 * conv_flops((1, 90, 173, 64), (3, 3, 64, 64))
+    assert wide < total < 1.1 * wide
+    row = {"w": 2.0, "batch": 1, "impl": "lax", "steps_per_call": 4, "s_per_step": 2.0}
+    row.update(eff_gflops=total / 2.0 / 1e9, pct_peak=50.0)
+    assert f"| 2.00 | {total / 2e9:.0f} | 50% |" in BW.render({"step": [row]})
+
+
 def test_list_prints_the_plan_of_a_size(capsys):
     assert bench_main.main(["list", "--size", "smoke"]) == 0
     out = capsys.readouterr().out
