@@ -171,8 +171,9 @@ inline int choose_isa(const char** why) {
 // ISA's GEMM register block, 12 rows for AVX-512, 6 for AVX2, at most TB_MAX), else the measured default:
 // F(2x2) 36 (a 2-core Zen 3 EPYC); F(4x4) 36 on the AVX-512 kernels for 64 -> 64 and 32 -> 32 channels and
 // 24 elsewhere (a 2-core Zen 5 EPYC, family 26 model 2: 36 beat 24 by about 8 % per conv at 64 channels;
-// at 32 the w = 1 training step took 0.97x the time with 36; 48 was worse at both). 0 with *why set where
-// the setting is refused.
+// at 32 the w = 1 training step took 0.97x the time with 36; 48 was worse at both); F(6x6) 36 (the same Zen 5:
+// with 24 tiles its point planes lie a multiple of 2 KiB apart and the kernels ran far slower, 12 and 72 were
+// no better than 36). 0 with *why set where the setting is refused.
 constexpr int TB_MAX = 240;
 inline int choose_tb(const Geo& g, int isa, const char** why) {
   const char* env = std::getenv("SONNET_JAX_WINOGRAD_TB");
