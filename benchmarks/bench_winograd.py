@@ -38,7 +38,8 @@ batch norm, ReLU and pools, the sums, the dense layers, the optimizer update).
 ``--strided 2,1`` adds a third part: the input and kernel gradient of the SoNNET's strided 3x3 convs
 (``conv_ar`` / ``conv_cr``: 90 x 173 x 32w -> 44 x 86 x 16w, stride 2, VALID) at ``--batch``, each pass
 alone, per SONNET_JAX_ONEDNN_DGRAD / _WGRAD value (``conv``: oneDNN's kernel, ``gemm``: the per-tap
-GEMMs of sonnet_jax/ops/_conv_gemm.h, ``auto``: what a run gets here), interleaved round by round.
+GEMMs of sonnet_jax/ops/_conv_gemm.h, ``auto``: what a run gets here), interleaved round by round;
+``--first 2,1`` the same for each branch's first conv (``conv_a1``: 90 x 173 x 1 -> 32w, stride 1).
 
 The CI benchmark suite runs a small :class:`WinogradCase` (``--size ci``: the conv part at B = 4 and
 the w = 2 step at B = 8, 2 rounds) and reports it in its own section.
@@ -256,11 +257,21 @@ STRIDED_MODES = ("conv", "gemm", "auto")  # SONNET_JAX_ONEDNN_DGRAD / _WGRAD val
 STRIDED_OUT = (44, 86)  # the strided 3x3 VALID conv's output at the paper window
 
 
-def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print) -> list[dict]:
+def _strided_geometry(w):
+    """(cin, cout, stride, pads, output size) of the SoNNET's strided 3x3 conv (conv_ar / conv_cr) at width w."""
+    return int(round(32 * w)), int(round(16 * w)), (2, 2), ((0, 0), (0, 0)), STRIDED_OUT
+
+
+def _first_geometry(w):
+    """The same of each branch's first conv (conv_a1: the one-channel input BN'd, 1 -> 32w, "same")."""
+    return 1, int(round(32 * w)), (1, 1), ((1, 1), (1, 1)), HW
+
+
+def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print, first=False) -> list[dict]:
     """Rows {w, pass, mode, batch, x, kernel, s (best), median_s, times, gflops, pct_peak, gemm (the
-    pass ran by GEMMs), onednn_kernel} of the backward passes of the SoNNET's strided 3x3 conv, each
-    pass alone (a VJP whose other cotangent XLA drops), per mode, interleaved; ``peak``: the FMA peak
-    in GFLOP/s (for % peak)."""
+    pass ran by GEMMs), onednn_kernel} of the backward passes of the SoNNET's strided 3x3 conv (``first``:
+    of its first, one-channel conv), each pass alone (a VJP whose other cotangent XLA drops), per mode,
+    interleaved; ``peak``: the FMA peak in GFLOP/s (for % peak)."""
     import jax
     import jax.numpy as jnp
 
@@ -269,19 +280,21 @@ def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print) -> lis
     if not native.available():
         return [{"w": w, "pass": "", "mode": "", "error": f"unavailable: {native.unavailable_reason()}"} for w in ws]
     rows = []
-    pads, stride = ((0, 0), (0, 0)), (2, 2)
     for w in ws:
-        ci, co = int(round(32 * w)), int(round(16 * w))
+        ci, co, stride, pads, out = (_first_geometry if first else _strided_geometry)(w)
         rng = np.random.default_rng(ci)
         x = jnp.asarray(rng.normal(size=(batch, *HW, ci)), jnp.float32)
         k = jnp.asarray(rng.normal(size=(3, 3, ci, co)) / np.sqrt(9 * ci), jnp.float32)
-        g = jnp.asarray(rng.normal(size=(batch, *STRIDED_OUT, co)), jnp.float32)
-        conv = lambda x, k: onednn.conv(x, k, stride, pads, (1, 1), STRIDED_OUT)  # noqa: E731
+        g = jnp.asarray(rng.normal(size=(batch, *out, co)), jnp.float32)
+
+        def conv(x, k, stride=stride, pads=pads, out=out):
+            return onednn.conv(x, k, stride, pads, (1, 1), out)
+
         passes = {
             "bwd_data": (jax.jit(lambda g, k: jax.vjp(lambda x: conv(x, k), x)[1](g)[0]), (g, k)),
             "bwd_weights": (jax.jit(lambda x, g: jax.vjp(lambda k: conv(x, k), k)[1](g)[0]), (x, g)),
         }
-        flop = 2 * batch * STRIDED_OUT[0] * STRIDED_OUT[1] * 9 * ci * co
+        flop = 2 * batch * out[0] * out[1] * 9 * ci * co
         fns, meta = {}, {}
         for name, (f, args) in passes.items():
             plan = onednn.dgrad_plan if name == "bwd_data" else onednn.wgrad_plan
@@ -299,7 +312,8 @@ def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print) -> lis
             rows.append(r)
             how = "GEMMs" if r["gemm"] else r["onednn_kernel"]
             log(
-                f"[winograd] strided conv w={w:g} B={batch} {name} {mode}: {1e3 * best:.1f} ms best, "
+                f"[winograd] {'first' if first else 'strided'} conv w={w:g} B={batch} {name} {mode}: "
+                f"{1e3 * best:.1f} ms best, "
                 f"{1e3 * r['median_s']:.1f} median, {r['gflops']:.0f} GFLOP/s ({how})"
             )
     return rows
@@ -527,17 +541,24 @@ def render(res: dict) -> str:
             f"| {r['channels']} | {r['impl']} | {r['batch']} | {r['s']:.3f} | {r['eff_gflops']:.1f} | "
             f"{r['pct_roofline']:.0f}% | {pct_peak} |"
         )
-    if res.get("strided"):
+    titles = {
+        "strided": "the SoNNET's strided 3x3 conv (90 x 173 x Cin -> 44 x 86 x Cout, stride 2, VALID)",
+        "first": "the SoNNET's first conv of a branch (90 x 173 x 1 -> 90 x 173 x Cout, stride 1, same)",
+    }
+    for part, what in titles.items():
+        if not res.get(part):
+            continue
+        out = "44 x 86" if part == "strided" else "90 x 173"
         L += [
             "",
-            "Backward passes of the SoNNET's strided 3x3 conv (90 x 173 x Cin -> 44 x 86 x Cout, stride 2, VALID), "
-            "each pass alone, per SONNET_JAX_ONEDNN_DGRAD / _WGRAD value (conv: oneDNN's kernel, gemm: the per-tap "
-            "GEMMs, auto: what runs here); GFLOP/s = 2 x B x 44 x 86 x 9 x Cin x Cout / best time:",
+            f"Backward passes of {what}, each pass alone, per SONNET_JAX_ONEDNN_DGRAD / _WGRAD value (conv: "
+            "oneDNN's kernel, gemm: the per-tap GEMMs, auto: what runs here); GFLOP/s = 2 x B x "
+            f"{out} x 9 x Cin x Cout / best time:",
             "",
             "| w | B | Cin -> Cout | pass | mode | runs as | ms (best) | ms (median) | GFLOP/s | % FMA peak |",
             "|---:|---:|---|---|---|---|---:|---:|---:|---:|",
         ]
-        for r in res["strided"]:
+        for r in res[part]:
             if "s" not in r:
                 L.append(f"| {r['w']:g} | | | | | {r.get('error', '')} | | | | |")
                 continue
@@ -611,6 +632,13 @@ def main(argv=None) -> dict:
         help="SoNNET widths (e.g. 2,1) whose strided 3x3 conv's backward passes to time per "
         "SONNET_JAX_ONEDNN_DGRAD / _WGRAD value, at --batch ('' = none)",
     )
+    ap.add_argument(
+        "--first",
+        default="",
+        metavar="W",
+        help="SoNNET widths (e.g. 2,1) whose first, one-channel 3x3 conv's backward passes to time per "
+        "SONNET_JAX_ONEDNN_DGRAD / _WGRAD value, at --batch ('' = none)",
+    )
     ap.add_argument("--no-keras", action="store_true")
     ap.add_argument("--no-calibrate", action="store_true", help="do not store the conv timings as the calibration")
     ap.add_argument(
@@ -644,6 +672,7 @@ def main(argv=None) -> dict:
         calibrate=not a.no_calibrate,
     )
     res["strided"] = strided_part([float(w) for w in split(a.strided)], a.batch, max(a.rounds, 1), pk)
+    res["first"] = strided_part([float(w) for w in split(a.first)], a.batch, max(a.rounds, 1), pk, first=True)
     res["step"] = step_part(
         [float(w) for w in split(a.w)],
         a.batch,

@@ -328,3 +328,8 @@ def test_strided_part_times_each_backward_pass_alone_per_switch():
     want = tuple(2 * sum(by[(p, m)]["gemm"] for m in BW.STRIDED_MODES) for p in ("bwd_data", "bwd_weights"))
     assert moved == want
     assert "| bwd_data | gemm | GEMMs |" in BW.render({"strided": rows})
+    # --first: the one-channel first conv at w = 1, whose input gradient auto runs by GEMMs
+    first = {(r["pass"], r["mode"]): r for r in BW.strided_part((1.0,), 1, 1, 100.0, lambda *a: None, first=True)}
+    assert first[("bwd_data", "auto")]["gemm"] and not first[("bwd_weights", "auto")]["gemm"]
+    assert first[("bwd_data", "auto")]["kernel"] == [3, 3, 1, 32]
+    assert "first conv of a branch" in BW.render({"first": list(first.values())})

@@ -140,8 +140,9 @@ def test_gemm_passes_of_empty_shapes_are_zeros(monkeypatch):
 def test_auto_follows_onednns_kernel_choice_and_bad_values_are_refused(monkeypatch):
     """auto: the kernel gradient of a strided conv by GEMMs exactly where oneDNN's kernel is not a brgemm
     one and both channel counts are >= 32 (the SoNNET's 64 -> 32 conv_ar, not its 32 -> 16 at w = 1, where
-    oneDNN's was as fast); the input gradient keeps oneDNN's; dilated convs never take the GEMMs; a
-    mistyped switch is a ValueError naming it."""
+    oneDNN's was as fast); the input gradient keeps oneDNN's except for a one-channel input with >= 32
+    output channels (the SoNNET's first conv at w >= 1: its gradient then runs by GEMMs and equals lax's);
+    dilated convs never take the GEMMs; a mistyped switch is a ValueError naming it."""
     for env in ENVS:
         monkeypatch.delenv(env, raising=False)
     strided = dict(kernel=(3, 3), pads=((0, 0), (0, 0)), batch=4, stride=(2, 2))
@@ -152,6 +153,24 @@ def test_auto_follows_onednns_kernel_choice_and_bad_values_are_refused(monkeypat
     assert impl and gemm is False, impl
     monkeypatch.setenv(onednn.DGRAD_ENV, "gemm")
     assert onednn.dgrad_plan((90, 173), 64, 32, **strided) == (True, impl)
+    monkeypatch.delenv(onednn.DGRAD_ENV)
+    same = dict(kernel=(3, 3), pads=((1, 1), (1, 1)), batch=4, stride=(1, 1))
+    assert [onednn.dgrad_plan((90, 173), ci, co, **same)[0] for ci, co in ((1, 32), (1, 64), (1, 16), (2, 64))] == [
+        True,
+        True,
+        False,
+        False,
+    ]
+    first = (2, 9, 11, 1, 32, 3, 1, "same")  # the SoNNET's first conv at w = 1, small
+    want = jax.grad(_loss("lax", first), 0)(*_arrays(first))
+    n0 = _counts()
+    got = jax.grad(_loss("onednn", first), 0)(*_arrays(first))
+    assert _counts()[0] == n0[0] + 1
+    _close([got], [want])
+    monkeypatch.setenv(onednn.DGRAD_ENV, "conv")
+    n0 = _counts()
+    _close([jax.grad(_loss("onednn", first), 0)(*_arrays(first))], [want])
+    assert _counts()[0] == n0[0]
     monkeypatch.delenv(onednn.DGRAD_ENV)
     case = (2, 13, 9, 5, 4, 3, 1, "same")
     x, k = _arrays(case)

@@ -181,11 +181,15 @@ bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& impl) {
   const int64_t least = strided ? 32 : 16;
   return g.cin >= least && g.cout >= least && impl.find("brg") == std::string::npos;
 }
-// auto: the input gradient keeps oneDNN's kernels: the GEMMs were slower than oneDNN's jit:avx512_core
-// for the SoNNET's strided convs on Zen 5 (and than its brgemm kernels at stride 1).
+// auto: the input gradient by GEMMs only for a one-channel input with >= 32 output channels (the SoNNET's
+// first conv at w >= 1), whose dx oneDNN's kernels write one float at a time: on Zen 5, B = 32 at the
+// paper window, the GEMMs took 0.40x oneDNN's time at 1 -> 64 channels and 0.52x at 1 -> 32 (bench_winograd
+// --first 2,1; about as long at 1 -> 16, slower below and at 2..8 -> 64). Elsewhere oneDNN's kernels: slower
+// than its jit:avx512_core for the SoNNET's strided convs (and than its brgemm kernels at stride 1).
 bool dgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string&) {
   bool forced;
-  return gemm_mode("SONNET_JAX_ONEDNN_DGRAD", g, bf16, &forced) && forced;
+  if (!gemm_mode("SONNET_JAX_ONEDNN_DGRAD", g, bf16, &forced)) return false;
+  return forced || (g.cin == 1 && g.cout >= 32);
 }
 
 dnnl::convolution_backward_data::primitive_desc bwd_data_pd(const Geometry& g, int64_t bf16) {

@@ -12,8 +12,8 @@ rows (oneDNN's sgemm, one band per OpenMP thread at a time; ``_conv_gemm.h``). B
 the kernel gradient does where oneDNN's own kernel for it is not a brgemm one (channels >= 16 at
 stride 1, >= 32 strided): on AVX2-only CPUs with oneDNN 3.2, whose older direct kernel takes about 3x
 the forward's time there, and for strided convs, whose kernel gradient oneDNN runs with its older
-direct kernel on AVX-512 too; the input gradient keeps oneDNN's kernels, faster where measured
-(docs/models.md). ``SONNET_JAX_ONEDNN_WGRAD`` (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD``
+direct kernel on AVX-512 too; the input gradient keeps oneDNN's kernels, faster where measured,
+except for a one-channel input with >= 32 output channels (docs/models.md). ``SONNET_JAX_ONEDNN_WGRAD`` (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD``
 (input gradient) = ``auto`` (default) | ``gemm`` (wherever the GEMMs fit) | ``conv`` (oneDNN's
 convolution always), read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape
 gets here.
