@@ -15,9 +15,8 @@ def winograd_lines() -> list[str]:
 
     ok, why = onednn.winograd_native_support()
     m = onednn.native_tile()
-    out = [
-        f"native Winograd F({m}x{m}, 3x3) convolution (conv_impl 'winograd_native'): {'runs' if ok else 'refused'} ({why})"
-    ]
+    state = "runs" if ok else "refused"
+    out = [f"native Winograd F({m}x{m}, 3x3) convolution (conv_impl 'winograd_native'): {state} ({why})"]
     for hw, cin, cout in tuning.PAPER_SHAPES:
         shape = (1, *hw, cin)
         name = conv.resolve_impl("auto", (3, 3, cin, cout), 1, x_shape=shape)

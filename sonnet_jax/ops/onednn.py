@@ -13,9 +13,9 @@ the kernel gradient does where oneDNN's own kernel for it is not a brgemm one (c
 stride 1, >= 32 strided): on AVX2-only CPUs with oneDNN 3.2, whose older direct kernel takes about 3x
 the forward's time there, and for strided convs, whose kernel gradient oneDNN runs with its older
 direct kernel on AVX-512 too; the input gradient keeps oneDNN's kernels, faster where measured,
-except for a one-channel input with >= 32 output channels (docs/models.md). ``SONNET_JAX_ONEDNN_WGRAD`` (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD``
-(input gradient) = ``auto`` (default) | ``gemm`` (wherever the GEMMs fit) | ``conv`` (oneDNN's
-convolution always), read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape
+except for a one-channel input with >= 32 output channels (docs/models.md). ``SONNET_JAX_ONEDNN_WGRAD``
+(kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD`` (input gradient) = ``auto`` (default) | ``gemm``
+(wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always), read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape
 gets here.
 
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
