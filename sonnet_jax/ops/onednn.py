@@ -15,8 +15,8 @@ the forward's time there, and for strided convs, whose kernel gradient oneDNN ru
 direct kernel on AVX-512 too; the input gradient keeps oneDNN's kernels, faster where measured,
 except for a one-channel input with >= 32 output channels (docs/models.md). ``SONNET_JAX_ONEDNN_WGRAD``
 (kernel gradient) and ``SONNET_JAX_ONEDNN_DGRAD`` (input gradient) = ``auto`` (default) | ``gemm``
-(wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always), read at each call; :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape
-gets here.
+(wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always), read at each call;
+:func:`wgrad_plan` and :func:`dgrad_plan` say what a shape gets here.
 
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
 dimension (``vmap_method="broadcast_all"``) and run one dense convolution per fold, so per-fold
