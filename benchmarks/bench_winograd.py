@@ -287,7 +287,7 @@ def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print, first=
         k = jnp.asarray(rng.normal(size=(3, 3, ci, co)) / np.sqrt(9 * ci), jnp.float32)
         g = jnp.asarray(rng.normal(size=(batch, *out, co)), jnp.float32)
 
-        def conv(x, k, stride=stride, pads=pads, out=out):
+        def conv(x, k):  # traced in this iteration's rounds, below
             return onednn.conv(x, k, stride, pads, (1, 1), out)
 
         passes = {

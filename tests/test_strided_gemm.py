@@ -52,6 +52,13 @@ def _counts():
     return onednn.dgrad_gemm_calls(), onednn.wgrad_gemm_calls()
 
 
+def _counted(f, *args):
+    """(f(*args), how far each GEMM counter (input gradient, kernel gradient) moved during the call)."""
+    n0 = _counts()
+    got = jax.block_until_ready(f(*args))
+    return got, tuple(b - a for a, b in zip(n0, _counts()))
+
+
 def _plans(case):
     """(input gradient by GEMMs?, kernel gradient by GEMMs?) for ``case`` under the switches as set now."""
     B, H, W, ci, co, k, s, p = case
@@ -79,9 +86,8 @@ def test_strided_backward_passes_match_lax_under_every_switch(case, monkeypatch)
         for env in ENVS:
             monkeypatch.setenv(env, mode)
         moves = {"gemm": (1, 1), "conv": (0, 0), "auto": tuple(int(v) for v in _plans(case))}[mode]
-        n0 = _counts()
-        got = jax.block_until_ready(f(x, k))
-        assert tuple(b - a for a, b in zip(n0, _counts())) == moves, mode
+        got, moved = _counted(f, x, k)
+        assert moved == moves, mode
         _close(got, want)
 
 
@@ -97,9 +103,8 @@ def test_each_switch_moves_its_own_pass(monkeypatch):
         monkeypatch.setenv(onednn.DGRAD_ENV, dmode)
         monkeypatch.setenv(onednn.WGRAD_ENV, wmode)
         assert _plans(case) == (dmode == "gemm", wmode == "gemm")
-        n0 = _counts()
-        got = jax.block_until_ready(f(x, k))
-        assert tuple(b - a for a, b in zip(n0, _counts())) == (int(dmode == "gemm"), int(wmode == "gemm"))
+        got, moved = _counted(f, x, k)
+        assert moved == (int(dmode == "gemm"), int(wmode == "gemm"))
         _close(got, want)
 
 
@@ -114,9 +119,8 @@ def test_strided_gemm_passes_under_vmap_over_folds(case, monkeypatch):
     for mode, moves in (("gemm", (2, 2)), ("conv", (0, 0))):
         for env in ENVS:
             monkeypatch.setenv(env, mode)
-        n0 = _counts()
-        got = jax.block_until_ready(f(X, K))
-        assert tuple(b - a for a, b in zip(n0, _counts())) == moves, mode
+        got, moved = _counted(f, X, K)
+        assert moved == moves, mode
         _close(got, want)
 
 
@@ -163,23 +167,21 @@ def test_auto_follows_onednns_kernel_choice_and_bad_values_are_refused(monkeypat
     ]
     first = (2, 9, 11, 1, 32, 3, 1, "same")  # the SoNNET's first conv at w = 1, small
     want = jax.grad(_loss("lax", first), 0)(*_arrays(first))
-    n0 = _counts()
-    got = jax.grad(_loss("onednn", first), 0)(*_arrays(first))
-    assert _counts()[0] == n0[0] + 1
+    dx = jax.grad(_loss("onednn", first), 0)
+    got, moved = _counted(dx, *_arrays(first))
+    assert moved[0] == 1
     _close([got], [want])
     monkeypatch.setenv(onednn.DGRAD_ENV, "conv")
-    n0 = _counts()
-    _close([jax.grad(_loss("onednn", first), 0)(*_arrays(first))], [want])
-    assert _counts()[0] == n0[0]
+    got, moved = _counted(dx, *_arrays(first))
+    _close([got], [want])
+    assert moved[0] == 0
     monkeypatch.delenv(onednn.DGRAD_ENV)
     case = (2, 13, 9, 5, 4, 3, 1, "same")
     x, k = _arrays(case)
     f = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, padding="same", dilation=2, impl="onednn")), (0, 1)))
     for env in ENVS:
         monkeypatch.setenv(env, "gemm")
-    n0 = _counts()
-    jax.block_until_ready(f(x, k))
-    assert _counts() == n0  # dilation: oneDNN's convolution even when the GEMMs are asked for
+    assert _counted(f, x, k)[1] == (0, 0)  # dilation: oneDNN's convolution even when the GEMMs are asked for
     for env in ENVS:
         monkeypatch.setenv(env, "fast")
         with pytest.raises(ValueError, match=f"{env}='fast'"):

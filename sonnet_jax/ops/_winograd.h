@@ -179,7 +179,9 @@ inline int choose_tb(const Geo& g, int isa, const char** why) {
   const char* env = std::getenv("SONNET_JAX_WINOGRAD_TB");
   if (env == nullptr || !*env) {
     if (g.m == 4 && isa == ISA_AVX512 && g.ci == g.co && (g.ci == 64 || g.ci == 32)) return 36;
-    return g.m == 4 ? 24 : 36;
+    Geo d = g;
+    d.tbk = 0;
+    return d.tb();  // the default of m
   }
   char* end = nullptr;
   const long v = std::strtol(env, &end, 10);

@@ -114,23 +114,21 @@ inline void bt<4>(const vf* d, vf* u) {
   u[4] = vsub(r, s);
   u[5] = vfmadd(c4, d[1], vfnmadd(c5, d[3], d[5]));
 }
+// p = e + o, q = e - o: the row pairs of F(6, 3)'s transforms (even and odd halves of the same points)
+inline void pm(vf e, vf o, vf& p, vf& q) {
+  p = vadd(e, o);
+  q = vsub(e, o);
+}
 template <>
 inline void bt<6>(const vf* d, vf* u) {  // B^T of F(6, 3), the even and odd halves of each row pair
   const vf c025 = vset1(.25f), c05 = vset1(.5f), c125 = vset1(1.25f), c2 = vset1(2.f), c25 = vset1(2.5f),
            c4 = vset1(4.f), c425 = vset1(4.25f), c5 = vset1(5.f), c525 = vset1(5.25f);
   u[0] = vfmadd(c525, vsub(d[4], d[2]), vsub(d[0], d[6]));
   u[7] = vfmadd(c525, vsub(d[3], d[5]), vsub(d[7], d[1]));
-  vf e = vfnmadd(c425, d[4], vadd(d[2], d[6])), o = vfnmadd(c425, d[3], vadd(d[1], d[5]));
-  u[1] = vadd(e, o);
-  u[2] = vsub(e, o);
-  e = vfnmadd(c125, d[4], vfmadd(c025, d[2], d[6]));
-  o = vfmadd(c2, d[5], vfnmadd(c25, d[3], vmul(c05, d[1])));
-  u[3] = vadd(e, o);
-  u[4] = vsub(e, o);
-  e = vfnmadd(c5, d[4], vfmadd(c4, d[2], d[6]));
-  o = vfmadd(c05, d[5], vfnmadd(c25, d[3], vmul(c2, d[1])));
-  u[5] = vadd(e, o);
-  u[6] = vsub(e, o);
+  pm(vfnmadd(c425, d[4], vadd(d[2], d[6])), vfnmadd(c425, d[3], vadd(d[1], d[5])), u[1], u[2]);
+  pm(vfnmadd(c125, d[4], vfmadd(c025, d[2], d[6])), vfmadd(c2, d[5], vfnmadd(c25, d[3], vmul(c05, d[1]))), u[3],
+     u[4]);
+  pm(vfnmadd(c5, d[4], vfmadd(c4, d[2], d[6])), vfmadd(c05, d[5], vfnmadd(c25, d[3], vmul(c2, d[1]))), u[5], u[6]);
 }
 // A^T v (output: a -> m)
 template <int m>
@@ -154,8 +152,10 @@ template <>
 inline void at<6>(const vf* v, vf* y) {
   const vf c2 = vset1(2.f), c4 = vset1(4.f), c8 = vset1(8.f), c16 = vset1(16.f), c32 = vset1(32.f);
   const vf h2 = vset1(.5f), h4 = vset1(.25f), h8 = vset1(.125f), h16 = vset1(.0625f), h32 = vset1(.03125f);
-  const vf s12 = vadd(v[1], v[2]), d12 = vsub(v[1], v[2]), s34 = vadd(v[3], v[4]), d34 = vsub(v[3], v[4]);
-  const vf s56 = vadd(v[5], v[6]), d56 = vsub(v[5], v[6]);
+  vf s12, d12, s34, d34, s56, d56;
+  pm(v[1], v[2], s12, d12);
+  pm(v[3], v[4], s34, d34);
+  pm(v[5], v[6], s56, d56);
   y[0] = vadd(vadd(v[0], s12), vadd(s34, s56));
   y[1] = vfmadd(h2, d56, vfmadd(c2, d34, d12));
   y[2] = vfmadd(h4, s56, vfmadd(c4, s34, s12));
@@ -189,18 +189,10 @@ template <>
 inline void ae<6>(const vf* e, vf* v) {
   const vf c2 = vset1(2.f), c4 = vset1(4.f), c8 = vset1(8.f), c16 = vset1(16.f), c32 = vset1(32.f);
   const vf h2 = vset1(.5f), h4 = vset1(.25f), h8 = vset1(.125f), h16 = vset1(.0625f), h32 = vset1(.03125f);
-  vf E = vadd(vadd(e[0], e[2]), e[4]), O = vadd(vadd(e[1], e[3]), e[5]);
   v[0] = e[0];
-  v[1] = vadd(E, O);
-  v[2] = vsub(E, O);
-  E = vfmadd(c16, e[4], vfmadd(c4, e[2], e[0]));
-  O = vfmadd(c32, e[5], vfmadd(c8, e[3], vmul(c2, e[1])));
-  v[3] = vadd(E, O);
-  v[4] = vsub(E, O);
-  E = vfmadd(h16, e[4], vfmadd(h4, e[2], e[0]));
-  O = vfmadd(h32, e[5], vfmadd(h8, e[3], vmul(h2, e[1])));
-  v[5] = vadd(E, O);
-  v[6] = vsub(E, O);
+  pm(vadd(vadd(e[0], e[2]), e[4]), vadd(vadd(e[1], e[3]), e[5]), v[1], v[2]);
+  pm(vfmadd(c16, e[4], vfmadd(c4, e[2], e[0])), vfmadd(c32, e[5], vfmadd(c8, e[3], vmul(c2, e[1]))), v[3], v[4]);
+  pm(vfmadd(h16, e[4], vfmadd(h4, e[2], e[0])), vfmadd(h32, e[5], vfmadd(h8, e[3], vmul(h2, e[1]))), v[5], v[6]);
   v[7] = e[5];
 }
 
