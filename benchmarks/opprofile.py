@@ -25,7 +25,12 @@ _LINE = re.compile(r"^\s*(?:ROOT )?%?([^\s=]+) = (.*)$")
 _OPCODE = re.compile(r"\s([a-z][\w\-]*)\(")
 _TARGET = re.compile(r'custom_call_target="([^"]+)"')
 _OP_NAME = re.compile(r'op_name="([^"]+)"')
-_WINO_PASS = {"fwd": "forward", "bwd_data": "input gradient", "bwd_weights": "kernel gradient"}
+_WINO_PASS = {
+    "fwd": "forward",
+    "bwd_data": "input gradient",
+    "bwd_weights": "kernel gradient",
+    "bwd": "input and kernel gradient, one call",
+}
 
 
 def hlo_ops(hlo_text: str) -> dict:

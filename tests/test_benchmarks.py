@@ -220,6 +220,28 @@ def test_winograd_tile_rows_compile_their_tile():
     assert onednn.WINOGRAD_TILE_ENV not in os.environ
 
 
+@needs_native_winograd
+def test_winograd_sepbwd_rows_compile_two_backward_calls():
+    """A row IMPL[-fM]-sepbwd compiles each native Winograd backward as two calls (input and kernel
+    gradient), a row without it as one; the setting is gone after the row's calls."""
+    import jax.numpy as jnp
+
+    from benchmarks import bench_winograd as BW
+    from sonnet_jax.ops import onednn, tuning
+
+    x, k, g = jnp.ones((1, 8, 9, 16)), jnp.ones((3, 3, 16, 16)), jnp.ones((1, 8, 9, 16))
+
+    def calls(label):
+        impl, env = BW._impl_of(label)
+        text = BW._with_env(lambda: tuning.fwd_bwd(impl).lower(x, k, g).compile().as_text(), env)()
+        return sorted(ln.split('custom_call_target="')[1].split('"')[0] for ln in text.splitlines() if "sonnet_winograd_" in ln)
+
+    assert calls("winograd_native") == ["sonnet_winograd_bwd", "sonnet_winograd_fwd"]
+    two = ["sonnet_winograd_bwd_data", "sonnet_winograd_bwd_weights", "sonnet_winograd_fwd"]
+    assert calls("winograd_native-sepbwd") == calls("winograd_native-f4-sepbwd") == two
+    assert onednn.WINOGRAD_FUSED_BWD_ENV not in os.environ
+
+
 def test_step_rows_count_the_flops_of_direct_convolution():
     """The step rows' effective GFLOP/s count 3x the forward's convs and matmuls, nested jaxprs included:
     one strided conv and one matmul inside a jit against the hand count; the paper step at w = 2 is

@@ -274,7 +274,7 @@ def test_without_onednn_the_library_holds_the_winograd_kernels(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = {line.split()[0]: line.split()[1:] for line in proc.stdout.splitlines()}
     np.testing.assert_allclose(np.array(rows["winograd_native"], float), np.array(rows["lax"], float), rtol=1e-4)
-    assert int(rows["isa"][-1]) == 3  # forward, input and kernel gradient ran natively
+    assert int(rows["isa"][-1]) == 2  # forward and backward (input and kernel gradient, one call) ran natively
     assert rows["auto"] == ["im2col"]
     assert "built without oneDNN" in proc.stdout and "onednn refused:" in proc.stdout
     built = list((tmp_path / "cache" / "ext").glob("*.so"))

@@ -479,7 +479,7 @@ def _compiled(fn, *args) -> str:
 
 def _native_parts(fn, *args) -> set:
     text = _compiled(fn, *args)
-    return {p for p in ("fwd", "bwd_data", "bwd_weights") if f'{TARGET}{p}"' in text}
+    return {p for p in ("fwd", "bwd", "bwd_data", "bwd_weights") if f'{TARGET}{p}"' in text}
 
 
 @needs_native
@@ -538,10 +538,57 @@ def test_native_passes_are_reproducible_bit_for_bit():
 
 
 @needs_native
-def test_native_runs_all_three_passes():
+def test_native_runs_every_pass(monkeypatch):
+    """The forward, and the backward as one call (default) or, with SONNET_JAX_WINOGRAD_FUSED_BWD=0 (read when
+    traced), as one call per gradient; a value other than 0 or 1 fails the trace naming the setting."""
     x, k, g = jnp.ones((1, 6, 7, 16)), jnp.ones((3, 3, 16, 32)), jnp.ones((1, 6, 7, 32))
-    assert _native_parts(tuning.fwd_bwd("winograd_native"), x, k, g) == {"fwd", "bwd_data", "bwd_weights"}
+    monkeypatch.delenv(onednn.WINOGRAD_FUSED_BWD_ENV, raising=False)
+    assert _native_parts(tuning.fwd_bwd("winograd_native"), x, k, g) == {"fwd", "bwd"}
     assert " convolution(" not in _compiled(tuning.fwd_bwd("winograd_native"), x, k, g)
+    monkeypatch.setenv(onednn.WINOGRAD_FUSED_BWD_ENV, "0")
+    assert _native_parts(tuning.fwd_bwd("winograd_native"), x, k, g) == {"fwd", "bwd_data", "bwd_weights"}
+    monkeypatch.setenv(onednn.WINOGRAD_FUSED_BWD_ENV, "yes")
+    with pytest.raises(ValueError, match="SONNET_JAX_WINOGRAD_FUSED_BWD must be 0 or 1; got 'yes'"):
+        tuning.fwd_bwd("winograd_native")(x, k, g)
+
+
+@needs_native
+@pytest.mark.parametrize("tile", [2, 4, 6])
+@pytest.mark.parametrize(
+    "x_shape,cout,padding",
+    [((3, 17, 23, 32), 16, "same"), ((2, 13, 11, 16), 48, "valid"), ((2, 1, 2, 16), 16, "same"), ((0, 5, 5, 16), 16, "same")],
+)
+def test_fused_backward_equals_the_two_calls_bit_for_bit(monkeypatch, tile, x_shape, cout, padding):
+    """The one-call backward (both gradients in one sweep over the tile blocks) gives the two calls' values
+    exactly, on two threads, for cropped tiles, "valid" (tilings of different sizes), a batch of none and folds
+    under vmap."""
+    from sonnet_jax.ops import native
+
+    monkeypatch.setenv(onednn.WINOGRAD_TILE_ENV, str(tile))
+    rng = np.random.default_rng(tile)
+    x = jnp.asarray(rng.normal(size=(2, *x_shape)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(2, 3, 3, x_shape[-1], cout)) / 12, jnp.float32)
+    loss = lambda x, k, impl="winograd_native": jnp.sum(jnp.sin(C.conv2d(x, k, padding=padding, impl=impl)))  # noqa: E731
+    grads = {}
+    lib = native.lib(onednn=False)
+    try:
+        lib.sonnet_native_set_threads(2)
+        for fused in ("1", "0"):
+            monkeypatch.setenv(onednn.WINOGRAD_FUSED_BWD_ENV, fused)
+            f = jax.jit(jax.vmap(jax.grad(loss, (0, 1))))
+            parts = _native_parts(f, x, k) - {"fwd"}  # (a pass with an empty result is compiled away)
+            assert parts == {"bwd"} if fused == "1" else "bwd" not in parts and "bwd_weights" in parts
+            grads[fused] = [np.asarray(a) for a in f(x, k)]
+    finally:
+        lib.sonnet_native_set_threads(0)
+    for a, b in zip(grads["1"], grads["0"]):
+        np.testing.assert_array_equal(a, b)
+    if x_shape[0]:
+        want = jax.grad(partial(loss, impl="lax"), (0, 1))(x[1], k[1])
+        _close(grads["1"][0][1], want[0], "input gradient")
+        _close(grads["1"][1][1], want[1], "kernel gradient")
+    else:
+        assert not np.any(grads["1"][1])
 
 
 @needs_native
@@ -562,11 +609,7 @@ def test_native_vmap_over_folds_gives_each_fold_its_own_conv():
         rx, rk = jax.grad(loss("lax"), (0, 1))(x[f], k[f], g[f])
         _close(vg[0][f], rx, f"fold {f} input gradient")
         _close(vg[1][f], rk, f"fold {f} kernel gradient")
-    assert _native_parts(jax.vmap(jax.value_and_grad(loss("winograd_native"), (0, 1))), x, k, g) == {
-        "fwd",
-        "bwd_data",
-        "bwd_weights",
-    }
+    assert _native_parts(jax.vmap(jax.value_and_grad(loss("winograd_native"), (0, 1))), x, k, g) == {"fwd", "bwd"}
     sy = jax.vmap(lambda x: C.conv2d(x, k[0], impl="winograd_native"))(x)  # one kernel shared by the folds
     _close(sy[1], _ref(x[1], k[0], (1, 1), "same", (1, 1)), "shared kernel")
 
@@ -632,14 +675,14 @@ def test_native_every_tile_matches_lax(tile, hw, padding):
 
 @needs_native
 def test_native_tile_setting_picks_the_compiled_tile(monkeypatch):
-    """SONNET_JAX_WINOGRAD_TILE, read when a conv is traced, is the tile attribute of all three compiled
-    passes (unset: onednn.NATIVE_TILE); a value outside 2, 4, 6 fails the trace naming the setting."""
+    """SONNET_JAX_WINOGRAD_TILE, read when a conv is traced, is the tile attribute of the compiled forward and
+    backward (unset: onednn.NATIVE_TILE); a value outside 2, 4, 6 fails the trace naming the setting."""
     x, k, g = jnp.ones((1, 8, 9, 16)), jnp.ones((3, 3, 16, 32)), jnp.ones((1, 8, 9, 32))
 
     def tiles():
         text = _compiled(tuning.fwd_bwd("winograd_native"), x, k, g)
         lines = [ln for ln in text.splitlines() if TARGET in ln]
-        assert len(lines) == 3
+        assert len(lines) == 2
         return {int(ln.split("tile = ")[1].split(" ")[0]) for ln in lines}
 
     monkeypatch.delenv(onednn.WINOGRAD_TILE_ENV, raising=False)
@@ -769,7 +812,8 @@ def test_native_avx512_matches_lax_and_the_avx2_kernels(monkeypatch, tile, x_sha
         got[isa] = [np.asarray(a) for a in run(x, k)]
         after = onednn.winograd_isa_calls()
         other = "avx2" if isa == "avx512" else "avx512"
-        assert after[isa] - before[isa] == 3 and after[other] == before[other], (isa, before, after)
+        # the forward and the backward (one call: onednn.WINOGRAD_FUSED_BWD_ENV)
+        assert after[isa] - before[isa] == 2 and after[other] == before[other], (isa, before, after)
     for i, what in enumerate(("forward", "input gradient", "kernel gradient")):
         _close(got["avx512"][i], want[i], f"AVX-512 F({tile}) {what} {x_shape} -> {cout}")
         _close(got["avx512"][i], got["avx2"][i], f"AVX-512 vs AVX2 F({tile}) {what}")

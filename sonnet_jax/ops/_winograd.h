@@ -230,4 +230,23 @@ inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int 
   kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
 }
 
+// dx and dk of one conv in one sweep (WINO_NS::bwd_t): gw the kernel gradient's geometry (x -> dy), gd the
+// input gradient's (dy -> dx, as for fwd with the flipped kernel), Uf = kernel_transform(k, flip); dU:
+// wgrad_acc_floats(gw) zeroed floats, work: nth * bwd_work_floats(gw, gd), both taken by the caller
+inline size_t bwd_work_floats(const Geo& gw, const Geo& gd) { return avx512::bwd_work_floats(gw, gd); }
+inline void bwd(const Geo& gw, const Geo& gd, const float* x, const float* dy, const float* Uf, float* dx, float* dk,
+                int isa, int nth, float* dU, float* work) {
+  isa_calls[isa == ISA_AVX512].fetch_add(1);
+  last_tb.store(gw.tb());
+  if (isa == ISA_AVX512)
+    gw.m == 6   ? avx512::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+    : gw.m == 4 ? avx512::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+                : avx512::bwd_t<2>(gw, gd, x, dy, Uf, dx, dU, nth, work);
+  else
+    gw.m == 6   ? avx2::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+    : gw.m == 4 ? avx2::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+                : avx2::bwd_t<2>(gw, gd, x, dy, Uf, dx, dU, nth, work);
+  kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk);
+}
+
 }  // namespace wino

@@ -169,12 +169,62 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
   });
 }
 
+// The input and the kernel gradient in one call (wino::bwd: one sweep over the tile blocks, dy read from
+// memory once), the same values as WinoBwdDataImpl's and WinoBwdWeightsImpl's, bit for bit.
+ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> gy,
+                       ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> dk, ffi::Span<const int64_t> stride,
+                       ffi::Span<const int64_t> pad_lo, ffi::Span<const int64_t> pad_hi,
+                       ffi::Span<const int64_t> dilation, int64_t tile) {
+  return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
+    Geometry g;
+    int isa = 0;
+    if (auto e = wino_geometry(x.dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile,
+                               &g, &isa);
+        e.failure())
+      return e;
+    if (dx->element_count() == 0 && dk->element_count() == 0) return ffi::Error::Success();
+#if SONNET_X86
+    wino::Geo gw{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+    wino::Geo gd{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
+    if (auto e = wino_blocks(isa, &gw); e.failure()) return e;
+    if (auto e = wino_blocks(isa, &gd); e.failure()) return e;
+    sonnet::Scratch sc;
+    sonnet::Team team(std::max((gw.tiles() + gw.tb() - 1) / gw.tb(), (gd.tiles() + gd.tb() - 1) / gd.tb()));
+    std::vector<float> U = sc.floats((size_t)gw.points() * g.cin * g.cout);
+    std::vector<float> work = sc.floats((size_t)team.size() * wino::bwd_work_floats(gw, gd));
+    std::vector<float> dU = sc.floats(wino::wgrad_acc_floats(gw, team.size()));
+    for (int64_t i = 0; i < g.groups; ++i) {
+      if (i) std::fill(dU.begin(), dU.end(), 0.f);
+      wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size());
+      wino::bwd(gw, gd, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), U.data(),
+                dx->typed_data() + i * g.x_size(), dk->typed_data() + i * g.k_size(), isa, team.size(), dU.data(),
+                work.data());
+    }
+    return ffi::Error::Success();
+#else
+    return ffi::Error::Internal("winograd conv: not built for this CPU");
+#endif
+  });
+}
+
 }  // namespace
 
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING("tile"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwd, WinoBwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // kernel
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dL/dy
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dL/dx
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dL/dkernel
+                                  .Attr<ffi::Span<const int64_t>>("stride")
+                                  .Attr<ffi::Span<const int64_t>>("pad_lo")
+                                  .Attr<ffi::Span<const int64_t>>("pad_hi")
+                                  .Attr<ffi::Span<const int64_t>>("dilation")
+                                  .Attr<int64_t>("tile"));
 
 // How many native Winograd passes (per group) ran with the AVX-512F kernels (avx512 != 0) or the
 // AVX2 + FMA ones in this process.

@@ -327,6 +327,14 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
   }
 }
 
+// The kernel gradient's blocks [*b0, *b1) of thread t of n, of nb: contiguous runs, to the first min(n, nb)
+// threads (wgrad_t and bwd_t split them alike, so their per-thread sums, and dk, are the same bit for bit)
+inline void wgrad_blocks(int64_t nb, int t, int n, int64_t* b0, int64_t* b1) {
+  const int64_t u = std::min<int64_t>(n, nb);
+  *b0 = t < u ? nb * t / u : 0;
+  *b1 = t < u ? nb * (t + 1) / u : 0;
+}
+
 // dU[thread][p] += V[p]^T (A dY A^T)[p] over the tiles, nth accumulators of a^2 x ci x co (zeroed)
 template <int m>
 inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, int nth, float* work) {
@@ -334,12 +342,14 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB, S = g.ci * g.co, UC = (int64_t)P * S;
 #pragma omp parallel num_threads(nth)
   {
-    float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
+    const int t = omp_get_thread_num();
+    float* V = work + (size_t)t * g.work_floats();
     float* M = V + (size_t)P * g.vstride();
-    float* acc = dU + (size_t)omp_get_thread_num() * UC;
+    float* acc = dU + (size_t)t * UC;
     // static: each thread sums the same blocks at every call, so the kernel gradient is reproducible
-#pragma omp for schedule(static)
-    for (int64_t blk = 0; blk < nb; blk++) {
+    int64_t b0, b1;
+    wgrad_blocks(nb, t, omp_get_num_threads(), &b0, &b1);
+    for (int64_t blk = b0; blk < b1; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
       input_transform<m>(g, x, t0, nt, V);
@@ -348,6 +358,58 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
         gemm<true>(g.ci, g.co, nt, V + (int64_t)p * g.vstride(), 1, g.ci, M + (int64_t)p * g.mstride(), g.co,
                    acc + (int64_t)p * S, g.co);
     }
+  }
+}
+
+// The whole backward pass in one sweep over the tile blocks: dx (gd: the forward of dy with the flipped kernel
+// Uf, as fwd_t) and dU[thread][p] += V[p]^T (A dY A^T)[p] (gw, as wgrad_t, with its blocks per thread). Each
+// thread takes a block of each tiling in turn, which for a "same" conv are the same tiles: the block's dy, read
+// from memory for the input gradient's transform, is still in cache for the kernel gradient's (dy read from
+// memory once instead of twice). dx does not depend on the schedule. work: nth blocks of bwd_work_floats(gw, gd).
+inline size_t bwd_work_floats(const Geo& gw, const Geo& gd) {
+  return (size_t)gw.points() * (std::max(gw.vstride(), gd.mstride()) + gw.mstride() + gd.vstride());
+}
+template <int m>
+inline void bwd_t(const Geo& gw, const Geo& gd, const float* x, const float* dy, const float* Uf, float* dx,
+                  float* dU, int nth, float* work) {
+  const int P = gw.points();
+  const int64_t Tw = gw.tiles(), Td = gd.tiles(), TBw = gw.tb(), TBd = gd.tb();
+  const int64_t nbw = (Tw + TBw - 1) / TBw, nbd = (Td + TBd - 1) / TBd, S = gw.ci * gw.co, UC = (int64_t)P * S;
+  const int64_t as = std::max(gw.vstride(), gd.mstride());
+  const bool stream = reinterpret_cast<uintptr_t>(dx) % (W * sizeof(float)) == 0;
+#pragma omp parallel num_threads(nth)
+  {
+    const int t = omp_get_thread_num(), n = omp_get_num_threads();
+    float* A = work + (size_t)t * bwd_work_floats(gw, gd);  // gd's M, then gw's V
+    float* Mw = A + (size_t)P * as;                        // gw's M: the transformed dy
+    float* Vd = Mw + (size_t)P * gw.mstride();             // gd's V: dy as the input
+    float* acc = dU + (size_t)t * UC;
+    int64_t w0, w1;
+    wgrad_blocks(nbw, t, n, &w0, &w1);
+    const int64_t d0 = nbd * t / n, d1 = nbd * (t + 1) / n;
+    for (int64_t i = 0; i < std::max(w1 - w0, d1 - d0); i++) {  // the same blocks of both where nbw == nbd
+      const int64_t tw0 = (w0 + i) * TBw, td0 = (d0 + i) * TBd;
+      const int ntw = w0 + i < w1 ? (int)std::min<int64_t>(TBw, Tw - tw0) : 0;
+      const int ntd = d0 + i < d1 ? (int)std::min<int64_t>(TBd, Td - td0) : 0;
+      if (ntw) grad_output_transform<m>(gw, dy, tw0, ntw, Mw);
+      if (ntd) {
+        input_transform<m>(gd, dy, td0, ntd, Vd);
+        for (int p = 0; p < P; p++)
+          gemm<false>(ntd, gd.co, gd.ci, Vd + (int64_t)p * gd.vstride(), gd.ci, 1, Uf + (int64_t)p * gd.ci * gd.co,
+                      gd.co, A + (int64_t)p * gd.mstride(), gd.co);
+        if (stream)
+          output_transform<m, true>(gd, A, td0, ntd, dx);
+        else
+          output_transform<m, false>(gd, A, td0, ntd, dx);
+      }
+      if (ntw) {
+        input_transform<m>(gw, x, tw0, ntw, A);
+        for (int p = 0; p < P; p++)
+          gemm<true>(gw.ci, gw.co, ntw, A + (int64_t)p * gw.vstride(), 1, gw.ci, Mw + (int64_t)p * gw.mstride(),
+                     gw.co, acc + (int64_t)p * S, gw.co);
+      }
+    }
+    if (stream) _mm_sfence();
   }
 }
 

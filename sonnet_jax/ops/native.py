@@ -49,6 +49,7 @@ TARGETS = {
     "wino_fwd": "sonnet_winograd_fwd",
     "wino_bwd_data": "sonnet_winograd_bwd_data",
     "wino_bwd_weights": "sonnet_winograd_bwd_weights",
+    "wino_bwd": "sonnet_winograd_bwd",
     "bnrelu_fwd": "sonnet_bnrelu_fwd",
     "bnrelu_bwd": "sonnet_bnrelu_bwd",
 }
@@ -59,6 +60,7 @@ _SYMBOLS = {
     "wino_fwd": "SonnetWinoFwd",
     "wino_bwd_data": "SonnetWinoBwdData",
     "wino_bwd_weights": "SonnetWinoBwdWeights",
+    "wino_bwd": "SonnetWinoBwd",
     "bnrelu_fwd": "SonnetBnReluFwd",
     "bnrelu_bwd": "SonnetBnReluBwd",
 }

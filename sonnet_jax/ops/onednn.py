@@ -61,6 +61,20 @@ def native_tile() -> int:
     return int(v)
 
 
+# The backward pass of a native Winograd conv, read when it is traced: "1" (default) one call computes the input
+# and the kernel gradient in one sweep over the tile blocks (dL/dy read from memory once; docs/models.md gives the
+# measured step time); "0" two calls, one per gradient (the same values, bit for bit).
+WINOGRAD_FUSED_BWD_ENV = "SONNET_JAX_WINOGRAD_FUSED_BWD"
+
+
+def winograd_fused_bwd() -> bool:
+    """Whether a native Winograd conv traced now runs its backward pass as one call (WINOGRAD_FUSED_BWD_ENV)."""
+    v = os.environ.get(WINOGRAD_FUSED_BWD_ENV, "1").strip()
+    if v not in ("0", "1"):
+        raise ValueError(f"{WINOGRAD_FUSED_BWD_ENV} must be 0 or 1; got {v!r}")
+    return v == "1"
+
+
 def native_bf16(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
     """Whether this CPU computes bfloat16 natively (AMX-BF16 or AVX512-BF16), and the evidence.
     oneDNN runs bf16 convolutions on other CPUs too, emulated and several times slower than fp32."""
@@ -178,7 +192,26 @@ def _conv_fwd(x, k, geom, out_hw):
 def _conv_bwd(geom, out_hw, res, g):
     _gemm_modes()  # a mistyped SONNET_JAX_ONEDNN_WGRAD / _DGRAD fails here, not silently in C++
     x, k = res
+    if geom[-1] and winograd_fused_bwd():
+        return _fused_bwd(x, k, g, geom)
     return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
+
+
+def _fused_bwd(x, k, g, geom):
+    """(dL/dx, dL/dk) of a native Winograd conv in one FFI call (``_winograd_ffi.cc``, WinoBwdImpl)."""
+    stride, pad_lo, pad_hi, dilation, _, tile = geom
+    out = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(k.shape, jnp.float32))
+    dx, dk = jax.ffi.ffi_call(TARGETS["wino_bwd"], out, vmap_method="broadcast_all")(
+        x,
+        k,
+        g,
+        stride=np.asarray(stride, np.int64),
+        pad_lo=np.asarray(pad_lo, np.int64),
+        pad_hi=np.asarray(pad_hi, np.int64),
+        dilation=np.asarray(dilation, np.int64),
+        tile=np.int64(tile),
+    )
+    return dx, dk
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
