@@ -40,8 +40,12 @@ struct Geo {
   // tiles per block: the block's V and M stay in L2; the caller sets tbk (choose_tb) before it sizes the
   // threads' scratch (work_floats), which the kernels then cut with the same tb()
   int tb() const { return tbk > 0 ? tbk : m == 4 ? 24 : 36; }
-  int64_t vstride() const { return (int64_t)tb() * ci; }  // floats between the point planes of V
-  int64_t mstride() const { return (int64_t)tb() * co; }  // and of M
+  // floats between the point planes of V and of M: one cache line more than a plane, so that a tile's a^2
+  // points do not fall in a few L1 sets (at 64 channels and 36 tiles the planes would lie 9 KiB apart, and
+  // the 64 points of F(6x6) in 4 of the L1's 64 sets)
+  static constexpr int64_t PLANE_PAD = 16;
+  int64_t vstride() const { return (int64_t)tb() * ci + PLANE_PAD; }
+  int64_t mstride() const { return (int64_t)tb() * co + PLANE_PAD; }
   size_t work_floats() const { return (size_t)points() * (vstride() + mstride()); }  // one thread's V and M
 };
 
@@ -171,9 +175,8 @@ inline int choose_isa(const char** why) {
 // ISA's GEMM register block, 12 rows for AVX-512, 6 for AVX2, at most TB_MAX), else the measured default:
 // F(2x2) 36 (a 2-core Zen 3 EPYC); F(4x4) 36 on the AVX-512 kernels for 64 -> 64 and 32 -> 32 channels and
 // 24 elsewhere (a 2-core Zen 5 EPYC, family 26 model 2: 36 beat 24 by about 8 % per conv at 64 channels;
-// at 32 the w = 1 training step took 0.97x the time with 36; 48 was worse at both); F(6x6) 36 (the same Zen 5:
-// with 24 tiles its point planes lie a multiple of 2 KiB apart and the kernels ran far slower, 12 and 72 were
-// no better than 36). 0 with *why set where the setting is refused.
+// at 32 the w = 1 training step took 0.97x the time with 36; 48 was worse at both); F(6x6) 36 (the same Zen 5;
+// with padded planes, Geo::PLANE_PAD, 24, 48 and 72 were no better). 0 with *why set where the setting is refused.
 constexpr int TB_MAX = 240;
 inline int choose_tb(const Geo& g, int isa, const char** why) {
   const char* env = std::getenv("SONNET_JAX_WINOGRAD_TB");
