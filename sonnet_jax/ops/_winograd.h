@@ -70,56 +70,6 @@ inline const double* gmat(int m) {
   return m == 2 ? g2 : m == 4 ? g4 : g6;
 }
 
-// U[p][i][o] = (G k G^T)[p] of k[a][b][ci][co]; flip: of k[2-a][2-b][o][i] (the input gradient's kernel),
-// on nth threads (F(6x6) at 64 -> 64 channels: 2 ms of a 26 ms forward on one thread)
-inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, int m, float* U, int nth) {
-  const int a = m + 2;
-  const double* G = gmat(m);
-  const int64_t CI = flip ? co : ci, CO = flip ? ci : co;
-#pragma omp parallel for schedule(static) num_threads(nth)
-  for (int64_t i = 0; i < CI; i++)
-    for (int64_t o = 0; o < CO; o++) {
-      double kk[3][3], u[8][3];
-      for (int r = 0; r < 3; r++)
-        for (int s = 0; s < 3; s++)
-          kk[r][s] = flip ? k[(((2 - r) * 3 + (2 - s)) * ci + o) * co + i] : k[((r * 3 + s) * ci + i) * co + o];
-      for (int p = 0; p < a; p++)
-        for (int s = 0; s < 3; s++) u[p][s] = G[p * 3] * kk[0][s] + G[p * 3 + 1] * kk[1][s] + G[p * 3 + 2] * kk[2][s];
-      for (int p = 0; p < a; p++)
-        for (int q = 0; q < a; q++)
-          U[((int64_t)(a * p + q) * CI + i) * CO + o] =
-              (float)(u[p][0] * G[q * 3] + u[p][1] * G[q * 3 + 1] + u[p][2] * G[q * 3 + 2]);
-    }
-}
-
-// dk = G^T (sum over the nth per-thread dU accumulators) G, in double
-inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk) {
-  const int a = m + 2;
-  const int64_t UC = (int64_t)a * a * S;
-  const double* G = gmat(m);
-#pragma omp parallel for schedule(static) num_threads(nth)
-  for (int64_t e = 0; e < S; e++) {
-    double u[8][8], v[3][8];
-    for (int p = 0; p < a * a; p++) {
-      double s = 0;
-      for (int t = 0; t < nth; t++) s += dU[(size_t)t * UC + (int64_t)p * S + e];
-      u[p / a][p % a] = s;
-    }
-    for (int r = 0; r < 3; r++)
-      for (int q = 0; q < a; q++) {
-        double s = 0;
-        for (int p = 0; p < a; p++) s += G[p * 3 + r] * u[p][q];
-        v[r][q] = s;
-      }
-    for (int r = 0; r < 3; r++)
-      for (int c = 0; c < 3; c++) {
-        double s = 0;
-        for (int q = 0; q < a; q++) s += v[r][q] * G[q * 3 + c];
-        dk[(r * 3 + c) * S + e] = (float)s;
-      }
-  }
-}
-
 }  // namespace wino
 
 #define WINO_W 8
@@ -199,6 +149,15 @@ inline int choose_tb(const Geo& g, int isa, const char** why) {
 }
 inline std::atomic<int> last_tb{0};  // the tiles per block of the last native Winograd pass in this process
 
+// U[p][i][o] = (G k G^T)[p] of k[a][b][ci][co]; flip: of k[2-a][2-b][o][i] (the input gradient's kernel), in
+// double, on nth threads, by the code of isa (WINO_NS::kernel_transform)
+inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, int m, float* U, int nth, int isa) {
+  if (isa == ISA_AVX512)
+    avx512::kernel_transform(k, ci, co, flip, m, U, nth);
+  else
+    avx2::kernel_transform(k, ci, co, flip, m, U, nth);
+}
+
 // y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
 // threads; work: nth * g.work_floats() floats taken by the caller
 inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
@@ -230,7 +189,10 @@ inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int 
     g.m == 6   ? avx2::wgrad_t<6>(g, x, dy, dU, nth, work)
     : g.m == 4 ? avx2::wgrad_t<4>(g, x, dy, dU, nth, work)
                : avx2::wgrad_t<2>(g, x, dy, dU, nth, work);
-  kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
+  if (isa == ISA_AVX512)
+    avx512::kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
+  else
+    avx2::kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
 }
 
 // dx and dk of one conv in one sweep (WINO_NS::bwd_t): gw the kernel gradient's geometry (x -> dy), gd the
@@ -249,7 +211,10 @@ inline void bwd(const Geo& gw, const Geo& gd, const float* x, const float* dy, c
     gw.m == 6   ? avx2::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
     : gw.m == 4 ? avx2::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)
                 : avx2::bwd_t<2>(gw, gd, x, dy, Uf, dx, dU, nth, work);
-  kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk);
+  if (isa == ISA_AVX512)
+    avx512::kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk);
+  else
+    avx2::kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk);
 }
 
 }  // namespace wino

@@ -89,7 +89,7 @@ ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const
   std::vector<float> U = sc.floats((size_t)wg.points() * g.cin * g.cout);
   std::vector<float> work = sc.floats((size_t)team.size() * wg.work_floats());
   for (int64_t i = 0; i < g.groups; ++i) {
-    wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, flip, wg.m, U.data(), team.size());
+    wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, flip, wg.m, U.data(), team.size(), isa);
     wino::fwd(wg, in + i * in_size, U.data(), out + i * out_size, isa, team.size(), work.data());
   }
   return ffi::Error::Success();
@@ -195,7 +195,8 @@ ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Bu
     std::vector<float> dU = sc.floats(wino::wgrad_acc_floats(gw, team.size()));
     for (int64_t i = 0; i < g.groups; ++i) {
       if (i) std::fill(dU.begin(), dU.end(), 0.f);
-      wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size());
+      wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size(),
+                             isa);
       wino::bwd(gw, gd, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), U.data(),
                 dx->typed_data() + i * g.x_size(), dk->typed_data() + i * g.k_size(), isa, team.size(), dU.data(),
                 work.data());

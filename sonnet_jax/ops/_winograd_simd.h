@@ -90,6 +90,93 @@ inline void gemm(int64_t M, int64_t N, int64_t K, const float* a, int64_t ars, i
   if (c0 < N) strip<1, ACC>(M, K, a, ars, aks, b + c0, ldb, c + c0, ldc);  // AVX-512: the last 16 columns
 }
 
+// The kernel transforms, in double, vectorised over the output channels (contiguous in k, U and dU) in chunks
+// of KC: 0.03-0.06 ms at 64 -> 64 channels where the scalar loops over (i, o) took 1-1.4 ms (2 threads, Zen 5).
+constexpr int64_t KC = 32;
+
+// U[p][i][o] = (G k G^T)[p] of k[a][b][ci][co]; flip: of k[2-a][2-b][o][i] (the input gradient's kernel)
+inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, int m, float* U, int nth) {
+  const int a = m + 2;
+  const double* G = gmat(m);
+  const int64_t CI = flip ? co : ci, CO = flip ? ci : co;
+#pragma omp parallel for schedule(static) num_threads(nth)
+  for (int64_t i = 0; i < CI; i++)
+    for (int64_t o0 = 0; o0 < CO; o0 += KC) {
+      const int64_t n = std::min<int64_t>(KC, CO - o0);
+      double kk[3][3][KC], u[8][3][KC];
+      for (int r = 0; r < 3; r++)
+        for (int s = 0; s < 3; s++) {
+          if (flip) {
+            const float* src = k + ((2 - r) * 3 + (2 - s)) * ci * co + i;  // [o][i]: o strided by co
+            for (int64_t j = 0; j < n; j++) kk[r][s][j] = src[(o0 + j) * co];
+          } else {
+            const float* src = k + ((r * 3 + s) * ci + i) * co + o0;
+#pragma omp simd
+            for (int64_t j = 0; j < n; j++) kk[r][s][j] = src[j];
+          }
+        }
+      for (int p = 0; p < a; p++)
+        for (int s = 0; s < 3; s++) {
+          const double g0 = G[p * 3], g1 = G[p * 3 + 1], g2 = G[p * 3 + 2];
+#pragma omp simd
+          for (int64_t j = 0; j < n; j++) u[p][s][j] = g0 * kk[0][s][j] + g1 * kk[1][s][j] + g2 * kk[2][s][j];
+        }
+      for (int p = 0; p < a; p++)
+        for (int q = 0; q < a; q++) {
+          const double g0 = G[q * 3], g1 = G[q * 3 + 1], g2 = G[q * 3 + 2];
+          float* dst = U + ((int64_t)(a * p + q) * CI + i) * CO + o0;
+#pragma omp simd
+          for (int64_t j = 0; j < n; j++) dst[j] = (float)(u[p][0][j] * g0 + u[p][1][j] * g1 + u[p][2][j] * g2);
+        }
+    }
+}
+
+// dk = G^T (sum over the nth per-thread dU accumulators, in thread order) G
+inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk) {
+  const int a = m + 2;
+  const int64_t UC = (int64_t)a * a * S;
+  const double* G = gmat(m);
+  const int64_t chunks = (S + KC - 1) / KC;
+#pragma omp parallel for schedule(static) num_threads(nth)
+  for (int64_t ch = 0; ch < chunks; ch++) {
+    const int64_t e0 = ch * KC, n = std::min<int64_t>(KC, S - e0);
+    double u[64][KC], v[3][8][KC];
+    for (int p = 0; p < a * a; p++) {
+#pragma omp simd
+      for (int64_t j = 0; j < n; j++) u[p][j] = 0;
+      for (int t = 0; t < nth; t++) {
+        const float* src = dU + (size_t)t * UC + (int64_t)p * S + e0;
+#pragma omp simd
+        for (int64_t j = 0; j < n; j++) u[p][j] += src[j];
+      }
+    }
+    for (int r = 0; r < 3; r++)
+      for (int q = 0; q < a; q++) {
+#pragma omp simd
+        for (int64_t j = 0; j < n; j++) v[r][q][j] = 0;
+        for (int p = 0; p < a; p++) {
+          const double g = G[p * 3 + r];
+#pragma omp simd
+          for (int64_t j = 0; j < n; j++) v[r][q][j] += g * u[p * a + q][j];
+        }
+      }
+    for (int r = 0; r < 3; r++)
+      for (int c = 0; c < 3; c++) {
+        float* dst = dk + (r * 3 + c) * S + e0;
+        double w[KC];
+#pragma omp simd
+        for (int64_t j = 0; j < n; j++) w[j] = 0;
+        for (int q = 0; q < a; q++) {
+          const double g = G[q * 3 + c];
+#pragma omp simd
+          for (int64_t j = 0; j < n; j++) w[j] += v[r][q][j] * g;
+        }
+#pragma omp simd
+        for (int64_t j = 0; j < n; j++) dst[j] = (float)w[j];
+      }
+  }
+}
+
 // The 1-D transforms, applied to vectors of W channels. B^T d (input):
 template <int m>
 inline void bt(const vf* d, vf* u);
