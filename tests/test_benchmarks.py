@@ -234,7 +234,9 @@ def test_winograd_sepbwd_rows_compile_two_backward_calls():
     def calls(label):
         impl, env = BW._impl_of(label)
         text = BW._with_env(lambda: tuning.fwd_bwd(impl).lower(x, k, g).compile().as_text(), env)()
-        return sorted(ln.split('custom_call_target="')[1].split('"')[0] for ln in text.splitlines() if "sonnet_winograd_" in ln)
+        return sorted(
+            ln.split('custom_call_target="')[1].split('"')[0] for ln in text.splitlines() if "sonnet_winograd_" in ln
+        )
 
     assert calls("winograd_native") == ["sonnet_winograd_bwd", "sonnet_winograd_fwd"]
     two = ["sonnet_winograd_bwd_data", "sonnet_winograd_bwd_weights", "sonnet_winograd_fwd"]

@@ -556,7 +556,12 @@ def test_native_runs_every_pass(monkeypatch):
 @pytest.mark.parametrize("tile", [2, 4, 6])
 @pytest.mark.parametrize(
     "x_shape,cout,padding",
-    [((3, 17, 23, 32), 16, "same"), ((2, 13, 11, 16), 48, "valid"), ((2, 1, 2, 16), 16, "same"), ((0, 5, 5, 16), 16, "same")],
+    [
+        ((3, 17, 23, 32), 16, "same"),
+        ((2, 13, 11, 16), 48, "valid"),
+        ((2, 1, 2, 16), 16, "same"),
+        ((0, 5, 5, 16), 16, "same"),
+    ],
 )
 def test_fused_backward_equals_the_two_calls_bit_for_bit(monkeypatch, tile, x_shape, cout, padding):
     """The one-call backward (both gradients in one sweep over the tile blocks) gives the two calls' values
