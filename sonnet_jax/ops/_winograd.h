@@ -93,7 +93,7 @@ inline const double* gmat(int m) {
 namespace wino {
 
 constexpr int ISA_AVX2 = 256, ISA_AVX512 = 512;
-inline std::atomic<long> isa_calls[2];  // native Winograd passes run per ISA in this process: [0] AVX2, [1] AVX-512
+inline std::atomic<long> isa_calls[2];  // native Winograd calls run per ISA in this process: [0] AVX2, [1] AVX-512
 
 // The kernels' ISA for this call: SONNET_JAX_WINOGRAD_ISA = auto (default: AVX-512F where the CPU has it,
 // else AVX2 + FMA) | avx512 | avx2, read at each call. 0 with *why set where it cannot run here.

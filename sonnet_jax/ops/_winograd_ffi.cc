@@ -227,7 +227,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwd, WinoBwdImpl,
                                   .Attr<ffi::Span<const int64_t>>("dilation")
                                   .Attr<int64_t>("tile"));
 
-// How many native Winograd passes (per group) ran with the AVX-512F kernels (avx512 != 0) or the
+// How many native Winograd calls (per group) ran with the AVX-512F kernels (avx512 != 0) or the
 // AVX2 + FMA ones in this process.
 extern "C" long sonnet_winograd_isa_calls(int avx512) {
 #if SONNET_X86

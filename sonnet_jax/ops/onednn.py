@@ -275,8 +275,8 @@ def winograd_native_isa(cpuinfo: str = CPUINFO) -> tuple[str | None, str]:
 
 
 def winograd_isa_calls() -> dict:
-    """Native Winograd passes (forward, input or kernel gradient, per vmapped group) run in this process,
-    per kernel ISA: {"avx512": n, "avx2": n}."""
+    """Native Winograd calls (forward, input gradient, kernel gradient or both gradients in one, per vmapped
+    group) run in this process, per kernel ISA: {"avx512": n, "avx2": n}."""
     lb = lib(onednn=False)
     return {"avx512": int(lb.sonnet_winograd_isa_calls(1)), "avx2": int(lb.sonnet_winograd_isa_calls(0))}
 
