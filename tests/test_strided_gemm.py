@@ -25,6 +25,11 @@ CASES = [  # B, H, W, Cin, Cout, kernel, stride, padding
     (1, 11, 10, 7, 9, 3, 3, "valid"),
     (3, 8, 7, 3, 2, (3, 1), (2, 1), "same"),  # different strides along H and W
     (2, 7, 1, 3, 2, 3, 3, "same"),  # one column: a column phase that falls wholly in the padding
+    # one input channel (the input gradient's one GEMM per phase with all its taps):
+    (2, 9, 11, 1, 32, 3, 1, "same"),  # the SoNNET's first conv, small
+    (1, 13, 17, 1, 8, 3, 2, "valid"),
+    (2, 10, 9, 1, 16, (2, 3), (3, 1), "same"),  # kernel narrower than the stride along H, unequal strides
+    (1, 6, 7, 1, 4, 1, 2, "valid"),
 ]
 
 

@@ -16,7 +16,8 @@
 // of the phase of G[r - qi, c - qj] K[i, j]^T: per band of phase rows, one (rows x Cout) x (Cout x Cin)
 // GEMM per tap into the phase's band buffer, then written interleaved into dx. A band owns the dx rows
 // of its phase rows (sh of them per phase row): bands never overlap, every dx element is written
-// (zero where no tap reaches it).
+// (zero where no tap reaches it). With one input channel, one GEMM per phase of the band's dL/dy with all
+// the phase's taps, then a shifted sum over the taps per pixel.
 //
 // Every buffer is taken (sonnet::Scratch) before the OpenMP region; inside it, oneDNN runs each sgemm
 // on the calling thread.
@@ -150,14 +151,31 @@ inline void dgrad(const Geometry& g, const float* gy, const float* k, float* dx,
   // db: per phase row parity a < ph, the band's phase rows with the sw column phases interleaved (pixel
   // sw c + b of a dxp row at (sw c + b) cin: a dx row is one contiguous run); phases b >= pw stay zero
   const size_t gbn = (p.qw + (p.qh + band) * p.wq) * cout, dn = band * p.wq * p.sw * cin, dbn = size_t(p.ph) * dn;
+  // One input channel (the SoNNET's first convs): per phase, one GEMM of all the band's dL/dy pixels with its
+  // taps' kernel columns, Z = gb (pixels x cout) K_ab (cout x taps), then each dx pixel sums its taps' shifted
+  // entries of Z: dL/dy read once per phase instead of once per tap (a GEMV each)
+  const int64_t zr = p.qw + (p.qh + band) * p.wq, ntap = (p.qh + 1) * (p.qw + 1);  // taps per phase, at most
+  const bool one = cin == 1 && ntap <= 64;
   Scratch sc;
   std::vector<float> gbs = sc.floats(size_t(nthr) * gbn), dbs = sc.floats(size_t(nthr) * dbn);
+  std::vector<float> zs = sc.floats(one ? size_t(nthr) * zr * ntap : 0);
+  std::vector<float> ks = sc.floats(one ? size_t(p.ph * p.pw) * cout * ntap : 0);
+  if (one)  // K_ab[c][t]: the phase's taps (i, j) in the order the loops below visit them
+    for (int64_t a = 0; a < p.ph; ++a)
+      for (int64_t b = 0; b < p.pw; ++b) {
+        float* kab = ks.data() + (a * p.pw + b) * cout * ntap;
+        int64_t tp = 0;
+        for (int64_t i = a; i < g.kh; i += p.sh)
+          for (int64_t j = b; j < g.kw; j += p.sw, ++tp)
+            for (int64_t c = 0; c < cout; ++c) kab[c * ntap + tp] = k[(i * g.kw + j) * cout + c];
+      }
   std::atomic<bool> failed{false};
 #pragma omp parallel num_threads(nthr)
   {
     const int t = omp_get_thread_num(), nt = omp_get_num_threads();
     float* gb = gbs.data() + size_t(t) * gbn;
     float* db = dbs.data() + size_t(t) * dbn;
+    float* z = one ? zs.data() + size_t(t) * zr * ntap : nullptr;
     for (int64_t u = t; u < units; u += nt) {
       const int64_t n = u / bands, r0 = (u % bands) * band, nr = std::min(band, rows - r0);
       // dL/dy rows r0 - qh .. r0 + nr - 1 (zero outside [0, ho)); columns >= wo stay zero from the start
@@ -173,6 +191,22 @@ inline void dgrad(const Geometry& g, const float* gy, const float* k, float* dx,
       for (int64_t a = 0; a < p.ph; ++a)
         for (int64_t b = 0; b < p.pw; ++b) {
           float* d = db + a * dn + b * cin;
+          if (one) {
+            const int64_t mz = p.qw + (p.qh + nr) * p.wq;
+            sgemm('N', 'N', mz, ntap, cout, gb, cout, ks.data() + (a * p.pw + b) * cout * ntap, ntap, 0.f, z, ntap,
+                  failed);
+            int64_t off[64], tp = 0;  // each tap's shift into z (ntap <= 64)
+            for (int64_t i = a; i < g.kh; i += p.sh)
+              for (int64_t j = b; j < g.kw; j += p.sw, ++tp)
+                off[tp] = (p.qw + (p.qh - i / p.sh) * p.wq - j / p.sw) * ntap + tp;
+            for (int64_t m = 0; m < nr * p.wq; ++m) {
+              const float* zm = z + m * ntap;
+              float v = zm[off[0]];
+              for (int64_t q = 1; q < tp; ++q) v += zm[off[q]];
+              d[m * p.sw] = v;
+            }
+            continue;
+          }
           bool first = true;
           for (int64_t i = a; i < g.kh; i += p.sh)
             for (int64_t j = b; j < g.kw; j += p.sw) {
