@@ -184,8 +184,9 @@ bool wgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string& impl) {
 // auto: the input gradient by GEMMs only for a one-channel input with >= 32 output channels (the SoNNET's
 // first conv at w >= 1), whose dx oneDNN's kernels write one float at a time: on Zen 5, B = 32 at the
 // paper window, the GEMMs took 0.29x oneDNN's time at 1 -> 64 channels and 0.34x at 1 -> 32 (bench_winograd
-// --first 2,1; per-tap GEMMs: about as long at 1 -> 16, slower below and at 2..8 -> 64). Elsewhere oneDNN's kernels: slower
-// than its jit:avx512_core for the SoNNET's strided convs (and than its brgemm kernels at stride 1).
+// --first 2,1; per-tap GEMMs: about as long at 1 -> 16, slower below and at 2..8 -> 64). Elsewhere oneDNN's
+// kernels: slower than its jit:avx512_core for the SoNNET's strided convs (and than its brgemm kernels at
+// stride 1).
 bool dgrad_use_gemm(const Geometry& g, int64_t bf16, const std::string&) {
   bool forced;
   if (!gemm_mode("SONNET_JAX_ONEDNN_DGRAD", g, bf16, &forced)) return false;

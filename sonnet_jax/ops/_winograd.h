@@ -158,6 +158,14 @@ inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, 
     avx2::kernel_transform(k, ci, co, flip, m, U, nth);
 }
 
+// dk = G^T (sum of the nth per-thread accumulators dU, each a^2 x S) G, by the code of isa
+inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk, int isa) {
+  if (isa == ISA_AVX512)
+    avx512::kernel_from_dU(m, S, nth, dU, dk);
+  else
+    avx2::kernel_from_dU(m, S, nth, dU, dk);
+}
+
 // y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
 // threads; work: nth * g.work_floats() floats taken by the caller
 inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
@@ -189,10 +197,7 @@ inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int 
     g.m == 6   ? avx2::wgrad_t<6>(g, x, dy, dU, nth, work)
     : g.m == 4 ? avx2::wgrad_t<4>(g, x, dy, dU, nth, work)
                : avx2::wgrad_t<2>(g, x, dy, dU, nth, work);
-  if (isa == ISA_AVX512)
-    avx512::kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
-  else
-    avx2::kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk);
+  kernel_from_dU(g.m, g.ci * g.co, nth, dU, dk, isa);
 }
 
 // dx and dk of one conv in one sweep (WINO_NS::bwd_t): gw the kernel gradient's geometry (x -> dy), gd the
@@ -211,10 +216,7 @@ inline void bwd(const Geo& gw, const Geo& gd, const float* x, const float* dy, c
     gw.m == 6   ? avx2::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
     : gw.m == 4 ? avx2::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)
                 : avx2::bwd_t<2>(gw, gd, x, dy, Uf, dx, dU, nth, work);
-  if (isa == ISA_AVX512)
-    avx512::kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk);
-  else
-    avx2::kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk);
+  kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk, isa);
 }
 
 }  // namespace wino

@@ -71,6 +71,15 @@ ffi::Error wino_geometry(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> k
 }
 
 #if SONNET_X86
+// The kernels' geometry of a conv: the forward's (x -> y; also the kernel gradient's), and the input
+// gradient's (dy -> dx: the forward of dy with the flipped kernel, pads mirrored)
+wino::Geo fwd_geo(const Geometry& g, int64_t tile) {
+  return {g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+}
+wino::Geo dgrad_geo(const Geometry& g, int64_t tile) {
+  return {g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
+}
+
 // wg's tiles per block for this call (wino::choose_tb), before any scratch is sized from it.
 ffi::Error wino_blocks(int isa, wino::Geo* wg) {
   const char* why = nullptr;
@@ -108,7 +117,7 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
       return e;
     if (y->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
-    wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+    wino::Geo wg = fwd_geo(g, tile);
     if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
     return wino_forward(wg, g, false, x.typed_data(), g.x_size(), k.typed_data(), y->typed_data(), g.y_size(), isa);
 #else
@@ -130,7 +139,7 @@ ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
     if (dx->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
     // dx = dy (padded by 2 - pad) correlated with the kernel flipped in space, Ci and Co swapped
-    wino::Geo wg{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
+    wino::Geo wg = dgrad_geo(g, tile);
     if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
     return wino_forward(wg, g, true, gy.typed_data(), g.y_size(), k.typed_data(), dx->typed_data(), g.x_size(), isa);
 #else
@@ -151,7 +160,7 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       return e;
     if (dk->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
-    wino::Geo wg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
+    wino::Geo wg = fwd_geo(g, tile);
     if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
     sonnet::Scratch sc;
     sonnet::Team team((wg.tiles() + wg.tb() - 1) / wg.tb());
@@ -184,8 +193,8 @@ ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Bu
       return e;
     if (dx->element_count() == 0 && dk->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
-    wino::Geo gw{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo, g.pad_l[0], g.pad_l[1], (int)tile};
-    wino::Geo gd{g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
+    wino::Geo gw = fwd_geo(g, tile);
+    wino::Geo gd = dgrad_geo(g, tile);
     if (auto e = wino_blocks(isa, &gw); e.failure()) return e;
     if (auto e = wino_blocks(isa, &gd); e.failure()) return e;
     sonnet::Scratch sc;

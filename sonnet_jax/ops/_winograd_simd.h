@@ -318,6 +318,9 @@ inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, fl
   }
 }
 
+// Whether output_transform may stream into y: y aligned to the vector width (XLA's buffers are)
+inline bool streamable(const float* y) { return reinterpret_cast<uintptr_t>(y) % (W * sizeof(float)) == 0; }
+
 // y tiles = A^T M A, cropped to ho x wo; STREAM: non-temporal stores (y aligned to the vector width: the
 // output is far larger than the caches, and a plain store would first read each line it fills)
 template <int m, bool STREAM>
@@ -383,6 +386,31 @@ inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int
   }
 }
 
+// The forward of tiles t0 .. t0 + nt: their input transform into V, one GEMM per point into M, the output
+// transform into y (STREAM as output_transform). fwd_t's block, and bwd_t's input-gradient block.
+template <int m>
+inline void fwd_block(const Geo& g, const float* x, const float* U, int64_t t0, int nt, float* V, float* M, float* y,
+                      bool stream) {
+  input_transform<m>(g, x, t0, nt, V);
+  for (int p = 0; p < g.points(); p++)
+    gemm<false>(nt, g.co, g.ci, V + (int64_t)p * g.vstride(), g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
+                M + (int64_t)p * g.mstride(), g.co);
+  if (stream)
+    output_transform<m, true>(g, M, t0, nt, y);
+  else
+    output_transform<m, false>(g, M, t0, nt, y);
+}
+
+// acc[p] += V[p]^T M[p] for tiles t0 .. t0 + nt: V their input transform of x (done here), M their transformed
+// dy (grad_output_transform, done by the caller). wgrad_t's block, and bwd_t's kernel-gradient block.
+template <int m>
+inline void wgrad_block(const Geo& g, const float* x, int64_t t0, int nt, float* V, const float* M, float* acc) {
+  input_transform<m>(g, x, t0, nt, V);
+  for (int p = 0; p < g.points(); p++)
+    gemm<true>(g.ci, g.co, nt, V + (int64_t)p * g.vstride(), 1, g.ci, M + (int64_t)p * g.mstride(), g.co,
+               acc + (int64_t)p * g.ci * g.co, g.co);
+}
+
 // work: nth blocks of g.work_floats() (the threads' V and M), taken by the caller before this region
 template <int m>
 inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nth, float* work) {
@@ -390,7 +418,7 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB;
   // streamed output where y is vector-aligned (XLA's buffers are): the w = 2, B = 32 step took 0.93x the
   // time of plain stores, w = 1 0.96x (a 2-core Zen 5 EPYC, interleaved in one process)
-  const bool stream = reinterpret_cast<uintptr_t>(y) % (W * sizeof(float)) == 0;
+  const bool stream = streamable(y);
 #pragma omp parallel num_threads(nth)
   {
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
@@ -401,14 +429,7 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
     for (int64_t blk = 0; blk < nb; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
-      input_transform<m>(g, x, t0, nt, V);
-      for (int p = 0; p < P; p++)
-        gemm<false>(nt, g.co, g.ci, V + (int64_t)p * g.vstride(), g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
-                    M + (int64_t)p * g.mstride(), g.co);
-      if (stream)
-        output_transform<m, true>(g, M, t0, nt, y);
-      else
-        output_transform<m, false>(g, M, t0, nt, y);
+      fwd_block<m>(g, x, U, t0, nt, V, M, y, stream);
     }
     if (stream) _mm_sfence();  // this thread's streamed stores, visible before the region ends
   }
@@ -439,11 +460,8 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
     for (int64_t blk = b0; blk < b1; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
-      input_transform<m>(g, x, t0, nt, V);
       grad_output_transform<m>(g, dy, t0, nt, M);
-      for (int p = 0; p < P; p++)
-        gemm<true>(g.ci, g.co, nt, V + (int64_t)p * g.vstride(), 1, g.ci, M + (int64_t)p * g.mstride(), g.co,
-                   acc + (int64_t)p * S, g.co);
+      wgrad_block<m>(g, x, t0, nt, V, M, acc);
     }
   }
 }
@@ -463,7 +481,7 @@ inline void bwd_t(const Geo& gw, const Geo& gd, const float* x, const float* dy,
   const int64_t Tw = gw.tiles(), Td = gd.tiles(), TBw = gw.tb(), TBd = gd.tb();
   const int64_t nbw = (Tw + TBw - 1) / TBw, nbd = (Td + TBd - 1) / TBd, S = gw.ci * gw.co, UC = (int64_t)P * S;
   const int64_t as = std::max(gw.vstride(), gd.mstride());
-  const bool stream = reinterpret_cast<uintptr_t>(dx) % (W * sizeof(float)) == 0;
+  const bool stream = streamable(dx);
 #pragma omp parallel num_threads(nth)
   {
     const int t = omp_get_thread_num(), n = omp_get_num_threads();
@@ -479,22 +497,8 @@ inline void bwd_t(const Geo& gw, const Geo& gd, const float* x, const float* dy,
       const int ntw = w0 + i < w1 ? (int)std::min<int64_t>(TBw, Tw - tw0) : 0;
       const int ntd = d0 + i < d1 ? (int)std::min<int64_t>(TBd, Td - td0) : 0;
       if (ntw) grad_output_transform<m>(gw, dy, tw0, ntw, Mw);
-      if (ntd) {
-        input_transform<m>(gd, dy, td0, ntd, Vd);
-        for (int p = 0; p < P; p++)
-          gemm<false>(ntd, gd.co, gd.ci, Vd + (int64_t)p * gd.vstride(), gd.ci, 1, Uf + (int64_t)p * gd.ci * gd.co,
-                      gd.co, A + (int64_t)p * gd.mstride(), gd.co);
-        if (stream)
-          output_transform<m, true>(gd, A, td0, ntd, dx);
-        else
-          output_transform<m, false>(gd, A, td0, ntd, dx);
-      }
-      if (ntw) {
-        input_transform<m>(gw, x, tw0, ntw, A);
-        for (int p = 0; p < P; p++)
-          gemm<true>(gw.ci, gw.co, ntw, A + (int64_t)p * gw.vstride(), 1, gw.ci, Mw + (int64_t)p * gw.mstride(),
-                     gw.co, acc + (int64_t)p * S, gw.co);
-      }
+      if (ntd) fwd_block<m>(gd, dy, Uf, td0, ntd, Vd, A, dx, stream);
+      if (ntw) wgrad_block<m>(gw, x, tw0, ntw, A, Mw, acc);
     }
     if (stream) _mm_sfence();
   }

@@ -166,18 +166,22 @@ def fma_peak(seconds: float = 0.5) -> dict:
 def _call(which, out_shape, a, b, geom):
     """One FFI call; ``geom`` = (stride, pad_lo, pad_hi, dilation, bf16, tile): tile 0 for oneDNN's
     direct convolution, else the output tile m of the native Winograd F(m x m, 3 x 3)."""
-    stride, pad_lo, pad_hi, dilation, bf16, tile = geom
-    extra = {"tile": np.int64(tile)} if tile else {"bf16": np.int64(bf16)}
-    target = TARGETS[("wino_" if tile else "") + which]
+    target = TARGETS[("wino_" if geom[-1] else "") + which]
     return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(out_shape, jnp.float32), vmap_method="broadcast_all")(
-        a,
-        b,
-        stride=np.asarray(stride, np.int64),
-        pad_lo=np.asarray(pad_lo, np.int64),
-        pad_hi=np.asarray(pad_hi, np.int64),
-        dilation=np.asarray(dilation, np.int64),
-        **extra,
+        a, b, **_attrs(geom)
     )
+
+
+def _attrs(geom) -> dict:
+    """The FFI attributes of ``geom``: the conv geometry, and the Winograd tile or oneDNN's bf16 flag."""
+    stride, pad_lo, pad_hi, dilation, bf16, tile = geom
+    return {
+        "stride": np.asarray(stride, np.int64),
+        "pad_lo": np.asarray(pad_lo, np.int64),
+        "pad_hi": np.asarray(pad_hi, np.int64),
+        "dilation": np.asarray(dilation, np.int64),
+        **({"tile": np.int64(tile)} if tile else {"bf16": np.int64(bf16)}),
+    }
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -199,18 +203,8 @@ def _conv_bwd(geom, out_hw, res, g):
 
 def _fused_bwd(x, k, g, geom):
     """(dL/dx, dL/dk) of a native Winograd conv in one FFI call (``_winograd_ffi.cc``, WinoBwdImpl)."""
-    stride, pad_lo, pad_hi, dilation, _, tile = geom
     out = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(k.shape, jnp.float32))
-    dx, dk = jax.ffi.ffi_call(TARGETS["wino_bwd"], out, vmap_method="broadcast_all")(
-        x,
-        k,
-        g,
-        stride=np.asarray(stride, np.int64),
-        pad_lo=np.asarray(pad_lo, np.int64),
-        pad_hi=np.asarray(pad_hi, np.int64),
-        dilation=np.asarray(dilation, np.int64),
-        tile=np.int64(tile),
-    )
+    dx, dk = jax.ffi.ffi_call(TARGETS["wino_bwd"], out, vmap_method="broadcast_all")(x, k, g, **_attrs(geom))
     return dx, dk
 
 
