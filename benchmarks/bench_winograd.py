@@ -30,7 +30,9 @@ call; ``--tile-blocks 24,36`` adds a conv row ``winograd_native-tbN`` per N), a 
 tile F(M x M, 3x3) (SONNET_JAX_WINOGRAD_TILE, read when the conv is traced; ``--tiles 4,6`` adds a conv row
 ``winograd_native-fM`` per M, e.g. ``--step-impls winograd_native-f4`` a step row); a step row
 ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused batch norm + ReLU would run
-(sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0), ``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
+(sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0), ``IMPL[-ISA]-bnpass`` keeps the fused batch norm's own
+statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV_BN=0),
+``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
 backward as two calls, one per gradient, instead of one (SONNET_JAX_WINOGRAD_FUSED_BWD=0); the rounds rotate
 which row goes first.
 ``--profile DIR`` then runs each step row once more under ``jax.profiler`` (traces under DIR) and prints
@@ -87,6 +89,7 @@ class WinogradCase:
 
 ISA_SUFFIXES = ("avx512", "avx2")  # a label "IMPL-avx2" runs IMPL with the native Winograd kernels of that ISA
 XLA_BN = "xlabn"  # a label "IMPL[-ISA]-xlabn": XLA's batch norm instead of the native fused one (SONNET_JAX_FUSED_BN=0)
+BN_PASS = "bnpass"  # "IMPL[-ISA]-bnpass": the batch norm's statistics pass kept (SONNET_JAX_FUSED_CONV_BN=0)
 SEP_BWD = "sepbwd"  # "IMPL[-ISA]-sepbwd": the Winograd backward as two calls (SONNET_JAX_WINOGRAD_FUSED_BWD=0)
 
 
@@ -94,11 +97,12 @@ def _impl_of(label: str) -> tuple[str, dict]:
     """(conv impl, {environment variable: value} the row runs with) of a row label: ``onednn-wconv``
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
     read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
-    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm), a suffix ``-sepbwd``
+    SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm) or ``-bnpass``
+    SONNET_JAX_FUSED_CONV_BN=0 (the fused batch norm makes its own statistics pass), a suffix ``-sepbwd``
     before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read when traced), a
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
-    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV
+    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV, FUSED_CONV_BN_ENV
     from sonnet_jax.ops.onednn import (
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
@@ -113,6 +117,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
     base, _, last = label.rpartition("-")
     if base and last == XLA_BN:
         env[FUSED_BN_ENV], label = "0", base
+    elif base and last == BN_PASS:
+        env[FUSED_CONV_BN_ENV], label = "0", base
     base, _, last = label.rpartition("-")
     if base and last == SEP_BWD:
         env[WINOGRAD_FUSED_BWD_ENV], label = "0", base

@@ -179,15 +179,139 @@ def test_bad_shapes_are_refused():
         bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((16,)), jnp.zeros((16,)), BN_EPS, shift=jnp.zeros((8,)))
 
 
-def _sonnet_step(conv_impl, monkeypatch, fused: bool, folds: int | None = None, remat: str = "off"):
+def _needs_winograd():
+    from sonnet_jax.ops import onednn
+
+    ok, why = onednn.winograd_native_support()
+    if not ok:
+        pytest.skip(f"native Winograd conv unavailable: {why}")
+
+
+def _conv_data(shape, cout, seed=0):
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, shape[-1], cout)) / np.sqrt(9 * shape[-1]), jnp.float32)
+    h = jnp.asarray(0.3 * rng.normal(size=(cout,)), jnp.float32)
+    g = jnp.asarray(1 + 0.3 * rng.normal(size=(cout,)), jnp.float32)
+    b = jnp.asarray(0.2 * rng.normal(size=(cout,)), jnp.float32)
+    ct = jnp.asarray(rng.normal(size=shape[:-1] + (cout,)), jnp.float32)
+    return x, k, h, g, b, ct
+
+
+@needs_native
+@pytest.mark.parametrize("tile", [2, 4, 6])
+@pytest.mark.parametrize("shape", [(2, 9, 13, 32), (3, 8, 12, 16)])  # cropped edge tiles; whole tiles at m = 2, 4
+def test_the_winograd_forward_sums_the_batch_statistics(tile, shape):
+    """The Winograd forward with statistics (WinoFwdStatsImpl): y bit for bit the plain forward's, and the
+    biased mean and variance of max(y + h, 0) over every pixel (the edge tiles' cropped pixels left out), as
+    numpy computes them in double from that y; the same bits at every call (the blocks' sums added in block
+    order, whichever thread took which)."""
+    from sonnet_jax.ops import onednn
+
+    _needs_winograd()
+    x, k, h, *_ = _conv_data(shape, 32, seed=tile)
+    geom = onednn.winograd_geom(x, k, ((1, 1), (1, 1)), tile)
+    stats = jax.jit(lambda x, k, h: onednn.winograd_fwd_stats(x, k, h, geom, shape[1:3]))
+    y, mean, var = stats(x, k, h)
+    np.testing.assert_array_equal(
+        np.asarray(y), np.asarray(onednn.winograd_conv(x, k, ((1, 1), (1, 1)), shape[1:3], tile))
+    )
+    z = np.maximum(np.asarray(y, np.float64) + np.asarray(h, np.float64), 0).reshape(-1, 32)
+    np.testing.assert_allclose(np.asarray(mean), z.mean(0), rtol=2e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(var), z.var(0), rtol=2e-5, atol=1e-7)
+    for a, b in zip(stats(x, k, h), (y, mean, var)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@needs_native
+@pytest.mark.parametrize("cout", [32, 48])  # 48 (3 vectors): the plain batch norm kernels after the Winograd forward
+def test_conv_bn_relu_matches_the_conv_then_flax_batch_norm(cout):
+    """conv_bn_relu (the statistics from the Winograd forward, the batch norm's elementwise pass alone) against
+    lax's conv then flax's BN(ReLU(y + bias)): output, statistics and the gradients of x, kernel, bias, gamma and
+    beta, with nonzero cotangents of the statistics too."""
+    from jax import lax
+
+    from sonnet_jax.ops.conv import conv2d_bn_relu
+
+    _needs_winograd()
+    x, k, h, g, b, ct = _conv_data((2, 10, 14, 16), cout, seed=1)
+    wm, wv = jnp.linspace(-1, 1, cout), jnp.linspace(2, 0, cout)
+
+    def ours(x, k, h, g, b):
+        out, mean, var = conv2d_bn_relu(x, k, h, g, b, BN_EPS, impl="winograd_native")
+        return jnp.vdot(out, ct) + jnp.vdot(mean, wm) + jnp.vdot(var, wv), (out, mean, var)
+
+    def theirs(x, k, h, g, b):
+        y = lax.conv_general_dilated(x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        z = nn.relu(y + h)
+        m = jnp.mean(z, axis=(0, 1, 2))
+        v = jnp.mean(jnp.square(z - m), axis=(0, 1, 2))
+        out = _flax(y + h, g, b, momentum=0.0)[0]
+        return jnp.vdot(out, ct) + jnp.vdot(m, wm) + jnp.vdot(v, wv), (out, m, v)
+
+    args = (x, k, h, g, b)
+    (val, fwd), grads = jax.value_and_grad(ours, (0, 1, 2, 3, 4), has_aux=True)(*args)
+    (rval, rfwd), rgrads = jax.value_and_grad(theirs, (0, 1, 2, 3, 4), has_aux=True)(*args)
+    for o, t in zip(fwd, rfwd):
+        _close(o, t, rtol=1e-4, atol=2e-5)  # the Winograd conv's own error: about 1e-5 of its output
+    for o, t in zip(grads, rgrads):
+        _close(o, t, rtol=1e-3, atol=1e-4)
+
+
+@needs_native
+def test_conv_bn_relu_under_vmap_is_one_call_with_statistics_per_fold():
+    """vmapped over folds (per-fold x, kernel and bias): one Winograd forward with statistics for all folds,
+    each fold normalised by its own batch statistics, as the per-fold call computes them."""
+    from sonnet_jax.ops import onednn
+    from sonnet_jax.ops.conv import conv2d_bn_relu
+
+    _needs_winograd()
+    folds = 3
+    data = [_conv_data((2, 7, 9, 16), 16, seed=10 + i) for i in range(folds)]
+    x, k, h = (jnp.stack([d[i] for d in data]) for i in range(3))
+    g, b = data[0][3], data[0][4]
+    f = lambda x, k, h: conv2d_bn_relu(x, k, h, g, b, BN_EPS, impl="winograd_native")  # noqa: E731
+    text = jax.jit(jax.vmap(f)).lower(x, k, h).as_text()
+    assert text.count("sonnet_winograd_fwd_stats") == 1 and "sonnet_bnrelu_fwd" not in text
+    before = onednn.winograd_isa_calls()
+    out, mean, var = jax.vmap(f)(x, k, h)
+    assert sum(onednn.winograd_isa_calls().values()) - sum(before.values()) == folds  # one per group, one call
+    for i in range(folds):
+        for a, c in zip((out[i], mean[i], var[i]), f(x[i], k[i], h[i])):
+            _close(a, c, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(np.asarray(mean[0]), np.asarray(mean[1]))
+
+
+@needs_native
+def test_conv_bn_relu_refuses_what_it_cannot_run(monkeypatch):
+    from sonnet_jax.ops.conv import conv2d_bn_relu, conv_bn_relu_applies
+
+    _needs_winograd()
+    x, k, h, g, b, _ = _conv_data((1, 6, 6, 16), 16)
+    assert conv_bn_relu_applies(x.shape, k.shape, "winograd_native")
+    assert not conv_bn_relu_applies(x.shape, k.shape, "lax")
+    assert not conv_bn_relu_applies(x.shape, (5, 5, 16, 16), "winograd_native")
+    with pytest.raises(ValueError, match="takes 3x3 'same' convs"):
+        conv2d_bn_relu(x, k, h, g, b, BN_EPS, impl="lax")
+    with pytest.raises(ValueError, match="gamma, beta and bias of the kernel's output channels"):
+        bnrelu.conv_bn_relu(x, k, h[:8], g, b, BN_EPS, ((1, 1), (1, 1)), (6, 6))
+    monkeypatch.setenv(bnrelu.FUSED_CONV_BN_ENV, "0")
+    assert not conv_bn_relu_applies(x.shape, k.shape, "winograd_native")
+
+
+def _sonnet_step(
+    conv_impl, monkeypatch, fused: bool, folds: int | None = None, remat: str = "off", conv_stats: bool = True
+):
     """Loss, gradients and new batch stats of one SoNNET training step (w = 0.5: 16-channel convs),
-    with the fused batch norm on or off, optionally vmapped over folds; and the compiled HLO text."""
+    with the fused batch norm on or off (and, on, the statistics summed by the Winograd forward or by the
+    batch norm's own pass: ``conv_stats``), optionally vmapped over folds; and the compiled HLO text."""
     from sonnet_jax.config import ModelConfig
     from sonnet_jax.models import sonnet
     from sonnet_jax.ops.conv import ConvSpec
     from sonnet_jax.spec import FeatureSpec
 
     monkeypatch.setenv(bnrelu.FUSED_BN_ENV, "1" if fused else "0")
+    monkeypatch.setenv(bnrelu.FUSED_CONV_BN_ENV, "1" if conv_stats else "0")
     cfg, spec, conv = ModelConfig(w=0.5, dropout=0.0), FeatureSpec(), ConvSpec(conv_impl)
     rng = np.random.default_rng(0)
     B = 8
@@ -223,20 +347,31 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
 
     if not onednn.winograd_native_support()[0]:
         pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
-    (fused, text), (plain, text_plain) = (_sonnet_step("winograd_native", monkeypatch, f, folds) for f in (True, False))
-    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9  # the nine full-resolution blocks
-    assert 'custom_call_target="sonnet_bnrelu_bwd"' in text
+    runs = {
+        "conv stats": _sonnet_step("winograd_native", monkeypatch, True, folds),
+        "bn pass": _sonnet_step("winograd_native", monkeypatch, True, folds, conv_stats=False),
+    }
+    (plain, text_plain) = _sonnet_step("winograd_native", monkeypatch, False, folds)
+    text = runs["conv stats"][1]
+    # the nine full-resolution blocks: the first (one input channel: not a Winograd conv) makes its statistics
+    # pass, the other eight get theirs from the Winograd forward
+    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 1
+    assert text.count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
+    assert text.count('custom_call_target="sonnet_bnrelu_apply"') == 8
+    assert text.count('custom_call_target="sonnet_bnrelu_bwd"') == 9
+    text = runs["bn pass"][1]
+    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9 and "sonnet_winograd_fwd_stats" not in text
     assert "sonnet_bnrelu" not in text_plain
-    (loss, stats), grads = fused
     (loss0, stats0), grads0 = plain
-    _close(loss, loss0, rtol=1e-4, atol=1e-6)  # the native Winograd convs' own error is about 1e-5
-    for a, b in zip(jax.tree_util.tree_leaves(stats), jax.tree_util.tree_leaves(stats0)):
-        _close(a, b, rtol=1e-4, atol=1e-5)
-    # the gradients of a 9-block BN net move by ~1e-3 per ulp of the forward (as the Winograd convs'
-    # against lax's do), so as one vector: relative distance 1e-2
     flat = lambda t: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)])  # noqa: E731
-    g, g0 = flat(grads), flat(grads0)
-    assert np.linalg.norm(g - g0) < 1e-2 * np.linalg.norm(g0)
+    for (loss, stats), grads in (r[0] for r in runs.values()):
+        _close(loss, loss0, rtol=1e-4, atol=1e-6)  # the native Winograd convs' own error is about 1e-5
+        for a, b in zip(jax.tree_util.tree_leaves(stats), jax.tree_util.tree_leaves(stats0)):
+            _close(a, b, rtol=1e-4, atol=1e-5)
+        # the gradients of a 9-block BN net move by ~1e-3 per ulp of the forward (as the Winograd convs'
+        # against lax's do), so as one vector: relative distance 1e-2
+        g, g0 = flat(grads), flat(grads0)
+        assert np.linalg.norm(g - g0) < 1e-2 * np.linalg.norm(g0)
 
 
 @needs_native
@@ -264,7 +399,8 @@ def test_the_remat_modes_keep_xla_batch_norm(monkeypatch):
 @pytest.mark.slow
 def test_bench_rows_with_and_without_the_fused_batch_norm():
     """bench_winograd's step row ``winograd_native-xlabn`` compiles the paper step with XLA's batch norm,
-    ``winograd_native`` with the fused one; both count their page faults and CPU time per step."""
+    ``winograd_native`` with the fused one (the statistics from the Winograd forward), ``winograd_native-bnpass``
+    with the fused one's own statistics pass; they count their page faults and CPU time per step."""
     from benchmarks import bench_winograd as BW
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.ops import onednn
@@ -274,11 +410,14 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
         pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
     cfg = model_config("triplet-sonnet", "paper", w=1.0)
     texts = {}
-    for label in ("winograd_native", "winograd_native-avx2-xlabn"):
+    for label in ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass"):
         impl, env = BW._impl_of(label)
         _, _, compiled = BW._with_env(lambda impl=impl: BW.prepare_step(cfg, FeatureSpec(), 1, impl), env)()
         texts[label] = compiled.as_text()
-    assert texts["winograd_native"].count('custom_call_target="sonnet_bnrelu_fwd"') == 9
+    assert texts["winograd_native"].count('custom_call_target="sonnet_bnrelu_fwd"') == 1
+    assert texts["winograd_native"].count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
+    assert texts["winograd_native-bnpass"].count('custom_call_target="sonnet_bnrelu_fwd"') == 9
+    assert "sonnet_winograd_fwd_stats" not in texts["winograd_native-bnpass"]
     assert "sonnet_bnrelu" not in texts["winograd_native-avx2-xlabn"]
     assert 'custom_call_target="sonnet_winograd_fwd"' in texts["winograd_native-avx2-xlabn"]
     faults = {}

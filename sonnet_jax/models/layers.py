@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from sonnet_jax.arch import pool_output
 from sonnet_jax.ops import bnrelu
-from sonnet_jax.ops.conv import ConvSpec, conv2d, resolve_impl
+from sonnet_jax.ops.conv import ConvSpec, conv2d, conv2d_bn_relu, conv_bn_relu_applies, resolve_impl
 
 # Keras he_normal (truncated normal, stddev sqrt(2 / fan_in)) and glorot_uniform (the Dense
 # default), as flax initialisers (key, shape, dtype): fan_in = prod(shape[:-1]) for HWIO and (in, out).
@@ -100,6 +100,14 @@ def fused_bn_relu_applies(conv: ConvSpec, channels: int, x_shape) -> bool:
     return resolve_impl(conv.impl, (3, 3, channels, channels), 1, conv.precision, x_shape) == "winograd_native"
 
 
+def fused_conv_bn_applies(conv: ConvSpec, x_shape, features: int, kernel_size: int) -> bool:
+    """Whether a fused block's conv (``x_shape`` -> ``features``, ``kernel_size`` square, "same") and its batch norm
+    run as one native op, the Winograd forward summing the batch statistics (sonnet_jax/ops/conv.py
+    :func:`~sonnet_jax.ops.conv.conv_bn_relu_applies`; ``SONNET_JAX_FUSED_CONV_BN=0`` turns it off)."""
+    kernel_shape = (kernel_size, kernel_size, x_shape[-1], features)
+    return conv_bn_relu_applies(x_shape, kernel_shape, conv.impl, conv.precision)
+
+
 class ConvAndBias(nn.Module):
     """``nn.Conv(features, (k, k), padding="SAME")``'s variables (``kernel`` HWIO, ``bias``) and convolution,
     returning the conv without its bias and the bias, for the caller to add where it reads the output
@@ -111,10 +119,14 @@ class ConvAndBias(nn.Module):
     conv: ConvSpec
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, run: bool = True):
+        """``(conv(x), bias)``; ``run`` False: ``(kernel, bias)``, for :class:`BatchNormReLU` to run the conv with
+        the batch norm (its ``kernel``)."""
         k = self.kernel_size
         kernel = self.param("kernel", he_normal, (k, k, x.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        if not run:
+            return kernel, bias
         return conv2d(x, kernel, padding="same", impl=self.conv.impl, precision=self.conv.precision), bias
 
 
@@ -126,15 +138,24 @@ class BatchNormReLU(nn.Module):
 
     momentum: float
     epsilon: float
+    conv: ConvSpec = ConvSpec()
 
     @nn.compact
-    def __call__(self, y, shift=None):
-        c = y.shape[-1]
+    def __call__(self, y, shift=None, kernel=None):
+        """``kernel`` given: ``y`` is the input of the 3x3 "same" conv by ``kernel`` (3, 3, Cin, C) whose output
+        the batch norm takes, run with it as one native op (sonnet_jax/ops/conv.py
+        :func:`~sonnet_jax.ops.conv.conv2d_bn_relu`, under ``conv``; :func:`fused_conv_bn_applies`)."""
+        c = y.shape[-1] if kernel is None else kernel.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
-        out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift)
+        if kernel is None:
+            out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift)
+        else:
+            out, mean, var = conv2d_bn_relu(
+                y, kernel, shift, scale, bias, self.epsilon, impl=self.conv.impl, precision=self.conv.precision
+            )
         if not self.is_initializing():
             ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
             ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var

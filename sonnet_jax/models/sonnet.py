@@ -31,7 +31,15 @@ from sonnet_jax.arch import BITE_FEATURES, BN_EPS, SONNET_HEAD, small_input_rule
 from sonnet_jax.arch import sonnet_filters as filters
 from sonnet_jax.ops.conv import ConvSpec
 
-from .layers import BatchNormReLU, ConvAndBias, fused_bn_relu_applies, glorot_uniform, he_normal, maxpool2d
+from .layers import (
+    BatchNormReLU,
+    ConvAndBias,
+    fused_bn_relu_applies,
+    fused_conv_bn_applies,
+    glorot_uniform,
+    he_normal,
+    maxpool2d,
+)
 
 REMAT_MODES = ("off", "conv", "full")
 
@@ -110,8 +118,13 @@ class SoNNET(nn.Module):
                 for other in xs[1:]:
                     x = x + other
                 if fused:  # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
-                    y, b = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")(x)  # the bias added in the BN
-                    return BatchNormReLU(cfg.bn_momentum, BN_EPS, name=f"bn_{name}")(y, b)
+                    conv_mod = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")
+                    bn_mod = BatchNormReLU(cfg.bn_momentum, BN_EPS, self.conv, name=f"bn_{name}")
+                    if fused_conv_bn_applies(self.conv, x.shape, f32, k):  # the statistics summed by the conv
+                        kernel, b = conv_mod(x, run=False)
+                        return bn_mod(x, b, kernel=kernel)
+                    y, b = conv_mod(x)  # the bias added in the BN
+                    return bn_mod(y, b)
                 return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
             pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
             mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), nn.BatchNorm(parent=None, **bn_kw)  # unbound: pure

@@ -24,6 +24,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -224,23 +225,26 @@ void apply_all(ApplyFn fn, const float* y, const float* d, const float* h, float
   }
 }
 
-// One group's forward: mean, var of z = max(y + h, 0) over R rows; out = (z - mean) * gamma / sqrt(var + eps) + beta.
-void fwd_group(const Kernels& K, const float* y, const float* h, int64_t R, int64_t C, const float* gamma,
-               const float* beta, float eps, float* out, float* mean, float* var) {
-  std::vector<double> s(C), q(C);
-  reduce(K.sums_fwd, y, nullptr, h, R, C, s.data(), q.data(), nullptr);
+// out = (z - mean) * gamma / sqrt(var + eps) + beta over R rows of one group, z = max(y + h, 0), from the fp32
+// batch statistics (fwd_group's, or the native Winograd forward's: _winograd_ffi.cc).
+void apply_group(const Kernels& K, const float* y, const float* h, int64_t R, int64_t C, const float* gamma,
+                 const float* beta, float eps, const float* mean, const float* var, float* out) {
   std::vector<float> a(C), b(C);
   for (int64_t c = 0; c < C; ++c) {
-    const double m = R ? s[c] / R : 0.0;
-    double v = R ? q[c] / R - m * m : 0.0;
-    v = v < 0.0 ? 0.0 : v;  // (a NaN stays NaN)
-    mean[c] = (float)m;
-    var[c] = (float)v;
-    const double inv = 1.0 / std::sqrt(v + (double)eps);
+    const double m = mean[c], inv = 1.0 / std::sqrt((double)var[c] + (double)eps);
     a[c] = (float)(gamma[c] * inv);
     b[c] = (float)(beta[c] - m * gamma[c] * inv);
   }
   apply_all(K.apply_fwd, y, nullptr, h, out, R, C, a.data(), b.data(), nullptr);
+}
+
+// One group's forward: mean, var of z = max(y + h, 0) over R rows (sonnet::bn_moments); then apply_group.
+void fwd_group(const Kernels& K, const float* y, const float* h, int64_t R, int64_t C, const float* gamma,
+               const float* beta, float eps, float* out, float* mean, float* var) {
+  std::vector<double> s(C), q(C);
+  reduce(K.sums_fwd, y, nullptr, h, R, C, s.data(), q.data(), nullptr);
+  for (int64_t c = 0; c < C; ++c) sonnet::bn_moments(s[c], q[c], R, mean + c, var + c);
+  apply_group(K, y, h, R, C, gamma, beta, eps, mean, var, out);
 }
 
 // One group's backward, from dout and the cotangents of mean and var (dmean, dvar): dy, dgamma, dbeta and
@@ -298,11 +302,11 @@ ffi::Error shape(ffi::Span<const int64_t> yd, ffi::Span<const int64_t> pd, int64
   return ffi::Error::Success();
 }
 
-// The conv bias h has gamma's shape.
-ffi::Error same(ffi::Span<const int64_t> hd, ffi::Span<const int64_t> pd) {
+// A per-channel operand (the conv bias h, ...) has gamma's shape.
+ffi::Error same(ffi::Span<const int64_t> hd, ffi::Span<const int64_t> pd, const char* what = "the conv bias") {
   bool eq = hd.size() == pd.size();
   for (size_t i = 0; eq && i < hd.size(); ++i) eq = hd[i] == pd[i];
-  return eq ? ffi::Error::Success() : ffi::Error::InvalidArgument("bn_relu: the conv bias must have gamma's shape");
+  return eq ? ffi::Error::Success() : ffi::Error::InvalidArgument(std::string("bn_relu: ") + what + " must have gamma's shape");
 }
 
 // The kernels a call with C channels runs on ISA `which` (lowered to the plain ones where the vector
@@ -335,6 +339,30 @@ ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi
     fwd_group(K, yp, hp, R, C, gp, bp, eps, op, mp, vp);
   }
   return ffi::Error::Success();
+  });
+}
+
+// The forward's elementwise pass alone, from given batch statistics (mean, var: the native Winograd forward's,
+// computed where it wrote y).
+ffi::Error Apply(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> gamma,
+                 ffi::Buffer<ffi::F32> beta, ffi::Buffer<ffi::F32> mean, ffi::Buffer<ffi::F32> var,
+                 ffi::ResultBuffer<ffi::F32> out, float eps) {
+  return sonnet::guarded("bn_relu forward", [&]() -> ffi::Error {
+    int64_t G, R, C;
+    if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
+    const std::pair<ffi::Buffer<ffi::F32>*, const char*> per_channel[] = {
+        {&h, "the conv bias"}, {&beta, "beta"}, {&mean, "the mean"}, {&var, "the variance"}};
+    for (const auto& [d, what] : per_channel)
+      if (auto e = same(d->dimensions(), gamma.dimensions(), what); e.failure()) return e;
+    int which = isa();
+    const Kernels& K = kernels(&which, C);
+    calls[which]++;
+    for (int64_t g = 0; g < G; ++g) {
+      const int64_t o = g * R * C, p = g * C;
+      apply_group(K, y.typed_data() + o, h.typed_data() + p, R, C, gamma.typed_data() + p, beta.typed_data() + p, eps,
+                  mean.typed_data() + p, var.typed_data() + p, out->typed_data() + o);
+    }
+    return ffi::Error::Success();
   });
 }
 
@@ -375,6 +403,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluFwd, bnrelu::Fwd,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("eps"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluApply, bnrelu::Apply,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // h
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // gamma
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // beta
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // mean
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // var
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // out
                                   .Attr<float>("eps"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluBwd, bnrelu::Bwd,

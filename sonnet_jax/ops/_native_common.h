@@ -167,6 +167,17 @@ class Scratch {
   size_t bytes_ = 0;
 };
 
+// The batch norm's biased batch mean and variance of R values from their sum s and sum of squares q (in
+// double), rounded to fp32: what the fused batch norm's forward (_bn_relu.cc) and the native Winograd
+// forward with statistics (_winograd_ffi.cc) return, and what both passes' coefficients are computed from.
+inline void bn_moments(double s, double q, int64_t R, float* mean, float* var) {
+  const double m = R ? s / R : 0.0;
+  double v = R ? q / R - m * m : 0.0;
+  v = v < 0.0 ? 0.0 : v;  // (a NaN stays NaN)
+  *mean = (float)m;
+  *var = (float)v;
+}
+
 // Runs a handler body; an exception (std::bad_alloc, a oneDNN error, ...) becomes an error for XLA,
 // never an exception through the FFI boundary (which would end the process).
 template <typename F>

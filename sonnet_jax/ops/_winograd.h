@@ -181,6 +181,33 @@ inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa,
                : avx2::fwd_t<2>(g, x, U, y, nth, work);
 }
 
+// fwd, and the batch norm's statistics of z = max(y + h, 0) (h: the conv bias, g.co floats) over y's pixels: sum z
+// and sum z^2 per channel into s and q (g.co doubles each), the blocks' sums added in block order (the same
+// whichever threads took which block). bstats: stats_doubles(g) doubles, bs: nth * 2 g.co floats, both taken by
+// the caller.
+inline size_t stats_doubles(const Geo& g) { return (size_t)((g.tiles() + g.tb() - 1) / g.tb()) * 2 * g.co; }
+inline void fwd_stats(const Geo& g, const float* x, const float* U, float* y, const float* h, double* s, double* q,
+                      int isa, int nth, float* work, double* bstats, float* bs) {
+  isa_calls[isa == ISA_AVX512].fetch_add(1);
+  last_tb.store(g.tb());
+  if (isa == ISA_AVX512)
+    g.m == 6   ? avx512::fwd_t<6, true>(g, x, U, y, nth, work, h, bstats, bs)
+    : g.m == 4 ? avx512::fwd_t<4, true>(g, x, U, y, nth, work, h, bstats, bs)
+               : avx512::fwd_t<2, true>(g, x, U, y, nth, work, h, bstats, bs);
+  else
+    g.m == 6   ? avx2::fwd_t<6, true>(g, x, U, y, nth, work, h, bstats, bs)
+    : g.m == 4 ? avx2::fwd_t<4, true>(g, x, U, y, nth, work, h, bstats, bs)
+               : avx2::fwd_t<2, true>(g, x, U, y, nth, work, h, bstats, bs);
+  const int64_t C = g.co, nb = (int64_t)(stats_doubles(g) / (2 * C));
+  std::fill(s, s + C, 0.0);
+  std::fill(q, q + C, 0.0);
+  for (int64_t blk = 0; blk < nb; blk++)
+    for (int64_t c = 0; c < C; c++) {
+      s[c] += bstats[blk * 2 * C + c];
+      q[c] += bstats[blk * 2 * C + C + c];
+    }
+}
+
 // The floats wgrad's per-thread accumulators take: nth * a^2 * ci * co.
 inline size_t wgrad_acc_floats(const Geo& g, int nth) { return (size_t)nth * g.points() * g.ci * g.co; }
 

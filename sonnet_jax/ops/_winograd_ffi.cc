@@ -126,6 +126,54 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
   });
 }
 
+// The forward with the fused batch norm's statistics (wino::fwd_stats): y, and the biased batch mean and variance
+// of z = max(y + h, 0) per group and channel (sonnet::bn_moments), h the conv's bias (G..., Cout): the values
+// the fused batch norm's forward computes from y (_bn_relu.cc), without its pass over y.
+ffi::Error WinoFwdStatsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> h,
+                            ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> mean,
+                            ffi::ResultBuffer<ffi::F32> var, ffi::Span<const int64_t> stride,
+                            ffi::Span<const int64_t> pad_lo, ffi::Span<const int64_t> pad_hi,
+                            ffi::Span<const int64_t> dilation, int64_t tile) {
+  return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
+    Geometry g;
+    int isa = 0;
+    if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile,
+                               &g, &isa);
+        e.failure())
+      return e;
+    const size_t pc = (size_t)(g.groups * g.cout);
+    if (h.element_count() != pc || mean->element_count() != pc || var->element_count() != pc)
+      return ffi::Error::InvalidArgument("winograd conv: the bias, mean and variance must have (groups..., Cout)");
+#if SONNET_X86
+    wino::Geo wg = fwd_geo(g, tile);
+    if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
+    sonnet::Scratch sc;
+    sonnet::Team team((wg.tiles() + wg.tb() - 1) / wg.tb());
+    std::vector<float> U = sc.floats((size_t)wg.points() * g.cin * g.cout);
+    std::vector<float> work = sc.floats((size_t)team.size() * wg.work_floats());
+    std::vector<float> bs = sc.floats((size_t)team.size() * 2 * g.cout);
+    sc.check(2 * wino::stats_doubles(wg));  // doubles, in floats
+    std::vector<double> bstats(wino::stats_doubles(wg)), s(g.cout), q(g.cout);
+    const int64_t R = g.n * g.ho * g.wo;
+    for (int64_t i = 0; i < g.groups; ++i) {
+      float *mp = mean->typed_data() + i * g.cout, *vp = var->typed_data() + i * g.cout;
+      if (R == 0) {
+        for (int64_t c = 0; c < g.cout; ++c) sonnet::bn_moments(0.0, 0.0, 0, mp + c, vp + c);
+        continue;
+      }
+      wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, false, wg.m, U.data(), team.size(), isa);
+      wino::fwd_stats(wg, x.typed_data() + i * g.x_size(), U.data(), y->typed_data() + i * g.y_size(),
+                      h.typed_data() + i * g.cout, s.data(), q.data(), isa, team.size(), work.data(), bstats.data(),
+                      bs.data());
+      for (int64_t c = 0; c < g.cout; ++c) sonnet::bn_moments(s[c], q[c], R, mp + c, vp + c);
+    }
+    return ffi::Error::Success();
+#else
+    return ffi::Error::Internal("winograd conv: not built for this CPU");
+#endif
+  });
+}
+
 ffi::Error WinoBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dx,
                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                            ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
@@ -221,6 +269,19 @@ ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Bu
 
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING("tile"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwdStats, WinoFwdStatsImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // kernel
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the conv bias h
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // y (without the bias)
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // mean of max(y + h, 0)
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // its variance
+                                  .Attr<ffi::Span<const int64_t>>("stride")
+                                  .Attr<ffi::Span<const int64_t>>("pad_lo")
+                                  .Attr<ffi::Span<const int64_t>>("pad_hi")
+                                  .Attr<ffi::Span<const int64_t>>("dilation")
+                                  .Attr<int64_t>("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwd, WinoBwdImpl,

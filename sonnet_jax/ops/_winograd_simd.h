@@ -16,6 +16,7 @@ inline vf vsub(vf a, vf b) { return _mm512_sub_ps(a, b); }
 inline vf vmul(vf a, vf b) { return _mm512_mul_ps(a, b); }
 inline vf vfmadd(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }    // a b + c
 inline vf vfnmadd(vf a, vf b, vf c) { return _mm512_fnmadd_ps(a, b, c); }  // c - a b
+inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }                   // b where either is NaN
 constexpr int RB = 12;  // GEMM register block: 12 rows x 2 vectors = 24 accumulators of 32 zmm registers
 #else
 using vf = __m256;
@@ -29,6 +30,7 @@ inline vf vsub(vf a, vf b) { return _mm256_sub_ps(a, b); }
 inline vf vmul(vf a, vf b) { return _mm256_mul_ps(a, b); }
 inline vf vfmadd(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
 inline vf vfnmadd(vf a, vf b, vf c) { return _mm256_fnmadd_ps(a, b, c); }
+inline vf vmax(vf a, vf b) { return _mm256_max_ps(a, b); }
 constexpr int RB = 6;  // 6 rows x 2 vectors = 12 accumulators of 16 ymm registers
 #endif
 constexpr int W = WINO_W;
@@ -322,11 +324,14 @@ inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, fl
 inline bool streamable(const float* y) { return reinterpret_cast<uintptr_t>(y) % (W * sizeof(float)) == 0; }
 
 // y tiles = A^T M A, cropped to ho x wo; STREAM: non-temporal stores (y aligned to the vector width: the
-// output is far larger than the caches, and a plain store would first read each line it fills)
-template <int m, bool STREAM>
-inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, float* y) {
+// output is far larger than the caches, and a plain store would first read each line it fills). STATS: the
+// batch norm's statistics of z = max(y + h, 0) (h: the conv bias, C floats) over these tiles' pixels, added to
+// bs (2 C floats: sum z, then sum z^2), each tile's in registers first.
+template <int m, bool STREAM, bool STATS>
+inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, float* y, const float* h, float* bs) {
   constexpr int a = m + 2;
   const int64_t C = g.co, ps = g.mstride();
+  const vf z0 = vzero();
   for (int t = 0; t < nt; t++) {
     int64_t b, ty, tx;
     tile_of(g, t0 + t, &b, &ty, &tx);
@@ -342,6 +347,8 @@ inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, f
         at<m>(v, r);
         for (int i = 0; i < m; i++) s[i][j] = r[i];
       }
+      vf hv = z0, sz = z0, sq = z0;
+      if constexpr (STATS) hv = vload(h + c);
       for (int i = 0; i < rows; i++) {
         vf r[m];
         at<m>(s[i], r);
@@ -350,7 +357,16 @@ inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, f
             vstream(out + (i * g.wo + j) * C + c, r[j]);
           else
             vstore(out + (i * g.wo + j) * C + c, r[j]);
+          if constexpr (STATS) {
+            const vf zz = vmax(z0, vadd(r[j], hv));  // max(0, NaN) is NaN: a NaN reaches the statistics
+            sz = vadd(sz, zz);
+            sq = vfmadd(zz, zz, sq);
+          }
         }
+      }
+      if constexpr (STATS) {
+        vstore(bs + c, vadd(vload(bs + c), sz));
+        vstore(bs + C + c, vadd(vload(bs + C + c), sq));
       }
     }
   }
@@ -387,18 +403,18 @@ inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int
 }
 
 // The forward of tiles t0 .. t0 + nt: their input transform into V, one GEMM per point into M, the output
-// transform into y (STREAM as output_transform). fwd_t's block, and bwd_t's input-gradient block.
-template <int m>
+// transform into y (STREAM, STATS, h and bs as output_transform). fwd_t's block, and bwd_t's input-gradient block.
+template <int m, bool STATS = false>
 inline void fwd_block(const Geo& g, const float* x, const float* U, int64_t t0, int nt, float* V, float* M, float* y,
-                      bool stream) {
+                      bool stream, const float* h = nullptr, float* bs = nullptr) {
   input_transform<m>(g, x, t0, nt, V);
   for (int p = 0; p < g.points(); p++)
     gemm<false>(nt, g.co, g.ci, V + (int64_t)p * g.vstride(), g.ci, 1, U + (int64_t)p * g.ci * g.co, g.co,
                 M + (int64_t)p * g.mstride(), g.co);
   if (stream)
-    output_transform<m, true>(g, M, t0, nt, y);
+    output_transform<m, true, STATS>(g, M, t0, nt, y, h, bs);
   else
-    output_transform<m, false>(g, M, t0, nt, y);
+    output_transform<m, false, STATS>(g, M, t0, nt, y, h, bs);
 }
 
 // acc[p] += V[p]^T M[p] for tiles t0 .. t0 + nt: V their input transform of x (done here), M their transformed
@@ -411,11 +427,15 @@ inline void wgrad_block(const Geo& g, const float* x, int64_t t0, int nt, float*
                acc + (int64_t)p * g.ci * g.co, g.co);
 }
 
-// work: nth blocks of g.work_floats() (the threads' V and M), taken by the caller before this region
-template <int m>
-inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nth, float* work) {
+// work: nth blocks of g.work_floats() (the threads' V and M), taken by the caller before this region. STATS: the
+// batch norm's statistics of max(y + h, 0) per block (fwd_block), block blk's sums of z and z^2 into
+// bstats[blk * 2 C ..], in double (the caller adds them in block order: the same sums whoever took which block);
+// bs: nth * 2 C floats of scratch.
+template <int m, bool STATS = false>
+inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nth, float* work,
+                  const float* h = nullptr, double* bstats = nullptr, float* bs = nullptr) {
   const int P = g.points(), TB = g.tb();
-  const int64_t T = g.tiles(), nb = (T + TB - 1) / TB;
+  const int64_t T = g.tiles(), nb = (T + TB - 1) / TB, C2 = 2 * g.co;
   // streamed output where y is vector-aligned (XLA's buffers are): the w = 2, B = 32 step took 0.93x the
   // time of plain stores, w = 1 0.96x (a 2-core Zen 5 EPYC, interleaved in one process)
   const bool stream = streamable(y);
@@ -423,13 +443,17 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
   {
     float* V = work + (size_t)omp_get_thread_num() * g.work_floats();
     float* M = V + (size_t)P * g.vstride();
+    float* mine = STATS ? bs + (size_t)omp_get_thread_num() * C2 : nullptr;
     // dynamic: a thread that XLA's other work (a fusion on the same cores) slows down takes fewer blocks;
     // each block writes its own output tiles, so the result does not depend on who took which
 #pragma omp for schedule(dynamic, 1)
     for (int64_t blk = 0; blk < nb; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
-      fwd_block<m>(g, x, U, t0, nt, V, M, y, stream);
+      if constexpr (STATS) std::fill(mine, mine + C2, 0.f);
+      fwd_block<m, STATS>(g, x, U, t0, nt, V, M, y, stream, h, mine);
+      if constexpr (STATS)
+        for (int64_t c = 0; c < C2; c++) bstats[blk * C2 + c] = mine[c];
     }
     if (stream) _mm_sfence();  // this thread's streamed stores, visible before the region ends
   }

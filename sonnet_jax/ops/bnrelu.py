@@ -25,9 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sonnet_jax.ops import native
+from sonnet_jax.ops import native, onednn
 
 FUSED_BN_ENV = "SONNET_JAX_FUSED_BN"
+# 0: the SoNNET's 3x3 convs that run natively keep the batch norm's statistics pass (bn_relu) instead of summing
+# the statistics inside the Winograd forward (conv_bn_relu); read when a step is traced
+FUSED_CONV_BN_ENV = "SONNET_JAX_FUSED_CONV_BN"
 
 
 def fused_bn_enabled() -> bool:
@@ -88,6 +91,69 @@ def _bn_relu_bwd(eps, res, cts):
 
 
 _bn_relu.defvjp(_bn_relu_fwd, _bn_relu_bwd)
+
+
+def _apply_call(y, h, gamma, beta, mean, var, eps):
+    return jax.ffi.ffi_call(
+        native.TARGETS["bnrelu_apply"], jax.ShapeDtypeStruct(y.shape, jnp.float32), vmap_method="broadcast_all"
+    )(y, h, gamma, beta, mean, var, eps=np.float32(eps))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def _conv_bn_relu(x, k, h, gamma, beta, eps, geom, out_hw):
+    y, mean, var = onednn.winograd_fwd_stats(x, k, h, geom, out_hw)
+    return _apply_call(y, h, gamma, beta, mean, var, eps), mean, var
+
+
+def _conv_bn_relu_fwd(x, k, h, gamma, beta, eps, geom, out_hw):
+    y, mean, var = onednn.winograd_fwd_stats(x, k, h, geom, out_hw)
+    return (_apply_call(y, h, gamma, beta, mean, var, eps), mean, var), (x, k, y, h, gamma, mean, var)
+
+
+def _conv_bn_relu_bwd(eps, geom, out_hw, res, cts):
+    x, k, y, h, gamma, mean, var = res
+    g, gmean, gvar = cts
+    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
+    dx, dk = onednn.conv_grads(x, k, dy, geom)
+    return dx, dk, dh, dgamma, dbeta
+
+
+_conv_bn_relu.defvjp(_conv_bn_relu_fwd, _conv_bn_relu_bwd)
+
+
+def conv_bn_relu_enabled() -> bool:
+    """Whether ``SONNET_JAX_FUSED_CONV_BN`` leaves the batch statistics in the Winograd forward on (default on)."""
+    return os.environ.get(FUSED_CONV_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
+
+
+def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: int | None = None):
+    """``(out, mean, var)`` of :func:`bn_relu` ``(conv(x, kernel), gamma, beta, eps, shift=bias)`` with the conv a
+    native Winograd one (sonnet_jax/ops/onednn.py :func:`~sonnet_jax.ops.onednn.winograd_conv`: 3x3, stride 1,
+    ``pads``, ``out_hw``, ``tile``), whose forward also sums the batch statistics as it writes the conv's output
+    (``_winograd_ffi.cc``): the batch norm's forward then makes one pass over it instead of two. Differentiable
+    (one custom VJP: the fused batch norm's backward, then the conv's). ValueError where either op cannot run
+    here (:func:`support`, :func:`~sonnet_jax.ops.onednn.winograd_geom`)."""
+    ok, why = support()
+    if not ok:
+        raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
+    c = kernel.shape[-1:]
+    if gamma.shape != c or beta.shape != c or jnp.shape(bias) != c:
+        raise ValueError(
+            f"conv_bn_relu takes gamma, beta and bias of the kernel's output channels {c}; got {gamma.shape}, "
+            f"{beta.shape}, {jnp.shape(bias)}"
+        )
+    geom = onednn.winograd_geom(x, kernel, pads, tile)
+    f32 = jnp.float32
+    return _conv_bn_relu(
+        x,
+        kernel,
+        jnp.asarray(bias, f32),
+        jnp.asarray(gamma, f32),
+        jnp.asarray(beta, f32),
+        float(eps),
+        geom,
+        tuple(int(v) for v in out_hw),
+    )
 
 
 def bn_relu(y, gamma, beta, eps: float, shift=None):

@@ -44,7 +44,7 @@ from jax import lax
 
 from sonnet_jax.arch import conv_axis
 
-from . import IMPLS, PRECISIONS, calibration, native, onednn
+from . import IMPLS, PRECISIONS, bnrelu, calibration, native, onednn
 
 WIDE_CHANNELS = 32  # "auto" looks for a calibrated Winograd choice at 3x3 convs this wide (in and out)
 NARROW_TEMPORAL = "im2col"  # "auto" for the TCN's narrow k x 1 convs, also where oneDNN is loaded
@@ -279,6 +279,35 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     if bias is not None:
         y = y + bias
     return y
+
+
+def conv_bn_relu_applies(x_shape, kernel_shape, impl="auto", precision="float32") -> bool:
+    """Whether :func:`conv2d_bn_relu` takes this conv: a 3x3 "same" conv that :func:`conv2d` would run as a native
+    Winograd one (``impl``, ``precision``, the shapes: :func:`resolve_impl`), with the fused batch norm's library
+    loaded and ``SONNET_JAX_FUSED_CONV_BN`` not 0 (bnrelu.conv_bn_relu_enabled; read when a step is traced)."""
+    if not (bnrelu.conv_bn_relu_enabled() and bnrelu.support()[0]):
+        return False
+    if tuple(kernel_shape[:2]) != (3, 3) or not onednn.winograd_native_fits(kernel_shape, (1, 1), (1, 1)):
+        return False
+    return resolve_impl(impl, kernel_shape, 1, precision, x_shape=x_shape) == "winograd_native"
+
+
+def conv2d_bn_relu(x, kernel, bias, gamma, beta, eps: float, *, impl="auto", precision="float32"):
+    """``(out, mean, var)`` of batch norm in training mode (batch statistics) of ``relu(conv2d(x, kernel, bias,
+    padding="same"))``, the SoNNET's full-resolution block, where that conv runs as a native Winograd one
+    (:func:`conv_bn_relu_applies`): the Winograd forward sums the batch statistics as it writes the conv's output
+    (sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu`). ValueError elsewhere."""
+    if not conv_bn_relu_applies(x.shape, kernel.shape, impl, precision):
+        raise ValueError(
+            f"conv2d_bn_relu takes 3x3 'same' convs that run as native Winograd ones; not {x.shape} * "
+            f"{kernel.shape} with impl {impl!r}, precision {precision!r} here"
+        )
+    _check(x, kernel, (1, 1), "same", (1, 1))
+    for seen in _RECORDERS:
+        args = (x.shape, kernel.shape, (1, 1), (1, 1), precision)
+        seen.append({"shape": shape_name(*args), "impl": impl, "resolved": "winograd_native", "args": args})
+    pads = _conv_pads(x.shape, 3, 3, 1, 1, "same")
+    return bnrelu.conv_bn_relu(x, kernel, bias, gamma, beta, eps, pads, x.shape[-3:-1])
 
 
 @dataclass(frozen=True)

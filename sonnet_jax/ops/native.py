@@ -50,7 +50,9 @@ TARGETS = {
     "wino_bwd_data": "sonnet_winograd_bwd_data",
     "wino_bwd_weights": "sonnet_winograd_bwd_weights",
     "wino_bwd": "sonnet_winograd_bwd",
+    "wino_fwd_stats": "sonnet_winograd_fwd_stats",
     "bnrelu_fwd": "sonnet_bnrelu_fwd",
+    "bnrelu_apply": "sonnet_bnrelu_apply",
     "bnrelu_bwd": "sonnet_bnrelu_bwd",
 }
 _SYMBOLS = {
@@ -61,7 +63,9 @@ _SYMBOLS = {
     "wino_bwd_data": "SonnetWinoBwdData",
     "wino_bwd_weights": "SonnetWinoBwdWeights",
     "wino_bwd": "SonnetWinoBwd",
+    "wino_fwd_stats": "SonnetWinoFwdStats",
     "bnrelu_fwd": "SonnetBnReluFwd",
+    "bnrelu_apply": "SonnetBnReluApply",
     "bnrelu_bwd": "SonnetBnReluBwd",
 }
 INSTALL_HINT = (

@@ -194,8 +194,13 @@ def _conv_fwd(x, k, geom, out_hw):
 
 
 def _conv_bwd(geom, out_hw, res, g):
+    return conv_grads(*res, g, geom)
+
+
+def conv_grads(x, k, g, geom):
+    """(dL/dx, dL/dk) of the conv of ``x`` and ``k`` with geometry ``geom`` (:func:`winograd_geom`, or
+    oneDNN's) from ``g`` = dL/dy: its custom VJP's backward pass."""
     _gemm_modes()  # a mistyped SONNET_JAX_ONEDNN_WGRAD / _DGRAD fails here, not silently in C++
-    x, k = res
     if geom[-1] and winograd_fused_bwd():
         return _fused_bwd(x, k, g, geom)
     return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
@@ -313,13 +318,9 @@ def winograd_native_fits(kernel_shape, stride, dilation) -> bool:
     )
 
 
-def winograd_conv(x, kernel, pads, out_hw, tile: int | None = None):
-    """NHWC x HWIO (3x3, stride 1) -> NHWC convolution by native Winograd F(m x m, 3 x 3), m = ``tile``
-    (``_winograd.h``): 5.06x (m = 6), 4x (m = 4) or 2.25x (m = 2) fewer multiplications than direct convolution
-    in the forward, the input gradient and the kernel gradient. ``pads`` ((top, bottom), (left,
-    right)) each 0..2, e.g. Keras "same" (1, 1) and "valid" (0, 0). ValueError where the CPU or the
-    shape does not fit (:func:`winograd_native_support`, :func:`winograd_native_fits`). ``tile`` None:
-    :func:`native_tile`."""
+def winograd_geom(x, kernel, pads, tile: int | None = None) -> tuple:
+    """The geometry (``geom``) of the native Winograd conv of ``x`` and ``kernel`` with ``pads``, checked: see
+    :func:`winograd_conv`."""
     tile = native_tile() if tile is None else tile
     if tile not in NATIVE_TILES:
         raise ValueError(f"native Winograd tile must be 2, 4 or 6, got {tile!r}")
@@ -336,5 +337,26 @@ def winograd_conv(x, kernel, pads, out_hw, tile: int | None = None):
     (plh, phh), (plw, phw) = pads
     if not all(0 <= int(p) <= 2 for p in (plh, phh, plw, phw)):
         raise ValueError(f"conv impl 'winograd_native' takes pads 0..2; got {pads}")
-    geom = ((1, 1), (int(plh), int(plw)), (int(phh), int(phw)), (1, 1), 0, int(tile))
-    return _conv(x, kernel, geom, tuple(int(v) for v in out_hw))
+    return ((1, 1), (int(plh), int(plw)), (int(phh), int(phw)), (1, 1), 0, int(tile))
+
+
+def winograd_conv(x, kernel, pads, out_hw, tile: int | None = None):
+    """NHWC x HWIO (3x3, stride 1) -> NHWC convolution by native Winograd F(m x m, 3 x 3), m = ``tile``
+    (``_winograd.h``): 5.06x (m = 6), 4x (m = 4) or 2.25x (m = 2) fewer multiplications than direct convolution
+    in the forward, the input gradient and the kernel gradient. ``pads`` ((top, bottom), (left,
+    right)) each 0..2, e.g. Keras "same" (1, 1) and "valid" (0, 0). ValueError where the CPU or the
+    shape does not fit (:func:`winograd_native_support`, :func:`winograd_native_fits`). ``tile`` None:
+    :func:`native_tile`."""
+    return _conv(x, kernel, winograd_geom(x, kernel, pads, tile), tuple(int(v) for v in out_hw))
+
+
+def winograd_fwd_stats(x, kernel, h, geom, out_hw):
+    """``(y, mean, var)``: the native Winograd conv ``y`` (without a bias) of ``x`` and ``kernel`` (``geom``:
+    :func:`winograd_geom`), and the batch norm's biased batch statistics of ``max(y + h, 0)`` per channel (``h``:
+    the conv's bias, (Cout,)), summed where the kernel writes ``y`` (``_winograd_ffi.cc``, WinoFwdStatsImpl). Not
+    differentiable by itself: sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu` is."""
+    y = jax.ShapeDtypeStruct(x.shape[:-3] + tuple(out_hw) + kernel.shape[-1:], jnp.float32)
+    p = jax.ShapeDtypeStruct(h.shape, jnp.float32)
+    return jax.ffi.ffi_call(TARGETS["wino_fwd_stats"], (y, p, p), vmap_method="broadcast_all")(
+        x, kernel, h, **_attrs(geom)
+    )
