@@ -224,25 +224,16 @@ def test_the_winograd_forward_sums_the_batch_statistics(tile, shape):
 
 
 @needs_native
-@pytest.mark.parametrize(
-    "cout, mode, isa",
-    [(32, "both", "auto"), (48, "both", "auto"), (32, "both", "avx2"), (32, "fwd", "auto")],
-)  # 48 (3 vectors): the plain batch norm kernels
-def test_conv_bn_relu_matches_the_conv_then_flax_batch_norm(cout, mode, isa, monkeypatch):
-    """conv_bn_relu (the statistics from the Winograd forward, the batch norm's elementwise pass alone; backward:
-    dL/dy computed inside the Winograd backward, or with SONNET_JAX_FUSED_CONV_BN=fwd by the batch norm's own
-    pass) against lax's conv then flax's BN(ReLU(y + bias)): output, statistics and the gradients of x, kernel,
-    bias, gamma and beta, with nonzero cotangents of the statistics too; the compiled gradient calls the kernels
-    of its mode."""
+@pytest.mark.parametrize("cout", [32, 48])  # 48 (3 vectors): the plain batch norm kernels after the Winograd forward
+def test_conv_bn_relu_matches_the_conv_then_flax_batch_norm(cout):
+    """conv_bn_relu (the statistics from the Winograd forward, the batch norm's elementwise pass alone) against
+    lax's conv then flax's BN(ReLU(y + bias)): output, statistics and the gradients of x, kernel, bias, gamma and
+    beta, with nonzero cotangents of the statistics too."""
     from jax import lax
 
     from sonnet_jax.ops.conv import conv2d_bn_relu
 
     _needs_winograd()
-    if isa == "avx2" and "avx2" not in _FLAGS:
-        pytest.skip("the CPU lacks AVX2")
-    monkeypatch.setenv(bnrelu.FUSED_CONV_BN_ENV, "1" if mode == "both" else mode)
-    monkeypatch.setenv("SONNET_JAX_WINOGRAD_ISA", isa)
     x, k, h, g, b, ct = _conv_data((2, 10, 14, 16), cout, seed=1)
     wm, wv = jnp.linspace(-1, 1, cout), jnp.linspace(2, 0, cout)
 
@@ -259,10 +250,6 @@ def test_conv_bn_relu_matches_the_conv_then_flax_batch_norm(cout, mode, isa, mon
         return jnp.vdot(out, ct) + jnp.vdot(m, wm) + jnp.vdot(v, wv), (out, m, v)
 
     args = (x, k, h, g, b)
-    text = jax.jit(jax.grad(lambda *a: ours(*a)[0], (0, 1, 2, 3, 4))).lower(*args).as_text()
-    assert ("@sonnet_winograd_bwd_bn(" in text) == (mode == "both")
-    assert ("@sonnet_bnrelu_bwd_coef(" in text) == (mode == "both")
-    assert ("@sonnet_bnrelu_bwd(" in text) == (mode == "fwd")
     (val, fwd), grads = jax.value_and_grad(ours, (0, 1, 2, 3, 4), has_aux=True)(*args)
     (rval, rfwd), rgrads = jax.value_and_grad(theirs, (0, 1, 2, 3, 4), has_aux=True)(*args)
     for o, t in zip(fwd, rfwd):
@@ -310,9 +297,6 @@ def test_conv_bn_relu_refuses_what_it_cannot_run(monkeypatch):
         bnrelu.conv_bn_relu(x, k, h[:8], g, b, BN_EPS, ((1, 1), (1, 1)), (6, 6))
     monkeypatch.setenv(bnrelu.FUSED_CONV_BN_ENV, "0")
     assert not conv_bn_relu_applies(x.shape, k.shape, "winograd_native")
-    monkeypatch.setenv(bnrelu.FUSED_CONV_BN_ENV, "yes")
-    with pytest.raises(ValueError, match="SONNET_JAX_FUSED_CONV_BN must be 1, fwd or 0"):
-        conv_bn_relu_applies(x.shape, k.shape, "winograd_native")
 
 
 def _sonnet_step(
@@ -374,9 +358,7 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 1
     assert text.count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
     assert text.count('custom_call_target="sonnet_bnrelu_apply"') == 8
-    assert text.count('custom_call_target="sonnet_bnrelu_bwd"') == 1  # the others' dL/dy is the Winograd backward's
-    assert text.count('custom_call_target="sonnet_bnrelu_bwd_coef"') == 8
-    assert text.count('custom_call_target="sonnet_winograd_bwd_bn"') == 8
+    assert text.count('custom_call_target="sonnet_bnrelu_bwd"') == 9
     text = runs["bn pass"][1]
     assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9 and "sonnet_winograd_fwd_stats" not in text
     assert "sonnet_bnrelu" not in text_plain

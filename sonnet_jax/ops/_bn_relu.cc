@@ -247,14 +247,15 @@ void fwd_group(const Kernels& K, const float* y, const float* h, int64_t R, int6
   apply_group(K, y, h, R, C, gamma, beta, eps, mean, var, out);
 }
 
-// One group's backward coefficients, from dout and the cotangents of mean and var (dmean, dvar): a, b, k with
-// dy = [y + h > 0] (dout a + z b + k), and dgamma, dbeta and dh = sum of dy over the rows, from the first pass's
-// sums: dh = a sum[y+h>0] dout + b sum z + k count[y+h>0].
-void bwd_coefficients(const Kernels& K, const float* y, const float* h, const float* dout, int64_t R, int64_t C,
-                      const float* gamma, const float* mean, const float* var, const float* dmean, const float* dvar,
-                      float eps, float* a, float* b, float* k, float* dgamma, float* dbeta, float* dh) {
+// One group's backward, from dout and the cotangents of mean and var (dmean, dvar): dy, dgamma, dbeta and
+// dh = sum of dy over the rows, from the first pass's sums: dy = [y + h > 0] (dout a + z b + k), so
+// dh = a sum[y+h>0] dout + b sum z + k count[y+h>0].
+void bwd_group(const Kernels& K, const float* y, const float* h, const float* dout, int64_t R, int64_t C,
+               const float* gamma, const float* mean, const float* var, const float* dmean, const float* dvar,
+               float eps, float* dy, float* dgamma, float* dbeta, float* dh) {
   std::vector<double> s(C), q(C), x(3 * C);
   reduce(K.sums_bwd, y, dout, h, R, C, s.data(), q.data(), x.data());
+  std::vector<float> a(C), b(C), k(C);
   const double n = R ? (double)R : 1.0;
   for (int64_t c = 0; c < C; ++c) {
     const double m = mean[c], inv = 1.0 / std::sqrt((double)var[c] + (double)eps);
@@ -269,15 +270,6 @@ void bwd_coefficients(const Kernels& K, const float* y, const float* h, const fl
     k[c] = (float)k0;
     dh[c] = (float)(kk * x[c] + bz * x[C + c] + k0 * x[2 * C + c]);
   }
-}
-
-// One group's backward: bwd_coefficients, then the pass writing dy.
-void bwd_group(const Kernels& K, const float* y, const float* h, const float* dout, int64_t R, int64_t C,
-               const float* gamma, const float* mean, const float* var, const float* dmean, const float* dvar,
-               float eps, float* dy, float* dgamma, float* dbeta, float* dh) {
-  std::vector<float> a(C), b(C), k(C);
-  bwd_coefficients(K, y, h, dout, R, C, gamma, mean, var, dmean, dvar, eps, a.data(), b.data(), k.data(), dgamma,
-                   dbeta, dh);
   apply_all(K.apply_bwd, y, dout, h, dy, R, C, a.data(), b.data(), k.data());
 }
 
@@ -400,53 +392,7 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi
   });
 }
 
-// The backward's first pass alone: the coefficients a, b, k of dy = [y + h > 0] (dout a + z b + k) per group and
-// channel, with dgamma, dbeta, dh, for a caller that computes dy where it reads it (the native Winograd backward,
-// _winograd_ffi.cc WinoBwdBnImpl) instead of this library writing it.
-ffi::Error BwdCoef(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> gamma,
-                   ffi::Buffer<ffi::F32> mean, ffi::Buffer<ffi::F32> var, ffi::Buffer<ffi::F32> dout,
-                   ffi::Buffer<ffi::F32> dmean, ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> a,
-                   ffi::ResultBuffer<ffi::F32> b, ffi::ResultBuffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> dgamma,
-                   ffi::ResultBuffer<ffi::F32> dbeta, ffi::ResultBuffer<ffi::F32> dh, float eps) {
-  return sonnet::guarded("bn_relu backward", [&]() -> ffi::Error {
-    int64_t G, R, C;
-    if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
-    if (auto e = same(h.dimensions(), gamma.dimensions()); e.failure()) return e;
-    if (dout.element_count() != y.element_count())
-      return ffi::Error::InvalidArgument("bn_relu: dL/dout must have y's shape");
-    int which = isa();
-    const Kernels& K = kernels(&which, C);
-    calls[which]++;
-    for (int64_t g = 0; g < G; ++g) {
-      const int64_t o = g * R * C, p = g * C;
-      bwd_coefficients(K, y.typed_data() + o, h.typed_data() + p, dout.typed_data() + o, R, C, gamma.typed_data() + p,
-                       mean.typed_data() + p, var.typed_data() + p, dmean.typed_data() + p, dvar.typed_data() + p, eps,
-                       a->typed_data() + p, b->typed_data() + p, k->typed_data() + p, dgamma->typed_data() + p,
-                       dbeta->typed_data() + p, dh->typed_data() + p);
-    }
-    return ffi::Error::Success();
-  });
-}
-
 }  // namespace bnrelu
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluBwdCoef, bnrelu::BwdCoef,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // h
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // gamma
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // mean
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // var
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // dL/dout
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // dL/dmean
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // dL/dvar
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // a
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // b
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // k
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dgamma
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dbeta
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dh
-                                  .Attr<float>("eps"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluFwd, bnrelu::Fwd,
                               ffi::Ffi::Bind()

@@ -231,34 +231,18 @@ inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int 
 // input gradient's (dy -> dx, as for fwd with the flipped kernel), Uf = kernel_transform(k, flip); dU:
 // wgrad_acc_floats(gw) zeroed floats, work: nth * bwd_work_floats(gw, gd), both taken by the caller
 inline size_t bwd_work_floats(const Geo& gw, const Geo& gd) { return avx512::bwd_work_floats(gw, gd); }
-// Where bwd reads dL/dy: the array dy, or, where y is set, dy = y + h > 0 ? d a + (y + h) b + k : 0 computed where it
-// is read (WINO_NS::BnDy: the backward of a fused batch norm + ReLU on the conv's output y, without its dy array)
-struct DyIn {
-  const float* dy = nullptr;
-  const float *y = nullptr, *d = nullptr, *h = nullptr, *a = nullptr, *b = nullptr, *k = nullptr;
-};
-template <int m>
-inline void bwd_m(const Geo& gw, const Geo& gd, const float* x, const DyIn& in, const float* Uf, float* dx, int isa,
-                  int nth, float* dU, float* work) {
-  if (isa == ISA_AVX512) {
-    if (in.y)
-      avx512::bwd_t<m>(gw, gd, x, avx512::BnDy{in.y, in.d, in.h, in.a, in.b, in.k}, Uf, dx, dU, nth, work);
-    else
-      avx512::bwd_t<m>(gw, gd, x, avx512::Mem{in.dy}, Uf, dx, dU, nth, work);
-  } else {
-    if (in.y)
-      avx2::bwd_t<m>(gw, gd, x, avx2::BnDy{in.y, in.d, in.h, in.a, in.b, in.k}, Uf, dx, dU, nth, work);
-    else
-      avx2::bwd_t<m>(gw, gd, x, avx2::Mem{in.dy}, Uf, dx, dU, nth, work);
-  }
-}
-inline void bwd(const Geo& gw, const Geo& gd, const float* x, const DyIn& in, const float* Uf, float* dx, float* dk,
+inline void bwd(const Geo& gw, const Geo& gd, const float* x, const float* dy, const float* Uf, float* dx, float* dk,
                 int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(gw.tb());
-  gw.m == 6   ? bwd_m<6>(gw, gd, x, in, Uf, dx, isa, nth, dU, work)
-  : gw.m == 4 ? bwd_m<4>(gw, gd, x, in, Uf, dx, isa, nth, dU, work)
-              : bwd_m<2>(gw, gd, x, in, Uf, dx, isa, nth, dU, work);
+  if (isa == ISA_AVX512)
+    gw.m == 6   ? avx512::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+    : gw.m == 4 ? avx512::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+                : avx512::bwd_t<2>(gw, gd, x, dy, Uf, dx, dU, nth, work);
+  else
+    gw.m == 6   ? avx2::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+    : gw.m == 4 ? avx2::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)
+                : avx2::bwd_t<2>(gw, gd, x, dy, Uf, dx, dU, nth, work);
   kernel_from_dU(gw.m, gw.ci * gw.co, nth, dU, dk, isa);
 }
 

@@ -226,37 +226,6 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
   });
 }
 
-#if SONNET_X86
-// dx and dk of each group in one sweep over the tile blocks (wino::bwd), dL/dy read as `in` says (per group: the
-// arrays advance by a group's y, the per-channel vectors by Cout).
-ffi::Error wino_backward(const Geometry& g, int64_t tile, int isa, const float* x, const float* k, wino::DyIn in,
-                         float* dx, float* dk) {
-  wino::Geo gw = fwd_geo(g, tile);
-  wino::Geo gd = dgrad_geo(g, tile);
-  if (auto e = wino_blocks(isa, &gw); e.failure()) return e;
-  if (auto e = wino_blocks(isa, &gd); e.failure()) return e;
-  sonnet::Scratch sc;
-  sonnet::Team team(std::max((gw.tiles() + gw.tb() - 1) / gw.tb(), (gd.tiles() + gd.tb() - 1) / gd.tb()));
-  std::vector<float> U = sc.floats((size_t)gw.points() * g.cin * g.cout);
-  std::vector<float> work = sc.floats((size_t)team.size() * wino::bwd_work_floats(gw, gd));
-  std::vector<float> dU = sc.floats(wino::wgrad_acc_floats(gw, team.size()));
-  for (int64_t i = 0; i < g.groups; ++i) {
-    if (i) std::fill(dU.begin(), dU.end(), 0.f);
-    wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size(), isa);
-    wino::DyIn gi = in;
-    const int64_t yo = i * g.y_size(), po = i * g.cout;
-    if (in.y) {
-      gi.y += yo, gi.d += yo, gi.h += po, gi.a += po, gi.b += po, gi.k += po;
-    } else {
-      gi.dy += yo;
-    }
-    wino::bwd(gw, gd, x + i * g.x_size(), gi, U.data(), dx + i * g.x_size(), dk + i * g.k_size(), isa, team.size(),
-              dU.data(), work.data());
-  }
-  return ffi::Error::Success();
-}
-#endif
-
 // The input and the kernel gradient in one call (wino::bwd: one sweep over the tile blocks, dy read from
 // memory once), the same values as WinoBwdDataImpl's and WinoBwdWeightsImpl's, bit for bit.
 ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> gy,
@@ -272,44 +241,24 @@ ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Bu
       return e;
     if (dx->element_count() == 0 && dk->element_count() == 0) return ffi::Error::Success();
 #if SONNET_X86
-    wino::DyIn in;
-    in.dy = gy.typed_data();
-    return wino_backward(g, tile, isa, x.typed_data(), k.typed_data(), in, dx->typed_data(), dk->typed_data());
-#else
-    return ffi::Error::Internal("winograd conv: not built for this CPU");
-#endif
-  });
-}
-
-// The backward of a conv whose output y a fused batch norm + ReLU takes (bnrelu.conv_bn_relu): dx and dk as
-// WinoBwdImpl's of dL/dy = [y + h > 0] (dL/dout a + (y + h) b + kk), which the kernels compute where they read it
-// (a, b, kk: the batch norm's backward coefficients per group and channel, SonnetBnReluBwdCoef), so that the batch
-// norm's elementwise pass and its dL/dy array are left out.
-ffi::Error WinoBwdBnImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> y,
-                         ffi::Buffer<ffi::F32> dout, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> a,
-                         ffi::Buffer<ffi::F32> b, ffi::Buffer<ffi::F32> kk, ffi::ResultBuffer<ffi::F32> dx,
-                         ffi::ResultBuffer<ffi::F32> dk, ffi::Span<const int64_t> stride,
-                         ffi::Span<const int64_t> pad_lo, ffi::Span<const int64_t> pad_hi,
-                         ffi::Span<const int64_t> dilation, int64_t tile) {
-  return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
-    Geometry g;
-    int isa = 0;
-    if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y.dimensions(), stride, pad_lo, pad_hi, dilation, tile,
-                               &g, &isa);
-        e.failure())
-      return e;
-    if (dout.element_count() != y.element_count())
-      return ffi::Error::InvalidArgument("winograd conv: dL/dout must have the conv output's shape");
-    const size_t pc = (size_t)(g.groups * g.cout);
-    for (const auto* p : {&h, &a, &b, &kk})
-      if (p->element_count() != pc)
-        return ffi::Error::InvalidArgument("winograd conv: the batch norm's per-channel operands must be (groups..., Cout)");
-    if (dx->element_count() == 0 && dk->element_count() == 0) return ffi::Error::Success();
-#if SONNET_X86
-    wino::DyIn in;
-    in.y = y.typed_data(), in.d = dout.typed_data(), in.h = h.typed_data();
-    in.a = a.typed_data(), in.b = b.typed_data(), in.k = kk.typed_data();
-    return wino_backward(g, tile, isa, x.typed_data(), k.typed_data(), in, dx->typed_data(), dk->typed_data());
+    wino::Geo gw = fwd_geo(g, tile);
+    wino::Geo gd = dgrad_geo(g, tile);
+    if (auto e = wino_blocks(isa, &gw); e.failure()) return e;
+    if (auto e = wino_blocks(isa, &gd); e.failure()) return e;
+    sonnet::Scratch sc;
+    sonnet::Team team(std::max((gw.tiles() + gw.tb() - 1) / gw.tb(), (gd.tiles() + gd.tb() - 1) / gd.tb()));
+    std::vector<float> U = sc.floats((size_t)gw.points() * g.cin * g.cout);
+    std::vector<float> work = sc.floats((size_t)team.size() * wino::bwd_work_floats(gw, gd));
+    std::vector<float> dU = sc.floats(wino::wgrad_acc_floats(gw, team.size()));
+    for (int64_t i = 0; i < g.groups; ++i) {
+      if (i) std::fill(dU.begin(), dU.end(), 0.f);
+      wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size(),
+                             isa);
+      wino::bwd(gw, gd, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), U.data(),
+                dx->typed_data() + i * g.x_size(), dk->typed_data() + i * g.k_size(), isa, team.size(), dU.data(),
+                work.data());
+    }
+    return ffi::Error::Success();
 #else
     return ffi::Error::Internal("winograd conv: not built for this CPU");
 #endif
@@ -340,24 +289,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwd, WinoBwdImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // x
                                   .Arg<ffi::Buffer<ffi::F32>>()  // kernel
                                   .Arg<ffi::Buffer<ffi::F32>>()  // dL/dy
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dL/dx
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dL/dkernel
-                                  .Attr<ffi::Span<const int64_t>>("stride")
-                                  .Attr<ffi::Span<const int64_t>>("pad_lo")
-                                  .Attr<ffi::Span<const int64_t>>("pad_hi")
-                                  .Attr<ffi::Span<const int64_t>>("dilation")
-                                  .Attr<int64_t>("tile"));
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdBn, WinoBwdBnImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // kernel
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // y, the conv's output (without the bias)
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // dL/dout of the batch norm
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the conv bias h
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // a
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // b
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // kk
                                   .Ret<ffi::Buffer<ffi::F32>>()  // dL/dx
                                   .Ret<ffi::Buffer<ffi::F32>>()  // dL/dkernel
                                   .Attr<ffi::Span<const int64_t>>("stride")

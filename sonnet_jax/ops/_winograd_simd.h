@@ -17,7 +17,6 @@ inline vf vmul(vf a, vf b) { return _mm512_mul_ps(a, b); }
 inline vf vfmadd(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }    // a b + c
 inline vf vfnmadd(vf a, vf b, vf c) { return _mm512_fnmadd_ps(a, b, c); }  // c - a b
 inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }                   // b where either is NaN
-inline vf vpos(vf t, vf v) { return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(t, _mm512_setzero_ps(), _CMP_GT_OQ), v); }
 constexpr int RB = 12;  // GEMM register block: 12 rows x 2 vectors = 24 accumulators of 32 zmm registers
 #else
 using vf = __m256;
@@ -32,7 +31,6 @@ inline vf vmul(vf a, vf b) { return _mm256_mul_ps(a, b); }
 inline vf vfmadd(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
 inline vf vfnmadd(vf a, vf b, vf c) { return _mm256_fnmadd_ps(a, b, c); }
 inline vf vmax(vf a, vf b) { return _mm256_max_ps(a, b); }
-inline vf vpos(vf t, vf v) { return _mm256_and_ps(_mm256_cmp_ps(t, _mm256_setzero_ps(), _CMP_GT_OQ), v); }  // t > 0 ? v : 0
 constexpr int RB = 6;  // 6 rows x 2 vectors = 12 accumulators of 16 ymm registers
 #endif
 constexpr int W = WINO_W;
@@ -287,26 +285,9 @@ inline void ae<6>(const vf* e, vf* v) {
   v[7] = e[5];
 }
 
-// How the transforms read an input array (x, or dL/dy): its vector of W channels from channel c at element offset
-// off. Mem: from memory. BnDy: dL/dy of the conv under a fused batch norm + ReLU, computed where it is read from
-// the conv's output y, the batch norm's dL/dout d and its backward's coefficients (_bn_relu.cc, bwd_coefficients):
-// dy = y + h > 0 ? d a + (y + h) b + k : 0, the expression of the batch norm's own elementwise pass, so that its
-// array is never written.
-struct Mem {
-  const float* p;
-  vf operator()(int64_t off, int64_t c) const { return vload(p + off + c); }
-};
-struct BnDy {
-  const float *y, *d, *h, *a, *b, *k;
-  vf operator()(int64_t off, int64_t c) const {
-    const vf yh = vadd(vload(y + off + c), vload(h + c));
-    return vpos(yh, vfmadd(vload(d + off + c), vload(a + c), vfmadd(yh, vload(b + c), vload(k + c))));
-  }
-};
-
 // V[p][t][c] = (B^T d B)[p] for the tiles t0 .. t0 + nt of x (zero outside the image)
-template <int m, class L = Mem>
-inline void input_transform(const Geo& g, L x, int64_t t0, int nt, float* V) {
+template <int m>
+inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, float* V) {
   constexpr int a = m + 2;
   const int64_t C = g.ci, ps = g.vstride();
   const vf z = vzero();
@@ -319,13 +300,13 @@ inline void input_transform(const Geo& g, L x, int64_t t0, int nt, float* V) {
       rin[i] = y0 + i >= 0 && y0 + i < g.h;
       cin[i] = x0 + i >= 0 && x0 + i < g.w;
     }
-    const int64_t base = ((b * g.h + y0) * g.w + x0) * C;
+    const float* base = x + ((b * g.h + y0) * g.w + x0) * C;
     float* o = V + (int64_t)t * C;
     for (int64_t c = 0; c < C; c += W) {
       vf u[a][a];  // u = B^T d, column by column
       for (int j = 0; j < a; j++) {
         vf d[a];
-        for (int i = 0; i < a; i++) d[i] = (rin[i] && cin[j]) ? x(base + (i * g.w + j) * C, c) : z;
+        for (int i = 0; i < a; i++) d[i] = (rin[i] && cin[j]) ? vload(base + (i * g.w + j) * C + c) : z;
         vf col[a];
         bt<m>(d, col);
         for (int i = 0; i < a; i++) u[i][j] = col[i];
@@ -392,8 +373,8 @@ inline void output_transform(const Geo& g, const float* M, int64_t t0, int nt, f
 }
 
 // dM[p][t][co] = (A dY A^T)[p] from the m x m tiles of dy (zero outside ho x wo)
-template <int m, class L = Mem>
-inline void grad_output_transform(const Geo& g, L dy, int64_t t0, int nt, float* dM) {
+template <int m>
+inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int nt, float* dM) {
   constexpr int a = m + 2;
   const int64_t C = g.co, ps = g.mstride();
   const vf z = vzero();
@@ -402,13 +383,13 @@ inline void grad_output_transform(const Geo& g, L dy, int64_t t0, int nt, float*
     tile_of(g, t0 + t, &b, &ty, &tx);
     const int64_t oy = m * ty, ox = m * tx;
     const int rows = (int)std::min<int64_t>(m, g.ho - oy), cols = (int)std::min<int64_t>(m, g.wo - ox);
-    const int64_t in = ((b * g.ho + oy) * g.wo + ox) * C;
+    const float* in = dy + ((b * g.ho + oy) * g.wo + ox) * C;
     float* o = dM + (int64_t)t * C;
     for (int64_t c = 0; c < C; c += W) {
       vf q[a][m];  // A e, column by column
       for (int j = 0; j < m; j++) {
         vf e[m], v[a];
-        for (int i = 0; i < m; i++) e[i] = (i < rows && j < cols) ? dy(in + (i * g.wo + j) * C, c) : z;
+        for (int i = 0; i < m; i++) e[i] = (i < rows && j < cols) ? vload(in + (i * g.wo + j) * C + c) : z;
         ae<m>(e, v);
         for (int i = 0; i < a; i++) q[i][j] = v[i];
       }
@@ -423,8 +404,8 @@ inline void grad_output_transform(const Geo& g, L dy, int64_t t0, int nt, float*
 
 // The forward of tiles t0 .. t0 + nt: their input transform into V, one GEMM per point into M, the output
 // transform into y (STREAM, STATS, h and bs as output_transform). fwd_t's block, and bwd_t's input-gradient block.
-template <int m, bool STATS = false, class L = Mem>
-inline void fwd_block(const Geo& g, L x, const float* U, int64_t t0, int nt, float* V, float* M, float* y,
+template <int m, bool STATS = false>
+inline void fwd_block(const Geo& g, const float* x, const float* U, int64_t t0, int nt, float* V, float* M, float* y,
                       bool stream, const float* h = nullptr, float* bs = nullptr) {
   input_transform<m>(g, x, t0, nt, V);
   for (int p = 0; p < g.points(); p++)
@@ -440,7 +421,7 @@ inline void fwd_block(const Geo& g, L x, const float* U, int64_t t0, int nt, flo
 // dy (grad_output_transform, done by the caller). wgrad_t's block, and bwd_t's kernel-gradient block.
 template <int m>
 inline void wgrad_block(const Geo& g, const float* x, int64_t t0, int nt, float* V, const float* M, float* acc) {
-  input_transform<m>(g, Mem{x}, t0, nt, V);
+  input_transform<m>(g, x, t0, nt, V);
   for (int p = 0; p < g.points(); p++)
     gemm<true>(g.ci, g.co, nt, V + (int64_t)p * g.vstride(), 1, g.ci, M + (int64_t)p * g.mstride(), g.co,
                acc + (int64_t)p * g.ci * g.co, g.co);
@@ -470,7 +451,7 @@ inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nt
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
       if constexpr (STATS) std::fill(mine, mine + C2, 0.f);
-      fwd_block<m, STATS>(g, Mem{x}, U, t0, nt, V, M, y, stream, h, mine);
+      fwd_block<m, STATS>(g, x, U, t0, nt, V, M, y, stream, h, mine);
       if constexpr (STATS)
         for (int64_t c = 0; c < C2; c++) bstats[blk * C2 + c] = mine[c];
     }
@@ -503,7 +484,7 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
     for (int64_t blk = b0; blk < b1; blk++) {
       const int64_t t0 = blk * TB;
       const int nt = (int)std::min<int64_t>(TB, T - t0);
-      grad_output_transform<m>(g, Mem{dy}, t0, nt, M);
+      grad_output_transform<m>(g, dy, t0, nt, M);
       wgrad_block<m>(g, x, t0, nt, V, M, acc);
     }
   }
@@ -514,13 +495,12 @@ inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, in
 // thread takes a block of each tiling in turn, which for a "same" conv are the same tiles: the block's dy, read
 // from memory for the input gradient's transform, is still in cache for the kernel gradient's (dy read from
 // memory once instead of twice). dx does not depend on the schedule. work: nth blocks of bwd_work_floats(gw, gd).
-// dy: Mem{dL/dy}, or BnDy (dL/dy computed from the batch norm's backward where it is read).
 inline size_t bwd_work_floats(const Geo& gw, const Geo& gd) {
   return (size_t)gw.points() * (std::max(gw.vstride(), gd.mstride()) + gw.mstride() + gd.vstride());
 }
-template <int m, class L = Mem>
-inline void bwd_t(const Geo& gw, const Geo& gd, const float* x, L dy, const float* Uf, float* dx, float* dU, int nth,
-                  float* work) {
+template <int m>
+inline void bwd_t(const Geo& gw, const Geo& gd, const float* x, const float* dy, const float* Uf, float* dx,
+                  float* dU, int nth, float* work) {
   const int P = gw.points();
   const int64_t Tw = gw.tiles(), Td = gd.tiles(), TBw = gw.tb(), TBd = gd.tb();
   const int64_t nbw = (Tw + TBw - 1) / TBw, nbd = (Td + TBd - 1) / TBd, S = gw.ci * gw.co, UC = (int64_t)P * S;

@@ -28,9 +28,8 @@ import numpy as np
 from sonnet_jax.ops import native, onednn
 
 FUSED_BN_ENV = "SONNET_JAX_FUSED_BN"
-# How much of the fused batch norm the SoNNET's native Winograd convs take over (conv_bn_relu_mode): 1 (its
-# statistics in their forward, its dL/dy in their backward), fwd (the statistics only) or 0 (none: bn_relu after
-# the conv); read when a step is traced
+# 0: the SoNNET's 3x3 convs that run natively keep the batch norm's statistics pass (bn_relu) instead of summing
+# the statistics inside the Winograd forward (conv_bn_relu); read when a step is traced
 FUSED_CONV_BN_ENV = "SONNET_JAX_FUSED_CONV_BN"
 
 
@@ -111,43 +110,20 @@ def _conv_bn_relu_fwd(x, k, h, gamma, beta, eps, geom, out_hw):
     return (_apply_call(y, h, gamma, beta, mean, var, eps), mean, var), (x, k, y, h, gamma, mean, var)
 
 
-def _bwd_coef_call(y, h, gamma, mean, var, g, gmean, gvar, eps):
-    p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
-    return jax.ffi.ffi_call(native.TARGETS["bnrelu_bwd_coef"], (p,) * 6, vmap_method="broadcast_all")(
-        y, h, gamma, mean, var, g, gmean, gvar, eps=np.float32(eps)
-    )
-
-
 def _conv_bn_relu_bwd(eps, geom, out_hw, res, cts):
     x, k, y, h, gamma, mean, var = res
     g, gmean, gvar = cts
-    if conv_bn_relu_mode() == "both" and onednn.winograd_fused_bwd():  # dL/dy computed inside the conv's backward
-        a, b, kk, dgamma, dbeta, dh = _bwd_coef_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
-        dx, dk = onednn.winograd_grads_bn(x, k, y, g, h, a, b, kk, geom)
-    else:
-        dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
-        dx, dk = onednn.conv_grads(x, k, dy, geom)
+    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
+    dx, dk = onednn.conv_grads(x, k, dy, geom)
     return dx, dk, dh, dgamma, dbeta
 
 
 _conv_bn_relu.defvjp(_conv_bn_relu_fwd, _conv_bn_relu_bwd)
 
 
-def conv_bn_relu_mode() -> str:
-    """``SONNET_JAX_FUSED_CONV_BN``, read when a step is traced: "both" (default, "1"): the native Winograd convs
-    under a fused batch norm sum its statistics in their forward and compute its dL/dy in their backward
-    (:func:`conv_bn_relu`); "fwd": the statistics only (the batch norm's backward writes dL/dy); "off" ("0"): the
-    batch norm makes its own statistics pass too. ValueError for anything else."""
-    v = os.environ.get(FUSED_CONV_BN_ENV, "1").strip().lower()
-    modes = {"1": "both", "both": "both", "fwd": "fwd", "0": "off", "off": "off"}
-    if v not in modes:
-        raise ValueError(f"{FUSED_CONV_BN_ENV} must be 1, fwd or 0; got {os.environ[FUSED_CONV_BN_ENV]!r}")
-    return modes[v]
-
-
 def conv_bn_relu_enabled() -> bool:
-    """Whether ``SONNET_JAX_FUSED_CONV_BN`` leaves :func:`conv_bn_relu` on (:func:`conv_bn_relu_mode` not "off")."""
-    return conv_bn_relu_mode() != "off"
+    """Whether ``SONNET_JAX_FUSED_CONV_BN`` leaves the batch statistics in the Winograd forward on (default on)."""
+    return os.environ.get(FUSED_CONV_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
 
 
 def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: int | None = None):
@@ -155,9 +131,7 @@ def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: i
     native Winograd one (sonnet_jax/ops/onednn.py :func:`~sonnet_jax.ops.onednn.winograd_conv`: 3x3, stride 1,
     ``pads``, ``out_hw``, ``tile``), whose forward also sums the batch statistics as it writes the conv's output
     (``_winograd_ffi.cc``): the batch norm's forward then makes one pass over it instead of two. Differentiable
-    (one custom VJP): the batch norm's backward sums its coefficients in one pass and the conv's backward computes
-    dL/dy from them where it reads it (no dL/dy array; :func:`conv_bn_relu_mode` "fwd", or the Winograd backward
-    as two calls, keep the batch norm's own backward then the conv's). ValueError where either op cannot run
+    (one custom VJP: the fused batch norm's backward, then the conv's). ValueError where either op cannot run
     here (:func:`support`, :func:`~sonnet_jax.ops.onednn.winograd_geom`)."""
     ok, why = support()
     if not ok:

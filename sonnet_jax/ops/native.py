@@ -51,10 +51,8 @@ TARGETS = {
     "wino_bwd_weights": "sonnet_winograd_bwd_weights",
     "wino_bwd": "sonnet_winograd_bwd",
     "wino_fwd_stats": "sonnet_winograd_fwd_stats",
-    "wino_bwd_bn": "sonnet_winograd_bwd_bn",
     "bnrelu_fwd": "sonnet_bnrelu_fwd",
     "bnrelu_apply": "sonnet_bnrelu_apply",
-    "bnrelu_bwd_coef": "sonnet_bnrelu_bwd_coef",
     "bnrelu_bwd": "sonnet_bnrelu_bwd",
 }
 _SYMBOLS = {
@@ -66,10 +64,8 @@ _SYMBOLS = {
     "wino_bwd_weights": "SonnetWinoBwdWeights",
     "wino_bwd": "SonnetWinoBwd",
     "wino_fwd_stats": "SonnetWinoFwdStats",
-    "wino_bwd_bn": "SonnetWinoBwdBn",
     "bnrelu_fwd": "SonnetBnReluFwd",
     "bnrelu_apply": "SonnetBnReluApply",
-    "bnrelu_bwd_coef": "SonnetBnReluBwdCoef",
     "bnrelu_bwd": "SonnetBnReluBwd",
 }
 INSTALL_HINT = (

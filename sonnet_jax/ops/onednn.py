@@ -350,19 +350,6 @@ def winograd_conv(x, kernel, pads, out_hw, tile: int | None = None):
     return _conv(x, kernel, winograd_geom(x, kernel, pads, tile), tuple(int(v) for v in out_hw))
 
 
-def winograd_grads_bn(x, kernel, y, d, h, a, b, k, geom):
-    """(dL/dx, dL/dkernel) of the native Winograd conv of ``x`` and ``kernel`` (``geom``: :func:`winograd_geom`) whose
-    output ``y`` (without its bias ``h``) a fused batch norm + ReLU takes, from that batch norm's dL/dout ``d`` and
-    its backward's coefficients ``a``, ``b``, ``k`` (per channel): dL/dy = [y + h > 0] (d a + (y + h) b + k) is
-    computed where the kernels read it (``_winograd_ffi.cc``, WinoBwdBnImpl), never written."""
-    out = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(kernel.shape, jnp.float32))
-    return tuple(
-        jax.ffi.ffi_call(TARGETS["wino_bwd_bn"], out, vmap_method="broadcast_all")(
-            x, kernel, y, d, h, a, b, k, **_attrs(geom)
-        )
-    )
-
-
 def winograd_fwd_stats(x, kernel, h, geom, out_hw):
     """``(y, mean, var)``: the native Winograd conv ``y`` (without a bias) of ``x`` and ``kernel`` (``geom``:
     :func:`winograd_geom`), and the batch norm's biased batch statistics of ``max(y + h, 0)`` per channel (``h``:
