@@ -10,6 +10,10 @@ beta``, as flax's ``nn.BatchNorm(use_running_average=False)(nn.relu(y))`` comput
 ``jax.vmap`` (folds) the calls take the vmapped axis as a group axis (``vmap_method="broadcast_all"``,
 as the native convolutions do): one call, each fold with its own statistics.
 
+:func:`conv_bn_relu` ``(x, kernel, bias, gamma, beta, eps, pads, out_hw) -> (out, mean, var)``: the same of a native
+Winograd conv's output, the statistics summed by the conv's forward as it writes its output (one pass over it
+less; ``SONNET_JAX_FUSED_CONV_BN=0`` keeps the statistics pass).
+
 Used by the SoNNET's full-resolution blocks in training when their convolution runs natively
 (sonnet_jax/models/layers.py :func:`~sonnet_jax.models.layers.fused_bn_relu_applies`);
 ``SONNET_JAX_FUSED_BN=0`` turns it off (read when a step is traced).
