@@ -199,16 +199,19 @@ def _conv_data(shape, cout, seed=0):
 
 
 @needs_native
+@pytest.mark.parametrize("isa", ["auto", "avx2"])
 @pytest.mark.parametrize("tile", [2, 4, 6])
 @pytest.mark.parametrize("shape", [(2, 9, 13, 32), (3, 8, 12, 16)])  # cropped edge tiles; whole tiles at m = 2, 4
-def test_the_winograd_forward_sums_the_batch_statistics(tile, shape):
-    """The Winograd forward with statistics (WinoFwdStatsImpl): y bit for bit the plain forward's, and the
-    biased mean and variance of max(y + h, 0) over every pixel (the edge tiles' cropped pixels left out), as
-    numpy computes them in double from that y; the same bits at every call (the blocks' sums added in block
-    order, whichever thread took which)."""
+def test_the_winograd_forward_sums_the_batch_statistics(tile, shape, isa, monkeypatch):
+    """The Winograd forward with statistics (WinoFwdStatsImpl), by the widest kernels here and by the AVX2 ones:
+    y bit for bit the plain forward's, and the biased mean and variance of max(y + h, 0) over every pixel (the
+    edge tiles' cropped pixels left out), as numpy computes them in double from that y; the same bits at every
+    call (the blocks' sums added in block order, whichever thread took which)."""
     from sonnet_jax.ops import onednn
 
     _needs_winograd()
+    monkeypatch.setenv("SONNET_JAX_WINOGRAD_ISA", isa)
+    before = onednn.winograd_isa_calls()["avx2"]
     x, k, h, *_ = _conv_data(shape, 32, seed=tile)
     geom = onednn.winograd_geom(x, k, ((1, 1), (1, 1)), tile)
     stats = jax.jit(lambda x, k, h: onednn.winograd_fwd_stats(x, k, h, geom, shape[1:3]))
@@ -221,6 +224,22 @@ def test_the_winograd_forward_sums_the_batch_statistics(tile, shape):
     np.testing.assert_allclose(np.asarray(var), z.var(0), rtol=2e-5, atol=1e-7)
     for a, b in zip(stats(x, k, h), (y, mean, var)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    if isa == "avx2" or "avx512f" not in _FLAGS:
+        assert onednn.winograd_isa_calls()["avx2"] > before  # the AVX2 kernels ran
+
+
+@needs_native
+def test_a_nan_in_the_conv_input_reaches_the_statistics():
+    """A NaN in x makes the conv's output NaN around it, and so every channel's batch statistics and the
+    normalised output NaN (a diverged step must not look finite), as the batch norm's own pass does."""
+    from sonnet_jax.ops.conv import conv2d_bn_relu
+
+    _needs_winograd()
+    x, k, h, g, b, _ = _conv_data((2, 7, 9, 16), 16, seed=3)
+    out, mean, var = conv2d_bn_relu(x.at[1, 3, 4, 2].set(jnp.nan), k, h, g, b, BN_EPS, impl="winograd_native")
+    assert np.isnan(np.asarray(mean)).all() and np.isnan(np.asarray(var)).all() and np.isnan(np.asarray(out)).all()
+    out, mean, var = conv2d_bn_relu(x, k, h, g, b, BN_EPS, impl="winograd_native")
+    assert np.isfinite(np.asarray(mean)).all() and np.isfinite(np.asarray(out)).all()
 
 
 @needs_native
