@@ -338,6 +338,7 @@ def test_dropout_only_in_training(name):
         _apply(cfg, v, batch, train=True)
 
 
+@pytest.mark.slow
 def test_bn_running_stats_update_in_train_mode_only():
     cfg = _cfg("triplet-sonnet")
     v = _init(cfg)

@@ -327,6 +327,7 @@ def _python(code, env):
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 @needs_onednn
 def test_a_damaged_cached_library_is_never_mapped_and_is_rebuilt(tmp_path):
     """A truncated or edited library in the cache is refused before it is loaded (mapping a truncated
@@ -498,6 +499,7 @@ def test_auto_kernel_gradient_follows_onednns_kernel_choice(monkeypatch):
         jax.grad(_loss("onednn", case), (0, 1))(x, k)
 
 
+@pytest.mark.slow
 def test_a_failed_build_is_said_once_and_not_retried_by_every_command(tmp_path):
     """A build that fails: the command that falls back says so in one line on stderr (however often it
     asks), the next command does not run the compiler again but says the same, and `env --build`

@@ -63,6 +63,7 @@ def _closed_port() -> int:
     return port
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 def test_loso_with_an_address_nobody_listens_on_fails_fast_naming_it(tiny_data, tmp_path):
     pytest.importorskip("ray")
@@ -79,6 +80,7 @@ def test_loso_with_an_address_nobody_listens_on_fails_fast_naming_it(tiny_data, 
     assert not (tmp_path / "run" / "summary.json").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 def test_an_address_that_accepts_but_never_answers_times_out(tmp_path):
     """A listening socket that is no Ray head: the probe connects, Ray's handshake would retry for

@@ -104,6 +104,7 @@ def _copy_sessions(src, dst):
     return dst
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("header", [False, True], ids=["all-nul", "header-then-nul"])
 def test_sparse_nul_events_are_refused_at_once_with_a_short_message(sessions, tmp_path, capsys, header):
     """A 1 GB sparse events.csv (zeros; a header first, or not): `windows` and `labels` refuse it at

@@ -191,6 +191,7 @@ def _table2_rows(lines: list[str]) -> set[int]:
     return set(range(start, end))
 
 
+@pytest.mark.slow
 def test_terminal_report_is_a_short_table_and_the_details_are_in_the_full_one(tmp_path):
     rng = np.random.default_rng(1)
     base = 0.6 + rng.uniform(-0.1, 0.1, 10)
