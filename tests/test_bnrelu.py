@@ -362,10 +362,7 @@ def _sonnet_step(
 def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     """exec.conv_impl = winograd_native: the training step runs the fused batch norm (the compiled step
     calls it) and gives XLA's batch norm's loss, gradients and running statistics, vmapped over folds too."""
-    from sonnet_jax.ops import onednn
-
-    if not onednn.winograd_native_support()[0]:
-        pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
+    _needs_winograd()
     runs = {
         "conv stats": _sonnet_step("winograd_native", monkeypatch, True, folds),
         "bn pass": _sonnet_step("winograd_native", monkeypatch, True, folds, conv_stats=False),
@@ -406,10 +403,7 @@ def test_sonnet_step_keeps_xla_batch_norm_without_native_convs(monkeypatch):
 def test_the_remat_modes_keep_xla_batch_norm(monkeypatch):
     """exec.remat = conv: the blocks keep XLA's batch norm (the fused one raised the planned memory of
     that mode: docs/models.md), with the native convs."""
-    from sonnet_jax.ops import onednn
-
-    if not onednn.winograd_native_support()[0]:
-        pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
+    _needs_winograd()
     _, text = _sonnet_step("winograd_native", monkeypatch, True, remat="conv")
     assert "sonnet_bnrelu" not in text and 'custom_call_target="sonnet_winograd_fwd"' in text
 
@@ -422,11 +416,9 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     with the fused one's own statistics pass; they count their page faults and CPU time per step."""
     from benchmarks import bench_winograd as BW
     from sonnet_jax.models.registry import model_config
-    from sonnet_jax.ops import onednn
     from sonnet_jax.spec import FeatureSpec
 
-    if not onednn.winograd_native_support()[0]:
-        pytest.skip(f"native Winograd conv unavailable: {onednn.winograd_native_support()[1]}")
+    _needs_winograd()
     cfg = model_config("triplet-sonnet", "paper", w=1.0)
     texts = {}
     for label in ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass"):

@@ -166,19 +166,26 @@ inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk
     avx2::kernel_from_dU(m, S, nth, dU, dk);
 }
 
-// y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
-// threads; work: nth * g.work_floats() floats taken by the caller
-inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
+// fwd_t<m, STATS> for g.m, by the kernels of isa
+template <bool STATS>
+inline void fwd_any(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work,
+                    const float* h, double* bstats, float* bs) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
   if (isa == ISA_AVX512)
-    g.m == 6   ? avx512::fwd_t<6>(g, x, U, y, nth, work)
-    : g.m == 4 ? avx512::fwd_t<4>(g, x, U, y, nth, work)
-               : avx512::fwd_t<2>(g, x, U, y, nth, work);
+    g.m == 6   ? avx512::fwd_t<6, STATS>(g, x, U, y, nth, work, h, bstats, bs)
+    : g.m == 4 ? avx512::fwd_t<4, STATS>(g, x, U, y, nth, work, h, bstats, bs)
+               : avx512::fwd_t<2, STATS>(g, x, U, y, nth, work, h, bstats, bs);
   else
-    g.m == 6   ? avx2::fwd_t<6>(g, x, U, y, nth, work)
-    : g.m == 4 ? avx2::fwd_t<4>(g, x, U, y, nth, work)
-               : avx2::fwd_t<2>(g, x, U, y, nth, work);
+    g.m == 6   ? avx2::fwd_t<6, STATS>(g, x, U, y, nth, work, h, bstats, bs)
+    : g.m == 4 ? avx2::fwd_t<4, STATS>(g, x, U, y, nth, work, h, bstats, bs)
+               : avx2::fwd_t<2, STATS>(g, x, U, y, nth, work, h, bstats, bs);
+}
+
+// y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
+// threads; work: nth * g.work_floats() floats taken by the caller
+inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
+  fwd_any<false>(g, x, U, y, isa, nth, work, nullptr, nullptr, nullptr);
 }
 
 // fwd, and the batch norm's statistics of z = max(y + h, 0) (h: the conv bias, g.co floats) over y's pixels: sum z
@@ -188,16 +195,7 @@ inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa,
 inline size_t stats_doubles(const Geo& g) { return (size_t)((g.tiles() + g.tb() - 1) / g.tb()) * 2 * g.co; }
 inline void fwd_stats(const Geo& g, const float* x, const float* U, float* y, const float* h, double* s, double* q,
                       int isa, int nth, float* work, double* bstats, float* bs) {
-  isa_calls[isa == ISA_AVX512].fetch_add(1);
-  last_tb.store(g.tb());
-  if (isa == ISA_AVX512)
-    g.m == 6   ? avx512::fwd_t<6, true>(g, x, U, y, nth, work, h, bstats, bs)
-    : g.m == 4 ? avx512::fwd_t<4, true>(g, x, U, y, nth, work, h, bstats, bs)
-               : avx512::fwd_t<2, true>(g, x, U, y, nth, work, h, bstats, bs);
-  else
-    g.m == 6   ? avx2::fwd_t<6, true>(g, x, U, y, nth, work, h, bstats, bs)
-    : g.m == 4 ? avx2::fwd_t<4, true>(g, x, U, y, nth, work, h, bstats, bs)
-               : avx2::fwd_t<2, true>(g, x, U, y, nth, work, h, bstats, bs);
+  fwd_any<true>(g, x, U, y, isa, nth, work, h, bstats, bs);
   const int64_t C = g.co, nb = (int64_t)(stats_doubles(g) / (2 * C));
   std::fill(s, s + C, 0.0);
   std::fill(q, q + C, 0.0);

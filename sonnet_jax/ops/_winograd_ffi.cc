@@ -90,39 +90,76 @@ ffi::Error wino_blocks(int isa, wino::Geo* wg) {
 }
 
 // One pass over the groups: the forward (or, flip, the input gradient: the same kernel on dL/dy with
-// the kernel flipped in space and Ci, Co swapped) of each group's input `in` with kernel k into out.
+// the kernel flipped in space and Ci, Co swapped) of each group's input `in` with kernel k into out. h given
+// (the forward only): also the fused batch norm's mean and var of max(out + h, 0) per group and channel
+// (wino::fwd_stats, sonnet::bn_moments), h, mean and var advancing by Cout per group.
 ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const float* in, int64_t in_size,
-                        const float* k, float* out, int64_t out_size, int isa) {
+                        const float* k, float* out, int64_t out_size, int isa, const float* h = nullptr,
+                        float* mean = nullptr, float* var = nullptr) {
   sonnet::Scratch sc;
   sonnet::Team team((wg.tiles() + wg.tb() - 1) / wg.tb());
   std::vector<float> U = sc.floats((size_t)wg.points() * g.cin * g.cout);
   std::vector<float> work = sc.floats((size_t)team.size() * wg.work_floats());
+  std::vector<float> bs = sc.floats(h ? (size_t)team.size() * 2 * g.cout : 0);
+  const size_t nbs = h ? wino::stats_doubles(wg) : 0;
+  sc.check(2 * nbs);  // doubles, in floats
+  std::vector<double> bstats(nbs), s(h ? g.cout : 0), q(h ? g.cout : 0);
+  const int64_t R = g.n * g.ho * g.wo;
   for (int64_t i = 0; i < g.groups; ++i) {
     wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, flip, wg.m, U.data(), team.size(), isa);
-    wino::fwd(wg, in + i * in_size, U.data(), out + i * out_size, isa, team.size(), work.data());
+    if (!h) {
+      wino::fwd(wg, in + i * in_size, U.data(), out + i * out_size, isa, team.size(), work.data());
+      continue;
+    }
+    wino::fwd_stats(wg, in + i * in_size, U.data(), out + i * out_size, h + i * g.cout, s.data(), q.data(), isa,
+                    team.size(), work.data(), bstats.data(), bs.data());
+    for (int64_t c = 0; c < g.cout; ++c) sonnet::bn_moments(s[c], q[c], R, mean + i * g.cout + c, var + i * g.cout + c);
   }
   return ffi::Error::Success();
 }
 #endif
 
+// The fused batch norm's per-channel operands of a forward with statistics: the conv bias h (read), mean and var
+// (written), each (groups..., Cout)
+struct StatsArgs {
+  const float* h;
+  float *mean, *var;
+  size_t h_n, mean_n, var_n;  // their element counts
+};
+
+// The forward handlers' body: y = conv(x, k), and with st the batch statistics of max(y + h, 0) (WinoFwdStatsImpl)
+ffi::Error forward_call(ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& k, ffi::ResultBuffer<ffi::F32>& y,
+                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                        ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
+                        const StatsArgs* st) {
+  Geometry g;
+  int isa = 0;
+  if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile,
+                             &g, &isa);
+      e.failure())
+    return e;
+  const size_t pc = (size_t)(g.groups * g.cout);
+  if (st && (st->h_n != pc || st->mean_n != pc || st->var_n != pc))
+    return ffi::Error::InvalidArgument("winograd conv: the bias, mean and variance must have (groups..., Cout)");
+  if (y->element_count() == 0) {  // no pixels (with st: the statistics of none)
+    for (size_t c = 0; st && c < pc; ++c) sonnet::bn_moments(0.0, 0.0, 0, st->mean + c, st->var + c);
+    return ffi::Error::Success();
+  }
+#if SONNET_X86
+  wino::Geo wg = fwd_geo(g, tile);
+  if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
+  return wino_forward(wg, g, false, x.typed_data(), g.x_size(), k.typed_data(), y->typed_data(), g.y_size(), isa,
+                      st ? st->h : nullptr, st ? st->mean : nullptr, st ? st->var : nullptr);
+#else
+  return ffi::Error::Internal("winograd conv: not built for this CPU");
+#endif
+}
+
 ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                        ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile) {
   return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
-    Geometry g;
-    int isa = 0;
-    if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile,
-                               &g, &isa);
-        e.failure())
-      return e;
-    if (y->element_count() == 0) return ffi::Error::Success();
-#if SONNET_X86
-    wino::Geo wg = fwd_geo(g, tile);
-    if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
-    return wino_forward(wg, g, false, x.typed_data(), g.x_size(), k.typed_data(), y->typed_data(), g.y_size(), isa);
-#else
-    return ffi::Error::Internal("winograd conv: not built for this CPU");
-#endif
+    return forward_call(x, k, y, stride, pad_lo, pad_hi, dilation, tile, nullptr);
   });
 }
 
@@ -135,42 +172,9 @@ ffi::Error WinoFwdStatsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ff
                             ffi::Span<const int64_t> pad_lo, ffi::Span<const int64_t> pad_hi,
                             ffi::Span<const int64_t> dilation, int64_t tile) {
   return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
-    Geometry g;
-    int isa = 0;
-    if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile,
-                               &g, &isa);
-        e.failure())
-      return e;
-    const size_t pc = (size_t)(g.groups * g.cout);
-    if (h.element_count() != pc || mean->element_count() != pc || var->element_count() != pc)
-      return ffi::Error::InvalidArgument("winograd conv: the bias, mean and variance must have (groups..., Cout)");
-#if SONNET_X86
-    wino::Geo wg = fwd_geo(g, tile);
-    if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
-    sonnet::Scratch sc;
-    sonnet::Team team((wg.tiles() + wg.tb() - 1) / wg.tb());
-    std::vector<float> U = sc.floats((size_t)wg.points() * g.cin * g.cout);
-    std::vector<float> work = sc.floats((size_t)team.size() * wg.work_floats());
-    std::vector<float> bs = sc.floats((size_t)team.size() * 2 * g.cout);
-    sc.check(2 * wino::stats_doubles(wg));  // doubles, in floats
-    std::vector<double> bstats(wino::stats_doubles(wg)), s(g.cout), q(g.cout);
-    const int64_t R = g.n * g.ho * g.wo;
-    for (int64_t i = 0; i < g.groups; ++i) {
-      float *mp = mean->typed_data() + i * g.cout, *vp = var->typed_data() + i * g.cout;
-      if (R == 0) {
-        for (int64_t c = 0; c < g.cout; ++c) sonnet::bn_moments(0.0, 0.0, 0, mp + c, vp + c);
-        continue;
-      }
-      wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, false, wg.m, U.data(), team.size(), isa);
-      wino::fwd_stats(wg, x.typed_data() + i * g.x_size(), U.data(), y->typed_data() + i * g.y_size(),
-                      h.typed_data() + i * g.cout, s.data(), q.data(), isa, team.size(), work.data(), bstats.data(),
-                      bs.data());
-      for (int64_t c = 0; c < g.cout; ++c) sonnet::bn_moments(s[c], q[c], R, mp + c, vp + c);
-    }
-    return ffi::Error::Success();
-#else
-    return ffi::Error::Internal("winograd conv: not built for this CPU");
-#endif
+    const StatsArgs st{h.typed_data(),     mean->typed_data(),     var->typed_data(),
+                       h.element_count(), mean->element_count(), var->element_count()};
+    return forward_call(x, k, y, stride, pad_lo, pad_hi, dilation, tile, &st);
   });
 }
 

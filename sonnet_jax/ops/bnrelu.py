@@ -105,8 +105,7 @@ def _apply_call(y, h, gamma, beta, mean, var, eps):
 
 @partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
 def _conv_bn_relu(x, k, h, gamma, beta, eps, geom, out_hw):
-    y, mean, var = onednn.winograd_fwd_stats(x, k, h, geom, out_hw)
-    return _apply_call(y, h, gamma, beta, mean, var, eps), mean, var
+    return _conv_bn_relu_fwd(x, k, h, gamma, beta, eps, geom, out_hw)[0]
 
 
 def _conv_bn_relu_fwd(x, k, h, gamma, beta, eps, geom, out_hw):

@@ -244,6 +244,13 @@ _IMPL_FN = {
 }
 
 
+def _record(impl: str, resolved: str, args) -> None:
+    """A traced conv, for the open recording() lists; ``args`` = (x shape, kernel shape, stride, dilation,
+    precision)."""
+    for seen in _RECORDERS:
+        seen.append({"shape": shape_name(*args), "impl": impl, "resolved": resolved, "args": args})
+
+
 def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="auto", precision="float32"):
     """2-D convolution, NHWC x HWIO -> NHWC, plus bias.
 
@@ -260,9 +267,7 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
     if precision not in PRECISIONS:
         raise ValueError(f"conv precision must be one of {PRECISIONS}, got {precision!r}")
     name = resolve_impl(impl, kernel.shape, stride, precision, x_shape=x.shape, dilation=dilation)
-    for seen in _RECORDERS:
-        args = (x.shape, kernel.shape, stride, dilation, precision)
-        seen.append({"shape": shape_name(*args), "impl": impl, "resolved": name, "args": args})
+    _record(impl, name, (x.shape, kernel.shape, stride, dilation, precision))
     if precision == "bfloat16":
         ok, why = onednn.native_bf16()
         if not ok:
@@ -303,9 +308,7 @@ def conv2d_bn_relu(x, kernel, bias, gamma, beta, eps: float, *, impl="auto", pre
             f"{kernel.shape} with impl {impl!r}, precision {precision!r} here"
         )
     _check(x, kernel, (1, 1), "same", (1, 1))
-    for seen in _RECORDERS:
-        args = (x.shape, kernel.shape, (1, 1), (1, 1), precision)
-        seen.append({"shape": shape_name(*args), "impl": impl, "resolved": "winograd_native", "args": args})
+    _record(impl, "winograd_native", (x.shape, kernel.shape, (1, 1), (1, 1), precision))
     pads = _conv_pads(x.shape, 3, 3, 1, 1, "same")
     return bnrelu.conv_bn_relu(x, kernel, bias, gamma, beta, eps, pads, x.shape[-3:-1])
 
