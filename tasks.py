@@ -44,14 +44,15 @@ PROD_TESTS = (
     "tests/test_trainer.py::test_vmap_equals_sequential[False]",
     "tests/test_resume.py::test_same_exec_resume_is_byte_equal",
 )
-XLA_OPT_FLAG = "--xla_backend_optimization_level"
+# the flags tests/conftest.py sets for the suite's compiles (an optimisation level, the loop emitters)
+TEST_COMPILE_FLAGS = ("--xla_backend_optimization_level", "--xla_cpu_use_fusion_emitters")
 
 
 def prod_env(environ=None) -> dict:
     """The environment of `test-prod`: SONNET_JAX_TESTS_XLA_OPT=default (tests/conftest.py then keeps
-    XLA's level) and no optimisation level of the caller's in XLA_FLAGS."""
+    XLA's defaults) and none of the caller's TEST_COMPILE_FLAGS in XLA_FLAGS."""
     env = dict(os.environ if environ is None else environ)
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(XLA_OPT_FLAG)]
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(TEST_COMPILE_FLAGS)]
     env["XLA_FLAGS"] = " ".join(flags)
     env["SONNET_JAX_TESTS_XLA_OPT"] = "default"
     return env
@@ -105,13 +106,16 @@ def build_onednn() -> bool:
 
 
 def _workers(rest: list[str]) -> list[str]:
-    """pytest-xdist options: one worker per core, at most 4 (each holds JAX and TensorFlow), whole
-    test files per worker (their module fixtures are built once); none when the arguments choose
-    (``-n``, ``-p no:xdist``) or there is one core."""
+    """pytest-xdist options: one worker per core, at most 4 (each holds JAX and TensorFlow; a third
+    worker on 2 cores made the suite no faster and the Ray tests 5x slower), whole test files per
+    worker (their module fixtures are built once) in the order tests/conftest.py gives them (the
+    longest first); none when the arguments choose (``-n``, ``-p no:xdist``) or there is one core."""
     if any(a.startswith(("-n", "--numprocesses")) or a == "no:xdist" for a in rest):
         return []
-    n = min(os.cpu_count() or 1, 4)
-    return ["-n", str(n), "--dist", "loadfile"] if n > 1 else []
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < 2:
+        return []
+    return ["-n", str(min(cores, 4)), "--dist", "loadfile", "--no-loadscope-reorder"]
 
 
 PROJECT_MODULES = ("sonnet_jax", "tests", "benchmarks")

@@ -12,16 +12,22 @@ import shutil
 import sys
 import tempfile
 
-# The test session compiles its XLA programs with LLVM's optimisation off: the tests check what the
-# programs compute, compiling is most of their time, and XLA:CPU's arithmetic is the same IEEE
-# arithmetic at every optimisation level (it does not use fast-math). Set here, before any test
-# initialises a JAX backend; xdist workers and test subprocesses inherit it. The benchmarks, the
-# demo and every user command compile at XLA's default level. SONNET_JAX_TESTS_XLA_OPT=default (or
-# an optimisation level of your own in XLA_FLAGS) keeps the default.
+# The test session compiles its XLA programs with LLVM's optimisation off and XLA:CPU's older loop
+# emitters (--xla_cpu_use_fusion_emitters=false: half the compile time of a tiny SoNNET's training
+# step on the 2-core Zen 5 box, 0.7 s against 1.5 s): the tests check what the programs compute,
+# compiling is most of their time, and XLA:CPU's arithmetic is the same IEEE arithmetic under
+# either (it does not use fast-math). Set here, before any test initialises a JAX backend; xdist
+# workers and test subprocesses inherit it. The benchmarks, the demo and every user command compile
+# at XLA's defaults, and so does `tasks.py test-prod` (SONNET_JAX_TESTS_XLA_OPT=default), which runs
+# the parity and oracle tests that way. An optimisation level of your own in XLA_FLAGS keeps both
+# defaults.
 if os.environ.get("SONNET_JAX_TESTS_XLA_OPT", "0") != "default" and "xla_backend_optimization_level" not in (
     os.environ.get("XLA_FLAGS", "")
 ):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+    _flags = os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    if "xla_cpu_use_fusion_emitters" not in _flags:
+        _flags += " --xla_cpu_use_fusion_emitters=false"
+    os.environ["XLA_FLAGS"] = _flags.strip()
 # No test times conv formulations behind its own back (`plan` and `loso` would otherwise calibrate a
 # paper-size conv shape this machine has no record of, sonnet_jax.ops.tuning.wants_calibration); the
 # calibration tests set the variable themselves.
@@ -130,6 +136,32 @@ def required_skip(rep) -> str | None:
 
 def _ci_message(reason: str) -> str:
     return f"CI=true: skipped ({reason}), but CI must run this test (README, 'CI')"
+
+
+# Test files in the order the xdist workers take them (tasks.py runs them with --dist loadfile
+# --no-loadscope-reorder): the longest first, so that no long file starts last and leaves the other
+# workers idle at the end. Test-seconds of each file in a full run on the 2-core Zen 5 box
+# (`tasks.py test --durations=0`); files not named keep their collection order after these. A stale
+# figure only costs balance, never a test.
+FILE_SECONDS = {
+    "test_config.py": 184,
+    "test_resume.py": 160,
+    "test_models.py": 124,
+    "test_sweep.py": 119,
+    "test_benchmarks.py": 111,
+    "test_trainer.py": 102,
+    "test_ray_cluster.py": 92,
+    "test_grid_batch.py": 90,
+    "test_bnrelu.py": 87,
+    "test_tensorboard.py": 60,
+    "test_remat.py": 50,
+    "test_plan.py": 50,
+}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {nodeid: i for i, nodeid in enumerate(it.nodeid for it in items)}
+    items.sort(key=lambda it: (-FILE_SECONDS.get(it.path.name, 0), rank[it.nodeid]))
 
 
 @pytest.hookimpl(hookwrapper=True)

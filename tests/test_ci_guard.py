@@ -262,7 +262,9 @@ def test_test_prod_runs_its_subset_at_xlas_default_level(monkeypatch, tmp_path):
     monkeypatch.setattr(tasks, "install", lambda task: None)
     monkeypatch.setattr(tasks.subprocess, "call", lambda cmd, **kw: calls.append((cmd, kw)) or 0)
     monkeypatch.setattr(sys, "argv", ["tasks.py", "test-prod"])
-    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_dump_hlo_as_text")
+    monkeypatch.setenv(
+        "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false --xla_dump_hlo_as_text"
+    )
     assert tasks.main() == 0
     ((cmd, kw),) = calls
     assert cmd[1:4] == ["-m", "pytest", "-q"] and all(t in cmd for t in tasks.PROD_TESTS)

@@ -328,7 +328,11 @@ PROBES = {
 }
 # settings whose base value the probe needs changed first (the tiny preset's value is the probe's "off")
 _TCN = {"model.name": "triplet-tcn"}
+# the probes that run a whole `loso` watch its programs and saves, which one epoch per fold shows as
+# well as the tiny preset's three
+_ONE_EPOCH = {"train.max_epochs": 1}
 BASE = {
+    **{k: _ONE_EPOCH for k, (_, probe) in PROBES.items() if probe in (_programs, _saves)},
     "train.lr_decay_steps": {"train.lr_schedule": "exponential"},
     "train.lr_decay_rate": {"train.lr_schedule": "exponential"},
     "model.l2_dense": {"model.l2": 0.5},

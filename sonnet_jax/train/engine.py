@@ -22,6 +22,7 @@ gamma is folded (sonnet_jax/train/folded_gamma.py).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import warnings
 
@@ -279,6 +280,14 @@ class Engine:
         return int(ma.temp_size_in_bytes) + 3 * state_bytes
 
 
+@functools.lru_cache(maxsize=64)
+def _jitted_init(model, cfg, spec, kw: tuple):
+    """``model.init(key, cfg, spec, **kw)`` as one compiled program of the key: XLA keeps the
+    initialisers and drops init's dummy forward pass, which run op by op would compile and run every
+    layer at B = 1 (6-7 s for a fresh tiny Triplet-SoNNET, against 1-2 s for this program)."""
+    return jax.jit(lambda key: model.init(key, cfg, spec, **dict(kw)))
+
+
 def literal_init(engine: Engine, fold_id: int, train_idx=None, gamma: int | None = None) -> tuple[dict, tuple]:
     """Variables of one fold in the literal gamma layout, and its (negative, positive) BCE weights.
     With ``train.prior_bias`` and the fold's training windows, the output unit's bias starts at
@@ -288,7 +297,7 @@ def literal_init(engine: Engine, fold_id: int, train_idx=None, gamma: int | None
     cfg, tcfg = engine.mcfg, engine.tcfg
     if gamma is not None and int(gamma) != cfg.gamma:
         cfg = dataclasses.replace(cfg, gamma=int(gamma))
-    v = engine.model.init(key, cfg, engine.spec, **engine.model_kw)
+    v = _jitted_init(engine.model, cfg, engine.spec, tuple(sorted(engine.model_kw.items())))(key)
     have = train_idx is not None and len(train_idx) > 0
     p = float(np.clip(engine.y_host[np.asarray(train_idx)].mean(), 1e-3, 1 - 1e-3)) if have else 0.5
     # (weight of a negative, weight of a positive) in the BCE; part of the fold state, never trained
