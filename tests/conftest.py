@@ -144,18 +144,21 @@ def _ci_message(reason: str) -> str:
 # (`tasks.py test --durations=0`); files not named keep their collection order after these. A stale
 # figure only costs balance, never a test.
 FILE_SECONDS = {
-    "test_config.py": 184,
-    "test_resume.py": 160,
-    "test_models.py": 124,
-    "test_sweep.py": 119,
-    "test_benchmarks.py": 111,
-    "test_trainer.py": 102,
-    "test_ray_cluster.py": 92,
-    "test_grid_batch.py": 90,
-    "test_bnrelu.py": 87,
-    "test_tensorboard.py": 60,
-    "test_remat.py": 50,
-    "test_plan.py": 50,
+    "test_ray_cluster.py": 167,
+    "test_resume.py": 151,
+    "test_config.py": 137,
+    "test_sweep.py": 94,
+    "test_benchmarks.py": 83,
+    "test_models.py": 78,
+    "test_grid_batch.py": 75,
+    "test_trainer.py": 69,
+    "test_bnrelu.py": 69,
+    "test_winograd.py": 65,
+    "test_tensorboard.py": 52,
+    "test_onednn.py": 46,
+    "test_remat.py": 44,
+    "test_native_build.py": 43,
+    "test_plan.py": 35,
 }
 
 

@@ -94,6 +94,20 @@ def test_module_skip_alone_fails_the_session_under_ci(pytester, monkeypatch):
     assert "FAILED test_only.py - CI=true: skipped (could not import 'ray'" in r.stdout.str()
 
 
+def test_the_longest_test_files_are_collected_first():
+    """tests/conftest.py orders the collected items by FILE_SECONDS (xdist then hands the files out
+    in that order); unnamed files keep their order after the named ones, and so do the items of a file."""
+    from types import SimpleNamespace
+
+    from tests.conftest import FILE_SECONDS, pytest_collection_modifyitems
+
+    longest, second = sorted(FILE_SECONDS, key=FILE_SECONDS.get, reverse=True)[:2]
+    files = ["test_aaa.py", second, "test_zzz.py", longest]
+    items = [SimpleNamespace(path=Path("tests", f), nodeid=f"tests/{f}::test_{i}") for f in files for i in (1, 2)]
+    pytest_collection_modifyitems(None, None, items)
+    assert [it.nodeid for it in items] == [f"tests/{f}::test_{i}" for f in [longest, second, *files[::2]] for i in (1, 2)]
+
+
 def _tasks(monkeypatch, tmp_path, stdout, stderr, rc):
     """tasks.py with a venv whose `sonnet-jax` prints the given build output."""
     spec = importlib.util.spec_from_file_location("tasks_under_test", ROOT / "tasks.py")

@@ -95,3 +95,30 @@ def test_fold_data_is_frozen_and_fits_training_windows_only(windows):
     # a fold outside the plans is fitted by the same function when asked
     p = plans[2]
     np.testing.assert_array_equal(data.scaler(p.fold_id, p.train_idx)[0], x[p.train_idx].min(axis=(0, 2)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["couplet-sonnet", "triplet-tcn"])
+def test_a_folds_init_is_the_models_init_of_its_key_in_one_program(windows, name):
+    """init_fold's variables are the model's own init (run op by op here) of the fold's key, and a
+    second fold reuses the one compiled init program (no trace of the model's layers again)."""
+    from sonnet_jax.models.registry import get_model
+    from sonnet_jax.train import engine as E
+
+    w, spec = windows
+    run, exe = resolve("tiny", name, {"data.fps": 5.0})
+    eng = Engine(get_model(name), run, spec, np.asarray(w.x), w.bite, w.label, exe=exe)
+    E._jitted_init.cache_clear()
+    got = eng.init_fold(3)
+    key = jax.random.fold_in(jax.random.fold_in(eng.base_key, 3), 0x1417)
+    want = eng.model.init(key, run.model, spec, **eng.model_kw)
+    assert jax.tree_util.tree_structure(want["params"]) == jax.tree_util.tree_structure(got.params)
+    for a, b in zip(jax.tree_util.tree_leaves(want["params"]), jax.tree_util.tree_leaves(got.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    for a, b in zip(jax.tree_util.tree_leaves(want["batch_stats"]), jax.tree_util.tree_leaves(got.batch_stats)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fn = E._jitted_init(eng.model, run.model, spec, tuple(sorted(eng.model_kw.items())))
+    traced = fn._cache_size()
+    other = eng.init_fold(4)
+    assert fn._cache_size() == traced == 1
+    assert not np.array_equal(np.asarray(other.params["out"]["kernel"]), np.asarray(got.params["out"]["kernel"]))
