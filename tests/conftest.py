@@ -163,8 +163,7 @@ FILE_SECONDS = {
 
 
 def pytest_collection_modifyitems(session, config, items):
-    rank = {nodeid: i for i, nodeid in enumerate(it.nodeid for it in items)}
-    items.sort(key=lambda it: (-FILE_SECONDS.get(it.path.name, 0), rank[it.nodeid]))
+    items.sort(key=lambda it: -FILE_SECONDS.get(it.path.name, 0))  # stable: each file keeps its order
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -105,7 +105,8 @@ def test_the_longest_test_files_are_collected_first():
     files = ["test_aaa.py", second, "test_zzz.py", longest]
     items = [SimpleNamespace(path=Path("tests", f), nodeid=f"tests/{f}::test_{i}") for f in files for i in (1, 2)]
     pytest_collection_modifyitems(None, None, items)
-    assert [it.nodeid for it in items] == [f"tests/{f}::test_{i}" for f in [longest, second, *files[::2]] for i in (1, 2)]
+    want = [longest, second, *files[::2]]
+    assert [it.nodeid for it in items] == [f"tests/{f}::test_{i}" for f in want for i in (1, 2)]
 
 
 def _tasks(monkeypatch, tmp_path, stdout, stderr, rc):
