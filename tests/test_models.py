@@ -205,6 +205,27 @@ def test_maxpool_gradient_goes_to_the_first_maximal_element(pool, channels):
     np.testing.assert_array_equal(np.asarray(got[1]), _maxpool_oracle(-x, pool)[0])
 
 
+def test_channel_broadcast_and_its_gradient_the_channel_sum():
+    """The block inputs' 1-channel broadcast: forward as jnp.broadcast_to, gradient as the gradient of
+    jnp.broadcast_to (the sum over the channels), jitted and under vmap (the folds)."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(2, 3, 5, 1)).astype(np.float32))
+    g = jnp.asarray(rng.normal(size=(2, 3, 5, 32)).astype(np.float32))
+    y = L.channel_broadcast(x, 32)
+    np.testing.assert_array_equal(np.asarray(y), np.broadcast_to(np.asarray(x), (2, 3, 5, 32)))
+
+    def vjp(f):
+        return lambda a, ct: jax.vjp(f, a)[1](ct)[0]
+
+    want = vjp(lambda a: jnp.broadcast_to(a, (2, 3, 5, 32)))(x, g)
+    for run in (vjp(lambda a: L.channel_broadcast(a, 32)), jax.jit(vjp(lambda a: L.channel_broadcast(a, 32)))):
+        got = run(x, g)
+        assert got.shape == x.shape
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    folds = jax.vmap(vjp(lambda a: L.channel_broadcast(a, 32)))(jnp.stack([x, 2 * x]), jnp.stack([g, -g]))
+    np.testing.assert_allclose(np.asarray(folds[1]), -np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.slow
 def test_batchnorm_is_keras_batchnormalization():
     """The models' BN (flax BatchNorm as the SoNNET builds it): train mode normalises with the batch's

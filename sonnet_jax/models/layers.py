@@ -90,6 +90,27 @@ def _maxpool(x, p):
 _maxpool.defvjp(_maxpool_fwd, _maxpool_bwd)
 
 
+@partial(jax.custom_vjp, nondiff_argnums=(1,))
+def channel_broadcast(x, channels: int):
+    """``x`` (..., 1) broadcast to (..., channels). Its gradient, the channel sum of the cotangent, is a
+    matrix-vector product with ones: XLA CPU's reduction over the minor 32 channels made each of the
+    Triplet-SoNNET's two (b0 and c0, w = 1, B = 32) take 8.9 ms, and with the product the step took 0.97x
+    the time (8 interleaved rounds, a 2-core Zen 5 EPYC)."""
+    return jnp.broadcast_to(x, x.shape[:-1] + (channels,))
+
+
+def _channel_broadcast_fwd(x, channels):
+    return channel_broadcast(x, channels), None
+
+
+def _channel_broadcast_bwd(channels, _, g):
+    ones = jnp.ones((channels,), g.dtype)
+    return (jnp.dot(g.reshape(-1, channels), ones).reshape(g.shape[:-1] + (1,)),)
+
+
+channel_broadcast.defvjp(_channel_broadcast_fwd, _channel_broadcast_bwd)
+
+
 def fused_bn_relu_applies(conv: ConvSpec, channels: int, x_shape) -> bool:
     """Whether a training step runs the SoNNET's full-resolution ``BN(ReLU(conv))`` blocks with the native
     fused batch norm + ReLU (sonnet_jax/ops/bnrelu.py): where the model's wide 3x3 convs (``channels`` ->

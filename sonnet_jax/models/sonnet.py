@@ -34,6 +34,7 @@ from sonnet_jax.ops.conv import ConvSpec
 from .layers import (
     BatchNormReLU,
     ConvAndBias,
+    channel_broadcast,
     fused_bn_relu_applies,
     fused_conv_bn_applies,
     glorot_uniform,
@@ -46,6 +47,7 @@ REMAT_MODES = ("off", "conv", "full")
 __all__ = [
     "REMAT_MODES",
     "SoNNET",
+    "block_input",
     "remat_block",
     "apply",
     "bite_input",
@@ -114,9 +116,7 @@ class SoNNET(nn.Module):
 
         def block(name, *xs):  # BN(ReLU(conv(sum of xs))): layers conv_<name>, bn_<name>
             if self.remat == "off" or not train or self.is_initializing():
-                x = xs[0]
-                for other in xs[1:]:
-                    x = x + other
+                x = block_input(xs)
                 if fused:  # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
                     conv_mod = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")
                     bn_mod = BatchNormReLU(cfg.bn_momentum, BN_EPS, self.conv, name=f"bn_{name}")
@@ -185,6 +185,17 @@ class SoNNET(nn.Module):
         return dense("out", h, 1)[:, 0]
 
 
+def block_input(xs):
+    """The sum of a block's inputs; a 1-channel input (the diner's BN'd window, b0 or c0) broadcast over the
+    others' channels by :func:`~sonnet_jax.models.layers.channel_broadcast`."""
+    c = max(x.shape[-1] for x in xs)
+    total = None
+    for x in xs:
+        x = channel_broadcast(x, c) if x.shape[-1] == 1 and c > 1 else x
+        total = x if total is None else total + x
+    return total
+
+
 def _after_cotangent(tree, ct):
     """``tree`` plus zero times one element of ``ct``: the same values, computable only once ``ct`` is
     (a data dependence no XLA pass removes: x * 0 is not folded for floats)."""
@@ -204,10 +215,7 @@ def remat_block(mode: str, conv_mod: nn.Module, bn_mod: nn.Module):
     it runs when the backward pass reaches the block, and its intermediates die with it."""
 
     def conv_f(pc, xs):
-        x = xs[0]
-        for other in xs[1:]:
-            x = x + other
-        return conv_mod.apply({"params": pc}, x)
+        return conv_mod.apply({"params": pc}, block_input(xs))
 
     def bn_f(pb, stats, y):
         out, upd = bn_mod.apply({"params": pb, "batch_stats": stats}, nn.relu(y), mutable=["batch_stats"])
