@@ -4,6 +4,8 @@ cotangents included), vmapped folds, both kernel ISAs, and the SoNNET training s
 
 from __future__ import annotations
 
+import re
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -302,6 +304,68 @@ def test_conv_bn_relu_under_vmap_is_one_call_with_statistics_per_fold():
 
 
 @needs_native
+@pytest.mark.parametrize("fused_bwd", ["1", "0"])
+@pytest.mark.parametrize("folds", [None, 2])
+@pytest.mark.parametrize("broadcast", [False, True])
+def test_conv_bn_relu_of_addends_is_the_op_of_their_sum(monkeypatch, broadcast, folds, fused_bwd):
+    """The input as addends x + x2, or (xb + x) + x2 (xb one channel; the SoNNET's block sums), summed inside the
+    Winograd kernels: outputs, statistics and gradients equal, bit for bit, the op of the sum that XLA makes first
+    (the 1-channel addend's gradient, a channel sum, to float rounding), vmapped over folds too, with the
+    backward as one call or two (SONNET_JAX_WINOGRAD_FUSED_BWD)."""
+    from sonnet_jax.ops import onednn
+
+    _needs_winograd()
+    monkeypatch.setenv(onednn.WINOGRAD_FUSED_BWD_ENV, fused_bwd)
+    shape = (2, 7, 11, 16) if folds is None else (folds, 2, 7, 11, 16)
+    x, k, h, g, b, ct = _conv_data(shape, 16, seed=21)
+    x2 = _conv_data(shape, 16, seed=22)[0]
+    xb = _conv_data(shape[:-1] + (1,), 16, seed=23)[0] if broadcast else None
+    pads, hw = ((1, 1), (1, 1)), shape[-3:-1]
+
+    def loss(op):
+        def f(x, x2, xb, k, h, g, b, ct):
+            out, mean, var = op(x, x2, xb, k, h, g, b)
+            return jnp.sum(out * ct) + jnp.sum(mean * mean) + jnp.sum(var), (out, mean, var)
+
+        f = f if folds is None else jax.vmap(f, in_axes=(0, 0, 0 if broadcast else None, None, None, None, None, 0))
+        total = lambda *a: tuple(jnp.sum(v) for v in jax.tree_util.tree_leaves(f(*a)[0]))  # noqa: E731
+        wrt = (0, 1, 2, 3, 4, 5, 6) if broadcast else (0, 1, 3, 4, 5, 6)
+        return jax.jit(lambda *a: (f(*a)[1], jax.grad(lambda *a: sum(total(*a)), wrt)(*a)))
+
+    def summed(x, x2, xb, k, h, g, b):
+        total = x + x2 if xb is None else jnp.broadcast_to(xb, x.shape) + x + x2
+        return bnrelu.conv_bn_relu(total, k, h, g, b, BN_EPS, pads, hw)
+
+    def added(x, x2, xb, k, h, g, b):
+        return bnrelu.conv_bn_relu(x, k, h, g, b, BN_EPS, pads, hw, x2=x2, xb=xb)
+
+    want, got = loss(summed)(x, x2, xb, k, h, g, b, ct), loss(added)(x, x2, xb, k, h, g, b, ct)
+    for a, c in zip(got[0], want[0]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    for i, (a, c) in enumerate(zip(got[1], want[1])):
+        if broadcast and i == 2:  # d/dxb: the channel sum of d/dx (a matrix-vector product against XLA's reduce)
+            _close(a, c, rtol=1e-5, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    one = (lambda a: a[0]) if folds else (lambda a: a)  # noqa: E731
+    text = jax.jit(added).lower(one(x), one(x2), None if xb is None else one(xb), k, h, g, b).as_text()
+    assert "stablehlo.add" not in text  # no sum of the addends outside the kernels
+
+
+@needs_native
+def test_conv_bn_relu_refuses_addends_that_do_not_fit():
+    _needs_winograd()
+    x, k, h, g, b, _ = _conv_data((1, 6, 6, 16), 16)
+    pads = ((1, 1), (1, 1))
+    with pytest.raises(ValueError, match="second addend must have the input's shape"):
+        bnrelu.conv_bn_relu(x, k, h, g, b, BN_EPS, pads, (6, 6), x2=x[:, :5])
+    with pytest.raises(ValueError, match="broadcast addend must have shape \\(1, 6, 6, 1\\)"):
+        bnrelu.conv_bn_relu(x, k, h, g, b, BN_EPS, pads, (6, 6), x2=x, xb=x)
+    with pytest.raises(ValueError, match="come with a second one"):
+        bnrelu.conv_bn_relu(x, k, h, g, b, BN_EPS, pads, (6, 6), xb=x[..., :1])
+
+
+@needs_native
 def test_conv_bn_relu_refuses_what_it_cannot_run(monkeypatch):
     from sonnet_jax.ops.conv import conv2d_bn_relu, conv_bn_relu_applies
 
@@ -375,6 +439,9 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     assert text.count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
     assert text.count('custom_call_target="sonnet_bnrelu_apply"') == 8
     assert text.count('custom_call_target="sonnet_bnrelu_bwd"') == 9
+    # the block sums read inside the Winograd calls, forward and backward: a2, a3 alone, b2, b3, c2, c3 two
+    # addends, b1 and c1 three (the 1-channel b0, c0 broadcast)
+    assert sorted(re.findall(r"addends = (\d)", text)) == ["1"] * 4 + ["2"] * 8 + ["3"] * 4
     text = runs["bn pass"][1]
     assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9 and "sonnet_winograd_fwd_stats" not in text
     assert "sonnet_bnrelu" not in text_plain

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from sonnet_jax.arch import pool_output
-from sonnet_jax.ops import bnrelu
+from sonnet_jax.ops import bnrelu, onednn
 from sonnet_jax.ops.conv import ConvSpec, conv2d, conv2d_bn_relu, conv_bn_relu_applies, resolve_impl
 
 # Keras he_normal (truncated normal, stddev sqrt(2 / fan_in)) and glorot_uniform (the Dense
@@ -104,8 +104,7 @@ def _channel_broadcast_fwd(x, channels):
 
 
 def _channel_broadcast_bwd(channels, _, g):
-    ones = jnp.ones((channels,), g.dtype)
-    return (jnp.dot(g.reshape(-1, channels), ones).reshape(g.shape[:-1] + (1,)),)
+    return (onednn.channel_sum(g),)
 
 
 channel_broadcast.defvjp(_channel_broadcast_fwd, _channel_broadcast_bwd)
@@ -162,10 +161,11 @@ class BatchNormReLU(nn.Module):
     conv: ConvSpec = ConvSpec()
 
     @nn.compact
-    def __call__(self, y, shift=None, kernel=None):
+    def __call__(self, y, shift=None, kernel=None, x2=None, xb=None):
         """``kernel`` given: ``y`` is the input of the 3x3 "same" conv by ``kernel`` (3, 3, Cin, C) whose output
         the batch norm takes, run with it as one native op (sonnet_jax/ops/conv.py
-        :func:`~sonnet_jax.ops.conv.conv2d_bn_relu`, under ``conv``; :func:`fused_conv_bn_applies`)."""
+        :func:`~sonnet_jax.ops.conv.conv2d_bn_relu`, under ``conv``; :func:`fused_conv_bn_applies`); with ``x2``
+        (and ``xb``) that input is y + x2 (or (xb + y) + x2), summed inside the op."""
         c = y.shape[-1] if kernel is None else kernel.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
@@ -175,7 +175,16 @@ class BatchNormReLU(nn.Module):
             out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift)
         else:
             out, mean, var = conv2d_bn_relu(
-                y, kernel, shift, scale, bias, self.epsilon, impl=self.conv.impl, precision=self.conv.precision
+                y,
+                kernel,
+                shift,
+                scale,
+                bias,
+                self.epsilon,
+                impl=self.conv.impl,
+                precision=self.conv.precision,
+                x2=x2,
+                xb=xb,
             )
         if not self.is_initializing():
             ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean

@@ -116,15 +116,16 @@ class SoNNET(nn.Module):
 
         def block(name, *xs):  # BN(ReLU(conv(sum of xs))): layers conv_<name>, bn_<name>
             if self.remat == "off" or not train or self.is_initializing():
-                x = block_input(xs)
                 if fused:  # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
                     conv_mod = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")
                     bn_mod = BatchNormReLU(cfg.bn_momentum, BN_EPS, self.conv, name=f"bn_{name}")
-                    if fused_conv_bn_applies(self.conv, x.shape, f32, k):  # the statistics summed by the conv
-                        kernel, b = conv_mod(x, run=False)
-                        return bn_mod(x, b, kernel=kernel)
-                    y, b = conv_mod(x)  # the bias added in the BN
+                    adds = native_addends(xs)
+                    if adds and fused_conv_bn_applies(self.conv, adds[0].shape, f32, k):  # one native op
+                        kernel, b = conv_mod(adds[0], run=False)
+                        return bn_mod(adds[0], b, kernel=kernel, x2=adds[1], xb=adds[2])
+                    y, b = conv_mod(block_input(xs))  # the bias added in the BN
                     return bn_mod(y, b)
+                x = block_input(xs)
                 return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
             pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
             mods = nn.Conv(f32, (k, k), parent=None, **conv_kw), nn.BatchNorm(parent=None, **bn_kw)  # unbound: pure
@@ -194,6 +195,20 @@ def block_input(xs):
         x = channel_broadcast(x, c) if x.shape[-1] == 1 and c > 1 else x
         total = x if total is None else total + x
     return total
+
+
+def native_addends(xs):
+    """A block's inputs as the native fused conv's addends (x, x2, xb): its input x + x2, or (xb + x) + x2 with xb
+    the 1-channel one first, summed inside the conv (sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.
+    conv_bn_relu`) in :func:`block_input`'s order; None for other inputs (their sum is made first)."""
+    full = [x for x in xs if x.shape[-1] != 1]
+    if len(xs) == 1 and full:
+        return xs[0], None, None
+    if len(xs) == 2 and len(full) == 2:
+        return xs[0], xs[1], None
+    if len(xs) == 3 and xs[0].shape[-1] == 1 and len(full) == 2:
+        return xs[1], xs[2], xs[0]
+    return None
 
 
 def _after_cotangent(tree, ct):

@@ -49,6 +49,22 @@ struct Geo {
   size_t work_floats() const { return (size_t)points() * (vstride() + mstride()); }  // one thread's V and M
 };
 
+// A conv's input as the sum of its addends, read where the input transform reads the input (the sum is never
+// written): x alone; x + x2; or (xb + x) + x2, xb one channel broadcast over x's (the SoNNET's b0 and c0). x2 has
+// x's shape, xb x's with one channel. The sums round as the same sums in XLA do (fp32, in this order).
+struct Src {
+  const float* x = nullptr;
+  const float* x2 = nullptr;
+  const float* xb = nullptr;
+  Src() = default;
+  Src(const float* x_) : x(x_) {}  // NOLINT: x alone
+  Src(const float* x_, const float* x2_, const float* xb_) : x(x_), x2(x2_), xb(xb_) {}
+  // the addends of group i, of x_size floats each (xb: x_size / ci)
+  Src group(int64_t i, int64_t x_size, int64_t ci) const {
+    return {x + i * x_size, x2 ? x2 + i * x_size : nullptr, xb ? xb + i * (x_size / ci) : nullptr};
+  }
+};
+
 inline void tile_of(const Geo& g, int64_t id, int64_t* b, int64_t* ty, int64_t* tx) {
   const int64_t per = g.th() * g.tw(), r = id % per;
   *b = id / per;
@@ -168,7 +184,7 @@ inline void kernel_from_dU(int m, int64_t S, int nth, const float* dU, float* dk
 
 // fwd_t<m, STATS> for g.m, by the kernels of isa
 template <bool STATS>
-inline void fwd_any(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work,
+inline void fwd_any(const Geo& g, const Src& x, const float* U, float* y, int isa, int nth, float* work,
                     const float* h, double* bstats, float* bs) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
@@ -184,7 +200,7 @@ inline void fwd_any(const Geo& g, const float* x, const float* U, float* y, int 
 
 // y = conv(x, U), U from kernel_transform with the same m, by the kernels of isa (choose_isa), on nth
 // threads; work: nth * g.work_floats() floats taken by the caller
-inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa, int nth, float* work) {
+inline void fwd(const Geo& g, const Src& x, const float* U, float* y, int isa, int nth, float* work) {
   fwd_any<false>(g, x, U, y, isa, nth, work, nullptr, nullptr, nullptr);
 }
 
@@ -193,7 +209,7 @@ inline void fwd(const Geo& g, const float* x, const float* U, float* y, int isa,
 // whichever threads took which block). bstats: stats_doubles(g) doubles, bs: nth * 2 g.co floats, both taken by
 // the caller.
 inline size_t stats_doubles(const Geo& g) { return (size_t)((g.tiles() + g.tb() - 1) / g.tb()) * 2 * g.co; }
-inline void fwd_stats(const Geo& g, const float* x, const float* U, float* y, const float* h, double* s, double* q,
+inline void fwd_stats(const Geo& g, const Src& x, const float* U, float* y, const float* h, double* s, double* q,
                       int isa, int nth, float* work, double* bstats, float* bs) {
   fwd_any<true>(g, x, U, y, isa, nth, work, h, bstats, bs);
   const int64_t C = g.co, nb = (int64_t)(stats_doubles(g) / (2 * C));
@@ -211,7 +227,7 @@ inline size_t wgrad_acc_floats(const Geo& g, int nth) { return (size_t)nth * g.p
 
 // dk[a][b][ci][co] = d loss / d k from x and dy = d loss / d y, by the kernels of isa, on nth threads;
 // dU: wgrad_acc_floats zeroed floats, work: nth * g.work_floats(), both taken by the caller
-inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int isa, int nth, float* dU, float* work) {
+inline void wgrad(const Geo& g, const Src& x, const float* dy, float* dk, int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
   if (isa == ISA_AVX512)
@@ -229,7 +245,7 @@ inline void wgrad(const Geo& g, const float* x, const float* dy, float* dk, int 
 // input gradient's (dy -> dx, as for fwd with the flipped kernel), Uf = kernel_transform(k, flip); dU:
 // wgrad_acc_floats(gw) zeroed floats, work: nth * bwd_work_floats(gw, gd), both taken by the caller
 inline size_t bwd_work_floats(const Geo& gw, const Geo& gd) { return avx512::bwd_work_floats(gw, gd); }
-inline void bwd(const Geo& gw, const Geo& gd, const float* x, const float* dy, const float* Uf, float* dx, float* dk,
+inline void bwd(const Geo& gw, const Geo& gd, const Src& x, const float* dy, const float* Uf, float* dx, float* dk,
                 int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(gw.tb());

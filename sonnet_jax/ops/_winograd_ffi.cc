@@ -93,7 +93,7 @@ ffi::Error wino_blocks(int isa, wino::Geo* wg) {
 // the kernel flipped in space and Ci, Co swapped) of each group's input `in` with kernel k into out. h given
 // (the forward only): also the fused batch norm's mean and var of max(out + h, 0) per group and channel
 // (wino::fwd_stats, sonnet::bn_moments), h, mean and var advancing by Cout per group.
-ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const float* in, int64_t in_size,
+ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const wino::Src& in, int64_t in_size,
                         const float* k, float* out, int64_t out_size, int isa, const float* h = nullptr,
                         float* mean = nullptr, float* var = nullptr) {
   sonnet::Scratch sc;
@@ -108,14 +108,35 @@ ffi::Error wino_forward(const wino::Geo& wg, const Geometry& g, bool flip, const
   for (int64_t i = 0; i < g.groups; ++i) {
     wino::kernel_transform(k + i * g.k_size(), g.cin, g.cout, flip, wg.m, U.data(), team.size(), isa);
     if (!h) {
-      wino::fwd(wg, in + i * in_size, U.data(), out + i * out_size, isa, team.size(), work.data());
+      wino::fwd(wg, in.group(i, in_size, wg.ci), U.data(), out + i * out_size, isa, team.size(), work.data());
       continue;
     }
-    wino::fwd_stats(wg, in + i * in_size, U.data(), out + i * out_size, h + i * g.cout, s.data(), q.data(), isa,
+    wino::fwd_stats(wg, in.group(i, in_size, wg.ci), U.data(), out + i * out_size, h + i * g.cout, s.data(), q.data(), isa,
                     team.size(), work.data(), bstats.data(), bs.data());
     for (int64_t c = 0; c < g.cout; ++c) sonnet::bn_moments(s[c], q[c], R, mean + i * g.cout + c, var + i * g.cout + c);
   }
   return ffi::Error::Success();
+}
+#endif
+
+// A conv input given as addends (wino::Src; the attribute "addends"): 1 x alone, 2 x + x2, 3 (xb + x) + x2, x2
+// of x's dimensions and xb of x's with one channel; the unused ones are ignored. nullptr, or the refusal.
+const char* addends_refusal(int64_t addends, ffi::Span<const int64_t> xd, ffi::Span<const int64_t> x2d,
+                            ffi::Span<const int64_t> xbd) {
+  if (addends < 1 || addends > 3) return "addends must be 1, 2 or 3";
+  auto same = [&](ffi::Span<const int64_t> d, bool one_channel) {
+    if (d.size() != xd.size()) return false;
+    for (size_t i = 0; i + 1 < d.size(); ++i)
+      if (d[i] != xd[i]) return false;
+    return d.back() == (one_channel ? 1 : xd.back());
+  };
+  if (addends >= 2 && !same(x2d, false)) return "the second addend must have the input's dimensions";
+  if (addends == 3 && !same(xbd, true)) return "the broadcast addend must have the input's dimensions with one channel";
+  return nullptr;
+}
+#if SONNET_X86
+wino::Src addends_src(int64_t addends, const float* x, const float* x2, const float* xb) {
+  return {x, addends >= 2 ? x2 : nullptr, addends == 3 ? xb : nullptr};
 }
 #endif
 
@@ -131,7 +152,7 @@ struct StatsArgs {
 ffi::Error forward_call(ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& k, ffi::ResultBuffer<ffi::F32>& y,
                         ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                         ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
-                        const StatsArgs* st) {
+                        const StatsArgs* st, const float* x2 = nullptr, const float* xb = nullptr) {
   Geometry g;
   int isa = 0;
   if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile,
@@ -148,8 +169,8 @@ ffi::Error forward_call(ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& k, ffi:
 #if SONNET_X86
   wino::Geo wg = fwd_geo(g, tile);
   if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
-  return wino_forward(wg, g, false, x.typed_data(), g.x_size(), k.typed_data(), y->typed_data(), g.y_size(), isa,
-                      st ? st->h : nullptr, st ? st->mean : nullptr, st ? st->var : nullptr);
+  return wino_forward(wg, g, false, wino::Src(x.typed_data(), x2, xb), g.x_size(), k.typed_data(), y->typed_data(),
+                      g.y_size(), isa, st ? st->h : nullptr, st ? st->mean : nullptr, st ? st->var : nullptr);
 #else
   return ffi::Error::Internal("winograd conv: not built for this CPU");
 #endif
@@ -165,16 +186,21 @@ ffi::Error WinoFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
 
 // The forward with the fused batch norm's statistics (wino::fwd_stats): y, and the biased batch mean and variance
 // of z = max(y + h, 0) per group and channel (sonnet::bn_moments), h the conv's bias (G..., Cout): the values
-// the fused batch norm's forward computes from y (_bn_relu.cc), without its pass over y.
-ffi::Error WinoFwdStatsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> h,
-                            ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> mean,
-                            ffi::ResultBuffer<ffi::F32> var, ffi::Span<const int64_t> stride,
-                            ffi::Span<const int64_t> pad_lo, ffi::Span<const int64_t> pad_hi,
-                            ffi::Span<const int64_t> dilation, int64_t tile) {
+// the fused batch norm's forward computes from y (_bn_relu.cc), without its pass over y. The input is the sum of
+// `addends` of x, x2 and xb (addends_refusal): a block's input sum, never written.
+ffi::Error WinoFwdStatsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> x2, ffi::Buffer<ffi::F32> xb,
+                            ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> h, ffi::ResultBuffer<ffi::F32> y,
+                            ffi::ResultBuffer<ffi::F32> mean, ffi::ResultBuffer<ffi::F32> var,
+                            ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                            ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
+                            int64_t addends) {
   return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
+    if (const char* why = addends_refusal(addends, x.dimensions(), x2.dimensions(), xb.dimensions()))
+      return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
     const StatsArgs st{h.typed_data(),     mean->typed_data(),     var->typed_data(),
                        h.element_count(), mean->element_count(), var->element_count()};
-    return forward_call(x, k, y, stride, pad_lo, pad_hi, dilation, tile, &st);
+    return forward_call(x, k, y, stride, pad_lo, pad_hi, dilation, tile, &st, addends >= 2 ? x2.typed_data() : nullptr,
+                        addends == 3 ? xb.typed_data() : nullptr);
   });
 }
 
@@ -231,12 +257,16 @@ ffi::Error WinoBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
 }
 
 // The input and the kernel gradient in one call (wino::bwd: one sweep over the tile blocks, dy read from
-// memory once), the same values as WinoBwdDataImpl's and WinoBwdWeightsImpl's, bit for bit.
-ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> gy,
-                       ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> dk, ffi::Span<const int64_t> stride,
-                       ffi::Span<const int64_t> pad_lo, ffi::Span<const int64_t> pad_hi,
-                       ffi::Span<const int64_t> dilation, int64_t tile) {
+// memory once), the same values as WinoBwdDataImpl's and WinoBwdWeightsImpl's, bit for bit. The input is the sum
+// of `addends` of x, x2 and xb, as for WinoFwdStatsImpl; dx is the gradient of that sum (of each full addend).
+ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> x2, ffi::Buffer<ffi::F32> xb,
+                       ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> gy, ffi::ResultBuffer<ffi::F32> dx,
+                       ffi::ResultBuffer<ffi::F32> dk, ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
+                       ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
+                       int64_t addends) {
   return sonnet::guarded("winograd conv", [&]() -> ffi::Error {
+    if (const char* why = addends_refusal(addends, x.dimensions(), x2.dimensions(), xb.dimensions()))
+      return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
     Geometry g;
     int isa = 0;
     if (auto e = wino_geometry(x.dimensions(), k.dimensions(), gy.dimensions(), stride, pad_lo, pad_hi, dilation, tile,
@@ -258,7 +288,8 @@ ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Bu
       if (i) std::fill(dU.begin(), dU.end(), 0.f);
       wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size(),
                              isa);
-      wino::bwd(gw, gd, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(), U.data(),
+      const wino::Src src = addends_src(addends, x.typed_data(), x2.typed_data(), xb.typed_data());
+      wino::bwd(gw, gd, src.group(i, g.x_size(), g.cin), gy.typed_data() + i * g.y_size(), U.data(),
                 dx->typed_data() + i * g.x_size(), dk->typed_data() + i * g.k_size(), isa, team.size(), dU.data(),
                 work.data());
     }
@@ -276,6 +307,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwd, WinoFwdImpl, SONNET_CONV_BINDING("t
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwdStats, WinoFwdStatsImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x2 (addends >= 2)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // xb (addends 3)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // kernel
                                   .Arg<ffi::Buffer<ffi::F32>>()  // the conv bias h
                                   .Ret<ffi::Buffer<ffi::F32>>()  // y (without the bias)
@@ -285,12 +318,15 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoFwdStats, WinoFwdStatsImpl,
                                   .Attr<ffi::Span<const int64_t>>("pad_lo")
                                   .Attr<ffi::Span<const int64_t>>("pad_hi")
                                   .Attr<ffi::Span<const int64_t>>("dilation")
-                                  .Attr<int64_t>("tile"));
+                                  .Attr<int64_t>("tile")
+                                  .Attr<int64_t>("addends"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdData, WinoBwdDataImpl, SONNET_CONV_BINDING("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwdWeights, WinoBwdWeightsImpl, SONNET_CONV_BINDING("tile"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwd, WinoBwdImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x2 (addends >= 2)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // xb (addends 3)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // kernel
                                   .Arg<ffi::Buffer<ffi::F32>>()  // dL/dy
                                   .Ret<ffi::Buffer<ffi::F32>>()  // dL/dx
@@ -299,7 +335,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetWinoBwd, WinoBwdImpl,
                                   .Attr<ffi::Span<const int64_t>>("pad_lo")
                                   .Attr<ffi::Span<const int64_t>>("pad_hi")
                                   .Attr<ffi::Span<const int64_t>>("dilation")
-                                  .Attr<int64_t>("tile"));
+                                  .Attr<int64_t>("tile")
+                                  .Attr<int64_t>("addends"));
 
 // How many native Winograd calls (per group) ran with the AVX-512F kernels (avx512 != 0) or the
 // AVX2 + FMA ones in this process.

@@ -285,9 +285,10 @@ inline void ae<6>(const vf* e, vf* v) {
   v[7] = e[5];
 }
 
-// V[p][t][c] = (B^T d B)[p] for the tiles t0 .. t0 + nt of x (zero outside the image)
-template <int m>
-inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, float* V) {
+// V[p][t][c] = (B^T d B)[p] for the tiles t0 .. t0 + nt of the input x (zero outside the image): ADD 0 x.x alone,
+// 1 x.x + x.x2, 2 (x.xb + x.x) + x.x2 (Src)
+template <int m, int ADD>
+inline void input_transform_t(const Geo& g, const Src& x, int64_t t0, int nt, float* V) {
   constexpr int a = m + 2;
   const int64_t C = g.ci, ps = g.vstride();
   const vf z = vzero();
@@ -300,13 +301,26 @@ inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, fl
       rin[i] = y0 + i >= 0 && y0 + i < g.h;
       cin[i] = x0 + i >= 0 && x0 + i < g.w;
     }
-    const float* base = x + ((b * g.h + y0) * g.w + x0) * C;
+    const int64_t pix0 = (b * g.h + y0) * g.w + x0;  // the tile's corner pixel
+    const float* base = x.x + pix0 * C;
+    const float* base2 = ADD ? x.x2 + pix0 * C : nullptr;
+    const float* baseb = ADD == 2 ? x.xb + pix0 : nullptr;
     float* o = V + (int64_t)t * C;
     for (int64_t c = 0; c < C; c += W) {
       vf u[a][a];  // u = B^T d, column by column
       for (int j = 0; j < a; j++) {
         vf d[a];
-        for (int i = 0; i < a; i++) d[i] = (rin[i] && cin[j]) ? vload(base + (i * g.w + j) * C + c) : z;
+        for (int i = 0; i < a; i++) {
+          if (!(rin[i] && cin[j])) {
+            d[i] = z;
+            continue;
+          }
+          const int64_t off = i * g.w + j;
+          vf v = vload(base + off * C + c);
+          if constexpr (ADD == 2) v = vadd(vset1(baseb[off]), v);
+          if constexpr (ADD >= 1) v = vadd(v, vload(base2 + off * C + c));
+          d[i] = v;
+        }
         vf col[a];
         bt<m>(d, col);
         for (int i = 0; i < a; i++) u[i][j] = col[i];
@@ -318,6 +332,15 @@ inline void input_transform(const Geo& g, const float* x, int64_t t0, int nt, fl
       }
     }
   }
+}
+template <int m>
+inline void input_transform(const Geo& g, const Src& x, int64_t t0, int nt, float* V) {
+  if (x.xb)
+    input_transform_t<m, 2>(g, x, t0, nt, V);
+  else if (x.x2)
+    input_transform_t<m, 1>(g, x, t0, nt, V);
+  else
+    input_transform_t<m, 0>(g, x, t0, nt, V);
 }
 
 // Whether output_transform may stream into y: y aligned to the vector width (XLA's buffers are)
@@ -405,7 +428,7 @@ inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int
 // The forward of tiles t0 .. t0 + nt: their input transform into V, one GEMM per point into M, the output
 // transform into y (STREAM, STATS, h and bs as output_transform). fwd_t's block, and bwd_t's input-gradient block.
 template <int m, bool STATS = false>
-inline void fwd_block(const Geo& g, const float* x, const float* U, int64_t t0, int nt, float* V, float* M, float* y,
+inline void fwd_block(const Geo& g, const Src& x, const float* U, int64_t t0, int nt, float* V, float* M, float* y,
                       bool stream, const float* h = nullptr, float* bs = nullptr) {
   input_transform<m>(g, x, t0, nt, V);
   for (int p = 0; p < g.points(); p++)
@@ -420,7 +443,7 @@ inline void fwd_block(const Geo& g, const float* x, const float* U, int64_t t0, 
 // acc[p] += V[p]^T M[p] for tiles t0 .. t0 + nt: V their input transform of x (done here), M their transformed
 // dy (grad_output_transform, done by the caller). wgrad_t's block, and bwd_t's kernel-gradient block.
 template <int m>
-inline void wgrad_block(const Geo& g, const float* x, int64_t t0, int nt, float* V, const float* M, float* acc) {
+inline void wgrad_block(const Geo& g, const Src& x, int64_t t0, int nt, float* V, const float* M, float* acc) {
   input_transform<m>(g, x, t0, nt, V);
   for (int p = 0; p < g.points(); p++)
     gemm<true>(g.ci, g.co, nt, V + (int64_t)p * g.vstride(), 1, g.ci, M + (int64_t)p * g.mstride(), g.co,
@@ -432,7 +455,7 @@ inline void wgrad_block(const Geo& g, const float* x, int64_t t0, int nt, float*
 // bstats[blk * 2 C ..], in double (the caller adds them in block order: the same sums whoever took which block);
 // bs: nth * 2 C floats of scratch.
 template <int m, bool STATS = false>
-inline void fwd_t(const Geo& g, const float* x, const float* U, float* y, int nth, float* work,
+inline void fwd_t(const Geo& g, const Src& x, const float* U, float* y, int nth, float* work,
                   const float* h = nullptr, double* bstats = nullptr, float* bs = nullptr) {
   const int P = g.points(), TB = g.tb();
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB, C2 = 2 * g.co;
@@ -469,7 +492,7 @@ inline void wgrad_blocks(int64_t nb, int t, int n, int64_t* b0, int64_t* b1) {
 
 // dU[thread][p] += V[p]^T (A dY A^T)[p] over the tiles, nth accumulators of a^2 x ci x co (zeroed)
 template <int m>
-inline void wgrad_t(const Geo& g, const float* x, const float* dy, float* dU, int nth, float* work) {
+inline void wgrad_t(const Geo& g, const Src& x, const float* dy, float* dU, int nth, float* work) {
   const int P = g.points(), TB = g.tb();
   const int64_t T = g.tiles(), nb = (T + TB - 1) / TB, S = g.ci * g.co, UC = (int64_t)P * S;
 #pragma omp parallel num_threads(nth)
@@ -499,7 +522,7 @@ inline size_t bwd_work_floats(const Geo& gw, const Geo& gd) {
   return (size_t)gw.points() * (std::max(gw.vstride(), gd.mstride()) + gw.mstride() + gd.vstride());
 }
 template <int m>
-inline void bwd_t(const Geo& gw, const Geo& gd, const float* x, const float* dy, const float* Uf, float* dx,
+inline void bwd_t(const Geo& gw, const Geo& gd, const Src& x, const float* dy, const float* Uf, float* dx,
                   float* dU, int nth, float* work) {
   const int P = gw.points();
   const int64_t Tw = gw.tiles(), Td = gd.tiles(), TBw = gw.tb(), TBd = gd.tb();

@@ -103,22 +103,28 @@ def _apply_call(y, h, gamma, beta, mean, var, eps):
     )(y, h, gamma, beta, mean, var, eps=np.float32(eps))
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
-def _conv_bn_relu(x, k, h, gamma, beta, eps, geom, out_hw):
-    return _conv_bn_relu_fwd(x, k, h, gamma, beta, eps, geom, out_hw)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(7, 8, 9))
+def _conv_bn_relu(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw):
+    return _conv_bn_relu_fwd(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw)[0]
 
 
-def _conv_bn_relu_fwd(x, k, h, gamma, beta, eps, geom, out_hw):
-    y, mean, var = onednn.winograd_fwd_stats(x, k, h, geom, out_hw)
-    return (_apply_call(y, h, gamma, beta, mean, var, eps), mean, var), (x, k, y, h, gamma, mean, var)
+def _conv_bn_relu_fwd(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw):
+    y, mean, var = onednn.winograd_fwd_stats(x, k, h, geom, out_hw, x2, xb)
+    out = (_apply_call(y, h, gamma, beta, mean, var, eps), mean, var)
+    return out, (x, x2, xb, k, y, h, gamma, mean, var)
 
 
 def _conv_bn_relu_bwd(eps, geom, out_hw, res, cts):
-    x, k, y, h, gamma, mean, var = res
+    x, x2, xb, k, y, h, gamma, mean, var = res
     g, gmean, gvar = cts
     dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
-    dx, dk = onednn.conv_grads(x, k, dy, geom)
-    return dx, dk, dh, dgamma, dbeta
+    if x2 is None:
+        dx, dk = onednn.conv_grads(x, k, dy, geom)
+    else:
+        dx, dk = onednn.conv_grads_of_sum(x, x2, xb, k, dy, geom)
+    dx2 = None if x2 is None else dx
+    dxb = None if xb is None else onednn.channel_sum(dx)
+    return dx, dx2, dxb, dk, dh, dgamma, dbeta
 
 
 _conv_bn_relu.defvjp(_conv_bn_relu_fwd, _conv_bn_relu_bwd)
@@ -129,13 +135,15 @@ def conv_bn_relu_enabled() -> bool:
     return os.environ.get(FUSED_CONV_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
 
 
-def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: int | None = None):
+def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: int | None = None, x2=None, xb=None):
     """``(out, mean, var)`` of :func:`bn_relu` ``(conv(x, kernel), gamma, beta, eps, shift=bias)`` with the conv a
     native Winograd one (sonnet_jax/ops/onednn.py :func:`~sonnet_jax.ops.onednn.winograd_conv`: 3x3, stride 1,
     ``pads``, ``out_hw``, ``tile``), whose forward also sums the batch statistics as it writes the conv's output
     (``_winograd_ffi.cc``): the batch norm's forward then makes one pass over it instead of two. Differentiable
-    (one custom VJP: the fused batch norm's backward, then the conv's). ValueError where either op cannot run
-    here (:func:`support`, :func:`~sonnet_jax.ops.onednn.winograd_geom`)."""
+    (one custom VJP: the fused batch norm's backward, then the conv's). ``x2`` (x's shape) and ``xb`` (x's shape with
+    one channel): the conv's input is x + x2, or (xb + x) + x2, summed where the kernels read it (the sum never
+    written, forward or backward). ValueError where either op cannot run here (:func:`support`,
+    :func:`~sonnet_jax.ops.onednn.winograd_geom`) or an addend's shape does not fit."""
     ok, why = support()
     if not ok:
         raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
@@ -145,10 +153,21 @@ def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: i
             f"conv_bn_relu takes gamma, beta and bias of the kernel's output channels {c}; got {gamma.shape}, "
             f"{beta.shape}, {jnp.shape(bias)}"
         )
+    if x2 is not None and jnp.shape(x2) != jnp.shape(x):
+        raise ValueError(
+            f"conv_bn_relu's second addend must have the input's shape {jnp.shape(x)}; got {jnp.shape(x2)}"
+        )
+    if xb is not None and (x2 is None or jnp.shape(xb) != jnp.shape(x)[:-1] + (1,)):
+        raise ValueError(
+            f"conv_bn_relu's broadcast addend must have shape {jnp.shape(x)[:-1] + (1,)} and come with a second one; "
+            f"got {jnp.shape(xb)}"
+        )
     geom = onednn.winograd_geom(x, kernel, pads, tile)
     f32 = jnp.float32
     return _conv_bn_relu(
         x,
+        x2,
+        xb,
         kernel,
         jnp.asarray(bias, f32),
         jnp.asarray(gamma, f32),

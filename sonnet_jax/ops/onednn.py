@@ -206,11 +206,42 @@ def conv_grads(x, k, g, geom):
     return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
 
 
-def _fused_bwd(x, k, g, geom):
-    """(dL/dx, dL/dk) of a native Winograd conv in one FFI call (``_winograd_ffi.cc``, WinoBwdImpl)."""
+def _addends(x2, xb):
+    """The FFI operands and attribute of a Winograd conv's input given as addends (``_winograd_ffi.cc``,
+    addends_refusal): (x2, xb, count), an unused one as a one-element placeholder."""
+    none = jnp.zeros((1,), jnp.float32)
+    if xb is not None and x2 is None:
+        raise ValueError("a broadcast addend comes with a second full one: (xb + x) + x2")
+    count = 1 if x2 is None else 2 if xb is None else 3
+    return (none if x2 is None else x2), (none if xb is None else xb), np.int64(count)
+
+
+def _fused_bwd(x, k, g, geom, x2=None, xb=None):
+    """(dL/dx, dL/dk) of a native Winograd conv in one FFI call (``_winograd_ffi.cc``, WinoBwdImpl); with ``x2``
+    (and ``xb``) the conv's input is x + x2 (or (xb + x) + x2, as :func:`winograd_fwd_stats`) and dL/dx the
+    gradient of that sum."""
     out = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(k.shape, jnp.float32))
-    dx, dk = jax.ffi.ffi_call(TARGETS["wino_bwd"], out, vmap_method="broadcast_all")(x, k, g, **_attrs(geom))
-    return dx, dk
+    x2, xb, count = _addends(x2, xb)
+    return jax.ffi.ffi_call(TARGETS["wino_bwd"], out, vmap_method="broadcast_all")(
+        x, x2, xb, k, g, **_attrs(geom), addends=count
+    )
+
+
+def conv_grads_of_sum(x, x2, xb, k, g, geom):
+    """(dL/d(input), dL/dk) of a native Winograd conv (``geom``) of the input x + x2 or (xb + x) + x2 (``xb`` one
+    channel, or None), from ``g`` = dL/dy: one call reading the addends (the sum never written) where the fused
+    backward is on (:func:`winograd_fused_bwd`), else the two calls of :func:`conv_grads` on the sum."""
+    if winograd_fused_bwd():
+        return _fused_bwd(x, k, g, geom, x2, xb)
+    total = x if xb is None else xb + x
+    return conv_grads(total + x2, k, g, geom)
+
+
+def channel_sum(g):
+    """``g`` (..., C) summed over its channels, (..., 1): the gradient of a 1-channel input broadcast over C, as
+    a matrix-vector product with ones (faster than XLA CPU's reduction over the minor axis)."""
+    c = g.shape[-1]
+    return jnp.dot(g.reshape(-1, c), jnp.ones((c,), g.dtype)).reshape(g.shape[:-1] + (1,))
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
@@ -350,13 +381,16 @@ def winograd_conv(x, kernel, pads, out_hw, tile: int | None = None):
     return _conv(x, kernel, winograd_geom(x, kernel, pads, tile), tuple(int(v) for v in out_hw))
 
 
-def winograd_fwd_stats(x, kernel, h, geom, out_hw):
+def winograd_fwd_stats(x, kernel, h, geom, out_hw, x2=None, xb=None):
     """``(y, mean, var)``: the native Winograd conv ``y`` (without a bias) of ``x`` and ``kernel`` (``geom``:
     :func:`winograd_geom`), and the batch norm's biased batch statistics of ``max(y + h, 0)`` per channel (``h``:
-    the conv's bias, (Cout,)), summed where the kernel writes ``y`` (``_winograd_ffi.cc``, WinoFwdStatsImpl). Not
-    differentiable by itself: sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu` is."""
+    the conv's bias, (Cout,)), summed where the kernel writes ``y`` (``_winograd_ffi.cc``, WinoFwdStatsImpl). With
+    ``x2`` (x's shape) the input is x + x2, with ``xb`` too (x's shape with one channel) (xb + x) + x2: summed where
+    the kernel reads its input, in that order, as XLA sums them. Not differentiable by itself:
+    sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu` is."""
     y = jax.ShapeDtypeStruct(x.shape[:-3] + tuple(out_hw) + kernel.shape[-1:], jnp.float32)
     p = jax.ShapeDtypeStruct(h.shape, jnp.float32)
+    x2, xb, count = _addends(x2, xb)
     return jax.ffi.ffi_call(TARGETS["wino_fwd_stats"], (y, p, p), vmap_method="broadcast_all")(
-        x, kernel, h, **_attrs(geom)
+        x, x2, xb, kernel, h, **_attrs(geom), addends=count
     )
