@@ -152,7 +152,8 @@ struct StatsArgs {
 ffi::Error forward_call(ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& k, ffi::ResultBuffer<ffi::F32>& y,
                         ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                         ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t tile,
-                        const StatsArgs* st, const float* x2 = nullptr, const float* xb = nullptr) {
+                        const StatsArgs* st, int64_t addends = 1, const float* x2 = nullptr,
+                        const float* xb = nullptr) {
   Geometry g;
   int isa = 0;
   if (auto e = wino_geometry(x.dimensions(), k.dimensions(), y->dimensions(), stride, pad_lo, pad_hi, dilation, tile,
@@ -169,8 +170,9 @@ ffi::Error forward_call(ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& k, ffi:
 #if SONNET_X86
   wino::Geo wg = fwd_geo(g, tile);
   if (auto e = wino_blocks(isa, &wg); e.failure()) return e;
-  return wino_forward(wg, g, false, wino::Src(x.typed_data(), x2, xb), g.x_size(), k.typed_data(), y->typed_data(),
-                      g.y_size(), isa, st ? st->h : nullptr, st ? st->mean : nullptr, st ? st->var : nullptr);
+  return wino_forward(wg, g, false, addends_src(addends, x.typed_data(), x2, xb), g.x_size(), k.typed_data(),
+                      y->typed_data(), g.y_size(), isa, st ? st->h : nullptr, st ? st->mean : nullptr,
+                      st ? st->var : nullptr);
 #else
   return ffi::Error::Internal("winograd conv: not built for this CPU");
 #endif
@@ -199,8 +201,8 @@ ffi::Error WinoFwdStatsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> x2, f
       return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why);
     const StatsArgs st{h.typed_data(),     mean->typed_data(),     var->typed_data(),
                        h.element_count(), mean->element_count(), var->element_count()};
-    return forward_call(x, k, y, stride, pad_lo, pad_hi, dilation, tile, &st, addends >= 2 ? x2.typed_data() : nullptr,
-                        addends == 3 ? xb.typed_data() : nullptr);
+    return forward_call(x, k, y, stride, pad_lo, pad_hi, dilation, tile, &st, addends, x2.typed_data(),
+                        xb.typed_data());
   });
 }
 
@@ -284,11 +286,11 @@ ffi::Error WinoBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> x2, ffi::B
     std::vector<float> U = sc.floats((size_t)gw.points() * g.cin * g.cout);
     std::vector<float> work = sc.floats((size_t)team.size() * wino::bwd_work_floats(gw, gd));
     std::vector<float> dU = sc.floats(wino::wgrad_acc_floats(gw, team.size()));
+    const wino::Src src = addends_src(addends, x.typed_data(), x2.typed_data(), xb.typed_data());
     for (int64_t i = 0; i < g.groups; ++i) {
       if (i) std::fill(dU.begin(), dU.end(), 0.f);
       wino::kernel_transform(k.typed_data() + i * g.k_size(), g.cin, g.cout, true, gw.m, U.data(), team.size(),
                              isa);
-      const wino::Src src = addends_src(addends, x.typed_data(), x2.typed_data(), xb.typed_data());
       wino::bwd(gw, gd, src.group(i, g.x_size(), g.cin), gy.typed_data() + i * g.y_size(), U.data(),
                 dx->typed_data() + i * g.x_size(), dk->typed_data() + i * g.k_size(), isa, team.size(), dU.data(),
                 work.data());

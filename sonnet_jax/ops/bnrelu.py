@@ -118,10 +118,7 @@ def _conv_bn_relu_bwd(eps, geom, out_hw, res, cts):
     x, x2, xb, k, y, h, gamma, mean, var = res
     g, gmean, gvar = cts
     dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
-    if x2 is None:
-        dx, dk = onednn.conv_grads(x, k, dy, geom)
-    else:
-        dx, dk = onednn.conv_grads_of_sum(x, x2, xb, k, dy, geom)
+    dx, dk = onednn.conv_grads(x, k, dy, geom, x2, xb)
     dx2 = None if x2 is None else dx
     dxb = None if xb is None else onednn.channel_sum(dx)
     return dx, dx2, dxb, dk, dh, dgamma, dbeta

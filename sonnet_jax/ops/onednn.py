@@ -197,12 +197,17 @@ def _conv_bwd(geom, out_hw, res, g):
     return conv_grads(*res, g, geom)
 
 
-def conv_grads(x, k, g, geom):
+def conv_grads(x, k, g, geom, x2=None, xb=None):
     """(dL/dx, dL/dk) of the conv of ``x`` and ``k`` with geometry ``geom`` (:func:`winograd_geom`, or
-    oneDNN's) from ``g`` = dL/dy: its custom VJP's backward pass."""
+    oneDNN's) from ``g`` = dL/dy: its custom VJP's backward pass. ``x2`` (and ``xb``, one channel; a native
+    Winograd conv only): the conv's input is x + x2 (or (xb + x) + x2, as :func:`winograd_fwd_stats`) and dL/dx
+    the gradient of that sum, one call reading the addends where the fused backward is on
+    (:func:`winograd_fused_bwd`), else the two calls on the sum."""
     _gemm_modes()  # a mistyped SONNET_JAX_ONEDNN_WGRAD / _DGRAD fails here, not silently in C++
     if geom[-1] and winograd_fused_bwd():
-        return _fused_bwd(x, k, g, geom)
+        return _fused_bwd(x, k, g, geom, x2, xb)
+    if x2 is not None:
+        x = (x if xb is None else xb + x) + x2
     return _call("bwd_data", x.shape, g, k, geom), _call("bwd_weights", k.shape, x, g, geom)
 
 
@@ -225,16 +230,6 @@ def _fused_bwd(x, k, g, geom, x2=None, xb=None):
     return jax.ffi.ffi_call(TARGETS["wino_bwd"], out, vmap_method="broadcast_all")(
         x, x2, xb, k, g, **_attrs(geom), addends=count
     )
-
-
-def conv_grads_of_sum(x, x2, xb, k, g, geom):
-    """(dL/d(input), dL/dk) of a native Winograd conv (``geom``) of the input x + x2 or (xb + x) + x2 (``xb`` one
-    channel, or None), from ``g`` = dL/dy: one call reading the addends (the sum never written) where the fused
-    backward is on (:func:`winograd_fused_bwd`), else the two calls of :func:`conv_grads` on the sum."""
-    if winograd_fused_bwd():
-        return _fused_bwd(x, k, g, geom, x2, xb)
-    total = x if xb is None else xb + x
-    return conv_grads(total + x2, k, g, geom)
 
 
 def channel_sum(g):
