@@ -181,6 +181,54 @@ def test_bad_shapes_are_refused():
         bnrelu.bn_relu(jnp.ones((2, 3, 16)), jnp.ones((16,)), jnp.zeros((16,)), BN_EPS, shift=jnp.zeros((8,)))
 
 
+@needs_native
+@pytest.mark.parametrize("folds", [None, 2])
+@pytest.mark.parametrize("shape", [(3, 9, 17, 32), (4, 6, 5, 24), (2, 5, 7, 8)])  # vector (streamed), plain, AVX2 width
+@pytest.mark.parametrize("uses", [2, 3])
+def test_an_output_of_several_uses_sums_their_cotangents_in_the_kernel(shape, uses, folds):
+    """``uses`` > 1: that many outputs, the same values, whose cotangents the backward sums (in order) inside its
+    first pass; every gradient, and the statistics' cotangents too, bit for bit those of one output whose
+    cotangent is that sum made by XLA. One backward call, vmapped too; no XLA sum of the cotangents."""
+    shape = shape if folds is None else (folds,) + shape
+    y, g, b, _ = _data(shape, seed=31)
+    h = jnp.asarray(np.random.default_rng(32).normal(size=shape[-1:]) * 0.3, jnp.float32)
+    cts = [_data(shape, seed=40 + i)[3] for i in range(uses)]
+
+    def several(y, g, b, h, *cts):
+        outs, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS, shift=h, uses=uses)
+        return sum(jnp.vdot(o, c) for o, c in zip(outs, cts)) + jnp.vdot(mean, mean) + jnp.sum(var)
+
+    def one(y, g, b, h, *cts):  # one output, its cotangent the sum of cts in order, made by XLA
+        out, mean, var = bnrelu.bn_relu(y, g, b, BN_EPS, shift=h)
+        total = cts[0]
+        for c in cts[1:]:
+            total = total + c
+        return jnp.vdot(out, total) + jnp.vdot(mean, mean) + jnp.sum(var)
+
+    def loss(f):
+        grad = jax.grad(f, (0, 1, 2, 3))
+        return jax.jit(grad if folds is None else jax.vmap(grad, in_axes=(0, None, None, None) + (0,) * uses))
+
+    outs, mean, var = bnrelu.bn_relu(y[0] if folds else y, g, b, BN_EPS, shift=h, uses=uses)
+    assert len(outs) == uses and all(o is outs[0] for o in outs)
+    got, want = loss(several)(y, g, b, h, *cts), loss(one)(y, g, b, h, *cts)
+    for a, c in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    text = loss(several).lower(y, g, b, h, *cts).compile().as_text()
+    assert text.count('custom_call_target="sonnet_bnrelu_bwd"') == 1
+    assert re.findall(r"cotangents = (\d)", text) == [str(uses)]
+    full = "f32[" + ",".join(map(str, shape)) + "]"
+    assert not re.search(re.escape(full) + r"\{[\d,]*\} (add|fusion)\(", text)  # no sum of the cotangents by XLA
+
+
+@needs_native
+def test_an_output_has_one_to_three_uses():
+    y, g, b, _ = _data((2, 3, 4, 16))
+    for uses in (0, 4, 1.5):
+        with pytest.raises(ValueError, match="1 to 3 uses"):
+            bnrelu.bn_relu(y, g, b, BN_EPS, uses=uses)
+
+
 def _needs_winograd():
     from sonnet_jax.ops import onednn
 
@@ -353,6 +401,28 @@ def test_conv_bn_relu_of_addends_is_the_op_of_their_sum(monkeypatch, broadcast, 
 
 
 @needs_native
+def test_conv_bn_relu_of_several_uses_sums_their_cotangents_in_the_kernel():
+    """The fused conv + batch norm's output in two uses (the SoNNET's blocks): the gradients of the one output whose
+    cotangent is their sum, bit for bit."""
+    _needs_winograd()
+    x, k, h, g, b, ct = _conv_data((2, 7, 11, 16), 16, seed=51)
+    ct2 = _conv_data((2, 7, 11, 16), 16, seed=52)[5]
+    pads, hw = ((1, 1), (1, 1)), (7, 11)
+
+    def two(x, k, h, g, b):
+        (o1, o2), mean, var = bnrelu.conv_bn_relu(x, k, h, g, b, BN_EPS, pads, hw, uses=2)
+        return jnp.vdot(o1, ct) + jnp.vdot(o2, ct2) + jnp.sum(var)
+
+    def one(x, k, h, g, b):
+        out, mean, var = bnrelu.conv_bn_relu(x, k, h, g, b, BN_EPS, pads, hw)
+        return jnp.vdot(out, ct + ct2) + jnp.sum(var)
+
+    got, want = (jax.jit(jax.grad(f, (0, 1, 2, 3, 4)))(x, k, h, g, b) for f in (two, one))
+    for a, c in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+
+
+@needs_native
 def test_conv_bn_relu_refuses_addends_that_do_not_fit():
     _needs_winograd()
     x, k, h, g, b, _ = _conv_data((1, 6, 6, 16), 16)
@@ -442,6 +512,9 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     # the block sums read inside the Winograd calls, forward and backward: a2, a3 alone, b2, b3, c2, c3 two
     # addends, b1 and c1 three (the 1-channel b0, c0 broadcast)
     assert sorted(re.findall(r"addends = (\d)", text)) == ["1"] * 4 + ["2"] * 8 + ["3"] * 4
+    # each block's output one array per use, their gradients summed in its backward: a1, a2, b1, b2 two uses,
+    # a3 (b1, b3, conv_ar) and b3 (the pool, c1, c3) three, c1-c3 one
+    assert sorted(re.findall(r"cotangents = (\d)", text)) == ["1"] * 3 + ["2"] * 4 + ["3"] * 2
     text = runs["bn pass"][1]
     assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9 and "sonnet_winograd_fwd_stats" not in text
     assert "sonnet_bnrelu" not in text_plain

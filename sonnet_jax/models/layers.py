@@ -161,18 +161,21 @@ class BatchNormReLU(nn.Module):
     conv: ConvSpec = ConvSpec()
 
     @nn.compact
-    def __call__(self, y, shift=None, kernel=None, x2=None, xb=None):
+    def __call__(self, y, shift=None, kernel=None, x2=None, xb=None, uses: int = 1):
         """``kernel`` given: ``y`` is the input of the 3x3 "same" conv by ``kernel`` (3, 3, Cin, C) whose output
         the batch norm takes, run with it as one native op (sonnet_jax/ops/conv.py
         :func:`~sonnet_jax.ops.conv.conv2d_bn_relu`, under ``conv``; :func:`fused_conv_bn_applies`); with ``x2``
-        (and ``xb``) that input is y + x2 (or (xb + y) + x2), summed inside the op."""
+        (and ``xb``) that input is y + x2 (or (xb + y) + x2), summed inside the op. ``uses`` > 1: the output as a
+        tuple of that many arrays, one per consumer, whose gradients the native backward sums
+        (:func:`~sonnet_jax.ops.bnrelu.bn_relu`)."""
         c = y.shape[-1] if kernel is None else kernel.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+
         if kernel is None:
-            out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift)
+            out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift, uses=uses)
         else:
             out, mean, var = conv2d_bn_relu(
                 y,
@@ -185,6 +188,7 @@ class BatchNormReLU(nn.Module):
                 precision=self.conv.precision,
                 x2=x2,
                 xb=xb,
+                uses=uses,
             )
         if not self.is_initializing():
             ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean

@@ -114,17 +114,25 @@ class SoNNET(nn.Module):
         conv_kw = dict(padding="SAME", kernel_init=he_normal, conv_general_dilated=hook)
         bn_kw = dict(use_running_average=not train, momentum=cfg.bn_momentum, epsilon=BN_EPS, use_fast_variance=False)
 
-        def block(name, *xs):  # BN(ReLU(conv(sum of xs))): layers conv_<name>, bn_<name>
+        def block(name, *xs, uses=1):
+            """BN(ReLU(conv(sum of xs))) as a tuple of ``uses`` arrays, one per consumer: layers conv_<name>,
+            bn_<name> (the native fused BN sums the consumers' gradients itself: layers.BatchNormReLU)."""
+            if not (fused and (self.remat == "off" or not train or self.is_initializing())):
+                return (plain_block(name, *xs),) * uses
+            # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
+            conv_mod = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")
+            bn_mod = BatchNormReLU(cfg.bn_momentum, BN_EPS, self.conv, name=f"bn_{name}")
+            adds = native_addends(xs)
+            if adds and fused_conv_bn_applies(self.conv, adds[0].shape, f32, k):  # one native op
+                kernel, b = conv_mod(adds[0], run=False)
+                out = bn_mod(adds[0], b, kernel=kernel, x2=adds[1], xb=adds[2], uses=uses)
+            else:
+                y, b = conv_mod(block_input(xs))  # the bias added in the BN
+                out = bn_mod(y, b, uses=uses)
+            return out if uses > 1 else (out,)
+
+        def plain_block(name, *xs):
             if self.remat == "off" or not train or self.is_initializing():
-                if fused:  # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
-                    conv_mod = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")
-                    bn_mod = BatchNormReLU(cfg.bn_momentum, BN_EPS, self.conv, name=f"bn_{name}")
-                    adds = native_addends(xs)
-                    if adds and fused_conv_bn_applies(self.conv, adds[0].shape, f32, k):  # one native op
-                        kernel, b = conv_mod(adds[0], run=False)
-                        return bn_mod(adds[0], b, kernel=kernel, x2=adds[1], xb=adds[2])
-                    y, b = conv_mod(block_input(xs))  # the bias added in the BN
-                    return bn_mod(y, b)
                 x = block_input(xs)
                 return bn(f"bn_{name}", conv(f"conv_{name}", x, f32))
             pc, pb = self.get_variable("params", f"conv_{name}"), self.get_variable("params", f"bn_{name}")
@@ -142,18 +150,20 @@ class SoNNET(nn.Module):
                 raise ValueError(f"SoNNET expects diner windows (B, {spec.frames}, {spec.width}), got {x.shape}")
             return x[..., None]
 
+        # Each block's output, one per use (block's ``uses``), in the order of the uses below.
         # Branch 1 (left co-diner)
         a0 = bn("bn_x1", img(batch["left"]))
-        a1 = block("a1", a0)
-        a2 = block("a2", a1)
-        a3 = block("a3", a2)
+        a1, a1_ = block("a1", a0, uses=2)
+        a2, a2_ = block("a2", a1, uses=2)
+        a3, a3_, a3__ = block("a3", a2, uses=3)
         # Branch 2 (right co-diner), interleaved with branch 1 (1-channel b0 broadcasts over channels)
         b0 = bn("bn_x2", img(batch["right"]))
-        b1 = block("b1", b0, a1, a3)
-        b2 = block("b2", b1, a2)
-        b3 = block("b3", b2, a3)
+        t = 2 if self.triplet else 1  # branch 3 uses b1, b2 and b3 too
+        b1, *b1_ = block("b1", b0, a1_, a3, uses=t)
+        b2, *b2_ = block("b2", b1, a2_, uses=t)
+        b3, *b3_ = block("b3", b2, a3_, uses=2 * t - 1)
         # Branch 1 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> conv1x1(8w, s2) -> pool -> BN
-        r = bn("bn_ar1", maxpool2d(conv("conv_ar", a3, f16, stride=2, padding="VALID"), pool))
+        r = bn("bn_ar1", maxpool2d(conv("conv_ar", a3__, f16, stride=2, padding="VALID"), pool))
         r = maxpool2d(conv("conv_ar2", r, f8, kernel=1, stride=2, padding="VALID"), pool)
         flats = [bn("bn_ar2", r)]
         # Branch 2 reduction: pool -> BN -> conv1x1(8w, s2) -> pool -> BN
@@ -163,9 +173,9 @@ class SoNNET(nn.Module):
         if self.triplet:
             # Branch 3 (target), interleaved with branch 2
             c0 = bn("bn_x3", img(batch["target"]))
-            c1 = block("c1", c0, b1, b3)
-            c2 = block("c2", c1, b2)
-            c3 = block("c3", c2, b3)
+            (c1,) = block("c1", c0, b1_[0], b3_[0])
+            (c2,) = block("c2", c1, b2_[0])
+            (c3,) = block("c3", c2, b3_[1])
             # Branch 3 reduction: conv3x3(16w, s2, valid) -> pool -> BN -> pool -> BN
             r = bn("bn_cr1", maxpool2d(conv("conv_cr", c3, f16, stride=2, padding="VALID"), pool))
             flats.append(bn("bn_cr2", maxpool2d(r, pool)))

@@ -8,7 +8,8 @@
 // gamma are groups (vmapped folds), each with its own statistics over the rows of its block of y.
 // Each pass streams y once: forward = one pass for the sums of z and z^2 (fp32 partials of 64
 // rows, accumulated in double), one for the normalised output; backward = one pass for the sums of
-// dout and dout z (and what the bias's gradient is made of), one for dy. Vector kernels for
+// dout and dout z (and what the bias's gradient is made of), one for dy. dout may come as 1-3 cotangents (one
+// per use of the output), summed by the first pass into dy's buffer, which the second reads in place. Vector kernels for
 // AVX-512F and AVX2 + FMA (_bn_relu_simd.h, channel
 // counts of 1, 2, 4 or 8 vectors), picked at each call: AVX-512F where the CPU has it and
 // SONNET_JAX_WINOGRAD_ISA is not "avx2" (the native convolutions' setting); plain code otherwise.
@@ -35,13 +36,22 @@ namespace bnrelu {
 
 constexpr int64_t BLOCK = 64;  // rows per fp32 partial sum
 
+// The backward's incoming gradient: the sum of k (1-3) cotangents d[0] + d[1] (+ d[2]), one per use of the
+// output (the consumers' gradients, not summed by XLA first); with k > 1 the first pass writes their sum to
+// `sum` (dy's buffer), which the second pass reads (in place) as its dout.
+struct Dout {
+  const float* d[3] = {nullptr, nullptr, nullptr};
+  int k = 0;
+  float* sum = nullptr;
+};
+
 // Sums over rows [r0, r1) of y (C channels), with z = max(y + h, 0) (h: the conv bias, per channel):
 // forward s += sum z, q += sum z^2; backward s += sum dout, q += sum dout z, and x (3 C) += the sums of dout
-// where y + h > 0, of z, and the count where y + h > 0.
+// where y + h > 0, of z, and the count where y + h > 0 (dout: the sum of dd's cotangents, written to dd.sum).
 template <int CC, bool BWD>
-inline __attribute__((always_inline)) void sums(const float* __restrict y, const float* __restrict d,
-                                                const float* __restrict h, int64_t r0, int64_t r1, int64_t Crt,
-                                                double* __restrict s, double* __restrict q, double* __restrict x) {
+inline __attribute__((always_inline)) void sums(const float* __restrict y, const Dout& dd, const float* __restrict h,
+                                                int64_t r0, int64_t r1, int64_t Crt, double* __restrict s,
+                                                double* __restrict q, double* __restrict x) {
   const int64_t C = CC ? CC : Crt;
   const int64_t N = BWD ? 5 : 2;  // partial sums per channel
   float fp[CC ? 5 * CC : 1];
@@ -52,15 +62,22 @@ inline __attribute__((always_inline)) void sums(const float* __restrict y, const
     const int64_t e = r + BLOCK < r1 ? r + BLOCK : r1;
     for (int64_t i = r; i < e; ++i) {
       const float* p = y + i * C;
-      const float* g = BWD ? d + i * C : nullptr;
+      const float* g = BWD ? dd.d[0] + i * C : nullptr;
+      const float* g2 = BWD && dd.k > 1 ? dd.d[1] + i * C : nullptr;
+      const float* g3 = BWD && dd.k > 2 ? dd.d[2] + i * C : nullptr;
+      float* gs = BWD && dd.k > 1 ? dd.sum + i * C : nullptr;
 #pragma GCC ivdep
       for (int64_t c = 0; c < C; ++c) {
         const float yh = p[c] + h[c];
         const float z = yh < 0.f ? 0.f : yh;  // (a NaN stays NaN)
         if (BWD) {
-          pp[c] += g[c];
-          pp[C + c] += g[c] * z;
-          pp[2 * C + c] += yh > 0.f ? g[c] : 0.f;
+          float gc = g[c];
+          if (g2) gc += g2[c];
+          if (g3) gc += g3[c];
+          if (gs) gs[c] = gc;
+          pp[c] += gc;
+          pp[C + c] += gc * z;
+          pp[2 * C + c] += yh > 0.f ? gc : 0.f;
           pp[3 * C + c] += z;
           pp[4 * C + c] += yh > 0.f ? 1.f : 0.f;
         } else {
@@ -112,8 +129,7 @@ inline __attribute__((always_inline)) void apply(const float* __restrict y, cons
 // dout, dout z) and the elementwise pass. Compiled per target below; the OpenMP regions that call
 // them are target-independent code (GCC outlines a parallel region before inlining, so a region
 // inside a target-specific inline function would not get that target).
-using SumsFn = void (*)(const float*, const float*, const float*, int64_t, int64_t, int64_t, double*, double*,
-                        double*);
+using SumsFn = void (*)(const float*, const Dout&, const float*, int64_t, int64_t, int64_t, double*, double*, double*);
 using ApplyFn = void (*)(const float*, const float*, const float*, float*, int64_t, int64_t, int64_t, const float*,
                          const float*, const float*);
 struct Kernels {
@@ -130,11 +146,11 @@ struct Kernels {
   }
 
 #define BNRELU_VARIANT(NAME, ATTR)                                                                             \
-  ATTR void sums_fwd_##NAME(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, int64_t C,  \
+  ATTR void sums_fwd_##NAME(const float* y, const Dout& d, const float* h, int64_t r0, int64_t r1, int64_t C,    \
                             double* s, double* q, double* x) {                                                 \
     BNRELU_DISPATCH(sums, false, y, d, h, r0, r1, C, s, q, x)                                                  \
   }                                                                                                            \
-  ATTR void sums_bwd_##NAME(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, int64_t C,  \
+  ATTR void sums_bwd_##NAME(const float* y, const Dout& d, const float* h, int64_t r0, int64_t r1, int64_t C,    \
                             double* s, double* q, double* x) {                                                 \
     BNRELU_DISPATCH(sums, true, y, d, h, r0, r1, C, s, q, x)                                                   \
   }                                                                                                            \
@@ -187,7 +203,7 @@ inline void split(int64_t R, int t, int nt, int64_t* r0, int64_t* r1) {
 // Per-channel sums over all R rows of one group (threads each sum a contiguous range; their double
 // partials are added in thread order, so the result does not depend on scheduling): s, q (C each) and,
 // backward, x (3 C).
-void reduce(SumsFn fn, const float* y, const float* d, const float* h, int64_t R, int64_t C, double* s, double* q,
+void reduce(SumsFn fn, const float* y, const Dout& d, const float* h, int64_t R, int64_t C, double* s, double* q,
             double* x) {
   sonnet::Team team(std::max<int64_t>(1, R / BLOCK));  // its share of the thread budget
   const int nt = team.size();
@@ -242,7 +258,7 @@ void apply_group(const Kernels& K, const float* y, const float* h, int64_t R, in
 void fwd_group(const Kernels& K, const float* y, const float* h, int64_t R, int64_t C, const float* gamma,
                const float* beta, float eps, float* out, float* mean, float* var) {
   std::vector<double> s(C), q(C);
-  reduce(K.sums_fwd, y, nullptr, h, R, C, s.data(), q.data(), nullptr);
+  reduce(K.sums_fwd, y, Dout{}, h, R, C, s.data(), q.data(), nullptr);
   for (int64_t c = 0; c < C; ++c) sonnet::bn_moments(s[c], q[c], R, mean + c, var + c);
   apply_group(K, y, h, R, C, gamma, beta, eps, mean, var, out);
 }
@@ -250,11 +266,11 @@ void fwd_group(const Kernels& K, const float* y, const float* h, int64_t R, int6
 // One group's backward, from dout and the cotangents of mean and var (dmean, dvar): dy, dgamma, dbeta and
 // dh = sum of dy over the rows, from the first pass's sums: dy = [y + h > 0] (dout a + z b + k), so
 // dh = a sum[y+h>0] dout + b sum z + k count[y+h>0].
-void bwd_group(const Kernels& K, const float* y, const float* h, const float* dout, int64_t R, int64_t C,
+void bwd_group(const Kernels& K, const float* y, const float* h, const Dout& dout, int64_t R, int64_t C,
                const float* gamma, const float* mean, const float* var, const float* dmean, const float* dvar,
                float eps, float* dy, float* dgamma, float* dbeta, float* dh) {
   std::vector<double> s(C), q(C), x(3 * C);
-  reduce(K.sums_bwd, y, dout, h, R, C, s.data(), q.data(), x.data());
+  reduce(K.sums_bwd, y, dout, h, R, C, s.data(), q.data(), x.data());  // with k > 1 writes dout's sum into dy
   std::vector<float> a(C), b(C), k(C);
   const double n = R ? (double)R : 1.0;
   for (int64_t c = 0; c < C; ++c) {
@@ -270,7 +286,7 @@ void bwd_group(const Kernels& K, const float* y, const float* h, const float* do
     k[c] = (float)k0;
     dh[c] = (float)(kk * x[c] + bz * x[C + c] + k0 * x[2 * C + c]);
   }
-  apply_all(K.apply_bwd, y, dout, h, dy, R, C, a.data(), b.data(), k.data());
+  apply_all(K.apply_bwd, y, dout.k > 1 ? dy : dout.d[0], h, dy, R, C, a.data(), b.data(), k.data());  // (in place)
 }
 
 // 2: AVX-512F, 1: AVX2 + FMA, 0: neither (plain code); SONNET_JAX_WINOGRAD_ISA=avx2 stops at AVX2.
@@ -366,15 +382,22 @@ ffi::Error Apply(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<f
   });
 }
 
+// dout, dout2, dout3: the output's cotangents, one per use (`cotangents` of them, 1-3; an unused one is a
+// placeholder), summed here in that order.
 ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> gamma,
                ffi::Buffer<ffi::F32> mean, ffi::Buffer<ffi::F32> var, ffi::Buffer<ffi::F32> dout,
-               ffi::Buffer<ffi::F32> dmean, ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> dy,
-               ffi::ResultBuffer<ffi::F32> dgamma, ffi::ResultBuffer<ffi::F32> dbeta, ffi::ResultBuffer<ffi::F32> dh,
-               float eps) {
+               ffi::Buffer<ffi::F32> dout2, ffi::Buffer<ffi::F32> dout3, ffi::Buffer<ffi::F32> dmean,
+               ffi::Buffer<ffi::F32> dvar, ffi::ResultBuffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dgamma,
+               ffi::ResultBuffer<ffi::F32> dbeta, ffi::ResultBuffer<ffi::F32> dh, float eps, int64_t cotangents) {
   return sonnet::guarded("bn_relu backward", [&]() -> ffi::Error {
   int64_t G, R, C;
   if (auto e = shape(y.dimensions(), gamma.dimensions(), &G, &R, &C); e.failure()) return e;
   if (auto e = same(h.dimensions(), gamma.dimensions()); e.failure()) return e;
+  if (cotangents < 1 || cotangents > 3) return ffi::Error::InvalidArgument("bn_relu: 1 to 3 cotangents");
+  const ffi::Buffer<ffi::F32>* douts[3] = {&dout, &dout2, &dout3};
+  for (int i = 0; i < cotangents; ++i)
+    if (douts[i]->element_count() != y.element_count())
+      return ffi::Error::InvalidArgument("bn_relu: each cotangent must have y's shape");
   int which = isa();
   const Kernels& K = kernels(&which, C);
   calls[which]++;
@@ -382,7 +405,11 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi
     const int64_t o = g * R * C, p = g * C;
     const float* hp = h.typed_data() + p;
     float* dhp = dh->typed_data() + p;
-    const float *yp = y.typed_data() + o, *dp = dout.typed_data() + o;
+    const float* yp = y.typed_data() + o;
+    Dout dp;
+    dp.k = (int)cotangents;
+    for (int i = 0; i < dp.k; ++i) dp.d[i] = douts[i]->typed_data() + o;
+    dp.sum = dp.k > 1 ? dy->typed_data() + o : nullptr;
     const float *gp = gamma.typed_data() + p, *mp = mean.typed_data() + p, *vp = var.typed_data() + p;
     const float *dmp = dmean.typed_data() + p, *dvp = dvar.typed_data() + p;
     float *dyp = dy->typed_data() + o, *dgp = dgamma->typed_data() + p, *dbp = dbeta->typed_data() + p;
@@ -418,19 +445,22 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluApply, bnrelu::Apply,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluBwd, bnrelu::Bwd,
                               ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<float>("eps"));
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // h
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // gamma
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // mean
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // var
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dout
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dout2
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dout3
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dmean
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dvar
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dy
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dgamma
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dbeta
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dh
+                                  .Attr<float>("eps")
+                                  .Attr<int64_t>("cotangents"));
 
 // Forward and backward calls so far, per kernel ISA (2: AVX-512F, 1: AVX2 + FMA, 0: plain).
 extern "C" long sonnet_bnrelu_isa_calls(int which) { return bnrelu::calls[which < 0 || which > 2 ? 0 : which].load(); }

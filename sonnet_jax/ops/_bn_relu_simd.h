@@ -33,8 +33,9 @@ constexpr int W = BN_W;
 // Over rows [r0, r1), with z = max(y + h, 0) (h: the conv bias, per channel): forward s += sum z, q += sum
 // z^2; backward s += sum dout, q += sum dout z, and in x (3 C doubles) the sums of dout where y + h > 0, of
 // z and the count where y + h > 0 (the conv bias's gradient is made of them: _bn_relu.cc bwd_group).
-template <int NV, bool BWD>
-void sums(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, double* s, double* q, double* x) {
+// Backward: dout is the sum of the K cotangents of dd, written to dd.sum where K > 1 (streamed: ST).
+template <int NV, bool BWD, int K = 1, bool ST = false>
+void sums(const float* y, const Dout& dd, const float* h, int64_t r0, int64_t r1, double* s, double* q, double* x) {
   constexpr int C = NV * W;
   vf vh[NV];
   for (int v = 0; v < NV; ++v) vh[v] = vload(h + v * W);
@@ -48,7 +49,16 @@ void sums(const float* y, const float* d, const float* h, int64_t r0, int64_t r1
         const vf yh = vadd(vload(y + i * C + v * W), vh[v]);
         const vf z = vmax(vzero(), yh);
         if (BWD) {
-          const vf g = vload(d + i * C + v * W);
+          const int64_t o = i * C + v * W;
+          vf g = vload(dd.d[0] + o);
+          if constexpr (K > 1) g = vadd(g, vload(dd.d[1] + o));
+          if constexpr (K > 2) g = vadd(g, vload(dd.d[2] + o));
+          if constexpr (K > 1) {
+            if constexpr (ST)
+              vstream(dd.sum + o, g);
+            else
+              vstore(dd.sum + o, g);
+          }
           as[v] = vadd(as[v], g);
           aq[v] = vfmadd(g, z, aq[v]);
           am[v] = vadd(am[v], vpos(yh, g));
@@ -80,6 +90,7 @@ void sums(const float* y, const float* d, const float* h, int64_t r0, int64_t r1
       }
     }
   }
+  if constexpr (ST) _mm_sfence();
 }
 
 // out = z a + b (forward) or dy = y + h > 0 ? dout a + z b + k : 0 (backward), rows [r0, r1); z = max(y + h, 0).
@@ -113,14 +124,23 @@ void apply(const float* y, const float* d, const float* h, float* o, int64_t r0,
 }
 
 // The per-thread kernels for C channels (a multiple of W, at most 8 vectors), or false.
+template <int NV, bool BWD>
+void sums_k(const float* y, const Dout& d, const float* h, int64_t r0, int64_t r1, int64_t C, double* s, double* q,
+            double* x) {
+  if (!BWD || d.k <= 1) return sums<NV, BWD>(y, d, h, r0, r1, s, q, x);
+  if (reinterpret_cast<uintptr_t>(d.sum) % 64 == 0 && (C * 4) % 64 == 0)
+    return d.k == 2 ? sums<NV, BWD, 2, true>(y, d, h, r0, r1, s, q, x) : sums<NV, BWD, 3, true>(y, d, h, r0, r1, s, q, x);
+  return d.k == 2 ? sums<NV, BWD, 2>(y, d, h, r0, r1, s, q, x) : sums<NV, BWD, 3>(y, d, h, r0, r1, s, q, x);
+}
+
 template <bool BWD>
-void sums_c(const float* y, const float* d, const float* h, int64_t r0, int64_t r1, int64_t C, double* s, double* q,
+void sums_c(const float* y, const Dout& d, const float* h, int64_t r0, int64_t r1, int64_t C, double* s, double* q,
             double* x) {
   switch (C / W) {
-    case 1: return sums<1, BWD>(y, d, h, r0, r1, s, q, x);
-    case 2: return sums<2, BWD>(y, d, h, r0, r1, s, q, x);
-    case 4: return sums<4, BWD>(y, d, h, r0, r1, s, q, x);
-    case 8: return sums<8, BWD>(y, d, h, r0, r1, s, q, x);
+    case 1: return sums_k<1, BWD>(y, d, h, r0, r1, C, s, q, x);
+    case 2: return sums_k<2, BWD>(y, d, h, r0, r1, C, s, q, x);
+    case 4: return sums_k<4, BWD>(y, d, h, r0, r1, C, s, q, x);
+    case 8: return sums_k<8, BWD>(y, d, h, r0, r1, C, s, q, x);
   }
 }
 

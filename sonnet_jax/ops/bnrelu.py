@@ -68,29 +68,33 @@ def _fwd_call(y, h, gamma, beta, eps):
     )(y, h, gamma, beta, eps=np.float32(eps))
 
 
-def _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps):
+def _bwd_call(y, h, gamma, mean, var, gs, gmean, gvar, eps):
+    """The fused backward from ``gs``: the output's cotangents, one per use (1-3), summed inside the kernel's
+    first pass in that order (``_bn_relu.cc`` Bwd), instead of by XLA before it."""
     p = jax.ShapeDtypeStruct(gamma.shape, jnp.float32)
+    none = jnp.zeros((1,), jnp.float32)
+    douts = tuple(gs) + (none,) * (3 - len(gs))
     return jax.ffi.ffi_call(
         native.TARGETS["bnrelu_bwd"],
         (jax.ShapeDtypeStruct(y.shape, jnp.float32), p, p, p),
         vmap_method="broadcast_all",
-    )(y, h, gamma, mean, var, g, gmean, gvar, eps=np.float32(eps))
+    )(y, h, gamma, mean, var, *douts, gmean, gvar, eps=np.float32(eps), cotangents=np.int64(len(gs)))
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _bn_relu(y, h, gamma, beta, eps):
-    return tuple(_fwd_call(y, h, gamma, beta, eps))
+@partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _bn_relu(y, h, gamma, beta, eps, uses):
+    return _bn_relu_fwd(y, h, gamma, beta, eps, uses)[0]
 
 
-def _bn_relu_fwd(y, h, gamma, beta, eps):
+def _bn_relu_fwd(y, h, gamma, beta, eps, uses):
     out, mean, var = _fwd_call(y, h, gamma, beta, eps)
-    return (out, mean, var), (y, h, gamma, mean, var)
+    return (out,) * uses + (mean, var), (y, h, gamma, mean, var)
 
 
-def _bn_relu_bwd(eps, res, cts):
+def _bn_relu_bwd(eps, uses, res, cts):
     y, h, gamma, mean, var = res
-    g, gmean, gvar = cts  # the cotangents of mean and var: zero in a training step, not assumed
-    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
+    gmean, gvar = cts[uses:]  # the cotangents of mean and var: zero in a training step, not assumed
+    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, cts[:uses], gmean, gvar, eps)
     return dy, dh, dgamma, dbeta
 
 
@@ -103,21 +107,21 @@ def _apply_call(y, h, gamma, beta, mean, var, eps):
     )(y, h, gamma, beta, mean, var, eps=np.float32(eps))
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(7, 8, 9))
-def _conv_bn_relu(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw):
-    return _conv_bn_relu_fwd(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(7, 8, 9, 10))
+def _conv_bn_relu(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw, uses):
+    return _conv_bn_relu_fwd(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw, uses)[0]
 
 
-def _conv_bn_relu_fwd(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw):
+def _conv_bn_relu_fwd(x, x2, xb, k, h, gamma, beta, eps, geom, out_hw, uses):
     y, mean, var = onednn.winograd_fwd_stats(x, k, h, geom, out_hw, x2, xb)
-    out = (_apply_call(y, h, gamma, beta, mean, var, eps), mean, var)
+    out = (_apply_call(y, h, gamma, beta, mean, var, eps),) * uses + (mean, var)
     return out, (x, x2, xb, k, y, h, gamma, mean, var)
 
 
-def _conv_bn_relu_bwd(eps, geom, out_hw, res, cts):
+def _conv_bn_relu_bwd(eps, geom, out_hw, uses, res, cts):
     x, x2, xb, k, y, h, gamma, mean, var = res
-    g, gmean, gvar = cts
-    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, g, gmean, gvar, eps)
+    gmean, gvar = cts[uses:]
+    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, cts[:uses], gmean, gvar, eps)
     dx, dk = onednn.conv_grads(x, k, dy, geom, x2, xb)
     dx2 = None if x2 is None else dx
     dxb = None if xb is None else onednn.channel_sum(dx)
@@ -132,15 +136,30 @@ def conv_bn_relu_enabled() -> bool:
     return os.environ.get(FUSED_CONV_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
 
 
-def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: int | None = None, x2=None, xb=None):
+def _uses(uses) -> int:
+    if not isinstance(uses, (int, np.integer)) or not 1 <= uses <= 3:
+        raise ValueError(f"the fused batch norm's output has 1 to 3 uses; got {uses!r}")
+    return int(uses)
+
+
+def _outputs(res, uses):
+    """``(out, mean, var)`` from a fused op's ``uses`` outputs then mean, var: out a tuple of them where uses > 1."""
+    outs, mean, var = res[:uses], res[uses], res[uses + 1]
+    return (outs[0] if uses == 1 else outs), mean, var
+
+
+def conv_bn_relu(
+    x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: int | None = None, x2=None, xb=None, uses: int = 1
+):
     """``(out, mean, var)`` of :func:`bn_relu` ``(conv(x, kernel), gamma, beta, eps, shift=bias)`` with the conv a
     native Winograd one (sonnet_jax/ops/onednn.py :func:`~sonnet_jax.ops.onednn.winograd_conv`: 3x3, stride 1,
     ``pads``, ``out_hw``, ``tile``), whose forward also sums the batch statistics as it writes the conv's output
     (``_winograd_ffi.cc``): the batch norm's forward then makes one pass over it instead of two. Differentiable
     (one custom VJP: the fused batch norm's backward, then the conv's). ``x2`` (x's shape) and ``xb`` (x's shape with
     one channel): the conv's input is x + x2, or (xb + x) + x2, summed where the kernels read it (the sum never
-    written, forward or backward). ValueError where either op cannot run here (:func:`support`,
-    :func:`~sonnet_jax.ops.onednn.winograd_geom`) or an addend's shape does not fit."""
+    written, forward or backward). ``uses``: as :func:`bn_relu`'s. ValueError where either op cannot run here
+    (:func:`support`, :func:`~sonnet_jax.ops.onednn.winograd_geom`) or an addend's shape does not fit."""
+    uses = _uses(uses)
     ok, why = support()
     if not ok:
         raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
@@ -161,7 +180,7 @@ def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: i
         )
     geom = onednn.winograd_geom(x, kernel, pads, tile)
     f32 = jnp.float32
-    return _conv_bn_relu(
+    res = _conv_bn_relu(
         x,
         x2,
         xb,
@@ -172,14 +191,20 @@ def conv_bn_relu(x, kernel, bias, gamma, beta, eps: float, pads, out_hw, tile: i
         float(eps),
         geom,
         tuple(int(v) for v in out_hw),
+        uses,
     )
+    return _outputs(res, uses)
 
 
-def bn_relu(y, gamma, beta, eps: float, shift=None):
+def bn_relu(y, gamma, beta, eps: float, shift=None, uses: int = 1):
     """``(out, mean, var)`` of batch norm (batch statistics over all axes but the last) of ``relu(y + shift)``;
     fp32. ``shift`` (C,): the bias of the conv that made ``y`` (default none), added inside the kernels
     instead of in an XLA pass over ``y`` of its own, its gradient (the sum of ``y``'s) summed in the backward
-    pass's first sweep. ValueError where the native library is not loaded (:func:`support`)."""
+    pass's first sweep. ``uses`` (1-3): ``out`` is a tuple of that many arrays, the same values, one per consumer:
+    their cotangents reach the backward apart, which sums them in its first pass (writing the sum where it then
+    writes dy) instead of XLA summing them first (a pass over each less). ValueError where the native library is
+    not loaded (:func:`support`)."""
+    uses = _uses(uses)
     ok, why = support()
     if not ok:
         raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
@@ -190,6 +215,7 @@ def bn_relu(y, gamma, beta, eps: float, shift=None):
             f"{jnp.shape(shift)}"
         )
     f32 = jnp.float32
-    return _bn_relu(
-        jnp.asarray(y, f32), jnp.asarray(shift, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps)
+    res = _bn_relu(
+        jnp.asarray(y, f32), jnp.asarray(shift, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps), uses
     )
+    return _outputs(res, uses)

@@ -297,12 +297,15 @@ def conv_bn_relu_applies(x_shape, kernel_shape, impl="auto", precision="float32"
     return resolve_impl(impl, kernel_shape, 1, precision, x_shape=x_shape) == "winograd_native"
 
 
-def conv2d_bn_relu(x, kernel, bias, gamma, beta, eps: float, *, impl="auto", precision="float32", x2=None, xb=None):
+def conv2d_bn_relu(
+    x, kernel, bias, gamma, beta, eps: float, *, impl="auto", precision="float32", x2=None, xb=None, uses: int = 1
+):
     """``(out, mean, var)`` of batch norm in training mode (batch statistics) of ``relu(conv2d(x, kernel, bias,
     padding="same"))``, the SoNNET's full-resolution block, where that conv runs as a native Winograd one
     (:func:`conv_bn_relu_applies`): the Winograd forward sums the batch statistics as it writes the conv's output
     (sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu`; ``x2``, ``xb``: the input as the addends
-    x + x2 or (xb + x) + x2, summed where the kernels read it). ValueError elsewhere."""
+    x + x2 or (xb + x) + x2, summed where the kernels read it; ``uses``: out as that many arrays, one per consumer,
+    as :func:`~sonnet_jax.ops.bnrelu.bn_relu`'s). ValueError elsewhere."""
     if not conv_bn_relu_applies(x.shape, kernel.shape, impl, precision):
         raise ValueError(
             f"conv2d_bn_relu takes 3x3 'same' convs that run as native Winograd ones; not {x.shape} * "
@@ -311,7 +314,7 @@ def conv2d_bn_relu(x, kernel, bias, gamma, beta, eps: float, *, impl="auto", pre
     _check(x, kernel, (1, 1), "same", (1, 1))
     _record(impl, "winograd_native", (x.shape, kernel.shape, (1, 1), (1, 1), precision))
     pads = _conv_pads(x.shape, 3, 3, 1, 1, "same")
-    return bnrelu.conv_bn_relu(x, kernel, bias, gamma, beta, eps, pads, x.shape[-3:-1], x2=x2, xb=xb)
+    return bnrelu.conv_bn_relu(x, kernel, bias, gamma, beta, eps, pads, x.shape[-3:-1], x2=x2, xb=xb, uses=uses)
 
 
 @dataclass(frozen=True)
