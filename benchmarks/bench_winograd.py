@@ -31,7 +31,8 @@ tile F(M x M, 3x3) (SONNET_JAX_WINOGRAD_TILE, read when the conv is traced; ``--
 ``winograd_native-fM`` per M, e.g. ``--step-impls winograd_native-f4`` a step row); a step row
 ``IMPL[-ISA]-xlabn`` keeps XLA's batch norm where the native fused batch norm + ReLU would run
 (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0), ``IMPL[-ISA]-bnpass`` keeps the fused batch norm's own
-statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV_BN=0),
+statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV_BN=0), ``IMPL[-ISA]-xlasum``
+gives each fused batch norm one output for all its consumers, whose gradients XLA then sums (SONNET_JAX_BN_PER_USE=0),
 ``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
 backward as two calls, one per gradient, instead of one (SONNET_JAX_WINOGRAD_FUSED_BWD=0); the rounds rotate
 which row goes first.
@@ -91,6 +92,7 @@ ISA_SUFFIXES = ("avx512", "avx2")  # a label "IMPL-avx2" runs IMPL with the nati
 XLA_BN = "xlabn"  # a label "IMPL[-ISA]-xlabn": XLA's batch norm instead of the native fused one (SONNET_JAX_FUSED_BN=0)
 BN_PASS = "bnpass"  # "IMPL[-ISA]-bnpass": the batch norm's statistics pass kept (SONNET_JAX_FUSED_CONV_BN=0)
 SEP_BWD = "sepbwd"  # "IMPL[-ISA]-sepbwd": the Winograd backward as two calls (SONNET_JAX_WINOGRAD_FUSED_BWD=0)
+XLA_SUM = "xlasum"  # "IMPL[-ISA]-xlasum": a shared block output's gradients summed by XLA (SONNET_JAX_BN_PER_USE=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
@@ -98,11 +100,12 @@ def _impl_of(label: str) -> tuple[str, dict]:
     sets SONNET_JAX_ONEDNN_WGRAD=conv, a suffix ``-avx512`` / ``-avx2`` SONNET_JAX_WINOGRAD_ISA (both
     read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
     SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm) or ``-bnpass``
-    SONNET_JAX_FUSED_CONV_BN=0 (the fused batch norm makes its own statistics pass), a suffix ``-sepbwd``
+    SONNET_JAX_FUSED_CONV_BN=0 (the fused batch norm makes its own statistics pass) or ``-xlasum``
+    SONNET_JAX_BN_PER_USE=0 (one output of the fused batch norm for all its consumers), a suffix ``-sepbwd``
     before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read when traced), a
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
-    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV, FUSED_CONV_BN_ENV
+    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
     from sonnet_jax.ops.onednn import (
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
@@ -119,6 +122,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
         env[FUSED_BN_ENV], label = "0", base
     elif base and last == BN_PASS:
         env[FUSED_CONV_BN_ENV], label = "0", base
+    elif base and last == XLA_SUM:
+        env[PER_USE_ENV], label = "0", base
     base, _, last = label.rpartition("-")
     if base and last == SEP_BWD:
         env[WINOGRAD_FUSED_BWD_ENV], label = "0", base

@@ -222,6 +222,19 @@ def test_an_output_of_several_uses_sums_their_cotangents_in_the_kernel(shape, us
 
 
 @needs_native
+def test_per_use_outputs_off_leave_the_sum_to_xla(monkeypatch):
+    """``SONNET_JAX_BN_PER_USE=0``: the uses share one output, the backward takes one cotangent, XLA's sum."""
+    monkeypatch.setenv(bnrelu.PER_USE_ENV, "0")
+    y, g, b, ct = _data((2, 5, 7, 16), seed=61)
+    outs, _, _ = bnrelu.bn_relu(y, g, b, BN_EPS, uses=2)
+    assert len(outs) == 2 and outs[0] is outs[1]
+    f = lambda y, *cts: sum(jnp.vdot(o, c) for o, c in zip(bnrelu.bn_relu(y, g, b, BN_EPS, uses=2)[0], cts))  # noqa: E731
+    text = jax.jit(jax.grad(f)).lower(y, ct, 2 * ct).compile().as_text()
+    assert re.findall(r"cotangents = (\d)", text) == ["1"]
+    assert re.search(r"f32\[2,5,7,16\]\{[\d,]*\} (add|fusion)\(", text)
+
+
+@needs_native
 def test_an_output_has_one_to_three_uses():
     y, g, b, _ = _data((2, 3, 4, 16))
     for uses in (0, 4, 1.5):
@@ -552,8 +565,9 @@ def test_the_remat_modes_keep_xla_batch_norm(monkeypatch):
 @pytest.mark.slow
 def test_bench_rows_with_and_without_the_fused_batch_norm():
     """bench_winograd's step row ``winograd_native-xlabn`` compiles the paper step with XLA's batch norm,
-    ``winograd_native`` with the fused one (the statistics from the Winograd forward), ``winograd_native-bnpass``
-    with the fused one's own statistics pass; they count their page faults and CPU time per step."""
+    ``winograd_native`` with the fused one (the statistics from the Winograd forward, the shared outputs one per
+    use), ``winograd_native-bnpass`` with the fused one's own statistics pass, ``winograd_native-xlasum`` with one
+    output per block; they count their page faults and CPU time per step."""
     from benchmarks import bench_winograd as BW
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.spec import FeatureSpec
@@ -561,7 +575,7 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     _needs_winograd()
     cfg = model_config("triplet-sonnet", "paper", w=1.0)
     texts = {}
-    for label in ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass"):
+    for label in ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass", "winograd_native-xlasum"):
         impl, env = BW._impl_of(label)
         _, _, compiled = BW._with_env(lambda impl=impl: BW.prepare_step(cfg, FeatureSpec(), 1, impl), env)()
         texts[label] = compiled.as_text()
@@ -569,6 +583,9 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     assert texts["winograd_native"].count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
     assert texts["winograd_native-bnpass"].count('custom_call_target="sonnet_bnrelu_fwd"') == 9
     assert "sonnet_winograd_fwd_stats" not in texts["winograd_native-bnpass"]
+    uses = lambda text: sorted(re.findall(r"cotangents = (\d)", text))  # noqa: E731
+    assert uses(texts["winograd_native"]) == ["1"] * 3 + ["2"] * 4 + ["3"] * 2
+    assert uses(texts["winograd_native-xlasum"]) == ["1"] * 9  # one output per block: XLA sums the gradients
     assert "sonnet_bnrelu" not in texts["winograd_native-avx2-xlabn"]
     assert 'custom_call_target="sonnet_winograd_fwd"' in texts["winograd_native-avx2-xlabn"]
     faults = {}

@@ -37,6 +37,16 @@ FUSED_BN_ENV = "SONNET_JAX_FUSED_BN"
 FUSED_CONV_BN_ENV = "SONNET_JAX_FUSED_CONV_BN"
 
 
+# 0: a fused batch norm's output is one array for all its consumers (XLA sums their gradients) instead of one per use
+# (``uses``, summed inside the backward); read when a step is traced
+PER_USE_ENV = "SONNET_JAX_BN_PER_USE"
+
+
+def per_use_enabled() -> bool:
+    """Whether ``SONNET_JAX_BN_PER_USE`` leaves the outputs one per use on (default on)."""
+    return os.environ.get(PER_USE_ENV, "1").lower() not in ("0", "false", "no", "off")
+
+
 def fused_bn_enabled() -> bool:
     """Whether ``SONNET_JAX_FUSED_BN`` leaves the fused batch norm on (default on)."""
     return os.environ.get(FUSED_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
@@ -136,15 +146,18 @@ def conv_bn_relu_enabled() -> bool:
     return os.environ.get(FUSED_CONV_BN_ENV, "1").lower() not in ("0", "false", "no", "off")
 
 
-def _uses(uses) -> int:
+def _uses(uses) -> tuple[int, int]:
+    """(uses, the outputs the op makes: ``uses``, or 1 where ``SONNET_JAX_BN_PER_USE=0``)."""
     if not isinstance(uses, (int, np.integer)) or not 1 <= uses <= 3:
         raise ValueError(f"the fused batch norm's output has 1 to 3 uses; got {uses!r}")
-    return int(uses)
+    return int(uses), (int(uses) if per_use_enabled() else 1)
 
 
-def _outputs(res, uses):
-    """``(out, mean, var)`` from a fused op's ``uses`` outputs then mean, var: out a tuple of them where uses > 1."""
-    outs, mean, var = res[:uses], res[uses], res[uses + 1]
+def _outputs(res, uses, made):
+    """``(out, mean, var)`` from a fused op's ``made`` outputs then mean, var: out a tuple of ``uses`` arrays where
+    uses > 1 (the one output repeated where the op made one)."""
+    outs, mean, var = res[:made], res[made], res[made + 1]
+    outs = outs if made == uses else outs * uses
     return (outs[0] if uses == 1 else outs), mean, var
 
 
@@ -159,7 +172,7 @@ def conv_bn_relu(
     one channel): the conv's input is x + x2, or (xb + x) + x2, summed where the kernels read it (the sum never
     written, forward or backward). ``uses``: as :func:`bn_relu`'s. ValueError where either op cannot run here
     (:func:`support`, :func:`~sonnet_jax.ops.onednn.winograd_geom`) or an addend's shape does not fit."""
-    uses = _uses(uses)
+    uses, made = _uses(uses)
     ok, why = support()
     if not ok:
         raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
@@ -191,9 +204,9 @@ def conv_bn_relu(
         float(eps),
         geom,
         tuple(int(v) for v in out_hw),
-        uses,
+        made,
     )
-    return _outputs(res, uses)
+    return _outputs(res, uses, made)
 
 
 def bn_relu(y, gamma, beta, eps: float, shift=None, uses: int = 1):
@@ -202,9 +215,9 @@ def bn_relu(y, gamma, beta, eps: float, shift=None, uses: int = 1):
     instead of in an XLA pass over ``y`` of its own, its gradient (the sum of ``y``'s) summed in the backward
     pass's first sweep. ``uses`` (1-3): ``out`` is a tuple of that many arrays, the same values, one per consumer:
     their cotangents reach the backward apart, which sums them in its first pass (writing the sum where it then
-    writes dy) instead of XLA summing them first (a pass over each less). ValueError where the native library is
-    not loaded (:func:`support`)."""
-    uses = _uses(uses)
+    writes dy) instead of XLA summing them first (a pass over each less; ``SONNET_JAX_BN_PER_USE=0``, read when
+    traced: one output repeated, XLA's sum). ValueError where the native library is not loaded (:func:`support`)."""
+    uses, made = _uses(uses)
     ok, why = support()
     if not ok:
         raise ValueError(f"the fused batch norm + ReLU cannot run here: {why}")
@@ -216,6 +229,6 @@ def bn_relu(y, gamma, beta, eps: float, shift=None, uses: int = 1):
         )
     f32 = jnp.float32
     res = _bn_relu(
-        jnp.asarray(y, f32), jnp.asarray(shift, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps), uses
+        jnp.asarray(y, f32), jnp.asarray(shift, f32), jnp.asarray(gamma, f32), jnp.asarray(beta, f32), float(eps), made
     )
-    return _outputs(res, uses)
+    return _outputs(res, uses, made)
