@@ -466,7 +466,13 @@ def test_conv_bn_relu_refuses_what_it_cannot_run(monkeypatch):
 
 
 def _sonnet_step(
-    conv_impl, monkeypatch, fused: bool, folds: int | None = None, remat: str = "off", conv_stats: bool = True
+    conv_impl,
+    monkeypatch,
+    fused: bool,
+    folds: int | None = None,
+    remat: str = "off",
+    conv_stats: bool = True,
+    triplet: bool = True,
 ):
     """Loss, gradients and new batch stats of one SoNNET training step (w = 0.5: 16-channel convs),
     with the fused batch norm on or off (and, on, the statistics summed by the Winograd forward or by the
@@ -485,11 +491,11 @@ def _sonnet_step(
         k: jnp.asarray(rng.normal(size=(B, spec.frames, spec.width)), jnp.float32) for k in ("left", "right", "target")
     }
     batch["bite"] = jnp.asarray(rng.normal(size=(B, 2)), jnp.float32)
-    v = sonnet.init(jax.random.PRNGKey(0), cfg, spec, conv=conv)
+    v = sonnet.init(jax.random.PRNGKey(0), cfg, spec, triplet=triplet, conv=conv)
 
     def loss(p, stats, batch):
         v = {"params": p, "batch_stats": stats}
-        logits, new = sonnet.apply(v, batch, cfg=cfg, spec=spec, train=True, conv=conv, remat=remat)
+        logits, new = sonnet.apply(v, batch, cfg=cfg, spec=spec, train=True, triplet=triplet, conv=conv, remat=remat)
         return jnp.mean(jnp.square(logits - 0.5)), new
 
     step = jax.value_and_grad(loss, has_aux=True)
@@ -541,6 +547,22 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
         # against lax's do), so as one vector: relative distance 1e-2
         g, g0 = flat(grads), flat(grads0)
         assert np.linalg.norm(g - g0) < 1e-2 * np.linalg.norm(g0)
+
+
+@needs_native
+@pytest.mark.slow
+def test_couplet_step_with_the_fused_batch_norm_matches_xla(monkeypatch):
+    """The Couplet (branches 1 and 2 only: b1-b3 each read once) with the fused batch norm: XLA's batch norm's loss,
+    gradients and running statistics; a1, a2 two uses, a3 three, b1-b3 one."""
+    _needs_winograd()
+    ((loss, stats), grads), text = _sonnet_step("winograd_native", monkeypatch, True, triplet=False)
+    ((loss0, stats0), grads0), _ = _sonnet_step("winograd_native", monkeypatch, False, triplet=False)
+    assert sorted(re.findall(r"cotangents = (\d)", text)) == ["1"] * 3 + ["2"] * 2 + ["3"]
+    _close(loss, loss0, rtol=1e-4, atol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(stats), jax.tree_util.tree_leaves(stats0)):
+        _close(a, b, rtol=1e-4, atol=1e-5)
+    g, g0 = (np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)]) for t in (grads, grads0))
+    assert np.linalg.norm(g - g0) < 1e-2 * np.linalg.norm(g0)
 
 
 @needs_native
