@@ -14,6 +14,9 @@ as the native convolutions do): one call, each fold with its own statistics.
 Winograd conv's output, the statistics summed by the conv's forward as it writes its output (one pass over it
 less; ``SONNET_JAX_FUSED_CONV_BN=0`` keeps the statistics pass).
 
+Both take ``uses`` (1-3): the output as that many arrays, one per consumer, whose cotangents the backward sums
+in its first pass instead of XLA summing them before it (``SONNET_JAX_BN_PER_USE=0``: one output, XLA's sum).
+
 Used by the SoNNET's full-resolution blocks in training when their convolution runs natively
 (sonnet_jax/models/layers.py :func:`~sonnet_jax.models.layers.fused_bn_relu_applies`);
 ``SONNET_JAX_FUSED_BN=0`` turns it off (read when a step is traced).
