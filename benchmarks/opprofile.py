@@ -115,11 +115,45 @@ def breakdown(events: list, ops: dict, steps: int = 1) -> list[dict]:
     return sorted(rows, key=lambda r: -r["ms"])
 
 
+def _covered(spans) -> float:
+    """The length of the union of (start, end) intervals."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
+def occupancy(events: list, ops: dict) -> dict:
+    """How the traced ops fill the wall time from the first op's start to the last one's end: {"span_ms",
+    "native_pct" (some native call, a ``sonnet_*`` custom call, running), "xla_only_pct" (only XLA's own ops),
+    "idle_pct" (no op)}. The native calls are the step's chain (each block's conv, then its batch norm, forward
+    and backward); XLA runs its ops beside them, so time with only XLA ops running is where the chain waits."""
+    spans = [
+        (e["ts"], e["ts"] + e["dur"], ops[e["name"]]["target"].startswith("sonnet_"))
+        for e in events
+        if e["name"] in ops
+    ]
+    if not spans:
+        return {"span_ms": 0.0, "native_pct": float("nan"), "xla_only_pct": float("nan"), "idle_pct": float("nan")}
+    span = max(b for _, b, _ in spans) - min(a for a, _, _ in spans)
+    native = _covered([(a, b) for a, b, n in spans if n])
+    busy = _covered([(a, b) for a, b, _ in spans])
+    pct = lambda v: 100 * v / span if span else float("nan")  # noqa: E731
+    return {
+        "span_ms": span / 1e3,
+        "native_pct": pct(native),
+        "xla_only_pct": pct(busy - native),
+        "idle_pct": pct(span - busy),
+    }
+
+
 def profile_compiled(compiled, run, logdir: str, steps: int = 1, per_call: int = 1) -> dict:
     """``run()`` (one call of ``compiled``, blocking, ``per_call`` training steps) ``steps`` times under
     ``jax.profiler.trace(logdir)``, after one untimed call (so the traced calls follow one of their own, as
     in training) -> {"logdir", "wall_s" (per step), "op_ms" (summed op time per step), "rows"
-    (:func:`breakdown`, per step)}."""
+    (:func:`breakdown`, per step), "occupancy" (:func:`occupancy` of the traced calls)}."""
     import jax
 
     os.makedirs(logdir, exist_ok=True)
@@ -132,8 +166,15 @@ def profile_compiled(compiled, run, logdir: str, steps: int = 1, per_call: int =
     hlo = compiled.as_text()
     with open(os.path.join(logdir, "hlo.txt"), "w") as f:  # the op names the trace's events refer to
         f.write(hlo)
-    rows = breakdown(trace_events(logdir), hlo_ops(hlo), steps * per_call)
-    return {"logdir": logdir, "wall_s": wall, "op_ms": sum(r["ms"] for r in rows), "rows": rows}
+    events, ops = trace_events(logdir), hlo_ops(hlo)
+    rows = breakdown(events, ops, steps * per_call)
+    return {
+        "logdir": logdir,
+        "wall_s": wall,
+        "op_ms": sum(r["ms"] for r in rows),
+        "rows": rows,
+        "occupancy": occupancy(events, ops),
+    }
 
 
 def render(prof: dict, title: str, min_pct: float = 0.0) -> str:
@@ -141,6 +182,14 @@ def render(prof: dict, title: str, min_pct: float = 0.0) -> str:
     L = [
         f"{title}: {prof['wall_s']:.2f} s/step wall, {prof['op_ms'] / 1e3:.2f} s of op time per step "
         f"(trace: {prof['logdir']})",
+    ]
+    occ = prof.get("occupancy")
+    if occ:
+        L.append(
+            f"Of the traced wall time: native calls running {occ['native_pct']:.0f} %, only XLA's ops "
+            f"{occ['xla_only_pct']:.0f} %, no op {occ['idle_pct']:.0f} %."
+        )
+    L += [
         "",
         "| part of the step | forward ms | backward ms | update ms | ms | % of op time |",
         "|---|---:|---:|---:|---:|---:|",

@@ -176,10 +176,32 @@ def test_step_profile_splits_the_time_by_part_and_pass(tmp_path):
     assert sum(r["pct"] for r in prof["rows"]) == pytest.approx(100)
     assert 0 < prof["op_ms"] and prof["wall_s"] > 0
     assert "| batch norm |" in opprofile.render(prof, "step")
+    occ = prof["occupancy"]  # no native call in this step: all of its busy time is XLA's
+    assert occ["span_ms"] > 0 and occ["native_pct"] == 0 and occ["xla_only_pct"] > 0
+    assert occ["xla_only_pct"] + occ["idle_pct"] == pytest.approx(100)
+    assert "only XLA's ops" in opprofile.render(prof, "step")
     assert (tmp_path / "hlo.txt").read_text() == compiled.as_text()  # the trace's op names, kept beside it
     assert opprofile.hlo_ops((tmp_path / "hlo.txt").read_text()).keys() >= {
         e["name"] for e in opprofile.trace_events(str(tmp_path)) if e["name"] in opprofile.hlo_ops(compiled.as_text())
     }
+
+
+def test_profile_occupancy_splits_the_wall_time_between_native_calls_xla_ops_and_gaps():
+    """occupancy: the union of the native calls' intervals, the rest of the ops' union, and the gaps, over the span
+    from the first op's start to the last one's end (overlapping events counted once)."""
+    from benchmarks import opprofile
+
+    ops = {"w": {"target": "sonnet_winograd_bwd"}, "b": {"target": "sonnet_bnrelu_bwd"}, "f": {"target": ""}}
+    ev = [  # native 0-40 and 30-60 (union 60), XLA 50-70 (10 of it beside no native call), gap 70-80, XLA 80-100
+        {"name": "w", "ts": 0, "dur": 40},
+        {"name": "b", "ts": 30, "dur": 30},
+        {"name": "f", "ts": 50, "dur": 20},
+        {"name": "f", "ts": 80, "dur": 20},
+        {"name": "unknown", "ts": 200, "dur": 50},  # not an op of the program: ignored
+    ]
+    occ = opprofile.occupancy(ev, ops)
+    assert occ["span_ms"] == pytest.approx(0.1)
+    assert (occ["native_pct"], occ["xla_only_pct"], occ["idle_pct"]) == pytest.approx((60, 30, 10))
 
 
 def test_winograd_rounds_rotate_and_isa_rows_set_the_kernels(monkeypatch):
