@@ -173,7 +173,6 @@ class BatchNormReLU(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
-
         if kernel is None:
             out, mean, var = bnrelu.bn_relu(y, scale, bias, self.epsilon, shift=shift, uses=uses)
         else:
