@@ -117,7 +117,7 @@ class SoNNET(nn.Module):
         def block(name, *xs, uses=1):
             """BN(ReLU(conv(sum of xs))) as a tuple of ``uses`` arrays, one per consumer: layers conv_<name>,
             bn_<name> (the native fused BN sums the consumers' gradients itself: layers.BatchNormReLU)."""
-            if not (fused and (self.remat == "off" or not train or self.is_initializing())):
+            if not (fused and self.remat == "off"):  # (fused: a training step, not the init)
                 return (plain_block(name, *xs),) * uses
             # the native fused BN + ReLU (layers.fused_bn_relu_applies): the same variables
             conv_mod = ConvAndBias(f32, k, self.conv, name=f"conv_{name}")

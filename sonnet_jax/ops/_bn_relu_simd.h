@@ -123,14 +123,23 @@ void apply(const float* y, const float* d, const float* h, float* o, int64_t r0,
   if (STREAM) _mm_sfence();
 }
 
+// Whether rows of C floats from p may be written with streaming stores (p and every row 64-byte aligned).
+inline bool streams(const float* p, int64_t C) {
+  return reinterpret_cast<uintptr_t>(p) % 64 == 0 && (C * 4) % 64 == 0;
+}
+
 // The per-thread kernels for C channels (a multiple of W, at most 8 vectors), or false.
 template <int NV, bool BWD>
 void sums_k(const float* y, const Dout& d, const float* h, int64_t r0, int64_t r1, int64_t C, double* s, double* q,
             double* x) {
-  if (!BWD || d.k <= 1) return sums<NV, BWD>(y, d, h, r0, r1, s, q, x);
-  if (reinterpret_cast<uintptr_t>(d.sum) % 64 == 0 && (C * 4) % 64 == 0)
-    return d.k == 2 ? sums<NV, BWD, 2, true>(y, d, h, r0, r1, s, q, x) : sums<NV, BWD, 3, true>(y, d, h, r0, r1, s, q, x);
-  return d.k == 2 ? sums<NV, BWD, 2>(y, d, h, r0, r1, s, q, x) : sums<NV, BWD, 3>(y, d, h, r0, r1, s, q, x);
+  if constexpr (BWD) {
+    if (d.k > 1 && streams(d.sum, C))
+      return d.k == 2 ? sums<NV, true, 2, true>(y, d, h, r0, r1, s, q, x)
+                      : sums<NV, true, 3, true>(y, d, h, r0, r1, s, q, x);
+    if (d.k > 1)
+      return d.k == 2 ? sums<NV, true, 2>(y, d, h, r0, r1, s, q, x) : sums<NV, true, 3>(y, d, h, r0, r1, s, q, x);
+  }
+  return sums<NV, BWD>(y, d, h, r0, r1, s, q, x);
 }
 
 template <bool BWD>
@@ -147,7 +156,7 @@ void sums_c(const float* y, const Dout& d, const float* h, int64_t r0, int64_t r
 template <bool BWD>
 void apply_c(const float* y, const float* d, const float* h, float* o, int64_t r0, int64_t r1, int64_t C,
              const float* a, const float* b, const float* k) {
-  const bool stream = reinterpret_cast<uintptr_t>(o) % 64 == 0 && (C * 4) % 64 == 0;
+  const bool stream = streams(o, C);
 #define BN_APPLY(NV)                                                      \
   return stream ? apply<NV, BWD, true>(y, d, h, o, r0, r1, a, b, k)       \
                 : apply<NV, BWD, false>(y, d, h, o, r0, r1, a, b, k)
