@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from sonnet_jax.arch import pool_output
-from sonnet_jax.ops import bnrelu, onednn
+from sonnet_jax.ops import bnrelu, onednn, opaque
 from sonnet_jax.ops.conv import ConvSpec, conv2d, conv2d_bn_relu, conv_bn_relu_applies, resolve_impl
 
 # Keras he_normal (truncated normal, stddev sqrt(2 / fan_in)) and glorot_uniform (the Dense
@@ -33,8 +33,9 @@ def maxpool2d(x, pool: int):
     the output), compared in row-major order: the output is the first maximal element of each window
     (the first NaN, where the window holds one), and its index in the window is kept (int8) for the
     gradient, which goes to that element alone, as in TensorFlow. Output and index are computed once
-    (an optimization barrier): XLA would otherwise recompute the pool inside each consumer's fusion
-    (a batch norm's two reductions and its normalisation read the 4x larger input three times).
+    (sonnet_jax/ops/opaque.py's barrier: XLA's CPU pipeline drops an optimization barrier): XLA would
+    otherwise recompute the pool inside each consumer's fusion (a batch norm's two reductions and its
+    normalisation, and the pool's backward, read the 4x larger input each).
     Not ``jnp.max``, whose gradient is the mask ``x == max(x)``: where XLA CPU computes ``x`` in two
     fusions with different rounding that mask misses and gradient entries vanish (tests/test_models.py
     checks jit against eager). Measured: pool + batch norm forward and backward at the SoNNET's branch-2
@@ -63,14 +64,18 @@ def _phases(x, p):
     return [x[:, i : ho * p : p, j : wo * p : p, :] for i in range(p) for j in range(p)]
 
 
-def _maxpool_fwd(x, p):
+def _pool_and_index(x, p):
     ph = _phases(x, p)
     m, idx = ph[0], jnp.zeros(ph[0].shape, jnp.int8 if p * p < 128 else jnp.int32)
     for k, v in enumerate(ph[1:], 1):
         later = (v > m) | (jnp.isnan(v) & ~jnp.isnan(m))  # a later element wins only if strictly larger
         m = jnp.where(later, v, m)
         idx = jnp.where(later, jnp.asarray(k, idx.dtype), idx)
-    m, idx = jax.lax.optimization_barrier((m, idx))
+    return m, idx
+
+
+def _maxpool_fwd(x, p):
+    m, idx = opaque.barrier(_pool_and_index(x, p))  # (differentiated only: inference graphs hold no native call)
     return m, (idx, x.shape)
 
 
@@ -84,7 +89,7 @@ def _maxpool_bwd(p, res, g):
 
 @partial(jax.custom_vjp, nondiff_argnums=(1,))
 def _maxpool(x, p):
-    return _maxpool_fwd(x, p)[0]
+    return _pool_and_index(x, p)[0]
 
 
 _maxpool.defvjp(_maxpool_fwd, _maxpool_bwd)

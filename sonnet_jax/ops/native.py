@@ -1,10 +1,11 @@
 """The native convolution library: its build, its cache and loading it (``sonnet-jax env --build``).
 
-Two translation units of XLA FFI handlers: ``_onednn_conv.cc`` (oneDNN's convolutions, with the
-backward passes as per-tap GEMMs of ``_conv_gemm.h`` where those are faster) and
-``_winograd_ffi.cc`` (the native Winograd kernels of ``_winograd.h`` / ``_winograd_simd.h``, which
-need no oneDNN); ``_native_common.h`` holds what both share: the FFI geometry, the exception guard,
-the scratch allocation and the OpenMP thread budget. Both are compiled into one library against
+Translation units of XLA FFI handlers (``UNITS``): ``_onednn_conv.cc`` (oneDNN's convolutions, with the
+backward passes as per-tap GEMMs of ``_conv_gemm.h`` where those are faster), ``_winograd_ffi.cc`` (the
+native Winograd kernels of ``_winograd.h`` / ``_winograd_simd.h``), ``_bn_relu.cc`` (the fused batch norm,
+sonnet_jax/ops/bnrelu.py) and ``_opaque.cc`` (the opaque identity, sonnet_jax/ops/opaque.py), the last three
+needing no oneDNN; ``_native_common.h`` holds what they share: the FFI geometry, the exception guard,
+the scratch allocation and the OpenMP thread budget. All are compiled into one library against
 jaxlib's FFI headers and the oneDNN wheel (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp``
 + ``onednn-devel-cpu-gomp``); where oneDNN's headers and library are not found, the library holds
 the Winograd kernels alone (:func:`loaded` without :func:`available`). It is built when asked
@@ -37,7 +38,8 @@ import jax
 
 _HERE = Path(__file__).parent
 # the translation units: oneDNN's convolutions, and the native Winograd kernels (which need no oneDNN)
-UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc", _HERE / "_bn_relu.cc")  # + the fused batch norm
+UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc", _HERE / "_bn_relu.cc", _HERE / "_opaque.cc")  # + the fused
+# batch norm and the opaque identity
 WINOGRAD_UNIT = UNITS[1]
 NO_ONEDNN_UNITS = UNITS[1:]  # all that is built where oneDNN's headers and library are not found
 HEADERS = ("_native_common.h", "_conv_gemm.h", "_winograd.h", "_winograd_simd.h", "_bn_relu_simd.h")
@@ -54,6 +56,7 @@ TARGETS = {
     "bnrelu_fwd": "sonnet_bnrelu_fwd",
     "bnrelu_apply": "sonnet_bnrelu_apply",
     "bnrelu_bwd": "sonnet_bnrelu_bwd",
+    "opaque": "sonnet_opaque",
 }
 _SYMBOLS = {
     "fwd": "SonnetConvFwd",
@@ -67,6 +70,7 @@ _SYMBOLS = {
     "bnrelu_fwd": "SonnetBnReluFwd",
     "bnrelu_apply": "SonnetBnReluApply",
     "bnrelu_bwd": "SonnetBnReluBwd",
+    "opaque": "SonnetOpaque",
 }
 INSTALL_HINT = (
     "pip install 'sonnet-jax[onednn]' (the onednn-cpu-gomp and onednn-devel-cpu-gomp wheels) and a C++ compiler (g++)"
@@ -298,7 +302,7 @@ def _load():
             lib = ctypes.CDLL(str(path))
             has_onednn = hasattr(lib, "sonnet_onednn_version")  # else the Winograd kernels alone
             for key, sym in _SYMBOLS.items():
-                if has_onednn or key.startswith(("wino_", "bnrelu_")):
+                if has_onednn or key.startswith(("wino_", "bnrelu_", "opaque")):
                     jax.ffi.register_ffi_target(TARGETS[key], jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
             lib.sonnet_winograd_isa_calls.restype = ctypes.c_long
             lib.sonnet_fma_peak_gflops.restype = ctypes.c_double
