@@ -33,6 +33,7 @@ tile F(M x M, 3x3) (SONNET_JAX_WINOGRAD_TILE, read when the conv is traced; ``--
 (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0), ``IMPL[-ISA]-bnpass`` keeps the fused batch norm's own
 statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV_BN=0), ``IMPL[-ISA]-xlasum``
 gives each fused batch norm one output for all its consumers, whose gradients XLA then sums (SONNET_JAX_BN_PER_USE=0),
+``IMPL[-ISA]-xlabarrier`` gives the max pools XLA's optimization barrier instead of the opaque one (SONNET_JAX_OPAQUE=0),
 ``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
 backward as two calls, one per gradient, instead of one (SONNET_JAX_WINOGRAD_FUSED_BWD=0); the rounds rotate
 which row goes first.
@@ -93,6 +94,7 @@ XLA_BN = "xlabn"  # a label "IMPL[-ISA]-xlabn": XLA's batch norm instead of the 
 BN_PASS = "bnpass"  # "IMPL[-ISA]-bnpass": the batch norm's statistics pass kept (SONNET_JAX_FUSED_CONV_BN=0)
 SEP_BWD = "sepbwd"  # "IMPL[-ISA]-sepbwd": the Winograd backward as two calls (SONNET_JAX_WINOGRAD_FUSED_BWD=0)
 XLA_SUM = "xlasum"  # "IMPL[-ISA]-xlasum": a shared block output's gradients summed by XLA (SONNET_JAX_BN_PER_USE=0)
+XLA_BARRIER = "xlabarrier"  # "IMPL[-ISA]-xlabarrier": the pools' XLA optimization barrier (SONNET_JAX_OPAQUE=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
@@ -101,11 +103,13 @@ def _impl_of(label: str) -> tuple[str, dict]:
     read by the library at each call, so one compiled step serves both), a last suffix ``-xlabn``
     SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm) or ``-bnpass``
     SONNET_JAX_FUSED_CONV_BN=0 (the fused batch norm makes its own statistics pass) or ``-xlasum``
-    SONNET_JAX_BN_PER_USE=0 (one output of the fused batch norm for all its consumers), a suffix ``-sepbwd``
+    SONNET_JAX_BN_PER_USE=0 (one output of the fused batch norm for all its consumers) or ``-xlabarrier``
+    SONNET_JAX_OPAQUE=0 (the max pools' optimization barrier, which XLA's CPU pipeline drops), a suffix ``-sepbwd``
     before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read when traced), a
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
     from sonnet_jax.ops.bnrelu import FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
+    from sonnet_jax.ops.opaque import OPAQUE_ENV
     from sonnet_jax.ops.onednn import (
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
@@ -124,6 +128,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
         env[FUSED_CONV_BN_ENV], label = "0", base
     elif base and last == XLA_SUM:
         env[PER_USE_ENV], label = "0", base
+    elif base and last == XLA_BARRIER:
+        env[OPAQUE_ENV], label = "0", base
     base, _, last = label.rpartition("-")
     if base and last == SEP_BWD:
         env[WINOGRAD_FUSED_BWD_ENV], label = "0", base

@@ -589,7 +589,8 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     """bench_winograd's step row ``winograd_native-xlabn`` compiles the paper step with XLA's batch norm,
     ``winograd_native`` with the fused one (the statistics from the Winograd forward, the shared outputs one per
     use), ``winograd_native-bnpass`` with the fused one's own statistics pass, ``winograd_native-xlasum`` with one
-    output per block; they count their page faults and CPU time per step."""
+    output per block, ``winograd_native-xlabarrier`` without the pools' opaque barriers; they count their page faults
+    and CPU time per step."""
     from benchmarks import bench_winograd as BW
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.spec import FeatureSpec
@@ -597,7 +598,8 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     _needs_winograd()
     cfg = model_config("triplet-sonnet", "paper", w=1.0)
     texts = {}
-    for label in ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass", "winograd_native-xlasum"):
+    labels = ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass", "winograd_native-xlasum")
+    for label in labels + ("winograd_native-xlabarrier",):
         impl, env = BW._impl_of(label)
         _, _, compiled = BW._with_env(lambda impl=impl: BW.prepare_step(cfg, FeatureSpec(), 1, impl), env)()
         texts[label] = compiled.as_text()
@@ -608,6 +610,9 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     uses = lambda text: sorted(re.findall(r"cotangents = (\d)", text))  # noqa: E731
     assert uses(texts["winograd_native"]) == ["1"] * 3 + ["2"] * 4 + ["3"] * 2
     assert uses(texts["winograd_native-xlasum"]) == ["1"] * 9  # one output per block: XLA sums the gradients
+    # the pools of >= 16 channels (conv_ar's, b3's, conv_cr's and bn_cr1's at w = 1) store their indices once
+    assert texts["winograd_native"].count('custom_call_target="sonnet_opaque"') == 4
+    assert "sonnet_opaque" not in texts["winograd_native-xlabarrier"]
     assert "sonnet_bnrelu" not in texts["winograd_native-avx2-xlabn"]
     assert 'custom_call_target="sonnet_winograd_fwd"' in texts["winograd_native-avx2-xlabn"]
     faults = {}
