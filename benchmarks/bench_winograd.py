@@ -33,7 +33,7 @@ tile F(M x M, 3x3) (SONNET_JAX_WINOGRAD_TILE, read when the conv is traced; ``--
 (sonnet_jax/ops/bnrelu.py, SONNET_JAX_FUSED_BN=0), ``IMPL[-ISA]-bnpass`` keeps the fused batch norm's own
 statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV_BN=0), ``IMPL[-ISA]-xlasum``
 gives each fused batch norm one output for all its consumers, whose gradients XLA then sums (SONNET_JAX_BN_PER_USE=0),
-``IMPL[-ISA]-xlabarrier`` gives the max pools XLA's optimization barrier instead of the opaque one (SONNET_JAX_OPAQUE=0),
+``IMPL[-ISA]-xlabarrier`` gives the max pools XLA's optimization barrier, not the opaque one (SONNET_JAX_OPAQUE=0),
 ``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
 backward as two calls, one per gradient, instead of one (SONNET_JAX_WINOGRAD_FUSED_BWD=0); the rounds rotate
 which row goes first.
@@ -109,7 +109,6 @@ def _impl_of(label: str) -> tuple[str, dict]:
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
     from sonnet_jax.ops.bnrelu import FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
-    from sonnet_jax.ops.opaque import OPAQUE_ENV
     from sonnet_jax.ops.onednn import (
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
@@ -117,6 +116,7 @@ def _impl_of(label: str) -> tuple[str, dict]:
         WINOGRAD_TB_ENV,
         WINOGRAD_TILE_ENV,
     )
+    from sonnet_jax.ops.opaque import OPAQUE_ENV
 
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}

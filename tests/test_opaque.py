@@ -59,7 +59,8 @@ def _pool_grad_hlo():
 def _fusions_reading_the_input(hlo: str) -> list[str]:
     """The fusions of the program's entry that take its parameter (the pool's input) as an operand."""
     param = re.search(r"%(\S+) = f32\[4,12,10,16\]\{[^}]*\} parameter\(0\)", hlo.split("ENTRY")[1]).group(1)
-    return [ln for ln in hlo.split("ENTRY")[1].splitlines() if " fusion(" in ln and f"%{param}" in ln.split("fusion(")[1]]
+    entry = hlo.split("ENTRY")[1].splitlines()
+    return [ln for ln in entry if " fusion(" in ln and f"%{param}" in ln.split("fusion(")[1]]
 
 
 @needs_native

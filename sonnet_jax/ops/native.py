@@ -37,9 +37,9 @@ from pathlib import Path
 import jax
 
 _HERE = Path(__file__).parent
-# the translation units: oneDNN's convolutions, and the native Winograd kernels (which need no oneDNN)
-UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc", _HERE / "_bn_relu.cc", _HERE / "_opaque.cc")  # + the fused
-# batch norm and the opaque identity
+# the translation units: oneDNN's convolutions; the native Winograd kernels, the fused batch norm and the opaque
+# identity (which need no oneDNN)
+UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc", _HERE / "_bn_relu.cc", _HERE / "_opaque.cc")
 WINOGRAD_UNIT = UNITS[1]
 NO_ONEDNN_UNITS = UNITS[1:]  # all that is built where oneDNN's headers and library are not found
 HEADERS = ("_native_common.h", "_conv_gemm.h", "_winograd.h", "_winograd_simd.h", "_bn_relu_simd.h")
