@@ -34,6 +34,7 @@ tile F(M x M, 3x3) (SONNET_JAX_WINOGRAD_TILE, read when the conv is traced; ``--
 statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV_BN=0), ``IMPL[-ISA]-xlasum``
 gives each fused batch norm one output for all its consumers, whose gradients XLA then sums (SONNET_JAX_BN_PER_USE=0),
 ``IMPL[-ISA]-xlabarrier`` gives the max pools XLA's optimization barrier, not the opaque one (SONNET_JAX_OPAQUE=0),
+``IMPL[-ISA]-dnnconv1`` runs each branch's one-channel first conv as the impl picks (SONNET_JAX_NATIVE_CONV1=0),
 ``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
 backward as two calls, one per gradient, instead of one (SONNET_JAX_WINOGRAD_FUSED_BWD=0); the rounds rotate
 which row goes first.
@@ -95,6 +96,7 @@ BN_PASS = "bnpass"  # "IMPL[-ISA]-bnpass": the batch norm's statistics pass kept
 SEP_BWD = "sepbwd"  # "IMPL[-ISA]-sepbwd": the Winograd backward as two calls (SONNET_JAX_WINOGRAD_FUSED_BWD=0)
 XLA_SUM = "xlasum"  # "IMPL[-ISA]-xlasum": a shared block output's gradients summed by XLA (SONNET_JAX_BN_PER_USE=0)
 XLA_BARRIER = "xlabarrier"  # "IMPL[-ISA]-xlabarrier": the pools' XLA optimization barrier (SONNET_JAX_OPAQUE=0)
+DNN_CONV1 = "dnnconv1"  # "IMPL[-ISA]-dnnconv1": a branch's first conv by the conv impl (SONNET_JAX_NATIVE_CONV1=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
@@ -104,11 +106,12 @@ def _impl_of(label: str) -> tuple[str, dict]:
     SONNET_JAX_FUSED_BN=0 (read when the step is traced: the step keeps XLA's batch norm) or ``-bnpass``
     SONNET_JAX_FUSED_CONV_BN=0 (the fused batch norm makes its own statistics pass) or ``-xlasum``
     SONNET_JAX_BN_PER_USE=0 (one output of the fused batch norm for all its consumers) or ``-xlabarrier``
-    SONNET_JAX_OPAQUE=0 (the max pools' optimization barrier, which XLA's CPU pipeline drops), a suffix ``-sepbwd``
+    SONNET_JAX_OPAQUE=0 (the max pools' optimization barrier, which XLA's CPU pipeline drops) or ``-dnnconv1``
+    SONNET_JAX_NATIVE_CONV1=0 (a branch's one-channel first conv as the impl runs it), a suffix ``-sepbwd``
     before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read when traced), a
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
-    from sonnet_jax.ops.bnrelu import FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
+    from sonnet_jax.ops.bnrelu import CONV1_ENV, FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
     from sonnet_jax.ops.onednn import (
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
@@ -130,6 +133,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
         env[PER_USE_ENV], label = "0", base
     elif base and last == XLA_BARRIER:
         env[OPAQUE_ENV], label = "0", base
+    elif base and last == DNN_CONV1:
+        env[CONV1_ENV], label = "0", base
     base, _, last = label.rpartition("-")
     if base and last == SEP_BWD:
         env[WINOGRAD_FUSED_BWD_ENV], label = "0", base

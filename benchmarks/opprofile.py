@@ -65,6 +65,8 @@ def category(op: dict) -> str:
         return f"3x3 conv, native Winograd: {_WINO_PASS.get(t[len('sonnet_winograd_') :], t)}"
     if t.startswith("sonnet_bnrelu_"):
         return "batch norm + ReLU, native fused (sonnet_jax/ops/bnrelu.py)"
+    if t.startswith("sonnet_conv1_"):
+        return "1-channel 3x3 conv (a branch's first), native: forward with statistics, backward"
     if t.startswith("sonnet_onednn_conv_"):
         return "other convs (1-channel, strided, 1x1), oneDNN"
     if oc == "convolution":

@@ -166,6 +166,109 @@ def test_avx2_and_avx512_kernels_agree(monkeypatch):
         _close(a, c, rtol=1e-5, atol=1e-6)
 
 
+def _conv1_ref(x, k, b, g, be):
+    """lax's 3x3 "same" conv (fp32, highest precision), then flax's BN(ReLU(y + b)) in training mode: (out, mean,
+    var) of the batch."""
+    y = jax.lax.conv_general_dilated(
+        x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"), precision="highest"
+    )
+    out, mean, var = _flax(y + b, g, be, momentum=0.0)
+    return out, mean, var
+
+
+def _conv1_data(shape, c, seed):
+    rng = np.random.default_rng(seed)
+    f32 = jnp.float32
+    x = jnp.asarray(rng.normal(size=shape), f32)
+    k = jnp.asarray(0.5 * rng.normal(size=shape[:-4] + (3, 3, 1, c)), f32)
+    b, g, be = (jnp.asarray(v * rng.normal(size=shape[:-4] + (c,)) + m, f32) for v, m in ((0.2, 0), (0.2, 1), (0.1, 0)))
+    ct = jnp.asarray(rng.normal(size=shape[:-1] + (c,)), f32)
+    return x, k, b, g, be, ct
+
+
+@needs_native
+@pytest.mark.parametrize("c", [16, 32, 64, 48])  # 48: the plain kernels (not 1, 2, 4 or 8 vectors)
+@pytest.mark.parametrize("isa", ["auto", "avx2"])
+def test_native_first_conv_matches_lax_and_flax(monkeypatch, c, isa):
+    """conv1_bn_relu (one input channel, 3x3 "same"): output, batch statistics and all five gradients against lax's
+    conv and flax's batch norm, on each kernel ISA; one forward and one backward call."""
+    if isa == "avx2" and "avx2" not in _FLAGS:
+        pytest.skip("the CPU lacks AVX2")
+    monkeypatch.setenv("SONNET_JAX_WINOGRAD_ISA", isa)
+    x, k, b, g, be, ct = _conv1_data((3, 9, 17, 1), c, seed=c)
+    want = "plain" if c == 48 else "avx2" if isa == "avx2" or "avx512f" not in _FLAGS else "avx512"
+    before = bnrelu.conv1_isa_calls()[want]
+    out, mean, var = bnrelu.conv1_bn_relu(x, k, b, g, be, BN_EPS)
+    ours = jax.grad(lambda *a: jnp.vdot(bnrelu.conv1_bn_relu(*a, BN_EPS)[0], ct), (0, 1, 2, 3, 4))(x, k, b, g, be)
+    jax.block_until_ready((out, ours))
+    assert bnrelu.conv1_isa_calls()[want] - before == 3  # forward; the gradient's forward and backward
+    ref, rmean, rvar = _conv1_ref(x, k, b, g, be)
+    _close(out, ref)
+    _close(mean, rmean)
+    _close(var, rvar)
+    theirs = jax.grad(lambda *a: jnp.vdot(_conv1_ref(*a)[0], ct), (0, 1, 2, 3, 4))(x, k, b, g, be)
+    for o, t in zip(ours, theirs):
+        _close(o, t, rtol=1e-4, atol=1e-5)
+
+
+@needs_native
+def test_native_first_conv_of_vmapped_folds_in_one_call_and_the_same_bits_on_any_thread_count(monkeypatch):
+    """Folds (vmapped) are one call per pass, each with its own statistics; the output and the statistics do not
+    depend on how many threads ran (each row's sums added in row order), the gradients only to rounding (the batch
+    norm's backward sums per thread)."""
+    x, k, b, g, be, ct = _conv1_data((3, 2, 7, 13, 1), 32, seed=4)
+
+    def f(x, k, b, g, be, ct):
+        out, mean, var = bnrelu.conv1_bn_relu(x, k, b, g, be, BN_EPS, uses=2)
+        return jnp.vdot(out[0], ct) + jnp.vdot(out[1], ct), (out[0], mean, var)
+
+    fn = jax.jit(jax.vmap(jax.value_and_grad(f, (0, 1), has_aux=True)))
+    res = {}
+    for threads in ("2", "1"):
+        monkeypatch.setenv("SONNET_JAX_NATIVE_THREADS", threads)
+        before = sum(bnrelu.conv1_isa_calls().values())
+        res[threads] = jax.block_until_ready(fn(x, k, b, g, be, ct))
+        assert sum(bnrelu.conv1_isa_calls().values()) - before == 2
+    ((_, (out, mean, var)), (dx, dk)) = res["2"]
+    ((_, (out1, mean1, var1)), (dx1, dk1)) = res["1"]
+    for a, c in ((out, out1), (mean, mean1), (var, var1)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    _close(dx, dx1, rtol=1e-5, atol=1e-6)
+    _close(dk, dk1, rtol=1e-5, atol=1e-6)
+    for i in range(3):
+        ref, rmean, rvar = _conv1_ref(x[i], k[i], b[i], g[i], be[i])
+        _close(out[i], ref)
+        _close(mean[i], rmean)
+        _close(var[i], rvar)
+        rdx, rdk = jax.grad(lambda x, k: 2 * jnp.vdot(_conv1_ref(x, k, b[i], g[i], be[i])[0], ct[i]), (0, 1))(
+            x[i], k[i]
+        )
+        _close(dx[i], rdx, rtol=1e-4, atol=1e-5)
+        _close(dk[i], rdk, rtol=1e-4, atol=1e-5)
+
+
+@needs_native
+def test_native_first_conv_refuses_what_it_does_not_take(monkeypatch):
+    x, k, b, g, be, _ = _conv1_data((2, 5, 6, 1), 32, seed=1)
+    with pytest.raises(ValueError, match="conv1_bn_relu takes"):
+        bnrelu.conv1_bn_relu(jnp.ones((2, 5, 6, 2)), jnp.ones((3, 3, 2, 32)), b, g, be, BN_EPS)
+    with pytest.raises(ValueError, match="conv1_bn_relu takes"):
+        bnrelu.conv1_bn_relu(x, jnp.ones((3, 3, 1, 24)), jnp.ones(24), jnp.ones(24), jnp.ones(24), BN_EPS)
+    with pytest.raises(ValueError, match="output channels"):
+        bnrelu.conv1_bn_relu(x, k, b[:16], g, be, BN_EPS)
+    # the C++ handler refuses a kernel that is not (3, 3, 1, C)
+    bad = jax.ffi.ffi_call(
+        "sonnet_conv1_fwd_stats",
+        (jax.ShapeDtypeStruct((2, 5, 6, 32), jnp.float32),) + (jax.ShapeDtypeStruct((32,), jnp.float32),) * 2,
+    )
+    with pytest.raises(Exception, match="conv1: the kernel must be"):
+        jax.block_until_ready(bad(x, jnp.ones((3, 3, 2, 32)), b))
+    monkeypatch.setenv(bnrelu.CONV1_ENV, "0")
+    assert not bnrelu.conv1_applies(x.shape, k.shape)
+    with pytest.raises(ValueError, match="SONNET_JAX_NATIVE_CONV1 is 0"):
+        bnrelu.conv1_bn_relu(x, k, b, g, be, BN_EPS)
+
+
 def test_refused_where_the_library_is_off(monkeypatch):
     monkeypatch.setenv(bnrelu.FUSED_BN_ENV, "0")
     assert bnrelu.support() == (False, f"turned off by {bnrelu.FUSED_BN_ENV}=0")
@@ -475,8 +578,9 @@ def _sonnet_step(
     triplet: bool = True,
 ):
     """Loss, gradients and new batch stats of one SoNNET training step (w = 0.5: 16-channel convs),
-    with the fused batch norm on or off (and, on, the statistics summed by the Winograd forward or by the
-    batch norm's own pass: ``conv_stats``), optionally vmapped over folds; and the compiled HLO text."""
+    with the fused batch norm on or off (and, on, the statistics summed by the Winograd forward and the native
+    first conv, or by the batch norm's own pass after the first conv of oneDNN: ``conv_stats``), optionally
+    vmapped over folds; and the compiled HLO text."""
     from sonnet_jax.config import ModelConfig
     from sonnet_jax.models import sonnet
     from sonnet_jax.ops.conv import ConvSpec
@@ -484,6 +588,7 @@ def _sonnet_step(
 
     monkeypatch.setenv(bnrelu.FUSED_BN_ENV, "1" if fused else "0")
     monkeypatch.setenv(bnrelu.FUSED_CONV_BN_ENV, "1" if conv_stats else "0")
+    monkeypatch.setenv(bnrelu.CONV1_ENV, "1" if conv_stats else "0")
     cfg, spec, conv = ModelConfig(w=0.5, dropout=0.0), FeatureSpec(), ConvSpec(conv_impl)
     rng = np.random.default_rng(0)
     B = 8
@@ -522,11 +627,13 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     }
     (plain, text_plain) = _sonnet_step("winograd_native", monkeypatch, False, folds)
     text = runs["conv stats"][1]
-    # the nine full-resolution blocks: the first (one input channel: not a Winograd conv) makes its statistics
-    # pass, the other eight get theirs from the Winograd forward
-    assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 1
+    # the nine full-resolution blocks: the first (one input channel) gets its statistics from the native first
+    # conv, the other eight from the Winograd forward
+    assert "sonnet_bnrelu_fwd" not in text
+    assert text.count('custom_call_target="sonnet_conv1_fwd_stats"') == 1
+    assert text.count('custom_call_target="sonnet_conv1_bwd"') == 1
     assert text.count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
-    assert text.count('custom_call_target="sonnet_bnrelu_apply"') == 8
+    assert text.count('custom_call_target="sonnet_bnrelu_apply"') == 9
     assert text.count('custom_call_target="sonnet_bnrelu_bwd"') == 9
     # the block sums read inside the Winograd calls, forward and backward: a2, a3 alone, b2, b3, c2, c3 two
     # addends, b1 and c1 three (the 1-channel b0, c0 broadcast)
@@ -536,7 +643,8 @@ def test_sonnet_step_with_the_fused_batch_norm_matches_xla(monkeypatch, folds):
     assert sorted(re.findall(r"cotangents = (\d)", text)) == ["1"] * 3 + ["2"] * 4 + ["3"] * 2
     text = runs["bn pass"][1]
     assert text.count('custom_call_target="sonnet_bnrelu_fwd"') == 9 and "sonnet_winograd_fwd_stats" not in text
-    assert "sonnet_bnrelu" not in text_plain
+    assert "sonnet_conv1" not in text  # the first conv is oneDNN's
+    assert "sonnet_bnrelu" not in text_plain and "sonnet_conv1" not in text_plain
     (loss0, stats0), grads0 = plain
     flat = lambda t: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)])  # noqa: E731
     for (loss, stats), grads in (r[0] for r in runs.values()):
@@ -589,8 +697,8 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     """bench_winograd's step row ``winograd_native-xlabn`` compiles the paper step with XLA's batch norm,
     ``winograd_native`` with the fused one (the statistics from the Winograd forward, the shared outputs one per
     use), ``winograd_native-bnpass`` with the fused one's own statistics pass, ``winograd_native-xlasum`` with one
-    output per block, ``winograd_native-xlabarrier`` without the pools' opaque barriers; they count their page faults
-    and CPU time per step."""
+    output per block, ``winograd_native-xlabarrier`` without the pools' opaque barriers, ``winograd_native-dnnconv1``
+    with oneDNN's first conv; they count their page faults and CPU time per step."""
     from benchmarks import bench_winograd as BW
     from sonnet_jax.models.registry import model_config
     from sonnet_jax.spec import FeatureSpec
@@ -599,13 +707,17 @@ def test_bench_rows_with_and_without_the_fused_batch_norm():
     cfg = model_config("triplet-sonnet", "paper", w=1.0)
     texts = {}
     labels = ("winograd_native", "winograd_native-avx2-xlabn", "winograd_native-bnpass", "winograd_native-xlasum")
-    for label in labels + ("winograd_native-xlabarrier",):
+    for label in labels + ("winograd_native-xlabarrier", "winograd_native-dnnconv1"):
         impl, env = BW._impl_of(label)
         _, _, compiled = BW._with_env(lambda impl=impl: BW.prepare_step(cfg, FeatureSpec(), 1, impl), env)()
         texts[label] = compiled.as_text()
-    assert texts["winograd_native"].count('custom_call_target="sonnet_bnrelu_fwd"') == 1
+    assert "sonnet_bnrelu_fwd" not in texts["winograd_native"]  # the first block's statistics: the native conv's
+    assert texts["winograd_native"].count('custom_call_target="sonnet_conv1_fwd_stats"') == 1
     assert texts["winograd_native"].count('custom_call_target="sonnet_winograd_fwd_stats"') == 8
-    assert texts["winograd_native-bnpass"].count('custom_call_target="sonnet_bnrelu_fwd"') == 9
+    assert texts["winograd_native-bnpass"].count('custom_call_target="sonnet_bnrelu_fwd"') == 8
+    assert texts["winograd_native-dnnconv1"].count('custom_call_target="sonnet_bnrelu_fwd"') == 1
+    assert "sonnet_conv1" not in texts["winograd_native-dnnconv1"]
+    assert 'custom_call_target="sonnet_onednn_conv_fwd"' in texts["winograd_native-dnnconv1"]
     assert "sonnet_winograd_fwd_stats" not in texts["winograd_native-bnpass"]
     uses = lambda text: sorted(re.findall(r"cotangents = (\d)", text))  # noqa: E731
     assert uses(texts["winograd_native"]) == ["1"] * 3 + ["2"] * 4 + ["3"] * 2

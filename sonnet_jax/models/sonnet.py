@@ -208,11 +208,12 @@ def block_input(xs):
 
 
 def native_addends(xs):
-    """A block's inputs as the native fused conv's addends (x, x2, xb): its input x + x2, or (xb + x) + x2 with xb
-    the 1-channel one first, summed inside the conv (sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.
-    conv_bn_relu`) in :func:`block_input`'s order; None for other inputs (their sum is made first)."""
+    """A block's inputs as the native fused conv's addends (x, x2, xb): its input x (one channel: the native first
+    conv's), x + x2, or (xb + x) + x2 with xb the 1-channel one first, summed inside the conv (sonnet_jax/ops/
+    bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu`) in :func:`block_input`'s order; None for other inputs
+    (their sum is made first)."""
     full = [x for x in xs if x.shape[-1] != 1]
-    if len(xs) == 1 and full:
+    if len(xs) == 1:
         return xs[0], None, None
     if len(xs) == 2 and len(full) == 2:
         return xs[0], xs[1], None

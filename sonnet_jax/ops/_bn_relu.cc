@@ -125,6 +125,51 @@ inline __attribute__((always_inline)) void apply(const float* __restrict y, cons
   }
 }
 
+// The first conv's row kernels (see _bn_relu_simd.h conv1_fwd_row / conv1_bwd_row), any channel count C.
+inline void conv1_fwd_plain(const float* const* xr, int64_t wd, int64_t C, const float* k, const float* h, float* y,
+                            float* s, float* q) {
+  for (int64_t c = 0; c < C; ++c) s[c] = q[c] = 0.f;
+  for (int64_t b = 0; b < wd; ++b) {
+    float* o = y + b * C;
+    for (int64_t c = 0; c < C; ++c) o[c] = 0.f;
+    for (int t = 0; t < 9; ++t) {
+      const float xv = xr[t / 3][b + t % 3];
+      const float* kt = k + t * C;
+#pragma GCC ivdep
+      for (int64_t c = 0; c < C; ++c) o[c] += xv * kt[c];
+    }
+#pragma GCC ivdep
+    for (int64_t c = 0; c < C; ++c) {
+      const float yh = o[c] + h[c];
+      const float z = yh < 0.f ? 0.f : yh;
+      s[c] += z;
+      q[c] += z * z;
+    }
+  }
+}
+
+inline void conv1_bwd_plain(const float* const* dyr, const float* const* xr, int64_t wd, int64_t C, const float* k,
+                            float* dx, float* dk) {
+  for (int64_t c = 0; c < 9 * C; ++c) dk[c] = 0.f;
+  for (int64_t b = 0; b < wd; ++b) {
+    float acc = 0.f;
+    for (int t = 0; t < 9; ++t) {
+      const float* row = dyr[t / 3];
+      const int64_t col = b - t % 3 + 1;
+      if (!row || col < 0 || col >= wd) continue;
+      for (int64_t c = 0; c < C; ++c) acc += row[col * C + c] * k[t * C + c];
+    }
+    dx[b] = acc;
+    const float* g = dyr[1] + b * C;
+    for (int t = 0; t < 9; ++t) {
+      const float xv = xr[t / 3][b + t % 3];
+      float* d = dk + t * C;
+#pragma GCC ivdep
+      for (int64_t c = 0; c < C; ++c) d[c] += xv * g[c];
+    }
+  }
+}
+
 // One ISA's per-thread kernels (rows [r0, r1) of one group): the sums (forward: z, z^2; backward:
 // dout, dout z) and the elementwise pass. Compiled per target below; the OpenMP regions that call
 // them are target-independent code (GCC outlines a parallel region before inlining, so a region
@@ -132,9 +177,13 @@ inline __attribute__((always_inline)) void apply(const float* __restrict y, cons
 using SumsFn = void (*)(const float*, const Dout&, const float*, int64_t, int64_t, int64_t, double*, double*, double*);
 using ApplyFn = void (*)(const float*, const float*, const float*, float*, int64_t, int64_t, int64_t, const float*,
                          const float*, const float*);
+using Conv1FwdFn = void (*)(const float* const*, int64_t, int64_t, const float*, const float*, float*, float*, float*);
+using Conv1BwdFn = void (*)(const float* const*, const float* const*, int64_t, int64_t, const float*, float*, float*);
 struct Kernels {
   SumsFn sums_fwd, sums_bwd;
   ApplyFn apply_fwd, apply_bwd;
+  Conv1FwdFn conv1_fwd;
+  Conv1BwdFn conv1_bwd;
 };
 
 #define BNRELU_DISPATCH(FN, BWD, ...)                  \
@@ -162,7 +211,8 @@ struct Kernels {
                              int64_t C, const float* a, const float* b, const float* k) {                      \
     BNRELU_DISPATCH(apply, true, y, d, h, o, r0, r1, C, a, b, k)                                               \
   }                                                                                                            \
-  const Kernels kernels_##NAME{sums_fwd_##NAME, sums_bwd_##NAME, apply_fwd_##NAME, apply_bwd_##NAME};
+  const Kernels kernels_##NAME{sums_fwd_##NAME, sums_bwd_##NAME, apply_fwd_##NAME, apply_bwd_##NAME, conv1_fwd_plain, \
+                              conv1_bwd_plain};
 
 BNRELU_VARIANT(plain, )  // any channel count, any CPU: vectorised by the compiler for the baseline ISA
 }  // namespace bnrelu
@@ -187,8 +237,10 @@ BNRELU_VARIANT(plain, )  // any channel count, any CPU: vectorised by the compil
 #pragma GCC pop_options
 
 namespace bnrelu {
-const Kernels kernels_avx512{avx512::sums_c<false>, avx512::sums_c<true>, avx512::apply_c<false>, avx512::apply_c<true>};
-const Kernels kernels_avx2{avx2::sums_c<false>, avx2::sums_c<true>, avx2::apply_c<false>, avx2::apply_c<true>};
+const Kernels kernels_avx512{avx512::sums_c<false>, avx512::sums_c<true>, avx512::apply_c<false>,
+                             avx512::apply_c<true>,  avx512::conv1_fwd_c,  avx512::conv1_bwd_c};
+const Kernels kernels_avx2{avx2::sums_c<false>, avx2::sums_c<true>, avx2::apply_c<false>,
+                           avx2::apply_c<true>,  avx2::conv1_fwd_c,  avx2::conv1_bwd_c};
 }  // namespace bnrelu
 #endif
 
@@ -287,6 +339,97 @@ void bwd_group(const Kernels& K, const float* y, const float* h, const Dout& dou
     dh[c] = (float)(kk * x[c] + bz * x[C + c] + k0 * x[2 * C + c]);
   }
   apply_all(K.apply_bwd, y, dout.k > 1 ? dy : dout.d[0], h, dy, R, C, a.data(), b.data(), k.data());  // (in place)
+}
+
+// The first conv (conv1): 3x3, one input channel, "same" (zero padding 1), stride 1, of one group: x (N, H, W),
+// k (3, 3, C) HWIO, y (N, H, W, C); the fused batch norm of its output follows (Conv1FwdStats, then Apply).
+struct Conv1 {
+  int64_t n, h, w, c;
+};
+
+// Rows `rows` of the zero-padded input around image row r (r - 1, r, r + 1), each w + 2 long.
+inline void conv1_padded_rows(const Conv1& g, const float* x, int64_t r, float* buf, const float* out[3]) {
+  const int64_t img = r / g.h, hr = r % g.h;
+  for (int i = 0; i < 3; ++i) {
+    float* row = buf + i * (g.w + 2);
+    const int64_t src = hr + i - 1;
+    row[0] = row[g.w + 1] = 0.f;
+    if (src < 0 || src >= g.h)
+      std::fill(row + 1, row + g.w + 1, 0.f);
+    else
+      std::memcpy(row + 1, x + (img * g.h + src) * g.w, g.w * sizeof(float));
+    out[i] = row;
+  }
+}
+
+// y and the batch statistics (mean, var: sonnet::bn_moments) of z = max(y + h, 0): each image row's fp32 sums are
+// kept in double and added in row order, so that the statistics do not depend on the threads.
+void conv1_fwd_group(const Kernels& K, const Conv1& g, const float* x, const float* k, const float* h, float* y,
+                     float* mean, float* var) {
+  const int64_t R = g.n * g.h, C = g.c;
+  sonnet::Scratch sc;
+  sc.check((size_t)R * 4 * C);  // the rows' sums, in doubles
+  std::vector<double> rows((size_t)R * 2 * C);
+  {
+    sonnet::Team team(std::max<int64_t>(1, R / 8));
+    std::vector<float> bufs = sc.floats((size_t)team.size() * (3 * (g.w + 2) + 2 * C));
+#pragma omp parallel num_threads(team.size())
+    {
+      int64_t r0, r1;
+      split(R, omp_get_thread_num(), omp_get_num_threads(), &r0, &r1);
+      float* buf = bufs.data() + (size_t)omp_get_thread_num() * (3 * (g.w + 2) + 2 * C);
+      float *s = buf + 3 * (g.w + 2), *q = s + C;
+      const float* xr[3];
+      for (int64_t r = r0; r < r1; ++r) {
+        conv1_padded_rows(g, x, r, buf, xr);
+        K.conv1_fwd(xr, g.w, C, k, h, y + r * g.w * C, s, q);
+        double* d = rows.data() + (size_t)r * 2 * C;
+        for (int64_t c = 0; c < C; ++c) d[c] = s[c], d[C + c] = q[c];
+      }
+    }
+  }
+  for (int64_t c = 0; c < C; ++c) {
+    double ss = 0.0, qq = 0.0;
+    for (int64_t r = 0; r < R; ++r) ss += rows[(size_t)r * 2 * C + c], qq += rows[(size_t)r * 2 * C + C + c];
+    sonnet::bn_moments(ss, qq, R * g.w, mean + c, var + c);
+  }
+}
+
+// dx (N, H, W) and dk (3, 3, C) from dy (N, H, W, C), in one pass over dy: each image row's fp32 kernel-gradient
+// sums are added in double per thread, the threads' in thread order.
+void conv1_bwd_group(const Kernels& K, const Conv1& g, const float* x, const float* k, const float* dy, float* dx,
+                     float* dk) {
+  const int64_t R = g.n * g.h, C = g.c;
+  sonnet::Scratch sc;
+  sonnet::Team team(std::max<int64_t>(1, R / 8));
+  const int nt = team.size();
+  std::vector<float> bufs = sc.floats((size_t)nt * (3 * (g.w + 2) + 9 * C));
+  sc.check((size_t)nt * 18 * C);
+  std::vector<double> acc((size_t)nt * 9 * C, 0.0);
+#pragma omp parallel num_threads(nt)
+  {
+    const int t = omp_get_thread_num();
+    int64_t r0, r1;
+    split(R, t, omp_get_num_threads(), &r0, &r1);
+    float* buf = bufs.data() + (size_t)t * (3 * (g.w + 2) + 9 * C);
+    float* part = buf + 3 * (g.w + 2);
+    double* mine = acc.data() + (size_t)t * 9 * C;
+    const float* xr[3];
+    const int64_t row = g.w * C;
+    for (int64_t r = r0; r < r1; ++r) {
+      conv1_padded_rows(g, x, r, buf, xr);
+      const int64_t hr = r % g.h;
+      const float* dyr[3] = {hr + 1 < g.h ? dy + (r + 1) * row : nullptr, dy + r * row,
+                             hr > 0 ? dy + (r - 1) * row : nullptr};
+      K.conv1_bwd(dyr, xr, g.w, C, k, dx + r * g.w, part);
+      for (int64_t c = 0; c < 9 * C; ++c) mine[c] += part[c];
+    }
+  }
+  for (int64_t c = 0; c < 9 * C; ++c) {
+    double v = 0.0;
+    for (int i = 0; i < nt; ++i) v += acc[(size_t)i * 9 * C + c];
+    dk[c] = (float)v;
+  }
 }
 
 // 2: AVX-512F, 1: AVX2 + FMA, 0: neither (plain code); SONNET_JAX_WINOGRAD_ISA=avx2 stops at AVX2.
@@ -419,7 +562,89 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi
   });
 }
 
+// The first conv's groups and geometry: x (G..., N, H, W, 1), k (G..., 3, 3, 1, C), y-like (G..., N, H, W, C) and
+// per-channel p (G..., C) (or null).
+ffi::Error conv1_shape(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> kd, ffi::Span<const int64_t> yd,
+                       int64_t* G, Conv1* g) {
+  if (kd.size() < 4 || kd[kd.size() - 4] != 3 || kd[kd.size() - 3] != 3 || kd[kd.size() - 2] != 1)
+    return ffi::Error::InvalidArgument("conv1: the kernel must be (G..., 3, 3, 1, C)");
+  const size_t lead = kd.size() - 4;
+  if (xd.size() != lead + 4 || xd.back() != 1 || yd.size() != xd.size())
+    return ffi::Error::InvalidArgument("conv1: x must be (G..., N, H, W, 1) and y (G..., N, H, W, C)");
+  *G = 1;
+  for (size_t i = 0; i < lead; ++i) {
+    if (xd[i] != kd[i] || yd[i] != kd[i]) return ffi::Error::InvalidArgument("conv1: the group axes differ");
+    *G *= kd[i];
+  }
+  *g = {xd[lead], xd[lead + 1], xd[lead + 2], kd.back()};
+  for (int i = 0; i < 3; ++i)
+    if (yd[lead + i] != xd[lead + i]) return ffi::Error::InvalidArgument("conv1: y must have x's N, H and W");
+  if (yd.back() != g->c) return ffi::Error::InvalidArgument("conv1: y must have the kernel's output channels");
+  return ffi::Error::Success();
+}
+
+std::atomic<long> conv1_calls[3];
+
+// y = conv1(x, k) and the fused batch norm's mean and var of z = max(y + h, 0) per group and channel (h: the conv
+// bias), the values Fwd computes from y, without its pass over y.
+ffi::Error Conv1FwdStats(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> h,
+                         ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> mean,
+                         ffi::ResultBuffer<ffi::F32> var) {
+  return sonnet::guarded("conv1 forward", [&]() -> ffi::Error {
+    int64_t G;
+    Conv1 g;
+    if (auto e = conv1_shape(x.dimensions(), k.dimensions(), y->dimensions(), &G, &g); e.failure()) return e;
+    if (h.element_count() != G * g.c || mean->element_count() != G * g.c || var->element_count() != G * g.c)
+      return ffi::Error::InvalidArgument("conv1: the bias, mean and variance must be (G..., C)");
+    int which = isa();
+    const Kernels& K = kernels(&which, g.c);
+    conv1_calls[which]++;
+    const int64_t xs = g.n * g.h * g.w, ys = xs * g.c;
+    for (int64_t i = 0; i < G; ++i)
+      conv1_fwd_group(K, g, x.typed_data() + i * xs, k.typed_data() + i * 9 * g.c, h.typed_data() + i * g.c,
+                      y->typed_data() + i * ys, mean->typed_data() + i * g.c, var->typed_data() + i * g.c);
+    return ffi::Error::Success();
+  });
+}
+
+// dx and dk of conv1 from dL/dy, one pass over dy.
+ffi::Error Conv1Bwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> dy,
+                    ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> dk) {
+  return sonnet::guarded("conv1 backward", [&]() -> ffi::Error {
+    int64_t G;
+    Conv1 g;
+    if (auto e = conv1_shape(x.dimensions(), k.dimensions(), dy.dimensions(), &G, &g); e.failure()) return e;
+    if (dx->element_count() != x.element_count() || dk->element_count() != k.element_count())
+      return ffi::Error::InvalidArgument("conv1: dx and dk must have x's and the kernel's shapes");
+    int which = isa();
+    const Kernels& K = kernels(&which, g.c);
+    conv1_calls[which]++;
+    const int64_t xs = g.n * g.h * g.w, ys = xs * g.c;
+    for (int64_t i = 0; i < G; ++i)
+      conv1_bwd_group(K, g, x.typed_data() + i * xs, k.typed_data() + i * 9 * g.c, dy.typed_data() + i * ys,
+                      dx->typed_data() + i * xs, dk->typed_data() + i * 9 * g.c);
+    return ffi::Error::Success();
+  });
+}
+
 }  // namespace bnrelu
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConv1FwdStats, bnrelu::Conv1FwdStats,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // k
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // h
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // y
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // mean
+                                  .Ret<ffi::Buffer<ffi::F32>>());  // var
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetConv1Bwd, bnrelu::Conv1Bwd,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // k
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // dy
+                                  .Ret<ffi::Buffer<ffi::F32>>()  // dx
+                                  .Ret<ffi::Buffer<ffi::F32>>());  // dk
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluFwd, bnrelu::Fwd,
                               ffi::Ffi::Bind()
@@ -464,3 +689,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SonnetBnReluBwd, bnrelu::Bwd,
 
 // Forward and backward calls so far, per kernel ISA (2: AVX-512F, 1: AVX2 + FMA, 0: plain).
 extern "C" long sonnet_bnrelu_isa_calls(int which) { return bnrelu::calls[which < 0 || which > 2 ? 0 : which].load(); }
+
+// The first conv's forward and backward calls so far, per kernel ISA (as sonnet_bnrelu_isa_calls).
+extern "C" long sonnet_conv1_isa_calls(int which) {
+  return bnrelu::conv1_calls[which < 0 || which > 2 ? 0 : which].load();
+}

@@ -171,5 +171,105 @@ void apply_c(const float* y, const float* d, const float* h, float* o, int64_t r
 
 inline bool fits(int64_t C) { return C % W == 0 && (C / W == 1 || C / W == 2 || C / W == 4 || C / W == 8); }
 
+#if BN_W == 16
+inline float vhsum(vf v) { return _mm512_reduce_add_ps(v); }
+#else
+inline float vhsum(vf v) {
+  const __m128 a = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  const __m128 b = _mm_add_ps(a, _mm_movehl_ps(a, a));
+  return _mm_cvtss_f32(_mm_add_ss(b, _mm_movehdup_ps(b)));
+}
+#endif
+
+// The first conv (3x3, one input channel, "same": _bn_relu.cc conv1), one output row of C channels: y = sum over
+// the taps (i, j) in row-major order of xr[i][b + j] k[i, j] (xr: the zero-padded input rows above, at and below),
+// and s, q = the row's fp32 sums of z = max(y + h, 0) and z^2.
+template <int NV, bool STREAM>
+void conv1_fwd_row(const float* const* xr, int64_t wd, const float* k, const float* h, float* y, float* s, float* q) {
+  constexpr int C = NV * W;
+  vf vh[NV], as[NV], aq[NV];
+  for (int v = 0; v < NV; ++v) vh[v] = vload(h + v * W), as[v] = aq[v] = vzero();
+  for (int64_t b = 0; b < wd; ++b) {
+    vf acc[NV];
+    for (int v = 0; v < NV; ++v) acc[v] = vzero();
+    for (int t = 0; t < 9; ++t) {
+      const vf xv = vset1(xr[t / 3][b + t % 3]);
+#pragma GCC unroll 8
+      for (int v = 0; v < NV; ++v) acc[v] = vfmadd(xv, vload(k + t * C + v * W), acc[v]);
+    }
+#pragma GCC unroll 8
+    for (int v = 0; v < NV; ++v) {
+      if (STREAM)
+        vstream(y + b * C + v * W, acc[v]);
+      else
+        vstore(y + b * C + v * W, acc[v]);
+      const vf z = vmax(vzero(), vadd(acc[v], vh[v]));
+      as[v] = vadd(as[v], z);
+      aq[v] = vfmadd(z, z, aq[v]);
+    }
+  }
+  for (int v = 0; v < NV; ++v) vstore(s + v * W, as[v]), vstore(q + v * W, aq[v]);
+  if constexpr (STREAM) _mm_sfence();
+}
+
+// Its backward, one row a of dL/dy (dyr[1]; dyr[0], dyr[2]: rows a + 1 and a - 1, nullptr outside the image):
+// dx[b] = sum over the taps (i, j) of dyr[i][b - j + 1] . k[i, j] (the channels' products summed per lane, then
+// across the lanes), and dk[i, j] = the row's sum of xr[i][b + j] dyr[1][b] (fp32, stored).
+template <int NV>
+void conv1_bwd_row(const float* const* dyr, const float* const* xr, int64_t wd, const float* k, float* dx,
+                   float* dk) {
+  constexpr int C = NV * W;
+  vf dka[9][NV];
+  for (int t = 0; t < 9; ++t)
+    for (int v = 0; v < NV; ++v) dka[t][v] = vzero();
+  for (int64_t b = 0; b < wd; ++b) {
+    vf acc[NV];
+    for (int v = 0; v < NV; ++v) acc[v] = vzero();
+    for (int t = 0; t < 9; ++t) {
+      const float* row = dyr[t / 3];
+      const int64_t col = b - t % 3 + 1;
+      if (!row || col < 0 || col >= wd) continue;
+#pragma GCC unroll 8
+      for (int v = 0; v < NV; ++v) acc[v] = vfmadd(vload(row + col * C + v * W), vload(k + t * C + v * W), acc[v]);
+    }
+    vf sum = acc[0];
+    for (int v = 1; v < NV; ++v) sum = vadd(sum, acc[v]);
+    dx[b] = vhsum(sum);
+    vf g[NV];
+    for (int v = 0; v < NV; ++v) g[v] = vload(dyr[1] + b * C + v * W);
+    for (int t = 0; t < 9; ++t) {
+      const vf xv = vset1(xr[t / 3][b + t % 3]);
+#pragma GCC unroll 8
+      for (int v = 0; v < NV; ++v) dka[t][v] = vfmadd(xv, g[v], dka[t][v]);
+    }
+  }
+  for (int t = 0; t < 9; ++t)
+    for (int v = 0; v < NV; ++v) vstore(dk + t * C + v * W, dka[t][v]);
+}
+
+inline void conv1_fwd_c(const float* const* xr, int64_t wd, int64_t C, const float* k, const float* h, float* y,
+                        float* s, float* q) {
+  const bool st = streams(y, C);
+#define BN_CONV1(NV) \
+  return st ? conv1_fwd_row<NV, true>(xr, wd, k, h, y, s, q) : conv1_fwd_row<NV, false>(xr, wd, k, h, y, s, q)
+  switch (C / W) {
+    case 1: BN_CONV1(1);
+    case 2: BN_CONV1(2);
+    case 4: BN_CONV1(4);
+    case 8: BN_CONV1(8);
+  }
+#undef BN_CONV1
+}
+
+inline void conv1_bwd_c(const float* const* dyr, const float* const* xr, int64_t wd, int64_t C, const float* k,
+                        float* dx, float* dk) {
+  switch (C / W) {
+    case 1: return conv1_bwd_row<1>(dyr, xr, wd, k, dx, dk);
+    case 2: return conv1_bwd_row<2>(dyr, xr, wd, k, dx, dk);
+    case 4: return conv1_bwd_row<4>(dyr, xr, wd, k, dx, dk);
+    case 8: return conv1_bwd_row<8>(dyr, xr, wd, k, dx, dk);
+  }
+}
+
 }  // namespace BN_NS
 }  // namespace bnrelu

@@ -40,6 +40,9 @@ FUSED_BN_ENV = "SONNET_JAX_FUSED_BN"
 FUSED_CONV_BN_ENV = "SONNET_JAX_FUSED_CONV_BN"
 
 
+# 0: a branch's first conv (one input channel) runs as the conv impl picks, its batch norm making its own statistics
+# pass, instead of the native first conv with the statistics summed as it writes (conv1_bn_relu); read when traced
+CONV1_ENV = "SONNET_JAX_NATIVE_CONV1"
 # 0: a fused batch norm's output is one array for all its consumers (XLA sums their gradients) instead of one per use
 # (``uses``, summed inside the backward); read when a step is traced
 PER_USE_ENV = "SONNET_JAX_BN_PER_USE"
@@ -142,6 +145,90 @@ def _conv_bn_relu_bwd(eps, geom, out_hw, uses, res, cts):
 
 
 _conv_bn_relu.defvjp(_conv_bn_relu_fwd, _conv_bn_relu_bwd)
+
+
+def _conv1_fwd_call(x, k, h):
+    p = jax.ShapeDtypeStruct(h.shape, jnp.float32)
+    y = jax.ShapeDtypeStruct(x.shape[:-1] + k.shape[-1:], jnp.float32)
+    return jax.ffi.ffi_call(native.TARGETS["bnrelu_conv1_fwd"], (y, p, p), vmap_method="broadcast_all")(x, k, h)
+
+
+def _conv1_bwd_call(x, k, dy):
+    shapes = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(k.shape, jnp.float32))
+    return jax.ffi.ffi_call(native.TARGETS["bnrelu_conv1_bwd"], shapes, vmap_method="broadcast_all")(x, k, dy)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _conv1_bn_relu(x, k, h, gamma, beta, eps, uses):
+    return _conv1_bn_relu_fwd(x, k, h, gamma, beta, eps, uses)[0]
+
+
+def _conv1_bn_relu_fwd(x, k, h, gamma, beta, eps, uses):
+    y, mean, var = _conv1_fwd_call(x, k, h)
+    out = (_apply_call(y, h, gamma, beta, mean, var, eps),) * uses + (mean, var)
+    return out, (x, k, y, h, gamma, mean, var)
+
+
+def _conv1_bn_relu_bwd(eps, uses, res, cts):
+    x, k, y, h, gamma, mean, var = res
+    gmean, gvar = cts[uses:]
+    dy, dgamma, dbeta, dh = _bwd_call(y, h, gamma, mean, var, cts[:uses], gmean, gvar, eps)
+    dx, dk = _conv1_bwd_call(x, k, dy)
+    return dx, dk, dh, dgamma, dbeta
+
+
+_conv1_bn_relu.defvjp(_conv1_bn_relu_fwd, _conv1_bn_relu_bwd)
+
+
+def conv1_enabled() -> bool:
+    """Whether ``SONNET_JAX_NATIVE_CONV1`` leaves the native first conv on (default on)."""
+    return os.environ.get(CONV1_ENV, "1").lower() not in ("0", "false", "no", "off")
+
+
+def conv1_applies(x_shape, kernel_shape) -> bool:
+    """Whether :func:`conv1_bn_relu` takes this conv: x (N, H, W, 1), kernel (3, 3, 1, C) with C a multiple of 16,
+    the library loaded (:func:`support`) and ``SONNET_JAX_NATIVE_CONV1`` not 0 (read when a step is traced)."""
+    return (
+        conv1_enabled()
+        and support()[0]
+        and len(x_shape) == 4
+        and x_shape[-1] == 1
+        and tuple(kernel_shape[:3]) == (3, 3, 1)
+        and len(kernel_shape) == 4
+        and kernel_shape[-1] % 16 == 0
+    )
+
+
+def conv1_isa_calls() -> dict:
+    """Native first-conv calls (forward or backward, one per vmapped batch) run in this process, per kernel ISA."""
+    lib = native.lib(onednn=False)
+    lib.sonnet_conv1_isa_calls.restype = ctypes.c_long
+    return {k: int(lib.sonnet_conv1_isa_calls(i)) for i, k in ((2, "avx512"), (1, "avx2"), (0, "plain"))}
+
+
+def conv1_bn_relu(x, kernel, bias, gamma, beta, eps: float, uses: int = 1):
+    """``(out, mean, var)`` of :func:`bn_relu` ``(conv(x, kernel), gamma, beta, eps, shift=bias)`` for the SoNNET's
+    first conv of a branch: 3x3, "same", one input channel (:func:`conv1_applies`), in native code (``_bn_relu.cc``
+    conv1): the forward sums the batch statistics as it writes the conv's output, the backward computes the input
+    and the kernel gradient in one pass over dL/dy. ``uses``: as :func:`bn_relu`'s. ValueError where it does not
+    apply."""
+    uses, made = _uses(uses)
+    if not conv1_applies(jnp.shape(x), jnp.shape(kernel)):
+        why = support()[1] if not support()[0] else f"{CONV1_ENV} is 0" if not conv1_enabled() else "the shapes"
+        raise ValueError(
+            f"conv1_bn_relu takes (N, H, W, 1) x (3, 3, 1, 16k) convs with the native library; got "
+            f"{jnp.shape(x)} x {jnp.shape(kernel)} ({why})"
+        )
+    c = kernel.shape[-1:]
+    if gamma.shape != c or beta.shape != c or jnp.shape(bias) != c:
+        raise ValueError(
+            f"conv1_bn_relu takes gamma, beta and bias of the kernel's output channels {c}; got {gamma.shape}, "
+            f"{beta.shape}, {jnp.shape(bias)}"
+        )
+    f32 = jnp.float32
+    args = (jnp.asarray(x, f32), jnp.asarray(kernel, f32), jnp.asarray(bias, f32), jnp.asarray(gamma, f32))
+    res = _conv1_bn_relu(*args, jnp.asarray(beta, f32), float(eps), made)
+    return _outputs(res, uses, made)
 
 
 def conv_bn_relu_enabled() -> bool:

@@ -289,7 +289,10 @@ def conv2d(x, kernel, bias=None, *, stride=1, padding="same", dilation=1, impl="
 def conv_bn_relu_applies(x_shape, kernel_shape, impl="auto", precision="float32") -> bool:
     """Whether :func:`conv2d_bn_relu` takes this conv: a 3x3 "same" conv that :func:`conv2d` would run as a native
     Winograd one (``impl``, ``precision``, the shapes: :func:`resolve_impl`), with the fused batch norm's library
-    loaded and ``SONNET_JAX_FUSED_CONV_BN`` not 0 (bnrelu.conv_bn_relu_enabled; read when a step is traced)."""
+    loaded and ``SONNET_JAX_FUSED_CONV_BN`` not 0 (bnrelu.conv_bn_relu_enabled; read when a step is traced); or,
+    one input channel, fp32, the native first conv (bnrelu.conv1_applies: ``SONNET_JAX_NATIVE_CONV1`` not 0)."""
+    if x_shape[-1] == 1 and precision == "float32":
+        return bnrelu.conv1_applies(x_shape, kernel_shape)
     if not (bnrelu.conv_bn_relu_enabled() and bnrelu.support()[0]):
         return False
     if tuple(kernel_shape[:2]) != (3, 3) or not onednn.winograd_native_fits(kernel_shape, (1, 1), (1, 1)):
@@ -305,13 +308,18 @@ def conv2d_bn_relu(
     (:func:`conv_bn_relu_applies`): the Winograd forward sums the batch statistics as it writes the conv's output
     (sonnet_jax/ops/bnrelu.py :func:`~sonnet_jax.ops.bnrelu.conv_bn_relu`; ``x2``, ``xb``: the input as the addends
     x + x2 or (xb + x) + x2, summed where the kernels read it; ``uses``: out as that many arrays, one per consumer,
-    as :func:`~sonnet_jax.ops.bnrelu.bn_relu`'s). ValueError elsewhere."""
+    as :func:`~sonnet_jax.ops.bnrelu.bn_relu`'s). A one-channel x (a branch's first block) runs as the native
+    first conv instead (:func:`~sonnet_jax.ops.bnrelu.conv1_bn_relu`, no addends). ValueError elsewhere."""
     if not conv_bn_relu_applies(x.shape, kernel.shape, impl, precision):
         raise ValueError(
             f"conv2d_bn_relu takes 3x3 'same' convs that run as native Winograd ones; not {x.shape} * "
             f"{kernel.shape} with impl {impl!r}, precision {precision!r} here"
         )
     _check(x, kernel, (1, 1), "same", (1, 1))
+    if x.shape[-1] == 1:
+        if x2 is not None or xb is not None:
+            raise ValueError("conv2d_bn_relu of a one-channel input (the native first conv) takes no addends")
+        return bnrelu.conv1_bn_relu(x, kernel, bias, gamma, beta, eps, uses=uses)
     _record(impl, "winograd_native", (x.shape, kernel.shape, (1, 1), (1, 1), precision))
     pads = _conv_pads(x.shape, 3, 3, 1, 1, "same")
     return bnrelu.conv_bn_relu(x, kernel, bias, gamma, beta, eps, pads, x.shape[-3:-1], x2=x2, xb=xb, uses=uses)

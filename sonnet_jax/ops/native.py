@@ -56,6 +56,8 @@ TARGETS = {
     "bnrelu_fwd": "sonnet_bnrelu_fwd",
     "bnrelu_apply": "sonnet_bnrelu_apply",
     "bnrelu_bwd": "sonnet_bnrelu_bwd",
+    "bnrelu_conv1_fwd": "sonnet_conv1_fwd_stats",
+    "bnrelu_conv1_bwd": "sonnet_conv1_bwd",
     "opaque": "sonnet_opaque",
 }
 _SYMBOLS = {
@@ -70,6 +72,8 @@ _SYMBOLS = {
     "bnrelu_fwd": "SonnetBnReluFwd",
     "bnrelu_apply": "SonnetBnReluApply",
     "bnrelu_bwd": "SonnetBnReluBwd",
+    "bnrelu_conv1_fwd": "SonnetConv1FwdStats",
+    "bnrelu_conv1_bwd": "SonnetConv1Bwd",
     "opaque": "SonnetOpaque",
 }
 INSTALL_HINT = (
