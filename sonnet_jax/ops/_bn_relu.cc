@@ -149,7 +149,7 @@ inline void conv1_fwd_plain(const float* const* xr, int64_t wd, int64_t C, const
 }
 
 inline void conv1_bwd_plain(const float* const* dyr, const float* const* xr, int64_t wd, int64_t C, const float* k,
-                            float* dx, float* dk) {
+                            float* dx, float* dk, const float*) {
   for (int64_t c = 0; c < 9 * C; ++c) dk[c] = 0.f;
   for (int64_t b = 0; b < wd; ++b) {
     float acc = 0.f;
@@ -178,7 +178,8 @@ using SumsFn = void (*)(const float*, const Dout&, const float*, int64_t, int64_
 using ApplyFn = void (*)(const float*, const float*, const float*, float*, int64_t, int64_t, int64_t, const float*,
                          const float*, const float*);
 using Conv1FwdFn = void (*)(const float* const*, int64_t, int64_t, const float*, const float*, float*, float*, float*);
-using Conv1BwdFn = void (*)(const float* const*, const float* const*, int64_t, int64_t, const float*, float*, float*);
+using Conv1BwdFn = void (*)(const float* const*, const float* const*, int64_t, int64_t, const float*, float*, float*,
+                            const float*);
 struct Kernels {
   SumsFn sums_fwd, sums_bwd;
   ApplyFn apply_fwd, apply_bwd;
@@ -404,6 +405,7 @@ void conv1_bwd_group(const Kernels& K, const Conv1& g, const float* x, const flo
   sonnet::Team team(std::max<int64_t>(1, R / 8));
   const int nt = team.size();
   std::vector<float> bufs = sc.floats((size_t)nt * (3 * (g.w + 2) + 9 * C));
+  const std::vector<float> zero = sc.floats((size_t)g.w * C);  // the rows of dL/dy beyond the image
   sc.check((size_t)nt * 18 * C);
   std::vector<double> acc((size_t)nt * 9 * C, 0.0);
 #pragma omp parallel num_threads(nt)
@@ -421,7 +423,7 @@ void conv1_bwd_group(const Kernels& K, const Conv1& g, const float* x, const flo
       const int64_t hr = r % g.h;
       const float* dyr[3] = {hr + 1 < g.h ? dy + (r + 1) * row : nullptr, dy + r * row,
                              hr > 0 ? dy + (r - 1) * row : nullptr};
-      K.conv1_bwd(dyr, xr, g.w, C, k, dx + r * g.w, part);
+      K.conv1_bwd(dyr, xr, g.w, C, k, dx + r * g.w, part, zero.data());
       for (int64_t c = 0; c < 9 * C; ++c) mine[c] += part[c];
     }
   }

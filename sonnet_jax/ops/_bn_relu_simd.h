@@ -212,39 +212,84 @@ void conv1_fwd_row(const float* const* xr, int64_t wd, const float* k, const flo
   if constexpr (STREAM) _mm_sfence();
 }
 
-// Its backward, one row a of dL/dy (dyr[1]; dyr[0], dyr[2]: rows a + 1 and a - 1, nullptr outside the image):
+// Its backward, one row a of dL/dy (dyr[1]; dyr[0], dyr[2]: rows a + 1 and a - 1, nullptr outside the image; zero:
+// a row of zeros):
 // dx[b] = sum over the taps (i, j) of dyr[i][b - j + 1] . k[i, j] (the channels' products summed per lane, then
-// across the lanes), and dk[i, j] = the row's sum of xr[i][b + j] dyr[1][b] (fp32, stored).
+// across the lanes), and dk[i, j] = the row's sum of xr[i][b + j] dyr[1][b] (fp32, stored), two vectors of
+// channels at a time (their 18 accumulators stay in registers).
 template <int NV>
-void conv1_bwd_row(const float* const* dyr, const float* const* xr, int64_t wd, const float* k, float* dx,
-                   float* dk) {
+void conv1_bwd_row(const float* const* dyr, const float* const* xr, int64_t wd, const float* k, float* dx, float* dk,
+                   const float* zero) {
   constexpr int C = NV * W;
-  vf dka[9][NV];
-  for (int t = 0; t < 9; ++t)
-    for (int v = 0; v < NV; ++v) dka[t][v] = vzero();
-  for (int64_t b = 0; b < wd; ++b) {
-    vf acc[NV];
-    for (int v = 0; v < NV; ++v) acc[v] = vzero();
+  // dx: the edge columns tap by tap; between them every tap is inside the row, one accumulator per kernel row (the
+  // missing rows of dL/dy above and below the image read as the zero row `zero`)
+  const float* rows[3] = {dyr[0] ? dyr[0] : zero, dyr[1], dyr[2] ? dyr[2] : zero};
+  auto edge = [&](int64_t b) {
+    vf acc = vzero();
     for (int t = 0; t < 9; ++t) {
-      const float* row = dyr[t / 3];
       const int64_t col = b - t % 3 + 1;
-      if (!row || col < 0 || col >= wd) continue;
-#pragma GCC unroll 8
-      for (int v = 0; v < NV; ++v) acc[v] = vfmadd(vload(row + col * C + v * W), vload(k + t * C + v * W), acc[v]);
+      if (col < 0 || col >= wd) continue;
+      for (int v = 0; v < NV; ++v) acc = vfmadd(vload(rows[t / 3] + col * C + v * W), vload(k + t * C + v * W), acc);
     }
-    vf sum = acc[0];
-    for (int v = 1; v < NV; ++v) sum = vadd(sum, acc[v]);
-    dx[b] = vhsum(sum);
-    vf g[NV];
-    for (int v = 0; v < NV; ++v) g[v] = vload(dyr[1] + b * C + v * W);
-    for (int t = 0; t < 9; ++t) {
-      const vf xv = vset1(xr[t / 3][b + t % 3]);
+    dx[b] = vhsum(acc);
+  };
+  edge(0);
+  // four columns at a time: each vector of dL/dy loaded once for the (up to three) columns it reaches, each kernel
+  // vector once for the four; one accumulator per kernel row and column
+  int64_t b = 1;
+  for (; b + 4 < wd; b += 4) {
+    vf acc[3][4];
+#pragma GCC unroll 3
+    for (int i = 0; i < 3; ++i) {
+      for (int p = 0; p < 4; ++p) acc[i][p] = vzero();
+      const float* base = rows[i] + (b - 1) * C;  // columns b - 1 .. b + 4
 #pragma GCC unroll 8
-      for (int v = 0; v < NV; ++v) dka[t][v] = vfmadd(xv, g[v], dka[t][v]);
+      for (int v = 0; v < NV; ++v) {
+        const vf k0 = vload(k + (3 * i) * C + v * W), k1 = vload(k + (3 * i + 1) * C + v * W),
+                 k2 = vload(k + (3 * i + 2) * C + v * W);
+#pragma GCC unroll 6
+        for (int o = 0; o < 6; ++o) {  // column b - 1 + o reaches column b + p through tap j = p + 2 - o
+          const vf d = vload(base + o * C + v * W);
+          if (o <= 3) acc[i][o] = vfmadd(d, k2, acc[i][o]);                  // p = o, j = 2
+          if (o >= 1 && o <= 4) acc[i][o - 1] = vfmadd(d, k1, acc[i][o - 1]);  // p = o - 1, j = 1
+          if (o >= 2) acc[i][o - 2] = vfmadd(d, k0, acc[i][o - 2]);          // p = o - 2, j = 0
+        }
+      }
     }
+    for (int p = 0; p < 4; ++p) dx[b + p] = vhsum(vadd(vadd(acc[0][p], acc[1][p]), acc[2][p]));
   }
-  for (int t = 0; t < 9; ++t)
-    for (int v = 0; v < NV; ++v) vstore(dk + t * C + v * W, dka[t][v]);
+  for (; b + 1 < wd; ++b) {
+    vf acc[3];
+#pragma GCC unroll 3
+    for (int i = 0; i < 3; ++i) {
+      acc[i] = vzero();
+      const float* base = rows[i] + (b - 1) * C;  // tap (i, j) reads column b - j + 1
+#pragma GCC unroll 3
+      for (int j = 0; j < 3; ++j)
+#pragma GCC unroll 8
+        for (int v = 0; v < NV; ++v)
+          acc[i] = vfmadd(vload(base + (2 - j) * C + v * W), vload(k + (3 * i + j) * C + v * W), acc[i]);
+    }
+    dx[b] = vhsum(vadd(vadd(acc[0], acc[1]), acc[2]));
+  }
+  if (wd > 1) edge(wd - 1);
+  constexpr int NC = NV < 2 ? NV : 2;
+  for (int v0 = 0; v0 < NV; v0 += NC) {
+    vf dka[9][NC];
+    for (int t = 0; t < 9; ++t)
+      for (int u = 0; u < NC; ++u) dka[t][u] = vzero();
+    for (int64_t b = 0; b < wd; ++b) {
+      vf g[NC];
+      for (int u = 0; u < NC; ++u) g[u] = vload(dyr[1] + b * C + (v0 + u) * W);
+#pragma GCC unroll 9
+      for (int t = 0; t < 9; ++t) {
+        const vf xv = vset1(xr[t / 3][b + t % 3]);
+        for (int u = 0; u < NC; ++u) dka[t][u] = vfmadd(xv, g[u], dka[t][u]);
+      }
+    }
+    for (int t = 0; t < 9; ++t)
+      for (int u = 0; u < NC; ++u) vstore(dk + t * C + (v0 + u) * W, dka[t][u]);
+  }
 }
 
 inline void conv1_fwd_c(const float* const* xr, int64_t wd, int64_t C, const float* k, const float* h, float* y,
@@ -262,12 +307,12 @@ inline void conv1_fwd_c(const float* const* xr, int64_t wd, int64_t C, const flo
 }
 
 inline void conv1_bwd_c(const float* const* dyr, const float* const* xr, int64_t wd, int64_t C, const float* k,
-                        float* dx, float* dk) {
+                        float* dx, float* dk, const float* zero) {
   switch (C / W) {
-    case 1: return conv1_bwd_row<1>(dyr, xr, wd, k, dx, dk);
-    case 2: return conv1_bwd_row<2>(dyr, xr, wd, k, dx, dk);
-    case 4: return conv1_bwd_row<4>(dyr, xr, wd, k, dx, dk);
-    case 8: return conv1_bwd_row<8>(dyr, xr, wd, k, dx, dk);
+    case 1: return conv1_bwd_row<1>(dyr, xr, wd, k, dx, dk, zero);
+    case 2: return conv1_bwd_row<2>(dyr, xr, wd, k, dx, dk, zero);
+    case 4: return conv1_bwd_row<4>(dyr, xr, wd, k, dx, dk, zero);
+    case 8: return conv1_bwd_row<8>(dyr, xr, wd, k, dx, dk, zero);
   }
 }
 
