@@ -13,6 +13,10 @@
 // AVX-512F and AVX2 + FMA (_bn_relu_simd.h, channel
 // counts of 1, 2, 4 or 8 vectors), picked at each call: AVX-512F where the CPU has it and
 // SONNET_JAX_WINOGRAD_ISA is not "avx2" (the native convolutions' setting); plain code otherwise.
+//
+// Also the first conv of a SoNNET branch (conv1: 3x3, one input channel, "same"), whose forward sums the batch
+// statistics as it writes y (Conv1FwdStats, then Apply) and whose backward computes dx and dk in one pass over dy
+// (Conv1Bwd), with the same ISA choice.
 #include "_native_common.h"  // SONNET_X86, the exception guard, the thread budget
 #if SONNET_X86
 #include <immintrin.h>
