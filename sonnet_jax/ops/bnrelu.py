@@ -225,9 +225,7 @@ def conv1_bn_relu(x, kernel, bias, gamma, beta, eps: float, uses: int = 1):
             f"conv1_bn_relu takes gamma, beta and bias of the kernel's output channels {c}; got {gamma.shape}, "
             f"{beta.shape}, {jnp.shape(bias)}"
         )
-    f32 = jnp.float32
-    args = (jnp.asarray(x, f32), jnp.asarray(kernel, f32), jnp.asarray(bias, f32), jnp.asarray(gamma, f32))
-    res = _conv1_bn_relu(*args, jnp.asarray(beta, f32), float(eps), made)
+    res = _conv1_bn_relu(*(jnp.asarray(a, jnp.float32) for a in (x, kernel, bias, gamma, beta)), float(eps), made)
     return _outputs(res, uses, made)
 
 
