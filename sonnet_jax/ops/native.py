@@ -8,7 +8,7 @@ needing no oneDNN; ``_native_common.h`` holds what they share: the FFI geometry,
 the scratch allocation and the OpenMP thread budget. All are compiled into one library against
 jaxlib's FFI headers and the oneDNN wheel (``pip install 'sonnet-jax[onednn]'``: ``onednn-cpu-gomp``
 + ``onednn-devel-cpu-gomp``); where oneDNN's headers and library are not found, the library holds
-the Winograd kernels alone (:func:`loaded` without :func:`available`). It is built when asked
+the other units alone (:func:`loaded` without :func:`available`). It is built when asked
 (:func:`ensure_built`: a training command does it on first use, ``sonnet-jax env --build``
 explicitly; never at import, trace or test collection) and cached under ``$SONNET_JAX_CACHE/ext``
 (default ``~/.cache/sonnet_jax/ext``) by a hash of its sources, jaxlib, oneDNN (location and version
