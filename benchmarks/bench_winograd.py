@@ -124,17 +124,16 @@ def _impl_of(label: str) -> tuple[str, dict]:
     if label == WCONV:
         return "onednn", {WGRAD_ENV: "conv"}
     env = {}
+    switches_off = {
+        XLA_BN: FUSED_BN_ENV,
+        BN_PASS: FUSED_CONV_BN_ENV,
+        XLA_SUM: PER_USE_ENV,
+        XLA_BARRIER: OPAQUE_ENV,
+        DNN_CONV1: CONV1_ENV,
+    }
     base, _, last = label.rpartition("-")
-    if base and last == XLA_BN:
-        env[FUSED_BN_ENV], label = "0", base
-    elif base and last == BN_PASS:
-        env[FUSED_CONV_BN_ENV], label = "0", base
-    elif base and last == XLA_SUM:
-        env[PER_USE_ENV], label = "0", base
-    elif base and last == XLA_BARRIER:
-        env[OPAQUE_ENV], label = "0", base
-    elif base and last == DNN_CONV1:
-        env[CONV1_ENV], label = "0", base
+    if base and last in switches_off:
+        env[switches_off[last]], label = "0", base
     base, _, last = label.rpartition("-")
     if base and last == SEP_BWD:
         env[WINOGRAD_FUSED_BWD_ENV], label = "0", base
