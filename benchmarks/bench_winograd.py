@@ -97,6 +97,7 @@ SEP_BWD = "sepbwd"  # "IMPL[-ISA]-sepbwd": the Winograd backward as two calls (S
 XLA_SUM = "xlasum"  # "IMPL[-ISA]-xlasum": a shared block output's gradients summed by XLA (SONNET_JAX_BN_PER_USE=0)
 XLA_BARRIER = "xlabarrier"  # "IMPL[-ISA]-xlabarrier": the pools' XLA optimization barrier (SONNET_JAX_OPAQUE=0)
 DNN_CONV1 = "dnnconv1"  # "IMPL[-ISA]-dnnconv1": a branch's first conv by the conv impl (SONNET_JAX_NATIVE_CONV1=0)
+DNN_STRIDED = "dnnstrided"  # "IMPL[-ISA]-dnnstrided": the strided convs on oneDNN (SONNET_JAX_NATIVE_STRIDED=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
@@ -107,12 +108,14 @@ def _impl_of(label: str) -> tuple[str, dict]:
     SONNET_JAX_FUSED_CONV_BN=0 (the fused batch norm makes its own statistics pass) or ``-xlasum``
     SONNET_JAX_BN_PER_USE=0 (one output of the fused batch norm for all its consumers) or ``-xlabarrier``
     SONNET_JAX_OPAQUE=0 (the max pools' optimization barrier, which XLA's CPU pipeline drops) or ``-dnnconv1``
-    SONNET_JAX_NATIVE_CONV1=0 (a branch's one-channel first conv as the impl runs it), a suffix ``-sepbwd``
+    SONNET_JAX_NATIVE_CONV1=0 (a branch's one-channel first conv as the impl runs it) or ``-dnnstrided``
+    SONNET_JAX_NATIVE_STRIDED=0 (the strided 3x3 convs on oneDNN's kernels, read at each call), a suffix ``-sepbwd``
     before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read when traced), a
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
     from sonnet_jax.ops.bnrelu import CONV1_ENV, FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
     from sonnet_jax.ops.onednn import (
+        NATIVE_STRIDED_ENV,
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
         WINOGRAD_ISA_ENV,
@@ -130,6 +133,7 @@ def _impl_of(label: str) -> tuple[str, dict]:
         XLA_SUM: PER_USE_ENV,
         XLA_BARRIER: OPAQUE_ENV,
         DNN_CONV1: CONV1_ENV,
+        DNN_STRIDED: NATIVE_STRIDED_ENV,
     }
     base, _, last = label.rpartition("-")
     if base and last in switches_off:
@@ -287,7 +291,9 @@ def conv_part(
     return rows
 
 
-STRIDED_MODES = ("conv", "gemm", "auto")  # SONNET_JAX_ONEDNN_DGRAD / _WGRAD values the strided part times
+# the strided part's modes: oneDNN's kernel, the per-tap GEMMs (backward passes), the native strided kernels, and what
+# runs here by default, as (SONNET_JAX_ONEDNN_DGRAD / _WGRAD, SONNET_JAX_NATIVE_STRIDED)
+STRIDED_MODES = {"conv": ("conv", "0"), "gemm": ("gemm", "0"), "native": ("auto", "1"), "auto": ("auto", "auto")}
 STRIDED_OUT = (44, 86)  # the strided 3x3 VALID conv's output at the paper window
 
 
@@ -303,9 +309,9 @@ def _first_geometry(w):
 
 def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print, first=False) -> list[dict]:
     """Rows {w, pass, mode, batch, x, kernel, s (best), median_s, times, gflops, pct_peak, gemm (the
-    pass ran by GEMMs), onednn_kernel} of the backward passes of the SoNNET's strided 3x3 conv (``first``:
-    of its first, one-channel conv), each pass alone (a VJP whose other cotangent XLA drops), per mode,
-    interleaved; ``peak``: the FMA peak in GFLOP/s (for % peak)."""
+    pass ran by GEMMs), runs_as (what computed it)} of the forward and backward passes of the SoNNET's strided 3x3
+    conv (``first``: the backward passes of its first, one-channel conv), each pass alone (a VJP whose other
+    cotangent XLA drops), per mode (STRIDED_MODES), interleaved; ``peak``: the FMA peak in GFLOP/s (for % peak)."""
     import jax
     import jax.numpy as jnp
 
@@ -325,18 +331,33 @@ def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print, first=
             return onednn.conv(x, k, stride, pads, (1, 1), out)
 
         passes = {
+            "fwd": (jax.jit(conv), (x, k)),
             "bwd_data": (jax.jit(lambda g, k: jax.vjp(lambda x: conv(x, k), x)[1](g)[0]), (g, k)),
             "bwd_weights": (jax.jit(lambda x, g: jax.vjp(lambda k: conv(x, k), k)[1](g)[0]), (x, g)),
         }
+        if first:
+            del passes["fwd"]
         flop = 2 * batch * out[0] * out[1] * 9 * ci * co
         fns, meta = {}, {}
         for name, (f, args) in passes.items():
-            plan = onednn.dgrad_plan if name == "bwd_data" else onednn.wgrad_plan
-            for mode in STRIDED_MODES:
-                env = {onednn.DGRAD_ENV: mode, onednn.WGRAD_ENV: mode}
-                gemm, impl = _with_env(lambda plan=plan: plan(HW, ci, co, pads=pads, batch=batch, stride=stride), env)()
+            plan = {"bwd_data": onednn.dgrad_plan, "bwd_weights": onednn.wgrad_plan}.get(name)
+            for mode, (pass_mode, native_mode) in STRIDED_MODES.items():
+                if (mode == "gemm" and plan is None) or (mode == "native" and first):
+                    continue  # the forward has no GEMM path; the first conv does not fit the native strided kernels
+                env = {onednn.DGRAD_ENV: pass_mode, onednn.WGRAD_ENV: pass_mode, onednn.NATIVE_STRIDED_ENV: native_mode}
+
+                def how(plan=plan, name=name):
+                    isa = onednn.strided_plan(name, HW, ci, co, pads=pads, batch=batch, stride=stride)
+                    if isa:
+                        return False, f"native {isa}"
+                    if plan is None:
+                        return False, "oneDNN"
+                    gemm, impl = plan(HW, ci, co, pads=pads, batch=batch, stride=stride)
+                    return gemm, "GEMMs" if gemm else f"oneDNN {impl}"
+
+                gemm, impl = _with_env(how, env)()
                 fns[(name, mode)] = _with_env(lambda f=f, args=args: jax.block_until_ready(f(*args)), env)
-                meta[(name, mode)] = {"gemm": gemm, "onednn_kernel": impl}
+                meta[(name, mode)] = {"gemm": gemm, "runs_as": impl}
         times = _interleaved(fns, rounds)
         for (name, mode), t in times.items():
             best = min(t)
@@ -344,7 +365,7 @@ def strided_part(ws=(2.0, 1.0), batch=32, rounds=5, peak=None, log=print, first=
             r.update(s=best, median_s=float(np.median(t)), times=t, gflops=flop / best / 1e9, **meta[(name, mode)])
             r["pct_peak"] = 100 * r["gflops"] / peak if peak else float("nan")
             rows.append(r)
-            how = "GEMMs" if r["gemm"] else r["onednn_kernel"]
+            how = r["runs_as"]
             log(
                 f"[winograd] {'first' if first else 'strided'} conv w={w:g} B={batch} {name} {mode}: "
                 f"{1e3 * best:.1f} ms best, "
@@ -585,8 +606,9 @@ def render(res: dict) -> str:
         out = "44 x 86" if part == "strided" else "90 x 173"
         L += [
             "",
-            f"Backward passes of {what}, each pass alone, per SONNET_JAX_ONEDNN_DGRAD / _WGRAD value (conv: "
-            "oneDNN's kernel, gemm: the per-tap GEMMs, auto: what runs here); GFLOP/s = 2 x B x "
+            f"Passes of {what}, each pass alone, per mode (conv: oneDNN's kernel, gemm: the per-tap GEMMs, "
+            "native: the native strided kernels, auto: what runs here; SONNET_JAX_ONEDNN_DGRAD / _WGRAD and "
+            "SONNET_JAX_NATIVE_STRIDED); GFLOP/s = 2 x B x "
             f"{out} x 9 x Cin x Cout / best time:",
             "",
             "| w | B | Cin -> Cout | pass | mode | runs as | ms (best) | ms (median) | GFLOP/s | % FMA peak |",
@@ -596,7 +618,7 @@ def render(res: dict) -> str:
             if "s" not in r:
                 L.append(f"| {r['w']:g} | | | | | {r.get('error', '')} | | | | |")
                 continue
-            how = "GEMMs" if r["gemm"] else f"oneDNN {r['onednn_kernel']}"
+            how = r["runs_as"]
             pct = f"{r['pct_peak']:.0f}%" if r["pct_peak"] == r["pct_peak"] else ""
             L.append(
                 f"| {r['w']:g} | {r['batch']} | {r['kernel'][2]} -> {r['kernel'][3]} | {r['pass']} | {r['mode']} | "

@@ -354,26 +354,37 @@ def test_a_step_call_of_several_steps_is_that_many_training_steps():
 
 
 @needs_onednn
-def test_strided_part_times_each_backward_pass_alone_per_switch():
+def test_strided_part_times_each_pass_alone_per_mode():
     """bench_winograd --strided: each row runs its pass alone (the other cotangent's custom call is dropped:
-    only its own GEMM counter moves) with the switch value it names (gemm rows by GEMMs, conv rows by oneDNN)."""
+    only its own counter moves) with the mode it names: gemm rows by GEMMs, native rows on the native strided
+    kernels, conv rows on oneDNN, auto where the plan says."""
     from benchmarks import bench_winograd as BW
     from sonnet_jax.ops import onednn
 
     n0 = onednn.dgrad_gemm_calls(), onednn.wgrad_gemm_calls()
-    rows = BW.strided_part(ws=(0.5,), batch=1, rounds=1, peak=100.0, log=lambda *a: None)
+    s0 = onednn.strided_calls()
+    rows = BW.strided_part(ws=(1.0,), batch=1, rounds=1, peak=100.0, log=lambda *a: None)
     moved = onednn.dgrad_gemm_calls() - n0[0], onednn.wgrad_gemm_calls() - n0[1]
-    assert {(r["pass"], r["mode"]) for r in rows} == {
+    s1 = onednn.strided_calls()
+    assert {(r["pass"], r["mode"]) for r in rows} == {("fwd", m) for m in ("conv", "native", "auto")} | {
         (p, m) for p in ("bwd_data", "bwd_weights") for m in BW.STRIDED_MODES
     }
     by = {(r["pass"], r["mode"]): r for r in rows}
     for p in ("bwd_data", "bwd_weights"):
-        assert by[(p, "gemm")]["gemm"] and not by[(p, "conv")]["gemm"]
-        assert all(by[(p, m)]["s"] > 0 and by[(p, m)]["gflops"] > 0 for m in BW.STRIDED_MODES)
-    # one untimed and one timed call per row: 2 per row that ran by GEMMs, on its own pass's counter only
+        assert by[(p, "gemm")]["gemm"] and not by[(p, "conv")]["gemm"] and not by[(p, "native")]["gemm"]
+    assert all(r["s"] > 0 and r["gflops"] > 0 for r in rows)
+    assert all(by[(p, "native")]["runs_as"].startswith("native ") for p in onednn.STRIDED_PASSES)
+    assert all(by[(p, "conv")]["runs_as"].startswith("oneDNN") for p in onednn.STRIDED_PASSES)
+    # one untimed and one timed call per row: 2 per row on its own pass's counter only
     want = tuple(2 * sum(by[(p, m)]["gemm"] for m in BW.STRIDED_MODES) for p in ("bwd_data", "bwd_weights"))
     assert moved == want
-    assert "| bwd_data | gemm | GEMMs |" in BW.render({"strided": rows})
+    native = {
+        p: 2 * sum(by[(p, m)]["runs_as"].startswith("native ") for m in BW.STRIDED_MODES if (p, m) in by)
+        for p in onednn.STRIDED_PASSES
+    }
+    assert {p: s1[p] - s0[p] for p in onednn.STRIDED_PASSES} == native
+    text = BW.render({"strided": rows})
+    assert "| bwd_data | gemm | GEMMs |" in text and "| fwd | native | native avx" in text
     # --first: the one-channel first conv at w = 1, whose input gradient auto runs by GEMMs
     first = {(r["pass"], r["mode"]): r for r in BW.strided_part((1.0,), 1, 1, 100.0, lambda *a: None, first=True)}
     assert first[("bwd_data", "auto")]["gemm"] and not first[("bwd_weights", "auto")]["gemm"]

@@ -1,7 +1,9 @@
 """The backward passes of oneDNN convs as per-tap GEMMs over stride phases (``_conv_gemm.h``): the
 input gradient (SONNET_JAX_ONEDNN_DGRAD) and the kernel gradient (SONNET_JAX_ONEDNN_WGRAD) of strided
 convs equal lax's under every switch value, the GEMM path is the one taken exactly where it should
-be, and empty shapes give zeros. Skipped where the oneDNN library cannot be built."""
+be, and empty shapes give zeros. The native strided kernels, which take some of these convs by default, are off
+here (SONNET_JAX_NATIVE_STRIDED=0; tests/test_strided_native.py tests them). Skipped where the oneDNN library
+cannot be built."""
 
 from __future__ import annotations
 
@@ -31,6 +33,11 @@ CASES = [  # B, H, W, Cin, Cout, kernel, stride, padding
     (2, 10, 9, 1, 16, (2, 3), (3, 1), "same"),  # kernel narrower than the stride along H, unequal strides
     (1, 6, 7, 1, 4, 1, 2, "valid"),
 ]
+
+
+@pytest.fixture(autouse=True)
+def _no_native_strided(monkeypatch):
+    monkeypatch.setenv(onednn.NATIVE_STRIDED_ENV, "0")
 
 
 def _arrays(case, seed=0):

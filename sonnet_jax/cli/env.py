@@ -61,16 +61,23 @@ def describe() -> str:
             )
         strided = dict(kernel=(3, 3), pads=((0, 0), (0, 0)), stride=(2, 2))
         for ci, co in ((64, 32), (32, 16)):  # the SoNNET's strided 3x3 convs at w = 2 and 1
-            how = [
-                "GEMMs" if gemm else f"oneDNN {impl}"
-                for gemm, impl in (
-                    plan((90, 173), ci, co, **strided) for plan in (onednn.wgrad_plan, onednn.dgrad_plan)
-                )
-            ]
-            modes = ", ".join(f"{e}={os.environ.get(e, 'auto')}" for e in (onednn.WGRAD_ENV, onednn.DGRAD_ENV))
+            how = []
+            for name, plan in (("fwd", None), ("bwd_weights", onednn.wgrad_plan), ("bwd_data", onednn.dgrad_plan)):
+                isa = onednn.strided_plan(name, (90, 173), ci, co, **strided)
+                if isa:
+                    how.append(f"native ({isa} kernels)")
+                elif plan is None:
+                    how.append("oneDNN")
+                else:
+                    gemm, impl = plan((90, 173), ci, co, **strided)
+                    how.append("GEMMs" if gemm else f"oneDNN {impl}")
+            modes = ", ".join(
+                f"{e}={os.environ.get(e, 'auto')}"
+                for e in (onednn.NATIVE_STRIDED_ENV, onednn.WGRAD_ENV, onednn.DGRAD_ENV)
+            )
             lines.append(
-                f"oneDNN strided 3x3 conv 90 x 173 x {ci} -> {co} (stride 2): kernel gradient {how[0]}, "
-                f"input gradient {how[1]} [{modes}]"
+                f"strided 3x3 conv 90 x 173 x {ci} -> {co} (stride 2, conv impl onednn): forward {how[0]}, "
+                f"kernel gradient {how[1]}, input gradient {how[2]} [{modes}]"
             )
     else:
         lines.append(f"oneDNN convolution: unavailable ({native.unavailable_reason()})")

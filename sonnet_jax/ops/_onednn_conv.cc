@@ -1,8 +1,10 @@
-// oneDNN 2-D convolution (forward, input gradient, kernel gradient) as XLA FFI custom calls.
+// oneDNN 2-D convolution (forward, input gradient, kernel gradient) as XLA FFI custom calls, with the
+// native strided kernels (_strided.h) in its place where they fit (SONNET_JAX_NATIVE_STRIDED, below).
 //
 // Built on demand by sonnet_jax/ops/native.py (g++ against jaxlib's FFI headers and the
 // onednn-devel-cpu-gomp wheel), into one library with _winograd_ffi.cc (the native Winograd
-// handlers, which need no oneDNN). Portable: no x86 intrinsics here. Layout: x (G..., N, H, W, Cin) NHWC, kernel (G..., kh, kw, Cin,
+// handlers, which need no oneDNN). Portable: no x86 intrinsics here (the native strided kernels are compiled for
+// x86-64 only, SONNET_X86). Layout: x (G..., N, H, W, Cin) NHWC, kernel (G..., kh, kw, Cin,
 // Cout) HWIO, y (G..., N, Ho, Wo, Cout); every dimension before the last four is a group (vmapped
 // folds) and is looped over here, one dense convolution per group. Attributes: stride, pad_lo,
 // pad_hi, dilation (each two int64; dilation in XLA's convention, 1 = none), bf16. Buffers are fp32;
@@ -28,6 +30,9 @@
 #include "_native_common.h"
 #include "dnnl.hpp"
 #include "xla/ffi/api/ffi.h"
+#if SONNET_X86
+#include "_strided.h"
+#endif
 
 namespace ffi = xla::ffi;
 using sonnet::Geometry;
@@ -128,6 +133,39 @@ ffi::Error guarded(F&& f) noexcept {
   });
 }
 
+// The native strided kernels (_strided.h: 3x3, stride 2, VALID, fp32, channels in multiples of 16, the SoNNET's
+// conv_ar / conv_cr) in place of oneDNN's convolution, per pass: SONNET_JAX_NATIVE_STRIDED, read at each call =
+// auto (default: on CPUs with AVX-512F, where they were measured faster) | 1 (wherever they fit: AVX2 + FMA CPUs
+// too) | 0 (never). A backward pass whose SONNET_JAX_ONEDNN_DGRAD / _WGRAD is set to gemm or conv runs as that says.
+// oneDNN 3.2 runs these convs with its older direct kernels (jit:avx512_core); on a 2-core Zen 5 EPYC, B = 32,
+// 32 -> 16 channels (w = 1), the native passes took about 5 ms each against oneDNN's 6.5 (forward), 7-9 (input
+// gradient) and 10-12 ms (kernel gradient), direct calls (docs/models.md). The kernels' ISA: wino::choose_isa
+// (SONNET_JAX_WINOGRAD_ISA). Returns the ISA (0: oneDNN's convolution) or -1 for a value that is not one of these.
+int strided_isa(const Geometry& g, int64_t bf16, const char* pass_env = nullptr) {
+  const char* env = std::getenv("SONNET_JAX_NATIVE_STRIDED");
+  const std::string mode = env && *env ? env : "auto";
+  if (mode != "auto" && mode != "0" && mode != "1") return -1;
+  if (pass_env) {
+    const char* pe = std::getenv(pass_env);
+    if (pe && *pe && std::string(pe) != "auto") return 0;  // the pass's own switch decides
+  }
+#if SONNET_X86
+  if (mode == "0" || bf16 || g.dil[0] || g.dil[1] || g.pad_l[0] || g.pad_l[1] || g.pad_r[0] || g.pad_r[1]) return 0;
+  if (!wino::strided_fits(g.kh, g.kw, g.strides[0], g.strides[1], g.cin, g.cout, g.ho, g.wo)) return 0;
+  if (g.ho != (g.h - 3) / 2 + 1 || g.wo != (g.w - 3) / 2 + 1) return 0;
+  if (!__builtin_cpu_supports("avx2") || !__builtin_cpu_supports("fma")) return 0;
+  const char* why = nullptr;
+  const int isa = wino::choose_isa(&why);
+  return mode == "1" || isa == wino::ISA_AVX512 ? isa : 0;
+#else
+  return 0;
+#endif
+}
+
+ffi::Error strided_refused() {
+  return ffi::Error::InvalidArgument("SONNET_JAX_NATIVE_STRIDED is not one of auto, 0, 1");
+}
+
 ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::ResultBuffer<ffi::F32> y,
                        ffi::Span<const int64_t> stride, ffi::Span<const int64_t> pad_lo,
                        ffi::Span<const int64_t> pad_hi, ffi::Span<const int64_t> dilation, int64_t bf16) {
@@ -137,6 +175,17 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
         e.failure())
       return e;
     if (x.element_count() == 0 || y->element_count() == 0) return ffi::Error::Success();
+    const int sisa = strided_isa(g, bf16);
+    if (sisa < 0) return strided_refused();
+#if SONNET_X86
+    if (sisa) {
+      const wino::SGeo sg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo};
+      for (int64_t i = 0; i < g.groups; ++i)
+        wino::strided_fwd(sg, x.typed_data() + i * g.x_size(), k.typed_data() + i * g.k_size(),
+                          y->typed_data() + i * g.y_size(), sisa, nthr);
+      return ffi::Error::Success();
+    }
+#endif
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
     auto c = cached<dnnl::convolution_forward>(g.key(0, bf16), [&] {
       return dnnl::convolution_forward::primitive_desc(cpu_engine(), dnnl::prop_kind::forward_training,
@@ -214,6 +263,19 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
       std::memset(dx->untyped_data(), 0, dx->size_bytes());
       return ffi::Error::Success();
     }
+    const int sisa = strided_isa(g, bf16, "SONNET_JAX_ONEDNN_DGRAD");
+    if (sisa < 0) return strided_refused();
+#if SONNET_X86
+    if (sisa) {
+      const wino::SGeo sg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo};
+      sonnet::Scratch sc;
+      std::vector<float> buf = sc.floats(wino::strided_dgrad_floats(sg, nthr));
+      for (int64_t i = 0; i < g.groups; ++i)
+        wino::strided_dgrad(sg, gy.typed_data() + i * g.y_size(), k.typed_data() + i * g.k_size(),
+                            dx->typed_data() + i * g.x_size(), sisa, nthr, buf.data());
+      return ffi::Error::Success();
+    }
+#endif
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
     auto c = cached<dnnl::convolution_backward_data>(g.key(1, bf16), [&] { return bwd_data_pd(g, bf16); });
     if (dgrad_use_gemm(g, bf16, c->pd.impl_info_str())) {
@@ -261,6 +323,19 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
       std::memset(dk->untyped_data(), 0, dk->size_bytes());
       return ffi::Error::Success();
     }
+    const int sisa = strided_isa(g, bf16, "SONNET_JAX_ONEDNN_WGRAD");
+    if (sisa < 0) return strided_refused();
+#if SONNET_X86
+    if (sisa) {
+      const wino::SGeo sg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo};
+      sonnet::Scratch sc;
+      std::vector<float> acc = sc.floats(wino::strided_wgrad_floats(sg));
+      for (int64_t i = 0; i < g.groups; ++i)
+        wino::strided_wgrad(sg, x.typed_data() + i * g.x_size(), gy.typed_data() + i * g.y_size(),
+                            dk->typed_data() + i * g.k_size(), sisa, nthr, acc.data());
+      return ffi::Error::Success();
+    }
+#endif
     Descs s = descs(g, bf16 ? dt::bf16 : dt::f32);
     auto c = cached<dnnl::convolution_backward_weights>(g.key(2, bf16), [&] { return bwd_weights_pd(g, bf16); });
     auto& pd = c->pd;
@@ -313,6 +388,12 @@ extern "C" int sonnet_onednn_gemm_plan(int op, int64_t n, int64_t h, int64_t w, 
     g.n = n; g.h = h; g.w = w; g.cin = cin; g.cout = cout; g.kh = kh; g.kw = kw;
     g.ho = (h + pt + pb - kh) / sh + 1; g.wo = (w + pl + pr - kw) / sw + 1;
     g.strides = {sh, sw}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
+    const int sisa = strided_isa(g, 0, op == 1 ? "SONNET_JAX_ONEDNN_DGRAD" : "SONNET_JAX_ONEDNN_WGRAD");
+    if (sisa < 0) return -1;
+    if (sisa) {  // the native strided kernels take the pass
+      std::snprintf(buf, len, "native strided %s", sisa == 512 ? "avx512" : "avx2");
+      return 0;
+    }
     const std::string impl = op == 1 ? bwd_data_pd(g, 0).impl_info_str() : bwd_weights_pd(g, 0).impl_info_str();
     std::snprintf(buf, len, "%s", impl.c_str());
     return (op == 1 ? dgrad_use_gemm(g, 0, impl) : wgrad_use_gemm(g, 0, impl)) ? 1 : 0;
@@ -324,3 +405,26 @@ extern "C" int sonnet_onednn_gemm_plan(int op, int64_t n, int64_t h, int64_t w, 
 // How many kernel / input gradients (per group) the GEMM paths computed in this process.
 extern "C" long sonnet_onednn_wgrad_gemm_calls() { return sonnet::convgemm::g_wgrad_calls.load(); }
 extern "C" long sonnet_onednn_dgrad_gemm_calls() { return sonnet::convgemm::g_dgrad_calls.load(); }
+
+// How many passes (per group: forward 0, input gradient 1, kernel gradient 2) the native strided kernels of an ISA
+// (avx512 1: AVX-512F, 0: AVX2) ran in this process; -1 where they are not compiled (not x86-64).
+extern "C" long sonnet_strided_calls(int pass, int avx512) {
+#if SONNET_X86
+  return pass >= 0 && pass < 3 ? wino::strided_calls[avx512 != 0][pass].load() : -1;
+#else
+  return -1;
+#endif
+}
+
+// Whether the native strided kernels take a pass (0 forward, 1 input gradient, 2 kernel gradient) of an fp32
+// (B, H, W, cin) x (kh, kw, cin, cout) conv with strides (sh, sw) and pads (pt, pl, pb, pr) here, with the switches
+// as set now: their ISA (512, 256), 0 where oneDNN's convolution or the GEMMs run it, -1 for a bad switch value.
+extern "C" int sonnet_strided_plan(int pass, int64_t n, int64_t h, int64_t w, int64_t cin, int64_t cout, int64_t kh,
+                                   int64_t kw, int64_t sh, int64_t sw, int64_t pt, int64_t pl, int64_t pb,
+                                   int64_t pr) {
+  Geometry g;
+  g.n = n; g.h = h; g.w = w; g.cin = cin; g.cout = cout; g.kh = kh; g.kw = kw;
+  g.ho = (h + pt + pb - kh) / sh + 1; g.wo = (w + pl + pr - kw) / sw + 1;
+  g.strides = {sh, sw}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
+  return strided_isa(g, 0, pass == 1 ? "SONNET_JAX_ONEDNN_DGRAD" : pass == 2 ? "SONNET_JAX_ONEDNN_WGRAD" : nullptr);
+}

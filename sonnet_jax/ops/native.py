@@ -42,7 +42,15 @@ _HERE = Path(__file__).parent
 UNITS = (_HERE / "_onednn_conv.cc", _HERE / "_winograd_ffi.cc", _HERE / "_bn_relu.cc", _HERE / "_opaque.cc")
 WINOGRAD_UNIT = UNITS[1]
 NO_ONEDNN_UNITS = UNITS[1:]  # all that is built where oneDNN's headers and library are not found
-HEADERS = ("_native_common.h", "_conv_gemm.h", "_winograd.h", "_winograd_simd.h", "_bn_relu_simd.h")
+HEADERS = (
+    "_native_common.h",
+    "_conv_gemm.h",
+    "_winograd.h",
+    "_winograd_simd.h",
+    "_strided.h",
+    "_strided_simd.h",
+    "_bn_relu_simd.h",
+)
 SOURCES = UNITS + tuple(_HERE / h for h in HEADERS)  # hashed
 TARGETS = {
     "fwd": "sonnet_onednn_conv_fwd",
@@ -318,6 +326,7 @@ def _load():
             if has_onednn:
                 lib.sonnet_onednn_wgrad_gemm_calls.restype = ctypes.c_long
                 lib.sonnet_onednn_dgrad_gemm_calls.restype = ctypes.c_long
+                lib.sonnet_strided_calls.restype = ctypes.c_long
                 v = lib.sonnet_onednn_version()
                 _state["version"] = f"{v // 10000}.{v // 100 % 100}.{v % 100}"
             else:

@@ -135,6 +135,47 @@ def dgrad_plan(
     return _gemm_plan(1, hw, cin, cout, kernel, stride, pads, batch)
 
 
+# The native strided kernels (_strided.h: 3x3, stride 2, VALID, fp32, channels in multiples of 16; the SoNNET's
+# conv_ar / conv_cr) in place of oneDNN's convolution, per pass, read at each call by the handlers: "auto" (default:
+# on CPUs with AVX-512F) | "1" (AVX2 + FMA CPUs too) | "0" (never). A backward pass whose DGRAD_ENV / WGRAD_ENV is
+# gemm or conv runs as that says.
+NATIVE_STRIDED_ENV = "SONNET_JAX_NATIVE_STRIDED"
+NATIVE_STRIDED_MODES = ("auto", "1", "0")
+STRIDED_PASSES = ("fwd", "bwd_data", "bwd_weights")
+
+
+def _native_strided_mode() -> str:
+    mode = os.environ.get(NATIVE_STRIDED_ENV, "auto") or "auto"
+    if mode not in NATIVE_STRIDED_MODES:
+        raise ValueError(f"{NATIVE_STRIDED_ENV}={mode!r}: choose one of {list(NATIVE_STRIDED_MODES)}")
+    return mode
+
+
+def strided_plan(
+    pass_: str, hw, cin: int, cout: int, kernel=(3, 3), pads=((0, 0), (0, 0)), batch: int = 8, stride=(2, 2)
+) -> str | None:
+    """Which native strided kernels (``"avx512"`` / ``"avx2"``) run pass ``pass_`` (one of
+    :data:`STRIDED_PASSES`) of a (batch, *hw, cin) x (*kernel, cin, cout) conv with ``stride`` and ``pads`` on
+    this machine with the switches as set now; None where oneDNN's convolution (or the GEMMs) do."""
+    if pass_ not in STRIDED_PASSES:
+        raise ValueError(f"pass {pass_!r}: choose one of {list(STRIDED_PASSES)}")
+    _native_strided_mode()
+    (pt, pb), (pl, pr) = pads
+    dims = (batch, hw[0], hw[1], cin, cout, kernel[0], kernel[1], stride[0], stride[1], pt, pl, pb, pr)
+    r = lib().sonnet_strided_plan(ctypes.c_int(STRIDED_PASSES.index(pass_)), *(ctypes.c_int64(int(v)) for v in dims))
+    return {512: "avx512", 256: "avx2"}.get(r)
+
+
+def strided_calls(isa: str | None = None) -> dict:
+    """Passes (one per vmapped group) the native strided kernels have run in this process, per pass: those of
+    ``isa`` ("avx512" / "avx2"), else of both."""
+    isas = (isa,) if isa else ("avx2", "avx512")
+    return {
+        p: sum(int(lib().sonnet_strided_calls(i, int(s == "avx512"))) for s in isas)
+        for i, p in enumerate(STRIDED_PASSES)
+    }
+
+
 def wgrad_gemm_calls() -> int:
     """Kernel gradients (one per vmapped group) the GEMM path has computed in this process."""
     return int(lib().sonnet_onednn_wgrad_gemm_calls())
@@ -204,6 +245,7 @@ def conv_grads(x, k, g, geom, x2=None, xb=None):
     the gradient of that sum, one call reading the addends where the fused backward is on
     (:func:`winograd_fused_bwd`), else the two calls on the sum."""
     _gemm_modes()  # a mistyped SONNET_JAX_ONEDNN_WGRAD / _DGRAD fails here, not silently in C++
+    _native_strided_mode()
     if geom[-1] and winograd_fused_bwd():
         return _fused_bwd(x, k, g, geom, x2, xb)
     if x2 is not None:
@@ -250,6 +292,7 @@ def conv(x, kernel, stride, pads, dilation, out_hw, bf16=False):
     lib()
     if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
         raise TypeError(f"conv impl 'onednn' is fp32 only; got {x.dtype} x {kernel.dtype}")
+    _native_strided_mode()  # a mistyped SONNET_JAX_NATIVE_STRIDED fails here, not in C++
     (plh, phh), (plw, phw) = pads
     geom = (
         (int(stride[0]), int(stride[1])),
