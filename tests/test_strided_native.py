@@ -92,7 +92,8 @@ def test_native_strided_passes_match_lax(case, isa, monkeypatch):
 
 @needs_onednn
 def test_switches_put_the_passes_back_on_onednn(monkeypatch):
-    """SONNET_JAX_NATIVE_STRIDED=0 runs every pass on oneDNN; auto takes the native kernels on AVX-512 CPUs only;
+    """SONNET_JAX_NATIVE_STRIDED=0 runs every pass on oneDNN; auto takes the native forward and kernel gradient on
+    AVX-512 CPUs only (the input gradient stays oneDNN's, which measured as fast);
     a pass whose own switch (SONNET_JAX_ONEDNN_DGRAD / _WGRAD) says gemm or conv runs as that says; the values
     stay lax's; a mistyped value is a ValueError naming the switch."""
     case = CASES[1]
@@ -107,7 +108,8 @@ def test_switches_put_the_passes_back_on_onednn(monkeypatch):
     _close(got, want)
     monkeypatch.setenv(onednn.NATIVE_STRIDED_ENV, "auto")
     got, moved = _moved(f, x, k)
-    assert moved == ((1, 1, 1) if "avx512f" in _FLAGS else (0, 0, 0))
+    assert moved == ((1, 0, 1) if "avx512f" in _FLAGS else (0, 0, 0))
+    assert onednn.strided_plan("bwd_data", case[1:3], case[3], case[4]) is None
     _close(got, want)
     monkeypatch.setenv(onednn.NATIVE_STRIDED_ENV, "1")
     g0 = onednn.dgrad_gemm_calls()
@@ -180,7 +182,7 @@ def test_kernel_gradient_has_the_same_bits_at_any_thread_count(isa, monkeypatch)
 @needs_onednn
 def test_bench_label_dnnstrided_puts_the_strided_convs_on_onednn(monkeypatch):
     """bench_winograd's step suffix ``-dnnstrided``: what runs under the row's environment is oneDNN's strided conv
-    (no native strided pass), the row without it the native kernels where auto takes them."""
+    (no native strided pass), the row without it the native forward and kernel gradient where auto takes them."""
     from benchmarks import bench_winograd as BW
 
     monkeypatch.delenv(onednn.NATIVE_STRIDED_ENV, raising=False)
@@ -193,4 +195,4 @@ def test_bench_label_dnnstrided_puts_the_strided_convs_on_onednn(monkeypatch):
         assert impl == "winograd_native"
         _, moved[label] = _moved(BW._with_env(lambda: f(x, k), env))
     assert moved["winograd_native-dnnstrided"] == (0, 0, 0)
-    assert moved["winograd_native"] == ((1, 1, 1) if "avx512f" in _FLAGS else (0, 0, 0))
+    assert moved["winograd_native"] == ((1, 0, 1) if "avx512f" in _FLAGS else (0, 0, 0))

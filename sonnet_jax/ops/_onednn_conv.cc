@@ -135,13 +135,15 @@ ffi::Error guarded(F&& f) noexcept {
 
 // The native strided kernels (_strided.h: 3x3, stride 2, VALID, fp32, channels in multiples of 16, the SoNNET's
 // conv_ar / conv_cr) in place of oneDNN's convolution, per pass: SONNET_JAX_NATIVE_STRIDED, read at each call =
-// auto (default: on CPUs with AVX-512F, where they were measured faster) | 1 (wherever they fit: AVX2 + FMA CPUs
-// too) | 0 (never). A backward pass whose SONNET_JAX_ONEDNN_DGRAD / _WGRAD is set to gemm or conv runs as that says.
-// oneDNN 3.2 runs these convs with its older direct kernels (jit:avx512_core); on a 2-core Zen 5 EPYC, B = 32,
-// 32 -> 16 channels (w = 1), the native passes took about 5 ms each against oneDNN's 6.5 (forward), 7-9 (input
-// gradient) and 10-12 ms (kernel gradient), direct calls (docs/models.md). The kernels' ISA: wino::choose_isa
-// (SONNET_JAX_WINOGRAD_ISA). Returns the ISA (0: oneDNN's convolution) or -1 for a value that is not one of these.
-int strided_isa(const Geometry& g, int64_t bf16, const char* pass_env = nullptr) {
+// auto (default: the forward and the kernel gradient on CPUs with AVX-512F, where they were measured faster) | 1
+// (all three passes wherever they fit: AVX2 + FMA CPUs too) | 0 (never). A backward pass whose
+// SONNET_JAX_ONEDNN_DGRAD / _WGRAD is set to gemm or conv runs as that says. oneDNN 3.2 runs these convs with its
+// older direct kernels (jit:avx512_core). On a 2-core Zen 5 EPYC, B = 32, 32 -> 16 channels (w = 1), each pass alone
+// through XLA (bench_winograd --strided 1): forward 3.9 against oneDNN's 5.3 ms, kernel gradient 3.8-4.0 against
+// 5.8-6.0, input gradient 5.9-6.8 against 5.7-6.2 (so auto keeps oneDNN's there; docs/models.md). The kernels' ISA:
+// wino::choose_isa (SONNET_JAX_WINOGRAD_ISA). Returns the ISA (0: oneDNN's convolution or the GEMMs) or -1 for a
+// value that is not one of these. auto_pass: whether auto takes this pass.
+int strided_isa(const Geometry& g, int64_t bf16, const char* pass_env = nullptr, bool auto_pass = true) {
   const char* env = std::getenv("SONNET_JAX_NATIVE_STRIDED");
   const std::string mode = env && *env ? env : "auto";
   if (mode != "auto" && mode != "0" && mode != "1") return -1;
@@ -156,7 +158,7 @@ int strided_isa(const Geometry& g, int64_t bf16, const char* pass_env = nullptr)
   if (!__builtin_cpu_supports("avx2") || !__builtin_cpu_supports("fma")) return 0;
   const char* why = nullptr;
   const int isa = wino::choose_isa(&why);
-  return mode == "1" || isa == wino::ISA_AVX512 ? isa : 0;
+  return mode == "1" || (auto_pass && isa == wino::ISA_AVX512) ? isa : 0;
 #else
   return 0;
 #endif
@@ -263,7 +265,7 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
       std::memset(dx->untyped_data(), 0, dx->size_bytes());
       return ffi::Error::Success();
     }
-    const int sisa = strided_isa(g, bf16, "SONNET_JAX_ONEDNN_DGRAD");
+    const int sisa = strided_isa(g, bf16, "SONNET_JAX_ONEDNN_DGRAD", false);
     if (sisa < 0) return strided_refused();
 #if SONNET_X86
     if (sisa) {
@@ -388,7 +390,7 @@ extern "C" int sonnet_onednn_gemm_plan(int op, int64_t n, int64_t h, int64_t w, 
     g.n = n; g.h = h; g.w = w; g.cin = cin; g.cout = cout; g.kh = kh; g.kw = kw;
     g.ho = (h + pt + pb - kh) / sh + 1; g.wo = (w + pl + pr - kw) / sw + 1;
     g.strides = {sh, sw}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
-    const int sisa = strided_isa(g, 0, op == 1 ? "SONNET_JAX_ONEDNN_DGRAD" : "SONNET_JAX_ONEDNN_WGRAD");
+    const int sisa = strided_isa(g, 0, op == 1 ? "SONNET_JAX_ONEDNN_DGRAD" : "SONNET_JAX_ONEDNN_WGRAD", op != 1);
     if (sisa < 0) return -1;
     if (sisa) {  // the native strided kernels take the pass
       std::snprintf(buf, len, "native strided %s", sisa == 512 ? "avx512" : "avx2");
@@ -426,5 +428,6 @@ extern "C" int sonnet_strided_plan(int pass, int64_t n, int64_t h, int64_t w, in
   g.n = n; g.h = h; g.w = w; g.cin = cin; g.cout = cout; g.kh = kh; g.kw = kw;
   g.ho = (h + pt + pb - kh) / sh + 1; g.wo = (w + pl + pr - kw) / sw + 1;
   g.strides = {sh, sw}; g.pad_l = {pt, pl}; g.pad_r = {pb, pr}; g.dil = {0, 0};
-  return strided_isa(g, 0, pass == 1 ? "SONNET_JAX_ONEDNN_DGRAD" : pass == 2 ? "SONNET_JAX_ONEDNN_WGRAD" : nullptr);
+  return strided_isa(g, 0, pass == 1 ? "SONNET_JAX_ONEDNN_DGRAD" : pass == 2 ? "SONNET_JAX_ONEDNN_WGRAD" : nullptr,
+                     pass != 1);
 }

@@ -2,7 +2,8 @@
 // Co), Ci and Co multiples of 16: the SoNNET's `conv_ar` / `conv_cr` (32w -> 16w channels). Forward, input gradient
 // and kernel gradient, each a register-blocked FMA kernel whose addressing is the im2col (nothing gathered or
 // copied but one dL/dy row per dx row). oneDNN 3.2 runs these convs with its older direct kernels (jit:avx512_core
-// on AVX-512, jit:avx2 on AVX2); _onednn_conv.cc takes these instead where they fit (SONNET_JAX_NATIVE_STRIDED).
+// on AVX-512, jit:avx2 on AVX2); _onednn_conv.cc takes these instead where they fit and measured faster
+// (SONNET_JAX_NATIVE_STRIDED).
 // The vector code (_strided_simd.h) is compiled per instruction set next to the Winograd kernels' (_winograd.h:
 // AVX2 + FMA, AVX-512F; the caller picks one with wino::choose_isa).
 #pragma once
@@ -57,8 +58,9 @@ inline bool strided_fits(int64_t kh, int64_t kw, int64_t sh, int64_t sw, int64_t
 
 inline void strided_fwd(const SGeo& g, const float* x, const float* k, float* y, int isa, int nth) {
   strided_calls[isa == ISA_AVX512][0].fetch_add(1);
-  // runs of whole output rows per thread, up to an image's (the kernel prefetches the next row's input)
-  const int64_t rows = g.n * g.ho, run = std::max<int64_t>(1, std::min<int64_t>(g.ho, rows / (4 * nth)));
+  // runs of contiguous output rows, 4 per thread: the kernel prefetches the next row's input, and the threads write
+  // far apart (into freshly faulted pages, threads that write the same huge page wait for one another's fault)
+  const int64_t rows = g.n * g.ho, run = std::max<int64_t>(1, rows / (4 * nth));
 #pragma omp parallel for schedule(dynamic, run) num_threads(nth)
   for (int64_t r = 0; r < rows; r++) {
     if (isa == ISA_AVX512)
@@ -74,7 +76,9 @@ inline size_t strided_dgrad_floats(const SGeo& g, int nth) {
   return (size_t)9 * g.ci * g.co + (size_t)nth * 2 * strided_dgrad_row(g);
 }
 
-// dx from dy = dL/dy and the kernel; scratch: strided_dgrad_floats(g, nth), taken by the caller
+// dx from dy = dL/dy and the kernel; scratch: strided_dgrad_floats(g, nth), taken by the caller. dx is written with
+// plain stores: into freshly faulted pages (XLA's temporaries) streaming stores took 1.7x the time (the kernel's
+// zeroing leaves the lines in cache, which a streaming store must then evict).
 inline void strided_dgrad(const SGeo& g, const float* dy, const float* k, float* dx, int isa, int nth,
                           float* scratch) {
   strided_calls[isa == ISA_AVX512][1].fetch_add(1);
@@ -85,13 +89,12 @@ inline void strided_dgrad(const SGeo& g, const float* dy, const float* k, float*
       for (int64_t o = 0; o < O; o++) kt[(t * O + o) * C + c] = k[(t * C + c) * O + o];
   float* rows_all = scratch + 9 * C * O;
   std::memset(rows_all, 0, sizeof(float) * nth * 2 * RW);  // the pad pixels, -1 and wo, stay zero
-  // streamed dx where it is vector-aligned (XLA's buffers are; every pixel starts a vector since C % 16 == 0)
-  const bool stream = isa == ISA_AVX512 ? avx512::streamable(dx) : avx2::streamable(dx);
-  const int64_t units = g.n * g.h;
+  // runs of contiguous dx rows, 4 per thread: the threads write far apart (as strided_fwd)
+  const int64_t units = g.n * g.h, run = std::max<int64_t>(1, units / (4 * nth));
 #pragma omp parallel num_threads(nth)
   {
     float* mine = rows_all + (size_t)omp_get_thread_num() * 2 * RW;
-#pragma omp for schedule(dynamic, 2)
+#pragma omp for schedule(dynamic, run)
     for (int64_t u = 0; u < units; u++) {
       const int64_t n = u / g.h, yy = u % g.h;
       float* dxrow = dx + (n * g.h + yy) * g.w * C;
@@ -115,12 +118,11 @@ inline void strided_dgrad(const SGeo& g, const float* dy, const float* k, float*
         for (int q = 0; q < nr; q++)
           for (int j = b; j < 3; j += 2) taps[nt++] = {src[q], kt + (trow[q] * 3 + j) * O * C, (j - b) / 2};
         if (isa == ISA_AVX512)
-          stream ? avx512::sdgrad_phase<true>(g, taps, nt, dxrow, b) : avx512::sdgrad_phase<false>(g, taps, nt, dxrow, b);
+          avx512::sdgrad_phase(g, taps, nt, dxrow, b);
         else
-          stream ? avx2::sdgrad_phase<true>(g, taps, nt, dxrow, b) : avx2::sdgrad_phase<false>(g, taps, nt, dxrow, b);
+          avx2::sdgrad_phase(g, taps, nt, dxrow, b);
       }
     }
-    if (stream) _mm_sfence();
   }
 }
 

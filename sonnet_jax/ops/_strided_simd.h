@@ -58,8 +58,8 @@ inline void sfwd_block(const SGeo& g, const float* x, const float* k, float* y, 
   const int64_t C = g.ci, O = g.co, T = C * O;
   // Software prefetch: the x reads are a broadcast per input channel of 2 R + 1 pixels (lines 128 B apart at 32
   // channels), which the hardware prefetchers do not run ahead of: the next output row's two new input rows into
-  // L2, the next kernel row's span into L1. On a 2-core Zen 5 EPYC, B = 32, 32 -> 16 channels: 5-6 ms against 7-8
-  // without (direct calls).
+  // L2, the next kernel row's span into L1. On a 2-core Zen 5 EPYC, B = 32 (direct calls, interleaved, median of
+  // per-round ratios): 0.77x the time without at 32 -> 16 channels (60 rounds), 0.76x at 64 -> 32 (30).
   if (c0 == 0 && 2 * oy + 4 < g.h)
     for (int i = 3; i < 5; i++) {
       const char* p = (const char*)(x + ((n * g.h + 2 * oy + i) * g.w + 2 * ox0) * C);
@@ -137,7 +137,7 @@ inline void sfwd_row(const SGeo& g, const float* x, const float* k, float* y, in
 
 // Input gradient, one column phase of one dx row: R pixels c0 .. of the phase, input channels [v0, v0 + NV W).
 // taps: the nt taps of this phase (STap, _strided.h).
-template <int R, int NV, bool STREAM>
+template <int R, int NV>
 inline void sdgrad_block(const SGeo& g, const STap* taps, int nt, float* dx_row, int64_t b, int64_t c0, int64_t v0) {
   vf acc[R][NV];
   szero(acc);
@@ -148,35 +148,28 @@ inline void sdgrad_block(const SGeo& g, const STap* taps, int nt, float* dx_row,
 #pragma GCC unroll 24
   for (int r = 0; r < R; r++)
 #pragma GCC unroll 2
-    for (int v = 0; v < NV; v++) {
-      if constexpr (STREAM)
-        vstream(out + 2 * r * C + v * W, acc[r][v]);
-      else
-        vstore(out + 2 * r * C + v * W, acc[r][v]);
-    }
+    for (int v = 0; v < NV; v++) vstore(out + 2 * r * C + v * W, acc[r][v]);
 }
-template <int R, int NV, bool STREAM>
+template <int R, int NV>
 inline void sdgrad_rows(int rows, const SGeo& g, const STap* taps, int nt, float* dx_row, int64_t b, int64_t c0,
                         int64_t v0) {
   if constexpr (R > 0) {
     if (rows == R)
-      sdgrad_block<R, NV, STREAM>(g, taps, nt, dx_row, b, c0, v0);
+      sdgrad_block<R, NV>(g, taps, nt, dx_row, b, c0, v0);
     else
-      sdgrad_rows<R - 1, NV, STREAM>(rows, g, taps, nt, dx_row, b, c0, v0);
+      sdgrad_rows<R - 1, NV>(rows, g, taps, nt, dx_row, b, c0, v0);
   }
 }
-template <bool STREAM>
 inline void sdgrad_phase(const SGeo& g, const STap* taps, int nt, float* dx_row, int64_t b) {
   const int64_t np = (g.w - b + 1) / 2;  // the phase's pixels: columns b, b + 2, ... < w
   for (int64_t v0 = 0; v0 < g.ci; v0 += 2 * W) {
     const bool two = v0 + 2 * W <= g.ci;
     int64_t c = 0;
     for (; c + RB <= np; c += RB)
-      two ? sdgrad_block<RB, 2, STREAM>(g, taps, nt, dx_row, b, c, v0)
-          : sdgrad_block<RB, 1, STREAM>(g, taps, nt, dx_row, b, c, v0);
+      two ? sdgrad_block<RB, 2>(g, taps, nt, dx_row, b, c, v0) : sdgrad_block<RB, 1>(g, taps, nt, dx_row, b, c, v0);
     if (c < np)
-      two ? sdgrad_rows<RB - 1, 2, STREAM>((int)(np - c), g, taps, nt, dx_row, b, c, v0)
-          : sdgrad_rows<RB - 1, 1, STREAM>((int)(np - c), g, taps, nt, dx_row, b, c, v0);
+      two ? sdgrad_rows<RB - 1, 2>((int)(np - c), g, taps, nt, dx_row, b, c, v0)
+          : sdgrad_rows<RB - 1, 1>((int)(np - c), g, taps, nt, dx_row, b, c, v0);
   }
 }
 

@@ -137,8 +137,9 @@ def dgrad_plan(
 
 # The native strided kernels (_strided.h: 3x3, stride 2, VALID, fp32, channels in multiples of 16; the SoNNET's
 # conv_ar / conv_cr) in place of oneDNN's convolution, per pass, read at each call by the handlers: "auto" (default:
-# on CPUs with AVX-512F) | "1" (AVX2 + FMA CPUs too) | "0" (never). A backward pass whose DGRAD_ENV / WGRAD_ENV is
-# gemm or conv runs as that says.
+# the forward and the kernel gradient on CPUs with AVX-512F, where they measured faster than oneDNN's; the input
+# gradient stays oneDNN's) | "1" (all three passes, AVX2 + FMA CPUs too) | "0" (never). A backward pass whose
+# DGRAD_ENV / WGRAD_ENV is gemm or conv runs as that says.
 NATIVE_STRIDED_ENV = "SONNET_JAX_NATIVE_STRIDED"
 NATIVE_STRIDED_MODES = ("auto", "1", "0")
 STRIDED_PASSES = ("fwd", "bwd_data", "bwd_weights")
