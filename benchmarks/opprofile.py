@@ -68,7 +68,7 @@ def category(op: dict) -> str:
     if t.startswith("sonnet_conv1_"):
         return "1-channel 3x3 conv (a branch's first), native: forward with statistics, backward"
     if t.startswith("sonnet_onednn_conv_"):
-        return "other convs (1-channel, strided, 1x1), oneDNN"
+        return "other convs (strided, 1x1), oneDNN's handlers (the native strided kernels where they run)"
     if oc == "convolution":
         return "convs, XLA"
     if pass_of(name) == "update":

@@ -1,15 +1,16 @@
 // The vector half of the native strided convs (_strided.h): 3x3, stride 2, VALID, fp32, NHWC / HWIO, the
-// SoNNET's `conv_ar` / `conv_cr`. Included by _winograd.h once per instruction set, after _winograd_simd.h (whose
-// vf wrappers, W and RB it uses), in namespace wino::WINO_NS. No include guard on purpose.
+// SoNNET's `conv_ar` / `conv_cr`. Included by _strided.h once per instruction set, after _winograd.h has included
+// _winograd_simd.h for it (whose vf wrappers, W and RB it uses), in namespace wino::WINO_NS. No include guard on
+// purpose.
 //
 // Each pass is a register-blocked FMA kernel with the im2col implicit in its addressing (nothing gathered):
-// - forward: RB output pixels of a row x 2 vectors of output channels, summed over the 9 taps x Cin;
+// - forward: up to FR1 output pixels of a row (FR2 at two vectors of output channels), summed over the 9 taps x Cin,
+//   each input pixel broadcast once for the taps of a kernel row that read it;
 // - input gradient: one dx row per work unit, its even and odd columns in turn (each a stride-1 correlation of a
 //   dL/dy row, copied with a zero pixel at both ends, with the taps of that column phase); rows no tap reaches
 //   are written as zeros;
-// - kernel gradient: RB input channels x 2 vectors of output channels per tap, summed over a dL/dy row's pixels,
-//   into the thread's own accumulator; the threads' accumulators are added in thread order (static rows per
-//   thread: the same bits at every call).
+// - kernel gradient: WR output channels x 2 vectors of input channels x the 3 taps of a kernel row, summed over a
+//   dL/dy row's pixels, into the accumulator of the run of rows (_strided.h: fixed runs, added in run order).
 namespace wino {
 namespace WINO_NS {
 
@@ -115,8 +116,8 @@ inline void sfwd_rows(int rows, const SGeo& g, const float* x, const float* k, f
       sfwd_rows<R - 1, NV>(rows, g, x, k, y, n, oy, ox0, c0);
   }
 }
-// The blocks of a row of n pixels, of at most rmax each, as even as they come: block b's first pixel and size
-inline void even_blocks(int64_t n, int rmax, int64_t b, int64_t nb, int64_t* p0, int* sz) {
+// Block b of the nb blocks of a row of n pixels, as even as they come: its first pixel and its size
+inline void even_blocks(int64_t n, int64_t b, int64_t nb, int64_t* p0, int* sz) {
   const int64_t base = n / nb, extra = n % nb;
   *p0 = b * base + std::min(b, extra);
   *sz = (int)(base + (b < extra));
@@ -129,7 +130,7 @@ inline void sfwd_row(const SGeo& g, const float* x, const float* k, float* y, in
     for (int64_t b = 0; b < nb; b++) {
       int64_t ox;
       int sz;
-      even_blocks(g.wo, rmax, b, nb, &ox, &sz);
+      even_blocks(g.wo, b, nb, &ox, &sz);
       two ? sfwd_rows<FR2, 2>(sz, g, x, k, y, n, oy, ox, c0) : sfwd_rows<FR1, 1>(sz, g, x, k, y, n, oy, ox, c0);
     }
   }
