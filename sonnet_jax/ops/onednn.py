@@ -18,6 +18,11 @@ except for a one-channel input with >= 32 output channels (docs/models.md). ``SO
 (wherever the GEMMs fit) | ``conv`` (oneDNN's convolution always), read at each call;
 :func:`wgrad_plan` and :func:`dgrad_plan` say what a shape gets here.
 
+The SoNNET's strided 3x3 convs (stride 2, VALID, channels in multiples of 16) run their forward and kernel
+gradient on native kernels instead (``_strided.h``) on CPUs with AVX-512F, where those measured faster than
+oneDNN's older direct kernels: ``SONNET_JAX_NATIVE_STRIDED`` (:data:`NATIVE_STRIDED_ENV`), read at each call;
+:func:`strided_plan` says what a shape gets here, :func:`strided_calls` counts what ran.
+
 Under ``jax.vmap`` (the trainer's fold axis) the custom calls get the fold axis as a leading
 dimension (``vmap_method="broadcast_all"``) and run one dense convolution per fold, so per-fold
 weights never become a grouped convolution. The VJP is a ``jax.custom_vjp`` whose backward pass
