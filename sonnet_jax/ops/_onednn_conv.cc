@@ -155,14 +155,17 @@ int strided_isa(const Geometry& g, int64_t bf16, const char* pass_env = nullptr,
   if (mode == "0" || bf16 || g.dil[0] || g.dil[1] || g.pad_l[0] || g.pad_l[1] || g.pad_r[0] || g.pad_r[1]) return 0;
   if (!wino::strided_fits(g.kh, g.kw, g.strides[0], g.strides[1], g.cin, g.cout, g.ho, g.wo)) return 0;
   if (g.ho != (g.h - 3) / 2 + 1 || g.wo != (g.w - 3) / 2 + 1) return 0;
-  if (!__builtin_cpu_supports("avx2") || !__builtin_cpu_supports("fma")) return 0;
   const char* why = nullptr;
-  const int isa = wino::choose_isa(&why);
+  const int isa = wino::choose_isa(&why);  // 0 where the CPU lacks AVX2 + FMA (or the ISA switch asks for more)
   return mode == "1" || (auto_pass && isa == wino::ISA_AVX512) ? isa : 0;
 #else
   return 0;
 #endif
 }
+
+#if SONNET_X86
+wino::SGeo strided_geo(const Geometry& g) { return {g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo}; }
+#endif
 
 ffi::Error strided_refused() {
   return ffi::Error::InvalidArgument("SONNET_JAX_NATIVE_STRIDED is not one of auto, 0, 1");
@@ -181,7 +184,7 @@ ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> k, ffi::Re
     if (sisa < 0) return strided_refused();
 #if SONNET_X86
     if (sisa) {
-      const wino::SGeo sg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo};
+      const wino::SGeo sg = strided_geo(g);
       for (int64_t i = 0; i < g.groups; ++i)
         wino::strided_fwd(sg, x.typed_data() + i * g.x_size(), k.typed_data() + i * g.k_size(),
                           y->typed_data() + i * g.y_size(), sisa, nthr);
@@ -269,7 +272,7 @@ ffi::Error ConvBwdDataImpl(ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> k, ff
     if (sisa < 0) return strided_refused();
 #if SONNET_X86
     if (sisa) {
-      const wino::SGeo sg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo};
+      const wino::SGeo sg = strided_geo(g);
       sonnet::Scratch sc;
       std::vector<float> buf = sc.floats(wino::strided_dgrad_floats(sg, nthr));
       for (int64_t i = 0; i < g.groups; ++i)
@@ -329,7 +332,7 @@ ffi::Error ConvBwdWeightsImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> gy,
     if (sisa < 0) return strided_refused();
 #if SONNET_X86
     if (sisa) {
-      const wino::SGeo sg{g.n, g.h, g.w, g.cin, g.cout, g.ho, g.wo};
+      const wino::SGeo sg = strided_geo(g);
       sonnet::Scratch sc;
       std::vector<float> acc = sc.floats(wino::strided_wgrad_floats(sg));
       for (int64_t i = 0; i < g.groups; ++i)

@@ -25,23 +25,8 @@ struct STap {
 };
 }  // namespace wino
 
-#define WINO_W 8
-#define WINO_NS avx2
-#pragma GCC push_options
-#pragma GCC target("avx2,fma")
-#include "_strided_simd.h"
-#pragma GCC pop_options
-#undef WINO_NS
-#undef WINO_W
-
-#define WINO_W 16
-#define WINO_NS avx512
-#pragma GCC push_options
-#pragma GCC target("avx512f,avx2,fma")
-#include "_strided_simd.h"
-#pragma GCC pop_options
-#undef WINO_NS
-#undef WINO_W
+#define WINO_SIMD_HEADER "_strided_simd.h"
+#include "_per_isa.h"
 
 namespace wino {
 

@@ -14,24 +14,6 @@
 namespace wino {
 namespace WINO_NS {
 
-// acc[r][v] += sum_k A(r, k) B(k, v W .. v W + W) for r < R, A(r, k) = a[r ars + k aks], B(k, .) = b + k ldb
-template <int R, int NV>
-inline void sacc(vf (&acc)[R][NV], const float* a, int64_t ars, int64_t aks, const float* b, int64_t ldb,
-                 int64_t K) {
-  for (int64_t k = 0; k < K; k++) {
-    vf bv[NV];
-#pragma GCC unroll 2
-    for (int v = 0; v < NV; v++) bv[v] = vload(b + k * ldb + v * W);
-    const float* ak = a + k * aks;
-#pragma GCC unroll 24
-    for (int r = 0; r < R; r++) {
-      const vf av = vset1(ak[r * ars]);
-#pragma GCC unroll 2
-      for (int v = 0; v < NV; v++) acc[r][v] = vfmadd(av, bv[v], acc[r][v]);
-    }
-  }
-}
-
 template <int R, int NV>
 inline void szero(vf (&acc)[R][NV]) {
 #pragma GCC unroll 24
@@ -144,7 +126,7 @@ inline void sdgrad_block(const SGeo& g, const STap* taps, int nt, float* dx_row,
   szero(acc);
   const int64_t O = g.co, C = g.ci;
   for (int t = 0; t < nt; t++)
-    sacc<R, NV>(acc, taps[t].dy + (c0 - taps[t].shift) * O, O, 1, taps[t].kt + v0, C, O);
+    acc_fma<R, NV>(acc, taps[t].dy + (c0 - taps[t].shift) * O, O, 1, taps[t].kt + v0, C, O);
   float* out = dx_row + (2 * c0 + b) * C + v0;
 #pragma GCC unroll 24
   for (int r = 0; r < R; r++)

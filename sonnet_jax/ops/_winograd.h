@@ -10,7 +10,7 @@
 // the same forward on dL/dy with the kernel flipped in space and Ci, Co swapped; the kernel
 // gradient sums dU[p] += V[p]^T (A dY A^T)[p] per thread and maps dU back with G^T dU G.
 //
-// The vector code (_winograd_simd.h) is compiled twice into one library, per function for its
+// The vector code (_winograd_simd.h) is compiled twice into one library (_per_isa.h), per function for its
 // instruction set (#pragma GCC target): wino::avx2 (8-lane AVX2 + FMA, a 6 x 16 GEMM kernel) and
 // wino::avx512 (16-lane AVX-512F, a 12 x 32 GEMM kernel in the 32 zmm registers). The caller picks
 // one with choose_isa (the CPU's flags, SONNET_JAX_WINOGRAD_ISA) and passes it to fwd / wgrad;
@@ -88,23 +88,8 @@ inline const double* gmat(int m) {
 
 }  // namespace wino
 
-#define WINO_W 8
-#define WINO_NS avx2
-#pragma GCC push_options
-#pragma GCC target("avx2,fma")
-#include "_winograd_simd.h"
-#pragma GCC pop_options
-#undef WINO_NS
-#undef WINO_W
-
-#define WINO_W 16
-#define WINO_NS avx512
-#pragma GCC push_options
-#pragma GCC target("avx512f,avx2,fma")
-#include "_winograd_simd.h"
-#pragma GCC pop_options
-#undef WINO_NS
-#undef WINO_W
+#define WINO_SIMD_HEADER "_winograd_simd.h"
+#include "_per_isa.h"
 
 namespace wino {
 

@@ -35,6 +35,25 @@ constexpr int RB = 6;  // 6 rows x 2 vectors = 12 accumulators of 16 ymm registe
 #endif
 constexpr int W = WINO_W;
 
+// acc[r][v] += sum_k A(r, k) B(k, v W .. v W + W) for r < R, A(r, k) = a[r ars + k aks], B(k, .) = b + k ldb: the
+// register-blocked FMA kernel of the GEMMs here and of the native strided convs (_strided_simd.h)
+template <int R, int NV>
+inline void acc_fma(vf (&acc)[R][NV], const float* a, int64_t ars, int64_t aks, const float* b, int64_t ldb,
+                    int64_t K) {
+  for (int64_t k = 0; k < K; k++) {
+    vf bv[NV];
+#pragma GCC unroll 2
+    for (int v = 0; v < NV; v++) bv[v] = vload(b + k * ldb + v * W);
+    const float* ak = a + k * aks;
+#pragma GCC unroll 24
+    for (int r = 0; r < R; r++) {
+      const vf av = vset1(ak[r * ars]);
+#pragma GCC unroll 2
+      for (int v = 0; v < NV; v++) acc[r][v] = vfmadd(av, bv[v], acc[r][v]);
+    }
+  }
+}
+
 // C(r, 0:NV*W) (+)= sum_k A(r, k) B(k, 0:NV*W) for r < R; A(r, k) = a[r * ars + k * aks]
 template <int R, int NV, bool ACC>
 inline void mk(const float* a, int64_t ars, int64_t aks, const float* b, int64_t ldb, float* c, int64_t ldc,
@@ -44,18 +63,7 @@ inline void mk(const float* a, int64_t ars, int64_t aks, const float* b, int64_t
   for (int r = 0; r < R; r++)
 #pragma GCC unroll 2
     for (int v = 0; v < NV; v++) acc[r][v] = ACC ? vload(c + r * ldc + v * W) : vzero();
-  for (int64_t k = 0; k < K; k++) {
-    vf bv[NV];
-#pragma GCC unroll 2
-    for (int v = 0; v < NV; v++) bv[v] = vload(b + k * ldb + v * W);
-    const float* ak = a + k * aks;
-#pragma GCC unroll 16
-    for (int r = 0; r < R; r++) {
-      const vf av = vset1(ak[r * ars]);
-#pragma GCC unroll 2
-      for (int v = 0; v < NV; v++) acc[r][v] = vfmadd(av, bv[v], acc[r][v]);
-    }
-  }
+  acc_fma<R, NV>(acc, a, ars, aks, b, ldb, K);
 #pragma GCC unroll 16
   for (int r = 0; r < R; r++)
 #pragma GCC unroll 2

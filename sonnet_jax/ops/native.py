@@ -44,6 +44,7 @@ WINOGRAD_UNIT = UNITS[1]
 NO_ONEDNN_UNITS = UNITS[1:]  # all that is built where oneDNN's headers and library are not found
 HEADERS = (
     "_native_common.h",
+    "_per_isa.h",
     "_conv_gemm.h",
     "_winograd.h",
     "_winograd_simd.h",
