@@ -23,6 +23,7 @@ CASES = {
     "cache-check": ("cache_check", "the window cache's integrity check at the paper's size"),
     "bnrelu": ("bench_bnrelu", "the fused batch norm + ReLU against XLA's at the SoNNET's block shapes"),
     "alloc": ("bench_alloc", "page faults and time per training step, per glibc malloc setting"),
+    "build": ("bench_build", "the native library's build time per number of units compiled at once"),
     "gpu": ("bench_gpu", "the paper-size 30-fold epoch on one GPU (benchmarks/gpu.sh)"),
 }
 SIZES = ("smoke", "ci", "full")

@@ -408,6 +408,51 @@ def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
     assert "fake-cxx: error: no space for the test" in r.stdout
 
 
+def _logging_compiler(path, log):
+    """A $CXX that appends "start|end <its -c unit or link> <time>" to ``log`` around a 0.3 s sleep and writes an
+    empty file where it is asked for its output."""
+    path.write_text(
+        '#!/bin/sh\nwhat=link; out=""; prev=""\n'
+        'for a in "$@"; do [ "$prev" = "-c" ] && what="$a"; [ "$prev" = "-o" ] && out="$a"; prev="$a"; done\n'
+        f'echo "start $what $(date +%s.%N)" >> "{log}"; sleep 0.3; : > "$out"\n'
+        f'echo "end $what $(date +%s.%N)" >> "{log}"\n'
+    )
+    path.chmod(0o755)
+    return path
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_the_build_compiles_its_units_apart_as_many_at_once_as_its_jobs(tmp_path, monkeypatch, jobs):
+    """native.build compiles each translation unit to its own object, SONNET_JAX_BUILD_JOBS of them at once (2:
+    compiles overlap in time; 1: none do), then links every object once they are all done."""
+    log = tmp_path / "log"
+    root = _fake_dnnl(tmp_path / "dnnl")
+    monkeypatch.setenv("SONNET_JAX_DNNL_ROOT", str(root))
+    monkeypatch.setenv("SONNET_JAX_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CXX", str(_logging_compiler(tmp_path / "cxx", log)))
+    monkeypatch.setenv(native.BUILD_JOBS_ENV, str(jobs))
+    native.build(force=True)
+    rows = [ln.split() for ln in log.read_text().splitlines()]
+    spans = {}
+    for kind, what, t in rows:
+        spans.setdefault(what, {})[kind] = float(t)
+    units = sorted(str(u) for u in native.UNITS)
+    assert sorted(w for w in spans if w != "link") == units and "link" in spans
+    compiles = sorted((v["start"], v["end"]) for w, v in spans.items() if w != "link")
+    overlaps = sum(b[0] < a[1] for a, b in zip(compiles, compiles[1:]))
+    assert (overlaps > 0) == (jobs > 1), compiles
+    assert spans["link"]["start"] >= max(e for _, e in compiles)
+
+
+def test_a_bad_build_jobs_setting_is_refused(monkeypatch):
+    for bad in ("0", "-1", "two"):
+        monkeypatch.setenv(native.BUILD_JOBS_ENV, bad)
+        with pytest.raises(ValueError, match="SONNET_JAX_BUILD_JOBS must be a positive integer"):
+            native.build_jobs()
+    monkeypatch.setenv(native.BUILD_JOBS_ENV, "3")
+    assert native.build_jobs() == 3
+
+
 def test_an_unwritable_cache_falls_back_with_one_message(tmp_path, monkeypatch, capsys):
     """ensure_built (every training command's first step) on a cache it cannot write: False, one line
     naming the directory and SONNET_JAX_CACHE, the pure-XLA convs (no traceback)."""
@@ -515,13 +560,15 @@ def test_a_failed_build_is_said_once_and_not_retried_by_every_command(tmp_path):
     cxx.chmod(0o755)
     env = _cache_env(tmp_path, SONNET_JAX_DNNL_ROOT=str(root), CXX=str(cxx))
     code = "from sonnet_jax.ops import native; print(native.ensure_built(), native.ensure_built())"
-    for attempt in (1, 2):
+    runs = []  # the compiler's runs so far (a build runs it once per unit it starts, some at once)
+    for _ in (1, 2):
         r = _python(code, env)
         assert r.returncode == 0 and r.stdout.split() == ["False", "False"], r.stderr[-2000:]
         said = [x for x in r.stderr.splitlines() if "did not build" in x]
         assert len(said) == 1 and "status 3" in said[0] and "pure-XLA" in said[0], r.stderr
-        assert log.read_text().count("build") == 1, attempt  # the second command compiled nothing
+        runs.append(log.read_text().count("build"))
+    assert runs[0] >= 1 and runs[1] == runs[0]  # the second command compiled nothing
     r = subprocess.run(
         [sys.executable, "-m", "sonnet_jax.cli", "env", "--build"], env=env, capture_output=True, text=True
     )
-    assert log.read_text().count("build") == 2, r.stderr[-2000:]
+    assert log.read_text().count("build") > runs[1], r.stderr[-2000:]

@@ -31,6 +31,7 @@ import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
 
@@ -237,8 +238,9 @@ class _BuildLock:
 
 
 def build(force: bool = False, verbose: bool = False) -> Path:
-    """Compile the FFI library (a few seconds) unless a verified cached one exists (:func:`library_problem`);
-    return its path. The library's size and sha256 go into a record next to it.
+    """Compile the FFI library (its units apart, :func:`build_jobs` at once, then linked) unless a verified cached
+    one exists (:func:`library_problem`); return its path. The library's size and sha256 go into a record next to
+    it.
 
     Without oneDNN's headers and library (under $SONNET_JAX_DNNL_ROOT, the Python prefix or /usr) the
     library holds the native Winograd kernels alone. Raises RuntimeError saying what is missing (a
@@ -257,14 +259,8 @@ def build(force: bool = False, verbose: bool = False) -> Path:
             return out
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent loaders never see half a file
         os.close(fd)
-        cmd = [cxx, *CXXFLAGS, *(str(u) for u in _units(root)), "-o", tmp, f"-I{jax.ffi.include_dir()}"]
-        if root is not None:
-            lib = _dnnl_lib(root)
-            cmd += [f"-I{root / 'include'}", f"-L{lib}", "-ldnnl", f"-Wl,-rpath,{lib}"]
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-        except OSError as e:  # $CXX is not an executable
-            proc = subprocess.CompletedProcess(cmd, 127, "", f"cannot run {cxx}: {e.strerror or e}")
+        with tempfile.TemporaryDirectory(dir=out.parent) as objs:
+            proc, cmd = _compile_and_link(cxx, root, _units(root), Path(objs), tmp)
         if proc.returncode != 0:
             os.unlink(tmp)
             said = proc.stderr.strip()[-4000:] or proc.stdout.strip()[-4000:] or "no output"
@@ -281,6 +277,60 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     if verbose:
         print(f"built {out}", file=sys.stderr)
     return out
+
+
+def _run(cmd: list[str]) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True)
+    except OSError as e:  # $CXX is not an executable
+        return subprocess.CompletedProcess(cmd, 127, "", f"cannot run {cmd[0]}: {e.strerror or e}")
+
+
+BUILD_JOBS_ENV = "SONNET_JAX_BUILD_JOBS"
+
+
+def build_jobs() -> int:
+    """How many translation units :func:`build` compiles at once: ``SONNET_JAX_BUILD_JOBS`` (a positive integer),
+    else one per core this process may run on. ValueError for a value that is not a positive integer."""
+    env = os.environ.get(BUILD_JOBS_ENV, "").strip()
+    if env:
+        if not env.isdigit() or int(env) < 1:
+            raise ValueError(f"{BUILD_JOBS_ENV} must be a positive integer (units compiled at once); got {env!r}")
+        return int(env)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _compile_and_link(cxx: str, root: Path | None, units, objs: Path, out: str):
+    """Compile ``units`` into objects under ``objs``, :func:`build_jobs` at a time (the units build apart: the
+    library's build takes about the time of its longest units' share instead of their sum), then link them into
+    ``out``. (the completed process, its command): the first compile that failed, or the link."""
+    inc = [f"-I{jax.ffi.include_dir()}"] + ([f"-I{root / 'include'}"] if root is not None else [])
+    flags = [f for f in CXXFLAGS if f != "-shared"]
+    cmds = [[cxx, *flags, "-c", str(u), "-o", str(objs / f"{u.stem}.o"), *inc] for u in units]
+    # in UNITS' order, the longest first (the oneDNN unit, the Winograd kernels): the short ones fill in beside them;
+    # after a failed compile no other starts
+    failed: list = []
+
+    def compile_one(cmd):
+        if failed:
+            return None
+        proc = _run(cmd)
+        if proc.returncode != 0:
+            failed.append(proc)
+        return proc
+
+    with ThreadPoolExecutor(max_workers=min(build_jobs(), len(cmds))) as pool:
+        list(pool.map(compile_one, cmds))
+    if failed:
+        return failed[0], failed[0].args
+    cmd = [cxx, *CXXFLAGS, *(c[c.index("-o") + 1] for c in cmds), "-o", out]
+    if root is not None:
+        lib = _dnnl_lib(root)
+        cmd += [f"-L{lib}", "-ldnnl", f"-Wl,-rpath,{lib}"]
+    return _run(cmd), cmd
 
 
 def last_build_error(lib: Path | None = None) -> str | None:
