@@ -189,6 +189,7 @@ def test_the_suites_own_skip_reasons_are_guarded(monkeypatch):
     assert all(required_skip(rep(r)) is None for r in reasons)
 
 
+@pytest.mark.slow
 def test_lint_refuses_private_names_imported_across_modules(tmp_path):
     """`tasks.py lint`'s check: `from M import _name` of a project module (absolute or relative) is
     reported, with the line; dunders, other packages' names, `# noqa: PLC2701`, per-file-ignores for

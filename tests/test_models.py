@@ -398,6 +398,7 @@ def test_small_input_rules_and_too_small_spec():
         _apply(cfg, _init(cfg), _batch(FeatureSpec(fps=2.5)))
 
 
+@pytest.mark.slow
 def test_l2_penalty_covers_sonnet_convs_and_with_l2_dense_the_hidden_dense_layers():
     cfg = _cfg("triplet-sonnet", l2=0.5)
     p = _init(cfg)["params"]

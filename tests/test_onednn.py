@@ -393,6 +393,7 @@ def test_the_library_key_covers_the_compiler_and_onednns_version(tmp_path, monke
     assert native.library_path() not in (base, same_version, other_cxx)
 
 
+@pytest.mark.slow
 def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
     """After a build that failed (in another process), `sonnet-jax env` says how it failed, not
     "run env --build"."""

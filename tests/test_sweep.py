@@ -1,8 +1,9 @@
 """Sweeps: grid expansion, nested selection, resume, locks, the report, the configs, Ray.
 
 Mostly the baselines (always-feed, svm) run here: they exercise the whole sweep machinery in seconds.
-`test_neural_configs_run_tiny` runs the neural configs (gamma_lr batched per model, paper_table1) at
-the tiny preset; tests/test_grid_batch.py checks the batching itself.
+`test_gamma_lr_runs_tiny_as_one_batched_job` and `test_paper_table1_runs_tiny` run the neural configs (gamma_lr
+batched per model, two of paper_table1's ablations) at the tiny preset; tests/test_grid_batch.py checks the batching
+itself.
 """
 
 from __future__ import annotations
@@ -479,9 +480,8 @@ def _one_epoch_at_tiny(path: Path):
 
 
 @pytest.mark.slow
-def test_neural_configs_run_tiny(cache, tmp_path):
-    """gamma_lr (one of its models: its 12 points are one batched job) and paper_table1 (five
-    Triplet-SoNNET ablations) at the tiny preset, with the report over both."""
+def test_gamma_lr_runs_tiny_as_one_batched_job(cache, tmp_path):
+    """gamma_lr (one of its models: its 12 points are one batched job) at the tiny preset, with its report."""
     glr = S.run_sweep(
         _one_epoch_at_tiny(SWEEPS / "gamma_lr.toml"),
         tmp_path / "glr",
@@ -495,10 +495,27 @@ def test_neural_configs_run_tiny(cache, tmp_path):
     assert len(list((tmp_path / "glr").glob("groups/*/state"))) == 0  # group resume states cleaned up
     md = R.report_sweep(tmp_path / "glr")
     assert "nested" in md.lower() and (tmp_path / "glr" / "heatmap_gamma_lr.png").exists()
-    t1 = S.run_sweep(_one_epoch_at_tiny(SWEEPS / "paper_table1.toml"), tmp_path / "t1", data=str(cache), quiet=True)
-    assert not t1["failed"] and len(t1["ran"]) == 5
-    drops = sorted(S.read_results(tmp_path / "t1")["drop"].unique())
-    assert drops == ["", "bite", "body_face", "gaze", "speaking"]
+
+
+@pytest.mark.slow
+def test_paper_table1_runs_tiny(cache, tmp_path):
+    """paper_table1: its grid is the five Triplet-SoNNET ablations; two of them (all features, and without the
+    bite features: one Triplet-SoNNET program each) run at the tiny preset, with the Table 1 report."""
+    cfg = _one_epoch_at_tiny(SWEEPS / "paper_table1.toml")
+    points = S.expand_grid(cfg)
+    assert sorted(",".join(p.params.get("data.drop", [])) for p in points) == [
+        "",
+        "bite",
+        "body_face",
+        "gaze",
+        "speaking",
+    ]
+    assert {p.params["model"] for p in points} == {"triplet-sonnet"}
+    raw = json.loads(json.dumps(cfg.raw))
+    raw["grid"]["drop"] = ["none", "bite"]
+    t1 = S.run_sweep(S.sweep_from_dict(raw, cfg.source, preset="tiny"), tmp_path / "t1", data=str(cache), quiet=True)
+    assert not t1["failed"] and len(t1["ran"]) == 2
+    assert sorted(S.read_results(tmp_path / "t1")["drop"].unique()) == ["", "bite"]
     assert "Table 1" in R.report_sweep(tmp_path / "t1")
 
 

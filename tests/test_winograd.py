@@ -193,6 +193,7 @@ def _prims(fn, *args):
     return out
 
 
+@pytest.mark.slow
 def test_vmap_over_folds_is_batched_gemms():
     """Per-fold kernels under vmap: each fold's result equals its own conv, and the program is GEMMs with
     the fold and the 36 transform points as batch dims (no grouped convolution)."""
