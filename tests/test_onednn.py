@@ -445,11 +445,14 @@ def test_the_build_compiles_its_units_apart_as_many_at_once_as_its_jobs(tmp_path
     assert spans["link"]["start"] >= max(e for _, e in compiles)
 
 
-def test_a_bad_build_jobs_setting_is_refused(monkeypatch):
+def test_a_bad_build_jobs_setting_is_refused(tmp_path, monkeypatch):
+    """A bad SONNET_JAX_BUILD_JOBS fails the build with its name before any file is made in the cache."""
+    monkeypatch.setenv("SONNET_JAX_CACHE", str(tmp_path / "cache"))
     for bad in ("0", "-1", "two"):
         monkeypatch.setenv(native.BUILD_JOBS_ENV, bad)
         with pytest.raises(ValueError, match="SONNET_JAX_BUILD_JOBS must be a positive integer"):
-            native.build_jobs()
+            native.build(force=True)
+    assert not (tmp_path / "cache").exists()
     monkeypatch.setenv(native.BUILD_JOBS_ENV, "3")
     assert native.build_jobs() == 3
 

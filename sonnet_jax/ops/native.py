@@ -246,7 +246,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
     library holds the native Winograd kernels alone. Raises RuntimeError saying what is missing (a
     compiler) or why the compiler failed (also recorded next to the library, for ``sonnet-jax
     env``); OSError where the cache directory cannot be written."""
-    root = _dnnl_root()
+    root, jobs = _dnnl_root(), build_jobs()  # (a bad SONNET_JAX_BUILD_JOBS fails here, before any file is made)
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError(f"no C++ compiler (g++/c++ or $CXX) to build the oneDNN convolution: {INSTALL_HINT}")
@@ -260,7 +260,7 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)  # atomic: concurrent loaders never see half a file
         os.close(fd)
         with tempfile.TemporaryDirectory(dir=out.parent) as objs:
-            proc, cmd = _compile_and_link(cxx, root, _units(root), Path(objs), tmp)
+            proc, cmd = _compile_and_link(cxx, root, _units(root), Path(objs), tmp, jobs)
         if proc.returncode != 0:
             os.unlink(tmp)
             said = proc.stderr.strip()[-4000:] or proc.stdout.strip()[-4000:] or "no output"
@@ -303,8 +303,8 @@ def build_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _compile_and_link(cxx: str, root: Path | None, units, objs: Path, out: str):
-    """Compile ``units`` into objects under ``objs``, :func:`build_jobs` at a time (the units build apart: the
+def _compile_and_link(cxx: str, root: Path | None, units, objs: Path, out: str, jobs: int):
+    """Compile ``units`` into objects under ``objs``, ``jobs`` at a time (:func:`build_jobs`; the units build apart: the
     library's build takes about the time of its longest units' share instead of their sum), then link them into
     ``out``. (the completed process, its command): the first compile that failed, or the link."""
     inc = [f"-I{jax.ffi.include_dir()}"] + ([f"-I{root / 'include'}"] if root is not None else [])
@@ -322,7 +322,7 @@ def _compile_and_link(cxx: str, root: Path | None, units, objs: Path, out: str):
             failed.append(proc)
         return proc
 
-    with ThreadPoolExecutor(max_workers=min(build_jobs(), len(cmds))) as pool:
+    with ThreadPoolExecutor(max_workers=min(jobs, len(cmds))) as pool:
         list(pool.map(compile_one, cmds))
     if failed:
         return failed[0], failed[0].args
