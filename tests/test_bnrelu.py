@@ -611,7 +611,10 @@ def _sonnet_step(
     else:
         args = (v["params"], v["batch_stats"], batch)
     compiled = jax.jit(step).lower(*args).compile()
-    return compiled(*args), compiled.as_text()
+    # blocked on here: the native kernels read their environment variables at each call (getenv), and monkeypatch
+    # restoring them while this step still ran on XLA's threads crashed a worker once (glibc's setenv frees the
+    # environment array that a concurrent getenv is reading)
+    return jax.block_until_ready(compiled(*args)), compiled.as_text()
 
 
 @needs_native
