@@ -411,9 +411,10 @@ def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
 
 def _logging_compiler(path, log):
     """A $CXX that appends "start|end <its -c unit or link> <time>" to ``log`` around a 0.3 s sleep and writes an
-    empty file where it is asked for its output."""
+    empty file where it is asked for its output (``--version``: this machine's compiler's answer)."""
+    real = native._compiler() or "false"
     path.write_text(
-        '#!/bin/sh\nwhat=link; out=""; prev=""\n'
+        f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\nwhat=link; out=""; prev=""\n'
         'for a in "$@"; do [ "$prev" = "-c" ] && what="$a"; [ "$prev" = "-o" ] && out="$a"; prev="$a"; done\n'
         f'echo "start $what $(date +%s.%N)" >> "{log}"; sleep 0.3; : > "$out"\n'
         f'echo "end $what $(date +%s.%N)" >> "{log}"\n'
