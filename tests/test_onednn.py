@@ -305,17 +305,19 @@ def _fake_dnnl(root):
     return root
 
 
-def _fake_compiler(path, copy_from=None):
-    """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so), and
-    answers ``--version`` as this machine's compiler does (so it names the same cached library)."""
-    act = f'cp "{copy_from}" "$2"; exit 0' if copy_from else 'echo "fake-cxx: error: no space for the test" >&2; exit 3'
+def _sh_compiler(path, body):
+    """A $CXX, the shell script ``body``, that answers ``--version`` as this machine's compiler does (so it names
+    the same cached library)."""
     real = native._compiler() or "false"
-    path.write_text(
-        f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n'
-        f'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n'
-    )
+    path.write_text(f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n{body}')
     path.chmod(0o755)
     return path
+
+
+def _fake_compiler(path, copy_from=None):
+    """A $CXX that writes ``copy_from`` where the build asks for its output (or fails, saying so)."""
+    act = f'cp "{copy_from}" "$2"; exit 0' if copy_from else 'echo "fake-cxx: error: no space for the test" >&2; exit 3'
+    return _sh_compiler(path, f'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && {{ {act}; }}; shift; done\nexit 1\n')
 
 
 def _cache_env(tmp_path, **extra):
@@ -411,16 +413,14 @@ def test_a_failed_build_is_what_env_reports(tmp_path, monkeypatch):
 
 def _logging_compiler(path, log):
     """A $CXX that appends "start|end <its -c unit or link> <time>" to ``log`` around a 0.3 s sleep and writes an
-    empty file where it is asked for its output (``--version``: this machine's compiler's answer)."""
-    real = native._compiler() or "false"
-    path.write_text(
-        f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\nwhat=link; out=""; prev=""\n'
+    empty file where it is asked for its output."""
+    return _sh_compiler(
+        path,
+        'what=link; out=""; prev=""\n'
         'for a in "$@"; do [ "$prev" = "-c" ] && what="$a"; [ "$prev" = "-o" ] && out="$a"; prev="$a"; done\n'
         f'echo "start $what $(date +%s.%N)" >> "{log}"; sleep 0.3; : > "$out"\n'
-        f'echo "end $what $(date +%s.%N)" >> "{log}"\n'
+        f'echo "end $what $(date +%s.%N)" >> "{log}"\n',
     )
-    path.chmod(0o755)
-    return path
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
@@ -556,13 +556,9 @@ def test_a_failed_build_is_said_once_and_not_retried_by_every_command(tmp_path):
     tries again."""
     root = _fake_dnnl(tmp_path / "dnnl")
     log = tmp_path / "cxx.log"
-    real = native._compiler() or "false"
-    cxx = tmp_path / "cxx"
-    cxx.write_text(
-        f'#!/bin/sh\n[ "$1" = "--version" ] && exec "{real}" --version\n'
-        f'echo build >> "{log}"; echo "fake-cxx: error: no space for the test" >&2; exit 3\n'
+    cxx = _sh_compiler(
+        tmp_path / "cxx", f'echo build >> "{log}"; echo "fake-cxx: error: no space for the test" >&2; exit 3\n'
     )
-    cxx.chmod(0o755)
     env = _cache_env(tmp_path, SONNET_JAX_DNNL_ROOT=str(root), CXX=str(cxx))
     code = "from sonnet_jax.ops import native; print(native.ensure_built(), native.ensure_built())"
     runs = []  # the compiler's runs so far (a build runs it once per unit it starts, some at once)

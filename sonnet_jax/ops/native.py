@@ -238,14 +238,14 @@ class _BuildLock:
 
 
 def build(force: bool = False, verbose: bool = False) -> Path:
-    """Compile the FFI library (its units apart, :func:`build_jobs` at once, then linked) unless a verified cached
-    one exists (:func:`library_problem`); return its path. The library's size and sha256 go into a record next to
-    it.
+    """Compile the FFI library (:func:`_compile_and_link`) unless a verified cached one exists
+    (:func:`library_problem`); return its path. The library's size and sha256 go into a record next to it.
 
     Without oneDNN's headers and library (under $SONNET_JAX_DNNL_ROOT, the Python prefix or /usr) the
     library holds the native Winograd kernels alone. Raises RuntimeError saying what is missing (a
     compiler) or why the compiler failed (also recorded next to the library, for ``sonnet-jax
-    env``); OSError where the cache directory cannot be written."""
+    env``); OSError where the cache directory cannot be written; ValueError for a bad
+    ``SONNET_JAX_BUILD_JOBS`` (:func:`build_jobs`)."""
     root, jobs = _dnnl_root(), build_jobs()  # (a bad SONNET_JAX_BUILD_JOBS fails here, before any file is made)
     cxx = _compiler()
     if cxx is None:
@@ -309,10 +309,9 @@ def _compile_and_link(cxx: str, root: Path | None, units, objs: Path, out: str, 
     ``out``. (the completed process, its command): the first compile that failed, or the link."""
     inc = [f"-I{jax.ffi.include_dir()}"] + ([f"-I{root / 'include'}"] if root is not None else [])
     flags = [f for f in CXXFLAGS if f != "-shared"]
-    cmds = [[cxx, *flags, "-c", str(u), "-o", str(objs / f"{u.stem}.o"), *inc] for u in units]
-    # in UNITS' order, the longest first (the oneDNN unit, the Winograd kernels): the short ones fill in beside them;
-    # after a failed compile no other starts
-    failed: list = []
+    objects = [str(objs / f"{u.stem}.o") for u in units]
+    cmds = [[cxx, *flags, "-c", str(u), "-o", o, *inc] for u, o in zip(units, objects)]
+    failed: list = []  # in UNITS' order, the longest first; after a failed compile no other starts
 
     def compile_one(cmd):
         if failed:
@@ -326,7 +325,7 @@ def _compile_and_link(cxx: str, root: Path | None, units, objs: Path, out: str, 
         list(pool.map(compile_one, cmds))
     if failed:
         return failed[0], failed[0].args
-    cmd = [cxx, *CXXFLAGS, *(c[c.index("-o") + 1] for c in cmds), "-o", out]
+    cmd = [cxx, *CXXFLAGS, *objects, "-o", out]
     if root is not None:
         lib = _dnnl_lib(root)
         cmd += [f"-L{lib}", "-ldnnl", f"-Wl,-rpath,{lib}"]
