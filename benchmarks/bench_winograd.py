@@ -35,6 +35,7 @@ statistics pass where the Winograd forward would sum them (SONNET_JAX_FUSED_CONV
 gives each fused batch norm one output for all its consumers, whose gradients XLA then sums (SONNET_JAX_BN_PER_USE=0),
 ``IMPL[-ISA]-xlabarrier`` gives the max pools XLA's optimization barrier, not the opaque one (SONNET_JAX_OPAQUE=0),
 ``IMPL[-ISA]-dnnconv1`` runs each branch's one-channel first conv as the impl picks (SONNET_JAX_NATIVE_CONV1=0),
+``IMPL[-ISA]-nopf`` runs the native Winograd transforms without software prefetch (SONNET_JAX_WINOGRAD_PREFETCH=0),
 ``IMPL[-ISA]-sepbwd`` runs each native Winograd conv's
 backward as two calls, one per gradient, instead of one (SONNET_JAX_WINOGRAD_FUSED_BWD=0); the rounds rotate
 which row goes first.
@@ -98,6 +99,7 @@ XLA_SUM = "xlasum"  # "IMPL[-ISA]-xlasum": a shared block output's gradients sum
 XLA_BARRIER = "xlabarrier"  # "IMPL[-ISA]-xlabarrier": the pools' XLA optimization barrier (SONNET_JAX_OPAQUE=0)
 DNN_CONV1 = "dnnconv1"  # "IMPL[-ISA]-dnnconv1": a branch's first conv by the conv impl (SONNET_JAX_NATIVE_CONV1=0)
 DNN_STRIDED = "dnnstrided"  # "IMPL[-ISA]-dnnstrided": the strided convs on oneDNN (SONNET_JAX_NATIVE_STRIDED=0)
+NO_PF = "nopf"  # "IMPL[-ISA]-nopf": the Winograd transforms without software prefetch (SONNET_JAX_WINOGRAD_PREFETCH=0)
 
 
 def _impl_of(label: str) -> tuple[str, dict]:
@@ -109,7 +111,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
     SONNET_JAX_BN_PER_USE=0 (one output of the fused batch norm for all its consumers) or ``-xlabarrier``
     SONNET_JAX_OPAQUE=0 (the max pools' optimization barrier, which XLA's CPU pipeline drops) or ``-dnnconv1``
     SONNET_JAX_NATIVE_CONV1=0 (a branch's one-channel first conv as the impl runs it) or ``-dnnstrided``
-    SONNET_JAX_NATIVE_STRIDED=0 (the strided 3x3 convs on oneDNN's kernels, read at each call), a suffix ``-sepbwd``
+    SONNET_JAX_NATIVE_STRIDED=0 (the strided 3x3 convs on oneDNN's kernels, read at each call) or ``-nopf``
+    SONNET_JAX_WINOGRAD_PREFETCH=0 (the Winograd transforms without software prefetch, read at each call), a suffix ``-sepbwd``
     before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read when traced), a
     suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
     before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
@@ -119,6 +122,7 @@ def _impl_of(label: str) -> tuple[str, dict]:
         WGRAD_ENV,
         WINOGRAD_FUSED_BWD_ENV,
         WINOGRAD_ISA_ENV,
+        WINOGRAD_PREFETCH_ENV,
         WINOGRAD_TB_ENV,
         WINOGRAD_TILE_ENV,
     )
@@ -134,6 +138,7 @@ def _impl_of(label: str) -> tuple[str, dict]:
         XLA_BARRIER: OPAQUE_ENV,
         DNN_CONV1: CONV1_ENV,
         DNN_STRIDED: NATIVE_STRIDED_ENV,
+        NO_PF: WINOGRAD_PREFETCH_ENV,
     }
     base, _, last = label.rpartition("-")
     if base and last in switches_off:

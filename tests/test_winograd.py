@@ -961,3 +961,83 @@ def test_native_scratch_is_sized_from_the_tile_block(monkeypatch):
     monkeypatch.setenv(onednn.WINOGRAD_TB_ENV, "240")
     with pytest.raises(Exception, match="out of memory for its scratch"):
         jax.block_until_ready(fn(x, k))
+
+
+# Software prefetch of the next tile's input (wino::choose_prefetch, SONNET_JAX_WINOGRAD_PREFETCH read by the
+# library at each call): only the timing may change, so on and off give the same bits, and the library reports
+# which one the last pass ran.
+@needs_native
+@pytest.mark.parametrize("tile", [6, 4, 2])
+def test_native_prefetch_changes_no_result(monkeypatch, tile):
+    """(2, 18, 35) cuts the last tile column short at every tile (the prefetch's window is clipped to the image);
+    the block's last tile and each row's last prefetch nothing."""
+    rng = np.random.default_rng(tile)
+    x = jnp.asarray(rng.normal(size=(2, 18, 35, 32)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 32, 16)) / 17, jnp.float32)
+    g = jnp.asarray(rng.normal(size=(2, 18, 35, 16)), jnp.float32)
+    run = _native_passes(x, k, g, tile)
+    got = {}
+    for pf in ("0", "1"):
+        monkeypatch.setenv(onednn.WINOGRAD_PREFETCH_ENV, pf)
+        got[pf] = [np.asarray(a) for a in jax.block_until_ready(run(x, k))]
+        assert onednn.winograd_last_prefetch() is (pf == "1")
+    monkeypatch.delenv(onednn.WINOGRAD_PREFETCH_ENV)
+    jax.block_until_ready(run(x, k))
+    assert onednn.winograd_last_prefetch() is True  # on by default
+    for what, a, b in zip(("forward", "input gradient", "kernel gradient"), got["0"], got["1"]):
+        np.testing.assert_array_equal(a, b, err_msg=what)
+
+
+@needs_native
+def test_native_prefetch_of_summed_addends_changes_no_result(monkeypatch):
+    """The fused conv + batch norm reading its input as (xb + x) + x2 prefetches x and x2 (forward and backward)."""
+    from sonnet_jax.ops import bnrelu
+
+    rng = np.random.default_rng(7)
+    x, x2 = (jnp.asarray(rng.normal(size=(2, 13, 29, 16)), jnp.float32) for _ in range(2))
+    xb = jnp.asarray(rng.normal(size=(2, 13, 29, 1)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 3, 16, 16)) / 12, jnp.float32)
+    h, gamma, beta = (jnp.asarray(rng.normal(size=16), jnp.float32) for _ in range(3))
+    ct = jnp.asarray(rng.normal(size=(2, 13, 29, 16)), jnp.float32)
+
+    def loss(x, x2, xb, k):
+        out, mean, var = bnrelu.conv_bn_relu(x, k, h, gamma, beta, 1e-3, ((1, 1), (1, 1)), (13, 29), x2=x2, xb=xb)
+        return jnp.vdot(out, ct) + jnp.sum(var)
+
+    fn = jax.jit(jax.value_and_grad(loss, (0, 1, 2, 3)))
+    got = {}
+    for pf in ("0", "1"):
+        monkeypatch.setenv(onednn.WINOGRAD_PREFETCH_ENV, pf)
+        got[pf] = jax.tree_util.tree_leaves(jax.block_until_ready(fn(x, x2, xb, k)))
+        assert onednn.winograd_last_prefetch() is (pf == "1")
+    for a, b in zip(got["0"], got["1"]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@needs_native
+@pytest.mark.parametrize("bad", ["2", "on", "yes", "-1"])
+def test_native_prefetch_setting_is_refused_by_the_library(monkeypatch, bad):
+    x, k = jnp.ones((1, 6, 6, 16)), jnp.ones((3, 3, 16, 16))
+    fn = jax.jit(lambda x, k: onednn.winograd_conv(x, k, ((1, 1), (1, 1)), (6, 6)))
+    fn(x, k)  # compiled once: the library reads the setting at each call
+    monkeypatch.setenv(onednn.WINOGRAD_PREFETCH_ENV, bad)
+    with pytest.raises(Exception, match=f"SONNET_JAX_WINOGRAD_PREFETCH is not 0 or 1.*got '{bad}'"):
+        jax.block_until_ready(fn(x, k))
+
+
+@needs_native
+def test_bench_label_nopf_runs_the_transforms_without_prefetch(monkeypatch):
+    """bench_winograd's step suffix ``-nopf``: the passes run under the row's environment prefetch nothing, the row
+    without it prefetches."""
+    from benchmarks import bench_winograd as BW
+
+    monkeypatch.delenv(onednn.WINOGRAD_PREFETCH_ENV, raising=False)
+    x, k = jnp.ones((1, 12, 12, 16)), jnp.ones((3, 3, 16, 16))
+    run = _native_passes(x, k, jnp.ones((1, 12, 12, 16)), 6)
+    ran = {}
+    for label in ("winograd_native", "winograd_native-nopf", "winograd_native-avx2-nopf"):
+        impl, env = BW._impl_of(label)
+        assert impl == "winograd_native"
+        BW._with_env(lambda: jax.block_until_ready(run(x, k)), env)()
+        ran[label] = onednn.winograd_last_prefetch()
+    assert ran == {"winograd_native": True, "winograd_native-nopf": False, "winograd_native-avx2-nopf": False}

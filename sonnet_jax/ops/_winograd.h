@@ -32,6 +32,7 @@ struct Geo {
   int64_t n, h, w, ci, co, ho, wo, pt, pl;  // input n x h x w x ci, output n x ho x wo x co, pads top/left
   int m;                                    // output tile size: 2, 4 or 6
   int tbk = 0;                              // tiles per block (choose_tb); 0: the default of m
+  bool pf = true;                           // software prefetch of the next tile's input (choose_prefetch)
   int64_t th() const { return (ho + m - 1) / m; }
   int64_t tw() const { return (wo + m - 1) / m; }
   int64_t tiles() const { return n * th() * tw(); }
@@ -150,6 +151,21 @@ inline int choose_tb(const Geo& g, int isa, const char** why) {
 }
 inline std::atomic<int> last_tb{0};  // the tiles per block of the last native Winograd pass in this process
 
+// Whether a call's transforms prefetch the next tile's input, read at each call: SONNET_JAX_WINOGRAD_PREFETCH = 1
+// (or unset) | 0. The input and dL/dy transforms read each tile's window from memory (the tensors are far larger
+// than the caches) and the hardware prefetchers do not run ahead of their 8 (6) row streams: with the next
+// window's new columns prefetched into L1, direct calls at 32 -> 32 channels, B = 32, 2 threads (a 2-core Zen 5
+// EPYC, family 26 model 2, a loaded host) took 0.94-0.99x (forward) and 0.88-0.95x (backward) the time without.
+// Returns 0 (refused, *why set), 1 (off) or 2 (on).
+inline int choose_prefetch(const char** why) {
+  const char* env = std::getenv("SONNET_JAX_WINOGRAD_PREFETCH");
+  if (env == nullptr || !*env || !std::strcmp(env, "1")) return 2;
+  if (!std::strcmp(env, "0")) return 1;
+  *why = "SONNET_JAX_WINOGRAD_PREFETCH is not 0 or 1";
+  return 0;
+}
+inline std::atomic<int> last_pf{-1};  // whether the last native Winograd pass prefetched (1, 0; -1: none ran yet)
+
 // U[p][i][o] = (G k G^T)[p] of k[a][b][ci][co]; flip: of k[2-a][2-b][o][i] (the input gradient's kernel), in
 // double, on nth threads, by the code of isa (WINO_NS::kernel_transform)
 inline void kernel_transform(const float* k, int64_t ci, int64_t co, bool flip, int m, float* U, int nth, int isa) {
@@ -173,6 +189,7 @@ inline void fwd_any(const Geo& g, const Src& x, const float* U, float* y, int is
                     const float* h, double* bstats, float* bs) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
+  last_pf.store(g.pf);
   if (isa == ISA_AVX512)
     g.m == 6   ? avx512::fwd_t<6, STATS>(g, x, U, y, nth, work, h, bstats, bs)
     : g.m == 4 ? avx512::fwd_t<4, STATS>(g, x, U, y, nth, work, h, bstats, bs)
@@ -215,6 +232,7 @@ inline size_t wgrad_acc_floats(const Geo& g, int nth) { return (size_t)nth * g.p
 inline void wgrad(const Geo& g, const Src& x, const float* dy, float* dk, int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(g.tb());
+  last_pf.store(g.pf);
   if (isa == ISA_AVX512)
     g.m == 6   ? avx512::wgrad_t<6>(g, x, dy, dU, nth, work)
     : g.m == 4 ? avx512::wgrad_t<4>(g, x, dy, dU, nth, work)
@@ -234,6 +252,7 @@ inline void bwd(const Geo& gw, const Geo& gd, const Src& x, const float* dy, con
                 int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(gw.tb());
+  last_pf.store(gw.pf && gd.pf);
   if (isa == ISA_AVX512)
     gw.m == 6   ? avx512::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
     : gw.m == 4 ? avx512::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)

@@ -80,12 +80,18 @@ wino::Geo dgrad_geo(const Geometry& g, int64_t tile) {
   return {g.n, g.ho, g.wo, g.cout, g.cin, g.h, g.w, 2 - g.pad_l[0], 2 - g.pad_l[1], (int)tile};
 }
 
-// wg's tiles per block for this call (wino::choose_tb), before any scratch is sized from it.
+// wg's tiles per block (wino::choose_tb) and prefetch (wino::choose_prefetch) for this call, before any scratch
+// is sized from them.
 ffi::Error wino_blocks(int isa, wino::Geo* wg) {
   const char* why = nullptr;
   if (!(wg->tbk = wino::choose_tb(*wg, isa, &why)))
     return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why + ", got '" +
                                        std::getenv("SONNET_JAX_WINOGRAD_TB") + "'");
+  const int pf = wino::choose_prefetch(&why);
+  if (!pf)
+    return ffi::Error::InvalidArgument(std::string("winograd conv: ") + why + ", got '" +
+                                       std::getenv("SONNET_JAX_WINOGRAD_PREFETCH") + "'");
+  wg->pf = pf == 2;
   return ffi::Error::Success();
 }
 
@@ -357,6 +363,16 @@ extern "C" int sonnet_winograd_last_tile_block() {
   return wino::last_tb.load();
 #else
   return 0;
+#endif
+}
+
+// Whether the last native Winograd pass in this process prefetched its tiles' input (wino::choose_prefetch): 1, 0;
+// -1: none ran yet.
+extern "C" int sonnet_winograd_last_prefetch() {
+#if SONNET_X86
+  return wino::last_pf.load();
+#else
+  return -1;
 #endif
 }
 

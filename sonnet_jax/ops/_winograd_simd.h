@@ -311,6 +311,16 @@ inline void input_transform_t(const Geo& g, const Src& x, int64_t t0, int nt, fl
     }
     const int64_t pix0 = (b * g.h + y0) * g.w + x0;  // the tile's corner pixel
     const float* base = x.x + pix0 * C;
+    // the next tile's new columns of x (its first 2 are this tile's last) into L1; of x only, not x2 as well: in
+    // direct calls at 32 and 64 channels the x2 lines too made the forward slower, not faster
+    if (g.pf && t + 1 < nt && tx + 1 < g.tw()) {
+      const int64_t n = std::min<int64_t>(m, g.w - (x0 + a));
+      for (int i = 0; i < a; i++) {
+        if (!rin[i] || n <= 0) continue;
+        const float* q = base + (i * g.w + a) * C;
+        for (int64_t off = 0; off < n * C; off += 64 / sizeof(float)) _mm_prefetch((const char*)(q + off), _MM_HINT_T0);
+      }
+    }
     const float* base2 = ADD ? x.x2 + pix0 * C : nullptr;
     const float* baseb = ADD == 2 ? x.xb + pix0 : nullptr;
     float* o = V + (int64_t)t * C;
@@ -416,6 +426,12 @@ inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int
     const int rows = (int)std::min<int64_t>(m, g.ho - oy), cols = (int)std::min<int64_t>(m, g.wo - ox);
     const float* in = dy + ((b * g.ho + oy) * g.wo + ox) * C;
     float* o = dM + (int64_t)t * C;
+    if (g.pf && t + 1 < nt && tx + 1 < g.tw()) {  // the next tile's rows of dy
+      const int64_t n = std::min<int64_t>(m, g.wo - (ox + m));
+      for (int i = 0; i < rows; i++)
+        for (int64_t off = 0; off < n * C; off += 64 / sizeof(float))
+          _mm_prefetch((const char*)(in + (i * g.wo + m) * C + off), _MM_HINT_T0);
+    }
     for (int64_t c = 0; c < C; c += W) {
       vf q[a][m];  // A e, column by column
       for (int j = 0; j < m; j++) {

@@ -368,6 +368,18 @@ def winograd_last_tile_block() -> int:
     return int(lib(onednn=False).sonnet_winograd_last_tile_block())
 
 
+# Whether the native Winograd transforms prefetch the next tile's input into L1, read by the library at each
+# call: "1" (or unset) on, "0" off (the same results; only the timing differs). Another value fails the call
+# with an error that names it.
+WINOGRAD_PREFETCH_ENV = "SONNET_JAX_WINOGRAD_PREFETCH"
+
+
+def winograd_last_prefetch() -> bool | None:
+    """Whether the last native Winograd pass in this process prefetched its tiles' input (None: none ran yet)."""
+    v = int(lib(onednn=False).sonnet_winograd_last_prefetch())
+    return None if v < 0 else bool(v)
+
+
 def winograd_native_support(cpuinfo: str = CPUINFO) -> tuple[bool, str]:
     """Whether the native Winograd convolution (conv impl "winograd_native") runs here, and why (not):
     it needs the built library and a CPU reporting AVX-512F or AVX2 + FMA (:func:`winograd_native_isa`:
