@@ -114,8 +114,8 @@ def _impl_of(label: str) -> tuple[str, dict]:
     SONNET_JAX_NATIVE_STRIDED=0 (the strided 3x3 convs on oneDNN's kernels, read at each call) or ``-nopf``
     SONNET_JAX_WINOGRAD_PREFETCH=0 (the Winograd transforms without software prefetch, read at each call), a
     suffix ``-sepbwd`` before it SONNET_JAX_WINOGRAD_FUSED_BWD=0 (the native Winograd backward as two calls, read
-    when traced), a suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a suffix ``-tbN``
-    before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
+    when traced), a suffix ``-fM`` before that SONNET_JAX_WINOGRAD_TILE=M (the output tile, read when traced), a
+    suffix ``-tbN`` before that SONNET_JAX_WINOGRAD_TB=N (tiles per block, read at each call)."""
     from sonnet_jax.ops.bnrelu import CONV1_ENV, FUSED_BN_ENV, FUSED_CONV_BN_ENV, PER_USE_ENV
     from sonnet_jax.ops.onednn import (
         NATIVE_STRIDED_ENV,
