@@ -155,7 +155,8 @@ inline std::atomic<int> last_tb{0};  // the tiles per block of the last native W
 // (or unset) | 0. The input and dL/dy transforms read each tile's window from memory (the tensors are far larger
 // than the caches) and the hardware prefetchers do not run ahead of their 8 (6) row streams: with the next
 // window's new columns prefetched into L1, direct calls at 32 -> 32 channels, B = 32, 2 threads (a 2-core Zen 5
-// EPYC, family 26 model 2, a loaded host) took 0.94-0.99x (forward) and 0.88-0.95x (backward) the time without.
+// EPYC, family 26 model 2, a loaded host) took 0.87-0.95x the time without (backward) and 0.93x (forward of one
+// input) to 1.00x (of two addends); the training step, within its noise (docs/models.md).
 // Returns 0 (refused, *why set), 1 (off) or 2 (on).
 inline int choose_prefetch(const char** why) {
   const char* env = std::getenv("SONNET_JAX_WINOGRAD_PREFETCH");
