@@ -990,7 +990,7 @@ def test_native_prefetch_changes_no_result(monkeypatch, tile):
 
 @needs_native
 def test_native_prefetch_of_summed_addends_changes_no_result(monkeypatch):
-    """The fused conv + batch norm reading its input as (xb + x) + x2 prefetches x and x2 (forward and backward)."""
+    """The fused conv + batch norm reading its input as (xb + x) + x2 (x prefetched, forward and backward)."""
     from sonnet_jax.ops import bnrelu
 
     rng = np.random.default_rng(7)

@@ -253,7 +253,7 @@ inline void bwd(const Geo& gw, const Geo& gd, const Src& x, const float* dy, con
                 int isa, int nth, float* dU, float* work) {
   isa_calls[isa == ISA_AVX512].fetch_add(1);
   last_tb.store(gw.tb());
-  last_pf.store(gw.pf && gd.pf);
+  last_pf.store(gw.pf);  // gd's is the same call's setting
   if (isa == ISA_AVX512)
     gw.m == 6   ? avx512::bwd_t<6>(gw, gd, x, dy, Uf, dx, dU, nth, work)
     : gw.m == 4 ? avx512::bwd_t<4>(gw, gd, x, dy, Uf, dx, dU, nth, work)

@@ -293,6 +293,11 @@ inline void ae<6>(const vf* e, vf* v) {
   v[7] = e[5];
 }
 
+// The cache lines of p[0 .. n) into L1 (nothing where n <= 0): the next tile's window, ahead of its transform
+inline void prefetch_l1(const float* p, int64_t n) {
+  for (int64_t off = 0; off < n; off += 64 / sizeof(float)) _mm_prefetch((const char*)(p + off), _MM_HINT_T0);
+}
+
 // V[p][t][c] = (B^T d B)[p] for the tiles t0 .. t0 + nt of the input x (zero outside the image): ADD 0 x.x alone,
 // 1 x.x + x.x2, 2 (x.xb + x.x) + x.x2 (Src)
 template <int m, int ADD>
@@ -315,11 +320,8 @@ inline void input_transform_t(const Geo& g, const Src& x, int64_t t0, int nt, fl
     // direct calls at 32 and 64 channels the x2 lines too made the forward slower, not faster
     if (g.pf && t + 1 < nt && tx + 1 < g.tw()) {
       const int64_t n = std::min<int64_t>(m, g.w - (x0 + a));
-      for (int i = 0; i < a; i++) {
-        if (!rin[i] || n <= 0) continue;
-        const float* q = base + (i * g.w + a) * C;
-        for (int64_t off = 0; off < n * C; off += 64 / sizeof(float)) _mm_prefetch((const char*)(q + off), _MM_HINT_T0);
-      }
+      for (int i = 0; i < a; i++)
+        if (rin[i]) prefetch_l1(base + (i * g.w + a) * C, n * C);
     }
     const float* base2 = ADD ? x.x2 + pix0 * C : nullptr;
     const float* baseb = ADD == 2 ? x.xb + pix0 : nullptr;
@@ -428,9 +430,7 @@ inline void grad_output_transform(const Geo& g, const float* dy, int64_t t0, int
     float* o = dM + (int64_t)t * C;
     if (g.pf && t + 1 < nt && tx + 1 < g.tw()) {  // the next tile's rows of dy
       const int64_t n = std::min<int64_t>(m, g.wo - (ox + m));
-      for (int i = 0; i < rows; i++)
-        for (int64_t off = 0; off < n * C; off += 64 / sizeof(float))
-          _mm_prefetch((const char*)(in + (i * g.wo + m) * C + off), _MM_HINT_T0);
+      for (int i = 0; i < rows; i++) prefetch_l1(in + (i * g.wo + m) * C, n * C);
     }
     for (int64_t c = 0; c < C; c += W) {
       vf q[a][m];  // A e, column by column
